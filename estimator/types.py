@@ -1,0 +1,85 @@
+"""Result types shared by the shared graph, the baselines, the metrics and the report.
+
+Every estimator (iSAM2 graph, batch, EKF, dead reckoning, later the leap-frog EKF) implements
+`Estimator`: it is fed the same observation stream in time order and asked, at evaluation stamps,
+for each robot's pose in the reference frame as it knows it *at that moment* (online).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+
+from fleetloc.factors.base import Observation
+
+
+@dataclass(frozen=True)
+class PoseEstimate:
+    """One robot's pose in the reference frame at `stamp_ns`.
+
+    xyt:   (x [m], y [m], theta [rad])
+    cov:   3x3 covariance in GTSAM Pose2 tangent coordinates (body-frame x, y, theta), or None
+    linked: False while the robot's frame is not yet tied to the reference frame (then xyt is in
+            the robot's own odometry frame and is not comparable with truth)
+    """
+
+    stamp_ns: int
+    xyt: tuple[float, float, float]
+    cov: np.ndarray | None = None
+    linked: bool = True
+
+
+@dataclass
+class Trajectory:
+    """A robot's poses over time: stamps_ns (N,), xyt (N, 3), optional cov (N, 3, 3)."""
+
+    stamps_ns: np.ndarray
+    xyt: np.ndarray
+    cov: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        self.stamps_ns = np.asarray(self.stamps_ns, dtype=np.int64)
+        self.xyt = np.asarray(self.xyt, dtype=float).reshape(-1, 3)
+        if len(self.stamps_ns) != len(self.xyt):
+            raise ValueError(f"stamps_ns has {len(self.stamps_ns)} rows but xyt has {len(self.xyt)}")
+        if self.cov is not None:
+            self.cov = np.asarray(self.cov, dtype=float).reshape(-1, 3, 3)
+
+    def __len__(self) -> int:
+        return len(self.stamps_ns)
+
+    @classmethod
+    def from_estimates(cls, estimates: list[PoseEstimate]) -> "Trajectory":
+        """Keep the linked estimates; cov is kept only when every kept estimate has one."""
+        kept = [e for e in estimates if e.linked]
+        covs = [e.cov for e in kept]
+        cov = np.array(covs) if kept and all(c is not None for c in covs) else None
+        return cls(np.array([e.stamp_ns for e in kept], dtype=np.int64),
+                   np.array([e.xyt for e in kept], dtype=float).reshape(-1, 3), cov)
+
+
+@dataclass
+class MethodResult:
+    """What one method produced on one source: per-robot trajectories at the evaluation stamps."""
+
+    name: str
+    trajectories: dict[str, Trajectory]
+    wall_s: float
+    info: dict = field(default_factory=dict)
+
+
+class Estimator(Protocol):
+    """What the replay runner drives. Observations arrive in stamp order (ties in stream order)."""
+
+    name: str
+
+    def process(self, obs: Observation) -> None:
+        """Take one observation (odometry, inter-robot or landmark measurement, landmark prior)."""
+
+    def estimate(self, robot: str, stamp_ns: int) -> PoseEstimate | None:
+        """The robot's pose at `stamp_ns` given everything processed so far (None if unknown)."""
+
+    def finish(self) -> None:
+        """Called once after the last observation (a batch method solves here)."""

@@ -1,0 +1,135 @@
+"""Observation base class and the validation helpers every kind uses.
+
+Conventions (DESIGN.md section 4): time is integer nanoseconds (`stamp_ns`), units are in field
+names, `a_T_b` maps b-coordinates into a. Every observation is a frozen, keyword-only dataclass that
+validates itself at construction and raises `ValidationError(field, value, reason)`.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from dataclasses import dataclass
+from typing import ClassVar
+
+import numpy as np
+
+from fleetloc.factors.errors import ValidationError
+
+ROBOT_ID_RE = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
+
+Vec2 = tuple[float, float]
+Vec3 = tuple[float, float, float]
+Mat2 = tuple[Vec2, Vec2]
+Mat3 = tuple[Vec3, Vec3, Vec3]
+
+#: Largest stamp accepted (year ~2262 is where int64 nanoseconds end); negative stamps are refused.
+MAX_STAMP_NS = 2**63 - 1
+
+
+def check_id(field: str, value: object) -> None:
+    """A robot or landmark id: 1-64 characters of [A-Za-z0-9_-]."""
+    if not isinstance(value, str) or not ROBOT_ID_RE.match(value):
+        raise ValidationError(field, value, "must match ^[A-Za-z0-9_-]{1,64}$")
+
+
+def check_int(field: str, value: object, minimum: int = 0) -> None:
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise ValidationError(field, value, "must be an integer")
+    if value < minimum or value > MAX_STAMP_NS:
+        raise ValidationError(field, value, f"must be in [{minimum}, 2^63-1]")
+
+
+def check_finite(field: str, value: object, positive: bool = False) -> None:
+    """A finite real number (strictly positive when `positive`)."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ValidationError(field, value, "must be a number")
+    if not math.isfinite(value):
+        raise ValidationError(field, value, "must be finite")
+    if positive and value <= 0.0:
+        raise ValidationError(field, value, "must be > 0")
+
+
+def check_vector(field: str, value: object, n: int) -> None:
+    if not isinstance(value, tuple) or len(value) != n:
+        raise ValidationError(field, value, f"must be a tuple of {n} numbers")
+    for i, v in enumerate(value):
+        check_finite(f"{field}[{i}]", v)
+
+
+def check_covariance(field: str, value: object, n: int) -> None:
+    """An n x n symmetric positive-definite covariance given as a tuple of row tuples."""
+    if not isinstance(value, tuple) or len(value) != n:
+        raise ValidationError(field, value, f"must be {n} rows of {n} numbers")
+    for i, row in enumerate(value):
+        check_vector(f"{field}[{i}]", row, n)
+    m = np.asarray(value, dtype=float)
+    if not np.allclose(m, m.T, rtol=1e-9, atol=1e-12):
+        raise ValidationError(field, value, "must be symmetric")
+    try:
+        np.linalg.cholesky(m)
+    except np.linalg.LinAlgError:
+        raise ValidationError(field, value, "must be positive definite") from None
+
+
+def as_matrix(value: tuple[tuple[float, ...], ...]) -> tuple[tuple[float, ...], ...]:
+    """Normalise a nested sequence (list, ndarray) into the tuple-of-tuples form the dataclasses hold."""
+    return tuple(tuple(float(x) for x in row) for row in value)
+
+
+def diag(*sigmas: float) -> tuple[tuple[float, ...], ...]:
+    """Diagonal covariance from standard deviations."""
+    return as_matrix(np.diag(np.square(np.asarray(sigmas, dtype=float))))
+
+
+TARGET_KINDS = ("robot", "landmark")
+
+
+@dataclass(frozen=True, kw_only=True)
+class Observation:
+    """What every observation carries.
+
+    robot:    the sender (observer), ^[A-Za-z0-9_-]{1,64}$
+    boot_id:  changes each time the sender starts; (robot, boot_id, seq) identifies a message
+    stamp_ns: time of validity, integer nanoseconds (Unix epoch for real data)
+    seq:      per (robot, boot_id) sequence number, >= 0
+    """
+
+    KIND: ClassVar[str] = ""
+    SCHEMA_VERSION: ClassVar[int] = 1
+
+    robot: str
+    stamp_ns: int
+    boot_id: str = "0"
+    seq: int = 0
+
+    def __post_init__(self) -> None:
+        check_id("robot", self.robot)
+        check_id("boot_id", self.boot_id)
+        check_int("stamp_ns", self.stamp_ns)
+        check_int("seq", self.seq)
+        self.validate()
+
+    def validate(self) -> None:
+        """Kind-specific checks; raise ValidationError naming the field and value."""
+
+    @property
+    def message_id(self) -> tuple[str, str, int]:
+        """(robot, boot_id, seq): a second message with the same id is a duplicate."""
+        return (self.robot, self.boot_id, self.seq)
+
+
+@dataclass(frozen=True, kw_only=True)
+class TargetedObservation(Observation):
+    """An observation of a target: another robot or a landmark, named by id."""
+
+    target: str
+    target_kind: str = "robot"
+
+    def __post_init__(self) -> None:
+        check_id("target", self.target)
+        if self.target_kind not in TARGET_KINDS:
+            raise ValidationError("target_kind", self.target_kind, f"must be one of {TARGET_KINDS}")
+        if self.target_kind == "robot" and self.target == self.robot:
+            raise ValidationError("target", self.target, "a robot cannot observe itself")
+        super().__post_init__()

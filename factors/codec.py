@@ -1,0 +1,171 @@
+"""The one JSON wire codec and JSON Schema for every observation kind.
+
+A message is a JSON object `{"kind": K, "schema_version": V, <the dataclass fields>}`; vectors are
+arrays, matrices arrays of row arrays. Encoding and the schema are both derived from the dataclass
+type hints, so a kind defines its fields once. Decoding refuses unknown kinds, unknown or missing
+fields and wrong types with a DecodeError/ValidationError that names the field and the value.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import types
+import typing
+from functools import cache
+from typing import Any
+
+from fleetloc.factors.base import Observation
+from fleetloc.factors.bearing import Bearing
+from fleetloc.factors.errors import DecodeError
+from fleetloc.factors.landmark_position import LandmarkPosition
+from fleetloc.factors.odometry import Odometry
+from fleetloc.factors.range import Range
+from fleetloc.factors.range_bearing import RangeBearing
+from fleetloc.factors.relative_pose import RelativePose
+from fleetloc.factors.relative_position import RelativePosition
+
+KINDS: dict[str, type[Observation]] = {
+    cls.KIND: cls
+    for cls in (Odometry, Range, Bearing, RangeBearing, RelativePose, RelativePosition, LandmarkPosition)
+}
+
+#: Largest accepted wire message (bytes); bigger payloads are refused before parsing.
+MAX_MESSAGE_BYTES = 64 * 1024
+
+
+def _strip_optional(tp: Any) -> tuple[Any, bool]:
+    args = typing.get_args(tp)
+    if typing.get_origin(tp) in (typing.Union, types.UnionType) and type(None) in args:
+        rest = [a for a in args if a is not type(None)]
+        return rest[0], True
+    return tp, False
+
+
+def _type_schema(tp: Any) -> dict:
+    tp, optional = _strip_optional(tp)
+    if typing.get_origin(tp) is tuple:
+        items = typing.get_args(tp)
+        schema: dict = {"type": "array", "items": _type_schema(items[0]), "minItems": len(items), "maxItems": len(items)}
+    elif tp is str:
+        schema = {"type": "string"}
+    elif tp is int:
+        schema = {"type": "integer"}
+    elif tp is float:
+        schema = {"type": "number"}
+    elif tp is bool:
+        schema = {"type": "boolean"}
+    else:  # pragma: no cover - a kind with a field type this codec does not know is a programming error
+        raise TypeError(f"unsupported field type {tp!r}")
+    if optional:
+        return {"anyOf": [schema, {"type": "null"}]}
+    return schema
+
+
+@cache
+def _hints(cls: type[Observation]) -> dict[str, Any]:
+    return typing.get_type_hints(cls)
+
+
+def json_schema(kind: str) -> dict:
+    """JSON Schema (draft 2020-12) of one kind's wire message."""
+    cls = KINDS[kind]
+    hints = _hints(cls)
+    props: dict[str, dict] = {
+        "kind": {"const": kind},
+        "schema_version": {"const": cls.SCHEMA_VERSION},
+    }
+    required = ["kind", "schema_version"]
+    for f in dataclasses.fields(cls):
+        props[f.name] = _type_schema(hints[f.name])
+        if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
+            required.append(f.name)
+    return {
+        "$schema": "https://json-schema.org/draft/2020-12/schema",
+        "title": f"fleetloc.{kind}",
+        "type": "object",
+        "properties": props,
+        "required": required,
+        "additionalProperties": False,
+    }
+
+
+def _to_json_value(v: Any) -> Any:
+    if isinstance(v, tuple):
+        return [_to_json_value(x) for x in v]
+    return v
+
+
+def to_dict(obs: Observation) -> dict:
+    out: dict[str, Any] = {"kind": obs.KIND, "schema_version": obs.SCHEMA_VERSION}
+    for f in dataclasses.fields(obs):
+        out[f.name] = _to_json_value(getattr(obs, f.name))
+    return out
+
+
+def encode(obs: Observation) -> bytes:
+    """The wire form: compact UTF-8 JSON."""
+    return json.dumps(to_dict(obs), separators=(",", ":"), allow_nan=False).encode()
+
+
+def _from_json_value(name: str, tp: Any, v: Any) -> Any:
+    tp, optional = _strip_optional(tp)
+    if v is None:
+        if optional:
+            return None
+        raise DecodeError(f"{name}=None: field is required")
+    if typing.get_origin(tp) is tuple:
+        items = typing.get_args(tp)
+        if not isinstance(v, list) or len(v) != len(items):
+            raise DecodeError(f"{name}={v!r}: must be an array of {len(items)} items")
+        return tuple(_from_json_value(f"{name}[{i}]", t, x) for i, (t, x) in enumerate(zip(items, v)))
+    if tp is float:
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            raise DecodeError(f"{name}={v!r}: must be a number")
+        return float(v)
+    if tp is int:
+        if isinstance(v, bool) or not isinstance(v, int):
+            raise DecodeError(f"{name}={v!r}: must be an integer")
+        return v
+    if tp is str:
+        if not isinstance(v, str):
+            raise DecodeError(f"{name}={v!r}: must be a string")
+        return v
+    if tp is bool and isinstance(v, bool):
+        return v
+    raise DecodeError(f"{name}={v!r}: wrong type")
+
+
+def from_dict(d: Any) -> Observation:
+    """Decode and validate one message; raises DecodeError or ValidationError with the reason."""
+    if not isinstance(d, dict):
+        raise DecodeError(f"message={type(d).__name__}: must be a JSON object")
+    kind = d.get("kind")
+    if kind not in KINDS:
+        raise DecodeError(f"kind={kind!r}: unknown kind (known: {sorted(KINDS)})")
+    cls = KINDS[kind]
+    if d.get("schema_version") != cls.SCHEMA_VERSION:
+        raise DecodeError(f"schema_version={d.get('schema_version')!r}: expected {cls.SCHEMA_VERSION}")
+    hints = _hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = set(d) - names - {"kind", "schema_version"}
+    if unknown:
+        raise DecodeError(f"{sorted(unknown)[0]}: unknown field for kind {kind}")
+    kwargs = {}
+    for f in dataclasses.fields(cls):
+        if f.name in d:
+            kwargs[f.name] = _from_json_value(f.name, hints[f.name], d[f.name])
+        elif f.default is dataclasses.MISSING:
+            raise DecodeError(f"{f.name}: missing (required for kind {kind})")
+    return cls(**kwargs)
+
+
+def decode(payload: bytes | str) -> Observation:
+    """Parse a wire payload (refusing oversized or non-JSON input) and validate it."""
+    if len(payload) > MAX_MESSAGE_BYTES:
+        raise DecodeError(f"payload={len(payload)} bytes: larger than {MAX_MESSAGE_BYTES}")
+    try:
+        d = json.loads(payload, parse_constant=lambda c: float("nan"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise DecodeError(f"payload: not JSON ({exc})") from None
+    return from_dict(d)

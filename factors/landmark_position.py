@@ -1,0 +1,33 @@
+"""Known position of a landmark in the reference frame (a surveyed map, MRCLAM's landmark truth).
+
+Measurement model: p_landmark = xy_m + n, n ~ N(0, cov_2x2).  GTSAM: PriorFactorPoint2.
+The sender (`robot`) is whoever publishes the map, e.g. "map".
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import gtsam
+import numpy as np
+
+from fleetloc.factors.base import Mat2, Observation, Vec2, check_covariance, check_id, check_vector
+from fleetloc.factors.context import FactorContext, gaussian
+
+
+@dataclass(frozen=True, kw_only=True)
+class LandmarkPosition(Observation):
+    KIND = "landmark_position"
+
+    landmark: str
+    xy_m: Vec2
+    cov_2x2: Mat2
+
+    def validate(self) -> None:
+        check_id("landmark", self.landmark)
+        check_vector("xy_m", self.xy_m, 2)
+        check_covariance("cov_2x2", self.cov_2x2, 2)
+
+
+def to_factors(obs: LandmarkPosition, ctx: FactorContext) -> list[gtsam.NonlinearFactor]:
+    return [gtsam.PriorFactorPoint2(ctx.landmark_key(obs.landmark), np.asarray(obs.xy_m), gaussian(obs.cov_2x2))]

@@ -1,0 +1,100 @@
+"""Odometry: the sender's own motion over an interval [start_ns, stamp_ns].
+
+Two equivalent forms (exactly one per message):
+- a body twist (vx [m/s], vy [m/s], w [rad/s]) held constant over the interval, with the power spectral
+  density of its white noise `twist_psd_3x3` [(m/s)^2 s, (rad/s)^2 s]: over dt the increment is
+  Exp(twist * dt) with tangent covariance psd * dt;
+- a delta pose (dx [m], dy [m], dtheta [rad]) in the start frame with its covariance `delta_cov_3x3`.
+
+Both become a tangent increment xi (GTSAM Pose2 coordinates) and covariance S over the interval;
+a fraction f of the interval is (f xi, f S) (constant twist, white noise), which is how the graph
+puts a node at any exact time. Composition of increments T_ac = T_ab T_bc propagates
+S_ac = Ad(T_bc^-1) S_ab Ad(T_bc^-1)^T + S_bc (GTSAM's right-perturbation convention).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import gtsam
+import numpy as np
+
+from fleetloc.factors.base import Mat3, Observation, Vec3, check_covariance, check_int, check_vector
+from fleetloc.factors.context import gaussian
+from fleetloc.factors.errors import ValidationError
+
+
+@dataclass(frozen=True, kw_only=True)
+class Odometry(Observation):
+    KIND = "odometry"
+
+    start_ns: int
+    twist: Vec3 | None = None
+    twist_psd_3x3: Mat3 | None = None
+    delta_xyt: Vec3 | None = None
+    delta_cov_3x3: Mat3 | None = None
+
+    def validate(self) -> None:
+        check_int("start_ns", self.start_ns)
+        if self.start_ns >= self.stamp_ns:
+            raise ValidationError("start_ns", self.start_ns, f"must be before stamp_ns={self.stamp_ns}")
+        has_twist, has_delta = self.twist is not None, self.delta_xyt is not None
+        if has_twist == has_delta:
+            raise ValidationError("twist", self.twist, "give exactly one of twist or delta_xyt")
+        if has_twist:
+            check_vector("twist", self.twist, 3)
+            check_covariance("twist_psd_3x3", self.twist_psd_3x3, 3)
+            if self.delta_cov_3x3 is not None:
+                raise ValidationError("delta_cov_3x3", self.delta_cov_3x3, "goes with delta_xyt, not twist")
+        else:
+            check_vector("delta_xyt", self.delta_xyt, 3)
+            check_covariance("delta_cov_3x3", self.delta_cov_3x3, 3)
+            if self.twist_psd_3x3 is not None:
+                raise ValidationError("twist_psd_3x3", self.twist_psd_3x3, "goes with twist, not delta_xyt")
+
+    @property
+    def duration_s(self) -> float:
+        return (self.stamp_ns - self.start_ns) * 1e-9
+
+    def increment(self) -> tuple[np.ndarray, np.ndarray]:
+        """(xi, S): tangent increment over the whole interval and its 3x3 covariance."""
+        if self.twist is not None:
+            dt = self.duration_s
+            return np.asarray(self.twist, dtype=float) * dt, np.asarray(self.twist_psd_3x3, dtype=float) * dt
+        xi = gtsam.Pose2.Logmap(gtsam.Pose2(*self.delta_xyt))
+        return np.asarray(xi, dtype=float), np.asarray(self.delta_cov_3x3, dtype=float)
+
+
+def exp_xyt(xi: np.ndarray) -> tuple[float, float, float]:
+    """Pose2 exponential map of a tangent (vx, vy, w), as (x, y, theta) without gtsam objects."""
+    vx, vy, w = float(xi[0]), float(xi[1]), float(xi[2])
+    if abs(w) < 1e-9:
+        return vx, vy, w
+    s, c = math.sin(w), math.cos(w)
+    a, b = s / w, (1.0 - c) / w
+    return a * vx - b * vy, b * vx + a * vy, w
+
+
+def adjoint_inverse(x: float, y: float, th: float) -> np.ndarray:
+    """Ad(T^-1) for T = (x, y, th) in GTSAM's Pose2 coordinates (vx, vy, w)."""
+    c, s = math.cos(th), math.sin(th)
+    # T^-1 = (R^T, -R^T t); Ad(R, t) = [[R, [t_y, -t_x]^T], [0, 1]]
+    tx, ty = -(c * x + s * y), -(-s * x + c * y)
+    return np.array([[c, s, ty], [-s, c, -tx], [0.0, 0.0, 1.0]])
+
+
+def compose(a: tuple[float, float, float], a_cov: np.ndarray,
+            b: tuple[float, float, float], b_cov: np.ndarray) -> tuple[tuple[float, float, float], np.ndarray]:
+    """T_ac = T_ab T_bc with covariance Ad(T_bc^-1) S_ab Ad(T_bc^-1)^T + S_bc."""
+    c, s = math.cos(a[2]), math.sin(a[2])
+    out = (a[0] + c * b[0] - s * b[1], a[1] + s * b[0] + c * b[1], a[2] + b[2])
+    adj = adjoint_inverse(*b)
+    return out, adj @ a_cov @ adj.T + b_cov
+
+
+def between_factor(key_a: int, key_b: int, delta: tuple[float, float, float],
+                   cov: np.ndarray, min_sigma: float = 1e-6) -> gtsam.BetweenFactorPose2:
+    """The integrated odometry between two nodes as one BetweenFactorPose2."""
+    cov = np.asarray(cov, dtype=float) + np.eye(3) * min_sigma**2
+    return gtsam.BetweenFactorPose2(key_a, key_b, gtsam.Pose2(*delta), gaussian(cov))

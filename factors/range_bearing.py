@@ -1,0 +1,49 @@
+"""Range and bearing from the observer to a robot or landmark (what MRCLAM's cameras give).
+
+Measurement model, q = R_obs^T (t_target - t_obs):
+  b = atan2(q_y, q_x) + n_b,  r = |q| + n_r,  (n_b, n_r) independent, sigmas sigma_bearing_rad, sigma_range_m.
+GTSAM: BearingRangeFactorPose2 (robot target) / BearingRangeFactor2D (landmark target); noise order
+is (bearing, range) as in GTSAM.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import gtsam
+import numpy as np
+
+from fleetloc.factors.base import TargetedObservation, check_finite
+from fleetloc.factors.context import FactorContext, target_key
+from fleetloc.factors.errors import ValidationError
+
+
+@dataclass(frozen=True, kw_only=True)
+class RangeBearing(TargetedObservation):
+    KIND = "range_bearing"
+
+    range_m: float
+    bearing_rad: float
+    sigma_range_m: float
+    sigma_bearing_rad: float
+
+    def validate(self) -> None:
+        check_finite("range_m", self.range_m)
+        if self.range_m < 0:
+            raise ValidationError("range_m", self.range_m, "must be >= 0")
+        check_finite("bearing_rad", self.bearing_rad)
+        check_finite("sigma_range_m", self.sigma_range_m, positive=True)
+        check_finite("sigma_bearing_rad", self.sigma_bearing_rad, positive=True)
+
+    def point_in_observer(self) -> np.ndarray:
+        """The target's position in the observer's body frame [m]."""
+        return np.array([self.range_m * math.cos(self.bearing_rad), self.range_m * math.sin(self.bearing_rad)])
+
+
+def to_factors(obs: RangeBearing, ctx: FactorContext) -> list[gtsam.NonlinearFactor]:
+    noise = ctx.robust(gtsam.noiseModel.Diagonal.Sigmas(np.array([obs.sigma_bearing_rad, obs.sigma_range_m])))
+    a = ctx.pose_key(obs.robot, obs.stamp_ns)
+    b = target_key(ctx, obs.target, obs.target_kind, obs.stamp_ns)
+    cls = gtsam.BearingRangeFactor2D if obs.target_kind == "landmark" else gtsam.BearingRangeFactorPose2
+    return [cls(a, b, gtsam.Rot2(obs.bearing_rad), obs.range_m, noise)]

@@ -1,0 +1,71 @@
+"""Position of a robot or landmark in the observer's body frame (what the stereo supervisor gives).
+
+Measurement model: z = R_obs^T (t_target - t_obs) + n,  n ~ N(0, cov_2x2).
+
+GTSAM's PoseToPointFactor is not wrapped for Python, so this is a CustomFactor (the only one in
+fleetloc; its Jacobians are checked numerically in the tests). With q = R_obs^T (t_target - t_obs)
+and GTSAM's right perturbations T <- T Exp([v, w]), t_target <- t_target + R_target v_target:
+  de/d(obs)    = [[-1, 0,  q_y], [0, -1, -q_x]]
+  de/d(target) = [R_obs^T R_target, 0]  (Pose2 target)   or   R_obs^T  (Point2 landmark)
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import gtsam
+import numpy as np
+
+from fleetloc.factors.base import Mat2, TargetedObservation, Vec2, check_covariance, check_vector
+from fleetloc.factors.context import FactorContext, gaussian, target_key
+
+
+@dataclass(frozen=True, kw_only=True)
+class RelativePosition(TargetedObservation):
+    KIND = "relative_position"
+
+    xy_m: Vec2
+    cov_2x2: Mat2
+
+    def validate(self) -> None:
+        check_vector("xy_m", self.xy_m, 2)
+        check_covariance("cov_2x2", self.cov_2x2, 2)
+
+
+def _rot(theta: float) -> np.ndarray:
+    c, s = np.cos(theta), np.sin(theta)
+    return np.array([[c, -s], [s, c]])
+
+
+def point_error(measured: np.ndarray, target_is_pose: bool):
+    """The CustomFactor error function e = R_obs^T (t_target - t_obs) - measured, with Jacobians."""
+
+    def error(this: gtsam.CustomFactor, values: gtsam.Values, jacobians: list | None) -> np.ndarray:
+        k_obs, k_tgt = this.keys()[0], this.keys()[1]
+        obs = values.atPose2(k_obs)
+        r_obs = _rot(obs.theta())
+        if target_is_pose:
+            tgt = values.atPose2(k_tgt)
+            t_tgt = np.array([tgt.x(), tgt.y()])
+        else:
+            t_tgt = np.asarray(values.atPoint2(k_tgt), dtype=float)
+        q = r_obs.T @ (t_tgt - np.array([obs.x(), obs.y()]))
+        if jacobians is not None:
+            jacobians[0] = np.array([[-1.0, 0.0, q[1]], [0.0, -1.0, -q[0]]])
+            if target_is_pose:
+                jt = np.zeros((2, 3))
+                jt[:, :2] = r_obs.T @ _rot(tgt.theta())
+                jacobians[1] = jt
+            else:
+                jacobians[1] = r_obs.T
+        return q - measured
+
+    return error
+
+
+def to_factors(obs: RelativePosition, ctx: FactorContext) -> list[gtsam.NonlinearFactor]:
+    noise = ctx.robust(gaussian(obs.cov_2x2))
+    a = ctx.pose_key(obs.robot, obs.stamp_ns)
+    b = target_key(ctx, obs.target, obs.target_kind, obs.stamp_ns)
+    fn = point_error(np.asarray(obs.xy_m, dtype=float), obs.target_kind == "robot")
+    return [gtsam.CustomFactor(noise, [a, b], fn)]
