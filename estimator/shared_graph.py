@@ -1,0 +1,429 @@
+"""SharedGraph: the one owner of gtsam.ISAM2 (DESIGN.md section 5).
+
+What it does with each observation:
+- Odometry goes to the robot's Track; a keyframe node is placed every `keyframe_s` of odometry.
+  Between consecutive nodes the odometry is integrated into one BetweenFactorPose2 with propagated
+  covariance (factors.odometry.between_factor).
+- A measurement at stamp t waits (bounded by the window) until the odometry of every robot it
+  involves covers t; then each robot gets a node at exactly t. A t between two existing nodes splits
+  that odometry segment: the old factor is removed (iSAM2 factor removal) and two are added.
+- Frames: the reference robot (if any) is anchored by a prior at `reference_pose`; landmarks with a
+  LandmarkPosition are in the reference frame. Every other robot starts in its own island (its own
+  odometry frame, kept out of iSAM2: an island has no information about the reference frame). A
+  measurement that ties an island to the reference frame feeds its Aligner (estimator.bootstrap);
+  once the closed-form alignment is determined the island's nodes are transformed by ref_T_odom and
+  merged, and its held measurements are replayed into the graph.
+- Duplicates (same robot, boot_id, seq) are ignored; robust kernels wrap inter-robot factors.
+- `flush()` makes one isam.update for everything new and then reads only each robot's latest node.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import Counter, defaultdict
+from dataclasses import dataclass
+
+import gtsam
+import numpy as np
+
+from fleetloc import factors as kinds
+from fleetloc.estimator.bootstrap import Aligner
+from fleetloc.estimator.keys import KeyRegistry
+from fleetloc.estimator.track import Track, Xyt
+from fleetloc.estimator.types import PoseEstimate
+from fleetloc.factors import LandmarkPosition, Observation, Odometry, RangeBearing, RelativePose, RelativePosition
+from fleetloc.factors.base import TargetedObservation
+from fleetloc.factors.odometry import adjoint_inverse, between_factor
+
+
+@dataclass(frozen=True)
+class GraphConfig:
+    """Tuning of the shared graph. Times in seconds, sigmas in m / rad."""
+
+    reference_robot: str | None = None
+    reference_pose: Xyt = (0.0, 0.0, 0.0)
+    reference_sigma: Xyt = (1e-3, 1e-3, 1e-3)
+    keyframe_s: float = 1.0
+    window_s: float = 30.0
+    max_wait_s: float = 2.0
+    robust: str = "huber"  # "huber" | "cauchy" | "none"
+    robust_k: float = 1.345
+    relinearize_threshold: float = 0.01
+    relinearize_skip: int = 1
+    align_min_inliers: int = 3
+    align_min_spread_m: float = 0.5
+    align_inlier_m: float = 0.25
+
+
+def _pose(xyt: Xyt) -> gtsam.Pose2:
+    return gtsam.Pose2(*xyt)
+
+
+def _xyt(p: gtsam.Pose2) -> Xyt:
+    return (p.x(), p.y(), p.theta())
+
+
+class SharedGraph:
+    """Incremental multi-robot pose graph. Not thread-safe: one caller feeds it in stamp order."""
+
+    def __init__(self, config: GraphConfig | None = None) -> None:
+        self.config = cfg = config or GraphConfig()
+        params = gtsam.ISAM2Params()
+        params.setRelinearizeThreshold(cfg.relinearize_threshold)
+        params.relinearizeSkip = cfg.relinearize_skip
+        self.isam = gtsam.ISAM2(params)
+        self.keys = KeyRegistry()
+        self.tracks: dict[str, Track] = {}
+        self.linked: set[str] = set()
+        self.stats: Counter = Counter()
+        self._robust = {"huber": gtsam.noiseModel.mEstimator.Huber, "cauchy": gtsam.noiseModel.mEstimator.Cauchy}
+        self._next_node: Counter = Counter()
+        self._seen: dict[tuple[str, str], set[int]] = defaultdict(set)
+        self._newest_ns = 0
+        self._waiting: list[Observation] = []  # measurements waiting for odometry coverage
+        self._held: dict[str, list[Observation]] = defaultdict(list)  # island robot -> its link measurements
+        self._aligners: dict[str, Aligner] = {}
+        self._landmarks: dict[str, int] = {}
+        # values not yet in iSAM2: new linked nodes and landmarks (reference frame), island nodes
+        # (their robot's odometry frame)
+        self._fresh: dict[int, gtsam.Pose2 | np.ndarray] = {}
+        self._island_value: dict[int, gtsam.Pose2] = {}
+        self._island_keys: dict[str, list[int]] = defaultdict(list)
+        # odometry segment (key_a, key_b) -> ("new", i) | ("isam", index) | ("island", i)
+        self._segments: dict[tuple[int, int], tuple[str, int]] = {}
+        self._new: list[tuple[gtsam.NonlinearFactor, tuple[int, int] | None] | None] = []
+        self._island: dict[str, list[gtsam.NonlinearFactor | None]] = defaultdict(list)
+        self._remove: list[int] = []
+        self._latest: dict[str, tuple[int, int, gtsam.Pose2]] = {}  # robot -> (stamp, key, pose)
+        #: the initial guess of every variable as it entered iSAM2 (the batch solve starts here)
+        self.initial = gtsam.Values()
+
+    # ------------------------------------------------------------------ public API
+    def apply(self, observations) -> None:
+        """Process a batch of observations and make one iSAM2 update."""
+        for obs in observations:
+            self.process(obs)
+        self.flush()
+
+    def process(self, obs: Observation) -> None:
+        """Take one observation (no iSAM2 update until flush())."""
+        seen = self._seen[(obs.robot, obs.boot_id)]
+        if obs.seq in seen:
+            self.stats["duplicate"] += 1
+            return
+        if obs.stamp_ns < self._newest_ns - int(self.config.window_s * 1e9):
+            self.stats["too_late"] += 1
+            return
+        seen.add(obs.seq)
+        self._newest_ns = max(self._newest_ns, obs.stamp_ns)
+        if isinstance(obs, Odometry):
+            self._add_odometry(obs)
+        elif isinstance(obs, LandmarkPosition):
+            self._add_landmark(obs)
+        else:
+            self._waiting.append(obs)
+        self._release_waiting()
+
+    def flush(self) -> None:
+        """One isam.update with every factor and value added since the last flush."""
+        self._release_waiting(drop_older_than=self._newest_ns - int(self.config.max_wait_s * 1e9))
+        entries = [e for e in self._new if e is not None]
+        if not entries and not self._remove:
+            return
+        graph = gtsam.NonlinearFactorGraph()
+        for f, _ in entries:
+            graph.add(f)
+        values = gtsam.Values()
+        for key, v in self._fresh.items():
+            _insert(values, key, v)
+            _insert(self.initial, key, v)
+        result = self.isam.update(graph, values, self._remove)
+        for (_, seg), index in zip(entries, result.getNewFactorsIndices()):
+            if seg is not None:
+                self._segments[seg] = ("isam", index)
+        self._fresh.clear()
+        self._new.clear()
+        self._remove = []
+        self.stats["updates"] += 1
+        for robot in self.linked:
+            track = self.tracks.get(robot)
+            if track and track.node_keys:
+                key = track.node_keys[-1]
+                self._latest[robot] = (track.node_stamps[-1], key, self.isam.calculateEstimatePose2(key))
+
+    def estimate(self, robot: str, stamp_ns: int, with_cov: bool = False) -> PoseEstimate | None:
+        """`robot`'s pose at stamp_ns: latest node at or before it, composed with odometry after it.
+
+        For an unlinked robot the pose is in its own odometry frame (linked=False).
+        """
+        track = self.tracks.get(robot)
+        if track is None or not track.node_keys:
+            return None
+        i = track.latest_node_before(stamp_ns)
+        if i is None:
+            return None
+        key = track.node_keys[i]
+        linked = robot in self.linked
+        latest = self._latest.get(robot)
+        if latest is not None and latest[1] == key:
+            node = latest[2]
+        else:
+            node = self._value(key)
+        delta, dcov = track.integrate(track.node_stamps[i], stamp_ns)
+        pose = node.compose(_pose(delta))
+        cov = None
+        if with_cov and linked and key not in self._fresh and key not in self._island_value:
+            adj = adjoint_inverse(*delta)
+            cov = adj @ self.isam.marginalCovariance(key) @ adj.T + dcov
+        return PoseEstimate(stamp_ns, _xyt(pose), cov, linked)
+
+    def ref_T_odom(self, robot: str) -> tuple[Xyt, np.ndarray | None] | None:
+        """The robot's odometry frame in the reference frame (its first node) and its covariance."""
+        track = self.tracks.get(robot)
+        if robot not in self.linked or track is None or not track.node_keys:
+            return None
+        key = track.node_keys[0]
+        if key in self._fresh:
+            return _xyt(self._fresh[key]), None
+        return _xyt(self.isam.calculateEstimatePose2(key)), self.isam.marginalCovariance(key)
+
+    def factor_graph(self) -> gtsam.NonlinearFactorGraph:
+        """Every factor currently in iSAM2 (removed ones left out): what the batch solve uses."""
+        fs = self.isam.getFactorsUnsafe()
+        graph = gtsam.NonlinearFactorGraph()
+        for i in range(fs.size()):
+            if fs.exists(i):
+                graph.add(fs.at(i))
+        return graph
+
+    def node_stamps(self, robot: str) -> list[tuple[int, int]]:
+        """(stamp_ns, key) of every node of a robot, in time order."""
+        track = self.tracks[robot]
+        return list(zip(track.node_stamps, track.node_keys))
+
+    # ------------------------------------------------------------------ FactorContext
+    def pose_key(self, robot: str, stamp_ns: int) -> int:
+        return self._ensure_node(robot, stamp_ns)
+
+    def landmark_key(self, landmark: str) -> int:
+        return self._landmarks[landmark]
+
+    def robust(self, noise: gtsam.noiseModel.Base) -> gtsam.noiseModel.Base:
+        kernel = self._robust.get(self.config.robust)
+        if kernel is None:
+            return noise
+        return gtsam.noiseModel.Robust.Create(kernel.Create(self.config.robust_k), noise)
+
+    # ------------------------------------------------------------------ odometry and nodes
+    def _add_odometry(self, odo: Odometry) -> None:
+        track = self.tracks.get(odo.robot)
+        if track is None:
+            track = self.tracks[odo.robot] = Track(odo.robot)
+        if not track.add(odo):
+            self.stats["odometry_overlap"] += 1
+            return
+        if not track.node_keys:
+            self._first_node(track, odo.start_ns)
+        if (track.covered_until_ns - track.node_stamps[-1]) * 1e-9 >= self.config.keyframe_s:
+            self._ensure_node(odo.robot, track.covered_until_ns)
+
+    def _first_node(self, track: Track, stamp_ns: int) -> None:
+        robot = track.robot
+        key = self._new_key(robot)
+        track.insert_node(stamp_ns, key)
+        if robot == self.config.reference_robot:
+            self.linked.add(robot)
+            self._fresh[key] = _pose(self.config.reference_pose)
+            noise = gtsam.noiseModel.Diagonal.Sigmas(np.array(self.config.reference_sigma))
+            self._new.append((gtsam.PriorFactorPose2(key, _pose(self.config.reference_pose), noise), None))
+        else:
+            self._island_value[key] = gtsam.Pose2()
+            self._island_keys[robot].append(key)
+            self._aligners[robot] = Aligner(self.config.align_min_inliers, self.config.align_min_spread_m,
+                                            self.config.align_inlier_m)
+
+    def _new_key(self, robot: str) -> int:
+        n = self._next_node[robot]
+        self._next_node[robot] = n + 1
+        return self.keys.pose(robot, n)
+
+    def _ensure_node(self, robot: str, stamp_ns: int) -> int:
+        """The key of robot's node at exactly stamp_ns, creating it (and splitting a segment)."""
+        track = self.tracks[robot]
+        key = track.node_at(stamp_ns)
+        if key is not None:
+            return key
+        before, after = track.neighbours(stamp_ns)
+        if before is None:
+            raise ValueError(f"{robot}: stamp {stamp_ns} before its first odometry")
+        key = self._new_key(robot)
+        ka, ta = track.node_keys[before], track.node_stamps[before]
+        delta, cov = track.integrate(ta, stamp_ns)
+        value = self._value(ka).compose(_pose(delta))
+        if robot in self.linked:
+            self._fresh[key] = value
+        else:
+            self._island_value[key] = value
+            self._island_keys[robot].append(key)
+        if after is not None:
+            kb, tb = track.node_keys[after], track.node_stamps[after]
+            self._drop_segment(robot, ka, kb)
+            d2, c2 = track.integrate(stamp_ns, tb)
+            self._add_segment(robot, key, kb, d2, c2)
+        self._add_segment(robot, ka, key, delta, cov)
+        track.insert_node(stamp_ns, key)
+        return key
+
+    def _add_segment(self, robot: str, ka: int, kb: int, delta: Xyt, cov: np.ndarray) -> None:
+        factor = between_factor(ka, kb, delta, cov)
+        if robot in self.linked:
+            self._segments[(ka, kb)] = ("new", len(self._new))
+            self._new.append((factor, (ka, kb)))
+        else:
+            self._segments[(ka, kb)] = ("island", len(self._island[robot]))
+            self._island[robot].append(factor)
+
+    def _drop_segment(self, robot: str, ka: int, kb: int) -> None:
+        where, i = self._segments.pop((ka, kb))
+        if where == "new":
+            self._new[i] = None
+        elif where == "isam":
+            self._remove.append(i)
+        else:
+            self._island[robot][i] = None
+        self.stats["segment_split"] += 1
+
+    def _value(self, key: int) -> gtsam.Pose2:
+        """Current pose of a node: new (not yet in iSAM2), island, or iSAM2's estimate."""
+        v = self._fresh.get(key)
+        if v is None:
+            v = self._island_value.get(key)
+        return v if v is not None else self.isam.calculateEstimatePose2(key)
+
+    # ------------------------------------------------------------------ landmarks and measurements
+    def _add_landmark(self, obs: LandmarkPosition) -> None:
+        if obs.landmark in self._landmarks:
+            self.stats["landmark_repeated"] += 1
+        key = self._landmarks.setdefault(obs.landmark, self.keys.landmark(obs.landmark))
+        if not self.isam.valueExists(key) and key not in self._fresh:
+            self._fresh[key] = np.asarray(obs.xy_m, dtype=float)
+        self._new.extend((f, None) for f in kinds.to_factors(obs, self))
+
+    def _robots_of(self, obs: Observation) -> list[str]:
+        robots = [obs.robot]
+        if isinstance(obs, TargetedObservation) and obs.target_kind == "robot":
+            robots.append(obs.target)
+        return robots
+
+    def _release_waiting(self, drop_older_than: int | None = None) -> None:
+        """Apply the waiting measurements whose robots' odometry now covers their stamp.
+
+        One still uncovered after `max_wait_s` (a robot whose odometry stopped) is dropped and counted.
+        """
+        if not self._waiting:
+            return
+        still = []
+        for obs in self._waiting:
+            robots = self._robots_of(obs)
+            if all(r in self.tracks and self.tracks[r].covered_until_ns >= obs.stamp_ns for r in robots):
+                self._measurement(obs, robots)
+            elif drop_older_than is not None and obs.stamp_ns < drop_older_than:
+                self.stats["odometry_timeout"] += 1
+            else:
+                still.append(obs)
+        self._waiting = still
+
+    def _measurement(self, obs: Observation, robots: list[str], replayed: bool = False) -> None:
+        """Add a covered measurement's factors, or hold it for the island(s) it touches.
+
+        `replayed` marks a held measurement being replayed after a merge: it is already held by any
+        island it still touches, so it is not held twice.
+        """
+        for r in robots:
+            track = self.tracks.get(r)
+            if track is None or track.first_ns > obs.stamp_ns:
+                self.stats["no_odometry_at_stamp"] += 1
+                return
+        if isinstance(obs, TargetedObservation) and obs.target_kind == "landmark" and obs.target not in self._landmarks:
+            self.stats["unknown_landmark"] += 1
+            return
+        unlinked = [r for r in robots if r not in self.linked]
+        if not unlinked:
+            self._new.extend((f, None) for f in kinds.to_factors(obs, self))
+            self.stats[f"factor_{obs.KIND}"] += 1
+            return
+        if not replayed:
+            for r in unlinked:
+                self._held[r].append(obs)
+        if len(unlinked) == 1:
+            self._try_link(unlinked[0], obs)
+
+    def _try_link(self, robot: str, obs: Observation) -> None:
+        """Feed one correspondence to the island's aligner; merge the island once it is determined."""
+        ref_T_odom = self._correspondence(robot, obs)
+        if ref_T_odom is None:
+            ref_T_odom = self._aligners[robot].solve()
+        if ref_T_odom is not None:
+            self._merge(robot, ref_T_odom)
+
+    def _correspondence(self, robot: str, obs: Observation) -> Xyt | None:
+        """Add (p_ref, p_odom) for an island robot; a relative pose returns ref_T_odom directly."""
+        obs_key = self._ensure_node(obs.robot, obs.stamp_ns)
+        tgt_key = (self._landmarks[obs.target] if obs.target_kind == "landmark"
+                   else self._ensure_node(obs.target, obs.stamp_ns))
+        observer_in_island = robot == obs.robot
+        if isinstance(obs, RelativePose):
+            z = _pose(obs.pose_xyt)
+            if observer_in_island:  # ref_T_obs = ref_T_tgt z^-1 ; ref_T_odom = ref_T_obs odom_T_obs^-1
+                ref_t = self._value(tgt_key).compose(z.inverse())
+                return _xyt(ref_t.compose(self._value(obs_key).inverse()))
+            ref_t = self._value(obs_key).compose(z)
+            return _xyt(ref_t.compose(self._value(tgt_key).inverse()))
+        if isinstance(obs, RangeBearing):
+            point = obs.point_in_observer()
+        elif isinstance(obs, RelativePosition):
+            point = np.asarray(obs.xy_m, dtype=float)
+        else:
+            return None  # range-only / bearing-only cannot place a point; held until merged
+        if observer_in_island:
+            p_odom = self._value(obs_key).transformFrom(point)
+            p_ref = self._point(tgt_key)
+        else:
+            p_ref = self._value(obs_key).transformFrom(point)
+            p_odom = self._value(tgt_key).translation()
+        self._aligners[robot].add(np.asarray(p_ref), np.asarray(p_odom))
+        return None
+
+    def _point(self, key: int) -> np.ndarray:
+        if key >> 56 == ord("l"):
+            v = self._fresh.get(key)
+            return np.asarray(v) if v is not None else np.asarray(self.isam.calculateEstimatePoint2(key))
+        return np.asarray(self._value(key).translation())
+
+    def _merge(self, robot: str, ref_T_odom: Xyt) -> None:
+        """Move an island into the reference frame: transform its values, queue its factors."""
+        t = _pose(ref_T_odom)
+        for key in self._island_keys.pop(robot, []):
+            self._fresh[key] = t.compose(self._island_value.pop(key))
+        self.linked.add(robot)
+        for factor in self._island.pop(robot, []):
+            if factor is not None:
+                ka, kb = factor.keys()[0], factor.keys()[1]
+                self._segments[(ka, kb)] = ("new", len(self._new))
+                self._new.append((factor, (ka, kb)))
+        del self._aligners[robot]
+        self.stats["islands_merged"] += 1
+        held = self._held.pop(robot, [])
+        for obs in held:
+            self._measurement(obs, self._robots_of(obs), replayed=True)
+
+
+def _insert(values: gtsam.Values, key: int, v) -> None:
+    if isinstance(v, gtsam.Pose2):
+        values.insert(key, v)
+    else:
+        values.insert(key, np.asarray(v, dtype=float))
+
+
+def heading_wrap(a: float) -> float:
+    return math.atan2(math.sin(a), math.cos(a))
