@@ -1,0 +1,110 @@
+"""TUM round trip and the report writer on a tiny synthetic comparison."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from fleetloc.estimator.metrics import evaluate
+from fleetloc.estimator.types import MethodResult, Trajectory
+from fleetloc.transports.report import write_report
+from fleetloc.transports.tum import read_tum, write_tum
+
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+
+def test_tum_round_trip_is_exact_in_time_and_close_in_pose(tmp_path) -> None:
+    stamps = np.array([0, 1, 1_699_999_999_123_456_789, 1_700_000_000_000_000_001], dtype=np.int64)
+    xyt = np.array([[0.0, 0.0, 0.0], [1.5, -2.25, math.pi - 1e-6], [3.0, 4.0, -math.pi / 2], [-1, 2, 3.0]])
+    path = tmp_path / "a.txt"
+    write_tum(path, Trajectory(stamps, xyt))
+    first = path.read_text().splitlines()[1].split()
+    assert first[0] == "0.000000001" and len(first) == 8 and first[3] == "0.0"
+    back = read_tum(path)
+    np.testing.assert_array_equal(back.stamps_ns, stamps)
+    np.testing.assert_allclose(back.xyt[:, :2], xyt[:, :2], atol=1e-9)
+    np.testing.assert_allclose(np.angle(np.exp(1j * (back.xyt[:, 2] - xyt[:, 2]))), 0.0, atol=1e-9)
+
+
+def test_read_tum_rejects_a_malformed_line(tmp_path) -> None:
+    path = tmp_path / "bad.txt"
+    path.write_text("# header\n1.0 0 0 0 0 0 0 1\n2.0 0 0\n")
+    with pytest.raises(ValueError, match="bad.txt:3"):
+        read_tum(path)
+
+
+def _scene() -> tuple[dict[str, Trajectory], list[MethodResult]]:
+    """Two robots, truth at 20 Hz over 20 s; an 'ekf' with covariance and a 'graph' that links b late."""
+    stamps = 5 * 10**9 + 50_000_000 * np.arange(400, dtype=np.int64)
+    t = (stamps - stamps[0]) / 1e9
+    truth = {"a": Trajectory(stamps, np.column_stack([np.cos(0.3 * t), np.sin(0.3 * t), 0.3 * t + np.pi / 2])),
+             "b": Trajectory(stamps, np.column_stack([2 + 0.1 * t, 0.5 * np.ones_like(t), np.zeros_like(t)]))}
+    rng = np.random.default_rng(3)
+    ev = stamps[::4]
+    ekf, graph = {}, {}
+    for robot, traj in truth.items():
+        xyt = traj.xyt[::4]
+        ekf[robot] = Trajectory(ev, xyt + rng.normal(0, 0.1, xyt.shape),
+                                np.repeat(np.diag([0.01, 0.01, 0.01])[None], len(ev), 0))
+        graph[robot] = Trajectory(ev, xyt + rng.normal(0, 0.02, xyt.shape))
+    graph["b"] = Trajectory(ev[30:], graph["b"].xyt[30:])
+    results = [MethodResult("ekf", ekf, wall_s=0.5, info={"gain": float("nan"), "steps": 100}),
+               MethodResult("isam2/graph", graph, wall_s=0.0, info={})]
+    return truth, results
+
+
+def test_write_report_writes_every_file_with_the_required_keys(tmp_path) -> None:
+    truth, results = _scene()
+    metrics = {r.name: evaluate(r.trajectories, truth) for r in results}
+    extra = {"noise": {"range_sigma_m": 0.05, "bad": float("inf")}, "robots_linked": ["a", "b"],
+             "arr": np.arange(3)}
+    report = write_report(tmp_path / "out", "synthetic", "replay", 20.0, results, truth, metrics, extra)
+    out = tmp_path / "out"
+
+    text = (out / "report.json").read_text()
+    assert "NaN" not in text and "Infinity" not in text
+    data = json.loads(text)
+    assert data == report
+    assert (data["source"], data["mode"], data["duration_s"]) == ("synthetic", "replay", 20.0)
+    assert set(data["methods"]) == {"ekf", "isam2/graph"}
+    for name, m in data["methods"].items():
+        for key in ("ate_rmse_m", "heading_rmse_deg", "pairwise_rmse_m", "nees", "per_robot", "wall_s",
+                    "realtime_factor", "coverage", "info"):
+            assert key in m, (name, key)
+        assert set(m["per_robot"]) == {"a", "b"}
+        assert all("ate_rmse_m" in v for v in m["per_robot"].values())
+    ekf, graph = data["methods"]["ekf"], data["methods"]["isam2/graph"]
+    assert ekf["realtime_factor"] == pytest.approx(40.0)
+    assert graph["realtime_factor"] is None  # wall 0 s -> inf -> null
+    assert ekf["info"]["gain"] is None and ekf["info"]["steps"] == 100
+    assert ekf["nees"] is not None and graph["nees"] is None
+    assert graph["coverage"] == pytest.approx((100 + 70) / 200)
+    assert ekf["ate_rmse_m"] == pytest.approx(metrics["ekf"]["ate_rmse_m"])
+    assert data["extra"]["noise"]["bad"] is None and data["extra"]["arr"] == [0, 1, 2]
+
+    md = (out / "report.md").read_text()
+    assert "| method | ATE RMSE [m] | heading RMSE [deg] | pairwise RMSE [m] | NEES | coverage |" in md
+    assert "Relative to `ekf`" in md and "| ekf | 1.00 | 1.00 |" in md
+    assert "(trajectories.png)" in md and "(errors.png)" in md and "range_sigma_m" in md
+    assert "85.0 %" in md  # graph coverage
+
+    for png in ("trajectories.png", "errors.png"):
+        blob = (out / png).read_bytes()
+        assert blob[:8] == PNG_SIGNATURE and len(blob) > 5000
+    tum = sorted(p.name for p in (out / "tum").iterdir())
+    assert tum == ["ekf_a.txt", "ekf_b.txt", "isam2_graph_a.txt", "isam2_graph_b.txt",
+                   "truth_a.txt", "truth_b.txt"]
+    back = read_tum(out / "tum" / "truth_b.txt")
+    np.testing.assert_array_equal(back.stamps_ns, truth["b"].stamps_ns[::4])
+    np.testing.assert_allclose(back.xyt, truth["b"].xyt[::4], atol=1e-9)
+
+
+def test_write_report_evaluates_methods_missing_from_metrics(tmp_path) -> None:
+    truth, results = _scene()
+    report = write_report(tmp_path, "synthetic", "replay", 20.0, results[1:], truth, {})
+    assert report["methods"]["isam2/graph"]["ate_rmse_m"] == pytest.approx(
+        evaluate(results[1].trajectories, truth)["ate_rmse_m"])
+    assert "Relative to" not in (tmp_path / "report.md").read_text()

@@ -1,0 +1,302 @@
+"""Replay/comparison report writer: report.json, report.md, trajectories.png, errors.png, tum/*.txt.
+
+Inputs are the methods' results (per-robot trajectories at the evaluation stamps, in the reference
+frame), the truth and the metrics of `fleetloc.estimator.metrics.evaluate` per method. numpy and
+matplotlib (Agg) only; no gtsam types. JSON never holds NaN/inf: they are written as null.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from fleetloc.estimator.metrics import error_series, evaluate, truth_at
+from fleetloc.estimator.types import MethodResult, Trajectory
+from fleetloc.transports.tum import write_tum
+
+#: Truth samples closer than this [s] are joined by a line; wider gaps break the line (as in metrics).
+MAX_TRUTH_GAP_S = 0.1
+#: At most this many points per plotted truth line (subsampled beyond; gaps are kept as breaks).
+MAX_PLOT_POINTS = 4000
+#: Reference method for the ratio table.
+REFERENCE_METHOD = "ekf"
+
+
+def jsonable(value: Any) -> Any:
+    """Plain JSON types from numpy scalars/arrays, tuples, Paths; NaN and +-inf become None."""
+    if isinstance(value, dict):
+        return {str(k): jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [jsonable(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return jsonable(value.tolist())
+    if isinstance(value, np.generic):
+        return jsonable(value.item())
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if value is None or isinstance(value, (bool, int, str)):
+        return value
+    return str(value)
+
+
+def _safe_name(name: str) -> str:
+    """A file-name-safe version of a method or robot name."""
+    return re.sub(r"[^A-Za-z0-9_.-]", "_", name)
+
+
+def _robots(results: list[MethodResult], truth: dict[str, Trajectory]) -> list[str]:
+    """Every robot with truth or with an estimate in some result, sorted."""
+    return sorted(set(truth).union(*(r.trajectories for r in results)))
+
+
+def _method_entry(result: MethodResult, metric: dict, duration_s: float) -> dict:
+    """One `methods` entry: the metrics, wall time [s], realtime factor = duration_s / wall_s, info."""
+    rtf = duration_s / result.wall_s if result.wall_s > 0 else None
+    return {**metric, "wall_s": result.wall_s, "realtime_factor": rtf, "info": result.info}
+
+
+# ---------------------------------------------------------------- markdown
+
+def _fmt(value: Any, digits: int = 3) -> str:
+    """A table cell: numbers with `digits` decimals, None/NaN as an em dash."""
+    if value is None or (isinstance(value, float) and not math.isfinite(value)):
+        return "—"
+    if isinstance(value, (int, float)) and not isinstance(value, bool):
+        return f"{value:.{digits}f}"
+    return str(value)
+
+
+def _table(header: list[str], rows: list[list[str]]) -> list[str]:
+    """Markdown table lines."""
+    lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
+    return lines + ["| " + " | ".join(row) + " |" for row in rows]
+
+
+def _percent(fraction: Any) -> str:
+    """A fraction as a percentage cell, a dash when missing."""
+    return "—" if fraction is None else f"{100.0 * fraction:.1f} %"
+
+
+def _ratio(value: Any, ref: Any) -> str:
+    """value / ref with 2 decimals, a dash when either is missing or ref is 0."""
+    if value is None or ref is None or ref == 0:
+        return "—"
+    return f"{value / ref:.2f}"
+
+
+def _render_mapping(data: Any, indent: int = 0) -> list[str]:
+    """Nested dicts as indented bullet lists; lists of scalars inline; anything else as JSON."""
+    pad = "  " * indent
+    if not isinstance(data, dict):
+        return [f"{pad}- {json.dumps(jsonable(data))}"]
+    lines: list[str] = []
+    for key, val in data.items():
+        if isinstance(val, dict) and val:
+            lines.append(f"{pad}- **{key}**:")
+            lines.extend(_render_mapping(val, indent + 1))
+        elif isinstance(val, (dict, list, tuple, np.ndarray)):
+            lines.append(f"{pad}- **{key}**: `{json.dumps(jsonable(val))}`")
+        else:
+            lines.append(f"{pad}- **{key}**: {_fmt(val, 4) if val is None or isinstance(val, float) else val}")
+    return lines
+
+
+def render_markdown(report: dict) -> str:
+    """The human-readable report: comparison, EKF ratios, per-robot ATE, plots, info, extra."""
+    methods: dict[str, dict] = report["methods"]
+    lines = [f"# fleetloc report: {report['source']}", "",
+             f"- mode: {report['mode']}", f"- duration: {_fmt(report['duration_s'], 1)} s",
+             f"- robots: {', '.join(report['robots'])}", "",
+             "Errors are in the reference frame without alignment; coverage is the fraction of "
+             "(robot, stamp) points with truth at which the method had a linked estimate.", "",
+             "## Comparison", ""]
+    rows = [[name, _fmt(m.get("ate_rmse_m")), _fmt(m.get("heading_rmse_deg"), 2),
+             _fmt(m.get("pairwise_rmse_m")), _fmt(m.get("nees"), 2),
+             _percent(m.get("coverage")),
+             _fmt(m.get("wall_s"), 2), _fmt(m.get("realtime_factor"), 1)]
+            for name, m in methods.items()]
+    lines += _table(["method", "ATE RMSE [m]", "heading RMSE [deg]", "pairwise RMSE [m]", "NEES",
+                     "coverage", "wall [s]", "realtime factor"], rows)
+    ref = methods.get(REFERENCE_METHOD)
+    if ref is not None:
+        lines += ["", f"## Relative to `{REFERENCE_METHOD}` (ratio < 1 is better)", ""]
+        lines += _table(["method", f"ATE / {REFERENCE_METHOD}", f"pairwise / {REFERENCE_METHOD}"],
+                        [[name, _ratio(m.get("ate_rmse_m"), ref.get("ate_rmse_m")),
+                          _ratio(m.get("pairwise_rmse_m"), ref.get("pairwise_rmse_m"))]
+                         for name, m in methods.items()])
+    lines += ["", "## Per-robot ATE RMSE [m] (n evaluated stamps)", ""]
+    per_rows = []
+    for robot in report["robots"]:
+        cells = [robot]
+        for m in methods.values():
+            pr = m.get("per_robot", {}).get(robot, {})
+            cells.append(f"{_fmt(pr.get('ate_rmse_m'))} ({pr.get('n', 0)})")
+        per_rows.append(cells)
+    lines += _table(["robot", *methods], per_rows)
+    lines += ["", "## Plots", "", "![trajectories](trajectories.png)", "",
+              "[trajectories.png](trajectories.png): truth dashed, estimate solid, one colour per robot", "",
+              "![errors](errors.png)", "", "[errors.png](errors.png): position error over time", "",
+              "TUM files for `evo` are in [tum/](tum/)."]
+    infos = {name: m["info"] for name, m in methods.items() if m.get("info")}
+    if infos:
+        lines += ["", "## Method info", "", *_render_mapping(infos)]
+    if report.get("extra"):
+        lines += ["", "## Extra", "", *_render_mapping(report["extra"])]
+    return "\n".join(lines) + "\n"
+
+
+# ---------------------------------------------------------------- plots
+
+def _broken_line(stamps_ns: np.ndarray, xy: np.ndarray, max_gap_ns: float,
+                 max_points: int = MAX_PLOT_POINTS) -> np.ndarray:
+    """Points (K, D) subsampled to <= max_points, with NaN rows where the time gap exceeds max_gap_ns."""
+    n = len(stamps_ns)
+    if n == 0:
+        return np.empty((0, xy.shape[1]))
+    order = np.argsort(stamps_ns, kind="stable")
+    stamps_ns, xy = stamps_ns[order], xy[order]
+    gap_count = np.concatenate([[0], np.cumsum(np.diff(stamps_ns) > max_gap_ns)])
+    idx = np.arange(0, n, max(1, math.ceil(n / max_points)))
+    pts = xy[idx].astype(float)
+    breaks = np.nonzero(np.diff(gap_count[idx]) > 0)[0] + 1
+    return np.insert(pts, breaks, np.nan, axis=0)
+
+
+def _estimate_gap_ns(stamps_ns: np.ndarray) -> float:
+    """Gap [ns] beyond which an estimate line is broken: 5 x the median step (at least 1 s)."""
+    if len(stamps_ns) < 2:
+        return math.inf
+    return max(1e9, 5.0 * float(np.median(np.diff(np.sort(stamps_ns)))))
+
+
+def _plot_trajectories(path: Path, results: list[MethodResult], truth: dict[str, Trajectory],
+                       robots: list[str], report: dict) -> None:
+    """One subplot per method: truth dashed, estimate solid, one colour per robot, equal axes."""
+    import matplotlib.pyplot as plt
+
+    ncols = min(3, max(1, len(results)))
+    nrows = math.ceil(max(1, len(results)) / ncols)
+    fig, axes = plt.subplots(nrows, ncols, figsize=(5.2 * ncols, 5.0 * nrows), squeeze=False)
+    colours = {r: plt.cm.tab10(i % 10) for i, r in enumerate(robots)}
+    for ax, result in zip(axes.flat, results):
+        for robot in robots:
+            if robot in truth:
+                t = truth[robot]
+                line = _broken_line(t.stamps_ns, t.xyt[:, :2], MAX_TRUTH_GAP_S * 1e9)
+                ax.plot(line[:, 0], line[:, 1], "--", color=colours[robot], lw=1.0, alpha=0.8)
+            est = result.trajectories.get(robot)
+            if est is not None and len(est):
+                line = _broken_line(est.stamps_ns, est.xyt[:, :2], _estimate_gap_ns(est.stamps_ns))
+                ax.plot(line[:, 0], line[:, 1], "-", color=colours[robot], lw=1.4, label=robot)
+        ate = report["methods"][result.name].get("ate_rmse_m")
+        ax.set_title(f"{result.name}  (ATE {_fmt(ate)} m)")
+        ax.set_xlabel("x [m]")
+        ax.set_ylabel("y [m]")
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.grid(True, alpha=0.3)
+    for ax in list(axes.flat)[len(results):]:
+        ax.set_visible(False)
+    handles = [plt.Line2D([], [], color=colours[r], label=r) for r in robots]
+    handles += [plt.Line2D([], [], color="k", ls="--", label="truth"),
+                plt.Line2D([], [], color="k", ls="-", label="estimate")]
+    fig.legend(handles=handles, loc="lower center", ncol=min(len(handles), 8), frameon=False)
+    fig.tight_layout(rect=(0, 0.06 if nrows == 1 else 0.03, 1, 1))
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def _plot_errors(path: Path, results: list[MethodResult], truth: dict[str, Trajectory],
+                 robots: list[str], t0_ns: int) -> None:
+    """Position error [m] over time [s since t0], one subplot per robot, one line per method."""
+    import matplotlib.pyplot as plt
+
+    robots = [r for r in robots if r in truth] or robots
+    fig, axes = plt.subplots(len(robots), 1, figsize=(10, 1.2 + 2.0 * len(robots)),
+                             sharex=True, squeeze=False)
+    for ax, robot in zip(axes[:, 0], robots):
+        for k, result in enumerate(results):
+            est = result.trajectories.get(robot)
+            if est is None or robot not in truth or len(est) == 0:
+                continue
+            stamps, err = error_series(est, truth[robot], MAX_TRUTH_GAP_S)
+            line = _broken_line(stamps, np.column_stack([(stamps - t0_ns) / 1e9, err]),
+                                _estimate_gap_ns(stamps))
+            ax.plot(line[:, 0], line[:, 1], color=plt.cm.tab10(k % 10), lw=1.0)
+        ax.set_ylabel(f"{robot}\nerror [m]")
+        ax.set_ylim(bottom=0)
+        ax.grid(True, alpha=0.3)
+    handles = [plt.Line2D([], [], color=plt.cm.tab10(k % 10), label=r.name) for k, r in enumerate(results)]
+    height_in = fig.get_figheight()
+    axes[-1, 0].set_xlabel("time [s]")
+    fig.tight_layout(rect=(0, 0, 1, 1 - 0.65 / height_in))
+    fig.suptitle("position error |p_est - p_true| (reference frame, no alignment)", y=1 - 0.08 / height_in,
+                 va="top")
+    fig.legend(handles=handles, loc="upper center", bbox_to_anchor=(0.5, 1 - 0.35 / height_in),
+               ncol=min(len(handles), 6), frameon=False, fontsize="small")
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+# ---------------------------------------------------------------- TUM files
+
+def _write_tum_files(tum_dir: Path, results: list[MethodResult], truth: dict[str, Trajectory]) -> list[str]:
+    """tum/<method>_<robot>.txt for every estimate and tum/truth_<robot>.txt at the evaluated stamps.
+
+    The truth file holds truth interpolated at the union of the methods' stamps where truth is valid.
+    """
+    tum_dir.mkdir(parents=True, exist_ok=True)
+    written: list[str] = []
+    for result in results:
+        for robot, traj in sorted(result.trajectories.items()):
+            name = f"{_safe_name(result.name)}_{_safe_name(robot)}.txt"
+            write_tum(tum_dir / name, traj)
+            written.append(f"tum/{name}")
+    for robot, traj in sorted(truth.items()):
+        stamps = [r.trajectories[robot].stamps_ns for r in results if robot in r.trajectories]
+        if not stamps:
+            continue
+        union = np.unique(np.concatenate(stamps))
+        xyt, valid = truth_at(traj, union, MAX_TRUTH_GAP_S)
+        name = f"truth_{_safe_name(robot)}.txt"
+        write_tum(tum_dir / name, Trajectory(union[valid], xyt[valid]))
+        written.append(f"tum/{name}")
+    return written
+
+
+# ---------------------------------------------------------------- entry point
+
+def write_report(out_dir: str | Path, source: str, mode: str, duration_s: float,
+                 results: list[MethodResult], truth: dict[str, Trajectory],
+                 metrics: dict[str, dict], extra: dict | None = None) -> dict:
+    """Write report.json, report.md, trajectories.png, errors.png and tum/ into out_dir; return the report.
+
+    report["methods"][NAME] holds the method's metrics (ate_rmse_m, heading_rmse_deg,
+    pairwise_rmse_m, nees, per_robot, coverage, n_evaluated, ...), wall_s [s],
+    realtime_factor = duration_s / wall_s (None if wall_s <= 0) and the method's info dict.
+    A method missing from `metrics` is evaluated here with `evaluate(trajectories, truth)`.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    robots = _robots(results, truth)
+    methods = {r.name: _method_entry(r, metrics.get(r.name) or evaluate(r.trajectories, truth), duration_s)
+               for r in results}
+    files = ["report.json", "report.md", "trajectories.png", "errors.png"]
+    report: dict = {"source": source, "mode": mode, "duration_s": duration_s, "robots": robots,
+                    "methods": methods, "extra": extra or {}, "files": files}
+    report["files"] += _write_tum_files(out / "tum", results, truth)
+    report = jsonable(report)
+    starts = [int(t.stamps_ns.min()) for r in results for t in r.trajectories.values() if len(t)]
+    t0_ns = min(starts, default=0)
+    _plot_trajectories(out / "trajectories.png", results, truth, robots, report)
+    _plot_errors(out / "errors.png", results, truth, robots, t0_ns)
+    (out / "report.json").write_text(json.dumps(report, indent=2, allow_nan=False) + "\n")
+    (out / "report.md").write_text(render_markdown(report))
+    return report
