@@ -1,0 +1,295 @@
+"""MRCLAM noise models, identified from the data against the Vicon ground truth.
+
+How the identification works (`identify(dataset_dir)`):
+
+Odometry (pooled over the five robots). The commanded twist (v, 0, w) of row k holds over
+[t_k, t_{k+1}]; integrating it exactly (Pose2 exponential of a constant twist) gives the commanded
+pose at any time. Over non-overlapping windows [t, t+T] (T = 0.5 s and 2 s) the residual
+e = (truth_T_start^-1 truth_T_end) - (cmd_T_start^-1 cmd_T_end), taken as (dx, dy, dtheta) in the
+start body frame, is compared; windows where the truth has a gap > 0.1 s are skipped. With white
+twist noise of power spectral density q the residual variance grows as q*T, so the density
+sigma = sqrt(q) [m/s*sqrt(s), rad/s*sqrt(s)] is estimated as (1.4826*MAD(e)) / sqrt(T). The report
+gives the density at both window lengths and the growth exponent of the residual sigma with T
+(0.5 for white noise, 1.0 for a constant per-window bias such as a scale error), and the
+odometry scale median(truth_dx / cmd_dx) per robot. The model uses the 2 s densities: on
+MRCLAM the residual grows faster than white noise (exponent ~1.1 for dx, ~0.7 for dtheta, because
+the wheel-speed error is correlated in time, largely a scale error), so the short-window density
+would be over-confident for the seconds-long odometry segments the graph integrates. The scale is
+reported, not corrected.
+
+Range and bearing (per observer robot and target kind). residual = measured - predicted, where the
+prediction uses the truth of observer and target interpolated at the measurement stamp (skipped if
+either truth has a gap > 0.1 s there); bias = median, sigma = 1.4826*MAD, and the fraction of gross
+outliers (|range residual| > 0.5 m, |bearing residual| > 0.1 rad) is reported.
+
+Numbers found on MRCLAM Dataset 6 (full data; datasets/noise/mrclam6.json holds them all):
+  odometry densities (2 s windows, n=2103): sigma_v 0.0115 m/s*sqrt(s), sigma_vy 0.0023,
+  sigma_w 0.0188 rad/s*sqrt(s) (0.5 s windows: 0.0051 / 0.0012 / 0.0143). Scale truth/commanded:
+  forward 0.925 (robot4) to 1.011 (robot1), turn 0.87-0.93 (the commanded w overstates turning).
+  Range-bearing, pooled: robot targets sigma 0.095 m, bias +0.031 m, bearing sigma 0.0066 rad,
+  bias -0.0023 rad, 0.4% gross; landmark targets sigma 0.131 m, bias +0.012 m, bearing sigma
+  0.0083 rad, 2.1% gross. Per observer: range sigma 0.073 (robot1) to 0.179 m (robot2/landmarks),
+  range bias -0.022 (robot3/landmarks) to +0.067 m (robot4/landmarks), bearing bias down to
+  -0.014 rad (robot4, 1.3 sigma). Sigmas differ by up to 2.4x between observers and biases by
+  more than a sigma, so the model is per observer and target kind (pooled values for any other
+  observer). Range sigma also grows with range (e.g. robot2/landmarks 0.065 m under 2 m, 0.25 m
+  over 4 m); that is in the report, not (yet) in the model.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import asdict, dataclass, field
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+
+from fleetloc.factors.base import Mat3, diag
+
+MAD_TO_SIGMA = 1.4826
+GROSS_RANGE_M = 0.5
+GROSS_BEARING_RAD = 0.1
+TRUTH_MAX_GAP_S = 0.1
+ODOM_WINDOWS_S = (0.5, 2.0)
+DEFAULT_JSON = "mrclam6.json"
+
+
+@dataclass(frozen=True)
+class RangeBearingNoise:
+    """One camera's range-bearing model: z = truth + bias + n, n ~ N(0, sigma^2) per channel."""
+
+    sigma_range_m: float
+    range_bias_m: float
+    sigma_bearing_rad: float
+    bearing_bias_rad: float
+    n: int = 0  # number of residuals it was identified from
+
+    def __post_init__(self) -> None:
+        if not (self.sigma_range_m > 0 and self.sigma_bearing_rad > 0):
+            raise ValueError(f"sigmas must be > 0, got {self}")
+
+
+@dataclass(frozen=True)
+class NoiseParams:
+    """Odometry twist noise densities and range-bearing models.
+
+    odom_sigma_v/vy/w: square roots of the twist white-noise PSD; over an interval dt the tangent
+    increment covariance is diag(sigma_v^2, sigma_vy^2, sigma_w^2) * dt.
+    robot_target / landmark_target: pooled models, used for observers without their own entry.
+    per_observer: ((observer, target_kind, model), ...), the identified per-camera models.
+    report: the identification numbers, kept for traceability (not part of equality).
+    """
+
+    odom_sigma_v: float
+    odom_sigma_vy: float
+    odom_sigma_w: float
+    robot_target: RangeBearingNoise
+    landmark_target: RangeBearingNoise
+    per_observer: tuple[tuple[str, str, RangeBearingNoise], ...] = ()
+    report: dict = field(default_factory=dict, compare=False, hash=False, repr=False)
+
+    def odometry_psd_3x3(self) -> Mat3:
+        """Twist PSD [(m/s)^2 s, (m/s)^2 s, (rad/s)^2 s] for Odometry.twist_psd_3x3."""
+        return diag(self.odom_sigma_v, self.odom_sigma_vy, self.odom_sigma_w)  # type: ignore[return-value]
+
+    def range_bearing(self, observer: str, target_kind: str) -> RangeBearingNoise:
+        """The model for `observer` seeing a `target_kind` ("robot" or "landmark")."""
+        for obs, kind, model in self.per_observer:
+            if obs == observer and kind == target_kind:
+                return model
+        return self.landmark_target if target_kind == "landmark" else self.robot_target
+
+    def to_dict(self) -> dict:
+        return {
+            "odometry": {"sigma_v": self.odom_sigma_v, "sigma_vy": self.odom_sigma_vy, "sigma_w": self.odom_sigma_w,
+                         "units": "m/s*sqrt(s), m/s*sqrt(s), rad/s*sqrt(s)"},
+            "robot_target": asdict(self.robot_target),
+            "landmark_target": asdict(self.landmark_target),
+            "per_observer": [{"observer": o, "target_kind": k, **asdict(m)} for o, k, m in self.per_observer],
+            "report": self.report,
+        }
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), indent=1, sort_keys=False) + "\n"
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "NoiseParams":
+        odo = d["odometry"]
+        per = tuple((e["observer"], e["target_kind"],
+                     RangeBearingNoise(**{k: v for k, v in e.items() if k not in ("observer", "target_kind")}))
+                    for e in d.get("per_observer", []))
+        return cls(float(odo["sigma_v"]), float(odo["sigma_vy"]), float(odo["sigma_w"]),
+                   RangeBearingNoise(**d["robot_target"]), RangeBearingNoise(**d["landmark_target"]),
+                   per, d.get("report", {}))
+
+    @classmethod
+    def from_json(cls, text: str) -> "NoiseParams":
+        return cls.from_dict(json.loads(text))
+
+    @classmethod
+    def load(cls, path: str | Path) -> "NoiseParams":
+        return cls.from_json(Path(path).read_text())
+
+
+def load_default() -> NoiseParams:
+    """The parameters identified on MRCLAM Dataset 6 (datasets/noise/mrclam6.json)."""
+    res = resources.files("fleetloc.datasets") / "noise" / DEFAULT_JSON
+    return NoiseParams.from_json(res.read_text())
+
+
+# ---------------------------------------------------------------------------------------------
+# identification
+
+
+def robust_stats(e: np.ndarray) -> dict:
+    """median (bias) and 1.4826*MAD (sigma) of residuals e, with the count."""
+    e = np.asarray(e, dtype=float)
+    if e.size == 0:
+        return {"n": 0, "bias": float("nan"), "sigma": float("nan")}
+    med = float(np.median(e))
+    return {"n": int(e.size), "bias": med, "sigma": float(MAD_TO_SIGMA * np.median(np.abs(e - med)))}
+
+
+def wrap(a: np.ndarray) -> np.ndarray:
+    """Angles wrapped to [-pi, pi)."""
+    return (np.asarray(a) + math.pi) % (2 * math.pi) - math.pi
+
+
+def relative_xyt(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a^-1 b for rows of poses (x, y, theta): b expressed in a's body frame."""
+    c, s = np.cos(a[:, 2]), np.sin(a[:, 2])
+    d = b[:, :2] - a[:, :2]
+    return np.c_[c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1], wrap(b[:, 2] - a[:, 2])]
+
+
+def commanded_poses(odom_ns: np.ndarray, vw: np.ndarray, query_ns: np.ndarray) -> np.ndarray:
+    """Exact integration of the piecewise-constant commanded twist (v, 0, w) at query stamps.
+
+    Row k's twist holds over [t_k, t_{k+1}]; the pose at the first stamp is the origin. Over a
+    duration tau with heading th0: th1 = th0 + w tau, dx = v/w (sin th1 - sin th0),
+    dy = -v/w (cos th1 - cos th0) (the straight-line limit when |w| < 1e-9). Query stamps must lie in
+    [t_0, t_last].
+    """
+    t = (odom_ns - odom_ns[0]) * 1e-9
+    v, w = vw[:-1, 0], vw[:-1, 1]
+
+    def advance(th0: np.ndarray, vv: np.ndarray, ww: np.ndarray, tau: np.ndarray) -> np.ndarray:
+        th1 = th0 + ww * tau
+        small = np.abs(ww) < 1e-9
+        wsafe = np.where(small, 1.0, ww)
+        dx = np.where(small, vv * tau * np.cos(th0), vv / wsafe * (np.sin(th1) - np.sin(th0)))
+        dy = np.where(small, vv * tau * np.sin(th0), -vv / wsafe * (np.cos(th1) - np.cos(th0)))
+        return np.c_[dx, dy, th1]
+
+    th = np.concatenate([[0.0], np.cumsum(w * np.diff(t))])
+    step = advance(th[:-1], v, w, np.diff(t))
+    xy = np.vstack([[0.0, 0.0], np.cumsum(step[:, :2], axis=0)])
+    q = (np.asarray(query_ns) - odom_ns[0]) * 1e-9
+    i = np.clip(np.searchsorted(t, q, side="right") - 1, 0, len(t) - 2)
+    d = advance(th[i], v[i], w[i], q - t[i])
+    return np.c_[xy[i] + d[:, :2], d[:, 2]]
+
+
+def _odometry_report(raw) -> tuple[dict, dict]:
+    """Per window length: pooled robust residual stats and densities; per robot: scale."""
+    from fleetloc.datasets.mrclam import truth_valid_between
+
+    out: dict = {"windows": {}, "scale_truth_over_cmd": {}}
+    pooled: dict[float, list[np.ndarray]] = {T: [] for T in ODOM_WINDOWS_S}
+    for name, r in raw.robots.items():
+        if len(r.odom_ns) < 3:
+            continue
+        for T in ODOM_WINDOWS_S:
+            step = int(round(T * 1e9))
+            end = min(int(r.odom_ns[-1]), int(r.truth.stamps_ns[-1]))
+            ts = np.arange(int(r.odom_ns[0]), end - step, step, dtype=np.int64)
+            te = ts + step
+            a, b, ok = truth_valid_between(r.truth, ts, te, int(TRUTH_MAX_GAP_S * 1e9))
+            tr = relative_xyt(a[ok], b[ok])
+            cmd = relative_xyt(commanded_poses(r.odom_ns, r.odom_vw, ts[ok]), commanded_poses(r.odom_ns, r.odom_vw, te[ok]))
+            pooled[T].append(tr - cmd)
+            if T == max(ODOM_WINDOWS_S):
+                mv = np.abs(cmd[:, 0]) > 0.02
+                mw = np.abs(cmd[:, 2]) > 0.05
+                out["scale_truth_over_cmd"][name] = {
+                    "forward": float(np.median(tr[mv, 0] / cmd[mv, 0])) if mv.any() else float("nan"),
+                    "turn": float(np.median(tr[mw, 2] / cmd[mw, 2])) if mw.any() else float("nan"),
+                    "windows": int(ok.sum())}
+    dens: dict[float, np.ndarray] = {}
+    for T, parts in pooled.items():
+        e = np.vstack(parts)
+        st = [robust_stats(e[:, j]) for j in range(3)]
+        dens[T] = np.array([s["sigma"] for s in st]) / math.sqrt(T)
+        out["windows"][f"{T:g}s"] = {"n": int(len(e)), "sigma_dx_m": st[0]["sigma"], "sigma_dy_m": st[1]["sigma"],
+                                     "sigma_dtheta_rad": st[2]["sigma"], "bias_dx_m": st[0]["bias"],
+                                     "bias_dtheta_rad": st[2]["bias"], "density_v": float(dens[T][0]),
+                                     "density_vy": float(dens[T][1]), "density_w": float(dens[T][2])}
+    t0, t1 = min(ODOM_WINDOWS_S), max(ODOM_WINDOWS_S)
+    # residual sigma ~ T^p: p = 0.5 for white twist noise, 1.0 for a per-window constant bias
+    p = 0.5 + np.log(dens[t1] / dens[t0]) / math.log(t1 / t0)
+    out["sigma_growth_exponent"] = {"dx": float(p[0]), "dy": float(p[1]), "dtheta": float(p[2])}
+    return out, {"sigma_v": float(dens[t1][0]), "sigma_vy": float(dens[t1][1]), "sigma_w": float(dens[t1][2])}
+
+
+def _range_bearing_residuals(raw) -> dict[tuple[str, str], np.ndarray]:
+    """(observer, target_kind) -> (N, 3) rows of (measured range, range residual, bearing residual)."""
+    from fleetloc.datasets.mrclam import interpolate_truth, subject_name
+
+    gap = int(TRUTH_MAX_GAP_S * 1e9)
+    out: dict[tuple[str, str], list] = {}
+    for name, r in raw.robots.items():
+        p, okp = interpolate_truth(r.truth, r.meas_ns, gap)
+        for i, (barcode, rng, brg) in enumerate(r.meas):
+            subject = raw.barcode_to_subject.get(int(barcode))
+            target = subject_name(subject) if subject is not None else None
+            if not okp[i] or target is None or target == name:
+                continue
+            if target in raw.robots:
+                q, okq = interpolate_truth(raw.robots[target].truth, r.meas_ns[i:i + 1], gap)
+                if not okq[0]:
+                    continue
+                txy, kind = q[0, :2], "robot"
+            else:
+                txy, kind = np.array(raw.landmarks[target][:2]), "landmark"
+            rel = relative_xyt(p[i:i + 1], np.r_[txy, 0.0][None, :])[0]
+            res = (rng, rng - math.hypot(rel[0], rel[1]), float(wrap(brg - math.atan2(rel[1], rel[0]))))
+            out.setdefault((name, kind), []).append(res)
+    return {k: np.array(v) for k, v in out.items()}
+
+
+def _rb_model(rows: np.ndarray) -> tuple[RangeBearingNoise, dict]:
+    r, b = robust_stats(rows[:, 1]), robust_stats(rows[:, 2])
+    rep = {"n": r["n"], "range_bias_m": r["bias"], "sigma_range_m": r["sigma"],
+           "bearing_bias_rad": b["bias"], "sigma_bearing_rad": b["sigma"],
+           "gross_range_fraction": float(np.mean(np.abs(rows[:, 1]) > GROSS_RANGE_M)),
+           "gross_bearing_fraction": float(np.mean(np.abs(rows[:, 2]) > GROSS_BEARING_RAD)),
+           "sigma_range_by_range_m": {f"{lo}-{hi}": robust_stats(rows[(rows[:, 0] >= lo) & (rows[:, 0] < hi), 1])["sigma"]
+                                      for lo, hi in ((0, 2), (2, 4), (4, 10))}}
+    model = RangeBearingNoise(max(r["sigma"], 1e-3), r["bias"], max(b["sigma"], 1e-4), b["bias"], r["n"])
+    return model, rep
+
+
+def identify(dataset_dir: str | Path) -> tuple[NoiseParams, dict]:
+    """Identify NoiseParams from an MRCLAM directory (or "sample:mrclam6") against its Vicon truth."""
+    from fleetloc.datasets.mrclam import read_raw
+
+    raw = read_raw(dataset_dir)
+    odo_rep, odo = _odometry_report(raw)
+    res = _range_bearing_residuals(raw)
+    per, rb_rep = [], {}
+    for (obs, kind) in sorted(res):
+        model, rep = _rb_model(res[(obs, kind)])
+        per.append((obs, kind, model))
+        rb_rep[f"{obs}/{kind}"] = rep
+    pooled = {}
+    for kind in ("robot", "landmark"):
+        rows = [v for (o, k), v in res.items() if k == kind]
+        pooled[kind], rb_rep[f"all/{kind}"] = _rb_model(np.vstack(rows))
+    report = {"source": raw.source, "odometry": odo_rep, "range_bearing": rb_rep,
+              "malformed_rows": [str(i) for i in raw.issues], "repeated_stamps": raw.repeated_stamps,
+              "method": "robust: bias = median, sigma = 1.4826*MAD; truth gaps > 0.1 s skipped"}
+    params = NoiseParams(odo["sigma_v"], odo["sigma_vy"], odo["sigma_w"], pooled["robot"], pooled["landmark"],
+                         tuple(per), report)
+    return params, report

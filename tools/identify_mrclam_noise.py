@@ -1,0 +1,57 @@
+"""Identify the MRCLAM noise models from the data against Vicon truth and write them as JSON.
+
+    python -m fleetloc.tools.identify_mrclam_noise [DATASET_DIR] --out datasets/noise/mrclam6.json
+
+The method is described in fleetloc.datasets.mrclam_noise.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from fleetloc.datasets.mrclam_noise import identify
+
+DEFAULT_DIR = Path(__file__).resolve().parents[2] / "shared" / "data" / "mrclam" / "MRCLAM_Dataset6"
+
+
+def summary(report: dict) -> str:
+    """A readable table of the identified numbers."""
+    lines = ["odometry (pooled over robots): residual of truth vs commanded motion over windows"]
+    lines.append(f"  {'window':>6} {'n':>5} {'sig_dx m':>9} {'sig_dy m':>9} {'sig_dth':>8} "
+                 f"{'dens_v':>7} {'dens_vy':>7} {'dens_w':>7}")
+    for w, r in report["odometry"]["windows"].items():
+        lines.append(f"  {w:>6} {r['n']:5d} {r['sigma_dx_m']:9.4f} {r['sigma_dy_m']:9.4f} {r['sigma_dtheta_rad']:8.4f} "
+                     f"{r['density_v']:7.4f} {r['density_vy']:7.4f} {r['density_w']:7.4f}")
+    g = report["odometry"]["sigma_growth_exponent"]
+    lines.append(f"  sigma ~ T^p: p_dx {g['dx']:.2f} p_dy {g['dy']:.2f} p_dtheta {g['dtheta']:.2f} (0.5 = white noise)")
+    lines.append("  scale truth/commanded: " + ", ".join(
+        f"{k} fwd {v['forward']:.3f} turn {v['turn']:.3f}" for k, v in report["odometry"]["scale_truth_over_cmd"].items()))
+    lines.append("range-bearing: residual = measured - truth-predicted (bias = median, sigma = 1.4826 MAD)")
+    lines.append(f"  {'observer/target':<16} {'n':>5} {'r_bias m':>9} {'r_sig m':>8} {'b_bias rad':>10} "
+                 f"{'b_sig rad':>9} {'gross>0.5m':>10}")
+    for k, r in report["range_bearing"].items():
+        lines.append(f"  {k:<16} {r['n']:5d} {r['range_bias_m']:9.4f} {r['sigma_range_m']:8.4f} "
+                     f"{r['bearing_bias_rad']:10.4f} {r['sigma_bearing_rad']:9.4f} {r['gross_range_fraction']:10.3f}")
+    if report["malformed_rows"]:
+        lines.append(f"malformed rows skipped: {len(report['malformed_rows'])}")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("dataset_dir", nargs="?", default=str(DEFAULT_DIR),
+                    help="MRCLAM dataset directory or sample:mrclam6 (default: %(default)s)")
+    ap.add_argument("--out", type=Path, help="write the NoiseParams JSON here")
+    args = ap.parse_args(argv)
+    params, report = identify(args.dataset_dir)
+    print(summary(report))
+    if args.out:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(params.to_json())
+        print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
