@@ -1,0 +1,226 @@
+"""MRCLAM loader, noise identification and outlier injection, on the embedded sample and the full data."""
+
+from __future__ import annotations
+
+import gzip
+import json
+import logging
+import math
+import shutil
+from collections import Counter
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from fleetloc.datasets.mrclam import (MODES, load_mrclam, odometry_intervals, parse_stamp_ns, read_raw)
+from fleetloc.datasets.mrclam_noise import NoiseParams, identify, load_default
+from fleetloc.datasets.outliers import inject_outliers
+from fleetloc.factors.base import TargetedObservation, diag
+from fleetloc.factors.landmark_position import LandmarkPosition
+from fleetloc.factors.odometry import Odometry, compose, exp_xyt
+from fleetloc.factors.range_bearing import RangeBearing
+from fleetloc.factors.relative_pose import RelativePose
+
+FULL = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "mrclam" / "MRCLAM_Dataset6"
+needs_full = pytest.mark.skipif(not FULL.is_dir(), reason=f"full MRCLAM DS6 not found at {FULL}")
+SAMPLE_DIR = resources.files("fleetloc.datasets") / "sample" / "mrclam6"
+ROBOTS = [f"robot{k}" for k in range(1, 6)]
+
+
+def _sample_lines(name: str) -> list[str]:
+    return gzip.decompress((SAMPLE_DIR / f"{name}.dat.gz").read_bytes()).decode().splitlines(keepends=True)
+
+
+def _rows(name: str) -> np.ndarray:
+    return np.array([[float(x) for x in ln.split()] for ln in _sample_lines(name) if ln.strip() and ln[0] != "#"])
+
+
+@pytest.fixture(scope="module")
+def sample() -> dict:
+    return {m: load_mrclam("sample:mrclam6", m) for m in MODES}
+
+
+def test_sample_loads_in_both_modes(sample: dict) -> None:
+    known = {int(b) for _, b in _rows("Barcodes")}
+    unknown = Counter(int(b) for k in range(1, 6) for b in _rows(f"Robot{k}_Measurement")[:, 1] if int(b) not in known)
+    assert unknown, "the sample should contain some unknown barcodes"
+    for mode, d in sample.items():
+        stamps = [o.stamp_ns for o in d.observations]
+        assert stamps == sorted(stamps)
+        assert d.robots == ROBOTS and sorted(d.initial_poses) == ROBOTS
+        assert len(d.landmarks) == 15 and set(d.landmarks) == {f"L{k}" for k in range(6, 21)}
+        assert d.stats["dropped_unknown_barcodes"] == dict(unknown)
+        assert d.start_ns == min(o.start_ns for o in d.observations if isinstance(o, Odometry)) <= stamps[0]
+        assert d.end_ns == stamps[-1] and 200 < d.duration_s < 245
+        for r in ROBOTS:  # seq strictly increasing per sender, in stream order
+            seqs = [o.seq for o in d.observations if o.robot == r]
+            assert seqs == list(range(len(seqs)))
+        rb = [o for o in d.observations if isinstance(o, RangeBearing)]
+        assert all(o.target != o.robot for o in rb)
+        lm_rb = [o for o in rb if o.target_kind == "landmark"]
+        maps = [o for o in d.observations if isinstance(o, LandmarkPosition)]
+        if mode == "relative":
+            assert d.reference_robot == "robot1" and not lm_rb and not maps
+        else:
+            assert d.reference_robot is None and len(maps) == 15 and lm_rb
+            assert all(o.stamp_ns == d.start_ns and o.robot == "map" for o in maps)
+            assert min(math.sqrt(o.cov_2x2[1][1]) for o in maps) >= 1e-3
+    rel, lmk = sample["relative"], sample["landmarks"]
+    assert rel.stats["range_bearing_robot"] == lmk.stats["range_bearing_robot"] > 100
+    assert lmk.stats["range_bearing_landmark"] == rel.stats["skipped_landmark_measurements"]
+
+
+def test_unknown_mode_is_a_clear_error() -> None:
+    with pytest.raises(ValueError, match="relative, landmarks"):
+        load_mrclam("sample:mrclam6", "slam")
+
+
+def test_stamps_are_exact_nanoseconds() -> None:
+    assert parse_stamp_ns("1248444187.156") == 1248444187_156000000
+    assert parse_stamp_ns("1248444187.1") == 1248444187_100000000
+    assert parse_stamp_ns("1.5e3") == 1500 * 10**9
+    # float arithmetic is off by ~100 ns at these magnitudes; the decimal parser is exact
+    assert int(float("1248444187.197") * 1e9) != 1248444187_197000000
+    assert parse_stamp_ns("1248444187.197") == 1248444187_197000000
+
+
+def test_malformed_rows_are_reported_with_line_numbers_and_skipped(tmp_path: Path, caplog) -> None:
+    for f in SAMPLE_DIR.iterdir():
+        (tmp_path / f.name).write_bytes(f.read_bytes())
+    lines = _sample_lines("Robot2_Measurement")
+    (tmp_path / "Robot2_Measurement.dat.gz").unlink()
+    bad = {10: "1248444200.000 \t 14 \t garbage \t 0.1\n", 12: "1248444200.000 \t 14 \t nan \t 0.1\n",
+           14: "1248444200.000 \t 14\n"}
+    for lineno in sorted(bad):  # insert so that each bad row ends up at its 1-based line number
+        lines.insert(lineno - 1, bad[lineno])
+    (tmp_path / "Robot2_Measurement.dat").write_text("".join(lines))
+    with caplog.at_level(logging.WARNING):
+        d = load_mrclam(tmp_path, "landmarks")
+    got = {(i.file, i.line) for i in d.issues}
+    assert got == {("Robot2_Measurement.dat", n) for n in bad}
+    assert len(d.stats["malformed_rows"]) == 3 and "Robot2_Measurement.dat:10" in d.stats["malformed_rows"][0]
+    assert sum("Robot2_Measurement.dat:12" in r.getMessage() for r in caplog.records) == 1
+    clean = load_mrclam("sample:mrclam6", "landmarks")
+    assert len(d.observations) == len(clean.observations)
+
+
+def _integrate(intervals) -> tuple[float, float, float]:
+    pose, cov = (0.0, 0.0, 0.0), np.zeros((3, 3))
+    for a, b, v, w in intervals:
+        pose, cov = compose(pose, cov, exp_xyt(np.array([v, 0.0, w]) * ((b - a) * 1e-9)), np.zeros((3, 3)))
+    return pose
+
+
+def test_odometry_merging_is_lossless_and_bounded(sample: dict) -> None:
+    raw = read_raw("sample:mrclam6").robots["robot3"]
+    t, vw = raw.odom_ns, raw.odom_vw
+    unmerged = [(int(t[k]), int(t[k + 1]), vw[k, 0], vw[k, 1]) for k in range(len(t) - 1)]
+    cap = 250_000_000
+    merged = odometry_intervals(t, vw, cap)
+    assert len(merged) < len(unmerged) / 2
+    assert all(b - a <= cap for a, b, _, _ in merged)
+    assert all(merged[i][1] == merged[i + 1][0] for i in range(len(merged) - 1))
+    assert merged[0][0] == t[0] and merged[-1][1] == t[-1]
+    np.testing.assert_allclose(_integrate(merged), _integrate(unmerged), atol=1e-9, rtol=0)
+    # a gap longer than the cap is split into equal parts holding the same twist
+    parts = odometry_intervals(np.array([0, 600_000_000, 700_000_000]), np.array([[1.0, 0.5], [1.0, 0.5], [0, 0]]), cap)
+    assert [(a, b) for a, b, _, _ in parts] == [(0, 200_000_000), (200_000_000, 400_000_000),
+                                                (400_000_000, 600_000_000), (600_000_000, 700_000_000)]
+    # the loaded observations carry exactly these intervals
+    obs = [o for o in sample["relative"].observations if isinstance(o, Odometry) and o.robot == "robot3"]
+    assert [(o.start_ns, o.stamp_ns, o.twist[0], o.twist[2]) for o in obs] == merged
+    assert obs[0].twist_psd_3x3 == load_default().odometry_psd_3x3()
+
+
+def test_time_limit(sample: dict) -> None:
+    d = load_mrclam("sample:mrclam6", "relative", time_limit_s=30.0)
+    assert d.end_ns <= d.start_ns + 30 * 10**9 and d.end_ns > d.start_ns + 29 * 10**9
+    assert all(tr.stamps_ns[-1] <= d.start_ns + 30 * 10**9 for tr in d.truth.values())
+    assert d.observations == sample["relative"].observations[:len(d.observations)]
+
+
+def test_noise_params_json_roundtrip() -> None:
+    p = load_default()
+    q = NoiseParams.from_json(p.to_json())
+    assert q == p and q.report == p.report
+    assert p.range_bearing("robot4", "landmark") != p.range_bearing("robot1", "landmark")
+    assert p.range_bearing("robot9", "robot") == p.robot_target
+
+
+def test_outlier_injection(sample: dict) -> None:
+    d = sample["landmarks"]
+    obs = d.observations
+    n = sum(isinstance(o, TargetedObservation) for o in obs)
+    out, k = inject_outliers(obs, 0.1, seed=7, robots=d.robots, landmarks=list(d.landmarks))
+    assert k == round(0.1 * n) and len(out) == len(obs)
+    changed = [(a, b) for a, b in zip(obs, out) if a != b]
+    assert len(changed) == k
+    for a, b in changed:
+        assert isinstance(b, RangeBearing) and b.target != a.target and b.target != b.robot
+        assert (b.range_m, b.bearing_rad, b.stamp_ns, b.seq) == (a.range_m, a.bearing_rad, a.stamp_ns, a.seq)
+        assert b.target_kind == ("robot" if b.target in d.robots else "landmark")
+    kinds = Counter(b.target_kind for _, b in changed)
+    assert kinds["robot"] > 0 and kinds["landmark"] > 0
+    again, _ = inject_outliers(obs, 0.1, seed=7, robots=d.robots, landmarks=list(d.landmarks))
+    other, _ = inject_outliers(obs, 0.1, seed=8, robots=d.robots, landmarks=list(d.landmarks))
+    assert again == out and other != out
+    rel = sample["relative"].observations
+    out_rel, k_rel = inject_outliers(rel, 0.25, seed=1, robots=ROBOTS)
+    assert k_rel == round(0.25 * sum(isinstance(o, RangeBearing) for o in rel))
+    assert all(o.target in ROBOTS for o in out_rel if isinstance(o, RangeBearing))
+    rp = RelativePose(robot="robot1", stamp_ns=1, target="robot2", pose_xyt=(1.0, 0.0, 0.0), cov_3x3=diag(1, 1, 1))
+    (swapped,), _ = inject_outliers([rp], 1.0, seed=0, robots=ROBOTS, landmarks=["L6"])
+    assert swapped.target in {"robot3", "robot4", "robot5"}
+
+
+# ---- full dataset ---------------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def full():
+    return load_mrclam(FULL, "relative")
+
+
+@needs_full
+def test_full_truth_and_initial_poses(full) -> None:
+    odo_end = max(o.stamp_ns for o in full.observations if isinstance(o, Odometry) and o.robot == "robot1")
+    gap_s = (odo_end - full.truth["robot1"].stamps_ns[-1]) * 1e-9
+    assert 100 < gap_s < 150
+    for k in range(1, 6):
+        g = np.loadtxt(FULL / f"Robot{k}_Groundtruth.dat", comments="#")
+        t0 = np.loadtxt(FULL / f"Robot{k}_Odometry.dat", comments="#", skiprows=4, max_rows=1)[0]
+        x0 = full.initial_poses[f"robot{k}"]
+        np.testing.assert_allclose(x0[:2], [np.interp(t0, g[:, 0], g[:, 1]), np.interp(t0, g[:, 0], g[:, 2])], atol=1e-6)
+        first = next(o for o in full.observations if isinstance(o, Odometry) and o.robot == f"robot{k}")
+        assert first.start_ns == parse_stamp_ns(f"{t0:.3f}")
+    assert full.stats["dropped_unknown_barcodes"] == {34: 2, 43: 1, 50: 3}
+    assert full.stats["malformed_rows"] == []
+
+
+@needs_full
+def test_full_identification_and_bias_correction(full) -> None:
+    params, report = identify(FULL)
+    for m in [params.robot_target, params.landmark_target] + [m for _, _, m in params.per_observer]:
+        assert 0.02 < m.sigma_range_m < 0.2 and -0.05 < m.range_bias_m < 0.1
+        assert 0.001 < m.sigma_bearing_rad < 0.05
+    assert 0.001 < report["range_bearing"]["all/landmark"]["gross_range_fraction"] < 0.05
+    win = report["odometry"]["windows"]
+    assert 0.001 < params.odom_sigma_v < 0.05 and 0.001 < params.odom_sigma_w < 0.1
+    assert win["2s"]["density_v"] >= win["0.5s"]["density_v"]  # not white: the longer window is the safe one
+    committed = json.loads((resources.files("fleetloc.datasets") / "noise" / "mrclam6.json").read_text())
+    assert NoiseParams.from_dict(committed) == params  # the committed JSON is what the data gives
+    # independent check of the loader's bias correction: corrected residuals have ~zero median
+    truth = {r: np.loadtxt(FULL / f"Robot{r[-1]}_Groundtruth.dat", comments="#") for r in ROBOTS}
+    res: dict[str, list[float]] = {}
+    for o in full.observations:
+        if not isinstance(o, RangeBearing):
+            continue
+        t = o.stamp_ns * 1e-9
+        (a, b) = (truth[o.robot], truth[o.target])
+        if not (a[0, 0] <= t <= a[-1, 0] and b[0, 0] <= t <= b[-1, 0]):
+            continue  # robot1's truth ends early
+        d = [np.interp(t, b[:, 0], b[:, j]) - np.interp(t, a[:, 0], a[:, j]) for j in (1, 2)]
+        res.setdefault(o.robot, []).append(o.range_m - math.hypot(*d))
+    for r, e in res.items():
+        assert abs(np.median(e)) < 0.005, r
