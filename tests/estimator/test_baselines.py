@@ -1,0 +1,300 @@
+"""Dead reckoning and the cooperative EKF on a small simulated scene generated here.
+
+Scene: 3 robots driving circles (constant true twist) for 40 s, odometry every 0.1 s reporting the
+true twist plus white noise of density (0.02 m/s sqrt(s), 0.005 m/s sqrt(s) side slip, 0.02 rad/s
+sqrt(s)); every 0.5 s (stamps off the odometry grid) each robot takes range-bearing measurements of
+the other robots and of 4 known landmarks with sigma 0.05 m / 0.01 rad. Truth is the closed-form
+circle T(t) = T0 Exp(twist (t - t0)).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import gtsam
+import numpy as np
+import pytest
+
+from fleetloc.estimator.baselines import CooperativeEKF, DeadReckoning
+from fleetloc.estimator.baselines.ekf_cl import DEFAULT_GATE_CHI2, linearize, oplus, wrap_angle
+from fleetloc.factors import (Bearing, LandmarkPosition, Odometry, Range, RangeBearing, RelativePose,
+                              RelativePosition)
+from fleetloc.factors.base import diag
+from fleetloc.factors.odometry import exp_xyt
+
+T0 = 1_000_000_000
+DT_NS = 100_000_000
+ROBOTS = {"r0": ((0.0, -3.0, 0.0), (0.6, 0.0, 0.2)),
+          "r1": ((2.0, 0.0, math.pi / 2), (0.5, 0.0, -0.25)),
+          "r2": ((-4.0, 1.0, -math.pi / 2), (0.4, 0.0, 0.1))}
+LANDMARKS = {"L0": (6.0, 6.0), "L1": (-6.0, 6.0), "L2": (-6.0, -6.0), "L3": (6.0, -6.0)}
+PSD_SIGMAS = (0.02, 0.005, 0.02)
+RB_SIGMAS = (0.05, 0.01)  # range [m], bearing [rad]
+INITIAL = {r: p for r, (p, _) in ROBOTS.items()}
+
+
+def truth(robot: str, stamp_ns: int) -> tuple[float, float, float]:
+    p0, twist = ROBOTS[robot]
+    return oplus(p0, np.asarray(twist) * ((stamp_ns - T0) * 1e-9))
+
+
+def rb_true(observer, target_xy) -> tuple[float, float]:
+    q = gtsam.Pose2(*observer).transformTo(np.asarray(target_xy[:2], dtype=float))
+    return float(np.hypot(q[0], q[1])), float(math.atan2(q[1], q[0]))
+
+
+def scene(odom_noise: bool = True, meas_noise: bool = True, duration_s: float = 40.0, seed: int = 1,
+          psd_sigmas=PSD_SIGMAS, rb_sigmas=RB_SIGMAS, odom_first: bool = False) -> list:
+    """The stream in delivery order: odometry at its end stamp (or start stamp with odom_first),
+    measurements at their stamp, landmark positions first."""
+    rng = np.random.default_rng(seed)
+    psd = np.diag(np.square(psd_sigmas))
+    items = [(T0, 0, LandmarkPosition(robot="map", stamp_ns=T0, landmark=name, xy_m=xy, cov_2x2=diag(1e-3, 1e-3)))
+             for name, xy in LANDMARKS.items()]
+    steps = int(round(duration_s / (DT_NS * 1e-9)))
+    for i, (robot, (_, twist)) in enumerate(ROBOTS.items()):
+        for k in range(steps):
+            s, e = T0 + k * DT_NS, T0 + (k + 1) * DT_NS
+            n = rng.multivariate_normal(np.zeros(3), psd / (DT_NS * 1e-9)) if odom_noise else np.zeros(3)
+            odo = Odometry(robot=robot, stamp_ns=e, start_ns=s, seq=k, twist=tuple(np.asarray(twist) + n),
+                           twist_psd_3x3=tuple(map(tuple, psd)))
+            items.append((s if odom_first else e, 1, odo))
+        for k in range(int(duration_s / 0.5)):
+            t = T0 + k * 500_000_000 + 13_000_000 + 31_000_000 * i
+            me = truth(robot, t)
+            targets = [(o, "robot", truth(o, t)) for o in ROBOTS if o != robot]
+            targets += [(name, "landmark", xy) for name, xy in LANDMARKS.items()]
+            for target, kind, where in targets:
+                r, b = rb_true(me, where)
+                if meas_noise:
+                    r, b = r + rng.normal(0, rb_sigmas[0]), b + rng.normal(0, rb_sigmas[1])
+                items.append((t, 2, RangeBearing(robot=robot, stamp_ns=t, target=target, target_kind=kind,
+                                                 range_m=r, bearing_rad=b, sigma_range_m=rb_sigmas[0],
+                                                 sigma_bearing_rad=rb_sigmas[1])))
+    items.sort(key=lambda it: (it[0], it[1]))
+    return [obs for _, _, obs in items]
+
+
+EVAL_STAMPS = [T0 + k * 1_000_000_000 + off for k in range(1, 40) for off in (0, 50_000_000)]
+
+
+def run(est, stream, eval_stamps=EVAL_STAMPS, finish: bool = True):
+    """Process the stream; at each eval stamp (once every observation stamped up to it was delivered
+    in natural order) ask each robot's estimate. Returns {(robot, stamp): PoseEstimate}."""
+    out, pending = {}, list(eval_stamps)
+    for obs in stream:
+        while pending and obs.stamp_ns > pending[0]:
+            for r in ROBOTS:
+                out[(r, pending[0])] = est.estimate(r, pending[0])
+            pending.pop(0)
+        est.process(obs)
+    if finish:
+        est.finish()
+    return out
+
+
+def errors(out):
+    """(position errors [m], NEES per estimate) against truth; e = Log(T_est^-1 T_true)."""
+    pos, nees = [], []
+    for (r, t), est in out.items():
+        tr = truth(r, t)
+        pos.append(math.hypot(est.xyt[0] - tr[0], est.xyt[1] - tr[1]))
+        e = gtsam.Pose2.Logmap(gtsam.Pose2(*est.xyt).between(gtsam.Pose2(*tr)))
+        nees.append(float(e @ np.linalg.solve(est.cov, e)) / 3.0)
+    return np.array(pos), np.array(nees)
+
+
+def rmse(out) -> float:
+    return float(np.sqrt(np.mean(errors(out)[0] ** 2)))
+
+
+@pytest.fixture(scope="module")
+def noisy():
+    return scene()
+
+
+def test_dead_reckoning_without_noise_reproduces_truth():
+    out = run(DeadReckoning(INITIAL), scene(odom_noise=False, meas_noise=False))
+    assert len(out) == 3 * len(EVAL_STAMPS)
+    for (r, t), est in out.items():
+        assert np.allclose(est.xyt, truth(r, t), atol=1e-9), (r, t, est.xyt, truth(r, t))
+        assert est.cov[0, 0] > 1e-4  # the initial covariance plus propagated odometry noise
+
+
+def test_ekf_noise_free_stays_at_truth():
+    stream = scene(odom_noise=False, meas_noise=False, psd_sigmas=(1e-6,) * 3, rb_sigmas=(1e-6, 1e-6))
+    ekf = CooperativeEKF(INITIAL, initial_sigma=(1e-6,) * 3)
+    out = run(ekf, stream)
+    assert ekf.stats["applied"] > 1000 and ekf.stats["gated"] == ekf.stats["skipped"] == 0
+    assert max(errors(out)[0]) < 1e-7
+
+
+def test_ekf_beats_dead_reckoning_and_is_consistent(noisy):
+    dr, ekf = run(DeadReckoning(INITIAL), noisy), run(CooperativeEKF(INITIAL), noisy)
+    pos_dr, pos_ekf = rmse(dr), rmse(ekf)
+    nees = errors(ekf)[1].mean()
+    print(f"RMSE dead reckoning {pos_dr:.3f} m, EKF {pos_ekf:.3f} m, EKF NEES {nees:.2f}")
+    assert pos_ekf < 0.5 * pos_dr
+    assert 0.3 < nees < 3.0
+    assert 0.3 < errors(dr)[1].mean() < 3.0  # dead reckoning's propagated covariance is honest too
+
+
+def test_gating_default_costs_nothing_on_clean_data(noisy):
+    gated, ungated = CooperativeEKF(INITIAL), CooperativeEKF(INITIAL, gate_chi2=None)
+    a, b = rmse(run(gated, noisy)), rmse(run(ungated, noisy))
+    assert gated.stats["gated"] <= 2 and abs(a - b) < 0.1 * b
+
+
+# ---- measurement Jacobians ------------------------------------------------------------------------
+
+OBSERVER, TARGET, LANDMARK = (0.3, -0.7, 0.9), (2.1, 1.4, -2.5), np.array([-1.5, 2.5])
+
+
+def measurement(kind, target):
+    """A noise-free measurement of `kind` from OBSERVER to `target` (pose or landmark xy)."""
+    tk = "robot" if len(target) == 3 else "landmark"
+    r, b = rb_true(OBSERVER, target)
+    q = gtsam.Pose2(*OBSERVER).transformTo(np.asarray(target[:2], dtype=float))
+    common = dict(robot="a", stamp_ns=1, target="b", target_kind=tk)
+    if kind is RangeBearing:
+        return RangeBearing(**common, range_m=r, bearing_rad=b, sigma_range_m=0.1, sigma_bearing_rad=0.01)
+    if kind is Range:
+        return Range(**common, range_m=r, sigma_m=0.1)
+    if kind is Bearing:
+        return Bearing(**common, bearing_rad=b, sigma_rad=0.01)
+    if kind is RelativePosition:
+        return RelativePosition(**common, xy_m=(float(q[0]), float(q[1])), cov_2x2=diag(0.1, 0.1))
+    rel = gtsam.Pose2(*OBSERVER).between(gtsam.Pose2(*target))
+    return RelativePose(**common, pose_xyt=(rel.x(), rel.y(), rel.theta()), cov_3x3=diag(0.1, 0.1, 0.05))
+
+
+CASES = [(k, TARGET) for k in (RangeBearing, Range, Bearing, RelativePosition, RelativePose)]
+CASES += [(k, LANDMARK) for k in (RangeBearing, Range, Bearing, RelativePosition)]
+
+
+@pytest.mark.parametrize("kind,target", CASES, ids=[f"{k.__name__}-{len(t)}" for k, t in CASES])
+def test_measurement_jacobians_match_central_differences(kind, target):
+    obs = measurement(kind, target)
+    lin = linearize(obs, OBSERVER, target)
+    assert np.allclose(lin.y, 0.0, atol=1e-12)  # h agrees with gtsam's own geometry
+    eps = 1e-6
+
+    def y_at(observer, tgt):
+        return linearize(obs, observer, tgt).y
+
+    cols = []
+    for j in range(3):
+        d = np.eye(3)[j] * eps
+        cols.append(-(y_at(oplus(OBSERVER, d), target) - y_at(oplus(OBSERVER, -d), target)) / (2 * eps))
+    if len(target) == 3:
+        for j in range(3):
+            d = np.eye(3)[j] * eps
+            cols.append(-(y_at(OBSERVER, oplus(target, d)) - y_at(OBSERVER, oplus(target, -d))) / (2 * eps))
+    numeric = np.column_stack(cols)
+    assert lin.H.shape == numeric.shape
+    assert np.allclose(lin.H, numeric, atol=1e-6), (lin.H, numeric)
+    if len(target) == 2:
+        hl = np.column_stack([-(y_at(OBSERVER, target + np.eye(2)[j] * eps) - y_at(OBSERVER, target - np.eye(2)[j] * eps))
+                              / (2 * eps) for j in range(2)])
+        assert np.allclose(lin.H_landmark, hl, atol=1e-6)
+
+
+def test_wrap_angle_range():
+    assert wrap_angle(math.pi) == pytest.approx(math.pi) and wrap_angle(-math.pi) == pytest.approx(math.pi)
+    assert wrap_angle(3 * math.pi / 2) == pytest.approx(-math.pi / 2)
+    assert wrap_angle(-0.25) == pytest.approx(-0.25)
+
+
+# ---- time association, gating, robustness ---------------------------------------------------------
+
+def final(est, stamp=T0 + 40 * 1_000_000_000):
+    return np.array([est.estimate(r, stamp).xyt for r in ROBOTS])
+
+
+def test_out_of_time_measurement_applied_at_its_exact_stamp():
+    natural, odom_first = CooperativeEKF(INITIAL), CooperativeEKF(INITIAL)
+    a = run(natural, scene(duration_s=10.0), EVAL_STAMPS[:10])
+    b = run(odom_first, scene(duration_s=10.0, odom_first=True), EVAL_STAMPS[:10])
+    assert natural.stats["applied"] == odom_first.stats["applied"] > 300
+    assert natural.stats["late"] == odom_first.stats["late"] == 0
+    end = T0 + 10 * 1_000_000_000
+    assert np.allclose(final(natural, end), final(odom_first, end), atol=1e-9)
+    # the check has teeth: the same measurements applied at the odometry grid instead differ
+    snapped = [dataclasses.replace(o, stamp_ns=-(-o.stamp_ns // DT_NS) * DT_NS)
+               if isinstance(o, RangeBearing) else o for o in scene(duration_s=10.0)]
+    wrong = CooperativeEKF(INITIAL)
+    run(wrong, sorted(snapped, key=lambda o: o.stamp_ns), [])
+    assert np.abs(final(wrong, end) - final(natural, end)).max() > 1e-4
+    assert a.keys() == b.keys()
+
+
+def test_gated_gross_outlier_does_not_move_the_estimate(noisy):
+    # r0 sees r1 at this stamp, but the message names r2 (a wrong association)
+    k = next(i for i, o in enumerate(noisy) if isinstance(o, RangeBearing) and o.robot == "r0"
+             and o.target == "r1" and o.stamp_ns > T0 + 20 * 10**9
+             and math.dist(truth("r1", o.stamp_ns)[:2], truth("r2", o.stamp_ns)[:2]) > 2.0)
+    bad = dataclasses.replace(noisy[k], target="r2", seq=99)
+    dirty = noisy[:k + 1] + [bad] + noisy[k + 1:]
+    soon = [bad.stamp_ns + 200_000_000]  # compare right after the outlier, before later data wash it out
+
+    def after(stream, gate):
+        ekf = CooperativeEKF(INITIAL, gate_chi2=gate)
+        out = run(ekf, stream, soon)
+        return ekf, np.array([out[(r, soon[0])].xyt for r in ROBOTS])
+
+    (clean, x_clean), (dirty_ekf, x_dirty) = after(noisy, DEFAULT_GATE_CHI2), after(dirty, DEFAULT_GATE_CHI2)
+    assert dirty_ekf.stats["gated"] == clean.stats["gated"] + 1
+    assert np.allclose(x_dirty, x_clean, atol=1e-9)
+    (_, x_clean_ungated), (_, x_dirty_ungated) = after(noisy, None), after(dirty, None)
+    assert np.abs(x_dirty_ungated - x_clean_ungated).max() > 0.05  # without the gate it does harm
+
+
+def test_estimate_never_mutates_state(noisy):
+    probed, plain = CooperativeEKF(INITIAL), CooperativeEKF(INITIAL)
+    half = len(noisy) // 2
+    for obs in noisy[:half]:
+        probed.process(obs)
+        plain.process(obs)
+    now = noisy[half].stamp_ns
+    for t in (now - 500_000_000, now, now + 2_000_000_000):  # inside coverage, at the edge, extrapolated
+        e1, e2 = probed.estimate("r1", t), probed.estimate("r1", t)
+        assert e1.xyt == e2.xyt and np.array_equal(e1.cov, e2.cov)
+    e1.cov[:] = 0.0  # a returned covariance is a copy
+    assert probed.estimate("r1", now + 2_000_000_000).cov[0, 0] > 0.0
+    for obs in noisy[half:]:
+        probed.process(obs)
+        plain.process(obs)
+    probed.finish(), plain.finish()
+    assert np.array_equal(final(probed), final(plain))
+    assert probed.stats == plain.stats
+
+
+def test_unknown_robots_landmarks_and_degenerate_geometry_are_counted():
+    ekf = CooperativeEKF({"r0": (0.0, 0.0, 0.0), "r1": (0.0, 0.0, 0.0)})
+    rb = dict(range_m=1.0, bearing_rad=0.0, sigma_range_m=0.1, sigma_bearing_rad=0.01)
+    ekf.process(RangeBearing(robot="r0", stamp_ns=10, target="L9", target_kind="landmark", **rb))
+    ekf.process(RangeBearing(robot="r0", stamp_ns=11, target="zz", **rb))
+    ekf.process(RangeBearing(robot="r0", stamp_ns=12, target="r1", **rb))  # r1 on top of r0: r = 0
+    ekf.finish()
+    assert ekf.stats["unknown_landmark"] == 1 and ekf.stats["ignored_robot"] == 1
+    assert ekf.stats["skipped"] == 1 and ekf.stats["applied"] == 0
+    assert ekf.estimate("zz", 12) is None
+    assert ekf.estimate("r0", 12).xyt == (0.0, 0.0, 0.0)
+
+
+def test_measurement_waits_for_odometry_then_released_with_held_twist():
+    psd = diag(0.01, 0.01, 0.01)
+    ekf = CooperativeEKF({"r0": (0.0, 0.0, 0.0), "r1": (5.0, 0.0, 0.0)}, max_wait_s=1.0)
+    for k in range(30):  # r0 drives 3 s at 1 m/s; r1's odometry stops after 1 s (at 0.5 m/s)
+        ekf.process(Odometry(robot="r0", start_ns=k * DT_NS, stamp_ns=(k + 1) * DT_NS, twist=(1.0, 0.0, 0.0),
+                             twist_psd_3x3=psd))
+        if k < 10:
+            ekf.process(Odometry(robot="r1", start_ns=k * DT_NS, stamp_ns=(k + 1) * DT_NS,
+                                 twist=(0.5, 0.0, 0.0), twist_psd_3x3=psd))
+        if k == 14:  # r1 at x = 5 + 0.5 * 1.45 with the held twist; r0 at 1.45
+            ekf.process(Range(robot="r0", stamp_ns=1_450_000_000, target="r1", range_m=4.275, sigma_m=0.01))
+    assert ekf.stats["forced"] == 1 and ekf.stats["applied"] == 1  # released 1 s behind the newest stamp
+    assert ekf.stats["late"] == 0
+    r1 = ekf.estimate("r1", 1_450_000_000)
+    assert r1.xyt[0] == pytest.approx(5.725, abs=1e-3)
