@@ -43,6 +43,7 @@ _TAGS: dict[str, tuple[int, bool]] = {
     "VERTEX_SE3:QUAT": (8, True),
     "EDGE_SE3:QUAT": (30, True),
 }
+MAX_LOGGED = 20  #: issues logged individually per file; the rest only counted (cubicle.g2o has 5021)
 GAUGE_SIGMA = 1e-4  #: sigma (m and rad) of the gauge prior on the first pose
 
 
@@ -74,9 +75,11 @@ class PoseGraphProblem:
 
 
 def _issue(issues: list[str], source: str, line_no: int, msg: str) -> None:
+    """Record an issue; the first MAX_LOGGED per file are also logged (all are kept in ``issues``)."""
     text = f"{source}:{line_no}: {msg}"
     issues.append(text)
-    log.warning("g2o: %s", text)
+    if len(issues) <= MAX_LOGGED:
+        log.warning("g2o: %s", text)
 
 
 def _numbers(tokens: list[str], count: int) -> list[float]:
@@ -172,6 +175,8 @@ def parse_g2o(path: str | Path) -> tuple[dict[int, Pose], list[G2oEdge], bool, l
                     _issue(issues, source, line_no, f"duplicate vertex {idx} (kept the first)")
                 else:
                     vertices[idx] = pose
+    if len(issues) > MAX_LOGGED:
+        log.warning("g2o: %s: %d issues in all (only the first %d logged)", source, len(issues), MAX_LOGGED)
     return vertices, edges, bool(is3d), issues
 
 
