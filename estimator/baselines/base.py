@@ -89,6 +89,7 @@ class TimeOrderedFilter:
         self._coverage_ns: dict[str, int | None] = {r: None for r in self.robots}
         self._segments: dict[str, deque[Segment]] = {r: deque() for r in self.robots}
         self._held: dict[str, tuple[np.ndarray, np.ndarray]] = {r: _ZERO_RATE for r in self.robots}
+        self._moved: set[str] = set()
         self._pending: list[tuple[int, int, tuple[str, ...], Observation]] = []
         self._pending_min: dict[str, int] = {}
         self._arrival = count()
@@ -205,13 +206,15 @@ class TimeOrderedFilter:
         if cur is None:
             self._state_ns[robot] = stamp_ns
             return
-        if stamp_ns < cur:
-            self.stats["late"] += 1
+        if stamp_ns < cur:  # before its first odometry a robot sits at its initial pose: not late
+            if robot in self._moved:
+                self.stats["late"] += 1
             return
         for a, b, held in list(self._pieces(robot, stamp_ns)):
             dt = (b - a) * 1e-9
             self._predict(robot, held[0] * dt, held[1] * dt)
             self._held[robot] = held
+        self._moved.add(robot)
         self._state_ns[robot] = stamp_ns
         segs = self._segments[robot]
         while segs and segs[0][1] <= stamp_ns:

@@ -50,8 +50,8 @@ from fleetloc.factors.relative_position import RelativePosition
 
 SUPPORTED = (RangeBearing, Range, Bearing, RelativePose, RelativePosition)
 
-#: Default gate: the 99.99 % chi-square quantile (see CooperativeEKF).
-DEFAULT_GATE_CHI2 = 0.9999
+#: Default gate: the 1 - 1e-5 chi-square quantile (see CooperativeEKF for why).
+DEFAULT_GATE_CHI2 = 0.99999
 _MIN_RANGE_M = 1e-9
 
 
@@ -138,12 +138,15 @@ class CooperativeEKF(TimeOrderedFilter):
 
     initial_poses: robot -> true initial (x, y, theta); other robots' data are ignored (counted)
     initial_sigma: initial standard deviations (x [m], y [m], theta [rad]) of every robot
-    gate_chi2:     chi-square gate as a probability (innovations beyond its quantile for the
-                   measurement's dimension are rejected), or None for no gating. The default 0.9999
-                   rejects 1 in 10^4 clean measurements (no measurable loss on clean data: the
-                   simulated scene's RMSE is the same as without gating) and stops a mislabelled or
-                   gross-outlier measurement from corrupting the joint state, as the graph's robust
-                   kernel does.
+    gate_chi2:     chi-square gate as a probability (an innovation beyond its quantile for the
+                   measurement's dimension is rejected), or None for no gating. Default 0.99999:
+                   on clean simulated data it rejects nothing and the RMSE equals the ungated
+                   filter's (6 seeds: 0.0225 m both; 0.99 already costs accuracy), so it is the best
+                   clean-data setting while still stopping a mislabelled or gross-outlier measurement
+                   from corrupting the joint state, as the graph's robust kernel does. On MRCLAM DS6
+                   (landmarks mode) it gives 0.18 m position RMSE vs 0.50 m ungated and 1.40 m at
+                   0.999 (a gate too tight locks the filter out); the median NIS there is 1.46
+                   (chi2(2): 1.39) with a heavy tail, i.e. real outliers.
     max_wait_s:    release / late-data window of TimeOrderedFilter [s]
     """
 

@@ -44,10 +44,30 @@ def rb_true(observer, target_xy) -> tuple[float, float]:
     return float(np.hypot(q[0], q[1])), float(math.atan2(q[1], q[0]))
 
 
+def other_kind(kind, robot, t, target, target_kind, r, b, rng, sig):
+    """The same geometry as another measurement kind (noise n_b, n_r already in r, b; a relative pose
+    also gets its heading from truth with noise sig[1])."""
+    common = dict(robot=robot, stamp_ns=t, target=target, target_kind=target_kind)
+    if kind is Range:
+        return Range(**common, range_m=r, sigma_m=sig[0])
+    if kind is Bearing:
+        return Bearing(**common, bearing_rad=b, sigma_rad=sig[1])
+    xy = (r * math.cos(b), r * math.sin(b))  # noise ~ N(0, sig_r^2) along, (r sig_b)^2 across the ray
+    c, s = math.cos(b), math.sin(b)
+    rot = np.array([[c, -s], [s, c]])
+    cov = rot @ np.diag([sig[0] ** 2, (r * sig[1]) ** 2]) @ rot.T
+    if kind is RelativePosition:
+        return RelativePosition(**common, xy_m=xy, cov_2x2=tuple(map(tuple, cov)))
+    th = wrap_angle(truth(target, t)[2] - truth(robot, t)[2] + rng.normal(0, sig[1]))
+    cov3 = np.zeros((3, 3))
+    cov3[:2, :2], cov3[2, 2] = cov, sig[1] ** 2  # approximately (the tangent differs to O(noise^2))
+    return RelativePose(**common, pose_xyt=(xy[0], xy[1], th), cov_3x3=tuple(map(tuple, cov3)))
+
+
 def scene(odom_noise: bool = True, meas_noise: bool = True, duration_s: float = 40.0, seed: int = 1,
-          psd_sigmas=PSD_SIGMAS, rb_sigmas=RB_SIGMAS, odom_first: bool = False) -> list:
+          psd_sigmas=PSD_SIGMAS, rb_sigmas=RB_SIGMAS, odom_first: bool = False, mixed: bool = False) -> list:
     """The stream in delivery order: odometry at its end stamp (or start stamp with odom_first),
-    measurements at their stamp, landmark positions first."""
+    measurements at their stamp, landmark positions first. mixed: cycle the measurement kinds."""
     rng = np.random.default_rng(seed)
     psd = np.diag(np.square(psd_sigmas))
     items = [(T0, 0, LandmarkPosition(robot="map", stamp_ns=T0, landmark=name, xy_m=xy, cov_2x2=diag(1e-3, 1e-3)))
@@ -69,9 +89,14 @@ def scene(odom_noise: bool = True, meas_noise: bool = True, duration_s: float = 
                 r, b = rb_true(me, where)
                 if meas_noise:
                     r, b = r + rng.normal(0, rb_sigmas[0]), b + rng.normal(0, rb_sigmas[1])
-                items.append((t, 2, RangeBearing(robot=robot, stamp_ns=t, target=target, target_kind=kind,
-                                                 range_m=r, bearing_rad=b, sigma_range_m=rb_sigmas[0],
-                                                 sigma_bearing_rad=rb_sigmas[1])))
+                cycle = (RangeBearing, Range, Bearing, RelativePosition) + ((RelativePose,) if kind == "robot" else ())
+                mk = cycle[(k + len(items)) % len(cycle)] if mixed else RangeBearing
+                if mk is RangeBearing:
+                    m = RangeBearing(robot=robot, stamp_ns=t, target=target, target_kind=kind, range_m=r,
+                                     bearing_rad=b, sigma_range_m=rb_sigmas[0], sigma_bearing_rad=rb_sigmas[1])
+                else:
+                    m = other_kind(mk, robot, t, target, kind, r, b, rng, rb_sigmas)
+                items.append((t, 2, m))
     items.sort(key=lambda it: (it[0], it[1]))
     return [obs for _, _, obs in items]
 
@@ -138,6 +163,17 @@ def test_ekf_beats_dead_reckoning_and_is_consistent(noisy):
     assert pos_ekf < 0.5 * pos_dr
     assert 0.3 < nees < 3.0
     assert 0.3 < errors(dr)[1].mean() < 3.0  # dead reckoning's propagated covariance is honest too
+
+
+def test_ekf_with_every_measurement_kind():
+    stream = scene(mixed=True, seed=3)
+    kinds = {type(o).__name__ for o in stream}
+    assert {"Range", "Bearing", "RangeBearing", "RelativePosition", "RelativePose"} <= kinds
+    ekf = CooperativeEKF(INITIAL)
+    dr, out = run(DeadReckoning(INITIAL), stream), run(ekf, stream)
+    assert ekf.stats["skipped"] == 0 and ekf.stats["gated"] <= 2
+    assert rmse(out) < 0.5 * rmse(dr)
+    assert 0.3 < errors(out)[1].mean() < 3.0
 
 
 def test_gating_default_costs_nothing_on_clean_data(noisy):
@@ -298,3 +334,22 @@ def test_measurement_waits_for_odometry_then_released_with_held_twist():
     assert ekf.stats["late"] == 0
     r1 = ekf.estimate("r1", 1_450_000_000)
     assert r1.xyt[0] == pytest.approx(5.725, abs=1e-3)
+
+
+def test_measurement_before_first_odometry_uses_initial_pose_and_is_not_late():
+    psd = diag(0.01, 0.01, 0.01)
+    ekf = CooperativeEKF({"r0": (0.0, 0.0, 0.0), "r1": (3.0, 0.0, 0.0)})
+    ekf.process(Odometry(robot="r0", start_ns=0, stamp_ns=DT_NS, twist=(0.0, 0.0, 0.0), twist_psd_3x3=psd))
+    ekf.process(Range(robot="r0", stamp_ns=DT_NS // 2, target="r1", range_m=3.0, sigma_m=0.01))
+    ekf.process(Odometry(robot="r1", start_ns=DT_NS, stamp_ns=2 * DT_NS, twist=(1.0, 0.0, 0.0), twist_psd_3x3=psd))
+    ekf.finish()
+    assert ekf.stats["applied"] == 1 and ekf.stats["late"] == 0 and ekf.stats["forced"] == 0
+    assert ekf.estimate("r1", 2 * DT_NS).xyt[0] == pytest.approx(3.1, abs=1e-6)
+
+
+def test_dead_reckoning_ignores_measurements(noisy):
+    dr = DeadReckoning(INITIAL)
+    run(dr, noisy, [])
+    n_meas = sum(isinstance(o, RangeBearing) for o in noisy)
+    assert dr.stats["ignored_kind"] == n_meas and dr.stats["applied"] == 0
+    assert dr.stats["odometry"] == 3 * 400
