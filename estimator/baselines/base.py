@@ -36,6 +36,11 @@ GTSAM right-perturbation convention: T <- T Exp(xi), noise on the new body frame
 `_apply(obs)`: the update, with every involved robot already predicted to obs.stamp_ns.
 `_on_landmark(obs)`: a LandmarkPosition (default: ignored).
 
+`stats` counters: odometry (accepted intervals), odometry_stale (ending at or before coverage),
+applied / gated / skipped (measurement updates; the subclass counts these), ignored_robot (a robot
+not in the filter), ignored_kind (a kind the filter does not use), unknown_landmark, late (applied
+at a state already past its stamp), forced (released by max_wait_s / finish without coverage).
+
 The leap-frog bearing-only EKF (three robots, roles switching) slots in as a subclass of
 `CooperativeEKF` (ekf_cl.py): its joint state, prediction and bearing model are exactly these; it
 overrides `_involves` to accept only `Bearing` (and RangeBearing reduced to its bearing if wanted)
@@ -48,6 +53,7 @@ from __future__ import annotations
 import bisect
 import math
 from collections import deque
+from collections.abc import Iterator
 from itertools import count
 
 import numpy as np
@@ -177,7 +183,7 @@ class TimeOrderedFilter:
             self._state_ns[robot] = start
         self.stats["odometry"] += 1
 
-    def _pieces(self, robot: str, stamp_ns: int):
+    def _pieces(self, robot: str, stamp_ns: int) -> Iterator[tuple[int, int, tuple[np.ndarray, np.ndarray]]]:
         """(a, b, (rate, psd)) pieces from the state time to stamp_ns: queued segments, split at
         stamp_ns, gaps and the time past coverage filled with the held (last) twist."""
         cur = self._state_ns[robot]
