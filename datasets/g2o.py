@@ -141,6 +141,8 @@ def parse_g2o(path: str | Path) -> tuple[dict[int, Pose], list[G2oEdge], bool, l
     The dimension is decided by the first recognised tag; lines of the other dimension, unknown
     tags, wrong token counts, non-numbers/NaN/inf, bad ids, duplicate vertices and non-positive-
     definite information matrices are issues (with line numbers), never exceptions.
+    (Of the staged SE-Sync files only cubicle.g2o has such lines: 5021 of its 16869 edges carry an
+    indefinite information matrix and are skipped.)
     """
     source = str(path)
     vertices: dict[int, Pose] = {}

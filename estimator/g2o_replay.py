@@ -2,7 +2,11 @@
 
 ``batch``: all factors at once, ``solve_batch`` from an initial guess (default ``"chordal"``:
 LAGO for 2D / chordal InitializePose3 for 3D, see ``estimator.batch``; ``"given"`` uses the file's
-VERTEX lines or the chained odometry).
+VERTEX lines or the chained odometry). Measured (tools/bench_batch.py): on intel and both M3500
+copies both guesses reach the same optimum; on torus3D only the chordal guess does (given: 29950
+after 100 iterations vs 12118), on ais2klinik the given guess needs > 100 iterations; hence chordal
+is the default. On MIT both stop at 385.1 while iSAM2 reaches 20.68 (LM from it: 20.60), so LM
+there ends in a local minimum from either guess.
 
 ``isam2``: poses in ascending id order; for pose k, one ``ISAM2.update`` with every edge (i, j)
 whose later end is k (so both ends are known), the gauge prior with the first pose, and the new

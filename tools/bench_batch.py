@@ -17,7 +17,7 @@ Global optimality cross-check with SE-Sync's certified optimum f* (IJRR 2019, Ta
 SE-Sync minimises ``f = sum kappa ||R_j - R_i R_ij||_F^2 + tau ||t_j - t_i - R_i t_ij||^2`` with
 (2D) ``kappa = I_33``, ``tau = 2 / tr(I_t^-1)`` (see ``datasets.g2o.sesync_weights``), not E; so
 f(our solution) is a little above f*. For 2D we then minimise f itself from our solution
-(sparse least squares, analytic Jacobian, pose 0 fixed): if that lands on f* (within tol), our
+(sparse Levenberg-Marquardt, analytic Jacobian, first pose fixed): if that lands on f* (within tol), our
 solution lies in the basin of the global optimum.
 Exit status 1 if any batch solve misses its reference by more than ``tol``.
 """
@@ -35,8 +35,8 @@ from typing import Any
 
 import gtsam
 import numpy as np
-from scipy.optimize import least_squares
-from scipy.sparse import coo_matrix
+from scipy.sparse import coo_matrix, diags
+from scipy.sparse.linalg import spsolve
 
 from fleetloc.datasets.g2o import G2oEdge, PoseGraphProblem, load_g2o, load_isam_groundtruth, sesync_objective, sesync_weights
 from fleetloc.estimator.batch import INIT_METHODS, initial_guess, solve_batch
@@ -134,8 +134,30 @@ def refine_sesync_2d(edges: list[G2oEdge], values: gtsam.Values, gauge: int) -> 
             rows.append(r[keep]), cols.append(cidx[keep]), vals.append(np.broadcast_to(val, r.shape)[keep])
         return coo_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(4 * m, int(free.sum()))).tocsr()
 
-    sol = least_squares(residuals, x0[free], jac=jacobian, method="trf", x_scale="jac", ftol=1e-15, xtol=1e-15, gtol=1e-12, max_nfev=200)
-    return float(np.sum(sol.fun**2))
+    return _levenberg_marquardt(residuals, jacobian, x0[free])
+
+
+def _levenberg_marquardt(residuals: Any, jacobian: Any, v: np.ndarray, max_iterations: int = 100, rtol: float = 1e-13) -> float:
+    """Minimise ``sum r(v)^2`` by LM with sparse direct solves (``(J'J + lam diag J'J) dv = -J'r``); the minimum."""
+    r = residuals(v)
+    f, lam = float(r @ r), 1e-6
+    for _ in range(max_iterations):
+        jac = jacobian(v)
+        hess, grad = (jac.T @ jac).tocsc(), jac.T @ r
+        while lam < 1e12:
+            dv = spsolve(hess + lam * diags(hess.diagonal()), -grad)
+            r_new = residuals(v + dv)
+            f_new = float(r_new @ r_new)
+            if f_new < f:
+                break
+            lam *= 10.0
+        else:
+            return f
+        v, r, decrease, f = v + dv, r_new, f - f_new, f_new
+        lam = max(lam / 10.0, 1e-12)
+        if decrease <= rtol * f:
+            break
+    return f
 
 
 def _reference(problem: PoseGraphProblem, best: gtsam.Values, gt: gtsam.Values | None) -> dict[str, Any]:
@@ -195,7 +217,8 @@ def bench_dataset(name: str, spec: Spec, data_dir: Path, inits: tuple[str, ...],
 
 
 def _fmt(v: Any, spec: str) -> str:
-    return format("-", ">" + spec.split(".")[0].rstrip("g").rstrip("e")) if v is None else format(v, spec)
+    """``v`` formatted with ``spec`` ("W.Pg"), or a right-aligned "-" of width W when missing."""
+    return "-".rjust(int(spec.split(".")[0])) if v is None else format(v, spec)
 
 
 def print_table(results: list[dict[str, Any]]) -> None:
