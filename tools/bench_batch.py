@@ -250,8 +250,10 @@ def main(argv: list[str] | None = None) -> int:
     results = [bench_dataset(n, DATASETS[n], args.data_dir, tuple(args.init), args.tol) for n in args.datasets]
     print_table(results)
     failed = [f"{r['dataset']}/{i}" for r in results for i, row in r["runs"].items() if not row["reaches_reference"]]
-    print(f"\n{'all batch solves reach the reference within' if not failed else 'MISSED the reference:'} "
-          f"{args.tol:.1%}{'' if not failed else ': ' + ', '.join(failed)}")
+    if failed:
+        print(f"\nMISSED the reference (tol {args.tol:.1%}): {', '.join(failed)}")
+    else:
+        print(f"\nall batch solves reach the reference within {args.tol:.1%}")
     if args.json:
         args.json.write_text(json.dumps({"tol": args.tol, "results": results}, indent=2))
     return 1 if failed else 0
