@@ -310,8 +310,9 @@ def load_mrclam(path_or_sample: str | Path, mode: str, noise: NoiseParams | None
     for name, r in raw.robots.items():
         intervals = odometry_intervals(r.odom_ns, r.odom_vw, round(max_odom_interval_s * NS))
         counts["odometry_rows"] += len(r.odom_ns)
+        forward, turn = noise.scale(name)  # identified calibration (mrclam_noise), same for every method
         for a, b, v, w in intervals:
-            add(Odometry, name, b, start_ns=a, twist=(v, 0.0, w), twist_psd_3x3=psd)
+            add(Odometry, name, b, start_ns=a, twist=(v * forward, 0.0, w * turn), twist_psd_3x3=psd)
         for t, (barcode, rng, brg) in zip(r.meas_ns.tolist(), r.meas):
             subject = raw.barcode_to_subject.get(int(barcode))
             if subject is None or barcode != int(barcode):

@@ -14,8 +14,11 @@ gives the density at both window lengths and the growth exponent of the residual
 odometry scale median(truth_dx / cmd_dx) per robot. The model uses the 2 s densities: on
 MRCLAM the residual grows faster than white noise (exponent ~1.1 for dx, ~0.7 for dtheta, because
 the wheel-speed error is correlated in time, largely a scale error), so the short-window density
-would be over-confident for the seconds-long odometry segments the graph integrates. The scale is
-reported, not corrected.
+would be over-confident for the seconds-long odometry segments the graph integrates.
+Scale calibration: the per-robot scale (forward, turn) = median(truth / commanded) over 2 s windows is
+a systematic wheel/gyro calibration error (the commanded w overstates turning by 7-13% on every
+robot); it is identified first and the loader applies it to the commanded twist (for every method
+alike, like the range bias), and the densities are then identified on the calibrated commands.
 
 Range and bearing (per observer robot and target kind). residual = measured - predicted, where the
 prediction uses the truth of observer and target interpolated at the measurement stamp (skipped if
@@ -88,11 +91,19 @@ class NoiseParams:
     robot_target: RangeBearingNoise
     landmark_target: RangeBearingNoise
     per_observer: tuple[tuple[str, str, RangeBearingNoise], ...] = ()
+    odom_scale: tuple[tuple[str, float, float], ...] = ()  # (robot, forward, turn): truth / commanded
     report: dict = field(default_factory=dict, compare=False, hash=False, repr=False)
 
     def odometry_psd_3x3(self) -> Mat3:
         """Twist PSD [(m/s)^2 s, (m/s)^2 s, (rad/s)^2 s] for Odometry.twist_psd_3x3."""
         return diag(self.odom_sigma_v, self.odom_sigma_vy, self.odom_sigma_w)  # type: ignore[return-value]
+
+    def scale(self, robot: str) -> tuple[float, float]:
+        """(forward, turn) calibration factors to multiply the commanded (v, w) by (1, 1 if unknown)."""
+        for name, forward, turn in self.odom_scale:
+            if name == robot:
+                return forward, turn
+        return 1.0, 1.0
 
     def range_bearing(self, observer: str, target_kind: str) -> RangeBearingNoise:
         """The model for `observer` seeing a `target_kind` ("robot" or "landmark")."""
@@ -108,6 +119,7 @@ class NoiseParams:
             "robot_target": asdict(self.robot_target),
             "landmark_target": asdict(self.landmark_target),
             "per_observer": [{"observer": o, "target_kind": k, **asdict(m)} for o, k, m in self.per_observer],
+            "odometry_scale": [{"robot": r, "forward": f, "turn": t} for r, f, t in self.odom_scale],
             "report": self.report,
         }
 
@@ -122,7 +134,8 @@ class NoiseParams:
                     for e in d.get("per_observer", []))
         return cls(float(odo["sigma_v"]), float(odo["sigma_vy"]), float(odo["sigma_w"]),
                    RangeBearingNoise(**d["robot_target"]), RangeBearingNoise(**d["landmark_target"]),
-                   per, d.get("report", {}))
+                   per, tuple((e["robot"], float(e["forward"]), float(e["turn"])) for e in d.get("odometry_scale", [])),
+                   d.get("report", {}))
 
     @classmethod
     def from_json(cls, text: str) -> "NoiseParams":
@@ -192,8 +205,11 @@ def commanded_poses(odom_ns: np.ndarray, vw: np.ndarray, query_ns: np.ndarray) -
     return np.c_[xy[i] + d[:, :2], d[:, 2]]
 
 
-def _odometry_report(raw) -> tuple[dict, dict]:
-    """Per window length: pooled robust residual stats and densities; per robot: scale."""
+def _odometry_report(raw, scales: dict[str, tuple[float, float]] | None = None) -> tuple[dict, dict]:
+    """Per window length: pooled robust residual stats and densities; per robot: scale.
+
+    With `scales` the commanded (v, w) of each robot are multiplied by its (forward, turn) first.
+    """
     from fleetloc.datasets.mrclam import truth_valid_between
 
     out: dict = {"windows": {}, "scale_truth_over_cmd": {}}
@@ -201,6 +217,7 @@ def _odometry_report(raw) -> tuple[dict, dict]:
     for name, r in raw.robots.items():
         if len(r.odom_ns) < 3:
             continue
+        vw = r.odom_vw * np.asarray((scales or {}).get(name, (1.0, 1.0)))
         for T in ODOM_WINDOWS_S:
             step = int(round(T * 1e9))
             end = min(int(r.odom_ns[-1]), int(r.truth.stamps_ns[-1]))
@@ -208,7 +225,7 @@ def _odometry_report(raw) -> tuple[dict, dict]:
             te = ts + step
             a, b, ok = truth_valid_between(r.truth, ts, te, int(TRUTH_MAX_GAP_S * 1e9))
             tr = relative_xyt(a[ok], b[ok])
-            cmd = relative_xyt(commanded_poses(r.odom_ns, r.odom_vw, ts[ok]), commanded_poses(r.odom_ns, r.odom_vw, te[ok]))
+            cmd = relative_xyt(commanded_poses(r.odom_ns, vw, ts[ok]), commanded_poses(r.odom_ns, vw, te[ok]))
             pooled[T].append(tr - cmd)
             if T == max(ODOM_WINDOWS_S):
                 mv = np.abs(cmd[:, 0]) > 0.02
@@ -276,7 +293,11 @@ def identify(dataset_dir: str | Path) -> tuple[NoiseParams, dict]:
     from fleetloc.datasets.mrclam import read_raw
 
     raw = read_raw(dataset_dir)
-    odo_rep, odo = _odometry_report(raw)
+    uncalibrated, _ = _odometry_report(raw)
+    scales = {name: (sc["forward"], sc["turn"]) for name, sc in uncalibrated["scale_truth_over_cmd"].items()
+              if math.isfinite(sc["forward"]) and math.isfinite(sc["turn"])}
+    odo_rep, odo = _odometry_report(raw, scales)
+    odo_rep["uncalibrated"] = uncalibrated
     res = _range_bearing_residuals(raw)
     per, rb_rep = [], {}
     for (obs, kind) in sorted(res):
@@ -291,5 +312,5 @@ def identify(dataset_dir: str | Path) -> tuple[NoiseParams, dict]:
               "malformed_rows": [str(i) for i in raw.issues], "repeated_stamps": raw.repeated_stamps,
               "method": "robust: bias = median, sigma = 1.4826*MAD; truth gaps > 0.1 s skipped"}
     params = NoiseParams(odo["sigma_v"], odo["sigma_vy"], odo["sigma_w"], pooled["robot"], pooled["landmark"],
-                         tuple(per), report)
+                         tuple(per), tuple((n, f, t) for n, (f, t) in sorted(scales.items())), report)
     return params, report

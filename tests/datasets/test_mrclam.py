@@ -130,7 +130,11 @@ def test_odometry_merging_is_lossless_and_bounded(sample: dict) -> None:
                                                 (400_000_000, 600_000_000), (600_000_000, 700_000_000)]
     # the loaded observations carry exactly these intervals
     obs = [o for o in sample["relative"].observations if isinstance(o, Odometry) and o.robot == "robot3"]
-    assert [(o.start_ns, o.stamp_ns, o.twist[0], o.twist[2]) for o in obs] == merged
+    # ... with the identified (forward, turn) calibration applied to the commanded twist
+    forward, turn = load_default().scale("robot3")
+    assert forward != 1.0 and turn != 1.0
+    assert [(o.start_ns, o.stamp_ns, o.twist[0], o.twist[2]) for o in obs] == [
+        (a, b, v * forward, w * turn) for a, b, v, w in merged]
     assert obs[0].twist_psd_3x3 == load_default().odometry_psd_3x3()
 
 
