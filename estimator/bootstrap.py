@@ -8,8 +8,9 @@ is the 2D Kabsch/Umeyama solution (scipy's `Rotation.align_vectors` is 3D-only a
 this use, so the 2x2 SVD is written here): with centroids c_r, c_o and H = sum (p_o - c_o)(p_r - c_r)^T,
 R = V diag(1, det(V U^T)) U^T from H = U S V^T, t = c_r - R c_o.
 Misassociated measurements are kept out by RANSAC over point pairs (a two-point hypothesis, inliers
-within `inlier_m`), and an alignment is accepted only with enough inliers spread over enough
-distance that the rotation is determined. A full relative pose gives the alignment directly.
+within `inlier_m`), and an alignment is accepted only with enough inliers (`min_inliers` and at
+least `min_inlier_fraction` of the correspondences) spread over enough distance that the rotation
+is determined. A full relative pose gives the alignment directly.
 """
 
 from __future__ import annotations
@@ -41,7 +42,8 @@ def apply(xyt: Xyt, p: np.ndarray) -> np.ndarray:
 
 @dataclass
 class Aligner:
-    min_inliers: int = 3
+    min_inliers: int = 5
+    min_inlier_fraction: float = 0.6
     min_spread_m: float = 0.5
     inlier_m: float = 0.25
     max_points: int = 60
@@ -69,7 +71,7 @@ class Aligner:
                 inl = np.linalg.norm(apply(hyp, po) - pr, axis=1) < self.inlier_m
                 if best is None or inl.sum() > best.sum():
                     best = inl
-        if best is None or best.sum() < self.min_inliers:
+        if best is None or best.sum() < max(self.min_inliers, self.min_inlier_fraction * n):
             return None
         sel = po[best]
         if np.max(np.linalg.norm(sel - sel.mean(axis=0), axis=1)) * 2 < self.min_spread_m:

@@ -1,7 +1,7 @@
 """SharedGraph: the one owner of gtsam.ISAM2 (DESIGN.md section 5).
 
 What it does with each observation:
-- Odometry goes to the robot's Track; a keyframe node is placed every `keyframe_s` of odometry.
+- Odometry goes to the robot's Track; keyframe nodes sit on a fixed grid every `keyframe_s`.
   Between consecutive nodes the odometry is integrated into one BetweenFactorPose2 with propagated
   covariance (factors.odometry.between_factor).
 - A measurement at stamp t waits (bounded by the window) until the odometry of every robot it
@@ -46,11 +46,13 @@ class GraphConfig:
     keyframe_s: float = 1.0
     window_s: float = 30.0
     max_wait_s: float = 2.0
-    robust: str = "huber"  # "huber" | "cauchy" | "none"
-    robust_k: float = 1.345
-    relinearize_threshold: float = 0.01
-    relinearize_skip: int = 1
-    align_min_inliers: int = 3
+    # measured on MRCLAM DS6 with 10% injected misassociations: Huber's ATE grows 4x, Cauchy(2) 5%
+    robust: str = "cauchy"  # "huber" | "cauchy" | "none"
+    robust_k: float = 2.0
+    relinearize_threshold: float = 0.05  # measured on MRCLAM: same accuracy as 0.01/1 at half the cost
+    relinearize_skip: int = 5
+    align_min_inliers: int = 5
+    align_min_inlier_fraction: float = 0.6
     align_min_spread_m: float = 0.5
     align_inlier_m: float = 0.25
 
@@ -78,11 +80,13 @@ class SharedGraph:
         self.stats: Counter = Counter()
         self._robust = {"huber": gtsam.noiseModel.mEstimator.Huber, "cauchy": gtsam.noiseModel.mEstimator.Cauchy}
         self._next_node: Counter = Counter()
+        self._next_keyframe: dict[str, int] = {}
         self._seen: dict[tuple[str, str], set[int]] = defaultdict(set)
         self._newest_ns = 0
         self._waiting: list[Observation] = []  # measurements waiting for odometry coverage
         self._held: dict[str, list[Observation]] = defaultdict(list)  # island robot -> its link measurements
         self._aligners: dict[str, Aligner] = {}
+        self._replayed: set[tuple[str, str, int]] = set()  # held measurements already turned into factors
         self._landmarks: dict[str, int] = {}
         # values not yet in iSAM2: new linked nodes and landmarks (reference frame), island nodes
         # (their robot's odometry frame)
@@ -95,6 +99,10 @@ class SharedGraph:
         self._island: dict[str, list[gtsam.NonlinearFactor | None]] = defaultdict(list)
         self._remove: list[int] = []
         self._latest: dict[str, tuple[int, int, gtsam.Pose2]] = {}  # robot -> (stamp, key, pose)
+        # last value known on the Python side of every pose in iSAM2 (its insertion guess, refreshed
+        # for each robot's latest node after every update): new nodes are initialised from it, so
+        # nothing is read back from iSAM2 but the latest nodes (calculateEstimate costs ~1 ms a call)
+        self._guess: dict[int, gtsam.Pose2] = {}
         #: the initial guess of every variable as it entered iSAM2 (the batch solve starts here)
         self.initial = gtsam.Values()
 
@@ -137,6 +145,8 @@ class SharedGraph:
         for key, v in self._fresh.items():
             _insert(values, key, v)
             _insert(self.initial, key, v)
+            if isinstance(v, gtsam.Pose2):
+                self._guess[key] = v
         result = self.isam.update(graph, values, self._remove)
         for (_, seg), index in zip(entries, result.getNewFactorsIndices()):
             if seg is not None:
@@ -149,7 +159,9 @@ class SharedGraph:
             track = self.tracks.get(robot)
             if track and track.node_keys:
                 key = track.node_keys[-1]
-                self._latest[robot] = (track.node_stamps[-1], key, self.isam.calculateEstimatePose2(key))
+                pose = self.isam.calculateEstimatePose2(key)
+                self._latest[robot] = (track.node_stamps[-1], key, pose)
+                self._guess[key] = pose
 
     def estimate(self, robot: str, stamp_ns: int, with_cov: bool = False) -> PoseEstimate | None:
         """`robot`'s pose at stamp_ns: latest node at or before it, composed with odometry after it.
@@ -224,8 +236,13 @@ class SharedGraph:
             return
         if not track.node_keys:
             self._first_node(track, odo.start_ns)
-        if (track.covered_until_ns - track.node_stamps[-1]) * 1e-9 >= self.config.keyframe_s:
-            self._ensure_node(odo.robot, track.covered_until_ns)
+            self._next_keyframe[odo.robot] = odo.start_ns
+        # keyframes on a fixed grid from the first odometry stamp: the node set does not depend on the
+        # order measurements arrive in, so late data gives exactly the in-order graph
+        step = int(self.config.keyframe_s * 1e9)
+        while self._next_keyframe[odo.robot] + step <= track.covered_until_ns:
+            self._next_keyframe[odo.robot] += step
+            self._ensure_node(odo.robot, self._next_keyframe[odo.robot])
 
     def _first_node(self, track: Track, stamp_ns: int) -> None:
         robot = track.robot
@@ -239,8 +256,9 @@ class SharedGraph:
         else:
             self._island_value[key] = gtsam.Pose2()
             self._island_keys[robot].append(key)
-            self._aligners[robot] = Aligner(self.config.align_min_inliers, self.config.align_min_spread_m,
-                                            self.config.align_inlier_m)
+            cfg = self.config
+            self._aligners[robot] = Aligner(cfg.align_min_inliers, cfg.align_min_inlier_fraction,
+                                            cfg.align_min_spread_m, cfg.align_inlier_m)
 
     def _new_key(self, robot: str) -> int:
         n = self._next_node[robot]
@@ -298,6 +316,8 @@ class SharedGraph:
         v = self._fresh.get(key)
         if v is None:
             v = self._island_value.get(key)
+        if v is None:
+            v = self._guess.get(key)
         return v if v is not None else self.isam.calculateEstimatePose2(key)
 
     # ------------------------------------------------------------------ landmarks and measurements
@@ -349,6 +369,12 @@ class SharedGraph:
             return
         unlinked = [r for r in robots if r not in self.linked]
         if not unlinked:
+            if replayed:
+                # a measurement between two islands is held by both; merging one can merge the
+                # other inside the replay, so it may come up twice: add its factors once
+                if obs.message_id in self._replayed:
+                    return
+                self._replayed.add(obs.message_id)
             self._new.extend((f, None) for f in kinds.to_factors(obs, self))
             self.stats[f"factor_{obs.KIND}"] += 1
             return

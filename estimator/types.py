@@ -8,11 +8,12 @@ for each robot's pose in the reference frame as it knows it *at that moment* (on
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Protocol
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 
-from fleetloc.factors.base import Observation
+if TYPE_CHECKING:  # annotations only: keeps gtsam out of numpy-only users (report, TUM)
+    from fleetloc.factors.base import Observation
 
 
 @dataclass(frozen=True)
@@ -75,7 +76,7 @@ class Estimator(Protocol):
 
     name: str
 
-    def process(self, obs: Observation) -> None:
+    def process(self, obs: "Observation") -> None:
         """Take one observation (odometry, inter-robot or landmark measurement, landmark prior)."""
 
     def estimate(self, robot: str, stamp_ns: int) -> PoseEstimate | None:

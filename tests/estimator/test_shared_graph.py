@@ -1,0 +1,163 @@
+"""SharedGraph on a simulated team with ground truth (datasets.sim_team, noise stated there)."""
+
+from __future__ import annotations
+
+import random
+
+import gtsam
+import numpy as np
+import pytest
+
+from fleetloc.datasets.sim_team import SimNoise, simulate_team
+from fleetloc.estimator.graph_methods import solve_batch_trajectories
+from fleetloc.estimator.shared_graph import GraphConfig, SharedGraph
+from fleetloc.estimator.metrics import evaluate, truth_at
+
+
+@pytest.fixture(scope="module")
+def scene():
+    # 3 robots, 40 s, odometry 20 Hz (0.02 m/s sqrt(s), 0.02 rad/s sqrt(s)), range-bearing 2 Hz
+    # (0.05 m, 0.01 rad) to the others within 8 m and a 180 deg field of view
+    return simulate_team(3, 40.0, seed=3, noise=SimNoise())
+
+
+def _run(observations, cfg, flush_every_ns=500_000_000):
+    g = SharedGraph(cfg)
+    nxt = observations[0].stamp_ns + flush_every_ns
+    for o in observations:
+        if o.stamp_ns > nxt:
+            g.flush()
+            nxt += flush_every_ns
+        g.process(o)
+    g.flush()
+    for _ in range(3):
+        g.isam.update()
+    return g
+
+
+def _cfg(scene, tight: bool = False):
+    """The default graph; `tight` relinearizes every update (iSAM2 then tracks the exact optimum)."""
+    extra = dict(relinearize_threshold=0.001, relinearize_skip=1) if tight else {}
+    return GraphConfig(reference_robot="r0", reference_pose=scene.initial_poses["r0"], **extra)
+
+
+def _sigmas_apart(est, xyt) -> float:
+    """Mahalanobis distance of a pose from an estimate (the cost is nearly flat along weak directions,
+    so 'the same optimum' is judged in units of the estimate's own uncertainty)."""
+    e = np.asarray(gtsam.Pose2(*est.xyt).localCoordinates(gtsam.Pose2(*xyt)))
+    return float(np.sqrt(e @ np.linalg.solve(est.cov, e)))
+
+
+def test_islands_merge_from_unknown_initial_poses(scene):
+    g = _run(scene.observations, _cfg(scene))
+    assert g.linked == {"r0", "r1", "r2"}
+    assert g.stats["islands_merged"] == 2
+    for r in ("r1", "r2"):
+        # ref_T_odom is each robot's true start pose (odometry frame = its pose at start)
+        # and its covariance is consistent with the actual error (chi-square, 3 dof, 99%: 11.34)
+        xyt, cov = g.ref_T_odom(r)
+        truth = scene.initial_poses[r]
+        err = np.asarray(gtsam.Pose2(*xyt).localCoordinates(gtsam.Pose2(*truth)))
+        assert np.hypot(err[0], err[1]) < 0.3 and abs(err[2]) < 0.2
+        assert err @ np.linalg.solve(cov, err) < 11.34
+        assert np.all(np.sqrt(np.diag(cov)) < 0.5)
+        est = g.estimate(r, scene.end_ns)
+        true_end = truth_at(scene.truth[r], np.array([scene.end_ns]))[0][0]
+        assert est.linked and np.hypot(*(np.array(est.xyt[:2]) - true_end[:2])) < 0.2
+
+
+def test_unlinked_robot_is_reported_in_its_own_frame(scene):
+    only_odometry = [o for o in scene.observations if o.KIND == "odometry"]
+    g = _run(only_odometry, _cfg(scene))
+    assert g.linked == {"r0"}
+    e = g.estimate("r1", scene.end_ns)
+    assert e is not None and not e.linked
+    assert g.ref_T_odom("r1") is None
+
+
+def test_out_of_order_insertion_equals_in_order(scene):
+    in_order = _run(scene.observations, _cfg(scene, tight=True))
+    shuffled = list(scene.observations)
+    rng = random.Random(7)
+    # delay 30% of the measurements by up to 3 s (inside the 30 s window): they arrive late and
+    # land between existing nodes, splitting odometry segments
+    late = []
+    for o in shuffled:
+        if o.KIND != "odometry" and rng.random() < 0.3:
+            late.append((o.stamp_ns + rng.randint(1, 3_000_000_000), o))
+    late_ids = {id(o) for _, o in late}
+    stream = [(o.stamp_ns, o) for o in shuffled if id(o) not in late_ids] + late
+    stream.sort(key=lambda p: p[0])
+    out_of_order = _run([o for _, o in stream], _cfg(scene, tight=True))
+    assert out_of_order.stats["segment_split"] > 0
+    for r in ("r0", "r1", "r2"):
+        a = in_order.estimate(r, scene.end_ns, with_cov=True)
+        b = out_of_order.estimate(r, scene.end_ns)
+        assert _sigmas_apart(a, b.xyt) < 0.5, (r, a.xyt, b.xyt)
+    # the same factors either way (node keys differ: compare the optima, LM started from each iSAM2
+    # estimate so that both descend into the same minimum of the robust cost)
+    stamps = np.array([scene.end_ns])
+    ta, ia = solve_batch_trajectories(in_order, stamps, ["r0", "r1", "r2"], start=in_order.isam.calculateEstimate())
+    tb, ib = solve_batch_trajectories(out_of_order, stamps, ["r0", "r1", "r2"],
+                                      start=out_of_order.isam.calculateEstimate())
+    assert ib["final_error"] == pytest.approx(ia["final_error"], rel=1e-6)
+    assert ib["factors"] == ia["factors"]
+    for r in ("r0", "r1", "r2"):
+        assert np.allclose(ta[r].xyt, tb[r].xyt, atol=1e-6)
+
+
+def test_duplicates_are_ignored(scene):
+    doubled = []
+    for o in scene.observations:
+        doubled.append(o)
+        if o.KIND == "range_bearing":
+            doubled.append(o)
+    g1 = _run(scene.observations, _cfg(scene))
+    g2 = _run(doubled, _cfg(scene))
+    assert g2.stats["duplicate"] == sum(o.KIND == "range_bearing" for o in scene.observations)
+    assert g1.factor_graph().size() == g2.factor_graph().size()
+    assert np.allclose(g1.estimate("r2", scene.end_ns).xyt, g2.estimate("r2", scene.end_ns).xyt, atol=1e-9)
+
+
+def test_isam2_agrees_with_batch(scene):
+    g = _run(scene.observations, _cfg(scene, tight=True))
+    stamps = np.arange(scene.start_ns + 10**9, scene.end_ns, 10**9)
+    batch, info = solve_batch_trajectories(g, stamps, ["r0", "r1", "r2"])
+    assert info["final_error"] <= info["initial_error"]
+    isam_final = g.factor_graph().error(g.isam.calculateEstimate())
+    # LM from the insertion-time guesses and iSAM2 may settle in slightly different minima of the
+    # robust cost: equal within 2%
+    assert isam_final == pytest.approx(info["final_error"], rel=0.02)
+    for r in ("r0", "r1", "r2"):
+        a = g.estimate(r, int(stamps[-1]), with_cov=True)
+        # iSAM2's partial (wildfire) back-substitution stops short of the exact optimum: its total
+        # error is close (above) and each pose within one sigma of the LM solution
+        assert _sigmas_apart(a, batch[r].xyt[-1]) < 1.0
+    m = evaluate(batch, scene.truth)
+    assert m["ate_rmse_m"] < 0.15
+
+
+def test_landmarks_frame_without_any_known_start():
+    sc = simulate_team(2, 30.0, seed=5, n_landmarks=6)
+    g = _run(sc.observations, GraphConfig(reference_robot=None))
+    assert g.linked == {"r0", "r1"}
+    for r in ("r0", "r1"):
+        xyt, _ = g.ref_T_odom(r)
+        assert np.hypot(xyt[0] - sc.initial_poses[r][0], xyt[1] - sc.initial_poses[r][1]) < 0.15
+
+
+def test_misassociated_link_does_not_corrupt_the_alignment(scene):
+    """20% wrong-target measurements: RANSAC keeps them out of the alignment, Cauchy out of the solution."""
+    from dataclasses import replace
+
+    rng = random.Random(1)
+    obs = []
+    for o in scene.observations:
+        if o.KIND == "range_bearing" and rng.random() < 0.2:
+            wrong = next(r for r in ("r0", "r1", "r2") if r not in (o.robot, o.target))
+            o = replace(o, target=wrong)
+        obs.append(o)
+    g = _run(obs, GraphConfig(reference_robot="r0", reference_pose=scene.initial_poses["r0"], robust="cauchy",
+                              robust_k=1.0))
+    xyt, _ = g.ref_T_odom("r1")
+    assert np.hypot(xyt[0] - scene.initial_poses["r1"][0], xyt[1] - scene.initial_poses["r1"][1]) < 0.3
