@@ -1,0 +1,101 @@
+"""The shared graph as replay methods: `isam2` (online) and `batch` (Levenberg–Marquardt).
+
+isam2: every observation goes to SharedGraph.process; at each evaluation stamp the graph makes one
+iSAM2 update for everything since the previous one and is asked for each robot's pose with its
+marginal covariance — exactly what a live user would have had at that moment.
+
+batch: the same factors (every factor the isam2 pass left in iSAM2) and the initial guesses as they
+entered iSAM2, solved offline by Levenberg–Marquardt; a robot's pose at a stamp is its last node
+before it composed with the odometry after the node.
+"""
+
+from __future__ import annotations
+
+import time
+
+import gtsam
+import numpy as np
+
+from fleetloc.estimator.shared_graph import GraphConfig, SharedGraph
+from fleetloc.estimator.types import PoseEstimate, Trajectory
+from fleetloc.factors import Observation
+from fleetloc.factors.odometry import adjoint_inverse
+
+
+class Isam2Method:
+    """Online iSAM2 estimate through SharedGraph (implements estimator.types.Estimator)."""
+
+    name = "isam2"
+
+    def __init__(self, config: GraphConfig, with_cov: bool = True) -> None:
+        self.graph = SharedGraph(config)
+        self.with_cov = with_cov
+        self._dirty = False
+
+    def process(self, obs: Observation) -> None:
+        self.graph.process(obs)
+        self._dirty = True
+
+    def estimate(self, robot: str, stamp_ns: int) -> PoseEstimate | None:
+        if self._dirty:
+            self.graph.flush()
+            self._dirty = False
+        return self.graph.estimate(robot, stamp_ns, with_cov=self.with_cov)
+
+    def finish(self) -> None:
+        self.graph.flush()
+        # a few more iterations so the final smoothed estimate is converged (used by `batch` too)
+        for _ in range(2):
+            self.graph.isam.update()
+
+    @property
+    def info(self) -> dict:
+        return {"graph_stats": dict(self.graph.stats), "linked": sorted(self.graph.linked),
+                "ref_T_odom": {r: list(v[0]) for r in sorted(self.graph.linked)
+                               if (v := self.graph.ref_T_odom(r)) is not None}}
+
+
+def solve_batch_trajectories(graph: SharedGraph, eval_stamps: np.ndarray, robots: list[str],
+                             max_iterations: int = 100,
+                             start: gtsam.Values | None = None) -> tuple[dict[str, Trajectory], dict]:
+    """LM over the graph's factors from its recorded initial guesses (or `start`); poses at the stamps."""
+    t0 = time.perf_counter()
+    factors = graph.factor_graph()
+    params = gtsam.LevenbergMarquardtParams()
+    params.setMaxIterations(max_iterations)
+    params.setRelativeErrorTol(1e-8)
+    params.setAbsoluteErrorTol(1e-8)
+    initial = gtsam.Values(graph.initial if start is None else start)
+    optimizer = gtsam.LevenbergMarquardtOptimizer(factors, initial, params)
+    values = optimizer.optimize()
+    solve_s = time.perf_counter() - t0
+    try:
+        marginals = gtsam.Marginals(factors, values)
+    except RuntimeError:
+        marginals = None
+    trajs: dict[str, Trajectory] = {}
+    for robot in robots:
+        track = graph.tracks.get(robot)
+        if track is None or robot not in graph.linked:
+            continue
+        rows, covs, stamps = [], [], []
+        cov_cache: dict[int, np.ndarray] = {}
+        for t in eval_stamps:
+            i = track.latest_node_before(int(t))
+            if i is None or not values.exists(track.node_keys[i]):
+                continue
+            key = track.node_keys[i]
+            delta, dcov = track.integrate(track.node_stamps[i], int(t))
+            pose = values.atPose2(key).compose(gtsam.Pose2(*delta))
+            stamps.append(int(t))
+            rows.append((pose.x(), pose.y(), pose.theta()))
+            if marginals is not None:
+                if key not in cov_cache:
+                    cov_cache[key] = marginals.marginalCovariance(key)
+                adj = adjoint_inverse(*delta)
+                covs.append(adj @ cov_cache[key] @ adj.T + dcov)
+        trajs[robot] = Trajectory(np.array(stamps, dtype=np.int64), np.array(rows).reshape(-1, 3),
+                                  np.array(covs) if marginals is not None and covs else None)
+    info = {"initial_error": factors.error(initial), "final_error": factors.error(values),
+            "iterations": optimizer.iterations(), "solve_s": solve_s, "factors": factors.size()}
+    return trajs, info

@@ -1,0 +1,46 @@
+"""`fleetloc replay` smoke test on the embedded sample: real files, finite numbers, beats dead reckoning."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import pytest
+
+from fleetloc.tools.cli import main
+
+
+@pytest.fixture(scope="module")
+def report(tmp_path_factory):
+    out = tmp_path_factory.mktemp("replay")
+    assert main(["replay", "sample:mrclam6", "--mode", "landmarks", "--report", str(out), "--no-progress",
+                 "--time-limit", "120"]) == 0
+    return out, json.loads((out / "report.json").read_text())
+
+
+def test_report_has_the_documented_keys_and_finite_numbers(report):
+    out, rep = report
+    assert rep["source"] == "sample:mrclam6" and rep["mode"] == "landmarks" and rep["duration_s"] > 100
+    assert set(rep["methods"]) == {"isam2", "batch", "ekf", "deadreckoning"}
+    for name, m in rep["methods"].items():
+        for key in ("ate_rmse_m", "heading_rmse_deg", "pairwise_rmse_m", "nees", "wall_s", "realtime_factor"):
+            assert isinstance(m[key], float) and math.isfinite(m[key]), (name, key, m[key])
+        assert set(m["per_robot"]) == {f"robot{i}" for i in range(1, 6)}
+        assert all(math.isfinite(v["ate_rmse_m"]) for v in m["per_robot"].values())
+    for f in ("report.md", "trajectories.png", "errors.png", "tum/isam2_robot1.txt", "tum/truth_robot1.txt"):
+        assert (out / f).stat().st_size > 0, f
+
+
+def test_graph_methods_beat_dead_reckoning(report):
+    _, rep = report
+    dr = rep["methods"]["deadreckoning"]
+    for name in ("isam2", "batch", "ekf"):
+        assert rep["methods"][name]["ate_rmse_m"] < dr["ate_rmse_m"] / 2
+        assert rep["methods"][name]["pairwise_rmse_m"] < dr["pairwise_rmse_m"]
+
+
+def test_bad_source_is_a_clear_error(tmp_path, capsys):
+    assert main(["replay", str(tmp_path / "nope")]) == 2
+    assert "no such file" in capsys.readouterr().err
+    assert main(["replay", str(tmp_path)]) == 2
+    assert "not an MRCLAM dataset" in capsys.readouterr().err

@@ -1,0 +1,188 @@
+"""`fleetloc` command line: parse, wire, run (no algorithms here).
+
+    fleetloc replay SOURCE [--mode relative|landmarks] [--methods isam2,batch,ekf,deadreckoning]
+                           [--report DIR] [--inject-outliers F --seed N]
+    fleetloc bench replay SOURCE --json OUT.json
+    fleetloc bench batch [--datasets ...]
+
+SOURCE is an MRCLAM dataset directory, `sample:mrclam6` (the embedded excerpt), or a .g2o file.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from pathlib import Path
+
+from fleetloc.factors.errors import FleetlocError
+
+EPILOG = """examples:
+  fleetloc replay sample:mrclam6 --report out/sample
+  fleetloc replay ../shared/data/mrclam/MRCLAM_Dataset6 --mode landmarks --report out/ds6-landmarks
+  fleetloc replay ../shared/data/mrclam/MRCLAM_Dataset6 --inject-outliers 0.1 --seed 1 --report out/ds6-outliers
+  fleetloc replay ../shared/data/posegraph_sesync/intel.g2o
+  fleetloc bench replay ../shared/data/mrclam/MRCLAM_Dataset6 --json bench.json
+"""
+
+
+def _progress(enabled: bool):
+    if not enabled:
+        return None
+    from tqdm import tqdm
+
+    def wrap(iterable, label: str, total: int):
+        return tqdm(iterable, desc=f"{label:>13}", total=total, unit="obs", unit_scale=True, leave=False,
+                    mininterval=0.5, file=sys.stderr)
+
+    return wrap
+
+
+def _methods(text: str) -> tuple[str, ...]:
+    from fleetloc.estimator.replay import DEFAULT_METHODS
+
+    names = tuple(m.strip() for m in text.split(",") if m.strip())
+    unknown = [m for m in names if m not in DEFAULT_METHODS]
+    if unknown or not names:
+        raise argparse.ArgumentTypeError(f"unknown method(s) {unknown}; choose from {', '.join(DEFAULT_METHODS)}")
+    return names
+
+
+def load_source(source: str, mode: str, time_limit_s: float | None = None):
+    """An MRCLAM directory or `sample:mrclam6` -> a replay source (estimator.replay.ReplaySource)."""
+    from fleetloc.datasets.mrclam import load_mrclam
+
+    path = Path(source)
+    if source.startswith("sample:") or (path.is_dir() and (any(path.glob("Barcodes.dat*")))):
+        return load_mrclam(source, mode, time_limit_s=time_limit_s)
+    if path.is_dir():
+        raise FleetlocError(f"{source}: not an MRCLAM dataset directory (no Barcodes.dat)")
+    if not path.exists():
+        raise FleetlocError(f"{source}: no such file or directory (or use sample:mrclam6)")
+    raise FleetlocError(f"{source}: unsupported source type {path.suffix or '(none)'}; "
+                        "expected an MRCLAM directory, sample:mrclam6 or a .g2o file")
+
+
+def cmd_replay(args: argparse.Namespace) -> int:
+    if args.source.endswith(".g2o"):
+        return _replay_g2o(args)
+    from fleetloc.datasets.outliers import inject_outliers
+    from fleetloc.estimator.metrics import evaluate
+    from fleetloc.estimator.replay import ReplayOptions, eval_stamps, replay
+
+    data = load_source(args.source, args.mode, args.time_limit)
+    n_injected = 0
+    if args.inject_outliers:
+        landmarks = sorted(data.landmarks) if args.mode == "landmarks" else []
+        data.observations, n_injected = inject_outliers(data.observations, args.inject_outliers, args.seed,
+                                                        sorted(data.initial_poses), landmarks)
+    print(f"{data.source}: mode {args.mode}, {data.duration_s:.0f} s, {len(data.observations)} observations"
+          + (f", {n_injected} outliers injected (seed {args.seed})" if args.inject_outliers else ""), file=sys.stderr)
+    options = ReplayOptions(methods=args.methods, eval_hz=args.eval_hz, progress=_progress(not args.no_progress))
+    results = replay(data, options)
+    stamps = eval_stamps(data.start_ns, data.end_ns, args.eval_hz)
+    metrics = {r.name: evaluate(r.trajectories, data.truth, eval_stamps_ns=stamps) for r in results}
+    _print_table(results, metrics, data.duration_s)
+    if args.report:
+        from fleetloc.transports.report import write_report
+
+        extra = {"dataset_stats": getattr(data, "stats", {}), "eval_hz": args.eval_hz,
+                 "outliers": {"fraction": args.inject_outliers, "seed": args.seed, "injected": n_injected}}
+        write_report(args.report, data.source, args.mode, data.duration_s, results, data.truth, metrics, extra)
+        print(f"report written to {args.report}/report.md", file=sys.stderr)
+    return 0
+
+
+def _print_table(results, metrics, duration_s: float) -> None:
+    print(f"{'method':<14}{'ATE [m]':>9}{'head [deg]':>11}{'pair [m]':>10}{'NEES':>8}{'cover':>7}{'wall [s]':>10}{'x RT':>8}")
+    for r in results:
+        m = metrics[r.name]
+
+        def f(v, d=3):
+            return "-" if v is None else f"{v:.{d}f}"
+
+        print(f"{r.name:<14}{f(m['ate_rmse_m']):>9}{f(m['heading_rmse_deg'], 2):>11}{f(m['pairwise_rmse_m']):>10}"
+              f"{f(m['nees'], 2):>8}{f(m['coverage'], 2):>7}{r.wall_s:>10.2f}{duration_s / max(r.wall_s, 1e-9):>8.0f}")
+
+
+def _replay_g2o(args: argparse.Namespace) -> int:
+    from fleetloc.estimator.g2o_replay import replay_g2o
+
+    methods = tuple(m for m in args.methods if m in ("batch", "isam2")) or ("batch",)
+    out = replay_g2o(args.source, methods=methods)
+    print(json.dumps(out, indent=2, default=str))
+    if args.report:
+        Path(args.report).mkdir(parents=True, exist_ok=True)
+        (Path(args.report) / "report.json").write_text(json.dumps(out, indent=2, default=str))
+    return 0
+
+
+def cmd_bench_replay(args: argparse.Namespace) -> int:
+    from fleetloc.tools.bench_replay import run_bench
+
+    out = run_bench(args.source, args.mode, repeats=args.repeats, eval_hz=args.eval_hz)
+    print(json.dumps(out, indent=2))
+    if args.json:
+        Path(args.json).write_text(json.dumps(out, indent=2))
+    return 0
+
+
+def cmd_bench_batch(args: argparse.Namespace) -> int:
+    from fleetloc.tools import bench_batch
+
+    return bench_batch.main(args.rest)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from fleetloc.estimator.replay import DEFAULT_METHODS
+
+    p = argparse.ArgumentParser(prog="fleetloc", description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter, epilog=EPILOG)
+    p.add_argument("-v", "--verbose", action="store_true", help="log warnings about skipped rows etc.")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    r = sub.add_parser("replay", help="re-estimate a dataset offline with every method and compare",
+                       formatter_class=argparse.RawDescriptionHelpFormatter, epilog=EPILOG)
+    r.add_argument("source", help="MRCLAM directory, sample:mrclam6, or a .g2o pose graph")
+    r.add_argument("--mode", choices=("relative", "landmarks"), default="relative",
+                   help="relative: odometry + robot-robot only, robot1's start known; landmarks: also "
+                        "landmark measurements with known landmarks, no start pose known (default relative)")
+    r.add_argument("--methods", type=_methods, default=DEFAULT_METHODS,
+                   help=f"comma-separated, default {','.join(DEFAULT_METHODS)}")
+    r.add_argument("--report", metavar="DIR", help="write report.json, report.md, PNG plots and TUM files here")
+    r.add_argument("--inject-outliers", type=float, default=0.0, metavar="FRACTION",
+                   help="replace this fraction of inter-robot/landmark measurements by misassociations")
+    r.add_argument("--seed", type=int, default=0, help="seed of the outlier injection (default 0)")
+    r.add_argument("--eval-hz", type=float, default=1.0, help="evaluation (and iSAM2 update) rate, default 1 Hz")
+    r.add_argument("--time-limit", type=float, default=None, metavar="S", help="use only the first S seconds")
+    r.add_argument("--no-progress", action="store_true", help="no progress bars")
+    r.set_defaults(func=cmd_replay)
+
+    b = sub.add_parser("bench", help="speed benchmarks (side by side with a baseline, reported as ratios)")
+    bsub = b.add_subparsers(dest="bench", required=True)
+    br = bsub.add_parser("replay", help="isam2 replay speed: real-time factor and overhead vs a raw gtsam loop")
+    br.add_argument("source")
+    br.add_argument("--mode", choices=("relative", "landmarks"), default="landmarks")
+    br.add_argument("--json", metavar="OUT.json")
+    br.add_argument("--repeats", type=int, default=3)
+    br.add_argument("--eval-hz", type=float, default=1.0)
+    br.set_defaults(func=cmd_bench_replay)
+    bb = bsub.add_parser("batch", help="batch LM on g2o pose graphs vs the optimum (see --help of bench_batch)")
+    bb.add_argument("rest", nargs=argparse.REMAINDER)
+    bb.set_defaults(func=cmd_bench_batch)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.WARNING if args.verbose else logging.ERROR, format="%(levelname)s %(message)s")
+    try:
+        return args.func(args)
+    except FleetlocError as exc:
+        print(f"fleetloc: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
