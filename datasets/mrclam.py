@@ -188,24 +188,10 @@ def read_raw(path_or_sample: str | Path) -> RawMrclam:
 
 
 def interpolate_truth(truth: Trajectory, stamps_ns: np.ndarray, max_gap_ns: int) -> tuple[np.ndarray, np.ndarray]:
-    """Truth linearly interpolated at stamps (heading along the shorter arc): (xyt (M, 3), valid (M,)).
+    """Truth interpolated at stamps, valid only across gaps <= max_gap_ns (estimator.metrics.truth_at)."""
+    from fleetloc.estimator.metrics import truth_at
 
-    Valid where the stamp lies inside the truth span and its bracketing samples are <= max_gap_ns apart.
-    """
-    t, x = truth.stamps_ns, truth.xyt
-    q = np.asarray(stamps_ns, dtype=np.int64)
-    if len(t) < 2:
-        return np.full((len(q), 3), np.nan), np.zeros(len(q), dtype=bool)
-    i = np.clip(np.searchsorted(t, q, side="right"), 1, len(t) - 1)
-    a, b = x[i - 1], x[i]
-    span = t[i] - t[i - 1]
-    f = ((q - t[i - 1]) / span)[:, None]
-    d = (b - a)
-    d[:, 2] = (d[:, 2] + math.pi) % (2 * math.pi) - math.pi
-    out = a + f * d
-    out[:, 2] = (out[:, 2] + math.pi) % (2 * math.pi) - math.pi
-    valid = (q >= t[0]) & (q <= t[-1]) & ((span <= max_gap_ns) | (q == t[i - 1]) | (q == t[i]))
-    return out, valid
+    return truth_at(truth, np.asarray(stamps_ns, dtype=np.int64), max_gap_s=max_gap_ns * 1e-9)
 
 
 def truth_valid_between(truth: Trajectory, ts: np.ndarray, te: np.ndarray,

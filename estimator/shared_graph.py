@@ -105,6 +105,9 @@ class SharedGraph:
         self._guess: dict[int, gtsam.Pose2] = {}
         #: the initial guess of every variable as it entered iSAM2 (the batch solve starts here)
         self.initial = gtsam.Values()
+        #: when a list, every iSAM2 call is appended to it (for the raw-gtsam benchmark):
+        #: ("update", graph, values, removed), ("read", key), ("cov", key)
+        self.recorder: list | None = None
 
     # ------------------------------------------------------------------ public API
     def apply(self, observations) -> None:
@@ -147,6 +150,8 @@ class SharedGraph:
             _insert(self.initial, key, v)
             if isinstance(v, gtsam.Pose2):
                 self._guess[key] = v
+        if self.recorder is not None:
+            self.recorder.append(("update", graph, values, list(self._remove)))
         result = self.isam.update(graph, values, self._remove)
         for (_, seg), index in zip(entries, result.getNewFactorsIndices()):
             if seg is not None:
@@ -160,6 +165,8 @@ class SharedGraph:
             if track and track.node_keys:
                 key = track.node_keys[-1]
                 pose = self.isam.calculateEstimatePose2(key)
+                if self.recorder is not None:
+                    self.recorder.append(("read", key))
                 self._latest[robot] = (track.node_stamps[-1], key, pose)
                 self._guess[key] = pose
 
@@ -186,6 +193,8 @@ class SharedGraph:
         cov = None
         if with_cov and linked and key not in self._fresh and key not in self._island_value:
             adj = adjoint_inverse(*delta)
+            if self.recorder is not None:
+                self.recorder.append(("cov", key))
             cov = adj @ self.isam.marginalCovariance(key) @ adj.T + dcov
         return PoseEstimate(stamp_ns, _xyt(pose), cov, linked)
 

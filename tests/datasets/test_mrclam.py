@@ -6,7 +6,6 @@ import gzip
 import json
 import logging
 import math
-import shutil
 from collections import Counter
 from importlib import resources
 from pathlib import Path

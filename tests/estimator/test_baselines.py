@@ -21,7 +21,6 @@ from fleetloc.estimator.baselines.ekf_cl import DEFAULT_GATE_CHI2, linearize, op
 from fleetloc.factors import (Bearing, LandmarkPosition, Odometry, Range, RangeBearing, RelativePose,
                               RelativePosition)
 from fleetloc.factors.base import diag
-from fleetloc.factors.odometry import exp_xyt
 
 T0 = 1_000_000_000
 DT_NS = 100_000_000
