@@ -19,7 +19,6 @@ What it does with each observation:
 
 from __future__ import annotations
 
-import math
 from collections import Counter, defaultdict
 from dataclasses import dataclass
 
@@ -459,6 +458,3 @@ def _insert(values: gtsam.Values, key: int, v) -> None:
     else:
         values.insert(key, np.asarray(v, dtype=float))
 
-
-def heading_wrap(a: float) -> float:
-    return math.atan2(math.sin(a), math.cos(a))
