@@ -84,13 +84,17 @@ def adjoint_inverse(x: float, y: float, th: float) -> np.ndarray:
     return np.array([[c, s, ty], [-s, c, -tx], [0.0, 0.0, 1.0]])
 
 
+def compose_xyt(a: tuple[float, float, float], b: tuple[float, float, float]) -> tuple[float, float, float]:
+    """T_a T_b for poses (x, y, theta) (theta left unwrapped)."""
+    c, s = math.cos(a[2]), math.sin(a[2])
+    return (a[0] + c * b[0] - s * b[1], a[1] + s * b[0] + c * b[1], a[2] + b[2])
+
+
 def compose(a: tuple[float, float, float], a_cov: np.ndarray,
             b: tuple[float, float, float], b_cov: np.ndarray) -> tuple[tuple[float, float, float], np.ndarray]:
     """T_ac = T_ab T_bc with covariance Ad(T_bc^-1) S_ab Ad(T_bc^-1)^T + S_bc."""
-    c, s = math.cos(a[2]), math.sin(a[2])
-    out = (a[0] + c * b[0] - s * b[1], a[1] + s * b[0] + c * b[1], a[2] + b[2])
     adj = adjoint_inverse(*b)
-    return out, adj @ a_cov @ adj.T + b_cov
+    return compose_xyt(a, b), adj @ a_cov @ adj.T + b_cov
 
 
 def between_factor(key_a: int, key_b: int, delta: tuple[float, float, float],

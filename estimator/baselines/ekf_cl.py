@@ -42,7 +42,7 @@ from fleetloc.estimator.baselines.base import TimeOrderedFilter, Xyt
 from fleetloc.factors.base import Observation
 from fleetloc.factors.bearing import Bearing
 from fleetloc.factors.landmark_position import LandmarkPosition
-from fleetloc.factors.odometry import adjoint_inverse, exp_xyt
+from fleetloc.factors.odometry import adjoint_inverse, compose_xyt, exp_xyt
 from fleetloc.factors.range import Range
 from fleetloc.factors.range_bearing import RangeBearing
 from fleetloc.factors.relative_pose import RelativePose
@@ -66,9 +66,7 @@ def wrap_angle(a: float) -> float:
 
 def oplus(pose: Xyt, delta: np.ndarray) -> Xyt:
     """T Exp(delta): right perturbation of an (x, y, theta) pose by a tangent (vx, vy, w)."""
-    d = exp_xyt(delta)
-    c, s = math.cos(pose[2]), math.sin(pose[2])
-    return (pose[0] + c * d[0] - s * d[1], pose[1] + s * d[0] + c * d[1], pose[2] + d[2])
+    return compose_xyt(pose, exp_xyt(delta))
 
 
 @dataclass(frozen=True)
