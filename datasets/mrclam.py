@@ -31,7 +31,7 @@ from typing import Any
 
 import numpy as np
 
-from fleetloc.datasets.mrclam_noise import NoiseParams, load_default
+from fleetloc.datasets.mrclam_noise import NoiseParams, calibrate_twist, load_default
 from fleetloc.estimator.types import Trajectory
 from fleetloc.factors.base import Observation, diag
 from fleetloc.factors.landmark_position import LandmarkPosition
@@ -296,9 +296,10 @@ def load_mrclam(path_or_sample: str | Path, mode: str, noise: NoiseParams | None
     for name, r in raw.robots.items():
         intervals = odometry_intervals(r.odom_ns, r.odom_vw, round(max_odom_interval_s * NS))
         counts["odometry_rows"] += len(r.odom_ns)
-        forward, turn = noise.scale(name)  # identified calibration (mrclam_noise), same for every method
+        calib = noise.calibration(name)  # identified calibration (mrclam_noise), the same for every method
         for a, b, v, w in intervals:
-            add(Odometry, name, b, start_ns=a, twist=(v * forward, 0.0, w * turn), twist_psd_3x3=psd)
+            (v_cal, w_cal), = calibrate_twist(np.array([[v, w]]), calib)
+            add(Odometry, name, b, start_ns=a, twist=(float(v_cal), 0.0, float(w_cal)), twist_psd_3x3=psd)
         for t, (barcode, rng, brg) in zip(r.meas_ns.tolist(), r.meas):
             subject = raw.barcode_to_subject.get(int(barcode))
             if subject is None or barcode != int(barcode):

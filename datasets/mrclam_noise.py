@@ -91,7 +91,8 @@ class NoiseParams:
     robot_target: RangeBearingNoise
     landmark_target: RangeBearingNoise
     per_observer: tuple[tuple[str, str, RangeBearingNoise], ...] = ()
-    odom_scale: tuple[tuple[str, float, float], ...] = ()  # (robot, forward, turn): truth / commanded
+    # (robot, forward, turn, turn_bias_radps): v_true = forward v, w_true = turn w + turn_bias (moving)
+    odom_scale: tuple[tuple[str, float, float, float], ...] = ()
     report: dict = field(default_factory=dict, compare=False, hash=False, repr=False)
 
     def odometry_psd_3x3(self) -> Mat3:
@@ -100,10 +101,14 @@ class NoiseParams:
 
     def scale(self, robot: str) -> tuple[float, float]:
         """(forward, turn) calibration factors to multiply the commanded (v, w) by (1, 1 if unknown)."""
-        for name, forward, turn in self.odom_scale:
+        return self.calibration(robot)[:2]
+
+    def calibration(self, robot: str) -> tuple[float, float, float]:
+        """(forward, turn, turn_bias_radps): calibrated twist = (forward v, turn w + bias) while moving."""
+        for name, forward, turn, bias in self.odom_scale:
             if name == robot:
-                return forward, turn
-        return 1.0, 1.0
+                return forward, turn, bias
+        return 1.0, 1.0, 0.0
 
     def range_bearing(self, observer: str, target_kind: str) -> RangeBearingNoise:
         """The model for `observer` seeing a `target_kind` ("robot" or "landmark")."""
@@ -119,7 +124,8 @@ class NoiseParams:
             "robot_target": asdict(self.robot_target),
             "landmark_target": asdict(self.landmark_target),
             "per_observer": [{"observer": o, "target_kind": k, **asdict(m)} for o, k, m in self.per_observer],
-            "odometry_scale": [{"robot": r, "forward": f, "turn": t} for r, f, t in self.odom_scale],
+            "odometry_scale": [{"robot": r, "forward": f, "turn": t, "turn_bias_radps": b}
+                               for r, f, t, b in self.odom_scale],
             "report": self.report,
         }
 
@@ -134,7 +140,8 @@ class NoiseParams:
                     for e in d.get("per_observer", []))
         return cls(float(odo["sigma_v"]), float(odo["sigma_vy"]), float(odo["sigma_w"]),
                    RangeBearingNoise(**d["robot_target"]), RangeBearingNoise(**d["landmark_target"]),
-                   per, tuple((e["robot"], float(e["forward"]), float(e["turn"])) for e in d.get("odometry_scale", [])),
+                   per, tuple((e["robot"], float(e["forward"]), float(e["turn"]), float(e.get("turn_bias_radps", 0.0)))
+                         for e in d.get("odometry_scale", [])),
                    d.get("report", {}))
 
     @classmethod
@@ -205,10 +212,23 @@ def commanded_poses(odom_ns: np.ndarray, vw: np.ndarray, query_ns: np.ndarray) -
     return np.c_[xy[i] + d[:, :2], d[:, 2]]
 
 
-def _odometry_report(raw, scales: dict[str, tuple[float, float]] | None = None) -> tuple[dict, dict]:
-    """Per window length: pooled robust residual stats and densities; per robot: scale.
+def calibrate_twist(vw: np.ndarray, calib: tuple[float, float, float]) -> np.ndarray:
+    """(v, w) rows -> (forward v, turn w + bias); the bias only where the robot is commanded to move."""
+    forward, turn, bias = calib
+    moving = (vw[:, 0] != 0) | (vw[:, 1] != 0)
+    return np.c_[vw[:, 0] * forward, vw[:, 1] * turn + np.where(moving, bias, 0.0)]
 
-    With `scales` the commanded (v, w) of each robot are multiplied by its (forward, turn) first.
+
+def _trimmed_mean(x: np.ndarray, cut: float = 0.1) -> float:
+    x = np.sort(x)
+    k = int(len(x) * cut)
+    return float(x[k:len(x) - k].mean()) if len(x) > 2 * k else float("nan")
+
+
+def _odometry_report(raw, calib: dict[str, tuple[float, float, float]] | None = None) -> tuple[dict, dict]:
+    """Per window length: pooled robust residual stats and densities; per robot: scale and turn bias.
+
+    With `calib` the commanded (v, w) of each robot are calibrated first (calibrate_twist).
     """
     from fleetloc.datasets.mrclam import truth_valid_between
 
@@ -217,7 +237,7 @@ def _odometry_report(raw, scales: dict[str, tuple[float, float]] | None = None) 
     for name, r in raw.robots.items():
         if len(r.odom_ns) < 3:
             continue
-        vw = r.odom_vw * np.asarray((scales or {}).get(name, (1.0, 1.0)))
+        vw = calibrate_twist(r.odom_vw, (calib or {}).get(name, (1.0, 1.0, 0.0)))
         for T in ODOM_WINDOWS_S:
             step = int(round(T * 1e9))
             end = min(int(r.odom_ns[-1]), int(r.truth.stamps_ns[-1]))
@@ -233,6 +253,7 @@ def _odometry_report(raw, scales: dict[str, tuple[float, float]] | None = None) 
                 out["scale_truth_over_cmd"][name] = {
                     "forward": float(np.median(tr[mv, 0] / cmd[mv, 0])) if mv.any() else float("nan"),
                     "turn": float(np.median(tr[mw, 2] / cmd[mw, 2])) if mw.any() else float("nan"),
+                    "turn_bias_radps": _trimmed_mean((tr[mv | mw, 2] - cmd[mv | mw, 2]) / T),
                     "windows": int(ok.sum())}
     dens: dict[float, np.ndarray] = {}
     for T, parts in pooled.items():
@@ -293,10 +314,14 @@ def identify(dataset_dir: str | Path) -> tuple[NoiseParams, dict]:
     from fleetloc.datasets.mrclam import read_raw
 
     raw = read_raw(dataset_dir)
+    # scale first (from the raw commands), then the turn-rate bias on the scaled commands, then the
+    # noise densities on the fully calibrated commands
     uncalibrated, _ = _odometry_report(raw)
-    scales = {name: (sc["forward"], sc["turn"]) for name, sc in uncalibrated["scale_truth_over_cmd"].items()
+    scales = {name: (sc["forward"], sc["turn"], 0.0) for name, sc in uncalibrated["scale_truth_over_cmd"].items()
               if math.isfinite(sc["forward"]) and math.isfinite(sc["turn"])}
-    odo_rep, odo = _odometry_report(raw, scales)
+    scaled, _ = _odometry_report(raw, scales)
+    calib = {name: (f, t, scaled["scale_truth_over_cmd"][name]["turn_bias_radps"]) for name, (f, t, _) in scales.items()}
+    odo_rep, odo = _odometry_report(raw, calib)
     odo_rep["uncalibrated"] = uncalibrated
     res = _range_bearing_residuals(raw)
     per, rb_rep = [], {}
@@ -312,5 +337,5 @@ def identify(dataset_dir: str | Path) -> tuple[NoiseParams, dict]:
               "malformed_rows": [str(i) for i in raw.issues], "repeated_stamps": raw.repeated_stamps,
               "method": "robust: bias = median, sigma = 1.4826*MAD; truth gaps > 0.1 s skipped"}
     params = NoiseParams(odo["sigma_v"], odo["sigma_vy"], odo["sigma_w"], pooled["robot"], pooled["landmark"],
-                         tuple(per), tuple((n, f, t) for n, (f, t) in sorted(scales.items())), report)
+                         tuple(per), tuple((n, f, t, b) for n, (f, t, b) in sorted(calib.items())), report)
     return params, report

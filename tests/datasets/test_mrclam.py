@@ -129,11 +129,13 @@ def test_odometry_merging_is_lossless_and_bounded(sample: dict) -> None:
                                                 (400_000_000, 600_000_000), (600_000_000, 700_000_000)]
     # the loaded observations carry exactly these intervals
     obs = [o for o in sample["relative"].observations if isinstance(o, Odometry) and o.robot == "robot3"]
-    # ... with the identified (forward, turn) calibration applied to the commanded twist
-    forward, turn = load_default().scale("robot3")
-    assert forward != 1.0 and turn != 1.0
-    assert [(o.start_ns, o.stamp_ns, o.twist[0], o.twist[2]) for o in obs] == [
-        (a, b, v * forward, w * turn) for a, b, v, w in merged]
+    # ... with the identified (forward, turn, turn bias while moving) calibration applied to the twist
+    forward, turn, bias = load_default().calibration("robot3")
+    assert forward != 1.0 and turn != 1.0 and bias != 0.0
+    expected = [(a, b, v * forward, w * turn + (bias if (v or w) else 0.0)) for a, b, v, w in merged]
+    got = [(o.start_ns, o.stamp_ns, o.twist[0], o.twist[2]) for o in obs]
+    assert [g[:2] for g in got] == [e[:2] for e in expected]
+    np.testing.assert_allclose([g[2:] for g in got], [e[2:] for e in expected], rtol=0, atol=1e-15)
     assert obs[0].twist_psd_3x3 == load_default().odometry_psd_3x3()
 
 
