@@ -1,10 +1,14 @@
 """One robot's odometry samples and the graph nodes placed on its timeline.
 
 Odometry arrives as intervals [start_ns, end_ns] with a tangent increment xi and covariance S
-(factors.odometry.Odometry.increment). `integrate(t0, t1)` composes the exact fractions of every
-interval overlapping [t0, t1] (a fraction f of an interval is (f xi, f S): constant twist, white
-noise), so a node can sit at any exact stamp. A gap between intervals counts as standing still with
-the covariance rate of the interval after it (counted in `gaps`).
+(factors.odometry.Odometry.increment), kept as rates xi/dt and S/dt. `integrate(t0, t1)` composes
+the exact pieces of every interval overlapping [t0, t1] (a piece of duration d is (d xi/dt, d S/dt):
+constant twist, white noise), so a node can sit at any exact stamp. A gap between intervals counts
+as standing still with the covariance rate of the interval after it (counted in `gaps`).
+
+The covariance of the composition T_0n = T_1 ... T_n is the closed form of the recursion in
+factors.odometry.compose: S_0n = sum_k Ad(T_kn^-1) S_k Ad(T_kn^-1)^T with T_kn the motion after
+piece k, evaluated in one vectorised sum (the per-piece 3x3 products dominated replay time).
 """
 
 from __future__ import annotations
@@ -14,7 +18,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from fleetloc.factors.odometry import Odometry, compose, exp_xyt
+from fleetloc.factors.odometry import Odometry, compose_xyt, exp_xyt
 
 Xyt = tuple[float, float, float]
 IDENTITY: Xyt = (0.0, 0.0, 0.0)
@@ -25,7 +29,7 @@ class Track:
     robot: str
     starts: list[int] = field(default_factory=list)
     ends: list[int] = field(default_factory=list)
-    xis: list[np.ndarray] = field(default_factory=list)
+    rates: list[tuple[float, float, float]] = field(default_factory=list)  # xi / duration [unit / s]
     cov_rates: list[np.ndarray] = field(default_factory=list)  # S / duration [unit^2 / s]
     node_stamps: list[int] = field(default_factory=list)
     node_keys: list[int] = field(default_factory=list)
@@ -44,17 +48,22 @@ class Track:
 
     def add(self, odo: Odometry) -> bool:
         """Insert an interval in time order; refuse one that overlaps a known interval."""
-        xi, cov = odo.increment()
         i = bisect.bisect_left(self.starts, odo.start_ns)
         if (i > 0 and self.ends[i - 1] > odo.start_ns) or (i < len(self.starts) and self.starts[i] < odo.stamp_ns):
             self.overlaps += 1
             return False
         if i > 0 and self.ends[i - 1] < odo.start_ns:
             self.gaps += 1
+        if odo.twist is not None:  # the common case, without numpy: the rates are the twist and PSD
+            rate, cov_rate = odo.twist, _psd_array(odo.twist_psd_3x3)
+        else:
+            xi, cov = odo.increment()
+            dt = odo.duration_s
+            rate, cov_rate = (xi[0] / dt, xi[1] / dt, xi[2] / dt), cov / dt
         self.starts.insert(i, odo.start_ns)
         self.ends.insert(i, odo.stamp_ns)
-        self.xis.insert(i, xi)
-        self.cov_rates.insert(i, cov / odo.duration_s)
+        self.rates.insert(i, rate)
+        self.cov_rates.insert(i, cov_rate)
         return True
 
     def integrate(self, t0: int, t1: int) -> tuple[Xyt, np.ndarray]:
@@ -62,36 +71,31 @@ class Track:
 
         Beyond the last interval the last twist is held (extrapolation, for online queries).
         """
-        delta, cov = IDENTITY, np.zeros((3, 3))
         if t1 <= t0 or not self.starts:
-            return delta, cov
-        i = max(bisect.bisect_right(self.ends, t0), 0)
-        t = t0
-        n = len(self.starts)
+            return IDENTITY, np.zeros((3, 3))
+        pieces: list[tuple[float, tuple[float, float, float], np.ndarray]] = []  # (seconds, rate, cov rate)
+        i = bisect.bisect_right(self.ends, t0)
+        t, n = t0, len(self.starts)
         while t < t1:
             if i >= n:  # extrapolate with the last twist
-                seg_xi_rate = self.xis[-1] / ((self.ends[-1] - self.starts[-1]) * 1e-9)
-                dt = (t1 - t) * 1e-9
-                delta, cov = compose(delta, cov, exp_xyt(seg_xi_rate * dt), self.cov_rates[-1] * dt)
+                pieces.append(((t1 - t) * 1e-9, self.rates[-1], self.cov_rates[-1]))
                 break
             s, e = self.starts[i], self.ends[i]
             if t < s:  # gap: standing still
                 stop = min(s, t1)
-                delta, cov = compose(delta, cov, IDENTITY, self.cov_rates[i] * ((stop - t) * 1e-9))
-                t = stop
-                continue
-            stop = min(e, t1)
-            frac = (stop - t) / (e - s)
-            delta, cov = compose(delta, cov, exp_xyt(self.xis[i] * frac), self.cov_rates[i] * ((stop - t) * 1e-9))
+                pieces.append(((stop - t) * 1e-9, IDENTITY, self.cov_rates[i]))
+            else:
+                stop = min(e, t1)
+                pieces.append(((stop - t) * 1e-9, self.rates[i], self.cov_rates[i]))
+                i += 1
             t = stop
-            i += 1
-        return delta, cov
+        return chain(pieces)
 
     def prune_before(self, t_ns: int) -> None:
         """Forget intervals that end before t_ns (bounded memory for long missions)."""
         k = bisect.bisect_left(self.ends, t_ns)
         if k > 0:
-            del self.starts[:k], self.ends[:k], self.xis[:k], self.cov_rates[:k]
+            del self.starts[:k], self.ends[:k], self.rates[:k], self.cov_rates[:k]
 
     # -- nodes ----------------------------------------------------------------------------------
     def node_at(self, t_ns: int) -> int | None:
@@ -114,3 +118,40 @@ class Track:
         """Index of the last node at or before t_ns."""
         i = bisect.bisect_right(self.node_stamps, t_ns) - 1
         return i if i >= 0 else None
+
+
+_PSD_CACHE: dict[int, tuple[object, np.ndarray]] = {}
+
+
+def _psd_array(psd) -> np.ndarray:
+    """The PSD tuple as an array, shared between the many intervals that carry the same tuple object."""
+    hit = _PSD_CACHE.get(id(psd))
+    if hit is not None and hit[0] is psd:
+        return hit[1]
+    arr = np.asarray(psd, dtype=float)
+    if len(_PSD_CACHE) > 1024:
+        _PSD_CACHE.clear()
+    _PSD_CACHE[id(psd)] = (psd, arr)
+    return arr
+
+
+def chain(pieces: list[tuple[float, tuple[float, float, float], np.ndarray]]) -> tuple[Xyt, np.ndarray]:
+    """Compose constant-twist pieces (seconds, rate, cov rate): pose and S_0n (module docstring)."""
+    poses = []
+    p = IDENTITY
+    for dt, r, _ in pieces:
+        p = compose_xyt(p, exp_xyt((r[0] * dt, r[1] * dt, r[2] * dt)))
+        poses.append(p)
+    if len(pieces) == 1:
+        return p, pieces[0][2] * pieces[0][0]
+    after = np.array(poses)  # pose at the end of each piece
+    c, s = np.cos(after[:, 2]), np.sin(after[:, 2])
+    dx, dy = p[0] - after[:, 0], p[1] - after[:, 1]
+    rx, ry, rth = c * dx + s * dy, -s * dx + c * dy, p[2] - after[:, 2]  # T_kn = after_k^-1 T_0n
+    cc, ss = np.cos(rth), np.sin(rth)
+    adj = np.zeros((len(pieces), 3, 3))  # Ad(T_kn^-1), as factors.odometry.adjoint_inverse
+    adj[:, 0, 0], adj[:, 0, 1], adj[:, 0, 2] = cc, ss, -(-ss * rx + cc * ry)
+    adj[:, 1, 0], adj[:, 1, 1], adj[:, 1, 2] = -ss, cc, cc * rx + ss * ry
+    adj[:, 2, 2] = 1.0
+    covs = np.array([cr for _, _, cr in pieces]) * np.array([dt for dt, _, _ in pieces])[:, None, None]
+    return p, np.einsum("nij,njk,nlk->il", adj, covs, adj)

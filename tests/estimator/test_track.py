@@ -1,0 +1,81 @@
+"""Track.integrate against the plain sequential composition of factors.odometry.compose."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from fleetloc.estimator.track import IDENTITY, Track
+from fleetloc.factors import Odometry
+from fleetloc.factors.base import diag
+from fleetloc.factors.odometry import compose, exp_xyt
+
+
+def _sequential(pieces):
+    pose, cov = IDENTITY, np.zeros((3, 3))
+    for dt, rate, cov_rate in pieces:
+        pose, cov = compose(pose, cov, exp_xyt(np.asarray(rate) * dt), np.asarray(cov_rate) * dt)
+    return pose, cov
+
+
+@pytest.fixture
+def track():
+    rng = np.random.default_rng(0)
+    tr = Track("r")
+    t = 0
+    for k in range(40):
+        dt = int(rng.integers(20, 300)) * 1_000_000
+        if k == 20:
+            t += 150_000_000  # a gap
+        psd = diag(*rng.uniform(0.005, 0.05, 3))
+        assert tr.add(Odometry(robot="r", stamp_ns=t + dt, start_ns=t, twist=tuple(rng.uniform(-0.5, 0.5, 3)),
+                               twist_psd_3x3=psd))
+        t += dt
+    return tr
+
+
+def test_integrate_equals_sequential_composition(track):
+    rng = np.random.default_rng(1)
+    for _ in range(50):
+        t0, t1 = sorted(int(x) for x in rng.integers(0, track.ends[-1] + 500_000_000, 2))
+        pose, cov = track.integrate(t0, t1)
+        # the same pieces, composed one by one
+        pieces, t = [], t0
+        for s, e, rate, cr in zip(track.starts, track.ends, track.rates, track.cov_rates):
+            if e <= t0 or t >= t1:
+                continue
+            if t < s:
+                stop = min(s, t1)
+                pieces.append(((stop - t) * 1e-9, (0.0, 0.0, 0.0), cr))
+                t = stop
+                if t >= t1:
+                    break
+            stop = min(e, t1)
+            pieces.append(((stop - t) * 1e-9, rate, cr))
+            t = stop
+        if t < t1:
+            pieces.append(((t1 - t) * 1e-9, track.rates[-1], track.cov_rates[-1]))
+        want_pose, want_cov = _sequential(pieces)
+        assert np.allclose(pose, want_pose, atol=1e-12)
+        assert np.allclose(cov, want_cov, atol=1e-14)
+
+
+def test_integrate_splits_exactly_at_boundaries_and_to_first_order_inside(track):
+    """[a, c] equals [a, b] then [b, c]: exactly when b is an interval boundary; inside an interval the
+    pose is still exact and the covariance agrees to first order (a piece is not transported within
+    itself). The graph's node set does not depend on arrival order, so either way in-order and
+    out-of-order runs integrate the same pieces."""
+    a, c = 10_000_000, track.ends[-1]
+    for b, rtol in ((track.ends[17], 1e-12), (track.ends[17] + 7_000_000, 2e-3)):
+        whole = track.integrate(a, c)
+        first, second = track.integrate(a, b), track.integrate(b, c)
+        pose, cov = compose(first[0], first[1], second[0], second[1])
+        assert np.allclose(pose, whole[0], atol=1e-12)
+        assert np.allclose(cov, whole[1], rtol=rtol, atol=1e-15)
+
+
+def test_overlapping_interval_is_refused(track):
+    s, e = track.starts[5], track.ends[5]
+    assert not track.add(Odometry(robot="r", stamp_ns=e, start_ns=s, twist=(0.0, 0.0, 0.0),
+                                  twist_psd_3x3=diag(0.1, 0.1, 0.1)))
+    assert track.overlaps == 1 and track.gaps == 1
