@@ -262,8 +262,12 @@ class MrclamDataset:
 _RANK = {LandmarkPosition: 0, Odometry: 1, RangeBearing: 2}
 
 
+NOISE_MODELS = ("correlated", "white")
+
+
 def load_mrclam(path_or_sample: str | Path, mode: str, noise: NoiseParams | None = None,
-                time_limit_s: float | None = None, max_odom_interval_s: float = 0.25) -> MrclamDataset:
+                time_limit_s: float | None = None, max_odom_interval_s: float = 0.25,
+                noise_model: str = "correlated") -> MrclamDataset:
     """Load an MRCLAM directory (or "sample:mrclam6") in mode "relative" or "landmarks".
 
     relative:  odometry + robot-to-robot range-bearing; reference frame = robot1.
@@ -273,7 +277,10 @@ def load_mrclam(path_or_sample: str | Path, mode: str, noise: NoiseParams | None
     """
     if mode not in MODES:
         raise ValueError(f"unknown MRCLAM mode {mode!r}; allowed modes: {', '.join(MODES)}")
-    noise = noise or load_default()
+    if noise_model not in NOISE_MODELS:
+        raise ValueError(f"unknown noise model {noise_model!r}; allowed: {', '.join(NOISE_MODELS)}")
+    if noise is None:  # the identified model; "correlated" inflates it for time-correlated errors
+        noise = load_default().correlated() if noise_model == "correlated" else load_default()
     raw = read_raw(path_or_sample)
     firsts = [int(a[0]) for r in raw.robots.values() for a in (r.odom_ns, r.meas_ns) if len(a)]
     if not firsts:

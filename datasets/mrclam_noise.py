@@ -20,6 +20,16 @@ a systematic wheel/gyro calibration error (the commanded w overstates turning by
 robot); it is identified first and the loader applies it to the commanded twist (for every method
 alike, like the range bias), and the densities are then identified on the calibrated commands.
 
+Time correlation ("correlated" model, the default the loader uses). Factors treat errors as
+independent, but MRCLAM's are not: the odometry residual sigma grows ~T^0.9 in dx and ~T^0.7 in
+dtheta (0.5 would be white), and consecutive range residuals of one (observer, target) pair less
+than 2 s apart correlate at rho ~0.9 (bearing ~0.5). The identification therefore also gives sigma
+inflation factors: odometry = density over 10 s windows / density over 2 s windows (v 1.58, vy 4.4,
+w 1.48); range and bearing = the AR(1) factor sqrt((1 + rho) / (1 - rho)) of the lag-1 correlation
+(range 5.5 robots / 5.0 landmarks, bearing 2.1 / 1.95). `NoiseParams.correlated()` applies them.
+With the per-sample ("white") model every method's NEES is 5-17 on DS6; with the correlated one
+isam2's is ~1.5 and the EKF's 1.8-5.
+
 Range and bearing (per observer robot and target kind). residual = measured - predicted, where the
 prediction uses the truth of observer and target interpolated at the measurement stamp (skipped if
 either truth has a gap > 0.1 s there); bias = median, sigma = 1.4826*MAD, and the fraction of gross
@@ -43,7 +53,7 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from importlib import resources
 from pathlib import Path
 
@@ -55,7 +65,10 @@ MAD_TO_SIGMA = 1.4826
 GROSS_RANGE_M = 0.5
 GROSS_BEARING_RAD = 0.1
 TRUTH_MAX_GAP_S = 0.1
-ODOM_WINDOWS_S = (0.5, 2.0)
+ODOM_WINDOWS_S = (0.5, 2.0, 10.0)
+WHITE_WINDOW_S = 2.0  # the per-sample ("white") odometry density
+CORRELATED_WINDOW_S = 10.0  # the density that holds over the seconds between a robot's corrections
+LAG1_MAX_S = 2.0  # consecutive residuals of one (observer, target) closer than this form a lag-1 pair
 DEFAULT_JSON = "mrclam6.json"
 
 
@@ -93,11 +106,37 @@ class NoiseParams:
     per_observer: tuple[tuple[str, str, RangeBearingNoise], ...] = ()
     # (robot, forward, turn, turn_bias_radps): v_true = forward v, w_true = turn w + turn_bias (moving)
     odom_scale: tuple[tuple[str, float, float, float], ...] = ()
+    # sigma factors (name, factor) for time-correlated errors: odometry_{v,vy,w} = density at 10 s over
+    # density at 2 s; {robot,landmark}_{range,bearing} = AR(1) factor of the lag-1 residual correlation
+    inflation: tuple[tuple[str, float], ...] = ()
     report: dict = field(default_factory=dict, compare=False, hash=False, repr=False)
 
     def odometry_psd_3x3(self) -> Mat3:
         """Twist PSD [(m/s)^2 s, (m/s)^2 s, (rad/s)^2 s] for Odometry.twist_psd_3x3."""
         return diag(self.odom_sigma_v, self.odom_sigma_vy, self.odom_sigma_w)  # type: ignore[return-value]
+
+    def correlated(self) -> "NoiseParams":
+        """The model with every sigma inflated for its identified time correlation (see `inflation`).
+
+        Independent factors for errors that are correlated in time are overconfident: MRCLAM's
+        odometry residual grows ~T (not sqrt T) and consecutive range residuals of one target
+        correlate at rho ~0.9. This model is what makes the estimators' covariances consistent.
+        """
+        f = dict(self.inflation)
+        if not f:
+            return self
+
+        def scaled(m: RangeBearingNoise, kind: str) -> RangeBearingNoise:
+            return replace(m, sigma_range_m=m.sigma_range_m * f[f"{kind}_range"],
+                           sigma_bearing_rad=m.sigma_bearing_rad * f[f"{kind}_bearing"])
+
+        return replace(self, odom_sigma_v=self.odom_sigma_v * f["odometry_v"],
+                       odom_sigma_vy=self.odom_sigma_vy * f["odometry_vy"],
+                       odom_sigma_w=self.odom_sigma_w * f["odometry_w"],
+                       robot_target=scaled(self.robot_target, "robot"),
+                       landmark_target=scaled(self.landmark_target, "landmark"),
+                       per_observer=tuple((o, k, scaled(m, k)) for o, k, m in self.per_observer),
+                       inflation=())
 
     def scale(self, robot: str) -> tuple[float, float]:
         """(forward, turn) calibration factors to multiply the commanded (v, w) by (1, 1 if unknown)."""
@@ -126,6 +165,7 @@ class NoiseParams:
             "per_observer": [{"observer": o, "target_kind": k, **asdict(m)} for o, k, m in self.per_observer],
             "odometry_scale": [{"robot": r, "forward": f, "turn": t, "turn_bias_radps": b}
                                for r, f, t, b in self.odom_scale],
+            "inflation": dict(self.inflation),
             "report": self.report,
         }
 
@@ -142,6 +182,7 @@ class NoiseParams:
                    RangeBearingNoise(**d["robot_target"]), RangeBearingNoise(**d["landmark_target"]),
                    per, tuple((e["robot"], float(e["forward"]), float(e["turn"]), float(e.get("turn_bias_radps", 0.0)))
                          for e in d.get("odometry_scale", [])),
+                   tuple(sorted((k, float(v)) for k, v in d.get("inflation", {}).items())),
                    d.get("report", {}))
 
     @classmethod
@@ -247,7 +288,7 @@ def _odometry_report(raw, calib: dict[str, tuple[float, float, float]] | None = 
             tr = relative_xyt(a[ok], b[ok])
             cmd = relative_xyt(commanded_poses(r.odom_ns, vw, ts[ok]), commanded_poses(r.odom_ns, vw, te[ok]))
             pooled[T].append(tr - cmd)
-            if T == max(ODOM_WINDOWS_S):
+            if T == WHITE_WINDOW_S:
                 mv = np.abs(cmd[:, 0]) > 0.02
                 mw = np.abs(cmd[:, 2]) > 0.05
                 out["scale_truth_over_cmd"][name] = {
@@ -268,15 +309,20 @@ def _odometry_report(raw, calib: dict[str, tuple[float, float, float]] | None = 
     # residual sigma ~ T^p: p = 0.5 for white twist noise, 1.0 for a per-window constant bias
     p = 0.5 + np.log(dens[t1] / dens[t0]) / math.log(t1 / t0)
     out["sigma_growth_exponent"] = {"dx": float(p[0]), "dy": float(p[1]), "dtheta": float(p[2])}
-    return out, {"sigma_v": float(dens[t1][0]), "sigma_vy": float(dens[t1][1]), "sigma_w": float(dens[t1][2])}
+    w, c = dens[WHITE_WINDOW_S], dens[CORRELATED_WINDOW_S]
+    return out, {"sigma_v": float(w[0]), "sigma_vy": float(w[1]), "sigma_w": float(w[2]),
+                 "inflation": {"odometry_v": float(c[0] / w[0]), "odometry_vy": float(c[1] / w[1]),
+                               "odometry_w": float(c[2] / w[2])}}
 
 
 def _range_bearing_residuals(raw) -> dict[tuple[str, str], np.ndarray]:
-    """(observer, target_kind) -> (N, 3) rows of (measured range, range residual, bearing residual)."""
+    """(observer, target_kind) -> (N, 5) rows of (measured range, range residual, bearing residual,
+    stamp [s from the first measurement], target index), in stamp order per observer."""
     from fleetloc.datasets.mrclam import interpolate_truth, subject_name
 
     gap = int(TRUTH_MAX_GAP_S * 1e9)
     out: dict[tuple[str, str], list] = {}
+    t_first = min(int(r.meas_ns[0]) for r in raw.robots.values() if len(r.meas_ns))
     for name, r in raw.robots.items():
         p, okp = interpolate_truth(r.truth, r.meas_ns, gap)
         for i, (barcode, rng, brg) in enumerate(r.meas):
@@ -292,7 +338,8 @@ def _range_bearing_residuals(raw) -> dict[tuple[str, str], np.ndarray]:
             else:
                 txy, kind = np.array(raw.landmarks[target][:2]), "landmark"
             rel = relative_xyt(p[i:i + 1], np.r_[txy, 0.0][None, :])[0]
-            res = (rng, rng - math.hypot(rel[0], rel[1]), float(wrap(brg - math.atan2(rel[1], rel[0]))))
+            res = (rng, rng - math.hypot(rel[0], rel[1]), float(wrap(brg - math.atan2(rel[1], rel[0]))),
+                   (int(r.meas_ns[i]) - t_first) * 1e-9, float(subject))
             out.setdefault((name, kind), []).append(res)
     return {k: np.array(v) for k, v in out.items()}
 
@@ -307,6 +354,31 @@ def _rb_model(rows: np.ndarray) -> tuple[RangeBearingNoise, dict]:
                                       for lo, hi in ((0, 2), (2, 4), (4, 10))}}
     model = RangeBearingNoise(max(r["sigma"], 1e-3), r["bias"], max(b["sigma"], 1e-4), b["bias"], r["n"])
     return model, rep
+
+
+def lag1_correlation(rows: np.ndarray) -> tuple[float, float]:
+    """Lag-1 correlation of (range, bearing) residuals between consecutive measurements of the same
+    target by the same observer less than LAG1_MAX_S apart (residuals robustly standardised and
+    clipped at 3 sigma so gross outliers do not dominate)."""
+    out = []
+    for col in (1, 2):
+        z = (rows[:, col] - np.median(rows[:, col])) / max(MAD_TO_SIGMA * np.median(np.abs(rows[:, col] - np.median(rows[:, col]))), 1e-12)
+        z = np.clip(z, -3, 3)
+        pairs = []
+        for tgt in np.unique(rows[:, 4]):
+            sel = np.flatnonzero(rows[:, 4] == tgt)
+            ok = np.diff(rows[sel, 3]) < LAG1_MAX_S
+            pairs.append(np.c_[z[sel[:-1][ok]], z[sel[1:][ok]]])
+        v = np.vstack(pairs)
+        out.append(float(np.corrcoef(v[:, 0], v[:, 1])[0, 1]) if len(v) > 10 else 0.0)
+    return out[0], out[1]
+
+
+def ar1_factor(rho: float) -> float:
+    """Sigma inflation that gives independent factors the information of AR(1)-correlated ones:
+    the variance of a mean of many AR(1) samples is (1 + rho) / (1 - rho) times the white one."""
+    rho = min(max(rho, 0.0), 0.99)
+    return math.sqrt((1 + rho) / (1 - rho))
 
 
 def identify(dataset_dir: str | Path) -> tuple[NoiseParams, dict]:
@@ -330,12 +402,19 @@ def identify(dataset_dir: str | Path) -> tuple[NoiseParams, dict]:
         per.append((obs, kind, model))
         rb_rep[f"{obs}/{kind}"] = rep
     pooled = {}
+    inflation = dict(odo["inflation"])
     for kind in ("robot", "landmark"):
         rows = [v for (o, k), v in res.items() if k == kind]
         pooled[kind], rb_rep[f"all/{kind}"] = _rb_model(np.vstack(rows))
+        rho_r, rho_b = zip(*(lag1_correlation(v) for (o, k), v in res.items() if k == kind))
+        rho_r, rho_b = float(np.mean(rho_r)), float(np.mean(rho_b))
+        rb_rep[f"all/{kind}"]["lag1_rho_range"], rb_rep[f"all/{kind}"]["lag1_rho_bearing"] = rho_r, rho_b
+        inflation[f"{kind}_range"], inflation[f"{kind}_bearing"] = ar1_factor(rho_r), ar1_factor(rho_b)
     report = {"source": raw.source, "odometry": odo_rep, "range_bearing": rb_rep,
               "malformed_rows": [str(i) for i in raw.issues], "repeated_stamps": raw.repeated_stamps,
-              "method": "robust: bias = median, sigma = 1.4826*MAD; truth gaps > 0.1 s skipped"}
+              "method": "robust: bias = median, sigma = 1.4826*MAD; truth gaps > 0.1 s skipped",
+              "inflation": inflation}
     params = NoiseParams(odo["sigma_v"], odo["sigma_vy"], odo["sigma_w"], pooled["robot"], pooled["landmark"],
-                         tuple(per), tuple((n, f, t, b) for n, (f, t, b) in sorted(calib.items())), report)
+                         tuple(per), tuple((n, f, t, b) for n, (f, t, b) in sorted(calib.items())),
+                         tuple(sorted(inflation.items())), report)
     return params, report

@@ -49,13 +49,13 @@ def _methods(text: str) -> tuple[str, ...]:
     return names
 
 
-def load_source(source: str, mode: str, time_limit_s: float | None = None):
+def load_source(source: str, mode: str, time_limit_s: float | None = None, noise_model: str = "correlated"):
     """An MRCLAM directory or `sample:mrclam6` -> a replay source (estimator.replay.ReplaySource)."""
     from fleetloc.datasets.mrclam import load_mrclam
 
     path = Path(source)
     if source.startswith("sample:") or (path.is_dir() and (any(path.glob("Barcodes.dat*")))):
-        return load_mrclam(source, mode, time_limit_s=time_limit_s)
+        return load_mrclam(source, mode, time_limit_s=time_limit_s, noise_model=noise_model)
     if path.is_dir():
         raise FleetlocError(f"{source}: not an MRCLAM dataset directory (no Barcodes.dat)")
     if not path.exists():
@@ -71,13 +71,14 @@ def cmd_replay(args: argparse.Namespace) -> int:
     from fleetloc.estimator.metrics import evaluate
     from fleetloc.estimator.replay import ReplayOptions, eval_stamps, replay
 
-    data = load_source(args.source, args.mode, args.time_limit)
+    data = load_source(args.source, args.mode, args.time_limit, args.noise)
     n_injected = 0
     if args.inject_outliers:
         landmarks = sorted(data.landmarks) if args.mode == "landmarks" else []
         data.observations, n_injected = inject_outliers(data.observations, args.inject_outliers, args.seed,
                                                         sorted(data.initial_poses), landmarks)
-    print(f"{data.source}: mode {args.mode}, {data.duration_s:.0f} s, {len(data.observations)} observations"
+    print(f"{data.source}: mode {args.mode}, noise {args.noise}, {data.duration_s:.0f} s, "
+          f"{len(data.observations)} observations"
           + (f", {n_injected} outliers injected (seed {args.seed})" if args.inject_outliers else ""), file=sys.stderr)
     options = ReplayOptions(methods=args.methods, eval_hz=args.eval_hz, progress=_progress(not args.no_progress))
     results = replay(data, options)
@@ -87,7 +88,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
     if args.report:
         from fleetloc.transports.report import write_report
 
-        extra = {"dataset_stats": getattr(data, "stats", {}), "eval_hz": args.eval_hz,
+        extra = {"dataset_stats": getattr(data, "stats", {}), "eval_hz": args.eval_hz, "noise_model": args.noise,
                  "outliers": {"fraction": args.inject_outliers, "seed": args.seed, "injected": n_injected}}
         write_report(args.report, data.source, args.mode, data.duration_s, results, data.truth, metrics, extra)
         print(f"report written to {args.report}/report.md", file=sys.stderr)
@@ -154,6 +155,10 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--inject-outliers", type=float, default=0.0, metavar="FRACTION",
                    help="replace this fraction of inter-robot/landmark measurements by misassociations")
     r.add_argument("--seed", type=int, default=0, help="seed of the outlier injection (default 0)")
+    r.add_argument("--noise", choices=("correlated", "white"), default="correlated",
+                   help="noise model identified from the data for every method: 'white' = per-sample robust "
+                        "sigmas; 'correlated' (default) = inflated for the identified time correlation of the "
+                        "errors, which makes the covariances consistent")
     r.add_argument("--eval-hz", type=float, default=1.0, help="evaluation (and iSAM2 update) rate, default 1 Hz")
     r.add_argument("--time-limit", type=float, default=None, metavar="S", help="use only the first S seconds")
     r.add_argument("--no-progress", action="store_true", help="no progress bars")

@@ -136,7 +136,28 @@ def test_odometry_merging_is_lossless_and_bounded(sample: dict) -> None:
     got = [(o.start_ns, o.stamp_ns, o.twist[0], o.twist[2]) for o in obs]
     assert [g[:2] for g in got] == [e[:2] for e in expected]
     np.testing.assert_allclose([g[2:] for g in got], [e[2:] for e in expected], rtol=0, atol=1e-15)
-    assert obs[0].twist_psd_3x3 == load_default().odometry_psd_3x3()
+    # the default noise model is the correlation-inflated one
+    assert obs[0].twist_psd_3x3 == load_default().correlated().odometry_psd_3x3()
+
+
+def test_correlated_model_inflates_each_sigma_by_its_identified_factor() -> None:
+    white = load_default()
+    f = dict(white.inflation)
+    assert set(f) == {"odometry_v", "odometry_vy", "odometry_w", "robot_range", "robot_bearing",
+                      "landmark_range", "landmark_bearing"}
+    assert all(v >= 1.0 for v in f.values())  # MRCLAM's errors are positively correlated in time
+    c = white.correlated()
+    assert c.odom_sigma_w == pytest.approx(white.odom_sigma_w * f["odometry_w"])
+    for (o, k, m_w), (_, _, m_c) in zip(white.per_observer, c.per_observer):
+        assert m_c.sigma_range_m == pytest.approx(m_w.sigma_range_m * f[f"{k}_range"])
+        assert m_c.sigma_bearing_rad == pytest.approx(m_w.sigma_bearing_rad * f[f"{k}_bearing"])
+        assert m_c.range_bias_m == m_w.range_bias_m
+    assert c.correlated() == c  # applied once
+    rel = load_mrclam("sample:mrclam6", "relative", time_limit_s=30, noise_model="white")
+    rb = next(o for o in rel.observations if o.KIND == "range_bearing")
+    assert rb.sigma_range_m == pytest.approx(white.range_bearing(rb.robot, "robot").sigma_range_m)
+    with pytest.raises(ValueError, match="noise model"):
+        load_mrclam("sample:mrclam6", "relative", noise_model="pink")
 
 
 def test_time_limit(sample: dict) -> None:
