@@ -45,9 +45,10 @@ class GraphConfig:
     keyframe_s: float = 1.0
     window_s: float = 30.0
     max_wait_s: float = 2.0
-    # measured on MRCLAM DS6 with 10% injected misassociations: Huber's ATE grows 4x, Cauchy(2) 5%
-    robust: str = "cauchy"  # "huber" | "cauchy" | "none"
-    robust_k: float = 2.0
+    # measured on MRCLAM DS6 (correlated noise) with 10% injected misassociations (seed 1): ATE grows
+    # +2% (landmarks) and +10% (relative) with Cauchy(1.5), +7% and +16% with Cauchy(2); Huber diverged
+    robust: str = "cauchy"  # "huber" | "cauchy" | "tukey" | "geman_mcclure" | "dcs" | "none"
+    robust_k: float = 1.5
     relinearize_threshold: float = 0.05  # measured on MRCLAM: same accuracy as 0.01/1 at half the cost
     relinearize_skip: int = 5
     partial_relinearization_check: bool = True
@@ -81,7 +82,9 @@ class SharedGraph:
         self.tracks: dict[str, Track] = {}
         self.linked: set[str] = set()
         self.stats: Counter = Counter()
-        self._robust = {"huber": gtsam.noiseModel.mEstimator.Huber, "cauchy": gtsam.noiseModel.mEstimator.Cauchy}
+        est = gtsam.noiseModel.mEstimator
+        self._robust = {"huber": est.Huber, "cauchy": est.Cauchy, "tukey": est.Tukey, "geman_mcclure": est.GemanMcClure,
+                        "dcs": est.DCS}
         self._next_node: Counter = Counter()
         self._next_keyframe: dict[str, int] = {}
         self._seen: dict[tuple[str, str], set[int]] = defaultdict(set)
