@@ -6,19 +6,20 @@ the exact pieces of every interval overlapping [t0, t1] (a piece of duration d i
 constant twist, white noise), so a node can sit at any exact stamp. A gap between intervals counts
 as standing still with the covariance rate of the interval after it (counted in `gaps`).
 
-The covariance of the composition T_0n = T_1 ... T_n is the closed form of the recursion in
-factors.odometry.compose: S_0n = sum_k Ad(T_kn^-1) S_k Ad(T_kn^-1)^T with T_kn the motion after
-piece k, evaluated in one vectorised sum (the per-piece 3x3 products dominated replay time).
+The covariance of the composition T_0n = T_1 ... T_n follows the recursion of
+factors.odometry.compose, evaluated in plain floats (`chain`; the per-piece numpy 3x3 products
+dominated replay time).
 """
 
 from __future__ import annotations
 
 import bisect
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from fleetloc.factors.odometry import Odometry, compose_xyt, exp_xyt
+from fleetloc.factors.odometry import Odometry, exp_xyt
 
 Xyt = tuple[float, float, float]
 IDENTITY: Xyt = (0.0, 0.0, 0.0)
@@ -136,22 +137,30 @@ def _psd_array(psd) -> np.ndarray:
 
 
 def chain(pieces: list[tuple[float, tuple[float, float, float], np.ndarray]]) -> tuple[Xyt, np.ndarray]:
-    """Compose constant-twist pieces (seconds, rate, cov rate): pose and S_0n (module docstring)."""
-    poses = []
-    p = IDENTITY
-    for dt, r, _ in pieces:
-        p = compose_xyt(p, exp_xyt((r[0] * dt, r[1] * dt, r[2] * dt)))
-        poses.append(p)
-    if len(pieces) == 1:
-        return p, pieces[0][2] * pieces[0][0]
-    after = np.array(poses)  # pose at the end of each piece
-    c, s = np.cos(after[:, 2]), np.sin(after[:, 2])
-    dx, dy = p[0] - after[:, 0], p[1] - after[:, 1]
-    rx, ry, rth = c * dx + s * dy, -s * dx + c * dy, p[2] - after[:, 2]  # T_kn = after_k^-1 T_0n
-    cc, ss = np.cos(rth), np.sin(rth)
-    adj = np.zeros((len(pieces), 3, 3))  # Ad(T_kn^-1), as factors.odometry.adjoint_inverse
-    adj[:, 0, 0], adj[:, 0, 1], adj[:, 0, 2] = cc, ss, -(-ss * rx + cc * ry)
-    adj[:, 1, 0], adj[:, 1, 1], adj[:, 1, 2] = -ss, cc, cc * rx + ss * ry
-    adj[:, 2, 2] = 1.0
-    covs = np.array([cr for _, _, cr in pieces]) * np.array([dt for dt, _, _ in pieces])[:, None, None]
-    return p, np.einsum("nij,njk,nlk->il", adj, covs, adj)
+    """Compose constant-twist pieces (seconds, rate, cov rate): pose and covariance.
+
+    The recursion S <- Ad(T_k^-1) S Ad(T_k^-1)^T + S_k (factors.odometry.compose) on the six distinct
+    entries of the symmetric S, in plain floats: for the few pieces a node-to-node integration has,
+    this is several times cheaper than numpy's per-call overhead.
+    """
+    x = y = th = 0.0
+    a = b = d = e = f = g = 0.0  # S = [[a, b, d], [b, e, f], [d, f, g]]
+    for dt, r, cr in pieces:
+        px, py, pth = exp_xyt((r[0] * dt, r[1] * dt, r[2] * dt))
+        c, s_ = math.cos(th), math.sin(th)
+        x, y, th = x + c * px - s_ * py, y + s_ * px + c * py, th + pth
+        # A = Ad(T_k^-1) = [[p, q, u], [-q, p, v], [0, 0, 1]] (factors.odometry.adjoint_inverse)
+        p, q = math.cos(pth), math.sin(pth)
+        u = -(-q * px + p * py)
+        v = p * px + q * py
+        r00, r01, r02 = p * a + q * b + u * d, p * b + q * e + u * f, p * d + q * f + u * g
+        r10, r11, r12 = -q * a + p * b + v * d, -q * b + p * e + v * f, -q * d + p * f + v * g
+        a, b, d = r00 * p + r01 * q + r02 * u, -r00 * q + r01 * p + r02 * v, r02
+        e, f = -r10 * q + r11 * p + r12 * v, r12
+        a += cr[0, 0] * dt
+        b += cr[0, 1] * dt
+        d += cr[0, 2] * dt
+        e += cr[1, 1] * dt
+        f += cr[1, 2] * dt
+        g += cr[2, 2] * dt
+    return (x, y, th), np.array([[a, b, d], [b, e, f], [d, f, g]])
