@@ -10,6 +10,7 @@ robot's pose given only what it had processed up to that stamp.
 from __future__ import annotations
 
 import time
+from dataclasses import replace
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from typing import Protocol
@@ -22,6 +23,10 @@ from fleetloc.estimator.types import Estimator, MethodResult, PoseEstimate, Traj
 from fleetloc.factors import Observation
 
 DEFAULT_METHODS = ("isam2", "batch", "ekf", "deadreckoning")
+#: not run by default: isam2 handed every robot's true start pose, as the baselines are (an ablation
+#: separating what the method does from what it is told)
+EXTRA_METHODS = ("isam2_known_starts",)
+METHODS = DEFAULT_METHODS + EXTRA_METHODS
 
 
 class ReplaySource(Protocol):
@@ -49,8 +54,6 @@ def eval_stamps(start_ns: int, end_ns: int, hz: float) -> np.ndarray:
 
 def graph_config_for(source: ReplaySource, base: GraphConfig | None = None) -> GraphConfig:
     """The graph's frame setup: the reference robot's given initial pose, or the landmarks' frame."""
-    from dataclasses import replace
-
     cfg = base or GraphConfig()
     ref = source.reference_robot
     if ref is None:
@@ -67,7 +70,7 @@ def make_baseline(name: str, source: ReplaySource) -> Estimator:
         return CooperativeEKF(source.initial_poses)
     if name == "deadreckoning":
         return DeadReckoning(source.initial_poses)
-    raise ValueError(f"unknown method {name!r} (known: {', '.join(DEFAULT_METHODS)})")
+    raise ValueError(f"unknown method {name!r} (known: {', '.join(METHODS)})")
 
 
 def run_online(method: Estimator, source: ReplaySource, stamps: np.ndarray, robots: list[str],
@@ -116,6 +119,13 @@ def replay(source: ReplaySource, options: ReplayOptions) -> list[MethodResult]:
             trajs, info = solve_batch_trajectories(isam.graph, stamps, robots)
             info["note"] = "factors and initial guesses built by the isam2 pass; wall_s = that pass + LM"
             results.append(MethodResult("batch", trajs, isam_wall + info["solve_s"], info))
+        elif name == "isam2_known_starts":
+            cfg = replace(graph_config_for(source, options.graph),
+                          known_starts=tuple(sorted((r, tuple(p)) for r, p in source.initial_poses.items())))
+            method = Isam2Method(cfg)
+            method.name = name
+            trajs, wall = run_online(method, source, stamps, robots, options.progress)
+            results.append(MethodResult(name, trajs, wall, method.info))
         elif name not in ("isam2", "batch"):
             method = make_baseline(name, source)
             trajs, wall = run_online(method, source, stamps, robots, options.progress)

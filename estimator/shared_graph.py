@@ -42,6 +42,9 @@ class GraphConfig:
     reference_robot: str | None = None
     reference_pose: Xyt = (0.0, 0.0, 0.0)
     reference_sigma: Xyt = (1e-3, 1e-3, 1e-3)
+    # further robots whose start pose is given (anchored like the reference robot, never an island):
+    # for the ablation that hands the graph what the EKF baseline is handed
+    known_starts: tuple[tuple[str, Xyt], ...] = ()
     keyframe_s: float = 1.0
     window_s: float = 30.0
     max_wait_s: float = 2.0
@@ -263,11 +266,14 @@ class SharedGraph:
         robot = track.robot
         key = self._new_key(robot)
         track.insert_node(stamp_ns, key)
+        start = dict(self.config.known_starts).get(robot)
         if robot == self.config.reference_robot:
+            start = self.config.reference_pose
+        if start is not None:
             self.linked.add(robot)
-            self._fresh[key] = _pose(self.config.reference_pose)
+            self._fresh[key] = _pose(start)
             noise = gtsam.noiseModel.Diagonal.Sigmas(np.array(self.config.reference_sigma))
-            self._new.append((gtsam.PriorFactorPose2(key, _pose(self.config.reference_pose), noise), None))
+            self._new.append((gtsam.PriorFactorPose2(key, _pose(start), noise), None))
         else:
             self._island_value[key] = gtsam.Pose2()
             self._island_keys[robot].append(key)

@@ -40,12 +40,12 @@ def _progress(enabled: bool):
 
 
 def _methods(text: str) -> tuple[str, ...]:
-    from fleetloc.estimator.replay import DEFAULT_METHODS
+    from fleetloc.estimator.replay import METHODS
 
     names = tuple(m.strip() for m in text.split(",") if m.strip())
-    unknown = [m for m in names if m not in DEFAULT_METHODS]
+    unknown = [m for m in names if m not in METHODS]
     if unknown or not names:
-        raise argparse.ArgumentTypeError(f"unknown method(s) {unknown}; choose from {', '.join(DEFAULT_METHODS)}")
+        raise argparse.ArgumentTypeError(f"unknown method(s) {unknown}; choose from {', '.join(METHODS)}")
     return names
 
 
@@ -96,14 +96,14 @@ def cmd_replay(args: argparse.Namespace) -> int:
 
 
 def _print_table(results, metrics, duration_s: float) -> None:
-    print(f"{'method':<14}{'ATE [m]':>9}{'head [deg]':>11}{'pair [m]':>10}{'NEES':>8}{'cover':>7}{'wall [s]':>10}{'x RT':>8}")
+    print(f"{'method':<20}{'ATE [m]':>9}{'head [deg]':>11}{'pair [m]':>10}{'NEES':>8}{'cover':>7}{'wall [s]':>10}{'x RT':>8}")
     for r in results:
         m = metrics[r.name]
 
         def f(v, d=3):
             return "-" if v is None else f"{v:.{d}f}"
 
-        print(f"{r.name:<14}{f(m['ate_rmse_m']):>9}{f(m['heading_rmse_deg'], 2):>11}{f(m['pairwise_rmse_m']):>10}"
+        print(f"{r.name:<20}{f(m['ate_rmse_m']):>9}{f(m['heading_rmse_deg'], 2):>11}{f(m['pairwise_rmse_m']):>10}"
               f"{f(m['nees'], 2):>8}{f(m['coverage'], 2):>7}{r.wall_s:>10.2f}{duration_s / max(r.wall_s, 1e-9):>8.0f}")
 
 
@@ -150,7 +150,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="relative: odometry + robot-robot only, robot1's start known; landmarks: also "
                         "landmark measurements with known landmarks, no start pose known (default relative)")
     r.add_argument("--methods", type=_methods, default=DEFAULT_METHODS,
-                   help=f"comma-separated, default {','.join(DEFAULT_METHODS)}")
+                   help=f"comma-separated, default {','.join(DEFAULT_METHODS)}; also isam2_known_starts "
+                        "(isam2 handed every true start pose, like the baselines: an ablation)")
     r.add_argument("--report", metavar="DIR", help="write report.json, report.md, PNG plots and TUM files here")
     r.add_argument("--inject-outliers", type=float, default=0.0, metavar="FRACTION",
                    help="replace this fraction of inter-robot/landmark measurements by misassociations")

@@ -161,3 +161,13 @@ def test_misassociated_link_does_not_corrupt_the_alignment(scene):
                               robust_k=1.0))
     xyt, _ = g.ref_T_odom("r1")
     assert np.hypot(xyt[0] - scene.initial_poses["r1"][0], xyt[1] - scene.initial_poses["r1"][1]) < 0.3
+
+
+def test_known_starts_anchor_every_robot_without_islands(scene):
+    cfg = GraphConfig(reference_robot="r0", reference_pose=scene.initial_poses["r0"],
+                      known_starts=tuple((r, p) for r, p in scene.initial_poses.items() if r != "r0"))
+    g = _run(scene.observations, cfg)
+    assert g.linked == {"r0", "r1", "r2"} and g.stats["islands_merged"] == 0
+    for r in ("r1", "r2"):
+        xyt, _ = g.ref_T_odom(r)
+        assert np.allclose(xyt, scene.initial_poses[r], atol=5e-3)
