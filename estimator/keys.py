@@ -44,6 +44,12 @@ class KeyRegistry:
             self._landmark_names.append(landmark)
         return (_LANDMARK_TAG << 56) | idx
 
+    def robot_of(self, key: int) -> str | None:
+        """The robot a pose key belongs to (None for a landmark key)."""
+        if key >> 56 != _POSE_TAG:
+            return None
+        return self._robot_names[(key >> _NODE_BITS) & ((1 << _ROBOT_BITS) - 1)]
+
     def describe(self, key: int) -> str:
         tag = key >> 56
         if tag == _POSE_TAG:

@@ -27,10 +27,11 @@ import numpy as np
 
 from fleetloc import factors as kinds
 from fleetloc.estimator.bootstrap import Aligner
+from fleetloc.estimator.islands import Island, link_evidence
 from fleetloc.estimator.keys import KeyRegistry
 from fleetloc.estimator.track import Track, Xyt
 from fleetloc.estimator.types import PoseEstimate
-from fleetloc.factors import LandmarkPosition, Observation, Odometry, RangeBearing, RelativePose, RelativePosition
+from fleetloc.factors import LandmarkPosition, Observation, Odometry
 from fleetloc.factors.base import TargetedObservation
 from fleetloc.factors.odometry import adjoint_inverse, between_factor
 
@@ -93,19 +94,14 @@ class SharedGraph:
         self._seen: dict[tuple[str, str], set[int]] = defaultdict(set)
         self._newest_ns = 0
         self._waiting: list[Observation] = []  # measurements waiting for odometry coverage
-        self._held: dict[str, list[Observation]] = defaultdict(list)  # island robot -> its link measurements
-        self._aligners: dict[str, Aligner] = {}
+        self._islands: dict[str, Island] = {}  # unlinked robot -> its island (estimator.islands)
         self._replayed: set[tuple[str, str, int]] = set()  # held measurements already turned into factors
         self._landmarks: dict[str, int] = {}
-        # values not yet in iSAM2: new linked nodes and landmarks (reference frame), island nodes
-        # (their robot's odometry frame)
+        # values not yet in iSAM2: new linked nodes and landmarks (reference frame)
         self._fresh: dict[int, gtsam.Pose2 | np.ndarray] = {}
-        self._island_value: dict[int, gtsam.Pose2] = {}
-        self._island_keys: dict[str, list[int]] = defaultdict(list)
         # odometry segment (key_a, key_b) -> ("new", i) | ("isam", index) | ("island", i)
         self._segments: dict[tuple[int, int], tuple[str, int]] = {}
         self._new: list[tuple[gtsam.NonlinearFactor, tuple[int, int] | None] | None] = []
-        self._island: dict[str, list[gtsam.NonlinearFactor | None]] = defaultdict(list)
         self._remove: list[int] = []
         self._latest: dict[str, tuple[int, int, gtsam.Pose2]] = {}  # robot -> (stamp, key, pose)
         # last value known on the Python side of every pose in iSAM2 (its insertion guess, refreshed
@@ -200,7 +196,7 @@ class SharedGraph:
         delta, dcov = track.integrate(track.node_stamps[i], stamp_ns)
         pose = node.compose(_pose(delta))
         cov = None
-        if with_cov and linked and key not in self._fresh and key not in self._island_value:
+        if with_cov and linked and key not in self._fresh:
             adj = adjoint_inverse(*delta)
             if self.recorder is not None:
                 self.recorder.append(("cov", key))
@@ -275,11 +271,10 @@ class SharedGraph:
             noise = gtsam.noiseModel.Diagonal.Sigmas(np.array(self.config.reference_sigma))
             self._new.append((gtsam.PriorFactorPose2(key, _pose(start), noise), None))
         else:
-            self._island_value[key] = gtsam.Pose2()
-            self._island_keys[robot].append(key)
             cfg = self.config
-            self._aligners[robot] = Aligner(cfg.align_min_inliers, cfg.align_min_inlier_fraction,
-                                            cfg.align_min_spread_m, cfg.align_inlier_m)
+            island = self._islands[robot] = Island(Aligner(cfg.align_min_inliers, cfg.align_min_inlier_fraction,
+                                                           cfg.align_min_spread_m, cfg.align_inlier_m))
+            island.values[key] = gtsam.Pose2()
 
     def _new_key(self, robot: str) -> int:
         n = self._next_node[robot]
@@ -302,8 +297,7 @@ class SharedGraph:
         if robot in self.linked:
             self._fresh[key] = value
         else:
-            self._island_value[key] = value
-            self._island_keys[robot].append(key)
+            self._islands[robot].values[key] = value
         if after is not None:
             kb, tb = track.node_keys[after], track.node_stamps[after]
             self._drop_segment(robot, ka, kb)
@@ -319,8 +313,7 @@ class SharedGraph:
             self._segments[(ka, kb)] = ("new", len(self._new))
             self._new.append((factor, (ka, kb)))
         else:
-            self._segments[(ka, kb)] = ("island", len(self._island[robot]))
-            self._island[robot].append(factor)
+            self._segments[(ka, kb)] = ("island", self._islands[robot].add_factor(factor))
 
     def _drop_segment(self, robot: str, ka: int, kb: int) -> None:
         where, i = self._segments.pop((ka, kb))
@@ -329,14 +322,15 @@ class SharedGraph:
         elif where == "isam":
             self._remove.append(i)
         else:
-            self._island[robot][i] = None
+            self._islands[robot].factors[i] = None
         self.stats["segment_split"] += 1
 
     def _value(self, key: int) -> gtsam.Pose2:
         """Current pose of a node: new (not yet in iSAM2), island, or iSAM2's estimate."""
         v = self._fresh.get(key)
-        if v is None:
-            v = self._island_value.get(key)
+        if v is None and self._islands:
+            island = self._islands.get(self.keys.robot_of(key))
+            v = island.values.get(key) if island is not None else None
         if v is None:
             v = self._guess.get(key)
         return v if v is not None else self.isam.calculateEstimatePose2(key)
@@ -401,45 +395,24 @@ class SharedGraph:
             return
         if not replayed:
             for r in unlinked:
-                self._held[r].append(obs)
+                self._islands[r].held.append(obs)
         if len(unlinked) == 1:
             self._try_link(unlinked[0], obs)
 
     def _try_link(self, robot: str, obs: Observation) -> None:
-        """Feed one correspondence to the island's aligner; merge the island once it is determined."""
-        ref_T_odom = self._correspondence(robot, obs)
-        if ref_T_odom is None:
-            ref_T_odom = self._aligners[robot].solve()
+        """Feed one linking measurement to the island; merge the island once its frame is determined."""
+        observer = self._value(self._ensure_node(obs.robot, obs.stamp_ns))
+        if obs.target_kind == "landmark":
+            target = self._point(self._landmarks[obs.target])
+        else:
+            target = self._value(self._ensure_node(obs.target, obs.stamp_ns))
+        evidence = link_evidence(obs, robot == obs.robot, observer, target)
+        aligner = self._islands[robot].aligner
+        if isinstance(evidence, tuple):
+            aligner.add(*evidence)
+        ref_T_odom = _xyt(evidence) if isinstance(evidence, gtsam.Pose2) else aligner.solve()
         if ref_T_odom is not None:
             self._merge(robot, ref_T_odom)
-
-    def _correspondence(self, robot: str, obs: Observation) -> Xyt | None:
-        """Add (p_ref, p_odom) for an island robot; a relative pose returns ref_T_odom directly."""
-        obs_key = self._ensure_node(obs.robot, obs.stamp_ns)
-        tgt_key = (self._landmarks[obs.target] if obs.target_kind == "landmark"
-                   else self._ensure_node(obs.target, obs.stamp_ns))
-        observer_in_island = robot == obs.robot
-        if isinstance(obs, RelativePose):
-            z = _pose(obs.pose_xyt)
-            if observer_in_island:  # ref_T_obs = ref_T_tgt z^-1 ; ref_T_odom = ref_T_obs odom_T_obs^-1
-                ref_t = self._value(tgt_key).compose(z.inverse())
-                return _xyt(ref_t.compose(self._value(obs_key).inverse()))
-            ref_t = self._value(obs_key).compose(z)
-            return _xyt(ref_t.compose(self._value(tgt_key).inverse()))
-        if isinstance(obs, RangeBearing):
-            point = obs.point_in_observer()
-        elif isinstance(obs, RelativePosition):
-            point = np.asarray(obs.xy_m, dtype=float)
-        else:
-            return None  # range-only / bearing-only cannot place a point; held until merged
-        if observer_in_island:
-            p_odom = self._value(obs_key).transformFrom(point)
-            p_ref = self._point(tgt_key)
-        else:
-            p_ref = self._value(obs_key).transformFrom(point)
-            p_odom = self._value(tgt_key).translation()
-        self._aligners[robot].add(np.asarray(p_ref), np.asarray(p_odom))
-        return None
 
     def _point(self, key: int) -> np.ndarray:
         if key >> 56 == ord("l"):
@@ -450,18 +423,17 @@ class SharedGraph:
     def _merge(self, robot: str, ref_T_odom: Xyt) -> None:
         """Move an island into the reference frame: transform its values, queue its factors."""
         t = _pose(ref_T_odom)
-        for key in self._island_keys.pop(robot, []):
-            self._fresh[key] = t.compose(self._island_value.pop(key))
+        island = self._islands.pop(robot)
+        for key, value in island.values.items():
+            self._fresh[key] = t.compose(value)
         self.linked.add(robot)
-        for factor in self._island.pop(robot, []):
+        for factor in island.factors:
             if factor is not None:
                 ka, kb = factor.keys()[0], factor.keys()[1]
                 self._segments[(ka, kb)] = ("new", len(self._new))
                 self._new.append((factor, (ka, kb)))
-        del self._aligners[robot]
         self.stats["islands_merged"] += 1
-        held = self._held.pop(robot, [])
-        for obs in held:
+        for obs in island.held:
             self._measurement(obs, self._robots_of(obs), replayed=True)
 
 

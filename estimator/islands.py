@@ -1,0 +1,62 @@
+"""Unlinked robots: each lives in its own island until a measurement ties it to the reference frame.
+
+An island holds, in the robot's own odometry frame, its node values and its odometry factors (kept
+out of iSAM2: an island carries no information about the reference frame), the measurements that
+touch it (replayed into the graph once it is merged) and the Aligner that collects point
+correspondences for the closed-form alignment (estimator.bootstrap).
+
+`link_evidence` is the geometry of one linking measurement, between the observer's pose and its
+target, one of them in the island's odometry frame and the other in the reference frame:
+- a relative pose z = obs_T_tgt gives ref_T_odom directly: with the observer in the island,
+  ref_T_obs = ref_T_tgt z^-1 and ref_T_odom = ref_T_obs (odom_T_obs)^-1; with the target in the
+  island, ref_T_tgt = ref_T_obs z and ref_T_odom = ref_T_tgt (odom_T_tgt)^-1;
+- a range-bearing or relative position q (the target in the observer's frame) gives one point in
+  both frames: the target's position (observer in the island: p_odom = T_obs q, p_ref = target),
+  or (target in the island) p_ref = T_obs q, p_odom = t_target;
+- range-only and bearing-only place no point: they are only held.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import gtsam
+import numpy as np
+
+from fleetloc.estimator.bootstrap import Aligner
+from fleetloc.factors import Observation, RangeBearing, RelativePose, RelativePosition
+
+
+@dataclass
+class Island:
+    aligner: Aligner
+    values: dict[int, gtsam.Pose2] = field(default_factory=dict)  # node key -> pose in the odom frame
+    factors: list[gtsam.NonlinearFactor | None] = field(default_factory=list)  # None: split away
+    held: list[Observation] = field(default_factory=list)
+
+    def add_factor(self, factor: gtsam.NonlinearFactor) -> int:
+        self.factors.append(factor)
+        return len(self.factors) - 1
+
+
+def link_evidence(obs: Observation, observer_in_island: bool, observer: gtsam.Pose2,
+                  target: gtsam.Pose2 | np.ndarray) -> gtsam.Pose2 | tuple[np.ndarray, np.ndarray] | None:
+    """ref_T_odom (a relative pose), a (p_ref, p_odom) correspondence, or None (module docstring).
+
+    `observer` and `target` are the current values: the island's side in its odometry frame, the
+    other side in the reference frame (a landmark target is its position).
+    """
+    if isinstance(obs, RelativePose):
+        z = gtsam.Pose2(*obs.pose_xyt)
+        if observer_in_island:
+            return target.compose(z.inverse()).compose(observer.inverse())
+        return observer.compose(z).compose(target.inverse())
+    if isinstance(obs, RangeBearing):
+        q = obs.point_in_observer()
+    elif isinstance(obs, RelativePosition):
+        q = np.asarray(obs.xy_m, dtype=float)
+    else:
+        return None
+    t_target = np.asarray(target if isinstance(target, np.ndarray) else target.translation(), dtype=float)
+    seen = np.asarray(observer.transformFrom(q), dtype=float)
+    return (t_target, seen) if observer_in_island else (seen, t_target)
