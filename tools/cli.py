@@ -67,31 +67,55 @@ def load_source(source: str, mode: str, time_limit_s: float | None = None, noise
 def cmd_replay(args: argparse.Namespace) -> int:
     if args.source.endswith(".g2o"):
         return _replay_g2o(args)
+    run_replay(args.source, args.mode, args.methods, args.report, noise=args.noise, eval_hz=args.eval_hz,
+               outliers=args.inject_outliers, seed=args.seed, time_limit_s=args.time_limit,
+               progress=not args.no_progress)
+    return 0
+
+
+def run_replay(source: str, mode: str, methods: tuple[str, ...], report_dir: str | None, *, noise: str = "correlated",
+               eval_hz: float = 1.0, outliers: float = 0.0, seed: int = 0, time_limit_s: float | None = None,
+               progress: bool = True) -> dict[str, dict]:
+    """Load, (optionally) inject outliers, replay every method, print the table, write the report.
+
+    Returns the metrics per method (what report.json holds per method, without timing)."""
     from fleetloc.datasets.outliers import inject_outliers
     from fleetloc.estimator.metrics import evaluate
     from fleetloc.estimator.replay import ReplayOptions, eval_stamps, replay
 
-    data = load_source(args.source, args.mode, args.time_limit, args.noise)
+    data = load_source(source, mode, time_limit_s, noise)
     n_injected = 0
-    if args.inject_outliers:
-        landmarks = sorted(data.landmarks) if args.mode == "landmarks" else []
-        data.observations, n_injected = inject_outliers(data.observations, args.inject_outliers, args.seed,
+    if outliers:
+        landmarks = sorted(data.landmarks) if mode == "landmarks" else []
+        data.observations, n_injected = inject_outliers(data.observations, outliers, seed,
                                                         sorted(data.initial_poses), landmarks)
-    print(f"{data.source}: mode {args.mode}, noise {args.noise}, {data.duration_s:.0f} s, "
-          f"{len(data.observations)} observations"
-          + (f", {n_injected} outliers injected (seed {args.seed})" if args.inject_outliers else ""), file=sys.stderr)
-    options = ReplayOptions(methods=args.methods, eval_hz=args.eval_hz, progress=_progress(not args.no_progress))
-    results = replay(data, options)
-    stamps = eval_stamps(data.start_ns, data.end_ns, args.eval_hz)
+    print(f"{data.source}: mode {mode}, noise {noise}, {data.duration_s:.0f} s, {len(data.observations)} observations"
+          + (f", {n_injected} outliers injected (seed {seed})" if outliers else ""), file=sys.stderr)
+    results = replay(data, ReplayOptions(methods=methods, eval_hz=eval_hz, progress=_progress(progress)))
+    stamps = eval_stamps(data.start_ns, data.end_ns, eval_hz)
     metrics = {r.name: evaluate(r.trajectories, data.truth, eval_stamps_ns=stamps) for r in results}
     _print_table(results, metrics, data.duration_s)
-    if args.report:
+    if report_dir:
         from fleetloc.transports.report import write_report
 
-        extra = {"dataset_stats": getattr(data, "stats", {}), "eval_hz": args.eval_hz, "noise_model": args.noise,
-                 "outliers": {"fraction": args.inject_outliers, "seed": args.seed, "injected": n_injected}}
-        write_report(args.report, data.source, args.mode, data.duration_s, results, data.truth, metrics, extra)
-        print(f"report written to {args.report}/report.md", file=sys.stderr)
+        extra = {"dataset_stats": getattr(data, "stats", {}), "eval_hz": eval_hz, "noise_model": noise,
+                 "outliers": {"fraction": outliers, "seed": seed, "injected": n_injected}}
+        write_report(report_dir, data.source, mode, data.duration_s, results, data.truth, metrics, extra)
+        print(f"report written to {report_dir}/report.md", file=sys.stderr)
+    return metrics
+
+
+def cmd_report_mrclam(args: argparse.Namespace) -> int:
+    from fleetloc.transports.summary import write_summary
+
+    runs: dict[str, dict] = {}
+    for mode in ("relative", "landmarks"):
+        for label, fraction in (("clean", 0.0), ("outliers", args.inject_outliers)):
+            runs[f"{mode}/{label}"] = run_replay(
+                args.source, mode, args.methods, f"{args.report}/{mode}-{label}", noise=args.noise,
+                outliers=fraction, seed=args.seed, time_limit_s=args.time_limit, progress=not args.no_progress)
+    write_summary(args.report, args.source, args.noise, args.inject_outliers, args.seed, runs)
+    print(Path(args.report, "summary.md").read_text())
     return 0
 
 
@@ -164,6 +188,21 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--time-limit", type=float, default=None, metavar="S", help="use only the first S seconds")
     r.add_argument("--no-progress", action="store_true", help="no progress bars")
     r.set_defaults(func=cmd_replay)
+
+    rp = sub.add_parser("report", help="accuracy comparison reports (each reproduces a set of claimed numbers)")
+    rsub = rp.add_subparsers(dest="report_kind", required=True)
+    rm = rsub.add_parser("mrclam", help="both MRCLAM modes, clean and with misassociations: every method, "
+                                        "ratios to the EKF, outlier growth (DIR/summary.md, DIR/summary.json)")
+    rm.add_argument("source", nargs="?", default="../shared/data/mrclam/MRCLAM_Dataset6",
+                    help="MRCLAM directory or sample:mrclam6 (default ../shared/data/mrclam/MRCLAM_Dataset6)")
+    rm.add_argument("--report", metavar="DIR", default="out/report-mrclam", help="output folder")
+    rm.add_argument("--methods", type=_methods, default=DEFAULT_METHODS + ("isam2_known_starts",))
+    rm.add_argument("--noise", choices=("correlated", "white"), default="correlated")
+    rm.add_argument("--inject-outliers", type=float, default=0.1, metavar="FRACTION")
+    rm.add_argument("--seed", type=int, default=1)
+    rm.add_argument("--time-limit", type=float, default=None, metavar="S", help="use only the first S seconds")
+    rm.add_argument("--no-progress", action="store_true")
+    rm.set_defaults(func=cmd_report_mrclam)
 
     b = sub.add_parser("bench", help="speed benchmarks (side by side with a baseline, reported as ratios)")
     bsub = b.add_subparsers(dest="bench", required=True)

@@ -44,3 +44,19 @@ def test_bad_source_is_a_clear_error(tmp_path, capsys):
     assert "no such file" in capsys.readouterr().err
     assert main(["replay", str(tmp_path)]) == 2
     assert "not an MRCLAM dataset" in capsys.readouterr().err
+
+
+def test_report_mrclam_summarises_both_modes(tmp_path):
+    out = tmp_path / "rep"
+    assert main(["report", "mrclam", "sample:mrclam6", "--report", str(out), "--time-limit", "60", "--no-progress",
+                 "--methods", "isam2,ekf"]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    for mode in ("relative", "landmarks"):
+        entry = summary["modes"][mode]
+        assert entry["vs_ekf"]["ekf"] == {"ate": 1.0, "pairwise": 1.0}
+        ratio = entry["clean"]["isam2"]["ate_rmse_m"] / entry["clean"]["ekf"]["ate_rmse_m"]
+        assert entry["vs_ekf"]["isam2"]["ate"] == pytest.approx(ratio)
+        growth = entry["outliers"]["isam2"]["ate_rmse_m"] / entry["clean"]["isam2"]["ate_rmse_m"] - 1
+        assert entry["outlier_ate_growth"]["isam2"] == pytest.approx(growth)
+        assert (out / f"{mode}-outliers" / "report.json").exists()
+    assert "## landmarks" in (out / "summary.md").read_text()

@@ -1,0 +1,52 @@
+"""link_evidence: the geometry of one linking measurement, against a known ref_T_odom."""
+
+from __future__ import annotations
+
+import math
+
+import gtsam
+import numpy as np
+import pytest
+
+from fleetloc.estimator.islands import link_evidence
+from fleetloc.factors import Range, RangeBearing, RelativePose
+
+REF_T_ODOM = gtsam.Pose2(2.0, -1.0, 0.6)  # the island's odometry frame in the reference frame
+A_REF = gtsam.Pose2(0.5, 0.3, -0.4)  # a linked robot, reference frame
+B_ODOM = gtsam.Pose2(1.0, 2.0, 1.1)  # the island robot, its own odometry frame
+B_REF = REF_T_ODOM.compose(B_ODOM)
+
+
+def _rel(a: gtsam.Pose2, b: gtsam.Pose2) -> RelativePose:
+    z = a.between(b)
+    return RelativePose(robot="a", stamp_ns=1, target="b", pose_xyt=(z.x(), z.y(), z.theta()),
+                        cov_3x3=((0.01, 0, 0), (0, 0.01, 0), (0, 0, 0.01)))
+
+
+def _rb(a: gtsam.Pose2, b: gtsam.Pose2) -> RangeBearing:
+    q = a.transformTo(np.array([b.x(), b.y()]))
+    return RangeBearing(robot="a", stamp_ns=1, target="b", range_m=float(np.hypot(*q)),
+                        bearing_rad=math.atan2(q[1], q[0]), sigma_range_m=0.1, sigma_bearing_rad=0.01)
+
+
+@pytest.mark.parametrize("observer_in_island", [False, True])
+def test_relative_pose_gives_ref_T_odom(observer_in_island):
+    if observer_in_island:  # the island robot observes the linked one
+        got = link_evidence(_rel(B_REF, A_REF), True, B_ODOM, A_REF)
+    else:
+        got = link_evidence(_rel(A_REF, B_REF), False, A_REF, B_ODOM)
+    assert got.equals(REF_T_ODOM, 1e-9)
+
+
+@pytest.mark.parametrize("observer_in_island", [False, True])
+def test_range_bearing_gives_one_point_in_both_frames(observer_in_island):
+    if observer_in_island:
+        p_ref, p_odom = link_evidence(_rb(B_REF, A_REF), True, B_ODOM, A_REF)
+    else:
+        p_ref, p_odom = link_evidence(_rb(A_REF, B_REF), False, A_REF, B_ODOM)
+    assert np.allclose(REF_T_ODOM.transformFrom(p_odom), p_ref, atol=1e-9)
+
+
+def test_range_only_places_no_point():
+    obs = Range(robot="a", stamp_ns=1, target="b", range_m=1.0, sigma_m=0.1)
+    assert link_evidence(obs, False, A_REF, B_ODOM) is None
