@@ -98,7 +98,10 @@ def run_replay(source: str, mode: str, methods: tuple[str, ...], report_dir: str
     if report_dir:
         from fleetloc.transports.report import write_report
 
-        extra = {"dataset_stats": getattr(data, "stats", {}), "eval_hz": eval_hz, "noise_model": noise,
+        graph_given = data.reference_robot or "none (the landmarks' frame is the reference)"
+        extra = {"start_poses_given": {"isam2": graph_given, "batch": graph_given, "isam2_known_starts": "all robots",
+                                       "ekf": "all robots", "deadreckoning": "all robots"},
+                 "dataset_stats": getattr(data, "stats", {}), "eval_hz": eval_hz, "noise_model": noise,
                  "outliers": {"fraction": outliers, "seed": seed, "injected": n_injected}}
         write_report(report_dir, data.source, mode, data.duration_s, results, data.truth, metrics, extra)
         print(f"report written to {report_dir}/report.md", file=sys.stderr)
