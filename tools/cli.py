@@ -165,7 +165,10 @@ def cmd_bench_batch(args: argparse.Namespace) -> int:
 def build_parser() -> argparse.ArgumentParser:
     from fleetloc.estimator.replay import DEFAULT_METHODS
 
-    p = argparse.ArgumentParser(prog="fleetloc", description=__doc__.split("\n\n")[0],
+    p = argparse.ArgumentParser(prog="fleetloc", description=(
+        "fleetloc fuses what robots observe of themselves and each other (odometry, ranges, bearings, "
+        "relative poses, landmarks) into one shared GTSAM pose graph solved incrementally with iSAM2, and "
+        "compares it with the classic baselines on the same data."),
                                 formatter_class=argparse.RawDescriptionHelpFormatter, epilog=EPILOG)
     p.add_argument("-v", "--verbose", action="store_true", help="log warnings about skipped rows etc.")
     sub = p.add_subparsers(dest="command", required=True)
