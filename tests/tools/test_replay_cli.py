@@ -60,3 +60,15 @@ def test_report_mrclam_summarises_both_modes(tmp_path):
         assert entry["outlier_ate_growth"]["isam2"] == pytest.approx(growth)
         assert (out / f"{mode}-outliers" / "report.json").exists()
     assert "## landmarks" in (out / "summary.md").read_text()
+
+
+def test_bench_replay_writes_the_documented_keys(tmp_path):
+    """Machine-readable output (what users' scripts read); speed itself is not asserted here."""
+    out = tmp_path / "bench.json"
+    assert main(["bench", "replay", "sample:mrclam6", "--mode", "relative", "--repeats", "1",
+                 "--json", str(out)]) == 0
+    bench = json.loads(out.read_text())
+    for key in ("realtime_factor", "overhead_vs_raw_gtsam", "fleetloc_wall_s", "raw_gtsam_wall_s"):
+        assert isinstance(bench[key], float) and math.isfinite(bench[key]) and bench[key] > 0, key
+    assert bench["isam2_updates"] > 100
+    assert bench["realtime_factor"] == pytest.approx(bench["duration_s"] / bench["fleetloc_wall_s"])
