@@ -16,10 +16,10 @@ import time
 import gtsam
 import numpy as np
 
-from fleetloc.estimator.shared_graph import GraphConfig, SharedGraph
+from fleetloc.estimator.batch import solve_batch
+from fleetloc.estimator.shared_graph import GraphConfig, SharedGraph, pose_after_node
 from fleetloc.estimator.types import PoseEstimate, Trajectory
 from fleetloc.factors import Observation
-from fleetloc.factors.odometry import adjoint_inverse
 
 
 class Isam2Method:
@@ -61,13 +61,9 @@ def solve_batch_trajectories(graph: SharedGraph, eval_stamps: np.ndarray, robots
     """LM over the graph's factors from its recorded initial guesses (or `start`); poses at the stamps."""
     t0 = time.perf_counter()
     factors = graph.factor_graph()
-    params = gtsam.LevenbergMarquardtParams()
-    params.setMaxIterations(max_iterations)
-    params.setRelativeErrorTol(1e-8)
-    params.setAbsoluteErrorTol(1e-8)
     initial = gtsam.Values(graph.initial if start is None else start)
-    optimizer = gtsam.LevenbergMarquardtOptimizer(factors, initial, params)
-    values = optimizer.optimize()
+    solved = solve_batch(factors, initial, max_iterations, relative_tol=1e-8, absolute_tol=1e-8)
+    values = solved.values
     solve_s = time.perf_counter() - t0
     try:
         marginals = gtsam.Marginals(factors, values)
@@ -85,17 +81,15 @@ def solve_batch_trajectories(graph: SharedGraph, eval_stamps: np.ndarray, robots
             if i is None or not values.exists(track.node_keys[i]):
                 continue
             key = track.node_keys[i]
-            delta, dcov = track.integrate(track.node_stamps[i], int(t))
-            pose = values.atPose2(key).compose(gtsam.Pose2(*delta))
+            if marginals is not None and key not in cov_cache:
+                cov_cache[key] = marginals.marginalCovariance(key)
+            pose, cov = pose_after_node(track, i, int(t), values.atPose2(key), cov_cache.get(key))
             stamps.append(int(t))
             rows.append((pose.x(), pose.y(), pose.theta()))
-            if marginals is not None:
-                if key not in cov_cache:
-                    cov_cache[key] = marginals.marginalCovariance(key)
-                adj = adjoint_inverse(*delta)
-                covs.append(adj @ cov_cache[key] @ adj.T + dcov)
+            if cov is not None:
+                covs.append(cov)
         trajs[robot] = Trajectory(np.array(stamps, dtype=np.int64), np.array(rows).reshape(-1, 3),
                                   np.array(covs) if marginals is not None and covs else None)
-    info = {"initial_error": factors.error(initial), "final_error": factors.error(values),
-            "iterations": optimizer.iterations(), "solve_s": solve_s, "factors": factors.size()}
+    info = {"initial_error": solved.initial_error, "final_error": solved.final_error,
+            "iterations": solved.iterations, "solve_s": solve_s, "factors": factors.size()}
     return trajs, info

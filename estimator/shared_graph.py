@@ -193,14 +193,12 @@ class SharedGraph:
             node = latest[2]
         else:
             node = self._value(key)
-        delta, dcov = track.integrate(track.node_stamps[i], stamp_ns)
-        pose = node.compose(_pose(delta))
-        cov = None
+        node_cov = None
         if with_cov and linked and key not in self._fresh:
-            adj = adjoint_inverse(*delta)
             if self.recorder is not None:
                 self.recorder.append(("cov", key))
-            cov = adj @ self.isam.marginalCovariance(key) @ adj.T + dcov
+            node_cov = self.isam.marginalCovariance(key)
+        pose, cov = pose_after_node(track, i, stamp_ns, node, node_cov)
         return PoseEstimate(stamp_ns, _xyt(pose), cov, linked)
 
     def ref_T_odom(self, robot: str) -> tuple[Xyt, np.ndarray | None] | None:
@@ -435,6 +433,18 @@ class SharedGraph:
         self.stats["islands_merged"] += 1
         for obs in island.held:
             self._measurement(obs, self._robots_of(obs), replayed=True)
+
+
+def pose_after_node(track: Track, i: int, stamp_ns: int, node: gtsam.Pose2,
+                    node_cov: np.ndarray | None) -> tuple[gtsam.Pose2, np.ndarray | None]:
+    """Node i of `track` (pose `node`, covariance `node_cov`) composed with the odometry from its stamp
+    to stamp_ns: T = T_i D, covariance Ad(D^-1) P_i Ad(D^-1)^T + S_D (None without node_cov)."""
+    delta, dcov = track.integrate(track.node_stamps[i], stamp_ns)
+    pose = node.compose(_pose(delta))
+    if node_cov is None:
+        return pose, None
+    adj = adjoint_inverse(*delta)
+    return pose, adj @ node_cov @ adj.T + dcov
 
 
 def _insert(values: gtsam.Values, key: int, v) -> None:
