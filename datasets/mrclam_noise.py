@@ -138,10 +138,6 @@ class NoiseParams:
                        per_observer=tuple((o, k, scaled(m, k)) for o, k, m in self.per_observer),
                        inflation=())
 
-    def scale(self, robot: str) -> tuple[float, float]:
-        """(forward, turn) calibration factors to multiply the commanded (v, w) by (1, 1 if unknown)."""
-        return self.calibration(robot)[:2]
-
     def calibration(self, robot: str) -> tuple[float, float, float]:
         """(forward, turn, turn_bias_radps): calibrated twist = (forward v, turn w + bias) while moving."""
         for name, forward, turn, bias in self.odom_scale:

@@ -220,11 +220,6 @@ class SharedGraph:
                 graph.add(fs.at(i))
         return graph
 
-    def node_stamps(self, robot: str) -> list[tuple[int, int]]:
-        """(stamp_ns, key) of every node of a robot, in time order."""
-        track = self.tracks[robot]
-        return list(zip(track.node_stamps, track.node_keys))
-
     # ------------------------------------------------------------------ FactorContext
     def pose_key(self, robot: str, stamp_ns: int) -> int:
         return self._ensure_node(robot, stamp_ns)

@@ -92,12 +92,6 @@ class Track:
             t = stop
         return chain(pieces)
 
-    def prune_before(self, t_ns: int) -> None:
-        """Forget intervals that end before t_ns (bounded memory for long missions)."""
-        k = bisect.bisect_left(self.ends, t_ns)
-        if k > 0:
-            del self.starts[:k], self.ends[:k], self.rates[:k], self.cov_rates[:k]
-
     # -- nodes ----------------------------------------------------------------------------------
     def node_at(self, t_ns: int) -> int | None:
         i = bisect.bisect_left(self.node_stamps, t_ns)
