@@ -301,12 +301,12 @@ def load_mrclam(path_or_sample: str | Path, mode: str, noise: NoiseParams | None
             cov = diag(max(sx, MIN_LANDMARK_SIGMA_M), max(sy, MIN_LANDMARK_SIGMA_M))
             add(LandmarkPosition, MAP_SENDER, start_ns, landmark=lid, xy_m=(x, y), cov_2x2=cov)
     for name, r in raw.robots.items():
-        intervals = odometry_intervals(r.odom_ns, r.odom_vw, round(max_odom_interval_s * NS))
+        # the identified calibration (mrclam_noise), the same for every method, applied row by row before
+        # merging: equal raw rows stay equal, so the merge is the same
+        vw = calibrate_twist(r.odom_vw, noise.calibration(name))
         counts["odometry_rows"] += len(r.odom_ns)
-        calib = noise.calibration(name)  # identified calibration (mrclam_noise), the same for every method
-        for a, b, v, w in intervals:
-            (v_cal, w_cal), = calibrate_twist(np.array([[v, w]]), calib)
-            add(Odometry, name, b, start_ns=a, twist=(float(v_cal), 0.0, float(w_cal)), twist_psd_3x3=psd)
+        for a, b, v, w in odometry_intervals(r.odom_ns, vw, round(max_odom_interval_s * NS)):
+            add(Odometry, name, b, start_ns=a, twist=(v, 0.0, w), twist_psd_3x3=psd)
         for t, (barcode, rng, brg) in zip(r.meas_ns.tolist(), r.meas):
             subject = raw.barcode_to_subject.get(int(barcode))
             if subject is None or barcode != int(barcode):
