@@ -84,3 +84,57 @@ class Estimator(Protocol):
 
     def finish(self) -> None:
         """Called once after the last observation (a batch method solves here)."""
+
+
+def _mat3(m) -> tuple[tuple[float, float, float], ...] | None:
+    return None if m is None else tuple(tuple(float(v) for v in row) for row in np.asarray(m, float).reshape(3, 3))
+
+
+@dataclass(frozen=True)
+class RobotEstimate:
+    """One robot's state as the shared graph knows it: what the server publishes and logs.
+
+    xyt:              pose (x [m], y [m], theta [rad]) in the reference frame (the robot's own odometry
+                      frame while `linked` is False)
+    cov_3x3:          its covariance in GTSAM Pose2 tangent coordinates (body x, y, theta), or None
+    ref_T_odom_xyt:   the robot's odometry frame in the reference frame (None until linked)
+    ref_T_odom_cov_3x3: covariance of ref_T_odom, or None
+    linked:           the robot's frame is tied to the reference robot's by some measurement
+    stale:            the robot's liveliness token vanished (no fresh data; the estimate is its last)
+    n_obs:            observations from this robot applied so far
+    """
+
+    robot: str
+    stamp_ns: int
+    xyt: tuple[float, float, float]
+    cov_3x3: tuple[tuple[float, float, float], ...] | None = None
+    ref_T_odom_xyt: tuple[float, float, float] | None = None
+    ref_T_odom_cov_3x3: tuple[tuple[float, float, float], ...] | None = None
+    linked: bool = False
+    stale: bool = False
+    n_obs: int = 0
+
+    @classmethod
+    def build(cls, robot: str, stamp_ns: int, xyt, cov=None, ref_T_odom=None, ref_T_odom_cov=None,
+              linked: bool = False, stale: bool = False, n_obs: int = 0) -> "RobotEstimate":
+        """Construct from numpy arrays (converted to plain tuples so the message stays immutable)."""
+        return cls(robot=robot, stamp_ns=int(stamp_ns), xyt=tuple(float(v) for v in xyt), cov_3x3=_mat3(cov),
+                   ref_T_odom_xyt=None if ref_T_odom is None else tuple(float(v) for v in ref_T_odom),
+                   ref_T_odom_cov_3x3=_mat3(ref_T_odom_cov), linked=bool(linked), stale=bool(stale),
+                   n_obs=int(n_obs))
+
+    def to_dict(self) -> dict:
+        """Plain JSON-able dict (the wire and log form, with `kind: "estimate"`)."""
+        return {"kind": "estimate", "schema_version": 1, "robot": self.robot, "stamp_ns": self.stamp_ns,
+                "xyt": list(self.xyt), "cov_3x3": None if self.cov_3x3 is None else [list(r) for r in self.cov_3x3],
+                "ref_T_odom_xyt": None if self.ref_T_odom_xyt is None else list(self.ref_T_odom_xyt),
+                "ref_T_odom_cov_3x3": (None if self.ref_T_odom_cov_3x3 is None
+                                       else [list(r) for r in self.ref_T_odom_cov_3x3]),
+                "linked": self.linked, "stale": self.stale, "n_obs": self.n_obs}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "RobotEstimate":
+        """Inverse of `to_dict` (raises KeyError/TypeError/ValueError on a malformed dict)."""
+        return cls.build(d["robot"], d["stamp_ns"], d["xyt"], d.get("cov_3x3"), d.get("ref_T_odom_xyt"),
+                         d.get("ref_T_odom_cov_3x3"), d.get("linked", False), d.get("stale", False),
+                         d.get("n_obs", 0))

@@ -1,0 +1,1 @@
+"""Scenario definitions with ground truth for the seed front-ends (DMLS, homography, stereo)."""

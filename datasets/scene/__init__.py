@@ -1,0 +1,1 @@
+"""The scene simulator and renderer shared by the seed scenarios: world, camera, lidar, costmap."""
