@@ -1,0 +1,180 @@
+"""FusionCore: the server's estimator side, identical for live serving, log replay and crash recovery.
+
+A live server, `fleetloc replay LOG.mcap` and a restarted server all drive this class through the
+same three calls, in the order the write-ahead log holds them:
+
+    admit(obs, now_ns)  -> "accept" | "duplicate" | Refusal   (pure check, no state change)
+    accept(obs)         -> into the bounded reorder buffer (after the log write)
+    step(watermark_ns)  -> release every buffered observation with stamp <= watermark (stamp order),
+                           apply them to the SharedGraph, one iSAM2 update; the watermark is logged,
+                           so a replay releases and updates at exactly the same points as live did and
+                           reproduces its estimates bit for bit.
+
+Refused: stamps further than `max_future_s` ahead of the server clock (live only: a log replay was
+already admitted), stamps older than the graph's window, and a full reorder buffer. Duplicates (same
+robot, boot_id, seq) are idempotent: not applied twice, not refused (robots resend unacknowledged
+observations after a server restart).
+"""
+
+from __future__ import annotations
+
+import heapq
+import math
+from collections import Counter
+from dataclasses import dataclass
+from typing import Literal
+
+from fleetloc.estimator.shared_graph import GraphConfig, SharedGraph
+from fleetloc.estimator.types import RobotEstimate
+from fleetloc.factors import Observation
+from fleetloc.factors.base import TargetedObservation
+
+
+@dataclass(frozen=True)
+class Refusal:
+    """Why an observation (or a payload that never became one) was refused."""
+
+    robot: str
+    reason: str
+    kind: str | None = None
+    boot_id: str | None = None
+    seq: int | None = None
+
+    def to_dict(self) -> dict:
+        return {"robot": self.robot, "reason": self.reason, "kind": self.kind, "boot_id": self.boot_id,
+                "seq": self.seq}
+
+
+Admission = Literal["accept", "duplicate"] | Refusal
+
+
+class SeqWindow:
+    """Which seqs of one (robot, boot_id) were seen, in bounded memory.
+
+    Everything at or below `floor` counts as seen; above it an explicit set, folded into the floor
+    once it holds more than `limit` entries (a seq older than the fold is then treated as seen,
+    which only matters for a resend older than `limit` messages: still idempotent)."""
+
+    def __init__(self, limit: int = 4096) -> None:
+        self.floor = -1
+        self.above: set[int] = set()
+        self.limit = limit
+
+    def __contains__(self, seq: int) -> bool:
+        return seq <= self.floor or seq in self.above
+
+    def add(self, seq: int) -> None:
+        self.above.add(seq)
+        while self.floor + 1 in self.above:
+            self.floor += 1
+            self.above.discard(self.floor)
+        if len(self.above) > self.limit:
+            cut = sorted(self.above)[len(self.above) - self.limit // 2]
+            self.above = {s for s in self.above if s > cut}
+            self.floor = cut
+
+
+class FusionCore:
+    """Admission, reorder buffer and the SharedGraph behind the server (see the module docstring).
+
+    reorder_s:    the watermark trails the newest stamp by this much (data time)
+    max_future_s: live admission refuses stamps further ahead of the server clock than this
+    max_buffered: reorder-buffer bound (observations); beyond it new observations are refused
+    """
+
+    def __init__(self, config: GraphConfig, *, reorder_s: float = 0.05, max_future_s: float = 5.0,
+                 max_buffered: int = 200_000) -> None:
+        self.config = config
+        self.graph = SharedGraph(config)
+        self.reorder_ns = int(reorder_s * 1e9)
+        self.max_future_ns = math.inf if math.isinf(max_future_s) else int(max_future_s * 1e9)
+        self.max_buffered = max_buffered
+        lag = getattr(config, "lag_s", None)
+        self.window_ns = int(min(config.window_s, lag or math.inf) * 1e9)
+        self._heap: list[tuple[int, int, Observation]] = []
+        self._order = 0
+        self._seen: dict[tuple[str, str], SeqWindow] = {}
+        self.newest_ns: int | None = None
+        self.watermark_ns: int | None = None
+        self.counts: Counter[str] = Counter()
+        self.n_obs: Counter[str] = Counter()
+        self._changed: set[str] = set()
+        self.robots: set[str] = set()
+
+    # ------------------------------------------------------------------ the three calls
+    def admit(self, obs: Observation, now_ns: int | None = None) -> Admission:
+        """Check an observation without changing any state. `now_ns` None: no future check (replay)."""
+        window = self._seen.get((obs.robot, obs.boot_id))
+        if window is not None and obs.seq in window:
+            return "duplicate"
+        if now_ns is not None and obs.stamp_ns > now_ns + self.max_future_ns:
+            return self._refusal(obs, f"stamp_ns {obs.stamp_ns} is {(obs.stamp_ns - now_ns) / 1e9:.1f} s ahead of "
+                                      f"the server clock (limit {self.max_future_ns / 1e9:g} s)")
+        if self.newest_ns is not None and obs.stamp_ns < self.newest_ns - self.window_ns:
+            return self._refusal(obs, f"stamp_ns {obs.stamp_ns} is {(self.newest_ns - obs.stamp_ns) / 1e9:.1f} s "
+                                      f"before the newest data: outside the {self.window_ns / 1e9:g} s window")
+        if len(self._heap) >= self.max_buffered:
+            return self._refusal(obs, f"reorder buffer full ({self.max_buffered} observations)")
+        return "accept"
+
+    def accept(self, obs: Observation) -> None:
+        """Take an admitted observation into the reorder buffer (call after it is logged)."""
+        self._seen.setdefault((obs.robot, obs.boot_id), SeqWindow()).add(obs.seq)
+        heapq.heappush(self._heap, (obs.stamp_ns, self._order, obs))
+        self._order += 1
+        self.newest_ns = obs.stamp_ns if self.newest_ns is None else max(self.newest_ns, obs.stamp_ns)
+        self.counts["accepted"] += 1
+
+    def proposed_watermark(self, *, drain: bool = False) -> int | None:
+        """The watermark a live server would step to now (everything when `drain`), None if nothing new."""
+        if not self._heap or self.newest_ns is None:
+            return None
+        w = self.newest_ns if drain else self.newest_ns - self.reorder_ns
+        if self._heap[0][0] > w:
+            return None
+        return w
+
+    def step(self, watermark_ns: int) -> set[str]:
+        """Apply every buffered observation with stamp <= watermark, one iSAM2 update.
+
+        Returns the robots whose estimate may have changed."""
+        self.watermark_ns = watermark_ns if self.watermark_ns is None else max(self.watermark_ns, watermark_ns)
+        while self._heap and self._heap[0][0] <= watermark_ns:
+            _, _, obs = heapq.heappop(self._heap)
+            self.graph.process(obs)
+            self.n_obs[obs.robot] += 1
+            if obs.robot in self.graph.tracks or isinstance(obs, TargetedObservation):
+                self._changed.add(obs.robot)
+            if isinstance(obs, TargetedObservation) and obs.target_kind == "robot":
+                self._changed.add(obs.target)
+        self.graph.flush()
+        changed, self._changed = self._changed, set()
+        self.robots |= {r for r in changed if r in self.graph.tracks}
+        self.counts["steps"] += 1
+        return {r for r in changed if r in self.graph.tracks}
+
+    # ------------------------------------------------------------------ reading
+    @property
+    def buffered(self) -> int:
+        return len(self._heap)
+
+    def estimate(self, robot: str, *, with_cov: bool = True, with_frame: bool = False,
+                 stale: bool = False) -> RobotEstimate | None:
+        """The robot's newest pose (at the end of its odometry) as a RobotEstimate message."""
+        track = self.graph.tracks.get(robot)
+        if track is None or not track.node_keys:
+            return None
+        stamp = track.covered_until_ns or track.node_stamps[-1]
+        est = self.graph.estimate(robot, stamp, with_cov=with_cov)
+        if est is None:
+            return None
+        frame, frame_cov = (None, None)
+        if with_frame and est.linked:
+            got = self.graph.ref_T_odom(robot)
+            if got is not None:
+                frame, frame_cov = got
+        return RobotEstimate.build(robot, est.stamp_ns, est.xyt, est.cov, frame, frame_cov, est.linked, stale,
+                                   self.n_obs[robot])
+
+    def _refusal(self, obs: Observation, reason: str) -> Refusal:
+        return Refusal(obs.robot, reason, obs.KIND, obs.boot_id, obs.seq)

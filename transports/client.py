@@ -1,0 +1,190 @@
+"""RobotClient: what a robot process links to publish its observations and receive estimates.
+
+    with RobotClient("lab", "r1", connect=("tcp/127.0.0.1:7447",)) as c:
+        c.publish(Odometry(robot="r1", stamp_ns=..., start_ns=..., twist=..., twist_psd_3x3=...))
+        c.estimates["r1"]          # the latest RobotEstimate the server published for r1
+
+Delivery: observations go out RELIABLE with congestion control BLOCK (DESIGN.md section 8: DROP lost
+most of a burst). Each gets this boot's `boot_id` and the next `seq`; it stays in an outbox until the
+server acknowledges it (the ack says "logged up to seq"), and the outbox is published again whenever
+the server's liveliness token (re)appears, so a server killed and restarted loses nothing that a
+robot sent (duplicates are idempotent on the server). A robot started before its router retries
+opening the session for `open_retry_s`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import threading
+import time
+import uuid
+from collections import OrderedDict, deque
+from collections.abc import Callable
+
+import zenoh
+
+from fleetloc.estimator.types import RobotEstimate
+from fleetloc.factors import Observation, codec
+from fleetloc.factors.base import check_id
+from fleetloc.factors.errors import ValidationError
+from fleetloc.transports.zenoh_keys import RESERVED_IDS, FleetKeys
+from fleetloc.transports.zenoh_session import DEFAULT_ENDPOINT, SessionOptions, TransportError, open_session
+
+log = logging.getLogger(__name__)
+
+
+class RobotClient:
+    """One robot's connection to the fleet (see the module docstring).
+
+    estimates_of: "self" (default) receives this robot's estimate, "all" every robot's, None none
+    on_estimate:  called (from a Zenoh thread: keep it short) with each RobotEstimate received
+    """
+
+    def __init__(self, fleet: str, robot: str, *, connect: tuple[str, ...] = (DEFAULT_ENDPOINT,),
+                 session: SessionOptions | None = None, boot_id: str | None = None, open_retry_s: float = 30.0,
+                 estimates_of: str | None = "self", on_estimate: Callable[[RobotEstimate], None] | None = None,
+                 outbox_limit: int = 1_000_000) -> None:
+        check_id("robot", robot)
+        if robot in RESERVED_IDS:
+            raise ValidationError("robot", robot, f"reserved by the server ({', '.join(sorted(RESERVED_IDS))})")
+        self.keys = FleetKeys(fleet)
+        self.robot = robot
+        self.boot_id = boot_id or uuid.uuid4().hex[:16]
+        self.session = open_session(session or SessionOptions(mode="client", connect=connect), retry_s=open_retry_s)
+        self.estimates: dict[str, RobotEstimate] = {}
+        self.rejections: deque[dict] = deque(maxlen=1000)
+        self.acked_seq = -1
+        self.resends = 0
+        self._on_estimate = on_estimate
+        self._seq = 0
+        self._lock = threading.Lock()
+        self._outbox: OrderedDict[int, tuple[str, bytes]] = OrderedDict()
+        self._outbox_limit = outbox_limit
+        self._pubs: dict[str, zenoh.Publisher] = {}
+        s, k = self.session, self.keys
+        self._entities = [
+            s.liveliness().declare_token(k.alive(robot)),
+            s.declare_subscriber(k.ack(robot), self._on_ack),
+            s.declare_subscriber(k.rejected(robot), self._on_rejected),
+            s.liveliness().declare_subscriber(k.server_alive, self._on_server_alive),
+        ]
+        if estimates_of is not None:
+            key = k.all_estimates if estimates_of == "all" else k.estimate(robot)
+            self._entities.append(s.declare_subscriber(key, self._on_estimate_sample))
+
+    # ------------------------------------------------------------------ publishing
+    def publish(self, obs: Observation) -> Observation:
+        """Publish one observation of this robot; returns it with this boot's boot_id and seq."""
+        if obs.robot != self.robot:
+            raise ValidationError("robot", obs.robot, f"this client publishes for {self.robot!r} only")
+        with self._lock:
+            obs = dataclasses.replace(obs, boot_id=self.boot_id, seq=self._seq)
+            self._seq += 1
+            key = self.keys.obs(self.robot, obs.KIND)
+            payload = codec.encode(obs)
+            if len(self._outbox) >= self._outbox_limit:
+                raise TransportError(f"{self.robot}: {len(self._outbox)} observations unacknowledged "
+                                     f"(limit {self._outbox_limit}): is the server running?")
+            self._outbox[obs.seq] = (key, payload)
+            self._publisher(key).put(payload)
+        return obs
+
+    def publish_truth(self, stamp_ns: int, xyt) -> None:
+        """Ground truth (simulators only): logged by the server for scoring, never fused."""
+        self._publisher(self.keys.truth(self.robot)).put(
+            json.dumps({"robot": self.robot, "stamp_ns": int(stamp_ns), "xyt": [float(v) for v in xyt]}))
+
+    def _publisher(self, key: str) -> zenoh.Publisher:
+        pub = self._pubs.get(key)
+        if pub is None:
+            pub = self._pubs[key] = self.session.declare_publisher(
+                key, congestion_control=zenoh.CongestionControl.BLOCK, reliability=zenoh.Reliability.RELIABLE)
+        return pub
+
+    @property
+    def unacked(self) -> int:
+        return len(self._outbox)
+
+    def resend_unacked(self) -> int:
+        """Publish every unacknowledged observation again (idempotent on the server)."""
+        with self._lock:
+            pending = list(self._outbox.values())
+            for key, payload in pending:
+                self._publisher(key).put(payload)
+            self.resends += len(pending)
+        return len(pending)
+
+    def wait_acked(self, timeout_s: float = 10.0, resend_every_s: float = 2.0) -> bool:
+        """Block until the server has logged everything published (resending now and then)."""
+        deadline = time.monotonic() + timeout_s
+        next_resend = time.monotonic() + resend_every_s
+        while self._outbox:
+            now = time.monotonic()
+            if now >= deadline:
+                return False
+            if now >= next_resend:
+                self.resend_unacked()
+                next_resend = now + resend_every_s
+            time.sleep(0.01)
+        return True
+
+    # ------------------------------------------------------------------ queries
+    def snapshot(self, robot: str | None = None, timeout_s: float = 2.0) -> dict[str, RobotEstimate]:
+        """Ask the server for its latest estimates (all robots, or one)."""
+        out: dict[str, RobotEstimate] = {}
+        for reply in self.session.get(self.keys.snapshot_of(robot), timeout=timeout_s):
+            if reply.ok is None:
+                continue
+            for d in json.loads(reply.ok.payload.to_bytes())["estimates"]:
+                est = RobotEstimate.from_dict(d)
+                out[est.robot] = est
+        return out
+
+    # ------------------------------------------------------------------ callbacks
+    def _on_ack(self, sample: zenoh.Sample) -> None:
+        try:
+            d = json.loads(sample.payload.to_bytes())
+            if d.get("boot_id") != self.boot_id:
+                return
+            seq = int(d["seq"])
+            with self._lock:
+                self.acked_seq = max(self.acked_seq, seq)
+                while self._outbox and next(iter(self._outbox)) <= seq:
+                    self._outbox.popitem(last=False)
+        except Exception:  # noqa: BLE001 - Zenoh swallows callback errors; log instead
+            log.exception("bad ack")
+
+    def _on_rejected(self, sample: zenoh.Sample) -> None:
+        try:
+            self.rejections.append(json.loads(sample.payload.to_bytes()))
+        except Exception:  # noqa: BLE001
+            log.exception("bad rejection message")
+
+    def _on_server_alive(self, sample: zenoh.Sample) -> None:
+        if sample.kind == zenoh.SampleKind.PUT and self._outbox:
+            threading.Thread(target=self.resend_unacked, daemon=True).start()
+
+    def _on_estimate_sample(self, sample: zenoh.Sample) -> None:
+        try:
+            est = RobotEstimate.from_dict(json.loads(sample.payload.to_bytes()))
+            self.estimates[est.robot] = est
+            if self._on_estimate is not None:
+                self._on_estimate(est)
+        except Exception:  # noqa: BLE001
+            log.exception("bad estimate message")
+
+    def close(self) -> None:
+        for e in reversed(self._entities):
+            try:
+                e.undeclare()
+            except Exception:  # noqa: BLE001 - already closed
+                pass
+        self.session.close()
+
+    def __enter__(self) -> "RobotClient":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

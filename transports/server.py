@@ -1,0 +1,325 @@
+"""FleetServer: Zenoh in, write-ahead log, FusionCore, estimates out (DESIGN.md sections 3-4).
+
+Threads: Zenoh callbacks only enqueue (they run concurrently and Zenoh swallows their exceptions);
+one worker thread owns the FusionCore (and so gtsam) and does, in this order for each payload:
+
+    decode + validate (codec)  -> key/payload consistency -> FusionCore.admit
+    refused:   put the reason on fleetloc/<fleet>/<robot>/rejected, count it
+    accepted:  write to the MCAP log (flushed) -> FusionCore.accept -> acknowledge (ack topic)
+
+Every `1/rate_hz` seconds it steps the core to the watermark (logged first, so a replay of the log
+steps at the same points), publishes the estimates that changed and answers snapshot queries from
+the latest published ones. On start it rebuilds its state from the log directory (recovery after a
+crash: what was acknowledged was logged before the ack).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import queue
+import threading
+import time
+from collections import Counter
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import zenoh
+
+from fleetloc.estimator.fusion import FusionCore, Refusal
+from fleetloc.estimator.shared_graph import GraphConfig
+from fleetloc.estimator.types import RobotEstimate
+from fleetloc.factors import codec
+from fleetloc.factors.base import ROBOT_ID_RE
+from fleetloc.factors.errors import FleetlocError
+from fleetloc.transports.wal import CONTROL_TOPIC, open_wal, replay_wal
+from fleetloc.transports.zenoh_keys import RESERVED_IDS, FleetKeys
+from fleetloc.transports.zenoh_session import DEFAULT_ENDPOINT, SessionOptions, open_session
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class ServerOptions:
+    """Everything `fleetloc serve` configures. Times in seconds.
+
+    rate_hz:       step + publish cadence of the estimates
+    reorder_s:     the reorder buffer holds observations this long (data time) before applying them
+    idle_drain_s:  with no new data for this long (wall time) the buffer is applied completely
+    max_future_s:  observations stamped further ahead of the server clock are refused
+    frame_every_s: ref_T_odom (and its marginal) is recomputed at most this often per robot
+    log_dir:       write-ahead log directory (None: no log, no recovery)
+    """
+
+    fleet: str = "default"
+    session: SessionOptions = SessionOptions(listen=(DEFAULT_ENDPOINT,))
+    graph: GraphConfig = GraphConfig()
+    rate_hz: float = 20.0
+    reorder_s: float = 0.05
+    idle_drain_s: float = 0.5
+    max_future_s: float = 5.0
+    frame_every_s: float = 1.0
+    log_dir: str | None = "fleetloc-log"
+    log_max_bytes: int = 64 * 1024 * 1024
+    log_max_age_s: float = 3600.0
+    log_estimates_hz: float = 5.0
+    queue_size: int = 100_000
+
+
+@dataclass
+class ServerStats:
+    counts: Counter = field(default_factory=Counter)
+    reasons: Counter = field(default_factory=Counter)
+
+
+class FleetServer:
+    """The live service. `start()`, then `stop()` (or use as a context manager)."""
+
+    def __init__(self, options: ServerOptions, *, on_estimate: Callable[[RobotEstimate], None] | None = None,
+                 rerun=None) -> None:
+        self.options = options
+        self.keys = FleetKeys(options.fleet)
+        self.core = FusionCore(options.graph, reorder_s=options.reorder_s, max_future_s=options.max_future_s)
+        self.stats = ServerStats()
+        self.latest: dict[str, RobotEstimate] = {}  # swapped whole by the worker, read by the queryable
+        self.stale: set[str] = set()
+        self._on_estimate = on_estimate
+        self._rerun = rerun
+        self._queue: queue.Queue = queue.Queue(maxsize=options.queue_size)
+        self._stop = threading.Event()
+        self._worker: threading.Thread | None = None
+        self._session: zenoh.Session | None = None
+        self._entities: list = []
+        self._pubs: dict[str, zenoh.Publisher] = {}
+        self._acks: dict[tuple[str, str], int] = {}
+        self._frame_at: dict[str, float] = {}
+        self._logged_at: dict[str, float] = {}
+        self._last_data_wall = time.monotonic()
+        self.wal = None
+        self.recovered = 0
+
+    # ------------------------------------------------------------------ lifecycle
+    def start(self) -> "FleetServer":
+        o = self.options
+        if o.log_dir:
+            self.recovered = replay_wal(o.log_dir, self.core)
+            self.wal = open_wal(o.log_dir, o.fleet, max_bytes=o.log_max_bytes, max_age_s=o.log_max_age_s)
+            if self.recovered:
+                log.warning("recovered %d observations from %s", self.recovered, o.log_dir)
+                self._publish_all(refresh_frames=True, publish=False)
+        self._session = s = open_session(o.session)
+        k = self.keys
+        self._entities = [
+            s.declare_subscriber(k.all_obs, self._on_obs_sample),
+            s.declare_subscriber(k.all_truth, self._on_truth_sample),
+            s.declare_queryable(k.snapshot, self._on_query),
+            s.liveliness().declare_subscriber(k.all_alive, self._on_alive_sample, history=True),
+            s.liveliness().declare_token(k.server_alive),
+        ]
+        self._worker = threading.Thread(target=self._run, name="fleetloc-server", daemon=True)
+        self._worker.start()
+        return self
+
+    def stop(self) -> None:
+        """Apply what is buffered, publish, close the log and the session."""
+        self._stop.set()
+        if self._worker is not None:
+            self._worker.join(timeout=30)
+        for e in reversed(self._entities):
+            try:
+                e.undeclare()
+            except Exception:  # already gone with the session
+                pass
+        if self._session is not None:
+            self._session.close()
+        if self.wal is not None:
+            self.wal.close()
+
+    def __enter__(self) -> "FleetServer":
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+    def wait_idle(self, timeout_s: float = 10.0) -> bool:
+        """Block until the inbound queue and the reorder buffer are empty (tests, the demo)."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if self._queue.empty() and self.core.buffered == 0 and not self._busy:
+                return True
+            time.sleep(0.02)
+        return False
+
+    _busy = False
+
+    # ------------------------------------------------------------------ Zenoh callbacks: enqueue only
+    def _on_obs_sample(self, sample: zenoh.Sample) -> None:
+        try:
+            self._queue.put(("obs", str(sample.key_expr), sample.payload.to_bytes()))
+        except Exception:  # noqa: BLE001 - Zenoh would swallow it; count instead
+            self.stats.counts["callback_errors"] += 1
+
+    def _on_truth_sample(self, sample: zenoh.Sample) -> None:
+        try:
+            self._queue.put(("truth", str(sample.key_expr), sample.payload.to_bytes()))
+        except Exception:  # noqa: BLE001
+            self.stats.counts["callback_errors"] += 1
+
+    def _on_alive_sample(self, sample: zenoh.Sample) -> None:
+        try:
+            self._queue.put(("alive", str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT))
+        except Exception:  # noqa: BLE001
+            self.stats.counts["callback_errors"] += 1
+
+    def _on_query(self, query: zenoh.Query) -> None:
+        try:
+            wanted = str(query.key_expr).rsplit("/", 1)[-1]
+            latest = self.latest
+            items = [e.to_dict() for r, e in sorted(latest.items()) if wanted in ("all", "**", "*", r)]
+            query.reply(self.keys.snapshot_of(None if wanted in ("**", "*") else wanted),
+                        json.dumps({"fleet": self.options.fleet, "estimates": items}))
+        except Exception:  # noqa: BLE001
+            self.stats.counts["callback_errors"] += 1
+
+    # ------------------------------------------------------------------ the worker
+    def _run(self) -> None:
+        period = 1.0 / self.options.rate_hz
+        next_step = time.monotonic() + period
+        while True:
+            stopping = self._stop.is_set()
+            try:
+                item = self._queue.get(timeout=max(0.0, next_step - time.monotonic()) if not stopping else 0.05)
+                self._busy = True
+                self._handle(item)
+                for _ in range(2000):  # drain what is there without waiting
+                    self._handle(self._queue.get_nowait())
+            except queue.Empty:
+                pass
+            if time.monotonic() >= next_step or stopping:
+                self._tick(drain=stopping)
+                next_step = time.monotonic() + period
+            self._busy = False
+            if stopping and self._queue.empty():
+                return
+
+    def _handle(self, item: tuple) -> None:
+        try:
+            what, key, payload = item
+            if what == "obs":
+                self._handle_obs(key, payload)
+            elif what == "alive":
+                self._handle_alive(key, payload)
+            elif what == "truth" and self.wal is not None:
+                self.wal.write_json(key, json.loads(payload))
+        except FleetlocError as exc:
+            self.stats.counts["errors"] += 1
+            log.error("%s", exc)
+        except Exception:  # noqa: BLE001 - the server keeps running; the count shows it
+            self.stats.counts["internal_errors"] += 1
+            log.exception("internal error handling %s", item[:2])
+
+    def _handle_obs(self, key: str, payload: bytes) -> None:
+        key_robot = self.keys.robot_of(key) or "_unknown"
+        self.stats.counts["received"] += 1
+        try:
+            obs = codec.decode(payload)
+        except FleetlocError as exc:
+            return self._refuse(Refusal(key_robot, str(exc), self.keys.kind_of(key)))
+        except Exception as exc:  # noqa: BLE001 - a decoder bug must not stop the server
+            return self._refuse(Refusal(key_robot, f"undecodable payload ({type(exc).__name__}: {exc})"))
+        if obs.robot != key_robot:
+            return self._refuse(Refusal(key_robot, f"robot {obs.robot!r} in the payload does not match the key's "
+                                                   f"{key_robot!r}", obs.KIND, obs.boot_id, obs.seq))
+        if obs.KIND != self.keys.kind_of(key):
+            return self._refuse(Refusal(key_robot, f"kind {obs.KIND!r} does not match the key {key!r}", obs.KIND,
+                                        obs.boot_id, obs.seq))
+        if obs.robot in RESERVED_IDS:
+            return self._refuse(Refusal(key_robot, f"robot id {obs.robot!r} is reserved", obs.KIND))
+        verdict = self.core.admit(obs, time.time_ns())
+        if isinstance(verdict, Refusal):
+            return self._refuse(verdict)
+        if verdict == "accept":
+            if self.wal is not None:
+                self.wal.write_observation(obs)
+            self.core.accept(obs)
+            self._last_data_wall = time.monotonic()
+        else:
+            self.stats.counts["duplicate"] += 1
+        ack_key = (obs.robot, obs.boot_id)
+        self._acks[ack_key] = max(self._acks.get(ack_key, -1), obs.seq)
+
+    def _refuse(self, refusal: Refusal) -> None:
+        self.stats.counts["rejected"] += 1
+        self.stats.reasons[refusal.reason.split(":")[0][:60]] += 1
+        robot = refusal.robot if ROBOT_ID_RE.match(refusal.robot or "") else "_unknown"
+        try:
+            self._session.put(self.keys.rejected(robot), json.dumps(refusal.to_dict()))
+        except Exception:  # noqa: BLE001 - the session may be closing
+            self.stats.counts["publish_errors"] += 1
+
+    def _handle_alive(self, key: str, present: bool) -> None:
+        robot = self.keys.robot_of(key)
+        if robot is None or robot in RESERVED_IDS:
+            return
+        if present:
+            self.stale.discard(robot)
+        else:
+            self.stale.add(robot)
+        if robot in self.latest:
+            self._emit(dataclasses.replace(self.latest[robot], stale=not present))
+
+    def _tick(self, drain: bool = False) -> None:
+        idle = time.monotonic() - self._last_data_wall > self.options.idle_drain_s
+        w = self.core.proposed_watermark(drain=drain or idle)
+        if w is not None:
+            if self.wal is not None:
+                self.wal.write_json(CONTROL_TOPIC, {"watermark_ns": w})
+            changed = self.core.step(w)
+            self._publish_all(robots=changed)
+        for (robot, boot_id), seq in self._acks.items():
+            self._put(self.keys.ack(robot), json.dumps({"boot_id": boot_id, "seq": seq}))
+        self._acks.clear()
+
+    def _publish_all(self, robots=None, refresh_frames: bool = False, publish: bool = True) -> None:
+        now = time.monotonic()
+        latest = dict(self.latest)
+        for robot in sorted(self.core.robots if robots is None else robots):
+            frame_due = refresh_frames or now - self._frame_at.get(robot, -1e9) >= self.options.frame_every_s
+            est = self.core.estimate(robot, with_frame=frame_due, stale=robot in self.stale)
+            if est is None:
+                continue
+            if frame_due:
+                self._frame_at[robot] = now
+            elif robot in latest:  # keep the last computed frame
+                old = latest[robot]
+                est = dataclasses.replace(est, ref_T_odom_xyt=old.ref_T_odom_xyt,
+                                          ref_T_odom_cov_3x3=old.ref_T_odom_cov_3x3)
+            latest[robot] = est
+            if publish:
+                self._emit(est, store=False)
+        self.latest = latest
+
+    def _emit(self, est: RobotEstimate, store: bool = True) -> None:
+        if store:
+            self.latest = {**self.latest, est.robot: est}
+        self._put(self.keys.estimate(est.robot), json.dumps(est.to_dict()))
+        now = time.monotonic()
+        if self.wal is not None and now - self._logged_at.get(est.robot, -1e9) >= 1.0 / self.options.log_estimates_hz:
+            self._logged_at[est.robot] = now
+            self.wal.write_estimate(est)
+        if self._rerun is not None:
+            self._rerun.log_estimate(est)
+        if self._on_estimate is not None:
+            self._on_estimate(est)
+        self.stats.counts["estimates"] += 1
+
+    def _put(self, key: str, payload: str) -> None:
+        pub = self._pubs.get(key)
+        if pub is None:
+            pub = self._pubs[key] = self._session.declare_publisher(
+                key, congestion_control=zenoh.CongestionControl.BLOCK, reliability=zenoh.Reliability.RELIABLE)
+        try:
+            pub.put(payload)
+        except Exception:  # noqa: BLE001 - session closing
+            self.stats.counts["publish_errors"] += 1

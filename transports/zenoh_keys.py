@@ -1,0 +1,95 @@
+"""Zenoh key expressions of a fleet (DESIGN.md section 4), built and parsed in one place.
+
+    fleetloc/<fleet>/<robot>/obs/<kind>   robots put observations (RELIABLE, congestion control BLOCK)
+    fleetloc/<fleet>/<robot>/estimate     the server puts the robot's estimate
+    fleetloc/<fleet>/<robot>/ack          the server puts {"boot_id", "seq"}: logged up to here
+    fleetloc/<fleet>/<robot>/rejected     the server puts why an observation was refused
+    fleetloc/<fleet>/<robot>/alive        the robot's liveliness token
+    fleetloc/<fleet>/<robot>/truth        simulators put ground truth (logged, never fused)
+    fleetloc/<fleet>/estimate/**          the server's snapshot queryable
+    fleetloc/<fleet>/server/alive         the server's liveliness token (clients resend on its return)
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from fleetloc.factors.base import ROBOT_ID_RE
+
+ROOT = "fleetloc"
+#: robot ids the server itself uses in its keys: robots may not take them
+RESERVED_IDS = frozenset({"server", "estimate"})
+
+
+@dataclass(frozen=True)
+class FleetKeys:
+    """Key expressions of one fleet."""
+
+    fleet: str
+
+    def __post_init__(self) -> None:
+        if not ROBOT_ID_RE.match(self.fleet):
+            raise ValueError(f"fleet id {self.fleet!r} must match {ROBOT_ID_RE.pattern}")
+
+    @property
+    def prefix(self) -> str:
+        return f"{ROOT}/{self.fleet}"
+
+    def obs(self, robot: str, kind: str) -> str:
+        return f"{self.prefix}/{robot}/obs/{kind}"
+
+    @property
+    def all_obs(self) -> str:
+        return f"{self.prefix}/*/obs/*"
+
+    def estimate(self, robot: str) -> str:
+        return f"{self.prefix}/{robot}/estimate"
+
+    @property
+    def all_estimates(self) -> str:
+        return f"{self.prefix}/*/estimate"
+
+    @property
+    def snapshot(self) -> str:
+        return f"{self.prefix}/estimate/**"
+
+    def snapshot_of(self, robot: str | None = None) -> str:
+        return f"{self.prefix}/estimate/{robot or 'all'}"
+
+    def ack(self, robot: str) -> str:
+        return f"{self.prefix}/{robot}/ack"
+
+    def rejected(self, robot: str) -> str:
+        return f"{self.prefix}/{robot}/rejected"
+
+    def alive(self, robot: str) -> str:
+        return f"{self.prefix}/{robot}/alive"
+
+    @property
+    def all_alive(self) -> str:
+        return f"{self.prefix}/*/alive"
+
+    def truth(self, robot: str) -> str:
+        return f"{self.prefix}/{robot}/truth"
+
+    @property
+    def all_truth(self) -> str:
+        return f"{self.prefix}/*/truth"
+
+    @property
+    def server_alive(self) -> str:
+        return f"{self.prefix}/server/alive"
+
+    def robot_of(self, key: str) -> str | None:
+        """The <robot> chunk of a fleet key, or None if the key is not one of this fleet's."""
+        parts = str(key).split("/")
+        if len(parts) < 3 or parts[0] != ROOT or parts[1] != self.fleet:
+            return None
+        return parts[2]
+
+    def kind_of(self, key: str) -> str | None:
+        """The <kind> chunk of an observation key, or None."""
+        parts = str(key).split("/")
+        if len(parts) == 5 and parts[3] == "obs":
+            return parts[4]
+        return None
