@@ -1,0 +1,259 @@
+"""The write-ahead log: every accepted observation (and every published estimate) in MCAP files.
+
+One record per observation on topic `fleetloc/<fleet>/<robot>/obs/<kind>` (the Zenoh key), message
+encoding `json` (the codec's wire form), channel schema = the kind's JSON Schema (schema name
+`fleetloc.<kind>`, encoding `jsonschema`). Estimates go to `fleetloc/<fleet>/<robot>/estimate`
+(schema `fleetloc.estimate`) and, so that the file opens in Foxglove's 3D panel, to
+`fleetloc/<fleet>/<robot>/pose` (`foxglove.PoseInFrame`, the robot in the reference frame, or in its
+own `<robot>/odom` frame while unlinked) and `fleetloc/<fleet>/<robot>/ref_T_odom`
+(`foxglove.FrameTransform` ref -> `<robot>/odom`, once linked).
+
+Durability (DESIGN.md section 8): files are written unchunked and flushed to the OS after every
+record, so a `kill -9` of the writer loses nothing whose write call returned (the reader stops
+cleanly at a torn last record); `fsync=True` also survives power loss, at a cost per record.
+
+Files: `<prefix>-<start_ns>-<n>.mcap` in the directory, `start_ns` the log's opening time
+(zero-padded to 20 digits, and later than every existing file's, so a clock step back cannot reorder
+sessions) and `n` the roll-over index (6 digits). A file is closed with a proper summary and footer
+and the next one opened when it reaches `max_bytes` or is older than `max_age_s`. Durable order: the
+file sequence (start_ns, n) then record order is exactly the order the writer was called in, which
+the server makes its apply order; `fleetloc.transports.mcap_read` reads it back in that order.
+
+The writer is thread-safe (one lock around each record). A failing write (disk full) raises the
+OSError: the caller must then not acknowledge or apply the observation.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import threading
+import time
+from pathlib import Path
+from typing import IO
+
+from mcap.well_known import MessageEncoding, SchemaEncoding
+from mcap.writer import CompressionType, Writer
+
+from fleetloc.estimator.types import RobotEstimate
+from fleetloc.factors import codec
+from fleetloc.factors.base import Observation
+from fleetloc.factors.errors import FleetlocError, ValidationError
+from fleetloc.transports import foxglove
+from fleetloc.transports.mcap_read import (ESTIMATE_SCHEMA_NAME, FILE_RE, LogRecord, ReadStats,  # noqa: F401
+                                           log_files, read_estimates, read_log, read_observations)
+from fleetloc.transports.zenoh_keys import FleetKeys
+
+MIB = 1024 * 1024
+PREFIX_RE = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
+
+
+def _number_array(n: int, nullable: bool = False) -> dict:
+    arr = {"type": "array", "items": {"type": "number"}, "minItems": n, "maxItems": n}
+    return {"anyOf": [arr, {"type": "null"}]} if nullable else arr
+
+
+def _matrix3(nullable: bool) -> dict:
+    m = {"type": "array", "items": _number_array(3), "minItems": 3, "maxItems": 3}
+    return {"anyOf": [m, {"type": "null"}]} if nullable else m
+
+
+#: JSON Schema of `RobotEstimate.to_dict()`.
+ESTIMATE_SCHEMA: dict = {
+    "$schema": "https://json-schema.org/draft/2020-12/schema",
+    "title": ESTIMATE_SCHEMA_NAME,
+    "type": "object",
+    "properties": {
+        "kind": {"const": "estimate"},
+        "schema_version": {"const": 1},
+        "robot": {"type": "string"},
+        "stamp_ns": {"type": "integer"},
+        "xyt": _number_array(3),
+        "cov_3x3": _matrix3(nullable=True),
+        "ref_T_odom_xyt": _number_array(3, nullable=True),
+        "ref_T_odom_cov_3x3": _matrix3(nullable=True),
+        "linked": {"type": "boolean"},
+        "stale": {"type": "boolean"},
+        "n_obs": {"type": "integer"},
+    },
+    "required": ["kind", "schema_version", "robot", "stamp_ns", "xyt", "linked"],
+    "additionalProperties": False,
+}
+
+
+class LogClosedError(FleetlocError):
+    """A write after `McapLog.close()`."""
+
+
+def pose_topic(fleet: str, robot: str) -> str:
+    """Topic of the robot's foxglove.PoseInFrame."""
+    return f"{FleetKeys(fleet).prefix}/{robot}/pose"
+
+
+def ref_T_odom_topic(fleet: str, robot: str) -> str:
+    """Topic of the robot's foxglove.FrameTransform ref -> <robot>/odom."""
+    return f"{FleetKeys(fleet).prefix}/{robot}/ref_T_odom"
+
+
+def odom_frame(robot: str) -> str:
+    """Name of a robot's odometry frame in the Foxglove transform tree."""
+    return f"{robot}/odom"
+
+
+class McapLog:
+    """Append-only, rolling, crash-safe MCAP log of one fleet (see the module docstring).
+
+    directory: created if missing; several logs may share it (they sort by start_ns)
+    fleet:     fleet id (^[A-Za-z0-9_-]{1,64}$), the `<fleet>` chunk of every topic
+    max_bytes: roll over to a new file once the current one has at least this many bytes
+    max_age_s: roll over once the current file is this old [s] (checked at each write)
+    fsync:     os.fsync after every record (power-loss safe; the default flush survives kill -9)
+    prefix:    file-name prefix
+    """
+
+    def __init__(self, directory: str | Path, fleet: str, *, max_bytes: int = 64 * MIB, max_age_s: float = 3600.0,
+                 fsync: bool = False, prefix: str = "fleetloc") -> None:
+        self.keys = FleetKeys(fleet)
+        if isinstance(max_bytes, bool) or not isinstance(max_bytes, int) or max_bytes <= 0:
+            raise ValidationError("max_bytes", max_bytes, "must be a positive integer")
+        if not (isinstance(max_age_s, (int, float)) and max_age_s > 0):
+            raise ValidationError("max_age_s", max_age_s, "must be a positive number of seconds")
+        if not isinstance(prefix, str) or not PREFIX_RE.match(prefix):
+            raise ValidationError("prefix", prefix, f"must match {PREFIX_RE.pattern}")
+        self.fleet = fleet
+        self.directory = Path(directory)
+        self.directory.mkdir(parents=True, exist_ok=True)
+        self.max_bytes = max_bytes
+        self.max_age_s = float(max_age_s)
+        self.fsync = fsync
+        self.prefix = prefix
+        existing = [int(FILE_RE.match(p.name)["start_ns"]) for p in log_files(self.directory)]
+        self.start_ns = max([time.time_ns(), *(s + 1 for s in existing)])
+        self.paths: list[Path] = []
+        self.records_written = 0
+        self._lock = threading.Lock()
+        self._fh: IO[bytes] | None = None
+        self._writer: Writer | None = None
+        self._opened_at = 0.0
+        self._schemas: dict[str, int] = {}
+        self._channels: dict[str, int] = {}
+        self._seq: dict[int, int] = {}
+        self._closed = False
+        self._open_next()
+
+    # ----------------------------------------------------------------- files
+    @property
+    def path(self) -> Path:
+        """The file being written."""
+        return self.paths[-1]
+
+    def _open_next(self) -> None:
+        path = self.directory / f"{self.prefix}-{self.start_ns:020d}-{len(self.paths):06d}.mcap"
+        fh = open(path, "xb")
+        writer = Writer(fh, use_chunking=False, compression=CompressionType.NONE)
+        writer.start(profile="", library="fleetloc")
+        fh.flush()
+        if self.fsync:
+            os.fsync(fh.fileno())
+            _fsync_dir(self.directory)
+        self._fh, self._writer = fh, writer
+        self._opened_at = time.monotonic()
+        self._schemas, self._channels, self._seq = {}, {}, {}
+        self.paths.append(path)
+
+    def _finish_current(self) -> None:
+        if self._writer is None:
+            return
+        self._writer.finish()
+        self._fh.flush()
+        if self.fsync:
+            os.fsync(self._fh.fileno())
+        self._fh.close()
+        self._writer = self._fh = None
+
+    def _maybe_roll(self) -> None:
+        if self._fh.tell() >= self.max_bytes or time.monotonic() - self._opened_at >= self.max_age_s:
+            self._finish_current()
+            self._open_next()
+
+    # --------------------------------------------------------------- records
+    def _channel(self, topic: str, schema_name: str, schema: dict) -> int:
+        cid = self._channels.get(topic)
+        if cid is None:
+            sid = self._schemas.get(schema_name)
+            if sid is None:
+                sid = self._writer.register_schema(schema_name, SchemaEncoding.JSONSchema,
+                                                   json.dumps(schema, separators=(",", ":")).encode())
+                self._schemas[schema_name] = sid
+            cid = self._writer.register_channel(topic, MessageEncoding.JSON, sid)
+            self._channels[topic] = cid
+        return cid
+
+    def write_record(self, topic: str, data: bytes | dict, *, schema_name: str, schema: dict,
+                     log_time_ns: int | None = None) -> None:
+        """Append one JSON message on `topic` (registering the channel/schema in this file on first use),
+        then flush (and fsync if asked). Returns only once the bytes are with the OS."""
+        payload = data if isinstance(data, bytes) else json.dumps(data, separators=(",", ":"),
+                                                                   allow_nan=False).encode()
+        t = time.time_ns() if log_time_ns is None else int(log_time_ns)
+        if t < 0:
+            raise ValidationError("log_time_ns", log_time_ns, "must be >= 0")
+        with self._lock:
+            if self._closed:
+                raise LogClosedError(f"McapLog {self.directory} is closed")
+            self._maybe_roll()
+            cid = self._channel(topic, schema_name, schema)
+            seq = self._seq.get(cid, 0)
+            self._seq[cid] = (seq + 1) & 0xFFFFFFFF
+            self._writer.add_message(channel_id=cid, log_time=t, data=payload, publish_time=t, sequence=seq)
+            self._fh.flush()
+            if self.fsync:
+                os.fsync(self._fh.fileno())
+            self.records_written += 1
+
+    def write_observation(self, obs: Observation, *, log_time_ns: int | None = None) -> None:
+        """Log one (already validated) observation on `fleetloc/<fleet>/<robot>/obs/<kind>`.
+
+        log_time_ns: MCAP log (and publish) time, default the wall clock now [ns since the Unix epoch].
+        """
+        self.write_record(self.keys.obs(obs.robot, obs.KIND), codec.encode(obs), schema_name=f"fleetloc.{obs.KIND}",
+                          schema=codec.json_schema(obs.KIND), log_time_ns=log_time_ns)
+
+    def write_estimate(self, est: RobotEstimate, *, frame_ref: str = "ref", log_time_ns: int | None = None) -> None:
+        """Log a published estimate as fleetloc JSON plus Foxglove PoseInFrame (and FrameTransform
+        `frame_ref` -> `<robot>/odom` once ref_T_odom is known); message timestamps are est.stamp_ns."""
+        t = time.time_ns() if log_time_ns is None else log_time_ns
+        self.write_record(self.keys.estimate(est.robot), est.to_dict(), schema_name=ESTIMATE_SCHEMA_NAME,
+                          schema=ESTIMATE_SCHEMA, log_time_ns=t)
+        frame = frame_ref if est.linked else odom_frame(est.robot)
+        self.write_record(pose_topic(self.fleet, est.robot), foxglove.pose_in_frame(est.stamp_ns, frame, est.xyt),
+                          schema_name=foxglove.POSE_IN_FRAME, schema=foxglove.SCHEMAS[foxglove.POSE_IN_FRAME],
+                          log_time_ns=t)
+        if est.ref_T_odom_xyt is not None:
+            msg = foxglove.frame_transform(est.stamp_ns, frame_ref, odom_frame(est.robot), est.ref_T_odom_xyt)
+            self.write_record(ref_T_odom_topic(self.fleet, est.robot), msg, schema_name=foxglove.FRAME_TRANSFORM,
+                              schema=foxglove.SCHEMAS[foxglove.FRAME_TRANSFORM], log_time_ns=t)
+
+    # ------------------------------------------------------------- lifecycle
+    def close(self) -> None:
+        """Finish the current file with its summary and footer (idempotent)."""
+        with self._lock:
+            if not self._closed:
+                self._closed = True
+                self._finish_current()
+
+    def __enter__(self) -> "McapLog":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def _fsync_dir(directory: Path) -> None:
+    """Make a new file's directory entry durable (POSIX)."""
+    fd = os.open(directory, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
