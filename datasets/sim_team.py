@@ -39,6 +39,8 @@ class SimScene:
     landmarks: dict[str, tuple[float, float]] = field(default_factory=dict)
     start_ns: int = 0
     end_ns: int = 0
+    #: the robot whose start pose a graph is given (the first one); None would mean the landmarks' frame
+    reference_robot: str | None = "r0"
 
     @property
     def duration_s(self) -> float:
@@ -52,8 +54,12 @@ def _compose(p: np.ndarray, d: tuple[float, float, float]) -> np.ndarray:
 
 def simulate_team(n_robots: int = 3, duration_s: float = 60.0, odom_hz: float = 20.0, meas_hz: float = 2.0,
                   noise: SimNoise = SimNoise(), seed: int = 0, n_landmarks: int = 0, arena_m: float = 6.0,
-                  max_range_m: float = 8.0, fov_rad: float = math.pi, start_ns: int = 1_000_000_000) -> SimScene:
-    """Simulate `n_robots` named r0, r1, ...; landmarks named L0, L1, ... (with LandmarkPosition)."""
+                  max_range_m: float = 8.0, fov_rad: float = math.pi, start_ns: int = 1_000_000_000,
+                  max_targets: int | None = None) -> SimScene:
+    """Simulate `n_robots` named r0, r1, ...; landmarks named L0, L1, ... (with LandmarkPosition).
+
+    max_targets: each robot measures at most this many visible targets per measurement tick (the
+    nearest ones); None = all of them."""
     rng = np.random.default_rng(seed)
     robots = [f"r{i}" for i in range(n_robots)]
     dt_ns = int(round(1e9 / odom_hz))
@@ -97,13 +103,17 @@ def simulate_team(n_robots: int = 3, duration_s: float = 60.0, odom_hz: float = 
         for r in robots:
             targets = [(o, "robot", poses[o][:2]) for o in robots if o != r]
             targets += [(name, "landmark", np.array(xy)) for name, xy in landmarks.items()]
+            visible = []
             for name, kind, xy in targets:
                 d = xy - poses[r][:2]
                 rng_m = float(np.hypot(*d))
                 bearing = math.atan2(d[1], d[0]) - poses[r][2]
                 bearing = math.atan2(math.sin(bearing), math.cos(bearing))
-                if rng_m > max_range_m or abs(bearing) > fov_rad / 2:
-                    continue
+                if rng_m <= max_range_m and abs(bearing) <= fov_rad / 2:
+                    visible.append((rng_m, name, kind, bearing))
+            if max_targets is not None:
+                visible.sort(key=lambda v: v[0])
+            for rng_m, name, kind, bearing in visible[:max_targets]:
                 obs.append(RangeBearing(
                     robot=r, stamp_ns=t1, seq=seq[r], target=name, target_kind=kind,
                     range_m=max(0.0, rng_m + rng.normal(0, noise.sigma_range_m)),
