@@ -101,6 +101,17 @@ class Camera:
         f = 0.5 * width / math.tan(math.radians(hfov_deg) / 2.0)
         return cls(width, height, f, f, (width - 1) / 2.0, (height - 1) / 2.0, x, y, z, yaw, pitch)
 
+    @classmethod
+    def looking_at(cls, width: int, height: int, hfov_deg: float, eye: tuple[float, float, float],
+                   target: tuple[float, float, float]) -> "Camera":
+        """from_hfov with yaw and pitch that put world point `target` on the optical axis."""
+        d = np.asarray(target, float) - np.asarray(eye, float)
+        if np.linalg.norm(d[:2]) < 1e-9:
+            raise ValidationError("target", target, "must not be straight above or below the eye")
+        yaw = math.atan2(d[1], d[0])
+        pitch = math.atan2(-d[2], math.hypot(d[0], d[1]))
+        return cls.from_hfov(width, height, hfov_deg, float(eye[0]), float(eye[1]), float(eye[2]), yaw, pitch)
+
     @property
     def K(self) -> np.ndarray:
         return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])

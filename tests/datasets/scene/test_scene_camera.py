@@ -139,3 +139,30 @@ def test_bad_input_is_named():
         World((Box("b", 0, 0, 0, 1, 1, 1, GREY), Box("b", 1, 0, 0, 1, 1, 1, GREY)))
     with pytest.raises(ValidationError, match="texture"):
         Material((0.5, 0.5, 0.5), texture=np.zeros((4, 4), np.uint8))
+
+
+def test_floor_texture_tiles_and_looking_at():
+    tex = np.zeros((2, 2, 3), np.uint8)
+    tex[0, 0] = tex[1, 1] = 200          # checker: u along world +x, v along world -y, 1 m per repeat
+    world = World(floor_texture=tex, floor_tile_m=1.0, shadows=False)
+    cam = Camera.looking_at(320, 240, 80.0, eye=(0.0, 0.0, 2.0), target=(2.0, 0.0, 0.0))
+    assert cam.project(np.array([[2.0, 0.0, 0.0]]))[0][0] == pytest.approx([cam.cx, cam.cy])
+    r = cam.render(world)
+    pts = np.array([[1.25, -0.25, 0.0], [2.25, -0.25, 0.0], [1.75, -0.25, 0.0], [1.25, 0.75, 0.0]])
+    (a, b, c, d), _ = cam.project(pts)
+    px = [r.image[int(round(p[1])), int(round(p[0]))].astype(int) for p in (a, b, c, d)]
+    np.testing.assert_array_equal(px[0], px[1])            # one tile apart along x: same texel
+    np.testing.assert_array_equal(px[0], px[3])            # one tile apart along y: same texel
+    assert px[0][0] > px[2][0] + 50                         # neighbouring texel differs
+
+
+def test_material_texture_replaces_albedo_on_cylinder_and_sphere():
+    from fleetloc.datasets.scene.world import Cylinder
+    green = np.zeros((4, 8, 3), np.uint8)
+    green[..., 1] = 220
+    mat = Material((0.9, 0.0, 0.0), texture=green)
+    world = World((Cylinder("cyl", 1.5, 0.3, 0.1, 0.3, mat), Sphere("ball", 1.5, -0.3, 0.2, 0.1, mat)))
+    r = Camera.from_hfov(160, 120, 60.0, x=0.0, y=0.0, z=0.2, yaw=0.0).render(world)
+    for name in ("cyl", "ball"):
+        px = r.image[r.mask(name)].astype(int)
+        assert len(px) > 20 and np.all(px[:, 0] == 0) and np.all(px[:, 1] > 0)
