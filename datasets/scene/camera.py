@@ -43,7 +43,8 @@ class Render:
         return np.array([k for k, n in enumerate(self.names) if n.startswith(prefix)], dtype=np.int64)
 
     def mask(self, prefix: str) -> np.ndarray:
-        """HxW bool: pixels showing an object whose name starts with `prefix`."""
+        """HxW bool: pixels showing an object whose name starts with `prefix` (pass "pawn/" to
+        select one robot: "pawn" also matches "pawn2/...")."""
         return np.isin(self.object_index, self.ids(prefix))
 
     def bbox(self, prefix: str) -> tuple[int, int, int, int] | None:
@@ -111,6 +112,16 @@ class Camera:
         yaw = math.atan2(d[1], d[0])
         pitch = math.atan2(-d[2], math.hypot(d[0], d[1]))
         return cls.from_hfov(width, height, hfov_deg, float(eye[0]), float(eye[1]), float(eye[2]), yaw, pitch)
+
+    @classmethod
+    def on_robot(cls, width: int, height: int, hfov_deg: float, xyt: tuple[float, float, float], *,
+                 height_m: float, forward_m: float = 0.0, left_m: float = 0.0, pitch: float = 0.0) -> "Camera":
+        """from_hfov for a camera mounted on a robot at xyt = (x, y, theta): optical centre at body
+        (forward_m, left_m, height_m), looking along the body +x axis, tilted down by `pitch`."""
+        x, y, th = (float(v) for v in xyt)
+        c, s = math.cos(th), math.sin(th)
+        return cls.from_hfov(width, height, hfov_deg, x + c * forward_m - s * left_m,
+                             y + s * forward_m + c * left_m, height_m, th, pitch)
 
     @property
     def K(self) -> np.ndarray:

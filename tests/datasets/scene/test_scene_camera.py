@@ -166,3 +166,15 @@ def test_material_texture_replaces_albedo_on_cylinder_and_sphere():
     for name in ("cyl", "ball"):
         px = r.image[r.mask(name)].astype(int)
         assert len(px) > 20 and np.all(px[:, 0] == 0) and np.all(px[:, 1] > 0)
+
+
+def test_camera_on_robot_and_near_objects():
+    cam = Camera.on_robot(160, 120, 60.0, (1.0, 2.0, math.pi / 2), height_m=0.3, forward_m=0.2, pitch=0.1)
+    assert (cam.x, cam.y, cam.z, cam.yaw, cam.pitch) == pytest.approx((1.0, 2.2, 0.3, math.pi / 2, 0.1))
+    # a wall passing beside and behind the camera (corners behind it) still renders where visible,
+    # and a box enclosing the camera is not seen from inside
+    wall = robots.wall("wall", 0.8, 0.0, 0.8, 5.0)
+    around = Box("around", 1.0, 2.2, 0.0, 0.1, 0.1, 0.5, GREY)
+    r = cam.render(World((wall, around)))
+    assert r.mask("wall").any() and not r.mask("around").any()
+    assert r.mask("wall")[:, : cam.width // 3].any() and not r.mask("wall")[:, -cam.width // 3:].any()
