@@ -67,6 +67,15 @@ def load_source(source: str, mode: str, time_limit_s: float | None = None, noise
 def cmd_replay(args: argparse.Namespace) -> int:
     if args.source.endswith(".g2o"):
         return _replay_g2o(args)
+    from fleetloc.transports.wal import has_log
+
+    if args.source.endswith(".mcap") or (Path(args.source).is_dir() and has_log(args.source)):
+        from fleetloc.tools.replay_log import report_log
+
+        methods = tuple(m for m in args.methods if m != "isam2_known_starts")
+        report_log(args.source, args.report, methods=methods, eval_hz=args.eval_hz,
+                   progress=_progress(not args.no_progress))
+        return 0
     run_replay(args.source, args.mode, args.methods, args.report, noise=args.noise, eval_hz=args.eval_hz,
                outliers=args.inject_outliers, seed=args.seed, time_limit_s=args.time_limit,
                progress=not args.no_progress)
@@ -162,6 +171,18 @@ def cmd_bench_batch(args: argparse.Namespace) -> int:
     return bench_batch.main(args.rest)
 
 
+def cmd_schema(args: argparse.Namespace) -> int:
+    from fleetloc.factors.codec import KINDS, json_schema
+
+    if not args.kind:
+        print("\n".join(KINDS))
+        return 0
+    if args.kind not in KINDS:
+        raise FleetlocError(f"unknown kind {args.kind!r}; known: {', '.join(KINDS)}")
+    print(json.dumps(json_schema(args.kind), indent=2))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     from fleetloc.estimator.replay import DEFAULT_METHODS
 
@@ -175,7 +196,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     r = sub.add_parser("replay", help="re-estimate a dataset offline with every method and compare",
                        formatter_class=argparse.RawDescriptionHelpFormatter, epilog=EPILOG)
-    r.add_argument("source", help="MRCLAM directory, sample:mrclam6, or a .g2o pose graph")
+    r.add_argument("source", help="MRCLAM directory, sample:mrclam6, a .g2o pose graph, or a fleetloc server log "
+                                  "(.mcap file or log directory: re-estimated exactly as the server applied it)")
     r.add_argument("--mode", choices=("relative", "landmarks"), default="relative",
                    help="relative: odometry + robot-robot only, robot1's start known; landmarks: also "
                         "landmark measurements with known landmarks, no start pose known (default relative)")
@@ -209,6 +231,15 @@ def build_parser() -> argparse.ArgumentParser:
     rm.add_argument("--time-limit", type=float, default=None, metavar="S", help="use only the first S seconds")
     rm.add_argument("--no-progress", action="store_true")
     rm.set_defaults(func=cmd_report_mrclam)
+
+    from fleetloc.tools import demo, serve, simulate
+
+    serve.register(sub)
+    simulate.register(sub)
+    demo.register(sub)
+    sc = sub.add_parser("schema", help="print the JSON Schema of an observation kind (what robots publish)")
+    sc.add_argument("kind", nargs="?", help="kind (default: list the kinds)")
+    sc.set_defaults(func=cmd_schema)
 
     b = sub.add_parser("bench", help="speed benchmarks (side by side with a baseline, reported as ratios)")
     bsub = b.add_subparsers(dest="bench", required=True)

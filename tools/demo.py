@@ -1,0 +1,80 @@
+"""`fleetloc demo`: the whole system in one command, on loopback, nothing to install.
+
+Starts a fleetloc server (a Zenoh peer on a free 127.0.0.1 port, write-ahead log in DIR/log), one
+RobotClient per simulated robot (each its own Zenoh session), streams the simulated team at --speed,
+shows progress, then re-estimates the log and writes the same report.json layout as `fleetloc replay`
+(isam2 = the estimates the server published live; batch, EKF and dead reckoning on the same data).
+"""
+
+from __future__ import annotations
+
+import argparse
+import shutil
+import sys
+import time
+from pathlib import Path
+
+from fleetloc.tools.simulate import add_scene_args, make_scene
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser("demo", help="server + simulated team on loopback, live progress, accuracy report",
+                              description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_scene_args(p, robots=4, duration_s=60.0)
+    p.set_defaults(speed=4.0)
+    p.add_argument("--report", metavar="DIR", default="out/demo", help="report folder (default out/demo)")
+    p.add_argument("--rerun", metavar="FILE.rrd", help="also write a rerun recording (estimates, truth)")
+    p.add_argument("--rerun-serve", action="store_true", help="serve the rerun web viewer while the demo runs")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from fleetloc.estimator.shared_graph import GraphConfig
+    from fleetloc.tools.cli import _progress
+    from fleetloc.tools.replay_log import report_log
+    from fleetloc.tools.serve import make_rerun
+    from fleetloc.transports.client import RobotClient
+    from fleetloc.transports.server import FleetServer, ServerOptions
+    from fleetloc.transports.streamer import robots_of, stream
+    from fleetloc.transports.zenoh_session import SessionOptions, free_tcp_endpoint
+
+    scene = make_scene(args)
+    out = Path(args.report)
+    log_dir = out / "log"
+    if log_dir.exists():
+        shutil.rmtree(log_dir)
+    endpoint = free_tcp_endpoint()
+    ref = scene.reference_robot
+    graph = GraphConfig(reference_robot=ref, reference_pose=scene.initial_poses[ref])
+    rerun = make_rerun(args)
+    options = ServerOptions(fleet="demo", session=SessionOptions(listen=(endpoint,)), graph=graph,
+                            log_dir=str(log_dir))
+    print(f"fleetloc demo: server on {endpoint}, {args.robots} simulated robots, {args.duration_s:g} s of data at "
+          f"{args.speed:g}x, log {log_dir}", file=sys.stderr)
+    t0 = time.perf_counter()
+    with FleetServer(options, rerun=rerun) as server:
+        clients = {r: RobotClient("demo", r, connect=(endpoint,), estimates_of=None)
+                   for r in robots_of(scene.observations)}
+        try:
+            if rerun is not None:
+                for r, tr in scene.truth.items():
+                    for stamp, xyt in zip(tr.stamps_ns[::10], tr.xyt[::10]):
+                        rerun.log_truth(r, int(stamp), xyt)
+            res = stream(scene.observations, clients, speed=args.speed, truth=scene.truth,
+                         progress=_progress(not args.no_progress))
+            acked = all(c.wait_acked(30.0) for c in clients.values())
+            server.wait_idle(30.0)
+        finally:
+            for c in clients.values():
+                c.close()
+        counts = dict(server.stats.counts)
+    if rerun is not None:
+        rerun.close()
+    print(f"streamed {res.published} observations in {res.wall_s:.1f} s, all acknowledged: {acked}; server "
+          f"counts {counts}", file=sys.stderr)
+    report_log(str(log_dir), str(out), progress=_progress(not args.no_progress),
+               extra={"demo": {"robots": args.robots, "duration_s": args.duration_s, "speed": args.speed,
+                               "seed": args.seed, "endpoint": endpoint, "all_acknowledged": acked,
+                               "server_counts": counts, "wall_s": time.perf_counter() - t0}})
+    return 0 if acked else 1

@@ -1,0 +1,63 @@
+"""`fleetloc replay LOG.mcap` (and the end of `fleetloc demo`): re-estimate a server log and report.
+
+The log is replayed through FusionCore exactly as the server applied it ("isam2": the estimates the
+server published); the baselines (and the batch solve) run on the same observations in stamp order,
+given the true start poses from the logged ground truth, as in every fleetloc report.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+
+import numpy as np
+
+from fleetloc.estimator.types import MethodResult
+
+
+def report_log(path: str, report_dir: str | None, *, methods: tuple[str, ...] = ("isam2", "batch", "ekf", "deadreckoning"),
+               eval_hz: float = 1.0, progress=None, extra: dict | None = None) -> dict:
+    """Replay the log, run the other methods, print the table, write the report; returns the metrics."""
+    from fleetloc.estimator.metrics import evaluate
+    from fleetloc.estimator.replay import ReplayOptions, eval_stamps, replay
+    from fleetloc.tools.cli import _print_table
+    from fleetloc.transports.log_source import load_log
+
+    t0 = time.perf_counter()
+    run = load_log(path)
+    wall = time.perf_counter() - t0
+    live = MethodResult("isam2", run.live, wall, {"path": "FusionCore over the write-ahead log (= live)",
+                                                  **run.stats})
+    print(f"{path}: {len(run.observations)} observations, {run.duration_s:.0f} s, robots "
+          f"{', '.join(sorted(run.core.robots))}; reference {run.reference_robot}; truth for "
+          f"{len(run.truth)} robots", file=sys.stderr)
+    results = [live] if "isam2" in methods else []
+    others = tuple(m for m in methods if m != "isam2")
+    robots = sorted(run.core.robots)
+    have_truth = bool(run.truth) and all(r in run.initial_poses for r in robots)
+    if others and have_truth:
+        run.initial_poses = {r: run.initial_poses[r] for r in robots}
+        results += replay(run, ReplayOptions(methods=others, eval_hz=eval_hz, progress=progress))
+    elif others:
+        print("no ground truth for every robot in the log: baselines (given true starts) skipped", file=sys.stderr)
+    if not run.truth:
+        for r in robots:
+            e = run.core.estimate(r)
+            print(f"  {r}: xyt {np.round(e.xyt, 3).tolist()} linked {e.linked}", file=sys.stderr)
+        return {}
+    stamps = eval_stamps(run.start_ns, run.end_ns, eval_hz)
+    metrics = {}
+    for res in results:
+        at = {r: t.stamps_ns for r, t in res.trajectories.items()} if res.name == "isam2" else stamps
+        metrics[res.name] = evaluate(res.trajectories, run.truth, eval_stamps_ns=at)
+    _print_table(results, metrics, run.duration_s)
+    if report_dir:
+        from fleetloc.transports.report import write_report
+
+        info = {"start_poses_given": {"isam2": run.reference_robot, "batch": run.reference_robot,
+                                      "ekf": "all robots", "deadreckoning": "all robots"},
+                "isam2_evaluated_at": "the stamps of the estimates the server published", "eval_hz": eval_hz,
+                "log": run.stats, **(extra or {})}
+        write_report(report_dir, path, "live", run.duration_s, results, run.truth, metrics, info)
+        print(f"report written to {report_dir}/report.md", file=sys.stderr)
+    return metrics

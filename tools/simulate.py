@@ -1,0 +1,93 @@
+"""`fleetloc simulate`: publish a simulated team (or a dataset) into a running fleetloc server."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+
+from fleetloc.tools.serve import add_session_args, session_options
+from fleetloc.transports.zenoh_session import DEFAULT_ENDPOINT
+
+EPILOG = """\
+The simulated team (datasets/sim_team.py): differential-drive robots r0..rN-1 on smooth random paths;
+odometry = commanded twist + white noise (sigma_v 0.02 m/s sqrt(s), sigma_w 0.02 rad/s sqrt(s)),
+range-bearing between robots within 8 m and a 180 deg field of view (sigma 5 cm, 0.01 rad).
+Stamps are placed so the whole run lies in the past of the wall clock (accepted at any --speed).
+Ground truth is published on fleetloc/<fleet>/<robot>/truth; the server logs it for scoring:
+  fleetloc replay fleetloc-log --report out/live
+
+examples:
+  fleetloc serve &  fleetloc simulate --robots 5 --duration-s 120 --speed 4
+  fleetloc simulate --source sample:mrclam6 --speed 10    # stream the embedded MRCLAM excerpt
+"""
+
+
+def add_scene_args(p: argparse.ArgumentParser, *, robots: int = 4, duration_s: float = 60.0) -> None:
+    p.add_argument("--robots", type=int, default=robots, help=f"simulated robots (default {robots})")
+    p.add_argument("--duration-s", type=float, default=duration_s, help=f"simulated seconds (default {duration_s:g})")
+    p.add_argument("--odom-hz", type=float, default=20.0, help="odometry rate per robot (default 20)")
+    p.add_argument("--meas-hz", type=float, default=2.0, help="inter-robot measurement rate per robot (default 2)")
+    p.add_argument("--max-targets", type=int, default=None,
+                   help="robots each robot measures per tick, the nearest (default all in view)")
+    p.add_argument("--seed", type=int, default=0, help="simulation seed (default 0)")
+    p.add_argument("--speed", type=float, default=1.0, help="time scale: 4 = four times faster than real time")
+
+
+def make_scene(args: argparse.Namespace):
+    """The simulated team, stamped so that it ends now (all stamps in the wall clock's past)."""
+    from fleetloc.datasets.sim_team import simulate_team
+
+    if args.robots < 1 or args.duration_s <= 0 or args.speed <= 0:
+        raise SystemExit("fleetloc: --robots, --duration-s and --speed must be positive")
+    start = time.time_ns() - int(args.duration_s * 1e9) - 1_000_000_000
+    return simulate_team(args.robots, args.duration_s, odom_hz=args.odom_hz, meas_hz=args.meas_hz, seed=args.seed,
+                         start_ns=start, max_targets=args.max_targets)
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser("simulate", help="publish a simulated team or a dataset into a running server",
+                              description=__doc__, epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_session_args(p, listen_default=None)
+    add_scene_args(p)
+    p.add_argument("--source", default=None,
+                   help="stream a dataset instead (MRCLAM directory or sample:mrclam6), at --speed")
+    p.add_argument("--dataset-mode", choices=("relative", "landmarks"), default="relative",
+                   help="which MRCLAM measurements to stream (default relative)")
+    p.add_argument("--no-truth", action="store_true", help="do not publish ground truth")
+    p.add_argument("--ack-timeout-s", type=float, default=30.0, help="wait this long for the server's acks")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=run, connect_default=DEFAULT_ENDPOINT)
+
+
+def open_clients(fleet: str, robots: list[str], session) -> dict:
+    from fleetloc.transports.client import RobotClient
+
+    return {r: RobotClient(fleet, r, session=session, estimates_of=None) for r in robots}
+
+
+def run(args: argparse.Namespace) -> int:
+    from fleetloc.tools.cli import _progress, load_source
+    from fleetloc.transports.streamer import robots_of, stream
+
+    if args.source:
+        data = load_source(args.source, args.dataset_mode)
+        observations, truth = data.observations, data.truth
+    else:
+        scene = make_scene(args)
+        observations, truth = scene.observations, scene.truth
+    if not args.connect and not args.zenoh_config:
+        args.connect = [DEFAULT_ENDPOINT]
+    session = session_options(args, listen_default=None, mode_default="client")
+    clients = open_clients(args.fleet, robots_of(observations), session)
+    try:
+        res = stream(observations, clients, speed=args.speed, truth=None if args.no_truth else truth,
+                     progress=_progress(not args.no_progress))
+        ok = all(c.wait_acked(args.ack_timeout_s) for c in clients.values())
+        print(f"fleetloc simulate: published {res.published} observations from {len(clients)} robots in "
+              f"{res.wall_s:.1f} s; {'all acknowledged' if ok else 'NOT all acknowledged: is the server running?'}",
+              file=sys.stderr)
+        return 0 if ok else 1
+    finally:
+        for c in clients.values():
+            c.close()

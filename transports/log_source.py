@@ -1,0 +1,117 @@
+"""A recorded server log (MCAP file or log directory) as a replay source, re-estimated the live way.
+
+`load_log(path)` replays the write-ahead log through FusionCore exactly as the server applied it
+(transports.wal.wal_events) and records, after every step, the estimate of each robot that changed:
+the same estimates the server published live. It also returns the observations in stamp order and
+the logged ground truth (if a simulator published it), so the baselines can run on the same data
+and everything can be scored (the `fleetloc replay LOG.mcap` and `fleetloc demo` reports).
+
+Truth frame: truth is published in the simulator's world frame; the graph's reference frame is the
+reference robot's start pose. Truth is mapped by the rigid transform that puts the reference robot's
+true pose at its first odometry stamp on the graph's estimate of that first node.
+"""
+
+from __future__ import annotations
+
+from collections import defaultdict
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from fleetloc.estimator.fusion import FusionCore
+from fleetloc.estimator.metrics import truth_at
+from fleetloc.estimator.shared_graph import GraphConfig
+from fleetloc.estimator.types import PoseEstimate, Trajectory
+from fleetloc.factors import Observation, Odometry
+from fleetloc.factors.errors import FleetlocError
+from fleetloc.factors.odometry import compose_xyt
+from fleetloc.transports.mcap_read import ReadStats
+from fleetloc.transports.wal import has_log, truth_records, wal_events
+
+
+@dataclass
+class LogRun:
+    """What a log holds, replayed (a ReplaySource for estimator.replay plus the live-path result)."""
+
+    source: str
+    core: FusionCore
+    live: dict[str, Trajectory]
+    observations: list[Observation]
+    truth: dict[str, Trajectory]
+    initial_poses: dict[str, tuple[float, float, float]]
+    start_ns: int
+    end_ns: int
+    reference_robot: str | None
+    stats: dict = field(default_factory=dict)
+
+    @property
+    def duration_s(self) -> float:
+        return (self.end_ns - self.start_ns) * 1e-9
+
+
+def load_log(path: str | Path, graph: GraphConfig | None = None, *, auto_reference: bool = True) -> LogRun:
+    """Replay the log the live way (see the module docstring)."""
+    if not has_log(path):
+        raise FleetlocError(f"{path}: no fleetloc MCAP log here (expected a .mcap file or a log directory)")
+    cfg = graph or GraphConfig()
+    core = FusionCore(cfg, auto_reference=auto_reference and cfg.reference_robot is None)
+    live: dict[str, list[PoseEstimate]] = defaultdict(list)
+    observations: list[Observation] = []
+    stats = ReadStats()
+    for event in wal_events(path, stats):
+        if isinstance(event, int):
+            for robot in sorted(core.step(event)):
+                est = core.estimate(robot, with_cov=True)
+                if est is not None and est.linked:
+                    live[robot].append(PoseEstimate(est.stamp_ns, est.xyt, np.array(est.cov_3x3), True))
+        else:
+            core.accept(event)
+            observations.append(event)
+    if not observations:
+        raise FleetlocError(f"{path}: the log holds no observations")
+    observations.sort(key=lambda o: o.stamp_ns)
+    reference = core.config.reference_robot
+    truth = _truth_in_reference_frame(path, core, reference)
+    first = {}
+    for o in observations:
+        if isinstance(o, Odometry) and o.robot not in first:
+            first[o.robot] = o.start_ns
+    initial = {}
+    for r, t0 in first.items():
+        if r in truth:
+            p, ok = truth_at(truth[r], np.array([t0]), max_gap_s=1.0)
+            if ok[0]:
+                initial[r] = tuple(float(v) for v in p[0])
+    return LogRun(str(path), core, {r: Trajectory.from_estimates(v) for r, v in live.items()}, observations, truth,
+                  initial, observations[0].stamp_ns, observations[-1].stamp_ns, reference,
+                  {"files": stats.files, "records": stats.records, "observations": len(observations),
+                   "torn_tail": len(stats.torn), "server_counts": dict(core.counts)})
+
+
+def _truth_in_reference_frame(path, core: FusionCore, reference: str | None) -> dict[str, Trajectory]:
+    rows: dict[str, list[tuple[int, float, float, float]]] = defaultdict(list)
+    for rec in truth_records(path):
+        d = rec.data
+        rows[d["robot"]].append((int(d["stamp_ns"]), *map(float, d["xyt"])))
+    truth = {}
+    for r, v in rows.items():
+        v.sort()
+        arr = np.array(v)
+        truth[r] = Trajectory(arr[:, 0].astype(np.int64), arr[:, 1:])
+    if not truth or reference is None or reference not in truth or core.graph is None:
+        return truth
+    track = core.graph.tracks.get(reference)
+    if track is None or not track.node_keys:
+        return truth
+    t0 = track.node_stamps[0]
+    world_ref0, ok = truth_at(truth[reference], np.array([t0]), max_gap_s=1.0)
+    if not ok[0]:
+        return truth
+    est0 = core.graph.estimate(reference, t0)
+    # ref_T_world = est0 * inverse(world_T_ref0)
+    x, y, th = world_ref0[0]
+    c, s = np.cos(th), np.sin(th)
+    inv = (-(c * x + s * y), -(-s * x + c * y), -th)
+    ref_T_world = compose_xyt(est0.xyt, inv)
+    return {r: Trajectory(t.stamps_ns, np.array([compose_xyt(ref_T_world, p) for p in t.xyt])) for r, t in truth.items()}
