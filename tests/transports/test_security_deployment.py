@@ -1,0 +1,201 @@
+"""The documented secure deployment (deploy/secure/) on loopback: a real router process with TLS,
+user/password and the per-robot ACL, and real client sessions built from the shipped templates.
+
+Measured with eclipse-zenoh 1.10: a refused client (no credentials, wrong password, unknown user,
+untrusted CA) gets `zenoh.ZError` from `zenoh.open` at once (no session at all); an ACL denial
+is silent for the publisher (`put` succeeds) and the sample is dropped at the router.
+"""
+
+from __future__ import annotations
+
+import json
+import queue
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+import zenoh
+
+from fleetloc.tools.make_certs import make_certs
+from fleetloc.tools.secure_router import READY_LINE
+from fleetloc.transports.zenoh_config import config_from_dict, load_config
+
+DEPLOY = Path(__file__).resolve().parents[2] / "deploy" / "secure"
+FLEET = "f"
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class Deployment:
+    """A running router subprocess plus what a client needs to reach it."""
+
+    def __init__(self, tmp: Path) -> None:
+        self.secrets = make_certs(tmp / "secrets", users=("server", "A", "B"), days=1)
+        self.other_ca = make_certs(tmp / "other", days=1).ca_cert  # a CA the router's cert is not from
+        self.port = _free_port()
+        self.values = {"SECRETS_DIR": str(self.secrets.out_dir), "ROUTER_HOST": "127.0.0.1",
+                       "PORT": self.port, "FLEET": FLEET}
+        sets = [f"--set={k}={v}" for k, v in self.values.items()]
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "fleetloc.tools.secure_router", "--config", str(DEPLOY / "router.json5"), *sets],
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        lines: queue.Queue[str] = queue.Queue()
+        threading.Thread(target=lambda: [lines.put(x) for x in self.proc.stdout], daemon=True).start()
+        try:
+            line = lines.get(timeout=15)
+        except queue.Empty:
+            self.stop()
+            pytest.fail("the router printed no ready line within 15 s")
+        assert line.startswith(READY_LINE), line
+
+    def client_config(self, user: str | None, password: str | None = None, ca: Path | None = None) -> zenoh.Config:
+        """A client config from the shipped templates (robot.json5, or server.json5 for 'server')."""
+        if user == "server":
+            cfg = load_config(DEPLOY / "server.json5", {**self.values, "SERVER_PASSWORD": password})
+        else:
+            cfg = load_config(DEPLOY / "robot.json5", {**self.values, "ROBOT": user or "nobody",
+                                                       "ROBOT_PASSWORD": password or ""})
+        if user is None:  # the same client without any credentials
+            cfg.insert_json5("transport/auth/usrpwd", json.dumps({"user": None, "password": None}))
+        if ca is not None:
+            cfg.insert_json5("transport/link/tls/root_ca_certificate", json.dumps(str(ca)))
+        return cfg
+
+    def open(self, user: str, password: str | None = None) -> zenoh.Session:
+        pw = self.secrets.passwords[user] if password is None else password
+        return zenoh.open(self.client_config(user, pw))
+
+    def stop(self) -> int | None:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(timeout=5)
+                return None
+        return self.proc.returncode
+
+
+@pytest.fixture(scope="module")
+def deployment(tmp_path_factory):
+    dep = Deployment(tmp_path_factory.mktemp("secure"))
+    yield dep
+    assert dep.stop() == 0, "the router did not exit cleanly on SIGTERM"
+
+
+def _wait_for(pred, timeout_s: float = 5.0) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if pred():
+            return True
+        time.sleep(0.02)
+    return pred()
+
+
+def test_security_refused_clients_cannot_open(deployment):
+    """No credentials, a wrong password, an unknown user: zenoh.open raises; the right password opens."""
+    pw_a = deployment.secrets.passwords["A"]
+    refused = {
+        "no credentials": deployment.client_config(None),
+        "wrong password": deployment.client_config("A", pw_a + "x"),
+        "B's password for A": deployment.client_config("A", deployment.secrets.passwords["B"]),
+        "unknown user": deployment.client_config("mallory", pw_a),
+    }
+    for why, cfg in refused.items():
+        with pytest.raises(zenoh.ZError):
+            zenoh.open(cfg).close()
+            pytest.fail(f"a client with {why} opened a session")
+    plain_tcp = config_from_dict({"mode": "client", "connect": {"endpoints": [f"tcp/127.0.0.1:{deployment.port}"]},
+                                  "scouting": {"multicast": {"enabled": False}},
+                                  "transport": {"auth": {"usrpwd": {"user": "A", "password": pw_a}}}})
+    with pytest.raises(zenoh.ZError):
+        zenoh.open(plain_tcp).close()
+    deployment.open("A").close()  # positive control: same template, right password
+
+
+def test_security_wrong_ca_cannot_connect(deployment):
+    """A TLS client trusting another CA fails the handshake; trusting the deployment's CA works."""
+    pw = deployment.secrets.passwords["A"]
+    with pytest.raises(zenoh.ZError):
+        zenoh.open(deployment.client_config("A", pw, ca=deployment.other_ca)).close()
+    zenoh.open(deployment.client_config("A", pw, ca=deployment.secrets.ca_cert)).close()
+
+
+def test_security_robot_cannot_publish_as_another(deployment):
+    """A authenticated as A: its puts on B's keys never reach the server; its own and B's own do."""
+    got: list[str] = []
+    lock = threading.Lock()
+
+    def on_obs(sample: zenoh.Sample) -> None:
+        with lock:
+            got.append(f"{sample.key_expr}={sample.payload.to_string()}")
+
+    server, a, b = deployment.open("server"), deployment.open("A"), deployment.open("B")
+    try:
+        server.declare_subscriber(f"fleetloc/{FLEET}/*/obs/*", on_obs)
+        alive: list[str] = []
+        server.liveliness().declare_subscriber(f"fleetloc/{FLEET}/*/alive",
+                                               lambda s: alive.append(str(s.key_expr)), history=True)
+        block = dict(congestion_control=zenoh.CongestionControl.BLOCK, reliability=zenoh.Reliability.RELIABLE)
+        own_a = a.declare_publisher(f"fleetloc/{FLEET}/A/obs/odometry", **block)
+        as_b = a.declare_publisher(f"fleetloc/{FLEET}/B/obs/odometry", **block)
+        own_b = b.declare_publisher(f"fleetloc/{FLEET}/B/obs/odometry", **block)
+        # Wait until the route A -> server exists (declarations propagate asynchronously).
+        assert _wait_for(lambda: (own_a.put("warmup") or True) and any(g.endswith("=warmup") for g in got)), got
+        tokens = [a.liveliness().declare_token(f"fleetloc/{FLEET}/A/alive"),
+                  a.liveliness().declare_token(f"fleetloc/{FLEET}/B/alive")]  # the second is a forgery
+        for i in range(20):
+            as_b.put(f"forged-{i}")
+            a.put(f"fleetloc/{FLEET}/B/obs/range", f"forged-put-{i}")
+            own_a.put(f"a-{i}")
+            own_b.put(f"b-{i}")
+        assert _wait_for(lambda: sum("=a-" in g for g in got) == 20 and sum("=b-" in g for g in got) == 20), got
+        assert _wait_for(lambda: f"fleetloc/{FLEET}/A/alive" in alive), alive
+        time.sleep(0.5)  # give any forged sample time to arrive, were the router to let it through
+        with lock:
+            forged = [g for g in got if "forged" in g]
+            from_b = [g for g in got if g.startswith(f"fleetloc/{FLEET}/B/obs/odometry=")]
+        assert forged == [], forged
+        assert from_b == [f"fleetloc/{FLEET}/B/obs/odometry=b-{i}" for i in range(20)]
+        assert alive == [f"fleetloc/{FLEET}/A/alive"], alive
+        assert len(tokens) == 2  # both declared: the forgery is refused silently, not raised
+    finally:
+        for s in (a, b, server):
+            s.close()
+
+
+def test_security_robot_gets_only_its_own_estimate(deployment):
+    """The server role publishes estimates and answers snapshot queries; A receives only A's."""
+    server, a = deployment.open("server"), deployment.open("A")
+    try:
+        server.declare_queryable(f"fleetloc/{FLEET}/estimate/**", lambda q: q.reply(q.key_expr, f"snap:{q.key_expr}"))
+        est_a = server.declare_publisher(f"fleetloc/{FLEET}/A/estimate")
+        est_b = server.declare_publisher(f"fleetloc/{FLEET}/B/estimate")
+        seen: list[str] = []
+        a.declare_subscriber(f"fleetloc/{FLEET}/A/estimate", lambda s: seen.append(s.payload.to_string()))
+        a.declare_subscriber(f"fleetloc/{FLEET}/B/estimate", lambda s: seen.append("B:" + s.payload.to_string()))
+        assert _wait_for(lambda: (est_a.put("warmup") or True) and "warmup" in seen), seen
+        for i in range(10):
+            est_a.put(f"est-A-{i}")
+            est_b.put(f"est-B-{i}")
+        assert _wait_for(lambda: f"est-A-9" in seen), seen
+        querier = a.declare_querier(f"fleetloc/{FLEET}/estimate/A", timeout=2.0)
+        own = [r.ok.payload.to_string() for r in querier.get() if r.ok]
+        other = list(a.get(f"fleetloc/{FLEET}/estimate/B", timeout=1.0))
+        assert own == [f"snap:fleetloc/{FLEET}/estimate/A"]
+        assert other == [], [str(r.ok.key_expr) if r.ok else r.err for r in other]
+        assert [s for s in seen if s.startswith("est-")] == [f"est-A-{i}" for i in range(10)]
+        assert not any(s.startswith("B:") for s in seen), seen
+    finally:
+        a.close()
+        server.close()

@@ -1,0 +1,158 @@
+"""Zenoh JSON5 config files: load them, fill `${NAME}` placeholders, and build a fleet's ACL.
+
+A deployment config (see `deploy/secure/`) is a plain Zenoh 1.x JSON5 file, passed to Zenoh
+untouched when it holds no placeholder. Templates may hold `${NAME}` placeholders (upper-case
+names, inside JSON strings) for what differs per machine or per test: certificate paths, ports,
+the fleet id, a robot's user name and password. Each value is escaped as JSON string content, so a
+path with a backslash or a quote stays one string. A placeholder left without a value is an error,
+never an empty string.
+
+`fleet_acl` builds the `access_control` section that gives each robot exactly its own keys
+(DESIGN.md section 4) and the server its role; `deploy/secure/router.json5` is its output for two
+robots, written out by hand so it can be read, and a test keeps the two equal.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import zenoh
+
+from fleetloc.factors.base import check_id
+from fleetloc.factors.errors import FleetlocError, ValidationError
+
+PLACEHOLDER_RE = re.compile(r"\$\{([A-Z][A-Z0-9_]*)\}")
+
+
+class ZenohConfigError(FleetlocError):
+    """A Zenoh config file could not be read, filled or parsed; the message names the file."""
+
+
+def placeholders(text: str) -> set[str]:
+    """Names of the `${NAME}` placeholders in a config text."""
+    return set(PLACEHOLDER_RE.findall(text))
+
+
+def fill_placeholders(text: str, values: Mapping[str, object], source: str = "<text>") -> str:
+    """Replace every `${NAME}` in `text` by `values[NAME]` escaped as JSON string content.
+
+    Raises ZenohConfigError naming the missing placeholders (and `source`) when any has no value.
+    Values that no placeholder uses are ignored, so one mapping can fill several templates.
+    """
+    missing = sorted(placeholders(text) - set(values))
+    if missing:
+        raise ZenohConfigError(f"{source}: no value for placeholder(s) {', '.join(missing)}")
+    return PLACEHOLDER_RE.sub(lambda m: json.dumps(str(values[m.group(1)]))[1:-1], text)
+
+
+def render_config(path: str | Path, values: Mapping[str, object], out_path: str | Path) -> Path:
+    """Fill the template at `path` and write the concrete config (for `--zenoh-config`) to `out_path`."""
+    text = fill_placeholders(_read(path), values, str(path))
+    _parse(text, str(path))  # refuse to write a file Zenoh would not load
+    out = Path(out_path)
+    out.write_text(text)
+    return out
+
+
+def load_config(path: str | Path, values: Mapping[str, object] | None = None) -> zenoh.Config:
+    """A zenoh.Config from a JSON5 file; `${NAME}` placeholders are filled from `values`.
+
+    A file without placeholders goes to `zenoh.Config.from_file` untouched.
+    """
+    text = _read(path)
+    if not placeholders(text):
+        try:
+            return zenoh.Config.from_file(str(path))
+        except Exception as exc:  # zenoh raises its own ZError
+            raise ZenohConfigError(f"{path}: zenoh refused the config: {exc}") from exc
+    return _parse(fill_placeholders(text, values or {}, str(path)), str(path))
+
+
+def config_from_dict(data: Mapping[str, Any]) -> zenoh.Config:
+    """A zenoh.Config from a plain dict (JSON is valid JSON5)."""
+    return _parse(json.dumps(data), "<dict>")
+
+
+def fleet_acl(fleet: str, robots: Sequence[str], server_user: str = "server") -> dict[str, Any]:
+    """The `access_control` section for one fleet: each robot its own keys, the server its role.
+
+    Robot r (Zenoh user name r) may, at the router: put `fleetloc/<fleet>/r/obs/*`; declare the
+    liveliness token `fleetloc/<fleet>/r/alive`; subscribe to (and receive) its own
+    `fleetloc/<fleet>/r/estimate` and `fleetloc/<fleet>/r/rejected`; query (and get replies on)
+    `fleetloc/<fleet>/estimate/r`. The server user may subscribe to (and receive) every robot's
+    observations, put every estimate and rejection, serve `fleetloc/<fleet>/estimate/**` and watch
+    the `alive` tokens. Everything else is denied (`default_permission: "deny"`). Flows are seen
+    from the router: `ingress` is what a client sends, `egress` what the router hands it.
+
+    The `see-*` rules let the router tell a client that a matching subscriber or queryable exists
+    (no data). They are needed, measured with zenoh 1.10: once a client declares a publisher (or a
+    querier) it learns the matching subscribers (queryables) through the router, and puts (queries)
+    without a known match are dropped inside the client; a denied declaration makes every put after
+    the first vanish. A declaration passes an egress rule only if the rule's key expression
+    includes the declared one, so the robots see the server's `fleetloc/<fleet>/*/obs/*`
+    subscription whole.
+    """
+    check_id("fleet", fleet)
+    check_id("server_user", server_user)
+    if not robots:
+        raise ValidationError("robots", robots, "at least one robot id is needed")
+    for robot in robots:
+        check_id("robot", robot)
+    if len(set(robots)) != len(robots) or server_user in robots:
+        raise ValidationError("robots", list(robots), "robot ids must be unique and differ from the server user")
+    f = f"fleetloc/{fleet}"
+    rules: list[dict[str, Any]] = []
+    subjects: list[dict[str, Any]] = []
+    policies: list[dict[str, Any]] = []
+
+    def role(subject: str, user: str, grants: list[tuple[str, str, list[str], list[str]]]) -> None:
+        ids = []
+        for name, flow, messages, key_exprs in grants:
+            ids.append(f"{subject}-{name}")
+            rules.append({"id": ids[-1], "permission": "allow", "flows": [flow],
+                          "messages": messages, "key_exprs": key_exprs})
+        subjects.append({"id": subject, "usernames": [user]})
+        policies.append({"rules": ids, "subjects": [subject]})
+
+    for r in robots:
+        own = f"{f}/{r}"
+        role(f"robot-{r}", r, [
+            ("put-obs", "ingress", ["put"], [f"{own}/obs/*"]),
+            ("see-server-sub", "egress", ["declare_subscriber"], [f"{f}/*/obs/*"]),
+            ("alive", "ingress", ["liveliness_token"], [f"{own}/alive"]),
+            ("sub-own", "ingress", ["declare_subscriber"], [f"{own}/estimate", f"{own}/rejected"]),
+            ("recv-own", "egress", ["put"], [f"{own}/estimate", f"{own}/rejected"]),
+            ("query-own", "ingress", ["query"], [f"{f}/estimate/{r}"]),
+            ("reply-own", "egress", ["reply"], [f"{f}/estimate/{r}"]),
+            ("see-server-queryable", "egress", ["declare_queryable"], [f"{f}/estimate/**"]),
+        ])
+    role("server", server_user, [
+        ("sub-obs", "ingress", ["declare_subscriber"], [f"{f}/*/obs/*"]),
+        ("recv-obs", "egress", ["put"], [f"{f}/*/obs/*"]),
+        ("put-out", "ingress", ["put"], [f"{f}/*/estimate", f"{f}/*/rejected"]),
+        ("see-robot-subs", "egress", ["declare_subscriber"], [f"{f}/*/estimate", f"{f}/*/rejected"]),
+        ("serve", "ingress", ["declare_queryable", "reply"], [f"{f}/estimate/**"]),
+        ("queries", "egress", ["query"], [f"{f}/estimate/**"]),
+        ("watch-alive", "ingress", ["declare_liveliness_subscriber", "liveliness_query"], [f"{f}/*/alive"]),
+        ("see-alive", "egress", ["liveliness_token"], [f"{f}/*/alive"]),
+    ])
+    return {"enabled": True, "default_permission": "deny",
+            "rules": rules, "subjects": subjects, "policies": policies}
+
+
+def _read(path: str | Path) -> str:
+    try:
+        return Path(path).read_text()
+    except OSError as exc:
+        raise ZenohConfigError(f"{path}: cannot read the Zenoh config: {exc}") from exc
+
+
+def _parse(text: str, source: str) -> zenoh.Config:
+    try:
+        return zenoh.Config.from_json5(text)
+    except Exception as exc:  # zenoh raises its own ZError
+        raise ZenohConfigError(f"{source}: zenoh refused the config: {exc}") from exc
