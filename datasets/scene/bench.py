@@ -40,12 +40,14 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{len(world.objects)} primitives, shadows on, pixel noise 2.0")
     for w, h in ((320, 240), (640, 480)):
         cam = Camera.from_hfov(w, h, 70.0, x=0.0, y=0.0, z=0.35, yaw=0.0, pitch=0.15)
-        times = []
+        wall, cpu = [], []
         for k in range(args.repeats + 1):
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             cam.render(world, rng=np.random.default_rng(k), pixel_noise_sigma=2.0)
-            times.append(time.perf_counter() - t0)
-        print(f"{w}x{h}: first {times[0]:.3f} s, median of {args.repeats} {np.median(times[1:]):.3f} s")
+            wall.append(time.perf_counter() - t0)
+            cpu.append(time.process_time() - c0)
+        print(f"{w}x{h}: first {wall[0]:.3f} s; median of {args.repeats}: wall {np.median(wall[1:]):.3f} s, "
+              f"cpu {np.median(cpu[1:]):.3f} s")
     return 0
 
 

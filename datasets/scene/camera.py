@@ -17,7 +17,7 @@ the sky (no hit) as sky_rgb * light, then optional Gaussian pixel noise (sigma i
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import lru_cache
 
 import numpy as np
@@ -172,9 +172,9 @@ class Camera:
         return self.position, dw / np.linalg.norm(dw, axis=-1, keepdims=True)
 
     def render(self, world: World, *, rng: np.random.Generator | None = None,
-               pixel_noise_sigma: float = 0.0) -> Render:
-        """Ray-cast `world` (see the module docstring); noise needs a seeded `rng`."""
-        return render(self, world, rng=rng, pixel_noise_sigma=pixel_noise_sigma)
+               pixel_noise_sigma: float = 0.0, supersample: int = 1) -> Render:
+        """Ray-cast `world` (see the module docstring and `render`); noise needs a seeded `rng`."""
+        return render(self, world, rng=rng, pixel_noise_sigma=pixel_noise_sigma, supersample=supersample)
 
 
 @lru_cache(maxsize=8)
@@ -207,12 +207,36 @@ def _screen_window(cam: Camera, corners_w: np.ndarray) -> tuple[int, int, int, i
 
 
 def render(cam: Camera, world: World, *, rng: np.random.Generator | None = None,
-           pixel_noise_sigma: float = 0.0) -> Render:
-    """Render `world` through `cam` (see the module docstring for the model)."""
+           pixel_noise_sigma: float = 0.0, supersample: int = 1) -> Render:
+    """Render `world` through `cam` (see the module docstring for the model). With supersample = k
+    (odd, >= 1) each pixel's colour is the mean of k x k rays on a regular sub-pixel grid (soft,
+    sub-pixel-accurate edges); depth and object_index stay those of the pixel-centre ray."""
     if not (math.isfinite(pixel_noise_sigma) and pixel_noise_sigma >= 0):
         raise ValidationError("pixel_noise_sigma", pixel_noise_sigma, "must be finite and >= 0")
     if pixel_noise_sigma > 0 and rng is None:
         raise ValidationError("rng", None, "pixel noise needs a seeded np.random.Generator")
+    if not isinstance(supersample, (int, np.integer)) or supersample < 1 or supersample % 2 == 0:
+        raise ValidationError("supersample", supersample, "must be an odd integer >= 1")
+    k = int(supersample)
+    if k == 1:
+        colour, depth, index = _trace(cam, world)
+    else:
+        fine = replace(cam, width=cam.width * k, height=cam.height * k, fx=cam.fx * k, fy=cam.fy * k,
+                       cx=(cam.cx + 0.5) * k - 0.5, cy=(cam.cy + 0.5) * k - 0.5)
+        colour, depth, index = _trace(fine, world)
+        colour = colour.reshape(cam.height, k, cam.width, k, 3).mean(axis=(1, 3))
+        depth = depth[k // 2::k, k // 2::k].copy()
+        index = index[k // 2::k, k // 2::k].copy()
+    img = colour * 255.0
+    if pixel_noise_sigma > 0:
+        img = img + rng.normal(0.0, pixel_noise_sigma, img.shape)
+    image = np.clip(np.rint(img), 0, 255).astype(np.uint8)
+    names = tuple(o_.name for o_ in world.objects)
+    return Render(image=image, depth=depth, object_index=index, names=names)
+
+
+def _trace(cam: Camera, world: World) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Colour (HxWx3 float 0..1), depth and object index of the pixel-centre rays of `cam`."""
     H, W = cam.height, cam.width
     dirs = _pixel_directions(cam)
     o = cam.position
@@ -262,9 +286,4 @@ def render(cam: Camera, world: World, *, rng: np.random.Generator | None = None,
     rgb = albedo * shade[:, None]
     rgb[emissive] = albedo[emissive]
     colour[hit] = rgb
-    img = colour * 255.0
-    if pixel_noise_sigma > 0:
-        img = img + rng.normal(0.0, pixel_noise_sigma, img.shape)
-    image = np.clip(np.rint(img), 0, 255).astype(np.uint8)
-    names = tuple(o_.name for o_ in world.objects)
-    return Render(image=image, depth=depth, object_index=index, names=names)
+    return colour, depth, index

@@ -205,10 +205,24 @@ def wall(name: str, x0: float, y0: float, x1: float, y1: float, height: float = 
                Material(WALL_RGB))
 
 
+def stripe_texture(rng: np.random.Generator, rgb_a: tuple[float, float, float],
+                   rgb_b: tuple[float, float, float], size_px: int = 32) -> np.ndarray:
+    """A size_px square texture of 2..6 stripes (or a checker) alternating two colours."""
+    n = int(rng.integers(2, 7))
+    k = (np.arange(size_px) * n // size_px) % 2
+    pattern = [k[None, :] + 0 * k[:, None], k[:, None] + 0 * k[None, :], (k[None, :] + k[:, None]) % 2][int(rng.integers(3))]
+    a, b = (np.asarray(c, float) * 255 for c in (rgb_a, rgb_b))
+    return np.where(pattern[..., None] == 1, a, b).round().astype(np.uint8)
+
+
 def clutter(rng: np.random.Generator, n: int, area: Sequence[float], *, prefix: str = "clutter",
-            exclude_colours: Sequence[str] = ()) -> tuple[Primitive, ...]:
+            exclude_colours: Sequence[str] = (), textured_fraction: float = 0.0) -> tuple[Primitive, ...]:
     """`n` distractors (boxes, cylinders, spheres 4..15 cm) uniformly placed in area = (x_min,
-    y_min, x_max, y_max), coloured from COLOURS minus `exclude_colours`; named prefix/0, prefix/1..."""
+    y_min, x_max, y_max), coloured from COLOURS minus `exclude_colours`; named prefix/0, prefix/1...
+    A `textured_fraction` of them get a stripe/checker texture of two palette colours (the random
+    stream is unchanged when it is 0)."""
+    if not (0.0 <= textured_fraction <= 1.0):
+        raise ValidationError("textured_fraction", textured_fraction, "must be in [0, 1]")
     if len(area) != 4 or not (area[0] < area[2] and area[1] < area[3]):
         raise ValidationError("area", area, "must be (x_min, y_min, x_max, y_max) with min < max")
     palette = [c for c in COLOURS if c not in set(exclude_colours)]
@@ -221,6 +235,9 @@ def clutter(rng: np.random.Generator, n: int, area: Sequence[float], *, prefix: 
         kind = int(rng.integers(3))
         size = rng.uniform(0.04, 0.15, size=3)
         nm = f"{prefix}/{i}"
+        if textured_fraction > 0 and rng.uniform() < textured_fraction:
+            other = COLOURS[palette[int(rng.integers(len(palette)))]]
+            mat = Material(mat.rgb, texture=stripe_texture(rng, mat.rgb, other))
         if kind == 0:
             out.append(Box(nm, x, y, rng.uniform(-math.pi, math.pi), *size, mat))
         elif kind == 1:

@@ -178,3 +178,15 @@ def test_camera_on_robot_and_near_objects():
     r = cam.render(World((wall, around)))
     assert r.mask("wall").any() and not r.mask("around").any()
     assert r.mask("wall")[:, : cam.width // 3].any() and not r.mask("wall")[:, -cam.width // 3:].any()
+
+
+def test_supersampling_keeps_centre_rays_and_blends_edges():
+    cam = Camera.from_hfov(160, 120, 60.0, x=0.0, y=0.0, z=0.3, yaw=0.0, pitch=0.1)
+    world = World((Box("box", 2.0, 0.0, 0.4, 0.5, 0.4, 0.4, Material((1.0, 0.0, 0.0))),), shadows=False)
+    one, three = cam.render(world), cam.render(world, supersample=3)
+    assert np.mean(one.object_index == three.object_index) > 0.999
+    both = np.isfinite(one.depth) & (one.object_index == three.object_index)
+    np.testing.assert_allclose(three.depth[both], one.depth[both], rtol=1e-9)
+    assert len(np.unique(three.image[..., 1])) > len(np.unique(one.image[..., 1]))   # mixed edge pixels
+    with pytest.raises(ValidationError, match="supersample"):
+        cam.render(world, supersample=2)
