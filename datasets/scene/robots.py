@@ -8,7 +8,7 @@ Sizes in metres. A robot's body frame: origin at the centre of its footprint on 
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 
 import cv2
 import numpy as np
@@ -79,11 +79,18 @@ def qr_code_image(payload: str) -> np.ndarray:
     return cv2.resize(code, None, fx=_QR_PX_PER_MODULE, fy=_QR_PX_PER_MODULE, interpolation=cv2.INTER_NEAREST)
 
 
-def _qr_face_layout(payload: str, face_w_m: float, face_h_m: float) -> tuple[np.ndarray, tuple[float, float, float, float]]:
-    """Face texture (white, the code centred, PAWN_QR_SIDE_M wide) and the code's (u0, v0, u1, v1)."""
+SIDE_FACES: tuple[str, ...] = ("front", "back", "left", "right")
+
+
+def qr_panel_texture(payload: str, face_w_m: float, face_h_m: float,
+                     side_m: float = PAWN_QR_SIDE_M) -> tuple[np.ndarray, tuple[float, float, float, float]]:
+    """A face texture for a face_w_m x face_h_m face: white, the QR code of `payload` centred,
+    `side_m` wide; and the code's module area (u0, v0, u1, v1) in face uv (0..1)."""
+    if not (0 < side_m <= min(face_w_m, face_h_m)):
+        raise ValidationError("side_m", side_m, f"must be > 0 and fit the {face_w_m} x {face_h_m} m face")
     code = qr_code_image(payload)
     side_px = code.shape[0]
-    px_per_m = side_px / PAWN_QR_SIDE_M
+    px_per_m = side_px / side_m
     w_px, h_px = int(round(face_w_m * px_per_m)), int(round(face_h_m * px_per_m))
     tex = np.full((h_px, w_px, 3), 255, np.uint8)
     c0, r0 = (w_px - side_px) // 2, (h_px - side_px) // 2
@@ -91,32 +98,45 @@ def _qr_face_layout(payload: str, face_w_m: float, face_h_m: float) -> tuple[np.
     return tex, (c0 / w_px, r0 / h_px, (c0 + side_px) / w_px, (r0 + side_px) / h_px)
 
 
-def pawn_qr_corners_body(qr_payload: str, face: str = "front") -> np.ndarray:
-    """(4, 3) corners of the Pawn's QR module area in the Pawn body frame, ordered top-left,
-    top-right, bottom-right, bottom-left as seen by a viewer facing that face (the order
+def _pawn_face_size(face: str) -> tuple[float, float]:
+    if face not in SIDE_FACES:
+        raise ValidationError("face", face, f"must be one of {SIDE_FACES}")
+    length, width, height = PAWN_SIZE_M
+    return (width if face in ("front", "back") else length), height
+
+
+def pawn_qr_corners_body(qr_payload: str, face: str = "front", side_m: float = PAWN_QR_SIDE_M) -> np.ndarray:
+    """(4, 3) corners of the Pawn's QR module area on `face` in the Pawn body frame, ordered
+    top-left, top-right, bottom-right, bottom-left as seen by a viewer facing that face (the order
     cv2.QRCodeDetector returns for an upright code). For solvePnP ground truth."""
-    length, width, height = PAWN_SIZE_M
-    _, (u0, v0, u1, v1) = _qr_face_layout(qr_payload, width, height)
-    if face not in ("front", "back"):
-        raise ValidationError("face", face, "must be 'front' or 'back'")
-    sgn = 1.0 if face == "front" else -1.0      # front: u along +y; back: u along -y
-    pts = [(u0, v0), (u1, v0), (u1, v1), (u0, v1)]
-    return np.array([[sgn * length / 2, sgn * (2 * u - 1) * width / 2, height * (1 - v)] for u, v in pts])
+    face_w, height = _pawn_face_size(face)
+    _, (u0, v0, u1, v1) = qr_panel_texture(qr_payload, face_w, height, side_m)
+    hx, hy = PAWN_SIZE_M[0] / 2, PAWN_SIZE_M[1] / 2
+    across = {   # face -> body (x, y) of face coordinate u (u to the viewer's right)
+        "front": lambda u: (hx, (2 * u - 1) * hy), "back": lambda u: (-hx, (1 - 2 * u) * hy),
+        "left": lambda u: ((1 - 2 * u) * hx, hy), "right": lambda u: ((2 * u - 1) * hx, -hy),
+    }[face]
+    return np.array([[*across(u), height * (1 - v)] for u, v in [(u0, v0), (u1, v0), (u1, v1), (u0, v1)]])
 
 
-def pawn(name: str, xyt: Sequence[float], qr_payload: str | None = None,
-         qr_face: str = "front") -> tuple[Primitive, ...]:
-    """The Pawn: a blue box robot PAWN_SIZE_M; with `qr_payload`, a QR code (PAWN_QR_SIDE_M) on a
-    white panel filling its `qr_face` ("front", "back" or "both")."""
+def pawn(name: str, xyt: Sequence[float], qr_payload: str | Mapping[str, str] | None = None,
+         qr_face: str = "front", qr_side_m: float = PAWN_QR_SIDE_M) -> tuple[Primitive, ...]:
+    """The Pawn: a blue box robot PAWN_SIZE_M. With a `qr_payload` string, a QR code (qr_side_m) on
+    a white panel filling its `qr_face` ("front", "back", "left", "right" or "both" = front and
+    back); with a mapping face -> payload, a face-specific code on each face it names."""
     pose = _check_xyt(xyt)
-    if qr_face not in ("front", "back", "both"):
-        raise ValidationError("qr_face", qr_face, "must be 'front', 'back' or 'both'")
-    length, width, height = PAWN_SIZE_M
+    if isinstance(qr_payload, Mapping):
+        payloads = dict(qr_payload)
+    elif qr_payload is not None:
+        if qr_face not in SIDE_FACES + ("both",):
+            raise ValidationError("qr_face", qr_face, f"must be one of {SIDE_FACES + ('both',)}")
+        payloads = {f: qr_payload for f in (("front", "back") if qr_face == "both" else (qr_face,))}
+    else:
+        payloads = {}
     faces = {}
-    if qr_payload is not None:
-        tex, _ = _qr_face_layout(qr_payload, width, height)
-        for f in (("front", "back") if qr_face == "both" else (qr_face,)):
-            faces[f] = tex
+    for f, text in payloads.items():
+        faces[f] = qr_panel_texture(text, *_pawn_face_size(f), qr_side_m)[0]
+    length, width, height = PAWN_SIZE_M
     body = Box(f"{name}/body", pose[0], pose[1], pose[2], length, width, height, Material(PAWN_RGB),
                face_textures=faces)
     return (body,)

@@ -74,3 +74,17 @@ def test_bad_model_input():
         robots.clutter(np.random.default_rng(0), 3, (1, 0, 0, 1))
     with pytest.raises(ValidationError, match="face"):
         Box("b", 0, 0, 0, 1, 1, 1, robots.pawn("p", (0, 0, 0))[0].material, face_textures={"side": np.zeros((2, 2, 3), np.uint8)})
+
+
+@pytest.mark.parametrize("face, yaw", [("front", math.pi), ("back", 0.0), ("left", math.pi / 2), ("right", -math.pi / 2)])
+def test_face_specific_qr_codes_decode_where_predicted(face, yaw):
+    import cv2
+    from fleetloc.datasets.scene.camera import Camera
+    payloads = {f: f"pawn:{f}" for f in robots.SIDE_FACES}
+    pose = (0.9, 0.0, yaw)                                   # `face` looks at the camera
+    cam = Camera.from_hfov(480, 360, 60.0, x=0.0, y=0.0, z=0.10, yaw=0.0)
+    img = cam.render(World(robots.pawn("pawn", pose, qr_payload=payloads))).image
+    text, pts, _ = cv2.QRCodeDetector().detectAndDecode(cv2.cvtColor(img, cv2.COLOR_RGB2GRAY))
+    assert text == payloads[face]
+    uv, _ = cam.project(robots.body_to_world(pose, robots.pawn_qr_corners_body(payloads[face], face)))
+    assert np.max(np.abs(pts.reshape(4, 2) - uv)) < 3.0
