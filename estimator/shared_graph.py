@@ -19,7 +19,7 @@ What it does with each observation:
 
 from __future__ import annotations
 
-from collections import Counter, defaultdict
+from collections import Counter
 from dataclasses import dataclass
 
 import gtsam
@@ -27,6 +27,7 @@ import numpy as np
 
 from fleetloc import factors as kinds
 from fleetloc.estimator.bootstrap import Aligner
+from fleetloc.estimator.bounded import Dedup, FixedLag, FixedLagMixin
 from fleetloc.estimator.islands import Island, link_evidence
 from fleetloc.estimator.keys import KeyRegistry
 from fleetloc.estimator.track import Track, Xyt
@@ -60,6 +61,9 @@ class GraphConfig:
     align_min_inlier_fraction: float = 0.6
     align_min_spread_m: float = 0.5
     align_inlier_m: float = 0.25
+    #: bounded cost (estimator.bounded): None keeps every node; a number of seconds marginalises
+    #: nodes older than the newest stamp minus lag_s (iSAM2 fixed-lag smoothing)
+    lag_s: float | None = None
 
 
 def _pose(xyt: Xyt) -> gtsam.Pose2:
@@ -70,7 +74,7 @@ def _xyt(p: gtsam.Pose2) -> Xyt:
     return (p.x(), p.y(), p.theta())
 
 
-class SharedGraph:
+class SharedGraph(FixedLagMixin):
     """Incremental multi-robot pose graph. Not thread-safe: one caller feeds it in stamp order."""
 
     def __init__(self, config: GraphConfig | None = None) -> None:
@@ -81,7 +85,16 @@ class SharedGraph:
         # check only the variables of the cliques an update touches (measured on MRCLAM landmarks
         # mode: update cost 2.2 s instead of 4.0 s over the run)
         params.enablePartialRelinearizationCheck = cfg.partial_relinearization_check
-        self.isam = gtsam.ISAM2(params)
+        # bounded mode (estimator.bounded): the fixed-lag smoother answers the same calls as ISAM2
+        self._lag = FixedLag(cfg.lag_s, params) if cfg.lag_s is not None else None
+        self.isam = self._lag.smoother if self._lag is not None else gtsam.ISAM2(params)
+        late_s = cfg.window_s
+        if self._lag is not None:
+            if cfg.lag_s <= 2 * cfg.keyframe_s:
+                raise ValueError(f"lag_s ({cfg.lag_s}) must exceed twice keyframe_s ({cfg.keyframe_s})")
+            # a late measurement must land after a node still in the window
+            late_s = min(cfg.window_s, cfg.lag_s - cfg.keyframe_s)
+        self._late_ns = int(late_s * 1e9)
         self.keys = KeyRegistry()
         self.tracks: dict[str, Track] = {}
         self.linked: set[str] = set()
@@ -91,14 +104,21 @@ class SharedGraph:
                         "dcs": est.DCS}
         self._next_node: Counter = Counter()
         self._next_keyframe: dict[str, int] = {}
-        self._seen: dict[tuple[str, str], set[int]] = defaultdict(set)
+        self._seen = Dedup()
         self._newest_ns = 0
         self._waiting: list[Observation] = []  # measurements waiting for odometry coverage
         self._islands: dict[str, Island] = {}  # unlinked robot -> its island (estimator.islands)
-        self._replayed: set[tuple[str, str, int]] = set()  # held measurements already turned into factors
+        # held measurements already turned into factors -> their stamp
+        self._replayed: dict[tuple[str, str, int], int] = {}
         self._landmarks: dict[str, int] = {}
-        # values not yet in iSAM2: new linked nodes and landmarks (reference frame)
+        self._landmarks_in: set[int] = set()  # landmark keys in iSAM2
+        # values not yet in iSAM2: new linked nodes and landmarks (reference frame), and their stamps
         self._fresh: dict[int, gtsam.Pose2 | np.ndarray] = {}
+        self._fresh_stamps: dict[int, int] = {}
+        # bounded mode: robot -> (key, odom_T_key) ref_T_odom is read through once its first node is
+        # gone (None: the first node itself), and robot -> ref_T_odom frozen when that key left the window
+        self._anchor: dict[str, tuple[int, gtsam.Pose2 | None]] = {}
+        self._frozen_ref: dict[str, tuple[Xyt, np.ndarray | None]] = {}
         # odometry segment (key_a, key_b) -> ("new", i) | ("isam", index) | ("island", i)
         self._segments: dict[tuple[int, int], tuple[str, int]] = {}
         self._new: list[tuple[gtsam.NonlinearFactor, tuple[int, int] | None] | None] = []
@@ -110,6 +130,7 @@ class SharedGraph:
         self._guess: dict[int, gtsam.Pose2] = {}
         #: the initial guess of every variable as it entered iSAM2 (the batch solve starts here)
         self.initial = gtsam.Values()
+        self._n_variables = 0
         #: when a list, every iSAM2 call is appended to it (for the raw-gtsam benchmark):
         #: ("update", graph, values, removed), ("read", key), ("cov", key)
         self.recorder: list | None = None
@@ -123,14 +144,13 @@ class SharedGraph:
 
     def process(self, obs: Observation) -> None:
         """Take one observation (no iSAM2 update until flush())."""
-        seen = self._seen[(obs.robot, obs.boot_id)]
-        if obs.seq in seen:
+        if self._seen.seen(obs.robot, obs.boot_id, obs.seq):
             self.stats["duplicate"] += 1
             return
-        if obs.stamp_ns < self._newest_ns - int(self.config.window_s * 1e9):
+        if obs.stamp_ns < self._newest_ns - self._late_ns:
             self.stats["too_late"] += 1
             return
-        seen.add(obs.seq)
+        self._seen.add(obs.robot, obs.boot_id, obs.seq, obs.stamp_ns)
         self._newest_ns = max(self._newest_ns, obs.stamp_ns)
         if isinstance(obs, Odometry):
             self._add_odometry(obs)
@@ -150,18 +170,26 @@ class SharedGraph:
         for f, _ in entries:
             graph.add(f)
         values = gtsam.Values()
+        self._n_variables += len(self._fresh)
         for key, v in self._fresh.items():
             _insert(values, key, v)
             _insert(self.initial, key, v)
             if isinstance(v, gtsam.Pose2):
                 self._guess[key] = v
+            else:
+                self._landmarks_in.add(key)
         if self.recorder is not None:
             self.recorder.append(("update", graph, values, list(self._remove)))
-        result = self.isam.update(graph, values, self._remove)
-        for (_, seg), index in zip(entries, result.getNewFactorsIndices()):
+        gone: set[int] = set()
+        if self._lag is None:
+            indices = self.isam.update(graph, values, self._remove).getNewFactorsIndices()
+        else:
+            indices, gone = self._bounded_update(graph, values)
+        for (_, seg), index in zip(entries, indices):
             if seg is not None:
                 self._segments[seg] = ("isam", index)
         self._fresh.clear()
+        self._fresh_stamps.clear()
         self._new.clear()
         self._remove = []
         self.stats["updates"] += 1
@@ -174,6 +202,8 @@ class SharedGraph:
                     self.recorder.append(("read", key))
                 self._latest[robot] = (track.node_stamps[-1], key, pose)
                 self._guess[key] = pose
+        if self._lag is not None:
+            self._forget_window(gone)
 
     def estimate(self, robot: str, stamp_ns: int, with_cov: bool = False) -> PoseEstimate | None:
         """`robot`'s pose at stamp_ns: latest node at or before it, composed with odometry after it.
@@ -202,23 +232,46 @@ class SharedGraph:
         return PoseEstimate(stamp_ns, _xyt(pose), cov, linked)
 
     def ref_T_odom(self, robot: str) -> tuple[Xyt, np.ndarray | None] | None:
-        """The robot's odometry frame in the reference frame (its first node) and its covariance."""
+        """The robot's odometry frame in the reference frame (its first node) and its covariance.
+
+        Bounded mode, once the first node left the window: read through the oldest node kept
+        (T_key odom_T_key^-1, covariance Ad(odom_T_key) P Ad(odom_T_key)^T) and, once that one
+        left too, the last such value and marginal (frozen).
+        """
         track = self.tracks.get(robot)
         if robot not in self.linked or track is None or not track.node_keys:
             return None
-        key = track.node_keys[0]
+        frozen = self._frozen_ref.get(robot)
+        if frozen is not None:
+            return frozen
+        key, odom_T_key = self._anchor.get(robot, (track.node_keys[0], None))
         if key in self._fresh:
-            return _xyt(self._fresh[key]), None
-        return _xyt(self.isam.calculateEstimatePose2(key)), self.isam.marginalCovariance(key)
+            pose, cov = self._fresh[key], None
+        else:
+            pose, cov = self.isam.calculateEstimatePose2(key), self.isam.marginalCovariance(key)
+        if odom_T_key is not None:
+            pose = pose.compose(odom_T_key.inverse())
+            if cov is not None:
+                adj = odom_T_key.AdjointMap()
+                cov = adj @ cov @ adj.T
+        return _xyt(pose), cov
 
     def factor_graph(self) -> gtsam.NonlinearFactorGraph:
-        """Every factor currently in iSAM2 (removed ones left out): what the batch solve uses."""
+        """Every factor currently in iSAM2 (removed ones left out): what the batch solve uses.
+
+        Bounded mode: the smoother's factors, the marginals of what left the window included."""
+        if self._lag is not None:
+            return self._lag.factor_graph()
         fs = self.isam.getFactorsUnsafe()
         graph = gtsam.NonlinearFactorGraph()
         for i in range(fs.size()):
             if fs.exists(i):
                 graph.add(fs.at(i))
         return graph
+
+    def variable_count(self) -> int:
+        """Number of variables in iSAM2 (poses and landmarks inserted, minus those marginalised)."""
+        return self._n_variables
 
     # ------------------------------------------------------------------ FactorContext
     def pose_key(self, robot: str, stamp_ns: int) -> int:
@@ -238,6 +291,9 @@ class SharedGraph:
         track = self.tracks.get(odo.robot)
         if track is None:
             track = self.tracks[odo.robot] = Track(odo.robot)
+        if track.pruned_until_ns is not None and odo.start_ns < track.pruned_until_ns:
+            self.stats["too_late"] += 1
+            return
         if not track.add(odo):
             self.stats["odometry_overlap"] += 1
             return
@@ -261,6 +317,7 @@ class SharedGraph:
         if start is not None:
             self.linked.add(robot)
             self._fresh[key] = _pose(start)
+            self._fresh_stamps[key] = stamp_ns
             noise = gtsam.noiseModel.Diagonal.Sigmas(np.array(self.config.reference_sigma))
             self._new.append((gtsam.PriorFactorPose2(key, _pose(start), noise), None))
         else:
@@ -289,6 +346,7 @@ class SharedGraph:
         value = self._value(ka).compose(_pose(delta))
         if robot in self.linked:
             self._fresh[key] = value
+            self._fresh_stamps[key] = stamp_ns
         else:
             self._islands[robot].values[key] = value
         if after is not None:
@@ -333,8 +391,9 @@ class SharedGraph:
         if obs.landmark in self._landmarks:
             self.stats["landmark_repeated"] += 1
         key = self._landmarks.setdefault(obs.landmark, self.keys.landmark(obs.landmark))
-        if not self.isam.valueExists(key) and key not in self._fresh:
+        if key not in self._landmarks_in and key not in self._fresh:
             self._fresh[key] = np.asarray(obs.xy_m, dtype=float)
+            self._fresh_stamps[key] = obs.stamp_ns
         self._new.extend((f, None) for f in kinds.to_factors(obs, self))
 
     def _robots_of(self, obs: Observation) -> list[str]:
@@ -369,6 +428,9 @@ class SharedGraph:
         """
         for r in robots:
             track = self.tracks.get(r)
+            if track is not None and track.pruned_until_ns is not None and obs.stamp_ns < track.pruned_until_ns:
+                self.stats["too_late"] += 1
+                return
             if track is None or track.first_ns > obs.stamp_ns:
                 self.stats["no_odometry_at_stamp"] += 1
                 return
@@ -382,7 +444,7 @@ class SharedGraph:
                 # other inside the replay, so it may come up twice: add its factors once
                 if obs.message_id in self._replayed:
                     return
-                self._replayed.add(obs.message_id)
+                self._replayed[obs.message_id] = obs.stamp_ns
             self._new.extend((f, None) for f in kinds.to_factors(obs, self))
             self.stats[f"factor_{obs.KIND}"] += 1
             return
@@ -417,8 +479,11 @@ class SharedGraph:
         """Move an island into the reference frame: transform its values, queue its factors."""
         t = _pose(ref_T_odom)
         island = self._islands.pop(robot)
+        track = self.tracks[robot]
+        stamps = dict(zip(track.node_keys, track.node_stamps))
         for key, value in island.values.items():
             self._fresh[key] = t.compose(value)
+            self._fresh_stamps[key] = stamps[key]
         self.linked.add(robot)
         for factor in island.factors:
             if factor is not None:

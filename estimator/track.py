@@ -36,6 +36,8 @@ class Track:
     node_keys: list[int] = field(default_factory=list)
     gaps: int = 0
     overlaps: int = 0
+    #: bounded mode: the stamp of the oldest node kept once older ones were forgotten (None: none were)
+    pruned_until_ns: int | None = None
 
     # -- odometry -------------------------------------------------------------------------------
     @property
@@ -108,6 +110,19 @@ class Track:
         i = bisect.bisect_left(self.node_stamps, t_ns)
         self.node_stamps.insert(i, t_ns)
         self.node_keys.insert(i, key)
+
+    def forget_nodes(self, m: int) -> None:
+        """Forget the m oldest nodes and the odometry that ends at or before the oldest node kept
+        (integrate() from a kept node never reads it). At least one node is kept."""
+        m = min(m, len(self.node_keys) - 1)
+        if m <= 0:
+            return
+        del self.node_stamps[:m], self.node_keys[:m]
+        t = self.node_stamps[0]
+        self.pruned_until_ns = t
+        j = min(bisect.bisect_right(self.ends, t), len(self.ends) - 1)  # keep the latest interval
+        if j > 0:
+            del self.starts[:j], self.ends[:j], self.rates[:j], self.cov_rates[:j]
 
     def latest_node_before(self, t_ns: int) -> int | None:
         """Index of the last node at or before t_ns."""

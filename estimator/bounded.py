@@ -1,0 +1,266 @@
+"""Bounded cost and memory for long missions: fixed-lag smoothing and bounded duplicate memory.
+
+FixedLag wraps gtsam.IncrementalFixedLagSmoother (iSAM2 with marginalisation). Every variable
+carries a timestamp (seconds since the first stamp the graph saw); at each update every variable
+older than `newest - lag_s` is marginalised out: iSAM2 is re-ordered so those variables are leaves
+of the Bayes tree and `marginalizeLeaves` replaces them and their factors by the Gaussian marginal
+on their neighbours (a LinearContainerFactor, linearised at the neighbours' estimate at that
+moment, which stays their fixed linearisation point). The approximation: information older than
+the lag enters only through that linear Gaussian marginal, so its robust-kernel weights and
+linearisation are frozen when it leaves the window; everything inside the window is exact iSAM2.
+Variables are re-stamped to keep them: each robot's newest node (a robot that stops publishing
+keeps its last pose, so it resumes where it stopped) and the landmarks (a map is small and static).
+
+The Python side predicts exactly which keys the smoother marginalises (same rule, same doubles:
+timestamp < current - lag, current = the largest timestamp held), so SharedGraph can read what it
+needs from a key before it goes (ref_T_odom's last value and marginal) and forget the key after.
+
+Dedup remembers, per (robot, boot_id), the seqs of the last `window` of stamps plus a high-water
+mark of the forgotten ones: memory bounded by rate x window instead of growing per message.
+"""
+
+from __future__ import annotations
+
+import heapq
+from bisect import bisect_left
+from collections import deque
+from collections.abc import Iterable
+
+import gtsam
+
+
+class FixedLag:
+    """An IncrementalFixedLagSmoother with the key timestamps mirrored on the Python side."""
+
+    def __init__(self, lag_s: float, params: gtsam.ISAM2Params) -> None:
+        if not lag_s > 0:
+            raise ValueError(f"lag_s must be > 0, got {lag_s!r}")
+        self.lag_s = float(lag_s)
+        self.smoother = gtsam.IncrementalFixedLagSmoother(self.lag_s, params)
+        self._t0_ns: int | None = None
+        self._ts: dict[int, float] = {}  # key -> timestamp [s since t0] as held by the smoother
+        self._heap: list[tuple[float, int]] = []  # (timestamp, key); stale entries skipped
+        self._current = float("-inf")  # largest timestamp held
+
+    def seconds(self, stamp_ns: int) -> float:
+        if self._t0_ns is None:
+            self._t0_ns = stamp_ns
+        return (stamp_ns - self._t0_ns) * 1e-9
+
+    @property
+    def horizon_ns(self) -> int | None:
+        """Stamps before this are (or are about to be) marginalised; None before the first update."""
+        if self._t0_ns is None or self._current == float("-inf"):
+            return None
+        return self._t0_ns + int((self._current - self.lag_s) * 1e9)
+
+    def __len__(self) -> int:
+        return len(self._ts)
+
+    def __contains__(self, key: int) -> bool:
+        return key in self._ts
+
+    def plan(self, stamps_ns: dict[int, int], keep: Iterable[int]) -> tuple[dict[int, float], list[int]]:
+        """The timestamps the next update passes and the keys it will marginalise, in time order.
+
+        `stamps_ns`: new keys and their stamps; `keep`: keys (held or new) re-stamped to the current
+        time if they would otherwise go now. Must be followed by update() with the result.
+        """
+        ts = {k: self.seconds(s) for k, s in stamps_ns.items()}
+        current = max(self._current, max(ts.values(), default=self._current))
+        cutoff = current - self.lag_s
+        for k in keep:
+            t = ts.get(k, self._ts.get(k))
+            if t is not None and t < cutoff:
+                ts[k] = current
+        gone: list[int] = []
+        heap = self._heap
+        while heap and heap[0][0] < cutoff:
+            t, k = heapq.heappop(heap)
+            if self._ts.get(k) == t and k not in ts:  # else stale, or re-stamped now (pushed again)
+                gone.append(k)
+        gone += [k for k, t in ts.items() if t < cutoff and k not in self._ts]  # new and already too old
+        return ts, gone
+
+    def update(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, remove: list[int],
+               ts: dict[int, float], gone: list[int]) -> list[int]:
+        """One smoother update; returns the new factors' indices. `ts`, `gone` from plan()."""
+        self.smoother.update(graph, values, ts, remove)
+        for k, t in ts.items():
+            self._ts[k] = t
+            heapq.heappush(self._heap, (t, k))
+            if t > self._current:
+                self._current = t
+        for k in gone:
+            del self._ts[k]
+        if len(self._heap) > 4 * len(self._ts) + 64:  # drop stale entries of re-stamped keys
+            self._heap = [(t, k) for k, t in self._ts.items()]
+            heapq.heapify(self._heap)
+        return list(self.smoother.getISAM2Result().getNewFactorsIndices())
+
+    def factor_graph(self) -> gtsam.NonlinearFactorGraph:
+        """The smoother's factors (marginal LinearContainerFactors included), removed ones left out."""
+        fs = self.smoother.getFactors()
+        graph = gtsam.NonlinearFactorGraph()
+        for i in range(fs.size()):
+            if fs.exists(i):
+                graph.add(fs.at(i))
+        return graph
+
+
+class Dedup:
+    """Seen (robot, boot_id, seq): exact for every message of the last window, a floor below it.
+
+    `seen(...)` is True for a seq remembered, or at or below the floor of forgotten seqs (a sender's
+    seqs rise with its stamps, so a seq that low belongs to a message older than the window: treated
+    as already seen, counted by the caller). `forget_before(stamp_ns)` drops what is older.
+    """
+
+    def __init__(self) -> None:
+        self._recent: dict[tuple[str, str], set[int]] = {}
+        self._order: dict[tuple[str, str], deque[tuple[int, int]]] = {}  # arrival order: (stamp_ns, seq)
+        self._floor: dict[tuple[str, str], int] = {}
+
+    def seen(self, robot: str, boot_id: str, seq: int) -> bool:
+        sender = (robot, boot_id)
+        recent = self._recent.get(sender)
+        if recent is not None and seq in recent:
+            return True
+        floor = self._floor.get(sender)
+        return floor is not None and seq <= floor
+
+    def add(self, robot: str, boot_id: str, seq: int, stamp_ns: int) -> None:
+        sender = (robot, boot_id)
+        recent = self._recent.get(sender)
+        if recent is None:
+            recent = self._recent[sender] = set()
+            self._order[sender] = deque()
+        recent.add(seq)
+        self._order[sender].append((stamp_ns, seq))
+
+    def forget_before(self, stamp_ns: int) -> None:
+        for sender, order in self._order.items():
+            recent = self._recent[sender]
+            floor = self._floor.get(sender, -1)
+            while order and order[0][0] < stamp_ns:
+                _, seq = order.popleft()
+                recent.discard(seq)
+                floor = max(floor, seq)
+            if floor >= 0:
+                self._floor[sender] = floor
+
+    def __len__(self) -> int:
+        """Seqs remembered exactly."""
+        return sum(len(s) for s in self._recent.values())
+
+
+class FixedLagMixin:
+    """SharedGraph's bounded mode: one smoother update, then forget what left the window.
+
+    Uses SharedGraph's state (estimator.shared_graph); kept here so that module holds the graph
+    logic and this one the bookkeeping of forgetting. Everything that grows per observation is cut
+    to the window: track nodes and odometry, node guesses, segments, initial values, islands
+    (values, factors, held measurements), replayed ids, duplicate memory.
+    """
+
+    def _bounded_update(self, graph: gtsam.NonlinearFactorGraph,
+                        values: gtsam.Values) -> tuple[list[int], set[int]]:
+        """One smoother update: new factors' indices and the keys it marginalised."""
+        lag: FixedLag = self._lag
+        keep = [t.node_keys[-1] for r, t in self.tracks.items() if r in self.linked and t.node_keys]
+        keep += self._landmarks_in
+        keep += [k for k in self._fresh if k >> 56 == ord("l")]
+        ts, gone = lag.plan(self._fresh_stamps, keep)
+        gone_set = set(gone)
+        for robot in self.linked:  # ref_T_odom's last value and marginal, before its key goes
+            if robot in self._frozen_ref:
+                continue
+            track = self.tracks.get(robot)
+            if track and track.node_keys and self._anchor.get(robot, (track.node_keys[0],))[0] in gone_set:
+                self._frozen_ref[robot] = self.ref_T_odom(robot)
+        indices = lag.update(graph, values, self._remove, ts, gone)
+        self._n_variables -= len(gone)
+        self.stats["marginalized"] += len(gone)
+        return indices, gone_set
+
+    def _forget_window(self, gone: set[int]) -> None:
+        """After an update (its new segments recorded): forget the marginalised keys and, outside the
+        smoother, whatever is older than the window."""
+        self._forget(gone)
+        horizon = self._lag.horizon_ns
+        if horizon is None:
+            return
+        self._prune_islands(horizon)
+        self._seen.forget_before(self._newest_ns - self._late_ns)
+        if self._replayed:
+            for mid in [m for m, t in self._replayed.items() if t < horizon]:
+                del self._replayed[mid]
+
+    def _forget(self, gone: set[int]) -> None:
+        """Drop the Python state of marginalised keys (each robot's oldest nodes)."""
+        if not gone:
+            return
+        robots = {self.keys.robot_of(k) for k in gone}
+        for robot in robots:
+            track = self.tracks.get(robot)
+            if robot is None or track is None:
+                continue
+            keys = track.node_keys
+            last = max((i for i, k in enumerate(keys) if k in gone), default=-1)
+            if last < 0:
+                continue
+            self._drop_nodes(robot, track, last + 1)
+        for k in gone:
+            self._landmarks_in.discard(k)
+
+    def _drop_nodes(self, robot: str, track, m: int) -> None:
+        """Forget the m oldest nodes of a track (never its newest): guesses, segments, initial values."""
+        m = min(m, len(track.node_keys) - 1)
+        if m <= 0:
+            return
+        keys = track.node_keys
+        island = self._islands.get(robot)
+        for j in range(m):
+            k = keys[j]
+            self._guess.pop(k, None)
+            if self.initial.exists(k):
+                self.initial.erase(k)
+            seg = self._segments.pop((k, keys[j + 1]), None)
+            if island is not None:
+                island.values.pop(k, None)
+                if seg is not None and seg[0] == "island":
+                    island.factors[seg[1]] = None
+        if island is not None and keys[0] == self._anchor.get(robot, (keys[0],))[0]:
+            # the island's odometry frame is now reached through the oldest node kept
+            self._anchor[robot] = (keys[m], island.values[keys[m]])
+        track.forget_nodes(m)
+        if island is not None:
+            island.held[:] = [o for o in island.held if o.stamp_ns >= track.pruned_until_ns]
+            _compact_island(self, robot, track, island)
+
+    def _prune_islands(self, horizon_ns: int) -> None:
+        """Unlinked robots are outside the smoother: forget their nodes older than the horizon."""
+        for robot, island in self._islands.items():
+            track = self.tracks[robot]
+            m = bisect_left(track.node_stamps, horizon_ns)
+            if m > 0:
+                self._drop_nodes(robot, track, m)
+
+
+def _compact_island(graph, robot: str, track, island) -> None:
+    """Rewrite an island's factor list without the forgotten entries once they are most of it."""
+    live = [f for f in island.factors if f is not None]
+    if len(island.factors) < 2 * len(live) + 16:
+        return
+    remap: dict[int, int] = {}
+    new: list = []
+    for i, f in enumerate(island.factors):
+        if f is not None:
+            remap[i] = len(new)
+            new.append(f)
+    island.factors[:] = new
+    keys = track.node_keys
+    for a, b in zip(keys, keys[1:]):
+        seg = graph._segments.get((a, b))
+        if seg is not None and seg[0] == "island":
+            graph._segments[(a, b)] = ("island", remap[seg[1]])

@@ -1,0 +1,206 @@
+"""In-process load benchmark of SharedGraph: N robots x (odometry + inter-robot measurement) rates.
+
+    python -m fleetloc.tools.bench_graph --robots 20 --odom-hz 20 --meas-hz 5 --duration-s 300 --json OUT.json
+
+The load: datasets.sim_team's seeded team (noise stated there), each robot publishing odometry at
+`--odom-hz` and, at `--meas-hz`, range-bearing to `--targets-per-tick` of the robots it sees (chosen at
+random; 0 keeps every visible robot), robot r0 the reference robot with its start pose known.
+Observations are fed in stamp order; every `--flush-ms` of data time the graph makes one update
+(`flush()`) and each robot's latest pose is read (`estimate(robot, t)`; with `--read-cov` also its
+marginal covariance). One batch's latency is the wall time of processing its observations, the
+flush and the reads: in real time an observation then waits at most flush-ms plus that latency for
+the estimate that includes it. Every `--sample-s` of data time the process's resident memory
+(/proc/self/statm) and the number of iSAM2 variables are sampled. Accuracy: each robot's online
+estimate at 1 Hz against truth (estimator.metrics.evaluate: ATE without alignment).
+
+Each mode runs in its own fresh process (so one mode's freed memory does not flatter the other's
+RSS), generating the same scene from the same seed; the scene list is kept alive and gc-frozen
+before feeding (the live server does not hold its input), so RSS growth is the graph's.
+Modes: `default` (GraphConfig(), unbounded iSAM2) and `bounded` (GraphConfig(lag_s=...)).
+"""
+
+from __future__ import annotations
+
+import argparse
+import gc
+import json
+import multiprocessing as mp
+import os
+import sys
+import time
+from dataclasses import replace
+
+import numpy as np
+
+
+def _rss_mb() -> float:
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+
+
+def team_scene(robots: int, duration_s: float, odom_hz: float, meas_hz: float, targets_per_tick: int, seed: int):
+    """The simulated team with at most `targets_per_tick` robot measurements per robot and tick."""
+    from fleetloc.datasets.sim_team import simulate_team
+
+    scene = simulate_team(robots, duration_s, odom_hz, meas_hz, seed=seed)
+    if targets_per_tick <= 0:
+        return scene
+    rng = np.random.default_rng(seed + 1)
+    by_tick: dict[tuple[str, int], list] = {}
+    for o in scene.observations:
+        if o.KIND != "odometry":
+            by_tick.setdefault((o.robot, o.stamp_ns), []).append(o)
+    chosen = set()
+    for group in by_tick.values():
+        for i in rng.choice(len(group), size=min(targets_per_tick, len(group)), replace=False):
+            chosen.add(id(group[int(i)]))
+    scene.observations = [o for o in scene.observations if o.KIND == "odometry" or id(o) in chosen]
+    return scene
+
+
+def run_mode(mode: str, args: argparse.Namespace) -> dict:
+    """Feed the scene through one SharedGraph; latencies, throughput, memory and accuracy."""
+    from fleetloc.estimator.metrics import evaluate
+    from fleetloc.estimator.shared_graph import GraphConfig, SharedGraph
+    from fleetloc.estimator.types import Trajectory
+
+    scene = team_scene(args.robots, args.duration_s, args.odom_hz, args.meas_hz, args.targets_per_tick, args.seed)
+    cfg = GraphConfig(reference_robot="r0", reference_pose=scene.initial_poses["r0"])
+    if mode == "bounded":
+        cfg = replace(cfg, lag_s=args.lag_s)
+    robots = sorted(scene.initial_poses)
+    gc.collect()
+    gc.freeze()
+    graph = SharedGraph(cfg)
+    flush_ns = int(args.flush_ms * 1e6)
+    sample_ns = int(args.sample_s * 1e9)
+    eval_ns = 1_000_000_000
+    obs = scene.observations
+    n = len(obs)
+    latencies: list[float] = []
+    samples: list[dict] = []
+    per_robot = {r: [] for r in robots}
+    next_flush = scene.start_ns + flush_ns
+    next_sample = scene.start_ns
+    next_eval = scene.start_ns + eval_ns
+    rss_start = _rss_mb()
+    i = 0
+    wall0 = time.perf_counter()
+    limit = args.wall_limit_s
+    stopped_at_s = None
+    while i < n or next_flush <= scene.end_ns:
+        t0 = time.perf_counter()
+        while i < n and obs[i].stamp_ns <= next_flush:
+            graph.process(obs[i])
+            i += 1
+        graph.flush()
+        for r in robots:
+            e = graph.estimate(r, next_flush, with_cov=args.read_cov)
+            if next_flush >= next_eval and e is not None and e.linked:
+                per_robot[r].append(e)
+        latencies.append(time.perf_counter() - t0)
+        if next_flush >= next_eval:
+            next_eval += eval_ns
+        if next_flush >= next_sample:
+            samples.append({"data_s": (next_flush - scene.start_ns) * 1e-9, "wall_s": time.perf_counter() - wall0,
+                            "rss_mb": _rss_mb(), "isam2_variables": graph.variable_count()})
+            next_sample += sample_ns
+        next_flush += flush_ns
+        if limit and time.perf_counter() - wall0 > limit:
+            stopped_at_s = (next_flush - scene.start_ns) * 1e-9
+            break
+    wall = time.perf_counter() - wall0
+    processed = i
+    lat = np.array(latencies) * 1e3
+    trajs = {r: Trajectory.from_estimates(v) for r, v in per_robot.items() if v}
+    acc = evaluate(trajs, scene.truth)
+    data_s = (min(next_flush, scene.end_ns) - scene.start_ns) * 1e-9
+    return {
+        "mode": mode, "config": {"lag_s": cfg.lag_s, "keyframe_s": cfg.keyframe_s, "window_s": cfg.window_s},
+        "observations": processed, "data_s": data_s, "wall_s": wall, "stopped_at_data_s": stopped_at_s,
+        "realtime_factor": data_s / wall, "throughput_obs_s": processed / wall, "flushes": len(latencies),
+        "p50_ms": float(np.percentile(lat, 50)), "p99_ms": float(np.percentile(lat, 99)),
+        "max_ms": float(lat.max()), "rss_start_mb": rss_start, "rss_end_mb": _rss_mb(),
+        "isam2_variables_end": graph.variable_count(), "ate_rmse_m": acc["ate_rmse_m"],
+        "heading_rmse_deg": acc["heading_rmse_deg"], "nees": acc["nees"], "coverage": acc["coverage"],
+        "graph_stats": dict(graph.stats), "samples": samples,
+    }
+
+
+def _child(mode: str, args: argparse.Namespace, queue) -> None:
+    queue.put(run_mode(mode, args))
+
+
+def run_bench(args: argparse.Namespace) -> dict:
+    """Every requested mode in its own spawned process, one after the other."""
+    ctx = mp.get_context("spawn")
+    out: dict = {"robots": args.robots, "odom_hz": args.odom_hz, "meas_hz": args.meas_hz,
+                 "targets_per_tick": args.targets_per_tick, "duration_s": args.duration_s, "flush_ms": args.flush_ms,
+                 "seed": args.seed, "read_cov": args.read_cov, "modes": {}}
+    for mode in args.modes:
+        if args.in_process:
+            out["modes"][mode] = run_mode(mode, args)
+            continue
+        q = ctx.Queue()
+        p = ctx.Process(target=_child, args=(mode, args, q))
+        p.start()
+        out["modes"][mode] = q.get()
+        p.join()
+    return out
+
+
+def _summary(out: dict) -> str:
+    rows = [f"{'mode':8} {'obs/s':>8} {'x RT':>6} {'p50 ms':>7} {'p99 ms':>7} {'max ms':>7} {'RSS start':>9} "
+            f"{'RSS end':>8} {'vars end':>8} {'ATE m':>7}"]
+    for m, r in out["modes"].items():
+        ate = f"{r['ate_rmse_m']:.4f}" if r["ate_rmse_m"] is not None else "-"
+        rows.append(f"{m:8} {r['throughput_obs_s']:8.0f} {r['realtime_factor']:6.2f} {r['p50_ms']:7.2f} "
+                    f"{r['p99_ms']:7.2f} {r['max_ms']:7.1f} {r['rss_start_mb']:9.1f} {r['rss_end_mb']:8.1f} "
+                    f"{r['isam2_variables_end']:8d} {ate:>7}")
+    return "\n".join(rows)
+
+
+def build_parser(p: argparse.ArgumentParser | None = None) -> argparse.ArgumentParser:
+    p = p or argparse.ArgumentParser(prog="bench_graph", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--robots", type=int, default=20)
+    p.add_argument("--odom-hz", type=float, default=20.0)
+    p.add_argument("--meas-hz", type=float, default=5.0)
+    p.add_argument("--targets-per-tick", type=int, default=1,
+                   help="robot measurements per robot per measurement tick (0: every visible robot)")
+    p.add_argument("--duration-s", type=float, default=300.0)
+    p.add_argument("--flush-ms", type=float, default=50.0, help="data time between two flushes")
+    p.add_argument("--lag-s", type=float, default=10.0, help="GraphConfig.lag_s of the bounded mode")
+    p.add_argument("--modes", type=lambda s: s.split(","), default=["default", "bounded"])
+    p.add_argument("--sample-s", type=float, default=10.0, help="data time between memory samples")
+    p.add_argument("--read-cov", action="store_true", help="read each robot's covariance at every flush too")
+    p.add_argument("--wall-limit-s", type=float, default=0.0, help="stop a mode after this wall time (0: never)")
+    p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--in-process", action="store_true", help="run the modes in this process (for profiling)")
+    p.add_argument("--json", metavar="OUT.json")
+    return p
+
+
+def run(args: argparse.Namespace) -> int:
+    out = run_bench(args)
+    print(_summary(out))
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(out, f, indent=2)
+    return 0
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser("graph", help="in-process SharedGraph load: latency, throughput, memory (default vs "
+                                            "bounded)", description=__doc__,
+                              formatter_class=argparse.RawDescriptionHelpFormatter)
+    build_parser(p)
+    p.set_defaults(func=run)
+
+
+def main(argv: list[str] | None = None) -> int:
+    return run(build_parser().parse_args(argv))
+
+
+if __name__ == "__main__":
+    sys.exit(main())
