@@ -48,14 +48,21 @@ class Deployment:
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "fleetloc.tools.secure_router", "--config", str(DEPLOY / "router.json5"), *sets],
             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-        lines: queue.Queue[str] = queue.Queue()
-        threading.Thread(target=lambda: [lines.put(x) for x in self.proc.stdout], daemon=True).start()
+        lines: queue.Queue[str | None] = queue.Queue()
+
+        def pump() -> None:
+            for text in self.proc.stdout:
+                lines.put(text)
+            lines.put(None)  # the router closed its stdout: it exited
+
+        threading.Thread(target=pump, daemon=True).start()
         try:
             line = lines.get(timeout=15)
         except queue.Empty:
+            line = "no ready line within 15 s"
+        if line is None or not line.startswith(READY_LINE):
             self.stop()
-            pytest.fail("the router printed no ready line within 15 s")
-        assert line.startswith(READY_LINE), line
+            pytest.fail(f"the router did not start ({line}): {self.proc.stderr.read()}")
 
     def client_config(self, user: str | None, password: str | None = None, ca: Path | None = None) -> zenoh.Config:
         """A client config from the shipped templates (robot.json5, or server.json5 for 'server')."""
