@@ -30,6 +30,8 @@ import os
 import re
 import threading
 import time
+from collections.abc import Callable
+from functools import partial
 from pathlib import Path
 from typing import IO
 
@@ -178,22 +180,27 @@ class McapLog:
             self._open_next()
 
     # --------------------------------------------------------------- records
-    def _channel(self, topic: str, schema_name: str, schema: dict) -> int:
+    def _channel(self, topic: str, schema_name: str, schema: dict | Callable[[], dict]) -> int:
         cid = self._channels.get(topic)
         if cid is None:
             sid = self._schemas.get(schema_name)
             if sid is None:
+                body = schema() if callable(schema) else schema
                 sid = self._writer.register_schema(schema_name, SchemaEncoding.JSONSchema,
-                                                   json.dumps(schema, separators=(",", ":")).encode())
+                                                   json.dumps(body, separators=(",", ":")).encode())
                 self._schemas[schema_name] = sid
             cid = self._writer.register_channel(topic, MessageEncoding.JSON, sid)
             self._channels[topic] = cid
         return cid
 
-    def write_record(self, topic: str, data: bytes | dict, *, schema_name: str, schema: dict,
+    def write_record(self, topic: str, data: bytes | dict, *, schema_name: str, schema: dict | Callable[[], dict],
                      log_time_ns: int | None = None) -> None:
         """Append one JSON message on `topic` (registering the channel/schema in this file on first use),
-        then flush (and fsync if asked). Returns only once the bytes are with the OS."""
+        then flush (and fsync if asked). Returns only once the bytes are with the OS.
+
+        data:   a dict (JSON-encoded here, NaN refused) or the already encoded UTF-8 JSON bytes
+        schema: the channel's JSON Schema, or a function returning it (called once per file)
+        """
         payload = data if isinstance(data, bytes) else json.dumps(data, separators=(",", ":"),
                                                                    allow_nan=False).encode()
         t = time.time_ns() if log_time_ns is None else int(log_time_ns)
@@ -218,7 +225,7 @@ class McapLog:
         log_time_ns: MCAP log (and publish) time, default the wall clock now [ns since the Unix epoch].
         """
         self.write_record(self.keys.obs(obs.robot, obs.KIND), codec.encode(obs), schema_name=f"fleetloc.{obs.KIND}",
-                          schema=codec.json_schema(obs.KIND), log_time_ns=log_time_ns)
+                          schema=partial(codec.json_schema, obs.KIND), log_time_ns=log_time_ns)
 
     def write_estimate(self, est: RobotEstimate, *, frame_ref: str = "ref", log_time_ns: int | None = None) -> None:
         """Log a published estimate as fleetloc JSON plus Foxglove PoseInFrame (and FrameTransform

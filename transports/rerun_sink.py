@@ -12,7 +12,8 @@ duration for simulated time from 0). Entity paths (robot ids are safe path parts
     world/truth/<robot>/...               pose, trajectory, frame of the ground truth
     world/<source>/<robot>/track          a whole Trajectory (log_trajectory): time-indexed points
     world/<source>/<robot>/full_track     ... and the static line of all of it
-    world/measurements/<robot>/<target>   LineStrips3D: the latest inter-robot measurement line
+    world/measurements/<robot>/<target>   LineStrips3D: the latest measurement line (log_observation: to
+                                          where the measurement puts the target)
     plots/<robot>/sigma_xy_m              Scalars: sqrt(trace) of the position covariance [m]
 
 Trails are split into pieces so each log call sends at most `trail_chunk` points (a growing single
@@ -44,7 +45,13 @@ import numpy as np
 import rerun as rr
 
 from fleetloc.estimator.types import RobotEstimate, Trajectory
+from fleetloc.factors.base import Observation
+from fleetloc.factors.bearing import Bearing
 from fleetloc.factors.errors import ValidationError
+from fleetloc.factors.range import Range
+from fleetloc.factors.range_bearing import RangeBearing
+from fleetloc.factors.relative_pose import RelativePose
+from fleetloc.factors.relative_position import RelativePosition
 
 log = logging.getLogger(__name__)
 
@@ -77,6 +84,34 @@ def ellipse_points(center_xy, cov_2x2, p: float = 0.95, n: int = 48) -> np.ndarr
     a = np.linspace(0.0, 2.0 * math.pi, n + 1)
     unit = np.stack([np.cos(a), np.sin(a)], axis=1)
     return np.asarray(center_xy, dtype=float) + (unit * (k * np.sqrt(np.clip(vals, 0.0, None)))) @ vecs.T
+
+
+def measurement_line(obs: Observation, observer_xyt, target_xy=None) -> tuple[np.ndarray, np.ndarray] | None:
+    """(from, to) in the reference frame: from the observer's position to where the measurement puts
+    the target, observer_xyt being the observer's pose (x [m], y [m], theta [rad]) in that frame.
+
+    range_bearing / relative_position / relative_pose place the target themselves (p = t + R z_xy);
+    a bearing is drawn as far as `target_xy` (1 m when unknown); a range is drawn toward `target_xy`
+    at the measured length (None when the target is unknown). Other kinds have no line (None).
+    """
+    o = np.asarray(observer_xyt[:2], dtype=float)
+    r = rot2(float(observer_xyt[2]))
+    if isinstance(obs, RangeBearing):
+        local = obs.point_in_observer()
+    elif isinstance(obs, RelativePosition):
+        local = np.asarray(obs.xy_m, dtype=float)
+    elif isinstance(obs, RelativePose):
+        local = np.asarray(obs.pose_xyt[:2], dtype=float)
+    elif isinstance(obs, Bearing):
+        dist = 1.0 if target_xy is None else float(np.linalg.norm(np.asarray(target_xy, dtype=float) - o))
+        local = dist * np.array([math.cos(obs.bearing_rad), math.sin(obs.bearing_rad)])
+    elif isinstance(obs, Range) and target_xy is not None:
+        d = np.asarray(target_xy, dtype=float) - o
+        n = float(np.linalg.norm(d))
+        return (o, o + obs.range_m * d / n) if n > 0 else None
+    else:
+        return None
+    return o, o + r @ local
 
 
 def _xyz(xy) -> list[float]:
@@ -211,6 +246,16 @@ class RerunSink:
             self._set_time(stamp_ns)
             self.rec.log(f"world/measurements/{robot}/{target}",
                          rr.LineStrips3D([[_xyz(from_xy), _xyz(to_xy)]], colors=[self.color(robot)], radii=0.008))
+
+    def log_observation(self, obs: Observation, observer_xyt, target_xy=None) -> bool:
+        """Draw an inter-robot or landmark measurement where it puts its target (see `measurement_line`),
+        given the observer's pose in the reference frame; returns False when there is nothing to draw."""
+        target = getattr(obs, "target", None)
+        line = measurement_line(obs, observer_xyt, target_xy) if target is not None else None
+        if line is None:
+            return False
+        self.log_measurement(obs.robot, target, obs.stamp_ns, line[0], line[1])
+        return True
 
     def log_trajectory(self, robot: str, traj: Trajectory, *, source: str = "truth") -> None:
         """A whole trajectory at once (e.g. truth or a replayed method): a time-indexed point per stamp

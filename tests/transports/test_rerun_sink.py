@@ -17,8 +17,13 @@ import rerun.chunk as rrc
 from scipy.stats import chi2
 
 from fleetloc.estimator.types import RobotEstimate, Trajectory
+from fleetloc.factors.bearing import Bearing
 from fleetloc.factors.errors import ValidationError
-from fleetloc.transports.rerun_sink import RerunSink, ellipse_points, position_cov_in_ref
+from fleetloc.factors.range import Range
+from fleetloc.factors.range_bearing import RangeBearing
+from fleetloc.factors.relative_pose import RelativePose
+from fleetloc.factors.relative_position import RelativePosition
+from fleetloc.transports.rerun_sink import RerunSink, ellipse_points, measurement_line, position_cov_in_ref
 
 COV = ((0.09, 0.02, 0.001), (0.02, 0.01, 0.0), (0.001, 0.0, 0.004))
 
@@ -158,3 +163,36 @@ def test_serve_hosts_grpc_and_the_web_viewer_and_still_writes_the_file(tmp_path:
     assert "/world/estimate/r1/pose" in rrc.RrdReader(path).store().schema().entity_paths()
     with pytest.raises(urllib.error.URLError):  # the child is gone, and its servers with it
         urllib.request.urlopen(f"http://127.0.0.1:{web_port}/", timeout=2)
+
+
+def test_measurement_lines_end_where_an_exact_measurement_puts_the_target(tmp_path: Path) -> None:
+    observer, target = gtsam.Pose2(1.0, -2.0, 0.7), gtsam.Pose2(3.5, 0.5, -1.2)
+    obs_xyt = (observer.x(), observer.y(), observer.theta())
+    tgt_xy = np.array([target.x(), target.y()])
+    q = observer.transformTo(tgt_xy)  # target in the observer's body frame
+    z = observer.between(target)
+    c = dict(robot="a", target="b", stamp_ns=7)
+    cases = [
+        (RangeBearing(**c, range_m=float(np.hypot(*q)), bearing_rad=math.atan2(q[1], q[0]), sigma_range_m=0.1,
+                      sigma_bearing_rad=0.01), None),
+        (RelativePosition(**c, xy_m=(float(q[0]), float(q[1])), cov_2x2=((0.01, 0.0), (0.0, 0.01))), None),
+        (RelativePose(**c, pose_xyt=(z.x(), z.y(), z.theta()), cov_3x3=((0.01, 0, 0), (0, 0.01, 0), (0, 0, 0.01))), None),
+        (Bearing(**c, bearing_rad=math.atan2(q[1], q[0]), sigma_rad=0.01), tgt_xy),
+        (Range(**c, range_m=float(np.hypot(*q)), sigma_m=0.1), tgt_xy + 0.0),
+    ]
+    for obs, known in cases:
+        start, end = measurement_line(obs, obs_xyt, known)
+        np.testing.assert_allclose(start, obs_xyt[:2], atol=1e-12)
+        np.testing.assert_allclose(end, tgt_xy, atol=1e-9, err_msg=obs.KIND)
+    # a range 10% short is drawn 10% short toward the target; unknown target: nothing to draw
+    short = Range(**c, range_m=0.9 * float(np.hypot(*q)), sigma_m=0.1)
+    _, end = measurement_line(short, obs_xyt, tgt_xy)
+    np.testing.assert_allclose(end, np.asarray(obs_xyt[:2]) + 0.9 * (tgt_xy - obs_xyt[:2]), atol=1e-9)
+    assert measurement_line(short, obs_xyt, None) is None
+    path = tmp_path / "m.rrd"
+    with RerunSink(str(path), time_kind="duration") as sink:
+        assert sink.log_observation(cases[0][0], obs_xyt)
+        assert not sink.log_observation(short, obs_xyt)
+    strip = _columns(path)["/world/measurements/a/b"]["LineStrips3D:strips"]
+    assert len(strip) == 1
+    np.testing.assert_allclose(np.array(strip[0][0])[1, :2], tgt_xy, atol=1e-5)
