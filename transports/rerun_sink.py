@@ -1,8 +1,8 @@
 """rerun visualization of a fleet: estimates, covariance ellipses, truth, inter-robot measurements.
 
 Everything is drawn in the reference frame, planar data at z = 0 in a right-handed z-up 3D space
-(`world`), on one time line (`stamp`, the observations' stamp_ns: a timestamp by default, or a
-duration for simulated time from 0). Entity paths (robot ids are safe path parts):
+(`world`), on one time line (`stamp`, the observations' stamp_ns: a timestamp for Unix-epoch stamps,
+a duration for simulated time from 0; see `time_kind`). Entity paths (robot ids are safe path parts):
 
     world/estimate/<robot>/pose           Points3D: the estimate, labelled (grey while stale)
     world/estimate/<robot>/trajectory/<k> LineStrips3D: the trail, in pieces of `trail_chunk` points
@@ -29,15 +29,16 @@ Unlinked robots (estimate in their own odometry frame) are not drawn in `world` 
 drawn in the wrong frame); they are counted in `unlinked_skipped`.
 
 Sinks: a `.rrd` file (`recording_path`), and/or `serve=True`: a gRPC server on 127.0.0.1:grpc_port
-plus the web viewer on web_port (`open_browser=False`; the URL is logged and kept in
-`viewer_url`). Each sink owns a dedicated `rr.RecordingStream` (never the global one) and never
-spawns a native viewer (headless machines).
+plus the web viewer on web_port (`open_browser=False`; the URL is logged, printed on stderr and
+kept in `viewer_url`). Each sink owns a dedicated `rr.RecordingStream` (never the global one) and
+never spawns a native viewer (headless machines).
 """
 
 from __future__ import annotations
 
 import logging
 import math
+import sys
 import threading
 from urllib.parse import quote
 
@@ -59,6 +60,8 @@ log = logging.getLogger(__name__)
 PALETTE = [(31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189), (140, 86, 75),
            (227, 119, 194), (127, 127, 127), (188, 189, 34), (23, 190, 207)]
 STALE_RGB = (160, 160, 160)
+#: time_kind "auto": stamps from this on (1973-03-03) are Unix-epoch timestamps, earlier ones durations
+AUTO_TIMESTAMP_NS = 10**17
 AXIS_X_RGB, AXIS_Y_RGB = (230, 40, 40), (40, 200, 40)
 
 
@@ -123,20 +126,21 @@ class RerunSink:
 
     recording_path: write a .rrd file there (None: no file)
     serve:          also host a gRPC server and the web viewer (127.0.0.1:grpc_port, web_port)
-    time_kind:      "timestamp" (stamp_ns since the Unix epoch) or "duration" (stamp_ns from 0)
+    time_kind:      "timestamp" (stamp_ns since the Unix epoch), "duration" (stamp_ns from 0, simulated
+                    time) or "auto": the first stamp decides (>= AUTO_TIMESTAMP_NS: timestamp)
     ellipse_p:      confidence of the covariance ellipse (0.95: k = 2.45 sigma)
     axis_m:         length of the drawn frame axes [m]
     trail_chunk:    points per trail piece; trail_min_step_m: a new trail point only after this move [m]
     """
 
     def __init__(self, recording_path: str | None = None, *, serve: bool = False, app_id: str = "fleetloc",
-                 recording_id: str | None = None, timeline: str = "stamp", time_kind: str = "timestamp",
+                 recording_id: str | None = None, timeline: str = "stamp", time_kind: str = "auto",
                  grpc_port: int = 9876, web_port: int = 9090, ellipse_p: float = 0.95, axis_m: float = 0.3,
                  trail_chunk: int = 200, trail_min_step_m: float = 0.01) -> None:
         if recording_path is None and not serve:
             raise ValidationError("recording_path", recording_path, "give a .rrd path, serve=True, or both")
-        if time_kind not in ("timestamp", "duration"):
-            raise ValidationError("time_kind", time_kind, "must be 'timestamp' or 'duration'")
+        if time_kind not in ("auto", "timestamp", "duration"):
+            raise ValidationError("time_kind", time_kind, "must be 'auto', 'timestamp' or 'duration'")
         if trail_chunk < 2:
             raise ValidationError("trail_chunk", trail_chunk, "must be >= 2")
         ellipse_points((0.0, 0.0), np.eye(2), ellipse_p, 4)  # validates ellipse_p
@@ -165,6 +169,7 @@ class RerunSink:
             rr.serve_web_viewer(web_port=int(web_port), open_browser=False, connect_to=self.grpc_url)
             self.viewer_url = f"http://127.0.0.1:{int(web_port)}/?url={quote(self.grpc_url, safe='')}"
             log.info("rerun web viewer: %s (gRPC %s)", self.viewer_url, self.grpc_url)
+            print(f"rerun web viewer: {self.viewer_url}", file=sys.stderr, flush=True)
         self.rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
 
     # ---------------------------------------------------------------- helpers
@@ -174,15 +179,20 @@ class RerunSink:
             self._colors[robot] = PALETTE[len(self._colors) % len(PALETTE)]
         return self._colors[robot]
 
+    def _kind_for(self, stamp_ns: int) -> str:
+        if self.time_kind == "auto":  # decided once, by the first stamp logged
+            self.time_kind = "timestamp" if int(stamp_ns) >= AUTO_TIMESTAMP_NS else "duration"
+        return self.time_kind
+
     def _set_time(self, stamp_ns: int) -> None:
-        if self.time_kind == "timestamp":
+        if self._kind_for(stamp_ns) == "timestamp":
             self.rec.set_time(self.timeline, timestamp=np.datetime64(int(stamp_ns), "ns"))
         else:
             self.rec.set_time(self.timeline, duration=np.timedelta64(int(stamp_ns), "ns"))
 
     def _time_column(self, stamps_ns: np.ndarray) -> rr.TimeColumn:
         stamps = np.asarray(stamps_ns, dtype=np.int64)
-        if self.time_kind == "timestamp":
+        if self._kind_for(int(stamps[0])) == "timestamp":
             return rr.TimeColumn(self.timeline, timestamp=stamps.astype("datetime64[ns]"))
         return rr.TimeColumn(self.timeline, duration=stamps.astype("timedelta64[ns]"))
 

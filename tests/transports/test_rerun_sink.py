@@ -124,6 +124,15 @@ def test_two_sinks_do_not_interfere_and_bad_arguments_are_refused(tmp_path: Path
     assert "/world/estimate/zz2/pose" in pb and not any("qq1" in p for p in pb)
     with pytest.raises(RuntimeError):
         a.log_truth("qq1", 1, (0, 0, 0))
+    # time_kind "auto": a Unix-epoch stamp makes a timestamp time line, simulated time from 0 a duration
+    with RerunSink(str(tmp_path / "sim.rrd")) as sim:
+        sim.log_truth("s", 250_000_000, (0, 0, 0))
+    assert (a.time_kind, sim.time_kind) == ("timestamp", "duration")
+    for name, arrow_type in (("a.rrd", "timestamp[ns]"), ("sim.rrd", "duration[ns]")):
+        chunks = rrc.RrdReader(tmp_path / name).store().stream().to_chunks()
+        types = {str(c.to_record_batch().schema.field("stamp").type) for c in chunks
+                 if "stamp" in c.to_record_batch().schema.names}
+        assert types == {arrow_type}
     with pytest.raises(ValidationError):
         RerunSink(None)
     with pytest.raises(ValidationError):
