@@ -27,10 +27,10 @@ from fleetloc.factors.homography.camera import MountedCamera
 
 Xyt = tuple[float, float, float]
 
-#: Default camera of the stationary robots: PS3 Eye (320 x 240, 75 deg HFOV), 0.35 m high, tilted 30 deg down.
-DEFAULT_CAMERA = MountedCamera.from_hfov(320, 240, 75.0, height_m=0.35, pitch_rad=math.radians(30.0))
-#: Height of the moving robot's LED marker [m].
-MARKER_HEIGHT_M = 0.10
+#: Default camera of the stationary robots: PS3 Eye (320 x 240, 75 deg HFOV), 0.40 m high, tilted 30 deg down.
+DEFAULT_CAMERA = MountedCamera.from_hfov(320, 240, 75.0, height_m=0.40, pitch_rad=math.radians(30.0))
+#: Height of the moving robot's LED marker [m] (above the scene led_robot base of 0.10 m + LED radius).
+MARKER_HEIGHT_M = 0.15
 
 
 @dataclass(frozen=True)
@@ -42,7 +42,7 @@ class PairSetup:
     camera: MountedCamera = field(default=DEFAULT_CAMERA)
     marker_height_m: float = MARKER_HEIGHT_M
     margin_px: float = 15.0
-    max_range_m: float = 2.5
+    max_range_m: float = 2.0
 
     @property
     def pose_a(self) -> Xyt:

@@ -58,7 +58,8 @@ class HomographyConfig:
     (4 px: the 0.9997 quantile of chi(2) at the stated 1 px pixel noise);  min_points / min_inliers / min_inlier_fraction:
     refusal limits;  min_spread_px: the points must leave a line by at least this RMS distance [px]
     in both images;  max_normal_deg: the chosen normal's angle to the known one;  max_off_plane_m,
-    max_tilt_deg: the recovered camera motion must be a floor motion;  n_bootstrap: resamples for the
+    max_tilt_deg: the decomposed camera motion must be a floor motion (3x looser as the refinement's
+    start);  max_rms_px: the refined floor motion's Sampson RMS error on the inliers;  n_bootstrap: resamples for the
     covariance (0: no covariance);  cov_floor_sigma: (m, m, rad) added to the covariance."""
 
     ransac_px: float = 4.0
@@ -69,6 +70,7 @@ class HomographyConfig:
     min_spread_px: float = 3.0
     max_normal_deg: float = 15.0
     max_off_plane_m: float = 0.10
+    max_rms_px: float = 2.5
     max_tilt_deg: float = 10.0
     refine: bool = True
     n_bootstrap: int = 64
@@ -230,7 +232,9 @@ def estimate_relative_pose(uv_a: np.ndarray, uv_b: np.ndarray, cam_a: MountedCam
     _check_input(uv_a[inl], uv_b[inl], cfg, "inliers")
     a_T_b, r, t, n = geo.solve(hn)
     off, tilt = geo.floor_motion(a_T_b)
-    if off > cfg.max_off_plane_m or tilt > cfg.max_tilt_deg:
+    # the refinement only needs the decomposition as a starting point (then its fit is checked)
+    slack = 3.0 if cfg.refine else 1.0
+    if off > slack * cfg.max_off_plane_m or tilt > slack * cfg.max_tilt_deg:
         raise HomographyError(f"the decomposition is not a floor motion (height offset {off:.3f} m, "
                               f"tilt {tilt:.1f} deg; limits {cfg.max_off_plane_m} m, {cfg.max_tilt_deg} deg)")
     xyt = planar_xyt(a_T_b)
@@ -242,6 +246,10 @@ def estimate_relative_pose(uv_a: np.ndarray, uv_b: np.ndarray, cam_a: MountedCam
             if np.array_equal(again, inl) or np.count_nonzero(again) < cfg.min_inliers:
                 break
             inl = again
+        rms = float(np.sqrt(np.mean(_sampson_norm(planar_homography(geo, xyt), na[inl], nb[inl], scale) ** 2)))
+        if rms > cfg.max_rms_px:
+            raise HomographyError(f"the inliers do not fit a floor motion (Sampson RMS {rms:.2f} px > "
+                                  f"{cfg.max_rms_px} px)")
     elif cfg.n_bootstrap > 0:
         cov = _bootstrap(na[inl], nb[inl], geo, xyt, cfg, rng)
     if cov is not None:
