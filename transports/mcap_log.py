@@ -20,7 +20,11 @@ file sequence (start_ns, n) then record order is exactly the order the writer wa
 the server makes its apply order; `fleetloc.transports.mcap_read` reads it back in that order.
 
 The writer is thread-safe (one lock around each record). A failing write (disk full) raises the
-OSError: the caller must then not acknowledge or apply the observation.
+OSError: the caller must then not acknowledge or apply the observation. The file it failed in is
+abandoned (it may end inside that record: a torn tail) and the next write starts a new file, so a
+failure never leaves a torn record in the middle of a file. The failed record may still have
+reached the file whole (then a recovery applies it although it was never acknowledged: at least
+once, which the (robot, boot_id, seq) de-duplication makes harmless).
 """
 
 from __future__ import annotations
@@ -175,9 +179,21 @@ class McapLog:
         self._writer = self._fh = None
 
     def _maybe_roll(self) -> None:
-        if self._fh.tell() >= self.max_bytes or time.monotonic() - self._opened_at >= self.max_age_s:
+        if self._writer is None:  # the last file was abandoned after a failed write
+            self._open_next()
+        elif self._fh.tell() >= self.max_bytes or time.monotonic() - self._opened_at >= self.max_age_s:
             self._finish_current()
             self._open_next()
+
+    def _abandon_current(self) -> None:
+        """After a failed write the file may end inside a record: never append to it again (the reader
+        sees a torn tail there, not corruption in the middle); the next write opens a new file."""
+        fh, self._writer, self._fh = self._fh, None, None
+        if fh is not None:
+            try:
+                fh.close()
+            except OSError:
+                pass
 
     # --------------------------------------------------------------- records
     def _channel(self, topic: str, schema_name: str, schema: dict | Callable[[], dict]) -> int:
@@ -209,14 +225,18 @@ class McapLog:
         with self._lock:
             if self._closed:
                 raise LogClosedError(f"McapLog {self.directory} is closed")
-            self._maybe_roll()
-            cid = self._channel(topic, schema_name, schema)
-            seq = self._seq.get(cid, 0)
+            try:
+                self._maybe_roll()
+                cid = self._channel(topic, schema_name, schema)
+                seq = self._seq.get(cid, 0)
+                self._writer.add_message(channel_id=cid, log_time=t, data=payload, publish_time=t, sequence=seq)
+                self._fh.flush()
+                if self.fsync:
+                    os.fsync(self._fh.fileno())
+            except BaseException:
+                self._abandon_current()
+                raise
             self._seq[cid] = (seq + 1) & 0xFFFFFFFF
-            self._writer.add_message(channel_id=cid, log_time=t, data=payload, publish_time=t, sequence=seq)
-            self._fh.flush()
-            if self.fsync:
-                os.fsync(self._fh.fileno())
             self.records_written += 1
 
     def write_observation(self, obs: Observation, *, log_time_ns: int | None = None) -> None:

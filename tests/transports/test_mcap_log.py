@@ -235,3 +235,51 @@ def test_unreadable_bytes_in_a_file_are_corruption_not_a_torn_tail(tmp_path: Pat
     assert list(read_observations(bad, strict=False, stats=stats)) == []
     assert len(stats.skipped) == 1
     shutil.rmtree(tmp_path / "w")
+
+
+class _FailingFile:
+    """A file whose next write puts half its bytes on disk, then fails like a full disk."""
+
+    def __init__(self, fh) -> None:
+        self._fh, self.fail = fh, False
+
+    def write(self, data: bytes) -> int:
+        if self.fail:
+            self.fail = False
+            self._fh.write(bytes(data)[: len(data) // 2])
+            raise OSError(28, "No space left on device")
+        return self._fh.write(data)
+
+    def __getattr__(self, name):
+        return getattr(self._fh, name)
+
+
+def test_a_failed_write_abandons_its_file_so_no_torn_record_sits_mid_file(tmp_path: Path, monkeypatch) -> None:
+    import fleetloc.transports.mcap_log as mcap_log
+
+    files: list[_FailingFile] = []
+    real_open = open
+
+    def failing_open(path, mode="r", *args, **kwargs):
+        fh = real_open(path, mode, *args, **kwargs)
+        if "x" in mode:
+            files.append(_FailingFile(fh))
+            return files[-1]
+        return fh
+
+    monkeypatch.setattr(mcap_log, "open", failing_open, raising=False)
+    written = [make_obs("range", i) for i in range(6)]
+    log = McapLog(tmp_path, "f")
+    for obs in written[:3]:
+        log.write_observation(obs)
+    files[-1].fail = True
+    with pytest.raises(OSError):
+        log.write_observation(make_obs("range", 99))
+    for obs in written[3:]:
+        log.write_observation(obs)
+    log.close()
+    monkeypatch.undo()
+    assert len(log.paths) == 2
+    stats = ReadStats()
+    assert list(read_observations(tmp_path, stats=stats)) == written  # the failed one is not there (torn)
+    assert not stats.skipped and [p for p, _ in stats.torn] == [str(log.paths[0])]
