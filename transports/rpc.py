@@ -40,19 +40,28 @@ log = logging.getLogger(__name__)
 
 
 class RpcError(FleetlocError):
-    """A request/response exchange failed (see the subclasses)."""
+    """A request/response exchange failed (see the subclasses). `status` names the failure in one
+    word, for callers that turn it into an explicit answer (e.g. factors.dmls.handshake)."""
+
+    status = "error"
 
 
 class NoResponder(RpcError):
     """No queryable answered the key expression."""
 
+    status = "no_responder"
+
 
 class RpcTimeout(RpcError):
     """No reply arrived within the timeout."""
 
+    status = "timeout"
+
 
 class RemoteError(RpcError):
     """The responder's handler raised; the message holds its error text."""
+
+    status = "error"
 
 
 Handler = Callable[[bytes], bytes]

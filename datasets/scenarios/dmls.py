@@ -1,0 +1,211 @@
+"""The DMLS paper's experiments (seed 000, section 5) as simulated scenes with ground truth.
+
+Frames: the Detector stands at the world origin facing +x, so its body frame is the world frame and
+the paper's "Detector map-frame" coordinates are world coordinates. A case places the Pawn at
+(x, y, phi) and optionally the Adversary robot.
+
+Rig (stated, the same for every method): the Detector's camera is an 800 x 600 pinhole (the paper's
+PS_H x PS_V) with the Raspberry Pi camera v2's 62.2 deg horizontal field of view, mounted on the
+Detector's camera head at body (0.18, 0, 0.245) m looking forward, no tilt. Both robots' costmaps come
+from their own 360-beam lidar at 0.15 m height (datasets.scene.lidar), 4 m x 4 m at 0.05 m cells (the
+paper's 2 m map cannot hold Scenario 2's Pawn at 1.40 m forward, 0.80 m aside).
+
+Noise (physical, stated; `Noise`): lidar range sigma 0.01 m per beam, image pixel noise sigma 2 grey
+levels, costmap quantization at the resolution; the oracle detector adds N(0, 2 px) to each box edge
+(the real CNN has its own jitter).
+
+The Pawn carries QR codes on its four side faces (payload "fleetloc:pawn:<face>", 0.15 m code on
+a white panel filling the face), so the QR baseline can see a code at every heading, as in the paper.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from fleetloc.datasets.scene import robots
+from fleetloc.datasets.scene.camera import Camera, Render
+from fleetloc.datasets.scene.costmap import Costmap, costmap_at
+from fleetloc.datasets.scene.world import Cylinder, Material, World
+from fleetloc.factors.dmls.footprint import Footprint
+from fleetloc.factors.dmls.ros import LinearRoS, WedgeRoS, calibrate_linear
+from fleetloc.factors.errors import ValidationError
+
+IMAGE_W, IMAGE_H = 800, 600
+HFOV_DEG = 62.2
+CAM_BODY = (0.18, 0.0, 0.245)  # camera position on the Detector [m]
+COSTMAP_SIZE_M = 4.0
+RESOLUTION_M = 0.05
+LIDAR_Z_M = 0.15
+QR_FACES = {"front": 0.0, "left": math.pi / 2, "back": math.pi, "right": -math.pi / 2}  # outward normal yaw
+QR_SIDE_M = robots.PAWN_QR_SIDE_M
+
+PAWN_FOOTPRINT = Footprint(robots.PAWN_SIZE_M[0], robots.PAWN_SIZE_M[1])
+DETECTOR_FOOTPRINT = Footprint(robots.DETECTOR_SIZE_M[0], robots.DETECTOR_SIZE_M[1])
+DOCK_PANEL_FOOTPRINT = Footprint(0.05, 0.40)  # what the lidar sees of the docking station (its back panel)
+
+
+@dataclass(frozen=True)
+class Noise:
+    lidar_sigma_m: float = 0.01
+    pixel_sigma: float = 2.0  # grey levels
+    box_edge_sigma_px: float = 2.0  # oracle detector only
+
+
+@dataclass(frozen=True)
+class Case:
+    """One sub-experiment: the Pawn's true pose in the Detector's frame, an optional Adversary."""
+
+    scenario: str
+    pawn_xyt: tuple[float, float, float]
+    adversary_xyt: tuple[float, float, float] | None = None
+    extra: tuple = field(default=(), compare=False)  # more primitives (features)
+
+    @property
+    def label(self) -> str:
+        x, y, t = self.pawn_xyt
+        return f"({x:.2f}, {y:.2f}) {math.degrees(t):.0f} deg"
+
+
+def _deg(a: float) -> float:
+    return math.radians(a)
+
+
+def _grid(scenario: str, x: float, ys: tuple[float, ...]) -> list[Case]:
+    # the paper's order: per position, headings 180, -90, 90, 0 (Tables 1 and 2)
+    return [Case(scenario, (x, y, _deg(h))) for y in ys for h in (180.0, -90.0, 90.0, 0.0)]
+
+
+def scenarios() -> dict[str, list[Case]]:
+    """Scenarios 1, 2, 3.1-3.3 and 4 (Tables 1-6 of the paper)."""
+    s4 = [0, 30, 45, 60, 90, 120, 135, 150, 180, 210, 225, 240, 270, 300, 315, 330]
+    return {
+        "1": _grid("1", 1.00, (0.65, 0.25, -0.25, -0.65)),
+        "2": _grid("2", 1.40, (0.80, 0.25, -0.25, -0.75)),
+        "3.1": [Case("3.1", (1.00, -0.25, math.pi), (1.00, 0.25, 0.0))],
+        "3.2": [Case("3.2", (1.00, -0.25, math.pi), (1.50, 0.00, 0.0))],
+        "3.3": [Case("3.3", (1.00, -0.25, math.pi), (0.50, -0.25, 0.0))],
+        # Table 5 prints the Pawn at (1.00, 1.00) next to the Detector at (1.00, 0.00); the text says
+        # "placed at d = 1.00 m in the x-axis from the Detector": (1.00, 0.00) relative
+        "4": [Case("4", (1.00, 0.00, _deg(h))) for h in s4],
+    }
+
+
+def _panel(code: np.ndarray, face_w_m: float, face_h_m: float) -> np.ndarray:
+    """A white face texture with the QR module image centred, QR_SIDE_M wide."""
+    side = code.shape[0]
+    px_per_m = side / QR_SIDE_M
+    w, h = int(round(face_w_m * px_per_m)), int(round(face_h_m * px_per_m))
+    tex = np.full((h, w, 3), 255, np.uint8)
+    c0, r0 = (w - side) // 2, (h - side) // 2
+    tex[r0:r0 + side, c0:c0 + side] = code[..., None]
+    return tex
+
+
+def qr_payload(face: str) -> str:
+    return f"fleetloc:pawn:{face}"
+
+
+def pawn_with_qr(name: str, xyt: tuple[float, float, float]) -> tuple:
+    """The scene's Pawn with a face-specific QR code on each of its four side faces."""
+    body = robots.pawn(name, xyt)[0]
+    length, width, height = robots.PAWN_SIZE_M
+    tex = {}
+    for face in QR_FACES:
+        w = width if face in ("front", "back") else length
+        tex[face] = _panel(robots.qr_code_image(qr_payload(face)), w, height)
+    return (replace(body, face_textures=tex),)
+
+
+def camera_at(detector_xyt: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> Camera:
+    """The Detector's camera for the Detector at `detector_xyt` (world)."""
+    x, y, th = detector_xyt
+    c, s = math.cos(th), math.sin(th)
+    bx, by, bz = CAM_BODY
+    return Camera.from_hfov(IMAGE_W, IMAGE_H, HFOV_DEG, x + c * bx - s * by, y + s * bx + c * by, bz, th)
+
+
+def wedge_ros(margin_rad: float = 0.0) -> WedgeRoS:
+    cam = camera_at()
+    return WedgeRoS(cam.fx, cam.cx, IMAGE_W, CAM_BODY[0], CAM_BODY[1], 0.0, margin_rad)
+
+
+def world_of(case: Case, detector_xyt=(0.0, 0.0, 0.0), pawn_world_xyt=None) -> World:
+    objs = [robots.detector("detector", detector_xyt), pawn_with_qr("pawn", pawn_world_xyt or case.pawn_xyt)]
+    if case.adversary_xyt is not None:
+        objs.append(robots.adversary("adversary", case.adversary_xyt))
+    objs.extend(case.extra)
+    return World().with_objects(*objs)
+
+
+def costmap_of(world: World, xyt, who: str, noise: Noise, rng: np.random.Generator) -> Costmap:
+    return costmap_at(world, xyt, size_m=COSTMAP_SIZE_M, resolution_m=RESOLUTION_M, exclude_prefix=f"{who}/",
+                      lidar_kwargs={"z_m": LIDAR_Z_M, "sigma_m": noise.lidar_sigma_m}, rng=rng)
+
+
+@dataclass(frozen=True, eq=False)
+class Sensed:
+    """What both robots sense in one case: the Detector's image (with its ground-truth render) and
+    both robots' costmaps."""
+
+    render: Render
+    detector_costmap: Costmap
+    pawn_costmap: Costmap
+
+
+def sense(world: World, detector_xyt, pawn_xyt, noise: Noise, rng: np.random.Generator) -> Sensed:
+    cam = camera_at(detector_xyt)
+    render = cam.render(world, rng=rng, pixel_noise_sigma=noise.pixel_sigma)
+    return Sensed(render, costmap_of(world, detector_xyt, "detector", noise, rng),
+                  costmap_of(world, pawn_xyt, "pawn", noise, rng))
+
+
+def calibrate_linear_ros(distance_m: float = 1.0, noise: Noise = Noise(), seed: int = 0) -> LinearRoS:
+    """The paper's calibration in simulation: a thin post (radius 3 cm) at `distance_m` ahead of the
+    camera on the left image edge, then on the right edge, in an empty area; j'_min, j'_max from the
+    Detector's costmaps (factors.dmls.ros.calibrate_linear)."""
+    rng = np.random.default_rng(seed)
+    cam = camera_at()
+    maps = []
+    for u in (0.0, IMAGE_W - 1.0):
+        bearing = math.atan((cam.cx - u) / cam.fx)
+        px = CAM_BODY[0] + distance_m * math.cos(bearing)
+        py = distance_m * math.tan(bearing)
+        post = Cylinder("post", px, py, 0.03, 0.5, Material((0.2, 0.6, 0.2)))
+        world = World().with_objects(robots.detector("detector", (0.0, 0.0, 0.0)), post)
+        maps.append(costmap_of(world, (0.0, 0.0, 0.0), "detector", noise, rng))
+    return calibrate_linear(maps[0], maps[1], IMAGE_W, calibration_distance_m=distance_m)
+
+
+class OracleDetector:
+    """A stand-in for the CNN: the renderer's ground-truth box of each labelled robot with N(0, sigma)
+    pixel noise on every edge, clipped to the image; a robot showing fewer than `min_pixels` pixels
+    is not detected. Implements factors.dmls.detector.Detector's `detect(image)` for one render."""
+
+    LABELS = {"pawn": "pawn/", "adversary": "adversary/", "docking_station": "dock/"}
+
+    def __init__(self, render: Render, rng: np.random.Generator, edge_sigma_px: float = 2.0, min_pixels: int = 150):
+        self.render = render
+        self.rng = rng
+        self.edge_sigma_px = edge_sigma_px
+        self.min_pixels = min_pixels
+
+    def detect(self, image: np.ndarray):
+        from fleetloc.factors.dmls.detector import Detection
+
+        if image.shape != self.render.image.shape:
+            raise ValidationError("image", image.shape, f"the oracle serves one render of shape {self.render.image.shape}")
+        h, w = image.shape[:2]
+        out = []
+        for label, prefix in self.LABELS.items():
+            if int(self.render.mask(prefix).sum()) < self.min_pixels:
+                continue
+            x0, y0, x1, y1 = self.render.bbox(prefix)
+            e = self.rng.normal(0.0, self.edge_sigma_px, 4)
+            x0, x1 = np.clip([x0 + e[0], x1 + 1 + e[2]], 0, w)
+            y0, y1 = np.clip([y0 + e[1], y1 + 1 + e[3]], 0, h)
+            if x1 - x0 >= 2 and y1 - y0 >= 2:
+                out.append(Detection(float(x0), float(y0), float(x1), float(y1), label, 1.0))
+        return out
