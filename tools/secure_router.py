@@ -3,7 +3,7 @@
     python -m fleetloc.tools.secure_router --config deploy/secure/router.json5 \\
         --set CERT_DIR=/etc/fleetloc/certs --set PORT=7447 --set FLEET=demo
     python -m fleetloc.tools.secure_router --config TEMPLATE --set ... --render OUT.json5
-    python -m fleetloc.tools.secure_router --print-acl --fleet demo --robots A,B,C
+    python -m fleetloc.tools.secure_router --print-acl --fleet demo --robots A,B,C [--bind-certs]
 
 There is no `zenohd` binary here: a Python session opened with `mode: "router"` routes, terminates
 TLS, checks user/password and applies the ACL. The process prints one line starting with
@@ -64,7 +64,8 @@ def run(args: argparse.Namespace) -> int:
             if not args.fleet or not args.robots:
                 raise FleetlocError("--print-acl needs --fleet and --robots")
             robots = [r for r in args.robots.split(",") if r]
-            print(json.dumps({"access_control": fleet_acl(args.fleet, robots, args.server_user)}, indent=2))
+            print(json.dumps({"access_control": fleet_acl(args.fleet, robots, args.server_user,
+                                                                    args.bind_certs)}, indent=2))
             return 0
         if not args.config:
             raise FleetlocError("--config FILE is required")
@@ -97,6 +98,8 @@ def build_parser(p: argparse.ArgumentParser | None = None) -> argparse.ArgumentP
     p.add_argument("--fleet", help="fleet id for --print-acl")
     p.add_argument("--robots", help="comma-separated robot ids (= their Zenoh user names) for --print-acl")
     p.add_argument("--server-user", default="server", help="Zenoh user name of the fleetloc server (--print-acl)")
+    p.add_argument("--bind-certs", action="store_true",
+                   help="--print-acl for mTLS: each subject also needs a client certificate whose CN is the user name")
     return p
 
 

@@ -77,7 +77,8 @@ def config_from_dict(data: Mapping[str, Any]) -> zenoh.Config:
     return _parse(json.dumps(data), "<dict>")
 
 
-def fleet_acl(fleet: str, robots: Sequence[str], server_user: str = "server") -> dict[str, Any]:
+def fleet_acl(fleet: str, robots: Sequence[str], server_user: str = "server",
+              bind_certs: bool = False) -> dict[str, Any]:
     """The `access_control` section for one fleet: each robot its own keys, the server its role.
 
     Robot r (Zenoh user name r) may, at the router: put `fleetloc/<fleet>/r/obs/*`; declare the
@@ -95,6 +96,11 @@ def fleet_acl(fleet: str, robots: Sequence[str], server_user: str = "server") ->
     the first vanish. A declaration passes an egress rule only if the rule's key expression
     includes the declared one, so the robots see the server's `fleetloc/<fleet>/*/obs/*`
     subscription whole.
+
+    `bind_certs=True` (for mTLS) adds `cert_common_names: [user]` to each subject: Zenoh then
+    matches a subject only when the TLS client certificate's CN and the user name both match, so a
+    stolen password without the robot's key (or a robot's key with another robot's password) gets
+    nothing through.
     """
     check_id("fleet", fleet)
     check_id("server_user", server_user)
@@ -116,6 +122,8 @@ def fleet_acl(fleet: str, robots: Sequence[str], server_user: str = "server") ->
             rules.append({"id": ids[-1], "permission": "allow", "flows": [flow],
                           "messages": messages, "key_exprs": key_exprs})
         subjects.append({"id": subject, "usernames": [user]})
+        if bind_certs:
+            subjects[-1]["cert_common_names"] = [user]
         policies.append({"rules": ids, "subjects": [subject]})
 
     for r in robots:

@@ -23,7 +23,7 @@ import zenoh
 
 from fleetloc.tools.make_certs import make_certs
 from fleetloc.tools.secure_router import READY_LINE
-from fleetloc.transports.zenoh_config import config_from_dict, load_config
+from fleetloc.transports.zenoh_config import config_from_dict, fleet_acl, load_config
 
 DEPLOY = Path(__file__).resolve().parents[2] / "deploy" / "secure"
 FLEET = "f"
@@ -36,18 +36,31 @@ def _free_port() -> int:
 
 
 class Deployment:
-    """A running router subprocess plus what a client needs to reach it."""
+    """A running router subprocess plus what a client needs to reach it.
 
-    def __init__(self, tmp: Path) -> None:
-        self.secrets = make_certs(tmp / "secrets", users=("server", "A", "B"), days=1)
-        self.other_ca = make_certs(tmp / "other", days=1).ca_cert  # a CA the router's cert is not from
+    `mtls=True` applies the README's mTLS edits to the shipped router.json5 (the router asks for a
+    client certificate from the deployment CA; each ACL subject also needs the certificate's CN).
+    """
+
+    def __init__(self, tmp: Path, mtls: bool = False) -> None:
+        users = ("server", "A", "B")
+        self.mtls = mtls
+        self.secrets = make_certs(tmp / "secrets", clients=users if mtls else (), users=users, days=1)
+        self.other = make_certs(tmp / "other", clients=("A",), days=1)  # a CA the deployment does not trust
         self.port = _free_port()
         self.values = {"SECRETS_DIR": str(self.secrets.out_dir), "ROUTER_HOST": "127.0.0.1",
                        "PORT": self.port, "FLEET": FLEET}
-        sets = [f"--set={k}={v}" for k, v in self.values.items()]
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "fleetloc.tools.secure_router", "--config", str(DEPLOY / "router.json5"), *sets],
-            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        args = ["--config", str(DEPLOY / "router.json5"), *[f"--set={k}={v}" for k, v in self.values.items()]]
+        if mtls:
+            cfg = load_config(DEPLOY / "router.json5", self.values)
+            cfg.insert_json5("transport/link/tls/enable_mtls", "true")
+            cfg.insert_json5("transport/link/tls/root_ca_certificate", json.dumps(str(self.secrets.ca_cert)))
+            cfg.insert_json5("access_control", json.dumps(fleet_acl(FLEET, ["A", "B"], bind_certs=True)))
+            path = tmp / "router-mtls.json5"
+            path.write_text(str(cfg))  # str(zenoh.Config) is the whole config as JSON
+            args = ["--config", str(path)]
+        self.proc = subprocess.Popen([sys.executable, "-m", "fleetloc.tools.secure_router", *args],
+                                     stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         lines: queue.Queue[str | None] = queue.Queue()
 
         def pump() -> None:
@@ -64,8 +77,10 @@ class Deployment:
             self.stop()
             pytest.fail(f"the router did not start ({line}): {self.proc.stderr.read()}")
 
-    def client_config(self, user: str | None, password: str | None = None, ca: Path | None = None) -> zenoh.Config:
-        """A client config from the shipped templates (robot.json5, or server.json5 for 'server')."""
+    def client_config(self, user: str | None, password: str | None = None, ca: Path | None = None,
+                      cert: tuple[Path, Path] | None = None) -> zenoh.Config:
+        """A client config from the shipped templates (robot.json5, or server.json5 for 'server');
+        `cert` = (certificate, key) for mTLS."""
         if user == "server":
             cfg = load_config(DEPLOY / "server.json5", {**self.values, "SERVER_PASSWORD": password})
         else:
@@ -75,11 +90,18 @@ class Deployment:
             cfg.insert_json5("transport/auth/usrpwd", json.dumps({"user": None, "password": None}))
         if ca is not None:
             cfg.insert_json5("transport/link/tls/root_ca_certificate", json.dumps(str(ca)))
+        if cert is not None:
+            cfg.insert_json5("transport/link/tls/enable_mtls", "true")
+            cfg.insert_json5("transport/link/tls/connect_certificate", json.dumps(str(cert[0])))
+            cfg.insert_json5("transport/link/tls/connect_private_key", json.dumps(str(cert[1])))
         return cfg
 
-    def open(self, user: str, password: str | None = None) -> zenoh.Session:
+    def open(self, user: str, password: str | None = None, cert_of: str | None = None) -> zenoh.Session:
+        """A session as `user` (its own password unless given); under mTLS with `cert_of`'s certificate
+        (default: the user's own)."""
         pw = self.secrets.passwords[user] if password is None else password
-        return zenoh.open(self.client_config(user, pw))
+        cert = self.secrets.client_certs[cert_of or user] if self.mtls else None
+        return zenoh.open(self.client_config(user, pw, cert=cert))
 
     def stop(self) -> int | None:
         if self.proc.poll() is None:
@@ -96,6 +118,13 @@ class Deployment:
 @pytest.fixture(scope="module")
 def deployment(tmp_path_factory):
     dep = Deployment(tmp_path_factory.mktemp("secure"))
+    yield dep
+    assert dep.stop() == 0, "the router did not exit cleanly on SIGTERM"
+
+
+@pytest.fixture(scope="module")
+def mtls_deployment(tmp_path_factory):
+    dep = Deployment(tmp_path_factory.mktemp("secure-mtls"), mtls=True)
     yield dep
     assert dep.stop() == 0, "the router did not exit cleanly on SIGTERM"
 
@@ -134,7 +163,7 @@ def test_security_wrong_ca_cannot_connect(deployment):
     """A TLS client trusting another CA fails the handshake; trusting the deployment's CA works."""
     pw = deployment.secrets.passwords["A"]
     with pytest.raises(zenoh.ZError):
-        zenoh.open(deployment.client_config("A", pw, ca=deployment.other_ca)).close()
+        zenoh.open(deployment.client_config("A", pw, ca=deployment.other.ca_cert)).close()
     zenoh.open(deployment.client_config("A", pw, ca=deployment.secrets.ca_cert)).close()
 
 
@@ -206,3 +235,34 @@ def test_security_robot_gets_only_its_own_estimate(deployment):
     finally:
         a.close()
         server.close()
+
+
+def test_security_mtls_binds_certificate_and_user(mtls_deployment):
+    """mTLS: no client certificate or one from another CA cannot connect; user A holding B's
+    certificate connects but gets nothing through, while the real A (certificate CN=A) does."""
+    dep = mtls_deployment
+    pw_a = dep.secrets.passwords["A"]
+    for why, cert in [("no client certificate", None), ("a certificate from another CA", dep.other.client_certs["A"])]:
+        cfg = dep.client_config("A", pw_a, cert=cert)
+        if cert is None:
+            cfg.insert_json5("transport/link/tls/enable_mtls", "true")
+        with pytest.raises(zenoh.ZError):
+            zenoh.open(cfg).close()
+            pytest.fail(f"a client with {why} opened a session")
+    got: list[str] = []
+    server, a, a_with_b_cert = dep.open("server"), dep.open("A"), dep.open("A", cert_of="B")
+    try:
+        server.declare_subscriber(f"fleetloc/{FLEET}/*/obs/*", lambda s: got.append(s.payload.to_string()))
+        own = a.declare_publisher(f"fleetloc/{FLEET}/A/obs/odometry")
+        mixed = a_with_b_cert.declare_publisher(f"fleetloc/{FLEET}/A/obs/odometry")
+        assert _wait_for(lambda: (own.put("warmup") or True) and "warmup" in got), got
+        for i in range(10):
+            mixed.put(f"mixed-{i}")
+            own.put(f"a-{i}")
+        assert _wait_for(lambda: "a-9" in got), got
+        time.sleep(0.5)
+        assert not [g for g in got if g.startswith("mixed")], got
+        assert [g for g in got if g.startswith("a-")] == [f"a-{i}" for i in range(10)]
+    finally:
+        for s in (a_with_b_cert, a, server):
+            s.close()
