@@ -24,6 +24,7 @@ import zenoh
 
 from fleetloc.factors.base import check_id
 from fleetloc.factors.errors import FleetlocError, ValidationError
+from fleetloc.transports.zenoh_keys import RESERVED_IDS, FleetKeys
 
 PLACEHOLDER_RE = re.compile(r"\$\{([A-Z][A-Z0-9_]*)\}")
 
@@ -81,13 +82,17 @@ def fleet_acl(fleet: str, robots: Sequence[str], server_user: str = "server",
               bind_certs: bool = False) -> dict[str, Any]:
     """The `access_control` section for one fleet: each robot its own keys, the server its role.
 
-    Robot r (Zenoh user name r) may, at the router: put `fleetloc/<fleet>/r/obs/*`; declare the
-    liveliness token `fleetloc/<fleet>/r/alive`; subscribe to (and receive) its own
-    `fleetloc/<fleet>/r/estimate` and `fleetloc/<fleet>/r/rejected`; query (and get replies on)
-    `fleetloc/<fleet>/estimate/r`. The server user may subscribe to (and receive) every robot's
-    observations, put every estimate and rejection, serve `fleetloc/<fleet>/estimate/**` and watch
-    the `alive` tokens. Everything else is denied (`default_permission: "deny"`). Flows are seen
-    from the router: `ingress` is what a client sends, `egress` what the router hands it.
+    Keys are those of transports.zenoh_keys.FleetKeys. Robot r (Zenoh user name r) may, at the
+    router: put `fleetloc/<fleet>/r/obs/*`; declare the liveliness token `fleetloc/<fleet>/r/alive`;
+    subscribe to (and receive) its own `estimate`, `rejected` and `ack`; query (and get replies on)
+    its snapshot `fleetloc/<fleet>/estimate/r`; watch the server's token
+    `fleetloc/<fleet>/server/alive`. The server user may subscribe to (and receive) every robot's
+    observations, put every estimate, rejection and ack, serve `fleetloc/<fleet>/estimate/**`,
+    declare its own token and watch the robots'. Everything else is denied
+    (`default_permission: "deny"`): no robot sees another robot's data, nobody may put `truth`
+    (simulators only, not in this deployment), and `fleetloc/<fleet>/estimate/all` is the server's
+    alone. Flows are seen from the router: `ingress` is what a client sends, `egress` what the
+    router hands it.
 
     The `see-*` rules let the router tell a client that a matching subscriber or queryable exists
     (no data). They are needed, measured with zenoh 1.10: once a client declares a publisher (or a
@@ -110,7 +115,9 @@ def fleet_acl(fleet: str, robots: Sequence[str], server_user: str = "server",
         check_id("robot", robot)
     if len(set(robots)) != len(robots) or server_user in robots:
         raise ValidationError("robots", list(robots), "robot ids must be unique and differ from the server user")
-    f = f"fleetloc/{fleet}"
+    if RESERVED_IDS & set(robots):
+        raise ValidationError("robots", list(robots), f"reserved ids: {', '.join(sorted(RESERVED_IDS))}")
+    k = FleetKeys(fleet)
     rules: list[dict[str, Any]] = []
     subjects: list[dict[str, Any]] = []
     policies: list[dict[str, Any]] = []
@@ -127,26 +134,30 @@ def fleet_acl(fleet: str, robots: Sequence[str], server_user: str = "server",
         policies.append({"rules": ids, "subjects": [subject]})
 
     for r in robots:
-        own = f"{f}/{r}"
+        own = [k.estimate(r), k.rejected(r), k.ack(r)]
         role(f"robot-{r}", r, [
-            ("put-obs", "ingress", ["put"], [f"{own}/obs/*"]),
-            ("see-server-sub", "egress", ["declare_subscriber"], [f"{f}/*/obs/*"]),
-            ("alive", "ingress", ["liveliness_token"], [f"{own}/alive"]),
-            ("sub-own", "ingress", ["declare_subscriber"], [f"{own}/estimate", f"{own}/rejected"]),
-            ("recv-own", "egress", ["put"], [f"{own}/estimate", f"{own}/rejected"]),
-            ("query-own", "ingress", ["query"], [f"{f}/estimate/{r}"]),
-            ("reply-own", "egress", ["reply"], [f"{f}/estimate/{r}"]),
-            ("see-server-queryable", "egress", ["declare_queryable"], [f"{f}/estimate/**"]),
+            ("put-obs", "ingress", ["put"], [k.obs(r, "*")]),
+            ("see-server-sub", "egress", ["declare_subscriber"], [k.all_obs]),
+            ("alive", "ingress", ["liveliness_token"], [k.alive(r)]),
+            ("sub-own", "ingress", ["declare_subscriber"], own),
+            ("recv-own", "egress", ["put"], own),
+            ("query-own", "ingress", ["query"], [k.snapshot_of(r)]),
+            ("reply-own", "egress", ["reply"], [k.snapshot_of(r)]),
+            ("see-server-queryable", "egress", ["declare_queryable"], [k.snapshot]),
+            ("watch-server", "ingress", ["declare_liveliness_subscriber", "liveliness_query"], [k.server_alive]),
+            ("see-server", "egress", ["liveliness_token"], [k.server_alive]),
         ])
+    out = [k.estimate("*"), k.rejected("*"), k.ack("*")]
     role("server", server_user, [
-        ("sub-obs", "ingress", ["declare_subscriber"], [f"{f}/*/obs/*"]),
-        ("recv-obs", "egress", ["put"], [f"{f}/*/obs/*"]),
-        ("put-out", "ingress", ["put"], [f"{f}/*/estimate", f"{f}/*/rejected"]),
-        ("see-robot-subs", "egress", ["declare_subscriber"], [f"{f}/*/estimate", f"{f}/*/rejected"]),
-        ("serve", "ingress", ["declare_queryable", "reply"], [f"{f}/estimate/**"]),
-        ("queries", "egress", ["query"], [f"{f}/estimate/**"]),
-        ("watch-alive", "ingress", ["declare_liveliness_subscriber", "liveliness_query"], [f"{f}/*/alive"]),
-        ("see-alive", "egress", ["liveliness_token"], [f"{f}/*/alive"]),
+        ("sub-obs", "ingress", ["declare_subscriber"], [k.all_obs]),
+        ("recv-obs", "egress", ["put"], [k.all_obs]),
+        ("put-out", "ingress", ["put"], out),
+        ("see-robot-subs", "egress", ["declare_subscriber"], out),
+        ("serve", "ingress", ["declare_queryable", "reply"], [k.snapshot]),
+        ("queries", "egress", ["query"], [k.snapshot]),
+        ("alive", "ingress", ["liveliness_token"], [k.server_alive]),
+        ("watch-alive", "ingress", ["declare_liveliness_subscriber", "liveliness_query"], [k.all_alive]),
+        ("see-alive", "egress", ["liveliness_token"], [k.all_alive]),
     ])
     return {"enabled": True, "default_permission": "deny",
             "rules": rules, "subjects": subjects, "policies": policies}

@@ -21,9 +21,15 @@ from pathlib import Path
 import pytest
 import zenoh
 
+from fleetloc.estimator.shared_graph import GraphConfig
+from fleetloc.factors import codec
+from fleetloc.factors.odometry import Odometry
 from fleetloc.tools.make_certs import make_certs
 from fleetloc.tools.secure_router import READY_LINE
-from fleetloc.transports.zenoh_config import config_from_dict, fleet_acl, load_config
+from fleetloc.transports.client import RobotClient
+from fleetloc.transports.server import FleetServer, ServerOptions
+from fleetloc.transports.zenoh_config import config_from_dict, fleet_acl, load_config, render_config
+from fleetloc.transports.zenoh_session import SessionOptions
 
 DEPLOY = Path(__file__).resolve().parents[2] / "deploy" / "secure"
 FLEET = "f"
@@ -235,6 +241,51 @@ def test_security_robot_gets_only_its_own_estimate(deployment):
     finally:
         a.close()
         server.close()
+
+
+def _odometry(robot: str, i: int, t0_ns: int, boot_id: str = "0") -> Odometry:
+    dt_ns = 100_000_000
+    return Odometry(robot=robot, boot_id=boot_id, seq=i, start_ns=t0_ns + i * dt_ns, stamp_ns=t0_ns + (i + 1) * dt_ns,
+                    delta_xyt=(0.1, 0.0, 0.01), delta_cov_3x3=((1e-4, 0, 0), (0, 1e-4, 0), (0, 0, 1e-5)))
+
+
+def test_security_live_service_through_the_secure_router(deployment, tmp_path):
+    """fleetloc's own FleetServer and RobotClients on the rendered configs: acks, estimates and
+    the robot's own snapshot flow; A's forged observations of B (payload and key B) never reach
+    the server, B's real ones do; the fleet-wide snapshot is the server's alone."""
+    secrets = deployment.secrets
+    server_cfg = render_config(DEPLOY / "server.json5", {**deployment.values, "SERVER_PASSWORD":
+                                                         secrets.passwords["server"]}, tmp_path / "server.json5")
+    robot_cfg = {r: render_config(DEPLOY / "robot.json5", {**deployment.values, "ROBOT": r, "ROBOT_PASSWORD":
+                                                           secrets.passwords[r]}, tmp_path / f"robot-{r}.json5")
+                 for r in ("A", "B")}
+    options = ServerOptions(fleet=FLEET, session=SessionOptions(config_file=str(server_cfg)), log_dir=None,
+                            graph=GraphConfig(reference_robot="A", reference_pose=(0.0, 0.0, 0.0)), max_future_s=60.0)
+    n, t0 = 10, time.time_ns() - 5_000_000_000
+    with FleetServer(options).start() as srv:
+        a = RobotClient(FLEET, "A", session=SessionOptions(config_file=str(robot_cfg["A"])), open_retry_s=5.0)
+        b = RobotClient(FLEET, "B", session=SessionOptions(config_file=str(robot_cfg["B"])), open_retry_s=5.0)
+        forger = zenoh.open(load_config(robot_cfg["A"]))  # authenticated as A
+        try:
+            forged = forger.declare_publisher(f"fleetloc/{FLEET}/B/obs/odometry")
+            for i in range(n):
+                forged.put(codec.encode(_odometry("B", i, t0, boot_id="forged")))
+                a.publish(_odometry("A", i, t0))
+                b.publish(_odometry("B", i, t0))
+            assert a.wait_acked(10.0) and b.wait_acked(10.0), (a.acked_seq, b.acked_seq)
+            assert srv.wait_idle(10.0)
+            assert _wait_for(lambda: "A" in a.estimates, 10.0), a.estimates
+            own = a.snapshot("A", timeout_s=2.0)
+            fleet_wide = a.snapshot(timeout_s=0.5)
+            time.sleep(0.3)
+            received = srv.stats.counts["received"]
+        finally:
+            forger.close()
+            a.close()
+            b.close()
+    assert received == 2 * n, srv.stats.counts  # A's and B's own, none of the forged ones
+    assert set(a.estimates) == {"A"} and set(own) == {"A"}
+    assert fleet_wide == {}
 
 
 def test_security_mtls_binds_certificate_and_user(mtls_deployment):
