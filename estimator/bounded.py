@@ -27,16 +27,31 @@ from collections import deque
 from collections.abc import Iterable
 
 import gtsam
+import numpy as np
+
+from fleetloc.estimator.track import IDENTITY
+from fleetloc.factors.odometry import compose
+
+
+#: a lag no mission reaches [s]: the smoother marginalises nothing
+_NEVER = 1e12
 
 
 class FixedLag:
     """An IncrementalFixedLagSmoother with the key timestamps mirrored on the Python side."""
 
-    def __init__(self, lag_s: float, params: gtsam.ISAM2Params) -> None:
+    def __init__(self, lag_s: float, params: gtsam.ISAM2Params, every_s: float = 0.0) -> None:
         if not lag_s > 0:
             raise ValueError(f"lag_s must be > 0, got {lag_s!r}")
+        if not every_s >= 0:
+            raise ValueError(f"marginalize_every_s must be >= 0, got {every_s!r}")
         self.lag_s = float(lag_s)
-        self.smoother = gtsam.IncrementalFixedLagSmoother(self.lag_s, params)
+        self.every_s = float(every_s)
+        # the smoother's own lag is _NEVER between marginalisations, lag_s in the updates that do them
+        self.smoother = gtsam.IncrementalFixedLagSmoother(_NEVER, params)
+        self._smoother_lag = _NEVER
+        self._last_marginalized = float("-inf")
+        self._due = False
         self._t0_ns: int | None = None
         self._ts: dict[int, float] = {}  # key -> timestamp [s since t0] as held by the smoother
         self._heap: list[tuple[float, int]] = []  # (timestamp, key); stale entries skipped
@@ -68,6 +83,9 @@ class FixedLag:
         """
         ts = {k: self.seconds(s) for k, s in stamps_ns.items()}
         current = max(self._current, max(ts.values(), default=self._current))
+        self._due = current - self._last_marginalized >= self.every_s
+        if not self._due:
+            return ts, []
         cutoff = current - self.lag_s
         for k in keep:
             t = ts.get(k, self._ts.get(k))
@@ -79,12 +97,18 @@ class FixedLag:
             t, k = heapq.heappop(heap)
             if self._ts.get(k) == t and k not in ts:  # else stale, or re-stamped now (pushed again)
                 gone.append(k)
-        gone += [k for k, t in ts.items() if t < cutoff and k not in self._ts]  # new and already too old
+        for k, t in ts.items():  # new but already too old (a merged island): kept until the next time
+            if t < cutoff and k not in self._ts:
+                ts[k] = cutoff
         return ts, gone
 
     def update(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, remove: list[int],
                ts: dict[int, float], gone: list[int]) -> list[int]:
         """One smoother update; returns the new factors' indices. `ts`, `gone` from plan()."""
+        lag = self.lag_s if self._due else _NEVER
+        if lag != self._smoother_lag:
+            self.smoother.setSmootherLag(lag)
+            self._smoother_lag = lag
         self.smoother.update(graph, values, ts, remove)
         for k, t in ts.items():
             self._ts[k] = t
@@ -93,6 +117,8 @@ class FixedLag:
                 self._current = t
         for k in gone:
             del self._ts[k]
+        if self._due:
+            self._last_marginalized = self._current
         if len(self._heap) > 4 * len(self._ts) + 64:  # drop stale entries of re-stamped keys
             self._heap = [(t, k) for k, t in self._ts.items()]
             heapq.heapify(self._heap)
@@ -230,9 +256,12 @@ class FixedLagMixin:
                 island.values.pop(k, None)
                 if seg is not None and seg[0] == "island":
                     island.factors[seg[1]] = None
-        if island is not None and keys[0] == self._anchor.get(robot, (keys[0],))[0]:
-            # the island's odometry frame is now reached through the oldest node kept
-            self._anchor[robot] = (keys[m], island.values[keys[m]])
+        if island is not None:
+            # the island's odometry frame is now reached through the oldest node kept: its value in that
+            # frame and the covariance of the dead reckoning to it (factors.odometry.compose)
+            _, _, cov = self._anchor.get(robot, (keys[0], None, np.zeros((3, 3))))
+            delta, dcov = track.integrate(track.node_stamps[0], track.node_stamps[m])
+            self._anchor[robot] = (keys[m], island.values[keys[m]], compose(IDENTITY, cov, delta, dcov)[1])
         track.forget_nodes(m)
         if island is not None:
             island.held[:] = [o for o in island.held if o.stamp_ns >= track.pruned_until_ns]

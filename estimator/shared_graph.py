@@ -64,6 +64,9 @@ class GraphConfig:
     #: bounded cost (estimator.bounded): None keeps every node; a number of seconds marginalises
     #: nodes older than the newest stamp minus lag_s (iSAM2 fixed-lag smoothing)
     lag_s: float | None = None
+    #: bounded mode: marginalise at most this often [s of data] (each marginalisation re-eliminates
+    #: the window, so fewer larger steps cost less; the window then spans lag_s to lag_s + this)
+    marginalize_every_s: float = 2.0
 
 
 def _pose(xyt: Xyt) -> gtsam.Pose2:
@@ -86,7 +89,7 @@ class SharedGraph(FixedLagMixin):
         # mode: update cost 2.2 s instead of 4.0 s over the run)
         params.enablePartialRelinearizationCheck = cfg.partial_relinearization_check
         # bounded mode (estimator.bounded): the fixed-lag smoother answers the same calls as ISAM2
-        self._lag = FixedLag(cfg.lag_s, params) if cfg.lag_s is not None else None
+        self._lag = FixedLag(cfg.lag_s, params, cfg.marginalize_every_s) if cfg.lag_s is not None else None
         self.isam = self._lag.smoother if self._lag is not None else gtsam.ISAM2(params)
         late_s = cfg.window_s
         if self._lag is not None:
@@ -115,9 +118,10 @@ class SharedGraph(FixedLagMixin):
         # values not yet in iSAM2: new linked nodes and landmarks (reference frame), and their stamps
         self._fresh: dict[int, gtsam.Pose2 | np.ndarray] = {}
         self._fresh_stamps: dict[int, int] = {}
-        # bounded mode: robot -> (key, odom_T_key) ref_T_odom is read through once its first node is
-        # gone (None: the first node itself), and robot -> ref_T_odom frozen when that key left the window
-        self._anchor: dict[str, tuple[int, gtsam.Pose2 | None]] = {}
+        # bounded mode: robot -> (key, odom_T_key, its dead-reckoning covariance) ref_T_odom is read
+        # through once its first node is gone (an island cut to the window), and robot -> ref_T_odom
+        # frozen when that key left the window
+        self._anchor: dict[str, tuple[int, gtsam.Pose2, np.ndarray]] = {}
         self._frozen_ref: dict[str, tuple[Xyt, np.ndarray | None]] = {}
         # odometry segment (key_a, key_b) -> ("new", i) | ("isam", index) | ("island", i)
         self._segments: dict[tuple[int, int], tuple[str, int]] = {}
@@ -234,9 +238,10 @@ class SharedGraph(FixedLagMixin):
     def ref_T_odom(self, robot: str) -> tuple[Xyt, np.ndarray | None] | None:
         """The robot's odometry frame in the reference frame (its first node) and its covariance.
 
-        Bounded mode, once the first node left the window: read through the oldest node kept
-        (T_key odom_T_key^-1, covariance Ad(odom_T_key) P Ad(odom_T_key)^T) and, once that one
-        left too, the last such value and marginal (frozen).
+        Bounded mode: a robot whose island was cut to the window before it linked is read through
+        the oldest node kept, T_k odom_T_k^-1 with odom_T_k its dead-reckoned pose in the odometry
+        frame (covariance S_k): Ad(odom_T_k) (P_k + S_k) Ad(odom_T_k)^T (the two taken independent).
+        Once that node (or the first node) leaves the window: the last such value and marginal, frozen.
         """
         track = self.tracks.get(robot)
         if robot not in self.linked or track is None or not track.node_keys:
@@ -244,7 +249,7 @@ class SharedGraph(FixedLagMixin):
         frozen = self._frozen_ref.get(robot)
         if frozen is not None:
             return frozen
-        key, odom_T_key = self._anchor.get(robot, (track.node_keys[0], None))
+        key, odom_T_key, odom_cov = self._anchor.get(robot, (track.node_keys[0], None, None))
         if key in self._fresh:
             pose, cov = self._fresh[key], None
         else:
@@ -253,7 +258,7 @@ class SharedGraph(FixedLagMixin):
             pose = pose.compose(odom_T_key.inverse())
             if cov is not None:
                 adj = odom_T_key.AdjointMap()
-                cov = adj @ cov @ adj.T
+                cov = adj @ (cov + odom_cov) @ adj.T
         return _xyt(pose), cov
 
     def factor_graph(self) -> gtsam.NonlinearFactorGraph:

@@ -1,0 +1,209 @@
+"""SharedGraph's bounded mode (GraphConfig.lag_s, estimator.bounded) on simulated teams with truth."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import gtsam
+import numpy as np
+import pytest
+
+from fleetloc.datasets.sim_team import SimNoise, simulate_team
+from fleetloc.estimator.bounded import Dedup
+from fleetloc.estimator.metrics import evaluate, truth_at
+from fleetloc.estimator.shared_graph import GraphConfig, SharedGraph
+from fleetloc.estimator.types import Trajectory
+from fleetloc.factors import Odometry, RangeBearing
+
+
+def _feed(graph, observations, flush_every_ns=200_000_000, on_flush=None):
+    """Stream in stamp order, flushing every 0.2 s of data; online estimates at each whole second."""
+    online: dict[str, list] = {}
+    nxt = (observations[0].stamp_ns // flush_every_ns + 1) * flush_every_ns
+    for o in observations:
+        while o.stamp_ns > nxt:
+            graph.flush()
+            if nxt % 1_000_000_000 == 0:
+                for r in graph.tracks:
+                    e = graph.estimate(r, nxt)
+                    if e is not None and e.linked:
+                        online.setdefault(r, []).append(e)
+            if on_flush is not None:
+                on_flush(graph, nxt)
+            nxt += flush_every_ns
+        graph.process(o)
+    graph.flush()
+    return {r: Trajectory.from_estimates(v) for r, v in online.items()}
+
+
+def _cfg(scene, **kw):
+    return GraphConfig(reference_robot="r0", reference_pose=scene.initial_poses["r0"], **kw)
+
+
+@pytest.fixture(scope="module")
+def long_scene():
+    # 4 robots, 90 s, odometry 20 Hz, range-bearing 2 Hz (noise: datasets.sim_team.SimNoise defaults)
+    return simulate_team(4, 90.0, seed=11, noise=SimNoise())
+
+
+def _python_state(g: SharedGraph) -> dict[str, int]:
+    return {"nodes": sum(len(t.node_keys) for t in g.tracks.values()),
+            "odometry": sum(len(t.starts) for t in g.tracks.values()),
+            "guess": len(g._guess), "segments": len(g._segments), "initial": g.initial.size(),
+            "dedup": len(g._seen), "isam2": g.variable_count()}
+
+
+def test_variables_and_python_state_stay_bounded(long_scene):
+    lag_s = 6.0
+    g = SharedGraph(_cfg(long_scene, lag_s=lag_s, marginalize_every_s=1.0))
+    samples = []
+    _feed(g, long_scene.observations,
+          on_flush=lambda graph, t: samples.append((t, _python_state(graph))) if t % 5_000_000_000 == 0 else None)
+    assert g.linked == {"r0", "r1", "r2", "r3"}
+    assert g.stats["marginalized"] > 0
+    # nodes per robot per second: keyframes (1 Hz) + measurement stamps (2 Hz, shared by both ends)
+    per_s = 4 * 3.0
+    later = [s for t, s in samples if t - long_scene.start_ns > 30e9]
+    for s in later:
+        assert s["isam2"] <= (lag_s + 1.0 + 1.0) * per_s + 4, s
+        # the Python side is cut to the same window (odometry at 20 Hz, dedup also holds measurements)
+        assert s["nodes"] <= s["isam2"] + 4 and s["guess"] <= s["isam2"] + 4 and s["initial"] <= s["isam2"]
+        assert s["segments"] <= s["nodes"]
+        assert s["odometry"] <= 4 * 20 * (lag_s + 3.0)
+        assert s["dedup"] <= 4 * (20 + 2 * 3) * (lag_s + 1.0)
+    # flat: the last sample holds no more than the first one after the window filled, plus slack
+    assert later[-1]["isam2"] <= later[0]["isam2"] * 1.3
+    # the unbounded graph holds every node: many times more
+    total_nodes = sum(g._next_node.values())
+    assert total_nodes > 5 * g.variable_count()
+
+
+def test_bounded_estimates_agree_with_unbounded():
+    scene = simulate_team(3, 40.0, seed=3, noise=SimNoise())
+    full = SharedGraph(_cfg(scene))
+    online_full = _feed(full, scene.observations)
+    bounded = SharedGraph(_cfg(scene, lag_s=8.0))
+    online_bounded = _feed(bounded, scene.observations)
+    assert bounded.stats["marginalized"] > 0 and bounded.linked == full.linked == {"r0", "r1", "r2"}
+    a, b = evaluate(online_full, scene.truth), evaluate(online_bounded, scene.truth)
+    # information older than 8 s enters only as a linear Gaussian marginal: the online estimates at
+    # each second differ by under 4 cm RMS (8 cm at most), and the ATE by under 2 cm
+    for r in ("r0", "r1", "r2"):
+        fa, fb = online_full[r], online_bounded[r]
+        assert np.array_equal(fa.stamps_ns, fb.stamps_ns)
+        d = np.hypot(*(fa.xyt[:, :2] - fb.xyt[:, :2]).T)
+        assert np.sqrt(np.mean(d**2)) < 0.04 and d.max() < 0.08, r
+    assert abs(b["ate_rmse_m"] - a["ate_rmse_m"]) < 0.02
+    assert b["coverage"] == a["coverage"]
+    for r in ("r0", "r1", "r2"):
+        ea = full.estimate(r, scene.end_ns, with_cov=True)
+        eb = bounded.estimate(r, scene.end_ns, with_cov=True)
+        # latest poses within 5 cm / 0.01 rad of each other and within 2 sigma (the unbounded estimate's)
+        assert np.hypot(ea.xyt[0] - eb.xyt[0], ea.xyt[1] - eb.xyt[1]) < 0.05, r
+        assert abs(ea.xyt[2] - eb.xyt[2]) < 0.01, r
+        e = np.asarray(gtsam.Pose2(*ea.xyt).localCoordinates(gtsam.Pose2(*eb.xyt)))
+        assert e @ np.linalg.solve(ea.cov, e) < 4.0, r
+        # ref_T_odom stays available after the first node left the window: frozen with its last marginal
+        first = bounded.keys.pose(r, 0)
+        assert first not in bounded.tracks[r].node_keys
+        xyt, cov = bounded.ref_T_odom(r)
+        truth = scene.initial_poses[r]
+        err = np.asarray(gtsam.Pose2(*xyt).localCoordinates(gtsam.Pose2(*truth)))
+        assert np.hypot(err[0], err[1]) < 0.3 and abs(err[2]) < 0.2
+        assert cov is not None and err @ np.linalg.solve(cov, err) < 11.34  # chi-square 3 dof, 99%
+
+
+def test_late_data_older_than_the_lag_is_counted_not_applied():
+    scene = simulate_team(3, 30.0, seed=4, noise=SimNoise())
+    cut = scene.start_ns + 25_000_000_000
+    head = [o for o in scene.observations if o.stamp_ns <= cut]
+    g = SharedGraph(_cfg(scene, lag_s=5.0, marginalize_every_s=0.0))
+    _feed(g, head)
+    before = g.estimate("r1", cut)
+    size = g.variable_count()
+    factors = g.factor_graph().size()
+    # a measurement and an odometry interval 10 s old (older than the 5 s lag), new seqs
+    old_t = cut - 10_000_000_000
+    late = [RangeBearing(robot="r1", stamp_ns=old_t, seq=10**6, target="r2", range_m=1.0, bearing_rad=0.1,
+                         sigma_range_m=0.05, sigma_bearing_rad=0.01),
+            Odometry(robot="r2", stamp_ns=old_t, start_ns=old_t - 50_000_000, seq=10**6 + 1, twist=(0.1, 0.0, 0.0),
+                     twist_psd_3x3=((1e-4, 0, 0), (0, 1e-4, 0), (0, 0, 1e-4)))]
+    # and one just inside the late window but before r1's oldest node kept is impossible by construction:
+    # the window is lag_s - keyframe_s, so a node before it always exists
+    n0 = g.stats["too_late"]
+    for o in late:
+        g.process(o)
+    g.flush()
+    assert g.stats["too_late"] == n0 + 2
+    assert g.variable_count() == size and g.factor_graph().size() == factors
+    after = g.estimate("r1", cut)
+    assert np.allclose(before.xyt, after.xyt)
+    # a late measurement inside the window still lands where it belongs (segment split)
+    splits = g.stats["segment_split"]
+    mid = scene.start_ns + 23_010_000_000
+    g.process(RangeBearing(robot="r1", stamp_ns=mid, seq=10**6 + 2, target="r2", range_m=1.0, bearing_rad=0.1,
+                           sigma_range_m=0.05, sigma_bearing_rad=0.01))
+    g.flush()
+    assert g.stats["segment_split"] == splits + 2
+
+
+def test_dedup_memory_is_bounded_and_exact_inside_the_window():
+    d = Dedup()
+    step = 50_000_000
+    for seq in range(20_000):
+        t = seq * step
+        assert not d.seen("r1", "b", seq)
+        d.add("r1", "b", seq, t)
+        if seq % 20 == 0:
+            d.forget_before(t - 5_000_000_000)
+        if seq > 200:
+            assert d.seen("r1", "b", seq - 150)  # inside the window: remembered exactly
+    assert len(d) <= 5_000_000_000 // step + 21
+    assert d.seen("r1", "b", 3)  # forgotten, below the high-water mark: still a duplicate
+    assert not d.seen("r1", "other-boot", 3)
+
+
+def test_graph_dedup_stays_bounded_and_duplicates_are_ignored(long_scene):
+    obs = long_scene.observations
+    g = SharedGraph(_cfg(long_scene, lag_s=5.0))
+    doubled = []
+    for o in obs:
+        doubled.append(o)
+        if o.KIND == "range_bearing":
+            doubled.append(o)
+    _feed(g, doubled)
+    assert g.stats["duplicate"] == sum(o.KIND == "range_bearing" for o in obs)
+    assert len(g._seen) < len(obs) / 5
+
+
+def test_island_that_links_late_keeps_a_bounded_island_and_a_right_frame(long_scene):
+    """r3's measurements are withheld for 40 s: its island (odometry only) is cut to the window, then
+    it links and its ref_T_odom is read through the oldest node it kept."""
+    t_link = long_scene.start_ns + 40_000_000_000
+    obs = [o for o in long_scene.observations
+           if not (o.KIND == "range_bearing" and "r3" in (o.robot, o.target) and o.stamp_ns < t_link)]
+    g = SharedGraph(_cfg(long_scene, lag_s=6.0))
+    sizes = []
+    _feed(g, obs, on_flush=lambda graph, t: sizes.append(len(graph._islands["r3"].values))
+          if "r3" in graph._islands and t > long_scene.start_ns + 20e9 else None)
+    assert sizes and max(sizes) <= 6 * 1 + 4  # keyframes only while unlinked: ~lag_s of them
+    assert "r3" in g.linked
+    xyt, cov = g.ref_T_odom("r3")
+    truth = long_scene.initial_poses["r3"]
+    err = np.asarray(gtsam.Pose2(*xyt).localCoordinates(gtsam.Pose2(*truth)))
+    # ~34 s of dead reckoning lie between the start and the oldest node kept: its drift is in the error
+    # and in the covariance (chi-square, 3 dof, 99%)
+    assert np.hypot(err[0], err[1]) < 1.5 and abs(err[2]) < 0.5
+    assert err @ np.linalg.solve(cov, err) < 11.34
+    end = g.estimate("r3", long_scene.end_ns)
+    true_end = truth_at(long_scene.truth["r3"], np.array([long_scene.end_ns]))[0][0]
+    assert end.linked and np.hypot(*(np.array(end.xyt[:2]) - true_end[:2])) < 0.3
+
+
+def test_config_checks():
+    with pytest.raises(ValueError, match="lag_s"):
+        SharedGraph(GraphConfig(lag_s=1.5))
+    with pytest.raises(ValueError, match="lag_s"):
+        SharedGraph(GraphConfig(lag_s=-1.0))
+    cfg = replace(GraphConfig(), lag_s=None)
+    assert SharedGraph(cfg)._lag is None
