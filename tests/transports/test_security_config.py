@@ -90,6 +90,18 @@ def test_security_router_cli_print_acl_and_refusals(tmp_path, capsys):
     assert router_main(["--config", str(DEPLOY / "router.json5"), "--set", "PORT"]) == 2
 
 
+def test_security_router_fails_closed_on_a_broken_acl(tmp_path, capsys):
+    """A policy naming a rule that does not exist: Zenoh refuses to open, the router does not run."""
+    made = make_certs(tmp_path / "s", users=["server", "A", "B"], days=1)
+    text = (DEPLOY / "router.json5").read_text().replace('rules: ["robot-A-put-obs",',
+                                                         'rules: ["robot-A-missing", "robot-A-put-obs",')
+    bad = tmp_path / "router.json5"
+    bad.write_text(text)
+    sets = [f"--set={k}={v}" for k, v in {**VALUES, "SECRETS_DIR": made.out_dir, "PORT": 0}.items()]
+    assert router_main(["--config", str(bad), *sets]) == 1
+    assert "robot-A-missing" in capsys.readouterr().err
+
+
 def test_security_make_certs(tmp_path):
     made = make_certs(tmp_path / "s", clients=["A"], users=["server", "A"], days=1)
     for key in (made.ca_key, made.router_key, made.client_certs["A"][1], made.users_file):

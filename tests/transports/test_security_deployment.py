@@ -11,7 +11,6 @@ from __future__ import annotations
 import json
 import queue
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -29,16 +28,11 @@ from fleetloc.tools.secure_router import READY_LINE
 from fleetloc.transports.client import RobotClient
 from fleetloc.transports.server import FleetServer, ServerOptions
 from fleetloc.transports.zenoh_config import config_from_dict, fleet_acl, load_config, render_config
-from fleetloc.transports.zenoh_session import SessionOptions
+from fleetloc.transports.zenoh_session import SessionOptions, free_tcp_endpoint
+from live_helpers import wait_until
 
 DEPLOY = Path(__file__).resolve().parents[2] / "deploy" / "secure"
 FLEET = "f"
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 class Deployment:
@@ -53,7 +47,7 @@ class Deployment:
         self.mtls = mtls
         self.secrets = make_certs(tmp / "secrets", clients=users if mtls else (), users=users, days=1)
         self.other = make_certs(tmp / "other", clients=("A",), days=1)  # a CA the deployment does not trust
-        self.port = _free_port()
+        self.port = int(free_tcp_endpoint().rsplit(":", 1)[1])
         self.values = {"SECRETS_DIR": str(self.secrets.out_dir), "ROUTER_HOST": "127.0.0.1",
                        "PORT": self.port, "FLEET": FLEET}
         args = ["--config", str(DEPLOY / "router.json5"), *[f"--set={k}={v}" for k, v in self.values.items()]]
@@ -135,15 +129,6 @@ def mtls_deployment(tmp_path_factory):
     assert dep.stop() == 0, "the router did not exit cleanly on SIGTERM"
 
 
-def _wait_for(pred, timeout_s: float = 5.0) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if pred():
-            return True
-        time.sleep(0.02)
-    return pred()
-
-
 def test_security_refused_clients_cannot_open(deployment):
     """No credentials, a wrong password, an unknown user: zenoh.open raises; the right password opens."""
     pw_a = deployment.secrets.passwords["A"]
@@ -193,7 +178,7 @@ def test_security_robot_cannot_publish_as_another(deployment):
         as_b = a.declare_publisher(f"fleetloc/{FLEET}/B/obs/odometry", **block)
         own_b = b.declare_publisher(f"fleetloc/{FLEET}/B/obs/odometry", **block)
         # Wait until the route A -> server exists (declarations propagate asynchronously).
-        assert _wait_for(lambda: (own_a.put("warmup") or True) and any(g.endswith("=warmup") for g in got)), got
+        assert wait_until(lambda: (own_a.put("warmup") or True) and any(g.endswith("=warmup") for g in got)), got
         tokens = [a.liveliness().declare_token(f"fleetloc/{FLEET}/A/alive"),
                   a.liveliness().declare_token(f"fleetloc/{FLEET}/B/alive")]  # the second is a forgery
         for i in range(20):
@@ -201,8 +186,8 @@ def test_security_robot_cannot_publish_as_another(deployment):
             a.put(f"fleetloc/{FLEET}/B/obs/range", f"forged-put-{i}")
             own_a.put(f"a-{i}")
             own_b.put(f"b-{i}")
-        assert _wait_for(lambda: sum("=a-" in g for g in got) == 20 and sum("=b-" in g for g in got) == 20), got
-        assert _wait_for(lambda: f"fleetloc/{FLEET}/A/alive" in alive), alive
+        assert wait_until(lambda: sum("=a-" in g for g in got) == 20 and sum("=b-" in g for g in got) == 20), got
+        assert wait_until(lambda: f"fleetloc/{FLEET}/A/alive" in alive), alive
         time.sleep(0.5)  # give any forged sample time to arrive, were the router to let it through
         with lock:
             forged = [g for g in got if "forged" in g]
@@ -226,11 +211,11 @@ def test_security_robot_gets_only_its_own_estimate(deployment):
         seen: list[str] = []
         a.declare_subscriber(f"fleetloc/{FLEET}/A/estimate", lambda s: seen.append(s.payload.to_string()))
         a.declare_subscriber(f"fleetloc/{FLEET}/B/estimate", lambda s: seen.append("B:" + s.payload.to_string()))
-        assert _wait_for(lambda: (est_a.put("warmup") or True) and "warmup" in seen), seen
+        assert wait_until(lambda: (est_a.put("warmup") or True) and "warmup" in seen), seen
         for i in range(10):
             est_a.put(f"est-A-{i}")
             est_b.put(f"est-B-{i}")
-        assert _wait_for(lambda: f"est-A-9" in seen), seen
+        assert wait_until(lambda: f"est-A-9" in seen), seen
         querier = a.declare_querier(f"fleetloc/{FLEET}/estimate/A", timeout=2.0)
         own = [r.ok.payload.to_string() for r in querier.get() if r.ok]
         other = list(a.get(f"fleetloc/{FLEET}/estimate/B", timeout=1.0))
@@ -274,7 +259,7 @@ def test_security_live_service_through_the_secure_router(deployment, tmp_path):
                 b.publish(_odometry("B", i, t0))
             assert a.wait_acked(10.0) and b.wait_acked(10.0), (a.acked_seq, b.acked_seq)
             assert srv.wait_idle(10.0)
-            assert _wait_for(lambda: "A" in a.estimates, 10.0), a.estimates
+            assert wait_until(lambda: "A" in a.estimates, 10.0), a.estimates
             own = a.snapshot("A", timeout_s=2.0)
             fleet_wide = a.snapshot(timeout_s=0.5)
             time.sleep(0.3)
@@ -306,11 +291,11 @@ def test_security_mtls_binds_certificate_and_user(mtls_deployment):
         server.declare_subscriber(f"fleetloc/{FLEET}/*/obs/*", lambda s: got.append(s.payload.to_string()))
         own = a.declare_publisher(f"fleetloc/{FLEET}/A/obs/odometry")
         mixed = a_with_b_cert.declare_publisher(f"fleetloc/{FLEET}/A/obs/odometry")
-        assert _wait_for(lambda: (own.put("warmup") or True) and "warmup" in got), got
+        assert wait_until(lambda: (own.put("warmup") or True) and "warmup" in got), got
         for i in range(10):
             mixed.put(f"mixed-{i}")
             own.put(f"a-{i}")
-        assert _wait_for(lambda: "a-9" in got), got
+        assert wait_until(lambda: "a-9" in got), got
         time.sleep(0.5)
         assert not [g for g in got if g.startswith("mixed")], got
         assert [g for g in got if g.startswith("a-")] == [f"a-{i}" for i in range(10)]
