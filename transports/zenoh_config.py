@@ -15,6 +15,7 @@ robots, written out by hand so it can be read, and a test keeps the two equal.
 from __future__ import annotations
 
 import json
+import os
 import re
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -51,11 +52,21 @@ def fill_placeholders(text: str, values: Mapping[str, object], source: str = "<t
 
 
 def render_config(path: str | Path, values: Mapping[str, object], out_path: str | Path) -> Path:
-    """Fill the template at `path` and write the concrete config (for `--zenoh-config`) to `out_path`."""
+    """Fill the template at `path` and write the concrete config (for `--zenoh-config`) to `out_path`.
+
+    The file is written with mode 0600 (a client config holds its password). Zenoh's `from_file`
+    picks the parser by the suffix (`.json5`, `.json`, `.yaml`), so `out_path` must end in `.json5`
+    or `.json`.
+    """
+    out = Path(out_path)
+    if out.suffix not in (".json5", ".json"):
+        raise ZenohConfigError(f"{out}: name the rendered config *.json5 (zenoh.Config.from_file goes by the suffix)")
     text = fill_placeholders(_read(path), values, str(path))
     _parse(text, str(path))  # refuse to write a file Zenoh would not load
-    out = Path(out_path)
-    out.write_text(text)
+    fd = os.open(out, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    with os.fdopen(fd, "w") as f:
+        f.write(text)
+    out.chmod(0o600)  # also when the file existed before with a wider mode
     return out
 
 

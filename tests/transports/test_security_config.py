@@ -64,11 +64,14 @@ def test_security_placeholders_are_escaped_and_required(tmp_path):
 def test_security_render_writes_a_file_zenoh_loads_untouched(tmp_path):
     out = render_config(DEPLOY / "robot.json5", VALUES, tmp_path / "robot-A.json5")
     assert placeholders(out.read_text()) == set()
+    assert stat.S_IMODE(out.stat().st_mode) == 0o600  # it holds the robot's password
     cfg = zenoh.Config.from_file(str(out))
     assert _get(cfg, "transport/auth/usrpwd/user") == "A"
     with pytest.raises(ZenohConfigError):  # nothing written when a value is missing
         render_config(DEPLOY / "robot.json5", {}, tmp_path / "none.json5")
     assert not (tmp_path / "none.json5").exists()
+    with pytest.raises(ZenohConfigError, match="json5"):
+        render_config(DEPLOY / "robot.json5", VALUES, tmp_path / "robot.conf")
 
 
 def test_security_fleet_acl_refuses_bad_ids():
