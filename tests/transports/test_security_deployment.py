@@ -59,8 +59,10 @@ class Deployment:
             path = tmp / "router-mtls.json5"
             path.write_text(str(cfg))  # str(zenoh.Config) is the whole config as JSON
             args = ["--config", str(path)]
-        self.proc = subprocess.Popen([sys.executable, "-m", "fleetloc.tools.secure_router", *args],
-                                     stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        self.stderr_path = tmp / "router.stderr"  # a file, not a pipe: a chatty router never blocks on it
+        with open(self.stderr_path, "w") as err:
+            self.proc = subprocess.Popen([sys.executable, "-m", "fleetloc.tools.secure_router", *args],
+                                         stdout=subprocess.PIPE, stderr=err, text=True)
         lines: queue.Queue[str | None] = queue.Queue()
 
         def pump() -> None:
@@ -68,14 +70,15 @@ class Deployment:
                 lines.put(text)
             lines.put(None)  # the router closed its stdout: it exited
 
-        threading.Thread(target=pump, daemon=True).start()
+        self._pump = threading.Thread(target=pump, daemon=True)
+        self._pump.start()
         try:
             line = lines.get(timeout=15)
         except queue.Empty:
             line = "no ready line within 15 s"
         if line is None or not line.startswith(READY_LINE):
             self.stop()
-            pytest.fail(f"the router did not start ({line}): {self.proc.stderr.read()}")
+            pytest.fail(f"the router did not start ({line}): {self.stderr_path.read_text()}")
 
     def client_config(self, user: str | None, password: str | None = None, ca: Path | None = None,
                       cert: tuple[Path, Path] | None = None) -> zenoh.Config:
@@ -112,6 +115,9 @@ class Deployment:
                 self.proc.kill()
                 self.proc.wait(timeout=5)
                 return None
+            finally:
+                self._pump.join(timeout=5)  # it ends at EOF, once the router has exited
+                self.proc.stdout.close()
         return self.proc.returncode
 
 
