@@ -1,0 +1,153 @@
+"""Measure a detector's recall and precision (IoU >= 0.5, per class) on freshly rendered held-out scenes.
+
+    python -m fleetloc.tools.eval_detector --scenes 300 --report out/detector-eval [--update-model-json]
+
+Scenes: `datasets.scenarios.dmls_detector_scenes.make_scene` for seeds EVAL_SEEDS.start + seed * n
+.. + n (disjoint from the training seeds; `--seed` picks another block), rendered at 320x240. Matching:
+`factors.dmls.detector_eval` (greedy by score, VOC style; barely visible objects are `ignore`).
+Writes DIR/report.json ({"model", "score_threshold", "iou_min", "seeds", "recall", "precision",
+"per_class": {label: {tp, fp, fn, recall, precision, mean_iou, x_min_err, x_max_err}}, "curve"}),
+DIR/report.md and DIR/pr_curve.png. With --update-model-json the numbers go into the json beside
+the shipped model. onnxruntime only (no torch).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from fleetloc.datasets.scenarios.dmls_detector_scenes import CLASS_PREFIXES, EVAL_SEEDS, make_scene
+from fleetloc.factors.dmls.detector import DEFAULT_MODEL, OnnxDetector
+from fleetloc.factors.dmls.detector_eval import ClassTally, match_image
+from fleetloc.factors.errors import ValidationError
+from fleetloc.transports.report import _fmt, _table, jsonable
+
+LABELS = tuple(CLASS_PREFIXES)
+
+
+def eval_seeds(n: int, seed: int = 0) -> range:
+    """Block `seed` of n held-out seeds inside EVAL_SEEDS."""
+    start = EVAL_SEEDS.start + seed * n
+    if n < 1 or seed < 0 or start + n > EVAL_SEEDS.stop:
+        raise ValidationError("seed", seed, f"block of {n} scenes must lie inside EVAL_SEEDS {EVAL_SEEDS}")
+    return range(start, start + n)
+
+
+def evaluate(model_path: str | Path, seeds: range, *, thresholds: list[float], iou_min: float = 0.5,
+             render_wh: tuple[int, int] = (320, 240), progress: bool = False) -> dict[float, dict[str, dict]]:
+    """{threshold: {label: ClassTally.summary(), "all": pooled}} over the scenes of `seeds`.
+
+    The detector runs once at the lowest threshold; higher ones filter its detections by score
+    (the same as running at that threshold: NMS only lets a box suppress lower-scored ones).
+    """
+    from tqdm import tqdm
+
+    det = OnnxDetector(model_path, score_threshold=min(thresholds))
+    tallies = {t: {} for t in thresholds}
+    for seed in tqdm(seeds, desc="eval", disable=not progress, file=sys.stderr, mininterval=2):
+        scene = make_scene(seed, width=render_wh[0], height=render_wh[1])
+        found = det.detect(scene.image)
+        for t in thresholds:
+            match_image([d for d in found if d.score >= t], scene.boxes, LABELS, tallies[t], iou_min)
+    out = {}
+    for t, by_label in tallies.items():
+        pooled = ClassTally(tp=sum(c.tp for c in by_label.values()), fp=sum(c.fp for c in by_label.values()),
+                            fn=sum(c.fn for c in by_label.values()))
+        out[t] = {**{k: v.summary() for k, v in by_label.items()}, "all": pooled.summary()}
+    return out
+
+
+def _plot(path: Path, curve: dict[float, dict], chosen: float) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5, 4))
+    for label in LABELS:
+        pts = [(v[label]["recall"], v[label]["precision"]) for v in curve.values()
+               if v[label]["recall"] is not None and v[label]["precision"] is not None]
+        if pts:
+            ax.plot(*zip(*pts), marker=".", label=label)
+        at = curve[chosen][label]
+        if at["recall"] is not None and at["precision"] is not None:
+            ax.plot(at["recall"], at["precision"], "k+", ms=10)
+    ax.set_xlabel("recall (IoU >= 0.5)")
+    ax.set_ylabel("precision")
+    ax.set_title(f"held-out scenes; + = threshold {chosen}")
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def run(args: argparse.Namespace) -> int:
+    model = Path(args.model)
+    side = json.loads(model.with_suffix(".json").read_text()) if model.with_suffix(".json").is_file() else {}
+    chosen = args.score_threshold if args.score_threshold is not None else float(side.get("score_threshold", 0.5))
+    thresholds = sorted({round(t, 2) for t in np.arange(0.1, 0.91, 0.05)} | {chosen})
+    seeds = eval_seeds(args.scenes, args.seed)
+    t0 = time.time()
+    curve = evaluate(model, seeds, thresholds=thresholds, iou_min=args.iou_min, progress=args.progress)
+    at = curve[chosen]
+    report = {"model": str(model), "score_threshold": chosen, "iou_min": args.iou_min,
+              "seeds": [seeds.start, seeds.stop], "scenes": len(seeds),
+              "recall": at["all"]["recall"], "precision": at["all"]["precision"],
+              "per_class": {k: at[k] for k in LABELS}, "wall_s": time.time() - t0,
+              "curve": {str(t): {k: {"recall": v[k]["recall"], "precision": v[k]["precision"]} for k in LABELS}
+                        for t, v in curve.items()},
+              "command": "python -m fleetloc.tools.eval_detector " + " ".join(sys.argv[1:])}
+    rows = [[k, str(at[k]["tp"]), str(at[k]["fp"]), str(at[k]["fn"]), _fmt(at[k]["recall"]),
+             _fmt(at[k]["precision"]), _fmt(at[k]["mean_iou"]), _fmt(at[k]["x_min_err"]["mean_abs_px"], 2),
+             _fmt(at[k]["x_max_err"]["mean_abs_px"], 2)] for k in (*LABELS, "all")]
+    table = _table(["class", "TP", "FP", "FN", "recall", "precision", "mean IoU", "|dx_min| px", "|dx_max| px"], rows)
+    print("\n".join(table))
+    if args.report:
+        out = Path(args.report)
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "report.json").write_text(json.dumps(jsonable(report), indent=2) + "\n")
+        _plot(out / "pr_curve.png", curve, chosen)
+        md = [f"# Detector evaluation: {model.name}", "",
+              f"{len(seeds)} held-out scenes (seeds {seeds.start}..{seeds.stop - 1}, 320x240), score threshold "
+              f"{chosen}, IoU >= {args.iou_min}. Edge errors are mean |detected - true| box edge over true "
+              "positives, in pixels of the 320x240 image.", "", *table, "", "![pr curve](pr_curve.png)", "",
+              f"Reproduce: `{report['command']}`"]
+        (out / "report.md").write_text("\n".join(md) + "\n")
+    if args.update_model_json:
+        side["evaluation"] = jsonable({k: report[k] for k in ("score_threshold", "iou_min", "seeds", "scenes",
+                                                              "recall", "precision", "per_class")})
+        side["evaluation"]["command"] = report["command"]
+        model.with_suffix(".json").write_text(json.dumps(side, indent=2) + "\n")
+    return 0
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser("eval-detector", help="recall/precision of a detector on held-out rendered scenes",
+                              description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--model", default=str(DEFAULT_MODEL), help="ONNX model (default: the shipped one)")
+    p.add_argument("--scenes", type=int, default=300)
+    p.add_argument("--seed", type=int, default=0, help="which block of held-out seeds")
+    p.add_argument("--score-threshold", type=float, default=None, help="default: the model json's")
+    p.add_argument("--iou-min", type=float, default=0.5)
+    p.add_argument("--report", default=None, help="write DIR/report.json, report.md, pr_curve.png")
+    p.add_argument("--update-model-json", action="store_true", help="store the numbers in the model's json")
+    p.add_argument("--no-progress", dest="progress", action="store_false")
+    p.set_defaults(func=run)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m fleetloc.tools.eval_detector")
+    sub = parser.add_subparsers(dest="cmd")
+    register(sub)
+    args = parser.parse_args(["eval-detector", *(sys.argv[1:] if argv is None else argv)])
+    return args.func(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
