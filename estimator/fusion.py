@@ -21,13 +21,12 @@ from __future__ import annotations
 import heapq
 import math
 from collections import Counter
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Literal
 
 from fleetloc.estimator.shared_graph import GraphConfig, SharedGraph
 from fleetloc.estimator.types import RobotEstimate
-from fleetloc.factors import Observation
-from fleetloc.factors.base import TargetedObservation
+from fleetloc.factors import Observation, Odometry
 
 
 @dataclass(frozen=True)
@@ -80,12 +79,15 @@ class FusionCore:
     reorder_s:    the watermark trails the newest stamp by this much (data time)
     max_future_s: live admission refuses stamps further ahead of the server clock than this
     max_buffered: reorder-buffer bound (observations); beyond it new observations are refused
+    auto_reference: the reference robot is the first robot whose odometry is accepted (its start pose
+                  is `config.reference_pose`); the graph is created then. Deterministic on replay: the
+                  log holds the accepted observations in order.
     """
 
     def __init__(self, config: GraphConfig, *, reorder_s: float = 0.05, max_future_s: float = 5.0,
-                 max_buffered: int = 200_000) -> None:
+                 max_buffered: int = 200_000, auto_reference: bool = False) -> None:
         self.config = config
-        self.graph = SharedGraph(config)
+        self.graph: SharedGraph | None = None if auto_reference else SharedGraph(config)
         self.reorder_ns = int(reorder_s * 1e9)
         self.max_future_ns = math.inf if math.isinf(max_future_s) else int(max_future_s * 1e9)
         self.max_buffered = max_buffered
@@ -98,7 +100,6 @@ class FusionCore:
         self.watermark_ns: int | None = None
         self.counts: Counter[str] = Counter()
         self.n_obs: Counter[str] = Counter()
-        self._changed: set[str] = set()
         self.robots: set[str] = set()
 
     # ------------------------------------------------------------------ the three calls
@@ -120,6 +121,9 @@ class FusionCore:
     def accept(self, obs: Observation) -> None:
         """Take an admitted observation into the reorder buffer (call after it is logged)."""
         self._seen.setdefault((obs.robot, obs.boot_id), SeqWindow()).add(obs.seq)
+        if self.graph is None and isinstance(obs, Odometry):
+            self.config = replace(self.config, reference_robot=obs.robot)
+            self.graph = SharedGraph(self.config)
         heapq.heappush(self._heap, (obs.stamp_ns, self._order, obs))
         self._order += 1
         self.newest_ns = obs.stamp_ns if self.newest_ns is None else max(self.newest_ns, obs.stamp_ns)
@@ -137,21 +141,20 @@ class FusionCore:
     def step(self, watermark_ns: int) -> set[str]:
         """Apply every buffered observation with stamp <= watermark, one iSAM2 update.
 
-        Returns the robots whose estimate may have changed."""
+        Returns the robots whose estimate may have changed (every robot with a track: the update
+        moves all correlated poses)."""
+        if self.graph is None:  # auto reference: no odometry yet, keep everything buffered
+            return set()
         self.watermark_ns = watermark_ns if self.watermark_ns is None else max(self.watermark_ns, watermark_ns)
         while self._heap and self._heap[0][0] <= watermark_ns:
             _, _, obs = heapq.heappop(self._heap)
             self.graph.process(obs)
             self.n_obs[obs.robot] += 1
-            if obs.robot in self.graph.tracks or isinstance(obs, TargetedObservation):
-                self._changed.add(obs.robot)
-            if isinstance(obs, TargetedObservation) and obs.target_kind == "robot":
-                self._changed.add(obs.target)
         self.graph.flush()
-        changed, self._changed = self._changed, set()
-        self.robots |= {r for r in changed if r in self.graph.tracks}
         self.counts["steps"] += 1
-        return {r for r in changed if r in self.graph.tracks}
+        # one update moves every correlated pose, not only those of the robots that sent data
+        self.robots = set(self.graph.tracks)
+        return set(self.robots)
 
     # ------------------------------------------------------------------ reading
     @property
@@ -161,7 +164,7 @@ class FusionCore:
     def estimate(self, robot: str, *, with_cov: bool = True, with_frame: bool = False,
                  stale: bool = False) -> RobotEstimate | None:
         """The robot's newest pose (at the end of its odometry) as a RobotEstimate message."""
-        track = self.graph.tracks.get(robot)
+        track = None if self.graph is None else self.graph.tracks.get(robot)
         if track is None or not track.node_keys:
             return None
         stamp = track.covered_until_ns or track.node_stamps[-1]

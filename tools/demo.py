@@ -37,23 +37,26 @@ def run(args: argparse.Namespace) -> int:
     from fleetloc.transports.client import RobotClient
     from fleetloc.transports.server import FleetServer, ServerOptions
     from fleetloc.transports.streamer import robots_of, stream
-    from fleetloc.transports.zenoh_session import SessionOptions, free_tcp_endpoint
+    from fleetloc.transports.zenoh_session import SessionOptions, on_free_port
 
     scene = make_scene(args)
     out = Path(args.report)
     log_dir = out / "log"
     if log_dir.exists():
         shutil.rmtree(log_dir)
-    endpoint = free_tcp_endpoint()
     ref = scene.reference_robot
     graph = GraphConfig(reference_robot=ref, reference_pose=scene.initial_poses[ref])
     rerun = make_rerun(args)
-    options = ServerOptions(fleet="demo", session=SessionOptions(listen=(endpoint,)), graph=graph,
-                            log_dir=str(log_dir))
+    def start(ep: str) -> FleetServer:
+        options = ServerOptions(fleet="demo", session=SessionOptions(listen=(ep,)), graph=graph, log_dir=str(log_dir))
+        return FleetServer(options, rerun=rerun).start()
+
+    t0 = time.perf_counter()
+    server = on_free_port(start)
+    endpoint = server.options.session.listen[0]
     print(f"fleetloc demo: server on {endpoint}, {args.robots} simulated robots, {args.duration_s:g} s of data at "
           f"{args.speed:g}x, log {log_dir}", file=sys.stderr)
-    t0 = time.perf_counter()
-    with FleetServer(options, rerun=rerun) as server:
+    with server:
         clients = {r: RobotClient("demo", r, connect=(endpoint,), estimates_of=None)
                    for r in robots_of(scene.observations)}
         try:

@@ -27,7 +27,7 @@ from fleetloc.factors import Observation, Odometry
 from fleetloc.factors.errors import FleetlocError
 from fleetloc.factors.odometry import compose_xyt
 from fleetloc.transports.mcap_read import ReadStats
-from fleetloc.transports.wal import has_log, truth_records, wal_events
+from fleetloc.transports.wal import has_log, read_config, truth_records, wal_events
 
 
 @dataclass
@@ -51,11 +51,16 @@ class LogRun:
 
 
 def load_log(path: str | Path, graph: GraphConfig | None = None, *, auto_reference: bool = True) -> LogRun:
-    """Replay the log the live way (see the module docstring)."""
+    """Replay the log the live way (see the module docstring), with the server's logged configuration
+    unless `graph` is given."""
     if not has_log(path):
         raise FleetlocError(f"{path}: no fleetloc MCAP log here (expected a .mcap file or a log directory)")
-    cfg = graph or GraphConfig()
-    core = FusionCore(cfg, auto_reference=auto_reference and cfg.reference_robot is None)
+    logged = read_config(path)
+    if graph is None and logged is not None:
+        cfg, auto = logged
+    else:
+        cfg, auto = graph or GraphConfig(), auto_reference
+    core = FusionCore(cfg, auto_reference=auto and cfg.reference_robot is None)
     live: dict[str, list[PoseEstimate]] = defaultdict(list)
     observations: list[Observation] = []
     stats = ReadStats()

@@ -50,6 +50,8 @@ class ServerOptions:
     max_future_s:  observations stamped further ahead of the server clock are refused
     frame_every_s: ref_T_odom (and its marginal) is recomputed at most this often per robot
     log_dir:       write-ahead log directory (None: no log, no recovery)
+    auto_reference: with graph.reference_robot None, the first robot whose odometry arrives is the
+                   reference (False: the landmarks' frame is the reference)
     """
 
     fleet: str = "default"
@@ -65,6 +67,7 @@ class ServerOptions:
     log_max_age_s: float = 3600.0
     log_estimates_hz: float = 5.0
     queue_size: int = 100_000
+    auto_reference: bool = True
 
 
 @dataclass
@@ -80,7 +83,8 @@ class FleetServer:
                  rerun=None) -> None:
         self.options = options
         self.keys = FleetKeys(options.fleet)
-        self.core = FusionCore(options.graph, reorder_s=options.reorder_s, max_future_s=options.max_future_s)
+        self.core = FusionCore(options.graph, reorder_s=options.reorder_s, max_future_s=options.max_future_s,
+                               auto_reference=options.auto_reference and options.graph.reference_robot is None)
         self.stats = ServerStats()
         self.latest: dict[str, RobotEstimate] = {}  # swapped whole by the worker, read by the queryable
         self.stale: set[str] = set()
@@ -104,11 +108,13 @@ class FleetServer:
         o = self.options
         if o.log_dir:
             self.recovered = replay_wal(o.log_dir, self.core)
-            self.wal = open_wal(o.log_dir, o.fleet, max_bytes=o.log_max_bytes, max_age_s=o.log_max_age_s)
             if self.recovered:
                 log.warning("recovered %d observations from %s", self.recovered, o.log_dir)
                 self._publish_all(refresh_frames=True, publish=False)
         self._session = s = open_session(o.session)
+        if o.log_dir:
+            self.wal = open_wal(o.log_dir, o.fleet, max_bytes=o.log_max_bytes, max_age_s=o.log_max_age_s)
+            self.wal.write_config(self.core.config, self.core.graph is None)
         k = self.keys
         self._entities = [
             s.declare_subscriber(k.all_obs, self._on_obs_sample),
@@ -137,7 +143,7 @@ class FleetServer:
             self.wal.close()
 
     def __enter__(self) -> "FleetServer":
-        return self.start()
+        return self if self._session is not None else self.start()
 
     def __exit__(self, *exc) -> None:
         self.stop()
@@ -147,7 +153,9 @@ class FleetServer:
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
             if self._queue.empty() and self.core.buffered == 0 and not self._busy:
-                return True
+                time.sleep(0.05)  # a step that popped the buffer may still be publishing
+                if self._queue.empty() and self.core.buffered == 0 and not self._busy:
+                    return True
             time.sleep(0.02)
         return False
 
@@ -197,6 +205,7 @@ class FleetServer:
             except queue.Empty:
                 pass
             if time.monotonic() >= next_step or stopping:
+                self._busy = True
                 self._tick(drain=stopping)
                 next_step = time.monotonic() + period
             self._busy = False

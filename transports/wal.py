@@ -9,15 +9,21 @@ same order as live, hence the same estimates.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Iterator
 from pathlib import Path
 
 from fleetloc.estimator.fusion import FusionCore
+from fleetloc.estimator.shared_graph import GraphConfig
 from fleetloc.factors import Observation, codec
 from fleetloc.transports.mcap_log import McapLog
 from fleetloc.transports.mcap_read import LogRecord, ReadStats, is_observation_record, log_files, read_log
 
 CONTROL_TOPIC = "fleetloc/_control/step"
+CONFIG_TOPIC = "fleetloc/_control/config"
+CONFIG_SCHEMA = {"$schema": "https://json-schema.org/draft/2020-12/schema", "title": "fleetloc.config",
+                 "type": "object", "properties": {"graph": {"type": "object"}, "auto_reference": {"type": "boolean"}},
+                 "required": ["graph"]}
 CONTROL_SCHEMA = {"$schema": "https://json-schema.org/draft/2020-12/schema", "title": "fleetloc.step",
                   "type": "object", "properties": {"watermark_ns": {"type": "integer"}},
                   "required": ["watermark_ns"]}
@@ -30,6 +36,11 @@ TRUTH_SCHEMA = {"$schema": "https://json-schema.org/draft/2020-12/schema", "titl
 class Wal(McapLog):
     """McapLog plus the control and truth records the server writes."""
 
+    def write_config(self, graph: GraphConfig, auto_reference: bool) -> None:
+        """The estimator configuration this server runs with (a replay of the log uses it)."""
+        self.write_record(CONFIG_TOPIC, {"graph": dataclasses.asdict(graph), "auto_reference": auto_reference},
+                          schema_name="fleetloc.config", schema=CONFIG_SCHEMA)
+
     def write_json(self, topic: str, data: dict) -> None:
         if topic == CONTROL_TOPIC:
             self.write_record(topic, data, schema_name="fleetloc.step", schema=CONTROL_SCHEMA)
@@ -39,6 +50,21 @@ class Wal(McapLog):
 
 def open_wal(directory: str | Path, fleet: str, *, max_bytes: int, max_age_s: float) -> Wal:
     return Wal(directory, fleet, max_bytes=max_bytes, max_age_s=max_age_s)
+
+
+def read_config(source: str | Path) -> tuple[GraphConfig, bool] | None:
+    """The (graph config, auto_reference) of the first server run recorded in the log, if any."""
+    for rec in read_log(source):
+        if rec.topic == CONFIG_TOPIC:
+            d = rec.data["graph"]
+            fields = {f.name for f in dataclasses.fields(GraphConfig)}
+            kw = {k: _tuples(v) for k, v in d.items() if k in fields}
+            return GraphConfig(**kw), bool(rec.data.get("auto_reference", False))
+    return None
+
+
+def _tuples(v):
+    return tuple(_tuples(x) for x in v) if isinstance(v, list) else v
 
 
 def has_log(directory: str | Path) -> bool:

@@ -82,3 +82,14 @@ def free_tcp_endpoint() -> str:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return f"tcp/127.0.0.1:{s.getsockname()[1]}"
+
+
+def on_free_port(build, tries: int = 8):
+    """`build(endpoint)` on a free loopback port, retried with another port if it was taken meanwhile."""
+    for attempt in range(tries):
+        try:
+            return build(free_tcp_endpoint())
+        except TransportError as exc:
+            if "Address already in use" not in str(exc) or attempt == tries - 1:
+                raise
+    raise AssertionError("unreachable")

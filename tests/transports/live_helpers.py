@@ -1,0 +1,50 @@
+"""Shared helpers of the live-service tests: a real server on a free loopback port and a small team."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from fleetloc.datasets.sim_team import simulate_team
+from fleetloc.estimator.shared_graph import GraphConfig
+from fleetloc.transports.client import RobotClient
+from fleetloc.transports.server import FleetServer, ServerOptions
+from fleetloc.transports.zenoh_session import SessionOptions, on_free_port
+
+FLEET = "t"
+
+
+def scene(n: int = 3, duration_s: float = 12.0, seed: int = 1):
+    return simulate_team(n, duration_s, seed=seed, start_ns=time.time_ns() - int((duration_s + 5) * 1e9))
+
+
+def server(log_dir, sc, endpoint: str | None = None, **kw) -> FleetServer:
+    cfg = GraphConfig(reference_robot="r0", reference_pose=sc.initial_poses["r0"])
+
+    def build(ep: str) -> FleetServer:
+        return FleetServer(ServerOptions(fleet=FLEET, session=SessionOptions(listen=(ep,)), graph=cfg,
+                                         log_dir=str(log_dir) if log_dir else None, **kw)).start()
+
+    return build(endpoint) if endpoint else on_free_port(build)
+
+
+def endpoint_of(srv: FleetServer) -> str:
+    return srv.options.session.listen[0]
+
+
+def clients(endpoint: str, robots, **kw) -> dict[str, RobotClient]:
+    return {r: RobotClient(FLEET, r, connect=(endpoint,), open_retry_s=10.0, **kw) for r in robots}
+
+
+def wait_until(cond, timeout_s: float = 10.0, every_s: float = 0.02) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if cond():
+            return True
+        time.sleep(every_s)
+    return cond()
+
+
+def final_xyt(core, robots) -> dict[str, np.ndarray]:
+    return {r: np.array(core.estimate(r, with_cov=False).xyt) for r in robots}
