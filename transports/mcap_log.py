@@ -47,9 +47,12 @@ from fleetloc.factors import codec
 from fleetloc.factors.base import Observation
 from fleetloc.factors.errors import FleetlocError, ValidationError
 from fleetloc.transports import foxglove
-from fleetloc.transports.mcap_read import (ESTIMATE_SCHEMA_NAME, FILE_RE, LogRecord, ReadStats,  # noqa: F401
+from fleetloc.transports.mcap_read import (ESTIMATE_SCHEMA_NAME, FILE_RE, LogRecord, ReadStats,
                                            log_files, read_estimates, read_log, read_observations)
 from fleetloc.transports.zenoh_keys import FleetKeys
+
+__all__ = ["ESTIMATE_SCHEMA", "ESTIMATE_SCHEMA_NAME", "FILE_RE", "LogClosedError", "LogRecord", "McapLog", "ReadStats",
+           "log_files", "odom_frame", "pose_topic", "read_estimates", "read_log", "read_observations", "ref_T_odom_topic"]
 
 MIB = 1024 * 1024
 PREFIX_RE = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")

@@ -117,7 +117,8 @@ def _paths(source: str | Path, prefix: str | None) -> list[Path]:
     raise FleetlocError(f"{source}: no such MCAP file or log directory")
 
 
-def _corrupt(stats: ReadStats, strict: bool, path: Path, offset: int, reason: str) -> None:
+def report_corrupt(stats: ReadStats, strict: bool, path: str | Path, offset: int, reason: str) -> None:
+    """A corrupt record: raise DecodeError("<path> at byte <offset>: <reason>") if strict, else count it."""
     if strict:
         raise DecodeError(f"{path} at byte {offset}: {reason}")
     stats.skipped.append((str(path), offset, reason))
@@ -139,7 +140,8 @@ def _read_file(path: Path, strict: bool, stats: ReadStats) -> Iterator[LogRecord
                 stats.torn.append((str(path), good_end))
                 return
             except (McapError, struct.error, ValueError, UnicodeDecodeError) as exc:
-                _corrupt(stats, strict, path, good_end, f"unreadable MCAP record ({type(exc).__name__}: {exc})")
+                reason = f"unreadable MCAP record ({type(exc).__name__}: {exc})"
+                report_corrupt(stats, strict, path, good_end, reason)
                 return
             good_end = max(src.pos, _MAGIC_LEN)
             if isinstance(rec, Schema):
@@ -150,7 +152,7 @@ def _read_file(path: Path, strict: bool, stats: ReadStats) -> Iterator[LogRecord
                 offset = src.pos - _RECORD_HEADER - _MESSAGE_HEADER - len(rec.data)
                 ch = channels.get(rec.channel_id)
                 if ch is None:
-                    _corrupt(stats, strict, path, offset, f"message on unknown channel {rec.channel_id}")
+                    report_corrupt(stats, strict, path, offset, f"message on unknown channel {rec.channel_id}")
                     continue
                 if ch.message_encoding != MessageEncoding.JSON:
                     stats.foreign += 1
@@ -158,7 +160,7 @@ def _read_file(path: Path, strict: bool, stats: ReadStats) -> Iterator[LogRecord
                 try:
                     data = json.loads(rec.data)
                 except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-                    _corrupt(stats, strict, path, offset, f"topic {ch.topic}: payload is not JSON ({exc})")
+                    report_corrupt(stats, strict, path, offset, f"topic {ch.topic}: payload is not JSON ({exc})")
                     continue
                 schema = schemas.get(ch.schema_id)
                 stats.records += 1
@@ -194,22 +196,41 @@ def read_observations(source: str | Path, *, strict: bool = True, stats: ReadSta
     """
     stats = ReadStats() if stats is None else stats
     for rec in read_log(source, strict=strict, stats=stats, prefix=prefix):
-        if not is_observation_record(rec):
+        if not is_observation_record(rec) or (fleet is not None and _fleet_of(rec.topic) != fleet):
             continue
-        topic_fleet = rec.topic.split("/")[1] if rec.topic.count("/") >= 1 else ""
-        if fleet is not None and topic_fleet != fleet:
-            continue
-        try:
-            obs = codec.from_dict(rec.data)
-            expected = FleetKeys(topic_fleet).obs(obs.robot, obs.KIND)
-        except (DecodeError, ValidationError, ValueError) as exc:
-            _corrupt(stats, strict, Path(rec.path), rec.offset, f"topic {rec.topic}: {exc}")
-            continue
-        if rec.topic != expected:
-            _corrupt(stats, strict, Path(rec.path), rec.offset,
-                     f"topic {rec.topic} does not match the observation (expected {expected})")
-            continue
-        yield obs
+        obs = observation_or_skip(rec, strict, stats)
+        if obs is not None:
+            yield obs
+
+
+def _fleet_of(topic: str) -> str:
+    parts = topic.split("/")
+    return parts[1] if len(parts) > 1 else ""
+
+
+def observation_of(rec: LogRecord) -> Observation:
+    """Decode and validate an observation record; DecodeError("<file> at byte <offset>: <reason>") if
+    the codec refuses it or its topic is not `fleetloc/<fleet>/<robot>/obs/<kind>` of its robot and kind."""
+    where = f"{rec.path} at byte {rec.offset}"
+    try:
+        obs = codec.from_dict(rec.data)
+        expected = FleetKeys(_fleet_of(rec.topic)).obs(obs.robot, obs.KIND)
+    except (DecodeError, ValidationError, ValueError) as exc:
+        raise DecodeError(f"{where}: topic {rec.topic}: {exc}") from None
+    if rec.topic != expected:
+        raise DecodeError(f"{where}: topic {rec.topic} does not match the observation (expected {expected})")
+    return obs
+
+
+def observation_or_skip(rec: LogRecord, strict: bool, stats: ReadStats) -> Observation | None:
+    """`observation_of(rec)`; a corrupt record raises (strict) or is counted in stats.skipped (None)."""
+    try:
+        return observation_of(rec)
+    except DecodeError as exc:
+        if strict:
+            raise
+        stats.skipped.append((rec.path, rec.offset, str(exc)))
+        return None
 
 
 def read_estimates(source: str | Path, *, strict: bool = True, stats: ReadStats | None = None,
@@ -217,11 +238,15 @@ def read_estimates(source: str | Path, *, strict: bool = True, stats: ReadStats 
     """The logged estimates as (log_time_ns, RobotEstimate), in log order."""
     stats = ReadStats() if stats is None else stats
     for rec in read_log(source, strict=strict, stats=stats, prefix=prefix):
-        if rec.schema_name != ESTIMATE_SCHEMA_NAME:
-            continue
-        try:
-            est = RobotEstimate.from_dict(rec.data)
-        except (KeyError, TypeError, ValueError) as exc:
-            _corrupt(stats, strict, Path(rec.path), rec.offset, f"topic {rec.topic}: bad estimate ({exc!r})")
-            continue
-        yield rec.log_time_ns, est
+        est = estimate_or_skip(rec, strict, stats) if rec.schema_name == ESTIMATE_SCHEMA_NAME else None
+        if est is not None:
+            yield rec.log_time_ns, est
+
+
+def estimate_or_skip(rec: LogRecord, strict: bool, stats: ReadStats) -> RobotEstimate | None:
+    """The RobotEstimate of an estimate record; a malformed one raises DecodeError (strict) or is counted."""
+    try:
+        return RobotEstimate.from_dict(rec.data)
+    except (KeyError, TypeError, ValueError) as exc:
+        report_corrupt(stats, strict, rec.path, rec.offset, f"topic {rec.topic}: bad estimate ({exc!r})")
+        return None

@@ -36,9 +36,10 @@ def make_obs(kind: str, i: int, robot: str = "r1"):
     t = dict(target="r2", target_kind="robot")
     x = 0.01 * i
     if kind == "odometry":
+        start = c["stamp_ns"] - 500
         if i % 2:
-            return Odometry(**c, start_ns=c["stamp_ns"] - 500, twist=(0.3 + x, 0.0, -0.1), twist_psd_3x3=diag(0.1, 0.01, 0.2))
-        return Odometry(**c, start_ns=c["stamp_ns"] - 500, delta_xyt=(x, -x, 0.05), delta_cov_3x3=diag(0.01, 0.02, 0.03))
+            return Odometry(**c, start_ns=start, twist=(0.3 + x, 0.0, -0.1), twist_psd_3x3=diag(0.1, 0.01, 0.2))
+        return Odometry(**c, start_ns=start, delta_xyt=(x, -x, 0.05), delta_cov_3x3=diag(0.01, 0.02, 0.03))
     if kind == "range":
         return Range(**c, **t, range_m=2.0 + x, sigma_m=0.1)
     if kind == "bearing":
@@ -201,7 +202,8 @@ def test_corrupt_record_raises_with_file_and_offset_or_is_skipped(tmp_path: Path
     with McapLog(tmp_path, "f") as log:
         log.write_observation(good[0])
         bad = codec.to_dict(make_obs("range", 9)) | {"sigma_m": -1.0}  # refused by validation
-        log.write_record("fleetloc/f/r1/obs/range", bad, schema_name="fleetloc.range", schema=codec.json_schema("range"))
+        log.write_record("fleetloc/f/r1/obs/range", bad, schema_name="fleetloc.range",
+                         schema=codec.json_schema("range"))
         log.write_observation(good[1])
         log.write_record("fleetloc/f/r9/obs/range", codec.to_dict(good[2]), schema_name="fleetloc.range",
                          schema=codec.json_schema("range"))  # topic names another robot

@@ -185,7 +185,8 @@ def test_measurement_lines_end_where_an_exact_measurement_puts_the_target(tmp_pa
         (RangeBearing(**c, range_m=float(np.hypot(*q)), bearing_rad=math.atan2(q[1], q[0]), sigma_range_m=0.1,
                       sigma_bearing_rad=0.01), None),
         (RelativePosition(**c, xy_m=(float(q[0]), float(q[1])), cov_2x2=((0.01, 0.0), (0.0, 0.01))), None),
-        (RelativePose(**c, pose_xyt=(z.x(), z.y(), z.theta()), cov_3x3=((0.01, 0, 0), (0, 0.01, 0), (0, 0, 0.01))), None),
+        (RelativePose(**c, pose_xyt=(z.x(), z.y(), z.theta()), cov_3x3=((0.01, 0, 0), (0, 0.01, 0), (0, 0, 0.02))),
+         None),
         (Bearing(**c, bearing_rad=math.atan2(q[1], q[0]), sigma_rad=0.01), tgt_xy),
         (Range(**c, range_m=float(np.hypot(*q)), sigma_m=0.1), tgt_xy + 0.0),
     ]
