@@ -51,8 +51,9 @@ from fleetloc.transports.mcap_read import (ESTIMATE_SCHEMA_NAME, FILE_RE, LogRec
                                            log_files, read_estimates, read_log, read_observations)
 from fleetloc.transports.zenoh_keys import FleetKeys
 
-__all__ = ["ESTIMATE_SCHEMA", "ESTIMATE_SCHEMA_NAME", "FILE_RE", "LogClosedError", "LogRecord", "McapLog", "ReadStats",
-           "log_files", "odom_frame", "pose_topic", "read_estimates", "read_log", "read_observations", "ref_T_odom_topic"]
+__all__ = ["ESTIMATE_SCHEMA", "ESTIMATE_SCHEMA_NAME", "FILE_RE", "LogClosedError", "LogRecord", "McapLog",
+           "ReadStats", "log_files", "odom_frame", "pose_topic", "read_estimates", "read_log", "read_observations",
+           "ref_T_odom_topic"]
 
 MIB = 1024 * 1024
 PREFIX_RE = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
