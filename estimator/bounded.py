@@ -35,6 +35,8 @@ from fleetloc.factors.odometry import compose
 
 #: a lag no mission reaches [s]: the smoother marginalises nothing
 _NEVER = 1e12
+#: ref_T_odom values frozen ahead of their key's marginalisation per update (each costs a marginal)
+_EARLY_FREEZES = 2
 
 
 class FixedLag:
@@ -124,6 +126,11 @@ class FixedLag:
             heapq.heapify(self._heap)
         return list(self.smoother.getISAM2Result().getNewFactorsIndices())
 
+    def goes_within(self, key: int, seconds: float) -> bool:
+        """Whether a held key falls out of the window within `seconds` of data."""
+        t = self._ts.get(key)
+        return t is not None and t < self._current - self.lag_s + seconds
+
     def factor_graph(self) -> gtsam.NonlinearFactorGraph:
         """The smoother's factors (marginal LinearContainerFactors included), removed ones left out."""
         fs = self.smoother.getFactors()
@@ -195,15 +202,20 @@ class FixedLagMixin:
         lag: FixedLag = self._lag
         keep = [t.node_keys[-1] for r, t in self.tracks.items() if r in self.linked and t.node_keys]
         keep += self._landmarks_in
-        keep += [k for k in self._fresh if k >> 56 == ord("l")]
+        keep += [k for k in self._fresh if self.keys.is_landmark(k)]
         ts, gone = lag.plan(self._fresh_stamps, keep)
         gone_set = set(gone)
-        for robot in self.linked:  # ref_T_odom's last value and marginal, before its key goes
-            if robot in self._frozen_ref:
-                continue
+        # ref_T_odom's last value and marginal, before its key goes; the marginal of a key that old
+        # costs ~10 ms (deep in the Bayes tree), so keys going soon are frozen a few per update ahead
+        early = 0
+        for robot in self.linked:
             track = self.tracks.get(robot)
-            if track and track.node_keys and self._anchor.get(robot, (track.node_keys[0],))[0] in gone_set:
+            if robot in self._frozen_ref or not track or not track.node_keys:
+                continue
+            key = self._anchor.get(robot, (track.node_keys[0],))[0]
+            if key in gone_set or (early < _EARLY_FREEZES and lag.goes_within(key, lag.every_s + 1.0)):
                 self._frozen_ref[robot] = self.ref_T_odom(robot)
+                early += key not in gone_set
         indices = lag.update(graph, values, self._remove, ts, gone)
         self._n_variables -= len(gone)
         self.stats["marginalized"] += len(gone)

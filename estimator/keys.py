@@ -44,6 +44,10 @@ class KeyRegistry:
             self._landmark_names.append(landmark)
         return (_LANDMARK_TAG << 56) | idx
 
+    @staticmethod
+    def is_landmark(key: int) -> bool:
+        return key >> 56 == _LANDMARK_TAG
+
     def robot_of(self, key: int) -> str | None:
         """The robot a pose key belongs to (None for a landmark key)."""
         if key >> 56 != _POSE_TAG:

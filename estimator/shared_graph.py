@@ -475,7 +475,7 @@ class SharedGraph(FixedLagMixin):
             self._merge(robot, ref_T_odom)
 
     def _point(self, key: int) -> np.ndarray:
-        if key >> 56 == ord("l"):
+        if self.keys.is_landmark(key):
             v = self._fresh.get(key)
             return np.asarray(v) if v is not None else np.asarray(self.isam.calculateEstimatePoint2(key))
         return np.asarray(self._value(key).translation())
@@ -504,7 +504,7 @@ def pose_after_node(track: Track, i: int, stamp_ns: int, node: gtsam.Pose2,
                     node_cov: np.ndarray | None) -> tuple[gtsam.Pose2, np.ndarray | None]:
     """Node i of `track` (pose `node`, covariance `node_cov`) composed with the odometry from its stamp
     to stamp_ns: T = T_i D, covariance Ad(D^-1) P_i Ad(D^-1)^T + S_D (None without node_cov)."""
-    delta, dcov = track.integrate(track.node_stamps[i], stamp_ns)
+    delta, dcov = track.integrate(track.node_stamps[i], stamp_ns, with_cov=node_cov is not None)
     pose = node.compose(_pose(delta))
     if node_cov is None:
         return pose, None

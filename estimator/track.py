@@ -69,13 +69,14 @@ class Track:
         self.cov_rates.insert(i, cov_rate)
         return True
 
-    def integrate(self, t0: int, t1: int) -> tuple[Xyt, np.ndarray]:
-        """Relative pose T_{t0}^{-1} T_{t1} from odometry and its tangent covariance (t0 <= t1).
+    def integrate(self, t0: int, t1: int, with_cov: bool = True) -> tuple[Xyt, np.ndarray | None]:
+        """Relative pose T_{t0}^{-1} T_{t1} from odometry and its tangent covariance (t0 <= t1;
+        None unless `with_cov`: the pose alone is about half the work).
 
         Beyond the last interval the last twist is held (extrapolation, for online queries).
         """
         if t1 <= t0 or not self.starts:
-            return IDENTITY, np.zeros((3, 3))
+            return IDENTITY, np.zeros((3, 3)) if with_cov else None
         pieces: list[tuple[float, tuple[float, float, float], np.ndarray]] = []  # (seconds, rate, cov rate)
         i = bisect.bisect_right(self.ends, t0)
         t, n = t0, len(self.starts)
@@ -92,7 +93,7 @@ class Track:
                 pieces.append(((stop - t) * 1e-9, self.rates[i], self.cov_rates[i]))
                 i += 1
             t = stop
-        return chain(pieces)
+        return chain(pieces) if with_cov else (chain_pose(pieces), None)
 
     # -- nodes ----------------------------------------------------------------------------------
     def node_at(self, t_ns: int) -> int | None:
@@ -143,6 +144,16 @@ def _psd_array(psd) -> np.ndarray:
         _PSD_CACHE.clear()
     _PSD_CACHE[id(psd)] = (psd, arr)
     return arr
+
+
+def chain_pose(pieces: list[tuple[float, tuple[float, float, float], np.ndarray]]) -> Xyt:
+    """The pose part of chain() alone (the same arithmetic)."""
+    x = y = th = 0.0
+    for dt, r, _ in pieces:
+        px, py, pth = exp_xyt((r[0] * dt, r[1] * dt, r[2] * dt))
+        c, s_ = math.cos(th), math.sin(th)
+        x, y, th = x + c * px - s_ * py, y + s_ * px + c * py, th + pth
+    return x, y, th
 
 
 def chain(pieces: list[tuple[float, tuple[float, float, float], np.ndarray]]) -> tuple[Xyt, np.ndarray]:

@@ -9,14 +9,17 @@ Observations are fed in stamp order; every `--flush-ms` of data time the graph m
 (`flush()`) and each robot's latest pose is read (`estimate(robot, t)`; with `--read-cov` also its
 marginal covariance). One batch's latency is the wall time of processing its observations, the
 flush and the reads: in real time an observation then waits at most flush-ms plus that latency for
-the estimate that includes it. Every `--sample-s` of data time the process's resident memory
+the estimate that includes it. On a shared machine wall time includes waiting for a core, so each
+batch's thread CPU time (cpu_p50_ms, cpu_p99_ms) and the CPU real-time factor are reported too, with
+the load average. Every `--sample-s` of data time the process's resident memory
 (/proc/self/statm) and the number of iSAM2 variables are sampled. Accuracy: each robot's online
 estimate at 1 Hz against truth (estimator.metrics.evaluate: ATE without alignment).
 
 Each mode runs in its own fresh process (so one mode's freed memory does not flatter the other's
 RSS), generating the same scene from the same seed; the scene list is kept alive and gc-frozen
 before feeding (the live server does not hold its input), so RSS growth is the graph's.
-Modes: `default` (GraphConfig(), unbounded iSAM2) and `bounded` (GraphConfig(lag_s=...)).
+Modes: `default` (GraphConfig(), unbounded iSAM2) and `bounded` (GraphConfig(lag_s=...,
+marginalize_every_s=...)).
 """
 
 from __future__ import annotations
@@ -67,7 +70,7 @@ def run_mode(mode: str, args: argparse.Namespace) -> dict:
     scene = team_scene(args.robots, args.duration_s, args.odom_hz, args.meas_hz, args.targets_per_tick, args.seed)
     cfg = GraphConfig(reference_robot="r0", reference_pose=scene.initial_poses["r0"])
     if mode == "bounded":
-        cfg = replace(cfg, lag_s=args.lag_s)
+        cfg = replace(cfg, lag_s=args.lag_s, marginalize_every_s=args.marginalize_every_s)
     robots = sorted(scene.initial_poses)
     gc.collect()
     gc.freeze()
@@ -78,18 +81,21 @@ def run_mode(mode: str, args: argparse.Namespace) -> dict:
     obs = scene.observations
     n = len(obs)
     latencies: list[float] = []
+    cpu: list[float] = []
     samples: list[dict] = []
     per_robot = {r: [] for r in robots}
     next_flush = scene.start_ns + flush_ns
     next_sample = scene.start_ns
     next_eval = scene.start_ns + eval_ns
     rss_start = _rss_mb()
+    load_start = os.getloadavg()[0]
     i = 0
     wall0 = time.perf_counter()
+    cpu0 = time.process_time()
     limit = args.wall_limit_s
     stopped_at_s = None
     while i < n or next_flush <= scene.end_ns:
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         while i < n and obs[i].stamp_ns <= next_flush:
             graph.process(obs[i])
             i += 1
@@ -99,6 +105,7 @@ def run_mode(mode: str, args: argparse.Namespace) -> dict:
             if next_flush >= next_eval and e is not None and e.linked:
                 per_robot[r].append(e)
         latencies.append(time.perf_counter() - t0)
+        cpu.append(time.thread_time() - c0)
         if next_flush >= next_eval:
             next_eval += eval_ns
         if next_flush >= next_sample:
@@ -110,17 +117,26 @@ def run_mode(mode: str, args: argparse.Namespace) -> dict:
             stopped_at_s = (next_flush - scene.start_ns) * 1e-9
             break
     wall = time.perf_counter() - wall0
+    cpu_s = time.process_time() - cpu0
     processed = i
     lat = np.array(latencies) * 1e3
+    lat_cpu = np.array(cpu) * 1e3
+    rss = [s["rss_mb"] for s in samples]
+    warm = [s["rss_mb"] for s in samples if s["data_s"] >= args.warmup_s] or rss
     trajs = {r: Trajectory.from_estimates(v) for r, v in per_robot.items() if v}
     acc = evaluate(trajs, scene.truth)
     data_s = (min(next_flush, scene.end_ns) - scene.start_ns) * 1e-9
     return {
-        "mode": mode, "config": {"lag_s": cfg.lag_s, "keyframe_s": cfg.keyframe_s, "window_s": cfg.window_s},
+        "mode": mode, "config": {"lag_s": cfg.lag_s, "marginalize_every_s": cfg.marginalize_every_s,
+                                 "keyframe_s": cfg.keyframe_s, "window_s": cfg.window_s},
         "observations": processed, "data_s": data_s, "wall_s": wall, "stopped_at_data_s": stopped_at_s,
         "realtime_factor": data_s / wall, "throughput_obs_s": processed / wall, "flushes": len(latencies),
         "p50_ms": float(np.percentile(lat, 50)), "p99_ms": float(np.percentile(lat, 99)),
-        "max_ms": float(lat.max()), "rss_start_mb": rss_start, "rss_end_mb": _rss_mb(),
+        "max_ms": float(lat.max()), "cpu_s": cpu_s, "realtime_factor_cpu": data_s / cpu_s,
+        "cpu_p50_ms": float(np.percentile(lat_cpu, 50)), "cpu_p99_ms": float(np.percentile(lat_cpu, 99)),
+        "cpu_max_ms": float(lat_cpu.max()), "load_avg_start": load_start, "load_avg_end": os.getloadavg()[0],
+        "rss_start_mb": rss_start, "rss_end_mb": _rss_mb(), "rss_after_warmup_mb": warm[0],
+        "rss_max_after_warmup_mb": max(warm),
         "isam2_variables_end": graph.variable_count(), "ate_rmse_m": acc["ate_rmse_m"],
         "heading_rmse_deg": acc["heading_rmse_deg"], "nees": acc["nees"], "coverage": acc["coverage"],
         "graph_stats": dict(graph.stats), "samples": samples,
@@ -150,17 +166,20 @@ def run_bench(args: argparse.Namespace) -> dict:
 
 
 def _summary(out: dict) -> str:
-    rows = [f"{'mode':8} {'obs/s':>8} {'x RT':>6} {'p50 ms':>7} {'p99 ms':>7} {'max ms':>7} {'RSS start':>9} "
-            f"{'RSS end':>8} {'vars end':>8} {'ATE m':>7}"]
+    rows = [f"{'mode':8} {'obs/s':>7} {'x RT':>6} {'p50 ms':>7} {'p99 ms':>7} {'max ms':>7} {'cpu x RT':>8} "
+            f"{'cpu p99':>7} {'RSS start':>9} {'warm':>7} {'end':>7} {'vars':>6} {'ATE m':>7} {'load':>5}"]
     for m, r in out["modes"].items():
         ate = f"{r['ate_rmse_m']:.4f}" if r["ate_rmse_m"] is not None else "-"
-        rows.append(f"{m:8} {r['throughput_obs_s']:8.0f} {r['realtime_factor']:6.2f} {r['p50_ms']:7.2f} "
-                    f"{r['p99_ms']:7.2f} {r['max_ms']:7.1f} {r['rss_start_mb']:9.1f} {r['rss_end_mb']:8.1f} "
-                    f"{r['isam2_variables_end']:8d} {ate:>7}")
+        rows.append(f"{m:8} {r['throughput_obs_s']:7.0f} {r['realtime_factor']:6.2f} {r['p50_ms']:7.2f} "
+                    f"{r['p99_ms']:7.2f} {r['max_ms']:7.1f} {r['realtime_factor_cpu']:8.2f} {r['cpu_p99_ms']:7.2f} "
+                    f"{r['rss_start_mb']:9.1f} {r['rss_after_warmup_mb']:7.1f} {r['rss_end_mb']:7.1f} "
+                    f"{r['isam2_variables_end']:6d} {ate:>7} {r['load_avg_end']:5.1f}")
     return "\n".join(rows)
 
 
 def build_parser(p: argparse.ArgumentParser | None = None) -> argparse.ArgumentParser:
+    from fleetloc.estimator.shared_graph import GraphConfig
+
     p = p or argparse.ArgumentParser(prog="bench_graph", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--robots", type=int, default=20)
@@ -171,8 +190,12 @@ def build_parser(p: argparse.ArgumentParser | None = None) -> argparse.ArgumentP
     p.add_argument("--duration-s", type=float, default=300.0)
     p.add_argument("--flush-ms", type=float, default=50.0, help="data time between two flushes")
     p.add_argument("--lag-s", type=float, default=10.0, help="GraphConfig.lag_s of the bounded mode")
+    p.add_argument("--marginalize-every-s", type=float, default=GraphConfig.marginalize_every_s,
+                   help="GraphConfig.marginalize_every_s of the bounded mode")
     p.add_argument("--modes", type=lambda s: s.split(","), default=["default", "bounded"])
     p.add_argument("--sample-s", type=float, default=10.0, help="data time between memory samples")
+    p.add_argument("--warmup-s", type=float, default=60.0,
+                   help="data time after which the window is full: rss_after_warmup_mb is sampled there")
     p.add_argument("--read-cov", action="store_true", help="read each robot's covariance at every flush too")
     p.add_argument("--wall-limit-s", type=float, default=0.0, help="stop a mode after this wall time (0: never)")
     p.add_argument("--seed", type=int, default=1)
