@@ -20,11 +20,12 @@ Noise (the same for every method and experiment; stated in the report):
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
 
 from fleetloc.datasets.scene.camera import Camera, Render
+from fleetloc.datasets.scene.stereo import StereoRig
 from fleetloc.datasets.scene.robots import COLOURS, SMALL_ROBOT_HEIGHT_M, clutter, small_robot
 from fleetloc.datasets.scene.world import Box, Cylinder, Material, Sphere, World
 from fleetloc.factors.base import diag
@@ -32,8 +33,10 @@ from fleetloc.factors.odometry import Odometry, compose_xyt, exp_xyt
 from fleetloc.factors.stereo.geometry import StereoCalibration
 
 ROBOT_COLOUR = "red"
-AREA_FORWARD_M = (0.6, 1.6)   # the 1 m side of the seed's 0.6 m x 1 m test area
-AREA_LEFT_M = (-0.3, 0.3)     # the 0.6 m side
+# the seed's 0.6 m x 1 m test area, centred on the head's centre line (y = -baseline/2) and far
+# enough that a robot anywhere in it is inside both cameras' views
+AREA_FORWARD_M = (0.8, 1.8)   # the 1 m side
+AREA_LEFT_M = (-0.345, 0.255)  # the 0.6 m side
 
 
 @dataclass(frozen=True)
@@ -45,17 +48,15 @@ class StereoHead:
     height_m: float = 0.5
     tilt_deg: float = 30.0
 
-    def cameras(self) -> tuple[Camera, Camera]:
-        """The true (left, right) cameras of the rectified pair."""
+    def rig(self) -> StereoRig:
+        """The true rectified rig (scene.StereoRig)."""
         left = Camera.from_hfov(self.width, self.height, self.hfov_deg, 0.0, 0.0, self.height_m, 0.0,
                                 math.radians(self.tilt_deg))
-        shift = left.world_R_cam[:, 0] * self.baseline_m
-        right = replace(left, x=left.x + shift[0], y=left.y + shift[1], z=left.z + shift[2])
-        return left, right
+        return StereoRig(left, self.baseline_m)
 
     def calibration(self, baseline_err: float = 0.0, focal_err: float = 0.0, tilt_err_rad: float = 0.0) -> StereoCalibration:
         """What the supervisor believes, off by the given relative/absolute errors."""
-        left, _ = self.cameras()
+        left = self.rig().left
         return StereoCalibration(self.width, self.height, left.fx * (1 + focal_err), left.fy * (1 + focal_err),
                                  left.cx, left.cy, self.baseline_m * (1 + baseline_err), self.height_m,
                                  math.radians(self.tilt_deg) + tilt_err_rad)
@@ -79,9 +80,7 @@ class StereoNoise:
 
 def render_pair(head: StereoHead, world: World, rng: np.random.Generator | None, pixel_sigma: float) -> tuple[Render, Render]:
     """Left and right renders (independent pixel noise)."""
-    left, right = head.cameras()
-    return (left.render(world, rng=rng, pixel_noise_sigma=pixel_sigma),
-            right.render(world, rng=rng, pixel_noise_sigma=pixel_sigma))
+    return head.rig().render_pair(world, rng=rng, pixel_noise_sigma=pixel_sigma)
 
 
 def robot(name: str, xyt) -> tuple:
@@ -92,7 +91,7 @@ def learning_set(head: StereoHead, rng: np.random.Generator, n: int = 30, pixel_
                  n_background: int = 10) -> tuple[list[np.ndarray], list[np.ndarray]]:
     """`n` left images of the sample robot at random poses (forward 0.5..1.8 m, inside the view) on
     the fixed empty floor, and `n_background` frames of that floor alone (for the subtraction)."""
-    left, _ = head.cameras()
+    left = head.rig().left
     empty = World()
     backgrounds = [left.render(empty, rng=rng, pixel_noise_sigma=pixel_sigma).image for _ in range(n_background)]
     images = []
@@ -129,18 +128,25 @@ def same_colour_distractors(rng: np.random.Generator, area: tuple[float, float, 
 
 def clutter_world(rng: np.random.Generator, robot_xyt, n_clutter: int = 8, light: float = 1.0,
                   same_colour: bool = True) -> World:
-    """The robot among other-colour clutter (and same-colour other-shape distractors), kept 0.15 m
-    clear of the robot so that nothing hides it."""
+    """The robot among other-colour clutter (and same-colour other-shape distractors). Nothing is
+    placed within 0.2 m of the robot or in its viewing corridor (bearing from the head within the
+    robot's angular half-width + 0.12 m): occlusion is a known failure (the seed's too), not the
+    clutter test."""
     area = (0.5, -0.55, 2.0, 0.55)
+    rb, rd = math.atan2(robot_xyt[1], robot_xyt[0]), math.hypot(robot_xyt[0], robot_xyt[1])
+
+    def clear(o) -> bool:
+        db = math.atan2(o.y, o.x) - rb
+        corridor = abs(math.atan2(math.sin(db), math.cos(db))) < math.atan2(0.17, rd)
+        return math.hypot(o.x - robot_xyt[0], o.y - robot_xyt[1]) > 0.2 and not corridor
+
     objs = []
     while len(objs) < n_clutter:
         cand = clutter(rng, 1, area, prefix=f"clutter{len(objs)}", exclude_colours=(ROBOT_COLOUR, "orange"))[0]
-        if math.hypot(cand.x - robot_xyt[0], cand.y - robot_xyt[1]) > 0.2:
+        if clear(cand):
             objs.append(cand)
     if same_colour:
-        for obj in same_colour_distractors(rng, area):
-            if math.hypot(obj.x - robot_xyt[0], obj.y - robot_xyt[1]) > 0.2:
-                objs.append(obj)
+        objs += [o for o in same_colour_distractors(rng, area) if clear(o)]
     return World(objects=robot("r0", robot_xyt) + tuple(objs), light=light)
 
 

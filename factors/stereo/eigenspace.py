@@ -1,7 +1,7 @@
 """PCA eigenspaces of scale- and brightness-normalised object images (seed 001, eqs. (1), (2)).
 
-An object's channel image (hue or saturation) inside its bounding box is resized to `size x size`
-(scale normalisation), its background pixels are set to 0, and the vector is divided by its
+An object's channel image (hue or saturation) inside its bounding box, centred in a square (so the
+aspect ratio is kept), is resized to `size x size` (scale normalisation), its background pixels are set to 0, and the vector is divided by its
 Euclidean norm (brightness normalisation: a uniform gain on the channel cancels). With the mean
 vector A and the K x N matrix E of the K leading eigenvectors of the learning set,
     h = E (H - A)                       (projection, eq. (1)/(2))
@@ -29,7 +29,11 @@ def normalised_vector(channel: np.ndarray, mask: np.ndarray, size: int) -> np.nd
         raise ValidationError("mask", 0, "has no object pixels")
     y0, y1, x0, x1 = ys.min(), ys.max() + 1, xs.min(), xs.max() + 1
     crop = np.where(mask[y0:y1, x0:x1], np.asarray(channel, dtype=np.float32)[y0:y1, x0:x1], 0.0)
-    patch = cv2.resize(crop.astype(np.float32), (size, size), interpolation=cv2.INTER_AREA).ravel()
+    h, w = crop.shape
+    side = max(h, w)  # centre the box in a square first: scale normalisation keeps the aspect ratio
+    square = np.zeros((side, side), dtype=np.float32)
+    square[(side - h) // 2:(side - h) // 2 + h, (side - w) // 2:(side - w) // 2 + w] = crop
+    patch = cv2.resize(square, (size, size), interpolation=cv2.INTER_AREA).ravel()
     norm = float(np.linalg.norm(patch))
     if norm <= 0.0:
         raise ValidationError("channel", 0.0, "is zero over the whole object: nothing to normalise")

@@ -4,11 +4,13 @@
          -> RelativePosition(robot=supervisor, target=<robot id>, xy_m=(forward, left), cov_2x2)
 
 `robot_ids` maps the front-end's names (R0, R1, ...) to the ids the robots publish their odometry
-under (identity by default): the supervisor names robots by sight, the graph needs their ids.
+under: the supervisor names robots by sight, the graph needs their ids. A name not in the map is
+given to `identify(name, xy_m)` once, if set (e.g. a check-in at a known spot), else kept as the id.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -41,7 +43,10 @@ class StereoFrontend:
     config: LocalizationConfig = LocalizationConfig()
     namer: RobotNamer = field(default_factory=RobotNamer)
     robot_ids: dict[str, str] = field(default_factory=dict)
-    boot_id: str = "0"
+    identify: Callable[[str, tuple[float, float]], str] | None = None
+    # its own (robot, boot_id) sequence: the supervisor's odometry publisher numbers its messages
+    # independently, and (robot, boot_id, seq) must not collide (the graph drops duplicates)
+    boot_id: str = "stereo"
     _seq: int = 0
 
     def process(self, stamp_ns: int, left: np.ndarray, right: np.ndarray) -> FrameResult:
@@ -56,8 +61,10 @@ class StereoFrontend:
         names = self.namer.update(np.array([p.xy_m for p in placed]).reshape(-1, 2))
         obs = []
         for name, loc in zip(names, placed):
+            if name not in self.robot_ids:
+                self.robot_ids[name] = self.identify(name, loc.xy_m) if self.identify else name
             obs.append(RelativePosition(robot=self.supervisor, stamp_ns=stamp_ns, boot_id=self.boot_id, seq=self._seq,
-                                        target=self.robot_ids.get(name, name), xy_m=loc.xy_m,
+                                        target=self.robot_ids[name], xy_m=loc.xy_m,
                                         cov_2x2=as_matrix(loc.cov_2x2)))
             self._seq += 1
         return FrameResult(stamp_ns, tuple(lefts), tuple(rights), tuple(zip(names, placed)),

@@ -14,7 +14,8 @@
    circle) d is exactly linear in v, on the side's occluding contours nearly so.
 4. 3D points of the edges -> supervisor body frame -> plane of motion (drop `up`) ->
    cv2.minEnclosingCircle: its centre is the robot's position (the seed's assumption: a robot is a
-   circle in the plane of motion). Covariance: StereoCalibration.plane_covariance at the centre.
+   circle in the plane of motion); optionally its radius must be the robots' known radius.
+   Covariance: StereoCalibration.plane_covariance at the centre.
 A robot that cannot be placed is returned as NotLocalized with its reason, never as a position.
 """
 
@@ -41,9 +42,13 @@ class LocalizationConfig:
     max_row_shift_px: float = 1.5    # global vertical shift of a rectified pair (phase correlation)
     min_rows: int = 8                # silhouette rows needed to place a robot
     max_radius_m: float = 0.15       # larger enclosing circles are not one small robot
+    # the robots' known radius (an addition to the seed: a 3D size check that refuses same-colour
+    # objects of another size); None switches it off
+    robot_radius_m: float | None = None
+    radius_tol_m: float = 0.015
     sigma_px: float = 0.5            # edge localisation noise [px] (for the covariance)
-    sigma_d_px: float = 0.3          # per-object disparity noise after the fit [px]
-    floor_sigma_m: float = 0.005     # model error of the circle assumption [m]
+    sigma_d_px: float = 0.1          # per-object disparity noise after the fit [px]
+    floor_sigma_m: float = 0.002     # model error of the circle assumption [m]
 
 
 @dataclass(frozen=True)
@@ -54,6 +59,7 @@ class Localized:
     cov_2x2: np.ndarray
     radius_m: float
     points_m: np.ndarray             # (N, 2) plane points used for the circle
+    edges_uvd: np.ndarray            # (N, 3) silhouette edges: left u, v [px] and fitted disparity [px]
 
 
 @dataclass(frozen=True)
@@ -147,9 +153,13 @@ def localize(a: Detection, b: Detection, calib: StereoCalibration,
     (cf, cl), radius = cv2.minEnclosingCircle(pts.astype(np.float32).reshape(-1, 1, 2))
     if radius > config.max_radius_m:
         return NotLocalized(a, f"enclosing circle radius {radius:.3f} m > {config.max_radius_m} m")
+    if config.robot_radius_m is not None and abs(radius - config.robot_radius_m) > config.radius_tol_m:
+        return NotLocalized(a, f"enclosing circle radius {radius:.3f} m is not the robot's "
+                               f"{config.robot_radius_m} +- {config.radius_tol_m} m")
     uv, dc = calib.project(np.array([[cf, cl, 0.0]]))
     cov = calib.plane_covariance(uv[0, 0], uv[0, 1], dc[0], config.sigma_px, config.sigma_d_px, config.floor_sigma_m)
-    return Localized(a, b, (float(cf), float(cl)), cov, float(radius), pts)
+    return Localized(a, b, (float(cf), float(cl)), cov, float(radius), pts,
+                     np.column_stack([edges[:, :2], d]))
 
 
 def localize_pair(lefts: list[Detection], rights: list[Detection], calib: StereoCalibration,

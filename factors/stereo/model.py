@@ -10,7 +10,9 @@ Learning from P images of a sample robot on a fixed background:
    scale- and brightness-normalised images (eigenspace.Eigenspace, K components each) and the
    P learning projections h_i, s_i.
 Thresholds come from the set's own statistics: T = margin * max_i (distance of item i to its nearest
-other item) for T_SDF (shape vectors), T_hue and T_satur (eigenspace coordinates).
+other item) for T_SDF, T_hue and T_satur (eigenspace coordinates). The shape distance is Euclidean
+on descriptors divided by their spread over the set (`shape_scale`): raw, the area ratio [%] spans
+ten times the range of the two others and the distance would be blind to circularity and aspect.
 
 File: `<stem>.npz` (arrays) + `<stem>.json` (scalars, provenance). `load_model` refuses a missing,
 empty or inconsistent pair with ModelFileError.
@@ -27,7 +29,7 @@ import numpy as np
 
 from fleetloc.factors.errors import FleetlocError, ValidationError
 from fleetloc.factors.stereo.descriptors import circular_hue_stats, hue_offset, shape_vector, to_hsv
-from fleetloc.factors.stereo.eigenspace import Eigenspace, leave_one_out_distances, normalised_vector
+from fleetloc.factors.stereo.eigenspace import Eigenspace, leave_one_out_distances, nearest_distances, normalised_vector
 
 MODEL_VERSION = 1
 
@@ -54,6 +56,7 @@ class RobotModel:
     sat_mean: float
     sat_std: float
     shape_vectors: np.ndarray       # (P, 3)
+    shape_scale: np.ndarray         # (3,) std of each descriptor over the set: SDF is taken on SV / scale
     hue_space: Eigenspace
     sat_space: Eigenspace
     hue_coords: np.ndarray          # (P, K)
@@ -66,6 +69,10 @@ class RobotModel:
     @property
     def n_images(self) -> int:
         return int(self.shape_vectors.shape[0])
+
+    def shape_distance(self, sv: np.ndarray) -> float:
+        """min_i |SV_l - SV_i| on scaled descriptors (eq. (3))."""
+        return float(nearest_distances(sv / self.shape_scale, self.shape_vectors / self.shape_scale)[0])
 
     def hue_vector(self, hsv: np.ndarray, mask: np.ndarray) -> np.ndarray:
         return normalised_vector(hue_offset(hsv[..., 0], self.hue_mean), mask, self.config.patch_px)
@@ -123,6 +130,7 @@ def learn_model(images: list[np.ndarray], backgrounds: list[np.ndarray],
     sat_all = np.concatenate([h[..., 1][m] for h, m in zip(hsvs, masks)]).astype(float)
     hue_mean, hue_std = circular_hue_stats(hue_all)
     sv = np.array([shape_vector(m) for m in masks])
+    scale = np.maximum(sv.std(axis=0), 1e-6)
     k = min(config.k, len(images) - 1)
     hue_vecs = np.array([normalised_vector(hue_offset(h[..., 0], hue_mean), m, config.patch_px)
                          for h, m in zip(hsvs, masks)])
@@ -131,14 +139,14 @@ def learn_model(images: list[np.ndarray], backgrounds: list[np.ndarray],
     hue_coords, sat_coords = hue_space.project(hue_vecs), sat_space.project(sat_vecs)
     return RobotModel(
         hue_mean=hue_mean, hue_std=hue_std, sat_mean=float(sat_all.mean()), sat_std=float(sat_all.std()),
-        shape_vectors=sv, hue_space=hue_space, sat_space=sat_space, hue_coords=hue_coords, sat_coords=sat_coords,
-        t_sdf=config.margin * float(leave_one_out_distances(sv).max()),
+        shape_vectors=sv, shape_scale=scale, hue_space=hue_space, sat_space=sat_space, hue_coords=hue_coords, sat_coords=sat_coords,
+        t_sdf=config.margin * float(leave_one_out_distances(sv / scale).max()),
         t_hue=config.margin * float(leave_one_out_distances(hue_coords).max()),
         t_satur=config.margin * float(leave_one_out_distances(sat_coords).max()),
         config=config)
 
 
-_ARRAYS = ("shape_vectors", "hue_coords", "sat_coords")
+_ARRAYS = ("shape_vectors", "shape_scale", "hue_coords", "sat_coords")
 _SPACES = ("hue_space", "sat_space")
 
 
@@ -188,6 +196,6 @@ def load_model(stem: str | Path) -> RobotModel:
     spaces = {s: Eigenspace(arrays[f"{s}.mean"], arrays[f"{s}.basis"], arrays[f"{s}.eigenvalues"]) for s in _SPACES}
     return RobotModel(hue_mean=float(meta["hue_mean"]), hue_std=float(meta["hue_std"]),
                       sat_mean=float(meta["sat_mean"]), sat_std=float(meta["sat_std"]),
-                      shape_vectors=arrays["shape_vectors"], hue_coords=arrays["hue_coords"],
+                      shape_vectors=arrays["shape_vectors"], shape_scale=arrays["shape_scale"], hue_coords=arrays["hue_coords"],
                       sat_coords=arrays["sat_coords"], t_sdf=float(meta["t_sdf"]), t_hue=float(meta["t_hue"]),
                       t_satur=float(meta["t_satur"]), config=LearningConfig(**meta.get("config", {})), **spaces)

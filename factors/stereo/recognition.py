@@ -4,7 +4,7 @@
 2. thresholds: circular |hue - mean| <= k std_h + 1, |sat - mean| <= k std_s, value >= min_value
    (k = LearningConfig.colour_k; the +1 hue unit is the 8-bit quantisation step);
 3. morphology (open 3x3, close 5x5) and labelling (cv2.connectedComponentsWithStats);
-4. shape selection: min_i |SV_l - SV_i| <= T_SDF (eq. (3));
+4. shape selection: min_i |SV_l - SV_i| <= T_SDF (eq. (3), descriptors scaled by their spread);
 5. eigenspace selection: min_i |h_l - h_i| <= T_hue and min_i |s_l - s_i| <= T_satur (eqs. (4), (5)).
 Each accepted blob is a Detection; `at_border` marks one touching the image edge (cut off: the
 localization refuses it rather than place a partial silhouette).
@@ -87,7 +87,7 @@ def candidates(image_rgb: np.ndarray, model: RobotModel) -> list[Candidate]:
         crop = labels[y:y + h, x:x + w] == lab
         full = np.zeros(m.shape, dtype=bool)
         full[y:y + h, x:x + w] = crop
-        sdf = float(nearest_distances(shape_vector(full), model.shape_vectors)[0])
+        sdf = model.shape_distance(shape_vector(full))
         hd = sd = float("nan")
         if sdf <= model.t_sdf:
             hd = float(nearest_distances(model.hue_space.project(model.hue_vector(hsv, full)), model.hue_coords)[0])

@@ -1,0 +1,248 @@
+"""`fleetloc report stereo`: the seed-001 experiments in simulation (factors.stereo.experiments).
+
+    fleetloc report stereo --report DIR [--seed N] [--quick] [--no-progress] [--save-model STEM]
+
+Writes DIR/report.json (recognition_rate, false_detections_per_image, single_shot_mean_err_pct,
+single_shot_std_err_pct, fused_mean_err_pct, trajectory_runs[{vision_err_pct, fused_err_pct, ...}],
+and the details), DIR/report.md (our numbers next to the paper's), the learnt model
+(DIR/model.npz + .json) and plots: fig10_recognition.png, fig11_errors.png, fig12_trajectory.png,
+fig9_three_robots.png.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+
+PAPER = {"recognition_rate": 0.97, "single_shot_mean_err_pct": 4.4, "single_shot_std_err_pct": 3.4,
+         "table1_vision_vs_encoder_err_pct": [6.6, 5.7, 6.1, 4.5, 4.9],
+         "table1_vision_vs_encoder_std_pct": [5.2, 5.6, 5.9, 6.0, 5.0]}
+
+
+def _progress(enabled: bool):
+    if not enabled:
+        return None
+    from tqdm import tqdm
+
+    return lambda it, label, total: tqdm(it, desc=f"{label:>13}", total=total, leave=False, file=sys.stderr)
+
+
+def run_report(out_dir: str | Path, seed: int = 0, quick: bool = False, progress: bool = True,
+               save_model_stem: str | None = None) -> dict:
+    from fleetloc.datasets.scenarios import stereo as sc
+    from fleetloc.factors.stereo.experiments import ExperimentConfig, Runner
+    from fleetloc.factors.stereo.model import save_model
+    from fleetloc.transports.report import jsonable
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    cfg = ExperimentConfig()
+    if quick:
+        cfg = ExperimentConfig(sweep_poses=1, clutter_scenes=4, frames_per_position=1, runs=1, three_robot_frames=8)
+    runner = Runner(seed, config=cfg, progress=_progress(progress))
+    t0 = time.perf_counter()
+    model = runner.learn()
+    prov = {"seed": seed, "head": asdict(runner.head), "noise": asdict(runner.noise), "n_images": cfg.n_learning}
+    save_model(model, out / "model", prov)
+    if save_model_stem:
+        save_model(model, save_model_stem, prov)
+    sweep = runner.sweep()
+    clutter = runner.clutter()
+    positions = runner.positions()
+    noise_free = runner.positions(noisy=False)
+    runs = runner.runs()
+    three = runner.three_robots()
+    frames = three.pop("_frames")
+    report = {
+        "recognition_rate": sweep["recognition_rate"],
+        "false_detections_per_image": clutter["false_detections_per_image"],
+        "single_shot_mean_err_pct": positions["single_shot_mean_err_pct"],
+        "single_shot_std_err_pct": positions["single_shot_std_err_pct"],
+        "fused_mean_err_pct": positions["fused_mean_err_pct"],
+        "trajectory_runs": [{k: v for k, v in r.items() if k != "trajectory"} for r in runs],
+        "paper": PAPER,
+        "seed": seed, "quick": quick, "wall_s": time.perf_counter() - t0,
+        "noise": asdict(runner.noise), "calibration_error_drawn": runner.calib_error, "head": asdict(runner.head),
+        "model": {"n_images": model.n_images, "k": model.hue_space.k, "hue_mean": model.hue_mean,
+                  "hue_std": model.hue_std, "sat_mean": model.sat_mean, "sat_std": model.sat_std,
+                  "t_sdf": model.t_sdf, "t_hue": model.t_hue, "t_satur": model.t_satur},
+        "localization_config": asdict(runner.loc_config),
+        "disparity_method": "silhouette edges per row, robust quadratic fit d(u, v) (factors.stereo.localization)",
+        "sweep": sweep, "clutter": clutter, "positions": positions,
+        "positions_noise_free": {k: v for k, v in noise_free.items() if k not in ("positions",)},
+        "three_robots": three,
+    }
+    (out / "report.json").write_text(json.dumps(jsonable(report), indent=2))
+    _plots(out, sweep, positions, runs, frames, runner)
+    (out / "report.md").write_text(render_markdown(report))
+    return report
+
+
+def _plots(out: Path, sweep: dict, positions: dict, runs: list[dict], frames: list, runner) -> None:
+    import cv2
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    tilts = sorted({c["tilt_deg"] for c in sweep["cells"]})
+    lights = sorted({c["light"] for c in sweep["cells"]})
+    for k, tilt in enumerate(tilts):
+        rates = [next(c["recognised"] / c["instances"] for c in sweep["cells"] if c["tilt_deg"] == tilt and c["light"] == li)
+                 for li in lights]
+        ax.bar(np.arange(len(lights)) + 0.25 * (k - 1), rates, 0.25, label=f"tilt {tilt:.0f} deg")
+    ax.set_xticks(range(len(lights)), [f"L={li}" for li in lights])
+    ax.set_ylim(0, 1.05)
+    ax.set_ylabel("recognised instances")
+    ax.legend(fontsize=8)
+    ax.set_title("Fig. 10: recognition over poses, tilt and lighting")
+    fig.tight_layout()
+    fig.savefig(out / "fig10_recognition.png", dpi=110)
+    plt.close(fig)
+
+    fig, ax = plt.subplots(figsize=(7, 3.5))
+    idx = np.arange(1, len(positions["single_shot_err_pct"]) + 1)
+    ax.plot(idx, positions["single_shot_err_pct"], "o-", ms=3, label="stereo, single shot")
+    ax.plot(idx, positions["fused_err_pct"], "s-", ms=3, label="fused graph (stereo + odometry)")
+    ax.axhline(4.4, color="grey", ls="--", lw=1, label="paper mean 4.4%")
+    ax.set_xlabel("position i")
+    ax.set_ylabel("E_i [%]")
+    ax.legend(fontsize=8)
+    ax.set_title("Fig. 11: relative position errors at the 50 known positions")
+    fig.tight_layout()
+    fig.savefig(out / "fig11_errors.png", dpi=110)
+    plt.close(fig)
+
+    tr = runs[0]["trajectory"]
+    fig, ax = plt.subplots(figsize=(5, 5))
+    for key, style in (("truth", "k-"), ("encoder", "r--"), ("vision", "b.")):
+        xy = np.asarray(tr[key]).reshape(-1, 2)
+        ax.plot(xy[:, 1], xy[:, 0], style, label=key, ms=4)
+    fz = np.asarray(tr["fused"]).reshape(-1, 2)
+    ax.plot(fz[:, 1], fz[:, 0], "g+", label="fused", ms=5)
+    ax.set_xlabel("left [m]")
+    ax.set_ylabel("forward [m]")
+    ax.invert_xaxis()
+    ax.set_aspect("equal")
+    ax.legend(fontsize=8)
+    ax.set_title("Fig. 12: rectangular path, run 1")
+    fig.tight_layout()
+    fig.savefig(out / "fig12_trajectory.png", dpi=110)
+    plt.close(fig)
+
+    if frames:
+        res, _, image = frames[len(frames) // 2]
+        img = cv2.cvtColor(image, cv2.COLOR_RGB2BGR)
+        calib = runner.head.calibration(**runner.calib_error)
+        for name, loc in res.named:
+            uv, _ = calib.project(np.array([[*loc.xy_m, 0.0]]))
+            cv2.circle(img, tuple(int(round(c)) for c in uv[0]), 4, (255, 255, 255), -1)
+            cv2.putText(img, name, (loc.left.x0, max(12, loc.left.y0 - 4)), cv2.FONT_HERSHEY_SIMPLEX, 0.6,
+                        (255, 255, 255), 2)
+        cv2.imwrite(str(out / "fig9_three_robots.png"), img)
+
+
+def _f(v, digits: int = 2) -> str:
+    return "—" if v is None or (isinstance(v, float) and not np.isfinite(v)) else f"{v:.{digits}f}"
+
+
+def render_markdown(r: dict) -> str:
+    s, c, p, t = r["sweep"], r["clutter"], r["positions"], r["three_robots"]
+    n = r["noise"]
+    cal = r["calibration_error_drawn"]
+    lines = [
+        f"# Seed 001 — model-based stereo localization (simulation, seed {r['seed']}{', quick' if r['quick'] else ''})",
+        "",
+        "## Noise (the same for every method)",
+        f"- pixel noise {n['pixel_sigma']} grey levels (Gaussian, per pixel and channel, both images)",
+        f"- calibration error drawn for this seed: baseline {100 * cal['baseline_err']:+.2f}% "
+        f"(sigma {100 * n['baseline_err_sigma']}%), focal {100 * cal['focal_err']:+.2f}% (sigma {100 * n['focal_err_sigma']}%), "
+        f"tilt {np.degrees(cal['tilt_err_rad']):+.2f} deg (sigma {n['tilt_err_sigma_deg']} deg)",
+        f"- disparity noise (measured, not injected): fitted minus true edge disparity "
+        f"{_f(p['disparity_err_mean_px'])} +- {_f(p['disparity_err_std_px'])} px",
+        f"- encoders: wheel scale error sigma {100 * n['wheel_scale_sigma']}% per run, white wheel-speed noise "
+        f"{n['wheel_sigma']} m/s sqrt(s), wheel base {n['wheel_base_m']} m",
+        "",
+        "## Results next to the paper",
+        "| quantity | this simulation | paper |",
+        "|---|---|---|",
+        f"| recognition rate, sweep ({s['instances']} instances: tilts x light down to 0.2) | "
+        f"{100 * s['recognition_rate']:.1f}% | 97% |",
+        f"| recognition rate among clutter ({c['images']} images) | {100 * c['recognition_rate']:.1f}% | — |",
+        f"| false detections per image, clutter (recognition stage) | {_f(c['false_detections_per_image'], 3)} "
+        f"({c['false_detections']}, of them {c['false_detections_on_same_colour_objects']} on same-colour objects) | not stated |",
+        f"| false localizations (after the 3D size check), {c['pairs']} pairs | {c['false_localizations']} | — |",
+        f"| single-shot E_i over 50 positions, mean (std) | {_f(p['single_shot_mean_err_pct'])}% "
+        f"({_f(p['single_shot_std_err_pct'])}%), {p['localized']}/50 localized | 4.4% (3.4%) |",
+        f"| same, noise-free images, no calibration error | {_f(r['positions_noise_free']['single_shot_mean_err_pct'])}% "
+        f"({_f(r['positions_noise_free']['single_shot_std_err_pct'])}%) | — |",
+        f"| fused graph (stereo + odometry, smoothed) E_i mean (std) | {_f(p['fused_mean_err_pct'])}% "
+        f"({_f(p['fused_std_err_pct'])}%) | — (target <= 2%) |",
+        f"| fused graph online (causal) E_i mean | {_f(p['fused_online_mean_err_pct'])}% ({p['fused_online_linked']} linked) | — |",
+        f"| single-shot NEES (2 dof, ideal 2) | {_f(p['single_shot_nees_mean'])} | — |",
+        "",
+        "## Table 1: rectangular path, 5 runs (E_j %)",
+        "| run | vision vs encoder (paper's eq. 7) | paper | vision vs truth | encoder vs truth | fused vs truth | fused online |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for k, run in enumerate(r["trajectory_runs"]):
+        pe = f"{PAPER['table1_vision_vs_encoder_err_pct'][k]} ({PAPER['table1_vision_vs_encoder_std_pct'][k]})" if k < 5 else "—"
+        lines.append(f"| {run['run']} | {_f(run['vision_vs_encoder_err_pct'])} ({_f(run['vision_vs_encoder_std_pct'])}) | {pe} | "
+                     f"{_f(run['vision_err_pct'])} | {_f(run['encoder_err_pct'])} | {_f(run['fused_err_pct'])} | "
+                     f"{_f(run['fused_online_err_pct'])} |")
+    lines += [
+        "",
+        f"## Three robots at once (Fig. 9): {t['localized']}/{t['robot_frames']} robot-frames localized, names "
+        f"{'kept' if t['names_consistent'] else 'NOT kept'} ({t['names']}), E_i mean {_f(t['mean_err_pct'])}%, "
+        f"fused {_f(t['fused_mean_err_pct'])}%",
+        "",
+        "## Method notes",
+        f"- disparity: {r['disparity_method']}; position = centre of cv2.minEnclosingCircle of the plane points",
+        f"- model: {r['model']['n_images']} images, K = {r['model']['k']}; T_SDF {_f(r['model']['t_sdf'], 3)}, "
+        f"T_hue {_f(r['model']['t_hue'], 3)}, T_satur {_f(r['model']['t_satur'], 3)} (1.5 x the largest "
+        "leave-one-out nearest-neighbour distance of the learning set)",
+        "- E = 100 |p_est - p_true| / |p_true|, positions in the supervisor frame (origin on the floor below the "
+        "left camera)",
+        "",
+        "Plots: fig10_recognition.png, fig11_errors.png, fig12_trajectory.png, fig9_three_robots.png.",
+    ]
+    return "\n".join(lines) + "\n"
+
+
+def run(args: argparse.Namespace) -> int:
+    report = run_report(args.report, seed=args.seed, quick=args.quick, progress=not args.no_progress,
+                        save_model_stem=args.save_model)
+    print(Path(args.report, "report.md").read_text())
+    return 0 if report else 1
+
+
+def register(subparsers) -> None:
+    """Add `stereo` to the `fleetloc report` subcommands."""
+    p = subparsers.add_parser(
+        "stereo", help="seed 001: model-based stereo localization of small robots (recognition sweep, 50 known "
+                       "positions, 5 rectangular runs, three robots, clutter; stereo alone and fused with odometry)",
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--report", metavar="DIR", default="out/report-stereo", help="output folder (default %(default)s)")
+    p.add_argument("--seed", type=int, default=0, help="seed of every noise draw (pixel, calibration, encoders)")
+    p.add_argument("--quick", action="store_true", help="a small version of every experiment (for a smoke test)")
+    p.add_argument("--save-model", metavar="STEM", help="also write the learnt model to STEM.npz / STEM.json")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.set_defaults(func=run)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="fleetloc report")
+    register(parser.add_subparsers(dest="report_kind", required=True))
+    args = parser.parse_args(argv)
+    return args.func(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
