@@ -209,3 +209,92 @@ class OracleDetector:
             if x1 - x0 >= 2 and y1 - y0 >= 2:
                 out.append(Detection(float(x0), float(y0), float(x1), float(y1), label, 1.0))
         return out
+
+
+def qr_target():
+    """The Pawn's QR layout for factors.dmls.qr (faces' outward yaws and distances from the centre)."""
+    from fleetloc.factors.dmls.qr import QrTarget
+
+    length, width, _ = robots.PAWN_SIZE_M
+    offsets = {"front": length / 2, "back": length / 2, "left": width / 2, "right": width / 2}
+    return QrTarget(QR_SIDE_M, dict(QR_FACES), offsets)
+
+
+# ---------------------------------------------------------------- the fused-graph sequence
+@dataclass(frozen=True)
+class OdometryNoise:
+    """Wheel odometry + gyro of a small ground robot, per move: sigma_xy = a_m + b * distance,
+    sigma_theta = c_rad + d * |turn| (independent per axis)."""
+
+    a_m: float = 0.005
+    b: float = 0.02
+    c_rad: float = 0.002
+    d: float = 0.01
+
+    def cov(self, delta_xyt) -> tuple:
+        dist = math.hypot(delta_xyt[0], delta_xyt[1])
+        sxy = self.a_m + self.b * dist
+        st = self.c_rad + self.d * abs(delta_xyt[2])
+        return ((sxy ** 2, 0.0, 0.0), (0.0, sxy ** 2, 0.0), (0.0, 0.0, st ** 2))
+
+
+@dataclass(frozen=True)
+class Sequence:
+    """A short mission: handshake k at stamps_ns[k] with both robots' true world poses; the
+    Detector's odometry frame is the world (it is the reference robot), the Pawn's is its pose at 0."""
+
+    stamps_ns: tuple[int, ...]
+    detector_xyt: tuple[tuple[float, float, float], ...]
+    pawn_xyt: tuple[tuple[float, float, float], ...]
+    feature_stamp_ns: int
+    feature_detector_xyt: tuple[float, float, float]
+    dock_xyt: tuple[float, float, float]
+    dock_centre_xy: tuple[float, float]  # the docking station's panel centre (what is shared)
+
+
+def make_sequence(rng: np.random.Generator, n: int = 10, step_s: float = 2.0) -> Sequence:
+    """The Pawn wanders in front of the Detector (x 0.9..1.4 m, y -0.35..0.35 m, heading a random walk
+    of up to +-45 deg per step), the Detector turns in place by up to +-10 deg; one handshake per step.
+    After the last one the Detector turns 70 deg left and sees a docking station the Pawn cannot."""
+    det, paw = [], []
+    heading = float(rng.uniform(-math.pi, math.pi))
+    for _ in range(n):
+        heading = math.remainder(heading + float(rng.uniform(-math.pi / 4, math.pi / 4)), 2 * math.pi)
+        paw.append((float(rng.uniform(0.9, 1.4)), float(rng.uniform(-0.35, 0.35)), heading))
+        det.append((0.0, 0.0, float(rng.uniform(-0.17, 0.17))))
+    stamps = tuple(int(round((k + 1) * step_s * 1e9)) for k in range(n))
+    dock = (0.55, 1.6, -math.pi / 2)
+    # the back panel's centre: body (-0.175, 0) of the docking station (datasets.scene.robots)
+    panel = (dock[0] - 0.175 * math.cos(dock[2]), dock[1] - 0.175 * math.sin(dock[2]))
+    return Sequence(stamps, tuple(det), tuple(paw), stamps[-1] + int(round(step_s * 1e9)),
+                    (0.0, 0.0, math.radians(70.0)), dock, panel)
+
+
+def sequence_world(seq: Sequence, k: int | None) -> World:
+    """The world at handshake k (None: at the feature detection, the Pawn at its last pose)."""
+    det = seq.detector_xyt[k] if k is not None else seq.feature_detector_xyt
+    paw = seq.pawn_xyt[k if k is not None else -1]
+    return World().with_objects(robots.detector("detector", det), pawn_with_qr("pawn", paw),
+                                robots.docking_station("dock", seq.dock_xyt))
+
+
+def sequence_odometry(seq: Sequence, robot: str, noise: OdometryNoise, rng: np.random.Generator) -> list:
+    """One delta-pose Odometry per step for `robot` ("detector" or "pawn"): [0, t_0] standing still,
+    then from each handshake pose to the next, then to the feature time; truth delta + N(0, cov)."""
+    from fleetloc.factors import Odometry
+
+    poses = seq.detector_xyt if robot == "detector" else seq.pawn_xyt
+    last = seq.feature_detector_xyt if robot == "detector" else seq.pawn_xyt[-1]
+    chain = [poses[0]] + list(poses) + [last]
+    stamps = [0] + list(seq.stamps_ns) + [seq.feature_stamp_ns]
+    out = []
+    for k in range(len(stamps) - 1):
+        a, b = chain[k], chain[k + 1]
+        c, s = math.cos(a[2]), math.sin(a[2])
+        dx, dy = b[0] - a[0], b[1] - a[1]
+        delta = (c * dx + s * dy, -s * dx + c * dy, math.remainder(b[2] - a[2], 2 * math.pi))
+        cov = noise.cov(delta)
+        e = rng.multivariate_normal(np.zeros(3), np.asarray(cov))
+        out.append(Odometry(robot=robot, stamp_ns=stamps[k + 1], start_ns=stamps[k], seq=k,
+                            delta_xyt=tuple(float(v) for v in np.asarray(delta) + e), delta_cov_3x3=cov))
+    return out

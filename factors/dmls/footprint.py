@@ -78,11 +78,13 @@ class Cluster:
         return _extent(self.points)
 
 
-def lethal_clusters(costmap: CostmapLike, merge_gap_cells: int = 2) -> list[Cluster]:
+def lethal_clusters(costmap: CostmapLike, merge_gap_cells: int = 0) -> list[Cluster]:
     """Clusters of lethal cells (cost 100), largest first: 8-connected after bridging gaps of up to
     `merge_gap_cells` free cells (a binary dilation by merge_gap_cells // 2 before labelling; the
     clusters hold only the lethal cells). A lidar's beams spread apart where they graze a face, so one
-    robot's returns can come in pieces a cell or two apart."""
+    robot's returns can come in pieces a cell or two apart; bridging them can also join two robots
+    standing close, so the default is plain 8-connectivity and the callers join fragments whose fitted
+    centres coincide (factors.dmls.locate)."""
     cost = check_costmap(costmap)
     lethal = cost >= LETHAL
     grown = ndimage.binary_dilation(lethal, iterations=merge_gap_cells // 2) if merge_gap_cells >= 2 else lethal

@@ -5,12 +5,14 @@ region of search are the candidates; the chosen one is the nearest along the box
 smallest range, from the ray's origin, of its cells inside the RoS: a nearer object in the wedge
 occludes a farther one, so the box shows the nearest). Its centre comes from the Pawn's footprint
 (`centre="footprint"`), or, as the paper does, is the chosen cluster's nearest lethal cell
-(`centre="cell"`). With the pinhole wedge the chosen cluster's bearing interval must also match the
+(`centre="cell"`), or the mean of its cells (`centre="centroid"`: for features, where the orientation
+does not matter and a thin panel's footprint is poorly determined). With the pinhole wedge the chosen cluster's bearing interval must also match the
 box's inside the field of view (`min_bearing_overlap`, intersection over union): a box around a
 sliver of an occluded robot does not match the occluder's cluster, which spans far beyond it.
 
 Pawn side (`locate_at_distance`): every cluster whose fitted centre (the Detector's footprint) lies at
-|distance - d| <= tolerance; exactly one is the answer, none is "not found", several "ambiguous".
+|distance - d| <= tolerance; exactly one is the answer (fragments whose centres lie within half the
+footprint's diagonal are one robot, refitted together), none is "not found", several "ambiguous".
 Neither side ever guesses: each returns a `Located` or a `NotLocated(status, reason)`.
 """
 
@@ -24,7 +26,7 @@ import numpy as np
 from fleetloc.factors.dmls.footprint import Cluster, Footprint, fit_centre, lethal_clusters
 from fleetloc.factors.dmls.ros import CostmapLike, LinearRoS, WedgeRoS, check_costmap
 
-CENTRE_METHODS = ("footprint", "cell")
+CENTRE_METHODS = ("footprint", "cell", "centroid")
 
 
 @dataclass(frozen=True)
@@ -42,6 +44,9 @@ class NotLocated:
 
 
 def _centre(cluster: Cluster, footprint: Footprint, res: float, origin: np.ndarray, method: str):
+    if method == "centroid":
+        p = cluster.points.mean(axis=0)
+        return (float(p[0]), float(p[1])), None
     if method == "cell":
         k = int(np.argmin(np.hypot(*(cluster.points - origin).T)))
         p = cluster.points[k]
@@ -122,6 +127,16 @@ def locate_at_distance(costmap: CostmapLike, distance_m: float, tolerance_m: flo
         return NotLocated("not_found", f"no obstacle with the robot's footprint at {distance_m:.2f} +- {tolerance_m:.2f} m "
                                        f"({len(clusters)} clusters, map {cost.shape[0] * res:.1f} m)")
     if len(hits) > 1:
-        return NotLocated("ambiguous", f"{len(hits)} obstacles with the robot's footprint at {distance_m:.2f} m")
+        # fragments of one robot (a grazing face leaves gaps) give nearly the same centre: join them
+        span = max(math.dist(a[0], b[0]) for a in hits for b in hits)
+        if span > 0.5 * footprint.diagonal_m:
+            return NotLocated("ambiguous", f"{len(hits)} obstacles with the robot's footprint at {distance_m:.2f} m "
+                                           f"({span:.2f} m apart)")
+        points = np.concatenate([h[1].points for h in hits])
+        joined = Cluster(hits[0][1].label, np.concatenate([h[1].cells for h in hits]), points)
+        c, rms = _centre(joined, footprint, res, np.zeros(2), centre)
+        if c is None or abs(math.hypot(*c) - distance_m) > tolerance_m:
+            return NotLocated("ambiguous", f"{len(hits)} fragments at {distance_m:.2f} m do not form one robot")
+        return Located(c, len(points), len(clusters), rms)
     c, cl, rms = hits[0]
     return Located(c, len(cl.cells), len(clusters), rms)
