@@ -131,15 +131,6 @@ class FixedLag:
         t = self._ts.get(key)
         return t is not None and t < self._current - self.lag_s + seconds
 
-    def factor_graph(self) -> gtsam.NonlinearFactorGraph:
-        """The smoother's factors (marginal LinearContainerFactors included), removed ones left out."""
-        fs = self.smoother.getFactors()
-        graph = gtsam.NonlinearFactorGraph()
-        for i in range(fs.size()):
-            if fs.exists(i):
-                graph.add(fs.at(i))
-        return graph
-
 
 class Dedup:
     """Seen (robot, boot_id, seq): exact for every message of the last window, a floor below it.
@@ -172,6 +163,11 @@ class Dedup:
         self._order[sender].append((stamp_ns, seq))
 
     def forget_before(self, stamp_ns: int) -> None:
+        """Forget the seqs of messages stamped before `stamp_ns` (the caller refuses those as too late).
+
+        A sender with nothing left (e.g. a boot that ended) is forgotten whole: any message of it
+        still to come is a repeat with an old stamp, refused as too late before dedup is asked."""
+        empty = []
         for sender, order in self._order.items():
             recent = self._recent[sender]
             floor = self._floor.get(sender, -1)
@@ -181,6 +177,11 @@ class Dedup:
                 floor = max(floor, seq)
             if floor >= 0:
                 self._floor[sender] = floor
+            if not order:
+                empty.append(sender)
+        for sender in empty:
+            del self._order[sender], self._recent[sender]
+            self._floor.pop(sender, None)
 
     def __len__(self) -> int:
         """Seqs remembered exactly."""

@@ -15,6 +15,9 @@ What it does with each observation:
   merged, and its held measurements are replayed into the graph.
 - Duplicates (same robot, boot_id, seq) are ignored; robust kernels wrap inter-robot factors.
 - `flush()` makes one isam.update for everything new and then reads only each robot's latest node.
+- Bounded cost (GraphConfig.lag_s, estimator.bounded): iSAM2 becomes gtsam's fixed-lag smoother,
+  nodes older than the lag are marginalised and forgotten here too; data older than the window
+  is refused and counted ("too_late"). lag_s=None keeps every node (the results above, unchanged).
 """
 
 from __future__ import annotations
@@ -88,6 +91,10 @@ class SharedGraph(FixedLagMixin):
         # check only the variables of the cliques an update touches (measured on MRCLAM landmarks
         # mode: update cost 2.2 s instead of 4.0 s over the run)
         params.enablePartialRelinearizationCheck = cfg.partial_relinearization_check
+        if cfg.lag_s is not None:
+            # new factors reuse the slots of removed and marginalised ones: without this, iSAM2's
+            # index-stable factor arrays grow by a slot per factor ever added
+            params.findUnusedFactorSlots = True
         # bounded mode (estimator.bounded): the fixed-lag smoother answers the same calls as ISAM2
         self._lag = FixedLag(cfg.lag_s, params, cfg.marginalize_every_s) if cfg.lag_s is not None else None
         self.isam = self._lag.smoother if self._lag is not None else gtsam.ISAM2(params)
@@ -265,9 +272,7 @@ class SharedGraph(FixedLagMixin):
         """Every factor currently in iSAM2 (removed ones left out): what the batch solve uses.
 
         Bounded mode: the smoother's factors, the marginals of what left the window included."""
-        if self._lag is not None:
-            return self._lag.factor_graph()
-        fs = self.isam.getFactorsUnsafe()
+        fs = self.isam.getFactors() if self._lag is not None else self.isam.getFactorsUnsafe()
         graph = gtsam.NonlinearFactorGraph()
         for i in range(fs.size()):
             if fs.exists(i):

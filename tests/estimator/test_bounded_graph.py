@@ -138,6 +138,11 @@ def test_late_data_older_than_the_lag_is_counted_not_applied():
     assert g.variable_count() == size and g.factor_graph().size() == factors
     after = g.estimate("r1", cut)
     assert np.allclose(before.xyt, after.xyt)
+    # estimates inside the lag still answer (from a node kept); before the oldest node kept: None
+    inside = g.estimate("r1", cut - 3_000_000_000)
+    true_inside = truth_at(scene.truth["r1"], np.array([cut - 3_000_000_000]))[0][0]
+    assert inside is not None and np.hypot(*(np.array(inside.xyt[:2]) - true_inside[:2])) < 0.3
+    assert g.estimate("r1", cut - 20_000_000_000) is None
     # a late measurement inside the window still lands where it belongs (segment split)
     splits = g.stats["segment_split"]
     mid = scene.start_ns + 23_010_000_000
