@@ -101,24 +101,17 @@ def _plots(out: Path, sweep: dict, positions: dict, runs: list[dict], frames: li
     ax.set_xticks(range(len(lights)), [f"L={li}" for li in lights])
     ax.set_ylim(0, 1.05)
     ax.set_ylabel("recognised instances")
-    ax.legend(fontsize=8)
-    ax.set_title("Fig. 10: recognition over poses, tilt and lighting")
-    fig.tight_layout()
-    fig.savefig(out / "fig10_recognition.png", dpi=110)
-    plt.close(fig)
+    _finish(plt, fig, ax, "Fig. 10: recognition over poses, tilt and lighting", out / "fig10_recognition.png")
 
     fig, ax = plt.subplots(figsize=(7, 3.5))
     idx = np.arange(1, len(positions["single_shot_err_pct"]) + 1)
     ax.plot(idx, positions["single_shot_err_pct"], "o-", ms=3, label="stereo, single shot")
+    ax.plot(idx, positions["single_shot_sgbm_err_pct"], "x:", ms=3, label="stereo, SGBM disparity (ablation)")
     ax.plot(idx, positions["fused_err_pct"], "s-", ms=3, label="fused graph (stereo + odometry)")
     ax.axhline(4.4, color="grey", ls="--", lw=1, label="paper mean 4.4%")
     ax.set_xlabel("position i")
     ax.set_ylabel("E_i [%]")
-    ax.legend(fontsize=8)
-    ax.set_title("Fig. 11: relative position errors at the 50 known positions")
-    fig.tight_layout()
-    fig.savefig(out / "fig11_errors.png", dpi=110)
-    plt.close(fig)
+    _finish(plt, fig, ax, "Fig. 11: relative position errors at the 50 known positions", out / "fig11_errors.png")
 
     tr = runs[0]["trajectory"]
     fig, ax = plt.subplots(figsize=(5, 5))
@@ -131,11 +124,7 @@ def _plots(out: Path, sweep: dict, positions: dict, runs: list[dict], frames: li
     ax.set_ylabel("forward [m]")
     ax.invert_xaxis()
     ax.set_aspect("equal")
-    ax.legend(fontsize=8)
-    ax.set_title("Fig. 12: rectangular path, run 1")
-    fig.tight_layout()
-    fig.savefig(out / "fig12_trajectory.png", dpi=110)
-    plt.close(fig)
+    _finish(plt, fig, ax, "Fig. 12: rectangular path, run 1", out / "fig12_trajectory.png")
 
     if frames:
         res, _, image = frames[len(frames) // 2]
@@ -147,6 +136,14 @@ def _plots(out: Path, sweep: dict, positions: dict, runs: list[dict], frames: li
             cv2.putText(img, name, (loc.left.x0, max(12, loc.left.y0 - 4)), cv2.FONT_HERSHEY_SIMPLEX, 0.6,
                         (255, 255, 255), 2)
         cv2.imwrite(str(out / "fig9_three_robots.png"), img)
+
+
+def _finish(plt, fig, ax, title: str, path: Path) -> None:
+    ax.legend(fontsize=8)
+    ax.set_title(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
 
 
 def _f(v, digits: int = 2) -> str:
@@ -181,6 +178,8 @@ def render_markdown(r: dict) -> str:
         f"| false localizations (after the 3D size check), {c['pairs']} pairs | {c['false_localizations']} | — |",
         f"| single-shot E_i over 50 positions, mean (std) | {_f(p['single_shot_mean_err_pct'])}% "
         f"({_f(p['single_shot_std_err_pct'])}%), {p['localized']}/50 localized | 4.4% (3.4%) |",
+        f"| single-shot E_i with SGBM disparities (ablation) | {_f(p['single_shot_sgbm_mean_err_pct'])}% "
+        f"({_f(p['single_shot_sgbm_std_err_pct'])}%), {p['sgbm_localized']} localized | — |",
         f"| same, noise-free images, no calibration error | {_f(r['positions_noise_free']['single_shot_mean_err_pct'])}% "
         f"({_f(r['positions_noise_free']['single_shot_std_err_pct'])}%) | — |",
         f"| fused graph (stereo + odometry, smoothed) E_i mean (std) | {_f(p['fused_mean_err_pct'])}% "

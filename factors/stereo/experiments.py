@@ -5,7 +5,8 @@
 - clutter: the robot among other-colour objects and same-colour other-shape objects; false
   detections = accepted blobs that are not a robot (IoU < 0.5 with every robot's truth mask);
 - positions (Fig. 11): the robot drives a tour of the 50 known positions, stopping at each; E_i of
-  the first frame there (single shot) and of the fused graph (smoothed) at the same stamp;
+  the first frame there (single shot; also with SGBM disparities, factors.stereo.sgbm, as an
+  ablation) and of the fused graph (smoothed) at the same stamp;
 - runs (Table 1, Fig. 12): 5 runs of a rectangular path, stereo at 1 Hz; E_j of vision vs encoders
   (the paper's eq. (7)) and of vision, encoders and the fused graph vs truth;
 - three robots (Fig. 9): three robots moving at once, names R0.. kept over frames.
@@ -25,7 +26,8 @@ from fleetloc.datasets.scene.world import World
 from fleetloc.datasets.scenarios import stereo as sc
 from fleetloc.factors.stereo.frontend import FrameResult, StereoFrontend
 from fleetloc.factors.stereo.fusion import fuse
-from fleetloc.factors.stereo.localization import LocalizationConfig
+from fleetloc.factors.stereo.localization import LocalizationConfig, Localized
+from fleetloc.factors.stereo.sgbm import localize_sgbm
 from fleetloc.factors.stereo.model import RobotModel, learn_model
 from fleetloc.factors.stereo.recognition import Detection
 
@@ -154,12 +156,16 @@ class Runner:
                 frames.append((i, j, _on_grid(d, t)))
         fe = self.frontend(identify=lambda name, xy: "s0", exact=not noisy)
         results, obs = {}, []
+        sgbm = np.full(len(pts), np.nan)
         for i, j, stamp in self.progress(frames, "positions" if noisy else "noise-free", len(frames)):
             xyt = sc.pose_at(d, stamp)
             left, right = self.pair(World(objects=sc.robot("r0", xyt)), noisy=noisy)
             res = fe.process(stamp, left.image, right.image)
             results[(i, j)] = (res, xyt, left)
             obs.extend(res.observations)
+            if j == 0 and res.named:  # the SGBM ablation on the same detection
+                alt = localize_sgbm(left.image, right.image, res.named[0][1].left, fe.calib, fe.config)
+                sgbm[i] = err_pct(np.array(alt.xy_m), xyt[:2])[0] if isinstance(alt, Localized) else np.nan
         single = np.full(len(pts), np.nan)
         all_frames, nees, disparity_err = [], [], []
         for (i, j), (res, xyt, left) in results.items():
@@ -177,6 +183,8 @@ class Runner:
                "single_shot_mean_err_pct": float(np.nanmean(single)), "single_shot_std_err_pct": float(np.nanstd(single)),
                "localized": int(np.isfinite(single).sum()), "all_frames_mean_err_pct": float(np.mean(all_frames)),
                "single_shot_nees_mean": float(np.mean(nees)),
+               "single_shot_sgbm_err_pct": sgbm.tolist(), "single_shot_sgbm_mean_err_pct": float(np.nanmean(sgbm)),
+               "single_shot_sgbm_std_err_pct": float(np.nanstd(sgbm)), "sgbm_localized": int(np.isfinite(sgbm).sum()),
                "disparity_err_std_px": float(np.std(disparity_err)),
                "disparity_err_mean_px": float(np.mean(disparity_err))}
         if noisy:

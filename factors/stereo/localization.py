@@ -148,7 +148,13 @@ def localize(a: Detection, b: Detection, calib: StereoCalibration,
     d = fit_disparity(edges)
     if np.any(d <= 0.5):
         return NotLocalized(a, "non-positive disparity (mismatched objects)")
-    body = calib.cam_to_body(calib.triangulate(edges[:, 0], edges[:, 1], d))
+    return place(a, b, np.column_stack([edges[:, :2], d]), calib, config)
+
+
+def place(a: Detection, b: Detection, uvd: np.ndarray, calib: StereoCalibration,
+          config: LocalizationConfig = LocalizationConfig()) -> Localized | NotLocalized:
+    """Step 4 for left pixels with disparities `uvd` (N, 3): 3D -> plane -> minimum enclosing circle."""
+    body = calib.cam_to_body(calib.triangulate(uvd[:, 0], uvd[:, 1], uvd[:, 2]))
     pts = body[:, :2]
     (cf, cl), radius = cv2.minEnclosingCircle(pts.astype(np.float32).reshape(-1, 1, 2))
     if radius > config.max_radius_m:
@@ -158,8 +164,7 @@ def localize(a: Detection, b: Detection, calib: StereoCalibration,
                                f"{config.robot_radius_m} +- {config.radius_tol_m} m")
     uv, dc = calib.project(np.array([[cf, cl, 0.0]]))
     cov = calib.plane_covariance(uv[0, 0], uv[0, 1], dc[0], config.sigma_px, config.sigma_d_px, config.floor_sigma_m)
-    return Localized(a, b, (float(cf), float(cl)), cov, float(radius), pts,
-                     np.column_stack([edges[:, :2], d]))
+    return Localized(a, b, (float(cf), float(cl)), cov, float(radius), pts, np.asarray(uvd, dtype=float))
 
 
 def localize_pair(lefts: list[Detection], rights: list[Detection], calib: StereoCalibration,
