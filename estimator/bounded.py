@@ -135,9 +135,9 @@ class FixedLag:
 class Dedup:
     """Seen (robot, boot_id, seq): exact for every message of the last window, a floor below it.
 
-    `seen(...)` is True for a seq remembered, or at or below the floor of forgotten seqs (a sender's
-    seqs rise with its stamps, so a seq that low belongs to a message older than the window: treated
-    as already seen, counted by the caller). `forget_before(stamp_ns)` drops what is older.
+    `seen(...)`: the seq is remembered. `forgotten(...)`: it is at or below the floor of forgotten
+    seqs (a sender's seqs rise with its stamps, so a seq that low belongs to a message older than
+    the window: the caller counts it as a duplicate). `forget_before(stamp_ns)` drops what is older.
     """
 
     def __init__(self) -> None:
@@ -146,11 +146,11 @@ class Dedup:
         self._floor: dict[tuple[str, str], int] = {}
 
     def seen(self, robot: str, boot_id: str, seq: int) -> bool:
-        sender = (robot, boot_id)
-        recent = self._recent.get(sender)
-        if recent is not None and seq in recent:
-            return True
-        floor = self._floor.get(sender)
+        recent = self._recent.get((robot, boot_id))
+        return recent is not None and seq in recent
+
+    def forgotten(self, robot: str, boot_id: str, seq: int) -> bool:
+        floor = self._floor.get((robot, boot_id))
         return floor is not None and seq <= floor
 
     def add(self, robot: str, boot_id: str, seq: int, stamp_ns: int) -> None:

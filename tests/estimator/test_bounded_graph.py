@@ -162,10 +162,11 @@ def test_dedup_memory_is_bounded_and_exact_inside_the_window():
         if seq % 20 == 0:
             d.forget_before(t - 5_000_000_000)
         if seq > 200:
-            assert d.seen("r1", "b", seq - 150)  # inside the window: remembered exactly
+            assert d.seen("r1", "b", seq - 80)  # 4 s old, inside the 5 s window: remembered exactly
+            assert not d.seen("r1", "b", seq - 150) and d.forgotten("r1", "b", seq - 150)  # 7.5 s old
     assert len(d) <= 5_000_000_000 // step + 21
-    assert d.seen("r1", "b", 3)  # forgotten, below the high-water mark: still a duplicate
-    assert not d.seen("r1", "other-boot", 3)
+    assert not d.seen("r1", "b", 3) and d.forgotten("r1", "b", 3)  # below the high-water mark
+    assert not d.forgotten("r1", "b", 19_999) and not d.seen("r1", "other-boot", 3)
 
 
 def test_graph_dedup_stays_bounded_and_duplicates_are_ignored(long_scene):
