@@ -75,16 +75,24 @@ def cmd_replay(args: argparse.Namespace) -> int:
         methods = tuple(m for m in args.methods if m != "isam2_known_starts")
         report_log(args.source, args.report, methods=methods, eval_hz=args.eval_hz,
                    progress=_progress(not args.no_progress))
+        if args.rerun or args.rerun_serve:
+            from fleetloc.transports.rerun_log import render_log
+            from fleetloc.transports.rerun_sink import RerunSink
+
+            sink = RerunSink(args.rerun, serve=args.rerun_serve)
+            drawn = render_log(args.source, sink)
+            sink.close()
+            print(f"rerun: {drawn} -> {args.rerun or sink.viewer_url}", file=sys.stderr)
         return 0
     run_replay(args.source, args.mode, args.methods, args.report, noise=args.noise, eval_hz=args.eval_hz,
                outliers=args.inject_outliers, seed=args.seed, time_limit_s=args.time_limit,
-               progress=not args.no_progress)
+               progress=not args.no_progress, rerun=args.rerun, rerun_serve=args.rerun_serve)
     return 0
 
 
 def run_replay(source: str, mode: str, methods: tuple[str, ...], report_dir: str | None, *, noise: str = "correlated",
                eval_hz: float = 1.0, outliers: float = 0.0, seed: int = 0, time_limit_s: float | None = None,
-               progress: bool = True) -> dict[str, dict]:
+               progress: bool = True, rerun: str | None = None, rerun_serve: bool = False) -> dict[str, dict]:
     """Load, (optionally) inject outliers, replay every method, print the table, write the report.
 
     Returns the metrics per method (what report.json holds per method, without timing)."""
@@ -104,6 +112,16 @@ def run_replay(source: str, mode: str, methods: tuple[str, ...], report_dir: str
     stamps = eval_stamps(data.start_ns, data.end_ns, eval_hz)
     metrics = {r.name: evaluate(r.trajectories, data.truth, eval_stamps_ns=stamps) for r in results}
     _print_table(results, metrics, data.duration_s)
+    if rerun or rerun_serve:
+        from fleetloc.transports.rerun_sink import RerunSink
+
+        sink = RerunSink(rerun, serve=rerun_serve)
+        for robot, traj in data.truth.items():
+            sink.log_trajectory(robot, traj, source="truth")
+        for res in results:
+            for robot, traj in res.trajectories.items():
+                sink.log_trajectory(robot, traj, source=res.name)
+        sink.close()
     if report_dir:
         from fleetloc.transports.report import write_report
 
@@ -215,6 +233,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--eval-hz", type=float, default=1.0, help="evaluation (and iSAM2 update) rate, default 1 Hz")
     r.add_argument("--time-limit", type=float, default=None, metavar="S", help="use only the first S seconds")
     r.add_argument("--no-progress", action="store_true", help="no progress bars")
+    r.add_argument("--rerun", metavar="FILE.rrd", help="write a rerun recording: trajectories, truth (and for a server "
+                                                       "log: covariance ellipses, measurement lines, frames)")
+    r.add_argument("--rerun-serve", action="store_true", help="serve the rerun web viewer (prints its URL)")
     r.set_defaults(func=cmd_replay)
 
     rp = sub.add_parser("report", help="accuracy comparison reports (each reproduces a set of claimed numbers)")

@@ -62,8 +62,7 @@ def run(args: argparse.Namespace) -> int:
         try:
             if rerun is not None:
                 for r, tr in scene.truth.items():
-                    for stamp, xyt in zip(tr.stamps_ns[::10], tr.xyt[::10]):
-                        rerun.log_truth(r, int(stamp), xyt)
+                    rerun.log_trajectory(r, tr)
             res = stream(scene.observations, clients, speed=args.speed, truth=scene.truth,
                          progress=_progress(not args.no_progress))
             acked = all(c.wait_acked(30.0) for c in clients.values())

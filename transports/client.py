@@ -40,12 +40,13 @@ class RobotClient:
 
     estimates_of: "self" (default) receives this robot's estimate, "all" every robot's, None none
     on_estimate:  called (from a Zenoh thread: keep it short) with each RobotEstimate received
+    match_wait_s: on a key's first publish, wait up to this long for a subscriber to be known
     """
 
     def __init__(self, fleet: str, robot: str, *, connect: tuple[str, ...] = (DEFAULT_ENDPOINT,),
                  session: SessionOptions | None = None, boot_id: str | None = None, open_retry_s: float = 30.0,
                  estimates_of: str | None = "self", on_estimate: Callable[[RobotEstimate], None] | None = None,
-                 outbox_limit: int = 1_000_000) -> None:
+                 outbox_limit: int = 1_000_000, match_wait_s: float = 2.0) -> None:
         check_id("robot", robot)
         if robot in RESERVED_IDS:
             raise ValidationError("robot", robot, f"reserved by the server ({', '.join(sorted(RESERVED_IDS))})")
@@ -62,6 +63,7 @@ class RobotClient:
         self._lock = threading.Lock()
         self._outbox: OrderedDict[int, tuple[str, bytes]] = OrderedDict()
         self._outbox_limit = outbox_limit
+        self.match_wait_s = match_wait_s
         self._pubs: dict[str, zenoh.Publisher] = {}
         s, k = self.session, self.keys
         self._entities = [
@@ -101,6 +103,12 @@ class RobotClient:
         if pub is None:
             pub = self._pubs[key] = self.session.declare_publisher(
                 key, congestion_control=zenoh.CongestionControl.BLOCK, reliability=zenoh.Reliability.RELIABLE)
+            # a fresh client drops puts until it has heard of a matching subscriber: wait (bounded) for
+            # the server's subscription to be known, so the first messages are not lost (acks would
+            # resend observations, but truth and a short run's first data would be late)
+            deadline = time.monotonic() + self.match_wait_s
+            while not pub.matching_status.matching and time.monotonic() < deadline:
+                time.sleep(0.005)
         return pub
 
     @property

@@ -102,8 +102,8 @@ def _truth_in_reference_frame(path, core: FusionCore, reference: str | None) -> 
     truth = {}
     for r, v in rows.items():
         v.sort()
-        arr = np.array(v)
-        truth[r] = Trajectory(arr[:, 0].astype(np.int64), arr[:, 1:])
+        # stamps kept as int64: ns since the epoch do not fit a float64 exactly
+        truth[r] = Trajectory(np.array([row[0] for row in v], dtype=np.int64), np.array([row[1:] for row in v]))
     if not truth or reference is None or reference not in truth or core.graph is None:
         return truth
     track = core.graph.tracks.get(reference)

@@ -253,6 +253,9 @@ class FleetServer:
                 self.wal.write_observation(obs)
             self.core.accept(obs)
             self._last_data_wall = time.monotonic()
+            if self._rerun is not None and obs.robot in self.latest and hasattr(obs, "target"):
+                target = self.latest.get(obs.target)
+                self._rerun.log_observation(obs, self.latest[obs.robot].xyt, target.xyt[:2] if target else None)
         else:
             self.stats.counts["duplicate"] += 1
         ack_key = (obs.robot, obs.boot_id)
