@@ -11,8 +11,10 @@ with sdf the signed distance to the footprint's outline; starts at the four yaws
 with the centre behind the cluster along the silhouette's mid-bearing (plus a weak pull towards that
 ray, LATERAL_WEIGHT, for the case of one face seen squarely), keeping only solutions whose
 centre is farther from s than the cluster's mean range (the faces seen are the near ones). A cluster
-that no footprint pose explains (RMS residual above `max_rms_m`, or wider than the footprint's
-diagonal plus two cells, or of fewer than MIN_CELLS cells) is not that robot: `fit_centre` returns None.
+that no footprint pose explains (residuals above the RMS_FACTOR / MAX_ABS_CELLS bounds, wider than the
+footprint's diagonal plus one cell, or of fewer than MIN_CELLS cells) is not that robot: `fit_centre`
+returns None. A lidar alone cannot always tell a bigger robot's corner from a smaller one: the
+detector's class label and the handshake's checks carry the rest.
 """
 
 from __future__ import annotations
@@ -34,6 +36,13 @@ LATERAL_WEIGHT = 0.3
 #: Fewer lethal cells than this do not place a robot (a robot of >= 0.25 m seen within 4 m by a
 #: 1-degree lidar marks at least 3 cells of 0.05 m; single cells are grazing returns or noise).
 MIN_CELLS = 3
+#: Acceptance of a fit: RMS signed distance <= RMS_FACTOR * sigma_c, sigma_c = sqrt(res^2/12 + sigma_r^2)
+#: (a cell centre's quantization and the lidar's range noise), and no cell farther than
+#: MAX_ABS_CELLS * res + 2 sigma_r from the outline. Measured on simulated scans (80 random poses,
+#: 0.45-1.8 m, 0.05 m cells, sigma_r 0.01 m): the true robot's fits have RMS <= 2.35 cm and max <= 4.9 cm;
+#: the Adversary fitted with the Pawn's footprint passes both in about 1 of 9 views (corner views).
+RMS_FACTOR = 1.5
+MAX_ABS_CELLS = 0.75
 
 
 @dataclass(frozen=True)
@@ -110,12 +119,12 @@ class CentreFit:
 
 def fit_centre(points: np.ndarray, footprint: Footprint, resolution_m: float,
                sensor_xy: tuple[float, float] = (0.0, 0.0), max_rms_m: float | None = None,
-               min_cells: int = MIN_CELLS) -> CentreFit | None:
+               min_cells: int = MIN_CELLS, sigma_range_m: float = 0.01) -> CentreFit | None:
     """The footprint's centre that best explains the cluster's cells (module docstring), or None."""
     p = np.asarray(points, dtype=float).reshape(-1, 2)
     if len(p) < min_cells:
         return None
-    if len(p) > 1 and _extent(p) > footprint.diagonal_m + 2.0 * resolution_m * math.sqrt(2):
+    if len(p) > 1 and _extent(p) > footprint.diagonal_m + resolution_m:
         return None
     s = np.asarray(sensor_xy, dtype=float)
     rel = p - s
@@ -127,7 +136,9 @@ def fit_centre(points: np.ndarray, footprint: Footprint, resolution_m: float,
     u = np.array([math.cos(mid), math.sin(mid)])
     depth0 = 0.25 * (footprint.length_m + footprint.width_m)
     c0 = s + u * (float(rng.mean()) + depth0)
-    tol = max_rms_m if max_rms_m is not None else 0.5 * resolution_m + 0.02
+    sigma_c = math.sqrt(resolution_m ** 2 / 12.0 + sigma_range_m ** 2)
+    tol = max_rms_m if max_rms_m is not None else RMS_FACTOR * sigma_c
+    max_abs = MAX_ABS_CELLS * resolution_m + 2.0 * sigma_range_m
     best: CentreFit | None = None
     yaws = (0.0,) if footprint.circle else (0.0, math.pi / 4, math.pi / 2, 3 * math.pi / 4)
     for yaw0 in yaws:
@@ -142,7 +153,10 @@ def fit_centre(points: np.ndarray, footprint: Footprint, resolution_m: float,
         centre = sol.x[:2]
         if np.hypot(*(centre - s)) <= rng.mean():
             continue
-        rms = float(np.sqrt(np.mean(residual(sol.x)[:-1] ** 2)))
+        res = residual(sol.x)[:-1]
+        rms = float(np.sqrt(np.mean(res ** 2)))
+        if max_rms_m is None and float(np.abs(res).max()) > max_abs:
+            continue
         if best is None or rms < best.rms_m:
             best = CentreFit((float(centre[0]), float(centre[1])), float(sol.x[2]), rms)
     if best is None or best.rms_m > tol:

@@ -3,7 +3,9 @@
 Detector side (`locate_in_ros`): the lethal clusters (factors.dmls.footprint) that have a cell in the
 region of search are the candidates; the chosen one is the nearest along the box's central ray (the
 smallest range, from the ray's origin, of its cells inside the RoS: a nearer object in the wedge
-occludes a farther one, so the box shows the nearest). Its centre comes from the Pawn's footprint
+occludes a farther one, so the box shows the nearest), joined with the clusters within the footprint's
+diagonal when the union still fits the footprint (a grazing face splits one robot's returns; a
+neighbouring robot added to it would not fit). Its centre comes from the Pawn's footprint
 (`centre="footprint"`), or, as the paper does, is the chosen cluster's nearest lethal cell
 (`centre="cell"`), or the mean of its cells (`centre="centroid"`: for features, where the orientation
 does not matter and a thin panel's footprint is poorly determined). With the pinhole wedge the chosen cluster's bearing interval must also match the
@@ -57,6 +59,28 @@ def _centre(cluster: Cluster, footprint: Footprint, res: float, origin: np.ndarr
     return fit.centre_xy, fit.rms_m
 
 
+def _join(clusters: list[Cluster]) -> Cluster:
+    return Cluster(clusters[0].label, np.concatenate([c.cells for c in clusters]),
+                   np.concatenate([c.points for c in clusters]))
+
+
+def _near(a: Cluster, b: Cluster, reach_m: float) -> bool:
+    d = a.points[:, None, :] - b.points[None, :, :]
+    return bool(np.sqrt((d ** 2).sum(-1)).min() <= reach_m)
+
+
+def _fit_with_fragments(seed: Cluster, others: list[Cluster], footprint: Footprint, res: float, method: str):
+    """(cluster used, centre, rms): the seed joined with every cluster within the footprint's diagonal
+    (a grazing face breaks one robot's returns into fragments) if that union fits the footprint, else
+    the seed alone; (seed, None, None) if neither fits."""
+    frags = [c for c in others if c is not seed and _near(seed, c, footprint.diagonal_m)]
+    for cand in ([_join([seed] + frags)] if frags else []) + [seed]:
+        c, rms = _centre(cand, footprint, res, np.zeros(2), method)
+        if c is not None:
+            return cand, c, rms
+    return seed, None, None
+
+
 def _bearing_interval(points: np.ndarray, origin: np.ndarray, half_cell_m: float) -> tuple[float, float]:
     rel = points - origin
     rng = np.hypot(rel[:, 0], rel[:, 1])
@@ -86,7 +110,7 @@ def locate_in_ros(costmap: CostmapLike, ros: LinearRoS | WedgeRoS, xpix_min: flo
     if not cands:
         return NotLocated("not_in_ros", f"no lethal cell in the region of search ({int(mask.sum())} cells)")
     cands.sort(key=lambda t: t[0])
-    chosen = cands[0][1]
+    chosen, c, rms = _fit_with_fragments(cands[0][1], clusters, footprint, res, centre)
     if isinstance(ros, WedgeRoS):
         left, right = ros.bearings(xpix_min, xpix_max)
         lo, hi = _bearing_interval(chosen.points, origin, 0.5 * res)
@@ -99,7 +123,6 @@ def locate_in_ros(costmap: CostmapLike, ros: LinearRoS | WedgeRoS, xpix_min: flo
             return NotLocated("occluded", f"the nearest cluster in the wedge spans {math.degrees(hi - lo):.1f} deg, "
                                           f"the box {math.degrees(left - right):.1f} deg (overlap {overlap / max(union, 1e-12):.2f}): "
                                           "the box does not show that object")
-    c, rms = _centre(chosen, footprint, res, np.zeros(2), centre)
     if c is None:
         return NotLocated("no_fit", f"the nearest cluster ({len(chosen.cells)} cells, {chosen.extent_m:.2f} m wide) "
                                     "does not fit the robot's footprint")
@@ -117,11 +140,9 @@ def locate_at_distance(costmap: CostmapLike, distance_m: float, tolerance_m: flo
     if not clusters:
         return NotLocated("not_found", "the costmap has no lethal cell")
     hits = []
-    for cl in clusters:
-        c, rms = _centre(cl, footprint, res, np.zeros(2), centre)
-        if c is None:
-            continue
-        if abs(math.hypot(*c) - distance_m) <= tolerance_m:
+    for seed in clusters:
+        cl, c, rms = _fit_with_fragments(seed, clusters, footprint, res, centre)
+        if c is not None and abs(math.hypot(*c) - distance_m) <= tolerance_m:
             hits.append((c, cl, rms))
     if not hits:
         return NotLocated("not_found", f"no obstacle with the robot's footprint at {distance_m:.2f} +- {tolerance_m:.2f} m "
