@@ -63,13 +63,35 @@ def check_covariance(field: str, value: object, n: int) -> None:
         raise ValidationError(field, value, f"must be {n} rows of {n} numbers")
     for i, row in enumerate(value):
         check_vector(f"{field}[{i}]", row, n)
-    m = np.asarray(value, dtype=float)
-    if not np.allclose(m, m.T, rtol=1e-9, atol=1e-12):
-        raise ValidationError(field, value, "must be symmetric")
-    try:
-        np.linalg.cholesky(m)
-    except np.linalg.LinAlgError:
-        raise ValidationError(field, value, "must be positive definite") from None
+    for i in range(n):  # |a_ij - a_ji| <= atol + rtol |a_ji|, as numpy.allclose(m, m.T, 1e-9, 1e-12)
+        for j in range(i + 1, n):
+            a, b = value[i][j], value[j][i]
+            if abs(a - b) > 1e-12 + 1e-9 * max(abs(a), abs(b)):
+                raise ValidationError(field, value, "must be symmetric")
+    if not _cholesky_ok(value, n):
+        raise ValidationError(field, value, "must be positive definite")
+
+
+def _cholesky_ok(value: tuple[tuple[float, ...], ...], n: int) -> bool:
+    """Positive definite: the Cholesky factorisation exists (plain Python for the usual n <= 3,
+    where numpy's per-call overhead dominates; numpy beyond)."""
+    if n > 3:
+        try:
+            np.linalg.cholesky(np.asarray(value, dtype=float))
+            return True
+        except np.linalg.LinAlgError:
+            return False
+    L = [[0.0] * n for _ in range(n)]
+    for i in range(n):
+        for j in range(i + 1):
+            s = value[i][j] - sum(L[i][k] * L[j][k] for k in range(j))
+            if i == j:
+                if not s > 0.0:
+                    return False
+                L[i][i] = math.sqrt(s)
+            else:
+                L[i][j] = s / L[j][j]
+    return True
 
 
 def as_matrix(value: tuple[tuple[float, ...], ...]) -> tuple[tuple[float, ...], ...]:

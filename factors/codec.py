@@ -13,6 +13,7 @@ import json
 import types
 import typing
 from functools import cache
+from collections.abc import Callable
 from typing import Any
 
 from fleetloc.factors.base import Observation
@@ -29,6 +30,9 @@ KINDS: dict[str, type[Observation]] = {
     cls.KIND: cls
     for cls in (Odometry, Range, Bearing, RangeBearing, RelativePose, RelativePosition, LandmarkPosition)
 }
+
+_NAMES: dict[type[Observation], frozenset[str]] = {
+    cls: frozenset({f.name for f in dataclasses.fields(cls)} | {"kind", "schema_version"}) for cls in KINDS.values()}
 
 #: Largest accepted wire message (bytes); bigger payloads are refused before parsing.
 MAX_MESSAGE_BYTES = 64 * 1024
@@ -108,32 +112,60 @@ def encode(obs: Observation) -> bytes:
     return json.dumps(to_dict(obs), separators=(",", ":"), allow_nan=False).encode()
 
 
-def _from_json_value(name: str, tp: Any, v: Any) -> Any:
+def _converter(name: str, tp: Any) -> Callable[[Any], Any]:
+    """A function JSON value -> field value for one field type, raising DecodeError naming the field.
+    Built once per kind (the hot path of every decode)."""
     tp, optional = _strip_optional(tp)
-    if v is None:
-        if optional:
-            return None
-        raise DecodeError(f"{name}=None: field is required")
     if typing.get_origin(tp) is tuple:
-        items = typing.get_args(tp)
-        if not isinstance(v, list) or len(v) != len(items):
-            raise DecodeError(f"{name}={v!r}: must be an array of {len(items)} items")
-        return tuple(_from_json_value(f"{name}[{i}]", t, x) for i, (t, x) in enumerate(zip(items, v)))
-    if tp is float:
-        if isinstance(v, bool) or not isinstance(v, (int, float)):
-            raise DecodeError(f"{name}={v!r}: must be a number")
-        return float(v)
-    if tp is int:
-        if isinstance(v, bool) or not isinstance(v, int):
-            raise DecodeError(f"{name}={v!r}: must be an integer")
-        return v
-    if tp is str:
-        if not isinstance(v, str):
-            raise DecodeError(f"{name}={v!r}: must be a string")
-        return v
-    if tp is bool and isinstance(v, bool):
-        return v
-    raise DecodeError(f"{name}={v!r}: wrong type")
+        items = [_converter(f"{name}[{i}]", t) for i, t in enumerate(typing.get_args(tp))]
+        n = len(items)
+
+        def convert(v: Any) -> Any:
+            if not isinstance(v, list) or len(v) != n:
+                raise DecodeError(f"{name}={v!r}: must be an array of {n} items")
+            return tuple(c(x) for c, x in zip(items, v))
+    elif tp is float:
+        def convert(v: Any) -> Any:
+            if v.__class__ is float:
+                return v
+            if isinstance(v, bool) or not isinstance(v, (int, float)):
+                raise DecodeError(f"{name}={v!r}: must be a number")
+            return float(v)
+    elif tp is int:
+        def convert(v: Any) -> Any:
+            if isinstance(v, bool) or not isinstance(v, int):
+                raise DecodeError(f"{name}={v!r}: must be an integer")
+            return v
+    elif tp is str:
+        def convert(v: Any) -> Any:
+            if not isinstance(v, str):
+                raise DecodeError(f"{name}={v!r}: must be a string")
+            return v
+    elif tp is bool:
+        def convert(v: Any) -> Any:
+            if not isinstance(v, bool):
+                raise DecodeError(f"{name}={v!r}: wrong type")
+            return v
+    else:  # pragma: no cover - a kind with a field type this codec does not know is a programming error
+        raise TypeError(f"unsupported field type {tp!r}")
+
+    def convert_or_none(v: Any) -> Any:
+        if v is None:
+            if optional:
+                return None
+            raise DecodeError(f"{name}=None: field is required")
+        return convert(v)
+
+    return convert_or_none
+
+
+@cache
+def _fields(cls: type[Observation]) -> tuple[tuple[str, Callable[[Any], Any], bool], ...]:
+    """(name, converter, required) per field of a kind."""
+    hints = _hints(cls)
+    return tuple((f.name, _converter(f.name, hints[f.name]),
+                  f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING)
+                 for f in dataclasses.fields(cls))
 
 
 def from_dict(d: Any) -> Observation:
@@ -146,17 +178,16 @@ def from_dict(d: Any) -> Observation:
     cls = KINDS[kind]
     if d.get("schema_version") != cls.SCHEMA_VERSION:
         raise DecodeError(f"schema_version={d.get('schema_version')!r}: expected {cls.SCHEMA_VERSION}")
-    hints = _hints(cls)
-    names = {f.name for f in dataclasses.fields(cls)}
-    unknown = set(d) - names - {"kind", "schema_version"}
-    if unknown:
-        raise DecodeError(f"{sorted(unknown)[0]}: unknown field for kind {kind}")
+    fields = _fields(cls)
+    if len(d) > len(fields) + 2 or any(k not in _NAMES[cls] for k in d):
+        unknown = sorted(set(d) - _NAMES[cls])
+        raise DecodeError(f"{unknown[0]}: unknown field for kind {kind}")
     kwargs = {}
-    for f in dataclasses.fields(cls):
-        if f.name in d:
-            kwargs[f.name] = _from_json_value(f.name, hints[f.name], d[f.name])
-        elif f.default is dataclasses.MISSING:
-            raise DecodeError(f"{f.name}: missing (required for kind {kind})")
+    for name, convert, required in fields:
+        if name in d:
+            kwargs[name] = convert(d[name])
+        elif required:
+            raise DecodeError(f"{name}: missing (required for kind {kind})")
     return cls(**kwargs)
 
 

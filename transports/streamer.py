@@ -41,14 +41,20 @@ def truth_events(truth: dict[str, Trajectory], hz: float) -> list[tuple[int, str
 def stream(observations: list[Observation], clients: dict[str, RobotClient], *, speed: float = 1.0,
            truth: dict[str, Trajectory] | None = None, truth_hz: float = 20.0,
            progress: Callable[[Iterable, str, int], Iterable] | None = None,
-           should_stop: Callable[[], bool] | None = None) -> StreamResult:
-    """Publish `observations` (stamp-sorted) through `clients[obs.robot]`; returns what was sent."""
+           should_stop: Callable[[], bool] | None = None, t0_wall_ns: int | None = None,
+           on_publish: Callable[[Observation, int], None] | None = None) -> StreamResult:
+    """Publish `observations` (stamp-sorted) through `clients[obs.robot]`; returns what was sent.
+
+    t0_wall_ns: the wall-clock time (time.time_ns) at which the first stamp is due (several
+                publisher processes pace one stream together); default: now
+    on_publish: called with each published observation (with its seq) and the wall time [ns] of its put
+    """
     if not observations:
         return StreamResult(0, 0.0, {})
     t_data0 = observations[0].stamp_ns
     truths = truth_events(truth, truth_hz) if truth else []
     ti = 0
-    wall0 = time.perf_counter()
+    wall0 = time.perf_counter() + (0.0 if t0_wall_ns is None else (t0_wall_ns - time.time_ns()) * 1e-9)
     n = 0
     items: Iterable = observations
     if progress is not None:
@@ -63,7 +69,9 @@ def stream(observations: list[Observation], clients: dict[str, RobotClient], *, 
             if robot in clients:
                 clients[robot].publish_truth(stamp, xyt)
             ti += 1
-        clients[obs.robot].publish(obs)
+        sent = clients[obs.robot].publish(obs)
+        if on_publish is not None:
+            on_publish(sent, time.time_ns())
         n += 1
         if should_stop is not None and n % 100 == 0 and should_stop():
             break

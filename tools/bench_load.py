@@ -1,0 +1,230 @@
+"""`fleetloc bench load`: the live service under a sustained fleet load, measured end to end.
+
+One run, all on 127.0.0.1:
+  1. the simulated team (datasets/sim_team.py: N robots, odometry at --odom-hz, each robot measuring
+     its nearest visible robot at --meas-hz) is generated once and handed to the publishers;
+  2. a `fleetloc serve` process (write-ahead log on, bounded-cost graph with --lag-s) and
+     --publishers publisher processes, each owning a share of the robots (one RobotClient and Zenoh
+     session per robot), paced on the wall clock (observation stamps = wall time);
+  3. this process listens to every estimate. Latency of an observation = wall time at which the
+     first estimate of its robot with n_obs > its index arrives, minus the wall time of its put.
+  4. side by side, the same observations are fed in-process to a FusionCore (same steps, same
+     estimates computed) from the server's own log: overhead_vs_inprocess = server CPU seconds /
+     in-process CPU seconds.
+Resident memory of the server is sampled every second (start = after the first 10 s of load).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import pickle
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+KEYS = ("sent", "received", "lost", "p50_ms", "p99_ms", "throughput_obs_s", "rss_start_mb", "rss_end_mb",
+        "overhead_vs_inprocess")
+
+
+def register(bench_subparsers) -> None:
+    p = bench_subparsers.add_parser("load", help="sustained live load: loss, latency, memory, transport overhead",
+                                    description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--robots", type=int, default=20)
+    p.add_argument("--odom-hz", type=float, default=20.0)
+    p.add_argument("--meas-hz", type=float, default=5.0)
+    p.add_argument("--duration-s", type=float, default=300.0)
+    p.add_argument("--publishers", type=int, default=2, help="publisher processes (default 2)")
+    p.add_argument("--lag-s", type=float, default=10.0, help="bounded-cost window of the server's graph (default 10)")
+    p.add_argument("--rate-hz", type=float, default=20.0, help="server estimate rate (default 20)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--json", metavar="OUT.json", help="write the results here")
+    p.add_argument("--keep", metavar="DIR", help="keep the server log and raw timings in DIR")
+    p.set_defaults(func=run)
+
+
+# ---------------------------------------------------------------------------------------------- helpers
+def _rss_mb(pid: int) -> float:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024.0
+    return float("nan")
+
+
+def _cpu_s(pid: int) -> float:
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def latencies_ms(published: dict[str, np.ndarray], estimates: list[tuple[str, int, int]]) -> np.ndarray:
+    """published[robot][k] = wall ns of the put of the robot's k-th observation; estimates =
+    (robot, n_obs, receive wall ns) in arrival order. Observation k is in the first estimate with
+    n_obs > k. Observations never included are left out (they count as lost elsewhere)."""
+    out = []
+    by_robot: dict[str, list[tuple[int, int]]] = {}
+    for robot, n_obs, t in estimates:
+        by_robot.setdefault(robot, []).append((n_obs, t))
+    for robot, pub in published.items():
+        rows = by_robot.get(robot, [])
+        if not rows:
+            continue
+        n = np.maximum.accumulate(np.array([r[0] for r in rows]))
+        t = np.array([r[1] for r in rows], dtype=np.int64)
+        k = np.arange(len(pub))
+        i = np.searchsorted(n, k + 1, side="left")  # first estimate with n_obs >= k + 1
+        ok = i < len(n)
+        out.append((t[i[ok]] - pub[ok]) / 1e6)
+    return np.concatenate(out) if out else np.empty(0)
+
+
+# ---------------------------------------------------------------------------------------------- publisher
+def publisher_main(argv: list[str]) -> int:
+    """Child process: publish this share of the robots, then dump the put times."""
+    from fleetloc.transports.client import RobotClient
+    from fleetloc.transports.streamer import stream
+
+    scene_path, share, t0, endpoint, out = argv
+    i, n = map(int, share.split("/"))
+    observations = pickle.loads(Path(scene_path).read_bytes())
+    robots = sorted({o.robot for o in observations})[i::n]
+    mine = [o for o in observations if o.robot in set(robots)]
+    clients = {r: RobotClient("bench", r, connect=(endpoint,), estimates_of=None, open_retry_s=30.0) for r in robots}
+    times: dict[str, list[int]] = {r: [] for r in robots}
+    stream(mine, clients, t0_wall_ns=int(t0), on_publish=lambda o, t: times[o.robot].append(t))
+    ok = all(c.wait_acked(60.0) for c in clients.values())
+    for c in clients.values():
+        c.close()
+    np.savez(out, **{r: np.array(v, dtype=np.int64) for r, v in times.items()})
+    return 0 if ok else 1
+
+
+# ---------------------------------------------------------------------------------------------- the run
+def run(args: argparse.Namespace) -> int:
+    from fleetloc.datasets.sim_team import simulate_team
+    from fleetloc.transports.zenoh_session import SessionOptions, free_tcp_endpoint, open_session
+
+    work = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="fleetloc-bench-"))
+    work.mkdir(parents=True, exist_ok=True)
+    print(f"bench load: generating {args.robots} robots x {args.duration_s:g} s ...", file=sys.stderr, flush=True)
+    scene = simulate_team(args.robots, args.duration_s, odom_hz=args.odom_hz, meas_hz=args.meas_hz,
+                          max_targets=1, seed=args.seed, arena_m=max(6.0, 2.0 * args.robots ** 0.5))
+    t0 = time.time_ns() + int(8e9)  # the publishers need a few seconds to load and connect
+    shift = t0 - scene.start_ns  # stamps = wall clock at their put
+    observations = [dataclasses.replace(o, stamp_ns=o.stamp_ns + shift, **(
+        {"start_ns": o.start_ns + shift} if getattr(o, "start_ns", None) is not None else {})) for o in scene.observations]
+    (work / "scene.pkl").write_bytes(pickle.dumps(observations))
+    endpoint = free_tcp_endpoint()
+    ref = scene.initial_poses["r0"]
+    server_cmd = [sys.executable, "-m", "fleetloc.tools.serve", "--fleet", "bench", "--listen", endpoint,
+                  "--log-dir", str(work / "log"), "--reference-robot", "r0",
+                  "--reference-pose=" + ",".join(f"{v:.17g}" for v in ref), "--rate-hz", str(args.rate_hz),
+                  "--status-every-s", "0"] + (["--lag-s", str(args.lag_s)] if args.lag_s else [])
+    server = subprocess.Popen(server_cmd, stdout=subprocess.DEVNULL, stderr=open(work / "server.err", "wb"))
+    estimates: list[tuple[str, int, int]] = []
+    lock = threading.Lock()
+
+    def on_estimate(sample) -> None:
+        t = time.time_ns()
+        d = json.loads(sample.payload.to_bytes())
+        with lock:
+            estimates.append((d["robot"], d["n_obs"], t))
+
+    listener = open_session(SessionOptions(mode="client", connect=(endpoint,)), retry_s=30.0)
+    sub = listener.declare_subscriber("fleetloc/bench/*/estimate", on_estimate)
+    pubs = [subprocess.Popen([sys.executable, "-m", "fleetloc.tools.bench_load", "publisher", str(work / "scene.pkl"),
+                              f"{i}/{args.publishers}", str(t0), endpoint, str(work / f"times{i}.npz")])
+            for i in range(args.publishers)]
+    while time.time_ns() < t0:
+        time.sleep(0.05)
+    cpu0 = _cpu_s(server.pid)
+    rss: list[tuple[float, float]] = []
+    try:
+        while any(p.poll() is None for p in pubs):
+            rss.append(((time.time_ns() - t0) * 1e-9, _rss_mb(server.pid)))
+            time.sleep(1.0)
+            if server.poll() is not None:
+                raise SystemExit(f"the server died: see {work / 'server.err'}")
+        wall_s = (time.time_ns() - t0) * 1e-9
+        sent_by = {}
+        for i in range(args.publishers):
+            with np.load(work / f"times{i}.npz") as z:
+                sent_by.update({r: z[r] for r in z.files})
+        sent = int(sum(len(v) for v in sent_by.values()))
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline:  # let the last estimates arrive
+            with lock:
+                last = {r: n for r, n, _ in estimates}
+            if sum(last.values()) >= sent:
+                break
+            time.sleep(0.2)
+        cpu1 = _cpu_s(server.pid)
+        rss.append(((time.time_ns() - t0) * 1e-9, _rss_mb(server.pid)))
+    finally:
+        sub.undeclare()
+        listener.close()
+        server.send_signal(signal.SIGTERM)
+        server.wait(60)
+        for p in pubs:
+            if p.poll() is None:
+                p.kill()
+    with lock:
+        est = list(estimates)
+    received = int(sum({r: n for r, n, _ in est}.values()))
+    lat = latencies_ms(sent_by, est)
+    inproc_s = inprocess_cpu_s(work / "log")
+    warm = [m for t, m in rss if t >= min(10.0, args.duration_s / 3)]
+    result = {"sent": sent, "received": received, "lost": sent - received,
+              "p50_ms": float(np.percentile(lat, 50)) if len(lat) else None,
+              "p99_ms": float(np.percentile(lat, 99)) if len(lat) else None,
+              "throughput_obs_s": sent / wall_s,
+              "rss_start_mb": warm[0] if warm else None, "rss_end_mb": rss[-1][1],
+              "overhead_vs_inprocess": (cpu1 - cpu0) / inproc_s if inproc_s > 0 else None,
+              "server_cpu_s": cpu1 - cpu0, "inprocess_cpu_s": inproc_s, "wall_s": wall_s,
+              "robots": args.robots, "odom_hz": args.odom_hz, "meas_hz": args.meas_hz,
+              "duration_s": args.duration_s, "lag_s": args.lag_s, "publishers": args.publishers,
+              "rss_series_mb": [[round(t, 1), round(m, 1)] for t, m in rss]}
+    print(json.dumps({k: result[k] for k in KEYS + ("server_cpu_s", "inprocess_cpu_s")}, indent=2))
+    if args.json:
+        Path(args.json).write_text(json.dumps(result, indent=2))
+    return 0 if result["lost"] == 0 else 1
+
+
+def inprocess_cpu_s(log_dir: Path) -> float:
+    """CPU seconds of feeding the logged observations to an in-process FusionCore the way the server
+    did (same steps; every robot's estimate with covariance after each step, as the server computes
+    them to publish), excluding reading the log."""
+    from fleetloc.estimator.fusion import FusionCore
+    from fleetloc.transports.wal import read_config, wal_events
+
+    cfg, auto = read_config(log_dir)
+    events = list(wal_events(log_dir))
+    core = FusionCore(cfg, auto_reference=auto and cfg.reference_robot is None)
+    c0 = time.process_time()
+    for e in events:
+        if isinstance(e, int):
+            for r in sorted(core.step(e)):
+                core.estimate(r)
+        else:
+            core.accept(e)
+    return time.process_time() - c0
+
+
+def main() -> int:
+    if len(sys.argv) > 1 and sys.argv[1] == "publisher":
+        return publisher_main(sys.argv[2:])
+    p = argparse.ArgumentParser(prog="fleetloc bench")
+    register(p.add_subparsers(dest="bench", required=True))
+    args = p.parse_args(["load", *sys.argv[1:]])
+    return args.func(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
