@@ -11,9 +11,12 @@ odometry experiments (Fig. 6) where it gives numbers and stated assumptions wher
 - turn: position std 0.1 cm (alpha3); heading error (alpha4) mean 1% of the turn, std 0.3 deg at
   >= 2 deg/s, growing as (2 deg/s) / w below (the paper's large variance of slow turns).
 
-Odometry reports the COMMANDED motion (what the robot believes it did: (s, 0, 0) or (0, 0, phi) in
-its start frame) with a covariance that covers the noise and the uncorrected bias (bias^2 added to
-the along-track variance). The same odometry goes to every method. A stationary robot reports
+Odometry reports the commanded motion ((s, 0, 0) or (0, 0, phi) in its start frame) corrected by the
+identified biases (+0.8 cm per go-forward motion, +1% of a turn), with the covariance of the noise
+terms (`calibrated=True`, default: the paper identified these terms for its model). With
+calibrated=False it reports the bare command and adds bias^2 to the variance (a bias that adds up
+coherently over many motions, which no per-motion covariance describes). The same odometry goes to
+every method. A stationary robot reports
 zero motion with a tiny covariance so every estimator's time coverage advances.
 
 The true motion is a list of `Segment`s (t0, t1, true start and end pose); poses at any time are
@@ -28,7 +31,6 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from fleetloc.factors import Odometry
-from fleetloc.factors.base import diag
 
 Xyt = tuple[float, float, float]
 
@@ -47,17 +49,27 @@ class MotionNoise:
     turn_bias_frac: float = 0.01
     turn_sigma_rad: float = math.radians(0.3)
     slow_turn_rate: float = math.radians(2.0)
+    #: the odometry knows the identified biases (reports commanded + bias, covariance of the noise only);
+    #: False: it reports the commanded motion and covers the bias in its variance
+    calibrated: bool = True
 
-    def forward_cov(self, dist_m: float) -> np.ndarray:
-        along = math.hypot(self.forward_sigma_m + self.forward_sigma_frac * abs(dist_m), self.forward_bias_m)
-        return np.diag([along**2, self.lateral_sigma_m**2, self.heading_sigma_rad**2])
+    def forward_odometry(self, dist_m: float) -> tuple[tuple[float, float, float], np.ndarray]:
+        sigma = self.forward_sigma_m + self.forward_sigma_frac * abs(dist_m)
+        if self.calibrated:
+            return (dist_m + self.forward_bias_m, 0.0, 0.0), np.diag([sigma**2, self.lateral_sigma_m**2,
+                                                                        self.heading_sigma_rad**2])
+        along = math.hypot(sigma, self.forward_bias_m)
+        return (dist_m, 0.0, 0.0), np.diag([along**2, self.lateral_sigma_m**2, self.heading_sigma_rad**2])
 
     def turn_sigma(self, rate: float) -> float:
         return self.turn_sigma_rad * max(1.0, self.slow_turn_rate / max(abs(rate), 1e-6))
 
-    def turn_cov(self, angle: float, rate: float) -> np.ndarray:
+    def turn_odometry(self, angle: float, rate: float) -> tuple[tuple[float, float, float], np.ndarray]:
+        p2 = self.turn_pos_sigma_m**2
+        if self.calibrated:
+            return (0.0, 0.0, angle * (1.0 + self.turn_bias_frac)), np.diag([p2, p2, self.turn_sigma(rate) ** 2])
         th = math.hypot(self.turn_sigma(rate), self.turn_bias_frac * angle)
-        return np.diag([self.turn_pos_sigma_m**2, self.turn_pos_sigma_m**2, th**2])
+        return (0.0, 0.0, angle), np.diag([p2, p2, th**2])
 
 
 @dataclass(frozen=True)
@@ -102,8 +114,11 @@ class RobotPath:
         return out
 
     def odometry(self, seq0: int = 0, boot_id: str = "0") -> list[Odometry]:
+        """One Odometry per segment (covariance floored at STILL_SIGMA, so noise-free runs stay valid)."""
+        floor = np.diag(np.square(STILL_SIGMA))
         return [Odometry(robot=self.name, stamp_ns=s.t1_ns, start_ns=s.t0_ns, seq=seq0 + i, boot_id=boot_id,
-                         delta_xyt=s.odom_delta, delta_cov_3x3=tuple(map(tuple, s.odom_cov)))
+                         delta_xyt=tuple(float(v) for v in s.odom_delta),
+                         delta_cov_3x3=tuple(tuple(float(v) for v in row) for row in np.maximum(s.odom_cov, 0) + floor))
                 for i, s in enumerate(self.segments)]
 
 
@@ -126,7 +141,7 @@ class DiffDrive:
         along = dist_m + n.forward_bias_m + rng.normal(0.0, n.forward_sigma_m + n.forward_sigma_frac * dist_m)
         end = _at(path.pose, along, rng.normal(0.0, n.lateral_sigma_m), rng.normal(0.0, n.heading_sigma_rad))
         dur = int(round(max(dist_m, 1e-3) / self.speed_mps * 1e9))
-        seg = Segment(path.t_ns, path.t_ns + dur, path.pose, end, (dist_m, 0.0, 0.0), n.forward_cov(dist_m))
+        seg = Segment(path.t_ns, path.t_ns + dur, path.pose, end, *n.forward_odometry(dist_m))
         path.add(seg)
         return seg
 
@@ -138,14 +153,14 @@ class DiffDrive:
         s = n.turn_pos_sigma_m
         end = (path.pose[0] + rng.normal(0.0, s), path.pose[1] + rng.normal(0.0, s), path.pose[2] + angle + err)
         dur = int(round(max(abs(angle), 1e-3) / abs(rate) * 1e9))
-        seg = Segment(path.t_ns, path.t_ns + dur, path.pose, end, (0.0, 0.0, angle), n.turn_cov(angle, rate))
+        seg = Segment(path.t_ns, path.t_ns + dur, path.pose, end, *n.turn_odometry(angle, rate))
         path.add(seg)
         return seg
 
     def wait(self, path: RobotPath, duration_ns: int) -> Segment:
         """Stand still (exactly) for duration_ns; odometry reports zero motion."""
         seg = Segment(path.t_ns, path.t_ns + int(duration_ns), path.pose, path.pose, (0.0, 0.0, 0.0),
-                      np.asarray(diag(*STILL_SIGMA)))
+                      np.zeros((3, 3)))
         path.add(seg)
         return seg
 

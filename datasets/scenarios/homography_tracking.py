@@ -7,8 +7,9 @@ tilt; pixel bands would be tens of cm wide at the far edge). When the LED comes 
 the rectangle's floor outline, that camera estimates C's heading by a batch least-squares line fit
 over its last `window` detections and, when C heads outward, commands a turn of `turn_deg` toward the edge's
 inward normal (the sign of heading x normal), by the angle that makes C parallel to the edge plus
-`turn_deg`; heading along the edge or inward it lets C go on. C combines the commands (their sum, capped),
-turns in place and goes forward again; no new command until `window` new detections. C only uses the
+`turn_deg`; heading along the edge or inward it lets C go on. C takes the larger of the two cameras' commands,
+turns in place and goes forward again; no new command until `window` new detections. If a camera
+loses C, a camera that still sees it turns it toward the middle of its own footprint. C only uses the
 go-forward and turn motions of the robot model (homography_motion.DiffDrive), at 20 cm/s and
 45 deg/s.
 
@@ -42,7 +43,7 @@ class TrackingConfig:
     false_blob_rate: float = 0.03
     sync_error_s: float = 0.0
     warn_m: float = 0.12
-    turn_deg: float = 20.0
+    turn_deg: float = 10.0
     window: int = 24
     turn_rate_deg_s: float = 45.0
 
@@ -133,6 +134,19 @@ def _command(view: CameraView, history: list[np.ndarray], plane_z: float, cfg: T
     return math.copysign(amount, side if side != 0 else 1.0)
 
 
+def _toward_centre(view: CameraView, history: list[np.ndarray], plane_z: float, cfg: TrackingConfig) -> float:
+    """Turn [rad] that points C (heading estimated from the history) at this camera's footprint centre."""
+    pts = view.floor(np.asarray(history[-cfg.window:]), plane_z)
+    pts = pts[np.all(np.isfinite(pts), axis=1)]
+    if len(pts) < 3:
+        return math.pi
+    h = np.linalg.svd(pts - pts.mean(axis=0))[2][0]
+    if h @ (pts[-1] - pts[0]) < 0:
+        h = -h
+    to_c = view.floor_polygon.mean(axis=0) - pts[-1]
+    return math.atan2(h[0] * to_c[1] - h[1] * to_c[0], float(h @ to_c))
+
+
 def drive_boundary(c: RobotPath, views: list[CameraView], plane_z: float, drive: DiffDrive, cfg: TrackingConfig,
                    rng: np.random.Generator) -> dict:
     """Drive C for cfg.duration_s under the boundary controller (appends segments to c); stats."""
@@ -149,18 +163,20 @@ def drive_boundary(c: RobotPath, views: list[CameraView], plane_z: float, drive:
             k += 1
             s = drive.speed_mps * k * dt_ns * 1e-9
             p = np.array([start[0] + s * math.cos(direction), start[1] + s * math.sin(direction), plane_z])
-            cmds = []
+            cmds, lost = [], False
             for view, h in zip(views, hist):
                 uv = view.pixel(p)
                 if uv is None:
                     stats["lost_frames"] += 1
+                    lost = True
                     continue
                 h.append(uv + rng.normal(0.0, cfg.pixel_sigma_px, 2))
                 cmds.append(_command(view, h, plane_z, cfg))
-            if len(cmds) < len(views) and k > cfg.window:  # lost by a camera: turn back
-                turn = math.pi
+            if lost and k > cfg.window:  # a camera lost C: a camera that sees it turns it to its centre
+                seeing = [(v, h) for v, h in zip(views, hist) if len(h) >= cfg.window and v.pixel(p) is not None]
+                turn = _toward_centre(*seeing[0], plane_z, cfg) if seeing else math.pi
                 break
-            turn = sum(cmds)
+            turn = max(cmds, key=abs, default=0.0)
             if turn != 0.0:
                 break
         dist = drive.speed_mps * k * dt_ns * 1e-9
@@ -168,7 +184,7 @@ def drive_boundary(c: RobotPath, views: list[CameraView], plane_z: float, drive:
         along = dist + n.forward_bias_m + rng.normal(0.0, n.forward_sigma_m + n.forward_sigma_frac * dist)
         end = (start[0] + along * math.cos(direction), start[1] + along * math.sin(direction), direction)
         dur = int(round(max(along, 1e-4) / drive.speed_mps * 1e9))
-        c.add(Segment(t0, t0 + dur, start, end, (dist, 0.0, 0.0), n.forward_cov(dist)))
+        c.add(Segment(t0, t0 + dur, start, end, *n.forward_odometry(dist)))
         if c.t_ns >= t_end:
             break
         turn = max(-math.pi, min(math.pi, turn))

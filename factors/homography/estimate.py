@@ -74,7 +74,7 @@ class HomographyConfig:
     max_tilt_deg: float = 10.0
     refine: bool = True
     n_bootstrap: int = 64
-    cov_floor_sigma: Xyt = (0.002, 0.002, 0.002)
+    cov_floor_sigma: Xyt = (0.0001, 0.0001, 0.0001)
     ransac_iters: int = 2000
     confidence: float = 0.999
 
@@ -141,13 +141,15 @@ _CONDITION_Q = _rotation((0.3, 0.5, 0.8), 0.7)
 class PlaneGeometry:
     """What turns a normalised homography into A_T_B for one camera pair and plane."""
 
-    def __init__(self, cam_a: MountedCamera, cam_b: MountedCamera, marker_height_m: float, cfg: HomographyConfig):
+    def __init__(self, cam_a: MountedCamera, cam_b: MountedCamera, marker_height_m: float, cfg: HomographyConfig,
+                 slack: float = 1.0):
         self.n_a, self.d_a = cam_a.plane(marker_height_m)
         if self.d_a < 0.02:
             raise HomographyError(f"the marker plane passes {self.d_a:.3f} m from camera a's centre: "
                                   "no metric scale (marker height must differ from the camera height)")
         self.body_T_a, self.b_T_body = cam_a.body_T_cam, np.linalg.inv(cam_b.body_T_cam)
-        self.cos_max = math.cos(math.radians(cfg.max_normal_deg))
+        self.max_normal_deg = min(89.0, slack * cfg.max_normal_deg)
+        self.cos_max = math.cos(math.radians(self.max_normal_deg))
         self.cfg = cfg
 
     def candidates(self, hn: np.ndarray) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
@@ -176,17 +178,20 @@ class PlaneGeometry:
         if cos[i] < self.cos_max:
             ang = math.degrees(math.acos(max(-1.0, min(1.0, cos[i]))))
             raise HomographyError(f"no decomposition has the known plane normal (nearest {ang:.1f} deg "
-                                  f"> {self.cfg.max_normal_deg} deg)")
+                                  f"> {self.max_normal_deg:g} deg)")
         return i
 
     def solve(self, hn: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """(A_T_B 4x4, R, T, n) from a normalised homography, or HomographyError."""
         cands = self.candidates(hn)
         r, t_over_d, n = cands[self.choose(cands)]
+        return self.compose(r, t_over_d), r, t_over_d * self.d_a, n
+
+    def compose(self, r: np.ndarray, t_over_d: np.ndarray) -> np.ndarray:
+        """A_T_B (4x4) of the camera motion X_b = R X_a + d_a (T/d)."""
         b_T_a = np.eye(4)
         b_T_a[:3, :3], b_T_a[:3, 3] = r, t_over_d * self.d_a
-        a_T_b = self.body_T_a @ np.linalg.inv(b_T_a) @ self.b_T_body
-        return a_T_b, r, t_over_d * self.d_a, n
+        return self.body_T_a @ np.linalg.inv(b_T_a) @ self.b_T_body
 
     @staticmethod
     def floor_motion(T: np.ndarray) -> tuple[float, float]:
@@ -213,7 +218,9 @@ def estimate_relative_pose(uv_a: np.ndarray, uv_b: np.ndarray, cam_a: MountedCam
     if not finite.all():
         raise HomographyError(f"{np.count_nonzero(~finite)} correspondences are not finite")
     _check_input(uv_a, uv_b, cfg, "correspondences")
-    geo = PlaneGeometry(cam_a, cam_b, marker_height_m, cfg)
+    # the refinement only needs the decomposition as a starting point (then its own fit is checked)
+    slack = 4.0 if cfg.refine else 1.0
+    geo = PlaneGeometry(cam_a, cam_b, marker_height_m, cfg, slack)
     na, nb = _normalise(cam_a, uv_a), _normalise(cam_b, uv_b)
     f = 0.5 * (cam_b.fx + cam_b.fy)
     cv2.setRNGSeed(int(rng.integers(2**31)) if rng is not None else 0)
@@ -232,26 +239,38 @@ def estimate_relative_pose(uv_a: np.ndarray, uv_b: np.ndarray, cam_a: MountedCam
     _check_input(uv_a[inl], uv_b[inl], cfg, "inliers")
     a_T_b, r, t, n = geo.solve(hn)
     off, tilt = geo.floor_motion(a_T_b)
-    # the refinement only needs the decomposition as a starting point (then its fit is checked)
-    slack = 3.0 if cfg.refine else 1.0
-    if off > slack * cfg.max_off_plane_m or tilt > slack * cfg.max_tilt_deg:
-        raise HomographyError(f"the decomposition is not a floor motion (height offset {off:.3f} m, "
-                              f"tilt {tilt:.1f} deg; limits {cfg.max_off_plane_m} m, {cfg.max_tilt_deg} deg)")
     xyt = planar_xyt(a_T_b)
     cov = None
     if cfg.refine:
-        for _ in range(3):  # refine, re-classify with the planar homography, until the set is stable
-            xyt, cov = refine_planar(na[inl], nb[inl], geo, xyt, scale)
+        # start from the normal-chosen solution and from the other one facing the plane (both factor H
+        # exactly; a noisy H can swap which is nearer the known normal); keep the better floor fit
+        starts = [xyt] + [planar_xyt(geo.compose(rr, tt)) for rr, tt, nn in geo.candidates(hn)
+                          if nn @ geo.n_a > 0 and not np.allclose(rr, r)]
+        fits, why = [], ""
+        for s0 in starts:
+            try:
+                fits.append(refine_planar(na[inl], nb[inl], geo, s0, scale))
+            except HomographyError as err:
+                why = err.reason
+        if not fits:
+            raise HomographyError(why)
+        xyt, cov, _ = min(fits, key=lambda fit: fit[2])
+        for _ in range(3):  # re-classify with the planar homography and refit until the set is stable
             again = _sampson_norm(planar_homography(geo, xyt), na, nb, scale) < cfg.inlier_px
             if np.array_equal(again, inl) or np.count_nonzero(again) < cfg.min_inliers:
                 break
             inl = again
+            xyt, cov, _ = refine_planar(na[inl], nb[inl], geo, xyt, scale)
         rms = float(np.sqrt(np.mean(_sampson_norm(planar_homography(geo, xyt), na[inl], nb[inl], scale) ** 2)))
         if rms > cfg.max_rms_px:
             raise HomographyError(f"the inliers do not fit a floor motion (Sampson RMS {rms:.2f} px > "
                                   f"{cfg.max_rms_px} px)")
-    elif cfg.n_bootstrap > 0:
-        cov = _bootstrap(na[inl], nb[inl], geo, xyt, cfg, rng)
+    else:
+        if off > cfg.max_off_plane_m or tilt > cfg.max_tilt_deg:
+            raise HomographyError(f"the decomposition is not a floor motion (height offset {off:.3f} m, "
+                                  f"tilt {tilt:.1f} deg; limits {cfg.max_off_plane_m} m, {cfg.max_tilt_deg} deg)")
+        if cfg.n_bootstrap > 0:
+            cov = _bootstrap(na[inl], nb[inl], geo, xyt, cfg, rng)
     if cov is not None:
         cov = cov + np.diag(np.square(cfg.cov_floor_sigma))
     kp, kn = cam_a.K, cam_b.K
@@ -322,11 +341,12 @@ def _sampson_norm(h: np.ndarray, na: np.ndarray, nb: np.ndarray, scale: np.ndarr
 
 
 def refine_planar(na: np.ndarray, nb: np.ndarray, geo: PlaneGeometry, xyt: Xyt,
-                  scale: np.ndarray) -> tuple[Xyt, np.ndarray]:
+                  scale: np.ndarray) -> tuple[Xyt, np.ndarray, float]:
     """Maximum-likelihood floor motion: minimise the Sampson (first-order geometric) error [px] of
     the inliers over (x, y, yaw) only, H(x, y, yaw) = R + T n_a^T / d_a with both cameras' known
     height and tilt (scipy least_squares, started at the decomposition). Covariance s^2 (J^T J)^-1
-    with s^2 the residual variance [px^2], mapped to the Pose2 tangent at the optimum."""
+    with s^2 the residual variance [px^2], mapped to the Pose2 tangent at the optimum. Returns
+    (xyt, covariance, sum of squared residuals [px^2])."""
     from scipy.optimize import least_squares
 
     def residual(p: np.ndarray) -> np.ndarray:
@@ -345,4 +365,4 @@ def refine_planar(na: np.ndarray, nb: np.ndarray, geo: PlaneGeometry, xyt: Xyt,
     c, s = math.cos(th), math.sin(th)
     j = np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])
     cov = j @ cov_p @ j.T
-    return (x, y, math.atan2(math.sin(th), math.cos(th))), 0.5 * (cov + cov.T)
+    return (x, y, math.atan2(math.sin(th), math.cos(th))), 0.5 * (cov + cov.T), float(sol.fun @ sol.fun)

@@ -1,0 +1,139 @@
+"""The three hallway methods of the Table IV comparison, run on one simulated hallway run.
+
+- "homography": the paper's proposed method, single steps chained by composition
+  (factors.homography.chain) from A's given start; refused steps bridged by the mover's odometry;
+- "leapfrog": the leap-frog bearing-only EKF (estimator.baselines.leapfrog_ekf) on the same run's
+  odometry and bearings, stationary observers only, given all three true start poses (an EKF needs
+  them; as the cooperative-EKF baseline convention);
+- "fused": the shared iSAM2 graph (estimator.shared_graph) fed the same odometry, every bearing and
+  the homography RelativePoses; given A's start (the reference) and C's (bearings alone cannot link
+  C's island); B is linked by the first homography. `bearing_sigma_scale` as for the leap-frog EKF
+  (the rig's systematic error repeats between robots that stand still; chosen on tuning runs).
+Each returns the final poses of A and B at the run's end stamp; errors are against truth there.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from fleetloc.datasets.scenarios.homography_hallway import HallwayRun
+from fleetloc.estimator.baselines.leapfrog_ekf import LeapfrogEKF
+from fleetloc.estimator.shared_graph import GraphConfig, SharedGraph, pose_after_node
+from fleetloc.estimator.track import Track
+from fleetloc.factors import Bearing, Odometry, RelativePose
+from fleetloc.factors.homography.chain import chain_steps
+
+Xyt = tuple[float, float, float]
+ROBOTS = ("A", "B")
+
+
+@dataclass(frozen=True)
+class MethodOutcome:
+    """final: robot -> estimated (x, y, theta) at the run's end;  err_m: robot -> position error [m]."""
+
+    final: dict[str, Xyt]
+    err_m: dict[str, float]
+    info: dict
+
+
+def _errors(run: HallwayRun, final: dict[str, Xyt]) -> dict[str, float]:
+    out = {}
+    for r, est in final.items():
+        tx, ty, _ = run.truth(r, [run.end_ns])[0]
+        out[r] = math.hypot(est[0] - tx, est[1] - ty)
+    return out
+
+
+def _odometry_tracks(run: HallwayRun) -> dict[str, Track]:
+    tracks = {r: Track(r) for r in run.paths}
+    for o in run.observations:
+        if isinstance(o, Odometry):
+            tracks[o.robot].add(o)
+    return tracks
+
+
+def _movers(run: HallwayRun) -> list[str | None]:
+    """Who of A/B moved between consecutive measure steps (None before the first)."""
+    moves = [(t0, m) for t0, _, m in run.schedule if m in ROBOTS]
+    out: list[str | None] = [None]
+    for prev, cur in zip(run.steps, run.steps[1:]):
+        inside = [m for t0, m in moves if prev.stamp_ns <= t0 < cur.stamp_ns]
+        if len(inside) != 1:
+            raise ValueError(f"between steps at {prev.stamp_ns} and {cur.stamp_ns} {len(inside)} of A/B moved")
+        out.append(inside[0])
+    return out
+
+
+def homography_chaining(run: HallwayRun) -> MethodOutcome:
+    tracks = _odometry_tracks(run)
+
+    def bridge(robot: str, t0: int, t1: int) -> Xyt:
+        return tracks[robot].integrate(t0, t1)[0]
+
+    z = [s.relative_pose.pose_xyt if s.relative_pose is not None else None for s in run.steps]
+    res = chain_steps([s.stamp_ns for s in run.steps], z, _movers(run), run.start_poses["A"], bridge)
+    final = {}
+    for r, poses in (("A", res.a), ("B", res.b)):  # the robots stand still after the last step
+        final[r] = tuple(float(v) for v in poses[-1])
+    return MethodOutcome(final, _errors(run, final), {"bridged_steps": res.bridged})
+
+
+def leapfrog(run: HallwayRun, bearing_sigma_scale: float = 1.0) -> MethodOutcome:
+    ekf = LeapfrogEKF(dict(run.start_poses), run.schedule, bearing_sigma_scale=bearing_sigma_scale, max_wait_s=120.0)
+    for o in run.observations:
+        if not isinstance(o, RelativePose):
+            ekf.process(o)
+    ekf.finish()
+    final = {r: ekf.estimate(r, run.end_ns).xyt for r in ROBOTS}
+    return MethodOutcome(final, _errors(run, final), dict(ekf.stats))
+
+
+def fused_graph(run: HallwayRun, use_bearings: bool = True, bearing_sigma_scale: float = 1.0, flush_every: int = 400,
+                robust: str = "cauchy", robust_k: float = 1.5) -> MethodOutcome:
+    # the start poses are given exactly, as to the chain (a 1 mrad prior on A's heading alone is 4 mm
+    # at 4 m); relinearize every update at mm / mrad changes: the default 0.05 threshold (tuned for MRCLAM's
+    # decimetre errors) leaves iSAM2 centimetres from the optimum here (measured: 5.9 cm vs the batch
+    # optimum's 3.9 cm on one 3 m run)
+    cfg = GraphConfig(reference_robot="A", reference_pose=run.start_poses["A"],
+                      known_starts=(("C", run.start_poses["C"]),), keyframe_s=10.0, window_s=600.0, max_wait_s=120.0,
+                      reference_sigma=(1e-5, 1e-5, 1e-5), robust=robust, robust_k=robust_k,
+                      relinearize_threshold=1e-3, relinearize_skip=1)
+    graph = SharedGraph(cfg)
+    n = 0
+    for o in run.observations:
+        if isinstance(o, Bearing):
+            if not use_bearings:
+                continue
+            if bearing_sigma_scale != 1.0:
+                o = dataclasses.replace(o, sigma_rad=o.sigma_rad * bearing_sigma_scale)
+        graph.process(o)
+        n += 1
+        if isinstance(o, RelativePose) or n % flush_every == 0:
+            graph.flush()
+    graph.flush()
+    for _ in range(3):  # let iSAM2 finish relinearizing at the end (the batch solve would)
+        graph.isam.update()
+    final = {}
+    for r in ROBOTS:
+        track = graph.tracks.get(r)
+        i = track.latest_node_before(run.end_ns) if track is not None and r in graph.linked else None
+        if i is None:
+            final[r] = (math.nan,) * 3
+            continue
+        node = graph.isam.calculateEstimatePose2(track.node_keys[i])  # fresh, after the extra updates
+        pose, _ = pose_after_node(track, i, run.end_ns, node, None)
+        final[r] = (pose.x(), pose.y(), pose.theta())
+    return MethodOutcome(final, _errors(run, final), {k: int(v) for k, v in graph.stats.items()})
+
+
+def error_rate_pct(run: HallwayRun, outcome: MethodOutcome) -> dict[str, float]:
+    """Per robot: final position error / its true path length, in percent."""
+    return {r: 100.0 * outcome.err_m[r] / max(1e-9, run.path_length_m(r)) for r in outcome.err_m}
+
+
+def mean_rate(run: HallwayRun, outcome: MethodOutcome) -> float:
+    return float(np.mean(list(error_rate_pct(run, outcome).values())))

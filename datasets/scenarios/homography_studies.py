@@ -1,0 +1,191 @@
+"""The seed-002 studies behind `fleetloc report homography` (each returns plain dicts, cm and %).
+
+Noise, the same for every method: 1 px Gaussian pixel noise on every marker / LED detection, 3% false
+blobs per camera frame, the go-forward/turn robot model of homography_motion, clock sync error 0
+unless swept.
+
+- single_step: the 20 cases of Fig. 9 (baseline 60/80/100/120 cm x angle 0-40 deg). Per case
+  `n_tracks` boundary-controller tracks of C (25 s at 40 fps, from random starts inside the common
+  FOV); each of `runs` runs takes one of them, draws fresh pixel noise, false blobs and camera-b phase,
+  matches by timestamp, keeps 250 correspondences (the paper's "about 250 marker positions") and
+  estimates. Error: |t_est - t_true| of B in A's frame [cm] (refused runs are counted, not averaged),
+  for our estimator and for the decomposition alone (the paper's estimator).
+- trajectory_study: Figs. 2-3 at one configuration: 50 point pairs on the common-FOV boundary,
+  on a uniform grid, or random inside it; error |d_est - d_true| [cm] as the paper defines it.
+- sync_sweep: the single-step runs at 70 cm / 30 deg with camera b's clock off by 0 ... 0.2 s.
+- hallway: `simulate_hallway` runs, the three methods of homography_methods; the leap-frog EKF's and
+  the fused graph's bearing sigma scale are chosen on separate tuning runs (other seeds).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Iterable
+
+import numpy as np
+
+from fleetloc.datasets.scenarios import homography_methods as methods
+from fleetloc.datasets.scenarios.homography_geometry import PairSetup, sample_points
+from fleetloc.datasets.scenarios.homography_hallway import HallwayConfig, HallwayRun, simulate_hallway
+from fleetloc.datasets.scenarios.homography_motion import DiffDrive, RobotPath
+from fleetloc.datasets.scenarios.homography_tracking import CameraView, TrackingConfig, drive_boundary, marker_tracks
+from fleetloc.factors.homography.estimate import HomographyConfig, HomographyError, estimate_relative_pose
+from fleetloc.factors.homography.tracks import match_by_time
+
+BASELINES_CM = (60, 80, 100, 120)
+ANGLES_DEG = (0, 10, 20, 30, 40)
+SYNC_S = (0.0, 0.01, 0.02, 0.05, 0.1, 0.15, 0.2)
+SCALES = (1.0, 3.0, 10.0, 30.0, 100.0)
+Progress = Callable[[Iterable, str, int], Iterable] | None
+
+
+def _iter(progress: Progress, it, label: str, total: int):
+    return progress(it, label, total) if progress else it
+
+
+def _summary(errs: list[float], refused: int) -> dict:
+    e = np.asarray(errs, dtype=float) * 100.0
+    return {"mean_err_cm": float(e.mean()) if len(e) else None, "std_err_cm": float(e.std()) if len(e) else None,
+            "median_err_cm": float(np.median(e)) if len(e) else None, "runs": len(e), "refused": refused}
+
+
+def controller_tracks(setup: PairSetup, n: int, rng: np.random.Generator, duration_s: float = 25.0) -> list[RobotPath]:
+    """n boundary-controller paths of C in the pair's common FOV (random starts inside it)."""
+    poly = setup.common_fov()
+    views = [CameraView.of(setup, setup.pose_a), CameraView.of(setup, setup.pose_b)]
+    out = []
+    for _ in range(n):
+        start = sample_points(poly, "random", 1, rng, inset_m=0.1)[0]
+        c = RobotPath("C", (float(start[0]), float(start[1]), float(rng.uniform(-math.pi, math.pi))), 0)
+        drive_boundary(c, views, setup.marker_height_m, DiffDrive(), TrackingConfig(duration_s=duration_s), rng)
+        out.append(c)
+    return out
+
+
+def _track_runs(setup: PairSetup, paths: list[RobotPath], runs: int, rng: np.random.Generator,
+                tcfg: TrackingConfig, configs: dict[str, HomographyConfig], n_points: int = 250) -> dict:
+    """Errors [m] of B's position in A's frame per estimator config over `runs` noisy track draws."""
+    views = [CameraView.of(setup, setup.pose_a), CameraView.of(setup, setup.pose_b)]
+    errs = {k: [] for k in configs}
+    refused = dict.fromkeys(configs, 0)
+    z, cam = setup.marker_height_m, setup.camera
+    for r in range(runs):
+        c = paths[r % len(paths)]
+        ta, tb = marker_tracks(c, views, z, 0, c.t_ns, tcfg, rng)
+        corr = match_by_time(ta, tb).subsample(n_points)
+        for name, hcfg in configs.items():
+            try:
+                res = estimate_relative_pose(corr.uv_a, corr.uv_b, cam, cam, z, hcfg, rng)
+            except HomographyError:
+                refused[name] += 1
+                continue
+            errs[name].append(math.hypot(res.a_T_b_xyt[0] - setup.pose_b[0], res.a_T_b_xyt[1] - setup.pose_b[1]))
+    return {k: _summary(errs[k], refused[k]) for k in configs}
+
+
+OURS = HomographyConfig(n_bootstrap=0)
+PAPER = HomographyConfig(refine=False, n_bootstrap=0)
+
+
+def single_step(runs: int, seed: int, n_tracks: int = 4, progress: Progress = None) -> dict:
+    """Fig. 9: {"<d_cm>_<angle>": {"mean_err_cm", ..., "decomposition_mean_err_cm", "overlap_m2"}}."""
+    from fleetloc.datasets.scenarios.homography_geometry import polygon_area
+
+    rng = np.random.default_rng(seed)
+    cases = [(d, a) for d in BASELINES_CM for a in ANGLES_DEG]
+    out = {}
+    for d, a in _iter(progress, cases, "single step", len(cases)):
+        setup = PairSetup(d / 100.0, float(a))
+        paths = controller_tracks(setup, n_tracks, rng)
+        res = _track_runs(setup, paths, runs, rng, TrackingConfig(), {"ours": OURS, "paper": PAPER})
+        entry = dict(res["ours"])
+        entry["decomposition_mean_err_cm"] = res["paper"]["mean_err_cm"]
+        entry["decomposition_refused"] = res["paper"]["refused"]
+        entry["overlap_m2"] = polygon_area(setup.common_fov())
+        out[f"{d}_{a}"] = entry
+    return out
+
+
+def sync_sweep(runs: int, seed: int, d_cm: int = 70, angle_deg: int = 30, n_tracks: int = 4,
+               progress: Progress = None) -> dict:
+    """{"<sync_s>": {"mean_err_cm", ...}} at one configuration (C at 20 cm/s)."""
+    rng = np.random.default_rng(seed + 1)
+    setup = PairSetup(d_cm / 100.0, float(angle_deg))
+    paths = controller_tracks(setup, n_tracks, rng)
+    out = {}
+    for sync in _iter(progress, SYNC_S, "sync sweep", len(SYNC_S)):
+        res = _track_runs(setup, paths, runs, rng, TrackingConfig(sync_error_s=sync), {"ours": OURS})
+        out[f"{sync:g}"] = res["ours"]
+    return out
+
+
+def trajectory_study(runs: int, seed: int, d_cm: int = 80, angle_deg: int = 20, n_points: int = 50,
+                     progress: Progress = None) -> dict:
+    """Figs. 2-3: {"boundary"|"uniform"|"random": {"mean_err_cm", "std_err_cm", ...}}, |d_est - d_true|."""
+    rng = np.random.default_rng(seed + 2)
+    setup = PairSetup(d_cm / 100.0, float(angle_deg))
+    poly, cam, z = setup.common_fov(), setup.camera, setup.marker_height_m
+    d_true = math.hypot(*setup.pose_b[:2])
+    out = {}
+    for kind in _iter(progress, ("boundary", "uniform", "random"), "trajectories", 3):
+        errs, refused = [], 0
+        for _ in range(runs):
+            ua, ub = setup.project(setup.on_plane(sample_points(poly, kind, n_points, rng)), rng, 1.0)
+            try:
+                res = estimate_relative_pose(ua, ub, cam, cam, z, OURS, rng)
+            except HomographyError:
+                refused += 1
+                continue
+            errs.append(abs(math.hypot(*res.a_T_b_xyt[:2]) - d_true))
+        out[kind] = _summary(errs, refused)
+    out["config"] = {"d_cm": d_cm, "angle_deg": angle_deg, "n_points": n_points, "pixel_sigma_px": 1.0}
+    return out
+
+
+def _mean_err(run: HallwayRun, outcome: methods.MethodOutcome) -> float:
+    return float(np.mean(list(outcome.err_m.values())))
+
+
+def tune_scales(seed: int, n_runs: int = 2, length_m: float = 4.0, progress: Progress = None) -> dict:
+    """Bearing sigma scale of the leap-frog EKF and of the fused graph, by mean final error on tuning runs
+    (seeds disjoint from the evaluated ones)."""
+    runs = [simulate_hallway(HallwayConfig(length_m=length_m), np.random.default_rng(10_000 + seed * 100 + i))
+            for i in _iter(progress, range(n_runs), "tuning runs", n_runs)]
+    table = {"leapfrog": {}, "fused": {}}
+    for s in SCALES:
+        table["leapfrog"][f"{s:g}"] = float(np.mean([_mean_err(r, methods.leapfrog(r, s)) for r in runs]))
+        table["fused"][f"{s:g}"] = float(np.mean([_mean_err(r, methods.fused_graph(r, bearing_sigma_scale=s))
+                                                  for r in runs]))
+    best = {k: float(min(v, key=v.get)) for k, v in table.items()}
+    return {"chosen": best, "mean_final_err_m": table, "runs": n_runs, "length_m": length_m}
+
+
+def hallway(n_runs: int, seed: int, lengths_m: tuple[float, ...] = (7.2, 7.6, 8.0, 8.4, 8.8),
+            scales: dict | None = None, progress: Progress = None) -> tuple[dict, list[HallwayRun]]:
+    """Table II / IV: per run and per method the final errors of A and B, error rates, plus a summary."""
+    scales = scales or {"leapfrog": 1.0, "fused": 1.0}
+    rows, runs = [], []
+    for i in _iter(progress, range(n_runs), "hallway runs", n_runs):
+        length = lengths_m[i % len(lengths_m)]
+        run = simulate_hallway(HallwayConfig(length_m=length), np.random.default_rng(seed * 1000 + i))
+        runs.append(run)
+        outs = {"homography": methods.homography_chaining(run),
+                "leapfrog": methods.leapfrog(run, scales["leapfrog"]),
+                "fused": methods.fused_graph(run, bearing_sigma_scale=scales["fused"])}
+        row = {"run": i, "target_length_m": length, "path_length_m": {r: run.path_length_m(r) for r in ("A", "B")},
+               "steps": len(run.steps), "refused_estimates": int(run.stats.get("homography_refused", 0)),
+               "failed_steps": int(run.stats.get("homography_failed", 0)), "duration_s": (run.end_ns - 1e9) / 1e9}
+        for name, o in outs.items():
+            row[name] = {"err_cm": {r: 100 * e for r, e in o.err_m.items()},
+                         "error_rate_pct": methods.error_rate_pct(run, o)}
+        rows.append(row)
+    summary = {}
+    for name in ("homography", "leapfrog", "fused"):
+        rates = [np.mean(list(r[name]["error_rate_pct"].values())) for r in rows]
+        errs = [np.mean(list(r[name]["err_cm"].values())) for r in rows]
+        summary[f"{name}_error_rate_pct"] = float(np.mean(rates))
+        summary[f"{name}_error_rate_pct_max"] = float(np.max(rates))
+        summary[f"{name}_mean_err_cm"] = float(np.mean(errs))
+    summary["bearing_sigma_scale"] = scales
+    summary["runs"] = rows
+    return summary, runs

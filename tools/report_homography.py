@@ -1,0 +1,218 @@
+"""`fleetloc report homography`: the seed-002 numbers (coordinated localization by planar homography vs
+the leap-frog bearing-only EKF) on simulated data with ground truth. Wiring only: the studies are in
+fleetloc.datasets.scenarios.homography_studies.
+
+    fleetloc report homography --report DIR [--seed N] [--runs N] [--hallway-runs N] [--no-progress]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from fleetloc.transports.report import jsonable
+
+PAPER = {
+    "single_step": "mean error <= 1 cm at 60-80 cm baselines except (80, 0) and (80, 10); higher at 100-120 cm "
+                   "and small angles (Fig. 9)",
+    "trajectory_study": "boundary < uniform, random (Fig. 3)",
+    "hallway_proposed_error_rate_pct": [0.20, 0.37], "hallway_leapfrog_error_rate_pct": 5.6,
+    "sync": "error < 1 cm up to 0.05 s sync error, growing beyond",
+}
+NOISE = ("1 px Gaussian pixel noise on every marker/LED detection (both methods' cameras), 3% false blobs "
+         "per frame, clocks synchronised unless swept; robot model: go-forward bias +0.8 cm per motion "
+         "(calibrated in the odometry), along-track sigma 0.3 cm + 1%, lateral 0.2 cm, heading 0.3 deg per "
+         "forward motion; turns: 1% bias (calibrated), 0.3 deg sigma (growing below 2 deg/s), 0.1 cm position")
+
+
+def _progress(enabled: bool):
+    if not enabled:
+        return None
+    from tqdm import tqdm
+
+    def wrap(iterable, label: str, total: int):
+        return tqdm(iterable, desc=f"{label:>13}", total=total, leave=False, file=sys.stderr)
+
+    return wrap
+
+
+def run(args: argparse.Namespace) -> int:
+    from fleetloc.datasets.scenarios import homography_studies as studies
+
+    out = Path(args.report)
+    out.mkdir(parents=True, exist_ok=True)
+    prog = _progress(not args.no_progress)
+    t0 = time.time()
+    walls = {}
+    report: dict = {"seed": args.seed, "noise": NOISE, "paper": PAPER}
+    t = time.time()
+    report["trajectory_study"] = studies.trajectory_study(args.trajectory_runs, args.seed, progress=prog)
+    walls["trajectory_study"] = time.time() - t
+    t = time.time()
+    report["single_step"] = studies.single_step(args.runs, args.seed, progress=prog)
+    walls["single_step"] = time.time() - t
+    t = time.time()
+    report["sync_sweep"] = studies.sync_sweep(args.runs, args.seed, progress=prog)
+    walls["sync_sweep"] = time.time() - t
+    t = time.time()
+    tuning = studies.tune_scales(args.seed, progress=prog)
+    hall, runs = studies.hallway(args.hallway_runs, args.seed, scales=tuning["chosen"], progress=prog)
+    hall["tuning"] = tuning
+    report["hallway"] = hall
+    walls["hallway"] = time.time() - t
+    report["settings"] = {"single_step_runs_per_case": args.runs, "trajectory_runs": args.trajectory_runs,
+                          "sync_runs": args.runs, "hallway_runs": args.hallway_runs}
+    report["wall_s"] = {**walls, "total": time.time() - t0}
+    (out / "report.json").write_text(json.dumps(jsonable(report), indent=2))
+    _plots(out, report, runs)
+    md = render(report)
+    (out / "report.md").write_text(md)
+    print(md)
+    print(f"report written to {out}/report.md", file=sys.stderr)
+    return 0
+
+
+def _f(v, d=2) -> str:
+    return "—" if v is None else f"{v:.{d}f}"
+
+
+def render(r: dict) -> str:
+    ss, tr, sy, h = r["single_step"], r["trajectory_study"], r["sync_sweep"], r["hallway"]
+    lines = ["# fleetloc report: homography (seed 002)", "", f"Seed {r['seed']}. Noise: {r['noise']}.", "",
+             "## Single step (Fig. 9): mean position error of B in A's frame [cm]", "",
+             "Ours = RANSAC + decomposition (normal choice, metric scale) + planar Sampson refinement; "
+             "decomposition = the paper's estimator alone. (refused runs in brackets)", ""]
+    angles = sorted({int(k.split("_")[1]) for k in ss})
+    lines += ["| baseline \\ angle | " + " | ".join(f"{a} deg" for a in angles) + " |",
+              "|---" * (len(angles) + 1) + "|"]
+    for d in sorted({int(k.split("_")[0]) for k in ss}):
+        cells = []
+        for a in angles:
+            e = ss[f"{d}_{a}"]
+            cells.append(f"{_f(e['mean_err_cm'])} / {_f(e['decomposition_mean_err_cm'])} ({e['refused']})")
+        lines.append(f"| {d} cm (ours / decomposition) | " + " | ".join(cells) + " |")
+    lines += ["", f"## Trajectory study (Figs. 2-3): |d_est - d_true| [cm], {tr['config']}", "",
+              "| points | mean | std | refused |", "|---|---|---|---|"]
+    for k in ("boundary", "uniform", "random"):
+        lines.append(f"| {k} | {_f(tr[k]['mean_err_cm'], 3)} | {_f(tr[k]['std_err_cm'], 3)} | {tr[k]['refused']} |")
+    lines += ["", "## Time-sync sweep (70 cm, 30 deg, C at 20 cm/s)", "", "| sync error [s] | mean error [cm] | refused |",
+              "|---|---|---|"]
+    lines += [f"| {k} | {_f(v['mean_err_cm'], 3)} | {v['refused']} |" for k, v in sy.items()]
+    lines += ["", "## Hallway runs (Tables II and IV): final position error / path length", "",
+              "| run | length A, B [m] | steps (failed) | homography [cm] (%) | leap-frog EKF [cm] (%) | fused graph [cm] (%) |",
+              "|---|---|---|---|---|---|"]
+    for row in h["runs"]:
+        cells = []
+        for m in ("homography", "leapfrog", "fused"):
+            e, p = row[m]["err_cm"], row[m]["error_rate_pct"]
+            cells.append(f"A {_f(e['A'])} ({_f(p['A'], 3)}), B {_f(e['B'])} ({_f(p['B'], 3)})")
+        pl = row["path_length_m"]
+        lines.append(f"| {row['run']} | {pl['A']:.2f}, {pl['B']:.2f} | {row['steps']} ({row['failed_steps']}) | "
+                     + " | ".join(cells) + " |")
+    lines += ["", "| method | mean error rate [%] | worst run [%] | paper [%] |", "|---|---|---|---|",
+              f"| homography chaining (proposed) | {_f(h['homography_error_rate_pct'], 3)} | "
+              f"{_f(h['homography_error_rate_pct_max'], 3)} | 0.20-0.37 |",
+              f"| leap-frog EKF | {_f(h['leapfrog_error_rate_pct'], 3)} | {_f(h['leapfrog_error_rate_pct_max'], 3)} | 5.6 |",
+              f"| fused shared graph | {_f(h['fused_error_rate_pct'], 3)} | {_f(h['fused_error_rate_pct_max'], 3)} | — |",
+              "", f"Bearing sigma scale chosen on tuning runs: {h['tuning']['chosen']} "
+              f"(mean final error [m] per scale: {json.dumps(h['tuning']['mean_final_err_m'])}).", "",
+              "![single step](single_step.png) ![trajectory study](trajectory_study.png) ![sync](sync_sweep.png) "
+              "![hallway](hallway.png)", "", f"Wall time [s]: {json.dumps({k: round(v, 1) for k, v in r['wall_s'].items()})}"]
+    return "\n".join(lines) + "\n"
+
+
+def _plots(out: Path, r: dict, runs: list) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    ss = r["single_step"]
+    ds = sorted({int(k.split("_")[0]) for k in ss})
+    angs = sorted({int(k.split("_")[1]) for k in ss})
+    grid = np.array([[ss[f"{d}_{a}"]["mean_err_cm"] if ss[f"{d}_{a}"]["mean_err_cm"] is not None else np.nan
+                      for a in angs] for d in ds], dtype=float)
+    fig, ax = plt.subplots(figsize=(5, 4))
+    im = ax.imshow(grid, cmap="viridis", origin="lower")
+    ax.set_xticks(range(len(angs)), [f"{a}" for a in angs])
+    ax.set_yticks(range(len(ds)), [f"{d}" for d in ds])
+    ax.set_xlabel("angle [deg]")
+    ax.set_ylabel("baseline [cm]")
+    for i in range(len(ds)):
+        for j in range(len(angs)):
+            ax.text(j, i, "—" if np.isnan(grid[i, j]) else f"{grid[i, j]:.2f}", ha="center", va="center", color="w")
+    fig.colorbar(im, label="mean error [cm]")
+    ax.set_title("single step (ours)")
+    fig.tight_layout()
+    fig.savefig(out / "single_step.png", dpi=100)
+    plt.close(fig)
+
+    tr = r["trajectory_study"]
+    kinds = ["boundary", "uniform", "random"]
+    fig, ax = plt.subplots(figsize=(4, 3))
+    ax.bar(kinds, [tr[k]["mean_err_cm"] for k in kinds], yerr=[tr[k]["std_err_cm"] for k in kinds], capsize=4)
+    ax.set_ylabel("|d_est - d_true| [cm]")
+    fig.tight_layout()
+    fig.savefig(out / "trajectory_study.png", dpi=100)
+    plt.close(fig)
+
+    sy = r["sync_sweep"]
+    fig, ax = plt.subplots(figsize=(4, 3))
+    ax.plot([float(k) for k in sy], [v["mean_err_cm"] for v in sy.values()], "o-")
+    ax.axhline(1.0, color="grey", ls=":")
+    ax.set_xlabel("sync error [s]")
+    ax.set_ylabel("mean error [cm]")
+    fig.tight_layout()
+    fig.savefig(out / "sync_sweep.png", dpi=100)
+    plt.close(fig)
+
+    if runs:
+        from fleetloc.datasets.scenarios.homography_methods import homography_chaining  # noqa: F401
+
+        run = runs[0]
+        fig, ax = plt.subplots(figsize=(9, 3))
+        for name, colour in (("A", "tab:blue"), ("B", "tab:orange"), ("C", "tab:green")):
+            stamps = np.arange(run.paths[name].segments[0].t0_ns, run.end_ns, 200_000_000)
+            xy = run.truth(name, stamps)
+            ax.plot(xy[:, 0], xy[:, 1], color=colour, lw=0.8 if name == "C" else 1.5, label=f"{name} truth")
+        ax.set_aspect("equal")
+        ax.legend(loc="upper left", fontsize=7)
+        ax.set_title("hallway run 0 (C: the LED robot under the boundary controller)")
+        fig.tight_layout()
+        fig.savefig(out / "hallway.png", dpi=100)
+        plt.close(fig)
+
+
+def register(subparsers) -> None:
+    """Add `homography` to the `fleetloc report` subcommands."""
+    p = subparsers.add_parser(
+        "homography", help="seed 002: planar-homography coordinated localization vs the leap-frog EKF (simulated)",
+        description=("Single-step study (20 cases, Fig. 9), trajectory study (boundary / uniform / random, "
+                     "Figs. 2-3), time-sync sweep, and hallway runs comparing single-step homography chaining, "
+                     "the leap-frog bearing-only EKF and the fused shared graph (Tables II and IV). "
+                     "Writes DIR/report.json, report.md and PNG plots. The default takes about 10 minutes; "
+                     "--runs / --trajectory-runs / --hallway-runs scale it (the paper used 500 runs)."))
+    p.add_argument("--report", metavar="DIR", default="out/report-homography", help="output folder")
+    p.add_argument("--seed", type=int, default=0, help="changes every noise draw")
+    p.add_argument("--runs", type=int, default=100, help="runs per single-step case and per sync value (paper: 500)")
+    p.add_argument("--trajectory-runs", type=int, default=500, help="runs per trajectory kind (paper: 500)")
+    p.add_argument("--hallway-runs", type=int, default=5, help="hallway runs (7.2-8.8 m each)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.set_defaults(func=run)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="fleetloc report")
+    sub = parser.add_subparsers(dest="report_kind", required=True)
+    register(sub)
+    args = parser.parse_args(argv)
+    return args.func(args)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
