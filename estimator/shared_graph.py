@@ -139,6 +139,9 @@ class SharedGraph(FixedLagMixin):
         # for each robot's latest node after every update): new nodes are initialised from it, so
         # nothing is read back from iSAM2 but the latest nodes (calculateEstimate costs ~1 ms a call)
         self._guess: dict[int, gtsam.Pose2] = {}
+        # node marginal covariances read since the last update (unchanged until the next one): a
+        # marginal costs ~0.1 ms, more than the rest of an estimate, and estimates outpace updates
+        self._cov_cache: dict[int, np.ndarray] = {}
         #: the initial guess of every variable as it entered iSAM2 (the batch solve starts here)
         self.initial = gtsam.Values()
         self._n_variables = 0
@@ -204,6 +207,7 @@ class SharedGraph(FixedLagMixin):
                 self._segments[seg] = ("isam", index)
         self._fresh.clear()
         self._fresh_stamps.clear()
+        self._cov_cache.clear()
         self._new.clear()
         self._remove = []
         self.stats["updates"] += 1
@@ -239,9 +243,11 @@ class SharedGraph(FixedLagMixin):
             node = self._value(key)
         node_cov = None
         if with_cov and linked and key not in self._fresh:
-            if self.recorder is not None:
-                self.recorder.append(("cov", key))
-            node_cov = self.isam.marginalCovariance(key)
+            node_cov = self._cov_cache.get(key)
+            if node_cov is None:
+                if self.recorder is not None:
+                    self.recorder.append(("cov", key))
+                node_cov = self._cov_cache[key] = self.isam.marginalCovariance(key)
         pose, cov = pose_after_node(track, i, stamp_ns, node, node_cov)
         return PoseEstimate(stamp_ns, _xyt(pose), cov, linked)
 
