@@ -18,7 +18,6 @@ import functools
 import math
 import sys
 import time
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -68,13 +67,12 @@ class _Handshake:
         if transport == "inprocess":
             self.call = {c: p.answer for c, p in self.pawn.items()}
             return
-        import zenoh
-
         from fleetloc.transports.rpc import NoResponder, Responder, request
+        from fleetloc.transports.zenoh_session import SessionOptions, free_tcp_endpoint, open_session
 
-        ports = [_free_port(), _free_port()]
-        pawn_s = zenoh.open(_peer_config(ports[0], None))
-        det_s = zenoh.open(_peer_config(ports[1], ports[0]))
+        pawn_ep, det_ep = free_tcp_endpoint(), free_tcp_endpoint()
+        pawn_s = open_session(SessionOptions(mode="peer", listen=(pawn_ep,)))
+        det_s = open_session(SessionOptions(mode="peer", listen=(det_ep,), connect=(pawn_ep,)))
         self.sessions = [det_s, pawn_s]
         for c, p in self.pawn.items():
             key = handshake_key("sim", f"pawn-{c}")
@@ -84,61 +82,17 @@ class _Handshake:
             while True:  # wait until the queryable is routed to the Detector's peer
                 try:
                     request(det_s, key, HandshakeRequest("probe", 0, 1.0, 0.1).encode(), timeout_s=0.5)
+                    break
                 except NoResponder:
                     if time.monotonic() > deadline:
                         raise
                     time.sleep(0.05)
-                    continue
-                break
 
     def close(self) -> None:
         for r in self.responders:
             r.close()
         for s in self.sessions:
             s.close()
-
-
-def _free_port() -> int:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _peer_config(listen: int, connect: int | None):
-    import json
-
-    import zenoh
-
-    conf = zenoh.Config()
-    conf.insert_json5("mode", '"peer"')
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    conf.insert_json5("listen/endpoints", json.dumps([f"tcp/127.0.0.1:{listen}"]))
-    if connect is not None:
-        conf.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{connect}"]))
-    return conf
-
-
-@dataclass(frozen=True)
-class _TruthBox:
-    label: str
-    x_min: float
-    y_min: float
-    x_max: float
-    y_max: float
-    ignore: bool
-
-
-def _truth_boxes(render, min_pixels: int = 150) -> list[_TruthBox]:
-    from fleetloc.datasets.scenarios.dmls import OracleDetector
-
-    out = []
-    for label, prefix in OracleDetector.LABELS.items():
-        b = render.bbox(prefix)
-        if b is not None:
-            out.append(_TruthBox(label, b[0], b[1], b[2] + 1, b[3] + 1, int(render.mask(prefix).sum()) < min_pixels))
-    return out
 
 
 def _err(est, truth) -> tuple[float, float]:
@@ -169,6 +123,7 @@ def _summary(rows: list[dict], method: str) -> dict:
 # ---------------------------------------------------------------- scenarios 1-4
 def _run_scenarios(seed: int, make_detector, hs: _Handshake, progress: bool) -> tuple[dict, dict, dict, object]:
     from fleetloc.datasets.scenarios import dmls as S
+    from fleetloc.datasets.scenarios.dmls_detector_scenes import CLASS_PREFIXES, ground_truth
     from fleetloc.factors.dmls.detector_eval import match_image
     from fleetloc.factors.dmls.pipeline import DmlsParams, single_shot
     from fleetloc.factors.dmls.qr import qr_pose
@@ -192,7 +147,7 @@ def _run_scenarios(seed: int, make_detector, hs: _Handshake, progress: bool) -> 
         sensed = S.sense(world, (0.0, 0.0, 0.0), case.pawn_xyt, noise, rng)
         image = sensed.render.image
         detections = make_detector(sensed.render, rng).detect(image)
-        match_image(detections, _truth_boxes(sensed.render), ("pawn", "adversary", "docking_station"), tallies)
+        match_image(detections, ground_truth(sensed.render, S.IMAGE_W, S.IMAGE_H), CLASS_PREFIXES, tallies)
         hs.costmaps["pawn"] = sensed.pawn_costmap
         stamp = 1_000_000_000 * (len(rows.get(name, [])) + 1)
         dmls = single_shot(image, detections, sensed.detector_costmap, wedge, hs.call["footprint"], params["footprint"],

@@ -10,9 +10,10 @@ Detector's camera head at body (0.18, 0, 0.245) m looking forward, no tilt. Both
 from their own 360-beam lidar at 0.15 m height (datasets.scene.lidar), 4 m x 4 m at 0.05 m cells (the
 paper's 2 m map cannot hold Scenario 2's Pawn at 1.40 m forward, 0.80 m aside).
 
-Noise (physical, stated; `Noise`): lidar range sigma 0.01 m per beam, image pixel noise sigma 2 grey
-levels, costmap quantization at the resolution; the oracle detector adds N(0, 2 px) to each box edge
-(the real CNN has its own jitter).
+Noise (physical, stated; `Noise`): lidar range sigma 0.01 m per beam, costmap quantization at the
+resolution; the camera image is the render through a Gaussian lens PSF (sigma 0.7 px) plus sensor
+noise sigma 2 grey levels (`camera_image`); the oracle detector adds N(0, 2 px) to each box edge (the
+real CNN has its own jitter). Every method sees the same image and costmaps.
 
 The Pawn carries QR codes on its four side faces (payload "fleetloc:pawn:<face>", 0.15 m code on
 a white panel filling the face), so the QR baseline can see a code at every heading, as in the paper.
@@ -23,12 +24,14 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field, replace
 
+import cv2
 import numpy as np
 
 from fleetloc.datasets.scene import robots
 from fleetloc.datasets.scene.camera import Camera, Render
 from fleetloc.datasets.scene.costmap import Costmap, costmap_at
 from fleetloc.datasets.scene.world import Cylinder, Material, World
+from fleetloc.datasets.scenarios.dmls_detector_scenes import CLASS_PREFIXES
 from fleetloc.factors.dmls.footprint import Footprint
 from fleetloc.factors.dmls.ros import LinearRoS, WedgeRoS, calibrate_linear
 from fleetloc.factors.errors import ValidationError
@@ -51,6 +54,7 @@ DOCK_PANEL_FOOTPRINT = Footprint(0.05, 0.40)  # what the lidar sees of the docki
 class Noise:
     lidar_sigma_m: float = 0.01
     pixel_sigma: float = 2.0  # grey levels
+    optics_blur_sigma_px: float = 0.7  # Gaussian lens PSF (the ray caster itself is aliased, one ray a pixel)
     box_edge_sigma_px: float = 2.0  # oracle detector only
 
 
@@ -157,9 +161,19 @@ class Sensed:
 
 def sense(world: World, detector_xyt, pawn_xyt, noise: Noise, rng: np.random.Generator) -> Sensed:
     cam = camera_at(detector_xyt)
-    render = cam.render(world, rng=rng, pixel_noise_sigma=noise.pixel_sigma)
+    render = cam.render(world)
+    render = replace(render, image=camera_image(render.image, noise, rng))
     return Sensed(render, costmap_of(world, detector_xyt, "detector", noise, rng),
                   costmap_of(world, pawn_xyt, "pawn", noise, rng))
+
+
+def camera_image(ideal: np.ndarray, noise: Noise, rng: np.random.Generator) -> np.ndarray:
+    """What the camera records of an ideal render: the lens PSF (Gaussian blur), then sensor noise."""
+    img = ideal.astype(np.float64)
+    if noise.optics_blur_sigma_px > 0:
+        img = cv2.GaussianBlur(img, (0, 0), noise.optics_blur_sigma_px)
+    img += rng.normal(0.0, noise.pixel_sigma, img.shape)
+    return np.clip(np.rint(img), 0, 255).astype(np.uint8)
 
 
 def calibrate_linear_ros(distance_m: float = 1.0, noise: Noise = Noise(), seed: int = 0) -> LinearRoS:
@@ -184,7 +198,7 @@ class OracleDetector:
     pixel noise on every edge, clipped to the image; a robot showing fewer than `min_pixels` pixels
     is not detected. Implements factors.dmls.detector.Detector's `detect(image)` for one render."""
 
-    LABELS = {"pawn": "pawn/", "adversary": "adversary/", "docking_station": "dock/"}
+    LABELS = CLASS_PREFIXES
 
     def __init__(self, render: Render, rng: np.random.Generator, edge_sigma_px: float = 2.0, min_pixels: int = 150):
         self.render = render

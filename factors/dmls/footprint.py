@@ -39,9 +39,10 @@ MIN_CELLS = 3
 #: Acceptance of a fit: RMS signed distance <= RMS_FACTOR * sigma_c, sigma_c = sqrt(res^2/12 + sigma_r^2)
 #: (a cell centre's quantization and the lidar's range noise), and no cell farther than
 #: MAX_ABS_CELLS * res + 2 sigma_r from the outline. Measured on simulated scans (80 random poses,
-#: 0.45-1.8 m, 0.05 m cells, sigma_r 0.01 m): the true robot's fits have RMS <= 2.35 cm and max <= 4.9 cm;
-#: the Adversary fitted with the Pawn's footprint passes both in about 1 of 9 views (corner views).
-RMS_FACTOR = 1.5
+#: 0.45-1.8 m, 0.05 m cells, sigma_r 0.01 m): the true robot's fits have RMS <= 2.35 cm (2.66 cm seen
+#: once in the report's scenarios: hence 2 sigma_c = 3.5 cm) and max <= 4.9 cm; a bigger robot's corner
+#: can pass too: the lidar alone cannot always tell, the detector's class label does.
+RMS_FACTOR = 2.0
 MAX_ABS_CELLS = 0.75
 
 

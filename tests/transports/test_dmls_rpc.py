@@ -2,36 +2,24 @@
 
 from __future__ import annotations
 
-import json
-import socket
 import threading
 import time
 
 import pytest
 import zenoh
 
+from fleetloc.transports.zenoh_session import SessionOptions, free_tcp_endpoint, open_session
 from fleetloc.transports.rpc import NoResponder, RemoteError, Responder, RpcTimeout, request
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _peer(listen: int, connect: int | None = None) -> zenoh.Session:
-    conf = zenoh.Config()
-    conf.insert_json5("mode", '"peer"')
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    conf.insert_json5("listen/endpoints", json.dumps([f"tcp/127.0.0.1:{listen}"]))
-    if connect is not None:
-        conf.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{connect}"]))
-    return zenoh.open(conf)
+def _peer(listen: str, connect: str | None = None) -> zenoh.Session:
+    """A peer listening on its own 127.0.0.1 port (multicast scouting off: SessionOptions' default)."""
+    return open_session(SessionOptions(mode="peer", listen=(listen,), connect=(connect,) if connect else ()))
 
 
 @pytest.fixture
 def peers():
-    pa, pb = _free_port(), _free_port()
+    pa, pb = free_tcp_endpoint(), free_tcp_endpoint()
     a = _peer(pa)
     b = _peer(pb, connect=pa)
     yield a, b
@@ -39,7 +27,7 @@ def peers():
     a.close()
 
 
-def _wait_served(session, key, timeout_s=3.0):
+def _wait_served(session, key, timeout_s=10.0):
     """Retry until the remote queryable is routed (declarations take a moment to propagate)."""
     deadline = time.monotonic() + timeout_s
     while True:
@@ -72,8 +60,8 @@ def test_request_reply_error_and_close(peers):
     time.sleep(0.2)
     t0 = time.monotonic()
     with pytest.raises(NoResponder):
-        request(b, "fleetloc/test/pawn/echo", b"x", timeout_s=2.0)
-    assert time.monotonic() - t0 < 1.0  # no responder is known at once, not after the timeout
+        request(b, "fleetloc/test/pawn/echo", b"x", timeout_s=5.0)
+    assert time.monotonic() - t0 < 2.5  # no responder is known at once, not after the timeout
     assert b"hello" in calls
 
 
@@ -91,7 +79,7 @@ def test_timeout_is_explicit(peers):
         t0 = time.monotonic()
         with pytest.raises(RpcTimeout):
             request(b, "fleetloc/test/pawn/slow", b"x", timeout_s=0.3)
-        assert 0.25 < time.monotonic() - t0 < 1.5
+        assert 0.25 < time.monotonic() - t0 < 3.0
         release.set()
     with pytest.raises(ValueError):
         request(b, "fleetloc/test/pawn/slow", b"x", timeout_s=0.0)

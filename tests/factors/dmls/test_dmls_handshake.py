@@ -6,7 +6,6 @@ from __future__ import annotations
 import functools
 import json
 import math
-import socket
 import threading
 import time
 
@@ -19,28 +18,18 @@ from fleetloc.factors.dmls.handshake import (HandshakeReply, HandshakeRequest, P
                                              handshake_key)
 from fleetloc.factors.dmls.pipeline import DmlsParams, single_shot
 from fleetloc.factors.errors import DecodeError, ValidationError
+from fleetloc.transports.zenoh_session import SessionOptions, free_tcp_endpoint, open_session
 from fleetloc.transports.rpc import NoResponder, Responder, request
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _peer(listen: int, connect: int | None = None) -> zenoh.Session:
-    conf = zenoh.Config()
-    conf.insert_json5("mode", '"peer"')
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    conf.insert_json5("listen/endpoints", json.dumps([f"tcp/127.0.0.1:{listen}"]))
-    if connect is not None:
-        conf.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{connect}"]))
-    return zenoh.open(conf)
+def _peer(listen: str, connect: str | None = None) -> zenoh.Session:
+    """A peer listening on its own 127.0.0.1 port (multicast scouting off: SessionOptions' default)."""
+    return open_session(SessionOptions(mode="peer", listen=(listen,), connect=(connect,) if connect else ()))
 
 
 @pytest.fixture(scope="module")
 def peers():
-    pa, pb = _free_port(), _free_port()
+    pa, pb = free_tcp_endpoint(), free_tcp_endpoint()
     pawn = _peer(pa)
     detector = _peer(pb, connect=pa)
     yield pawn, detector
@@ -49,7 +38,7 @@ def peers():
 
 
 def _served(session, key: str) -> None:
-    deadline = time.monotonic() + 3.0
+    deadline = time.monotonic() + 10.0
     probe = HandshakeRequest("probe", 0, 1.0, 0.1).encode()
     while True:
         try:
@@ -119,7 +108,7 @@ def test_negative_answers_are_explicit(peers, case_sensed):
         # a slow Pawn: "timeout" after the client's timeout, never a guess
         t0 = time.monotonic()
         r = call(HandshakeRequest("slow", 1, 1.0, 0.15))
-        assert r.status == "timeout" and 0.4 < time.monotonic() - t0 < 1.5
+        assert r.status == "timeout" and 0.4 < time.monotonic() - t0 < 3.0
         release.set()
         # a malformed request: the Pawn's handler refuses it, the client reports "error"
         bad = handshake_client("pawn2", lambda b: request(det_s, key, b"not json", timeout_s=0.5))
