@@ -35,8 +35,6 @@ from fleetloc.factors.odometry import compose
 
 #: a lag no mission reaches [s]: the smoother marginalises nothing
 _NEVER = 1e12
-#: ref_T_odom values frozen ahead of their key's marginalisation per update (each costs a marginal)
-_EARLY_FREEZES = 2
 
 
 class FixedLag:
@@ -206,17 +204,16 @@ class FixedLagMixin:
         keep += [k for k in self._fresh if self.keys.is_landmark(k)]
         ts, gone = lag.plan(self._fresh_stamps, keep)
         gone_set = set(gone)
-        # ref_T_odom's last value and marginal, before its key goes; the marginal of a key that old
-        # costs ~10 ms (deep in the Bayes tree), so keys going soon are frozen a few per update ahead
-        early = 0
+        # ref_T_odom's last value and marginal, before its key goes. The first marginal that deep in
+        # the Bayes tree costs tens of ms (it fills iSAM2's separator-marginal cache down the path),
+        # the next ones ~0.1 ms: every key going soon is frozen in the same update
         for robot in self.linked:
             track = self.tracks.get(robot)
             if robot in self._frozen_ref or not track or not track.node_keys:
                 continue
             key = self._anchor.get(robot, (track.node_keys[0],))[0]
-            if key in gone_set or (early < _EARLY_FREEZES and lag.goes_within(key, lag.every_s + 1.0)):
+            if key in gone_set or lag.goes_within(key, lag.every_s + 1.0):
                 self._frozen_ref[robot] = self.ref_T_odom(robot)
-                early += key not in gone_set
         indices = lag.update(graph, values, self._remove, ts, gone)
         self._n_variables -= len(gone)
         self.stats["marginalized"] += len(gone)
