@@ -1,11 +1,15 @@
 """Bounded cost and memory for long missions: fixed-lag smoothing and bounded duplicate memory.
 
 FixedLag wraps gtsam.IncrementalFixedLagSmoother (iSAM2 with marginalisation). Every variable
-carries a timestamp (seconds since the first stamp the graph saw); at each update every variable
-older than `newest - lag_s` is marginalised out: iSAM2 is re-ordered so those variables are leaves
-of the Bayes tree and `marginalizeLeaves` replaces them and their factors by the Gaussian marginal
-on their neighbours (a LinearContainerFactor, linearised at the neighbours' estimate at that
-moment, which stays their fixed linearisation point). The approximation: information older than
+carries a timestamp (seconds since the first stamp the graph saw); at most every
+`marginalize_every_s` of data, an update marginalises every variable older than `newest - lag_s`:
+iSAM2 is re-ordered so those variables are leaves of the Bayes tree and `marginalizeLeaves`
+replaces them and their factors by the Gaussian marginal on their neighbours (a
+LinearContainerFactor, linearised at the neighbours' estimate at that moment, which stays their
+fixed linearisation point). That re-elimination costs about the whole window whatever the number
+of keys, hence the batching (measured, 20 robots, 10 s lag: 36 ms an update marginalising every
+update, 8 ms on average marginalising every 2 s). The window then spans lag_s to lag_s +
+marginalize_every_s. The approximation: information older than
 the lag enters only through that linear Gaussian marginal, so its robust-kernel weights and
 linearisation are frozen when it leaves the window; everything inside the window is exact iSAM2.
 Variables are re-stamped to keep them: each robot's newest node (a robot that stops publishing
@@ -68,12 +72,6 @@ class FixedLag:
         if self._t0_ns is None or self._current == float("-inf"):
             return None
         return self._t0_ns + int((self._current - self.lag_s) * 1e9)
-
-    def __len__(self) -> int:
-        return len(self._ts)
-
-    def __contains__(self, key: int) -> bool:
-        return key in self._ts
 
     def plan(self, stamps_ns: dict[int, int], keep: Iterable[int]) -> tuple[dict[int, float], list[int]]:
         """The timestamps the next update passes and the keys it will marginalise, in time order.
@@ -275,7 +273,7 @@ class FixedLagMixin:
         track.forget_nodes(m)
         if island is not None:
             island.held[:] = [o for o in island.held if o.stamp_ns >= track.pruned_until_ns]
-            _compact_island(self, robot, track, island)
+            self._compact_island(track, island)
 
     def _prune_islands(self, horizon_ns: int) -> None:
         """Unlinked robots are outside the smoother: forget their nodes older than the horizon."""
@@ -285,21 +283,20 @@ class FixedLagMixin:
             if m > 0:
                 self._drop_nodes(robot, track, m)
 
-
-def _compact_island(graph, robot: str, track, island) -> None:
-    """Rewrite an island's factor list without the forgotten entries once they are most of it."""
-    live = [f for f in island.factors if f is not None]
-    if len(island.factors) < 2 * len(live) + 16:
-        return
-    remap: dict[int, int] = {}
-    new: list = []
-    for i, f in enumerate(island.factors):
-        if f is not None:
-            remap[i] = len(new)
-            new.append(f)
-    island.factors[:] = new
-    keys = track.node_keys
-    for a, b in zip(keys, keys[1:]):
-        seg = graph._segments.get((a, b))
-        if seg is not None and seg[0] == "island":
-            graph._segments[(a, b)] = ("island", remap[seg[1]])
+    def _compact_island(self, track, island) -> None:
+        """Rewrite an island's factor list without the forgotten entries once they are most of it."""
+        live = sum(f is not None for f in island.factors)
+        if len(island.factors) < 2 * live + 16:
+            return
+        remap: dict[int, int] = {}
+        new: list = []
+        for i, f in enumerate(island.factors):
+            if f is not None:
+                remap[i] = len(new)
+                new.append(f)
+        island.factors[:] = new
+        keys = track.node_keys
+        for a, b in zip(keys, keys[1:]):  # a robot's segments join consecutive nodes
+            seg = self._segments.get((a, b))
+            if seg is not None and seg[0] == "island":
+                self._segments[(a, b)] = ("island", remap[seg[1]])

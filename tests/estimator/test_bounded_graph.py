@@ -190,9 +190,12 @@ def test_island_that_links_late_keeps_a_bounded_island_and_a_right_frame(long_sc
            if not (o.KIND == "range_bearing" and "r3" in (o.robot, o.target) and o.stamp_ns < t_link)]
     g = SharedGraph(_cfg(long_scene, lag_s=6.0))
     sizes = []
-    _feed(g, obs, on_flush=lambda graph, t: sizes.append(len(graph._islands["r3"].values))
+    _feed(g, obs, on_flush=lambda graph, t: sizes.append((len(graph._islands["r3"].values),
+                                                          len(graph._islands["r3"].factors)))
           if "r3" in graph._islands and t > long_scene.start_ns + 20e9 else None)
-    assert sizes and max(sizes) <= 6 * 1 + 4  # keyframes only while unlinked: ~lag_s of them
+    # keyframes only while unlinked: ~lag_s of them; the factor list is compacted (40 s of segments)
+    assert sizes and max(v for v, _ in sizes) <= 6 * 1 + 4 and max(f for _, f in sizes) <= 2 * 10 + 16
+    assert g.stats["islands_merged"] == 3 and g.stats["segment_split"] > 0
     assert "r3" in g.linked
     xyt, cov = g.ref_T_odom("r3")
     truth = long_scene.initial_poses["r3"]
