@@ -33,7 +33,7 @@ class Blob:
 
 @dataclass(frozen=True)
 class DetectorConfig:
-    delta: int = 2  # a saturated LED disc is a plateau: delta 5 found no region around it (measured)
+    delta: int = 1  # a saturated LED disc is a plateau: delta 5 (cv2 default) found no region, 2 missed some
     min_area_px: int = 4
     max_area_px: int = 600
     min_contrast: float = 40.0

@@ -1,7 +1,7 @@
 """Homography relative pose: exact recovery, the normal-based choice, covariance, degenerate input.
 
 Scene: the seed-002 pair (datasets.scenarios.homography_geometry.PairSetup): PS3-Eye-like cameras
-0.35 m high tilted 30 deg down, marker plane 0.10 m, B at baseline d to A's right turned by theta.
+0.40 m high tilted 30 deg down, marker plane 0.15 m, B at baseline d to A's right turned by theta.
 Points are exact projections of floor points inside the common field of view (plus stated noise).
 """
 

@@ -1,0 +1,135 @@
+"""Leap-frog bearing-only EKF, the six-camera bearing rig and the hallway methods.
+
+Noise-free run: a short simulated hallway (datasets.scenarios.homography_hallway) with every motion
+noise term zero and no pixel noise; its rig bearings are replaced by the exact bearings from truth
+(sigma 0.002 rad) so both estimators see the same, exact data.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from fleetloc.datasets.scenarios import homography_methods as methods
+from fleetloc.datasets.scenarios.homography_hallway import HallwayConfig, simulate_hallway
+from fleetloc.datasets.scenarios.homography_motion import MotionNoise
+from fleetloc.estimator.baselines.bearing_rig import BearingRig, wrap
+from fleetloc.estimator.baselines.leapfrog_ekf import LeapfrogEKF
+from fleetloc.estimator.shared_graph import GraphConfig, SharedGraph
+from fleetloc.factors import Bearing, Odometry, RelativePose
+
+ZERO = MotionNoise(forward_bias_m=0.0, forward_sigma_m=0.0, forward_sigma_frac=0.0, lateral_sigma_m=0.0,
+                   heading_sigma_rad=0.0, turn_pos_sigma_m=0.0, turn_bias_frac=0.0, turn_sigma_rad=0.0)
+
+
+@pytest.fixture(scope="module")
+def noise_free_run():
+    cfg = HallwayConfig(length_m=0.8, noise=ZERO, pixel_sigma_px=0.0, false_blob_rate=0.0, track_s=12.0,
+                        bearing_hz=2.0)
+    run = simulate_hallway(cfg, np.random.default_rng(0))
+
+    def exact(o):
+        if not isinstance(o, Bearing):
+            return o
+        p, q = run.truth(o.robot, [o.stamp_ns])[0], run.truth(o.target, [o.stamp_ns])[0]
+        return dataclasses.replace(o, bearing_rad=wrap(math.atan2(q[1] - p[1], q[0] - p[0]) - p[2]), sigma_rad=0.002)
+
+    return dataclasses.replace(run, observations=[exact(o) for o in run.observations])
+
+
+def test_ekf_and_graph_agree_on_a_noise_free_run(noise_free_run):
+    run = noise_free_run
+    ekf = LeapfrogEKF(dict(run.start_poses), run.schedule, max_wait_s=120.0)
+    cfg = GraphConfig(reference_robot="A", reference_pose=run.start_poses["A"],
+                      known_starts=(("B", run.start_poses["B"]), ("C", run.start_poses["C"])), keyframe_s=10.0,
+                      window_s=600.0, max_wait_s=120.0, relinearize_threshold=1e-4, relinearize_skip=1)
+    graph = SharedGraph(cfg)
+    for o in run.observations:
+        if isinstance(o, RelativePose):
+            continue
+        ekf.process(o)
+        graph.process(o)
+    ekf.finish()
+    graph.flush()
+    assert ekf.stats["applied"] > 50 and ekf.stats["moving_observer"] > 0 and ekf.stats["gated"] == 0
+    assert graph.stats["factor_bearing"] > ekf.stats["applied"]  # the graph also takes moving observers
+    for r in ("A", "B", "C"):
+        truth = run.truth(r, [run.end_ns])[0]
+        e, g = ekf.estimate(r, run.end_ns).xyt, graph.estimate(r, run.end_ns).xyt
+        assert math.hypot(e[0] - g[0], e[1] - g[1]) < 1e-3
+        assert abs(wrap(e[2] - g[2])) < 1e-3
+        assert math.hypot(e[0] - truth[0], e[1] - truth[1]) < 1e-3
+
+
+def test_noise_free_homography_chain_and_fused_graph_are_exact(noise_free_run):
+    run = noise_free_run
+    assert all(s.relative_pose is not None for s in run.steps)
+    for outcome in (methods.homography_chaining(run), methods.fused_graph(run)):
+        assert max(outcome.err_m.values()) < 2e-3, outcome.err_m
+
+
+def test_leapfrog_refuses_moving_observers_and_other_kinds():
+    t = 1_000_000_000
+    ekf = LeapfrogEKF({"A": (0.0, 0.0, 0.0), "B": (1.0, 0.0, 0.0)}, [(t, 3 * t, "A")])
+    assert ekf.mover_at(2 * t) == "A" and ekf.mover_at(4 * t) is None
+    ekf.process(Bearing(robot="A", target="B", stamp_ns=2 * t, bearing_rad=0.0, sigma_rad=0.01))
+    ekf.process(RelativePose(robot="B", target="A", stamp_ns=2 * t, pose_xyt=(-1.0, 0.0, 0.0),
+                             cov_3x3=((1e-4, 0, 0), (0, 1e-4, 0), (0, 0, 1e-4))))
+    assert ekf.stats["moving_observer"] == 1 and ekf.stats["ignored_kind"] == 1
+    with pytest.raises(ValueError, match="bearing_sigma_scale"):
+        LeapfrogEKF({"A": (0.0, 0.0, 0.0)}, [], bearing_sigma_scale=0.0)
+
+
+def test_leapfrog_localizes_the_mover_from_two_stationary_robots():
+    """B moves 1 m with biased odometry; A and C (known, stationary) take bearings: the EKF corrects B."""
+    t0, dt = 1_000_000_000, 100_000_000
+    start = {"A": (0.0, 0.0, 0.0), "B": (1.0, -1.0, math.pi / 2), "C": (2.0, 0.0, math.pi)}
+    ekf = LeapfrogEKF(start, [(t0, t0 + 20 * dt, "B")], bearing_sigma_scale=1.0)
+    psd = ((1e-4, 0, 0), (0, 1e-6, 0), (0, 0, 1e-4))
+    for k in range(20):
+        a, b = t0 + k * dt, t0 + (k + 1) * dt
+        ekf.process(Odometry(robot="B", start_ns=a, stamp_ns=b, seq=k, twist=(0.6, 0.0, 0.0), twist_psd_3x3=psd))
+        for o in ("A", "C"):
+            ekf.process(Odometry(robot=o, start_ns=a, stamp_ns=b, seq=k, twist=(0.0, 0.0, 0.0),
+                                 twist_psd_3x3=((1e-10, 0, 0), (0, 1e-10, 0), (0, 0, 1e-10))))
+        yb = -1.0 + 0.5 * (k + 1) * dt * 1e-9  # truth: 0.5 m/s, the odometry says 0.6
+        for o in ("A", "C"):
+            p = start[o]
+            bearing = wrap(math.atan2(yb - p[1], 1.0 - p[0]) - p[2])
+            ekf.process(Bearing(robot=o, target="B", stamp_ns=b, seq=100 + k, bearing_rad=bearing, sigma_rad=0.005))
+    ekf.finish()
+    est = ekf.estimate("B", t0 + 20 * dt).xyt
+    assert math.hypot(est[0] - 1.0, est[1] - 0.0) < 0.02  # dead reckoning would be 0.2 m off
+
+
+def test_bearing_rig_calibration_and_blind_spots():
+    rig = BearingRig.calibrated(np.random.default_rng(1))
+    assert math.radians(0.1) < rig.sigma_rad < math.radians(0.6)  # paper: 0.38 deg mean, 0.29 deg std
+    rng = np.random.default_rng(2)
+    errs = []
+    for ang in np.linspace(-math.pi, math.pi, 361):
+        b = rig.measure((0.0, 0.0, 0.0), (1.5 * math.cos(ang), 1.5 * math.sin(ang)), rng, 1.0)
+        if b is not None:
+            errs.append(abs(wrap(b - ang)))
+    assert np.mean(errs) < math.radians(0.6) and max(errs) < math.radians(3.0)
+    assert rig.measure((0.0, 0.0, 0.0), (0.0, 1.5), None, 0.0) is None  # blind spot at +90 deg
+    assert rig.measure((0.0, 0.0, 0.0), (0.0, -1.5), None, 0.0) is None  # and at -90 deg
+    assert rig.measure((0.0, 0.0, 0.0), (1.5, 0.0), None, 0.0) is not None
+    assert rig.measure((0.0, 0.0, 0.0), (9.0, 0.0), None, 0.0) is None  # beyond max range
+
+
+def test_odometry_of_the_run_is_consistent_with_its_covariance():
+    run = simulate_hallway(HallwayConfig(length_m=0.8, track_s=10.0), np.random.default_rng(3))
+    import gtsam
+
+    nees = []
+    for o in run.observations:
+        if isinstance(o, Odometry) and o.delta_xyt != (0.0, 0.0, 0.0) and o.robot != "C":
+            p0, p1 = run.truth(o.robot, [o.start_ns])[0], run.truth(o.robot, [o.stamp_ns])[0]
+            d = gtsam.Pose2(*p0).between(gtsam.Pose2(*p1))
+            e = np.asarray(gtsam.Pose2.Logmap(gtsam.Pose2(*o.delta_xyt).between(d)))
+            nees.append(float(e @ np.linalg.solve(np.asarray(o.delta_cov_3x3), e)))
+    assert len(nees) >= 6 and np.mean(nees) < 9.0
