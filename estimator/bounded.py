@@ -53,7 +53,6 @@ class FixedLag:
         self.every_s = float(every_s)
         # the smoother's own lag is _NEVER between marginalisations, lag_s in the updates that do them
         self.smoother = gtsam.IncrementalFixedLagSmoother(_NEVER, params)
-        self._smoother_lag = _NEVER
         self._last_marginalized = float("-inf")
         self._due = False
         self._t0_ns: int | None = None
@@ -103,11 +102,14 @@ class FixedLag:
     def update(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, remove: list[int],
                ts: dict[int, float], gone: list[int]) -> list[int]:
         """One smoother update; returns the new factors' indices. `ts`, `gone` from plan()."""
-        lag = self.lag_s if self._due else _NEVER
-        if lag != self._smoother_lag:
-            self.smoother.setSmootherLag(lag)
-            self._smoother_lag = lag
-        self.smoother.update(graph, values, ts, remove)
+        if self._due:  # the smoother marginalises in this update only: a call from outside (e.g. a
+            # settling smoother.update()) must not take keys the Python side still holds
+            self.smoother.setSmootherLag(self.lag_s)
+        try:
+            self.smoother.update(graph, values, ts, remove)
+        finally:
+            if self._due:
+                self.smoother.setSmootherLag(_NEVER)
         for k, t in ts.items():
             self._ts[k] = t
             heapq.heappush(self._heap, (t, k))
