@@ -85,6 +85,11 @@ def test_bounded_estimates_agree_with_unbounded():
     bounded = SharedGraph(_cfg(scene, lag_s=8.0))
     online_bounded = _feed(bounded, scene.observations)
     assert bounded.stats["marginalized"] > 0 and bounded.linked == full.linked == {"r0", "r1", "r2"}
+    # settling updates from outside (as Isam2Method.finish does) marginalise nothing behind its back
+    n = bounded.variable_count()
+    for _ in range(2):
+        bounded.isam.update()
+    assert bounded.isam.calculateEstimate().size() == n
     a, b = evaluate(online_full, scene.truth), evaluate(online_bounded, scene.truth)
     # information older than 8 s enters only as a linear Gaussian marginal: the online estimates at
     # each second differ by under 4 cm RMS (8 cm at most), and the ATE by under 2 cm
