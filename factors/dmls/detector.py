@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import json
 import math
+import numbers
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Mapping, Protocol, Sequence
@@ -53,7 +54,7 @@ class Detection:
     def __post_init__(self) -> None:
         for field in ("x_min", "y_min", "x_max", "y_max", "score"):
             value = getattr(self, field)
-            if not isinstance(value, (int, float)) or not math.isfinite(value):
+            if isinstance(value, bool) or not isinstance(value, numbers.Real) or not math.isfinite(value):
                 raise ValidationError(field, value, "must be a finite number")
         if self.x_max < self.x_min or self.y_max < self.y_min:
             raise ValidationError("box", (self.x_min, self.y_min, self.x_max, self.y_max),
