@@ -37,6 +37,8 @@ def register(subparsers) -> None:
     p.add_argument("--sequences", type=int, default=5, help="fused-graph missions of 10 handshakes (default 5)")
     p.add_argument("--transport", choices=("zenoh", "inprocess"), default="zenoh",
                    help="handshake over Zenoh peers on 127.0.0.1 (default) or a direct call")
+    p.add_argument("--no-oracle", action="store_true",
+                   help="with the CNN, skip the second pass over the same scenes with the oracle box")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.set_defaults(func=run)
 
@@ -336,6 +338,17 @@ def _markdown(report: dict, rows: dict) -> str:
             f"| fused graph, last handshake | {_f(fu['last_handshake_mean_abs_heading_err_deg'])} | {_f(fu['last_handshake_position_err_m'], 3)} | {fu['missions']} |",
             "", f"Docking station shared into the Pawn's odometry frame in {fu['feature_shared']} of {fu['missions']} "
             f"missions: mean error {_f(fu['feature_pawn_odom_err_m'], 3)} m (its body frame: {_f(fu['feature_pawn_body_err_m'], 3)} m).", ""]
+    if report.get("oracle"):
+        o = report["oracle"]
+        out += ["## The same scenes with the oracle box (truth box + N(0, 2 px) edges)", "",
+                "| scenario | DMLS det. | DMLS mean | QR det. | QR mean | wrong |", "|---|---|---|---|---|---|"]
+        for name, s in o["scenarios"].items():
+            out.append(f"| {name} | {s['dmls_detected']}/{s['poses']} | {_f(s['dmls_mean_abs_heading_err_deg'])} | "
+                       f"{s['qr_detected']}/{s['poses']} | {_f(s['qr_mean_abs_heading_err_deg'])} | {s['wrong_poses']} |")
+        of = o["fused"]
+        out += ["", f"Fused with the oracle box: {_f(of['mean_abs_heading_err_deg'])} deg, {_f(of['position_err_m'], 3)} m "
+                f"(single shots {_f(of['single_shot_mean_abs_heading_err_deg'])} deg, {_f(of['single_shot_position_err_m'], 3)} m, "
+                f"{of['single_shot_detected']} of {of['missions'] * of['handshakes_per_mission']}).", ""]
     det = report["detector"]
     out += ["## Detector on these renders", "", f"source {det['source']}: recall {_f(det['recall'], 3)}, precision "
             f"{_f(det['precision'], 3)} (pawn class, IoU ≥ 0.5)", ""]
@@ -401,9 +414,16 @@ def run(args: argparse.Namespace) -> int:
     source, make_detector = _detector_factory(args.detector)
     hs = _Handshake(args.transport)
     t0 = time.monotonic()
+    oracle = None
     try:
         summary, rows, tallies, linear = _run_scenarios(args.seed, make_detector, hs, progress)
         fused, missions = _run_fused(args.seed, args.sequences, make_detector, hs, progress)
+        if source == "cnn" and not args.no_oracle:
+            # the same scenes (same seeds) with the oracle box: what the front-end does given a good box
+            _, make_oracle = _detector_factory("oracle")
+            o_summary, o_rows, _, _ = _run_scenarios(args.seed, make_oracle, hs, progress)
+            o_fused, _ = _run_fused(args.seed, args.sequences, make_oracle, hs, progress)
+            oracle = {"scenarios": o_summary, "fused": o_fused, "cases": o_rows}
     finally:
         hs.close()
     pawn = tallies.get("pawn")
@@ -415,6 +435,7 @@ def run(args: argparse.Namespace) -> int:
         "scenarios": summary, "fused": fused,
         "detector": {"source": source, "recall": pawn.recall if pawn else None, "precision": pawn.precision if pawn else None,
                      "per_class": {k: v.summary() for k, v in tallies.items()}},
+        "oracle": oracle,
         "linear_ros_calibration": {"j_min": linear.j_min, "j_max": linear.j_max, "npc": linear.npc},
         "paper": PAPER, "wall_s": time.monotonic() - t0,
         "cases": rows, "missions": missions,

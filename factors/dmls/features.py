@@ -37,7 +37,7 @@ class SharedFeature:
 
 
 def locate_feature(detections, costmap: CostmapLike, ros: LinearRoS | WedgeRoS, label: str, footprint: Footprint,
-                   min_score: float = 0.5, centre: str = "centroid") -> Located | NotLocated:
+                   min_score: float = 0.0, centre: str = "centroid") -> Located | NotLocated:
     """The feature's position in the Detector's frame from its detection box and the costmap: by
     default the mean of its lethal cells (the surface the lidar sees: the paper uses only the first
     part of DMLS for features, their orientation does not matter)."""

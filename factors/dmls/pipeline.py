@@ -37,7 +37,7 @@ from fleetloc.factors.relative_pose import RelativePose
 class DmlsParams:
     pawn_footprint: Footprint
     label: str = "pawn"
-    min_score: float = 0.5
+    min_score: float = 0.0  # on top of the detector's own threshold (0: take what it reports)
     centre: str = "footprint"  # or "cell": the paper's nearest lethal cell
     distance_tolerance_m: float = 0.15  # the Pawn's search band around d
     sigma_lidar_m: float = 0.01
