@@ -8,8 +8,9 @@ random; 0 keeps every visible robot), robot r0 the reference robot with its star
 Observations are fed in stamp order; every `--flush-ms` of data time the graph makes one update
 (`flush()`) and each robot's latest pose is read (`estimate(robot, t)`; with `--read-cov` also its
 marginal covariance). One batch's latency is the wall time of processing its observations, the
-flush and the reads: in real time an observation then waits at most flush-ms plus that latency for
-the estimate that includes it. On a shared machine wall time includes waiting for a core, so each
+flush and the reads (p50_ms, p99_ms over batches; obs_p50_ms, obs_p99_ms over observations, each
+counted with its batch's latency): in real time an observation then waits at most flush-ms plus that
+latency for the estimate that includes it. On a shared machine wall time includes waiting for a core, so each
 batch's thread CPU time (cpu_p50_ms, cpu_p99_ms) and the CPU real-time factor are reported too, with
 the load average. Every `--sample-s` of data time the process's resident memory
 (/proc/self/statm) and the number of iSAM2 variables are sampled. Accuracy: each robot's online
@@ -82,6 +83,7 @@ def run_mode(mode: str, args: argparse.Namespace) -> dict:
     n = len(obs)
     latencies: list[float] = []
     cpu: list[float] = []
+    batch: list[int] = []
     samples: list[dict] = []
     per_robot = {r: [] for r in robots}
     next_flush = scene.start_ns + flush_ns
@@ -95,7 +97,7 @@ def run_mode(mode: str, args: argparse.Namespace) -> dict:
     limit = args.wall_limit_s
     stopped_at_s = None
     while i < n or next_flush <= scene.end_ns:
-        t0, c0 = time.perf_counter(), time.thread_time()
+        t0, c0, i0 = time.perf_counter(), time.thread_time(), i
         while i < n and obs[i].stamp_ns <= next_flush:
             graph.process(obs[i])
             i += 1
@@ -106,6 +108,7 @@ def run_mode(mode: str, args: argparse.Namespace) -> dict:
                 per_robot[r].append(e)
         latencies.append(time.perf_counter() - t0)
         cpu.append(time.thread_time() - c0)
+        batch.append(i - i0)
         if next_flush >= next_eval:
             next_eval += eval_ns
         if next_flush >= next_sample:
@@ -121,6 +124,7 @@ def run_mode(mode: str, args: argparse.Namespace) -> dict:
     processed = i
     lat = np.array(latencies) * 1e3
     lat_cpu = np.array(cpu) * 1e3
+    per_obs = np.repeat(lat, batch)  # each observation's batch latency
     rss = [s["rss_mb"] for s in samples]
     warm = [s["rss_mb"] for s in samples if s["data_s"] >= args.warmup_s] or rss
     trajs = {r: Trajectory.from_estimates(v) for r, v in per_robot.items() if v}
@@ -132,7 +136,8 @@ def run_mode(mode: str, args: argparse.Namespace) -> dict:
         "observations": processed, "data_s": data_s, "wall_s": wall, "stopped_at_data_s": stopped_at_s,
         "realtime_factor": data_s / wall, "throughput_obs_s": processed / wall, "flushes": len(latencies),
         "p50_ms": float(np.percentile(lat, 50)), "p99_ms": float(np.percentile(lat, 99)),
-        "max_ms": float(lat.max()), "cpu_s": cpu_s, "realtime_factor_cpu": data_s / cpu_s,
+        "max_ms": float(lat.max()), "obs_p50_ms": float(np.percentile(per_obs, 50)),
+        "obs_p99_ms": float(np.percentile(per_obs, 99)), "cpu_s": cpu_s, "realtime_factor_cpu": data_s / cpu_s,
         "cpu_p50_ms": float(np.percentile(lat_cpu, 50)), "cpu_p99_ms": float(np.percentile(lat_cpu, 99)),
         "cpu_max_ms": float(lat_cpu.max()), "load_avg_start": load_start, "load_avg_end": os.getloadavg()[0],
         "rss_start_mb": rss_start, "rss_end_mb": _rss_mb(), "rss_after_warmup_mb": warm[0],
