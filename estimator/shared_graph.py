@@ -164,7 +164,7 @@ class SharedGraph(FixedLagMixin):
         if obs.stamp_ns < self._newest_ns - self._late_ns:
             self.stats["too_late"] += 1
             return
-        if self._seen.forgotten(obs.robot, obs.boot_id, obs.seq):  # bounded mode only
+        if self._lag is not None and self._seen.forgotten(obs.robot, obs.boot_id, obs.seq):
             self.stats["duplicate"] += 1
             return
         self._seen.add(obs.robot, obs.boot_id, obs.seq, obs.stamp_ns)
