@@ -98,13 +98,12 @@ def targets(boxes: np.ndarray) -> tuple[np.ndarray, ...]:
             j0, j1 = int(x0 // STRIDE), int(math.ceil(x1 / STRIDE))
             hw[c, i0:i1, j0:j1] = 0.0
             continue
-        cx, cy = 0.5 * (x0 + x1), 0.5 * (y0 + y1)
+        # the box centre's cell is the one positive; the Gaussian is centred on that cell's centre
+        # (so no other cell ties at 1), the (l, t, r, b) regression carries the sub-cell position
+        ci = min(int(0.5 * (y0 + y1) // STRIDE), OUT_H - 1)
+        cj = min(int(0.5 * (x0 + x1) // STRIDE), OUT_W - 1)
         sxg, syg = max(0.54 * (x1 - x0) / 6, 0.8), max(0.54 * (y1 - y0) / 6, 0.8)
-        g = np.exp(-((ys[:, None] - cy) ** 2) / (2 * syg**2) - ((xs[None, :] - cx) ** 2) / (2 * sxg**2))
-        ci, cj = min(int(cy // STRIDE), OUT_H - 1), min(int(cx // STRIDE), OUT_W - 1)
-        g = g / g[ci, cj]
-        g[ci, cj] = 1.0
-        g = np.minimum(g, 1.0)
+        g = np.exp(-((ys[:, None] - ys[ci]) ** 2) / (2 * syg**2) - ((xs[None, :] - xs[cj]) ** 2) / (2 * sxg**2))
         heat[c] = np.maximum(heat[c], g)
         a = (x1 - x0) * (y1 - y0)
         take = (g > 0.05) & (a < area)
