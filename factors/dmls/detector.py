@@ -193,6 +193,8 @@ class OnnxDetector:
             self.labels = _labels_from(side["labels"], "metadata json")
         else:
             self.labels = None
+        if self.labels == {}:
+            raise ValidationError("labels", labels, "names no class: every detection would be dropped")
         self.score_threshold = float(score_threshold)
         self.nms_iou_threshold = float(nms_iou_threshold)
         self.max_detections = int(max_detections)
@@ -236,6 +238,7 @@ class OnnxDetector:
         h0, w0 = image.shape[:2]
         w, h = self.input_size or (w0, h0)
         if (w, h) != (w0, h0):
+            image = np.ascontiguousarray(image)  # cv2 wants C order (a BGR->RGB view is not)
             interp = cv2.INTER_AREA if w < w0 and h < h0 else cv2.INTER_LINEAR
             image = cv2.resize(image, (w, h), interpolation=interp)
         x: np.ndarray = image

@@ -148,6 +148,14 @@ def test_input_size_must_match_fixed_model_input():
     assert det.detect(np.full((100, 200, 3), 255, np.uint8))[0].x_max == pytest.approx(0.4 * 200, abs=1e-3)
 
 
+def test_labels_naming_nothing_and_non_contiguous_images():
+    with pytest.raises(ValidationError, match="names no class"):
+        OnnxDetector(FIX / "torchvision_nchw_float.onnx", labels=["background"])
+    det = OnnxDetector(FIX / "torchvision_nchw_float.onnx")
+    bgr = np.full((H, W, 3), 255, np.uint8)
+    assert len(det.detect(bgr[..., ::-1])) == len(det.detect(bgr)) == 2
+
+
 def test_labels_from_sidecar_json(tmp_path):
     model = tmp_path / "m.onnx"
     shutil.copy(FIX / "torchvision_nchw_float.onnx", model)
