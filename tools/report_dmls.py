@@ -222,10 +222,12 @@ def _run_fused(seed: int, n_seq: int, make_detector, hs: _Handshake, progress: b
         graph.flush()
         for _ in range(5):
             graph.isam.update()
-        fused, shots = [], []
+        fused, shots, nees = [], [], []
         for (res, truth_xyt), t in zip(single, seq.stamps_ns):
             if res.ok:
                 shots.append(_err(res.pose_xyt, truth_xyt))
+                e = np.asarray(gtsam.Pose2(*res.pose_xyt).localCoordinates(gtsam.Pose2(*truth_xyt)))
+                nees.append(float(e @ np.linalg.solve(np.asarray(res.cov_3x3), e)))
             d, p = _smoothed(graph, "detector", t), _smoothed(graph, "pawn", t)
             if d is None or p is None:
                 continue
@@ -249,6 +251,7 @@ def _run_fused(seed: int, n_seq: int, make_detector, hs: _Handshake, progress: b
         else:
             feature = {"status": getattr(found, "status", "no_link"), "reason": getattr(found, "reason", "")}
         missions.append({"handshakes": len(seq.stamps_ns), "single_ok": len(shots), "fused": fused, "single": shots,
+                         "single_nees": nees,
                          "feature": feature, "graph_stats": dict(graph.stats)})
     return _fused_summary(missions), missions
 
@@ -284,6 +287,9 @@ def _fused_summary(missions: list[dict]) -> dict:
         "single_shot_mean_abs_heading_err_deg": float(np.abs(s[:, 0]).mean()) if len(s) else None,
         "single_shot_position_err_m": float(s[:, 1].mean()) if len(s) else None,
         "single_shot_detected": int(len(s)),
+        # mean of e^T cov^-1 e over the single shots (3 for a consistent covariance, 3 dof)
+        "single_shot_mean_nees": float(np.mean([v for m in missions for v in m["single_nees"]]))
+        if any(m["single_nees"] for m in missions) else None,
         "feature_shared": len(feats),
         "feature_pawn_odom_err_m": float(np.mean([x["pawn_odom_err_m"] for x in feats])) if feats else None,
         "feature_pawn_body_err_m": float(np.mean([x["pawn_body_err_m"] for x in feats])) if feats else None,
@@ -333,7 +339,7 @@ def _markdown(report: dict, rows: dict) -> str:
             f"{fu['missions']} missions × {fu['handshakes_per_mission']} handshakes with odometry in between "
             f"(the Pawn wanders 0.9–1.4 m ahead, turning up to ±45° a step; the Detector turns up to ±10°).", "",
             "| estimate | mean abs heading error [deg] | mean position error [m] | poses |", "|---|---|---|---|",
-            f"| single-shot DMLS | {_f(fu['single_shot_mean_abs_heading_err_deg'])} | {_f(fu['single_shot_position_err_m'], 3)} | {fu['single_shot_detected']} |",
+            f"| single-shot DMLS (mean NEES {_f(fu['single_shot_mean_nees'])}, 3 = consistent) | {_f(fu['single_shot_mean_abs_heading_err_deg'])} | {_f(fu['single_shot_position_err_m'], 3)} | {fu['single_shot_detected']} |",
             f"| fused graph, every handshake | {_f(fu['mean_abs_heading_err_deg'])} | {_f(fu['position_err_m'], 3)} | {fu['evaluated_poses']} |",
             f"| fused graph, last handshake | {_f(fu['last_handshake_mean_abs_heading_err_deg'])} | {_f(fu['last_handshake_position_err_m'], 3)} | {fu['missions']} |",
             "", f"Docking station shared into the Pawn's odometry frame in {fu['feature_shared']} of {fu['missions']} "
