@@ -221,3 +221,24 @@ def test_config_checks():
         SharedGraph(GraphConfig(lag_s=-1.0))
     cfg = replace(GraphConfig(), lag_s=None)
     assert SharedGraph(cfg)._lag is None
+
+
+def test_robot_silent_longer_than_the_lag_resumes_linked(long_scene):
+    """r1 publishes nothing from 15 s to 30 s (lag 5 s): its last node is kept, not marginalised, so
+    it resumes in the reference frame where it stopped instead of starting a new island. (The
+    simulated r1 keeps driving while silent and the graph takes the gap as standing still, so both
+    graphs end ~0.9 m off: the bounded one is compared with the unbounded one on the same stream.)"""
+    gap = (long_scene.start_ns + 15_000_000_000, long_scene.start_ns + 30_000_000_000)
+    obs = [o for o in long_scene.observations
+           if not ("r1" in (o.robot, getattr(o, "target", None)) and gap[0] < o.stamp_ns <= gap[1])]
+    g = SharedGraph(_cfg(long_scene, lag_s=5.0))
+    during = []
+    _feed(g, obs, on_flush=lambda graph, t: during.append(len(graph.tracks["r1"].node_keys))
+          if gap[0] + 10e9 < t <= gap[1] else None)
+    assert during and min(during) >= 1  # r1 kept its last node through the silence
+    assert "r1" in g.linked and g.stats["islands_merged"] == 3 and g.stats["marginalized"] > 0
+    full = SharedGraph(_cfg(long_scene))
+    _feed(full, obs)
+    end, end_full = g.estimate("r1", long_scene.end_ns), full.estimate("r1", long_scene.end_ns)
+    assert end.linked and np.hypot(end.xyt[0] - end_full.xyt[0], end.xyt[1] - end_full.xyt[1]) < 0.1
+    assert g.ref_T_odom("r1") is not None
