@@ -60,13 +60,22 @@ def run(args: argparse.Namespace) -> int:
     report["sync_sweep"] = studies.sync_sweep(args.runs, args.seed, progress=prog)
     walls["sync_sweep"] = time.time() - t
     t = time.time()
+    if args.render_frames > 0:
+        report["rendered_mser"] = studies.rendered_check(args.render_frames, args.seed)
+    walls["rendered_mser"] = time.time() - t
+    t = time.time()
     tuning = studies.tune_scales(args.seed, progress=prog)
     hall, runs = studies.hallway(args.hallway_runs, args.seed, scales=tuning["chosen"], progress=prog)
     hall["tuning"] = tuning
     report["hallway"] = hall
     walls["hallway"] = time.time() - t
+    t = time.time()
+    report["leapfrog_native"] = studies.leapfrog_native(args.leapfrog_trials, args.seed,
+                                                        scale=tuning["chosen"]["leapfrog"], progress=prog)
+    walls["leapfrog_native"] = time.time() - t
     report["settings"] = {"single_step_runs_per_case": args.runs, "trajectory_runs": args.trajectory_runs,
-                          "sync_runs": args.runs, "hallway_runs": args.hallway_runs}
+                          "sync_runs": args.runs, "hallway_runs": args.hallway_runs,
+                          "render_frames": args.render_frames, "leapfrog_trials": args.leapfrog_trials}
     report["wall_s"] = {**walls, "total": time.time() - t0}
     (out / "report.json").write_text(json.dumps(jsonable(report), indent=2))
     _plots(out, report, runs)
@@ -103,6 +112,12 @@ def render(r: dict) -> str:
     lines += ["", "## Time-sync sweep (70 cm, 30 deg, C at 20 cm/s)", "", "| sync error [s] | mean error [cm] | refused |",
               "|---|---|---|"]
     lines += [f"| {k} | {_f(v['mean_err_cm'], 3)} | {v['refused']} |" for k, v in sy.items()]
+    if r.get("rendered_mser"):
+        m = r["rendered_mser"]
+        lines += ["", "## MSER on rendered frames (datasets.scene renderer, 2 grey levels of pixel noise)", "",
+                  f"{m['detections']} detections in {m['frames']} frame pairs ({m['missed']} missed): LED centroid "
+                  f"error mean {_f(m['mean_px_err'], 3)} px, max {_f(m['max_px_err'], 3)} px; homography from these "
+                  f"{m['frames']} rendered correspondences: {_f(m.get('homography_err_cm'), 3)} cm."]
     lines += ["", "## Hallway runs (Tables II and IV): final position error / path length", "",
               "| run | length A, B [m] | steps (failed) | homography [cm] (%) | leap-frog EKF [cm] (%) | fused graph [cm] (%) |",
               "|---|---|---|---|---|---|"]
@@ -119,6 +134,10 @@ def render(r: dict) -> str:
               f"{_f(h['homography_error_rate_pct_max'], 3)} | 0.20-0.37 |",
               f"| leap-frog EKF | {_f(h['leapfrog_error_rate_pct'], 3)} | {_f(h['leapfrog_error_rate_pct_max'], 3)} | 5.6 |",
               f"| fused shared graph | {_f(h['fused_error_rate_pct'], 3)} | {_f(h['fused_error_rate_pct_max'], 3)} | — |",
+              "", "Leap-frog EKF in its own formation (160 cm triangle, 5 movement pairs per role, Table III): "
+              f"mean final error per robot [cm] {json.dumps({k: round(v, 1) for k, v in r['leapfrog_native']['mean_err_cm'].items()})}"
+              f" over {r['leapfrog_native']['trials']} trials of {r['leapfrog_native']['length_m']} m, error rate "
+              f"{_f(r['leapfrog_native']['error_rate_pct'], 2)}% (paper's simulation: 18.8, 22.9, 14.8 cm).",
               "", f"Bearing sigma scale chosen on tuning runs: {h['tuning']['chosen']} "
               f"(mean final error [m] per scale: {json.dumps(h['tuning']['mean_final_err_m'])}).", "",
               "![single step](single_step.png) ![trajectory study](trajectory_study.png) ![sync](sync_sweep.png) "
@@ -202,6 +221,10 @@ def register(subparsers) -> None:
     p.add_argument("--runs", type=int, default=100, help="runs per single-step case and per sync value (paper: 500)")
     p.add_argument("--trajectory-runs", type=int, default=500, help="runs per trajectory kind (paper: 500)")
     p.add_argument("--hallway-runs", type=int, default=5, help="hallway runs (7.2-8.8 m each)")
+    p.add_argument("--leapfrog-trials", type=int, default=20,
+                   help="trials of the leap-frog EKF in its own 160 cm formation (Table III; paper: 100)")
+    p.add_argument("--render-frames", type=int, default=40,
+                   help="rendered frames per camera for the MSER check on the scene renderer (0: skip)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.set_defaults(func=run)
 

@@ -9,6 +9,7 @@
   the homography RelativePoses; given A's start (the reference) and C's (bearings alone cannot link
   C's island); B is linked by the first homography. `bearing_sigma_scale` as for the leap-frog EKF
   (the rig's systematic error repeats between robots that stand still; chosen on tuning runs).
+Both bearing users take a static pair's bearing once per still period (`static_bearings_once`).
 Each returns the final poses of A and B at the run's end stamp; errors are against truth there.
 """
 
@@ -68,6 +69,35 @@ def _movers(run: HallwayRun) -> list[str | None]:
     return out
 
 
+def static_bearings_once(run: HallwayRun, observations: list) -> list:
+    """Drop repeated bearings between two robots that both stood still since the pair's last kept
+    bearing (by the role schedule the team knows): the rig's systematic error repeats exactly for a
+    static geometry, so the repeats are not new information; bearings with a moving end are all kept."""
+    import bisect
+
+    moves: dict[str, list[tuple[int, int]]] = {}
+    for t0, t1, m in run.schedule:
+        moves.setdefault(m, []).append((t0, t1))
+    ends = {r: [e for _, e in v] for r, v in moves.items()}
+
+    def state(robot: str, t: int) -> tuple[bool, int]:
+        iv = moves.get(robot, [])
+        moving = any(a <= t <= b for a, b in iv)
+        return moving, bisect.bisect_right(ends.get(robot, []), t)
+
+    kept, seen = [], set()
+    for o in observations:
+        if isinstance(o, Bearing):
+            (mo, eo), (mt, et) = state(o.robot, o.stamp_ns), state(o.target, o.stamp_ns)
+            if not (mo or mt):
+                key = (o.robot, o.target, eo, et)
+                if key in seen:
+                    continue
+                seen.add(key)
+        kept.append(o)
+    return kept
+
+
 def homography_chaining(run: HallwayRun) -> MethodOutcome:
     tracks = _odometry_tracks(run)
 
@@ -82,9 +112,9 @@ def homography_chaining(run: HallwayRun) -> MethodOutcome:
     return MethodOutcome(final, _errors(run, final), {"bridged_steps": res.bridged})
 
 
-def leapfrog(run: HallwayRun, bearing_sigma_scale: float = 1.0) -> MethodOutcome:
+def leapfrog(run: HallwayRun, bearing_sigma_scale: float = 1.0, static_once: bool = True) -> MethodOutcome:
     ekf = LeapfrogEKF(dict(run.start_poses), run.schedule, bearing_sigma_scale=bearing_sigma_scale, max_wait_s=120.0)
-    for o in run.observations:
+    for o in (static_bearings_once(run, run.observations) if static_once else run.observations):
         if not isinstance(o, RelativePose):
             ekf.process(o)
     ekf.finish()
@@ -93,7 +123,7 @@ def leapfrog(run: HallwayRun, bearing_sigma_scale: float = 1.0) -> MethodOutcome
 
 
 def fused_graph(run: HallwayRun, use_bearings: bool = True, bearing_sigma_scale: float = 1.0, flush_every: int = 400,
-                robust: str = "cauchy", robust_k: float = 1.5) -> MethodOutcome:
+                robust: str = "cauchy", robust_k: float = 1.5, static_once: bool = True) -> MethodOutcome:
     # the start poses are given exactly, as to the chain (a 1 mrad prior on A's heading alone is 4 mm
     # at 4 m); relinearize every update at mm / mrad changes: the default 0.05 threshold (tuned for MRCLAM's
     # decimetre errors) leaves iSAM2 centimetres from the optimum here (measured: 5.9 cm vs the batch
@@ -104,7 +134,7 @@ def fused_graph(run: HallwayRun, use_bearings: bool = True, bearing_sigma_scale:
                       relinearize_threshold=1e-3, relinearize_skip=1)
     graph = SharedGraph(cfg)
     n = 0
-    for o in run.observations:
+    for o in (static_bearings_once(run, run.observations) if static_once else run.observations):
         if isinstance(o, Bearing):
             if not use_bearings:
                 continue

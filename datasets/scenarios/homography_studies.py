@@ -189,3 +189,72 @@ def hallway(n_runs: int, seed: int, lengths_m: tuple[float, ...] = (7.2, 7.6, 8.
     summary["bearing_sigma_scale"] = scales
     summary["runs"] = rows
     return summary, runs
+
+
+def rendered_check(n_frames: int, seed: int, d_cm: int = 70, angle_deg: int = 30) -> dict:
+    """The MSER path on rendered frames (datasets.scene): C's LED along a boundary-controller track,
+    rendered in both cameras at n_frames instants (2 grey levels of pixel noise), detected by MSER in
+    the single frame; detection error against the projected LED centre [px], and the homography
+    estimate from those detections [cm]."""
+    from fleetloc.datasets.scene.camera import Camera
+    from fleetloc.datasets.scene.robots import led_robot
+    from fleetloc.datasets.scene.world import World
+    from fleetloc.factors.homography.detect import detect_marker
+
+    rng = np.random.default_rng(seed + 3)
+    setup = PairSetup(d_cm / 100.0, float(angle_deg))
+    cam, z = setup.camera, setup.marker_height_m
+    path = controller_tracks(setup, 1, rng)[0]
+    stamps = np.linspace(0, path.t_ns, n_frames + 2)[1:-1].astype(np.int64)
+    poses = path.poses_at(stamps)
+    cams = [Camera.on_robot(cam.width, cam.height, 75.0, p, height_m=cam.height_m, forward_m=cam.forward_m,
+                            pitch=cam.pitch_rad) for p in (setup.pose_a, setup.pose_b)]
+    det = {0: [], 1: []}
+    errs, missed = [], 0
+    for xyt in poses:
+        world = World(objects=led_robot("C", tuple(xyt), led_height_m=z))
+        found = []
+        for j, (sc, pose) in enumerate(zip(cams, (setup.pose_a, setup.pose_b))):
+            blob = detect_marker(sc.render(world, rng=rng, pixel_noise_sigma=2.0).image)
+            truth, _ = cam.project(pose, np.array([[xyt[0], xyt[1], z]]))
+            if blob is None:
+                missed += 1
+                found.append(None)
+                continue
+            errs.append(math.hypot(blob.u - truth[0, 0], blob.v - truth[0, 1]))
+            found.append((blob.u, blob.v))
+        if all(f is not None for f in found):
+            det[0].append(found[0])
+            det[1].append(found[1])
+    out = {"frames": n_frames, "detections": len(errs), "missed": missed,
+           "mean_px_err": float(np.mean(errs)) if errs else None, "max_px_err": float(np.max(errs)) if errs else None}
+    try:
+        res = estimate_relative_pose(np.array(det[0]), np.array(det[1]), cam, cam, z, OURS, rng)
+        out["homography_err_cm"] = 100 * math.hypot(res.a_T_b_xyt[0] - setup.pose_b[0], res.a_T_b_xyt[1] - setup.pose_b[1])
+    except HomographyError as err:
+        out["homography_err_cm"] = None
+        out["refused"] = err.reason
+    return out
+
+
+def leapfrog_native(trials: int, seed: int, length_m: float = 8.0, scale: float = 1.0, progress: Progress = None) -> dict:
+    """Table III: the leap-frog EKF in its own formation (homography_leapfrog): mean final error per robot."""
+    from fleetloc.datasets.scenarios.homography_leapfrog import LeapfrogConfig, simulate_leapfrog
+    from fleetloc.estimator.baselines.leapfrog_ekf import LeapfrogEKF
+
+    errs: dict[str, list[float]] = {}
+    rates = []
+    for i in _iter(progress, range(trials), "leap-frog", trials):
+        run = simulate_leapfrog(LeapfrogConfig(length_m=length_m), np.random.default_rng(20_000 + seed * 1000 + i))
+        ekf = LeapfrogEKF(dict(run.start_poses), run.schedule, bearing_sigma_scale=scale, max_wait_s=120.0)
+        for o in run.observations:
+            ekf.process(o)
+        ekf.finish()
+        for r in run.paths:
+            t = run.truth(r, [run.end_ns])[0]
+            e = math.hypot(*(np.asarray(ekf.estimate(r, run.end_ns).xyt[:2]) - t[:2]))
+            errs.setdefault(r, []).append(100 * e)
+            rates.append(100 * e / run.path_length_m(r))
+    return {"mean_err_cm": {r: float(np.mean(v)) for r, v in errs.items()}, "error_rate_pct": float(np.mean(rates)),
+            "trials": trials, "length_m": length_m, "spacing_m": 1.6, "movement_pairs": 5,
+            "paper_sim_mean_err_cm": {"R1": 18.8, "R2": 22.9, "R3": 14.8}}

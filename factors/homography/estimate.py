@@ -59,7 +59,8 @@ class HomographyConfig:
     refusal limits;  min_spread_px: the points must leave a line by at least this RMS distance [px]
     in both images;  max_normal_deg: the chosen normal's angle to the known one;  max_off_plane_m,
     max_tilt_deg: the decomposed camera motion must be a floor motion (3x looser as the refinement's
-    start);  max_rms_px: the refined floor motion's Sampson RMS error on the inliers;  n_bootstrap: resamples for the
+    start);  max_rms_px: the refined floor motion's Sampson RMS error on the inliers;  max_sigma_m,
+    max_sigma_rad: its standard deviations (a barely non-collinear track gives a loose, unreliable fit);  n_bootstrap: resamples for the
     covariance (0: no covariance);  cov_floor_sigma: (m, m, rad) added to the covariance."""
 
     ransac_px: float = 4.0
@@ -67,10 +68,12 @@ class HomographyConfig:
     min_points: int = 8
     min_inliers: int = 8
     min_inlier_fraction: float = 0.3
-    min_spread_px: float = 3.0
+    min_spread_px: float = 5.0
     max_normal_deg: float = 15.0
     max_off_plane_m: float = 0.10
     max_rms_px: float = 2.5
+    max_sigma_m: float = 0.05
+    max_sigma_rad: float = math.radians(2.0)
     max_tilt_deg: float = 10.0
     refine: bool = True
     n_bootstrap: int = 64
@@ -265,6 +268,11 @@ def estimate_relative_pose(uv_a: np.ndarray, uv_b: np.ndarray, cam_a: MountedCam
         if rms > cfg.max_rms_px:
             raise HomographyError(f"the inliers do not fit a floor motion (Sampson RMS {rms:.2f} px > "
                                   f"{cfg.max_rms_px} px)")
+        sig = np.sqrt(np.diag(cov))
+        if max(sig[0], sig[1]) > cfg.max_sigma_m or sig[2] > cfg.max_sigma_rad:
+            raise HomographyError(f"the track does not constrain the pose (sigma {sig[0]:.3f} m, {sig[1]:.3f} m, "
+                                  f"{math.degrees(sig[2]):.2f} deg; limits {cfg.max_sigma_m} m, "
+                                  f"{math.degrees(cfg.max_sigma_rad):.1f} deg)")
     else:
         if off > cfg.max_off_plane_m or tilt > cfg.max_tilt_deg:
             raise HomographyError(f"the decomposition is not a floor motion (height offset {off:.3f} m, "
