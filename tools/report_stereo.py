@@ -1,6 +1,6 @@
 """`fleetloc report stereo`: the seed-001 experiments in simulation (factors.stereo.experiments).
 
-    fleetloc report stereo --report DIR [--seed N] [--quick] [--no-progress] [--save-model STEM]
+    fleetloc report stereo --report DIR [--seed N] [--quick] [--sensitivity] [--no-progress] [--save-model STEM]
 
 Writes DIR/report.json (recognition_rate, false_detections_per_image, single_shot_mean_err_pct,
 single_shot_std_err_pct, fused_mean_err_pct, trajectory_runs[{vision_err_pct, fused_err_pct, ...}],
@@ -33,8 +33,30 @@ def _progress(enabled: bool):
     return lambda it, label, total: tqdm(it, desc=f"{label:>13}", total=total, leave=False, file=sys.stderr)
 
 
+def sensitivity(runner, seed: int, factors=(3.0, 10.0)) -> list[dict]:
+    """Single-shot E_i at the 50 positions (one frame each) with pixel noise and calibration-error
+    sigmas multiplied by each factor (same model): how the error scales with the noise level."""
+    from dataclasses import replace
+
+    from fleetloc.factors.stereo.experiments import Runner
+
+    out = []
+    for f in factors:
+        n = runner.noise
+        noise = replace(n, pixel_sigma=n.pixel_sigma * f, baseline_err_sigma=n.baseline_err_sigma * f,
+                        focal_err_sigma=n.focal_err_sigma * f, tilt_err_sigma_deg=n.tilt_err_sigma_deg * f)
+        r = Runner(seed, runner.head, noise, replace(runner.config, frames_per_position=1), runner.progress)
+        r.model = runner.model
+        p = r.positions()
+        out.append({"factor": f, "pixel_sigma": noise.pixel_sigma, "calibration_error_drawn": r.calib_error,
+                    "single_shot_mean_err_pct": p["single_shot_mean_err_pct"],
+                    "single_shot_std_err_pct": p["single_shot_std_err_pct"], "localized": p["localized"],
+                    "fused_mean_err_pct": p["fused_mean_err_pct"]})
+    return out
+
+
 def run_report(out_dir: str | Path, seed: int = 0, quick: bool = False, progress: bool = True,
-               save_model_stem: str | None = None) -> dict:
+               save_model_stem: str | None = None, with_sensitivity: bool = False) -> dict:
     from fleetloc.datasets.scenarios import stereo as sc
     from fleetloc.factors.stereo.experiments import ExperimentConfig, Runner
     from fleetloc.factors.stereo.model import save_model
@@ -59,6 +81,7 @@ def run_report(out_dir: str | Path, seed: int = 0, quick: bool = False, progress
     runs = runner.runs()
     three = runner.three_robots()
     frames = three.pop("_frames")
+    sens = sensitivity(runner, seed) if with_sensitivity else []
     report = {
         "recognition_rate": sweep["recognition_rate"],
         "false_detections_per_image": clutter["false_detections_per_image"],
@@ -76,7 +99,7 @@ def run_report(out_dir: str | Path, seed: int = 0, quick: bool = False, progress
         "disparity_method": "silhouette edges per row, robust quadratic fit d(u, v) (factors.stereo.localization)",
         "sweep": sweep, "clutter": clutter, "positions": positions,
         "positions_noise_free": {k: v for k, v in noise_free.items() if k not in ("positions",)},
-        "three_robots": three,
+        "three_robots": three, "noise_sensitivity": sens,
     }
     (out / "report.json").write_text(json.dumps(jsonable(report), indent=2))
     _plots(out, sweep, positions, runs, frames, runner)
@@ -133,6 +156,11 @@ def _plots(out: Path, sweep: dict, positions: dict, runs: list[dict], frames: li
         for name, loc in res.named:
             uv, _ = calib.project(np.array([[*loc.xy_m, 0.0]]))
             cv2.circle(img, tuple(int(round(c)) for c in uv[0]), 4, (255, 255, 255), -1)
+            a = np.linspace(0, 2 * np.pi, 60)
+            ring = np.column_stack([loc.xy_m[0] + loc.radius_m * np.cos(a), loc.xy_m[1] + loc.radius_m * np.sin(a),
+                                    np.zeros_like(a)])
+            ring_uv, _ = calib.project(ring)  # the minimum enclosing circle on the floor (Fig. 8)
+            cv2.polylines(img, [np.round(ring_uv).astype(np.int32).reshape(-1, 1, 2)], True, (255, 255, 0), 1)
             cv2.putText(img, name, (loc.left.x0, max(12, loc.left.y0 - 4)), cv2.FONT_HERSHEY_SIMPLEX, 0.6,
                         (255, 255, 255), 2)
         cv2.imwrite(str(out / "fig9_three_robots.png"), img)
@@ -165,7 +193,8 @@ def render_markdown(r: dict) -> str:
         f"- disparity noise (measured, not injected): fitted minus true edge disparity "
         f"{_f(p['disparity_err_mean_px'])} +- {_f(p['disparity_err_std_px'])} px",
         f"- encoders: wheel scale error sigma {100 * n['wheel_scale_sigma']}% per run, white wheel-speed noise "
-        f"{n['wheel_sigma']} m/s sqrt(s), wheel base {n['wheel_base_m']} m",
+        f"{n['wheel_sigma']} m/s sqrt(s), wheel base {n['wheel_base_m']} m; actuation error {100 * n['actuation_sigma']}% "
+        "of v and w per command segment",
         "",
         "## Results next to the paper",
         "| quantity | this simulation | paper |",
@@ -196,6 +225,13 @@ def render_markdown(r: dict) -> str:
         lines.append(f"| {run['run']} | {_f(run['vision_vs_encoder_err_pct'])} ({_f(run['vision_vs_encoder_std_pct'])}) | {pe} | "
                      f"{_f(run['vision_err_pct'])} | {_f(run['encoder_err_pct'])} | {_f(run['fused_err_pct'])} | "
                      f"{_f(run['fused_online_err_pct'])} |")
+    if r.get("noise_sensitivity"):
+        lines += ["", "## Noise sensitivity (single shot at the 50 positions, one frame each; pixel noise and "
+                  "calibration-error sigmas x factor)", "| factor | pixel sigma | E_i mean (std) | localized | fused |",
+                  "|---|---|---|---|---|"]
+        lines += [f"| {x['factor']:g} | {x['pixel_sigma']:g} | {_f(x['single_shot_mean_err_pct'])}% "
+                  f"({_f(x['single_shot_std_err_pct'])}%) | {x['localized']}/50 | {_f(x['fused_mean_err_pct'])}% |"
+                  for x in r["noise_sensitivity"]]
     lines += [
         "",
         f"## Three robots at once (Fig. 9): {t['localized']}/{t['robot_frames']} robot-frames localized, names "
@@ -217,7 +253,7 @@ def render_markdown(r: dict) -> str:
 
 def run(args: argparse.Namespace) -> int:
     report = run_report(args.report, seed=args.seed, quick=args.quick, progress=not args.no_progress,
-                        save_model_stem=args.save_model)
+                        save_model_stem=args.save_model, with_sensitivity=args.sensitivity)
     print(Path(args.report, "report.md").read_text())
     return 0 if report else 1
 
@@ -232,6 +268,8 @@ def register(subparsers) -> None:
     p.add_argument("--seed", type=int, default=0, help="seed of every noise draw (pixel, calibration, encoders)")
     p.add_argument("--quick", action="store_true", help="a small version of every experiment (for a smoke test)")
     p.add_argument("--save-model", metavar="STEM", help="also write the learnt model to STEM.npz / STEM.json")
+    p.add_argument("--sensitivity", action="store_true",
+                   help="also the single-shot error with pixel noise and calibration error x3 and x10")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.set_defaults(func=run)
 

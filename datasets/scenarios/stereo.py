@@ -11,6 +11,8 @@ Noise (the same for every method and experiment; stated in the report):
   baseline error, a focal-length error and a tilt error drawn once per seed (N(0, sigma) each);
 - disparity noise is not injected: it is what pixel noise and pixel quantisation of the silhouettes
   produce (the report measures it);
+- actuation: each command segment is realised with a relative speed and turn-rate error
+  N(0, `actuation_sigma`), so the true path differs from run to run;
 - encoders: a differential-drive small robot whose wheel radii are off by a per-run scale error
   N(0, `wheel_scale_sigma`) (drift: a systematic heading and distance error) plus white wheel-speed
   noise of density `wheel_sigma` [m/s sqrt(s)]; odometry reports the nominal-geometry twist with the
@@ -71,6 +73,7 @@ class StereoNoise:
     wheel_sigma: float = 0.003          # m/s sqrt(s), white wheel-speed noise density
     wheel_scale_sigma: float = 0.01     # relative wheel-radius error per robot and run (drift)
     wheel_base_m: float = 0.08
+    actuation_sigma: float = 0.02       # relative error of the realised v and w per command segment
 
     def draw_calibration_error(self, rng: np.random.Generator) -> dict[str, float]:
         return {"baseline_err": float(rng.normal(0, self.baseline_err_sigma)),
@@ -190,7 +193,10 @@ def drive(name: str, start_xyt, commands, noise: StereoNoise, rng: np.random.Gen
     pose, enc = np.array(start_xyt, float), np.array(start_xyt, float)
     stamps, truth, encoder, odo = [start_ns], [pose.copy()], [enc.copy()], []
     t = start_ns
-    for duration, v, w in commands:
+    for duration, v_cmd, w_cmd in commands:
+        # the motors do not realise the command exactly (truth differs from run to run)
+        v = v_cmd * (1 + rng.normal(0, noise.actuation_sigma))
+        w = w_cmd * (1 + rng.normal(0, noise.actuation_sigma))
         for _ in range(max(1, int(round(duration / dt)))):
             pose = _compose(pose, exp_xyt(np.array([v, 0.0, w]) * dt))
             vl = (v - w * b / 2) * scale_l + rng.normal(0, noise.wheel_sigma / math.sqrt(dt))

@@ -148,7 +148,8 @@ class Runner:
         pts = sc.known_positions()
         start = (pts[0][0], pts[0][1], 0.0)
         cmds, dwell = sc.tour_commands(pts, start, self.config.dwell_s)
-        d = sc.drive("s0", start, cmds, self.noise, self.rng)
+        # the robot is placed at the known positions (the seed's setup): no actuation error here
+        d = sc.drive("s0", start, cmds, replace(self.noise, actuation_sigma=0.0), self.rng)
         frames = []
         for i, (t0, t1) in enumerate(dwell):
             for j in range(self.config.frames_per_position):

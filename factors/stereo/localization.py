@@ -45,7 +45,7 @@ class LocalizationConfig:
     # the robots' known radius (an addition to the seed: a 3D size check that refuses same-colour
     # objects of another size); None switches it off
     robot_radius_m: float | None = None
-    radius_tol_m: float = 0.015
+    radius_tol_m: float = 0.01
     sigma_px: float = 0.5            # edge localisation noise [px] (for the covariance)
     sigma_d_px: float = 0.1          # per-object disparity noise after the fit [px]
     floor_sigma_m: float = 0.002     # model error of the circle assumption [m]

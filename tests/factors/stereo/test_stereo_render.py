@@ -12,9 +12,10 @@ import pytest
 from fleetloc.datasets.scene.world import World
 from fleetloc.datasets.scenarios import stereo as sc
 from fleetloc.factors.stereo.frontend import StereoFrontend
-from fleetloc.factors.stereo.localization import LocalizationConfig, StereoPairError
+from fleetloc.factors.stereo.localization import LocalizationConfig, Localized, StereoPairError
 from fleetloc.factors.stereo.model import LearningConfig, ModelFileError, learn_model, load_model, save_model
 from fleetloc.factors.stereo.recognition import recognise
+from fleetloc.factors.stereo.sgbm import localize_sgbm
 
 import fleetloc.factors.stereo as stereo_pkg
 
@@ -39,6 +40,8 @@ def test_noise_free_rendered_pair_localizes_within_a_centimetre(model, xyt):
     assert math.dist(res.named[0][1].xy_m, xyt[:2]) < 0.01
     (obs,) = res.observations
     assert obs.target == "R0" and obs.robot == "supervisor" and obs.xy_m == res.named[0][1].xy_m
+    alt = localize_sgbm(left.image, right.image, res.named[0][1].left, HEAD.calibration())  # the ablation
+    assert isinstance(alt, Localized) and math.dist(alt.xy_m, xyt[:2]) < 0.02
 
 
 def test_three_robots_are_named_once_and_keep_their_names(model):
