@@ -129,11 +129,16 @@ class FusionCore:
         self.newest_ns = obs.stamp_ns if self.newest_ns is None else max(self.newest_ns, obs.stamp_ns)
         self.counts["accepted"] += 1
 
-    def proposed_watermark(self, *, drain: bool = False) -> int | None:
-        """The watermark a live server would step to now (everything when `drain`), None if nothing new."""
+    def proposed_watermark(self, now_ns: int | None = None, *, drain: bool = False) -> int | None:
+        """The watermark a live server would step to now (everything when `drain`), None if nothing new.
+
+        W = max(newest stamp, now_ns) - reorder: an observation waits at most `reorder_s` after its
+        stamp, whether or not newer data arrived (a fleet whose odometry ticks together would otherwise
+        wait a whole odometry period for the newest stamp to move on); stamps in the past of the
+        clock (a dataset, a lagging robot) are applied at once and the graph places late ones."""
         if not self._heap or self.newest_ns is None:
             return None
-        w = self.newest_ns if drain else self.newest_ns - self.reorder_ns
+        w = self.newest_ns if drain else max(self.newest_ns, now_ns or self.newest_ns) - self.reorder_ns
         if self._heap[0][0] > w:
             return None
         return w

@@ -117,7 +117,7 @@ def run(args: argparse.Namespace) -> int:
     scene = simulate_team(args.robots, args.duration_s, odom_hz=args.odom_hz, meas_hz=args.meas_hz,
                           max_targets=1, seed=args.seed, arena_m=max(6.0, 2.0 * args.robots ** 0.5))
     t0 = time.time_ns() + int(8e9)  # the publishers need a few seconds to load and connect
-    shift = t0 - scene.start_ns  # stamps = wall clock at their put
+    shift = t0 - scene.observations[0].stamp_ns  # stamps = wall clock at their put
     observations = [dataclasses.replace(o, stamp_ns=o.stamp_ns + shift, **(
         {"start_ns": o.start_ns + shift} if getattr(o, "start_ns", None) is not None else {})) for o in scene.observations]
     (work / "scene.pkl").write_bytes(pickle.dumps(observations))

@@ -252,12 +252,19 @@ def build_parser() -> argparse.ArgumentParser:
     rm.add_argument("--time-limit", type=float, default=None, metavar="S", help="use only the first S seconds")
     rm.add_argument("--no-progress", action="store_true")
     rm.set_defaults(func=cmd_report_mrclam)
+    from fleetloc.tools import report_dmls
+
+    report_dmls.register(rsub)
 
     from fleetloc.tools import demo, serve, simulate
+
+    from fleetloc.tools import make_certs, secure_router
 
     serve.register(sub)
     simulate.register(sub)
     demo.register(sub)
+    secure_router.register(sub)
+    make_certs.register(sub)
     sc = sub.add_parser("schema", help="print the JSON Schema of an observation kind (what robots publish)")
     sc.add_argument("kind", nargs="?", help="kind (default: list the kinds)")
     sc.set_defaults(func=cmd_schema)

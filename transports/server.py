@@ -1,7 +1,8 @@
 """FleetServer: Zenoh in, write-ahead log, FusionCore, estimates out (DESIGN.md sections 3-4).
 
-Threads: Zenoh callbacks only enqueue (they run concurrently and Zenoh swallows their exceptions);
-one worker thread owns the FusionCore (and so gtsam) and does, in this order for each payload:
+Threads: one worker thread owns the FusionCore (and so gtsam); it pulls observations from Zenoh FIFO
+channels (no per-sample Python callback; Zenoh swallows callback exceptions anyway) and does, in this
+order for each payload:
 
     decode + validate (codec)  -> key/payload consistency -> FusionCore.admit
     refused:   put the reason on fleetloc/<fleet>/<robot>/rejected, count it
@@ -18,7 +19,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
-import queue
 import threading
 import time
 from collections import Counter
@@ -58,7 +58,7 @@ class ServerOptions:
     session: SessionOptions = SessionOptions(listen=(DEFAULT_ENDPOINT,))
     graph: GraphConfig = GraphConfig()
     rate_hz: float = 20.0
-    reorder_s: float = 0.05
+    reorder_s: float = 0.02
     idle_drain_s: float = 0.5
     max_future_s: float = 5.0
     frame_every_s: float = 1.0
@@ -66,7 +66,7 @@ class ServerOptions:
     log_max_bytes: int = 64 * 1024 * 1024
     log_max_age_s: float = 3600.0
     log_estimates_hz: float = 5.0
-    queue_size: int = 100_000
+    queue_size: int = 100_000  # samples each Zenoh FIFO channel holds before it pushes back
     auto_reference: bool = True
 
 
@@ -90,7 +90,7 @@ class FleetServer:
         self.stale: set[str] = set()
         self._on_estimate = on_estimate
         self._rerun = rerun
-        self._queue: queue.Queue = queue.Queue(maxsize=options.queue_size)
+        self._channels: list = []
         self._stop = threading.Event()
         self._worker: threading.Thread | None = None
         self._session: zenoh.Session | None = None
@@ -116,11 +116,17 @@ class FleetServer:
             self.wal = open_wal(o.log_dir, o.fleet, max_bytes=o.log_max_bytes, max_age_s=o.log_max_age_s)
             self.wal.write_config(self.core.config, self.core.graph is None)
         k = self.keys
-        self._entities = [
-            s.declare_subscriber(k.all_obs, self._on_obs_sample),
-            s.declare_subscriber(k.all_truth, self._on_truth_sample),
+        # observations, truth and presence are pulled by the worker from bounded FIFO channels filled
+        # by Zenoh itself: no Python callback per sample (each would take the GIL on a Zenoh thread),
+        # and a full channel blocks Zenoh's receive path, which BLOCK publishers feel as backpressure
+        fifo = zenoh.handlers.FifoChannel
+        self._channels = [
+            ("obs", s.declare_subscriber(k.all_obs, fifo(o.queue_size))),
+            ("truth", s.declare_subscriber(k.all_truth, fifo(o.queue_size))),
+            ("alive", s.liveliness().declare_subscriber(k.all_alive, fifo(1024), history=True)),
+        ]
+        self._entities = [sub for _, sub in self._channels] + [
             s.declare_queryable(k.snapshot, self._on_query),
-            s.liveliness().declare_subscriber(k.all_alive, self._on_alive_sample, history=True),
             s.liveliness().declare_token(k.server_alive),
         ]
         self._worker = threading.Thread(target=self._run, name="fleetloc-server", daemon=True)
@@ -152,34 +158,17 @@ class FleetServer:
         """Block until the inbound queue and the reorder buffer are empty (tests, the demo)."""
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
-            if self._queue.empty() and self.core.buffered == 0 and not self._busy:
+            if not self._pending and self.core.buffered == 0 and not self._busy:
                 time.sleep(0.05)  # a step that popped the buffer may still be publishing
-                if self._queue.empty() and self.core.buffered == 0 and not self._busy:
+                if not self._pending and self.core.buffered == 0 and not self._busy:
                     return True
             time.sleep(0.02)
         return False
 
     _busy = False
+    _pending = True
 
-    # ------------------------------------------------------------------ Zenoh callbacks: enqueue only
-    def _on_obs_sample(self, sample: zenoh.Sample) -> None:
-        try:
-            self._queue.put(("obs", str(sample.key_expr), sample.payload.to_bytes()))
-        except Exception:  # noqa: BLE001 - Zenoh would swallow it; count instead
-            self.stats.counts["callback_errors"] += 1
-
-    def _on_truth_sample(self, sample: zenoh.Sample) -> None:
-        try:
-            self._queue.put(("truth", str(sample.key_expr), sample.payload.to_bytes()))
-        except Exception:  # noqa: BLE001
-            self.stats.counts["callback_errors"] += 1
-
-    def _on_alive_sample(self, sample: zenoh.Sample) -> None:
-        try:
-            self._queue.put(("alive", str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT))
-        except Exception:  # noqa: BLE001
-            self.stats.counts["callback_errors"] += 1
-
+    # ------------------------------------------------------------------ Zenoh callback (snapshot queries)
     def _on_query(self, query: zenoh.Query) -> None:
         try:
             wanted = str(query.key_expr).rsplit("/", 1)[-1]
@@ -196,37 +185,42 @@ class FleetServer:
         next_step = time.monotonic() + period
         while True:
             stopping = self._stop.is_set()
-            try:
-                item = self._queue.get(timeout=max(0.0, next_step - time.monotonic()) if not stopping else 0.05)
-                self._busy = True
-                self._handle(item)
-                for _ in range(2000):  # drain what is there without waiting
-                    self._handle(self._queue.get_nowait())
-            except queue.Empty:
-                pass
+            got = self._drain()
             if time.monotonic() >= next_step or stopping:
                 self._busy = True
                 self._tick(drain=stopping)
                 next_step = time.monotonic() + period
             self._busy = False
-            if stopping and self._queue.empty():
+            if stopping and not got:
                 return
+            if not got:  # nothing waiting: poll again soon (each wake-up costs CPU; 2 ms adds <= 2 ms latency)
+                time.sleep(min(0.002, max(0.0, next_step - time.monotonic())))
 
-    def _handle(self, item: tuple) -> None:
-        try:
-            what, key, payload = item
-            if what == "obs":
-                self._handle_obs(key, payload)
-            elif what == "alive":
-                self._handle_alive(key, payload)
-            elif what == "truth" and self.wal is not None:
-                self.wal.write_json(key, json.loads(payload))
-        except FleetlocError as exc:
-            self.stats.counts["errors"] += 1
-            log.error("%s", exc)
-        except Exception:  # noqa: BLE001 - the server keeps running; the count shows it
-            self.stats.counts["internal_errors"] += 1
-            log.exception("internal error handling %s", item[:2])
+    def _drain(self, limit: int = 5000) -> int:
+        """Handle what the channels hold (at most `limit` samples); returns how many were handled."""
+        n = 0
+        for what, sub in self._channels:
+            while n < limit:
+                sample = sub.try_recv()
+                if sample is None:
+                    break
+                self._busy = True
+                n += 1
+                try:
+                    if what == "obs":
+                        self._handle_obs(str(sample.key_expr), sample.payload.to_bytes())
+                    elif what == "alive":
+                        self._handle_alive(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
+                    elif self.wal is not None:
+                        self.wal.write_json(str(sample.key_expr), json.loads(sample.payload.to_bytes()))
+                except FleetlocError as exc:
+                    self.stats.counts["errors"] += 1
+                    log.error("%s", exc)
+                except Exception:  # noqa: BLE001 - the server keeps running; the count shows it
+                    self.stats.counts["internal_errors"] += 1
+                    log.exception("internal error handling a %s sample", what)
+        self._pending = n > 0
+        return n
 
     def _handle_obs(self, key: str, payload: bytes) -> None:
         key_robot = self.keys.robot_of(key) or "_unknown"
@@ -283,7 +277,7 @@ class FleetServer:
 
     def _tick(self, drain: bool = False) -> None:
         idle = time.monotonic() - self._last_data_wall > self.options.idle_drain_s
-        w = self.core.proposed_watermark(drain=drain or idle)
+        w = self.core.proposed_watermark(time.time_ns(), drain=drain or idle)
         if w is not None:
             if self.wal is not None:
                 self.wal.write_json(CONTROL_TOPIC, {"watermark_ns": w})
@@ -315,7 +309,7 @@ class FleetServer:
     def _emit(self, est: RobotEstimate, store: bool = True) -> None:
         if store:
             self.latest = {**self.latest, est.robot: est}
-        self._put(self.keys.estimate(est.robot), json.dumps(est.to_dict()))
+        self._put(self.keys.estimate(est.robot), json.dumps(est.to_dict()), latest_wins=True)
         now = time.monotonic()
         if self.wal is not None and now - self._logged_at.get(est.robot, -1e9) >= 1.0 / self.options.log_estimates_hz:
             self._logged_at[est.robot] = now
@@ -326,11 +320,14 @@ class FleetServer:
             self._on_estimate(est)
         self.stats.counts["estimates"] += 1
 
-    def _put(self, key: str, payload: str) -> None:
+    def _put(self, key: str, payload: str, *, latest_wins: bool = False) -> None:
+        """Publish on `key`. `latest_wins` (estimates): congestion control DROP, so a slow subscriber
+        never stalls the server (the next estimate supersedes a dropped one); otherwise BLOCK."""
         pub = self._pubs.get(key)
         if pub is None:
-            pub = self._pubs[key] = self._session.declare_publisher(
-                key, congestion_control=zenoh.CongestionControl.BLOCK, reliability=zenoh.Reliability.RELIABLE)
+            cc = zenoh.CongestionControl.DROP if latest_wins else zenoh.CongestionControl.BLOCK
+            pub = self._pubs[key] = self._session.declare_publisher(key, congestion_control=cc,
+                                                                    reliability=zenoh.Reliability.RELIABLE)
         try:
             pub.put(payload)
         except Exception:  # noqa: BLE001 - session closing
