@@ -72,15 +72,23 @@ class FixedLag:
             return None
         return self._t0_ns + int((self._current - self.lag_s) * 1e9)
 
-    def plan(self, stamps_ns: dict[int, int], keep: Iterable[int]) -> tuple[dict[int, float], list[int]]:
+    def is_due(self) -> bool:
+        """Whether marginalize_every_s of data passed since the last marginalisation and a key is
+        older than the lag (a re-stamped one may still be kept)."""
+        return (self._current - self._last_marginalized >= self.every_s and bool(self._heap)
+                and self._heap[0][0] < self._current - self.lag_s)
+
+    def plan(self, stamps_ns: dict[int, int], keep: Iterable[int],
+             marginalize: bool = True) -> tuple[dict[int, float], list[int]]:
         """The timestamps the next update passes and the keys it will marginalise, in time order.
 
         `stamps_ns`: new keys and their stamps; `keep`: keys (held or new) re-stamped to the current
-        time if they would otherwise go now. Must be followed by update() with the result.
+        time if they would otherwise go now; `marginalize`: False holds every key this time. Must be
+        followed by update() with the result.
         """
         ts = {k: self.seconds(s) for k, s in stamps_ns.items()}
         current = max(self._current, max(ts.values(), default=self._current))
-        self._due = current - self._last_marginalized >= self.every_s
+        self._due = marginalize and current - self._last_marginalized >= self.every_s
         if not self._due:
             return ts, []
         cutoff = current - self.lag_s
@@ -195,14 +203,35 @@ class FixedLagMixin:
     (values, factors, held measurements), replayed ids, duplicate memory.
     """
 
-    def _bounded_update(self, graph: gtsam.NonlinearFactorGraph,
-                        values: gtsam.Values) -> tuple[list[int], set[int]]:
+    def marginalize(self) -> int:
+        """Bounded mode: marginalise what left the window now if it is due, in an update with no new
+        data (pending observations wait for the next flush). Returns the number of keys marginalised
+        (0 in the default mode or when not due).
+
+        For a live server: flush(marginalize=False) before publishing, then marginalize() in the idle
+        time before the next flush, so that no observation waits for the re-elimination it costs.
+        Estimates read before the next flush keep the last flush's latest poses."""
+        if self._lag is None or not self._lag.is_due():
+            return 0
+        _, gone = self._bounded_update(gtsam.NonlinearFactorGraph(), gtsam.Values(), {}, [], True)
+        self._cov_cache.clear()
+        self._forget_window(gone)
+        return len(gone)
+
+    def _bounded_update(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, stamps: dict[int, int],
+                        remove: list[int], marginalize: bool) -> tuple[list[int], set[int]]:
         """One smoother update: new factors' indices and the keys it marginalised."""
         lag: FixedLag = self._lag
-        keep = [t.node_keys[-1] for r, t in self.tracks.items() if r in self.linked and t.node_keys]
+        keep = []
+        for robot, track in self.tracks.items():  # each linked robot's newest node, pending or held
+            if robot in self.linked and track.node_keys:
+                keep.append(track.node_keys[-1])
+                held = next((k for k in reversed(track.node_keys) if k not in self._fresh), None)
+                if held is not None:
+                    keep.append(held)
         keep += self._landmarks_in
         keep += [k for k in self._fresh if self.keys.is_landmark(k)]
-        ts, gone = lag.plan(self._fresh_stamps, keep)
+        ts, gone = lag.plan(stamps, keep, marginalize)
         gone_set = set(gone)
         # ref_T_odom's last value and marginal, before its key goes. The first marginal that deep in
         # the Bayes tree costs tens of ms (it fills iSAM2's separator-marginal cache down the path),
@@ -214,7 +243,7 @@ class FixedLagMixin:
             key = self._anchor.get(robot, (track.node_keys[0],))[0]
             if key in gone_set or lag.goes_within(key, lag.every_s + 1.0):
                 self._frozen_ref[robot] = self.ref_T_odom(robot)
-        indices = lag.update(graph, values, self._remove, ts, gone)
+        indices = lag.update(graph, values, remove, ts, gone)
         self._n_variables -= len(gone)
         self.stats["marginalized"] += len(gone)
         return indices, gone_set

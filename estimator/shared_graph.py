@@ -177,8 +177,11 @@ class SharedGraph(FixedLagMixin):
             self._waiting.append(obs)
         self._release_waiting()
 
-    def flush(self) -> None:
-        """One isam.update with every factor and value added since the last flush."""
+    def flush(self, marginalize: bool = True) -> None:
+        """One isam.update with every factor and value added since the last flush.
+
+        Bounded mode: the update also marginalises what left the window when that is due, unless
+        `marginalize` is False (then call marginalize() when latency matters less, see there)."""
         self._release_waiting(drop_older_than=self._newest_ns - int(self.config.max_wait_s * 1e9))
         entries = [e for e in self._new if e is not None]
         if not entries and not self._remove:
@@ -201,7 +204,7 @@ class SharedGraph(FixedLagMixin):
         if self._lag is None:
             indices = self.isam.update(graph, values, self._remove).getNewFactorsIndices()
         else:
-            indices, gone = self._bounded_update(graph, values)
+            indices, gone = self._bounded_update(graph, values, self._fresh_stamps, self._remove, marginalize)
         for (_, seg), index in zip(entries, indices):
             if seg is not None:
                 self._segments[seg] = ("isam", index)

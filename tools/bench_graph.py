@@ -19,8 +19,11 @@ estimate at 1 Hz against truth (estimator.metrics.evaluate: ATE without alignmen
 Each mode runs in its own fresh process (so one mode's freed memory does not flatter the other's
 RSS), generating the same scene from the same seed; the scene list is kept alive and gc-frozen
 before feeding (the live server does not hold its input), so RSS growth is the graph's.
-Modes: `default` (GraphConfig(), unbounded iSAM2) and `bounded` (GraphConfig(lag_s=...,
-marginalize_every_s=...)).
+Modes: `default` (GraphConfig(), unbounded iSAM2), `bounded` (GraphConfig(lag_s=...,
+marginalize_every_s=...): flush() marginalises when due) and `deferred` (the same graph, driven as a
+server would: flush(marginalize=False), read the estimates, then marginalize() in the idle time
+before the next flush; its cost is counted in throughput and CPU, not in the batch latency, and
+reported as marginalize_p50_ms / marginalize_max_ms).
 """
 
 from __future__ import annotations
@@ -70,8 +73,9 @@ def run_mode(mode: str, args: argparse.Namespace) -> dict:
 
     scene = team_scene(args.robots, args.duration_s, args.odom_hz, args.meas_hz, args.targets_per_tick, args.seed)
     cfg = GraphConfig(reference_robot="r0", reference_pose=scene.initial_poses["r0"])
-    if mode == "bounded":
+    if mode in ("bounded", "deferred"):
         cfg = replace(cfg, lag_s=args.lag_s, marginalize_every_s=args.marginalize_every_s)
+    deferred = mode == "deferred"
     robots = sorted(scene.initial_poses)
     gc.collect()
     gc.freeze()
@@ -84,6 +88,7 @@ def run_mode(mode: str, args: argparse.Namespace) -> dict:
     latencies: list[float] = []
     cpu: list[float] = []
     batch: list[int] = []
+    idle: list[float] = []  # deferred mode: marginalize() after the batch's estimates were read
     samples: list[dict] = []
     per_robot = {r: [] for r in robots}
     next_flush = scene.start_ns + flush_ns
@@ -101,7 +106,7 @@ def run_mode(mode: str, args: argparse.Namespace) -> dict:
         while i < n and obs[i].stamp_ns <= next_flush:
             graph.process(obs[i])
             i += 1
-        graph.flush()
+        graph.flush(marginalize=not deferred)
         for r in robots:
             e = graph.estimate(r, next_flush, with_cov=args.read_cov)
             if next_flush >= next_eval and e is not None and e.linked:
@@ -109,6 +114,10 @@ def run_mode(mode: str, args: argparse.Namespace) -> dict:
         latencies.append(time.perf_counter() - t0)
         cpu.append(time.thread_time() - c0)
         batch.append(i - i0)
+        if deferred:
+            t1 = time.perf_counter()
+            if graph.marginalize():
+                idle.append(time.perf_counter() - t1)
         if next_flush >= next_eval:
             next_eval += eval_ns
         if next_flush >= next_sample:
@@ -137,7 +146,9 @@ def run_mode(mode: str, args: argparse.Namespace) -> dict:
         "realtime_factor": data_s / wall, "throughput_obs_s": processed / wall, "flushes": len(latencies),
         "p50_ms": float(np.percentile(lat, 50)), "p99_ms": float(np.percentile(lat, 99)),
         "max_ms": float(lat.max()), "obs_p50_ms": float(np.percentile(per_obs, 50)),
-        "obs_p99_ms": float(np.percentile(per_obs, 99)), "cpu_s": cpu_s, "realtime_factor_cpu": data_s / cpu_s,
+        "obs_p99_ms": float(np.percentile(per_obs, 99)), "cpu_s": cpu_s,
+        "marginalize_calls": len(idle), "marginalize_p50_ms": float(np.percentile(idle, 50)) * 1e3 if idle else None,
+        "marginalize_max_ms": float(np.max(idle)) * 1e3 if idle else None, "realtime_factor_cpu": data_s / cpu_s,
         "cpu_p50_ms": float(np.percentile(lat_cpu, 50)), "cpu_p99_ms": float(np.percentile(lat_cpu, 99)),
         "cpu_max_ms": float(lat_cpu.max()), "load_avg_start": load_start, "load_avg_end": os.getloadavg()[0],
         "rss_start_mb": rss_start, "rss_end_mb": _rss_mb(), "rss_after_warmup_mb": warm[0],
@@ -197,7 +208,9 @@ def build_parser(p: argparse.ArgumentParser | None = None) -> argparse.ArgumentP
     p.add_argument("--lag-s", type=float, default=10.0, help="GraphConfig.lag_s of the bounded mode")
     p.add_argument("--marginalize-every-s", type=float, default=GraphConfig.marginalize_every_s,
                    help="GraphConfig.marginalize_every_s of the bounded mode")
-    p.add_argument("--modes", type=lambda s: s.split(","), default=["default", "bounded"])
+    p.add_argument("--modes", type=lambda s: s.split(","), default=["default", "bounded", "deferred"],
+                   help="default (unbounded), bounded (lag_s; flush marginalises when due), deferred (lag_s; "
+                        "flush(marginalize=False), then marginalize() after the estimates: outside the latency)")
     p.add_argument("--sample-s", type=float, default=10.0, help="data time between memory samples")
     p.add_argument("--warmup-s", type=float, default=60.0,
                    help="data time after which the window is full: rss_after_warmup_mb is sampled there")

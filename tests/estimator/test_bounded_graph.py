@@ -242,3 +242,22 @@ def test_robot_silent_longer_than_the_lag_resumes_linked(long_scene):
     end, end_full = g.estimate("r1", long_scene.end_ns), full.estimate("r1", long_scene.end_ns)
     assert end.linked and np.hypot(end.xyt[0] - end_full.xyt[0], end.xyt[1] - end_full.xyt[1]) < 0.1
     assert g.ref_T_odom("r1") is not None
+
+
+def test_deferred_marginalisation_matches_marginalising_in_flush(long_scene):
+    """A server's order: flush(marginalize=False), read, then marginalize() in the idle time."""
+    inline = SharedGraph(_cfg(long_scene, lag_s=6.0))
+    deferred = SharedGraph(_cfg(long_scene, lag_s=6.0))
+    calls = []
+    flush = deferred.flush
+    deferred.flush = lambda marginalize=True: flush(marginalize=False)
+    a = _feed(inline, long_scene.observations)
+    b = _feed(deferred, long_scene.observations, on_flush=lambda graph, t: calls.append(graph.marginalize()))
+    assert sum(calls) == deferred.stats["marginalized"] > 0 and 0 < sum(c > 0 for c in calls) < len(calls) / 5
+    assert SharedGraph(_cfg(long_scene)).marginalize() == 0  # default mode: nothing to do
+    assert abs(deferred.variable_count() - inline.variable_count()) <= 4 * 3 * 2
+    # the marginalisation lands in its own update instead of the next data update: the online
+    # estimates move by a few cm at most (measured 2.4 cm), as any change of iSAM2's update schedule does
+    for r in a:
+        d = np.hypot(*(a[r].xyt[:, :2] - b[r].xyt[:, :2]).T)
+        assert d.max() < 0.05, r
