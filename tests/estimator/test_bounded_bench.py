@@ -1,4 +1,4 @@
-"""tools.bench_graph: the load benchmark's JSON on a small team, both modes side by side."""
+"""tools.bench_graph: the load benchmark's JSON on a small team, every mode side by side."""
 
 from __future__ import annotations
 
@@ -15,9 +15,9 @@ def test_bench_graph_writes_both_modes(tmp_path):
             "--in-process", "--json", str(out)]
     assert bench_graph.main(args) == 0
     data = json.loads(out.read_text())
-    assert set(data["modes"]) == {"default", "bounded"}
-    d, b = data["modes"]["default"], data["modes"]["bounded"]
-    for r in (d, b):
+    assert set(data["modes"]) == {"default", "bounded", "deferred"}
+    d, b, q = data["modes"]["default"], data["modes"]["bounded"], data["modes"]["deferred"]
+    for r in (d, b, q):
         for key in ("p50_ms", "p99_ms", "throughput_obs_s", "rss_start_mb", "rss_end_mb", "cpu_p99_ms",
                     "realtime_factor", "ate_rmse_m", "isam2_variables_end"):
             assert r[key] is not None and r[key] >= 0, key
@@ -28,5 +28,8 @@ def test_bench_graph_writes_both_modes(tmp_path):
     # about lag_s + marginalize_every_s of them, the default all 30 s
     assert b["isam2_variables_end"] < 0.4 * d["isam2_variables_end"]
     assert b["graph_stats"]["marginalized"] > 0 and "marginalized" not in d["graph_stats"]
-    assert abs(b["ate_rmse_m"] - d["ate_rmse_m"]) < 0.05
+    assert abs(b["ate_rmse_m"] - d["ate_rmse_m"]) < 0.05 and abs(q["ate_rmse_m"] - b["ate_rmse_m"]) < 0.05
+    # deferred: the marginalisations ran in marginalize() calls, outside the batches
+    assert q["marginalize_calls"] > 0 and q["graph_stats"]["marginalized"] > 0
+    assert b["marginalize_calls"] == 0 and b["marginalize_max_ms"] is None
     assert [s["data_s"] for s in b["samples"]][:3] == pytest.approx([0.05, 5.0, 10.0])
