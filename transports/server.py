@@ -49,6 +49,8 @@ class ServerOptions:
     idle_drain_s:  with no new data for this long (wall time) the buffer is applied completely
     max_future_s:  observations stamped further ahead of the server clock are refused
     frame_every_s: ref_T_odom (and its marginal) is recomputed at most this often per robot
+    ack_every_s:   acknowledgements ("logged up to seq") are sent at most this often per robot
+    log_estimates_hz: estimates (and their Foxglove twins) written to the log per robot and second
     log_dir:       write-ahead log directory (None: no log, no recovery)
     auto_reference: with graph.reference_robot None, the first robot whose odometry arrives is the
                    reference (False: the landmarks' frame is the reference)
@@ -65,7 +67,8 @@ class ServerOptions:
     log_dir: str | None = "fleetloc-log"
     log_max_bytes: int = 64 * 1024 * 1024
     log_max_age_s: float = 3600.0
-    log_estimates_hz: float = 5.0
+    log_estimates_hz: float = 1.0
+    ack_every_s: float = 0.2
     queue_size: int = 100_000  # samples each Zenoh FIFO channel holds before it pushes back
     auto_reference: bool = True
 
@@ -97,6 +100,7 @@ class FleetServer:
         self._entities: list = []
         self._pubs: dict[str, zenoh.Publisher] = {}
         self._acks: dict[tuple[str, str], int] = {}
+        self._acked_at = -1e9
         self._frame_at: dict[str, float] = {}
         self._logged_at: dict[str, float] = {}
         self._last_data_wall = time.monotonic()
@@ -283,9 +287,12 @@ class FleetServer:
                 self.wal.write_json(CONTROL_TOPIC, {"watermark_ns": w})
             changed = self.core.step(w)
             self._publish_all(robots=changed)
-        for (robot, boot_id), seq in self._acks.items():
-            self._put(self.keys.ack(robot), json.dumps({"boot_id": boot_id, "seq": seq}))
-        self._acks.clear()
+        now = time.monotonic()
+        if self._acks and (drain or now - self._acked_at >= self.options.ack_every_s):
+            self._acked_at = now
+            for (robot, boot_id), seq in self._acks.items():
+                self._put(self.keys.ack(robot), json.dumps({"boot_id": boot_id, "seq": seq}))
+            self._acks.clear()
 
     def _publish_all(self, robots=None, refresh_frames: bool = False, publish: bool = True) -> None:
         now = time.monotonic()
