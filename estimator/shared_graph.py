@@ -242,6 +242,8 @@ class SharedGraph(FixedLagMixin):
         latest = self._latest.get(robot)
         if latest is not None and latest[1] == key:
             node = latest[2]
+        elif linked and key not in self._fresh and key in self._guess:
+            node = self.isam.calculateEstimatePose2(key)  # a past node: its smoothed value, not its guess
         else:
             node = self._value(key)
         node_cov = None

@@ -278,9 +278,10 @@ def build_parser() -> argparse.ArgumentParser:
     br.add_argument("--repeats", type=int, default=3)
     br.add_argument("--eval-hz", type=float, default=1.0)
     br.set_defaults(func=cmd_bench_replay)
-    from fleetloc.tools import bench_load
+    from fleetloc.tools import bench_graph, bench_load
 
     bench_load.register(bsub)
+    bench_graph.register(bsub)
     bb = bsub.add_parser("batch", help="batch LM on g2o pose graphs vs the optimum (see --help of bench_batch)")
     bb.add_argument("rest", nargs=argparse.REMAINDER)
     bb.set_defaults(func=cmd_bench_batch)
