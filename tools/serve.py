@@ -72,8 +72,9 @@ def register(subparsers) -> None:
     p.add_argument("--max-future-s", type=float, default=5.0,
                    help="refuse observations stamped further ahead of this clock (default 5; 'inf' for accelerated "
                         "replays of future-stamped data)")
-    p.add_argument("--lag-s", type=float, default=None,
-                   help="bounded-cost mode: keep only the last LAG_S seconds in the smoother (default: everything)")
+    p.add_argument("--lag-s", type=float, default=60.0,
+                   help="bounded-cost mode: the smoother keeps the last LAG_S seconds, older information enters as "
+                        "a fixed Gaussian marginal, memory stays flat (default 60; 0 = keep everything, exact)")
     p.add_argument("--rerun", metavar="FILE.rrd", help="also write a rerun recording of the estimates")
     p.add_argument("--rerun-serve", action="store_true", help="serve the rerun web viewer (prints its URL)")
     p.add_argument("--duration-s", type=float, default=None, help="stop after this many seconds (default: run until ^C)")
@@ -90,9 +91,7 @@ def server_options(args: argparse.Namespace):
     graph = GraphConfig(reference_pose=args.reference_pose)
     if args.reference_robot not in ("auto", "landmarks"):
         graph = dataclasses.replace(graph, reference_robot=args.reference_robot)
-    if args.lag_s is not None:
-        if "lag_s" not in {f.name for f in dataclasses.fields(GraphConfig)}:
-            raise SystemExit("fleetloc serve: --lag-s needs the bounded-cost graph mode, not in this build")
+    if args.lag_s:
         graph = dataclasses.replace(graph, lag_s=args.lag_s)
     return ServerOptions(fleet=args.fleet, session=session_options(args, listen_default=DEFAULT_ENDPOINT),
                          graph=graph, rate_hz=args.rate_hz, reorder_s=args.reorder_ms / 1e3,
