@@ -29,6 +29,7 @@ from fleetloc.estimator.types import RobotEstimate
 from fleetloc.factors import Observation, codec
 from fleetloc.factors.base import check_id
 from fleetloc.factors.errors import ValidationError
+from fleetloc.transports.rpc import Responder, request
 from fleetloc.transports.zenoh_keys import RESERVED_IDS, FleetKeys
 from fleetloc.transports.zenoh_session import DEFAULT_ENDPOINT, SessionOptions, TransportError, open_session
 
@@ -150,6 +151,18 @@ class RobotClient:
                 out[est.robot] = est
         return out
 
+    # ------------------------------------------------------------------ robot-to-robot requests
+    def serve(self, name: str, handler: Callable[[bytes], bytes]) -> Responder:
+        """Answer requests on fleetloc/<fleet>/<this robot>/rpc/<name> (a Zenoh queryable; see transports.rpc).
+        The handler runs on a Zenoh thread: lock shared state. Closed with the client."""
+        responder = Responder(self.session, self.keys.rpc(self.robot, name), handler)
+        self._entities.append(responder)
+        return responder
+
+    def request(self, peer: str, name: str, payload: bytes, *, timeout_s: float = 2.0) -> bytes:
+        """Ask robot `peer`'s `name` service; raises NoResponder / RpcTimeout / RemoteError, never guesses."""
+        return request(self.session, self.keys.rpc(peer, name), payload, timeout_s=timeout_s)
+
     # ------------------------------------------------------------------ callbacks
     def _on_ack(self, sample: zenoh.Sample) -> None:
         try:
@@ -186,7 +199,7 @@ class RobotClient:
     def close(self) -> None:
         for e in reversed(self._entities):
             try:
-                e.undeclare()
+                e.close() if isinstance(e, Responder) else e.undeclare()
             except Exception:  # noqa: BLE001 - already closed
                 pass
         self.session.close()

@@ -6,6 +6,7 @@
     fleetloc/<fleet>/<robot>/rejected     the server puts why an observation was refused
     fleetloc/<fleet>/<robot>/alive        the robot's liveliness token
     fleetloc/<fleet>/<robot>/truth        simulators put ground truth (logged, never fused)
+    fleetloc/<fleet>/<robot>/rpc/<name>   a robot's request/response service (e.g. the DMLS handshake)
     fleetloc/<fleet>/estimate/**          the server's snapshot queryable
     fleetloc/<fleet>/server/alive         the server's liveliness token (clients resend on its return)
 """
@@ -68,6 +69,9 @@ class FleetKeys:
     @property
     def all_alive(self) -> str:
         return f"{self.prefix}/*/alive"
+
+    def rpc(self, robot: str, name: str) -> str:
+        return f"{self.prefix}/{robot}/rpc/{name}"
 
     def truth(self, robot: str) -> str:
         return f"{self.prefix}/{robot}/truth"

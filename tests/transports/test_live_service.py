@@ -168,3 +168,31 @@ def test_robot_started_before_the_server_retries_and_connects(tmp_path):
         finally:
             c.close()
     assert srv.core.counts["accepted"] == 20
+
+
+def test_robot_to_robot_request_response(tmp_path):
+    """The client's request/response helper (a Zenoh queryable on the answering robot), as the DMLS
+    handshake uses it; with no such service the answer is an explicit error, never a guess."""
+    from fleetloc.transports.rpc import NoResponder, RpcTimeout
+
+    sc = scene(n=2, duration_s=2.0)
+    with server(None, sc) as srv:
+        ep = endpoint_of(srv)
+        pawn, detector = RobotClient(FLEET, "pawn", connect=(ep,)), RobotClient(FLEET, "det", connect=(ep,))
+        try:
+            pawn.serve("handshake", lambda b: b"d=" + b)
+            assert wait_until(lambda: _answer(detector) == b"d=1.40", 5.0)
+            with pytest.raises((NoResponder, RpcTimeout)):
+                detector.request("pawn", "no-such-service", b"", timeout_s=0.5)
+        finally:
+            pawn.close()
+            detector.close()
+
+
+def _answer(client):
+    from fleetloc.transports.rpc import RpcError
+
+    try:
+        return client.request("pawn", "handshake", b"1.40", timeout_s=0.5)
+    except RpcError:
+        return None
