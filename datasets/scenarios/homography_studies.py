@@ -15,6 +15,9 @@ unless swept.
 - sync_sweep: the single-step runs at 70 cm / 30 deg with camera b's clock off by 0 ... 0.2 s.
 - hallway: `simulate_hallway` runs, the three methods of homography_methods; the leap-frog EKF's and
   the fused graph's bearing sigma scale are chosen on separate tuning runs (other seeds).
+- leapfrog_native: the leap-frog EKF in its own 160 cm formation, 5 movement pairs per role (Table III).
+- rendered_check: the MSER path on frames rendered by datasets.scene (the other studies project the
+  LED centre and add the stated pixel noise, which the rendered check shows to be conservative).
 """
 
 from __future__ import annotations

@@ -156,8 +156,9 @@ def drive_boundary(c: RobotPath, views: list[CameraView], plane_z: float, drive:
     stats = {"turns": 0, "lost_frames": 0}
     while c.t_ns < t_end:
         t0, start = c.t_ns, c.pose
+        # eq. (4): the robot goes along its heading; the motion's heading noise (alpha2) shows at its end
         heading_err = rng.normal(0.0, drive.noise.heading_sigma_rad)
-        direction = start[2] + heading_err
+        direction = start[2]
         k, turn = 0, 0.0
         while c.t_ns + (k + 1) * dt_ns < t_end:  # go forward tick by tick until a camera commands a turn
             k += 1
@@ -182,7 +183,9 @@ def drive_boundary(c: RobotPath, views: list[CameraView], plane_z: float, drive:
         dist = drive.speed_mps * k * dt_ns * 1e-9
         n = drive.noise
         along = dist + n.forward_bias_m + rng.normal(0.0, n.forward_sigma_m + n.forward_sigma_frac * dist)
-        end = (start[0] + along * math.cos(direction), start[1] + along * math.sin(direction), direction)
+        lateral = rng.normal(0.0, n.lateral_sigma_m)
+        end = (start[0] + along * math.cos(direction) - lateral * math.sin(direction),
+               start[1] + along * math.sin(direction) + lateral * math.cos(direction), direction + heading_err)
         dur = int(round(max(along, 1e-4) / drive.speed_mps * 1e9))
         c.add(Segment(t0, t0 + dur, start, end, *n.forward_odometry(dist)))
         if c.t_ns >= t_end:
