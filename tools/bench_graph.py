@@ -39,6 +39,8 @@ from dataclasses import replace
 
 import numpy as np
 
+from fleetloc.tools.commands import add_command
+
 
 def _rss_mb() -> float:
     with open("/proc/self/statm") as f:
@@ -232,11 +234,8 @@ def run(args: argparse.Namespace) -> int:
 
 
 def register(subparsers) -> None:
-    p = subparsers.add_parser("graph", help="in-process SharedGraph load: latency, throughput, memory (default vs "
-                                            "bounded)", description=__doc__,
-                              formatter_class=argparse.RawDescriptionHelpFormatter)
-    build_parser(p)
-    p.set_defaults(func=run)
+    add_command(subparsers, "graph", "in-process SharedGraph load: latency, throughput, memory (default vs "
+                "bounded)", __doc__, build_parser, run)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -30,6 +30,7 @@ from pathlib import Path
 
 from fleetloc.factors.base import check_id
 from fleetloc.factors.errors import FleetlocError, ValidationError
+from fleetloc.tools.commands import add_command
 
 
 @dataclass(frozen=True)
@@ -165,11 +166,8 @@ def build_parser(p: argparse.ArgumentParser | None = None) -> argparse.ArgumentP
 
 
 def register(subparsers) -> None:
-    p = subparsers.add_parser("make-certs", help="generate a throwaway CA, router/client certificates and Zenoh "
-                                                 "passwords (openssl)", description=__doc__,
-                              formatter_class=argparse.RawDescriptionHelpFormatter)
-    build_parser(p)
-    p.set_defaults(func=run)
+    add_command(subparsers, "make-certs", "generate a throwaway CA, router/client certificates and Zenoh "
+                "passwords (openssl)", __doc__, build_parser, run)
 
 
 def main(argv: list[str] | None = None) -> int:

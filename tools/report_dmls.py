@@ -460,10 +460,9 @@ def run(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="fleetloc report")
-    register(parser.add_subparsers(dest="report_kind", required=True))
-    args = parser.parse_args(argv)
-    return args.func(args)
+    from fleetloc.tools.commands import standalone
+
+    return standalone(register, "fleetloc report", argv)
 
 
 if __name__ == "__main__":

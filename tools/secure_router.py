@@ -26,6 +26,7 @@ import zenoh
 
 from fleetloc.factors.errors import FleetlocError
 from fleetloc.transports.zenoh_config import fleet_acl, load_config, render_config
+from fleetloc.tools.commands import add_command
 
 READY_LINE = "fleetloc secure router ready"
 
@@ -104,11 +105,8 @@ def build_parser(p: argparse.ArgumentParser | None = None) -> argparse.ArgumentP
 
 
 def register(subparsers) -> None:
-    p = subparsers.add_parser("secure-router", help="run the fleet's Zenoh router from a JSON5 config (TLS, "
-                                                    "user/password, ACL)", description=__doc__,
-                              formatter_class=argparse.RawDescriptionHelpFormatter)
-    build_parser(p)
-    p.set_defaults(func=run)
+    add_command(subparsers, "secure-router", "run the fleet's Zenoh router from a JSON5 config (TLS, "
+                "user/password, ACL)", __doc__, build_parser, run)
 
 
 def main(argv: list[str] | None = None) -> int:
