@@ -123,8 +123,11 @@ def leapfrog(run: HallwayRun, bearing_sigma_scale: float = 1.0, static_once: boo
 
 
 def fused_graph(run: HallwayRun, use_bearings: bool = True, bearing_sigma_scale: float = 1.0, flush_every: int = 400,
-                robust: str = "cauchy", robust_k: float = 1.5, static_once: bool = True) -> MethodOutcome:
-    # the start poses are given exactly, as to the chain (a 1 mrad prior on A's heading alone is 4 mm
+                robust: str = "huber", robust_k: float = 2.0, static_once: bool = True) -> MethodOutcome:
+    # Huber, not the graph's default Cauchy(1.5): on a 9.2 m run new nodes start from odometry, the
+    # redescending kernel then discounted correct homography factors and settled 8.1 cm off (Huber(2):
+    # 1.5 cm, the chain 0.8 cm); the front-end already refuses degenerate estimates.
+    # The start poses are given exactly, as to the chain (a 1 mrad prior on A's heading alone is 4 mm
     # at 4 m); relinearize every update at mm / mrad changes: the default 0.05 threshold (tuned for MRCLAM's
     # decimetre errors) leaves iSAM2 centimetres from the optimum here (measured: 5.9 cm vs the batch
     # optimum's 3.9 cm on one 3 m run)

@@ -90,7 +90,7 @@ OURS = HomographyConfig(n_bootstrap=0)
 PAPER = HomographyConfig(refine=False, n_bootstrap=0)
 
 
-def single_step(runs: int, seed: int, n_tracks: int = 4, progress: Progress = None) -> dict:
+def single_step(runs: int, seed: int, n_tracks: int = 8, progress: Progress = None) -> dict:
     """Fig. 9: {"<d_cm>_<angle>": {"mean_err_cm", ..., "decomposition_mean_err_cm", "overlap_m2"}}."""
     from fleetloc.datasets.scenarios.homography_geometry import polygon_area
 
@@ -109,7 +109,7 @@ def single_step(runs: int, seed: int, n_tracks: int = 4, progress: Progress = No
     return out
 
 
-def sync_sweep(runs: int, seed: int, d_cm: int = 70, angle_deg: int = 30, n_tracks: int = 4,
+def sync_sweep(runs: int, seed: int, d_cm: int = 70, angle_deg: int = 30, n_tracks: int = 8,
                progress: Progress = None) -> dict:
     """{"<sync_s>": {"mean_err_cm", ...}} at one configuration (C at 20 cm/s)."""
     rng = np.random.default_rng(seed + 1)
