@@ -6,7 +6,8 @@ Scenes: `datasets.scenarios.dmls_detector_scenes.make_scene` for seeds EVAL_SEED
 .. + n (disjoint from the training seeds; `--seed` picks another block), rendered at 320x240. Matching:
 `factors.dmls.detector_eval` (greedy by score, VOC style; barely visible objects are `ignore`).
 Writes DIR/report.json ({"model", "score_threshold", "iou_min", "seeds", "recall", "precision",
-"per_class": {label: {tp, fp, fn, recall, precision, mean_iou, x_min_err, x_max_err}}, "curve"}),
+"per_class": {label: {tp, fp, fn, recall, precision, mean_iou, x_min_err, x_max_err}}, "curve",
+"paper_poses": {scenario: {poses, pawn_visible, detected, wrong}}}),
 DIR/report.md and DIR/pr_curve.png. With --update-model-json the numbers go into the json beside
 the shipped model. onnxruntime only (no torch).
 """
@@ -62,6 +63,33 @@ def evaluate(model_path: str | Path, seeds: range, *, thresholds: list[float], i
     return out
 
 
+def paper_poses(model_path: str | Path, score_threshold: float, seed: int = 0) -> dict[str, dict]:
+    """Pawn detection at the poses of the paper's scenarios (datasets.scenarios.dmls: 800x600 camera,
+    HFOV 62.2 deg, QR codes on all four Pawn faces, lens blur + sensor noise of its `Noise()`).
+
+    Per scenario: poses, Pawn visible (any pixel), detected (a pawn box with IoU >= 0.5 against the
+    visible box), wrong (a pawn box matching no visible Pawn: in 3.3 the Pawn is hidden).
+    """
+    import fleetloc.datasets.scenarios.dmls as S
+    from fleetloc.datasets.scenarios.dmls_detector_scenes import ground_truth
+
+    det = OnnxDetector(model_path, score_threshold=score_threshold)
+    cam, rng = S.camera_at(), np.random.default_rng(seed)
+    out = {}
+    for name, cases in S.scenarios().items():
+        row = {"poses": len(cases), "pawn_visible": 0, "detected": 0, "wrong": 0}
+        for case in cases:
+            render = cam.render(S.world_of(case))
+            truth = [b for b in ground_truth(render, S.IMAGE_W, S.IMAGE_H) if b.label == "pawn"]
+            pawns = [d for d in det.detect(S.camera_image(render.image, S.Noise(), rng)) if d.label == "pawn"]
+            hits = [d for d in pawns if truth and d.iou((truth[0].x_min, truth[0].y_min, truth[0].x_max, truth[0].y_max)) >= 0.5]
+            row["pawn_visible"] += bool(truth)
+            row["detected"] += bool(hits)
+            row["wrong"] += len(pawns) - min(len(hits), 1)
+        out[name] = row
+    return out
+
+
 def _plot(path: Path, curve: dict[float, dict], chosen: float) -> None:
     import matplotlib
 
@@ -96,10 +124,11 @@ def run(args: argparse.Namespace) -> int:
     t0 = time.time()
     curve = evaluate(model, seeds, thresholds=thresholds, iou_min=args.iou_min, progress=args.progress)
     at = curve[chosen]
+    poses = paper_poses(model, chosen, args.seed)
     report = {"model": str(model), "score_threshold": chosen, "iou_min": args.iou_min,
               "seeds": [seeds.start, seeds.stop], "scenes": len(seeds),
               "recall": at["all"]["recall"], "precision": at["all"]["precision"],
-              "per_class": {k: at[k] for k in LABELS}, "wall_s": time.time() - t0,
+              "per_class": {k: at[k] for k in LABELS}, "paper_poses": poses, "wall_s": time.time() - t0,
               "curve": {str(t): {k: {"recall": v[k]["recall"], "precision": v[k]["precision"]} for k in LABELS}
                         for t, v in curve.items()},
               "command": "python -m fleetloc.tools.eval_detector " + " ".join(sys.argv[1:])}
@@ -107,7 +136,10 @@ def run(args: argparse.Namespace) -> int:
              _fmt(at[k]["precision"]), _fmt(at[k]["mean_iou"]), _fmt(at[k]["x_min_err"]["mean_abs_px"], 2),
              _fmt(at[k]["x_max_err"]["mean_abs_px"], 2)] for k in (*LABELS, "all")]
     table = _table(["class", "TP", "FP", "FN", "recall", "precision", "mean IoU", "|dx_min| px", "|dx_max| px"], rows)
-    print("\n".join(table))
+    pose_table = _table(["paper scenario", "poses", "pawn visible", "pawn detected", "wrong pawn boxes"],
+                        [[k, str(v["poses"]), str(v["pawn_visible"]), str(v["detected"]), str(v["wrong"])]
+                         for k, v in poses.items()])
+    print("\n".join(table + [""] + pose_table))
     if args.report:
         out = Path(args.report)
         out.mkdir(parents=True, exist_ok=True)
@@ -117,11 +149,13 @@ def run(args: argparse.Namespace) -> int:
               f"{len(seeds)} held-out scenes (seeds {seeds.start}..{seeds.stop - 1}, 320x240), score threshold "
               f"{chosen}, IoU >= {args.iou_min}. Edge errors are mean |detected - true| box edge over true "
               "positives, in pixels of the 320x240 image.", "", *table, "", "![pr curve](pr_curve.png)", "",
+              "Pawn detection at the paper's scenario poses (800x600, lens blur and sensor noise as in "
+              "`datasets.scenarios.dmls`; in 3.3 the Pawn is hidden behind the adversary):", "", *pose_table, "",
               f"Reproduce: `{report['command']}`"]
         (out / "report.md").write_text("\n".join(md) + "\n")
     if args.update_model_json:
         side["evaluation"] = jsonable({k: report[k] for k in ("score_threshold", "iou_min", "seeds", "scenes",
-                                                              "recall", "precision", "per_class")})
+                                                              "recall", "precision", "per_class", "paper_poses")})
         side["evaluation"]["command"] = report["command"]
         model.with_suffix(".json").write_text(json.dumps(side, indent=2) + "\n")
     return 0

@@ -28,7 +28,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from fleetloc.datasets.scenarios.dmls_detector_scenes import CLASS_PREFIXES, TRAIN_SEEDS, make_scene
+from fleetloc.datasets.scenarios.dmls_detector_scenes import CLASS_PREFIXES, SCENE_VERSION, TRAIN_SEEDS, make_scene
 
 LABELS = tuple(CLASS_PREFIXES)
 IN_W, IN_H, STRIDE = 160, 120, 4
@@ -39,27 +39,54 @@ MODEL_NAME = "dmls_detector"
 
 # ------------------------------------------------------------------ data
 
-def render_set(seeds: range, render_wh: tuple[int, int], cache: Path | None, progress: bool) -> tuple[np.ndarray, np.ndarray]:
+def _render_one(seed: int, render_wh: tuple[int, int]) -> tuple[np.ndarray, list[list[float]]]:
+    """One scene shrunk to the model input, and its boxes [class, x0, y0, x1, y1, ignore] at model scale."""
+    scene = make_scene(seed, width=render_wh[0], height=render_wh[1])
+    sx, sy = IN_W / render_wh[0], IN_H / render_wh[1]
+    rows = [[LABELS.index(b.label), b.x_min * sx, b.y_min * sy, b.x_max * sx, b.y_max * sy, float(b.ignore)]
+            for b in scene.boxes]
+    return cv2.resize(scene.image, (IN_W, IN_H), interpolation=cv2.INTER_AREA), rows
+
+
+def render_set(seeds: range, render_wh: tuple[int, int], cache: Path | None, progress: bool,
+               workers: int = 1) -> tuple[np.ndarray, np.ndarray]:
     """(N, IN_H, IN_W, 3) uint8 images and (M, 7) boxes [scene, class, x0, y0, x1, y1, ignore] at model scale."""
-    path = None if cache is None else cache / f"scenes_{seeds.start}_{len(seeds)}_{render_wh[0]}x{render_wh[1]}.npz"
+    path = None if cache is None else cache / f"scenes_v{SCENE_VERSION}_{seeds.start}_{len(seeds)}_{render_wh[0]}x{render_wh[1]}.npz"
     if path is not None and path.is_file():
         data = np.load(path)
         return data["images"], data["boxes"]
+    from functools import partial
+    from multiprocessing import Pool
+
     from tqdm import tqdm
 
     images = np.zeros((len(seeds), IN_H, IN_W, 3), np.uint8)
     rows = []
-    sx, sy = IN_W / render_wh[0], IN_H / render_wh[1]
-    for i, seed in enumerate(tqdm(seeds, desc="render", disable=not progress, file=sys.stderr, mininterval=2)):
-        scene = make_scene(seed, width=render_wh[0], height=render_wh[1])
-        images[i] = cv2.resize(scene.image, (IN_W, IN_H), interpolation=cv2.INTER_AREA)
-        for b in scene.boxes:
-            rows.append([i, LABELS.index(b.label), b.x_min * sx, b.y_min * sy, b.x_max * sx, b.y_max * sy, float(b.ignore)])
+    work = partial(_render_one, render_wh=render_wh)
+    with Pool(workers) if workers > 1 else _Serial() as pool:
+        done = pool.imap(work, seeds, chunksize=8)
+        for i, (img, boxes) in enumerate(tqdm(done, total=len(seeds), desc="render", disable=not progress,
+                                               file=sys.stderr, mininterval=2)):
+            images[i] = img
+            rows += [[i, *r] for r in boxes]
     boxes = np.asarray(rows, np.float32).reshape(-1, 7)
     if path is not None:
         path.parent.mkdir(parents=True, exist_ok=True)
         np.savez_compressed(path, images=images, boxes=boxes)
     return images, boxes
+
+
+class _Serial:
+    """Stand-in for a one-process Pool."""
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return False
+
+    def imap(self, fn, items, chunksize=1):
+        return map(fn, items)
 
 
 def augment(rng: np.random.Generator, image: np.ndarray, boxes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -196,7 +223,7 @@ def train(args: argparse.Namespace) -> dict:
     rng = np.random.default_rng(args.seed)
     cache = Path(args.cache) if args.cache else None
     seeds = range(TRAIN_SEEDS.start, TRAIN_SEEDS.start + args.scenes)
-    images, boxes = render_set(seeds, (args.render_width, args.render_height), cache, args.progress)
+    images, boxes = render_set(seeds, (args.render_width, args.render_height), cache, args.progress, args.workers)
     per_scene = [boxes[boxes[:, 0] == i] for i in range(len(images))]
     Net, Export = build_net()
     net = Net()
@@ -244,7 +271,7 @@ def train(args: argparse.Namespace) -> dict:
     meta = {"model": onnx_path.name, "labels": list(LABELS), "layout": "ssd", "input_size": [IN_W, IN_H],
             "input_layout": "NCHW", "input_range": [0.0, 1.0], "architecture": "CenterNet-like conv net, stride 4, "
             f"{sum(p.numel() for p in net.parameters())} parameters",
-            "training": {"seeds": [seeds.start, seeds.stop], "render_size": [args.render_width, args.render_height],
+            "training": {"seeds": [seeds.start, seeds.stop], "scene_version": SCENE_VERSION, "render_size": [args.render_width, args.render_height],
                          "epochs": args.epochs, "batch": args.batch, "lr": args.lr, "torch_seed": args.seed,
                          "threads": args.threads, "train_s": round(train_s, 1), "steps": step,
                          "planned_steps": steps, "max_train_s": args.max_train_s, "history": history}}
@@ -305,6 +332,7 @@ def register(subparsers) -> None:
     p.add_argument("--render-width", type=int, default=320)
     p.add_argument("--render-height", type=int, default=240)
     p.add_argument("--seed", type=int, default=0, help="torch init / augmentation seed")
+    p.add_argument("--workers", type=int, default=1, help="processes rendering the training scenes")
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads (1: on a shared 2-core machine 2 threads were 5x slower)")
     p.add_argument("--out", default=str(Path(__file__).resolve().parents[1] / "factors" / "dmls" / "models"))
     p.add_argument("--cache", default="out/detector_cache", help="npz cache of rendered sets ('' = none)")

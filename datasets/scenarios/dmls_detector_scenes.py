@@ -2,7 +2,8 @@
 
 One scene = one seed: a room (walls, floor colour or tiles, light level and direction) seen by the
 Detector robot's camera (height 0.15..0.60 m, pitch -3..15 deg down, HFOV 55..90 deg), with the
-Pawn (most scenes, QR code on some), sometimes the adversary, a docking station, stairs, another
+Pawn (most scenes, a third of them at the image edge; QR panels on none, one, two or all four of
+its side faces), sometimes the adversary, a docking station, stairs, another
 Detector-type robot, large furniture boxes of other colours and small clutter, at random poses,
 mostly in front of the camera, some partly outside the view or hidden behind one another.
 
@@ -29,6 +30,8 @@ from fleetloc.datasets.scene.world import Box, Material, World
 
 #: Detector class -> name prefix of its primitives in the scene.
 CLASS_PREFIXES = {"pawn": "pawn/", "adversary": "adversary/", "docking_station": "dock/"}
+#: Version of the scene recipe (part of the training cache key: a new recipe must not reuse old renders).
+SCENE_VERSION = 2
 #: Seeds of the training scenes and of the held-out evaluation scenes (disjoint).
 TRAIN_SEEDS = range(10_000, 60_000)
 EVAL_SEEDS = range(900_000, 950_000)
@@ -93,16 +96,33 @@ def _free(xy: tuple[float, float], radius: float, placed: list[tuple[float, floa
 
 def _place_in_view(rng: np.random.Generator, cam_xyt: tuple[float, float, float], hfov: float,
                    r_min: float, r_max: float, radius: float, placed: list, *, margin: float = 0.15,
-                   tries: int = 30) -> tuple[float, float] | None:
-    """A floor point at range r_min..r_max whose bearing is inside the HFOV +- margin [rad]."""
+                   tries: int = 30, edge: bool = False) -> tuple[float, float] | None:
+    """A floor point at range r_min..r_max whose bearing is inside the HFOV +- margin [rad]; with
+    `edge`, within -0.08..+0.10 rad of the HFOV's left or right border."""
     for _ in range(tries):
         rng_m = rng.uniform(r_min, r_max)
-        bearing = rng.uniform(-hfov / 2 - margin, hfov / 2 + margin)
+        if edge:
+            bearing = (1.0 if rng.random() < 0.5 else -1.0) * (hfov / 2 + rng.uniform(-0.08, 0.10))
+        else:
+            bearing = rng.uniform(-hfov / 2 - margin, hfov / 2 + margin)
         xy = (cam_xyt[0] + rng_m * math.cos(cam_xyt[2] + bearing), cam_xyt[1] + rng_m * math.sin(cam_xyt[2] + bearing))
         if _free(xy, radius, placed):
             placed.append((xy[0], xy[1], radius))
             return xy
     return None
+
+
+def _pawn_qr(rng: np.random.Generator, seed: int) -> dict:
+    """Keyword arguments of robots.pawn: no code, one on one side face, front and back, or a
+    face-specific one on all four faces (as the DMLS scenarios' Pawn carries), 0.10..0.18 m wide."""
+    u, side = rng.random(), float(rng.uniform(0.10, 0.18))
+    if u < 0.25:
+        return {}
+    if u < 0.5:
+        return {"qr_payload": f"pawn-{seed}", "qr_face": robots.SIDE_FACES[int(rng.integers(4))], "qr_side_m": side}
+    if u < 0.65:
+        return {"qr_payload": f"pawn-{seed}", "qr_face": "both", "qr_side_m": side}
+    return {"qr_payload": {f: f"pawn-{seed}-{f}" for f in robots.SIDE_FACES}, "qr_side_m": side}
 
 
 def _floor_texture(rng: np.random.Generator) -> np.ndarray | None:
@@ -124,11 +144,12 @@ def make_scene(seed: int, *, width: int = 320, height: int = 240, pixel_noise_si
     placed: list[tuple[float, float, float]] = [(0.0, 0.0, 0.3)]  # the Detector itself
     objects: list = []
     if rng.random() < 0.85:
-        xy = _place_in_view(rng, cam_xyt, hfov, 0.45, 3.0, 0.2, placed)
+        # a third of the Pawns at the left/right image edge, partly out of view (the paper's
+        # Scenario 1/2 edge poses, which the DMLS must still detect)
+        edge = rng.random() < 0.33
+        xy = _place_in_view(rng, cam_xyt, hfov, 0.45, 3.0, 0.2, placed, edge=edge)
         if xy is not None:
-            qr = f"pawn-{seed}" if rng.random() < 0.5 else None
-            face = ("front", "back", "both")[int(rng.integers(3))]
-            objects += robots.pawn("pawn", (*xy, rng.uniform(-math.pi, math.pi)), qr_payload=qr, qr_face=face)
+            objects += robots.pawn("pawn", (*xy, rng.uniform(-math.pi, math.pi)), **_pawn_qr(rng, seed))
     for name, model, prob, r_min, r_max, radius, margin in _OTHERS:
         if rng.random() < prob:
             xy = _place_in_view(rng, cam_xyt, hfov, r_min, r_max, radius, placed, margin=margin)
