@@ -95,7 +95,8 @@ def render(r: dict) -> str:
     lines = ["# fleetloc report: homography (seed 002)", "", f"Seed {r['seed']}. Noise: {r['noise']}.", "",
              "## Single step (Fig. 9): mean position error of B in A's frame [cm]", "",
              "Ours = RANSAC + decomposition (normal choice, metric scale) + planar Sampson refinement; "
-             "decomposition = the paper's estimator alone. (refused runs in brackets)", ""]
+             "decomposition = the paper's estimator alone. In brackets: runs refused after 2 re-tracks / first "
+             "attempts refused (a degenerate controller track: C stuck along one edge).", ""]
     angles = sorted({int(k.split("_")[1]) for k in ss})
     lines += ["| baseline \\ angle | " + " | ".join(f"{a} deg" for a in angles) + " |",
               "|---" * (len(angles) + 1) + "|"]
@@ -103,15 +104,16 @@ def render(r: dict) -> str:
         cells = []
         for a in angles:
             e = ss[f"{d}_{a}"]
-            cells.append(f"{_f(e['mean_err_cm'])} / {_f(e['decomposition_mean_err_cm'])} ({e['refused']})")
+            cells.append(f"{_f(e['mean_err_cm'])} / {_f(e['decomposition_mean_err_cm'])} "
+                         f"({e['refused']}/{e['first_refused']})")
         lines.append(f"| {d} cm (ours / decomposition) | " + " | ".join(cells) + " |")
     lines += ["", f"## Trajectory study (Figs. 2-3): |d_est - d_true| [cm], {tr['config']}", "",
               "| points | mean | std | refused |", "|---|---|---|---|"]
     for k in ("boundary", "uniform", "random"):
         lines.append(f"| {k} | {_f(tr[k]['mean_err_cm'], 3)} | {_f(tr[k]['std_err_cm'], 3)} | {tr[k]['refused']} |")
-    lines += ["", "## Time-sync sweep (70 cm, 30 deg, C at 20 cm/s)", "", "| sync error [s] | mean error [cm] | refused |",
-              "|---|---|---|"]
-    lines += [f"| {k} | {_f(v['mean_err_cm'], 3)} | {v['refused']} |" for k, v in sy.items()]
+    lines += ["", "## Time-sync sweep (70 cm, 30 deg, C at 20 cm/s)", "",
+              "| sync error [s] | mean error [cm] | refused after re-tracks / first attempts |", "|---|---|---|"]
+    lines += [f"| {k} | {_f(v['mean_err_cm'], 3)} | {v['refused']} / {v['first_refused']} |" for k, v in sy.items()]
     if r.get("rendered_mser"):
         m = r["rendered_mser"]
         lines += ["", "## MSER on rendered frames (datasets.scene renderer, 2 grey levels of pixel noise)", "",

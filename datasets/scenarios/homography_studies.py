@@ -8,8 +8,9 @@ unless swept.
   `n_tracks` boundary-controller tracks of C (25 s at 40 fps, from random starts inside the common
   FOV); each of `runs` runs takes one of them, draws fresh pixel noise, false blobs and camera-b phase,
   matches by timestamp, keeps 250 correspondences (the paper's "about 250 marker positions") and
-  estimates. Error: |t_est - t_true| of B in A's frame [cm] (refused runs are counted, not averaged),
-  for our estimator and for the decomposition alone (the paper's estimator).
+  estimates; a refused estimate makes C track again (up to 2 retries, as in the hallway runs). Error:
+  |t_est - t_true| of B in A's frame [cm] (runs refused after the retries are counted, not averaged;
+  first-attempt refusals too), for our estimator and for the decomposition alone (the paper's).
 - trajectory_study: Figs. 2-3 at one configuration: 50 point pairs on the common-FOV boundary,
   on a uniform grid, or random inside it; error |d_est - d_true| [cm] as the paper defines it.
 - sync_sweep: the single-step runs at 70 cm / 30 deg with camera b's clock off by 0 ... 0.2 s.
@@ -66,24 +67,36 @@ def controller_tracks(setup: PairSetup, n: int, rng: np.random.Generator, durati
 
 
 def _track_runs(setup: PairSetup, paths: list[RobotPath], runs: int, rng: np.random.Generator,
-                tcfg: TrackingConfig, configs: dict[str, HomographyConfig], n_points: int = 250) -> dict:
-    """Errors [m] of B's position in A's frame per estimator config over `runs` noisy track draws."""
+                tcfg: TrackingConfig, configs: dict[str, HomographyConfig], n_points: int = 250,
+                retries: int = 2) -> dict:
+    """Errors [m] of B's position in A's frame per estimator config over `runs` noisy track draws.
+    A refused estimate makes C track again (the next controller track, fresh noise), up to `retries`
+    times, as in the hallway runs; `first_refused` counts first attempts refused."""
     views = [CameraView.of(setup, setup.pose_a), CameraView.of(setup, setup.pose_b)]
     errs = {k: [] for k in configs}
     refused = dict.fromkeys(configs, 0)
+    first = dict.fromkeys(configs, 0)
     z, cam = setup.marker_height_m, setup.camera
     for r in range(runs):
-        c = paths[r % len(paths)]
-        ta, tb = marker_tracks(c, views, z, 0, c.t_ns, tcfg, rng)
-        corr = match_by_time(ta, tb).subsample(n_points)
-        for name, hcfg in configs.items():
-            try:
-                res = estimate_relative_pose(corr.uv_a, corr.uv_b, cam, cam, z, hcfg, rng)
-            except HomographyError:
-                refused[name] += 1
-                continue
-            errs[name].append(math.hypot(res.a_T_b_xyt[0] - setup.pose_b[0], res.a_T_b_xyt[1] - setup.pose_b[1]))
-    return {k: _summary(errs[k], refused[k]) for k in configs}
+        done = set()
+        for attempt in range(1 + retries):
+            c = paths[(r + attempt) % len(paths)]
+            ta, tb = marker_tracks(c, views, z, 0, c.t_ns, tcfg, rng)
+            corr = match_by_time(ta, tb).subsample(n_points)
+            for name, hcfg in configs.items():
+                if name in done:
+                    continue
+                try:
+                    res = estimate_relative_pose(corr.uv_a, corr.uv_b, cam, cam, z, hcfg, rng)
+                except HomographyError:
+                    first[name] += attempt == 0
+                    refused[name] += attempt == retries
+                    continue
+                done.add(name)
+                errs[name].append(math.hypot(res.a_T_b_xyt[0] - setup.pose_b[0], res.a_T_b_xyt[1] - setup.pose_b[1]))
+            if len(done) == len(configs):
+                break
+    return {k: {**_summary(errs[k], refused[k]), "first_refused": first[k]} for k in configs}
 
 
 OURS = HomographyConfig(n_bootstrap=0)
