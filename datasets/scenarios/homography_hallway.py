@@ -111,7 +111,7 @@ def _go_to(path: RobotPath, xy: tuple[float, float], heading: float, drive: Diff
         drive.turn(path, turn, rng)
 
 
-def _sync(paths: list[RobotPath], drive: DiffDrive) -> int:
+def sync_paths(paths: list[RobotPath], drive: DiffDrive) -> int:
     t = max(p.t_ns for p in paths)
     for p in paths:
         drive.wait_until(p, t)
@@ -146,7 +146,7 @@ def simulate_hallway(cfg: HallwayConfig, rng: np.random.Generator, rig: BearingR
             schedule.append((t_move, c.t_ns, "C"))
             ta, tb = marker_tracks(c, views, z, t_track, c.t_ns, tcfg, rng)
             corr = match_by_time(ta, tb).subsample(cfg.n_points)
-            t_meas = _sync([a, b, c], drive)
+            t_meas = sync_paths([a, b, c], drive)
             try:
                 res = estimate_relative_pose(corr.uv_a, corr.uv_b, setup.camera, setup.camera, z, cfg.homography, rng)
                 steps.append(Step(t_meas, res.observation("A", "B", t_meas), None, len(corr)))
@@ -162,22 +162,27 @@ def simulate_hallway(cfg: HallwayConfig, rng: np.random.Generator, rig: BearingR
         t0 = mover.t_ns
         _go_to(mover, (fixed.pose[0] + cfg.leap_m / 2.0, slots[mover.name][0]), slots[mover.name][1], drive, rng)
         schedule.append((t0, mover.t_ns, mover.name))
-        _sync([a, b, c], drive)
+        sync_paths([a, b, c], drive)
     paths = {"A": a, "B": b, "C": c}
     obs: list[Observation] = [o for p in paths.values() for o in p.odometry()]
-    obs += _bearings(paths, rig, cfg, rng, T0_NS, t_meas)
+    obs += rig_bearings(paths, rig, cfg, rng, T0_NS, t_meas)
     obs += [s.relative_pose for s in steps if s.relative_pose is not None]
-    obs.sort(key=lambda o: o.stamp_ns)
-    seq: Counter = Counter()
-    numbered = []
-    for o in obs:
-        numbered.append(dataclasses.replace(o, seq=seq[o.robot]))
-        seq[o.robot] += 1
+    numbered = number_observations(obs)
     starts = {name: p.segments[0].start for name, p in paths.items()}
     return HallwayRun(paths, numbered, steps, schedule, rig, starts, t_meas, stats)
 
 
-def _bearings(paths: dict[str, RobotPath], rig: BearingRig, cfg: HallwayConfig, rng: np.random.Generator,
+def number_observations(obs: list[Observation]) -> list[Observation]:
+    """The observations in stamp order with seq numbers per robot over all kinds (0, 1, ...)."""
+    seq: Counter = Counter()
+    numbered = []
+    for o in sorted(obs, key=lambda o: o.stamp_ns):
+        numbered.append(dataclasses.replace(o, seq=seq[o.robot]))
+        seq[o.robot] += 1
+    return numbered
+
+
+def rig_bearings(paths: dict[str, RobotPath], rig: BearingRig, cfg: HallwayConfig, rng: np.random.Generator,
               t0_ns: int, t1_ns: int) -> list[Bearing]:
     """Every robot's rig bearings to every other robot at bearing_hz (blind spots give none)."""
     step = int(round(1e9 / cfg.bearing_hz))

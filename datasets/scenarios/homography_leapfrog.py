@@ -10,14 +10,14 @@ The same robot model, odometry, bearing rig (1 px column noise) and bearing rate
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from collections import Counter
 from dataclasses import dataclass
 
 import numpy as np
 
-from fleetloc.datasets.scenarios.homography_hallway import T0_NS, HallwayRun, _bearings, _sync
+from fleetloc.datasets.scenarios.homography_hallway import (T0_NS, HallwayRun, number_observations, rig_bearings,
+                                                           sync_paths)
 from fleetloc.datasets.scenarios.homography_motion import DiffDrive, MotionNoise, RobotPath
 from fleetloc.estimator.baselines.bearing_rig import BearingRig, wrap
 
@@ -57,16 +57,11 @@ def simulate_leapfrog(cfg: LeapfrogConfig, rng: np.random.Generator, rig: Bearin
         if abs(turn) > 1e-4:
             drive.turn(mover, turn, rng)
         schedule.append((t0, mover.t_ns, mover.name))
-        _sync(list(paths.values()), drive)
+        sync_paths(list(paths.values()), drive)
         drive.wait(mover, int(cfg.settle_s * 1e9))
-        end = _sync(list(paths.values()), drive)
+        end = sync_paths(list(paths.values()), drive)
     obs = [o for p in paths.values() for o in p.odometry()]
-    obs += _bearings(paths, rig, cfg, rng, T0_NS, end)
-    obs.sort(key=lambda o: o.stamp_ns)
-    seq: Counter = Counter()
-    numbered = []
-    for o in obs:
-        numbered.append(dataclasses.replace(o, seq=seq[o.robot]))
-        seq[o.robot] += 1
+    obs += rig_bearings(paths, rig, cfg, rng, T0_NS, end)
+    numbered = number_observations(obs)
     starts = {n: p.segments[0].start for n, p in paths.items()}
     return HallwayRun(paths, numbered, [], schedule, rig, starts, end, Counter(moves=len(schedule)))
