@@ -51,7 +51,7 @@ def sensitivity(runner, seed: int, factors=(3.0, 10.0)) -> list[dict]:
         out.append({"factor": f, "pixel_sigma": noise.pixel_sigma, "calibration_error_drawn": r.calib_error,
                     "single_shot_mean_err_pct": p["single_shot_mean_err_pct"],
                     "single_shot_std_err_pct": p["single_shot_std_err_pct"], "localized": p["localized"],
-                    "fused_mean_err_pct": p["fused_mean_err_pct"]})
+                    "fused_mean_err_pct": p["fused_mean_err_pct"], "refused_pairs": r.refused_pairs})
     return out
 
 
@@ -99,7 +99,7 @@ def run_report(out_dir: str | Path, seed: int = 0, quick: bool = False, progress
         "disparity_method": "silhouette edges per row, robust quadratic fit d(u, v) (factors.stereo.localization)",
         "sweep": sweep, "clutter": clutter, "positions": positions,
         "positions_noise_free": {k: v for k, v in noise_free.items() if k not in ("positions",)},
-        "three_robots": three, "noise_sensitivity": sens,
+        "three_robots": three, "noise_sensitivity": sens, "refused_pairs": runner.refused_pairs,
     }
     (out / "report.json").write_text(json.dumps(jsonable(report), indent=2))
     _plots(out, sweep, positions, runs, frames, runner)
@@ -215,6 +215,7 @@ def render_markdown(r: dict) -> str:
         f"({_f(p['fused_std_err_pct'])}%) | — (target <= 2%) |",
         f"| fused graph online (causal) E_i mean | {_f(p['fused_online_mean_err_pct'])}% ({p['fused_online_linked']} linked) | — |",
         f"| single-shot NEES (2 dof, ideal 2) | {_f(p['single_shot_nees_mean'])} | — |",
+        f"| rectified pairs refused as not rectified (all experiments) | {r['refused_pairs']} | — |",
         "",
         "## Table 1: rectangular path, 5 runs (E_j %)",
         "| run | vision vs encoder (paper's eq. 7) | paper | vision vs truth | encoder vs truth | fused vs truth | fused online |",

@@ -26,7 +26,7 @@ from fleetloc.datasets.scene.world import World
 from fleetloc.datasets.scenarios import stereo as sc
 from fleetloc.factors.stereo.frontend import FrameResult, StereoFrontend
 from fleetloc.factors.stereo.fusion import fuse
-from fleetloc.factors.stereo.localization import LocalizationConfig, Localized
+from fleetloc.factors.stereo.localization import LocalizationConfig, Localized, StereoPairError
 from fleetloc.factors.stereo.sgbm import localize_sgbm
 from fleetloc.factors.stereo.model import RobotModel, learn_model
 from fleetloc.factors.stereo.recognition import Detection
@@ -81,12 +81,21 @@ class Runner:
         self.calib_error = noise.draw_calibration_error(self.rng)
         self.progress = progress or (lambda it, label, total: it)
         self.model: RobotModel | None = None
+        self.refused_pairs = 0  # rectified pairs the front-end refused as not rectified (should stay 0)
         self.loc_config = LocalizationConfig(robot_radius_m=SMALL_ROBOT_RADIUS_M if size_gate else None)
 
     def frontend(self, head: sc.StereoHead | None = None, identify=None, exact: bool = False) -> StereoFrontend:
         """A fresh front-end; `exact` gives it the true calibration instead of the drawn error."""
         calib = (head or self.head).calibration(**({} if exact else self.calib_error))
         return StereoFrontend(self.model, calib, SUPERVISOR, config=self.loc_config, identify=identify)
+
+    def process(self, fe: StereoFrontend, stamp_ns: int, left, right) -> FrameResult:
+        """fe.process, with a refused pair (StereoPairError) counted and seen as an empty frame."""
+        try:
+            return fe.process(stamp_ns, left.image, right.image)
+        except StereoPairError:
+            self.refused_pairs += 1
+            return FrameResult(stamp_ns, (), (), (), (), ())
 
     def pair(self, world: World, head: sc.StereoHead | None = None, noisy: bool = True):
         return sc.render_pair(head or self.head, world, self.rng, self.noise.pixel_sigma if noisy else 0.0)
@@ -110,7 +119,7 @@ class Runner:
             for _ in range(self.config.sweep_poses):
                 xyt = self.random_pose()
                 left, right = self.pair(World(objects=sc.robot("r0", xyt), light=light), head)
-                res = self.frontend(head).process(0, left.image, right.image)
+                res = self.process(self.frontend(head), 0, left, right)
                 for dets, r in ((res.left, left), (res.right, right)):
                     h, f = score_image(dets, [r.mask("r0")])
                     c_hit, c_n, false = c_hit + h, c_n + 1, false + f
@@ -129,7 +138,7 @@ class Runner:
             light = float(self.rng.uniform(0.2, 1.0))
             world = sc.clutter_world(self.rng, xyt, light=light)
             left, right = self.pair(world)
-            res = self.frontend().process(0, left.image, right.image)
+            res = self.process(self.frontend(), 0, left, right)
             for dets, r in ((res.left, left), (res.right, right)):
                 h, f = score_image(dets, [r.mask("r0")])
                 same = [r.mask(f"same/{n}") for n in ("box", "ball", "post")]
@@ -161,7 +170,7 @@ class Runner:
         for i, j, stamp in self.progress(frames, "positions" if noisy else "noise-free", len(frames)):
             xyt = sc.pose_at(d, stamp)
             left, right = self.pair(World(objects=sc.robot("r0", xyt)), noisy=noisy)
-            res = fe.process(stamp, left.image, right.image)
+            res = self.process(fe, stamp, left, right)
             results[(i, j)] = (res, xyt, left)
             obs.extend(res.observations)
             if j == 0 and res.named:  # the SGBM ablation on the same detection
@@ -217,7 +226,7 @@ class Runner:
             obs, rows = [], []
             for k in idx:
                 left, right = self.pair(World(objects=sc.robot("r0", d.truth_xyt[k])))
-                res = fe.process(int(d.stamps_ns[k]), left.image, right.image)
+                res = self.process(fe, int(d.stamps_ns[k]), left, right)
                 obs.extend(res.observations)
                 if res.named:
                     rows.append((k, res.named[0][1].xy_m))
@@ -260,7 +269,7 @@ class Runner:
             truth = {r: sc.pose_at(dv, stamp) for r, dv in drives.items()}
             objs = sum((sc.robot(r, xyt) for r, xyt in truth.items()), ())
             left, right = self.pair(World(objects=objs))
-            res = fe.process(int(stamp), left.image, right.image)
+            res = self.process(fe, int(stamp), left, right)
             obs.extend(res.observations)
             frames.append((res, truth, left.image))
             for name, loc in res.named:

@@ -39,13 +39,16 @@ class StereoPairError(FleetlocError):
 @dataclass(frozen=True)
 class LocalizationConfig:
     row_tol_px: float = 3.0          # epipolar band: first/last rows must agree within this
-    max_row_shift_px: float = 1.5    # global vertical shift of a rectified pair (phase correlation)
+    max_row_shift_px: float = 2.0    # global vertical shift of a rectified pair (phase correlation)
     min_rows: int = 8                # silhouette rows needed to place a robot
     max_radius_m: float = 0.15       # larger enclosing circles are not one small robot
     # the robots' known radius (an addition to the seed: a 3D size check that refuses same-colour
-    # objects of another size); None switches it off
+    # objects of another size); None switches it off. The minimum enclosing circle of scattered
+    # points over-estimates a radius (it must enclose the outermost ones), so the band is skewed:
+    # [radius - radius_below_m, radius + radius_above_m]
     robot_radius_m: float | None = None
-    radius_tol_m: float = 0.01
+    radius_below_m: float = 0.008
+    radius_above_m: float = 0.02
     sigma_px: float = 0.5            # edge localisation noise [px] (for the covariance)
     sigma_d_px: float = 0.1          # per-object disparity noise after the fit [px]
     floor_sigma_m: float = 0.002     # model error of the circle assumption [m]
@@ -75,8 +78,9 @@ def check_pair(left: np.ndarray, right: np.ndarray, config: LocalizationConfig =
             raise ValidationError(name, getattr(img, "shape", type(img)), "must be an HxWx3 uint8 RGB image")
     if left.shape != right.shape:
         raise StereoPairError(f"mismatched pair: left {left.shape} vs right {right.shape}")
-    gl = cv2.cvtColor(left, cv2.COLOR_RGB2GRAY).astype(np.float64)
-    gr = cv2.cvtColor(right, cv2.COLOR_RGB2GRAY).astype(np.float64)
+    # smoothed first: the shift is the objects' (the floor is flat), not the pixel noise's
+    gl = cv2.GaussianBlur(cv2.cvtColor(left, cv2.COLOR_RGB2GRAY).astype(np.float64), (0, 0), 2.0)
+    gr = cv2.GaussianBlur(cv2.cvtColor(right, cv2.COLOR_RGB2GRAY).astype(np.float64), (0, 0), 2.0)
     win = cv2.createHanningWindow(gl.shape[::-1], cv2.CV_64F)
     (_, dy), response = cv2.phaseCorrelate(gl, gr, win)
     if abs(dy) > config.max_row_shift_px and response > 0.05:
@@ -159,9 +163,10 @@ def place(a: Detection, b: Detection, uvd: np.ndarray, calib: StereoCalibration,
     (cf, cl), radius = cv2.minEnclosingCircle(pts.astype(np.float32).reshape(-1, 1, 2))
     if radius > config.max_radius_m:
         return NotLocalized(a, f"enclosing circle radius {radius:.3f} m > {config.max_radius_m} m")
-    if config.robot_radius_m is not None and abs(radius - config.robot_radius_m) > config.radius_tol_m:
-        return NotLocalized(a, f"enclosing circle radius {radius:.3f} m is not the robot's "
-                               f"{config.robot_radius_m} +- {config.radius_tol_m} m")
+    r0 = config.robot_radius_m
+    if r0 is not None and not r0 - config.radius_below_m <= radius <= r0 + config.radius_above_m:
+        return NotLocalized(a, f"enclosing circle radius {radius:.3f} m is not the robot's {r0} m "
+                               f"(-{config.radius_below_m}/+{config.radius_above_m})")
     uv, dc = calib.project(np.array([[cf, cl, 0.0]]))
     cov = calib.plane_covariance(uv[0, 0], uv[0, 1], dc[0], config.sigma_px, config.sigma_d_px, config.floor_sigma_m)
     return Localized(a, b, (float(cf), float(cl)), cov, float(radius), pts, np.asarray(uvd, dtype=float))
