@@ -51,7 +51,9 @@ def run(args: argparse.Namespace) -> int:
     walls = {}
     report: dict = {"seed": args.seed, "noise": NOISE, "paper": PAPER}
     t = time.time()
-    report["trajectory_study"] = studies.trajectory_study(args.trajectory_runs, args.seed, progress=prog)
+    detail = studies.trajectory_study(args.trajectory_runs, args.seed, progress=prog)
+    report["trajectory_study"] = {k: detail[k]["mean_err_cm"] for k in ("boundary", "uniform", "random")}
+    report["trajectory_study_detail"] = detail
     walls["trajectory_study"] = time.time() - t
     t = time.time()
     report["single_step"] = studies.single_step(args.runs, args.seed, progress=prog)
@@ -91,7 +93,7 @@ def _f(v, d=2) -> str:
 
 
 def render(r: dict) -> str:
-    ss, tr, sy, h = r["single_step"], r["trajectory_study"], r["sync_sweep"], r["hallway"]
+    ss, tr, sy, h = r["single_step"], r["trajectory_study_detail"], r["sync_sweep"], r["hallway"]
     lines = ["# fleetloc report: homography (seed 002)", "", f"Seed {r['seed']}. Noise: {r['noise']}.", "",
              "## Single step (Fig. 9): mean position error of B in A's frame [cm]", "",
              "Ours = RANSAC + decomposition (normal choice, metric scale) + planar Sampson refinement; "
@@ -173,7 +175,7 @@ def _plots(out: Path, r: dict, runs: list) -> None:
     fig.savefig(out / "single_step.png", dpi=100)
     plt.close(fig)
 
-    tr = r["trajectory_study"]
+    tr = r["trajectory_study_detail"]
     kinds = ["boundary", "uniform", "random"]
     fig, ax = plt.subplots(figsize=(4, 3))
     ax.bar(kinds, [tr[k]["mean_err_cm"] for k in kinds], yerr=[tr[k]["std_err_cm"] for k in kinds], capsize=4)
@@ -216,13 +218,13 @@ def register(subparsers) -> None:
         description=("Single-step study (20 cases, Fig. 9), trajectory study (boundary / uniform / random, "
                      "Figs. 2-3), time-sync sweep, and hallway runs comparing single-step homography chaining, "
                      "the leap-frog bearing-only EKF and the fused shared graph (Tables II and IV). "
-                     "Writes DIR/report.json, report.md and PNG plots. The default takes about 10 minutes; "
+                     "Writes DIR/report.json, report.md and PNG plots. The default took 4-7 minutes here; "
                      "--runs / --trajectory-runs / --hallway-runs scale it (the paper used 500 runs)."))
     p.add_argument("--report", metavar="DIR", default="out/report-homography", help="output folder")
     p.add_argument("--seed", type=int, default=0, help="changes every noise draw")
     p.add_argument("--runs", type=int, default=100, help="runs per single-step case and per sync value (paper: 500)")
     p.add_argument("--trajectory-runs", type=int, default=500, help="runs per trajectory kind (paper: 500)")
-    p.add_argument("--hallway-runs", type=int, default=5, help="hallway runs (7.2-8.8 m each)")
+    p.add_argument("--hallway-runs", type=int, default=5, help="hallway runs (team goes 7.2-8.8 m: paths of 7.5-9.3 m)")
     p.add_argument("--leapfrog-trials", type=int, default=20,
                    help="trials of the leap-frog EKF in its own 160 cm formation (Table III; paper: 100)")
     p.add_argument("--render-frames", type=int, default=40,
