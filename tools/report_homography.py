@@ -234,11 +234,9 @@ def register(subparsers) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="fleetloc report")
-    sub = parser.add_subparsers(dest="report_kind", required=True)
-    register(sub)
-    args = parser.parse_args(argv)
-    return args.func(args)
+    from fleetloc.tools.commands import standalone
+
+    return standalone(register, "fleetloc report", argv)
 
 
 if __name__ == "__main__":
