@@ -68,7 +68,8 @@ def paper_poses(model_path: str | Path, score_threshold: float, seed: int = 0) -
     HFOV 62.2 deg, QR codes on all four Pawn faces, lens blur + sensor noise of its `Noise()`).
 
     Per scenario: poses, Pawn visible (any pixel), detected (a pawn box with IoU >= 0.5 against the
-    visible box), wrong (a pawn box matching no visible Pawn: in 3.3 the Pawn is hidden).
+    visible box), wrong (every other pawn box: on no visible Pawn, a duplicate, or IoU < 0.5; in 3.3
+    the Pawn is hidden, so any pawn box there is wrong).
     """
     import fleetloc.datasets.scenarios.dmls as S
     from fleetloc.datasets.scenarios.dmls_detector_scenes import ground_truth
@@ -136,7 +137,7 @@ def run(args: argparse.Namespace) -> int:
              _fmt(at[k]["precision"]), _fmt(at[k]["mean_iou"]), _fmt(at[k]["x_min_err"]["mean_abs_px"], 2),
              _fmt(at[k]["x_max_err"]["mean_abs_px"], 2)] for k in (*LABELS, "all")]
     table = _table(["class", "TP", "FP", "FN", "recall", "precision", "mean IoU", "|dx_min| px", "|dx_max| px"], rows)
-    pose_table = _table(["paper scenario", "poses", "pawn visible", "pawn detected", "wrong pawn boxes"],
+    pose_table = _table(["paper scenario", "poses", "pawn visible", "pawn detected", "other pawn boxes"],
                         [[k, str(v["poses"]), str(v["pawn_visible"]), str(v["detected"]), str(v["wrong"])]
                          for k, v in poses.items()])
     print("\n".join(table + [""] + pose_table))

@@ -304,18 +304,25 @@ def export(model, path: Path) -> None:
 
 
 def choose_threshold(onnx_path: Path, seeds: range, args: argparse.Namespace) -> tuple[float, dict]:
-    """Score threshold with the best pawn F1 (ties: the lower) on validation scenes (training range)."""
+    """Score threshold with the best pawn F-beta (ties: the lower) on validation scenes (training range).
+
+    beta = args.f_beta (default 2: recall weighs twice precision, since for the DMLS a missed Pawn
+    loses the pose while a false box is refused downstream by the costmap cluster and handshake).
+    """
     from fleetloc.tools.eval_detector import evaluate
 
     thresholds = [round(t, 2) for t in np.arange(0.2, 0.81, 0.05)]
     res = evaluate(onnx_path, seeds, thresholds=thresholds, render_wh=(args.render_width, args.render_height),
                    progress=args.progress)
-    def f1(t):
+    b2 = args.f_beta ** 2
+
+    def f_beta(t):
         pawn = res[t]["pawn"]
         r, p = pawn["recall"] or 0.0, pawn["precision"] or 0.0
-        return 2 * r * p / (r + p) if r + p else 0.0
-    best = max(thresholds, key=lambda t: (round(f1(t), 4), -t))
-    return best, {"pawn_f1": f1(best), "per_class": res[best]}
+        return (1 + b2) * r * p / (b2 * p + r) if r + p else 0.0
+    best = max(thresholds, key=lambda t: (round(f_beta(t), 4), -t))
+    return best, {"rule": f"max pawn F{args.f_beta:g}", "pawn_f_beta": f_beta(best), "per_class": res[best],
+                  "pawn_curve": {str(t): {k: res[t]["pawn"][k] for k in ("recall", "precision")} for t in thresholds}}
 
 
 def register(subparsers) -> None:
@@ -333,6 +340,7 @@ def register(subparsers) -> None:
     p.add_argument("--render-height", type=int, default=240)
     p.add_argument("--seed", type=int, default=0, help="torch init / augmentation seed")
     p.add_argument("--workers", type=int, default=1, help="processes rendering the training scenes")
+    p.add_argument("--f-beta", type=float, default=2.0, help="the threshold maximises the pawn's F-beta on validation")
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads (1: on a shared 2-core machine 2 threads were 5x slower)")
     p.add_argument("--out", default=str(Path(__file__).resolve().parents[1] / "factors" / "dmls" / "models"))
     p.add_argument("--cache", default="out/detector_cache", help="npz cache of rendered sets ('' = none)")

@@ -19,6 +19,8 @@ from fleetloc.tools.eval_detector import eval_seeds
 
 PAWN_RECALL_MIN = 0.9
 PAWN_PRECISION_MIN = 0.8
+#: of 16 poses each, at the model json's threshold (measured: see the model json's evaluation.paper_poses)
+PAPER_MIN_DETECTED = {"1": 13, "2": 15, "4": 15}
 #: a block of held-out seeds other than the report's first 300 (block 0 of 300)
 TEST_SEEDS = eval_seeds(20, seed=50)
 
@@ -68,3 +70,15 @@ def test_larger_image_gives_the_same_boxes_scaled(detector, scenes):
     b = [d for d in detector.detect(big.image) if d.label == "pawn"]
     assert len(a) == len(b) == 1
     assert b[0].iou((2 * a[0].x_min, 2 * a[0].y_min, 2 * a[0].x_max, 2 * a[0].y_max)) > 0.8
+
+
+def test_paper_scenario_poses_edges_included_and_hidden_pawn_not_found(detector):
+    """The paper's Scenario 1/2 poses (the DMLS found all 16 of each, edges included) and 3.3
+    (Pawn hidden behind the adversary: no pawn box at all)."""
+    from fleetloc.tools.eval_detector import paper_poses
+
+    poses = paper_poses(DEFAULT_MODEL, detector.score_threshold)
+    assert poses["3.3"]["pawn_visible"] == 0 and poses["3.3"]["wrong"] == 0 and poses["3.3"]["detected"] == 0
+    assert poses["3.1"]["detected"] == poses["3.2"]["detected"] == 1
+    assert poses["1"]["detected"] >= PAPER_MIN_DETECTED["1"] and poses["2"]["detected"] >= PAPER_MIN_DETECTED["2"], poses
+    assert poses["4"]["detected"] >= PAPER_MIN_DETECTED["4"], poses
