@@ -1,7 +1,7 @@
 """The shipped DMLS detector model on freshly rendered held-out scenes (seeds never trained on).
 
 Stated targets (IoU >= 0.5, the model json's score threshold): pawn recall >= 0.9 and precision
->= 0.8 over a block of 20 held-out scenes; the full measurement (300 scenes, every class) is
+>= 0.8 over a block of 30 held-out scenes (measured there: 23/23 found, 2 false boxes); the full measurement (300 scenes, every class) is
 `python -m fleetloc.tools.eval_detector --scenes 300 --report DIR`.
 """
 
@@ -22,7 +22,7 @@ PAWN_PRECISION_MIN = 0.8
 #: of 16 poses each, at the model json's threshold (measured: see the model json's evaluation.paper_poses)
 PAPER_MIN_DETECTED = {"1": 13, "2": 15, "4": 15}
 #: a block of held-out seeds other than the report's first 300 (block 0 of 300)
-TEST_SEEDS = eval_seeds(20, seed=50)
+TEST_SEEDS = eval_seeds(30, seed=50)
 
 
 @pytest.fixture(scope="module")
@@ -54,7 +54,7 @@ def test_pawn_recall_and_precision_on_held_out_renders(detector, scenes):
         n_pawns += sum(1 for b in scene.boxes if b.label == "pawn" and not b.ignore)
         match_image(detector.detect(scene.image), scene.boxes, LABELS, tallies)
     pawn = tallies["pawn"]
-    assert n_pawns >= 12, "the block should hold enough visible Pawns to measure recall"
+    assert n_pawns >= 15, "the block should hold enough visible Pawns to measure recall"
     assert pawn.recall >= PAWN_RECALL_MIN, pawn.summary()
     assert pawn.precision >= PAWN_PRECISION_MIN, pawn.summary()
     # the box edges that feed the costmap region of search: a few pixels of a 320 px image
