@@ -1,6 +1,6 @@
 """Train the DMLS detector on rendered scenes and export it to ONNX (PyTorch CPU, training only).
 
-    python -m fleetloc.tools.train_detector --scenes 3000 --epochs 8 --max-train-s 1500
+    python -m fleetloc.tools.train_detector --scenes 3000 --epochs 24 --max-train-s 1080 --workers 2
 
 Data: `datasets.scenarios.dmls_detector_scenes.make_scene` for seeds TRAIN_SEEDS[0:n] (rendered at
 320x240, shrunk with cv2.INTER_AREA to the 160x120 model input exactly as `OnnxDetector` does);
