@@ -4,7 +4,7 @@
 
 Data: `datasets.scenarios.dmls_detector_scenes.make_scene` for seeds TRAIN_SEEDS[0:n] (rendered at
 320x240, shrunk with cv2.INTER_AREA to the 160x120 model input exactly as `OnnxDetector` does);
-seeds TRAIN_SEEDS[n:n+val] pick the score threshold (best pawn F1); EVAL_SEEDS are never touched here
+seeds TRAIN_SEEDS[n:n+val] pick the score threshold (best pawn F2); EVAL_SEEDS are never touched here
 (`eval_detector` measures on them). Rendered sets are cached as npz under --cache.
 
 Model (CenterNet-like, anchor-free, ~0.15 M parameters): a plain conv backbone to stride 16 with a
