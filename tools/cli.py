@@ -259,13 +259,15 @@ def build_parser() -> argparse.ArgumentParser:
 
     from fleetloc.tools import demo, serve, simulate
 
-    from fleetloc.tools import make_certs, secure_router
+    from fleetloc.tools import eval_detector, make_certs, secure_router, train_detector
 
     serve.register(sub)
     simulate.register(sub)
     demo.register(sub)
     secure_router.register(sub)
     make_certs.register(sub)
+    train_detector.register(sub)
+    eval_detector.register(sub)
     sc = sub.add_parser("schema", help="print the JSON Schema of an observation kind (what robots publish)")
     sc.add_argument("kind", nargs="?", help="kind (default: list the kinds)")
     sc.set_defaults(func=cmd_schema)
