@@ -252,10 +252,11 @@ def build_parser() -> argparse.ArgumentParser:
     rm.add_argument("--time-limit", type=float, default=None, metavar="S", help="use only the first S seconds")
     rm.add_argument("--no-progress", action="store_true")
     rm.set_defaults(func=cmd_report_mrclam)
-    from fleetloc.tools import report_dmls, report_homography
+    from fleetloc.tools import report_dmls, report_homography, report_stereo
 
     report_dmls.register(rsub)
     report_homography.register(rsub)
+    report_stereo.register(rsub)
 
     from fleetloc.tools import demo, serve, simulate
 

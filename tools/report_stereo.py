@@ -1,4 +1,4 @@
-"""`fleetloc report stereo`: the seed-001 experiments in simulation (factors.stereo.experiments).
+"""`fleetloc report stereo`: the seed-001 experiments in simulation (datasets.scenarios.stereo_experiments).
 
     fleetloc report stereo --report DIR [--seed N] [--quick] [--sensitivity] [--no-progress] [--save-model STEM]
 
@@ -38,7 +38,7 @@ def sensitivity(runner, seed: int, factors=(3.0, 10.0)) -> list[dict]:
     sigmas multiplied by each factor (same model): how the error scales with the noise level."""
     from dataclasses import replace
 
-    from fleetloc.factors.stereo.experiments import Runner
+    from fleetloc.datasets.scenarios.stereo_experiments import Runner
 
     out = []
     for f in factors:
@@ -58,7 +58,7 @@ def sensitivity(runner, seed: int, factors=(3.0, 10.0)) -> list[dict]:
 def run_report(out_dir: str | Path, seed: int = 0, quick: bool = False, progress: bool = True,
                save_model_stem: str | None = None, with_sensitivity: bool = False) -> dict:
     from fleetloc.datasets.scenarios import stereo as sc
-    from fleetloc.factors.stereo.experiments import ExperimentConfig, Runner
+    from fleetloc.datasets.scenarios.stereo_experiments import ExperimentConfig, Runner
     from fleetloc.factors.stereo.model import save_model
     from fleetloc.transports.report import jsonable
 
@@ -276,10 +276,9 @@ def register(subparsers) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="fleetloc report")
-    register(parser.add_subparsers(dest="report_kind", required=True))
-    args = parser.parse_args(argv)
-    return args.func(args)
+    from fleetloc.tools.commands import standalone
+
+    return standalone(register, "fleetloc report", argv)
 
 
 if __name__ == "__main__":
