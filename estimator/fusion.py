@@ -21,6 +21,7 @@ from __future__ import annotations
 import heapq
 import math
 from collections import Counter
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 from typing import Literal
 
@@ -143,22 +144,31 @@ class FusionCore:
             return None
         return w
 
-    def step(self, watermark_ns: int) -> set[str]:
-        """Apply every buffered observation with stamp <= watermark, one iSAM2 update.
+    def step(self, watermark_ns: int, publish: Callable[[set[str]], None] | None = None) -> set[str]:
+        """Apply every buffered observation with stamp <= watermark, one iSAM2 update, then
+        `publish(robots)` (the server sends the estimates), then, in bounded mode and when due, the
+        marginalisation of what left the window: its re-elimination (tens of ms) comes after the
+        estimates went out, not before. Replays call step the same way (publish or not: reading
+        estimates changes no state), so live and replay stay identical.
 
         Returns the robots whose estimate may have changed (every robot with a track: the update
         moves all correlated poses)."""
         if self.graph is None:  # auto reference: no odometry yet, keep everything buffered
+            if publish is not None:
+                publish(set())
             return set()
         self.watermark_ns = watermark_ns if self.watermark_ns is None else max(self.watermark_ns, watermark_ns)
         while self._heap and self._heap[0][0] <= watermark_ns:
             _, _, obs = heapq.heappop(self._heap)
             self.graph.process(obs)
             self.n_obs[obs.robot] += 1
-        self.graph.flush()
+        self.graph.flush(marginalize=False)
         self.counts["steps"] += 1
         # one update moves every correlated pose, not only those of the robots that sent data
         self.robots = set(self.graph.tracks)
+        if publish is not None:
+            publish(set(self.robots))
+        self.graph.marginalize()
         return set(self.robots)
 
     # ------------------------------------------------------------------ reading

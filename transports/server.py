@@ -285,8 +285,7 @@ class FleetServer:
         if w is not None:
             if self.wal is not None:
                 self.wal.write_json(CONTROL_TOPIC, {"watermark_ns": w})
-            changed = self.core.step(w)
-            self._publish_all(robots=changed)
+            self.core.step(w, publish=lambda robots: self._publish_all(robots=robots))
         now = time.monotonic()
         if self._acks and (drain or now - self._acked_at >= self.options.ack_every_s):
             self._acked_at = now

@@ -19,8 +19,8 @@ def scene(n: int = 3, duration_s: float = 12.0, seed: int = 1):
     return simulate_team(n, duration_s, seed=seed, start_ns=time.time_ns() - int((duration_s + 5) * 1e9))
 
 
-def server(log_dir, sc, endpoint: str | None = None, **kw) -> FleetServer:
-    cfg = GraphConfig(reference_robot="r0", reference_pose=sc.initial_poses["r0"])
+def server(log_dir, sc, endpoint: str | None = None, graph: dict | None = None, **kw) -> FleetServer:
+    cfg = GraphConfig(reference_robot="r0", reference_pose=sc.initial_poses["r0"], **(graph or {}))
 
     def build(ep: str) -> FleetServer:
         return FleetServer(ServerOptions(fleet=FLEET, session=SessionOptions(listen=(ep,)), graph=cfg,

@@ -19,10 +19,11 @@ from fleetloc.transports.streamer import robots_of, stream
 from fleetloc.transports.zenoh_session import free_tcp_endpoint
 
 
-def test_stream_is_acknowledged_estimated_and_replays_identically(tmp_path):
+@pytest.mark.parametrize("graph", [{}, {"lag_s": 4.0, "marginalize_every_s": 1.0}], ids=["exact", "bounded"])
+def test_stream_is_acknowledged_estimated_and_replays_identically(tmp_path, graph):
     sc = scene()
     robots = robots_of(sc.observations)
-    with server(tmp_path / "log", sc) as srv:
+    with server(tmp_path / "log", sc, graph=graph) as srv:
         cs = clients(endpoint_of(srv), robots, estimates_of="all")
         try:
             stream(sc.observations, cs, speed=50.0, truth=sc.truth)
@@ -35,6 +36,8 @@ def test_stream_is_acknowledged_estimated_and_replays_identically(tmp_path):
             for c in cs.values():
                 c.close()
     assert srv.core.counts["accepted"] == len(sc.observations)
+    if graph:
+        assert srv.core.graph.stats["marginalized"] > 0  # the bounded path really ran
     assert set(snap) == set(robots) and all(e.linked for e in snap.values())
     for r in robots:  # what a robot receives is the server's estimate
         assert np.allclose(snap[r].xyt, live[r], atol=1e-9)
