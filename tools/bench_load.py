@@ -44,7 +44,7 @@ def register(bench_subparsers) -> None:
     p.add_argument("--duration-s", type=float, default=300.0)
     p.add_argument("--publishers", type=int, default=2, help="publisher processes (default 2)")
     p.add_argument("--lag-s", type=float, default=10.0, help="bounded-cost window of the server's graph (default 10)")
-    p.add_argument("--rate-hz", type=float, default=20.0, help="server estimate rate (default 20)")
+    p.add_argument("--rate-hz", type=float, default=25.0, help="server estimate rate (default 25)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", metavar="OUT.json", help="write the results here")
     p.add_argument("--keep", metavar="DIR", help="keep the server log and raw timings in DIR")

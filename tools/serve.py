@@ -67,7 +67,7 @@ def register(subparsers) -> None:
                         "whose odometry arrives; 'landmarks' = the frame of the LandmarkPosition priors")
     p.add_argument("--reference-pose", type=_pose, default=(0.0, 0.0, 0.0), metavar="X,Y,THETA",
                    help="the reference robot's start pose (default 0,0,0)")
-    p.add_argument("--rate-hz", type=float, default=20.0, help="estimate update/publish rate (default 20)")
+    p.add_argument("--rate-hz", type=float, default=25.0, help="estimate update/publish rate (default 25)")
     p.add_argument("--reorder-ms", type=float, default=20.0, help="reorder buffer depth in data time (default 20)")
     p.add_argument("--max-future-s", type=float, default=5.0,
                    help="refuse observations stamped further ahead of this clock (default 5; 'inf' for accelerated "

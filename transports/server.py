@@ -59,7 +59,7 @@ class ServerOptions:
     fleet: str = "default"
     session: SessionOptions = SessionOptions(listen=(DEFAULT_ENDPOINT,))
     graph: GraphConfig = GraphConfig()
-    rate_hz: float = 20.0
+    rate_hz: float = 25.0
     reorder_s: float = 0.02
     idle_drain_s: float = 0.5
     max_future_s: float = 5.0
