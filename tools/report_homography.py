@@ -195,8 +195,6 @@ def _plots(out: Path, r: dict, runs: list) -> None:
     plt.close(fig)
 
     if runs:
-        from fleetloc.datasets.scenarios.homography_methods import homography_chaining  # noqa: F401
-
         run = runs[0]
         fig, ax = plt.subplots(figsize=(9, 3))
         for name, colour in (("A", "tab:blue"), ("B", "tab:orange"), ("C", "tab:green")):

@@ -57,7 +57,6 @@ def sensitivity(runner, seed: int, factors=(3.0, 10.0)) -> list[dict]:
 
 def run_report(out_dir: str | Path, seed: int = 0, quick: bool = False, progress: bool = True,
                save_model_stem: str | None = None, with_sensitivity: bool = False) -> dict:
-    from fleetloc.datasets.scenarios import stereo as sc
     from fleetloc.datasets.scenarios.stereo_experiments import ExperimentConfig, Runner
     from fleetloc.factors.stereo.model import save_model
     from fleetloc.transports.report import jsonable

@@ -22,7 +22,6 @@ import logging
 import threading
 import time
 from collections import Counter
-from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import zenoh
@@ -82,8 +81,7 @@ class ServerStats:
 class FleetServer:
     """The live service. `start()`, then `stop()` (or use as a context manager)."""
 
-    def __init__(self, options: ServerOptions, *, on_estimate: Callable[[RobotEstimate], None] | None = None,
-                 rerun=None) -> None:
+    def __init__(self, options: ServerOptions, *, rerun=None) -> None:
         self.options = options
         self.keys = FleetKeys(options.fleet)
         self.core = FusionCore(options.graph, reorder_s=options.reorder_s, max_future_s=options.max_future_s,
@@ -91,7 +89,6 @@ class FleetServer:
         self.stats = ServerStats()
         self.latest: dict[str, RobotEstimate] = {}  # swapped whole by the worker, read by the queryable
         self.stale: set[str] = set()
-        self._on_estimate = on_estimate
         self._rerun = rerun
         self._channels: list = []
         self._stop = threading.Event()
@@ -322,8 +319,6 @@ class FleetServer:
             self.wal.write_estimate(est)
         if self._rerun is not None:
             self._rerun.log_estimate(est)
-        if self._on_estimate is not None:
-            self._on_estimate(est)
         self.stats.counts["estimates"] += 1
 
     def _put(self, key: str, payload: str, *, latest_wins: bool = False) -> None:
