@@ -97,17 +97,6 @@ def scenarios() -> dict[str, list[Case]]:
     }
 
 
-def _panel(code: np.ndarray, face_w_m: float, face_h_m: float) -> np.ndarray:
-    """A white face texture with the QR module image centred, QR_SIDE_M wide."""
-    side = code.shape[0]
-    px_per_m = side / QR_SIDE_M
-    w, h = int(round(face_w_m * px_per_m)), int(round(face_h_m * px_per_m))
-    tex = np.full((h, w, 3), 255, np.uint8)
-    c0, r0 = (w - side) // 2, (h - side) // 2
-    tex[r0:r0 + side, c0:c0 + side] = code[..., None]
-    return tex
-
-
 def qr_payload(face: str) -> str:
     return f"fleetloc:pawn:{face}"
 
@@ -119,7 +108,7 @@ def pawn_with_qr(name: str, xyt: tuple[float, float, float]) -> tuple:
     tex = {}
     for face in QR_FACES:
         w = width if face in ("front", "back") else length
-        tex[face] = _panel(robots.qr_code_image(qr_payload(face)), w, height)
+        tex[face] = robots.qr_panel_texture(qr_payload(face), w, height, QR_SIDE_M)[0]
     return (replace(body, face_textures=tex),)
 
 
