@@ -6,25 +6,8 @@ import threading
 import time
 
 import pytest
-import zenoh
 
-from fleetloc.transports.zenoh_session import SessionOptions, free_tcp_endpoint, open_session
 from fleetloc.transports.rpc import NoResponder, RemoteError, Responder, RpcTimeout, request
-
-
-def _peer(listen: str, connect: str | None = None) -> zenoh.Session:
-    """A peer listening on its own 127.0.0.1 port (multicast scouting off: SessionOptions' default)."""
-    return open_session(SessionOptions(mode="peer", listen=(listen,), connect=(connect,) if connect else ()))
-
-
-@pytest.fixture
-def peers():
-    pa, pb = free_tcp_endpoint(), free_tcp_endpoint()
-    a = _peer(pa)
-    b = _peer(pb, connect=pa)
-    yield a, b
-    b.close()
-    a.close()
 
 
 def _wait_served(session, key, timeout_s=10.0):

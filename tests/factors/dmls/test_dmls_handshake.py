@@ -11,30 +11,13 @@ import time
 
 import numpy as np
 import pytest
-import zenoh
 
 from fleetloc.datasets.scenarios import dmls as S
 from fleetloc.factors.dmls.handshake import (HandshakeReply, HandshakeRequest, PawnHandshake, handshake_client,
                                              handshake_key)
 from fleetloc.factors.dmls.pipeline import DmlsParams, single_shot
 from fleetloc.factors.errors import DecodeError, ValidationError
-from fleetloc.transports.zenoh_session import SessionOptions, free_tcp_endpoint, open_session
 from fleetloc.transports.rpc import NoResponder, Responder, request
-
-
-def _peer(listen: str, connect: str | None = None) -> zenoh.Session:
-    """A peer listening on its own 127.0.0.1 port (multicast scouting off: SessionOptions' default)."""
-    return open_session(SessionOptions(mode="peer", listen=(listen,), connect=(connect,) if connect else ()))
-
-
-@pytest.fixture(scope="module")
-def peers():
-    pa, pb = free_tcp_endpoint(), free_tcp_endpoint()
-    pawn = _peer(pa)
-    detector = _peer(pb, connect=pa)
-    yield pawn, detector
-    detector.close()
-    pawn.close()
 
 
 def _served(session, key: str) -> None:
