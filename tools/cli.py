@@ -19,6 +19,9 @@ from pathlib import Path
 from fleetloc.factors.errors import FleetlocError
 
 EPILOG = """examples:
+  fleetloc demo                                    # server + simulated team on loopback, then the report
+  fleetloc serve & fleetloc simulate --robots 5 --speed 4 ; fleetloc replay fleetloc-log --report out/live
+  fleetloc report dmls | homography | stereo | mrclam --report DIR
   fleetloc replay sample:mrclam6 --report out/sample
   fleetloc replay ../shared/data/mrclam/MRCLAM_Dataset6 --mode landmarks --report out/ds6-landmarks
   fleetloc replay ../shared/data/mrclam/MRCLAM_Dataset6 --inject-outliers 0.1 --seed 1 --report out/ds6-outliers
