@@ -53,7 +53,11 @@ class SeqWindow:
 
     Everything at or below `floor` counts as seen; above it an explicit set, folded into the floor
     once it holds more than `limit` entries (a seq older than the fold is then treated as seen,
-    which only matters for a resend older than `limit` messages: still idempotent)."""
+    which only matters for a resend older than `limit` messages: still idempotent).
+
+    Not estimator.bounded.Dedup: that one forgets a sender whose messages all left the window (the
+    graph then refuses its repeats as too late); admission must still recognise a robot's resend of
+    long-acknowledged data as a duplicate, so it keeps a per-sender floor for ever."""
 
     def __init__(self, limit: int = 4096) -> None:
         self.floor = -1
@@ -92,13 +96,11 @@ class FusionCore:
         self.reorder_ns = int(reorder_s * 1e9)
         self.max_future_ns = math.inf if math.isinf(max_future_s) else int(max_future_s * 1e9)
         self.max_buffered = max_buffered
-        lag = getattr(config, "lag_s", None)
-        self.window_ns = int(min(config.window_s, lag or math.inf) * 1e9)
+        self.window_ns = int(config.late_window_s * 1e9)  # what the graph would still apply
         self._heap: list[tuple[int, int, Observation]] = []
         self._order = 0
         self._seen: dict[tuple[str, str], SeqWindow] = {}
         self.newest_ns: int | None = None
-        self.watermark_ns: int | None = None
         self.counts: Counter[str] = Counter()
         self.n_obs: Counter[str] = Counter()
         self.robots: set[str] = set()
@@ -157,7 +159,6 @@ class FusionCore:
             if publish is not None:
                 publish(set())
             return set()
-        self.watermark_ns = watermark_ns if self.watermark_ns is None else max(self.watermark_ns, watermark_ns)
         while self._heap and self._heap[0][0] <= watermark_ns:
             _, _, obs = heapq.heappop(self._heap)
             self.graph.process(obs)

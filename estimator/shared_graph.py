@@ -71,6 +71,15 @@ class GraphConfig:
     #: the window, so fewer larger steps cost less; the window then spans lag_s to lag_s + this)
     marginalize_every_s: float = 2.0
 
+    @property
+    def late_window_s(self) -> float:
+        """How far behind the newest stamp an observation may be and still be applied [s]: the late
+        window, and in bounded mode less than the lag by a keyframe (a late measurement must land
+        after a node still in the window)."""
+        if self.lag_s is None:
+            return self.window_s
+        return min(self.window_s, self.lag_s - self.keyframe_s)
+
 
 def _pose(xyt: Xyt) -> gtsam.Pose2:
     return gtsam.Pose2(*xyt)
@@ -98,13 +107,9 @@ class SharedGraph(FixedLagMixin):
         # bounded mode (estimator.bounded): the fixed-lag smoother answers the same calls as ISAM2
         self._lag = FixedLag(cfg.lag_s, params, cfg.marginalize_every_s) if cfg.lag_s is not None else None
         self.isam = self._lag.smoother if self._lag is not None else gtsam.ISAM2(params)
-        late_s = cfg.window_s
-        if self._lag is not None:
-            if cfg.lag_s <= 2 * cfg.keyframe_s:
-                raise ValueError(f"lag_s ({cfg.lag_s}) must exceed twice keyframe_s ({cfg.keyframe_s})")
-            # a late measurement must land after a node still in the window
-            late_s = min(cfg.window_s, cfg.lag_s - cfg.keyframe_s)
-        self._late_ns = int(late_s * 1e9)
+        if self._lag is not None and cfg.lag_s <= 2 * cfg.keyframe_s:
+            raise ValueError(f"lag_s ({cfg.lag_s}) must exceed twice keyframe_s ({cfg.keyframe_s})")
+        self._late_ns = int(cfg.late_window_s * 1e9)
         self.keys = KeyRegistry()
         self.tracks: dict[str, Track] = {}
         self.linked: set[str] = set()
