@@ -202,18 +202,13 @@ def inprocess_cpu_s(log_dir: Path) -> float:
     did (same steps; every robot's estimate with covariance after each step, as the server computes
     them to publish), excluding reading the log."""
     from fleetloc.estimator.fusion import FusionCore
-    from fleetloc.transports.wal import read_config, wal_events
+    from fleetloc.transports.wal import apply_events, read_config, wal_events
 
     cfg, auto = read_config(log_dir)
     events = list(wal_events(log_dir))
     core = FusionCore(cfg, auto_reference=auto and cfg.reference_robot is None)
     c0 = time.process_time()
-    for e in events:
-        if isinstance(e, int):
-            for r in sorted(core.step(e)):
-                core.estimate(r)
-        else:
-            core.accept(e)
+    apply_events(events, core, publish=lambda robots: [core.estimate(r) for r in sorted(robots)])
     return time.process_time() - c0
 
 

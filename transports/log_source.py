@@ -27,7 +27,7 @@ from fleetloc.factors import Observation, Odometry
 from fleetloc.factors.errors import FleetlocError
 from fleetloc.factors.odometry import compose_xyt
 from fleetloc.transports.mcap_read import ReadStats
-from fleetloc.transports.wal import has_log, read_config, truth_records, wal_events
+from fleetloc.transports.wal import apply_events, has_log, read_config, truth_records, wal_events
 
 
 @dataclass
@@ -62,17 +62,17 @@ def load_log(path: str | Path, graph: GraphConfig | None = None, *, auto_referen
         cfg, auto = graph or GraphConfig(), auto_reference
     core = FusionCore(cfg, auto_reference=auto and cfg.reference_robot is None)
     live: dict[str, list[PoseEstimate]] = defaultdict(list)
-    observations: list[Observation] = []
     stats = ReadStats()
-    for event in wal_events(path, stats):
-        if isinstance(event, int):
-            for robot in sorted(core.step(event)):
-                est = core.estimate(robot, with_cov=True)
-                if est is not None and est.linked:
-                    live[robot].append(PoseEstimate(est.stamp_ns, est.xyt, np.array(est.cov_3x3), True))
-        else:
-            core.accept(event)
-            observations.append(event)
+    events = list(wal_events(path, stats))
+    observations = [e for e in events if not isinstance(e, int)]
+
+    def published(robots: set[str]) -> None:  # what the server published after this step
+        for robot in sorted(robots):
+            est = core.estimate(robot, with_cov=True)
+            if est is not None and est.linked:
+                live[robot].append(PoseEstimate(est.stamp_ns, est.xyt, np.array(est.cov_3x3), True))
+
+    apply_events(events, core, publish=published)
     if not observations:
         raise FleetlocError(f"{path}: the log holds no observations")
     observations.sort(key=lambda o: o.stamp_ns)

@@ -20,9 +20,10 @@ from fleetloc.transports.client import RobotClient
 
 @dataclass(frozen=True)
 class StreamResult:
+    """How many observations were published, over how long [s] of wall time."""
+
     published: int
     wall_s: float
-    unacked: dict[str, int]
 
 
 def truth_events(truth: dict[str, Trajectory], hz: float) -> list[tuple[int, str, tuple[float, float, float]]]:
@@ -41,7 +42,7 @@ def truth_events(truth: dict[str, Trajectory], hz: float) -> list[tuple[int, str
 def stream(observations: list[Observation], clients: dict[str, RobotClient], *, speed: float = 1.0,
            truth: dict[str, Trajectory] | None = None, truth_hz: float = 20.0,
            progress: Callable[[Iterable, str, int], Iterable] | None = None,
-           should_stop: Callable[[], bool] | None = None, t0_wall_ns: int | None = None,
+           t0_wall_ns: int | None = None,
            on_publish: Callable[[Observation, int], None] | None = None) -> StreamResult:
     """Publish `observations` (stamp-sorted) through `clients[obs.robot]`; returns what was sent.
 
@@ -50,7 +51,7 @@ def stream(observations: list[Observation], clients: dict[str, RobotClient], *, 
     on_publish: called with each published observation (with its seq) and the wall time [ns] of its put
     """
     if not observations:
-        return StreamResult(0, 0.0, {})
+        return StreamResult(0, 0.0)
     t_data0 = observations[0].stamp_ns
     truths = truth_events(truth, truth_hz) if truth else []
     ti = 0
@@ -73,9 +74,7 @@ def stream(observations: list[Observation], clients: dict[str, RobotClient], *, 
         if on_publish is not None:
             on_publish(sent, time.time_ns())
         n += 1
-        if should_stop is not None and n % 100 == 0 and should_stop():
-            break
-    return StreamResult(n, time.perf_counter() - wall0, {r: c.unacked for r, c in clients.items()})
+    return StreamResult(n, time.perf_counter() - wall0)
 
 
 def robots_of(observations: list[Observation]) -> list[str]:

@@ -10,7 +10,7 @@ same order as live, hence the same estimates.
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Iterator
+from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
 
 from fleetloc.estimator.fusion import FusionCore
@@ -81,18 +81,24 @@ def wal_events(source: str | Path, stats: ReadStats | None = None) -> Iterator[O
             yield codec.from_dict(rec.data)
 
 
-def replay_wal(source: str | Path, core: FusionCore) -> int:
-    """Rebuild `core` from a log (file or directory); returns the number of observations applied."""
-    if not has_log(source):
-        return 0
+def apply_events(events: Iterable[Observation | int], core: FusionCore,
+                 publish: Callable[[set[str]], None] | None = None) -> int:
+    """Feed a log's apply sequence to `core` the way the server did: observations to accept, step
+    watermarks to step (with `publish(robots)` at the point the server published, before any
+    marginalisation). Returns the number of observations applied."""
     n = 0
-    for event in wal_events(source):
+    for event in events:
         if isinstance(event, int):
-            core.step(event)
+            core.step(event, publish=publish)
         else:
             core.accept(event)
             n += 1
     return n
+
+
+def replay_wal(source: str | Path, core: FusionCore) -> int:
+    """Rebuild `core` from a log (file or directory); returns the number of observations applied."""
+    return apply_events(wal_events(source), core) if has_log(source) else 0
 
 
 def truth_records(source: str | Path) -> Iterator[LogRecord]:
