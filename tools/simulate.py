@@ -57,7 +57,7 @@ def register(subparsers) -> None:
     p.add_argument("--no-truth", action="store_true", help="do not publish ground truth")
     p.add_argument("--ack-timeout-s", type=float, default=30.0, help="wait this long for the server's acks")
     p.add_argument("--no-progress", action="store_true")
-    p.set_defaults(func=run, connect_default=DEFAULT_ENDPOINT)
+    p.set_defaults(func=run)
 
 
 def open_clients(fleet: str, robots: list[str], session) -> dict:
