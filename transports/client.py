@@ -6,7 +6,7 @@
 
 Delivery: observations go out RELIABLE with congestion control BLOCK (DESIGN.md section 8: DROP lost
 most of a burst). Each gets this boot's `boot_id` and the next `seq`; it stays in an outbox until the
-server acknowledges it (the ack says "logged up to seq"), and the outbox is published again whenever
+server acknowledges it (the ack says "logged up to seq") or refuses it (a refusal is final), and the outbox is published again whenever
 the server's liveliness token (re)appears, so a server killed and restarted loses nothing that a
 robot sent (duplicates are idempotent on the server). A robot started before its router retries
 opening the session for `open_retry_s`.
@@ -178,8 +178,14 @@ class RobotClient:
             log.exception("bad ack")
 
     def _on_rejected(self, sample: zenoh.Sample) -> None:
+        """A refusal is final (resending the same payload gets the same answer): it leaves the outbox,
+        so a refused last observation does not hold wait_acked() until its timeout."""
         try:
-            self.rejections.append(json.loads(sample.payload.to_bytes()))
+            d = json.loads(sample.payload.to_bytes())
+            self.rejections.append(d)
+            if d.get("boot_id") == self.boot_id and isinstance(d.get("seq"), int):
+                with self._lock:
+                    self._outbox.pop(d["seq"], None)
         except Exception:  # noqa: BLE001
             log.exception("bad rejection message")
 

@@ -229,9 +229,10 @@ class FleetServer:
         try:
             obs = codec.decode(payload)
         except FleetlocError as exc:
-            return self._refuse(Refusal(key_robot, str(exc), self.keys.kind_of(key)))
+            return self._refuse(Refusal(key_robot, str(exc), self.keys.kind_of(key), *_sender_ids(payload)))
         except Exception as exc:  # noqa: BLE001 - a decoder bug must not stop the server
-            return self._refuse(Refusal(key_robot, f"undecodable payload ({type(exc).__name__}: {exc})"))
+            return self._refuse(Refusal(key_robot, f"undecodable payload ({type(exc).__name__}: {exc})",
+                                        None, *_sender_ids(payload)))
         if obs.robot != key_robot:
             return self._refuse(Refusal(key_robot, f"robot {obs.robot!r} in the payload does not match the key's "
                                                    f"{key_robot!r}", obs.KIND, obs.boot_id, obs.seq))
@@ -239,7 +240,8 @@ class FleetServer:
             return self._refuse(Refusal(key_robot, f"kind {obs.KIND!r} does not match the key {key!r}", obs.KIND,
                                         obs.boot_id, obs.seq))
         if obs.robot in RESERVED_IDS:
-            return self._refuse(Refusal(key_robot, f"robot id {obs.robot!r} is reserved", obs.KIND))
+            return self._refuse(Refusal(key_robot, f"robot id {obs.robot!r} is reserved", obs.KIND, obs.boot_id,
+                                        obs.seq))
         verdict = self.core.admit(obs, time.time_ns())
         if isinstance(verdict, Refusal):
             return self._refuse(verdict)
@@ -333,3 +335,19 @@ class FleetServer:
             pub.put(payload)
         except Exception:  # noqa: BLE001 - session closing
             self.stats.counts["publish_errors"] += 1
+
+
+def _sender_ids(payload: bytes) -> tuple[str | None, int | None]:
+    """(boot_id, seq) of a payload that did not decode, when it is a JSON object that has them (so the
+    sender can drop it from its outbox); (None, None) otherwise. Oversized payloads are not parsed."""
+    if len(payload) > codec.MAX_MESSAGE_BYTES:
+        return None, None
+    try:
+        d = json.loads(payload)
+    except (ValueError, UnicodeDecodeError):
+        return None, None
+    if not isinstance(d, dict):
+        return None, None
+    boot_id, seq = d.get("boot_id"), d.get("seq")
+    return (boot_id if isinstance(boot_id, str) else None,
+            seq if isinstance(seq, int) and not isinstance(seq, bool) else None)

@@ -128,6 +128,28 @@ def test_server_still_accepts_good_input_after_bad(harness):
     assert wait_until(lambda: harness.srv.core.counts["accepted"] == n + 1, 5.0)
 
 
+def test_refused_observation_leaves_the_client_outbox(harness):
+    """A refusal is final: a client whose last observation is refused is not left waiting for its ack."""
+    from fleetloc.factors.range import Range
+    c = clients(endpoint_of(harness.srv), ["r0"])["r0"]
+    try:
+        future = Range(robot="r0", stamp_ns=time.time_ns() + 3600 * 10**9, target="r1", target_kind="robot",
+                       range_m=1.0, sigma_m=0.05)
+        sent = c.publish(future)
+        assert c.wait_acked(8.0, resend_every_s=100.0), "a refused observation stayed in the outbox"
+        assert any(r.get("seq") == sent.seq and r.get("boot_id") == c.boot_id for r in c.rejections)
+    finally:
+        c.close()
+
+
+def test_refusal_of_an_undecodable_payload_names_its_seq(harness):
+    n = len(harness.rejected)
+    harness.put(R0, _msg(harness, range_m="far", boot_id="undecodable", seq=7))
+    assert wait_until(lambda: len(harness.rejected) > n, 5.0)
+    _, msg = harness.rejected[-1]
+    assert (msg["boot_id"], msg["seq"]) == ("undecodable", 7) and "range_m" in msg["reason"]
+
+
 # ---------------------------------------------------------------------------------------- fuzz
 _BAD_VALUES = st.sampled_from([math.nan, math.inf, -math.inf, "x", None, [], {}, [1.0, 2.0], True])
 _FIELDS = {"range": ["range_m", "sigma_m", "stamp_ns"], "odometry": ["stamp_ns", "start_ns", "twist"],
