@@ -14,6 +14,9 @@ What it does with each observation:
   once the closed-form alignment is determined the island's nodes are transformed by ref_T_odom and
   merged, and its held measurements are replayed into the graph.
 - Duplicates (same robot, boot_id, seq) are ignored; robust kernels wrap inter-robot factors.
+- Gate (estimator.gate, GraphConfig.gate_chi2, off by default): a measurement between linked robots whose
+  innovation fails the EKF baseline's chi-square test at the current estimate is refused ("gated"),
+  unless its observer had `gate_lockout` refused in a row (then it is taken: no lock-out).
 - `flush()` makes one isam.update for everything new and then reads only each robot's latest node.
 - Bounded cost (GraphConfig.lag_s, estimator.bounded): iSAM2 becomes gtsam's fixed-lag smoother,
   nodes older than the lag are marginalised and forgotten here too; data older than the window
@@ -31,6 +34,7 @@ import numpy as np
 from fleetloc import factors as kinds
 from fleetloc.estimator.bootstrap import Aligner
 from fleetloc.estimator.bounded import Dedup, FixedLag, FixedLagMixin
+from fleetloc.estimator.gate import Gate, Variable
 from fleetloc.estimator.islands import Island, link_evidence
 from fleetloc.estimator.keys import KeyRegistry
 from fleetloc.estimator.track import Track, Xyt
@@ -60,6 +64,19 @@ class GraphConfig:
     relinearize_threshold: float = 0.05  # measured on MRCLAM: same accuracy as 0.01/1 at half the cost
     relinearize_skip: int = 5
     partial_relinearization_check: bool = True
+    #: innovation gate (estimator.gate) as a chi-square probability (DEFAULT_GATE_CHI2 is the EKF
+    #: baseline's); None (default) adds every measurement and leaves outliers to the robust kernel.
+    #: Off by default: measured on MRCLAM DS6 landmarks mode, the gate with Cauchy(3) is 1.02x the EKF
+    #: (Cauchy(1.5) alone 1.07x) and +1.7% with 10% misassociations, but a robot that drove on through
+    #: an odometry gap (taken as standing still) then fails the gate for good
+    #: (tests/estimator/test_bounded_graph.py, silent robot: 1.6 m off instead of 0.05 m)
+    gate_chi2: float | None = None
+    #: after this many consecutive gated measurements of one observer, its next one is taken anyway:
+    #: a model error (e.g. an odometry gap taken as standing still) must not lock a robot out for good
+    gate_lockout: int = 5
+    #: further isam.update() calls (no new factors) after each flush: more Gauss-Newton steps and fresh
+    #: robust-kernel weights for the online estimate
+    extra_iterations: int = 0
     align_min_inliers: int = 5
     align_min_inlier_fraction: float = 0.6
     align_min_spread_m: float = 0.5
@@ -117,6 +134,8 @@ class SharedGraph(FixedLagMixin):
         est = gtsam.noiseModel.mEstimator
         self._robust = {"huber": est.Huber, "cauchy": est.Cauchy, "tukey": est.Tukey, "geman_mcclure": est.GemanMcClure,
                         "dcs": est.DCS}
+        self._gate = Gate(cfg.gate_chi2) if cfg.gate_chi2 is not None else None
+        self._gated_in_a_row: Counter = Counter()  # observer -> consecutive gated measurements
         self._next_node: Counter = Counter()
         self._next_keyframe: dict[str, int] = {}
         self._seen = Dedup()
@@ -208,6 +227,8 @@ class SharedGraph(FixedLagMixin):
         gone: set[int] = set()
         if self._lag is None:
             indices = self.isam.update(graph, values, self._remove).getNewFactorsIndices()
+            for _ in range(self.config.extra_iterations):
+                self.isam.update()
         else:
             indices, gone = self._bounded_update(graph, values, self._fresh_stamps, self._remove, marginalize)
         for (_, seg), index in zip(entries, indices):
@@ -474,6 +495,13 @@ class SharedGraph(FixedLagMixin):
                 if obs.message_id in self._replayed:
                     return
                 self._replayed[obs.message_id] = obs.stamp_ns
+            if self._gate is not None and not self._passes_gate(obs):
+                n = self._gated_in_a_row[obs.robot] = self._gated_in_a_row[obs.robot] + 1
+                if n <= self.config.gate_lockout:
+                    self.stats["gated"] += 1
+                    return
+                self.stats["gate_lockout_release"] += 1
+            self._gated_in_a_row[obs.robot] = 0
             self._new.extend((f, None) for f in kinds.to_factors(obs, self))
             self.stats[f"factor_{obs.KIND}"] += 1
             return
@@ -482,6 +510,42 @@ class SharedGraph(FixedLagMixin):
                 self._islands[r].held.append(obs)
         if len(unlinked) == 1:
             self._try_link(unlinked[0], obs)
+
+    def _passes_gate(self, obs: Observation) -> bool:
+        """The chi-square innovation test (estimator.gate) of a measurement between linked robots;
+        a measurement with a pose whose covariance is not known yet (not in iSAM2) passes."""
+        plain = kinds.to_factors(obs, _Unweighted(self))
+        variables: dict[int, Variable] = {}
+        for f in plain:
+            for key in f.keys():
+                if key in variables:
+                    continue
+                robot = self.keys.robot_of(key)
+                if robot is None:  # a landmark: its prior is tight, counted as exact
+                    variables[key] = (self._point(key), None)
+                    continue
+                cov = self._pose_cov(robot, obs.stamp_ns)
+                if cov is None:
+                    return True
+                variables[key] = (self._value(key), cov)
+        return self._gate.passes(plain, variables)
+
+    def _pose_cov(self, robot: str, stamp: int) -> np.ndarray | None:
+        """Marginal covariance of `robot`'s node at `stamp`: its own, or (for a node not yet in
+        iSAM2) the last older node's in iSAM2 propagated by odometry; None if there is none."""
+        track = self.tracks[robot]
+        i = track.latest_node_before(stamp)
+        while i is not None and i >= 0 and track.node_keys[i] in self._fresh:
+            i -= 1
+        if i is None or i < 0:
+            return None
+        k = track.node_keys[i]
+        node_cov = self._cov_cache.get(k)
+        if node_cov is None:
+            if self.recorder is not None:
+                self.recorder.append(("cov", k))
+            node_cov = self._cov_cache[k] = self.isam.marginalCovariance(k)
+        return pose_after_node(track, i, stamp, self._value(k), node_cov)[1]
 
     def _try_link(self, robot: str, obs: Observation) -> None:
         """Feed one linking measurement to the island; merge the island once its frame is determined."""
@@ -522,6 +586,17 @@ class SharedGraph(FixedLagMixin):
         self.stats["islands_merged"] += 1
         for obs in island.held:
             self._measurement(obs, self._robots_of(obs), replayed=True)
+
+
+class _Unweighted:
+    """The graph as a FactorContext whose noise models stay Gaussian (for the gate's test)."""
+
+    def __init__(self, graph: SharedGraph) -> None:
+        self.pose_key, self.landmark_key = graph.pose_key, graph.landmark_key
+
+    @staticmethod
+    def robust(noise: gtsam.noiseModel.Base) -> gtsam.noiseModel.Base:
+        return noise
 
 
 def pose_after_node(track: Track, i: int, stamp_ns: int, node: gtsam.Pose2,

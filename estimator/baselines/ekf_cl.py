@@ -39,6 +39,8 @@ import numpy as np
 from scipy.stats import chi2
 
 from fleetloc.estimator.baselines.base import TimeOrderedFilter, Xyt
+# the default gate (the 1 - 1e-5 chi-square quantile, see CooperativeEKF for why) is the graph's too
+from fleetloc.estimator.gate import DEFAULT_GATE_CHI2
 from fleetloc.factors.base import Observation
 from fleetloc.factors.bearing import Bearing
 from fleetloc.factors.landmark_position import LandmarkPosition
@@ -50,8 +52,6 @@ from fleetloc.factors.relative_position import RelativePosition
 
 SUPPORTED = (RangeBearing, Range, Bearing, RelativePose, RelativePosition)
 
-#: Default gate: the 1 - 1e-5 chi-square quantile (see CooperativeEKF for why).
-DEFAULT_GATE_CHI2 = 0.99999
 _MIN_RANGE_M = 1e-9
 
 

@@ -1,0 +1,74 @@
+"""Innovation gate: the chi-square test of a new measurement against the graph's current estimate.
+
+The EKF baseline (estimator.baselines.ekf_cl) refuses a measurement whose innovation y, with
+covariance S = H P H^T + R, has d^2 = y^T S^-1 y above the chi-square quantile of its dimension. The
+graph gets the same test before a measurement's factors go in, on the same terms:
+
+    y  = measurement - prediction at the current estimate (the factor's error, whitened by R^-1/2)
+    A  = R^-1/2 H, H the factor's Jacobian at the current estimate (gtsam's own linearisation)
+    P  = block diagonal of the involved poses' marginal covariances at the measurement stamp
+         (cross-covariances left out: S is then no smaller than the truth for positively
+         correlated poses, so the gate errs on the side of accepting)
+    d^2 = b^T (I + A P A^T)^-1 b,  b = -whitened error
+
+A variable without a known covariance (a pose not yet in iSAM2, a landmark) counts as exact. The
+robust kernel still wraps every factor that passes: the gate removes the gross misassociations a
+heavy-tailed kernel would let pull a little, so the kernel can be mild and keep inliers' weight.
+"""
+
+from __future__ import annotations
+
+import gtsam
+import numpy as np
+from scipy.stats import chi2
+
+#: the EKF baseline's default gate (estimator.baselines.ekf_cl.DEFAULT_GATE_CHI2 imports it)
+DEFAULT_GATE_CHI2 = 0.99999
+
+
+Variable = tuple[gtsam.Pose2 | np.ndarray, np.ndarray | None]  # (current value, covariance or None)
+
+
+class Gate:
+    """d^2 test of factors at given values; `quantile` is a probability in (0, 1)."""
+
+    def __init__(self, quantile: float = DEFAULT_GATE_CHI2) -> None:
+        if not 0.0 < quantile < 1.0:
+            raise ValueError(f"gate quantile {quantile!r}: a probability in (0, 1)")
+        self.quantile = quantile
+        self._limit: dict[int, float] = {}
+
+    def limit(self, dim: int) -> float:
+        """The chi-square quantile for `dim` degrees of freedom."""
+        v = self._limit.get(dim)
+        if v is None:
+            v = self._limit[dim] = float(chi2.ppf(self.quantile, dim))
+        return v
+
+    def d2(self, factors: list[gtsam.NonlinearFactor], variables: dict[int, Variable]) -> tuple[float, int]:
+        """(d^2, dimension) of the factors at the variables' values (see the module docstring)."""
+        values = gtsam.Values()
+        for key, (v, _) in variables.items():
+            if isinstance(v, gtsam.Pose2):
+                values.insert(key, v)
+            else:
+                values.insert(key, np.asarray(v, dtype=float))
+        total, dim = 0.0, 0
+        for f in factors:
+            a, b = f.linearize(values).jacobian()
+            s = np.eye(len(b))
+            col = 0
+            for key in f.keys():
+                v, p = variables[key]
+                n = 3 if isinstance(v, gtsam.Pose2) else 2
+                if p is not None:
+                    block = a[:, col:col + n]
+                    s += block @ p @ block.T
+                col += n
+            total += float(b @ np.linalg.solve(s, b))
+            dim += len(b)
+        return total, dim
+
+    def passes(self, factors: list[gtsam.NonlinearFactor], variables: dict[int, Variable]) -> bool:
+        d2, dim = self.d2(factors, variables)
+        return dim == 0 or d2 <= self.limit(dim)

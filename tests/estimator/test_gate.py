@@ -1,0 +1,88 @@
+"""The graph's innovation gate (estimator.gate): its d^2 against a hand-derived one, and in the graph."""
+
+from __future__ import annotations
+
+import random
+from dataclasses import replace
+
+import gtsam
+import numpy as np
+from scipy.stats import chi2
+
+from fleetloc.datasets.sim_team import SimNoise, simulate_team
+from fleetloc.estimator.gate import Gate
+from fleetloc.estimator.shared_graph import GraphConfig, SharedGraph
+
+
+def test_d2_is_the_innovation_mahalanobis_distance():
+    """Range to a landmark from a pose with covariance P: S = h P h^T + sigma^2 with h the range
+    Jacobian in the body tangent (d r / d(x, y, theta) = -(q_x, q_y, 0) / r, q in the body frame)."""
+    pose, point, z, sigma = gtsam.Pose2(1.0, 2.0, 0.3), np.array([4.0, 6.0]), 5.3, 0.1
+    p = np.diag([0.04, 0.09, 0.01])
+    factor = gtsam.RangeFactor2D(1, 2, z, gtsam.noiseModel.Isotropic.Sigma(1, sigma))
+    q = pose.transformTo(point)
+    r = float(np.linalg.norm(q))
+    h = np.array([-q[0] / r, -q[1] / r, 0.0])
+    expected = (z - r) ** 2 / (h @ p @ h + sigma ** 2)
+    d2, dim = Gate().d2([factor], {1: (pose, p), 2: (point, None)})
+    assert dim == 1 and np.isclose(d2, expected, rtol=1e-9)
+    assert Gate(0.99).passes([factor], {1: (pose, p), 2: (point, None)}) == (expected <= chi2.ppf(0.99, 1))
+
+
+def test_gate_is_off_by_default():
+    assert GraphConfig().gate_chi2 is None
+
+
+def test_graph_gates_misassociations_and_keeps_inliers():
+    sc = simulate_team(3, 40.0, seed=3, noise=SimNoise())
+    rng = random.Random(2)
+    obs, wrong = [], 0
+    for o in sc.observations:
+        if o.KIND == "range_bearing" and o.stamp_ns > sc.observations[0].stamp_ns + 10e9 and rng.random() < 0.1:
+            o = replace(o, target=next(r for r in ("r0", "r1", "r2") if r not in (o.robot, o.target)))
+            wrong += 1
+        obs.append(o)
+    n_rb = sum(o.KIND == "range_bearing" for o in obs)
+
+    def run(gate):  # reads `obs` at call time
+        g = SharedGraph(GraphConfig(reference_robot="r0", reference_pose=sc.initial_poses["r0"],
+                                    gate_chi2=gate))
+        nxt = obs[0].stamp_ns + 500_000_000
+        for o in obs:
+            if o.stamp_ns > nxt:
+                g.flush()
+                nxt += 500_000_000
+            g.process(o)
+        g.flush()
+        return g
+
+    gated, open_ = run(0.99999), run(None)
+    assert open_.stats["gated"] == 0
+    # most misassociations are refused, hardly any good measurement is
+    assert 0.5 * wrong <= gated.stats["gated"] <= wrong + 0.02 * n_rb
+    assert gated.stats["factor_range_bearing"] + gated.stats["gated"] == open_.stats["factor_range_bearing"]
+    obs = sc.observations  # the same run without misassociations: (almost) nothing is refused
+    assert run(0.99999).stats["gated"] <= 0.01 * n_rb
+
+
+def test_lockout_release_after_a_silent_robot_returns():
+    """r1 is silent 15-25 s while it keeps driving (the graph takes the gap as standing still): its
+    measurements afterwards fail the gate; after `gate_lockout` in a row one is taken anyway."""
+    sc = simulate_team(3, 40.0, seed=3, noise=SimNoise())
+    t0 = sc.observations[0].stamp_ns
+    obs = [o for o in sc.observations
+           if not ("r1" in (o.robot, getattr(o, "target", None)) and t0 + 15e9 < o.stamp_ns <= t0 + 25e9)]
+
+    def run(lockout):
+        g = SharedGraph(GraphConfig(reference_robot="r0", reference_pose=sc.initial_poses["r0"], gate_chi2=0.99999,
+                                    gate_lockout=lockout))
+        for o in obs:
+            g.process(o)
+            if o.KIND != "odometry":
+                g.flush()
+        g.flush()
+        return g
+
+    locked, released = run(10**9), run(5)
+    assert locked.stats["gate_lockout_release"] == 0 and released.stats["gate_lockout_release"] > 0
+    assert released.stats["gated"] < locked.stats["gated"]
