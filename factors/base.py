@@ -57,8 +57,28 @@ def check_vector(field: str, value: object, n: int) -> None:
         check_finite(f"{field}[{i}]", v)
 
 
+#: covariances already found valid (robots send the same few matrices in every message: the check,
+#: ~10 us, becomes a hash lookup); bounded, cleared when full
+_VALID_COVARIANCES: dict[tuple, int] = {}
+_VALID_COVARIANCES_MAX = 4096
+
+
 def check_covariance(field: str, value: object, n: int) -> None:
     """An n x n symmetric positive-definite covariance given as a tuple of row tuples."""
+    # only all-float matrices are cached (1 == 1.0 == True as dict keys, but ints and bools are
+    # checked, and bools refused, by the full check)
+    cacheable = (isinstance(value, tuple) and all(isinstance(row, tuple) for row in value)
+                 and all(x.__class__ is float for row in value for x in row))
+    if cacheable and _VALID_COVARIANCES.get(value) == n:
+        return
+    _check_covariance(field, value, n)
+    if cacheable:
+        if len(_VALID_COVARIANCES) >= _VALID_COVARIANCES_MAX:
+            _VALID_COVARIANCES.clear()
+        _VALID_COVARIANCES[value] = n
+
+
+def _check_covariance(field: str, value: object, n: int) -> None:
     if not isinstance(value, tuple) or len(value) != n:
         raise ValidationError(field, value, f"must be {n} rows of {n} numbers")
     for i, row in enumerate(value):

@@ -117,12 +117,16 @@ def _converter(name: str, tp: Any) -> Callable[[Any], Any]:
     Built once per kind (the hot path of every decode)."""
     tp, optional = _strip_optional(tp)
     if typing.get_origin(tp) is tuple:
-        items = [_converter(f"{name}[{i}]", t) for i, t in enumerate(typing.get_args(tp))]
+        args = typing.get_args(tp)
+        items = [_converter(f"{name}[{i}]", t) for i, t in enumerate(args)]
         n = len(items)
+        all_float = all(t is float for t in args)
 
         def convert(v: Any) -> Any:
             if not isinstance(v, list) or len(v) != n:
                 raise DecodeError(f"{name}={v!r}: must be an array of {n} items")
+            if all_float and all(x.__class__ is float for x in v):  # the common case, nothing to convert
+                return tuple(v)
             return tuple(c(x) for c, x in zip(items, v))
     elif tp is float:
         def convert(v: Any) -> Any:

@@ -243,12 +243,16 @@ class McapLog:
             self._seq[cid] = (seq + 1) & 0xFFFFFFFF
             self.records_written += 1
 
-    def write_observation(self, obs: Observation, *, log_time_ns: int | None = None) -> None:
+    def write_observation(self, obs: Observation, *, payload: bytes | None = None,
+                          log_time_ns: int | None = None) -> None:
         """Log one (already validated) observation on `fleetloc/<fleet>/<robot>/obs/<kind>`.
 
+        payload:     the wire bytes `obs` was decoded from, logged as received (decoding them gives
+                     `obs` again; saves re-encoding on the server's hot path); default codec.encode(obs)
         log_time_ns: MCAP log (and publish) time, default the wall clock now [ns since the Unix epoch].
         """
-        self.write_record(self.keys.obs(obs.robot, obs.KIND), codec.encode(obs), schema_name=f"fleetloc.{obs.KIND}",
+        self.write_record(self.keys.obs(obs.robot, obs.KIND), codec.encode(obs) if payload is None else payload,
+                          schema_name=f"fleetloc.{obs.KIND}",
                           schema=partial(codec.json_schema, obs.KIND), log_time_ns=log_time_ns)
 
     def write_estimate(self, est: RobotEstimate, *, frame_ref: str = "ref", log_time_ns: int | None = None) -> None:

@@ -182,6 +182,7 @@ class FleetServer:
 
     # ------------------------------------------------------------------ the worker
     def _run(self) -> None:
+        _name_os_thread("fleetloc-worker")
         period = 1.0 / self.options.rate_hz
         next_step = time.monotonic() + period
         while True:
@@ -247,7 +248,7 @@ class FleetServer:
             return self._refuse(verdict)
         if verdict == "accept":
             if self.wal is not None:
-                self.wal.write_observation(obs)
+                self.wal.write_observation(obs, payload=payload)
             self.core.accept(obs)
             self._last_data_wall = time.monotonic()
             if self._rerun is not None and obs.robot in self.latest and hasattr(obs, "target"):
@@ -351,3 +352,14 @@ def _sender_ids(payload: bytes) -> tuple[str | None, int | None]:
     boot_id, seq = d.get("boot_id"), d.get("seq")
     return (boot_id if isinstance(boot_id, str) else None,
             seq if isinstance(seq, int) and not isinstance(seq, bool) else None)
+
+
+def _name_os_thread(name: str) -> None:
+    """Name the calling thread for the OS (Linux prctl PR_SET_NAME, 15 bytes), so per-thread CPU
+    accounting (`fleetloc bench load`, top -H) tells the worker from Zenoh's threads; no-op elsewhere."""
+    try:
+        import ctypes
+
+        ctypes.CDLL(None).prctl(15, name.encode()[:15], 0, 0, 0)
+    except (OSError, AttributeError):
+        pass
