@@ -64,6 +64,21 @@ def _cpu_s(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
+def _cpu_by_thread(pid: int) -> dict[str, float]:
+    """CPU seconds (user + system) of the process's live threads, summed by thread name (Linux /proc):
+    where the server's time goes (the Python worker vs Zenoh's runtime threads)."""
+    out: dict[str, float] = {}
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        try:
+            text = (task / "stat").read_text()
+        except OSError:  # the thread ended meanwhile
+            continue
+        name = text[text.index("(") + 1:text.rindex(")")]
+        fields = text.rsplit(")", 1)[1].split()
+        out[name] = out.get(name, 0.0) + (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    return dict(sorted(out.items(), key=lambda kv: -kv[1]))
+
+
 def latencies_ms(published: dict[str, np.ndarray], estimates: list[tuple[str, int, int]]) -> np.ndarray:
     """published[robot][k] = wall ns of the put of the robot's k-th observation; estimates =
     (robot, n_obs, receive wall ns) in arrival order. Observation k is in the first estimate with
@@ -144,7 +159,7 @@ def run(args: argparse.Namespace) -> int:
             for i in range(args.publishers)]
     while time.time_ns() < t0:
         time.sleep(0.05)
-    cpu0 = _cpu_s(server.pid)
+    cpu0, threads0 = _cpu_s(server.pid), _cpu_by_thread(server.pid)
     rss: list[tuple[float, float]] = []
     try:
         while any(p.poll() is None for p in pubs):
@@ -165,7 +180,7 @@ def run(args: argparse.Namespace) -> int:
             if sum(last.values()) >= sent:
                 break
             time.sleep(0.2)
-        cpu1 = _cpu_s(server.pid)
+        cpu1, threads1 = _cpu_s(server.pid), _cpu_by_thread(server.pid)
         rss.append(((time.time_ns() - t0) * 1e-9, _rss_mb(server.pid)))
     finally:
         sub.undeclare()
@@ -188,6 +203,7 @@ def run(args: argparse.Namespace) -> int:
               "rss_start_mb": warm[0] if warm else None, "rss_end_mb": rss[-1][1],
               "overhead_vs_inprocess": (cpu1 - cpu0) / inproc_s if inproc_s > 0 else None,
               "server_cpu_s": cpu1 - cpu0, "inprocess_cpu_s": inproc_s, "wall_s": wall_s,
+              "server_cpu_s_by_thread": {k: round(v - threads0.get(k, 0.0), 2) for k, v in threads1.items()},
               "robots": args.robots, "odom_hz": args.odom_hz, "meas_hz": args.meas_hz,
               "duration_s": args.duration_s, "lag_s": args.lag_s, "publishers": args.publishers,
               "rss_series_mb": [[round(t, 1), round(m, 1)] for t, m in rss]}
