@@ -97,7 +97,8 @@ def fleet_acl(fleet: str, robots: Sequence[str], server_user: str = "server",
     router: put `fleetloc/<fleet>/r/obs/*`; declare the liveliness token `fleetloc/<fleet>/r/alive`;
     subscribe to (and receive) its own `estimate`, `rejected` and `ack`; query (and get replies on)
     its snapshot `fleetloc/<fleet>/estimate/r`; watch the server's token
-    `fleetloc/<fleet>/server/alive`. The server user may subscribe to (and receive) every robot's
+    `fleetloc/<fleet>/server/alive`; serve requests on its own `fleetloc/<fleet>/r/rpc/*` and ask
+    any robot's `fleetloc/<fleet>/*/rpc/*` (robot-to-robot requests, transports.rpc). The server user may subscribe to (and receive) every robot's
     observations, put every estimate, rejection and ack, serve `fleetloc/<fleet>/estimate/**`,
     declare its own token and watch the robots'. Everything else is denied
     (`default_permission: "deny"`): no robot sees another robot's data, nobody may put `truth`
@@ -157,6 +158,12 @@ def fleet_acl(fleet: str, robots: Sequence[str], server_user: str = "server",
             ("see-server-queryable", "egress", ["declare_queryable"], [k.snapshot]),
             ("watch-server", "ingress", ["declare_liveliness_subscriber", "liveliness_query"], [k.server_alive]),
             ("see-server", "egress", ["liveliness_token"], [k.server_alive]),
+            # robot-to-robot requests (transports.rpc, e.g. the DMLS handshake): serve its own
+            # services, ask any robot's
+            ("serve-own-rpc", "ingress", ["declare_queryable", "reply"], [k.rpc(r, "*")]),
+            ("recv-own-rpc", "egress", ["query"], [k.rpc(r, "*")]),
+            ("ask-rpc", "ingress", ["query"], [k.rpc("*", "*")]),
+            ("see-rpc", "egress", ["declare_queryable", "reply"], [k.rpc("*", "*")]),
         ])
     out = [k.estimate("*"), k.rejected("*"), k.ack("*")]
     role("server", server_user, [

@@ -26,6 +26,8 @@ from fleetloc.factors.odometry import Odometry
 from fleetloc.tools.make_certs import make_certs
 from fleetloc.tools.secure_router import READY_LINE
 from fleetloc.transports.client import RobotClient
+from fleetloc.transports.rpc import Responder, RpcError, request
+from fleetloc.transports.zenoh_keys import FleetKeys
 from fleetloc.transports.server import FleetServer, ServerOptions
 from fleetloc.transports.zenoh_config import config_from_dict, fleet_acl, load_config, render_config
 from fleetloc.transports.zenoh_session import SessionOptions, free_tcp_endpoint
@@ -232,6 +234,32 @@ def test_security_robot_gets_only_its_own_estimate(deployment):
     finally:
         a.close()
         server.close()
+
+
+def test_security_robots_ask_each_other_but_cannot_impersonate(deployment):
+    """Robot-to-robot requests (transports.rpc, the DMLS handshake) pass the ACL; B cannot answer
+    on A's service key (its queryable declaration is denied at the router)."""
+    a, b = deployment.open("A"), deployment.open("B")
+    keys = FleetKeys(FLEET)
+
+    def ask(session, key):
+        try:
+            return request(session, key, b"x", timeout_s=1.0)
+        except RpcError as exc:
+            return type(exc).__name__
+
+    try:
+        served = Responder(a, keys.rpc("A", "ping"), lambda p: b"pong:" + p)
+        assert wait_until(lambda: ask(b, keys.rpc("A", "ping")) == b"pong:x", 10.0)
+        fake = Responder(b, keys.rpc("A", "whoami"), lambda p: b"B pretending to be A")
+        own = Responder(b, keys.rpc("B", "whoami"), lambda p: b"B")
+        assert wait_until(lambda: ask(a, keys.rpc("B", "whoami")) == b"B", 10.0)
+        assert ask(a, keys.rpc("A", "whoami")) in ("NoResponder", "RpcTimeout")
+        for r in (served, fake, own):
+            r.close()
+    finally:
+        a.close()
+        b.close()
 
 
 def _odometry(robot: str, i: int, t0_ns: int, boot_id: str = "0") -> Odometry:
