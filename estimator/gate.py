@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import gtsam
 import numpy as np
-from scipy.stats import chi2
 
 #: the EKF baseline's default gate (estimator.baselines.ekf_cl.DEFAULT_GATE_CHI2 imports it)
 DEFAULT_GATE_CHI2 = 0.99999
@@ -42,6 +41,8 @@ class Gate:
         """The chi-square quantile for `dim` degrees of freedom."""
         v = self._limit.get(dim)
         if v is None:
+            from scipy.stats import chi2  # imported when first used: scipy.stats costs ~50 MB and 0.5 s
+
             v = self._limit[dim] = float(chi2.ppf(self.quantile, dim))
         return v
 
