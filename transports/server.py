@@ -195,8 +195,12 @@ class FleetServer:
             self._busy = False
             if stopping and not got:
                 return
-            if not got:  # nothing waiting: poll again soon (each wake-up costs CPU; 2 ms adds <= 2 ms latency)
-                time.sleep(min(0.002, max(0.0, next_step - time.monotonic())))
+            if not got:
+                # nothing waiting: sleep until the next step. Estimates only change at steps, so draining
+                # just before each step adds no estimate latency, and a wake-up per sample (~every 2 ms
+                # under fleet load) cost more CPU than the samples' handling; Zenoh's FIFO channels hold
+                # what arrives meanwhile. Acks and refusals wait up to one period (1 / rate_hz).
+                time.sleep(max(0.0, next_step - time.monotonic()))
 
     def _drain(self, limit: int = 5000) -> int:
         """Handle what the channels hold (at most `limit` samples); returns how many were handled."""
