@@ -8,9 +8,14 @@ One run, all on 127.0.0.1:
      session per robot), paced on the wall clock (observation stamps = wall time);
   3. this process listens to every estimate. Latency of an observation = wall time at which the
      first estimate of its robot with n_obs > its index arrives, minus the wall time of its put.
-  4. side by side, the same observations are fed in-process to a FusionCore (same steps, same
-     estimates computed) from the server's own log: overhead_vs_inprocess = server CPU seconds /
-     in-process CPU seconds.
+  4. side by side, in the same run, an in-process baseline process feeds the same observations to a
+     FusionCore built from the same `fleetloc serve` options, on the same wall-clock schedule (each
+     observation when its put is due, a step every 1/rate_hz to the server's watermark rule, every
+     robot's estimate with covariance after each step): no Zenoh, no decoding, no log, no
+     publishing. overhead_vs_inprocess = server CPU seconds / baseline CPU seconds over the load.
+     Both run under the same machine load (this matters on 2 cores: the graph work alone costs
+     ~1.5x the CPU there that it costs on an idle machine). overhead_vs_inprocess_replay keeps the
+     earlier, stricter-looking ratio: the server's own log replayed after the load, alone.
 Resident memory of the server is sampled every second (start = after the first 10 s of load).
 """
 
@@ -32,7 +37,7 @@ from pathlib import Path
 import numpy as np
 
 KEYS = ("sent", "received", "lost", "p50_ms", "p99_ms", "throughput_obs_s", "rss_start_mb", "rss_end_mb",
-        "overhead_vs_inprocess")
+        "overhead_vs_inprocess", "overhead_vs_inprocess_replay")
 
 
 def register(bench_subparsers) -> None:
@@ -121,6 +126,47 @@ def publisher_main(argv: list[str]) -> int:
     return 0 if ok else 1
 
 
+# ---------------------------------------------------------------------------------------------- in-process baseline
+def inprocess_main(argv: list[str]) -> int:
+    """Child process: the estimator alone on the server's schedule (module docstring, step 4); writes
+    {"cpu_s", "steps", "accepted"} to OUT.json. argv: SCENE.pkl T0_NS OUT.json SERVE_ARGS..."""
+    from fleetloc.estimator.fusion import FusionCore
+    from fleetloc.tools.serve import register as register_serve, server_options
+
+    scene_path, t0, out, *serve_args = argv
+    parser = argparse.ArgumentParser()
+    register_serve(parser.add_subparsers(dest="cmd"))
+    o = server_options(parser.parse_args(["serve", *serve_args]))
+    seq: dict[str, int] = {}
+    observations = []
+    for obs in pickle.loads(Path(scene_path).read_bytes()):  # numbered as each robot's client would
+        seq[obs.robot] = seq.get(obs.robot, -1) + 1
+        observations.append(dataclasses.replace(obs, boot_id="inprocess", seq=seq[obs.robot]))
+    core = FusionCore(o.graph, reorder_s=o.reorder_s, max_future_s=o.max_future_s, auto_reference=o.auto_reference)
+    publish = lambda robots: [core.estimate(r) for r in sorted(robots)]  # noqa: E731 - what the server computes
+    period_ns = int(1e9 / o.rate_hz)
+    while time.time_ns() < int(t0):
+        time.sleep(0.01)
+    c0 = time.process_time()
+    i, n, next_step = 0, len(observations), time.time_ns() + period_ns
+    while i < n or core.buffered:
+        now = time.time_ns()
+        while i < n and observations[i].stamp_ns <= now:
+            if core.admit(observations[i], now) == "accept":
+                core.accept(observations[i])
+            i += 1
+        if now >= next_step:
+            w = core.proposed_watermark(now, drain=i >= n)
+            if w is not None:
+                core.step(w, publish=publish)
+            next_step = time.time_ns() + period_ns
+        wake = min(next_step, observations[i].stamp_ns if i < n else next_step)
+        time.sleep(max(0.0, (wake - time.time_ns()) * 1e-9))
+    cpu = time.process_time() - c0
+    Path(out).write_text(json.dumps({"cpu_s": cpu, "steps": core.counts["steps"], "accepted": core.counts["accepted"]}))
+    return 0
+
+
 # ---------------------------------------------------------------------------------------------- the run
 def run(args: argparse.Namespace) -> int:
     from fleetloc.datasets.sim_team import simulate_team
@@ -141,7 +187,7 @@ def run(args: argparse.Namespace) -> int:
     server_cmd = [sys.executable, "-m", "fleetloc.tools.serve", "--fleet", "bench", "--listen", endpoint,
                   "--log-dir", str(work / "log"), "--reference-robot", "r0",
                   "--reference-pose=" + ",".join(f"{v:.17g}" for v in ref), "--rate-hz", str(args.rate_hz),
-                  "--status-every-s", "0"] + (["--lag-s", str(args.lag_s)] if args.lag_s else [])
+                  "--status-every-s", "0", "--lag-s", str(args.lag_s)]  # 0: unbounded
     server = subprocess.Popen(server_cmd, stdout=subprocess.DEVNULL, stderr=open(work / "server.err", "wb"))
     estimates: list[tuple[str, int, int]] = []
     lock = threading.Lock()
@@ -154,6 +200,9 @@ def run(args: argparse.Namespace) -> int:
 
     listener = open_session(SessionOptions(mode="client", connect=(endpoint,)), retry_s=30.0)
     sub = listener.declare_subscriber("fleetloc/bench/*/estimate", on_estimate)
+    baseline = subprocess.Popen([sys.executable, "-m", "fleetloc.tools.bench_load", "inprocess", str(work / "scene.pkl"),
+                                 str(t0), str(work / "inprocess.json"), *server_cmd[3:]],
+                                stdout=subprocess.DEVNULL, stderr=open(work / "inprocess.err", "wb"))
     pubs = [subprocess.Popen([sys.executable, "-m", "fleetloc.tools.bench_load", "publisher", str(work / "scene.pkl"),
                               f"{i}/{args.publishers}", str(t0), endpoint, str(work / f"times{i}.npz")])
             for i in range(args.publishers)]
@@ -190,6 +239,9 @@ def run(args: argparse.Namespace) -> int:
         for p in pubs:
             if p.poll() is None:
                 p.kill()
+    if baseline.wait(120) != 0:
+        raise SystemExit(f"the in-process baseline failed: see {work / 'inprocess.err'}")
+    side = json.loads((work / "inprocess.json").read_text())
     with lock:
         est = list(estimates)
     received = int(sum({r: n for r, n, _ in est}.values()))
@@ -201,8 +253,10 @@ def run(args: argparse.Namespace) -> int:
               "p99_ms": float(np.percentile(lat, 99)) if len(lat) else None,
               "throughput_obs_s": sent / wall_s,
               "rss_start_mb": warm[0] if warm else None, "rss_end_mb": rss[-1][1],
-              "overhead_vs_inprocess": (cpu1 - cpu0) / inproc_s if inproc_s > 0 else None,
-              "server_cpu_s": cpu1 - cpu0, "inprocess_cpu_s": inproc_s, "wall_s": wall_s,
+              "overhead_vs_inprocess": (cpu1 - cpu0) / side["cpu_s"] if side["cpu_s"] > 0 else None,
+              "overhead_vs_inprocess_replay": (cpu1 - cpu0) / inproc_s if inproc_s > 0 else None,
+              "server_cpu_s": cpu1 - cpu0, "inprocess_cpu_s": side["cpu_s"], "inprocess_replay_cpu_s": inproc_s,
+              "inprocess_steps": side["steps"], "inprocess_accepted": side["accepted"], "wall_s": wall_s,
               "server_cpu_s_by_thread": {k: round(v - threads0.get(k, 0.0), 2) for k, v in threads1.items()},
               "robots": args.robots, "odom_hz": args.odom_hz, "meas_hz": args.meas_hz,
               "duration_s": args.duration_s, "lag_s": args.lag_s, "publishers": args.publishers,
@@ -231,6 +285,8 @@ def inprocess_cpu_s(log_dir: Path) -> float:
 def main() -> int:
     if len(sys.argv) > 1 and sys.argv[1] == "publisher":
         return publisher_main(sys.argv[2:])
+    if len(sys.argv) > 1 and sys.argv[1] == "inprocess":
+        return inprocess_main(sys.argv[2:])
     p = argparse.ArgumentParser(prog="fleetloc bench")
     register(p.add_subparsers(dest="bench", required=True))
     args = p.parse_args(["load", *sys.argv[1:]])
