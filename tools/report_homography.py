@@ -138,6 +138,10 @@ def render(r: dict) -> str:
               f"{_f(h['homography_error_rate_pct_max'], 3)} | 0.20-0.37 |",
               f"| leap-frog EKF | {_f(h['leapfrog_error_rate_pct'], 3)} | {_f(h['leapfrog_error_rate_pct_max'], 3)} | 5.6 |",
               f"| fused shared graph | {_f(h['fused_error_rate_pct'], 3)} | {_f(h['fused_error_rate_pct_max'], 3)} | — |",
+              "", "The fused graph's own marginal at the end expects an RMS error rate of "
+              f"{_f(h.get('fused_expected_rms_error_rate_pct'), 3)}% (sqrt of the mean of sigma^2 / length^2 over runs "
+              "and robots; a mean |error| is about 0.89x an RMS): the homography steps' heading errors add up, "
+              "and bearings and odometry carry little heading information beside them.",
               "", "Leap-frog EKF in its own formation (160 cm triangle, 5 movement pairs per role, Table III): "
               f"mean final error per robot [cm] {json.dumps({k: round(v, 1) for k, v in r['leapfrog_native']['mean_err_cm'].items()})}"
               f" over {r['leapfrog_native']['trials']} trials of {r['leapfrog_native']['length_m']} m, error rate "

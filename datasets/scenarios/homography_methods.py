@@ -9,6 +9,8 @@
   the homography RelativePoses; given A's start (the reference) and C's (bearings alone cannot link
   C's island); B is linked by the first homography. `bearing_sigma_scale` as for the leap-frog EKF
   (the rig's systematic error repeats between robots that stand still; chosen on tuning runs).
+  info["final_sigma_m"]: per robot, the RMS position error the graph itself expects at the end,
+  sqrt(trace) of the position block of its marginal (what its inputs can support).
 Both bearing users take a static pair's bearing once per still period (`static_bearings_once`).
 Each returns the final poses of A and B at the run's end stamp; errors are against truth there.
 """
@@ -150,17 +152,21 @@ def fused_graph(run: HallwayRun, use_bearings: bool = True, bearing_sigma_scale:
     graph.flush()
     for _ in range(3):  # let iSAM2 finish relinearizing at the end (the batch solve would)
         graph.isam.update()
-    final = {}
+    final, sigma = {}, {}
     for r in ROBOTS:
         track = graph.tracks.get(r)
         i = track.latest_node_before(run.end_ns) if track is not None and r in graph.linked else None
         if i is None:
-            final[r] = (math.nan,) * 3
+            final[r], sigma[r] = (math.nan,) * 3, math.nan
             continue
-        node = graph.isam.calculateEstimatePose2(track.node_keys[i])  # fresh, after the extra updates
-        pose, _ = pose_after_node(track, i, run.end_ns, node, None)
+        key = track.node_keys[i]
+        node = graph.isam.calculateEstimatePose2(key)  # fresh, after the extra updates
+        pose, cov = pose_after_node(track, i, run.end_ns, node, np.asarray(graph.isam.marginalCovariance(key)))
         final[r] = (pose.x(), pose.y(), pose.theta())
-    return MethodOutcome(final, _errors(run, final), {k: int(v) for k, v in graph.stats.items()})
+        sigma[r] = float(math.sqrt(np.trace(cov[:2, :2])))  # RMS position error the graph itself expects [m]
+    info = {k: int(v) for k, v in graph.stats.items()}
+    info["final_sigma_m"] = sigma
+    return MethodOutcome(final, _errors(run, final), info)
 
 
 def error_rate_pct(run: HallwayRun, outcome: MethodOutcome) -> dict[str, float]:

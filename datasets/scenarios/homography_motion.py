@@ -114,12 +114,30 @@ class RobotPath:
         return out
 
     def odometry(self, seq0: int = 0, boot_id: str = "0") -> list[Odometry]:
-        """One Odometry per segment (covariance floored at STILL_SIGMA, so noise-free runs stay valid)."""
+        """One Odometry per segment (covariance floored at STILL_SIGMA, so noise-free runs stay valid).
+
+        A turn of |phi| >= pi (a half turn plus the calibrated 1% bias) is sent in the twist form
+        (0, 0, phi / dt) with PSD S / dt, not as a delta pose: a delta pose only fixes the end pose
+        modulo 2 pi, and its increment Logmap(delta) = (0, 0, phi -+ 2 pi) would make every estimator
+        interpolate the turn the wrong way round inside the interval (up to 2 pi (1 - f) off at
+        fraction f, so every bearing taken by the turning robot became a gross outlier). Every other
+        segment (|phi| < pi, where Logmap is exact) keeps the delta form."""
         floor = np.diag(np.square(STILL_SIGMA))
-        return [Odometry(robot=self.name, stamp_ns=s.t1_ns, start_ns=s.t0_ns, seq=seq0 + i, boot_id=boot_id,
-                         delta_xyt=tuple(float(v) for v in s.odom_delta),
-                         delta_cov_3x3=tuple(tuple(float(v) for v in row) for row in np.maximum(s.odom_cov, 0) + floor))
-                for i, s in enumerate(self.segments)]
+        out = []
+        for i, s in enumerate(self.segments):
+            cov = np.maximum(s.odom_cov, 0) + floor
+            common = dict(robot=self.name, stamp_ns=s.t1_ns, start_ns=s.t0_ns, seq=seq0 + i, boot_id=boot_id)
+            dx, dy, dth = (float(v) for v in s.odom_delta)
+            if abs(dth) >= math.pi:
+                if dx != 0.0 or dy != 0.0:
+                    raise ValueError(f"{self.name}: a segment turning {dth:.3f} rad must be a turn in place")
+                dt = (s.t1_ns - s.t0_ns) * 1e-9
+                out.append(Odometry(**common, twist=(0.0, 0.0, dth / dt),
+                                    twist_psd_3x3=tuple(tuple(float(v) / dt for v in row) for row in cov)))
+            else:
+                out.append(Odometry(**common, delta_xyt=(dx, dy, dth),
+                                    delta_cov_3x3=tuple(tuple(float(v) for v in row) for row in cov)))
+        return out
 
 
 def _at(pose: Xyt, dx: float, dy: float, dth: float) -> Xyt:

@@ -162,9 +162,12 @@ def _mean_err(run: HallwayRun, outcome: methods.MethodOutcome) -> float:
     return float(np.mean(list(outcome.err_m.values())))
 
 
-def tune_scales(seed: int, n_runs: int = 2, length_m: float = 4.0, progress: Progress = None) -> dict:
+def tune_scales(seed: int, n_runs: int = 6, length_m: float = 4.0, progress: Progress = None) -> dict:
     """Bearing sigma scale of the leap-frog EKF and of the fused graph, by mean final error on tuning runs
-    (seeds disjoint from the evaluated ones)."""
+    (seeds disjoint from the evaluated ones). 6 runs (was 2): the final error is dominated by the
+    homography chain's own random walk, which does not depend on the scale. The fused graph's table is
+    flat from 3 or 10 up (its bearings add little beside the homography steps), so its choice among
+    those is noise and matters little; the leap-frog EKF's has a clear minimum."""
     runs = [simulate_hallway(HallwayConfig(length_m=length_m), np.random.default_rng(10_000 + seed * 100 + i))
             for i in _iter(progress, range(n_runs), "tuning runs", n_runs)]
     table = {"leapfrog": {}, "fused": {}}
@@ -194,6 +197,9 @@ def hallway(n_runs: int, seed: int, lengths_m: tuple[float, ...] = (7.2, 7.6, 8.
         for name, o in outs.items():
             row[name] = {"err_cm": {r: 100 * e for r, e in o.err_m.items()},
                          "error_rate_pct": methods.error_rate_pct(run, o)}
+        row["fused"]["sigma_cm"] = {r: 100 * v for r, v in outs["fused"].info["final_sigma_m"].items()}
+        row["fused"]["sigma_rate_pct"] = {r: 100 * v / run.path_length_m(r)
+                                          for r, v in outs["fused"].info["final_sigma_m"].items()}
         rows.append(row)
     summary = {}
     for name in ("homography", "leapfrog", "fused"):
@@ -202,6 +208,9 @@ def hallway(n_runs: int, seed: int, lengths_m: tuple[float, ...] = (7.2, 7.6, 8.
         summary[f"{name}_error_rate_pct"] = float(np.mean(rates))
         summary[f"{name}_error_rate_pct_max"] = float(np.max(rates))
         summary[f"{name}_mean_err_cm"] = float(np.mean(errs))
+    # what the fused graph's own marginal expects (RMS over runs and robots): the error rate its inputs support
+    summary["fused_expected_rms_error_rate_pct"] = float(np.sqrt(np.mean(
+        [v ** 2 for r in rows for v in r["fused"]["sigma_rate_pct"].values()])))
     summary["bearing_sigma_scale"] = scales
     summary["runs"] = rows
     return summary, runs

@@ -13,8 +13,11 @@ its centre reports.
 Calibration (eq. (7)): per camera, 30 pairs (w, theta_true) from targets at random ranges and angles
 (truth from the motion capture), w with the same pixel noise; theta = a w^2 + b w + c by least squares
 (numpy.polyfit). The quadratic cannot follow the arctangent exactly and the cameras are off-centre
-(parallax), so the fitted bearing has a systematic error besides the pixel noise; `sigma_rad` is the
-RMS residual of the calibration fit over all cameras (the honest per-bearing sigma).
+(parallax, ~radius/range: it cannot be calibrated out without the range), so the fitted bearing has a
+systematic error besides the pixel noise; `sigma_rad` is the RMS residual of the calibration fit over
+all cameras. The calibration targets cover the rig's working range from min_range_m (0.3-3 m): calibrated
+at 0.8-3 m only, sigma was ~5 mrad while the hallway's bearings (robots 0.3-1 m apart) erred 8 mrad RMS
+(25 mrad at 0.3-0.5 m, 13 mrad at 0.5-0.8 m, 5 mrad beyond 0.8 m), every method over-trusting them.
 """
 
 from __future__ import annotations
@@ -103,7 +106,7 @@ class BearingRig:
 
     @classmethod
     def calibrated(cls, rng: np.random.Generator, n_pairs: int = 30, pixel_sigma_px: float = 1.0,
-                   yaws_deg: tuple[float, ...] = DEFAULT_YAWS_DEG, range_m: tuple[float, float] = (0.8, 3.0),
+                   yaws_deg: tuple[float, ...] = DEFAULT_YAWS_DEG, range_m: tuple[float, float] = (0.3, 3.0),
                    **geometry) -> "BearingRig":
         """Fit eq. (7) per camera from n_pairs random (w, theta_true) pairs (module doc)."""
         yaws = tuple(math.radians(y) for y in yaws_deg)

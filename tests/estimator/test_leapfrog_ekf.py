@@ -130,6 +130,56 @@ def test_odometry_of_the_run_is_consistent_with_its_covariance():
         if isinstance(o, Odometry) and o.delta_xyt != (0.0, 0.0, 0.0) and o.robot != "C":
             p0, p1 = run.truth(o.robot, [o.start_ns])[0], run.truth(o.robot, [o.stamp_ns])[0]
             d = gtsam.Pose2(*p0).between(gtsam.Pose2(*p1))
-            e = np.asarray(gtsam.Pose2.Logmap(gtsam.Pose2(*o.delta_xyt).between(d)))
-            nees.append(float(e @ np.linalg.solve(np.asarray(o.delta_cov_3x3), e)))
+            xi, cov = o.increment()  # delta or twist form (a half turn is sent as a twist)
+            e = np.asarray(gtsam.Pose2.Logmap(gtsam.Pose2.Expmap(xi).between(d)))
+            nees.append(float(e @ np.linalg.solve(cov, e)))
     assert len(nees) >= 6 and np.mean(nees) < 9.0
+
+
+def test_fused_graph_reports_its_own_final_uncertainty(noise_free_run):
+    sigma = methods.fused_graph(noise_free_run).info["final_sigma_m"]
+    assert set(sigma) == {"A", "B"} and all(0.0 < s < 5e-3 for s in sigma.values()), sigma
+
+
+def test_bearings_taken_during_a_half_turn_fit_the_graph():
+    """C turns in place by pi (+1% bias: 3.17 rad) and takes exact rig-style bearings to a standing A
+    every 0.5 s. The odometry of that turn must be interpolated the way C turned (the twist form,
+    homography_motion.RobotPath.odometry): every bearing then fits, with no robust kernel."""
+    from fleetloc.datasets.scenarios.homography_hallway import T0_NS, number_observations
+    from fleetloc.datasets.scenarios.homography_motion import DiffDrive, RobotPath
+
+    drive = DiffDrive(noise=MotionNoise(turn_sigma_rad=0.0, turn_pos_sigma_m=0.0))
+    rng = np.random.default_rng(0)
+    a, c = RobotPath("A", (1.0, 0.0, 0.0), T0_NS), RobotPath("C", (0.0, 0.0, 0.3), T0_NS)
+    drive.turn(c, math.pi, rng)
+    drive.wait_until(a, c.t_ns)
+    obs = [o for p in (a, c) for o in p.odometry()]
+    for t in range(T0_NS + 250_000_000, c.t_ns, 500_000_000):
+        p, q = c.poses_at(np.array([t]))[0], a.poses_at(np.array([t]))[0]
+        obs.append(Bearing(robot="C", target="A", stamp_ns=t, sigma_rad=0.002,
+                           bearing_rad=wrap(math.atan2(q[1] - p[1], q[0] - p[0]) - p[2])))
+    graph = SharedGraph(GraphConfig(reference_robot="A", reference_pose=a.pose, known_starts=(("C", (0.0, 0.0, 0.3)),),
+                                    robust="none", window_s=600.0, max_wait_s=120.0))
+    for o in number_observations(obs):
+        graph.process(o)
+    graph.flush()
+    assert graph.stats["factor_bearing"] >= 15
+    fg, est = graph.factor_graph(), graph.isam.calculateEstimate()
+    assert fg.error(est) < 1.0  # a bearing off by the wrong-way interpolation costs ~1e5
+
+
+def test_bearing_rig_sigma_covers_its_working_range():
+    """The stated sigma is the calibration RMS over the rig's working range (0.3-3 m): held-out bearings
+    at uniform ranges there (parallax of the off-centre cameras included) match it. Calibrated at
+    0.8-3 m only, the sigma was 5 mrad against ~8 mrad held out (25 mrad at 0.3-0.5 m)."""
+    for seed in (1, 2, 3):
+        rig = BearingRig.calibrated(np.random.default_rng(seed))
+        rng = np.random.default_rng(10 + seed)
+        errs = []
+        while len(errs) < 2000:
+            ang, r = rng.uniform(-math.pi, math.pi), rng.uniform(0.3, 3.0)
+            b = rig.measure((0.0, 0.0, 0.0), (r * math.cos(ang), r * math.sin(ang)), rng, 1.0)
+            if b is not None:
+                errs.append(wrap(b - ang))
+        rms = float(np.sqrt(np.mean(np.square(errs))))
+        assert 0.7 < rms / rig.sigma_rad < 1.35, (seed, rms, rig.sigma_rad)

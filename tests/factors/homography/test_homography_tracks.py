@@ -82,3 +82,26 @@ def test_chain_steps_composes_through_the_fixed_robot():
         chain_steps([1, 2], [z[0], None], [None, "A"], a0)
     bridged = chain_steps([1, 2], [z[0], None], [None, "A"], a0, lambda r, t0, t1: (0.4, 0.0, 0.0))
     assert bridged.bridged == 1 and bridged.a[1][0] == pytest.approx(0.4 * math.cos(-0.2))
+
+
+def test_a_half_turn_odometry_interpolates_the_way_the_robot_turned():
+    """A turn of pi (+1% calibrated bias) is sent as a twist: inside the interval the odometry's
+    heading follows the true turn (a delta pose of 3.17 rad would be interpolated as -3.11 rad)."""
+    from fleetloc.estimator.track import Track
+
+    drive = DiffDrive(noise=MotionNoise(turn_sigma_rad=0.0, turn_pos_sigma_m=0.0))
+    path = RobotPath("R", (0.0, 0.0, 0.0), 0)
+    drive.turn(path, math.pi, np.random.default_rng(0))
+    drive.turn(path, math.radians(30.0), np.random.default_rng(0))
+    odo = path.odometry()
+    assert odo[0].twist is not None and odo[0].delta_xyt is None  # |phi| = 1.01 pi >= pi
+    assert odo[1].delta_xyt is not None  # small turns keep the delta form
+    track = Track("R")
+    for o in odo:
+        assert track.add(o)
+    seg = path.segments[0]
+    for f in (0.25, 0.5, 0.75, 1.0):
+        t = seg.t0_ns + int(f * (seg.t1_ns - seg.t0_ns))
+        truth = path.poses_at(np.array([t]))[0, 2]
+        est = track.integrate(0, t)[0][2]
+        assert math.cos(est - truth) == pytest.approx(1.0, abs=1e-9)
