@@ -1,11 +1,18 @@
 """Train the DMLS detector on rendered scenes and export it to ONNX (PyTorch CPU, training only).
 
-    python -m fleetloc.tools.train_detector --scenes 3000 --epochs 24 --max-train-s 1080 --workers 2
+    OMP_NUM_THREADS=1 python -m fleetloc.tools.train_detector --scenes 3000 --edge-scenes 3000 \
+        --epochs 36 --val-scenes 600 --val-edge-scenes 300 --max-train-s 1500 --workers 1
 
-Data: `datasets.scenarios.dmls_detector_scenes.make_scene` for seeds TRAIN_SEEDS[0:n] (rendered at
-320x240, shrunk with cv2.INTER_AREA to the 160x120 model input exactly as `OnnxDetector` does);
-seeds TRAIN_SEEDS[n:n+val] pick the score threshold (best pawn F2); EVAL_SEEDS are never touched here
-(`eval_detector` measures on them). Rendered sets are cached as npz under --cache.
+Data: `datasets.scenarios.dmls_detector_scenes.make_scene` for seeds TRAIN_SEEDS[0:n], plus
+`make_scene(seed, edge_pawn=True)` for seeds EDGE_TRAIN_SEEDS[0:n_edge] (the Pawn straddling the
+left/right image border, its box the visible part: the paper's Scenario 1/2 edge poses show only a
+sliver of its narrow front or back face), all rendered at 320x240 and shrunk with cv2.INTER_AREA to
+the 160x120 model input exactly as `OnnxDetector` does; the ordinary scenes TRAIN_SEEDS[n:n+val]
+and the edge scenes EDGE_TRAIN_SEEDS[n_edge:n_edge+val_edge], pooled, pick the score threshold
+(best pawn F2); EVAL_SEEDS and the report's scenario scenes are never touched here (`eval_detector`
+measures on them). Randomness is seeded (--seed: torch init and the numpy augmentation stream, one
+CPU thread), and the step count, not the --max-train-s wall-time budget, ends the schedule when the
+machine keeps up. Rendered sets are cached as npz under --cache.
 
 Model (CenterNet-like, anchor-free, ~0.15 M parameters): a plain conv backbone to stride 16 with a
 top-down merge back to stride 4 (40x30 cells); per cell a class heatmap (sigmoid, focal loss with
@@ -28,7 +35,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from fleetloc.datasets.scenarios.dmls_detector_scenes import CLASS_PREFIXES, SCENE_VERSION, TRAIN_SEEDS, make_scene
+from fleetloc.datasets.scenarios.dmls_detector_scenes import (CLASS_PREFIXES, EDGE_TRAIN_SEEDS, SCENE_VERSION, TRAIN_SEEDS,
+                                                              make_scene)
 
 LABELS = tuple(CLASS_PREFIXES)
 IN_W, IN_H, STRIDE = 160, 120, 4
@@ -39,9 +47,9 @@ MODEL_NAME = "dmls_detector"
 
 # ------------------------------------------------------------------ data
 
-def _render_one(seed: int, render_wh: tuple[int, int]) -> tuple[np.ndarray, list[list[float]]]:
+def _render_one(seed: int, render_wh: tuple[int, int], edge_pawn: bool = False) -> tuple[np.ndarray, list[list[float]]]:
     """One scene shrunk to the model input, and its boxes [class, x0, y0, x1, y1, ignore] at model scale."""
-    scene = make_scene(seed, width=render_wh[0], height=render_wh[1])
+    scene = make_scene(seed, width=render_wh[0], height=render_wh[1], edge_pawn=edge_pawn)
     sx, sy = IN_W / render_wh[0], IN_H / render_wh[1]
     rows = [[LABELS.index(b.label), b.x_min * sx, b.y_min * sy, b.x_max * sx, b.y_max * sy, float(b.ignore)]
             for b in scene.boxes]
@@ -49,9 +57,10 @@ def _render_one(seed: int, render_wh: tuple[int, int]) -> tuple[np.ndarray, list
 
 
 def render_set(seeds: range, render_wh: tuple[int, int], cache: Path | None, progress: bool,
-               workers: int = 1) -> tuple[np.ndarray, np.ndarray]:
+               workers: int = 1, edge_pawn: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """(N, IN_H, IN_W, 3) uint8 images and (M, 7) boxes [scene, class, x0, y0, x1, y1, ignore] at model scale."""
-    path = None if cache is None else cache / f"scenes_v{SCENE_VERSION}_{seeds.start}_{len(seeds)}_{render_wh[0]}x{render_wh[1]}.npz"
+    kind = "_edge" if edge_pawn else ""
+    path = None if cache is None else cache / f"scenes_v{SCENE_VERSION}{kind}_{seeds.start}_{len(seeds)}_{render_wh[0]}x{render_wh[1]}.npz"
     if path is not None and path.is_file():
         data = np.load(path)
         return data["images"], data["boxes"]
@@ -62,7 +71,7 @@ def render_set(seeds: range, render_wh: tuple[int, int], cache: Path | None, pro
 
     images = np.zeros((len(seeds), IN_H, IN_W, 3), np.uint8)
     rows = []
-    work = partial(_render_one, render_wh=render_wh)
+    work = partial(_render_one, render_wh=render_wh, edge_pawn=edge_pawn)
     with Pool(workers) if workers > 1 else _Serial() as pool:
         done = pool.imap(work, seeds, chunksize=8)
         for i, (img, boxes) in enumerate(tqdm(done, total=len(seeds), desc="render", disable=not progress,
@@ -223,7 +232,17 @@ def train(args: argparse.Namespace) -> dict:
     rng = np.random.default_rng(args.seed)
     cache = Path(args.cache) if args.cache else None
     seeds = range(TRAIN_SEEDS.start, TRAIN_SEEDS.start + args.scenes)
+    edge_seeds = range(EDGE_TRAIN_SEEDS.start, EDGE_TRAIN_SEEDS.start + args.edge_scenes)
+    if (args.edge_scenes or args.val_edge_scenes) and (seeds.stop + args.val_scenes > EDGE_TRAIN_SEEDS.start
+                                                       or edge_seeds.stop + args.val_edge_scenes > EDGE_TRAIN_SEEDS.stop):
+        raise SystemExit(f"--scenes + --val-scenes must stay below EDGE_TRAIN_SEEDS {EDGE_TRAIN_SEEDS}, "
+                         f"--edge-scenes inside it")
     images, boxes = render_set(seeds, (args.render_width, args.render_height), cache, args.progress, args.workers)
+    if args.edge_scenes:
+        e_images, e_boxes = render_set(edge_seeds, (args.render_width, args.render_height), cache, args.progress,
+                                       args.workers, edge_pawn=True)
+        e_boxes[:, 0] += len(images)
+        images, boxes = np.concatenate([images, e_images]), np.concatenate([boxes, e_boxes])
     per_scene = [boxes[boxes[:, 0] == i] for i in range(len(images))]
     Net, Export = build_net()
     net = Net()
@@ -271,13 +290,16 @@ def train(args: argparse.Namespace) -> dict:
     meta = {"model": onnx_path.name, "labels": list(LABELS), "layout": "ssd", "input_size": [IN_W, IN_H],
             "input_layout": "NCHW", "input_range": [0.0, 1.0], "architecture": "CenterNet-like conv net, stride 4, "
             f"{sum(p.numel() for p in net.parameters())} parameters",
-            "training": {"seeds": [seeds.start, seeds.stop], "scene_version": SCENE_VERSION, "render_size": [args.render_width, args.render_height],
+            "training": {"seeds": [seeds.start, seeds.stop], "edge_pawn_seeds": [edge_seeds.start, edge_seeds.stop],
+                         "scene_version": SCENE_VERSION, "render_size": [args.render_width, args.render_height],
                          "epochs": args.epochs, "batch": args.batch, "lr": args.lr, "torch_seed": args.seed,
                          "threads": args.threads, "train_s": round(train_s, 1), "steps": step,
                          "planned_steps": steps, "max_train_s": args.max_train_s, "history": history}}
     val = range(seeds.stop, seeds.stop + args.val_scenes)
-    meta["score_threshold"], meta["validation"] = choose_threshold(onnx_path, val, args)
+    val_edge = range(edge_seeds.stop, edge_seeds.stop + args.val_edge_scenes)
+    meta["score_threshold"], meta["validation"] = choose_threshold(onnx_path, val, args, val_edge)
     meta["validation"]["seeds"] = [val.start, val.stop]
+    meta["validation"]["edge_pawn_seeds"] = [val_edge.start, val_edge.stop]
     onnx_path.with_suffix(".json").write_text(json.dumps(meta, indent=2) + "\n")
     return meta
 
@@ -303,17 +325,40 @@ def export(model, path: Path) -> None:
     onnx.save(m, str(path))
 
 
-def choose_threshold(onnx_path: Path, seeds: range, args: argparse.Namespace) -> tuple[float, dict]:
-    """Score threshold with the best pawn F-beta (ties: the lower) on validation scenes (training range).
+def validate(onnx_path: Path, blocks: list[tuple[range, bool]], thresholds: list[float],
+             render_wh: tuple[int, int], iou_min: float = 0.5) -> dict[float, dict[str, dict]]:
+    """{threshold: {label: ClassTally.summary(), "all": pooled}} over the scenes of every (seeds,
+    edge_pawn) block pooled; matching as `tools.eval_detector.evaluate` (IoU >= iou_min, VOC style)."""
+    from fleetloc.factors.dmls.detector import OnnxDetector
+    from fleetloc.factors.dmls.detector_eval import ClassTally, match_image
+
+    det = OnnxDetector(onnx_path, score_threshold=min(thresholds))
+    tallies: dict[float, dict[str, ClassTally]] = {t: {} for t in thresholds}
+    for seeds, edge_pawn in blocks:
+        for seed in seeds:
+            scene = make_scene(seed, width=render_wh[0], height=render_wh[1], edge_pawn=edge_pawn)
+            found = det.detect(scene.image)
+            for t in thresholds:
+                match_image([d for d in found if d.score >= t], scene.boxes, LABELS, tallies[t], iou_min)
+    out = {}
+    for t, by_label in tallies.items():
+        pooled = ClassTally(tp=sum(c.tp for c in by_label.values()), fp=sum(c.fp for c in by_label.values()),
+                            fn=sum(c.fn for c in by_label.values()))
+        out[t] = {**{k: v.summary() for k, v in by_label.items()}, "all": pooled.summary()}
+    return out
+
+
+def choose_threshold(onnx_path: Path, seeds: range, args: argparse.Namespace,
+                     edge_seeds: range = range(0)) -> tuple[float, dict]:
+    """Score threshold with the best pawn F-beta (ties: the lower) on validation scenes (training range):
+    ordinary scenes `seeds` and edge-Pawn scenes `edge_seeds` pooled, as the training set mixes both
+    (the DMLS must find the Pawn at the image edges too, so the operating point is chosen there as well).
 
     beta = args.f_beta (default 2: recall weighs twice precision, since for the DMLS a missed Pawn
     loses the pose while a false box is refused downstream by the costmap cluster and handshake).
     """
-    from fleetloc.tools.eval_detector import evaluate
-
     thresholds = [round(t, 2) for t in np.arange(0.2, 0.81, 0.05)]
-    res = evaluate(onnx_path, seeds, thresholds=thresholds, render_wh=(args.render_width, args.render_height),
-                   progress=args.progress)
+    res = validate(onnx_path, [(seeds, False), (edge_seeds, True)], thresholds, (args.render_width, args.render_height))
     b2 = args.f_beta ** 2
 
     def f_beta(t):
@@ -329,7 +374,11 @@ def register(subparsers) -> None:
     p = subparsers.add_parser("train-detector", help="train the DMLS detector on rendered scenes, export ONNX",
                               description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--scenes", type=int, default=3000, help="training scenes (seeds from TRAIN_SEEDS)")
-    p.add_argument("--val-scenes", type=int, default=200, help="scenes after the training ones to pick the threshold")
+    p.add_argument("--edge-scenes", type=int, default=1500,
+                   help="extra training scenes with the Pawn straddling an image border (seeds from EDGE_TRAIN_SEEDS)")
+    p.add_argument("--val-scenes", type=int, default=600, help="ordinary scenes after the training ones to pick the threshold")
+    p.add_argument("--val-edge-scenes", type=int, default=300,
+                   help="edge-Pawn scenes after the training ones (EDGE_TRAIN_SEEDS) pooled into the threshold choice")
     p.add_argument("--epochs", type=int, default=8)
     p.add_argument("--max-train-s", type=float, default=1500.0,
                    help="wall-time budget: the schedule follows whichever of steps/time is further along")

@@ -14,7 +14,16 @@ inclusive pixel bounds (x0, y0, x1, y1) become (x0, y0, x1 + 1, y1 + 1). An obje
 on a side at the 160x120 model scale, is marked `ignore`: too little of it is in view to demand a
 detection (an evaluation counts a detection on it neither right nor wrong).
 
-Seeds: training uses TRAIN_SEEDS, evaluation EVAL_SEEDS; the two ranges are disjoint.
+Edge scenes (`make_scene(seed, edge_pawn=True)`, training only): the same recipe, but the Pawn is
+always there and always straddles the left or right image border: its bearing from the camera is
+hfov/2 + u with u ~ U(-0.05, atan(EDGE_PAWN_HALF_M / r)) rad at range r ~ U(0.45, 2.5) m, i.e. from
+just inside the border to where only a sliver of its 0.25..0.30 m body is still in view (the
+paper's Scenario 1 edge poses put its centre 0.13 rad outside the 31.1 deg half-FOV at 1.05 m).
+Its box is the visible part, as for every object. They use their own seeds, EDGE_TRAIN_SEEDS.
+
+Seeds: training uses TRAIN_SEEDS (edge scenes EDGE_TRAIN_SEEDS, a sub-range of it the ordinary
+training/validation blocks do not reach), evaluation EVAL_SEEDS; TRAIN_SEEDS and EVAL_SEEDS are
+disjoint. The default recipe (edge_pawn=False) is what EVAL_SEEDS render.
 """
 
 from __future__ import annotations
@@ -35,6 +44,10 @@ SCENE_VERSION = 2
 #: Seeds of the training scenes and of the held-out evaluation scenes (disjoint).
 TRAIN_SEEDS = range(10_000, 60_000)
 EVAL_SEEDS = range(900_000, 950_000)
+#: Seeds of the edge-Pawn training scenes (inside TRAIN_SEEDS, above the ordinary training blocks).
+EDGE_TRAIN_SEEDS = range(40_000, 60_000)
+#: Half-width [m] of the Pawn used to bound how far outside the HFOV an edge Pawn's centre may lie.
+EDGE_PAWN_HALF_M = 0.17
 #: Visible pixels below this fraction of the image: the object is `ignore` (1/2000 ~ 38 px at 320x240).
 MIN_VISIBLE_FRACTION = 1.0 / 2000.0
 #: Boxes narrower or lower than this many pixels at the 160 px wide model scale are `ignore`.
@@ -112,6 +125,21 @@ def _place_in_view(rng: np.random.Generator, cam_xyt: tuple[float, float, float]
     return None
 
 
+def _place_at_edge(rng: np.random.Generator, cam_xyt: tuple[float, float, float], hfov: float,
+                   r_min: float, r_max: float, radius: float, placed: list, tries: int = 30) -> tuple[float, float] | None:
+    """A floor point at range r ~ U(r_min, r_max) [m] whose bearing is +-(hfov/2 + u), u ~
+    U(-0.05, atan(EDGE_PAWN_HALF_M / r)) [rad]: an object there straddles the image's left/right border."""
+    for _ in range(tries):
+        rng_m = rng.uniform(r_min, r_max)
+        u = rng.uniform(-0.05, math.atan(EDGE_PAWN_HALF_M / rng_m))
+        bearing = (1.0 if rng.random() < 0.5 else -1.0) * (hfov / 2 + u)
+        xy = (cam_xyt[0] + rng_m * math.cos(cam_xyt[2] + bearing), cam_xyt[1] + rng_m * math.sin(cam_xyt[2] + bearing))
+        if _free(xy, radius, placed):
+            placed.append((xy[0], xy[1], radius))
+            return xy
+    return None
+
+
 def _pawn_qr(rng: np.random.Generator, seed: int) -> dict:
     """Keyword arguments of robots.pawn: no code, one on one side face, front and back, or a
     face-specific one on all four faces (as the DMLS scenarios' Pawn carries), 0.10..0.18 m wide."""
@@ -136,14 +164,19 @@ def _floor_texture(rng: np.random.Generator) -> np.ndarray | None:
     return np.kron(tile, np.ones((8, 8, 1), np.uint8))
 
 
-def make_scene(seed: int, *, width: int = 320, height: int = 240, pixel_noise_sigma: float | None = None) -> DetectorScene:
-    """Build and render the scene of `seed` (deterministic)."""
+def make_scene(seed: int, *, width: int = 320, height: int = 240, pixel_noise_sigma: float | None = None,
+               edge_pawn: bool = False) -> DetectorScene:
+    """Build and render the scene of `seed` (deterministic); `edge_pawn`: an edge scene (module docstring)."""
     rng = np.random.default_rng(seed)
     hfov = math.radians(rng.uniform(55.0, 90.0))
     cam_xyt = (0.0, 0.0, 0.0)
     placed: list[tuple[float, float, float]] = [(0.0, 0.0, 0.3)]  # the Detector itself
     objects: list = []
-    if rng.random() < 0.85:
+    if edge_pawn:
+        xy = _place_at_edge(rng, cam_xyt, hfov, 0.45, 2.5, 0.2, placed)
+        if xy is not None:
+            objects += robots.pawn("pawn", (*xy, rng.uniform(-math.pi, math.pi)), **_pawn_qr(rng, seed))
+    elif rng.random() < 0.85:
         # a third of the Pawns at the left/right image edge, partly out of view (the paper's
         # Scenario 1/2 edge poses, which the DMLS must still detect)
         edge = rng.random() < 0.33

@@ -20,7 +20,7 @@ from fleetloc.tools.eval_detector import eval_seeds
 PAWN_RECALL_MIN = 0.9
 PAWN_PRECISION_MIN = 0.8
 #: of 16 poses each, at the model json's threshold (measured: see the model json's evaluation.paper_poses)
-PAPER_MIN_DETECTED = {"1": 13, "2": 15, "4": 15}
+PAPER_MIN_DETECTED = {"1": 16, "2": 16, "4": 16}
 #: a block of held-out seeds other than the report's first 300 (block 0 of 300)
 TEST_SEEDS = eval_seeds(30, seed=50)
 
