@@ -46,12 +46,22 @@ def evaluate(model_path: str | Path, seeds: range, *, thresholds: list[float], i
     The detector runs once at the lowest threshold; higher ones filter its detections by score
     (the same as running at that threshold: NMS only lets a box suppress lower-scored ones).
     """
+    return evaluate_blocks(model_path, [(seeds, False)], thresholds=thresholds, iou_min=iou_min,
+                           render_wh=render_wh, progress=progress)
+
+
+def evaluate_blocks(model_path: str | Path, blocks: list[tuple[range, bool]], *, thresholds: list[float],
+                    iou_min: float = 0.5, render_wh: tuple[int, int] = (320, 240),
+                    progress: bool = False) -> dict[float, dict[str, dict]]:
+    """`evaluate` over several (seeds, edge_pawn) blocks pooled (edge_pawn: make_scene's Pawn straddling
+    an image edge; the detector's training script validates on both kinds)."""
     from tqdm import tqdm
 
     det = OnnxDetector(model_path, score_threshold=min(thresholds))
-    tallies = {t: {} for t in thresholds}
-    for seed in tqdm(seeds, desc="eval", disable=not progress, file=sys.stderr, mininterval=2):
-        scene = make_scene(seed, width=render_wh[0], height=render_wh[1])
+    tallies: dict[float, dict[str, ClassTally]] = {t: {} for t in thresholds}
+    scenes = [(seed, edge) for seeds, edge in blocks for seed in seeds]
+    for seed, edge in tqdm(scenes, desc="eval", disable=not progress, file=sys.stderr, mininterval=2):
+        scene = make_scene(seed, width=render_wh[0], height=render_wh[1], edge_pawn=edge)
         found = det.detect(scene.image)
         for t in thresholds:
             match_image([d for d in found if d.score >= t], scene.boxes, LABELS, tallies[t], iou_min)

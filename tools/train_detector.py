@@ -328,24 +328,10 @@ def export(model, path: Path) -> None:
 def validate(onnx_path: Path, blocks: list[tuple[range, bool]], thresholds: list[float],
              render_wh: tuple[int, int], iou_min: float = 0.5) -> dict[float, dict[str, dict]]:
     """{threshold: {label: ClassTally.summary(), "all": pooled}} over the scenes of every (seeds,
-    edge_pawn) block pooled; matching as `tools.eval_detector.evaluate` (IoU >= iou_min, VOC style)."""
-    from fleetloc.factors.dmls.detector import OnnxDetector
-    from fleetloc.factors.dmls.detector_eval import ClassTally, match_image
+    edge_pawn) block pooled: `tools.eval_detector.evaluate_blocks` (IoU >= iou_min, VOC style)."""
+    from fleetloc.tools.eval_detector import evaluate_blocks
 
-    det = OnnxDetector(onnx_path, score_threshold=min(thresholds))
-    tallies: dict[float, dict[str, ClassTally]] = {t: {} for t in thresholds}
-    for seeds, edge_pawn in blocks:
-        for seed in seeds:
-            scene = make_scene(seed, width=render_wh[0], height=render_wh[1], edge_pawn=edge_pawn)
-            found = det.detect(scene.image)
-            for t in thresholds:
-                match_image([d for d in found if d.score >= t], scene.boxes, LABELS, tallies[t], iou_min)
-    out = {}
-    for t, by_label in tallies.items():
-        pooled = ClassTally(tp=sum(c.tp for c in by_label.values()), fp=sum(c.fp for c in by_label.values()),
-                            fn=sum(c.fn for c in by_label.values()))
-        out[t] = {**{k: v.summary() for k, v in by_label.items()}, "all": pooled.summary()}
-    return out
+    return evaluate_blocks(onnx_path, blocks, thresholds=thresholds, iou_min=iou_min, render_wh=render_wh)
 
 
 def choose_threshold(onnx_path: Path, seeds: range, args: argparse.Namespace,
