@@ -5,6 +5,10 @@ Two equivalent forms (exactly one per message):
   density of its white noise `twist_psd_3x3` [(m/s)^2 s, (rad/s)^2 s]: over dt the increment is
   Exp(twist * dt) with tangent covariance psd * dt;
 - a delta pose (dx [m], dy [m], dtheta [rad]) in the start frame with its covariance `delta_cov_3x3`.
+  dtheta is the turn made over the interval and is not wrapped: 3.3 rad is a turn of 3.3 rad (the
+  same end pose as -2.98 rad, but the robot turned the long way), so its increment is the exact
+  log with that angle (`log_xyt`), not GTSAM's Logmap, which wraps to (-pi, pi] and would put the
+  robot's heading inside the interval up to 2 pi off.
 
 Both become a tangent increment xi (GTSAM Pose2 coordinates) and covariance S over the interval;
 a fraction f of the interval is (f xi, f S) (constant twist, white noise), which is how the graph
@@ -62,8 +66,22 @@ class Odometry(Observation):
         if self.twist is not None:
             dt = self.duration_s
             return np.asarray(self.twist, dtype=float) * dt, np.asarray(self.twist_psd_3x3, dtype=float) * dt
-        xi = gtsam.Pose2.Logmap(gtsam.Pose2(*self.delta_xyt))
-        return np.asarray(xi, dtype=float), np.asarray(self.delta_cov_3x3, dtype=float)
+        return np.asarray(log_xyt(*self.delta_xyt), dtype=float), np.asarray(self.delta_cov_3x3, dtype=float)
+
+
+def log_xyt(x: float, y: float, theta: float) -> tuple[float, float, float]:
+    """The constant twist * duration (vx, vy, w) whose exponential (exp_xyt) is the pose (x, y, theta),
+    with w = theta as given (not wrapped): (vx, vy) = V(theta)^-1 (x, y), V = [[a, -b], [b, a]],
+    a = sin(theta) / theta, b = (1 - cos(theta)) / theta. For |theta| <= pi this is GTSAM's
+    Pose2.Logmap. At whole turns (theta = 2 pi k, k != 0) no constant twist moves the robot at all:
+    then the wrapped Logmap is returned."""
+    if abs(theta) < 1e-9:
+        return float(x), float(y), float(theta)
+    a, b = math.sin(theta) / theta, (1.0 - math.cos(theta)) / theta
+    det = a * a + b * b
+    if det < 1e-12:
+        return tuple(float(v) for v in gtsam.Pose2.Logmap(gtsam.Pose2(x, y, theta)))
+    return (a * x + b * y) / det, (-b * x + a * y) / det, float(theta)
 
 
 def exp_xyt(xi: np.ndarray) -> tuple[float, float, float]:

@@ -79,3 +79,26 @@ def test_overlapping_interval_is_refused(track):
     assert not track.add(Odometry(robot="r", stamp_ns=e, start_ns=s, twist=(0.0, 0.0, 0.0),
                                   twist_psd_3x3=diag(0.1, 0.1, 0.1)))
     assert track.overlaps == 1 and track.gaps == 1
+
+
+@pytest.mark.parametrize("delta", [(0.3, -0.2, 0.4), (1.0, 0.5, -2.9), (0.0, 0.0, 3.17), (0.2, 0.1, 3.3),
+                                   (0.2, -0.4, -4.0), (0.5, 0.0, 0.0)])
+def test_log_xyt_inverts_exp_with_the_turn_as_given(delta):
+    import gtsam
+
+    from fleetloc.factors.odometry import log_xyt
+
+    xi = log_xyt(*delta)
+    assert np.allclose(exp_xyt(np.asarray(xi)), delta) and xi[2] == delta[2]
+    if abs(delta[2]) <= np.pi:
+        assert np.allclose(xi, gtsam.Pose2.Logmap(gtsam.Pose2(*delta)))
+
+
+def test_a_delta_pose_beyond_half_a_turn_is_interpolated_the_way_the_robot_turned():
+    """A 3.17 rad turn in place sent as a delta pose: halfway through, the heading is +1.585 rad, not
+    the -1.556 rad of the wrapped (short way round) increment."""
+    tr = Track("r")
+    assert tr.add(Odometry(robot="r", stamp_ns=2_000_000_000, start_ns=0, delta_xyt=(0.0, 0.0, 3.17),
+                           delta_cov_3x3=diag(1e-4, 1e-4, 1e-4)))
+    (_, _, th), _ = tr.integrate(0, 1_000_000_000)
+    assert np.isclose(th, 1.585)
