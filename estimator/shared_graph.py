@@ -495,13 +495,8 @@ class SharedGraph(FixedLagMixin):
                 if obs.message_id in self._replayed:
                     return
                 self._replayed[obs.message_id] = obs.stamp_ns
-            if self._gate is not None and not self._passes_gate(obs):
-                n = self._gated_in_a_row[obs.robot] = self._gated_in_a_row[obs.robot] + 1
-                if n <= self.config.gate_lockout:
-                    self.stats["gated"] += 1
-                    return
-                self.stats["gate_lockout_release"] += 1
-            self._gated_in_a_row[obs.robot] = 0
+            if self._gate is not None and self._gated(obs):
+                return
             self._new.extend((f, None) for f in kinds.to_factors(obs, self))
             self.stats[f"factor_{obs.KIND}"] += 1
             return
@@ -510,6 +505,20 @@ class SharedGraph(FixedLagMixin):
                 self._islands[r].held.append(obs)
         if len(unlinked) == 1:
             self._try_link(unlinked[0], obs)
+
+    def _gated(self, obs: Observation) -> bool:
+        """Whether the gate refuses `obs` (counted); after `gate_lockout` refusals in a row of one
+        observer its next measurement is taken anyway (counted as a release)."""
+        if self._passes_gate(obs):
+            self._gated_in_a_row[obs.robot] = 0
+            return False
+        n = self._gated_in_a_row[obs.robot] = self._gated_in_a_row[obs.robot] + 1
+        if n <= self.config.gate_lockout:
+            self.stats["gated"] += 1
+            return True
+        self.stats["gate_lockout_release"] += 1
+        self._gated_in_a_row[obs.robot] = 0
+        return False
 
     def _passes_gate(self, obs: Observation) -> bool:
         """The chi-square innovation test (estimator.gate) of a measurement between linked robots;
