@@ -13,9 +13,10 @@ One run, all on 127.0.0.1:
      observation when its put is due, a step every 1/rate_hz to the server's watermark rule, every
      robot's estimate with covariance after each step): no Zenoh, no decoding, no log, no
      publishing. overhead_vs_inprocess = server CPU seconds / baseline CPU seconds over the load.
-     Both run under the same machine load (this matters on 2 cores: the graph work alone costs
-     ~1.5x the CPU there that it costs on an idle machine). overhead_vs_inprocess_replay keeps the
-     earlier, stricter-looking ratio: the server's own log replayed after the load, alone.
+     Both run under the same machine load, which matters on 2 cores: the same estimator work cost
+     1.13x the CPU during the load than replayed alone afterwards (300 s run, machine otherwise
+     idle), 1.65x with other work running. overhead_vs_inprocess_replay keeps the earlier ratio:
+     the server's own log replayed after the load, alone.
 Resident memory of the server is sampled every second (start = after the first 10 s of load).
 """
 
