@@ -272,13 +272,7 @@ class SharedGraph(FixedLagMixin):
             node = self.isam.calculateEstimatePose2(key)  # a past node: its smoothed value, not its guess
         else:
             node = self._value(key)
-        node_cov = None
-        if with_cov and linked and key not in self._fresh:
-            node_cov = self._cov_cache.get(key)
-            if node_cov is None:
-                if self.recorder is not None:
-                    self.recorder.append(("cov", key))
-                node_cov = self._cov_cache[key] = self.isam.marginalCovariance(key)
+        node_cov = self._node_cov(key) if with_cov and linked and key not in self._fresh else None
         pose, cov = pose_after_node(track, i, stamp_ns, node, node_cov)
         return PoseEstimate(stamp_ns, _xyt(pose), cov, linked)
 
@@ -549,12 +543,17 @@ class SharedGraph(FixedLagMixin):
         if i is None or i < 0:
             return None
         k = track.node_keys[i]
-        node_cov = self._cov_cache.get(k)
-        if node_cov is None:
+        return pose_after_node(track, i, stamp, self._value(k), self._node_cov(k))[1]
+
+    def _node_cov(self, key: int) -> np.ndarray:
+        """iSAM2's marginal covariance of a node in it, cached until the next update (a marginal costs
+        ~0.1 ms, and several readers ask for the same latest nodes between updates)."""
+        cov = self._cov_cache.get(key)
+        if cov is None:
             if self.recorder is not None:
-                self.recorder.append(("cov", k))
-            node_cov = self._cov_cache[k] = self.isam.marginalCovariance(k)
-        return pose_after_node(track, i, stamp, self._value(k), node_cov)[1]
+                self.recorder.append(("cov", key))
+            cov = self._cov_cache[key] = self.isam.marginalCovariance(key)
+        return cov
 
     def _try_link(self, robot: str, obs: Observation) -> None:
         """Feed one linking measurement to the island; merge the island once its frame is determined."""
