@@ -74,9 +74,6 @@ class GraphConfig:
     #: after this many consecutive gated measurements of one observer, its next one is taken anyway:
     #: a model error (e.g. an odometry gap taken as standing still) must not lock a robot out for good
     gate_lockout: int = 5
-    #: further isam.update() calls (no new factors) after each flush: more Gauss-Newton steps and fresh
-    #: robust-kernel weights for the online estimate
-    extra_iterations: int = 0
     align_min_inliers: int = 5
     align_min_inlier_fraction: float = 0.6
     align_min_spread_m: float = 0.5
@@ -227,8 +224,6 @@ class SharedGraph(FixedLagMixin):
         gone: set[int] = set()
         if self._lag is None:
             indices = self.isam.update(graph, values, self._remove).getNewFactorsIndices()
-            for _ in range(self.config.extra_iterations):
-                self.isam.update()
         else:
             indices, gone = self._bounded_update(graph, values, self._fresh_stamps, self._remove, marginalize)
         for (_, seg), index in zip(entries, indices):
