@@ -187,11 +187,10 @@ def register(subparsers) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m fleetloc.tools.eval_detector")
-    sub = parser.add_subparsers(dest="cmd")
-    register(sub)
-    args = parser.parse_args(["eval-detector", *(sys.argv[1:] if argv is None else argv)])
-    return args.func(args)
+    from fleetloc.tools.commands import standalone
+
+    return standalone(register, "python -m fleetloc.tools.eval_detector",
+                      ["eval-detector", *(sys.argv[1:] if argv is None else argv)])
 
 
 if __name__ == "__main__":

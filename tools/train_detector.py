@@ -390,11 +390,10 @@ def run(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m fleetloc.tools.train_detector")
-    sub = parser.add_subparsers(dest="cmd")
-    register(sub)
-    args = parser.parse_args(["train-detector", *(sys.argv[1:] if argv is None else argv)])
-    return args.func(args)
+    from fleetloc.tools.commands import standalone
+
+    return standalone(register, "python -m fleetloc.tools.train_detector",
+                      ["train-detector", *(sys.argv[1:] if argv is None else argv)])
 
 
 if __name__ == "__main__":
