@@ -201,8 +201,8 @@ def run(args: argparse.Namespace) -> int:
 
     listener = open_session(SessionOptions(mode="client", connect=(endpoint,)), retry_s=30.0)
     sub = listener.declare_subscriber("fleetloc/bench/*/estimate", on_estimate)
-    baseline = subprocess.Popen([sys.executable, "-m", "fleetloc.tools.bench_load", "inprocess", str(work / "scene.pkl"),
-                                 str(t0), str(work / "inprocess.json"), *server_cmd[3:]],
+    baseline = subprocess.Popen([sys.executable, "-m", "fleetloc.tools.bench_load", "inprocess",
+                                 str(work / "scene.pkl"), str(t0), str(work / "inprocess.json"), *server_cmd[3:]],
                                 stdout=subprocess.DEVNULL, stderr=open(work / "inprocess.err", "wb"))
     pubs = [subprocess.Popen([sys.executable, "-m", "fleetloc.tools.bench_load", "publisher", str(work / "scene.pkl"),
                               f"{i}/{args.publishers}", str(t0), endpoint, str(work / f"times{i}.npz")])

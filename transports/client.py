@@ -6,9 +6,9 @@
 
 Delivery: observations go out RELIABLE with congestion control BLOCK (DESIGN.md section 8: DROP lost
 most of a burst). Each gets this boot's `boot_id` and the next `seq`; it stays in an outbox until the
-server acknowledges it (the ack says "logged up to seq") or refuses it (a refusal is final), and the outbox is published again whenever
-the server's liveliness token (re)appears, so a server killed and restarted loses nothing that a
-robot sent (duplicates are idempotent on the server). A robot started before its router retries
+server acknowledges it (the ack says "logged up to seq") or refuses it (a refusal is final), and the
+outbox is published again whenever the server's liveliness token (re)appears, so a server killed and
+restarted loses nothing that a robot sent (duplicates are idempotent on the server). A robot started before its router retries
 opening the session for `open_retry_s`.
 """
 

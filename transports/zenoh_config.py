@@ -98,8 +98,8 @@ def fleet_acl(fleet: str, robots: Sequence[str], server_user: str = "server",
     subscribe to (and receive) its own `estimate`, `rejected` and `ack`; query (and get replies on)
     its snapshot `fleetloc/<fleet>/estimate/r`; watch the server's token
     `fleetloc/<fleet>/server/alive`; serve requests on its own `fleetloc/<fleet>/r/rpc/*` and ask
-    any robot's `fleetloc/<fleet>/*/rpc/*` (robot-to-robot requests, transports.rpc). The server user may subscribe to (and receive) every robot's
-    observations, put every estimate, rejection and ack, serve `fleetloc/<fleet>/estimate/**`,
+    any robot's `fleetloc/<fleet>/*/rpc/*` (robot-to-robot requests, transports.rpc). The server
+    user may subscribe to (and receive) every robot's observations, put every estimate, rejection and ack, serve `fleetloc/<fleet>/estimate/**`,
     declare its own token and watch the robots'. Everything else is denied
     (`default_permission: "deny"`): no robot sees another robot's data, nobody may put `truth`
     (simulators only, not in this deployment), and `fleetloc/<fleet>/estimate/all` is the server's
