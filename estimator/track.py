@@ -3,8 +3,11 @@
 Odometry arrives as intervals [start_ns, end_ns] with a tangent increment xi and covariance S
 (factors.odometry.Odometry.increment), kept as rates xi/dt and S/dt. `integrate(t0, t1)` composes
 the exact pieces of every interval overlapping [t0, t1] (a piece of duration d is (d xi/dt, d S/dt):
-constant twist, white noise), so a node can sit at any exact stamp. A gap between intervals counts
-as standing still with the covariance rate of the interval after it (counted in `gaps`).
+constant twist, white noise), so a node can sit at any exact stamp. A gap between intervals (counted
+in `gaps`) counts as standing still with the covariance rate of the interval after it, unless it is
+longer than `gap_still_ns` and `gap_cov_rate` is set: the robot may have moved while it was silent
+(a dropped link, a restarted process), so the gap is unknown motion, a zero-mean random walk whose
+covariance grows as gap_cov_rate * duration (additive over a split gap, like every other piece).
 
 The covariance of the composition T_0n = T_1 ... T_n follows the recursion of
 factors.odometry.compose, evaluated in plain floats (`chain`; the per-piece numpy 3x3 products
@@ -36,6 +39,10 @@ class Track:
     node_keys: list[int] = field(default_factory=list)
     gaps: int = 0
     overlaps: int = 0
+    #: a gap longer than this [ns] is unknown motion with covariance rate gap_cov_rate [m^2/s, rad^2/s]
+    #: (None: every gap is standing still)
+    gap_still_ns: int = 0
+    gap_cov_rate: np.ndarray | None = None
     #: bounded mode: the stamp of the oldest node kept once older ones were forgotten (None: none were)
     pruned_until_ns: int | None = None
 
@@ -85,15 +92,21 @@ class Track:
                 pieces.append(((t1 - t) * 1e-9, self.rates[-1], self.cov_rates[-1]))
                 break
             s, e = self.starts[i], self.ends[i]
-            if t < s:  # gap: standing still
+            if t < s:  # gap: standing still, or unknown motion if it is long
                 stop = min(s, t1)
-                pieces.append(((stop - t) * 1e-9, IDENTITY, self.cov_rates[i]))
+                pieces.append(((stop - t) * 1e-9, IDENTITY, self._gap_cov_rate(i)))
             else:
                 stop = min(e, t1)
                 pieces.append(((stop - t) * 1e-9, self.rates[i], self.cov_rates[i]))
                 i += 1
             t = stop
         return chain(pieces) if with_cov else (chain_pose(pieces), None)
+
+    def _gap_cov_rate(self, i: int) -> np.ndarray:
+        """Covariance rate of the gap before interval i (see the module docstring)."""
+        if self.gap_cov_rate is not None and i > 0 and self.starts[i] - self.ends[i - 1] > self.gap_still_ns:
+            return self.gap_cov_rate
+        return self.cov_rates[i]
 
     # -- nodes ----------------------------------------------------------------------------------
     def node_at(self, t_ns: int) -> int | None:

@@ -102,3 +102,32 @@ def test_a_delta_pose_beyond_half_a_turn_is_interpolated_the_way_the_robot_turne
                            delta_cov_3x3=diag(1e-4, 1e-4, 1e-4)))
     (_, _, th), _ = tr.integrate(0, 1_000_000_000)
     assert np.isclose(th, 1.585)
+
+
+def _two_intervals(gap_ns: int, **gap_model) -> Track:
+    """1 s at 0.5 m/s, a gap of gap_ns standing still or unknown, 1 s more."""
+    tr = Track("r", **gap_model)
+    psd = diag(1e-2, 1e-2, 1e-2)  # sigmas [per sqrt(s)]: variance rate 1e-4
+    tr.add(Odometry(robot="r", stamp_ns=1_000_000_000, start_ns=0, twist=(0.5, 0.0, 0.0), twist_psd_3x3=psd))
+    start = 1_000_000_000 + gap_ns
+    tr.add(Odometry(robot="r", stamp_ns=start + 1_000_000_000, start_ns=start, twist=(0.5, 0.0, 0.0),
+                    twist_psd_3x3=psd))
+    return tr
+
+
+def test_a_long_gap_is_unknown_motion_a_short_one_standing_still():
+    """Gap model (GraphConfig.gap_still_s): a gap longer than gap_still_ns adds gap_cov_rate * duration
+    (split anywhere, the pieces add up to the same); a shorter one is standing still at the next
+    interval's rate; without a gap_cov_rate every gap stands still."""
+    rate = np.diag([0.09, 0.09, 0.04])
+    model = dict(gap_still_ns=1_000_000_000, gap_cov_rate=rate)
+    long_gap, still = _two_intervals(4_000_000_000, **model), _two_intervals(4_000_000_000)
+    _, cov_long = long_gap.integrate(1_000_000_000, 5_000_000_000)
+    _, cov_still = still.integrate(1_000_000_000, 5_000_000_000)
+    assert np.allclose(cov_long, rate * 4.0) and np.allclose(cov_still, np.eye(3) * 1e-4 * 4.0)
+    (_, c1), (_, c2) = long_gap.integrate(1_000_000_000, 2_500_000_000), long_gap.integrate(2_500_000_000, 5_000_000_000)
+    assert np.allclose(c1 + c2, cov_long)  # no motion in the gap: no adjoint rotation between the halves
+    short = _two_intervals(500_000_000, **model)
+    assert np.allclose(short.integrate(1_000_000_000, 1_500_000_000)[1], np.eye(3) * 1e-4 * 0.5)
+    pose, _ = long_gap.integrate(0, 6_000_000_000)
+    assert np.allclose(pose, (1.0, 0.0, 0.0))  # the gap adds no motion, only uncertainty
