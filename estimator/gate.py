@@ -11,12 +11,16 @@ graph gets the same test before a measurement's factors go in, on the same terms
          correlated poses, so the gate errs on the side of accepting)
     d^2 = b^T (I + A P A^T)^-1 b,  b = -whitened error
 
-A variable without a known covariance (a pose not yet in iSAM2, a landmark) counts as exact. The
-robust kernel still wraps every factor that passes: the gate removes the gross misassociations a
-heavy-tailed kernel would let pull a little, so the kernel can be mild and keep inliers' weight.
+A variable without a known covariance (a pose not yet in iSAM2, a landmark) counts as exact.
+The test also reports its spread, the largest eigenvalue of the whitened S: a gate of spread s only
+refuses innovations beyond ~sqrt(s * quantile) measurement sigmas. The graph keeps the robust kernel
+on what passed a wide gate (or was not tested) and takes what passed a tight one as Gaussian, as the
+EKF does (GraphConfig.robust_verified).
 """
 
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import gtsam
 import numpy as np
@@ -26,6 +30,16 @@ DEFAULT_GATE_CHI2 = 0.99999
 
 
 Variable = tuple[gtsam.Pose2 | np.ndarray, np.ndarray | None]  # (current value, covariance or None)
+
+
+@dataclass(frozen=True)
+class GateTest:
+    """One gate test: passed, d^2, its dimension, and the spread of S (Gate.test)."""
+
+    passed: bool
+    d2: float
+    dim: int
+    spread: float
 
 
 class Gate:
@@ -48,13 +62,28 @@ class Gate:
 
     def d2(self, factors: list[gtsam.NonlinearFactor], variables: dict[int, Variable]) -> tuple[float, int]:
         """(d^2, dimension) of the factors at the variables' values (see the module docstring)."""
+        d2, dim, _ = self._innovation(factors, variables)
+        return d2, dim
+
+    def passes(self, factors: list[gtsam.NonlinearFactor], variables: dict[int, Variable]) -> bool:
+        return self.test(factors, variables).passed
+
+    def test(self, factors: list[gtsam.NonlinearFactor], variables: dict[int, Variable]) -> GateTest:
+        """The test with its spread: the largest eigenvalue of the whitened S = I + A P A^T (1 when
+        the poses are exact). A gate of spread s only refuses innovations beyond ~sqrt(s * limit)
+        measurement sigmas, so a wide one lets misassociations through."""
+        d2, dim, spread = self._innovation(factors, variables)
+        return GateTest(dim == 0 or d2 <= self.limit(dim), d2, dim, spread)
+
+    def _innovation(self, factors: list[gtsam.NonlinearFactor],
+                    variables: dict[int, Variable]) -> tuple[float, int, float]:
         values = gtsam.Values()
         for key, (v, _) in variables.items():
             if isinstance(v, gtsam.Pose2):
                 values.insert(key, v)
             else:
                 values.insert(key, np.asarray(v, dtype=float))
-        total, dim = 0.0, 0
+        total, dim, spread = 0.0, 0, 1.0
         for f in factors:
             a, b = f.linearize(values).jacobian()
             s = np.eye(len(b))
@@ -68,8 +97,5 @@ class Gate:
                 col += n
             total += float(b @ np.linalg.solve(s, b))
             dim += len(b)
-        return total, dim
-
-    def passes(self, factors: list[gtsam.NonlinearFactor], variables: dict[int, Variable]) -> bool:
-        d2, dim = self.d2(factors, variables)
-        return dim == 0 or d2 <= self.limit(dim)
+            spread = max(spread, float(np.linalg.eigvalsh(s)[-1]))
+        return total, dim, spread

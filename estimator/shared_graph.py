@@ -14,9 +14,12 @@ What it does with each observation:
   once the closed-form alignment is determined the island's nodes are transformed by ref_T_odom and
   merged, and its held measurements are replayed into the graph.
 - Duplicates (same robot, boot_id, seq) are ignored; robust kernels wrap inter-robot factors.
-- Gate (estimator.gate, GraphConfig.gate_chi2, off by default): a measurement between linked robots whose
+- Gate (estimator.gate, GraphConfig.gate_chi2, on by default): a measurement between linked robots whose
   innovation fails the EKF baseline's chi-square test at the current estimate is refused ("gated"),
-  unless its observer had `gate_lockout` refused in a row (then it is taken: no lock-out).
+  unless its observer had `gate_lockout` refused in a row (then it is taken: no lock-out). One that
+  passed a tight gate goes in Gaussian, as in the EKF; the rest keep the robust kernel.
+- Odometry gaps: a gap longer than `gap_still_s` is unknown motion (covariance growing with its
+  length), so a robot that drove on while silent is taken back by the gate when it returns.
 - `flush()` makes one isam.update for everything new and then reads only each robot's latest node.
 - Bounded cost (GraphConfig.lag_s, estimator.bounded): iSAM2 becomes gtsam's fixed-lag smoother,
   nodes older than the lag are marginalised and forgotten here too; data older than the window
@@ -34,7 +37,7 @@ import numpy as np
 from fleetloc import factors as kinds
 from fleetloc.estimator.bootstrap import Aligner
 from fleetloc.estimator.bounded import Dedup, FixedLag, FixedLagMixin
-from fleetloc.estimator.gate import Gate, Variable
+from fleetloc.estimator.gate import DEFAULT_GATE_CHI2, Gate, GateTest, Variable
 from fleetloc.estimator.islands import Island, link_evidence
 from fleetloc.estimator.keys import KeyRegistry
 from fleetloc.estimator.track import Track, Xyt
@@ -64,16 +67,35 @@ class GraphConfig:
     relinearize_threshold: float = 0.05  # measured on MRCLAM: same accuracy as 0.01/1 at half the cost
     relinearize_skip: int = 5
     partial_relinearization_check: bool = True
-    #: innovation gate (estimator.gate) as a chi-square probability (DEFAULT_GATE_CHI2 is the EKF
-    #: baseline's); None (default) adds every measurement and leaves outliers to the robust kernel.
-    #: Off by default: measured on MRCLAM DS6 landmarks mode, the gate with Cauchy(3) is 1.02x the EKF
-    #: (Cauchy(1.5) alone 1.07x) and +1.7% with 10% misassociations, but a robot that drove on through
-    #: an odometry gap (taken as standing still) then fails the gate for good
-    #: (tests/estimator/test_bounded_graph.py, silent robot: 1.6 m off instead of 0.05 m)
-    gate_chi2: float | None = None
+    #: innovation gate (estimator.gate) as a chi-square probability, the EKF baseline's
+    #: (DEFAULT_GATE_CHI2); None adds every measurement and leaves outliers to the robust kernel.
+    #: Measured on MRCLAM DS6 (fleetloc report mrclam; with robust_verified="none" and
+    #: gate_verified_spread=50 below): landmarks mode 0.99x / 1.00x the EKF's ATE / pairwise, +5.6%
+    #: with 10% misassociations (Cauchy(1.5) without the gate: 1.07x / 1.05x, +1.5%); relative mode
+    #: 1.13x / 1.06x (1.12x / 1.06x without), -2.8% with outliers (+10.1% without): the gate is wide
+    #: there (the poses are uncertain), so the kernel does most of the work
+    gate_chi2: float | None = DEFAULT_GATE_CHI2
     #: after this many consecutive gated measurements of one observer, its next one is taken anyway:
     #: a model error (e.g. an odometry gap taken as standing still) must not lock a robot out for good
     gate_lockout: int = 5
+    #: with the gate on, a measurement it vouches for gets this kernel instead of `robust`: one that
+    #: passed while the predicted innovation covariance S (whitened, estimator.gate) was tight,
+    #: its largest eigenvalue at most gate_verified_spread, so an outlier could not have hidden in
+    #: the gate. Every other one keeps `robust`: those the gate could not test (a pose not in iSAM2
+    #: yet, e.g. an island's measurements replayed at its merge), those taken after `gate_lockout`
+    #: refusals in a row, and those that passed a wide gate (robots whose poses are uncertain).
+    #: The spread's distribution on DS6: landmarks mode median 4.4, 99th percentile 42; relative mode
+    #: 5th percentile 36, median 248. Verified measurements are Gaussian, as the EKF treats what passes
+    #: its gate: Cauchy(1.5) on them cost 7% ATE in landmarks mode.
+    robust_verified: str | None = "none"
+    robust_verified_k: float = 1.5
+    gate_verified_spread: float = 50.0
+    #: an odometry gap longer than gap_still_s is unknown motion: the robot may have driven on while
+    #: silent, by gap_sigma_xy [m/sqrt(s)] and gap_sigma_theta [rad/sqrt(s)] (a 16 s gap: 4x them);
+    #: shorter gaps count as standing still (estimator.track). gap_still_s=None: every gap stands still
+    gap_still_s: float | None = 1.0
+    gap_sigma_xy: float = 0.3
+    gap_sigma_theta: float = 0.3
     align_min_inliers: int = 5
     align_min_inlier_fraction: float = 0.6
     align_min_spread_m: float = 0.5
@@ -132,6 +154,8 @@ class SharedGraph(FixedLagMixin):
         self._robust = {"huber": est.Huber, "cauchy": est.Cauchy, "tukey": est.Tukey, "geman_mcclure": est.GemanMcClure,
                         "dcs": est.DCS}
         self._gate = Gate(cfg.gate_chi2) if cfg.gate_chi2 is not None else None
+        self._verified = (None if cfg.robust_verified is None
+                          else _Weighted(self, cfg.robust_verified, cfg.robust_verified_k))
         self._gated_in_a_row: Counter = Counter()  # observer -> consecutive gated measurements
         self._next_node: Counter = Counter()
         self._next_keyframe: dict[str, int] = {}
@@ -320,16 +344,22 @@ class SharedGraph(FixedLagMixin):
         return self._landmarks[landmark]
 
     def robust(self, noise: gtsam.noiseModel.Base) -> gtsam.noiseModel.Base:
-        kernel = self._robust.get(self.config.robust)
+        return self.kernel(noise, self.config.robust, self.config.robust_k)
+
+    def kernel(self, noise: gtsam.noiseModel.Base, name: str, k: float) -> gtsam.noiseModel.Base:
+        """`noise` wrapped in the robust kernel `name` with threshold k (whitened units); "none": as is."""
+        kernel = self._robust.get(name)
         if kernel is None:
+            if name != "none":
+                raise ValueError(f"unknown robust kernel {name!r} (known: none, {', '.join(self._robust)})")
             return noise
-        return gtsam.noiseModel.Robust.Create(kernel.Create(self.config.robust_k), noise)
+        return gtsam.noiseModel.Robust.Create(kernel.Create(k), noise)
 
     # ------------------------------------------------------------------ odometry and nodes
     def _add_odometry(self, odo: Odometry) -> None:
         track = self.tracks.get(odo.robot)
         if track is None:
-            track = self.tracks[odo.robot] = Track(odo.robot)
+            track = self.tracks[odo.robot] = self._new_track(odo.robot)
         if track.pruned_until_ns is not None and odo.start_ns < track.pruned_until_ns:
             self.stats["too_late"] += 1
             return
@@ -345,6 +375,13 @@ class SharedGraph(FixedLagMixin):
         while self._next_keyframe[odo.robot] + step <= track.covered_until_ns:
             self._next_keyframe[odo.robot] += step
             self._ensure_node(odo.robot, self._next_keyframe[odo.robot])
+
+    def _new_track(self, robot: str) -> Track:
+        cfg = self.config
+        if cfg.gap_still_s is None:
+            return Track(robot)
+        rate = np.diag([cfg.gap_sigma_xy ** 2, cfg.gap_sigma_xy ** 2, cfg.gap_sigma_theta ** 2])
+        return Track(robot, gap_still_ns=int(cfg.gap_still_s * 1e9), gap_cov_rate=rate)
 
     def _first_node(self, track: Track, stamp_ns: int) -> None:
         robot = track.robot
@@ -484,9 +521,14 @@ class SharedGraph(FixedLagMixin):
                 if obs.message_id in self._replayed:
                     return
                 self._replayed[obs.message_id] = obs.stamp_ns
-            if self._gate is not None and self._gated(obs):
-                return
-            self._new.extend((f, None) for f in kinds.to_factors(obs, self))
+            ctx: object = self
+            if self._gate is not None:
+                verdict = self._gated(obs)
+                if verdict == "gated":
+                    return
+                if verdict == "verified" and self._verified is not None:
+                    ctx = self._verified
+            self._new.extend((f, None) for f in kinds.to_factors(obs, ctx))
             self.stats[f"factor_{obs.KIND}"] += 1
             return
         if not replayed:
@@ -495,24 +537,32 @@ class SharedGraph(FixedLagMixin):
         if len(unlinked) == 1:
             self._try_link(unlinked[0], obs)
 
-    def _gated(self, obs: Observation) -> bool:
-        """Whether the gate refuses `obs` (counted); after `gate_lockout` refusals in a row of one
-        observer its next measurement is taken anyway (counted as a release)."""
-        if self._passes_gate(obs):
+    def _gated(self, obs: Observation) -> str:
+        """The gate's verdict on `obs`: "verified" (passed a tight gate, see GraphConfig.robust_verified),
+        "passed" (a wide one), "untested" (a pose's covariance is not known yet), "gated" (refused,
+        counted) or "released": after `gate_lockout` refusals in a row of one observer its next
+        measurement is taken anyway (counted)."""
+        test = self._gate_test(obs)
+        if test is None:
+            return "untested"
+        if test.passed:
             self._gated_in_a_row[obs.robot] = 0
-            return False
+            if test.spread <= self.config.gate_verified_spread:
+                self.stats["gate_verified"] += 1
+                return "verified"
+            return "passed"
         n = self._gated_in_a_row[obs.robot] = self._gated_in_a_row[obs.robot] + 1
         if n <= self.config.gate_lockout:
             self.stats["gated"] += 1
-            return True
+            return "gated"
         self.stats["gate_lockout_release"] += 1
         self._gated_in_a_row[obs.robot] = 0
-        return False
+        return "released"
 
-    def _passes_gate(self, obs: Observation) -> bool:
+    def _gate_test(self, obs: Observation) -> GateTest | None:
         """The chi-square innovation test (estimator.gate) of a measurement between linked robots;
-        a measurement with a pose whose covariance is not known yet (not in iSAM2) passes."""
-        plain = kinds.to_factors(obs, _Unweighted(self))
+        None when a pose's covariance is not known yet (not in iSAM2): it cannot be tested."""
+        plain = kinds.to_factors(obs, _Weighted(self, "none"))
         variables: dict[int, Variable] = {}
         for f in plain:
             for key in f.keys():
@@ -524,9 +574,9 @@ class SharedGraph(FixedLagMixin):
                     continue
                 cov = self._pose_cov(robot, obs.stamp_ns)
                 if cov is None:
-                    return True
+                    return None
                 variables[key] = (self._value(key), cov)
-        return self._gate.passes(plain, variables)
+        return self._gate.test(plain, variables)
 
     def _pose_cov(self, robot: str, stamp: int) -> np.ndarray | None:
         """Marginal covariance of `robot`'s node at `stamp`: its own, or (for a node not yet in
@@ -591,15 +641,16 @@ class SharedGraph(FixedLagMixin):
             self._measurement(obs, self._robots_of(obs), replayed=True)
 
 
-class _Unweighted:
-    """The graph as a FactorContext whose noise models stay Gaussian (for the gate's test)."""
+class _Weighted:
+    """The graph as a FactorContext with its own robust kernel: "none" keeps the noise models
+    Gaussian (for the gate's test); another name wraps them as SharedGraph.kernel does."""
 
-    def __init__(self, graph: SharedGraph) -> None:
+    def __init__(self, graph: SharedGraph, name: str, k: float = 1.0) -> None:
         self.pose_key, self.landmark_key = graph.pose_key, graph.landmark_key
+        self._graph, self._name, self._k = graph, name, k
 
-    @staticmethod
-    def robust(noise: gtsam.noiseModel.Base) -> gtsam.noiseModel.Base:
-        return noise
+    def robust(self, noise: gtsam.noiseModel.Base) -> gtsam.noiseModel.Base:
+        return self._graph.kernel(noise, self._name, self._k)
 
 
 def pose_after_node(track: Track, i: int, stamp_ns: int, node: gtsam.Pose2,

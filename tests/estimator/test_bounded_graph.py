@@ -226,8 +226,9 @@ def test_config_checks():
 def test_robot_silent_longer_than_the_lag_resumes_linked(long_scene):
     """r1 publishes nothing from 15 s to 30 s (lag 5 s): its last node is kept, not marginalised, so
     it resumes in the reference frame where it stopped instead of starting a new island. (The
-    simulated r1 keeps driving while silent and the graph takes the gap as standing still, so both
-    graphs end ~0.9 m off: the bounded one is compared with the unbounded one on the same stream.)"""
+    simulated r1 keeps driving while silent; the graph takes the 15 s gap as unknown motion
+    (GraphConfig.gap_still_s) and both graphs end ~0.4-0.5 m off, 5.9 m if the gap were taken as
+    standing still: the bounded one is compared with the unbounded one on the same stream.)"""
     gap = (long_scene.start_ns + 15_000_000_000, long_scene.start_ns + 30_000_000_000)
     obs = [o for o in long_scene.observations
            if not ("r1" in (o.robot, getattr(o, "target", None)) and gap[0] < o.stamp_ns <= gap[1])]

@@ -29,8 +29,30 @@ def test_d2_is_the_innovation_mahalanobis_distance():
     assert Gate(0.99).passes([factor], {1: (pose, p), 2: (point, None)}) == (expected <= chi2.ppf(0.99, 1))
 
 
-def test_gate_is_off_by_default():
-    assert GraphConfig().gate_chi2 is None
+def test_verified_measurements_are_gaussian_the_rest_robust():
+    """With the gate on (the default), a measurement that passed a tight gate (spread <=
+    gate_verified_spread) goes in with the Gaussian model; the others (untested at an island's merge,
+    wide gate) keep the robust kernel. A spread limit below 1 verifies nothing."""
+    sc = simulate_team(3, 30.0, seed=3, noise=SimNoise())
+
+    def kernels(**config):
+        g = SharedGraph(GraphConfig(reference_robot="r0", reference_pose=sc.initial_poses["r0"], **config))
+        for o in sc.observations:
+            g.process(o)
+            if o.KIND != "odometry":
+                g.flush()
+        g.flush()
+        fs = g.factor_graph()
+        # the range-bearing factors: the only 2-dimensional ones here (odometry and priors are 3)
+        models = [fs.at(i).noiseModel() for i in range(fs.size()) if fs.at(i) is not None and fs.at(i).dim() == 2]
+        robust = sum(isinstance(m, gtsam.noiseModel.Robust) for m in models)
+        return g, robust, len(models) - robust
+
+    g, robust, gaussian = kernels()
+    assert GraphConfig().gate_chi2 is not None and g.stats["gate_verified"] > 0
+    assert gaussian == g.stats["gate_verified"] and robust > 0
+    _, robust, gaussian = kernels(gate_verified_spread=0.5)
+    assert gaussian == 0 and robust > 0
 
 
 def test_graph_gates_misassociations_and_keeps_inliers():
@@ -65,24 +87,43 @@ def test_graph_gates_misassociations_and_keeps_inliers():
     assert run(0.99999).stats["gated"] <= 0.01 * n_rb
 
 
-def test_lockout_release_after_a_silent_robot_returns():
-    """r1 is silent 15-25 s while it keeps driving (the graph takes the gap as standing still): its
-    measurements afterwards fail the gate; after `gate_lockout` in a row one is taken anyway."""
+def _silent_r1_run(**config):
+    """r1 is silent 15-25 s while it keeps driving; the gate on; returns (graph, scene)."""
     sc = simulate_team(3, 40.0, seed=3, noise=SimNoise())
     t0 = sc.observations[0].stamp_ns
     obs = [o for o in sc.observations
            if not ("r1" in (o.robot, getattr(o, "target", None)) and t0 + 15e9 < o.stamp_ns <= t0 + 25e9)]
+    g = SharedGraph(GraphConfig(reference_robot="r0", reference_pose=sc.initial_poses["r0"], gate_chi2=0.99999,
+                                **config))
+    for o in obs:
+        g.process(o)
+        if o.KIND != "odometry":
+            g.flush()
+    g.flush()
+    return g, sc
 
-    def run(lockout):
-        g = SharedGraph(GraphConfig(reference_robot="r0", reference_pose=sc.initial_poses["r0"], gate_chi2=0.99999,
-                                    gate_lockout=lockout))
-        for o in obs:
-            g.process(o)
-            if o.KIND != "odometry":
-                g.flush()
-        g.flush()
-        return g
 
-    locked, released = run(10**9), run(5)
+def _end_error_m(g: SharedGraph, sc, robot: str) -> float:
+    est = g.estimate(robot, sc.end_ns)
+    truth = sc.truth[robot]
+    i = int(np.argmin(np.abs(truth.stamps_ns - sc.end_ns)))
+    return float(np.hypot(*(np.asarray(est.xyt[:2]) - truth.xyt[i, :2])))
+
+
+def test_lockout_release_after_a_silent_robot_returns():
+    """With the gap taken as standing still (gap_still_s=None: a model error the gate cannot see),
+    r1's measurements after its silence fail the gate; after `gate_lockout` in a row one is taken."""
+    locked, _ = _silent_r1_run(gate_lockout=10**9, gap_still_s=None)
+    released, _ = _silent_r1_run(gate_lockout=5, gap_still_s=None)
     assert locked.stats["gate_lockout_release"] == 0 and released.stats["gate_lockout_release"] > 0
     assert released.stats["gated"] < locked.stats["gated"]
+
+
+def test_a_long_gap_is_unknown_motion_so_the_gate_takes_the_robot_back():
+    """The default gap model (GraphConfig.gap_still_s): the 10 s silence is unknown motion, r1's
+    covariance grows over it, and its first measurements afterwards pass the gate and pull it back."""
+    still, sc = _silent_r1_run(gap_still_s=None)
+    moved, _ = _silent_r1_run()
+    assert moved.tracks["r1"].gaps == 1
+    assert moved.stats["gate_lockout_release"] == 0 and moved.stats["gated"] < still.stats["gated"]
+    assert _end_error_m(moved, sc, "r1") < 0.2 < _end_error_m(still, sc, "r1")
