@@ -230,7 +230,7 @@ class FixedLagMixin:
                 if held is not None:
                     keep.append(held)
         keep += self._landmarks_in
-        keep += [k for k in self._fresh if self.keys.is_landmark(k)]
+        keep += [k for k in self._fresh if self.keys.is_landmark(k) and not self.keys.is_landmark_copy(k)]
         ts, gone = lag.plan(stamps, keep, marginalize)
         gone_set = set(gone)
         # ref_T_odom's last value and marginal, before its key goes. The first marginal that deep in
@@ -277,6 +277,8 @@ class FixedLagMixin:
             self._drop_nodes(robot, track, last + 1)
         for k in gone:
             self._landmarks_in.discard(k)
+            if self.keys.is_landmark_copy(k) and self.initial.exists(k):
+                self.initial.erase(k)
 
     def _drop_nodes(self, robot: str, track, m: int) -> None:
         """Forget the m oldest nodes of a track (never its newest): guesses, segments, initial values."""

@@ -1,8 +1,10 @@
 """The one place that allocates GTSAM keys (DESIGN.md section 5).
 
 A key is a 64-bit integer: 8 bits of tag ('x' robot pose, 'l' landmark), 24 bits of robot index,
-32 bits of node index. Robots and landmarks get compact indices in order of first appearance.
-`describe(key)` prints `x3@robot2` / `l@L7`.
+32 bits of node index. Robots and landmarks get compact indices in order of first appearance. A
+landmark key's low 24 bits are its index; bits 24-55 number its copies (a surveyed landmark's leaf
+copy per measurement, estimator.shared_graph), 0 for the landmark itself.
+`describe(key)` prints `x3@robot2` / `l@L7` / `l@L7#12`.
 """
 
 from __future__ import annotations
@@ -11,6 +13,8 @@ _POSE_TAG = ord("x")
 _LANDMARK_TAG = ord("l")
 _NODE_BITS = 32
 _ROBOT_BITS = 24
+_LANDMARK_BITS = 24
+_COPY_BITS = 32
 
 
 class KeyRegistry:
@@ -40,13 +44,26 @@ class KeyRegistry:
         idx = self._landmarks.get(landmark)
         if idx is None:
             idx = len(self._landmark_names)
+            if idx >= 1 << _LANDMARK_BITS:
+                raise OverflowError("too many landmarks for the key layout")
             self._landmarks[landmark] = idx
             self._landmark_names.append(landmark)
         return (_LANDMARK_TAG << 56) | idx
 
+    def landmark_copy(self, landmark: str, n: int) -> int:
+        """Key of copy number n (>= 1) of a landmark."""
+        if not 1 <= n < 1 << _COPY_BITS:
+            raise OverflowError(f"landmark copy {n} out of range")
+        return self.landmark(landmark) | (n << _LANDMARK_BITS)
+
     @staticmethod
     def is_landmark(key: int) -> bool:
+        """A landmark or one of its copies."""
         return key >> 56 == _LANDMARK_TAG
+
+    @staticmethod
+    def is_landmark_copy(key: int) -> bool:
+        return key >> 56 == _LANDMARK_TAG and (key >> _LANDMARK_BITS) & ((1 << _COPY_BITS) - 1) != 0
 
     def robot_of(self, key: int) -> str | None:
         """The robot a pose key belongs to (None for a landmark key)."""
@@ -60,5 +77,7 @@ class KeyRegistry:
             robot = self._robot_names[(key >> _NODE_BITS) & ((1 << _ROBOT_BITS) - 1)]
             return f"x{key & ((1 << _NODE_BITS) - 1)}@{robot}"
         if tag == _LANDMARK_TAG:
-            return f"l@{self._landmark_names[key & ((1 << 56) - 1)]}"
+            name = self._landmark_names[key & ((1 << _LANDMARK_BITS) - 1)]
+            copy = (key >> _LANDMARK_BITS) & ((1 << _COPY_BITS) - 1)
+            return f"l@{name}#{copy}" if copy else f"l@{name}"
         return f"?{key}"

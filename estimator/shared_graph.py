@@ -44,6 +44,7 @@ from fleetloc.estimator.track import Track, Xyt
 from fleetloc.estimator.types import PoseEstimate
 from fleetloc.factors import LandmarkPosition, Observation, Odometry
 from fleetloc.factors.base import TargetedObservation
+from fleetloc.factors.context import gaussian
 from fleetloc.factors.odometry import adjoint_inverse, between_factor
 
 
@@ -96,6 +97,14 @@ class GraphConfig:
     gap_still_s: float | None = 1.0
     gap_sigma_xy: float = 0.3
     gap_sigma_theta: float = 0.3
+    #: a landmark whose prior's largest sigma is at most this [m] is surveyed: each measurement of it
+    #: goes to its own leaf copy of the landmark, under the same prior, instead of to the one shared
+    #: variable. The copy is eliminated first, leaving in effect the unary bearing/range factor to a
+    #: known point that gtsam lacks; the shared variable would tie every pose that ever saw it into
+    #: the top of the Bayes tree, and iSAM2's cost grows with the data (MRCLAM DS6 landmarks mode:
+    #: raw iSAM2 time 6.5 s -> 1.3 s, ATE unchanged to 0.3 mm). The prior's error then counts as
+    #: independent per measurement, negligible at mm priors beside dm measurements. None: never.
+    surveyed_landmark_sigma_m: float | None = 0.01
     align_min_inliers: int = 5
     align_min_inlier_fraction: float = 0.6
     align_min_spread_m: float = 0.5
@@ -166,7 +175,10 @@ class SharedGraph(FixedLagMixin):
         # held measurements already turned into factors -> their stamp
         self._replayed: dict[tuple[str, str, int], int] = {}
         self._landmarks: dict[str, int] = {}
-        self._landmarks_in: set[int] = set()  # landmark keys in iSAM2
+        self._landmarks_in: set[int] = set()  # landmark keys in iSAM2 (not their copies)
+        # surveyed landmark key -> (position, prior noise) its copies get (GraphConfig.surveyed_landmark_sigma_m)
+        self._surveyed: dict[int, tuple[np.ndarray, gtsam.noiseModel.Base]] = {}
+        self._n_copies = 0
         # values not yet in iSAM2: new linked nodes and landmarks (reference frame), and their stamps
         self._fresh: dict[int, gtsam.Pose2 | np.ndarray] = {}
         self._fresh_stamps: dict[int, int] = {}
@@ -241,7 +253,7 @@ class SharedGraph(FixedLagMixin):
             _insert(self.initial, key, v)
             if isinstance(v, gtsam.Pose2):
                 self._guess[key] = v
-            else:
+            elif not self.keys.is_landmark_copy(key):
                 self._landmarks_in.add(key)
         if self.recorder is not None:
             self.recorder.append(("update", graph, values, list(self._remove)))
@@ -342,6 +354,21 @@ class SharedGraph(FixedLagMixin):
 
     def landmark_key(self, landmark: str) -> int:
         return self._landmarks[landmark]
+
+    def observed_landmark_key(self, landmark: str, stamp_ns: int) -> int:
+        """The landmark's key, or for a surveyed one a new leaf copy under its prior (see GraphConfig)."""
+        key = self._landmarks[landmark]
+        surveyed = self._surveyed.get(key)
+        if surveyed is None:
+            return key
+        self._n_copies += 1
+        copy = self.keys.landmark_copy(landmark, self._n_copies)
+        xy, noise = surveyed
+        self._fresh[copy] = xy
+        self._fresh_stamps[copy] = stamp_ns
+        self._new.append((gtsam.PriorFactorPoint2(copy, xy, noise), None))
+        self.stats["landmark_copies"] += 1
+        return copy
 
     def robust(self, noise: gtsam.noiseModel.Base) -> gtsam.noiseModel.Base:
         return self.kernel(noise, self.config.robust, self.config.robust_k)
@@ -464,9 +491,16 @@ class SharedGraph(FixedLagMixin):
 
     # ------------------------------------------------------------------ landmarks and measurements
     def _add_landmark(self, obs: LandmarkPosition) -> None:
-        if obs.landmark in self._landmarks:
+        repeated = obs.landmark in self._landmarks
+        if repeated:
             self.stats["landmark_repeated"] += 1
         key = self._landmarks.setdefault(obs.landmark, self.keys.landmark(obs.landmark))
+        limit = self.config.surveyed_landmark_sigma_m
+        cov = np.asarray(obs.cov_2x2, dtype=float)
+        if repeated:  # two priors: only the shared variable combines them
+            self._surveyed.pop(key, None)
+        elif limit is not None and np.linalg.eigvalsh(cov)[-1] <= limit ** 2:
+            self._surveyed[key] = (np.asarray(obs.xy_m, dtype=float), gaussian(cov))
         if key not in self._landmarks_in and key not in self._fresh:
             self._fresh[key] = np.asarray(obs.xy_m, dtype=float)
             self._fresh_stamps[key] = obs.stamp_ns
@@ -562,7 +596,7 @@ class SharedGraph(FixedLagMixin):
     def _gate_test(self, obs: Observation) -> GateTest | None:
         """The chi-square innovation test (estimator.gate) of a measurement between linked robots;
         None when a pose's covariance is not known yet (not in iSAM2): it cannot be tested."""
-        plain = kinds.to_factors(obs, _Weighted(self, "none"))
+        plain = kinds.to_factors(obs, _Weighted(self, "none", copies=False))
         variables: dict[int, Variable] = {}
         for f in plain:
             for key in f.keys():
@@ -643,11 +677,17 @@ class SharedGraph(FixedLagMixin):
 
 class _Weighted:
     """The graph as a FactorContext with its own robust kernel: "none" keeps the noise models
-    Gaussian (for the gate's test); another name wraps them as SharedGraph.kernel does."""
+    Gaussian; another name wraps them as SharedGraph.kernel does."""
 
-    def __init__(self, graph: SharedGraph, name: str, k: float = 1.0) -> None:
+    def __init__(self, graph: SharedGraph, name: str, k: float = 1.0, copies: bool = True) -> None:
         self.pose_key, self.landmark_key = graph.pose_key, graph.landmark_key
-        self._graph, self._name, self._k = graph, name, k
+        self._graph, self._name, self._k, self._copies = graph, name, k, copies
+
+    def observed_landmark_key(self, landmark: str, stamp_ns: int) -> int:
+        """As the graph's; without copies (the gate's throwaway factors) the landmark's own key."""
+        if self._copies:
+            return self._graph.observed_landmark_key(landmark, stamp_ns)
+        return self._graph.landmark_key(landmark)
 
     def robust(self, noise: gtsam.noiseModel.Base) -> gtsam.noiseModel.Base:
         return self._graph.kernel(noise, self._name, self._k)

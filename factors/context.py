@@ -18,6 +18,10 @@ class FactorContext(Protocol):
     def landmark_key(self, landmark: str) -> int:
         """Key of a landmark's Point2 variable."""
 
+    def observed_landmark_key(self, landmark: str, stamp_ns: int) -> int:
+        """Key of the landmark as one measurement at `stamp_ns` sees it: its own key, or a leaf
+        copy of it that the graph makes for this measurement (a surveyed landmark, DESIGN.md s. 5)."""
+
     def robust(self, noise: gtsam.noiseModel.Base) -> gtsam.noiseModel.Base:
         """Wrap an inter-robot / landmark noise model in the configured robust kernel."""
 
@@ -33,5 +37,5 @@ def gaussian(cov: np.ndarray | tuple) -> gtsam.noiseModel.Base:
 def target_key(ctx: FactorContext, target: str, target_kind: str, stamp_ns: int) -> int:
     """Key of the observed thing: a robot's pose at `stamp_ns` or a landmark."""
     if target_kind == "landmark":
-        return ctx.landmark_key(target)
+        return ctx.observed_landmark_key(target, stamp_ns)
     return ctx.pose_key(target, stamp_ns)

@@ -171,3 +171,26 @@ def test_known_starts_anchor_every_robot_without_islands(scene):
     for r in ("r1", "r2"):
         xyt, _ = g.ref_T_odom(r)
         assert np.allclose(xyt, scene.initial_poses[r], atol=5e-3)
+
+
+def test_surveyed_landmarks_get_leaf_copies_with_the_same_estimate():
+    """Landmarks with mm priors (sim_team: 1 mm) are surveyed (GraphConfig.surveyed_landmark_sigma_m):
+    each measurement gets its own copy under the prior. The estimate is the shared-variable one's to
+    well within its uncertainty, the shared variables see no measurement, and in bounded mode the
+    copies leave with their poses instead of piling up."""
+    sc = simulate_team(2, 30.0, seed=5, n_landmarks=6)
+    shared = _run(sc.observations, GraphConfig(reference_robot=None, surveyed_landmark_sigma_m=None))
+    copied = _run(sc.observations, GraphConfig(reference_robot=None))
+    n_landmark_meas = sum(o.KIND == "range_bearing" and o.target_kind == "landmark" for o in sc.observations)
+    assert shared.stats["landmark_copies"] == 0 < copied.stats["landmark_copies"] <= n_landmark_meas
+    keys = [k for k in copied.initial.keys() if copied.keys.is_landmark_copy(k)]
+    assert len(keys) == copied.stats["landmark_copies"]
+    for r in ("r0", "r1"):
+        a, b = shared.estimate(r, sc.end_ns, with_cov=True), copied.estimate(r, sc.end_ns, with_cov=True)
+        assert _sigmas_apart(a, b.xyt) < 0.05
+    bounded = _run(sc.observations, GraphConfig(reference_robot=None, lag_s=5.0))
+    assert bounded.stats["landmark_copies"] == copied.stats["landmark_copies"]
+    in_smoother = bounded.isam.calculateEstimate()
+    alive = [k for k in in_smoother.keys() if bounded.keys.is_landmark_copy(k)]
+    assert 0 < len(alive) < copied.stats["landmark_copies"] / 3
+    assert sum(bounded.keys.is_landmark_copy(k) for k in bounded.initial.keys()) == len(alive)

@@ -55,6 +55,9 @@ class Ctx:
     def landmark_key(self, landmark):
         return 3
 
+    def observed_landmark_key(self, landmark, stamp_ns):
+        return 3
+
     def robust(self, noise):
         return noise
 
