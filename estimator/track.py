@@ -3,7 +3,8 @@
 Odometry arrives as intervals [start_ns, end_ns] with a tangent increment xi and covariance S
 (factors.odometry.Odometry.increment), kept as rates xi/dt and S/dt. `integrate(t0, t1)` composes
 the exact pieces of every interval overlapping [t0, t1] (a piece of duration d is (d xi/dt, d S/dt):
-constant twist, white noise), so a node can sit at any exact stamp. A gap between intervals (counted
+constant twist, white noise), so a node can sit at any exact stamp. Integrations from the same
+start resume where the previous one left off (the same arithmetic, remembered per start). A gap between intervals (counted
 in `gaps`) counts as standing still with the covariance rate of the interval after it, unless it is
 longer than `gap_still_ns` and `gap_cov_rate` is set: the robot may have moved while it was silent
 (a dropped link, a restarted process), so the gap is unknown motion, a zero-mean random walk whose
@@ -26,6 +27,9 @@ from fleetloc.factors.odometry import Odometry, exp_xyt
 
 Xyt = tuple[float, float, float]
 IDENTITY: Xyt = (0.0, 0.0, 0.0)
+#: integrations from this many distinct start stamps are remembered (Track.integrate): the gate reads
+#: from the last node in iSAM2, new nodes from the newest node, estimates from the latest node
+_MEMO_SLOTS = 4
 
 
 @dataclass
@@ -45,6 +49,9 @@ class Track:
     gap_cov_rate: np.ndarray | None = None
     #: bounded mode: the stamp of the oldest node kept once older ones were forgotten (None: none were)
     pruned_until_ns: int | None = None
+    #: t0 -> (t, chain state at t) of the last integrations with covariance from t0 (see integrate);
+    #: dropped when odometry before t arrives or is forgotten
+    _memo: dict[int, tuple] = field(default_factory=dict, repr=False, compare=False)
 
     # -- odometry -------------------------------------------------------------------------------
     @property
@@ -64,6 +71,9 @@ class Track:
             return False
         if i > 0 and self.ends[i - 1] < odo.start_ns:
             self.gaps += 1
+        if self._memo:
+            for t0 in [t0 for t0, (t, _) in self._memo.items() if odo.start_ns < t]:
+                del self._memo[t0]
         if odo.twist is not None:  # the common case, without numpy: the rates are the twist and PSD
             rate, cov_rate = odo.twist, _psd_array(odo.twist_psd_3x3)
         else:
@@ -85,9 +95,15 @@ class Track:
         if t1 <= t0 or not self.starts:
             return IDENTITY, np.zeros((3, 3)) if with_cov else None
         pieces: list[tuple[float, tuple[float, float, float], np.ndarray]] = []  # (seconds, rate, cov rate)
-        i = bisect.bisect_right(self.ends, t0)
-        t, n = t0, len(self.starts)
+        t, state = t0, None
+        memo = self._memo.get(t0) if with_cov else None
+        if memo is not None and memo[0] <= t1:
+            t, state = memo  # resume at the last boundary the previous integration from t0 passed
+        i = bisect.bisect_right(self.ends, t)
+        n = len(self.starts)
+        last_start = t
         while t < t1:
+            last_start = t
             if i >= n:  # extrapolate with the last twist
                 pieces.append(((t1 - t) * 1e-9, self.rates[-1], self.cov_rates[-1]))
                 break
@@ -100,7 +116,17 @@ class Track:
                 pieces.append(((stop - t) * 1e-9, self.rates[i], self.cov_rates[i]))
                 i += 1
             t = stop
-        return chain(pieces) if with_cov else (chain_pose(pieces), None)
+        if not with_cov:
+            return chain_pose(pieces), None
+        if not pieces:  # resumed exactly at t1
+            return _result(state)
+        # remember the state at the start of the last piece: a later integration from t0 to a t1
+        # beyond it repeats the same pieces up to there, so resuming gives the same arithmetic
+        boundary = chain_state(pieces[:-1], state)
+        if t0 not in self._memo and len(self._memo) >= _MEMO_SLOTS:
+            del self._memo[next(iter(self._memo))]  # the oldest start
+        self._memo[t0] = (last_start, boundary)
+        return _result(chain_state(pieces[-1:], boundary))
 
     def _gap_cov_rate(self, i: int) -> np.ndarray:
         """Covariance rate of the gap before interval i (see the module docstring)."""
@@ -132,6 +158,7 @@ class Track:
         if m <= 0:
             return
         del self.node_stamps[:m], self.node_keys[:m]
+        self._memo.clear()
         t = self.node_stamps[0]
         self.pruned_until_ns = t
         j = min(bisect.bisect_right(self.ends, t), len(self.ends) - 1)  # keep the latest interval
@@ -176,8 +203,23 @@ def chain(pieces: list[tuple[float, tuple[float, float, float], np.ndarray]]) ->
     entries of the symmetric S, in plain floats: for the few pieces a node-to-node integration has,
     this is several times cheaper than numpy's per-call overhead.
     """
-    x = y = th = 0.0
-    a = b = d = e = f = g = 0.0  # S = [[a, b, d], [b, e, f], [d, f, g]]
+    return _result(chain_state(pieces))
+
+
+State = tuple[float, float, float, float, float, float, float, float, float]  # x, y, th, S's a b d e f g
+
+
+def _result(state: State | None) -> tuple[Xyt, np.ndarray]:
+    if state is None:
+        return IDENTITY, np.zeros((3, 3))
+    x, y, th, a, b, d, e, f, g = state
+    return (x, y, th), np.array([[a, b, d], [b, e, f], [d, f, g]])
+
+
+def chain_state(pieces: list[tuple[float, tuple[float, float, float], np.ndarray]],
+                state: State | None = None) -> State:
+    """chain() as a flat state, continued from `state` (the identity with zero covariance if None)."""
+    x, y, th, a, b, d, e, f, g = state if state is not None else (0.0,) * 9  # S = [[a, b, d], [b, e, f], [d, f, g]]
     for dt, r, cr in pieces:
         px, py, pth = exp_xyt((r[0] * dt, r[1] * dt, r[2] * dt))
         c, s_ = math.cos(th), math.sin(th)
@@ -196,4 +238,4 @@ def chain(pieces: list[tuple[float, tuple[float, float, float], np.ndarray]]) ->
         e += cr[1, 1] * dt
         f += cr[1, 2] * dt
         g += cr[2, 2] * dt
-    return (x, y, th), np.array([[a, b, d], [b, e, f], [d, f, g]])
+    return x, y, th, a, b, d, e, f, g

@@ -131,3 +131,31 @@ def test_a_long_gap_is_unknown_motion_a_short_one_standing_still():
     assert np.allclose(short.integrate(1_000_000_000, 1_500_000_000)[1], np.eye(3) * 1e-4 * 0.5)
     pose, _ = long_gap.integrate(0, 6_000_000_000)
     assert np.allclose(pose, (1.0, 0.0, 0.0))  # the gap adds no motion, only uncertainty
+
+
+def test_resumed_integrations_equal_fresh_ones_exactly(track):
+    """Track.integrate resumes from the last integration with the same start: the result must be
+    bit for bit a fresh integration's, also after odometry arrives before the resumed part."""
+    rng = np.random.default_rng(5)
+    starts = [int(x) for x in rng.integers(0, track.ends[-1], 3)]
+    for _ in range(200):
+        t0 = starts[int(rng.integers(0, 3))]
+        t1 = t0 + int(rng.integers(0, 3_000_000_000))
+        pose, cov = track.integrate(t0, t1)
+        fresh = Track("r", starts=list(track.starts), ends=list(track.ends), rates=list(track.rates),
+                      cov_rates=list(track.cov_rates))
+        pose_f, cov_f = fresh.integrate(t0, t1)
+        assert pose == pose_f and np.array_equal(cov, cov_f)
+    assert track._memo
+    # odometry filling a gap before a remembered boundary drops it: the next result is fresh again
+    psd = diag(0.01, 0.01, 0.01)
+    gappy = Track("r")
+    for a, b in ((0, 1), (3, 4)):
+        gappy.add(Odometry(robot="r", stamp_ns=b * 10**9, start_ns=a * 10**9, twist=(0.2, 0.0, 0.1), twist_psd_3x3=psd))
+    before = gappy.integrate(0, 3_500_000_000)
+    gappy.add(Odometry(robot="r", stamp_ns=2 * 10**9, start_ns=10**9, twist=(0.5, 0.0, 0.0), twist_psd_3x3=psd))
+    fresh = Track("r", starts=list(gappy.starts), ends=list(gappy.ends), rates=list(gappy.rates),
+                  cov_rates=list(gappy.cov_rates))
+    pose, cov = gappy.integrate(0, 3_600_000_000)
+    pose_f, cov_f = fresh.integrate(0, 3_600_000_000)
+    assert pose == pose_f and np.array_equal(cov, cov_f) and pose[0] > before[0][0] + 0.4
