@@ -20,6 +20,7 @@ EKF does (GraphConfig.robust_verified).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import gtsam
@@ -95,7 +96,25 @@ class Gate:
                     block = a[:, col:col + n]
                     s += block @ p @ block.T
                 col += n
-            total += float(b @ np.linalg.solve(s, b))
+            d2, top = _mahalanobis_and_top_eigenvalue(s, b)
+            total += d2
             dim += len(b)
-            spread = max(spread, float(np.linalg.eigvalsh(s)[-1]))
+            spread = max(spread, top)
         return total, dim, spread
+
+
+def _mahalanobis_and_top_eigenvalue(s: np.ndarray, b: np.ndarray) -> tuple[float, float]:
+    """(b^T S^-1 b, largest eigenvalue of S) for a symmetric positive definite S; closed form for
+    the 1x1 and 2x2 of a range, bearing or range-bearing (numpy's per-call cost dominates there)."""
+    n = len(b)
+    if n == 1:
+        s00 = float(s[0, 0])
+        return float(b[0]) ** 2 / s00, s00
+    if n == 2:
+        a, c, d = float(s[0, 0]), float(s[0, 1]), float(s[1, 1])
+        x, y = float(b[0]), float(b[1])
+        det = a * d - c * c
+        half_tr = 0.5 * (a + d)
+        top = half_tr + math.sqrt(max(half_tr * half_tr - det, 0.0))
+        return (d * x * x - 2.0 * c * x * y + a * y * y) / det, top
+    return float(b @ np.linalg.solve(s, b)), float(np.linalg.eigvalsh(s)[-1])

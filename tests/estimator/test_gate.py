@@ -127,3 +127,17 @@ def test_a_long_gap_is_unknown_motion_so_the_gate_takes_the_robot_back():
     assert moved.tracks["r1"].gaps == 1
     assert moved.stats["gate_lockout_release"] == 0 and moved.stats["gated"] < still.stats["gated"]
     assert _end_error_m(moved, sc, "r1") < 0.2 < _end_error_m(still, sc, "r1")
+
+
+def test_closed_form_small_cases_equal_numpy():
+    """The gate's 1x1 / 2x2 closed forms against numpy's solve and eigvalsh (3x3 goes to numpy)."""
+    from fleetloc.estimator.gate import _mahalanobis_and_top_eigenvalue
+
+    rng = np.random.default_rng(0)
+    for n in (1, 2, 3):
+        for _ in range(50):
+            m = rng.normal(size=(n, n))
+            s, b = np.eye(n) + m @ m.T, rng.normal(size=n)
+            d2, top = _mahalanobis_and_top_eigenvalue(s, b)
+            assert np.isclose(d2, b @ np.linalg.solve(s, b), rtol=1e-10)
+            assert np.isclose(top, np.linalg.eigvalsh(s)[-1], rtol=1e-10)
