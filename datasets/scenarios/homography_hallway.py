@@ -9,8 +9,11 @@ default, inside the paper's 60-80 cm rule; 30 deg inside 30-40 deg). Each step:
 1. measure: A and B stand still; C drives to the middle of their common FOV, then under the boundary
    controller (homography_tracking) for `track_s`; the two marker tracks (1 px noise, false blobs,
    sync error) give A_T_B (factors.homography) as a RelativePose A -> B at the end of the phase
-   (at most `n_points` correspondences, evenly in time; a refused estimate makes C track again, up to
-   `retries` times, as a real team would);
+   (stamped at the last tick of the bearing clock before it: `_still_stamp`), from every
+   correspondence of the phase (`n_points` None; a number keeps at most that many, evenly in time:
+   the former cap of 1000 dropped ~15% of the ~1150 a 30 s phase at 40 fps gives, and a step's
+   heading sigma with them); a refused estimate makes C track again, up to `retries` times, as a
+   real team would;
 2. leap: the rear robot goes to its next slot (turn, go forward `leap_m`, turn back), the others stand
    still; then the next measure phase. Robots are steered on their TRUE poses (control is not what is
    evaluated; the paper steered from its estimates).
@@ -18,7 +21,9 @@ The run ends when both A and B have passed `length_m`.
 
 Observations (one stream for every method; seq numbers per robot over all kinds):
 - odometry of every motion (the commanded motion with the robot model's covariance, homography_motion)
-  and zero-motion odometry while standing still;
+  and zero-motion odometry while standing still (rate form, STILL_RATE = 3e-5 per sqrt(s): a standing
+  robot is nearly one pose for the graph; 1e-5 left iSAM2 ill-conditioned on some runs with weak
+  bearings, "indeterminate system");
 - bearings at `bearing_hz` from every robot to every other robot its rig sees (1 px column noise,
   calibrated eq. (7) polynomial, sigma = the calibration RMS);
 - the RelativePose A -> B of every measure phase that could be estimated (failures are listed).
@@ -54,7 +59,7 @@ class HallwayConfig:
     leap_m: float = 0.4
     angle_deg: float = 30.0
     track_s: float = 30.0
-    n_points: int = 1000
+    n_points: int | None = None
     retries: int = 2
     bearing_hz: float = 1.0
     pixel_sigma_px: float = 1.0
@@ -111,6 +116,27 @@ def _go_to(path: RobotPath, xy: tuple[float, float], heading: float, drive: Diff
         drive.turn(path, turn, rng)
 
 
+def _last_motion_end(path: RobotPath) -> int:
+    """End stamp of the robot's last motion (its start stamp if it never moved)."""
+    moved = [seg.t1_ns for seg in path.segments if not seg.still]
+    return moved[-1] if moved else (path.segments[0].t0_ns if path.segments else path.t_ns)
+
+
+def _still_stamp(t_ns: int, bearing_hz: float, still_since_ns: int) -> int:
+    """The stamp of a measure phase's RelativePose: the last tick of the rig's bearing clock
+    (T0 + (k + 1/2) / bearing_hz, rig_bearings) at or before t_ns, if both camera robots already stood
+    still then (else t_ns itself). A and B stand still for the whole phase, so A_T_B holds at any
+    instant of it; on the bearing clock the graph's nodes of a standing robot sit >= 1 / (2 bearing_hz)
+    apart, never a few microseconds (a node pair that close, tied by the standing robot's odometry,
+    is a near-rigid link that makes iSAM2's elimination ill-conditioned)."""
+    step = int(round(1e9 / bearing_hz))
+    first = T0_NS + step // 2
+    if t_ns < first:
+        return t_ns
+    tick = first + ((t_ns - first) // step) * step
+    return tick if tick >= still_since_ns else t_ns
+
+
 def sync_paths(paths: list[RobotPath], drive: DiffDrive) -> int:
     t = max(p.t_ns for p in paths)
     for p in paths:
@@ -145,16 +171,18 @@ def simulate_hallway(cfg: HallwayConfig, rng: np.random.Generator, rig: BearingR
             stats.update(drive_boundary(c, views, z, drive, tcfg, rng))
             schedule.append((t_move, c.t_ns, "C"))
             ta, tb = marker_tracks(c, views, z, t_track, c.t_ns, tcfg, rng)
-            corr = match_by_time(ta, tb).subsample(cfg.n_points)
+            corr = match_by_time(ta, tb)
+            corr = corr if cfg.n_points is None else corr.subsample(cfg.n_points)
             t_meas = sync_paths([a, b, c], drive)
+            t_obs = _still_stamp(t_meas, cfg.bearing_hz, max(_last_motion_end(a), _last_motion_end(b)))
             try:
                 res = estimate_relative_pose(corr.uv_a, corr.uv_b, setup.camera, setup.camera, z, cfg.homography, rng)
-                steps.append(Step(t_meas, res.observation("A", "B", t_meas), None, len(corr)))
+                steps.append(Step(t_obs, res.observation("A", "B", t_obs), None, len(corr)))
                 break
             except HomographyError as err:
                 stats["homography_refused"] += 1
                 if attempt == cfg.retries:
-                    steps.append(Step(t_meas, None, err.reason, len(corr)))
+                    steps.append(Step(t_obs, None, err.reason, len(corr)))
                     stats["homography_failed"] += 1
         if min(a.pose[0], b.pose[0]) >= cfg.length_m:
             break

@@ -10,7 +10,10 @@
   C's island); B is linked by the first homography. `bearing_sigma_scale` as for the leap-frog EKF
   (the rig's systematic error repeats between robots that stand still; chosen on tuning runs).
   info["final_sigma_m"]: per robot, the RMS position error the graph itself expects at the end,
-  sqrt(trace) of the position block of its marginal (what its inputs can support).
+  sqrt(trace) of the position block of its marginal (what its inputs can support). A standing robot's
+  nodes are tied by its zero-motion odometry (homography_motion.STILL_RATE, 3e-5 per sqrt(s)) and its
+  nodes sit on the bearing clock (the steps' stamps too: homography_hallway._still_stamp), so it is
+  nearly one pose over its whole stand while the graph stays well conditioned.
 Both bearing users take a static pair's bearing once per still period (`static_bearings_once`).
 Each returns the final poses of A and B at the run's end stamp; errors are against truth there.
 """

@@ -16,8 +16,16 @@ identified biases (+0.8 cm per go-forward motion, +1% of a turn), with the covar
 terms (`calibrated=True`, default: the paper identified these terms for its model). With
 calibrated=False it reports the bare command and adds bias^2 to the variance (a bias that adds up
 coherently over many motions, which no per-motion covariance describes). The same odometry goes to
-every method. A stationary robot reports
-zero motion with a tiny covariance so every estimator's time coverage advances.
+every method. A stationary robot reports zero motion (in chunks, so every estimator's time coverage
+advances) with a covariance that grows with the standing time only, STILL_RATE^2 x dt (the twist
+form: zero twist, PSD STILL_RATE^2, so however the graph splits the stand at its nodes the total is
+the same): a robot that stands still does not move (the simulator's wait is exact), so consecutive
+nodes of a standing robot must be tied almost rigidly. 3e-5 per sqrt(s) is 0.2 mrad over a 45 s stand
+(8% of a homography step's heading variance); the former 1e-4 per 1 s chunk (0.7 mrad over 45 s)
+doubled the chain's modelled heading variance (the fused graph's marginal expected 0.35% where it erred
+0.22%); 1e-5 per sqrt(s) made iSAM2 report an indeterminate system on runs whose bearings were
+weighted down (a near-rigid chain beside weak information). Motion segments get a floor of
+MOTION_FLOOR_SIGMA (a noise-free run's covariance must stay positive definite).
 
 The true motion is a list of `Segment`s (t0, t1, true start and end pose); poses at any time are
 interpolated linearly inside a segment (forward: along the line, turn: the heading).
@@ -34,8 +42,11 @@ from fleetloc.factors import Odometry
 
 Xyt = tuple[float, float, float]
 
-#: Standard deviation (m, rad) of the zero-motion odometry of a stationary robot.
-STILL_SIGMA = (1e-4, 1e-4, 1e-4)
+#: Standard deviation rate (m / sqrt(s), rad / sqrt(s)) of the zero-motion odometry of a stationary robot.
+STILL_RATE = (3e-5, 3e-5, 3e-5)
+STILL_PSD = tuple(tuple(float(v) for v in row) for row in np.diag(np.square(STILL_RATE)))
+#: Standard deviation (m, rad) added to every motion segment's odometry covariance.
+MOTION_FLOOR_SIGMA = (1e-4, 1e-4, 1e-4)
 
 
 @dataclass(frozen=True)
@@ -82,6 +93,8 @@ class Segment:
     end: Xyt
     odom_delta: Xyt
     odom_cov: np.ndarray
+    #: standing still (DiffDrive.wait): exact zero motion, odometry covariance STILL_RATE^2 x duration
+    still: bool = False
 
 
 @dataclass
@@ -114,7 +127,8 @@ class RobotPath:
         return out
 
     def odometry(self, seq0: int = 0, boot_id: str = "0") -> list[Odometry]:
-        """One Odometry per segment (covariance floored at STILL_SIGMA, so noise-free runs stay valid).
+        """One Odometry per segment (motion covariance floored at MOTION_FLOOR_SIGMA, so noise-free runs
+        stay valid; a still segment is sent in the twist form: zero twist, PSD STILL_RATE^2).
 
         A turn of |phi| >= pi (a half turn plus the calibrated 1% bias) is sent in the twist form
         (0, 0, phi / dt) with PSD S / dt, not as a delta pose: a delta pose only fixes the end pose
@@ -122,11 +136,14 @@ class RobotPath:
         interpolate the turn the wrong way round inside the interval (up to 2 pi (1 - f) off at
         fraction f, so every bearing taken by the turning robot became a gross outlier). Every other
         segment (|phi| < pi, where Logmap is exact) keeps the delta form."""
-        floor = np.diag(np.square(STILL_SIGMA))
+        floor = np.diag(np.square(MOTION_FLOOR_SIGMA))
         out = []
         for i, s in enumerate(self.segments):
-            cov = np.maximum(s.odom_cov, 0) + floor
             common = dict(robot=self.name, stamp_ns=s.t1_ns, start_ns=s.t0_ns, seq=seq0 + i, boot_id=boot_id)
+            if s.still:  # the rate form: zero twist, PSD STILL_RATE^2 (any split of the stand is exact)
+                out.append(Odometry(**common, twist=(0.0, 0.0, 0.0), twist_psd_3x3=STILL_PSD))
+                continue
+            cov = np.maximum(s.odom_cov, 0) + floor
             dx, dy, dth = (float(v) for v in s.odom_delta)
             if abs(dth) >= math.pi:
                 if dx != 0.0 or dy != 0.0:
@@ -178,7 +195,7 @@ class DiffDrive:
     def wait(self, path: RobotPath, duration_ns: int) -> Segment:
         """Stand still (exactly) for duration_ns; odometry reports zero motion."""
         seg = Segment(path.t_ns, path.t_ns + int(duration_ns), path.pose, path.pose, (0.0, 0.0, 0.0),
-                      np.zeros((3, 3)))
+                      np.zeros((3, 3)), still=True)
         path.add(seg)
         return seg
 
