@@ -27,7 +27,8 @@ PAPER = {
 NOISE = ("1 px Gaussian pixel noise on every marker/LED detection (both methods' cameras), 3% false blobs "
          "per frame, clocks synchronised unless swept; robot model: go-forward bias +0.8 cm per motion "
          "(calibrated in the odometry), along-track sigma 0.3 cm + 1%, lateral 0.2 cm, heading 0.3 deg per "
-         "forward motion; turns: 1% bias (calibrated), 0.3 deg sigma (growing below 2 deg/s), 0.1 cm position")
+         "forward motion; turns: 1% bias (calibrated), 0.3 deg sigma (growing below 2 deg/s), 0.1 cm position; "
+         "a standing robot reports zero motion with 3e-5 m, rad per sqrt(s) (it does not move)")
 
 
 def _progress(enabled: bool):
@@ -72,6 +73,10 @@ def run(args: argparse.Namespace) -> int:
     report["hallway"] = hall
     walls["hallway"] = time.time() - t
     t = time.time()
+    if not args.no_uncalibrated:
+        report["hallway_uncalibrated_odometry"] = _uncalibrated_hallway(args, prog)
+        walls["hallway_uncalibrated_odometry"] = time.time() - t
+    t = time.time()
     report["leapfrog_native"] = studies.leapfrog_native(args.leapfrog_trials, args.seed,
                                                         scale=tuning["chosen"]["leapfrog"], progress=prog)
     walls["leapfrog_native"] = time.time() - t
@@ -86,6 +91,20 @@ def run(args: argparse.Namespace) -> int:
     print(md)
     print(f"report written to {out}/report.md", file=sys.stderr)
     return 0
+
+
+def _uncalibrated_hallway(args: argparse.Namespace, prog) -> dict:
+    """The same hallway runs (same seeds) with odometry that reports the bare command, the paper's
+    go-forward and turn biases left in its noise (homography_motion, calibrated=False), for every
+    method; bearing scales tuned again on tuning runs with that odometry."""
+    from fleetloc.datasets.scenarios import homography_studies as studies
+    from fleetloc.datasets.scenarios.homography_motion import MotionNoise
+
+    noise = MotionNoise(calibrated=False)
+    tuning = studies.tune_scales(args.seed, progress=prog, noise=noise)
+    hall, _ = studies.hallway(args.hallway_runs, args.seed, scales=tuning["chosen"], progress=prog, noise=noise)
+    hall["tuning"] = tuning
+    return hall
 
 
 def _f(v, d=2) -> str:
@@ -142,15 +161,50 @@ def render(r: dict) -> str:
               f"{_f(h.get('fused_expected_rms_error_rate_pct'), 3)}% (sqrt of the mean of sigma^2 / length^2 over runs "
               "and robots; a mean |error| is about 0.89x an RMS): the homography steps' heading errors add up, "
               "and bearings and odometry carry little heading information beside them.",
-              "", "Leap-frog EKF in its own formation (160 cm triangle, 5 movement pairs per role, Table III): "
-              f"mean final error per robot [cm] {json.dumps({k: round(v, 1) for k, v in r['leapfrog_native']['mean_err_cm'].items()})}"
-              f" over {r['leapfrog_native']['trials']} trials of {r['leapfrog_native']['length_m']} m, error rate "
-              f"{_f(r['leapfrog_native']['error_rate_pct'], 2)}% (paper's simulation: 18.8, 22.9, 14.8 cm).",
+              "", "On the hallway runs the leap-frog EKF takes every standing robot's 1 Hz bearings, of the moving "
+              "robot too (more than the paper's after-each-movement protocol, which the native-formation runs below "
+              "follow), with the same calibrated odometry as the other methods.",
+              "", *_uncalibrated_lines(r.get("hallway_uncalibrated_odometry")),
+              "", *_leapfrog_native_lines(r["leapfrog_native"]),
               "", f"Bearing sigma scale chosen on tuning runs: {h['tuning']['chosen']} "
               f"(mean final error [m] per scale: {json.dumps(h['tuning']['mean_final_err_m'])}).", "",
               "![single step](single_step.png) ![trajectory study](trajectory_study.png) ![sync](sync_sweep.png) "
               "![hallway](hallway.png)", "", f"Wall time [s]: {json.dumps({k: round(v, 1) for k, v in r['wall_s'].items()})}"]
     return "\n".join(lines) + "\n"
+
+
+def _uncalibrated_lines(u: dict | None) -> list[str]:
+    """Table IV again with odometry that does not know the biases (every method alike)."""
+    if not u:
+        return []
+    return ["The same runs with odometry that reports the bare command (the 0.8 cm go-forward and 1% turn "
+            "biases left in its noise, for every method; bearing scales tuned again): mean error rate "
+            f"homography chaining {_f(u['homography_error_rate_pct'], 3)}%, leap-frog EKF "
+            f"{_f(u['leapfrog_error_rate_pct'], 3)}%, fused graph {_f(u['fused_error_rate_pct'], 3)}% "
+            f"(worst runs {_f(u['homography_error_rate_pct_max'], 3)} / {_f(u['leapfrog_error_rate_pct_max'], 3)} / "
+            f"{_f(u['fused_error_rate_pct_max'], 3)}%). Bearings cannot observe scale, so the leap-frog EKF's "
+            "error follows the odometry's uncorrected bias; the homography steps carry metric scale."]
+
+
+def _leapfrog_native_lines(n: dict) -> list[str]:
+    """Table III: the leap-frog EKF in its own formation, three variants (homography_studies.leapfrog_native)."""
+    def row(label: str, v: dict) -> str:
+        errs = ", ".join(f"{k} {e:.1f}" for k, e in v["mean_err_cm"].items())
+        return f"| {label} | {errs} | {v['mean_path_m']:.1f} | {_f(v['error_rate_pct'], 2)} |"
+
+    lines = [f"Leap-frog EKF in its own formation (Table III): 160 cm triangle, 5 movement pairs per role change, "
+             f"bearings after each movement (the paper's protocol), {n['trials']} trials until every robot passed "
+             f"{n['length_m']} m; {n['per_trial'].get('blind_steps', 0):.1f} blind-spot steps per trial.", "",
+             "| variant | mean final error per robot [cm] | mean path [m] | error rate [%] |", "|---|---|---|---|",
+             row("physical rig (eq. 7, 1 px), calibrated odometry, every standing robot's bearings", n)]
+    if "paper_sim_noise" in n:
+        lines.append(row("paper's simulated bearings (1 deg Gaussian), otherwise the same", n["paper_sim_noise"]))
+    if "paper_sim_literal" in n:
+        lines.append(row("1 deg bearings, only the standing pair's bearings of the mover, odometry without the "
+                         "0.8 cm bias calibration", n["paper_sim_literal"]))
+    lines += ["| paper's simulation (Table III) | R1 18.8, R2 22.9, R3 14.8 | — | — |",
+              "| paper's hardware (Table IV; robots 46.3, 58.6, 34 cm in the text) | 46.3 (mean) | 8.27 | 5.6 |"]
+    return lines
 
 
 def _plots(out: Path, r: dict, runs: list) -> None:
@@ -227,6 +281,8 @@ def register(subparsers) -> None:
     p.add_argument("--runs", type=int, default=100, help="runs per single-step case and per sync value (paper: 500)")
     p.add_argument("--trajectory-runs", type=int, default=500, help="runs per trajectory kind (paper: 500)")
     p.add_argument("--hallway-runs", type=int, default=5, help="hallway runs (team goes 7.2-8.8 m: paths of 7.5-9.3 m)")
+    p.add_argument("--no-uncalibrated", action="store_true",
+                   help="skip the hallway runs again with odometry that does not know its biases (~1.5 min)")
     p.add_argument("--leapfrog-trials", type=int, default=20,
                    help="trials of the leap-frog EKF in its own 160 cm formation (Table III; paper: 100)")
     p.add_argument("--render-frames", type=int, default=40,

@@ -16,7 +16,10 @@ unless swept.
 - sync_sweep: the single-step runs at 70 cm / 30 deg with camera b's clock off by 0 ... 0.2 s.
 - hallway: `simulate_hallway` runs, the three methods of homography_methods; the leap-frog EKF's and
   the fused graph's bearing sigma scale are chosen on separate tuning runs (other seeds).
-- leapfrog_native: the leap-frog EKF in its own 160 cm formation, 5 movement pairs per role (Table III).
+- leapfrog_native: the leap-frog EKF in its own 160 cm formation, 5 movement pairs per role (Table III),
+  under the paper's protocol (homography_leapfrog: bearings after each movement, blind-spot steps),
+  with the physical rig's bearings ("rig", the headline) and with the paper's own simulated bearing
+  noise (exact + N(0, 1 deg^2): "gaussian", the like-for-like check against Table III).
 - rendered_check: the MSER path on frames rendered by datasets.scene (the other studies project the
   LED centre and add the stated pixel noise, which the rendered check shows to be conservative).
 """
@@ -31,7 +34,7 @@ import numpy as np
 from fleetloc.datasets.scenarios import homography_methods as methods
 from fleetloc.datasets.scenarios.homography_geometry import PairSetup, sample_points
 from fleetloc.datasets.scenarios.homography_hallway import HallwayConfig, HallwayRun, simulate_hallway
-from fleetloc.datasets.scenarios.homography_motion import DiffDrive, RobotPath
+from fleetloc.datasets.scenarios.homography_motion import DiffDrive, MotionNoise, RobotPath
 from fleetloc.datasets.scenarios.homography_tracking import CameraView, TrackingConfig, drive_boundary, marker_tracks
 from fleetloc.factors.homography.estimate import HomographyConfig, HomographyError, estimate_relative_pose
 from fleetloc.factors.homography.tracks import match_by_time
@@ -162,13 +165,15 @@ def _mean_err(run: HallwayRun, outcome: methods.MethodOutcome) -> float:
     return float(np.mean(list(outcome.err_m.values())))
 
 
-def tune_scales(seed: int, n_runs: int = 6, length_m: float = 4.0, progress: Progress = None) -> dict:
+def tune_scales(seed: int, n_runs: int = 6, length_m: float = 4.0, progress: Progress = None,
+                noise: MotionNoise | None = None) -> dict:
     """Bearing sigma scale of the leap-frog EKF and of the fused graph, by mean final error on tuning runs
     (seeds disjoint from the evaluated ones). 6 runs (was 2): the final error is dominated by the
     homography chain's own random walk, which does not depend on the scale. The fused graph's table is
     flat from 3 or 10 up (its bearings add little beside the homography steps), so its choice among
     those is noise and matters little; the leap-frog EKF's has a clear minimum."""
-    runs = [simulate_hallway(HallwayConfig(length_m=length_m), np.random.default_rng(10_000 + seed * 100 + i))
+    noise = noise or MotionNoise()
+    runs = [simulate_hallway(HallwayConfig(length_m=length_m, noise=noise), np.random.default_rng(10_000 + seed * 100 + i))
             for i in _iter(progress, range(n_runs), "tuning runs", n_runs)]
     table = {"leapfrog": {}, "fused": {}}
     for s in SCALES:
@@ -180,13 +185,18 @@ def tune_scales(seed: int, n_runs: int = 6, length_m: float = 4.0, progress: Pro
 
 
 def hallway(n_runs: int, seed: int, lengths_m: tuple[float, ...] = (7.2, 7.6, 8.0, 8.4, 8.8),
-            scales: dict | None = None, progress: Progress = None) -> tuple[dict, list[HallwayRun]]:
-    """Table II / IV: per run and per method the final errors of A and B, error rates, plus a summary."""
+            scales: dict | None = None, progress: Progress = None,
+            noise: MotionNoise | None = None) -> tuple[dict, list[HallwayRun]]:
+    """Table II / IV: per run and per method the final errors of A and B, error rates, plus a summary.
+    `noise`: the robot model (default MotionNoise(): odometry that knows the identified biases); the
+    same runs (same seeds) with MotionNoise(calibrated=False) give every method odometry that reports
+    the bare command, the paper's bias terms left as noise."""
     scales = scales or {"leapfrog": 1.0, "fused": 1.0}
+    noise = noise or MotionNoise()
     rows, runs = [], []
     for i in _iter(progress, range(n_runs), "hallway runs", n_runs):
         length = lengths_m[i % len(lengths_m)]
-        run = simulate_hallway(HallwayConfig(length_m=length), np.random.default_rng(seed * 1000 + i))
+        run = simulate_hallway(HallwayConfig(length_m=length, noise=noise), np.random.default_rng(seed * 1000 + i))
         runs.append(run)
         outs = {"homography": methods.homography_chaining(run),
                 "leapfrog": methods.leapfrog(run, scales["leapfrog"]),
@@ -262,24 +272,49 @@ def rendered_check(n_frames: int, seed: int, d_cm: int = 70, angle_deg: int = 30
     return out
 
 
-def leapfrog_native(trials: int, seed: int, length_m: float = 8.0, scale: float = 1.0, progress: Progress = None) -> dict:
-    """Table III: the leap-frog EKF in its own formation (homography_leapfrog): mean final error per robot."""
+def _leapfrog_trials(trials: int, seed: int, length_m: float, scale: float, bearing_noise: str,
+                     progress: Progress, targets: str = "any", calibrated: bool = True) -> dict:
     from fleetloc.datasets.scenarios.homography_leapfrog import LeapfrogConfig, simulate_leapfrog
     from fleetloc.estimator.baselines.leapfrog_ekf import LeapfrogEKF
 
     errs: dict[str, list[float]] = {}
-    rates = []
-    for i in _iter(progress, range(trials), "leap-frog", trials):
-        run = simulate_leapfrog(LeapfrogConfig(length_m=length_m), np.random.default_rng(20_000 + seed * 1000 + i))
-        ekf = LeapfrogEKF(dict(run.start_poses), run.schedule, bearing_sigma_scale=scale, max_wait_s=120.0)
-        for o in run.observations:
+    rates, paths, stats = [], [], {}
+    for i in _iter(progress, range(trials), f"leap-frog {bearing_noise}", trials):
+        cfg = LeapfrogConfig(length_m=length_m, bearing_noise=bearing_noise, noise=MotionNoise(calibrated=calibrated))
+        run = simulate_leapfrog(cfg, np.random.default_rng(20_000 + seed * 1000 + i))
+        # the rig's systematic error repeats between two robots that stand still: their bearing once per
+        # still period (as in the hallway runs); the Gaussian bearings are independent, all are taken
+        obs = methods.static_bearings_once(run, run.observations) if bearing_noise == "rig" else run.observations
+        ekf = LeapfrogEKF(dict(run.start_poses), run.schedule, bearing_sigma_scale=scale, max_wait_s=120.0,
+                          targets=targets)
+        for o in obs:
             ekf.process(o)
         ekf.finish()
+        for k, v in list(run.stats.items()) + [(f"ekf_{k}", v) for k, v in ekf.stats.items()]:
+            stats[k] = stats.get(k, 0) + int(v)
         for r in run.paths:
             t = run.truth(r, [run.end_ns])[0]
             e = math.hypot(*(np.asarray(ekf.estimate(r, run.end_ns).xyt[:2]) - t[:2]))
             errs.setdefault(r, []).append(100 * e)
             rates.append(100 * e / run.path_length_m(r))
+            paths.append(run.path_length_m(r))
     return {"mean_err_cm": {r: float(np.mean(v)) for r, v in errs.items()}, "error_rate_pct": float(np.mean(rates)),
-            "trials": trials, "length_m": length_m, "spacing_m": 1.6, "movement_pairs": 5,
-            "paper_sim_mean_err_cm": {"R1": 18.8, "R2": 22.9, "R3": 14.8}}
+            "mean_path_m": float(np.mean(paths)), "bearing_sigma_scale": scale, "targets": targets,
+            "odometry_bias_calibrated": calibrated,
+            "per_trial": {k: v / max(1, trials) for k, v in stats.items()}}
+
+
+def leapfrog_native(trials: int, seed: int, length_m: float = 8.0, scale: float = 1.0, progress: Progress = None) -> dict:
+    """Table III: the leap-frog EKF in its own formation (homography_leapfrog, the paper's protocol): mean
+    final error per robot. Top level: the physical rig (the bearing sigma scale chosen on the hallway
+    tuning runs); "paper_sim_noise": the paper's simulated bearings (1 deg Gaussian, scale 1);
+    "paper_sim_literal": those bearings, only the two standing robots' bearings of the mover (the
+    paper's wording of Tully et al.) and odometry that does not know the 0.8 cm go-forward bias
+    (reports the command, the bias in its variance): what it takes to reach the paper's Table III."""
+    out = _leapfrog_trials(trials, seed, length_m, scale, "rig", progress)
+    out["paper_sim_noise"] = _leapfrog_trials(trials, seed, length_m, 1.0, "gaussian", progress)
+    out["paper_sim_literal"] = _leapfrog_trials(trials, seed, length_m, 1.0, "gaussian", progress, targets="mover",
+                                                calibrated=False)
+    out.update({"trials": trials, "length_m": length_m, "spacing_m": 1.6, "movement_pairs": 5,
+                "paper_sim_mean_err_cm": {"R1": 18.8, "R2": 22.9, "R3": 14.8}})
+    return out

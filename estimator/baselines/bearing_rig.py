@@ -94,15 +94,30 @@ class BearingRig:
         a, b, c = self.coeffs[k]
         return wrap(self.yaws_rad[k] + a * w * w + b * w + c)
 
-    def measure(self, observer_xyt, target_xy, rng: np.random.Generator | None,
-                pixel_sigma_px: float) -> float | None:
-        """The rig's bearing [rad] (body frame) to a world point, or None in a blind spot / out of range."""
+    @staticmethod
+    def body_point(observer_xyt, target_xy) -> np.ndarray:
+        """A world point in the observer's body frame."""
         x, y, th = observer_xyt
         c, s = math.cos(th), math.sin(th)
         dx, dy = target_xy[0] - x, target_xy[1] - y
-        q = np.array([c * dx + s * dy, -s * dx + c * dy])
-        seen = self.observe(q, rng, pixel_sigma_px)
+        return np.array([c * dx + s * dy, -s * dx + c * dy])
+
+    def measure(self, observer_xyt, target_xy, rng: np.random.Generator | None,
+                pixel_sigma_px: float) -> float | None:
+        """The rig's bearing [rad] (body frame) to a world point, or None in a blind spot / out of range."""
+        seen = self.observe(self.body_point(observer_xyt, target_xy), rng, pixel_sigma_px)
         return None if seen is None else self.bearing(*seen)
+
+    def measure_gaussian(self, observer_xyt, target_xy, rng: np.random.Generator | None,
+                         sigma_rad: float) -> float | None:
+        """The paper's simulated bearing (seed 002 section VI-B: "Gaussian noise with variance of one",
+        taken as 1 deg^2): the exact bearing from the robot centre + N(0, sigma_rad^2), where the rig
+        sees the target (its blind spots and range limits), else None. No calibration error."""
+        q = self.body_point(observer_xyt, target_xy)
+        if self.observe(q, None, 0.0) is None:
+            return None
+        noise = rng.normal(0.0, sigma_rad) if (rng is not None and sigma_rad > 0) else 0.0
+        return wrap(math.atan2(q[1], q[0]) + noise)
 
     @classmethod
     def calibrated(cls, rng: np.random.Generator, n_pairs: int = 30, pixel_sigma_px: float = 1.0,

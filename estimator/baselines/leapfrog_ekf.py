@@ -12,6 +12,11 @@ makes it leap-frog is which measurements it takes:
   (`schedule`: (t0_ns, t1_ns, mover) intervals; outside them every robot is stationary). A moving
   observer's bearing is refused (stats["moving_observer"]), as in the paper's leap-frog, where the
   two stationary robots localize the third;
+- `targets="mover"`: only bearings OF the current mover (the robot of the latest movement interval
+  begun at or before the stamp) by the other robots, the literal "two stationary robots localize
+  the third moving robot" of the paper's description of Tully et al. (stats["not_of_mover"]); the
+  default "any" also takes the standing robots' bearings of each other and the mover's own bearings
+  while it stands between movements (more information, the stronger baseline);
 - `bearing_sigma_scale` multiplies each bearing's sigma: the rig's bearings between robots that stand
   still repeat the same systematic (calibration) error, so consecutive bearings are not independent;
   the report picks the scale on tuning seeds, not on the evaluated runs.
@@ -35,10 +40,14 @@ class LeapfrogEKF(CooperativeEKF):
 
     def __init__(self, initial_poses: dict[str, Xyt], schedule: list[tuple[int, int, str]],
                  initial_sigma: Xyt = (0.001, 0.001, 0.001), bearing_sigma_scale: float = 1.0,
-                 gate_chi2: float | None = DEFAULT_GATE_CHI2, max_wait_s: float = 1.0) -> None:
+                 gate_chi2: float | None = DEFAULT_GATE_CHI2, max_wait_s: float = 1.0, targets: str = "any") -> None:
         super().__init__(initial_poses, initial_sigma, gate_chi2, max_wait_s)
         if not bearing_sigma_scale > 0:
             raise ValueError(f"bearing_sigma_scale={bearing_sigma_scale!r}: must be > 0")
+        if targets not in ("any", "mover"):
+            raise ValueError(f"targets={targets!r}: 'any' or 'mover'")
+        self._targets = targets
+        self.stats["not_of_mover"] = 0
         self._schedule = sorted(schedule)
         self._starts = [s[0] for s in self._schedule]
         self._scale = float(bearing_sigma_scale)
@@ -53,6 +62,11 @@ class LeapfrogEKF(CooperativeEKF):
                 return mover
         return None
 
+    def current_mover(self, stamp_ns: int) -> str | None:
+        """The robot of the latest movement interval begun at or before stamp_ns (None before the first)."""
+        i = bisect.bisect_right(self._starts, stamp_ns) - 1
+        return self._schedule[i][2] if i >= 0 else None
+
     def _involves(self, obs: Observation) -> tuple[str, ...] | None:
         if not isinstance(obs, Bearing):
             self.stats["ignored_kind"] += 1
@@ -60,6 +74,11 @@ class LeapfrogEKF(CooperativeEKF):
         if self.mover_at(obs.stamp_ns) == obs.robot:
             self.stats["moving_observer"] += 1
             return None
+        if self._targets == "mover":
+            mover = self.current_mover(obs.stamp_ns)
+            if obs.target != mover or obs.robot == mover:
+                self.stats["not_of_mover"] += 1
+                return None
         return super()._involves(obs)
 
     def _apply(self, obs: Observation) -> None:

@@ -127,7 +127,7 @@ def test_odometry_of_the_run_is_consistent_with_its_covariance():
 
     nees = []
     for o in run.observations:
-        if isinstance(o, Odometry) and o.delta_xyt != (0.0, 0.0, 0.0) and o.robot != "C":
+        if isinstance(o, Odometry) and o.robot != "C" and o.twist != (0.0, 0.0, 0.0):  # motions (not standing)
             p0, p1 = run.truth(o.robot, [o.start_ns])[0], run.truth(o.robot, [o.stamp_ns])[0]
             d = gtsam.Pose2(*p0).between(gtsam.Pose2(*p1))
             xi, cov = o.increment()  # delta or twist form (a half turn is sent as a twist)
@@ -183,3 +183,82 @@ def test_bearing_rig_sigma_covers_its_working_range():
                 errs.append(wrap(b - ang))
         rms = float(np.sqrt(np.mean(np.square(errs))))
         assert 0.7 < rms / rig.sigma_rad < 1.35, (seed, rms, rig.sigma_rad)
+
+
+# ---------------------------------------------------------------- the leap-frog protocol (native formation)
+
+def _sequence_ends(run) -> list[int]:
+    sch = run.schedule
+    return [b for i, (_, b, m) in enumerate(sch) if i == len(sch) - 1 or sch[i + 1][2] != m]
+
+
+@pytest.fixture(scope="module")
+def native_run():
+    from fleetloc.datasets.scenarios.homography_leapfrog import LeapfrogConfig, simulate_leapfrog
+
+    return simulate_leapfrog(LeapfrogConfig(length_m=4.0), np.random.default_rng(3))
+
+
+def test_leapfrog_formation_keeps_its_160_cm_triangle(native_run):
+    """The mover leaps through the gap to its mirror image: after every role change the three robots
+    are again 160 cm apart (the former slot shrank the triangle and robots met)."""
+    run = native_run
+    ends = _sequence_ends(run)
+    assert len(ends) >= 5 and len({m for _, _, m in run.schedule}) == 3  # every robot takes its turn
+    for t in ends:
+        p = {n: run.truth(n, [t])[0][:2] for n in run.paths}
+        for a, b in (("R1", "R2"), ("R2", "R3"), ("R1", "R3")):
+            assert abs(math.hypot(*(p[a] - p[b])) - 1.6) < 0.08, (t, a, b)
+    assert min(run.paths[n].pose[0] for n in run.paths) >= 4.0
+
+
+def test_leapfrog_bearings_are_taken_after_each_movement_with_everybody_standing(native_run):
+    run = native_run
+    bearings = [o for o in run.observations if isinstance(o, Bearing)]
+    stamps = sorted({o.stamp_ns for o in bearings})
+    assert all(not (a <= t <= b) for t in stamps for a, b, _ in run.schedule)  # nobody moves at a bearing
+    # one bearing set after every movement interval (pairs, blind-spot steps, final turns)
+    assert len(stamps) == run.stats["bearing_sets"] == len(run.schedule)
+    assert run.stats["blind_steps"] > 0  # the rig's blind spots do trigger the extra go-straight motions
+    for a, b, _ in run.schedule:
+        assert any(b < t <= b + 1_000_000_000 for t in stamps)
+    ekf = LeapfrogEKF(dict(run.start_poses), run.schedule, max_wait_s=120.0)
+    for o in run.observations:
+        ekf.process(o)
+    ekf.finish()
+    assert ekf.stats["moving_observer"] == 0 and ekf.stats["applied"] >= len(bearings) - 2
+
+
+def test_mirror_and_literal_targets():
+    from fleetloc.datasets.scenarios.homography_leapfrog import mirror
+
+    m = mirror(np.array([-1.0, 0.3]), np.array([0.0, 1.0]), np.array([0.0, -1.0]))
+    assert np.allclose(m, [1.0, 0.3])
+    t = 1_000_000_000
+    ekf = LeapfrogEKF({"A": (0.0, 0.0, 0.0), "B": (1.0, 0.0, math.pi), "C": (0.5, 1.0, 0.0)}, [(t, 2 * t, "B")],
+                      targets="mover")
+    assert ekf.current_mover(3 * t) == "B" and ekf.current_mover(t // 2) is None
+    ekf.process(Bearing(robot="A", target="C", stamp_ns=3 * t, bearing_rad=1.1, sigma_rad=0.01))  # not the mover
+    ekf.process(Bearing(robot="B", target="A", stamp_ns=3 * t, bearing_rad=0.0, sigma_rad=0.01))  # the mover's own
+    assert ekf.stats["not_of_mover"] == 2
+    with pytest.raises(ValueError, match="targets"):
+        LeapfrogEKF({"A": (0.0, 0.0, 0.0)}, [], targets="all")
+
+
+def test_paper_sim_gaussian_bearings_have_the_stated_noise():
+    """bearing_noise="gaussian": the exact bearing + N(0, 1 deg^2) where the rig sees the target,
+    sigma_rad stated as 1 deg (the paper's simulated bearings)."""
+    from fleetloc.datasets.scenarios.homography_leapfrog import LeapfrogConfig, simulate_leapfrog
+
+    run = simulate_leapfrog(LeapfrogConfig(length_m=6.0, bearing_noise="gaussian"), np.random.default_rng(4))
+    errs = []
+    for o in run.observations:
+        if isinstance(o, Bearing):
+            p, q = run.truth(o.robot, [o.stamp_ns])[0], run.truth(o.target, [o.stamp_ns])[0]
+            errs.append(wrap(o.bearing_rad - (math.atan2(q[1] - p[1], q[0] - p[0]) - p[2])))
+            assert o.sigma_rad == pytest.approx(math.radians(1.0))
+    assert len(errs) > 200
+    assert abs(np.mean(errs)) < 0.2 * math.radians(1.0)
+    assert 0.85 < np.std(errs) / math.radians(1.0) < 1.15
+    with pytest.raises(ValueError, match="bearing_noise"):
+        LeapfrogConfig(bearing_noise="uniform")
