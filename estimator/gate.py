@@ -56,9 +56,7 @@ class Gate:
         """The chi-square quantile for `dim` degrees of freedom."""
         v = self._limit.get(dim)
         if v is None:
-            from scipy.stats import chi2  # imported when first used: scipy.stats costs ~50 MB and 0.5 s
-
-            v = self._limit[dim] = float(chi2.ppf(self.quantile, dim))
+            v = self._limit[dim] = chi2_quantile(self.quantile, dim)
         return v
 
     def d2(self, factors: list[gtsam.NonlinearFactor], variables: dict[int, Variable]) -> tuple[float, int]:
@@ -101,6 +99,47 @@ class Gate:
             dim += len(b)
             spread = max(spread, top)
         return total, dim, spread
+
+
+def chi2_cdf(x: float, dim: int) -> float:
+    """P(chi^2_dim <= x) for an integer dim >= 1, by the closed forms of the regularised incomplete
+    gamma function at integer and half-integer shape (Abramowitz & Stegun 26.4.4-26.4.5):
+    even dim: 1 - e^{-x/2} sum_{i < dim/2} (x/2)^i / i!;
+    odd dim:  erf(sqrt(x/2)) - e^{-x/2} sum_{i = 1}^{(dim-1)/2} (x/2)^{i-1/2} / Gamma(i + 1/2)."""
+    if x <= 0.0:
+        return 0.0
+    h = 0.5 * x
+    if dim % 2 == 0:
+        term, total = 1.0, 1.0
+        for i in range(1, dim // 2):
+            term *= h / i
+            total += term
+        return max(0.0, 1.0 - math.exp(-h) * total)
+    term = math.sqrt(h) / math.gamma(1.5)  # i = 1: h^{1/2} / Gamma(3/2)
+    total = 0.0
+    for i in range(1, (dim - 1) // 2 + 1):
+        total += term
+        term *= h / (i + 0.5)
+    return min(1.0, max(0.0, math.erf(math.sqrt(h)) - math.exp(-h) * total))
+
+
+def chi2_quantile(p: float, dim: int) -> float:
+    """The x with P(chi^2_dim <= x) = p, by bisection on chi2_cdf (to ~1e-12 relative). Written here
+    instead of scipy.stats.chi2.ppf: scipy.stats costs the live server ~60 MB of memory."""
+    if not 0.0 < p < 1.0 or dim < 1:
+        raise ValueError(f"chi2_quantile({p!r}, {dim!r}): p in (0, 1) and dim >= 1")
+    lo, hi = 0.0, max(1.0, 2.0 * dim)
+    while chi2_cdf(hi, dim) < p:
+        hi *= 2.0
+    for _ in range(200):
+        mid = 0.5 * (lo + hi)
+        if chi2_cdf(mid, dim) < p:
+            lo = mid
+        else:
+            hi = mid
+        if hi - lo <= 1e-12 * hi:
+            break
+    return 0.5 * (lo + hi)
 
 
 def _mahalanobis_and_top_eigenvalue(s: np.ndarray, b: np.ndarray) -> tuple[float, float]:

@@ -24,7 +24,8 @@ LandmarkPosition is ignored (stats["unknown_landmark"]).
 Update on the involved robots' columns a (joint, with all cross-correlations):
   S = H P_aa H^T + R,  K = P_:a H^T S^-1,  T_j <- T_j Exp((K y)_j) for every robot j,
   P <- (I - K H) P (I - K H)^T + K R K^T (Joseph form), then symmetrised.
-Gating: d^2 = y^T S^-1 y > chi2.ppf(gate_chi2, dim y) rejects the measurement (stats["gated"]).
+Gating: d^2 = y^T S^-1 y > the chi-square quantile of gate_chi2 at dim y (estimator.gate.chi2_quantile)
+rejects the measurement (stats["gated"]).
 A non-finite or non-positive-definite S, a degenerate geometry (r ~ 0) or a non-finite result is
 skipped (stats["skipped"]); the filter goes on.
 """
@@ -36,11 +37,10 @@ from dataclasses import dataclass
 
 import gtsam
 import numpy as np
-from scipy.stats import chi2
 
 from fleetloc.estimator.baselines.base import TimeOrderedFilter, Xyt
 # the default gate (the 1 - 1e-5 chi-square quantile, see CooperativeEKF for why) is the graph's too
-from fleetloc.estimator.gate import DEFAULT_GATE_CHI2
+from fleetloc.estimator.gate import DEFAULT_GATE_CHI2, chi2_quantile
 from fleetloc.factors.base import Observation
 from fleetloc.factors.bearing import Bearing
 from fleetloc.factors.landmark_position import LandmarkPosition
@@ -160,7 +160,7 @@ class CooperativeEKF(TimeOrderedFilter):
         self._x: list[Xyt] = [tuple(float(v) for v in initial_poses[r]) for r in self.robots]
         self._P = np.kron(np.eye(n), np.diag(np.square(np.asarray(initial_sigma, dtype=float))))
         self._eye = np.eye(3 * n)
-        self._gate = None if gate_chi2 is None else {m: float(chi2.ppf(gate_chi2, m)) for m in (1, 2, 3)}
+        self._gate = None if gate_chi2 is None else {m: chi2_quantile(gate_chi2, m) for m in (1, 2, 3)}
         self._landmarks: dict[str, tuple[np.ndarray, np.ndarray]] = {}
         self._columns: dict[tuple[str, ...], np.ndarray] = {}
 

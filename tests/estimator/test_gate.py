@@ -141,3 +141,14 @@ def test_closed_form_small_cases_equal_numpy():
             d2, top = _mahalanobis_and_top_eigenvalue(s, b)
             assert np.isclose(d2, b @ np.linalg.solve(s, b), rtol=1e-10)
             assert np.isclose(top, np.linalg.eigvalsh(s)[-1], rtol=1e-10)
+
+
+def test_chi2_quantile_matches_scipy_without_importing_it():
+    """The gate's own chi-square quantile (the server must not import scipy.stats) against scipy."""
+    from fleetloc.estimator.gate import chi2_cdf, chi2_quantile
+
+    for dim in (1, 2, 3, 4, 5, 6):
+        for p in (0.5, 0.9, 0.99, 0.99999):
+            assert np.isclose(chi2_quantile(p, dim), chi2.ppf(p, dim), rtol=1e-9), (p, dim)
+        for x in (0.1, 1.0, 7.5, 30.0):
+            assert np.isclose(chi2_cdf(x, dim), chi2.cdf(x, dim), rtol=1e-12, atol=1e-15), (x, dim)
