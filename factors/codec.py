@@ -16,6 +16,8 @@ from functools import cache
 from collections.abc import Callable
 from typing import Any
 
+import orjson
+
 from fleetloc.factors.base import Observation
 from fleetloc.factors.bearing import Bearing
 from fleetloc.factors.errors import DecodeError
@@ -50,7 +52,8 @@ def _type_schema(tp: Any) -> dict:
     tp, optional = _strip_optional(tp)
     if typing.get_origin(tp) is tuple:
         items = typing.get_args(tp)
-        schema: dict = {"type": "array", "items": _type_schema(items[0]), "minItems": len(items), "maxItems": len(items)}
+        schema: dict = {"type": "array", "items": _type_schema(items[0]), "minItems": len(items),
+                        "maxItems": len(items)}
     elif tp is str:
         schema = {"type": "string"}
     elif tp is int:
@@ -163,11 +166,17 @@ def _converter(name: str, tp: Any) -> Callable[[Any], Any]:
     return convert_or_none
 
 
+_SCALAR = (str, int, float, bool)
+_ABSENT = object()
+
+
 @cache
-def _fields(cls: type[Observation]) -> tuple[tuple[str, Callable[[Any], Any], bool], ...]:
-    """(name, converter, required) per field of a kind."""
+def _fields(cls: type[Observation]) -> tuple[tuple[str, type | None, Callable[[Any], Any], bool], ...]:
+    """(name, exact, converter, required) per field of a kind. `exact`: the field's scalar type (str,
+    int, float, bool) when a value of exactly that class needs no conversion and no check (bool is
+    not an int here: `True.__class__ is bool`), else None."""
     hints = _hints(cls)
-    return tuple((f.name, _converter(f.name, hints[f.name]),
+    return tuple((f.name, hints[f.name] if hints[f.name] in _SCALAR else None, _converter(f.name, hints[f.name]),
                   f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING)
                  for f in dataclasses.fields(cls))
 
@@ -182,23 +191,34 @@ def from_dict(d: Any) -> Observation:
     cls = KINDS[kind]
     if d.get("schema_version") != cls.SCHEMA_VERSION:
         raise DecodeError(f"schema_version={d.get('schema_version')!r}: expected {cls.SCHEMA_VERSION}")
-    fields = _fields(cls)
-    if len(d) > len(fields) + 2 or any(k not in _NAMES[cls] for k in d):
+    if not d.keys() <= _NAMES[cls]:
         unknown = sorted(set(d) - _NAMES[cls])
         raise DecodeError(f"{unknown[0]}: unknown field for kind {kind}")
     kwargs = {}
-    for name, convert, required in fields:
-        if name in d:
-            kwargs[name] = convert(d[name])
-        elif required:
-            raise DecodeError(f"{name}: missing (required for kind {kind})")
+    for name, exact, convert, required in _fields(cls):
+        v = d.get(name, _ABSENT)
+        if v is _ABSENT:
+            if required:
+                raise DecodeError(f"{name}: missing (required for kind {kind})")
+        else:
+            kwargs[name] = v if v.__class__ is exact else convert(v)
     return cls(**kwargs)
 
 
 def decode(payload: bytes | str) -> Observation:
-    """Parse a wire payload (refusing oversized or non-JSON input) and validate it."""
+    """Parse a wire payload (refusing oversized or non-JSON input) and validate it.
+
+    Parsed with orjson (about 5x cheaper than the json module; the server decodes every observation),
+    and whenever that fails (orjson refuses NaN/Infinity, lone surrogates, UTF-16 input, which the json
+    module accepts) or the message does not validate (orjson reads an integer beyond 64 bits as a
+    float), decoded again with the json module: the outcome, observation or error, is the json
+    module's in every case."""
     if len(payload) > MAX_MESSAGE_BYTES:
         raise DecodeError(f"payload={len(payload)} bytes: larger than {MAX_MESSAGE_BYTES}")
+    try:
+        return from_dict(orjson.loads(payload))
+    except Exception:  # noqa: BLE001 - whatever failed, the json module's outcome below decides
+        pass
     try:
         d = json.loads(payload, parse_constant=lambda c: float("nan"))
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:

@@ -30,6 +30,7 @@ once, which the (robot, boot_id, seq) de-duplication makes harmless).
 from __future__ import annotations
 
 import json
+import math
 import os
 import re
 import threading
@@ -39,6 +40,7 @@ from functools import partial
 from pathlib import Path
 from typing import IO
 
+import orjson
 from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import CompressionType, Writer
 
@@ -52,10 +54,13 @@ from fleetloc.transports.mcap_read import (ESTIMATE_SCHEMA_NAME, FILE_RE, LogRec
 from fleetloc.transports.zenoh_keys import FleetKeys
 
 __all__ = ["ESTIMATE_SCHEMA", "ESTIMATE_SCHEMA_NAME", "FILE_RE", "LogClosedError", "LogRecord", "McapLog",
-           "ReadStats", "log_files", "odom_frame", "pose_topic", "read_estimates", "read_log", "read_observations",
-           "ref_T_odom_topic"]
+           "ReadStats", "estimate_json", "log_files", "odom_frame", "pose_topic", "read_estimates", "read_log",
+           "read_observations", "ref_T_odom_topic"]
 
 MIB = 1024 * 1024
+#: Bytes an MCAP Message record adds to its data: opcode (1) + record length (8) + channel_id (2) +
+#: sequence (4) + log_time (8) + publish_time (8) (MCAP specification, "Message" record).
+MESSAGE_RECORD_OVERHEAD = 31
 PREFIX_RE = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
 
 
@@ -90,6 +95,29 @@ ESTIMATE_SCHEMA: dict = {
     "required": ["kind", "schema_version", "robot", "stamp_ns", "xyt", "linked"],
     "additionalProperties": False,
 }
+
+
+def estimate_json(est: RobotEstimate) -> bytes:
+    """`est.to_dict()` as UTF-8 JSON: the estimate's wire and log form (compact separators).
+
+    orjson when every number is finite (about 10x cheaper than the json module: the server encodes
+    one estimate per robot per step); otherwise the json module, which writes non-finite numbers as
+    NaN/Infinity where orjson would write null, so such an estimate decodes as it always did."""
+    d = est.to_dict()
+    if math.isfinite(_sum_numbers(est)):  # a finite sum implies finite terms (overflow only takes the slow path)
+        return orjson.dumps(d)
+    return json.dumps(d, separators=(",", ":")).encode()
+
+
+def _sum_numbers(est: RobotEstimate) -> float:
+    """Sum of every float of an estimate (0 for absent fields): a cheap finiteness probe."""
+    total = sum(est.xyt)  # plain sum: inf + -inf is nan and an overflow inf, both not finite
+    for block in (est.cov_3x3, est.ref_T_odom_cov_3x3):
+        if block is not None:
+            total += sum(block[0]) + sum(block[1]) + sum(block[2])
+    if est.ref_T_odom_xyt is not None:
+        total += sum(est.ref_T_odom_xyt)
+    return total
 
 
 class LogClosedError(FleetlocError):
@@ -145,6 +173,7 @@ class McapLog:
         self._lock = threading.Lock()
         self._fh: IO[bytes] | None = None
         self._writer: Writer | None = None
+        self._size = 0  # bytes in the current file, tracked (a tell() per record is an lseek syscall)
         self._opened_at = 0.0
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}
@@ -168,6 +197,7 @@ class McapLog:
             os.fsync(fh.fileno())
             _fsync_dir(self.directory)
         self._fh, self._writer = fh, writer
+        self._size = fh.tell()
         self._opened_at = time.monotonic()
         self._schemas, self._channels, self._seq = {}, {}, {}
         self.paths.append(path)
@@ -185,7 +215,7 @@ class McapLog:
     def _maybe_roll(self) -> None:
         if self._writer is None:  # the last file was abandoned after a failed write
             self._open_next()
-        elif self._fh.tell() >= self.max_bytes or time.monotonic() - self._opened_at >= self.max_age_s:
+        elif self._size >= self.max_bytes or time.monotonic() - self._opened_at >= self.max_age_s:
             self._finish_current()
             self._open_next()
 
@@ -231,9 +261,11 @@ class McapLog:
                 raise LogClosedError(f"McapLog {self.directory} is closed")
             try:
                 self._maybe_roll()
+                registers = topic not in self._channels  # a schema and channel record go out with this one
                 cid = self._channel(topic, schema_name, schema)
                 seq = self._seq.get(cid, 0)
                 self._writer.add_message(channel_id=cid, log_time=t, data=payload, publish_time=t, sequence=seq)
+                self._size = self._fh.tell() if registers else self._size + MESSAGE_RECORD_OVERHEAD + len(payload)
                 self._fh.flush()
                 if self.fsync:
                     os.fsync(self._fh.fileno())
@@ -255,11 +287,16 @@ class McapLog:
                           schema_name=f"fleetloc.{obs.KIND}",
                           schema=partial(codec.json_schema, obs.KIND), log_time_ns=log_time_ns)
 
-    def write_estimate(self, est: RobotEstimate, *, frame_ref: str = "ref", log_time_ns: int | None = None) -> None:
+    def write_estimate(self, est: RobotEstimate, *, frame_ref: str = "ref", log_time_ns: int | None = None,
+                       payload: bytes | None = None) -> None:
         """Log a published estimate as fleetloc JSON plus Foxglove PoseInFrame (and FrameTransform
-        `frame_ref` -> `<robot>/odom` once ref_T_odom is known); message timestamps are est.stamp_ns."""
+        `frame_ref` -> `<robot>/odom` once ref_T_odom is known); message timestamps are est.stamp_ns.
+
+        payload: `estimate_json(est)`, logged as given, when the caller has it (the server encoded it to
+                 publish it); default `est.to_dict()` encoded here (NaN refused, as for every dict record)."""
         t = time.time_ns() if log_time_ns is None else log_time_ns
-        self.write_record(self.keys.estimate(est.robot), est.to_dict(), schema_name=ESTIMATE_SCHEMA_NAME,
+        self.write_record(self.keys.estimate(est.robot), est.to_dict() if payload is None else payload,
+                          schema_name=ESTIMATE_SCHEMA_NAME,
                           schema=ESTIMATE_SCHEMA, log_time_ns=t)
         frame = frame_ref if est.linked else odom_frame(est.robot)
         self.write_record(pose_topic(self.fleet, est.robot), foxglove.pose_in_frame(est.stamp_ns, frame, est.xyt),

@@ -9,9 +9,10 @@ order for each payload:
     accepted:  write to the MCAP log (flushed) -> FusionCore.accept -> acknowledge (ack topic)
 
 Every `1/rate_hz` seconds it steps the core to the watermark (logged first, so a replay of the log
-steps at the same points), publishes the estimates that changed and answers snapshot queries from
-the latest published ones. On start it rebuilds its state from the log directory (recovery after a
-crash: what was acknowledged was logged before the ack).
+steps at the same points), publishes the estimates that changed (computed and encoded first, then
+put back to back, then logged: a burst of puts wakes Zenoh's transmit task once, not once per put)
+and answers snapshot queries from the latest published ones. On start it rebuilds its state from the
+log directory (recovery after a crash: what was acknowledged was logged before the ack).
 """
 
 from __future__ import annotations
@@ -32,11 +33,14 @@ from fleetloc.estimator.types import RobotEstimate
 from fleetloc.factors import codec
 from fleetloc.factors.base import ROBOT_ID_RE
 from fleetloc.factors.errors import FleetlocError
+from fleetloc.transports.mcap_log import estimate_json
 from fleetloc.transports.wal import CONTROL_TOPIC, open_wal, replay_wal
 from fleetloc.transports.zenoh_keys import RESERVED_IDS, FleetKeys
 from fleetloc.transports.zenoh_session import DEFAULT_ENDPOINT, SessionOptions, open_session
 
 log = logging.getLogger(__name__)
+#: observation keys whose parsed (robot, kind) the server keeps (a fleet has a few per robot)
+KEY_CACHE_MAX = 4096
 
 
 @dataclass(frozen=True)
@@ -97,6 +101,7 @@ class FleetServer:
         self._entities: list = []
         self._pubs: dict[str, zenoh.Publisher] = {}
         self._acks: dict[tuple[str, str], int] = {}
+        self._key_cache: dict[str, tuple[str, str | None]] = {}
         self._acked_at = -1e9
         self._frame_at: dict[str, float] = {}
         self._logged_at: dict[str, float] = {}
@@ -228,20 +233,30 @@ class FleetServer:
         self._pending = n > 0
         return n
 
+    def _key_parts(self, key: str) -> tuple[str, str | None]:
+        """(robot or "_unknown", kind or None) of an observation key, parsed once per key (a fleet has a
+        few keys per robot); the cache is bounded (cleared past KEY_CACHE_MAX keys)."""
+        parts = self._key_cache.get(key)
+        if parts is None:
+            if len(self._key_cache) >= KEY_CACHE_MAX:
+                self._key_cache.clear()
+            parts = self._key_cache[key] = (self.keys.robot_of(key) or "_unknown", self.keys.kind_of(key))
+        return parts
+
     def _handle_obs(self, key: str, payload: bytes) -> None:
-        key_robot = self.keys.robot_of(key) or "_unknown"
+        key_robot, key_kind = self._key_parts(key)
         self.stats.counts["received"] += 1
         try:
             obs = codec.decode(payload)
         except FleetlocError as exc:
-            return self._refuse(Refusal(key_robot, str(exc), self.keys.kind_of(key), *_sender_ids(payload)))
+            return self._refuse(Refusal(key_robot, str(exc), key_kind, *_sender_ids(payload)))
         except Exception as exc:  # noqa: BLE001 - a decoder bug must not stop the server
             return self._refuse(Refusal(key_robot, f"undecodable payload ({type(exc).__name__}: {exc})",
                                         None, *_sender_ids(payload)))
         if obs.robot != key_robot:
             return self._refuse(Refusal(key_robot, f"robot {obs.robot!r} in the payload does not match the key's "
                                                    f"{key_robot!r}", obs.KIND, obs.boot_id, obs.seq))
-        if obs.KIND != self.keys.kind_of(key):
+        if obs.KIND != key_kind:
             return self._refuse(Refusal(key_robot, f"kind {obs.KIND!r} does not match the key {key!r}", obs.KIND,
                                         obs.boot_id, obs.seq))
         if obs.robot in RESERVED_IDS:
@@ -298,37 +313,60 @@ class FleetServer:
             self._acks.clear()
 
     def _publish_all(self, robots=None, refresh_frames: bool = False, publish: bool = True) -> None:
+        """Compute the estimates of `robots` (default all), store them as the latest, then publish them."""
         now = time.monotonic()
         latest = dict(self.latest)
+        fresh = []
         for robot in sorted(self.core.robots if robots is None else robots):
-            frame_due = refresh_frames or now - self._frame_at.get(robot, -1e9) >= self.options.frame_every_s
-            est = self.core.estimate(robot, with_frame=frame_due, stale=robot in self.stale)
-            if est is None:
-                continue
-            if frame_due:
-                self._frame_at[robot] = now
-            elif robot in latest:  # keep the last computed frame
-                old = latest[robot]
-                est = dataclasses.replace(est, ref_T_odom_xyt=old.ref_T_odom_xyt,
-                                          ref_T_odom_cov_3x3=old.ref_T_odom_cov_3x3)
-            latest[robot] = est
-            if publish:
-                self._emit(est, store=False)
+            est = self._estimate(robot, latest.get(robot), now, refresh_frames)
+            if est is not None:
+                latest[robot] = est
+                fresh.append(est)
         self.latest = latest
+        if publish:
+            self._emit_all(fresh)
 
-    def _emit(self, est: RobotEstimate, store: bool = True) -> None:
-        if store:
-            self.latest = {**self.latest, est.robot: est}
-        self._put(self.keys.estimate(est.robot), json.dumps(est.to_dict()), latest_wins=True)
+    def _estimate(self, robot: str, old: RobotEstimate | None, now: float, refresh_frame: bool) -> RobotEstimate | None:
+        """The robot's estimate now; ref_T_odom recomputed at most every frame_every_s [s] of `now`
+        (monotonic clock), else the one of `old` kept."""
+        frame_due = refresh_frame or now - self._frame_at.get(robot, -1e9) >= self.options.frame_every_s
+        est = self.core.estimate(robot, with_frame=frame_due, stale=robot in self.stale)
+        if est is None:
+            return None
+        if frame_due:
+            self._frame_at[robot] = now
+        elif old is not None:  # keep the last computed frame
+            est = dataclasses.replace(est, ref_T_odom_xyt=old.ref_T_odom_xyt, ref_T_odom_cov_3x3=old.ref_T_odom_cov_3x3)
+        return est
+
+    def _emit(self, est: RobotEstimate) -> None:
+        """Store one estimate as the robot's latest and publish it."""
+        self.latest = {**self.latest, est.robot: est}
+        self._emit_all([est])
+
+    def _emit_all(self, estimates: list[RobotEstimate]) -> None:
+        """Publish the estimates back to back, then log them (when due) and hand them to rerun.
+
+        All puts first, nothing in between: Zenoh's transmit task is woken by the first put and finds
+        the others already queued (a put that has to wake a parked transmit task costs ~3x the CPU of
+        one that does not), and the estimates go out before the log writes."""
+        payloads = [estimate_json(est) for est in estimates]
+        for est, payload in zip(estimates, payloads):
+            self._put(self.keys.estimate(est.robot), payload, latest_wins=True)
+        self.stats.counts["estimates"] += len(estimates)
+        for est, payload in zip(estimates, payloads):
+            self._record(est, payload)
+
+    def _record(self, est: RobotEstimate, payload: bytes) -> None:
+        """Log a published estimate (at most log_estimates_hz per robot) and pass it to rerun."""
         now = time.monotonic()
         if self.wal is not None and now - self._logged_at.get(est.robot, -1e9) >= 1.0 / self.options.log_estimates_hz:
             self._logged_at[est.robot] = now
-            self.wal.write_estimate(est)
+            self.wal.write_estimate(est, payload=payload)
         if self._rerun is not None:
             self._rerun.log_estimate(est)
-        self.stats.counts["estimates"] += 1
 
-    def _put(self, key: str, payload: str, *, latest_wins: bool = False) -> None:
+    def _put(self, key: str, payload: str | bytes, *, latest_wins: bool = False) -> None:
         """Publish on `key`. `latest_wins` (estimates): congestion control DROP, so a slow subscriber
         never stalls the server (the next estimate supersedes a dropped one); otherwise BLOCK."""
         pub = self._pubs.get(key)
