@@ -16,7 +16,8 @@ import numpy as np
 
 from fleetloc.factors.errors import ValidationError
 
-ROBOT_ID_RE = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
+#: `\Z`, not `$`: Python's `$` also matches before a trailing newline ("r1\n" would pass)
+ROBOT_ID_RE = re.compile(r"^[A-Za-z0-9_-]{1,64}\Z")
 
 Vec2 = tuple[float, float]
 Vec3 = tuple[float, float, float]
@@ -27,10 +28,20 @@ Mat3 = tuple[Vec3, Vec3, Vec3]
 MAX_STAMP_NS = 2**63 - 1
 
 
+#: ids already found valid (a fleet has a few: the check becomes a set lookup); bounded
+_VALID_IDS: set[str] = set()
+_VALID_IDS_MAX = 4096
+
+
 def check_id(field: str, value: object) -> None:
     """A robot or landmark id: 1-64 characters of [A-Za-z0-9_-]."""
+    if value.__class__ is str and value in _VALID_IDS:
+        return
     if not isinstance(value, str) or not ROBOT_ID_RE.match(value):
         raise ValidationError(field, value, "must match ^[A-Za-z0-9_-]{1,64}$")
+    if len(_VALID_IDS) >= _VALID_IDS_MAX:
+        _VALID_IDS.clear()
+    _VALID_IDS.add(value)
 
 
 def check_int(field: str, value: object, minimum: int = 0) -> None:
@@ -53,6 +64,11 @@ def check_finite(field: str, value: object, positive: bool = False) -> None:
 def check_vector(field: str, value: object, n: int) -> None:
     if not isinstance(value, tuple) or len(value) != n:
         raise ValidationError(field, value, f"must be a tuple of {n} numbers")
+    for v in value:  # the common case (finite floats) without building a field name per element
+        if v.__class__ is not float or not math.isfinite(v):
+            break
+    else:
+        return
     for i, v in enumerate(value):
         check_finite(f"{field}[{i}]", v)
 

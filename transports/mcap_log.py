@@ -61,7 +61,7 @@ MIB = 1024 * 1024
 #: Bytes an MCAP Message record adds to its data: opcode (1) + record length (8) + channel_id (2) +
 #: sequence (4) + log_time (8) + publish_time (8) (MCAP specification, "Message" record).
 MESSAGE_RECORD_OVERHEAD = 31
-PREFIX_RE = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
+PREFIX_RE = re.compile(r"^[A-Za-z0-9_.-]{1,64}\Z")  # \Z: `$` would let a trailing newline through
 
 
 def _number_array(n: int, nullable: bool = False) -> dict:

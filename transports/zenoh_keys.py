@@ -30,7 +30,7 @@ class FleetKeys:
 
     def __post_init__(self) -> None:
         if not ROBOT_ID_RE.match(self.fleet):
-            raise ValueError(f"fleet id {self.fleet!r} must match {ROBOT_ID_RE.pattern}")
+            raise ValueError(f"fleet id {self.fleet!r} must be 1-64 characters of [A-Za-z0-9_-]")
 
     @property
     def prefix(self) -> str:

@@ -201,3 +201,14 @@ def test_odometry_fraction_and_composition_match_gtsam():
     # covariance transport agrees with GTSAM's adjoint
     adj = gtsam.Pose2(*half).inverse().AdjointMap()
     assert np.allclose(cov, adj @ s @ adj.T + s, atol=1e-12)
+
+
+def test_an_id_with_a_trailing_newline_is_refused():
+    """Python's `$` matches before a final newline: the id check must not let "r1\\n" through."""
+    from fleetloc.factors.base import check_id
+    from fleetloc.factors.errors import ValidationError
+
+    check_id("robot", "r1")
+    for bad in ("r1\n", "\nr1", "r 1", "", "x" * 65):
+        with pytest.raises(ValidationError):
+            check_id("robot", bad)
