@@ -178,8 +178,11 @@ class FusionCore:
         return len(self._heap)
 
     def estimate(self, robot: str, *, with_cov: bool = True, with_frame: bool = False,
-                 stale: bool = False) -> RobotEstimate | None:
-        """The robot's newest pose (at the end of its odometry) as a RobotEstimate message."""
+                 stale: bool = False, frame_of: RobotEstimate | None = None) -> RobotEstimate | None:
+        """The robot's newest pose (at the end of its odometry) as a RobotEstimate message.
+
+        with_frame: compute ref_T_odom and its covariance now; else `frame_of`'s are carried over
+        (a live server refreshes the frame less often than the pose), or none."""
         track = None if self.graph is None else self.graph.tracks.get(robot)
         if track is None or not track.node_keys:
             return None
@@ -192,6 +195,8 @@ class FusionCore:
             got = self.graph.ref_T_odom(robot)
             if got is not None:
                 frame, frame_cov = got
+        elif not with_frame and frame_of is not None:
+            frame, frame_cov = frame_of.ref_T_odom_xyt, frame_of.ref_T_odom_cov_3x3
         return RobotEstimate.build(robot, est.stamp_ns, est.xyt, est.cov, frame, frame_cov, est.linked, stale,
                                    self.n_obs[robot])
 

@@ -87,7 +87,8 @@ class Estimator(Protocol):
 
 
 def _mat3(m) -> tuple[tuple[float, float, float], ...] | None:
-    return None if m is None else tuple(tuple(float(v) for v in row) for row in np.asarray(m, float).reshape(3, 3))
+    """A 3x3 matrix as a tuple of row tuples of Python floats (tolist: a third of a per-item loop)."""
+    return None if m is None else tuple(map(tuple, np.asarray(m, float).reshape(3, 3).tolist()))
 
 
 @dataclass(frozen=True)

@@ -330,13 +330,9 @@ class FleetServer:
         """The robot's estimate now; ref_T_odom recomputed at most every frame_every_s [s] of `now`
         (monotonic clock), else the one of `old` kept."""
         frame_due = refresh_frame or now - self._frame_at.get(robot, -1e9) >= self.options.frame_every_s
-        est = self.core.estimate(robot, with_frame=frame_due, stale=robot in self.stale)
-        if est is None:
-            return None
-        if frame_due:
+        est = self.core.estimate(robot, with_frame=frame_due, stale=robot in self.stale, frame_of=old)
+        if est is not None and frame_due:
             self._frame_at[robot] = now
-        elif old is not None:  # keep the last computed frame
-            est = dataclasses.replace(est, ref_T_odom_xyt=old.ref_T_odom_xyt, ref_T_odom_cov_3x3=old.ref_T_odom_cov_3x3)
         return est
 
     def _emit(self, est: RobotEstimate) -> None:
