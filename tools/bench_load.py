@@ -17,7 +17,9 @@ One run, all on 127.0.0.1:
      1.13x the CPU during the load than replayed alone afterwards (300 s run, machine otherwise
      idle), 1.65x with other work running. overhead_vs_inprocess_replay keeps the earlier ratio:
      the server's own log replayed after the load, alone.
-Resident memory of the server is sampled every second (start = after the first 10 s of load).
+Resident memory of the server is sampled every second (start = after the first 10 s of load; end =
+after the publishers have exited and the last estimates arrived; rss_load_end_mb = the last sample
+while they ran; rss_peak_mb the largest).
 """
 
 from __future__ import annotations
@@ -231,6 +233,7 @@ def run(args: argparse.Namespace) -> int:
                 break
             time.sleep(0.2)
         cpu1, threads1 = _cpu_s(server.pid), _cpu_by_thread(server.pid)
+        rss_load_end = rss[-1][1] if rss else float("nan")  # the last sample while the publishers ran
         rss.append(((time.time_ns() - t0) * 1e-9, _rss_mb(server.pid)))
     finally:
         sub.undeclare()
@@ -254,6 +257,7 @@ def run(args: argparse.Namespace) -> int:
               "p99_ms": float(np.percentile(lat, 99)) if len(lat) else None,
               "throughput_obs_s": sent / wall_s,
               "rss_start_mb": warm[0] if warm else None, "rss_end_mb": rss[-1][1],
+              "rss_load_end_mb": rss_load_end, "rss_peak_mb": max(m for _, m in rss),
               "overhead_vs_inprocess": (cpu1 - cpu0) / side["cpu_s"] if side["cpu_s"] > 0 else None,
               "overhead_vs_inprocess_replay": (cpu1 - cpu0) / inproc_s if inproc_s > 0 else None,
               "server_cpu_s": cpu1 - cpu0, "inprocess_cpu_s": side["cpu_s"], "inprocess_replay_cpu_s": inproc_s,

@@ -19,6 +19,7 @@ def test_bench_load_writes_the_documented_keys_and_loses_nothing(tmp_path):
     assert res["sent"] > 0 and res["received"] == res["sent"] and res["lost"] == 0
     assert 0 < res["p50_ms"] <= res["p99_ms"] < 5000
     assert res["overhead_vs_inprocess"] > 0 and res["rss_end_mb"] > 0
+    assert 0 < res["rss_start_mb"] <= res["rss_peak_mb"] and res["rss_load_end_mb"] <= res["rss_peak_mb"]
     # the side-by-side baseline took the same observations and stepped like the server
     assert res["inprocess_accepted"] == res["sent"] and res["inprocess_steps"] > 0
 
