@@ -11,7 +11,7 @@ longer than `gap_still_ns` and `gap_cov_rate` is set: the robot may have moved w
 covariance grows as gap_cov_rate * duration (additive over a split gap, like every other piece).
 
 The covariance of the composition T_0n = T_1 ... T_n follows the recursion of
-factors.odometry.compose, evaluated in plain floats (`chain`; the per-piece numpy 3x3 products
+factors.odometry.compose, evaluated in plain floats (`chain_state`; the per-piece numpy 3x3 products
 dominated replay time).
 """
 
@@ -187,23 +187,13 @@ def _psd_array(psd) -> np.ndarray:
 
 
 def chain_pose(pieces: list[tuple[float, tuple[float, float, float], np.ndarray]]) -> Xyt:
-    """The pose part of chain() alone (the same arithmetic)."""
+    """The pose part of chain_state() alone (the same arithmetic)."""
     x = y = th = 0.0
     for dt, r, _ in pieces:
         px, py, pth = exp_xyt((r[0] * dt, r[1] * dt, r[2] * dt))
         c, s_ = math.cos(th), math.sin(th)
         x, y, th = x + c * px - s_ * py, y + s_ * px + c * py, th + pth
     return x, y, th
-
-
-def chain(pieces: list[tuple[float, tuple[float, float, float], np.ndarray]]) -> tuple[Xyt, np.ndarray]:
-    """Compose constant-twist pieces (seconds, rate, cov rate): pose and covariance.
-
-    The recursion S <- Ad(T_k^-1) S Ad(T_k^-1)^T + S_k (factors.odometry.compose) on the six distinct
-    entries of the symmetric S, in plain floats: for the few pieces a node-to-node integration has,
-    this is several times cheaper than numpy's per-call overhead.
-    """
-    return _result(chain_state(pieces))
 
 
 State = tuple[float, float, float, float, float, float, float, float, float]  # x, y, th, S's a b d e f g
@@ -218,7 +208,12 @@ def _result(state: State | None) -> tuple[Xyt, np.ndarray]:
 
 def chain_state(pieces: list[tuple[float, tuple[float, float, float], np.ndarray]],
                 state: State | None = None) -> State:
-    """chain() as a flat state, continued from `state` (the identity with zero covariance if None)."""
+    """Compose constant-twist pieces (seconds, rate, cov rate) onto `state` (x, y, theta and the six
+    distinct entries of the symmetric covariance; None: the identity with zero covariance).
+
+    The recursion S <- Ad(T_k^-1) S Ad(T_k^-1)^T + S_k (factors.odometry.compose), in plain floats:
+    for the few pieces a node-to-node integration has, several times cheaper than numpy's per-call
+    overhead."""
     x, y, th, a, b, d, e, f, g = state if state is not None else (0.0,) * 9  # S = [[a, b, d], [b, e, f], [d, f, g]]
     for dt, r, cr in pieces:
         px, py, pth = exp_xyt((r[0] * dt, r[1] * dt, r[2] * dt))
