@@ -71,7 +71,7 @@ class GraphConfig:
     #: innovation gate (estimator.gate) as a chi-square probability, the EKF baseline's
     #: (DEFAULT_GATE_CHI2); None adds every measurement and leaves outliers to the robust kernel.
     #: Measured on MRCLAM DS6 (fleetloc report mrclam; with robust_verified="none" and
-    #: gate_verified_spread=50 below): landmarks mode 0.99x / 1.00x the EKF's ATE / pairwise, +5.6%
+    #: gate_verified_spread=50 below): landmarks mode 0.99x / 1.00x the EKF's ATE / pairwise, +4.7%
     #: with 10% misassociations (Cauchy(1.5) without the gate: 1.07x / 1.05x, +1.5%); relative mode
     #: 1.13x / 1.06x (1.12x / 1.06x without), -2.8% with outliers (+10.1% without): the gate is wide
     #: there (the poses are uncertain), so the kernel does most of the work
@@ -163,8 +163,12 @@ class SharedGraph(FixedLagMixin):
         self._robust = {"huber": est.Huber, "cauchy": est.Cauchy, "tukey": est.Tukey, "geman_mcclure": est.GemanMcClure,
                         "dcs": est.DCS}
         self._gate = Gate(cfg.gate_chi2) if cfg.gate_chi2 is not None else None
+        for name in (cfg.robust, cfg.robust_verified):  # a typo must fail here, not at the first measurement
+            if name is not None and name != "none" and name not in self._robust:
+                raise ValueError(f"unknown robust kernel {name!r} (known: none, {', '.join(self._robust)})")
         self._verified = (None if cfg.robust_verified is None
                           else _Weighted(self, cfg.robust_verified, cfg.robust_verified_k))
+        self._plain = _Weighted(self, "none", copies=False)  # the gate's Gaussian, copy-free factors
         self._gated_in_a_row: Counter = Counter()  # observer -> consecutive gated measurements
         self._next_node: Counter = Counter()
         self._next_keyframe: dict[str, int] = {}
@@ -375,10 +379,8 @@ class SharedGraph(FixedLagMixin):
 
     def kernel(self, noise: gtsam.noiseModel.Base, name: str, k: float) -> gtsam.noiseModel.Base:
         """`noise` wrapped in the robust kernel `name` with threshold k (whitened units); "none": as is."""
-        kernel = self._robust.get(name)
+        kernel = self._robust.get(name)  # names checked in __init__: None here is "none"
         if kernel is None:
-            if name != "none":
-                raise ValueError(f"unknown robust kernel {name!r} (known: none, {', '.join(self._robust)})")
             return noise
         return gtsam.noiseModel.Robust.Create(kernel.Create(k), noise)
 
@@ -596,7 +598,7 @@ class SharedGraph(FixedLagMixin):
     def _gate_test(self, obs: Observation) -> GateTest | None:
         """The chi-square innovation test (estimator.gate) of a measurement between linked robots;
         None when a pose's covariance is not known yet (not in iSAM2): it cannot be tested."""
-        plain = kinds.to_factors(obs, _Weighted(self, "none", copies=False))
+        plain = kinds.to_factors(obs, self._plain)
         variables: dict[int, Variable] = {}
         for f in plain:
             for key in f.keys():

@@ -194,3 +194,10 @@ def test_surveyed_landmarks_get_leaf_copies_with_the_same_estimate():
     alive = [k for k in in_smoother.keys() if bounded.keys.is_landmark_copy(k)]
     assert 0 < len(alive) < copied.stats["landmark_copies"] / 3
     assert sum(bounded.keys.is_landmark_copy(k) for k in bounded.initial.keys()) == len(alive)
+
+
+def test_an_unknown_robust_kernel_is_refused_at_construction():
+    with pytest.raises(ValueError, match="unknown robust kernel 'cauhcy'"):
+        SharedGraph(GraphConfig(robust="cauhcy"))
+    with pytest.raises(ValueError, match="unknown robust kernel"):
+        SharedGraph(GraphConfig(robust_verified="gauss"))
