@@ -3,16 +3,26 @@
 Odometry arrives as intervals [start_ns, end_ns] with a tangent increment xi and covariance S
 (factors.odometry.Odometry.increment), kept as rates xi/dt and S/dt. `integrate(t0, t1)` composes
 the exact pieces of every interval overlapping [t0, t1] (a piece of duration d is (d xi/dt, d S/dt):
-constant twist, white noise), so a node can sit at any exact stamp. Integrations from the same
-start resume where the previous one left off (the same arithmetic, remembered per start). A gap between intervals (counted
+constant twist, white noise), so a node can sit at any exact stamp. A gap between intervals (counted
 in `gaps`) counts as standing still with the covariance rate of the interval after it, unless it is
 longer than `gap_still_ns` and `gap_cov_rate` is set: the robot may have moved while it was silent
 (a dropped link, a restarted process), so the gap is unknown motion, a zero-mean random walk whose
 covariance grows as gap_cov_rate * duration (additive over a split gap, like every other piece).
 
-The covariance of the composition T_0n = T_1 ... T_n follows the recursion of
-factors.odometry.compose, evaluated in plain floats (`chain_state`; the per-piece numpy 3x3 products
-dominated replay time).
+Composition of pieces T_0n = T_1 ... T_n propagates S <- Ad(T_k^-1) S Ad(T_k^-1)^T + S_k
+(factors.odometry.compose), whose closed form is
+
+    S_0n = Ad(P_n^-1) [ sum_k Ad(P_k) S_k Ad(P_k)^T ] Ad(P_n^-1)^T,   P_k = T_1 ... T_k,
+
+and for pieces measured in any fixed frame G (P_k = G_0^-1 G_k) the G_0 cancels: the sum is a
+difference of prefix sums W(b) - W(a) of Ad(G_k) S_k Ad(G_k)^T over the track. So the track keeps, at
+every interval boundary, the dead-reckoned pose G in its own frame (origin at its first interval) and
+W; an integration is O(log n) (two bisections, two partial pieces) instead of one step per interval.
+Prefixes are computed lazily, once per interval, and dropped from an interval inserted out of order
+onward, so in-order and out-of-order arrival give bit-identical results. W grows with the track's
+length (positions enter Ad squared); in bounded mode the prefixes are re-based on the first kept
+interval once most of them have been forgotten, so the cancellation in W(b) - W(a) stays small.
+Covariances are kept as the six distinct entries (a, b, d, e, f, g) of [[a, b, d], [b, e, f], [d, f, g]].
 """
 
 from __future__ import annotations
@@ -23,13 +33,14 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from fleetloc.factors.odometry import Odometry, exp_xyt
+from fleetloc.factors.odometry import Odometry
 
 Xyt = tuple[float, float, float]
+Sym3 = tuple[float, float, float, float, float, float]  # a, b, d, e, f, g of a symmetric 3x3
+#: pose (x, y, theta) and W (Sym3) at a point of the track
+State = tuple[float, float, float, float, float, float, float, float, float]
 IDENTITY: Xyt = (0.0, 0.0, 0.0)
-#: integrations from this many distinct start stamps are remembered (Track.integrate): the gate reads
-#: from the last node in iSAM2, new nodes from the newest node, estimates from the latest node
-_MEMO_SLOTS = 4
+_ORIGIN: State = (0.0,) * 9
 
 
 @dataclass
@@ -37,21 +48,29 @@ class Track:
     robot: str
     starts: list[int] = field(default_factory=list)
     ends: list[int] = field(default_factory=list)
-    rates: list[tuple[float, float, float]] = field(default_factory=list)  # xi / duration [unit / s]
-    cov_rates: list[np.ndarray] = field(default_factory=list)  # S / duration [unit^2 / s]
+    rates: list[Xyt] = field(default_factory=list)  # xi / duration [m/s, m/s, rad/s]
+    cov_rates: list[Sym3] = field(default_factory=list)  # S / duration [m^2/s, rad^2/s]
     node_stamps: list[int] = field(default_factory=list)
     node_keys: list[int] = field(default_factory=list)
     gaps: int = 0
     overlaps: int = 0
     #: a gap longer than this [ns] is unknown motion with covariance rate gap_cov_rate [m^2/s, rad^2/s]
-    #: (None: every gap is standing still)
+    #: (a 3x3 matrix or Sym3; None: every gap is standing still)
     gap_still_ns: int = 0
-    gap_cov_rate: np.ndarray | None = None
+    gap_cov_rate: Sym3 | np.ndarray | None = None
     #: bounded mode: the stamp of the oldest node kept once older ones were forgotten (None: none were)
     pruned_until_ns: int | None = None
-    #: t0 -> (t, chain state at t) of the last integrations with covariance from t0 (see integrate);
-    #: dropped when odometry before t arrives or is forgotten
-    _memo: dict[int, tuple] = field(default_factory=dict, repr=False, compare=False)
+    #: the covariance rate of the forgotten gap before the first interval kept (None: none forgotten)
+    _lead_gap_rate: Sym3 | None = field(default=None, repr=False, compare=False)
+    #: prefix states at the start (after the gap before it) and end of intervals 0 .. len-1
+    _ps: list[State] = field(default_factory=list, repr=False, compare=False)
+    _pe: list[State] = field(default_factory=list, repr=False, compare=False)
+    _forgotten: int = field(default=0, repr=False, compare=False)  # intervals dropped since the origin
+
+    def __post_init__(self) -> None:
+        if self.gap_cov_rate is not None:
+            self.gap_cov_rate = sym3(self.gap_cov_rate)
+        self.cov_rates = [sym3(c) for c in self.cov_rates]
 
     # -- odometry -------------------------------------------------------------------------------
     @property
@@ -71,15 +90,14 @@ class Track:
             return False
         if i > 0 and self.ends[i - 1] < odo.start_ns:
             self.gaps += 1
-        if self._memo:
-            for t0 in [t0 for t0, (t, _) in self._memo.items() if odo.start_ns < t]:
-                del self._memo[t0]
         if odo.twist is not None:  # the common case, without numpy: the rates are the twist and PSD
-            rate, cov_rate = odo.twist, _psd_array(odo.twist_psd_3x3)
+            rate, cov_rate = odo.twist, _psd_sym3(odo.twist_psd_3x3)
         else:
             xi, cov = odo.increment()
             dt = odo.duration_s
-            rate, cov_rate = (xi[0] / dt, xi[1] / dt, xi[2] / dt), cov / dt
+            rate, cov_rate = (xi[0] / dt, xi[1] / dt, xi[2] / dt), sym3(cov / dt)
+        if i < len(self._pe):
+            del self._ps[i:], self._pe[i:]
         self.starts.insert(i, odo.start_ns)
         self.ends.insert(i, odo.stamp_ns)
         self.rates.insert(i, rate)
@@ -88,49 +106,77 @@ class Track:
 
     def integrate(self, t0: int, t1: int, with_cov: bool = True) -> tuple[Xyt, np.ndarray | None]:
         """Relative pose T_{t0}^{-1} T_{t1} from odometry and its tangent covariance (t0 <= t1;
-        None unless `with_cov`: the pose alone is about half the work).
+        None unless `with_cov`).
 
-        Beyond the last interval the last twist is held (extrapolation, for online queries).
+        Before the first interval the robot stands still; beyond the last one the last twist is
+        held (extrapolation, for online queries).
         """
         if t1 <= t0 or not self.starts:
             return IDENTITY, np.zeros((3, 3)) if with_cov else None
-        pieces: list[tuple[float, tuple[float, float, float], np.ndarray]] = []  # (seconds, rate, cov rate)
-        t, state = t0, None
-        memo = self._memo.get(t0) if with_cov else None
-        if memo is not None and memo[0] <= t1:
-            t, state = memo  # resume at the last boundary the previous integration from t0 passed
-        i = bisect.bisect_right(self.ends, t)
-        n = len(self.starts)
-        last_start = t
-        while t < t1:
-            last_start = t
-            if i >= n:  # extrapolate with the last twist
-                pieces.append(((t1 - t) * 1e-9, self.rates[-1], self.cov_rates[-1]))
-                break
-            s, e = self.starts[i], self.ends[i]
-            if t < s:  # gap: standing still, or unknown motion if it is long
-                stop = min(s, t1)
-                pieces.append(((stop - t) * 1e-9, IDENTITY, self._gap_cov_rate(i)))
-            else:
-                stop = min(e, t1)
-                pieces.append(((stop - t) * 1e-9, self.rates[i], self.cov_rates[i]))
-                i += 1
-            t = stop
+        starts, ends, n = self.starts, self.ends, len(self.starts)
+        i = bisect.bisect_right(ends, t0)  # t0 lies in [start, end) of: interval i or the gap before it
+        j = bisect.bisect_left(ends, t1)  # t1 lies in (start, end] of: interval j or the gap before it
+        if i == n:  # both beyond the last interval: one extrapolated piece
+            return _piece(self.rates[-1], self.cov_rates[-1], (t1 - t0) * 1e-9, with_cov)
+        in_gap0, in_gap1 = t0 < starts[i], j == n or t1 <= starts[j]
+        if i == j and in_gap0 == in_gap1:  # one piece of one interval or one gap
+            rate = IDENTITY if in_gap0 else self.rates[i]
+            cr = self._gap_cov_rate(i) if in_gap0 else self.cov_rates[i]
+            return _piece(rate, cr, (t1 - t0) * 1e-9, with_cov)
+        self._extend(min(j, n - 1))
+        # the t0 side: G0 = G(t0); Wa = W at the segment's end less the part of its piece before t0
+        if in_gap0:
+            end = self._ps[i]
+            g0, cr, left = end, self._gap_cov_rate(i), starts[i] - t0
+        else:
+            s = self._ps[i]
+            end = self._pe[i]
+            g0 = s if t0 == starts[i] else _advance_pose(s, self.rates[i], (t0 - starts[i]) * 1e-9)
+            cr, left = self.cov_rates[i], ends[i] - t0
+        # the t1 side: the segment's start state and the piece from there to t1
+        if j == n:
+            s1, rate1, cr1, d1 = self._pe[-1], self.rates[-1], self.cov_rates[-1], t1 - ends[-1]
+        elif in_gap1:
+            s1, rate1, cr1, d1 = self._pe[j - 1], IDENTITY, self._gap_cov_rate(j), t1 - ends[j - 1]
+        else:
+            s1, rate1, cr1, d1 = self._ps[j], self.rates[j], self.cov_rates[j], t1 - starts[j]
+        g1 = _advance_pose(s1, rate1, d1 * 1e-9)
+        pose = _between(g0, g1)
         if not with_cov:
-            return chain_pose(pieces), None
-        if not pieces:  # resumed exactly at t1
-            return _result(state)
-        # remember the state at the start of the last piece: a later integration from t0 to a t1
-        # beyond it repeats the same pieces up to there, so resuming gives the same arithmetic
-        boundary = chain_state(pieces[:-1], state)
-        if t0 not in self._memo and len(self._memo) >= _MEMO_SLOTS:
-            del self._memo[next(iter(self._memo))]  # the oldest start
-        self._memo[t0] = (last_start, boundary)
-        return _result(chain_state(pieces[-1:], boundary))
+            return pose, None
+        if not in_gap0 and t0 == starts[i]:
+            wa = s[3:]
+        else:
+            wa = _sub(end[3:], _congruence(math.cos(end[2]), math.sin(end[2]), end[0], end[1], _scale(cr, left * 1e-9)))
+        w = _sub(s1[3:], wa)
+        c, sn = math.cos(g1[2]), math.sin(g1[2])
+        tx, ty = -(c * g1[0] + sn * g1[1]), -(-sn * g1[0] + c * g1[1])  # Ad(G1^-1) = Ad(R^T, -R^T t)
+        a, b, d, e, f, g = _congruence(c, -sn, tx, ty, w)
+        q = _scale(cr1, d1 * 1e-9)
+        a, b, d, e, f, g = a + q[0], b + q[1], d + q[2], e + q[3], f + q[4], g + q[5]
+        return pose, np.array([[a, b, d], [b, e, f], [d, f, g]])
 
-    def _gap_cov_rate(self, i: int) -> np.ndarray:
+    def _extend(self, k: int) -> None:
+        """Compute the prefix states of intervals up to k (those before are kept)."""
+        ps, pe = self._ps, self._pe
+        for i in range(len(pe), k + 1):
+            if i == 0:
+                s = _ORIGIN
+            else:
+                s = prev = pe[i - 1]
+                gap = self.starts[i] - self.ends[i - 1]
+                if gap:  # no motion: the gap's noise sits at the pose where it began
+                    s = _add_noise(prev, prev, _scale(self._gap_cov_rate(i), gap * 1e-9))
+            dt = (self.ends[i] - self.starts[i]) * 1e-9
+            end = _advance_pose(s, self.rates[i], dt)
+            ps.append(s)
+            pe.append(_add_noise(end, s, _scale(self.cov_rates[i], dt)))
+
+    def _gap_cov_rate(self, i: int) -> Sym3:
         """Covariance rate of the gap before interval i (see the module docstring)."""
-        if self.gap_cov_rate is not None and i > 0 and self.starts[i] - self.ends[i - 1] > self.gap_still_ns:
+        if i == 0:
+            return self._lead_gap_rate if self._lead_gap_rate is not None else self.cov_rates[0]
+        if self.gap_cov_rate is not None and self.starts[i] - self.ends[i - 1] > self.gap_still_ns:
             return self.gap_cov_rate
         return self.cov_rates[i]
 
@@ -158,12 +204,18 @@ class Track:
         if m <= 0:
             return
         del self.node_stamps[:m], self.node_keys[:m]
-        self._memo.clear()
         t = self.node_stamps[0]
         self.pruned_until_ns = t
         j = min(bisect.bisect_right(self.ends, t), len(self.ends) - 1)  # keep the latest interval
         if j > 0:
+            self._lead_gap_rate = self._gap_cov_rate(j) if self.starts[j] > self.ends[j - 1] else None
             del self.starts[:j], self.ends[:j], self.rates[:j], self.cov_rates[:j]
+            del self._ps[:j], self._pe[:j]
+            self._forgotten += j
+            if self._forgotten > len(self.starts):  # re-base: the origin moves to the first interval kept
+                self._ps.clear()
+                self._pe.clear()
+                self._forgotten = 0
 
     def latest_node_before(self, t_ns: int) -> int | None:
         """Index of the last node at or before t_ns."""
@@ -171,66 +223,76 @@ class Track:
         return i if i >= 0 else None
 
 
-_PSD_CACHE: dict[int, tuple[object, np.ndarray]] = {}
+def sym3(m) -> Sym3:
+    """The six distinct entries (a, b, d, e, f, g) of a symmetric 3x3 (matrix, nested sequence or Sym3)."""
+    if len(m) == 6:
+        return tuple(float(v) for v in m)
+    return (float(m[0][0]), float(m[0][1]), float(m[0][2]), float(m[1][1]), float(m[1][2]), float(m[2][2]))
 
 
-def _psd_array(psd) -> np.ndarray:
-    """The PSD tuple as an array, shared between the many intervals that carry the same tuple object."""
+_PSD_CACHE: dict[int, tuple[object, Sym3]] = {}
+
+
+def _psd_sym3(psd) -> Sym3:
+    """sym3 of the PSD tuple, shared between the many intervals that carry the same tuple object."""
     hit = _PSD_CACHE.get(id(psd))
     if hit is not None and hit[0] is psd:
         return hit[1]
-    arr = np.asarray(psd, dtype=float)
+    out = sym3(psd)
     if len(_PSD_CACHE) > 1024:
         _PSD_CACHE.clear()
-    _PSD_CACHE[id(psd)] = (psd, arr)
-    return arr
+    _PSD_CACHE[id(psd)] = (psd, out)
+    return out
 
 
-def chain_pose(pieces: list[tuple[float, tuple[float, float, float], np.ndarray]]) -> Xyt:
-    """The pose part of chain_state() alone (the same arithmetic)."""
-    x = y = th = 0.0
-    for dt, r, _ in pieces:
-        px, py, pth = exp_xyt((r[0] * dt, r[1] * dt, r[2] * dt))
-        c, s_ = math.cos(th), math.sin(th)
-        x, y, th = x + c * px - s_ * py, y + s_ * px + c * py, th + pth
-    return x, y, th
+def _scale(m: Sym3, k: float) -> Sym3:
+    return m[0] * k, m[1] * k, m[2] * k, m[3] * k, m[4] * k, m[5] * k
 
 
-State = tuple[float, float, float, float, float, float, float, float, float]  # x, y, th, S's a b d e f g
+def _sub(m: Sym3, n: Sym3) -> Sym3:
+    return m[0] - n[0], m[1] - n[1], m[2] - n[2], m[3] - n[3], m[4] - n[4], m[5] - n[5]
 
 
-def _result(state: State | None) -> tuple[Xyt, np.ndarray]:
-    if state is None:
-        return IDENTITY, np.zeros((3, 3))
-    x, y, th, a, b, d, e, f, g = state
-    return (x, y, th), np.array([[a, b, d], [b, e, f], [d, f, g]])
+def _congruence(c: float, s: float, x: float, y: float, q: Sym3) -> Sym3:
+    """A Q A^T for A = Ad(R, t) = [[c, -s, y], [s, c, -x], [0, 0, 1]] (GTSAM Pose2 coordinates)."""
+    qa, qb, qd, qe, qf, qg = q
+    u0, u1, u2 = c * qa - s * qb + y * qd, c * qb - s * qe + y * qf, c * qd - s * qf + y * qg
+    v0, v1, v2 = s * qa + c * qb - x * qd, s * qb + c * qe - x * qf, s * qd + c * qf - x * qg
+    return (c * u0 - s * u1 + y * u2, s * u0 + c * u1 - x * u2, u2,
+            s * v0 + c * v1 - x * v2, v2, qg)
 
 
-def chain_state(pieces: list[tuple[float, tuple[float, float, float], np.ndarray]],
-                state: State | None = None) -> State:
-    """Compose constant-twist pieces (seconds, rate, cov rate) onto `state` (x, y, theta and the six
-    distinct entries of the symmetric covariance; None: the identity with zero covariance).
+def _add_noise(at: State, w: State, q: Sym3) -> State:
+    """(pose of `at`, W of `w` + Ad(G) Q Ad(G)^T with G the pose of `at`)."""
+    x, y, th = at[0], at[1], at[2]
+    m = _congruence(math.cos(th), math.sin(th), x, y, q)
+    return (x, y, th, w[3] + m[0], w[4] + m[1], w[5] + m[2], w[6] + m[3], w[7] + m[4], w[8] + m[5])
 
-    The recursion S <- Ad(T_k^-1) S Ad(T_k^-1)^T + S_k (factors.odometry.compose), in plain floats:
-    for the few pieces a node-to-node integration has, several times cheaper than numpy's per-call
-    overhead."""
-    x, y, th, a, b, d, e, f, g = state if state is not None else (0.0,) * 9  # S = [[a, b, d], [b, e, f], [d, f, g]]
-    for dt, r, cr in pieces:
-        px, py, pth = exp_xyt((r[0] * dt, r[1] * dt, r[2] * dt))
-        c, s_ = math.cos(th), math.sin(th)
-        x, y, th = x + c * px - s_ * py, y + s_ * px + c * py, th + pth
-        # A = Ad(T_k^-1) = [[p, q, u], [-q, p, v], [0, 0, 1]] (factors.odometry.adjoint_inverse)
-        p, q = math.cos(pth), math.sin(pth)
-        u = -(-q * px + p * py)
-        v = p * px + q * py
-        r00, r01, r02 = p * a + q * b + u * d, p * b + q * e + u * f, p * d + q * f + u * g
-        r10, r11, r12 = -q * a + p * b + v * d, -q * b + p * e + v * f, -q * d + p * f + v * g
-        a, b, d = r00 * p + r01 * q + r02 * u, -r00 * q + r01 * p + r02 * v, r02
-        e, f = -r10 * q + r11 * p + r12 * v, r12
-        a += cr[0, 0] * dt
-        b += cr[0, 1] * dt
-        d += cr[0, 2] * dt
-        e += cr[1, 1] * dt
-        f += cr[1, 2] * dt
-        g += cr[2, 2] * dt
-    return x, y, th, a, b, d, e, f, g
+
+def _advance_pose(s: State | Xyt, rate: Xyt, dt: float) -> Xyt:
+    """G Exp(rate * dt) (constant twist for dt seconds from pose G)."""
+    vx, vy, w = rate[0] * dt, rate[1] * dt, rate[2] * dt
+    if abs(w) < 1e-9:
+        px, py = vx, vy
+    else:
+        sw, cw = math.sin(w), math.cos(w)
+        a, b = sw / w, (1.0 - cw) / w
+        px, py = a * vx - b * vy, b * vx + a * vy
+    c, sn = math.cos(s[2]), math.sin(s[2])
+    return s[0] + c * px - sn * py, s[1] + sn * px + c * py, s[2] + w
+
+
+def _between(a: Xyt, b: Xyt) -> Xyt:
+    """T_a^-1 T_b (theta left unwrapped)."""
+    c, s = math.cos(a[2]), math.sin(a[2])
+    dx, dy = b[0] - a[0], b[1] - a[1]
+    return c * dx + s * dy, -s * dx + c * dy, b[2] - a[2]
+
+
+def _piece(rate: Xyt, cr: Sym3, dt: float, with_cov: bool) -> tuple[Xyt, np.ndarray | None]:
+    """One constant-twist piece: Exp(rate * dt) with covariance cr * dt."""
+    pose = _advance_pose(IDENTITY, rate, dt)
+    if not with_cov:
+        return pose, None
+    a, b, d, e, f, g = _scale(cr, dt)
+    return pose, np.array([[a, b, d], [b, e, f], [d, f, g]])

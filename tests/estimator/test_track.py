@@ -11,11 +11,41 @@ from fleetloc.factors.base import diag
 from fleetloc.factors.odometry import compose, exp_xyt
 
 
+def _mat(c):
+    """A Track covariance rate (Sym3) as a 3x3 matrix."""
+    a, b, d, e, f, g = c
+    return np.array([[a, b, d], [b, e, f], [d, f, g]])
+
+
 def _sequential(pieces):
     pose, cov = IDENTITY, np.zeros((3, 3))
     for dt, rate, cov_rate in pieces:
-        pose, cov = compose(pose, cov, exp_xyt(np.asarray(rate) * dt), np.asarray(cov_rate) * dt)
+        pose, cov = compose(pose, cov, exp_xyt(np.asarray(rate) * dt), _mat(cov_rate) * dt)
     return pose, cov
+
+
+def _pieces(track, t0, t1):
+    """The pieces of [t0, t1] one by one: the partial or whole intervals, the gaps (standing still at
+    the next interval's rate, or unknown motion at track.gap_cov_rate when longer than
+    track.gap_still_ns), the extrapolation with the last twist."""
+    pieces, t, prev_end = [], t0, None
+    for s, e, rate, cr in zip(track.starts, track.ends, track.rates, track.cov_rates):
+        long_gap = prev_end is not None and s - prev_end > track.gap_still_ns and track.gap_cov_rate is not None
+        prev_end = e
+        if e <= t0 or t >= t1:
+            continue
+        if t < s:
+            stop = min(s, t1)
+            pieces.append(((stop - t) * 1e-9, (0.0, 0.0, 0.0), track.gap_cov_rate if long_gap else cr))
+            t = stop
+            if t >= t1:
+                break
+        stop = min(e, t1)
+        pieces.append(((stop - t) * 1e-9, rate, cr))
+        t = stop
+    if t < t1:
+        pieces.append(((t1 - t) * 1e-9, track.rates[-1], track.cov_rates[-1]))
+    return pieces
 
 
 @pytest.fixture
@@ -39,23 +69,7 @@ def test_integrate_equals_sequential_composition(track):
     for _ in range(50):
         t0, t1 = sorted(int(x) for x in rng.integers(0, track.ends[-1] + 500_000_000, 2))
         pose, cov = track.integrate(t0, t1)
-        # the same pieces, composed one by one
-        pieces, t = [], t0
-        for s, e, rate, cr in zip(track.starts, track.ends, track.rates, track.cov_rates):
-            if e <= t0 or t >= t1:
-                continue
-            if t < s:
-                stop = min(s, t1)
-                pieces.append(((stop - t) * 1e-9, (0.0, 0.0, 0.0), cr))
-                t = stop
-                if t >= t1:
-                    break
-            stop = min(e, t1)
-            pieces.append(((stop - t) * 1e-9, rate, cr))
-            t = stop
-        if t < t1:
-            pieces.append(((t1 - t) * 1e-9, track.rates[-1], track.cov_rates[-1]))
-        want_pose, want_cov = _sequential(pieces)
+        want_pose, want_cov = _sequential(_pieces(track, t0, t1))
         assert np.allclose(pose, want_pose, atol=1e-12)
         assert np.allclose(cov, want_cov, atol=1e-14)
 
@@ -133,29 +147,60 @@ def test_a_long_gap_is_unknown_motion_a_short_one_standing_still():
     assert np.allclose(pose, (1.0, 0.0, 0.0))  # the gap adds no motion, only uncertainty
 
 
-def test_resumed_integrations_equal_fresh_ones_exactly(track):
-    """Track.integrate resumes from the last integration with the same start: the result must be
-    bit for bit a fresh integration's, also after odometry arrives before the resumed part."""
+def test_results_do_not_depend_on_history_or_arrival_order(track):
+    """Track.integrate reads prefix sums computed once per interval: whatever was integrated before,
+    and in whatever order the intervals arrived, the result is bit for bit a fresh in-order track's."""
     rng = np.random.default_rng(5)
-    starts = [int(x) for x in rng.integers(0, track.ends[-1], 3)]
+    fresh = lambda tr: Track("r", starts=list(tr.starts), ends=list(tr.ends), rates=list(tr.rates),  # noqa: E731
+                             cov_rates=list(tr.cov_rates))
     for _ in range(200):
-        t0 = starts[int(rng.integers(0, 3))]
+        t0 = int(rng.integers(0, track.ends[-1]))
         t1 = t0 + int(rng.integers(0, 3_000_000_000))
         pose, cov = track.integrate(t0, t1)
-        fresh = Track("r", starts=list(track.starts), ends=list(track.ends), rates=list(track.rates),
-                      cov_rates=list(track.cov_rates))
-        pose_f, cov_f = fresh.integrate(t0, t1)
+        pose_f, cov_f = fresh(track).integrate(t0, t1)
         assert pose == pose_f and np.array_equal(cov, cov_f)
-    assert track._memo
-    # odometry filling a gap before a remembered boundary drops it: the next result is fresh again
+    # odometry filling a gap before what was already integrated: the same as the in-order track
     psd = diag(0.01, 0.01, 0.01)
-    gappy = Track("r")
-    for a, b in ((0, 1), (3, 4)):
-        gappy.add(Odometry(robot="r", stamp_ns=b * 10**9, start_ns=a * 10**9, twist=(0.2, 0.0, 0.1), twist_psd_3x3=psd))
-    before = gappy.integrate(0, 3_500_000_000)
-    gappy.add(Odometry(robot="r", stamp_ns=2 * 10**9, start_ns=10**9, twist=(0.5, 0.0, 0.0), twist_psd_3x3=psd))
-    fresh = Track("r", starts=list(gappy.starts), ends=list(gappy.ends), rates=list(gappy.rates),
-                  cov_rates=list(gappy.cov_rates))
-    pose, cov = gappy.integrate(0, 3_600_000_000)
-    pose_f, cov_f = fresh.integrate(0, 3_600_000_000)
-    assert pose == pose_f and np.array_equal(cov, cov_f) and pose[0] > before[0][0] + 0.4
+    odo = [Odometry(robot="r", stamp_ns=b * 10**9, start_ns=a * 10**9, twist=(0.2 * b, 0.0, 0.1), twist_psd_3x3=psd)
+           for a, b in ((0, 1), (1, 2), (3, 4))]
+    late, in_order = Track("r"), Track("r")
+    for o in (odo[0], odo[2]):
+        late.add(o)
+    before = late.integrate(0, 3_500_000_000)
+    late.add(odo[1])
+    for o in odo:
+        in_order.add(o)
+    pose, cov = late.integrate(0, 3_600_000_000)
+    pose_o, cov_o = in_order.integrate(0, 3_600_000_000)
+    assert pose == pose_o and np.array_equal(cov, cov_o) and pose[0] > before[0][0] + 0.3
+
+
+def test_long_tracks_keep_their_precision():
+    """Prefix sums over 20,000 intervals (over an hour at 5 Hz, ending 6 km from the origin): a short integration
+    late in the track still equals the sequential composition to 1e-9 of its largest entry; after forgetting
+    most of the track (re-based prefixes) too, and the forgotten gap keeps its unknown-motion model."""
+    rng = np.random.default_rng(3)
+    tr = Track("r", gap_still_ns=1_000_000_000, gap_cov_rate=np.diag([0.09, 0.09, 0.04]))
+    t, psd = 0, diag(0.02, 0.01, 0.003)
+    for k in range(20_000):
+        if k == 19_990:
+            t += 3_000_000_000  # a long gap near the end
+        tr.add(Odometry(robot="r", stamp_ns=t + 200_000_000, start_ns=t, twist=(1.5, 0.0, float(rng.uniform(-0.02, 0.02))),
+                        twist_psd_3x3=psd))
+        t += 200_000_000
+    t0, t1 = tr.ends[19_980] + 50_000_000, tr.ends[-1] - 30_000_000
+    pose, cov = tr.integrate(t0, t1)
+    want_pose, want_cov = _sequential(_pieces(tr, t0, t1))
+    assert np.linalg.norm(tr.integrate(0, tr.ends[-1])[0][:2]) > 300.0
+    assert np.allclose(pose, want_pose, atol=1e-9)
+    assert np.abs(cov - want_cov).max() <= 1e-9 * np.abs(want_cov).max()
+    # forget all but the last nodes: the gap before the first interval kept stays unknown motion
+    tr.insert_node(0, 0)
+    tr.insert_node(tr.ends[19_989] + 1_000_000_000, 1)  # inside the gap
+    tr.forget_nodes(1)
+    assert len(tr.starts) == 10
+    p2, c2 = tr.integrate(tr.node_stamps[0], t1)
+    gap_s = (tr.starts[0] - tr.node_stamps[0]) * 1e-9
+    rest = _sequential(_pieces(tr, tr.starts[0], t1))
+    assert np.allclose(p2, rest[0], atol=1e-9)
+    assert np.allclose(c2, compose(IDENTITY, np.diag([0.09, 0.09, 0.04]) * gap_s, rest[0], rest[1])[1], rtol=1e-9)
