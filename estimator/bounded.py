@@ -277,8 +277,8 @@ class FixedLagMixin:
             self._drop_nodes(robot, track, last + 1)
         for k in gone:
             self._landmarks_in.discard(k)
-            if self.keys.is_landmark_copy(k) and self.initial.exists(k):
-                self.initial.erase(k)
+            if self.keys.is_landmark_copy(k):
+                self._initial.pop(k, None)
 
     def _drop_nodes(self, robot: str, track, m: int) -> None:
         """Forget the m oldest nodes of a track (never its newest): guesses, segments, initial values."""
@@ -290,8 +290,7 @@ class FixedLagMixin:
         for j in range(m):
             k = keys[j]
             self._guess.pop(k, None)
-            if self.initial.exists(k):
-                self.initial.erase(k)
+            self._initial.pop(k, None)
             seg = self._segments.pop((k, keys[j + 1]), None)
             if island is not None:
                 island.values.pop(k, None)

@@ -174,7 +174,8 @@ class SharedGraph(FixedLagMixin):
         self._next_keyframe: dict[str, int] = {}
         self._seen = Dedup()
         self._newest_ns = 0
-        self._waiting: list[Observation] = []  # measurements waiting for odometry coverage
+        #: measurements waiting for odometry coverage, with the robots whose odometry they need
+        self._waiting: list[tuple[Observation, list[str]]] = []
         self._islands: dict[str, Island] = {}  # unlinked robot -> its island (estimator.islands)
         # held measurements already turned into factors -> their stamp
         self._replayed: dict[tuple[str, str, int], int] = {}
@@ -203,8 +204,8 @@ class SharedGraph(FixedLagMixin):
         # node marginal covariances read since the last update (unchanged until the next one): a
         # marginal costs ~0.1 ms, more than the rest of an estimate, and estimates outpace updates
         self._cov_cache: dict[int, np.ndarray] = {}
-        #: the initial guess of every variable as it entered iSAM2 (the batch solve starts here)
-        self.initial = gtsam.Values()
+        # the initial guess of every variable as it entered iSAM2 (see `initial`)
+        self._initial: dict[int, object] = {}
         self._n_variables = 0
         #: when a list, every iSAM2 call is appended to it (for the raw-gtsam benchmark):
         #: ("update", graph, values, removed), ("read", key), ("cov", key)
@@ -235,8 +236,9 @@ class SharedGraph(FixedLagMixin):
         elif isinstance(obs, LandmarkPosition):
             self._add_landmark(obs)
         else:
-            self._waiting.append(obs)
-        self._release_waiting()
+            self._waiting.append((obs, self._robots_of(obs)))
+        if self._waiting:
+            self._release_waiting()
 
     def flush(self, marginalize: bool = True) -> None:
         """One isam.update with every factor and value added since the last flush.
@@ -254,7 +256,7 @@ class SharedGraph(FixedLagMixin):
         self._n_variables += len(self._fresh)
         for key, v in self._fresh.items():
             _insert(values, key, v)
-            _insert(self.initial, key, v)
+            self._initial[key] = v
             if isinstance(v, gtsam.Pose2):
                 self._guess[key] = v
             elif not self.keys.is_landmark_copy(key):
@@ -286,6 +288,14 @@ class SharedGraph(FixedLagMixin):
                 self._guess[key] = pose
         if self._lag is not None:
             self._forget_window(gone)
+
+    @property
+    def initial(self) -> gtsam.Values:
+        """The initial guess of every variable as it entered iSAM2 (the batch solve starts here)."""
+        values = gtsam.Values()
+        for key, v in self._initial.items():
+            _insert(values, key, v)
+        return values
 
     def estimate(self, robot: str, stamp_ns: int, with_cov: bool = False) -> PoseEstimate | None:
         """`robot`'s pose at stamp_ns: latest node at or before it, composed with odometry after it.
@@ -521,15 +531,20 @@ class SharedGraph(FixedLagMixin):
         """
         if not self._waiting:
             return
-        still = []
-        for obs in self._waiting:
-            robots = self._robots_of(obs)
-            if all(r in self.tracks and self.tracks[r].covered_until_ns >= obs.stamp_ns for r in robots):
+        still, tracks = [], self.tracks
+        for entry in self._waiting:
+            obs, robots = entry
+            for r in robots:
+                track = tracks.get(r)
+                if track is None or track.ends[-1] < obs.stamp_ns:
+                    break
+            else:
                 self._measurement(obs, robots)
-            elif drop_older_than is not None and obs.stamp_ns < drop_older_than:
+                continue
+            if drop_older_than is not None and obs.stamp_ns < drop_older_than:
                 self.stats["odometry_timeout"] += 1
             else:
-                still.append(obs)
+                still.append(entry)
         self._waiting = still
 
     def _measurement(self, obs: Observation, robots: list[str], replayed: bool = False) -> None:
