@@ -28,6 +28,7 @@ What it does with each observation:
 
 from __future__ import annotations
 
+from bisect import bisect_left, bisect_right
 from collections import Counter
 from dataclasses import dataclass
 
@@ -402,12 +403,18 @@ class SharedGraph(FixedLagMixin):
         if track.pruned_until_ns is not None and odo.start_ns < track.pruned_until_ns:
             self.stats["too_late"] += 1
             return
+        if track.node_keys and odo.stamp_ns <= track.node_stamps[0]:
+            # before the robot's first node (its start or island origin): nothing in the graph reads it
+            self.stats["odometry_before_first_node"] += 1
+            return
         if not track.add(odo):
             self.stats["odometry_overlap"] += 1
             return
         if not track.node_keys:
             self._first_node(track, odo.start_ns)
             self._next_keyframe[odo.robot] = odo.start_ns
+        elif odo.start_ns < track.node_stamps[-1]:
+            self._reintegrate(track, odo.start_ns, odo.stamp_ns)
         # keyframes on a fixed grid from the first odometry stamp: the node set does not depend on the
         # order measurements arrive in, so late data gives exactly the in-order graph
         step = int(self.config.keyframe_s * 1e9)
@@ -467,11 +474,25 @@ class SharedGraph(FixedLagMixin):
         if after is not None:
             kb, tb = track.node_keys[after], track.node_stamps[after]
             self._drop_segment(robot, ka, kb)
+            self.stats["segment_split"] += 1
             d2, c2 = track.integrate(stamp_ns, tb)
             self._add_segment(robot, key, kb, d2, c2)
         self._add_segment(robot, ka, key, delta, cov)
         track.insert_node(stamp_ns, key)
         return key
+
+    def _reintegrate(self, track: Track, start_ns: int, end_ns: int) -> None:
+        """Late odometry filled [start_ns, end_ns] after nodes were placed around it: re-integrate
+        every segment between consecutive nodes that overlaps it (they had taken it as a gap)."""
+        stamps, keys = track.node_stamps, track.node_keys
+        first = max(bisect_right(stamps, start_ns) - 1, 0)
+        last = min(bisect_left(stamps, end_ns), len(stamps) - 1)
+        for a in range(first, last):
+            ka, kb = keys[a], keys[a + 1]
+            self._drop_segment(track.robot, ka, kb)
+            delta, cov = track.integrate(stamps[a], stamps[a + 1])
+            self._add_segment(track.robot, ka, kb, delta, cov)
+            self.stats["segment_reintegrated"] += 1
 
     def _add_segment(self, robot: str, ka: int, kb: int, delta: Xyt, cov: np.ndarray) -> None:
         factor = between_factor(ka, kb, delta, cov)
@@ -489,7 +510,6 @@ class SharedGraph(FixedLagMixin):
             self._remove.append(i)
         else:
             self._islands[robot].factors[i] = None
-        self.stats["segment_split"] += 1
 
     def _value(self, key: int) -> gtsam.Pose2:
         """Current pose of a node: new (not yet in iSAM2), island, or iSAM2's estimate."""
@@ -558,7 +578,7 @@ class SharedGraph(FixedLagMixin):
             if track is not None and track.pruned_until_ns is not None and obs.stamp_ns < track.pruned_until_ns:
                 self.stats["too_late"] += 1
                 return
-            if track is None or track.first_ns > obs.stamp_ns:
+            if track is None or track.node_stamps[0] > obs.stamp_ns:
                 self.stats["no_odometry_at_stamp"] += 1
                 return
         if isinstance(obs, TargetedObservation) and obs.target_kind == "landmark" and obs.target not in self._landmarks:

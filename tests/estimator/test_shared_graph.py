@@ -106,6 +106,51 @@ def test_out_of_order_insertion_equals_in_order(scene):
         assert np.allclose(ta[r].xyt, tb[r].xyt, atol=1e-6)
 
 
+def test_late_odometry_is_integrated_into_the_segments_it_fills(scene):
+    """r0's odometry over [10 s, 12 s) arrives 3 s late, after keyframes and measurement nodes were
+    placed over the gap: the segments across it are re-integrated, so the graph ends with the same
+    factors and the same optimum as in order (before the fix, r0 ended 0.5 m off)."""
+    t10, t12 = scene.start_ns + 10_000_000_000, scene.start_ns + 12_000_000_000
+    delayed = [o for o in scene.observations if o.KIND == "odometry" and o.robot == "r0" and t10 <= o.start_ns < t12]
+    ids = {id(o) for o in delayed}
+    stream = [(o.stamp_ns, o) for o in scene.observations if id(o) not in ids]
+    stream += [(o.stamp_ns + 3_000_000_000, o) for o in delayed]
+    stream.sort(key=lambda p: p[0])
+    in_order = _run(scene.observations, _cfg(scene, tight=True))
+    late = _run([o for _, o in stream], _cfg(scene, tight=True))
+    assert late.stats["segment_reintegrated"] >= 2 and late.tracks["r0"].gaps == 1
+    stamps = np.array([scene.end_ns])
+    robots = ["r0", "r1", "r2"]
+    ta, ia = solve_batch_trajectories(in_order, stamps, robots, start=in_order.isam.calculateEstimate())
+    tb, ib = solve_batch_trajectories(late, stamps, robots, start=late.isam.calculateEstimate())
+    assert ib["factors"] == ia["factors"]
+    assert ib["final_error"] == pytest.approx(ia["final_error"], rel=1e-6)
+    for r in robots:
+        assert np.allclose(ta[r].xyt, tb[r].xyt, atol=1e-6)
+        assert _sigmas_apart(in_order.estimate(r, scene.end_ns, with_cov=True), late.estimate(r, scene.end_ns).xyt) < 0.5
+
+
+def test_odometry_before_the_first_node_is_counted_not_a_crash():
+    """Odometry that arrives after a later interval already started the robot's track ends before its
+    first node: it is counted and dropped, and a measurement stamped there is counted as having no
+    odometry (it used to raise out of process())."""
+    from fleetloc.factors import Odometry, RangeBearing
+
+    s, psd = 1_000_000_000, ((1e-4, 0.0, 0.0), (0.0, 1e-4, 0.0), (0.0, 0.0, 1e-4))
+    odo = lambda robot, seq, t0: Odometry(robot=robot, seq=seq, start_ns=t0, stamp_ns=t0 + s, twist=(0.5, 0.0, 0.0),  # noqa: E731
+                                          twist_psd_3x3=psd)
+    g = SharedGraph(GraphConfig(reference_robot="a"))
+    for k in range(10):
+        g.process(odo("a", k, 10 * s + k * s))
+    g.process(odo("b", 1, 11 * s))
+    g.process(odo("b", 0, 10 * s))
+    g.process(RangeBearing(robot="a", seq=100, stamp_ns=int(10.5 * s), target="b", range_m=1.0, bearing_rad=0.1,
+                           sigma_range_m=0.05, sigma_bearing_rad=0.01))
+    g.flush()
+    assert g.stats["odometry_before_first_node"] == 1 and g.stats["no_odometry_at_stamp"] == 1
+    assert g.tracks["b"].first_ns == 11 * s and g.estimate("b", int(10.5 * s)) is None
+
+
 def test_duplicates_are_ignored(scene):
     doubled = []
     for o in scene.observations:
