@@ -16,12 +16,14 @@ Composition of pieces T_0n = T_1 ... T_n propagates S <- Ad(T_k^-1) S Ad(T_k^-1)
 
 and for pieces measured in any fixed frame G (P_k = G_0^-1 G_k) the G_0 cancels: the sum is a
 difference of prefix sums W(b) - W(a) of Ad(G_k) S_k Ad(G_k)^T over the track. So the track keeps, at
-every interval boundary, the dead-reckoned pose G in its own frame (origin at its first interval) and
-W; an integration is O(log n) (two bisections, two partial pieces) instead of one step per interval.
+every interval boundary, the dead-reckoned pose G in a fixed frame (its block's, see below) and W;
+an integration is O(log n) (two bisections, two partial pieces) instead of one step per interval.
 Prefixes are computed lazily, once per interval, and dropped from an interval inserted out of order
-onward, so in-order and out-of-order arrival give bit-identical results. W grows with the track's
-length (positions enter Ad squared); in bounded mode the prefixes are re-based on the first kept
-interval once most of them have been forgotten, so the cancellation in W(b) - W(a) stays small.
+onward, so in-order and out-of-order arrival give bit-identical results. Positions enter Ad, so W
+would grow with the square of the distance driven and W(b) - W(a) would lose digits on a long
+track: the prefixes restart from the identity every BLOCK intervals (a block's frame is the end of
+the block before it), and an integration across blocks composes its per-block parts
+(factors.odometry.compose) -- rare, as node-to-node integrations are short.
 Covariances are kept as the six distinct entries (a, b, d, e, f, g) of [[a, b, d], [b, e, f], [d, f, g]].
 """
 
@@ -33,7 +35,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from fleetloc.factors.odometry import Odometry
+from fleetloc.factors.odometry import Odometry, compose, compose_xyt
 
 Xyt = tuple[float, float, float]
 Sym3 = tuple[float, float, float, float, float, float]  # a, b, d, e, f, g of a symmetric 3x3
@@ -41,6 +43,8 @@ Sym3 = tuple[float, float, float, float, float, float]  # a, b, d, e, f, g of a 
 State = tuple[float, float, float, float, float, float, float, float, float]
 IDENTITY: Xyt = (0.0, 0.0, 0.0)
 _ORIGIN: State = (0.0,) * 9
+#: intervals per prefix block (~50 s at 20 Hz: within a block the positions stay small)
+BLOCK = 1024
 
 
 @dataclass
@@ -65,7 +69,7 @@ class Track:
     #: prefix states at the start (after the gap before it) and end of intervals 0 .. len-1
     _ps: list[State] = field(default_factory=list, repr=False, compare=False)
     _pe: list[State] = field(default_factory=list, repr=False, compare=False)
-    _forgotten: int = field(default=0, repr=False, compare=False)  # intervals dropped since the origin
+    _base: int = field(default=0, repr=False, compare=False)  # intervals forgotten: index i is block (i + _base) // BLOCK
 
     def __post_init__(self) -> None:
         if self.gap_cov_rate is not None:
@@ -123,6 +127,15 @@ class Track:
             rate = IDENTITY if in_gap0 else self.rates[i]
             cr = self._gap_cov_rate(i) if in_gap0 else self.cov_rates[i]
             return _piece(rate, cr, (t1 - t0) * 1e-9, with_cov)
+        base = self._base
+        first_b, last_b = (i + base) // BLOCK, (min(j, n - 1) + base) // BLOCK
+        if first_b != last_b:  # compose the parts in each block
+            cuts = [ends[(b + 1) * BLOCK - base - 1] for b in range(first_b, last_b)]
+            parts = [self.integrate(a, b, with_cov) for a, b in zip([t0, *cuts], [*cuts, t1])]
+            pose, cov = parts[0]
+            for p, c in parts[1:]:
+                pose, cov = compose(pose, cov, p, c) if with_cov else (compose_xyt(pose, p), None)
+            return pose, cov
         self._extend(min(j, n - 1))
         # the t0 side: G0 = G(t0); Wa = W at the segment's end less the part of its piece before t0
         if in_gap0:
@@ -137,7 +150,7 @@ class Track:
         if j == n:
             s1, rate1, cr1, d1 = self._pe[-1], self.rates[-1], self.cov_rates[-1], t1 - ends[-1]
         elif in_gap1:
-            s1, rate1, cr1, d1 = self._pe[j - 1], IDENTITY, self._gap_cov_rate(j), t1 - ends[j - 1]
+            s1, rate1, cr1, d1 = self._block_state_before(j), IDENTITY, self._gap_cov_rate(j), t1 - ends[j - 1]
         else:
             s1, rate1, cr1, d1 = self._ps[j], self.rates[j], self.cov_rates[j], t1 - starts[j]
         g1 = _advance_pose(s1, rate1, d1 * 1e-9)
@@ -156,6 +169,10 @@ class Track:
         a, b, d, e, f, g = a + q[0], b + q[1], d + q[2], e + q[3], f + q[4], g + q[5]
         return pose, np.array([[a, b, d], [b, e, f], [d, f, g]])
 
+    def _block_state_before(self, i: int) -> State:
+        """The state at the end of interval i - 1 in the frame of interval i's block."""
+        return _ORIGIN if (i + self._base) % BLOCK == 0 else self._pe[i - 1]
+
     def _extend(self, k: int) -> None:
         """Compute the prefix states of intervals up to k (those before are kept)."""
         ps, pe = self._ps, self._pe
@@ -163,7 +180,7 @@ class Track:
             if i == 0:
                 s = _ORIGIN
             else:
-                s = prev = pe[i - 1]
+                s = prev = self._block_state_before(i)
                 gap = self.starts[i] - self.ends[i - 1]
                 if gap:  # no motion: the gap's noise sits at the pose where it began
                     s = _add_noise(prev, prev, _scale(self._gap_cov_rate(i), gap * 1e-9))
@@ -211,11 +228,7 @@ class Track:
             self._lead_gap_rate = self._gap_cov_rate(j) if self.starts[j] > self.ends[j - 1] else None
             del self.starts[:j], self.ends[:j], self.rates[:j], self.cov_rates[:j]
             del self._ps[:j], self._pe[:j]
-            self._forgotten += j
-            if self._forgotten > len(self.starts):  # re-base: the origin moves to the first interval kept
-                self._ps.clear()
-                self._pe.clear()
-                self._forgotten = 0
+            self._base += j
 
     def latest_node_before(self, t_ns: int) -> int | None:
         """Index of the last node at or before t_ns."""

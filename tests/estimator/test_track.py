@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from fleetloc.estimator.track import IDENTITY, Track
+from fleetloc.estimator.track import BLOCK, IDENTITY, Track
 from fleetloc.factors import Odometry
 from fleetloc.factors.base import diag
 from fleetloc.factors.odometry import compose, exp_xyt
@@ -176,24 +176,30 @@ def test_results_do_not_depend_on_history_or_arrival_order(track):
 
 
 def test_long_tracks_keep_their_precision():
-    """Prefix sums over 20,000 intervals (over an hour at 5 Hz, ending 6 km from the origin): a short integration
-    late in the track still equals the sequential composition to 1e-9 of its largest entry; after forgetting
-    most of the track (re-based prefixes) too, and the forgotten gap keeps its unknown-motion model."""
+    """Prefix sums over 20,000 intervals (over an hour at 5 Hz, ending 6 km from the origin): an integration
+    late in the track, or across prefix blocks, equals the sequential composition to 1e-9 of its largest
+    entry; after forgetting most of the track too, and the forgotten gap keeps its unknown-motion model."""
     rng = np.random.default_rng(3)
     tr = Track("r", gap_still_ns=1_000_000_000, gap_cov_rate=np.diag([0.09, 0.09, 0.04]))
     t, psd = 0, diag(0.02, 0.01, 0.003)
     for k in range(20_000):
-        if k == 19_990:
-            t += 3_000_000_000  # a long gap near the end
+        if k in (2 * BLOCK, 19_990):
+            t += 3_000_000_000  # a long gap at a block's start, and one near the end
         tr.add(Odometry(robot="r", stamp_ns=t + 200_000_000, start_ns=t, twist=(1.5, 0.0, float(rng.uniform(-0.02, 0.02))),
                         twist_psd_3x3=psd))
         t += 200_000_000
-    t0, t1 = tr.ends[19_980] + 50_000_000, tr.ends[-1] - 30_000_000
-    pose, cov = tr.integrate(t0, t1)
-    want_pose, want_cov = _sequential(_pieces(tr, t0, t1))
-    assert np.linalg.norm(tr.integrate(0, tr.ends[-1])[0][:2]) > 300.0
-    assert np.allclose(pose, want_pose, atol=1e-9)
-    assert np.abs(cov - want_cov).max() <= 1e-9 * np.abs(want_cov).max()
+    assert np.linalg.norm(tr.integrate(0, tr.ends[-1])[0][:2]) > 5000.0
+    # late in the track; and across prefix blocks (BLOCK intervals each), from inside one to inside another
+    for t0, t1 in ((tr.ends[BLOCK - 3] + 70_000_000, tr.ends[3 * BLOCK + 5] - 20_000_000),
+                   (tr.ends[BLOCK - 1], tr.ends[2 * BLOCK - 1]),
+                   (tr.ends[2 * BLOCK - 5], tr.ends[2 * BLOCK - 1] + 1_500_000_000),  # into that gap
+                   (tr.ends[2 * BLOCK - 1] + 500_000_000, tr.ends[2 * BLOCK + 3]),
+                   (tr.ends[19_950] - 30_000_000, tr.ends[19_950] + 30_000_000),  # 60 ms, 6 km out
+                   (tr.ends[19_980] + 50_000_000, tr.ends[-1] - 30_000_000)):
+        pose, cov = tr.integrate(t0, t1)
+        want_pose, want_cov = _sequential(_pieces(tr, t0, t1))
+        assert np.allclose(pose, want_pose, atol=1e-9)
+        assert np.abs(cov - want_cov).max() <= 1e-9 * np.abs(want_cov).max()
     # forget all but the last nodes: the gap before the first interval kept stays unknown motion
     tr.insert_node(0, 0)
     tr.insert_node(tr.ends[19_989] + 1_000_000_000, 1)  # inside the gap
