@@ -92,10 +92,12 @@ class GraphConfig:
     robust_verified: str | None = "none"
     robust_verified_k: float = 1.5
     gate_verified_spread: float = 50.0
-    #: an odometry gap longer than gap_still_s is unknown motion: the robot may have driven on while
-    #: silent, by gap_sigma_xy [m/sqrt(s)] and gap_sigma_theta [rad/sqrt(s)] (a 16 s gap: 4x them);
-    #: shorter gaps count as standing still (estimator.track). gap_still_s=None: every gap stands still
-    gap_still_s: float | None = 1.0
+    #: an odometry gap longer than gap_still_s [s] is unknown motion: the robot may have stopped or
+    #: driven on while silent, a random walk of gap_sigma_xy [m/sqrt(s)] and gap_sigma_theta
+    #: [rad/sqrt(s)] (a 16 s gap: 4x them). A shorter gap (a dropped message or two) continues the
+    #: interval before it (estimator.track): at 0.2 s the error of holding the twist through an
+    #: acceleration of 1 m/s^2 is ~2 odometry sigmas. gap_still_s=None: every gap continues.
+    gap_still_s: float | None = 0.2
     gap_sigma_xy: float = 0.3
     gap_sigma_theta: float = 0.3
     #: a landmark whose prior's largest sigma is at most this [m] is surveyed: each measurement of it

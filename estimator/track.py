@@ -3,11 +3,14 @@
 Odometry arrives as intervals [start_ns, end_ns] with a tangent increment xi and covariance S
 (factors.odometry.Odometry.increment), kept as rates xi/dt and S/dt. `integrate(t0, t1)` composes
 the exact pieces of every interval overlapping [t0, t1] (a piece of duration d is (d xi/dt, d S/dt):
-constant twist, white noise), so a node can sit at any exact stamp. A gap between intervals (counted
-in `gaps`) counts as standing still with the covariance rate of the interval after it, unless it is
-longer than `gap_still_ns` and `gap_cov_rate` is set: the robot may have moved while it was silent
-(a dropped link, a restarted process), so the gap is unknown motion, a zero-mean random walk whose
-covariance grows as gap_cov_rate * duration (additive over a split gap, like every other piece).
+constant twist, white noise), so a node can sit at any exact stamp. A short gap between intervals
+(counted in `gaps`: a dropped message, clock jitter) continues the interval before it, its twist and
+covariance rate held, as beyond the last interval. A gap longer than `gap_still_ns`, when
+`gap_cov_rate` is set, is unknown motion: the robot may have stopped or driven on while it was
+silent (a dropped link, a restarted process), a zero-mean random walk whose covariance grows as
+gap_cov_rate * duration (additive over a split gap, like every other piece). Standing still with
+the odometry's own noise instead would be a confident wrong factor: a robot driving through a
+0.95 s dropout put the whole fleet 2 m off.
 
 Composition of pieces T_0n = T_1 ... T_n propagates S <- Ad(T_k^-1) S Ad(T_k^-1)^T + S_k
 (factors.odometry.compose), whose closed form is
@@ -59,13 +62,13 @@ class Track:
     gaps: int = 0
     overlaps: int = 0
     #: a gap longer than this [ns] is unknown motion with covariance rate gap_cov_rate [m^2/s, rad^2/s]
-    #: (a 3x3 matrix or Sym3; None: every gap is standing still)
+    #: (a 3x3 matrix or Sym3; None: every gap continues the interval before it)
     gap_still_ns: int = 0
     gap_cov_rate: Sym3 | np.ndarray | None = None
     #: bounded mode: the stamp of the oldest node kept once older ones were forgotten (None: none were)
     pruned_until_ns: int | None = None
-    #: the covariance rate of the forgotten gap before the first interval kept (None: none forgotten)
-    _lead_gap_rate: Sym3 | None = field(default=None, repr=False, compare=False)
+    #: (twist, covariance rate) of the forgotten gap before the first interval kept (None: none forgotten)
+    _lead_gap: tuple[Xyt, Sym3] | None = field(default=None, repr=False, compare=False)
     #: prefix states at the start (after the gap before it) and end of intervals 0 .. len-1
     _ps: list[State] = field(default_factory=list, repr=False, compare=False)
     _pe: list[State] = field(default_factory=list, repr=False, compare=False)
@@ -115,7 +118,9 @@ class Track:
         Before the first interval the robot stands still; beyond the last one the last twist is
         held (extrapolation, for online queries).
         """
-        if t1 <= t0 or not self.starts:
+        if t1 < t0:
+            raise ValueError(f"{self.robot}: integrate({t0}, {t1}) runs backwards")
+        if t1 == t0 or not self.starts:
             return IDENTITY, np.zeros((3, 3)) if with_cov else None
         starts, ends, n = self.starts, self.ends, len(self.starts)
         i = bisect.bisect_right(ends, t0)  # t0 lies in [start, end) of: interval i or the gap before it
@@ -124,8 +129,7 @@ class Track:
             return _piece(self.rates[-1], self.cov_rates[-1], (t1 - t0) * 1e-9, with_cov)
         in_gap0, in_gap1 = t0 < starts[i], j == n or t1 <= starts[j]
         if i == j and in_gap0 == in_gap1:  # one piece of one interval or one gap
-            rate = IDENTITY if in_gap0 else self.rates[i]
-            cr = self._gap_cov_rate(i) if in_gap0 else self.cov_rates[i]
+            rate, cr = self._gap_model(i) if in_gap0 else (self.rates[i], self.cov_rates[i])
             return _piece(rate, cr, (t1 - t0) * 1e-9, with_cov)
         base = self._base
         first_b, last_b = (i + base) // BLOCK, (min(j, n - 1) + base) // BLOCK
@@ -140,7 +144,9 @@ class Track:
         # the t0 side: G0 = G(t0); Wa = W at the segment's end less the part of its piece before t0
         if in_gap0:
             end = self._ps[i]
-            g0, cr, left = end, self._gap_cov_rate(i), starts[i] - t0
+            rate, cr = self._gap_model(i)
+            g0 = _advance_pose(end, rate, (t0 - starts[i]) * 1e-9)  # back from the gap's end
+            left = starts[i] - t0
         else:
             s = self._ps[i]
             end = self._pe[i]
@@ -150,7 +156,8 @@ class Track:
         if j == n:
             s1, rate1, cr1, d1 = self._pe[-1], self.rates[-1], self.cov_rates[-1], t1 - ends[-1]
         elif in_gap1:
-            s1, rate1, cr1, d1 = self._block_state_before(j), IDENTITY, self._gap_cov_rate(j), t1 - ends[j - 1]
+            rate1, cr1 = self._gap_model(j)
+            s1, d1 = self._block_state_before(j), t1 - ends[j - 1]
         else:
             s1, rate1, cr1, d1 = self._ps[j], self.rates[j], self.cov_rates[j], t1 - starts[j]
         g1 = _advance_pose(s1, rate1, d1 * 1e-9)
@@ -181,21 +188,23 @@ class Track:
                 s = _ORIGIN
             else:
                 s = prev = self._block_state_before(i)
-                gap = self.starts[i] - self.ends[i - 1]
-                if gap:  # no motion: the gap's noise sits at the pose where it began
-                    s = _add_noise(prev, prev, _scale(self._gap_cov_rate(i), gap * 1e-9))
+                gap = (self.starts[i] - self.ends[i - 1]) * 1e-9
+                if gap:
+                    rate, cr = self._gap_model(i)
+                    s = _add_noise(_advance_pose(prev, rate, gap), prev, _scale(cr, gap))
             dt = (self.ends[i] - self.starts[i]) * 1e-9
             end = _advance_pose(s, self.rates[i], dt)
             ps.append(s)
             pe.append(_add_noise(end, s, _scale(self.cov_rates[i], dt)))
 
-    def _gap_cov_rate(self, i: int) -> Sym3:
-        """Covariance rate of the gap before interval i (see the module docstring)."""
+    def _gap_model(self, i: int) -> tuple[Xyt, Sym3]:
+        """(twist, covariance rate) of the gap before interval i (see the module docstring); before
+        the first interval, unless a forgotten gap is known there, the robot stands still."""
         if i == 0:
-            return self._lead_gap_rate if self._lead_gap_rate is not None else self.cov_rates[0]
+            return self._lead_gap if self._lead_gap is not None else (IDENTITY, self.cov_rates[0])
         if self.gap_cov_rate is not None and self.starts[i] - self.ends[i - 1] > self.gap_still_ns:
-            return self.gap_cov_rate
-        return self.cov_rates[i]
+            return IDENTITY, self.gap_cov_rate
+        return self.rates[i - 1], self.cov_rates[i - 1]
 
     # -- nodes ----------------------------------------------------------------------------------
     def node_at(self, t_ns: int) -> int | None:
@@ -225,7 +234,7 @@ class Track:
         self.pruned_until_ns = t
         j = min(bisect.bisect_right(self.ends, t), len(self.ends) - 1)  # keep the latest interval
         if j > 0:
-            self._lead_gap_rate = self._gap_cov_rate(j) if self.starts[j] > self.ends[j - 1] else None
+            self._lead_gap = self._gap_model(j) if self.starts[j] > self.ends[j - 1] else None
             del self.starts[:j], self.ends[:j], self.rates[:j], self.cov_rates[:j]
             del self._ps[:j], self._pe[:j]
             self._base += j

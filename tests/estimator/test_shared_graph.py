@@ -130,6 +130,21 @@ def test_late_odometry_is_integrated_into_the_segments_it_fills(scene):
         assert _sigmas_apart(in_order.estimate(r, scene.end_ns, with_cov=True), late.estimate(r, scene.end_ns).xyt) < 0.5
 
 
+def test_a_short_odometry_dropout_of_a_driving_robot_costs_nothing(scene):
+    """r1 loses 0.95 s of odometry while driving. A short gap continues the interval before it; it
+    used to stand still with the odometry's own noise, a confident wrong factor: 80 measurements
+    gated and the fleet 2 m off."""
+    t0 = scene.start_ns + 15_000_000_000
+    kept = [o for o in scene.observations
+            if not (o.KIND == "odometry" and o.robot == "r1" and t0 <= o.start_ns < t0 + 950_000_000)]
+    assert len(kept) < len(scene.observations)
+    full, dropped = _run(scene.observations, _cfg(scene)), _run(kept, _cfg(scene))
+    assert dropped.tracks["r1"].gaps == 1 and dropped.stats["gated"] == full.stats["gated"]
+    for r in ("r0", "r1", "r2"):
+        a, b = full.estimate(r, scene.end_ns), dropped.estimate(r, scene.end_ns)
+        assert np.hypot(a.xyt[0] - b.xyt[0], a.xyt[1] - b.xyt[1]) < 0.1, r
+
+
 def test_odometry_before_the_first_node_is_counted_not_a_crash():
     """Odometry that arrives after a later interval already started the robot's track ends before its
     first node: it is counted and dropped, and a measurement stamped there is counted as having no

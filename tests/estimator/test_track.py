@@ -25,18 +25,19 @@ def _sequential(pieces):
 
 
 def _pieces(track, t0, t1):
-    """The pieces of [t0, t1] one by one: the partial or whole intervals, the gaps (standing still at
-    the next interval's rate, or unknown motion at track.gap_cov_rate when longer than
-    track.gap_still_ns), the extrapolation with the last twist."""
-    pieces, t, prev_end = [], t0, None
+    """The pieces of [t0, t1] one by one: the partial or whole intervals, the gaps (the interval before
+    held, or unknown motion at track.gap_cov_rate when longer than track.gap_still_ns), the
+    extrapolation with the last twist."""
+    pieces, t, prev = [], t0, None
     for s, e, rate, cr in zip(track.starts, track.ends, track.rates, track.cov_rates):
-        long_gap = prev_end is not None and s - prev_end > track.gap_still_ns and track.gap_cov_rate is not None
-        prev_end = e
+        long_gap = prev is not None and s - prev[0] > track.gap_still_ns and track.gap_cov_rate is not None
+        gap = ((0.0, 0.0, 0.0), track.gap_cov_rate) if long_gap else (prev[1], prev[2]) if prev else None
+        prev = (e, rate, cr)
         if e <= t0 or t >= t1:
             continue
         if t < s:
             stop = min(s, t1)
-            pieces.append(((stop - t) * 1e-9, (0.0, 0.0, 0.0), track.gap_cov_rate if long_gap else cr))
+            pieces.append(((stop - t) * 1e-9, *gap))
             t = stop
             if t >= t1:
                 break
@@ -129,22 +130,28 @@ def _two_intervals(gap_ns: int, **gap_model) -> Track:
     return tr
 
 
-def test_a_long_gap_is_unknown_motion_a_short_one_standing_still():
+def test_a_long_gap_is_unknown_motion_a_short_one_continues_the_interval_before():
     """Gap model (GraphConfig.gap_still_s): a gap longer than gap_still_ns adds gap_cov_rate * duration
-    (split anywhere, the pieces add up to the same); a shorter one is standing still at the next
-    interval's rate; without a gap_cov_rate every gap stands still."""
+    and no motion (split anywhere, the pieces add up to the same); a shorter one holds the twist and
+    covariance rate of the interval before it; without a gap_cov_rate every gap does."""
     rate = np.diag([0.09, 0.09, 0.04])
     model = dict(gap_still_ns=1_000_000_000, gap_cov_rate=rate)
-    long_gap, still = _two_intervals(4_000_000_000, **model), _two_intervals(4_000_000_000)
+    long_gap, held = _two_intervals(4_000_000_000, **model), _two_intervals(4_000_000_000)
     _, cov_long = long_gap.integrate(1_000_000_000, 5_000_000_000)
-    _, cov_still = still.integrate(1_000_000_000, 5_000_000_000)
-    assert np.allclose(cov_long, rate * 4.0) and np.allclose(cov_still, np.eye(3) * 1e-4 * 4.0)
+    assert np.allclose(cov_long, rate * 4.0)
     (_, c1), (_, c2) = long_gap.integrate(1_000_000_000, 2_500_000_000), long_gap.integrate(2_500_000_000, 5_000_000_000)
     assert np.allclose(c1 + c2, cov_long)  # no motion in the gap: no adjoint rotation between the halves
-    short = _two_intervals(500_000_000, **model)
-    assert np.allclose(short.integrate(1_000_000_000, 1_500_000_000)[1], np.eye(3) * 1e-4 * 0.5)
     pose, _ = long_gap.integrate(0, 6_000_000_000)
     assert np.allclose(pose, (1.0, 0.0, 0.0))  # the gap adds no motion, only uncertainty
+    # held: 0.5 m/s on through the gap, with the odometry's own noise, as one interval would be
+    pose, cov = held.integrate(1_000_000_000, 5_000_000_000)
+    want = _sequential([(4.0, (0.5, 0.0, 0.0), (1e-4, 0.0, 0.0, 1e-4, 0.0, 1e-4))])
+    assert np.allclose(pose, (2.0, 0.0, 0.0)) and np.allclose(cov, want[1], rtol=1e-12, atol=0)
+    assert np.allclose(held.integrate(0, 6_000_000_000)[0], (3.0, 0.0, 0.0))
+    short = _two_intervals(500_000_000, **model)
+    pose, cov = short.integrate(1_200_000_000, 1_500_000_000)
+    assert np.allclose(pose, (0.15, 0.0, 0.0)) and np.allclose(cov, _sequential([(0.3, (0.5, 0.0, 0.0), (1e-4, 0.0, 0.0, 1e-4, 0.0, 1e-4))])[1])
+    assert np.allclose(short.integrate(0, 2_500_000_000)[0], (1.25, 0.0, 0.0))
 
 
 def test_results_do_not_depend_on_history_or_arrival_order(track):
