@@ -171,7 +171,6 @@ class SharedGraph(FixedLagMixin):
                 raise ValueError(f"unknown robust kernel {name!r} (known: none, {', '.join(self._robust)})")
         self._verified = (None if cfg.robust_verified is None
                           else _Weighted(self, cfg.robust_verified, cfg.robust_verified_k))
-        self._plain = _Weighted(self, "none", copies=False)  # the gate's Gaussian, copy-free factors
         self._gated_in_a_row: Counter = Counter()  # observer -> consecutive gated measurements
         self._next_node: Counter = Counter()
         self._next_keyframe: dict[str, int] = {}
@@ -635,21 +634,38 @@ class SharedGraph(FixedLagMixin):
     def _gate_test(self, obs: Observation) -> GateTest | None:
         """The chi-square innovation test (estimator.gate) of a measurement between linked robots;
         None when a pose's covariance is not known yet (not in iSAM2): it cannot be tested."""
-        plain = kinds.to_factors(obs, self._plain)
+        probe = _GateProbe(self)
+        plain = kinds.to_factors(obs, probe)
         variables: dict[int, Variable] = {}
         for f in plain:
             for key in f.keys():
                 if key in variables:
                     continue
-                robot = self.keys.robot_of(key)
-                if robot is None:  # a landmark: its prior is tight, counted as exact
-                    variables[key] = (self._point(key), None)
+                if self.keys.is_landmark(key):  # surveyed: exact; else iSAM2's marginal
+                    if key in self._surveyed:
+                        cov = None
+                    elif key in self._landmarks_in:
+                        cov = self._node_cov(key)
+                    else:
+                        return None
+                    variables[key] = (self._point(key), cov)
                     continue
-                cov = self._pose_cov(robot, obs.stamp_ns)
+                robot, stamp = probe.poses[key]
+                cov = self._pose_cov(robot, stamp)
                 if cov is None:
                     return None
-                variables[key] = (self._value(key), cov)
+                variables[key] = (self._predicted_pose(robot, stamp), cov)
         return self._gate.test(plain, variables)
+
+    def _predicted_pose(self, robot: str, stamp: int) -> gtsam.Pose2:
+        """The value robot's node at `stamp` has, or would get from _ensure_node."""
+        track = self.tracks[robot]
+        key = track.node_at(stamp)
+        if key is not None:
+            return self._value(key)
+        i = track.latest_node_before(stamp)
+        delta, _ = track.integrate(track.node_stamps[i], stamp, with_cov=False)
+        return self._value(track.node_keys[i]).compose(_pose(delta))
 
     def _pose_cov(self, robot: str, stamp: int) -> np.ndarray | None:
         """Marginal covariance of `robot`'s node at `stamp`: its own, or (for a node not yet in
@@ -718,18 +734,33 @@ class _Weighted:
     """The graph as a FactorContext with its own robust kernel: "none" keeps the noise models
     Gaussian; another name wraps them as SharedGraph.kernel does."""
 
-    def __init__(self, graph: SharedGraph, name: str, k: float = 1.0, copies: bool = True) -> None:
+    def __init__(self, graph: SharedGraph, name: str, k: float = 1.0) -> None:
         self.pose_key, self.landmark_key = graph.pose_key, graph.landmark_key
-        self._graph, self._name, self._k, self._copies = graph, name, k, copies
-
-    def observed_landmark_key(self, landmark: str, stamp_ns: int) -> int:
-        """As the graph's; without copies (the gate's throwaway factors) the landmark's own key."""
-        if self._copies:
-            return self._graph.observed_landmark_key(landmark, stamp_ns)
-        return self._graph.landmark_key(landmark)
+        self.observed_landmark_key = graph.observed_landmark_key
+        self._graph, self._name, self._k = graph, name, k
 
     def robust(self, noise: gtsam.noiseModel.Base) -> gtsam.noiseModel.Base:
         return self._graph.kernel(noise, self._name, self._k)
+
+
+class _GateProbe:
+    """The FactorContext of the gate's throwaway factors: Gaussian, the landmarks' own keys, and for
+    each pose a probe key (KeyRegistry.probe) instead of a node, so that testing a measurement
+    changes nothing in the graph (a refused one leaves no node behind). `poses`: probe key ->
+    (robot, stamp_ns)."""
+
+    def __init__(self, graph: SharedGraph) -> None:
+        self.landmark_key = self.observed_landmark_key = lambda landmark, *_: graph.landmark_key(landmark)
+        self.poses: dict[int, tuple[str, int]] = {}
+
+    def pose_key(self, robot: str, stamp_ns: int) -> int:
+        key = KeyRegistry.probe(len(self.poses))
+        self.poses[key] = (robot, stamp_ns)
+        return key
+
+    @staticmethod
+    def robust(noise: gtsam.noiseModel.Base) -> gtsam.noiseModel.Base:
+        return noise
 
 
 def pose_after_node(track: Track, i: int, stamp_ns: int, node: gtsam.Pose2,

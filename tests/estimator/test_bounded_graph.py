@@ -148,11 +148,14 @@ def test_late_data_older_than_the_lag_is_counted_not_applied():
     true_inside = truth_at(scene.truth["r1"], np.array([cut - 3_000_000_000]))[0][0]
     assert inside is not None and np.hypot(*(np.array(inside.xyt[:2]) - true_inside[:2])) < 0.3
     assert g.estimate("r1", cut - 20_000_000_000) is None
-    # a late measurement inside the window still lands where it belongs (segment split)
+    # a late measurement inside the window still lands where it belongs (segment split); it agrees with
+    # the estimate, so the gate lets it in (a refused one would leave the graph as it was)
     splits = g.stats["segment_split"]
     mid = scene.start_ns + 23_010_000_000
-    g.process(RangeBearing(robot="r1", stamp_ns=mid, seq=10**6 + 2, target="r2", range_m=1.0, bearing_rad=0.1,
-                           sigma_range_m=0.05, sigma_bearing_rad=0.01))
+    a, b = gtsam.Pose2(*g.estimate("r1", mid).xyt), gtsam.Pose2(*g.estimate("r2", mid).xyt)
+    q = a.transformTo(b.translation())
+    g.process(RangeBearing(robot="r1", stamp_ns=mid, seq=10**6 + 2, target="r2", range_m=float(np.hypot(*q)),
+                           bearing_rad=float(np.arctan2(q[1], q[0])), sigma_range_m=0.05, sigma_bearing_rad=0.01))
     g.flush()
     assert g.stats["segment_split"] == splits + 2
 

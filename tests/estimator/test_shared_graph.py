@@ -145,6 +145,42 @@ def test_a_short_odometry_dropout_of_a_driving_robot_costs_nothing(scene):
         assert np.hypot(a.xyt[0] - b.xyt[0], a.xyt[1] - b.xyt[1]) < 0.1, r
 
 
+def _standing_robot_sees_landmark(prior_var: float, true_xy, n: int = 20) -> SharedGraph:
+    """Robot "a" stands at the origin (known start) and sees landmark L, noise-free, every second."""
+    import math
+
+    from fleetloc.factors import LandmarkPosition, Odometry, RangeBearing
+
+    s, psd = 1_000_000_000, ((1e-6, 0.0, 0.0), (0.0, 1e-6, 0.0), (0.0, 0.0, 1e-6))
+    g = SharedGraph(GraphConfig(reference_robot="a"))
+    g.process(LandmarkPosition(robot="map", seq=0, stamp_ns=s, landmark="L", xy_m=(5.0, 0.0),
+                               cov_2x2=((prior_var, 0.0), (0.0, prior_var))))
+    for k in range(1, n):
+        g.process(Odometry(robot="a", seq=2 * k, start_ns=k * s, stamp_ns=(k + 1) * s, twist=(0.0, 0.0, 0.0),
+                           twist_psd_3x3=psd))
+        if k >= 3:
+            g.process(RangeBearing(robot="a", seq=2 * k + 1, stamp_ns=int((k + 0.5) * s), target="L",
+                                   target_kind="landmark", range_m=math.hypot(*true_xy),
+                                   bearing_rad=math.atan2(true_xy[1], true_xy[0]), sigma_range_m=0.05,
+                                   sigma_bearing_rad=0.01))
+        g.flush()
+    return g
+
+
+def test_the_gate_uses_a_loose_landmark_prior_and_a_refusal_leaves_no_node():
+    """A landmark known to 1 m and truly 1 sigma off: the gate tests with iSAM2's marginal of it, so
+    the correct sightings pass (counted exact, 10 of 12 were refused). A landmark mapped 1 m wrong
+    with a 1 mm prior (surveyed, exact): every sighting is refused, and a refused measurement leaves
+    no node behind (the gate tests at probe keys, not at new nodes)."""
+    loose = _standing_robot_sees_landmark(1.0, (5.0, 1.0))
+    assert loose.stats["gated"] == 0 and loose.stats["factor_range_bearing"] == 17
+    assert np.allclose(loose.isam.calculateEstimatePoint2(loose.landmark_key("L")), (5.0, 1.0), atol=0.01)
+    wrong = _standing_robot_sees_landmark(1e-6, (5.0, 1.0))
+    assert wrong.stats["gated"] + wrong.stats["gate_lockout_release"] == 17 and wrong.stats["gated"] > 10
+    nodes_at_sightings = [t for t in wrong.tracks["a"].node_stamps if t % 1_000_000_000]
+    assert len(nodes_at_sightings) == wrong.stats["factor_range_bearing"] == wrong.stats["gate_lockout_release"] < 17
+
+
 def test_odometry_before_the_first_node_is_counted_not_a_crash():
     """Odometry that arrives after a later interval already started the robot's track ends before its
     first node: it is counted and dropped, and a measurement stamped there is counted as having no
