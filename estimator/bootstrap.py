@@ -62,18 +62,35 @@ class Aligner:
         if n < self.min_inliers:
             return None
         pr, po = np.array(self.p_ref), np.array(self.p_odom)
-        best: np.ndarray | None = None
-        for i in range(n):
-            for j in range(i + 1, n):
-                if np.linalg.norm(po[i] - po[j]) < self.min_spread_m:
-                    continue
-                hyp = kabsch_2d(po[[i, j]], pr[[i, j]])
-                inl = np.linalg.norm(apply(hyp, po) - pr, axis=1) < self.inlier_m
-                if best is None or inl.sum() > best.sum():
-                    best = inl
+        best = self._best_inliers(po, pr)
         if best is None or best.sum() < max(self.min_inliers, self.min_inlier_fraction * n):
             return None
         sel = po[best]
         if np.max(np.linalg.norm(sel - sel.mean(axis=0), axis=1)) * 2 < self.min_spread_m:
             return None
         return kabsch_2d(sel, pr[best])
+
+    def clear(self) -> None:
+        self.p_ref.clear()
+        self.p_odom.clear()
+
+    def _best_inliers(self, po: np.ndarray, pr: np.ndarray) -> np.ndarray | None:
+        """RANSAC over every pair of correspondences at least min_spread_m apart in the odometry
+        frame, all hypotheses at once: a pair's rigid transform (kabsch_2d of two points) turns the
+        pair's difference vector d_o onto d_r and maps its midpoint onto the other's. The inlier mask
+        of the first hypothesis with the most inliers (within inlier_m), or None without a pair."""
+        i, j = np.triu_indices(len(po), 1)
+        do, dr = po[j] - po[i], pr[j] - pr[i]
+        ok = np.hypot(do[:, 0], do[:, 1]) >= self.min_spread_m
+        if not ok.any():
+            return None
+        i, j, do, dr = i[ok], j[ok], do[ok], dr[ok]
+        ang = np.arctan2(do[:, 0] * dr[:, 1] - do[:, 1] * dr[:, 0], np.einsum("ij,ij->i", do, dr))
+        c, s = np.cos(ang)[:, None], np.sin(ang)[:, None]
+        mo, mr = 0.5 * (po[i] + po[j]), 0.5 * (pr[i] + pr[j])
+        tx = mr[:, :1] - (c * mo[:, :1] - s * mo[:, 1:])
+        ty = mr[:, 1:] - (s * mo[:, :1] + c * mo[:, 1:])
+        ex = c * po[:, 0] - s * po[:, 1] + tx - pr[:, 0]  # (hypotheses, points)
+        ey = s * po[:, 0] + c * po[:, 1] + ty - pr[:, 1]
+        inliers = ex * ex + ey * ey < self.inlier_m ** 2
+        return inliers[int(np.argmax(inliers.sum(axis=1)))]

@@ -484,7 +484,8 @@ class SharedGraph(FixedLagMixin):
 
     def _reintegrate(self, track: Track, start_ns: int, end_ns: int) -> None:
         """Late odometry filled [start_ns, end_ns] after nodes were placed around it: re-integrate
-        every segment between consecutive nodes that overlaps it (they had taken it as a gap)."""
+        every segment between consecutive nodes that overlaps it (they had taken it as a gap), and
+        the dead-reckoned values after it."""
         stamps, keys = track.node_stamps, track.node_keys
         first = max(bisect_right(stamps, start_ns) - 1, 0)
         last = min(bisect_left(stamps, end_ns), len(stamps) - 1)
@@ -494,6 +495,21 @@ class SharedGraph(FixedLagMixin):
             delta, cov = track.integrate(stamps[a], stamps[a + 1])
             self._add_segment(track.robot, ka, kb, delta, cov)
             self.stats["segment_reintegrated"] += 1
+        # the values after `first` were dead-reckoned through the gap: chain them again where they are
+        # guesses of ours (an island's; a linked robot's not yet in iSAM2, which owns the rest)
+        island = self._islands.get(track.robot)
+        for a in range(first, len(keys) - 1):
+            kb = keys[a + 1]
+            if island is None and kb not in self._fresh:
+                continue
+            delta, _ = track.integrate(stamps[a], stamps[a + 1], with_cov=False)
+            value = self._value(keys[a]).compose(_pose(delta))
+            if island is not None:
+                island.values[kb] = value
+            else:
+                self._fresh[kb] = value
+        if island is not None:
+            self._realign(track.robot, island)
 
     def _add_segment(self, robot: str, ka: int, kb: int, delta: Xyt, cov: np.ndarray) -> None:
         factor = between_factor(ka, kb, delta, cov)
@@ -691,18 +707,37 @@ class SharedGraph(FixedLagMixin):
 
     def _try_link(self, robot: str, obs: Observation) -> None:
         """Feed one linking measurement to the island; merge the island once its frame is determined."""
+        evidence = self._link_evidence(robot, obs)
+        ref_T_odom = None
+        if isinstance(evidence, gtsam.Pose2):
+            ref_T_odom = _xyt(evidence)
+        elif evidence is not None:  # a new point: solve again
+            aligner = self._islands[robot].aligner
+            aligner.add(*evidence)
+            ref_T_odom = aligner.solve()
+        if ref_T_odom is not None:
+            self._merge(robot, ref_T_odom)
+
+    def _link_evidence(self, robot: str, obs: Observation):
+        """estimator.islands.link_evidence of a measurement between `robot`'s island and the reference
+        frame, at the current values."""
         observer = self._value(self._ensure_node(obs.robot, obs.stamp_ns))
         if obs.target_kind == "landmark":
             target = self._point(self._landmarks[obs.target])
         else:
             target = self._value(self._ensure_node(obs.target, obs.stamp_ns))
-        evidence = link_evidence(obs, robot == obs.robot, observer, target)
-        aligner = self._islands[robot].aligner
-        if isinstance(evidence, tuple):
-            aligner.add(*evidence)
-        ref_T_odom = _xyt(evidence) if isinstance(evidence, gtsam.Pose2) else aligner.solve()
-        if ref_T_odom is not None:
-            self._merge(robot, ref_T_odom)
+        return link_evidence(obs, robot == obs.robot, observer, target)
+
+    def _realign(self, robot: str, island: Island) -> None:
+        """Rebuild the island's point correspondences from its held measurements at the current values
+        (after its node values changed)."""
+        island.aligner.clear()
+        for obs in island.held:
+            others = [r for r in self._robots_of(obs) if r != robot]
+            if all(r in self.linked for r in others):
+                evidence = self._link_evidence(robot, obs)
+                if isinstance(evidence, tuple):
+                    island.aligner.add(*evidence)
 
     def _point(self, key: int) -> np.ndarray:
         if self.keys.is_landmark(key):

@@ -50,3 +50,38 @@ def test_range_bearing_gives_one_point_in_both_frames(observer_in_island):
 def test_range_only_places_no_point():
     obs = Range(robot="a", stamp_ns=1, target="b", range_m=1.0, sigma_m=0.1)
     assert link_evidence(obs, False, A_REF, B_ODOM) is None
+
+
+def _loop_ransac(aligner, po, pr):
+    """The plain double loop over point pairs with kabsch_2d per hypothesis (the reference)."""
+    from fleetloc.estimator.bootstrap import apply, kabsch_2d
+
+    best = None
+    for i in range(len(po)):
+        for j in range(i + 1, len(po)):
+            if np.linalg.norm(po[i] - po[j]) < aligner.min_spread_m:
+                continue
+            inl = np.linalg.norm(apply(kabsch_2d(po[[i, j]], pr[[i, j]]), po) - pr, axis=1) < aligner.inlier_m
+            if best is None or inl.sum() > best.sum():
+                best = inl
+    return best
+
+
+def test_vectorised_ransac_equals_the_loop_and_rejects_misassociations():
+    """Aligner's all-pairs-at-once RANSAC picks the same inliers as the per-pair kabsch_2d loop, and
+    recovers ref_T_odom from 40 points of which 12 are misassociated."""
+    from fleetloc.estimator.bootstrap import Aligner, apply
+
+    rng = np.random.default_rng(4)
+    truth = (2.0, -1.0, 0.7)
+    for trial in range(5):
+        po = rng.uniform(-4, 4, (40, 2))
+        pr = apply(truth, po) + rng.normal(0, 0.03, (40, 2))
+        bad = rng.choice(40, 12, replace=False)
+        pr[bad] = rng.uniform(-6, 6, (12, 2))
+        aligner = Aligner()
+        for a, b in zip(pr, po):
+            aligner.add(a, b)
+        assert np.array_equal(aligner._best_inliers(po, pr), _loop_ransac(aligner, po, pr))
+        got = aligner.solve()
+        assert got is not None and np.allclose(got[:2], truth[:2], atol=0.05) and abs(got[2] - truth[2]) < 0.02

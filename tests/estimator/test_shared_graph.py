@@ -130,6 +130,20 @@ def test_late_odometry_is_integrated_into_the_segments_it_fills(scene):
         assert _sigmas_apart(in_order.estimate(r, scene.end_ns, with_cov=True), late.estimate(r, scene.end_ns).xyt) < 0.5
 
 
+def test_late_odometry_also_moves_an_islands_dead_reckoned_nodes(scene):
+    """An unlinked robot (odometry only) whose odometry over [10 s, 12 s) arrives 3 s late ends where
+    the in-order run ends (its node values are chained again; they were 2 m off)."""
+    odo = [o for o in scene.observations if o.KIND == "odometry"]
+    t10, t12 = scene.start_ns + 10_000_000_000, scene.start_ns + 12_000_000_000
+    late = {id(o) for o in odo if o.robot == "r1" and t10 <= o.start_ns < t12}
+    stream = sorted(((o.stamp_ns + (3_000_000_000 if id(o) in late else 0), i, o) for i, o in enumerate(odo)),
+                    key=lambda p: p[:2])
+    a, b = _run(odo, _cfg(scene)), _run([o for _, _, o in stream], _cfg(scene))
+    assert "r1" not in b.linked and b.stats["segment_reintegrated"] > 0
+    ea, eb = a.estimate("r1", scene.end_ns), b.estimate("r1", scene.end_ns)
+    assert not eb.linked and np.allclose(ea.xyt, eb.xyt, atol=1e-9)
+
+
 def test_a_short_odometry_dropout_of_a_driving_robot_costs_nothing(scene):
     """r1 loses 0.95 s of odometry while driving. A short gap continues the interval before it; it
     used to stand still with the odometry's own noise, a confident wrong factor: 80 measurements
