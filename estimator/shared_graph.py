@@ -225,19 +225,21 @@ class SharedGraph(FixedLagMixin):
         if self._seen.seen(obs.robot, obs.boot_id, obs.seq):
             self.stats["duplicate"] += 1
             return
-        if obs.stamp_ns < self._newest_ns - self._late_ns:
+        is_map = isinstance(obs, LandmarkPosition)  # time-invariant: never too late, moves no clock
+        if not is_map and obs.stamp_ns < self._newest_ns - self._late_ns:
             self.stats["too_late"] += 1
             return
         if self._lag is not None and self._seen.forgotten(obs.robot, obs.boot_id, obs.seq):
             self.stats["duplicate"] += 1
             return
         self._seen.add(obs.robot, obs.boot_id, obs.seq, obs.stamp_ns)
-        self._newest_ns = max(self._newest_ns, obs.stamp_ns)
-        if isinstance(obs, Odometry):
-            self._add_odometry(obs)
-        elif isinstance(obs, LandmarkPosition):
+        if is_map:
             self._add_landmark(obs)
+        elif isinstance(obs, Odometry):
+            self._newest_ns = max(self._newest_ns, obs.stamp_ns)
+            self._add_odometry(obs)
         else:
+            self._newest_ns = max(self._newest_ns, obs.stamp_ns)
             self._waiting.append((obs, self._robots_of(obs)))
         if self._waiting:
             self._release_waiting()
@@ -417,8 +419,17 @@ class SharedGraph(FixedLagMixin):
         elif odo.start_ns < track.node_stamps[-1]:
             self._reintegrate(track, odo.start_ns, odo.stamp_ns)
         # keyframes on a fixed grid from the first odometry stamp: the node set does not depend on the
-        # order measurements arrive in, so late data gives exactly the in-order graph
+        # order measurements arrive in, so late data gives exactly the in-order graph. Grid points in
+        # a gap longer than the late window that the new interval ends are skipped (counted): such a
+        # silence, or a jump of the robot's clock, is one unknown-motion segment, not a node per
+        # keyframe_s through it (shorter gaps keep theirs: late odometry may still fill them)
         step = int(self.config.keyframe_s * 1e9)
+        if (odo.stamp_ns == track.ends[-1] and len(track.ends) > 1
+                and odo.start_ns - track.ends[-2] > self._late_ns):
+            skip = (odo.start_ns - self._next_keyframe[odo.robot]) // step
+            if skip > 0:
+                self._next_keyframe[odo.robot] += skip * step
+                self.stats["keyframes_skipped_in_gaps"] += skip
         while self._next_keyframe[odo.robot] + step <= track.covered_until_ns:
             self._next_keyframe[odo.robot] += step
             self._ensure_node(odo.robot, self._next_keyframe[odo.robot])

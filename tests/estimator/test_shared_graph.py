@@ -195,6 +195,30 @@ def test_the_gate_uses_a_loose_landmark_prior_and_a_refusal_leaves_no_node():
     assert len(nodes_at_sightings) == wrong.stats["factor_range_bearing"] == wrong.stats["gate_lockout_release"] < 17
 
 
+def test_a_clock_jump_is_one_segment_and_a_late_map_still_counts():
+    """A robot's stamps jump 10,000 s ahead (a restart, an NTP fix): the gap is one unknown-motion
+    segment, not 10,000 keyframes. A landmark map published after 60 s of data is not 'too late' (it
+    is time-invariant), and sightings of it go in."""
+    from fleetloc.factors import LandmarkPosition, Odometry, RangeBearing
+
+    s, psd = 1_000_000_000, ((1e-4, 0.0, 0.0), (0.0, 1e-4, 0.0), (0.0, 0.0, 1e-4))
+    odo = lambda seq, t0: Odometry(robot="a", seq=seq, start_ns=t0, stamp_ns=t0 + s, twist=(0.0, 0.0, 0.0),  # noqa: E731
+                                   twist_psd_3x3=psd)
+    g = SharedGraph(GraphConfig(reference_robot="a"))
+    g.process(odo(0, 0))
+    g.process(odo(1, 10_000 * s))
+    g.flush()
+    assert len(g.tracks["a"].node_keys) == 3 and g.stats["keyframes_skipped_in_gaps"] == 9_999
+    for k in range(60):
+        g.process(odo(2 + k, (10_001 + k) * s))
+    g.process(LandmarkPosition(robot="map", seq=0, stamp_ns=s, landmark="L", xy_m=(3.0, 0.0),
+                               cov_2x2=((1e-6, 0.0), (0.0, 1e-6))))
+    g.process(RangeBearing(robot="a", seq=100, stamp_ns=int(10_060.5 * s), target="L", target_kind="landmark",
+                           range_m=3.0, bearing_rad=0.0, sigma_range_m=0.05, sigma_bearing_rad=0.01))
+    g.flush()
+    assert g.stats["too_late"] == 0 and g.stats["unknown_landmark"] == 0 and g.stats["factor_range_bearing"] == 1
+
+
 def test_odometry_before_the_first_node_is_counted_not_a_crash():
     """Odometry that arrives after a later interval already started the robot's track ends before its
     first node: it is counted and dropped, and a measurement stamped there is counted as having no
