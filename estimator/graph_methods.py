@@ -44,9 +44,7 @@ class Isam2Method:
 
     def finish(self) -> None:
         self.graph.flush()
-        # a few more iterations so the final smoothed estimate is converged (used by `batch` too)
-        for _ in range(2):
-            self.graph.isam.update()
+        self.graph.refine(2)  # so the final smoothed estimate is converged (used by `batch` too)
 
     @property
     def info(self) -> dict:

@@ -138,7 +138,8 @@ def _xyt(p: gtsam.Pose2) -> Xyt:
 
 
 class SharedGraph(FixedLagMixin):
-    """Incremental multi-robot pose graph. Not thread-safe: one caller feeds it in stamp order."""
+    """Incremental multi-robot pose graph. Not thread-safe: one caller at a time. Observations may come
+    in any order within the late window (GraphConfig.late_window_s); see the module docstring."""
 
     def __init__(self, config: GraphConfig | None = None) -> None:
         self.config = cfg = config or GraphConfig()
@@ -281,6 +282,22 @@ class SharedGraph(FixedLagMixin):
         self._new.clear()
         self._remove = []
         self.stats["updates"] += 1
+        self._read_latest()
+        if self._lag is not None:
+            self._forget_window(gone)
+
+    def refine(self, iterations: int = 3) -> None:
+        """More iSAM2 updates without new factors (it relinearizes what is still beyond the
+        threshold, as a batch solve would converge), then the reads flush() makes."""
+        for _ in range(iterations):
+            if self.recorder is not None:
+                self.recorder.append(("update", gtsam.NonlinearFactorGraph(), gtsam.Values(), []))
+            self.isam.update()
+        self._cov_cache.clear()
+        self._read_latest()
+
+    def _read_latest(self) -> None:
+        """Read each linked robot's latest node from iSAM2 (the only read an update needs)."""
         for robot in self.linked:
             track = self.tracks.get(robot)
             if track and track.node_keys:
@@ -290,8 +307,6 @@ class SharedGraph(FixedLagMixin):
                     self.recorder.append(("read", key))
                 self._latest[robot] = (track.node_stamps[-1], key, pose)
                 self._guess[key] = pose
-        if self._lag is not None:
-            self._forget_window(gone)
 
     @property
     def initial(self) -> gtsam.Values:

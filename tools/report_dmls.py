@@ -222,8 +222,7 @@ def _run_fused(seed: int, n_seq: int, make_detector, hs: _Handshake, progress: b
             graph.process(o)
             last = o.stamp_ns
         graph.flush()
-        for _ in range(5):
-            graph.isam.update()
+        graph.refine(5)
         fused, shots, nees = [], [], []
         for (res, truth_xyt), t in zip(single, seq.stamps_ns):
             if res.ok:

@@ -153,8 +153,7 @@ def fused_graph(run: HallwayRun, use_bearings: bool = True, bearing_sigma_scale:
         if isinstance(o, RelativePose) or n % flush_every == 0:
             graph.flush()
     graph.flush()
-    for _ in range(3):  # let iSAM2 finish relinearizing at the end (the batch solve would)
-        graph.isam.update()
+    graph.refine(3)  # let iSAM2 finish relinearizing at the end (the batch solve would)
     final, sigma = {}, {}
     for r in ROBOTS:
         track = graph.tracks.get(r)

@@ -10,7 +10,7 @@ import pytest
 
 from fleetloc.datasets.sim_team import SimNoise, simulate_team
 from fleetloc.estimator.graph_methods import solve_batch_trajectories
-from fleetloc.estimator.shared_graph import GraphConfig, SharedGraph
+from fleetloc.estimator.shared_graph import GraphConfig, SharedGraph, _xyt
 from fleetloc.estimator.metrics import evaluate, truth_at
 
 
@@ -238,6 +238,25 @@ def test_odometry_before_the_first_node_is_counted_not_a_crash():
     g.flush()
     assert g.stats["odometry_before_first_node"] == 1 and g.stats["no_odometry_at_stamp"] == 1
     assert g.tracks["b"].first_ns == 11 * s and g.estimate("b", int(10.5 * s)) is None
+
+
+def test_refine_leaves_no_stale_estimate(scene):
+    """After refine() (more iSAM2 iterations, e.g. at the end of a replay) estimate() reads the
+    refined latest nodes and marginals, not those of the last flush."""
+    g = SharedGraph(_cfg(scene))
+    for o in scene.observations:  # one update for everything: far from converged
+        g.process(o)
+    g.flush()
+    before = {r: g.estimate(r, g.tracks[r].node_stamps[-1]).xyt for r in ("r0", "r1", "r2")}
+    g.refine(10)
+    assert max(np.hypot(before[r][0] - g.estimate(r, g.tracks[r].node_stamps[-1]).xyt[0],
+                        before[r][1] - g.estimate(r, g.tracks[r].node_stamps[-1]).xyt[1]) for r in before) > 1e-3
+    for r in ("r0", "r1", "r2"):
+        track = g.tracks[r]
+        key, t = track.node_keys[-1], track.node_stamps[-1]
+        est = g.estimate(r, t, with_cov=True)
+        assert np.allclose(est.xyt, _xyt(g.isam.calculateEstimatePose2(key)), atol=1e-12)
+        assert np.allclose(est.cov, g.isam.marginalCovariance(key), atol=1e-12)
 
 
 def test_duplicates_are_ignored(scene):
