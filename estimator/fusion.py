@@ -11,7 +11,8 @@ same three calls, in the order the write-ahead log holds them:
                            reproduces its estimates bit for bit.
 
 Refused: stamps further than `max_future_s` ahead of the server clock (live only: a log replay was
-already admitted), stamps older than the graph's window, and a full reorder buffer. Duplicates (same
+already admitted), stamps older than the graph's window (a landmark map is time-invariant: never), and a
+full reorder buffer. Missing seqs are counted per robot (`seq_missing`). Duplicates (same
 robot, boot_id, seq) are idempotent: not applied twice, not refused (robots resend unacknowledged
 observations after a server restart).
 """
@@ -27,7 +28,7 @@ from typing import Literal
 
 from fleetloc.estimator.shared_graph import GraphConfig, SharedGraph
 from fleetloc.estimator.types import RobotEstimate
-from fleetloc.factors import Observation, Odometry
+from fleetloc.factors import LandmarkPosition, Observation, Odometry
 
 
 @dataclass(frozen=True)
@@ -66,6 +67,12 @@ class SeqWindow:
 
     def __contains__(self, seq: int) -> bool:
         return seq <= self.floor or seq in self.above
+
+    @property
+    def missing(self) -> int:
+        """Seqs not seen between the floor and the highest seen (a gap in what the sender sent, until
+        a resend fills it; those folded into the floor are no longer counted)."""
+        return max(self.above) - self.floor - len(self.above) if self.above else 0
 
     def add(self, seq: int) -> None:
         self.above.add(seq)
@@ -114,7 +121,8 @@ class FusionCore:
         if now_ns is not None and obs.stamp_ns > now_ns + self.max_future_ns:
             return self._refusal(obs, f"stamp_ns {obs.stamp_ns} is {(obs.stamp_ns - now_ns) / 1e9:.1f} s ahead of "
                                       f"the server clock (limit {self.max_future_ns / 1e9:g} s)")
-        if self.newest_ns is not None and obs.stamp_ns < self.newest_ns - self.window_ns:
+        is_map = isinstance(obs, LandmarkPosition)  # time-invariant: never outside the window
+        if self.newest_ns is not None and not is_map and obs.stamp_ns < self.newest_ns - self.window_ns:
             return self._refusal(obs, f"stamp_ns {obs.stamp_ns} is {(self.newest_ns - obs.stamp_ns) / 1e9:.1f} s "
                                       f"before the newest data: outside the {self.window_ns / 1e9:g} s window")
         if len(self._heap) >= self.max_buffered:
@@ -129,7 +137,8 @@ class FusionCore:
             self.graph = SharedGraph(self.config)
         heapq.heappush(self._heap, (obs.stamp_ns, self._order, obs))
         self._order += 1
-        self.newest_ns = obs.stamp_ns if self.newest_ns is None else max(self.newest_ns, obs.stamp_ns)
+        if not isinstance(obs, LandmarkPosition):
+            self.newest_ns = obs.stamp_ns if self.newest_ns is None else max(self.newest_ns, obs.stamp_ns)
         self.counts["accepted"] += 1
 
     def proposed_watermark(self, now_ns: int | None = None, *, drain: bool = False) -> int | None:
@@ -176,6 +185,14 @@ class FusionCore:
     @property
     def buffered(self) -> int:
         return len(self._heap)
+
+    def seq_missing(self) -> dict[str, int]:
+        """Per robot, the seqs not (yet) received between those that were (all boots): messages
+        lost on the way, or still to be resent."""
+        out: Counter[str] = Counter()
+        for (robot, _), window in self._seen.items():
+            out[robot] += window.missing
+        return dict(out)
 
     def estimate(self, robot: str, *, with_cov: bool = True, with_frame: bool = False,
                  stale: bool = False, frame_of: RobotEstimate | None = None) -> RobotEstimate | None:

@@ -49,6 +49,7 @@ class Isam2Method:
     @property
     def info(self) -> dict:
         return {"graph_stats": dict(self.graph.stats), "linked": sorted(self.graph.linked),
+                "odometry": {r: {"gaps": t.gaps, "overlaps_refused": t.overlaps} for r, t in sorted(self.graph.tracks.items())},
                 "ref_T_odom": {r: list(v[0]) for r in sorted(self.graph.linked)
                                if (v := self.graph.ref_T_odom(r)) is not None}}
 

@@ -59,8 +59,7 @@ class Track:
     cov_rates: list[Sym3] = field(default_factory=list)  # S / duration [m^2/s, rad^2/s]
     node_stamps: list[int] = field(default_factory=list)
     node_keys: list[int] = field(default_factory=list)
-    gaps: int = 0
-    overlaps: int = 0
+    overlaps: int = 0  # intervals refused for overlapping a known one
     #: a gap longer than this [ns] is unknown motion with covariance rate gap_cov_rate [m^2/s, rad^2/s]
     #: (a 3x3 matrix or Sym3; None: every gap continues the interval before it)
     gap_still_ns: int = 0
@@ -85,6 +84,11 @@ class Track:
         return self.starts[0] if self.starts else None
 
     @property
+    def gaps(self) -> int:
+        """Gaps between the intervals held now (odometry that fills one later removes it)."""
+        return sum(self.starts[i] > self.ends[i - 1] for i in range(1, len(self.starts)))
+
+    @property
     def covered_until_ns(self) -> int | None:
         """End of the latest odometry interval (the robot's motion is known up to here)."""
         return self.ends[-1] if self.ends else None
@@ -95,8 +99,6 @@ class Track:
         if (i > 0 and self.ends[i - 1] > odo.start_ns) or (i < len(self.starts) and self.starts[i] < odo.stamp_ns):
             self.overlaps += 1
             return False
-        if i > 0 and self.ends[i - 1] < odo.start_ns:
-            self.gaps += 1
         if odo.twist is not None:  # the common case, without numpy: the rates are the twist and PSD
             rate, cov_rate = odo.twist, _psd_sym3(odo.twist_psd_3x3)
         else:

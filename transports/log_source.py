@@ -91,7 +91,8 @@ def load_log(path: str | Path, graph: GraphConfig | None = None, *, auto_referen
     return LogRun(str(path), core, {r: Trajectory.from_estimates(v) for r, v in live.items()}, observations, truth,
                   initial, observations[0].stamp_ns, observations[-1].stamp_ns, reference,
                   {"files": stats.files, "records": stats.records, "observations": len(observations),
-                   "torn_tail": len(stats.torn), "server_counts": dict(core.counts)})
+                   "torn_tail": len(stats.torn), "server_counts": dict(core.counts),
+                   "seq_missing": core.seq_missing()})
 
 
 def _truth_in_reference_frame(path, core: FusionCore, reference: str | None) -> dict[str, Trajectory]:

@@ -118,7 +118,7 @@ def test_late_odometry_is_integrated_into_the_segments_it_fills(scene):
     stream.sort(key=lambda p: p[0])
     in_order = _run(scene.observations, _cfg(scene, tight=True))
     late = _run([o for _, o in stream], _cfg(scene, tight=True))
-    assert late.stats["segment_reintegrated"] >= 2 and late.tracks["r0"].gaps == 1
+    assert late.stats["segment_reintegrated"] >= 2 and late.tracks["r0"].gaps == 0  # filled
     stamps = np.array([scene.end_ns])
     robots = ["r0", "r1", "r2"]
     ta, ia = solve_batch_trajectories(in_order, stamps, robots, start=in_order.isam.calculateEstimate())
