@@ -14,12 +14,14 @@ What it does with each observation:
   once the closed-form alignment is determined the island's nodes are transformed by ref_T_odom and
   merged, and its held measurements are replayed into the graph.
 - Duplicates (same robot, boot_id, seq) are ignored; robust kernels wrap inter-robot factors.
-- Gate (estimator.gate, GraphConfig.gate_chi2, on by default): a measurement between linked robots whose
+- Gate (estimator.gating, GraphConfig.gate_chi2, on by default): a measurement between linked robots whose
   innovation fails the EKF baseline's chi-square test at the current estimate is refused ("gated"),
   unless its observer had `gate_lockout` refused in a row (then it is taken: no lock-out). One that
   passed a tight gate goes in Gaussian, as in the EKF; the rest keep the robust kernel.
-- Odometry gaps: a gap longer than `gap_still_s` is unknown motion (covariance growing with its
-  length), so a robot that drove on while silent is taken back by the gate when it returns.
+- Odometry gaps: a short one continues the interval before it; one longer than `gap_still_s` is
+  unknown motion (covariance growing with its length), so a robot that drove on while silent is
+  taken back by the gate when it returns. Late odometry that fills a gap re-integrates the segments
+  across it. Keyframes are skipped in gaps longer than the late window (a clock jump).
 - `flush()` makes one isam.update for everything new and then reads only each robot's latest node.
 - Bounded cost (GraphConfig.lag_s, estimator.bounded): iSAM2 becomes gtsam's fixed-lag smoother,
   nodes older than the lag are marginalised and forgotten here too; data older than the window
@@ -30,7 +32,6 @@ from __future__ import annotations
 
 from bisect import bisect_left, bisect_right
 from collections import Counter
-from dataclasses import dataclass
 
 import gtsam
 import numpy as np
@@ -38,95 +39,17 @@ import numpy as np
 from fleetloc import factors as kinds
 from fleetloc.estimator.bootstrap import Aligner
 from fleetloc.estimator.bounded import Dedup, FixedLag, FixedLagMixin
-from fleetloc.estimator.gate import DEFAULT_GATE_CHI2, Gate, GateTest, Variable
+from fleetloc.estimator.gate import Gate
+from fleetloc.estimator.gating import GatingMixin
+from fleetloc.estimator.graph_config import GraphConfig
 from fleetloc.estimator.islands import Island, link_evidence
 from fleetloc.estimator.keys import KeyRegistry
-from fleetloc.estimator.track import Track, Xyt
+from fleetloc.estimator.track import Track, Xyt, pose_after_node
 from fleetloc.estimator.types import PoseEstimate
 from fleetloc.factors import LandmarkPosition, Observation, Odometry
 from fleetloc.factors.base import TargetedObservation
 from fleetloc.factors.context import gaussian
-from fleetloc.factors.odometry import adjoint_inverse, between_factor
-
-
-@dataclass(frozen=True)
-class GraphConfig:
-    """Tuning of the shared graph. Times in seconds, sigmas in m / rad."""
-
-    reference_robot: str | None = None
-    reference_pose: Xyt = (0.0, 0.0, 0.0)
-    reference_sigma: Xyt = (1e-3, 1e-3, 1e-3)
-    # further robots whose start pose is given (anchored like the reference robot, never an island):
-    # for the ablation that hands the graph what the EKF baseline is handed
-    known_starts: tuple[tuple[str, Xyt], ...] = ()
-    keyframe_s: float = 1.0
-    window_s: float = 30.0
-    max_wait_s: float = 2.0
-    # measured on MRCLAM DS6 (correlated noise) with 10% injected misassociations (seed 1): ATE grows
-    # +2% (landmarks) and +10% (relative) with Cauchy(1.5), +7% and +16% with Cauchy(2); Huber diverged
-    robust: str = "cauchy"  # "huber" | "cauchy" | "tukey" | "geman_mcclure" | "dcs" | "none"
-    robust_k: float = 1.5
-    relinearize_threshold: float = 0.05  # measured on MRCLAM: same accuracy as 0.01/1 at half the cost
-    relinearize_skip: int = 5
-    partial_relinearization_check: bool = True
-    #: innovation gate (estimator.gate) as a chi-square probability, the EKF baseline's
-    #: (DEFAULT_GATE_CHI2); None adds every measurement and leaves outliers to the robust kernel.
-    #: Measured on MRCLAM DS6 (fleetloc report mrclam; with robust_verified="none" and
-    #: gate_verified_spread=50 below): landmarks mode 0.99x / 1.00x the EKF's ATE / pairwise, +4.7%
-    #: with 10% misassociations (Cauchy(1.5) without the gate: 1.07x / 1.05x, +1.5%); relative mode
-    #: 1.13x / 1.06x (1.12x / 1.06x without), -2.8% with outliers (+10.1% without): the gate is wide
-    #: there (the poses are uncertain), so the kernel does most of the work
-    gate_chi2: float | None = DEFAULT_GATE_CHI2
-    #: after this many consecutive gated measurements of one observer, its next one is taken anyway:
-    #: a model error (e.g. an odometry gap taken as standing still) must not lock a robot out for good
-    gate_lockout: int = 5
-    #: with the gate on, a measurement it vouches for gets this kernel instead of `robust`: one that
-    #: passed while the predicted innovation covariance S (whitened, estimator.gate) was tight,
-    #: its largest eigenvalue at most gate_verified_spread, so an outlier could not have hidden in
-    #: the gate. Every other one keeps `robust`: those the gate could not test (a pose not in iSAM2
-    #: yet, e.g. an island's measurements replayed at its merge), those taken after `gate_lockout`
-    #: refusals in a row, and those that passed a wide gate (robots whose poses are uncertain).
-    #: The spread's distribution on DS6: landmarks mode median 4.4, 99th percentile 42; relative mode
-    #: 5th percentile 36, median 248. Verified measurements are Gaussian, as the EKF treats what passes
-    #: its gate: Cauchy(1.5) on them cost 7% ATE in landmarks mode.
-    robust_verified: str | None = "none"
-    robust_verified_k: float = 1.5
-    gate_verified_spread: float = 50.0
-    #: an odometry gap longer than gap_still_s [s] is unknown motion: the robot may have stopped or
-    #: driven on while silent, a random walk of gap_sigma_xy [m/sqrt(s)] and gap_sigma_theta
-    #: [rad/sqrt(s)] (a 16 s gap: 4x them). A shorter gap (a dropped message or two) continues the
-    #: interval before it (estimator.track): at 0.2 s the error of holding the twist through an
-    #: acceleration of 1 m/s^2 is ~2 odometry sigmas. gap_still_s=None: every gap continues.
-    gap_still_s: float | None = 0.2
-    gap_sigma_xy: float = 0.3
-    gap_sigma_theta: float = 0.3
-    #: a landmark whose prior's largest sigma is at most this [m] is surveyed: each measurement of it
-    #: goes to its own leaf copy of the landmark, under the same prior, instead of to the one shared
-    #: variable. The copy is eliminated first, leaving in effect the unary bearing/range factor to a
-    #: known point that gtsam lacks; the shared variable would tie every pose that ever saw it into
-    #: the top of the Bayes tree, and iSAM2's cost grows with the data (MRCLAM DS6 landmarks mode:
-    #: raw iSAM2 time 6.5 s -> 1.3 s, ATE unchanged to 0.3 mm). The prior's error then counts as
-    #: independent per measurement, negligible at mm priors beside dm measurements. None: never.
-    surveyed_landmark_sigma_m: float | None = 0.01
-    align_min_inliers: int = 5
-    align_min_inlier_fraction: float = 0.6
-    align_min_spread_m: float = 0.5
-    align_inlier_m: float = 0.25
-    #: bounded cost (estimator.bounded): None keeps every node; a number of seconds marginalises
-    #: nodes older than the newest stamp minus lag_s (iSAM2 fixed-lag smoothing)
-    lag_s: float | None = None
-    #: bounded mode: marginalise at most this often [s of data] (each marginalisation re-eliminates
-    #: the window, so fewer larger steps cost less; the window then spans lag_s to lag_s + this)
-    marginalize_every_s: float = 2.0
-
-    @property
-    def late_window_s(self) -> float:
-        """How far behind the newest stamp an observation may be and still be applied [s]: the late
-        window, and in bounded mode less than the lag by a keyframe (a late measurement must land
-        after a node still in the window)."""
-        if self.lag_s is None:
-            return self.window_s
-        return min(self.window_s, self.lag_s - self.keyframe_s)
+from fleetloc.factors.odometry import between_factor
 
 
 def _pose(xyt: Xyt) -> gtsam.Pose2:
@@ -137,7 +60,7 @@ def _xyt(p: gtsam.Pose2) -> Xyt:
     return (p.x(), p.y(), p.theta())
 
 
-class SharedGraph(FixedLagMixin):
+class SharedGraph(FixedLagMixin, GatingMixin):
     """Incremental multi-robot pose graph. Not thread-safe: one caller at a time. Observations may come
     in any order within the late window (GraphConfig.late_window_s); see the module docstring."""
 
@@ -651,76 +574,6 @@ class SharedGraph(FixedLagMixin):
         if len(unlinked) == 1:
             self._try_link(unlinked[0], obs)
 
-    def _gated(self, obs: Observation) -> str:
-        """The gate's verdict on `obs`: "verified" (passed a tight gate, see GraphConfig.robust_verified),
-        "passed" (a wide one), "untested" (a pose's covariance is not known yet), "gated" (refused,
-        counted) or "released": after `gate_lockout` refusals in a row of one observer its next
-        measurement is taken anyway (counted)."""
-        test = self._gate_test(obs)
-        if test is None:
-            return "untested"
-        if test.passed:
-            self._gated_in_a_row[obs.robot] = 0
-            if test.spread <= self.config.gate_verified_spread:
-                self.stats["gate_verified"] += 1
-                return "verified"
-            return "passed"
-        n = self._gated_in_a_row[obs.robot] = self._gated_in_a_row[obs.robot] + 1
-        if n <= self.config.gate_lockout:
-            self.stats["gated"] += 1
-            return "gated"
-        self.stats["gate_lockout_release"] += 1
-        self._gated_in_a_row[obs.robot] = 0
-        return "released"
-
-    def _gate_test(self, obs: Observation) -> GateTest | None:
-        """The chi-square innovation test (estimator.gate) of a measurement between linked robots;
-        None when a pose's covariance is not known yet (not in iSAM2): it cannot be tested."""
-        probe = _GateProbe(self)
-        plain = kinds.to_factors(obs, probe)
-        variables: dict[int, Variable] = {}
-        for f in plain:
-            for key in f.keys():
-                if key in variables:
-                    continue
-                if self.keys.is_landmark(key):  # surveyed: exact; else iSAM2's marginal
-                    if key in self._surveyed:
-                        cov = None
-                    elif key in self._landmarks_in:
-                        cov = self._node_cov(key)
-                    else:
-                        return None
-                    variables[key] = (self._point(key), cov)
-                    continue
-                robot, stamp = probe.poses[key]
-                cov = self._pose_cov(robot, stamp)
-                if cov is None:
-                    return None
-                variables[key] = (self._predicted_pose(robot, stamp), cov)
-        return self._gate.test(plain, variables)
-
-    def _predicted_pose(self, robot: str, stamp: int) -> gtsam.Pose2:
-        """The value robot's node at `stamp` has, or would get from _ensure_node."""
-        track = self.tracks[robot]
-        key = track.node_at(stamp)
-        if key is not None:
-            return self._value(key)
-        i = track.latest_node_before(stamp)
-        delta, _ = track.integrate(track.node_stamps[i], stamp, with_cov=False)
-        return self._value(track.node_keys[i]).compose(_pose(delta))
-
-    def _pose_cov(self, robot: str, stamp: int) -> np.ndarray | None:
-        """Marginal covariance of `robot`'s node at `stamp`: its own, or (for a node not yet in
-        iSAM2) the last older node's in iSAM2 propagated by odometry; None if there is none."""
-        track = self.tracks[robot]
-        i = track.latest_node_before(stamp)
-        while i is not None and i >= 0 and track.node_keys[i] in self._fresh:
-            i -= 1
-        if i is None or i < 0:
-            return None
-        k = track.node_keys[i]
-        return pose_after_node(track, i, stamp, self._value(k), self._node_cov(k))[1]
-
     def _node_cov(self, key: int) -> np.ndarray:
         """iSAM2's marginal covariance of a node in it, cached until the next update (a marginal costs
         ~0.1 ms, and several readers ask for the same latest nodes between updates)."""
@@ -802,38 +655,6 @@ class _Weighted:
 
     def robust(self, noise: gtsam.noiseModel.Base) -> gtsam.noiseModel.Base:
         return self._graph.kernel(noise, self._name, self._k)
-
-
-class _GateProbe:
-    """The FactorContext of the gate's throwaway factors: Gaussian, the landmarks' own keys, and for
-    each pose a probe key (KeyRegistry.probe) instead of a node, so that testing a measurement
-    changes nothing in the graph (a refused one leaves no node behind). `poses`: probe key ->
-    (robot, stamp_ns)."""
-
-    def __init__(self, graph: SharedGraph) -> None:
-        self.landmark_key = self.observed_landmark_key = lambda landmark, *_: graph.landmark_key(landmark)
-        self.poses: dict[int, tuple[str, int]] = {}
-
-    def pose_key(self, robot: str, stamp_ns: int) -> int:
-        key = KeyRegistry.probe(len(self.poses))
-        self.poses[key] = (robot, stamp_ns)
-        return key
-
-    @staticmethod
-    def robust(noise: gtsam.noiseModel.Base) -> gtsam.noiseModel.Base:
-        return noise
-
-
-def pose_after_node(track: Track, i: int, stamp_ns: int, node: gtsam.Pose2,
-                    node_cov: np.ndarray | None) -> tuple[gtsam.Pose2, np.ndarray | None]:
-    """Node i of `track` (pose `node`, covariance `node_cov`) composed with the odometry from its stamp
-    to stamp_ns: T = T_i D, covariance Ad(D^-1) P_i Ad(D^-1)^T + S_D (None without node_cov)."""
-    delta, dcov = track.integrate(track.node_stamps[i], stamp_ns, with_cov=node_cov is not None)
-    pose = node.compose(_pose(delta))
-    if node_cov is None:
-        return pose, None
-    adj = adjoint_inverse(*delta)
-    return pose, adj @ node_cov @ adj.T + dcov
 
 
 def _insert(values: gtsam.Values, key: int, v) -> None:

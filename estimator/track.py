@@ -36,9 +36,10 @@ import bisect
 import math
 from dataclasses import dataclass, field
 
+import gtsam
 import numpy as np
 
-from fleetloc.factors.odometry import Odometry, compose, compose_xyt
+from fleetloc.factors.odometry import Odometry, adjoint_inverse, compose, compose_xyt
 
 Xyt = tuple[float, float, float]
 Sym3 = tuple[float, float, float, float, float, float]  # a, b, d, e, f, g of a symmetric 3x3
@@ -320,3 +321,15 @@ def _piece(rate: Xyt, cr: Sym3, dt: float, with_cov: bool) -> tuple[Xyt, np.ndar
         return pose, None
     a, b, d, e, f, g = _scale(cr, dt)
     return pose, np.array([[a, b, d], [b, e, f], [d, f, g]])
+
+
+def pose_after_node(track: Track, i: int, stamp_ns: int, node: gtsam.Pose2,
+                    node_cov: np.ndarray | None) -> tuple[gtsam.Pose2, np.ndarray | None]:
+    """Node i of `track` (pose `node`, covariance `node_cov`) composed with the odometry from its stamp
+    to stamp_ns: T = T_i D, covariance Ad(D^-1) P_i Ad(D^-1)^T + S_D (None without node_cov)."""
+    delta, dcov = track.integrate(track.node_stamps[i], stamp_ns, with_cov=node_cov is not None)
+    pose = node.compose(gtsam.Pose2(*delta))
+    if node_cov is None:
+        return pose, None
+    adj = adjoint_inverse(*delta)
+    return pose, adj @ node_cov @ adj.T + dcov

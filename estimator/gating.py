@@ -1,0 +1,114 @@
+"""The innovation gate's side of the shared graph (GraphConfig.gate_chi2; the test itself is
+estimator.gate): which measurements go in, and with which kernel.
+
+A measurement between linked robots is tested at the current estimate before anything is added: its
+factors are built against probe keys (KeyRegistry.probe) standing for the poses at its stamp, with
+the value the node would get and the marginal of the last node in iSAM2 carried forward by odometry;
+a landmark is exact when surveyed, else its marginal. A refused measurement leaves the graph as it
+was. GatingMixin is part of SharedGraph and uses its state (tracks, values, marginal cache).
+"""
+
+from __future__ import annotations
+
+import gtsam
+import numpy as np
+
+from fleetloc import factors as kinds
+from fleetloc.estimator.gate import GateTest, Variable
+from fleetloc.estimator.keys import KeyRegistry
+from fleetloc.estimator.track import pose_after_node
+from fleetloc.factors import Observation
+
+
+class GatingMixin:
+    """SharedGraph's gate (module docstring): `_gated(obs)` is the verdict _measurement acts on."""
+
+    def _gated(self, obs: Observation) -> str:
+        """The gate's verdict on `obs`: "verified" (passed a tight gate, see GraphConfig.robust_verified),
+        "passed" (a wide one), "untested" (a pose's covariance is not known yet), "gated" (refused,
+        counted) or "released": after `gate_lockout` refusals in a row of one observer its next
+        measurement is taken anyway (counted)."""
+        test = self._gate_test(obs)
+        if test is None:
+            return "untested"
+        if test.passed:
+            self._gated_in_a_row[obs.robot] = 0
+            if test.spread <= self.config.gate_verified_spread:
+                self.stats["gate_verified"] += 1
+                return "verified"
+            return "passed"
+        n = self._gated_in_a_row[obs.robot] = self._gated_in_a_row[obs.robot] + 1
+        if n <= self.config.gate_lockout:
+            self.stats["gated"] += 1
+            return "gated"
+        self.stats["gate_lockout_release"] += 1
+        self._gated_in_a_row[obs.robot] = 0
+        return "released"
+
+    def _gate_test(self, obs: Observation) -> GateTest | None:
+        """The chi-square innovation test (estimator.gate) of a measurement between linked robots;
+        None when a pose's covariance is not known yet (not in iSAM2): it cannot be tested."""
+        probe = _GateProbe(self)
+        plain = kinds.to_factors(obs, probe)
+        variables: dict[int, Variable] = {}
+        for f in plain:
+            for key in f.keys():
+                if key in variables:
+                    continue
+                if self.keys.is_landmark(key):  # surveyed: exact; else iSAM2's marginal
+                    if key in self._surveyed:
+                        cov = None
+                    elif key in self._landmarks_in:
+                        cov = self._node_cov(key)
+                    else:
+                        return None
+                    variables[key] = (self._point(key), cov)
+                    continue
+                robot, stamp = probe.poses[key]
+                cov = self._pose_cov(robot, stamp)
+                if cov is None:
+                    return None
+                variables[key] = (self._predicted_pose(robot, stamp), cov)
+        return self._gate.test(plain, variables)
+
+    def _predicted_pose(self, robot: str, stamp: int) -> gtsam.Pose2:
+        """The value robot's node at `stamp` has, or would get from _ensure_node."""
+        track = self.tracks[robot]
+        key = track.node_at(stamp)
+        if key is not None:
+            return self._value(key)
+        i = track.latest_node_before(stamp)
+        delta, _ = track.integrate(track.node_stamps[i], stamp, with_cov=False)
+        return self._value(track.node_keys[i]).compose(gtsam.Pose2(*delta))
+
+    def _pose_cov(self, robot: str, stamp: int) -> np.ndarray | None:
+        """Marginal covariance of `robot`'s node at `stamp`: its own, or (for a node not yet in
+        iSAM2) the last older node's in iSAM2 propagated by odometry; None if there is none."""
+        track = self.tracks[robot]
+        i = track.latest_node_before(stamp)
+        while i is not None and i >= 0 and track.node_keys[i] in self._fresh:
+            i -= 1
+        if i is None or i < 0:
+            return None
+        k = track.node_keys[i]
+        return pose_after_node(track, i, stamp, self._value(k), self._node_cov(k))[1]
+
+
+class _GateProbe:
+    """The FactorContext of the gate's throwaway factors: Gaussian, the landmarks' own keys, and for
+    each pose a probe key (KeyRegistry.probe) instead of a node, so that testing a measurement
+    changes nothing in the graph (a refused one leaves no node behind). `poses`: probe key ->
+    (robot, stamp_ns)."""
+
+    def __init__(self, graph) -> None:
+        self.landmark_key = self.observed_landmark_key = lambda landmark, *_: graph.landmark_key(landmark)
+        self.poses: dict[int, tuple[str, int]] = {}
+
+    def pose_key(self, robot: str, stamp_ns: int) -> int:
+        key = KeyRegistry.probe(len(self.poses))
+        self.poses[key] = (robot, stamp_ns)
+        return key
+
+    @staticmethod
+    def robust(noise: gtsam.noiseModel.Base) -> gtsam.noiseModel.Base:
+        return noise

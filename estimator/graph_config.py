@@ -1,0 +1,89 @@
+"""GraphConfig: every tuning knob of the shared graph (estimator.shared_graph), with what each was
+measured to do. Times in seconds, sigmas in m / rad."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from fleetloc.estimator.gate import DEFAULT_GATE_CHI2
+from fleetloc.estimator.track import Xyt
+
+
+@dataclass(frozen=True)
+class GraphConfig:
+    """Tuning of the shared graph. Times in seconds, sigmas in m / rad."""
+
+    reference_robot: str | None = None
+    reference_pose: Xyt = (0.0, 0.0, 0.0)
+    reference_sigma: Xyt = (1e-3, 1e-3, 1e-3)
+    # further robots whose start pose is given (anchored like the reference robot, never an island):
+    # for the ablation that hands the graph what the EKF baseline is handed
+    known_starts: tuple[tuple[str, Xyt], ...] = ()
+    keyframe_s: float = 1.0
+    window_s: float = 30.0
+    max_wait_s: float = 2.0
+    # measured on MRCLAM DS6 (correlated noise) with 10% injected misassociations (seed 1): ATE grows
+    # +2% (landmarks) and +10% (relative) with Cauchy(1.5), +7% and +16% with Cauchy(2); Huber diverged
+    robust: str = "cauchy"  # "huber" | "cauchy" | "tukey" | "geman_mcclure" | "dcs" | "none"
+    robust_k: float = 1.5
+    relinearize_threshold: float = 0.05  # measured on MRCLAM: same accuracy as 0.01/1 at half the cost
+    relinearize_skip: int = 5
+    partial_relinearization_check: bool = True
+    #: innovation gate (estimator.gate) as a chi-square probability, the EKF baseline's
+    #: (DEFAULT_GATE_CHI2); None adds every measurement and leaves outliers to the robust kernel.
+    #: Measured on MRCLAM DS6 (fleetloc report mrclam; with robust_verified="none" and
+    #: gate_verified_spread=50 below): landmarks mode 0.99x / 1.00x the EKF's ATE / pairwise, +4.7%
+    #: with 10% misassociations (Cauchy(1.5) without the gate: 1.07x / 1.05x, +1.5%); relative mode
+    #: 1.13x / 1.06x (1.12x / 1.06x without), -2.8% with outliers (+10.1% without): the gate is wide
+    #: there (the poses are uncertain), so the kernel does most of the work
+    gate_chi2: float | None = DEFAULT_GATE_CHI2
+    #: after this many consecutive gated measurements of one observer, its next one is taken anyway:
+    #: a model error (e.g. an unmodelled odometry bias) must not lock a robot out for good
+    gate_lockout: int = 5
+    #: with the gate on, a measurement it vouches for gets this kernel instead of `robust`: one that
+    #: passed while the predicted innovation covariance S (whitened, estimator.gate) was tight,
+    #: its largest eigenvalue at most gate_verified_spread, so an outlier could not have hidden in
+    #: the gate. Every other one keeps `robust`: those the gate could not test (a pose not in iSAM2
+    #: yet, e.g. an island's measurements replayed at its merge), those taken after `gate_lockout`
+    #: refusals in a row, and those that passed a wide gate (robots whose poses are uncertain).
+    #: The spread's distribution on DS6: landmarks mode median 4.4, 99th percentile 42; relative mode
+    #: 5th percentile 36, median 248. Verified measurements are Gaussian, as the EKF treats what passes
+    #: its gate: Cauchy(1.5) on them cost 7% ATE in landmarks mode.
+    robust_verified: str | None = "none"
+    robust_verified_k: float = 1.5
+    gate_verified_spread: float = 50.0
+    #: an odometry gap longer than gap_still_s [s] is unknown motion: the robot may have stopped or
+    #: driven on while silent, a random walk of gap_sigma_xy [m/sqrt(s)] and gap_sigma_theta
+    #: [rad/sqrt(s)] (a 16 s gap: 4x them). A shorter gap (a dropped message or two) continues the
+    #: interval before it (estimator.track): at 0.2 s the error of holding the twist through an
+    #: acceleration of 1 m/s^2 is ~2 odometry sigmas. gap_still_s=None: every gap continues.
+    gap_still_s: float | None = 0.2
+    gap_sigma_xy: float = 0.3
+    gap_sigma_theta: float = 0.3
+    #: a landmark whose prior's largest sigma is at most this [m] is surveyed: each measurement of it
+    #: goes to its own leaf copy of the landmark, under the same prior, instead of to the one shared
+    #: variable. The copy is eliminated first, leaving in effect the unary bearing/range factor to a
+    #: known point that gtsam lacks; the shared variable would tie every pose that ever saw it into
+    #: the top of the Bayes tree, and iSAM2's cost grows with the data (MRCLAM DS6 landmarks mode:
+    #: raw iSAM2 time 6.5 s -> 1.3 s, ATE unchanged to 0.3 mm). The prior's error then counts as
+    #: independent per measurement, negligible at mm priors beside dm measurements. None: never.
+    surveyed_landmark_sigma_m: float | None = 0.01
+    align_min_inliers: int = 5
+    align_min_inlier_fraction: float = 0.6
+    align_min_spread_m: float = 0.5
+    align_inlier_m: float = 0.25
+    #: bounded cost (estimator.bounded): None keeps every node; a number of seconds marginalises
+    #: nodes older than the newest stamp minus lag_s (iSAM2 fixed-lag smoothing)
+    lag_s: float | None = None
+    #: bounded mode: marginalise at most this often [s of data] (each marginalisation re-eliminates
+    #: the window, so fewer larger steps cost less; the window then spans lag_s to lag_s + this)
+    marginalize_every_s: float = 2.0
+
+    @property
+    def late_window_s(self) -> float:
+        """How far behind the newest stamp an observation may be and still be applied [s]: the late
+        window, and in bounded mode less than the lag by a keyframe (a late measurement must land
+        after a node still in the window)."""
+        if self.lag_s is None:
+            return self.window_s
+        return min(self.window_s, self.lag_s - self.keyframe_s)
