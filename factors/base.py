@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 import re
 from dataclasses import dataclass
+from itertools import chain
 from typing import ClassVar
 
 import numpy as np
@@ -77,14 +78,15 @@ def check_vector(field: str, value: object, n: int) -> None:
 #: ~10 us, becomes a hash lookup); bounded, cleared when full
 _VALID_COVARIANCES: dict[tuple, int] = {}
 _VALID_COVARIANCES_MAX = 4096
+_TUPLE_ONLY, _FLOAT_ONLY = {tuple}, {float}
 
 
 def check_covariance(field: str, value: object, n: int) -> None:
     """An n x n symmetric positive-definite covariance given as a tuple of row tuples."""
-    # only all-float matrices are cached (1 == 1.0 == True as dict keys, but ints and bools are
-    # checked, and bools refused, by the full check)
-    cacheable = (isinstance(value, tuple) and all(isinstance(row, tuple) for row in value)
-                 and all(x.__class__ is float for row in value for x in row))
+    # only tuples of float tuples are cached (1 == 1.0 == True as dict keys, but ints and bools are
+    # checked, and bools refused, by the full check); type sets: C loops, no per-element Python frame
+    cacheable = (value.__class__ is tuple and set(map(type, value)) == _TUPLE_ONLY
+                 and set(map(type, chain.from_iterable(value))) == _FLOAT_ONLY)
     if cacheable and _VALID_COVARIANCES.get(value) == n:
         return
     _check_covariance(field, value, n)

@@ -13,6 +13,7 @@ import json
 import types
 import typing
 from functools import cache
+from itertools import chain
 from collections.abc import Callable
 from typing import Any
 
@@ -115,6 +116,17 @@ def encode(obs: Observation) -> bytes:
     return json.dumps(to_dict(obs), separators=(",", ":"), allow_nan=False).encode()
 
 
+_FLOAT_ONLY, _LIST_ONLY = {float}, {list}
+
+
+def _float_vector_len(tp: Any) -> int | None:
+    """n when `tp` is tuple[float, ...] of n floats (n >= 1), else None."""
+    args = typing.get_args(tp)
+    if typing.get_origin(tp) is tuple and args and all(t is float for t in args):
+        return len(args)
+    return None
+
+
 def _converter(name: str, tp: Any) -> Callable[[Any], Any]:
     """A function JSON value -> field value for one field type, raising DecodeError naming the field.
     Built once per kind (the hot path of every decode)."""
@@ -124,12 +136,17 @@ def _converter(name: str, tp: Any) -> Callable[[Any], Any]:
         items = [_converter(f"{name}[{i}]", t) for i, t in enumerate(args)]
         n = len(items)
         all_float = all(t is float for t in args)
+        row_len = _float_vector_len(args[0]) if args and all(t == args[0] for t in args) else None
 
         def convert(v: Any) -> Any:
             if not isinstance(v, list) or len(v) != n:
                 raise DecodeError(f"{name}={v!r}: must be an array of {n} items")
-            if all_float and all(x.__class__ is float for x in v):  # the common case, nothing to convert
+            # the common cases, nothing to convert: a vector of floats, a matrix of float rows
+            if all_float and set(map(type, v)) == _FLOAT_ONLY:
                 return tuple(v)
+            if (row_len is not None and set(map(type, v)) == _LIST_ONLY and set(map(len, v)) == {row_len}
+                    and set(map(type, chain.from_iterable(v))) == _FLOAT_ONLY):
+                return tuple(map(tuple, v))
             return tuple(c(x) for c, x in zip(items, v))
     elif tp is float:
         def convert(v: Any) -> Any:
@@ -171,6 +188,31 @@ _ABSENT = object()
 
 
 @cache
+def _defaults(cls: type[Observation]) -> dict[str, Any] | None:
+    """The field defaults of a kind, or None when its dataclass __init__ does more than assign the
+    given values and these defaults (a default_factory or an init=False field)."""
+    fields = dataclasses.fields(cls)
+    if any(not f.init or f.default_factory is not dataclasses.MISSING for f in fields):
+        return None
+    return {f.name: f.default for f in fields if f.default is not dataclasses.MISSING}
+
+
+def _build(cls: type[Observation], kwargs: dict[str, Any]) -> Observation:
+    """`cls(**kwargs)` for validated field names (all required ones present): what the frozen
+    dataclass __init__ does (defaults, then the values, then __post_init__, which validates), with
+    the attributes set in one dict update instead of one object.__setattr__ per field (the frozen
+    __init__ is ~1 us of a ~5 us decode)."""
+    defaults = _defaults(cls)
+    if defaults is None:
+        return cls(**kwargs)
+    obs = object.__new__(cls)
+    obs.__dict__.update(defaults)
+    obs.__dict__.update(kwargs)
+    obs.__post_init__()
+    return obs
+
+
+@cache
 def _fields(cls: type[Observation]) -> tuple[tuple[str, type | None, Callable[[Any], Any], bool], ...]:
     """(name, exact, converter, required) per field of a kind. `exact`: the field's scalar type (str,
     int, float, bool) when a value of exactly that class needs no conversion and no check (bool is
@@ -202,7 +244,7 @@ def from_dict(d: Any) -> Observation:
                 raise DecodeError(f"{name}: missing (required for kind {kind})")
         else:
             kwargs[name] = v if v.__class__ is exact else convert(v)
-    return cls(**kwargs)
+    return _build(cls, kwargs)
 
 
 def decode(payload: bytes | str) -> Observation:

@@ -12,7 +12,9 @@ One run, all on 127.0.0.1:
      FusionCore built from the same `fleetloc serve` options, on the same wall-clock schedule (each
      observation when its put is due, a step every 1/rate_hz to the server's watermark rule, every
      robot's estimate with covariance after each step): no Zenoh, no decoding, no log, no
-     publishing. overhead_vs_inprocess = server CPU seconds / baseline CPU seconds over the load.
+     publishing. overhead_vs_inprocess = server CPU seconds / baseline CPU seconds over the load;
+     transport_cpu_s = their difference (what Zenoh, decoding, the log and publishing cost, in
+     CPU seconds: unlike the ratio, it does not grow when the estimator gets faster).
      Both run under the same machine load, which matters on 2 cores: the same estimator work cost
      1.13x the CPU during the load than replayed alone afterwards (300 s run, machine otherwise
      idle), 1.65x with other work running. overhead_vs_inprocess_replay keeps the earlier ratio:
@@ -40,7 +42,7 @@ from pathlib import Path
 import numpy as np
 
 KEYS = ("sent", "received", "lost", "p50_ms", "p99_ms", "throughput_obs_s", "rss_start_mb", "rss_end_mb",
-        "overhead_vs_inprocess", "overhead_vs_inprocess_replay")
+        "overhead_vs_inprocess", "overhead_vs_inprocess_replay", "transport_cpu_s")
 
 
 def register(bench_subparsers) -> None:
@@ -260,7 +262,8 @@ def run(args: argparse.Namespace) -> int:
               "rss_load_end_mb": rss_load_end, "rss_peak_mb": max(m for _, m in rss),
               "overhead_vs_inprocess": (cpu1 - cpu0) / side["cpu_s"] if side["cpu_s"] > 0 else None,
               "overhead_vs_inprocess_replay": (cpu1 - cpu0) / inproc_s if inproc_s > 0 else None,
-              "server_cpu_s": cpu1 - cpu0, "inprocess_cpu_s": side["cpu_s"], "inprocess_replay_cpu_s": inproc_s,
+              "server_cpu_s": cpu1 - cpu0, "inprocess_cpu_s": side["cpu_s"],
+              "transport_cpu_s": cpu1 - cpu0 - side["cpu_s"], "inprocess_replay_cpu_s": inproc_s,
               "inprocess_steps": side["steps"], "inprocess_accepted": side["accepted"], "wall_s": wall_s,
               "server_cpu_s_by_thread": {k: round(v - threads0.get(k, 0.0), 2) for k, v in threads1.items()},
               "robots": args.robots, "odom_hz": args.odom_hz, "meas_hz": args.meas_hz,

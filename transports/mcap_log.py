@@ -11,6 +11,9 @@ own `<robot>/odom` frame while unlinked) and `fleetloc/<fleet>/<robot>/ref_T_odo
 Durability (DESIGN.md section 8): files are written unchunked and flushed to the OS after every
 record, so a `kill -9` of the writer loses nothing whose write call returned (the reader stops
 cleanly at a torn last record); `fsync=True` also survives power loss, at a cost per record.
+mcap's Writer writes each file's header, schema and channel records and its summary; the Message
+records after a channel's first are packed here (`McapLog._append_message`: the same bytes and
+statistics, a quarter of the Writer's per-message cost).
 
 Files: `<prefix>-<start_ns>-<n>.mcap` in the directory, `start_ns` the log's opening time
 (zero-padded to 20 digits, and later than every existing file's, so a clock step back cannot reorder
@@ -33,6 +36,7 @@ import json
 import math
 import os
 import re
+import struct
 import threading
 import time
 from collections.abc import Callable
@@ -41,6 +45,7 @@ from pathlib import Path
 from typing import IO
 
 import orjson
+from mcap.opcode import Opcode
 from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import CompressionType, Writer
 
@@ -61,6 +66,12 @@ MIB = 1024 * 1024
 #: Bytes an MCAP Message record adds to its data: opcode (1) + record length (8) + channel_id (2) +
 #: sequence (4) + log_time (8) + publish_time (8) (MCAP specification, "Message" record).
 MESSAGE_RECORD_OVERHEAD = 31
+#: The Message record's fixed part: opcode, record length (bytes after these 9), channel_id,
+#: sequence, log_time, publish_time (little-endian, no padding: 31 bytes).
+_MESSAGE_HEAD = struct.Struct("<BQHIQQ")
+_MESSAGE_OPCODE = int(Opcode.MESSAGE)
+#: (robot, kind) pairs whose observation topic and schema the log keeps (a fleet has a few per robot)
+OBS_SPECS_MAX = 4096
 PREFIX_RE = re.compile(r"^[A-Za-z0-9_.-]{1,64}\Z")  # \Z: `$` would let a trailing newline through
 
 
@@ -178,6 +189,8 @@ class McapLog:
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}
         self._seq: dict[int, int] = {}
+        self._stats = None  # the current Writer's Statistics, which its summary is written from
+        self._obs_specs: dict[tuple[str, str], tuple[str, str, Callable[[], dict]]] = {}  # (topic, schema)
         self._closed = False
         self._open_next()
 
@@ -190,13 +203,16 @@ class McapLog:
     def _open_next(self) -> None:
         path = self.directory / f"{self.prefix}-{self.start_ns:020d}-{len(self.paths):06d}.mcap"
         fh = open(path, "xb")
-        writer = Writer(fh, use_chunking=False, compression=CompressionType.NONE)
+        writer = Writer(fh, use_chunking=False, compression=CompressionType.NONE, enable_data_crcs=False)
         writer.start(profile="", library="fleetloc")
         fh.flush()
         if self.fsync:
             os.fsync(fh.fileno())
             _fsync_dir(self.directory)
         self._fh, self._writer = fh, writer
+        # the Statistics the summary is written from: mcap 1.x keeps it private (see _append_message);
+        # without it (another mcap version) every record goes through Writer.add_message
+        self._stats = getattr(writer, "_Writer__statistics", None)
         self._size = fh.tell()
         self._opened_at = time.monotonic()
         self._schemas, self._channels, self._seq = {}, {}, {}
@@ -261,11 +277,15 @@ class McapLog:
                 raise LogClosedError(f"McapLog {self.directory} is closed")
             try:
                 self._maybe_roll()
-                registers = topic not in self._channels  # a schema and channel record go out with this one
-                cid = self._channel(topic, schema_name, schema)
-                seq = self._seq.get(cid, 0)
-                self._writer.add_message(channel_id=cid, log_time=t, data=payload, publish_time=t, sequence=seq)
-                self._size = self._fh.tell() if registers else self._size + MESSAGE_RECORD_OVERHEAD + len(payload)
+                cid = self._channels.get(topic)
+                if cid is None or self._stats is None:  # registering a channel: the Writer writes it
+                    cid = self._channel(topic, schema_name, schema)
+                    seq = self._seq.get(cid, 0)
+                    self._writer.add_message(channel_id=cid, log_time=t, data=payload, publish_time=t, sequence=seq)
+                    self._size = self._fh.tell()
+                else:
+                    seq = self._seq[cid]
+                    self._append_message(cid, seq, t, payload)
                 self._fh.flush()
                 if self.fsync:
                     os.fsync(self._fh.fileno())
@@ -275,6 +295,22 @@ class McapLog:
             self._seq[cid] = (seq + 1) & 0xFFFFFFFF
             self.records_written += 1
 
+    def _append_message(self, cid: int, seq: int, t: int, payload: bytes) -> None:
+        """One MCAP Message record on an already registered channel, written straight to the file:
+        the bytes `Writer.add_message` writes for an unchunked file (header + data; this Writer
+        computes no data-section CRC), and the summary statistics it keeps (message count and time
+        range, per-channel counts), at ~1/4 of its cost (it builds a Message object and a BytesIO
+        record per call). Only called with the Writer's record buffer empty (every Writer call that
+        fills it, schema and channel registration, is followed by its add_message here)."""
+        self._fh.write(_MESSAGE_HEAD.pack(_MESSAGE_OPCODE, MESSAGE_RECORD_OVERHEAD - 9 + len(payload), cid, seq, t, t))
+        self._fh.write(payload)
+        self._size += MESSAGE_RECORD_OVERHEAD + len(payload)
+        st = self._stats
+        st.message_start_time = min(t, st.message_start_time) if st.message_count else t
+        st.message_end_time = max(t, st.message_end_time)
+        st.channel_message_counts[cid] += 1
+        st.message_count += 1
+
     def write_observation(self, obs: Observation, *, payload: bytes | None = None,
                           log_time_ns: int | None = None) -> None:
         """Log one (already validated) observation on `fleetloc/<fleet>/<robot>/obs/<kind>`.
@@ -283,9 +319,15 @@ class McapLog:
                      `obs` again; saves re-encoding on the server's hot path); default codec.encode(obs)
         log_time_ns: MCAP log (and publish) time, default the wall clock now [ns since the Unix epoch].
         """
-        self.write_record(self.keys.obs(obs.robot, obs.KIND), codec.encode(obs) if payload is None else payload,
-                          schema_name=f"fleetloc.{obs.KIND}",
-                          schema=partial(codec.json_schema, obs.KIND), log_time_ns=log_time_ns)
+        spec = self._obs_specs.get((obs.robot, obs.KIND))
+        if spec is None:  # built once per (robot, kind): the server logs every observation
+            if len(self._obs_specs) >= OBS_SPECS_MAX:
+                self._obs_specs.clear()
+            spec = self._obs_specs[(obs.robot, obs.KIND)] = (
+                self.keys.obs(obs.robot, obs.KIND), f"fleetloc.{obs.KIND}", partial(codec.json_schema, obs.KIND))
+        topic, schema_name, schema = spec
+        self.write_record(topic, codec.encode(obs) if payload is None else payload, schema_name=schema_name,
+                          schema=schema, log_time_ns=log_time_ns)
 
     def write_estimate(self, est: RobotEstimate, *, frame_ref: str = "ref", log_time_ns: int | None = None,
                        payload: bytes | None = None) -> None:

@@ -25,6 +25,7 @@ import time
 from collections import Counter
 from dataclasses import dataclass, field
 
+import orjson
 import zenoh
 
 from fleetloc.estimator.fusion import FusionCore, Refusal
@@ -308,8 +309,8 @@ class FleetServer:
         now = time.monotonic()
         if self._acks and (drain or now - self._acked_at >= self.options.ack_every_s):
             self._acked_at = now
-            for (robot, boot_id), seq in self._acks.items():
-                self._put(self.keys.ack(robot), json.dumps({"boot_id": boot_id, "seq": seq}))
+            for (robot, boot_id), seq in self._acks.items():  # orjson: ~10x cheaper than json.dumps here
+                self._put(self.keys.ack(robot), orjson.dumps({"boot_id": boot_id, "seq": seq}))
             self._acks.clear()
 
     def _publish_all(self, robots=None, refresh_frames: bool = False, publish: bool = True) -> None:

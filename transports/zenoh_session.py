@@ -3,12 +3,20 @@
 Defaults: peer mode, listening on tcp/127.0.0.1:7447, multicast scouting off (a fleet names its
 endpoints). `config_file` is handed to Zenoh untouched (TLS, user/password, ACL work as Zenoh
 documents them); explicit mode/listen/connect options are applied on top only when given.
+
+Zenoh's runtime threads are configured per process by the ZENOH_RUNTIME environment variable (RON,
+read when the first session starts them). Unless it is set, `open_session` sets DEFAULT_RUNTIME:
+one worker thread for the receive runtime instead of two. Measured on this 2-core machine with
+10 client links putting 500 messages/s in all to one session (a Zenoh-only load, no fleetloc): the
+receive threads' CPU fell from ~20 us to ~12 us per message (two idle workers woke each other for
+every message); one thread still handles far more than a fleet sends.
 """
 
 from __future__ import annotations
 
 import json
 import logging
+import os
 import time
 from dataclasses import dataclass
 
@@ -18,6 +26,8 @@ from fleetloc.factors.errors import FleetlocError
 
 log = logging.getLogger(__name__)
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+#: ZENOH_RUNTIME used when the environment does not set one (module docstring)
+DEFAULT_RUNTIME = "(rx: (worker_threads: 1))"
 
 
 class TransportError(FleetlocError):
@@ -61,7 +71,10 @@ class SessionOptions:
 
 
 def open_session(options: SessionOptions, *, retry_s: float = 0.0, interval_s: float = 0.25) -> zenoh.Session:
-    """Open a session; retry for up to `retry_s` seconds (a client's open fails while its router is down)."""
+    """Open a session; retry for up to `retry_s` seconds (a client's open fails while its router is down).
+    Sets ZENOH_RUNTIME to DEFAULT_RUNTIME first unless it is set (it acts before Zenoh's first session
+    in the process; an explicit ZENOH_RUNTIME, even one set after that, is left alone)."""
+    os.environ.setdefault("ZENOH_RUNTIME", DEFAULT_RUNTIME)
     deadline = time.monotonic() + retry_s
     while True:
         try:
