@@ -20,6 +20,7 @@ observations after a server restart).
 from __future__ import annotations
 
 import heapq
+import logging
 import math
 from collections import Counter
 from collections.abc import Callable
@@ -29,6 +30,8 @@ from typing import Literal
 from fleetloc.estimator.shared_graph import GraphConfig, SharedGraph
 from fleetloc.estimator.types import RobotEstimate
 from fleetloc.factors import LandmarkPosition, Observation, Odometry
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -170,7 +173,12 @@ class FusionCore:
             return set()
         while self._heap and self._heap[0][0] <= watermark_ns:
             _, _, obs = heapq.heappop(self._heap)
-            self.graph.process(obs)
+            try:
+                self.graph.process(obs)
+            except Exception:  # noqa: BLE001 - a bug on one observation must not stop the service
+                # (nor its recovery: a replay of the log meets the same error here and skips it too)
+                self.counts["internal_errors"] += 1
+                log.exception("internal error applying %s seq %s of %s; skipped", obs.KIND, obs.seq, obs.robot)
             self.n_obs[obs.robot] += 1
         self.graph.flush(marginalize=False)
         self.counts["steps"] += 1

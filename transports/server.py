@@ -305,7 +305,11 @@ class FleetServer:
         if w is not None:
             if self.wal is not None:
                 self.wal.write_json(CONTROL_TOPIC, {"watermark_ns": w})
-            self.core.step(w, publish=lambda robots: self._publish_all(robots=robots))
+            try:
+                self.core.step(w, publish=lambda robots: self._publish_all(robots=robots))
+            except Exception:  # noqa: BLE001 - e.g. iSAM2 failing an update: count it, the next step retries
+                self.stats.counts["internal_errors"] += 1
+                log.exception("internal error in an estimator step")
         now = time.monotonic()
         if self._acks and (drain or now - self._acked_at >= self.options.ack_every_s):
             self._acked_at = now

@@ -43,3 +43,21 @@ def test_a_landmark_map_is_admitted_however_old_its_stamp():
     assert core.newest_ns == 40 * S  # the map moves no clock
     core.step(core.newest_ns)
     assert "L" in core.graph._landmarks and core.graph.stats["too_late"] == 0
+
+
+def test_an_internal_error_on_one_observation_is_counted_and_skipped(monkeypatch):
+    """A bug that raises inside the graph for one observation must not stop the service (nor its
+    recovery, which replays the same observation): it is counted, the rest is applied."""
+    core = FusionCore(GraphConfig(reference_robot="a"))
+    for seq in range(5):
+        core.accept(_odo(seq))
+    real = core.graph.process
+
+    def flaky(obs):
+        if obs.seq == 2:
+            raise RuntimeError("a bug")
+        real(obs)
+
+    monkeypatch.setattr(core.graph, "process", flaky)
+    core.step(core.newest_ns)
+    assert core.counts["internal_errors"] == 1 and core.graph.tracks["a"].covered_until_ns == 5 * S
