@@ -78,8 +78,7 @@ class GatingMixin:
         if key is not None:
             return self._value(key)
         i = track.latest_node_before(stamp)
-        delta, _ = track.integrate(track.node_stamps[i], stamp, with_cov=False)
-        return self._value(track.node_keys[i]).compose(gtsam.Pose2(*delta))
+        return pose_after_node(track, i, stamp, self._value(track.node_keys[i]), None)[0]
 
     def _pose_cov(self, robot: str, stamp: int) -> np.ndarray | None:
         """Marginal covariance of `robot`'s node at `stamp`: its own, or (for a node not yet in
