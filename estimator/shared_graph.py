@@ -451,8 +451,7 @@ class SharedGraph(FixedLagMixin, GatingMixin):
             kb = keys[a + 1]
             if island is None and kb not in self._fresh:
                 continue
-            delta, _ = track.integrate(stamps[a], stamps[a + 1], with_cov=False)
-            value = self._value(keys[a]).compose(_pose(delta))
+            value = pose_after_node(track, a, stamps[a + 1], self._value(keys[a]), None)[0]
             if island is not None:
                 island.values[kb] = value
             else:

@@ -81,10 +81,6 @@ class Track:
 
     # -- odometry -------------------------------------------------------------------------------
     @property
-    def first_ns(self) -> int | None:
-        return self.starts[0] if self.starts else None
-
-    @property
     def gaps(self) -> int:
         """Gaps between the intervals held now (odometry that fills one later removes it)."""
         return sum(self.starts[i] > self.ends[i - 1] for i in range(1, len(self.starts)))

@@ -237,7 +237,7 @@ def test_odometry_before_the_first_node_is_counted_not_a_crash():
                            sigma_range_m=0.05, sigma_bearing_rad=0.01))
     g.flush()
     assert g.stats["odometry_before_first_node"] == 1 and g.stats["no_odometry_at_stamp"] == 1
-    assert g.tracks["b"].first_ns == 11 * s and g.estimate("b", int(10.5 * s)) is None
+    assert g.tracks["b"].starts[0] == 11 * s and g.estimate("b", int(10.5 * s)) is None
 
 
 def test_refine_leaves_no_stale_estimate(scene):
