@@ -10,22 +10,24 @@ start body frame, is compared; windows where the truth has a gap > 0.1 s are ski
 twist noise of power spectral density q the residual variance grows as q*T, so the density
 sigma = sqrt(q) [m/s*sqrt(s), rad/s*sqrt(s)] is estimated as (1.4826*MAD(e)) / sqrt(T). The report
 gives the density at both window lengths and the growth exponent of the residual sigma with T
-(0.5 for white noise, 1.0 for a constant per-window bias such as a scale error), and the
-odometry scale median(truth_dx / cmd_dx) per robot. The model uses the 2 s densities: on
-MRCLAM the residual grows faster than white noise (exponent ~1.1 for dx, ~0.7 for dtheta, because
-the wheel-speed error is correlated in time, largely a scale error), so the short-window density
-would be over-confident for the seconds-long odometry segments the graph integrates.
-Scale calibration: the per-robot scale (forward, turn) = median(truth / commanded) over 2 s windows is
-a systematic wheel/gyro calibration error (the commanded w overstates turning by 7-13% on every
-robot); it is identified first and the loader applies it to the commanded twist (for every method
-alike, like the range bias), and the densities are then identified on the calibrated commands.
+(0.5 for white noise, 1.0 for a constant per-window bias such as a scale error). The model uses the
+2 s densities: on MRCLAM the residual grows faster than white noise (exponent ~0.9 for dx, ~0.7 for
+dtheta: the wheel-speed error is correlated in time), so the short-window density would be
+over-confident for the seconds-long odometry segments the graph integrates.
+Calibration: per robot, least squares over the 2 s windows of the raw commands (`_scale_fit`):
+forward = sum(cmd_dx truth_dx) / sum(cmd_dx^2) and (turn, turn_bias_radps) from
+truth_dtheta = turn cmd_dtheta + bias t_moving. It is a systematic wheel/gyro calibration error (the
+commanded v overstates distance by 4-9% and w overstates turning by 5-10% on every robot); the
+loader applies it to the commanded twist (for every method alike, like the range bias), and the
+densities are identified on the calibrated commands. (The median of the per-window ratios, used
+before, left the calibrated odometry 2-5% long in distance and 2-7% short in turn over the run.)
 
 Time correlation ("correlated" model, the default the loader uses). Factors treat errors as
 independent, but MRCLAM's are not: the odometry residual sigma grows ~T^0.9 in dx and ~T^0.7 in
 dtheta (0.5 would be white), and consecutive range residuals of one (observer, target) pair less
 than 2 s apart correlate at rho ~0.9 (bearing ~0.5). The identification therefore also gives sigma
-inflation factors: odometry = density over 10 s windows / density over 2 s windows (v 1.58, vy 4.4,
-w 1.48); range and bearing = the AR(1) factor sqrt((1 + rho) / (1 - rho)) of the lag-1 correlation
+inflation factors: odometry = density over 10 s windows / density over 2 s windows (v 1.44, vy 4.2,
+w 1.41); range and bearing = the AR(1) factor sqrt((1 + rho) / (1 - rho)) of the lag-1 correlation
 (range 5.5 robots / 5.0 landmarks, bearing 2.1 / 1.95). `NoiseParams.correlated()` applies them.
 With the per-sample ("white") model every method's NEES is 5-17 on DS6; with the correlated one
 isam2's is ~1.5 and the EKF's 1.8-5.
@@ -36,9 +38,10 @@ either truth has a gap > 0.1 s there); bias = median, sigma = 1.4826*MAD, and th
 outliers (|range residual| > 0.5 m, |bearing residual| > 0.1 rad) is reported.
 
 Numbers found on MRCLAM Dataset 6 (full data; datasets/noise/mrclam6.json holds them all):
-  odometry densities (2 s windows, n=2103): sigma_v 0.0115 m/s*sqrt(s), sigma_vy 0.0023,
-  sigma_w 0.0188 rad/s*sqrt(s) (0.5 s windows: 0.0051 / 0.0012 / 0.0143). Scale truth/commanded:
-  forward 0.925 (robot4) to 1.011 (robot1), turn 0.87-0.93 (the commanded w overstates turning).
+  odometry densities (2 s windows, n=2103): sigma_v 0.0114 m/s*sqrt(s), sigma_vy 0.0023,
+  sigma_w 0.0183 rad/s*sqrt(s) (0.5 s windows: 0.0055 / 0.0012 / 0.0150). Calibration:
+  forward 0.917 (robot4) to 0.961 (robot1), turn 0.910 (robot4) to 0.955 (robot5), turn bias
+  -0.0035 to -0.0003 rad/s.
   Range-bearing, pooled: robot targets sigma 0.095 m, bias +0.031 m, bearing sigma 0.0066 rad,
   bias -0.0023 rad, 0.4% gross; landmark targets sigma 0.131 m, bias +0.012 m, bearing sigma
   0.0083 rad, 2.1% gross. Per observer: range sigma 0.073 (robot1) to 0.179 m (robot2/landmarks),
@@ -256,10 +259,34 @@ def calibrate_twist(vw: np.ndarray, calib: tuple[float, float, float]) -> np.nda
     return np.c_[vw[:, 0] * forward, vw[:, 1] * turn + np.where(moving, bias, 0.0)]
 
 
-def _trimmed_mean(x: np.ndarray, cut: float = 0.1) -> float:
-    x = np.sort(x)
-    k = int(len(x) * cut)
-    return float(x[k:len(x) - k].mean()) if len(x) > 2 * k else float("nan")
+def moving_time(odom_ns: np.ndarray, vw: np.ndarray, ts: np.ndarray, te: np.ndarray) -> np.ndarray:
+    """Seconds within each [ts, te] during which the robot is commanded to move (row k holds to k+1)."""
+    t = (odom_ns - odom_ns[0]) * 1e-9
+    moving = ((vw[:-1, 0] != 0) | (vw[:-1, 1] != 0)).astype(float)
+    cum = np.concatenate([[0.0], np.cumsum(moving * np.diff(t))])
+
+    def at(q: np.ndarray) -> np.ndarray:
+        q = (np.asarray(q) - odom_ns[0]) * 1e-9
+        i = np.clip(np.searchsorted(t, q, side="right") - 1, 0, len(t) - 2)
+        return cum[i] + moving[i] * (q - t[i])
+
+    return at(te) - at(ts)
+
+
+def _scale_fit(tr: np.ndarray, cmd: np.ndarray, moving_s: np.ndarray) -> dict:
+    """Least-squares calibration of commanded against true motion over windows.
+
+    forward = sum(cmd_dx * truth_dx) / sum(cmd_dx^2), the scale that makes the integrated distance
+    unbiased (the ML scale under additive window noise); (turn, turn_bias_radps) solve
+    truth_dtheta = turn * cmd_dtheta + bias * moving_s in least squares. An earlier version took
+    median(truth / cmd) per window: on DS6 that left the calibrated odometry 2-5% long in distance
+    and 2-7% short in turn, because slow windows (ratio near 1) weigh as much as fast ones.
+    """
+    fwd = float(cmd[:, 0] @ tr[:, 0] / (cmd[:, 0] @ cmd[:, 0])) if np.any(cmd[:, 0]) else float("nan")
+    a = np.c_[cmd[:, 2], moving_s]
+    ok = bool(np.any(cmd[:, 2])) and np.linalg.matrix_rank(a) == 2
+    turn, bias = np.linalg.lstsq(a, tr[:, 2], rcond=None)[0] if ok else (float("nan"), float("nan"))
+    return {"forward": fwd, "turn": float(turn), "turn_bias_radps": float(bias), "windows": int(len(tr))}
 
 
 def _odometry_report(raw, calib: dict[str, tuple[float, float, float]] | None = None) -> tuple[dict, dict]:
@@ -285,13 +312,7 @@ def _odometry_report(raw, calib: dict[str, tuple[float, float, float]] | None = 
             cmd = relative_xyt(commanded_poses(r.odom_ns, vw, ts[ok]), commanded_poses(r.odom_ns, vw, te[ok]))
             pooled[T].append(tr - cmd)
             if T == WHITE_WINDOW_S:
-                mv = np.abs(cmd[:, 0]) > 0.02
-                mw = np.abs(cmd[:, 2]) > 0.05
-                out["scale_truth_over_cmd"][name] = {
-                    "forward": float(np.median(tr[mv, 0] / cmd[mv, 0])) if mv.any() else float("nan"),
-                    "turn": float(np.median(tr[mw, 2] / cmd[mw, 2])) if mw.any() else float("nan"),
-                    "turn_bias_radps": _trimmed_mean((tr[mv | mw, 2] - cmd[mv | mw, 2]) / T),
-                    "windows": int(ok.sum())}
+                out["scale_truth_over_cmd"][name] = _scale_fit(tr, cmd, moving_time(r.odom_ns, vw, ts[ok], te[ok]))
     dens: dict[float, np.ndarray] = {}
     for T, parts in pooled.items():
         e = np.vstack(parts)
@@ -382,13 +403,11 @@ def identify(dataset_dir: str | Path) -> tuple[NoiseParams, dict]:
     from fleetloc.datasets.mrclam import read_raw
 
     raw = read_raw(dataset_dir)
-    # scale first (from the raw commands), then the turn-rate bias on the scaled commands, then the
-    # noise densities on the fully calibrated commands
+    # the calibration from the raw commands, then the noise densities on the calibrated commands
     uncalibrated, _ = _odometry_report(raw)
-    scales = {name: (sc["forward"], sc["turn"], 0.0) for name, sc in uncalibrated["scale_truth_over_cmd"].items()
-              if math.isfinite(sc["forward"]) and math.isfinite(sc["turn"])}
-    scaled, _ = _odometry_report(raw, scales)
-    calib = {name: (f, t, scaled["scale_truth_over_cmd"][name]["turn_bias_radps"]) for name, (f, t, _) in scales.items()}
+    calib = {name: (sc["forward"], sc["turn"], sc["turn_bias_radps"])
+             for name, sc in uncalibrated["scale_truth_over_cmd"].items()
+             if all(math.isfinite(sc[k]) for k in ("forward", "turn", "turn_bias_radps"))}
     odo_rep, odo = _odometry_report(raw, calib)
     odo_rep["uncalibrated"] = uncalibrated
     res = _range_bearing_residuals(raw)

@@ -69,6 +69,7 @@ def solve_batch_trajectories(graph: SharedGraph, eval_stamps: np.ndarray, robots
     except RuntimeError:
         marginals = None
     trajs: dict[str, Trajectory] = {}
+    failed = 0
     for robot in robots:
         track = graph.tracks.get(robot)
         if track is None or robot not in graph.linked:
@@ -81,7 +82,11 @@ def solve_batch_trajectories(graph: SharedGraph, eval_stamps: np.ndarray, robots
                 continue
             key = track.node_keys[i]
             if marginals is not None and key not in cov_cache:
-                cov_cache[key] = marginals.marginalCovariance(key)
+                try:
+                    cov_cache[key] = marginals.marginalCovariance(key)
+                except RuntimeError:  # a near-indeterminate clique (seen with down-weighted outliers)
+                    cov_cache[key] = np.full((3, 3), np.nan)  # NEES skips non-finite covariances
+                    failed += 1
             pose, cov = pose_after_node(track, i, int(t), values.atPose2(key), cov_cache.get(key))
             stamps.append(int(t))
             rows.append((pose.x(), pose.y(), pose.theta()))
@@ -90,5 +95,6 @@ def solve_batch_trajectories(graph: SharedGraph, eval_stamps: np.ndarray, robots
         trajs[robot] = Trajectory(np.array(stamps, dtype=np.int64), np.array(rows).reshape(-1, 3),
                                   np.array(covs) if marginals is not None and covs else None)
     info = {"initial_error": solved.initial_error, "final_error": solved.final_error,
-            "iterations": solved.iterations, "solve_s": solve_s, "factors": factors.size()}
+            "iterations": solved.iterations, "solve_s": solve_s, "factors": factors.size(),
+            "marginal_failures": failed if marginals is not None else "all"}
     return trajs, info

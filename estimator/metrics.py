@@ -124,7 +124,8 @@ def _nees_terms(est: Trajectory, true_xyt: np.ndarray, valid: np.ndarray) -> np.
         return np.empty(0)
     cov = est.cov[valid]
     e = se2_log(se2_between(est.xyt[valid], true_xyt[valid]))
-    ok = np.isfinite(cov).all(axis=(1, 2)) & (np.linalg.det(cov) > 0) if len(cov) else np.zeros(0, bool)
+    ok = np.isfinite(cov).all(axis=(1, 2)) if len(cov) else np.zeros(0, bool)
+    ok[ok] = np.linalg.det(cov[ok]) > 0
     if not ok.any():
         return np.empty(0)
     sol = np.linalg.solve(cov[ok], e[ok][:, :, None])[:, :, 0]

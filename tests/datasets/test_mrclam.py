@@ -250,3 +250,23 @@ def test_full_identification_and_bias_correction(full) -> None:
         res.setdefault(o.robot, []).append(o.range_m - math.hypot(*d))
     for r, e in res.items():
         assert abs(np.median(e)) < 0.005, r
+
+
+@needs_full
+def test_full_calibration_makes_the_integrated_motion_unbiased() -> None:
+    """Independent of the fit's algebra: over the whole run, the calibrated commands' distance summed
+    over 2 s windows matches the truth's within 1% per robot (the median-ratio scale used before was
+    2-5% long), and their net turn is within 0.3 rad of the truth's (the raw commands: 0.8-4.5 rad)."""
+    from fleetloc.datasets.mrclam import read_raw, truth_valid_between
+    from fleetloc.datasets.mrclam_noise import calibrate_twist, commanded_poses, relative_xyt
+
+    raw, noise = read_raw(FULL), load_default()
+    for name, r in raw.robots.items():
+        vw = calibrate_twist(r.odom_vw, noise.calibration(name))
+        step = 2 * 10**9
+        ts = np.arange(int(r.odom_ns[0]), min(int(r.odom_ns[-1]), int(r.truth.stamps_ns[-1])) - step, step)
+        a, b, ok = truth_valid_between(r.truth, ts, ts + step, 10**8)
+        tr = relative_xyt(a[ok], b[ok])
+        cmd = relative_xyt(commanded_poses(r.odom_ns, vw, ts[ok]), commanded_poses(r.odom_ns, vw, ts[ok] + step))
+        assert tr[:, 0].sum() / cmd[:, 0].sum() == pytest.approx(1.0, abs=0.01), name
+        assert abs(tr[:, 2].sum() - cmd[:, 2].sum()) < 0.3, name

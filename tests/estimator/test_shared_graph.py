@@ -354,3 +354,27 @@ def test_an_unknown_robust_kernel_is_refused_at_construction():
         SharedGraph(GraphConfig(robust="cauhcy"))
     with pytest.raises(ValueError, match="unknown robust kernel"):
         SharedGraph(GraphConfig(robust_verified="gauss"))
+
+
+def test_batch_survives_a_failed_marginal(scene, monkeypatch):
+    """LM with down-weighted outliers can leave a clique Cholesky calls indeterminate (seen on MRCLAM
+    relative with 10% outliers): that key's covariance becomes NaN (NEES skips it), the rest stand."""
+    import fleetloc.estimator.graph_methods as gm
+
+    g = _run(scene.observations, _cfg(scene))
+    stamps = np.arange(scene.start_ns + 10**9, scene.end_ns, 10**9)
+    bad = g.tracks["r1"].node_keys[g.tracks["r1"].latest_node_before(int(stamps[5]))]
+
+    class FailingMarginals(gtsam.Marginals):  # gtsam's own Marginals, failing at one key as it did there
+        def marginalCovariance(self, key):
+            if key == bad:
+                raise RuntimeError("Indeterminant linear system detected while working near variable")
+            return super().marginalCovariance(key)
+
+    monkeypatch.setattr(gm.gtsam, "Marginals", FailingMarginals)
+    batch, info = solve_batch_trajectories(g, stamps, ["r0", "r1", "r2"])
+    assert info["marginal_failures"] == 1
+    nan = ~np.isfinite(batch["r1"].cov).all(axis=(1, 2))
+    assert 1 <= nan.sum() < len(nan) and np.isfinite(batch["r0"].cov).all()
+    m = evaluate(batch, scene.truth)
+    assert m["nees"] is not None and np.isfinite(m["nees"]) and m["ate_rmse_m"] < 0.15
