@@ -303,10 +303,12 @@ def load_mrclam(path_or_sample: str | Path, mode: str, noise: NoiseParams | None
     for name, r in raw.robots.items():
         # the identified calibration (mrclam_noise), the same for every method, applied row by row before
         # merging: equal raw rows stay equal, so the merge is the same
-        vw = calibrate_twist(r.odom_vw, noise.calibration(name))
+        calib = noise.calibration(name)
+        vw = calibrate_twist(r.odom_vw, calib)
+        c, s = math.cos(calib[3]), math.sin(calib[3])  # the direction the robot moves in, in its body frame
         counts["odometry_rows"] += len(r.odom_ns)
         for a, b, v, w in odometry_intervals(r.odom_ns, vw, round(max_odom_interval_s * NS)):
-            add(Odometry, name, b, start_ns=a, twist=(v, 0.0, w), twist_psd_3x3=psd)
+            add(Odometry, name, b, start_ns=a, twist=(v * c, v * s, w), twist_psd_3x3=psd)
         for t, (barcode, rng, brg) in zip(r.meas_ns.tolist(), r.meas):
             subject = raw.barcode_to_subject.get(int(barcode))
             if subject is None or barcode != int(barcode):
@@ -326,7 +328,7 @@ def load_mrclam(path_or_sample: str | Path, mode: str, noise: NoiseParams | None
                 counts["dropped_negative_range"] += 1
                 continue
             add(RangeBearing, name, t, target=target, target_kind=kind, range_m=corrected,
-                bearing_rad=math.remainder(brg - m.bearing_bias_rad, 2 * math.pi),
+                bearing_rad=math.remainder(m.true_bearing(brg), 2 * math.pi),
                 sigma_range_m=m.sigma_range_m, sigma_bearing_rad=m.sigma_bearing_rad)
     recs.sort(key=lambda r: r[:4])
     seq: Counter[str] = Counter()

@@ -71,19 +71,27 @@ TRUTH_MAX_GAP_S = 0.1
 ODOM_WINDOWS_S = (0.5, 2.0, 10.0)
 WHITE_WINDOW_S = 2.0  # the per-sample ("white") odometry density
 CORRELATED_WINDOW_S = 10.0  # the density that holds over the seconds between a robot's corrections
-LAG1_MAX_S = 2.0  # consecutive residuals of one (observer, target) closer than this form a lag-1 pair
+LAG1_MAX_S = 2.0
+BEARING_LINE_GAIN = 0.9  # a bearing scale is modelled only where it cuts the bearing sigma by 10% or more  # consecutive residuals of one (observer, target) closer than this form a lag-1 pair
 DEFAULT_JSON = "mrclam6.json"
 
 
 @dataclass(frozen=True)
 class RangeBearingNoise:
-    """One camera's range-bearing model: z = truth + bias + n, n ~ N(0, sigma^2) per channel."""
+    """One camera's range-bearing model: z = truth + bias + n, n ~ N(0, sigma^2) per channel; the
+    bearing bias may grow with the bearing (a field-of-view scale error), see `bearing_scale`."""
 
     sigma_range_m: float
     range_bias_m: float
     sigma_bearing_rad: float
     bearing_bias_rad: float
     n: int = 0  # number of residuals it was identified from
+    #: bearing scale error s of the camera: residual = bias + s * measured bearing (0: none found)
+    bearing_scale: float = 0.0
+
+    def true_bearing(self, measured_rad: float) -> float:
+        """The bias- and scale-corrected bearing [rad]: (1 - s) b - bias."""
+        return (1.0 - self.bearing_scale) * measured_rad - self.bearing_bias_rad
 
     def __post_init__(self) -> None:
         if not (self.sigma_range_m > 0 and self.sigma_bearing_rad > 0):
@@ -107,8 +115,9 @@ class NoiseParams:
     robot_target: RangeBearingNoise
     landmark_target: RangeBearingNoise
     per_observer: tuple[tuple[str, str, RangeBearingNoise], ...] = ()
-    # (robot, forward, turn, turn_bias_radps): v_true = forward v, w_true = turn w + turn_bias (moving)
-    odom_scale: tuple[tuple[str, float, float, float], ...] = ()
+    # (robot, forward, turn, turn_bias_radps, direction_rad): v_true = forward v along direction_rad
+    # in the body frame, w_true = turn w + turn_bias (while moving)
+    odom_scale: tuple[tuple[str, float, float, float, float], ...] = ()
     # sigma factors (name, factor) for time-correlated errors: odometry_{v,vy,w} = density at 10 s over
     # density at 2 s; {robot,landmark}_{range,bearing} = AR(1) factor of the lag-1 residual correlation
     inflation: tuple[tuple[str, float], ...] = ()
@@ -141,12 +150,13 @@ class NoiseParams:
                        per_observer=tuple((o, k, scaled(m, k)) for o, k, m in self.per_observer),
                        inflation=())
 
-    def calibration(self, robot: str) -> tuple[float, float, float]:
-        """(forward, turn, turn_bias_radps): calibrated twist = (forward v, turn w + bias) while moving."""
-        for name, forward, turn, bias in self.odom_scale:
+    def calibration(self, robot: str) -> tuple[float, float, float, float]:
+        """(forward, turn, turn_bias_radps, direction_rad): the calibrated twist is
+        (forward v cos(direction), forward v sin(direction), turn w + bias while moving)."""
+        for name, *calib in self.odom_scale:
             if name == robot:
-                return forward, turn, bias
-        return 1.0, 1.0, 0.0
+                return tuple(calib)  # type: ignore[return-value]
+        return 1.0, 1.0, 0.0, 0.0
 
     def range_bearing(self, observer: str, target_kind: str) -> RangeBearingNoise:
         """The model for `observer` seeing a `target_kind` ("robot" or "landmark")."""
@@ -162,8 +172,8 @@ class NoiseParams:
             "robot_target": asdict(self.robot_target),
             "landmark_target": asdict(self.landmark_target),
             "per_observer": [{"observer": o, "target_kind": k, **asdict(m)} for o, k, m in self.per_observer],
-            "odometry_scale": [{"robot": r, "forward": f, "turn": t, "turn_bias_radps": b}
-                               for r, f, t, b in self.odom_scale],
+            "odometry_scale": [{"robot": r, "forward": f, "turn": t, "turn_bias_radps": b, "direction_rad": d}
+                               for r, f, t, b, d in self.odom_scale],
             "inflation": dict(self.inflation),
             "report": self.report,
         }
@@ -179,8 +189,8 @@ class NoiseParams:
                     for e in d.get("per_observer", []))
         return cls(float(odo["sigma_v"]), float(odo["sigma_vy"]), float(odo["sigma_w"]),
                    RangeBearingNoise(**d["robot_target"]), RangeBearingNoise(**d["landmark_target"]),
-                   per, tuple((e["robot"], float(e["forward"]), float(e["turn"]), float(e.get("turn_bias_radps", 0.0)))
-                         for e in d.get("odometry_scale", [])),
+                   per, tuple((e["robot"], float(e["forward"]), float(e["turn"]), float(e.get("turn_bias_radps", 0.0)),
+                               float(e.get("direction_rad", 0.0))) for e in d.get("odometry_scale", [])),
                    tuple(sorted((k, float(v)) for k, v in d.get("inflation", {}).items())),
                    d.get("report", {}))
 
@@ -224,23 +234,25 @@ def relative_xyt(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.c_[c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1], wrap(b[:, 2] - a[:, 2])]
 
 
-def commanded_poses(odom_ns: np.ndarray, vw: np.ndarray, query_ns: np.ndarray) -> np.ndarray:
-    """Exact integration of the piecewise-constant commanded twist (v, 0, w) at query stamps.
+def commanded_poses(odom_ns: np.ndarray, vw: np.ndarray, query_ns: np.ndarray,
+                    direction_rad: float = 0.0) -> np.ndarray:
+    """Exact integration of the piecewise-constant commanded twist (v cos d, v sin d, w) at query stamps.
 
-    Row k's twist holds over [t_k, t_{k+1}]; the pose at the first stamp is the origin. Over a
-    duration tau with heading th0: th1 = th0 + w tau, dx = v/w (sin th1 - sin th0),
-    dy = -v/w (cos th1 - cos th0) (the straight-line limit when |w| < 1e-9). Query stamps must lie in
-    [t_0, t_last].
+    Row k's twist holds over [t_k, t_{k+1}]; the pose at the first stamp is the origin. The robot
+    moves at speed v along the body direction d = direction_rad, so over a duration tau with heading
+    th0 (phi = th + d): th1 = th0 + w tau, dx = v/w (sin phi1 - sin phi0), dy = -v/w (cos phi1 - cos phi0)
+    (the straight-line limit when |w| < 1e-9). Query stamps must lie in [t_0, t_last].
     """
     t = (odom_ns - odom_ns[0]) * 1e-9
     v, w = vw[:-1, 0], vw[:-1, 1]
 
     def advance(th0: np.ndarray, vv: np.ndarray, ww: np.ndarray, tau: np.ndarray) -> np.ndarray:
         th1 = th0 + ww * tau
+        p0, p1 = th0 + direction_rad, th1 + direction_rad
         small = np.abs(ww) < 1e-9
         wsafe = np.where(small, 1.0, ww)
-        dx = np.where(small, vv * tau * np.cos(th0), vv / wsafe * (np.sin(th1) - np.sin(th0)))
-        dy = np.where(small, vv * tau * np.sin(th0), -vv / wsafe * (np.cos(th1) - np.cos(th0)))
+        dx = np.where(small, vv * tau * np.cos(p0), vv / wsafe * (np.sin(p1) - np.sin(p0)))
+        dy = np.where(small, vv * tau * np.sin(p0), -vv / wsafe * (np.cos(p1) - np.cos(p0)))
         return np.c_[dx, dy, th1]
 
     th = np.concatenate([[0.0], np.cumsum(w * np.diff(t))])
@@ -252,9 +264,10 @@ def commanded_poses(odom_ns: np.ndarray, vw: np.ndarray, query_ns: np.ndarray) -
     return np.c_[xy[i] + d[:, :2], d[:, 2]]
 
 
-def calibrate_twist(vw: np.ndarray, calib: tuple[float, float, float]) -> np.ndarray:
-    """(v, w) rows -> (forward v, turn w + bias); the bias only where the robot is commanded to move."""
-    forward, turn, bias = calib
+def calibrate_twist(vw: np.ndarray, calib: tuple[float, ...]) -> np.ndarray:
+    """(v, w) rows -> (forward v, turn w + bias); the bias only where the robot is commanded to move.
+    (The direction, calib[3], is not a rescaling: see commanded_poses and the loader.)"""
+    forward, turn, bias = calib[:3]
     moving = (vw[:, 0] != 0) | (vw[:, 1] != 0)
     return np.c_[vw[:, 0] * forward, vw[:, 1] * turn + np.where(moving, bias, 0.0)]
 
@@ -278,7 +291,10 @@ def _scale_fit(tr: np.ndarray, cmd: np.ndarray, moving_s: np.ndarray) -> dict:
 
     forward = sum(cmd_dx * truth_dx) / sum(cmd_dx^2), the scale that makes the integrated distance
     unbiased (the ML scale under additive window noise); (turn, turn_bias_radps) solve
-    truth_dtheta = turn * cmd_dtheta + bias * moving_s in least squares. An earlier version took
+    truth_dtheta = turn * cmd_dtheta + bias * moving_s in least squares; direction_rad =
+    atan2(s, forward) with s from truth_dy - cmd_dy = s cmd_dx + c cmd_dtheta in least squares: the robot's
+    sideways drift per metre, the angle between the direction it moves in and the heading its Vicon
+    markers define (what every pose in the evaluation is expressed in). An earlier version took
     median(truth / cmd) per window: on DS6 that left the calibrated odometry 2-5% long in distance
     and 2-7% short in turn, because slow windows (ratio near 1) weigh as much as fast ones.
     """
@@ -286,10 +302,16 @@ def _scale_fit(tr: np.ndarray, cmd: np.ndarray, moving_s: np.ndarray) -> dict:
     a = np.c_[cmd[:, 2], moving_s]
     ok = bool(np.any(cmd[:, 2])) and np.linalg.matrix_rank(a) == 2
     turn, bias = np.linalg.lstsq(a, tr[:, 2], rcond=None)[0] if ok else (float("nan"), float("nan"))
-    return {"forward": fwd, "turn": float(turn), "turn_bias_radps": float(bias), "windows": int(len(tr))}
+    # sideways residual = side * cmd_dx + c * cmd_dtheta: the dtheta term (arcs whose turn was off,
+    # markers off the turning axis) is fitted so that it does not leak into `side`
+    b = np.c_[cmd[:, 0], cmd[:, 2]]
+    side = (float(np.linalg.lstsq(b, tr[:, 1] - cmd[:, 1], rcond=None)[0][0])
+            if np.linalg.matrix_rank(b) == 2 else float("nan"))
+    return {"forward": fwd, "turn": float(turn), "turn_bias_radps": float(bias), "direction_rad": math.atan2(side, fwd),
+            "windows": int(len(tr))}
 
 
-def _odometry_report(raw, calib: dict[str, tuple[float, float, float]] | None = None) -> tuple[dict, dict]:
+def _odometry_report(raw, calib: dict[str, tuple[float, float, float, float]] | None = None) -> tuple[dict, dict]:
     """Per window length: pooled robust residual stats and densities; per robot: scale and turn bias.
 
     With `calib` the commanded (v, w) of each robot are calibrated first (calibrate_twist).
@@ -301,7 +323,8 @@ def _odometry_report(raw, calib: dict[str, tuple[float, float, float]] | None = 
     for name, r in raw.robots.items():
         if len(r.odom_ns) < 3:
             continue
-        vw = calibrate_twist(r.odom_vw, (calib or {}).get(name, (1.0, 1.0, 0.0)))
+        cal = (calib or {}).get(name, (1.0, 1.0, 0.0, 0.0))
+        vw = calibrate_twist(r.odom_vw, cal)
         for T in ODOM_WINDOWS_S:
             step = int(round(T * 1e9))
             end = min(int(r.odom_ns[-1]), int(r.truth.stamps_ns[-1]))
@@ -309,7 +332,7 @@ def _odometry_report(raw, calib: dict[str, tuple[float, float, float]] | None = 
             te = ts + step
             a, b, ok = truth_valid_between(r.truth, ts, te, int(TRUTH_MAX_GAP_S * 1e9))
             tr = relative_xyt(a[ok], b[ok])
-            cmd = relative_xyt(commanded_poses(r.odom_ns, vw, ts[ok]), commanded_poses(r.odom_ns, vw, te[ok]))
+            cmd = relative_xyt(commanded_poses(r.odom_ns, vw, ts[ok], cal[3]), commanded_poses(r.odom_ns, vw, te[ok], cal[3]))
             pooled[T].append(tr - cmd)
             if T == WHITE_WINDOW_S:
                 out["scale_truth_over_cmd"][name] = _scale_fit(tr, cmd, moving_time(r.odom_ns, vw, ts[ok], te[ok]))
@@ -333,8 +356,8 @@ def _odometry_report(raw, calib: dict[str, tuple[float, float, float]] | None = 
 
 
 def _range_bearing_residuals(raw) -> dict[tuple[str, str], np.ndarray]:
-    """(observer, target_kind) -> (N, 5) rows of (measured range, range residual, bearing residual,
-    stamp [s from the first measurement], target index), in stamp order per observer."""
+    """(observer, target_kind) -> (N, 6) rows of (measured range, range residual, bearing residual,
+    stamp [s from the first measurement], target index, measured bearing), in stamp order per observer."""
     from fleetloc.datasets.mrclam import interpolate_truth, subject_name
 
     gap = int(TRUTH_MAX_GAP_S * 1e9)
@@ -356,20 +379,46 @@ def _range_bearing_residuals(raw) -> dict[tuple[str, str], np.ndarray]:
                 txy, kind = np.array(raw.landmarks[target][:2]), "landmark"
             rel = relative_xyt(p[i:i + 1], np.r_[txy, 0.0][None, :])[0]
             res = (rng, rng - math.hypot(rel[0], rel[1]), float(wrap(brg - math.atan2(rel[1], rel[0]))),
-                   (int(r.meas_ns[i]) - t_first) * 1e-9, float(subject))
+                   (int(r.meas_ns[i]) - t_first) * 1e-9, float(subject), brg)
             out.setdefault((name, kind), []).append(res)
     return {k: np.array(v) for k, v in out.items()}
 
 
+def bearing_line(rows: np.ndarray, k: float = 1.345, iterations: int = 20) -> tuple[float, float, float]:
+    """(bias, scale, sigma) of bearing residual = bias + scale * measured bearing: Huber IRLS over
+    the residuals that are not gross; sigma = 1.4826 MAD of what the line leaves."""
+    keep = np.abs(rows[:, 2]) < GROSS_BEARING_RAD
+    x, y = rows[keep, 5], rows[keep, 2]
+    a = np.c_[np.ones_like(x), x]
+    w = np.ones_like(x)
+    for _ in range(iterations):
+        sw = np.sqrt(w)
+        coef = np.linalg.lstsq(a * sw[:, None], y * sw, rcond=None)[0]
+        res = y - a @ coef
+        sigma = MAD_TO_SIGMA * float(np.median(np.abs(res - np.median(res))))
+        u = np.abs(res) / max(k * sigma, 1e-12)
+        w = np.where(u <= 1.0, 1.0, 1.0 / np.maximum(u, 1e-12))
+    return float(coef[0]), float(coef[1]), sigma
+
+
 def _rb_model(rows: np.ndarray) -> tuple[RangeBearingNoise, dict]:
+    """Range: bias = median, sigma = 1.4826 MAD. Bearing: the same, or a bias line in the measured
+    bearing (bearing_line) where it explains the residual: robust sigma down by BEARING_LINE_GAIN."""
     r, b = robust_stats(rows[:, 1]), robust_stats(rows[:, 2])
+    bias, scale, sigma = bearing_line(rows)
+    rep_line = {"bearing_line_bias_rad": bias, "bearing_line_scale": scale, "bearing_line_sigma_rad": sigma}
+    if sigma < BEARING_LINE_GAIN * b["sigma"]:
+        b = {**b, "bias": bias, "sigma": sigma}
+    else:
+        scale = 0.0
     rep = {"n": r["n"], "range_bias_m": r["bias"], "sigma_range_m": r["sigma"],
            "bearing_bias_rad": b["bias"], "sigma_bearing_rad": b["sigma"],
            "gross_range_fraction": float(np.mean(np.abs(rows[:, 1]) > GROSS_RANGE_M)),
            "gross_bearing_fraction": float(np.mean(np.abs(rows[:, 2]) > GROSS_BEARING_RAD)),
            "sigma_range_by_range_m": {f"{lo}-{hi}": robust_stats(rows[(rows[:, 0] >= lo) & (rows[:, 0] < hi), 1])["sigma"]
                                       for lo, hi in ((0, 2), (2, 4), (4, 10))}}
-    model = RangeBearingNoise(max(r["sigma"], 1e-3), r["bias"], max(b["sigma"], 1e-4), b["bias"], r["n"])
+    rep.update(rep_line, bearing_scale=scale)
+    model = RangeBearingNoise(max(r["sigma"], 1e-3), r["bias"], max(b["sigma"], 1e-4), b["bias"], r["n"], scale)
     return model, rep
 
 
@@ -405,9 +454,9 @@ def identify(dataset_dir: str | Path) -> tuple[NoiseParams, dict]:
     raw = read_raw(dataset_dir)
     # the calibration from the raw commands, then the noise densities on the calibrated commands
     uncalibrated, _ = _odometry_report(raw)
-    calib = {name: (sc["forward"], sc["turn"], sc["turn_bias_radps"])
-             for name, sc in uncalibrated["scale_truth_over_cmd"].items()
-             if all(math.isfinite(sc[k]) for k in ("forward", "turn", "turn_bias_radps"))}
+    fields = ("forward", "turn", "turn_bias_radps", "direction_rad")
+    calib = {name: tuple(sc[k] for k in fields) for name, sc in uncalibrated["scale_truth_over_cmd"].items()
+             if all(math.isfinite(sc[k]) for k in fields)}
     odo_rep, odo = _odometry_report(raw, calib)
     odo_rep["uncalibrated"] = uncalibrated
     res = _range_bearing_residuals(raw)
@@ -416,6 +465,10 @@ def identify(dataset_dir: str | Path) -> tuple[NoiseParams, dict]:
         model, rep = _rb_model(res[(obs, kind)])
         per.append((obs, kind, model))
         rb_rep[f"{obs}/{kind}"] = rep
+        if model.bearing_scale:  # the pooled models and correlations see what this model leaves
+            rows = res[(obs, kind)].copy()
+            rows[:, 2] -= model.bearing_scale * rows[:, 5]
+            res[(obs, kind)] = rows
     pooled = {}
     inflation = dict(odo["inflation"])
     for kind in ("robot", "landmark"):
@@ -430,6 +483,6 @@ def identify(dataset_dir: str | Path) -> tuple[NoiseParams, dict]:
               "method": "robust: bias = median, sigma = 1.4826*MAD; truth gaps > 0.1 s skipped",
               "inflation": inflation}
     params = NoiseParams(odo["sigma_v"], odo["sigma_vy"], odo["sigma_w"], pooled["robot"], pooled["landmark"],
-                         tuple(per), tuple((n, f, t, b) for n, (f, t, b) in sorted(calib.items())),
+                         tuple(per), tuple((n, *c) for n, c in sorted(calib.items())),
                          tuple(sorted(inflation.items())), report)
     return params, report

@@ -129,11 +129,13 @@ def test_odometry_merging_is_lossless_and_bounded(sample: dict) -> None:
                                                 (400_000_000, 600_000_000), (600_000_000, 700_000_000)]
     # the loaded observations carry exactly these intervals
     obs = [o for o in sample["relative"].observations if isinstance(o, Odometry) and o.robot == "robot3"]
-    # ... with the identified (forward, turn, turn bias while moving) calibration applied to the twist
-    forward, turn, bias = load_default().calibration("robot3")
-    assert forward != 1.0 and turn != 1.0 and bias != 0.0
-    expected = [(a, b, v * forward, w * turn + (bias if (v or w) else 0.0)) for a, b, v, w in merged]
-    got = [(o.start_ns, o.stamp_ns, o.twist[0], o.twist[2]) for o in obs]
+    # ... with the identified (forward, turn, turn bias while moving, direction) calibration applied
+    forward, turn, bias, direction = load_default().calibration("robot3")
+    assert forward != 1.0 and turn != 1.0 and bias != 0.0 and direction != 0.0
+    c, s = math.cos(direction), math.sin(direction)
+    expected = [(a, b, v * forward * c, v * forward * s, w * turn + (bias if (v or w) else 0.0))
+                for a, b, v, w in merged]
+    got = [(o.start_ns, o.stamp_ns, *o.twist) for o in obs]
     assert [g[:2] for g in got] == [e[:2] for e in expected]
     np.testing.assert_allclose([g[2:] for g in got], [e[2:] for e in expected], rtol=0, atol=1e-15)
     # the default noise model is the correlation-inflated one
@@ -256,7 +258,9 @@ def test_full_identification_and_bias_correction(full) -> None:
 def test_full_calibration_makes_the_integrated_motion_unbiased() -> None:
     """Independent of the fit's algebra: over the whole run, the calibrated commands' distance summed
     over 2 s windows matches the truth's within 1% per robot (the median-ratio scale used before was
-    2-5% long), and their net turn is within 0.3 rad of the truth's (the raw commands: 0.8-4.5 rad)."""
+    2-5% long), their net turn is within 0.3 rad of the truth's (the raw commands: 0.8-4.5 rad), and
+    on straight stretches they move in the truth's direction within 0.3 deg (the median over 2 s
+    windows; uncorrected the robots drift sideways at -0.95 to +0.54 deg)."""
     from fleetloc.datasets.mrclam import read_raw, truth_valid_between
     from fleetloc.datasets.mrclam_noise import calibrate_twist, commanded_poses, relative_xyt
 
@@ -267,6 +271,10 @@ def test_full_calibration_makes_the_integrated_motion_unbiased() -> None:
         ts = np.arange(int(r.odom_ns[0]), min(int(r.odom_ns[-1]), int(r.truth.stamps_ns[-1])) - step, step)
         a, b, ok = truth_valid_between(r.truth, ts, ts + step, 10**8)
         tr = relative_xyt(a[ok], b[ok])
-        cmd = relative_xyt(commanded_poses(r.odom_ns, vw, ts[ok]), commanded_poses(r.odom_ns, vw, ts[ok] + step))
+        d = noise.calibration(name)[3]
+        cmd = relative_xyt(commanded_poses(r.odom_ns, vw, ts[ok], d), commanded_poses(r.odom_ns, vw, ts[ok] + step, d))
         assert tr[:, 0].sum() / cmd[:, 0].sum() == pytest.approx(1.0, abs=0.01), name
         assert abs(tr[:, 2].sum() - cmd[:, 2].sum()) < 0.3, name
+        straight = (tr[:, 0] > 0.03) & (np.abs(tr[:, 2]) < 0.05)
+        drift = np.arctan2(tr[straight, 1], tr[straight, 0]) - np.arctan2(cmd[straight, 1], cmd[straight, 0])
+        assert abs(math.degrees(np.median(drift))) < 0.3, name
