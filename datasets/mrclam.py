@@ -31,6 +31,7 @@ from typing import Any
 
 import numpy as np
 
+from fleetloc.datasets.actuator import interval_average
 from fleetloc.datasets.mrclam_noise import NoiseParams, calibrate_twist, load_default
 from fleetloc.estimator.types import Trajectory
 from fleetloc.factors.base import Observation, diag
@@ -307,7 +308,14 @@ def load_mrclam(path_or_sample: str | Path, mode: str, noise: NoiseParams | None
         vw = calibrate_twist(r.odom_vw, calib)
         c, s = math.cos(calib[3]), math.sin(calib[3])  # the direction the robot moves in, in its body frame
         counts["odometry_rows"] += len(r.odom_ns)
-        for a, b, v, w in odometry_intervals(r.odom_ns, vw, round(max_odom_interval_s * NS)):
+        # intervals where the command is constant; the twist of each is the robot's average actual
+        # twist over it, the command through the actuator lag (datasets.actuator)
+        spans = odometry_intervals(r.odom_ns, vw, round(max_odom_interval_s * NS))
+        if spans and noise.actuator_lag_s > 0:
+            starts, ends = np.array([x[0] for x in spans]), np.array([x[1] for x in spans])
+            actual = interval_average(r.odom_ns, vw, noise.actuator_lag_s, starts, ends)
+            spans = [(a, b, float(v), float(w)) for (a, b, _, _), (v, w) in zip(spans, actual)]
+        for a, b, v, w in spans:
             add(Odometry, name, b, start_ns=a, twist=(v * c, v * s, w), twist_psd_3x3=psd)
         for t, (barcode, rng, brg) in zip(r.meas_ns.tolist(), r.meas):
             subject = raw.barcode_to_subject.get(int(barcode))

@@ -3,8 +3,8 @@
 How the identification works (`identify(dataset_dir)`):
 
 Odometry (pooled over the five robots). The commanded twist (v, 0, w) of row k holds over
-[t_k, t_{k+1}]; integrating it exactly (Pose2 exponential of a constant twist) gives the commanded
-pose at any time. Over non-overlapping windows [t, t+T] (T = 0.5 s and 2 s) the residual
+[t_k, t_{k+1}]; the robot follows it through a first-order actuator lag of time constant tau
+(datasets.actuator), and integrating the lagged twist exactly gives the commanded pose at any time. Over non-overlapping windows [t, t+T] (T = 0.5 s and 2 s) the residual
 e = (truth_T_start^-1 truth_T_end) - (cmd_T_start^-1 cmd_T_end), taken as (dx, dy, dtheta) in the
 start body frame, is compared; windows where the truth has a gap > 0.1 s are skipped. With white
 twist noise of power spectral density q the residual variance grows as q*T, so the density
@@ -21,16 +21,19 @@ commanded v overstates distance by 4-9% and w overstates turning by 5-10% on eve
 loader applies it to the commanded twist (for every method alike, like the range bias), and the
 densities are identified on the calibrated commands. (The median of the per-window ratios, used
 before, left the calibrated odometry 2-5% long in distance and 2-7% short in turn over the run.)
+Actuator lag: tau is the value on a grid (ACTUATOR_LAG_GRID_S) whose calibrated commands leave the
+smallest 2 s heading residual: 0.2 s on DS6, where the residual sigma falls from 0.0259 rad (no
+lag) to 0.0190 rad. MRCLAM's controllers toggle w every second at times; the robots do not follow.
 
 Time correlation ("correlated" model, the default the loader uses). Factors treat errors as
 independent, but MRCLAM's are not: the odometry residual sigma grows ~T^0.9 in dx and ~T^0.7 in
 dtheta (0.5 would be white), and consecutive range residuals of one (observer, target) pair less
 than 2 s apart correlate at rho ~0.9 (bearing ~0.5). The identification therefore also gives sigma
-inflation factors: odometry = density over 10 s windows / density over 2 s windows (v 1.44, vy 4.2,
-w 1.41); range and bearing = the AR(1) factor sqrt((1 + rho) / (1 - rho)) of the lag-1 correlation
-(range 5.5 robots / 5.0 landmarks, bearing 2.1 / 1.95). `NoiseParams.correlated()` applies them.
+inflation factors: odometry = density over 10 s windows / density over 2 s windows (v 1.44, vy 5.2,
+w 1.76); range and bearing = the AR(1) factor sqrt((1 + rho) / (1 - rho)) of the lag-1 correlation
+(range 5.5 robots / 5.0 landmarks, bearing 1.94 / 1.81). `NoiseParams.correlated()` applies them.
 With the per-sample ("white") model every method's NEES is 5-17 on DS6; with the correlated one
-isam2's is ~1.5 and the EKF's 1.8-5.
+isam2's is 0.7-1.3 and the EKF's 1.3-2.5.
 
 Range and bearing (per observer robot and target kind). residual = measured - predicted, where the
 prediction uses the truth of observer and target interpolated at the measurement stamp (skipped if
@@ -38,10 +41,10 @@ either truth has a gap > 0.1 s there); bias = median, sigma = 1.4826*MAD, and th
 outliers (|range residual| > 0.5 m, |bearing residual| > 0.1 rad) is reported.
 
 Numbers found on MRCLAM Dataset 6 (full data; datasets/noise/mrclam6.json holds them all):
-  odometry densities (2 s windows, n=2103): sigma_v 0.0114 m/s*sqrt(s), sigma_vy 0.0023,
-  sigma_w 0.0183 rad/s*sqrt(s) (0.5 s windows: 0.0055 / 0.0012 / 0.0150). Calibration:
-  forward 0.917 (robot4) to 0.961 (robot1), turn 0.910 (robot4) to 0.955 (robot5), turn bias
-  -0.0035 to -0.0003 rad/s.
+  odometry densities (2 s windows, n=2103, tau 0.2 s): sigma_v 0.0112 m/s*sqrt(s), sigma_vy 0.0015,
+  sigma_w 0.0134 rad/s*sqrt(s) (0.5 s windows: 0.0054 / 0.0010 / 0.0119). Calibration:
+  forward 0.919 (robot4) to 0.961 (robot1), turn 0.936 (robot4) to 0.973 (robot5), turn bias
+  -0.0041 to -0.0006 rad/s, direction of motion -1.1 deg (robot5) to +0.3 deg.
   Range-bearing, pooled: robot targets sigma 0.095 m, bias +0.031 m, bearing sigma 0.0066 rad,
   bias -0.0023 rad, 0.4% gross; landmark targets sigma 0.131 m, bias +0.012 m, bearing sigma
   0.0083 rad, 2.1% gross. Per observer: range sigma 0.073 (robot1) to 0.179 m (robot2/landmarks),
@@ -62,6 +65,7 @@ from pathlib import Path
 
 import numpy as np
 
+from fleetloc.datasets.actuator import check_tau, lagged_rows
 from fleetloc.factors.base import Mat3, diag
 
 MAD_TO_SIGMA = 1.4826
@@ -70,6 +74,7 @@ GROSS_BEARING_RAD = 0.1
 TRUTH_MAX_GAP_S = 0.1
 ODOM_WINDOWS_S = (0.5, 2.0, 10.0)
 WHITE_WINDOW_S = 2.0  # the per-sample ("white") odometry density
+ACTUATOR_LAG_GRID_S = (0.0, 0.05, 0.1, 0.15, 0.2, 0.25, 0.3, 0.4)  # the time constants tried
 CORRELATED_WINDOW_S = 10.0  # the density that holds over the seconds between a robot's corrections
 LAG1_MAX_S = 2.0
 BEARING_LINE_GAIN = 0.9  # a bearing scale is modelled only where it cuts the bearing sigma by 10% or more  # consecutive residuals of one (observer, target) closer than this form a lag-1 pair
@@ -121,6 +126,9 @@ class NoiseParams:
     # sigma factors (name, factor) for time-correlated errors: odometry_{v,vy,w} = density at 10 s over
     # density at 2 s; {robot,landmark}_{range,bearing} = AR(1) factor of the lag-1 residual correlation
     inflation: tuple[tuple[str, float], ...] = ()
+    #: time constant [s] of the first-order lag between the commanded and the actual twist
+    #: (datasets.actuator); 0 = the robot follows its commands at once
+    actuator_lag_s: float = 0.0
     report: dict = field(default_factory=dict, compare=False, hash=False, repr=False)
 
     def odometry_psd_3x3(self) -> Mat3:
@@ -175,6 +183,7 @@ class NoiseParams:
             "odometry_scale": [{"robot": r, "forward": f, "turn": t, "turn_bias_radps": b, "direction_rad": d}
                                for r, f, t, b, d in self.odom_scale],
             "inflation": dict(self.inflation),
+            "actuator_lag_s": self.actuator_lag_s,
             "report": self.report,
         }
 
@@ -192,7 +201,7 @@ class NoiseParams:
                    per, tuple((e["robot"], float(e["forward"]), float(e["turn"]), float(e.get("turn_bias_radps", 0.0)),
                                float(e.get("direction_rad", 0.0))) for e in d.get("odometry_scale", [])),
                    tuple(sorted((k, float(v)) for k, v in d.get("inflation", {}).items())),
-                   d.get("report", {}))
+                   check_tau(d.get("actuator_lag_s", 0.0)), d.get("report", {}))
 
     @classmethod
     def from_json(cls, text: str) -> "NoiseParams":
@@ -311,21 +320,25 @@ def _scale_fit(tr: np.ndarray, cmd: np.ndarray, moving_s: np.ndarray) -> dict:
             "windows": int(len(tr))}
 
 
-def _odometry_report(raw, calib: dict[str, tuple[float, float, float, float]] | None = None) -> tuple[dict, dict]:
+def _odometry_report(raw, calib: dict[str, tuple[float, float, float, float]] | None = None,
+                     lag_s: float = 0.0, windows_s: tuple[float, ...] = ODOM_WINDOWS_S) -> tuple[dict, dict]:
     """Per window length: pooled robust residual stats and densities; per robot: scale and turn bias.
 
-    With `calib` the commanded (v, w) of each robot are calibrated first (calibrate_twist).
+    With `calib` the commanded (v, w) of each robot are calibrated first (calibrate_twist), then passed
+    through the actuator lag `lag_s` (datasets.actuator). `windows_s` must hold WHITE_WINDOW_S; the
+    densities (second return) need CORRELATED_WINDOW_S too.
     """
     from fleetloc.datasets.mrclam import truth_valid_between
 
     out: dict = {"windows": {}, "scale_truth_over_cmd": {}}
-    pooled: dict[float, list[np.ndarray]] = {T: [] for T in ODOM_WINDOWS_S}
+    pooled: dict[float, list[np.ndarray]] = {T: [] for T in windows_s}
     for name, r in raw.robots.items():
         if len(r.odom_ns) < 3:
             continue
         cal = (calib or {}).get(name, (1.0, 1.0, 0.0, 0.0))
-        vw = calibrate_twist(r.odom_vw, cal)
-        for T in ODOM_WINDOWS_S:
+        commanded = calibrate_twist(r.odom_vw, cal)
+        vw = lagged_rows(r.odom_ns, commanded, lag_s)
+        for T in windows_s:
             step = int(round(T * 1e9))
             end = min(int(r.odom_ns[-1]), int(r.truth.stamps_ns[-1]))
             ts = np.arange(int(r.odom_ns[0]), end - step, step, dtype=np.int64)
@@ -335,7 +348,8 @@ def _odometry_report(raw, calib: dict[str, tuple[float, float, float, float]] | 
             cmd = relative_xyt(commanded_poses(r.odom_ns, vw, ts[ok], cal[3]), commanded_poses(r.odom_ns, vw, te[ok], cal[3]))
             pooled[T].append(tr - cmd)
             if T == WHITE_WINDOW_S:
-                out["scale_truth_over_cmd"][name] = _scale_fit(tr, cmd, moving_time(r.odom_ns, vw, ts[ok], te[ok]))
+                moving = moving_time(r.odom_ns, commanded, ts[ok], te[ok])
+                out["scale_truth_over_cmd"][name] = _scale_fit(tr, cmd, moving)
     dens: dict[float, np.ndarray] = {}
     for T, parts in pooled.items():
         e = np.vstack(parts)
@@ -345,6 +359,8 @@ def _odometry_report(raw, calib: dict[str, tuple[float, float, float, float]] | 
                                      "sigma_dtheta_rad": st[2]["sigma"], "bias_dx_m": st[0]["bias"],
                                      "bias_dtheta_rad": st[2]["bias"], "density_v": float(dens[T][0]),
                                      "density_vy": float(dens[T][1]), "density_w": float(dens[T][2])}
+    if not set(ODOM_WINDOWS_S) <= set(dens):
+        return out, {}
     t0, t1 = min(ODOM_WINDOWS_S), max(ODOM_WINDOWS_S)
     # residual sigma ~ T^p: p = 0.5 for white twist noise, 1.0 for a per-window constant bias
     p = 0.5 + np.log(dens[t1] / dens[t0]) / math.log(t1 / t0)
@@ -447,18 +463,31 @@ def ar1_factor(rho: float) -> float:
     return math.sqrt((1 + rho) / (1 - rho))
 
 
+def _calibration(report: dict) -> dict[str, tuple[float, float, float, float]]:
+    """robot -> (forward, turn, turn_bias_radps, direction_rad) from an _odometry_report's fits."""
+    fields = ("forward", "turn", "turn_bias_radps", "direction_rad")
+    return {name: tuple(sc[k] for k in fields) for name, sc in report["scale_truth_over_cmd"].items()
+            if all(math.isfinite(sc[k]) for k in fields)}
+
+
 def identify(dataset_dir: str | Path) -> tuple[NoiseParams, dict]:
     """Identify NoiseParams from an MRCLAM directory (or "sample:mrclam6") against its Vicon truth."""
     from fleetloc.datasets.mrclam import read_raw
 
     raw = read_raw(dataset_dir)
-    # the calibration from the raw commands, then the noise densities on the calibrated commands
-    uncalibrated, _ = _odometry_report(raw)
-    fields = ("forward", "turn", "turn_bias_radps", "direction_rad")
-    calib = {name: tuple(sc[k] for k in fields) for name, sc in uncalibrated["scale_truth_over_cmd"].items()
-             if all(math.isfinite(sc[k]) for k in fields)}
-    odo_rep, odo = _odometry_report(raw, calib)
+    # per actuator lag on the grid: the calibration from the lagged raw commands and the turn residual
+    # it leaves; the lag with the smallest one; then the noise densities on the calibrated commands
+    lag_search = {}
+    for lag in ACTUATOR_LAG_GRID_S:
+        uncalibrated, _ = _odometry_report(raw, lag_s=lag, windows_s=(WHITE_WINDOW_S,))
+        calib = _calibration(uncalibrated)
+        rep, _ = _odometry_report(raw, calib, lag, windows_s=(WHITE_WINDOW_S,))
+        lag_search[lag] = (rep["windows"][f"{WHITE_WINDOW_S:g}s"]["sigma_dtheta_rad"], uncalibrated, calib)
+    lag = min(lag_search, key=lambda k: lag_search[k][0])
+    _, uncalibrated, calib = lag_search[lag]
+    odo_rep, odo = _odometry_report(raw, calib, lag)
     odo_rep["uncalibrated"] = uncalibrated
+    odo_rep["actuator_lag_search"] = {f"{k:g}": v[0] for k, v in lag_search.items()}
     res = _range_bearing_residuals(raw)
     per, rb_rep = [], {}
     for (obs, kind) in sorted(res):
@@ -484,5 +513,5 @@ def identify(dataset_dir: str | Path) -> tuple[NoiseParams, dict]:
               "inflation": inflation}
     params = NoiseParams(odo["sigma_v"], odo["sigma_vy"], odo["sigma_w"], pooled["robot"], pooled["landmark"],
                          tuple(per), tuple((n, *c) for n, c in sorted(calib.items())),
-                         tuple(sorted(inflation.items())), report)
+                         tuple(sorted(inflation.items())), actuator_lag_s=lag, report=report)
     return params, report

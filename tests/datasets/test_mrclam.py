@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from fleetloc.datasets.mrclam import (MODES, load_mrclam, odometry_intervals, parse_stamp_ns, read_raw)
+from fleetloc.datasets.actuator import interval_average
 from fleetloc.datasets.mrclam_noise import NoiseParams, identify, load_default
 from fleetloc.datasets.outliers import inject_outliers
 from fleetloc.factors.base import TargetedObservation, diag
@@ -129,15 +130,22 @@ def test_odometry_merging_is_lossless_and_bounded(sample: dict) -> None:
                                                 (400_000_000, 600_000_000), (600_000_000, 700_000_000)]
     # the loaded observations carry exactly these intervals
     obs = [o for o in sample["relative"].observations if isinstance(o, Odometry) and o.robot == "robot3"]
-    # ... with the identified (forward, turn, turn bias while moving, direction) calibration applied
-    forward, turn, bias, direction = load_default().calibration("robot3")
-    assert forward != 1.0 and turn != 1.0 and bias != 0.0 and direction != 0.0
+    # ... with the identified (forward, turn, turn bias while moving, direction) calibration applied,
+    # and each interval's twist the average of the calibrated command through the actuator lag
+    params = load_default()
+    forward, turn, bias, direction = params.calibration("robot3")
+    assert forward != 1.0 and turn != 1.0 and bias != 0.0 and direction != 0.0 and params.actuator_lag_s > 0
+    calibrated = np.c_[vw[:, 0] * forward, vw[:, 1] * turn + np.where((vw[:, 0] != 0) | (vw[:, 1] != 0), bias, 0.0)]
+    spans = np.array([(a, b) for a, b, _, _ in merged])
+    actual = interval_average(t, calibrated, params.actuator_lag_s, spans[:, 0], spans[:, 1])
     c, s = math.cos(direction), math.sin(direction)
-    expected = [(a, b, v * forward * c, v * forward * s, w * turn + (bias if (v or w) else 0.0))
-                for a, b, v, w in merged]
+    expected = [(a, b, v * c, v * s, w) for (a, b), (v, w) in zip(spans.tolist(), actual)]
     got = [(o.start_ns, o.stamp_ns, *o.twist) for o in obs]
     assert [g[:2] for g in got] == [e[:2] for e in expected]
     np.testing.assert_allclose([g[2:] for g in got], [e[2:] for e in expected], rtol=0, atol=1e-15)
+    # the lag changes the twists: a command change is followed, not jumped to
+    unlagged = interval_average(t, calibrated, 0.0, spans[:, 0], spans[:, 1])
+    assert np.abs(actual - unlagged).max() > 0.05
     # the default noise model is the correlation-inflated one
     assert obs[0].twist_psd_3x3 == load_default().correlated().odometry_psd_3x3()
 
