@@ -64,10 +64,7 @@ def solve_batch_trajectories(graph: SharedGraph, eval_stamps: np.ndarray, robots
     solved = solve_batch(factors, initial, max_iterations, relative_tol=1e-8, absolute_tol=1e-8)
     values = solved.values
     solve_s = time.perf_counter() - t0
-    try:
-        marginals = gtsam.Marginals(factors, values)
-    except RuntimeError:
-        marginals = None
+    marginals, degenerate = _marginals(factors, values)
     trajs: dict[str, Trajectory] = {}
     failed = 0
     for robot in robots:
@@ -96,5 +93,40 @@ def solve_batch_trajectories(graph: SharedGraph, eval_stamps: np.ndarray, robots
                                   np.array(covs) if marginals is not None and covs else None)
     info = {"initial_error": solved.initial_error, "final_error": solved.final_error,
             "iterations": solved.iterations, "solve_s": solve_s, "factors": factors.size(),
-            "marginal_failures": failed if marginals is not None else "all"}
+            "marginal_failures": failed if marginals is not None else "all",
+            "marginal_degenerate_factors_left_out": degenerate}
     return trajs, info
+
+
+#: a bearing-range factor whose two ends the solution puts closer than this [m] is left out of the
+#: marginals when Cholesky refuses the full system (see _marginals)
+MIN_MARGINAL_RANGE_M = 0.05
+
+
+def _marginals(factors: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> tuple[gtsam.Marginals | None, int]:
+    """gtsam.Marginals at the solution, and how many degenerate factors it had to leave out.
+
+    With down-weighted outliers an LM optimum can put a robot on top of its observer (seen on MRCLAM
+    relative with 10% outliers: 12 um apart under a misassociated bearing-range). The bearing's
+    Jacobian there is ~1/r = 1e5 and Cholesky refuses the whole system. The bearing of a robot at zero
+    range is undefined (real robots are 0.2 m wide), so such factors (ends closer than
+    MIN_MARGINAL_RANGE_M) are left out of the marginals, which are then computed from the rest.
+    """
+    try:
+        return gtsam.Marginals(factors, values), 0
+    except RuntimeError:
+        pass
+    kept, dropped = gtsam.NonlinearFactorGraph(), 0
+    for i in range(factors.size()):
+        f = factors.at(i)
+        if isinstance(f, gtsam.BearingRangeFactor2D) or isinstance(f, gtsam.BearingRangeFactorPose2):
+            a, b = values.atPose2(f.keys()[0]), f.keys()[1]
+            target = values.atPose2(b).translation() if isinstance(f, gtsam.BearingRangeFactorPose2) else values.atPoint2(b)
+            if np.linalg.norm(a.transformTo(np.asarray(target))) < MIN_MARGINAL_RANGE_M:
+                dropped += 1
+                continue
+        kept.add(f)
+    try:
+        return gtsam.Marginals(kept, values), dropped
+    except RuntimeError:
+        return None, dropped

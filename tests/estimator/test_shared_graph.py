@@ -378,3 +378,37 @@ def test_batch_survives_a_failed_marginal(scene, monkeypatch):
     assert 1 <= nan.sum() < len(nan) and np.isfinite(batch["r0"].cov).all()
     m = evaluate(batch, scene.truth)
     assert m["nees"] is not None and np.isfinite(m["nees"]) and m["ate_rmse_m"] < 0.15
+
+
+def test_marginals_leave_out_a_bearing_at_zero_range(monkeypatch):
+    """On MRCLAM relative with 10% outliers the LM optimum put robot5 12 um from robot3 under a
+    misassociated bearing-range, and Cholesky refused the whole system. Here gtsam's Marginals is made
+    to refuse the same way (any bearing-range with ends < 1 mm apart): the degenerate factor is left
+    out, the rest gives the marginals."""
+    import fleetloc.estimator.graph_methods as gm
+
+    n3 = gtsam.noiseModel.Diagonal.Sigmas(np.array([0.01, 0.01, 0.01]))
+    graph = gtsam.NonlinearFactorGraph()
+    graph.add(gtsam.PriorFactorPose2(0, gtsam.Pose2(0, 0, 0), n3))
+    graph.add(gtsam.BetweenFactorPose2(0, 1, gtsam.Pose2(1e-5, 0, 0), n3))
+    graph.add(gtsam.BearingRangeFactorPose2(0, 1, gtsam.Rot2(0.3), 2.0,
+                                            gtsam.noiseModel.Diagonal.Sigmas(np.array([0.011, 0.5]))))
+    values = gtsam.Values()
+    values.insert(0, gtsam.Pose2(0, 0, 0))
+    values.insert(1, gtsam.Pose2(1e-5, 0, 0))
+
+    class RefusingMarginals(gtsam.Marginals):
+        def __init__(self, factors, solution):
+            for i in range(factors.size()):
+                f = factors.at(i)
+                if isinstance(f, gtsam.BearingRangeFactorPose2):
+                    d = solution.atPose2(f.keys()[0]).transformTo(solution.atPose2(f.keys()[1]).translation())
+                    if np.linalg.norm(d) < 1e-3:
+                        raise RuntimeError("Indeterminant linear system detected while working near variable 1")
+            super().__init__(factors, solution)
+
+    monkeypatch.setattr(gm.gtsam, "Marginals", RefusingMarginals)
+    marginals, left_out = gm._marginals(graph, values)
+    assert left_out == 1
+    # what is left is the prior and the odometry: the second pose's covariance is their sum
+    np.testing.assert_allclose(np.diag(marginals.marginalCovariance(1)), [2e-4, 2e-4, 2e-4], rtol=1e-3)
