@@ -78,7 +78,10 @@ class GatingMixin:
         if key is not None:
             return self._value(key)
         i = track.latest_node_before(stamp)
-        return pose_after_node(track, i, stamp, self._value(track.node_keys[i]), None)[0]
+        # with the covariance, unused here: _ensure_node integrates this same span with it when the
+        # measurement goes in, and Track memoises integrate
+        delta, _ = track.integrate(track.node_stamps[i], stamp)
+        return self._value(track.node_keys[i]).compose(gtsam.Pose2(*delta))
 
     def _pose_cov(self, robot: str, stamp: int) -> np.ndarray | None:
         """Marginal covariance of `robot`'s node at `stamp`: its own, or (for a node not yet in
@@ -90,7 +93,15 @@ class GatingMixin:
         if i is None or i < 0:
             return None
         k = track.node_keys[i]
-        return pose_after_node(track, i, stamp, self._value(k), self._node_cov(k))[1]
+        node_cov = self._node_cov(k)
+        # each measurement of one camera frame tests the same pose: reuse the propagation while its
+        # inputs are the same (the marginal object is cached until the next update)
+        hit = self._gate_covs.get((robot, stamp))
+        if hit is not None and hit[0] == k and hit[1] is node_cov and hit[2] == track.revision:
+            return hit[3]
+        cov = pose_after_node(track, i, stamp, self._value(k), node_cov)[1]
+        self._gate_covs[(robot, stamp)] = (k, node_cov, track.revision, cov)
+        return cov
 
 
 class _GateProbe:

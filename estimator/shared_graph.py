@@ -130,6 +130,9 @@ class SharedGraph(FixedLagMixin, GatingMixin):
         # node marginal covariances read since the last update (unchanged until the next one): a
         # marginal costs ~0.1 ms, more than the rest of an estimate, and estimates outpace updates
         self._cov_cache: dict[int, np.ndarray] = {}
+        # the gate's propagated pose covariances: (robot, stamp) -> (node key, its marginal, track
+        # revision, covariance), valid while those are unchanged (estimator.gating)
+        self._gate_covs: dict[tuple[str, int], tuple[int, np.ndarray, int, np.ndarray]] = {}
         # the initial guess of every variable as it entered iSAM2 (see `initial`)
         self._initial: dict[int, object] = {}
         self._n_variables = 0
@@ -202,6 +205,7 @@ class SharedGraph(FixedLagMixin, GatingMixin):
         self._fresh.clear()
         self._fresh_stamps.clear()
         self._cov_cache.clear()
+        self._gate_covs.clear()
         self._new.clear()
         self._remove = []
         self.stats["updates"] += 1

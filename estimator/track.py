@@ -28,6 +28,9 @@ track: the prefixes restart from the identity every BLOCK intervals (a block's f
 the block before it), and an integration across blocks composes its per-block parts
 (factors.odometry.compose) -- rare, as node-to-node integrations are short.
 Covariances are kept as the six distinct entries (a, b, d, e, f, g) of [[a, b, d], [b, e, f], [d, f, g]].
+Results are memoised until the odometry changes (`revision` counts the changes): between two odometry
+messages a measurement's gate, the node it then gets and the segment that node splits ask for the same
+spans; the memoised covariances are read-only.
 """
 
 from __future__ import annotations
@@ -49,6 +52,8 @@ IDENTITY: Xyt = (0.0, 0.0, 0.0)
 _ORIGIN: State = (0.0,) * 9
 #: intervals per prefix block (~50 s at 20 Hz: within a block the positions stay small)
 BLOCK = 1024
+#: integrate results memoised at most (between odometry messages a few spans are asked for)
+MEMO_MAX = 256
 
 
 @dataclass
@@ -73,6 +78,13 @@ class Track:
     _ps: list[State] = field(default_factory=list, repr=False, compare=False)
     _pe: list[State] = field(default_factory=list, repr=False, compare=False)
     _base: int = field(default=0, repr=False, compare=False)  # intervals forgotten: index i is block (i + _base) // BLOCK
+    #: bumped whenever the odometry changes (integrate's results may then differ: caches check it)
+    revision: int = field(default=0, compare=False)
+    #: integrate's results since the odometry last changed, (t0, t1) -> (pose, read-only cov or None):
+    #: a measurement's gate, the node it then gets and the segment that node splits integrate the
+    #: same spans, between two odometry messages
+    _memo: dict[tuple[int, int], tuple[Xyt, np.ndarray | None]] = field(default_factory=dict, repr=False,
+                                                                         compare=False)
 
     def __post_init__(self) -> None:
         if self.gap_cov_rate is not None:
@@ -104,6 +116,7 @@ class Track:
             rate, cov_rate = (xi[0] / dt, xi[1] / dt, xi[2] / dt), sym3(cov / dt)
         if i < len(self._pe):
             del self._ps[i:], self._pe[i:]
+        self._changed()
         self.starts.insert(i, odo.start_ns)
         self.ends.insert(i, odo.stamp_ns)
         self.rates.insert(i, rate)
@@ -112,11 +125,29 @@ class Track:
 
     def integrate(self, t0: int, t1: int, with_cov: bool = True) -> tuple[Xyt, np.ndarray | None]:
         """Relative pose T_{t0}^{-1} T_{t1} from odometry and its tangent covariance (t0 <= t1;
-        None unless `with_cov`).
+        None unless `with_cov`; read-only: the result is memoised until the odometry changes).
 
         Before the first interval the robot stands still; beyond the last one the last twist is
         held (extrapolation, for online queries).
         """
+        hit = self._memo.get((t0, t1))
+        if hit is not None and (hit[1] is not None or not with_cov):
+            return hit if with_cov else (hit[0], None)
+        pose, cov = self._integrate(t0, t1, with_cov)
+        if cov is not None:
+            cov.flags.writeable = False  # shared by every caller of the same span
+        if len(self._memo) >= MEMO_MAX:
+            self._memo.clear()
+        self._memo[(t0, t1)] = pose, cov
+        return pose, cov
+
+    def _changed(self) -> None:
+        """The odometry changed: drop the memoised integrations."""
+        self._memo.clear()
+        self.revision += 1
+
+    def _integrate(self, t0: int, t1: int, with_cov: bool) -> tuple[Xyt, np.ndarray | None]:
+        """integrate() without the memo."""
         if t1 < t0:
             raise ValueError(f"{self.robot}: integrate({t0}, {t1}) runs backwards")
         if t1 == t0 or not self.starts:
@@ -134,7 +165,7 @@ class Track:
         first_b, last_b = (i + base) // BLOCK, (min(j, n - 1) + base) // BLOCK
         if first_b != last_b:  # compose the parts in each block
             cuts = [ends[(b + 1) * BLOCK - base - 1] for b in range(first_b, last_b)]
-            parts = [self.integrate(a, b, with_cov) for a, b in zip([t0, *cuts], [*cuts, t1])]
+            parts = [self._integrate(a, b, with_cov) for a, b in zip([t0, *cuts], [*cuts, t1])]
             pose, cov = parts[0]
             for p, c in parts[1:]:
                 pose, cov = compose(pose, cov, p, c) if with_cov else (compose_xyt(pose, p), None)
@@ -237,6 +268,7 @@ class Track:
             del self.starts[:j], self.ends[:j], self.rates[:j], self.cov_rates[:j]
             del self._ps[:j], self._pe[:j]
             self._base += j
+            self._changed()
 
     def latest_node_before(self, t_ns: int) -> int | None:
         """Index of the last node at or before t_ns."""

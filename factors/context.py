@@ -5,6 +5,7 @@ The estimator implements this protocol; factors never allocate keys themselves (
 
 from __future__ import annotations
 
+import functools
 from typing import Protocol
 
 import gtsam
@@ -29,9 +30,18 @@ class FactorContext(Protocol):
 def gaussian(cov: np.ndarray | tuple) -> gtsam.noiseModel.Base:
     """A Gaussian noise model from a covariance (SPD already checked by the observation)."""
     m = np.asarray(cov, dtype=float)
-    if np.count_nonzero(m - np.diag(np.diagonal(m))) == 0:
-        return gtsam.noiseModel.Diagonal.Variances(np.diagonal(m).copy())
+    diagonal = np.diagonal(m)
+    # no nonzero entry off the diagonal (counted as all nonzeros less the diagonal's: two C calls)
+    if np.count_nonzero(m) == np.count_nonzero(diagonal):
+        return gtsam.noiseModel.Diagonal.Variances(diagonal.copy())
     return gtsam.noiseModel.Gaussian.Covariance(m)
+
+
+@functools.lru_cache(maxsize=1024)
+def diagonal_sigmas(*sigmas: float) -> gtsam.noiseModel.Base:
+    """Diagonal.Sigmas of the given standard deviations, one shared model per distinct tuple (noise
+    models are immutable; a sensor sends the same few sigmas with every measurement)."""
+    return gtsam.noiseModel.Diagonal.Sigmas(np.array(sigmas, dtype=float))
 
 
 def target_key(ctx: FactorContext, target: str, target_kind: str, stamp_ns: int) -> int:

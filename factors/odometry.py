@@ -18,6 +18,7 @@ S_ac = Ad(T_bc^-1) S_ab Ad(T_bc^-1)^T + S_bc (GTSAM's right-perturbation convent
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -117,6 +118,15 @@ def compose(a: tuple[float, float, float], a_cov: np.ndarray,
 
 def between_factor(key_a: int, key_b: int, delta: tuple[float, float, float],
                    cov: np.ndarray, min_sigma: float = 1e-6) -> gtsam.BetweenFactorPose2:
-    """The integrated odometry between two nodes as one BetweenFactorPose2."""
-    cov = np.asarray(cov, dtype=float) + np.eye(3) * min_sigma**2
+    """The integrated odometry between two nodes as one BetweenFactorPose2, its covariance floored by
+    min_sigma^2 I (min_sigma in the units of each coordinate, m or rad)."""
+    cov = np.asarray(cov, dtype=float) + _floor(min_sigma)
     return gtsam.BetweenFactorPose2(key_a, key_b, gtsam.Pose2(*delta), gaussian(cov))
+
+
+@functools.cache
+def _floor(min_sigma: float) -> np.ndarray:
+    """min_sigma^2 I (3x3, read-only: shared by every factor), built once per min_sigma."""
+    floor = np.eye(3) * min_sigma**2
+    floor.flags.writeable = False
+    return floor

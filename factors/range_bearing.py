@@ -15,7 +15,7 @@ import gtsam
 import numpy as np
 
 from fleetloc.factors.base import TargetedObservation, check_finite
-from fleetloc.factors.context import FactorContext, target_key
+from fleetloc.factors.context import FactorContext, diagonal_sigmas, target_key
 from fleetloc.factors.errors import ValidationError
 
 
@@ -42,7 +42,7 @@ class RangeBearing(TargetedObservation):
 
 
 def to_factors(obs: RangeBearing, ctx: FactorContext) -> list[gtsam.NonlinearFactor]:
-    noise = ctx.robust(gtsam.noiseModel.Diagonal.Sigmas(np.array([obs.sigma_bearing_rad, obs.sigma_range_m])))
+    noise = ctx.robust(diagonal_sigmas(obs.sigma_bearing_rad, obs.sigma_range_m))
     a = ctx.pose_key(obs.robot, obs.stamp_ns)
     b = target_key(ctx, obs.target, obs.target_kind, obs.stamp_ns)
     cls = gtsam.BearingRangeFactor2D if obs.target_kind == "landmark" else gtsam.BearingRangeFactorPose2

@@ -152,3 +152,40 @@ def test_chi2_quantile_matches_scipy_without_importing_it():
             assert np.isclose(chi2_quantile(p, dim), chi2.ppf(p, dim), rtol=1e-9), (p, dim)
         for x in (0.1, 1.0, 7.5, 30.0):
             assert np.isclose(chi2_cdf(x, dim), chi2.cdf(x, dim), rtol=1e-12, atol=1e-15), (x, dim)
+
+
+def test_reused_pose_covariances_are_the_ones_computed_afresh():
+    """The gate reuses a pose's propagated covariance (SharedGraph._gate_covs) for the next measurement
+    at the same stamp: through updates, odometry arriving late (a shuffled stream) and segment splits,
+    every reused one is bit for bit what a fresh computation gives."""
+    sc = simulate_team(3, 30.0, seed=4, noise=SimNoise())
+    obs = list(sc.observations)
+    rng = random.Random(1)
+    for i in range(len(obs) - 60, 0, -1):  # some odometry and measurements arrive 50 messages late
+        if rng.random() < (0.03 if obs[i].KIND == "odometry" else 0.2):
+            obs.insert(i + 50, obs.pop(i))
+    reused = 0
+
+    class Checked(SharedGraph):
+        def _pose_cov(self, robot: str, stamp: int) -> np.ndarray | None:
+            nonlocal reused
+            memo = dict(self._gate_covs)
+            self._gate_covs.clear()
+            want = super()._pose_cov(robot, stamp)
+            self._gate_covs.clear()
+            self._gate_covs.update(memo)
+            got = super()._pose_cov(robot, stamp)
+            hit = memo.get((robot, stamp))
+            reused += hit is not None and got is hit[3]
+            assert (got is None) == (want is None) and (want is None or np.array_equal(got, want))
+            return got
+
+    g = Checked(GraphConfig(reference_robot="r0", reference_pose=sc.initial_poses["r0"]))
+    nxt = obs[0].stamp_ns + 1_000_000_000
+    for o in obs:
+        if o.stamp_ns > nxt:
+            g.flush()
+            nxt += 1_000_000_000
+        g.process(o)
+    g.flush()
+    assert reused > 50 and g.stats["segment_split"] > 0 and g.stats["segment_reintegrated"] > 0

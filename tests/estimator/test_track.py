@@ -217,3 +217,34 @@ def test_long_tracks_keep_their_precision():
     rest = _sequential(_pieces(tr, tr.starts[0], t1))
     assert np.allclose(p2, rest[0], atol=1e-9)
     assert np.allclose(c2, compose(IDENTITY, np.diag([0.09, 0.09, 0.04]) * gap_s, rest[0], rest[1])[1], rtol=1e-9)
+
+
+def test_memoised_integrations_are_the_computed_ones_until_the_odometry_changes(track):
+    """integrate() memoises its results until add()/forget_nodes(): a repeated span, and one asked for
+    without covariance after with it, return the first result (its covariance read-only, shared); an
+    interval added (in order or filling a gap) drops them, so results stay a fresh track's."""
+    fresh = lambda tr: Track("r", starts=list(tr.starts), ends=list(tr.ends), rates=list(tr.rates),  # noqa: E731
+                             cov_rates=list(tr.cov_rates))
+    t0, t1 = track.starts[3] + 5_000_000, track.ends[-1] + 40_000_000  # extrapolates past the last interval
+    pose, cov = track.integrate(t0, t1)
+    assert track.integrate(t0, t1)[1] is cov and track.integrate(t0, t1, with_cov=False) == (pose, None)
+    with pytest.raises(ValueError):
+        cov[0, 0] = 1.0  # shared by every caller of the span: read-only
+    revision = track.revision
+    end = track.ends[-1]
+    assert track.add(Odometry(robot="r", stamp_ns=end + 80_000_000, start_ns=end, twist=(0.3, 0.0, 0.2),
+                              twist_psd_3x3=diag(0.02, 0.02, 0.02)))
+    assert track.revision == revision + 1
+    pose2, cov2 = track.integrate(t0, t1)
+    pose_f, cov_f = fresh(track).integrate(t0, t1)
+    assert pose2 == pose_f and np.array_equal(cov2, cov_f) and pose2 != pose  # the new twist, not the held one
+    # without covariance first, then with it: the covariance is computed, not taken from the memo's None
+    t2 = track.starts[7]
+    assert track.integrate(t0, t2, with_cov=False)[1] is None
+    assert np.array_equal(track.integrate(t0, t2)[1], fresh(track).integrate(t0, t2)[1])
+    # forgetting the odometry before a node also drops the memo
+    track.insert_node(track.ends[10], 1)
+    track.insert_node(track.ends[30], 2)
+    revision = track.revision
+    track.forget_nodes(1)
+    assert track.revision == revision + 1 and not track._memo
