@@ -22,8 +22,9 @@ class GraphConfig:
     keyframe_s: float = 1.0
     window_s: float = 30.0
     max_wait_s: float = 2.0
-    # measured on MRCLAM DS6 (correlated noise) with 10% injected misassociations (seed 1): ATE grows
-    # +2% (landmarks) and +10% (relative) with Cauchy(1.5), +7% and +16% with Cauchy(2); Huber diverged
+    # measured on MRCLAM DS6 (correlated noise, the gate on) with 10% injected misassociations (seed 1):
+    # ATE grows +4.6% (landmarks) and +3.3% (relative) with Cauchy(1.5), +4.0% and +10.4% with
+    # Cauchy(2); Huber(1.345) +152% in relative mode (with the previous odometry calibration)
     robust: str = "cauchy"  # "huber" | "cauchy" | "tukey" | "geman_mcclure" | "dcs" | "none"
     robust_k: float = 1.5
     relinearize_threshold: float = 0.05  # measured on MRCLAM: same accuracy as 0.01/1 at half the cost
@@ -32,10 +33,13 @@ class GraphConfig:
     #: innovation gate (estimator.gate) as a chi-square probability, the EKF baseline's
     #: (DEFAULT_GATE_CHI2); None adds every measurement and leaves outliers to the robust kernel.
     #: Measured on MRCLAM DS6 (fleetloc report mrclam; with robust_verified="none" and
-    #: gate_verified_spread=50 below): landmarks mode 0.99x / 1.00x the EKF's ATE / pairwise, +4.7%
-    #: with 10% misassociations (Cauchy(1.5) without the gate: 1.07x / 1.05x, +1.5%); relative mode
-    #: 1.13x / 1.06x (1.12x / 1.06x without), -2.8% with outliers (+10.1% without): the gate is wide
-    #: there (the poses are uncertain), so the kernel does most of the work
+    #: gate_verified_spread=50 below): landmarks mode 1.02x / 1.01x the EKF's ATE / pairwise, +4.6%
+    #: with 10% misassociations (without the gate: 1.09x / 1.07x, +6.5%); relative mode 0.83x /
+    #: 1.07x (0.84x / 1.07x without), +3.3% with outliers (+10.1% without): the gate is wide there
+    #: (the poses are uncertain), so the kernel does most of the work. Also tried there (relative /
+    #: landmarks ATE, pairwise, outlier growth): Cauchy k=2: 0.80x, 1.04x, +11% / 1.02x, 1.01x;
+    #: relinearize_threshold 0.01 with skip 1: 0.80x, 1.02x, +5.2% / 1.03x, 1.02x at twice the cost;
+    #: gate_verified_spread 100: +119% with outliers in relative mode
     gate_chi2: float | None = DEFAULT_GATE_CHI2
     #: after this many consecutive gated measurements of one observer, its next one is taken anyway:
     #: a model error (e.g. an unmodelled odometry bias) must not lock a robot out for good
