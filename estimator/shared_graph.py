@@ -141,9 +141,18 @@ class SharedGraph(FixedLagMixin, GatingMixin):
         self.recorder: list | None = None
 
     # ------------------------------------------------------------------ public API
-    def apply(self, observations) -> None:
-        """Process a batch of observations and make one iSAM2 update."""
+    def apply(self, observations, flush_every_ns: int | None = None) -> None:
+        """Process observations (in the order given) and make one iSAM2 update at the end; with
+        `flush_every_ns`, also one before the first observation past each period of stamps (as a live
+        server updating at 1/period would)."""
+        nxt = None
         for obs in observations:
+            if flush_every_ns is not None:
+                if nxt is None:
+                    nxt = obs.stamp_ns + flush_every_ns
+                elif obs.stamp_ns > nxt:
+                    self.flush()
+                    nxt += flush_every_ns
             self.process(obs)
         self.flush()
 

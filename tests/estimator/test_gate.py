@@ -69,13 +69,7 @@ def test_graph_gates_misassociations_and_keeps_inliers():
     def run(gate):  # reads `obs` at call time
         g = SharedGraph(GraphConfig(reference_robot="r0", reference_pose=sc.initial_poses["r0"],
                                     gate_chi2=gate))
-        nxt = obs[0].stamp_ns + 500_000_000
-        for o in obs:
-            if o.stamp_ns > nxt:
-                g.flush()
-                nxt += 500_000_000
-            g.process(o)
-        g.flush()
+        g.apply(obs, flush_every_ns=500_000_000)
         return g
 
     gated, open_ = run(0.99999), run(None)
@@ -181,11 +175,6 @@ def test_reused_pose_covariances_are_the_ones_computed_afresh():
             return got
 
     g = Checked(GraphConfig(reference_robot="r0", reference_pose=sc.initial_poses["r0"]))
-    nxt = obs[0].stamp_ns + 1_000_000_000
-    for o in obs:
-        if o.stamp_ns > nxt:
-            g.flush()
-            nxt += 1_000_000_000
-        g.process(o)
-    g.flush()
+    g.apply(obs, flush_every_ns=1_000_000_000)
     assert reused > 50 and g.stats["segment_split"] > 0 and g.stats["segment_reintegrated"] > 0
+

@@ -23,13 +23,7 @@ def scene():
 
 def _run(observations, cfg, flush_every_ns=500_000_000):
     g = SharedGraph(cfg)
-    nxt = observations[0].stamp_ns + flush_every_ns
-    for o in observations:
-        if o.stamp_ns > nxt:
-            g.flush()
-            nxt += flush_every_ns
-        g.process(o)
-    g.flush()
+    g.apply(observations, flush_every_ns)
     for _ in range(3):
         g.isam.update()
     return g
