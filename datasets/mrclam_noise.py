@@ -4,7 +4,8 @@ How the identification works (`identify(dataset_dir)`):
 
 Odometry (pooled over the five robots). The commanded twist (v, 0, w) of row k holds over
 [t_k, t_{k+1}]; the robot follows it through a first-order actuator lag of time constant tau
-(datasets.actuator), and integrating the lagged twist exactly gives the commanded pose at any time. Over non-overlapping windows [t, t+T] (T = 0.5 s and 2 s) the residual
+(datasets.actuator), and integrating the lagged twist exactly gives the commanded pose at any time.
+Over non-overlapping windows [t, t+T] (T = 0.5 s and 2 s) the residual
 e = (truth_T_start^-1 truth_T_end) - (cmd_T_start^-1 cmd_T_end), taken as (dx, dy, dtheta) in the
 start body frame, is compared; windows where the truth has a gap > 0.1 s are skipped. With white
 twist noise of power spectral density q the residual variance grows as q*T, so the density
@@ -76,8 +77,8 @@ ODOM_WINDOWS_S = (0.5, 2.0, 10.0)
 WHITE_WINDOW_S = 2.0  # the per-sample ("white") odometry density
 ACTUATOR_LAG_GRID_S = (0.0, 0.05, 0.1, 0.15, 0.2, 0.25, 0.3, 0.4)  # the time constants tried
 CORRELATED_WINDOW_S = 10.0  # the density that holds over the seconds between a robot's corrections
-LAG1_MAX_S = 2.0
-BEARING_LINE_GAIN = 0.9  # a bearing scale is modelled only where it cuts the bearing sigma by 10% or more  # consecutive residuals of one (observer, target) closer than this form a lag-1 pair
+LAG1_MAX_S = 2.0  # consecutive residuals of one (observer, target) closer than this form a lag-1 pair
+BEARING_LINE_GAIN = 0.9  # a bearing scale is modelled only where it cuts the bearing sigma by 10% or more
 DEFAULT_JSON = "mrclam6.json"
 
 

@@ -119,10 +119,11 @@ def _marginals(factors: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> tup
     kept, dropped = gtsam.NonlinearFactorGraph(), 0
     for i in range(factors.size()):
         f = factors.at(i)
-        if isinstance(f, gtsam.BearingRangeFactor2D) or isinstance(f, gtsam.BearingRangeFactorPose2):
-            a, b = values.atPose2(f.keys()[0]), f.keys()[1]
-            target = values.atPose2(b).translation() if isinstance(f, gtsam.BearingRangeFactorPose2) else values.atPoint2(b)
-            if np.linalg.norm(a.transformTo(np.asarray(target))) < MIN_MARGINAL_RANGE_M:
+        if isinstance(f, (gtsam.BearingRangeFactor2D, gtsam.BearingRangeFactorPose2)):
+            a, b = f.keys()[0], f.keys()[1]
+            to_robot = isinstance(f, gtsam.BearingRangeFactorPose2)
+            target = values.atPose2(b).translation() if to_robot else values.atPoint2(b)
+            if np.linalg.norm(values.atPose2(a).transformTo(np.asarray(target))) < MIN_MARGINAL_RANGE_M:
                 dropped += 1
                 continue
         kept.add(f)
