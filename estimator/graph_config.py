@@ -23,7 +23,7 @@ class GraphConfig:
     window_s: float = 30.0
     max_wait_s: float = 2.0
     # measured on MRCLAM DS6 (correlated noise, the gate on) with 10% injected misassociations (seed 1):
-    # ATE grows +4.6% (landmarks) and +3.3% (relative) with Cauchy(1.5), +4.0% and +10.4% with
+    # ATE grows +4.6% (landmarks) and +3.3% (relative) with Cauchy(1.5), +4.0% and +11.0% with
     # Cauchy(2); Huber(1.345) +152% in relative mode (with the previous odometry calibration)
     robust: str = "cauchy"  # "huber" | "cauchy" | "tukey" | "geman_mcclure" | "dcs" | "none"
     robust_k: float = 1.5
