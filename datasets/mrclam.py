@@ -23,7 +23,7 @@ import io
 import logging
 import math
 from collections import Counter
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from decimal import Decimal, InvalidOperation
 from importlib import resources
 from pathlib import Path
@@ -186,6 +186,16 @@ def read_raw(path_or_sample: str | Path) -> RawMrclam:
         g_ns, g = read_table(base, f"Robot{k}_Groundtruth", 4, issues, unique_stamps=repeats)
         robots[f"robot{k}"] = RawRobot(o_ns, o, m_ns, m, Trajectory(g_ns, g))
     return RawMrclam(robots, barcode_to_subject, landmarks, issues, source, dict(sorted(repeats.items())))
+
+
+def truncate_raw(raw: RawMrclam, until_ns: int) -> RawMrclam:
+    """The same dataset with every robot's rows (odometry, measurements, truth) up to `until_ns` only."""
+    robots = {}
+    for name, r in raw.robots.items():
+        ko, km, kt = r.odom_ns <= until_ns, r.meas_ns <= until_ns, r.truth.stamps_ns <= until_ns
+        robots[name] = RawRobot(r.odom_ns[ko], r.odom_vw[ko], r.meas_ns[km], r.meas[km],
+                                Trajectory(r.truth.stamps_ns[kt], r.truth.xyt[kt]))
+    return replace(raw, robots=robots)
 
 
 def interpolate_truth(truth: Trajectory, stamps_ns: np.ndarray, max_gap_ns: int) -> tuple[np.ndarray, np.ndarray]:

@@ -471,11 +471,15 @@ def _calibration(report: dict) -> dict[str, tuple[float, float, float, float]]:
             if all(math.isfinite(sc[k]) for k in fields)}
 
 
-def identify(dataset_dir: str | Path) -> tuple[NoiseParams, dict]:
-    """Identify NoiseParams from an MRCLAM directory (or "sample:mrclam6") against its Vicon truth."""
-    from fleetloc.datasets.mrclam import read_raw
+def identify(dataset_dir: str | Path, until_s: float | None = None) -> tuple[NoiseParams, dict]:
+    """Identify NoiseParams from an MRCLAM directory (or "sample:mrclam6") against its Vicon truth;
+    with `until_s`, from the first until_s seconds only (for a held-out check)."""
+    from fleetloc.datasets.mrclam import read_raw, truncate_raw
 
     raw = read_raw(dataset_dir)
+    if until_s is not None:
+        start = min(int(r.odom_ns[0]) for r in raw.robots.values() if len(r.odom_ns))
+        raw = truncate_raw(raw, start + round(until_s * 1e9))
     # per actuator lag on the grid: the calibration from the lagged raw commands and the turn residual
     # it leaves; the lag with the smallest one; then the noise densities on the calibrated commands
     lag_search = {}

@@ -51,6 +51,11 @@ class Trajectory:
     def __len__(self) -> int:
         return len(self.stamps_ns)
 
+    def after(self, t_ns: int) -> "Trajectory":
+        """The rows stamped later than t_ns."""
+        k = self.stamps_ns > t_ns
+        return Trajectory(self.stamps_ns[k], self.xyt[k], None if self.cov is None else self.cov[k])
+
     @classmethod
     def from_estimates(cls, estimates: list[PoseEstimate]) -> "Trajectory":
         """Keep the linked estimates; cov is kept only when every kept estimate has one."""

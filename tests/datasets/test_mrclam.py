@@ -286,3 +286,22 @@ def test_full_calibration_makes_the_integrated_motion_unbiased() -> None:
         straight = (tr[:, 0] > 0.03) & (np.abs(tr[:, 2]) < 0.05)
         drift = np.arctan2(tr[straight, 1], tr[straight, 0]) - np.arctan2(cmd[straight, 1], cmd[straight, 0])
         assert abs(math.degrees(np.median(drift))) < 0.3, name
+
+
+def test_truncated_identification_uses_only_the_first_part() -> None:
+    """identify(until_s) (the held-out check, tools/holdout_mrclam) sees only rows up to the cut."""
+    from fleetloc.datasets.mrclam import truncate_raw
+
+    raw = read_raw("sample:mrclam6")
+    start = min(int(r.odom_ns[0]) for r in raw.robots.values())
+    cut = start + 60 * 10**9
+    short = truncate_raw(raw, cut)
+    for name, r in short.robots.items():
+        whole = raw.robots[name]
+        assert 0 < len(r.odom_ns) < len(whole.odom_ns) and r.odom_ns.max() <= cut < whole.odom_ns.max()
+        assert len(r.meas_ns) < len(whole.meas_ns) and r.truth.stamps_ns.max() <= cut
+        np.testing.assert_array_equal(r.odom_vw, whole.odom_vw[: len(r.odom_ns)])
+    first, _ = identify("sample:mrclam6", until_s=60)
+    whole_params, _ = identify("sample:mrclam6")
+    assert first.odom_scale != whole_params.odom_scale  # other data, other fit
+    assert all(0.8 < f < 1.1 and 0.8 < t < 1.1 for _, f, t, _, _ in first.odom_scale)

@@ -170,3 +170,12 @@ def test_evaluate_is_fast_on_a_fleet() -> None:
     assert time.perf_counter() - start < 0.5
     assert m["n_evaluated"] == 10000
     assert 0.8 < m["nees"] < 1.2
+
+
+def test_trajectory_after_keeps_the_later_rows():
+    from fleetloc.estimator.types import Trajectory
+
+    t = Trajectory(np.array([1, 2, 3]), np.arange(9.0).reshape(3, 3), np.stack([np.eye(3) * k for k in (1, 2, 3)]))
+    later = t.after(1)
+    assert list(later.stamps_ns) == [2, 3] and later.xyt[0, 0] == 3.0 and later.cov[1, 0, 0] == 3.0
+    assert len(Trajectory(np.array([5]), np.zeros((1, 3))).after(5)) == 0
