@@ -52,7 +52,10 @@ class GraphConfig:
     #: refusals in a row, and those that passed a wide gate (robots whose poses are uncertain).
     #: The spread's distribution on DS6: landmarks mode median 4.4, 99th percentile 42; relative mode
     #: 5th percentile 36, median 248. Verified measurements are Gaussian, as the EKF treats what passes
-    #: its gate: Cauchy(1.5) on them cost 7% ATE in landmarks mode.
+    #: its gate: Cauchy(1.5) on them cost 7% ATE in landmarks mode. Not taken: verifying also the
+    #: wide-gate ones whose innovation is within 3 measurement sigmas of the prediction (relative
+    #: mode 0.81x / 1.04x the EKF, +6.8% with outliers): the verdict then depends on the estimate at
+    #: arrival, so out-of-order data no longer gives the in-order factors (the optimum moved 1.6%).
     robust_verified: str | None = "none"
     robust_verified_k: float = 1.5
     gate_verified_spread: float = 50.0
