@@ -274,18 +274,23 @@ def commanded_poses(odom_ns: np.ndarray, vw: np.ndarray, query_ns: np.ndarray,
     return np.c_[xy[i] + d[:, :2], d[:, 2]]
 
 
+def commanded_to_move(vw: np.ndarray) -> np.ndarray:
+    """Per (v, w) row: is the robot commanded to move (v or w nonzero)? The turn bias applies there."""
+    return (vw[:, 0] != 0) | (vw[:, 1] != 0)
+
+
 def calibrate_twist(vw: np.ndarray, calib: tuple[float, ...]) -> np.ndarray:
     """(v, w) rows -> (forward v, turn w + bias); the bias only where the robot is commanded to move.
     (The direction, calib[3], is not a rescaling: see commanded_poses and the loader.)"""
     forward, turn, bias = calib[:3]
-    moving = (vw[:, 0] != 0) | (vw[:, 1] != 0)
+    moving = commanded_to_move(vw)
     return np.c_[vw[:, 0] * forward, vw[:, 1] * turn + np.where(moving, bias, 0.0)]
 
 
 def moving_time(odom_ns: np.ndarray, vw: np.ndarray, ts: np.ndarray, te: np.ndarray) -> np.ndarray:
     """Seconds within each [ts, te] during which the robot is commanded to move (row k holds to k+1)."""
     t = (odom_ns - odom_ns[0]) * 1e-9
-    moving = ((vw[:-1, 0] != 0) | (vw[:-1, 1] != 0)).astype(float)
+    moving = commanded_to_move(vw[:-1]).astype(float)
     cum = np.concatenate([[0.0], np.cumsum(moving * np.diff(t))])
 
     def at(q: np.ndarray) -> np.ndarray:
