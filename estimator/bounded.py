@@ -215,6 +215,7 @@ class FixedLagMixin:
             return 0
         _, gone = self._bounded_update(gtsam.NonlinearFactorGraph(), gtsam.Values(), {}, [], True)
         self._cov_cache.clear()
+        self._joint_cache.clear()
         self._forget_window(gone)
         return len(gone)
 

@@ -6,9 +6,10 @@ graph gets the same test before a measurement's factors go in, on the same terms
 
     y  = measurement - prediction at the current estimate (the factor's error, whitened by R^-1/2)
     A  = R^-1/2 H, H the factor's Jacobian at the current estimate (gtsam's own linearisation)
-    P  = block diagonal of the involved poses' marginal covariances at the measurement stamp
-         (cross-covariances left out: S is then no smaller than the truth for positively
-         correlated poses, so the gate errs on the side of accepting)
+    P  = joint covariance of the involved variables at the measurement stamp: their marginal
+         blocks and, where given, the cross-covariance blocks between them (two robots tied by
+         many measurements are strongly correlated: their relative pose is known far better than
+         either pose, and leaving the cross blocks out would widen the gate many times)
     d^2 = b^T (I + A P A^T)^-1 b,  b = -whitened error
 
 A variable without a known covariance (a pose not yet in iSAM2, a landmark) counts as exact.
@@ -31,6 +32,8 @@ DEFAULT_GATE_CHI2 = 0.99999
 
 
 Variable = tuple[gtsam.Pose2 | np.ndarray, np.ndarray | None]  # (current value, covariance or None)
+#: (key_a, key_b) -> cross-covariance block E[d_a d_b^T] of two variables with a covariance
+Cross = dict[tuple[int, int], np.ndarray]
 
 
 @dataclass(frozen=True)
@@ -59,23 +62,27 @@ class Gate:
             v = self._limit[dim] = chi2_quantile(self.quantile, dim)
         return v
 
-    def d2(self, factors: list[gtsam.NonlinearFactor], variables: dict[int, Variable]) -> tuple[float, int]:
+    def d2(self, factors: list[gtsam.NonlinearFactor], variables: dict[int, Variable],
+           cross: Cross | None = None) -> tuple[float, int]:
         """(d^2, dimension) of the factors at the variables' values (see the module docstring)."""
-        d2, dim, _ = self._innovation(factors, variables)
+        d2, dim, _ = self._innovation(factors, variables, cross)
         return d2, dim
 
-    def passes(self, factors: list[gtsam.NonlinearFactor], variables: dict[int, Variable]) -> bool:
-        return self.test(factors, variables).passed
+    def passes(self, factors: list[gtsam.NonlinearFactor], variables: dict[int, Variable],
+               cross: Cross | None = None) -> bool:
+        return self.test(factors, variables, cross).passed
 
-    def test(self, factors: list[gtsam.NonlinearFactor], variables: dict[int, Variable]) -> GateTest:
+    def test(self, factors: list[gtsam.NonlinearFactor], variables: dict[int, Variable],
+             cross: Cross | None = None) -> GateTest:
         """The test with its spread: the largest eigenvalue of the whitened S = I + A P A^T (1 when
         the poses are exact). A gate of spread s only refuses innovations beyond ~sqrt(s * limit)
-        measurement sigmas, so a wide one lets misassociations through."""
-        d2, dim, spread = self._innovation(factors, variables)
+        measurement sigmas, so a wide one lets misassociations through. `cross`: the cross-covariance
+        blocks between variables (both orders need not be given); missing ones count as zero."""
+        d2, dim, spread = self._innovation(factors, variables, cross)
         return GateTest(dim == 0 or d2 <= self.limit(dim), d2, dim, spread)
 
-    def _innovation(self, factors: list[gtsam.NonlinearFactor],
-                    variables: dict[int, Variable]) -> tuple[float, int, float]:
+    def _innovation(self, factors: list[gtsam.NonlinearFactor], variables: dict[int, Variable],
+                    cross: Cross | None = None) -> tuple[float, int, float]:
         values = gtsam.Values()
         for key, (v, _) in variables.items():
             if isinstance(v, gtsam.Pose2):
@@ -87,13 +94,24 @@ class Gate:
             a, b = f.linearize(values).jacobian()
             s = np.eye(len(b))
             col = 0
+            blocks: list[tuple[int, np.ndarray]] = []  # (key, Jacobian block) of variables with a covariance
             for key in f.keys():
                 v, p = variables[key]
                 n = 3 if isinstance(v, gtsam.Pose2) else 2
                 if p is not None:
                     block = a[:, col:col + n]
                     s += block @ p @ block.T
+                    blocks.append((key, block))
                 col += n
+            if cross:
+                for i, (ka, ba) in enumerate(blocks):
+                    for kb, bb in blocks[i + 1:]:
+                        c = cross.get((ka, kb))
+                        if c is None and (c := cross.get((kb, ka))) is not None:
+                            c = c.T
+                        if c is not None:
+                            t = ba @ c @ bb.T
+                            s += t + t.T
             d2, top = _mahalanobis_and_top_eigenvalue(s, b)
             total += d2
             dim += len(b)

@@ -3,7 +3,8 @@ estimator.gate): which measurements go in, and with which kernel.
 
 A measurement between linked robots is tested at the current estimate before anything is added: its
 factors are built against probe keys (KeyRegistry.probe) standing for the poses at its stamp, with
-the value the node would get and the marginal of the last node in iSAM2 carried forward by odometry;
+the value the node would get and the marginal of the last node in iSAM2 carried forward by odometry
+(with the cross blocks of iSAM2's joint marginal between the poses, GraphConfig.gate_cross_covariance);
 a landmark is exact when surveyed, else its marginal. A refused measurement leaves the graph as it
 was. GatingMixin is part of SharedGraph and uses its state (tracks, values, marginal cache).
 """
@@ -16,7 +17,7 @@ import numpy as np
 from fleetloc import factors as kinds
 from fleetloc.estimator.gate import GateTest, Variable
 from fleetloc.estimator.keys import KeyRegistry
-from fleetloc.estimator.track import pose_after_node
+from fleetloc.estimator.track import carry_covariance
 from fleetloc.factors import Observation
 
 
@@ -47,10 +48,20 @@ class GatingMixin:
 
     def _gate_test(self, obs: Observation) -> GateTest | None:
         """The chi-square innovation test (estimator.gate) of a measurement between linked robots;
-        None when a pose's covariance is not known yet (not in iSAM2): it cannot be tested."""
+        None when a pose's covariance is not known yet (not in iSAM2): it cannot be tested.
+
+        Each variable stands for an iSAM2 variable carried forward: a pose for the latest node in
+        iSAM2 at or before its stamp, through the odometry D to the stamp (its error maps by
+        Ad(D^-1)), a landmark for itself. With GraphConfig.gate_cross_covariance the cross blocks
+        come from iSAM2's joint marginal of those variables: Ad_a P_ab Ad_b^T, exact when the
+        odometry after each node is not in iSAM2 yet (the node is its robot's latest there). A
+        late measurement's pose between two nodes in iSAM2 has no cross blocks: that odometry
+        already shaped the smoothed nodes, so carrying them forward would overstate what is
+        known of the relative pose (and refuse inliers)."""
         probe = _GateProbe(self)
         plain = kinds.to_factors(obs, probe)
         variables: dict[int, Variable] = {}
+        sources: dict[int, tuple[int, np.ndarray | None]] = {}  # probe key -> (iSAM2 key, map)
         for f in plain:
             for key in f.keys():
                 if key in variables:
@@ -60,16 +71,42 @@ class GatingMixin:
                         cov = None
                     elif key in self._landmarks_in:
                         cov = self._node_cov(key)
+                        sources[key] = (key, None)
                     else:
                         return None
                     variables[key] = (self._point(key), cov)
                     continue
                 robot, stamp = probe.poses[key]
-                cov = self._pose_cov(robot, stamp)
-                if cov is None:
+                carried = self._pose_cov(robot, stamp)
+                if carried is None:
                     return None
+                node, adj, cov = carried
+                if adj is not None:
+                    sources[key] = (node, adj)
                 variables[key] = (self._predicted_pose(robot, stamp), cov)
-        return self._gate.test(plain, variables)
+        cross = self._cross_covariances(sources) if self.config.gate_cross_covariance else None
+        return self._gate.test(plain, variables, cross)
+
+    def _cross_covariances(self, sources: dict[int, tuple[int, np.ndarray | None]]) -> dict | None:
+        """Cross-covariance blocks between the gate's variables (see _gate_test), None for fewer
+        than two distinct iSAM2 variables."""
+        nodes = tuple(sorted({node for node, _ in sources.values()}))
+        if len(nodes) < 2:
+            return None
+        joint = self._joint_cov(nodes)
+        probes = list(sources.items())
+        cross = {}
+        for i, (pa, (na, adj_a)) in enumerate(probes):
+            for pb, (nb, adj_b) in probes[i + 1:]:
+                if na == nb:
+                    continue
+                c = joint.at(na, nb)
+                if adj_a is not None:
+                    c = adj_a @ c
+                if adj_b is not None:
+                    c = c @ adj_b.T
+                cross[(pa, pb)] = c
+        return cross
 
     def _predicted_pose(self, robot: str, stamp: int) -> gtsam.Pose2:
         """The value robot's node at `stamp` has, or would get from _ensure_node."""
@@ -83,9 +120,11 @@ class GatingMixin:
         delta, _ = track.integrate(track.node_stamps[i], stamp)
         return self._value(track.node_keys[i]).compose(gtsam.Pose2(*delta))
 
-    def _pose_cov(self, robot: str, stamp: int) -> np.ndarray | None:
-        """Marginal covariance of `robot`'s node at `stamp`: its own, or (for a node not yet in
-        iSAM2) the last older node's in iSAM2 propagated by odometry; None if there is none."""
+    def _pose_cov(self, robot: str, stamp: int) -> tuple[int, np.ndarray | None, np.ndarray] | None:
+        """(node, Ad(D^-1), covariance) of `robot`'s pose at `stamp` carried from `node`, the latest
+        node at or before it that is in iSAM2, by the odometry D between them: the covariance is
+        Ad(D^-1) P_node Ad(D^-1)^T + S_D. Ad(D^-1) is None when a later node is in iSAM2 too
+        (see _gate_test). None if there is no such node."""
         track = self.tracks[robot]
         i = track.latest_node_before(stamp)
         while i is not None and i >= 0 and track.node_keys[i] in self._fresh:
@@ -99,9 +138,11 @@ class GatingMixin:
         hit = self._gate_covs.get((robot, stamp))
         if hit is not None and hit[0] == k and hit[1] is node_cov and hit[2] == track.revision:
             return hit[3]
-        cov = pose_after_node(track, i, stamp, self._value(k), node_cov)[1]
-        self._gate_covs[(robot, stamp)] = (k, node_cov, track.revision, cov)
-        return cov
+        _, adj, cov = carry_covariance(track, i, stamp, node_cov)
+        later = track.node_keys[i + 1:]
+        out = (k, None if any(key not in self._fresh for key in later) else adj, cov)
+        self._gate_covs[(robot, stamp)] = (k, node_cov, track.revision, out)
+        return out
 
 
 class _GateProbe:

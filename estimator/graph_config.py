@@ -23,8 +23,8 @@ class GraphConfig:
     window_s: float = 30.0
     max_wait_s: float = 2.0
     # measured on MRCLAM DS6 (correlated noise, the gate on) with 10% injected misassociations (seed 1):
-    # ATE grows +4.6% (landmarks) and +3.3% (relative) with Cauchy(1.5), +4.0% and +11.0% with
-    # Cauchy(2); Huber(1.345) +152% in relative mode (with the previous odometry calibration)
+    # ATE grows +4.3% (landmarks) and +2.4% (relative) with Cauchy(1.5); with the previous
+    # block-diagonal gate Cauchy(2) gave +4.0% and +11.0%, Huber(1.345) +152% in relative mode
     robust: str = "cauchy"  # "huber" | "cauchy" | "tukey" | "geman_mcclure" | "dcs" | "none"
     robust_k: float = 1.5
     relinearize_threshold: float = 0.05  # measured on MRCLAM: same accuracy as 0.01/1 at half the cost
@@ -32,15 +32,20 @@ class GraphConfig:
     partial_relinearization_check: bool = True
     #: innovation gate (estimator.gate) as a chi-square probability, the EKF baseline's
     #: (DEFAULT_GATE_CHI2); None adds every measurement and leaves outliers to the robust kernel.
-    #: Measured on MRCLAM DS6 (fleetloc report mrclam; with robust_verified="none" and
-    #: gate_verified_spread=50 below): landmarks mode 1.02x / 1.01x the EKF's ATE / pairwise, +4.6%
-    #: with 10% misassociations (without the gate: 1.09x / 1.07x, +6.5%); relative mode 0.83x /
-    #: 1.07x (0.84x / 1.07x without), +3.3% with outliers (+10.1% without): the gate is wide there
-    #: (the poses are uncertain), so the kernel does most of the work. Also tried there (relative /
-    #: landmarks ATE, pairwise, outlier growth): Cauchy k=2: 0.80x, 1.04x, +11% / 1.02x, 1.01x;
-    #: relinearize_threshold 0.01 with skip 1: 0.80x, 1.02x, +5.2% / 1.03x, 1.02x at twice the cost;
-    #: gate_verified_spread 100: +119% with outliers in relative mode
+    #: Measured on MRCLAM DS6 (fleetloc report mrclam, the defaults here): landmarks mode 1.02x /
+    #: 1.01x the EKF's ATE / pairwise, +4.3% with 10% misassociations; relative mode 0.79x / 1.01x,
+    #: +2.4% (seed 2: +6.2%). With the gate off: landmarks 1.09x / 1.07x, +6.5%; relative (block-
+    #: diagonal gate era) +10.1%. Tried with the joint gate (relative / its outlier growth, seeds 1
+    #: and 2): gate_verified_spread 300: 0.79x / 0.995x, +2.5% but +47.5% at seed 2; Cauchy k=2:
+    #: 1.004x, +3.4%; relinearize thresholds (0.05, 0.05, 0.005) per (x, y, theta) through
+    #: gtsam.ISAM2ThresholdMap: 1.015x (it had helped the block-diagonal gate: 1.07x -> 1.03x)
     gate_chi2: float | None = DEFAULT_GATE_CHI2
+    #: the gate's innovation covariance with the cross-covariances of the poses it involves
+    #: (iSAM2's joint marginal), as the EKF's joint state has them; False: block diagonal, which
+    #: overstates S many times for robots tied by many measurements (their relative pose is known
+    #: far better than either pose): relative mode then verified 245 of 3.9k measurements and gave
+    #: 0.83x / 1.07x the EKF's ATE / pairwise, +3.3% with outliers; landmarks mode is unchanged
+    gate_cross_covariance: bool = True
     #: after this many consecutive gated measurements of one observer, its next one is taken anyway:
     #: a model error (e.g. an unmodelled odometry bias) must not lock a robot out for good
     gate_lockout: int = 5
@@ -50,12 +55,13 @@ class GraphConfig:
     #: the gate. Every other one keeps `robust`: those the gate could not test (a pose not in iSAM2
     #: yet, e.g. an island's measurements replayed at its merge), those taken after `gate_lockout`
     #: refusals in a row, and those that passed a wide gate (robots whose poses are uncertain).
-    #: The spread's distribution on DS6: landmarks mode median 4.4, 99th percentile 42; relative mode
-    #: 5th percentile 36, median 248. Verified measurements are Gaussian, as the EKF treats what passes
-    #: its gate: Cauchy(1.5) on them cost 7% ATE in landmarks mode. Not taken: verifying also the
-    #: wide-gate ones whose innovation is within 3 measurement sigmas of the prediction (relative
-    #: mode 0.81x / 1.04x the EKF, +6.8% with outliers): the verdict then depends on the estimate at
-    #: arrival, so out-of-order data no longer gives the in-order factors (the optimum moved 1.6%).
+    #: The spread's distribution on DS6: landmarks mode median 3.9, 99th percentile 33 (99.3% verified);
+    #: relative mode median 5.4, 95th percentile 47, 99th 200 (95% verified; block-diagonal: median
+    #: 248). Verified measurements are Gaussian, as the EKF treats what passes its gate: Cauchy(1.5)
+    #: on them cost 7% ATE in landmarks mode. The verdict depends on what the graph knows when a
+    #: measurement arrives, so a late one may get the other kernel than in order (tests: the
+    #: estimates agree within 0.5 sigma). Not taken (block-diagonal era): verifying also the wide-gate
+    #: ones whose innovation is within 3 measurement sigmas of the prediction.
     robust_verified: str | None = "none"
     robust_verified_k: float = 1.5
     gate_verified_spread: float = 50.0

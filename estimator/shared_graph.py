@@ -130,6 +130,7 @@ class SharedGraph(FixedLagMixin, GatingMixin):
         # node marginal covariances read since the last update (unchanged until the next one): a
         # marginal costs ~0.1 ms, more than the rest of an estimate, and estimates outpace updates
         self._cov_cache: dict[int, np.ndarray] = {}
+        self._joint_cache: dict[tuple[int, ...], gtsam.JointMarginal] = {}
         # the gate's propagated pose covariances: (robot, stamp) -> (node key, its marginal, track
         # revision, covariance), valid while those are unchanged (estimator.gating)
         self._gate_covs: dict[tuple[str, int], tuple[int, np.ndarray, int, np.ndarray]] = {}
@@ -137,7 +138,7 @@ class SharedGraph(FixedLagMixin, GatingMixin):
         self._initial: dict[int, object] = {}
         self._n_variables = 0
         #: when a list, every iSAM2 call is appended to it (for the raw-gtsam benchmark):
-        #: ("update", graph, values, removed), ("read", key), ("cov", key)
+        #: ("update", graph, values, removed), ("read", key), ("cov", key), ("joint", keys)
         self.recorder: list | None = None
 
     # ------------------------------------------------------------------ public API
@@ -214,6 +215,7 @@ class SharedGraph(FixedLagMixin, GatingMixin):
         self._fresh.clear()
         self._fresh_stamps.clear()
         self._cov_cache.clear()
+        self._joint_cache.clear()
         self._gate_covs.clear()
         self._new.clear()
         self._remove = []
@@ -230,6 +232,7 @@ class SharedGraph(FixedLagMixin, GatingMixin):
                 self.recorder.append(("update", gtsam.NonlinearFactorGraph(), gtsam.Values(), []))
             self.isam.update()
         self._cov_cache.clear()
+        self._joint_cache.clear()
         self._read_latest()
 
     def _read_latest(self) -> None:
@@ -595,6 +598,17 @@ class SharedGraph(FixedLagMixin, GatingMixin):
                 self.recorder.append(("cov", key))
             cov = self._cov_cache[key] = self.isam.marginalCovariance(key)
         return cov
+
+    def _joint_cov(self, keys: tuple[int, ...]) -> gtsam.JointMarginal:
+        """iSAM2's joint marginal covariance of `keys` (cached until the next update, like
+        _node_cov)."""
+        joint = self._joint_cache.get(keys)
+        if joint is None:
+            if self.recorder is not None:
+                self.recorder.append(("joint", keys))
+            isam = self.isam.getISAM2() if self._lag is not None else self.isam
+            joint = self._joint_cache[keys] = isam.jointMarginalCovariance(list(keys))
+        return joint
 
     def _try_link(self, robot: str, obs: Observation) -> None:
         """Feed one linking measurement to the island; merge the island once its frame is determined."""

@@ -355,9 +355,18 @@ def pose_after_node(track: Track, i: int, stamp_ns: int, node: gtsam.Pose2,
                     node_cov: np.ndarray | None) -> tuple[gtsam.Pose2, np.ndarray | None]:
     """Node i of `track` (pose `node`, covariance `node_cov`) composed with the odometry from its stamp
     to stamp_ns: T = T_i D, covariance Ad(D^-1) P_i Ad(D^-1)^T + S_D (None without node_cov)."""
-    delta, dcov = track.integrate(track.node_stamps[i], stamp_ns, with_cov=node_cov is not None)
-    pose = node.compose(gtsam.Pose2(*delta))
     if node_cov is None:
-        return pose, None
+        delta, _ = track.integrate(track.node_stamps[i], stamp_ns, with_cov=False)
+        return node.compose(gtsam.Pose2(*delta)), None
+    delta, _, cov = carry_covariance(track, i, stamp_ns, node_cov)
+    return node.compose(gtsam.Pose2(*delta)), cov
+
+
+def carry_covariance(track: Track, i: int, stamp_ns: int,
+                     node_cov: np.ndarray) -> tuple[Xyt, np.ndarray, np.ndarray]:
+    """(D, Ad(D^-1), covariance) of node i of `track` carried by the odometry D from its stamp to
+    stamp_ns: an error d_i of the node maps to Ad(D^-1) d_i at stamp_ns, so the covariance is
+    Ad(D^-1) P_i Ad(D^-1)^T + S_D (S_D the odometry's own, independent of everything else)."""
+    delta, dcov = track.integrate(track.node_stamps[i], stamp_ns)
     adj = adjoint_inverse(*delta)
-    return pose, adj @ node_cov @ adj.T + dcov
+    return delta, adj, adj @ node_cov @ adj.T + dcov

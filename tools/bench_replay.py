@@ -5,7 +5,7 @@
 1. fleetloc: the full isam2 replay (decode-free: observations already loaded) through SharedGraph,
    online estimate with covariance for every robot at every evaluation stamp, timed.
 2. A recording pass captures every iSAM2 call that replay made (each update's new factors, values
-   and removals; each latest-node read; each marginal covariance).
+   and removals; each latest-node read; each marginal and joint marginal covariance).
 3. raw gtsam: a fresh ISAM2 with the same parameters replays exactly those calls in a plain loop
    (factors prebuilt: the strictest baseline — everything fleetloc does around iSAM2 counts as
    overhead), timed.
@@ -176,7 +176,7 @@ class PlainCalls:
 
     calls: ("update", factors, values, removed) with factors a list of FactorSpec (or, for a type
     with no plain form, the prebuilt factor) and values a list of _value_spec tuples;
-    ("read", key); ("cov", key)."""
+    ("read", key); ("cov", key); ("joint", keys)."""
 
     calls: list
     factors: int = 0
@@ -213,6 +213,8 @@ def _raw_loop(calls: list, params: gtsam.ISAM2Params) -> float:
             isam.update(call[1], call[2], call[3])
         elif call[0] == "read":
             isam.calculateEstimatePose2(call[1])
+        elif call[0] == "joint":
+            isam.jointMarginalCovariance(list(call[1]))
         else:
             isam.marginalCovariance(call[1])
     return time.perf_counter() - t0
@@ -233,6 +235,8 @@ def _raw_loop_building_factors(plain: PlainCalls, params: gtsam.ISAM2Params) -> 
             isam.update(graph, values, call[3])
         elif call[0] == "read":
             isam.calculateEstimatePose2(call[1])
+        elif call[0] == "joint":
+            isam.jointMarginalCovariance(list(call[1]))
         else:
             isam.marginalCovariance(call[1])
     return time.perf_counter() - t0

@@ -29,6 +29,32 @@ def test_d2_is_the_innovation_mahalanobis_distance():
     assert Gate(0.99).passes([factor], {1: (pose, p), 2: (point, None)}) == (expected <= chi2.ppf(0.99, 1))
 
 
+def test_d2_with_cross_covariance_is_the_joint_innovation_distance():
+    """Range between two poses with a joint covariance [[P11, P12], [P21, P22]]: S = H P H^T + sigma^2,
+    H = (dr/dxi_1, dr/dxi_2) by central differences of pose.retract (independent of gtsam's own
+    Jacobians). The cross block counts in either key order, and leaving it out changes d^2."""
+    a, b, z, sigma = gtsam.Pose2(1.0, 2.0, 0.3), gtsam.Pose2(3.5, 4.0, -1.1), 3.4, 0.05
+    rng = np.random.default_rng(2)
+    m = rng.normal(size=(6, 6))
+    p = 0.02 * (m @ m.T) + 0.01 * np.eye(6)
+    factor = gtsam.RangeFactorPose2(1, 2, z, gtsam.noiseModel.Isotropic.Sigma(1, sigma))
+    rng_of = lambda pa, pb: float(np.linalg.norm(pa.translation() - pb.translation()))  # noqa: E731
+    h = np.zeros(6)
+    for k in range(3):
+        e = np.zeros(3)
+        e[k] = 1e-6
+        h[k] = (rng_of(a.retract(e), b) - rng_of(a.retract(-e), b)) / 2e-6
+        h[3 + k] = (rng_of(a, b.retract(e)) - rng_of(a, b.retract(-e))) / 2e-6
+    expected = (z - rng_of(a, b)) ** 2 / (h @ p @ h + sigma ** 2)
+    variables = {1: (a, p[:3, :3]), 2: (b, p[3:, 3:])}
+    d2, dim = Gate().d2([factor], variables, {(1, 2): p[:3, 3:]})
+    assert dim == 1 and np.isclose(d2, expected, rtol=1e-6)
+    assert np.isclose(Gate().d2([factor], variables, {(2, 1): p[3:, :3]})[0], expected, rtol=1e-6)
+    diagonal = (z - rng_of(a, b)) ** 2 / (h[:3] @ p[:3, :3] @ h[:3] + h[3:] @ p[3:, 3:] @ h[3:] + sigma ** 2)
+    assert np.isclose(Gate().d2([factor], variables)[0], diagonal, rtol=1e-6)
+    assert not np.isclose(diagonal, expected, rtol=1e-2)
+
+
 def test_verified_measurements_are_gaussian_the_rest_robust():
     """With the gate on (the default), a measurement that passed a tight gate (spread <=
     gate_verified_spread) goes in with the Gaussian model; the others (untested at an island's merge,
@@ -161,7 +187,7 @@ def test_reused_pose_covariances_are_the_ones_computed_afresh():
     reused = 0
 
     class Checked(SharedGraph):
-        def _pose_cov(self, robot: str, stamp: int) -> np.ndarray | None:
+        def _pose_cov(self, robot: str, stamp: int) -> tuple | None:
             nonlocal reused
             memo = dict(self._gate_covs)
             self._gate_covs.clear()
@@ -171,7 +197,9 @@ def test_reused_pose_covariances_are_the_ones_computed_afresh():
             got = super()._pose_cov(robot, stamp)
             hit = memo.get((robot, stamp))
             reused += hit is not None and got is hit[3]
-            assert (got is None) == (want is None) and (want is None or np.array_equal(got, want))
+            assert (got is None) == (want is None)
+            if want is not None:  # (node, Ad(D^-1), covariance)
+                assert got[0] == want[0] and np.array_equal(got[1], want[1]) and np.array_equal(got[2], want[2])
             return got
 
     g = Checked(GraphConfig(reference_robot="r0", reference_pose=sc.initial_poses["r0"]))

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import random
+from dataclasses import replace
 
 import gtsam
 import numpy as np
@@ -69,20 +70,26 @@ def test_unlinked_robot_is_reported_in_its_own_frame(scene):
     assert g.ref_T_odom("r1") is None
 
 
-def test_out_of_order_insertion_equals_in_order(scene):
-    in_order = _run(scene.observations, _cfg(scene, tight=True))
-    shuffled = list(scene.observations)
+def _late_stream(scene) -> list:
+    """The scene's stream with 30% of the measurements delayed by up to 3 s (inside the 30 s window):
+    they arrive late and land between existing nodes, splitting odometry segments."""
     rng = random.Random(7)
-    # delay 30% of the measurements by up to 3 s (inside the 30 s window): they arrive late and
-    # land between existing nodes, splitting odometry segments
     late = []
-    for o in shuffled:
+    for o in scene.observations:
         if o.KIND != "odometry" and rng.random() < 0.3:
             late.append((o.stamp_ns + rng.randint(1, 3_000_000_000), o))
     late_ids = {id(o) for _, o in late}
-    stream = [(o.stamp_ns, o) for o in shuffled if id(o) not in late_ids] + late
+    stream = [(o.stamp_ns, o) for o in scene.observations if id(o) not in late_ids] + late
     stream.sort(key=lambda p: p[0])
-    out_of_order = _run([o for _, o in stream], _cfg(scene, tight=True))
+    return [o for _, o in stream]
+
+
+def test_out_of_order_insertion_equals_in_order(scene):
+    """Insertion itself: without the gate (whose verdict on a late measurement depends on what the
+    graph knows when it arrives, see the next test) the same factors and the same optimum."""
+    cfg = replace(_cfg(scene, tight=True), gate_chi2=None)
+    in_order = _run(scene.observations, cfg)
+    out_of_order = _run(_late_stream(scene), cfg)
     assert out_of_order.stats["segment_split"] > 0
     for r in ("r0", "r1", "r2"):
         a = in_order.estimate(r, scene.end_ns, with_cov=True)
@@ -98,6 +105,23 @@ def test_out_of_order_insertion_equals_in_order(scene):
     assert ib["factors"] == ia["factors"]
     for r in ("r0", "r1", "r2"):
         assert np.allclose(ta[r].xyt, tb[r].xyt, atol=1e-6)
+
+
+def test_out_of_order_with_the_gate_agrees_within_the_uncertainty(scene):
+    """With the default gate a late measurement meets a graph that already holds later data, so it
+    may get the other kernel (its pose is better known): the estimates still agree to well within
+    their uncertainty, and no inlier (the scene has no outliers) is refused either way. A late
+    pose between two smoothed nodes gets no cross-covariance in the gate (estimator.gating): with
+    one, an inlier 2.5 s late was refused at d^2 = 44."""
+    in_order = _run(scene.observations, _cfg(scene, tight=True))
+    out_of_order = _run(_late_stream(scene), _cfg(scene, tight=True))
+    assert out_of_order.stats["segment_split"] > 0
+    assert in_order.stats["gate_verified"] > 100 and out_of_order.stats["gate_verified"] > 100
+    assert in_order.stats["gated"] == 0 and out_of_order.stats["gated"] == 0
+    for r in ("r0", "r1", "r2"):
+        a = in_order.estimate(r, scene.end_ns, with_cov=True)
+        b = out_of_order.estimate(r, scene.end_ns)
+        assert _sigmas_apart(a, b.xyt) < 0.5, (r, a.xyt, b.xyt)
 
 
 def test_late_odometry_is_integrated_into_the_segments_it_fills(scene):
