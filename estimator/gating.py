@@ -61,7 +61,8 @@ class GatingMixin:
         probe = _GateProbe(self)
         plain = kinds.to_factors(obs, probe)
         variables: dict[int, Variable] = {}
-        sources: dict[int, tuple[int, np.ndarray | None]] = {}  # probe key -> (iSAM2 key, map)
+        # probe key -> (the iSAM2 variable it is carried from, Ad(D^-1) or None for the identity)
+        sources: dict[int, tuple[int, np.ndarray | None]] = {}
         for f in plain:
             for key in f.keys():
                 if key in variables:
