@@ -52,6 +52,17 @@ def _methods(text: str) -> tuple[str, ...]:
     return names
 
 
+def _seeds(text: str) -> tuple[int, ...]:
+    """A comma-separated list of distinct integer seeds."""
+    try:
+        seeds = tuple(int(v) for v in text.split(",") if v.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--seeds {text!r}: integers separated by commas, e.g. 1,2,3") from None
+    if not seeds or len(set(seeds)) != len(seeds):
+        raise argparse.ArgumentTypeError(f"--seeds {text!r}: one or more distinct integers, e.g. 1,2,3")
+    return seeds
+
+
 def load_source(source: str, mode: str, time_limit_s: float | None = None, noise_model: str = "correlated"):
     """An MRCLAM directory or `sample:mrclam6` -> a replay source (estimator.replay.ReplaySource)."""
     from fleetloc.datasets.mrclam import load_mrclam
@@ -141,13 +152,18 @@ def run_replay(source: str, mode: str, methods: tuple[str, ...], report_dir: str
 def cmd_report_mrclam(args: argparse.Namespace) -> int:
     from fleetloc.transports.summary import write_summary
 
+    seeds = args.seeds or (args.seed,)
     runs: dict[str, dict] = {}
     for mode in ("relative", "landmarks"):
-        for label, fraction in (("clean", 0.0), ("outliers", args.inject_outliers)):
+        # (run label, folder, outlier fraction, seed): the first outlier run keeps the plain names
+        plan = [("clean", "clean", 0.0, seeds[0])]
+        plan += [("outliers" if i == 0 else f"outliers@{s}", "outliers" if i == 0 else f"outliers-seed{s}",
+                  args.inject_outliers, s) for i, s in enumerate(seeds)]
+        for label, folder, fraction, seed in plan:
             runs[f"{mode}/{label}"] = run_replay(
-                args.source, mode, args.methods, f"{args.report}/{mode}-{label}", noise=args.noise,
-                outliers=fraction, seed=args.seed, time_limit_s=args.time_limit, progress=not args.no_progress)
-    write_summary(args.report, args.source, args.noise, args.inject_outliers, args.seed, runs)
+                args.source, mode, args.methods, f"{args.report}/{mode}-{folder}", noise=args.noise,
+                outliers=fraction, seed=seed, time_limit_s=args.time_limit, progress=not args.no_progress)
+    write_summary(args.report, args.source, args.noise, args.inject_outliers, seeds, runs)
     print(Path(args.report, "summary.md").read_text())
     return 0
 
@@ -251,7 +267,10 @@ def build_parser() -> argparse.ArgumentParser:
     rm.add_argument("--methods", type=_methods, default=DEFAULT_METHODS + ("isam2_known_starts",))
     rm.add_argument("--noise", choices=("correlated", "white"), default="correlated")
     rm.add_argument("--inject-outliers", type=float, default=0.1, metavar="FRACTION")
-    rm.add_argument("--seed", type=int, default=1)
+    rm.add_argument("--seed", type=int, default=1, help="seed of the outlier run (default 1)")
+    rm.add_argument("--seeds", type=_seeds, default=None, metavar="N,N,...",
+                    help="outlier runs at each of these seeds (replaces --seed): the summary shows the ATE "
+                         "growth at each and the worst")
     rm.add_argument("--time-limit", type=float, default=None, metavar="S", help="use only the first S seconds")
     rm.add_argument("--no-progress", action="store_true")
     rm.set_defaults(func=cmd_report_mrclam)

@@ -1,8 +1,9 @@
 """Summary of a multi-run comparison (`fleetloc report mrclam`): ratios to the EKF, outlier growth.
 
-`runs` maps "MODE/clean" and "MODE/outliers" to the metrics of every method (estimator.metrics
-.evaluate output). Ratios are method / ekf (< 1 is better); outlier growth is ATE with outliers over
-clean ATE minus one.
+`runs` maps "MODE/clean" and "MODE/outliers" (the first outlier seed), and "MODE/outliers@SEED" for
+every further seed, to the metrics of every method (estimator.metrics.evaluate output). Ratios are
+method / ekf (< 1 is better); outlier growth is ATE with outliers over clean ATE minus one, per seed
+(`outlier_ate_growth` at the first, `outlier_ate_growth_by_seed`, `outlier_ate_growth_worst`).
 """
 
 from __future__ import annotations
@@ -17,7 +18,14 @@ def _ratio(a, b):
     return None if a is None or not b else a / b
 
 
-def summarize(runs: dict[str, dict]) -> dict:
+def _growth(clean: dict, dirty: dict) -> dict[str, float]:
+    return {name: (_ratio(dirty[name]["ate_rmse_m"], m["ate_rmse_m"]) or 1.0) - 1.0
+            for name, m in clean.items() if name in dirty}
+
+
+def summarize(runs: dict[str, dict], seeds: tuple[int, ...] = (1,)) -> dict:
+    """Per mode: the runs' metrics, `vs_ekf` ratios and the outlier growth (module docstring);
+    `seeds` in the order of the outlier runs ("outliers" is seeds[0])."""
     modes: dict[str, dict] = {}
     for key, metrics in runs.items():
         mode, label = key.split("/")
@@ -25,14 +33,18 @@ def summarize(runs: dict[str, dict]) -> dict:
                                                                            "heading_rmse_deg", "coverage")}
                                              for name, m in metrics.items()}
     for mode, entry in modes.items():
-        clean, dirty = entry.get("clean", {}), entry.get("outliers", {})
+        clean = entry.get("clean", {})
         ekf = clean.get("ekf")
         if ekf:
             entry["vs_ekf"] = {name: {"ate": _ratio(m["ate_rmse_m"], ekf["ate_rmse_m"]),
                                       "pairwise": _ratio(m["pairwise_rmse_m"], ekf["pairwise_rmse_m"])}
                                for name, m in clean.items()}
-        entry["outlier_ate_growth"] = {name: (_ratio(dirty[name]["ate_rmse_m"], m["ate_rmse_m"]) or 1.0) - 1.0
-                                       for name, m in clean.items() if name in dirty}
+        labels = {seed: "outliers" if i == 0 else f"outliers@{seed}" for i, seed in enumerate(seeds)}
+        by_seed = {seed: _growth(clean, entry[label]) for seed, label in labels.items() if label in entry}
+        entry["outlier_ate_growth"] = by_seed.get(seeds[0], {})
+        entry["outlier_ate_growth_by_seed"] = by_seed
+        entry["outlier_ate_growth_worst"] = {name: max(g[name] for g in by_seed.values() if name in g)
+                                             for name in entry["outlier_ate_growth"]}
     return modes
 
 
@@ -40,26 +52,38 @@ def _f(v, fmt="{:.3f}"):
     return "-" if v is None else fmt.format(v)
 
 
-def write_summary(out_dir: str | Path, source: str, noise: str, outliers: float, seed: int,
+def write_summary(out_dir: str | Path, source: str, noise: str, outliers: float, seeds: tuple[int, ...],
                   runs: dict[str, dict]) -> dict:
-    """Write summary.json and summary.md into out_dir; return the summary."""
-    modes = summarize(runs)
+    """Write summary.json and summary.md into out_dir; return the summary. `seeds`: those of the
+    outlier runs, in their order (see summarize)."""
+    modes = summarize(runs, seeds)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    summary = {"source": source, "noise_model": noise, "outliers": {"fraction": outliers, "seed": seed}, "modes": modes}
+    summary = {"source": source, "noise_model": noise,
+               "outliers": {"fraction": outliers, "seed": seeds[0], "seeds": list(seeds)}, "modes": modes}
     (out / "summary.json").write_text(json.dumps(jsonable(summary), indent=2, allow_nan=False))
+    seed_text = f"seed {seeds[0]}" if len(seeds) == 1 else f"seeds {', '.join(map(str, seeds))}"
     lines = [f"# fleetloc report mrclam: {source}", "",
              f"Noise model `{noise}`; outlier runs replace {outliers:.0%} of the measurements by misassociations "
-             f"(seed {seed}). Ratios are method / ekf on the clean run (< 1 is better).", ""]
+             f"({seed_text}). Ratios are method / ekf on the clean run (< 1 is better).", ""]
+    per_seed = len(seeds) > 1
     for mode, entry in modes.items():
-        lines += [f"## {mode}", "", "| method | ATE [m] | pairwise [m] | NEES | ATE / ekf | pairwise / ekf | "
-                  "ATE growth with outliers |", "|---|---|---|---|---|---|---|"]
+        head = f"ATE growth with outliers (seed {seeds[0]})" if per_seed else "ATE growth with outliers"
+        extra = f" | growth, seeds {' / '.join(map(str, seeds))} | worst" if per_seed else ""
+        lines += [f"## {mode}", "", f"| method | ATE [m] | pairwise [m] | NEES | ATE / ekf | pairwise / ekf | {head}{extra} |",
+                  "|---|---|---|---|---|---|---|" + ("---|---|" if per_seed else "")]
+        pct = lambda g: _f(None if g is None else 100 * g, "{:+.1f}%")  # noqa: E731
         for name, m in entry.get("clean", {}).items():
             r = entry.get("vs_ekf", {}).get(name, {})
-            g = entry["outlier_ate_growth"].get(name)
-            lines.append(f"| {name} | {_f(m['ate_rmse_m'])} | {_f(m['pairwise_rmse_m'])} | {_f(m['nees'], '{:.2f}')} | "
-                         f"{_f(r.get('ate'), '{:.2f}')} | {_f(r.get('pairwise'), '{:.2f}')} | "
-                         f"{_f(None if g is None else 100 * g, '{:+.1f}%')} |")
-        lines += ["", f"Per-run reports: `{mode}-clean/report.md`, `{mode}-outliers/report.md`.", ""]
+            row = (f"| {name} | {_f(m['ate_rmse_m'])} | {_f(m['pairwise_rmse_m'])} | {_f(m['nees'], '{:.2f}')} | "
+                   f"{_f(r.get('ate'), '{:.2f}')} | {_f(r.get('pairwise'), '{:.2f}')} | "
+                   f"{pct(entry['outlier_ate_growth'].get(name))} |")
+            if per_seed:
+                by_seed = entry["outlier_ate_growth_by_seed"]
+                row += (f" {' / '.join(pct(by_seed.get(s, {}).get(name)) for s in seeds)} | "
+                        f"{pct(entry['outlier_ate_growth_worst'].get(name))} |")
+            lines.append(row)
+        lines += ["", f"Per-run reports: `{mode}-clean/report.md`, `{mode}-outliers/report.md`"
+                  + ("".join(f", `{mode}-outliers-seed{s}/report.md`" for s in seeds[1:])) + ".", ""]
     (out / "summary.md").write_text("\n".join(lines))
     return summary

@@ -62,6 +62,29 @@ def test_report_mrclam_summarises_both_modes(tmp_path):
     assert "## landmarks" in (out / "summary.md").read_text()
 
 
+def test_report_mrclam_over_several_seeds(tmp_path, capsys):
+    """--seeds: one outlier run per seed, the growth at each and the worst; the first seed's run is
+    the one `outlier_ate_growth` (what scripts read) and the plain folder names refer to."""
+    out = tmp_path / "rep"
+    assert main(["report", "mrclam", "sample:mrclam6", "--report", str(out), "--time-limit", "40", "--no-progress",
+                 "--methods", "isam2,ekf", "--seeds", "3,5"]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["outliers"]["seeds"] == [3, 5] and summary["outliers"]["seed"] == 3
+    for mode in ("relative", "landmarks"):
+        entry = summary["modes"][mode]
+        clean = entry["clean"]["isam2"]["ate_rmse_m"]
+        growth = {s: entry[label]["isam2"]["ate_rmse_m"] / clean - 1 for s, label in ((3, "outliers"), (5, "outliers@5"))}
+        assert entry["outlier_ate_growth"]["isam2"] == pytest.approx(growth[3])
+        assert entry["outlier_ate_growth_by_seed"]["5"]["isam2"] == pytest.approx(growth[5])
+        assert entry["outlier_ate_growth_worst"]["isam2"] == pytest.approx(max(growth.values()))
+        assert (out / f"{mode}-outliers-seed5" / "report.json").exists()
+    assert "growth, seeds 3 / 5" in (out / "summary.md").read_text()
+    capsys.readouterr()
+    with pytest.raises(SystemExit):
+        main(["report", "mrclam", "sample:mrclam6", "--seeds", "1,1"])
+    assert "distinct integers" in capsys.readouterr().err
+
+
 def test_bench_replay_writes_the_documented_keys(tmp_path):
     """Machine-readable output (what users' scripts read); speed itself is not asserted here."""
     out = tmp_path / "bench.json"
