@@ -77,7 +77,7 @@ class Gate:
         """The test with its spread: the largest eigenvalue of the whitened S = I + A P A^T (1 when
         the poses are exact). A gate of spread s only refuses innovations beyond ~sqrt(s * limit)
         measurement sigmas, so a wide one lets misassociations through. `cross`: the cross-covariance
-        blocks between variables (both orders need not be given); missing ones count as zero."""
+        blocks between variables (either order suffices); missing ones count as zero."""
         d2, dim, spread = self._innovation(factors, variables, cross)
         return GateTest(dim == 0 or d2 <= self.limit(dim), d2, dim, spread)
 

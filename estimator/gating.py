@@ -54,8 +54,8 @@ class GatingMixin:
         iSAM2 at or before its stamp, through the odometry D to the stamp (its error maps by
         Ad(D^-1)), a landmark for itself. With GraphConfig.gate_cross_covariance the cross blocks
         come from iSAM2's joint marginal of those variables: Ad_a P_ab Ad_b^T, exact when the
-        odometry after each node is not in iSAM2 yet (the node is its robot's latest there). A
-        late measurement's pose between two nodes in iSAM2 has no cross blocks: that odometry
+        odometry after each node is not in iSAM2 yet (the node is its robot's latest there, or the
+        pose is on it). A late measurement's pose between two nodes in iSAM2 has no cross blocks: that odometry
         already shaped the smoothed nodes, so carrying them forward would overstate what is
         known of the relative pose (and refuse inliers)."""
         probe = _GateProbe(self)
@@ -81,10 +81,10 @@ class GatingMixin:
                 carried = self._pose_cov(robot, stamp)
                 if carried is None:
                     return None
-                node, adj, cov = carried
+                node, adj, value, cov = carried
                 if adj is not None:
                     sources[key] = (node, adj)
-                variables[key] = (self._predicted_pose(robot, stamp), cov)
+                variables[key] = (value, cov)
         cross = self._cross_covariances(sources) if self.config.gate_cross_covariance else None
         return self._gate.test(plain, variables, cross)
 
@@ -100,6 +100,8 @@ class GatingMixin:
         for i, (pa, (na, adj_a)) in enumerate(probes):
             for pb, (nb, adj_b) in probes[i + 1:]:
                 if na == nb:
+                    # unreachable today (every kind has one stamp and no robot observes itself); two
+                    # stamps of one robot would need the shared odometry's covariance here, not zero
                     continue
                 c = joint.at(na, nb)
                 if adj_a is not None:
@@ -109,23 +111,22 @@ class GatingMixin:
                 cross[(pa, pb)] = c
         return cross
 
-    def _predicted_pose(self, robot: str, stamp: int) -> gtsam.Pose2:
-        """The value robot's node at `stamp` has, or would get from _ensure_node."""
-        track = self.tracks[robot]
-        key = track.node_at(stamp)
-        if key is not None:
-            return self._value(key)
-        i = track.latest_node_before(stamp)
-        # with the covariance, unused here: _ensure_node integrates this same span with it when the
-        # measurement goes in, and Track memoises integrate
-        delta, _ = track.integrate(track.node_stamps[i], stamp)
-        return self._value(track.node_keys[i]).compose(gtsam.Pose2(*delta))
+    def _node_estimate(self, robot: str, key: int) -> gtsam.Pose2:
+        """iSAM2's current estimate of a node in it: the latest one as read after the update, an
+        older one read now (SharedGraph._value has only its guess from when it was the latest)."""
+        latest = self._latest.get(robot)
+        if latest is not None and latest[1] == key:
+            return latest[2]
+        if self.recorder is not None:
+            self.recorder.append(("read", key))
+        return self.isam.calculateEstimatePose2(key)
 
-    def _pose_cov(self, robot: str, stamp: int) -> tuple[int, np.ndarray | None, np.ndarray] | None:
-        """(node, Ad(D^-1), covariance) of `robot`'s pose at `stamp` carried from `node`, the latest
-        node at or before it that is in iSAM2, by the odometry D between them: the covariance is
-        Ad(D^-1) P_node Ad(D^-1)^T + S_D. Ad(D^-1) is None when a later node is in iSAM2 too
-        (see _gate_test). None if there is no such node."""
+    def _pose_cov(self, robot: str, stamp: int) -> tuple[int, np.ndarray | None, gtsam.Pose2, np.ndarray] | None:
+        """(node, Ad(D^-1), pose, covariance) of `robot`'s pose at `stamp` carried from `node`, the
+        latest node at or before it that is in iSAM2, by the odometry D between them: the pose is
+        T_node D at iSAM2's current estimate of the node, the covariance Ad(D^-1) P_node Ad(D^-1)^T
+        + S_D. Ad(D^-1) is None when a later node is in iSAM2 too (see _gate_test). None if there is
+        no such node."""
         track = self.tracks[robot]
         i = track.latest_node_before(stamp)
         while i is not None and i >= 0 and track.node_keys[i] in self._fresh:
@@ -139,9 +140,13 @@ class GatingMixin:
         hit = self._gate_covs.get((robot, stamp))
         if hit is not None and hit[0] == k and hit[1] is node_cov and hit[2] == track.revision:
             return hit[3]
-        _, adj, cov = carry_covariance(track, i, stamp, node_cov)
-        later = track.node_keys[i + 1:]
-        out = (k, None if any(key not in self._fresh for key in later) else adj, cov)
+        delta, adj, cov = carry_covariance(track, i, stamp, node_cov)
+        pose = self._node_estimate(robot, k).compose(gtsam.Pose2(*delta))
+        # exact unless odometry after the node is in iSAM2 already (a later node is there too); a pose
+        # on the node itself (D the identity) is exact either way
+        on_node = track.node_stamps[i] == stamp
+        later_in = any(key not in self._fresh for key in track.node_keys[i + 1:])
+        out = (k, adj if on_node or not later_in else None, pose, cov)
         self._gate_covs[(robot, stamp)] = (k, node_cov, track.revision, out)
         return out
 

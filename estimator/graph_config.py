@@ -44,7 +44,8 @@ class GraphConfig:
     #: (iSAM2's joint marginal), as the EKF's joint state has them; False: block diagonal, which
     #: overstates S many times for robots tied by many measurements (their relative pose is known
     #: far better than either pose): relative mode then verified 245 of 3.9k measurements and gave
-    #: 0.83x / 1.07x the EKF's ATE / pairwise, +3.3% with outliers; landmarks mode is unchanged
+    #: 0.83x / 1.07x the EKF's ATE / pairwise, +3.3% with outliers; landmarks mode (mostly
+    #: one pose per measurement) 0.0966 / 0.2429 m ATE / pairwise (now 0.0965 / 0.2428), +4.6% (+4.3%)
     gate_cross_covariance: bool = True
     #: after this many consecutive gated measurements of one observer, its next one is taken anyway:
     #: a model error (e.g. an unmodelled odometry bias) must not lock a robot out for good

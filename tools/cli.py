@@ -267,8 +267,9 @@ def build_parser() -> argparse.ArgumentParser:
     rm.add_argument("--methods", type=_methods, default=DEFAULT_METHODS + ("isam2_known_starts",))
     rm.add_argument("--noise", choices=("correlated", "white"), default="correlated")
     rm.add_argument("--inject-outliers", type=float, default=0.1, metavar="FRACTION")
-    rm.add_argument("--seed", type=int, default=1, help="seed of the outlier run (default 1)")
-    rm.add_argument("--seeds", type=_seeds, default=None, metavar="N,N,...",
+    seeding = rm.add_mutually_exclusive_group()
+    seeding.add_argument("--seed", type=int, default=1, help="seed of the outlier run (default 1)")
+    seeding.add_argument("--seeds", type=_seeds, default=None, metavar="N,N,...",
                     help="outlier runs at each of these seeds (replaces --seed): the summary shows the ATE "
                          "growth at each and the worst")
     rm.add_argument("--time-limit", type=float, default=None, metavar="S", help="use only the first S seconds")

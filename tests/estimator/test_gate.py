@@ -55,6 +55,51 @@ def test_d2_with_cross_covariance_is_the_joint_innovation_distance():
     assert not np.isclose(diagonal, expected, rtol=1e-2)
 
 
+def test_d2_with_cross_covariance_for_a_bearing_range_between_poses():
+    """The 2-D case pins the cross block's orientation (P_ab against P_ba): bearing-range of pose b
+    from pose a, S = H P H^T + R with H (2x6) by central differences of atan2 / hypot of
+    a.transformTo(b), the innovation y = z - h wrapped in bearing."""
+    a, b = gtsam.Pose2(1.0, 2.0, 0.3), gtsam.Pose2(3.5, 4.0, -1.1)
+    zb, zr, sb, sr = 0.35, 3.1, 0.02, 0.1
+    rng = np.random.default_rng(5)
+    m = rng.normal(size=(6, 6))
+    p = 0.01 * (m @ m.T) + 0.005 * np.eye(6)
+    factor = gtsam.BearingRangeFactorPose2(1, 2, gtsam.Rot2(zb), zr, gtsam.noiseModel.Diagonal.Sigmas(np.array([sb, sr])))
+
+    def h_of(pa, pb):
+        q = pa.transformTo(pb.translation())
+        return np.array([np.arctan2(q[1], q[0]), np.hypot(q[0], q[1])])
+
+    hm = np.zeros((2, 6))
+    for k in range(3):
+        e = np.zeros(3)
+        e[k] = 1e-6
+        hm[:, k] = (h_of(a.retract(e), b) - h_of(a.retract(-e), b)) / 2e-6
+        hm[:, 3 + k] = (h_of(a, b.retract(e)) - h_of(a, b.retract(-e))) / 2e-6
+    y = np.array([zb, zr]) - h_of(a, b)
+    y[0] = (y[0] + np.pi) % (2 * np.pi) - np.pi
+    s = hm @ p @ hm.T + np.diag([sb ** 2, sr ** 2])
+    expected = float(y @ np.linalg.solve(s, y))
+    variables = {1: (a, p[:3, :3]), 2: (b, p[3:, 3:])}
+    d2, dim = Gate().d2([factor], variables, {(1, 2): p[:3, 3:]})
+    assert dim == 2 and np.isclose(d2, expected, rtol=1e-6)
+    swapped = hm @ np.block([[p[:3, :3], p[3:, :3]], [p[:3, 3:], p[3:, 3:]]]) @ hm.T + np.diag([sb ** 2, sr ** 2])
+    assert not np.isclose(float(y @ np.linalg.solve(swapped, y)), expected, rtol=1e-3)
+
+
+def test_gate_cross_covariance_switch():
+    """GraphConfig.gate_cross_covariance=False gives the block-diagonal gate: wider, so fewer of the
+    same scene's measurements pass it tightly (verified)."""
+    sc = simulate_team(3, 40.0, seed=3, noise=SimNoise())
+    verified = {}
+    for joint in (True, False):
+        g = SharedGraph(GraphConfig(reference_robot="r0", reference_pose=sc.initial_poses["r0"],
+                                    gate_cross_covariance=joint))
+        g.apply(sc.observations, flush_every_ns=500_000_000)
+        verified[joint] = g.stats["gate_verified"]
+    assert verified[True] > 2 * verified[False] > 0
+
+
 def test_verified_measurements_are_gaussian_the_rest_robust():
     """With the gate on (the default), a measurement that passed a tight gate (spread <=
     gate_verified_spread) goes in with the Gaussian model; the others (untested at an island's merge,
@@ -198,8 +243,9 @@ def test_reused_pose_covariances_are_the_ones_computed_afresh():
             hit = memo.get((robot, stamp))
             reused += hit is not None and got is hit[3]
             assert (got is None) == (want is None)
-            if want is not None:  # (node, Ad(D^-1), covariance)
-                assert got[0] == want[0] and np.array_equal(got[1], want[1]) and np.array_equal(got[2], want[2])
+            if want is not None:  # (node, Ad(D^-1) or None, pose, covariance)
+                assert got[0] == want[0] and got[2].equals(want[2], 0.0) and np.array_equal(got[3], want[3])
+                assert (got[1] is None) == (want[1] is None) and (got[1] is None or np.array_equal(got[1], want[1]))
             return got
 
     g = Checked(GraphConfig(reference_robot="r0", reference_pose=sc.initial_poses["r0"]))
