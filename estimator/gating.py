@@ -55,9 +55,10 @@ class GatingMixin:
         Ad(D^-1)), a landmark for itself. With GraphConfig.gate_cross_covariance the cross blocks
         come from iSAM2's joint marginal of those variables: Ad_a P_ab Ad_b^T, exact when the
         odometry after each node is not in iSAM2 yet (the node is its robot's latest there, or the
-        pose is on it). A late measurement's pose between two nodes in iSAM2 has no cross blocks: that odometry
-        already shaped the smoothed nodes, so carrying them forward would overstate what is
-        known of the relative pose (and refuse inliers)."""
+        pose is on it). A late measurement's pose between two nodes in iSAM2 keeps its marginal but
+        no cross blocks: that odometry already shaped the smoothed nodes, so the carried error is
+        correlated with it and the carried cross blocks are not exact (the wider block-diagonal
+        gate is the safe side)."""
         probe = _GateProbe(self)
         plain = kinds.to_factors(obs, probe)
         variables: dict[int, Variable] = {}

@@ -110,9 +110,9 @@ def test_out_of_order_insertion_equals_in_order(scene):
 def test_out_of_order_with_the_gate_agrees_within_the_uncertainty(scene):
     """With the default gate a late measurement meets a graph that already holds later data, so it
     may get the other kernel (its pose is better known): the estimates still agree to well within
-    their uncertainty, and no inlier (the scene has no outliers) is refused either way. A late
-    pose between two smoothed nodes gets no cross-covariance in the gate (estimator.gating): with
-    one, an inlier 2.5 s late was refused at d^2 = 44."""
+    their uncertainty, and no inlier (the scene has no outliers) is refused either way. The gate
+    tests a late pose at iSAM2's current estimate of the node it is carried from (estimator.gating):
+    with that node's guess from when it was the latest, an inlier 2.5 s late was refused at d^2 = 44."""
     in_order = _run(scene.observations, _cfg(scene, tight=True))
     out_of_order = _run(_late_stream(scene), _cfg(scene, tight=True))
     assert out_of_order.stats["segment_split"] > 0
