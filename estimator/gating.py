@@ -112,16 +112,6 @@ class GatingMixin:
                 cross[(pa, pb)] = c
         return cross
 
-    def _node_estimate(self, robot: str, key: int) -> gtsam.Pose2:
-        """iSAM2's current estimate of a node in it: the latest one as read after the update, an
-        older one read now (SharedGraph._value has only its guess from when it was the latest)."""
-        latest = self._latest.get(robot)
-        if latest is not None and latest[1] == key:
-            return latest[2]
-        if self.recorder is not None:
-            self.recorder.append(("read", key))
-        return self.isam.calculateEstimatePose2(key)
-
     def _pose_cov(self, robot: str, stamp: int) -> tuple[int, np.ndarray | None, gtsam.Pose2, np.ndarray] | None:
         """(node, Ad(D^-1), pose, covariance) of `robot`'s pose at `stamp` carried from `node`, the
         latest node at or before it that is in iSAM2, by the odometry D between them: the pose is

@@ -268,11 +268,8 @@ class SharedGraph(FixedLagMixin, GatingMixin):
             return None
         key = track.node_keys[i]
         linked = robot in self.linked
-        latest = self._latest.get(robot)
-        if latest is not None and latest[1] == key:
-            node = latest[2]
-        elif linked and key not in self._fresh and key in self._guess:
-            node = self.isam.calculateEstimatePose2(key)  # a past node: its smoothed value, not its guess
+        if linked and key not in self._fresh and key in self._guess:
+            node = self._node_estimate(robot, key)  # a past node: its smoothed value, not its guess
         else:
             node = self._value(key)
         node_cov = self._node_cov(key) if with_cov and linked and key not in self._fresh else None
@@ -491,6 +488,16 @@ class SharedGraph(FixedLagMixin, GatingMixin):
             self._remove.append(i)
         else:
             self._islands[robot].factors[i] = None
+
+    def _node_estimate(self, robot: str, key: int) -> gtsam.Pose2:
+        """iSAM2's current estimate of a node in it: the robot's latest as read after the update, an
+        older one read now (_value has only its guess from when it was the latest)."""
+        latest = self._latest.get(robot)
+        if latest is not None and latest[1] == key:
+            return latest[2]
+        if self.recorder is not None:
+            self.recorder.append(("read", key))
+        return self.isam.calculateEstimatePose2(key)
 
     def _value(self, key: int) -> gtsam.Pose2:
         """Current pose of a node: new (not yet in iSAM2), island, or iSAM2's estimate."""
