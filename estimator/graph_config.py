@@ -101,3 +101,46 @@ class GraphConfig:
         if self.lag_s is None:
             return self.window_s
         return min(self.window_s, self.lag_s - self.keyframe_s)
+
+
+#: set by the replay from the data (estimator.replay.graph_config_for), not by hand
+FRAME_FIELDS = ("reference_robot", "reference_pose", "known_starts")
+
+
+def parse_override(text: str) -> tuple[str, object]:
+    """A command-line override `NAME=VALUE` of one GraphConfig field -> (name, value).
+
+    VALUE is JSON (`0.01`, `true`, `null`, `[0.05, 0.05, 0.01]`) or, failing that, a plain string
+    (`robust=huber`). It must fit the field's declared type: a number for a float, a whole number
+    for an int, a boolean for a bool, a string for a str, a list for a tuple, `null` only where the
+    field may be None. Raises ValueError naming the field and the value."""
+    import json
+    from dataclasses import fields
+
+    name, sep, raw = text.partition("=")
+    name = name.strip()
+    known = {f.name: str(f.type) for f in fields(GraphConfig) if f.name not in FRAME_FIELDS}
+    if not sep or name not in known:
+        raise ValueError(f"graph option {text!r}: expected NAME=VALUE with NAME one of {', '.join(sorted(known))}")
+    try:
+        value = json.loads(raw)
+    except ValueError:
+        value = raw.strip()
+    kind = known[name]
+    number = isinstance(value, (int, float)) and not isinstance(value, bool)
+    if value is None:
+        ok = "None" in kind
+    elif "bool" in kind:
+        ok = isinstance(value, bool)
+    elif "float" in kind:
+        ok, value = number, float(value) if number else value
+    elif "int" in kind:
+        ok = number and float(value).is_integer()
+        value = int(value) if ok else value
+    elif "str" in kind:
+        ok = isinstance(value, str)
+    else:  # a tuple such as Xyt
+        ok, value = isinstance(value, list), tuple(value) if isinstance(value, list) else value
+    if not ok:
+        raise ValueError(f"graph option {name}={raw!r}: expected {kind}")
+    return name, value

@@ -52,6 +52,19 @@ def _methods(text: str) -> tuple[str, ...]:
     return names
 
 
+def _graph_option(text: str) -> tuple[str, object]:
+    from fleetloc.estimator.graph_config import parse_override
+
+    try:
+        return parse_override(text)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
+
+
+def _graph_overrides(pairs: list[tuple[str, object]] | None) -> dict[str, object]:
+    return dict(pairs or ())
+
+
 def _seeds(text: str) -> tuple[int, ...]:
     """A comma-separated list of distinct integer seeds."""
     try:
@@ -100,14 +113,17 @@ def cmd_replay(args: argparse.Namespace) -> int:
         return 0
     run_replay(args.source, args.mode, args.methods, args.report, noise=args.noise, eval_hz=args.eval_hz,
                outliers=args.inject_outliers, seed=args.seed, time_limit_s=args.time_limit,
-               progress=not args.no_progress, rerun=args.rerun, rerun_serve=args.rerun_serve)
+               progress=not args.no_progress, rerun=args.rerun, rerun_serve=args.rerun_serve,
+               graph=_graph_overrides(args.graph))
     return 0
 
 
 def run_replay(source: str, mode: str, methods: tuple[str, ...], report_dir: str | None, *, noise: str = "correlated",
                eval_hz: float = 1.0, outliers: float = 0.0, seed: int = 0, time_limit_s: float | None = None,
-               progress: bool = True, rerun: str | None = None, rerun_serve: bool = False) -> dict[str, dict]:
+               progress: bool = True, rerun: str | None = None, rerun_serve: bool = False,
+               graph: dict[str, object] | None = None) -> dict[str, dict]:
     """Load, (optionally) inject outliers, replay every method, print the table, write the report.
+    `graph`: GraphConfig fields to change for isam2 / batch / isam2_known_starts (the defaults else).
 
     Returns the metrics per method (what report.json holds per method, without timing)."""
     from fleetloc.datasets.outliers import inject_outliers
@@ -122,7 +138,10 @@ def run_replay(source: str, mode: str, methods: tuple[str, ...], report_dir: str
                                                         sorted(data.initial_poses), landmarks)
     print(f"{data.source}: mode {mode}, noise {noise}, {data.duration_s:.0f} s, {len(data.observations)} observations"
           + (f", {n_injected} outliers injected (seed {seed})" if outliers else ""), file=sys.stderr)
-    results = replay(data, ReplayOptions(methods=methods, eval_hz=eval_hz, progress=_progress(progress)))
+    from fleetloc.estimator.graph_config import GraphConfig
+
+    config = GraphConfig(**graph) if graph else None
+    results = replay(data, ReplayOptions(methods=methods, eval_hz=eval_hz, graph=config, progress=_progress(progress)))
     stamps = eval_stamps(data.start_ns, data.end_ns, eval_hz)
     metrics = {r.name: evaluate(r.trajectories, data.truth, eval_stamps_ns=stamps) for r in results}
     _print_table(results, metrics, data.duration_s)
@@ -143,7 +162,8 @@ def run_replay(source: str, mode: str, methods: tuple[str, ...], report_dir: str
         extra = {"start_poses_given": {"isam2": graph_given, "batch": graph_given, "isam2_known_starts": "all robots",
                                        "ekf": "all robots", "deadreckoning": "all robots"},
                  "dataset_stats": getattr(data, "stats", {}), "eval_hz": eval_hz, "noise_model": noise,
-                 "outliers": {"fraction": outliers, "seed": seed, "injected": n_injected}}
+                 "outliers": {"fraction": outliers, "seed": seed, "injected": n_injected},
+                 "graph_overrides": dict(graph or {})}
         write_report(report_dir, data.source, mode, data.duration_s, results, data.truth, metrics, extra)
         print(f"report written to {report_dir}/report.md", file=sys.stderr)
     return metrics
@@ -162,8 +182,10 @@ def cmd_report_mrclam(args: argparse.Namespace) -> int:
         for label, folder, fraction, seed in plan:
             runs[f"{mode}/{label}"] = run_replay(
                 args.source, mode, args.methods, f"{args.report}/{mode}-{folder}", noise=args.noise,
-                outliers=fraction, seed=seed, time_limit_s=args.time_limit, progress=not args.no_progress)
-    write_summary(args.report, args.source, args.noise, args.inject_outliers, seeds, runs)
+                outliers=fraction, seed=seed, time_limit_s=args.time_limit, progress=not args.no_progress,
+                graph=_graph_overrides(args.graph))
+    write_summary(args.report, args.source, args.noise, args.inject_outliers, seeds, runs,
+                  graph_overrides=_graph_overrides(args.graph))
     print(Path(args.report, "summary.md").read_text())
     return 0
 
@@ -252,6 +274,10 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--eval-hz", type=float, default=1.0, help="evaluation (and iSAM2 update) rate, default 1 Hz")
     r.add_argument("--time-limit", type=float, default=None, metavar="S", help="use only the first S seconds")
     r.add_argument("--no-progress", action="store_true", help="no progress bars")
+    r.add_argument("--graph", type=_graph_option, action="append", metavar="NAME=VALUE",
+                   help="change a GraphConfig field for the graph methods, e.g. gate_cross_covariance=false or "
+                         "robust_k=2 (repeatable; VALUE is JSON or a plain string; estimator/graph_config.py "
+                         "says what each field does and what it was measured to do)")
     r.add_argument("--rerun", metavar="FILE.rrd", help="write a rerun recording: trajectories, truth (and for a server "
                                                        "log: covariance ellipses, measurement lines, frames)")
     r.add_argument("--rerun-serve", action="store_true", help="serve the rerun web viewer (prints its URL)")
@@ -274,6 +300,10 @@ def build_parser() -> argparse.ArgumentParser:
                          "growth at each and the worst")
     rm.add_argument("--time-limit", type=float, default=None, metavar="S", help="use only the first S seconds")
     rm.add_argument("--no-progress", action="store_true")
+    rm.add_argument("--graph", type=_graph_option, action="append", metavar="NAME=VALUE",
+                    help="change a GraphConfig field for the graph methods, e.g. gate_cross_covariance=false or "
+                         "robust_k=2 (repeatable; VALUE is JSON or a plain string; estimator/graph_config.py "
+                         "says what each field does and what it was measured to do)")
     rm.set_defaults(func=cmd_report_mrclam)
     from fleetloc.tools import report_dmls, report_homography, report_stereo
 

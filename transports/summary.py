@@ -53,19 +53,24 @@ def _f(v, fmt="{:.3f}"):
 
 
 def write_summary(out_dir: str | Path, source: str, noise: str, outliers: float, seeds: tuple[int, ...],
-                  runs: dict[str, dict]) -> dict:
+                  runs: dict[str, dict], graph_overrides: dict | None = None) -> dict:
     """Write summary.json and summary.md into out_dir; return the summary. `seeds`: those of the
-    outlier runs, in their order (see summarize)."""
+    outlier runs, in their order (see summarize); `graph_overrides`: GraphConfig fields changed."""
     modes = summarize(runs, seeds)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    overrides = dict(graph_overrides or {})
     summary = {"source": source, "noise_model": noise,
-               "outliers": {"fraction": outliers, "seed": seeds[0], "seeds": list(seeds)}, "modes": modes}
+               "outliers": {"fraction": outliers, "seed": seeds[0], "seeds": list(seeds)},
+               "graph_overrides": overrides, "modes": modes}
     (out / "summary.json").write_text(json.dumps(jsonable(summary), indent=2, allow_nan=False))
     seed_text = f"seed {seeds[0]}" if len(seeds) == 1 else f"seeds {', '.join(map(str, seeds))}"
     lines = [f"# fleetloc report mrclam: {source}", "",
              f"Noise model `{noise}`; outlier runs replace {outliers:.0%} of the measurements by misassociations "
              f"({seed_text}). Ratios are method / ekf on the clean run (< 1 is better).", ""]
+    if overrides:
+        lines += ["Graph options changed from the defaults: "
+                  + ", ".join(f"`{k}={v}`" for k, v in sorted(overrides.items())) + ".", ""]
     per_seed = len(seeds) > 1
     for mode, entry in modes.items():
         head = f"ATE growth with outliers (seed {seeds[0]})" if per_seed else "ATE growth with outliers"

@@ -95,3 +95,26 @@ def test_bench_replay_writes_the_documented_keys(tmp_path):
         assert isinstance(bench[key], float) and math.isfinite(bench[key]) and bench[key] > 0, key
     assert bench["isam2_updates"] > 100
     assert bench["realtime_factor"] == pytest.approx(bench["duration_s"] / bench["fleetloc_wall_s"])
+
+
+def test_graph_options_change_the_graph_and_are_recorded(tmp_path, capsys):
+    """--graph NAME=VALUE changes a GraphConfig field for the graph methods (here the gate's cross
+    covariances, off: fewer measurements verified) and report.json records it; a bad name or value
+    is a clear error naming it."""
+    runs = {}
+    for label, extra in (("default", []), ("blockdiag", ["--graph", "gate_cross_covariance=false"])):
+        out = tmp_path / label
+        assert main(["replay", "sample:mrclam6", "--mode", "relative", "--methods", "isam2", "--time-limit", "120",
+                     "--no-progress", "--report", str(out), *extra]) == 0
+        runs[label] = json.loads((out / "report.json").read_text())
+    assert runs["blockdiag"]["extra"]["graph_overrides"] == {"gate_cross_covariance": False}
+    assert runs["default"]["extra"]["graph_overrides"] == {}
+    verified = {k: r["methods"]["isam2"]["info"]["graph_stats"].get("gate_verified", 0) for k, r in runs.items()}
+    assert verified["default"] > verified["blockdiag"]
+    capsys.readouterr()
+    for bad, words in (("robust_k=abc", "robust_k"), ("no_such_knob=1", "gate_cross_covariance"),
+                       ("reference_robot=robot2", "expected NAME=VALUE")):
+        with pytest.raises(SystemExit):
+            main(["replay", "sample:mrclam6", "--graph", bad])
+        assert words in capsys.readouterr().err, bad
+
