@@ -65,6 +65,14 @@ def _graph_overrides(pairs: list[tuple[str, object]] | None) -> dict[str, object
     return dict(pairs or ())
 
 
+def _add_graph_option(parser: argparse.ArgumentParser) -> None:
+    """--graph NAME=VALUE (repeatable), for every command that runs the graph methods."""
+    parser.add_argument("--graph", type=_graph_option, action="append", metavar="NAME=VALUE",
+                        help="change a GraphConfig field for the graph methods, e.g. gate_cross_covariance=false "
+                             "or robust_k=2 (repeatable; VALUE is JSON or a plain string; "
+                             "estimator/graph_config.py says what each field does and what it was measured to do)")
+
+
 def _seeds(text: str) -> tuple[int, ...]:
     """A comma-separated list of distinct integer seeds."""
     try:
@@ -173,6 +181,7 @@ def cmd_report_mrclam(args: argparse.Namespace) -> int:
     from fleetloc.transports.summary import write_summary
 
     seeds = args.seeds or (args.seed,)
+    graph = _graph_overrides(args.graph)
     runs: dict[str, dict] = {}
     for mode in ("relative", "landmarks"):
         # (run label, folder, outlier fraction, seed): the first outlier run keeps the plain names
@@ -183,9 +192,8 @@ def cmd_report_mrclam(args: argparse.Namespace) -> int:
             runs[f"{mode}/{label}"] = run_replay(
                 args.source, mode, args.methods, f"{args.report}/{mode}-{folder}", noise=args.noise,
                 outliers=fraction, seed=seed, time_limit_s=args.time_limit, progress=not args.no_progress,
-                graph=_graph_overrides(args.graph))
-    write_summary(args.report, args.source, args.noise, args.inject_outliers, seeds, runs,
-                  graph_overrides=_graph_overrides(args.graph))
+                graph=graph)
+    write_summary(args.report, args.source, args.noise, args.inject_outliers, seeds, runs, graph_overrides=graph)
     print(Path(args.report, "summary.md").read_text())
     return 0
 
@@ -274,10 +282,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--eval-hz", type=float, default=1.0, help="evaluation (and iSAM2 update) rate, default 1 Hz")
     r.add_argument("--time-limit", type=float, default=None, metavar="S", help="use only the first S seconds")
     r.add_argument("--no-progress", action="store_true", help="no progress bars")
-    r.add_argument("--graph", type=_graph_option, action="append", metavar="NAME=VALUE",
-                   help="change a GraphConfig field for the graph methods, e.g. gate_cross_covariance=false or "
-                         "robust_k=2 (repeatable; VALUE is JSON or a plain string; estimator/graph_config.py "
-                         "says what each field does and what it was measured to do)")
+    _add_graph_option(r)
     r.add_argument("--rerun", metavar="FILE.rrd", help="write a rerun recording: trajectories, truth (and for a server "
                                                        "log: covariance ellipses, measurement lines, frames)")
     r.add_argument("--rerun-serve", action="store_true", help="serve the rerun web viewer (prints its URL)")
@@ -300,10 +305,7 @@ def build_parser() -> argparse.ArgumentParser:
                          "growth at each and the worst")
     rm.add_argument("--time-limit", type=float, default=None, metavar="S", help="use only the first S seconds")
     rm.add_argument("--no-progress", action="store_true")
-    rm.add_argument("--graph", type=_graph_option, action="append", metavar="NAME=VALUE",
-                    help="change a GraphConfig field for the graph methods, e.g. gate_cross_covariance=false or "
-                         "robust_k=2 (repeatable; VALUE is JSON or a plain string; estimator/graph_config.py "
-                         "says what each field does and what it was measured to do)")
+    _add_graph_option(rm)
     rm.set_defaults(func=cmd_report_mrclam)
     from fleetloc.tools import report_dmls, report_homography, report_stereo
 
