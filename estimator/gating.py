@@ -79,7 +79,7 @@ class GatingMixin:
                     variables[key] = (self._point(key), cov)
                     continue
                 robot, stamp = probe.poses[key]
-                carried = self._pose_cov(robot, stamp)
+                carried = self._carried_pose(robot, stamp)
                 if carried is None:
                     return None
                 node, adj, value, cov = carried
@@ -112,7 +112,7 @@ class GatingMixin:
                 cross[(pa, pb)] = c
         return cross
 
-    def _pose_cov(self, robot: str, stamp: int) -> tuple[int, np.ndarray | None, gtsam.Pose2, np.ndarray] | None:
+    def _carried_pose(self, robot: str, stamp: int) -> tuple[int, np.ndarray | None, gtsam.Pose2, np.ndarray] | None:
         """(node, Ad(D^-1), pose, covariance) of `robot`'s pose at `stamp` carried from `node`, the
         latest node at or before it that is in iSAM2, by the odometry D between them: the pose is
         T_node D at iSAM2's current estimate of the node, the covariance Ad(D^-1) P_node Ad(D^-1)^T

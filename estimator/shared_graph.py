@@ -132,7 +132,7 @@ class SharedGraph(FixedLagMixin, GatingMixin):
         self._cov_cache: dict[int, np.ndarray] = {}
         self._joint_cache: dict[tuple[int, ...], gtsam.JointMarginal] = {}
         # the gate's propagated pose covariances: (robot, stamp) -> (node key, its marginal, track
-        # revision, GatingMixin._pose_cov's result), valid while those are unchanged (estimator.gating)
+        # revision, GatingMixin._carried_pose's result), valid while those are unchanged (estimator.gating)
         self._gate_covs: dict[tuple[str, int], tuple[int, np.ndarray, int, tuple]] = {}
         # the initial guess of every variable as it entered iSAM2 (see `initial`)
         self._initial: dict[int, object] = {}

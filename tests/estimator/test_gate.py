@@ -232,14 +232,14 @@ def test_reused_pose_covariances_are_the_ones_computed_afresh():
     reused = 0
 
     class Checked(SharedGraph):
-        def _pose_cov(self, robot: str, stamp: int) -> tuple | None:
+        def _carried_pose(self, robot: str, stamp: int) -> tuple | None:
             nonlocal reused
             memo = dict(self._gate_covs)
             self._gate_covs.clear()
-            want = super()._pose_cov(robot, stamp)
+            want = super()._carried_pose(robot, stamp)
             self._gate_covs.clear()
             self._gate_covs.update(memo)
-            got = super()._pose_cov(robot, stamp)
+            got = super()._carried_pose(robot, stamp)
             hit = memo.get((robot, stamp))
             reused += hit is not None and got is hit[3]
             assert (got is None) == (want is None)
