@@ -341,12 +341,12 @@ def load_mrclam(path_or_sample: str | Path, mode: str, noise: NoiseParams | None
                 counts["skipped_landmark_measurements"] += 1
                 continue
             m = noise.range_bearing(name, kind)
-            corrected = rng - m.range_bias_m
-            if corrected < 0:
+            bearing = math.remainder(m.true_bearing(brg), 2 * math.pi)
+            corrected = m.true_range(rng, bearing)
+            if not corrected >= 0:  # negative, or NaN: too far off a depth camera's axis
                 counts["dropped_negative_range"] += 1
                 continue
-            add(RangeBearing, name, t, target=target, target_kind=kind, range_m=corrected,
-                bearing_rad=math.remainder(m.true_bearing(brg), 2 * math.pi),
+            add(RangeBearing, name, t, target=target, target_kind=kind, range_m=corrected, bearing_rad=bearing,
                 sigma_range_m=m.sigma_range_m, sigma_bearing_rad=m.sigma_bearing_rad)
     recs.sort(key=lambda r: r[:4])
     seq: Counter[str] = Counter()

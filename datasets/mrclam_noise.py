@@ -28,32 +28,38 @@ lag) to 0.0190 rad. MRCLAM's controllers toggle w every second at times; the rob
 
 Time correlation ("correlated" model, the default the loader uses). Factors treat errors as
 independent, but MRCLAM's are not: the odometry residual sigma grows ~T^0.9 in dx and ~T^0.7 in
-dtheta (0.5 would be white), and consecutive range residuals of one (observer, target) pair less
-than 2 s apart correlate at rho ~0.9 (bearing ~0.5). The identification therefore also gives sigma
-inflation factors: odometry = density over 10 s windows / density over 2 s windows (v 1.44, vy 5.2,
-w 1.76); range and bearing = the AR(1) factor sqrt((1 + rho) / (1 - rho)) of the lag-1 correlation
-(range 5.5 robots / 5.0 landmarks, bearing 1.94 / 1.81). `NoiseParams.correlated()` applies them.
-With the per-sample ("white") model every method's NEES is 5-17 on DS6; with the correlated one
-isam2's is 0.7-1.3 and the EKF's 1.3-2.5.
+dtheta (0.5 would be white), and consecutive residuals of one (observer, target) pair less than 2 s
+apart correlate (range rho ~0.35 after the depth model below, bearing ~0.5). The identification
+therefore also gives sigma inflation factors: odometry = density over 10 s windows / density over
+2 s windows (v 1.44, vy 5.2, w 1.76); range and bearing = the AR(1) factor
+sqrt((1 + rho) / (1 - rho)) of the lag-1 correlation (range 1.47 robots / 1.36 landmarks, bearing
+1.94 / 1.81). `NoiseParams.correlated()` applies them.
 
 Range and bearing (per observer robot and target kind). residual = measured - predicted, where the
 prediction uses the truth of observer and target interpolated at the measurement stamp (skipped if
 either truth has a gap > 0.1 s there); bias = median, sigma = 1.4826*MAD, and the fraction of gross
 outliers (|range residual| > 0.5 m, |bearing residual| > 0.1 rad) is reported.
+Depth, not range: MRCLAM's "range" is the distance along the camera's optical axis (depth), as a
+camera that ranges by apparent size measures it: measured = bias + scale * r * cos(bearing - axis)
+(`range_depth_fit`, linear in (bias, scale cos axis, scale sin axis); `RangeBearingNoise.true_range`
+inverts it). Uncorrected, targets at the image edge (|bearing| ~0.55 rad) read 6-9% short and those
+at its centre 2-5% long, a systematic error that the constant-bias model took for noise (range sigma
+0.07-0.18 m, lag-1 rho ~0.9 as a target drifts slowly across the image) and that pulled a robot
+seeing its landmarks near one edge 0.5 m off. The depth model leaves 0.012-0.021 m and rho ~0.35;
+it is used where it cuts the robust range sigma by 10% (RANGE_DEPTH_GAIN): on DS6, every camera.
 
 Numbers found on MRCLAM Dataset 6 (full data; datasets/noise/mrclam6.json holds them all):
   odometry densities (2 s windows, n=2103, tau 0.2 s): sigma_v 0.0112 m/s*sqrt(s), sigma_vy 0.0015,
   sigma_w 0.0134 rad/s*sqrt(s) (0.5 s windows: 0.0054 / 0.0010 / 0.0119). Calibration:
   forward 0.919 (robot4) to 0.961 (robot1), turn 0.936 (robot4) to 0.973 (robot5), turn bias
   -0.0041 to -0.0006 rad/s, direction of motion -1.1 deg (robot5) to +0.3 deg.
-  Range-bearing, pooled: robot targets sigma 0.095 m, bias +0.031 m, bearing sigma 0.0066 rad,
-  bias -0.0023 rad, 0.4% gross; landmark targets sigma 0.131 m, bias +0.012 m, bearing sigma
-  0.0083 rad, 2.1% gross. Per observer: range sigma 0.073 (robot1) to 0.179 m (robot2/landmarks),
-  range bias -0.022 (robot3/landmarks) to +0.067 m (robot4/landmarks), bearing bias down to
-  -0.014 rad (robot4, 1.3 sigma). Sigmas differ by up to 2.4x between observers and biases by
-  more than a sigma, so the model is per observer and target kind (pooled values for any other
-  observer). Range sigma also grows with range (e.g. robot2/landmarks 0.065 m under 2 m, 0.25 m
-  over 4 m); that is in the report, not (yet) in the model.
+  Range (depth model, per observer): scale 1.013 (robot3) to 1.055 (robot2), axis -0.040 rad
+  (robot5) to +0.035 rad (robot4), bias +0.006 m (robot2/landmarks) to +0.103 m (robot4/robots;
+  robot targets read ~2 cm further than landmarks), sigma 0.012-0.021 m; pooled (for any other
+  observer) 0.033 m robots / 0.050 m landmarks. Bearing sigma 0.0053 (robot3/robots) to 0.0109 rad
+  (robot1/landmarks), bias down to -0.024 rad (robot4); pooled gross fraction 0.2% (robots).
+  Sigmas differ by up to 2x between observers and biases by more than a sigma, so the model is per
+  observer and target kind (pooled values for any other observer).
 """
 
 from __future__ import annotations
@@ -79,6 +85,8 @@ ACTUATOR_LAG_GRID_S = (0.0, 0.05, 0.1, 0.15, 0.2, 0.25, 0.3, 0.4)  # the time co
 CORRELATED_WINDOW_S = 10.0  # the density that holds over the seconds between a robot's corrections
 LAG1_MAX_S = 2.0  # consecutive residuals of one (observer, target) closer than this form a lag-1 pair
 BEARING_LINE_GAIN = 0.9  # a bearing scale is modelled only where it cuts the bearing sigma by 10% or more
+RANGE_DEPTH_GAIN = 0.9  # the depth range model is used only where it cuts the range sigma by 10% or more
+MIN_DEPTH_COS = 0.1  # a depth reading this far off the optical axis gives no usable range
 DEFAULT_JSON = "mrclam6.json"
 
 
@@ -94,14 +102,30 @@ class RangeBearingNoise:
     n: int = 0  # number of residuals it was identified from
     #: bearing scale error s of the camera: residual = bias + s * measured bearing (0: none found)
     bearing_scale: float = 0.0
+    #: the camera reports depth along its optical axis, not the Euclidean range: measured =
+    #: range_bias_m + range_scale * range * cos(bearing - range_axis_rad) (see `true_range`)
+    range_is_depth: bool = False
+    range_scale: float = 1.0
+    range_axis_rad: float = 0.0
 
     def true_bearing(self, measured_rad: float) -> float:
         """The bias- and scale-corrected bearing [rad]: (1 - s) b - bias."""
         return (1.0 - self.bearing_scale) * measured_rad - self.bearing_bias_rad
 
+    def true_range(self, measured_m: float, bearing_rad: float) -> float:
+        """The corrected range [m] of a measurement at (corrected) bearing `bearing_rad`:
+        (measured - bias) / (scale cos(bearing - axis)) for a depth camera, measured - bias otherwise.
+        NaN where the bearing is within ~84 deg of the axis' normal (cos < MIN_DEPTH_COS)."""
+        if not self.range_is_depth:
+            return measured_m - self.range_bias_m
+        c = math.cos(bearing_rad - self.range_axis_rad)
+        return (measured_m - self.range_bias_m) / (self.range_scale * c) if c > MIN_DEPTH_COS else math.nan
+
     def __post_init__(self) -> None:
         if not (self.sigma_range_m > 0 and self.sigma_bearing_rad > 0):
             raise ValueError(f"sigmas must be > 0, got {self}")
+        if not (self.range_scale > 0 and math.isfinite(self.range_axis_rad)):
+            raise ValueError(f"range_scale must be > 0 and range_axis_rad finite, got {self}")
 
 
 @dataclass(frozen=True)
@@ -406,13 +430,9 @@ def _range_bearing_residuals(raw) -> dict[tuple[str, str], np.ndarray]:
     return {k: np.array(v) for k, v in out.items()}
 
 
-def bearing_line(rows: np.ndarray, k: float = 1.345, iterations: int = 20) -> tuple[float, float, float]:
-    """(bias, scale, sigma) of bearing residual = bias + scale * measured bearing: Huber IRLS over
-    the residuals that are not gross; sigma = 1.4826 MAD of what the line leaves."""
-    keep = np.abs(rows[:, 2]) < GROSS_BEARING_RAD
-    x, y = rows[keep, 5], rows[keep, 2]
-    a = np.c_[np.ones_like(x), x]
-    w = np.ones_like(x)
+def huber_lstsq(a: np.ndarray, y: np.ndarray, k: float = 1.345, iterations: int = 20) -> tuple[np.ndarray, float]:
+    """Huber IRLS fit of y ~ a @ coef: (coef, sigma = 1.4826 MAD of the residual it leaves)."""
+    w = np.ones_like(y)
     for _ in range(iterations):
         sw = np.sqrt(w)
         coef = np.linalg.lstsq(a * sw[:, None], y * sw, rcond=None)[0]
@@ -420,12 +440,41 @@ def bearing_line(rows: np.ndarray, k: float = 1.345, iterations: int = 20) -> tu
         sigma = MAD_TO_SIGMA * float(np.median(np.abs(res - np.median(res))))
         u = np.abs(res) / max(k * sigma, 1e-12)
         w = np.where(u <= 1.0, 1.0, 1.0 / np.maximum(u, 1e-12))
+    return coef, sigma
+
+
+def bearing_line(rows: np.ndarray) -> tuple[float, float, float]:
+    """(bias, scale, sigma) of bearing residual = bias + scale * measured bearing: Huber IRLS over
+    the residuals that are not gross; sigma = 1.4826 MAD of what the line leaves."""
+    keep = np.abs(rows[:, 2]) < GROSS_BEARING_RAD
+    x, y = rows[keep, 5], rows[keep, 2]
+    coef, sigma = huber_lstsq(np.c_[np.ones_like(x), x], y)
     return float(coef[0]), float(coef[1]), sigma
 
 
-def _rb_model(rows: np.ndarray) -> tuple[RangeBearingNoise, dict]:
-    """Range: bias = median, sigma = 1.4826 MAD. Bearing: the same, or a bias line in the measured
-    bearing (bearing_line) where it explains the residual: robust sigma down by BEARING_LINE_GAIN."""
+def range_depth_fit(rows: np.ndarray, bearing_rad: np.ndarray) -> tuple[float, float, float]:
+    """(bias, scale, axis) of a camera that reports depth along an optical axis at `axis` [rad]:
+    measured = bias + scale * range * cos(bearing - axis), with range = measured - residual (the
+    truth) and bearing the corrected measured bearing. As scale cos(b - axis) = A cos b + B sin b
+    with (A, B) = scale (cos axis, sin axis), the fit is linear in (bias, A, B): Huber IRLS over
+    the rows that the pure depth model (range cos b) does not call gross."""
+    measured = rows[:, 0]
+    truth = measured - rows[:, 1]
+    keep = np.abs(measured - truth * np.cos(bearing_rad)) < GROSS_RANGE_M
+    a = np.c_[np.ones(int(keep.sum())), truth[keep] * np.cos(bearing_rad[keep]),
+              truth[keep] * np.sin(bearing_rad[keep])]
+    (bias, ca, sa), _ = huber_lstsq(a, measured[keep])
+    return float(bias), float(math.hypot(ca, sa)), float(math.atan2(sa, ca))
+
+
+def _rb_model(rows: np.ndarray) -> tuple[RangeBearingNoise, dict, np.ndarray]:
+    """The camera model of (N, 6) residual rows (see _range_bearing_residuals) and the rows with
+    the residuals it leaves (column 0: the corrected range, 1 and 2: its range and bearing residuals).
+
+    Bearing: bias = median, sigma = 1.4826 MAD, or a bias line in the measured bearing
+    (bearing_line) where it cuts the robust sigma below BEARING_LINE_GAIN times that.
+    Range: bias = median, sigma = 1.4826 MAD, or the depth model (range_depth_fit) where it cuts
+    the robust sigma of the corrected range below RANGE_DEPTH_GAIN times that."""
     r, b = robust_stats(rows[:, 1]), robust_stats(rows[:, 2])
     bias, scale, sigma = bearing_line(rows)
     rep_line = {"bearing_line_bias_rad": bias, "bearing_line_scale": scale, "bearing_line_sigma_rad": sigma}
@@ -433,15 +482,34 @@ def _rb_model(rows: np.ndarray) -> tuple[RangeBearingNoise, dict]:
         b = {**b, "bias": bias, "sigma": sigma}
     else:
         scale = 0.0
-    rep = {"n": r["n"], "range_bias_m": r["bias"], "sigma_range_m": r["sigma"],
+    probe = RangeBearingNoise(1.0, r["bias"], 1.0, b["bias"], bearing_scale=scale)
+    bearing = np.array([probe.true_bearing(x) for x in rows[:, 5]])
+    truth = rows[:, 0] - rows[:, 1]
+    d_bias, d_scale, d_axis = range_depth_fit(rows, bearing)
+    depth = replace(probe, range_bias_m=d_bias, range_is_depth=True, range_scale=d_scale, range_axis_rad=d_axis)
+    d_range = np.array([depth.true_range(m, x) for m, x in zip(rows[:, 0], bearing)])
+    d_stats = robust_stats(d_range[np.isfinite(d_range)] - truth[np.isfinite(d_range)])
+    rep_depth = {"depth_bias_m": d_bias, "depth_scale": d_scale, "depth_axis_rad": d_axis,
+                 "depth_sigma_range_m": d_stats["sigma"], "constant_bias_sigma_range_m": r["sigma"]}
+    model = replace(probe, sigma_range_m=max(r["sigma"], 1e-3), sigma_bearing_rad=max(b["sigma"], 1e-4), n=r["n"])
+    if d_stats["sigma"] < RANGE_DEPTH_GAIN * r["sigma"]:
+        model = replace(depth, sigma_range_m=max(d_stats["sigma"], 1e-3), sigma_bearing_rad=model.sigma_bearing_rad,
+                        n=r["n"])
+    left = rows.copy()
+    left[:, 0] = [model.true_range(m, x) for m, x in zip(rows[:, 0], bearing)]
+    left[:, 1] = left[:, 0] - truth
+    left[:, 2] = rows[:, 2] - scale * rows[:, 5]
+    left = left[np.isfinite(left[:, 0])]
+    rep = {"n": r["n"], "range_bias_m": model.range_bias_m, "sigma_range_m": model.sigma_range_m,
+           "range_is_depth": model.range_is_depth, "range_scale": model.range_scale,
+           "range_axis_rad": model.range_axis_rad,
            "bearing_bias_rad": b["bias"], "sigma_bearing_rad": b["sigma"],
-           "gross_range_fraction": float(np.mean(np.abs(rows[:, 1]) > GROSS_RANGE_M)),
+           "gross_range_fraction": float(np.mean(np.abs(left[:, 1]) > GROSS_RANGE_M)),
            "gross_bearing_fraction": float(np.mean(np.abs(rows[:, 2]) > GROSS_BEARING_RAD)),
-           "sigma_range_by_range_m": {f"{lo}-{hi}": robust_stats(rows[(rows[:, 0] >= lo) & (rows[:, 0] < hi), 1])["sigma"]
+           "sigma_range_by_range_m": {f"{lo}-{hi}": robust_stats(left[(left[:, 0] >= lo) & (left[:, 0] < hi), 1])["sigma"]
                                       for lo, hi in ((0, 2), (2, 4), (4, 10))}}
-    rep.update(rep_line, bearing_scale=scale)
-    model = RangeBearingNoise(max(r["sigma"], 1e-3), r["bias"], max(b["sigma"], 1e-4), b["bias"], r["n"], scale)
-    return model, rep
+    rep.update(rep_line, bearing_scale=scale, **rep_depth)
+    return model, rep, left
 
 
 def lag1_correlation(rows: np.ndarray) -> tuple[float, float]:
@@ -499,21 +567,17 @@ def identify(dataset_dir: str | Path, until_s: float | None = None) -> tuple[Noi
     odo_rep["uncalibrated"] = uncalibrated
     odo_rep["actuator_lag_search"] = {f"{k:g}": v[0] for k, v in lag_search.items()}
     res = _range_bearing_residuals(raw)
-    per, rb_rep = [], {}
+    per, rb_rep, left = [], {}, {}
     for (obs, kind) in sorted(res):
-        model, rep = _rb_model(res[(obs, kind)])
+        model, rep, left[(obs, kind)] = _rb_model(res[(obs, kind)])  # correlations: what the model leaves
         per.append((obs, kind, model))
         rb_rep[f"{obs}/{kind}"] = rep
-        if model.bearing_scale:  # the pooled models and correlations see what this model leaves
-            rows = res[(obs, kind)].copy()
-            rows[:, 2] -= model.bearing_scale * rows[:, 5]
-            res[(obs, kind)] = rows
     pooled = {}
     inflation = dict(odo["inflation"])
     for kind in ("robot", "landmark"):
         rows = [v for (o, k), v in res.items() if k == kind]
-        pooled[kind], rb_rep[f"all/{kind}"] = _rb_model(np.vstack(rows))
-        rho_r, rho_b = zip(*(lag1_correlation(v) for (o, k), v in res.items() if k == kind))
+        pooled[kind], rb_rep[f"all/{kind}"], _ = _rb_model(np.vstack(rows))
+        rho_r, rho_b = zip(*(lag1_correlation(v) for (o, k), v in left.items() if k == kind))
         rho_r, rho_b = float(np.mean(rho_r)), float(np.mean(rho_b))
         rb_rep[f"all/{kind}"]["lag1_rho_range"], rb_rep[f"all/{kind}"]["lag1_rho_bearing"] = rho_r, rho_b
         inflation[f"{kind}_range"], inflation[f"{kind}_bearing"] = ar1_factor(rho_r), ar1_factor(rho_b)

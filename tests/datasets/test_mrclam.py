@@ -177,6 +177,28 @@ def test_time_limit(sample: dict) -> None:
     assert d.observations == sample["relative"].observations[:len(d.observations)]
 
 
+def test_depth_camera_range_known_answer() -> None:
+    """A camera that reports depth along an axis: measured = bias + scale r cos(b - axis);
+    true_range inverts it, and range_depth_fit recovers (bias, scale, axis) from noisy rows."""
+    from fleetloc.datasets.mrclam_noise import RangeBearingNoise, range_depth_fit
+
+    bias, scale, axis = 0.05, 1.02, -0.04
+    m = RangeBearingNoise(0.02, bias, 0.01, 0.0, range_is_depth=True, range_scale=scale, range_axis_rad=axis)
+    rng = np.random.default_rng(3)
+    r, b = rng.uniform(0.5, 6.0, 4000), rng.uniform(-0.6, 0.6, 4000)
+    measured = bias + scale * r * np.cos(b - axis)
+    assert [m.true_range(x, y) for x, y in zip(measured[:50], b[:50])] == pytest.approx(r[:50], abs=1e-12)
+    assert math.isnan(m.true_range(2.0, 1.6))  # beyond the usable field of view
+    assert RangeBearingNoise(0.02, bias, 0.01, 0.0).true_range(2.0, 0.5) == pytest.approx(2.0 - bias)
+    noisy = measured + rng.normal(0, 0.01, r.size)
+    noisy[::50] += 1.5  # gross outliers
+    rows = np.c_[noisy, noisy - r, np.zeros((r.size, 3)), b]
+    fit = range_depth_fit(rows, b)
+    assert fit == pytest.approx((bias, scale, axis), abs=2e-3)
+    with pytest.raises(ValueError, match="range_scale"):
+        RangeBearingNoise(0.02, 0.0, 0.01, 0.0, range_scale=0.0)
+
+
 def test_noise_params_json_roundtrip() -> None:
     p = load_default()
     q = NoiseParams.from_json(p.to_json())
@@ -238,9 +260,14 @@ def test_full_truth_and_initial_poses(full) -> None:
 def test_full_identification_and_bias_correction(full) -> None:
     params, report = identify(FULL)
     for m in [params.robot_target, params.landmark_target] + [m for _, _, m in params.per_observer]:
-        assert 0.02 < m.sigma_range_m < 0.2 and -0.05 < m.range_bias_m < 0.1
+        assert 0.005 < m.sigma_range_m < 0.2 and -0.05 < m.range_bias_m < 0.15
         assert 0.001 < m.sigma_bearing_rad < 0.05
-    assert 0.001 < report["range_bearing"]["all/landmark"]["gross_range_fraction"] < 0.05
+    # every camera reports depth along its axis: the depth model cuts the range sigma 4-9x
+    for _, _, m in params.per_observer:
+        assert m.range_is_depth and 0.98 < m.range_scale < 1.1 and abs(m.range_axis_rad) < 0.06
+    for k, r in report["range_bearing"].items():
+        assert r["depth_sigma_range_m"] < 0.5 * r["constant_bias_sigma_range_m"], k
+    assert 0.0 <= report["range_bearing"]["all/landmark"]["gross_range_fraction"] < 0.05
     win = report["odometry"]["windows"]
     assert 0.001 < params.odom_sigma_v < 0.05 and 0.001 < params.odom_sigma_w < 0.1
     assert win["2s"]["density_v"] >= win["0.5s"]["density_v"]  # not white: the longer window is the safe one
@@ -257,9 +284,13 @@ def test_full_identification_and_bias_correction(full) -> None:
         if not (a[0, 0] <= t <= a[-1, 0] and b[0, 0] <= t <= b[-1, 0]):
             continue  # robot1's truth ends early
         d = [np.interp(t, b[:, 0], b[:, j]) - np.interp(t, a[:, 0], a[:, j]) for j in (1, 2)]
-        res.setdefault(o.robot, []).append(o.range_m - math.hypot(*d))
-    for r, e in res.items():
+        res.setdefault(o.robot, []).append((o.range_m - math.hypot(*d), abs(o.bearing_rad)))
+    for r, rows in res.items():
+        e, b = np.array(rows).T
         assert abs(np.median(e)) < 0.005, r
+        # and unbiased across the image: uncorrected, the edges (|bearing| > 0.4 rad) read 6-9% short
+        # of the centre (< 0.2 rad), 0.2-0.5 m at 3-6 m
+        assert abs(np.median(e[b > 0.4]) - np.median(e[b < 0.2])) < 0.02, r
 
 
 @needs_full
