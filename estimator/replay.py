@@ -25,7 +25,7 @@ from fleetloc.factors import Observation
 DEFAULT_METHODS = ("isam2", "batch", "ekf", "deadreckoning")
 #: not run by default: isam2 handed every robot's true start pose, as the baselines are (an ablation
 #: separating what the method does from what it is told)
-EXTRA_METHODS = ("isam2_known_starts",)
+EXTRA_METHODS = ("isam2_known_starts", "ekf_body")
 METHODS = DEFAULT_METHODS + EXTRA_METHODS
 
 
@@ -67,7 +67,9 @@ def make_baseline(name: str, source: ReplaySource) -> Estimator:
     from fleetloc.estimator.baselines.ekf_cl import CooperativeEKF
 
     if name == "ekf":
-        return CooperativeEKF(source.initial_poses)
+        return CooperativeEKF(source.initial_poses, error_frame="world")
+    if name == "ekf_body":
+        return CooperativeEKF(source.initial_poses, error_frame="body")
     if name == "deadreckoning":
         return DeadReckoning(source.initial_poses)
     raise ValueError(f"unknown method {name!r} (known: {', '.join(METHODS)})")

@@ -28,6 +28,19 @@ Gating: d^2 = y^T S^-1 y > the chi-square quantile of gate_chi2 at dim y (estima
 rejects the measurement (stats["gated"]).
 A non-finite or non-positive-definite S, a degenerate geometry (r ~ 0) or a non-finite result is
 skipped (stats["skipped"]); the filter goes on.
+
+World-frame errors (error_frame="world", the invariant EKF of Barrau & Bonnabel). The same filter
+on left perturbations T_i,true = Exp(w_i) T_i, w_i = Ad(T_i) e_i (P_w = Ad P Ad^T blockwise):
+  prediction  T_i <- T_i Exp(xi),  F = I,  P_ii += Ad(T_i) S Ad(T_i)^T  (T_i after the step), since
+              Exp(w) T Exp(xi) Exp(n) = Exp(w) Exp(Ad(T Exp(xi)) n) T Exp(xi);
+  update      H_w = H blockdiag(Ad(T_j)^-1),  T_j <- Exp((K y)_j) T_j.
+Why: a rigid motion G = Exp(w) of the whole team changes no robot-to-robot measurement, and in world-
+frame errors it is the direction (w, w, ..., w) whatever the estimate, so H_w (w, .., w) = 0 and F = I
+at every linearisation point and the filter never gains information along it. In body-frame errors
+that direction depends on the poses, H is evaluated at changing estimates, and the classic EKF
+gains spurious information about the team's global pose (Huang, Mourikis & Roumeliotis, Auton.
+Robots 2011): in MRCLAM DS6 relative mode its NEES is 33 and its ATE 0.70 m. `_marginal` reports
+the body-frame covariance either way: Ad(T)^-1 P_w,ii Ad(T)^-T.
 """
 
 from __future__ import annotations
@@ -51,6 +64,7 @@ from fleetloc.factors.relative_pose import RelativePose
 from fleetloc.factors.relative_position import RelativePosition
 
 SUPPORTED = (RangeBearing, Range, Bearing, RelativePose, RelativePosition)
+ERROR_FRAMES = ("body", "world")  # the covariance's perturbations: right (T Exp(e)) or left (Exp(w) T)
 
 _MIN_RANGE_M = 1e-9
 
@@ -67,6 +81,17 @@ def wrap_angle(a: float) -> float:
 def oplus(pose: Xyt, delta: np.ndarray) -> Xyt:
     """T Exp(delta): right perturbation of an (x, y, theta) pose by a tangent (vx, vy, w)."""
     return compose_xyt(pose, exp_xyt(delta))
+
+
+def _left_oplus(pose: Xyt, delta: np.ndarray) -> Xyt:
+    """Exp(delta) T: left (world-frame) perturbation of an (x, y, theta) pose."""
+    return compose_xyt(exp_xyt(delta), pose)
+
+
+def _adjoint(pose: Xyt) -> np.ndarray:
+    """Ad(T) in GTSAM's Pose2 coordinates (vx, vy, w): T Exp(e) = Exp(Ad(T) e) T."""
+    c, s = math.cos(pose[2]), math.sin(pose[2])
+    return np.array([[c, -s, pose[1]], [s, c, -pose[0]], [0.0, 0.0, 1.0]])
 
 
 @dataclass(frozen=True)
@@ -146,19 +171,32 @@ class CooperativeEKF(TimeOrderedFilter):
                    0.999 (a gate too tight locks the filter out); the median NIS there is 1.46
                    (chi2(2): 1.39) with a heavy tail, i.e. real outliers.
     max_wait_s:    release / late-data window of TimeOrderedFilter [s]
+    error_frame:   "body" (right perturbations, the classic EKF; the default of this class and of
+                   the leap-frog baseline) or "world" (left perturbations, the invariant EKF: see the
+                   module doc). The replay's "ekf" is "world": on MRCLAM DS6 it is as accurate in
+                   pairwise terms, consistent (relative mode NEES 0.78, not 33) and 3x more accurate in
+                   ATE in relative mode; "ekf_body" runs the classic one
     """
 
     name = "ekf"
 
     def __init__(self, initial_poses: dict[str, Xyt], initial_sigma: Xyt = (0.01, 0.01, 0.01),
-                 gate_chi2: float | None = DEFAULT_GATE_CHI2, max_wait_s: float = 1.0) -> None:
+                 gate_chi2: float | None = DEFAULT_GATE_CHI2, max_wait_s: float = 1.0,
+                 error_frame: str = "body") -> None:
         super().__init__(list(initial_poses), max_wait_s)
         if gate_chi2 is not None and not 0.0 < gate_chi2 < 1.0:
             raise ValueError(f"gate_chi2={gate_chi2!r}: a probability in (0, 1) or None")
+        if error_frame not in ERROR_FRAMES:
+            raise ValueError(f"error_frame={error_frame!r}: one of {', '.join(ERROR_FRAMES)}")
+        self._world = error_frame == "world"
         n = len(self.robots)
         self._index = {r: i for i, r in enumerate(self.robots)}
         self._x: list[Xyt] = [tuple(float(v) for v in initial_poses[r]) for r in self.robots]
-        self._P = np.kron(np.eye(n), np.diag(np.square(np.asarray(initial_sigma, dtype=float))))
+        p0 = np.diag(np.square(np.asarray(initial_sigma, dtype=float)))
+        self._P = np.zeros((3 * n, 3 * n))
+        for i, x in enumerate(self._x):
+            ad = _adjoint(x) if self._world else np.eye(3)
+            self._P[3 * i:3 * i + 3, 3 * i:3 * i + 3] = ad @ p0 @ ad.T
         self._eye = np.eye(3 * n)
         self._gate = None if gate_chi2 is None else {m: chi2_quantile(gate_chi2, m) for m in (1, 2, 3)}
         self._landmarks: dict[str, tuple[np.ndarray, np.ndarray]] = {}
@@ -176,14 +214,24 @@ class CooperativeEKF(TimeOrderedFilter):
 
     def _marginal(self, robot: str) -> tuple[Xyt, np.ndarray]:
         k = 3 * self._index[robot]
-        return self._x[self._index[robot]], self._P[k:k + 3, k:k + 3]
+        x, p = self._x[self._index[robot]], self._P[k:k + 3, k:k + 3]
+        if self._world:
+            ad_inv = adjoint_inverse(*x)
+            p = ad_inv @ p @ ad_inv.T
+        return x, p
 
     def _predict(self, robot: str, xi: np.ndarray, s: np.ndarray) -> None:
-        """T_i <- T_i Exp(xi); P_i: <- F P_i:, P_:i <- P_:i F^T, P_ii += S."""
+        """T_i <- T_i Exp(xi); P_i: <- F P_i:, P_:i <- P_:i F^T, P_ii += S (world frame: F = I,
+        P_ii += Ad(T_i) S Ad(T_i)^T)."""
         i = self._index[robot]
         k = 3 * i
-        f = adjoint_inverse(*exp_xyt(xi))
         P = self._P
+        if self._world:
+            self._x[i] = oplus(self._x[i], xi)
+            ad = _adjoint(self._x[i])
+            P[k:k + 3, k:k + 3] += ad @ s @ ad.T
+            return
+        f = adjoint_inverse(*exp_xyt(xi))
         rows = f @ P[k:k + 3, :]
         P[k:k + 3, :] = rows
         P[:, k:k + 3] = rows.T
@@ -206,7 +254,11 @@ class CooperativeEKF(TimeOrderedFilter):
             self.stats["skipped"] += 1
             return
         R = lin.R if lin.H_landmark is None else lin.R + lin.H_landmark @ landmark[1] @ lin.H_landmark.T
-        self._update(robots, lin.y, lin.H, R)
+        H = lin.H
+        if self._world:  # e_j = Ad(T_j)^-1 w_j
+            H = np.hstack([H[:, 3 * j:3 * j + 3] @ adjoint_inverse(*self._x[self._index[r]])
+                           for j, r in enumerate(robots)])
+        self._update(robots, lin.y, H, R)
 
     # ---- the joint update -----------------------------------------------------------------------
     def _cols(self, robots: tuple[str, ...]) -> np.ndarray:
@@ -244,6 +296,9 @@ class CooperativeEKF(TimeOrderedFilter):
             self.stats["skipped"] += 1
             return False
         self._P = p_new
-        self._x = [oplus(x, dx[3 * j:3 * j + 3]) for j, x in enumerate(self._x)]
+        if self._world:
+            self._x = [_left_oplus(x, dx[3 * j:3 * j + 3]) for j, x in enumerate(self._x)]
+        else:
+            self._x = [oplus(x, dx[3 * j:3 * j + 3]) for j, x in enumerate(self._x)]
         self.stats["applied"] += 1
         return True

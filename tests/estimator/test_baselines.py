@@ -352,3 +352,68 @@ def test_dead_reckoning_ignores_measurements(noisy):
     n_meas = sum(isinstance(o, RangeBearing) for o in noisy)
     assert dr.stats["ignored_kind"] == n_meas and dr.stats["applied"] == 0
     assert dr.stats["odometry"] == 3 * 400
+
+
+# ---- world-frame (invariant) errors -------------------------------------------------------------
+
+def _rigid_motion_information(ekf: CooperativeEKF) -> np.ndarray:
+    """V^T P_w^-1 V: the filter's information about a rigid motion Exp(w) of the whole team, V the
+    world-frame direction (w, w, .., w); P_w the joint covariance on world-frame errors."""
+    from fleetloc.estimator.baselines.ekf_cl import _adjoint
+
+    n = len(ekf.robots)
+    p = ekf._P
+    if not ekf._world:  # w_i = Ad(T_i) e_i
+        a = np.zeros((3 * n, 3 * n))
+        for i, x in enumerate(ekf._x):
+            a[3 * i:3 * i + 3, 3 * i:3 * i + 3] = _adjoint(x)
+        p = a @ p @ a.T
+    v = np.tile(np.eye(3), (n, 1))
+    return v.T @ np.linalg.solve(p, v)
+
+
+def test_world_frame_errors_keep_the_teams_rigid_motion_unobservable():
+    """Robot-to-robot measurements say nothing about where the whole team is. In world-frame errors
+    no update changes the filter's information about that rigid motion (H_w V = 0 at any estimate,
+    so V^T P^-1 V is unchanged); in body-frame errors the updates change it, evaluated at estimates
+    that move (the classic EKF's inconsistency, Huang et al. 2011)."""
+
+    class Probe(CooperativeEKF):
+        def _update(self, robots, y, H, R):
+            before = _rigid_motion_information(self)
+            applied = super()._update(robots, y, H, R)
+            if applied:
+                self.changes.append(np.abs(_rigid_motion_information(self) - before).max() / np.abs(before).max())
+            return applied
+
+    stream = [o for o in scene(seed=2) if not isinstance(o, LandmarkPosition)
+              and getattr(o, "target_kind", "robot") == "robot"]
+    worst = {}
+    for frame in ("world", "body"):
+        ekf = Probe(INITIAL, error_frame=frame)
+        ekf.changes = []
+        run(ekf, stream)
+        assert len(ekf.changes) == 480  # 80 frames x 3 observers x 2 targets
+        worst[frame] = max(ekf.changes)
+    print(f"largest relative change of the rigid-motion information in one update: {worst}")
+    assert worst["world"] < 1e-8
+    assert worst["body"] > 1e-4
+
+
+def test_world_and_body_frame_predictions_agree_exactly():
+    """Without measurements the two parametrisations are the same linear model: equal marginals."""
+    stream = [o for o in scene(seed=4) if isinstance(o, Odometry)]
+    world, body = CooperativeEKF(INITIAL, error_frame="world"), CooperativeEKF(INITIAL, error_frame="body")
+    a, b = run(world, stream), run(body, stream)
+    for k in a:
+        np.testing.assert_allclose(a[k].xyt, b[k].xyt, atol=1e-12)
+        np.testing.assert_allclose(a[k].cov, b[k].cov, rtol=1e-9, atol=1e-15)
+    with pytest.raises(ValueError, match="error_frame"):
+        CooperativeEKF(INITIAL, error_frame="left")
+
+
+@pytest.mark.parametrize("frame", ["world", "body"])
+def test_ekf_error_frames_are_consistent_with_landmarks(noisy, frame):
+    out = run(CooperativeEKF(INITIAL, error_frame=frame), noisy)
+    assert rmse(out) < 0.5 * rmse(run(DeadReckoning(INITIAL), noisy))
+    assert 0.3 < errors(out)[1].mean() < 3.0
