@@ -298,7 +298,6 @@ def load_mrclam(path_or_sample: str | Path, mode: str, noise: NoiseParams | None
         raise ValueError(f"{raw.source}: no odometry or measurement rows")
     start_ns = min(firsts)
     limit_ns = start_ns + round(time_limit_s * NS) if time_limit_s is not None else None
-    psd = noise.odometry_psd_3x3()
     dropped: Counter[int] = Counter()
     counts: Counter[str] = Counter()
     recs: list[tuple[int, int, str, int, type, dict]] = []  # (stamp, rank, robot, order, cls, kwargs)
@@ -326,7 +325,7 @@ def load_mrclam(path_or_sample: str | Path, mode: str, noise: NoiseParams | None
             actual = interval_average(r.odom_ns, vw, noise.actuator_lag_s, starts, ends)
             spans = [(a, b, float(v), float(w)) for (a, b, _, _), (v, w) in zip(spans, actual)]
         for a, b, v, w in spans:
-            add(Odometry, name, b, start_ns=a, twist=(v * c, v * s, w), twist_psd_3x3=psd)
+            add(Odometry, name, b, start_ns=a, twist=(v * c, v * s, w), twist_psd_3x3=noise.odometry_psd_3x3(w))
         for t, (barcode, rng, brg) in zip(r.meas_ns.tolist(), r.meas):
             subject = raw.barcode_to_subject.get(int(barcode))
             if subject is None or barcode != int(barcode):

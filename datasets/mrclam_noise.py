@@ -31,9 +31,17 @@ independent, but MRCLAM's are not: the odometry residual sigma grows ~T^0.9 in d
 dtheta (0.5 would be white), and consecutive residuals of one (observer, target) pair less than 2 s
 apart correlate (range rho ~0.35 after the depth model below, bearing ~0.5). The identification
 therefore also gives sigma inflation factors: odometry = density over 10 s windows / density over
-2 s windows (v 1.44, vy 5.2, w 1.76); range and bearing = the AR(1) factor
+2 s windows (v 1.44, vy 5.2; the heading's two terms each their own, see below); range and bearing = the AR(1) factor
 sqrt((1 + rho) / (1 - rho)) of the lag-1 correlation (range 1.47 robots / 1.36 landmarks, bearing
 1.94 / 1.81). `NoiseParams.correlated()` applies them.
+
+Heading noise grows with the angle turned (`_heading_model`): var(dtheta) = sigma_w^2 T +
+turn_sigma^2 A over a window of T seconds that turns A = int |w| dt, fitted by maximum likelihood on
+the 2 s windows (and again on the 10 s ones for the correlated model). A single white density is
+2.6x overconfident where the robot turns and 2.6x overcautious where it drives straight (robust sd
+of the whitened 2 s residuals); this model leaves 0.93 and 0.96, and 0.98 / 0.95 at 10 s. Its two
+terms correlate differently in time: the straight-line heading error is a slowly varying bias
+(inflation 5.4 from 2 s to 10 s), the error per angle turned is not (0.95).
 
 Range and bearing (per observer robot and target kind). residual = measured - predicted, where the
 prediction uses the truth of observer and target interpolated at the measurement stamp (skipped if
@@ -49,8 +57,9 @@ seeing its landmarks near one edge 0.5 m off. The depth model leaves 0.012-0.021
 it is used where it cuts the robust range sigma by 10% (RANGE_DEPTH_GAIN): on DS6, every camera.
 
 Numbers found on MRCLAM Dataset 6 (full data; datasets/noise/mrclam6.json holds them all):
-  odometry densities (2 s windows, n=2103, tau 0.2 s): sigma_v 0.0112 m/s*sqrt(s), sigma_vy 0.0015,
-  sigma_w 0.0134 rad/s*sqrt(s) (0.5 s windows: 0.0054 / 0.0010 / 0.0119). Calibration:
+  odometry densities (2 s windows, n=2103, tau 0.2 s): sigma_v 0.0112 m/s*sqrt(s), sigma_vy 0.0015
+  (0.5 s windows: 0.0054 / 0.0010); heading sigma_w 0.0022 rad/s*sqrt(s) and turn_sigma 0.095
+  rad/sqrt(rad) (10 s windows: 0.0117 and 0.090; the white density alone was 0.0134). Calibration:
   forward 0.919 (robot4) to 0.961 (robot1), turn 0.936 (robot4) to 0.973 (robot5), turn bias
   -0.0041 to -0.0006 rad/s, direction of motion -1.1 deg (robot5) to +0.3 deg.
   Range (depth model, per observer): scale 1.013 (robot3) to 1.055 (robot2), axis -0.040 rad
@@ -83,6 +92,8 @@ ODOM_WINDOWS_S = (0.5, 2.0, 10.0)
 WHITE_WINDOW_S = 2.0  # the per-sample ("white") odometry density
 ACTUATOR_LAG_GRID_S = (0.0, 0.05, 0.1, 0.15, 0.2, 0.25, 0.3, 0.4)  # the time constants tried
 CORRELATED_WINDOW_S = 10.0  # the density that holds over the seconds between a robot's corrections
+HEADING_BINS = 10  # bins of the angle turned for the heading noise model's first fit (_heading_model)
+HEADING_TRIM = 4.0  # ... and its maximum-likelihood fit leaves out windows beyond this many sigmas
 LAG1_MAX_S = 2.0  # consecutive residuals of one (observer, target) closer than this form a lag-1 pair
 BEARING_LINE_GAIN = 0.9  # a bearing scale is modelled only where it cuts the bearing sigma by 10% or more
 RANGE_DEPTH_GAIN = 0.9  # the depth range model is used only where it cuts the range sigma by 10% or more
@@ -133,7 +144,8 @@ class NoiseParams:
     """Odometry twist noise densities and range-bearing models.
 
     odom_sigma_v/vy/w: square roots of the twist white-noise PSD; over an interval dt the tangent
-    increment covariance is diag(sigma_v^2, sigma_vy^2, sigma_w^2) * dt.
+    increment covariance is diag(sigma_v^2, sigma_vy^2, sigma_w^2 + odom_turn_sigma^2 |w|) * dt:
+    the heading's noise grows with the angle turned, |w| dt [rad] (odometry_psd_3x3).
     robot_target / landmark_target: pooled models, used for observers without their own entry.
     per_observer: ((observer, target_kind, model), ...), the identified per-camera models.
     report: the identification numbers, kept for traceability (not part of equality).
@@ -154,11 +166,15 @@ class NoiseParams:
     #: time constant [s] of the first-order lag between the commanded and the actual twist
     #: (datasets.actuator); 0 = the robot follows its commands at once
     actuator_lag_s: float = 0.0
+    #: heading noise per angle turned [rad/sqrt(rad)]: var(dtheta) += odom_turn_sigma^2 * |w| dt
+    odom_turn_sigma: float = 0.0
     report: dict = field(default_factory=dict, compare=False, hash=False, repr=False)
 
-    def odometry_psd_3x3(self) -> Mat3:
-        """Twist PSD [(m/s)^2 s, (m/s)^2 s, (rad/s)^2 s] for Odometry.twist_psd_3x3."""
-        return diag(self.odom_sigma_v, self.odom_sigma_vy, self.odom_sigma_w)  # type: ignore[return-value]
+    def odometry_psd_3x3(self, turn_rate_radps: float = 0.0) -> Mat3:
+        """Twist PSD [(m/s)^2 s, (m/s)^2 s, (rad/s)^2 s] for Odometry.twist_psd_3x3 of an interval
+        turning at `turn_rate_radps`: diag(sigma_v^2, sigma_vy^2, sigma_w^2 + turn_sigma^2 |w|)."""
+        w2 = self.odom_sigma_w ** 2 + self.odom_turn_sigma ** 2 * abs(turn_rate_radps)
+        return diag(self.odom_sigma_v, self.odom_sigma_vy, math.sqrt(w2))  # type: ignore[return-value]
 
     def correlated(self) -> "NoiseParams":
         """The model with every sigma inflated for its identified time correlation (see `inflation`).
@@ -178,6 +194,7 @@ class NoiseParams:
         return replace(self, odom_sigma_v=self.odom_sigma_v * f["odometry_v"],
                        odom_sigma_vy=self.odom_sigma_vy * f["odometry_vy"],
                        odom_sigma_w=self.odom_sigma_w * f["odometry_w"],
+                       odom_turn_sigma=self.odom_turn_sigma * f.get("odometry_turn", f["odometry_w"]),
                        robot_target=scaled(self.robot_target, "robot"),
                        landmark_target=scaled(self.landmark_target, "landmark"),
                        per_observer=tuple((o, k, scaled(m, k)) for o, k, m in self.per_observer),
@@ -201,7 +218,8 @@ class NoiseParams:
     def to_dict(self) -> dict:
         return {
             "odometry": {"sigma_v": self.odom_sigma_v, "sigma_vy": self.odom_sigma_vy, "sigma_w": self.odom_sigma_w,
-                         "units": "m/s*sqrt(s), m/s*sqrt(s), rad/s*sqrt(s)"},
+                         "turn_sigma": self.odom_turn_sigma,
+                         "units": "m/s*sqrt(s), m/s*sqrt(s), rad/s*sqrt(s); turn_sigma rad/sqrt(rad)"},
             "robot_target": asdict(self.robot_target),
             "landmark_target": asdict(self.landmark_target),
             "per_observer": [{"observer": o, "target_kind": k, **asdict(m)} for o, k, m in self.per_observer],
@@ -226,7 +244,8 @@ class NoiseParams:
                    per, tuple((e["robot"], float(e["forward"]), float(e["turn"]), float(e.get("turn_bias_radps", 0.0)),
                                float(e.get("direction_rad", 0.0))) for e in d.get("odometry_scale", [])),
                    tuple(sorted((k, float(v)) for k, v in d.get("inflation", {}).items())),
-                   check_tau(d.get("actuator_lag_s", 0.0)), d.get("report", {}))
+                   actuator_lag_s=check_tau(d.get("actuator_lag_s", 0.0)),
+                   odom_turn_sigma=float(odo.get("turn_sigma", 0.0)), report=d.get("report", {}))
 
     @classmethod
     def from_json(cls, text: str) -> "NoiseParams":
@@ -311,18 +330,23 @@ def calibrate_twist(vw: np.ndarray, calib: tuple[float, ...]) -> np.ndarray:
     return np.c_[vw[:, 0] * forward, vw[:, 1] * turn + np.where(moving, bias, 0.0)]
 
 
-def moving_time(odom_ns: np.ndarray, vw: np.ndarray, ts: np.ndarray, te: np.ndarray) -> np.ndarray:
-    """Seconds within each [ts, te] during which the robot is commanded to move (row k holds to k+1)."""
+def row_integral(odom_ns: np.ndarray, f: np.ndarray, ts: np.ndarray, te: np.ndarray) -> np.ndarray:
+    """Integral over each [ts, te] of the per-row value f (row k holds from its stamp to row k+1's)."""
     t = (odom_ns - odom_ns[0]) * 1e-9
-    moving = commanded_to_move(vw[:-1]).astype(float)
-    cum = np.concatenate([[0.0], np.cumsum(moving * np.diff(t))])
+    f = np.asarray(f, dtype=float)[:-1]
+    cum = np.concatenate([[0.0], np.cumsum(f * np.diff(t))])
 
     def at(q: np.ndarray) -> np.ndarray:
         q = (np.asarray(q) - odom_ns[0]) * 1e-9
         i = np.clip(np.searchsorted(t, q, side="right") - 1, 0, len(t) - 2)
-        return cum[i] + moving[i] * (q - t[i])
+        return cum[i] + f[i] * (q - t[i])
 
     return at(te) - at(ts)
+
+
+def moving_time(odom_ns: np.ndarray, vw: np.ndarray, ts: np.ndarray, te: np.ndarray) -> np.ndarray:
+    """Seconds within each [ts, te] during which the robot is commanded to move (row k holds to k+1)."""
+    return row_integral(odom_ns, commanded_to_move(vw), ts, te)
 
 
 def _scale_fit(tr: np.ndarray, cmd: np.ndarray, moving_s: np.ndarray) -> dict:
@@ -362,6 +386,7 @@ def _odometry_report(raw, calib: dict[str, tuple[float, float, float, float]] | 
 
     out: dict = {"windows": {}, "scale_truth_over_cmd": {}}
     pooled: dict[float, list[np.ndarray]] = {T: [] for T in windows_s}
+    turned: dict[float, list[np.ndarray]] = {T: [] for T in windows_s}  # |w| dt over each window [rad]
     for name, r in raw.robots.items():
         if len(r.odom_ns) < 3:
             continue
@@ -377,6 +402,7 @@ def _odometry_report(raw, calib: dict[str, tuple[float, float, float, float]] | 
             tr = relative_xyt(a[ok], b[ok])
             cmd = relative_xyt(commanded_poses(r.odom_ns, vw, ts[ok], cal[3]), commanded_poses(r.odom_ns, vw, te[ok], cal[3]))
             pooled[T].append(tr - cmd)
+            turned[T].append(row_integral(r.odom_ns, np.abs(vw[:, 1]), ts[ok], te[ok]))
             if T == WHITE_WINDOW_S:
                 moving = moving_time(r.odom_ns, commanded, ts[ok], te[ok])
                 out["scale_truth_over_cmd"][name] = _scale_fit(tr, cmd, moving)
@@ -396,9 +422,71 @@ def _odometry_report(raw, calib: dict[str, tuple[float, float, float, float]] | 
     p = 0.5 + np.log(dens[t1] / dens[t0]) / math.log(t1 / t0)
     out["sigma_growth_exponent"] = {"dx": float(p[0]), "dy": float(p[1]), "dtheta": float(p[2])}
     w, c = dens[WHITE_WINDOW_S], dens[CORRELATED_WINDOW_S]
-    return out, {"sigma_v": float(w[0]), "sigma_vy": float(w[1]), "sigma_w": float(w[2]),
-                 "inflation": {"odometry_v": float(c[0] / w[0]), "odometry_vy": float(c[1] / w[1]),
-                               "odometry_w": float(c[2] / w[2])}}
+    heading = {T: (np.vstack(pooled[T])[:, 2], np.concatenate(turned[T])) for T in (WHITE_WINDOW_S, CORRELATED_WINDOW_S)}
+    sigma_w, turn_sigma, infl_w, out["heading_model"] = _heading_model(heading)
+    return out, {"sigma_v": float(w[0]), "sigma_vy": float(w[1]), "sigma_w": sigma_w, "turn_sigma": turn_sigma,
+                 "inflation": {"odometry_v": float(c[0] / w[0]), "odometry_vy": float(c[1] / w[1]), **infl_w}}
+
+
+def _robust_sd(z: np.ndarray) -> float:
+    return MAD_TO_SIGMA * float(np.median(np.abs(z - np.median(z))))
+
+
+def _heading_model(heading: dict[float, tuple[np.ndarray, np.ndarray]]) -> tuple[float, float, dict, dict]:
+    """(sigma_w [rad/s sqrt(s)], turn_sigma [rad/sqrt(rad)], inflation, report) of the heading noise
+    var(dtheta) = sigma_w^2 T + turn_sigma^2 A over a window of T seconds turning A = int |w| dt.
+
+    heading: T -> (heading residuals, A) of the windows of WHITE_WINDOW_S and CORRELATED_WINDOW_S.
+    Fit on the white windows: the robust variance (1.4826 MAD)^2 in HEADING_BINS bins of equal counts
+    in A, least squares in relative terms (each bin's variance weighted by its inverse); from there
+    maximum likelihood over the windows within HEADING_TRIM sigmas; then scaled so the whitened
+    residuals e / sqrt(var) have a robust sd of 1 (as every other sigma here is robust). A white density alone
+    (turn_sigma 0) is overconfident where the robot turns and underconfident where it drives straight
+    (MRCLAM DS6, 2 s windows: whitened sd 2.6 and 0.4). Inflation: the same fit over the correlated
+    windows gives each term its own factor, odometry_w = sqrt(sigma_w^2 at 10 s / at 2 s) and
+    odometry_turn likewise: on DS6 the straight-line heading error is strongly correlated in time
+    (a slowly varying bias: 5.3) and the turning error is not (0.98), so one factor for both would
+    be overconfident on long straight stretches or overcautious in turns."""
+    def fit(T: float) -> tuple[float, float, list, list]:
+        e, a = heading[T]
+        edges = np.quantile(a, np.linspace(0.0, 1.0, HEADING_BINS + 1))
+        rows, var = [], []
+        for lo, hi in zip(edges[:-1], edges[1:]):
+            sel = (a >= lo) & (a <= hi)
+            rows.append([T, float(a[sel].mean())])
+            var.append(_robust_sd(e[sel]) ** 2)
+        rows_, var_ = np.array(rows), np.array(var)
+        q0, qa = np.linalg.lstsq(rows_ / var_[:, None], np.ones(len(var_)), rcond=None)[0]
+        q0, qa = max(q0, 1e-12), max(qa, 0.0)
+        # then maximum likelihood by Fisher scoring (e^2 regressed on (T, A) with weights 1/v^2),
+        # over the windows within HEADING_TRIM sigmas of the current model
+        x = np.c_[np.full(a.size, T), a]
+        for _ in range(30):
+            v = x @ np.array([q0, qa])
+            keep = np.abs(e) < HEADING_TRIM * np.sqrt(v)
+            w = 1.0 / v[keep]
+            q0, qa = np.linalg.lstsq(x[keep] * w[:, None], e[keep] ** 2 * w, rcond=None)[0]
+            q0, qa = max(q0, 1e-12), max(qa, 0.0)
+        scale = _robust_sd(e / np.sqrt(q0 * T + qa * a)) ** 2
+        return q0 * scale, qa * scale, rows, var
+
+    q0, qa, rows, var = fit(WHITE_WINDOW_S)
+    q0c, qac, _, _ = fit(CORRELATED_WINDOW_S)
+    e, a = heading[WHITE_WINDOW_S]
+
+    straight, turning = a <= np.quantile(a, 0.3), a >= np.quantile(a, 0.7)
+    z, z_white = e / np.sqrt(q0 * WHITE_WINDOW_S + qa * a), e / _robust_sd(e / math.sqrt(WHITE_WINDOW_S)) / math.sqrt(WHITE_WINDOW_S)
+    ec, ac = heading[CORRELATED_WINDOW_S]
+    zc = ec / np.sqrt(q0c * CORRELATED_WINDOW_S + qac * ac)
+    sc, tc = ac <= np.quantile(ac, 0.3), ac >= np.quantile(ac, 0.7)
+    inflation = {"odometry_w": math.sqrt(q0c / q0), "odometry_turn": math.sqrt(qac / qa) if qa > 0 else 1.0}
+    rep = {"bins": [{"turned_rad": r[1], "sigma_dtheta_rad": math.sqrt(v)} for r, v in zip(rows, var)],
+           "sigma_w": math.sqrt(q0), "turn_sigma": math.sqrt(qa), "correlated_sigma_w": math.sqrt(q0c),
+           "correlated_turn_sigma": math.sqrt(qac), "inflation": inflation,
+           "whitened_sd_straight": _robust_sd(z[straight]), "whitened_sd_turning": _robust_sd(z[turning]),
+           "white_only_sd_straight": _robust_sd(z_white[straight]), "white_only_sd_turning": _robust_sd(z_white[turning]),
+           "correlated_whitened_sd_straight": _robust_sd(zc[sc]), "correlated_whitened_sd_turning": _robust_sd(zc[tc])}
+    return math.sqrt(q0), math.sqrt(qa), inflation, rep
 
 
 def _range_bearing_residuals(raw) -> dict[tuple[str, str], np.ndarray]:
@@ -587,5 +675,6 @@ def identify(dataset_dir: str | Path, until_s: float | None = None) -> tuple[Noi
               "inflation": inflation}
     params = NoiseParams(odo["sigma_v"], odo["sigma_vy"], odo["sigma_w"], pooled["robot"], pooled["landmark"],
                          tuple(per), tuple((n, *c) for n, c in sorted(calib.items())),
-                         tuple(sorted(inflation.items())), actuator_lag_s=lag, report=report)
+                         tuple(sorted(inflation.items())), actuator_lag_s=lag, report=report,
+                         odom_turn_sigma=odo["turn_sigma"])
     return params, report

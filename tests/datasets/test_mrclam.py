@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import gzip
+from dataclasses import replace
 import json
 import logging
 import math
@@ -147,17 +148,21 @@ def test_odometry_merging_is_lossless_and_bounded(sample: dict) -> None:
     unlagged = interval_average(t, calibrated, 0.0, spans[:, 0], spans[:, 1])
     assert np.abs(actual - unlagged).max() > 0.05
     # the default noise model is the correlation-inflated one
-    assert obs[0].twist_psd_3x3 == load_default().correlated().odometry_psd_3x3()
+    c = load_default().correlated()
+    assert all(o.twist_psd_3x3 == c.odometry_psd_3x3(o.twist[2]) for o in obs)
+    assert len({o.twist_psd_3x3 for o in obs}) > 10  # the heading noise follows the turn rate
 
 
 def test_correlated_model_inflates_each_sigma_by_its_identified_factor() -> None:
     white = load_default()
     f = dict(white.inflation)
-    assert set(f) == {"odometry_v", "odometry_vy", "odometry_w", "robot_range", "robot_bearing",
+    assert set(f) == {"odometry_v", "odometry_vy", "odometry_w", "odometry_turn", "robot_range", "robot_bearing",
                       "landmark_range", "landmark_bearing"}
-    assert all(v >= 1.0 for v in f.values())  # MRCLAM's errors are positively correlated in time
+    # MRCLAM's errors are positively correlated in time, but for the heading error per angle turned
+    assert all(v >= 1.0 for k, v in f.items() if k != "odometry_turn") and 0.8 < f["odometry_turn"] < 1.25
     c = white.correlated()
     assert c.odom_sigma_w == pytest.approx(white.odom_sigma_w * f["odometry_w"])
+    assert c.odom_turn_sigma == pytest.approx(white.odom_turn_sigma * f["odometry_turn"]) and c.odom_turn_sigma > 0
     for (o, k, m_w), (_, _, m_c) in zip(white.per_observer, c.per_observer):
         assert m_c.sigma_range_m == pytest.approx(m_w.sigma_range_m * f[f"{k}_range"])
         assert m_c.sigma_bearing_rad == pytest.approx(m_w.sigma_bearing_rad * f[f"{k}_bearing"])
@@ -175,6 +180,27 @@ def test_time_limit(sample: dict) -> None:
     assert d.end_ns <= d.start_ns + 30 * 10**9 and d.end_ns > d.start_ns + 29 * 10**9
     assert all(tr.stamps_ns[-1] <= d.start_ns + 30 * 10**9 for tr in d.truth.values())
     assert d.observations == sample["relative"].observations[:len(d.observations)]
+
+
+def test_heading_noise_grows_with_the_angle_turned_known_answer() -> None:
+    """odometry_psd_3x3(w) = diag(sv^2, svy^2, sw^2 + turn^2 |w|); _heading_model recovers (sw, turn)
+    from windows with var(dtheta) = sw^2 T + turn^2 A, and a per-term inflation from the long windows."""
+    from fleetloc.datasets.mrclam_noise import _heading_model
+
+    p = replace(load_default(), odom_sigma_v=0.01, odom_sigma_vy=0.002, odom_sigma_w=0.003, odom_turn_sigma=0.1)
+    assert np.allclose(p.odometry_psd_3x3(-0.5), np.diag([1e-4, 4e-6, 9e-6 + 0.01 * 0.5]))
+    assert np.allclose(p.odometry_psd_3x3(), np.diag([1e-4, 4e-6, 9e-6]))
+    rng = np.random.default_rng(5)
+    sw, turn, sw10 = 0.003, 0.1, 0.009  # the long windows: straight-line error 3x, turning error as white
+    heading = {}
+    for T, s0 in ((2.0, sw), (10.0, sw10)):
+        a = np.abs(rng.normal(0, 0.3 * T / 2, 6000)) * (rng.uniform(size=6000) < 0.6)
+        heading[T] = (rng.normal(0, 1, a.size) * np.sqrt(s0 ** 2 * T + turn ** 2 * a), a)
+    got_w, got_turn, inflation, rep = _heading_model(heading)
+    assert got_w == pytest.approx(sw, rel=0.1) and got_turn == pytest.approx(turn, rel=0.1)
+    assert inflation["odometry_w"] == pytest.approx(3.0, rel=0.15)
+    assert inflation["odometry_turn"] == pytest.approx(1.0, rel=0.15)
+    assert 0.85 < rep["whitened_sd_straight"] < 1.15 and 0.85 < rep["whitened_sd_turning"] < 1.15
 
 
 def test_depth_camera_range_known_answer() -> None:
@@ -269,6 +295,13 @@ def test_full_identification_and_bias_correction(full) -> None:
         assert r["depth_sigma_range_m"] < 0.5 * r["constant_bias_sigma_range_m"], k
     assert 0.0 <= report["range_bearing"]["all/landmark"]["gross_range_fraction"] < 0.05
     win = report["odometry"]["windows"]
+    # the heading noise model fits straight and turning windows alike at 2 s and at 10 s; a white
+    # density alone is 2.6x overconfident in turns and 2.6x overcautious on straight stretches
+    hm = report["odometry"]["heading_model"]
+    for k in ("whitened_sd_straight", "whitened_sd_turning", "correlated_whitened_sd_straight",
+              "correlated_whitened_sd_turning"):
+        assert 0.8 < hm[k] < 1.25, (k, hm[k])
+    assert hm["white_only_sd_turning"] > 2 and hm["white_only_sd_straight"] < 0.5
     assert 0.001 < params.odom_sigma_v < 0.05 and 0.001 < params.odom_sigma_w < 0.1
     assert win["2s"]["density_v"] >= win["0.5s"]["density_v"]  # not white: the longer window is the safe one
     committed = json.loads((resources.files("fleetloc.datasets") / "noise" / "mrclam6.json").read_text())
