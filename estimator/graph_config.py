@@ -22,23 +22,29 @@ class GraphConfig:
     keyframe_s: float = 1.0
     window_s: float = 30.0
     max_wait_s: float = 2.0
-    # measured on MRCLAM DS6 (correlated noise, the gate on) with 10% injected misassociations (seed 1):
-    # ATE grows +4.3% (landmarks) and +2.4% (relative) with Cauchy(1.5); with the previous
-    # block-diagonal gate Cauchy(2) gave +4.0% and +11.0%, Huber(1.345) +152% in relative mode
+    # the kernel of what the gate could not vouch for (see robust_verified). Measured on MRCLAM DS6
+    # (fleetloc report mrclam, depth-range and turn-dependent heading noise): Cauchy k = 1.5 / 3 / 5 / 8
+    # gave relative mode 1.08 / 1.03 / 1.01 / 1.02x the EKF's pairwise RMSE (landmarks 1.02x for all);
+    # with 10% misassociations isam2's ATE changed by -6.2 / +6.8 / -7.4 / -2.6% at seeds 1-4 with
+    # k = 5 (relative; landmarks within +-2.3%), and with no kernel at all by +819% (relative) and
+    # +411% (landmarks). The old range model (sigma 5x wider, now identified as the camera's depth
+    # error) wanted k = 1.5. Before the joint gate: Huber(1.345) +152% in relative mode.
     robust: str = "cauchy"  # "huber" | "cauchy" | "tukey" | "geman_mcclure" | "dcs" | "none"
-    robust_k: float = 1.5
-    relinearize_threshold: float = 0.05  # measured on MRCLAM: same accuracy as 0.01/1 at half the cost
+    robust_k: float = 5.0
+    # measured on MRCLAM DS6: 0.01 / 0.001 with skip 1 change the pairwise RMSE by under 1% (relative) and
+    # make landmarks mode 0.5% worse, at a higher cost
+    relinearize_threshold: float = 0.05
     relinearize_skip: int = 5
     partial_relinearization_check: bool = True
     #: innovation gate (estimator.gate) as a chi-square probability, the EKF baseline's
     #: (DEFAULT_GATE_CHI2); None adds every measurement and leaves outliers to the robust kernel.
-    #: Measured on MRCLAM DS6 (fleetloc report mrclam, the defaults here): landmarks mode 1.02x /
-    #: 1.01x the EKF's ATE / pairwise, +4.3% with 10% misassociations; relative mode 0.79x / 1.01x,
-    #: +2.4% (seed 2: +6.2%). With the gate off: landmarks 1.09x / 1.07x, +6.5%; relative (block-
-    #: diagonal gate era) +10.1%. Tried with the joint gate (relative / its outlier growth, seeds 1
-    #: and 2): gate_verified_spread 300: 0.79x / 0.995x, +2.5% but +47.5% at seed 2; Cauchy k=2:
-    #: 1.004x, +3.4%; relinearize thresholds (0.05, 0.05, 0.005) per (x, y, theta) through
-    #: gtsam.ISAM2ThresholdMap: 1.015x (it had helped the block-diagonal gate: 1.07x -> 1.03x)
+    #: Measured on MRCLAM DS6 (fleetloc report mrclam; depth-range model, world-frame EKF, Cauchy
+    #: 1.5): with the gate off isam2's ATE / pairwise went from 1.13x / 1.08x the EKF's to 1.20x /
+    #: 1.15x (relative) and from 1.03x / 1.02x to 1.09x / 1.09x (landmarks). Earlier, against the
+    #: body-frame EKF and the constant-bias range model, with the joint gate (relative / outlier
+    #: growth at seeds 1 and 2): gate_verified_spread 300: 0.995x pairwise but +47.5% at seed 2;
+    #: per-(x, y, theta) relinearize thresholds (0.05, 0.05, 0.005) through gtsam.ISAM2ThresholdMap:
+    #: 1.015x (it had helped the block-diagonal gate: 1.07x -> 1.03x)
     gate_chi2: float | None = DEFAULT_GATE_CHI2
     #: the gate's innovation covariance with the cross-covariances of the poses it involves
     #: (iSAM2's joint marginal), as the EKF's joint state has them; False: block diagonal, which

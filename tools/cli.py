@@ -168,7 +168,7 @@ def run_replay(source: str, mode: str, methods: tuple[str, ...], report_dir: str
 
         graph_given = data.reference_robot or "none (the landmarks' frame is the reference)"
         extra = {"start_poses_given": {"isam2": graph_given, "batch": graph_given, "isam2_known_starts": "all robots",
-                                       "ekf": "all robots", "deadreckoning": "all robots"},
+                                       "ekf": "all robots", "ekf_body": "all robots", "deadreckoning": "all robots"},
                  "dataset_stats": getattr(data, "stats", {}), "eval_hz": eval_hz, "noise_model": noise,
                  "outliers": {"fraction": outliers, "seed": seed, "injected": n_injected},
                  "graph_overrides": dict(graph or {})}
@@ -270,7 +270,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "landmark measurements with known landmarks, no start pose known (default relative)")
     r.add_argument("--methods", type=_methods, default=DEFAULT_METHODS,
                    help=f"comma-separated, default {','.join(DEFAULT_METHODS)}; also isam2_known_starts "
-                        "(isam2 handed every true start pose, like the baselines: an ablation)")
+                        "(isam2 handed every true start pose, like the baselines: an ablation) and ekf_body "
+                        "(the classic body-frame EKF; ekf is the world-frame, invariant one)")
     r.add_argument("--report", metavar="DIR", help="write report.json, report.md, PNG plots and TUM files here")
     r.add_argument("--inject-outliers", type=float, default=0.0, metavar="FRACTION",
                    help="replace this fraction of inter-robot/landmark measurements by misassociations")
@@ -295,7 +296,9 @@ def build_parser() -> argparse.ArgumentParser:
     rm.add_argument("source", nargs="?", default="../shared/data/mrclam/MRCLAM_Dataset6",
                     help="MRCLAM directory or sample:mrclam6 (default ../shared/data/mrclam/MRCLAM_Dataset6)")
     rm.add_argument("--report", metavar="DIR", default="out/report-mrclam", help="output folder")
-    rm.add_argument("--methods", type=_methods, default=DEFAULT_METHODS + ("isam2_known_starts",))
+    rm.add_argument("--methods", type=_methods, default=DEFAULT_METHODS + ("isam2_known_starts", "ekf_body"),
+                    help="comma-separated (default: %(default)s); ratios are to ekf, the world-frame EKF, "
+                         "and ekf_body is the classic body-frame one")
     rm.add_argument("--noise", choices=("correlated", "white"), default="correlated")
     rm.add_argument("--inject-outliers", type=float, default=0.1, metavar="FRACTION")
     seeding = rm.add_mutually_exclusive_group()
