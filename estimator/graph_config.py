@@ -62,9 +62,10 @@ class GraphConfig:
     #: the gate. Every other one keeps `robust`: those the gate could not test (a pose not in iSAM2
     #: yet, e.g. an island's measurements replayed at its merge), those taken after `gate_lockout`
     #: refusals in a row, and those that passed a wide gate (robots whose poses are uncertain).
-    #: The spread's distribution on DS6: landmarks mode median 3.9, 99th percentile 33 (99.3% verified);
-    #: relative mode median 5.4, 95th percentile 47, 99th 200 (95% verified; block-diagonal: median
-    #: 248). Verified measurements are Gaussian, as the EKF treats what passes its gate: Cauchy(1.5)
+    #: Verified on DS6: 99.1% of the measurements in landmarks mode, 94% in relative mode (the
+    #: block-diagonal gate's median spread there was 248, the joint gate's 5.4; range model of then).
+    #: gate_verified_spread 15 / 50 / 200 gave relative pairwise 1.020 / 1.013 / 1.021x the EKF's.
+    #: Verified measurements are Gaussian, as the EKF treats what passes its gate: Cauchy(1.5)
     #: on them cost 7% ATE in landmarks mode. The verdict depends on what the graph knows when a
     #: measurement arrives, so a late one may get the other kernel than in order (tests: the
     #: estimates agree within 0.5 sigma). Not taken (block-diagonal era): verifying also the wide-gate
