@@ -283,18 +283,16 @@ def sym3(m) -> Sym3:
     return (float(m[0][0]), float(m[0][1]), float(m[0][2]), float(m[1][1]), float(m[1][2]), float(m[2][2]))
 
 
-_PSD_CACHE: dict[int, tuple[object, Sym3]] = {}
+_LAST_PSD: list = [None, None]  # (PSD tuple object, its sym3)
 
 
 def _psd_sym3(psd) -> Sym3:
-    """sym3 of the PSD tuple, shared between the many intervals that carry the same tuple object."""
-    hit = _PSD_CACHE.get(id(psd))
-    if hit is not None and hit[0] is psd:
-        return hit[1]
+    """sym3 of the PSD tuple, reused while consecutive intervals carry the same tuple object (a
+    constant noise model); a turn-dependent one (datasets.mrclam) differs per interval."""
+    if psd is _LAST_PSD[0]:
+        return _LAST_PSD[1]
     out = sym3(psd)
-    if len(_PSD_CACHE) > 1024:
-        _PSD_CACHE.clear()
-    _PSD_CACHE[id(psd)] = (psd, out)
+    _LAST_PSD[0], _LAST_PSD[1] = psd, out
     return out
 
 
