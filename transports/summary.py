@@ -67,7 +67,9 @@ def write_summary(out_dir: str | Path, source: str, noise: str, outliers: float,
     seed_text = f"seed {seeds[0]}" if len(seeds) == 1 else f"seeds {', '.join(map(str, seeds))}"
     lines = [f"# fleetloc report mrclam: {source}", "",
              f"Noise model `{noise}`; outlier runs replace {outliers:.0%} of the measurements by misassociations "
-             f"({seed_text}). Ratios are method / ekf on the clean run (< 1 is better).", ""]
+             f"({seed_text}). Ratios are method / ekf on the clean run (< 1 is better). `ekf` is the "
+             "cooperative EKF on world-frame errors (the invariant EKF), `ekf_body` the classic body-frame "
+             "one; both are given every robot's true start pose, and so is `isam2_known_starts`.", ""]
     if overrides:
         lines += ["Graph options changed from the defaults: "
                   + ", ".join(f"`{k}={v}`" for k, v in sorted(overrides.items())) + ".", ""]
