@@ -428,10 +428,6 @@ def _odometry_report(raw, calib: dict[str, tuple[float, float, float, float]] | 
                  "inflation": {"odometry_v": float(c[0] / w[0]), "odometry_vy": float(c[1] / w[1]), **infl_w}}
 
 
-def _robust_sd(z: np.ndarray) -> float:
-    return MAD_TO_SIGMA * float(np.median(np.abs(z - np.median(z))))
-
-
 def _heading_model(heading: dict[float, tuple[np.ndarray, np.ndarray]]) -> tuple[float, float, dict, dict]:
     """(sigma_w [rad/s sqrt(s)], turn_sigma [rad/sqrt(rad)], inflation, report) of the heading noise
     var(dtheta) = sigma_w^2 T + turn_sigma^2 A over a window of T seconds turning A = int |w| dt.
@@ -440,13 +436,17 @@ def _heading_model(heading: dict[float, tuple[np.ndarray, np.ndarray]]) -> tuple
     Fit on the white windows: the robust variance (1.4826 MAD)^2 in HEADING_BINS bins of equal counts
     in A, least squares in relative terms (each bin's variance weighted by its inverse); from there
     maximum likelihood over the windows within HEADING_TRIM sigmas; then scaled so the whitened
-    residuals e / sqrt(var) have a robust sd of 1 (as every other sigma here is robust). A white density alone
-    (turn_sigma 0) is overconfident where the robot turns and underconfident where it drives straight
-    (MRCLAM DS6, 2 s windows: whitened sd 2.6 and 0.4). Inflation: the same fit over the correlated
-    windows gives each term its own factor, odometry_w = sqrt(sigma_w^2 at 10 s / at 2 s) and
-    odometry_turn likewise: on DS6 the straight-line heading error is strongly correlated in time
-    (a slowly varying bias: 5.3) and the turning error is not (0.98), so one factor for both would
-    be overconfident on long straight stretches or overcautious in turns."""
+    residuals e / sqrt(var) have a robust sd of 1 (as every other sigma here is robust). A white
+    density alone (turn_sigma 0) is overconfident where the robot turns and underconfident where it
+    drives straight (MRCLAM DS6, 2 s windows: whitened sd 2.6 and 0.4). Inflation: the same fit over
+    the correlated windows gives each term its own factor, odometry_w = sqrt(sigma_w^2 at 10 s / at
+    2 s) and odometry_turn likewise: on DS6 the straight-line heading error is strongly correlated in
+    time (a slowly varying bias: 5.4) and the turning error is not (0.95), so one factor for both
+    would be overconfident on long straight stretches or overcautious in turns."""
+
+    def robust_sd(z: np.ndarray) -> float:
+        return robust_stats(z)["sigma"]
+
     def fit(T: float) -> tuple[float, float, list, list]:
         e, a = heading[T]
         edges = np.quantile(a, np.linspace(0.0, 1.0, HEADING_BINS + 1))
@@ -454,7 +454,7 @@ def _heading_model(heading: dict[float, tuple[np.ndarray, np.ndarray]]) -> tuple
         for lo, hi in zip(edges[:-1], edges[1:]):
             sel = (a >= lo) & (a <= hi)
             rows.append([T, float(a[sel].mean())])
-            var.append(_robust_sd(e[sel]) ** 2)
+            var.append(robust_sd(e[sel]) ** 2)
         rows_, var_ = np.array(rows), np.array(var)
         q0, qa = np.linalg.lstsq(rows_ / var_[:, None], np.ones(len(var_)), rcond=None)[0]
         q0, qa = max(q0, 1e-12), max(qa, 0.0)
@@ -467,7 +467,7 @@ def _heading_model(heading: dict[float, tuple[np.ndarray, np.ndarray]]) -> tuple
             w = 1.0 / v[keep]
             q0, qa = np.linalg.lstsq(x[keep] * w[:, None], e[keep] ** 2 * w, rcond=None)[0]
             q0, qa = max(q0, 1e-12), max(qa, 0.0)
-        scale = _robust_sd(e / np.sqrt(q0 * T + qa * a)) ** 2
+        scale = robust_sd(e / np.sqrt(q0 * T + qa * a)) ** 2
         return q0 * scale, qa * scale, rows, var
 
     q0, qa, rows, var = fit(WHITE_WINDOW_S)
@@ -475,7 +475,7 @@ def _heading_model(heading: dict[float, tuple[np.ndarray, np.ndarray]]) -> tuple
     e, a = heading[WHITE_WINDOW_S]
 
     straight, turning = a <= np.quantile(a, 0.3), a >= np.quantile(a, 0.7)
-    z, z_white = e / np.sqrt(q0 * WHITE_WINDOW_S + qa * a), e / _robust_sd(e / math.sqrt(WHITE_WINDOW_S)) / math.sqrt(WHITE_WINDOW_S)
+    z, z_white = e / np.sqrt(q0 * WHITE_WINDOW_S + qa * a), e / robust_sd(e)  # this model; a white density
     ec, ac = heading[CORRELATED_WINDOW_S]
     zc = ec / np.sqrt(q0c * CORRELATED_WINDOW_S + qac * ac)
     sc, tc = ac <= np.quantile(ac, 0.3), ac >= np.quantile(ac, 0.7)
@@ -483,9 +483,9 @@ def _heading_model(heading: dict[float, tuple[np.ndarray, np.ndarray]]) -> tuple
     rep = {"bins": [{"turned_rad": r[1], "sigma_dtheta_rad": math.sqrt(v)} for r, v in zip(rows, var)],
            "sigma_w": math.sqrt(q0), "turn_sigma": math.sqrt(qa), "correlated_sigma_w": math.sqrt(q0c),
            "correlated_turn_sigma": math.sqrt(qac), "inflation": inflation,
-           "whitened_sd_straight": _robust_sd(z[straight]), "whitened_sd_turning": _robust_sd(z[turning]),
-           "white_only_sd_straight": _robust_sd(z_white[straight]), "white_only_sd_turning": _robust_sd(z_white[turning]),
-           "correlated_whitened_sd_straight": _robust_sd(zc[sc]), "correlated_whitened_sd_turning": _robust_sd(zc[tc])}
+           "whitened_sd_straight": robust_sd(z[straight]), "whitened_sd_turning": robust_sd(z[turning]),
+           "white_only_sd_straight": robust_sd(z_white[straight]), "white_only_sd_turning": robust_sd(z_white[turning]),
+           "correlated_whitened_sd_straight": robust_sd(zc[sc]), "correlated_whitened_sd_turning": robust_sd(zc[tc])}
     return math.sqrt(q0), math.sqrt(qa), inflation, rep
 
 
