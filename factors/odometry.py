@@ -95,6 +95,12 @@ def exp_xyt(xi: np.ndarray) -> tuple[float, float, float]:
     return a * vx - b * vy, b * vx + a * vy, w
 
 
+def adjoint(x: float, y: float, th: float) -> np.ndarray:
+    """Ad(T) for T = (x, y, th) in GTSAM's Pose2 coordinates (vx, vy, w): T Exp(e) = Exp(Ad(T) e) T."""
+    c, s = math.cos(th), math.sin(th)
+    return np.array([[c, -s, y], [s, c, -x], [0.0, 0.0, 1.0]])
+
+
 def adjoint_inverse(x: float, y: float, th: float) -> np.ndarray:
     """Ad(T^-1) for T = (x, y, th) in GTSAM's Pose2 coordinates (vx, vy, w)."""
     c, s = math.cos(th), math.sin(th)

@@ -39,7 +39,7 @@ frame errors it is the direction (w, w, ..., w) whatever the estimate, so H_w (w
 at every linearisation point and the filter never gains information along it. In body-frame errors
 that direction depends on the poses, H is evaluated at changing estimates, and the classic EKF
 gains spurious information about the team's global pose (Huang, Mourikis & Roumeliotis, Auton.
-Robots 2011): in MRCLAM DS6 relative mode its NEES is 33 and its ATE 0.70 m. `_marginal` reports
+Robots 2011): in MRCLAM DS6 relative mode its NEES is 43 and its ATE 0.81 m (world frame: 0.76, 0.26 m). `_marginal` reports
 the body-frame covariance either way: Ad(T)^-1 P_w,ii Ad(T)^-T.
 """
 
@@ -57,7 +57,7 @@ from fleetloc.estimator.gate import DEFAULT_GATE_CHI2, chi2_quantile
 from fleetloc.factors.base import Observation
 from fleetloc.factors.bearing import Bearing
 from fleetloc.factors.landmark_position import LandmarkPosition
-from fleetloc.factors.odometry import adjoint_inverse, compose_xyt, exp_xyt
+from fleetloc.factors.odometry import adjoint, adjoint_inverse, compose_xyt, exp_xyt
 from fleetloc.factors.range import Range
 from fleetloc.factors.range_bearing import RangeBearing
 from fleetloc.factors.relative_pose import RelativePose
@@ -86,12 +86,6 @@ def oplus(pose: Xyt, delta: np.ndarray) -> Xyt:
 def _left_oplus(pose: Xyt, delta: np.ndarray) -> Xyt:
     """Exp(delta) T: left (world-frame) perturbation of an (x, y, theta) pose."""
     return compose_xyt(exp_xyt(delta), pose)
-
-
-def _adjoint(pose: Xyt) -> np.ndarray:
-    """Ad(T) in GTSAM's Pose2 coordinates (vx, vy, w): T Exp(e) = Exp(Ad(T) e) T."""
-    c, s = math.cos(pose[2]), math.sin(pose[2])
-    return np.array([[c, -s, pose[1]], [s, c, -pose[0]], [0.0, 0.0, 1.0]])
 
 
 @dataclass(frozen=True)
@@ -174,7 +168,7 @@ class CooperativeEKF(TimeOrderedFilter):
     error_frame:   "body" (right perturbations, the classic EKF; the default of this class and of
                    the leap-frog baseline) or "world" (left perturbations, the invariant EKF: see the
                    module doc). The replay's "ekf" is "world": on MRCLAM DS6 it is as accurate in
-                   pairwise terms, consistent (relative mode NEES 0.78, not 33) and 3x more accurate in
+                   pairwise terms, consistent (relative mode NEES 0.76, not 43) and 3x more accurate in
                    ATE in relative mode; "ekf_body" runs the classic one
     """
 
@@ -195,7 +189,7 @@ class CooperativeEKF(TimeOrderedFilter):
         p0 = np.diag(np.square(np.asarray(initial_sigma, dtype=float)))
         self._P = np.zeros((3 * n, 3 * n))
         for i, x in enumerate(self._x):
-            ad = _adjoint(x) if self._world else np.eye(3)
+            ad = adjoint(*x) if self._world else np.eye(3)
             self._P[3 * i:3 * i + 3, 3 * i:3 * i + 3] = ad @ p0 @ ad.T
         self._eye = np.eye(3 * n)
         self._gate = None if gate_chi2 is None else {m: chi2_quantile(gate_chi2, m) for m in (1, 2, 3)}
@@ -228,7 +222,7 @@ class CooperativeEKF(TimeOrderedFilter):
         P = self._P
         if self._world:
             self._x[i] = oplus(self._x[i], xi)
-            ad = _adjoint(self._x[i])
+            ad = adjoint(*self._x[i])
             P[k:k + 3, k:k + 3] += ad @ s @ ad.T
             return
         f = adjoint_inverse(*exp_xyt(xi))

@@ -359,14 +359,14 @@ def test_dead_reckoning_ignores_measurements(noisy):
 def _rigid_motion_information(ekf: CooperativeEKF) -> np.ndarray:
     """V^T P_w^-1 V: the filter's information about a rigid motion Exp(w) of the whole team, V the
     world-frame direction (w, w, .., w); P_w the joint covariance on world-frame errors."""
-    from fleetloc.estimator.baselines.ekf_cl import _adjoint
+    from fleetloc.factors.odometry import adjoint
 
     n = len(ekf.robots)
     p = ekf._P
     if not ekf._world:  # w_i = Ad(T_i) e_i
         a = np.zeros((3 * n, 3 * n))
         for i, x in enumerate(ekf._x):
-            a[3 * i:3 * i + 3, 3 * i:3 * i + 3] = _adjoint(x)
+            a[3 * i:3 * i + 3, 3 * i:3 * i + 3] = adjoint(*x)
         p = a @ p @ a.T
     v = np.tile(np.eye(3), (n, 1))
     return v.T @ np.linalg.solve(p, v)

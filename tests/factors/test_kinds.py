@@ -203,6 +203,20 @@ def test_odometry_fraction_and_composition_match_gtsam():
     assert np.allclose(cov, adj @ s @ adj.T + s, atol=1e-12)
 
 
+def test_adjoints_match_gtsam():
+    """adjoint / adjoint_inverse equal Pose2.AdjointMap of T and T^-1, and T Exp(e) = Exp(Ad(T) e) T."""
+    from fleetloc.factors.odometry import adjoint, adjoint_inverse
+
+    t = (1.3, -0.4, 2.2)
+    pose = gtsam.Pose2(*t)
+    assert np.allclose(adjoint(*t), pose.AdjointMap(), atol=1e-12)
+    assert np.allclose(adjoint_inverse(*t), pose.inverse().AdjointMap(), atol=1e-12)
+    e = np.array([0.02, -0.01, 0.03])
+    left = gtsam.Pose2.Expmap(adjoint(*t) @ e).compose(pose)
+    right = pose.compose(gtsam.Pose2.Expmap(e))
+    assert np.allclose(gtsam.Pose2.Logmap(left.between(right)), 0.0, atol=1e-12)
+
+
 def test_an_id_with_a_trailing_newline_is_refused():
     """Python's `$` matches before a final newline: the id check must not let "r1\\n" through."""
     from fleetloc.factors.base import check_id
