@@ -178,16 +178,15 @@ def run_replay(source: str, mode: str, methods: tuple[str, ...], report_dir: str
 
 
 def cmd_report_mrclam(args: argparse.Namespace) -> int:
-    from fleetloc.transports.summary import write_summary
+    from fleetloc.transports.summary import outlier_runs, write_summary
 
     seeds = args.seeds or (args.seed,)
     graph = _graph_overrides(args.graph)
     runs: dict[str, dict] = {}
     for mode in ("relative", "landmarks"):
-        # (run label, folder, outlier fraction, seed): the first outlier run keeps the plain names
+        # (run label, folder, outlier fraction, seed)
         plan = [("clean", "clean", 0.0, seeds[0])]
-        plan += [("outliers" if i == 0 else f"outliers@{s}", "outliers" if i == 0 else f"outliers-seed{s}",
-                  args.inject_outliers, s) for i, s in enumerate(seeds)]
+        plan += [(label, folder, args.inject_outliers, s) for s, label, folder in outlier_runs(seeds)]
         for label, folder, fraction, seed in plan:
             runs[f"{mode}/{label}"] = run_replay(
                 args.source, mode, args.methods, f"{args.report}/{mode}-{folder}", noise=args.noise,

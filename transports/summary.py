@@ -18,6 +18,13 @@ def _ratio(a, b):
     return None if a is None or not b else a / b
 
 
+def outlier_runs(seeds: tuple[int, ...]) -> list[tuple[int, str, str]]:
+    """(seed, run label, report folder suffix) of each outlier run: the first seed keeps the plain
+    "outliers" names that scripts read, every further one is "outliers@SEED" / "outliers-seedSEED"."""
+    return [(s, "outliers", "outliers") if i == 0 else (s, f"outliers@{s}", f"outliers-seed{s}")
+            for i, s in enumerate(seeds)]
+
+
 def _growth(clean: dict, dirty: dict) -> dict[str, float]:
     return {name: (_ratio(dirty[name]["ate_rmse_m"], m["ate_rmse_m"]) or 1.0) - 1.0
             for name, m in clean.items() if name in dirty}
@@ -39,8 +46,7 @@ def summarize(runs: dict[str, dict], seeds: tuple[int, ...] = (1,)) -> dict:
             entry["vs_ekf"] = {name: {"ate": _ratio(m["ate_rmse_m"], ekf["ate_rmse_m"]),
                                       "pairwise": _ratio(m["pairwise_rmse_m"], ekf["pairwise_rmse_m"])}
                                for name, m in clean.items()}
-        labels = {seed: "outliers" if i == 0 else f"outliers@{seed}" for i, seed in enumerate(seeds)}
-        by_seed = {seed: _growth(clean, entry[label]) for seed, label in labels.items() if label in entry}
+        by_seed = {seed: _growth(clean, entry[label]) for seed, label, _ in outlier_runs(seeds) if label in entry}
         entry["outlier_ate_growth"] = by_seed.get(seeds[0], {})
         entry["outlier_ate_growth_by_seed"] = by_seed
         entry["outlier_ate_growth_worst"] = {name: max(g[name] for g in by_seed.values() if name in g)
@@ -90,7 +96,7 @@ def write_summary(out_dir: str | Path, source: str, noise: str, outliers: float,
                 row += (f" {' / '.join(pct(by_seed.get(s, {}).get(name)) for s in seeds)} | "
                         f"{pct(entry['outlier_ate_growth_worst'].get(name))} |")
             lines.append(row)
-        lines += ["", f"Per-run reports: `{mode}-clean/report.md`, `{mode}-outliers/report.md`"
-                  + ("".join(f", `{mode}-outliers-seed{s}/report.md`" for s in seeds[1:])) + ".", ""]
+        lines += ["", f"Per-run reports: `{mode}-clean/report.md`"
+                  + "".join(f", `{mode}-{folder}/report.md`" for _, _, folder in outlier_runs(seeds)) + ".", ""]
     (out / "summary.md").write_text("\n".join(lines))
     return summary
