@@ -322,7 +322,7 @@ def load_mrclam(path_or_sample: str | Path, mode: str, noise: NoiseParams | None
         spans = odometry_intervals(r.odom_ns, vw, round(max_odom_interval_s * NS))
         if spans and noise.actuator_lag_s > 0:
             starts, ends = np.array([x[0] for x in spans]), np.array([x[1] for x in spans])
-            actual = interval_average(r.odom_ns, vw, noise.actuator_lag_s, starts, ends)
+            actual = interval_average(r.odom_ns, vw, noise.actuator_lag_s, starts, ends, noise.start_twist(name))
             spans = [(a, b, float(v), float(w)) for (a, b, _, _), (v, w) in zip(spans, actual)]
         for a, b, v, w in spans:
             add(Odometry, name, b, start_ns=a, twist=(v * c, v * s, w), twist_psd_3x3=noise.odometry_psd_3x3(w))

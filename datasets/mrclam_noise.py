@@ -25,6 +25,8 @@ before, left the calibrated odometry 2-5% long in distance and 2-7% short in tur
 Actuator lag: tau is the value on a grid (ACTUATOR_LAG_GRID_S) whose calibrated commands leave the
 smallest 2 s heading residual: 0.2 s on DS6, where the residual sigma falls from 0.0259 rad (no
 lag) to 0.0190 rad. MRCLAM's controllers toggle w every second at times; the robots do not follow.
+Start state (`start_at_rest`): whether the lag starts from rest or from the first command, per robot,
+by which of the two fits the truth's motion over the first 0.3 s (robots 1, 3, 4 at rest on DS6).
 
 Time correlation ("correlated" model, the default the loader uses). Factors treat errors as
 independent, but MRCLAM's are not: the odometry residual sigma grows ~T^0.9 in dx and ~T^0.7 in
@@ -91,6 +93,8 @@ TRUTH_MAX_GAP_S = 0.1
 ODOM_WINDOWS_S = (0.5, 2.0, 10.0)
 WHITE_WINDOW_S = 2.0  # the per-sample ("white") odometry density
 ACTUATOR_LAG_GRID_S = (0.0, 0.05, 0.1, 0.15, 0.2, 0.25, 0.3, 0.4)  # the time constants tried
+START_WINDOW_S = 0.3  # the span after a robot's first command over which its start state is decided
+START_TOL = (0.01, 0.01)  # (m, rad): the scale of the start-state test's residuals (start_at_rest)
 CORRELATED_WINDOW_S = 10.0  # the density that holds over the seconds between a robot's corrections
 HEADING_BINS = 10  # bins of the angle turned for the heading noise model's first fit (_heading_model)
 HEADING_TRIM = 4.0  # ... and its maximum-likelihood fit leaves out windows beyond this many sigmas
@@ -168,6 +172,9 @@ class NoiseParams:
     actuator_lag_s: float = 0.0
     #: heading noise per angle turned [rad/sqrt(rad)]: var(dtheta) += odom_turn_sigma^2 * |w| dt
     odom_turn_sigma: float = 0.0
+    #: robots at rest when their command stream begins: the actuator state at their first row is zero,
+    #: not the first command (datasets.actuator; identified by `start_at_rest`)
+    start_at_rest: tuple[str, ...] = ()
     report: dict = field(default_factory=dict, compare=False, hash=False, repr=False)
 
     def odometry_psd_3x3(self, turn_rate_radps: float = 0.0) -> Mat3:
@@ -208,6 +215,11 @@ class NoiseParams:
                 return tuple(calib)  # type: ignore[return-value]
         return 1.0, 1.0, 0.0, 0.0
 
+    def start_twist(self, robot: str) -> np.ndarray | None:
+        """The actual (v, w) at `robot`'s first odometry row for datasets.actuator: zero for a robot
+        that starts at rest, None (its first command) otherwise."""
+        return np.zeros(2) if robot in self.start_at_rest else None
+
     def range_bearing(self, observer: str, target_kind: str) -> RangeBearingNoise:
         """The model for `observer` seeing a `target_kind` ("robot" or "landmark")."""
         for obs, kind, model in self.per_observer:
@@ -227,6 +239,7 @@ class NoiseParams:
                                for r, f, t, b, d in self.odom_scale],
             "inflation": dict(self.inflation),
             "actuator_lag_s": self.actuator_lag_s,
+            "odometry_start_at_rest": list(self.start_at_rest),
             "report": self.report,
         }
 
@@ -245,7 +258,8 @@ class NoiseParams:
                                float(e.get("direction_rad", 0.0))) for e in d.get("odometry_scale", [])),
                    tuple(sorted((k, float(v)) for k, v in d.get("inflation", {}).items())),
                    actuator_lag_s=check_tau(d.get("actuator_lag_s", 0.0)),
-                   odom_turn_sigma=float(odo.get("turn_sigma", 0.0)), report=d.get("report", {}))
+                   odom_turn_sigma=float(odo.get("turn_sigma", 0.0)),
+                   start_at_rest=tuple(str(r) for r in d.get("odometry_start_at_rest", [])), report=d.get("report", {}))
 
     @classmethod
     def from_json(cls, text: str) -> "NoiseParams":
@@ -375,12 +389,13 @@ def _scale_fit(tr: np.ndarray, cmd: np.ndarray, moving_s: np.ndarray) -> dict:
 
 
 def _odometry_report(raw, calib: dict[str, tuple[float, float, float, float]] | None = None,
-                     lag_s: float = 0.0, windows_s: tuple[float, ...] = ODOM_WINDOWS_S) -> tuple[dict, dict]:
+                     lag_s: float = 0.0, windows_s: tuple[float, ...] = ODOM_WINDOWS_S,
+                     at_rest: tuple[str, ...] = ()) -> tuple[dict, dict]:
     """Per window length: pooled robust residual stats and densities; per robot: scale and turn bias.
 
     With `calib` the commanded (v, w) of each robot are calibrated first (calibrate_twist), then passed
-    through the actuator lag `lag_s` (datasets.actuator). `windows_s` must hold WHITE_WINDOW_S; the
-    densities (second return) need CORRELATED_WINDOW_S too.
+    through the actuator lag `lag_s` (datasets.actuator), from rest for the robots in `at_rest`.
+    `windows_s` must hold WHITE_WINDOW_S; the densities (second return) need CORRELATED_WINDOW_S too.
     """
     from fleetloc.datasets.mrclam import truth_valid_between
 
@@ -392,7 +407,7 @@ def _odometry_report(raw, calib: dict[str, tuple[float, float, float, float]] | 
             continue
         cal = (calib or {}).get(name, (1.0, 1.0, 0.0, 0.0))
         commanded = calibrate_twist(r.odom_vw, cal)
-        vw = lagged_rows(r.odom_ns, commanded, lag_s)
+        vw = lagged_rows(r.odom_ns, commanded, lag_s, np.zeros(2) if name in at_rest else None)
         for T in windows_s:
             step = int(round(T * 1e9))
             end = min(int(r.odom_ns[-1]), int(r.truth.stamps_ns[-1]))
@@ -426,6 +441,43 @@ def _odometry_report(raw, calib: dict[str, tuple[float, float, float, float]] | 
     sigma_w, turn_sigma, infl_w, out["heading_model"] = _heading_model(heading)
     return out, {"sigma_v": float(w[0]), "sigma_vy": float(w[1]), "sigma_w": sigma_w, "turn_sigma": turn_sigma,
                  "inflation": {"odometry_v": float(c[0] / w[0]), "odometry_vy": float(c[1] / w[1]), **infl_w}}
+
+
+def start_at_rest(raw, calib: dict[str, tuple[float, float, float, float]], lag_s: float) -> tuple[tuple[str, ...], dict]:
+    """(robots at rest when their command stream begins, per-robot report). A log can begin while a
+    robot already follows its first command, or before it has started to: over the START_WINDOW_S
+    after the first row, the truth's distance and turn are compared with the calibrated, lagged
+    commands integrated from each start state (actuator state = the first command, or zero); the
+    one with the smaller residual, in units of START_TOL, wins. On DS6 robots 1, 3 and 4 start at
+    rest (robot1 turns 0.031 rad in its first 0.3 s; cost 6 from rest, 72 from its command), robot2's
+    log begins while it turns (17 vs 5), robot5's hardly moves either way (0.5 vs 0.3: moving)."""
+    from fleetloc.datasets.mrclam import truth_valid_between
+
+    rest, rep = [], {}
+    for name, r in sorted(raw.robots.items()):
+        if len(r.odom_ns) < 3 or lag_s <= 0:
+            continue
+        t0 = int(r.odom_ns[0])
+        ts, te = np.array([t0]), np.array([t0 + round(START_WINDOW_S * 1e9)])
+        if te[0] > r.odom_ns[-1]:
+            continue
+        a, b, ok = truth_valid_between(r.truth, ts, te, int(TRUTH_MAX_GAP_S * 1e9))
+        if not ok[0]:
+            continue
+        cal = calib.get(name, (1.0, 1.0, 0.0, 0.0))
+        commanded = calibrate_twist(r.odom_vw, cal)
+        tr = relative_xyt(a, b)[0]
+        cost = {}
+        for label, y0 in (("moving", None), ("rest", np.zeros(2))):
+            vw = lagged_rows(r.odom_ns, commanded, lag_s, y0)
+            cmd = relative_xyt(commanded_poses(r.odom_ns, vw, ts, cal[3]), commanded_poses(r.odom_ns, vw, te, cal[3]))[0]
+            cost[label] = float(((math.hypot(tr[0], tr[1]) - math.hypot(cmd[0], cmd[1])) / START_TOL[0]) ** 2
+                                + ((tr[2] - cmd[2]) / START_TOL[1]) ** 2)
+        rep[name] = {"truth_turn_rad": float(tr[2]), "truth_distance_m": float(math.hypot(tr[0], tr[1])),
+                     "cost_rest": cost["rest"], "cost_moving": cost["moving"], "at_rest": cost["rest"] < cost["moving"]}
+        if cost["rest"] < cost["moving"]:
+            rest.append(name)
+    return tuple(rest), rep
 
 
 def _heading_model(heading: dict[float, tuple[np.ndarray, np.ndarray]]) -> tuple[float, float, dict, dict]:
@@ -651,7 +703,11 @@ def identify(dataset_dir: str | Path, until_s: float | None = None) -> tuple[Noi
         lag_search[lag] = (rep["windows"][f"{WHITE_WINDOW_S:g}s"]["sigma_dtheta_rad"], uncalibrated, calib)
     lag = min(lag_search, key=lambda k: lag_search[k][0])
     _, uncalibrated, calib = lag_search[lag]
-    odo_rep, odo = _odometry_report(raw, calib, lag)
+    # the start states need the lag and calibration; those are fitted over the whole run, where a
+    # robot's first second barely counts, so they are not fitted again
+    rest, rest_rep = start_at_rest(raw, calib, lag)
+    odo_rep, odo = _odometry_report(raw, calib, lag, at_rest=rest)
+    odo_rep["start_state"] = rest_rep
     odo_rep["uncalibrated"] = uncalibrated
     odo_rep["actuator_lag_search"] = {f"{k:g}": v[0] for k, v in lag_search.items()}
     res = _range_bearing_residuals(raw)
@@ -676,5 +732,5 @@ def identify(dataset_dir: str | Path, until_s: float | None = None) -> tuple[Noi
     params = NoiseParams(odo["sigma_v"], odo["sigma_vy"], odo["sigma_w"], pooled["robot"], pooled["landmark"],
                          tuple(per), tuple((n, *c) for n, c in sorted(calib.items())),
                          tuple(sorted(inflation.items())), actuator_lag_s=lag, report=report,
-                         odom_turn_sigma=odo["turn_sigma"])
+                         odom_turn_sigma=odo["turn_sigma"], start_at_rest=rest)
     return params, report

@@ -27,6 +27,9 @@ def summary(report: dict) -> str:
     lines.append(f"  sigma ~ T^p: p_dx {g['dx']:.2f} p_dy {g['dy']:.2f} p_dtheta {g['dtheta']:.2f} (0.5 = white noise)")
     lines.append("  scale truth/commanded: " + ", ".join(
         f"{k} fwd {v['forward']:.3f} turn {v['turn']:.3f}" for k, v in report["odometry"]["scale_truth_over_cmd"].items()))
+    lines.append("  start state (first 0.3 s: truth turn vs cost from rest / moving): " + ", ".join(
+        f"{k} {v['truth_turn_rad']:+.3f} rad {v['cost_rest']:.1f}/{v['cost_moving']:.1f} -> {'rest' if v['at_rest'] else 'moving'}"
+        for k, v in report["odometry"].get("start_state", {}).items()))
     lines.append("range-bearing: residual = corrected - truth-predicted (sigma = 1.4826 MAD); depth model: "
                  "measured = bias + scale r cos(bearing - axis), r_sig0 = sigma of a constant bias alone")
     lines.append(f"  {'observer/target':<16} {'n':>5} {'depth':>5} {'scale':>6} {'axis':>7} {'r_bias m':>9} "

@@ -13,12 +13,13 @@ from fleetloc.datasets.actuator import check_tau, interval_average, lag_integral
 NS = 10**9
 
 
-def _euler(stamps_s: np.ndarray, u: np.ndarray, tau: float, query_s: np.ndarray, dt: float = 1e-5) -> np.ndarray:
-    """Reference: y and its integral by explicit Euler with a tiny step (y(t_0) = u_0)."""
+def _euler(stamps_s: np.ndarray, u: np.ndarray, tau: float, query_s: np.ndarray, dt: float = 1e-5,
+           y0: np.ndarray | None = None) -> np.ndarray:
+    """Reference: y and its integral by explicit Euler with a tiny step (y(t_0) = y0, default u_0)."""
     t = np.arange(stamps_s[0], query_s.max() + dt, dt)
     k = np.clip(np.searchsorted(stamps_s, t, side="right") - 1, 0, len(stamps_s) - 1)
     y = np.empty((len(t), u.shape[1]))
-    y[0] = u[0]
+    y[0] = u[0] if y0 is None else y0
     for i in range(1, len(t)):
         y[i] = y[i - 1] + dt * (u[k[i - 1]] - y[i - 1]) / tau
     cum = np.vstack([np.zeros(u.shape[1]), np.cumsum(y[:-1] * dt, axis=0)])
@@ -45,6 +46,32 @@ def test_matches_numerical_integration_of_irregular_commands():
     q = np.sort(rng.uniform(0, stamps_s[-1], 12))
     got = lag_integral((stamps_s * NS).astype(np.int64), u, 0.15, (q * NS).astype(np.int64))
     np.testing.assert_allclose(got, _euler(stamps_s, u, 0.15, q), atol=2e-5)
+
+
+def test_start_state_at_rest_or_moving():
+    # a stream whose first row is already v = 1 m/s: from rest (y0 = 0) it is the step response of
+    # test_step_response_closed_form; with y0 = None the robot already moves as commanded
+    stamps = np.array([0, 2], dtype=np.int64) * NS
+    vw = np.array([[1.0, 0.5], [1.0, 0.5]])
+    q = np.array([0.1, 0.5, 1.9])
+    qn = (q * NS).astype(np.int64)
+    step = q - 0.2 * (1 - np.exp(-q / 0.2))
+    rest = lag_integral(stamps, vw, 0.2, qn, np.zeros(2))
+    np.testing.assert_allclose(rest, np.c_[step, 0.5 * step], atol=1e-12)
+    np.testing.assert_allclose(lag_integral(stamps, vw, 0.2, qn), np.c_[q, 0.5 * q], atol=1e-12)
+    # any start state, irregular commands: the numerical integration from that state
+    rng = np.random.default_rng(1)
+    stamps_s = np.cumsum(np.r_[0.0, rng.uniform(0.01, 0.4, 20)])
+    u = rng.normal(0, 0.3, (21, 2))
+    y0 = np.array([-0.2, 0.4])
+    qs = np.sort(rng.uniform(0, stamps_s[-1], 8))
+    got = lag_integral((stamps_s * NS).astype(np.int64), u, 0.15, (qs * NS).astype(np.int64), y0)
+    np.testing.assert_allclose(got, _euler(stamps_s, u, 0.15, qs, y0=y0), atol=2e-5)
+    # the averages and rows take the state too
+    rows = lagged_rows(stamps, vw, 0.2, np.zeros(2))
+    np.testing.assert_allclose(rows[0] * 2.0, lag_integral(stamps, vw, 0.2, stamps[1:], np.zeros(2))[0], atol=1e-12)
+    avg = interval_average(stamps, vw, 0.2, np.array([0]), np.array([NS // 2]), np.zeros(2))
+    np.testing.assert_allclose(avg[0] * 0.5, rest[1], atol=1e-12)
 
 
 def test_no_lag_is_the_commands_and_averages_compose():

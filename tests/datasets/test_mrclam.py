@@ -138,7 +138,9 @@ def test_odometry_merging_is_lossless_and_bounded(sample: dict) -> None:
     assert forward != 1.0 and turn != 1.0 and bias != 0.0 and direction != 0.0 and params.actuator_lag_s > 0
     calibrated = np.c_[vw[:, 0] * forward, vw[:, 1] * turn + np.where((vw[:, 0] != 0) | (vw[:, 1] != 0), bias, 0.0)]
     spans = np.array([(a, b) for a, b, _, _ in merged])
-    actual = interval_average(t, calibrated, params.actuator_lag_s, spans[:, 0], spans[:, 1])
+    # robot3 starts at rest: the lag starts from a zero twist, not from its first command
+    assert params.start_twist("robot3") is not None
+    actual = interval_average(t, calibrated, params.actuator_lag_s, spans[:, 0], spans[:, 1], params.start_twist("robot3"))
     c, s = math.cos(direction), math.sin(direction)
     expected = [(a, b, v * c, v * s, w) for (a, b), (v, w) in zip(spans.tolist(), actual)]
     got = [(o.start_ns, o.stamp_ns, *o.twist) for o in obs]
@@ -350,6 +352,33 @@ def test_full_calibration_makes_the_integrated_motion_unbiased() -> None:
         straight = (tr[:, 0] > 0.03) & (np.abs(tr[:, 2]) < 0.05)
         drift = np.arctan2(tr[straight, 1], tr[straight, 0]) - np.arctan2(cmd[straight, 1], cmd[straight, 0])
         assert abs(math.degrees(np.median(drift))) < 0.3, name
+
+
+@needs_full
+def test_full_start_state_from_rest() -> None:
+    """The start states identified (robots 1, 3, 4 at rest at their first command, robots 2 and 5
+    not), and independently of the test's costs: robot1's first turn (-0.398 rad/s commanded from
+    its first row) integrated from rest is within 1.5 deg of the truth's heading at 0.5, 1 and 1.5 s
+    (0.5 deg from 1 s on), where integrating from the first command (the lag's old start state) is
+    4.7-5.3 deg ahead: in relative mode that error rotates the whole team's estimate."""
+    from fleetloc.datasets.actuator import lagged_rows
+    from fleetloc.datasets.mrclam import interpolate_truth
+    from fleetloc.datasets.mrclam_noise import calibrate_twist, commanded_poses
+
+    noise = load_default()
+    assert noise.start_at_rest == ("robot1", "robot3", "robot4")
+    r = read_raw(FULL).robots["robot1"]
+    cal = noise.calibration("robot1")
+    q = r.odom_ns[0] + np.array([500, 1000, 1500]) * 10**6
+    truth, ok = interpolate_truth(r.truth, np.r_[r.odom_ns[:1], q], 10**8)
+    assert ok.all()
+    turned = truth[1:, 2] - truth[0, 2]
+    errs = {}
+    for label, y0 in (("rest", np.zeros(2)), ("command", None)):
+        vw = lagged_rows(r.odom_ns, calibrate_twist(r.odom_vw, cal), noise.actuator_lag_s, y0)
+        errs[label] = np.degrees(np.abs(commanded_poses(r.odom_ns, vw, q, cal[3])[:, 2] - turned))
+    assert errs["rest"].max() < 1.5 and errs["rest"][1:].max() < 0.5, errs
+    assert errs["command"].min() > 4.5, errs
 
 
 def test_truncated_identification_uses_only_the_first_part() -> None:
