@@ -326,7 +326,8 @@ def load_mrclam(path_or_sample: str | Path, mode: str, noise: NoiseParams | None
             spans = [(a, b, float(v), float(w)) for (a, b, _, _), (v, w) in zip(spans, actual)]
         for a, b, v, w in spans:
             add(Odometry, name, b, start_ns=a, twist=(v * c, v * s, w), twist_psd_3x3=noise.odometry_psd_3x3(w))
-        for t, (barcode, rng, brg) in zip(r.meas_ns.tolist(), r.meas):
+        shift = round(noise.measurement_latency_s * NS)  # stamped when the image was taken
+        for t, (barcode, rng, brg) in zip((r.meas_ns - shift).tolist(), r.meas):
             subject = raw.barcode_to_subject.get(int(barcode))
             if subject is None or barcode != int(barcode):
                 dropped[int(barcode)] += 1

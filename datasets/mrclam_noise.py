@@ -25,6 +25,9 @@ before, left the calibrated odometry 2-5% long in distance and 2-7% short in tur
 Actuator lag: tau is the value on a grid (ACTUATOR_LAG_GRID_S) whose calibrated commands leave the
 smallest 2 s heading residual: 0.2 s on DS6, where the residual sigma falls from 0.0259 rad (no
 lag) to 0.0190 rad. MRCLAM's controllers toggle w every second at times; the robots do not follow.
+Camera latency (`measurement_latency`): an image is taken ~33 ms before its stamp (the bearing
+residual grows with the target's bearing rate, the same on all five robots); the loader stamps the
+measurements when they were taken, and the camera models are fitted at those times.
 Start state (`start_at_rest`): whether the lag starts from rest or from the first command, per robot,
 by which of the two fits the truth's motion over the first 0.3 s (robots 1, 3, 4 at rest on DS6).
 
@@ -93,6 +96,7 @@ TRUTH_MAX_GAP_S = 0.1
 ODOM_WINDOWS_S = (0.5, 2.0, 10.0)
 WHITE_WINDOW_S = 2.0  # the per-sample ("white") odometry density
 ACTUATOR_LAG_GRID_S = (0.0, 0.05, 0.1, 0.15, 0.2, 0.25, 0.3, 0.4)  # the time constants tried
+LATENCY_RATE_SPAN_S = 0.1  # the truth's bearing rate for the latency fit: a central difference over this span
 START_WINDOW_S = 0.3  # the span after a robot's first command over which its start state is decided
 START_TOL = (0.01, 0.01)  # (m, rad): the scale of the start-state test's residuals (start_at_rest)
 CORRELATED_WINDOW_S = 10.0  # the density that holds over the seconds between a robot's corrections
@@ -175,6 +179,9 @@ class NoiseParams:
     #: robots at rest when their command stream begins: the actuator state at their first row is zero,
     #: not the first command (datasets.actuator; identified by `start_at_rest`)
     start_at_rest: tuple[str, ...] = ()
+    #: the cameras' latency [s]: an image is taken this long before its stamp, so the loader stamps
+    #: each range-bearing at (logged stamp - latency) (identified by `measurement_latency`)
+    measurement_latency_s: float = 0.0
     report: dict = field(default_factory=dict, compare=False, hash=False, repr=False)
 
     def odometry_psd_3x3(self, turn_rate_radps: float = 0.0) -> Mat3:
@@ -240,6 +247,7 @@ class NoiseParams:
             "inflation": dict(self.inflation),
             "actuator_lag_s": self.actuator_lag_s,
             "odometry_start_at_rest": list(self.start_at_rest),
+            "measurement_latency_s": self.measurement_latency_s,
             "report": self.report,
         }
 
@@ -259,7 +267,8 @@ class NoiseParams:
                    tuple(sorted((k, float(v)) for k, v in d.get("inflation", {}).items())),
                    actuator_lag_s=check_tau(d.get("actuator_lag_s", 0.0)),
                    odom_turn_sigma=float(odo.get("turn_sigma", 0.0)),
-                   start_at_rest=tuple(str(r) for r in d.get("odometry_start_at_rest", [])), report=d.get("report", {}))
+                   start_at_rest=tuple(str(r) for r in d.get("odometry_start_at_rest", [])),
+                   measurement_latency_s=float(d.get("measurement_latency_s", 0.0)), report=d.get("report", {}))
 
     @classmethod
     def from_json(cls, text: str) -> "NoiseParams":
@@ -541,23 +550,26 @@ def _heading_model(heading: dict[float, tuple[np.ndarray, np.ndarray]]) -> tuple
     return math.sqrt(q0), math.sqrt(qa), inflation, rep
 
 
-def _range_bearing_residuals(raw) -> dict[tuple[str, str], np.ndarray]:
+def _range_bearing_residuals(raw, latency_s: float = 0.0) -> dict[tuple[str, str], np.ndarray]:
     """(observer, target_kind) -> (N, 6) rows of (measured range, range residual, bearing residual,
-    stamp [s from the first measurement], target index, measured bearing), in stamp order per observer."""
+    stamp [s from the first measurement], target index, measured bearing), in stamp order per observer;
+    the truth is taken at each stamp less `latency_s` (when the image was taken)."""
     from fleetloc.datasets.mrclam import interpolate_truth, subject_name
 
     gap = int(TRUTH_MAX_GAP_S * 1e9)
     out: dict[tuple[str, str], list] = {}
     t_first = min(int(r.meas_ns[0]) for r in raw.robots.values() if len(r.meas_ns))
+    shift = round(latency_s * 1e9)
     for name, r in raw.robots.items():
-        p, okp = interpolate_truth(r.truth, r.meas_ns, gap)
+        taken = r.meas_ns - shift
+        p, okp = interpolate_truth(r.truth, taken, gap)
         for i, (barcode, rng, brg) in enumerate(r.meas):
             subject = raw.barcode_to_subject.get(int(barcode))
             target = subject_name(subject) if subject is not None else None
             if not okp[i] or target is None or target == name:
                 continue
             if target in raw.robots:
-                q, okq = interpolate_truth(raw.robots[target].truth, r.meas_ns[i:i + 1], gap)
+                q, okq = interpolate_truth(raw.robots[target].truth, taken[i:i + 1], gap)
                 if not okq[0]:
                     continue
                 txy, kind = q[0, :2], "robot"
@@ -568,6 +580,65 @@ def _range_bearing_residuals(raw) -> dict[tuple[str, str], np.ndarray]:
                    (int(r.meas_ns[i]) - t_first) * 1e-9, float(subject), brg)
             out.setdefault((name, kind), []).append(res)
     return {k: np.array(v) for k, v in out.items()}
+
+
+def measurement_latency(raw) -> tuple[float, dict]:
+    """(latency [s], report): how long before its stamp a camera's image is taken. A target's true
+    bearing changes at rate bdot (the observer turning, either robot moving), so an image taken
+    `latency` before its stamp reads b(t - latency) = b(t) - latency * bdot: the bearing residual
+    against the truth at the stamp is c_observer - latency * bdot. Fitted by Huber IRLS (huber_lstsq)
+    with one intercept per observer (its bearing bias) and a common latency, over every measurement
+    of a known subject whose truth is there within LATENCY_RATE_SPAN_S / 2 of the stamp (bdot by
+    central difference of the truth). Per observer too, as a check (report["per_observer_s"]): on
+    DS6 31-37 ms each, 33 ms pooled."""
+    from fleetloc.datasets.mrclam import interpolate_truth, subject_name
+
+    gap, half = int(TRUTH_MAX_GAP_S * 1e9), round(LATENCY_RATE_SPAN_S * 1e9 / 2)
+    names = sorted(raw.robots)
+    obs_col, y, rate = [], [], []
+    for j, name in enumerate(names):
+        r = raw.robots[name]
+        if not len(r.meas_ns):
+            continue
+        bearing = {}
+        for dt in (-half, 0, half):
+            p, okp = interpolate_truth(r.truth, r.meas_ns + dt, gap)
+            bearing[dt] = (p, okp)
+        for i, (barcode, _, brg) in enumerate(r.meas):
+            subject = raw.barcode_to_subject.get(int(barcode))
+            target = subject_name(subject) if subject is not None else None
+            if target is None or target == name or not all(bearing[dt][1][i] for dt in bearing):
+                continue
+            b = []
+            for dt in (-half, 0, half):
+                if target in raw.robots:
+                    q, okq = interpolate_truth(raw.robots[target].truth, r.meas_ns[i:i + 1] + dt, gap)
+                    if not okq[0]:
+                        break
+                    txy = q[0, :2]
+                elif target in raw.landmarks:
+                    txy = np.array(raw.landmarks[target][:2])
+                else:
+                    break
+                rel = relative_xyt(bearing[dt][0][i:i + 1], np.r_[txy, 0.0][None, :])[0]
+                b.append(math.atan2(rel[1], rel[0]))
+            else:
+                res = float(wrap(brg - b[1]))
+                if abs(res) < GROSS_BEARING_RAD:
+                    obs_col.append(j)
+                    y.append(res)
+                    rate.append(float(wrap(b[2] - b[0])) / LATENCY_RATE_SPAN_S)
+    obs_col, y, rate = np.array(obs_col), np.array(y), np.array(rate)
+    onehot = (obs_col[:, None] == np.arange(len(names))[None, :]).astype(float)
+    used = onehot.any(axis=0)
+    coef, sigma = huber_lstsq(np.c_[onehot[:, used], -rate], y)
+    per = {}
+    for j, name in enumerate(names):
+        sel = obs_col == j
+        if sel.sum() > 50:
+            per[name] = float(huber_lstsq(np.c_[np.ones(sel.sum()), -rate[sel]], y[sel])[0][1])
+    return float(coef[-1]), {"latency_s": float(coef[-1]), "per_observer_s": per, "n": int(len(y)),
+                             "bearing_sigma_rad": sigma}
 
 
 def huber_lstsq(a: np.ndarray, y: np.ndarray, k: float = 1.345, iterations: int = 20) -> tuple[np.ndarray, float]:
@@ -684,9 +755,11 @@ def _calibration(report: dict) -> dict[str, tuple[float, float, float, float]]:
             if all(math.isfinite(sc[k]) for k in fields)}
 
 
-def identify(dataset_dir: str | Path, until_s: float | None = None) -> tuple[NoiseParams, dict]:
+def identify(dataset_dir: str | Path, until_s: float | None = None,
+             latency_s: float | None = None) -> tuple[NoiseParams, dict]:
     """Identify NoiseParams from an MRCLAM directory (or "sample:mrclam6") against its Vicon truth;
-    with `until_s`, from the first until_s seconds only (for a held-out check)."""
+    with `until_s`, from the first until_s seconds only (for a held-out check); with `latency_s`, that
+    camera latency instead of the identified one (0.0: the camera models at the logged stamps)."""
     from fleetloc.datasets.mrclam import read_raw, truncate_raw
 
     raw = read_raw(dataset_dir)
@@ -710,7 +783,10 @@ def identify(dataset_dir: str | Path, until_s: float | None = None) -> tuple[Noi
     odo_rep["start_state"] = rest_rep
     odo_rep["uncalibrated"] = uncalibrated
     odo_rep["actuator_lag_search"] = {f"{k:g}": v[0] for k, v in lag_search.items()}
-    res = _range_bearing_residuals(raw)
+    latency, latency_rep = measurement_latency(raw)
+    if latency_s is not None:
+        latency = latency_s
+    res = _range_bearing_residuals(raw, latency)
     per, rb_rep, left = [], {}, {}
     for (obs, kind) in sorted(res):
         model, rep, left[(obs, kind)] = _rb_model(res[(obs, kind)])  # correlations: what the model leaves
@@ -728,9 +804,9 @@ def identify(dataset_dir: str | Path, until_s: float | None = None) -> tuple[Noi
     report = {"source": raw.source, "odometry": odo_rep, "range_bearing": rb_rep,
               "malformed_rows": [str(i) for i in raw.issues], "repeated_stamps": raw.repeated_stamps,
               "method": "robust: bias = median, sigma = 1.4826*MAD; truth gaps > 0.1 s skipped",
-              "inflation": inflation}
+              "inflation": inflation, "measurement_latency": latency_rep}
     params = NoiseParams(odo["sigma_v"], odo["sigma_vy"], odo["sigma_w"], pooled["robot"], pooled["landmark"],
                          tuple(per), tuple((n, *c) for n, c in sorted(calib.items())),
                          tuple(sorted(inflation.items())), actuator_lag_s=lag, report=report,
-                         odom_turn_sigma=odo["turn_sigma"], start_at_rest=rest)
+                         odom_turn_sigma=odo["turn_sigma"], start_at_rest=rest, measurement_latency_s=latency)
     return params, report

@@ -30,6 +30,10 @@ def summary(report: dict) -> str:
     lines.append("  start state (first 0.3 s: truth turn vs cost from rest / moving): " + ", ".join(
         f"{k} {v['truth_turn_rad']:+.3f} rad {v['cost_rest']:.1f}/{v['cost_moving']:.1f} -> {'rest' if v['at_rest'] else 'moving'}"
         for k, v in report["odometry"].get("start_state", {}).items()))
+    lat = report.get("measurement_latency")
+    if lat:
+        lines.append(f"camera latency (image before stamp): {1000 * lat['latency_s']:.1f} ms pooled over {lat['n']} "
+                     "measurements; per observer " + ", ".join(f"{k} {1000 * v:.0f}" for k, v in lat["per_observer_s"].items()))
     lines.append("range-bearing: residual = corrected - truth-predicted (sigma = 1.4826 MAD); depth model: "
                  "measured = bias + scale r cos(bearing - axis), r_sig0 = sigma of a constant bias alone")
     lines.append(f"  {'observer/target':<16} {'n':>5} {'depth':>5} {'scale':>6} {'axis':>7} {'r_bias m':>9} "

@@ -227,6 +227,32 @@ def test_depth_camera_range_known_answer() -> None:
         RangeBearingNoise(0.02, 0.0, 0.01, 0.0, range_scale=0.0)
 
 
+def test_camera_latency_known_answer() -> None:
+    """A robot turning in front of a landmark whose camera reads the bearing 40 ms before the stamp
+    (bias 0.01 rad, sigma 0.005 rad, 2% gross outliers): measurement_latency recovers 40 ms; with no
+    latency it finds none."""
+    from fleetloc.datasets.mrclam import RawMrclam, RawRobot
+    from fleetloc.datasets.mrclam_noise import measurement_latency
+    from fleetloc.estimator.types import Trajectory
+
+    t = np.arange(0.0, 120.0, 0.01)
+    xyt = np.c_[0.3 * np.cos(0.05 * t), 0.3 * np.sin(0.05 * t), 0.6 * np.sin(0.3 * t)]  # turns at up to 0.18 rad/s
+    truth = Trajectory((t * 1e9).astype(np.int64), xyt)
+    rng = np.random.default_rng(4)
+    stamps = np.arange(1.0, 119.0, 0.2)
+    for latency in (0.04, 0.0):
+        taken = stamps - latency
+        x, y, th = (np.interp(taken, t, xyt[:, j]) for j in range(3))
+        bearing = np.arctan2(-y, 3.0 - x) - th + 0.01 + rng.normal(0, 0.005, stamps.size)
+        bearing[::50] += 0.05
+        meas = np.c_[np.full(stamps.size, 60.0), np.hypot(3.0 - x, y), bearing]
+        raw = RawMrclam({"robot1": RawRobot(np.array([0]), np.zeros((1, 2)), (stamps * 1e9).astype(np.int64), meas, truth)},
+                        {60: 6}, {"L6": (3.0, 0.0, 0.001, 0.001)}, [], "synthetic")
+        got, rep = measurement_latency(raw)
+        assert got == pytest.approx(latency, abs=0.004), rep
+        assert rep["per_observer_s"]["robot1"] == pytest.approx(got)
+
+
 def test_noise_params_json_roundtrip() -> None:
     p = load_default()
     q = NoiseParams.from_json(p.to_json())
@@ -308,6 +334,17 @@ def test_full_identification_and_bias_correction(full) -> None:
     assert win["2s"]["density_v"] >= win["0.5s"]["density_v"]  # not white: the longer window is the safe one
     committed = json.loads((resources.files("fleetloc.datasets") / "noise" / "mrclam6.json").read_text())
     assert NoiseParams.from_dict(committed) == params  # the committed JSON is what the data gives
+    # every camera lags its stamp alike (each observer's own fit within 5 ms of the pooled 33 ms), and
+    # the camera models fitted when the images were taken have tighter bearings than at the stamps:
+    # by 3-16% for 9 of the 10 cameras x target kinds, most for robot targets (both ends move);
+    # robot2's landmark bearings are level (+0.4%)
+    lat = report["measurement_latency"]
+    assert 0.025 < params.measurement_latency_s < 0.045 and len(lat["per_observer_s"]) == 5
+    assert all(abs(v - params.measurement_latency_s) < 0.005 for v in lat["per_observer_s"].values()), lat
+    at_stamps, _ = identify(FULL, latency_s=0.0)
+    ratio = np.array([params.range_bearing(o, k).sigma_bearing_rad / at_stamps.range_bearing(o, k).sigma_bearing_rad
+                      for o, k, _ in params.per_observer])
+    assert (ratio < 0.98).sum() >= 8 and ratio.max() < 1.01 and ratio.mean() < 0.95, ratio
     # independent check of the loader's bias correction: corrected residuals have ~zero median
     truth = {r: np.loadtxt(FULL / f"Robot{r[-1]}_Groundtruth.dat", comments="#") for r in ROBOTS}
     res: dict[str, list[float]] = {}
