@@ -10,7 +10,7 @@ model is the first-order low-pass of time constant tau [s] (the wheel-speed loop
 with u the piecewise-constant command (row k holds over [t_k, t_{k+1}]) and y the twist the robot
 actually has. The state at the first row, y(t_0) = y_0, is the `y0` argument: None takes y_0 = u_0 (the
 log begins while the robot already follows its first command), zeros a robot at rest when its
-command stream begins (three of MRCLAM DS6's five, mrclam_noise.start_at_rest: robot1's first turn
+command stream begins (three of MRCLAM DS6's five, mrclam_noise.identify_start_states: robot1's first turn
 integrated from y_0 = u_0 runs 4.7-5.3 deg ahead of the truth over its first 1.5 s, from rest within
 1.5 deg). Over a row, with s = t - t_k and y_k = y(t_k),
 
@@ -47,7 +47,7 @@ def _row_starts(stamps_ns: np.ndarray, u: np.ndarray, tau_s: float,
 def lag_integral(stamps_ns: np.ndarray, vw: np.ndarray, tau_s: float, query_ns: np.ndarray,
                  y0: np.ndarray | None = None) -> np.ndarray:
     """int_{t_0}^{q} y dt for each query stamp q in [t_0, t_last]: (M, 2) rows [m, rad]; y0: the actual
-    (v, w) at the first row (None: its command; see the module docstring)."""
+    (v [m/s], w [rad/s]) at the first row (None: its command; see the module docstring)."""
     u = np.asarray(vw, dtype=float)[:, :2]
     q_rel = (np.asarray(query_ns, dtype=np.int64) - int(stamps_ns[0])) * 1e-9
     if tau_s <= 0.0:

@@ -293,7 +293,9 @@ def load_mrclam(path_or_sample: str | Path, mode: str, noise: NoiseParams | None
     if noise is None:  # the identified model; "correlated" inflates it for time-correlated errors
         noise = load_default().correlated() if noise_model == "correlated" else load_default()
     raw = read_raw(path_or_sample)
-    firsts = [int(a[0]) for r in raw.robots.values() for a in (r.odom_ns, r.meas_ns) if len(a)]
+    shift = round(noise.measurement_latency_s * NS)  # measurements are stamped when the image was taken
+    firsts = [int(r.odom_ns[0]) for r in raw.robots.values() if len(r.odom_ns)]
+    firsts += [int(r.meas_ns[0]) - shift for r in raw.robots.values() if len(r.meas_ns)]
     if not firsts:
         raise ValueError(f"{raw.source}: no odometry or measurement rows")
     start_ns = min(firsts)
@@ -326,7 +328,6 @@ def load_mrclam(path_or_sample: str | Path, mode: str, noise: NoiseParams | None
             spans = [(a, b, float(v), float(w)) for (a, b, _, _), (v, w) in zip(spans, actual)]
         for a, b, v, w in spans:
             add(Odometry, name, b, start_ns=a, twist=(v * c, v * s, w), twist_psd_3x3=noise.odometry_psd_3x3(w))
-        shift = round(noise.measurement_latency_s * NS)  # stamped when the image was taken
         for t, (barcode, rng, brg) in zip((r.meas_ns - shift).tolist(), r.meas):
             subject = raw.barcode_to_subject.get(int(barcode))
             if subject is None or barcode != int(barcode):

@@ -28,8 +28,9 @@ lag) to 0.0190 rad. MRCLAM's controllers toggle w every second at times; the rob
 Camera latency (`measurement_latency`): an image is taken ~33 ms before its stamp (the bearing
 residual grows with the target's bearing rate, the same on all five robots); the loader stamps the
 measurements when they were taken, and the camera models are fitted at those times.
-Start state (`start_at_rest`): whether the lag starts from rest or from the first command, per robot,
-by which of the two fits the truth's motion over the first 0.3 s (robots 1, 3, 4 at rest on DS6).
+Start state (`NoiseParams.start_at_rest`): whether the lag starts from rest or from the first command, per robot,
+by which of the two fits the truth's motion over the first 0.3 s (robots 1, 3, 4 at rest on DS6;
+`identify_start_states`).
 
 Time correlation ("correlated" model, the default the loader uses). Factors treat errors as
 independent, but MRCLAM's are not: the odometry residual sigma grows ~T^0.9 in dx and ~T^0.7 in
@@ -83,11 +84,15 @@ import math
 from dataclasses import asdict, dataclass, field, replace
 from importlib import resources
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from fleetloc.datasets.actuator import check_tau, lagged_rows
 from fleetloc.factors.base import Mat3, diag
+
+if TYPE_CHECKING:  # mrclam imports this module
+    from fleetloc.datasets.mrclam import RawMrclam
 
 MAD_TO_SIGMA = 1.4826
 GROSS_RANGE_M = 0.5
@@ -98,7 +103,8 @@ WHITE_WINDOW_S = 2.0  # the per-sample ("white") odometry density
 ACTUATOR_LAG_GRID_S = (0.0, 0.05, 0.1, 0.15, 0.2, 0.25, 0.3, 0.4)  # the time constants tried
 LATENCY_RATE_SPAN_S = 0.1  # the truth's bearing rate for the latency fit: a central difference over this span
 START_WINDOW_S = 0.3  # the span after a robot's first command over which its start state is decided
-START_TOL = (0.01, 0.01)  # (m, rad): the scale of the start-state test's residuals (start_at_rest)
+START_TOL = (0.01, 0.01)  # (m, rad): the scale of the start-state test's residuals (identify_start_states)
+START_MARGIN = 1.0  # ... and by how much (in those units squared) "at rest" must fit better than "moving"
 CORRELATED_WINDOW_S = 10.0  # the density that holds over the seconds between a robot's corrections
 HEADING_BINS = 10  # bins of the angle turned for the heading noise model's first fit (_heading_model)
 HEADING_TRIM = 4.0  # ... and its maximum-likelihood fit leaves out windows beyond this many sigmas
@@ -177,7 +183,7 @@ class NoiseParams:
     #: heading noise per angle turned [rad/sqrt(rad)]: var(dtheta) += odom_turn_sigma^2 * |w| dt
     odom_turn_sigma: float = 0.0
     #: robots at rest when their command stream begins: the actuator state at their first row is zero,
-    #: not the first command (datasets.actuator; identified by `start_at_rest`)
+    #: not the first command (datasets.actuator; identified by `identify_start_states`)
     start_at_rest: tuple[str, ...] = ()
     #: the cameras' latency [s]: an image is taken this long before its stamp, so the loader stamps
     #: each range-bearing at (logged stamp - latency) (identified by `measurement_latency`)
@@ -223,9 +229,8 @@ class NoiseParams:
         return 1.0, 1.0, 0.0, 0.0
 
     def start_twist(self, robot: str) -> np.ndarray | None:
-        """The actual (v, w) at `robot`'s first odometry row for datasets.actuator: zero for a robot
-        that starts at rest, None (its first command) otherwise."""
-        return np.zeros(2) if robot in self.start_at_rest else None
+        """`start_twist` of `robot` under this model's start states."""
+        return start_twist(robot, self.start_at_rest)
 
     def range_bearing(self, observer: str, target_kind: str) -> RangeBearingNoise:
         """The model for `observer` seeing a `target_kind` ("robot" or "landmark")."""
@@ -268,7 +273,8 @@ class NoiseParams:
                    actuator_lag_s=check_tau(d.get("actuator_lag_s", 0.0)),
                    odom_turn_sigma=float(odo.get("turn_sigma", 0.0)),
                    start_at_rest=tuple(str(r) for r in d.get("odometry_start_at_rest", [])),
-                   measurement_latency_s=float(d.get("measurement_latency_s", 0.0)), report=d.get("report", {}))
+                   measurement_latency_s=_finite("measurement_latency_s", d.get("measurement_latency_s", 0.0)),
+                   report=d.get("report", {}))
 
     @classmethod
     def from_json(cls, text: str) -> "NoiseParams":
@@ -277,6 +283,19 @@ class NoiseParams:
     @classmethod
     def load(cls, path: str | Path) -> "NoiseParams":
         return cls.from_json(Path(path).read_text())
+
+
+def _finite(name: str, value) -> float:
+    v = float(value)
+    if not math.isfinite(v):
+        raise ValueError(f"{name} must be finite, got {value!r}")
+    return v
+
+
+def start_twist(robot: str, at_rest: tuple[str, ...]) -> np.ndarray | None:
+    """The actual (v [m/s], w [rad/s]) at `robot`'s first odometry row, the start state of
+    datasets.actuator: zero for a robot in `at_rest`, None (its first command) otherwise."""
+    return np.zeros(2) if robot in at_rest else None
 
 
 def load_default() -> NoiseParams:
@@ -416,7 +435,7 @@ def _odometry_report(raw, calib: dict[str, tuple[float, float, float, float]] | 
             continue
         cal = (calib or {}).get(name, (1.0, 1.0, 0.0, 0.0))
         commanded = calibrate_twist(r.odom_vw, cal)
-        vw = lagged_rows(r.odom_ns, commanded, lag_s, np.zeros(2) if name in at_rest else None)
+        vw = lagged_rows(r.odom_ns, commanded, lag_s, start_twist(name, at_rest))
         for T in windows_s:
             step = int(round(T * 1e9))
             end = min(int(r.odom_ns[-1]), int(r.truth.stamps_ns[-1]))
@@ -452,14 +471,17 @@ def _odometry_report(raw, calib: dict[str, tuple[float, float, float, float]] | 
                  "inflation": {"odometry_v": float(c[0] / w[0]), "odometry_vy": float(c[1] / w[1]), **infl_w}}
 
 
-def start_at_rest(raw, calib: dict[str, tuple[float, float, float, float]], lag_s: float) -> tuple[tuple[str, ...], dict]:
+def identify_start_states(raw: RawMrclam, calib: dict[str, tuple[float, float, float, float]],
+                          lag_s: float) -> tuple[tuple[str, ...], dict]:
     """(robots at rest when their command stream begins, per-robot report). A log can begin while a
     robot already follows its first command, or before it has started to: over the START_WINDOW_S
     after the first row, the truth's distance and turn are compared with the calibrated, lagged
     commands integrated from each start state (actuator state = the first command, or zero); the
-    one with the smaller residual, in units of START_TOL, wins. On DS6 robots 1, 3 and 4 start at
-    rest (robot1 turns 0.031 rad in its first 0.3 s; cost 6 from rest, 72 from its command), robot2's
-    log begins while it turns (17 vs 5), robot5's hardly moves either way (0.5 vs 0.3: moving)."""
+    one with the smaller squared residual, in units of START_TOL, wins; "at rest" needs a margin of
+    START_MARGIN (a robot that hardly moves either way keeps the first command, the lag's default).
+    On DS6 robots 1, 3 and 4 start at rest (robot1 turns 0.031 rad in its first 0.3 s; cost 6 from
+    rest, 72 from its command), robot2's log begins while it turns (17 vs 5), robot5 hardly moves
+    (0.5 vs 0.3: a tie, kept moving)."""
     from fleetloc.datasets.mrclam import truth_valid_between
 
     rest, rep = [], {}
@@ -482,9 +504,10 @@ def start_at_rest(raw, calib: dict[str, tuple[float, float, float, float]], lag_
             cmd = relative_xyt(commanded_poses(r.odom_ns, vw, ts, cal[3]), commanded_poses(r.odom_ns, vw, te, cal[3]))[0]
             cost[label] = float(((math.hypot(tr[0], tr[1]) - math.hypot(cmd[0], cmd[1])) / START_TOL[0]) ** 2
                                 + ((tr[2] - cmd[2]) / START_TOL[1]) ** 2)
+        at_rest = cost["rest"] + START_MARGIN < cost["moving"]
         rep[name] = {"truth_turn_rad": float(tr[2]), "truth_distance_m": float(math.hypot(tr[0], tr[1])),
-                     "cost_rest": cost["rest"], "cost_moving": cost["moving"], "at_rest": cost["rest"] < cost["moving"]}
-        if cost["rest"] < cost["moving"]:
+                     "cost_rest": cost["rest"], "cost_moving": cost["moving"], "at_rest": at_rest}
+        if at_rest:
             rest.append(name)
     return tuple(rest), rep
 
@@ -550,95 +573,98 @@ def _heading_model(heading: dict[float, tuple[np.ndarray, np.ndarray]]) -> tuple
     return math.sqrt(q0), math.sqrt(qa), inflation, rep
 
 
-def _range_bearing_residuals(raw, latency_s: float = 0.0) -> dict[tuple[str, str], np.ndarray]:
-    """(observer, target_kind) -> (N, 6) rows of (measured range, range residual, bearing residual,
-    stamp [s from the first measurement], target index, measured bearing), in stamp order per observer;
-    the truth is taken at each stamp less `latency_s` (when the image was taken)."""
+def _targets_seen(raw: RawMrclam, name: str, stamps_ns: np.ndarray) -> tuple[np.ndarray, np.ndarray, list[int | None]]:
+    """The truth of what observer `name` measured in each of its measurement rows, at `stamps_ns` (one
+    per row): (q (N, 2): the target's position in the observer's body frame [m] from both Vicon
+    trajectories (a landmark's surveyed position), ok (N,), subject (N,): the target's MRCLAM subject
+    number, None for an unknown barcode, the observer itself or a subject without truth). ok is False
+    there, or where either truth has a gap > TRUTH_MAX_GAP_S at the stamp."""
     from fleetloc.datasets.mrclam import interpolate_truth, subject_name
 
     gap = int(TRUTH_MAX_GAP_S * 1e9)
+    r = raw.robots[name]
+    p, ok = interpolate_truth(r.truth, stamps_ns, gap)
+    subjects: list[int | None] = []
+    for barcode in r.meas[:, 0]:
+        subject = raw.barcode_to_subject.get(int(barcode))
+        target = subject_name(subject) if subject is not None else None
+        known = target is not None and target != name and (target in raw.robots or target in raw.landmarks)
+        subjects.append(subject if known else None)
+    n = len(subjects)
+    txy = np.zeros((n, 2))
+    ok = ok & np.array([s is not None for s in subjects], dtype=bool)
+    for subject in set(subjects) - {None}:
+        sel = np.array([s == subject for s in subjects])
+        target = subject_name(subject)
+        if target in raw.robots:
+            q, okq = interpolate_truth(raw.robots[target].truth, stamps_ns[sel], gap)
+            txy[sel], ok[sel] = q[:, :2], ok[sel] & okq
+        else:
+            txy[sel] = raw.landmarks[target][:2]
+    return relative_xyt(p, np.c_[txy, np.zeros(n)])[:, :2], ok, subjects
+
+
+def _range_bearing_residuals(raw: RawMrclam, latency_s: float = 0.0) -> dict[tuple[str, str], np.ndarray]:
+    """(observer, target_kind) -> (N, 6) rows of (measured range [m], range residual [m], bearing
+    residual [rad], stamp [s from the first measurement], target subject number, measured bearing
+    [rad]), in stamp order per observer; the truth is taken at each stamp less `latency_s` [s] (when
+    the image was taken)."""
+    from fleetloc.datasets.mrclam import subject_name
+
     out: dict[tuple[str, str], list] = {}
     t_first = min(int(r.meas_ns[0]) for r in raw.robots.values() if len(r.meas_ns))
     shift = round(latency_s * 1e9)
     for name, r in raw.robots.items():
-        taken = r.meas_ns - shift
-        p, okp = interpolate_truth(r.truth, taken, gap)
-        for i, (barcode, rng, brg) in enumerate(r.meas):
-            subject = raw.barcode_to_subject.get(int(barcode))
-            target = subject_name(subject) if subject is not None else None
-            if not okp[i] or target is None or target == name:
+        if not len(r.meas_ns):
+            continue
+        rel, ok, subjects = _targets_seen(raw, name, r.meas_ns - shift)
+        for i, (_, rng, brg) in enumerate(r.meas):
+            if not ok[i]:
                 continue
-            if target in raw.robots:
-                q, okq = interpolate_truth(raw.robots[target].truth, taken[i:i + 1], gap)
-                if not okq[0]:
-                    continue
-                txy, kind = q[0, :2], "robot"
-            else:
-                txy, kind = np.array(raw.landmarks[target][:2]), "landmark"
-            rel = relative_xyt(p[i:i + 1], np.r_[txy, 0.0][None, :])[0]
-            res = (rng, rng - math.hypot(rel[0], rel[1]), float(wrap(brg - math.atan2(rel[1], rel[0]))),
-                   (int(r.meas_ns[i]) - t_first) * 1e-9, float(subject), brg)
+            kind = "robot" if subject_name(subjects[i]) in raw.robots else "landmark"
+            res = (rng, rng - math.hypot(rel[i, 0], rel[i, 1]), float(wrap(brg - math.atan2(rel[i, 1], rel[i, 0]))),
+                   (int(r.meas_ns[i]) - t_first) * 1e-9, float(subjects[i]), brg)
             out.setdefault((name, kind), []).append(res)
     return {k: np.array(v) for k, v in out.items()}
 
 
-def measurement_latency(raw) -> tuple[float, dict]:
+def measurement_latency(raw: RawMrclam) -> tuple[float, dict]:
     """(latency [s], report): how long before its stamp a camera's image is taken. A target's true
-    bearing changes at rate bdot (the observer turning, either robot moving), so an image taken
-    `latency` before its stamp reads b(t - latency) = b(t) - latency * bdot: the bearing residual
-    against the truth at the stamp is c_observer - latency * bdot. Fitted by Huber IRLS (huber_lstsq)
-    with one intercept per observer (its bearing bias) and a common latency, over every measurement
-    of a known subject whose truth is there within LATENCY_RATE_SPAN_S / 2 of the stamp (bdot by
-    central difference of the truth). Per observer too, as a check (report["per_observer_s"]): on
-    DS6 31-37 ms each, 33 ms pooled."""
-    from fleetloc.datasets.mrclam import interpolate_truth, subject_name
-
-    gap, half = int(TRUTH_MAX_GAP_S * 1e9), round(LATENCY_RATE_SPAN_S * 1e9 / 2)
+    bearing changes at rate bdot [rad/s] (the observer turning, either robot moving), so an image
+    taken `latency` before its stamp reads b(t - latency) = b(t) - latency * bdot: the bearing
+    residual against the truth at the stamp is c_observer - latency * bdot. Fitted by Huber IRLS
+    (huber_lstsq) with one intercept per observer (its bearing bias) and a common latency, over every
+    measurement of a known subject whose truth is there within LATENCY_RATE_SPAN_S / 2 of the stamp
+    (bdot by central difference of the truth), gross residuals (> GROSS_BEARING_RAD) left out. Per
+    observer too, as a check (report["per_observer_s"]): on DS6 31-37 ms each, 33 ms pooled (on its
+    first half alone 22-40 ms, 32 ms pooled)."""
+    half = round(LATENCY_RATE_SPAN_S * 1e9 / 2)
     names = sorted(raw.robots)
     obs_col, y, rate = [], [], []
     for j, name in enumerate(names):
         r = raw.robots[name]
         if not len(r.meas_ns):
             continue
-        bearing = {}
-        for dt in (-half, 0, half):
-            p, okp = interpolate_truth(r.truth, r.meas_ns + dt, gap)
-            bearing[dt] = (p, okp)
-        for i, (barcode, _, brg) in enumerate(r.meas):
-            subject = raw.barcode_to_subject.get(int(barcode))
-            target = subject_name(subject) if subject is not None else None
-            if target is None or target == name or not all(bearing[dt][1][i] for dt in bearing):
-                continue
-            b = []
-            for dt in (-half, 0, half):
-                if target in raw.robots:
-                    q, okq = interpolate_truth(raw.robots[target].truth, r.meas_ns[i:i + 1] + dt, gap)
-                    if not okq[0]:
-                        break
-                    txy = q[0, :2]
-                elif target in raw.landmarks:
-                    txy = np.array(raw.landmarks[target][:2])
-                else:
-                    break
-                rel = relative_xyt(bearing[dt][0][i:i + 1], np.r_[txy, 0.0][None, :])[0]
-                b.append(math.atan2(rel[1], rel[0]))
-            else:
-                res = float(wrap(brg - b[1]))
-                if abs(res) < GROSS_BEARING_RAD:
-                    obs_col.append(j)
-                    y.append(res)
-                    rate.append(float(wrap(b[2] - b[0])) / LATENCY_RATE_SPAN_S)
-    obs_col, y, rate = np.array(obs_col), np.array(y), np.array(rate)
-    onehot = (obs_col[:, None] == np.arange(len(names))[None, :]).astype(float)
+        seen = [_targets_seen(raw, name, r.meas_ns + dt) for dt in (-half, 0, half)]
+        ok = seen[0][1] & seen[1][1] & seen[2][1]
+        before, at, after = (np.arctan2(q[:, 1], q[:, 0]) for q, _, _ in seen)
+        res = wrap(r.meas[:, 2] - at)
+        keep = ok & (np.abs(res) < GROSS_BEARING_RAD)
+        obs_col.append(np.full(int(keep.sum()), j))
+        y.append(res[keep])
+        rate.append(wrap(after - before)[keep] / LATENCY_RATE_SPAN_S)
+    col, y_all, rate_all = np.concatenate(obs_col), np.concatenate(y), np.concatenate(rate)
+    onehot = (col[:, None] == np.arange(len(names))[None, :]).astype(float)
     used = onehot.any(axis=0)
-    coef, sigma = huber_lstsq(np.c_[onehot[:, used], -rate], y)
+    coef, sigma = huber_lstsq(np.c_[onehot[:, used], -rate_all], y_all)
     per = {}
     for j, name in enumerate(names):
-        sel = obs_col == j
+        sel = col == j
         if sel.sum() > 50:
-            per[name] = float(huber_lstsq(np.c_[np.ones(sel.sum()), -rate[sel]], y[sel])[0][1])
-    return float(coef[-1]), {"latency_s": float(coef[-1]), "per_observer_s": per, "n": int(len(y)),
-                             "bearing_sigma_rad": sigma}
+            per[name] = float(huber_lstsq(np.c_[np.ones(sel.sum()), -rate_all[sel]], y_all[sel])[0][1])
+    biases = dict(zip([n for n, u in zip(names, used) if u], (float(c) for c in coef[:-1])))
+    return float(coef[-1]), {"latency_s": float(coef[-1]), "per_observer_s": per, "bearing_bias_rad": biases,
+                             "n": int(len(y_all)), "bearing_sigma_rad": sigma}
 
 
 def huber_lstsq(a: np.ndarray, y: np.ndarray, k: float = 1.345, iterations: int = 20) -> tuple[np.ndarray, float]:
@@ -778,7 +804,7 @@ def identify(dataset_dir: str | Path, until_s: float | None = None,
     _, uncalibrated, calib = lag_search[lag]
     # the start states need the lag and calibration; those are fitted over the whole run, where a
     # robot's first second barely counts, so they are not fitted again
-    rest, rest_rep = start_at_rest(raw, calib, lag)
+    rest, rest_rep = identify_start_states(raw, calib, lag)
     odo_rep, odo = _odometry_report(raw, calib, lag, at_rest=rest)
     odo_rep["start_state"] = rest_rep
     odo_rep["uncalibrated"] = uncalibrated
@@ -786,6 +812,7 @@ def identify(dataset_dir: str | Path, until_s: float | None = None,
     latency, latency_rep = measurement_latency(raw)
     if latency_s is not None:
         latency = latency_s
+    latency_rep["applied_s"] = latency  # the fitted one, unless `latency_s` overrides it
     res = _range_bearing_residuals(raw, latency)
     per, rb_rep, left = [], {}, {}
     for (obs, kind) in sorted(res):

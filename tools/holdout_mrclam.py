@@ -49,7 +49,10 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(f"--split-s must be > 0, got {args.split_s}")
     held_out, _ = identify(args.dataset_dir, until_s=args.split_s)
     result: dict = {"dataset": args.dataset_dir, "split_s": args.split_s,
-                    "actuator_lag_s": {"first_part": held_out.actuator_lag_s, "all": load_default().actuator_lag_s}}
+                    "actuator_lag_s": {"first_part": held_out.actuator_lag_s, "all": load_default().actuator_lag_s},
+                    "measurement_latency_s": {"first_part": held_out.measurement_latency_s,
+                                              "all": load_default().measurement_latency_s},
+                    "start_at_rest": {"first_part": list(held_out.start_at_rest), "all": list(load_default().start_at_rest)}}
     for mode in ("relative", "landmarks"):
         for label, params in (("params_from_first_part", held_out), ("params_from_all", load_default())):
             scores = result.setdefault(mode, {})[label] = score_after(args.dataset_dir, mode, params, args.split_s)

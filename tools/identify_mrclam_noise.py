@@ -10,7 +10,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from fleetloc.datasets.mrclam_noise import identify
+from fleetloc.datasets.mrclam_noise import START_WINDOW_S, identify
 
 DEFAULT_DIR = Path(__file__).resolve().parents[2] / "shared" / "data" / "mrclam" / "MRCLAM_Dataset6"
 
@@ -27,7 +27,7 @@ def summary(report: dict) -> str:
     lines.append(f"  sigma ~ T^p: p_dx {g['dx']:.2f} p_dy {g['dy']:.2f} p_dtheta {g['dtheta']:.2f} (0.5 = white noise)")
     lines.append("  scale truth/commanded: " + ", ".join(
         f"{k} fwd {v['forward']:.3f} turn {v['turn']:.3f}" for k, v in report["odometry"]["scale_truth_over_cmd"].items()))
-    lines.append("  start state (first 0.3 s: truth turn vs cost from rest / moving): " + ", ".join(
+    lines.append(f"  start state (first {START_WINDOW_S:g} s: truth turn, cost from rest / moving): " + ", ".join(
         f"{k} {v['truth_turn_rad']:+.3f} rad {v['cost_rest']:.1f}/{v['cost_moving']:.1f} -> {'rest' if v['at_rest'] else 'moving'}"
         for k, v in report["odometry"].get("start_state", {}).items()))
     lat = report.get("measurement_latency")

@@ -155,6 +155,17 @@ def test_odometry_merging_is_lossless_and_bounded(sample: dict) -> None:
     assert len({o.twist_psd_3x3 for o in obs}) > 10  # the heading noise follows the turn rate
 
 
+def test_measurements_are_stamped_when_their_image_was_taken(sample: dict) -> None:
+    """Each range-bearing's stamp is its logged stamp less the identified camera latency (33 ms)."""
+    noise = load_default()
+    assert 0.025 < noise.measurement_latency_s < 0.045
+    shift = round(noise.measurement_latency_s * 1e9)
+    logged = read_raw("sample:mrclam6").robots["robot2"].meas_ns
+    got = [o.stamp_ns for o in sample["landmarks"].observations if isinstance(o, RangeBearing) and o.robot == "robot2"]
+    assert len(got) > 100 and set(got) <= set((logged - shift).tolist())
+    assert not set(got) & set(logged.tolist())
+
+
 def test_correlated_model_inflates_each_sigma_by_its_identified_factor() -> None:
     white = load_default()
     f = dict(white.inflation)
@@ -228,29 +239,34 @@ def test_depth_camera_range_known_answer() -> None:
 
 
 def test_camera_latency_known_answer() -> None:
-    """A robot turning in front of a landmark whose camera reads the bearing 40 ms before the stamp
-    (bias 0.01 rad, sigma 0.005 rad, 2% gross outliers): measurement_latency recovers 40 ms; with no
-    latency it finds none."""
+    """Two robots turning in front of a landmark, each camera reading the bearing 40 ms before its
+    stamp, with its own bias (+0.01 / -0.02 rad), sigma 0.005 rad and 2% gross outliers:
+    measurement_latency recovers the common 40 ms and both biases; with no latency it finds none."""
     from fleetloc.datasets.mrclam import RawMrclam, RawRobot
     from fleetloc.datasets.mrclam_noise import measurement_latency
     from fleetloc.estimator.types import Trajectory
 
     t = np.arange(0.0, 120.0, 0.01)
-    xyt = np.c_[0.3 * np.cos(0.05 * t), 0.3 * np.sin(0.05 * t), 0.6 * np.sin(0.3 * t)]  # turns at up to 0.18 rad/s
-    truth = Trajectory((t * 1e9).astype(np.int64), xyt)
     rng = np.random.default_rng(4)
     stamps = np.arange(1.0, 119.0, 0.2)
+    biases = {"robot1": 0.01, "robot2": -0.02}
     for latency in (0.04, 0.0):
-        taken = stamps - latency
-        x, y, th = (np.interp(taken, t, xyt[:, j]) for j in range(3))
-        bearing = np.arctan2(-y, 3.0 - x) - th + 0.01 + rng.normal(0, 0.005, stamps.size)
-        bearing[::50] += 0.05
-        meas = np.c_[np.full(stamps.size, 60.0), np.hypot(3.0 - x, y), bearing]
-        raw = RawMrclam({"robot1": RawRobot(np.array([0]), np.zeros((1, 2)), (stamps * 1e9).astype(np.int64), meas, truth)},
-                        {60: 6}, {"L6": (3.0, 0.0, 0.001, 0.001)}, [], "synthetic")
+        robots = {}
+        for k, (name, bias) in enumerate(biases.items()):
+            # turns at up to 0.18 rad/s (robot2 out of phase), 0.3 m circles around the origin
+            xyt = np.c_[0.3 * np.cos(0.05 * t + k), 0.3 * np.sin(0.05 * t + k), 0.6 * np.sin(0.3 * t + 2 * k)]
+            taken = stamps - latency
+            x, y, th = (np.interp(taken, t, xyt[:, j]) for j in range(3))
+            bearing = np.arctan2(-y, 3.0 - x) - th + bias + rng.normal(0, 0.005, stamps.size)
+            bearing[::50] += 0.05
+            meas = np.c_[np.full(stamps.size, 60.0), np.hypot(3.0 - x, y), bearing]
+            robots[name] = RawRobot(np.array([0]), np.zeros((1, 2)), (stamps * 1e9).astype(np.int64), meas,
+                                    Trajectory((t * 1e9).astype(np.int64), xyt))
+        raw = RawMrclam(robots, {60: 6}, {"L6": (3.0, 0.0, 0.001, 0.001)}, [], "synthetic")
         got, rep = measurement_latency(raw)
         assert got == pytest.approx(latency, abs=0.004), rep
-        assert rep["per_observer_s"]["robot1"] == pytest.approx(got)
+        assert rep["bearing_bias_rad"] == pytest.approx(biases, abs=0.001), rep
+        assert rep["per_observer_s"] == pytest.approx({r: latency for r in biases}, abs=0.006), rep
 
 
 def test_noise_params_json_roundtrip() -> None:
@@ -336,12 +352,13 @@ def test_full_identification_and_bias_correction(full) -> None:
     assert NoiseParams.from_dict(committed) == params  # the committed JSON is what the data gives
     # every camera lags its stamp alike (each observer's own fit within 5 ms of the pooled 33 ms), and
     # the camera models fitted when the images were taken have tighter bearings than at the stamps:
-    # by 3-16% for 9 of the 10 cameras x target kinds, most for robot targets (both ends move);
-    # robot2's landmark bearings are level (+0.4%)
+    # by 2-16% for 9 of the 10 cameras x target kinds (8% on average for robot targets, where both
+    # ends move, 5% for landmarks); robot2's landmark bearings are level (+0.4%)
     lat = report["measurement_latency"]
     assert 0.025 < params.measurement_latency_s < 0.045 and len(lat["per_observer_s"]) == 5
     assert all(abs(v - params.measurement_latency_s) < 0.005 for v in lat["per_observer_s"].values()), lat
-    at_stamps, _ = identify(FULL, latency_s=0.0)
+    at_stamps, at_rep = identify(FULL, latency_s=0.0)
+    assert at_stamps.measurement_latency_s == 0.0 == at_rep["measurement_latency"]["applied_s"]
     ratio = np.array([params.range_bearing(o, k).sigma_bearing_rad / at_stamps.range_bearing(o, k).sigma_bearing_rad
                       for o, k, _ in params.per_observer])
     assert (ratio < 0.98).sum() >= 8 and ratio.max() < 1.01 and ratio.mean() < 0.95, ratio
