@@ -18,6 +18,9 @@ import numpy as np
 
 from fleetloc.estimator.types import Trajectory
 
+#: heading_bias_range_deg: the team's mean heading error over windows of this length [s]
+HEADING_BIAS_WINDOW_S = 100.0
+
 #: Below this |theta| [rad] the SE(2) Exp/Log use Taylor series for sin(t)/t and (1 - cos t)/t.
 _SMALL_ANGLE = 1e-6
 
@@ -118,6 +121,17 @@ def _rms(x: np.ndarray) -> float | None:
     return float(math.sqrt(np.mean(np.square(x)))) if len(x) else None
 
 
+def _window_mean_range(stamps_ns: np.ndarray, x: np.ndarray, window_s: float) -> list[float] | None:
+    """[min, max] over windows of `window_s` seconds from the first stamp of the mean of x in each
+    (windows without a sample skipped); None without samples."""
+    if not len(x):
+        return None
+    k = (stamps_ns - stamps_ns.min()) // int(window_s * 1e9)
+    means = np.bincount(k, weights=x) / np.maximum(np.bincount(k), 1)
+    means = means[np.bincount(k) > 0]
+    return [float(means.min()), float(means.max())]
+
+
 def _nees_terms(est: Trajectory, true_xyt: np.ndarray, valid: np.ndarray) -> np.ndarray:
     """e^T P^-1 e / 3 per valid stamp with a finite covariance, e = Log(T_est^-1 T_true)."""
     if est.cov is None:
@@ -163,6 +177,11 @@ def evaluate(estimates: dict[str, Trajectory], truth: dict[str, Trajectory], *,
     Over all robots and evaluated stamps (estimate present and truth valid at the stamp):
       ate_rmse_m        sqrt(mean |p_est - p_true|^2) [m], no alignment
       heading_rmse_deg  sqrt(mean wrap(theta_est - theta_true)^2) [deg]
+      heading_bias_deg  mean wrap(theta_est - theta_true) [deg]: the team's common heading error, a
+                        rotation of the whole estimate in the reference frame (which robot-to-robot
+                        measurements cannot observe; pairwise_rmse_m does not see it)
+      heading_bias_range_deg  [min, max] of that mean over HEADING_BIAS_WINDOW_S windows from the
+                        first evaluated stamp [deg]
       pairwise_rmse_m   RMS over ordered pairs (i, j) and shared stamps of
                         |R_i^T (p_j - p_i)_est - R_i^T (p_j - p_i)_true| [m], each side with its own R_i
       nees              mean of e^T P^-1 e / 3 with e = Log(T_est^-1 T_true) (Pose2 body tangent,
@@ -181,7 +200,7 @@ def evaluate(estimates: dict[str, Trajectory], truth: dict[str, Trajectory], *,
         eval_stamps_ns = np.unique(np.concatenate(all_stamps)) if all_stamps else np.empty(0, np.int64)
     evaluated: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
     per_robot: dict[str, dict] = {}
-    pos_err, head_err, nees_terms = [], [], []
+    pos_err, head_err, head_stamps, nees_terms = [], [], [], []
     n_points = n_covered = 0
     for robot in sorted(truth):
         stamps = eval_stamps_ns[robot] if isinstance(eval_stamps_ns, dict) else eval_stamps_ns
@@ -198,6 +217,7 @@ def evaluate(estimates: dict[str, Trajectory], truth: dict[str, Trajectory], *,
         ne = _nees_terms(est, true_xyt, valid)
         pos_err.append(pe)
         head_err.append(he)
+        head_stamps.append(est.stamps_ns[valid])
         nees_terms.append(ne)
         per_robot[robot] = {"ate_rmse_m": _rms(pe), "heading_rmse_deg": _rms(he),
                             "nees": float(ne.mean()) if len(ne) else None, "n": int(valid.sum())}
@@ -207,6 +227,9 @@ def evaluate(estimates: dict[str, Trajectory], truth: dict[str, Trajectory], *,
     return {
         "ate_rmse_m": _rms(pe_all),
         "heading_rmse_deg": _rms(he_all),
+        "heading_bias_deg": float(he_all.mean()) if len(he_all) else None,
+        "heading_bias_range_deg": _window_mean_range(np.concatenate(head_stamps) if head_stamps else np.empty(0, np.int64),
+                                                     he_all, HEADING_BIAS_WINDOW_S),
         "pairwise_rmse_m": _rms(_pairwise_errors(evaluated)),
         "nees": float(ne_all.mean()) if len(ne_all) else None,
         "per_robot": per_robot,

@@ -106,22 +106,34 @@ def _render_mapping(data: Any, indent: int = 0) -> list[str]:
     return lines
 
 
+def heading_bias_cell(m: dict) -> str:
+    """The team's mean heading error and its range over 100 s windows (estimator.metrics), e.g.
+    "+2.9 (-0.9..+7.1)"."""
+    b, r = m.get("heading_bias_deg"), m.get("heading_bias_range_deg")
+    if b is None:
+        return "-"
+    return f"{b:+.1f}" + (f" ({r[0]:+.1f}..{r[1]:+.1f})" if r else "")
+
+
 def render_markdown(report: dict) -> str:
     """The human-readable report: comparison, EKF ratios, per-robot ATE, plots, info, extra."""
     methods: dict[str, dict] = report["methods"]
     lines = [f"# fleetloc report: {report['source']}", "",
              f"- mode: {report['mode']}", f"- duration: {_fmt(report['duration_s'], 1)} s",
              f"- robots: {', '.join(report['robots'])}", "",
-             "Errors are in the reference frame without alignment; coverage is the fraction of "
+             "Errors are in the reference frame without alignment; the team heading bias is the mean "
+             "signed heading error over all robots (a rotation of the whole estimate, which "
+             "robot-to-robot measurements cannot observe and the pairwise error does not see); "
+             "coverage is the fraction of "
              "(robot, stamp) points with truth at which the method had a linked estimate.", "",
              "## Comparison", ""]
-    rows = [[name, _fmt(m.get("ate_rmse_m")), _fmt(m.get("heading_rmse_deg"), 2),
+    rows = [[name, _fmt(m.get("ate_rmse_m")), _fmt(m.get("heading_rmse_deg"), 2), heading_bias_cell(m),
              _fmt(m.get("pairwise_rmse_m")), _fmt(m.get("nees"), 2),
              _percent(m.get("coverage")),
              _fmt(m.get("wall_s"), 2), _fmt(m.get("realtime_factor"), 1)]
             for name, m in methods.items()]
-    lines += _table(["method", "ATE RMSE [m]", "heading RMSE [deg]", "pairwise RMSE [m]", "NEES",
-                     "coverage", "wall [s]", "realtime factor"], rows)
+    lines += _table(["method", "ATE RMSE [m]", "heading RMSE [deg]", "team heading bias [deg] (per 100 s)",
+                     "pairwise RMSE [m]", "NEES", "coverage", "wall [s]", "realtime factor"], rows)
     ref = methods.get(REFERENCE_METHOD)
     if ref is not None:
         lines += ["", f"## Relative to `{REFERENCE_METHOD}` (ratio < 1 is better)", ""]

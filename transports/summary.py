@@ -11,7 +11,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from fleetloc.transports.report import jsonable
+from fleetloc.transports.report import heading_bias_cell, jsonable
 
 
 def _ratio(a, b):
@@ -37,7 +37,8 @@ def summarize(runs: dict[str, dict], seeds: tuple[int, ...] = (1,)) -> dict:
     for key, metrics in runs.items():
         mode, label = key.split("/")
         modes.setdefault(mode, {})[label] = {name: {k: m.get(k) for k in ("ate_rmse_m", "pairwise_rmse_m", "nees",
-                                                                           "heading_rmse_deg", "coverage")}
+                                                                           "heading_rmse_deg", "heading_bias_deg",
+                                                                           "heading_bias_range_deg", "coverage")}
                                              for name, m in metrics.items()}
     for mode, entry in modes.items():
         clean = entry.get("clean", {})
@@ -75,7 +76,9 @@ def write_summary(out_dir: str | Path, source: str, noise: str, outliers: float,
              f"Noise model `{noise}`; outlier runs replace {outliers:.0%} of the measurements by misassociations "
              f"({seed_text}). Ratios are method / ekf on the clean run (< 1 is better). `ekf` is the "
              "cooperative EKF on world-frame errors (the invariant EKF), `ekf_body` the classic body-frame "
-             "one; both are given every robot's true start pose, and so is `isam2_known_starts`.", ""]
+             "one; both are given every robot's true start pose, and so is `isam2_known_starts`. The team heading "
+             "bias is the mean signed heading error over all robots (overall, and its range over 100 s "
+             "windows): a rotation of the whole estimate, which robot-to-robot measurements cannot observe.", ""]
     if overrides:
         lines += ["Graph options changed from the defaults: "
                   + ", ".join(f"`{k}={v}`" for k, v in sorted(overrides.items())) + ".", ""]
@@ -83,13 +86,14 @@ def write_summary(out_dir: str | Path, source: str, noise: str, outliers: float,
     for mode, entry in modes.items():
         head = f"ATE growth with outliers (seed {seeds[0]})" if per_seed else "ATE growth with outliers"
         extra = f" | growth, seeds {' / '.join(map(str, seeds))} | worst" if per_seed else ""
-        lines += [f"## {mode}", "", f"| method | ATE [m] | pairwise [m] | NEES | ATE / ekf | pairwise / ekf | {head}{extra} |",
-                  "|---|---|---|---|---|---|---|" + ("---|---|" if per_seed else "")]
+        lines += [f"## {mode}", "", f"| method | ATE [m] | pairwise [m] | NEES | ATE / ekf | pairwise / ekf | "
+                  f"team heading bias [deg] (per 100 s) | {head}{extra} |",
+                  "|---|---|---|---|---|---|---|---|" + ("---|---|" if per_seed else "")]
         pct = lambda g: _f(None if g is None else 100 * g, "{:+.1f}%")  # noqa: E731
         for name, m in entry.get("clean", {}).items():
             r = entry.get("vs_ekf", {}).get(name, {})
             row = (f"| {name} | {_f(m['ate_rmse_m'])} | {_f(m['pairwise_rmse_m'])} | {_f(m['nees'], '{:.2f}')} | "
-                   f"{_f(r.get('ate'), '{:.2f}')} | {_f(r.get('pairwise'), '{:.2f}')} | "
+                   f"{_f(r.get('ate'), '{:.2f}')} | {_f(r.get('pairwise'), '{:.2f}')} | {heading_bias_cell(m)} | "
                    f"{pct(entry['outlier_ate_growth'].get(name))} |")
             if per_seed:
                 by_seed = entry["outlier_ate_growth_by_seed"]

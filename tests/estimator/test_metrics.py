@@ -8,8 +8,8 @@ import time
 import numpy as np
 import pytest
 
-from fleetloc.estimator.metrics import (error_series, evaluate, se2_between, se2_compose, se2_exp,
-                                        se2_log, truth_at, wrap_angle)
+from fleetloc.estimator.metrics import (HEADING_BIAS_WINDOW_S, error_series, evaluate, se2_between, se2_compose,
+                                        se2_exp, se2_log, truth_at, wrap_angle)
 from fleetloc.estimator.types import Trajectory
 
 DT_NS = 100_000_000  # 10 Hz
@@ -43,8 +43,8 @@ def test_constant_offset_gives_that_ate_and_zero_pairwise() -> None:
     assert m["nees"] is None
     assert m["coverage"] == 1.0
     assert m["n_evaluated"] == 3 * 400
-    assert set(m) == {"ate_rmse_m", "heading_rmse_deg", "pairwise_rmse_m", "nees", "per_robot",
-                      "n_evaluated", "coverage"}
+    assert set(m) == {"ate_rmse_m", "heading_rmse_deg", "heading_bias_deg", "heading_bias_range_deg",
+                      "pairwise_rmse_m", "nees", "per_robot", "n_evaluated", "coverage"}
     assert m["per_robot"]["b"] == {"ate_rmse_m": pytest.approx(0.1), "heading_rmse_deg": pytest.approx(0.0),
                                    "nees": None, "n": 400}
 
@@ -55,6 +55,8 @@ def test_heading_offset_gives_heading_rmse_and_rotated_relative_positions() -> N
     est = _map(truth, lambda r, x: np.column_stack([x[:, :2], wrap_angle(x[:, 2] + delta)]))
     m = evaluate(est, truth)
     assert m["heading_rmse_deg"] == pytest.approx(2.0, rel=1e-9)
+    assert m["heading_bias_deg"] == pytest.approx(2.0, rel=1e-9)
+    assert m["heading_bias_range_deg"] == pytest.approx([2.0, 2.0], rel=1e-9)
     assert m["ate_rmse_m"] == pytest.approx(0.0, abs=1e-12)
     # Each robot i sees j rotated by -delta: |R(-delta) u - u| = 2 |p_j - p_i| sin(delta / 2).
     dists = [np.hypot(*(truth[j].xyt[:, :2] - truth[i].xyt[:, :2]).T)
@@ -62,6 +64,25 @@ def test_heading_offset_gives_heading_rmse_and_rotated_relative_positions() -> N
     expected = math.sqrt(np.mean(np.square(2 * np.concatenate(dists) * math.sin(delta / 2))))
     assert m["pairwise_rmse_m"] == pytest.approx(expected, rel=1e-9)
     assert m["pairwise_rmse_m"] > 0.05
+
+
+def test_heading_bias_is_signed_and_per_window() -> None:
+    """+3 deg on one robot and -3 deg on another: RMSE 3 deg (as for +3 on both), bias 0 (+3 on both:
+    3); a heading error growing linearly in time gives the window means' range."""
+    truth = _truth()
+    names = sorted(truth)
+    sign = {names[0]: 1.0, names[1]: -1.0}
+    opposite = _map(truth, lambda r, x: np.column_stack([x[:, :2], x[:, 2] + math.radians(3.0) * sign.get(r, 0.0)]))
+    m = evaluate({r: opposite[r] for r in names[:2]}, {r: truth[r] for r in names[:2]})
+    assert m["heading_rmse_deg"] == pytest.approx(3.0) and m["heading_bias_deg"] == pytest.approx(0.0, abs=1e-9)
+    long = _truth(2500)  # 250 s: windows [0, 100), [100, 200), [200, 250) s
+    t = long["a"].stamps_ns
+    span_s = (t[-1] - t[0]) * 1e-9
+    drift = _map(long, lambda r, x: np.column_stack([x[:, :2], x[:, 2] + math.radians(1.0) * (t - t[0]) * 1e-9 / span_s]))
+    lo, hi = evaluate(drift, long)["heading_bias_range_deg"]
+    w = HEADING_BIAS_WINDOW_S
+    assert lo == pytest.approx((w - 0.1) / 2 / span_s, rel=1e-6)  # mean over the stamps 0, 0.1, ..., 99.9 s
+    assert hi == pytest.approx((2 * w + span_s) / 2 / span_s, rel=1e-6)
 
 
 def test_common_rigid_motion_about_any_point_leaves_pairwise_zero() -> None:

@@ -86,7 +86,7 @@ def test_write_report_writes_every_file_with_the_required_keys(tmp_path) -> None
     assert data["extra"]["noise"]["bad"] is None and data["extra"]["arr"] == [0, 1, 2]
 
     md = (out / "report.md").read_text()
-    assert "| method | ATE RMSE [m] | heading RMSE [deg] | pairwise RMSE [m] | NEES | coverage |" in md
+    assert "| method | ATE RMSE [m] | heading RMSE [deg] | team heading bias [deg] (per 100 s) | pairwise RMSE [m] | NEES | coverage |" in md
     assert "Relative to `ekf`" in md and "| ekf | 1.00 | 1.00 |" in md
     assert "(trajectories.png)" in md and "(errors.png)" in md and "range_sigma_m" in md
     assert "85.0 %" in md  # graph coverage
