@@ -89,7 +89,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from fleetloc.datasets.actuator import check_tau, lagged_rows
-from fleetloc.factors.base import Mat3, diag
+from fleetloc.factors.base import Mat3, check_finite, diag
 
 if TYPE_CHECKING:  # mrclam imports this module
     from fleetloc.datasets.mrclam import RawMrclam
@@ -273,7 +273,7 @@ class NoiseParams:
                    actuator_lag_s=check_tau(d.get("actuator_lag_s", 0.0)),
                    odom_turn_sigma=float(odo.get("turn_sigma", 0.0)),
                    start_at_rest=tuple(str(r) for r in d.get("odometry_start_at_rest", [])),
-                   measurement_latency_s=_finite("measurement_latency_s", d.get("measurement_latency_s", 0.0)),
+                   measurement_latency_s=_number("measurement_latency_s", d.get("measurement_latency_s", 0.0)),
                    report=d.get("report", {}))
 
     @classmethod
@@ -285,11 +285,10 @@ class NoiseParams:
         return cls.from_json(Path(path).read_text())
 
 
-def _finite(name: str, value) -> float:
-    v = float(value)
-    if not math.isfinite(v):
-        raise ValueError(f"{name} must be finite, got {value!r}")
-    return v
+def _number(field: str, value: object) -> float:
+    """A finite number from the JSON (factors.base.check_finite names the field and the value)."""
+    check_finite(field, value)
+    return float(value)  # type: ignore[arg-type]
 
 
 def start_twist(robot: str, at_rest: tuple[str, ...]) -> np.ndarray | None:

@@ -275,6 +275,9 @@ def test_noise_params_json_roundtrip() -> None:
     assert q == p and q.report == p.report
     assert p.range_bearing("robot4", "landmark") != p.range_bearing("robot1", "landmark")
     assert p.range_bearing("robot9", "robot") == p.robot_target
+    bad = {**p.to_dict(), "measurement_latency_s": float("nan")}
+    with pytest.raises(ValueError, match="measurement_latency_s=nan"):
+        NoiseParams.from_dict(bad)
 
 
 def test_outlier_injection(sample: dict) -> None:
