@@ -59,8 +59,13 @@ camera that ranges by apparent size measures it: measured = bias + scale * r * c
 inverts it). Uncorrected, targets at the image edge (|bearing| ~0.55 rad) read 6-9% short and those
 at its centre 2-5% long, a systematic error that the constant-bias model took for noise (range sigma
 0.07-0.18 m, lag-1 rho ~0.9 as a target drifts slowly across the image) and that pulled a robot
-seeing its landmarks near one edge 0.5 m off. The depth model leaves 0.012-0.021 m and rho ~0.35;
+seeing its landmarks near one edge 0.5 m off. The depth model leaves 0.011-0.021 m and rho ~0.35;
 it is used where it cuts the robust range sigma by 10% (RANGE_DEPTH_GAIN): on DS6, every camera.
+Bent bearings: the bearing residual of robots 1 and 2 falls off at both image edges (-7 to -19 mrad
+at |bearing| 0.4-0.6 rad against +1..+5 at the centre: a lens's distortion or a tilted mount); a cubic
+in the measured bearing (`bearing_poly`, `RangeBearingNoise.bearing_curve`) is used where it cuts the
+bearing sigma by 10% more than a bias and scale do (BEARING_CURVE_GAIN): robots 1 and 2 and robot5's
+robot targets, sigma -13 to -28%.
 
 Numbers found on MRCLAM Dataset 6 (full data; datasets/noise/mrclam6.json holds them all):
   odometry densities (2 s windows, n=2103, tau 0.2 s): sigma_v 0.0112 m/s*sqrt(s), sigma_vy 0.0015
@@ -70,8 +75,8 @@ Numbers found on MRCLAM Dataset 6 (full data; datasets/noise/mrclam6.json holds 
   -0.0041 to -0.0006 rad/s, direction of motion -1.1 deg (robot5) to +0.3 deg.
   Range (depth model, per observer): scale 1.013 (robot3) to 1.055 (robot2), axis -0.040 rad
   (robot5) to +0.035 rad (robot4), bias +0.006 m (robot2/landmarks) to +0.103 m (robot4/robots;
-  robot targets read ~2 cm further than landmarks), sigma 0.012-0.021 m; pooled (for any other
-  observer) 0.033 m robots / 0.050 m landmarks. Bearing sigma 0.0053 (robot3/robots) to 0.0109 rad
+  robot targets read ~2 cm further than landmarks), sigma 0.011-0.020 m; pooled (for any other
+  observer) 0.033 m robots / 0.050 m landmarks. Bearing sigma 0.0045 (robot3/robots) to 0.0089 rad
   (robot1/landmarks), bias down to -0.024 rad (robot4); pooled gross fraction 0.2% (robots).
   Sigmas differ by up to 2x between observers and biases by more than a sigma, so the model is per
   observer and target kind (pooled values for any other observer).
@@ -110,6 +115,7 @@ HEADING_BINS = 10  # bins of the angle turned for the heading noise model's firs
 HEADING_TRIM = 4.0  # ... and its maximum-likelihood fit leaves out windows beyond this many sigmas
 LAG1_MAX_S = 2.0  # consecutive residuals of one (observer, target) closer than this form a lag-1 pair
 BEARING_LINE_GAIN = 0.9  # a bearing scale is modelled only where it cuts the bearing sigma by 10% or more
+BEARING_CURVE_GAIN = 0.9  # ... and a bent response (cubic) only where it cuts that sigma by 10% more
 RANGE_DEPTH_GAIN = 0.9  # the depth range model is used only where it cuts the range sigma by 10% or more
 MIN_DEPTH_COS = 0.1  # a depth reading this far off the optical axis gives no usable range
 DEFAULT_JSON = "mrclam6.json"
@@ -118,7 +124,8 @@ DEFAULT_JSON = "mrclam6.json"
 @dataclass(frozen=True)
 class RangeBearingNoise:
     """One camera's range-bearing model: z = truth + bias + n, n ~ N(0, sigma^2) per channel; the
-    bearing bias may grow with the bearing (a field-of-view scale error), see `bearing_scale`."""
+    bearing bias may grow with the bearing (a field-of-view scale error, `bearing_scale`) and bend
+    with it (lens distortion, `bearing_curve`)."""
 
     sigma_range_m: float
     range_bias_m: float
@@ -127,6 +134,9 @@ class RangeBearingNoise:
     n: int = 0  # number of residuals it was identified from
     #: bearing scale error s of the camera: residual = bias + s * measured bearing (0: none found)
     bearing_scale: float = 0.0
+    #: (c2, c3) of a bent bearing response (lens distortion): residual = bias + s b + c2 b^2 + c3 b^3
+    #: with b the measured bearing [rad] ((0, 0): none found)
+    bearing_curve: tuple[float, float] = (0.0, 0.0)
     #: the camera reports depth along its optical axis, not the Euclidean range: measured =
     #: range_bias_m + range_scale * range * cos(bearing - range_axis_rad) (see `true_range`)
     range_is_depth: bool = False
@@ -134,8 +144,10 @@ class RangeBearingNoise:
     range_axis_rad: float = 0.0
 
     def true_bearing(self, measured_rad: float) -> float:
-        """The bias- and scale-corrected bearing [rad]: (1 - s) b - bias."""
-        return (1.0 - self.bearing_scale) * measured_rad - self.bearing_bias_rad
+        """The corrected bearing [rad]: b - (bias + s b + c2 b^2 + c3 b^3)."""
+        b = measured_rad
+        c2, c3 = self.bearing_curve
+        return b - (self.bearing_bias_rad + b * (self.bearing_scale + b * (c2 + b * c3)))
 
     def true_range(self, measured_m: float, bearing_rad: float) -> float:
         """The corrected range [m] of a measurement at (corrected) bearing `bearing_rad`:
@@ -147,6 +159,9 @@ class RangeBearingNoise:
         return (measured_m - self.range_bias_m) / (self.range_scale * c) if c > MIN_DEPTH_COS else math.nan
 
     def __post_init__(self) -> None:
+        object.__setattr__(self, "bearing_curve", tuple(float(c) for c in self.bearing_curve))  # a JSON list
+        if len(self.bearing_curve) != 2 or not all(math.isfinite(c) for c in self.bearing_curve):
+            raise ValueError(f"bearing_curve must be two finite numbers (c2, c3), got {self.bearing_curve!r}")
         if not (self.sigma_range_m > 0 and self.sigma_bearing_rad > 0):
             raise ValueError(f"sigmas must be > 0, got {self}")
         if not (self.range_scale > 0 and math.isfinite(self.range_axis_rad)):
@@ -679,13 +694,14 @@ def huber_lstsq(a: np.ndarray, y: np.ndarray, k: float = 1.345, iterations: int 
     return coef, sigma
 
 
-def bearing_line(rows: np.ndarray) -> tuple[float, float, float]:
-    """(bias, scale, sigma) of bearing residual = bias + scale * measured bearing: Huber IRLS over
-    the residuals that are not gross; sigma = 1.4826 MAD of what the line leaves."""
+def bearing_poly(rows: np.ndarray, degree: int) -> tuple[tuple[float, ...], float]:
+    """(c_0 .. c_degree, sigma) of bearing residual = sum_k c_k b^k in the measured bearing b [rad]:
+    Huber IRLS over the residuals that are not gross; sigma = 1.4826 MAD of what it leaves.
+    Degree 1 is a bias and a field-of-view scale, 3 adds a lens's bend."""
     keep = np.abs(rows[:, 2]) < GROSS_BEARING_RAD
     x, y = rows[keep, 5], rows[keep, 2]
-    coef, sigma = huber_lstsq(np.c_[np.ones_like(x), x], y)
-    return float(coef[0]), float(coef[1]), sigma
+    coef, sigma = huber_lstsq(np.vander(x, degree + 1, increasing=True), y)
+    return tuple(float(c) for c in coef), sigma
 
 
 def range_depth_fit(rows: np.ndarray, bearing_rad: np.ndarray) -> tuple[float, float, float]:
@@ -707,18 +723,24 @@ def _rb_model(rows: np.ndarray) -> tuple[RangeBearingNoise, dict, np.ndarray]:
     """The camera model of (N, 6) residual rows (see _range_bearing_residuals) and the rows with
     the residuals it leaves (column 0: the corrected range, 1 and 2: its range and bearing residuals).
 
-    Bearing: bias = median, sigma = 1.4826 MAD, or a bias line in the measured bearing
-    (bearing_line) where it cuts the robust sigma below BEARING_LINE_GAIN times that.
+    Bearing: bias = median, sigma = 1.4826 MAD; or a bias line in the measured bearing (bearing_poly,
+    degree 1) where it cuts the robust sigma below BEARING_LINE_GAIN times that; or a cubic (degree
+    3) where it cuts the sigma of the model chosen so far below BEARING_CURVE_GAIN times that.
     Range: bias = median, sigma = 1.4826 MAD, or the depth model (range_depth_fit) where it cuts
     the robust sigma of the corrected range below RANGE_DEPTH_GAIN times that."""
     r, b = robust_stats(rows[:, 1]), robust_stats(rows[:, 2])
-    bias, scale, sigma = bearing_line(rows)
-    rep_line = {"bearing_line_bias_rad": bias, "bearing_line_scale": scale, "bearing_line_sigma_rad": sigma}
+    (bias, scale), sigma = bearing_poly(rows, 1)
+    (c0, c1, c2, c3), sigma3 = bearing_poly(rows, 3)
+    rep_line = {"bearing_line_bias_rad": bias, "bearing_line_scale": scale, "bearing_line_sigma_rad": sigma,
+                "bearing_cubic_rad": [c0, c1, c2, c3], "bearing_cubic_sigma_rad": sigma3}
     if sigma < BEARING_LINE_GAIN * b["sigma"]:
         b = {**b, "bias": bias, "sigma": sigma}
     else:
         scale = 0.0
-    probe = RangeBearingNoise(1.0, r["bias"], 1.0, b["bias"], bearing_scale=scale)
+    curve = (0.0, 0.0)
+    if sigma3 < BEARING_CURVE_GAIN * b["sigma"]:
+        b, scale, curve = {**b, "bias": c0, "sigma": sigma3}, c1, (c2, c3)
+    probe = RangeBearingNoise(1.0, r["bias"], 1.0, b["bias"], bearing_scale=scale, bearing_curve=curve)
     bearing = np.array([probe.true_bearing(x) for x in rows[:, 5]])
     truth = rows[:, 0] - rows[:, 1]
     d_bias, d_scale, d_axis = range_depth_fit(rows, bearing)
@@ -734,7 +756,7 @@ def _rb_model(rows: np.ndarray) -> tuple[RangeBearingNoise, dict, np.ndarray]:
     left = rows.copy()
     left[:, 0] = [model.true_range(m, x) for m, x in zip(rows[:, 0], bearing)]
     left[:, 1] = left[:, 0] - truth
-    left[:, 2] = rows[:, 2] - scale * rows[:, 5]
+    left[:, 2] = rows[:, 2] - (rows[:, 5] - bearing) + b["bias"]  # what the model leaves, bias kept
     left = left[np.isfinite(left[:, 0])]
     rep = {"n": r["n"], "range_bias_m": model.range_bias_m, "sigma_range_m": model.sigma_range_m,
            "range_is_depth": model.range_is_depth, "range_scale": model.range_scale,
@@ -744,7 +766,7 @@ def _rb_model(rows: np.ndarray) -> tuple[RangeBearingNoise, dict, np.ndarray]:
            "gross_bearing_fraction": float(np.mean(np.abs(rows[:, 2]) > GROSS_BEARING_RAD)),
            "sigma_range_by_range_m": {f"{lo}-{hi}": robust_stats(left[(left[:, 0] >= lo) & (left[:, 0] < hi), 1])["sigma"]
                                       for lo, hi in ((0, 2), (2, 4), (4, 10))}}
-    rep.update(rep_line, bearing_scale=scale, **rep_depth)
+    rep.update(rep_line, bearing_scale=scale, bearing_curve=list(curve), **rep_depth)
     return model, rep, left
 
 

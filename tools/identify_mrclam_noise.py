@@ -35,14 +35,16 @@ def summary(report: dict) -> str:
         lines.append(f"camera latency (image before stamp): {1000 * lat['latency_s']:.1f} ms pooled over {lat['n']} "
                      "measurements; per observer " + ", ".join(f"{k} {1000 * v:.0f}" for k, v in lat["per_observer_s"].items()))
     lines.append("range-bearing: residual = corrected - truth-predicted (sigma = 1.4826 MAD); depth model: "
-                 "measured = bias + scale r cos(bearing - axis), r_sig0 = sigma of a constant bias alone")
+                 "measured = bias + scale r cos(bearing - axis), r_sig0 = sigma of a constant bias alone; "
+                 "bend: the bearing response is a cubic in the bearing")
     lines.append(f"  {'observer/target':<16} {'n':>5} {'depth':>5} {'scale':>6} {'axis':>7} {'r_bias m':>9} "
-                 f"{'r_sig m':>8} {'r_sig0 m':>8} {'b_bias rad':>10} {'b_sig rad':>9} {'gross>0.5m':>10}")
+                 f"{'r_sig m':>8} {'r_sig0 m':>8} {'b_bias rad':>10} {'b_sig rad':>9} {'bend':>4} {'gross>0.5m':>10}")
     for k, r in report["range_bearing"].items():
         lines.append(f"  {k:<16} {r['n']:5d} {'yes' if r['range_is_depth'] else 'no':>5} {r['range_scale']:6.3f} "
                      f"{r['range_axis_rad']:7.3f} {r['range_bias_m']:9.4f} {r['sigma_range_m']:8.4f} "
                      f"{r['constant_bias_sigma_range_m']:8.4f} {r['bearing_bias_rad']:10.4f} "
-                     f"{r['sigma_bearing_rad']:9.4f} {r['gross_range_fraction']:10.3f}")
+                     f"{r['sigma_bearing_rad']:9.4f} {'yes' if any(r.get('bearing_curve', ())) else 'no':>4} "
+                     f"{r['gross_range_fraction']:10.3f}")
     if report["malformed_rows"]:
         lines.append(f"malformed rows skipped: {len(report['malformed_rows'])}")
     return "\n".join(lines)

@@ -269,6 +269,33 @@ def test_camera_latency_known_answer() -> None:
         assert rep["per_observer_s"] == pytest.approx({r: latency for r in biases}, abs=0.006), rep
 
 
+def test_bent_bearing_response_known_answer() -> None:
+    """A camera whose bearing residual is 0.01 - 0.02 b - 0.06 b^2 - 0.03 b^3 (sigma 4 mrad, 2% gross):
+    the camera model takes the cubic, recovers it, and true_bearing inverts it; a straight response
+    keeps no curve."""
+    from fleetloc.datasets.mrclam_noise import RangeBearingNoise, _rb_model
+
+    rng = np.random.default_rng(5)
+    b = rng.uniform(-0.6, 0.6, 5000)
+    truth_range = rng.uniform(0.5, 5.0, b.size)
+    for coef in ((0.01, -0.02, -0.06, -0.03), (0.01, 0.0, 0.0, 0.0)):
+        e = np.polynomial.polynomial.polyval(b, coef) + rng.normal(0, 0.004, b.size)
+        e[::50] += 0.08
+        rows = np.c_[truth_range + 0.01, np.full(b.size, 0.01), e, np.arange(b.size) * 0.1, np.full(b.size, 6.0), b]
+        model, rep, _ = _rb_model(rows)
+        if coef[2]:
+            assert model.bearing_curve == pytest.approx(coef[2:], abs=0.01), rep
+            assert (model.bearing_bias_rad, model.bearing_scale) == pytest.approx(coef[:2], abs=0.002)
+            assert model.sigma_bearing_rad == pytest.approx(0.004, rel=0.1)
+        else:
+            assert model.bearing_curve == (0.0, 0.0) and model.bearing_scale == 0.0
+    m = RangeBearingNoise(0.02, 0.0, 0.004, 0.01, bearing_scale=-0.02, bearing_curve=(-0.06, -0.03))
+    x = np.array([-0.5, 0.0, 0.3])
+    assert [m.true_bearing(v) for v in x] == pytest.approx(x - np.polynomial.polynomial.polyval(x, (0.01, -0.02, -0.06, -0.03)))
+    with pytest.raises(ValueError, match="bearing_curve"):
+        RangeBearingNoise(0.02, 0.0, 0.004, 0.0, bearing_curve=(0.1,))
+
+
 def test_noise_params_json_roundtrip() -> None:
     p = load_default()
     q = NoiseParams.from_json(p.to_json())
@@ -368,6 +395,7 @@ def test_full_identification_and_bias_correction(full) -> None:
     # independent check of the loader's bias correction: corrected residuals have ~zero median
     truth = {r: np.loadtxt(FULL / f"Robot{r[-1]}_Groundtruth.dat", comments="#") for r in ROBOTS}
     res: dict[str, list[float]] = {}
+    bearing_res: dict[tuple[str, str], list[tuple[float, float]]] = {}
     for o in full.observations:
         if not isinstance(o, RangeBearing):
             continue
@@ -377,6 +405,31 @@ def test_full_identification_and_bias_correction(full) -> None:
             continue  # robot1's truth ends early
         d = [np.interp(t, b[:, 0], b[:, j]) - np.interp(t, a[:, 0], a[:, j]) for j in (1, 2)]
         res.setdefault(o.robot, []).append((o.range_m - math.hypot(*d), abs(o.bearing_rad)))
+    # the bearings too: with the camera models, the median bearing residual is within 6 mrad in every
+    # 0.2 rad bin across the image (robot3 sees landmarks 5.4 mrad off at its edge: a bend the model
+    # leaves, as the cubic cut its sigma by only 7%), within 3.5 mrad for the five cameras whose
+    # response is bent (robots 1 and 2, robot 5 seeing robots; modelled as a bias and scale only,
+    # robots 1 and 2 were 7-19 mrad off at the edges)
+    bent = {(o, k) for o, k, m in params.per_observer if m.bearing_curve != (0.0, 0.0)}
+    assert bent == {("robot1", "landmark"), ("robot1", "robot"), ("robot2", "landmark"), ("robot2", "robot"),
+                    ("robot5", "robot")}, bent
+    for o in full.observations:
+        if not isinstance(o, RangeBearing):
+            continue
+        t = o.stamp_ns * 1e-9
+        (a, b) = (truth[o.robot], truth[o.target])
+        if not (a[0, 0] <= t <= a[-1, 0] and b[0, 0] <= t <= b[-1, 0]):
+            continue
+        d = [np.interp(t, b[:, 0], b[:, j]) - np.interp(t, a[:, 0], a[:, j]) for j in (1, 2)]
+        th = np.interp(t, a[:, 0], np.unwrap(a[:, 3]))
+        e = math.remainder(o.bearing_rad - (math.atan2(d[1], d[0]) - th), 2 * math.pi)
+        bearing_res.setdefault((o.robot, o.target_kind), []).append((o.bearing_rad, e))
+    for key, rows in bearing_res.items():
+        b, e = np.array(rows).T
+        for lo in np.arange(-0.6, 0.6, 0.2):
+            sel = (b >= lo) & (b < lo + 0.2) & (np.abs(e) < 0.1)
+            if sel.sum() > 20:
+                assert abs(np.median(e[sel])) < (0.0035 if key in bent else 0.006), (key, lo, np.median(e[sel]))
     for r, rows in res.items():
         e, b = np.array(rows).T
         assert abs(np.median(e)) < 0.005, r
