@@ -392,38 +392,39 @@ def test_full_identification_and_bias_correction(full) -> None:
     ratio = np.array([params.range_bearing(o, k).sigma_bearing_rad / at_stamps.range_bearing(o, k).sigma_bearing_rad
                       for o, k, _ in params.per_observer])
     assert (ratio < 0.98).sum() >= 8 and ratio.max() < 1.01 and ratio.mean() < 0.95, ratio
-    # independent check of the loader's bias correction: corrected residuals have ~zero median
-    truth = {r: np.loadtxt(FULL / f"Robot{r[-1]}_Groundtruth.dat", comments="#") for r in ROBOTS}
-    res: dict[str, list[float]] = {}
-    bearing_res: dict[tuple[str, str], list[tuple[float, float]]] = {}
-    for o in full.observations:
-        if not isinstance(o, RangeBearing):
-            continue
-        t = o.stamp_ns * 1e-9
-        (a, b) = (truth[o.robot], truth[o.target])
-        if not (a[0, 0] <= t <= a[-1, 0] and b[0, 0] <= t <= b[-1, 0]):
-            continue  # robot1's truth ends early
-        d = [np.interp(t, b[:, 0], b[:, j]) - np.interp(t, a[:, 0], a[:, j]) for j in (1, 2)]
-        res.setdefault(o.robot, []).append((o.range_m - math.hypot(*d), abs(o.bearing_rad)))
-    # the bearings too: with the camera models, the median bearing residual is within 6 mrad in every
-    # 0.2 rad bin across the image (robot3 sees landmarks 5.4 mrad off at its edge: a bend the model
-    # leaves, as the cubic cut its sigma by only 7%), within 3.5 mrad for the five cameras whose
-    # response is bent (robots 1 and 2, robot 5 seeing robots; modelled as a bias and scale only,
-    # robots 1 and 2 were 7-19 mrad off at the edges)
+    # independent check of the loader's corrections, on every measurement of landmarks mode (robot and
+    # landmark targets): range residuals have ~zero median, and so do the bearings across the image.
+    # Bearings: within 6 mrad in every 0.2 rad bin (robot3 sees landmarks 5.4 mrad off at its edge: a
+    # bend the model leaves, as the cubic cut its sigma by only 7%), within 3.5 mrad for the five
+    # cameras whose response is bent (robots 1 and 2, robot 5 seeing robots; modelled as a bias and
+    # scale only, robots 1 and 2 were 7-19 mrad off at the edges)
     bent = {(o, k) for o, k, m in params.per_observer if m.bearing_curve != (0.0, 0.0)}
     assert bent == {("robot1", "landmark"), ("robot1", "robot"), ("robot2", "landmark"), ("robot2", "robot"),
                     ("robot5", "robot")}, bent
-    for o in full.observations:
+    truth = {r: np.loadtxt(FULL / f"Robot{r[-1]}_Groundtruth.dat", comments="#") for r in ROBOTS}
+    with_landmarks = load_mrclam(FULL, "landmarks")
+    res: dict[str, list[float]] = {}
+    bearing_res: dict[tuple[str, str], list[tuple[float, float]]] = {}
+    for o in with_landmarks.observations:
         if not isinstance(o, RangeBearing):
             continue
         t = o.stamp_ns * 1e-9
-        (a, b) = (truth[o.robot], truth[o.target])
-        if not (a[0, 0] <= t <= a[-1, 0] and b[0, 0] <= t <= b[-1, 0]):
-            continue
-        d = [np.interp(t, b[:, 0], b[:, j]) - np.interp(t, a[:, 0], a[:, j]) for j in (1, 2)]
+        a = truth[o.robot]
+        if not a[0, 0] <= t <= a[-1, 0]:
+            continue  # robot1's truth ends early
+        if o.target_kind == "robot":
+            b = truth[o.target]
+            if not b[0, 0] <= t <= b[-1, 0]:
+                continue
+            target = [np.interp(t, b[:, 0], b[:, j]) for j in (1, 2)]
+        else:
+            target = with_landmarks.landmarks[o.target]
+        d = [target[j] - np.interp(t, a[:, 0], a[:, j + 1]) for j in (0, 1)]
         th = np.interp(t, a[:, 0], np.unwrap(a[:, 3]))
+        res.setdefault(o.robot, []).append((o.range_m - math.hypot(*d), abs(o.bearing_rad)))
         e = math.remainder(o.bearing_rad - (math.atan2(d[1], d[0]) - th), 2 * math.pi)
         bearing_res.setdefault((o.robot, o.target_kind), []).append((o.bearing_rad, e))
+    assert len(bearing_res) == 10
     for key, rows in bearing_res.items():
         b, e = np.array(rows).T
         for lo in np.arange(-0.6, 0.6, 0.2):
