@@ -35,19 +35,19 @@ by which of the two fits the truth's motion over the first 0.3 s (robots 1, 3, 4
 Time correlation ("correlated" model, the default the loader uses). Factors treat errors as
 independent, but MRCLAM's are not: the odometry residual sigma grows ~T^0.9 in dx and ~T^0.7 in
 dtheta (0.5 would be white), and consecutive residuals of one (observer, target) pair less than 2 s
-apart correlate (range rho ~0.35 after the depth model below, bearing ~0.5). The identification
+apart correlate (range rho ~0.3 after the depth model below, bearing ~0.45). The identification
 therefore also gives sigma inflation factors: odometry = density over 10 s windows / density over
 2 s windows (v 1.44, vy 5.2; the heading's two terms each their own, see below); range and bearing = the AR(1) factor
-sqrt((1 + rho) / (1 - rho)) of the lag-1 correlation (range 1.47 robots / 1.36 landmarks, bearing
-1.94 / 1.81). `NoiseParams.correlated()` applies them.
+sqrt((1 + rho) / (1 - rho)) of the lag-1 correlation (range 1.40 robots / 1.34 landmarks, bearing
+1.59 / 1.61). `NoiseParams.correlated()` applies them.
 
 Heading noise grows with the angle turned (`_heading_model`): var(dtheta) = sigma_w^2 T +
 turn_sigma^2 A over a window of T seconds that turns A = int |w| dt, fitted by maximum likelihood on
 the 2 s windows (and again on the 10 s ones for the correlated model). A single white density is
 2.6x overconfident where the robot turns and 2.6x overcautious where it drives straight (robust sd
-of the whitened 2 s residuals); this model leaves 0.93 and 0.96, and 0.98 / 0.95 at 10 s. Its two
+of the whitened 2 s residuals); this model leaves 0.95 and 0.93, and 0.96 / 0.99 at 10 s. Its two
 terms correlate differently in time: the straight-line heading error is a slowly varying bias
-(inflation 5.4 from 2 s to 10 s), the error per angle turned is not (0.95).
+(inflation 5.0 from 2 s to 10 s), the error per angle turned is not (0.96).
 
 Range and bearing (per observer robot and target kind). residual = measured - predicted, where the
 prediction uses the truth of observer and target interpolated at the measurement stamp (skipped if
@@ -59,7 +59,7 @@ camera that ranges by apparent size measures it: measured = bias + scale * r * c
 inverts it). Uncorrected, targets at the image edge (|bearing| ~0.55 rad) read 6-9% short and those
 at its centre 2-5% long, a systematic error that the constant-bias model took for noise (range sigma
 0.07-0.18 m, lag-1 rho ~0.9 as a target drifts slowly across the image) and that pulled a robot
-seeing its landmarks near one edge 0.5 m off. The depth model leaves 0.011-0.021 m and rho ~0.35;
+seeing its landmarks near one edge 0.5 m off. The depth model leaves 0.011-0.020 m and rho ~0.35;
 it is used where it cuts the robust range sigma by 10% (RANGE_DEPTH_GAIN): on DS6, every camera.
 Bent bearings: the bearing residual of robots 1 and 2 falls off at both image edges (-7 to -19 mrad
 at |bearing| 0.4-0.6 rad against +1..+5 at the centre: a lens's distortion or a tilted mount); a cubic
@@ -69,8 +69,8 @@ robot targets, sigma -13 to -28%.
 
 Numbers found on MRCLAM Dataset 6 (full data; datasets/noise/mrclam6.json holds them all):
   odometry densities (2 s windows, n=2103, tau 0.2 s): sigma_v 0.0112 m/s*sqrt(s), sigma_vy 0.0015
-  (0.5 s windows: 0.0054 / 0.0010); heading sigma_w 0.0022 rad/s*sqrt(s) and turn_sigma 0.095
-  rad/sqrt(rad) (10 s windows: 0.0117 and 0.090; the white density alone was 0.0134). Calibration:
+  (0.5 s windows: 0.0054 / 0.0010); heading sigma_w 0.0023 rad/s*sqrt(s) and turn_sigma 0.094
+  rad/sqrt(rad) (10 s windows: 0.0116 and 0.090; the white density alone was 0.0134). Calibration:
   forward 0.919 (robot4) to 0.961 (robot1), turn 0.936 (robot4) to 0.973 (robot5), turn bias
   -0.0041 to -0.0006 rad/s, direction of motion -1.1 deg (robot5) to +0.3 deg.
   Range (depth model, per observer): scale 1.013 (robot3) to 1.055 (robot2), axis -0.040 rad
