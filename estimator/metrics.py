@@ -127,8 +127,9 @@ def _window_mean_range(stamps_ns: np.ndarray, x: np.ndarray, window_s: float) ->
     if not len(x):
         return None
     k = (stamps_ns - stamps_ns.min()) // int(window_s * 1e9)
-    means = np.bincount(k, weights=x) / np.maximum(np.bincount(k), 1)
-    means = means[np.bincount(k) > 0]
+    counts = np.bincount(k)
+    filled = counts > 0
+    means = np.bincount(k, weights=x)[filled] / counts[filled]
     return [float(means.min()), float(means.max())]
 
 
