@@ -510,12 +510,14 @@ def identify_start_states(raw: RawMrclam, calib: dict[str, tuple[float, float, f
         if not ok[0]:
             continue
         cal = calib.get(name, (1.0, 1.0, 0.0, 0.0))
-        commanded = calibrate_twist(r.odom_vw, cal)
+        # the lag is causal: the rows up to the first one at or after te decide the motion before te
+        k = int(np.searchsorted(r.odom_ns, te[0], side="left")) + 1
+        stamps, commanded = r.odom_ns[:k], calibrate_twist(r.odom_vw[:k], cal)
         tr = relative_xyt(a, b)[0]
         cost = {}
         for label, y0 in (("moving", None), ("rest", np.zeros(2))):
-            vw = lagged_rows(r.odom_ns, commanded, lag_s, y0)
-            cmd = relative_xyt(commanded_poses(r.odom_ns, vw, ts, cal[3]), commanded_poses(r.odom_ns, vw, te, cal[3]))[0]
+            vw = lagged_rows(stamps, commanded, lag_s, y0)
+            cmd = relative_xyt(commanded_poses(stamps, vw, ts, cal[3]), commanded_poses(stamps, vw, te, cal[3]))[0]
             cost[label] = float(((math.hypot(tr[0], tr[1]) - math.hypot(cmd[0], cmd[1])) / START_TOL[0]) ** 2
                                 + ((tr[2] - cmd[2]) / START_TOL[1]) ** 2)
         at_rest = cost["rest"] + START_MARGIN < cost["moving"]
@@ -539,7 +541,7 @@ def _heading_model(heading: dict[float, tuple[np.ndarray, np.ndarray]]) -> tuple
     drives straight (MRCLAM DS6, 2 s windows: whitened sd 2.6 and 0.4). Inflation: the same fit over
     the correlated windows gives each term its own factor, odometry_w = sqrt(sigma_w^2 at 10 s / at
     2 s) and odometry_turn likewise: on DS6 the straight-line heading error is strongly correlated in
-    time (a slowly varying bias: 5.4) and the turning error is not (0.95), so one factor for both
+    time (a slowly varying bias: 5.0) and the turning error is not (0.96), so one factor for both
     would be overconfident on long straight stretches or overcautious in turns."""
 
     def robust_sd(z: np.ndarray) -> float:
