@@ -2,38 +2,37 @@
 
 The EKF baseline (estimator.baselines.ekf_cl) refuses a measurement whose innovation y, with
 covariance S = H P H^T + R, has d^2 = y^T S^-1 y above the chi-square quantile of its dimension. The
-graph gets the same test before a measurement's factors go in, on the same terms:
+graph gets the same test before a measurement's factors go in, on the same terms and from the same
+closed-form models (estimator.measurement_model.linearize, which the EKF's update uses too):
 
-    y  = measurement - prediction at the current estimate (the factor's error, whitened by R^-1/2)
-    A  = R^-1/2 H, H the factor's Jacobian at the current estimate (gtsam's own linearisation)
-    P  = joint covariance of the involved variables at the measurement stamp: their marginal
-         blocks and, where given, the cross-covariance blocks between them (two robots tied by
-         many measurements are strongly correlated: their relative pose is known far better than
-         either pose, and leaving the cross blocks out would widen the gate many times)
-    d^2 = b^T (I + A P A^T)^-1 b,  b = -whitened error
+    y  = measurement - prediction at the current estimate
+    J  = the Jacobian on the involved variables, stacked: observer pose (3 columns), then the target
+         robot's pose (3) or the landmark's position (2)
+    P  = joint covariance of those variables at the measurement stamp: their marginal blocks and,
+         where given, the cross-covariance block between them (two robots tied by many measurements
+         are strongly correlated: their relative pose is known far better than either pose, and
+         leaving the cross block out would widen the gate many times)
+    S  = R + J P J^T,   d^2 = y^T S^-1 y
 
-A variable without a known covariance (a pose not yet in iSAM2, a landmark) counts as exact.
-The test also reports its spread, the largest eigenvalue of the whitened S: a gate of spread s only
-refuses innovations beyond ~sqrt(s * quantile) measurement sigmas. The graph keeps the robust kernel
-on what passed a wide gate (or was not tested) and takes what passed a tight one as Gaussian, as the
-EKF does (GraphConfig.robust_verified).
+A variable without a known covariance (a pose not yet in iSAM2, a surveyed landmark) counts as exact.
+The test also reports its spread, the largest eigenvalue of the whitened S (R^-1/2 S R^-1/2, i.e. of
+R^-1 S): a gate of spread s only refuses innovations beyond ~sqrt(s * quantile) measurement sigmas.
+The graph keeps the robust kernel on what passed a wide gate (or was not tested) and takes what
+passed a tight one as Gaussian, as the EKF does (GraphConfig.robust_verified).
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
-import gtsam
 import numpy as np
+
+from fleetloc.estimator.measurement_model import Linearized
 
 #: the EKF baseline's default gate (estimator.baselines.ekf_cl.DEFAULT_GATE_CHI2 imports it)
 DEFAULT_GATE_CHI2 = 0.99999
-
-
-Variable = tuple[gtsam.Pose2 | np.ndarray, np.ndarray | None]  # (current value, covariance or None)
-#: (key_a, key_b) -> cross-covariance block E[d_a d_b^T] of two variables with a covariance
-Cross = dict[tuple[int, int], np.ndarray]
 
 
 @dataclass(frozen=True)
@@ -47,7 +46,7 @@ class GateTest:
 
 
 class Gate:
-    """d^2 test of factors at given values; `quantile` is a probability in (0, 1)."""
+    """d^2 test of a linearised measurement; `quantile` is a probability in (0, 1)."""
 
     def __init__(self, quantile: float = DEFAULT_GATE_CHI2) -> None:
         if not 0.0 < quantile < 1.0:
@@ -62,61 +61,29 @@ class Gate:
             v = self._limit[dim] = chi2_quantile(self.quantile, dim)
         return v
 
-    def d2(self, factors: list[gtsam.NonlinearFactor], variables: dict[int, Variable],
-           cross: Cross | None = None) -> tuple[float, int]:
-        """(d^2, dimension) of the factors at the variables' values (see the module docstring)."""
-        d2, dim, _ = self._innovation(factors, variables, cross)
-        return d2, dim
+    def test(self, lin: Linearized, covs: Sequence[np.ndarray | None],
+             cross: np.ndarray | None = None) -> GateTest:
+        """The test of `lin` (module docstring). covs: the observer pose's 3x3 covariance and the
+        target's (3x3 robot pose or 2x2 landmark), None for an exact one; cross: E[d_obs d_target^T]
+        (3x3 or 3x2), None for none. A non-finite d^2 (a degenerate S) fails."""
+        d2, spread = innovation_distance(lin, covs, cross)
+        dim = len(lin.y)
+        return GateTest(d2 <= self.limit(dim), d2, dim, spread)
 
-    def passes(self, factors: list[gtsam.NonlinearFactor], variables: dict[int, Variable],
-               cross: Cross | None = None) -> bool:
-        return self.test(factors, variables, cross).passed
 
-    def test(self, factors: list[gtsam.NonlinearFactor], variables: dict[int, Variable],
-             cross: Cross | None = None) -> GateTest:
-        """The test with its spread: the largest eigenvalue of the whitened S = I + A P A^T (1 when
-        the poses are exact). A gate of spread s only refuses innovations beyond ~sqrt(s * limit)
-        measurement sigmas, so a wide one lets misassociations through. `cross`: the cross-covariance
-        blocks between variables (either order suffices); missing ones count as zero."""
-        d2, dim, spread = self._innovation(factors, variables, cross)
-        return GateTest(dim == 0 or d2 <= self.limit(dim), d2, dim, spread)
-
-    def _innovation(self, factors: list[gtsam.NonlinearFactor], variables: dict[int, Variable],
-                    cross: Cross | None = None) -> tuple[float, int, float]:
-        values = gtsam.Values()
-        for key, (v, _) in variables.items():
-            if isinstance(v, gtsam.Pose2):
-                values.insert(key, v)
-            else:
-                values.insert(key, np.asarray(v, dtype=float))
-        total, dim, spread = 0.0, 0, 1.0
-        for f in factors:
-            a, b = f.linearize(values).jacobian()
-            s = np.eye(len(b))
-            col = 0
-            blocks: list[tuple[int, np.ndarray]] = []  # (key, Jacobian block) of variables with a covariance
-            for key in f.keys():
-                v, p = variables[key]
-                n = 3 if isinstance(v, gtsam.Pose2) else 2
-                if p is not None:
-                    block = a[:, col:col + n]
-                    s += block @ p @ block.T
-                    blocks.append((key, block))
-                col += n
-            if cross:
-                for i, (ka, ba) in enumerate(blocks):
-                    for kb, bb in blocks[i + 1:]:
-                        c = cross.get((ka, kb))
-                        if c is None and (c := cross.get((kb, ka))) is not None:
-                            c = c.T
-                        if c is not None:
-                            t = ba @ c @ bb.T
-                            s += t + t.T
-            d2, top = _mahalanobis_and_top_eigenvalue(s, b)
-            total += d2
-            dim += len(b)
-            spread = max(spread, top)
-        return total, dim, spread
+def innovation_distance(lin: Linearized, covs: Sequence[np.ndarray | None],
+                        cross: np.ndarray | None = None) -> tuple[float, float]:
+    """(d^2 = y^T S^-1 y, largest eigenvalue of R^-1 S) with S = R + J P J^T (module docstring)."""
+    h = lin.H
+    blocks = (h[:, :3], lin.H_landmark if lin.H_landmark is not None else h[:, 3:])
+    s = lin.R.copy()
+    for block, p in zip(blocks, covs):
+        if p is not None:
+            s += block @ p @ block.T
+    if cross is not None:
+        t = blocks[0] @ cross @ blocks[1].T
+        s += t + t.T
+    return _mahalanobis_and_spread(s, lin.R, lin.y)
 
 
 def chi2_cdf(x: float, dim: int) -> float:
@@ -160,18 +127,20 @@ def chi2_quantile(p: float, dim: int) -> float:
     return 0.5 * (lo + hi)
 
 
-def _mahalanobis_and_top_eigenvalue(s: np.ndarray, b: np.ndarray) -> tuple[float, float]:
-    """(b^T S^-1 b, largest eigenvalue of S) for a symmetric positive definite S; closed form for
-    the 1x1 and 2x2 of a range, bearing or range-bearing (numpy's per-call cost dominates there)."""
-    n = len(b)
+def _mahalanobis_and_spread(s: np.ndarray, r: np.ndarray, y: np.ndarray) -> tuple[float, float]:
+    """(y^T S^-1 y, largest eigenvalue of R^-1 S) for symmetric positive definite S and R; closed form
+    for the 1x1 and 2x2 of a range, bearing or range-bearing (numpy's per-call cost dominates there):
+    the eigenvalues of R^-1 S solve l^2 - tr(R^-1 S) l + det S / det R = 0."""
+    n = len(y)
     if n == 1:
         s00 = float(s[0, 0])
-        return float(b[0]) ** 2 / s00, s00
+        return float(y[0]) ** 2 / s00, s00 / float(r[0, 0])
     if n == 2:
         a, c, d = float(s[0, 0]), float(s[0, 1]), float(s[1, 1])
-        x, y = float(b[0]), float(b[1])
-        det = a * d - c * c
-        half_tr = 0.5 * (a + d)
-        top = half_tr + math.sqrt(max(half_tr * half_tr - det, 0.0))
-        return (d * x * x - 2.0 * c * x * y + a * y * y) / det, top
-    return float(b @ np.linalg.solve(s, b)), float(np.linalg.eigvalsh(s)[-1])
+        ra, rc, rd = float(r[0, 0]), float(r[0, 1]), float(r[1, 1])
+        x, z = float(y[0]), float(y[1])
+        det, r_det = a * d - c * c, ra * rd - rc * rc
+        half_tr = 0.5 * (rd * a - 2.0 * rc * c + ra * d) / r_det
+        top = half_tr + math.sqrt(max(half_tr * half_tr - det / r_det, 0.0))
+        return (d * x * x - 2.0 * c * x * z + a * z * z) / det, top
+    return float(y @ np.linalg.solve(s, y)), float(np.linalg.eigvals(np.linalg.solve(r, s)).real.max())

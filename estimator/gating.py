@@ -2,23 +2,25 @@
 estimator.gate): which measurements go in, and with which kernel.
 
 A measurement between linked robots is tested at the current estimate before anything is added: its
-factors are built against probe keys (KeyRegistry.probe) standing for the poses at its stamp, with
-the value the node would get and the marginal of the last node in iSAM2 carried forward by odometry
-(with the cross blocks of iSAM2's joint marginal between the poses, GraphConfig.gate_cross_covariance);
-a landmark is exact when surveyed, else its marginal. A refused measurement leaves the graph as it
-was. GatingMixin is part of SharedGraph and uses its state (tracks, values, marginal cache).
+closed-form model (estimator.measurement_model, the EKF's) is linearised at the poses at its stamp,
+each the latest node in iSAM2 carried forward by odometry with its marginal (and the cross block of
+iSAM2's joint marginal between the two, GraphConfig.gate_cross_covariance); a landmark is exact when
+surveyed, else its marginal. Testing builds no factor and no node, so a refused measurement leaves
+the graph as it was. GatingMixin is part of SharedGraph and uses its state (tracks, values, marginal
+cache).
 """
 
 from __future__ import annotations
 
-import gtsam
+import math
+
 import numpy as np
 
-from fleetloc import factors as kinds
-from fleetloc.estimator.gate import GateTest, Variable
-from fleetloc.estimator.keys import KeyRegistry
-from fleetloc.estimator.track import carry_covariance
+from fleetloc.estimator.gate import GateTest
+from fleetloc.estimator.measurement_model import DegenerateMeasurement, linearize
+from fleetloc.estimator.track import Xyt, carry_covariance
 from fleetloc.factors import Observation
+from fleetloc.factors.odometry import compose_xyt
 
 
 class GatingMixin:
@@ -48,71 +50,65 @@ class GatingMixin:
 
     def _gate_test(self, obs: Observation) -> GateTest | None:
         """The chi-square innovation test (estimator.gate) of a measurement between linked robots;
-        None when a pose's covariance is not known yet (not in iSAM2): it cannot be tested.
+        None when a variable's covariance is not known yet (a pose or landmark not in iSAM2): it
+        cannot be tested.
 
         Each variable stands for an iSAM2 variable carried forward: a pose for the latest node in
         iSAM2 at or before its stamp, through the odometry D to the stamp (its error maps by
-        Ad(D^-1)), a landmark for itself. With GraphConfig.gate_cross_covariance the cross blocks
-        come from iSAM2's joint marginal of those variables: Ad_a P_ab Ad_b^T, exact when the
-        odometry after each node is not in iSAM2 yet (the node is its robot's latest there, or the
-        pose is on it). A late measurement's pose between two nodes in iSAM2 keeps its marginal but
-        no cross blocks: that odometry already shaped the smoothed nodes, so the carried error is
-        correlated with it and the carried cross blocks are not exact (the wider block-diagonal
-        gate is the safe side)."""
-        probe = _GateProbe(self)
-        plain = kinds.to_factors(obs, probe)
-        variables: dict[int, Variable] = {}
-        # probe key -> (the iSAM2 variable it is carried from, Ad(D^-1) or None for the identity)
-        sources: dict[int, tuple[int, np.ndarray | None]] = {}
-        for f in plain:
-            for key in f.keys():
-                if key in variables:
-                    continue
-                if self.keys.is_landmark(key):  # surveyed: exact; else iSAM2's marginal
-                    if key in self._surveyed:
-                        cov = None
-                    elif key in self._landmarks_in:
-                        cov = self._node_cov(key)
-                        sources[key] = (key, None)
-                    else:
-                        return None
-                    variables[key] = (self._point(key), cov)
-                    continue
-                robot, stamp = probe.poses[key]
-                carried = self._carried_pose(robot, stamp)
-                if carried is None:
-                    return None
-                node, adj, value, cov = carried
-                if adj is not None:
-                    sources[key] = (node, adj)
-                variables[key] = (value, cov)
-        cross = self._cross_covariances(sources) if self.config.gate_cross_covariance else None
-        return self._gate.test(plain, variables, cross)
-
-    def _cross_covariances(self, sources: dict[int, tuple[int, np.ndarray | None]]) -> dict | None:
-        """Cross-covariance blocks between the gate's variables (see _gate_test), None for fewer
-        than two distinct iSAM2 variables."""
-        nodes = tuple(sorted({node for node, _ in sources.values()}))
-        if len(nodes) < 2:
+        Ad(D^-1)), a landmark for itself (exact when surveyed). With
+        GraphConfig.gate_cross_covariance the cross block comes from iSAM2's joint marginal of the
+        two: Ad_a P_ab Ad_b^T, exact when the odometry after each node is not in iSAM2 yet (the node
+        is its robot's latest there, or the pose is on it). A late measurement's pose between two
+        nodes in iSAM2 keeps its marginal but no cross block: that odometry already shaped the
+        smoothed nodes, so the carried error is correlated with it and the carried cross block is
+        not exact (the wider block-diagonal gate is the safe side). A measurement whose model is
+        degenerate at the estimate (the target on top of its observer) fails."""
+        observer = self._carried_pose(obs.robot, obs.stamp_ns)
+        if observer is None:
             return None
-        joint = self._joint_cov(nodes)
-        probes = list(sources.items())
-        cross = {}
-        for i, (pa, (na, adj_a)) in enumerate(probes):
-            for pb, (nb, adj_b) in probes[i + 1:]:
-                if na == nb:
-                    # unreachable today (every kind has one stamp and no robot observes itself); two
-                    # stamps of one robot would need the shared odometry's covariance here, not zero
-                    continue
-                c = joint.at(na, nb)
-                if adj_a is not None:
-                    c = adj_a @ c
-                if adj_b is not None:
-                    c = c @ adj_b.T
-                cross[(pa, pb)] = c
-        return cross
+        # the iSAM2 variable each side is carried from, (key, Ad(D^-1) or None for the identity), for
+        # the cross block; None: no exact cross block (see above) or an exact variable
+        sources: list[tuple[int, np.ndarray | None] | None] = [observer[:2] if observer[1] is not None else None]
+        if obs.target_kind == "landmark":
+            key = self.landmark_key(obs.target)
+            surveyed = self._surveyed.get(key)
+            if surveyed is not None:
+                target_value, target_cov = surveyed[0], None
+                sources.append(None)
+            elif key in self._landmarks_in:
+                target_value, target_cov = self._point(key), self._node_cov(key)
+                sources.append((key, None))
+            else:
+                return None
+        else:
+            target = self._carried_pose(obs.target, obs.stamp_ns)
+            if target is None:
+                return None
+            target_value, target_cov = target[2], target[3]
+            sources.append(target[:2] if target[1] is not None else None)
+        try:
+            lin = linearize(obs, observer[2], target_value)
+        except DegenerateMeasurement:
+            return GateTest(False, math.inf, 0, math.inf)
+        cross = None
+        if self.config.gate_cross_covariance and sources[0] is not None and sources[1] is not None:
+            cross = self._cross_block(sources[0], sources[1])
+        return self._gate.test(lin, (observer[3], target_cov), cross)
 
-    def _carried_pose(self, robot: str, stamp: int) -> tuple[int, np.ndarray | None, gtsam.Pose2, np.ndarray] | None:
+    def _cross_block(self, a: tuple[int, np.ndarray | None], b: tuple[int, np.ndarray | None]) -> np.ndarray | None:
+        """E[d_a d_b^T] of two carried variables, each (iSAM2 key, Ad(D^-1) of the carrying odometry,
+        None for the identity), from iSAM2's joint marginal: Ad_a P_ab Ad_b^T; None for one variable
+        (unreachable today: no robot observes itself; two stamps of one robot would need the shared
+        odometry's covariance here, not zero)."""
+        (ka, adj_a), (kb, adj_b) = a, b
+        if ka == kb:
+            return None
+        c = self._joint_cov(tuple(sorted((ka, kb)))).at(ka, kb)
+        if adj_a is not None:
+            c = adj_a @ c
+        return c @ adj_b.T if adj_b is not None else c
+
+    def _carried_pose(self, robot: str, stamp: int) -> tuple[int, np.ndarray | None, Xyt, np.ndarray] | None:
         """(node, Ad(D^-1), pose, covariance) of `robot`'s pose at `stamp` carried from `node`, the
         latest node at or before it that is in iSAM2, by the odometry D between them: the pose is
         T_node D at iSAM2's current estimate of the node, the covariance Ad(D^-1) P_node Ad(D^-1)^T
@@ -132,7 +128,8 @@ class GatingMixin:
         if hit is not None and hit[0] == k and hit[1] is node_cov and hit[2] == track.revision:
             return hit[3]
         delta, adj, cov = carry_covariance(track, i, stamp, node_cov)
-        pose = self._node_estimate(robot, k).compose(gtsam.Pose2(*delta))
+        node = self._node_estimate(robot, k)
+        pose = compose_xyt((node.x(), node.y(), node.theta()), delta)
         # exact unless odometry after the node is in iSAM2 already (a later node is there too); a pose
         # on the node itself (D the identity) is exact either way
         on_node = track.node_stamps[i] == stamp
@@ -140,23 +137,3 @@ class GatingMixin:
         out = (k, adj if on_node or not later_in else None, pose, cov)
         self._gate_covs[(robot, stamp)] = (k, node_cov, track.revision, out)
         return out
-
-
-class _GateProbe:
-    """The FactorContext of the gate's throwaway factors: Gaussian, the landmarks' own keys, and for
-    each pose a probe key (KeyRegistry.probe) instead of a node, so that testing a measurement
-    changes nothing in the graph (a refused one leaves no node behind). `poses`: probe key ->
-    (robot, stamp_ns)."""
-
-    def __init__(self, graph) -> None:
-        self.landmark_key = self.observed_landmark_key = lambda landmark, *_: graph.landmark_key(landmark)
-        self.poses: dict[int, tuple[str, int]] = {}
-
-    def pose_key(self, robot: str, stamp_ns: int) -> int:
-        key = KeyRegistry.probe(len(self.poses))
-        self.poses[key] = (robot, stamp_ns)
-        return key
-
-    @staticmethod
-    def robust(noise: gtsam.noiseModel.Base) -> gtsam.noiseModel.Base:
-        return noise

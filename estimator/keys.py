@@ -1,6 +1,6 @@
 """The one place that allocates GTSAM keys (DESIGN.md section 5).
 
-A key is a 64-bit integer: 8 bits of tag ('x' robot pose, 'l' landmark, 'p' the gate's probe), 24 bits of robot index,
+A key is a 64-bit integer: 8 bits of tag ('x' robot pose, 'l' landmark), 24 bits of robot index,
 32 bits of node index. Robots and landmarks get compact indices in order of first appearance. A
 landmark key's low 24 bits are its index; bits 24-55 number its copies (a surveyed landmark's leaf
 copy per measurement, estimator.shared_graph), 0 for the landmark itself.
@@ -11,7 +11,6 @@ from __future__ import annotations
 
 _POSE_TAG = ord("x")
 _LANDMARK_TAG = ord("l")
-_PROBE_TAG = ord("p")
 _NODE_BITS = 32
 _ROBOT_BITS = 24
 _LANDMARK_BITS = 24
@@ -56,11 +55,6 @@ class KeyRegistry:
         if not 1 <= n < 1 << _COPY_BITS:
             raise OverflowError(f"landmark copy {n} out of range")
         return self.landmark(landmark) | (n << _LANDMARK_BITS)
-
-    @staticmethod
-    def probe(n: int) -> int:
-        """Probe key number n: a pose the gate tests a measurement at, never a graph variable."""
-        return (_PROBE_TAG << 56) | n
 
     @staticmethod
     def is_landmark(key: int) -> bool:

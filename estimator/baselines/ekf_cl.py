@@ -10,16 +10,11 @@ Prediction of robot i with an odometry piece (xi, S) (xi = twist dt, S = psd dt,
   BetweenFactorPose2);   P_ii <- F P_ii F^T + G S G^T,   P_ij <- F P_ij (j != i).  Only robot i's
   rows and columns are touched.
 
-Measurements (observer o, target t a robot or a known landmark l, q = R_o^T (p_t - p_o), r = |q|):
-  dq/de_o = [[-1, 0, q_y], [0, -1, -q_x]],  dq/de_t = [R_o^T R_t, 0],  dq/dp_l = R_o^T
-  RelativePosition  h = q                      dh/dq = I2              R = cov_2x2
-  Range             h = r                      dh/dq = q^T / r         R = sigma_m^2
-  Bearing           h = atan2(q_y, q_x)        dh/dq = [-q_y, q_x] / r^2,   R = sigma_rad^2
-  RangeBearing      h = (bearing, range)       rows above stacked      R = diag(sigma_b^2, sigma_r^2)
-  RelativePose      h = T_o^-1 T_t,  y = Log(h^-1 z),  H_o = -Ad(h^-1),  H_t = I3,  R = cov_3x3
-Innovation y = z - h(x) (bearing components wrapped to (-pi, pi]). Landmarks are known fixed points
-(LandmarkPosition); their covariance C enters as R + H_l C H_l^T. A landmark measurement before its
-LandmarkPosition is ignored (stats["unknown_landmark"]).
+Measurements (observer o, target t a robot or a known landmark l): innovation y, Jacobian H on the
+involved robots' right perturbations and noise R of each kind in closed form, shared with the graph's
+gate (estimator.measurement_model). Landmarks are known fixed points (LandmarkPosition); their
+covariance C enters as R + H_l C H_l^T. A landmark measurement before its LandmarkPosition is
+ignored (stats["unknown_landmark"]).
 
 Update on the involved robots' columns a (joint, with all cross-correlations):
   S = H P_aa H^T + R,  K = P_:a H^T S^-1,  T_j <- T_j Exp((K y)_j) for every robot j,
@@ -45,37 +40,19 @@ the body-frame covariance either way: Ad(T)^-1 P_w,ii Ad(T)^-T.
 
 from __future__ import annotations
 
-import math
-from dataclasses import dataclass
-
-import gtsam
 import numpy as np
 
 from fleetloc.estimator.baselines.base import TimeOrderedFilter, Xyt
 # the default gate (the 1 - 1e-5 chi-square quantile, see CooperativeEKF for why) is the graph's too
 from fleetloc.estimator.gate import DEFAULT_GATE_CHI2, chi2_quantile
+from fleetloc.estimator.measurement_model import SUPPORTED, DegenerateMeasurement, linearize, wrap_angle
 from fleetloc.factors.base import Observation
-from fleetloc.factors.bearing import Bearing
 from fleetloc.factors.landmark_position import LandmarkPosition
 from fleetloc.factors.odometry import adjoint, adjoint_inverse, compose_xyt, exp_xyt
-from fleetloc.factors.range import Range
-from fleetloc.factors.range_bearing import RangeBearing
-from fleetloc.factors.relative_pose import RelativePose
-from fleetloc.factors.relative_position import RelativePosition
 
-SUPPORTED = (RangeBearing, Range, Bearing, RelativePose, RelativePosition)
+__all__ = ["DEFAULT_GATE_CHI2", "ERROR_FRAMES", "CooperativeEKF", "linearize", "oplus", "wrap_angle"]
+
 ERROR_FRAMES = ("body", "world")  # the covariance's perturbations: right (T Exp(e)) or left (Exp(w) T)
-
-_MIN_RANGE_M = 1e-9
-
-
-class DegenerateMeasurement(ValueError):
-    """The measurement function is not differentiable here (target on top of the observer)."""
-
-
-def wrap_angle(a: float) -> float:
-    """a wrapped to (-pi, pi]."""
-    return math.pi - (math.pi - a) % (2.0 * math.pi)
 
 
 def oplus(pose: Xyt, delta: np.ndarray) -> Xyt:
@@ -86,68 +63,6 @@ def oplus(pose: Xyt, delta: np.ndarray) -> Xyt:
 def _left_oplus(pose: Xyt, delta: np.ndarray) -> Xyt:
     """Exp(delta) T: left (world-frame) perturbation of an (x, y, theta) pose."""
     return compose_xyt(exp_xyt(delta), pose)
-
-
-@dataclass(frozen=True)
-class Linearized:
-    """One measurement linearised at the current estimate.
-
-    y: innovation (m,);  H: m x 3k Jacobian on the right perturbations of the involved robots (observer
-    first, then the target robot);  R: m x m noise;  H_landmark: m x 2 on the landmark position, or None.
-    """
-
-    y: np.ndarray
-    H: np.ndarray
-    R: np.ndarray
-    H_landmark: np.ndarray | None = None
-
-
-def _point_model(obs: Observation, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(y, dh/dq, R) of the kinds that are functions of the target's position q in the observer."""
-    if isinstance(obs, RelativePosition):
-        return np.asarray(obs.xy_m, dtype=float) - q, np.eye(2), np.asarray(obs.cov_2x2, dtype=float)
-    r2 = float(q @ q)
-    r = math.sqrt(r2)
-    if not r > _MIN_RANGE_M:
-        raise DegenerateMeasurement(f"target at {r} m from the observer")
-    d_range = q / r
-    d_bearing = np.array([-q[1], q[0]]) / r2
-    bearing = math.atan2(q[1], q[0])
-    if isinstance(obs, Range):
-        return np.array([obs.range_m - r]), d_range[None, :], np.array([[obs.sigma_m**2]])
-    if isinstance(obs, Bearing):
-        return np.array([wrap_angle(obs.bearing_rad - bearing)]), d_bearing[None, :], np.array([[obs.sigma_rad**2]])
-    if isinstance(obs, RangeBearing):
-        y = np.array([wrap_angle(obs.bearing_rad - bearing), obs.range_m - r])
-        return y, np.vstack([d_bearing, d_range]), np.diag([obs.sigma_bearing_rad**2, obs.sigma_range_m**2])
-    raise TypeError(f"no point model for {type(obs).__name__}")
-
-
-def _relative_pose(obs: RelativePose, observer: Xyt, target: Xyt) -> Linearized:
-    """h = T_o^-1 T_t; y = Log(h^-1 z); H = [-Ad(h^-1), I]."""
-    ho = gtsam.Pose2(*observer).between(gtsam.Pose2(*target))
-    h = (ho.x(), ho.y(), ho.theta())
-    y = np.asarray(gtsam.Pose2.Logmap(ho.between(gtsam.Pose2(*obs.pose_xyt))), dtype=float)
-    H = np.hstack([-adjoint_inverse(*h), np.eye(3)])
-    return Linearized(y, H, np.asarray(obs.cov_3x3, dtype=float))
-
-
-def linearize(obs: Observation, observer: Xyt, target: Xyt | np.ndarray) -> Linearized:
-    """Innovation and Jacobians of a measurement at the observer's pose and the target's pose (robot
-    target, (x, y, theta)) or position (landmark target, (x, y))."""
-    if isinstance(obs, RelativePose):
-        return _relative_pose(obs, observer, target)
-    c, s = math.cos(observer[2]), math.sin(observer[2])
-    rot_t = np.array([[c, s], [-s, c]])  # R_o^T
-    q = rot_t @ np.array([target[0] - observer[0], target[1] - observer[1]])
-    dq_obs = np.array([[-1.0, 0.0, q[1]], [0.0, -1.0, -q[0]]])
-    y, dh_dq, R = _point_model(obs, q)
-    if len(target) == 2:  # a known landmark
-        return Linearized(y, dh_dq @ dq_obs, R, dh_dq @ rot_t)
-    ct, st = math.cos(target[2]), math.sin(target[2])
-    dq_tgt = np.zeros((2, 3))
-    dq_tgt[:, :2] = rot_t @ np.array([[ct, -st], [st, ct]])
-    return Linearized(y, np.hstack([dh_dq @ dq_obs, dh_dq @ dq_tgt]), R)
 
 
 class CooperativeEKF(TimeOrderedFilter):

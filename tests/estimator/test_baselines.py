@@ -16,8 +16,11 @@ import gtsam
 import numpy as np
 import pytest
 
+from fleetloc import factors as kinds
+
 from fleetloc.estimator.baselines import CooperativeEKF, DeadReckoning
-from fleetloc.estimator.baselines.ekf_cl import DEFAULT_GATE_CHI2, linearize, oplus, wrap_angle
+from fleetloc.estimator.baselines.ekf_cl import DEFAULT_GATE_CHI2, oplus
+from fleetloc.estimator.measurement_model import linearize, wrap_angle
 from fleetloc.factors import (Bearing, LandmarkPosition, Odometry, Range, RangeBearing, RelativePose,
                               RelativePosition)
 from fleetloc.factors.base import diag
@@ -233,6 +236,52 @@ def test_measurement_jacobians_match_central_differences(kind, target):
         hl = np.column_stack([-(y_at(OBSERVER, target + np.eye(2)[j] * eps) - y_at(OBSERVER, target - np.eye(2)[j] * eps))
                               / (2 * eps) for j in range(2)])
         assert np.allclose(lin.H_landmark, hl, atol=1e-6)
+
+
+class _Keys:
+    """FactorContext of a single measurement: the observer is key 1, its target (robot or landmark) 2."""
+
+    def pose_key(self, robot: str, stamp_ns: int) -> int:
+        return 1 if robot == "a" else 2
+
+    def landmark_key(self, landmark: str) -> int:
+        return 2
+
+    observed_landmark_key = lambda self, landmark, stamp_ns: 2  # noqa: E731
+
+    @staticmethod
+    def robust(noise):
+        return noise
+
+
+@pytest.mark.parametrize("kind,target", CASES, ids=[f"{k.__name__}-{len(t)}" for k, t in CASES])
+def test_measurement_model_is_the_graph_factor(kind, target):
+    """The closed-form model (the EKF's update and the graph's gate) and the kind's GTSAM factor (the
+    graph) are one model: at poses away from the measurement, gtsam's whitened linearisation (A, b)
+    carries the same information H^T R^-1 H, H^T R^-1 y and y^T R^-1 y. RelativePose's model takes the
+    Jacobian of Log at zero innovation (H_t = I, the EKF convention) where gtsam's BetweenFactor has
+    Log's exact Jacobian: there they agree to first order in the innovation."""
+    obs = measurement(kind, target)
+    observer = oplus(OBSERVER, np.array([0.05, -0.08, 0.03]))
+    tgt = oplus(target, np.array([-0.04, 0.06, -0.02])) if len(target) == 3 else target + np.array([0.07, -0.05])
+    (factor,) = kinds.to_factors(obs, _Keys())
+    values = gtsam.Values()
+    values.insert(1, gtsam.Pose2(*observer))
+    if len(target) == 3:
+        values.insert(2, gtsam.Pose2(*tgt))
+    else:
+        values.insert(2, np.asarray(tgt, dtype=float))
+    a, b = factor.linearize(values).jacobian()
+    lin = linearize(obs, observer, tgt)
+    h = lin.H if lin.H_landmark is None else np.hstack([lin.H, lin.H_landmark])
+    r_inv = np.linalg.inv(lin.R)
+    assert not np.allclose(lin.y, 0.0, atol=1e-3)  # a real innovation, not the noise-free point
+    rtol = 1e-6 if kind is not RelativePose else 2.0 * float(np.abs(lin.y).max())
+    info = h.T @ r_inv @ h
+    assert np.allclose(a.T @ a, info, rtol=rtol, atol=rtol * np.abs(info).max())
+    grad = h.T @ r_inv @ lin.y
+    assert np.allclose(a.T @ b, grad, rtol=rtol, atol=rtol * np.abs(grad).max())
+    assert np.isclose(b @ b, lin.y @ r_inv @ lin.y, rtol=1e-9)
 
 
 def test_wrap_angle_range():

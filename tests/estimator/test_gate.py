@@ -11,7 +11,14 @@ from scipy.stats import chi2
 
 from fleetloc.datasets.sim_team import SimNoise, simulate_team
 from fleetloc.estimator.gate import Gate
+from fleetloc.estimator.measurement_model import linearize
 from fleetloc.estimator.shared_graph import GraphConfig, SharedGraph
+from fleetloc.factors.range import Range
+from fleetloc.factors.range_bearing import RangeBearing
+
+
+def _xyt(p: gtsam.Pose2) -> tuple[float, float, float]:
+    return (p.x(), p.y(), p.theta())
 
 
 def test_d2_is_the_innovation_mahalanobis_distance():
@@ -19,25 +26,29 @@ def test_d2_is_the_innovation_mahalanobis_distance():
     Jacobian in the body tangent (d r / d(x, y, theta) = -(q_x, q_y, 0) / r, q in the body frame)."""
     pose, point, z, sigma = gtsam.Pose2(1.0, 2.0, 0.3), np.array([4.0, 6.0]), 5.3, 0.1
     p = np.diag([0.04, 0.09, 0.01])
-    factor = gtsam.RangeFactor2D(1, 2, z, gtsam.noiseModel.Isotropic.Sigma(1, sigma))
+    obs = Range(robot="r1", stamp_ns=1, target="L1", target_kind="landmark", range_m=z, sigma_m=sigma)
     q = pose.transformTo(point)
     r = float(np.linalg.norm(q))
     h = np.array([-q[0] / r, -q[1] / r, 0.0])
     expected = (z - r) ** 2 / (h @ p @ h + sigma ** 2)
-    d2, dim = Gate().d2([factor], {1: (pose, p), 2: (point, None)})
-    assert dim == 1 and np.isclose(d2, expected, rtol=1e-9)
-    assert Gate(0.99).passes([factor], {1: (pose, p), 2: (point, None)}) == (expected <= chi2.ppf(0.99, 1))
+    test = Gate().test(linearize(obs, _xyt(pose), point), (p, None))
+    assert test.dim == 1 and np.isclose(test.d2, expected, rtol=1e-9)
+    assert np.isclose(test.spread, (h @ p @ h + sigma ** 2) / sigma ** 2, rtol=1e-9)
+    assert Gate(0.99).test(linearize(obs, _xyt(pose), point), (p, None)).passed == (expected <= chi2.ppf(0.99, 1))
+    # an exact pose: S = sigma^2, spread 1
+    exact = Gate().test(linearize(obs, _xyt(pose), point), (None, None))
+    assert np.isclose(exact.d2, (z - r) ** 2 / sigma ** 2, rtol=1e-9) and np.isclose(exact.spread, 1.0)
 
 
 def test_d2_with_cross_covariance_is_the_joint_innovation_distance():
     """Range between two poses with a joint covariance [[P11, P12], [P21, P22]]: S = H P H^T + sigma^2,
-    H = (dr/dxi_1, dr/dxi_2) by central differences of pose.retract (independent of gtsam's own
-    Jacobians). The cross block counts in either key order, and leaving it out changes d^2."""
+    H = (dr/dxi_1, dr/dxi_2) by central differences of pose.retract (independent of the model's own
+    Jacobians). Leaving the cross block out changes d^2."""
     a, b, z, sigma = gtsam.Pose2(1.0, 2.0, 0.3), gtsam.Pose2(3.5, 4.0, -1.1), 3.4, 0.05
     rng = np.random.default_rng(2)
     m = rng.normal(size=(6, 6))
     p = 0.02 * (m @ m.T) + 0.01 * np.eye(6)
-    factor = gtsam.RangeFactorPose2(1, 2, z, gtsam.noiseModel.Isotropic.Sigma(1, sigma))
+    obs = Range(robot="r1", stamp_ns=1, target="r2", target_kind="robot", range_m=z, sigma_m=sigma)
     rng_of = lambda pa, pb: float(np.linalg.norm(pa.translation() - pb.translation()))  # noqa: E731
     h = np.zeros(6)
     for k in range(3):
@@ -46,25 +57,26 @@ def test_d2_with_cross_covariance_is_the_joint_innovation_distance():
         h[k] = (rng_of(a.retract(e), b) - rng_of(a.retract(-e), b)) / 2e-6
         h[3 + k] = (rng_of(a, b.retract(e)) - rng_of(a, b.retract(-e))) / 2e-6
     expected = (z - rng_of(a, b)) ** 2 / (h @ p @ h + sigma ** 2)
-    variables = {1: (a, p[:3, :3]), 2: (b, p[3:, 3:])}
-    d2, dim = Gate().d2([factor], variables, {(1, 2): p[:3, 3:]})
-    assert dim == 1 and np.isclose(d2, expected, rtol=1e-6)
-    assert np.isclose(Gate().d2([factor], variables, {(2, 1): p[3:, :3]})[0], expected, rtol=1e-6)
+    lin = linearize(obs, _xyt(a), _xyt(b))
+    test = Gate().test(lin, (p[:3, :3], p[3:, 3:]), p[:3, 3:])
+    assert test.dim == 1 and np.isclose(test.d2, expected, rtol=1e-6)
     diagonal = (z - rng_of(a, b)) ** 2 / (h[:3] @ p[:3, :3] @ h[:3] + h[3:] @ p[3:, 3:] @ h[3:] + sigma ** 2)
-    assert np.isclose(Gate().d2([factor], variables)[0], diagonal, rtol=1e-6)
+    assert np.isclose(Gate().test(lin, (p[:3, :3], p[3:, 3:])).d2, diagonal, rtol=1e-6)
     assert not np.isclose(diagonal, expected, rtol=1e-2)
 
 
 def test_d2_with_cross_covariance_for_a_bearing_range_between_poses():
     """The 2-D case pins the cross block's orientation (P_ab against P_ba): bearing-range of pose b
     from pose a, S = H P H^T + R with H (2x6) by central differences of atan2 / hypot of
-    a.transformTo(b), the innovation y = z - h wrapped in bearing."""
+    a.transformTo(b), the innovation y = z - h wrapped in bearing; the spread is the largest
+    eigenvalue of R^-1/2 S R^-1/2."""
     a, b = gtsam.Pose2(1.0, 2.0, 0.3), gtsam.Pose2(3.5, 4.0, -1.1)
     zb, zr, sb, sr = 0.35, 3.1, 0.02, 0.1
     rng = np.random.default_rng(5)
     m = rng.normal(size=(6, 6))
     p = 0.01 * (m @ m.T) + 0.005 * np.eye(6)
-    factor = gtsam.BearingRangeFactorPose2(1, 2, gtsam.Rot2(zb), zr, gtsam.noiseModel.Diagonal.Sigmas(np.array([sb, sr])))
+    obs = RangeBearing(robot="r1", stamp_ns=1, target="r2", target_kind="robot", range_m=zr, bearing_rad=zb,
+                       sigma_range_m=sr, sigma_bearing_rad=sb)
 
     def h_of(pa, pb):
         q = pa.transformTo(pb.translation())
@@ -80,9 +92,10 @@ def test_d2_with_cross_covariance_for_a_bearing_range_between_poses():
     y[0] = (y[0] + np.pi) % (2 * np.pi) - np.pi
     s = hm @ p @ hm.T + np.diag([sb ** 2, sr ** 2])
     expected = float(y @ np.linalg.solve(s, y))
-    variables = {1: (a, p[:3, :3]), 2: (b, p[3:, 3:])}
-    d2, dim = Gate().d2([factor], variables, {(1, 2): p[:3, 3:]})
-    assert dim == 2 and np.isclose(d2, expected, rtol=1e-6)
+    test = Gate().test(linearize(obs, _xyt(a), _xyt(b)), (p[:3, :3], p[3:, 3:]), p[:3, 3:])
+    assert test.dim == 2 and np.isclose(test.d2, expected, rtol=1e-6)
+    w = np.diag([1 / sb, 1 / sr])
+    assert np.isclose(test.spread, np.linalg.eigvalsh(w @ s @ w)[-1], rtol=1e-6)
     swapped = hm @ np.block([[p[:3, :3], p[3:, :3]], [p[:3, 3:], p[3:, 3:]]]) @ hm.T + np.diag([sb ** 2, sr ** 2])
     assert not np.isclose(float(y @ np.linalg.solve(swapped, y)), expected, rtol=1e-3)
 
@@ -195,17 +208,20 @@ def test_a_long_gap_is_unknown_motion_so_the_gate_takes_the_robot_back():
 
 
 def test_closed_form_small_cases_equal_numpy():
-    """The gate's 1x1 / 2x2 closed forms against numpy's solve and eigvalsh (3x3 goes to numpy)."""
-    from fleetloc.estimator.gate import _mahalanobis_and_top_eigenvalue
+    """The gate's 1x1 / 2x2 closed forms against numpy's solve and the whitened S's eigvalsh (3x3 goes
+    to numpy), with a full (correlated) R."""
+    from fleetloc.estimator.gate import _mahalanobis_and_spread
 
     rng = np.random.default_rng(0)
     for n in (1, 2, 3):
         for _ in range(50):
-            m = rng.normal(size=(n, n))
-            s, b = np.eye(n) + m @ m.T, rng.normal(size=n)
-            d2, top = _mahalanobis_and_top_eigenvalue(s, b)
-            assert np.isclose(d2, b @ np.linalg.solve(s, b), rtol=1e-10)
-            assert np.isclose(top, np.linalg.eigvalsh(s)[-1], rtol=1e-10)
+            m, k = rng.normal(size=(n, n)), rng.normal(size=(n, n))
+            r = 0.1 * np.eye(n) + k @ k.T
+            s, y = r + m @ m.T, rng.normal(size=n)
+            d2, top = _mahalanobis_and_spread(s, r, y)
+            w = np.linalg.inv(np.linalg.cholesky(r))
+            assert np.isclose(d2, y @ np.linalg.solve(s, y), rtol=1e-10)
+            assert np.isclose(top, np.linalg.eigvalsh(w @ s @ w.T)[-1], rtol=1e-9)
 
 
 def test_chi2_quantile_matches_scipy_without_importing_it():
@@ -244,7 +260,7 @@ def test_reused_pose_covariances_are_the_ones_computed_afresh():
             reused += hit is not None and got is hit[3]
             assert (got is None) == (want is None)
             if want is not None:  # (node, Ad(D^-1) or None, pose, covariance)
-                assert got[0] == want[0] and got[2].equals(want[2], 0.0) and np.array_equal(got[3], want[3])
+                assert got[0] == want[0] and got[2] == want[2] and np.array_equal(got[3], want[3])
                 assert (got[1] is None) == (want[1] is None) and (got[1] is None or np.array_equal(got[1], want[1]))
             return got
 
