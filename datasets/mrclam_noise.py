@@ -589,23 +589,34 @@ def _heading_model(heading: dict[float, tuple[np.ndarray, np.ndarray]]) -> tuple
     return math.sqrt(q0), math.sqrt(qa), inflation, rep
 
 
-def _targets_seen(raw: RawMrclam, name: str, stamps_ns: np.ndarray) -> tuple[np.ndarray, np.ndarray, list[int | None]]:
+def _subjects_seen(raw: RawMrclam, name: str) -> list[int | None]:
+    """The MRCLAM subject number observer `name` measured in each of its measurement rows; None for an
+    unknown barcode, the observer itself or a subject without truth."""
+    from fleetloc.datasets.mrclam import subject_name
+
+    subjects: list[int | None] = []
+    for barcode in raw.robots[name].meas[:, 0]:
+        subject = raw.barcode_to_subject.get(int(barcode))
+        target = subject_name(subject) if subject is not None else None
+        known = target is not None and target != name and (target in raw.robots or target in raw.landmarks)
+        subjects.append(subject if known else None)
+    return subjects
+
+
+def _targets_seen(raw: RawMrclam, name: str, stamps_ns: np.ndarray,
+                  subjects: list[int | None] | None = None) -> tuple[np.ndarray, np.ndarray, list[int | None]]:
     """The truth of what observer `name` measured in each of its measurement rows, at `stamps_ns` (one
     per row): (q (N, 2): the target's position in the observer's body frame [m] from both Vicon
-    trajectories (a landmark's surveyed position), ok (N,), subject (N,): the target's MRCLAM subject
-    number, None for an unknown barcode, the observer itself or a subject without truth). ok is False
-    there, or where either truth has a gap > TRUTH_MAX_GAP_S at the stamp."""
+    trajectories (a landmark's surveyed position), ok (N,), subject (N,): _subjects_seen, computed here
+    unless given). ok is False where the subject is None or either truth has a gap > TRUTH_MAX_GAP_S
+    at the stamp."""
     from fleetloc.datasets.mrclam import interpolate_truth, subject_name
 
     gap = int(TRUTH_MAX_GAP_S * 1e9)
     r = raw.robots[name]
     p, ok = interpolate_truth(r.truth, stamps_ns, gap)
-    subjects: list[int | None] = []
-    for barcode in r.meas[:, 0]:
-        subject = raw.barcode_to_subject.get(int(barcode))
-        target = subject_name(subject) if subject is not None else None
-        known = target is not None and target != name and (target in raw.robots or target in raw.landmarks)
-        subjects.append(subject if known else None)
+    if subjects is None:
+        subjects = _subjects_seen(raw, name)
     n = len(subjects)
     txy = np.zeros((n, 2))
     ok = ok & np.array([s is not None for s in subjects], dtype=bool)
@@ -661,7 +672,8 @@ def measurement_latency(raw: RawMrclam) -> tuple[float, dict]:
         r = raw.robots[name]
         if not len(r.meas_ns):
             continue
-        seen = [_targets_seen(raw, name, r.meas_ns + dt) for dt in (-half, 0, half)]
+        subjects = _subjects_seen(raw, name)
+        seen = [_targets_seen(raw, name, r.meas_ns + dt, subjects) for dt in (-half, 0, half)]
         ok = seen[0][1] & seen[1][1] & seen[2][1]
         before, at, after = (np.arctan2(q[:, 1], q[:, 0]) for q, _, _ in seen)
         res = wrap(r.meas[:, 2] - at)

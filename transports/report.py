@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from fleetloc.estimator.metrics import error_series, evaluate, truth_at
+from fleetloc.estimator.metrics import HEADING_BIAS_WINDOW_S, error_series, evaluate, truth_at
 from fleetloc.estimator.types import MethodResult, Trajectory
 from fleetloc.transports.tum import write_tum
 
@@ -106,9 +106,13 @@ def _render_mapping(data: Any, indent: int = 0) -> list[str]:
     return lines
 
 
+#: the column of heading_bias_cell
+HEADING_BIAS_HEADER = f"team heading bias [deg] (per {HEADING_BIAS_WINDOW_S:g} s)"
+
+
 def heading_bias_cell(m: dict) -> str:
-    """The team's mean heading error and its range over 100 s windows (estimator.metrics), e.g.
-    "+2.9 (-0.9..+7.1)"."""
+    """The team's mean heading error and its range over HEADING_BIAS_WINDOW_S windows
+    (estimator.metrics), e.g. "+2.9 (-0.9..+7.1)"."""
     b, r = m.get("heading_bias_deg"), m.get("heading_bias_range_deg")
     if b is None:
         return "-"
@@ -132,7 +136,7 @@ def render_markdown(report: dict) -> str:
              _percent(m.get("coverage")),
              _fmt(m.get("wall_s"), 2), _fmt(m.get("realtime_factor"), 1)]
             for name, m in methods.items()]
-    lines += _table(["method", "ATE RMSE [m]", "heading RMSE [deg]", "team heading bias [deg] (per 100 s)",
+    lines += _table(["method", "ATE RMSE [m]", "heading RMSE [deg]", HEADING_BIAS_HEADER,
                      "pairwise RMSE [m]", "NEES", "coverage", "wall [s]", "realtime factor"], rows)
     ref = methods.get(REFERENCE_METHOD)
     if ref is not None:

@@ -11,7 +11,8 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from fleetloc.transports.report import heading_bias_cell, jsonable
+from fleetloc.estimator.metrics import HEADING_BIAS_WINDOW_S
+from fleetloc.transports.report import HEADING_BIAS_HEADER, heading_bias_cell, jsonable
 
 
 def _ratio(a, b):
@@ -77,7 +78,7 @@ def write_summary(out_dir: str | Path, source: str, noise: str, outliers: float,
              f"({seed_text}). Ratios are method / ekf on the clean run (< 1 is better). `ekf` is the "
              "cooperative EKF on world-frame errors (the invariant EKF), `ekf_body` the classic body-frame "
              "one; both are given every robot's true start pose, and so is `isam2_known_starts`. The team heading "
-             "bias is the mean signed heading error over all robots (overall, and its range over 100 s "
+             f"bias is the mean signed heading error over all robots (overall, and its range over {HEADING_BIAS_WINDOW_S:g} s "
              "windows): a rotation of the whole estimate, which robot-to-robot measurements cannot observe.", ""]
     if overrides:
         lines += ["Graph options changed from the defaults: "
@@ -87,7 +88,7 @@ def write_summary(out_dir: str | Path, source: str, noise: str, outliers: float,
         head = f"ATE growth with outliers (seed {seeds[0]})" if per_seed else "ATE growth with outliers"
         extra = f" | growth, seeds {' / '.join(map(str, seeds))} | worst" if per_seed else ""
         lines += [f"## {mode}", "", f"| method | ATE [m] | pairwise [m] | NEES | ATE / ekf | pairwise / ekf | "
-                  f"team heading bias [deg] (per 100 s) | {head}{extra} |",
+                  f"{HEADING_BIAS_HEADER} | {head}{extra} |",
                   "|---|---|---|---|---|---|---|---|" + ("---|---|" if per_seed else "")]
         pct = lambda g: _f(None if g is None else 100 * g, "{:+.1f}%")  # noqa: E731
         for name, m in entry.get("clean", {}).items():
