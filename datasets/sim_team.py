@@ -41,6 +41,10 @@ class SimScene:
     end_ns: int = 0
     #: the robot whose start pose a graph is given (the first one); None would mean the landmarks' frame
     reference_robot: str | None = "r0"
+    #: what the replay and its report call the data, their statistics and the noise model the methods use
+    source: str = "sim"
+    stats: dict = field(default_factory=dict)
+    noise_model: str = "exact (the simulator's own, SimNoise)"
 
     @property
     def duration_s(self) -> float:

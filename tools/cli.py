@@ -26,6 +26,7 @@ EPILOG = """examples:
   fleetloc replay ../shared/data/mrclam/MRCLAM_Dataset6 --mode landmarks --report out/ds6-landmarks
   fleetloc replay ../shared/data/mrclam/MRCLAM_Dataset6 --inject-outliers 0.1 --seed 1 --report out/ds6-outliers
   fleetloc replay ../shared/data/posegraph_sesync/intel.g2o
+  fleetloc replay "sim:robots=5,duration_s=120,seed=1" --methods isam2,isam2_known_starts,ekf  # exact noise model
   fleetloc bench replay ../shared/data/mrclam/MRCLAM_Dataset6 --json bench.json
 """
 
@@ -85,9 +86,16 @@ def _seeds(text: str) -> tuple[int, ...]:
 
 
 def load_source(source: str, mode: str, time_limit_s: float | None = None, noise_model: str = "correlated"):
-    """An MRCLAM directory or `sample:mrclam6` -> a replay source (estimator.replay.ReplaySource)."""
+    """An MRCLAM directory, `sample:mrclam6` or a `sim:` team -> a replay source
+    (estimator.replay.ReplaySource)."""
     from fleetloc.datasets.mrclam import load_mrclam
+    from fleetloc.datasets.sim_source import is_sim_source, load_sim
 
+    if is_sim_source(source):
+        try:
+            return load_sim(source, mode, time_limit_s)
+        except ValueError as e:
+            raise FleetlocError(str(e)) from None
     path = Path(source)
     if source.startswith("sample:") or (path.is_dir() and (any(path.glob("Barcodes.dat*")))):
         return load_mrclam(source, mode, time_limit_s=time_limit_s, noise_model=noise_model)
@@ -96,7 +104,7 @@ def load_source(source: str, mode: str, time_limit_s: float | None = None, noise
     if not path.exists():
         raise FleetlocError(f"{source}: no such file or directory (or use sample:mrclam6)")
     raise FleetlocError(f"{source}: unsupported source type {path.suffix or '(none)'}; "
-                        "expected an MRCLAM directory, sample:mrclam6 or a .g2o file")
+                        "expected an MRCLAM directory, sample:mrclam6, sim:[OPTIONS] or a .g2o file")
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
@@ -144,6 +152,7 @@ def run_replay(source: str, mode: str, methods: tuple[str, ...], report_dir: str
         landmarks = sorted(data.landmarks) if mode == "landmarks" else []
         data.observations, n_injected = inject_outliers(data.observations, outliers, seed,
                                                         sorted(data.initial_poses), landmarks)
+    noise = getattr(data, "noise_model", noise)  # a simulated team's is its own, exact one
     print(f"{data.source}: mode {mode}, noise {noise}, {data.duration_s:.0f} s, {len(data.observations)} observations"
           + (f", {n_injected} outliers injected (seed {seed})" if outliers else ""), file=sys.stderr)
     from fleetloc.estimator.graph_config import GraphConfig
@@ -262,8 +271,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     r = sub.add_parser("replay", help="re-estimate a dataset offline with every method and compare",
                        formatter_class=argparse.RawDescriptionHelpFormatter, epilog=EPILOG)
-    r.add_argument("source", help="MRCLAM directory, sample:mrclam6, a .g2o pose graph, or a fleetloc server log "
-                                  "(.mcap file or log directory: re-estimated exactly as the server applied it)")
+    r.add_argument("source", help="MRCLAM directory, sample:mrclam6, a .g2o pose graph, a fleetloc server log "
+                                  "(.mcap file or log directory: re-estimated exactly as the server applied it), "
+                                  "or a simulated team with an exact noise model: sim: or "
+                                  "sim:robots=5,duration_s=120,seed=0,landmarks=4 (datasets/sim_source.py)")
     r.add_argument("--mode", choices=("relative", "landmarks"), default="relative",
                    help="relative: odometry + robot-robot only, robot1's start known; landmarks: also "
                         "landmark measurements with known landmarks, no start pose known (default relative)")
@@ -278,7 +289,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--noise", choices=("correlated", "white"), default="correlated",
                    help="noise model identified from the data for every method: 'white' = per-sample robust "
                         "sigmas; 'correlated' (default) = inflated for the identified time correlation of the "
-                        "errors, which makes the covariances consistent")
+                        "errors, which makes the covariances consistent (MRCLAM; a sim: team has its own)")
     r.add_argument("--eval-hz", type=float, default=1.0, help="evaluation (and iSAM2 update) rate, default 1 Hz")
     r.add_argument("--time-limit", type=float, default=None, metavar="S", help="use only the first S seconds")
     r.add_argument("--no-progress", action="store_true", help="no progress bars")
