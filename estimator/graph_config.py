@@ -28,7 +28,8 @@ class GraphConfig:
     # with 10% misassociations isam2's ATE changed by -6.2 / +6.8 / -7.4 / -2.6% at seeds 1-4 with
     # k = 5 (relative; landmarks within +-2.3%), and with no kernel at all by +819% (relative) and
     # +411% (landmarks). The old range model (sigma 5x wider, now identified as the camera's depth
-    # error) wanted k = 1.5. Before the joint gate: Huber(1.345) +152% in relative mode.
+    # error) wanted k = 1.5. Before the joint gate: Huber(1.345) +152% in relative mode. Re-measured
+    # with the latency, start-state and bent-bearing models (`--graph robust_k=1.5`): 1.09x relative.
     robust: str = "cauchy"  # "huber" | "cauchy" | "tukey" | "geman_mcclure" | "dcs" | "none"
     robust_k: float = 5.0
     # measured on MRCLAM DS6: 0.01 / 0.001 with skip 1 change the pairwise RMSE by under 1% (relative) and

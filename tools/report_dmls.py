@@ -35,8 +35,8 @@ def register(subparsers) -> None:
                    help="box source: the shipped ONNX CNN, the renderer's truth box + N(0, 2 px) edges, or auto "
                         "(the CNN when factors/dmls/models/dmls_detector.onnx exists)")
     p.add_argument("--sequences", type=int, default=20,
-                   help="fused-graph missions of 10 handshakes (default 20; seed 0 after the last handshake: "
-                        "1.8 cm over 20 missions, 2.2 cm over the first 5)")
+                   help="fused-graph missions of 10 handshakes (default 20; the README's results table has what "
+                        "seed 0 gives)")
     p.add_argument("--transport", choices=("zenoh", "inprocess"), default="zenoh",
                    help="handshake over Zenoh peers on 127.0.0.1 (default) or a direct call")
     p.add_argument("--no-oracle", action="store_true",

@@ -274,7 +274,7 @@ def register(subparsers) -> None:
         description=("Single-step study (20 cases, Fig. 9), trajectory study (boundary / uniform / random, "
                      "Figs. 2-3), time-sync sweep, and hallway runs comparing single-step homography chaining, "
                      "the leap-frog bearing-only EKF and the fused shared graph (Tables II and IV). "
-                     "Writes DIR/report.json, report.md and PNG plots. The default took 4-7 minutes here; "
+                     "Writes DIR/report.json, report.md and PNG plots. The default took 4-8 minutes here; "
                      "--runs / --trajectory-runs / --hallway-runs scale it (the paper used 500 runs)."))
     p.add_argument("--report", metavar="DIR", default="out/report-homography", help="output folder")
     p.add_argument("--seed", type=int, default=0, help="changes every noise draw")

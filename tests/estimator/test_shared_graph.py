@@ -203,7 +203,7 @@ def test_the_gate_uses_a_loose_landmark_prior_and_a_refusal_leaves_no_node():
     """A landmark known to 1 m and truly 1 sigma off: the gate tests with iSAM2's marginal of it, so
     the correct sightings pass (counted exact, 10 of 12 were refused). A landmark mapped 1 m wrong
     with a 1 mm prior (surveyed, exact): every sighting is refused, and a refused measurement leaves
-    no node behind (the gate tests at probe keys, not at new nodes)."""
+    no node behind (the gate linearises the closed-form model at the carried poses and builds no node)."""
     loose = _standing_robot_sees_landmark(1.0, (5.0, 1.0))
     assert loose.stats["gated"] == 0 and loose.stats["factor_range_bearing"] == 17
     assert np.allclose(loose.isam.calculateEstimatePoint2(loose.landmark_key("L")), (5.0, 1.0), atol=0.01)
