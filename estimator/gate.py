@@ -65,7 +65,7 @@ class Gate:
              cross: np.ndarray | None = None) -> GateTest:
         """The test of `lin` (module docstring). covs: the observer pose's 3x3 covariance and the
         target's (3x3 robot pose or 2x2 landmark), None for an exact one; cross: E[d_obs d_target^T]
-        (3x3 or 3x2), None for none. A non-finite d^2 (a degenerate S) fails."""
+        (3x3 or 3x2), None for none. A non-finite d^2 fails."""
         d2, spread = innovation_distance(lin, covs, cross)
         dim = len(lin.y)
         return GateTest(d2 <= self.limit(dim), d2, dim, spread)
@@ -74,6 +74,8 @@ class Gate:
 def innovation_distance(lin: Linearized, covs: Sequence[np.ndarray | None],
                         cross: np.ndarray | None = None) -> tuple[float, float]:
     """(d^2 = y^T S^-1 y, largest eigenvalue of R^-1 S) with S = R + J P J^T (module docstring)."""
+    if len(covs) != 2:
+        raise ValueError(f"covs: expected (observer, target) covariances, got {len(covs)}")
     h = lin.H
     blocks = (h[:, :3], lin.H_landmark if lin.H_landmark is not None else h[:, 3:])
     s = lin.R.copy()
@@ -128,7 +130,8 @@ def chi2_quantile(p: float, dim: int) -> float:
 
 
 def _mahalanobis_and_spread(s: np.ndarray, r: np.ndarray, y: np.ndarray) -> tuple[float, float]:
-    """(y^T S^-1 y, largest eigenvalue of R^-1 S) for symmetric positive definite S and R; closed form
+    """(y^T S^-1 y, largest eigenvalue of R^-1 S) for symmetric positive definite S and R (S = R + a
+    PSD term, R validated positive definite by the observation, so S is never singular); closed form
     for the 1x1 and 2x2 of a range, bearing or range-bearing (numpy's per-call cost dominates there):
     the eigenvalues of R^-1 S solve l^2 - tr(R^-1 S) l + det S / det R = 0."""
     n = len(y)

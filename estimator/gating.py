@@ -17,7 +17,7 @@ import math
 import numpy as np
 
 from fleetloc.estimator.gate import GateTest
-from fleetloc.estimator.measurement_model import DegenerateMeasurement, linearize
+from fleetloc.estimator.measurement_model import DIMENSION, DegenerateMeasurement, linearize
 from fleetloc.estimator.track import Xyt, carry_covariance
 from fleetloc.factors import Observation
 from fleetloc.factors.odometry import compose_xyt
@@ -62,7 +62,8 @@ class GatingMixin:
         nodes in iSAM2 keeps its marginal but no cross block: that odometry already shaped the
         smoothed nodes, so the carried error is correlated with it and the carried cross block is
         not exact (the wider block-diagonal gate is the safe side). A measurement whose model is
-        degenerate at the estimate (the target on top of its observer) fails."""
+        degenerate at the estimate (the target within 1 nm of its observer: its bearing is undefined)
+        fails, as the EKF skips it."""
         observer = self._carried_pose(obs.robot, obs.stamp_ns)
         if observer is None:
             return None
@@ -89,7 +90,7 @@ class GatingMixin:
         try:
             lin = linearize(obs, observer[2], target_value)
         except DegenerateMeasurement:
-            return GateTest(False, math.inf, 0, math.inf)
+            return GateTest(False, math.inf, DIMENSION[type(obs)], math.inf)
         cross = None
         if self.config.gate_cross_covariance and sources[0] is not None and sources[1] is not None:
             cross = self._cross_block(sources[0], sources[1])

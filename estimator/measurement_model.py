@@ -12,7 +12,8 @@ the right (GTSAM Pose2 tangent, body frame: T_true = T Exp(e)); q = R_o^T (p_t -
   Range             h = r                      dh/dq = q^T / r         R = sigma_m^2
   Bearing           h = atan2(q_y, q_x)        dh/dq = [-q_y, q_x] / r^2,   R = sigma_rad^2
   RangeBearing      h = (bearing, range)       rows above stacked      R = diag(sigma_b^2, sigma_r^2)
-  RelativePose      h = T_o^-1 T_t,  y = Log(h^-1 z),  H_o = -Ad(h^-1),  H_t = I3,  R = cov_3x3
+  RelativePose      h = T_o^-1 T_t,  y = Log(h^-1 z),  H = J [-Ad(h^-1), I3] (J: Log's Jacobian at
+                    z^-1 h, I3 at zero innovation),  R = cov_3x3
 Innovation y = z - h(x), bearing components wrapped to (-pi, pi]. Units: m, rad.
 
 The point kinds are computed in Python floats and turned into arrays once: numpy's per-call cost
@@ -36,8 +37,9 @@ from fleetloc.factors.relative_pose import RelativePose
 from fleetloc.factors.relative_position import RelativePosition
 
 Xyt = tuple[float, float, float]
-#: the measurement kinds with a model here
-SUPPORTED = (RangeBearing, Range, Bearing, RelativePose, RelativePosition)
+#: the measurement kinds with a model here, and the dimension of each one's innovation
+DIMENSION: dict[type, int] = {RangeBearing: 2, Range: 1, Bearing: 1, RelativePose: 3, RelativePosition: 2}
+SUPPORTED = tuple(DIMENSION)
 
 _MIN_RANGE_M = 1e-9
 
@@ -86,11 +88,13 @@ def _point_rows(obs: Observation, qx: float, qy: float) -> tuple[list[float], li
 
 
 def _relative_pose(obs: RelativePose, observer: Xyt, target: Xyt) -> Linearized:
-    """h = T_o^-1 T_t; y = Log(h^-1 z); H = [-Ad(h^-1), I]."""
+    """h = T_o^-1 T_t; y = Log(h^-1 z) = -Log(z^-1 h); H = J [-Ad(h^-1), I], J the Jacobian of Log at
+    z^-1 h (the identity at zero innovation), as GTSAM's BetweenFactorPose2 linearises."""
     ho = gtsam.Pose2(*observer).between(gtsam.Pose2(*target))
     h = (ho.x(), ho.y(), ho.theta())
-    y = np.asarray(gtsam.Pose2.Logmap(ho.between(gtsam.Pose2(*obs.pose_xyt))), dtype=float)
-    H = np.hstack([-adjoint_inverse(*h), np.eye(3)])
+    off = gtsam.Pose2(*obs.pose_xyt).between(ho)  # z^-1 h
+    y = -np.asarray(gtsam.Pose2.Logmap(off), dtype=float)
+    H = gtsam.Pose2.LogmapDerivative(off) @ np.hstack([-adjoint_inverse(*h), np.eye(3)])
     return Linearized(y, H, np.asarray(obs.cov_3x3, dtype=float))
 
 

@@ -202,9 +202,11 @@ def measurement(kind, target):
     if kind is Bearing:
         return Bearing(**common, bearing_rad=b, sigma_rad=0.01)
     if kind is RelativePosition:
-        return RelativePosition(**common, xy_m=(float(q[0]), float(q[1])), cov_2x2=diag(0.1, 0.1))
+        # correlated, anisotropic: a full covariance must reach gtsam's noise model and R alike
+        return RelativePosition(**common, xy_m=(float(q[0]), float(q[1])), cov_2x2=((0.01, 0.004), (0.004, 0.03)))
     rel = gtsam.Pose2(*OBSERVER).between(gtsam.Pose2(*target))
-    return RelativePose(**common, pose_xyt=(rel.x(), rel.y(), rel.theta()), cov_3x3=diag(0.1, 0.1, 0.05))
+    return RelativePose(**common, pose_xyt=(rel.x(), rel.y(), rel.theta()),
+                        cov_3x3=((0.01, 0.003, 0.001), (0.003, 0.04, -0.002), (0.001, -0.002, 0.0025)))
 
 
 CASES = [(k, TARGET) for k in (RangeBearing, Range, Bearing, RelativePosition, RelativePose)]
@@ -258,9 +260,7 @@ class _Keys:
 def test_measurement_model_is_the_graph_factor(kind, target):
     """The closed-form model (the EKF's update and the graph's gate) and the kind's GTSAM factor (the
     graph) are one model: at poses away from the measurement, gtsam's whitened linearisation (A, b)
-    carries the same information H^T R^-1 H, H^T R^-1 y and y^T R^-1 y. RelativePose's model takes the
-    Jacobian of Log at zero innovation (H_t = I, the EKF convention) where gtsam's BetweenFactor has
-    Log's exact Jacobian: there they agree to first order in the innovation."""
+    carries the same information H^T R^-1 H, H^T R^-1 y and y^T R^-1 y."""
     obs = measurement(kind, target)
     observer = oplus(OBSERVER, np.array([0.05, -0.08, 0.03]))
     tgt = oplus(target, np.array([-0.04, 0.06, -0.02])) if len(target) == 3 else target + np.array([0.07, -0.05])
@@ -276,12 +276,30 @@ def test_measurement_model_is_the_graph_factor(kind, target):
     h = lin.H if lin.H_landmark is None else np.hstack([lin.H, lin.H_landmark])
     r_inv = np.linalg.inv(lin.R)
     assert not np.allclose(lin.y, 0.0, atol=1e-3)  # a real innovation, not the noise-free point
-    rtol = 1e-6 if kind is not RelativePose else 2.0 * float(np.abs(lin.y).max())
-    info = h.T @ r_inv @ h
-    assert np.allclose(a.T @ a, info, rtol=rtol, atol=rtol * np.abs(info).max())
-    grad = h.T @ r_inv @ lin.y
-    assert np.allclose(a.T @ b, grad, rtol=rtol, atol=rtol * np.abs(grad).max())
+    info, grad = h.T @ r_inv @ h, h.T @ r_inv @ lin.y
+    assert np.allclose(a.T @ a, info, rtol=1e-9, atol=1e-9 * np.abs(info).max())
+    assert np.allclose(a.T @ b, grad, rtol=1e-9, atol=1e-9 * np.abs(grad).max())
     assert np.isclose(b @ b, lin.y @ r_inv @ lin.y, rtol=1e-9)
+
+
+@pytest.mark.parametrize("kind", [Bearing, RangeBearing])
+def test_bearing_innovation_wraps_across_pi_like_the_graph_factor(kind):
+    """A target measured just inside +pi and predicted just past it (-pi + 0.025): the innovation is
+    -0.03 rad, as gtsam's Rot2 error has it, not 2 pi - 0.03."""
+    behind = OBSERVER[2] + math.pi - 0.005
+    target = np.array([OBSERVER[0] + 2.0 * math.cos(behind), OBSERVER[1] + 2.0 * math.sin(behind)])
+    obs = measurement(kind, target)
+    assert obs.bearing_rad == pytest.approx(math.pi - 0.005)
+    observer = (OBSERVER[0], OBSERVER[1], OBSERVER[2] - 0.03)  # turned: the target now reads -pi + 0.025
+    lin = linearize(obs, observer, target)
+    assert lin.y[0] == pytest.approx(-0.03, abs=1e-9)
+    (factor,) = kinds.to_factors(obs, _Keys())
+    values = gtsam.Values()
+    values.insert(1, gtsam.Pose2(*observer))
+    values.insert(2, target)
+    _, b = factor.linearize(values).jacobian()
+    sigma = obs.sigma_rad if kind is Bearing else obs.sigma_bearing_rad
+    assert b[0] * sigma == pytest.approx(lin.y[0], abs=1e-9)
 
 
 def test_wrap_angle_range():

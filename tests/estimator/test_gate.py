@@ -14,6 +14,7 @@ from fleetloc.estimator.gate import Gate
 from fleetloc.estimator.measurement_model import linearize
 from fleetloc.estimator.shared_graph import GraphConfig, SharedGraph
 from fleetloc.factors.range import Range
+from fleetloc.factors.odometry import adjoint_inverse
 from fleetloc.factors.range_bearing import RangeBearing
 
 
@@ -268,3 +269,89 @@ def test_reused_pose_covariances_are_the_ones_computed_afresh():
     g.apply(obs, flush_every_ns=1_000_000_000)
     assert reused > 50 and g.stats["segment_split"] > 0 and g.stats["segment_reintegrated"] > 0
 
+
+
+def _driving_robot_sees_loose_landmark() -> tuple[SharedGraph, callable]:
+    """Robot "a" (known start) drives an arc with noisy-model odometry and sees landmark L (prior sigma
+    0.5 m: not surveyed, so iSAM2 holds it, correlated with the poses) every second; returns the graph
+    and a factory of a biased sighting at a stamp."""
+    import math
+
+    from fleetloc.factors import LandmarkPosition, Odometry
+
+    s, psd = 1_000_000_000, ((1e-3, 0.0, 0.0), (0.0, 1e-3, 0.0), (0.0, 0.0, 1e-3))
+    twist, lm = (0.3, 0.0, 0.15), np.array([3.0, 2.0])
+    g = SharedGraph(GraphConfig(reference_robot="a"))
+    g.process(LandmarkPosition(robot="map", seq=0, stamp_ns=s, landmark="L", xy_m=(3.2, 1.8),
+                               cov_2x2=((0.25, 0.0), (0.0, 0.25))))
+
+    def pose_at(t_ns: int) -> gtsam.Pose2:
+        return gtsam.Pose2.Expmap(np.array(twist) * (t_ns - s) * 1e-9)
+
+    def sighting(t_ns: int, seq: int, bias=(0.0, 0.0)) -> RangeBearing:
+        q = pose_at(t_ns).transformTo(lm)
+        return RangeBearing(robot="a", seq=seq, stamp_ns=t_ns, target="L", target_kind="landmark",
+                            range_m=float(np.hypot(*q)) + bias[1], bearing_rad=math.atan2(q[1], q[0]) + bias[0],
+                            sigma_range_m=0.05, sigma_bearing_rad=0.02)
+
+    for k in range(1, 12):
+        g.process(Odometry(robot="a", seq=2 * k, start_ns=k * s, stamp_ns=(k + 1) * s, twist=twist, twist_psd_3x3=psd))
+        if k >= 2:
+            g.process(sighting(int((k + 0.5) * s), 2 * k + 1))
+        g.flush()
+    return g, sighting
+
+
+def _brute_force_d2(g: SharedGraph, obs: RangeBearing, node: int, joint: bool) -> float:
+    """d^2 of a landmark sighting from iSAM2's (joint) marginal of the node before it and the landmark,
+    carried by the odometry to the stamp, with the Jacobian by central differences (no model code)."""
+    track, lkey = g.tracks["a"], g.landmark_key("L")
+    i = track.node_keys.index(node)
+    delta, s_d = track.integrate(track.node_stamps[i], obs.stamp_ns)
+    ad = adjoint_inverse(*delta)
+    jm = g.isam.jointMarginalCovariance([node, lkey])
+    p = np.zeros((5, 5))
+    p[:3, :3] = ad @ jm.at(node, node) @ ad.T + s_d
+    p[3:, 3:] = jm.at(lkey, lkey)
+    if joint:
+        p[:3, 3:] = ad @ jm.at(node, lkey)
+        p[3:, :3] = p[:3, 3:].T
+    pose = g.isam.calculateEstimatePose2(node).compose(gtsam.Pose2(*delta))
+    point = np.asarray(g.isam.calculateEstimatePoint2(lkey))
+
+    def h(pz, pt):
+        q = pz.transformTo(pt)
+        return np.array([np.arctan2(q[1], q[0]), np.hypot(q[0], q[1])])
+
+    jac = np.zeros((2, 5))
+    for k in range(3):
+        e = np.eye(3)[k] * 1e-6
+        jac[:, k] = (h(pose.retract(e), point) - h(pose.retract(-e), point)) / 2e-6
+    for k in range(2):
+        e = np.eye(2)[k] * 1e-6
+        jac[:, 3 + k] = (h(pose, point + e) - h(pose, point - e)) / 2e-6
+    y = np.array([obs.bearing_rad, obs.range_m]) - h(pose, point)
+    y[0] = (y[0] + np.pi) % (2 * np.pi) - np.pi
+    s = jac @ p @ jac.T + np.diag([obs.sigma_bearing_rad ** 2, obs.sigma_range_m ** 2])
+    return float(y @ np.linalg.solve(s, y))
+
+
+def test_gate_in_the_graph_is_the_joint_innovation_distance_with_a_loose_landmark():
+    """In the graph: a sighting after the latest node is tested on the joint covariance of the carried
+    pose and the landmark (iSAM2's joint marginal, Ad(D^-1) P_pose,landmark as the cross block); a late
+    one between two nodes in iSAM2 on the block-diagonal one (the carried cross block is not exact
+    there). Both against a brute-force d^2 from gtsam's marginals and central differences."""
+    g, sighting = _driving_robot_sees_loose_landmark()
+    track = g.tracks["a"]
+    latest = track.node_keys[-1]
+    ahead = sighting(track.node_stamps[-1] + 300_000_000, 100, bias=(0.04, 0.1))
+    test = g._gate_test(ahead)
+    want_joint, want_diag = (_brute_force_d2(g, ahead, latest, joint) for joint in (True, False))
+    assert abs(want_joint - want_diag) > 0.1 * want_joint  # the cross block matters here
+    assert np.isclose(test.d2, want_joint, rtol=1e-5), (test.d2, want_joint, want_diag)
+    i = len(track.node_stamps) - 3  # between two nodes that are both in iSAM2
+    late = sighting((track.node_stamps[i] + track.node_stamps[i + 1]) // 2, 101, bias=(0.04, 0.1))
+    test = g._gate_test(late)
+    want_joint, want_diag = (_brute_force_d2(g, late, track.node_keys[i], joint) for joint in (True, False))
+    assert abs(want_joint - want_diag) > 0.1 * want_joint
+    assert np.isclose(test.d2, want_diag, rtol=1e-5), (test.d2, want_joint, want_diag)
