@@ -29,15 +29,15 @@ OPTIONS: dict[str, tuple[type, object]] = {"robots": (int, 5), "duration_s": (fl
 
 
 def is_sim_source(source: str) -> bool:
-    return source == PREFIX.rstrip(":") or source.startswith(PREFIX)
+    return source.startswith(PREFIX)
 
 
-def parse_sim_source(source: str) -> dict[str, object]:
-    """The options of a `sim:` source (module docstring), defaults filled in. Raises ValueError naming
-    the option and the value."""
+def parse_sim_source(source: str) -> tuple[dict[str, object], frozenset[str]]:
+    """(the options of a `sim:` source with the defaults filled in, the names given; module docstring).
+    Raises ValueError naming the option and the value."""
     text = source[len(PREFIX):] if source.startswith(PREFIX) else ""
     options = {name: default for name, (_, default) in OPTIONS.items()}
-    given = set()
+    given: set[str] = set()
     for item in filter(None, (part.strip() for part in text.split(","))):
         name, sep, raw = item.partition("=")
         name = name.strip()
@@ -45,7 +45,7 @@ def parse_sim_source(source: str) -> dict[str, object]:
             raise ValueError(f"sim source option {item!r}: expected NAME=VALUE with NAME one of {', '.join(OPTIONS)}")
         kind = OPTIONS[name][0]
         try:
-            value = kind(raw.strip()) if kind is float else int(raw.strip())
+            value = kind(raw.strip())
         except ValueError:
             raise ValueError(f"sim source option {name}={raw.strip()!r}: expected {'a number' if kind is float else 'a whole number'}") from None
         options[name] = value
@@ -56,14 +56,12 @@ def parse_sim_source(source: str) -> dict[str, object]:
         raise ValueError(f"sim source option duration_s={options['duration_s']}: must be > 0")
     if options["landmarks"] < 0:
         raise ValueError(f"sim source option landmarks={options['landmarks']}: must be >= 0")
-    options["_given"] = given
-    return options
+    return options, frozenset(given)
 
 
 def load_sim(source: str, mode: str, time_limit_s: float | None = None) -> SimScene:
     """The simulated team of a `sim:` source in `mode` ("relative" or "landmarks")."""
-    options = parse_sim_source(source)
-    given = options.pop("_given")
+    options, given = parse_sim_source(source)
     if mode == "relative":
         if "landmarks" in given and options["landmarks"]:
             raise ValueError(f"sim source option landmarks={options['landmarks']}: relative mode has no landmarks "

@@ -102,7 +102,7 @@ def load_source(source: str, mode: str, time_limit_s: float | None = None, noise
     if path.is_dir():
         raise FleetlocError(f"{source}: not an MRCLAM dataset directory (no Barcodes.dat)")
     if not path.exists():
-        raise FleetlocError(f"{source}: no such file or directory (or use sample:mrclam6)")
+        raise FleetlocError(f"{source}: no such file or directory (or use sample:mrclam6, or sim: for a simulated team)")
     raise FleetlocError(f"{source}: unsupported source type {path.suffix or '(none)'}; "
                         "expected an MRCLAM directory, sample:mrclam6, sim:[OPTIONS] or a .g2o file")
 

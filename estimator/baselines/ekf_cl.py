@@ -45,12 +45,12 @@ import numpy as np
 from fleetloc.estimator.baselines.base import TimeOrderedFilter, Xyt
 # the default gate (the 1 - 1e-5 chi-square quantile, see CooperativeEKF for why) is the graph's too
 from fleetloc.estimator.gate import DEFAULT_GATE_CHI2, chi2_quantile
-from fleetloc.estimator.measurement_model import SUPPORTED, DegenerateMeasurement, linearize, wrap_angle
+from fleetloc.estimator.measurement_model import SUPPORTED, DegenerateMeasurement, linearize
 from fleetloc.factors.base import Observation
 from fleetloc.factors.landmark_position import LandmarkPosition
 from fleetloc.factors.odometry import adjoint, adjoint_inverse, compose_xyt, exp_xyt
 
-__all__ = ["DEFAULT_GATE_CHI2", "ERROR_FRAMES", "CooperativeEKF", "linearize", "oplus", "wrap_angle"]
+__all__ = ["DEFAULT_GATE_CHI2", "ERROR_FRAMES", "CooperativeEKF", "oplus"]
 
 ERROR_FRAMES = ("body", "world")  # the covariance's perturbations: right (T Exp(e)) or left (Exp(w) T)
 

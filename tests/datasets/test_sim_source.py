@@ -12,10 +12,10 @@ from fleetloc.tools.cli import main
 
 
 def test_options_default_parse_and_name_the_bad_one():
-    assert {k: v for k, v in parse_sim_source("sim:").items() if k != "_given"} == \
-        {"robots": 5, "duration_s": 120.0, "seed": 0, "landmarks": 4}
-    opts = parse_sim_source("sim:robots=3, duration_s=12.5,seed=7")
+    assert parse_sim_source("sim:") == ({"robots": 5, "duration_s": 120.0, "seed": 0, "landmarks": 4}, frozenset())
+    opts, given = parse_sim_source("sim:robots=3, duration_s=12.5,seed=7")
     assert (opts["robots"], opts["duration_s"], opts["seed"]) == (3, 12.5, 7)
+    assert given == {"robots", "duration_s", "seed"}
     for text, named in (("sim:robots=1", "robots=1"), ("sim:speed=2", "'speed=2'"), ("sim:seed=1.5", "seed='1.5'"),
                         ("sim:duration_s=-1", "duration_s=-1"), ("sim:landmarks=-2", "landmarks=-2"),
                         ("sim:robots", "'robots'")):
