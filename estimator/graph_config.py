@@ -32,8 +32,11 @@ class GraphConfig:
     # with the latency, start-state and bent-bearing models (`--graph robust_k=1.5`): 1.09x relative.
     robust: str = "cauchy"  # "huber" | "cauchy" | "tukey" | "geman_mcclure" | "dcs" | "none"
     robust_k: float = 5.0
-    # measured on MRCLAM DS6: 0.01 / 0.001 with skip 1 change the pairwise RMSE by under 1% (relative) and
-    # make landmarks mode 0.5% worse, at a higher cost
+    # measured on MRCLAM DS6 with the current noise models: 0.01 / 0.001 with skip 1 take isam2's pairwise
+    # RMSE from 1.018x the EKF's to 1.031 / 1.032x (relative) and from 1.017x to 1.023x (landmarks), at
+    # 1.4-2.8x the cost; on a simulated team with an exact noise model (`sim:`, eight 120 s seeds, every
+    # start given) 0.001 / skip 1 takes relative-mode ATE from 1.023x to 1.002x. With an identified model
+    # the converged MAP is not the better online estimate
     relinearize_threshold: float = 0.05
     relinearize_skip: int = 5
     partial_relinearization_check: bool = True
