@@ -20,7 +20,7 @@ from fleetloc.estimator.gate import GateTest
 from fleetloc.estimator.measurement_model import DIMENSION, DegenerateMeasurement, linearize
 from fleetloc.estimator.track import Xyt, carry_covariance
 from fleetloc.factors import Observation
-from fleetloc.factors.odometry import compose_xyt
+from fleetloc.factors.odometry import compose_xyt, xyt
 
 
 class GatingMixin:
@@ -129,8 +129,7 @@ class GatingMixin:
         if hit is not None and hit[0] == k and hit[1] is node_cov and hit[2] == track.revision:
             return hit[3]
         delta, adj, cov = carry_covariance(track, i, stamp, node_cov)
-        node = self._node_estimate(robot, k)
-        pose = compose_xyt((node.x(), node.y(), node.theta()), delta)
+        pose = compose_xyt(xyt(self._node_estimate(robot, k)), delta)
         # exact unless odometry after the node is in iSAM2 already (a later node is there too); a pose
         # on the node itself (D the identity) is exact either way
         on_node = track.node_stamps[i] == stamp

@@ -20,6 +20,7 @@ from fleetloc.estimator.batch import solve_batch
 from fleetloc.estimator.shared_graph import GraphConfig, SharedGraph, pose_after_node
 from fleetloc.estimator.types import PoseEstimate, Trajectory
 from fleetloc.factors import Observation
+from fleetloc.factors.odometry import xyt
 
 
 class Isam2Method:
@@ -86,7 +87,7 @@ def solve_batch_trajectories(graph: SharedGraph, eval_stamps: np.ndarray, robots
                     failed += 1
             pose, cov = pose_after_node(track, i, int(t), values.atPose2(key), cov_cache.get(key))
             stamps.append(int(t))
-            rows.append((pose.x(), pose.y(), pose.theta()))
+            rows.append(xyt(pose))
             if cov is not None:
                 covs.append(cov)
         trajs[robot] = Trajectory(np.array(stamps, dtype=np.int64), np.array(rows).reshape(-1, 3),

@@ -30,7 +30,7 @@ import numpy as np
 
 from fleetloc.factors.base import Observation
 from fleetloc.factors.bearing import Bearing
-from fleetloc.factors.odometry import adjoint_inverse
+from fleetloc.factors.odometry import adjoint_inverse, xyt
 from fleetloc.factors.range import Range
 from fleetloc.factors.range_bearing import RangeBearing
 from fleetloc.factors.relative_pose import RelativePose
@@ -91,7 +91,7 @@ def _relative_pose(obs: RelativePose, observer: Xyt, target: Xyt) -> Linearized:
     """h = T_o^-1 T_t; y = Log(h^-1 z) = -Log(z^-1 h); H = J [-Ad(h^-1), I], J the Jacobian of Log at
     z^-1 h (the identity at zero innovation), as GTSAM's BetweenFactorPose2 linearises."""
     ho = gtsam.Pose2(*observer).between(gtsam.Pose2(*target))
-    h = (ho.x(), ho.y(), ho.theta())
+    h = xyt(ho)
     off = gtsam.Pose2(*obs.pose_xyt).between(ho)  # z^-1 h
     y = -np.asarray(gtsam.Pose2.Logmap(off), dtype=float)
     H = gtsam.Pose2.LogmapDerivative(off) @ np.hstack([-adjoint_inverse(*h), np.eye(3)])

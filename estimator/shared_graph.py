@@ -49,15 +49,12 @@ from fleetloc.estimator.types import PoseEstimate
 from fleetloc.factors import LandmarkPosition, Observation, Odometry
 from fleetloc.factors.base import TargetedObservation
 from fleetloc.factors.context import gaussian
-from fleetloc.factors.odometry import between_factor
+from fleetloc.factors.odometry import between_factor, xyt
 
 
 def _pose(xyt: Xyt) -> gtsam.Pose2:
     return gtsam.Pose2(*xyt)
 
-
-def _xyt(p: gtsam.Pose2) -> Xyt:
-    return (p.x(), p.y(), p.theta())
 
 
 class SharedGraph(FixedLagMixin, GatingMixin):
@@ -274,7 +271,7 @@ class SharedGraph(FixedLagMixin, GatingMixin):
             node = self._value(key)
         node_cov = self._node_cov(key) if with_cov and linked and key not in self._fresh else None
         pose, cov = pose_after_node(track, i, stamp_ns, node, node_cov)
-        return PoseEstimate(stamp_ns, _xyt(pose), cov, linked)
+        return PoseEstimate(stamp_ns, xyt(pose), cov, linked)
 
     def ref_T_odom(self, robot: str) -> tuple[Xyt, np.ndarray | None] | None:
         """The robot's odometry frame in the reference frame (its first node) and its covariance.
@@ -300,7 +297,7 @@ class SharedGraph(FixedLagMixin, GatingMixin):
             if cov is not None:
                 adj = odom_T_key.AdjointMap()
                 cov = adj @ (cov + odom_cov) @ adj.T
-        return _xyt(pose), cov
+        return xyt(pose), cov
 
     def factor_graph(self) -> gtsam.NonlinearFactorGraph:
         """Every factor currently in iSAM2 (removed ones left out): what the batch solve uses.
@@ -622,7 +619,7 @@ class SharedGraph(FixedLagMixin, GatingMixin):
         evidence = self._link_evidence(robot, obs)
         ref_T_odom = None
         if isinstance(evidence, gtsam.Pose2):
-            ref_T_odom = _xyt(evidence)
+            ref_T_odom = xyt(evidence)
         elif evidence is not None:  # a new point: solve again
             aligner = self._islands[robot].aligner
             aligner.add(*evidence)

@@ -109,6 +109,11 @@ def adjoint_inverse(x: float, y: float, th: float) -> np.ndarray:
     return np.array([[c, s, ty], [-s, c, -tx], [0.0, 0.0, 1.0]])
 
 
+def xyt(p: gtsam.Pose2) -> tuple[float, float, float]:
+    """A gtsam Pose2 as (x [m], y [m], theta [rad])."""
+    return (p.x(), p.y(), p.theta())
+
+
 def compose_xyt(a: tuple[float, float, float], b: tuple[float, float, float]) -> tuple[float, float, float]:
     """T_a T_b for poses (x, y, theta) (theta left unwrapped)."""
     c, s = math.cos(a[2]), math.sin(a[2])

@@ -32,6 +32,7 @@ import numpy as np
 
 from fleetloc.estimator.graph_methods import Isam2Method
 from fleetloc.estimator.replay import eval_stamps, graph_config_for, run_online
+from fleetloc.factors.odometry import xyt
 
 _EST = gtsam.noiseModel.mEstimator
 #: robust kernels by name (SharedGraph's names) and their gtsam classes
@@ -97,9 +98,6 @@ _BUILD: dict[str, Callable] = {
 }
 
 
-def _xyt(p: gtsam.Pose2) -> tuple[float, float, float]:
-    return (p.x(), p.y(), p.theta())
-
 
 def _bearing_range_measured(f) -> tuple[float, float]:
     m = f.measured()
@@ -108,8 +106,8 @@ def _bearing_range_measured(f) -> tuple[float, float]:
 
 #: gtsam class name -> measured value of a factor as numbers (the inverse of _BUILD's use of them)
 _MEASURED: dict[str, Callable] = {
-    "BetweenFactorPose2": lambda f: _xyt(f.measured()),
-    "PriorFactorPose2": lambda f: _xyt(f.prior()),
+    "BetweenFactorPose2": lambda f: xyt(f.measured()),
+    "PriorFactorPose2": lambda f: xyt(f.prior()),
     "PriorFactorPoint2": lambda f: tuple(float(v) for v in f.prior()),
     "BearingRangeFactor2D": _bearing_range_measured,
     "BearingRangeFactorPose2": _bearing_range_measured,
@@ -165,7 +163,7 @@ def factor_spec(factor: gtsam.NonlinearFactor) -> FactorSpec | None:
 def _value_spec(values: gtsam.Values, key: int) -> tuple[int, bool, tuple[float, ...]]:
     """(key, is a pose, numbers): a Pose2's (x, y, theta) or a vector's entries."""
     try:
-        return key, True, _xyt(values.atPose2(key))
+        return key, True, xyt(values.atPose2(key))
     except RuntimeError:  # not a Pose2: a Point2, stored as a vector
         return key, False, tuple(float(v) for v in values.atVector(key))
 

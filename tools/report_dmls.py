@@ -183,6 +183,7 @@ def _run_fused(seed: int, n_seq: int, make_detector, hs: _Handshake, progress: b
     from fleetloc.factors.dmls.features import locate_feature, share_feature
     from fleetloc.factors.dmls.locate import Located
     from fleetloc.factors.dmls.pipeline import DmlsParams, single_shot, to_relative_pose
+    from fleetloc.factors.odometry import xyt
 
     noise, odo_noise = S.Noise(), S.OdometryNoise()
     wedge = S.wedge_ros()
@@ -205,7 +206,7 @@ def _run_fused(seed: int, n_seq: int, make_detector, hs: _Handshake, progress: b
             res = single_shot(sensed.render.image, dets, sensed.detector_costmap, wedge, hs.call["footprint"], params,
                               detector_id="detector", stamp_ns=t)
             truth = gtsam.Pose2(*seq.detector_xyt[k]).between(gtsam.Pose2(*seq.pawn_xyt[k]))
-            truth_xyt = (truth.x(), truth.y(), truth.theta())
+            truth_xyt = xyt(truth)
             single.append((res, truth_xyt))
             if res.ok:
                 obs.append(to_relative_pose(res, robot="detector", target="pawn", stamp_ns=t, seq=10_000 + k))  # odometry has 0..
@@ -233,7 +234,7 @@ def _run_fused(seed: int, n_seq: int, make_detector, hs: _Handshake, progress: b
             if d is None or p is None:
                 continue
             rel = d.between(p)
-            fused.append(_err((rel.x(), rel.y(), rel.theta()), truth_xyt))
+            fused.append(_err(xyt(rel), truth_xyt))
         # feature sharing: the Detector turns to the docking station; deliver it into the Pawn's frames
         feature = None
         world = S.sequence_world(seq, None)
@@ -243,7 +244,7 @@ def _run_fused(seed: int, n_seq: int, make_detector, hs: _Handshake, progress: b
         rto = graph.ref_T_odom("pawn")
         d_est, p_est = _smoothed(graph, "detector", seq.feature_stamp_ns), _smoothed(graph, "pawn", seq.feature_stamp_ns)
         if isinstance(found, Located) and rto is not None and d_est is not None:
-            sf = share_feature("docking_station", found.centre_xy, _xyt(d_est), rto[0], _xyt(p_est) if p_est else None)
+            sf = share_feature("docking_station", found.centre_xy, xyt(d_est), rto[0], xyt(p_est) if p_est else None)
             true_odom = gtsam.Pose2(*seq.pawn_xyt[0]).transformTo(np.asarray(seq.dock_centre_xy))
             true_body = gtsam.Pose2(*seq.pawn_xyt[-1]).transformTo(np.asarray(seq.dock_centre_xy))
             feature = {"in_pawn_odom_xy": sf.in_pawn_odom_xy, "true_in_pawn_odom_xy": tuple(map(float, true_odom)),
@@ -268,9 +269,6 @@ def _smoothed(graph, robot: str, stamp_ns: int):
         return None
     return graph.isam.calculateEstimatePose2(key)
 
-
-def _xyt(p) -> tuple[float, float, float]:
-    return (p.x(), p.y(), p.theta())
 
 
 def _fused_summary(missions: list[dict]) -> dict:

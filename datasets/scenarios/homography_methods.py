@@ -32,6 +32,7 @@ from fleetloc.estimator.shared_graph import GraphConfig, SharedGraph, pose_after
 from fleetloc.estimator.track import Track
 from fleetloc.factors import Bearing, Odometry, RelativePose
 from fleetloc.factors.homography.chain import chain_steps
+from fleetloc.factors.odometry import xyt
 
 Xyt = tuple[float, float, float]
 ROBOTS = ("A", "B")
@@ -164,7 +165,7 @@ def fused_graph(run: HallwayRun, use_bearings: bool = True, bearing_sigma_scale:
         key = track.node_keys[i]
         node = graph.isam.calculateEstimatePose2(key)  # fresh, after the extra updates
         pose, cov = pose_after_node(track, i, run.end_ns, node, np.asarray(graph.isam.marginalCovariance(key)))
-        final[r] = (pose.x(), pose.y(), pose.theta())
+        final[r] = xyt(pose)
         sigma[r] = float(math.sqrt(np.trace(cov[:2, :2])))  # RMS position error the graph itself expects [m]
     info = {k: int(v) for k, v in graph.stats.items()}
     info["final_sigma_m"] = sigma

@@ -17,6 +17,8 @@ from dataclasses import dataclass
 
 import gtsam
 
+from fleetloc.factors.odometry import xyt
+
 Xyt = tuple[float, float, float]
 
 
@@ -29,9 +31,6 @@ class ChainResult:
     b: tuple[Xyt, ...]
     bridged: int
 
-
-def _xyt(p: gtsam.Pose2) -> Xyt:
-    return (p.x(), p.y(), p.theta())
 
 
 def chain_steps(stamps_ns: Sequence[int], a_T_b: Sequence[Xyt | None], movers: Sequence[str | None],
@@ -46,7 +45,7 @@ def chain_steps(stamps_ns: Sequence[int], a_T_b: Sequence[Xyt | None], movers: S
         raise ValueError("the first step has no relative pose: B cannot be placed")
     a = gtsam.Pose2(*start_a)
     b = a.compose(gtsam.Pose2(*a_T_b[0]))
-    out_a, out_b, bridged = [_xyt(a)], [_xyt(b)], 0
+    out_a, out_b, bridged = [xyt(a)], [xyt(b)], 0
     for k in range(1, len(stamps_ns)):
         mover, z = movers[k], a_T_b[k]
         if mover not in ("A", "B"):
@@ -64,6 +63,6 @@ def chain_steps(stamps_ns: Sequence[int], a_T_b: Sequence[Xyt | None], movers: S
             b = a.compose(gtsam.Pose2(*z))
         else:
             a = b.compose(gtsam.Pose2(*z).inverse())
-        out_a.append(_xyt(a))
-        out_b.append(_xyt(b))
+        out_a.append(xyt(a))
+        out_b.append(xyt(b))
     return ChainResult(tuple(stamps_ns), tuple(out_a), tuple(out_b), bridged)

@@ -14,12 +14,8 @@ from fleetloc.estimator.gate import Gate
 from fleetloc.estimator.measurement_model import linearize
 from fleetloc.estimator.shared_graph import GraphConfig, SharedGraph
 from fleetloc.factors.range import Range
-from fleetloc.factors.odometry import adjoint_inverse
+from fleetloc.factors.odometry import adjoint_inverse, xyt
 from fleetloc.factors.range_bearing import RangeBearing
-
-
-def _xyt(p: gtsam.Pose2) -> tuple[float, float, float]:
-    return (p.x(), p.y(), p.theta())
 
 
 def test_d2_is_the_innovation_mahalanobis_distance():
@@ -32,12 +28,12 @@ def test_d2_is_the_innovation_mahalanobis_distance():
     r = float(np.linalg.norm(q))
     h = np.array([-q[0] / r, -q[1] / r, 0.0])
     expected = (z - r) ** 2 / (h @ p @ h + sigma ** 2)
-    test = Gate().test(linearize(obs, _xyt(pose), point), (p, None))
+    test = Gate().test(linearize(obs, xyt(pose), point), (p, None))
     assert test.dim == 1 and np.isclose(test.d2, expected, rtol=1e-9)
     assert np.isclose(test.spread, (h @ p @ h + sigma ** 2) / sigma ** 2, rtol=1e-9)
-    assert Gate(0.99).test(linearize(obs, _xyt(pose), point), (p, None)).passed == (expected <= chi2.ppf(0.99, 1))
+    assert Gate(0.99).test(linearize(obs, xyt(pose), point), (p, None)).passed == (expected <= chi2.ppf(0.99, 1))
     # an exact pose: S = sigma^2, spread 1
-    exact = Gate().test(linearize(obs, _xyt(pose), point), (None, None))
+    exact = Gate().test(linearize(obs, xyt(pose), point), (None, None))
     assert np.isclose(exact.d2, (z - r) ** 2 / sigma ** 2, rtol=1e-9) and np.isclose(exact.spread, 1.0)
 
 
@@ -58,7 +54,7 @@ def test_d2_with_cross_covariance_is_the_joint_innovation_distance():
         h[k] = (rng_of(a.retract(e), b) - rng_of(a.retract(-e), b)) / 2e-6
         h[3 + k] = (rng_of(a, b.retract(e)) - rng_of(a, b.retract(-e))) / 2e-6
     expected = (z - rng_of(a, b)) ** 2 / (h @ p @ h + sigma ** 2)
-    lin = linearize(obs, _xyt(a), _xyt(b))
+    lin = linearize(obs, xyt(a), xyt(b))
     test = Gate().test(lin, (p[:3, :3], p[3:, 3:]), p[:3, 3:])
     assert test.dim == 1 and np.isclose(test.d2, expected, rtol=1e-6)
     diagonal = (z - rng_of(a, b)) ** 2 / (h[:3] @ p[:3, :3] @ h[:3] + h[3:] @ p[3:, 3:] @ h[3:] + sigma ** 2)
@@ -93,7 +89,7 @@ def test_d2_with_cross_covariance_for_a_bearing_range_between_poses():
     y[0] = (y[0] + np.pi) % (2 * np.pi) - np.pi
     s = hm @ p @ hm.T + np.diag([sb ** 2, sr ** 2])
     expected = float(y @ np.linalg.solve(s, y))
-    test = Gate().test(linearize(obs, _xyt(a), _xyt(b)), (p[:3, :3], p[3:, 3:]), p[:3, 3:])
+    test = Gate().test(linearize(obs, xyt(a), xyt(b)), (p[:3, :3], p[3:, 3:]), p[:3, 3:])
     assert test.dim == 2 and np.isclose(test.d2, expected, rtol=1e-6)
     w = np.diag([1 / sb, 1 / sr])
     assert np.isclose(test.spread, np.linalg.eigvalsh(w @ s @ w)[-1], rtol=1e-6)

@@ -11,8 +11,9 @@ import pytest
 
 from fleetloc.datasets.sim_team import SimNoise, simulate_team
 from fleetloc.estimator.graph_methods import solve_batch_trajectories
-from fleetloc.estimator.shared_graph import GraphConfig, SharedGraph, _xyt
+from fleetloc.estimator.shared_graph import GraphConfig, SharedGraph
 from fleetloc.estimator.metrics import evaluate, truth_at
+from fleetloc.factors.odometry import xyt
 
 
 @pytest.fixture(scope="module")
@@ -273,7 +274,7 @@ def test_refine_leaves_no_stale_estimate(scene):
         track = g.tracks[r]
         key, t = track.node_keys[-1], track.node_stamps[-1]
         est = g.estimate(r, t, with_cov=True)
-        assert np.allclose(est.xyt, _xyt(g.isam.calculateEstimatePose2(key)), atol=1e-12)
+        assert np.allclose(est.xyt, xyt(g.isam.calculateEstimatePose2(key)), atol=1e-12)
         assert np.allclose(est.cov, g.isam.marginalCovariance(key), atol=1e-12)
 
 
