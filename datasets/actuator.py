@@ -10,7 +10,7 @@ model is the first-order low-pass of time constant tau [s] (the wheel-speed loop
 with u the piecewise-constant command (row k holds over [t_k, t_{k+1}]) and y the twist the robot
 actually has. The state at the first row, y(t_0) = y_0, is the `y0` argument: None takes y_0 = u_0 (the
 log begins while the robot already follows its first command), zeros a robot at rest when its
-command stream begins (three of MRCLAM DS6's five, mrclam_noise.identify_start_states: robot1's first turn
+command stream begins (three of MRCLAM DS6's five, mrclam_odometry_fit.identify_start_states: robot1's first turn
 integrated from y_0 = u_0 runs 4.7-5.3 deg ahead of the truth over its first 1.5 s, from rest within
 1.5 deg). Over a row, with s = t - t_k and y_k = y(t_k),
 

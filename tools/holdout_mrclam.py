@@ -17,7 +17,8 @@ import json
 from pathlib import Path
 
 from fleetloc.datasets.mrclam import load_mrclam
-from fleetloc.datasets.mrclam_noise import NoiseParams, identify, load_default
+from fleetloc.datasets.mrclam_identify import identify
+from fleetloc.datasets.mrclam_noise import NoiseParams, load_default
 from fleetloc.estimator.metrics import evaluate
 from fleetloc.estimator.replay import ReplayOptions, eval_stamps, replay
 

@@ -2,7 +2,7 @@
 
     python -m fleetloc.tools.identify_mrclam_noise [DATASET_DIR] --out datasets/noise/mrclam6.json
 
-The method is described in fleetloc.datasets.mrclam_noise.
+The method is described in fleetloc.datasets.mrclam_identify.
 """
 
 from __future__ import annotations
@@ -10,7 +10,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from fleetloc.datasets.mrclam_noise import START_WINDOW_S, identify
+from fleetloc.datasets.mrclam_identify import identify
+from fleetloc.datasets.mrclam_odometry_fit import START_WINDOW_S
 
 DEFAULT_DIR = Path(__file__).resolve().parents[2] / "shared" / "data" / "mrclam" / "MRCLAM_Dataset6"
 

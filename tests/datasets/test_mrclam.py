@@ -16,7 +16,8 @@ import pytest
 
 from fleetloc.datasets.mrclam import (MODES, load_mrclam, odometry_intervals, parse_stamp_ns, read_raw)
 from fleetloc.datasets.actuator import interval_average
-from fleetloc.datasets.mrclam_noise import NoiseParams, identify, load_default
+from fleetloc.datasets.mrclam_identify import identify
+from fleetloc.datasets.mrclam_noise import NoiseParams, load_default
 from fleetloc.datasets.outliers import inject_outliers
 from fleetloc.factors.base import TargetedObservation, diag
 from fleetloc.factors.landmark_position import LandmarkPosition
@@ -198,7 +199,7 @@ def test_time_limit(sample: dict) -> None:
 def test_heading_noise_grows_with_the_angle_turned_known_answer() -> None:
     """odometry_psd_3x3(w) = diag(sv^2, svy^2, sw^2 + turn^2 |w|); _heading_model recovers (sw, turn)
     from windows with var(dtheta) = sw^2 T + turn^2 A, and a per-term inflation from the long windows."""
-    from fleetloc.datasets.mrclam_noise import _heading_model
+    from fleetloc.datasets.mrclam_odometry_fit import _heading_model
 
     p = replace(load_default(), odom_sigma_v=0.01, odom_sigma_vy=0.002, odom_sigma_w=0.003, odom_turn_sigma=0.1)
     assert np.allclose(p.odometry_psd_3x3(-0.5), np.diag([1e-4, 4e-6, 9e-6 + 0.01 * 0.5]))
@@ -219,7 +220,8 @@ def test_heading_noise_grows_with_the_angle_turned_known_answer() -> None:
 def test_depth_camera_range_known_answer() -> None:
     """A camera that reports depth along an axis: measured = bias + scale r cos(b - axis);
     true_range inverts it, and range_depth_fit recovers (bias, scale, axis) from noisy rows."""
-    from fleetloc.datasets.mrclam_noise import RangeBearingNoise, range_depth_fit
+    from fleetloc.datasets.mrclam_camera_fit import range_depth_fit
+    from fleetloc.datasets.mrclam_noise import RangeBearingNoise
 
     bias, scale, axis = 0.05, 1.02, -0.04
     m = RangeBearingNoise(0.02, bias, 0.01, 0.0, range_is_depth=True, range_scale=scale, range_axis_rad=axis)
@@ -243,7 +245,7 @@ def test_camera_latency_known_answer() -> None:
     stamp, with its own bias (+0.01 / -0.02 rad), sigma 0.005 rad and 2% gross outliers:
     measurement_latency recovers the common 40 ms and both biases; with no latency it finds none."""
     from fleetloc.datasets.mrclam import RawMrclam, RawRobot
-    from fleetloc.datasets.mrclam_noise import measurement_latency
+    from fleetloc.datasets.mrclam_camera_fit import measurement_latency
     from fleetloc.estimator.types import Trajectory
 
     t = np.arange(0.0, 120.0, 0.01)
@@ -273,7 +275,8 @@ def test_bent_bearing_response_known_answer() -> None:
     """A camera whose bearing residual is 0.01 - 0.02 b - 0.06 b^2 - 0.03 b^3 (sigma 4 mrad, 2% gross):
     the camera model takes the cubic, recovers it, and true_bearing inverts it; a straight response
     keeps no curve."""
-    from fleetloc.datasets.mrclam_noise import RangeBearingNoise, _rb_model
+    from fleetloc.datasets.mrclam_camera_fit import camera_model
+    from fleetloc.datasets.mrclam_noise import RangeBearingNoise
 
     rng = np.random.default_rng(5)
     b = rng.uniform(-0.6, 0.6, 5000)
@@ -282,7 +285,7 @@ def test_bent_bearing_response_known_answer() -> None:
         e = np.polynomial.polynomial.polyval(b, coef) + rng.normal(0, 0.004, b.size)
         e[::50] += 0.08
         rows = np.c_[truth_range + 0.01, np.full(b.size, 0.01), e, np.arange(b.size) * 0.1, np.full(b.size, 6.0), b]
-        model, rep, _ = _rb_model(rows)
+        model, rep, _ = camera_model(rows)
         if coef[2]:
             assert model.bearing_curve == pytest.approx(coef[2:], abs=0.01), rep
             assert (model.bearing_bias_rad, model.bearing_scale) == pytest.approx(coef[:2], abs=0.002)
@@ -447,7 +450,9 @@ def test_full_calibration_makes_the_integrated_motion_unbiased() -> None:
     on straight stretches they move in the truth's direction within 0.3 deg (the median over 2 s
     windows; uncorrected the robots drift sideways at -0.95 to +0.54 deg)."""
     from fleetloc.datasets.mrclam import read_raw, truth_valid_between
-    from fleetloc.datasets.mrclam_noise import calibrate_twist, commanded_poses, relative_xyt
+    from fleetloc.datasets.mrclam_noise import calibrate_twist
+    from fleetloc.datasets.mrclam_odometry_fit import commanded_poses
+    from fleetloc.datasets.residuals import relative_xyt
 
     raw, noise = read_raw(FULL), load_default()
     for name, r in raw.robots.items():
@@ -474,7 +479,8 @@ def test_full_start_state_from_rest() -> None:
     4.7-5.3 deg ahead: in relative mode that error rotates the whole team's estimate."""
     from fleetloc.datasets.actuator import lagged_rows
     from fleetloc.datasets.mrclam import interpolate_truth
-    from fleetloc.datasets.mrclam_noise import calibrate_twist, commanded_poses
+    from fleetloc.datasets.mrclam_noise import calibrate_twist
+    from fleetloc.datasets.mrclam_odometry_fit import commanded_poses
 
     noise = load_default()
     assert noise.start_at_rest == ("robot1", "robot3", "robot4")
