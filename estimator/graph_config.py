@@ -3,6 +3,7 @@ measured to do. Times in seconds, sigmas in m / rad."""
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 from fleetloc.estimator.gate import DEFAULT_GATE_CHI2
@@ -104,6 +105,52 @@ class GraphConfig:
     #: the window, so fewer larger steps cost less; the window then spans lag_s to lag_s + this)
     marginalize_every_s: float = 2.0
 
+    def __post_init__(self) -> None:
+        """Refuse a value the graph cannot run with (ValueError naming the field and the value): a
+        zero keyframe spacing would never end a segment, a zero relinearize_skip divides by zero in
+        iSAM2, and a kernel threshold <= 0 is refused by gtsam only at the first measurement."""
+        def bad(name: str, why: str) -> ValueError:
+            return ValueError(f"graph option {name}={getattr(self, name)!r}: {why}")
+
+        def number(name: str) -> float:
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+                raise bad(name, "must be a finite number")
+            return v
+
+        for name in _POSITIVE:
+            if getattr(self, name) is not None and not number(name) > 0:
+                raise bad(name, "must be > 0")
+        for name in _NON_NEGATIVE:
+            if getattr(self, name) is not None and not number(name) >= 0:
+                raise bad(name, "must be >= 0")
+        if not isinstance(self.relinearize_skip, int) or self.relinearize_skip < 1:
+            raise bad("relinearize_skip", "must be a whole number >= 1 (1: check every update)")
+        if not isinstance(self.gate_lockout, int) or self.gate_lockout < 0:
+            raise bad("gate_lockout", "must be a whole number >= 0")
+        if not isinstance(self.align_min_inliers, int) or self.align_min_inliers < 2:
+            raise bad("align_min_inliers", "must be a whole number >= 2 (an alignment needs two points)")
+        if not 0 < number("align_min_inlier_fraction") <= 1:
+            raise bad("align_min_inlier_fraction", "must be in (0, 1]")
+        if self.gate_chi2 is not None and not 0 < number("gate_chi2") < 1:
+            raise bad("gate_chi2", "must be a probability in (0, 1), or null for no gate")
+        for name in ("robust", "robust_verified"):  # robust_verified may be None: no separate kernel
+            kernel = getattr(self, name)
+            if (kernel is not None or name == "robust") and kernel not in ROBUST_KERNELS + ("none",):
+                raise ValueError(f"graph option {name}: unknown robust kernel {kernel!r} "
+                                 f"(known: none, {', '.join(ROBUST_KERNELS)})")
+        if self.reference_robot is not None and (not isinstance(self.reference_robot, str) or not self.reference_robot):
+            raise bad("reference_robot", "must be a non-empty robot name or null")
+        for name, size, positive in (("reference_pose", 3, False), ("reference_sigma", 3, True)):
+            v = getattr(self, name)
+            if (len(v) != size or any(isinstance(x, bool) or not isinstance(x, (int, float)) or not math.isfinite(x)
+                                      for x in v)):
+                raise bad(name, f"must be {size} finite numbers (x [m], y [m], theta [rad])")
+            if positive and not all(x > 0 for x in v):
+                raise bad(name, "every sigma must be > 0")
+        if self.lag_s is not None and self.lag_s <= 2 * self.keyframe_s:
+            raise bad("lag_s", f"must exceed twice keyframe_s ({self.keyframe_s})")
+
     @property
     def late_window_s(self) -> float:
         """How far behind the newest stamp an observation may be and still be applied [s]: the late
@@ -113,6 +160,14 @@ class GraphConfig:
             return self.window_s
         return min(self.window_s, self.lag_s - self.keyframe_s)
 
+
+#: the robust kernels of GraphConfig.robust / robust_verified (gtsam.noiseModel.mEstimator), besides "none"
+ROBUST_KERNELS = ("huber", "cauchy", "tukey", "geman_mcclure", "dcs")
+#: fields that must be > 0, resp. >= 0, where they are not None
+_POSITIVE = ("keyframe_s", "robust_k", "robust_verified_k", "gate_verified_spread", "gap_still_s", "gap_sigma_xy",
+             "gap_sigma_theta", "align_inlier_m", "lag_s")
+_NON_NEGATIVE = ("window_s", "max_wait_s", "relinearize_threshold", "surveyed_landmark_sigma_m",
+                 "align_min_spread_m", "marginalize_every_s")
 
 #: set by the replay from the data (estimator.replay.graph_config_for), not by hand
 FRAME_FIELDS = ("reference_robot", "reference_pose", "known_starts")
