@@ -45,6 +45,8 @@ class ReplayOptions:
     graph: GraphConfig | None = None
     progress: Callable[[Iterable, str, int], Iterable] | None = None  # (iterable, label, total) -> iterable
     extra: dict = field(default_factory=dict)
+    #: evaluation stamps [ns] instead of the eval_hz grid (a server log: the stamps the server published at)
+    stamps_ns: np.ndarray | None = None
 
 
 def eval_stamps(start_ns: int, end_ns: int, hz: float) -> np.ndarray:
@@ -107,7 +109,8 @@ def _query(method: Estimator, robots: list[str], t: int, out: dict[str, list[Pos
 def replay(source: ReplaySource, options: ReplayOptions) -> list[MethodResult]:
     """Run the requested methods; `batch` reuses the factors the isam2 pass built."""
     robots = sorted(source.initial_poses)
-    stamps = eval_stamps(source.start_ns, source.end_ns, options.eval_hz)
+    stamps = (eval_stamps(source.start_ns, source.end_ns, options.eval_hz) if options.stamps_ns is None
+              else np.asarray(options.stamps_ns, dtype=np.int64))
     results: list[MethodResult] = []
     isam: Isam2Method | None = None
     isam_wall = 0.0

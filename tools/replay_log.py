@@ -35,9 +35,13 @@ def report_log(path: str, report_dir: str | None, *, methods: tuple[str, ...] = 
     others = tuple(m for m in methods if m != "isam2")
     robots = sorted(run.core.robots)
     have_truth = bool(run.truth) and all(r in run.initial_poses for r in robots)
+    # every method is scored at the same stamps: those the server published estimates at (its steps),
+    # or, with no live estimate in the log, the eval_hz grid
+    published = [t.stamps_ns for t in run.live.values() if len(t)]
+    stamps = np.unique(np.concatenate(published)) if published else eval_stamps(run.start_ns, run.end_ns, eval_hz)
     if others and have_truth:
         run.initial_poses = {r: run.initial_poses[r] for r in robots}
-        results += replay(run, ReplayOptions(methods=others, eval_hz=eval_hz, progress=progress))
+        results += replay(run, ReplayOptions(methods=others, eval_hz=eval_hz, progress=progress, stamps_ns=stamps))
     elif others:
         print("no ground truth for every robot in the log: baselines (given true starts) skipped", file=sys.stderr)
     if not run.truth:
@@ -45,18 +49,15 @@ def report_log(path: str, report_dir: str | None, *, methods: tuple[str, ...] = 
             e = run.core.estimate(r)
             print(f"  {r}: xyt {np.round(e.xyt, 3).tolist()} linked {e.linked}", file=sys.stderr)
         return {}
-    stamps = eval_stamps(run.start_ns, run.end_ns, eval_hz)
-    metrics = {}
-    for res in results:
-        at = {r: t.stamps_ns for r, t in res.trajectories.items()} if res.name == "isam2" else stamps
-        metrics[res.name] = evaluate(res.trajectories, run.truth, eval_stamps_ns=at)
+    metrics = {res.name: evaluate(res.trajectories, run.truth, eval_stamps_ns=stamps) for res in results}
     _print_table(results, metrics, run.duration_s)
     if report_dir:
         from fleetloc.transports.report import write_report
 
-        info = {"start_poses_given": {"isam2": run.reference_robot, "batch": run.reference_robot,
-                                      "ekf": "all robots", "deadreckoning": "all robots"},
-                "isam2_evaluated_at": "the stamps of the estimates the server published", "eval_hz": eval_hz,
+        given = {"isam2": run.reference_robot, "batch": run.reference_robot}
+        info = {"start_poses_given": {r.name: given.get(r.name, "all robots") for r in results},
+                "evaluated_at": f"every method at the {len(stamps)} stamps the server published estimates at",
+                "isam2_wall_s": "re-running the server's FusionCore over the log offline, not the live server's time",
                 "log": run.stats, **(extra or {})}
         write_report(report_dir, path, "live", run.duration_s, results, run.truth, metrics, info)
         print(f"report written to {report_dir}/report.md", file=sys.stderr)

@@ -25,6 +25,8 @@ MAX_TRUTH_GAP_S = 0.1
 MAX_PLOT_POINTS = 4000
 #: Reference method for the ratio table.
 REFERENCE_METHOD = "ekf"
+#: The method whose error grows without bound: the error plot's y axes are not scaled to it.
+UNBOUNDED_METHOD = "deadreckoning"
 
 
 def jsonable(value: Any) -> Any:
@@ -156,7 +158,8 @@ def render_markdown(report: dict) -> str:
     lines += _table(["robot", *methods], per_rows)
     lines += ["", "## Plots", "", "![trajectories](trajectories.png)", "",
               "[trajectories.png](trajectories.png): truth dashed, estimate solid, one colour per robot", "",
-              "![errors](errors.png)", "", "[errors.png](errors.png): position error over time", "",
+              "![errors](errors.png)", "", "[errors.png](errors.png): position error over time (y axes scaled to the estimators: "
+              "dead reckoning clipped)", "",
               "TUM files for `evo` are in [tum/](tum/)."]
     infos = {name: m["info"] for name, m in methods.items() if m.get("info")}
     if infos:
@@ -221,37 +224,66 @@ def _plot_trajectories(path: Path, results: list[MethodResult], truth: dict[str,
     handles += [plt.Line2D([], [], color="k", ls="--", label="truth"),
                 plt.Line2D([], [], color="k", ls="-", label="estimate")]
     fig.legend(handles=handles, loc="lower center", ncol=min(len(handles), 8), frameon=False)
+    fig.suptitle(_plot_title(report))
     fig.tight_layout(rect=(0, 0.06 if nrows == 1 else 0.03, 1, 1))
     fig.savefig(path, dpi=100)
     plt.close(fig)
 
 
+def _plot_title(report: dict) -> str:
+    """What the figures show: the source (its last path part) and the mode."""
+    return f"{Path(str(report['source']).rstrip('/')).name or report['source']} ({report['mode']})"
+
+
+def error_axis_top(errors: dict[str, np.ndarray]) -> tuple[float | None, bool]:
+    """(top of an error plot's y axis [m], whether UNBOUNDED_METHOD's line is cut there) for
+    {method: errors [m]}: 1.1x the largest error of the methods other than UNBOUNDED_METHOD; None
+    (matplotlib's own) when only that one has errors."""
+    tops = {name: float(np.nanmax(e)) for name, e in errors.items() if len(e) and np.isfinite(e).any()}
+    bounded = [v for name, v in tops.items() if name != UNBOUNDED_METHOD]
+    if not bounded or max(bounded) <= 0:
+        return None, False
+    top = 1.1 * max(bounded)
+    return top, tops.get(UNBOUNDED_METHOD, 0.0) > top
+
+
 def _plot_errors(path: Path, results: list[MethodResult], truth: dict[str, Trajectory],
-                 robots: list[str], t0_ns: int) -> None:
-    """Position error [m] over time [s since t0], one subplot per robot, one line per method."""
+                 robots: list[str], t0_ns: int, title: str) -> None:
+    """Position error [m] over time [s since t0], one subplot per robot, one line per method.
+
+    Each y axis is scaled to the estimators (every method but dead reckoning, whose error grows
+    without bound and would flatten the differences that matter): up to 1.1x their largest error;
+    dead reckoning's line is clipped there (its legend entry says so)."""
     import matplotlib.pyplot as plt
 
     robots = [r for r in robots if r in truth] or robots
     fig, axes = plt.subplots(len(robots), 1, figsize=(10, 1.2 + 2.0 * len(robots)),
                              sharex=True, squeeze=False)
+    clipped = False
     for ax, robot in zip(axes[:, 0], robots):
+        errors: dict[str, np.ndarray] = {}
         for k, result in enumerate(results):
             est = result.trajectories.get(robot)
             if est is None or robot not in truth or len(est) == 0:
                 continue
             stamps, err = error_series(est, truth[robot], MAX_TRUTH_GAP_S)
+            errors[result.name] = err
             line = _broken_line(stamps, np.column_stack([(stamps - t0_ns) / 1e9, err]),
                                 _estimate_gap_ns(stamps))
             ax.plot(line[:, 0], line[:, 1], color=plt.cm.tab10(k % 10), lw=1.0)
+        top, cut = error_axis_top(errors)
+        clipped |= cut
+        ax.set_ylim(0, top)
         ax.set_ylabel(f"{robot}\nerror [m]")
-        ax.set_ylim(bottom=0)
         ax.grid(True, alpha=0.3)
-    handles = [plt.Line2D([], [], color=plt.cm.tab10(k % 10), label=r.name) for k, r in enumerate(results)]
+    handles = [plt.Line2D([], [], color=plt.cm.tab10(k % 10),
+                          label=f"{r.name} (clipped)" if clipped and r.name == UNBOUNDED_METHOD else r.name)
+               for k, r in enumerate(results)]
     height_in = fig.get_figheight()
     axes[-1, 0].set_xlabel("time [s]")
     fig.tight_layout(rect=(0, 0, 1, 1 - 0.65 / height_in))
-    fig.suptitle("position error |p_est - p_true| (reference frame, no alignment)", y=1 - 0.08 / height_in,
-                 va="top")
+    fig.suptitle(f"position error |p_est - p_true| (reference frame, no alignment): {title}",
+                 y=1 - 0.08 / height_in, va="top")
     fig.legend(handles=handles, loc="upper center", bbox_to_anchor=(0.5, 1 - 0.35 / height_in),
                ncol=min(len(handles), 6), frameon=False, fontsize="small")
     fig.savefig(path, dpi=100)
@@ -264,8 +296,11 @@ def _write_tum_files(tum_dir: Path, results: list[MethodResult], truth: dict[str
     """tum/<method>_<robot>.txt for every estimate and tum/truth_<robot>.txt at the evaluated stamps.
 
     The truth file holds truth interpolated at the union of the methods' stamps where truth is valid.
+    TUM files of an earlier report in the same folder are removed first: `evo tum/*` must not mix runs.
     """
     tum_dir.mkdir(parents=True, exist_ok=True)
+    for old in tum_dir.glob("*.txt"):
+        old.unlink()
     written: list[str] = []
     for result in results:
         for robot, traj in sorted(result.trajectories.items()):
@@ -312,7 +347,7 @@ def write_report(out_dir: str | Path, source: str, mode: str, duration_s: float,
     starts = [int(t.stamps_ns.min()) for r in results for t in r.trajectories.values() if len(t)]
     t0_ns = min(starts, default=0)
     _plot_trajectories(out / "trajectories.png", results, truth, robots, report)
-    _plot_errors(out / "errors.png", results, truth, robots, t0_ns)
+    _plot_errors(out / "errors.png", results, truth, robots, t0_ns, _plot_title(report))
     (out / "report.json").write_text(json.dumps(report, indent=2, allow_nan=False) + "\n")
     (out / "report.md").write_text(render_markdown(report))
     return report

@@ -10,7 +10,7 @@ import pytest
 
 from fleetloc.estimator.metrics import evaluate
 from fleetloc.estimator.types import MethodResult, Trajectory
-from fleetloc.transports.report import write_report
+from fleetloc.transports.report import error_axis_top, write_report
 from fleetloc.transports.tum import read_tum, write_tum
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
@@ -108,3 +108,19 @@ def test_write_report_evaluates_methods_missing_from_metrics(tmp_path) -> None:
     assert report["methods"]["isam2/graph"]["ate_rmse_m"] == pytest.approx(
         evaluate(results[1].trajectories, truth)["ate_rmse_m"])
     assert "Relative to" not in (tmp_path / "report.md").read_text()
+
+
+def test_a_report_into_a_used_folder_keeps_no_tum_file_of_the_earlier_run(tmp_path) -> None:
+    """`evo tum/*` must not mix runs: an earlier report's robots/methods are gone after a new one."""
+    truth, results = _scene()
+    write_report(tmp_path, "synthetic", "replay", 20.0, results, truth, {})
+    write_report(tmp_path, "synthetic", "replay", 20.0, results[:1], {"a": truth["a"]}, {})
+    assert sorted(p.name for p in (tmp_path / "tum").iterdir()) == ["ekf_a.txt", "ekf_b.txt", "truth_a.txt"]
+
+
+def test_error_axes_are_scaled_to_the_estimators_not_to_dead_reckoning() -> None:
+    errors = {"isam2": np.array([0.01, 0.2, np.nan]), "ekf": np.array([0.05, 0.1]),
+              "deadreckoning": np.array([0.1, 3.0])}
+    assert error_axis_top(errors) == (pytest.approx(0.22), True)
+    assert error_axis_top({**errors, "deadreckoning": np.array([0.1, 0.21])}) == (pytest.approx(0.22), False)
+    assert error_axis_top({"deadreckoning": np.array([1.0])}) == (None, False)  # nothing else: matplotlib's own
