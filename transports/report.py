@@ -121,6 +121,42 @@ def heading_bias_cell(m: dict) -> str:
     return f"{b:+.1f}" + (f" ({r[0]:+.1f}..{r[1]:+.1f})" if r else "")
 
 
+#: the counters of the methods' info (SharedGraph.stats, the EKF baselines' stats), for the report's reader
+COUNTERS = {
+    "updates": "iSAM2 updates (one per evaluation stamp with new factors)",
+    "segment_split": "odometry segments split by a new node at a measurement's exact stamp",
+    "segment_reintegrated": "segments integrated again because late odometry arrived inside them",
+    "no_odometry_at_stamp": "measurements before their robot's first odometry (no pose to attach them to): dropped",
+    "odometry_before_first_node": "odometry before the robot's first node: not needed, dropped",
+    "keyframes_skipped_in_gaps": "keyframe nodes not created inside odometry gaps",
+    "odometry_timeout": "measurements dropped after waiting max_wait_s for odometry that never came",
+    "islands_merged": "robots whose own frame was aligned and merged into the reference frame",
+    "landmark_copies": "measurements of a surveyed landmark, each to its own copy of it (GraphConfig)",
+    "factor_KIND": "measurement factors added, per observation kind",
+    "gate_verified": "measurements that passed a tight innovation gate (added without a robust kernel)",
+    "gated": "measurements refused by the innovation gate (chi-square test)",
+    "gate_lockout_release": "measurements taken anyway after gate_lockout refusals in a row of one observer",
+    "duplicate": "observations seen before (same robot, boot_id and seq): ignored",
+    "too_late": "observations older than the late window: ignored",
+    "unknown_landmark": "measurements of a landmark with no known position: ignored",
+    "odometry": "odometry intervals integrated",
+    "odometry_stale": "odometry intervals already covered by earlier ones: ignored",
+    "applied": "measurements applied as EKF updates",
+    "skipped": "measurements skipped for a degenerate geometry or a non-finite innovation",
+    "ignored_robot": "observations of a robot the filter does not hold",
+    "ignored_kind": "observations of a kind the method does not use",
+    "late": "measurements later than max_wait_s: applied at the robot's current state",
+    "forced": "measurements applied before all their odometry had arrived (after max_wait_s)",
+}
+
+
+def _keys(mapping: Any) -> set[str]:
+    """Every key of a nested mapping."""
+    if not isinstance(mapping, dict):
+        return set()
+    return set(mapping) | {k for v in mapping.values() for k in _keys(v)}
+
+
 def render_markdown(report: dict) -> str:
     """The human-readable report: comparison, EKF ratios, per-robot ATE, plots, info, extra."""
     methods: dict[str, dict] = report["methods"]
@@ -164,6 +200,11 @@ def render_markdown(report: dict) -> str:
     infos = {name: m["info"] for name, m in methods.items() if m.get("info")}
     if infos:
         lines += ["", "## Method info", "", *_render_mapping(infos)]
+        used = sorted(k for k in COUNTERS if any(k in _keys(i) for i in infos.values()))
+        used += sorted({k for i in infos.values() for k in _keys(i) if k.startswith("factor_")})[:1]
+        if used:
+            lines += ["", "What the counters count:", ""]
+            lines += [f"- `{k}`: {COUNTERS.get(k, COUNTERS['factor_KIND'])}" for k in used]
     if report.get("extra"):
         lines += ["", "## Extra", "", *_render_mapping(report["extra"])]
     return "\n".join(lines) + "\n"

@@ -124,3 +124,14 @@ def test_error_axes_are_scaled_to_the_estimators_not_to_dead_reckoning() -> None
     assert error_axis_top(errors) == (pytest.approx(0.22), True)
     assert error_axis_top({**errors, "deadreckoning": np.array([0.1, 0.21])}) == (pytest.approx(0.22), False)
     assert error_axis_top({"deadreckoning": np.array([1.0])}) == (None, False)  # nothing else: matplotlib's own
+
+
+def test_the_markdown_explains_the_counters_its_method_info_holds(tmp_path) -> None:
+    truth, results = _scene()
+    results[0].info.update({"gated": 3, "graph_stats": {"islands_merged": 1, "factor_range": 7}})
+    md = (write_report(tmp_path, "synthetic", "replay", 20.0, results, truth, {}) and
+          (tmp_path / "report.md").read_text())
+    legend = md[md.index("What the counters count:"):]
+    assert "- `gated`: measurements refused by the innovation gate" in legend
+    assert "- `islands_merged`:" in legend and "- `factor_range`: measurement factors added" in legend
+    assert "`applied`" not in legend  # only the counters present
