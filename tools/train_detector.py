@@ -224,19 +224,26 @@ def losses(logits, ltrb, heat, hw, reg, rw):
 
 # ------------------------------------------------------------------ training
 
-def train(args: argparse.Namespace) -> dict:
-    import torch
-
-    torch.manual_seed(args.seed)
-    torch.set_num_threads(args.threads)
-    rng = np.random.default_rng(args.seed)
-    cache = Path(args.cache) if args.cache else None
+def training_seeds(args: argparse.Namespace) -> tuple[range, range]:
+    """(ordinary, edge-Pawn) training seeds of `args`; SystemExit if, with edge scenes asked for, the
+    ordinary training + validation seeds reach EDGE_TRAIN_SEEDS or the edge ones leave it."""
     seeds = range(TRAIN_SEEDS.start, TRAIN_SEEDS.start + args.scenes)
     edge_seeds = range(EDGE_TRAIN_SEEDS.start, EDGE_TRAIN_SEEDS.start + args.edge_scenes)
     if (args.edge_scenes or args.val_edge_scenes) and (seeds.stop + args.val_scenes > EDGE_TRAIN_SEEDS.start
                                                        or edge_seeds.stop + args.val_edge_scenes > EDGE_TRAIN_SEEDS.stop):
         raise SystemExit(f"--scenes + --val-scenes must stay below EDGE_TRAIN_SEEDS {EDGE_TRAIN_SEEDS}, "
                          f"--edge-scenes inside it")
+    return seeds, edge_seeds
+
+
+def train(args: argparse.Namespace) -> dict:
+    seeds, edge_seeds = training_seeds(args)  # before importing torch: a bad command fails without it
+    import torch
+
+    torch.manual_seed(args.seed)
+    torch.set_num_threads(args.threads)
+    rng = np.random.default_rng(args.seed)
+    cache = Path(args.cache) if args.cache else None
     images, boxes = render_set(seeds, (args.render_width, args.render_height), cache, args.progress, args.workers)
     if args.edge_scenes:
         e_images, e_boxes = render_set(edge_seeds, (args.render_width, args.render_height), cache, args.progress,

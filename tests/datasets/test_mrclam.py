@@ -19,6 +19,7 @@ from fleetloc.datasets.actuator import interval_average
 from fleetloc.datasets.mrclam_identify import identify
 from fleetloc.datasets.mrclam_noise import NoiseParams, load_default
 from fleetloc.datasets.outliers import inject_outliers
+from fleetloc.estimator.metrics import truth_at
 from fleetloc.factors.base import TargetedObservation, diag
 from fleetloc.factors.landmark_position import LandmarkPosition
 from fleetloc.factors.odometry import Odometry, compose, exp_xyt
@@ -165,6 +166,55 @@ def test_measurements_are_stamped_when_their_image_was_taken(sample: dict) -> No
     got = [o.stamp_ns for o in sample["landmarks"].observations if isinstance(o, RangeBearing) and o.robot == "robot2"]
     assert len(got) > 100 and set(got) <= set((logged - shift).tolist())
     assert not set(got) & set(logged.tolist())
+
+
+def test_bearings_are_calibrated_unbiased_against_the_sample_truth(sample: dict) -> None:
+    """The camera's bearing calibration (NoiseParams.range_bearing(...).true_bearing) leaves no bias
+    against Vicon: per observer and target kind, the median of z - (atan2(p_t - p_o) - theta_o) over the
+    sample (|residual| < 0.1 rad: the rest are misassociations) is under 2.5 mrad, over all bearings
+    and at the image edges (|z| > 0.3 rad). Measured: at most 1.7 mrad (1.8 at the edges); uncalibrated
+    up to 10.3 mrad (robot4 on landmarks), and 3.3-6.7 mrad at the edges."""
+    d = sample["landmarks"]
+    res: dict[tuple[str, str], list[tuple[float, float]]] = {}
+    for o in d.observations:
+        if not isinstance(o, RangeBearing):
+            continue
+        p, ok = truth_at(d.truth[o.robot], np.array([o.stamp_ns]))
+        if o.target_kind == "robot":
+            q, ok_t = truth_at(d.truth[o.target], np.array([o.stamp_ns]))
+            ok, target = ok & ok_t, q[0, :2]
+        else:
+            target = np.array(d.landmarks[o.target])
+        if ok[0]:
+            dx, dy = target - p[0, :2]
+            res.setdefault((o.robot, o.target_kind), []).append(
+                (o.bearing_rad, math.remainder(o.bearing_rad - math.atan2(dy, dx) + p[0, 2], 2 * math.pi)))
+    assert len(res) == 2 * len(ROBOTS)
+    for key, rows in res.items():
+        z, e = np.array(rows).T
+        inlier = np.abs(e) < 0.1
+        assert abs(np.median(e[inlier])) < 0.0025, key
+        assert abs(np.median(e[inlier & (np.abs(z) > 0.3)])) < 0.0025, key
+
+
+def test_a_repeated_odometry_stamp_keeps_the_later_row() -> None:
+    """A row repeating the previous row's stamp replaces it (the earlier command would hold for zero
+    time) and is counted per file: each robot's odometry is its rows with only the last of each stamp
+    kept. The sample holds 8 such repeats, 2 of them with another command than the row they replace."""
+    raw = read_raw("sample:mrclam6")
+    replaced_other_command = 0
+    for k in range(1, 6):
+        last: dict[int, tuple[float, float]] = {}  # insertion order = stamp order; a repeat overwrites
+        rows = [ln.split() for ln in _sample_lines(f"Robot{k}_Odometry") if ln.strip() and ln[0] != "#"]
+        for stamp, v, w in rows:
+            ns = parse_stamp_ns(stamp)
+            replaced_other_command += ns in last and last[ns] != (float(v), float(w))
+            last[ns] = (float(v), float(w))
+        r = raw.robots[f"robot{k}"]
+        assert r.odom_ns.tolist() == list(last)
+        np.testing.assert_array_equal(r.odom_vw, np.array(list(last.values())))
+        assert raw.repeated_stamps.get(f"Robot{k}_Odometry.dat.gz", 0) == len(rows) - len(last)
+    assert sum(raw.repeated_stamps.values()) == 8 and replaced_other_command == 2
 
 
 def test_correlated_model_inflates_each_sigma_by_its_identified_factor() -> None:

@@ -136,6 +136,14 @@ def rmse(out) -> float:
     return float(np.sqrt(np.mean(errors(out)[0] ** 2)))
 
 
+# The EKF's mean NEES (e^T P^-1 e / 3, errors()) on these scenes, measured: 0.918 (body frame, seed 1),
+# 0.921 (world frame), 0.941 (every measurement kind, seed 3); without the Joseph form's + K R K^T
+# (40 % overconfident) 1.292, 1.294, 1.192. Over 8 seeds each the correct filter gives 0.90-1.07
+# (landmarks) and 0.94-1.30 (every kind): a band for these fixed seeds, not a statement about any seed.
+# The covariance algebra itself is pinned in closed form below (test_ekf_update_is_the_closed_form on).
+NEES_BAND = (0.75, 1.15)
+
+
 @pytest.fixture(scope="module")
 def noisy():
     return scene()
@@ -163,8 +171,10 @@ def test_ekf_beats_dead_reckoning_and_is_consistent(noisy):
     nees = errors(ekf)[1].mean()
     print(f"RMSE dead reckoning {pos_dr:.3f} m, EKF {pos_ekf:.3f} m, EKF NEES {nees:.2f}")
     assert pos_ekf < 0.5 * pos_dr
-    assert 0.3 < nees < 3.0
-    assert 0.3 < errors(dr)[1].mean() < 3.0  # dead reckoning's propagated covariance is honest too
+    assert NEES_BAND[0] < nees < NEES_BAND[1]
+    # dead reckoning's propagated covariance is honest too: 0.64 here (over seeds 1-8: 0.64-2.07, one
+    # random walk per robot), 1.84 with the odometry covariance understated 4x (passed the old 0.3-3 band)
+    assert 0.4 < errors(dr)[1].mean() < 1.6
 
 
 def test_ekf_with_every_measurement_kind():
@@ -175,7 +185,7 @@ def test_ekf_with_every_measurement_kind():
     dr, out = run(DeadReckoning(INITIAL), stream), run(ekf, stream)
     assert ekf.stats["skipped"] == 0 and ekf.stats["gated"] <= 2
     assert rmse(out) < 0.5 * rmse(dr)
-    assert 0.3 < errors(out)[1].mean() < 3.0
+    assert NEES_BAND[0] < errors(out)[1].mean() < NEES_BAND[1]
 
 
 def test_gating_default_costs_nothing_on_clean_data(noisy):
@@ -280,6 +290,89 @@ def test_measurement_model_is_the_graph_factor(kind, target):
     assert np.allclose(a.T @ a, info, rtol=1e-9, atol=1e-9 * np.abs(info).max())
     assert np.allclose(a.T @ b, grad, rtol=1e-9, atol=1e-9 * np.abs(grad).max())
     assert np.isclose(b @ b, lin.y @ r_inv @ lin.y, rtol=1e-9)
+
+
+# ---- the filter's algebra, one step in closed form ---------------------------------------------
+
+def _correlated_prior(n: int, seed: int = 0) -> np.ndarray:
+    """A dense SPD 3n x 3n covariance: every cross block nonzero."""
+    m = np.random.default_rng(seed).normal(size=(3 * n, 3 * n))
+    return 0.01 * (m @ m.T) + 0.01 * np.eye(3 * n)
+
+
+LANDMARK_COV = np.array([[0.5, 0.1], [0.1, 0.3]])  # loose (not surveyed): it must reach S
+
+
+@pytest.mark.parametrize("kind,target", CASES, ids=[f"{k.__name__}-{len(t)}" for k, t in CASES])
+def test_ekf_update_is_the_closed_form(kind, target):
+    """One update of two robots, the observer a and a second one (the target b, or a bystander c when
+    the target is landmark b), with a correlated joint prior P (6 x 6), body frame, the observer off
+    the measurement so that y != 0. H_f is H on a's (and for a robot target b's) columns, zero
+    elsewhere; a landmark of covariance C adds it to the noise:
+        S = H_f P H_f^T + R (+ H_l C H_l^T),  K = P H_f^T S^-1,
+        P+ = P - K S K^T  (the Joseph form's value at this gain),  T_j+ = T_j Exp((K y)_j)
+    for both robots, the bystander too (through the cross-covariance)."""
+    obs = measurement(kind, target)
+    observer = oplus(OBSERVER, np.array([0.05, -0.08, 0.03]))
+    other = target if len(target) == 3 else TARGET
+    ekf = CooperativeEKF({"a": observer, "b" if len(target) == 3 else "c": other}, gate_chi2=None)
+    p0 = _correlated_prior(2)
+    ekf._P = p0.copy()
+    lin = linearize(obs, observer, target)
+    h, r = np.zeros((len(lin.y), 6)), lin.R
+    h[:, :lin.H.shape[1]] = lin.H
+    if len(target) == 2:
+        ekf.process(LandmarkPosition(robot="map", stamp_ns=0, landmark="b", xy_m=tuple(target),
+                                     cov_2x2=tuple(map(tuple, LANDMARK_COV))))
+        r = r + lin.H_landmark @ LANDMARK_COV @ lin.H_landmark.T
+    s = h @ p0 @ h.T + r
+    k = p0 @ h.T @ np.linalg.inv(s)
+    ekf._apply(obs)
+    assert ekf.stats["applied"] == 1
+    np.testing.assert_allclose(ekf._P, p0 - k @ s @ k.T, rtol=1e-9, atol=1e-12)
+    dx = k @ lin.y
+    np.testing.assert_allclose(ekf._x[0], oplus(observer, dx[:3]), atol=1e-12)
+    np.testing.assert_allclose(ekf._x[1], oplus(other, dx[3:]), atol=1e-12)
+
+
+@pytest.mark.parametrize("frame", ["body", "world"])
+def test_ekf_prediction_carries_the_joint_covariance(frame):
+    """Robot i = r1 (the middle one of three) moves by xi with increment covariance Q, from a dense
+    prior P. Body frame: F = blockdiag(I, Ad(Exp(xi)^-1), I), P+ = F P F^T + blockdiag(0, Q, 0), so r1's
+    rows and columns against r0 and r2 are transported too. World frame: F = I and
+    P+_ii = P_ii + Ad(T_i+) Q Ad(T_i+)^T with T_i+ = T_i Exp(xi), nothing else moves."""
+    from fleetloc.factors.odometry import adjoint, adjoint_inverse, exp_xyt
+
+    ekf = CooperativeEKF(INITIAL, error_frame=frame)
+    p0 = _correlated_prior(3, seed=1)
+    ekf._P = p0.copy()
+    xi, q = np.array([0.4, 0.05, 0.3]), np.diag([1e-3, 2e-3, 3e-3])
+    moved = oplus(INITIAL["r1"], xi)
+    ekf._predict("r1", xi, q)
+    if frame == "body":
+        f = np.eye(9)
+        f[3:6, 3:6] = adjoint_inverse(*exp_xyt(xi))
+        want = f @ p0 @ f.T
+        want[3:6, 3:6] += q
+    else:
+        want = p0.copy()
+        want[3:6, 3:6] += adjoint(*moved) @ q @ adjoint(*moved).T
+    np.testing.assert_allclose(ekf._P, want, rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(ekf._x[1], moved, atol=1e-12)
+    assert ekf._x[0] == INITIAL["r0"] and ekf._x[2] == INITIAL["r2"]
+
+
+@pytest.mark.parametrize("q", [0.99, DEFAULT_GATE_CHI2])
+def test_ekf_gates_at_the_chi_square_quantile_of_the_measurements_dimension(q):
+    """With H = 0, S = R: a 2-D innovation k sigma off in its first component has d^2 = k^2. Halfway
+    between the 1- and 2-dof quantiles of q it is applied; 1 % beyond the 2-dof quantile it is gated."""
+    from scipy.stats import chi2
+
+    ekf = CooperativeEKF(INITIAL, gate_chi2=q)
+    r, lo, hi = np.diag([0.05 ** 2, 0.01 ** 2]), chi2.ppf(q, 1), chi2.ppf(q, 2)
+    for d2, applied in ((0.5 * (lo + hi), True), (1.01 * hi, False)):
+        assert ekf._update(("r0",), np.array([math.sqrt(d2) * 0.05, 0.0]), np.zeros((2, 3)), r) is applied
+    assert ekf.stats["applied"] == 1 and ekf.stats["gated"] == 1
 
 
 @pytest.mark.parametrize("kind", [Bearing, RangeBearing])
@@ -483,4 +576,4 @@ def test_world_and_body_frame_predictions_agree_exactly():
 def test_ekf_error_frames_are_consistent_with_landmarks(noisy, frame):
     out = run(CooperativeEKF(INITIAL, error_frame=frame), noisy)
     assert rmse(out) < 0.5 * rmse(run(DeadReckoning(INITIAL), noisy))
-    assert 0.3 < errors(out)[1].mean() < 3.0
+    assert NEES_BAND[0] < errors(out)[1].mean() < NEES_BAND[1]

@@ -178,15 +178,12 @@ def test_dedup_memory_is_bounded_and_exact_inside_the_window():
 
 
 def test_graph_dedup_stays_bounded_and_duplicates_are_ignored(long_scene):
+    """Every message (odometry and measurements) sent twice in bounded mode: each second copy is a
+    duplicate, none is taken as an odometry overlap, and the dedup memory holds only the window."""
     obs = long_scene.observations
     g = SharedGraph(_cfg(long_scene, lag_s=5.0))
-    doubled = []
-    for o in obs:
-        doubled.append(o)
-        if o.KIND == "range_bearing":
-            doubled.append(o)
-    _feed(g, doubled)
-    assert g.stats["duplicate"] == sum(o.KIND == "range_bearing" for o in obs)
+    _feed(g, [x for o in obs for x in (o, o)])
+    assert g.stats["duplicate"] == len(obs) and g.stats.get("odometry_overlap", 0) == 0
     assert len(g._seen) < len(obs) / 5
 
 

@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import math
 import random
 from dataclasses import replace
 
 import gtsam
 import numpy as np
+import pytest
 from scipy.stats import chi2
 
 from fleetloc.datasets.sim_team import SimNoise, simulate_team
@@ -35,6 +37,22 @@ def test_d2_is_the_innovation_mahalanobis_distance():
     # an exact pose: S = sigma^2, spread 1
     exact = Gate().test(linearize(obs, xyt(pose), point), (None, None))
     assert np.isclose(exact.d2, (z - r) ** 2 / sigma ** 2, rtol=1e-9) and np.isclose(exact.spread, 1.0)
+
+
+@pytest.mark.parametrize("q", [0.99, 0.99999])
+def test_a_two_dimensional_innovation_is_gated_at_the_two_dof_quantile(q):
+    """From an exact pose S = R, so a range-bearing whose range is k sigma off (bearing exact) has
+    d^2 = k^2. Halfway between the 1- and 2-dof chi-square quantiles of q it passes (a 1-dof limit
+    would refuse it); 1 % beyond the 2-dof quantile it is refused (a 3-dof limit would pass it)."""
+    pose, point, sigma = gtsam.Pose2(1.0, 2.0, 0.3), np.array([4.0, 6.0]), 0.05
+    q_body = pose.transformTo(point)
+    lo, hi = chi2.ppf(q, 1), chi2.ppf(q, 2)
+    for d2, passed in ((0.5 * (lo + hi), True), (1.01 * hi, False)):
+        obs = RangeBearing(robot="r1", stamp_ns=1, target="L1", target_kind="landmark",
+                           range_m=float(np.hypot(*q_body)) + math.sqrt(d2) * sigma,
+                           bearing_rad=math.atan2(q_body[1], q_body[0]), sigma_range_m=sigma, sigma_bearing_rad=0.01)
+        test = Gate(q).test(linearize(obs, xyt(pose), point), (None, None))
+        assert test.dim == 2 and np.isclose(test.d2, d2, rtol=1e-9) and test.passed == passed, (d2, test)
 
 
 def test_d2_with_cross_covariance_is_the_joint_innovation_distance():

@@ -85,3 +85,22 @@ def test_vectorised_ransac_equals_the_loop_and_rejects_misassociations():
         assert np.array_equal(aligner._best_inliers(po, pr), _loop_ransac(aligner, po, pr))
         got = aligner.solve()
         assert got is not None and np.allclose(got[:2], truth[:2], atol=0.05) and abs(got[2] - truth[2]) < 0.02
+
+
+def test_kabsch_returns_the_best_proper_rotation_even_for_mirrored_points():
+    """Mirrored correspondences (a misassociation; p_ref = diag(1, -1) p_odom + t) fit no rigid motion.
+    For a fixed rotation R the best translation maps centroid onto centroid, so the best proper fit
+    is min over theta of the RMS of R(theta) (p_o - c_o) - (p_r - c_r), found here by brute force over
+    theta; kabsch_2d's result must reach it. (Dropping the det(V U^T) guard returns the reflection's
+    angle and translation: RMS 4.29 m against the best rotation's 3.00 m.)"""
+    from fleetloc.estimator.bootstrap import apply, kabsch_2d
+
+    po = np.random.default_rng(0).uniform(-3, 3, (10, 2))
+    pr = po * [1.0, -1.0] + [1.0, 2.0]
+    rms = float(np.sqrt(np.mean(np.sum((apply(kabsch_2d(po, pr), po) - pr) ** 2, axis=1))))
+    qo, qr = po - po.mean(axis=0), pr - pr.mean(axis=0)
+    th = np.linspace(-math.pi, math.pi, 20001)[:, None]
+    c, s = np.cos(th), np.sin(th)
+    sq = (c * qo[:, 0] - s * qo[:, 1] - qr[:, 0]) ** 2 + (s * qo[:, 0] + c * qo[:, 1] - qr[:, 1]) ** 2
+    best = float(np.sqrt(sq.mean(axis=1).min()))
+    assert rms <= best + 1e-6, (rms, best)

@@ -122,7 +122,11 @@ def test_bearing_rig_calibration_and_blind_spots():
 
 
 def test_odometry_of_the_run_is_consistent_with_its_covariance():
-    run = simulate_hallway(HallwayConfig(length_m=0.8, track_s=10.0), np.random.default_rng(3))
+    """Each motion's error e = Log(Exp(xi)^-1 D_true) against its stated covariance C: e^T C^-1 e is
+    chi2(3), mean 3. Over the 48 motions of a 3 m hallway the mean is 3.17 (measured; seeds 1-8:
+    2.35-3.56), the mean's spread sqrt(6 / 48) = 0.35: 1.5-5 is over 4 spreads from 3 either way, and
+    it refuses C overstated 3x (1.06) or understated 2x (6.33), which the old one-sided `< 9` passed."""
+    run = simulate_hallway(HallwayConfig(length_m=3.0, track_s=10.0), np.random.default_rng(3))
     import gtsam
 
     nees = []
@@ -133,7 +137,7 @@ def test_odometry_of_the_run_is_consistent_with_its_covariance():
             xi, cov = o.increment()  # delta or twist form (a half turn is sent as a twist)
             e = np.asarray(gtsam.Pose2.Logmap(gtsam.Pose2.Expmap(xi).between(d)))
             nees.append(float(e @ np.linalg.solve(cov, e)))
-    assert len(nees) >= 6 and np.mean(nees) < 9.0
+    assert len(nees) >= 40 and 1.5 < np.mean(nees) < 5.0
 
 
 def test_fused_graph_reports_its_own_final_uncertainty(noise_free_run):

@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 import time
 
+import gtsam
 import numpy as np
 import pytest
 
@@ -49,19 +50,24 @@ def test_constant_offset_gives_that_ate_and_zero_pairwise() -> None:
                                    "nees": None, "n": 400}
 
 
-def test_heading_offset_gives_heading_rmse_and_rotated_relative_positions() -> None:
+@pytest.mark.parametrize("turned", [("a", "b", "c"), ("b",)], ids=["all", "one"])
+def test_heading_offset_gives_heading_rmse_and_rotated_relative_positions(turned) -> None:
+    """+2 deg of heading on the robots `turned`, positions exact. A turned robot i sees every j rotated
+    by -delta: |R(-delta) u - u| = 2 |p_j - p_i| sin(delta / 2); an unturned i sees every j exactly
+    (positions are exact), error 0. The RMS is over the 6 ordered pairs: with one robot turned,
+    (b, j) and (j, b) differ, so scoring unordered pairs would not give this value."""
     truth = _truth()
     delta = math.radians(2.0)
-    est = _map(truth, lambda r, x: np.column_stack([x[:, :2], wrap_angle(x[:, 2] + delta)]))
+    share = len(turned) / len(truth)
+    est = _map(truth, lambda r, x: np.column_stack([x[:, :2], wrap_angle(x[:, 2] + (delta if r in turned else 0.0))]))
     m = evaluate(est, truth)
-    assert m["heading_rmse_deg"] == pytest.approx(2.0, rel=1e-9)
-    assert m["heading_bias_deg"] == pytest.approx(2.0, rel=1e-9)
-    assert m["heading_bias_range_deg"] == pytest.approx([2.0, 2.0], rel=1e-9)
+    assert m["heading_rmse_deg"] == pytest.approx(2.0 * math.sqrt(share), rel=1e-9)
+    assert m["heading_bias_deg"] == pytest.approx(2.0 * share, rel=1e-9)
+    assert m["heading_bias_range_deg"] == pytest.approx([2.0 * share, 2.0 * share], rel=1e-9)
     assert m["ate_rmse_m"] == pytest.approx(0.0, abs=1e-12)
-    # Each robot i sees j rotated by -delta: |R(-delta) u - u| = 2 |p_j - p_i| sin(delta / 2).
-    dists = [np.hypot(*(truth[j].xyt[:, :2] - truth[i].xyt[:, :2]).T)
-             for i in truth for j in truth if i != j]
-    expected = math.sqrt(np.mean(np.square(2 * np.concatenate(dists) * math.sin(delta / 2))))
+    err = [2 * np.hypot(*(truth[j].xyt[:, :2] - truth[i].xyt[:, :2]).T) * math.sin(delta / 2) * (i in turned)
+           for i in truth for j in truth if i != j]
+    expected = math.sqrt(np.mean(np.square(np.concatenate(err))))
     assert m["pairwise_rmse_m"] == pytest.approx(expected, rel=1e-9)
     assert m["pairwise_rmse_m"] > 0.05
 
@@ -130,7 +136,6 @@ def test_se2_helpers_match_gtsam_conventions() -> None:
     np.testing.assert_allclose(se2_log(se2_exp(xi)), xi, atol=1e-12)
     np.testing.assert_allclose(se2_log(se2_exp(xi * 1e-9)), xi * 1e-9, rtol=0, atol=1e-15)
     np.testing.assert_allclose(se2_compose(a, se2_between(a, b)), b, atol=1e-12)
-    gtsam = pytest.importorskip("gtsam")
     for k in range(5):
         pa, pb = gtsam.Pose2(*a[k]), gtsam.Pose2(*b[k])
         np.testing.assert_allclose(se2_log(se2_between(a[k], b[k]))[0],

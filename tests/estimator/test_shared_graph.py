@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import random
 from dataclasses import replace
 
@@ -21,6 +22,12 @@ def scene():
     # 3 robots, 40 s, odometry 20 Hz (0.02 m/s sqrt(s), 0.02 rad/s sqrt(s)), range-bearing 2 Hz
     # (0.05 m, 0.01 rad) to the others within 8 m and a 180 deg field of view
     return simulate_team(3, 40.0, seed=3, noise=SimNoise())
+
+
+@pytest.fixture(scope="module")
+def landmark_scene():
+    # 2 robots, 30 s, 6 landmarks published once at the start (LandmarkPosition, 1 mm: surveyed)
+    return simulate_team(2, 30.0, seed=5, n_landmarks=6)
 
 
 def _run(observations, cfg, flush_every_ns=500_000_000):
@@ -63,11 +70,16 @@ def test_islands_merge_from_unknown_initial_poses(scene):
 
 
 def test_unlinked_robot_is_reported_in_its_own_frame(scene):
+    """With odometry only r1 never links: its estimate is its dead reckoning in its own odometry frame,
+    the identity at its first node composed with the odometry since, Track.integrate(first node, t)."""
     only_odometry = [o for o in scene.observations if o.KIND == "odometry"]
     g = _run(only_odometry, _cfg(scene))
     assert g.linked == {"r0"}
-    e = g.estimate("r1", scene.end_ns)
+    e, track = g.estimate("r1", scene.end_ns), g.tracks["r1"]
     assert e is not None and not e.linked
+    want, _ = track.integrate(track.node_stamps[0], scene.end_ns, with_cov=False)
+    assert np.hypot(want[0], want[1]) > 1.0  # it did drive: the identity would not pass
+    assert np.allclose(e.xyt[:2], want[:2], atol=1e-9) and abs(math.remainder(e.xyt[2] - want[2], 2 * math.pi)) < 1e-9
     assert g.ref_T_odom("r1") is None
 
 
@@ -278,17 +290,22 @@ def test_refine_leaves_no_stale_estimate(scene):
         assert np.allclose(est.cov, g.isam.marginalCovariance(key), atol=1e-12)
 
 
-def test_duplicates_are_ignored(scene):
-    doubled = []
-    for o in scene.observations:
-        doubled.append(o)
-        if o.KIND == "range_bearing":
-            doubled.append(o)
-    g1 = _run(scene.observations, _cfg(scene))
-    g2 = _run(doubled, _cfg(scene))
-    assert g2.stats["duplicate"] == sum(o.KIND == "range_bearing" for o in scene.observations)
-    assert g1.factor_graph().size() == g2.factor_graph().size()
-    assert np.allclose(g1.estimate("r2", scene.end_ns).xyt, g2.estimate("r2", scene.end_ns).xyt, atol=1e-9)
+def test_duplicates_are_ignored(landmark_scene):
+    """Every message sent twice, of every kind (odometry, the landmark map, measurements): each second
+    copy is counted as a duplicate and changes nothing else, the same counters (a resent map puts no
+    second prior on a landmark, resent odometry is no overlap), the same factor graph and bit for bit
+    the same estimates."""
+    sc = landmark_scene
+    assert {o.KIND for o in sc.observations} == {"odometry", "landmark_position", "range_bearing"}
+    cfg = GraphConfig(reference_robot=None)
+    once, twice = _run(sc.observations, cfg), _run([x for o in sc.observations for x in (o, o)], cfg)
+    assert twice.stats["duplicate"] == len(sc.observations)
+    counters = lambda g: {k: v for k, v in g.stats.items() if k != "duplicate"}  # noqa: E731
+    assert counters(twice) == counters(once)
+    assert once.factor_graph().size() == twice.factor_graph().size()
+    for r in ("r0", "r1"):
+        a, b = once.estimate(r, sc.end_ns, with_cov=True), twice.estimate(r, sc.end_ns, with_cov=True)
+        assert a.xyt == b.xyt and np.array_equal(a.cov, b.cov), r
 
 
 def test_isam2_agrees_with_batch(scene):
@@ -309,8 +326,8 @@ def test_isam2_agrees_with_batch(scene):
     assert m["ate_rmse_m"] < 0.15
 
 
-def test_landmarks_frame_without_any_known_start():
-    sc = simulate_team(2, 30.0, seed=5, n_landmarks=6)
+def test_landmarks_frame_without_any_known_start(landmark_scene):
+    sc = landmark_scene
     g = _run(sc.observations, GraphConfig(reference_robot=None))
     assert g.linked == {"r0", "r1"}
     for r in ("r0", "r1"):
@@ -345,12 +362,12 @@ def test_known_starts_anchor_every_robot_without_islands(scene):
         assert np.allclose(xyt, scene.initial_poses[r], atol=5e-3)
 
 
-def test_surveyed_landmarks_get_leaf_copies_with_the_same_estimate():
+def test_surveyed_landmarks_get_leaf_copies_with_the_same_estimate(landmark_scene):
     """Landmarks with mm priors (sim_team: 1 mm) are surveyed (GraphConfig.surveyed_landmark_sigma_m):
     each measurement gets its own copy under the prior. The estimate is the shared-variable one's to
     well within its uncertainty, the shared variables see no measurement, and in bounded mode the
     copies leave with their poses instead of piling up."""
-    sc = simulate_team(2, 30.0, seed=5, n_landmarks=6)
+    sc = landmark_scene
     shared = _run(sc.observations, GraphConfig(reference_robot=None, surveyed_landmark_sigma_m=None))
     copied = _run(sc.observations, GraphConfig(reference_robot=None))
     n_landmark_meas = sum(o.KIND == "range_bearing" and o.target_kind == "landmark" for o in sc.observations)

@@ -133,25 +133,26 @@ def _two_intervals(gap_ns: int, **gap_model) -> Track:
 def test_a_long_gap_is_unknown_motion_a_short_one_continues_the_interval_before():
     """Gap model (GraphConfig.gap_still_s): a gap longer than gap_still_ns adds gap_cov_rate * duration
     and no motion (split anywhere, the pieces add up to the same); a shorter one holds the twist and
-    covariance rate of the interval before it; without a gap_cov_rate every gap does."""
+    covariance rate of the interval before it; without a gap_cov_rate every gap does. The two gaps
+    sit either side of gap_still_ns = 1 s (1.5 s and 0.8 s), so the threshold is pinned to (0.8, 1.5) s."""
     rate = np.diag([0.09, 0.09, 0.04])
     model = dict(gap_still_ns=1_000_000_000, gap_cov_rate=rate)
-    long_gap, held = _two_intervals(4_000_000_000, **model), _two_intervals(4_000_000_000)
-    _, cov_long = long_gap.integrate(1_000_000_000, 5_000_000_000)
-    assert np.allclose(cov_long, rate * 4.0)
-    (_, c1), (_, c2) = long_gap.integrate(1_000_000_000, 2_500_000_000), long_gap.integrate(2_500_000_000, 5_000_000_000)
+    long_gap, held = _two_intervals(1_500_000_000, **model), _two_intervals(4_000_000_000)
+    _, cov_long = long_gap.integrate(1_000_000_000, 2_500_000_000)
+    assert np.allclose(cov_long, rate * 1.5)
+    (_, c1), (_, c2) = long_gap.integrate(1_000_000_000, 1_750_000_000), long_gap.integrate(1_750_000_000, 2_500_000_000)
     assert np.allclose(c1 + c2, cov_long)  # no motion in the gap: no adjoint rotation between the halves
-    pose, _ = long_gap.integrate(0, 6_000_000_000)
+    pose, _ = long_gap.integrate(0, 3_500_000_000)
     assert np.allclose(pose, (1.0, 0.0, 0.0))  # the gap adds no motion, only uncertainty
     # held: 0.5 m/s on through the gap, with the odometry's own noise, as one interval would be
     pose, cov = held.integrate(1_000_000_000, 5_000_000_000)
     want = _sequential([(4.0, (0.5, 0.0, 0.0), (1e-4, 0.0, 0.0, 1e-4, 0.0, 1e-4))])
     assert np.allclose(pose, (2.0, 0.0, 0.0)) and np.allclose(cov, want[1], rtol=1e-12, atol=0)
     assert np.allclose(held.integrate(0, 6_000_000_000)[0], (3.0, 0.0, 0.0))
-    short = _two_intervals(500_000_000, **model)
+    short = _two_intervals(800_000_000, **model)
     pose, cov = short.integrate(1_200_000_000, 1_500_000_000)
     assert np.allclose(pose, (0.15, 0.0, 0.0)) and np.allclose(cov, _sequential([(0.3, (0.5, 0.0, 0.0), (1e-4, 0.0, 0.0, 1e-4, 0.0, 1e-4))])[1])
-    assert np.allclose(short.integrate(0, 2_500_000_000)[0], (1.25, 0.0, 0.0))
+    assert np.allclose(short.integrate(0, 2_800_000_000)[0], (1.4, 0.0, 0.0))
 
 
 def test_results_do_not_depend_on_history_or_arrival_order(track):

@@ -8,6 +8,8 @@ held-out EVAL_SEEDS render) alone.
 
 from __future__ import annotations
 
+import sys
+
 import numpy as np
 import pytest
 
@@ -61,7 +63,6 @@ def test_default_recipe_is_not_the_edge_one():
 
 @pytest.fixture(scope="module")
 def poses():
-    pytest.importorskip("onnxruntime")
     from fleetloc.factors.dmls.detector import DEFAULT_MODEL, default_detector
     from fleetloc.tools.eval_detector import paper_poses
 
@@ -96,11 +97,13 @@ def test_render_set_caches_edge_scenes_apart_at_model_scale(tmp_path):
     np.testing.assert_array_equal(again, images)
 
 
-def test_training_refuses_ordinary_seeds_reaching_the_edge_block():
-    pytest.importorskip("torch")
+def test_training_refuses_ordinary_seeds_reaching_the_edge_block(monkeypatch):
+    """Checked before torch is imported (torch is only in the `train` extra): blocked here."""
     import argparse
 
     from fleetloc.tools.train_detector import register, train
+
+    monkeypatch.setitem(sys.modules, "torch", None)  # `import torch` raises ImportError
 
     parser = argparse.ArgumentParser()
     register(parser.add_subparsers())
@@ -111,7 +114,6 @@ def test_training_refuses_ordinary_seeds_reaching_the_edge_block():
 
 
 def test_threshold_validation_pools_ordinary_and_edge_scenes():
-    pytest.importorskip("onnxruntime")
     from fleetloc.factors.dmls.detector import DEFAULT_MODEL
     from fleetloc.tools.train_detector import validate
 
