@@ -41,7 +41,7 @@ from fleetloc.estimator.bootstrap import Aligner
 from fleetloc.estimator.bounded import Dedup, FixedLag, FixedLagMixin
 from fleetloc.estimator.gate import Gate
 from fleetloc.estimator.gating import GatingMixin
-from fleetloc.estimator.graph_config import GraphConfig
+from fleetloc.estimator.graph_config import ROBUST_KERNELS, GraphConfig
 from fleetloc.estimator.islands import Island, link_evidence
 from fleetloc.estimator.keys import KeyRegistry
 from fleetloc.estimator.track import Track, Xyt, pose_after_node
@@ -76,8 +76,6 @@ class SharedGraph(FixedLagMixin, GatingMixin):
         # bounded mode (estimator.bounded): the fixed-lag smoother answers the same calls as ISAM2
         self._lag = FixedLag(cfg.lag_s, params, cfg.marginalize_every_s) if cfg.lag_s is not None else None
         self.isam = self._lag.smoother if self._lag is not None else gtsam.ISAM2(params)
-        if self._lag is not None and cfg.lag_s <= 2 * cfg.keyframe_s:
-            raise ValueError(f"lag_s ({cfg.lag_s}) must exceed twice keyframe_s ({cfg.keyframe_s})")
         self._late_ns = int(cfg.late_window_s * 1e9)
         self.keys = KeyRegistry()
         self.tracks: dict[str, Track] = {}
@@ -86,10 +84,8 @@ class SharedGraph(FixedLagMixin, GatingMixin):
         est = gtsam.noiseModel.mEstimator
         self._robust = {"huber": est.Huber, "cauchy": est.Cauchy, "tukey": est.Tukey, "geman_mcclure": est.GemanMcClure,
                         "dcs": est.DCS}
+        assert set(self._robust) == set(ROBUST_KERNELS)  # the names GraphConfig accepts
         self._gate = Gate(cfg.gate_chi2) if cfg.gate_chi2 is not None else None
-        for name in (cfg.robust, cfg.robust_verified):  # a typo must fail here, not at the first measurement
-            if name is not None and name != "none" and name not in self._robust:
-                raise ValueError(f"unknown robust kernel {name!r} (known: none, {', '.join(self._robust)})")
         self._verified = (None if cfg.robust_verified is None
                           else _Weighted(self, cfg.robust_verified, cfg.robust_verified_k))
         self._gated_in_a_row: Counter = Counter()  # observer -> consecutive gated measurements
