@@ -123,12 +123,15 @@ def _rms(x: np.ndarray) -> float | None:
 
 def _window_mean_range(stamps_ns: np.ndarray, x: np.ndarray, window_s: float) -> list[float] | None:
     """[min, max] over windows of `window_s` seconds from the first stamp of the mean of x in each
-    (windows without a sample skipped); None without samples."""
+    (windows without a sample skipped); None with fewer than two such windows (a run shorter than a
+    window has no range to show)."""
     if not len(x):
         return None
     k = (stamps_ns - stamps_ns.min()) // int(window_s * 1e9)
     counts = np.bincount(k)
     filled = counts > 0
+    if filled.sum() < 2:
+        return None
     means = np.bincount(k, weights=x)[filled] / counts[filled]
     return [float(means.min()), float(means.max())]
 

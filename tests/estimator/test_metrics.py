@@ -63,7 +63,7 @@ def test_heading_offset_gives_heading_rmse_and_rotated_relative_positions(turned
     m = evaluate(est, truth)
     assert m["heading_rmse_deg"] == pytest.approx(2.0 * math.sqrt(share), rel=1e-9)
     assert m["heading_bias_deg"] == pytest.approx(2.0 * share, rel=1e-9)
-    assert m["heading_bias_range_deg"] == pytest.approx([2.0 * share, 2.0 * share], rel=1e-9)
+    assert m["heading_bias_range_deg"] is None  # 40 s of truth: one window, no range to show
     assert m["ate_rmse_m"] == pytest.approx(0.0, abs=1e-12)
     err = [2 * np.hypot(*(truth[j].xyt[:, :2] - truth[i].xyt[:, :2]).T) * math.sin(delta / 2) * (i in turned)
            for i in truth for j in truth if i != j]
@@ -89,6 +89,7 @@ def test_heading_bias_is_signed_and_per_window() -> None:
     w = HEADING_BIAS_WINDOW_S
     assert lo == pytest.approx((w - 0.1) / 2 / span_s, rel=1e-6)  # mean over the stamps 0, 0.1, ..., 99.9 s
     assert hi == pytest.approx((2 * w + span_s) / 2 / span_s, rel=1e-6)
+    assert evaluate(_map(long, lambda r, x: x), long)["heading_bias_range_deg"] == pytest.approx([0.0, 0.0], abs=1e-12)
 
 
 def test_common_rigid_motion_about_any_point_leaves_pairwise_zero() -> None:
