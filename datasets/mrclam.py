@@ -22,6 +22,7 @@ import gzip
 import io
 import logging
 import math
+import zlib
 from collections import Counter
 from dataclasses import dataclass, field, replace
 from decimal import Decimal, InvalidOperation
@@ -92,6 +93,30 @@ def _open_text(base: Any, stem: str) -> tuple[io.TextIOBase, str]:
     raise FileNotFoundError(f"{base}: neither {stem}.dat nor {stem}.dat.gz")
 
 
+def _lines(fh: io.TextIOBase, fname: str, issues: list[RowIssue]):
+    """(line number, line) of a text file; a damaged compressed file (truncated, corrupt) ends at the
+    last whole line before the damage, with one issue naming the line where it broke (the rows before
+    it are kept; a line cut short, without its newline, is not read as a row)."""
+    held: tuple[int, str] | None = None  # each line is passed on once the next one has been read
+    try:
+        for numbered in enumerate(fh, start=1):
+            if held is not None:
+                yield held
+            held = numbered
+    except (EOFError, OSError, zlib.error) as exc:  # gzip raises EOFError / BadGzipFile (an OSError)
+        broke = 1
+        if held is not None:
+            broke = held[0] + 1 if held[1].endswith("\n") else held[0]
+            if held[1].endswith("\n"):
+                yield held
+        issue = RowIssue(fname, broke, f"the file is damaged from here on, rows before kept ({exc})")
+        log.warning("MRCLAM damaged file: %s", issue)
+        issues.append(issue)
+        return
+    if held is not None:
+        yield held
+
+
 def read_table(base: Any, stem: str, ncols: int, issues: list[RowIssue], stamped: bool = True,
                unique_stamps: Counter[str] | None = None) -> tuple[np.ndarray, np.ndarray]:
     """(stamps_ns int64 (N,), values float (N, ncols - stamped)) of one file; bad rows -> issues.
@@ -104,7 +129,7 @@ def read_table(base: Any, stem: str, ncols: int, issues: list[RowIssue], stamped
     rows: list[list[float]] = []
     fh, fname = _open_text(base, stem)
     with fh:
-        for lineno, line in enumerate(fh, start=1):
+        for lineno, line in _lines(fh, fname, issues):
             text = line.strip()
             if not text or text.startswith("#"):
                 continue

@@ -109,6 +109,26 @@ def test_malformed_rows_are_reported_with_line_numbers_and_skipped(tmp_path: Pat
     assert len(d.observations) == len(clean.observations)
 
 
+def test_a_truncated_compressed_file_keeps_its_rows_and_reports_where_it_broke(tmp_path: Path) -> None:
+    """A .dat.gz cut off mid-stream (a partial copy) is a damaged file, not a crash: the rows read
+    before the damage are kept and one issue names the file and the line where it broke."""
+    for f in SAMPLE_DIR.iterdir():
+        (tmp_path / f.name).write_bytes(f.read_bytes())
+    damaged = tmp_path / "Robot2_Odometry.dat.gz"
+    blob = damaged.read_bytes()
+    damaged.write_bytes(blob[: len(blob) // 2])
+    full = read_raw("sample:mrclam6").robots["robot2"]
+    raw = read_raw(tmp_path)
+    got = raw.robots["robot2"]
+    issue = [i for i in raw.issues if i.file == "Robot2_Odometry.dat.gz"]
+    assert len(issue) == 1 and "damaged" in issue[0].reason
+    assert 0 < len(got.odom_ns) < len(full.odom_ns)
+    np.testing.assert_array_equal(got.odom_ns, full.odom_ns[: len(got.odom_ns)])
+    # the broken line is the one after the last line read (the file's comment lines count too)
+    assert issue[0].line > len(got.odom_ns)
+    assert len(load_mrclam(tmp_path, "relative").observations) > 0
+
+
 def _integrate(intervals) -> tuple[float, float, float]:
     pose, cov = (0.0, 0.0, 0.0), np.zeros((3, 3))
     for a, b, v, w in intervals:
