@@ -9,8 +9,14 @@ import signal
 import sys
 import threading
 import time
+from collections.abc import Callable
 
+from fleetloc.factors.base import ROBOT_ID_RE
+from fleetloc.factors.errors import FleetlocError
 from fleetloc.transports.zenoh_session import DEFAULT_ENDPOINT
+
+#: protocols whose address is HOST:PORT (checked here; others go to Zenoh as given)
+_HOST_PORT_PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws")
 
 EPILOG = """\
 Robots publish to  fleetloc/<fleet>/<robot>/obs/<kind>   (JSON, see `fleetloc schema KIND`)
@@ -24,20 +30,81 @@ Every accepted observation is logged to --log-dir before it is applied; restarti
 examples:
   fleetloc serve                                   # peer on tcp/127.0.0.1:7447, log in ./fleetloc-log
   fleetloc serve --mode router --listen tcp/0.0.0.0:7447   # also the fleet's Zenoh router
-  fleetloc serve --zenoh-config deploy/secure/server.json5 # TLS / user-password / ACL, as Zenoh documents
+  fleetloc serve --zenoh-config server.json5              # TLS / user-password / ACL, as Zenoh documents:
+                                                           # server.json5 rendered from the template
+                                                           # deploy/secure/server.json5 (its README, step 4)
+A bad option value, an unwritable --log-dir, a busy port or an unrendered config is one `error:` line
+before anything starts (exit 2). If the estimator thread stops on its own (e.g. the log's disk is full),
+the server leaves the fleet and exits 1 with one line saying why (`fleetloc -v serve`: the traceback).
 """
 
 
-def add_session_args(p: argparse.ArgumentParser, *, listen_default: str | None) -> None:
-    """Zenoh options shared by serve and simulate."""
-    p.add_argument("--fleet", default="default", help="fleet id: the <fleet> chunk of every key (default 'default')")
+def number(*, gt: float | None = None, ge: float | None = None, allow_inf: bool = False,
+           name: str | None = None) -> Callable[[str], float]:
+    """An argparse `type=`: the text as a float, > gt and >= ge when given, never NaN, +-inf only with
+    `allow_inf`. A bad value is an ArgumentTypeError stating the rule and the value; argparse puts the
+    option in front (`argument --rate-hz: must be a number > 0, got '0'`)."""
+    rule = "a number" + "".join(f" {op} {bound:g}" for op, bound in ((">", gt), (">=", ge)) if bound is not None)
+    rule += " (or inf)" if allow_inf else ""
+
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"must be {rule}, got {text!r}") from None
+        if (math.isnan(value) or (math.isinf(value) and not allow_inf)
+                or (gt is not None and not value > gt) or (ge is not None and not value >= ge)):
+            raise argparse.ArgumentTypeError(f"must be {rule}, got {text!r}")
+        return value
+
+    parse.__name__ = name or rule
+    return parse
+
+
+positive_float = number(gt=0, name="positive_float")  #: > 0 and finite: a rate, a duration
+nonnegative_float = number(ge=0, name="nonnegative_float")  #: >= 0 and finite: a delay; 0 = off
+positive_float_or_inf = number(gt=0, allow_inf=True, name="positive_float_or_inf")  #: > 0; inf = no limit
+
+
+def fleet_id(text: str) -> str:
+    """argparse type: a fleet id (the <fleet> chunk of every key)."""
+    if not ROBOT_ID_RE.match(text):
+        raise argparse.ArgumentTypeError(f"must be 1-64 characters of [A-Za-z0-9_-], got {text!r}")
+    return text
+
+
+def endpoint(text: str) -> str:
+    """argparse type: a Zenoh endpoint <protocol>/<address>, e.g. tcp/127.0.0.1:7447 (HOST:PORT checked
+    for tcp, udp, tls, quic and ws; Zenoh checks the rest when the session opens)."""
+    proto, sep, address = text.partition("/")
+    address = address.split("?", 1)[0].split("#", 1)[0]
+    if not sep or not proto or not address or not proto.replace("-", "").isalnum():
+        raise argparse.ArgumentTypeError(f"expected <protocol>/<address>, e.g. {DEFAULT_ENDPOINT}, got {text!r}")
+    if proto in _HOST_PORT_PROTOCOLS:
+        host, colon, port = address.rpartition(":")
+        if not colon or not host or not port.isdigit() or not 0 <= int(port) <= 65535:
+            raise argparse.ArgumentTypeError(f"expected {proto}/HOST:PORT with a port in 0..65535, e.g. "
+                                             f"{DEFAULT_ENDPOINT}, got {text!r}")
+    return text
+
+
+def add_session_args(p: argparse.ArgumentParser, *, listen_default: str | None, mode_default: str = "peer",
+                     connect_default: str | None = None) -> None:
+    """Zenoh options shared by serve and simulate (`mode_default` / `connect_default`: what the
+    command uses when neither the option nor --zenoh-config says, for the help)."""
+    p.add_argument("--fleet", type=fleet_id, default="default",
+                   help="fleet id: the <fleet> chunk of every key (default 'default')")
     p.add_argument("--mode", choices=("peer", "router", "client"), default=None,
-                   help="Zenoh mode (default peer; 'router' makes this process the fleet's router, no daemon needed)")
-    p.add_argument("--listen", action="append", default=None, metavar="ENDPOINT",
+                   help=f"Zenoh mode (default {mode_default}; 'router' makes this process the fleet's router, "
+                        "no daemon needed)")
+    p.add_argument("--listen", action="append", type=endpoint, default=None, metavar="ENDPOINT",
                    help=f"endpoint to listen on (repeatable){f', default {listen_default}' if listen_default else ''}")
-    p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
-                   help="endpoint of a router/peer to join (repeatable)")
-    p.add_argument("--zenoh-config", metavar="FILE", help="Zenoh JSON5 configuration, passed through untouched")
+    p.add_argument("--connect", action="append", type=endpoint, default=[], metavar="ENDPOINT",
+                   help="endpoint of a router/peer to join (repeatable)"
+                        + (f", default {connect_default}" if connect_default else ""))
+    p.add_argument("--zenoh-config", metavar="FILE",
+                   help="Zenoh JSON5 configuration, passed through untouched (a template with ${NAME} "
+                        "placeholders is refused: render it first, see deploy/secure/README.md)")
     p.add_argument("--multicast", action="store_true", help="enable multicast scouting (off by default)")
 
 
@@ -50,10 +117,36 @@ def session_options(args: argparse.Namespace, *, listen_default: str | None, mod
 
 
 def _pose(text: str) -> tuple[float, float, float]:
-    parts = [float(v) for v in text.split(",")]
+    try:
+        parts = [float(v) for v in text.split(",")]
+    except ValueError:
+        parts = []
     if len(parts) != 3 or not all(math.isfinite(v) for v in parts):
         raise argparse.ArgumentTypeError(f"expected x,y,theta (three finite numbers), got {text!r}")
     return parts[0], parts[1], parts[2]
+
+
+def _reference_robot(text: str) -> str:
+    from fleetloc.transports.zenoh_keys import RESERVED_IDS
+
+    if text in ("auto", "landmarks"):
+        return text
+    if not ROBOT_ID_RE.match(text) or text in RESERVED_IDS:
+        raise argparse.ArgumentTypeError(f"expected auto, landmarks or a robot id (1-64 characters of "
+                                         f"[A-Za-z0-9_-], not {' or '.join(sorted(RESERVED_IDS))}), got {text!r}")
+    return text
+
+
+def _lag_s(text: str) -> float:
+    """0 (keep everything) or a window the graph accepts (GraphConfig: more than two keyframes)."""
+    from fleetloc.estimator.shared_graph import GraphConfig
+
+    value = nonnegative_float(text)
+    least = 2 * GraphConfig().keyframe_s
+    if value and not value > least:
+        raise argparse.ArgumentTypeError(f"must be 0 (keep everything) or more than {least:g} (twice the "
+                                         f"graph's keyframe_s), got {text!r}")
+    return value
 
 
 def register(subparsers) -> None:
@@ -62,23 +155,26 @@ def register(subparsers) -> None:
     add_session_args(p, listen_default=DEFAULT_ENDPOINT)
     p.add_argument("--log-dir", default="fleetloc-log", help="write-ahead log directory (default ./fleetloc-log)")
     p.add_argument("--no-log", action="store_true", help="no write-ahead log (nothing survives a restart)")
-    p.add_argument("--reference-robot", default="auto",
+    p.add_argument("--reference-robot", type=_reference_robot, default="auto",
                    help="robot whose odometry frame is the reference frame; 'auto' (default) = the first robot "
                         "whose odometry arrives; 'landmarks' = the frame of the LandmarkPosition priors")
     p.add_argument("--reference-pose", type=_pose, default=(0.0, 0.0, 0.0), metavar="X,Y,THETA",
                    help="the reference robot's start pose (default 0,0,0)")
-    p.add_argument("--rate-hz", type=float, default=25.0, help="estimate update/publish rate (default 25)")
-    p.add_argument("--reorder-ms", type=float, default=20.0, help="reorder buffer depth in data time (default 20)")
-    p.add_argument("--max-future-s", type=float, default=5.0,
+    p.add_argument("--rate-hz", type=positive_float, default=25.0, help="estimate update/publish rate (default 25)")
+    p.add_argument("--reorder-ms", type=nonnegative_float, default=20.0,
+                   help="reorder buffer depth in data time (default 20)")
+    p.add_argument("--max-future-s", type=positive_float_or_inf, default=5.0,
                    help="refuse observations stamped further ahead of this clock (default 5; 'inf' for accelerated "
                         "replays of future-stamped data)")
-    p.add_argument("--lag-s", type=float, default=60.0,
+    p.add_argument("--lag-s", type=_lag_s, default=60.0,
                    help="bounded-cost mode: the smoother keeps the last LAG_S seconds, older information enters as "
                         "a fixed Gaussian marginal, memory stays flat (default 60; 0 = keep everything, exact)")
     p.add_argument("--rerun", metavar="FILE.rrd", help="also write a rerun recording of the estimates")
     p.add_argument("--rerun-serve", action="store_true", help="serve the rerun web viewer (prints its URL)")
-    p.add_argument("--duration-s", type=float, default=None, help="stop after this many seconds (default: run until ^C)")
-    p.add_argument("--status-every-s", type=float, default=5.0, help="print a status line this often (0: never)")
+    p.add_argument("--duration-s", type=positive_float, default=None,
+                   help="stop after this many seconds (default: run until ^C)")
+    p.add_argument("--status-every-s", type=nonnegative_float, default=5.0,
+                   help="print a status line this often (default 5; 0: never)")
     p.set_defaults(func=run)
 
 
@@ -108,13 +204,49 @@ def make_rerun(args: argparse.Namespace):
 
 
 def run(args: argparse.Namespace) -> int:
-    from fleetloc.transports.server import FleetServer
+    """Serve until ^C / SIGTERM / --duration-s (0), or until the server stops on its own (1, with one
+    `fleetloc: error:` line saying why). Setup errors raise FleetlocError (one line, from the CLI)."""
+    from fleetloc.transports.server import FleetServer, ServerError, check_log_dir
+    from fleetloc.transports.zenoh_session import TransportError
 
+    if not args.no_log:  # before the rerun viewer or the session: nothing started for a log that cannot be
+        try:
+            check_log_dir(args.log_dir)
+        except ServerError as exc:
+            raise FleetlocError(f"--log-dir: {exc} (choose another directory, or --no-log)") from None
+    try:
+        options = server_options(args)
+    except ValueError as exc:  # GraphConfig's checks of what the parser could not see alone
+        raise FleetlocError(str(exc)) from None
     stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    previous = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
     rerun = make_rerun(args)
-    server = FleetServer(server_options(args), rerun=rerun).start()
+    server = None
+    try:
+        try:
+            server = FleetServer(options, rerun=rerun).start()
+        except TransportError as exc:
+            if getattr(args, "verbose", False) and exc.detail:
+                print(f"fleetloc: zenoh said: {exc.detail}", file=sys.stderr)
+            raise
+        _serve(server, args, stop)
+    finally:
+        if server is not None:
+            server.stop()
+        if rerun is not None:
+            rerun.close()
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    o = server.options
+    if server.error:
+        print(f"fleetloc: error: server stopped: {server.error}"
+              + (f" (accepted observations are in {o.log_dir})" if o.log_dir else ""), file=sys.stderr, flush=True)
+        return 1
+    return 0
+
+
+def _serve(server, args: argparse.Namespace, stop: threading.Event) -> None:
+    """The banner, then status lines until stop, --duration-s or the server's own failure."""
     o = server.options
     print(f"fleetloc serve: fleet {o.fleet!r}, zenoh {o.session.mode or 'peer'} "
           f"{' '.join(o.session.listen) or ''}{' -> ' + ' '.join(o.session.connect) if o.session.connect else ''}, "
@@ -122,30 +254,33 @@ def run(args: argparse.Namespace) -> int:
           file=sys.stderr, flush=True)
     t0 = time.monotonic()
     next_status = t0 + args.status_every_s if args.status_every_s > 0 else math.inf
-    try:
-        while not stop.is_set():
-            if args.duration_s is not None and time.monotonic() - t0 >= args.duration_s:
-                break
-            stop.wait(0.2)
-            if time.monotonic() >= next_status:
-                c = server.stats.counts
-                print(f"[{time.monotonic() - t0:7.1f} s] received {c['received']} accepted {server.core.counts['accepted']} "
-                      f"rejected {c['rejected']} duplicate {c['duplicate']} robots {len(server.core.robots)} "
-                      f"stale {len(server.stale)} buffered {server.core.buffered}", file=sys.stderr, flush=True)
-                next_status += args.status_every_s
-    finally:
-        server.stop()
-        if rerun is not None:
-            rerun.close()
-    return 0
+    while not stop.is_set() and not server.failed.is_set():
+        if args.duration_s is not None and time.monotonic() - t0 >= args.duration_s:
+            break
+        stop.wait(0.2)
+        if time.monotonic() >= next_status and not server.failed.is_set():
+            c = server.stats.counts
+            print(f"[{time.monotonic() - t0:7.1f} s] received {c['received']} accepted {server.core.counts['accepted']} "
+                  f"rejected {c['rejected']} duplicate {c['duplicate']} robots {len(server.core.robots)} "
+                  f"stale {len(server.stale)} buffered {server.core.buffered}", file=sys.stderr, flush=True)
+            next_status += args.status_every_s
 
 
 def main(argv: list[str] | None = None) -> int:
+    """`python -m fleetloc.tools.serve [-v] OPTIONS`: as `fleetloc [-v] serve OPTIONS`."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    verbose = "-v" in argv or "--verbose" in argv
+    argv = [a for a in argv if a not in ("-v", "--verbose")]
     p = argparse.ArgumentParser(prog="fleetloc")
     register(p.add_subparsers(dest="command", required=True))
-    args = p.parse_args(["serve", *(sys.argv[1:] if argv is None else argv)])
-    logging.basicConfig(level=logging.WARNING)
-    return args.func(args)
+    args = p.parse_args(["serve", *argv])
+    args.verbose = verbose
+    logging.basicConfig(level=logging.WARNING if verbose else logging.ERROR, format="%(levelname)s %(message)s")
+    try:
+        return args.func(args)
+    except FleetlocError as exc:
+        print(f"fleetloc: error: {exc}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

@@ -9,7 +9,9 @@ most of a burst). Each gets this boot's `boot_id` and the next `seq`; it stays i
 server acknowledges it (the ack says "logged up to seq") or refuses it (a refusal is final), and the
 outbox is published again whenever the server's liveliness token (re)appears, so a server killed and
 restarted loses nothing that a robot sent (duplicates are idempotent on the server). A robot started before its router retries
-opening the session for `open_retry_s`.
+opening the session for `open_retry_s` (default 10 s), saying once that it waits (`on_wait`, default: one
+line on stderr); then TransportError `no fleetloc server at ENDPOINT (...)`. `server_alive` follows the
+server's liveliness token (None until it is first seen or missed).
 """
 
 from __future__ import annotations
@@ -31,7 +33,8 @@ from fleetloc.factors.base import check_id
 from fleetloc.factors.errors import ValidationError
 from fleetloc.transports.rpc import Responder, request
 from fleetloc.transports.zenoh_keys import RESERVED_IDS, FleetKeys
-from fleetloc.transports.zenoh_session import DEFAULT_ENDPOINT, SessionOptions, TransportError, open_session
+from fleetloc.transports.zenoh_session import (DEFAULT_ENDPOINT, SessionOptions, TransportError, open_session,
+                                               stderr_notice)
 
 log = logging.getLogger(__name__)
 
@@ -42,19 +45,25 @@ class RobotClient:
     estimates_of: "self" (default) receives this robot's estimate, "all" every robot's, None none
     on_estimate:  called (from a Zenoh thread: keep it short) with each RobotEstimate received
     match_wait_s: on a key's first publish, wait up to this long for a subscriber to be known
+    open_retry_s: retry opening the session this long while nothing answers at the endpoint
+    on_wait:      called once with a one-line message when that retrying starts (None: silent)
     """
 
     def __init__(self, fleet: str, robot: str, *, connect: tuple[str, ...] = (DEFAULT_ENDPOINT,),
-                 session: SessionOptions | None = None, boot_id: str | None = None, open_retry_s: float = 30.0,
+                 session: SessionOptions | None = None, boot_id: str | None = None, open_retry_s: float = 10.0,
                  estimates_of: str | None = "self", on_estimate: Callable[[RobotEstimate], None] | None = None,
-                 outbox_limit: int = 1_000_000, match_wait_s: float = 2.0) -> None:
+                 outbox_limit: int = 1_000_000, match_wait_s: float = 2.0,
+                 on_wait: Callable[[str], None] | None = stderr_notice) -> None:
         check_id("robot", robot)
         if robot in RESERVED_IDS:
             raise ValidationError("robot", robot, f"reserved by the server ({', '.join(sorted(RESERVED_IDS))})")
         self.keys = FleetKeys(fleet)
         self.robot = robot
         self.boot_id = boot_id or uuid.uuid4().hex[:16]
-        self.session = open_session(session or SessionOptions(mode="client", connect=connect), retry_s=open_retry_s)
+        self.session = open_session(session or SessionOptions(mode="client", connect=connect), retry_s=open_retry_s,
+                                    on_wait=on_wait)
+        #: the server's liveliness token: True while seen, False once it went away, None not seen yet
+        self.server_alive: bool | None = None
         self.estimates: dict[str, RobotEstimate] = {}
         self.rejections: deque[dict] = deque(maxlen=1000)
         self.acked_seq = -1
@@ -71,7 +80,7 @@ class RobotClient:
             s.liveliness().declare_token(k.alive(robot)),
             s.declare_subscriber(k.ack(robot), self._on_ack),
             s.declare_subscriber(k.rejected(robot), self._on_rejected),
-            s.liveliness().declare_subscriber(k.server_alive, self._on_server_alive),
+            s.liveliness().declare_subscriber(k.server_alive, self._on_server_alive, history=True),
         ]
         if estimates_of is not None:
             key = k.all_estimates if estimates_of == "all" else k.estimate(robot)
@@ -190,7 +199,8 @@ class RobotClient:
             log.exception("bad rejection message")
 
     def _on_server_alive(self, sample: zenoh.Sample) -> None:
-        if sample.kind == zenoh.SampleKind.PUT and self._outbox:
+        self.server_alive = sample.kind == zenoh.SampleKind.PUT
+        if self.server_alive and self._outbox:
             threading.Thread(target=self.resend_unacked, daemon=True).start()
 
     def _on_estimate_sample(self, sample: zenoh.Sample) -> None:

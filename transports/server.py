@@ -13,6 +13,13 @@ steps at the same points), publishes the estimates that changed (computed and en
 put back to back, then logged: a burst of puts wakes Zenoh's transmit task once, not once per put)
 and answers snapshot queries from the latest published ones. On start it rebuilds its state from the
 log directory (recovery after a crash: what was acknowledged was logged before the ack).
+
+If the worker cannot go on (an exception outside the per-sample and per-step guards, e.g. the log's
+disk is full, or `max_failed_steps` estimator steps failing in a row), it records why in `error`
+(one line; the traceback is logged at WARNING), withdraws the server from the fleet (liveliness
+token, subscriptions, session: robots keep their unacknowledged observations for the next server
+instead of waiting on this one) and sets `failed`; `fleetloc serve` then stops with that line and a
+non-zero exit.
 """
 
 from __future__ import annotations
@@ -20,6 +27,9 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
+import math
+import os
+import tempfile
 import threading
 import time
 from collections import Counter
@@ -33,7 +43,7 @@ from fleetloc.estimator.shared_graph import GraphConfig
 from fleetloc.estimator.types import RobotEstimate
 from fleetloc.factors import codec
 from fleetloc.factors.base import ROBOT_ID_RE
-from fleetloc.factors.errors import FleetlocError
+from fleetloc.factors.errors import FleetlocError, ValidationError
 from fleetloc.transports.mcap_log import estimate_json
 from fleetloc.transports.wal import CONTROL_TOPIC, open_wal, replay_wal
 from fleetloc.transports.zenoh_keys import RESERVED_IDS, FleetKeys
@@ -42,6 +52,10 @@ from fleetloc.transports.zenoh_session import DEFAULT_ENDPOINT, SessionOptions, 
 log = logging.getLogger(__name__)
 #: observation keys whose parsed (robot, kind) the server keeps (a fleet has a few per robot)
 KEY_CACHE_MAX = 4096
+
+
+class ServerError(FleetlocError):
+    """The server cannot start (e.g. its log directory is not writable) or could not go on."""
 
 
 @dataclass(frozen=True)
@@ -58,6 +72,10 @@ class ServerOptions:
     log_dir:       write-ahead log directory (None: no log, no recovery)
     auto_reference: with graph.reference_robot None, the first robot whose odometry arrives is the
                    reference (False: the landmarks' frame is the reference)
+    max_failed_steps: this many estimator steps failing in a row stop the server (a single failed
+                   step is counted and the next one retries)
+
+    Values out of range raise ValidationError naming the field (a rate of 0 would stop the worker).
     """
 
     fleet: str = "default"
@@ -75,6 +93,26 @@ class ServerOptions:
     ack_every_s: float = 0.2
     queue_size: int = 100_000  # samples each Zenoh FIFO channel holds before it pushes back
     auto_reference: bool = True
+    max_failed_steps: int = 10
+
+    def __post_init__(self) -> None:
+        def number(name: str, *, positive: bool, allow_inf: bool = False) -> None:
+            v = getattr(self, name)
+            ok = (not isinstance(v, bool) and isinstance(v, (int, float)) and not math.isnan(v)
+                  and (allow_inf or math.isfinite(v)) and (v > 0 if positive else v >= 0))
+            if not ok:
+                raise ValidationError(name, v, f"must be a {'' if allow_inf else 'finite '}number "
+                                               f"{'> 0' if positive else '>= 0'}")
+
+        for name in ("rate_hz", "log_estimates_hz", "log_max_age_s"):
+            number(name, positive=True)
+        number("max_future_s", positive=True, allow_inf=True)
+        for name in ("reorder_s", "idle_drain_s", "frame_every_s", "ack_every_s"):
+            number(name, positive=False)
+        for name in ("log_max_bytes", "queue_size", "max_failed_steps"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ValidationError(name, v, "must be a whole number >= 1")
 
 
 @dataclass
@@ -107,21 +145,43 @@ class FleetServer:
         self._frame_at: dict[str, float] = {}
         self._logged_at: dict[str, float] = {}
         self._last_data_wall = time.monotonic()
+        self._failed_steps = 0
+        self._zenoh_lock = threading.Lock()
         self.wal = None
         self.recovered = 0
+        #: why the worker stopped on its own (one line), None while it runs or after a clean stop
+        self.error: str | None = None
+        #: set when the worker stopped on its own (see `error`)
+        self.failed = threading.Event()
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> "FleetServer":
+        """Recover from the log, open the session and the log, start the worker. Raises ServerError /
+        TransportError (one line each) with nothing left open when it cannot."""
+        try:
+            return self._start()
+        except BaseException:
+            self._close_zenoh()
+            if self.wal is not None:
+                self.wal.close()
+                self.wal = None
+            raise
+
+    def _start(self) -> "FleetServer":
         o = self.options
         if o.log_dir:
+            check_log_dir(o.log_dir)  # before anything else: a log that cannot be written is no service
             self.recovered = replay_wal(o.log_dir, self.core)
             if self.recovered:
                 log.warning("recovered %d observations from %s", self.recovered, o.log_dir)
                 self._publish_all(refresh_frames=True, publish=False)
         self._session = s = open_session(o.session)
         if o.log_dir:
-            self.wal = open_wal(o.log_dir, o.fleet, max_bytes=o.log_max_bytes, max_age_s=o.log_max_age_s)
-            self.wal.write_config(self.core.config, self.core.graph is None)
+            try:
+                self.wal = open_wal(o.log_dir, o.fleet, max_bytes=o.log_max_bytes, max_age_s=o.log_max_age_s)
+                self.wal.write_config(self.core.config, self.core.graph is None)
+            except OSError as exc:
+                raise ServerError(f"cannot write the log in {o.log_dir}: {exc}") from exc
         k = self.keys
         # observations, truth and presence are pulled by the worker from bounded FIFO channels filled
         # by Zenoh itself: no Python callback per sample (each would take the GIL on a Zenoh thread),
@@ -141,22 +201,35 @@ class FleetServer:
         return self
 
     def stop(self) -> None:
-        """Apply what is buffered, publish, close the log and the session."""
+        """Apply what is buffered, publish, close the log and the session (also after a failure:
+        `error` still says why the worker stopped)."""
         self._stop.set()
         if self._worker is not None:
             self._worker.join(timeout=30)
-        for e in reversed(self._entities):
-            try:
-                e.undeclare()
-            except Exception:  # already gone with the session
-                pass
-        if self._session is not None:
-            self._session.close()
+        self._close_zenoh()
         if self.wal is not None:
             self.wal.close()
+            self.wal = None
+
+    def _close_zenoh(self) -> None:
+        """Undeclare everything (the liveliness token first: robots see the server leave) and close the
+        session; idempotent, called by stop() and by a failing worker."""
+        with self._zenoh_lock:
+            entities, self._entities, self._channels = self._entities, [], []
+            for e in reversed(entities):
+                try:
+                    e.undeclare()
+                except Exception:  # noqa: BLE001 - already gone with the session
+                    pass
+            session, self._session = self._session, None
+            if session is not None:
+                try:
+                    session.close()
+                except Exception:  # noqa: BLE001 - already closed
+                    pass
 
     def __enter__(self) -> "FleetServer":
-        return self if self._session is not None else self.start()
+        return self if self._worker is not None else self.start()
 
     def __exit__(self, *exc) -> None:
         self.stop()
@@ -164,7 +237,7 @@ class FleetServer:
     def wait_idle(self, timeout_s: float = 10.0) -> bool:
         """Block until the inbound queue and the reorder buffer are empty (tests, the demo)."""
         deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
+        while time.monotonic() < deadline and not self.failed.is_set():
             if not self._pending and self.core.buffered == 0 and not self._busy:
                 time.sleep(0.05)  # a step that popped the buffer may still be publishing
                 if not self._pending and self.core.buffered == 0 and not self._busy:
@@ -188,6 +261,19 @@ class FleetServer:
 
     # ------------------------------------------------------------------ the worker
     def _run(self) -> None:
+        try:
+            self._loop()
+        except BaseException as exc:  # noqa: BLE001 - reported through `error`, never silently
+            self._fail(f"{type(exc).__name__}: {exc}", exc)
+
+    def _fail(self, why: str, exc: BaseException | None = None) -> None:
+        """The worker cannot go on: record why, leave the fleet, set `failed` (see the module docstring)."""
+        self.error = f"the estimator thread stopped: {' '.join(why.split())}"
+        log.warning("%s", self.error, exc_info=exc)
+        self._close_zenoh()
+        self.failed.set()
+
+    def _loop(self) -> None:
         _name_os_thread("fleetloc-worker")
         period = 1.0 / self.options.rate_hz
         next_step = time.monotonic() + period
@@ -199,6 +285,8 @@ class FleetServer:
                 self._tick(drain=stopping)
                 next_step = time.monotonic() + period
             self._busy = False
+            if self.failed.is_set():
+                return
             if stopping and not got:
                 return
             if not got:
@@ -307,8 +395,14 @@ class FleetServer:
                 self.wal.write_json(CONTROL_TOPIC, {"watermark_ns": w})
             try:
                 self.core.step(w, publish=lambda robots: self._publish_all(robots=robots))
-            except Exception:  # noqa: BLE001 - e.g. iSAM2 failing an update: count it, the next step retries
+                self._failed_steps = 0
+            except Exception as exc:  # noqa: BLE001 - e.g. iSAM2 failing an update: count it, the next step
+                # retries; max_failed_steps in a row mean it will not recover: stop (see the module docstring)
                 self.stats.counts["internal_errors"] += 1
+                self._failed_steps += 1
+                if self._failed_steps >= self.options.max_failed_steps:
+                    return self._fail(f"{self._failed_steps} estimator steps failed in a row, the last with "
+                                      f"{type(exc).__name__}: {exc}", exc)
                 log.exception("internal error in an estimator step")
         now = time.monotonic()
         if self._acks and (drain or now - self._acked_at >= self.options.ack_every_s):
@@ -379,6 +473,26 @@ class FleetServer:
             pub.put(payload)
         except Exception:  # noqa: BLE001 - session closing
             self.stats.counts["publish_errors"] += 1
+
+
+def check_log_dir(directory: str) -> None:
+    """Make sure the log can be written in `directory` (an existing directory, or one that can be
+    created where the nearest existing parent is) without creating anything; ServerError (one line,
+    naming the directory) otherwise."""
+    path = os.path.abspath(directory)
+    probe = path
+    while not os.path.exists(probe):
+        parent = os.path.dirname(probe)
+        if parent == probe:
+            break
+        probe = parent
+    try:
+        if not os.path.isdir(probe):
+            raise NotADirectoryError(20, "not a directory" if probe == path else f"{probe} is not a directory")
+        with tempfile.TemporaryFile(dir=probe):
+            pass
+    except OSError as exc:
+        raise ServerError(f"cannot write the log directory {directory}: {exc.strerror or exc}") from exc
 
 
 def _sender_ids(payload: bytes) -> tuple[str | None, int | None]:

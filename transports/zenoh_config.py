@@ -28,6 +28,15 @@ from fleetloc.factors.errors import FleetlocError, ValidationError
 from fleetloc.transports.zenoh_keys import RESERVED_IDS, FleetKeys
 
 PLACEHOLDER_RE = re.compile(r"\$\{([A-Z][A-Z0-9_]*)\}")
+#: any `${...}` left in a config handed to Zenoh: an unrendered template (also a lower-case name the
+#: renderer does not fill)
+UNFILLED_RE = re.compile(r"\$\{([^}\s]*)\}")
+
+
+def render_hint(template: str) -> str:
+    """How a template becomes a config Zenoh can load (deploy/secure/README.md, "Step by step")."""
+    return (f"render it first: python -m fleetloc.tools.secure_router --config {template} --set NAME=VALUE ... "
+            f"--render OUT.json5 (deploy/secure/README.md, 'Step by step')")
 
 
 class ZenohConfigError(FleetlocError):
@@ -70,12 +79,29 @@ def render_config(path: str | Path, values: Mapping[str, object], out_path: str 
     return out
 
 
+def check_rendered(text: str, source: str) -> None:
+    """Raise ZenohConfigError naming the first unfilled `${...}` placeholder of a config that is about
+    to go to Zenoh as it is (with its line, how many there are, and how to render the template)."""
+    found = list(UNFILLED_RE.finditer(text))
+    if not found:
+        return
+    names = list(dict.fromkeys(m.group(0) for m in found))
+    line = text.count("\n", 0, found[0].start()) + 1
+    more = f" (and {', '.join(names[1:])})" if len(names) > 1 else ""
+    raise ZenohConfigError(f"{source}:{line}: placeholder {names[0]}{more} has no value: the file is a template; "
+                           f"{render_hint(source)}")
+
+
 def load_config(path: str | Path, values: Mapping[str, object] | None = None) -> zenoh.Config:
     """A zenoh.Config from a JSON5 file; `${NAME}` placeholders are filled from `values`.
 
-    A file without placeholders goes to `zenoh.Config.from_file` untouched.
+    A file without placeholders goes to `zenoh.Config.from_file` untouched. With `values` None, a
+    file that holds placeholders is an unrendered template: ZenohConfigError naming the first one
+    and the render step (check_rendered).
     """
     text = _read(path)
+    if values is None:
+        check_rendered(text, str(path))
     if not placeholders(text):
         try:
             return zenoh.Config.from_file(str(path))
