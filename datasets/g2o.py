@@ -245,7 +245,16 @@ def load_g2o(path: str | Path) -> PoseGraphProblem:
     source = str(path)
     ids = sorted(set(vertices) | {e.i for e in edges} | {e.j for e in edges})
     if not ids:
-        raise ValueError(f"{source}: no usable vertices or edges")
+        why = f" ({len(issues)} lines skipped, the first: {issues[0]})" if issues else ""
+        raise ValueError(f"{source}: no usable vertices or edges{why}")
+    if vertices:  # a file with VERTEX lines should declare every pose; chaining is for files without any
+        seen: set[int] = set()
+        for e in edges:
+            for k in (e.i, e.j):
+                if k not in vertices and k not in seen:
+                    seen.add(k)
+                    _issue(issues, source, e.line_no, f"edge {e.i}->{e.j}: pose {k} has no VERTEX line "
+                           "(placed by chaining the edges)")
     known = {k: vertices[k] for k in ids if k in vertices}
     initial, orphans = chain_initial(edges, ids, known, is3d)
     for k in orphans:

@@ -4,8 +4,9 @@ the recorded data, where the noise model every method uses is exactly the one th
     fleetloc replay sim: --mode relative --methods isam2,isam2_known_starts,ekf
     fleetloc replay "sim:robots=5,duration_s=120,seed=3" --mode landmarks --report out/sim
 
-Options (comma-separated NAME=VALUE after `sim:`, all optional): robots (5), duration_s (120),
-seed (0), landmarks (4; landmarks mode only). The noise (SimNoise, the same for every method): odometry
+Options (comma-separated NAME=VALUE after `sim:`, all optional, each at most once): robots (5, at
+least 2), duration_s (120), seed (0), landmarks (4; landmarks mode only: in relative mode there are
+none, and giving landmarks=N > 0 there is an error). The noise (SimNoise, the same for every method): odometry
 twist white noise of densities 0.02 m/s sqrt(s) forward, 0.002 sideways, 0.02 rad/s sqrt(s) turning;
 range-bearing Gaussian, 0.05 m and 0.01 rad; landmark priors 1 mm. Each robot measures every robot and
 landmark within 8 m and a 180 deg field of view twice a second.
@@ -18,6 +19,7 @@ So `isam2` against `ekf` measures the information handicap of the unknown starts
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict
 
 from fleetloc.datasets.sim_team import SimNoise, SimScene, simulate_team
@@ -48,12 +50,17 @@ def parse_sim_source(source: str) -> tuple[dict[str, object], frozenset[str]]:
             value = kind(raw.strip())
         except ValueError:
             raise ValueError(f"sim source option {name}={raw.strip()!r}: expected {'a number' if kind is float else 'a whole number'}") from None
+        if name in given:
+            raise ValueError(f"sim source option {name}={raw.strip()}: {name} given twice "
+                             f"({name}={options[name]} before); give each option once")
         options[name] = value
         given.add(name)
     if options["robots"] < 2:
         raise ValueError(f"sim source option robots={options['robots']}: at least 2 robots")
-    if not options["duration_s"] > 0:
-        raise ValueError(f"sim source option duration_s={options['duration_s']}: must be > 0")
+    if not (math.isfinite(options["duration_s"]) and options["duration_s"] > 0):
+        raise ValueError(f"sim source option duration_s={options['duration_s']}: must be a finite number > 0")
+    if options["seed"] < 0:
+        raise ValueError(f"sim source option seed={options['seed']}: must be >= 0")
     if options["landmarks"] < 0:
         raise ValueError(f"sim source option landmarks={options['landmarks']}: must be >= 0")
     return options, frozenset(given)

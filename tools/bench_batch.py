@@ -238,15 +238,30 @@ def print_table(results: list[dict[str, Any]]) -> None:
                   f"{_fmt(row.get('sesync_f_refined_rel'), '10.2e')}")
 
 
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--datasets", nargs="+", default=list(DEFAULT_DATASETS), choices=sorted(DATASETS))
-    ap.add_argument("--init", nargs="+", default=list(INIT_METHODS), choices=INIT_METHODS)
-    ap.add_argument("--data-dir", type=Path, default=DEFAULT_DATA)
-    ap.add_argument("--tol", type=float, default=1e-3, help="relative tolerance on the final error (default 0.1%%)")
-    ap.add_argument("--json", type=Path, default=None, help="write the results as JSON here")
-    args = ap.parse_args(argv)
-    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+def build_parser(p: argparse.ArgumentParser | None = None) -> argparse.ArgumentParser:
+    from fleetloc.tools.commands import Parser, positive_float
+
+    p = p or Parser(prog="python -m fleetloc.tools.bench_batch", description=__doc__,
+                    formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--datasets", nargs="+", default=list(DEFAULT_DATASETS), choices=sorted(DATASETS), metavar="NAME",
+                   help=f"g2o pose graphs to solve, of {', '.join(sorted(DATASETS))} "
+                        f"(default: {' '.join(DEFAULT_DATASETS)})")
+    p.add_argument("--init", nargs="+", default=list(INIT_METHODS), choices=INIT_METHODS,
+                   help=f"initial guesses to start LM from (default: {' '.join(INIT_METHODS)})")
+    p.add_argument("--data-dir", type=Path, default=DEFAULT_DATA,
+                   help="folder holding posegraph_sesync/ and posegraph_isam_groundtruth/ (default: ../shared/data "
+                        "next to the project root, here %(default)s)")
+    p.add_argument("--tol", type=positive_float, default=1e-3,
+                   help="relative tolerance on the final error (default 1e-3 = 0.1%%)")
+    p.add_argument("--json", type=Path, default=None, help="also write the results as JSON here")
+    return p
+
+
+def run(args: argparse.Namespace) -> int:
+    from fleetloc.tools.commands import check_writable_file
+
+    if args.json:
+        check_writable_file("--json", args.json)
     results = [bench_dataset(n, DATASETS[n], args.data_dir, tuple(args.init), args.tol) for n in args.datasets]
     print_table(results)
     failed = [f"{r['dataset']}/{i}" for r in results for i, row in r["runs"].items() if not row["reaches_reference"]]
@@ -257,6 +272,18 @@ def main(argv: list[str] | None = None) -> int:
     if args.json:
         args.json.write_text(json.dumps({"tol": args.tol, "results": results}, indent=2))
     return 1 if failed else 0
+
+
+def register(subparsers) -> None:
+    from fleetloc.tools.commands import add_command
+
+    add_command(subparsers, "batch", "batch LM on g2o pose graphs vs the optimum (and SE-Sync's certified f*)",
+                __doc__, build_parser, run)
+
+
+def main(argv: list[str] | None = None) -> int:
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    return run(build_parser().parse_args(argv))
 
 
 if __name__ == "__main__":

@@ -195,36 +195,60 @@ def _summary(out: dict) -> str:
     return "\n".join(rows)
 
 
+MODES = ("default", "bounded", "deferred")
+
+
+def _modes(text: str) -> list[str]:
+    modes = [m.strip() for m in text.split(",") if m.strip()]
+    unknown = [m for m in modes if m not in MODES]
+    if unknown or not modes:
+        raise argparse.ArgumentTypeError(f"unknown mode(s) {unknown} in {text!r}; choose from {', '.join(MODES)}")
+    return modes
+
+
 def build_parser(p: argparse.ArgumentParser | None = None) -> argparse.ArgumentParser:
     from fleetloc.estimator.shared_graph import GraphConfig
+    from fleetloc.tools.commands import Parser, non_negative_float, non_negative_int, positive_float, team_size
 
-    p = p or argparse.ArgumentParser(prog="bench_graph", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--robots", type=int, default=20)
-    p.add_argument("--odom-hz", type=float, default=20.0)
-    p.add_argument("--meas-hz", type=float, default=5.0)
-    p.add_argument("--targets-per-tick", type=int, default=1,
-                   help="robot measurements per robot per measurement tick (0: every visible robot)")
-    p.add_argument("--duration-s", type=float, default=300.0)
-    p.add_argument("--flush-ms", type=float, default=50.0, help="data time between two flushes")
-    p.add_argument("--lag-s", type=float, default=10.0, help="GraphConfig.lag_s of the bounded mode")
-    p.add_argument("--marginalize-every-s", type=float, default=GraphConfig.marginalize_every_s,
-                   help="GraphConfig.marginalize_every_s of the bounded mode")
-    p.add_argument("--modes", type=lambda s: s.split(","), default=["default", "bounded", "deferred"],
-                   help="default (unbounded), bounded (lag_s; flush marginalises when due), deferred (lag_s; "
-                        "flush(marginalize=False), then marginalize() after the estimates: outside the latency)")
-    p.add_argument("--sample-s", type=float, default=10.0, help="data time between memory samples")
-    p.add_argument("--warmup-s", type=float, default=60.0,
-                   help="data time after which the window is full: rss_after_warmup_mb is sampled there")
-    p.add_argument("--read-cov", action="store_true", help="read each robot's covariance at every flush too")
-    p.add_argument("--wall-limit-s", type=float, default=0.0, help="stop a mode after this wall time (0: never)")
-    p.add_argument("--seed", type=int, default=1)
-    p.add_argument("--in-process", action="store_true", help="run the modes in this process (for profiling)")
-    p.add_argument("--json", metavar="OUT.json")
+    p = p or Parser(prog="python -m fleetloc.tools.bench_graph", description=__doc__,
+                    formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--robots", type=team_size, default=20, help="simulated robots, at least 2 (default 20)")
+    p.add_argument("--odom-hz", type=positive_float, default=20.0, help="odometry rate per robot in Hz (default 20)")
+    p.add_argument("--meas-hz", type=positive_float, default=5.0,
+                   help="robot measurement ticks per robot per second (default 5)")
+    p.add_argument("--targets-per-tick", type=non_negative_int, default=1,
+                   help="robot measurements per robot per measurement tick (0: every visible robot; default 1)")
+    p.add_argument("--duration-s", type=positive_float, default=300.0, help="seconds of data (default 300)")
+    p.add_argument("--flush-ms", type=positive_float, default=50.0,
+                   help="data time in ms between two flushes (default 50)")
+    p.add_argument("--lag-s", type=positive_float, default=10.0,
+                   help="GraphConfig.lag_s of the bounded and deferred modes (default 10)")
+    p.add_argument("--marginalize-every-s", type=positive_float, default=GraphConfig.marginalize_every_s,
+                   help="GraphConfig.marginalize_every_s of the bounded and deferred modes (default %(default)s)")
+    p.add_argument("--modes", type=_modes, default=list(MODES),
+                   help="comma-separated, default all: default (unbounded), bounded (lag_s; flush marginalises "
+                        "when due), deferred (lag_s; flush(marginalize=False), then marginalize() after the "
+                        "estimates: outside the latency)")
+    p.add_argument("--sample-s", type=positive_float, default=10.0,
+                   help="data time in seconds between memory samples (default 10)")
+    p.add_argument("--warmup-s", type=non_negative_float, default=60.0,
+                   help="data time after which the window is full: rss_after_warmup_mb is sampled there (default 60)")
+    p.add_argument("--read-cov", action="store_true",
+                   help="read each robot's covariance at every flush too (default: poses only)")
+    p.add_argument("--wall-limit-s", type=non_negative_float, default=0.0,
+                   help="stop a mode after this wall time in seconds (default 0: never)")
+    p.add_argument("--seed", type=non_negative_int, default=1, help="simulation seed (default 1)")
+    p.add_argument("--in-process", action="store_true",
+                   help="run the modes in this process (for profiling; default: one fresh process per mode)")
+    p.add_argument("--json", metavar="OUT.json", help="also write the results here (default: printed only)")
     return p
 
 
 def run(args: argparse.Namespace) -> int:
+    from fleetloc.tools.commands import check_writable_file
+
+    if args.json:
+        check_writable_file("--json", args.json)
     out = run_bench(args)
     print(_summary(out))
     if args.json:

@@ -41,6 +41,8 @@ from pathlib import Path
 
 import numpy as np
 
+from fleetloc.tools.commands import Parser, non_negative_int, positive_float, positive_int, team_size
+
 KEYS = ("sent", "received", "lost", "p50_ms", "p99_ms", "throughput_obs_s", "rss_start_mb", "rss_end_mb",
         "overhead_vs_inprocess", "overhead_vs_inprocess_replay", "transport_cpu_s")
 
@@ -48,16 +50,20 @@ KEYS = ("sent", "received", "lost", "p50_ms", "p99_ms", "throughput_obs_s", "rss
 def register(bench_subparsers) -> None:
     p = bench_subparsers.add_parser("load", help="sustained live load: loss, latency, memory, transport overhead",
                                     description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--robots", type=int, default=20)
-    p.add_argument("--odom-hz", type=float, default=20.0)
-    p.add_argument("--meas-hz", type=float, default=5.0)
-    p.add_argument("--duration-s", type=float, default=300.0)
-    p.add_argument("--publishers", type=int, default=2, help="publisher processes (default 2)")
-    p.add_argument("--lag-s", type=float, default=10.0, help="bounded-cost window of the server's graph (default 10)")
-    p.add_argument("--rate-hz", type=float, default=25.0, help="server estimate rate (default 25)")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--json", metavar="OUT.json", help="write the results here")
-    p.add_argument("--keep", metavar="DIR", help="keep the server log and raw timings in DIR")
+    p.add_argument("--robots", type=team_size, default=20, help="simulated robots, at least 2 (default 20)")
+    p.add_argument("--odom-hz", type=positive_float, default=20.0, help="odometry rate per robot in Hz (default 20)")
+    p.add_argument("--meas-hz", type=positive_float, default=5.0,
+                   help="rate in Hz at which each robot measures its nearest visible robot (default 5)")
+    p.add_argument("--duration-s", type=positive_float, default=300.0,
+                   help="seconds of load, paced on the wall clock (default 300)")
+    p.add_argument("--publishers", type=positive_int, default=2, help="publisher processes (default 2)")
+    p.add_argument("--lag-s", type=positive_float, default=10.0,
+                   help="bounded-cost window of the server's graph in seconds (default 10)")
+    p.add_argument("--rate-hz", type=positive_float, default=25.0, help="server estimate rate in Hz (default 25)")
+    p.add_argument("--seed", type=non_negative_int, default=0, help="simulation seed (default 0)")
+    p.add_argument("--json", metavar="OUT.json", help="also write the results here (default: printed only)")
+    p.add_argument("--keep", metavar="DIR",
+                   help="keep the server log and raw timings in DIR (default: a new temporary folder)")
     p.set_defaults(func=run)
 
 
@@ -175,8 +181,13 @@ def inprocess_main(argv: list[str]) -> int:
 # ---------------------------------------------------------------------------------------------- the run
 def run(args: argparse.Namespace) -> int:
     from fleetloc.datasets.sim_team import simulate_team
+    from fleetloc.tools.commands import check_writable_dir, check_writable_file
     from fleetloc.transports.zenoh_session import SessionOptions, free_tcp_endpoint, open_session
 
+    if args.json:
+        check_writable_file("--json", args.json)
+    if args.keep:
+        check_writable_dir("--keep", args.keep)
     work = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="fleetloc-bench-"))
     work.mkdir(parents=True, exist_ok=True)
     print(f"bench load: generating {args.robots} robots x {args.duration_s:g} s ...", file=sys.stderr, flush=True)
@@ -295,7 +306,7 @@ def main() -> int:
         return publisher_main(sys.argv[2:])
     if len(sys.argv) > 1 and sys.argv[1] == "inprocess":
         return inprocess_main(sys.argv[2:])
-    p = argparse.ArgumentParser(prog="fleetloc bench")
+    p = Parser(prog="fleetloc bench")
     register(p.add_subparsers(dest="bench", required=True))
     args = p.parse_args(["load", *sys.argv[1:]])
     return args.func(args)

@@ -1,24 +1,140 @@
 """The two ways every fleetloc command is reached: `fleetloc <command>` (registered on the CLI's
-subparsers) and `python -m fleetloc.tools.<module>` (a standalone parser for the same arguments)."""
+subparsers) and `python -m fleetloc.tools.<module>` (a standalone parser for the same arguments);
+and what every command's parser shares: one-line parse errors (Parser), the argparse `type=`
+checks of numbers (number and its named instances), the early checks that an output can be
+written, and the defaults under ../shared/data resolved from the project root."""
 
 from __future__ import annotations
 
 import argparse
+import math
+import re
+import tempfile
 from collections.abc import Callable
+from pathlib import Path
+
+from fleetloc.factors.errors import FleetlocError
+
+#: the MRCLAM dataset the reports and identification default to, relative to the project root
+MRCLAM_DS6 = "../shared/data/mrclam/MRCLAM_Dataset6"
+#: how the help of an option defaulting to a path under ../shared/data says where it is looked for
+DATA_DEFAULT_HELP = ("from the current directory if it exists there, else from the project root (the "
+                     "folder holding fleetloc's pyproject.toml)")
+
+
+class Parser(argparse.ArgumentParser):
+    """An ArgumentParser whose errors are one line (`PROG: error: MESSAGE (see PROG --help)`, exit
+    status 2) instead of the usage block and the error. Subparsers inherit the class."""
+
+    def error(self, message: str):  # type: ignore[override]
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+def number(kind: type = float, *, gt: float | None = None, ge: float | None = None, le: float | None = None,
+           lt: float | None = None) -> Callable[[str], float]:
+    """An argparse `type=` for a finite number of `kind` (float or int) within the given bounds.
+    A bad value is an ArgumentTypeError naming the value; argparse prefixes the option."""
+    bounds = [(gt, ">", lambda v, b: v > b), (ge, ">=", lambda v, b: v >= b), (le, "<=", lambda v, b: v <= b),
+              (lt, "<", lambda v, b: v < b)]
+    what = "a whole number" if kind is int else "a number"
+    rule = " and ".join(f"{op} {b:g}" for b, op, _ in bounds if b is not None)
+    if gt is not None and lt is not None or ge is not None and le is not None:  # an interval, e.g. [0, 1]
+        lo, hi = (gt, lt) if gt is not None else (ge, le)
+        rule = f"in {'(' if gt is not None else '['}{lo:g}, {hi:g}{')' if lt is not None else ']'}"
+
+    def parse(text: str):
+        try:
+            value = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected {what}{f' {rule}' if rule else ''}, got {text!r}") from None
+        if not math.isfinite(value):
+            raise argparse.ArgumentTypeError(f"expected a finite number{f' {rule}' if rule else ''}, got {text!r}")
+        for bound, _, ok in bounds:
+            if bound is not None and not ok(value, bound):
+                raise argparse.ArgumentTypeError(f"must be {rule}, got {text!r}")
+        return value
+
+    parse.__name__ = f"{what} {rule}".strip()
+    return parse
+
+
+positive_float = number(float, gt=0)  #: > 0: rates, durations, time scales
+non_negative_float = number(float, ge=0)  #: >= 0: timeouts where 0 means "do not wait"
+fraction = number(float, ge=0, le=1)  #: in [0, 1]: a fraction of the measurements
+positive_int = number(int, ge=1)  #: >= 1: repeats, counts
+non_negative_int = number(int, ge=0)  #: >= 0: seeds
+team_size = number(int, ge=2)  #: >= 2: a simulated team (a robot alone measures nobody)
+
+
+def check_writable_dir(option: str, path: str | Path) -> None:
+    """Create the folder `path` (and its parents) and check a file can be written in it, before any
+    work is done; FleetlocError naming the option and the path otherwise."""
+    try:
+        Path(path).mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=path):
+            pass
+    except OSError as exc:
+        raise FleetlocError(f"{option} {path}: cannot write there ({exc.strerror or exc})") from exc
+
+
+def check_writable_file(option: str, path: str | Path) -> None:
+    """Check that the file `path` can be written (creating its folder), before any work is done; the
+    file itself is left as it was. FleetlocError naming the option and the path otherwise."""
+    p = Path(path)
+    if p.is_dir():
+        raise FleetlocError(f"{option} {path}: is a directory, expected a file name")
+    existed = p.exists()
+    try:
+        p.parent.mkdir(parents=True, exist_ok=True)
+        with open(p, "ab"):
+            pass
+    except OSError as exc:
+        raise FleetlocError(f"{option} {path}: cannot write there ({exc.strerror or exc})") from exc
+    if not existed:
+        p.unlink()
+
+
+def project_root() -> Path | None:
+    """The folder holding fleetloc's pyproject.toml, found upwards from this package's files (an
+    editable install or a source checkout); None for an installed copy."""
+    here = Path(__file__).resolve().parent
+    for folder in (here, *here.parents):
+        toml = folder / "pyproject.toml"
+        if toml.is_file() and re.search(r'(?m)^name\s*=\s*"fleetloc"', toml.read_text(errors="replace")):
+            return folder
+    return None
+
+
+def data_default(relative: str) -> str:
+    """A default path such as ../shared/data/...: as given if it exists from the current directory,
+    else the same path from the project root if it exists there, else as given (its error then
+    names it)."""
+    if Path(relative).exists():
+        return relative
+    root = project_root()
+    if root is not None and (root / relative).exists():
+        return str((root / relative).resolve())
+    return relative
+
+
+def command_description(text: str | None, prog: str) -> str | None:
+    """A module docstring as the description of `prog`: its `python -m fleetloc.tools.X` usage lines
+    read `prog` (the command as it was typed, e.g. `fleetloc make-certs`)."""
+    return None if text is None else re.sub(r"python -m fleetloc\.tools\.\w+", prog, text)
 
 
 def add_command(subparsers, name: str, help: str, description: str | None,
                 build: Callable[[argparse.ArgumentParser], object], run: Callable[[argparse.Namespace], int]) -> None:
     """Register `name` on the CLI's subparsers: `build(parser)` adds the arguments, `run(args)` runs."""
-    p = subparsers.add_parser(name, help=help, description=description,
-                              formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = subparsers.add_parser(name, help=help, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.description = command_description(description, p.prog)
     build(p)
     p.set_defaults(func=run)
 
 
 def standalone(register: Callable[[object], None], prog: str, argv: list[str] | None = None) -> int:
     """Run a module's registered subcommands from `python -m` (argv as after `fleetloc <group>`)."""
-    parser = argparse.ArgumentParser(prog=prog)
+    parser = Parser(prog=prog)
     register(parser.add_subparsers(dest="command", required=True))
     args = parser.parse_args(argv)
     return args.func(args)

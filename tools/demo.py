@@ -14,18 +14,20 @@ import sys
 import time
 from pathlib import Path
 
+from fleetloc.tools.commands import check_writable_dir, check_writable_file
 from fleetloc.tools.simulate import add_scene_args, make_scene
 
 
 def register(subparsers) -> None:
     p = subparsers.add_parser("demo", help="server + simulated team on loopback, live progress, accuracy report",
                               description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    add_scene_args(p, robots=4, duration_s=60.0)
-    p.set_defaults(speed=4.0)
-    p.add_argument("--report", metavar="DIR", default="out/demo", help="report folder (default out/demo)")
-    p.add_argument("--rerun", metavar="FILE.rrd", help="also write a rerun recording (estimates, truth)")
-    p.add_argument("--rerun-serve", action="store_true", help="serve the rerun web viewer while the demo runs")
-    p.add_argument("--no-progress", action="store_true")
+    add_scene_args(p, robots=4, duration_s=60.0, speed=4.0)
+    p.add_argument("--report", metavar="DIR", default="out/demo",
+                   help="report folder, the server's log in DIR/log (default out/demo)")
+    p.add_argument("--rerun", metavar="FILE.rrd", help="also write a rerun recording (estimates, truth; default: none)")
+    p.add_argument("--rerun-serve", action="store_true",
+                   help="serve the rerun web viewer while the demo runs and print its URL (default: off)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars (default: shown on stderr)")
     p.set_defaults(func=run)
 
 
@@ -39,6 +41,9 @@ def run(args: argparse.Namespace) -> int:
     from fleetloc.transports.streamer import robots_of, stream
     from fleetloc.transports.zenoh_session import SessionOptions, on_free_port
 
+    check_writable_dir("--report", args.report)
+    if args.rerun:
+        check_writable_file("--rerun", args.rerun)
     scene = make_scene(args)
     out = Path(args.report)
     log_dir = out / "log"

@@ -26,6 +26,7 @@ from fleetloc.datasets.scenarios.dmls_detector_scenes import CLASS_PREFIXES, EVA
 from fleetloc.factors.dmls.detector import DEFAULT_MODEL, OnnxDetector
 from fleetloc.factors.dmls.detector_eval import ClassTally, match_image
 from fleetloc.factors.errors import ValidationError
+from fleetloc.tools.commands import check_writable_dir, fraction, non_negative_int, number, positive_int
 from fleetloc.transports.report import _fmt, _table, jsonable
 
 LABELS = tuple(CLASS_PREFIXES)
@@ -128,6 +129,10 @@ def _plot(path: Path, curve: dict[float, dict], chosen: float) -> None:
 
 def run(args: argparse.Namespace) -> int:
     model = Path(args.model)
+    if not model.is_file():
+        raise FileNotFoundError(f"--model {args.model}: no such file")
+    if args.report:
+        check_writable_dir("--report", args.report)
     side = json.loads(model.with_suffix(".json").read_text()) if model.with_suffix(".json").is_file() else {}
     chosen = args.score_threshold if args.score_threshold is not None else float(side.get("score_threshold", 0.5))
     thresholds = sorted({round(t, 2) for t in np.arange(0.1, 0.91, 0.05)} | {chosen})
@@ -176,13 +181,17 @@ def register(subparsers) -> None:
     p = subparsers.add_parser("eval-detector", help="recall/precision of a detector on held-out rendered scenes",
                               description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--model", default=str(DEFAULT_MODEL), help="ONNX model (default: the shipped one)")
-    p.add_argument("--scenes", type=int, default=300)
-    p.add_argument("--seed", type=int, default=0, help="which block of held-out seeds")
-    p.add_argument("--score-threshold", type=float, default=None, help="default: the model json's")
-    p.add_argument("--iou-min", type=float, default=0.5)
-    p.add_argument("--report", default=None, help="write DIR/report.json, report.md, pr_curve.png")
+    p.add_argument("--scenes", type=positive_int, default=300, help="held-out scenes to render (default 300)")
+    p.add_argument("--seed", type=non_negative_int, default=0, help="which block of held-out seeds (default 0)")
+    p.add_argument("--score-threshold", type=fraction, default=None,
+                   help="detection score threshold in [0, 1] (default: the model json's)")
+    p.add_argument("--iou-min", type=number(float, gt=0, le=1), default=0.5,
+                   help="IoU with the true box for a detection to count, in (0, 1] (default 0.5)")
+    p.add_argument("--report", default=None, metavar="DIR",
+                   help="write DIR/report.json, report.md, pr_curve.png (default: print only)")
     p.add_argument("--update-model-json", action="store_true", help="store the numbers in the model's json")
-    p.add_argument("--no-progress", dest="progress", action="store_false")
+    p.add_argument("--no-progress", dest="progress", action="store_false",
+                   help="no progress bar (default: shown on stderr)")
     p.set_defaults(func=run)
 
 

@@ -21,8 +21,8 @@ from fleetloc.datasets.mrclam_identify import identify
 from fleetloc.datasets.mrclam_noise import NoiseParams, load_default
 from fleetloc.estimator.metrics import evaluate
 from fleetloc.estimator.replay import ReplayOptions, eval_stamps, replay
+from fleetloc.tools.commands import DATA_DEFAULT_HELP, MRCLAM_DS6, Parser, data_default, positive_float
 
-DEFAULT_DIR = Path(__file__).resolve().parents[2] / "shared" / "data" / "mrclam" / "MRCLAM_Dataset6"
 METHODS = ("isam2", "batch", "ekf")
 
 
@@ -40,14 +40,15 @@ def score_after(dataset_dir: str, mode: str, params: NoiseParams, split_s: float
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("dataset_dir", nargs="?", default=str(DEFAULT_DIR), help="MRCLAM dataset (default: %(default)s)")
-    ap.add_argument("--split-s", type=float, default=444.0,
+    ap = Parser(prog="python -m fleetloc.tools.holdout_mrclam", description=__doc__,
+                formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("dataset_dir", nargs="?", default=None,
+                    help=f"MRCLAM dataset directory (default {MRCLAM_DS6}, {DATA_DEFAULT_HELP})")
+    ap.add_argument("--split-s", type=positive_float, default=444.0,
                     help="identify on the first SPLIT_S seconds, score after them (default: %(default)s, half of DS6)")
-    ap.add_argument("--json", type=Path, help="write the numbers here")
+    ap.add_argument("--json", type=Path, help="also write the numbers here (default: printed only)")
     args = ap.parse_args(argv)
-    if args.split_s <= 0:
-        ap.error(f"--split-s must be > 0, got {args.split_s}")
+    args.dataset_dir = args.dataset_dir or data_default(MRCLAM_DS6)
     held_out, _ = identify(args.dataset_dir, until_s=args.split_s)
     result: dict = {"dataset": args.dataset_dir, "split_s": args.split_s,
                     "actuator_lag_s": {"first_part": held_out.actuator_lag_s, "all": load_default().actuator_lag_s},

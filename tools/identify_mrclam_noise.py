@@ -12,8 +12,8 @@ from pathlib import Path
 
 from fleetloc.datasets.mrclam_identify import identify
 from fleetloc.datasets.mrclam_odometry_fit import START_WINDOW_S
+from fleetloc.tools.commands import DATA_DEFAULT_HELP, MRCLAM_DS6, Parser, data_default
 
-DEFAULT_DIR = Path(__file__).resolve().parents[2] / "shared" / "data" / "mrclam" / "MRCLAM_Dataset6"
 
 
 def summary(report: dict) -> str:
@@ -52,11 +52,13 @@ def summary(report: dict) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("dataset_dir", nargs="?", default=str(DEFAULT_DIR),
-                    help="MRCLAM dataset directory or sample:mrclam6 (default: %(default)s)")
-    ap.add_argument("--out", type=Path, help="write the NoiseParams JSON here")
+    ap = Parser(prog="python -m fleetloc.tools.identify_mrclam_noise", description=__doc__,
+                formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("dataset_dir", nargs="?", default=None,
+                    help=f"MRCLAM dataset directory or sample:mrclam6 (default {MRCLAM_DS6}, {DATA_DEFAULT_HELP})")
+    ap.add_argument("--out", type=Path, help="write the NoiseParams JSON here (default: print the summary only)")
     args = ap.parse_args(argv)
+    args.dataset_dir = args.dataset_dir or data_default(MRCLAM_DS6)
     params, report = identify(args.dataset_dir)
     print(summary(report))
     if args.out:

@@ -30,7 +30,7 @@ from pathlib import Path
 
 from fleetloc.factors.base import check_id
 from fleetloc.factors.errors import FleetlocError, ValidationError
-from fleetloc.tools.commands import add_command
+from fleetloc.tools.commands import Parser, add_command, positive_int
 
 
 @dataclass(frozen=True)
@@ -154,14 +154,14 @@ def run(args: argparse.Namespace) -> int:
 
 
 def build_parser(p: argparse.ArgumentParser | None = None) -> argparse.ArgumentParser:
-    p = p or argparse.ArgumentParser(prog="python -m fleetloc.tools.make_certs", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = p or Parser(prog="python -m fleetloc.tools.make_certs", description=__doc__,
+                    formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", required=True, help="output folder (created, mode 0700)")
     p.add_argument("--hosts", default="localhost,127.0.0.1",
                    help="router certificate names, comma-separated DNS names / IPs (default: localhost,127.0.0.1)")
     p.add_argument("--clients", default="", help="comma-separated client certificate names (mTLS), CN = name")
     p.add_argument("--users", default="", help="comma-separated Zenoh user names: writes users.txt with random passwords")
-    p.add_argument("--days", type=int, default=30, help="validity in days (default 30)")
+    p.add_argument("--days", type=positive_int, default=30, help="validity in days (default 30)")
     return p
 
 

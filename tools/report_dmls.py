@@ -22,6 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
+from fleetloc.tools.commands import non_negative_int, positive_int
+
 WRONG_M, WRONG_DEG = 0.2, 20.0
 
 
@@ -30,18 +32,19 @@ def register(subparsers) -> None:
         "dmls", help="DMLS (CNN box + costmap + handshake) vs QR-code pose on the paper's scenarios, plus the fused graph",
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--report", metavar="DIR", default="out/report-dmls", help="output folder (default %(default)s)")
-    p.add_argument("--seed", type=int, default=0, help="scene noise seed (lidar, pixels, box edges, odometry)")
+    p.add_argument("--seed", type=non_negative_int, default=0,
+                   help="scene noise seed (lidar, pixels, box edges, odometry; default 0)")
     p.add_argument("--detector", choices=("auto", "cnn", "oracle"), default="auto",
                    help="box source: the shipped ONNX CNN, the renderer's truth box + N(0, 2 px) edges, or auto "
                         "(the CNN when factors/dmls/models/dmls_detector.onnx exists)")
-    p.add_argument("--sequences", type=int, default=20,
+    p.add_argument("--sequences", type=positive_int, default=20,
                    help="fused-graph missions of 10 handshakes (default 20; the README's results table has what "
                         "seed 0 gives)")
     p.add_argument("--transport", choices=("zenoh", "inprocess"), default="zenoh",
                    help="handshake over Zenoh peers on 127.0.0.1 (default) or a direct call")
     p.add_argument("--no-oracle", action="store_true",
-                   help="with the CNN, skip the second pass over the same scenes with the oracle box")
-    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+                   help="with the CNN, skip the second pass over the same scenes with the oracle box (default: both passes)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars (default: shown on stderr)")
     p.set_defaults(func=run)
 
 

@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
+from fleetloc.tools.commands import non_negative_int, positive_int
 from fleetloc.transports.report import jsonable
 
 PAPER = {
@@ -276,18 +277,22 @@ def register(subparsers) -> None:
                      "the leap-frog bearing-only EKF and the fused shared graph (Tables II and IV). "
                      "Writes DIR/report.json, report.md and PNG plots. The default took 4-8 minutes here; "
                      "--runs / --trajectory-runs / --hallway-runs scale it (the paper used 500 runs)."))
-    p.add_argument("--report", metavar="DIR", default="out/report-homography", help="output folder")
-    p.add_argument("--seed", type=int, default=0, help="changes every noise draw")
-    p.add_argument("--runs", type=int, default=100, help="runs per single-step case and per sync value (paper: 500)")
-    p.add_argument("--trajectory-runs", type=int, default=500, help="runs per trajectory kind (paper: 500)")
-    p.add_argument("--hallway-runs", type=int, default=5, help="hallway runs (team goes 7.2-8.8 m: paths of 7.5-9.3 m)")
+    p.add_argument("--report", metavar="DIR", default="out/report-homography",
+                   help="output folder (default %(default)s)")
+    p.add_argument("--seed", type=non_negative_int, default=0, help="changes every noise draw (default 0)")
+    p.add_argument("--runs", type=positive_int, default=100,
+                   help="runs per single-step case and per sync value (default 100; paper: 500)")
+    p.add_argument("--trajectory-runs", type=positive_int, default=500,
+                   help="runs per trajectory kind (default 500; paper: 500)")
+    p.add_argument("--hallway-runs", type=positive_int, default=5,
+                   help="hallway runs (default 5; team goes 7.2-8.8 m: paths of 7.5-9.3 m)")
     p.add_argument("--no-uncalibrated", action="store_true",
-                   help="skip the hallway runs again with odometry that does not know its biases (~1.5 min)")
-    p.add_argument("--leapfrog-trials", type=int, default=20,
-                   help="trials of the leap-frog EKF in its own 160 cm formation (Table III; paper: 100)")
-    p.add_argument("--render-frames", type=int, default=40,
-                   help="rendered frames per camera for the MSER check on the scene renderer (0: skip)")
-    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+                   help="skip the hallway runs again with odometry that does not know its biases (~1.5 min; default: run them)")
+    p.add_argument("--leapfrog-trials", type=positive_int, default=20,
+                   help="trials of the leap-frog EKF in its own 160 cm formation (default 20; Table III; paper: 100)")
+    p.add_argument("--render-frames", type=non_negative_int, default=40,
+                   help="rendered frames per camera for the MSER check on the scene renderer (0: skip; default 40)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars (default: shown on stderr)")
     p.set_defaults(func=run)
 
 

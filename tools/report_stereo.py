@@ -20,6 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
+from fleetloc.tools.commands import non_negative_int
+
 PAPER = {"recognition_rate": 0.97, "single_shot_mean_err_pct": 4.4, "single_shot_std_err_pct": 3.4,
          "table1_vision_vs_encoder_err_pct": [6.6, 5.7, 6.1, 4.5, 4.9],
          "table1_vision_vs_encoder_std_pct": [5.2, 5.6, 5.9, 6.0, 5.0]}
@@ -265,12 +267,13 @@ def register(subparsers) -> None:
                        "positions, 5 rectangular runs, three robots, clutter; stereo alone and fused with odometry)",
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--report", metavar="DIR", default="out/report-stereo", help="output folder (default %(default)s)")
-    p.add_argument("--seed", type=int, default=0, help="seed of every noise draw (pixel, calibration, encoders)")
+    p.add_argument("--seed", type=non_negative_int, default=0,
+                   help="seed of every noise draw (pixel, calibration, encoders; default 0)")
     p.add_argument("--quick", action="store_true", help="a small version of every experiment (for a smoke test)")
     p.add_argument("--save-model", metavar="STEM", help="also write the learnt model to STEM.npz / STEM.json")
     p.add_argument("--sensitivity", action="store_true",
                    help="also the single-shot error with pixel noise and calibration error x3 and x10")
-    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars (default: shown on stderr)")
     p.set_defaults(func=run)
 
 

@@ -26,7 +26,7 @@ import zenoh
 
 from fleetloc.factors.errors import FleetlocError
 from fleetloc.transports.zenoh_config import fleet_acl, load_config, render_config
-from fleetloc.tools.commands import add_command
+from fleetloc.tools.commands import Parser, add_command
 
 READY_LINE = "fleetloc secure router ready"
 
@@ -89,8 +89,8 @@ def run(args: argparse.Namespace) -> int:
 
 
 def build_parser(p: argparse.ArgumentParser | None = None) -> argparse.ArgumentParser:
-    p = p or argparse.ArgumentParser(prog="python -m fleetloc.tools.secure_router", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = p or Parser(prog="python -m fleetloc.tools.secure_router", description=__doc__,
+                    formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--config", help="Zenoh JSON5 router config (e.g. deploy/secure/router.json5)")
     p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
                    help="fill the ${NAME} placeholder of the config (repeatable)")

@@ -6,6 +6,7 @@ import argparse
 import sys
 import time
 
+from fleetloc.tools.commands import non_negative_float, non_negative_int, positive_float, positive_int, team_size
 from fleetloc.tools.serve import add_session_args, session_options
 from fleetloc.transports.zenoh_session import DEFAULT_ENDPOINT
 
@@ -23,47 +24,69 @@ examples:
 """
 
 
-def add_scene_args(p: argparse.ArgumentParser, *, robots: int = 4, duration_s: float = 60.0) -> None:
-    p.add_argument("--robots", type=int, default=robots, help=f"simulated robots (default {robots})")
-    p.add_argument("--duration-s", type=float, default=duration_s, help=f"simulated seconds (default {duration_s:g})")
-    p.add_argument("--odom-hz", type=float, default=20.0, help="odometry rate per robot (default 20)")
-    p.add_argument("--meas-hz", type=float, default=2.0, help="inter-robot measurement rate per robot (default 2)")
-    p.add_argument("--max-targets", type=int, default=None,
-                   help="robots each robot measures per tick, the nearest (default all in view)")
-    p.add_argument("--seed", type=int, default=0, help="simulation seed (default 0)")
-    p.add_argument("--speed", type=float, default=1.0, help="time scale: 4 = four times faster than real time")
+def add_scene_args(p: argparse.ArgumentParser, *, robots: int = 4, duration_s: float = 60.0,
+                   speed: float = 1.0) -> None:
+    p.add_argument("--robots", type=team_size, default=robots, help=f"simulated robots, at least 2 (default {robots})")
+    p.add_argument("--duration-s", type=positive_float, default=duration_s,
+                   help=f"simulated seconds (default {duration_s:g})")
+    p.add_argument("--odom-hz", type=positive_float, default=20.0, help="odometry rate per robot in Hz (default 20)")
+    p.add_argument("--meas-hz", type=positive_float, default=2.0,
+                   help="inter-robot measurement rate per robot in Hz (default 2)")
+    p.add_argument("--max-targets", type=positive_int, default=None,
+                   help="robots each robot measures per tick, the nearest (default: all in view)")
+    p.add_argument("--seed", type=non_negative_int, default=0, help="simulation seed (default 0)")
+    p.add_argument("--speed", type=positive_float, default=speed,
+                   help=f"time scale: 4 = four times faster than real time (default {speed:g})")
 
 
 def make_scene(args: argparse.Namespace):
     """The simulated team, stamped so that it ends now (all stamps in the wall clock's past)."""
     from fleetloc.datasets.sim_team import simulate_team
 
-    if args.robots < 1 or args.duration_s <= 0 or args.speed <= 0:
-        raise SystemExit("fleetloc: --robots, --duration-s and --speed must be positive")
     start = time.time_ns() - int(args.duration_s * 1e9) - 1_000_000_000
     return simulate_team(args.robots, args.duration_s, odom_hz=args.odom_hz, meas_hz=args.meas_hz, seed=args.seed,
                          start_ns=start, max_targets=args.max_targets)
+
+
+def _set_help(p: argparse.ArgumentParser, flag: str, text: str) -> None:
+    """Replace the help of an option another module added (the session options are serve's)."""
+    p._option_string_actions[flag].help = text
 
 
 def register(subparsers) -> None:
     p = subparsers.add_parser("simulate", help="publish a simulated team or a dataset into a running server",
                               description=__doc__, epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
     add_session_args(p, listen_default=None)
+    _set_help(p, "--mode", "Zenoh mode (default client: each robot's session connects to --connect; peer or router "
+                           "also possible)")
+    _set_help(p, "--connect", f"endpoint of the fleetloc server (or router) to publish to (repeatable; default "
+                              f"{DEFAULT_ENDPOINT}, the default of `fleetloc serve`, unless --zenoh-config is given)")
+    _set_help(p, "--listen", "endpoint to listen on as well (repeatable; default: none)")
     add_scene_args(p)
     p.add_argument("--source", default=None,
-                   help="stream a dataset instead (MRCLAM directory or sample:mrclam6), at --speed")
+                   help="stream a dataset instead of simulating a team (MRCLAM directory or sample:mrclam6; a sim: "
+                        "source too), at --speed (default: simulate)")
     p.add_argument("--dataset-mode", choices=("relative", "landmarks"), default="relative",
                    help="which MRCLAM measurements to stream (default relative)")
-    p.add_argument("--no-truth", action="store_true", help="do not publish ground truth")
-    p.add_argument("--ack-timeout-s", type=float, default=30.0, help="wait this long for the server's acks")
-    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--no-truth", action="store_true", help="do not publish ground truth (default: published)")
+    p.add_argument("--ack-timeout-s", type=non_negative_float, default=30.0,
+                   help="wait this long in seconds for the server's acks after the last observation (default 30)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar (default: shown on stderr)")
     p.set_defaults(func=run)
 
 
 def open_clients(fleet: str, robots: list[str], session) -> dict:
     from fleetloc.transports.client import RobotClient
 
-    return {r: RobotClient(fleet, r, session=session, estimates_of=None) for r in robots}
+    clients: dict = {}
+    try:
+        for r in robots:
+            clients[r] = RobotClient(fleet, r, session=session, estimates_of=None)
+    except BaseException:
+        for c in clients.values():
+            c.close()
+        raise
+    return clients
 
 
 def run(args: argparse.Namespace) -> int:

@@ -18,7 +18,8 @@ def test_options_default_parse_and_name_the_bad_one():
     assert given == {"robots", "duration_s", "seed"}
     for text, named in (("sim:robots=1", "robots=1"), ("sim:speed=2", "'speed=2'"), ("sim:seed=1.5", "seed='1.5'"),
                         ("sim:duration_s=-1", "duration_s=-1"), ("sim:landmarks=-2", "landmarks=-2"),
-                        ("sim:robots", "'robots'")):
+                        ("sim:robots", "'robots'"), ("sim:duration_s=10,duration_s=20", "duration_s=20: duration_s given twice"),
+                        ("sim:seed=-1", "seed=-1: must be >= 0"), ("sim:duration_s=inf", "duration_s=inf")):
         with pytest.raises(ValueError, match=named):
             parse_sim_source(text)
 
