@@ -241,7 +241,7 @@ def _raw_loop_building_factors(plain: PlainCalls, params: gtsam.ISAM2Params) -> 
 
 
 def run_bench(source: str, mode: str = "landmarks", repeats: int = 3, eval_hz: float = 1.0) -> dict:
-    from fleetloc.tools.cli import load_source
+    from fleetloc.tools.sources import load_source
 
     data = load_source(source, mode)
     robots = sorted(data.initial_poses)

@@ -33,7 +33,7 @@ def register(subparsers) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from fleetloc.estimator.shared_graph import GraphConfig
-    from fleetloc.tools.cli import _progress
+    from fleetloc.tools.progress import progress_bar
     from fleetloc.tools.replay_log import report_log
     from fleetloc.tools.serve import make_rerun
     from fleetloc.transports.client import RobotClient
@@ -69,7 +69,7 @@ def run(args: argparse.Namespace) -> int:
                 for r, tr in scene.truth.items():
                     rerun.log_trajectory(r, tr)
             res = stream(scene.observations, clients, speed=args.speed, truth=scene.truth,
-                         progress=_progress(not args.no_progress))
+                         progress=progress_bar(not args.no_progress))
             acked = all(c.wait_acked(30.0) for c in clients.values())
             server.wait_idle(30.0)
         finally:
@@ -80,7 +80,7 @@ def run(args: argparse.Namespace) -> int:
         rerun.close()
     print(f"streamed {res.published} observations in {res.wall_s:.1f} s, all acknowledged: {acked}; server "
           f"counts {counts}", file=sys.stderr)
-    report_log(str(log_dir), str(out), progress=_progress(not args.no_progress),
+    report_log(str(log_dir), str(out), progress=progress_bar(not args.no_progress),
                extra={"demo": {"robots": args.robots, "duration_s": args.duration_s, "speed": args.speed,
                                "seed": args.seed, "endpoint": endpoint, "all_acknowledged": acked,
                                "server_counts": counts, "wall_s": time.perf_counter() - t0}})

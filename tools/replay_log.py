@@ -20,7 +20,7 @@ def report_log(path: str, report_dir: str | None, *, methods: tuple[str, ...] = 
     """Replay the log, run the other methods, print the table, write the report; returns the metrics."""
     from fleetloc.estimator.metrics import evaluate
     from fleetloc.estimator.replay import ReplayOptions, eval_stamps, replay
-    from fleetloc.tools.cli import _print_table
+    from fleetloc.tools.replay_cmd import print_table
     from fleetloc.transports.log_source import load_log
 
     t0 = time.perf_counter()
@@ -50,7 +50,7 @@ def report_log(path: str, report_dir: str | None, *, methods: tuple[str, ...] = 
             print(f"  {r}: xyt {np.round(e.xyt, 3).tolist()} linked {e.linked}", file=sys.stderr)
         return {}
     metrics = {res.name: evaluate(res.trajectories, run.truth, eval_stamps_ns=stamps) for res in results}
-    _print_table(results, metrics, run.duration_s)
+    print_table(results, metrics, run.duration_s)
     if report_dir:
         from fleetloc.transports.report import write_report
 

@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from fleetloc.tools.commands import non_negative_int, positive_int
+from fleetloc.tools.progress import progress_bar
 from fleetloc.transports.report import jsonable
 
 PAPER = {
@@ -32,23 +33,13 @@ NOISE = ("1 px Gaussian pixel noise on every marker/LED detection (both methods'
          "a standing robot reports zero motion with 3e-5 m, rad per sqrt(s) (it does not move)")
 
 
-def _progress(enabled: bool):
-    if not enabled:
-        return None
-    from tqdm import tqdm
-
-    def wrap(iterable, label: str, total: int):
-        return tqdm(iterable, desc=f"{label:>13}", total=total, leave=False, file=sys.stderr)
-
-    return wrap
-
 
 def run(args: argparse.Namespace) -> int:
     from fleetloc.datasets.scenarios import homography_studies as studies
 
     out = Path(args.report)
     out.mkdir(parents=True, exist_ok=True)
-    prog = _progress(not args.no_progress)
+    prog = progress_bar(not args.no_progress, unit="run")
     t0 = time.time()
     walls = {}
     report: dict = {"seed": args.seed, "noise": NOISE, "paper": PAPER}

@@ -21,18 +21,12 @@ from pathlib import Path
 import numpy as np
 
 from fleetloc.tools.commands import non_negative_int
+from fleetloc.tools.progress import progress_bar
 
 PAPER = {"recognition_rate": 0.97, "single_shot_mean_err_pct": 4.4, "single_shot_std_err_pct": 3.4,
          "table1_vision_vs_encoder_err_pct": [6.6, 5.7, 6.1, 4.5, 4.9],
          "table1_vision_vs_encoder_std_pct": [5.2, 5.6, 5.9, 6.0, 5.0]}
 
-
-def _progress(enabled: bool):
-    if not enabled:
-        return None
-    from tqdm import tqdm
-
-    return lambda it, label, total: tqdm(it, desc=f"{label:>13}", total=total, leave=False, file=sys.stderr)
 
 
 def sensitivity(runner, seed: int, factors=(3.0, 10.0)) -> list[dict]:
@@ -68,7 +62,7 @@ def run_report(out_dir: str | Path, seed: int = 0, quick: bool = False, progress
     cfg = ExperimentConfig()
     if quick:
         cfg = ExperimentConfig(sweep_poses=1, clutter_scenes=4, frames_per_position=1, runs=1, three_robot_frames=8)
-    runner = Runner(seed, config=cfg, progress=_progress(progress))
+    runner = Runner(seed, config=cfg, progress=progress_bar(progress, unit="case"))
     t0 = time.perf_counter()
     model = runner.learn()
     prov = {"seed": seed, "head": asdict(runner.head), "noise": asdict(runner.noise), "n_images": cfg.n_learning}

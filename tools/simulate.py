@@ -24,6 +24,10 @@ examples:
 """
 
 
+#: each robot's session is a client of the server `fleetloc serve` starts by default
+SESSION_DEFAULTS = {"mode_default": "client", "listen_default": None, "connect_default": DEFAULT_ENDPOINT}
+
+
 def add_scene_args(p: argparse.ArgumentParser, *, robots: int = 4, duration_s: float = 60.0,
                    speed: float = 1.0) -> None:
     p.add_argument("--robots", type=team_size, default=robots, help=f"simulated robots, at least 2 (default {robots})")
@@ -48,20 +52,10 @@ def make_scene(args: argparse.Namespace):
                          start_ns=start, max_targets=args.max_targets)
 
 
-def _set_help(p: argparse.ArgumentParser, flag: str, text: str) -> None:
-    """Replace the help of an option another module added (the session options are serve's)."""
-    p._option_string_actions[flag].help = text
-
-
 def register(subparsers) -> None:
     p = subparsers.add_parser("simulate", help="publish a simulated team or a dataset into a running server",
                               description=__doc__, epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
-    add_session_args(p, listen_default=None)
-    _set_help(p, "--mode", "Zenoh mode (default client: each robot's session connects to --connect; peer or router "
-                           "also possible)")
-    _set_help(p, "--connect", f"endpoint of the fleetloc server (or router) to publish to (repeatable; default "
-                              f"{DEFAULT_ENDPOINT}, the default of `fleetloc serve`, unless --zenoh-config is given)")
-    _set_help(p, "--listen", "endpoint to listen on as well (repeatable; default: none)")
+    add_session_args(p, **SESSION_DEFAULTS)
     add_scene_args(p)
     p.add_argument("--source", default=None,
                    help="stream a dataset instead of simulating a team (MRCLAM directory or sample:mrclam6; a sim: "
@@ -90,7 +84,8 @@ def open_clients(fleet: str, robots: list[str], session) -> dict:
 
 
 def run(args: argparse.Namespace) -> int:
-    from fleetloc.tools.cli import _progress, load_source
+    from fleetloc.tools.progress import progress_bar
+    from fleetloc.tools.sources import load_source
     from fleetloc.transports.streamer import robots_of, stream
 
     if args.source:
@@ -99,13 +94,11 @@ def run(args: argparse.Namespace) -> int:
     else:
         scene = make_scene(args)
         observations, truth = scene.observations, scene.truth
-    if not args.connect and not args.zenoh_config:
-        args.connect = [DEFAULT_ENDPOINT]
-    session = session_options(args, listen_default=None, mode_default="client")
+    session = session_options(args, **SESSION_DEFAULTS)
     clients = open_clients(args.fleet, robots_of(observations), session)
     try:
         res = stream(observations, clients, speed=args.speed, truth=None if args.no_truth else truth,
-                     progress=_progress(not args.no_progress))
+                     progress=progress_bar(not args.no_progress))
         ok = all(c.wait_acked(args.ack_timeout_s) for c in clients.values())
         print(f"fleetloc simulate: published {res.published} observations from {len(clients)} robots in "
               f"{res.wall_s:.1f} s; {'all acknowledged' if ok else 'NOT all acknowledged: is the server running?'}",

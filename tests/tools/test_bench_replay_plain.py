@@ -11,7 +11,7 @@ from fleetloc.estimator.graph_methods import Isam2Method
 from fleetloc.estimator.replay import eval_stamps, graph_config_for, run_online
 from fleetloc.tools.bench_replay import (KERNELS, FactorSpec, _noise_spec, _raw_loop_building_factors, factor_spec,
                                          to_plain)
-from fleetloc.tools.cli import load_source
+from fleetloc.tools.sources import load_source
 
 
 def _recorded(mode: str) -> tuple[list, gtsam.ISAM2]:

@@ -14,7 +14,8 @@ import pytest
 
 from fleetloc.factors.base import diag
 from fleetloc.factors.odometry import Odometry
-from fleetloc.tools.cli import EPILOG, build_parser, load_source, main
+from fleetloc.tools.cli import EPILOG, build_parser, main
+from fleetloc.tools.sources import load_source
 from fleetloc.transports.mcap_log import McapLog
 
 SAMPLE = Path(__file__).resolve().parents[2] / "datasets" / "sample" / "mrclam6"

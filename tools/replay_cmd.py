@@ -1,0 +1,229 @@
+"""`fleetloc replay SOURCE` and `fleetloc report mrclam`: which options a source takes, loading,
+outlier injection, every method, the table, the report."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from fleetloc.factors.errors import FleetlocError
+from fleetloc.tools.commands import MRCLAM_DS6, check_writable_dir, check_writable_file, data_default
+from fleetloc.tools.progress import progress_bar
+from fleetloc.tools.replay_g2o import replay_g2o_command
+from fleetloc.tools.sources import load_source, source_kind, warn_skipped
+
+
+def _graph_overrides(pairs: list[tuple[str, object]] | None) -> dict[str, object]:
+    return dict(pairs or ())
+
+
+def _graph_config(graph: dict[str, object] | None):
+    """The GraphConfig of the --graph overrides together (each was checked alone when parsed)."""
+    from fleetloc.estimator.graph_config import GraphConfig
+
+    if not graph:
+        return None
+    try:
+        return GraphConfig(**graph)
+    except ValueError as e:
+        raise FleetlocError(f"--graph {' '.join(f'{k}={v}' for k, v in graph.items())}: {e}") from e
+
+
+#: replay options (flag, dest) a source kind would ignore, and why: given, they are refused
+_NOT_FOR = {
+    "g2o": ((("--mode", "mode"), ("--inject-outliers", "inject_outliers"), ("--seed", "seed"), ("--noise", "noise"),
+             ("--noise-params", "noise_params"), ("--eval-hz", "eval_hz"), ("--time-limit", "time_limit"),
+             ("--graph", "graph"), ("--rerun", "rerun"), ("--rerun-serve", "rerun_serve")),
+            "a .g2o pose graph is solved whole by batch and isam2 (estimator/g2o_replay.py), with its own "
+            "information matrices; only --methods batch,isam2 and --report apply"),
+    "log": ((("--mode", "mode"), ("--inject-outliers", "inject_outliers"), ("--seed", "seed"), ("--noise", "noise"),
+             ("--noise-params", "noise_params"), ("--time-limit", "time_limit"), ("--graph", "graph")),
+            "a server log is re-estimated whole, exactly as the server applied it, with the server's logged "
+            "configuration"),
+    "sim": ((("--noise", "noise"), ("--noise-params", "noise_params")),
+            "a sim: team is replayed with its own, exact noise model"),
+}
+_WHAT = {"g2o": "a .g2o source", "log": "a server log", "sim": "a sim: source", "mrclam": "this source"}
+
+
+def _given(args: argparse.Namespace, dest: str) -> bool:
+    value = getattr(args, dest, None)
+    return value is not None and value is not False
+
+
+def _shown(value: object) -> str:
+    if isinstance(value, list):  # --graph pairs
+        return " ".join(f"{k}={json.dumps(v) if not isinstance(v, str) else v}" for k, v in value)
+    if isinstance(value, tuple):
+        return ",".join(map(str, value))
+    if isinstance(value, float):
+        return f"{value:g}"
+    return "" if value is True else str(value)
+
+
+def _refuse_ignored(args: argparse.Namespace, kind: str) -> None:
+    """Options this kind of source would silently ignore are an error naming them."""
+    flags, why = _NOT_FOR.get(kind, ((), ""))
+    for flag, dest in flags:
+        if _given(args, dest):
+            shown = _shown(getattr(args, dest))
+            raise FleetlocError(f"{flag}{' ' + shown if shown else ''}: not for {_WHAT[kind]}: {why}")
+    if args.methods is not None:
+        if kind == "g2o":
+            other = [m for m in args.methods if m not in ("batch", "isam2")]
+            if other:
+                raise FleetlocError(f"--methods {','.join(args.methods)}: a .g2o pose graph runs only batch and "
+                                    f"isam2, not {', '.join(other)}")
+        if kind == "log" and "isam2_known_starts" in args.methods:
+            raise FleetlocError(f"--methods {','.join(args.methods)}: isam2_known_starts is not for a server log "
+                                "(its isam2 is the server's own run, given the reference robot's start)")
+    if kind in ("mrclam", "sim") and args.seed is not None and args.inject_outliers is None:
+        tip = f" (the simulated team's seed is sim:seed={args.seed})" if kind == "sim" else ""
+        raise FleetlocError(f"--seed {args.seed}: seeds only --inject-outliers, which is not given{tip}")
+
+
+def _check_outputs(args: argparse.Namespace) -> None:
+    """Outputs that cannot be written are an error now, before any method runs."""
+    if getattr(args, "report", None):
+        check_writable_dir("--report", args.report)
+    if getattr(args, "rerun", None):
+        check_writable_file("--rerun", args.rerun)
+
+
+def cmd_replay(args: argparse.Namespace) -> int:
+    from fleetloc.estimator.replay import DEFAULT_METHODS
+
+    kind = source_kind(args.source)
+    _refuse_ignored(args, kind)
+    _check_outputs(args)
+    if kind == "g2o":
+        return replay_g2o_command(args)
+    methods = args.methods or DEFAULT_METHODS
+    eval_hz = 1.0 if args.eval_hz is None else args.eval_hz
+    if kind == "log":
+        return _replay_log(args, methods, eval_hz)
+    run_replay(args.source, args.mode or "relative", methods, args.report, noise=args.noise or "correlated",
+               eval_hz=eval_hz, outliers=args.inject_outliers or 0.0, seed=args.seed or 0,
+               time_limit_s=args.time_limit, progress=not args.no_progress, rerun=args.rerun,
+               rerun_serve=args.rerun_serve, graph=_graph_overrides(args.graph), noise_params=args.noise_params)
+    return 0
+
+
+def _replay_log(args: argparse.Namespace, methods: tuple[str, ...], eval_hz: float) -> int:
+    from fleetloc.tools.replay_log import report_log
+    from fleetloc.transports.mcap_read import ReadStats, read_log
+    from fleetloc.transports.wal import has_log
+
+    if has_log(args.source):  # a killed writer's torn last record: the rest is replayed, say so
+        stats = ReadStats()
+        for _ in read_log(args.source, strict=False, stats=stats):
+            pass
+        warn_skipped(args.source, [f"{Path(p).name}: last record cut at byte {offset} (a killed writer)"
+                                   for p, offset in stats.torn], what="torn file tail", hint="the rest is replayed")
+    report_log(args.source, args.report, methods=methods, eval_hz=eval_hz, progress=progress_bar(not args.no_progress))
+    if args.rerun or args.rerun_serve:
+        from fleetloc.transports.rerun_log import render_log
+        from fleetloc.transports.rerun_sink import RerunSink
+
+        sink = RerunSink(args.rerun, serve=args.rerun_serve)
+        drawn = render_log(args.source, sink)
+        sink.close()
+        print(f"rerun: {drawn} -> {args.rerun or sink.viewer_url}", file=sys.stderr)
+    return 0
+
+
+def run_replay(source: str, mode: str, methods: tuple[str, ...], report_dir: str | None, *, noise: str = "correlated",
+               eval_hz: float = 1.0, outliers: float = 0.0, seed: int = 0, time_limit_s: float | None = None,
+               progress: bool = True, rerun: str | None = None, rerun_serve: bool = False,
+               graph: dict[str, object] | None = None, warn: bool = True,
+               noise_params: str | None = None) -> dict[str, dict]:
+    """Load, (optionally) inject outliers, replay every method, print the table, write the report.
+    `graph`: GraphConfig fields to change for isam2 / batch / isam2_known_starts (the defaults else).
+    `warn`: print the one-line warning about the rows the loader skipped. `noise_params`: an MRCLAM
+    NoiseParams JSON file instead of DS6's (datasets/noise/mrclam6.json).
+
+    Returns the metrics per method (what report.json holds per method, without timing)."""
+    from fleetloc.datasets.outliers import inject_outliers
+    from fleetloc.estimator.metrics import evaluate
+    from fleetloc.estimator.replay import ReplayOptions, eval_stamps, replay
+
+    config = _graph_config(graph)
+    data = load_source(source, mode, time_limit_s, noise, warn=warn, noise_params=noise_params)
+    n_injected = 0
+    if outliers:
+        landmarks = sorted(data.landmarks) if mode == "landmarks" else []
+        data.observations, n_injected = inject_outliers(data.observations, outliers, seed,
+                                                        sorted(data.initial_poses), landmarks)
+    noise = getattr(data, "noise_model", noise)  # a simulated team's is its own, exact one
+    if noise_params:
+        noise = f"{noise} ({noise_params})"
+    print(f"{data.source}: mode {mode}, noise {noise}, {data.duration_s:.0f} s, {len(data.observations)} observations"
+          + (f", {n_injected} outliers injected (seed {seed})" if outliers else ""), file=sys.stderr)
+    results = replay(data, ReplayOptions(methods=methods, eval_hz=eval_hz, graph=config, progress=progress_bar(progress)))
+    stamps = eval_stamps(data.start_ns, data.end_ns, eval_hz)
+    metrics = {r.name: evaluate(r.trajectories, data.truth, eval_stamps_ns=stamps) for r in results}
+    print_table(results, metrics, data.duration_s)
+    if metrics and all(m.get("ate_rmse_m") is None for m in metrics.values()):
+        print(f"fleetloc: warning: nothing could be scored: {len(stamps)} evaluation stamp(s) in "
+              f"{data.duration_s:.1f} s at --eval-hz {eval_hz:g} (a longer --time-limit or a higher --eval-hz "
+              "gives more)", file=sys.stderr)
+    if rerun or rerun_serve:
+        from fleetloc.transports.rerun_sink import RerunSink
+
+        sink = RerunSink(rerun, serve=rerun_serve)
+        for robot, traj in data.truth.items():
+            sink.log_trajectory(robot, traj, source="truth")
+        for res in results:
+            for robot, traj in res.trajectories.items():
+                sink.log_trajectory(robot, traj, source=res.name)
+        sink.close()
+    if report_dir:
+        from fleetloc.transports.report import write_report
+
+        graph_given = data.reference_robot or "none (the landmarks' frame is the reference)"
+        extra = {"start_poses_given": {"isam2": graph_given, "batch": graph_given, "isam2_known_starts": "all robots",
+                                       "ekf": "all robots", "ekf_body": "all robots", "deadreckoning": "all robots"},
+                 "dataset_stats": getattr(data, "stats", {}), "eval_hz": eval_hz, "noise_model": noise,
+                 "outliers": {"fraction": outliers, "seed": seed, "injected": n_injected},
+                 "graph_overrides": dict(graph or {})}
+        write_report(report_dir, data.source, mode, data.duration_s, results, data.truth, metrics, extra)
+        print(f"report written to {report_dir}/report.md", file=sys.stderr)
+    return metrics
+
+
+def cmd_report_mrclam(args: argparse.Namespace) -> int:
+    from fleetloc.transports.summary import outlier_runs, write_summary
+
+    source = args.source or data_default(MRCLAM_DS6)
+    check_writable_dir("--report", args.report)
+    seeds = args.seeds or (args.seed,)
+    graph = _graph_overrides(args.graph)
+    _graph_config(graph)
+    runs: dict[str, dict] = {}
+    for mode in ("relative", "landmarks"):
+        # (run label, folder, outlier fraction, seed)
+        plan = [("clean", "clean", 0.0, seeds[0])]
+        plan += [(label, folder, args.inject_outliers, s) for s, label, folder in outlier_runs(seeds)]
+        for label, folder, fraction_, seed in plan:
+            runs[f"{mode}/{label}"] = run_replay(
+                source, mode, args.methods, f"{args.report}/{mode}-{folder}", noise=args.noise,
+                outliers=fraction_, seed=seed, time_limit_s=args.time_limit, progress=not args.no_progress,
+                graph=graph, warn=not runs, noise_params=args.noise_params)  # the same files: skipped rows said once
+    noise = f"{args.noise} ({args.noise_params})" if args.noise_params else args.noise
+    write_summary(args.report, source, noise, args.inject_outliers, seeds, runs, graph_overrides=graph)
+    print(Path(args.report, "summary.md").read_text())
+    return 0
+
+
+def print_table(results, metrics, duration_s: float) -> None:
+    print(f"{'method':<20}{'ATE [m]':>9}{'head [deg]':>11}{'pair [m]':>10}{'NEES':>8}{'cover':>7}{'wall [s]':>10}{'x RT':>8}")
+    for r in results:
+        m = metrics[r.name]
+
+        def f(v, d=3):
+            return "-" if v is None else f"{v:.{d}f}"
+
+        print(f"{r.name:<20}{f(m['ate_rmse_m']):>9}{f(m['heading_rmse_deg'], 2):>11}{f(m['pairwise_rmse_m']):>10}"
+              f"{f(m['nees'], 2):>8}{f(m['coverage'], 2):>7}{r.wall_s:>10.2f}{duration_s / max(r.wall_s, 1e-9):>8.0f}")

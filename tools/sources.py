@@ -1,0 +1,134 @@
+"""Replay sources by name: an MRCLAM directory, `sample:NAME`, a `sim:` team (load_source), and how
+a source name is classified (source_kind: also a .g2o file or a server log); bad input is one
+FleetlocError naming it, and the rows a loader skipped are one warning line (warn_skipped)."""
+
+from __future__ import annotations
+
+import gzip
+import logging
+import sys
+import zlib
+from pathlib import Path
+
+from fleetloc.factors.errors import FleetlocError
+
+#: every kind of replay source, as the help and the errors name them
+SOURCE_KINDS = ("an MRCLAM directory, sample:mrclam6, sim:[OPTIONS], a .g2o pose graph, or a fleetloc server "
+                "log (.mcap file or log directory)")
+#: skipped rows quoted in the one warning line per source
+QUOTED_ISSUES = 3
+
+
+def one_line(text: object) -> str:
+    return " ".join(str(text).split())
+
+
+def clip(text: str, n: int = 150) -> str:
+    return text if len(text) <= n else text[:n - 3] + "..."
+
+
+def verbose() -> bool:
+    """-v was given (main sets the root logger to WARNING for it, to ERROR without)."""
+    return logging.getLogger().isEnabledFor(logging.WARNING)
+
+
+def warn_skipped(source: str, issues: list, what: str = "malformed row", hint: str = "-v lists all",
+                 count: int | None = None, done: str = " skipped") -> None:
+    """One warning line for a source's skipped rows: how many (`count`, default len(issues)), the
+    first few (file:line: why) and where the rest are (`hint`; "listed above" with -v)."""
+    n = len(issues) if count is None else count
+    if not n:
+        return
+    quoted = "; ".join(clip(one_line(i)) for i in issues[:QUOTED_ISSUES]) + ("; ..." if n > QUOTED_ISSUES else "")
+    print(f"fleetloc: warning: {source}: {n} {what}{'s' if n != 1 else ''}{done} ({quoted}); "
+          f"{'listed above' if verbose() else hint}", file=sys.stderr)
+
+
+def _embedded_samples() -> list[str]:
+    from importlib import resources
+
+    base = resources.files("fleetloc.datasets") / "sample"
+    return sorted(p.name for p in base.iterdir() if p.is_dir() and not p.name.startswith(("_", ".")))
+
+
+def _broken_gzip(folder: Path) -> Path | None:
+    """The first .dat.gz file of `folder` that cannot be read to its end."""
+    for f in sorted(folder.glob("*.dat.gz")):
+        try:
+            with gzip.open(f) as g:
+                while g.read(1 << 20):
+                    pass
+        except (EOFError, OSError, zlib.error):
+            return f
+    return None
+
+
+def _load_mrclam(source: str, mode: str, time_limit_s: float | None, noise_model: str, noise_params: str | None):
+    """load_mrclam with its errors on unreadable input (a missing file, a truncated .gz, no rows) as
+    FleetlocError naming the file; `noise_params` a NoiseParams JSON instead of DS6's."""
+    from fleetloc.datasets.mrclam import load_mrclam
+    from fleetloc.datasets.mrclam_noise import NoiseParams
+
+    noise = None
+    if noise_params:
+        noise = NoiseParams.load(noise_params)
+        noise = noise.correlated() if noise_model == "correlated" else noise
+    try:
+        return load_mrclam(source, mode, noise=noise, time_limit_s=time_limit_s, noise_model=noise_model)
+    except (EOFError, zlib.error, gzip.BadGzipFile) as exc:
+        bad = None if source.startswith("sample:") else _broken_gzip(Path(source))
+        raise FleetlocError(f"{bad or source}: truncated or corrupt gzip file ({exc})") from exc
+    except (OSError, ValueError) as exc:
+        msg = one_line(exc)
+        raise FleetlocError(msg if source in msg else f"{source}: {msg}") from exc
+
+
+def load_source(source: str, mode: str, time_limit_s: float | None = None, noise_model: str = "correlated",
+                *, warn: bool = True, noise_params: str | None = None):
+    """An MRCLAM directory, `sample:mrclam6` or a `sim:` team -> a replay source
+    (estimator.replay.ReplaySource). Bad input is a FleetlocError naming it; with `warn`, the rows the
+    loader skipped are one warning line on stderr (all of them, one a line, with -v). `noise_params`:
+    an MRCLAM NoiseParams JSON file (default: DS6's, datasets/noise/mrclam6.json)."""
+    from fleetloc.datasets.sim_source import is_sim_source, load_sim
+
+    if is_sim_source(source):
+        try:
+            return load_sim(source, mode, time_limit_s)
+        except ValueError as e:
+            raise FleetlocError(str(e)) from None
+    path = Path(source)
+    if source.startswith("sample:"):
+        name, samples = source[len("sample:"):], _embedded_samples()
+        if name not in samples:
+            what = f"{source}: no embedded sample {name!r}" if name else f"{source} names no sample"
+            raise FleetlocError(f"{what}; embedded: {', '.join('sample:' + s for s in samples)}")
+    elif not (path.is_dir() and any(path.glob("Barcodes.dat*"))):
+        if source_kind(source) in ("g2o", "log"):  # `fleetloc replay` takes these, before load_source
+            raise FleetlocError(f"{source}: a {'.g2o pose graph' if source.endswith('.g2o') else 'server log'} is "
+                                "not a source here; expected an MRCLAM directory, sample:mrclam6 or sim:[OPTIONS]")
+        if path.is_dir():
+            raise FleetlocError(f"{source}: not an MRCLAM dataset directory (no Barcodes.dat)")
+        if not path.exists():
+            raise FleetlocError(f"{source}: no such file or directory (or use sample:mrclam6, or sim: for a "
+                                "simulated team)")
+        raise FleetlocError(f"{source}: unsupported source type {path.suffix or '(none)'}; expected {SOURCE_KINDS}")
+    data = _load_mrclam(source, mode, time_limit_s, noise_model, noise_params)
+    if warn:
+        warn_skipped(source, getattr(data, "stats", {}).get("malformed_rows", []))
+    return data
+
+
+def source_kind(source: str) -> str:
+    """"sim", "g2o", "log" or "mrclam" (load_source then tells a bad path)."""
+    from fleetloc.datasets.sim_source import is_sim_source
+    from fleetloc.transports.wal import has_log
+
+    if is_sim_source(source):
+        return "sim"
+    if source.startswith("sample:"):
+        return "mrclam"
+    if source.endswith(".g2o"):
+        return "g2o"
+    if source.endswith(".mcap") or (Path(source).is_dir() and has_log(source)):
+        return "log"
+    return "mrclam"
