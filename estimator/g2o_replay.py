@@ -25,7 +25,7 @@ from typing import Any, Sequence
 
 import gtsam
 
-from fleetloc.datasets.g2o import G2oEdge, PoseGraphProblem, load_g2o
+from fleetloc.datasets.g2o import MAX_LOGGED, G2oEdge, PoseGraphProblem, load_g2o
 from fleetloc.estimator.batch import initial_guess, solve_batch
 
 METHODS = ("batch", "isam2")
@@ -122,7 +122,8 @@ def replay_g2o(
 ) -> dict[str, Any]:
     """Solve the g2o file at ``path`` with each of ``methods``; JSON-friendly summary.
 
-    Returns ``{"source", "is3d", "n_poses", "n_edges", "n_issues", "init_kind", "initial_error",
+    Returns ``{"source", "is3d", "n_poses", "n_edges", "n_issues", "issues" (the first
+    datasets.g2o.MAX_LOGGED of them: "file:line: why"), "init_kind", "initial_error",
     <method>: {"final_error", "wall_s", ["iterations", "init", "init_error", "init_s"] (batch) or
     ["updates"] (isam2)}}``; errors as GTSAM ``graph.error``, times in seconds.
     """
@@ -136,6 +137,7 @@ def replay_g2o(
         "n_poses": problem.n_poses,
         "n_edges": problem.n_edges,
         "n_issues": len(problem.issues),
+        "issues": problem.issues[:MAX_LOGGED],
         "init_kind": problem.init_kind,
         "initial_error": problem.graph.error(problem.initial),
     }

@@ -5,38 +5,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import logging
 import sys
-from contextlib import contextmanager
 from pathlib import Path
 
 from fleetloc.factors.errors import FleetlocError
 from fleetloc.tools.sources import clip, one_line, warn_skipped
-
-
-@contextmanager
-def _g2o_issues():
-    """Collect the issues datasets.g2o logs (its first MAX_LOGGED per file) without printing them
-    unless -v."""
-    logger = logging.getLogger("fleetloc.datasets.g2o")
-    issues: list[str] = []
-
-    class Collect(logging.Handler):
-        def emit(self, record: logging.LogRecord) -> None:
-            if record.msg == "g2o: %s" and record.args:
-                issues.append(str(record.args[0]))
-
-    handler, level, propagate = Collect(logging.WARNING), logger.level, logger.propagate
-    logger.addHandler(handler)
-    if not logger.isEnabledFor(logging.WARNING):  # no -v: collect, do not print
-        logger.setLevel(logging.WARNING)
-        logger.propagate = False
-    try:
-        yield issues
-    finally:
-        logger.removeHandler(handler)
-        logger.setLevel(level)
-        logger.propagate = propagate
 
 
 def replay_g2o_command(args: argparse.Namespace) -> int:
@@ -47,17 +20,16 @@ def replay_g2o_command(args: argparse.Namespace) -> int:
     if not path.is_file():
         raise FleetlocError(f"{args.source}: {'is a directory, not a .g2o file' if path.is_dir() else 'no such file'}")
     methods = tuple(m for m in (args.methods or ("isam2", "batch")) if m in ("batch", "isam2"))
-    with _g2o_issues() as issues:
-        try:
-            out = replay_g2o(args.source, methods=methods)
-        except (OSError, UnicodeError, ValueError) as exc:
-            msg = one_line(exc)
-            raise FleetlocError(msg if args.source in msg else f"{args.source}: {msg}") from exc
-        except (RuntimeError, IndexError) as exc:  # gtsam on a degenerate graph, e.g. one not connected
-            raise FleetlocError(f"{args.source}: the solver failed on this pose graph ({type(exc).__name__}: "
-                                f"{clip(one_line(exc))}); is every pose connected to the first? (-v: traceback)") from exc
-    n = out.get("n_issues", len(issues))
-    warn_skipped(args.source, [i.replace(args.source, path.name, 1) for i in issues], what="issue", count=n,
+    try:
+        out = replay_g2o(args.source, methods=methods)
+    except (OSError, UnicodeError, ValueError) as exc:
+        msg = one_line(exc)
+        raise FleetlocError(msg if args.source in msg else f"{args.source}: {msg}") from exc
+    except (RuntimeError, IndexError) as exc:  # gtsam on a degenerate graph, e.g. one not connected
+        raise FleetlocError(f"{args.source}: the solver failed on this pose graph ({type(exc).__name__}: "
+                            f"{clip(one_line(exc))}); is every pose connected to the first? (-v: traceback)") from exc
+    n = out["n_issues"]
+    warn_skipped(args.source, [i.replace(args.source, path.name, 1) for i in out["issues"]], what="issue", count=n,
                  done=", malformed lines skipped", hint="-v lists all" if n <= MAX_LOGGED else f"-v lists the first {MAX_LOGGED}")
     print(json.dumps(out, indent=2, default=str))
     if args.report:
