@@ -208,5 +208,38 @@ def parse_override(text: str) -> tuple[str, object]:
     else:  # a tuple such as Xyt
         ok, value = isinstance(value, list), tuple(value) if isinstance(value, list) else value
     if not ok:
-        raise ValueError(f"graph option {name}={raw!r}: expected {kind}")
+        raise ValueError(f"graph option {name}={raw!r}: expected {_expected(name)}")
     return name, value
+
+
+#: what the parts of a tuple-typed field are, by its declared type (parse_override's messages)
+_TUPLE_PARTS = {"Xyt": "[x, y, theta]"}
+#: a value of each scalar type in words, alone and as the items of a list
+_WORDS = {bool: ("true or false", "booleans"), int: ("a whole number", "whole numbers"), float: ("a number", "numbers"),
+          str: ("a string", "strings")}
+
+
+def _expected(name: str) -> str:
+    """What the GraphConfig field `name` takes, in words from its declared type: "a number", "a whole
+    number or null", "a list of 3 numbers [x, y, theta]"."""
+    import types
+    import typing
+    from dataclasses import fields
+
+    hint = typing.get_type_hints(GraphConfig)[name]
+    union = typing.get_origin(hint) in (typing.Union, types.UnionType)
+    options = [t for t in typing.get_args(hint) if t is not type(None)] if union else [hint]
+    declared = str(next(f.type for f in fields(GraphConfig) if f.name == name)).replace(" | None", "")
+    words = []
+    for t in options:
+        items = typing.get_args(t) if typing.get_origin(t) is tuple else ()
+        if t in _WORDS:
+            words.append(_WORDS[t][0])
+        elif items and Ellipsis not in items:
+            plural = {_WORDS[i][1] if i in _WORDS else "values" for i in items}
+            parts = _TUPLE_PARTS.get(declared)
+            words.append(f"a list of {len(items)} {plural.pop() if len(plural) == 1 else 'values'}"
+                         + (f" {parts}" if parts else ""))
+        else:
+            words.append(declared)
+    return " or ".join(words + (["null"] if type(None) in typing.get_args(hint) else []))

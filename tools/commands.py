@@ -31,9 +31,10 @@ class Parser(argparse.ArgumentParser):
 
 
 def number(kind: type = float, *, gt: float | None = None, ge: float | None = None, le: float | None = None,
-           lt: float | None = None) -> Callable[[str], float]:
-    """An argparse `type=` for a finite number of `kind` (float or int) within the given bounds.
-    A bad value is an ArgumentTypeError naming the value; argparse prefixes the option."""
+           lt: float | None = None, inf: bool = False, zero: bool = False) -> Callable[[str], float]:
+    """An argparse `type=` for a finite number of `kind` (float or int) within the given bounds;
+    `inf`: +inf is accepted too (no limit), `zero`: 0 is accepted too whatever the bounds (0 = off).
+    NaN never is. A bad value is an ArgumentTypeError naming the value; argparse prefixes the option."""
     bounds = [(gt, ">", lambda v, b: v > b), (ge, ">=", lambda v, b: v >= b), (le, "<=", lambda v, b: v <= b),
               (lt, "<", lambda v, b: v < b)]
     what = "a whole number" if kind is int else "a number"
@@ -42,19 +43,26 @@ def number(kind: type = float, *, gt: float | None = None, ge: float | None = No
         lo, hi = (gt, lt) if gt is not None else (ge, le)
         rule = f"in {'(' if gt is not None else '['}{lo:g}, {hi:g}{')' if lt is not None else ']'}"
 
+    def spelled(words: str) -> str:  # "a number > 0", "0 or a number > 2", "a number > 0 or inf"
+        return " or ".join(part for part in ("0" if zero else "", f"{words} {rule}".strip(), "inf" if inf else "")
+                           if part)
+
     def parse(text: str):
         try:
             value = kind(text)
         except ValueError:
-            raise argparse.ArgumentTypeError(f"expected {what}{f' {rule}' if rule else ''}, got {text!r}") from None
-        if not math.isfinite(value):
-            raise argparse.ArgumentTypeError(f"expected a finite number{f' {rule}' if rule else ''}, got {text!r}")
+            raise argparse.ArgumentTypeError(f"expected {spelled(what)}, got {text!r}") from None
+        if zero and value == 0 or inf and value == math.inf:
+            return value
+        if not math.isfinite(value):  # NaN, or an infinity not allowed
+            finite = what if inf else "a finite number"
+            raise argparse.ArgumentTypeError(f"expected {spelled(finite)}, got {text!r}")
         for bound, _, ok in bounds:
             if bound is not None and not ok(value, bound):
-                raise argparse.ArgumentTypeError(f"must be {rule}, got {text!r}")
+                raise argparse.ArgumentTypeError(f"must be {spelled('')}, got {text!r}")
         return value
 
-    parse.__name__ = f"{what} {rule}".strip()
+    parse.__name__ = spelled(what)
     return parse
 
 

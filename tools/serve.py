@@ -9,12 +9,14 @@ import signal
 import sys
 import threading
 import time
-from collections.abc import Callable
 
 from fleetloc.factors.base import ROBOT_ID_RE
 from fleetloc.factors.errors import FleetlocError
+from fleetloc.tools.commands import Parser, non_negative_float, number, positive_float
 from fleetloc.transports.zenoh_session import DEFAULT_ENDPOINT
 
+#: what serve's Zenoh session is when neither an option nor --zenoh-config says (add_session_args)
+SESSION_DEFAULTS = {"mode_default": "peer", "listen_default": DEFAULT_ENDPOINT, "connect_default": None}
 #: protocols whose address is HOST:PORT (checked here; others go to Zenoh as given)
 _HOST_PORT_PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws")
 
@@ -37,33 +39,6 @@ A bad option value, an unwritable --log-dir, a busy port or an unrendered config
 before anything starts (exit 2). If the estimator thread stops on its own (e.g. the log's disk is full),
 the server leaves the fleet and exits 1 with one line saying why (`fleetloc -v serve`: the traceback).
 """
-
-
-def number(*, gt: float | None = None, ge: float | None = None, allow_inf: bool = False,
-           name: str | None = None) -> Callable[[str], float]:
-    """An argparse `type=`: the text as a float, > gt and >= ge when given, never NaN, +-inf only with
-    `allow_inf`. A bad value is an ArgumentTypeError stating the rule and the value; argparse puts the
-    option in front (`argument --rate-hz: must be a number > 0, got '0'`)."""
-    rule = "a number" + "".join(f" {op} {bound:g}" for op, bound in ((">", gt), (">=", ge)) if bound is not None)
-    rule += " (or inf)" if allow_inf else ""
-
-    def parse(text: str) -> float:
-        try:
-            value = float(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"must be {rule}, got {text!r}") from None
-        if (math.isnan(value) or (math.isinf(value) and not allow_inf)
-                or (gt is not None and not value > gt) or (ge is not None and not value >= ge)):
-            raise argparse.ArgumentTypeError(f"must be {rule}, got {text!r}")
-        return value
-
-    parse.__name__ = name or rule
-    return parse
-
-
-positive_float = number(gt=0, name="positive_float")  #: > 0 and finite: a rate, a duration
-nonnegative_float = number(ge=0, name="nonnegative_float")  #: >= 0 and finite: a delay; 0 = off
-positive_float_or_inf = number(gt=0, allow_inf=True, name="positive_float_or_inf")  #: > 0; inf = no limit
 
 
 def fleet_id(text: str) -> str:
@@ -90,30 +65,41 @@ def endpoint(text: str) -> str:
 
 def add_session_args(p: argparse.ArgumentParser, *, listen_default: str | None, mode_default: str = "peer",
                      connect_default: str | None = None) -> None:
-    """Zenoh options shared by serve and simulate (`mode_default` / `connect_default`: what the
-    command uses when neither the option nor --zenoh-config says, for the help)."""
+    """Zenoh options shared by serve and simulate. `mode_default`, `listen_default` and
+    `connect_default` are what the command uses when neither the option nor --zenoh-config says (None:
+    none); the help states them, and session_options applies them (pass it the same ones)."""
+    def default(value: str | None) -> str:
+        return f"default {value}, unless --zenoh-config is given" if value else "default: none"
+
     p.add_argument("--fleet", type=fleet_id, default="default",
                    help="fleet id: the <fleet> chunk of every key (default 'default')")
     p.add_argument("--mode", choices=("peer", "router", "client"), default=None,
-                   help=f"Zenoh mode (default {mode_default}; 'router' makes this process the fleet's router, "
-                        "no daemon needed)")
+                   help=f"Zenoh mode ({default(mode_default)}, then the file's; 'router' makes this process the "
+                        "fleet's router, no daemon needed)")
     p.add_argument("--listen", action="append", type=endpoint, default=None, metavar="ENDPOINT",
-                   help=f"endpoint to listen on (repeatable){f', default {listen_default}' if listen_default else ''}")
-    p.add_argument("--connect", action="append", type=endpoint, default=[], metavar="ENDPOINT",
-                   help="endpoint of a router/peer to join (repeatable)"
-                        + (f", default {connect_default}" if connect_default else ""))
+                   help=f"endpoint to listen on (repeatable; {default(listen_default)})")
+    p.add_argument("--connect", action="append", type=endpoint, default=None, metavar="ENDPOINT",
+                   help=f"endpoint of a fleetloc server, router or peer to join (repeatable; {default(connect_default)})")
     p.add_argument("--zenoh-config", metavar="FILE",
                    help="Zenoh JSON5 configuration, passed through untouched (a template with ${NAME} "
                         "placeholders is refused: render it first, see deploy/secure/README.md)")
     p.add_argument("--multicast", action="store_true", help="enable multicast scouting (off by default)")
 
 
-def session_options(args: argparse.Namespace, *, listen_default: str | None, mode_default: str | None = None):
+def session_options(args: argparse.Namespace, *, listen_default: str | None, mode_default: str | None = None,
+                    connect_default: str | None = None):
+    """The SessionOptions of add_session_args' options, the defaults given applied where neither an
+    option nor --zenoh-config says."""
     from fleetloc.transports.zenoh_session import SessionOptions
 
-    listen = args.listen if args.listen is not None else ([listen_default] if listen_default and not args.zenoh_config else [])
-    return SessionOptions(mode=args.mode or (None if args.zenoh_config else mode_default), listen=tuple(listen),
-                          connect=tuple(args.connect), config_file=args.zenoh_config, multicast=args.multicast)
+    def given_or(values: list[str] | None, default: str | None) -> tuple[str, ...]:
+        if values is not None:
+            return tuple(values)
+        return (default,) if default and not args.zenoh_config else ()
+
+    return SessionOptions(mode=args.mode or (None if args.zenoh_config else mode_default),
+                          listen=given_or(args.listen, listen_default), connect=given_or(args.connect, connect_default),
+                          config_file=args.zenoh_config, multicast=args.multicast)
 
 
 def _pose(text: str) -> tuple[float, float, float]:
@@ -137,22 +123,13 @@ def _reference_robot(text: str) -> str:
     return text
 
 
-def _lag_s(text: str) -> float:
-    """0 (keep everything) or a window the graph accepts (GraphConfig: more than two keyframes)."""
-    from fleetloc.estimator.shared_graph import GraphConfig
-
-    value = nonnegative_float(text)
-    least = 2 * GraphConfig().keyframe_s
-    if value and not value > least:
-        raise argparse.ArgumentTypeError(f"must be 0 (keep everything) or more than {least:g} (twice the "
-                                         f"graph's keyframe_s), got {text!r}")
-    return value
-
-
 def register(subparsers) -> None:
+    from fleetloc.estimator.graph_config import GraphConfig
+
+    least_lag_s = 2 * GraphConfig().keyframe_s  # GraphConfig's lag_s: more than two keyframes
     p = subparsers.add_parser("serve", help="run the live fusion service robots publish to over Zenoh",
                               description=__doc__, epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
-    add_session_args(p, listen_default=DEFAULT_ENDPOINT)
+    add_session_args(p, **SESSION_DEFAULTS)
     p.add_argument("--log-dir", default="fleetloc-log", help="write-ahead log directory (default ./fleetloc-log)")
     p.add_argument("--no-log", action="store_true", help="no write-ahead log (nothing survives a restart)")
     p.add_argument("--reference-robot", type=_reference_robot, default="auto",
@@ -161,19 +138,20 @@ def register(subparsers) -> None:
     p.add_argument("--reference-pose", type=_pose, default=(0.0, 0.0, 0.0), metavar="X,Y,THETA",
                    help="the reference robot's start pose (default 0,0,0)")
     p.add_argument("--rate-hz", type=positive_float, default=25.0, help="estimate update/publish rate (default 25)")
-    p.add_argument("--reorder-ms", type=nonnegative_float, default=20.0,
+    p.add_argument("--reorder-ms", type=non_negative_float, default=20.0,
                    help="reorder buffer depth in data time (default 20)")
-    p.add_argument("--max-future-s", type=positive_float_or_inf, default=5.0,
+    p.add_argument("--max-future-s", type=number(float, gt=0, inf=True), default=5.0,
                    help="refuse observations stamped further ahead of this clock (default 5; 'inf' for accelerated "
                         "replays of future-stamped data)")
-    p.add_argument("--lag-s", type=_lag_s, default=60.0,
+    p.add_argument("--lag-s", type=number(float, gt=least_lag_s, zero=True), default=60.0,
                    help="bounded-cost mode: the smoother keeps the last LAG_S seconds, older information enters as "
-                        "a fixed Gaussian marginal, memory stays flat (default 60; 0 = keep everything, exact)")
+                        "a fixed Gaussian marginal, memory stays flat (default 60; 0 = keep everything, exact; "
+                        f"else more than {least_lag_s:g}, twice the graph's keyframe_s)")
     p.add_argument("--rerun", metavar="FILE.rrd", help="also write a rerun recording of the estimates")
     p.add_argument("--rerun-serve", action="store_true", help="serve the rerun web viewer (prints its URL)")
     p.add_argument("--duration-s", type=positive_float, default=None,
                    help="stop after this many seconds (default: run until ^C)")
-    p.add_argument("--status-every-s", type=nonnegative_float, default=5.0,
+    p.add_argument("--status-every-s", type=non_negative_float, default=5.0,
                    help="print a status line this often (default 5; 0: never)")
     p.set_defaults(func=run)
 
@@ -189,7 +167,7 @@ def server_options(args: argparse.Namespace):
         graph = dataclasses.replace(graph, reference_robot=args.reference_robot)
     if args.lag_s:
         graph = dataclasses.replace(graph, lag_s=args.lag_s)
-    return ServerOptions(fleet=args.fleet, session=session_options(args, listen_default=DEFAULT_ENDPOINT),
+    return ServerOptions(fleet=args.fleet, session=session_options(args, **SESSION_DEFAULTS),
                          graph=graph, rate_hz=args.rate_hz, reorder_s=args.reorder_ms / 1e3,
                          max_future_s=args.max_future_s, log_dir=None if args.no_log else args.log_dir,
                          auto_reference=args.reference_robot == "auto")
@@ -271,7 +249,7 @@ def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     verbose = "-v" in argv or "--verbose" in argv
     argv = [a for a in argv if a not in ("-v", "--verbose")]
-    p = argparse.ArgumentParser(prog="fleetloc")
+    p = Parser(prog="fleetloc")
     register(p.add_subparsers(dest="command", required=True))
     args = p.parse_args(["serve", *argv])
     args.verbose = verbose

@@ -1,6 +1,6 @@
 """Train the DMLS detector on rendered scenes and export it to ONNX (PyTorch CPU, training only).
 
-    OMP_NUM_THREADS=1 python -m fleetloc.tools.train_detector --scenes 3000 --edge-scenes 3000 \
+    OMP_NUM_THREADS=1 python -m fleetloc.tools.train_detector --scenes 3000 --edge-scenes 3000 \\
         --epochs 36 --val-scenes 600 --val-edge-scenes 300 --max-train-s 1500 --workers 1
 
 Data: `datasets.scenarios.dmls_detector_scenes.make_scene` for seeds TRAIN_SEEDS[0:n], plus
@@ -37,6 +37,9 @@ import numpy as np
 
 from fleetloc.datasets.scenarios.dmls_detector_scenes import (CLASS_PREFIXES, EDGE_TRAIN_SEEDS, SCENE_VERSION, TRAIN_SEEDS,
                                                               make_scene)
+from fleetloc.factors.dmls.detector import DEFAULT_MODEL
+from fleetloc.tools.commands import (check_writable_dir, non_negative_float, non_negative_int, number, positive_float,
+                                     positive_int)
 
 LABELS = tuple(CLASS_PREFIXES)
 IN_W, IN_H, STRIDE = 160, 120, 4
@@ -238,6 +241,9 @@ def training_seeds(args: argparse.Namespace) -> tuple[range, range]:
 
 def train(args: argparse.Namespace) -> dict:
     seeds, edge_seeds = training_seeds(args)  # before importing torch: a bad command fails without it
+    check_writable_dir("--out", args.out)  # and an output that cannot be written before the rendering
+    if args.cache:
+        check_writable_dir("--cache", args.cache)
     import torch
 
     torch.manual_seed(args.seed)
@@ -366,27 +372,44 @@ def choose_threshold(onnx_path: Path, seeds: range, args: argparse.Namespace,
 def register(subparsers) -> None:
     p = subparsers.add_parser("train-detector", help="train the DMLS detector on rendered scenes, export ONNX",
                               description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--scenes", type=int, default=3000, help="training scenes (seeds from TRAIN_SEEDS)")
-    p.add_argument("--edge-scenes", type=int, default=1500,
-                   help="extra training scenes with the Pawn straddling an image border (seeds from EDGE_TRAIN_SEEDS)")
-    p.add_argument("--val-scenes", type=int, default=600, help="ordinary scenes after the training ones to pick the threshold")
-    p.add_argument("--val-edge-scenes", type=int, default=300,
-                   help="edge-Pawn scenes after the training ones (EDGE_TRAIN_SEEDS) pooled into the threshold choice")
-    p.add_argument("--epochs", type=int, default=8)
-    p.add_argument("--max-train-s", type=float, default=1500.0,
-                   help="wall-time budget: the schedule follows whichever of steps/time is further along")
-    p.add_argument("--batch", type=int, default=32)
-    p.add_argument("--lr", type=float, default=3e-3)
-    p.add_argument("--box-weight", type=float, default=2.0, help="weight of the GIoU loss")
-    p.add_argument("--render-width", type=int, default=320)
-    p.add_argument("--render-height", type=int, default=240)
-    p.add_argument("--seed", type=int, default=0, help="torch init / augmentation seed")
-    p.add_argument("--workers", type=int, default=1, help="processes rendering the training scenes")
-    p.add_argument("--f-beta", type=float, default=2.0, help="the threshold maximises the pawn's F-beta on validation")
-    p.add_argument("--threads", type=int, default=1, help="torch CPU threads (1: on a shared 2-core machine 2 threads were 5x slower)")
-    p.add_argument("--out", default=str(Path(__file__).resolve().parents[1] / "factors" / "dmls" / "models"))
-    p.add_argument("--cache", default="out/detector_cache", help="npz cache of rendered sets ('' = none)")
-    p.add_argument("--no-progress", dest="progress", action="store_false")
+    p.add_argument("--scenes", type=positive_int, default=3000,
+                   help="ordinary training scenes, seeds from TRAIN_SEEDS (default 3000)")
+    p.add_argument("--edge-scenes", type=non_negative_int, default=1500,
+                   help="extra training scenes with the Pawn straddling an image border, seeds from EDGE_TRAIN_SEEDS "
+                        "(default 1500; 0: none)")
+    p.add_argument("--val-scenes", type=positive_int, default=600,
+                   help="ordinary scenes after the training ones that pick the score threshold (default 600)")
+    p.add_argument("--val-edge-scenes", type=non_negative_int, default=300,
+                   help="edge-Pawn scenes after the training ones (EDGE_TRAIN_SEEDS) pooled into the threshold choice "
+                        "(default 300; 0: none)")
+    p.add_argument("--epochs", type=positive_int, default=8, help="passes over the training scenes (default 8)")
+    p.add_argument("--max-train-s", type=positive_float, default=1500.0,
+                   help="wall-time budget in seconds: the schedule follows whichever of steps/time is further along "
+                        "(default 1500)")
+    p.add_argument("--batch", type=positive_int, default=32, help="scenes per optimiser step (default 32)")
+    p.add_argument("--lr", type=positive_float, default=3e-3,
+                   help="peak AdamW learning rate: a linear warm-up to it, then a cosine decay (default 0.003)")
+    p.add_argument("--box-weight", type=non_negative_float, default=2.0,
+                   help="weight of the GIoU box loss beside the heatmap loss (default 2)")
+    p.add_argument("--render-width", type=number(int, ge=IN_W), default=320,
+                   help=f"width the scenes are rendered at before the shrink to the {IN_W}x{IN_H} model input, "
+                        f"at least {IN_W} (default 320)")
+    p.add_argument("--render-height", type=number(int, ge=IN_H), default=240,
+                   help=f"height the scenes are rendered at, at least {IN_H} (default 240)")
+    p.add_argument("--seed", type=non_negative_int, default=0, help="torch init / augmentation seed (default 0)")
+    p.add_argument("--workers", type=positive_int, default=1, help="processes rendering the training scenes (default 1)")
+    p.add_argument("--f-beta", type=positive_float, default=2.0,
+                   help="the score threshold maximises the pawn's F-beta on the validation scenes (default 2: recall "
+                        "weighs twice precision)")
+    p.add_argument("--threads", type=positive_int, default=1,
+                   help="torch CPU threads (default 1: on a shared 2-core machine 2 threads were 5x slower)")
+    p.add_argument("--out", default=str(DEFAULT_MODEL.parent), metavar="DIR",
+                   help=f"folder for {MODEL_NAME}.onnx and its .json (default: factors/dmls/models in the package, "
+                        "the shipped model the DMLS detector loads)")
+    p.add_argument("--cache", default="out/detector_cache", metavar="DIR",
+                   help="npz cache of the rendered sets (default out/detector_cache; '': none)")
+    p.add_argument("--no-progress", dest="progress", action="store_false",
+                   help="no progress bars (default: shown on stderr)")
     p.set_defaults(func=run)
 
 

@@ -1,8 +1,10 @@
 """Opening a Zenoh session from fleetloc's options (DESIGN.md section 8 lists what was measured).
 
-Defaults: peer mode, listening on tcp/127.0.0.1:7447, multicast scouting off (a fleet names its
-endpoints). `config_file` is handed to Zenoh untouched (TLS, user/password, ACL work as Zenoh
-documents them); explicit mode/listen/connect options are applied on top only when given.
+Defaults: peer mode, multicast scouting off (a fleet names its endpoints), no endpoints; each command
+states its own (tools.serve.add_session_args): `fleetloc serve` is a peer listening on DEFAULT_ENDPOINT,
+`fleetloc simulate` a client connecting to it. `config_file` is handed to Zenoh untouched (TLS,
+user/password, ACL work as Zenoh documents them); explicit mode/listen/connect options are applied on
+top only when given.
 
 Zenoh's runtime threads are configured per process by the ZENOH_RUNTIME environment variable (RON,
 read when the first session starts them). Unless it is set, `open_session` sets DEFAULT_RUNTIME:

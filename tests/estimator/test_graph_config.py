@@ -18,10 +18,14 @@ def test_overrides_take_each_fields_type():
 
 
 @pytest.mark.parametrize("text, words", [
-    ("robust_k=abc", "robust_k='abc': expected float"),
-    ("relinearize_skip=1.5", "expected int"),
-    ("gate_cross_covariance=1", "expected bool"),
-    ("robust=null", "expected str"),
+    ("robust_k=abc", "robust_k='abc': expected a number$"),
+    ("relinearize_skip=1.5", "expected a whole number$"),
+    ("gate_cross_covariance=1", "expected true or false$"),
+    ("robust=null", "expected a string$"),
+    ("gate_chi2=x", "gate_chi2='x': expected a number or null$"),
+    ("robust_verified=3", "expected a string or null$"),
+    ("reference_sigma=0", "reference_sigma='0': expected a list of 3 numbers [x, y, theta]$"),  # was `expected Xyt`
+    ("reference_sigma=null", "expected a list of 3 numbers [x, y, theta]$"),
     ("known_starts=[]", "NAME one of"),  # the frame is the data's, not an option
     ("robust_k", "expected NAME=VALUE"),
 ])
