@@ -27,6 +27,8 @@ MAX_PLOT_POINTS = 4000
 REFERENCE_METHOD = "ekf"
 #: The method whose error grows without bound: the error plot's y axes are not scaled to it.
 UNBOUNDED_METHOD = "deadreckoning"
+#: The method whose 3-sigma position bound the error plot draws (else the first with covariances).
+BOUND_METHOD = "isam2"
 
 
 def jsonable(value: Any) -> Any:
@@ -194,8 +196,8 @@ def render_markdown(report: dict) -> str:
     lines += _table(["robot", *methods], per_rows)
     lines += ["", "## Plots", "", "![trajectories](trajectories.png)", "",
               "[trajectories.png](trajectories.png): truth dashed, estimate solid, one colour per robot", "",
-              "![errors](errors.png)", "", "[errors.png](errors.png): position error over time (y axes scaled to the estimators: "
-              "dead reckoning clipped)", "",
+              "![errors](errors.png)", "", "[errors.png](errors.png): position error over time, with the graph's 3-sigma bound dotted "
+              "(y axes scaled to the estimators: dead reckoning clipped)", "",
               "TUM files for `evo` are in [tum/](tum/)."]
     infos = {name: m["info"] for name, m in methods.items() if m.get("info")}
     if infos:
@@ -276,6 +278,19 @@ def _plot_title(report: dict) -> str:
     return f"{Path(str(report['source']).rstrip('/')).name or report['source']} ({report['mode']})"
 
 
+def position_sigma_bound(traj: Trajectory, k: float = 3.0) -> np.ndarray | None:
+    """k sqrt(largest eigenvalue of the position covariance) [m] per stamp (None without covariances):
+    the radius a consistent estimate's position error stays within along its worst axis (k = 3: 99%
+    of a 1D error, 98.9% of a 2D one inside the circle of that radius). The body-frame (x, y) block
+    of a Pose2 tangent covariance has the eigenvalues of the world-frame one (a rotation)."""
+    if traj.cov is None or not len(traj):
+        return None
+    pxy = traj.cov[:, :2, :2]
+    half_trace, det = 0.5 * (pxy[:, 0, 0] + pxy[:, 1, 1]), pxy[:, 0, 0] * pxy[:, 1, 1] - pxy[:, 0, 1] ** 2
+    lam = half_trace + np.sqrt(np.maximum(half_trace ** 2 - det, 0.0))
+    return k * np.sqrt(np.maximum(lam, 0.0))
+
+
 def error_axis_top(errors: dict[str, np.ndarray]) -> tuple[float | None, bool]:
     """(top of an error plot's y axis [m], whether UNBOUNDED_METHOD's line is cut there) for
     {method: errors [m]}: 1.1x the largest error of the methods other than UNBOUNDED_METHOD; None
@@ -301,6 +316,11 @@ def _plot_errors(path: Path, results: list[MethodResult], truth: dict[str, Traje
     fig, axes = plt.subplots(len(robots), 1, figsize=(10, 1.2 + 2.0 * len(robots)),
                              sharex=True, squeeze=False)
     clipped = False
+    # the 3-sigma bound of one method with covariances (the graph's when it is there), dotted
+    banded = next((k for k, r in enumerate(results) if r.name == BOUND_METHOD), None)
+    if banded is None:
+        banded = next((k for k, r in enumerate(results) if any(t.cov is not None for t in r.trajectories.values())
+                       and r.name != UNBOUNDED_METHOD), None)
     for ax, robot in zip(axes[:, 0], robots):
         errors: dict[str, np.ndarray] = {}
         for k, result in enumerate(results):
@@ -312,6 +332,11 @@ def _plot_errors(path: Path, results: list[MethodResult], truth: dict[str, Traje
             line = _broken_line(stamps, np.column_stack([(stamps - t0_ns) / 1e9, err]),
                                 _estimate_gap_ns(stamps))
             ax.plot(line[:, 0], line[:, 1], color=plt.cm.tab10(k % 10), lw=1.0)
+            bound = position_sigma_bound(est) if k == banded else None
+            if bound is not None:
+                line = _broken_line(est.stamps_ns, np.column_stack([(est.stamps_ns - t0_ns) / 1e9, bound]),
+                                    _estimate_gap_ns(est.stamps_ns))
+                ax.plot(line[:, 0], line[:, 1], ":", color=plt.cm.tab10(k % 10), lw=1.0)
         top, cut = error_axis_top(errors)
         clipped |= cut
         ax.set_ylim(0, top)
@@ -320,6 +345,9 @@ def _plot_errors(path: Path, results: list[MethodResult], truth: dict[str, Traje
     handles = [plt.Line2D([], [], color=plt.cm.tab10(k % 10),
                           label=f"{r.name} (clipped)" if clipped and r.name == UNBOUNDED_METHOD else r.name)
                for k, r in enumerate(results)]
+    if banded is not None:
+        handles.append(plt.Line2D([], [], color=plt.cm.tab10(banded % 10), ls=":",
+                                  label=f"{results[banded].name} 3-sigma bound (worst axis)"))
     height_in = fig.get_figheight()
     axes[-1, 0].set_xlabel("time [s]")
     fig.tight_layout(rect=(0, 0, 1, 1 - 0.65 / height_in))

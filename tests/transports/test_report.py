@@ -10,7 +10,7 @@ import pytest
 
 from fleetloc.estimator.metrics import evaluate
 from fleetloc.estimator.types import MethodResult, Trajectory
-from fleetloc.transports.report import error_axis_top, write_report
+from fleetloc.transports.report import error_axis_top, position_sigma_bound, write_report
 from fleetloc.transports.tum import read_tum, write_tum
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
@@ -135,3 +135,18 @@ def test_the_markdown_explains_the_counters_its_method_info_holds(tmp_path) -> N
     assert "- `gated`: measurements refused by the innovation gate" in legend
     assert "- `islands_merged`:" in legend and "- `factor_range`: measurement factors added" in legend
     assert "`applied`" not in legend  # only the counters present
+
+
+def test_the_sigma_bound_is_k_times_the_largest_position_sigma_in_any_frame() -> None:
+    """3 sqrt(lambda_max) of the (x, y) block: 3 * 2 m for variances (4, 1) m^2, also rotated by 30 deg
+    (a body-frame block has the world-frame one's eigenvalues); heading variance plays no part."""
+    c, s_ = math.cos(math.radians(30)), math.sin(math.radians(30))
+    rot = np.array([[c, -s_], [s_, c]])
+    covs = np.zeros((2, 3, 3))
+    covs[0, :2, :2] = np.diag([4.0, 1.0])
+    covs[1, :2, :2] = rot @ np.diag([1.0, 4.0]) @ rot.T
+    covs[:, 2, 2] = 100.0
+    traj = Trajectory(np.array([1, 2]), np.zeros((2, 3)), covs)
+    np.testing.assert_allclose(position_sigma_bound(traj), [6.0, 6.0], rtol=1e-12)
+    np.testing.assert_allclose(position_sigma_bound(traj, k=1.0), [2.0, 2.0], rtol=1e-12)
+    assert position_sigma_bound(Trajectory(np.array([1]), np.zeros((1, 3)))) is None
