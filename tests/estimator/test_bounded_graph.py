@@ -115,7 +115,28 @@ def test_bounded_estimates_agree_with_unbounded():
         truth = scene.initial_poses[r]
         err = np.asarray(gtsam.Pose2(*xyt).localCoordinates(gtsam.Pose2(*truth)))
         assert np.hypot(err[0], err[1]) < 0.3 and abs(err[2]) < 0.2
-        assert cov is not None and err @ np.linalg.solve(cov, err) < 11.34  # chi-square 3 dof, 99%
+        # chi-square 3 dof, 99%; one sample: its mean over seeds is checked in the next test
+        assert cov is not None and err @ np.linalg.solve(cov, err) < 11.34
+
+
+def test_frozen_ref_T_odom_covariance_matches_its_error_over_seeds():
+    """The frozen ref_T_odom (value and marginal when its key left the 8 s window) against the true
+    start pose: one scene's NEES is one sample, so over 20 seeds (r1 and r2 each) its mean, 3 for a
+    consistent marginal. Measured: 3.42 (over seeds 0-59: 3.35, every 20-seed block 2.54-4.28).
+    Required 1.5 < mean < 8: a frozen covariance inflated 4x gives 0.86 and fails, as does one
+    understated 4x (13.7)."""
+    nees = []
+    for seed in range(20):
+        scene = simulate_team(3, 40.0, seed=seed, noise=SimNoise())
+        g = SharedGraph(_cfg(scene, lag_s=8.0))
+        _feed(g, scene.observations)
+        assert g.linked == {"r0", "r1", "r2"}, seed
+        for r in ("r1", "r2"):
+            assert g.keys.pose(r, 0) not in g.tracks[r].node_keys, (seed, r)  # frozen, not read live
+            xyt, cov = g.ref_T_odom(r)
+            err = np.asarray(gtsam.Pose2(*xyt).localCoordinates(gtsam.Pose2(*scene.initial_poses[r])))
+            nees.append(float(err @ np.linalg.solve(cov, err)))
+    assert 1.5 < np.mean(nees) < 8.0, np.mean(nees)
 
 
 def test_late_data_older_than_the_lag_is_counted_not_applied():

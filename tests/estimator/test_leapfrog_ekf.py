@@ -140,9 +140,50 @@ def test_odometry_of_the_run_is_consistent_with_its_covariance():
     assert len(nees) >= 40 and 1.5 < np.mean(nees) < 5.0
 
 
+def _with_stated_noise(o, rng):
+    """`o` with noise drawn from its own stated covariance, as the graph's factors model it: a bearing
+    + N(0, sigma^2); a relative pose or an odometry increment Exp(xi) right-multiplied by Exp(d),
+    d ~ N(0, its covariance) (GTSAM's between-factor error Log(z^-1 T_i^-1 T_j))."""
+    import gtsam
+
+    from fleetloc.factors.odometry import log_xyt
+
+    if isinstance(o, Bearing):
+        return dataclasses.replace(o, bearing_rad=o.bearing_rad + rng.normal(0.0, o.sigma_rad))
+    if isinstance(o, RelativePose):
+        p = gtsam.Pose2(*o.pose_xyt).compose(gtsam.Pose2.Expmap(rng.multivariate_normal(np.zeros(3), o.cov_3x3)))
+        return dataclasses.replace(o, pose_xyt=(p.x(), p.y(), p.theta()))
+    if isinstance(o, Odometry):
+        xi, cov = o.increment()
+        p = gtsam.Pose2.Expmap(xi).compose(gtsam.Pose2.Expmap(rng.multivariate_normal(np.zeros(3), cov)))
+        if o.delta_xyt is not None:
+            return dataclasses.replace(o, delta_xyt=(p.x(), p.y(), p.theta()))
+        xi2 = log_xyt(p.x(), p.y(), xi[2] + wrap(p.theta() - xi[2]))  # the turn's angle kept unwrapped
+        return dataclasses.replace(o, twist=tuple(v / o.duration_s for v in xi2))
+    return o
+
+
 def test_fused_graph_reports_its_own_final_uncertainty(noise_free_run):
+    """The graph's final sigma (sqrt trace P_xy: its expected RMS position error) is what its own noise
+    models give. On the noise-free run it is 0.50 mm (A) / 0.53 mm (B) and the error ~5 um; with noise
+    drawn from every observation's stated covariance (16 draws) the error is err ~ sigma:
+    q = mean (err / sigma)^2 is 0.85 measured (1 if consistent; over 40 draws 0.91, every 16-draw
+    block 0.80-1.10). Required 0.45 < q < 2.2 (RMS error / sigma between 0.67 and 1.48): a
+    covariance inflated 4x gives q = 0.21 and fails (the former 0 < sigma < 5 mm passed it), as does
+    one understated 4x (q = 3.4)."""
     sigma = methods.fused_graph(noise_free_run).info["final_sigma_m"]
     assert set(sigma) == {"A", "B"} and all(0.0 < s < 5e-3 for s in sigma.values()), sigma
+    q = []
+    for seed in range(16):
+        rng = np.random.default_rng(100 + seed)
+        noisy = dataclasses.replace(noise_free_run,
+                                    observations=[_with_stated_noise(o, rng) for o in noise_free_run.observations])
+        out = methods.fused_graph(noisy)
+        for r in ("A", "B"):
+            s = out.info["final_sigma_m"][r]
+            assert abs(s - sigma[r]) < 0.01 * sigma[r], (seed, r, s, sigma)  # sub-mm noise: the same linearisation
+            q.append((out.err_m[r] / s) ** 2)
+    assert 0.45 < np.mean(q) < 2.2, np.mean(q)
 
 
 def test_bearings_taken_during_a_half_turn_fit_the_graph():

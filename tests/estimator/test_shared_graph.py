@@ -51,10 +51,24 @@ def _sigmas_apart(est, xyt) -> float:
     return float(np.sqrt(e @ np.linalg.solve(est.cov, e)))
 
 
+def _ref_T_odom_nees(g, scene, robot: str) -> float:
+    """err^T P^-1 err of the robot's ref_T_odom against its true start pose (chi-square, 3 dof)."""
+    xyt, cov = g.ref_T_odom(robot)
+    err = np.asarray(gtsam.Pose2(*xyt).localCoordinates(gtsam.Pose2(*scene.initial_poses[robot])))
+    return float(err @ np.linalg.solve(cov, err))
+
+
+#: seeds of the ref_T_odom NEES Monte Carlo (the `scene` fixture's seed 3 among them)
+NEES_SEEDS = range(20)
+
+
 def test_islands_merge_from_unknown_initial_poses(scene):
     g = _run(scene.observations, _cfg(scene))
     assert g.linked == {"r0", "r1", "r2"}
     assert g.stats["islands_merged"] == 2
+    #: sqrt(diag P) of ref_T_odom, measured on this scene: r1 (0.135 m, 0.296 m, 0.099 rad), r2 (0.243 m,
+    #: 0.173 m, 0.097 rad); the bound is 1.5x the largest: P inflated 4x (sigma 2x) exceeds it
+    sigma_max = np.array([0.45, 0.45, 0.15])
     for r in ("r1", "r2"):
         # ref_T_odom is each robot's true start pose (odometry frame = its pose at start)
         # and its covariance is consistent with the actual error (chi-square, 3 dof, 99%: 11.34)
@@ -62,11 +76,25 @@ def test_islands_merge_from_unknown_initial_poses(scene):
         truth = scene.initial_poses[r]
         err = np.asarray(gtsam.Pose2(*xyt).localCoordinates(gtsam.Pose2(*truth)))
         assert np.hypot(err[0], err[1]) < 0.3 and abs(err[2]) < 0.2
-        assert err @ np.linalg.solve(cov, err) < 11.34
-        assert np.all(np.sqrt(np.diag(cov)) < 0.5)
+        assert err @ np.linalg.solve(cov, err) < 11.34  # one sample: its mean over seeds is checked below
+        assert np.all(np.sqrt(np.diag(cov)) < sigma_max), (r, np.sqrt(np.diag(cov)))
         est = g.estimate(r, scene.end_ns)
         true_end = truth_at(scene.truth[r], np.array([scene.end_ns]))[0][0]
         assert est.linked and np.hypot(*(np.array(est.xyt[:2]) - true_end[:2])) < 0.2
+
+
+def test_ref_T_odom_covariance_matches_its_error_over_seeds():
+    """One scene's NEES is one sample (a one-sided < 11.34 passes any inflated covariance): over 20
+    seeds (2 robots each) the mean NEES of ref_T_odom is 3 for a consistent graph. Measured: 3.92
+    (over seeds 0-59: 3.42, every 20-seed block 2.21-4.22). Required 1.5 < mean < 8: a covariance
+    inflated 4x gives 0.98 and fails, as does one understated 4x (15.7)."""
+    nees = []
+    for seed in NEES_SEEDS:
+        sc = simulate_team(3, 40.0, seed=seed, noise=SimNoise())
+        g = _run(sc.observations, _cfg(sc))
+        assert g.linked == {"r0", "r1", "r2"}, seed
+        nees += [_ref_T_odom_nees(g, sc, r) for r in ("r1", "r2")]
+    assert 1.5 < np.mean(nees) < 8.0, np.mean(nees)
 
 
 def test_unlinked_robot_is_reported_in_its_own_frame(scene):

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-import shutil
 import socket
 import subprocess
 import sys
@@ -79,12 +78,10 @@ def test_rrd_is_written_and_loads_with_the_expected_entities(tmp_path: Path) -> 
         trail.extend(last if not trail else last[1:])
     np.testing.assert_allclose(trail, expected, atol=1e-5)
     assert len(cols["/world/truth/r3/track"]["Points3D:positions"]) == 4
-    # the .rrd verifies with the rerun CLI shipped in rerun-sdk
-    cli = shutil.which("rerun", path=str(Path(sys.executable).parent))
-    if cli is not None:
-        res = subprocess.run([cli, "rrd", "verify", str(path)], capture_output=True, text=True, timeout=60,
-                             stdin=subprocess.DEVNULL)
-        assert res.returncode == 0, res.stderr
+    # the .rrd verifies with the rerun CLI shipped in rerun-sdk (a hard dependency: never skipped)
+    res = subprocess.run([sys.executable, "-m", "rerun", "rrd", "verify", str(path)], capture_output=True, text=True,
+                         timeout=60, stdin=subprocess.DEVNULL)
+    assert res.returncode == 0, f"`python -m rerun rrd verify` failed (exit {res.returncode}): {res.stderr[-2000:]}"
 
 
 def test_covariance_ellipse_is_the_position_block_rotated_into_the_reference_frame(tmp_path: Path) -> None:

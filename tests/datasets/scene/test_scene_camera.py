@@ -2,7 +2,6 @@
 
 import math
 
-import cv2
 import numpy as np
 import pytest
 
@@ -103,19 +102,6 @@ def test_face_texture_orientation():
     row = (y0 + y1) // 2
     left, right = r.image[row, x0 + 3], r.image[row, x1 - 3]
     assert left[0] > 100 and left[1] == 0 and right[1] > 100 and right[0] == 0
-
-
-def test_qr_pawn_facing_camera_decodes_and_corners_match():
-    payload = "pawn-3"
-    cam = Camera.from_hfov(640, 480, 60.0, x=0.0, y=0.0, z=0.10, yaw=0.0)
-    pose = (1.0, 0.05, math.pi)          # the Pawn's front faces the camera
-    world = World(robots.pawn("pawn", pose, qr_payload=payload))
-    img = cam.render(world, rng=np.random.default_rng(1), pixel_noise_sigma=2.0).image
-    text, pts, _ = cv2.QRCodeDetector().detectAndDecode(cv2.cvtColor(img, cv2.COLOR_RGB2GRAY))
-    assert text == payload
-    corners_w = robots.body_to_world(pose, robots.pawn_qr_corners_body(payload, "front"))
-    uv, _ = cam.project(corners_w)
-    assert np.max(np.abs(pts.reshape(4, 2) - uv)) < 3.0
 
 
 def test_render_is_deterministic_for_a_seed():

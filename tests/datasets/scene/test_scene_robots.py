@@ -78,13 +78,21 @@ def test_bad_model_input():
 
 @pytest.mark.parametrize("face, yaw", [("front", math.pi), ("back", 0.0), ("left", math.pi / 2), ("right", -math.pi / 2)])
 def test_face_specific_qr_codes_decode_where_predicted(face, yaw):
+    """`face` (of four, each with its own code) looks at the camera, a little off axis, through sensor
+    noise: its code decodes, with corners where pawn_qr_corners_body projects (measured: 0.8-0.9 px).
+    (This also holds the former test_scene_camera front-face QR check: pixel noise, 5 cm off axis.)"""
     import cv2
     from fleetloc.datasets.scene.camera import Camera
     payloads = {f: f"pawn:{f}" for f in robots.SIDE_FACES}
-    pose = (0.9, 0.0, yaw)                                   # `face` looks at the camera
+    pose = (0.9, 0.05, yaw)                                  # `face` looks at the camera
     cam = Camera.from_hfov(480, 360, 60.0, x=0.0, y=0.0, z=0.10, yaw=0.0)
-    img = cam.render(World(robots.pawn("pawn", pose, qr_payload=payloads))).image
+    img = cam.render(World(robots.pawn("pawn", pose, qr_payload=payloads)), rng=np.random.default_rng(1),
+                     pixel_noise_sigma=2.0).image
     text, pts, _ = cv2.QRCodeDetector().detectAndDecode(cv2.cvtColor(img, cv2.COLOR_RGB2GRAY))
     assert text == payloads[face]
     uv, _ = cam.project(robots.body_to_world(pose, robots.pawn_qr_corners_body(payloads[face], face)))
     assert np.max(np.abs(pts.reshape(4, 2) - uv)) < 3.0
+    if face == "front":  # a plain string payload (qr_face defaults to "front") is that same front code
+        plain = robots.pawn("pawn", pose, qr_payload=payloads["front"])[0].face_textures
+        assert set(plain) == {"front"}
+        np.testing.assert_array_equal(plain["front"], robots.pawn("pawn", pose, qr_payload=payloads)[0].face_textures["front"])

@@ -1,5 +1,5 @@
-"""Edge-Pawn training scenes (datasets.scenarios.dmls_detector_scenes, edge_pawn=True) and the shipped
-model on the paper's edge poses.
+"""Edge-Pawn training scenes (datasets.scenarios.dmls_detector_scenes, edge_pawn=True). The shipped
+model on the paper's poses, the FOV-edge ones included, is checked once, in test_dmls_detector_model.py.
 
 The edge recipe must put the Pawn across the left or right image border with its box the visible
 part (as the renderer gives), use seeds no other block uses, and leave the default recipe (what the
@@ -59,26 +59,6 @@ def test_default_recipe_is_not_the_edge_one():
     assert a.boxes == b.boxes
     c = make_scene(seed, edge_pawn=True)
     assert not np.array_equal(a.image, c.image)
-
-
-@pytest.fixture(scope="module")
-def poses():
-    from fleetloc.factors.dmls.detector import DEFAULT_MODEL, default_detector
-    from fleetloc.tools.eval_detector import paper_poses
-
-    return paper_poses(DEFAULT_MODEL, default_detector().score_threshold)
-
-
-@pytest.mark.parametrize("scenario", ["1", "2"])
-def test_shipped_model_finds_every_paper_pose_edges_included(poses, scenario):
-    """The paper's DMLS found all 16 poses of Scenarios 1 and 2, the FOV-edge ones included."""
-    assert poses[scenario]["detected"] == poses[scenario]["poses"] == 16, poses[scenario]
-    assert poses[scenario]["wrong"] == 0
-
-
-def test_shipped_model_gives_no_pawn_box_when_it_is_hidden(poses):
-    """Scenario 3.3: the Pawn behind the adversary; a pawn box there could only be wrong."""
-    assert poses["3.3"]["pawn_visible"] == 0 and poses["3.3"]["detected"] == 0 and poses["3.3"]["wrong"] == 0
 
 
 def test_render_set_caches_edge_scenes_apart_at_model_scale(tmp_path):

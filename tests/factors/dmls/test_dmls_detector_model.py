@@ -73,12 +73,15 @@ def test_larger_image_gives_the_same_boxes_scaled(detector, scenes):
 
 
 def test_paper_scenario_poses_edges_included_and_hidden_pawn_not_found(detector):
-    """The paper's Scenario 1/2 poses (the DMLS found all 16 of each, edges included) and 3.3
-    (Pawn hidden behind the adversary: no pawn box at all)."""
+    """The paper's Scenario 1/2 poses (the DMLS found all 16 of each, the FOV-edge ones included, with
+    no wrong box), Scenario 4's, 3.1/3.2, and 3.3 (Pawn hidden behind the adversary: a pawn box there
+    could only be wrong, so none at all). The one place these poses are rendered (about 4 s)."""
     from fleetloc.tools.eval_detector import paper_poses
 
     poses = paper_poses(DEFAULT_MODEL, detector.score_threshold)
     assert poses["3.3"]["pawn_visible"] == 0 and poses["3.3"]["wrong"] == 0 and poses["3.3"]["detected"] == 0
     assert poses["3.1"]["detected"] == poses["3.2"]["detected"] == 1
-    assert poses["1"]["detected"] >= PAPER_MIN_DETECTED["1"] and poses["2"]["detected"] >= PAPER_MIN_DETECTED["2"], poses
-    assert poses["4"]["detected"] >= PAPER_MIN_DETECTED["4"], poses
+    for scenario in ("1", "2", "4"):
+        assert poses[scenario]["poses"] == 16, (scenario, poses[scenario])
+        assert poses[scenario]["detected"] >= PAPER_MIN_DETECTED[scenario], (scenario, poses[scenario])
+    assert poses["1"]["wrong"] == 0 and poses["2"]["wrong"] == 0, poses

@@ -85,11 +85,31 @@ def test_every_correspondence_is_used_by_default(short_run):
     assert max(s.n_correspondences for s in capped.steps) == 100
 
 
+#: seeds of the short run's Monte Carlo below (the `short_run` fixture's seed 5 first)
+SIGMA_SEEDS = range(5, 13)
+
+
 def test_fused_graph_on_a_noisy_run_is_consistent_with_its_sigma(short_run):
     """The tight standing-robot model keeps iSAM2 well posed (no indeterminate system) with bearings at
-    any weight, and the graph's own final sigma covers its error."""
-    for scale in (1.0, 100.0):
-        out = methods.fused_graph(short_run, bearing_sigma_scale=scale)
-        for r in ("A", "B"):
-            assert math.isfinite(out.err_m[r])
-            assert out.err_m[r] < 4.0 * out.info["final_sigma_m"][r] + 1e-3, (scale, out.err_m, out.info)
+    any weight, and the graph's own final sigma covers its error.
+
+    One run's error is one sample, so besides the per-run bound (never more than 4 sigma + 1 mm off)
+    the sigma is held against the RMS error over 8 seeds: sigma = sqrt(trace P_xy) is the graph's
+    expected RMS position error, so q = mean (err / sigma)^2 over seeds, robots and bearing weights is
+    1 for a consistent graph. Measured over seeds 5-12: q = 1.93 (bearings at weight 1: 2.33, at 1/100:
+    1.53: the graph is somewhat overconfident, more so with its bearings at full weight); over seeds 0-29: 1.50, every 8-seed block 0.89-2.12. Required 0.7 < q < 4 (RMS error /
+    sigma between 0.84 and 2): a covariance inflated 4x (sigma 2x) gives q = 0.48 and fails, as does
+    one understated 4x (q = 7.7)."""
+    q = []
+    for seed in SIGMA_SEEDS:
+        run = short_run if seed == 5 else simulate_hallway(HallwayConfig(length_m=0.8, track_s=10.0),
+                                                           np.random.default_rng(seed))
+        for scale in (1.0, 100.0):
+            out = methods.fused_graph(run, bearing_sigma_scale=scale)
+            for r in ("A", "B"):
+                err, sigma = out.err_m[r], out.info["final_sigma_m"][r]
+                assert math.isfinite(err) and sigma > 0.0, (seed, scale, out.err_m, out.info)
+                assert err < 4.0 * sigma + 1e-3, (seed, scale, out.err_m, out.info)
+                q.append((err / sigma) ** 2)
+    assert len(q) == 4 * len(SIGMA_SEEDS)
+    assert 0.7 < np.mean(q) < 4.0, np.mean(q)
