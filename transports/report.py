@@ -1,4 +1,5 @@
-"""Replay/comparison report writer: report.json, report.md, trajectories.png, errors.png, tum/*.txt.
+"""Replay/comparison report writer: report.json, report.md, trajectories.png, robot_trajectories.png,
+errors.png, tum/*.txt.
 
 Inputs are the methods' results (per-robot trajectories at the evaluation stamps, in the reference
 frame), the truth and the metrics of `fleetloc.estimator.metrics.evaluate` per method. numpy and
@@ -196,6 +197,9 @@ def render_markdown(report: dict) -> str:
     lines += _table(["robot", *methods], per_rows)
     lines += ["", "## Plots", "", "![trajectories](trajectories.png)", "",
               "[trajectories.png](trajectories.png): truth dashed, estimate solid, one colour per robot", "",
+              "![robot trajectories](robot_trajectories.png)", "",
+              "[robot_trajectories.png](robot_trajectories.png): each robot's truth and estimates, one colour "
+              "per method", "",
               "![errors](errors.png)", "", "[errors.png](errors.png): position error over time, with the graph's 3-sigma bound dotted "
               "(y axes scaled to the estimators: dead reckoning clipped)", "",
               "TUM files for `evo` are in [tum/](tum/)."]
@@ -268,6 +272,43 @@ def _plot_trajectories(path: Path, results: list[MethodResult], truth: dict[str,
                 plt.Line2D([], [], color="k", ls="-", label="estimate")]
     fig.legend(handles=handles, loc="lower center", ncol=min(len(handles), 8), frameon=False)
     fig.suptitle(_plot_title(report))
+    fig.tight_layout(rect=(0, 0.06 if nrows == 1 else 0.03, 1, 1))
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def _plot_robot_trajectories(path: Path, results: list[MethodResult], truth: dict[str, Trajectory],
+                             robots: list[str], report: dict) -> None:
+    """One subplot per robot: its truth (black, dashed) and every estimator's trajectory (one colour per
+    method, as in errors.png; dead reckoning left out: it wanders off and would set the axes), equal
+    axes. What a long run's all-robots figure cannot show: where each robot's estimates part."""
+    import matplotlib.pyplot as plt
+
+    shown = [(k, r) for k, r in enumerate(results) if r.name != UNBOUNDED_METHOD]
+    ncols = min(3, max(1, len(robots)))
+    nrows = math.ceil(max(1, len(robots)) / ncols)
+    fig, axes = plt.subplots(nrows, ncols, figsize=(5.2 * ncols, 5.0 * nrows), squeeze=False)
+    for ax, robot in zip(axes.flat, robots):
+        if robot in truth:
+            t = truth[robot]
+            line = _broken_line(t.stamps_ns, t.xyt[:, :2], MAX_TRUTH_GAP_S * 1e9)
+            ax.plot(line[:, 0], line[:, 1], "--", color="k", lw=1.0, alpha=0.8)
+        for k, result in shown:
+            est = result.trajectories.get(robot)
+            if est is not None and len(est):
+                line = _broken_line(est.stamps_ns, est.xyt[:, :2], _estimate_gap_ns(est.stamps_ns))
+                ax.plot(line[:, 0], line[:, 1], "-", color=plt.cm.tab10(k % 10), lw=1.0)
+        ax.set_title(robot)
+        ax.set_xlabel("x [m]")
+        ax.set_ylabel("y [m]")
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.grid(True, alpha=0.3)
+    for ax in list(axes.flat)[len(robots):]:
+        ax.set_visible(False)
+    handles = [plt.Line2D([], [], color="k", ls="--", label="truth")]
+    handles += [plt.Line2D([], [], color=plt.cm.tab10(k % 10), label=r.name) for k, r in shown]
+    fig.legend(handles=handles, loc="lower center", ncol=min(len(handles), 8), frameon=False)
+    fig.suptitle(f"{_plot_title(report)}: each robot")
     fig.tight_layout(rect=(0, 0.06 if nrows == 1 else 0.03, 1, 1))
     fig.savefig(path, dpi=100)
     plt.close(fig)
@@ -393,7 +434,8 @@ def _write_tum_files(tum_dir: Path, results: list[MethodResult], truth: dict[str
 def write_report(out_dir: str | Path, source: str, mode: str, duration_s: float,
                  results: list[MethodResult], truth: dict[str, Trajectory],
                  metrics: dict[str, dict], extra: dict | None = None) -> dict:
-    """Write report.json, report.md, trajectories.png, errors.png and tum/ into out_dir; return the report.
+    """Write report.json, report.md, trajectories.png, robot_trajectories.png, errors.png and tum/ into
+    out_dir; return the report.
 
     report["methods"][NAME] holds the method's metrics (ate_rmse_m, heading_rmse_deg,
     pairwise_rmse_m, nees, per_robot, coverage, n_evaluated, ...), wall_s [s],
@@ -408,7 +450,7 @@ def write_report(out_dir: str | Path, source: str, mode: str, duration_s: float,
     robots = _robots(results, truth)
     methods = {r.name: _method_entry(r, metrics.get(r.name) or evaluate(r.trajectories, truth), duration_s)
                for r in results}
-    files = ["report.json", "report.md", "trajectories.png", "errors.png"]
+    files = ["report.json", "report.md", "trajectories.png", "robot_trajectories.png", "errors.png"]
     report: dict = {"source": source, "mode": mode, "duration_s": duration_s, "robots": robots,
                     "methods": methods, "extra": extra or {}, "files": files}
     report["files"] += _write_tum_files(out / "tum", results, truth)
@@ -416,6 +458,7 @@ def write_report(out_dir: str | Path, source: str, mode: str, duration_s: float,
     starts = [int(t.stamps_ns.min()) for r in results for t in r.trajectories.values() if len(t)]
     t0_ns = min(starts, default=0)
     _plot_trajectories(out / "trajectories.png", results, truth, robots, report)
+    _plot_robot_trajectories(out / "robot_trajectories.png", results, truth, robots, report)
     _plot_errors(out / "errors.png", results, truth, robots, t0_ns, _plot_title(report))
     (out / "report.json").write_text(json.dumps(report, indent=2, allow_nan=False) + "\n")
     (out / "report.md").write_text(render_markdown(report))

@@ -91,7 +91,8 @@ def test_write_report_writes_every_file_with_the_required_keys(tmp_path) -> None
     assert "(trajectories.png)" in md and "(errors.png)" in md and "range_sigma_m" in md
     assert "85.0 %" in md  # graph coverage
 
-    for png in ("trajectories.png", "errors.png"):
+    assert "(robot_trajectories.png)" in md
+    for png in ("trajectories.png", "robot_trajectories.png", "errors.png"):
         blob = (out / png).read_bytes()
         assert blob[:8] == PNG_SIGNATURE and len(blob) > 5000
     tum = sorted(p.name for p in (out / "tum").iterdir())
