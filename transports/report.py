@@ -240,41 +240,60 @@ def _estimate_gap_ns(stamps_ns: np.ndarray) -> float:
     return max(1e9, 5.0 * float(np.median(np.diff(np.sort(stamps_ns)))))
 
 
+def _xy_grid(n: int):
+    """(fig, axes) for n equal-axes x-y subplots, three to a row."""
+    import matplotlib.pyplot as plt
+
+    ncols = min(3, max(1, n))
+    nrows = math.ceil(max(1, n) / ncols)
+    return plt.subplots(nrows, ncols, figsize=(5.2 * ncols, 5.0 * nrows), squeeze=False)
+
+
+def _draw_xy(ax, traj: Trajectory, style: str, colour, max_gap_ns: float, **kw) -> None:
+    """A trajectory's x-y line on `ax`, broken at time gaps wider than max_gap_ns."""
+    line = _broken_line(traj.stamps_ns, traj.xyt[:, :2], max_gap_ns)
+    ax.plot(line[:, 0], line[:, 1], style, color=colour, **kw)
+
+
+def _finish_xy_grid(path: Path, fig, axes, n: int, titles: list[str], handles: list, title: str) -> None:
+    """Label the first n subplots (x [m], y [m], equal axes, `titles`), hide the rest, put the legend
+    below and `title` above, save to `path`."""
+    import matplotlib.pyplot as plt
+
+    for ax, name in zip(axes.flat, titles):
+        ax.set_title(name)
+        ax.set_xlabel("x [m]")
+        ax.set_ylabel("y [m]")
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.grid(True, alpha=0.3)
+    for ax in list(axes.flat)[n:]:
+        ax.set_visible(False)
+    fig.legend(handles=handles, loc="lower center", ncol=min(len(handles), 8), frameon=False)
+    fig.suptitle(title)
+    fig.tight_layout(rect=(0, 0.06 if axes.shape[0] == 1 else 0.03, 1, 1))
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
 def _plot_trajectories(path: Path, results: list[MethodResult], truth: dict[str, Trajectory],
                        robots: list[str], report: dict) -> None:
     """One subplot per method: truth dashed, estimate solid, one colour per robot, equal axes."""
     import matplotlib.pyplot as plt
 
-    ncols = min(3, max(1, len(results)))
-    nrows = math.ceil(max(1, len(results)) / ncols)
-    fig, axes = plt.subplots(nrows, ncols, figsize=(5.2 * ncols, 5.0 * nrows), squeeze=False)
+    fig, axes = _xy_grid(len(results))
     colours = {r: plt.cm.tab10(i % 10) for i, r in enumerate(robots)}
     for ax, result in zip(axes.flat, results):
         for robot in robots:
             if robot in truth:
-                t = truth[robot]
-                line = _broken_line(t.stamps_ns, t.xyt[:, :2], MAX_TRUTH_GAP_S * 1e9)
-                ax.plot(line[:, 0], line[:, 1], "--", color=colours[robot], lw=1.0, alpha=0.8)
+                _draw_xy(ax, truth[robot], "--", colours[robot], MAX_TRUTH_GAP_S * 1e9, lw=1.0, alpha=0.8)
             est = result.trajectories.get(robot)
             if est is not None and len(est):
-                line = _broken_line(est.stamps_ns, est.xyt[:, :2], _estimate_gap_ns(est.stamps_ns))
-                ax.plot(line[:, 0], line[:, 1], "-", color=colours[robot], lw=1.4, label=robot)
-        ate = report["methods"][result.name].get("ate_rmse_m")
-        ax.set_title(f"{result.name}  (ATE {_fmt(ate)} m)")
-        ax.set_xlabel("x [m]")
-        ax.set_ylabel("y [m]")
-        ax.set_aspect("equal", adjustable="datalim")
-        ax.grid(True, alpha=0.3)
-    for ax in list(axes.flat)[len(results):]:
-        ax.set_visible(False)
+                _draw_xy(ax, est, "-", colours[robot], _estimate_gap_ns(est.stamps_ns), lw=1.4)
+    titles = [f"{r.name}  (ATE {_fmt(report['methods'][r.name].get('ate_rmse_m'))} m)" for r in results]
     handles = [plt.Line2D([], [], color=colours[r], label=r) for r in robots]
     handles += [plt.Line2D([], [], color="k", ls="--", label="truth"),
                 plt.Line2D([], [], color="k", ls="-", label="estimate")]
-    fig.legend(handles=handles, loc="lower center", ncol=min(len(handles), 8), frameon=False)
-    fig.suptitle(_plot_title(report))
-    fig.tight_layout(rect=(0, 0.06 if nrows == 1 else 0.03, 1, 1))
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+    _finish_xy_grid(path, fig, axes, len(results), titles, handles, _plot_title(report))
 
 
 def _plot_robot_trajectories(path: Path, results: list[MethodResult], truth: dict[str, Trajectory],
@@ -285,33 +304,17 @@ def _plot_robot_trajectories(path: Path, results: list[MethodResult], truth: dic
     import matplotlib.pyplot as plt
 
     shown = [(k, r) for k, r in enumerate(results) if r.name != UNBOUNDED_METHOD]
-    ncols = min(3, max(1, len(robots)))
-    nrows = math.ceil(max(1, len(robots)) / ncols)
-    fig, axes = plt.subplots(nrows, ncols, figsize=(5.2 * ncols, 5.0 * nrows), squeeze=False)
+    fig, axes = _xy_grid(len(robots))
     for ax, robot in zip(axes.flat, robots):
         if robot in truth:
-            t = truth[robot]
-            line = _broken_line(t.stamps_ns, t.xyt[:, :2], MAX_TRUTH_GAP_S * 1e9)
-            ax.plot(line[:, 0], line[:, 1], "--", color="k", lw=1.0, alpha=0.8)
+            _draw_xy(ax, truth[robot], "--", "k", MAX_TRUTH_GAP_S * 1e9, lw=1.0, alpha=0.8)
         for k, result in shown:
             est = result.trajectories.get(robot)
             if est is not None and len(est):
-                line = _broken_line(est.stamps_ns, est.xyt[:, :2], _estimate_gap_ns(est.stamps_ns))
-                ax.plot(line[:, 0], line[:, 1], "-", color=plt.cm.tab10(k % 10), lw=1.0)
-        ax.set_title(robot)
-        ax.set_xlabel("x [m]")
-        ax.set_ylabel("y [m]")
-        ax.set_aspect("equal", adjustable="datalim")
-        ax.grid(True, alpha=0.3)
-    for ax in list(axes.flat)[len(robots):]:
-        ax.set_visible(False)
+                _draw_xy(ax, est, "-", plt.cm.tab10(k % 10), _estimate_gap_ns(est.stamps_ns), lw=1.0)
     handles = [plt.Line2D([], [], color="k", ls="--", label="truth")]
     handles += [plt.Line2D([], [], color=plt.cm.tab10(k % 10), label=r.name) for k, r in shown]
-    fig.legend(handles=handles, loc="lower center", ncol=min(len(handles), 8), frameon=False)
-    fig.suptitle(f"{_plot_title(report)}: each robot")
-    fig.tight_layout(rect=(0, 0.06 if nrows == 1 else 0.03, 1, 1))
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+    _finish_xy_grid(path, fig, axes, len(robots), list(robots), handles, f"{_plot_title(report)}: each robot")
 
 
 def _plot_title(report: dict) -> str:
