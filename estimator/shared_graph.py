@@ -665,6 +665,20 @@ class SharedGraph(FixedLagMixin, GatingMixin):
                 ka, kb = factor.keys()[0], factor.keys()[1]
                 self._segments[(ka, kb)] = ("new", len(self._new))
                 self._new.append((factor, (ka, kb)))
+        if self._lag is not None and island.values:
+            # bounded mode: the measurements that aligned the island may have left the window, and only
+            # those still in it are replayed below, which can leave the merged nodes without a gauge
+            # (one range-bearing fixes 2 of 3 DOF: iSAM2 then finds the system indeterminate). A prior
+            # from the alignment, as loose as its inlier threshold (position) and that over half the
+            # required spread (heading), keeps it determinate; beside cm-level measurements it adds
+            # next to nothing.
+            cfg = self.config
+            first = next(k for k in track.node_keys if k in island.values)
+            sigmas = np.array([cfg.align_inlier_m, cfg.align_inlier_m,
+                               cfg.align_inlier_m / max(0.5 * cfg.align_min_spread_m, 1e-3)])
+            self._new.append((gtsam.PriorFactorPose2(first, self._fresh[first],
+                                                     gtsam.noiseModel.Diagonal.Sigmas(sigmas)), None))
+            self.stats["island_merge_priors"] += 1
         self.stats["islands_merged"] += 1
         for obs in island.held:
             self._measurement(obs, self._robots_of(obs), replayed=True)

@@ -134,6 +134,7 @@ COUNTERS = {
     "keyframes_skipped_in_gaps": "keyframe nodes not created inside odometry gaps",
     "odometry_timeout": "measurements dropped after waiting max_wait_s for odometry that never came",
     "islands_merged": "robots whose own frame was aligned and merged into the reference frame",
+    "island_merge_priors": "bounded mode: merged islands given a loose prior from their alignment (gauge)",
     "landmark_copies": "measurements of a surveyed landmark, each to its own copy of it (GraphConfig)",
     "factor_KIND": "measurement factors added, per observation kind",
     "gate_verified": "measurements that passed a tight innovation gate (added without a robust kernel)",

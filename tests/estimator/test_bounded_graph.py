@@ -235,6 +235,28 @@ def test_island_that_links_late_keeps_a_bounded_island_and_a_right_frame(long_sc
     assert end.linked and np.hypot(*(np.array(end.xyt[:2]) - true_end[:2])) < 0.3
 
 
+def test_an_island_aligned_by_measurements_that_left_the_window_still_merges():
+    """MRCLAM sample, relative mode, 20 s with a 3 s lag: robot2's island is aligned by range-bearings
+    whose robot1 nodes have been marginalised, so only the in-window one is replayed at the merge; a
+    range-bearing fixes 2 of 3 DOF, and without the merge's gauge prior iSAM2 found the system
+    indeterminate (RuntimeError). Now every robot the unbounded graph links is linked here too, with
+    finite estimates close to the unbounded ones."""
+    from fleetloc.estimator.graph_methods import Isam2Method
+    from fleetloc.estimator.replay import eval_stamps, graph_config_for, run_online
+    from fleetloc.tools.sources import load_source
+
+    data = load_source("sample:mrclam6", "relative", 20.0, warn=False)
+    robots, stamps = sorted(data.initial_poses), eval_stamps(data.start_ns, data.end_ns, 1.0)
+    runs = {}
+    for lag in (None, 3.0):
+        method = Isam2Method(graph_config_for(data, GraphConfig(lag_s=lag)))
+        runs[lag] = (method.graph, evaluate(run_online(method, data, stamps, robots)[0], data.truth))
+    (full, m_full), (bounded, m_bounded) = runs[None], runs[3.0]
+    assert bounded.stats["island_merge_priors"] == bounded.stats["islands_merged"] >= 2
+    assert bounded.linked == full.linked and len(full.linked) >= 3
+    assert m_bounded["ate_rmse_m"] < 1.5 * m_full["ate_rmse_m"] and np.isfinite(m_bounded["nees"])
+
+
 def test_config_checks():
     with pytest.raises(ValueError, match="lag_s"):
         SharedGraph(GraphConfig(lag_s=1.5))
