@@ -59,20 +59,33 @@ def _methods(text: str) -> tuple[str, ...]:
 
 
 def _graph_option(text: str) -> tuple[str, object]:
-    """NAME=VALUE of one GraphConfig field, checked now: parse_override checks the name and the
-    type, GraphConfig(NAME=VALUE) the range (both raise ValueError naming the field and the value)."""
-    from fleetloc.estimator.graph_config import GraphConfig, parse_override
+    """NAME=VALUE of one GraphConfig field, its name and type checked by parse_override (ValueError
+    naming the field and the value); the values' ranges, which may depend on each other (lag_s on
+    keyframe_s), are checked together once all are parsed (_graph_values)."""
+    from fleetloc.estimator.graph_config import parse_override
 
     try:
-        name, value = parse_override(text)
-        GraphConfig(**{name: value})
+        return parse_override(text)
     except ValueError as e:
         raise argparse.ArgumentTypeError(str(e)) from None
-    return name, value
+
+
+def _graph_values(args: argparse.Namespace) -> str | None:
+    """The --graph overrides together must make a GraphConfig: the error (`argument --graph: ...`) or None."""
+    from fleetloc.estimator.graph_config import GraphConfig
+
+    if not getattr(args, "graph", None):
+        return None
+    try:
+        GraphConfig(**dict(args.graph))
+    except ValueError as e:
+        return f"argument --graph: {e}"
+    return None
 
 
 def _add_graph_option(parser: argparse.ArgumentParser) -> None:
     """--graph NAME=VALUE (repeatable), for every command that runs the graph methods."""
+    parser.checks.append(_graph_values)
     parser.add_argument("--graph", type=_graph_option, action="append", metavar="NAME=VALUE",
                         help="change a GraphConfig field for the graph methods, e.g. gate_cross_covariance=false "
                              "or robust_k=2 (repeatable; VALUE is JSON or a plain string; default: none changed; "

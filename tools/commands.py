@@ -24,7 +24,23 @@ DATA_DEFAULT_HELP = ("from the current directory if it exists there, else from t
 
 class Parser(argparse.ArgumentParser):
     """An ArgumentParser whose errors are one line (`PROG: error: MESSAGE (see PROG --help)`, exit
-    status 2) instead of the usage block and the error. Subparsers inherit the class."""
+    status 2) instead of the usage block and the error. Subparsers inherit the class.
+
+    `checks`: functions of the parsed namespace run after this parser's arguments are all parsed,
+    each returning an error message or None: for what only the options together can tell (e.g.
+    several --graph overrides that must fit each other)."""
+
+    def __init__(self, *args, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self.checks: list[Callable[[argparse.Namespace], str | None]] = []
+
+    def parse_known_args(self, args=None, namespace=None):  # type: ignore[override]
+        namespace, extras = super().parse_known_args(args, namespace)
+        for check in self.checks:
+            message = check(namespace)
+            if message:
+                self.error(message)
+        return namespace, extras
 
     def error(self, message: str):  # type: ignore[override]
         self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")

@@ -87,6 +87,15 @@ def test_bad_graph_values_are_refused_when_parsed(override, words, capsys):
     assert line.startswith("fleetloc replay: error: argument --graph:")
 
 
+def test_graph_overrides_are_checked_together_not_each_against_the_defaults(capsys):
+    """lag_s=1.5 needs keyframe_s < 0.75: refused alone (default keyframe_s 1 s), accepted with
+    keyframe_s=0.5 given after it (each override checked alone against the defaults refused it)."""
+    one_line_error(["replay", "sample:mrclam6", "--graph", "lag_s=1.5"], capsys, "--graph", "lag_s=1.5",
+                   "keyframe_s")
+    args = build_parser().parse_args(["replay", "sample:mrclam6", "--graph", "lag_s=1.5", "--graph", "keyframe_s=0.5"])
+    assert dict(args.graph) == {"lag_s": 1.5, "keyframe_s": 0.5}
+
+
 # ------------------------------------------------------------------------------ sources
 @pytest.mark.parametrize("argv, words", [
     (["replay", "sample:mrclam7"], ("sample:mrclam7", "sample:mrclam6")),
