@@ -4,10 +4,8 @@ FleetlocError naming it, and the rows a loader skipped are one warning line (war
 
 from __future__ import annotations
 
-import gzip
 import logging
 import sys
-import zlib
 from pathlib import Path
 
 from fleetloc.factors.errors import FleetlocError
@@ -51,21 +49,10 @@ def _embedded_samples() -> list[str]:
     return sorted(p.name for p in base.iterdir() if p.is_dir() and not p.name.startswith(("_", ".")))
 
 
-def _broken_gzip(folder: Path) -> Path | None:
-    """The first .dat.gz file of `folder` that cannot be read to its end."""
-    for f in sorted(folder.glob("*.dat.gz")):
-        try:
-            with gzip.open(f) as g:
-                while g.read(1 << 20):
-                    pass
-        except (EOFError, OSError, zlib.error):
-            return f
-    return None
-
-
 def _load_mrclam(source: str, mode: str, time_limit_s: float | None, noise_model: str, noise_params: str | None):
-    """load_mrclam with its errors on unreadable input (a missing file, a truncated .gz, no rows) as
-    FleetlocError naming the file; `noise_params` a NoiseParams JSON instead of DS6's."""
+    """load_mrclam with its errors on unreadable input (a missing file, no rows) as FleetlocError
+    naming the file (a damaged .gz is not one: datasets.mrclam keeps its rows up to the damage and
+    reports the line); `noise_params` a NoiseParams JSON instead of DS6's."""
     from fleetloc.datasets.mrclam import load_mrclam
     from fleetloc.datasets.mrclam_noise import NoiseParams
 
@@ -75,9 +62,6 @@ def _load_mrclam(source: str, mode: str, time_limit_s: float | None, noise_model
         noise = noise.correlated() if noise_model == "correlated" else noise
     try:
         return load_mrclam(source, mode, noise=noise, time_limit_s=time_limit_s, noise_model=noise_model)
-    except (EOFError, zlib.error, gzip.BadGzipFile) as exc:
-        bad = None if source.startswith("sample:") else _broken_gzip(Path(source))
-        raise FleetlocError(f"{bad or source}: truncated or corrupt gzip file ({exc})") from exc
     except (OSError, ValueError) as exc:
         msg = one_line(exc)
         raise FleetlocError(msg if source in msg else f"{source}: {msg}") from exc
