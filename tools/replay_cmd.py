@@ -12,7 +12,7 @@ from fleetloc.factors.errors import FleetlocError
 from fleetloc.tools.commands import MRCLAM_DS6, check_writable_dir, check_writable_file, data_default
 from fleetloc.tools.progress import progress_bar
 from fleetloc.tools.replay_g2o import replay_g2o_command
-from fleetloc.tools.sources import load_source, source_kind, warn_skipped
+from fleetloc.tools.sources import load_source, source_kind
 
 
 def _graph_overrides(pairs: list[tuple[str, object]] | None) -> dict[str, object]:
@@ -113,15 +113,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
 
 def _replay_log(args: argparse.Namespace, methods: tuple[str, ...], eval_hz: float) -> int:
     from fleetloc.tools.replay_log import report_log
-    from fleetloc.transports.mcap_read import ReadStats, read_log
-    from fleetloc.transports.wal import has_log
 
-    if has_log(args.source):  # a killed writer's torn last record: the rest is replayed, say so
-        stats = ReadStats()
-        for _ in read_log(args.source, strict=False, stats=stats):
-            pass
-        warn_skipped(args.source, [f"{Path(p).name}: last record cut at byte {offset} (a killed writer)"
-                                   for p, offset in stats.torn], what="torn file tail", hint="the rest is replayed")
     report_log(args.source, args.report, methods=methods, eval_hz=eval_hz, progress=progress_bar(not args.no_progress))
     if args.rerun or args.rerun_serve:
         from fleetloc.transports.rerun_log import render_log

@@ -21,11 +21,14 @@ def report_log(path: str, report_dir: str | None, *, methods: tuple[str, ...] = 
     from fleetloc.estimator.metrics import evaluate
     from fleetloc.estimator.replay import ReplayOptions, eval_stamps, replay
     from fleetloc.tools.replay_cmd import print_table
+    from fleetloc.tools.sources import warn_skipped
     from fleetloc.transports.log_source import load_log
 
     t0 = time.perf_counter()
     run = load_log(path)
     wall = time.perf_counter() - t0
+    # a killed writer's torn last record: the rest is replayed, say so
+    warn_skipped(path, run.stats["torn_files"], what="torn file tail", hint="the rest is replayed")
     live = MethodResult("isam2", run.live, wall, {"path": "FusionCore over the write-ahead log (= live)",
                                                   **run.stats})
     print(f"{path}: {len(run.observations)} observations, {run.duration_s:.0f} s, robots "

@@ -92,6 +92,8 @@ def load_log(path: str | Path, graph: GraphConfig | None = None, *, auto_referen
                   initial, observations[0].stamp_ns, observations[-1].stamp_ns, reference,
                   {"files": stats.files, "records": stats.records, "observations": len(observations),
                    "torn_tail": len(stats.torn), "server_counts": dict(core.counts),
+                   "torn_files": [f"{Path(p).name}: last record cut at byte {offset} (a killed writer)"
+                                  for p, offset in stats.torn],
                    "seq_missing": core.seq_missing()})
 
 
