@@ -17,3 +17,13 @@ class ValidationError(FleetlocError, ValueError):
 
 class DecodeError(FleetlocError, ValueError):
     """A wire payload could not be decoded into an observation."""
+
+
+def one_line(text: object) -> str:
+    """An error's text on one line (its whitespace runs, newlines included, as single spaces)."""
+    return " ".join(str(text).split())
+
+
+def clip(text: str, n: int = 150) -> str:
+    """`text` cut to at most n characters, "..." marking the cut."""
+    return text if len(text) <= n else text[:n - 3] + "..."

@@ -17,16 +17,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import logging
 import sys
-import traceback
 from pathlib import Path
 
-from fleetloc.factors.errors import FleetlocError
-from fleetloc.tools.commands import (DATA_DEFAULT_HELP, MRCLAM_DS6, Parser, check_writable_file, command_description,
-                                     fraction, non_negative_int, positive_float, positive_int)
+from fleetloc.factors.errors import FleetlocError, clip, one_line
+from fleetloc.tools.commands import (DATA_DEFAULT_HELP, MRCLAM_DS6, Parser, check_writable_file, finish_commands,
+                                     fraction, non_negative_int, positive_float, positive_int, run_parsed)
 from fleetloc.tools.replay_cmd import cmd_replay, cmd_report_mrclam
-from fleetloc.tools.sources import clip, one_line
 
 EPILOG = """examples:
   fleetloc demo                                    # server + simulated team on loopback, then the report
@@ -40,8 +37,6 @@ EPILOG = """examples:
   fleetloc replay "sim:robots=5,duration_s=120,seed=0,landmarks=4" --mode landmarks
   fleetloc bench replay ../shared/data/mrclam/MRCLAM_Dataset6 --json bench.json
 """
-#: errors of reading user files, reported as one line (the traceback with -v)
-USER_ERRORS = (FileNotFoundError, NotADirectoryError, IsADirectoryError, PermissionError, EOFError)
 NOISE_PARAMS_HELP = ("the MRCLAM calibration and noise parameters (NoiseParams JSON, as `python -m "
                      "fleetloc.tools.identify_mrclam_noise DATASET --out FILE.json` writes; default: the ones "
                      "identified on Dataset 6, datasets/noise/mrclam6.json, which another dataset's robots need not "
@@ -147,27 +142,6 @@ def _version() -> str:
         return f"fleetloc {version('fleetloc')}"
     except PackageNotFoundError:
         return "fleetloc (version unknown: not installed)"
-
-
-def _leaf_parsers(parser: argparse.ArgumentParser):
-    """Every parser that runs a command (the ones without subcommands of their own)."""
-    groups = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)]
-    if not groups:
-        yield parser
-        return
-    for group in groups:
-        for sub in dict.fromkeys(group.choices.values()):
-            yield from _leaf_parsers(sub)
-
-
-def _finish_commands(parser: argparse.ArgumentParser) -> None:
-    """On every command: -v/--verbose after the command too; descriptions whose `python -m
-    fleetloc.tools.X` usage lines read as the command was typed (`fleetloc X`)."""
-    for leaf in _leaf_parsers(parser):
-        if "-v" not in leaf._option_string_actions:
-            leaf.add_argument("-v", "--verbose", action="store_true", default=argparse.SUPPRESS,
-                              help="warnings about skipped rows etc. one a line, and the traceback of an error")
-        leaf.description = command_description(leaf.description, leaf.prog)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -295,25 +269,12 @@ def build_parser() -> argparse.ArgumentParser:
     bench_load.register(bsub)
     bench_graph.register(bsub)
     bench_batch.register(bsub)
-    _finish_commands(p)
+    finish_commands(p)
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    verbose = getattr(args, "verbose", False)
-    logging.basicConfig(format="%(levelname)s %(message)s")
-    logging.getLogger().setLevel(logging.WARNING if verbose else logging.ERROR)
-    try:
-        return args.func(args)
-    except KeyboardInterrupt:
-        print("fleetloc: interrupted", file=sys.stderr)
-        return 130
-    except (FleetlocError, *USER_ERRORS) as exc:
-        if verbose:
-            traceback.print_exc()
-        print(f"fleetloc: error: {one_line(exc)}", file=sys.stderr)
-        return 2
+    return run_parsed(build_parser().parse_args(argv))
 
 
 if __name__ == "__main__":

@@ -7,13 +7,19 @@ written, and the defaults under ../shared/data resolved from the project root.""
 from __future__ import annotations
 
 import argparse
+import logging
 import math
 import re
+import sys
 import tempfile
+import traceback
 from collections.abc import Callable
 from pathlib import Path
 
-from fleetloc.factors.errors import FleetlocError
+from fleetloc.factors.errors import FleetlocError, one_line
+
+#: errors of reading user files, reported as one line (the traceback with -v)
+USER_ERRORS = (FileNotFoundError, NotADirectoryError, IsADirectoryError, PermissionError, EOFError)
 
 #: the MRCLAM dataset the reports and identification default to, relative to the project root
 MRCLAM_DS6 = "../shared/data/mrclam/MRCLAM_Dataset6"
@@ -151,14 +157,55 @@ def add_command(subparsers, name: str, help: str, description: str | None,
                 build: Callable[[argparse.ArgumentParser], object], run: Callable[[argparse.Namespace], int]) -> None:
     """Register `name` on the CLI's subparsers: `build(parser)` adds the arguments, `run(args)` runs."""
     p = subparsers.add_parser(name, help=help, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.description = command_description(description, p.prog)
+    p.description = description  # finish_commands rewrites its usage lines for the command as typed
     build(p)
     p.set_defaults(func=run)
+
+
+def leaf_parsers(parser: argparse.ArgumentParser):
+    """Every parser that runs a command (the ones without subcommands of their own)."""
+    groups = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)]
+    if not groups:
+        yield parser
+        return
+    for group in groups:
+        for sub in dict.fromkeys(group.choices.values()):
+            yield from leaf_parsers(sub)
+
+
+def finish_commands(parser: argparse.ArgumentParser) -> None:
+    """On every command: -v/--verbose after the command too; descriptions whose `python -m
+    fleetloc.tools.X` usage lines read as the command was typed (`fleetloc X`)."""
+    for leaf in leaf_parsers(parser):
+        if "-v" not in leaf._option_string_actions:
+            leaf.add_argument("-v", "--verbose", action="store_true", default=argparse.SUPPRESS,
+                              help="warnings about skipped rows etc. one a line, and the traceback of an error")
+        leaf.description = command_description(leaf.description, leaf.prog)
+
+
+def run_parsed(args: argparse.Namespace) -> int:
+    """Run a parsed command (`args.func(args)`) the way every fleetloc entry point does: logging at
+    WARNING with -v (the loaders' per-row warnings), ERROR without; an error on bad input
+    (FleetlocError, USER_ERRORS) one line `fleetloc: error: ...` with exit status 2, its traceback
+    only with -v; Ctrl-C exit status 130."""
+    verbose = bool(getattr(args, "verbose", False))
+    logging.basicConfig(format="%(levelname)s %(message)s")
+    logging.getLogger().setLevel(logging.WARNING if verbose else logging.ERROR)
+    try:
+        return args.func(args)
+    except KeyboardInterrupt:
+        print("fleetloc: interrupted", file=sys.stderr)
+        return 130
+    except (FleetlocError, *USER_ERRORS) as exc:
+        if verbose:
+            traceback.print_exc()
+        print(f"fleetloc: error: {one_line(exc)}", file=sys.stderr)
+        return 2
 
 
 def standalone(register: Callable[[object], None], prog: str, argv: list[str] | None = None) -> int:
     """Run a module's registered subcommands from `python -m` (argv as after `fleetloc <group>`)."""
     parser = Parser(prog=prog)
     register(parser.add_subparsers(dest="command", required=True))
-    args = parser.parse_args(argv)
-    return args.func(args)
+    finish_commands(parser)
+    return run_parsed(parser.parse_args(argv))

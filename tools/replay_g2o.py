@@ -8,8 +8,8 @@ import json
 import sys
 from pathlib import Path
 
-from fleetloc.factors.errors import FleetlocError
-from fleetloc.tools.sources import clip, one_line, warn_skipped
+from fleetloc.factors.errors import FleetlocError, clip, one_line
+from fleetloc.tools.sources import warn_skipped
 
 
 def replay_g2o_command(args: argparse.Namespace) -> int:

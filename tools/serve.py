@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import logging
 import math
 import signal
 import sys
@@ -12,7 +11,7 @@ import time
 
 from fleetloc.factors.base import ROBOT_ID_RE
 from fleetloc.factors.errors import FleetlocError
-from fleetloc.tools.commands import Parser, non_negative_float, number, positive_float
+from fleetloc.tools.commands import Parser, non_negative_float, number, positive_float, run_parsed
 from fleetloc.transports.zenoh_session import DEFAULT_ENDPOINT
 
 #: what serve's Zenoh session is when neither an option nor --zenoh-config says (add_session_args)
@@ -253,12 +252,7 @@ def main(argv: list[str] | None = None) -> int:
     register(p.add_subparsers(dest="command", required=True))
     args = p.parse_args(["serve", *argv])
     args.verbose = verbose
-    logging.basicConfig(level=logging.WARNING if verbose else logging.ERROR, format="%(levelname)s %(message)s")
-    try:
-        return args.func(args)
-    except FleetlocError as exc:
-        print(f"fleetloc: error: {exc}", file=sys.stderr)
-        return 2
+    return run_parsed(args)
 
 
 if __name__ == "__main__":

@@ -8,21 +8,13 @@ import logging
 import sys
 from pathlib import Path
 
-from fleetloc.factors.errors import FleetlocError
+from fleetloc.factors.errors import FleetlocError, clip, one_line
 
 #: every kind of replay source, as the help and the errors name them
 SOURCE_KINDS = ("an MRCLAM directory, sample:mrclam6, sim:[OPTIONS], a .g2o pose graph, or a fleetloc server "
                 "log (.mcap file or log directory)")
 #: skipped rows quoted in the one warning line per source
 QUOTED_ISSUES = 3
-
-
-def one_line(text: object) -> str:
-    return " ".join(str(text).split())
-
-
-def clip(text: str, n: int = 150) -> str:
-    return text if len(text) <= n else text[:n - 3] + "..."
 
 
 def verbose() -> bool:

@@ -43,7 +43,7 @@ from fleetloc.estimator.shared_graph import GraphConfig
 from fleetloc.estimator.types import RobotEstimate
 from fleetloc.factors import codec
 from fleetloc.factors.base import ROBOT_ID_RE
-from fleetloc.factors.errors import FleetlocError, ValidationError
+from fleetloc.factors.errors import FleetlocError, ValidationError, one_line
 from fleetloc.transports.mcap_log import estimate_json
 from fleetloc.transports.wal import CONTROL_TOPIC, open_wal, replay_wal
 from fleetloc.transports.zenoh_keys import RESERVED_IDS, FleetKeys
@@ -268,7 +268,7 @@ class FleetServer:
 
     def _fail(self, why: str, exc: BaseException | None = None) -> None:
         """The worker cannot go on: record why, leave the fleet, set `failed` (see the module docstring)."""
-        self.error = f"the estimator thread stopped: {' '.join(why.split())}"
+        self.error = f"the estimator thread stopped: {one_line(why)}"
         log.warning("%s", self.error, exc_info=exc)
         self._close_zenoh()
         self.failed.set()

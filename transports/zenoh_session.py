@@ -33,7 +33,7 @@ from dataclasses import dataclass
 
 import zenoh
 
-from fleetloc.factors.errors import FleetlocError
+from fleetloc.factors.errors import FleetlocError, one_line
 
 log = logging.getLogger(__name__)
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
@@ -148,7 +148,7 @@ def _strip_zenoh(text: str) -> str:
     if m:
         text = text[:m.start()] + m.group(1)
     text = re.sub(r"Single\(([^)]*)\)", r"\1", text)
-    return " ".join(text.split()).rstrip(".!") or "unknown Zenoh error"
+    return one_line(text).rstrip(".!") or "unknown Zenoh error"
 
 
 def _explain(options: SessionOptions, exc: BaseException, *, waited_s: float = 0.0,

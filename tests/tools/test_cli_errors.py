@@ -321,3 +321,15 @@ def test_noise_params_file_is_used_and_a_bad_one_refused(tmp_path, capsys):
     one_line_error(["replay", "sample:mrclam6", "--noise-params", str(tmp_path / "bad.json")], capsys,
                    "--noise-params", "bad.json")
     one_line_error(["replay", "sim:duration_s=5", "--noise-params", str(wide)], capsys, "--noise-params", "sim:")
+
+
+def test_python_m_entry_points_give_the_same_one_line_errors(capsys):
+    """`python -m fleetloc.tools.X` (commands.standalone) runs commands as `fleetloc` does: a bad input
+    is one line and exit status 2, no traceback; -v brings the traceback back."""
+    from fleetloc.tools import eval_detector
+
+    assert eval_detector.main(["--model", "/nonexistent/model.onnx"]) == 2
+    err = capsys.readouterr().err
+    assert err.strip().splitlines() == ["fleetloc: error: --model /nonexistent/model.onnx: no such file"], err
+    assert eval_detector.main(["-v", "--model", "/nonexistent/model.onnx"]) == 2
+    assert "Traceback" in capsys.readouterr().err
