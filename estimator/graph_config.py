@@ -7,6 +7,7 @@ import math
 from dataclasses import dataclass
 
 from fleetloc.estimator.gate import DEFAULT_GATE_CHI2
+from fleetloc.factors.errors import ValidationError
 from fleetloc.estimator.track import Xyt
 
 
@@ -106,11 +107,12 @@ class GraphConfig:
     marginalize_every_s: float = 2.0
 
     def __post_init__(self) -> None:
-        """Refuse a value the graph cannot run with (ValueError naming the field and the value): a
+        """Refuse a value the graph cannot run with (ValidationError, a ValueError and a FleetlocError,
+        naming the field and the value): a
         zero keyframe spacing would never end a segment, a zero relinearize_skip divides by zero in
         iSAM2, and a kernel threshold <= 0 is refused by gtsam only at the first measurement."""
-        def bad(name: str, why: str) -> ValueError:
-            return ValueError(f"graph option {name}={getattr(self, name)!r}: {why}")
+        def bad(name: str, why: str) -> ValidationError:
+            return ValidationError(f"graph option {name}", getattr(self, name), why)
 
         def number(name: str) -> float:
             v = getattr(self, name)
@@ -137,8 +139,8 @@ class GraphConfig:
         for name in ("robust", "robust_verified"):  # robust_verified may be None: no separate kernel
             kernel = getattr(self, name)
             if (kernel is not None or name == "robust") and kernel not in ROBUST_KERNELS + ("none",):
-                raise ValueError(f"graph option {name}: unknown robust kernel {kernel!r} "
-                                 f"(known: none, {', '.join(ROBUST_KERNELS)})")
+                raise ValidationError(f"graph option {name}", kernel, f"unknown robust kernel {kernel!r} "
+                                                                      f"(known: none, {', '.join(ROBUST_KERNELS)})")
         if self.reference_robot is not None and (not isinstance(self.reference_robot, str) or not self.reference_robot):
             raise bad("reference_robot", "must be a non-empty robot name or null")
         for name, size, positive in (("reference_pose", 3, False), ("reference_sigma", 3, True)):

@@ -20,15 +20,11 @@ def _graph_overrides(pairs: list[tuple[str, object]] | None) -> dict[str, object
 
 
 def _graph_config(graph: dict[str, object] | None):
-    """The GraphConfig of the --graph overrides together (each was checked alone when parsed)."""
+    """The GraphConfig of the --graph overrides (None: the defaults); a bad value is GraphConfig's
+    ValidationError naming the field and the value (the CLI checked them together when parsing)."""
     from fleetloc.estimator.graph_config import GraphConfig
 
-    if not graph:
-        return None
-    try:
-        return GraphConfig(**graph)
-    except ValueError as e:
-        raise FleetlocError(f"--graph {' '.join(f'{k}={v}' for k, v in graph.items())}: {e}") from e
+    return GraphConfig(**graph) if graph else None
 
 
 #: replay options (flag, dest) a source kind would ignore, and why: given, they are refused

@@ -191,10 +191,7 @@ def run(args: argparse.Namespace) -> int:
             check_log_dir(args.log_dir)
         except ServerError as exc:
             raise FleetlocError(f"--log-dir: {exc} (choose another directory, or --no-log)") from None
-    try:
-        options = server_options(args)
-    except ValueError as exc:  # GraphConfig's checks of what the parser could not see alone
-        raise FleetlocError(str(exc)) from None
+    options = server_options(args)  # GraphConfig / ServerOptions: a ValidationError names what is wrong
     stop = threading.Event()
     previous = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
     rerun = make_rerun(args)

@@ -38,8 +38,8 @@ def test_bad_overrides_name_the_field_and_value(text, words):
     ("keyframe_s", 0.0, "keyframe_s=0.0: must be > 0"),  # once hung the replay: no segment ever ended
     ("relinearize_skip", 0, "relinearize_skip=0: must be a whole number >= 1"),  # once a SIGFPE in iSAM2
     ("robust_k", -1.0, "robust_k=-1.0: must be > 0"),
-    ("robust", "bogus", "robust: unknown robust kernel 'bogus' \\(known: none, huber, cauchy"),
-    ("robust_verified", "hubber", "robust_verified: unknown robust kernel 'hubber'"),
+    ("robust", "bogus", "robust='bogus': unknown robust kernel 'bogus' \\(known: none, huber, cauchy"),
+    ("robust_verified", "hubber", "robust_verified='hubber': unknown robust kernel 'hubber'"),
     ("gate_chi2", 1.0, "gate_chi2=1.0: must be a probability"),
     ("lag_s", -1.0, "lag_s=-1.0: must be > 0"),
     ("lag_s", 1.5, "lag_s=1.5: must exceed twice keyframe_s"),
