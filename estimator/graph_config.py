@@ -138,7 +138,7 @@ class GraphConfig:
             raise bad("gate_chi2", "must be a probability in (0, 1), or null for no gate")
         for name in ("robust", "robust_verified"):  # robust_verified may be None: no separate kernel
             kernel = getattr(self, name)
-            if (kernel is not None or name == "robust") and kernel not in ROBUST_KERNELS + ("none",):
+            if (kernel is not None or name == "robust") and kernel != "none" and kernel not in ROBUST_KERNELS:
                 raise ValidationError(f"graph option {name}", kernel, f"unknown robust kernel {kernel!r} "
                                                                       f"(known: none, {', '.join(ROBUST_KERNELS)})")
         if self.reference_robot is not None and (not isinstance(self.reference_robot, str) or not self.reference_robot):
@@ -163,8 +163,9 @@ class GraphConfig:
         return min(self.window_s, self.lag_s - self.keyframe_s)
 
 
-#: the robust kernels of GraphConfig.robust / robust_verified (gtsam.noiseModel.mEstimator), besides "none"
-ROBUST_KERNELS = ("huber", "cauchy", "tukey", "geman_mcclure", "dcs")
+#: the robust kernels of GraphConfig.robust / robust_verified besides "none": name -> its class in
+#: gtsam.noiseModel.mEstimator
+ROBUST_KERNELS = {"huber": "Huber", "cauchy": "Cauchy", "tukey": "Tukey", "geman_mcclure": "GemanMcClure", "dcs": "DCS"}
 #: fields that must be > 0, resp. >= 0, where they are not None
 _POSITIVE = ("keyframe_s", "robust_k", "robust_verified_k", "gate_verified_spread", "gap_still_s", "gap_sigma_xy",
              "gap_sigma_theta", "align_inlier_m", "lag_s")

@@ -81,10 +81,7 @@ class SharedGraph(FixedLagMixin, GatingMixin):
         self.tracks: dict[str, Track] = {}
         self.linked: set[str] = set()
         self.stats: Counter = Counter()
-        est = gtsam.noiseModel.mEstimator
-        self._robust = {"huber": est.Huber, "cauchy": est.Cauchy, "tukey": est.Tukey, "geman_mcclure": est.GemanMcClure,
-                        "dcs": est.DCS}
-        assert set(self._robust) == set(ROBUST_KERNELS)  # the names GraphConfig accepts
+        self._robust = {name: getattr(gtsam.noiseModel.mEstimator, cls) for name, cls in ROBUST_KERNELS.items()}
         self._gate = Gate(cfg.gate_chi2) if cfg.gate_chi2 is not None else None
         self._verified = (None if cfg.robust_verified is None
                           else _Weighted(self, cfg.robust_verified, cfg.robust_verified_k))

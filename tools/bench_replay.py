@@ -30,14 +30,13 @@ from dataclasses import dataclass
 import gtsam
 import numpy as np
 
+from fleetloc.estimator.graph_config import ROBUST_KERNELS
 from fleetloc.estimator.graph_methods import Isam2Method
 from fleetloc.estimator.replay import eval_stamps, graph_config_for, run_online
 from fleetloc.factors.odometry import xyt
 
-_EST = gtsam.noiseModel.mEstimator
-#: robust kernels by name (SharedGraph's names) and their gtsam classes
-KERNELS: dict[str, type] = {"huber": _EST.Huber, "cauchy": _EST.Cauchy, "tukey": _EST.Tukey,
-                            "geman_mcclure": _EST.GemanMcClure, "dcs": _EST.DCS}
+#: robust kernels by name (GraphConfig's names) and their gtsam classes
+KERNELS: dict[str, type] = {name: getattr(gtsam.noiseModel.mEstimator, cls) for name, cls in ROBUST_KERNELS.items()}
 
 
 @dataclass(frozen=True)
