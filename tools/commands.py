@@ -11,7 +11,6 @@ import logging
 import math
 import re
 import sys
-import tempfile
 import traceback
 from collections.abc import Callable
 from pathlib import Path
@@ -99,29 +98,26 @@ team_size = number(int, ge=2)  #: >= 2: a simulated team (a robot alone measures
 def check_writable_dir(option: str, path: str | Path) -> None:
     """Create the folder `path` (and its parents) and check a file can be written in it, before any
     work is done; FleetlocError naming the option and the path otherwise."""
-    try:
-        Path(path).mkdir(parents=True, exist_ok=True)
-        with tempfile.TemporaryFile(dir=path):
-            pass
-    except OSError as exc:
-        raise FleetlocError(f"{option} {path}: cannot write there ({exc.strerror or exc})") from exc
+    _check_writable(option, path, file=False)
 
 
 def check_writable_file(option: str, path: str | Path) -> None:
     """Check that the file `path` can be written (creating its folder), before any work is done; the
     file itself is left as it was. FleetlocError naming the option and the path otherwise."""
-    p = Path(path)
-    if p.is_dir():
+    if Path(path).is_dir():
         raise FleetlocError(f"{option} {path}: is a directory, expected a file name")
-    existed = p.exists()
+    _check_writable(option, path, file=True)
+
+
+def _check_writable(option: str, path: str | Path, *, file: bool) -> None:
+    """Create the folder of `path` (`path` itself unless `file`), then transports.server.probe_writable."""
+    from fleetloc.transports.server import probe_writable
+
     try:
-        p.parent.mkdir(parents=True, exist_ok=True)
-        with open(p, "ab"):
-            pass
+        (Path(path).parent if file else Path(path)).mkdir(parents=True, exist_ok=True)
+        probe_writable(path, file=file)
     except OSError as exc:
         raise FleetlocError(f"{option} {path}: cannot write there ({exc.strerror or exc})") from exc
-    if not existed:
-        p.unlink()
 
 
 def project_root() -> Path | None:

@@ -9,9 +9,10 @@ import sys
 import threading
 import time
 
-from fleetloc.factors.base import ROBOT_ID_RE
-from fleetloc.factors.errors import FleetlocError
+from fleetloc.factors.base import check_id
+from fleetloc.factors.errors import FleetlocError, ValidationError
 from fleetloc.tools.commands import Parser, non_negative_float, number, positive_float, run_parsed
+from fleetloc.transports.zenoh_keys import check_robot_id
 from fleetloc.transports.zenoh_session import DEFAULT_ENDPOINT
 
 #: what serve's Zenoh session is when neither an option nor --zenoh-config says (add_session_args)
@@ -40,11 +41,19 @@ the server leaves the fleet and exits 1 with one line saying why (`fleetloc -v s
 """
 
 
+def checked_id(check, expected: str, text: str) -> str:
+    """argparse type body: `text` if `check` (factors.base.check_id, zenoh_keys.check_robot_id)
+    accepts it, else ArgumentTypeError with what was expected, the value and the check's reason."""
+    try:
+        check(expected, text)
+    except ValidationError as exc:
+        raise argparse.ArgumentTypeError(f"expected {expected}, got {text!r}: {exc.reason}") from None
+    return text
+
+
 def fleet_id(text: str) -> str:
     """argparse type: a fleet id (the <fleet> chunk of every key)."""
-    if not ROBOT_ID_RE.match(text):
-        raise argparse.ArgumentTypeError(f"must be 1-64 characters of [A-Za-z0-9_-], got {text!r}")
-    return text
+    return checked_id(check_id, "a fleet id", text)
 
 
 def endpoint(text: str) -> str:
@@ -112,14 +121,9 @@ def _pose(text: str) -> tuple[float, float, float]:
 
 
 def _reference_robot(text: str) -> str:
-    from fleetloc.transports.zenoh_keys import RESERVED_IDS
-
     if text in ("auto", "landmarks"):
         return text
-    if not ROBOT_ID_RE.match(text) or text in RESERVED_IDS:
-        raise argparse.ArgumentTypeError(f"expected auto, landmarks or a robot id (1-64 characters of "
-                                         f"[A-Za-z0-9_-], not {' or '.join(sorted(RESERVED_IDS))}), got {text!r}")
-    return text
+    return checked_id(check_robot_id, "auto, landmarks or a robot id", text)
 
 
 def register(subparsers) -> None:
@@ -186,7 +190,9 @@ def run(args: argparse.Namespace) -> int:
     from fleetloc.transports.server import FleetServer, ServerError, check_log_dir
     from fleetloc.transports.zenoh_session import TransportError
 
-    if not args.no_log:  # before the rerun viewer or the session: nothing started for a log that cannot be
+    # FleetServer.start checks it again (the library guard), but the rerun sink it is handed exists by then:
+    # checked here first, so no viewer or .rrd file is started for a log that cannot be written
+    if not args.no_log:
         try:
             check_log_dir(args.log_dir)
         except ServerError as exc:

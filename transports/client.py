@@ -29,10 +29,9 @@ import zenoh
 
 from fleetloc.estimator.types import RobotEstimate
 from fleetloc.factors import Observation, codec
-from fleetloc.factors.base import check_id
 from fleetloc.factors.errors import ValidationError
 from fleetloc.transports.rpc import Responder, request
-from fleetloc.transports.zenoh_keys import RESERVED_IDS, FleetKeys
+from fleetloc.transports.zenoh_keys import FleetKeys, check_robot_id
 from fleetloc.transports.zenoh_session import (DEFAULT_ENDPOINT, SessionOptions, TransportError, open_session,
                                                stderr_notice)
 
@@ -54,9 +53,7 @@ class RobotClient:
                  estimates_of: str | None = "self", on_estimate: Callable[[RobotEstimate], None] | None = None,
                  outbox_limit: int = 1_000_000, match_wait_s: float = 2.0,
                  on_wait: Callable[[str], None] | None = stderr_notice) -> None:
-        check_id("robot", robot)
-        if robot in RESERVED_IDS:
-            raise ValidationError("robot", robot, f"reserved by the server ({', '.join(sorted(RESERVED_IDS))})")
+        check_robot_id("robot", robot)
         self.keys = FleetKeys(fleet)
         self.robot = robot
         self.boot_id = boot_id or uuid.uuid4().hex[:16]

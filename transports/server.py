@@ -25,6 +25,7 @@ non-zero exit.
 from __future__ import annotations
 
 import dataclasses
+import errno
 import json
 import logging
 import math
@@ -475,22 +476,34 @@ class FleetServer:
             self.stats.counts["publish_errors"] += 1
 
 
-def check_log_dir(directory: str) -> None:
-    """Make sure the log can be written in `directory` (an existing directory, or one that can be
-    created where the nearest existing parent is) without creating anything; ServerError (one line,
-    naming the directory) otherwise."""
-    path = os.path.abspath(directory)
-    probe = path
+def probe_writable(path: str | os.PathLike, *, file: bool = False) -> None:
+    """Raise OSError (its strerror says why) unless `path` can be written, creating nothing: the
+    existing file `path` opens for appending (with `file`), else a new file can be made in `path`
+    (without `file`) or beside it (with `file`), or, where that folder does not exist yet, in the
+    nearest existing parent it would be created in (which must be a directory)."""
+    path = os.path.abspath(path)
+    if file and os.path.exists(path):
+        with open(path, "ab"):
+            return
+    folder = os.path.dirname(path) if file else path
+    probe = folder
     while not os.path.exists(probe):
         parent = os.path.dirname(probe)
         if parent == probe:
             break
         probe = parent
+    if not os.path.isdir(probe):
+        raise NotADirectoryError(errno.ENOTDIR, "not a directory" if probe == folder else f"{probe} is not a directory")
+    with tempfile.TemporaryFile(dir=probe):
+        pass
+
+
+def check_log_dir(directory: str) -> None:
+    """Make sure the log can be written in `directory` (an existing directory, or one that can be
+    created where the nearest existing parent is) without creating anything; ServerError (one line,
+    naming the directory) otherwise."""
     try:
-        if not os.path.isdir(probe):
-            raise NotADirectoryError(20, "not a directory" if probe == path else f"{probe} is not a directory")
-        with tempfile.TemporaryFile(dir=probe):
-            pass
+        probe_writable(directory)
     except OSError as exc:
         raise ServerError(f"cannot write the log directory {directory}: {exc.strerror or exc}") from exc
 

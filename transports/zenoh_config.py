@@ -2,10 +2,11 @@
 
 A deployment config (see `deploy/secure/`) is a plain Zenoh 1.x JSON5 file, passed to Zenoh
 untouched when it holds no placeholder. Templates may hold `${NAME}` placeholders (upper-case
-names, inside JSON strings) for what differs per machine or per test: certificate paths, ports,
-the fleet id, a robot's user name and password. Each value is escaped as JSON string content, so a
-path with a backslash or a quote stays one string. A placeholder left without a value is an error,
-never an empty string.
+names by convention, inside JSON strings) for what differs per machine or per test: certificate
+paths, ports, the fleet id, a robot's user name and password. Each value is escaped as JSON string
+content, so a path with a backslash or a quote stays one string. Any `${...}` left without a value
+(a lower-case name too) is an error naming it, its line and how to render the template, never an
+empty string and never handed to Zenoh.
 
 `fleet_acl` builds the `access_control` section that gives each robot exactly its own keys
 (DESIGN.md section 4) and the server its role; `deploy/secure/router.json5` is its output for two
@@ -25,12 +26,10 @@ import zenoh
 
 from fleetloc.factors.base import check_id
 from fleetloc.factors.errors import FleetlocError, ValidationError
-from fleetloc.transports.zenoh_keys import RESERVED_IDS, FleetKeys
+from fleetloc.transports.zenoh_keys import FleetKeys, check_robot_id
 
-PLACEHOLDER_RE = re.compile(r"\$\{([A-Z][A-Z0-9_]*)\}")
-#: any `${...}` left in a config handed to Zenoh: an unrendered template (also a lower-case name the
-#: renderer does not fill)
-UNFILLED_RE = re.compile(r"\$\{([^}\s]*)\}")
+#: a `${NAME}` placeholder: any name, so that a lower-case one is not handed to Zenoh as it is
+PLACEHOLDER_RE = re.compile(r"\$\{([^}\s]*)\}")
 
 
 def render_hint(template: str) -> str:
@@ -51,12 +50,17 @@ def placeholders(text: str) -> set[str]:
 def fill_placeholders(text: str, values: Mapping[str, object], source: str = "<text>") -> str:
     """Replace every `${NAME}` in `text` by `values[NAME]` escaped as JSON string content.
 
-    Raises ZenohConfigError naming the missing placeholders (and `source`) when any has no value.
-    Values that no placeholder uses are ignored, so one mapping can fill several templates.
+    Raises ZenohConfigError when any has no value, naming `source`, the line of the first one, the
+    others and how to render the template. Values that no placeholder uses are ignored, so one
+    mapping can fill several templates.
     """
-    missing = sorted(placeholders(text) - set(values))
+    missing = [m for m in PLACEHOLDER_RE.finditer(text) if m.group(1) not in values]
     if missing:
-        raise ZenohConfigError(f"{source}: no value for placeholder(s) {', '.join(missing)}")
+        names = list(dict.fromkeys(m.group(0) for m in missing))
+        line = text.count("\n", 0, missing[0].start()) + 1
+        more = f" (and {', '.join(names[1:])})" if len(names) > 1 else ""
+        raise ZenohConfigError(f"{source}:{line}: placeholder {names[0]}{more} has no value: the file is a "
+                               f"template; {render_hint(source)}")
     return PLACEHOLDER_RE.sub(lambda m: json.dumps(str(values[m.group(1)]))[1:-1], text)
 
 
@@ -79,29 +83,14 @@ def render_config(path: str | Path, values: Mapping[str, object], out_path: str 
     return out
 
 
-def check_rendered(text: str, source: str) -> None:
-    """Raise ZenohConfigError naming the first unfilled `${...}` placeholder of a config that is about
-    to go to Zenoh as it is (with its line, how many there are, and how to render the template)."""
-    found = list(UNFILLED_RE.finditer(text))
-    if not found:
-        return
-    names = list(dict.fromkeys(m.group(0) for m in found))
-    line = text.count("\n", 0, found[0].start()) + 1
-    more = f" (and {', '.join(names[1:])})" if len(names) > 1 else ""
-    raise ZenohConfigError(f"{source}:{line}: placeholder {names[0]}{more} has no value: the file is a template; "
-                           f"{render_hint(source)}")
-
-
 def load_config(path: str | Path, values: Mapping[str, object] | None = None) -> zenoh.Config:
     """A zenoh.Config from a JSON5 file; `${NAME}` placeholders are filled from `values`.
 
     A file without placeholders goes to `zenoh.Config.from_file` untouched. With `values` None, a
     file that holds placeholders is an unrendered template: ZenohConfigError naming the first one
-    and the render step (check_rendered).
+    and the render step (fill_placeholders).
     """
     text = _read(path)
-    if values is None:
-        check_rendered(text, str(path))
     if not placeholders(text):
         try:
             return zenoh.Config.from_file(str(path))
@@ -145,17 +134,14 @@ def fleet_acl(fleet: str, robots: Sequence[str], server_user: str = "server",
     stolen password without the robot's key (or a robot's key with another robot's password) gets
     nothing through.
     """
-    check_id("fleet", fleet)
+    k = FleetKeys(fleet)  # checks the fleet id
     check_id("server_user", server_user)
     if not robots:
         raise ValidationError("robots", robots, "at least one robot id is needed")
     for robot in robots:
-        check_id("robot", robot)
+        check_robot_id("robot", robot)
     if len(set(robots)) != len(robots) or server_user in robots:
         raise ValidationError("robots", list(robots), "robot ids must be unique and differ from the server user")
-    if RESERVED_IDS & set(robots):
-        raise ValidationError("robots", list(robots), f"reserved ids: {', '.join(sorted(RESERVED_IDS))}")
-    k = FleetKeys(fleet)
     rules: list[dict[str, Any]] = []
     subjects: list[dict[str, Any]] = []
     policies: list[dict[str, Any]] = []

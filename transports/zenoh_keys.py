@@ -15,11 +15,20 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from fleetloc.factors.base import ROBOT_ID_RE
+from fleetloc.factors.base import check_id
+from fleetloc.factors.errors import ValidationError
 
 ROOT = "fleetloc"
 #: robot ids the server itself uses in its keys: robots may not take them
 RESERVED_IDS = frozenset({"server", "estimate"})
+
+
+def check_robot_id(field: str, value: object) -> None:
+    """A robot id: an id (factors.base.check_id) that is not one the server uses in its keys
+    (RESERVED_IDS); ValidationError naming `field` and the value otherwise."""
+    check_id(field, value)
+    if value in RESERVED_IDS:
+        raise ValidationError(field, value, f"reserved by the server ({', '.join(sorted(RESERVED_IDS))})")
 
 
 @dataclass(frozen=True)
@@ -29,8 +38,7 @@ class FleetKeys:
     fleet: str
 
     def __post_init__(self) -> None:
-        if not ROBOT_ID_RE.match(self.fleet):
-            raise ValueError(f"fleet id {self.fleet!r} must be 1-64 characters of [A-Za-z0-9_-]")
+        check_id("fleet", self.fleet)
 
     @property
     def prefix(self) -> str:

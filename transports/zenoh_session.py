@@ -17,7 +17,7 @@ Errors: a session that cannot be opened raises TransportError with a one-line me
 (`no fleetloc server at tcp/127.0.0.1:7447 ...`, `cannot listen on ...: address in use`); Zenoh's
 own text (with its Rust source paths) is kept as `TransportError.detail` and logged at DEBUG
 (`fleetloc -v serve` prints it too). A config file with `${...}` placeholders left is refused before
-Zenoh sees it (zenoh_config.check_rendered).
+Zenoh sees it (zenoh_config.fill_placeholders).
 """
 
 from __future__ import annotations
