@@ -2,8 +2,9 @@
 
 An island holds, in the robot's own odometry frame, its node values and its odometry factors (kept
 out of iSAM2: an island carries no information about the reference frame), the measurements that
-touch it (replayed into the graph once it is merged) and the Aligner that collects point
-correspondences for the closed-form alignment (estimator.bootstrap).
+touch it (replayed into the graph once it is merged), the Aligner that collects point
+correspondences for the closed-form alignment (estimator.bootstrap) and the RangeAligner that
+collects ranges for the range-only one (estimator.range_bootstrap).
 
 `link_evidence` is the geometry of one linking measurement, between the observer's pose and its
 target, one of them in the island's odometry frame and the other in the reference frame:
@@ -13,7 +14,9 @@ target, one of them in the island's odometry frame and the other in the referenc
 - a range-bearing or relative position q (the target in the observer's frame) gives one point in
   both frames: the target's position (observer in the island: p_odom = T_obs q, p_ref = target),
   or (target in the island) p_ref = T_obs q, p_odom = t_target;
-- range-only and bearing-only place no point: they are only held.
+- a range gives a RangeEvidence: the island side's position in its odometry frame, the other side's
+  position in the reference frame, and the distance between them;
+- bearing-only places no point: it is only held.
 """
 
 from __future__ import annotations
@@ -24,12 +27,14 @@ import gtsam
 import numpy as np
 
 from fleetloc.estimator.bootstrap import Aligner
-from fleetloc.factors import Observation, RangeBearing, RelativePose, RelativePosition
+from fleetloc.estimator.range_bootstrap import RangeAligner, RangeEvidence
+from fleetloc.factors import Observation, Range, RangeBearing, RelativePose, RelativePosition
 
 
 @dataclass
 class Island:
     aligner: Aligner
+    ranges: RangeAligner
     values: dict[int, gtsam.Pose2] = field(default_factory=dict)  # node key -> pose in the odom frame
     factors: list[gtsam.NonlinearFactor | None] = field(default_factory=list)  # None: split away
     held: list[Observation] = field(default_factory=list)
@@ -40,8 +45,9 @@ class Island:
 
 
 def link_evidence(obs: Observation, observer_in_island: bool, observer: gtsam.Pose2,
-                  target: gtsam.Pose2 | np.ndarray) -> gtsam.Pose2 | tuple[np.ndarray, np.ndarray] | None:
-    """ref_T_odom (a relative pose), a (p_ref, p_odom) correspondence, or None (module docstring).
+                  target: gtsam.Pose2 | np.ndarray) -> gtsam.Pose2 | tuple[np.ndarray, np.ndarray] | RangeEvidence | None:
+    """ref_T_odom (a relative pose), a (p_ref, p_odom) correspondence, a RangeEvidence or None
+    (module docstring).
 
     `observer` and `target` are the current values: the island's side in its odometry frame, the
     other side in the reference frame (a landmark target is its position).
@@ -51,12 +57,17 @@ def link_evidence(obs: Observation, observer_in_island: bool, observer: gtsam.Po
         if observer_in_island:
             return target.compose(z.inverse()).compose(observer.inverse())
         return observer.compose(z).compose(target.inverse())
+    t_target = np.asarray(target if isinstance(target, np.ndarray) else target.translation(), dtype=float)
+    if isinstance(obs, Range):
+        t_observer = np.asarray(observer.translation(), dtype=float)
+        if observer_in_island:
+            return RangeEvidence(t_target, t_observer, obs.range_m)
+        return RangeEvidence(t_observer, t_target, obs.range_m)
     if isinstance(obs, RangeBearing):
         q = obs.point_in_observer()
     elif isinstance(obs, RelativePosition):
         q = np.asarray(obs.xy_m, dtype=float)
     else:
         return None
-    t_target = np.asarray(target if isinstance(target, np.ndarray) else target.translation(), dtype=float)
     seen = np.asarray(observer.transformFrom(q), dtype=float)
     return (t_target, seen) if observer_in_island else (seen, t_target)

@@ -10,9 +10,10 @@ What it does with each observation:
 - Frames: the reference robot (if any) is anchored by a prior at `reference_pose`; landmarks with a
   LandmarkPosition are in the reference frame. Every other robot starts in its own island (its own
   odometry frame, kept out of iSAM2: an island has no information about the reference frame). A
-  measurement that ties an island to the reference frame feeds its Aligner (estimator.bootstrap);
-  once the closed-form alignment is determined the island's nodes are transformed by ref_T_odom and
-  merged, and its held measurements are replayed into the graph.
+  measurement that ties an island to the reference frame feeds its Aligner (estimator.bootstrap), a
+  range its RangeAligner (estimator.range_bootstrap); once either alignment is determined the
+  island's nodes are transformed by ref_T_odom and merged, and its held measurements are replayed
+  into the graph.
 - Duplicates (same robot, boot_id, seq) are ignored; robust kernels wrap inter-robot factors.
 - Gate (estimator.gating, GraphConfig.gate_chi2, on by default): a measurement between linked robots whose
   innovation fails the EKF baseline's chi-square test at the current estimate is refused ("gated"),
@@ -44,12 +45,17 @@ from fleetloc.estimator.gating import GatingMixin
 from fleetloc.estimator.graph_config import ROBUST_KERNELS, GraphConfig
 from fleetloc.estimator.islands import Island, link_evidence
 from fleetloc.estimator.keys import KeyRegistry
+from fleetloc.estimator.range_bootstrap import RangeAligner, RangeEvidence
 from fleetloc.estimator.track import Track, Xyt, pose_after_node
 from fleetloc.estimator.types import PoseEstimate
 from fleetloc.factors import LandmarkPosition, Observation, Odometry
 from fleetloc.factors.base import TargetedObservation
 from fleetloc.factors.context import gaussian
 from fleetloc.factors.odometry import between_factor, xyt
+
+#: a range-only alignment waits for this many ranges per point a point alignment needs
+#: (GraphConfig.align_min_inliers): a range fixes one number, a point two
+RANGES_PER_POINT = 3
 
 
 def _pose(xyt: Xyt) -> gtsam.Pose2:
@@ -397,8 +403,11 @@ class SharedGraph(FixedLagMixin, GatingMixin):
             self._new.append((gtsam.PriorFactorPose2(key, _pose(start), noise), None))
         else:
             cfg = self.config
-            island = self._islands[robot] = Island(Aligner(cfg.align_min_inliers, cfg.align_min_inlier_fraction,
-                                                           cfg.align_min_spread_m, cfg.align_inlier_m))
+            island = self._islands[robot] = Island(
+                Aligner(cfg.align_min_inliers, cfg.align_min_inlier_fraction, cfg.align_min_spread_m,
+                        cfg.align_inlier_m),
+                RangeAligner(min_ranges=RANGES_PER_POINT * cfg.align_min_inliers,
+                             min_inlier_fraction=cfg.align_min_inlier_fraction, inlier_m=cfg.align_inlier_m))
             island.values[key] = gtsam.Pose2()
 
     def _new_key(self, robot: str) -> int:
@@ -613,6 +622,10 @@ class SharedGraph(FixedLagMixin, GatingMixin):
         ref_T_odom = None
         if isinstance(evidence, gtsam.Pose2):
             ref_T_odom = xyt(evidence)
+        elif isinstance(evidence, RangeEvidence):  # a new range: solve again when due, confirmed
+            ranges = self._islands[robot].ranges
+            ranges.add(evidence)
+            ref_T_odom = ranges.try_solve()
         elif evidence is not None:  # a new point: solve again
             aligner = self._islands[robot].aligner
             aligner.add(*evidence)
@@ -631,15 +644,18 @@ class SharedGraph(FixedLagMixin, GatingMixin):
         return link_evidence(obs, robot == obs.robot, observer, target)
 
     def _realign(self, robot: str, island: Island) -> None:
-        """Rebuild the island's point correspondences from its held measurements at the current values
-        (after its node values changed)."""
+        """Rebuild the island's point correspondences and ranges from its held measurements at the current
+        values (after its node values changed)."""
         island.aligner.clear()
+        island.ranges.clear()
         for obs in island.held:
             others = [r for r in self._robots_of(obs) if r != robot]
             if all(r in self.linked for r in others):
                 evidence = self._link_evidence(robot, obs)
                 if isinstance(evidence, tuple):
                     island.aligner.add(*evidence)
+                elif isinstance(evidence, RangeEvidence):
+                    island.ranges.add(evidence)
 
     def _point(self, key: int) -> np.ndarray:
         if self.keys.is_landmark(key):

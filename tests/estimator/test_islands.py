@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from fleetloc.estimator.islands import link_evidence
-from fleetloc.factors import Range, RangeBearing, RelativePose
+from fleetloc.factors import Bearing, Range, RangeBearing, RelativePose
 
 REF_T_ODOM = gtsam.Pose2(2.0, -1.0, 0.6)  # the island's odometry frame in the reference frame
 A_REF = gtsam.Pose2(0.5, 0.3, -0.4)  # a linked robot, reference frame
@@ -47,8 +47,20 @@ def test_range_bearing_gives_one_point_in_both_frames(observer_in_island):
     assert np.allclose(REF_T_ODOM.transformFrom(p_odom), p_ref, atol=1e-9)
 
 
-def test_range_only_places_no_point():
-    obs = Range(robot="a", stamp_ns=1, target="b", range_m=1.0, sigma_m=0.1)
+@pytest.mark.parametrize("observer_in_island", [False, True])
+def test_a_range_gives_the_island_side_in_its_frame_and_the_other_in_the_reference_frame(observer_in_island):
+    d = float(np.hypot(*(A_REF.translation() - B_REF.translation())))
+    if observer_in_island:
+        got = link_evidence(Range(robot="b", stamp_ns=1, target="a", range_m=d, sigma_m=0.1), True, B_ODOM, A_REF)
+    else:
+        got = link_evidence(Range(robot="a", stamp_ns=1, target="b", range_m=d, sigma_m=0.1), False, A_REF, B_ODOM)
+    assert np.allclose(got.q_ref, A_REF.translation()) and np.allclose(got.p_odom, B_ODOM.translation())
+    # at the true frame the evidence is exact: |ref_T_odom p_odom - q_ref| = range
+    assert np.hypot(*(REF_T_ODOM.transformFrom(got.p_odom) - got.q_ref)) == pytest.approx(got.range_m, abs=1e-12)
+
+
+def test_bearing_only_places_no_point():
+    obs = Bearing(robot="a", stamp_ns=1, target="b", bearing_rad=0.3, sigma_rad=0.01)
     assert link_evidence(obs, False, A_REF, B_ODOM) is None
 
 

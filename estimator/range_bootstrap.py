@@ -1,0 +1,228 @@
+"""Frame alignment from ranges alone: merging an unlinked robot that only measures distances (UWB).
+
+A range places no point (estimator.bootstrap needs point correspondences), but many of them fix the
+frame: the island robot, at positions p_k in its own odometry frame, measured ranges r_k to points
+q_k known in the reference frame (a linked robot's position at the stamp, or a landmark). The
+alignment ref_T_odom = (R(theta), t) must satisfy |R p_k + t - q_k| = r_k for every k.
+
+Solve. The positions are taken about their centroid c (p'_k = p_k - c), so that the translation
+solved for, t' = t + R c, is where the island's centroid lies in the reference frame and its
+uncertainty is the island's own, not the heading's lever arm to a far-away odometry origin.
+For a fixed theta, with u_k = R p'_k - q_k,
+
+    r_k^2 = |t'|^2 + 2 u_k^T t' + |u_k|^2,
+
+linear in (t', s = |t'|^2) when s is left free (the usual linearised trilateration): one 3-unknown
+least squares per theta (normal equations, over at most PROFILE_RANGES of the ranges). Over a grid of theta (every GRID_DEG degrees) each such t' is refined by
+Gauss-Newton on the truncated cost C(theta) = sum_k min(e_k^2, inlier_m^2), e_k = |t' + u_k| - r_k;
+the profile C(theta) is then minimised and its best point refined by Gauss-Newton on (x, y, theta)
+over the inliers (|e_k| < inlier_m).
+
+Accept. A frame is accepted only when the ranges determine it:
+- at least `min_ranges` ranges and `min_inlier_fraction` of them inliers;
+- its covariance s^2 (J^T J)^-1 (s the inliers' RMS residual, floored at `min_sigma_m`) gives the
+  centroid's position an sd of at most `max_position_sd_m` and the heading at most
+  `max_heading_sd_rad`: one observer standing still leaves the rotation about it free, and J^T J
+  singular (this is what refuses it);
+- no other local minimum of C(theta) more than AMBIGUOUS_DEG away is nearly as good: its cost must
+  exceed the best's by at least `min_alternative_delta` s^2 (a likelihood-ratio margin, 4 sigma by
+  default). Ranges are blind to a reflection, and a nearly collinear geometry leaves a second,
+  mirror-like frame that is locally well determined.
+Misassociated ranges are outliers of the truncated cost; the inlier fraction keeps a wrong frame
+that explains only some of them out. With few ranges a wrong frame can still fit all of them (one
+outlier among 15 ranges on a simulated team did): the graph therefore takes a frame only when two
+consecutive solves agree (try_solve), and waits for more ranges than a point alignment needs. numpy has what this needs (batched pinv and solve); no library
+offers range-only alignment of a rigid frame, so it is written here.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from fleetloc.estimator.bootstrap import Xyt
+
+#: theta grid step of the profile [deg]
+GRID_DEG = 2.0
+#: a local minimum of the profile at least this far from the best [deg] is an alternative frame
+AMBIGUOUS_DEG = 10.0
+#: Gauss-Newton iterations on t' per theta (the profile), then on the full frame
+PROFILE_ITERATIONS = 4
+GN_ITERATIONS = 6
+#: ranges the profile uses at most (evenly spaced over those held; the refinements use all)
+PROFILE_RANGES = 60
+#: alternative minima refined (the lowest of the profile)
+MAX_ALTERNATIVES = 4
+
+
+@dataclass(frozen=True)
+class RangeEvidence:
+    """One range between the island robot and a point known in the reference frame: q_ref [m] (the
+    other end, reference frame), p_odom [m] (the island robot, its odometry frame), range_m [m]."""
+
+    q_ref: np.ndarray
+    p_odom: np.ndarray
+    range_m: float
+
+
+@dataclass
+class RangeAligner:
+    """Collects RangeEvidence of one island and solves for ref_T_odom (module docstring)."""
+
+    min_ranges: int = 15
+    min_inlier_fraction: float = 0.6
+    inlier_m: float = 0.25
+    max_position_sd_m: float = 0.1
+    max_heading_sd_rad: float = math.radians(3.0)
+    min_alternative_delta: float = 16.0
+    min_sigma_m: float = 0.02
+    max_ranges: int = 200
+    #: a solve costs a few ms: `due` asks for one every this many ranges
+    solve_every: int = 5
+    evidence: list[RangeEvidence] = field(default_factory=list)
+    added: int = 0  # ranges added since the last clear (the oldest beyond max_ranges are dropped)
+    _last: Xyt | None = field(default=None, repr=False)  # the previous due solve's frame (try_solve)
+
+    def add(self, e: RangeEvidence) -> None:
+        self.evidence.append(e)
+        self.added += 1
+        if len(self.evidence) > self.max_ranges:
+            del self.evidence[0]
+
+    def due(self) -> bool:
+        """A solve is worth trying now: min_ranges have come, then every solve_every-th range."""
+        return self.added >= self.min_ranges and (self.added - self.min_ranges) % self.solve_every == 0
+
+    def clear(self) -> None:
+        self.evidence.clear()
+        self.added = 0
+        self._last = None
+
+    def try_solve(self) -> Xyt | None:
+        """What the graph calls after each add: when due, solve, and return the frame only if the
+        previous due solve found the same one (the island's centroid within inlier_m / 2, the heading
+        within 2 max_heading_sd_rad). A wrong frame that happens to fit a few ranges (a
+        misassociation among them, a poor geometry) moves as more come in; the true one stays."""
+        if not self.due():
+            return None
+        found, last = self.solve(), self._last
+        self._last = found
+        if found is None or last is None:
+            return None
+        c = np.mean([e.p_odom for e in self.evidence], axis=0)
+        moved = np.hypot(*(_apply(found, c) - _apply(last, c)))
+        turned = abs(math.remainder(found[2] - last[2], 2 * math.pi))
+        return found if moved <= self.inlier_m / 2 and turned <= 2 * self.max_heading_sd_rad else None
+
+    def solve(self) -> Xyt | None:
+        """ref_T_odom (x [m], y [m], theta [rad]) once the ranges determine it, else None."""
+        n = len(self.evidence)
+        if n < self.min_ranges:
+            return None
+        q = np.array([e.q_ref for e in self.evidence], dtype=float)
+        p = np.array([e.p_odom for e in self.evidence], dtype=float)
+        r = np.array([e.range_m for e in self.evidence], dtype=float)
+        c = p.mean(axis=0)
+        found = solve_frame(p - c, q, r, self.inlier_m)
+        if found is None:
+            return None
+        (tx, ty, th), cost, alternative, inliers, cov, rms = found
+        if inliers.sum() < max(self.min_ranges, self.min_inlier_fraction * n):
+            return None
+        s2 = max(rms, self.min_sigma_m) ** 2
+        cov = cov * s2
+        if (math.sqrt(max(cov[0, 0], cov[1, 1])) > self.max_position_sd_m
+                or math.sqrt(cov[2, 2]) > self.max_heading_sd_rad):
+            return None
+        if alternative is not None and (alternative - cost) / s2 < self.min_alternative_delta:
+            return None
+        ct, st = math.cos(th), math.sin(th)
+        return tx - (ct * c[0] - st * c[1]), ty - (st * c[0] + ct * c[1]), th
+
+
+def _apply(frame: Xyt, p: np.ndarray) -> np.ndarray:
+    """The point p (2,) mapped through the frame (x, y, theta)."""
+    c, s = math.cos(frame[2]), math.sin(frame[2])
+    return np.array([frame[0] + c * p[0] - s * p[1], frame[1] + s * p[0] + c * p[1]])
+
+
+def _rotate(theta: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """(m, n, 2): the points p (n, 2) rotated by each angle of theta (m,)."""
+    ct, st = np.cos(theta)[:, None], np.sin(theta)[:, None]
+    return np.stack([ct * p[:, 0] - st * p[:, 1], st * p[:, 0] + ct * p[:, 1]], axis=-1)
+
+
+def _profile(p: np.ndarray, q: np.ndarray, r: np.ndarray, theta: np.ndarray,
+             inlier_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """(t' (m, 2), truncated cost (m,)) of the best translation at each theta (module docstring)."""
+    u = _rotate(theta, p) - q  # (m, n, 2)
+    a = np.concatenate([2.0 * u, np.ones(u.shape[:2] + (1,))], axis=-1)  # (m, n, 3)
+    b = r ** 2 - np.einsum("mni,mni->mn", u, u)
+    ata = np.einsum("mni,mnj->mij", a, a) + 1e-9 * np.eye(3)
+    t = np.linalg.solve(ata, np.einsum("mni,mn->mi", a, b)[..., None])[:, :2, 0]
+    for _ in range(PROFILE_ITERATIONS):
+        d = t[:, None, :] + u
+        dist = np.maximum(np.linalg.norm(d, axis=-1), 1e-9)
+        e = dist - r
+        w = (np.abs(e) < inlier_m).astype(float)
+        j = d / dist[..., None]  # de/dt'
+        wj = w[..., None] * j
+        h = np.einsum("mni,mnj->mij", wj, j) + 1e-9 * np.eye(2)
+        g = np.einsum("mni,mn->mi", wj, e)
+        t = t - np.linalg.solve(h, g[..., None])[..., 0]
+    e = np.linalg.norm(t[:, None, :] + u, axis=-1) - r
+    return t, np.minimum(e ** 2, inlier_m ** 2).sum(axis=1)
+
+
+def _refine(p: np.ndarray, q: np.ndarray, r: np.ndarray, x: np.ndarray,
+            inlier_m: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Gauss-Newton on (x, y, theta) over the inliers: (frame, residuals e (n,), J^T J (3, 3))."""
+    for _ in range(GN_ITERATIONS + 1):
+        ct, st = math.cos(x[2]), math.sin(x[2])
+        rp = np.stack([ct * p[:, 0] - st * p[:, 1], st * p[:, 0] + ct * p[:, 1]], axis=-1)
+        d = rp + x[:2] - q
+        dist = np.maximum(np.linalg.norm(d, axis=1), 1e-9)
+        e = dist - r
+        w = np.abs(e) < inlier_m
+        unit = d / dist[:, None]
+        # d(R p)/dtheta = (-(R p)_y, (R p)_x)
+        j = np.column_stack([unit, unit[:, 0] * -rp[:, 1] + unit[:, 1] * rp[:, 0]])[w]
+        jtj = j.T @ j
+        step = np.linalg.lstsq(jtj, j.T @ e[w], rcond=None)[0]
+        x = x - step
+    return x, e, jtj
+
+
+def solve_frame(p: np.ndarray, q: np.ndarray, r: np.ndarray, inlier_m: float):
+    """The best frame (x, y, theta) mapping the points p (n, 2) to ranges r from q (n, 2):
+    (frame, its truncated cost, the best alternative minimum's cost or None, inlier mask,
+    (J^T J)^-1 (unit residual scale; inf where singular), inliers' RMS residual [m]); None if no range
+    is an inlier at any theta."""
+    theta = np.radians(np.arange(-180.0, 180.0, GRID_DEG))
+    sub = np.unique(np.linspace(0, len(r) - 1, min(len(r), PROFILE_RANGES)).round().astype(int))
+    t, cost = _profile(p[sub], q[sub], r[sub], theta, inlier_m)
+    best = int(np.argmin(cost))
+    x, e, jtj = _refine(p, q, r, np.array([t[best, 0], t[best, 1], theta[best]]), inlier_m)
+    inliers = np.abs(e) < inlier_m
+    if not inliers.any():
+        return None
+    x[2] = math.remainder(x[2], 2 * math.pi)
+    final = float(np.minimum(e ** 2, inlier_m ** 2).sum())
+    # local minima of the circular profile away from the best, each refined like the best (a grid
+    # point's cost can exceed its minimum's by much: 1 deg at a 3 m lever arm is 5 cm a range)
+    local = (cost <= np.roll(cost, 1)) & (cost <= np.roll(cost, -1))
+    away = np.abs(np.remainder(theta - x[2] + math.pi, 2 * math.pi) - math.pi) > math.radians(AMBIGUOUS_DEG)
+    alternative = None
+    for i in np.flatnonzero(local & away)[np.argsort(cost[local & away])][:MAX_ALTERNATIVES]:
+        xa, ea, _ = _refine(p, q, r, np.array([t[i, 0], t[i, 1], theta[i]]), inlier_m)
+        if abs(math.remainder(xa[2] - x[2], 2 * math.pi)) > math.radians(AMBIGUOUS_DEG):
+            ca = float(np.minimum(ea ** 2, inlier_m ** 2).sum())
+            alternative = ca if alternative is None else min(alternative, ca)
+    try:
+        cov = np.linalg.inv(jtj) if np.linalg.cond(jtj) < 1e12 else np.full((3, 3), np.inf)
+    except np.linalg.LinAlgError:
+        cov = np.full((3, 3), np.inf)
+    rms = float(np.sqrt(np.mean(e[inliers] ** 2)))
+    return (float(x[0]), float(x[1]), float(x[2])), final, alternative, inliers, cov, rms
