@@ -3,10 +3,12 @@ the recorded data, where the noise model every method uses is exactly the one th
 
     fleetloc replay sim: --mode relative --methods isam2,isam2_known_starts,ekf
     fleetloc replay "sim:robots=5,duration_s=120,seed=3" --mode landmarks --report out/sim
+    fleetloc replay "sim:robots=4,duration_s=60,ranges_only=1" --mode relative
 
 Options (comma-separated NAME=VALUE after `sim:`, all optional, each at most once): robots (5, at
 least 2), duration_s (120), seed (0), landmarks (4; landmarks mode only: in relative mode there are
-none, and giving landmarks=N > 0 there is an error). The noise (SimNoise, the same for every method): odometry
+none, and giving landmarks=N > 0 there is an error), ranges_only (0; 1: a UWB-like team, each
+range-bearing reduced to its range, so robots link by range-only alignment). The noise (SimNoise, the same for every method): odometry
 twist white noise of densities 0.02 m/s sqrt(s) forward, 0.002 sideways, 0.02 rad/s sqrt(s) turning;
 range-bearing Gaussian, 0.05 m and 0.01 rad; landmark priors 1 mm. Each robot measures every robot and
 landmark within 8 m and a 180 deg field of view twice a second.
@@ -22,12 +24,12 @@ from __future__ import annotations
 import math
 from dataclasses import asdict
 
-from fleetloc.datasets.sim_team import SimNoise, SimScene, simulate_team
+from fleetloc.datasets.sim_team import SimNoise, SimScene, ranges_only, simulate_team
 
 PREFIX = "sim:"
 #: option -> (type, default)
 OPTIONS: dict[str, tuple[type, object]] = {"robots": (int, 5), "duration_s": (float, 120.0), "seed": (int, 0),
-                                           "landmarks": (int, 4)}
+                                           "landmarks": (int, 4), "ranges_only": (int, 0)}
 
 
 def is_sim_source(source: str) -> bool:
@@ -63,6 +65,8 @@ def parse_sim_source(source: str) -> tuple[dict[str, object], frozenset[str]]:
         raise ValueError(f"sim source option seed={options['seed']}: must be >= 0")
     if options["landmarks"] < 0:
         raise ValueError(f"sim source option landmarks={options['landmarks']}: must be >= 0")
+    if options["ranges_only"] not in (0, 1):
+        raise ValueError(f"sim source option ranges_only={options['ranges_only']}: must be 0 or 1")
     return options, frozenset(given)
 
 
@@ -83,8 +87,11 @@ def load_sim(source: str, mode: str, time_limit_s: float | None = None) -> SimSc
     noise = SimNoise()
     scene = simulate_team(options["robots"], duration, seed=options["seed"], noise=noise,
                           n_landmarks=options["landmarks"])
+    if options["ranges_only"]:
+        scene.observations = ranges_only(scene.observations, noise.sigma_range_m)
     scene.reference_robot = "r0" if mode == "relative" else None
+    named = [k for k in OPTIONS if k != "ranges_only" or options[k]]  # names as before ranges_only existed
     scene.source = PREFIX + ",".join(f"{k}={options[k]:g}" if isinstance(options[k], float) else f"{k}={options[k]}"
-                                     for k in OPTIONS)
+                                     for k in named)
     scene.stats = {"simulated": {**{k: options[k] for k in OPTIONS}, "duration_s": duration, "noise": asdict(noise)}}
     return scene

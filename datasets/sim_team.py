@@ -6,7 +6,8 @@ exact constant-twist exponential map. Odometry reports the commanded twist over 
 (1/odom_hz) corrupted by white noise of density (sigma_v, sigma_w) [m/s sqrt(s), rad/s sqrt(s)] — the
 physical model fleetloc's odometry observations carry, so the stated `twist_psd_3x3` is the truth.
 Measurements: range-bearing from each robot to every other robot and landmark within `max_range_m`
-and `fov_rad`, at `meas_hz`, with Gaussian noise (sigma_range_m, sigma_bearing_rad).
+and `fov_rad`, at `meas_hz`, with Gaussian noise (sigma_range_m, sigma_bearing_rad); `ranges_only`
+makes a UWB-like team of them (the same draws, the bearing dropped).
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from fleetloc.estimator.types import Trajectory
-from fleetloc.factors import LandmarkPosition, Observation, Odometry, RangeBearing
+from fleetloc.factors import LandmarkPosition, Observation, Odometry, Range, RangeBearing
 from fleetloc.factors.base import diag
 from fleetloc.factors.odometry import exp_xyt
 
@@ -127,3 +128,10 @@ def simulate_team(n_robots: int = 3, duration_s: float = 60.0, odom_hz: float = 
     obs.sort(key=lambda o: o.stamp_ns)
     trajs = {r: Trajectory(np.array([t[0] for t in rows]), np.array([t[1:] for t in rows])) for r, rows in truth.items()}
     return SimScene(obs, trajs, initial, landmarks, start_ns, start_ns + steps * dt_ns)
+
+
+def ranges_only(observations: list[Observation], sigma_m: float) -> list[Observation]:
+    """Each RangeBearing reduced to a Range of the same draw (sd sigma_m [m]); the rest as they are."""
+    return [Range(robot=o.robot, stamp_ns=o.stamp_ns, seq=o.seq, boot_id=o.boot_id, target=o.target,
+                  target_kind=o.target_kind, range_m=o.range_m, sigma_m=sigma_m) if isinstance(o, RangeBearing) else o
+            for o in observations]

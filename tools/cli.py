@@ -35,6 +35,7 @@ EPILOG = """examples:
   fleetloc replay ../shared/data/posegraph_sesync/intel.g2o
   fleetloc replay "sim:robots=5,duration_s=120,seed=1" --methods isam2,isam2_known_starts,ekf  # exact noise model
   fleetloc replay "sim:robots=5,duration_s=120,seed=0,landmarks=4" --mode landmarks
+  fleetloc replay "sim:robots=4,duration_s=60,ranges_only=1"   # a UWB-like team: robots link by ranges alone
   fleetloc bench replay ../shared/data/mrclam/MRCLAM_Dataset6 --json bench.json
 """
 NOISE_PARAMS_HELP = ("the MRCLAM calibration and noise parameters (NoiseParams JSON, as `python -m "

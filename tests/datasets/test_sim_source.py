@@ -7,19 +7,21 @@ import json
 import pytest
 
 from fleetloc.datasets.sim_source import load_sim, parse_sim_source
-from fleetloc.factors import LandmarkPosition, RangeBearing
+from fleetloc.factors import LandmarkPosition, Range, RangeBearing
 from fleetloc.tools.cli import main
 
 
 def test_options_default_parse_and_name_the_bad_one():
-    assert parse_sim_source("sim:") == ({"robots": 5, "duration_s": 120.0, "seed": 0, "landmarks": 4}, frozenset())
+    assert parse_sim_source("sim:") == ({"robots": 5, "duration_s": 120.0, "seed": 0, "landmarks": 4,
+                                         "ranges_only": 0}, frozenset())
     opts, given = parse_sim_source("sim:robots=3, duration_s=12.5,seed=7")
     assert (opts["robots"], opts["duration_s"], opts["seed"]) == (3, 12.5, 7)
     assert given == {"robots", "duration_s", "seed"}
     for text, named in (("sim:robots=1", "robots=1"), ("sim:speed=2", "'speed=2'"), ("sim:seed=1.5", "seed='1.5'"),
                         ("sim:duration_s=-1", "duration_s=-1"), ("sim:landmarks=-2", "landmarks=-2"),
                         ("sim:robots", "'robots'"), ("sim:duration_s=10,duration_s=20", "duration_s=20: duration_s given twice"),
-                        ("sim:seed=-1", "seed=-1: must be >= 0"), ("sim:duration_s=inf", "duration_s=inf")):
+                        ("sim:seed=-1", "seed=-1: must be >= 0"), ("sim:duration_s=inf", "duration_s=inf"),
+                        ("sim:ranges_only=2", "ranges_only=2: must be 0 or 1")):
         with pytest.raises(ValueError, match=named):
             parse_sim_source(text)
 
@@ -40,6 +42,16 @@ def test_modes_follow_the_mrclam_convention():
         load_sim("sim:landmarks=3", "relative")
     with pytest.raises(ValueError, match="at least one landmark"):
         load_sim("sim:landmarks=0", "landmarks")
+
+
+def test_ranges_only_keeps_the_draws_and_drops_the_bearings():
+    full = load_sim("sim:robots=3,duration_s=20,landmarks=2", "landmarks")
+    uwb = load_sim("sim:robots=3,duration_s=20,landmarks=2,ranges_only=1", "landmarks")
+    assert len(uwb.observations) == len(full.observations) and uwb.source.endswith(",ranges_only=1")
+    pairs = [(a, b) for a, b in zip(full.observations, uwb.observations) if isinstance(a, RangeBearing)]
+    assert pairs and not any(isinstance(b, RangeBearing) for b in uwb.observations)
+    assert all(isinstance(b, Range) and (b.robot, b.target, b.stamp_ns, b.seq, b.range_m) ==
+               (a.robot, a.target, a.stamp_ns, a.seq, a.range_m) and b.sigma_m == a.sigma_range_m for a, b in pairs)
 
 
 def test_replay_of_a_simulated_team_writes_the_same_report(tmp_path):

@@ -9,20 +9,17 @@ import dataclasses
 import pytest
 
 from fleetloc.datasets.outliers import inject_outliers
-from fleetloc.datasets.sim_team import SimNoise, simulate_team
+from fleetloc.datasets.sim_team import SimNoise, ranges_only, simulate_team
 from fleetloc.estimator.baselines.dead_reckoning import DeadReckoning
 from fleetloc.estimator.graph_config import GraphConfig
 from fleetloc.estimator.graph_methods import Isam2Method
 from fleetloc.estimator.metrics import evaluate
 from fleetloc.estimator.replay import eval_stamps, run_online
-from fleetloc.factors import Range, RangeBearing
 
 
 def _range_only_team(seed: int, outliers: float = 0.0):
     sc = simulate_team(4, 60.0, seed=seed, noise=SimNoise())
-    obs = [Range(robot=o.robot, stamp_ns=o.stamp_ns, seq=o.seq, target=o.target, target_kind=o.target_kind,
-                 range_m=o.range_m, sigma_m=SimNoise().sigma_range_m) if isinstance(o, RangeBearing) else o
-           for o in sc.observations]
+    obs = ranges_only(sc.observations, SimNoise().sigma_range_m)
     if outliers:
         obs, n = inject_outliers(obs, outliers, seed, sorted(sc.initial_poses))
         assert n > 0
