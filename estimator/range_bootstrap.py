@@ -71,14 +71,14 @@ class RangeEvidence:
 class RangeAligner:
     """Collects RangeEvidence of one island and solves for ref_T_odom (module docstring)."""
 
-    min_ranges: int = 15
-    min_inlier_fraction: float = 0.6
-    inlier_m: float = 0.25
-    max_position_sd_m: float = 0.1
+    min_ranges: int = 15  # ranges before a first solve, and inliers a frame needs at least
+    min_inlier_fraction: float = 0.6  # of the ranges held
+    inlier_m: float = 0.25  # |residual| of an inlier [m]; also the truncation of the cost
+    max_position_sd_m: float = 0.1  # of the island's centroid, per axis [m]
     max_heading_sd_rad: float = math.radians(3.0)
-    min_alternative_delta: float = 16.0
-    min_sigma_m: float = 0.02
-    max_ranges: int = 200
+    min_alternative_delta: float = 16.0  # cost margin of the best over another minimum [s^2 units]
+    min_sigma_m: float = 0.02  # floor of the residual scale s [m]
+    max_ranges: int = 200  # the latest ones are kept
     #: a solve costs a few ms: `due` asks for one every this many ranges
     solve_every: int = 5
     evidence: list[RangeEvidence] = field(default_factory=list)
