@@ -36,12 +36,14 @@ EPILOG = """examples:
   fleetloc replay "sim:robots=5,duration_s=120,seed=1" --methods isam2,isam2_known_starts,ekf  # exact noise model
   fleetloc replay "sim:robots=5,duration_s=120,seed=0,landmarks=4" --mode landmarks
   fleetloc replay "sim:robots=4,duration_s=60,ranges_only=1"   # a UWB-like team: robots link by ranges alone
+  fleetloc replay ../shared/data/tiers_uwb_pyfg/tiers.pyfg --report out/tiers   # real UWB ranges (TIERS)
   fleetloc bench replay ../shared/data/mrclam/MRCLAM_Dataset6 --json bench.json
 """
 NOISE_PARAMS_HELP = ("the MRCLAM calibration and noise parameters (NoiseParams JSON, as `python -m "
                      "fleetloc.tools.identify_mrclam_noise DATASET --out FILE.json` writes; default: the ones "
                      "identified on Dataset 6, datasets/noise/mrclam6.json, which another dataset's robots need not "
-                     "share)")
+                     "share); for a .pyfg file the TIERS noise model (`python -m fleetloc.tools.identify_tiers_noise "
+                     "--out FILE.json`; default datasets/noise/tiers.json)")
 
 
 def _methods(text: str) -> tuple[str, ...]:
@@ -100,15 +102,20 @@ def _seeds(text: str) -> tuple[int, ...]:
 
 
 def _noise_params(text: str) -> str:
-    """A NoiseParams JSON file (what `python -m fleetloc.tools.identify_mrclam_noise --out` writes),
-    checked by reading it; the path."""
+    """A noise JSON file, checked by reading it: an MRCLAM NoiseParams (`python -m
+    fleetloc.tools.identify_mrclam_noise --out`) or a TIERS noise model (`python -m
+    fleetloc.tools.identify_tiers_noise --out`; load_source tells which the source needs); the path."""
     from fleetloc.datasets.mrclam_noise import NoiseParams
+    from fleetloc.datasets.tiers_noise import TiersNoise
 
     try:
         NoiseParams.load(text)
     except (OSError, ValueError, KeyError, TypeError) as e:
-        raise argparse.ArgumentTypeError(f"{text}: not a readable NoiseParams JSON ({type(e).__name__}: "
-                                         f"{clip(one_line(e))})") from None
+        try:
+            TiersNoise.load(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text}: not a readable NoiseParams or TIERS noise JSON "
+                                             f"({type(e).__name__}: {clip(one_line(e))})") from None
     return text
 
 
@@ -161,17 +168,20 @@ def build_parser() -> argparse.ArgumentParser:
 
     r = sub.add_parser("replay", help="re-estimate a dataset offline with every method and compare",
                        formatter_class=argparse.RawDescriptionHelpFormatter, epilog=EPILOG)
-    r.add_argument("source", help="MRCLAM directory, sample:mrclam6, a .g2o pose graph, a fleetloc server log "
+    r.add_argument("source", help="MRCLAM directory, sample:mrclam6, a TIERS UWB .pyfg file (four robots, "
+                                  "odometry and ranges only: robots link by range-only alignment), a .g2o pose "
+                                  "graph, a fleetloc server log "
                                   "(.mcap file or log directory: re-estimated exactly as the server applied it), "
                                   "or a simulated team with an exact noise model: sim: or sim:NAME=VALUE,... with "
                                   "robots (default 5), duration_s (120), seed (0), landmarks (4, --mode landmarks "
                                   "only), e.g. sim:robots=5,duration_s=120,seed=0 (datasets/sim_source.py)")
     r.add_argument("--mode", choices=("relative", "landmarks"), default=None,
                    help="relative: odometry + robot-robot measurements only; the graph methods are given the "
-                        "reference robot's start (MRCLAM: robot1, sim: r0), the baselines every start; "
+                        "reference robot's start (MRCLAM: robot1, sim: r0, TIERS: A), the baselines every start; "
                         "landmarks: also the landmark measurements and the surveyed landmarks, no start pose "
-                        "given to the graph (default relative; not for a .g2o file or a server log, which is "
-                        "replayed with its own reference robot)")
+                        "given to the graph (TIERS: its one fixed UWB node L0, and still A's start: one node "
+                        "cannot fix the heading) (default relative; not for a .g2o file or a server log, which "
+                        "is replayed with its own reference robot)")
     r.add_argument("--methods", type=_methods, default=None,
                    help=f"comma-separated, default {','.join(DEFAULT_METHODS)}; also isam2_known_starts "
                         "(isam2 handed every true start pose, like the baselines: an ablation) and ekf_body "
@@ -186,7 +196,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="seed of the outlier injection (default 0; only with --inject-outliers; a sim: team's "
                         "own seed is sim:seed=N)")
     r.add_argument("--noise", choices=("correlated", "white"), default=None,
-                   help="MRCLAM noise model for every method, from --noise-params: 'white' = per-sample robust "
+                   help="MRCLAM / TIERS noise model for every method, from --noise-params: 'white' = per-sample robust "
                         "sigmas; 'correlated' (default) = inflated for the identified time correlation of the "
                         "errors, which makes the covariances consistent (a sim: team has its own, exact one)")
     r.add_argument("--noise-params", type=_noise_params, default=None, metavar="FILE.json", help=NOISE_PARAMS_HELP)

@@ -3,7 +3,7 @@ from the data against its mocap truth, print a summary and write it as JSON.
 
     python -m fleetloc.tools.identify_tiers_noise [PYFG_FILE] --out datasets/noise/tiers.json
 
-The method is described in fleetloc.datasets.tiers (`identify_noise`); the loader
+The method is described in fleetloc.datasets.tiers_identify (`identify_noise`); the loader
 (datasets.tiers.load_tiers) reads datasets/noise/tiers.json by default.
 """
 
@@ -14,7 +14,8 @@ import json
 import math
 from pathlib import Path
 
-from fleetloc.datasets.tiers import CLOCKS, identify_noise
+from fleetloc.datasets.tiers_identify import identify_noise
+from fleetloc.datasets.tiers_noise import CLOCKS
 from fleetloc.tools.commands import DATA_DEFAULT_HELP, Parser, data_default
 
 TIERS_PYFG = "../shared/data/tiers_uwb_pyfg/tiers.pyfg"
@@ -24,7 +25,7 @@ METHOD = ("range: residual = range - |p_a - p_b| with the mocap truth linear in 
           "squares (distance scale, mocap-body yaw and lever arm over 2 s windows, turn scale over 10 s), each term applied "
           "if > 3 standard errors and non-negligible; then the density q of v(W) = q W + c (v = (1.4826 MAD)^2 per "
           "component, non-negative least squares) on the calibrated odometry; per step cov = diag(q) dt. The mocap "
-          "glitches are removed from the truth first. Details: fleetloc.datasets.tiers.")
+          "glitches are removed from the truth first. Details: fleetloc.datasets.tiers_identify.")
 
 
 def summary(report: dict) -> str:
@@ -39,7 +40,7 @@ def summary(report: dict) -> str:
         lines.append(f"  {k:<9} {e['n']:5d} {e['bias_m']:8.4f} {e['sigma_m']:8.4f} {e['rms_about_bias_m']:7.4f} "
                      f"{e['max_abs_m']:6.3f} {e['file_sigma_m']:7.4f} {z:6.1f} {e['lag1_rho']:5.2f} {e['ar1_inflation']:5.2f}")
     lines.append("  (rho1: correlation of consecutive residuals of a pair; AR1 x: the sigma inflation it implies for "
-                 "independent factors; reported, not applied)")
+                 "independent factors; applied by default, --noise-model correlated)")
     odo = report["odometry"]["per_robot"]
     lines.append(f"odometry (clock: {report['clock']}): calibration truth <- odometry (+- se; * = applied): distance "
                  "scale, turn scale, mount yaw and lever arm of the mocap body in the odometry frame")
@@ -107,8 +108,8 @@ NOTES = [  # what the numbers say, for the reader of the JSON
     "(vertex clock) and 0.0035 rad (edge clock).",
     "The file's odometry covariance (sd 1 cm, 1 cm, 5 mrad per 50 ms step) is 170-3000x the identified variance.",
     "Ranges are correlated in time (lag-1 rho 0.26-0.62, ~0 after 5 s): factors treating them as independent are "
-    "overconfident by the AR(1) factor (1.3-2.1 in sigma). Not applied: with it the graph's NEES falls from 2.7 to 1.7 "
-    "(relative) and 4.8 to 2.2 (landmarks) on this file.",
+    "overconfident by the AR(1) factor (1.3-2.1 in sigma), which the default noise model (correlated, "
+    "TiersNoise.correlated) applies to each pair's sigma; 'white' keeps the identified ones.",
 ]
 
 

@@ -41,7 +41,8 @@ _NOT_FOR = {
     "sim": ((("--noise", "noise"), ("--noise-params", "noise_params")),
             "a sim: team is replayed with its own, exact noise model"),
 }
-_WHAT = {"g2o": "a .g2o source", "log": "a server log", "sim": "a sim: source", "mrclam": "this source"}
+_WHAT = {"g2o": "a .g2o source", "log": "a server log", "sim": "a sim: source", "mrclam": "this source",
+         "tiers": "a TIERS .pyfg file"}
 
 
 def _given(args: argparse.Namespace, dest: str) -> bool:
@@ -75,7 +76,7 @@ def _refuse_ignored(args: argparse.Namespace, kind: str) -> None:
         if kind == "log" and "isam2_known_starts" in args.methods:
             raise FleetlocError(f"--methods {','.join(args.methods)}: isam2_known_starts is not for a server log "
                                 "(its isam2 is the server's own run, given the reference robot's start)")
-    if kind in ("mrclam", "sim") and args.seed is not None and args.inject_outliers is None:
+    if kind in ("mrclam", "sim", "tiers") and args.seed is not None and args.inject_outliers is None:
         tip = f" (the simulated team's seed is sim:seed={args.seed})" if kind == "sim" else ""
         raise FleetlocError(f"--seed {args.seed}: seeds only --inject-outliers, which is not given{tip}")
 

@@ -1,6 +1,7 @@
-"""Replay sources by name: an MRCLAM directory, `sample:NAME`, a `sim:` team (load_source), and how
-a source name is classified (source_kind: also a .g2o file or a server log); bad input is one
-FleetlocError naming it, and the rows a loader skipped are one warning line (warn_skipped)."""
+"""Replay sources by name: an MRCLAM directory, `sample:NAME`, a TIERS `.pyfg` file, a `sim:` team
+(load_source), and how a source name is classified (source_kind: also a .g2o file or a server log);
+bad input is one FleetlocError naming it, and the rows a loader skipped are one warning line
+(warn_skipped)."""
 
 from __future__ import annotations
 
@@ -11,8 +12,8 @@ from pathlib import Path
 from fleetloc.factors.errors import FleetlocError, clip, one_line
 
 #: every kind of replay source, as the help and the errors name them
-SOURCE_KINDS = ("an MRCLAM directory, sample:mrclam6, sim:[OPTIONS], a .g2o pose graph, or a fleetloc server "
-                "log (.mcap file or log directory)")
+SOURCE_KINDS = ("an MRCLAM directory, sample:mrclam6, a TIERS .pyfg file, sim:[OPTIONS], a .g2o pose graph, or a "
+                "fleetloc server log (.mcap file or log directory)")
 #: skipped rows quoted in the one warning line per source
 QUOTED_ISSUES = 3
 
@@ -50,7 +51,11 @@ def _load_mrclam(source: str, mode: str, time_limit_s: float | None, noise_model
 
     noise = None
     if noise_params:
-        noise = NoiseParams.load(noise_params)
+        try:
+            noise = NoiseParams.load(noise_params)
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            raise FleetlocError(f"--noise-params {noise_params}: not an MRCLAM NoiseParams JSON ({type(exc).__name__}: "
+                                f"{clip(one_line(exc))}); a TIERS noise JSON is for a .pyfg source") from None
         noise = noise.correlated() if noise_model == "correlated" else noise
     try:
         return load_mrclam(source, mode, noise=noise, time_limit_s=time_limit_s, noise_model=noise_model)
@@ -59,12 +64,34 @@ def _load_mrclam(source: str, mode: str, time_limit_s: float | None, noise_model
         raise FleetlocError(msg if source in msg else f"{source}: {msg}") from exc
 
 
+def _load_tiers(source: str, mode: str, time_limit_s: float | None, noise_model: str, noise_params: str | None):
+    """load_tiers with its errors as FleetlocError naming the file; `noise_params` a TIERS noise JSON
+    (tools/identify_tiers_noise.py --out) instead of datasets/noise/tiers.json."""
+    from fleetloc.datasets.tiers import load_tiers
+    from fleetloc.datasets.tiers_noise import TiersNoise
+
+    noise = None
+    if noise_params:
+        try:
+            noise = TiersNoise.load(noise_params)
+        except ValueError as exc:
+            raise FleetlocError(f"--noise-params {clip(one_line(exc))}; an MRCLAM NoiseParams JSON is "
+                                "for an MRCLAM source") from None
+        noise = noise.correlated() if noise_model == "correlated" else noise
+    try:
+        return load_tiers(source, mode, noise=noise, time_limit_s=time_limit_s, noise_model=noise_model)
+    except (OSError, ValueError) as exc:
+        msg = one_line(exc)
+        raise FleetlocError(msg if source in msg else f"{source}: {msg}") from exc
+
+
 def load_source(source: str, mode: str, time_limit_s: float | None = None, noise_model: str = "correlated",
                 *, warn: bool = True, noise_params: str | None = None):
-    """An MRCLAM directory, `sample:mrclam6` or a `sim:` team -> a replay source
+    """An MRCLAM directory, `sample:mrclam6`, a TIERS .pyfg file or a `sim:` team -> a replay source
     (estimator.replay.ReplaySource). Bad input is a FleetlocError naming it; with `warn`, the rows the
     loader skipped are one warning line on stderr (all of them, one a line, with -v). `noise_params`:
-    an MRCLAM NoiseParams JSON file (default: DS6's, datasets/noise/mrclam6.json)."""
+    an MRCLAM NoiseParams JSON file (default: DS6's, datasets/noise/mrclam6.json), or for a .pyfg file
+    a TIERS noise JSON (default datasets/noise/tiers.json)."""
     from fleetloc.datasets.sim_source import is_sim_source, load_sim
 
     if is_sim_source(source):
@@ -73,6 +100,11 @@ def load_source(source: str, mode: str, time_limit_s: float | None = None, noise
         except ValueError as e:
             raise FleetlocError(str(e)) from None
     path = Path(source)
+    if source_kind(source) == "tiers":
+        data = _load_tiers(source, mode, time_limit_s, noise_model, noise_params)
+        if warn:
+            warn_skipped(source, data.stats.get("malformed_rows", []))
+        return data
     if source.startswith("sample:"):
         name, samples = source[len("sample:"):], _embedded_samples()
         if name not in samples:
@@ -81,7 +113,8 @@ def load_source(source: str, mode: str, time_limit_s: float | None = None, noise
     elif not (path.is_dir() and any(path.glob("Barcodes.dat*"))):
         if source_kind(source) in ("g2o", "log"):  # `fleetloc replay` takes these, before load_source
             raise FleetlocError(f"{source}: a {'.g2o pose graph' if source.endswith('.g2o') else 'server log'} is "
-                                "not a source here; expected an MRCLAM directory, sample:mrclam6 or sim:[OPTIONS]")
+                                "not a source here; expected an MRCLAM directory, sample:mrclam6, a TIERS .pyfg file "
+                                "or sim:[OPTIONS]")
         if path.is_dir():
             raise FleetlocError(f"{source}: not an MRCLAM dataset directory (no Barcodes.dat)")
         if not path.exists():
@@ -95,7 +128,7 @@ def load_source(source: str, mode: str, time_limit_s: float | None = None, noise
 
 
 def source_kind(source: str) -> str:
-    """"sim", "g2o", "log" or "mrclam" (load_source then tells a bad path)."""
+    """"sim", "g2o", "tiers", "log" or "mrclam" (load_source then tells a bad path)."""
     from fleetloc.datasets.sim_source import is_sim_source
     from fleetloc.transports.wal import has_log
 
@@ -105,6 +138,8 @@ def source_kind(source: str) -> str:
         return "mrclam"
     if source.endswith(".g2o"):
         return "g2o"
+    if source.endswith(".pyfg"):
+        return "tiers"
     if source.endswith(".mcap") or (Path(source).is_dir() and has_log(source)):
         return "log"
     return "mrclam"

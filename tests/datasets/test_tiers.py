@@ -14,8 +14,9 @@ import numpy as np
 import pytest
 
 from fleetloc.datasets.pyfg import read_pyfg
-from fleetloc.datasets.tiers import (MODES, OdometryNoise, RangeNoise, Step, TiersNoise, _window_residuals,
-                                     identify_noise, load_default, load_tiers, merge_steps, mount_fit)
+from fleetloc.datasets.tiers import MODES, Step, load_tiers, merge_steps
+from fleetloc.datasets.tiers_identify import _window_residuals, identify_noise, mount_fit
+from fleetloc.datasets.tiers_noise import OdometryNoise, RangeNoise, TiersNoise, load_default
 from fleetloc.estimator.metrics import truth_at
 from fleetloc.estimator.types import Trajectory
 from fleetloc.factors.base import diag
@@ -222,7 +223,7 @@ def test_merge_steps_clips_overlaps_and_keeps_a_lone_zero_step():
 def tiers():
     if not TIERS.is_file():
         pytest.skip(f"TIERS pyfg file not found at {TIERS}")
-    return {mode: load_tiers(TIERS, mode) for mode in MODES}
+    return {mode: load_tiers(TIERS, mode, noise_model="white") for mode in MODES}  # the sigmas as identified
 
 
 @needs_tiers
@@ -283,6 +284,24 @@ def test_real_file_range_residuals_match_the_identified_sigma(tiers):
         rms = math.sqrt(np.mean(np.square(e)))
         assert 0.7 < rms / sig[pair] < 1.1, (pair, rms, sig[pair])  # MAD sigma of a trimmed distribution: rms ~0.88x
         assert abs(np.median(e)) < 0.005, pair  # the bias is subtracted
+
+
+@needs_tiers
+def test_the_default_noise_model_inflates_each_range_sigma_by_its_pairs_correlation(tiers):
+    """noise_model "correlated" (the default): sigma x sqrt((1 + rho) / (1 - rho)) per pair, the
+    same observations otherwise; the identified inflations are 1.3-2.1."""
+    white = {(o.robot, o.target, o.stamp_ns): o for o in tiers["landmarks"].observations if isinstance(o, Range)}
+    noise = load_default()
+    factors = set()
+    for o in load_tiers(TIERS, "landmarks").observations:
+        if isinstance(o, Range):
+            w = white.pop((o.robot, o.target, o.stamp_ns))
+            f = noise.range(o.robot, o.target, o.target_kind).ar1_inflation
+            assert o.range_m == w.range_m and o.sigma_m == pytest.approx(w.sigma_m * f, rel=1e-12)
+            factors.add(round(f, 6))
+    assert not white and len(factors) == 10 and 1.25 < min(factors) and max(factors) < 2.2
+    with pytest.raises(ValueError, match="unknown noise model 'pink'"):
+        load_tiers(TIERS, "landmarks", noise_model="pink")
 
 
 def _dead_reckoning_errors(d, robot: str, horizon_s: float = 10.0) -> np.ndarray:
@@ -369,3 +388,21 @@ def test_tool_help_and_bad_noise_json(tmp_path, capsys):
     bad.write_text('{"odometry": {}}')
     with pytest.raises(ValueError, match="bad.json: not a TIERS noise JSON"):
         TiersNoise.load(bad)
+
+
+@needs_tiers
+def test_replay_of_the_file_links_every_robot_by_ranges_alone(tmp_path):
+    """`fleetloc replay tiers.pyfg` (the first 40 s): the graph is given A's start only, and B, C, D
+    join it by range-only alignment (estimator.range_bootstrap); measured on the whole file: isam2
+    0.045 m ATE, every robot linked from ~8 s."""
+    from fleetloc.tools.cli import main
+
+    assert main(["replay", str(TIERS), "--time-limit", "40", "--methods", "isam2,ekf,deadreckoning",
+                 "--report", str(tmp_path), "--no-progress"]) == 0
+    rep = json.loads((tmp_path / "report.json").read_text())
+    assert rep["mode"] == "relative" and "correlated" in rep["extra"]["noise_model"]
+    isam2 = rep["methods"]["isam2"]
+    assert isam2["info"]["graph_stats"]["islands_merged"] == 3 and isam2["info"]["linked"] == ["A", "B", "C", "D"]
+    assert set(isam2["per_robot"]) == {"A", "B", "C", "D"} and isam2["coverage"] > 0.7
+    assert isam2["ate_rmse_m"] < 0.1 and isam2["pairwise_rmse_m"] < 0.1
+    assert 0.3 < isam2["nees"] < 5

@@ -321,6 +321,13 @@ def test_noise_params_file_is_used_and_a_bad_one_refused(tmp_path, capsys):
     one_line_error(["replay", "sample:mrclam6", "--noise-params", str(tmp_path / "bad.json")], capsys,
                    "--noise-params", "bad.json")
     one_line_error(["replay", "sim:duration_s=5", "--noise-params", str(wide)], capsys, "--noise-params", "sim:")
+    # each source kind takes its own kind of noise JSON, and says which the other is for
+    tiers_json = str(SAMPLE.parents[1] / "noise" / "tiers.json")
+    one_line_error(["replay", "sample:mrclam6", "--noise-params", tiers_json], capsys,
+                   "--noise-params", "tiers.json", "not an MRCLAM NoiseParams JSON", ".pyfg")
+    one_line_error(["replay", str(tmp_path / "x.pyfg"), "--noise-params", str(wide)], capsys,
+                   "--noise-params", "wide.json", "not a TIERS noise JSON", "MRCLAM source")
+    one_line_error(["replay", str(tmp_path / "x.pyfg")], capsys, "x.pyfg", "no such PyFactorGraph file")
 
 
 def test_python_m_entry_points_give_the_same_one_line_errors(capsys):

@@ -1,0 +1,138 @@
+"""The TIERS noise model every method is given (datasets.tiers): per-pair UWB range bias and sigma,
+per-robot odometry calibration and random-walk density; identified against the mocap truth by
+datasets.tiers_identify and kept in datasets/noise/tiers.json (tools/identify_tiers_noise.py).
+
+`TiersNoise.correlated()` inflates each range sigma by its pair's AR(1) factor
+sqrt((1 + rho) / (1 - rho)) (rho the lag-1 correlation of consecutive residuals, 0.26-0.62 on
+TIERS): independent factors for time-correlated errors are otherwise overconfident. It is the
+default, as for MRCLAM (`--noise-model correlated`); `white` keeps the identified sigmas. The
+odometry is not inflated: dead reckoning on it is consistent (NEES 0.97).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, replace
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+
+CLOCKS = ("edge", "vertex")
+DEFAULT_JSON = "tiers.json"
+
+
+def pair_key(a: str, b: str) -> str:
+    """The unordered pair of two ids, "A-B", "A-L0"."""
+    return "-".join(sorted((a, b)))
+
+
+@dataclass(frozen=True)
+class RangeNoise:
+    """range_true = range - bias_m + n, n ~ N(0, sigma_m^2); ar1_inflation: the sigma factor for the
+    residuals' time correlation (module docstring)."""
+
+    bias_m: float
+    sigma_m: float
+    ar1_inflation: float = 1.0
+
+
+@dataclass(frozen=True)
+class OdometryNoise:
+    """One robot's odometry model: calibration and noise density.
+
+    The mocap body (the truth) sits at M = (mount_xy_m, mount_yaw_rad) in the odometry's body frame,
+    so the truth moves by M^-1 D M when the odometry moves by D = (p, theta); with the distance and
+    turn scales, a step (dx, dy, dtheta) becomes theta' = scale_turn dtheta and
+    p' = R(-yaw) (scale_forward p + (R(theta') - I) m): the step of the mocap body. (Conjugation
+    composes: the calibrated steps compose to the calibrated motion over any span.)
+    Its covariance over dt seconds is diag(density) dt, density (x [m^2/s], y [m^2/s], theta [rad^2/s]).
+    """
+
+    density: tuple[float, float, float]
+    scale_forward: float = 1.0
+    scale_turn: float = 1.0
+    mount_yaw_rad: float = 0.0
+    mount_xy_m: tuple[float, float] = (0.0, 0.0)
+
+    def calibrate(self, d: tuple[float, float, float]) -> tuple[float, float, float]:
+        th = self.scale_turn * d[2]
+        c, s = math.cos(th), math.sin(th)
+        mx, my = self.mount_xy_m
+        px = self.scale_forward * d[0] + (c - 1) * mx - s * my
+        py = self.scale_forward * d[1] + s * mx + (c - 1) * my
+        ca, sa = math.cos(self.mount_yaw_rad), math.sin(self.mount_yaw_rad)
+        return (ca * px + sa * py, -sa * px + ca * py, th)
+
+    def cov(self, dt_s: float) -> np.ndarray:
+        return np.diag(np.asarray(self.density, dtype=float) * dt_s)
+
+    @classmethod
+    def from_dict(cls, e: dict) -> "OdometryNoise":
+        return cls(tuple(float(x) for x in e["density"]), float(e.get("scale_forward", 1.0)),
+                   float(e.get("scale_turn", 1.0)), float(e.get("mount_yaw_rad", 0.0)),
+                   tuple(float(x) for x in e.get("mount_xy_m", (0.0, 0.0))))
+
+
+@dataclass(frozen=True)
+class TiersNoise:
+    """The noise model every method is given (identified by `identify_noise`, kept in JSON)."""
+
+    odometry: dict[str, OdometryNoise]
+    range_per_pair: dict[str, RangeNoise]
+    range_per_kind: dict[str, RangeNoise]  # "robot", "landmark": pairs without their own entry
+    use_per_pair: bool = True
+    clock: str = "edge"
+
+    def range(self, a: str, b: str, kind: str) -> RangeNoise:
+        key = pair_key(a, b)
+        return self.range_per_pair[key] if self.use_per_pair and key in self.range_per_pair else self.range_per_kind[kind]
+
+    def odometry_for(self, robot: str) -> OdometryNoise:
+        """The robot's entry, else the largest density of all, uncalibrated."""
+        if robot in self.odometry:
+            return self.odometry[robot]
+        return OdometryNoise(tuple(np.max([o.density for o in self.odometry.values()], axis=0).tolist()))
+
+    def correlated(self) -> "TiersNoise":
+        """Every range sigma times its AR(1) inflation (module docstring)."""
+        def scaled(entries: dict[str, RangeNoise]) -> dict[str, RangeNoise]:
+            return {k: replace(m, sigma_m=m.sigma_m * m.ar1_inflation, ar1_inflation=1.0) for k, m in entries.items()}
+
+        return replace(self, range_per_pair=scaled(self.range_per_pair), range_per_kind=scaled(self.range_per_kind))
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "TiersNoise":
+        """From the JSON written by tools/identify_tiers_noise.py (its diagnostics are ignored)."""
+        def ranges(entries: dict) -> dict[str, RangeNoise]:
+            return {k: RangeNoise(float(e["bias_m"]), float(e["sigma_m"]), _inflation(e.get("ar1_inflation", 1.0)))
+                    for k, e in entries.items()}
+
+        odo = {r: OdometryNoise.from_dict(e) for r, e in d["odometry"]["per_robot"].items()}
+        noise = cls(odo, ranges(d["range"]["per_pair"]), ranges(d["range"]["per_kind"]),
+                    d["range"].get("used") == "per_pair", d.get("clock", "edge"))
+        bad = [k for k, o in odo.items() if not all(math.isfinite(q) and q > 0 for q in o.density)]
+        bad += [k for k, r in {**noise.range_per_pair, **noise.range_per_kind}.items() if not r.sigma_m > 0]
+        if bad or noise.clock not in CLOCKS or not {"robot", "landmark"} <= set(noise.range_per_kind):
+            raise ValueError(f"TIERS noise: invalid entries {bad or ''} clock {noise.clock!r} kinds "
+                             f"{sorted(noise.range_per_kind)}")
+        return noise
+
+    @classmethod
+    def load(cls, path: str | Path) -> "TiersNoise":
+        try:
+            return cls.from_dict(json.loads(Path(path).read_text()))
+        except (OSError, KeyError, TypeError, json.JSONDecodeError) as exc:
+            raise ValueError(f"{path}: not a TIERS noise JSON ({exc})") from None
+
+
+def load_default() -> TiersNoise:
+    """datasets/noise/tiers.json (identified on tiers.pyfg)."""
+    return TiersNoise.from_dict(json.loads((resources.files("fleetloc.datasets") / "noise" / DEFAULT_JSON).read_text()))
+
+
+def _inflation(v: object) -> float:
+    """An AR(1) inflation read from JSON: >= 1, else 1 (a NaN where a pair had too few residuals)."""
+    f = float(v)  # type: ignore[arg-type]
+    return f if math.isfinite(f) and f >= 1.0 else 1.0
