@@ -9,6 +9,7 @@ from dataclasses import dataclass
 from fleetloc.estimator.gate import DEFAULT_GATE_CHI2
 from fleetloc.factors.errors import ValidationError
 from fleetloc.estimator.track import Xyt
+from fleetloc.estimator.types import START_SIGMA
 
 
 @dataclass(frozen=True)
@@ -17,7 +18,7 @@ class GraphConfig:
 
     reference_robot: str | None = None
     reference_pose: Xyt = (0.0, 0.0, 0.0)
-    reference_sigma: Xyt = (1e-3, 1e-3, 1e-3)
+    reference_sigma: Xyt = START_SIGMA  # the baselines' too (estimator.types)
     # further robots whose start pose is given (anchored like the reference robot, never an island):
     # for the ablation that hands the graph what the EKF baseline is handed
     known_starts: tuple[tuple[str, Xyt], ...] = ()

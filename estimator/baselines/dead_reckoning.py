@@ -12,6 +12,7 @@ from __future__ import annotations
 import numpy as np
 
 from fleetloc.estimator.baselines.base import TimeOrderedFilter, Xyt, propagate
+from fleetloc.estimator.types import START_SIGMA
 from fleetloc.factors.base import Observation
 
 
@@ -24,7 +25,7 @@ class DeadReckoning(TimeOrderedFilter):
 
     name = "deadreckoning"
 
-    def __init__(self, initial_poses: dict[str, Xyt], initial_sigma: Xyt = (0.01, 0.01, 0.01),
+    def __init__(self, initial_poses: dict[str, Xyt], initial_sigma: Xyt = START_SIGMA,
                  max_wait_s: float = 1.0) -> None:
         super().__init__(list(initial_poses), max_wait_s)
         p0 = np.diag(np.square(np.asarray(initial_sigma, dtype=float)))

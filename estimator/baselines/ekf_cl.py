@@ -43,6 +43,7 @@ from __future__ import annotations
 import numpy as np
 
 from fleetloc.estimator.baselines.base import TimeOrderedFilter, Xyt
+from fleetloc.estimator.types import START_SIGMA
 # the default gate (the 1 - 1e-5 chi-square quantile, see CooperativeEKF for why) is the graph's too
 from fleetloc.estimator.gate import DEFAULT_GATE_CHI2, chi2_quantile
 from fleetloc.estimator.measurement_model import SUPPORTED, DegenerateMeasurement, linearize
@@ -89,7 +90,7 @@ class CooperativeEKF(TimeOrderedFilter):
 
     name = "ekf"
 
-    def __init__(self, initial_poses: dict[str, Xyt], initial_sigma: Xyt = (0.01, 0.01, 0.01),
+    def __init__(self, initial_poses: dict[str, Xyt], initial_sigma: Xyt = START_SIGMA,
                  gate_chi2: float | None = DEFAULT_GATE_CHI2, max_wait_s: float = 1.0,
                  error_frame: str = "body") -> None:
         super().__init__(list(initial_poses), max_wait_s)
