@@ -34,6 +34,7 @@ import numpy as np
 
 from fleetloc.datasets.actuator import interval_average
 from fleetloc.datasets.mrclam_noise import NoiseParams, calibrate_twist, load_default
+from fleetloc.datasets.recorded import RecordedDataset, RowIssue
 from fleetloc.estimator.types import Trajectory
 from fleetloc.factors.base import Observation, diag
 from fleetloc.factors.landmark_position import LandmarkPosition
@@ -49,18 +50,6 @@ LANDMARK_SUBJECTS = range(6, 21)
 MAP_SENDER = "map"
 MIN_LANDMARK_SIGMA_M = 1e-3
 NS = 10**9
-
-
-@dataclass(frozen=True)
-class RowIssue:
-    """A skipped input row: file name, 1-based line number, why."""
-
-    file: str
-    line: int
-    reason: str
-
-    def __str__(self) -> str:
-        return f"{self.file}:{self.line}: {self.reason}"
 
 
 def subject_name(subject: int) -> str:
@@ -268,31 +257,11 @@ def odometry_intervals(stamps_ns: np.ndarray, vw: np.ndarray,
 
 
 @dataclass
-class MrclamDataset:
-    """One MRCLAM dataset as a fleetloc observation stream with its ground truth.
+class MrclamDataset(RecordedDataset):
+    """One MRCLAM dataset (datasets.recorded.RecordedDataset): Vicon truth; reference_robot "robot1"
+    in relative mode, None (the landmarks' frame) in landmarks mode; noise the NoiseParams used."""
 
-    observations: sorted by (stamp_ns, kind rank [map, odometry, measurement], robot, seq)
-    truth: Vicon trajectories per robot; initial_poses: truth at each robot's first odometry stamp
-    reference_robot: the frame the estimate is expressed in ("robot1"), or None = landmark/world frame
-    """
-
-    observations: list[Observation]
-    truth: dict[str, Trajectory]
-    initial_poses: dict[str, tuple[float, float, float]]
-    reference_robot: str | None
-    landmarks: dict[str, tuple[float, float]]
-    start_ns: int
-    end_ns: int
-    duration_s: float
-    stats: dict[str, Any]
-    source: str
-    mode: str
     noise: NoiseParams
-    issues: list[RowIssue] = field(default_factory=list)
-
-    @property
-    def robots(self) -> list[str]:
-        return sorted(self.truth)
 
 
 _RANK = {LandmarkPosition: 0, Odometry: 1, RangeBearing: 2}

@@ -47,7 +47,8 @@ from pathlib import Path
 
 import numpy as np
 
-from fleetloc.datasets.mrclam import RowIssue, parse_stamp_ns
+from fleetloc.datasets.mrclam import parse_stamp_ns
+from fleetloc.datasets.recorded import RowIssue
 from fleetloc.factors.base import Mat3, Vec3, check_covariance
 from fleetloc.factors.errors import ValidationError
 

@@ -39,15 +39,16 @@ from __future__ import annotations
 import logging
 import math
 from collections import Counter
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 from scipy.ndimage import median_filter
 
-from fleetloc.datasets.mrclam import MAP_SENDER, NS, RowIssue, interpolate_truth
+from fleetloc.datasets.mrclam import MAP_SENDER, NS, interpolate_truth
 from fleetloc.datasets.pyfg import PyfgGraph, RobotPoses, read_pyfg
+from fleetloc.datasets.recorded import RecordedDataset
 from fleetloc.datasets.tiers_noise import CLOCKS, OdometryNoise, TiersNoise, load_default
 from fleetloc.estimator.types import Trajectory
 from fleetloc.factors.base import Observation, as_matrix, diag
@@ -174,31 +175,12 @@ def merge_steps(steps: list[Step]) -> tuple[list[Step], int]:
 
 
 @dataclass
-class TiersDataset:
-    """The TIERS file as a fleetloc observation stream with its truth (the fields MrclamDataset has).
+class TiersDataset(RecordedDataset):
+    """The TIERS file (datasets.recorded.RecordedDataset): reference_robot "A" in both modes (module
+    docstring); landmarks {"L0": (x, y)}; noise the TiersNoise used, described in noise_model."""
 
-    observations: sorted by (stamp_ns, kind rank [map, odometry, range], robot, seq)
-    reference_robot: "A" in both modes (module docstring); landmarks: {"L0": (x, y)}
-    """
-
-    observations: list[Observation]
-    truth: dict[str, Trajectory]
-    initial_poses: dict[str, tuple[float, float, float]]
-    reference_robot: str | None
-    landmarks: dict[str, tuple[float, float]]
-    start_ns: int
-    end_ns: int
-    duration_s: float
-    stats: dict[str, Any]
-    source: str
-    mode: str
     noise: TiersNoise
-    issues: list[RowIssue] = field(default_factory=list)
     noise_model: str = "identified (datasets/noise/tiers.json), correlated"
-
-    @property
-    def robots(self) -> list[str]:
-        return sorted(self.truth)
 
 
 def range_ends(graph: PyfgGraph, a: str, b: str) -> tuple[str, str, str] | None:

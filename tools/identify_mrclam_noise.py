@@ -12,7 +12,7 @@ from pathlib import Path
 
 from fleetloc.datasets.mrclam_identify import identify
 from fleetloc.datasets.mrclam_odometry_fit import START_WINDOW_S
-from fleetloc.tools.commands import DATA_DEFAULT_HELP, MRCLAM_DS6, Parser, data_default
+from fleetloc.tools.commands import DATA_DEFAULT_HELP, MRCLAM_DS6, Parser, data_default, run_parsed
 
 
 
@@ -57,7 +57,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("dataset_dir", nargs="?", default=None,
                     help=f"MRCLAM dataset directory or sample:mrclam6 (default {MRCLAM_DS6}, {DATA_DEFAULT_HELP})")
     ap.add_argument("--out", type=Path, help="write the NoiseParams JSON here (default: print the summary only)")
-    args = ap.parse_args(argv)
+    ap.set_defaults(func=_run)
+    return run_parsed(ap.parse_args(argv))  # bad input: one line, exit status 2 (as every fleetloc command)
+
+
+def _run(args: argparse.Namespace) -> int:
     args.dataset_dir = args.dataset_dir or data_default(MRCLAM_DS6)
     params, report = identify(args.dataset_dir)
     print(summary(report))

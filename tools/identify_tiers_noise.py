@@ -16,7 +16,8 @@ from pathlib import Path
 
 from fleetloc.datasets.tiers_identify import identify_noise
 from fleetloc.datasets.tiers_noise import CLOCKS
-from fleetloc.tools.commands import DATA_DEFAULT_HELP, Parser, data_default
+from fleetloc.factors.errors import FleetlocError, one_line
+from fleetloc.tools.commands import DATA_DEFAULT_HELP, Parser, data_default, run_parsed
 
 TIERS_PYFG = "../shared/data/tiers_uwb_pyfg/tiers.pyfg"
 METHOD = ("range: residual = range - |p_a - p_b| with the mocap truth linear in (x, y) at the range stamp; bias = median, "
@@ -79,9 +80,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--clock", choices=CLOCKS, default="edge",
                     help="odometry interval clock: the EDGE_SE2 stamps (default) or the poses' (vertex) stamps")
     ap.add_argument("--out", type=Path, help="write the noise JSON here (default: print the summary only)")
-    args = ap.parse_args(argv)
+    ap.set_defaults(func=_run)
+    return run_parsed(ap.parse_args(argv))  # bad input: one line, exit status 2 (as every fleetloc command)
+
+
+def _run(args: argparse.Namespace) -> int:
     path = args.pyfg or data_default(TIERS_PYFG)
-    _, report = identify_noise(path, clock=args.clock)
+    try:
+        _, report = identify_noise(path, clock=args.clock)
+    except ValueError as exc:  # an unreadable or empty file: named in the message
+        raise FleetlocError(one_line(exc)) from exc
     report = {"data_file": report["data_file"], "method": METHOD, "notes": NOTES, **report}
     print(summary(report))
     if args.out:

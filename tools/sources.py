@@ -5,6 +5,7 @@ bad input is one FleetlocError naming it, and the rows a loader skipped are one 
 
 from __future__ import annotations
 
+import json
 import logging
 import sys
 from pathlib import Path
@@ -42,47 +43,53 @@ def _embedded_samples() -> list[str]:
     return sorted(p.name for p in base.iterdir() if p.is_dir() and not p.name.startswith(("_", ".")))
 
 
+def _noise_json(noise_params: str | None, noise_model: str, load, what: str, other: str):
+    """The noise model in the --noise-params file (`load`: its loader, `what` its kind), inflated for
+    time correlation with noise_model "correlated"; None without a file. A file that does not load
+    is a FleetlocError saying which kind of source `other` is for."""
+    if not noise_params:
+        return None
+    try:
+        noise = load(noise_params)
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise FleetlocError(f"--noise-params {noise_params}: not {what} ({type(exc).__name__}: "
+                            f"{clip(one_line(exc))}); {other}") from None
+    return noise.correlated() if noise_model == "correlated" else noise
+
+
+def _named(source: str, load):
+    """load() with its errors on unreadable input (a missing file, no rows) as FleetlocError naming
+    the source."""
+    try:
+        return load()
+    except (OSError, ValueError) as exc:
+        msg = one_line(exc)
+        raise FleetlocError(msg if source in msg else f"{source}: {msg}") from exc
+
+
 def _load_mrclam(source: str, mode: str, time_limit_s: float | None, noise_model: str, noise_params: str | None):
-    """load_mrclam with its errors on unreadable input (a missing file, no rows) as FleetlocError
-    naming the file (a damaged .gz is not one: datasets.mrclam keeps its rows up to the damage and
-    reports the line); `noise_params` a NoiseParams JSON instead of DS6's."""
+    """load_mrclam, errors naming the file (a damaged .gz is not one: datasets.mrclam keeps its rows
+    up to the damage and reports the line); `noise_params` a NoiseParams JSON instead of DS6's."""
     from fleetloc.datasets.mrclam import load_mrclam
     from fleetloc.datasets.mrclam_noise import NoiseParams
 
-    noise = None
-    if noise_params:
-        try:
-            noise = NoiseParams.load(noise_params)
-        except (OSError, ValueError, KeyError, TypeError) as exc:
-            raise FleetlocError(f"--noise-params {noise_params}: not an MRCLAM NoiseParams JSON ({type(exc).__name__}: "
-                                f"{clip(one_line(exc))}); a TIERS noise JSON is for a .pyfg source") from None
-        noise = noise.correlated() if noise_model == "correlated" else noise
-    try:
-        return load_mrclam(source, mode, noise=noise, time_limit_s=time_limit_s, noise_model=noise_model)
-    except (OSError, ValueError) as exc:
-        msg = one_line(exc)
-        raise FleetlocError(msg if source in msg else f"{source}: {msg}") from exc
+    noise = _noise_json(noise_params, noise_model, NoiseParams.load, "an MRCLAM NoiseParams JSON",
+                        "a TIERS noise JSON is for a .pyfg source")
+    return _named(source, lambda: load_mrclam(source, mode, noise=noise, time_limit_s=time_limit_s,
+                                              noise_model=noise_model))
 
 
 def _load_tiers(source: str, mode: str, time_limit_s: float | None, noise_model: str, noise_params: str | None):
-    """load_tiers with its errors as FleetlocError naming the file; `noise_params` a TIERS noise JSON
-    (tools/identify_tiers_noise.py --out) instead of datasets/noise/tiers.json."""
+    """load_tiers, errors naming the file; `noise_params` a TIERS noise JSON (tools/identify_tiers_noise.py
+    --out) instead of datasets/noise/tiers.json."""
     from fleetloc.datasets.tiers import load_tiers
     from fleetloc.datasets.tiers_noise import TiersNoise
 
-    noise = None
-    if noise_params:
-        try:
-            noise = TiersNoise.load(noise_params)
-        except ValueError as exc:
-            raise FleetlocError(f"--noise-params {clip(one_line(exc))}; an MRCLAM NoiseParams JSON is "
-                                "for an MRCLAM source") from None
-        noise = noise.correlated() if noise_model == "correlated" else noise
-    try:
-        return load_tiers(source, mode, noise=noise, time_limit_s=time_limit_s, noise_model=noise_model)
-    except (OSError, ValueError) as exc:
-        msg = one_line(exc)
-        raise FleetlocError(msg if source in msg else f"{source}: {msg}") from exc
+    noise = _noise_json(noise_params, noise_model, lambda p: TiersNoise.from_dict(json.loads(Path(p).read_text())),
+                        "a TIERS noise JSON",
+                        "an MRCLAM NoiseParams JSON is for an MRCLAM source")
+    return _named(source, lambda: load_tiers(source, mode, noise=noise, time_limit_s=time_limit_s,
+                                             noise_model=noise_model))
 
 
 def load_source(source: str, mode: str, time_limit_s: float | None = None, noise_model: str = "correlated",

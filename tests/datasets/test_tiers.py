@@ -394,7 +394,7 @@ def test_tool_help_and_bad_noise_json(tmp_path, capsys):
 def test_replay_of_the_file_links_every_robot_by_ranges_alone(tmp_path):
     """`fleetloc replay tiers.pyfg` (the first 40 s): the graph is given A's start only, and B, C, D
     join it by range-only alignment (estimator.range_bootstrap); measured on the whole file: isam2
-    0.045 m ATE, every robot linked from ~8 s."""
+    0.045 m ATE, B, C and D linked 12 s in."""
     from fleetloc.tools.cli import main
 
     assert main(["replay", str(TIERS), "--time-limit", "40", "--methods", "isam2,ekf,deadreckoning",

@@ -340,3 +340,10 @@ def test_python_m_entry_points_give_the_same_one_line_errors(capsys):
     assert err.strip().splitlines() == ["fleetloc: error: --model /nonexistent/model.onnx: no such file"], err
     assert eval_detector.main(["-v", "--model", "/nonexistent/model.onnx"]) == 2
     assert "Traceback" in capsys.readouterr().err
+    from fleetloc.tools import identify_mrclam_noise, identify_tiers_noise
+
+    for tool, path, said in ((identify_mrclam_noise, "/nonexistent", "MRCLAM directory not found: /nonexistent"),
+                             (identify_tiers_noise, "/nonexistent.pyfg", "/nonexistent.pyfg: no such PyFactorGraph file")):
+        assert tool.main([path]) == 2
+        err = capsys.readouterr().err
+        assert err.strip().splitlines() == [f"fleetloc: error: {said}"], err
