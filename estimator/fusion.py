@@ -97,10 +97,17 @@ class FusionCore:
     auto_reference: the reference robot is the first robot whose odometry is accepted (its start pose
                   is `config.reference_pose`); the graph is created then. Deterministic on replay: the
                   log holds the accepted observations in order.
+    common_stamp_s: after a step every robot's estimate is at one stamp, the newest data time the step
+                  applied (`applied_ns`), when its odometry ends at most this long before it [s]: the
+                  fleet's poses at one instant, which is what relative positions need (robots whose
+                  odometry ticks at different times, as TIERS's, were otherwise published up to a
+                  period apart: 1.5 cm at 0.3 m/s and 20 Hz). The odometry's last twist carries a robot
+                  there, with its covariance (estimator.track). A robot further behind keeps its own
+                  newest stamp.
     """
 
     def __init__(self, config: GraphConfig, *, reorder_s: float = 0.05, max_future_s: float = 5.0,
-                 max_buffered: int = 200_000, auto_reference: bool = False) -> None:
+                 max_buffered: int = 200_000, auto_reference: bool = False, common_stamp_s: float = 0.25) -> None:
         self.config = config
         self.graph: SharedGraph | None = None if auto_reference else SharedGraph(config)
         self.reorder_ns = int(reorder_s * 1e9)
@@ -111,6 +118,8 @@ class FusionCore:
         self._order = 0
         self._seen: dict[tuple[str, str], SeqWindow] = {}
         self.newest_ns: int | None = None
+        self.applied_ns: int | None = None  # the newest stamp a step applied (not a map's)
+        self.common_stamp_ns = int(common_stamp_s * 1e9)
         self.counts: Counter[str] = Counter()
         self.n_obs: Counter[str] = Counter()
         self.robots: set[str] = set()
@@ -180,6 +189,8 @@ class FusionCore:
                 self.counts["internal_errors"] += 1
                 log.exception("internal error applying %s seq %s of %s; skipped", obs.KIND, obs.seq, obs.robot)
             self.n_obs[obs.robot] += 1
+            if not isinstance(obs, LandmarkPosition):
+                self.applied_ns = obs.stamp_ns if self.applied_ns is None else max(self.applied_ns, obs.stamp_ns)
         self.graph.flush(marginalize=False)
         self.counts["steps"] += 1
         # one update moves every correlated pose, not only those of the robots that sent data
@@ -204,7 +215,8 @@ class FusionCore:
 
     def estimate(self, robot: str, *, with_cov: bool = True, with_frame: bool = False,
                  stale: bool = False, frame_of: RobotEstimate | None = None) -> RobotEstimate | None:
-        """The robot's newest pose (at the end of its odometry) as a RobotEstimate message.
+        """The robot's newest pose as a RobotEstimate message: at the fleet's newest applied stamp when
+        its odometry ends at most common_stamp_s before it, else at the end of its odometry.
 
         with_frame: compute ref_T_odom and its covariance now; else `frame_of`'s are carried over
         (a live server refreshes the frame less often than the pose), or none."""
@@ -212,6 +224,8 @@ class FusionCore:
         if track is None or not track.node_keys:
             return None
         stamp = track.covered_until_ns or track.node_stamps[-1]
+        if self.applied_ns is not None and 0 < self.applied_ns - stamp <= self.common_stamp_ns:
+            stamp = self.applied_ns  # the fleet's instant (see the class docstring)
         est = self.graph.estimate(robot, stamp, with_cov=with_cov)
         if est is None:
             return None

@@ -61,3 +61,32 @@ def test_an_internal_error_on_one_observation_is_counted_and_skipped(monkeypatch
     monkeypatch.setattr(core.graph, "process", flaky)
     core.step(core.newest_ns)
     assert core.counts["internal_errors"] == 1 and core.graph.tracks["a"].covered_until_ns == 5 * S
+
+
+def _ticks(robot: str, offset_ns: int, until_ns: int, period_ns: int = S // 20) -> list[Odometry]:
+    """20 Hz odometry of `robot` driving at 0.3 m/s, its ticks `offset_ns` after whole periods."""
+    out, t, seq = [], offset_ns, 0
+    while t + period_ns <= until_ns:
+        out.append(Odometry(robot=robot, seq=seq, start_ns=t, stamp_ns=t + period_ns, twist=(0.3, 0.0, 0.0),
+                            twist_psd_3x3=PSD))
+        t, seq = t + period_ns, seq + 1
+    return out
+
+
+def test_after_a_step_every_robot_is_estimated_at_one_instant():
+    """Robots whose odometry ticks at different times (TIERS's) are published at the fleet's newest
+    applied stamp, carried there by their last twist, so relative positions are of one instant; a
+    robot whose odometry ends more than common_stamp_s earlier keeps its own newest stamp."""
+    cfg = GraphConfig(reference_robot="a", known_starts=(("b", (0.0, 1.0, 0.0)), ("c", (0.0, 2.0, 0.0))))
+    core = FusionCore(cfg, common_stamp_s=0.25)
+    for obs in sorted(_ticks("a", 0, 10 * S) + _ticks("b", 13_000_000, 10 * S) + _ticks("c", 0, 9 * S),
+                      key=lambda o: o.stamp_ns):
+        core.accept(obs)
+    core.step(core.newest_ns)
+    a, b, c = (core.estimate(r) for r in "abc")
+    assert a.stamp_ns == b.stamp_ns == core.applied_ns == 10 * S  # b's odometry ended 37 ms before
+    assert core.graph.tracks["b"].covered_until_ns == 10 * S - 37_000_000
+    # b started 13 ms late and was carried the 37 ms by its twist: 0.3 m/s x 9.987 s (2.985 m at its own stamp)
+    assert abs(a.xyt[0] - 3.0) < 1e-9 and abs(b.xyt[0] - 0.3 * 9.987) < 1e-9
+    assert c.stamp_ns == 9 * S  # 1 s behind: not carried 1 s on
+    assert FusionCore(cfg, common_stamp_s=0.0).common_stamp_ns == 0
