@@ -58,10 +58,11 @@ def register(subparsers) -> None:
     add_session_args(p, **SESSION_DEFAULTS)
     add_scene_args(p)
     p.add_argument("--source", default=None,
-                   help="stream a dataset instead of simulating a team (MRCLAM directory or sample:mrclam6; a sim: "
-                        "source too), at --speed (default: simulate)")
+                   help="stream a dataset instead of simulating a team (MRCLAM directory, sample:mrclam6 or a TIERS "
+                        ".pyfg file; a sim: source too), at --speed (default: simulate)")
     p.add_argument("--dataset-mode", choices=("relative", "landmarks"), default="relative",
-                   help="which MRCLAM measurements to stream (default relative)")
+                   help="which dataset measurements to stream: relative = robot-robot only, landmarks = also those "
+                        "to landmarks and the landmark map (default relative)")
     p.add_argument("--no-truth", action="store_true", help="do not publish ground truth (default: published)")
     p.add_argument("--ack-timeout-s", type=non_negative_float, default=30.0,
                    help="wait this long in seconds for the server's acks after the last observation (default 30)")
