@@ -199,3 +199,29 @@ def _answer(client):
         return client.request("pawn", "handshake", b"1.40", timeout_s=0.5)
     except RpcError:
         return None
+
+
+def test_a_uwb_team_links_live_by_ranges_alone(tmp_path):
+    """Robots that only measure ranges (sim_team.ranges_only) join r0's frame in the live server as in
+    a replay (estimator.range_bootstrap), and what it published replays identically."""
+    from fleetloc.datasets.sim_team import SimNoise, ranges_only
+
+    sc = scene(n=4, duration_s=40.0, seed=2)
+    sc.observations = ranges_only(sc.observations, SimNoise().sigma_range_m)
+    robots = robots_of(sc.observations)
+    with server(tmp_path / "log", sc) as srv:
+        cs = clients(endpoint_of(srv), robots)
+        try:
+            stream(sc.observations, cs, speed=50.0, truth=sc.truth)
+            assert all(c.wait_acked(20.0) for c in cs.values())
+            assert srv.wait_idle(20.0)
+            live = final_xyt(srv.core, robots)
+        finally:
+            for c in cs.values():
+                c.close()
+    graph = srv.core.graph
+    assert graph.linked == set(robots) and graph.stats["islands_merged"] == 3
+    for r in robots:
+        assert np.hypot(*(live[r][:2] - sc.truth[r].xyt[-1][:2])) < 0.5, r
+    replayed = final_xyt(load_log(tmp_path / "log").core, robots)
+    assert all(np.array_equal(replayed[r], live[r]) for r in robots)
