@@ -36,6 +36,7 @@ The noise model every method is given: datasets.tiers_noise (identified by datas
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 from collections import Counter
@@ -161,7 +162,7 @@ def merge_steps(steps: list[Step]) -> tuple[list[Step], int]:
             delta, cov = compose(pending.delta, pending.cov, s.delta, s.cov)
             s = Step(pending.start_ns, s.end_ns, delta, cov, pending.odom_dt_s + s.odom_dt_s)
         if out and s.start_ns < out[-1].end_ns:
-            s.start_ns = out[-1].end_ns
+            s = dataclasses.replace(s, start_ns=out[-1].end_ns)  # (the caller's Step is left as it was)
         if s.end_ns > s.start_ns:
             out.append(s)
             pending = None
@@ -270,6 +271,10 @@ def load_tiers(path: str | Path, mode: str, noise: TiersNoise | None = None, tim
     stats: dict[str, Any] = dict(sorted(counts.items()))
     stats.update(observations=len(observations), odometry_clock=clock, malformed_rows=[str(i) for i in graph.issues],
                  truth_glitches={r: g for r, g in glitches.items() if g}, truth_repeated_stamps=repeats)
+    if REFERENCE_ROBOT not in initial:  # the graph is given this robot's start (module docstring)
+        why = "is not in the file" if REFERENCE_ROBOT not in graph.robots else "has no truth at its first odometry stamp"
+        raise ValueError(f"{graph.source}: robot {REFERENCE_ROBOT}, whose start the graph is given (TIERS's "
+                         f"reference robot), {why}; robots here: {', '.join(sorted(graph.robots)) or 'none'}")
     return TiersDataset(observations, truth, initial, REFERENCE_ROBOT, dict(graph.landmarks), start_ns, end_ns,
                         (end_ns - start_ns) / NS, stats, graph.source, mode, noise, list(graph.issues), described)
 

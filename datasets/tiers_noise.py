@@ -5,7 +5,7 @@ datasets.tiers_identify and kept in datasets/noise/tiers.json (tools/identify_ti
 `TiersNoise.correlated()` inflates each range sigma by its pair's AR(1) factor
 sqrt((1 + rho) / (1 - rho)) (rho the lag-1 correlation of consecutive residuals, 0.26-0.62 on
 TIERS): independent factors for time-correlated errors are otherwise overconfident. It is the
-default, as for MRCLAM (`--noise-model correlated`); `white` keeps the identified sigmas. The
+default, as for MRCLAM (`fleetloc replay --noise correlated`); `white` keeps the identified sigmas. The
 odometry is not inflated: dead reckoning on it is consistent (NEES 0.97).
 """
 
@@ -46,7 +46,8 @@ class OdometryNoise:
     so the truth moves by M^-1 D M when the odometry moves by D = (p, theta); with the distance and
     turn scales, a step (dx, dy, dtheta) becomes theta' = scale_turn dtheta and
     p' = R(-yaw) (scale_forward p + (R(theta') - I) m): the step of the mocap body. (Conjugation
-    composes: the calibrated steps compose to the calibrated motion over any span.)
+    composes: without a turn scale the calibrated steps compose to the calibrated motion over any
+    span; robot B's turn scale of 0.9975 makes the two differ by second-order terms, 9 mm over 20 s.)
     Its covariance over dt seconds is diag(density) dt, density (x [m^2/s], y [m^2/s], theta [rad^2/s]).
     """
 
@@ -123,8 +124,8 @@ class TiersNoise:
     def load(cls, path: str | Path) -> "TiersNoise":
         try:
             return cls.from_dict(json.loads(Path(path).read_text()))
-        except (OSError, KeyError, TypeError, json.JSONDecodeError) as exc:
-            raise ValueError(f"{path}: not a TIERS noise JSON ({exc})") from None
+        except (OSError, KeyError, TypeError, AttributeError, json.JSONDecodeError) as exc:
+            raise ValueError(f"{path}: not a TIERS noise JSON ({type(exc).__name__}: {exc})") from None
 
 
 def load_default() -> TiersNoise:

@@ -61,8 +61,8 @@ def link_evidence(obs: Observation, observer_in_island: bool, observer: gtsam.Po
     if isinstance(obs, Range):
         t_observer = np.asarray(observer.translation(), dtype=float)
         if observer_in_island:
-            return RangeEvidence(t_target, t_observer, obs.range_m)
-        return RangeEvidence(t_observer, t_target, obs.range_m)
+            return RangeEvidence(t_target, t_observer, obs.range_m, obs.sigma_m)
+        return RangeEvidence(t_observer, t_target, obs.range_m, obs.sigma_m)
     if isinstance(obs, RangeBearing):
         q = obs.point_in_observer()
     elif isinstance(obs, RelativePosition):

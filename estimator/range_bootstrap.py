@@ -7,23 +7,27 @@ alignment ref_T_odom = (R(theta), t) must satisfy |R p_k + t - q_k| = r_k for ev
 
 Solve. The positions are taken about their centroid c (p'_k = p_k - c), so that the translation
 solved for, t' = t + R c, is where the island's centroid lies in the reference frame and its
-uncertainty is the island's own, not the heading's lever arm to a far-away odometry origin.
-For a fixed theta, with u_k = R p'_k - q_k,
+uncertainty is the island's own, not the heading's lever arm to a far-away odometry origin; the
+points q_k are taken about theirs (d) too, so that coordinates far from the origin lose no digits
+in r^2 below. For a fixed theta, with u_k = R p'_k - (q_k - d),
 
     r_k^2 = |t'|^2 + 2 u_k^T t' + |u_k|^2,
 
 linear in (t', s = |t'|^2) when s is left free (the usual linearised trilateration): one 3-unknown
-least squares per theta (normal equations, over at most PROFILE_RANGES of the ranges). Over a grid of theta (every GRID_DEG degrees) each such t' is refined by
-Gauss-Newton on the truncated cost C(theta) = sum_k min(e_k^2, inlier_m^2), e_k = |t' + u_k| - r_k;
-the profile C(theta) is then minimised and its best point refined by Gauss-Newton on (x, y, theta)
-over the inliers (|e_k| < inlier_m).
+least squares per theta (normal equations, over at most PROFILE_RANGES of the ranges). Over a grid
+of theta (every GRID_DEG degrees) each such t' is refined by Gauss-Newton on the truncated cost
+C(theta) = sum_k min(e_k^2, inlier_m^2), e_k = |t' + u_k| - r_k; the lowest local minima of the
+profile C(theta) are then refined by Gauss-Newton on (x, y, theta) over their inliers
+(|e_k| < inlier_m), and the lowest refined one is the frame.
 
 Accept. A frame is accepted only when the ranges determine it:
 - at least `min_ranges` ranges and `min_inlier_fraction` of them inliers;
-- its covariance s^2 (J^T J)^-1 (s the inliers' RMS residual, floored at `min_sigma_m`) gives the
-  centroid's position an sd of at most `max_position_sd_m` and the heading at most
-  `max_heading_sd_rad`: one observer standing still leaves the rotation about it free, and J^T J
-  singular (this is what refuses it);
+- its covariance s^2 (J^T J)^-1 gives the centroid's position an sd of at most `max_position_sd_m`
+  and the heading at most `max_heading_sd_rad`: one observer standing still leaves the rotation
+  about it free, and J^T J singular (this is what refuses it). The scale s is the larger of the
+  inliers' RMS residual (corrected for the 3 fitted parameters, sqrt(n / (n - 3))) and the ranges'
+  own median sigma: the fit can look tighter than the ranges are (on TIERS the residual RMS at
+  acceptance was 0.02-0.04 m against sigmas of 0.05-0.10 m, and the frames were 2 sd off);
 - no other local minimum of C(theta) more than AMBIGUOUS_DEG away is nearly as good: its cost must
   exceed the best's by at least `min_alternative_delta` s^2 (a likelihood-ratio margin, 4 sigma by
   default). Ranges are blind to a reflection, and a nearly collinear geometry leaves a second,
@@ -31,14 +35,16 @@ Accept. A frame is accepted only when the ranges determine it:
 Misassociated ranges are outliers of the truncated cost; the inlier fraction keeps a wrong frame
 that explains only some of them out. With few ranges a wrong frame can still fit all of them (one
 outlier among 15 ranges on a simulated team did): the graph therefore takes a frame only when two
-consecutive solves agree (try_solve), and waits for more ranges than a point alignment needs. numpy has what this needs (batched pinv and solve); no library
-offers range-only alignment of a rigid frame, so it is written here.
+consecutive solves agree (try_solve), and waits for more ranges than a point alignment needs.
+numpy has what this needs (batched normal equations and solves); no library offers range-only
+alignment of a rigid frame, so it is written here.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 
@@ -53,18 +59,20 @@ PROFILE_ITERATIONS = 4
 GN_ITERATIONS = 6
 #: ranges the profile uses at most (evenly spaced over those held; the refinements use all)
 PROFILE_RANGES = 60
-#: alternative minima refined (the lowest of the profile)
+#: profile minima refined beside the lowest
 MAX_ALTERNATIVES = 4
 
 
 @dataclass(frozen=True)
 class RangeEvidence:
     """One range between the island robot and a point known in the reference frame: q_ref [m] (the
-    other end, reference frame), p_odom [m] (the island robot, its odometry frame), range_m [m]."""
+    other end, reference frame), p_odom [m] (the island robot, its odometry frame), range_m [m] and
+    its sd sigma_m [m]."""
 
     q_ref: np.ndarray
     p_odom: np.ndarray
     range_m: float
+    sigma_m: float
 
 
 @dataclass
@@ -77,7 +85,6 @@ class RangeAligner:
     max_position_sd_m: float = 0.1  # of the island's centroid, per axis [m]
     max_heading_sd_rad: float = math.radians(3.0)
     min_alternative_delta: float = 16.0  # cost margin of the best over another minimum [s^2 units]
-    min_sigma_m: float = 0.02  # floor of the residual scale s [m]
     max_ranges: int = 200  # the latest ones are kept
     #: a solve costs a few ms: `due` asks for one every this many ranges
     solve_every: int = 5
@@ -119,27 +126,27 @@ class RangeAligner:
     def solve(self) -> Xyt | None:
         """ref_T_odom (x [m], y [m], theta [rad]) once the ranges determine it, else None."""
         n = len(self.evidence)
-        if n < self.min_ranges:
+        if n < max(self.min_ranges, 4):
             return None
         q = np.array([e.q_ref for e in self.evidence], dtype=float)
         p = np.array([e.p_odom for e in self.evidence], dtype=float)
         r = np.array([e.range_m for e in self.evidence], dtype=float)
-        c = p.mean(axis=0)
-        found = solve_frame(p - c, q, r, self.inlier_m)
-        if found is None:
+        c, d = p.mean(axis=0), q.mean(axis=0)
+        fit = solve_frame(p - c, q - d, r, self.inlier_m)
+        if fit is None or fit.inliers.sum() < max(self.min_ranges, self.min_inlier_fraction * n):
             return None
-        (tx, ty, th), cost, alternative, inliers, cov, rms = found
-        if inliers.sum() < max(self.min_ranges, self.min_inlier_fraction * n):
-            return None
-        s2 = max(rms, self.min_sigma_m) ** 2
-        cov = cov * s2
+        m = int(fit.inliers.sum())
+        scale = max(fit.rms_m * math.sqrt(m / max(m - 3, 1)), float(np.median([e.sigma_m for e in self.evidence])))
+        s2 = scale ** 2
+        cov = fit.cov_unit * s2
         if (math.sqrt(max(cov[0, 0], cov[1, 1])) > self.max_position_sd_m
                 or math.sqrt(cov[2, 2]) > self.max_heading_sd_rad):
             return None
-        if alternative is not None and (alternative - cost) / s2 < self.min_alternative_delta:
+        if fit.alternative_cost is not None and (fit.alternative_cost - fit.cost) / s2 < self.min_alternative_delta:
             return None
-        ct, st = math.cos(th), math.sin(th)
-        return tx - (ct * c[0] - st * c[1]), ty - (st * c[0] + ct * c[1]), th
+        tx, ty, th = fit.frame  # maps p - c onto q - d: the odometry origin goes to t' + d - R c
+        origin = _apply((tx + d[0], ty + d[1], th), -c)
+        return float(origin[0]), float(origin[1]), th
 
 
 def _apply(frame: Xyt, p: np.ndarray) -> np.ndarray:
@@ -176,53 +183,66 @@ def _profile(p: np.ndarray, q: np.ndarray, r: np.ndarray, theta: np.ndarray,
     return t, np.minimum(e ** 2, inlier_m ** 2).sum(axis=1)
 
 
+def _residuals(p: np.ndarray, q: np.ndarray, r: np.ndarray, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(e (n,), J (n, 3)): e_k = |R p_k + t - q_k| - r_k at the frame x = (t, theta), and de/dx."""
+    ct, st = math.cos(x[2]), math.sin(x[2])
+    rp = np.stack([ct * p[:, 0] - st * p[:, 1], st * p[:, 0] + ct * p[:, 1]], axis=-1)
+    d = rp + x[:2] - q
+    dist = np.maximum(np.linalg.norm(d, axis=1), 1e-9)
+    unit = d / dist[:, None]
+    # d(R p)/dtheta = (-(R p)_y, (R p)_x)
+    return dist - r, np.column_stack([unit, unit[:, 0] * -rp[:, 1] + unit[:, 1] * rp[:, 0]])
+
+
 def _refine(p: np.ndarray, q: np.ndarray, r: np.ndarray, x: np.ndarray,
             inlier_m: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Gauss-Newton on (x, y, theta) over the inliers: (frame, residuals e (n,), J^T J (3, 3))."""
-    for _ in range(GN_ITERATIONS + 1):
-        ct, st = math.cos(x[2]), math.sin(x[2])
-        rp = np.stack([ct * p[:, 0] - st * p[:, 1], st * p[:, 0] + ct * p[:, 1]], axis=-1)
-        d = rp + x[:2] - q
-        dist = np.maximum(np.linalg.norm(d, axis=1), 1e-9)
-        e = dist - r
+    """Gauss-Newton on (x, y, theta) over the inliers: (frame, its residuals e (n,), J^T J (3, 3) of
+    its inliers), all at the final frame."""
+    for _ in range(GN_ITERATIONS):
+        e, j = _residuals(p, q, r, x)
         w = np.abs(e) < inlier_m
-        unit = d / dist[:, None]
-        # d(R p)/dtheta = (-(R p)_y, (R p)_x)
-        j = np.column_stack([unit, unit[:, 0] * -rp[:, 1] + unit[:, 1] * rp[:, 0]])[w]
-        jtj = j.T @ j
-        step = np.linalg.lstsq(jtj, j.T @ e[w], rcond=None)[0]
-        x = x - step
-    return x, e, jtj
+        x = x - np.linalg.lstsq(j[w].T @ j[w], j[w].T @ e[w], rcond=None)[0]
+    e, j = _residuals(p, q, r, x)
+    w = np.abs(e) < inlier_m
+    return x, e, j[w].T @ j[w]
 
 
-def solve_frame(p: np.ndarray, q: np.ndarray, r: np.ndarray, inlier_m: float):
-    """The best frame (x, y, theta) mapping the points p (n, 2) to ranges r from q (n, 2):
-    (frame, its truncated cost, the best alternative minimum's cost or None, inlier mask,
-    (J^T J)^-1 (unit residual scale; inf where singular), inliers' RMS residual [m]); None if no range
-    is an inlier at any theta."""
+class FrameFit(NamedTuple):
+    """solve_frame's answer: frame (x, y, theta) mapping the points onto their ranges; cost, its
+    truncated cost; alternative_cost, the lowest other minimum's (None: none); inliers (n,) mask;
+    cov_unit, (J^T J)^-1 at unit residual scale (inf where singular); rms_m, the inliers' RMS [m]."""
+
+    frame: Xyt
+    cost: float
+    alternative_cost: float | None
+    inliers: np.ndarray
+    cov_unit: np.ndarray
+    rms_m: float
+
+
+def solve_frame(p: np.ndarray, q: np.ndarray, r: np.ndarray, inlier_m: float) -> FrameFit | None:
+    """The best frame mapping the points p (n, 2) to ranges r from q (n, 2) (module docstring), or
+    None if no range is an inlier at any theta."""
     theta = np.radians(np.arange(-180.0, 180.0, GRID_DEG))
     sub = np.unique(np.linspace(0, len(r) - 1, min(len(r), PROFILE_RANGES)).round().astype(int))
-    t, cost = _profile(p[sub], q[sub], r[sub], theta, inlier_m)
-    best = int(np.argmin(cost))
-    x, e, jtj = _refine(p, q, r, np.array([t[best, 0], t[best, 1], theta[best]]), inlier_m)
+    t, profile = _profile(p[sub], q[sub], r[sub], theta, inlier_m)
+    # the lowest local minima of the circular profile, each refined (a grid point's cost can exceed
+    # its minimum's by much: 1 deg at a 3 m lever arm is 5 cm a range); the lowest refined one wins
+    local = np.flatnonzero((profile <= np.roll(profile, 1)) & (profile <= np.roll(profile, -1)))
+    found: list[tuple[float, np.ndarray, np.ndarray, np.ndarray]] = []
+    for i in local[np.argsort(profile[local])][:MAX_ALTERNATIVES + 1]:
+        x, e, jtj = _refine(p, q, r, np.array([t[i, 0], t[i, 1], theta[i]]), inlier_m)
+        x[2] = math.remainder(x[2], 2 * math.pi)
+        found.append((float(np.minimum(e ** 2, inlier_m ** 2).sum()), x, e, jtj))
+    found.sort(key=lambda f: f[0])
+    cost, x, e, jtj = found[0]
     inliers = np.abs(e) < inlier_m
     if not inliers.any():
         return None
-    x[2] = math.remainder(x[2], 2 * math.pi)
-    final = float(np.minimum(e ** 2, inlier_m ** 2).sum())
-    # local minima of the circular profile away from the best, each refined like the best (a grid
-    # point's cost can exceed its minimum's by much: 1 deg at a 3 m lever arm is 5 cm a range)
-    local = (cost <= np.roll(cost, 1)) & (cost <= np.roll(cost, -1))
-    away = np.abs(np.remainder(theta - x[2] + math.pi, 2 * math.pi) - math.pi) > math.radians(AMBIGUOUS_DEG)
-    alternative = None
-    for i in np.flatnonzero(local & away)[np.argsort(cost[local & away])][:MAX_ALTERNATIVES]:
-        xa, ea, _ = _refine(p, q, r, np.array([t[i, 0], t[i, 1], theta[i]]), inlier_m)
-        if abs(math.remainder(xa[2] - x[2], 2 * math.pi)) > math.radians(AMBIGUOUS_DEG):
-            ca = float(np.minimum(ea ** 2, inlier_m ** 2).sum())
-            alternative = ca if alternative is None else min(alternative, ca)
+    away = [c for c, xa, _, _ in found[1:] if abs(math.remainder(xa[2] - x[2], 2 * math.pi)) > math.radians(AMBIGUOUS_DEG)]
     try:
         cov = np.linalg.inv(jtj) if np.linalg.cond(jtj) < 1e12 else np.full((3, 3), np.inf)
     except np.linalg.LinAlgError:
         cov = np.full((3, 3), np.inf)
-    rms = float(np.sqrt(np.mean(e[inliers] ** 2)))
-    return (float(x[0]), float(x[1]), float(x[2])), final, alternative, inliers, cov, rms
+    return FrameFit((float(x[0]), float(x[1]), float(x[2])), cost, min(away) if away else None, inliers, cov,
+                    float(np.sqrt(np.mean(e[inliers] ** 2))))

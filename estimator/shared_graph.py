@@ -54,7 +54,8 @@ from fleetloc.factors.context import gaussian
 from fleetloc.factors.odometry import between_factor, xyt
 
 #: a range-only alignment waits for this many ranges per point a point alignment needs
-#: (GraphConfig.align_min_inliers): a range fixes one number, a point two
+#: (GraphConfig.align_min_inliers): a range fixes one number where a point fixes two, and one more
+#: per point because a few ranges can fit a wrong frame (estimator.range_bootstrap)
 RANGES_PER_POINT = 3
 
 
@@ -560,11 +561,11 @@ class SharedGraph(FixedLagMixin, GatingMixin):
         `replayed` marks a held measurement being replayed after a merge: it is already held by any
         island it still touches, so it is not held twice.
         """
+        if self._too_old(obs):
+            self.stats["too_late"] += 1
+            return
         for r in robots:
             track = self.tracks.get(r)
-            if track is not None and track.pruned_until_ns is not None and obs.stamp_ns < track.pruned_until_ns:
-                self.stats["too_late"] += 1
-                return
             if track is None or track.node_stamps[0] > obs.stamp_ns:
                 self.stats["no_odometry_at_stamp"] += 1
                 return
@@ -594,6 +595,14 @@ class SharedGraph(FixedLagMixin, GatingMixin):
                 self._islands[r].held.append(obs)
         if len(unlinked) == 1:
             self._try_link(unlinked[0], obs)
+
+    def _too_old(self, obs: Observation) -> bool:
+        """Bounded mode: a robot the measurement involves has forgotten its nodes at the stamp."""
+        for r in self._robots_of(obs):
+            track = self.tracks.get(r)
+            if track is not None and track.pruned_until_ns is not None and obs.stamp_ns < track.pruned_until_ns:
+                return True
+        return False
 
     def _node_cov(self, key: int) -> np.ndarray:
         """iSAM2's marginal covariance of a node in it, cached until the next update (a marginal costs
@@ -645,9 +654,12 @@ class SharedGraph(FixedLagMixin, GatingMixin):
 
     def _realign(self, robot: str, island: Island) -> None:
         """Rebuild the island's point correspondences and ranges from its held measurements at the current
-        values (after its node values changed)."""
+        values (after its node values changed). Bounded mode: a held measurement of a robot whose
+        nodes at its stamp were forgotten has no value to rebuild from (and its factors could not go
+        in at a merge either): it is dropped."""
         island.aligner.clear()
         island.ranges.clear()
+        island.held = [obs for obs in island.held if not self._too_old(obs)]
         for obs in island.held:
             others = [r for r in self._robots_of(obs) if r != robot]
             if all(r in self.linked for r in others):

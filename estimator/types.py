@@ -13,10 +13,11 @@ from typing import TYPE_CHECKING, Protocol
 import numpy as np
 
 #: sd (x [m], y [m], theta [rad]) of a start pose that is given: the graph's prior on the reference
-#: robot (and on every start with isam2_known_starts) and the baselines' initial covariance, one
-#: number for every method. On TIERS (cm-level errors) a tighter graph prior (1 mm, 1 mrad) made
-#: isam2 given every start 1.17x the EKF's ATE and its NEES 2.56 against 1.39; with this one the two
-#: agree to the millimetre. On MRCLAM the choice changes nothing to three digits.
+#: robot (and on every start with isam2_known_starts) and the initial covariance of the replay's
+#: baselines (EKF, dead reckoning), one number for the methods compared. On TIERS (cm-level errors)
+#: a tighter graph prior (1 mm, 1 mrad) made isam2 given every start 1.17x the EKF's ATE and its NEES
+#: 2.56 against 1.39; with this one the two agree to the millimetre. On MRCLAM DS6 the choice moves
+#: isam2's relative-mode NEES from 0.93 to 0.92 and nothing else at three digits.
 START_SIGMA: tuple[float, float, float] = (0.01, 0.01, 0.01)
 
 if TYPE_CHECKING:  # annotations only: keeps gtsam out of numpy-only users (report, TUM)

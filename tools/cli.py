@@ -108,15 +108,14 @@ def _noise_params(text: str) -> str:
     from fleetloc.datasets.mrclam_noise import NoiseParams
     from fleetloc.datasets.tiers_noise import TiersNoise
 
-    try:
-        NoiseParams.load(text)
-    except (OSError, ValueError, KeyError, TypeError) as e:
+    errors = []
+    for kind, load in (("NoiseParams", NoiseParams.load), ("TIERS noise", TiersNoise.load)):
         try:
-            TiersNoise.load(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{text}: not a readable NoiseParams or TIERS noise JSON "
-                                             f"({type(e).__name__}: {clip(one_line(e))})") from None
-    return text
+            load(text)
+            return text
+        except (OSError, ValueError, KeyError, TypeError, AttributeError) as e:
+            errors.append(f"as {kind}: {type(e).__name__}: {clip(one_line(e))}")
+    raise argparse.ArgumentTypeError(f"{text}: not a readable NoiseParams or TIERS noise JSON ({'; '.join(errors)})")
 
 
 def cmd_bench_replay(args: argparse.Namespace) -> int:
@@ -174,7 +173,8 @@ def build_parser() -> argparse.ArgumentParser:
                                   "(.mcap file or log directory: re-estimated exactly as the server applied it), "
                                   "or a simulated team with an exact noise model: sim: or sim:NAME=VALUE,... with "
                                   "robots (default 5), duration_s (120), seed (0), landmarks (4, --mode landmarks "
-                                  "only), e.g. sim:robots=5,duration_s=120,seed=0 (datasets/sim_source.py)")
+                                  "only), ranges_only (0; 1: ranges alone, a UWB-like team), e.g. "
+                                  "sim:robots=5,duration_s=120,seed=0 (datasets/sim_source.py)")
     r.add_argument("--mode", choices=("relative", "landmarks"), default=None,
                    help="relative: odometry + robot-robot measurements only; the graph methods are given the "
                         "reference robot's start (MRCLAM: robot1, sim: r0, TIERS: A), the baselines every start; "

@@ -111,7 +111,7 @@ NOTES = [  # what the numbers say, for the reader of the JSON
     "odometry frame's origin, rotated by -0.016..+0.056 rad (robot C drives 3.2 deg off its mocap heading): calibrated, "
     "the 10 s window xy residual falls from 3.3-7.8 cm to 0.8-1.9 cm. Turn scale 0.9975 +- 0.0007 on B (applied); the "
     "others within 2.2 standard errors of 1.",
-    "Robot D's per-step heading residual (0.045 rad against the raw vertices, 0.008 for the others) is its mocap: 12 "
+    "Robot D's per-step heading residual (0.045 rad against the raw vertices, 0.008 for the others) is its mocap: 11 "
     "frames where the rigid body flips to a second solution 0.5-0.64 rad and ~7 cm off; without them it is 0.005 rad "
     "(vertex clock) and 0.0035 rad (edge clock).",
     "The file's odometry covariance (sd 1 cm, 1 cm, 5 mrad per 50 ms step) is 170-3000x the identified variance.",

@@ -51,7 +51,7 @@ def _noise_json(noise_params: str | None, noise_model: str, load, what: str, oth
         return None
     try:
         noise = load(noise_params)
-    except (OSError, ValueError, KeyError, TypeError) as exc:
+    except (OSError, ValueError, KeyError, TypeError, AttributeError) as exc:
         raise FleetlocError(f"--noise-params {noise_params}: not {what} ({type(exc).__name__}: "
                             f"{clip(one_line(exc))}); {other}") from None
     return noise.correlated() if noise_model == "correlated" else noise
@@ -64,7 +64,8 @@ def _named(source: str, load):
         return load()
     except (OSError, ValueError) as exc:
         msg = one_line(exc)
-        raise FleetlocError(msg if source in msg else f"{source}: {msg}") from exc
+        named = source in msg or str(Path(source).resolve()) in msg  # (a loader may name the resolved path)
+        raise FleetlocError(msg if named else f"{source}: {msg}") from exc
 
 
 def _load_mrclam(source: str, mode: str, time_limit_s: float | None, noise_model: str, noise_params: str | None):

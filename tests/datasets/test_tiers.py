@@ -380,12 +380,23 @@ def test_shipped_noise_json_is_the_identification_of_the_file(tmp_path):
     assert TiersNoise.load(out) == noise and json.loads(out.read_text())["data_file"] == "tiers.pyfg"
 
 
+def test_a_pyfg_file_without_robot_a_is_one_clear_error(tmp_path):
+    path = tmp_path / "xy.pyfg"
+    path.write_text("VERTEX_SE2 1.0 X0 0 0 0\nVERTEX_SE2 1.05 X1 0.01 0 0\n"
+                    "EDGE_SE2 1.05 X0 X1 0.01 0 0 1e-4 0 0 1e-4 0 1e-4\n")
+    with pytest.raises(ValueError, match="robot A, whose start the graph is given .* is not in the file; robots here: X"):
+        load_tiers(path, "relative", noise=_noise())
+
+
 def test_tool_help_and_bad_noise_json(tmp_path, capsys):
     with pytest.raises(SystemExit) as exc:
         identify_tiers_noise.main(["--help"])
     assert exc.value.code == 0 and "--out" in capsys.readouterr().out
     bad = tmp_path / "bad.json"
     bad.write_text('{"odometry": {}}')
+    with pytest.raises(ValueError, match="bad.json: not a TIERS noise JSON"):
+        TiersNoise.load(bad)
+    bad.write_text('{"odometry": {"per_robot": []}, "range": {}}')  # wrong types: still one ValueError
     with pytest.raises(ValueError, match="bad.json: not a TIERS noise JSON"):
         TiersNoise.load(bad)
 

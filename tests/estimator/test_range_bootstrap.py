@@ -31,7 +31,7 @@ def _aligner(p_odom: np.ndarray, q_ref: np.ndarray, sigma: float, seed: int = 0,
     r[bad] = rng.uniform(0.5, 8.0, bad.sum())  # a misassociated range: any distance
     al = RangeAligner()
     for q, p, d in zip(q_ref, p_odom, r):
-        al.add(RangeEvidence(q, p, float(d)))
+        al.add(RangeEvidence(q, p, float(d), max(sigma, 0.01)))
     return al
 
 
@@ -110,16 +110,17 @@ def test_try_solve_takes_a_frame_only_when_two_due_solves_agree():
     p, q = _scene(60)
     full = _aligner(p, q, 0.04, seed=5)
     al = RangeAligner(min_ranges=30, solve_every=5)
-    answers = []
+    solved, taken = [], []
     for e in full.evidence:
         al.add(e)
-        answers.append(al.try_solve())
-    # nothing before the first due solve (range 30); that one only proposes the frame
-    assert all(a is None for a in answers[:34])
-    found = [(i + 1, a) for i, a in enumerate(answers) if a is not None]
-    assert found and found[0][0] == 35  # confirmed at the next due solve
-    assert all((i - 30) % 5 == 0 for i, _ in found)
-    assert _error(found[0][1])[0] < 0.1
+        solved.append(al.solve() is not None if al.due() else None)  # what a lone solve says (no state)
+        taken.append(al.try_solve())
+    due = [i for i, s in enumerate(solved) if s is not None]
+    assert due[0] == 29 and all(b - a == 5 for a, b in zip(due, due[1:]))  # range 30, then every 5th
+    assert all(taken[i] is None for i in range(len(taken)) if i not in due)
+    first = next(i for i in due if solved[i])
+    assert taken[first] is None  # the first frame found is only proposed...
+    assert taken[first + 5] is not None and _error(taken[first + 5])[0] < 0.1  # ...and taken when confirmed
 
 
 def test_try_solve_refuses_a_frame_that_moves_between_solves():
@@ -129,3 +130,25 @@ def test_try_solve_refuses_a_frame_that_moves_between_solves():
     al._last = (TRUE_FRAME[0] + 1.0, TRUE_FRAME[1], TRUE_FRAME[2])  # what a previous solve found: 1 m off
     al.add(al.evidence[-1])
     assert al.solve() is not None and al.try_solve() is None
+
+
+def test_the_frame_is_only_as_certain_as_the_ranges_say():
+    """Exact ranges fit to the micrometre, but a stated sigma of 1 m leaves the frame undetermined
+    (the covariance is scaled by the larger of the fit's residual and the ranges' sigma)."""
+    p, q = _scene(60)
+    r = np.linalg.norm(_to_ref(TRUE_FRAME, p) - q, axis=1)
+    for sigma, determined in ((0.01, True), (1.0, False)):
+        al = RangeAligner()
+        for qi, pi, ri in zip(q, p, r):
+            al.add(RangeEvidence(qi, pi, float(ri), sigma))
+        assert (al.solve() is not None) == determined, sigma
+
+
+def test_coordinates_far_from_the_origin_lose_nothing():
+    """The same scene 100 km from the reference origin: the same frame (the solve centres both sides)."""
+    p, q = _scene(60)
+    near = _aligner(p, q, 0.04, seed=7).solve()
+    far_frame = (TRUE_FRAME[0] + 1e5, TRUE_FRAME[1] - 1e5, TRUE_FRAME[2])
+    far = _aligner(p, q + np.array([1e5, -1e5]), 0.04, seed=7, frame=far_frame).solve()
+    assert near is not None and far is not None
+    assert abs(far[0] - 1e5 - near[0]) < 1e-6 and abs(far[1] + 1e5 - near[1]) < 1e-6 and abs(far[2] - near[2]) < 1e-9

@@ -3,7 +3,6 @@ recovered estimate equals the uninterrupted replay of the same observations (wit
 
 from __future__ import annotations
 
-import os
 import signal
 import subprocess
 import sys

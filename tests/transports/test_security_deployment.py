@@ -223,7 +223,7 @@ def test_security_robot_gets_only_its_own_estimate(deployment):
         for i in range(10):
             est_a.put(f"est-A-{i}")
             est_b.put(f"est-B-{i}")
-        assert wait_until(lambda: f"est-A-9" in seen), seen
+        assert wait_until(lambda: "est-A-9" in seen), seen
         querier = a.declare_querier(f"fleetloc/{FLEET}/estimate/A", timeout=2.0)
         own = [r.ok.payload.to_string() for r in querier.get() if r.ok]
         other = list(a.get(f"fleetloc/{FLEET}/estimate/B", timeout=1.0))

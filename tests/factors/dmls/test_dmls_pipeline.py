@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import math
 
-import gtsam
 import numpy as np
 import pytest
 
@@ -18,7 +17,7 @@ from fleetloc.factors.base import diag
 from fleetloc.factors.dmls.detector import Detection
 from fleetloc.factors.dmls.features import share_feature
 from fleetloc.factors.dmls.footprint import fit_centre, lethal_clusters
-from fleetloc.factors.dmls.handshake import HandshakeReply, PawnHandshake
+from fleetloc.factors.dmls.handshake import PawnHandshake
 from fleetloc.factors.dmls.locate import Located, locate_at_distance, locate_in_ros
 from fleetloc.factors.dmls.pipeline import DmlsParams, DmlsResult, single_shot, to_relative_pose
 from fleetloc.factors.dmls.qr import qr_pose
