@@ -8,6 +8,8 @@ the loader's default), the same model for every method:
   kind (robot-robot / robot-anchor). Per pair is used when a pair's sigma is more than
   PAIR_SIGNIFICANCE standard errors (1.166 sigma / sqrt(n), the MAD's) off its kind's: on TIERS the
   pairs span 0.036-0.052 m (up to 5 standard errors off) while the two kinds agree (0.044, 0.045).
+  Their time correlation per kind (`correlation_fit`: rho(dt) = c e^(-dt/tau)) gives each pair's
+  sigma inflation at its rate (`correlation_inflation`, 2.75-4.15 on TIERS).
 * odometry, per robot: windows of W s (starting every W/2 at step ends): the composed odometry o and
   the truth's relative pose t over the same span, in the window start's body frame.
   Calibration (`mount_fit`, over MOUNT_WINDOW_S windows; complex numbers for the displacements):
@@ -34,7 +36,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from scipy.optimize import nnls
+from scipy.optimize import curve_fit, nnls
 
 from fleetloc.datasets.mrclam import NS, interpolate_truth
 from fleetloc.datasets.pyfg import PyfgGraph, read_pyfg
@@ -52,6 +54,8 @@ MIN_CALIBRATION = {"scale_forward": 0.002, "scale_turn": 0.001, "mount_yaw_rad":
 MIN_DENSITY = 1e-9
 PAIR_SIGNIFICANCE = 3.0
 MAD_SIGMA_SE = 1.166  # standard error of a 1.4826 MAD sigma of n Gaussian samples: 1.166 sigma / sqrt(n)
+#: range residual correlation (correlation_fit): lag bins [s] and the longest lag [s]
+CORRELATION_BIN_S, CORRELATION_MAX_S = 0.25, 5.0
 
 
 def range_residuals(graph: PyfgGraph, truth: dict[str, Trajectory]) -> dict[str, dict[str, Any]]:
@@ -89,32 +93,73 @@ def lag1_correlation(t_ns: np.ndarray, e: np.ndarray, max_dt_s: float = 0.5) -> 
     return float(np.corrcoef(e[k], e[k + 1])[0, 1]) if len(k) > 2 else math.nan
 
 
+def correlation_fit(res: dict[str, dict[str, Any]], keys: list[str]) -> dict[str, Any]:
+    """The time correlation of the range residuals of `keys` (pooled, each pair standardised about
+    its median): rho(dt) averaged over every two residuals of one pair dt apart, in CORRELATION_BIN_S
+    bins up to CORRELATION_MAX_S, fitted (weighted by the products per bin) as rho(dt) = c e^(-dt/tau):
+    a share c of the error variance that fades with time constant tau [s] (the rest is white).
+    On TIERS c 0.47 / 0.54 and tau 1.7 / 1.5 s (robot / anchor pairs): ranges 0.1-0.2 s apart are
+    still correlated at ~0.45, and at 0.3 after 1 s, far slower than an AR(1) of the lag-1
+    correlation (0.26-0.62 per sample) would fade."""
+    edges = np.arange(0.0, CORRELATION_MAX_S + 1e-9, CORRELATION_BIN_S)
+    num, cnt = np.zeros(len(edges) - 1), np.zeros(len(edges) - 1)
+    for k in keys:
+        t, e = res[k]["t"] / NS, res[k]["res"] - np.median(res[k]["res"])
+        e = e / np.std(e)
+        i, j = np.triu_indices(len(t), 1)
+        b = np.digitize(t[j] - t[i], edges) - 1
+        ok = (b >= 0) & (b < len(cnt))
+        np.add.at(num, b[ok], (e[i] * e[j])[ok])
+        np.add.at(cnt, b[ok], 1)
+    keep = cnt > 0
+    mid, rho = 0.5 * (edges[1:] + edges[:-1])[keep], num[keep] / cnt[keep]
+    (c, tau), _ = curve_fit(lambda x, c, tau: c * np.exp(-x / tau), mid, rho, p0=(0.4, 1.0),
+                            bounds=([0.0, 0.01], [1.0, 60.0]), sigma=1 / np.sqrt(cnt[keep]))
+    return {"c": float(c), "tau_s": float(tau), "rho_by_bin": rho.round(3).tolist(), "bin_s": CORRELATION_BIN_S}
+
+
+def correlation_inflation(c: float, tau_s: float, rate_hz: float) -> float:
+    """The sigma factor that gives independent range factors at rate_hz [1/s] the information of
+    ranges whose errors correlate as c e^(-dt/tau): the variance of a long mean of them is
+    sigma^2 (1 + 2 sum_k c q^k) / n = sigma^2 (1 + 2 c q / (1 - q)) / n, q = e^(-1 / (rate tau))."""
+    q = math.exp(-1.0 / (rate_hz * tau_s))
+    return math.sqrt(1.0 + 2.0 * c * q / (1.0 - q))
+
+
 def identify_ranges(graph: PyfgGraph, truth: dict[str, Trajectory]) -> dict[str, Any]:
     """The range report: per pair and per kind n, bias_m (median), sigma_m (1.4826 MAD), the rms
     about the bias, the largest |residual|, the file's sd, the lag-1 correlation of consecutive
-    residuals and its AR(1) sigma inflation sqrt((1 + rho) / (1 - rho)) (applied by TiersNoise.correlated);
-    z of each pair's sigma against its kind's [standard errors] and which is used."""
+    residuals (reported), the pair's rate [Hz] and its correlation_inflation (correlation_fit of its
+    kind, correlation_inflation at its rate; applied by TiersNoise.correlated); z of each pair's
+    sigma against its kind's [standard errors] and which is used."""
     res = range_residuals(graph, truth)
+    kinds = {kind: [k for k, d in res.items() if d["kind"] == kind] for kind in ("robot", "landmark")}
+    fits = {kind: correlation_fit(res, ks) for kind, ks in kinds.items() if ks}
 
-    def entry(e: np.ndarray, var: np.ndarray, rho: float) -> dict[str, Any]:
+    def entry(e: np.ndarray, var: np.ndarray, rho: float, rate: float, kind: str) -> dict[str, Any]:
         s = robust_stats(e)
+        fit = fits[kind]
         return {"n": s["n"], "bias_m": s["bias"], "sigma_m": s["sigma"],
                 "rms_about_bias_m": float(np.sqrt(np.mean((e - s["bias"]) ** 2))),
                 "max_abs_m": float(np.max(np.abs(e - s["bias"]))), "file_sigma_m": float(np.sqrt(np.median(var))),
-                "lag1_rho": rho, "ar1_inflation": math.sqrt((1 + rho) / (1 - rho)) if abs(rho) < 1 else math.nan}
+                "lag1_rho": rho, "rate_hz": rate,
+                "correlation_inflation": correlation_inflation(fit["c"], fit["tau_s"], rate)}
 
-    per_pair = {k: entry(d["res"], d["var"], lag1_correlation(d["t"], d["res"] - np.median(d["res"])))
+    def rate(d: dict[str, Any]) -> float:
+        return (len(d["t"]) - 1) / ((d["t"][-1] - d["t"][0]) / NS)
+
+    per_pair = {k: entry(d["res"], d["var"], lag1_correlation(d["t"], d["res"] - np.median(d["res"])), rate(d), d["kind"])
                 for k, d in res.items()}
     per_kind = {}
-    for kind in ("robot", "landmark"):
-        ks = [k for k, d in res.items() if d["kind"] == kind]
-        if ks:  # the kind's correlation: the mean of its pairs'
+    for kind, ks in kinds.items():
+        if ks:  # the kind's lag-1 correlation and rate: its pairs' mean and median
             per_kind[kind] = entry(np.concatenate([res[k]["res"] for k in ks]), np.concatenate([res[k]["var"] for k in ks]),
-                                   float(np.mean([per_pair[k]["lag1_rho"] for k in ks])))
+                                   float(np.mean([per_pair[k]["lag1_rho"] for k in ks])),
+                                   float(np.median([per_pair[k]["rate_hz"] for k in ks])), kind)
     z = {k: (e["sigma_m"] - per_kind[res[k]["kind"]]["sigma_m"]) / (MAD_SIGMA_SE * e["sigma_m"] / math.sqrt(e["n"]))
          for k, e in per_pair.items()}
     used = "per_pair" if any(abs(v) > PAIR_SIGNIFICANCE for v in z.values()) else "per_kind"
-    return {"used": used, "per_pair": per_pair, "per_kind": per_kind, "z_pair_vs_kind": z}
+    return {"used": used, "per_pair": per_pair, "per_kind": per_kind, "z_pair_vs_kind": z, "correlation": fits}
 
 
 def _window_residuals(steps: list[Step], truth: Trajectory, window_s: float) -> dict[str, np.ndarray]:

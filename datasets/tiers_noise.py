@@ -2,11 +2,14 @@
 per-robot odometry calibration and random-walk density; identified against the mocap truth by
 datasets.tiers_identify and kept in datasets/noise/tiers.json (tools/identify_tiers_noise.py).
 
-`TiersNoise.correlated()` inflates each range sigma by its pair's AR(1) factor
-sqrt((1 + rho) / (1 - rho)) (rho the lag-1 correlation of consecutive residuals, 0.26-0.62 on
-TIERS): independent factors for time-correlated errors are otherwise overconfident. It is the
-default, as for MRCLAM (`fleetloc replay --noise correlated`); `white` keeps the identified sigmas. The
-odometry is not inflated: dead reckoning on it is consistent (NEES 0.97).
+`TiersNoise.correlated()` inflates each range sigma by its pair's correlation inflation
+sqrt(1 + 2 c q / (1 - q)), q = e^(-1 / (rate tau)): a share c of the range error fades with time
+constant tau (c 0.47-0.54, tau 1.5-1.7 s on TIERS) and the pair ranges at `rate` (4.6-10.6 Hz), so
+2.8-4.2x (datasets.tiers_identify.correlation_fit). Independent factors for time-correlated errors
+are otherwise overconfident: with the lag-1 AR(1) factor of before (1.3-2.1x) every fused method's
+NEES was about 2.2 in landmarks mode. It is the default, as for MRCLAM (`fleetloc replay --noise
+correlated`); `white` keeps the identified sigmas. The odometry is not inflated: dead reckoning on it
+is consistent (NEES 0.97).
 """
 
 from __future__ import annotations
@@ -30,12 +33,12 @@ def pair_key(a: str, b: str) -> str:
 
 @dataclass(frozen=True)
 class RangeNoise:
-    """range_true = range - bias_m + n, n ~ N(0, sigma_m^2); ar1_inflation: the sigma factor for the
+    """range_true = range - bias_m + n, n ~ N(0, sigma_m^2); inflation: the sigma factor for the
     residuals' time correlation (module docstring)."""
 
     bias_m: float
     sigma_m: float
-    ar1_inflation: float = 1.0
+    inflation: float = 1.0
 
 
 @dataclass(frozen=True)
@@ -97,9 +100,9 @@ class TiersNoise:
         return OdometryNoise(tuple(np.max([o.density for o in self.odometry.values()], axis=0).tolist()))
 
     def correlated(self) -> "TiersNoise":
-        """Every range sigma times its AR(1) inflation (module docstring)."""
+        """Every range sigma times its correlation inflation (module docstring)."""
         def scaled(entries: dict[str, RangeNoise]) -> dict[str, RangeNoise]:
-            return {k: replace(m, sigma_m=m.sigma_m * m.ar1_inflation, ar1_inflation=1.0) for k, m in entries.items()}
+            return {k: replace(m, sigma_m=m.sigma_m * m.inflation, inflation=1.0) for k, m in entries.items()}
 
         return replace(self, range_per_pair=scaled(self.range_per_pair), range_per_kind=scaled(self.range_per_kind))
 
@@ -107,7 +110,7 @@ class TiersNoise:
     def from_dict(cls, d: dict) -> "TiersNoise":
         """From the JSON written by tools/identify_tiers_noise.py (its diagnostics are ignored)."""
         def ranges(entries: dict) -> dict[str, RangeNoise]:
-            return {k: RangeNoise(float(e["bias_m"]), float(e["sigma_m"]), _inflation(e.get("ar1_inflation", 1.0)))
+            return {k: RangeNoise(float(e["bias_m"]), float(e["sigma_m"]), _inflation(e.get("correlation_inflation", 1.0)))
                     for k, e in entries.items()}
 
         odo = {r: OdometryNoise.from_dict(e) for r, e in d["odometry"]["per_robot"].items()}
@@ -134,6 +137,6 @@ def load_default() -> TiersNoise:
 
 
 def _inflation(v: object) -> float:
-    """An AR(1) inflation read from JSON: >= 1, else 1 (a NaN where a pair had too few residuals)."""
+    """A correlation inflation read from JSON: >= 1, else 1 (a NaN where a pair had too few residuals)."""
     f = float(v)  # type: ignore[arg-type]
     return f if math.isfinite(f) and f >= 1.0 else 1.0

@@ -35,13 +35,16 @@ def summary(report: dict) -> str:
     lines = [f"range (sigma = 1.4826 MAD; used: {rng['used']}; z = pair vs kind sigma in standard errors; "
              "*kind = all pairs of a kind)",
              f"  {'pair':<9} {'n':>5} {'bias m':>8} {'sigma m':>8} {'rms m':>7} {'max m':>6} {'file sd':>7} {'z':>6} "
-             f"{'rho1':>5} {'AR1 x':>5}"]
+             f"{'rho1':>5} {'Hz':>5} {'corr x':>6}"]
     for k, e in list(rng["per_pair"].items()) + [(f"*{k}", e) for k, e in rng["per_kind"].items()]:
         z = rng["z_pair_vs_kind"].get(k, math.nan)
         lines.append(f"  {k:<9} {e['n']:5d} {e['bias_m']:8.4f} {e['sigma_m']:8.4f} {e['rms_about_bias_m']:7.4f} "
-                     f"{e['max_abs_m']:6.3f} {e['file_sigma_m']:7.4f} {z:6.1f} {e['lag1_rho']:5.2f} {e['ar1_inflation']:5.2f}")
-    lines.append("  (rho1: correlation of consecutive residuals of a pair; AR1 x: the sigma inflation it implies for "
-                 "independent factors; applied by default, --noise-model correlated)")
+                     f"{e['max_abs_m']:6.3f} {e['file_sigma_m']:7.4f} {z:6.1f} {e['lag1_rho']:5.2f} "
+                     f"{e['rate_hz']:5.1f} {e['correlation_inflation']:6.2f}")
+    corr = "; ".join(f"{k} c {v['c']:.2f} tau {v['tau_s']:.2f} s" for k, v in rng["correlation"].items())
+    lines.append(f"  (rho1: correlation of consecutive residuals of a pair; correlation rho(dt) = c exp(-dt/tau): {corr}; "
+                 "corr x: the sigma inflation that implies for independent factors at the pair's rate; applied by "
+                 "default, --noise correlated)")
     odo = report["odometry"]["per_robot"]
     lines.append(f"odometry (clock: {report['clock']}): calibration truth <- odometry (+- se; * = applied): distance "
                  "scale, turn scale, mount yaw and lever arm of the mocap body in the odometry frame")
@@ -115,9 +118,11 @@ NOTES = [  # what the numbers say, for the reader of the JSON
     "frames where the rigid body flips to a second solution 0.5-0.64 rad and ~7 cm off; without them it is 0.005 rad "
     "(vertex clock) and 0.0035 rad (edge clock).",
     "The file's odometry covariance (sd 1 cm, 1 cm, 5 mrad per 50 ms step) is 170-3000x the identified variance.",
-    "Ranges are correlated in time (lag-1 rho 0.26-0.62, ~0 after 5 s): factors treating them as independent are "
-    "overconfident by the AR(1) factor (1.3-2.1 in sigma), which the default noise model (correlated, "
-    "TiersNoise.correlated) applies to each pair's sigma; 'white' keeps the identified ones.",
+    "Ranges are correlated in time: rho(dt) = c exp(-dt / tau) with c 0.47 / 0.54 and tau 1.7 / 1.5 s (robot / anchor "
+    "pairs), far slower than an AR(1) of the lag-1 correlation (0.26-0.62 per sample). Factors treating them as "
+    "independent are overconfident by 2.8-4.2x in sigma at the pairs' 4.6-10.6 Hz, which the default noise model "
+    "(correlated, TiersNoise.correlated) applies to each pair's sigma; 'white' keeps the identified ones. With the "
+    "lag-1 AR(1) factor (1.3-2.1x) every fused method's NEES was about 2.2 in landmarks mode.",
 ]
 
 

@@ -288,18 +288,18 @@ def test_real_file_range_residuals_match_the_identified_sigma(tiers):
 
 @needs_tiers
 def test_the_default_noise_model_inflates_each_range_sigma_by_its_pairs_correlation(tiers):
-    """noise_model "correlated" (the default): sigma x sqrt((1 + rho) / (1 - rho)) per pair, the
-    same observations otherwise; the identified inflations are 1.3-2.1."""
+    """noise_model "correlated" (the default): each pair's sigma times its correlation inflation
+    (tiers_noise), the same observations otherwise; the identified inflations are 2.75-4.15."""
     white = {(o.robot, o.target, o.stamp_ns): o for o in tiers["landmarks"].observations if isinstance(o, Range)}
     noise = load_default()
     factors = set()
     for o in load_tiers(TIERS, "landmarks").observations:
         if isinstance(o, Range):
             w = white.pop((o.robot, o.target, o.stamp_ns))
-            f = noise.range(o.robot, o.target, o.target_kind).ar1_inflation
+            f = noise.range(o.robot, o.target, o.target_kind).inflation
             assert o.range_m == w.range_m and o.sigma_m == pytest.approx(w.sigma_m * f, rel=1e-12)
             factors.add(round(f, 6))
-    assert not white and len(factors) == 10 and 1.25 < min(factors) and max(factors) < 2.2
+    assert not white and len(factors) == 10 and 2.7 < min(factors) and max(factors) < 4.3
     with pytest.raises(ValueError, match="unknown noise model 'pink'"):
         load_tiers(TIERS, "landmarks", noise_model="pink")
 
@@ -388,6 +388,18 @@ def test_a_pyfg_file_without_robot_a_is_one_clear_error(tmp_path):
         load_tiers(path, "relative", noise=_noise())
 
 
+def test_correlation_inflation_is_that_of_the_variance_of_a_mean():
+    """sqrt(1 + 2 c q / (1 - q)) against the brute-force variance of the mean of n correlated
+    residuals, c e^(-|dt| / tau) off the diagonal, n large; no correlation: no inflation."""
+    from fleetloc.datasets.tiers_identify import correlation_inflation
+
+    c, tau, rate, n = 0.5, 1.6, 6.0, 3000
+    k = np.arange(n)
+    cov = np.where(k[:, None] == k[None, :], 1.0, c * np.exp(-np.abs(k[:, None] - k[None, :]) / (rate * tau)))
+    assert correlation_inflation(c, tau, rate) ** 2 == pytest.approx(cov.sum() / n, rel=0.01)
+    assert correlation_inflation(0.0, tau, rate) == 1.0
+
+
 def test_tool_help_and_bad_noise_json(tmp_path, capsys):
     with pytest.raises(SystemExit) as exc:
         identify_tiers_noise.main(["--help"])
@@ -405,7 +417,7 @@ def test_tool_help_and_bad_noise_json(tmp_path, capsys):
 def test_replay_of_the_file_links_every_robot_by_ranges_alone(tmp_path):
     """`fleetloc replay tiers.pyfg` (the first 40 s): the graph is given A's start only, and B, C, D
     join it by range-only alignment (estimator.range_bootstrap); measured on the whole file: isam2
-    0.045 m ATE, B, C and D linked 12 s in."""
+    0.041 m ATE, B, C and D linked about 17 s in."""
     from fleetloc.tools.cli import main
 
     assert main(["replay", str(TIERS), "--time-limit", "40", "--methods", "isam2,ekf,deadreckoning",
@@ -414,6 +426,6 @@ def test_replay_of_the_file_links_every_robot_by_ranges_alone(tmp_path):
     assert rep["mode"] == "relative" and "correlated" in rep["extra"]["noise_model"]
     isam2 = rep["methods"]["isam2"]
     assert isam2["info"]["graph_stats"]["islands_merged"] == 3 and isam2["info"]["linked"] == ["A", "B", "C", "D"]
-    assert set(isam2["per_robot"]) == {"A", "B", "C", "D"} and isam2["coverage"] > 0.7
+    assert set(isam2["per_robot"]) == {"A", "B", "C", "D"} and isam2["coverage"] > 0.6  # 0.69: A alone to 17 s
     assert isam2["ate_rmse_m"] < 0.1 and isam2["pairwise_rmse_m"] < 0.1
     assert 0.3 < isam2["nees"] < 5
