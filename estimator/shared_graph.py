@@ -561,7 +561,7 @@ class SharedGraph(FixedLagMixin, GatingMixin):
         `replayed` marks a held measurement being replayed after a merge: it is already held by any
         island it still touches, so it is not held twice.
         """
-        if self._too_old(obs):
+        if self._too_old(obs, robots):
             self.stats["too_late"] += 1
             return
         for r in robots:
@@ -596,9 +596,10 @@ class SharedGraph(FixedLagMixin, GatingMixin):
         if len(unlinked) == 1:
             self._try_link(unlinked[0], obs)
 
-    def _too_old(self, obs: Observation) -> bool:
-        """Bounded mode: a robot the measurement involves has forgotten its nodes at the stamp."""
-        for r in self._robots_of(obs):
+    def _too_old(self, obs: Observation, robots: list[str] | None = None) -> bool:
+        """Bounded mode: a robot the measurement involves (`robots`, default all of them) has forgotten
+        its nodes at the stamp."""
+        for r in self._robots_of(obs) if robots is None else robots:
             track = self.tracks.get(r)
             if track is not None and track.pruned_until_ns is not None and obs.stamp_ns < track.pruned_until_ns:
                 return True
