@@ -87,6 +87,9 @@ class SharedGraph(FixedLagMixin, GatingMixin):
         self.keys = KeyRegistry()
         self.tracks: dict[str, Track] = {}
         self.linked: set[str] = set()
+        #: robot -> the stamp of its first node (its start: where a given start pose is), kept when
+        #: bounded mode forgets the node
+        self.first_node_ns: dict[str, int] = {}
         self.stats: Counter = Counter()
         self._robust = {name: getattr(gtsam.noiseModel.mEstimator, cls) for name, cls in ROBUST_KERNELS.items()}
         self._gate = Gate(cfg.gate_chi2) if cfg.gate_chi2 is not None else None
@@ -393,6 +396,7 @@ class SharedGraph(FixedLagMixin, GatingMixin):
         robot = track.robot
         key = self._new_key(robot)
         track.insert_node(stamp_ns, key)
+        self.first_node_ns[robot] = stamp_ns
         start = dict(self.config.known_starts).get(robot)
         if robot == self.config.reference_robot:
             start = self.config.reference_pose

@@ -109,17 +109,17 @@ def _truth_in_reference_frame(path, core: FusionCore, reference: str | None) -> 
         truth[r] = Trajectory(np.array([row[0] for row in v], dtype=np.int64), np.array([row[1:] for row in v]))
     if not truth or reference is None or reference not in truth or core.graph is None:
         return truth
-    track = core.graph.tracks.get(reference)
-    if track is None or not track.node_keys:
+    # the reference frame is where the reference robot's start is the given reference pose (the
+    # prior on its first node): ref_T_world = ref_T_start * inverse(world_T_start), with the truth at
+    # that first stamp (kept by the graph when bounded mode has forgotten the node itself)
+    t0 = core.graph.first_node_ns.get(reference)
+    if t0 is None or reference != core.config.reference_robot:
         return truth
-    t0 = track.node_stamps[0]
     world_ref0, ok = truth_at(truth[reference], np.array([t0]), max_gap_s=1.0)
     if not ok[0]:
         return truth
-    est0 = core.graph.estimate(reference, t0)
-    # ref_T_world = est0 * inverse(world_T_ref0)
     x, y, th = world_ref0[0]
     c, s = np.cos(th), np.sin(th)
     inv = (-(c * x + s * y), -(-s * x + c * y), -th)
-    ref_T_world = compose_xyt(est0.xyt, inv)
+    ref_T_world = compose_xyt(tuple(core.config.reference_pose), inv)
     return {r: Trajectory(t.stamps_ns, np.array([compose_xyt(ref_T_world, p) for p in t.xyt])) for r, t in truth.items()}

@@ -48,6 +48,13 @@ def test_stream_is_acknowledged_estimated_and_replays_identically(tmp_path, grap
     for r in robots:
         assert np.array_equal(replayed[r], live[r]), r
     assert len(run.truth) == len(robots)
+    # the log's truth is put in the reference frame by r0's given start (sc's truth is already in it):
+    # unchanged, also when bounded mode has forgotten r0's first node (it was anchored on the oldest
+    # node kept, a smoothed estimate: on TIERS 1 cm off)
+    for r in robots:
+        got = run.truth[r]
+        want = sc.truth[r].xyt[np.searchsorted(sc.truth[r].stamps_ns, got.stamps_ns)]
+        assert np.allclose(got.xyt, want, atol=1e-9), r
 
 
 def _core(sc, **graph):
