@@ -108,19 +108,29 @@ class TiersNoise:
 
     @classmethod
     def from_dict(cls, d: dict) -> "TiersNoise":
-        """From the JSON written by tools/identify_tiers_noise.py (its diagnostics are ignored)."""
-        def ranges(entries: dict) -> dict[str, RangeNoise]:
-            return {k: RangeNoise(float(e["bias_m"]), float(e["sigma_m"]), _inflation(e.get("correlation_inflation", 1.0)))
-                    for k, e in entries.items()}
+        """From the JSON written by tools/identify_tiers_noise.py (its diagnostics are ignored). A bad
+        entry is a ValueError naming it: "range.per_pair.A-B.sigma_m=-0.05: must be > 0"."""
+        def ranges(group: str) -> dict[str, RangeNoise]:
+            out = {}
+            for k, e in d["range"][group].items():
+                at = f"range.{group}.{k}"
+                inflation = e.get("correlation_inflation", 1.0)
+                out[k] = RangeNoise(_number(f"{at}.bias_m", e["bias_m"]), _number(f"{at}.sigma_m", e["sigma_m"], above=0.0),
+                                    1.0 if _is_nan(inflation) else _number(f"{at}.correlation_inflation", inflation, least=1.0))
+            return out
 
-        odo = {r: OdometryNoise.from_dict(e) for r, e in d["odometry"]["per_robot"].items()}
-        noise = cls(odo, ranges(d["range"]["per_pair"]), ranges(d["range"]["per_kind"]),
-                    d["range"].get("used") == "per_pair", d.get("clock", "edge"))
-        bad = [k for k, o in odo.items() if not all(math.isfinite(q) and q > 0 for q in o.density)]
-        bad += [k for k, r in {**noise.range_per_pair, **noise.range_per_kind}.items() if not r.sigma_m > 0]
-        if bad or noise.clock not in CLOCKS or not {"robot", "landmark"} <= set(noise.range_per_kind):
-            raise ValueError(f"TIERS noise: invalid entries {bad or ''} clock {noise.clock!r} kinds "
-                             f"{sorted(noise.range_per_kind)}")
+        odo = {}
+        for r, e in d["odometry"]["per_robot"].items():
+            o = OdometryNoise.from_dict(e)
+            for axis, q in zip("x y theta".split(), o.density):
+                _number(f"odometry.per_robot.{r}.density[{axis}]", q, above=0.0)
+            odo[r] = o
+        noise = cls(odo, ranges("per_pair"), ranges("per_kind"), d["range"].get("used") == "per_pair", d.get("clock", "edge"))
+        if noise.clock not in CLOCKS:
+            raise ValueError(f"clock={noise.clock!r}: one of {', '.join(CLOCKS)}")
+        missing = {"robot", "landmark"} - set(noise.range_per_kind)
+        if missing:
+            raise ValueError(f"range.per_kind: no entry for {', '.join(sorted(missing))} (needed for pairs without their own)")
         return noise
 
     @classmethod
@@ -129,6 +139,8 @@ class TiersNoise:
             return cls.from_dict(json.loads(Path(path).read_text()))
         except (OSError, KeyError, TypeError, AttributeError, json.JSONDecodeError) as exc:
             raise ValueError(f"{path}: not a TIERS noise JSON ({type(exc).__name__}: {exc})") from None
+        except ValueError as exc:  # a bad entry, named
+            raise ValueError(f"{path}: {exc}") from None
 
 
 def load_default() -> TiersNoise:
@@ -136,7 +148,18 @@ def load_default() -> TiersNoise:
     return TiersNoise.from_dict(json.loads((resources.files("fleetloc.datasets") / "noise" / DEFAULT_JSON).read_text()))
 
 
-def _inflation(v: object) -> float:
-    """A correlation inflation read from JSON: >= 1, else 1 (a NaN where a pair had too few residuals)."""
+def _is_nan(v: object) -> bool:
+    """A NaN in JSON (an inflation where a pair had too few residuals: taken as none)."""
+    return isinstance(v, float) and math.isnan(v)
+
+
+def _number(at: str, v: object, *, above: float | None = None, least: float | None = None) -> float:
+    """v as a finite float (> above, >= least), else a ValueError naming the entry `at` and the value."""
     f = float(v)  # type: ignore[arg-type]
-    return f if math.isfinite(f) and f >= 1.0 else 1.0
+    if not math.isfinite(f):
+        raise ValueError(f"{at}={v!r}: must be finite")
+    if above is not None and not f > above:
+        raise ValueError(f"{at}={v!r}: must be > {above:g}")
+    if least is not None and not f >= least:
+        raise ValueError(f"{at}={v!r}: must be >= {least:g}")
+    return f

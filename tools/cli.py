@@ -102,20 +102,27 @@ def _seeds(text: str) -> tuple[int, ...]:
 
 
 def _noise_params(text: str) -> str:
-    """A noise JSON file, checked by reading it: an MRCLAM NoiseParams (`python -m
-    fleetloc.tools.identify_mrclam_noise --out`) or a TIERS noise model (`python -m
-    fleetloc.tools.identify_tiers_noise --out`; load_source tells which the source needs); the path."""
+    """A noise JSON file, checked by reading it as what it holds: a TIERS noise model (`python -m
+    fleetloc.tools.identify_tiers_noise --out`: "range" and "odometry" entries) or else an MRCLAM
+    NoiseParams (`python -m fleetloc.tools.identify_mrclam_noise --out`); load_source tells which the
+    source needs. The path."""
+    import json
+
     from fleetloc.datasets.mrclam_noise import NoiseParams
     from fleetloc.datasets.tiers_noise import TiersNoise
 
-    errors = []
-    for kind, load in (("NoiseParams", NoiseParams.load), ("TIERS noise", TiersNoise.load)):
-        try:
-            load(text)
-            return text
-        except (OSError, ValueError, KeyError, TypeError, AttributeError) as e:
-            errors.append(f"as {kind}: {type(e).__name__}: {clip(one_line(e))}")
-    raise argparse.ArgumentTypeError(f"{text}: not a readable NoiseParams or TIERS noise JSON ({'; '.join(errors)})")
+    try:
+        d = json.loads(Path(text).read_text())
+    except (OSError, ValueError) as e:
+        raise argparse.ArgumentTypeError(f"{text}: not a readable JSON file ({type(e).__name__}: {clip(one_line(e))})") from None
+    tiers = isinstance(d, dict) and isinstance(d.get("range"), dict) and "per_pair" in d["range"]
+    kind, load = ("a TIERS noise", TiersNoise.load) if tiers else ("an MRCLAM NoiseParams", NoiseParams.load)
+    try:
+        load(text)
+    except (OSError, ValueError, KeyError, TypeError, AttributeError) as e:
+        msg = clip(one_line(e)).removeprefix(f"{text}: ")
+        raise argparse.ArgumentTypeError(f"{text}: not {kind} JSON ({type(e).__name__}: {msg})") from None
+    return text
 
 
 def cmd_bench_replay(args: argparse.Namespace) -> int:

@@ -145,9 +145,9 @@ def run_replay(source: str, mode: str, methods: tuple[str, ...], report_dir: str
         landmarks = sorted(data.landmarks) if mode == "landmarks" else []
         data.observations, n_injected = inject_outliers(data.observations, outliers, seed,
                                                         sorted(data.initial_poses), landmarks)
-    noise = getattr(data, "noise_model", noise)  # a simulated team's is its own, exact one
-    if noise_params:
-        noise = f"{noise} ({noise_params})"
+    # a simulated team's model is its own, exact one; a dataset's is named by its loader, or is the
+    # --noise-params file taken --noise correlated or white
+    noise = f"{noise} ({noise_params})" if noise_params else getattr(data, "noise_model", noise)
     print(f"{data.source}: mode {mode}, noise {noise}, {data.duration_s:.0f} s, {len(data.observations)} observations"
           + (f", {n_injected} outliers injected (seed {seed})" if outliers else ""), file=sys.stderr)
     results = replay(data, ReplayOptions(methods=methods, eval_hz=eval_hz, graph=config, progress=progress_bar(progress)))

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import re
 import math
 from collections import Counter
 from pathlib import Path
@@ -398,6 +399,25 @@ def test_correlation_inflation_is_that_of_the_variance_of_a_mean():
     cov = np.where(k[:, None] == k[None, :], 1.0, c * np.exp(-np.abs(k[:, None] - k[None, :]) / (rate * tau)))
     assert correlation_inflation(c, tau, rate) ** 2 == pytest.approx(cov.sum() / n, rel=0.01)
     assert correlation_inflation(0.0, tau, rate) == 1.0
+
+
+@pytest.mark.parametrize(("entry", "value", "said"), [
+    (("range", "per_pair", "A-B", "sigma_m"), -0.05, "range.per_pair.A-B.sigma_m=-0.05: must be > 0"),
+    (("range", "per_pair", "A-B", "bias_m"), float("nan"), "range.per_pair.A-B.bias_m=nan: must be finite"),
+    (("range", "per_kind", "robot", "correlation_inflation"), -3, "range.per_kind.robot.correlation_inflation=-3: must be >= 1"),
+    (("odometry", "per_robot", "B", "density"), [1e-6, 0.0, 1e-6], "odometry.per_robot.B.density[y]=0.0: must be > 0"),
+])
+def test_a_bad_entry_of_a_noise_json_is_named(tmp_path, entry, value, said):
+    """Not blamed on the dataset (a NaN bias surfaced as the .pyfg's 'range_m=nan')."""
+    d = json.loads((Path(__file__).resolve().parents[2] / "datasets" / "noise" / "tiers.json").read_text())
+    node = d
+    for k in entry[:-1]:
+        node = node[k]
+    node[entry[-1]] = value
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps(d))
+    with pytest.raises(ValueError, match=re.escape(f"bad.json: {said}")):
+        TiersNoise.load(bad)
 
 
 def test_tool_help_and_bad_noise_json(tmp_path, capsys):
