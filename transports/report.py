@@ -28,6 +28,9 @@ MAX_PLOT_POINTS = 4000
 REFERENCE_METHOD = "ekf"
 #: The method whose error grows without bound: the error plot's y axes are not scaled to it.
 UNBOUNDED_METHOD = "deadreckoning"
+#: The error plot's y axis also shows this percentile of the 3-sigma bound it draws (on TIERS the
+#: bound is 2-8x the errors: scaled to the errors alone it was off every axis).
+BOUND_AXIS_PERCENTILE = 95
 #: The method whose 3-sigma position bound the error plot draws (else the first with covariances).
 BOUND_METHOD = "isam2"
 
@@ -353,8 +356,9 @@ def _plot_errors(path: Path, results: list[MethodResult], truth: dict[str, Traje
     """Position error [m] over time [s since t0], one subplot per robot, one line per method.
 
     Each y axis is scaled to the estimators (every method but dead reckoning, whose error grows
-    without bound and would flatten the differences that matter): up to 1.1x their largest error;
-    dead reckoning's line is clipped there (its legend entry says so)."""
+    without bound and would flatten the differences that matter): up to 1.1x their largest error,
+    or of the drawn 3-sigma bound's BOUND_AXIS_PERCENTILE percentile if higher; dead reckoning's line
+    is clipped there (its legend entry says so)."""
     import matplotlib.pyplot as plt
 
     robots = [r for r in robots if r in truth] or robots
@@ -368,6 +372,7 @@ def _plot_errors(path: Path, results: list[MethodResult], truth: dict[str, Traje
                        and r.name != UNBOUNDED_METHOD), None)
     for ax, robot in zip(axes[:, 0], robots):
         errors: dict[str, np.ndarray] = {}
+        bound_top = 0.0
         for k, result in enumerate(results):
             est = result.trajectories.get(robot)
             if est is None or robot not in truth or len(est) == 0:
@@ -382,7 +387,13 @@ def _plot_errors(path: Path, results: list[MethodResult], truth: dict[str, Traje
                 line = _broken_line(est.stamps_ns, np.column_stack([(est.stamps_ns - t0_ns) / 1e9, bound]),
                                     _estimate_gap_ns(est.stamps_ns))
                 ax.plot(line[:, 0], line[:, 1], ":", color=plt.cm.tab10(k % 10), lw=1.0)
+                if np.isfinite(bound).any():  # on the axis too (its rare peaks, e.g. at a merge, may clip)
+                    bound_top = float(np.nanpercentile(bound, BOUND_AXIS_PERCENTILE))
         top, cut = error_axis_top(errors)
+        if top is not None and bound_top > top / 1.1:
+            top = 1.1 * bound_top
+            unbounded = errors.get(UNBOUNDED_METHOD)
+            cut = unbounded is not None and np.isfinite(unbounded).any() and float(np.nanmax(unbounded)) > top
         clipped |= cut
         ax.set_ylim(0, top)
         ax.set_ylabel(f"{robot}\nerror [m]")
