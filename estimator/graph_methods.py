@@ -93,7 +93,8 @@ def solve_batch_trajectories(graph: SharedGraph, eval_stamps: np.ndarray, robots
         trajs[robot] = Trajectory(np.array(stamps, dtype=np.int64), np.array(rows).reshape(-1, 3),
                                   np.array(covs) if marginals is not None and covs else None)
     info = {"initial_error": solved.initial_error, "final_error": solved.final_error,
-            "iterations": solved.iterations, "solve_s": solve_s, "factors": factors.size(),
+            "iterations": solved.iterations, "converged": solved.iterations < max_iterations,
+            "solve_s": solve_s, "factors": factors.size(),
             "marginal_failures": failed if marginals is not None else "all",
             "marginal_degenerate_factors_left_out": degenerate}
     return trajs, info

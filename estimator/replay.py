@@ -123,6 +123,9 @@ def replay(source: ReplaySource, options: ReplayOptions) -> list[MethodResult]:
         if name == "batch":
             trajs, info = solve_batch_trajectories(isam.graph, stamps, robots)
             info["note"] = "factors and initial guesses built by the isam2 pass; wall_s = that pass + LM"
+            if isam.graph.config.lag_s is not None:
+                info["window_only"] = (f"bounded mode (lag_s={isam.graph.config.lag_s:g}): the smoother's factors, "
+                                       "the last lag_s seconds with the marginals of what left them as priors")
             results.append(MethodResult("batch", trajs, isam_wall + info["solve_s"], info))
         elif name == "isam2_known_starts":
             cfg = replace(graph_config_for(source, options.graph),

@@ -154,6 +154,7 @@ def run_replay(source: str, mode: str, methods: tuple[str, ...], report_dir: str
     stamps = eval_stamps(data.start_ns, data.end_ns, eval_hz)
     metrics = {r.name: evaluate(r.trajectories, data.truth, eval_stamps_ns=stamps) for r in results}
     print_table(results, metrics, data.duration_s)
+    _warn_batch(results)
     if metrics and all(m.get("ate_rmse_m") is None for m in metrics.values()):
         print(f"fleetloc: warning: nothing could be scored: {len(stamps)} evaluation stamp(s) in "
               f"{data.duration_s:.1f} s at --eval-hz {eval_hz:g} (a longer --time-limit or a higher --eval-hz "
@@ -180,6 +181,20 @@ def run_replay(source: str, mode: str, methods: tuple[str, ...], report_dir: str
         write_report(report_dir, data.source, mode, data.duration_s, results, data.truth, metrics, extra)
         print(f"report written to {report_dir}/report.md", file=sys.stderr)
     return metrics
+
+
+def _warn_batch(results) -> None:
+    """One warning line each when the batch re-solve covered only a bounded window or stopped at its
+    iteration limit (its row in the table is then not the whole run's converged MAP)."""
+    for r in results:
+        if r.name != "batch":
+            continue
+        if r.info.get("window_only"):
+            print(f"fleetloc: warning: batch re-solved only the window: {r.info['window_only']} (run it without "
+                  "--graph lag_s for the whole run)", file=sys.stderr)
+        if r.info.get("converged") is False:
+            print(f"fleetloc: warning: batch stopped at its {r.info['iterations']}-iteration limit before "
+                  "converging", file=sys.stderr)
 
 
 def cmd_report_mrclam(args: argparse.Namespace) -> int:

@@ -347,3 +347,13 @@ def test_python_m_entry_points_give_the_same_one_line_errors(capsys):
         assert tool.main([path]) == 2
         err = capsys.readouterr().err
         assert err.strip().splitlines() == [f"fleetloc: error: {said}"], err
+
+
+def test_a_windowed_batch_is_said_to_be_one(capsys):
+    """With --graph lag_s, batch re-solves the smoother's window only: the table's row is not the
+    whole run's MAP, and a warning line says so (its coverage is the window's)."""
+    rc, _, err = run(["replay", "sim:robots=3,duration_s=20", "--methods", "isam2,batch", "--graph", "lag_s=5",
+                      "--no-progress"], capsys)
+    assert rc == 0 and "batch re-solved only the window: bounded mode (lag_s=5)" in err, err
+    rc, _, err = run(["replay", "sim:robots=3,duration_s=20", "--methods", "isam2,batch", "--no-progress"], capsys)
+    assert rc == 0 and "window" not in err, err
