@@ -270,13 +270,33 @@ def load_tiers(path: str | Path, mode: str, noise: TiersNoise | None = None, tim
     end_ns = max(o.stamp_ns for o in observations)
     stats: dict[str, Any] = dict(sorted(counts.items()))
     stats.update(observations=len(observations), odometry_clock=clock, malformed_rows=[str(i) for i in graph.issues],
-                 truth_glitches={r: g for r, g in glitches.items() if g}, truth_repeated_stamps=repeats)
+                 truth_glitches={r: g for r, g in glitches.items() if g}, truth_repeated_stamps=repeats,
+                 warnings=_coverage_warnings(graph, spans, truth, observations))
     if REFERENCE_ROBOT not in initial:  # the graph is given this robot's start (module docstring)
         why = "is not in the file" if REFERENCE_ROBOT not in graph.robots else "has no truth at its first odometry stamp"
         raise ValueError(f"{graph.source}: robot {REFERENCE_ROBOT}, whose start the graph is given (TIERS's "
                          f"reference robot), {why}; robots here: {', '.join(sorted(graph.robots)) or 'none'}")
     return TiersDataset(observations, truth, initial, REFERENCE_ROBOT, dict(graph.landmarks), start_ns, end_ns,
                         (end_ns - start_ns) / NS, stats, graph.source, mode, noise, list(graph.issues), described)
+
+
+def _coverage_warnings(graph: PyfgGraph, spans: dict[str, tuple[int, int]], truth: dict[str, Trajectory],
+                       observations: list[Observation]) -> list[str]:
+    """What a cut file looks like (it holds its vertices, then the odometry, then the ranges, so a
+    truncation drops the ranges first): no ranges at all, or a robot whose odometry covers less than
+    half of its truth."""
+    out = []
+    if not any(isinstance(o, Range) for o in observations):
+        out.append(f"{graph.source}: no EDGE_RANGE rows kept: nothing links the robots (a truncated file?)")
+    for robot, t in sorted(truth.items()):
+        if len(t) < 2:
+            continue
+        span = spans.get(robot, (0, 0))
+        covered, whole = (span[1] - span[0]) / NS, (int(t.stamps_ns[-1]) - int(t.stamps_ns[0])) / NS
+        if covered < 0.5 * whole:
+            out.append(f"{graph.source}: robot {robot}'s odometry covers {covered:.1f} s of its {whole:.1f} s of "
+                       "truth (a truncated file?)")
+    return out
 
 
 def _odometry(**kw: Any) -> Odometry:

@@ -112,6 +112,8 @@ def load_source(source: str, mode: str, time_limit_s: float | None = None, noise
         data = _load_tiers(source, mode, time_limit_s, noise_model, noise_params)
         if warn:
             warn_skipped(source, data.stats.get("malformed_rows", []))
+            for line in data.stats.get("warnings", []):
+                print(f"fleetloc: warning: {line}", file=sys.stderr)
         return data
     if source.startswith("sample:"):
         name, samples = source[len("sample:"):], _embedded_samples()

@@ -420,6 +420,19 @@ def test_a_bad_entry_of_a_noise_json_is_named(tmp_path, entry, value, said):
         TiersNoise.load(bad)
 
 
+@needs_tiers
+def test_a_cut_file_is_said_to_look_cut(tmp_path, tiers):
+    """The file holds its vertices, then the odometry, then the ranges: cut at 70 % it has no ranges
+    and one robot's odometry ends early; the loader says both (the whole file: nothing)."""
+    cut = tmp_path / "cut.pyfg"
+    data = TIERS.read_bytes()
+    cut.write_bytes(data[: int(0.7 * len(data))])
+    warnings = load_tiers(cut, "relative", noise_model="white").stats["warnings"]
+    assert any("no EDGE_RANGE rows kept" in w for w in warnings)
+    assert any("robot D's odometry covers" in w for w in warnings), warnings
+    assert tiers["relative"].stats["warnings"] == []
+
+
 def test_tool_help_and_bad_noise_json(tmp_path, capsys):
     with pytest.raises(SystemExit) as exc:
         identify_tiers_noise.main(["--help"])
