@@ -237,7 +237,7 @@ def read_pyfg(path: str | Path) -> PyfgGraph:
     or unreadable file, or one without a single VERTEX_SE2 row, is a ValueError naming the file."""
     p = Path(path)
     if not p.is_file():
-        raise ValueError(f"{p}: no such PyFactorGraph file")
+        raise ValueError(f"{p}: {'a directory, not a' if p.is_dir() else 'no such'} PyFactorGraph file")
     reader = _Reader(p.name)
     lines: dict[int, str] = {}
     try:

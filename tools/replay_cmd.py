@@ -169,12 +169,13 @@ def run_replay(source: str, mode: str, methods: tuple[str, ...], report_dir: str
             for robot, traj in res.trajectories.items():
                 sink.log_trajectory(robot, traj, source=res.name)
         sink.close()
+        print(f"rerun: {len(results)} methods and the truth -> {rerun or sink.viewer_url}", file=sys.stderr)
     if report_dir:
         from fleetloc.transports.report import write_report
 
         graph_given = data.reference_robot or "none (the landmarks' frame is the reference)"
-        extra = {"start_poses_given": {"isam2": graph_given, "batch": graph_given, "isam2_known_starts": "all robots",
-                                       "ekf": "all robots", "ekf_body": "all robots", "deadreckoning": "all robots"},
+        given = {"isam2": graph_given, "batch": graph_given}
+        extra = {"start_poses_given": {r.name: given.get(r.name, "all robots") for r in results},
                  "dataset_stats": getattr(data, "stats", {}), "eval_hz": eval_hz, "noise_model": noise,
                  "outliers": {"fraction": outliers, "seed": seed, "injected": n_injected},
                  "graph_overrides": dict(graph or {})}
