@@ -37,6 +37,7 @@ EPILOG = """examples:
   fleetloc replay "sim:robots=5,duration_s=120,seed=0,landmarks=4" --mode landmarks
   fleetloc replay "sim:robots=4,duration_s=60,ranges_only=1"   # a UWB-like team: robots link by ranges alone
   fleetloc replay ../shared/data/tiers_uwb_pyfg/tiers.pyfg --report out/tiers   # real UWB ranges (TIERS)
+  fleetloc replay sample:tiers --mode landmarks                  # its first 60 s, embedded
   fleetloc bench replay ../shared/data/mrclam/MRCLAM_Dataset6 --json bench.json
 """
 NOISE_PARAMS_HELP = ("the MRCLAM calibration and noise parameters (NoiseParams JSON, as `python -m "
@@ -175,7 +176,8 @@ def build_parser() -> argparse.ArgumentParser:
     r = sub.add_parser("replay", help="re-estimate a dataset offline with every method and compare",
                        formatter_class=argparse.RawDescriptionHelpFormatter, epilog=EPILOG)
     r.add_argument("source", help="MRCLAM directory, sample:mrclam6, a TIERS UWB .pyfg file (four robots, "
-                                  "odometry and ranges only: robots link by range-only alignment), a .g2o pose "
+                                  "odometry and ranges only: robots link by range-only alignment; sample:tiers: "
+                                  "its first 60 s, embedded), a .g2o pose "
                                   "graph, a fleetloc server log "
                                   "(.mcap file or log directory: re-estimated exactly as the server applied it), "
                                   "or a simulated team with an exact noise model: sim: or sim:NAME=VALUE,... with "

@@ -13,8 +13,8 @@ from pathlib import Path
 from fleetloc.factors.errors import FleetlocError, clip, one_line
 
 #: every kind of replay source, as the help and the errors name them
-SOURCE_KINDS = ("an MRCLAM directory, sample:mrclam6, a TIERS .pyfg file, sim:[OPTIONS], a .g2o pose graph, or a "
-                "fleetloc server log (.mcap file or log directory)")
+SOURCE_KINDS = ("an MRCLAM directory, sample:mrclam6, a TIERS .pyfg file, sample:tiers, sim:[OPTIONS], a .g2o pose "
+                "graph, or a fleetloc server log (.mcap file or log directory)")
 #: skipped rows quoted in the one warning line per source
 QUOTED_ISSUES = 3
 
@@ -68,6 +68,15 @@ def _named(source: str, load):
         raise FleetlocError(msg if named else f"{source}: {msg}") from exc
 
 
+def _embedded_pyfg(name: str) -> Path | None:
+    """The .pyfg file of embedded sample `name` (datasets/sample/NAME/*.pyfg: a TIERS excerpt), or None."""
+    from importlib import resources
+
+    base = resources.files("fleetloc.datasets") / "sample" / name
+    found = sorted(str(p) for p in base.iterdir() if p.name.endswith(".pyfg")) if name and base.is_dir() else []
+    return Path(found[0]) if found else None
+
+
 def _load_mrclam(source: str, mode: str, time_limit_s: float | None, noise_model: str, noise_params: str | None):
     """load_mrclam, errors naming the file (a damaged .gz is not one: datasets.mrclam keeps its rows
     up to the damage and reports the line); `noise_params` a NoiseParams JSON instead of DS6's."""
@@ -81,16 +90,20 @@ def _load_mrclam(source: str, mode: str, time_limit_s: float | None, noise_model
 
 
 def _load_tiers(source: str, mode: str, time_limit_s: float | None, noise_model: str, noise_params: str | None):
-    """load_tiers, errors naming the file; `noise_params` a TIERS noise JSON (tools/identify_tiers_noise.py
-    --out) instead of datasets/noise/tiers.json."""
+    """load_tiers, errors naming the file (or `sample:tiers`, the embedded excerpt); `noise_params` a
+    TIERS noise JSON (tools/identify_tiers_noise.py --out) instead of datasets/noise/tiers.json."""
     from fleetloc.datasets.tiers import load_tiers
     from fleetloc.datasets.tiers_noise import TiersNoise
 
     noise = _noise_json(noise_params, noise_model, lambda p: TiersNoise.from_dict(json.loads(Path(p).read_text())),
                         "a TIERS noise JSON",
                         "an MRCLAM NoiseParams JSON is for an MRCLAM source")
-    return _named(source, lambda: load_tiers(source, mode, noise=noise, time_limit_s=time_limit_s,
+    embedded = _embedded_pyfg(source[len("sample:"):]) if source.startswith("sample:") else None
+    data = _named(source, lambda: load_tiers(embedded or source, mode, noise=noise, time_limit_s=time_limit_s,
                                              noise_model=noise_model))
+    if embedded is not None:
+        data.source = source  # the report names the sample, not where the package happens to be
+    return data
 
 
 def load_source(source: str, mode: str, time_limit_s: float | None = None, noise_model: str = "correlated",
@@ -145,7 +158,7 @@ def source_kind(source: str) -> str:
     if is_sim_source(source):
         return "sim"
     if source.startswith("sample:"):
-        return "mrclam"
+        return "tiers" if _embedded_pyfg(source[len("sample:"):]) is not None else "mrclam"
     if source.endswith(".g2o"):
         return "g2o"
     if source.endswith(".pyfg"):

@@ -446,19 +446,34 @@ def test_tool_help_and_bad_noise_json(tmp_path, capsys):
         TiersNoise.load(bad)
 
 
-@needs_tiers
-def test_replay_of_the_file_links_every_robot_by_ranges_alone(tmp_path):
-    """`fleetloc replay tiers.pyfg` (the first 40 s): the graph is given A's start only, and B, C, D
-    join it by range-only alignment (estimator.range_bootstrap); measured on the whole file: isam2
-    0.041 m ATE, B, C and D linked about 17 s in."""
+def test_replay_of_the_embedded_excerpt_links_every_robot_by_ranges_alone(tmp_path):
+    """`fleetloc replay sample:tiers` (the file's first 60 s, shipped: runs without ../shared): the
+    graph is given A's start only, and B, C, D join it by range-only alignment
+    (estimator.range_bootstrap); measured: isam2 0.047 m ATE and pairwise, every robot linked ~17 s in
+    (the whole file: 0.041 / 0.042 m)."""
     from fleetloc.tools.cli import main
 
-    assert main(["replay", str(TIERS), "--time-limit", "40", "--methods", "isam2,ekf,deadreckoning",
-                 "--report", str(tmp_path), "--no-progress"]) == 0
+    assert main(["replay", "sample:tiers", "--methods", "isam2,ekf,deadreckoning", "--report", str(tmp_path),
+                 "--no-progress"]) == 0
     rep = json.loads((tmp_path / "report.json").read_text())
-    assert rep["mode"] == "relative" and "correlated" in rep["extra"]["noise_model"]
+    assert rep["source"] == "sample:tiers" and rep["mode"] == "relative" and "correlated" in rep["extra"]["noise_model"]
     isam2 = rep["methods"]["isam2"]
     assert isam2["info"]["graph_stats"]["islands_merged"] == 3 and isam2["info"]["linked"] == ["A", "B", "C", "D"]
-    assert set(isam2["per_robot"]) == {"A", "B", "C", "D"} and isam2["coverage"] > 0.6  # 0.69: A alone to 17 s
+    assert set(isam2["per_robot"]) == {"A", "B", "C", "D"} and isam2["coverage"] > 0.7  # 0.80: A alone to ~17 s
     assert isam2["ate_rmse_m"] < 0.1 and isam2["pairwise_rmse_m"] < 0.1
-    assert 0.3 < isam2["nees"] < 5
+    assert isam2["pairwise_rmse_m"] < rep["methods"]["deadreckoning"]["pairwise_rmse_m"]
+    assert 0.3 < isam2["nees"] < 3
+
+
+def test_the_embedded_excerpt_is_the_files_first_60_s_with_the_anchor(tmp_path):
+    from fleetloc.tools import make_tiers_sample
+    from fleetloc.tools.sources import load_source
+
+    d = load_source("sample:tiers", "landmarks", warn=False)
+    assert d.source == "sample:tiers" and d.robots == ["A", "B", "C", "D"] and d.landmarks == {"L0": pytest.approx((-0.4537, 1.0412), abs=1e-4)}
+    assert d.duration_s == pytest.approx(60.0, abs=0.5) and d.stats["malformed_rows"] == []
+    assert d.stats["range_landmark"] > 1000 and d.stats["range_robot"] > 1000
+    if TIERS.is_file():  # reproducible from the file
+        shipped = make_tiers_sample.DEFAULT_OUT.read_text().splitlines(keepends=True)
+        assert [line for line in shipped if not line.startswith("#")] == make_tiers_sample.excerpt(
+            TIERS.read_text().splitlines(keepends=True), 60.0)
