@@ -31,6 +31,8 @@ UNBOUNDED_METHOD = "deadreckoning"
 #: The error plot's y axis also shows this percentile of the 3-sigma bound it draws (on TIERS the
 #: bound is 2-8x the errors: scaled to the errors alone it was off every axis).
 BOUND_AXIS_PERCENTILE = 95
+#: trajectories.png names the landmarks when there are at most this many
+LANDMARK_NAMES_MAX = 20
 #: The method whose 3-sigma position bound the error plot draws (else the first with covariances).
 BOUND_METHOD = "isam2"
 
@@ -280,13 +282,18 @@ def _finish_xy_grid(path: Path, fig, axes, n: int, titles: list[str], handles: l
 
 
 def _plot_trajectories(path: Path, results: list[MethodResult], truth: dict[str, Trajectory],
-                       robots: list[str], report: dict) -> None:
-    """One subplot per method: truth dashed, estimate solid, one colour per robot, equal axes."""
+                       robots: list[str], report: dict, landmarks: dict[str, tuple[float, float]] | None = None) -> None:
+    """One subplot per method: truth dashed, estimate solid, one colour per robot, equal axes; the
+    surveyed landmarks the methods were given (if any) as black crosses, named when few."""
     import matplotlib.pyplot as plt
 
     fig, axes = _xy_grid(len(results))
     colours = {r: plt.cm.tab10(i % 10) for i, r in enumerate(robots)}
     for ax, result in zip(axes.flat, results):
+        for name, (x, y) in (landmarks or {}).items():
+            ax.plot(x, y, "k+", ms=7, mew=1.2)
+            if len(landmarks) <= LANDMARK_NAMES_MAX:
+                ax.annotate(name, (x, y), textcoords="offset points", xytext=(3, 3), fontsize="x-small")
         for robot in robots:
             if robot in truth:
                 _draw_xy(ax, truth[robot], "--", colours[robot], MAX_TRUTH_GAP_S * 1e9, lw=1.0, alpha=0.8)
@@ -297,6 +304,8 @@ def _plot_trajectories(path: Path, results: list[MethodResult], truth: dict[str,
     handles = [plt.Line2D([], [], color=colours[r], label=r) for r in robots]
     handles += [plt.Line2D([], [], color="k", ls="--", label="truth"),
                 plt.Line2D([], [], color="k", ls="-", label="estimate")]
+    if landmarks:
+        handles.append(plt.Line2D([], [], color="k", ls="", marker="+", label="landmark (surveyed)"))
     _finish_xy_grid(path, fig, axes, len(results), titles, handles, _plot_title(report))
 
 
@@ -448,9 +457,11 @@ def _write_tum_files(tum_dir: Path, results: list[MethodResult], truth: dict[str
 
 def write_report(out_dir: str | Path, source: str, mode: str, duration_s: float,
                  results: list[MethodResult], truth: dict[str, Trajectory],
-                 metrics: dict[str, dict], extra: dict | None = None) -> dict:
+                 metrics: dict[str, dict], extra: dict | None = None,
+                 landmarks: dict[str, tuple[float, float]] | None = None) -> dict:
     """Write report.json, report.md, trajectories.png, robot_trajectories.png, errors.png and tum/ into
-    out_dir; return the report.
+    out_dir; return the report. `landmarks`: the surveyed landmarks the methods were given (drawn in
+    trajectories.png).
 
     report["methods"][NAME] holds the method's metrics (ate_rmse_m, heading_rmse_deg,
     pairwise_rmse_m, nees, per_robot, coverage, n_evaluated, ...), wall_s [s],
@@ -472,7 +483,7 @@ def write_report(out_dir: str | Path, source: str, mode: str, duration_s: float,
     report = jsonable(report)
     starts = [int(t.stamps_ns.min()) for r in results for t in r.trajectories.values() if len(t)]
     t0_ns = min(starts, default=0)
-    _plot_trajectories(out / "trajectories.png", results, truth, robots, report)
+    _plot_trajectories(out / "trajectories.png", results, truth, robots, report, landmarks)
     _plot_robot_trajectories(out / "robot_trajectories.png", results, truth, robots, report)
     _plot_errors(out / "errors.png", results, truth, robots, t0_ns, _plot_title(report))
     (out / "report.json").write_text(json.dumps(report, indent=2, allow_nan=False) + "\n")

@@ -151,3 +151,14 @@ def test_the_sigma_bound_is_k_times_the_largest_position_sigma_in_any_frame() ->
     np.testing.assert_allclose(position_sigma_bound(traj), [6.0, 6.0], rtol=1e-12)
     np.testing.assert_allclose(position_sigma_bound(traj, k=1.0), [2.0, 2.0], rtol=1e-12)
     assert position_sigma_bound(Trajectory(np.array([1]), np.zeros((1, 3)))) is None
+
+
+def test_surveyed_landmarks_are_drawn_in_the_trajectory_plot(tmp_path) -> None:
+    """landmarks= adds them to trajectories.png (and only there): the figure changes, the rest not."""
+    truth, results = _scene()
+    plain = write_report(tmp_path / "plain", "synthetic", "landmarks", 20.0, results, truth, {})
+    marked = write_report(tmp_path / "marked", "synthetic", "landmarks", 20.0, results, truth, {},
+                          landmarks={"L0": (0.5, 0.5), "L1": (2.0, -1.0)})
+    assert plain["methods"] == marked["methods"]
+    assert (tmp_path / "plain" / "trajectories.png").read_bytes() != (tmp_path / "marked" / "trajectories.png").read_bytes()
+    assert (tmp_path / "plain" / "errors.png").read_bytes() == (tmp_path / "marked" / "errors.png").read_bytes()
