@@ -222,6 +222,8 @@ def run(args: argparse.Namespace) -> int:
         print(f"fleetloc: error: server stopped: {server.error}"
               + (f" (accepted observations are in {o.log_dir})" if o.log_dir else ""), file=sys.stderr, flush=True)
         return 1
+    print(f"fleetloc serve: stopped: {_status(server)}" + (f"; log in {o.log_dir}" if o.log_dir else ""),
+          file=sys.stderr, flush=True)
     return 0
 
 
@@ -239,11 +241,17 @@ def _serve(server, args: argparse.Namespace, stop: threading.Event) -> None:
             break
         stop.wait(0.2)
         if time.monotonic() >= next_status and not server.failed.is_set():
-            c = server.stats.counts
-            print(f"[{time.monotonic() - t0:7.1f} s] received {c['received']} accepted {server.core.counts['accepted']} "
-                  f"rejected {c['rejected']} duplicate {c['duplicate']} robots {len(server.core.robots)} "
-                  f"stale {len(server.stale)} buffered {server.core.buffered}", file=sys.stderr, flush=True)
+            print(f"[{time.monotonic() - t0:7.1f} s] {_status(server)}", file=sys.stderr, flush=True)
             next_status += args.status_every_s
+
+
+def _status(server) -> str:
+    """One status line's counts: what came in, what the graph holds (linked: robots in the reference
+    frame; the others are islands still waiting for their alignment)."""
+    c, graph = server.stats.counts, server.core.graph
+    return (f"received {c['received']} accepted {server.core.counts['accepted']} rejected {c['rejected']} "
+            f"duplicate {c['duplicate']} robots {len(server.core.robots)} linked {len(graph.linked) if graph else 0} "
+            f"stale {len(server.stale)} buffered {server.core.buffered}")
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -155,6 +155,17 @@ def test_fleetloc_serve_exits_non_zero_with_one_line_when_the_worker_dies(monkey
     assert not [ln for ln in err.splitlines() if ln.startswith("[")], "status lines of a dead server"
 
 
+def test_fleetloc_serve_says_what_it_holds_and_how_it_stopped(capsys):
+    """Status lines count the robots linked into the reference frame (an island is not), and a
+    clean stop ends with one line of the final counts."""
+    rc = serve.main(["--no-log", "--listen", free_tcp_endpoint(), "--duration-s", "1.5", "--status-every-s", "0.5"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 0
+    status = [ln for ln in err if ln.startswith("[")]
+    assert status and all(" robots 0 linked 0 stale 0 " in ln for ln in status), err
+    assert err[-1].startswith("fleetloc serve: stopped: received 0 accepted 0") and "linked 0" in err[-1], err
+
+
 # ------------------------------------------------------------------------------------------ before the start
 def test_an_unwritable_log_dir_is_one_line_and_nothing_starts(tmp_path, capsys):
     ep = free_tcp_endpoint()
