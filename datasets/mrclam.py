@@ -34,9 +34,9 @@ import numpy as np
 
 from fleetloc.datasets.actuator import interval_average
 from fleetloc.datasets.mrclam_noise import NoiseParams, calibrate_twist, load_default
-from fleetloc.datasets.recorded import RecordedDataset, RowIssue
+from fleetloc.datasets.recorded import Record, RecordedDataset, RowIssue, sequenced
 from fleetloc.estimator.types import Trajectory
-from fleetloc.factors.base import Observation, diag
+from fleetloc.factors.base import diag
 from fleetloc.factors.landmark_position import LandmarkPosition
 from fleetloc.factors.odometry import Odometry
 from fleetloc.factors.range_bearing import RangeBearing
@@ -296,11 +296,11 @@ def load_mrclam(path_or_sample: str | Path, mode: str, noise: NoiseParams | None
     limit_ns = start_ns + round(time_limit_s * NS) if time_limit_s is not None else None
     dropped: Counter[int] = Counter()
     counts: Counter[str] = Counter()
-    recs: list[tuple[int, int, str, int, type, dict]] = []  # (stamp, rank, robot, order, cls, kwargs)
+    recs: list[Record] = []
 
     def add(cls: type, robot: str, stamp: int, **kw: Any) -> None:
         if limit_ns is None or stamp <= limit_ns:
-            recs.append((stamp, _RANK[cls], robot, len(recs), cls, dict(robot=robot, stamp_ns=stamp, **kw)))
+            recs.append((stamp, _RANK[cls], robot, len(recs), cls, kw))
 
     if mode == "landmarks":
         for lid, (x, y, sx, sy) in raw.landmarks.items():
@@ -343,13 +343,7 @@ def load_mrclam(path_or_sample: str | Path, mode: str, noise: NoiseParams | None
                 continue
             add(RangeBearing, name, t, target=target, target_kind=kind, range_m=corrected, bearing_rad=bearing,
                 sigma_range_m=m.sigma_range_m, sigma_bearing_rad=m.sigma_bearing_rad)
-    recs.sort(key=lambda r: r[:4])
-    seq: Counter[str] = Counter()
-    observations: list[Observation] = []
-    for stamp, _, robot, _, cls, kw in recs:
-        observations.append(cls(seq=seq[robot], **kw))
-        seq[robot] += 1
-        counts[cls.KIND + ("_" + kw["target_kind"] if cls is RangeBearing else "")] += 1
+    observations = sequenced(recs, counts)
     truth = {}
     for name, r in raw.robots.items():
         keep = slice(None) if limit_ns is None else r.truth.stamps_ns <= limit_ns

@@ -3,6 +3,8 @@
 
 from __future__ import annotations
 
+from collections import Counter
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -20,6 +22,25 @@ class RowIssue:
 
     def __str__(self) -> str:
         return f"{self.file}:{self.line}: {self.reason}"
+
+
+#: a loader's record of one observation to make: (stamp_ns, kind rank, robot, order, make, kwargs)
+Record = tuple[int, int, str, int, Callable[..., Observation], dict[str, Any]]
+
+
+def sequenced(recs: list[Record], counts: Counter[str]) -> list[Observation]:
+    """The records sorted by (stamp, kind rank, robot, order), made into observations with per-robot
+    seq numbers (make(robot=, stamp_ns=, seq=, **kwargs)); each counted by kind, and by target
+    kind too where it has one ("range_bearing_robot", "range_landmark")."""
+    recs.sort(key=lambda r: r[:4])
+    seq: Counter[str] = Counter()
+    out: list[Observation] = []
+    for stamp, _, robot, _, make, kw in recs:
+        obs = make(robot=robot, stamp_ns=stamp, seq=seq[robot], **kw)
+        seq[robot] += 1
+        out.append(obs)
+        counts[obs.KIND + (f"_{kw['target_kind']}" if "target_kind" in kw else "")] += 1
+    return out
 
 
 @dataclass

@@ -49,7 +49,7 @@ from scipy.ndimage import median_filter
 
 from fleetloc.datasets.mrclam import MAP_SENDER, NS, interpolate_truth
 from fleetloc.datasets.pyfg import PyfgGraph, RobotPoses, read_pyfg
-from fleetloc.datasets.recorded import RecordedDataset
+from fleetloc.datasets.recorded import Record, RecordedDataset, sequenced
 from fleetloc.datasets.tiers_noise import CLOCKS, OdometryNoise, TiersNoise, load_default
 from fleetloc.estimator.types import Trajectory
 from fleetloc.factors.base import Observation, as_matrix, diag
@@ -215,7 +215,7 @@ def load_tiers(path: str | Path, mode: str, noise: TiersNoise | None = None, tim
         raise ValueError(f"unknown TIERS odometry clock {clock!r}; allowed: {', '.join(CLOCKS)}")
     graph = read_pyfg(path)
     counts: Counter[str] = Counter()
-    recs: list[tuple[int, int, str, int, Any, dict]] = []  # (stamp, rank, robot, order, constructor, kwargs)
+    recs: list[Record] = []
     spans: dict[str, tuple[int, int]] = {}
     for robot in graph.robots:
         steps, c = odometry_steps(graph, robot, clock, noise.odometry_for(robot))
@@ -253,7 +253,7 @@ def load_tiers(path: str | Path, mode: str, noise: TiersNoise | None = None, tim
         for lid, xy in graph.landmarks.items():
             recs.append((start_ns, 0, MAP_SENDER, len(recs), LandmarkPosition,
                          dict(landmark=lid, xy_m=xy, cov_2x2=diag(LANDMARK_SIGMA_M, LANDMARK_SIGMA_M))))
-    observations = _sequenced(recs, counts)
+    observations = sequenced(recs, counts)
     if not any(o.KIND != LandmarkPosition.KIND for o in observations):
         raise ValueError(f"{graph.source}: no observations within time_limit_s={time_limit_s}")
     truth, glitches, repeats, initial = {}, {}, {}, {}
@@ -303,16 +303,3 @@ def _odometry(**kw: Any) -> Odometry:
     """An Odometry observation from a Step's fields (cov as the tuple matrix)."""
     cov = kw.pop("cov")
     return Odometry(delta_xyt=tuple(float(v) for v in kw.pop("delta_xyt")), delta_cov_3x3=as_matrix(cov), **kw)
-
-
-def _sequenced(recs: list[tuple[int, int, str, int, Any, dict]], counts: Counter[str]) -> list[Observation]:
-    """Records sorted by (stamp, rank, robot, order) -> observations with per-robot seq; counted by kind."""
-    recs.sort(key=lambda r: r[:4])
-    seq: Counter[str] = Counter()
-    out: list[Observation] = []
-    for stamp, _, robot, _, make, kw in recs:
-        obs = make(robot=robot, stamp_ns=stamp, seq=seq[robot], **kw)
-        seq[robot] += 1
-        out.append(obs)
-        counts[obs.KIND + ("_" + kw["target_kind"] if obs.KIND == "range" else "")] += 1
-    return out

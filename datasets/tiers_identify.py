@@ -44,7 +44,7 @@ from fleetloc.datasets.residuals import MAD_TO_SIGMA, relative_xyt, robust_stats
 from fleetloc.datasets.tiers import TRUTH_MAX_GAP_S, Step, clean_truth, odometry_steps, range_ends, truth_of
 from fleetloc.datasets.tiers_noise import CLOCKS, OdometryNoise, TiersNoise, pair_key
 from fleetloc.estimator.types import Trajectory
-from fleetloc.factors.odometry import compose
+from fleetloc.factors.odometry import compose_xyt
 
 WINDOWS_S = (1.0, 2.0, 5.0, 10.0)
 MOUNT_WINDOW_S, TURN_WINDOW_S = 2.0, 10.0
@@ -168,9 +168,8 @@ def _window_residuals(steps: list[Step], truth: Trajectory, window_s: float) -> 
     unwrapped along the odometry, and the windows' lengths W [s]; windows without truth skipped."""
     bounds = np.array([steps[0].start_ns] + [s.end_ns for s in steps], dtype=np.int64)
     pose, poses = (0.0, 0.0, 0.0), [(0.0, 0.0, 0.0)]
-    zero = np.zeros((3, 3))
     for s in steps:
-        pose = compose(pose, zero, s.delta, zero)[0]
+        pose = compose_xyt(pose, s.delta)
         poses.append(pose)
     g = np.array(poses)
     i0 = np.searchsorted(bounds, np.arange(bounds[0], bounds[-1], round(window_s * NS / 2)))

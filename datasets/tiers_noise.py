@@ -22,6 +22,9 @@ from pathlib import Path
 
 import numpy as np
 
+from fleetloc.factors.base import check_finite
+from fleetloc.factors.errors import ValidationError
+
 CLOCKS = ("edge", "vertex")
 DEFAULT_JSON = "tiers.json"
 
@@ -115,7 +118,7 @@ class TiersNoise:
             for k, e in d["range"][group].items():
                 at = f"range.{group}.{k}"
                 inflation = e.get("correlation_inflation", 1.0)
-                out[k] = RangeNoise(_number(f"{at}.bias_m", e["bias_m"]), _number(f"{at}.sigma_m", e["sigma_m"], above=0.0),
+                out[k] = RangeNoise(_number(f"{at}.bias_m", e["bias_m"]), _number(f"{at}.sigma_m", e["sigma_m"], positive=True),
                                     1.0 if _is_nan(inflation) else _number(f"{at}.correlation_inflation", inflation, least=1.0))
             return out
 
@@ -123,7 +126,7 @@ class TiersNoise:
         for r, e in d["odometry"]["per_robot"].items():
             o = OdometryNoise.from_dict(e)
             for axis, q in zip("x y theta".split(), o.density):
-                _number(f"odometry.per_robot.{r}.density[{axis}]", q, above=0.0)
+                _number(f"odometry.per_robot.{r}.density[{axis}]", q, positive=True)
             odo[r] = o
         noise = cls(odo, ranges("per_pair"), ranges("per_kind"), d["range"].get("used") == "per_pair", d.get("clock", "edge"))
         if noise.clock not in CLOCKS:
@@ -153,13 +156,10 @@ def _is_nan(v: object) -> bool:
     return isinstance(v, float) and math.isnan(v)
 
 
-def _number(at: str, v: object, *, above: float | None = None, least: float | None = None) -> float:
-    """v as a finite float (> above, >= least), else a ValueError naming the entry `at` and the value."""
-    f = float(v)  # type: ignore[arg-type]
-    if not math.isfinite(f):
-        raise ValueError(f"{at}={v!r}: must be finite")
-    if above is not None and not f > above:
-        raise ValueError(f"{at}={v!r}: must be > {above:g}")
-    if least is not None and not f >= least:
-        raise ValueError(f"{at}={v!r}: must be >= {least:g}")
-    return f
+def _number(at: str, v: object, *, positive: bool = False, least: float | None = None) -> float:
+    """v as a finite float (> 0 when `positive`, >= least), else a ValidationError naming the entry
+    `at` and the value (factors.base.check_finite, as MRCLAM's NoiseParams checks its JSON)."""
+    check_finite(at, v, positive=positive)
+    if least is not None and not v >= least:  # type: ignore[operator]
+        raise ValidationError(at, v, f"must be >= {least:g}")
+    return float(v)  # type: ignore[arg-type]

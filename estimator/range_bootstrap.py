@@ -48,7 +48,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from fleetloc.estimator.bootstrap import Xyt
+from fleetloc.estimator.bootstrap import Xyt, apply
 
 #: theta grid step of the profile [deg]
 GRID_DEG = 2.0
@@ -119,7 +119,7 @@ class RangeAligner:
         if found is None or last is None:
             return None
         c = np.mean([e.p_odom for e in self.evidence], axis=0)
-        moved = np.hypot(*(_apply(found, c) - _apply(last, c)))
+        moved = np.hypot(*(apply(found, c[None]) - apply(last, c[None]))[0])
         turned = abs(math.remainder(found[2] - last[2], 2 * math.pi))
         return found if moved <= self.inlier_m / 2 and turned <= 2 * self.max_heading_sd_rad else None
 
@@ -145,14 +145,8 @@ class RangeAligner:
         if fit.alternative_cost is not None and (fit.alternative_cost - fit.cost) / s2 < self.min_alternative_delta:
             return None
         tx, ty, th = fit.frame  # maps p - c onto q - d: the odometry origin goes to t' + d - R c
-        origin = _apply((tx + d[0], ty + d[1], th), -c)
+        origin = apply((tx + d[0], ty + d[1], th), -c[None])[0]
         return float(origin[0]), float(origin[1]), th
-
-
-def _apply(frame: Xyt, p: np.ndarray) -> np.ndarray:
-    """The point p (2,) mapped through the frame (x, y, theta)."""
-    c, s = math.cos(frame[2]), math.sin(frame[2])
-    return np.array([frame[0] + c * p[0] - s * p[1], frame[1] + s * p[0] + c * p[1]])
 
 
 def _rotate(theta: np.ndarray, p: np.ndarray) -> np.ndarray:
