@@ -17,6 +17,7 @@ import gtsam
 import numpy as np
 
 from fleetloc.estimator.batch import solve_batch
+from fleetloc.estimator.links import graph_links
 from fleetloc.estimator.shared_graph import GraphConfig, SharedGraph, pose_after_node
 from fleetloc.estimator.types import PoseEstimate, Trajectory
 from fleetloc.factors import Observation
@@ -51,8 +52,7 @@ class Isam2Method:
     def info(self) -> dict:
         return {"graph_stats": dict(self.graph.stats), "linked": sorted(self.graph.linked),
                 "odometry": {r: {"gaps": t.gaps, "overlaps_refused": t.overlaps} for r, t in sorted(self.graph.tracks.items())},
-                "ref_T_odom": {r: list(v[0]) for r in sorted(self.graph.linked)
-                               if (v := self.graph.ref_T_odom(r)) is not None}}
+                "links": graph_links(self.graph)}
 
 
 def solve_batch_trajectories(graph: SharedGraph, eval_stamps: np.ndarray, robots: list[str],

@@ -136,7 +136,7 @@ def _window_mean_range(stamps_ns: np.ndarray, x: np.ndarray, window_s: float) ->
     return [float(means.min()), float(means.max())]
 
 
-def _nees_terms(est: Trajectory, true_xyt: np.ndarray, valid: np.ndarray) -> np.ndarray:
+def nees_per_dof(est: Trajectory, true_xyt: np.ndarray, valid: np.ndarray) -> np.ndarray:
     """e^T P^-1 e / 3 per valid stamp with a finite covariance, e = Log(T_est^-1 T_true)."""
     if est.cov is None:
         return np.empty(0)
@@ -218,7 +218,7 @@ def evaluate(estimates: dict[str, Trajectory], truth: dict[str, Trajectory], *,
         n_covered += int(np.isin(est.stamps_ns[valid], stamps).sum())
         pe = np.hypot(*(est.xyt[valid, :2] - true_xyt[valid, :2]).T)
         he = np.degrees(wrap_angle(est.xyt[valid, 2] - true_xyt[valid, 2]))
-        ne = _nees_terms(est, true_xyt, valid)
+        ne = nees_per_dof(est, true_xyt, valid)
         pos_err.append(pe)
         head_err.append(he)
         head_stamps.append(est.stamps_ns[valid])

@@ -90,6 +90,10 @@ class SharedGraph(FixedLagMixin, GatingMixin):
         #: robot -> the stamp of its first node (its start: where a given start pose is), kept when
         #: bounded mode forgets the node
         self.first_node_ns: dict[str, int] = {}
+        #: robot -> (when it linked: the newest stamp [ns] seen then, or its first node's when its start
+        #: was given; how: "start given", "relative pose", "point alignment" or "range alignment");
+        #: estimator.links reports it
+        self.linked_by: dict[str, tuple[int, str]] = {}
         self.stats: Counter = Counter()
         self._robust = {name: getattr(gtsam.noiseModel.mEstimator, cls) for name, cls in ROBUST_KERNELS.items()}
         self._gate = Gate(cfg.gate_chi2) if cfg.gate_chi2 is not None else None
@@ -402,6 +406,7 @@ class SharedGraph(FixedLagMixin, GatingMixin):
             start = self.config.reference_pose
         if start is not None:
             self.linked.add(robot)
+            self.linked_by[robot] = (stamp_ns, "start given")
             self._fresh[key] = _pose(start)
             self._fresh_stamps[key] = stamp_ns
             noise = gtsam.noiseModel.Diagonal.Sigmas(np.array(self.config.reference_sigma))
@@ -633,18 +638,20 @@ class SharedGraph(FixedLagMixin, GatingMixin):
     def _try_link(self, robot: str, obs: Observation) -> None:
         """Feed one linking measurement to the island; merge the island once its frame is determined."""
         evidence = self._link_evidence(robot, obs)
-        ref_T_odom = None
+        ref_T_odom, by = None, None
         if isinstance(evidence, gtsam.Pose2):
-            ref_T_odom = xyt(evidence)
+            ref_T_odom, by = xyt(evidence), "relative pose"
         elif isinstance(evidence, RangeEvidence):  # a new range: solve again when due, confirmed
             ranges = self._islands[robot].ranges
             ranges.add(evidence)
-            ref_T_odom = ranges.try_solve()
+            ref_T_odom, by = ranges.try_solve(), "range alignment"
         elif evidence is not None:  # a new point: solve again
             aligner = self._islands[robot].aligner
             aligner.add(*evidence)
-            ref_T_odom = aligner.solve()
+            ref_T_odom, by = aligner.solve(), "point alignment"
         if ref_T_odom is not None:
+            # data time of the link: a held measurement replayed at another island's merge is older
+            self.linked_by[robot] = (max(obs.stamp_ns, self._newest_ns), by)
             self._merge(robot, ref_T_odom)
 
     def _link_evidence(self, robot: str, obs: Observation):

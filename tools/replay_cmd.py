@@ -180,7 +180,8 @@ def run_replay(source: str, mode: str, methods: tuple[str, ...], report_dir: str
                  "outliers": {"fraction": outliers, "seed": seed, "injected": n_injected},
                  "graph_overrides": dict(graph or {})}
         write_report(report_dir, data.source, mode, data.duration_s, results, data.truth, metrics, extra,
-                     landmarks=getattr(data, "landmarks", None) if mode == "landmarks" else None)
+                     landmarks=getattr(data, "landmarks", None) if mode == "landmarks" else None,
+                     start_ns=data.start_ns)
         print(f"report written to {report_dir}/report.md", file=sys.stderr)
     return metrics
 

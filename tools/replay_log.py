@@ -30,7 +30,7 @@ def report_log(path: str, report_dir: str | None, *, methods: tuple[str, ...] = 
     # a killed writer's torn last record: the rest is replayed, say so
     warn_skipped(path, run.stats["torn_files"], what="torn file tail", hint="the rest is replayed")
     live = MethodResult("isam2", run.live, wall, {"path": "FusionCore over the write-ahead log (= live)",
-                                                  **run.stats})
+                                                  **run.stats, **_links(run)})
     print(f"{path}: {len(run.observations)} observations, {run.duration_s:.0f} s, robots "
           f"{', '.join(sorted(run.core.robots))}; reference {run.reference_robot}; truth for "
           f"{len(run.truth)} robots", file=sys.stderr)
@@ -62,6 +62,16 @@ def report_log(path: str, report_dir: str | None, *, methods: tuple[str, ...] = 
                 "evaluated_at": f"every method at the {len(stamps)} stamps the server published estimates at",
                 "isam2_wall_s": "re-running the server's FusionCore over the log offline, not the live server's time",
                 "log": run.stats, **(extra or {})}
-        write_report(report_dir, path, "live", run.duration_s, results, run.truth, metrics, info)
+        write_report(report_dir, path, "live", run.duration_s, results, run.truth, metrics, info,
+                     start_ns=run.start_ns)
         print(f"report written to {report_dir}/report.md", file=sys.stderr)
     return metrics
+
+
+def _links(run) -> dict:
+    """The live graph's links to the reference frame (estimator.links), as its info's `links`."""
+    if run.core.graph is None:
+        return {}
+    from fleetloc.estimator.links import graph_links
+
+    return {"links": graph_links(run.core.graph)}

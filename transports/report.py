@@ -16,6 +16,7 @@ from typing import Any
 
 import numpy as np
 
+from fleetloc.estimator.links import score_links
 from fleetloc.estimator.metrics import HEADING_BIAS_WINDOW_S, error_series, evaluate, truth_at
 from fleetloc.estimator.types import MethodResult, Trajectory
 from fleetloc.transports.tum import write_tum
@@ -64,10 +65,25 @@ def _robots(results: list[MethodResult], truth: dict[str, Trajectory]) -> list[s
     return sorted(set(truth).union(*(r.trajectories for r in results)))
 
 
-def _method_entry(result: MethodResult, metric: dict, duration_s: float) -> dict:
-    """One `methods` entry: the metrics, wall time [s], realtime factor = duration_s / wall_s, info."""
+def _method_entry(result: MethodResult, metric: dict, duration_s: float, truth: dict[str, Trajectory],
+                  start_ns: int) -> dict:
+    """One `methods` entry: the metrics, wall time [s], realtime factor = duration_s / wall_s, info;
+    a graph method's links to the reference frame (its info's `links`) scored against truth
+    (estimator.links.score_links) as `links`."""
     rtf = duration_s / result.wall_s if result.wall_s > 0 else None
-    return {**metric, "wall_s": result.wall_s, "realtime_factor": rtf, "info": result.info}
+    info = dict(result.info)
+    links = info.pop("links", None)
+    entry = {**metric, "wall_s": result.wall_s, "realtime_factor": rtf, "info": info}
+    if links is not None:
+        entry["links"] = score_links(links, truth, start_ns)
+    return entry
+
+
+def _start_ns(results: list[MethodResult], truth: dict[str, Trajectory]) -> int:
+    """The earliest stamp of any truth or estimate (0 if none)."""
+    firsts = [int(t.stamps_ns.min()) for t in [*truth.values(), *(t for r in results for t in r.trajectories.values())]
+              if len(t)]
+    return min(firsts, default=0)
 
 
 # ---------------------------------------------------------------- markdown
@@ -159,6 +175,29 @@ COUNTERS = {
 }
 
 
+def _links_section(methods: dict[str, dict]) -> list[str]:
+    """The graph methods' links to the reference frame (estimator.links), one row per method and robot."""
+    rows = []
+    for name, m in methods.items():
+        for robot, link in (m.get("links") or {}).items():
+            x, y, th = link["ref_T_odom"]
+            sigma = link.get("sigma")
+            rows.append([name, robot, _fmt(link.get("linked_at_s"), 1), link.get("by") or "-",
+                         f"{x:.3f}, {y:.3f}, {math.degrees(th):.2f}",
+                         "-" if sigma is None else f"{sigma[0]:.3f}, {sigma[1]:.3f}, {math.degrees(sigma[2]):.2f}",
+                         _fmt(link.get("error_m")), _fmt(link.get("error_deg"), 2), _fmt(link.get("nees"), 2)])
+    if not rows:
+        return []
+    return ["", "## Links to the reference frame", "",
+            "When each robot joined the reference frame (the data time its alignment completed, s from "
+            "the start; a given start's is its first node) and by what; its "
+            "odometry frame in the reference frame (ref_T_odom: its pose at its first node, at the end "
+            "of the run) with the graph's 1-sigma, and that frame's error against truth (NEES per DOF: "
+            "one draw per robot).", "",
+            *_table(["method", "robot", "linked at [s]", "by", "ref_T_odom x, y [m], theta [deg]",
+                     "1-sigma x, y [m], theta [deg]", "error [m]", "error [deg]", "NEES"], rows)]
+
+
 def _keys(mapping: Any) -> set[str]:
     """Every key of a nested mapping."""
     if not isinstance(mapping, dict):
@@ -201,6 +240,7 @@ def render_markdown(report: dict) -> str:
             cells.append(f"{_fmt(pr.get('ate_rmse_m'))} ({pr.get('n', 0)})")
         per_rows.append(cells)
     lines += _table(["robot", *methods], per_rows)
+    lines += _links_section(methods)
     lines += ["", "## Plots", "", "![trajectories](trajectories.png)", "",
               "[trajectories.png](trajectories.png): truth dashed, estimate solid, one colour per robot", "",
               "![robot trajectories](robot_trajectories.png)", "",
@@ -458,10 +498,11 @@ def _write_tum_files(tum_dir: Path, results: list[MethodResult], truth: dict[str
 def write_report(out_dir: str | Path, source: str, mode: str, duration_s: float,
                  results: list[MethodResult], truth: dict[str, Trajectory],
                  metrics: dict[str, dict], extra: dict | None = None,
-                 landmarks: dict[str, tuple[float, float]] | None = None) -> dict:
+                 landmarks: dict[str, tuple[float, float]] | None = None, start_ns: int | None = None) -> dict:
     """Write report.json, report.md, trajectories.png, robot_trajectories.png, errors.png and tum/ into
     out_dir; return the report. `landmarks`: the surveyed landmarks the methods were given (drawn in
-    trajectories.png).
+    trajectories.png); `start_ns`: the data's first stamp (link times count from it; default the
+    earliest stamp of the truth and the estimates).
 
     report["methods"][NAME] holds the method's metrics (ate_rmse_m, heading_rmse_deg,
     pairwise_rmse_m, nees, per_robot, coverage, n_evaluated, ...), wall_s [s],
@@ -474,7 +515,9 @@ def write_report(out_dir: str | Path, source: str, mode: str, duration_s: float,
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     robots = _robots(results, truth)
-    methods = {r.name: _method_entry(r, metrics.get(r.name) or evaluate(r.trajectories, truth), duration_s)
+    start = _start_ns(results, truth) if start_ns is None else start_ns
+    methods = {r.name: _method_entry(r, metrics.get(r.name) or evaluate(r.trajectories, truth), duration_s,
+                                     truth, start)
                for r in results}
     files = ["report.json", "report.md", "trajectories.png", "robot_trajectories.png", "errors.png"]
     report: dict = {"source": source, "mode": mode, "duration_s": duration_s, "robots": robots,

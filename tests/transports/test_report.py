@@ -162,3 +162,32 @@ def test_surveyed_landmarks_are_drawn_in_the_trajectory_plot(tmp_path) -> None:
     assert plain["methods"] == marked["methods"]
     assert (tmp_path / "plain" / "trajectories.png").read_bytes() != (tmp_path / "marked" / "trajectories.png").read_bytes()
     assert (tmp_path / "plain" / "errors.png").read_bytes() == (tmp_path / "marked" / "errors.png").read_bytes()
+
+
+def test_a_graph_methods_links_are_scored_against_truth_and_shown(tmp_path) -> None:
+    """A method whose info has `links` (estimator.links.graph_links) gets them scored as
+    methods[NAME]["links"] (out of its info), and report.md a row per robot."""
+    truth, results = _scene()
+    true_b = truth["b"].xyt[40]  # b's odometry frame: its pose at its first node, 2 s in
+    origin = int(truth["b"].stamps_ns[40])
+    links = {"a": {"linked_at_ns": int(truth["a"].stamps_ns[0]), "by": "start given", "origin_ns": int(truth["a"].stamps_ns[0]),
+                   "ref_T_odom": list(truth["a"].xyt[0]), "sigma": [0.01, 0.01, 0.01], "cov": (np.eye(3) * 1e-4).tolist()},
+             "b": {"linked_at_ns": origin + 4_000_000_000, "by": "point alignment", "origin_ns": origin,
+                   "ref_T_odom": [true_b[0] + 0.3, true_b[1] - 0.4, true_b[2] + math.radians(2.0)],
+                   "sigma": [0.1, 0.2, 0.05], "cov": np.diag([0.01, 0.04, 0.0025]).tolist()}}
+    results[1] = MethodResult("isam2", results[1].trajectories, 1.0, {"linked": ["a", "b"], "links": links})
+    report = write_report(tmp_path, "synthetic", "replay", 20.0, results, truth, {})
+    m = report["methods"]["isam2"]
+    assert "links" not in m["info"] and m["info"]["linked"] == ["a", "b"]
+    b = m["links"]["b"]
+    assert b["error_m"] == pytest.approx(0.5) and b["error_deg"] == pytest.approx(2.0)
+    assert b["linked_at_s"] == pytest.approx(6.0)  # from the earliest stamp (truth's), 2 s + 4 s
+    import gtsam
+
+    e = np.asarray(gtsam.Pose2(*links["b"]["ref_T_odom"]).localCoordinates(gtsam.Pose2(*true_b)))
+    assert b["nees"] == pytest.approx(e @ np.linalg.solve(np.array(links["b"]["cov"]), e) / 3.0)
+    assert m["links"]["a"]["error_m"] == pytest.approx(0.0)
+    md = (tmp_path / "report.md").read_text()
+    assert "## Links to the reference frame" in md
+    assert "| isam2 | b | 6.0 | point alignment |" in md and "| 0.500 | 2.00 |" in md
+    assert "links" not in report["methods"]["ekf"]
