@@ -118,8 +118,14 @@ def homography_chaining(run: HallwayRun) -> MethodOutcome:
     return MethodOutcome(final, _errors(run, final), {"bridged_steps": res.bridged})
 
 
+#: the start poses' sigma (x [m], y [m], theta [rad]) for the leap-frog EKF and the fused graph alike:
+#: given exactly, as to the chain (a 1 mrad heading alone is 4 mm at 4 m)
+START_SIGMA = (1e-5, 1e-5, 1e-5)
+
+
 def leapfrog(run: HallwayRun, bearing_sigma_scale: float = 1.0, static_once: bool = True) -> MethodOutcome:
-    ekf = LeapfrogEKF(dict(run.start_poses), run.schedule, bearing_sigma_scale=bearing_sigma_scale, max_wait_s=120.0)
+    ekf = LeapfrogEKF(dict(run.start_poses), run.schedule, initial_sigma=START_SIGMA,
+                      bearing_sigma_scale=bearing_sigma_scale, max_wait_s=120.0)
     for o in (static_bearings_once(run, run.observations) if static_once else run.observations):
         if not isinstance(o, RelativePose):
             ekf.process(o)
@@ -133,13 +139,12 @@ def fused_graph(run: HallwayRun, use_bearings: bool = True, bearing_sigma_scale:
     # Huber, not the graph's default Cauchy(1.5): on a 9.2 m run new nodes start from odometry, the
     # redescending kernel then discounted correct homography factors and settled 8.1 cm off (Huber(2):
     # 1.5 cm, the chain 0.8 cm); the front-end already refuses degenerate estimates.
-    # The start poses are given exactly, as to the chain (a 1 mrad prior on A's heading alone is 4 mm
-    # at 4 m); relinearize every update at mm / mrad changes: the default 0.05 threshold (tuned for MRCLAM's
+    # The start poses are given exactly (START_SIGMA, the leap-frog EKF's too); relinearize every update at mm / mrad changes: the default 0.05 threshold (tuned for MRCLAM's
     # decimetre errors) leaves iSAM2 centimetres from the optimum here (measured: 5.9 cm vs the batch
     # optimum's 3.9 cm on one 3 m run)
     cfg = GraphConfig(reference_robot="A", reference_pose=run.start_poses["A"],
                       known_starts=(("C", run.start_poses["C"]),), keyframe_s=10.0, window_s=600.0, max_wait_s=120.0,
-                      reference_sigma=(1e-5, 1e-5, 1e-5), robust=robust, robust_k=robust_k,
+                      reference_sigma=START_SIGMA, robust=robust, robust_k=robust_k,
                       relinearize_threshold=1e-3, relinearize_skip=1)
     graph = SharedGraph(cfg)
     n = 0

@@ -285,8 +285,8 @@ def _leapfrog_trials(trials: int, seed: int, length_m: float, scale: float, bear
         # the rig's systematic error repeats between two robots that stand still: their bearing once per
         # still period (as in the hallway runs); the Gaussian bearings are independent, all are taken
         obs = methods.static_bearings_once(run, run.observations) if bearing_noise == "rig" else run.observations
-        ekf = LeapfrogEKF(dict(run.start_poses), run.schedule, bearing_sigma_scale=scale, max_wait_s=120.0,
-                          targets=targets)
+        ekf = LeapfrogEKF(dict(run.start_poses), run.schedule, initial_sigma=methods.START_SIGMA,
+                          bearing_sigma_scale=scale, max_wait_s=120.0, targets=targets)
         for o in obs:
             ekf.process(o)
         ekf.finish()

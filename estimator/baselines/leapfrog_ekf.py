@@ -29,6 +29,7 @@ import dataclasses
 
 from fleetloc.estimator.baselines.base import Xyt
 from fleetloc.estimator.baselines.ekf_cl import DEFAULT_GATE_CHI2, CooperativeEKF
+from fleetloc.estimator.types import START_SIGMA
 from fleetloc.factors.base import Observation
 from fleetloc.factors.bearing import Bearing
 
@@ -39,7 +40,7 @@ class LeapfrogEKF(CooperativeEKF):
     name = "leapfrog"
 
     def __init__(self, initial_poses: dict[str, Xyt], schedule: list[tuple[int, int, str]],
-                 initial_sigma: Xyt = (0.001, 0.001, 0.001), bearing_sigma_scale: float = 1.0,
+                 initial_sigma: Xyt = START_SIGMA, bearing_sigma_scale: float = 1.0,
                  gate_chi2: float | None = DEFAULT_GATE_CHI2, max_wait_s: float = 1.0, targets: str = "any") -> None:
         super().__init__(initial_poses, initial_sigma, gate_chi2, max_wait_s)
         if not bearing_sigma_scale > 0:
