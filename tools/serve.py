@@ -236,13 +236,36 @@ def _serve(server, args: argparse.Namespace, stop: threading.Event) -> None:
           file=sys.stderr, flush=True)
     t0 = time.monotonic()
     next_status = t0 + args.status_every_s if args.status_every_s > 0 else math.inf
+    announced: set[str] = set()
     while not stop.is_set() and not server.failed.is_set():
         if args.duration_s is not None and time.monotonic() - t0 >= args.duration_s:
             break
         stop.wait(0.2)
-        if time.monotonic() >= next_status and not server.failed.is_set():
+        if server.failed.is_set():
+            continue
+        for line in link_lines(server.core.graph, announced):
+            print(f"[{time.monotonic() - t0:7.1f} s] {line}", file=sys.stderr, flush=True)
+        if time.monotonic() >= next_status:
             print(f"[{time.monotonic() - t0:7.1f} s] {_status(server)}", file=sys.stderr, flush=True)
             next_status += args.status_every_s
+
+
+def link_lines(graph, announced: set[str]) -> list[str]:
+    """One line for each robot that joined the reference frame since the last call (adds it to
+    `announced`): by what (SharedGraph.linked_by), at which data time (s after the reference robot's
+    first node, or the first robot's in the landmarks' frame). Reads only the graph's bookkeeping, never iSAM2 (the estimator thread owns that)."""
+    if graph is None:
+        return []
+    links, firsts = dict(graph.linked_by), dict(graph.first_node_ns)  # copies: the estimator thread adds to them
+    t_ref = firsts.get(graph.config.reference_robot, min(firsts.values(), default=None))
+    lines = []
+    for robot, (stamp_ns, by) in sorted(links.items(), key=lambda kv: (kv[1][0], kv[0])):
+        if robot in announced:
+            continue
+        announced.add(robot)
+        when = f" at data time {(stamp_ns - t_ref) * 1e-9:.1f} s" if t_ref is not None else ""
+        lines.append(f"robot {robot} joined the reference frame ({by}){when}")
+    return lines
 
 
 def _status(server) -> str:

@@ -258,3 +258,38 @@ def test_a_lower_case_placeholder_is_named_and_a_rendered_config_loads(tmp_path)
     rendered = render_config(DEPLOY / "server.json5", values, tmp_path / "server.json5")
     conf = SessionOptions(config_file=str(rendered)).config()  # no placeholder left: handed to Zenoh as is
     assert "tls/127.0.0.1:7447" in conf.get_json("connect/endpoints")
+
+
+def test_fleetloc_serve_says_when_each_robot_joins_the_reference_frame(capsys):
+    """A real `fleetloc serve` on loopback, a simulated team streamed into it: one line per robot as it
+    joins (r0 by its given start, the others by point alignment), each once, in the order they joined."""
+    import threading
+
+    from live_helpers import FLEET, clients, scene
+    from fleetloc.transports.streamer import robots_of, stream
+
+    sc = scene(n=3, duration_s=8.0, seed=1)
+    endpoint = free_tcp_endpoint()
+    x, y, th = sc.initial_poses["r0"]
+    acked = []
+
+    def team() -> None:  # the robots, beside the server (which needs the main thread for its signals)
+        cs = clients(endpoint, robots_of(sc.observations))
+        try:
+            stream(sc.observations, cs, speed=4.0, truth=sc.truth)
+            acked.append(all(c.wait_acked(10.0) for c in cs.values()))
+        finally:
+            for c in cs.values():
+                c.close()
+
+    t = threading.Thread(target=team)
+    t.start()
+    rc = serve.main(["--no-log", "--fleet", FLEET, "--listen", endpoint, "--reference-robot", "r0",
+                     "--reference-pose", f"{x},{y},{th}", "--duration-s", "8", "--status-every-s", "0"])
+    t.join(30.0)
+    assert rc == 0 and acked == [True]
+    joined = [ln.split("] ", 1)[1] for ln in capsys.readouterr().err.splitlines() if "joined the reference frame" in ln]
+    assert joined[0] == "robot r0 joined the reference frame (start given) at data time 0.0 s", joined
+    assert sorted(ln.split()[1] for ln in joined) == ["r0", "r1", "r2"], joined
+    for ln in joined[1:]:
+        assert "(point alignment) at data time" in ln and 0.0 < float(ln.split()[-2]) < 8.0, ln
