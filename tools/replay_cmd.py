@@ -154,6 +154,7 @@ def run_replay(source: str, mode: str, methods: tuple[str, ...], report_dir: str
     stamps = eval_stamps(data.start_ns, data.end_ns, eval_hz)
     metrics = {r.name: evaluate(r.trajectories, data.truth, eval_stamps_ns=stamps) for r in results}
     print_table(results, metrics, data.duration_s)
+    print_links(results, data.truth, data.start_ns)
     _warn_batch(results)
     if metrics and all(m.get("ate_rmse_m") is None for m in metrics.values()):
         print(f"fleetloc: warning: nothing could be scored: {len(stamps)} evaluation stamp(s) in "
@@ -222,6 +223,25 @@ def cmd_report_mrclam(args: argparse.Namespace) -> int:
     write_summary(args.report, source, noise, args.inject_outliers, seeds, runs, graph_overrides=graph)
     print(Path(args.report, "summary.md").read_text())
     return 0
+
+
+def print_links(results, truth, start_ns: int) -> None:
+    """One line per graph method with links (estimator.links): when each robot joined the reference
+    frame and, with truth, its ref_T_odom's error (position m / heading deg)."""
+    from fleetloc.estimator.links import score_links
+
+    for r in results:
+        links = r.info.get("links")
+        if not links or all(link["by"] == "start given" for link in links.values()):
+            continue
+        parts = []
+        for robot, link in score_links(links, truth, start_ns).items():
+            if link["by"] == "start given":
+                parts.append(f"{robot} given")
+                continue
+            err = "" if link["error_m"] is None else f", {link['error_m']:.3f} m / {link['error_deg']:+.1f} deg"
+            parts.append(f"{robot} {link['linked_at_s']:.1f} s ({link['by']}{err})")
+        print(f"{r.name} joined: " + "; ".join(parts))
 
 
 def print_table(results, metrics, duration_s: float) -> None:

@@ -20,7 +20,7 @@ def report_log(path: str, report_dir: str | None, *, methods: tuple[str, ...] = 
     """Replay the log, run the other methods, print the table, write the report; returns the metrics."""
     from fleetloc.estimator.metrics import evaluate
     from fleetloc.estimator.replay import ReplayOptions, eval_stamps, replay
-    from fleetloc.tools.replay_cmd import print_table
+    from fleetloc.tools.replay_cmd import print_links, print_table
     from fleetloc.tools.sources import warn_skipped
     from fleetloc.transports.log_source import load_log
 
@@ -54,6 +54,7 @@ def report_log(path: str, report_dir: str | None, *, methods: tuple[str, ...] = 
         return {}
     metrics = {res.name: evaluate(res.trajectories, run.truth, eval_stamps_ns=stamps) for res in results}
     print_table(results, metrics, run.duration_s)
+    print_links(results, run.truth, run.start_ns)
     if report_dir:
         from fleetloc.transports.report import write_report
 

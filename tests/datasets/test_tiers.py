@@ -446,7 +446,7 @@ def test_tool_help_and_bad_noise_json(tmp_path, capsys):
         TiersNoise.load(bad)
 
 
-def test_replay_of_the_embedded_excerpt_links_every_robot_by_ranges_alone(tmp_path):
+def test_replay_of_the_embedded_excerpt_links_every_robot_by_ranges_alone(tmp_path, capsys):
     """`fleetloc replay sample:tiers` (the file's first 60 s, shipped: runs without ../shared): the
     graph is given A's start only, and B, C, D join it by range-only alignment
     (estimator.range_bootstrap); measured: isam2 0.047 m ATE and pairwise, every robot linked ~17 s in
@@ -463,6 +463,14 @@ def test_replay_of_the_embedded_excerpt_links_every_robot_by_ranges_alone(tmp_pa
     assert isam2["ate_rmse_m"] < 0.1 and isam2["pairwise_rmse_m"] < 0.1
     assert isam2["pairwise_rmse_m"] < rep["methods"]["deadreckoning"]["pairwise_rmse_m"]
     assert 0.3 < isam2["nees"] < 3
+    # when and how each joined (measured 16.7 s, ref_T_odom 2-4 cm off), in report.json and on stdout
+    links = isam2["links"]
+    assert links["A"]["by"] == "start given"
+    for r in ("B", "C", "D"):
+        assert links[r]["by"] == "range alignment" and 5.0 < links[r]["linked_at_s"] < 30.0, links[r]
+        assert links[r]["error_m"] < 0.1 and abs(links[r]["error_deg"]) < 3.0, links[r]
+    joined = [ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("isam2 joined: ")]
+    assert len(joined) == 1 and joined[0].startswith("isam2 joined: A given; B ") and "(range alignment, " in joined[0]
 
 
 def test_the_embedded_excerpt_is_the_files_first_60_s_with_the_anchor(tmp_path):
