@@ -57,6 +57,8 @@ from fleetloc.factors.odometry import between_factor, xyt
 #: (GraphConfig.align_min_inliers): a range fixes one number where a point fixes two, and one more
 #: per point because a few ranges can fit a wrong frame (estimator.range_bootstrap)
 RANGES_PER_POINT = 3
+#: bounded mode: the island-merge prior's sigmas over the alignment's thresholds (see _merge)
+MERGE_PRIOR_SCALE = 10.0
 
 
 def _pose(xyt: Xyt) -> gtsam.Pose2:
@@ -650,9 +652,7 @@ class SharedGraph(FixedLagMixin, GatingMixin):
             aligner.add(*evidence)
             ref_T_odom, by = aligner.solve(), "point alignment"
         if ref_T_odom is not None:
-            # data time of the link: a held measurement replayed at another island's merge is older
-            self.linked_by[robot] = (max(obs.stamp_ns, self._newest_ns), by)
-            self._merge(robot, ref_T_odom)
+            self._merge(robot, ref_T_odom, by)
 
     def _link_evidence(self, robot: str, obs: Observation):
         """estimator.islands.link_evidence of a measurement between `robot`'s island and the reference
@@ -687,8 +687,9 @@ class SharedGraph(FixedLagMixin, GatingMixin):
             return np.asarray(v) if v is not None else np.asarray(self.isam.calculateEstimatePoint2(key))
         return np.asarray(self._value(key).translation())
 
-    def _merge(self, robot: str, ref_T_odom: Xyt) -> None:
-        """Move an island into the reference frame: transform its values, queue its factors."""
+    def _merge(self, robot: str, ref_T_odom: Xyt, by: str) -> None:
+        """Move an island into the reference frame: transform its values, queue its factors, replay
+        the measurements it held; `by` says how its frame was found (linked_by)."""
         t = _pose(ref_T_odom)
         island = self._islands.pop(robot)
         track = self.tracks[robot]
@@ -697,6 +698,8 @@ class SharedGraph(FixedLagMixin, GatingMixin):
             self._fresh[key] = t.compose(value)
             self._fresh_stamps[key] = stamps[key]
         self.linked.add(robot)
+        # the data time of the link (a held measurement replayed at another island's merge is older)
+        self.linked_by[robot] = (self._newest_ns, by)
         for factor in island.factors:
             if factor is not None:
                 ka, kb = factor.keys()[0], factor.keys()[1]
@@ -706,13 +709,15 @@ class SharedGraph(FixedLagMixin, GatingMixin):
             # bounded mode: the measurements that aligned the island may have left the window, and only
             # those still in it are replayed below, which can leave the merged nodes without a gauge
             # (one range-bearing fixes 2 of 3 DOF: iSAM2 then finds the system indeterminate). A prior
-            # from the alignment, as loose as its inlier threshold (position) and that over half the
-            # required spread (heading), keeps it determinate; beside cm-level measurements it adds
-            # next to nothing.
+            # at the alignment keeps it determinate. The measurements replayed below are the ones that
+            # made the alignment, so any information in the prior is counted twice: it is
+            # MERGE_PRIOR_SCALE times looser than the alignment's inlier threshold (position) and that
+            # over half the required spread (heading). At 1x it made the merged frame's sigma 2-3x
+            # too small where the frame is known to decimetres (review of session 13).
             cfg = self.config
             first = next(k for k in track.node_keys if k in island.values)
-            sigmas = np.array([cfg.align_inlier_m, cfg.align_inlier_m,
-                               cfg.align_inlier_m / max(0.5 * cfg.align_min_spread_m, 1e-3)])
+            sigmas = MERGE_PRIOR_SCALE * np.array([cfg.align_inlier_m, cfg.align_inlier_m,
+                                                   cfg.align_inlier_m / max(0.5 * cfg.align_min_spread_m, 1e-3)])
             self._new.append((gtsam.PriorFactorPose2(first, self._fresh[first],
                                                      gtsam.noiseModel.Diagonal.Sigmas(sigmas)), None))
             self.stats["island_merge_priors"] += 1

@@ -91,3 +91,31 @@ def test_a_robot_linked_by_a_replayed_held_range_is_stamped_when_it_linked():
     assert set(links) == {"r0", "r1", "r2", "r3"}
     for r in ("r1", "r2", "r3"):
         assert links[r]["by"] == "range alignment" and links[r]["linked_at_ns"] == seen[r], r
+
+
+def _late_r2_bounded(seed: int) -> tuple[SharedGraph, object]:
+    """Bounded mode (lag 20 s), 3 robots over 90 s, r2's measurements only from 30 s on: r2's island is
+    cut to the window before it links, so its ref_T_odom is read through an anchor node."""
+    from fleetloc.factors import Odometry
+
+    sc = simulate_team(3, 90.0, seed=seed, noise=SimNoise())
+    t30 = sc.start_ns + 30_000_000_000
+    obs = [o for o in sc.observations if isinstance(o, (Odometry, LandmarkPosition))
+           or not ("r2" in (o.robot, getattr(o, "target", None)) and o.stamp_ns < t30)]
+    g, _ = _feed(obs, GraphConfig(reference_robot="r0", reference_pose=sc.initial_poses["r0"], lag_s=20.0))
+    return g, sc
+
+
+def test_a_bounded_graphs_link_covariance_is_consistent_over_seeds():
+    """The island-merge prior of bounded mode (SharedGraph._merge) restates what the replayed
+    measurements say; as tight as the alignment's inlier threshold it made r2's merged frame 2-3x
+    overconfident. Over 20 seeds the mean NEES per DOF of r2's ref_T_odom is 1 for a consistent graph;
+    measured 1.13 (1.97 with the tight prior). Required < 1.6."""
+    nees = []
+    for seed in range(20):
+        g, sc = _late_r2_bounded(seed)
+        assert "r2" in g._anchor, seed  # read through the anchor: the case this is about
+        link = score_links(graph_links(g), sc.truth, sc.start_ns)["r2"]
+        assert link["by"] == "point alignment" and link["linked_at_s"] > 30.0, (seed, link)
+        nees.append(link["nees"])
+    assert 0.5 < np.mean(nees) < 1.6, np.round(nees, 2)
