@@ -227,7 +227,7 @@ def cmd_report_mrclam(args: argparse.Namespace) -> int:
 
 def print_links(results, truth, start_ns: int) -> None:
     """One line per graph method with links (estimator.links): when each robot joined the reference
-    frame and, with truth, its ref_T_odom's error (position m / heading deg)."""
+    frame (in the order they joined) and, with truth, its ref_T_odom's error (position m / heading deg)."""
     from fleetloc.estimator.links import score_links
 
     for r in results:
@@ -235,7 +235,8 @@ def print_links(results, truth, start_ns: int) -> None:
         if not links or all(link["by"] == "start given" for link in links.values()):
             continue
         parts = []
-        for robot, link in score_links(links, truth, start_ns).items():
+        scored = score_links(links, truth, start_ns)
+        for robot, link in sorted(scored.items(), key=lambda kv: (kv[1]["linked_at_ns"], kv[0])):
             if link["by"] == "start given":
                 parts.append(f"{robot} given")
                 continue

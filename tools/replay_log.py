@@ -54,7 +54,7 @@ def report_log(path: str, report_dir: str | None, *, methods: tuple[str, ...] = 
         return {}
     metrics = {res.name: evaluate(res.trajectories, run.truth, eval_stamps_ns=stamps) for res in results}
     print_table(results, metrics, run.duration_s)
-    print_links(results, run.truth, run.start_ns)
+    print_links(results, run.truth, _links_start_ns(run))
     if report_dir:
         from fleetloc.transports.report import write_report
 
@@ -64,7 +64,7 @@ def report_log(path: str, report_dir: str | None, *, methods: tuple[str, ...] = 
                 "isam2_wall_s": "re-running the server's FusionCore over the log offline, not the live server's time",
                 "log": run.stats, **(extra or {})}
         write_report(report_dir, path, "live", run.duration_s, results, run.truth, metrics, info,
-                     start_ns=run.start_ns)
+                     start_ns=_links_start_ns(run))
         print(f"report written to {report_dir}/report.md", file=sys.stderr)
     return metrics
 
@@ -76,3 +76,11 @@ def _links(run) -> dict:
     from fleetloc.estimator.links import graph_links
 
     return {"links": graph_links(run.core.graph)}
+
+
+def _links_start_ns(run) -> int:
+    """Link times count from the reference robot's first node, as `fleetloc serve` says them (the log's
+    first observation is an odometry interval's end, later than that node)."""
+    graph = run.core.graph
+    ref = graph.config.reference_robot if graph is not None else None
+    return graph.first_node_ns.get(ref, run.start_ns) if graph is not None else run.start_ns

@@ -202,6 +202,7 @@ def run(args: argparse.Namespace) -> int:
     previous = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
     rerun = make_rerun(args)
     server = None
+    announced: set[str] = set()
     try:
         try:
             server = FleetServer(options, rerun=rerun).start()
@@ -209,7 +210,7 @@ def run(args: argparse.Namespace) -> int:
             if getattr(args, "verbose", False) and exc.detail:
                 print(f"fleetloc: zenoh said: {exc.detail}", file=sys.stderr)
             raise
-        _serve(server, args, stop)
+        announced = _serve(server, args, stop)
     finally:
         if server is not None:
             server.stop()
@@ -222,13 +223,16 @@ def run(args: argparse.Namespace) -> int:
         print(f"fleetloc: error: server stopped: {server.error}"
               + (f" (accepted observations are in {o.log_dir})" if o.log_dir else ""), file=sys.stderr, flush=True)
         return 1
+    for line in link_lines(server.core.graph, announced):  # joined in the last poll or the final drain
+        print(f"fleetloc serve: {line}", file=sys.stderr, flush=True)
     print(f"fleetloc serve: stopped: {_status(server)}" + (f"; log in {o.log_dir}" if o.log_dir else ""),
           file=sys.stderr, flush=True)
     return 0
 
 
-def _serve(server, args: argparse.Namespace, stop: threading.Event) -> None:
-    """The banner, then status lines until stop, --duration-s or the server's own failure."""
+def _serve(server, args: argparse.Namespace, stop: threading.Event) -> set[str]:
+    """The banner, then status lines (and a line as each robot joins the reference frame) until stop,
+    --duration-s or the server's own failure; returns the robots whose joining was announced."""
     o = server.options
     print(f"fleetloc serve: fleet {o.fleet!r}, zenoh {o.session.mode or 'peer'} "
           f"{' '.join(o.session.listen) or ''}{' -> ' + ' '.join(o.session.connect) if o.session.connect else ''}, "
@@ -248,12 +252,14 @@ def _serve(server, args: argparse.Namespace, stop: threading.Event) -> None:
         if time.monotonic() >= next_status:
             print(f"[{time.monotonic() - t0:7.1f} s] {_status(server)}", file=sys.stderr, flush=True)
             next_status += args.status_every_s
+    return announced
 
 
 def link_lines(graph, announced: set[str]) -> list[str]:
     """One line for each robot that joined the reference frame since the last call (adds it to
     `announced`): by what (SharedGraph.linked_by), at which data time (s after the reference robot's
-    first node, or the first robot's in the landmarks' frame). Reads only the graph's bookkeeping, never iSAM2 (the estimator thread owns that)."""
+    first node, or the first robot's in the landmarks' frame). Reads only the graph's bookkeeping (a
+    copy: under the GIL dict() of it is one step), never iSAM2, which the estimator thread owns."""
     if graph is None:
         return []
     links, firsts = dict(graph.linked_by), dict(graph.first_node_ns)  # copies: the estimator thread adds to them

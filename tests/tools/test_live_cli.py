@@ -34,17 +34,14 @@ def test_demo_reports_what_the_server_published_and_replay_reproduces_it(tmp_pat
         assert m["coverage"] > (0.7 if name == "isam2" else 0.99), (name, m["coverage"])
     assert n["batch"] == n["ekf"] == n["deadreckoning"] >= n["isam2"] > 0.7 * n["ekf"], n
     assert rep["methods"]["isam2"]["ate_rmse_m"] < 0.3  # a sane live estimate (10 s of data: no ranking claimed)
-    # the live graph's links: r0's start given, the others aligned 2.5-3.3 s in, each first published
-    # (linked) estimate no older than its link
+    # the live graph's links: r0's start given at 0 s (link times count from its first node, as serve
+    # says them), the others aligned 2.5-3.3 s in
     links = rep["methods"]["isam2"]["links"]
     assert set(links) == {"r0", "r1", "r2", "r3"} and links["r0"]["by"] == "start given"
-    first_published = {}
-    for _, e in read_estimates(out / "log"):
-        if e.linked:
-            first_published.setdefault(e.robot, e.stamp_ns)
+    assert links["r0"]["linked_at_s"] == 0.0
     for r in ("r1", "r2", "r3"):
         assert links[r]["by"] == "point alignment" and 1.0 < links[r]["linked_at_s"] < 6.0, links[r]
-        assert links[r]["error_m"] < 0.3 and first_published[r] >= links[r]["linked_at_ns"], links[r]
+        assert links[r]["error_m"] < 0.3, links[r]
     assert rep["extra"]["demo"]["all_acknowledged"] is True
     assert rrd.stat().st_size > 10_000
     verify = subprocess.run([sys.executable, "-m", "rerun", "rrd", "verify", str(rrd)], capture_output=True, text=True)

@@ -288,7 +288,8 @@ def test_fleetloc_serve_says_when_each_robot_joins_the_reference_frame(capsys):
                      "--reference-pose", f"{x},{y},{th}", "--duration-s", "8", "--status-every-s", "0"])
     t.join(30.0)
     assert rc == 0 and acked == [True]
-    joined = [ln.split("] ", 1)[1] for ln in capsys.readouterr().err.splitlines() if "joined the reference frame" in ln]
+    # "[  t s] robot ..." while serving, "fleetloc serve: robot ..." for one that joined in the final drain
+    joined = [ln[ln.index("robot "):] for ln in capsys.readouterr().err.splitlines() if "joined the reference frame" in ln]
     assert joined[0] == "robot r0 joined the reference frame (start given) at data time 0.0 s", joined
     assert sorted(ln.split()[1] for ln in joined) == ["r0", "r1", "r2"], joined
     for ln in joined[1:]:
