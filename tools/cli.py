@@ -21,9 +21,9 @@ import sys
 from pathlib import Path
 
 from fleetloc.factors.errors import FleetlocError, clip, one_line
-from fleetloc.tools.commands import (DATA_DEFAULT_HELP, MRCLAM_DS6, Parser, check_writable_file, finish_commands,
+from fleetloc.tools.commands import (DATA_DEFAULT_HELP, MRCLAM_DS6, TIERS_PYFG, Parser, check_writable_file, finish_commands,
                                      fraction, non_negative_int, positive_float, positive_int, run_parsed)
-from fleetloc.tools.replay_cmd import cmd_replay, cmd_report_mrclam
+from fleetloc.tools.replay_cmd import cmd_replay, cmd_report_comparison
 
 EPILOG = """examples:
   fleetloc demo                                    # server + simulated team on loopback, then the report
@@ -159,6 +159,34 @@ def _version() -> str:
         return "fleetloc (version unknown: not installed)"
 
 
+def _add_comparison_options(p: argparse.ArgumentParser, default_report: str) -> None:
+    """The options of `fleetloc report mrclam` and `fleetloc report tiers` (one command, two sources)."""
+    from fleetloc.estimator.replay import DEFAULT_METHODS
+
+    p.add_argument("--report", metavar="DIR", default=default_report,
+                   help="output folder (default %(default)s; one subfolder per mode and run)")
+    report_methods = DEFAULT_METHODS + ("isam2_known_starts", "ekf_body")
+    p.add_argument("--methods", type=_methods, default=report_methods,
+                   help=f"comma-separated (default: {', '.join(report_methods)}); ratios are to ekf, the "
+                        "world-frame EKF, and ekf_body is the classic body-frame one")
+    p.add_argument("--noise", choices=("correlated", "white"), default="correlated",
+                   help="noise model, as for replay (default %(default)s)")
+    p.add_argument("--noise-params", type=_noise_params, default=None, metavar="FILE.json", help=NOISE_PARAMS_HELP)
+    p.add_argument("--inject-outliers", type=fraction, default=0.1, metavar="FRACTION",
+                   help="fraction (0..1) of inter-robot/landmark measurements misassociated in the outlier runs "
+                         "(default %(default)s)")
+    seeding = p.add_mutually_exclusive_group()
+    seeding.add_argument("--seed", type=non_negative_int, default=1, help="seed of the outlier run (default 1)")
+    seeding.add_argument("--seeds", type=_seeds, default=None, metavar="N,N,...",
+                         help="outlier runs at each of these seeds (replaces --seed): the summary shows the ATE "
+                              "growth at each and the worst")
+    p.add_argument("--time-limit", type=positive_float, default=None, metavar="S",
+                   help="use only the first S seconds (default: all)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars (default: shown on stderr)")
+    _add_graph_option(p)
+    p.set_defaults(func=cmd_report_comparison)
+
+
 def build_parser() -> argparse.ArgumentParser:
     from fleetloc.estimator.replay import DEFAULT_METHODS
 
@@ -227,28 +255,12 @@ def build_parser() -> argparse.ArgumentParser:
                                         "ratios to the EKF, outlier growth (DIR/summary.md, DIR/summary.json)")
     rm.add_argument("source", nargs="?", default=None,
                     help=f"MRCLAM directory or sample:mrclam6 (default {MRCLAM_DS6}, {DATA_DEFAULT_HELP})")
-    rm.add_argument("--report", metavar="DIR", default="out/report-mrclam",
-                    help="output folder (default %(default)s; one subfolder per mode and run)")
-    report_methods = DEFAULT_METHODS + ("isam2_known_starts", "ekf_body")
-    rm.add_argument("--methods", type=_methods, default=report_methods,
-                    help=f"comma-separated (default: {', '.join(report_methods)}); ratios are to ekf, the "
-                         "world-frame EKF, and ekf_body is the classic body-frame one")
-    rm.add_argument("--noise", choices=("correlated", "white"), default="correlated",
-                    help="noise model, as for replay (default %(default)s)")
-    rm.add_argument("--noise-params", type=_noise_params, default=None, metavar="FILE.json", help=NOISE_PARAMS_HELP)
-    rm.add_argument("--inject-outliers", type=fraction, default=0.1, metavar="FRACTION",
-                    help="fraction (0..1) of inter-robot/landmark measurements misassociated in the outlier runs "
-                         "(default %(default)s)")
-    seeding = rm.add_mutually_exclusive_group()
-    seeding.add_argument("--seed", type=non_negative_int, default=1, help="seed of the outlier run (default 1)")
-    seeding.add_argument("--seeds", type=_seeds, default=None, metavar="N,N,...",
-                         help="outlier runs at each of these seeds (replaces --seed): the summary shows the ATE "
-                              "growth at each and the worst")
-    rm.add_argument("--time-limit", type=positive_float, default=None, metavar="S",
-                    help="use only the first S seconds (default: all)")
-    rm.add_argument("--no-progress", action="store_true", help="no progress bars (default: shown on stderr)")
-    _add_graph_option(rm)
-    rm.set_defaults(func=cmd_report_mrclam)
+    _add_comparison_options(rm, "out/report-mrclam")
+    rt = rsub.add_parser("tiers", help="both TIERS UWB modes, clean and with misassociated ranges: every method, "
+                                       "ratios to the EKF, outlier growth (DIR/summary.md, DIR/summary.json)")
+    rt.add_argument("source", nargs="?", default=None,
+                    help=f"a TIERS .pyfg file or sample:tiers (default {TIERS_PYFG}, {DATA_DEFAULT_HELP})")
+    _add_comparison_options(rt, "out/report-tiers")
     from fleetloc.tools import report_dmls, report_homography, report_stereo
 
     report_dmls.register(rsub)

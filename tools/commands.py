@@ -22,6 +22,8 @@ USER_ERRORS = (FileNotFoundError, NotADirectoryError, IsADirectoryError, Permiss
 
 #: the MRCLAM dataset the reports and identification default to, relative to the project root
 MRCLAM_DS6 = "../shared/data/mrclam/MRCLAM_Dataset6"
+#: the TIERS UWB team file, the same way
+TIERS_PYFG = "../shared/data/tiers_uwb_pyfg/tiers.pyfg"
 #: how the help of an option defaulting to a path under ../shared/data says where it is looked for
 DATA_DEFAULT_HELP = ("from the current directory if it exists there, else from the project root (the "
                      "folder holding fleetloc's pyproject.toml)")

@@ -17,9 +17,8 @@ from pathlib import Path
 from fleetloc.datasets.tiers_identify import identify_noise
 from fleetloc.datasets.tiers_noise import CLOCKS
 from fleetloc.factors.errors import FleetlocError, one_line
-from fleetloc.tools.commands import DATA_DEFAULT_HELP, Parser, data_default, run_parsed
+from fleetloc.tools.commands import DATA_DEFAULT_HELP, TIERS_PYFG, Parser, data_default, run_parsed
 
-TIERS_PYFG = "../shared/data/tiers_uwb_pyfg/tiers.pyfg"
 METHOD = ("range: residual = range - |p_a - p_b| with the mocap truth linear in (x, y) at the range stamp; bias = median, "
           "sigma = 1.4826 MAD, per pair and per kind. odometry (per robot): composed odometry vs the truth's relative pose "
           "over windows of 1, 2, 5, 10 s starting every W/2, in the window start's body frame; calibration by least "

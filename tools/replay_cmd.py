@@ -9,7 +9,7 @@ import sys
 from pathlib import Path
 
 from fleetloc.factors.errors import FleetlocError
-from fleetloc.tools.commands import MRCLAM_DS6, check_writable_dir, check_writable_file, data_default
+from fleetloc.tools.commands import MRCLAM_DS6, TIERS_PYFG, check_writable_dir, check_writable_file, data_default
 from fleetloc.tools.progress import progress_bar
 from fleetloc.tools.replay_g2o import replay_g2o_command
 from fleetloc.tools.sources import load_source, source_kind
@@ -201,10 +201,18 @@ def _warn_batch(results) -> None:
                   "converging", file=sys.stderr)
 
 
-def cmd_report_mrclam(args: argparse.Namespace) -> int:
+#: `fleetloc report KIND`: the source each comparison report defaults to
+REPORT_SOURCES = {"mrclam": MRCLAM_DS6, "tiers": TIERS_PYFG}
+
+
+def cmd_report_comparison(args: argparse.Namespace) -> int:
+    """`fleetloc report mrclam|tiers`: both modes of one team, clean and with misassociations."""
     from fleetloc.transports.summary import outlier_runs, write_summary
 
-    source = args.source or data_default(MRCLAM_DS6)
+    source = args.source or data_default(REPORT_SOURCES[args.report_kind])
+    kind = source_kind(source)
+    if kind != args.report_kind and kind in REPORT_SOURCES:
+        raise FleetlocError(f"{source} is {kind.upper()} data: use `fleetloc report {kind}`")
     check_writable_dir("--report", args.report)
     seeds = args.seeds or (args.seed,)
     graph = _graph_overrides(args.graph)
@@ -220,7 +228,8 @@ def cmd_report_mrclam(args: argparse.Namespace) -> int:
                 outliers=fraction_, seed=seed, time_limit_s=args.time_limit, progress=not args.no_progress,
                 graph=graph, warn=not runs, noise_params=args.noise_params)  # the same files: skipped rows said once
     noise = f"{args.noise} ({args.noise_params})" if args.noise_params else args.noise
-    write_summary(args.report, source, noise, args.inject_outliers, seeds, runs, graph_overrides=graph)
+    write_summary(args.report, source, noise, args.inject_outliers, seeds, runs, graph_overrides=graph,
+                  title=f"fleetloc report {args.report_kind}")
     print(Path(args.report, "summary.md").read_text())
     return 0
 

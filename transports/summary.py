@@ -1,4 +1,4 @@
-"""Summary of a multi-run comparison (`fleetloc report mrclam`): ratios to the EKF, outlier growth.
+"""Summary of a multi-run comparison (`fleetloc report mrclam|tiers`): ratios to the EKF, outlier growth.
 
 `runs` maps "MODE/clean" and "MODE/outliers" (the first outlier seed), and "MODE/outliers@SEED" for
 every further seed, to the metrics of every method (estimator.metrics.evaluate output). Ratios are
@@ -61,9 +61,11 @@ def _f(v, fmt="{:.3f}"):
 
 
 def write_summary(out_dir: str | Path, source: str, noise: str, outliers: float, seeds: tuple[int, ...],
-                  runs: dict[str, dict], graph_overrides: dict | None = None) -> dict:
+                  runs: dict[str, dict], graph_overrides: dict | None = None,
+                  title: str = "fleetloc report mrclam") -> dict:
     """Write summary.json and summary.md into out_dir; return the summary. `seeds`: those of the
-    outlier runs, in their order (see summarize); `graph_overrides`: GraphConfig fields changed."""
+    outlier runs, in their order (see summarize); `graph_overrides`: GraphConfig fields changed;
+    `title`: the command that made it (summary.md's heading)."""
     modes = summarize(runs, seeds)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -73,7 +75,7 @@ def write_summary(out_dir: str | Path, source: str, noise: str, outliers: float,
                "graph_overrides": overrides, "modes": modes}
     (out / "summary.json").write_text(json.dumps(jsonable(summary), indent=2, allow_nan=False))
     seed_text = f"seed {seeds[0]}" if len(seeds) == 1 else f"seeds {', '.join(map(str, seeds))}"
-    lines = [f"# fleetloc report mrclam: {source}", "",
+    lines = [f"# {title}: {source}", "",
              f"Noise model `{noise}`; outlier runs replace {outliers:.0%} of the measurements by misassociations "
              f"({seed_text}). Ratios are method / ekf on the clean run (< 1 is better). `ekf` is the "
              "cooperative EKF on world-frame errors (the invariant EKF), `ekf_body` the classic body-frame "

@@ -62,6 +62,23 @@ def test_report_mrclam_summarises_both_modes(tmp_path):
     assert "## landmarks" in (out / "summary.md").read_text()
 
 
+def test_report_tiers_is_the_same_comparison_on_the_uwb_team(tmp_path, capsys):
+    """`fleetloc report tiers`: both modes of the TIERS team (here its embedded first 60 s, 30 s of it),
+    clean and with misassociated ranges; the other kind's data is refused with the command to use."""
+    out = tmp_path / "rep"
+    assert main(["report", "tiers", "sample:tiers", "--report", str(out), "--time-limit", "30", "--no-progress",
+                 "--methods", "isam2,ekf"]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["source"] == "sample:tiers" and set(summary["modes"]) == {"relative", "landmarks"}
+    for mode in ("relative", "landmarks"):
+        assert (out / f"{mode}-outliers" / "report.json").exists()
+        assert summary["modes"][mode]["outlier_ate_growth"]["ekf"] is not None
+    assert (out / "summary.md").read_text().startswith("# fleetloc report tiers: sample:tiers")
+    capsys.readouterr()
+    assert main(["report", "tiers", "sample:mrclam6", "--report", str(out)]) == 2
+    assert "sample:mrclam6 is MRCLAM data: use `fleetloc report mrclam`" in capsys.readouterr().err
+
+
 def test_report_mrclam_over_several_seeds(tmp_path, capsys):
     """--seeds: one outlier run per seed, the growth at each and the worst; the first seed's run is
     the one `outlier_ate_growth` (what scripts read) and the plain folder names refer to."""
