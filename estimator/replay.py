@@ -71,7 +71,9 @@ def make_baseline(name: str, source: ReplaySource) -> Estimator:
     if name == "ekf":
         return CooperativeEKF(source.initial_poses, error_frame="world")
     if name == "ekf_body":
-        return CooperativeEKF(source.initial_poses, error_frame="body")
+        ekf = CooperativeEKF(source.initial_poses, error_frame="body")
+        ekf.name = name  # its progress bar's label
+        return ekf
     if name == "deadreckoning":
         return DeadReckoning(source.initial_poses)
     raise ValueError(f"unknown method {name!r} (known: {', '.join(METHODS)})")

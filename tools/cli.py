@@ -259,7 +259,8 @@ def build_parser() -> argparse.ArgumentParser:
     rt = rsub.add_parser("tiers", help="both TIERS UWB modes, clean and with misassociated ranges: every method, "
                                        "ratios to the EKF, outlier growth (DIR/summary.md, DIR/summary.json)")
     rt.add_argument("source", nargs="?", default=None,
-                    help=f"a TIERS .pyfg file or sample:tiers (default {TIERS_PYFG}, {DATA_DEFAULT_HELP})")
+                    help=f"a TIERS .pyfg file or sample:tiers (its first 60 s, embedded) (default {TIERS_PYFG}, "
+                         f"{DATA_DEFAULT_HELP})")
     _add_comparison_options(rt, "out/report-tiers")
     from fleetloc.tools import report_dmls, report_homography, report_stereo
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from pathlib import Path
 
@@ -210,9 +211,7 @@ def cmd_report_comparison(args: argparse.Namespace) -> int:
     from fleetloc.transports.summary import outlier_runs, write_summary
 
     source = args.source or data_default(REPORT_SOURCES[args.report_kind])
-    kind = source_kind(source)
-    if kind != args.report_kind and kind in REPORT_SOURCES:
-        raise FleetlocError(f"{source} is {kind.upper()} data: use `fleetloc report {kind}`")
+    _check_report_source(source, args.report_kind)
     check_writable_dir("--report", args.report)
     seeds = args.seeds or (args.seed,)
     graph = _graph_overrides(args.graph)
@@ -229,9 +228,27 @@ def cmd_report_comparison(args: argparse.Namespace) -> int:
                 graph=graph, warn=not runs, noise_params=args.noise_params)  # the same files: skipped rows said once
     noise = f"{args.noise} ({args.noise_params})" if args.noise_params else args.noise
     write_summary(args.report, source, noise, args.inject_outliers, seeds, runs, graph_overrides=graph,
-                  title=f"fleetloc report {args.report_kind}")
+                  title=f"fleetloc report {args.report_kind}", time_limit_s=args.time_limit)
     print(Path(args.report, "summary.md").read_text())
     return 0
+
+
+def _check_report_source(source: str, report_kind: str) -> None:
+    """Before anything is written: `source` exists and is the data of `fleetloc report report_kind`
+    (a .pyfg or sample:tiers for tiers, an MRCLAM folder or sample:mrclam6 for mrclam); FleetlocError
+    naming the source and, for the other report's data, the command to use."""
+    embedded = source.startswith("sample:")
+    if not embedded and not Path(source).exists():
+        raise FleetlocError(f"{source}: no such file or directory")
+    kind = source_kind(source)
+    if kind == "mrclam" and not embedded and not Path(source, "Barcodes.dat").is_file():
+        kind = "unknown"  # what load_source refuses as "not an MRCLAM dataset directory"
+    if kind == report_kind:
+        return
+    if kind in REPORT_SOURCES:
+        raise FleetlocError(f"{source} is {kind.upper()} data: use `fleetloc report {kind}`")
+    wanted = "a TIERS .pyfg file or sample:tiers" if report_kind == "tiers" else "an MRCLAM dataset folder or sample:mrclam6"
+    raise FleetlocError(f"{source}: not {wanted}")
 
 
 def print_links(results, truth, start_ns: int) -> None:
@@ -247,11 +264,15 @@ def print_links(results, truth, start_ns: int) -> None:
         scored = score_links(links, truth, start_ns)
         for robot, link in sorted(scored.items(), key=lambda kv: (kv[1]["linked_at_ns"], kv[0])):
             if link["by"] == "start given":
-                parts.append(f"{robot} given")
+                parts.append(f"{robot} start given")
                 continue
-            err = "" if link["error_m"] is None else f", {link['error_m']:.3f} m / {link['error_deg']:+.1f} deg"
-            parts.append(f"{robot} {link['linked_at_s']:.1f} s ({link['by']}{err})")
-        print(f"{r.name} joined: " + "; ".join(parts))
+            part = f"{robot} at {link['linked_at_s']:.1f} s by {link['by']}"
+            if link["error_m"] is not None:
+                part += f", start frame off {link['error_m']:.3f} m / {link['error_deg']:+.1f} deg"
+                if link["sigma"] is not None:
+                    part += f" (1-sigma {math.hypot(*link['sigma'][:2]):.3f} m / {math.degrees(link['sigma'][2]):.1f} deg)"
+            parts.append(part)
+        print(f"{r.name} joined the reference frame: " + "; ".join(parts))
 
 
 def print_table(results, metrics, duration_s: float) -> None:

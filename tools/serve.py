@@ -28,6 +28,10 @@ Snapshot query     fleetloc/<fleet>/estimate/all | /<robot>
 Refusals on        fleetloc/<fleet>/<robot>/rejected     (with the reason)
 Every accepted observation is logged to --log-dir before it is applied; restarting with the same
 --log-dir rebuilds the state from it (nothing acknowledged is lost).
+While it runs it prints a status line every --status-every-s, and a line as each robot joins the
+reference frame: `[  3.8 s] robot r2 joined the reference frame (point alignment) at data time 2.5 s`
+(the bracket: wall time since the start; data time: s of the robots' clock since the reference
+robot's first odometry; by what: relative pose, point alignment or range alignment).
 
 examples:
   fleetloc serve                                   # peer on tcp/127.0.0.1:7447, log in ./fleetloc-log
@@ -269,6 +273,9 @@ def link_lines(graph, announced: set[str]) -> list[str]:
         if robot in announced:
             continue
         announced.add(robot)
+        if robot == graph.config.reference_robot:
+            lines.append(f"robot {robot} sets the reference frame (its start is the reference pose)")
+            continue
         when = f" at data time {(stamp_ns - t_ref) * 1e-9:.1f} s" if t_ref is not None else ""
         lines.append(f"robot {robot} joined the reference frame ({by}){when}")
     return lines

@@ -179,24 +179,26 @@ def _links_section(methods: dict[str, dict]) -> list[str]:
     """The graph methods' links to the reference frame (estimator.links), one row per method and robot."""
     rows = []
     for name, m in methods.items():
-        for robot, link in (m.get("links") or {}).items():
+        links = m.get("links") or {}
+        for robot, link in sorted(links.items(), key=lambda kv: (kv[1].get("linked_at_ns", 0), kv[0])):
             x, y, th = link["ref_T_odom"]
             sigma = link.get("sigma")
-            given = link.get("by") == "start given"  # its error is the given start's: zero by construction
             rows.append([name, robot, _fmt(link.get("linked_at_s"), 1), link.get("by") or "-",
                          f"{x:.3f}, {y:.3f}, {math.degrees(th):.2f}",
                          "-" if sigma is None else f"{sigma[0]:.3f}, {sigma[1]:.3f}, {math.degrees(sigma[2]):.2f}",
-                         *(["-"] * 3 if given else [_fmt(link.get("error_m")), _fmt(link.get("error_deg"), 2),
-                                                    _fmt(link.get("nees"), 2)])])
+                         _fmt(link.get("error_m")), _fmt(link.get("error_deg"), 2), _fmt(link.get("nees"), 2)])
     if not rows:
         return []
     return ["", "## Links to the reference frame", "",
             "When each robot joined the reference frame (the data time its alignment completed, s from "
-            "the start; a given start's is its first node) and by what; its odometry frame in the "
-            "reference frame (ref_T_odom: its pose at its first node, as the graph had it at the end of "
-            "the run, or in bounded mode when that node left the window) with the graph's 1-sigma, and "
-            "that frame's error against truth (NEES per DOF: one draw per robot; a given start's error "
-            "is zero by construction, not shown).", "",
+            "the start; a given start's is its first node), in that order, and by what: its start given "
+            "(the reference robot's, or every start for isam2_known_starts), one relative pose, or an "
+            "alignment of several measurements (`point alignment`: range-bearings or relative positions, "
+            "estimator/bootstrap.py; `range alignment`: ranges alone, estimator/range_bootstrap.py). "
+            "Then its odometry frame in the reference frame (ref_T_odom: its pose at its first node, as "
+            "the graph had it at the end of the run, or in bounded mode when that node left the window) "
+            "with the graph's 1-sigma, and that frame's error against truth (NEES per DOF: one draw per "
+            "robot; a given start moves too, as the data pull it).", "",
             *_table(["method", "robot", "linked at [s]", "by", "ref_T_odom x, y [m], theta [deg]",
                      "1-sigma x, y [m], theta [deg]", "error [m]", "error [deg]", "NEES"], rows)]
 

@@ -62,17 +62,18 @@ def _f(v, fmt="{:.3f}"):
 
 def write_summary(out_dir: str | Path, source: str, noise: str, outliers: float, seeds: tuple[int, ...],
                   runs: dict[str, dict], graph_overrides: dict | None = None,
-                  title: str = "fleetloc report mrclam") -> dict:
+                  title: str = "fleetloc report mrclam", time_limit_s: float | None = None) -> dict:
     """Write summary.json and summary.md into out_dir; return the summary. `seeds`: those of the
     outlier runs, in their order (see summarize); `graph_overrides`: GraphConfig fields changed;
-    `title`: the command that made it (summary.md's heading)."""
+    `title`: the command that made it (summary.md's heading); `time_limit_s`: only the first seconds
+    of the data were used (None: all)."""
     modes = summarize(runs, seeds)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     overrides = dict(graph_overrides or {})
     summary = {"source": source, "noise_model": noise,
                "outliers": {"fraction": outliers, "seed": seeds[0], "seeds": list(seeds)},
-               "graph_overrides": overrides, "modes": modes}
+               "graph_overrides": overrides, "time_limit_s": time_limit_s, "modes": modes}
     (out / "summary.json").write_text(json.dumps(jsonable(summary), indent=2, allow_nan=False))
     seed_text = f"seed {seeds[0]}" if len(seeds) == 1 else f"seeds {', '.join(map(str, seeds))}"
     lines = [f"# {title}: {source}", "",
@@ -82,6 +83,8 @@ def write_summary(out_dir: str | Path, source: str, noise: str, outliers: float,
              "one; both are given every robot's true start pose, and so is `isam2_known_starts`. The team heading "
              f"bias is the mean signed heading error over all robots (overall, and its range over {HEADING_BIAS_WINDOW_S:g} s "
              "windows): a rotation of the whole estimate, which robot-to-robot measurements cannot observe.", ""]
+    if time_limit_s is not None:
+        lines += [f"Only the first {time_limit_s:g} s of the data were used (--time-limit).", ""]
     if overrides:
         lines += ["Graph options changed from the defaults: "
                   + ", ".join(f"`{k}={v}`" for k, v in sorted(overrides.items())) + ".", ""]

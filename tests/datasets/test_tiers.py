@@ -469,8 +469,9 @@ def test_replay_of_the_embedded_excerpt_links_every_robot_by_ranges_alone(tmp_pa
     for r in ("B", "C", "D"):
         assert links[r]["by"] == "range alignment" and 5.0 < links[r]["linked_at_s"] < 30.0, links[r]
         assert links[r]["error_m"] < 0.1 and abs(links[r]["error_deg"]) < 3.0, links[r]
-    joined = [ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("isam2 joined: ")]
-    assert len(joined) == 1 and joined[0].startswith("isam2 joined: A given; B ") and "(range alignment, " in joined[0]
+    joined = [ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("isam2 joined the reference frame: ")]
+    assert len(joined) == 1 and joined[0].startswith("isam2 joined the reference frame: A start given; B at ")
+    assert joined[0].count("by range alignment, start frame off ") == 3 and " (1-sigma " in joined[0], joined
 
 
 def test_the_embedded_excerpt_is_the_files_first_60_s_with_the_anchor(tmp_path):

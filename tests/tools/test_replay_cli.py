@@ -74,9 +74,17 @@ def test_report_tiers_is_the_same_comparison_on_the_uwb_team(tmp_path, capsys):
         assert (out / f"{mode}-outliers" / "report.json").exists()
         assert summary["modes"][mode]["outlier_ate_growth"]["ekf"] is not None
     assert (out / "summary.md").read_text().startswith("# fleetloc report tiers: sample:tiers")
+    assert "Only the first 30 s of the data were used" in (out / "summary.md").read_text()
+    assert summary["time_limit_s"] == 30.0
     capsys.readouterr()
-    assert main(["report", "tiers", "sample:mrclam6", "--report", str(out)]) == 2
+    refused = tmp_path / "refused"
+    assert main(["report", "tiers", "sample:mrclam6", "--report", str(refused)]) == 2
     assert "sample:mrclam6 is MRCLAM data: use `fleetloc report mrclam`" in capsys.readouterr().err
+    assert main(["report", "tiers", str(tmp_path), "--report", str(refused)]) == 2
+    assert f"{tmp_path}: not a TIERS .pyfg file or sample:tiers" in capsys.readouterr().err
+    assert main(["report", "mrclam", str(tmp_path / "none"), "--report", str(refused)]) == 2
+    assert "no such file or directory" in capsys.readouterr().err
+    assert not refused.exists()  # refused before anything is written
 
 
 def test_report_mrclam_over_several_seeds(tmp_path, capsys):

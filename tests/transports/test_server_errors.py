@@ -262,7 +262,7 @@ def test_a_lower_case_placeholder_is_named_and_a_rendered_config_loads(tmp_path)
 
 def test_fleetloc_serve_says_when_each_robot_joins_the_reference_frame(capsys):
     """A real `fleetloc serve` on loopback, a simulated team streamed into it: one line per robot as it
-    joins (r0 by its given start, the others by point alignment), each once, in the order they joined."""
+    joins (r0 sets the frame, the others join by point alignment), each once, in the order they joined."""
     import threading
 
     from live_helpers import FLEET, clients, scene
@@ -289,8 +289,10 @@ def test_fleetloc_serve_says_when_each_robot_joins_the_reference_frame(capsys):
     t.join(30.0)
     assert rc == 0 and acked == [True]
     # "[  t s] robot ..." while serving, "fleetloc serve: robot ..." for one that joined in the final drain
-    joined = [ln[ln.index("robot "):] for ln in capsys.readouterr().err.splitlines() if "joined the reference frame" in ln]
-    assert joined[0] == "robot r0 joined the reference frame (start given) at data time 0.0 s", joined
-    assert sorted(ln.split()[1] for ln in joined) == ["r0", "r1", "r2"], joined
-    for ln in joined[1:]:
+    err = capsys.readouterr().err.splitlines()
+    assert [ln[ln.index("robot "):] for ln in err if "sets the reference frame" in ln] == [
+        "robot r0 sets the reference frame (its start is the reference pose)"], err
+    joined = [ln[ln.index("robot "):] for ln in err if "joined the reference frame" in ln]
+    assert sorted(ln.split()[1] for ln in joined) == ["r1", "r2"], joined
+    for ln in joined:
         assert "(point alignment) at data time" in ln and 0.0 < float(ln.split()[-2]) < 8.0, ln
