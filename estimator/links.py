@@ -4,8 +4,8 @@ A robot's odometry frame is its pose at its first node (the frame its dead recko
 stamp `origin_ns`); ref_T_odom is that frame in the reference frame, an output of the graph with its
 marginal covariance P (GTSAM's Pose2 body tangent, like every covariance here). `graph_links` lists,
 per robot: when it linked (the newest stamp the graph had seen when its alignment completed, or its
-first node's when its start was given), by what ("start given", "relative pose", "point alignment", "range
-alignment"), ref_T_odom and its 1-sigma.
+first node's when its start was given), by what ("start given", "relative pose", "point alignment",
+"range alignment"), ref_T_odom and its 1-sigma.
 
 `score_links` compares that with truth: the true ref_T_odom is the robot's true pose at `origin_ns`
 (truth is in the reference frame: a dataset's reference start is its true pose, a live log's truth

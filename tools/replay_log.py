@@ -82,5 +82,6 @@ def _links_start_ns(run) -> int:
     """Link times count from the reference robot's first node, as `fleetloc serve` says them (the log's
     first observation is an odometry interval's end, later than that node)."""
     graph = run.core.graph
-    ref = graph.config.reference_robot if graph is not None else None
-    return graph.first_node_ns.get(ref, run.start_ns) if graph is not None else run.start_ns
+    if graph is None:
+        return run.start_ns
+    return graph.first_node_ns.get(graph.config.reference_robot, run.start_ns)
