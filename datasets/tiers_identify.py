@@ -17,8 +17,8 @@ the loader's default), the same model for every method:
   the pose (m, yaw) of the mocap body in the odometry's frame; the turn scale from t_dtheta =
   s_t o_dtheta over TURN_WINDOW_S windows (`turn_fit`). A term is applied when it is more than
   SIGNIFICANCE standard errors and MIN_CALIBRATION from identity: on TIERS s = 1.021-1.032 (the
-  odometry is 2-3 % short), lever arms 1.6-6.2 cm, yaw -0.016..+0.056 rad (not D's), turn scale
-  0.9975 on B only. Calibrated, the 10 s window xy residual falls from 3.3-7.8 cm to 0.8-1.9 cm.
+  odometry is 2-3 % short), lever arms 1.6-6.2 cm, yaw -0.016..+0.056 rad, turn scale 0.997-0.999
+  on A, B and C. Calibrated, the 10 s window xy residual falls from 3.3-7.8 cm to 0.8-1.9 cm.
   Density (`density_fit`): on the calibrated odometry, per component the robust variance
   v(W) = (1.4826 MAD(t - o))^2 over WINDOWS_S is fitted as v(W) = q W + c (non-negative weighted
   least squares): q the random-walk density [m^2/s, rad^2/s], c what does not grow with
@@ -48,8 +48,12 @@ from fleetloc.factors.odometry import compose_xyt
 
 WINDOWS_S = (1.0, 2.0, 5.0, 10.0)
 MOUNT_WINDOW_S, TURN_WINDOW_S = 2.0, 10.0
-#: a calibration term is applied when this many standard errors and this large
-SIGNIFICANCE = 3.0
+#: a calibration term is applied when this many standard errors and this large. At 3 (as first
+#: set) D's mount yaw (0.51 +- 0.25 deg) and the turn scales of A (0.99872 +- 0.00079) and C (0.99711
+#: +- 0.00127) were left out, yet fitted on each half of the file apart they replicate (D +0.36 /
+#: +0.61 deg, A 0.99873 / 0.99872, C 0.9961 / 0.9981) while D's turn scale does not (0.9984 / 1.0003,
+#: under MIN_CALIBRATION anyway): an estimate larger than its own standard error is applied
+SIGNIFICANCE = 1.0
 MIN_CALIBRATION = {"scale_forward": 0.002, "scale_turn": 0.001, "mount_yaw_rad": 0.001, "mount_xy_m": 0.002}
 MIN_DENSITY = 1e-9
 PAIR_SIGNIFICANCE = 3.0

@@ -111,8 +111,9 @@ NOTES = [  # what the numbers say, for the reader of the JSON
     "per-step residual.",
     "Calibration: the odometry is 2-3 % short in distance on every robot, and the mocap body sits 1.6-6.2 cm from the "
     "odometry frame's origin, rotated by -0.016..+0.056 rad (robot C drives 3.2 deg off its mocap heading): calibrated, "
-    "the 10 s window xy residual falls from 3.3-7.8 cm to 0.8-1.9 cm. Turn scale 0.9975 +- 0.0007 on B (applied); the "
-    "others within 2.2 standard errors of 1.",
+    "the 10 s window xy residual falls from 3.3-7.8 cm to 0.8-1.9 cm. Turn scale 0.9987 / 0.9975 / 0.9971 on A / B / C "
+    "and D's mount yaw 0.51 +- 0.25 deg are applied (each beyond its standard error, and each replicates when fitted on "
+    "the file's two halves apart); D's turn scale (0.9995) is not.",
     "Robot D's per-step heading residual (0.045 rad against the raw vertices, 0.008 for the others) is its mocap: 11 "
     "frames where the rigid body flips to a second solution 0.5-0.64 rad and ~7 cm off; without them it is 0.005 rad "
     "(vertex clock) and 0.0035 rad (edge clock).",
