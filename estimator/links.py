@@ -47,9 +47,10 @@ def graph_links(graph) -> dict[str, dict]:
 def score_links(links: dict[str, dict], truth: dict[str, Trajectory], start_ns: int) -> dict[str, dict]:
     """Each link of `graph_links` with linked_at_s (since start_ns) and, where truth covers the
     robot's origin stamp, error_m, error_deg and nees (module docstring; None without truth or
-    covariance). The full covariance is dropped: sigma stays."""
+    covariance), in the order the robots joined (ties by name). The full covariance is dropped: sigma
+    stays."""
     scored: dict[str, dict] = {}
-    for robot, link in sorted(links.items()):
+    for robot, link in sorted(links.items(), key=lambda kv: (kv[1]["linked_at_ns"], kv[0])):
         entry = {k: v for k, v in link.items() if k != "cov"}
         entry["linked_at_s"] = (link["linked_at_ns"] - start_ns) * 1e-9
         entry.update(error_m=None, error_deg=None, nees=None)

@@ -261,8 +261,7 @@ def print_links(results, truth, start_ns: int) -> None:
         if not links or all(link["by"] == "start given" for link in links.values()):
             continue
         parts = []
-        scored = score_links(links, truth, start_ns)
-        for robot, link in sorted(scored.items(), key=lambda kv: (kv[1]["linked_at_ns"], kv[0])):
+        for robot, link in score_links(links, truth, start_ns).items():  # in the order they joined
             if link["by"] == "start given":
                 parts.append(f"{robot} start given")
                 continue

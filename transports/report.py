@@ -179,8 +179,7 @@ def _links_section(methods: dict[str, dict]) -> list[str]:
     """The graph methods' links to the reference frame (estimator.links), one row per method and robot."""
     rows = []
     for name, m in methods.items():
-        links = m.get("links") or {}
-        for robot, link in sorted(links.items(), key=lambda kv: (kv[1].get("linked_at_ns", 0), kv[0])):
+        for robot, link in (m.get("links") or {}).items():  # score_links: in the order they joined
             x, y, th = link["ref_T_odom"]
             sigma = link.get("sigma")
             rows.append([name, robot, _fmt(link.get("linked_at_s"), 1), link.get("by") or "-",
