@@ -36,17 +36,23 @@ log = logging.getLogger(__name__)
 
 @dataclass(frozen=True)
 class Refusal:
-    """Why an observation (or a payload that never became one) was refused."""
+    """Why an observation (or a payload that never became one) was refused.
+
+    retryable: the same payload sent again later may be accepted (a full buffer, a robot over its
+    budget, a step that could not be applied yet); False for a payload that will always be refused
+    (malformed, out of physical range, outside the robot's late window). A client keeps a retryable
+    refusal in its outbox and sends it again; it drops a final one."""
 
     robot: str
     reason: str
     kind: str | None = None
     boot_id: str | None = None
     seq: int | None = None
+    retryable: bool = False
 
     def to_dict(self) -> dict:
         return {"robot": self.robot, "reason": self.reason, "kind": self.kind, "boot_id": self.boot_id,
-                "seq": self.seq}
+                "seq": self.seq, "retryable": self.retryable}
 
 
 Admission = Literal["accept", "duplicate"] | Refusal
