@@ -21,7 +21,7 @@ import orjson
 
 from fleetloc.factors.base import Observation
 from fleetloc.factors.bearing import Bearing
-from fleetloc.factors.errors import DecodeError
+from fleetloc.factors.errors import DecodeError, clip, short_repr
 from fleetloc.factors.landmark_position import LandmarkPosition
 from fleetloc.factors.odometry import Odometry
 from fleetloc.factors.range import Range
@@ -127,6 +127,13 @@ def _float_vector_len(tp: Any) -> int | None:
     return None
 
 
+def _bad(name: str, value: Any, check: str) -> DecodeError:
+    """The DecodeError of a field whose value fails `check`: the message quotes the value clipped
+    (errors.short_repr: a 60 KB or 1000-deep value would otherwise make a reason as big, or a
+    RecursionError), its reason class leaves the value out."""
+    return DecodeError(f"{name}={short_repr(value)}: {check}", reason_class=f"{name}: {check}")
+
+
 def _converter(name: str, tp: Any) -> Callable[[Any], Any]:
     """A function JSON value -> field value for one field type, raising DecodeError naming the field.
     Built once per kind (the hot path of every decode)."""
@@ -140,7 +147,7 @@ def _converter(name: str, tp: Any) -> Callable[[Any], Any]:
 
         def convert(v: Any) -> Any:
             if not isinstance(v, list) or len(v) != n:
-                raise DecodeError(f"{name}={v!r}: must be an array of {n} items")
+                raise _bad(name, v, f"must be an array of {n} items")
             # the common cases, nothing to convert: a vector of floats, a matrix of float rows
             if all_float and set(map(type, v)) == _FLOAT_ONLY:
                 return tuple(v)
@@ -153,22 +160,25 @@ def _converter(name: str, tp: Any) -> Callable[[Any], Any]:
             if v.__class__ is float:
                 return v
             if isinstance(v, bool) or not isinstance(v, (int, float)):
-                raise DecodeError(f"{name}={v!r}: must be a number")
-            return float(v)
+                raise _bad(name, v, "must be a number")
+            try:
+                return float(v)
+            except OverflowError:  # an integer beyond the float range (the json module reads any size)
+                raise _bad(name, v, "must be a finite number") from None
     elif tp is int:
         def convert(v: Any) -> Any:
             if isinstance(v, bool) or not isinstance(v, int):
-                raise DecodeError(f"{name}={v!r}: must be an integer")
+                raise _bad(name, v, "must be an integer")
             return v
     elif tp is str:
         def convert(v: Any) -> Any:
             if not isinstance(v, str):
-                raise DecodeError(f"{name}={v!r}: must be a string")
+                raise _bad(name, v, "must be a string")
             return v
     elif tp is bool:
         def convert(v: Any) -> Any:
             if not isinstance(v, bool):
-                raise DecodeError(f"{name}={v!r}: wrong type")
+                raise _bad(name, v, "wrong type")
             return v
     else:  # pragma: no cover - a kind with a field type this codec does not know is a programming error
         raise TypeError(f"unsupported field type {tp!r}")
@@ -177,7 +187,7 @@ def _converter(name: str, tp: Any) -> Callable[[Any], Any]:
         if v is None:
             if optional:
                 return None
-            raise DecodeError(f"{name}=None: field is required")
+            raise DecodeError(f"{name}=None: field is required", reason_class=f"{name}: field is required")
         return convert(v)
 
     return convert_or_none
@@ -226,22 +236,25 @@ def _fields(cls: type[Observation]) -> tuple[tuple[str, type | None, Callable[[A
 def from_dict(d: Any) -> Observation:
     """Decode and validate one message; raises DecodeError or ValidationError with the reason."""
     if not isinstance(d, dict):
-        raise DecodeError(f"message={type(d).__name__}: must be a JSON object")
+        raise DecodeError(f"message={type(d).__name__}: must be a JSON object",
+                          reason_class="message: must be a JSON object")
     kind = d.get("kind")
-    if kind not in KINDS:
-        raise DecodeError(f"kind={kind!r}: unknown kind (known: {sorted(KINDS)})")
+    if kind.__class__ is not str or kind not in KINDS:  # a list or dict is not hashable: no `in` on it
+        raise _bad("kind", kind, f"unknown kind (known: {sorted(KINDS)})")
     cls = KINDS[kind]
     if d.get("schema_version") != cls.SCHEMA_VERSION:
-        raise DecodeError(f"schema_version={d.get('schema_version')!r}: expected {cls.SCHEMA_VERSION}")
+        raise _bad("schema_version", d.get("schema_version"), f"expected {cls.SCHEMA_VERSION}")
     if not d.keys() <= _NAMES[cls]:
         unknown = sorted(set(d) - _NAMES[cls])
-        raise DecodeError(f"{unknown[0]}: unknown field for kind {kind}")
+        raise DecodeError(f"{clip(unknown[0], 64)}: unknown field for kind {kind}",
+                          reason_class=f"unknown field for kind {kind}")
     kwargs = {}
     for name, exact, convert, required in _fields(cls):
         v = d.get(name, _ABSENT)
         if v is _ABSENT:
             if required:
-                raise DecodeError(f"{name}: missing (required for kind {kind})")
+                raise DecodeError(f"{name}: missing (required for kind {kind})",
+                                  reason_class=f"{name}: missing (required for kind {kind})")
         else:
             kwargs[name] = v if v.__class__ is exact else convert(v)
     return _build(cls, kwargs)
@@ -254,15 +267,22 @@ def decode(payload: bytes | str) -> Observation:
     and whenever that fails (orjson refuses NaN/Infinity, lone surrogates, UTF-16 input, which the json
     module accepts) or the message does not validate (orjson reads an integer beyond 64 bits as a
     float), decoded again with the json module: the outcome, observation or error, is the json
-    module's in every case."""
+    module's in every case.
+
+    Only a FleetlocError leaves this function, whatever the bytes: nesting deeper than the json
+    module's recursion limit (orjson's limit is 1024 levels, the json module's about 1000 minus the
+    caller's stack) and integers of more than 4300 digits are DecodeErrors too."""
     if len(payload) > MAX_MESSAGE_BYTES:
-        raise DecodeError(f"payload={len(payload)} bytes: larger than {MAX_MESSAGE_BYTES}")
+        raise DecodeError(f"payload={len(payload)} bytes: larger than {MAX_MESSAGE_BYTES}",
+                          reason_class="payload: larger than the largest message")
     try:
         return from_dict(orjson.loads(payload))
     except Exception:  # noqa: BLE001 - whatever failed, the json module's outcome below decides
         pass
     try:
         d = json.loads(payload, parse_constant=lambda c: float("nan"))
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise DecodeError(f"payload: not JSON ({exc})") from None
+    except RecursionError:
+        raise DecodeError("payload: nested too deeply to read", reason_class="payload: nested too deeply") from None
+    except (UnicodeDecodeError, ValueError) as exc:  # JSONDecodeError, or an integer too long to read
+        raise DecodeError(f"payload: not JSON ({clip(str(exc), 120)})", reason_class="payload: not JSON") from None
     return from_dict(d)
