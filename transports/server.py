@@ -33,8 +33,7 @@ import os
 import tempfile
 import threading
 import time
-from collections import Counter
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import orjson
 import zenoh
@@ -45,7 +44,9 @@ from fleetloc.estimator.types import RobotEstimate
 from fleetloc.factors import codec
 from fleetloc.factors.base import ROBOT_ID_RE
 from fleetloc.factors.errors import FleetlocError, ValidationError, one_line
+from fleetloc.transports import refusals
 from fleetloc.transports.mcap_log import estimate_json
+from fleetloc.transports.refusals import ServerStats
 from fleetloc.transports.wal import CONTROL_TOPIC, open_wal, replay_wal
 from fleetloc.transports.zenoh_keys import RESERVED_IDS, FleetKeys
 from fleetloc.transports.zenoh_session import DEFAULT_ENDPOINT, SessionOptions, open_session
@@ -114,12 +115,6 @@ class ServerOptions:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ValidationError(name, v, "must be a whole number >= 1")
-
-
-@dataclass
-class ServerStats:
-    counts: Counter = field(default_factory=Counter)
-    reasons: Counter = field(default_factory=Counter)
 
 
 class FleetServer:
@@ -339,10 +334,12 @@ class FleetServer:
         try:
             obs = codec.decode(payload)
         except FleetlocError as exc:
-            return self._refuse(Refusal(key_robot, str(exc), key_kind, *_sender_ids(payload)))
+            return self._refuse(Refusal(key_robot, str(exc), key_kind, *refusals.sender_ids(payload)),
+                                refusals.reason_class(exc))
         except Exception as exc:  # noqa: BLE001 - a decoder bug must not stop the server
             return self._refuse(Refusal(key_robot, f"undecodable payload ({type(exc).__name__}: {exc})",
-                                        None, *_sender_ids(payload)))
+                                        None, *refusals.sender_ids(payload)),
+                                f"undecodable payload ({type(exc).__name__})")
         if obs.robot != key_robot:
             return self._refuse(Refusal(key_robot, f"robot {obs.robot!r} in the payload does not match the key's "
                                                    f"{key_robot!r}", obs.KIND, obs.boot_id, obs.seq))
@@ -368,9 +365,13 @@ class FleetServer:
         ack_key = (obs.robot, obs.boot_id)
         self._acks[ack_key] = max(self._acks.get(ack_key, -1), obs.seq)
 
-    def _refuse(self, refusal: Refusal) -> None:
+    def _refuse(self, refusal: Refusal, reason_class: str | None = None) -> None:
+        """Count a refusal by its reason class (`reason_class`, else derived from its reason: the
+        counter's keys never grow with the values senders send) and send it, its reason bounded, to the
+        robot of the key."""
+        refusal = refusals.bound_refusal(refusal)
         self.stats.counts["rejected"] += 1
-        self.stats.reasons[refusal.reason.split(":")[0][:60]] += 1
+        self.stats.reasons[reason_class or refusals.reason_class(refusal.reason)] += 1
         robot = refusal.robot if ROBOT_ID_RE.match(refusal.robot or "") else "_unknown"
         try:
             self._session.put(self.keys.rejected(robot), json.dumps(refusal.to_dict()))
@@ -506,22 +507,6 @@ def check_log_dir(directory: str) -> None:
         probe_writable(directory)
     except OSError as exc:
         raise ServerError(f"cannot write the log directory {directory}: {exc.strerror or exc}") from exc
-
-
-def _sender_ids(payload: bytes) -> tuple[str | None, int | None]:
-    """(boot_id, seq) of a payload that did not decode, when it is a JSON object that has them (so the
-    sender can drop it from its outbox); (None, None) otherwise. Oversized payloads are not parsed."""
-    if len(payload) > codec.MAX_MESSAGE_BYTES:
-        return None, None
-    try:
-        d = json.loads(payload)
-    except (ValueError, UnicodeDecodeError):
-        return None, None
-    if not isinstance(d, dict):
-        return None, None
-    boot_id, seq = d.get("boot_id"), d.get("seq")
-    return (boot_id if isinstance(boot_id, str) else None,
-            seq if isinstance(seq, int) and not isinstance(seq, bool) else None)
 
 
 def _name_os_thread(name: str) -> None:
