@@ -29,15 +29,16 @@ REASON_MAX = 300
 #: longest reason class (characters): a counter key
 CLASS_MAX = 100
 #: distinct reason classes counted by name; the rest are counted under OTHER
-MAX_REASON_CLASSES = 256
+MAX_REASON_CLASSES = 1024  # the kinds' fields times their checks are a few hundred; ~150 KB at most
 OTHER = "other"
 #: longest observation kind echoed in a refusal (the kind of a refused payload comes from its key)
 KIND_MAX = 64
 
 # what a reason quotes of its input: a quoted string (possibly cut by the clip; an apostrophe inside
-# a word, "key's", opens none) or a number standing alone (stamps, seqs, times; "cov_3x3" is a name)
-_VALUE = re.compile(r"""(?<!\w)(?:'(?:[^'\\]|\\.)*(?:'|$)|"(?:[^"\\]|\\.)*(?:"|$))"""
-                    r"""|(?<![\w.])[-+]?\d+(?:\.\d*)?(?:[eE][-+]?\d+)?(?![\w.])""")
+# a word, "key's", opens none) and a number standing alone with a point, an exponent or 3+ digits
+# (stamps, seqs, measured times; the check's own "2^63-1", "{1,64}", "cov_3x3", "5 s" stay)
+_QUOTED = re.compile(r"""(?<!\w)(?:'(?:[^'\\]|\\.)*(?:'|$)|"(?:[^"\\]|\\.)*(?:"|$))""")
+_NUMBER = re.compile(r"(?<![\w.])[-+]?(?:\d+\.\d*(?:[eE][-+]?\d+)?|\d+[eE][-+]?\d+|\d{3,})(?![\w.])")
 
 
 class ReasonCounter(Counter):
@@ -64,14 +65,16 @@ class ServerStats:
 
 
 def reason_class(reason: str | BaseException) -> str:
-    """The class a refusal is counted under: an error's own `reason_class` (FleetlocError: field and
-    check, no value) when it has one, else the reason's text with the values it quotes replaced
-    (quoted strings by '…', numbers by #), one line, at most CLASS_MAX characters."""
+    """The class a refusal is counted under, one line of at most CLASS_MAX characters: an error's
+    own `reason_class` (FleetlocError: the field and the check, no value) when it has one, else the
+    reason's text with the strings it quotes replaced by '…'; in both the numbers it quotes by #
+    (a check may name a value of the observation: "must be before stamp_ns=...")."""
     given = getattr(reason, "reason_class", None)
     if isinstance(given, str) and given:
-        return clip(one_line(given), CLASS_MAX)
-    text = clip(one_line(clip(str(reason), 2 * REASON_MAX)), REASON_MAX)
-    return clip(_VALUE.sub(lambda m: "'…'" if m.group()[0] in "'\"" else "#", text), CLASS_MAX) or OTHER
+        text = bound_reason(given)
+    else:
+        text = _QUOTED.sub("'…'", bound_reason(str(reason)))
+    return clip(_NUMBER.sub("#", text), CLASS_MAX) or OTHER
 
 
 def bound_reason(reason: str) -> str:
