@@ -10,6 +10,7 @@ from dataclasses import dataclass
 
 import gtsam
 
+from fleetloc.factors import bounds
 from fleetloc.factors.base import TargetedObservation, check_finite
 from fleetloc.factors.context import FactorContext, target_key
 
@@ -24,6 +25,8 @@ class Bearing(TargetedObservation):
     def validate(self) -> None:
         check_finite("bearing_rad", self.bearing_rad)
         check_finite("sigma_rad", self.sigma_rad, positive=True)
+        bounds.check_values("bearing_rad", (self.bearing_rad,), ("rad",))
+        bounds.check_sigma("sigma_rad", self.sigma_rad, "rad")
 
 
 def to_factors(obs: Bearing, ctx: FactorContext) -> list[gtsam.NonlinearFactor]:

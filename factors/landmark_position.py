@@ -11,6 +11,7 @@ from dataclasses import dataclass
 import gtsam
 import numpy as np
 
+from fleetloc.factors import bounds
 from fleetloc.factors.base import Mat2, Observation, Vec2, check_covariance, check_id, check_vector
 from fleetloc.factors.context import FactorContext, gaussian
 
@@ -27,6 +28,8 @@ class LandmarkPosition(Observation):
         check_id("landmark", self.landmark)
         check_vector("xy_m", self.xy_m, 2)
         check_covariance("cov_2x2", self.cov_2x2, 2)
+        bounds.check_values("xy_m", self.xy_m, bounds.POSITION_UNITS)
+        bounds.check_covariance_bands("cov_2x2", self.cov_2x2, bounds.POSITION_UNITS)
 
 
 def to_factors(obs: LandmarkPosition, ctx: FactorContext) -> list[gtsam.NonlinearFactor]:

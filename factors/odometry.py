@@ -25,6 +25,7 @@ from dataclasses import dataclass
 import gtsam
 import numpy as np
 
+from fleetloc.factors import bounds
 from fleetloc.factors.base import Mat3, Observation, Vec3, check_covariance, check_int, check_vector
 from fleetloc.factors.context import gaussian
 from fleetloc.factors.errors import ValidationError
@@ -50,11 +51,15 @@ class Odometry(Observation):
         if has_twist:
             check_vector("twist", self.twist, 3)
             check_covariance("twist_psd_3x3", self.twist_psd_3x3, 3)
+            bounds.check_values("twist", self.twist, bounds.TWIST_UNITS)
+            bounds.check_covariance_bands("twist_psd_3x3", self.twist_psd_3x3, bounds.TWIST_PSD_UNITS)
             if self.delta_cov_3x3 is not None:
                 raise ValidationError("delta_cov_3x3", self.delta_cov_3x3, "goes with delta_xyt, not twist")
         else:
             check_vector("delta_xyt", self.delta_xyt, 3)
             check_covariance("delta_cov_3x3", self.delta_cov_3x3, 3)
+            bounds.check_values("delta_xyt", self.delta_xyt, bounds.POSE_UNITS)
+            bounds.check_covariance_bands("delta_cov_3x3", self.delta_cov_3x3, bounds.POSE_UNITS)
             if self.twist_psd_3x3 is not None:
                 raise ValidationError("twist_psd_3x3", self.twist_psd_3x3, "goes with twist, not delta_xyt")
 

@@ -10,6 +10,7 @@ from dataclasses import dataclass
 
 import gtsam
 
+from fleetloc.factors import bounds
 from fleetloc.factors.base import TargetedObservation, check_finite
 from fleetloc.factors.context import FactorContext, target_key
 from fleetloc.factors.errors import ValidationError
@@ -27,6 +28,8 @@ class Range(TargetedObservation):
         if self.range_m < 0:
             raise ValidationError("range_m", self.range_m, "must be >= 0")
         check_finite("sigma_m", self.sigma_m, positive=True)
+        bounds.check_values("range_m", (self.range_m,), ("m",))
+        bounds.check_sigma("sigma_m", self.sigma_m, "m")
 
 
 def to_factors(obs: Range, ctx: FactorContext) -> list[gtsam.NonlinearFactor]:

@@ -14,6 +14,7 @@ from dataclasses import dataclass
 import gtsam
 import numpy as np
 
+from fleetloc.factors import bounds
 from fleetloc.factors.base import TargetedObservation, check_finite
 from fleetloc.factors.context import FactorContext, diagonal_sigmas, target_key
 from fleetloc.factors.errors import ValidationError
@@ -35,6 +36,10 @@ class RangeBearing(TargetedObservation):
         check_finite("bearing_rad", self.bearing_rad)
         check_finite("sigma_range_m", self.sigma_range_m, positive=True)
         check_finite("sigma_bearing_rad", self.sigma_bearing_rad, positive=True)
+        bounds.check_values("range_m", (self.range_m,), ("m",))
+        bounds.check_values("bearing_rad", (self.bearing_rad,), ("rad",))
+        bounds.check_sigma("sigma_range_m", self.sigma_range_m, "m")
+        bounds.check_sigma("sigma_bearing_rad", self.sigma_bearing_rad, "rad")
 
     def point_in_observer(self) -> np.ndarray:
         """The target's position in the observer's body frame [m]."""

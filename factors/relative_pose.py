@@ -10,6 +10,7 @@ from dataclasses import dataclass
 
 import gtsam
 
+from fleetloc.factors import bounds
 from fleetloc.factors.base import Mat3, TargetedObservation, Vec3, check_covariance, check_vector
 from fleetloc.factors.context import FactorContext, gaussian
 from fleetloc.factors.errors import ValidationError
@@ -27,6 +28,8 @@ class RelativePose(TargetedObservation):
             raise ValidationError("target_kind", self.target_kind, "a relative pose targets a robot")
         check_vector("pose_xyt", self.pose_xyt, 3)
         check_covariance("cov_3x3", self.cov_3x3, 3)
+        bounds.check_values("pose_xyt", self.pose_xyt, bounds.POSE_UNITS)
+        bounds.check_covariance_bands("cov_3x3", self.cov_3x3, bounds.POSE_UNITS)
 
 
 def to_factors(obs: RelativePose, ctx: FactorContext) -> list[gtsam.NonlinearFactor]:

@@ -16,6 +16,7 @@ from dataclasses import dataclass
 import gtsam
 import numpy as np
 
+from fleetloc.factors import bounds
 from fleetloc.factors.base import Mat2, TargetedObservation, Vec2, check_covariance, check_vector
 from fleetloc.factors.context import FactorContext, gaussian, target_key
 
@@ -30,6 +31,8 @@ class RelativePosition(TargetedObservation):
     def validate(self) -> None:
         check_vector("xy_m", self.xy_m, 2)
         check_covariance("cov_2x2", self.cov_2x2, 2)
+        bounds.check_values("xy_m", self.xy_m, bounds.POSITION_UNITS)
+        bounds.check_covariance_bands("cov_2x2", self.cov_2x2, bounds.POSITION_UNITS)
 
 
 def _rot(theta: float) -> np.ndarray:
