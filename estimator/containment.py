@@ -1,0 +1,98 @@
+"""Containment of a failed estimator step: the observations that broke it are quarantined, the core rebuilt.
+
+Why a rebuild: when iSAM2 fails an update (an indeterminate system, a numerical breakdown) it has
+already taken the new values and factors into its state, so the same ISAM2 object fails every later
+update ("key already exists", `map::at`). gtsam has no rollback, and a copy of the Bayes tree before
+every update would cost more than the update. A failed step is rare (factors.bounds refuses the
+inputs known to cause one), so containment rebuilds instead: a fresh FusionCore replays the
+session's apply sequence (the write-ahead log, or the server's memory of it) with the suspects
+excluded. That is the same work a restart of the server does, minus the restart.
+
+Suspects: the measurements and landmarks whose factors were in the failed update
+(SharedGraph.pending_sources), or, when there were none (an update of odometry alone, or a
+marginalisation), every observation the step applied. The rule is deterministic, so a replay of
+the log meets the same failure at the same step and quarantines the same observations: replay stays
+equal to live, and a server recovering on a log that holds such an observation does not fail.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+
+from fleetloc.factors import Observation
+from fleetloc.factors.errors import FleetlocError, clip, one_line
+
+MessageId = tuple[str, str, int]  # (robot, boot_id, seq)
+
+
+class StepFailed(FleetlocError):
+    """An estimator step could not be applied; the core that raised it is unusable (rebuild it).
+
+    suspects: the observations to quarantine (see the module docstring); watermark_ns: the step."""
+
+    def __init__(self, suspects: frozenset[MessageId], cause: BaseException, watermark_ns: int) -> None:
+        self.suspects = suspects
+        self.cause = cause
+        self.watermark_ns = watermark_ns
+        self.why = clip(one_line(f"{type(cause).__name__}: {cause}"), 200)
+        super().__init__(f"the estimator step to {watermark_ns} failed ({self.why}); "
+                         f"{len(suspects)} observation(s) quarantined")
+
+
+@dataclass
+class Quarantine:
+    """Observations the graph must not apply, with why (message id -> one-line reason)."""
+
+    reasons: dict[MessageId, str] = field(default_factory=dict)
+
+    def __contains__(self, message_id: MessageId) -> bool:
+        return message_id in self.reasons
+
+    def __len__(self) -> int:
+        return len(self.reasons)
+
+    def add(self, failed: StepFailed) -> set[MessageId]:
+        """Quarantine a failed step's suspects; returns those not quarantined before."""
+        new = set(failed.suspects) - self.reasons.keys()
+        for message_id in new:
+            self.reasons[message_id] = f"quarantined: the estimator could not apply it ({failed.why})"
+        return new
+
+
+def apply_events(events: Iterable[Observation | int], core, publish: Callable[[set[str]], None] | None = None) -> int:
+    """Feed a log's apply sequence to `core` the way the server did: observations to accept, step
+    watermarks (ints) to step, with `publish(robots)` where the server published. Returns the number
+    of observations applied. Raises StepFailed as the core does."""
+    n = 0
+    for event in events:
+        if isinstance(event, int):
+            core.step(event, publish=publish)
+        else:
+            core.accept(event)
+            n += 1
+    return n
+
+
+def replay_contained(events: Callable[[], Iterable[Observation | int]], make_core: Callable[[Quarantine], object],
+                     quarantine: Quarantine, *,
+                     publish_for: Callable[[object], Callable[[set[str]], None] | None] | None = None,
+                     on_quarantine: Callable[[StepFailed, set[MessageId]], None] | None = None,
+                     ) -> tuple[object, int]:
+    """A core rebuilt from `events()` (called again for each attempt) that contains its failed steps.
+
+    Each attempt makes a core with `make_core(quarantine)` and applies the events (publishing through
+    `publish_for(core)` when given); a StepFailed quarantines its suspects (`on_quarantine` is told
+    which were new) and the next attempt starts over. A failure that adds no new suspect is not any
+    observation's doing: it is raised. Returns (core, observations applied)."""
+    while True:
+        core = make_core(quarantine)
+        publish = publish_for(core) if publish_for is not None else None
+        try:
+            return core, apply_events(events(), core, publish)
+        except StepFailed as failed:
+            new = quarantine.add(failed)
+            if not new:
+                raise
+            if on_quarantine is not None:
+                on_quarantine(failed, new)
