@@ -112,7 +112,8 @@ def cmd_replay(args: argparse.Namespace) -> int:
 def _replay_log(args: argparse.Namespace, methods: tuple[str, ...], eval_hz: float) -> int:
     from fleetloc.tools.replay_log import report_log
 
-    report_log(args.source, args.report, methods=methods, eval_hz=eval_hz, progress=progress_bar(not args.no_progress))
+    report_log(args.source, args.report, methods=methods, eval_hz=eval_hz, progress=progress_bar(not args.no_progress),
+               session=getattr(args, "session", None))
     if args.rerun or args.rerun_serve:
         from fleetloc.transports.rerun_log import render_log
         from fleetloc.transports.rerun_sink import RerunSink

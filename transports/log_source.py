@@ -27,7 +27,9 @@ from fleetloc.factors import Observation, Odometry
 from fleetloc.factors.errors import FleetlocError
 from fleetloc.factors.odometry import compose_xyt
 from fleetloc.transports.mcap_read import ReadStats
-from fleetloc.transports.wal import apply_events, has_log, read_config, truth_records, wal_events
+from fleetloc.estimator.containment import Quarantine, replay_contained
+from fleetloc.transports.sessions import Session, read_sessions
+from fleetloc.transports.wal import has_log
 
 
 @dataclass
@@ -50,34 +52,55 @@ class LogRun:
         return (self.end_ns - self.start_ns) * 1e-9
 
 
-def load_log(path: str | Path, graph: GraphConfig | None = None, *, auto_reference: bool = True) -> LogRun:
-    """Replay the log the live way (see the module docstring), with the server's logged configuration
-    unless `graph` is given."""
+def session_count(path: str | Path) -> int:
+    """How many sessions the log holds (transports.sessions)."""
+    return len(read_sessions(path)) if has_log(path) else 0
+
+
+def load_log(path: str | Path, graph: GraphConfig | None = None, *, auto_reference: bool = True,
+             session: int | None = None) -> LogRun:
+    """Replay one session of the log the live way (see the module docstring; default its last), with
+    the server's logged configuration of that session unless `graph` is given. A step that fails is
+    contained as the server contained it (estimator.containment)."""
     if not has_log(path):
         raise FleetlocError(f"{path}: no fleetloc MCAP log here (expected a .mcap file or a log directory)")
-    logged = read_config(path)
+    stats = ReadStats()
+    sessions = read_sessions(path, stats=stats)
+    if not sessions:
+        raise FleetlocError(f"{path}: the log holds no observations")
+    if session is not None and not 1 <= session <= len(sessions):
+        raise FleetlocError(f"{path}: no session {session} (the log holds {len(sessions)})")
+    chosen = sessions[-1 if session is None else session - 1]
+    logged = chosen.config
     if graph is None and logged is not None:
         cfg, auto = logged
     else:
         cfg, auto = graph or GraphConfig(), auto_reference
-    core = FusionCore(cfg, auto_reference=auto and cfg.reference_robot is None)
     live: dict[str, list[PoseEstimate]] = defaultdict(list)
-    stats = ReadStats()
-    events = list(wal_events(path, stats))
+    refused: list = []
+    events = list(chosen.events(refused=refused))
     observations = [e for e in events if not isinstance(e, int)]
 
-    def published(robots: set[str]) -> None:  # what the server published after this step
-        for robot in sorted(robots):
-            est = core.estimate(robot, with_cov=True)
-            if est is not None and est.linked:
-                live[robot].append(PoseEstimate(est.stamp_ns, est.xyt, np.array(est.cov_3x3), True))
+    def publisher(core: FusionCore):
+        live.clear()  # a rebuild after a failed step starts over
 
-    apply_events(events, core, publish=published)
+        def published(robots: set[str]) -> None:  # what the server published after this step
+            for robot in sorted(robots):
+                est = core.estimate(robot, with_cov=True)
+                if est is not None and est.linked:
+                    live[robot].append(PoseEstimate(est.stamp_ns, est.xyt, np.array(est.cov_3x3), True))
+        return published
+
+    quarantine = Quarantine()
+    core, _ = replay_contained(lambda: events, lambda q: FusionCore(cfg, quarantine=q,
+                                                                    auto_reference=auto and cfg.reference_robot is None),
+                               quarantine, publish_for=publisher)
     if not observations:
-        raise FleetlocError(f"{path}: the log holds no observations")
+        raise FleetlocError(f"{path}: session {chosen.index} of the log holds no observations")
+    observations = [o for o in observations if o.message_id not in quarantine]
     observations.sort(key=lambda o: o.stamp_ns)
     reference = core.config.reference_robot
-    truth = _truth_in_reference_frame(path, core, reference)
+    truth = _truth_in_reference_frame(chosen, core, reference)
     first = {}
     for o in observations:
         if isinstance(o, Odometry) and o.robot not in first:
@@ -94,12 +117,15 @@ def load_log(path: str | Path, graph: GraphConfig | None = None, *, auto_referen
                    "torn_tail": len(stats.torn), "server_counts": dict(core.counts),
                    "torn_files": [f"{Path(p).name}: last record cut at byte {offset} (a killed writer)"
                                   for p, offset in stats.torn],
-                   "seq_missing": core.seq_missing()})
+                   "seq_missing": core.seq_missing(), "sessions": len(sessions), "session": chosen.index,
+                   "refused_on_replay": len(refused), "quarantined": len(quarantine)})
 
 
-def _truth_in_reference_frame(path, core: FusionCore, reference: str | None) -> dict[str, Trajectory]:
+def _truth_in_reference_frame(session: Session, core: FusionCore, reference: str | None) -> dict[str, Trajectory]:
     rows: dict[str, list[tuple[int, float, float, float]]] = defaultdict(list)
-    for rec in truth_records(path):
+    for rec in session.records():
+        if not rec.topic.endswith("/truth"):
+            continue
         d = rec.data
         rows[d["robot"]].append((int(d["stamp_ns"]), *map(float, d["xyt"])))
     truth = {}
