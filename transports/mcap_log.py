@@ -22,6 +22,13 @@ and the next one opened when it reaches `max_bytes` or is older than `max_age_s`
 file sequence (start_ns, n) then record order is exactly the order the writer was called in, which
 the server makes its apply order; `fleetloc.transports.mcap_read` reads it back in that order.
 
+Integrity (`fleetloc.transports.log_integrity`): each Message record is followed by a Check record
+(a CRC32 of the record and the writer's running record and observation counts), because MCAP's own
+CRCs cover chunks and whole closed files, neither of which a per-record-flushed log has; each file is
+created under a temporary name and renamed once its header and FILE_START_METADATA counts are on
+disk, so an empty log file is always damage, and ends with FILE_END_METADATA (its counts, and whether
+the log rolled over to a next file).
+
 The writer is thread-safe (one lock around each record). A failing write (disk full) raises the
 OSError: the caller must then not acknowledge or apply the observation. The file it failed in is
 abandoned (it may end inside that record: a torn tail) and the next write starts a new file, so a
@@ -54,7 +61,9 @@ from fleetloc.factors import codec
 from fleetloc.factors.base import Observation
 from fleetloc.factors.errors import FleetlocError, ValidationError
 from fleetloc.transports import foxglove
-from fleetloc.transports.mcap_read import (ESTIMATE_SCHEMA_NAME, FILE_RE, LogRecord, ReadStats,
+from fleetloc.transports.log_integrity import (CHECKS_LIBRARY, FILE_END_METADATA, FILE_START_METADATA, channel_seed,
+                                               check_record)
+from fleetloc.transports.mcap_read import (ESTIMATE_SCHEMA_NAME, FILE_RE, LogRecord, ReadStats, is_obs_topic,
                                            log_files, read_estimates, read_log, read_observations)
 from fleetloc.transports.zenoh_keys import FleetKeys
 
@@ -181,6 +190,7 @@ class McapLog:
         self.start_ns = max([time.time_ns(), *(s + 1 for s in existing)])
         self.paths: list[Path] = []
         self.records_written = 0
+        self.observations_written = 0  # records on observation topics (the Check records' obs_count)
         self._lock = threading.Lock()
         self._fh: IO[bytes] | None = None
         self._writer: Writer | None = None
@@ -190,6 +200,7 @@ class McapLog:
         self._channels: dict[str, int] = {}
         self._seq: dict[int, int] = {}
         self._stats = None  # the current Writer's Statistics, which its summary is written from
+        self._seeds: dict[int, tuple[int, bool]] = {}  # channel id -> (log_integrity.channel_seed, observation?)
         self._obs_specs: dict[tuple[str, str], tuple[str, str, Callable[[], dict]]] = {}  # (topic, schema)
         self._closed = False
         self._open_next()
@@ -201,26 +212,40 @@ class McapLog:
         return self.paths[-1]
 
     def _open_next(self) -> None:
+        """Open the next file: written under a temporary name (which log_files ignores) until its
+        header is with the OS, then renamed, so a log file never exists without its header."""
         path = self.directory / f"{self.prefix}-{self.start_ns:020d}-{len(self.paths):06d}.mcap"
-        fh = open(path, "xb")
-        writer = Writer(fh, use_chunking=False, compression=CompressionType.NONE, enable_data_crcs=False)
-        writer.start(profile="", library="fleetloc")
-        fh.flush()
-        if self.fsync:
-            os.fsync(fh.fileno())
-            _fsync_dir(self.directory)
+        tmp = path.with_name(f".{path.name}.tmp")
+        fh = open(tmp, "xb")
+        try:
+            writer = Writer(fh, use_chunking=False, compression=CompressionType.NONE, enable_data_crcs=False)
+            writer.start(profile="", library=CHECKS_LIBRARY)
+            writer.add_metadata(FILE_START_METADATA, self._counts())
+            fh.flush()
+            if self.fsync:
+                os.fsync(fh.fileno())
+            os.rename(tmp, path)
+            if self.fsync:
+                _fsync_dir(self.directory)
+        except BaseException:
+            fh.close()
+            tmp.unlink(missing_ok=True)
+            raise
         self._fh, self._writer = fh, writer
         # the Statistics the summary is written from: mcap 1.x keeps it private (see _append_message);
         # without it (another mcap version) every record goes through Writer.add_message
         self._stats = getattr(writer, "_Writer__statistics", None)
         self._size = fh.tell()
         self._opened_at = time.monotonic()
-        self._schemas, self._channels, self._seq = {}, {}, {}
+        self._schemas, self._channels, self._seq, self._seeds = {}, {}, {}, {}
         self.paths.append(path)
 
-    def _finish_current(self) -> None:
+    def _finish_current(self, next_: str) -> None:
+        """Close the current file with its file-end counts (`next_`: "rolled" or "closed"), summary
+        and footer."""
         if self._writer is None:
             return
+        self._writer.add_metadata(FILE_END_METADATA, {"next": next_, **self._counts()})
         self._writer.finish()
         self._fh.flush()
         if self.fsync:
@@ -228,11 +253,15 @@ class McapLog:
         self._fh.close()
         self._writer = self._fh = None
 
+    def _counts(self) -> dict[str, str]:
+        """The running counts a file's start and end Metadata records carry (log_integrity)."""
+        return {"records": str(self.records_written), "observations": str(self.observations_written)}
+
     def _maybe_roll(self) -> None:
         if self._writer is None:  # the last file was abandoned after a failed write
             self._open_next()
         elif self._size >= self.max_bytes or time.monotonic() - self._opened_at >= self.max_age_s:
-            self._finish_current()
+            self._finish_current("rolled")
             self._open_next()
 
     def _abandon_current(self) -> None:
@@ -257,6 +286,7 @@ class McapLog:
                 self._schemas[schema_name] = sid
             cid = self._writer.register_channel(topic, MessageEncoding.JSON, sid)
             self._channels[topic] = cid
+            self._seeds[cid] = (channel_seed(topic, schema_name), is_obs_topic(topic))
         return cid
 
     def write_record(self, topic: str, data: bytes | dict, *, schema_name: str, schema: dict | Callable[[], dict],
@@ -282,6 +312,9 @@ class McapLog:
                     cid = self._channel(topic, schema_name, schema)
                     seq = self._seq.get(cid, 0)
                     self._writer.add_message(channel_id=cid, log_time=t, data=payload, publish_time=t, sequence=seq)
+                    head = _MESSAGE_HEAD.pack(_MESSAGE_OPCODE, MESSAGE_RECORD_OVERHEAD - 9 + len(payload), cid, seq,
+                                              t, t)
+                    self._fh.write(self._check(cid, head, payload))
                     self._size = self._fh.tell()
                 else:
                     seq = self._seq[cid]
@@ -294,6 +327,13 @@ class McapLog:
                 raise
             self._seq[cid] = (seq + 1) & 0xFFFFFFFF
             self.records_written += 1
+            self.observations_written += self._seeds[cid][1]
+
+    def _check(self, cid: int, head: bytes, payload: bytes) -> bytes:
+        """The Check record of the Message record `head + payload` on channel `cid`, about to be the
+        next record."""
+        seed, is_obs = self._seeds[cid]
+        return check_record(seed, head, payload, self.records_written, self.observations_written + is_obs, is_obs)
 
     def _append_message(self, cid: int, seq: int, t: int, payload: bytes) -> None:
         """One MCAP Message record on an already registered channel, written straight to the file:
@@ -302,9 +342,12 @@ class McapLog:
         range, per-channel counts), at ~1/4 of its cost (it builds a Message object and a BytesIO
         record per call). Only called with the Writer's record buffer empty (every Writer call that
         fills it, schema and channel registration, is followed by its add_message here)."""
-        self._fh.write(_MESSAGE_HEAD.pack(_MESSAGE_OPCODE, MESSAGE_RECORD_OVERHEAD - 9 + len(payload), cid, seq, t, t))
+        head = _MESSAGE_HEAD.pack(_MESSAGE_OPCODE, MESSAGE_RECORD_OVERHEAD - 9 + len(payload), cid, seq, t, t)
+        check = self._check(cid, head, payload)
+        self._fh.write(head)
         self._fh.write(payload)
-        self._size += MESSAGE_RECORD_OVERHEAD + len(payload)
+        self._fh.write(check)
+        self._size += MESSAGE_RECORD_OVERHEAD + len(payload) + len(check)
         st = self._stats
         st.message_start_time = min(t, st.message_start_time) if st.message_count else t
         st.message_end_time = max(t, st.message_end_time)
@@ -355,7 +398,7 @@ class McapLog:
         with self._lock:
             if not self._closed:
                 self._closed = True
-                self._finish_current()
+                self._finish_current("closed")
 
     def __enter__(self) -> "McapLog":
         return self
