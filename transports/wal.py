@@ -5,19 +5,32 @@ and, before each FusionCore step, a control record `{"watermark_ns": W}` on CONT
 Replaying it (recovery on restart, `fleetloc replay LOG.mcap`, the demo's offline comparison) feeds
 the observations to `FusionCore.accept` and steps at the logged watermarks: the same calls in the
 same order as live, hence the same estimates.
+
+Damage (transports.log_integrity): recovery refuses a log that lost acknowledged observations
+(DamagedLogError, one line: which file, what, how many records lost) unless `accept_damaged`, which
+replays what is intact with one WARNING line saying what was lost. Damage that lost no observation
+(a checksum-failed estimate record, say) is that warning line only. Files written before record
+checks replay as before, with a note (INFO) that they have no checksums.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import logging
 from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
 
 from fleetloc.estimator.fusion import FusionCore
 from fleetloc.estimator.shared_graph import GraphConfig
 from fleetloc.factors import Observation, codec
+from fleetloc.transports.log_integrity import Damage, DamagedLogError, lost_text
 from fleetloc.transports.mcap_log import McapLog
 from fleetloc.transports.mcap_read import LogRecord, ReadStats, is_observation_record, log_files, read_log
+
+log = logging.getLogger(__name__)
+#: what every refusal of a damaged log ends with
+ACCEPT_HINT = ("refusing to start on a log that lost acknowledged data (--accept-damaged-log starts anyway, with what "
+               "is intact)")
 
 CONTROL_TOPIC = "fleetloc/_control/step"
 CONFIG_TOPIC = "fleetloc/_control/config"
@@ -56,11 +69,15 @@ def read_config(source: str | Path) -> tuple[GraphConfig, bool] | None:
     """The (graph config, auto_reference) of the first server run recorded in the log, if any."""
     for rec in read_log(source):
         if rec.topic == CONFIG_TOPIC:
-            d = rec.data["graph"]
-            fields = {f.name for f in dataclasses.fields(GraphConfig)}
-            kw = {k: _tuples(v) for k, v in d.items() if k in fields}
-            return GraphConfig(**kw), bool(rec.data.get("auto_reference", False))
+            return config_of(rec.data)
     return None
+
+
+def config_of(data: dict) -> tuple[GraphConfig, bool]:
+    """(graph config, auto_reference) of one config record's data."""
+    fields = {f.name for f in dataclasses.fields(GraphConfig)}
+    kw = {k: _tuples(v) for k, v in data["graph"].items() if k in fields}
+    return GraphConfig(**kw), bool(data.get("auto_reference", False))
 
 
 def _tuples(v):
@@ -72,9 +89,13 @@ def has_log(directory: str | Path) -> bool:
     return p.is_file() or (p.is_dir() and bool(log_files(p)))
 
 
-def wal_events(source: str | Path, stats: ReadStats | None = None) -> Iterator[Observation | int]:
-    """The log's apply sequence: observations, and ints (the step watermarks) where the server stepped."""
-    for rec in read_log(source, stats=stats):
+def wal_events(source: str | Path, stats: ReadStats | None = None,
+               on_damage: Callable[[Damage], None] | None = None) -> Iterator[Observation | int]:
+    """The log's apply sequence: observations, and ints (the step watermarks) where the server stepped.
+
+    Damage goes to `on_damage` (which may raise to stop) and `stats.damage`; the intact records are
+    the sequence either way (a checksum-failed record is never applied)."""
+    for rec in read_log(source, stats=stats, on_damage=on_damage or _ignore):
         if rec.topic == CONTROL_TOPIC:
             yield int(rec.data["watermark_ns"])
         elif is_observation_record(rec):
@@ -96,9 +117,52 @@ def apply_events(events: Iterable[Observation | int], core: FusionCore,
     return n
 
 
-def replay_wal(source: str | Path, core: FusionCore) -> int:
-    """Rebuild `core` from a log (file or directory); returns the number of observations applied."""
-    return apply_events(wal_events(source), core) if has_log(source) else 0
+def _ignore(_: Damage) -> None:
+    """on_damage that only lets stats.damage collect it."""
+
+
+def replay_wal(source: str | Path, core: FusionCore, *, accept_damaged: bool = False,
+               stats: ReadStats | None = None) -> int:
+    """Rebuild `core` from a log (file or directory); returns the number of observations applied.
+
+    A log that lost acknowledged observations raises DamagedLogError at the first such damage
+    (`core` is then partly rebuilt: discard it) unless `accept_damaged`; what damage there was is
+    one WARNING line at the end (see the module docstring). `stats` collects what the read met."""
+    if not has_log(source):
+        return 0
+    stats = ReadStats() if stats is None else stats
+
+    def refuse(d: Damage) -> None:
+        if d.lost_acknowledged and not accept_damaged:
+            raise DamagedLogError(f"{source}: {d.line()}; {ACCEPT_HINT}")
+
+    n = apply_events(wal_events(source, stats, on_damage=refuse), core)
+    if stats.damage:
+        log.warning("%s", damage_summary(source, stats, n))
+    if stats.unchecked:
+        log.info("%s: %d file(s) written before record checks: no checksums, damage in them cannot be found",
+                 source, len(stats.unchecked))
+    return n
+
+
+def scan_log(source: str | Path) -> ReadStats:
+    """Read the whole log once for what it met (damage, files without checksums), applying nothing."""
+    stats = ReadStats()
+    for _ in read_log(source, strict=False, stats=stats, on_damage=_ignore):
+        pass
+    return stats
+
+
+def damage_summary(source: str | Path, stats: ReadStats, applied: int | None = None) -> str:
+    """One line: the log's damage, what it lost in all, and what was applied (if given)."""
+    damage = stats.damage
+    known = [d for d in damage if d.lost_records is not None]
+    records = None if len(known) < len(damage) else sum(d.lost_records for d in known)
+    obs = None if any(d.lost_observations is None for d in damage) else sum(d.lost_observations for d in damage)
+    first = damage[0].line() + (f"; and {len(damage) - 1} more" if len(damage) > 1 else "")
+    kept = f"; replayed the intact {applied:,} observations" if applied is not None else ""
+    return (f"{source}: damaged log ({len(damage)} problem{'s' if len(damage) != 1 else ''}, "
+            f"{lost_text(records, obs)}{kept}): {first}")
 
 
 def truth_records(source: str | Path) -> Iterator[LogRecord]:
