@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import logging
 import math
 import signal
 import sys
@@ -27,7 +28,9 @@ Estimates on       fleetloc/<fleet>/<robot>/estimate     (pose + covariance in t
 Snapshot query     fleetloc/<fleet>/estimate/all | /<robot>
 Refusals on        fleetloc/<fleet>/<robot>/rejected     (with the reason)
 Every accepted observation is logged to --log-dir before it is applied; restarting with the same
---log-dir rebuilds the state from it (nothing acknowledged is lost).
+--log-dir rebuilds the state from it (nothing acknowledged is lost). A log that lost acknowledged data
+(a middle file cut, emptied or missing, a record whose checksum fails) is refused with one line saying
+which file and how many records were lost; --accept-damaged-log starts on what is intact.
 While it runs it prints a status line every --status-every-s, and a line as each robot joins the
 reference frame: `[  3.8 s] robot r2 joined the reference frame (point alignment) at data time 2.5 s`
 (the bracket: wall time since the start; data time: s of the robots' clock since the reference
@@ -139,6 +142,10 @@ def register(subparsers) -> None:
     add_session_args(p, **SESSION_DEFAULTS)
     p.add_argument("--log-dir", default="fleetloc-log", help="write-ahead log directory (default ./fleetloc-log)")
     p.add_argument("--no-log", action="store_true", help="no write-ahead log (nothing survives a restart)")
+    p.add_argument("--accept-damaged-log", action="store_true",
+                   help="start even if the --log-dir log lost acknowledged observations (a middle file cut, emptied "
+                        "or missing, a checksum mismatch): the intact records are recovered and one warning line says "
+                        "what was lost; without it such a log is refused with one line saying which file and how many")
     p.add_argument("--reference-robot", type=_reference_robot, default="auto",
                    help="robot whose odometry frame is the reference frame; 'auto' (default) = the first robot "
                         "whose odometry arrives; 'landmarks' = the frame of the LandmarkPosition priors")
@@ -180,6 +187,16 @@ def server_options(args: argparse.Namespace):
                          auto_reference=args.reference_robot == "auto")
 
 
+def with_log_flags(options, args: argparse.Namespace):
+    """`options` with --accept-damaged-log (ServerOptions.accept_damaged_log, which the server's recovery
+    passes on as accept_damaged); set only when given, so the default is the dataclass's (refuse)."""
+    import dataclasses
+
+    if getattr(args, "accept_damaged_log", False):
+        options = dataclasses.replace(options, accept_damaged_log=True)
+    return options
+
+
 def make_rerun(args: argparse.Namespace):
     if not (getattr(args, "rerun", None) or getattr(args, "rerun_serve", False)):
         return None
@@ -201,7 +218,10 @@ def run(args: argparse.Namespace) -> int:
             check_log_dir(args.log_dir)
         except ServerError as exc:
             raise FleetlocError(f"--log-dir: {exc} (choose another directory, or --no-log)") from None
-    options = server_options(args)  # GraphConfig / ServerOptions: a ValidationError names what is wrong
+    options = with_log_flags(server_options(args), args)  # a ValidationError names what is wrong
+    # recovery's one line about a damaged log (recovery.recover, wal.replay_wal) is a WARNING: said even without -v
+    for name in ("fleetloc.transports.recovery", "fleetloc.transports.wal"):
+        logging.getLogger(name).setLevel(logging.WARNING)
     stop = threading.Event()
     previous = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
     rerun = make_rerun(args)
