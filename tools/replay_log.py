@@ -3,12 +3,18 @@
 The log is replayed through FusionCore exactly as the server applied it ("isam2": the estimates the
 server published); the baselines (and the batch solve) run on the same observations in stamp order,
 given the true start poses from the logged ground truth, as in every fleetloc report.
+
+A damaged log (transports.log_integrity: a middle file cut or missing, a checksum mismatch) is
+replayed, not refused: replay is offline analysis of what is intact, and one warning line says what
+was lost (the server, whose estimates robots rely on, refuses it unless --accept-damaged-log). The
+log is read once more for that line, which costs far less than the replay itself.
 """
 
 from __future__ import annotations
 
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -16,7 +22,7 @@ from fleetloc.estimator.types import MethodResult
 
 
 def report_log(path: str, report_dir: str | None, *, methods: tuple[str, ...] = ("isam2", "batch", "ekf", "deadreckoning"),
-               eval_hz: float = 1.0, progress=None, extra: dict | None = None) -> dict:
+               eval_hz: float = 1.0, progress=None, extra: dict | None = None, session: int | None = None) -> dict:
     """Replay the log, run the other methods, print the table, write the report; returns the metrics."""
     from fleetloc.estimator.metrics import evaluate
     from fleetloc.estimator.replay import ReplayOptions, eval_stamps, replay
@@ -24,11 +30,17 @@ def report_log(path: str, report_dir: str | None, *, methods: tuple[str, ...] = 
     from fleetloc.tools.sources import warn_skipped
     from fleetloc.transports.log_source import load_log
 
+    damaged = _say_damage(path)
     t0 = time.perf_counter()
-    run = load_log(path)
+    run = load_log(path, session=session)
     wall = time.perf_counter() - t0
-    # a killed writer's torn last record: the rest is replayed, say so
-    warn_skipped(path, run.stats["torn_files"], what="torn file tail", hint="the rest is replayed")
+    if run.stats["sessions"] > 1:
+        print(f"fleetloc: note: {path} holds {run.stats['sessions']} sessions (each its own graph); replaying "
+              f"session {run.stats['session']}{' (the last)' if session is None else ''}; --session N replays "
+              f"another", file=sys.stderr)
+    # a killed writer's torn last record: the rest is replayed, say so (a damaged file's cut: said above)
+    torn = [t for t in run.stats["torn_files"] if t.split(":", 1)[0] not in damaged]
+    warn_skipped(path, torn, what="torn file tail", hint="the rest is replayed")
     live = MethodResult("isam2", run.live, wall, {"path": "FusionCore over the write-ahead log (= live)",
                                                   **run.stats, **_links(run)})
     print(f"{path}: {len(run.observations)} observations, {run.duration_s:.0f} s, robots "
@@ -67,6 +79,22 @@ def report_log(path: str, report_dir: str | None, *, methods: tuple[str, ...] = 
                      start_ns=_links_start_ns(run))
         print(f"report written to {report_dir}/report.md", file=sys.stderr)
     return metrics
+
+
+def _say_damage(path: str) -> set[str]:
+    """One warning line if the log is damaged; one note line if some of its files have no checksums.
+    Returns the names of the damaged files."""
+    from fleetloc.transports.wal import damage_summary, has_log, scan_log
+
+    if not has_log(path):
+        return set()  # load_log says so
+    stats = scan_log(path)
+    if stats.damage:
+        print(f"fleetloc: warning: {damage_summary(path, stats)}; the intact records are replayed", file=sys.stderr)
+    if stats.unchecked:
+        print(f"fleetloc: note: {path}: {len(stats.unchecked)} file(s) written before record checks (no checksums: "
+              "damage in them cannot be found)", file=sys.stderr)
+    return {Path(d.path).name for d in stats.damage}
 
 
 def _links(run) -> dict:
