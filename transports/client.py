@@ -5,13 +5,16 @@
         c.estimates["r1"]          # the latest RobotEstimate the server published for r1
 
 Delivery: observations go out RELIABLE with congestion control BLOCK (DESIGN.md section 8: DROP lost
-most of a burst). Each gets this boot's `boot_id` and the next `seq`; it stays in an outbox until the
-server acknowledges it (the ack says "logged up to seq") or refuses it (a refusal is final), and the
-outbox is published again whenever the server's liveliness token (re)appears, so a server killed and
-restarted loses nothing that a robot sent (duplicates are idempotent on the server). A robot started before its router retries
-opening the session for `open_retry_s` (default 10 s), saying once that it waits (`on_wait`, default: one
-line on stderr); then TransportError `no fleetloc server at ENDPOINT (...)`. `server_alive` follows the
-server's liveliness token (None until it is first seen or missed).
+most of a burst). Each gets this boot's `boot_id` and the next `seq`; it stays in an outbox until an
+ack covers it (the server logged it: the contiguous floor, or a run the ack lists, transports.acks)
+or a final refusal answers it. A retryable refusal (a full buffer, a robot over its budget, a stamp
+the server clock has not reached yet) keeps it: it is sent again `retry_after_s` later, and so are
+the gaps an ack shows (seqs below one it covers, lost on the way). The whole outbox is published again
+whenever the server's liveliness token (re)appears and by wait_acked(), so a server killed and
+restarted loses nothing that a robot sent (duplicates are idempotent on the server). A robot started
+before its router retries opening the session for `open_retry_s` (default 10 s), saying once that it
+waits (`on_wait`, default: one line on stderr); then TransportError `no fleetloc server at ENDPOINT
+(...)`. `server_alive` follows the server's liveliness token (None until it is first seen or missed).
 """
 
 from __future__ import annotations
@@ -30,6 +33,7 @@ import zenoh
 from fleetloc.estimator.types import RobotEstimate
 from fleetloc.factors import Observation, codec
 from fleetloc.factors.errors import ValidationError
+from fleetloc.transports.acks import parse_ack
 from fleetloc.transports.rpc import Responder, request
 from fleetloc.transports.zenoh_keys import FleetKeys, check_robot_id
 from fleetloc.transports.zenoh_session import (DEFAULT_ENDPOINT, SessionOptions, TransportError, open_session,
@@ -51,7 +55,7 @@ class RobotClient:
     def __init__(self, fleet: str, robot: str, *, connect: tuple[str, ...] = (DEFAULT_ENDPOINT,),
                  session: SessionOptions | None = None, boot_id: str | None = None, open_retry_s: float = 10.0,
                  estimates_of: str | None = "self", on_estimate: Callable[[RobotEstimate], None] | None = None,
-                 outbox_limit: int = 1_000_000, match_wait_s: float = 2.0,
+                 outbox_limit: int = 1_000_000, match_wait_s: float = 2.0, retry_after_s: float = 1.0,
                  on_wait: Callable[[str], None] | None = stderr_notice) -> None:
         check_robot_id("robot", robot)
         self.keys = FleetKeys(fleet)
@@ -63,13 +67,21 @@ class RobotClient:
         self.server_alive: bool | None = None
         self.estimates: dict[str, RobotEstimate] = {}
         self.rejections: deque[dict] = deque(maxlen=1000)
+        #: the server's contiguous floor: every seq up to it is logged (transports.acks)
         self.acked_seq = -1
         self.resends = 0
+        self.retry_after_s = retry_after_s
         self._on_estimate = on_estimate
         self._seq = 0
         self._lock = threading.Lock()
-        self._outbox: OrderedDict[int, tuple[str, bytes]] = OrderedDict()
+        # seq -> (key, payload, when last sent [monotonic s]); seqs ascending (published in order)
+        self._outbox: OrderedDict[int, tuple[str, bytes, float]] = OrderedDict()
         self._outbox_limit = outbox_limit
+        self._covered = -1  # the highest seq an ack covered: outbox seqs below it are gaps
+        self._retry: set[int] = set()  # refused as retryable, not answered since
+        self._retry_all = False  # a retryable refusal naming no seq (over budget): everything not acked
+        self._retry_timer: threading.Timer | None = None
+        self._closed = False
         self.match_wait_s = match_wait_s
         self._pubs: dict[str, zenoh.Publisher] = {}
         s, k = self.session, self.keys
@@ -96,7 +108,7 @@ class RobotClient:
             if len(self._outbox) >= self._outbox_limit:
                 raise TransportError(f"{self.robot}: {len(self._outbox)} observations unacknowledged "
                                      f"(limit {self._outbox_limit}): is the server running?")
-            self._outbox[obs.seq] = (key, payload)
+            self._outbox[obs.seq] = (key, payload, time.monotonic())
             self._publisher(key).put(payload)
         return obs
 
@@ -125,11 +137,48 @@ class RobotClient:
     def resend_unacked(self) -> int:
         """Publish every unacknowledged observation again (idempotent on the server)."""
         with self._lock:
-            pending = list(self._outbox.values())
-            for key, payload in pending:
+            pending = list(self._outbox.items())
+            now = time.monotonic()
+            for seq, (key, payload, _) in pending:
                 self._publisher(key).put(payload)
+                self._outbox[seq] = (key, payload, now)
+            self._retry.clear()
+            self._retry_all = False
             self.resends += len(pending)
         return len(pending)
+
+    def _resend_due(self) -> int:
+        """Send again what is due (the retry timer): each gap below the highest seq an ack covered, each
+        seq refused as retryable (every unacked one after a refusal naming none), if last sent at least
+        retry_after_s ago (a gap younger than that may still be on its way). Returns how many."""
+        with self._lock:
+            self._retry_timer = None
+            now = time.monotonic()
+            due = []
+            for seq, (key, payload, sent) in self._outbox.items():
+                if seq >= self._covered and not self._retry_all and not self._retry:
+                    break  # ascending: no gap, nothing retryable past here
+                if (seq < self._covered or self._retry_all or seq in self._retry) and now - sent >= self.retry_after_s:
+                    due.append((seq, key, payload))
+            for seq, key, payload in due:
+                self._publisher(key).put(payload)
+                self._outbox[seq] = (key, payload, now)
+                self._retry.discard(seq)
+            self._retry_all = False
+            self.resends += len(due)
+            again = bool(self._retry) or bool(self._outbox) and next(iter(self._outbox)) < self._covered
+        if again:  # not due yet: look again later
+            self._schedule_retry()
+        return len(due)
+
+    def _schedule_retry(self) -> None:
+        """Arm the retry timer (one at a time) to run _resend_due in retry_after_s."""
+        with self._lock:
+            if self._retry_timer is not None or self._closed:
+                return
+            self._retry_timer = t = threading.Timer(self.retry_after_s, self._resend_due)
+            t.daemon = True
+        t.start()
 
     def wait_acked(self, timeout_s: float = 10.0, resend_every_s: float = 2.0) -> bool:
         """Block until the server has logged everything published (resending now and then)."""
@@ -171,27 +220,53 @@ class RobotClient:
 
     # ------------------------------------------------------------------ callbacks
     def _on_ack(self, sample: zenoh.Sample) -> None:
+        """Drop exactly what the ack covers (every seq up to its floor, and its runs); what stays below
+        the highest covered seq is a gap: sent again when due (_resend_due)."""
         try:
-            d = json.loads(sample.payload.to_bytes())
-            if d.get("boot_id") != self.boot_id:
+            boot_id, floor, runs = parse_ack(json.loads(sample.payload.to_bytes()))
+            if boot_id != self.boot_id:
                 return
-            seq = int(d["seq"])
             with self._lock:
-                self.acked_seq = max(self.acked_seq, seq)
-                while self._outbox and next(iter(self._outbox)) <= seq:
-                    self._outbox.popitem(last=False)
+                box = self._outbox
+                self.acked_seq = max(self.acked_seq, floor)
+                while box and next(iter(box)) <= floor:
+                    self._retry.discard(box.popitem(last=False)[0])
+                for lo, hi in runs:
+                    seqs = range(lo, hi + 1) if hi - lo < len(box) else [s for s in box if lo <= s <= hi]
+                    for s in seqs:
+                        if box.pop(s, None) is not None:
+                            self._retry.discard(s)
+                self._covered = max(self._covered, floor, max((hi for _, hi in runs), default=-1))
+                gaps = bool(box) and next(iter(box)) < self._covered
+            if gaps:
+                self._schedule_retry()
         except Exception:  # noqa: BLE001 - Zenoh swallows callback errors; log instead
             log.exception("bad ack")
 
     def _on_rejected(self, sample: zenoh.Sample) -> None:
-        """A refusal is final (resending the same payload gets the same answer): it leaves the outbox,
-        so a refused last observation does not hold wait_acked() until its timeout."""
+        """A final refusal (resending the same payload gets the same answer) takes the seq out of the
+        outbox, so a refused last observation does not hold wait_acked() until its timeout; a retryable
+        one keeps it and sends it again retry_after_s later (one naming no seq, e.g. over budget: every
+        observation not acknowledged by then)."""
         try:
             d = json.loads(sample.payload.to_bytes())
             self.rejections.append(d)
-            if d.get("boot_id") == self.boot_id and isinstance(d.get("seq"), int):
+            if d.get("boot_id") not in (self.boot_id, None):
+                return
+            seq = d.get("seq")
+            mine = isinstance(seq, int) and not isinstance(seq, bool) and d.get("boot_id") == self.boot_id
+            if d.get("retryable") is True:
                 with self._lock:
-                    self._outbox.pop(d["seq"], None)
+                    if mine:
+                        if seq in self._outbox:
+                            self._retry.add(seq)
+                    elif seq is None:
+                        self._retry_all = True
+                self._schedule_retry()
+            elif mine:
+                with self._lock:
+                    self._outbox.pop(seq, None)
+                    self._retry.discard(seq)
         except Exception:  # noqa: BLE001
             log.exception("bad rejection message")
 
@@ -210,6 +285,11 @@ class RobotClient:
             log.exception("bad estimate message")
 
     def close(self) -> None:
+        with self._lock:
+            self._closed = True
+            timer, self._retry_timer = self._retry_timer, None
+        if timer is not None:
+            timer.cancel()
         for e in reversed(self._entities):
             try:
                 e.close() if isinstance(e, Responder) else e.undeclare()
