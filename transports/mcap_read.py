@@ -20,9 +20,10 @@ Integrity (`fleetloc.transports.log_integrity`): in a file with record checks a 
 only once its Check record is read and matches, so a message whose check was cut is part of the
 torn tail. What lost records (a checksum mismatch, a middle file cut or emptied, a missing file, an
 unreadable record) is a `Damage` in `ReadStats.damage`, with how many records and observations went
-with it, and is passed to `read_log(on_damage=...)`, which may raise to stop the read. With
-on_damage given, a record-level problem (checksum mismatch, unreadable record) goes there only;
-without it, it is also a corrupt record (raised with strict, as before). Files with no checks (written
+with it, and is passed to `read_log(on_damage=...)`, which may raise to stop the read. A record
+whose checksum fails is damage only, never a DecodeError (skipped, like the rest of what a damaged
+file lost, so a replay goes on with what is intact); an unreadable record is damage, and without
+on_damage also a corrupt record as before (raised with strict). Files with no checks (written
 before them) are listed in `ReadStats.unchecked`: read as before, their damage cannot be found.
 """
 
@@ -182,10 +183,8 @@ def _read_file(path: Path, strict: bool, stats: ReadStats, session: SessionCheck
     seeds: dict[int, int] = {}  # channel id -> log_integrity.channel_seed
     end = _FileEnd()
 
-    def bad(offset: int, what: str) -> None:  # a record-level integrity problem
+    def bad(what: str) -> None:  # a checksum problem: damage (counted), never a DecodeError
         session.suspect(str(path), what, always=True)
-        if not route_damage:
-            report_corrupt(stats, strict, path, offset, what)
 
     with open(path, "rb") as fh:
         src = _ExactReader(fh)
@@ -210,7 +209,7 @@ def _read_file(path: Path, strict: bool, stats: ReadStats, session: SessionCheck
                 return end
             good_end = max(src.pos, _MAGIC_LEN)
             if pending is not None and not isinstance(rec, RecordCheck):
-                bad(pending[1], f"the message at byte {pending[1]} has no checksum record")
+                bad(f"the message at byte {pending[1]} has no checksum record")
                 pending = None
             if isinstance(rec, Header):
                 end.header, end.checked = True, CHECKS_LIBRARY_TAG in rec.library
@@ -229,7 +228,7 @@ def _read_file(path: Path, strict: bool, stats: ReadStats, session: SessionCheck
                     yield out
             elif isinstance(rec, RecordCheck):
                 if pending is None:
-                    bad(good_end, f"a checksum record with no message before it, ending at byte {good_end}")
+                    bad(f"a checksum record with no message before it, ending at byte {good_end}")
                     continue
                 msg, offset = pending
                 pending = None
@@ -241,7 +240,7 @@ def _read_file(path: Path, strict: bool, stats: ReadStats, session: SessionCheck
                     schema = schemas.get(ch.schema_id) if ch is not None else None
                     seed = seeds[msg.channel_id] = channel_seed(ch.topic, schema.name if schema else "") if ch else 0
                 if not crc_matches(seed, head, msg.data, rec):
-                    bad(offset, f"checksum mismatch in the record at byte {offset}")
+                    bad(f"checksum mismatch in the record at byte {offset}")
                     continue
                 session.intact(str(path), rec)
                 stats.checked += 1

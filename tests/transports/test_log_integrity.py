@@ -135,7 +135,7 @@ def test_a_garbled_last_file_is_said_and_counted_from_its_summary(tmp_path, capl
     assert "5 records lost (0 of them observations)" in warnings[0]
 
 
-def test_a_changed_digit_is_found_by_its_checksum(pristine, tmp_path):
+def test_a_changed_digit_is_found_by_its_checksum(pristine, tmp_path, capsys):
     log_dir, files, _ = _copy(pristine, tmp_path)
     victim = files[1]
     rec = next(r for r in read_log(victim) if "/obs/" in r.topic)
@@ -146,6 +146,11 @@ def test_a_changed_digit_is_found_by_its_checksum(pristine, tmp_path):
     text = _refusal(log_dir, pristine[1])
     assert victim.name in text and f"checksum mismatch in the record at byte {rec.offset}" in text
     assert "1 record lost (1 of them observations)" in text
+    assert main(["replay", str(log_dir), "--no-progress"]) == 0  # replay: said, and the rest replayed
+    err = capsys.readouterr().err
+    warnings = [line for line in err.splitlines() if line.startswith("fleetloc: warning:")]
+    assert len(warnings) == 1 and "checksum mismatch" in warnings[0] and "error" not in err, err
+    assert f"{pristine[2] - 1} observations" in err
 
 
 def test_a_deleted_middle_file_and_a_deleted_last_file_are_said(pristine, tmp_path):
