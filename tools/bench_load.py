@@ -50,21 +50,43 @@ KEYS = ("sent", "received", "lost", "p50_ms", "p99_ms", "throughput_obs_s", "rss
 def register(bench_subparsers) -> None:
     p = bench_subparsers.add_parser("load", help="sustained live load: loss, latency, memory, transport overhead",
                                     description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_team_args(p, duration_s=300.0, keep="the server log and raw timings")
+    p.set_defaults(func=run)
+
+
+def add_team_args(p: argparse.ArgumentParser, *, duration_s: float, keep: str) -> None:
+    """The options of a paced simulated team and its live run (bench load, bench flood)."""
     p.add_argument("--robots", type=team_size, default=20, help="simulated robots, at least 2 (default 20)")
     p.add_argument("--odom-hz", type=positive_float, default=20.0, help="odometry rate per robot in Hz (default 20)")
     p.add_argument("--meas-hz", type=positive_float, default=5.0,
                    help="rate in Hz at which each robot measures its nearest visible robot (default 5)")
-    p.add_argument("--duration-s", type=positive_float, default=300.0,
-                   help="seconds of load, paced on the wall clock (default 300)")
+    p.add_argument("--duration-s", type=positive_float, default=duration_s,
+                   help=f"seconds of load, paced on the wall clock (default {duration_s:g})")
     p.add_argument("--publishers", type=positive_int, default=2, help="publisher processes (default 2)")
     p.add_argument("--lag-s", type=positive_float, default=10.0,
                    help="bounded-cost window of the server's graph in seconds (default 10)")
     p.add_argument("--rate-hz", type=positive_float, default=25.0, help="server estimate rate in Hz (default 25)")
     p.add_argument("--seed", type=non_negative_int, default=0, help="simulation seed (default 0)")
     p.add_argument("--json", metavar="OUT.json", help="also write the results here (default: printed only)")
-    p.add_argument("--keep", metavar="DIR",
-                   help="keep the server log and raw timings in DIR (default: a new temporary folder)")
-    p.set_defaults(func=run)
+    p.add_argument("--keep", metavar="DIR", help=f"keep {keep} in DIR (default: a new temporary folder)")
+
+
+def prepare(args: argparse.Namespace, name: str):
+    """(work folder, simulated team) of a bench run from add_team_args' options; bad --json / --keep
+    are one line before anything runs."""
+    from fleetloc.datasets.sim_team import simulate_team
+    from fleetloc.tools.commands import check_writable_dir, check_writable_file
+
+    if args.json:
+        check_writable_file("--json", args.json)
+    if args.keep:
+        check_writable_dir("--keep", args.keep)
+    work = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix=f"fleetloc-{name}-"))
+    work.mkdir(parents=True, exist_ok=True)
+    print(f"bench {name}: generating {args.robots} robots x {args.duration_s:g} s ...", file=sys.stderr, flush=True)
+    scene = simulate_team(args.robots, args.duration_s, odom_hz=args.odom_hz, meas_hz=args.meas_hz,
+                          max_targets=1, seed=args.seed, arena_m=max(6.0, 2.0 * args.robots ** 0.5))
+    return work, scene
 
 
 # ---------------------------------------------------------------------------------------------- helpers
@@ -179,20 +201,42 @@ def inprocess_main(argv: list[str]) -> int:
 
 
 # ---------------------------------------------------------------------------------------------- the run
-def run(args: argparse.Namespace) -> int:
-    from fleetloc.datasets.sim_team import simulate_team
-    from fleetloc.tools.commands import check_writable_dir, check_writable_file
+@dataclasses.dataclass
+class LiveRun:
+    """What one live run measured, raw (run_live; `fleetloc bench load` and `bench flood` derive their
+    numbers from it). Times: wall clock; rss: (s since t0, server RSS in MB), one sample a second."""
+
+    work: Path
+    sent_by: dict[str, np.ndarray]  # robot -> wall ns of each put of the paced publishers
+    estimates: list[tuple[str, int, int]]  # (robot, n_obs, receive wall ns), in arrival order
+    rss: list[tuple[float, float]]
+    rss_load_end_mb: float  # the last sample while the publishers ran
+    cpu_s: float  # server CPU seconds (user + system) from t0 until the last estimates arrived
+    cpu_by_thread: dict[str, float]
+    wall_s: float  # from t0 until the publishers exited
+    side: list  # the side processes (side_procs), still to be waited on or killed by the caller
+
+    @property
+    def sent(self) -> int:
+        return int(sum(len(v) for v in self.sent_by.values()))
+
+    def received(self) -> int:
+        """Observations of the paced robots included in their last estimates (other robots ignored)."""
+        last = {r: n for r, n, _ in self.estimates if r in self.sent_by}
+        return int(sum(last.values()))
+
+
+def run_live(work: Path, scene, *, publishers: int, rate_hz: float, lag_s: float, serve_args: tuple[str, ...] = (),
+             side_procs=None) -> LiveRun:
+    """One live run on 127.0.0.1 (module docstring, steps 2-3): a `fleetloc serve` process (log in
+    work/log, `serve_args` added), `publishers` processes pacing `scene` (a simulate_team result, its
+    stamps shifted so the first is due at t0 = now + 8 s) on the wall clock, this process listening to
+    every estimate; returns when the publishers exited and the last estimates arrived (<= 30 s more).
+    side_procs(t0_ns, endpoint, server_args) -> [Popen]: further processes started before the
+    publishers (the in-process baseline, flooders), handed back in LiveRun.side."""
     from fleetloc.transports.zenoh_session import SessionOptions, free_tcp_endpoint, open_session
 
-    if args.json:
-        check_writable_file("--json", args.json)
-    if args.keep:
-        check_writable_dir("--keep", args.keep)
-    work = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="fleetloc-bench-"))
     work.mkdir(parents=True, exist_ok=True)
-    print(f"bench load: generating {args.robots} robots x {args.duration_s:g} s ...", file=sys.stderr, flush=True)
-    scene = simulate_team(args.robots, args.duration_s, odom_hz=args.odom_hz, meas_hz=args.meas_hz,
-                          max_targets=1, seed=args.seed, arena_m=max(6.0, 2.0 * args.robots ** 0.5))
     t0 = time.time_ns() + int(8e9)  # the publishers need a few seconds to load and connect
     shift = t0 - scene.observations[0].stamp_ns  # stamps = wall clock at their put
     observations = [dataclasses.replace(o, stamp_ns=o.stamp_ns + shift, **(
@@ -202,8 +246,8 @@ def run(args: argparse.Namespace) -> int:
     ref = scene.initial_poses["r0"]
     server_cmd = [sys.executable, "-m", "fleetloc.tools.serve", "--fleet", "bench", "--listen", endpoint,
                   "--log-dir", str(work / "log"), "--reference-robot", "r0",
-                  "--reference-pose=" + ",".join(f"{v:.17g}" for v in ref), "--rate-hz", str(args.rate_hz),
-                  "--status-every-s", "0", "--lag-s", str(args.lag_s)]  # 0: unbounded
+                  "--reference-pose=" + ",".join(f"{v:.17g}" for v in ref), "--rate-hz", str(rate_hz),
+                  "--status-every-s", "0", "--lag-s", str(lag_s), *serve_args]  # 0: unbounded
     server = subprocess.Popen(server_cmd, stdout=subprocess.DEVNULL, stderr=open(work / "server.err", "wb"))
     estimates: list[tuple[str, int, int]] = []
     lock = threading.Lock()
@@ -214,19 +258,19 @@ def run(args: argparse.Namespace) -> int:
         with lock:
             estimates.append((d["robot"], d["n_obs"], t))
 
+    side: list = []
+    pubs: list = []
     listener = open_session(SessionOptions(mode="client", connect=(endpoint,)), retry_s=30.0)
     sub = listener.declare_subscriber("fleetloc/bench/*/estimate", on_estimate)
-    baseline = subprocess.Popen([sys.executable, "-m", "fleetloc.tools.bench_load", "inprocess",
-                                 str(work / "scene.pkl"), str(t0), str(work / "inprocess.json"), *server_cmd[3:]],
-                                stdout=subprocess.DEVNULL, stderr=open(work / "inprocess.err", "wb"))
-    pubs = [subprocess.Popen([sys.executable, "-m", "fleetloc.tools.bench_load", "publisher", str(work / "scene.pkl"),
-                              f"{i}/{args.publishers}", str(t0), endpoint, str(work / f"times{i}.npz")])
-            for i in range(args.publishers)]
-    while time.time_ns() < t0:
-        time.sleep(0.05)
-    cpu0, threads0 = _cpu_s(server.pid), _cpu_by_thread(server.pid)
-    rss: list[tuple[float, float]] = []
     try:
+        side = list(side_procs(t0, endpoint, server_cmd[3:])) if side_procs else []
+        pubs = [subprocess.Popen([sys.executable, "-m", "fleetloc.tools.bench_load", "publisher",
+                                  str(work / "scene.pkl"), f"{i}/{publishers}", str(t0), endpoint,
+                                  str(work / f"times{i}.npz")]) for i in range(publishers)]
+        while time.time_ns() < t0:
+            time.sleep(0.05)
+        cpu0, threads0 = _cpu_s(server.pid), _cpu_by_thread(server.pid)
+        rss: list[tuple[float, float]] = []
         while any(p.poll() is None for p in pubs):
             rss.append(((time.time_ns() - t0) * 1e-9, _rss_mb(server.pid)))
             time.sleep(1.0)
@@ -234,20 +278,24 @@ def run(args: argparse.Namespace) -> int:
                 raise SystemExit(f"the server died: see {work / 'server.err'}")
         wall_s = (time.time_ns() - t0) * 1e-9
         sent_by = {}
-        for i in range(args.publishers):
+        for i in range(publishers):
             with np.load(work / f"times{i}.npz") as z:
                 sent_by.update({r: z[r] for r in z.files})
         sent = int(sum(len(v) for v in sent_by.values()))
         deadline = time.monotonic() + 30
         while time.monotonic() < deadline:  # let the last estimates arrive
             with lock:
-                last = {r: n for r, n, _ in estimates}
+                last = {r: n for r, n, _ in estimates if r in sent_by}
             if sum(last.values()) >= sent:
                 break
             time.sleep(0.2)
         cpu1, threads1 = _cpu_s(server.pid), _cpu_by_thread(server.pid)
-        rss_load_end = rss[-1][1] if rss else float("nan")  # the last sample while the publishers ran
+        rss_load_end = rss[-1][1] if rss else float("nan")
         rss.append(((time.time_ns() - t0) * 1e-9, _rss_mb(server.pid)))
+    except BaseException:
+        for p in side:
+            p.kill()
+        raise
     finally:
         sub.undeclare()
         listener.close()
@@ -256,27 +304,42 @@ def run(args: argparse.Namespace) -> int:
         for p in pubs:
             if p.poll() is None:
                 p.kill()
-    if baseline.wait(120) != 0:
-        raise SystemExit(f"the in-process baseline failed: see {work / 'inprocess.err'}")
-    side = json.loads((work / "inprocess.json").read_text())
     with lock:
         est = list(estimates)
-    received = int(sum({r: n for r, n, _ in est}.values()))
-    lat = latencies_ms(sent_by, est)
+    return LiveRun(work, sent_by, est, rss, rss_load_end, cpu1 - cpu0,
+                   {k: round(v - threads0.get(k, 0.0), 2) for k, v in threads1.items()}, wall_s, side)
+
+
+def run(args: argparse.Namespace) -> int:
+    work, scene = prepare(args, "load")
+
+    def baseline(t0: int, endpoint: str, server_args: list[str]) -> list:
+        return [subprocess.Popen([sys.executable, "-m", "fleetloc.tools.bench_load", "inprocess",
+                                  str(work / "scene.pkl"), str(t0), str(work / "inprocess.json"), *server_args],
+                                 stdout=subprocess.DEVNULL, stderr=open(work / "inprocess.err", "wb"))]
+
+    live = run_live(work, scene, publishers=args.publishers, rate_hz=args.rate_hz, lag_s=args.lag_s,
+                    side_procs=baseline)
+    if live.side[0].wait(120) != 0:
+        raise SystemExit(f"the in-process baseline failed: see {work / 'inprocess.err'}")
+    side = json.loads((work / "inprocess.json").read_text())
+    sent, received, rss = live.sent, live.received(), live.rss
+    lat = latencies_ms(live.sent_by, live.estimates)
     inproc_s = inprocess_cpu_s(work / "log")
     warm = [m for t, m in rss if t >= min(10.0, args.duration_s / 3)]
+    cpu = live.cpu_s
     result = {"sent": sent, "received": received, "lost": sent - received,
               "p50_ms": float(np.percentile(lat, 50)) if len(lat) else None,
               "p99_ms": float(np.percentile(lat, 99)) if len(lat) else None,
-              "throughput_obs_s": sent / wall_s,
+              "throughput_obs_s": sent / live.wall_s,
               "rss_start_mb": warm[0] if warm else None, "rss_end_mb": rss[-1][1],
-              "rss_load_end_mb": rss_load_end, "rss_peak_mb": max(m for _, m in rss),
-              "overhead_vs_inprocess": (cpu1 - cpu0) / side["cpu_s"] if side["cpu_s"] > 0 else None,
-              "overhead_vs_inprocess_replay": (cpu1 - cpu0) / inproc_s if inproc_s > 0 else None,
-              "server_cpu_s": cpu1 - cpu0, "inprocess_cpu_s": side["cpu_s"],
-              "transport_cpu_s": cpu1 - cpu0 - side["cpu_s"], "inprocess_replay_cpu_s": inproc_s,
-              "inprocess_steps": side["steps"], "inprocess_accepted": side["accepted"], "wall_s": wall_s,
-              "server_cpu_s_by_thread": {k: round(v - threads0.get(k, 0.0), 2) for k, v in threads1.items()},
+              "rss_load_end_mb": live.rss_load_end_mb, "rss_peak_mb": max(m for _, m in rss),
+              "overhead_vs_inprocess": cpu / side["cpu_s"] if side["cpu_s"] > 0 else None,
+              "overhead_vs_inprocess_replay": cpu / inproc_s if inproc_s > 0 else None,
+              "server_cpu_s": cpu, "inprocess_cpu_s": side["cpu_s"],
+              "transport_cpu_s": cpu - side["cpu_s"], "inprocess_replay_cpu_s": inproc_s,
+              "inprocess_steps": side["steps"], "inprocess_accepted": side["accepted"], "wall_s": live.wall_s,
+              "server_cpu_s_by_thread": live.cpu_by_thread,
               "robots": args.robots, "odom_hz": args.odom_hz, "meas_hz": args.meas_hz,
               "duration_s": args.duration_s, "lag_s": args.lag_s, "publishers": args.publishers,
               "rss_series_mb": [[round(t, 1), round(m, 1)] for t, m in rss]}
@@ -301,15 +364,19 @@ def inprocess_cpu_s(log_dir: Path) -> float:
     return time.process_time() - c0
 
 
-def main() -> int:
-    if len(sys.argv) > 1 and sys.argv[1] == "publisher":
-        return publisher_main(sys.argv[2:])
-    if len(sys.argv) > 1 and sys.argv[1] == "inprocess":
-        return inprocess_main(sys.argv[2:])
+def bench_main(name: str, register_bench, children: dict) -> int:
+    """`python -m fleetloc.tools.bench_NAME`: a child process (`children[argv[1]](argv[2:])`, the
+    processes a run starts) or `fleetloc bench NAME ARGS`."""
+    if len(sys.argv) > 1 and sys.argv[1] in children:
+        return children[sys.argv[1]](sys.argv[2:])
     p = Parser(prog="fleetloc bench")
-    register(p.add_subparsers(dest="bench", required=True))
-    args = p.parse_args(["load", *sys.argv[1:]])
+    register_bench(p.add_subparsers(dest="bench", required=True))
+    args = p.parse_args([name, *sys.argv[1:]])
     return args.func(args)
+
+
+def main() -> int:
+    return bench_main("load", register, {"publisher": publisher_main, "inprocess": inprocess_main})
 
 
 if __name__ == "__main__":

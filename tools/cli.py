@@ -297,9 +297,10 @@ def build_parser() -> argparse.ArgumentParser:
     br.add_argument("--eval-hz", type=positive_float, default=1.0,
                     help="evaluation (and iSAM2 update) rate in Hz (default %(default)s)")
     br.set_defaults(func=cmd_bench_replay)
-    from fleetloc.tools import bench_batch, bench_graph, bench_load
+    from fleetloc.tools import bench_batch, bench_flood, bench_graph, bench_load
 
     bench_load.register(bsub)
+    bench_flood.register(bsub)
     bench_graph.register(bsub)
     bench_batch.register(bsub)
     finish_commands(p)
