@@ -20,7 +20,13 @@ measure the machine, not the server's fairness. So the flooder process runs at n
 with them (flood_sent_obs_s says what it reached). The server, the paced publishers and the listener
 run at the default priority in both runs, so calm and flood differ only by the flood.
 
-The run passes (exit 0) when lost_normal is 0, flood_p99_ms <= 2 x calm_p99_ms and rss_peak_mb < 300.
+Both runs use the server's defaults (transports/server.py ServerOptions, transports/budget.py: a
+2,000-sample channel, 1,000 obs/s and 1 MB/s per robot, 1,200 obs/s shared max-min by the fleet);
+--serve-arg adds `fleetloc serve` options to both (e.g. --serve-arg=--fleet-rate-hz=inf to see the
+fleet share's part).
+
+The run passes (exit 0, "holds": true) when lost_normal is 0, flood_p99_ms <= 2 x calm_p99_ms and
+rss_peak_mb < 300.
 """
 
 from __future__ import annotations
@@ -167,7 +173,7 @@ def run(args: argparse.Namespace) -> int:
               "calm_server_cpu_s": calm.cpu_s, "flood_server_cpu_s": flood.cpu_s,
               "flood_server_cpu_s_by_thread": flood.cpu_by_thread,
               "separation": f"flooder process at nice {args.flooder_nice}; server, paced publishers and listener "
-                            "at the default priority in both runs",
+                            "at the default priority in both runs", "flooder_nice": args.flooder_nice,
               "robots": args.robots, "odom_hz": args.odom_hz, "meas_hz": args.meas_hz,
               "duration_s": args.duration_s, "lag_s": args.lag_s, "publishers": args.publishers,
               "serve_args": list(args.serve_arg),

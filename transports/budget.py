@@ -35,10 +35,12 @@ real robot publishes 20-100 Hz of odometry plus tens of Hz of measurements, ~300
 heaviest streams the project replays are at `--speed 10`: MRCLAM ~240 obs/s per robot on average,
 up to ~800 in one second, ~370 bytes each (~300 kB/s at the peak), 924 obs/s for the team (1,438 in
 its busiest second); TIERS 1,165 obs/s for the team. 1000 obs/s and 1 MB/s per robot with a 1 s
-burst, and 1,500 obs/s for the fleet, admit all of those without a single refusal
-(tests/transports/test_budget.py replays both), 10-50x a real robot per robot and 3x the 20-robot
-fleet of `fleetloc bench load`; the fleet figure is what this 2-core server absorbs with the normal
-robots' latency holding (bench flood); raise it (`fleetloc serve --fleet-rate-hz`) on a bigger one.
+burst, and 1,200 obs/s for the fleet, admit all of those without a single refusal
+(tests/transports/test_budget.py replays both; the fleet share alone refuses TIERS below ~1,100),
+10-50x a real robot per robot and 2.4x the 20-robot fleet of `fleetloc bench load`. The fleet figure
+is what this 2-core server absorbs with the normal robots' latency holding beside 10 flooders
+(bench flood, 20 s runs: 1,000 -> p99 1.1x calm, 1,500 -> 1.5-2.2x, 3,000 -> 12x); raise it
+(`fleetloc serve --fleet-rate-hz`) on a bigger machine.
 
 Memory: at most `max_robots` robots are tracked. Past that, robots idle for refill_s (their buckets
 full: forgetting one makes it start again as a new robot, with no more than it had) are dropped
@@ -63,7 +65,7 @@ DEFAULT_BURST_S = 1.0
 #: robots whose buckets are kept at once
 DEFAULT_MAX_ROBOTS = 4096
 #: observations per second the whole fleet gets admitted while robots ask for more (the max-min share)
-DEFAULT_FLEET_RATE_HZ = 1500.0
+DEFAULT_FLEET_RATE_HZ = 1200.0
 
 
 def water_level(demands: list[float], capacity: float) -> float:
