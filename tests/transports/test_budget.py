@@ -136,3 +136,17 @@ def test_defaults_admit_the_heaviest_replays_at_speed_10(source):
         n += 1
     assert n > 1000 and b.refused == 0
     assert DEFAULT_BURST_S <= 5.0 and math.isfinite(b.fleet_rate_hz)  # a flooder's head start stays small
+
+
+@pytest.mark.parametrize("field", ["robot_rate_hz", "robot_bytes_per_s", "fleet_rate_hz"])
+def test_server_options_refuse_a_bad_budget_and_inf_turns_it_off(field):
+    from fleetloc.factors.errors import ValidationError
+    from fleetloc.transports.server import ServerOptions, robot_budgets
+
+    for bad in (0, -1.0, math.nan, True):
+        with pytest.raises(ValidationError, match=field):
+            ServerOptions(**{field: bad})
+    assert robot_budgets(ServerOptions(robot_rate_hz=math.inf, robot_bytes_per_s=math.inf,
+                                       fleet_rate_hz=math.inf)) == {}
+    budgets = robot_budgets(ServerOptions(**{field: 123.0}))
+    assert set(budgets) == {"obs", "truth"} and budgets["obs"].notice_every_s == ServerOptions().ack_every_s
