@@ -21,6 +21,11 @@ needs from a key before it goes (ref_T_odom's last value and marginal) and forge
 
 Dedup remembers, per (robot, boot_id), the seqs of the last `window` of stamps plus a high-water
 mark of the forgotten ones: memory bounded by rate x window instead of growing per message.
+
+FleetClock keeps each robot's newest stamp (the late window is per robot) and the smoother's time
+of each robot: its own stamps, shifted once it jumps ahead of every other robot (and of its own
+stream) by more than the late window, or starts that far behind them, so that one robot's clock
+cannot make the smoother marginalise the others' nodes (see FleetClock).
 """
 
 from __future__ import annotations
@@ -28,7 +33,7 @@ from __future__ import annotations
 import heapq
 from bisect import bisect_left
 from collections import deque
-from collections.abc import Iterable
+from collections.abc import Iterable, Mapping
 
 import gtsam
 import numpy as np
@@ -168,8 +173,9 @@ class Dedup:
         recent.add(seq)
         self._order[sender].append((stamp_ns, seq))
 
-    def forget_before(self, stamp_ns: int) -> None:
-        """Forget the seqs of messages stamped before `stamp_ns` (the caller refuses those as too late).
+    def forget_before(self, stamp_ns: int, cutoff_of: Mapping[str, int] | None = None) -> None:
+        """Forget the seqs of messages stamped before `stamp_ns`, or before `cutoff_of[robot]` for a
+        robot in it (its own late window: the caller refuses those as too late).
 
         A sender with nothing left (e.g. a boot that ended) is forgotten whole: any message of it
         still to come is a repeat with an old stamp, refused as too late before dedup is asked."""
@@ -177,7 +183,8 @@ class Dedup:
         for sender, order in self._order.items():
             recent = self._recent[sender]
             floor = self._floor.get(sender, -1)
-            while order and order[0][0] < stamp_ns:
+            cutoff = stamp_ns if cutoff_of is None else cutoff_of.get(sender[0], stamp_ns)
+            while order and order[0][0] < cutoff:
                 _, seq = order.popleft()
                 recent.discard(seq)
                 floor = max(floor, seq)
@@ -192,6 +199,55 @@ class Dedup:
     def __len__(self) -> int:
         """Seqs remembered exactly."""
         return sum(len(s) for s in self._recent.values())
+
+
+class FleetClock:
+    """Each robot's newest stamp, and the time the fixed-lag smoother gives its nodes [ns].
+
+    `newest[robot]`: the newest stamp of the robot's own data (odometry and measurements it sent);
+    the late window ends there for its data (estimator.shared_graph.SharedGraph.process).
+
+    The smoother marginalises every key older than its newest timestamp minus the lag, so a node
+    stamped by one robot whose clock runs far ahead (or one observation stamped near now among data
+    hours old) would take every other robot's window with it. A robot's nodes are timestamped
+    `stamp - shift[robot]` instead: the shift is 0 (its own stamps) until the robot's newest stamp
+    jumps more than `jump_ns` (the late window) ahead of both its own previous newest and every
+    other robot's newest on the smoother's time, or its first stamp is that far ahead of or behind
+    them; then it is set so that this stamp maps onto the others' newest, and it stays until the next
+    such jump. A robot that runs on alone advances continuously (no jump: its own stamps, the
+    smoother keeps marginalising); a fleet whose clocks agree to within the late window never shifts,
+    so its smoother sees exactly the stamps (MRCLAM, TIERS: identical results). A shift changes only
+    which nodes the smoother holds; every factor is placed by the robots' own stamps.
+    """
+
+    def __init__(self, jump_ns: int) -> None:
+        self.jump_ns = jump_ns
+        self.newest: dict[str, int] = {}
+        self.shift: dict[str, int] = {}
+
+    def note(self, robot: str, stamp_ns: int) -> None:
+        """A robot sent data stamped `stamp_ns` (not a landmark map: time-invariant, no clock)."""
+        prev = self.newest.get(robot)
+        if prev is not None and stamp_ns <= prev:
+            return
+        self.newest[robot] = stamp_ns
+        if prev is not None and stamp_ns - prev <= self.jump_ns:
+            return  # continuous: no jump (the common case, O(1))
+        shift = self.shift.get(robot, 0)
+        others = max((t - self.shift.get(q, 0) for q, t in self.newest.items() if q != robot), default=None)
+        if others is None:
+            return
+        mapped = stamp_ns - shift
+        if mapped > others + self.jump_ns or (prev is None and mapped < others - self.jump_ns):
+            self.shift[robot] = stamp_ns - others
+
+    def latest(self, robots: Iterable[str]) -> int | None:
+        """The newest stamp of any of `robots` [ns], None if none sent data."""
+        return max((self.newest[r] for r in robots if r in self.newest), default=None)
+
+    def smoother_ns(self, robot: str | None, stamp_ns: int) -> int:
+        """The smoother's timestamp [ns] of a node of `robot` at `stamp_ns` (None: a landmark)."""
+        return stamp_ns - self.shift.get(robot, 0) if robot is not None else stamp_ns
 
 
 class FixedLagMixin:
@@ -223,6 +279,8 @@ class FixedLagMixin:
                         remove: list[int], marginalize: bool) -> tuple[list[int], set[int]]:
         """One smoother update: new factors' indices and the keys it marginalised."""
         lag: FixedLag = self._lag
+        if self._clock.shift:  # a robot off the fleet's clock: its nodes on the smoother's time (FleetClock)
+            stamps = {k: self._clock.smoother_ns(self.keys.robot_of(k), s) for k, s in stamps.items()}
         keep = []
         for robot, track in self.tracks.items():  # each linked robot's newest node, pending or held
             if robot in self.linked and track.node_keys:
@@ -257,9 +315,12 @@ class FixedLagMixin:
         if horizon is None:
             return
         self._prune_islands(horizon)
-        self._seen.forget_before(self._newest_ns - self._late_ns)
+        # each robot's seqs older than its own late window (process refuses those before asking)
+        self._seen.forget_before(self._newest_ns - self._late_ns,
+                                 {r: t - self._late_ns for r, t in self._clock.newest.items()})
         if self._replayed:
-            for mid in [m for m, t in self._replayed.items() if t < horizon]:
+            shift = self._clock.shift
+            for mid in [m for m, t in self._replayed.items() if t < horizon + shift.get(m[0], 0)]:
                 del self._replayed[mid]
 
     def _forget(self, gone: set[int]) -> None:
@@ -309,10 +370,11 @@ class FixedLagMixin:
             self._compact_island(track, island)
 
     def _prune_islands(self, horizon_ns: int) -> None:
-        """Unlinked robots are outside the smoother: forget their nodes older than the horizon."""
+        """Unlinked robots are outside the smoother: forget their nodes older than the horizon (on the
+        smoother's time, FleetClock)."""
         for robot, island in self._islands.items():
             track = self.tracks[robot]
-            m = bisect_left(track.node_stamps, horizon_ns)
+            m = bisect_left(track.node_stamps, horizon_ns + self._clock.shift.get(robot, 0))
             if m > 0:
                 self._drop_nodes(robot, track, m)
 

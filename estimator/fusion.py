@@ -11,10 +11,12 @@ same three calls, in the order the write-ahead log holds them:
                            reproduces its estimates bit for bit.
 
 Refused: stamps further than `max_future_s` ahead of the server clock (live only: a log replay was
-already admitted), stamps older than the graph's window (a landmark map is time-invariant: never), and a
-full reorder buffer. Missing seqs are counted per robot (`seq_missing`). Duplicates (same
-robot, boot_id, seq) are idempotent: not applied twice, not refused (robots resend unacknowledged
-observations after a server restart).
+already admitted; retryable while the clock gets there within one late window), stamps older than the
+late window of the robots an observation involves, each robot's window ending at its own newest stamp
+(`clock_of`; a landmark map is time-invariant: never; final), and a full reorder buffer (retryable).
+Missing seqs are counted per robot (`seq_missing`). Duplicates (same robot, boot_id, seq, exactly as
+SeqWindow records what was logged) are idempotent: not applied twice, not refused (robots resend
+unacknowledged observations after a server restart).
 """
 
 from __future__ import annotations
@@ -22,14 +24,19 @@ from __future__ import annotations
 import heapq
 import logging
 import math
+from bisect import bisect_right
 from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, replace
 from typing import Literal
 
+from fleetloc.estimator.boots import Boots
+from fleetloc.estimator.containment import MessageId, Quarantine, StepFailed
+from fleetloc.estimator.lives import Lives, robot_of
 from fleetloc.estimator.shared_graph import GraphConfig, SharedGraph
 from fleetloc.estimator.types import RobotEstimate
 from fleetloc.factors import LandmarkPosition, Observation, Odometry
+from fleetloc.factors.base import TargetedObservation
 
 log = logging.getLogger(__name__)
 
@@ -59,11 +66,14 @@ Admission = Literal["accept", "duplicate"] | Refusal
 
 
 class SeqWindow:
-    """Which seqs of one (robot, boot_id) were seen, in bounded memory.
+    """Which seqs of one (robot, boot_id) were logged, exactly, in bounded memory.
 
-    Everything at or below `floor` counts as seen; above it an explicit set, folded into the floor
-    once it holds more than `limit` entries (a seq older than the fold is then treated as seen,
-    which only matters for a resend older than `limit` messages: still idempotent).
+    `floor`: every seq 0..floor was logged (contiguous from the sender's first seq, 0). Above it the
+    logged seqs are held as sorted disjoint runs [lo, hi] (memory per gap, not per seq: a sender that
+    lost one message keeps two numbers). `seq in window` is never True for a seq that was not
+    logged, because acknowledgements are built from it (transports.server): past `limit` runs the
+    oldest run above the floor is forgotten, so those seqs count as not logged (a resend of one is
+    logged again, and the graph's own duplicate memory ignores it: idempotent), never the reverse.
 
     Not estimator.bounded.Dedup: that one forgets a sender whose messages all left the window (the
     graph then refuses its repeats as too late); admission must still recognise a robot's resend of
@@ -71,27 +81,51 @@ class SeqWindow:
 
     def __init__(self, limit: int = 4096) -> None:
         self.floor = -1
-        self.above: set[int] = set()
+        self._lo: list[int] = []  # run starts, ascending, each > floor + 1
+        self._hi: list[int] = []  # run ends, _lo[i] <= _hi[i] < _lo[i + 1] - 1
         self.limit = limit
+        self.forgotten = 0  # seqs dropped from memory with their run (see the class docstring)
 
     def __contains__(self, seq: int) -> bool:
-        return seq <= self.floor or seq in self.above
+        if seq <= self.floor:
+            return True
+        i = bisect_right(self._lo, seq) - 1
+        return i >= 0 and seq <= self._hi[i]
+
+    @property
+    def highest(self) -> int:
+        """The highest logged seq (the floor when nothing above it is held)."""
+        return self._hi[-1] if self._hi else self.floor
 
     @property
     def missing(self) -> int:
-        """Seqs not seen between the floor and the highest seen (a gap in what the sender sent, until
-        a resend fills it; those folded into the floor are no longer counted)."""
-        return max(self.above) - self.floor - len(self.above) if self.above else 0
+        """Seqs not logged between the floor and the highest logged (a gap in what the sender sent,
+        until a resend fills it)."""
+        held = sum(hi - lo + 1 for lo, hi in zip(self._lo, self._hi))
+        return self.highest - self.floor - held
 
     def add(self, seq: int) -> None:
-        self.above.add(seq)
-        while self.floor + 1 in self.above:
-            self.floor += 1
-            self.above.discard(self.floor)
-        if len(self.above) > self.limit:
-            cut = sorted(self.above)[len(self.above) - self.limit // 2]
-            self.above = {s for s in self.above if s > cut}
-            self.floor = cut
+        if seq in self:
+            return
+        i = bisect_right(self._lo, seq)  # runs before i start at or below seq (and end below it)
+        left = i > 0 and self._hi[i - 1] == seq - 1
+        right = i < len(self._lo) and self._lo[i] == seq + 1
+        if left and right:
+            self._hi[i - 1] = self._hi[i]
+            del self._lo[i], self._hi[i]
+        elif left:
+            self._hi[i - 1] = seq
+        elif right:
+            self._lo[i] = seq
+        else:
+            self._lo.insert(i, seq)
+            self._hi.insert(i, seq)
+        if self._lo and self._lo[0] == self.floor + 1:
+            self.floor = self._hi[0]
+            del self._lo[0], self._hi[0]
+        if len(self._lo) > self.limit:
+            self.forgotten += self._hi[0] - self._lo[0] + 1
+            del self._lo[0], self._hi[0]
 
 
 class FusionCore:
@@ -113,8 +147,15 @@ class FusionCore:
     """
 
     def __init__(self, config: GraphConfig, *, reorder_s: float = 0.05, max_future_s: float = 5.0,
-                 max_buffered: int = 200_000, auto_reference: bool = False, common_stamp_s: float = 0.25) -> None:
+                 max_buffered: int = 200_000, auto_reference: bool = False, common_stamp_s: float = 0.25,
+                 quarantine: Quarantine | None = None) -> None:
         self.config = config
+        #: which graph track each robot's boot is on (a reboot is a new track, estimator.lives)
+        self.lives = Lives()
+        #: the robots and boots admitted, bounded (estimator.boots)
+        self.boots = Boots()
+        #: observations never applied (estimator.containment): refused at admission, skipped on replay
+        self.quarantine = quarantine if quarantine is not None else Quarantine()
         self.graph: SharedGraph | None = None if auto_reference else SharedGraph(config)
         self.reorder_ns = int(reorder_s * 1e9)
         self.max_future_ns = math.inf if math.isinf(max_future_s) else int(max_future_s * 1e9)
@@ -123,7 +164,8 @@ class FusionCore:
         self._heap: list[tuple[int, int, Observation]] = []
         self._order = 0
         self._seen: dict[tuple[str, str], SeqWindow] = {}
-        self.newest_ns: int | None = None
+        self.newest_ns: int | None = None  # the fleet's newest stamp (the watermark follows it)
+        self._newest_of: dict[str, int] = {}  # robot -> its newest accepted stamp (its late window)
         self.applied_ns: int | None = None  # the newest stamp a step applied (not a map's)
         self.common_stamp_ns = int(common_stamp_s * 1e9)
         self.counts: Counter[str] = Counter()
@@ -136,20 +178,53 @@ class FusionCore:
         window = self._seen.get((obs.robot, obs.boot_id))
         if window is not None and obs.seq in window:
             return "duplicate"
+        if obs.message_id in self.quarantine:
+            return self._refusal(obs, self.quarantine.reasons[obs.message_id])
+        why = self.boots.check(obs)
+        if why is not None:
+            return self._refusal(obs, why)
         if now_ns is not None and obs.stamp_ns > now_ns + self.max_future_ns:
-            return self._refusal(obs, f"stamp_ns {obs.stamp_ns} is {(obs.stamp_ns - now_ns) / 1e9:.1f} s ahead of "
-                                      f"the server clock (limit {self.max_future_ns / 1e9:g} s)")
+            # retryable when the server clock gets there within one late window (a robot whose clock runs
+            # ahead by a few seconds more than max_future_s gets its data in late, not lost); further
+            # ahead it is final: the client would hold it, and everything after it, that long
+            ahead = obs.stamp_ns - now_ns
+            return self._refusal(obs, f"stamp_ns {obs.stamp_ns} is {ahead / 1e9:.1f} s ahead of the server clock "
+                                      f"(limit {self.max_future_ns / 1e9:g} s)",
+                                 retryable=ahead <= self.max_future_ns + self.window_ns)
         is_map = isinstance(obs, LandmarkPosition)  # time-invariant: never outside the window
-        if self.newest_ns is not None and not is_map and obs.stamp_ns < self.newest_ns - self.window_ns:
-            return self._refusal(obs, f"stamp_ns {obs.stamp_ns} is {(self.newest_ns - obs.stamp_ns) / 1e9:.1f} s "
-                                      f"before the newest data: outside the {self.window_ns / 1e9:g} s window")
+        clock = None if is_map else self.clock_of(obs)
+        if clock is not None and obs.stamp_ns < clock - self.window_ns:
+            # final: the robots' newest stamps only grow, so a resend is as late
+            return self._refusal(obs, f"stamp_ns {obs.stamp_ns} is {(clock - obs.stamp_ns) / 1e9:.1f} s before the "
+                                      f"newest data of {'/'.join(self._robots_of(obs))}: outside the "
+                                      f"{self.window_ns / 1e9:g} s window")
         if len(self._heap) >= self.max_buffered:
-            return self._refusal(obs, f"reorder buffer full ({self.max_buffered} observations)")
+            return self._refusal(obs, f"reorder buffer full ({self.max_buffered} observations)", retryable=True)
         return "accept"
+
+    def clock_of(self, obs: Observation) -> int | None:
+        """The newest stamp [ns] accepted from the robots `obs` involves (its sender, and a robot it
+        measures), None before any: the late window is per robot, so a robot whose clock runs far
+        ahead of the others (or one stamp near now among data hours old) makes only its own data, and
+        measurements of it, late. A measurement is judged by every robot in it because the graph
+        needs each one's odometry at its stamp (estimator.shared_graph)."""
+        stamps = [self._newest_of[r] for r in self._robots_of(obs) if r in self._newest_of]
+        return max(stamps) if stamps else None
+
+    @staticmethod
+    def _robots_of(obs: Observation) -> list[str]:
+        if isinstance(obs, TargetedObservation) and obs.target_kind == "robot" and obs.target != obs.robot:
+            return [obs.robot, obs.target]
+        return [obs.robot]
 
     def accept(self, obs: Observation) -> None:
         """Take an admitted observation into the reorder buffer (call after it is logged)."""
         self._seen.setdefault((obs.robot, obs.boot_id), SeqWindow()).add(obs.seq)
+        for forgotten in self.boots.add(obs):
+            del self._seen[forgotten]
+        if obs.message_id in self.quarantine:  # logged before a step failed on it: answered, never applied
+            self.counts["quarantined"] += 1
+            return
         if self.graph is None and isinstance(obs, Odometry):
             self.config = replace(self.config, reference_robot=obs.robot)
             self.graph = SharedGraph(self.config)
@@ -157,6 +232,7 @@ class FusionCore:
         self._order += 1
         if not isinstance(obs, LandmarkPosition):
             self.newest_ns = obs.stamp_ns if self.newest_ns is None else max(self.newest_ns, obs.stamp_ns)
+            self._newest_of[obs.robot] = max(self._newest_of.get(obs.robot, obs.stamp_ns), obs.stamp_ns)
         self.counts["accepted"] += 1
 
     def proposed_watermark(self, now_ns: int | None = None, *, drain: bool = False) -> int | None:
@@ -186,30 +262,54 @@ class FusionCore:
             if publish is not None:
                 publish(set())
             return set()
+        applied: list[Observation] = []  # the step's observations: suspects when it fails (containment)
         while self._heap and self._heap[0][0] <= watermark_ns:
             _, _, obs = heapq.heappop(self._heap)
+            applied.append(obs)
+            routed = self.lives.route(obs)
+            if routed.robot in self.lives.previous:
+                self.graph.continues(routed.robot, self.lives.previous[routed.robot])
             try:
-                self.graph.process(obs)
-            except Exception:  # noqa: BLE001 - a bug on one observation must not stop the service
-                # (nor its recovery: a replay of the log meets the same error here and skips it too)
+                self.graph.process(routed)
+            except Exception as exc:  # noqa: BLE001 - the graph's state is unknown after it: contain it
+                # (estimator.containment); the suspect is the measurement that raised, or this observation
                 self.counts["internal_errors"] += 1
-                log.exception("internal error applying %s seq %s of %s; skipped", obs.KIND, obs.seq, obs.robot)
+                log.warning("error applying %s seq %s of %s", obs.KIND, obs.seq, obs.robot, exc_info=exc)
+                raise StepFailed(_robots_named(frozenset({self.graph.applying or routed.message_id})), exc,
+                                 watermark_ns) from exc
             self.n_obs[obs.robot] += 1
             if not isinstance(obs, LandmarkPosition):
                 self.applied_ns = obs.stamp_ns if self.applied_ns is None else max(self.applied_ns, obs.stamp_ns)
-        self.graph.flush(marginalize=False)
+        try:
+            self.graph.flush(marginalize=False)
+        except Exception as exc:  # noqa: BLE001 - iSAM2 failed the update: contain it (estimator.containment)
+            raise StepFailed(_robots_named(self.graph.pending_sources) or _ids(applied), exc, watermark_ns) from exc
         self.counts["steps"] += 1
         # one update moves every correlated pose, not only those of the robots that sent data
-        self.robots = set(self.graph.tracks)
+        self.robots = {robot_of(track_id) for track_id in self.graph.tracks}
         if publish is not None:
             publish(set(self.robots))
-        self.graph.marginalize()
+        try:
+            self.graph.marginalize()
+        except Exception as exc:  # noqa: BLE001 - as above; a marginalisation has no sources of its own
+            raise StepFailed(_ids(applied), exc, watermark_ns) from exc
         return set(self.robots)
 
     # ------------------------------------------------------------------ reading
     @property
+    def senders(self) -> int:
+        """(robot, boot_id) pairs whose seqs admission remembers (bounded, estimator.boots)."""
+        return len(self._seen)
+
+    @property
     def buffered(self) -> int:
         return len(self._heap)
+
+    def logged_floor(self, robot: str, boot_id: str) -> int:
+        """The highest seq of (robot, boot_id) up to which every seq was accepted (so logged first, on
+        a server), -1 for none: what an ack may cover without listing (transports.acks)."""
+        window = self._seen.get((robot, boot_id))
+        return -1 if window is None else window.floor
 
     def seq_missing(self) -> dict[str, int]:
         """Per robot, the seqs not (yet) received between those that were (all boots): messages
@@ -226,18 +326,19 @@ class FusionCore:
 
         with_frame: compute ref_T_odom and its covariance now; else `frame_of`'s are carried over
         (a live server refreshes the frame less often than the pose), or none."""
-        track = None if self.graph is None else self.graph.tracks.get(robot)
+        life = self.lives.current(robot)  # a rebooted robot's newest life (estimator.lives)
+        track = None if self.graph is None else self.graph.tracks.get(life)
         if track is None or not track.node_keys:
             return None
         stamp = track.covered_until_ns or track.node_stamps[-1]
         if self.applied_ns is not None and 0 < self.applied_ns - stamp <= self.common_stamp_ns:
             stamp = self.applied_ns  # the fleet's instant (see the class docstring)
-        est = self.graph.estimate(robot, stamp, with_cov=with_cov)
+        est = self.graph.estimate(life, stamp, with_cov=with_cov)
         if est is None:
             return None
         frame, frame_cov = (None, None)
         if with_frame and est.linked:
-            got = self.graph.ref_T_odom(robot)
+            got = self.graph.ref_T_odom(life)
             if got is not None:
                 frame, frame_cov = got
         elif not with_frame and frame_of is not None:
@@ -245,5 +346,14 @@ class FusionCore:
         return RobotEstimate.build(robot, est.stamp_ns, est.xyt, est.cov, frame, frame_cov, est.linked, stale,
                                    self.n_obs[robot])
 
-    def _refusal(self, obs: Observation, reason: str) -> Refusal:
-        return Refusal(obs.robot, reason, obs.KIND, obs.boot_id, obs.seq)
+    def _refusal(self, obs: Observation, reason: str, *, retryable: bool = False) -> Refusal:
+        return Refusal(obs.robot, reason, obs.KIND, obs.boot_id, obs.seq, retryable)
+
+
+def _robots_named(ids: frozenset[MessageId]) -> frozenset[MessageId]:
+    """Message ids with graph track ids (estimator.lives) back to the robots' names."""
+    return frozenset((robot_of(robot), boot_id, seq) for robot, boot_id, seq in ids)
+
+
+def _ids(observations: list[Observation]) -> frozenset[MessageId]:
+    return frozenset(o.message_id for o in observations)

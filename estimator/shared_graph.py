@@ -39,7 +39,7 @@ import numpy as np
 
 from fleetloc import factors as kinds
 from fleetloc.estimator.bootstrap import Aligner
-from fleetloc.estimator.bounded import Dedup, FixedLag, FixedLagMixin
+from fleetloc.estimator.bounded import Dedup, FixedLag, FixedLagMixin, FleetClock
 from fleetloc.estimator.gate import Gate
 from fleetloc.estimator.gating import GatingMixin
 from fleetloc.estimator.graph_config import ROBUST_KERNELS, GraphConfig
@@ -57,6 +57,8 @@ from fleetloc.factors.odometry import between_factor, xyt
 #: (GraphConfig.align_min_inliers): a range fixes one number where a point fixes two, and one more
 #: per point because a few ranges can fit a wrong frame (estimator.range_bootstrap)
 RANGES_PER_POINT = 3
+#: a reboot's gap is taken as at least this long [s] (see SharedGraph._bridge)
+REBOOT_MIN_GAP_S = 1.0
 #: bounded mode: the island-merge prior's sigmas over the alignment's thresholds (see _merge)
 MERGE_PRIOR_SCALE = 10.0
 
@@ -105,7 +107,8 @@ class SharedGraph(FixedLagMixin, GatingMixin):
         self._next_node: Counter = Counter()
         self._next_keyframe: dict[str, int] = {}
         self._seen = Dedup()
-        self._newest_ns = 0
+        self._newest_ns = 0  # the fleet's newest stamp (reports when a robot linked)
+        self._clock = FleetClock(self._late_ns)  # each robot's newest stamp: its late window (estimator.bounded)
         #: measurements waiting for odometry coverage, with the robots whose odometry they need
         self._waiting: list[tuple[Observation, list[str]]] = []
         self._islands: dict[str, Island] = {}  # unlinked robot -> its island (estimator.islands)
@@ -127,6 +130,15 @@ class SharedGraph(FixedLagMixin, GatingMixin):
         # odometry segment (key_a, key_b) -> ("new", i) | ("isam", index) | ("island", i)
         self._segments: dict[tuple[int, int], tuple[str, int]] = {}
         self._new: list[tuple[gtsam.NonlinearFactor, tuple[int, int] | None] | None] = []
+        # message ids of the measurements and landmarks whose factors are in _new: when iSAM2 fails
+        # the update, these are the suspects (FusionCore quarantines them, estimator.containment)
+        self._sources: set[tuple[str, str, int]] = set()
+        #: message id of the measurement being applied (set while _measurement runs): when processing
+        #: raises, the measurement that raised, which is not always the observation being processed
+        #: (odometry releases waiting measurements)
+        self.applying: tuple[str, str, int] | None = None
+        # a later life's track id -> the robot's previous track (estimator.lives, _bridge)
+        self._continues: dict[str, str] = {}
         self._remove: list[int] = []
         self._latest: dict[str, tuple[int, int, gtsam.Pose2]] = {}  # robot -> (stamp, key, pose)
         # last value known on the Python side of every pose in iSAM2 (its insertion guess, refreshed
@@ -169,7 +181,10 @@ class SharedGraph(FixedLagMixin, GatingMixin):
             self.stats["duplicate"] += 1
             return
         is_map = isinstance(obs, LandmarkPosition)  # time-invariant: never too late, moves no clock
-        if not is_map and obs.stamp_ns < self._newest_ns - self._late_ns:
+        # the late window is per robot: older than the newest stamp of a robot it involves (its sender,
+        # a robot it measures) by more than late_window_s; one robot's clock does not age the others' data
+        newest = None if is_map else self._clock.latest(self._robots_of(obs))
+        if newest is not None and obs.stamp_ns < newest - self._late_ns:
             self.stats["too_late"] += 1
             return
         if self._lag is not None and self._seen.forgotten(obs.robot, obs.boot_id, obs.seq):
@@ -180,9 +195,11 @@ class SharedGraph(FixedLagMixin, GatingMixin):
             self._add_landmark(obs)
         elif isinstance(obs, Odometry):
             self._newest_ns = max(self._newest_ns, obs.stamp_ns)
+            self._clock.note(obs.robot, obs.stamp_ns)
             self._add_odometry(obs)
         else:
             self._newest_ns = max(self._newest_ns, obs.stamp_ns)
+            self._clock.note(obs.robot, obs.stamp_ns)
             self._waiting.append((obs, self._robots_of(obs)))
         if self._waiting:
             self._release_waiting()
@@ -192,7 +209,7 @@ class SharedGraph(FixedLagMixin, GatingMixin):
 
         Bounded mode: the update also marginalises what left the window when that is due, unless
         `marginalize` is False (then call marginalize() when latency matters less, see there)."""
-        self._release_waiting(drop_older_than=self._newest_ns - int(self.config.max_wait_s * 1e9))
+        self._release_waiting(max_wait_ns=int(self.config.max_wait_s * 1e9))
         entries = [e for e in self._new if e is not None]
         if not entries and not self._remove:
             return
@@ -224,11 +241,18 @@ class SharedGraph(FixedLagMixin, GatingMixin):
         self._joint_cache.clear()
         self._gate_covs.clear()
         self._new.clear()
+        self._sources.clear()
         self._remove = []
         self.stats["updates"] += 1
         self._read_latest()
         if self._lag is not None:
             self._forget_window(gone)
+
+    @property
+    def pending_sources(self) -> frozenset[tuple[str, str, int]]:
+        """(robot, boot_id, seq) of the measurements and landmarks whose factors wait for the next
+        update (after a failed update: the ones it could not apply)."""
+        return frozenset(self._sources)
 
     def refine(self, iterations: int = 3) -> None:
         """More iSAM2 updates without new factors (it relinearizes what is still beyond the
@@ -406,7 +430,10 @@ class SharedGraph(FixedLagMixin, GatingMixin):
         start = dict(self.config.known_starts).get(robot)
         if robot == self.config.reference_robot:
             start = self.config.reference_pose
-        if start is not None:
+        old = self._continues.get(robot)
+        if start is None and old in self.linked and self.tracks[old].node_keys:
+            self._bridge(robot, key, old, stamp_ns)
+        elif start is not None:
             self.linked.add(robot)
             self.linked_by[robot] = (stamp_ns, "start given")
             self._fresh[key] = _pose(start)
@@ -421,6 +448,32 @@ class SharedGraph(FixedLagMixin, GatingMixin):
                 RangeAligner(min_ranges=RANGES_PER_POINT * cfg.align_min_inliers,
                              min_inlier_fraction=cfg.align_min_inlier_fraction, inlier_m=cfg.align_inlier_m))
             island.values[key] = gtsam.Pose2()
+
+    def continues(self, track_id: str, previous: str) -> None:
+        """Track `track_id` is a later life of the robot whose last track was `previous` (estimator.lives):
+        when its first node comes and `previous` is linked, it is bridged to it (see _bridge)."""
+        self._continues[track_id] = previous
+
+    def _bridge(self, robot: str, key: int, old: str, stamp_ns: int) -> None:
+        """A rebooted robot's new first node `key` at `stamp_ns`, bounded by its previous life's last
+        pose: a zero-motion between factor whose covariance is unknown motion over the reboot gap dt,
+        diag(gap_sigma_xy^2, gap_sigma_xy^2, gap_sigma_theta^2) * max(dt, REBOOT_MIN_GAP_S) [m^2, rad^2]
+        (a reboot loses the odometry of its last moments even when it was quick). The new track is
+        linked at once, with that uncertainty; measurements tighten it."""
+        old_track = self.tracks[old]
+        ka = self._ensure_node(old, max(old_track.node_stamps[0], min(old_track.covered_until_ns, stamp_ns)))
+        ta = old_track.node_stamps[old_track.node_keys.index(ka)]
+        dt = max(abs(stamp_ns - ta) * 1e-9, REBOOT_MIN_GAP_S)
+        cfg = self.config
+        sigmas = np.sqrt(dt) * np.array([cfg.gap_sigma_xy, cfg.gap_sigma_xy, cfg.gap_sigma_theta])
+        value = self._value(ka)
+        self.linked.add(robot)
+        self.linked_by[robot] = (stamp_ns, "reboot")
+        self._fresh[key] = value
+        self._fresh_stamps[key] = stamp_ns
+        self._new.append((gtsam.BetweenFactorPose2(ka, key, gtsam.Pose2(), gtsam.noiseModel.Diagonal.Sigmas(sigmas)),
+                          None))
+        self.stats["reboots_bridged"] += 1
 
     def _new_key(self, robot: str) -> int:
         n = self._next_node[robot]
@@ -536,6 +589,7 @@ class SharedGraph(FixedLagMixin, GatingMixin):
             self._fresh[key] = np.asarray(obs.xy_m, dtype=float)
             self._fresh_stamps[key] = obs.stamp_ns
         self._new.extend((f, None) for f in kinds.to_factors(obs, self))
+        self._sources.add(obs.message_id)
 
     def _robots_of(self, obs: Observation) -> list[str]:
         robots = [obs.robot]
@@ -543,10 +597,12 @@ class SharedGraph(FixedLagMixin, GatingMixin):
             robots.append(obs.target)
         return robots
 
-    def _release_waiting(self, drop_older_than: int | None = None) -> None:
+    def _release_waiting(self, max_wait_ns: int | None = None) -> None:
         """Apply the waiting measurements whose robots' odometry now covers their stamp.
 
-        One still uncovered after `max_wait_s` (a robot whose odometry stopped) is dropped and counted.
+        With `max_wait_ns`: one still uncovered when the newest stamp of the robots it involves is that
+        far past it (a robot whose odometry stopped) is dropped and counted; their clock, not the
+        fleet's, so a robot whose clock runs ahead does not time the others' measurements out.
         """
         if not self._waiting:
             return
@@ -560,7 +616,8 @@ class SharedGraph(FixedLagMixin, GatingMixin):
             else:
                 self._measurement(obs, robots)
                 continue
-            if drop_older_than is not None and obs.stamp_ns < drop_older_than:
+            newest = None if max_wait_ns is None else self._clock.latest(robots)
+            if newest is not None and obs.stamp_ns < newest - max_wait_ns:
                 self.stats["odometry_timeout"] += 1
             else:
                 still.append(entry)
@@ -572,6 +629,11 @@ class SharedGraph(FixedLagMixin, GatingMixin):
         `replayed` marks a held measurement being replayed after a merge: it is already held by any
         island it still touches, so it is not held twice.
         """
+        outer, self.applying = self.applying, obs.message_id
+        self._apply_measurement(obs, robots, replayed)
+        self.applying = outer
+
+    def _apply_measurement(self, obs: Observation, robots: list[str], replayed: bool) -> None:
         if self._too_old(obs, robots):
             self.stats["too_late"] += 1
             return
@@ -599,6 +661,7 @@ class SharedGraph(FixedLagMixin, GatingMixin):
                 if verdict == "verified" and self._verified is not None:
                     ctx = self._verified
             self._new.extend((f, None) for f in kinds.to_factors(obs, ctx))
+            self._sources.add(obs.message_id)
             self.stats[f"factor_{obs.KIND}"] += 1
             return
         if not replayed:

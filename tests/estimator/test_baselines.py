@@ -158,7 +158,8 @@ def test_dead_reckoning_without_noise_reproduces_truth():
 
 
 def test_ekf_noise_free_stays_at_truth():
-    stream = scene(odom_noise=False, meas_noise=False, psd_sigmas=(1e-6,) * 3, rb_sigmas=(1e-6, 1e-6))
+    # the smallest sigmas an observation may state (factors.bounds): noise-free data stays at truth
+    stream = scene(odom_noise=False, meas_noise=False, psd_sigmas=(1e-6, 1e-6, 1e-6), rb_sigmas=(1e-4, 1e-5))
     ekf = CooperativeEKF(INITIAL, initial_sigma=(1e-6,) * 3)
     out = run(ekf, stream)
     assert ekf.stats["applied"] > 1000 and ekf.stats["gated"] == ekf.stats["skipped"] == 0

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import pytest
+
+from fleetloc.estimator.containment import Quarantine, StepFailed, apply_events, replay_contained
 from fleetloc.estimator.fusion import FusionCore, SeqWindow
 from fleetloc.estimator.shared_graph import GraphConfig
 from fleetloc.factors import LandmarkPosition, Odometry
@@ -45,22 +48,31 @@ def test_a_landmark_map_is_admitted_however_old_its_stamp():
     assert "L" in core.graph._landmarks and core.graph.stats["too_late"] == 0
 
 
-def test_an_internal_error_on_one_observation_is_counted_and_skipped(monkeypatch):
+def test_an_internal_error_on_one_observation_is_contained_and_the_rest_applied():
     """A bug that raises inside the graph for one observation must not stop the service (nor its
-    recovery, which replays the same observation): it is counted, the rest is applied."""
-    core = FusionCore(GraphConfig(reference_robot="a"))
-    for seq in range(5):
-        core.accept(_odo(seq))
-    real = core.graph.process
+    recovery, which replays the same observation): the step names it (StepFailed), containment
+    quarantines it and rebuilds the core, and the rest is applied."""
+    events = [_odo(seq) for seq in range(5)] + [5 * S]
 
-    def flaky(obs):
-        if obs.seq == 2:
-            raise RuntimeError("a bug")
-        real(obs)
+    def make(quarantine):
+        core = FusionCore(GraphConfig(reference_robot="a"), quarantine=quarantine)
+        real = core.graph.process
 
-    monkeypatch.setattr(core.graph, "process", flaky)
-    core.step(core.newest_ns)
-    assert core.counts["internal_errors"] == 1 and core.graph.tracks["a"].covered_until_ns == 5 * S
+        def flaky(obs):
+            if obs.seq == 2:
+                raise RuntimeError("a bug")
+            real(obs)
+
+        core.graph.process = flaky
+        return core
+
+    with pytest.raises(StepFailed) as failed:
+        apply_events(events, make(Quarantine()))
+    assert failed.value.suspects == {("a", "b0", 2)} and "a bug" in failed.value.why
+    quarantine = Quarantine()
+    core, _ = replay_contained(lambda: events, make, quarantine)
+    assert set(quarantine.reasons) == {("a", "b0", 2)} and core.counts["quarantined"] == 1
+    assert core.graph.tracks["a"].covered_until_ns == 5 * S  # a gap where seq 2 was, the rest applied
 
 
 def _ticks(robot: str, offset_ns: int, until_ns: int, period_ns: int = S // 20) -> list[Odometry]:
