@@ -242,6 +242,10 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--time-limit", type=positive_float, default=None, metavar="S",
                    help="use only the first S seconds (default: all)")
     r.add_argument("--no-progress", action="store_true", help="no progress bars (default: shown on stderr)")
+    r.add_argument("--session", type=positive_int, default=None, metavar="N",
+                   help="a server log only: replay its session N (1, 2, ...; default the last). A session is one "
+                        "shared graph: a server restarted on its log continues the last or opens a new one "
+                        "(fleetloc serve --session)")
     _add_graph_option(r)
     r.add_argument("--rerun", metavar="FILE.rrd", help="write a rerun recording: trajectories, truth (and for a server "
                                                        "log: covariance ellipses, measurement lines, frames)")

@@ -146,6 +146,13 @@ def register(subparsers) -> None:
                    help="start even if the --log-dir log lost acknowledged observations (a middle file cut, emptied "
                         "or missing, a checksum mismatch): the intact records are recovered and one warning line says "
                         "what was lost; without it such a log is refused with one line saying which file and how many")
+    p.add_argument("--session", dest="session_mode", choices=("auto", "continue", "new"), default="auto",
+                   help="on an existing --log-dir log: 'continue' its last session (one graph: a restart after a "
+                        "crash), 'new' (the fleet was restarted: a new graph; the old sessions stay in the log "
+                        "for replay), 'auto' (default) continues when the log was last written at most "
+                        "--session-gap-s ago; one line at start says which")
+    p.add_argument("--session-gap-s", type=number(float, gt=0), default=60.0,
+                   help="the age of the log past which --session auto opens a new session (default 60)")
     p.add_argument("--reference-robot", type=_reference_robot, default="auto",
                    help="robot whose odometry frame is the reference frame; 'auto' (default) = the first robot "
                         "whose odometry arrives; 'landmarks' = the frame of the LandmarkPosition priors")
@@ -167,6 +174,19 @@ def register(subparsers) -> None:
                    help="stop after this many seconds (default: run until ^C)")
     p.add_argument("--status-every-s", type=non_negative_float, default=5.0,
                    help="print a status line this often (default 5; 0: never)")
+    from fleetloc.transports.budget import DEFAULT_BURST_S, DEFAULT_BYTES_PER_S, DEFAULT_FLEET_RATE_HZ, DEFAULT_RATE_HZ
+
+    p.add_argument("--robot-rate-hz", type=number(float, gt=0, inf=True), default=DEFAULT_RATE_HZ,
+                   help=f"each robot's budget in observations per second (default {DEFAULT_RATE_HZ:g}, bursts of "
+                        f"{DEFAULT_BURST_S:g} s of it; 'inf': no limit): past it an observation is refused, "
+                        "retryable, before decoding, so a flooding robot cannot starve the others")
+    p.add_argument("--robot-bytes-per-s", type=number(float, gt=0, inf=True), default=DEFAULT_BYTES_PER_S,
+                   help=f"each robot's budget in payload bytes per second (default {DEFAULT_BYTES_PER_S:g}; 'inf': "
+                        "no limit)")
+    p.add_argument("--fleet-rate-hz", type=number(float, gt=0, inf=True), default=DEFAULT_FLEET_RATE_HZ,
+                   help=f"observations per second admitted for all robots together while some ask for more (default "
+                        f"{DEFAULT_FLEET_RATE_HZ:g}; 'inf': none): shared max-min, a robot below its share is never "
+                        "limited")
     p.set_defaults(func=run)
 
 
@@ -184,7 +204,10 @@ def server_options(args: argparse.Namespace):
     return ServerOptions(fleet=args.fleet, session=session_options(args, **SESSION_DEFAULTS),
                          graph=graph, rate_hz=args.rate_hz, reorder_s=args.reorder_ms / 1e3,
                          max_future_s=args.max_future_s, log_dir=None if args.no_log else args.log_dir,
-                         auto_reference=args.reference_robot == "auto")
+                         auto_reference=args.reference_robot == "auto",
+                         robot_rate_hz=args.robot_rate_hz, robot_bytes_per_s=args.robot_bytes_per_s,
+                         fleet_rate_hz=args.fleet_rate_hz,
+                         session_mode=args.session_mode, session_gap_s=args.session_gap_s)
 
 
 def with_log_flags(options, args: argparse.Namespace):
@@ -262,6 +285,8 @@ def _serve(server, args: argparse.Namespace, stop: threading.Event) -> set[str]:
           f"{' '.join(o.session.listen) or ''}{' -> ' + ' '.join(o.session.connect) if o.session.connect else ''}, "
           f"log {o.log_dir or 'off'}" + (f", recovered {server.recovered} observations" if server.recovered else ""),
           file=sys.stderr, flush=True)
+    if server.session_line:
+        print(f"fleetloc serve: {server.session_line}", file=sys.stderr, flush=True)
     t0 = time.monotonic()
     next_status = t0 + args.status_every_s if args.status_every_s > 0 else math.inf
     announced: set[str] = set()

@@ -55,7 +55,7 @@ def rebuild(session: Session, make_core: MakeCore, quarantine: Quarantine,
 
     def events():
         refused.clear()
-        return session.events(refused=refused)
+        return session.events(refused=refused, on_damage=ignore_damage)
 
     core, n = replay_contained(events, make_core, quarantine, on_quarantine=on_quarantine)
     return core, n, len(refused)
@@ -86,3 +86,7 @@ def recover(log_dir: str | Path, make_core: MakeCore, *, mode: str = "auto", gap
     if quarantined:
         line += f"; {len(quarantined)} quarantined (an estimator step failed on them)"
     return Recovered(core, chosen.index, True, line, n, refused, quarantined)
+
+
+def ignore_damage(_damage: Damage) -> None:
+    """on_damage for a read after the start's: what damage the log has was decided on then."""

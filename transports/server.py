@@ -12,7 +12,14 @@ Every `1/rate_hz` seconds it steps the core to the watermark (logged first, so a
 steps at the same points), publishes the estimates that changed (computed and encoded first, then
 put back to back, then logged: a burst of puts wakes Zenoh's transmit task once, not once per put)
 and answers snapshot queries from the latest published ones. On start it rebuilds its state from the
-log directory (recovery after a crash: what was acknowledged was logged before the ack).
+log directory (recovery after a crash: what was acknowledged was logged before the ack): it continues
+the log's last session or opens a new one (transports.sessions, `session_mode`), and says which in
+`session_line`.
+
+A step the estimator fails (iSAM2 failing an update, or an error inside the graph) is contained
+(estimator.containment): the observations that caused it are quarantined, refused to their robots
+(final) and recorded in the log, and the core is rebuilt from the session's log without them, the
+same way a replay or a recovery of the log contains it; the server goes on.
 
 If the worker cannot go on (an exception outside the per-sample and per-step guards, e.g. the log's
 disk is full, or `max_failed_steps` estimator steps failing in a row), it records why in `error`
@@ -45,9 +52,15 @@ from fleetloc.factors import codec
 from fleetloc.factors.base import ROBOT_ID_RE
 from fleetloc.factors.errors import FleetlocError, ValidationError, one_line
 from fleetloc.transports import refusals
+from fleetloc.transports.acks import ack_message
+from fleetloc.transports.budget import DEFAULT_BYTES_PER_S, DEFAULT_FLEET_RATE_HZ, DEFAULT_RATE_HZ, RobotBudget
 from fleetloc.transports.mcap_log import estimate_json
 from fleetloc.transports.refusals import ServerStats
-from fleetloc.transports.wal import CONTROL_TOPIC, open_wal, replay_wal
+from fleetloc.estimator.containment import Quarantine, StepFailed, replay_contained
+from fleetloc.transports.recovery import ignore_damage, rebuild, recover
+from fleetloc.transports.sessions import (QUARANTINE_SCHEMA, QUARANTINE_TOPIC, SESSION_GAP_S, SESSION_MODES,
+                                          SESSION_SCHEMA, SESSION_TOPIC, read_sessions)
+from fleetloc.transports.wal import CONTROL_TOPIC, open_wal
 from fleetloc.transports.zenoh_keys import RESERVED_IDS, FleetKeys
 from fleetloc.transports.zenoh_session import DEFAULT_ENDPOINT, SessionOptions, open_session
 
@@ -69,13 +82,31 @@ class ServerOptions:
     idle_drain_s:  with no new data for this long (wall time) the buffer is applied completely
     max_future_s:  observations stamped further ahead of the server clock are refused
     frame_every_s: ref_T_odom (and its marginal) is recomputed at most this often per robot
-    ack_every_s:   acknowledgements ("logged up to seq") are sent at most this often per robot
+    ack_every_s:   acknowledgements (what is logged: a contiguous floor and runs above it, transports.acks)
+                   are sent at most this often per robot
     log_estimates_hz: estimates (and their Foxglove twins) written to the log per robot and second
     log_dir:       write-ahead log directory (None: no log, no recovery)
     auto_reference: with graph.reference_robot None, the first robot whose odometry arrives is the
                    reference (False: the landmarks' frame is the reference)
-    max_failed_steps: this many estimator steps failing in a row stop the server (a single failed
-                   step is counted and the next one retries)
+    max_failed_steps: this many estimator steps failing in a row, and not contained (a failure no
+                   observation can be blamed for), stop the server; a single one is counted and the next
+                   step retries
+    session_mode:  on a log: "continue" its last session, "new", or "auto" (continue when the log was
+                   last written at most session_gap_s [s] ago), transports.sessions
+    accept_damaged_log: start on the intact part of a log that lost acknowledged observations
+    robot_rate_hz, robot_bytes_per_s: each robot's budget in observations [1/s] and payload bytes
+                   [B/s] (truth has its own, the same), token buckets checked on the key before any
+                   decoding (transports/budget.py: the maths and why the defaults admit MRCLAM replayed
+                   at 10x); past it a sample is dropped and the robot told, retryable, at most once per
+                   ack period. math.inf: no limit
+    fleet_rate_hz: observations per second admitted for the whole fleet while robots ask for more:
+                   shared max-min (a robot below its share is never limited, the heavier ones get an
+                   equal share of the rest; math.inf: none)
+    queue_size:    samples each Zenoh FIFO channel holds before it pushes back. Small on purpose: a
+                   robot sending at full speed (congestion control BLOCK) keeps whatever it is full,
+                   and everyone's samples wait behind it (queue_size x the ~2 us a refused sample
+                   costs) and pin its memory (up to 64 KB each); 2,000 is ~5 ms and <= 128 MB (the
+                   100,000 it was held 800 MB and seconds under a flood)
 
     Values out of range raise ValidationError naming the field (a rate of 0 would stop the worker).
     """
@@ -93,9 +124,15 @@ class ServerOptions:
     log_max_age_s: float = 3600.0
     log_estimates_hz: float = 1.0
     ack_every_s: float = 0.2
-    queue_size: int = 100_000  # samples each Zenoh FIFO channel holds before it pushes back
+    queue_size: int = 2_000
     auto_reference: bool = True
     max_failed_steps: int = 10
+    session_mode: str = "auto"  # on a log: continue its last session, open a new one, or decide (transports.sessions)
+    session_gap_s: float = SESSION_GAP_S
+    accept_damaged_log: bool = False
+    robot_rate_hz: float = DEFAULT_RATE_HZ
+    robot_bytes_per_s: float = DEFAULT_BYTES_PER_S
+    fleet_rate_hz: float = DEFAULT_FLEET_RATE_HZ
 
     def __post_init__(self) -> None:
         def number(name: str, *, positive: bool, allow_inf: bool = False) -> None:
@@ -106,9 +143,13 @@ class ServerOptions:
                 raise ValidationError(name, v, f"must be a {'' if allow_inf else 'finite '}number "
                                                f"{'> 0' if positive else '>= 0'}")
 
+        if self.session_mode not in SESSION_MODES:
+            raise ValidationError("session_mode", self.session_mode, f"must be one of {', '.join(SESSION_MODES)}")
+        number("session_gap_s", positive=True)
         for name in ("rate_hz", "log_estimates_hz", "log_max_age_s"):
             number(name, positive=True)
-        number("max_future_s", positive=True, allow_inf=True)
+        for name in ("max_future_s", "robot_rate_hz", "robot_bytes_per_s", "fleet_rate_hz"):
+            number(name, positive=True, allow_inf=True)
         for name in ("reorder_s", "idle_drain_s", "frame_every_s", "ack_every_s"):
             number(name, positive=False)
         for name in ("log_max_bytes", "queue_size", "max_failed_steps"):
@@ -123,8 +164,12 @@ class FleetServer:
     def __init__(self, options: ServerOptions, *, rerun=None) -> None:
         self.options = options
         self.keys = FleetKeys(options.fleet)
-        self.core = FusionCore(options.graph, reorder_s=options.reorder_s, max_future_s=options.max_future_s,
-                               auto_reference=options.auto_reference and options.graph.reference_robot is None)
+        self.core = self._make_core(Quarantine())
+        #: the log's session this server runs (transports.sessions) and the line that said so at start
+        self.session_index = 1
+        self.session_line = ""
+        # without a log, the apply sequence a rebuild after a failed step replays (estimator.containment)
+        self._history: list | None = None if options.log_dir else []
         self.stats = ServerStats()
         self.latest: dict[str, RobotEstimate] = {}  # swapped whole by the worker, read by the queryable
         self.stale: set[str] = set()
@@ -135,13 +180,15 @@ class FleetServer:
         self._session: zenoh.Session | None = None
         self._entities: list = []
         self._pubs: dict[str, zenoh.Publisher] = {}
-        self._acks: dict[tuple[str, str], int] = {}
+        # (robot, boot_id) -> seqs logged (or found already logged) since its last ack (transports.acks)
+        self._acks: dict[tuple[str, str], list[int]] = {}
         self._key_cache: dict[str, tuple[str, str | None]] = {}
         self._acked_at = -1e9
         self._frame_at: dict[str, float] = {}
         self._logged_at: dict[str, float] = {}
         self._last_data_wall = time.monotonic()
         self._failed_steps = 0
+        self._budgets = robot_budgets(options)
         self._zenoh_lock = threading.Lock()
         self.wal = None
         self.recovered = 0
@@ -149,6 +196,11 @@ class FleetServer:
         self.error: str | None = None
         #: set when the worker stopped on its own (see `error`)
         self.failed = threading.Event()
+
+    def _make_core(self, quarantine: Quarantine) -> FusionCore:
+        o = self.options
+        return FusionCore(o.graph, reorder_s=o.reorder_s, max_future_s=o.max_future_s, quarantine=quarantine,
+                          auto_reference=o.auto_reference and o.graph.reference_robot is None)
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> "FleetServer":
@@ -167,14 +219,21 @@ class FleetServer:
         o = self.options
         if o.log_dir:
             check_log_dir(o.log_dir)  # before anything else: a log that cannot be written is no service
-            self.recovered = replay_wal(o.log_dir, self.core)
+            got = recover(o.log_dir, self._make_core, mode=o.session_mode, gap_s=o.session_gap_s,
+                          accept_damaged=o.accept_damaged_log, now_ns=time.time_ns())
+            self.core, self.recovered, self.session_index = got.core, got.observations, got.session
+            self.session_line = f"{o.log_dir}: {got.line}"
+            log.warning("%s", self.session_line)
             if self.recovered:
-                log.warning("recovered %d observations from %s", self.recovered, o.log_dir)
                 self._publish_all(refresh_frames=True, publish=False)
         self._session = s = open_session(o.session)
         if o.log_dir:
             try:
                 self.wal = open_wal(o.log_dir, o.fleet, max_bytes=o.log_max_bytes, max_age_s=o.log_max_age_s)
+                # the session record first: a reader attaches the config record after it to that session
+                self.wal.write_record(SESSION_TOPIC, {"session": self.session_index,
+                                                      "mode": "continue" if got.continued else "new"},
+                                      schema_name="fleetloc.session", schema=SESSION_SCHEMA)
                 self.wal.write_config(self.core.config, self.core.graph is None)
             except OSError as exc:
                 raise ServerError(f"cannot write the log in {o.log_dir}: {exc}") from exc
@@ -293,9 +352,16 @@ class FleetServer:
                 time.sleep(max(0.0, next_step - time.monotonic()))
 
     def _drain(self, limit: int = 5000) -> int:
-        """Handle what the channels hold (at most `limit` samples); returns how many were handled."""
+        """Handle what the channels hold (at most `limit` samples); returns how many were handled.
+
+        A sample past its robot's budget (robot_budgets: checked on the key's robot and the payload's
+        length, nothing decoded or copied) is dropped and counted (`over_budget`, `truth_over_budget`):
+        the channel drains at that cost, so one flooding robot neither fills it for the others nor gets
+        more than its budget of estimator work; the robot is told in _refuse_over_budget."""
         n = 0
+        budgets = self._budgets
         for what, sub in self._channels:
+            budget = budgets.get(what)
             while n < limit:
                 sample = sub.try_recv()
                 if sample is None:
@@ -304,19 +370,44 @@ class FleetServer:
                 n += 1
                 try:
                     if what == "obs":
-                        self._handle_obs(str(sample.key_expr), sample.payload.to_bytes())
+                        key = str(sample.key_expr)
+                        if budget is None or budget.take(self._key_parts(key)[0], len(sample.payload), time.monotonic()):
+                            self._handle_obs(key, sample.payload.to_bytes())
+                        else:
+                            self.stats.counts["over_budget"] += 1
                     elif what == "alive":
                         self._handle_alive(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
                     elif self.wal is not None:
-                        self.wal.write_json(str(sample.key_expr), json.loads(sample.payload.to_bytes()))
+                        key = str(sample.key_expr)
+                        if budget is None or budget.take(self.keys.robot_of(key) or "_unknown", len(sample.payload),
+                                                         time.monotonic()):
+                            self.wal.write_json(key, json.loads(sample.payload.to_bytes()))
+                        else:
+                            self.stats.counts["truth_over_budget"] += 1
                 except FleetlocError as exc:
                     self.stats.counts["errors"] += 1
                     log.error("%s", exc)
                 except Exception:  # noqa: BLE001 - the server keeps running; the count shows it
                     self.stats.counts["internal_errors"] += 1
                     log.exception("internal error handling a %s sample", what)
+        if budgets:
+            self._refuse_over_budget(time.monotonic())
         self._pending = n > 0
         return n
+
+    def _refuse_over_budget(self, now: float) -> None:
+        """One retryable refusal per robot over its observation budget, at most once per notice period
+        (the ack period), saying how many were refused since the last one: a refusal per dropped
+        sample would answer a flood with a flood. It names no seq (nothing was decoded): the robot
+        keeps its unacknowledged observations and sends them again later. Truth is dropped silently."""
+        budget = self._budgets["obs"]
+        for robot, count, since in budget.notices(now):
+            during = f" in the last {since:.1f} s" if math.isfinite(since) else ""
+            self._refuse(Refusal(robot, f"over budget: {count} observations refused{during}, past this robot's "
+                                        f"{budget.level:.4g} obs/s now (at most {budget.rate_hz:g} per robot, "
+                                        f"{budget.fleet_rate_hz:g} shared by the fleet) or {budget.bytes_per_s:g} "
+                                        "B/s; send them again later", retryable=True), reason_class="over budget")
+        self._budgets["truth"].notices(now)
 
     def _key_parts(self, key: str) -> tuple[str, str | None]:
         """(robot or "_unknown", kind or None) of an observation key, parsed once per key (a fleet has a
@@ -355,6 +446,8 @@ class FleetServer:
         if verdict == "accept":
             if self.wal is not None:
                 self.wal.write_observation(obs, payload=payload)
+            else:
+                self._history.append(obs)
             self.core.accept(obs)
             self._last_data_wall = time.monotonic()
             if self._rerun is not None and obs.robot in self.latest and hasattr(obs, "target"):
@@ -362,8 +455,8 @@ class FleetServer:
                 self._rerun.log_observation(obs, self.latest[obs.robot].xyt, target.xyt[:2] if target else None)
         else:
             self.stats.counts["duplicate"] += 1
-        ack_key = (obs.robot, obs.boot_id)
-        self._acks[ack_key] = max(self._acks.get(ack_key, -1), obs.seq)
+        # acked exactly: this seq is in the log (accepted and written, or a duplicate of a logged one)
+        self._acks.setdefault((obs.robot, obs.boot_id), []).append(obs.seq)
 
     def _refuse(self, refusal: Refusal, reason_class: str | None = None) -> None:
         """Count a refusal by its reason class (`reason_class`, else derived from its reason: the
@@ -395,8 +488,13 @@ class FleetServer:
         if w is not None:
             if self.wal is not None:
                 self.wal.write_json(CONTROL_TOPIC, {"watermark_ns": w})
+            else:
+                self._history.append(w)
             try:
-                self.core.step(w, publish=lambda robots: self._publish_all(robots=robots))
+                try:
+                    self.core.step(w, publish=lambda robots: self._publish_all(robots=robots))
+                except StepFailed as failed:
+                    self._contain(failed)
                 self._failed_steps = 0
             except Exception as exc:  # noqa: BLE001 - e.g. iSAM2 failing an update: count it, the next step
                 # retries; max_failed_steps in a row mean it will not recover: stop (see the module docstring)
@@ -409,9 +507,36 @@ class FleetServer:
         now = time.monotonic()
         if self._acks and (drain or now - self._acked_at >= self.options.ack_every_s):
             self._acked_at = now
-            for (robot, boot_id), seq in self._acks.items():  # orjson: ~10x cheaper than json.dumps here
-                self._put(self.keys.ack(robot), orjson.dumps({"boot_id": boot_id, "seq": seq}))
-            self._acks.clear()
+            pending, self._acks = self._acks, {}
+            for (robot, boot_id), seqs in pending.items():  # orjson: ~10x cheaper than json.dumps here
+                msg, rest = ack_message(boot_id, self.core.logged_floor(robot, boot_id), seqs)
+                self._put(self.keys.ack(robot), orjson.dumps(msg))
+                if rest:  # more runs than one message holds: the next ack
+                    self._acks[(robot, boot_id)] = rest
+
+    def _contain(self, failed: StepFailed) -> None:
+        """A step failed (estimator.containment): quarantine its suspects, tell their robots, log it,
+        and rebuild the core from the session's apply sequence without them. Raises (the caller's
+        failed-step path) when the failure names nothing new to quarantine."""
+        quarantine = self.core.quarantine
+        new = quarantine.add(failed)
+        if not new:
+            raise failed.cause
+        for robot, boot_id, seq in sorted(new):
+            self._refuse(Refusal(robot, quarantine.reasons[(robot, boot_id, seq)], None, boot_id, seq))
+        self.stats.counts["quarantined"] += len(new)
+        if self.wal is not None:
+            self.wal.write_record(QUARANTINE_TOPIC, {"watermark_ns": failed.watermark_ns, "why": failed.why,
+                                                     "observations": [list(m) for m in sorted(new)]},
+                                  schema_name="fleetloc.quarantine", schema=QUARANTINE_SCHEMA)
+            session = next(s for s in read_sessions(self.options.log_dir, gap_s=self.options.session_gap_s,
+                                                    on_damage=ignore_damage) if s.index == self.session_index)
+            self.core, _, _ = rebuild(session, self._make_core, quarantine)
+        else:
+            self.core, _ = replay_contained(lambda: list(self._history), self._make_core, quarantine)
+        log.warning("an estimator step failed (%s): %d observation(s) quarantined and refused, the estimator "
+                    "rebuilt without them", failed.why, len(new))
+        self._publish_all(refresh_frames=True)
 
     def _publish_all(self, robots=None, refresh_frames: bool = False, publish: bool = True) -> None:
         """Compute the estimates of `robots` (default all), store them as the latest, then publish them."""
@@ -507,6 +632,19 @@ def check_log_dir(directory: str) -> None:
         probe_writable(directory)
     except OSError as exc:
         raise ServerError(f"cannot write the log directory {directory}: {exc.strerror or exc}") from exc
+
+
+def robot_budgets(options: ServerOptions) -> dict[str, RobotBudget]:
+    """The per-robot budgets of the observation and truth channels ({} when every limit is inf).
+    Notices at most once per ack period (at least one step period, so a 0 ack period is not a
+    notice per drain)."""
+    def make() -> RobotBudget:
+        return RobotBudget(options.robot_rate_hz, options.robot_bytes_per_s, max_bytes=codec.MAX_MESSAGE_BYTES,
+                           notice_every_s=max(options.ack_every_s, 1.0 / options.rate_hz),
+                           fleet_rate_hz=options.fleet_rate_hz)
+
+    obs = make()
+    return {} if obs.unlimited else {"obs": obs, "truth": make()}
 
 
 def _name_os_thread(name: str) -> None:

@@ -94,8 +94,9 @@ def test_two_fleet_sessions_into_one_log_are_two_graphs_live_and_on_replay(tmp_p
     for o in sorted(second.observations, key=lambda o: o.stamp_ns):  # the second fleet on a graph of its own
         alone.accept(o)
     alone.step(max(o.stamp_ns for o in second.observations))
-    for r in robots:  # the second fleet's estimates are its own graph's (merged into the first: metres off)
-        assert np.hypot(*(live_b[r][:2] - np.array(alone.estimate(r).xyt[:2]))) < 0.05, r
+    for r in robots:  # the second fleet's estimates are its own graph's, up to live step timing (merged
+        # into the first fleet's graph they were metres off)
+        assert np.hypot(*(live_b[r][:2] - np.array(alone.estimate(r).xyt[:2]))) < 0.2, r
     sessions = read_sessions(log_dir)
     assert [(s.index, s.observations) for s in sessions] == [(1, len(first.observations)),
                                                               (2, len(second.observations))]
