@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from .close import assert_close
 from fleetloc.datasets.mrclam import (MODES, load_mrclam, odometry_intervals, parse_stamp_ns, read_raw)
 from fleetloc.datasets.actuator import interval_average
 from fleetloc.datasets.mrclam_identify import identify
@@ -452,7 +453,7 @@ def test_full_identification_and_bias_correction(full) -> None:
     assert 0.001 < params.odom_sigma_v < 0.05 and 0.001 < params.odom_sigma_w < 0.1
     assert win["2s"]["density_v"] >= win["0.5s"]["density_v"]  # not white: the longer window is the safe one
     committed = json.loads((resources.files("fleetloc.datasets") / "noise" / "mrclam6.json").read_text())
-    assert NoiseParams.from_dict(committed) == params  # the committed JSON is what the data gives
+    assert_close(params, NoiseParams.from_dict(committed))  # the committed JSON is what the data gives
     # every camera lags its stamp alike (each observer's own fit within 5 ms of the pooled 33 ms), and
     # the camera models fitted when the images were taken have tighter bearings than at the stamps:
     # by 2-16% for 9 of the 10 cameras x target kinds (8% on average for robot targets, where both

@@ -14,6 +14,7 @@ import gtsam
 import numpy as np
 import pytest
 
+from .close import assert_close
 from fleetloc.datasets.pyfg import read_pyfg
 from fleetloc.datasets.tiers import MODES, Step, load_tiers, merge_steps
 from fleetloc.datasets.tiers_identify import _window_residuals, identify_noise, mount_fit
@@ -368,7 +369,7 @@ def test_real_file_time_limit_and_truth_glitches(tiers):
 @needs_tiers
 def test_shipped_noise_json_is_the_identification_of_the_file(tmp_path):
     noise, report = identify_noise(TIERS)
-    assert noise == load_default()
+    assert_close(noise, load_default())  # to floating-point noise (tests/datasets/close.py)
     assert report["range"]["used"] == "per_pair"
     assert all(0.03 < e["sigma_m"] < 0.06 and abs(e["bias_m"]) < 0.005 for e in report["range"]["per_pair"].values())
     for r, o in report["odometry"]["per_robot"].items():

@@ -23,7 +23,8 @@ from fleetloc.factors.base import Observation, check_covariance
 from fleetloc.factors.errors import DecodeError, ValidationError
 from fleetloc.factors.odometry import Odometry
 from fleetloc.transports import zenoh_session
-from fleetloc.transports.mcap_log import McapLog, log_files
+from fleetloc.transports.log_integrity import CHECK_OPCODE
+from fleetloc.transports.mcap_log import CHECKS_LIBRARY, FILE_END_METADATA, FILE_START_METADATA, McapLog, log_files
 
 from test_mcap_log import all_kinds
 
@@ -33,11 +34,17 @@ ODOM = Odometry(robot="r0", stamp_ns=1_700_000_000_050_000_000, boot_id="b", seq
 
 
 # ---------------------------------------------------------------------------------------------- MCAP log
-def _reference_file(records: list[tuple[Observation, int]]) -> bytes:
-    """The same records written with mcap's own Writer.add_message (the code the log used before)."""
+def _reference_file(records: list[tuple[Observation, int]], ours: Path) -> bytes:
+    """The same records written with mcap's own Writer.add_message (the code the log used before),
+    with the file-start and file-end metadata records `ours` holds (transports.log_integrity's
+    counts) written through the same Writer at the same places."""
+    with open(ours, "rb") as f:
+        metadata = [(m.name, dict(m.metadata)) for m in make_reader(f).iter_metadata()]
+    assert [name for name, _ in metadata] == [FILE_START_METADATA, FILE_END_METADATA]
     buf = io.BytesIO()
-    w = Writer(buf, use_chunking=False, compression=CompressionType.NONE)
-    w.start(profile="", library="fleetloc")
+    w = Writer(buf, use_chunking=False, compression=CompressionType.NONE, enable_data_crcs=False)
+    w.start(profile="", library=CHECKS_LIBRARY)
+    w.add_metadata(*metadata[0])
     channels: dict[str, int] = {}
     schemas: dict[str, int] = {}
     seqs: dict[int, int] = {}
@@ -52,8 +59,35 @@ def _reference_file(records: list[tuple[Observation, int]]) -> bytes:
         cid = channels[topic]
         w.add_message(channel_id=cid, log_time=t, data=codec.encode(obs), publish_time=t, sequence=seqs.get(cid, 0))
         seqs[cid] = seqs.get(cid, 0) + 1
+    w.add_metadata(*metadata[1])
     w.finish()
     return buf.getvalue()
+
+
+def _data_section(data: bytes) -> bytes:
+    """An MCAP file's magic and data section up to its DataEnd record, less the Check records (opcode
+    CHECK_OPCODE, which mcap's Writer cannot write): the rest must be what the Writer writes. (The
+    summary after it holds offsets, which the Check records shift; its content is compared through
+    mcap's reader.) Framing per the MCAP spec: magic (8), then records of opcode (1) + length (8,
+    little-endian) + body."""
+    out, i = [data[:8]], 8
+    while i < len(data) - 8:
+        opcode, length = data[i], int.from_bytes(data[i + 1:i + 9], "little")
+        if opcode != CHECK_OPCODE:
+            out.append(data[i:i + 9 + length])
+        i += 9 + length
+        if opcode == 0x0F:  # DataEnd
+            break
+    return b"".join(out)
+
+
+def _same_as_mcaps_writer(path: Path, records: list[tuple[Observation, int]]) -> None:
+    reference = _reference_file(records, path)
+    assert _data_section(path.read_bytes()) == _data_section(reference)
+    with open(path, "rb") as f, io.BytesIO(reference) as g:
+        ours, theirs = make_reader(f).get_summary(), make_reader(g).get_summary()
+    assert ours.statistics == theirs.statistics and ours.channels == theirs.channels
+    assert ours.schemas == theirs.schemas
 
 
 def test_the_log_file_is_byte_for_byte_what_mcaps_writer_writes(tmp_path: Path) -> None:
@@ -64,7 +98,7 @@ def test_the_log_file_is_byte_for_byte_what_mcaps_writer_writes(tmp_path: Path) 
         for obs, t in zip(written, times):
             log.write_observation(obs, log_time_ns=t)
     (path,) = log_files(tmp_path)
-    assert path.read_bytes() == _reference_file(list(zip(written, times)))
+    _same_as_mcaps_writer(path, list(zip(written, times)))
     with open(path, "rb") as f:
         stats = make_reader(f).get_summary().statistics
     assert (stats.message_count, stats.message_start_time, stats.message_end_time) == (
@@ -81,7 +115,7 @@ def test_without_mcaps_private_statistics_every_record_goes_through_its_writer(t
         for obs, t in zip(written, times):
             log.write_observation(obs, log_time_ns=t)
     (path,) = log_files(tmp_path)
-    assert path.read_bytes() == _reference_file(list(zip(written, times)))
+    _same_as_mcaps_writer(path, list(zip(written, times)))
 
 
 def test_every_rolled_file_has_its_own_statistics(tmp_path: Path) -> None:
