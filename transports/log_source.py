@@ -91,7 +91,7 @@ def load_log(path: str | Path, graph: GraphConfig | None = None, *, auto_referen
                     live[robot].append(PoseEstimate(est.stamp_ns, est.xyt, np.array(est.cov_3x3), True))
         return published
 
-    quarantine = Quarantine()
+    quarantine = Quarantine(dict(chosen.quarantined))  # what the server quarantined live
     core, _ = replay_contained(lambda: events, lambda q: FusionCore(cfg, quarantine=q,
                                                                     auto_reference=auto and cfg.reference_robot is None),
                                quarantine, publish_for=publisher)

@@ -75,7 +75,7 @@ def recover(log_dir: str | Path, make_core: MakeCore, *, mode: str = "auto", gap
         if stats.damage:
             log.warning("%s", damage_summary(log_dir, stats))
     chosen, line = choose(sessions, mode, now_ns, gap_s)
-    quarantine = Quarantine()
+    quarantine = Quarantine(dict(chosen.quarantined) if chosen is not None else {})
     if chosen is None:
         return Recovered(make_core(quarantine), sessions[-1].index + 1 if sessions else 1, False, line)
     quarantined: list[MessageId] = []

@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from fleetloc.estimator.shared_graph import GraphConfig
@@ -67,6 +67,9 @@ class Session:
     observations: int = 0
     runs: int = 1  # server runs in it (1 + the restarts that continued it)
     started: str = "new"  # "new" (a session record), or "gap" (an older log split by the gap rule)
+    #: observations a server quarantined in it (QUARANTINE_TOPIC records) -> why: a replay starts
+    #: with them quarantined, so it equals live even where the failure would not recur
+    quarantined: dict[tuple[str, str, int], str] = field(default_factory=dict)
 
     def records(self, stats: ReadStats | None = None, on_damage: Callable | None = None) -> Iterator[LogRecord]:
         """The session's records, read again from the log."""
@@ -120,6 +123,10 @@ def read_sessions(source: str | Path, *, gap_s: float = SESSION_GAP_S, stats: Re
                 cur.config = config_of(rec.data)
         elif cur is None:
             cur = _open(sessions, source, i, rec, "new")
+        if rec.topic == QUARANTINE_TOPIC:
+            for robot, boot_id, seq in rec.data.get("observations", []):
+                cur.quarantined[(robot, boot_id, int(seq))] = f"quarantined: the estimator could not apply it " \
+                                                              f"({rec.data.get('why', '')})"
         if is_observation_record(rec):
             cur.observations += 1
         cur.last, cur.last_log_ns = i, rec.log_time_ns
