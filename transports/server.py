@@ -60,7 +60,7 @@ from fleetloc.estimator.containment import Quarantine, StepFailed, replay_contai
 from fleetloc.transports.recovery import ignore_damage, rebuild, recover
 from fleetloc.transports.sessions import (QUARANTINE_SCHEMA, QUARANTINE_TOPIC, SESSION_GAP_S, SESSION_MODES,
                                           SESSION_SCHEMA, SESSION_TOPIC, read_sessions)
-from fleetloc.transports.wal import CONTROL_TOPIC, open_wal
+from fleetloc.transports.wal import CONTROL_TOPIC, open_wal, truth_of
 from fleetloc.transports.zenoh_keys import RESERVED_IDS, FleetKeys
 from fleetloc.transports.zenoh_session import DEFAULT_ENDPOINT, SessionOptions, open_session
 
@@ -381,7 +381,7 @@ class FleetServer:
                         key = str(sample.key_expr)
                         if budget is None or budget.take(self.keys.robot_of(key) or "_unknown", len(sample.payload),
                                                          time.monotonic()):
-                            self.wal.write_json(key, json.loads(sample.payload.to_bytes()))
+                            self._handle_truth(key, sample.payload.to_bytes())
                         else:
                             self.stats.counts["truth_over_budget"] += 1
                 except FleetlocError as exc:
@@ -394,6 +394,17 @@ class FleetServer:
             self._refuse_over_budget(time.monotonic())
         self._pending = n > 0
         return n
+
+    def _handle_truth(self, key: str, payload: bytes) -> None:
+        """Log a simulator's truth message once it checks out (wal.truth_of); anything else is counted
+        (`truth_refused`), not logged line by line: a flood of bad truth must not flood the log."""
+        try:
+            record = truth_of(payload, self.keys.robot_of(key))
+        except FleetlocError as exc:
+            self.stats.counts["truth_refused"] += 1
+            log.debug("truth on %s refused: %s", key, exc)
+            return
+        self.wal.write_json(key, record)
 
     def _refuse_over_budget(self, now: float) -> None:
         """One retryable refusal per robot over its observation budget, at most once per notice period

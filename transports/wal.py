@@ -17,12 +17,17 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import math
 from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
+
+import orjson
 
 from fleetloc.estimator.fusion import FusionCore
 from fleetloc.estimator.shared_graph import GraphConfig
 from fleetloc.factors import Observation, codec
+from fleetloc.factors.base import MAX_STAMP_NS
+from fleetloc.factors.errors import DecodeError
 from fleetloc.transports.log_integrity import Damage, DamagedLogError, lost_text
 from fleetloc.transports.mcap_log import McapLog
 from fleetloc.transports.mcap_read import LogRecord, ReadStats, is_observation_record, log_files, read_log
@@ -44,6 +49,29 @@ TRUTH_SCHEMA = {"$schema": "https://json-schema.org/draft/2020-12/schema", "titl
                 "type": "object", "properties": {"robot": {"type": "string"}, "stamp_ns": {"type": "integer"},
                                                  "xyt": {"type": "array", "items": {"type": "number"}}},
                 "required": ["robot", "stamp_ns", "xyt"]}
+
+
+def truth_of(payload: bytes, robot: str | None) -> dict:
+    """A simulator's truth message (TRUTH_SCHEMA, published by RobotClient.publish_truth for the robot
+    of its key) as the record to log; DecodeError (one line) for anything else: not JSON (read with
+    orjson, whose depth limit makes deep nesting an error, not a RecursionError), another robot's,
+    a stamp that is no int64 ns, xyt not 3 finite numbers, other fields. Truth is only scored, never
+    fused, but whatever is logged is replayed: so it is checked like an observation."""
+    try:
+        d = orjson.loads(payload)
+    except Exception:  # noqa: BLE001 - whatever orjson refuses is not a truth message
+        raise DecodeError("truth: not JSON") from None
+    if not isinstance(d, dict) or set(d) != {"robot", "stamp_ns", "xyt"}:
+        raise DecodeError("truth: must be an object with robot, stamp_ns and xyt only")
+    stamp, xyt = d["stamp_ns"], d["xyt"]
+    if d["robot"] != robot or robot is None:
+        raise DecodeError("truth: robot does not match the key")
+    if stamp.__class__ is not int or not 0 <= stamp <= MAX_STAMP_NS:
+        raise DecodeError("truth: stamp_ns must be an integer in [0, 2^63-1]")
+    if (not isinstance(xyt, list) or len(xyt) != 3
+            or not all(v.__class__ in (int, float) and math.isfinite(v) for v in xyt)):
+        raise DecodeError("truth: xyt must be 3 finite numbers")
+    return {"robot": robot, "stamp_ns": stamp, "xyt": [float(v) for v in xyt]}
 
 
 class Wal(McapLog):

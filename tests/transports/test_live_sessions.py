@@ -7,8 +7,6 @@ import json
 import time
 
 import numpy as np
-import zenoh
-
 from live_helpers import FLEET, clients, endpoint_of, final_xyt, scene, server, wait_until
 from fleetloc.estimator.fusion import FusionCore
 from fleetloc.estimator.shared_graph import GraphConfig
@@ -16,6 +14,7 @@ from fleetloc.transports.log_source import load_log
 from fleetloc.transports.sessions import read_sessions
 from fleetloc.transports.streamer import robots_of, stream
 from fleetloc.transports.zenoh_keys import FleetKeys
+from fleetloc.transports.zenoh_session import SessionOptions, open_session
 
 
 def _run_team(srv, sc) -> dict:
@@ -40,7 +39,7 @@ def test_the_reported_poison_covariance_is_refused_and_the_server_and_its_log_go
                           "pose_xyt": [1, 0.5, 0.1], "cov_3x3": [[1e-300, 0, 0], [0, 1e-300, 0], [0, 0, 1e-300]]})
     with server(tmp_path / "log", sc) as srv:
         cs = clients(endpoint_of(srv), robots)
-        raw = zenoh.open(_client_config(endpoint_of(srv)))
+        raw = open_session(SessionOptions(mode="client", connect=(endpoint_of(srv),)))
         try:
             refusals = []
             sub = raw.declare_subscriber(FleetKeys(FLEET).rejected("r0"), lambda s: refusals.append(
@@ -65,14 +64,6 @@ def test_the_reported_poison_covariance_is_refused_and_the_server_and_its_log_go
         assert again.recovered == len(sc.observations) and "continuing session 1" in again.session_line
         np.testing.assert_array_equal(np.array([final_xyt(again.core, robots)[r] for r in robots]),
                                       np.array([live[r] for r in robots]))
-
-
-def _client_config(endpoint: str) -> zenoh.Config:
-    cfg = zenoh.Config()
-    cfg.insert_json5("mode", json.dumps("client"))
-    cfg.insert_json5("connect/endpoints", json.dumps([endpoint]))
-    cfg.insert_json5("scouting/multicast/enabled", "false")
-    return cfg
 
 
 def test_two_fleet_sessions_into_one_log_are_two_graphs_live_and_on_replay(tmp_path) -> None:
