@@ -36,6 +36,7 @@ class StepFailed(FleetlocError):
         self.cause = cause
         self.watermark_ns = watermark_ns
         self.why = clip(one_line(f"{type(cause).__name__}: {cause}"), 200)
+        self.event_index: int | None = None  # set by apply_events: the failed step's place in the sequence
         super().__init__(f"the estimator step to {watermark_ns} failed ({self.why}); "
                          f"{len(suspects)} observation(s) quarantined")
 
@@ -52,25 +53,41 @@ class Quarantine:
     def __len__(self) -> int:
         return len(self.reasons)
 
-    def add(self, failed: StepFailed) -> set[MessageId]:
-        """Quarantine a failed step's suspects; returns those not quarantined before."""
-        new = set(failed.suspects) - self.reasons.keys()
+    def add(self, failed: StepFailed, only: set[MessageId] | None = None) -> set[MessageId]:
+        """Quarantine a failed step's suspects (`only` those, when given); returns the new ones."""
+        new = (set(failed.suspects) if only is None else set(only)) - self.reasons.keys()
         for message_id in new:
             self.reasons[message_id] = f"quarantined: the estimator could not apply it ({failed.why})"
         return new
 
+    def with_also(self, ids) -> "Quarantine":
+        """A copy that also holds `ids` (a trial of containment's bisection)."""
+        return Quarantine({**self.reasons, **{m: "trial" for m in ids}})
 
-def apply_events(events: Iterable[Observation | int], core, publish: Callable[[set[str]], None] | None = None) -> int:
+
+#: rebuilds one containment may make (bisections included) before it gives up and raises
+MAX_REBUILDS = 32
+
+
+def apply_events(events: Iterable[Observation | int], core, publish: Callable[[set[str]], None] | None = None,
+                 *, stop_after: int | None = None) -> int:
     """Feed a log's apply sequence to `core` the way the server did: observations to accept, step
     watermarks (ints) to step, with `publish(robots)` where the server published. Returns the number
-    of observations applied. Raises StepFailed as the core does."""
+    of observations applied. Raises StepFailed as the core does, with `event_index` set to the
+    position of the step that failed; `stop_after`: stop after the event at that position."""
     n = 0
-    for event in events:
+    for i, event in enumerate(events):
         if isinstance(event, int):
-            core.step(event, publish=publish)
+            try:
+                core.step(event, publish=publish)
+            except StepFailed as failed:
+                failed.event_index = i
+                raise
         else:
             core.accept(event)
             n += 1
+        if i == stop_after:
+            break
     return n
 
 
@@ -82,17 +99,45 @@ def replay_contained(events: Callable[[], Iterable[Observation | int]], make_cor
     """A core rebuilt from `events()` (called again for each attempt) that contains its failed steps.
 
     Each attempt makes a core with `make_core(quarantine)` and applies the events (publishing through
-    `publish_for(core)` when given); a StepFailed quarantines its suspects (`on_quarantine` is told
-    which were new) and the next attempt starts over. A failure that adds no new suspect is not any
-    observation's doing: it is raised. Returns (core, observations applied)."""
+    `publish_for(core)` when given). A StepFailed's new suspects are narrowed by bisection (`isolate`)
+    to the one that still fails the step alone, which is quarantined (`on_quarantine` is told), and
+    the next attempt starts over; a second culprit in the same step is found by the next attempt.
+    A failure with no new suspect is not any observation's doing, and more than MAX_REBUILDS
+    rebuilds mean containment is not converging: either is raised. Returns (core, observations applied)."""
+    rebuilds = 0
     while True:
         core = make_core(quarantine)
         publish = publish_for(core) if publish_for is not None else None
         try:
             return core, apply_events(events(), core, publish)
         except StepFailed as failed:
-            new = quarantine.add(failed)
-            if not new:
+            suspects = set(failed.suspects) - quarantine.reasons.keys()
+            rebuilds += 1
+            if not suspects or rebuilds > MAX_REBUILDS:
                 raise
+            culprits, trials = isolate(events, make_core, quarantine, suspects, failed.event_index)
+            rebuilds += trials
+            new = quarantine.add(failed, only=culprits)
             if on_quarantine is not None:
                 on_quarantine(failed, new)
+
+
+def isolate(events: Callable[[], Iterable[Observation | int]], make_core: Callable[[Quarantine], object],
+            quarantine: Quarantine, suspects: set[MessageId], event_index: int) -> tuple[set[MessageId], int]:
+    """The suspect that fails the step at `event_index` with the others held back, found by halving:
+    replay up to that step with one half of the candidates quarantined as a trial; if the step still
+    fails, the culprit is in the other half, else in this one. log2(k) partial replays for k
+    suspects (an update holds a step's new measurements: a handful to tens). Returns (the
+    culprit(s), the trial replays made)."""
+    candidates = sorted(suspects)
+    trials = 0
+    while len(candidates) > 1:
+        kept, held = candidates[: len(candidates) // 2], candidates[len(candidates) // 2:]
+        trials += 1
+        try:
+            apply_events(events(), make_core(quarantine.with_also(held)), stop_after=event_index)
+        except StepFailed:
+            candidates = kept  # it fails without `held`: a culprit is among `kept`
+        else:
+            candidates = held
+    return set(candidates), trials

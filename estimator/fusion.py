@@ -283,7 +283,10 @@ class FusionCore:
         try:
             self.graph.flush(marginalize=False)
         except Exception as exc:  # noqa: BLE001 - iSAM2 failed the update: contain it (estimator.containment)
-            raise StepFailed(_robots_named(self.graph.pending_sources) or _ids(applied), exc, watermark_ns) from exc
+            # a measurement released inside flush that raised, else the update's measurements (containment
+            # bisects them), else (an update of odometry alone) the step's observations
+            suspects = {self.graph.applying} if self.graph.applying else self.graph.pending_sources
+            raise StepFailed(_robots_named(frozenset(suspects)) or _ids(applied), exc, watermark_ns) from exc
         self.counts["steps"] += 1
         # one update moves every correlated pose, not only those of the robots that sent data
         self.robots = {robot_of(track_id) for track_id in self.graph.tracks}
@@ -296,6 +299,13 @@ class FusionCore:
         return set(self.robots)
 
     # ------------------------------------------------------------------ reading
+    def linked_robots(self) -> set[str]:
+        """The robots whose newest life is in the reference frame (estimator.lives)."""
+        if self.graph is None:
+            return set()
+        linked = self.graph.linked
+        return {robot_of(t) for t in self.graph.tracks if t in linked and self.lives.current(robot_of(t)) == t}
+
     @property
     def senders(self) -> int:
         """(robot, boot_id) pairs whose seqs admission remembers (bounded, estimator.boots)."""

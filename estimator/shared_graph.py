@@ -430,10 +430,9 @@ class SharedGraph(FixedLagMixin, GatingMixin):
         start = dict(self.config.known_starts).get(robot)
         if robot == self.config.reference_robot:
             start = self.config.reference_pose
-        old = self._continues.get(robot)
-        if start is None and old in self.linked and self.tracks[old].node_keys:
-            self._bridge(robot, key, old, stamp_ns)
-        elif start is not None:
+        if start is None and self._bridge(robot, key, stamp_ns):
+            return
+        if start is not None:
             self.linked.add(robot)
             self.linked_by[robot] = (stamp_ns, "start given")
             self._fresh[key] = _pose(start)
@@ -454,14 +453,23 @@ class SharedGraph(FixedLagMixin, GatingMixin):
         when its first node comes and `previous` is linked, it is bridged to it (see _bridge)."""
         self._continues[track_id] = previous
 
-    def _bridge(self, robot: str, key: int, old: str, stamp_ns: int) -> None:
-        """A rebooted robot's new first node `key` at `stamp_ns`, bounded by its previous life's last
+    def _bridge(self, robot: str, key: int, stamp_ns: int) -> bool:
+        """Whether `robot` is a rebooted robot's new track whose previous one is linked, and then its
+        new first node `key` at `stamp_ns`, bounded by its previous life's last
         pose: a zero-motion between factor whose covariance is unknown motion over the reboot gap dt,
         diag(gap_sigma_xy^2, gap_sigma_xy^2, gap_sigma_theta^2) * max(dt, REBOOT_MIN_GAP_S) [m^2, rad^2]
-        (a reboot loses the odometry of its last moments even when it was quick). The new track is
-        linked at once, with that uncertainty; measurements tighten it."""
+        (a reboot loses the odometry of its last moments even when it was quick), under the graph's
+        robust kernel (a robot carried far while down is an outlier of it, not a pull on the fleet).
+        The new track is linked at once, with that uncertainty; measurements tighten it. A gap longer
+        than the late window is no bound at all: False, and the new track starts as an island."""
+        old = self._continues.get(robot)
+        if old not in self.linked or not self.tracks[old].node_keys:
+            return False
         old_track = self.tracks[old]
-        ka = self._ensure_node(old, max(old_track.node_stamps[0], min(old_track.covered_until_ns, stamp_ns)))
+        end = old_track.covered_until_ns or old_track.node_stamps[-1]
+        if stamp_ns - end > self._late_ns:
+            return False
+        ka = self._ensure_node(old, max(old_track.node_stamps[0], min(end, stamp_ns)))
         ta = old_track.node_stamps[old_track.node_keys.index(ka)]
         dt = max(abs(stamp_ns - ta) * 1e-9, REBOOT_MIN_GAP_S)
         cfg = self.config
@@ -471,9 +479,10 @@ class SharedGraph(FixedLagMixin, GatingMixin):
         self.linked_by[robot] = (stamp_ns, "reboot")
         self._fresh[key] = value
         self._fresh_stamps[key] = stamp_ns
-        self._new.append((gtsam.BetweenFactorPose2(ka, key, gtsam.Pose2(), gtsam.noiseModel.Diagonal.Sigmas(sigmas)),
-                          None))
+        noise = self.robust(gtsam.noiseModel.Diagonal.Sigmas(sigmas))
+        self._new.append((gtsam.BetweenFactorPose2(ka, key, gtsam.Pose2(), noise), None))
         self.stats["reboots_bridged"] += 1
+        return True
 
     def _new_key(self, robot: str) -> int:
         n = self._next_node[robot]

@@ -4,7 +4,8 @@ Why: a covariance can be symmetric positive definite and still poison the graph.
 (or 1e-12) on a relative pose between two linked robots gives a square-root information of
 1e150 next to odometry's 1e2: iSAM2's elimination finds the system indeterminate, every later
 update fails, and the observation is already in the log. No sensor on a ground robot measures a
-position to better than 0.1 mm or a heading to better than 10 microradians, and none is so vague
+position to better than 10 um (motion capture: 0.1 mm) or a heading to better than 10 microradians,
+and none is so vague
 that its sigma exceeds 10 km: anything outside these bands is a unit or encoding error, refused at
 admission with the field, the value and the band.
 
@@ -13,10 +14,14 @@ entry is checked, and its correlation matrix must be well conditioned):
 
 | quantity                        | unit          | sigma floor | sigma ceiling |
 |---------------------------------|---------------|-------------|---------------|
-| length (range, position)        | m             | 1e-4        | 1e4           |
+| length (range, position)        | m             | 1e-5        | 1e4           |
 | angle (bearing, heading)        | rad           | 1e-5        | 10            |
 | linear rate noise density       | m / sqrt(s)   | 1e-6        | 1e3           |
 | angular rate noise density      | rad / sqrt(s) | 1e-7        | 1e2           |
+
+Odometry given as increments (delta_cov_3x3 over start_ns..stamp_ns) is checked as a density, its
+sigma over the square root of the interval, against the rate bands: the sigma of one step shrinks
+with the step.
 
 Values: lengths |x| <= 1e6 m (a site, not a continent), angles |theta| <= 100 rad (a wrapped angle
 carried as a huge number loses its digits), speeds |v| <= 100 m/s and turn rates |w| <= 100 rad/s.
@@ -36,7 +41,7 @@ from fleetloc.factors.errors import ValidationError
 
 #: unit name -> (sigma floor, sigma ceiling), see the module docstring
 SIGMA_BANDS: dict[str, tuple[float, float]] = {
-    "m": (1e-4, 1e4),
+    "m": (1e-5, 1e4),
     "rad": (1e-5, 10.0),
     "m/sqrt(s)": (1e-6, 1e3),
     "rad/sqrt(s)": (1e-7, 1e2),
@@ -72,14 +77,24 @@ def check_values(field: str, values: Sequence[float], units: Sequence[str]) -> N
             raise ValidationError(f"{field}[{i}]", v, f"|value| must be <= {limit:g} {unit}")
 
 
-def check_covariance_bands(field: str, cov: tuple[tuple[float, ...], ...], units: Sequence[str]) -> None:
+def check_covariance_bands(field: str, cov: tuple[tuple[float, ...], ...], units: Sequence[str],
+                           over_s: float | None = None) -> None:
     """A covariance (already checked symmetric positive definite) whose diagonal sigmas lie in their
-    units' bands and whose correlation matrix has no eigenvalue below MIN_CORRELATION_EIGENVALUE."""
+    units' bands and whose correlation matrix has no eigenvalue below MIN_CORRELATION_EIGENVALUE.
+
+    over_s: the covariance is of an increment over this many seconds, checked as a noise density
+    (sigma / sqrt(over_s) in the `units`, which are then per sqrt(s)): a 10 ms odometry step of a
+    good wheel has a sigma of 5e-5 m, a density of 5e-4 m/sqrt(s)."""
     units = tuple(units)
+    for i, unit in enumerate(units):
+        sigma = math.sqrt(cov[i][i] / over_s) if over_s else math.sqrt(cov[i][i])
+        lo, hi = SIGMA_BANDS[unit]
+        if not lo <= sigma <= hi:
+            per = f" over {over_s:g} s" if over_s else ""
+            raise ValidationError(f"{field}[{i}][{i}]", cov[i][i], f"sigma {sigma:.3g} {unit}{per} must be in "
+                                                                   f"[{lo:g}, {hi:g}] {unit}")
     if _CHECKED.get(cov) == units:
         return
-    for i, unit in enumerate(units):
-        check_sigma(f"{field}[{i}][{i}]", math.sqrt(cov[i][i]), unit)
     m = np.asarray(cov, dtype=float)
     d = 1.0 / np.sqrt(np.diag(m))
     smallest = float(np.linalg.eigvalsh(m * d[:, None] * d[None, :])[0])

@@ -59,7 +59,8 @@ class Odometry(Observation):
             check_vector("delta_xyt", self.delta_xyt, 3)
             check_covariance("delta_cov_3x3", self.delta_cov_3x3, 3)
             bounds.check_values("delta_xyt", self.delta_xyt, bounds.POSE_UNITS)
-            bounds.check_covariance_bands("delta_cov_3x3", self.delta_cov_3x3, bounds.POSE_UNITS)
+            bounds.check_covariance_bands("delta_cov_3x3", self.delta_cov_3x3, bounds.TWIST_PSD_UNITS,
+                                          over_s=self.duration_s)
             if self.twist_psd_3x3 is not None:
                 raise ValidationError("twist_psd_3x3", self.twist_psd_3x3, "goes with twist, not delta_xyt")
 

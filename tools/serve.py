@@ -328,11 +328,15 @@ def link_lines(graph, announced: set[str]) -> list[str]:
 
 def _status(server) -> str:
     """One status line's counts: what came in, what the graph holds (linked: robots in the reference
-    frame; the others are islands still waiting for their alignment)."""
-    c, graph = server.stats.counts, server.core.graph
-    return (f"received {c['received']} accepted {server.core.counts['accepted']} rejected {c['rejected']} "
-            f"duplicate {c['duplicate']} robots {len(server.core.robots)} linked {len(graph.linked) if graph else 0} "
-            f"stale {len(server.stale)} buffered {server.core.buffered}")
+    frame; the others are islands still waiting for their alignment), and what protected it:
+    over budget (dropped past a robot's budget, the robot told: transports.budget) and quarantined
+    (observations an estimator step failed on: estimator.containment), each shown once non-zero."""
+    c, core = server.stats.counts, server.core
+    line = (f"received {c['received']} accepted {core.counts['accepted']} rejected {c['rejected']} "
+            f"duplicate {c['duplicate']} robots {len(core.robots)} linked {len(core.linked_robots())} "
+            f"stale {len(server.stale)} buffered {core.buffered}")
+    extra = [f"{name.replace('_', ' ')} {c[name]}" for name in ("over_budget", "quarantined", "truth_refused") if c[name]]
+    return " ".join([line, *extra])
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -26,7 +26,8 @@ robot sends below its rate.
 Fleet share: every share_every_s the offered rates d_i of the robots (refused samples included) over
 the window that ended give the max-min level of fleet_rate_hz (water_level: sum_i min(d_i, L) =
 fleet_rate_hz, L = inf when everything fits). A robot asking for less than L is never limited; the
-heavier ones get L each. Without it, N flooders would each get rate_hz, which the estimator cannot
+heavier ones get L each, and no robot less than min_rate_hz (DEFAULT_MIN_RATE_HZ, 50 obs/s): a fleet
+of 100 real robots at 25 obs/s asks twice the fleet share and is not cut. Without it, N flooders would each get rate_hz, which the estimator cannot
 absorb for N = 10 (measured: 10 x 260 obs/s admitted beside 20 robots at 25 obs/s, p99 1.6 s against
 0.13 s calm); with it they share what the fleet leaves.
 
@@ -66,6 +67,10 @@ DEFAULT_BURST_S = 1.0
 DEFAULT_MAX_ROBOTS = 4096
 #: observations per second the whole fleet gets admitted while robots ask for more (the max-min share)
 DEFAULT_FLEET_RATE_HZ = 1200.0
+#: observations per second every robot gets whatever the fleet share says: a real robot sends 20-100 Hz
+#: of odometry plus tens of Hz of measurements, so a fleet of 100 robots at 25 obs/s (2,500 obs/s,
+#: above the fleet share) is never cut; the share only cuts the robots asking for more than this
+DEFAULT_MIN_RATE_HZ = 50.0
 
 
 def water_level(demands: list[float], capacity: float) -> float:
@@ -87,8 +92,11 @@ class RobotBudget:
     rate_hz, bytes_per_s: sustained budget per robot (math.inf: no limit on that one)
     fleet_rate_hz:  observations per second for all robots together while some ask for more: every
                     share_every_s the robots' offered rates d_i (refused samples included) give the
-                    max-min level L (water_level), and each robot's rate is min(rate_hz, L) until the
-                    next one (math.inf: no fleet limit)
+                    max-min level L (water_level), and each robot's rate is min(rate_hz, max(L,
+                    min_rate_hz)) until the next one (math.inf: no fleet limit)
+    min_rate_hz:    the rate no fleet share cuts a robot below (a fleet of many real robots is not
+                    throttled; invented robot ids can then exceed the fleet share, which only an ACL
+                    on robot ids prevents)
     burst_s:        depth of both buckets in seconds of their rate
     max_bytes:      the bytes bucket holds at least this much (the largest valid message)
     notice_every_s: at most one refusal notice per robot this often
@@ -96,15 +104,16 @@ class RobotBudget:
     """
 
     __slots__ = ("rate_hz", "bytes_per_s", "burst_s", "obs_cap", "bytes_cap", "notice_every_s", "max_robots",
-                 "refill_s", "fleet_rate_hz", "share_every_s", "level", "level_cap", "_share_t", "_next_share",
+                 "refill_s", "fleet_rate_hz", "min_rate_hz", "share_every_s", "level", "level_cap", "_share_t", "_next_share",
                  "_state", "_owed", "refused")
 
     def __init__(self, rate_hz: float = DEFAULT_RATE_HZ, bytes_per_s: float = DEFAULT_BYTES_PER_S, *,
                  burst_s: float = DEFAULT_BURST_S, max_bytes: int = 64 * 1024, notice_every_s: float = 0.2,
                  max_robots: int = DEFAULT_MAX_ROBOTS, fleet_rate_hz: float = DEFAULT_FLEET_RATE_HZ,
-                 share_every_s: float = 0.1) -> None:
+                 share_every_s: float = 0.1, min_rate_hz: float = DEFAULT_MIN_RATE_HZ) -> None:
         for name, v in (("rate_hz", rate_hz), ("bytes_per_s", bytes_per_s), ("burst_s", burst_s),
-                        ("fleet_rate_hz", fleet_rate_hz), ("share_every_s", share_every_s)):
+                        ("fleet_rate_hz", fleet_rate_hz), ("share_every_s", share_every_s),
+                        ("min_rate_hz", min_rate_hz)):
             if not (isinstance(v, (int, float)) and v > 0):  # NaN fails too
                 raise ValueError(f"{name}={v!r}: must be a number > 0")
         if not (isinstance(max_robots, int) and max_robots >= 2):
@@ -118,6 +127,7 @@ class RobotBudget:
         self.refill_s = max(self.obs_cap / self.rate_hz if math.isfinite(self.rate_hz) else 0.0,
                             self.bytes_cap / self.bytes_per_s if math.isfinite(self.bytes_per_s) else 0.0)
         self.fleet_rate_hz, self.share_every_s = float(fleet_rate_hz), float(share_every_s)
+        self.min_rate_hz = min(float(min_rate_hz), self.rate_hz)
         #: the observation rate [1/s] each robot gets now, min(rate_hz, the fleet's max-min level)
         self.level = self.rate_hz
         self.level_cap = self.obs_cap
@@ -209,7 +219,7 @@ class RobotBudget:
             if st[5]:
                 demands.append(st[5] / window)
                 st[5] = 0
-        self.level = max(1.0, min(self.rate_hz, water_level(demands, self.fleet_rate_hz)))
+        self.level = max(1.0, self.min_rate_hz, min(self.rate_hz, water_level(demands, self.fleet_rate_hz)))
         self.level_cap = max(1.0, self.level * self.burst_s)
         self._share_t, self._next_share = now, now + self.share_every_s
 

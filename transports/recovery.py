@@ -18,6 +18,7 @@ from pathlib import Path
 
 from fleetloc.estimator.containment import MessageId, Quarantine, StepFailed, replay_contained
 from fleetloc.estimator.fusion import FusionCore
+from fleetloc.estimator.shared_graph import GraphConfig
 from fleetloc.transports.log_integrity import Damage, DamagedLogError
 from fleetloc.transports.mcap_read import ReadStats
 from fleetloc.transports.sessions import SESSION_GAP_S, Session, choose, read_sessions
@@ -62,7 +63,7 @@ def rebuild(session: Session, make_core: MakeCore, quarantine: Quarantine,
 
 
 def recover(log_dir: str | Path, make_core: MakeCore, *, mode: str = "auto", gap_s: float = SESSION_GAP_S,
-            accept_damaged: bool = False, now_ns: int) -> Recovered:
+            accept_damaged: bool = False, now_ns: int, config: tuple[GraphConfig, bool] | None = None) -> Recovered:
     """The core a server starting on `log_dir` runs with (see the module docstring)."""
     sessions: list[Session] = []
     stats = ReadStats()
@@ -74,7 +75,7 @@ def recover(log_dir: str | Path, make_core: MakeCore, *, mode: str = "auto", gap
         sessions = read_sessions(log_dir, gap_s=gap_s, stats=stats, on_damage=refuse)
         if stats.damage:
             log.warning("%s", damage_summary(log_dir, stats))
-    chosen, line = choose(sessions, mode, now_ns, gap_s)
+    chosen, line = choose(sessions, mode, now_ns, gap_s, config)
     quarantine = Quarantine(dict(chosen.quarantined) if chosen is not None else {})
     if chosen is None:
         return Recovered(make_core(quarantine), sessions[-1].index + 1 if sessions else 1, False, line)

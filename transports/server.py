@@ -56,7 +56,7 @@ from fleetloc.transports.acks import ack_message
 from fleetloc.transports.budget import DEFAULT_BYTES_PER_S, DEFAULT_FLEET_RATE_HZ, DEFAULT_RATE_HZ, RobotBudget
 from fleetloc.transports.mcap_log import estimate_json
 from fleetloc.transports.refusals import ServerStats
-from fleetloc.estimator.containment import Quarantine, StepFailed, replay_contained
+from fleetloc.estimator.containment import Quarantine, StepFailed
 from fleetloc.transports.recovery import ignore_damage, rebuild, recover
 from fleetloc.transports.sessions import (QUARANTINE_SCHEMA, QUARANTINE_TOPIC, SESSION_GAP_S, SESSION_MODES,
                                           SESSION_SCHEMA, SESSION_TOPIC, read_sessions)
@@ -168,8 +168,6 @@ class FleetServer:
         #: the log's session this server runs (transports.sessions) and the line that said so at start
         self.session_index = 1
         self.session_line = ""
-        # without a log, the apply sequence a rebuild after a failed step replays (estimator.containment)
-        self._history: list | None = None if options.log_dir else []
         self.stats = ServerStats()
         self.latest: dict[str, RobotEstimate] = {}  # swapped whole by the worker, read by the queryable
         self.stale: set[str] = set()
@@ -220,7 +218,8 @@ class FleetServer:
         if o.log_dir:
             check_log_dir(o.log_dir)  # before anything else: a log that cannot be written is no service
             got = recover(o.log_dir, self._make_core, mode=o.session_mode, gap_s=o.session_gap_s,
-                          accept_damaged=o.accept_damaged_log, now_ns=time.time_ns())
+                          accept_damaged=o.accept_damaged_log, now_ns=time.time_ns(),
+                          config=(self.core.config, self.core.graph is None))
             self.core, self.recovered, self.session_index = got.core, got.observations, got.session
             self.session_line = f"{o.log_dir}: {got.line}"
             log.warning("%s", self.session_line)
@@ -235,6 +234,10 @@ class FleetServer:
                                                       "mode": "continue" if got.continued else "new"},
                                       schema_name="fleetloc.session", schema=SESSION_SCHEMA)
                 self.wal.write_config(self.core.config, self.core.graph is None)
+                if got.quarantined:  # found by this recovery (a log from a server that could not contain it)
+                    self.wal.write_record(QUARANTINE_TOPIC, {"watermark_ns": -1, "why": "found on recovery",
+                                                             "observations": [list(m) for m in got.quarantined]},
+                                          schema_name="fleetloc.quarantine", schema=QUARANTINE_SCHEMA)
             except OSError as exc:
                 raise ServerError(f"cannot write the log in {o.log_dir}: {exc}") from exc
         k = self.keys
@@ -457,8 +460,6 @@ class FleetServer:
         if verdict == "accept":
             if self.wal is not None:
                 self.wal.write_observation(obs, payload=payload)
-            else:
-                self._history.append(obs)
             self.core.accept(obs)
             self._last_data_wall = time.monotonic()
             if self._rerun is not None and obs.robot in self.latest and hasattr(obs, "target"):
@@ -499,8 +500,6 @@ class FleetServer:
         if w is not None:
             if self.wal is not None:
                 self.wal.write_json(CONTROL_TOPIC, {"watermark_ns": w})
-            else:
-                self._history.append(w)
             try:
                 try:
                     self.core.step(w, publish=lambda robots: self._publish_all(robots=robots))
@@ -526,27 +525,30 @@ class FleetServer:
                     self._acks[(robot, boot_id)] = rest
 
     def _contain(self, failed: StepFailed) -> None:
-        """A step failed (estimator.containment): quarantine its suspects, tell their robots, log it,
-        and rebuild the core from the session's apply sequence without them. Raises (the caller's
-        failed-step path) when the failure names nothing new to quarantine."""
-        quarantine = self.core.quarantine
-        new = quarantine.add(failed)
-        if not new:
+        """A step failed (estimator.containment): rebuild the core from the session's log, which meets
+        the same failure at the same step, isolates the observation that causes it (bisection) and
+        quarantines it; each one quarantined is refused to its robot (final), counted and recorded in
+        the log, so a replay starts with it quarantined. A failure that does not recur on the rebuild
+        quarantines nothing. Without a log there is nothing to rebuild from: the caller's failed-step
+        path (counted; max_failed_steps in a row stop the server)."""
+        if self.wal is None:
             raise failed.cause
-        for robot, boot_id, seq in sorted(new):
-            self._refuse(Refusal(robot, quarantine.reasons[(robot, boot_id, seq)], None, boot_id, seq))
-        self.stats.counts["quarantined"] += len(new)
-        if self.wal is not None:
-            self.wal.write_record(QUARANTINE_TOPIC, {"watermark_ns": failed.watermark_ns, "why": failed.why,
+        quarantine = self.core.quarantine
+
+        def quarantined(step: StepFailed, new: set) -> None:
+            for robot, boot_id, seq in sorted(new):
+                self._refuse(Refusal(robot, quarantine.reasons[(robot, boot_id, seq)], None, boot_id, seq))
+            self.stats.counts["quarantined"] += len(new)
+            self.wal.write_record(QUARANTINE_TOPIC, {"watermark_ns": step.watermark_ns, "why": step.why,
                                                      "observations": [list(m) for m in sorted(new)]},
                                   schema_name="fleetloc.quarantine", schema=QUARANTINE_SCHEMA)
-            session = next(s for s in read_sessions(self.options.log_dir, gap_s=self.options.session_gap_s,
-                                                    on_damage=ignore_damage) if s.index == self.session_index)
-            self.core, _, _ = rebuild(session, self._make_core, quarantine)
-        else:
-            self.core, _ = replay_contained(lambda: list(self._history), self._make_core, quarantine)
+
+        before = len(quarantine)
+        session = next(s for s in read_sessions(self.options.log_dir, gap_s=self.options.session_gap_s,
+                                                on_damage=ignore_damage) if s.index == self.session_index)
+        self.core, _, _ = rebuild(session, self._make_core, quarantine, on_quarantine=quarantined)
         log.warning("an estimator step failed (%s): %d observation(s) quarantined and refused, the estimator "
-                    "rebuilt without them", failed.why, len(new))
+                    "rebuilt from the log", failed.why, len(quarantine) - before)
         self._publish_all(refresh_frames=True)
 
     def _publish_all(self, robots=None, refresh_frames: bool = False, publish: bool = True) -> None:

@@ -21,6 +21,7 @@ e.g. a covariance beyond factors.bounds) is skipped and counted as refused, not 
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
@@ -141,21 +142,44 @@ def _open(sessions: list[Session], source, i: int, rec: LogRecord, started: str)
     return s
 
 
-def choose(sessions: list[Session], mode: str, now_ns: int, gap_s: float = SESSION_GAP_S) -> tuple[Session | None, str]:
+def choose(sessions: list[Session], mode: str, now_ns: int, gap_s: float = SESSION_GAP_S,
+           config: tuple[GraphConfig, bool] | None = None) -> tuple[Session | None, str]:
     """(the session to continue or None for a new one, the one line that says so) for a server
-    starting with `--session mode` on a log whose sessions are `sessions`."""
+    starting with `--session mode` on a log whose sessions are `sessions`, with the estimator
+    configuration `config` ((graph config, auto_reference), as its config record will say).
+
+    A session is continued only with the configuration it began with (a replay of the log uses that
+    one, so a continued session with other options would no longer replay to what was live): with
+    other options `auto` opens a new session and `continue` is refused (FleetlocError)."""
     if mode not in SESSION_MODES:
         raise FleetlocError(f"--session {mode!r}: must be one of {', '.join(SESSION_MODES)}")
     last = sessions[-1] if sessions else None
     if last is None:
         return None, "session 1 (a new log)"
     age_s = max(0.0, (now_ns - last.last_log_ns) / 1e9)
-    if mode == "continue" or (mode == "auto" and age_s <= gap_s):
+    changed = _changed(last.config, config)
+    if mode == "continue" and changed:
+        raise FleetlocError(f"--session continue: session {last.index} of the log began with other estimator "
+                            f"options ({changed}); start with those, or with --session new")
+    if mode == "continue" or (mode == "auto" and age_s <= gap_s and not changed):
         return last, (f"continuing session {last.index} ({last.observations:,} observations; the log was last "
                       f"written {_ago(age_s)} ago)")
-    why = "--session new" if mode == "new" else f"the log was last written {_ago(age_s)} ago, more than {gap_s:g} s"
+    why = ("--session new" if mode == "new" else f"the estimator options differ from session {last.index}'s "
+           f"({changed})" if changed else f"the log was last written {_ago(age_s)} ago, more than {gap_s:g} s")
     kept = f"session {last.index}" if last.index == 1 else f"sessions 1-{last.index}"
     return None, f"new session {last.index + 1} ({why}; {kept} stay in the log for replay)"
+
+
+def _changed(logged: tuple[GraphConfig, bool] | None, config: tuple[GraphConfig, bool] | None) -> str:
+    """The options that differ between a session's logged configuration and `config` ("" if none or
+    either is unknown), as `name logged -> new`, at most three named."""
+    if logged is None or config is None:
+        return ""
+    diffs = [f"{f.name} {getattr(logged[0], f.name)!r} -> {getattr(config[0], f.name)!r}"
+             for f in dataclasses.fields(GraphConfig) if getattr(logged[0], f.name) != getattr(config[0], f.name)]
+    if logged[1] != config[1]:
+        diffs.append(f"auto_reference {logged[1]} -> {config[1]}")
+    return ", ".join(diffs[:3]) + (f" and {len(diffs) - 3} more" if len(diffs) > 3 else "")
 
 
 def _ago(s: float) -> str:

@@ -23,7 +23,7 @@ def diag3(a, b, c):
 
 @pytest.mark.parametrize("v", [1e-300, 1e-12])
 def test_the_reported_poison_covariance_is_refused_naming_the_band(v) -> None:
-    with pytest.raises(FleetlocError, match=r"cov_3x3\[0\]\[0\].*sigma must be in \[0.0001, 10000\] m"):
+    with pytest.raises(FleetlocError, match=r"cov_3x3\[0\]\[0\]=1e-(300|12): sigma \S+ m must be in \[1e-05, 10000\] m"):
         codec.decode(relative_pose(diag3(v, v, v)))
 
 
@@ -65,3 +65,18 @@ def test_every_kind_checks_its_bands(kind, fields, bad) -> None:
     payload = json.dumps({"kind": kind, "schema_version": 1, "robot": "r0", "stamp_ns": 10**9, **fields})
     with pytest.raises(FleetlocError, match=bad):
         codec.decode(payload.encode())
+
+
+@pytest.mark.parametrize("sigma_m, ok", [(5e-5, True), (1e-6, True), (1e-9, False)])
+def test_odometry_increments_are_checked_as_densities_over_their_interval(sigma_m, ok) -> None:
+    """A 10 ms step: a good wheel (5e-5 m, 5e-4 m/sqrt(s)) and a robot standing still (1e-6 m, 1e-5
+    m/sqrt(s)) pass; 1e-9 m (1e-8 m/sqrt(s)) is below the linear density floor."""
+    var = sigma_m ** 2
+    payload = json.dumps({"kind": "odometry", "schema_version": 1, "robot": "r0", "stamp_ns": 10**9,
+                          "start_ns": 10**9 - 10**7, "delta_xyt": [0.005, 0.0, 0.0],
+                          "delta_cov_3x3": diag3(var, var, 1e-8)}).encode()
+    if ok:
+        assert codec.decode(payload).delta_cov_3x3[0][0] == var
+    else:
+        with pytest.raises(FleetlocError, match=r"delta_cov_3x3\[0\]\[0\].*m/sqrt\(s\) over 0.01 s"):
+            codec.decode(payload)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import time
 
 import numpy as np
@@ -19,8 +20,15 @@ def scene(n: int = 3, duration_s: float = 12.0, seed: int = 1):
     return simulate_team(n, duration_s, seed=seed, start_ns=time.time_ns() - int((duration_s + 5) * 1e9))
 
 
+#: the live tests stream at 50x real time (a 3-robot team is ~1,300 obs/s per robot then), past the
+#: per-robot and fleet budgets a real fleet never reaches: off unless a test sets them
+#: (tests/transports/test_live_flood.py does; the budget's maths: tests/transports/test_budget.py)
+NO_BUDGET = {"robot_rate_hz": math.inf, "robot_bytes_per_s": math.inf, "fleet_rate_hz": math.inf}
+
+
 def server(log_dir, sc, endpoint: str | None = None, graph: dict | None = None, **kw) -> FleetServer:
     cfg = GraphConfig(reference_robot="r0", reference_pose=sc.initial_poses["r0"], **(graph or {}))
+    kw = {**NO_BUDGET, **kw}
 
     def build(ep: str) -> FleetServer:
         return FleetServer(ServerOptions(fleet=FLEET, session=SessionOptions(listen=(ep,)), graph=cfg,

@@ -10,7 +10,8 @@ import pytest
 
 from fleetloc.factors import codec
 from fleetloc.tools.sources import load_source
-from fleetloc.transports.budget import DEFAULT_BURST_S, RobotBudget, water_level
+from fleetloc.transports.budget import (DEFAULT_BURST_S, DEFAULT_FLEET_RATE_HZ, DEFAULT_MIN_RATE_HZ, RobotBudget,
+                                       water_level)
 
 
 def offer(budget: RobotBudget, robot: str, times, nbytes: int = 300) -> int:
@@ -55,7 +56,8 @@ def test_water_level_meets_small_demands_and_splits_the_rest_equally():
 
 
 def test_a_fleet_share_holds_flooders_to_the_rest_and_never_limits_a_normal_robot():
-    b = RobotBudget(rate_hz=1000.0, bytes_per_s=math.inf, burst_s=0.5, fleet_rate_hz=300.0, share_every_s=0.25)
+    b = RobotBudget(rate_hz=1000.0, bytes_per_s=math.inf, burst_s=0.5, fleet_rate_hz=300.0, share_every_s=0.25,
+                    min_rate_hz=1.0)  # the share's maths alone (the floor: the next test)
     normal = {f"n{i}": 0 for i in range(10)}
     flooded = {f"f{i}": 0 for i in range(4)}
     for k, t in enumerate(np.arange(0, 20.0, 1e-4)):  # 4 flooders at 2.5 kHz each, 10 robots at 20 Hz
@@ -69,6 +71,23 @@ def test_a_fleet_share_holds_flooders_to_the_rest_and_never_limits_a_normal_robo
     # each flooder: its first burst at the full rate, then the share
     assert all(n <= 1000 * 0.5 + 0.5 * 1000 + 25 * 20 * 1.1 for n in flooded.values())
     assert sum(flooded.values()) / 20 < 300
+
+
+def test_a_fleet_of_100_real_robots_above_the_fleet_share_is_never_cut_and_flooders_still_are():
+    """100 robots at 20 Hz odometry + 5 Hz measurements (2,500 obs/s, twice the default fleet share):
+    each asks less than DEFAULT_MIN_RATE_HZ, so none is cut; a flooder beside them is held to it."""
+    b = RobotBudget()  # the server's defaults
+    robots = [f"r{i}" for i in range(100)]
+    admitted = {r: 0 for r in robots}
+    flooded = 0
+    for k, t in enumerate(np.arange(0, 10.0, 1e-3)):  # 1 kHz ticks
+        flooded += b.take("flooder", 300, t)
+        if k % 40 == 0:  # 25 Hz per robot, spread over the period
+            for r in robots:
+                admitted[r] += b.take(r, 300, t + 1e-6 * int(r[1:]))
+    assert b.fleet_rate_hz == DEFAULT_FLEET_RATE_HZ < 100 * 25
+    assert all(n == 250 for n in admitted.values()), min(admitted.values())  # every sample
+    assert flooded < 10 * DEFAULT_MIN_RATE_HZ + 1000  # its first burst, then the floor (the share is below it)
 
 
 def test_a_refused_robot_recovers_after_one_token_period():

@@ -16,6 +16,7 @@ import zenoh
 
 from live_helpers import FLEET, clients, endpoint_of, scene, server, wait_until
 from fleetloc.tools.bench_flood import flood_payload
+from fleetloc.transports.budget import DEFAULT_BYTES_PER_S, DEFAULT_FLEET_RATE_HZ
 from fleetloc.transports.streamer import robots_of, stream
 from fleetloc.transports.zenoh_keys import FleetKeys
 from fleetloc.transports.zenoh_session import SessionOptions, open_session
@@ -52,7 +53,8 @@ def _flood(endpoint: str, robot: str, start_ns: int, stop: threading.Event, out:
 def test_a_flooding_robot_cannot_starve_the_others(tmp_path):
     sc = scene(3, duration_s=12.0)
     robots = robots_of(sc.observations)
-    with server(tmp_path / "log", sc, robot_rate_hz=RATE_HZ) as srv:
+    with server(tmp_path / "log", sc, robot_rate_hz=RATE_HZ, robot_bytes_per_s=DEFAULT_BYTES_PER_S,
+                fleet_rate_hz=DEFAULT_FLEET_RATE_HZ) as srv:  # the server's budgets (live_helpers turns them off)
         ep = endpoint_of(srv)
         notices: list[dict] = []
         watcher = open_session(SessionOptions(mode="client", connect=(ep,)), retry_s=10.0)

@@ -7,9 +7,11 @@ import json
 import time
 
 import numpy as np
+import pytest
 from live_helpers import FLEET, clients, endpoint_of, final_xyt, scene, server, wait_until
 from fleetloc.estimator.fusion import FusionCore
 from fleetloc.estimator.shared_graph import GraphConfig
+from fleetloc.factors.errors import FleetlocError
 from fleetloc.transports.log_source import load_log
 from fleetloc.transports.sessions import read_sessions
 from fleetloc.transports.streamer import robots_of, stream
@@ -57,7 +59,7 @@ def test_the_reported_poison_covariance_is_refused_and_the_server_and_its_log_go
             for c in cs.values():
                 c.close()
     poison = next(r for r in refusals if r.get("boot_id") == "x")
-    assert "cov_3x3[0][0]" in poison["reason"] and "sigma must be in" in poison["reason"], poison
+    assert poison["reason"].startswith("cov_3x3[0][0]=1e-300: sigma 1e-150 m must be in [1e-05, 10000] m"), poison
     assert not poison["retryable"]
     assert srv.stats.counts["internal_errors"] == 0 and srv.core.counts["accepted"] == len(sc.observations)
     with server(tmp_path / "log", sc) as again:  # a restart on the log recovers, no traceback
@@ -97,3 +99,22 @@ def test_two_fleet_sessions_into_one_log_are_two_graphs_live_and_on_replay(tmp_p
         replayed = final_xyt(run.core, robots)
         for r in robots:
             assert np.array_equal(replayed[r], live[r]), (k, r)
+
+
+def test_session_modes_and_a_changed_configuration(tmp_path) -> None:
+    """--session new within the gap opens one; auto with other estimator options opens one (a replay
+    uses the session's first options); --session continue with other options is refused in one line."""
+    log_dir = tmp_path / "log"
+    sc = scene(n=2, duration_s=6.0, seed=3)
+    with server(log_dir, sc) as a:
+        _run_team(a, sc)
+    with server(log_dir, sc, session_mode="new") as b:  # within the 60 s gap, but told
+        assert b.session_index == 2 and b.recovered == 0 and "--session new" in b.session_line
+    with server(log_dir, sc) as c:  # auto, same options, a fresh log: continues session 2 (empty)
+        assert c.session_index == 2 and "continuing session 2" in c.session_line
+    with server(log_dir, sc, graph={"keyframe_s": 0.5}) as d:  # auto, other options: a new session
+        assert d.session_index == 3, d.session_line
+        assert "estimator options differ from session 2's (keyframe_s 1.0 -> 0.5)" in d.session_line
+    with pytest.raises(FleetlocError, match=r"--session continue: session 3 of the log began with other "
+                                            r"estimator options \(keyframe_s 0.5 -> 1.0\)"):
+        server(log_dir, sc, session_mode="continue")
