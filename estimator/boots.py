@@ -9,8 +9,9 @@ graph track per message. So:
   its SeqWindow (a resend of that boot is then judged by the late window, and the graph's own
   duplicate memory ignores what it already applied);
 - a robot's odometry from a boot id it has not sent odometry from before (a reboot) is refused
-  (final) when stamped less than `reboot_min_s` (default 2 s, data time) after its last odometry
-  boot's first stamp: no robot reboots that fast, two processes sending one robot's odometry do.
+  (final) when it starts before the last odometry of the robot's newest boot ends (two processes
+  sending one robot's odometry at once), or is stamped less than `reboot_min_s` (default 2 s, data
+  time) after that boot's first odometry (a reboot storm: no robot reboots that fast).
 """
 
 from __future__ import annotations
@@ -28,7 +29,8 @@ class Boots:
         self.max_boots = max_boots
         self.reboot_min_ns = int(reboot_min_s * 1e9)
         self._boots: dict[str, OrderedDict[str, None]] = {}  # robot -> its boots, oldest first
-        self._odometry: dict[str, OrderedDict[str, int]] = {}  # robot -> odometry boots -> first stamp
+        #: robot -> its odometry boots, oldest first -> [first stamp, last stamp] [ns]
+        self._odometry: dict[str, OrderedDict[str, list[int]]] = {}
 
     def check(self, obs: Observation) -> str | None:
         """Why `obs` must be refused (one line), or None."""
@@ -40,11 +42,16 @@ class Boots:
         if isinstance(obs, Odometry):
             odometry = self._odometry.get(obs.robot)
             if odometry and obs.boot_id not in odometry:
-                last = next(reversed(odometry.values()))
-                if obs.stamp_ns < last + self.reboot_min_ns:
-                    return (f"boot_id {obs.boot_id!r} sends odometry {(obs.stamp_ns - last) / 1e9:.3f} s after "
-                            f"another boot of {obs.robot} began: a robot reboots at most every "
-                            f"{self.reboot_min_ns / 1e9:g} s (two processes sending one robot's odometry?)")
+                newest = next(reversed(odometry))
+                first, last = odometry[newest]
+                if obs.start_ns < last:
+                    return (f"boot_id {obs.boot_id!r} sends odometry from {obs.start_ns}, before boot "
+                            f"{newest!r}'s odometry of {obs.robot} ends ({last}): two processes sending one "
+                            f"robot's odometry?")
+                if obs.stamp_ns < first + self.reboot_min_ns:
+                    return (f"boot_id {obs.boot_id!r} sends odometry {(obs.stamp_ns - first) / 1e9:.3f} s after "
+                            f"boot {newest!r} of {obs.robot} began: a robot reboots at most every "
+                            f"{self.reboot_min_ns / 1e9:g} s")
         return None
 
     def boots_of(self, robot: str) -> list[str]:
@@ -63,6 +70,9 @@ class Boots:
                 forgotten.append((obs.robot, old))
         if isinstance(obs, Odometry):
             odometry = self._odometry.setdefault(obs.robot, OrderedDict())
-            if obs.boot_id not in odometry:
-                odometry[obs.boot_id] = obs.stamp_ns
+            span = odometry.get(obs.boot_id)
+            if span is None:
+                odometry[obs.boot_id] = [obs.stamp_ns, obs.stamp_ns]
+            else:
+                span[1] = max(span[1], obs.stamp_ns)
         return forgotten

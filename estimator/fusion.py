@@ -36,7 +36,6 @@ from fleetloc.estimator.lives import Lives, robot_of
 from fleetloc.estimator.shared_graph import GraphConfig, SharedGraph
 from fleetloc.estimator.types import RobotEstimate
 from fleetloc.factors import LandmarkPosition, Observation, Odometry
-from fleetloc.factors.base import TargetedObservation
 
 log = logging.getLogger(__name__)
 
@@ -196,7 +195,7 @@ class FusionCore:
         if clock is not None and obs.stamp_ns < clock - self.window_ns:
             # final: the robots' newest stamps only grow, so a resend is as late
             return self._refusal(obs, f"stamp_ns {obs.stamp_ns} is {(clock - obs.stamp_ns) / 1e9:.1f} s before the "
-                                      f"newest data of {'/'.join(self._robots_of(obs))}: outside the "
+                                      f"newest data of {'/'.join(obs.robots())}: outside the "
                                       f"{self.window_ns / 1e9:g} s window")
         if len(self._heap) >= self.max_buffered:
             return self._refusal(obs, f"reorder buffer full ({self.max_buffered} observations)", retryable=True)
@@ -208,14 +207,8 @@ class FusionCore:
         ahead of the others (or one stamp near now among data hours old) makes only its own data, and
         measurements of it, late. A measurement is judged by every robot in it because the graph
         needs each one's odometry at its stamp (estimator.shared_graph)."""
-        stamps = [self._newest_of[r] for r in self._robots_of(obs) if r in self._newest_of]
+        stamps = [self._newest_of[r] for r in obs.robots() if r in self._newest_of]
         return max(stamps) if stamps else None
-
-    @staticmethod
-    def _robots_of(obs: Observation) -> list[str]:
-        if isinstance(obs, TargetedObservation) and obs.target_kind == "robot" and obs.target != obs.robot:
-            return [obs.robot, obs.target]
-        return [obs.robot]
 
     def accept(self, obs: Observation) -> None:
         """Take an admitted observation into the reorder buffer (call after it is logged)."""
@@ -300,11 +293,14 @@ class FusionCore:
 
     # ------------------------------------------------------------------ reading
     def linked_robots(self) -> set[str]:
-        """The robots whose newest life is in the reference frame (estimator.lives)."""
-        if self.graph is None:
+        """The robots whose newest life is in the reference frame (estimator.lives). Safe to call from
+        another thread than the one stepping: it reads copies (list() and set() of a dict or set are
+        single steps under the GIL)."""
+        graph = self.graph
+        if graph is None:
             return set()
-        linked = self.graph.linked
-        return {robot_of(t) for t in self.graph.tracks if t in linked and self.lives.current(robot_of(t)) == t}
+        tracks, linked = list(graph.tracks), set(graph.linked)
+        return {robot_of(t) for t in tracks if t in linked and self.lives.current(robot_of(t)) == t}
 
     @property
     def senders(self) -> int:

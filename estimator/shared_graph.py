@@ -183,7 +183,7 @@ class SharedGraph(FixedLagMixin, GatingMixin):
         is_map = isinstance(obs, LandmarkPosition)  # time-invariant: never too late, moves no clock
         # the late window is per robot: older than the newest stamp of a robot it involves (its sender,
         # a robot it measures) by more than late_window_s; one robot's clock does not age the others' data
-        newest = None if is_map else self._clock.latest(self._robots_of(obs))
+        newest = None if is_map else self._clock.latest(obs.robots())
         if newest is not None and obs.stamp_ns < newest - self._late_ns:
             self.stats["too_late"] += 1
             return
@@ -200,7 +200,7 @@ class SharedGraph(FixedLagMixin, GatingMixin):
         else:
             self._newest_ns = max(self._newest_ns, obs.stamp_ns)
             self._clock.note(obs.robot, obs.stamp_ns)
-            self._waiting.append((obs, self._robots_of(obs)))
+            self._waiting.append((obs, obs.robots()))
         if self._waiting:
             self._release_waiting()
 
@@ -600,12 +600,6 @@ class SharedGraph(FixedLagMixin, GatingMixin):
         self._new.extend((f, None) for f in kinds.to_factors(obs, self))
         self._sources.add(obs.message_id)
 
-    def _robots_of(self, obs: Observation) -> list[str]:
-        robots = [obs.robot]
-        if isinstance(obs, TargetedObservation) and obs.target_kind == "robot":
-            robots.append(obs.target)
-        return robots
-
     def _release_waiting(self, max_wait_ns: int | None = None) -> None:
         """Apply the waiting measurements whose robots' odometry now covers their stamp.
 
@@ -682,7 +676,7 @@ class SharedGraph(FixedLagMixin, GatingMixin):
     def _too_old(self, obs: Observation, robots: list[str] | None = None) -> bool:
         """Bounded mode: a robot the measurement involves (`robots`, default all of them) has forgotten
         its nodes at the stamp."""
-        for r in self._robots_of(obs) if robots is None else robots:
+        for r in obs.robots() if robots is None else robots:
             track = self.tracks.get(r)
             if track is not None and track.pruned_until_ns is not None and obs.stamp_ns < track.pruned_until_ns:
                 return True
@@ -745,7 +739,7 @@ class SharedGraph(FixedLagMixin, GatingMixin):
         island.ranges.clear()
         island.held = [obs for obs in island.held if not self._too_old(obs)]
         for obs in island.held:
-            others = [r for r in self._robots_of(obs) if r != robot]
+            others = [r for r in obs.robots() if r != robot]
             if all(r in self.linked for r in others):
                 evidence = self._link_evidence(robot, obs)
                 if isinstance(evidence, tuple):
@@ -795,7 +789,7 @@ class SharedGraph(FixedLagMixin, GatingMixin):
             self.stats["island_merge_priors"] += 1
         self.stats["islands_merged"] += 1
         for obs in island.held:
-            self._measurement(obs, self._robots_of(obs), replayed=True)
+            self._measurement(obs, obs.robots(), replayed=True)
 
 
 class _Weighted:

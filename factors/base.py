@@ -178,6 +178,10 @@ class Observation:
         """(robot, boot_id, seq): a second message with the same id is a duplicate."""
         return (self.robot, self.boot_id, self.seq)
 
+    def robots(self) -> list[str]:
+        """The robots the observation involves: its sender, and a robot it measures."""
+        return [self.robot]
+
 
 @dataclass(frozen=True, kw_only=True)
 class TargetedObservation(Observation):
@@ -193,3 +197,6 @@ class TargetedObservation(Observation):
         if self.target_kind == "robot" and self.target == self.robot:
             raise ValidationError("target", self.target, "a robot cannot observe itself")
         super().__post_init__()
+
+    def robots(self) -> list[str]:
+        return [self.robot, self.target] if self.target_kind == "robot" else [self.robot]

@@ -10,6 +10,7 @@ import sys
 import threading
 import time
 
+from fleetloc.estimator.lives import SEPARATOR, robot_of
 from fleetloc.factors.base import check_id
 from fleetloc.factors.errors import FleetlocError, ValidationError
 from fleetloc.tools.commands import Parser, non_negative_float, number, positive_float, run_parsed
@@ -322,7 +323,8 @@ def link_lines(graph, announced: set[str]) -> list[str]:
             lines.append(f"robot {robot} sets the reference frame (its start is the reference pose)")
             continue
         when = f" at data time {(stamp_ns - t_ref) * 1e-9:.1f} s" if t_ref is not None else ""
-        lines.append(f"robot {robot} joined the reference frame ({by}){when}")
+        name = robot if SEPARATOR not in robot else f"{robot_of(robot)} (after its reboot {robot.rsplit(SEPARATOR, 1)[1]})"
+        lines.append(f"robot {name} joined the reference frame ({by}){when}")
     return lines
 
 

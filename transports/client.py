@@ -71,6 +71,9 @@ class RobotClient:
         self.acked_seq = -1
         self.resends = 0
         self.retry_after_s = retry_after_s
+        #: an observation unacknowledged this long [s] is sent again even with no gap shown (acks come
+        #: every ack_every_s, 0.2 s by default, plus a step)
+        self.ack_timeout_s = max(5.0 * retry_after_s, 3.0)
         self._on_estimate = on_estimate
         self._seq = 0
         self._lock = threading.Lock()
@@ -110,6 +113,7 @@ class RobotClient:
                                      f"(limit {self._outbox_limit}): is the server running?")
             self._outbox[obs.seq] = (key, payload, time.monotonic())
             self._publisher(key).put(payload)
+        self._schedule_retry()  # a lost tail (nothing after it acked) is sent again after ack_timeout_s
         return obs
 
     def publish_truth(self, stamp_ns: int, xyt) -> None:
@@ -150,15 +154,20 @@ class RobotClient:
     def _resend_due(self) -> int:
         """Send again what is due (the retry timer): each gap below the highest seq an ack covered, each
         seq refused as retryable (every unacked one after a refusal naming none), if last sent at least
-        retry_after_s ago (a gap younger than that may still be on its way). Returns how many."""
+        retry_after_s ago (a gap younger than that may still be on its way), and anything unacked for
+        ack_timeout_s (a lost tail: no later seq was acked to show the gap). Returns how many."""
         with self._lock:
             self._retry_timer = None
+            if self._closed:
+                return 0
             now = time.monotonic()
             due = []
             for seq, (key, payload, sent) in self._outbox.items():
-                if seq >= self._covered and not self._retry_all and not self._retry:
-                    break  # ascending: no gap, nothing retryable past here
-                if (seq < self._covered or self._retry_all or seq in self._retry) and now - sent >= self.retry_after_s:
+                age = now - sent
+                if seq >= self._covered and not self._retry_all and not self._retry and age < self.ack_timeout_s:
+                    break  # ascending: no gap, nothing retryable or overdue past here
+                if (((seq < self._covered or self._retry_all or seq in self._retry) and age >= self.retry_after_s)
+                        or age >= self.ack_timeout_s):
                     due.append((seq, key, payload))
             for seq, key, payload in due:
                 self._publisher(key).put(payload)
@@ -166,7 +175,7 @@ class RobotClient:
                 self._retry.discard(seq)
             self._retry_all = False
             self.resends += len(due)
-            again = bool(self._retry) or bool(self._outbox) and next(iter(self._outbox)) < self._covered
+            again = bool(self._retry) or bool(self._outbox)
         if again:  # not due yet: look again later
             self._schedule_retry()
         return len(due)

@@ -29,7 +29,7 @@ from fleetloc.factors.odometry import compose_xyt
 from fleetloc.transports.mcap_read import ReadStats
 from fleetloc.estimator.containment import Quarantine, replay_contained
 from fleetloc.transports.sessions import Session, read_sessions
-from fleetloc.transports.wal import has_log
+from fleetloc.transports.wal import has_log, ignore_damage
 
 
 @dataclass
@@ -65,7 +65,7 @@ def load_log(path: str | Path, graph: GraphConfig | None = None, *, auto_referen
     if not has_log(path):
         raise FleetlocError(f"{path}: no fleetloc MCAP log here (expected a .mcap file or a log directory)")
     stats = ReadStats()
-    sessions = read_sessions(path, stats=stats, on_damage=_ignore_damage)  # said by the caller (replay_log)
+    sessions = read_sessions(path, stats=stats, on_damage=ignore_damage)  # said by the caller (replay_log)
     if not sessions:
         raise FleetlocError(f"{path}: the log holds no observations")
     if session is not None and not 1 <= session <= len(sessions):
@@ -78,7 +78,7 @@ def load_log(path: str | Path, graph: GraphConfig | None = None, *, auto_referen
         cfg, auto = graph or GraphConfig(), auto_reference
     live: dict[str, list[PoseEstimate]] = defaultdict(list)
     refused: list = []
-    events = list(chosen.events(on_damage=_ignore_damage, refused=refused))
+    events = list(chosen.events(on_damage=ignore_damage, refused=refused))
     observations = [e for e in events if not isinstance(e, int)]
 
     def publisher(core: FusionCore):
@@ -123,7 +123,7 @@ def load_log(path: str | Path, graph: GraphConfig | None = None, *, auto_referen
 
 def _truth_in_reference_frame(session: Session, core: FusionCore, reference: str | None) -> dict[str, Trajectory]:
     rows: dict[str, list[tuple[int, float, float, float]]] = defaultdict(list)
-    for rec in session.records(on_damage=_ignore_damage):
+    for rec in session.records(on_damage=ignore_damage):
         if not rec.topic.endswith("/truth"):
             continue
         d = rec.data
@@ -149,7 +149,3 @@ def _truth_in_reference_frame(session: Session, core: FusionCore, reference: str
     inv = (-(c * x + s * y), -(-s * x + c * y), -th)
     ref_T_world = compose_xyt(tuple(core.config.reference_pose), inv)
     return {r: Trajectory(t.stamps_ns, np.array([compose_xyt(ref_T_world, p) for p in t.xyt])) for r, t in truth.items()}
-
-
-def _ignore_damage(_damage) -> None:
-    """Damage is replayed around (offline analysis of what is intact); replay_log says it in one line."""

@@ -22,7 +22,7 @@ from fleetloc.estimator.shared_graph import GraphConfig
 from fleetloc.transports.log_integrity import Damage, DamagedLogError
 from fleetloc.transports.mcap_read import ReadStats
 from fleetloc.transports.sessions import SESSION_GAP_S, Session, choose, read_sessions
-from fleetloc.transports.wal import ACCEPT_HINT, damage_summary, has_log
+from fleetloc.transports.wal import ACCEPT_HINT, damage_summary, has_log, ignore_damage
 
 log = logging.getLogger(__name__)
 
@@ -87,7 +87,3 @@ def recover(log_dir: str | Path, make_core: MakeCore, *, mode: str = "auto", gap
     if quarantined:
         line += f"; {len(quarantined)} quarantined (an estimator step failed on them)"
     return Recovered(core, chosen.index, True, line, n, refused, quarantined)
-
-
-def ignore_damage(_damage: Damage) -> None:
-    """on_damage for a read after the start's: what damage the log has was decided on then."""

@@ -57,10 +57,10 @@ from fleetloc.transports.budget import DEFAULT_BYTES_PER_S, DEFAULT_FLEET_RATE_H
 from fleetloc.transports.mcap_log import estimate_json
 from fleetloc.transports.refusals import ServerStats
 from fleetloc.estimator.containment import Quarantine, StepFailed
-from fleetloc.transports.recovery import ignore_damage, rebuild, recover
+from fleetloc.transports.recovery import rebuild, recover
 from fleetloc.transports.sessions import (QUARANTINE_SCHEMA, QUARANTINE_TOPIC, SESSION_GAP_S, SESSION_MODES,
                                           SESSION_SCHEMA, SESSION_TOPIC, read_sessions)
-from fleetloc.transports.wal import CONTROL_TOPIC, open_wal, truth_of
+from fleetloc.transports.wal import CONTROL_TOPIC, ignore_damage, open_wal, truth_of
 from fleetloc.transports.zenoh_keys import RESERVED_IDS, FleetKeys
 from fleetloc.transports.zenoh_session import DEFAULT_ENDPOINT, SessionOptions, open_session
 

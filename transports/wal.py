@@ -18,11 +18,12 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import orjson
 
+from fleetloc.estimator.containment import apply_events  # noqa: F401 - the log's apply loop, re-exported
 from fleetloc.estimator.fusion import FusionCore
 from fleetloc.estimator.shared_graph import GraphConfig
 from fleetloc.factors import Observation, codec
@@ -123,30 +124,16 @@ def wal_events(source: str | Path, stats: ReadStats | None = None,
 
     Damage goes to `on_damage` (which may raise to stop) and `stats.damage`; the intact records are
     the sequence either way (a checksum-failed record is never applied)."""
-    for rec in read_log(source, stats=stats, on_damage=on_damage or _ignore):
+    for rec in read_log(source, stats=stats, on_damage=on_damage or ignore_damage):
         if rec.topic == CONTROL_TOPIC:
             yield int(rec.data["watermark_ns"])
         elif is_observation_record(rec):
             yield codec.from_dict(rec.data)
 
 
-def apply_events(events: Iterable[Observation | int], core: FusionCore,
-                 publish: Callable[[set[str]], None] | None = None) -> int:
-    """Feed a log's apply sequence to `core` the way the server did: observations to accept, step
-    watermarks to step (with `publish(robots)` at the point the server published, before any
-    marginalisation). Returns the number of observations applied."""
-    n = 0
-    for event in events:
-        if isinstance(event, int):
-            core.step(event, publish=publish)
-        else:
-            core.accept(event)
-            n += 1
-    return n
-
-
-def _ignore(_: Damage) -> None:
-    """on_damage that only lets stats.damage collect it."""
+def ignore_damage(_: Damage) -> None:
+    """on_damage that only lets stats.damage collect it (a read after the damage was decided on, or
+    an offline replay of what is intact)."""
 
 
 def replay_wal(source: str | Path, core: FusionCore, *, accept_damaged: bool = False,
@@ -176,7 +163,7 @@ def replay_wal(source: str | Path, core: FusionCore, *, accept_damaged: bool = F
 def scan_log(source: str | Path) -> ReadStats:
     """Read the whole log once for what it met (damage, files without checksums), applying nothing."""
     stats = ReadStats()
-    for _ in read_log(source, strict=False, stats=stats, on_damage=_ignore):
+    for _ in read_log(source, strict=False, stats=stats, on_damage=ignore_damage):
         pass
     return stats
 

@@ -39,9 +39,12 @@ def test_a_robot_rebooting_faster_than_reboot_min_s_is_refused_and_a_real_reboot
     fast = admit_accept(core, odo("r0", "boot2", 1.5))
     assert isinstance(fast, Refusal) and "reboots at most every 2 s" in fast.reason
     assert admit_accept(core, odo("r0", "boot1", 1.6, seq=1)) == "accept"  # its own boot: not a reboot
+    assert admit_accept(core, odo("r0", "boot1", 3.2, seq=2)) == "accept"
+    overlap = admit_accept(core, odo("r0", "boot9", 3.0))  # while boot1 still sends: a second process
+    assert isinstance(overlap, Refusal) and "two processes" in overlap.reason
     assert admit_accept(core, Range(robot="r0", boot_id="camera", stamp_ns=int(1.7 * S), target="r1",
                                     range_m=2.0, sigma_m=0.1)) == "accept"  # another process: no odometry
-    assert admit_accept(core, odo("r0", "boot3", 3.5)) == "accept"  # 2.5 s after boot1 began: a reboot
+    assert admit_accept(core, odo("r0", "boot3", 3.5)) == "accept"  # after boot1 ended, 2.5 s after it began
 
 
 def test_only_the_newest_boots_of_a_robot_are_remembered() -> None:

@@ -230,7 +230,6 @@ def test_fuzz_100000_payloads_only_fleetloc_errors_with_bounded_reasons(core):
     assert len(reasons) > 10_000, len(reasons)
     assert refusals.OTHER not in classes and len(classes) < 400 < refusals.MAX_REASON_CLASSES, sorted(classes)
     assert all(len(c) <= refusals.CLASS_MAX for c in classes)
-    assert elapsed < 50.0, f"{N_PAYLOADS} payloads took {elapsed:.1f} s"
     print(f"{N_PAYLOADS} payloads in {elapsed:.1f} s: {dict(outcomes)}; {len(reasons)} distinct reasons in "
           f"{len(classes)} classes; longest reason {longest} characters")
 

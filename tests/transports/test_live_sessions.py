@@ -11,8 +11,10 @@ import pytest
 from live_helpers import FLEET, clients, endpoint_of, final_xyt, scene, server, wait_until
 from fleetloc.estimator.fusion import FusionCore
 from fleetloc.estimator.shared_graph import GraphConfig
+from fleetloc.factors import RelativePose
 from fleetloc.factors.errors import FleetlocError
 from fleetloc.transports.log_source import load_log
+from fleetloc.transports.wal import CONTROL_TOPIC, Wal
 from fleetloc.transports.sessions import read_sessions
 from fleetloc.transports.streamer import robots_of, stream
 from fleetloc.transports.zenoh_keys import FleetKeys
@@ -118,3 +120,39 @@ def test_session_modes_and_a_changed_configuration(tmp_path) -> None:
     with pytest.raises(FleetlocError, match=r"--session continue: session 3 of the log began with other "
                                             r"estimator options \(keyframe_s 0.5 -> 1.0\)"):
         server(log_dir, sc, session_mode="continue")
+
+
+def _unchecked(cls, d: dict):
+    """An observation of `d`'s fields built without its checks (as an older server's codec passed it)."""
+    obs = object.__new__(cls)
+    obs.__dict__.update({k: tuple(map(tuple, v)) if k.startswith("cov") else tuple(v) if isinstance(v, list) else v
+                         for k, v in d.items() if k not in ("kind", "schema_version")})
+    return obs
+
+
+def test_a_log_from_an_older_server_with_an_observation_now_out_of_band_recovers(tmp_path) -> None:
+    """A log written before factors.bounds held the reported diag(1e-300) relative pose (the old
+    server accepted and logged it, then failed every step on recovery): a server recovers the log's
+    other observations, says how many it skipped, and replay agrees."""
+    sc = scene(n=3, duration_s=10.0, seed=5)
+    obs = sorted(sc.observations, key=lambda o: o.stamp_ns)
+    poison = json.dumps({"kind": "relative_pose", "schema_version": 1, "robot": "r0", "stamp_ns": obs[100].stamp_ns,
+                         "boot_id": "x", "seq": 0, "target": "r1", "target_kind": "robot", "pose_xyt": [1, 0.5, 0.1],
+                         "cov_3x3": [[1e-300, 0, 0], [0, 1e-300, 0], [0, 0, 1e-300]]}).encode()
+    log_dir = tmp_path / "log"
+    with Wal(log_dir, FLEET) as wal:  # what the older server wrote: the observations and its steps
+        for i, o in enumerate(obs):
+            wal.write_observation(o)
+            if i == 100:  # on r0's relative_pose topic, as the older server logged it
+                wal.write_observation(_unchecked(RelativePose, json.loads(poison)), payload=poison)
+            if i % 20 == 19:
+                wal.write_json(CONTROL_TOPIC, {"watermark_ns": o.stamp_ns})
+        wal.write_json(CONTROL_TOPIC, {"watermark_ns": obs[-1].stamp_ns})
+    with server(log_dir, sc, session_mode="continue") as srv:
+        assert srv.recovered == len(obs) and not srv.failed.is_set()
+        assert "1 logged observation(s) now refused by the codec were skipped" in srv.session_line
+        live = final_xyt(srv.core, robots_of(obs))
+    run = load_log(log_dir)
+    assert run.stats["refused_on_replay"] == 1
+    for r in robots_of(obs):
+        assert np.array_equal(final_xyt(run.core, [r])[r], live[r]), r

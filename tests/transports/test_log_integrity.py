@@ -7,7 +7,6 @@ digit, a deleted file) and restarts a real server, `fleetloc serve` or `fleetloc
 
 from __future__ import annotations
 
-import dataclasses
 import logging
 import shutil
 import subprocess
@@ -27,7 +26,6 @@ from fleetloc.tools.cli import main
 from fleetloc.transports.log_integrity import DamagedLogError
 from fleetloc.transports.mcap_log import McapLog
 from fleetloc.transports.mcap_read import ReadStats, log_files, read_log, read_observations
-from fleetloc.transports.server import ServerOptions
 from fleetloc.transports.streamer import robots_of, stream
 from fleetloc.transports.wal import replay_wal
 from fleetloc.transports.zenoh_session import free_tcp_endpoint
@@ -181,8 +179,6 @@ def test_accepting_the_damage_recovers_the_intact_records_and_says_so(pristine, 
     assert f"replayed the intact {n:,} observations" in warnings[0]
 
 
-@pytest.mark.skipif("accept_damaged_log" not in {f.name for f in dataclasses.fields(ServerOptions)},
-                    reason="ServerOptions.accept_damaged_log not added yet (transports/server.py)")
 def test_a_server_told_to_accept_the_damage_starts_on_the_intact_records(pristine, tmp_path):
     log_dir, files, originals = _copy(pristine, tmp_path)
     files[2].unlink()
