@@ -18,7 +18,7 @@ from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import CompressionType, Writer
 
 from live_helpers import FLEET, clients, endpoint_of, scene, server, wait_until
-from test_mcap_log import _FailingFile, make_obs
+from test_mcap_log import failing_log_files, make_obs
 from fleetloc.estimator.fusion import FusionCore
 from fleetloc.estimator.shared_graph import GraphConfig
 from fleetloc.factors import codec
@@ -74,12 +74,17 @@ def _refusal(log_dir: Path, sc) -> str:
     return text
 
 
-def test_a_middle_file_cut_in_half_is_refused_with_the_number_lost(pristine, tmp_path):
-    log_dir, files, originals = _copy(pristine, tmp_path)
+def _cut_middle_in_half(files, originals) -> tuple[Path, int]:
+    """Cut the log's middle file in half; returns it and how many observations that lost."""
     middle = files[len(files) // 2]
     data = middle.read_bytes()
     middle.write_bytes(data[:len(data) // 2])
-    lost = _obs_in(originals[len(files) // 2]) - _obs_in(middle)  # counted by reading, not by the checks
+    return middle, _obs_in(originals[len(files) // 2]) - _obs_in(middle)
+
+
+def test_a_middle_file_cut_in_half_is_refused_with_the_number_lost(pristine, tmp_path):
+    log_dir, files, originals = _copy(pristine, tmp_path)
+    middle, lost = _cut_middle_in_half(files, originals)  # counted by reading, not by the checks
     assert lost > 10
     text = _refusal(log_dir, pristine[1])
     assert middle.name in text and "ends without its footer" in text and f"({lost:,} of them observations)" in text
@@ -164,10 +169,7 @@ def test_a_deleted_middle_file_and_a_deleted_last_file_are_said(pristine, tmp_pa
 
 def test_accepting_the_damage_recovers_the_intact_records_and_says_so(pristine, tmp_path, caplog):
     log_dir, files, originals = _copy(pristine, tmp_path)
-    middle = files[len(files) // 2]
-    data = middle.read_bytes()
-    middle.write_bytes(data[:len(data) // 2])
-    lost = _obs_in(originals[len(files) // 2]) - _obs_in(middle)
+    middle, lost = _cut_middle_in_half(files, originals)
     sc = pristine[1]
     core = FusionCore(GraphConfig(reference_robot="r0", reference_pose=sc.initial_poses["r0"]))
     with caplog.at_level(logging.WARNING, logger="fleetloc.transports.wal"):
@@ -202,10 +204,7 @@ def test_serve_refuses_a_damaged_log_in_one_error_line(pristine, tmp_path):
 
 def test_replay_of_a_damaged_log_says_the_damage_in_one_warning_line(pristine, tmp_path, capsys):
     log_dir, files, originals = _copy(pristine, tmp_path)
-    middle = files[len(files) // 2]
-    data = middle.read_bytes()
-    middle.write_bytes(data[:len(data) // 2])
-    lost = _obs_in(originals[len(files) // 2]) - _obs_in(middle)
+    middle, lost = _cut_middle_in_half(files, originals)
     assert main(["replay", str(log_dir), "--no-progress"]) == 0
     err = capsys.readouterr().err
     warnings = [line for line in err.splitlines() if line.startswith("fleetloc: warning:")]
@@ -217,19 +216,7 @@ def test_replay_of_a_damaged_log_says_the_damage_in_one_warning_line(pristine, t
 def test_a_failed_write_or_a_killed_writer_is_not_damage(tmp_path, monkeypatch):
     """A disk-full write abandons its file (a torn middle file); a writer killed after opening its next
     file leaves it without records: nothing acknowledged is lost, so nothing is refused."""
-    import fleetloc.transports.mcap_log as mcap_log
-
-    files: list[_FailingFile] = []
-    real_open = open
-
-    def failing_open(path, mode="r", *args, **kwargs):
-        fh = real_open(path, mode, *args, **kwargs)
-        if "x" in mode:
-            files.append(_FailingFile(fh))
-            return files[-1]
-        return fh
-
-    monkeypatch.setattr(mcap_log, "open", failing_open, raising=False)
+    files = failing_log_files(monkeypatch)
     log = McapLog(tmp_path, "f")
     for i in range(3):
         log.write_observation(make_obs("range", i))

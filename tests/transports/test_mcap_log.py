@@ -256,7 +256,9 @@ class _FailingFile:
         return getattr(self._fh, name)
 
 
-def test_a_failed_write_abandons_its_file_so_no_torn_record_sits_mid_file(tmp_path: Path, monkeypatch) -> None:
+def failing_log_files(monkeypatch) -> list["_FailingFile"]:
+    """Make every file McapLog creates a _FailingFile (its writes can be made to fail); returns them,
+    in the order they are created."""
     import fleetloc.transports.mcap_log as mcap_log
 
     files: list[_FailingFile] = []
@@ -270,6 +272,11 @@ def test_a_failed_write_abandons_its_file_so_no_torn_record_sits_mid_file(tmp_pa
         return fh
 
     monkeypatch.setattr(mcap_log, "open", failing_open, raising=False)
+    return files
+
+
+def test_a_failed_write_abandons_its_file_so_no_torn_record_sits_mid_file(tmp_path: Path, monkeypatch) -> None:
+    files = failing_log_files(monkeypatch)
     written = [make_obs("range", i) for i in range(6)]
     log = McapLog(tmp_path, "f")
     for obs in written[:3]:

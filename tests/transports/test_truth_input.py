@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 
 import pytest
+import zenoh
 
 from live_helpers import FLEET, endpoint_of, scene, server, wait_until
 from fleetloc.factors.errors import DecodeError
@@ -37,7 +38,9 @@ def test_bad_truth_on_a_live_server_is_counted_not_logged(tmp_path) -> None:
     with server(tmp_path / "log", sc) as srv:
         raw = open_session(SessionOptions(mode="client", connect=(endpoint_of(srv),)))
         try:
-            pub = raw.declare_publisher(FleetKeys(FLEET).truth("r1"))
+            pub = raw.declare_publisher(FleetKeys(FLEET).truth("r1"), congestion_control=zenoh.CongestionControl.BLOCK,
+                                        reliability=zenoh.Reliability.RELIABLE)
+            assert wait_until(lambda: pub.matching_status.matching, 5.0)  # else the first puts go nowhere
             for payload in BAD * 3:  # within the truth budget (transports.budget)
                 pub.put(payload)
             pub.put(json.dumps(GOOD).encode())
