@@ -31,7 +31,8 @@ from fleetloc.estimator.shared_graph import GraphConfig
 from fleetloc.factors import Observation, codec
 from fleetloc.factors.errors import FleetlocError
 from fleetloc.transports.mcap_read import LogRecord, ReadStats, is_observation_record, read_log
-from fleetloc.transports.wal import CONFIG_TOPIC, CONTROL_TOPIC, config_of
+from fleetloc.transports.config_record import config_of
+from fleetloc.transports.wal import CONFIG_TOPIC, CONTROL_TOPIC
 
 log = logging.getLogger(__name__)
 
@@ -114,6 +115,7 @@ def read_sessions(source: str | Path, *, gap_s: float = SESSION_GAP_S, stats: Re
             else:
                 cur.runs += 1
         elif rec.topic == CONFIG_TOPIC:
+            config = config_of(rec.data)  # every one checked: a record this code cannot read is refused
             if not decided:  # a log from before session records: the gap rule at each server start
                 if cur is None or (last_ns is not None and rec.log_time_ns - last_ns > gap_s * 1e9):
                     cur = _open(sessions, source, i, rec, "gap" if cur is not None else "new")
@@ -121,7 +123,7 @@ def read_sessions(source: str | Path, *, gap_s: float = SESSION_GAP_S, stats: Re
                     cur.runs += 1
             decided = False
             if cur.config is None:
-                cur.config = config_of(rec.data)
+                cur.config = config
         elif cur is None:
             cur = _open(sessions, source, i, rec, "new")
         if rec.topic == QUARANTINE_TOPIC:

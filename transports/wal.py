@@ -15,7 +15,6 @@ checks replay as before, with a note (INFO) that they have no checksums.
 
 from __future__ import annotations
 
-import dataclasses
 import logging
 import math
 from collections.abc import Callable, Iterator
@@ -29,6 +28,7 @@ from fleetloc.estimator.shared_graph import GraphConfig
 from fleetloc.factors import Observation, codec
 from fleetloc.factors.base import MAX_STAMP_NS
 from fleetloc.factors.errors import DecodeError
+from fleetloc.transports.config_record import config_of, config_record
 from fleetloc.transports.log_integrity import Damage, DamagedLogError, lost_text
 from fleetloc.transports.mcap_log import McapLog
 from fleetloc.transports.mcap_read import LogRecord, ReadStats, is_observation_record, log_files, read_log
@@ -41,7 +41,8 @@ ACCEPT_HINT = ("refusing to start on a log that lost acknowledged data (--accept
 CONTROL_TOPIC = "fleetloc/_control/step"
 CONFIG_TOPIC = "fleetloc/_control/config"
 CONFIG_SCHEMA = {"$schema": "https://json-schema.org/draft/2020-12/schema", "title": "fleetloc.config",
-                 "type": "object", "properties": {"graph": {"type": "object"}, "auto_reference": {"type": "boolean"}},
+                 "type": "object", "properties": {"version": {"type": "integer", "minimum": 1},
+                                                  "graph": {"type": "object"}, "auto_reference": {"type": "boolean"}},
                  "required": ["graph"]}
 CONTROL_SCHEMA = {"$schema": "https://json-schema.org/draft/2020-12/schema", "title": "fleetloc.step",
                   "type": "object", "properties": {"watermark_ns": {"type": "integer"}},
@@ -80,8 +81,8 @@ class Wal(McapLog):
 
     def write_config(self, graph: GraphConfig, auto_reference: bool) -> None:
         """The estimator configuration this server runs with (a replay of the log uses it)."""
-        self.write_record(CONFIG_TOPIC, {"graph": dataclasses.asdict(graph), "auto_reference": auto_reference},
-                          schema_name="fleetloc.config", schema=CONFIG_SCHEMA)
+        self.write_record(CONFIG_TOPIC, config_record(graph, auto_reference), schema_name="fleetloc.config",
+                          schema=CONFIG_SCHEMA)
 
     def write_json(self, topic: str, data: dict) -> None:
         if topic == CONTROL_TOPIC:
@@ -102,15 +103,6 @@ def read_config(source: str | Path) -> tuple[GraphConfig, bool] | None:
     return None
 
 
-def config_of(data: dict) -> tuple[GraphConfig, bool]:
-    """(graph config, auto_reference) of one config record's data."""
-    fields = {f.name for f in dataclasses.fields(GraphConfig)}
-    kw = {k: _tuples(v) for k, v in data["graph"].items() if k in fields}
-    return GraphConfig(**kw), bool(data.get("auto_reference", False))
-
-
-def _tuples(v):
-    return tuple(_tuples(x) for x in v) if isinstance(v, list) else v
 
 
 def has_log(directory: str | Path) -> bool:

@@ -1,0 +1,54 @@
+"""The log's config record (transports.config_record): versioned, migrated, and loud about what it does not know."""
+
+from __future__ import annotations
+
+import dataclasses
+import re
+
+import pytest
+
+from fleetloc.estimator.graph_config import GraphConfig
+from fleetloc.factors.errors import ValidationError
+from fleetloc.transports.config_record import CONFIG_VERSION, ConfigRecordError, config_of, config_record
+from fleetloc.transports.mcap_read import read_log
+from fleetloc.transports.sessions import read_sessions
+from fleetloc.transports.wal import CONFIG_TOPIC, Wal, read_config
+
+GRAPH = GraphConfig(reference_robot="r0", lag_s=20.0, known_starts=(("r1", (1.0, 2.0, 0.5)),))
+
+
+def test_a_written_record_reads_back_as_the_same_config() -> None:
+    record = config_record(GRAPH, False)
+    assert record["version"] == CONFIG_VERSION
+    assert config_of(record) == (GRAPH, False)
+
+
+def test_a_record_without_a_version_is_version_1_and_migrated() -> None:
+    v1 = {"graph": dataclasses.asdict(GRAPH), "auto_reference": True}  # what servers wrote before versions
+    assert config_of(v1) == (GRAPH, True)
+
+
+@pytest.mark.parametrize("change, error, message", [
+    (lambda d: d["graph"].update(keyframe_period_s=1.0), ConfigRecordError, "unknown graph option(s) keyframe_period_s"),
+    (lambda d: d["graph"].pop("lag_s"), ConfigRecordError, "graph option(s) lag_s missing"),
+    (lambda d: d.update(version=CONFIG_VERSION + 1), ConfigRecordError, "written by a newer fleetloc"),
+    (lambda d: d.update(version="2"), ConfigRecordError, "version='2': must be a whole number"),
+    (lambda d: d["graph"].update(lag_s=-1.0), ValidationError, "lag_s=-1.0: must be > 0"),
+])
+def test_what_the_record_cannot_say_faithfully_is_refused_in_one_line(change, error, message) -> None:
+    record = config_record(GRAPH, False)
+    change(record)
+    with pytest.raises(error, match=re.escape(message)) as err:
+        config_of(record)
+    assert "\n" not in str(err.value)
+
+
+def test_the_log_carries_the_version_and_readers_refuse_an_unknown_option(tmp_path) -> None:
+    with Wal(tmp_path / "log", "f") as wal:
+        wal.write_config(GRAPH, False)
+        wal.write_record(CONFIG_TOPIC, {**config_record(GRAPH, False), "graph": {
+            **dataclasses.asdict(GRAPH), "renamed_option": 3}}, schema_name="fleetloc.config", schema={})
+    first = next(r for r in read_log(tmp_path / "log") if r.topic == CONFIG_TOPIC)
+    assert first.data["version"] == CONFIG_VERSION and read_config(tmp_path / "log") == (GRAPH, False)
+    with pytest.raises(ConfigRecordError, match="renamed_option"):
+        read_sessions(tmp_path / "log", gap_s=1e9)  # the second server run's record

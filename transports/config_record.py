@@ -1,0 +1,73 @@
+"""The log's config record: versioned, migrated explicitly, and strict about what it does not know.
+
+Why: a replay of a log must run the estimator the live server ran, so the server logs its
+GraphConfig (`{"version": V, "graph": {...}, "auto_reference": bool}` on wal.CONFIG_TOPIC). A reader
+that dropped the fields it does not know, or filled the ones missing with today's defaults, would
+replay an old log with other options after any rename, without a word. So:
+- every record says its `version` (a record without one is version 1, the format before versions,
+  whose fields are exactly GraphConfig's as of version 2);
+- an older version is brought to the current one by MIGRATIONS, one step per version, each saying
+  what changed (a field renamed, a field added with the value the old code behaved as);
+- a field the current GraphConfig does not have, a version newer than this code's, or a value the
+  config refuses, is a ConfigRecordError (one line), never a silent default.
+When GraphConfig changes, bump CONFIG_VERSION and add the migration from the previous version.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+
+from fleetloc.estimator.graph_config import GraphConfig
+from fleetloc.factors.errors import FleetlocError
+
+CONFIG_VERSION = 2
+
+
+class ConfigRecordError(FleetlocError):
+    """A log's config record this code cannot read faithfully (one line: which field, which version)."""
+
+
+def _v1_to_v2(data: dict) -> dict:
+    """Version 1 (no `version` key) had GraphConfig's fields of version 2 exactly: nothing to change."""
+    return {**data, "version": 2}
+
+
+#: version -> the migration of a record of that version to the next version's form
+MIGRATIONS: dict[int, Callable[[dict], dict]] = {1: _v1_to_v2}
+
+
+def config_record(graph: GraphConfig, auto_reference: bool) -> dict:
+    """The record a server writes for the configuration it runs with."""
+    return {"version": CONFIG_VERSION, "graph": dataclasses.asdict(graph), "auto_reference": auto_reference}
+
+
+def config_of(data: dict) -> tuple[GraphConfig, bool]:
+    """(graph config, auto_reference) of a config record of any version up to CONFIG_VERSION."""
+    version = data.get("version", 1)
+    if isinstance(version, bool) or not isinstance(version, int) or version < 1:
+        raise ConfigRecordError(f"config record version={version!r}: must be a whole number >= 1")
+    if version > CONFIG_VERSION:
+        raise ConfigRecordError(f"config record version {version} was written by a newer fleetloc (this one "
+                                f"reads up to {CONFIG_VERSION}): replay it with that version")
+    while version < CONFIG_VERSION:
+        data = MIGRATIONS[version](data)
+        version += 1
+    graph = data.get("graph")
+    if not isinstance(graph, dict):
+        raise ConfigRecordError("config record: no graph configuration in it")
+    known = {f.name for f in dataclasses.fields(GraphConfig)}
+    unknown = sorted(set(graph) - known)
+    if unknown:
+        raise ConfigRecordError(f"config record (version {CONFIG_VERSION}): unknown graph option(s) "
+                                f"{', '.join(unknown)}: a log written with options this fleetloc does not have")
+    missing = sorted(known - set(graph))
+    if missing:
+        raise ConfigRecordError(f"config record (version {CONFIG_VERSION}): graph option(s) {', '.join(missing)} "
+                                f"missing: the record is incomplete")
+    return GraphConfig(**{k: _tuples(v) for k, v in graph.items()}), bool(data.get("auto_reference", False))
+
+
+def _tuples(v):
+    """JSON arrays back to the tuples GraphConfig holds."""
+    return tuple(_tuples(x) for x in v) if isinstance(v, list) else v
