@@ -57,8 +57,13 @@ class Quarantine:
         """Quarantine a failed step's suspects (`only` those, when given); returns the new ones."""
         new = (set(failed.suspects) if only is None else set(only)) - self.reasons.keys()
         for message_id in new:
-            self.reasons[message_id] = f"quarantined: the estimator could not apply it ({failed.why})"
+            self.reasons[message_id] = self.reason(failed.why)
         return new
+
+    @staticmethod
+    def reason(why: str) -> str:
+        """The refusal reason of an observation quarantined because a step failed with `why`."""
+        return f"quarantined: the estimator could not apply it ({why})"
 
     def with_also(self, ids) -> "Quarantine":
         """A copy that also holds `ids` (a trial of containment's bisection)."""

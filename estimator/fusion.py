@@ -260,7 +260,7 @@ class FusionCore:
             _, _, obs = heapq.heappop(self._heap)
             applied.append(obs)
             routed = self.lives.route(obs)
-            if routed.robot in self.lives.previous:
+            if routed.robot not in self.graph.tracks and routed.robot in self.lives.previous:  # a reboot's first
                 self.graph.continues(routed.robot, self.lives.previous[routed.robot])
             try:
                 self.graph.process(routed)

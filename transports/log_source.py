@@ -1,7 +1,8 @@
 """A recorded server log (MCAP file or log directory) as a replay source, re-estimated the live way.
 
-`load_log(path)` replays the write-ahead log through FusionCore exactly as the server applied it
-(transports.wal.wal_events) and records, after every step, the estimate of each robot that changed:
+`load_log(path)` replays one session of the write-ahead log (transports.sessions; default the last)
+through FusionCore exactly as the server applied it, failed steps contained as the server contained
+them (estimator.containment), and records, after every step, the estimate of each robot that changed:
 the same estimates the server published live. It also returns the observations in stamp order and
 the logged ground truth (if a simulator published it), so the baselines can run on the same data
 and everything can be scored (the `fleetloc replay LOG.mcap` and `fleetloc demo` reports).

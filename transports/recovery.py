@@ -19,10 +19,9 @@ from pathlib import Path
 from fleetloc.estimator.containment import MessageId, Quarantine, StepFailed, replay_contained
 from fleetloc.estimator.fusion import FusionCore
 from fleetloc.estimator.shared_graph import GraphConfig
-from fleetloc.transports.log_integrity import Damage, DamagedLogError
 from fleetloc.transports.mcap_read import ReadStats
 from fleetloc.transports.sessions import SESSION_GAP_S, Session, choose, read_sessions
-from fleetloc.transports.wal import ACCEPT_HINT, damage_summary, has_log, ignore_damage
+from fleetloc.transports.wal import damage_policy, damage_summary, has_log, ignore_damage
 
 log = logging.getLogger(__name__)
 
@@ -37,7 +36,8 @@ class Recovered:
     continued: whether it continues a session of the log
     line: the one line that says so
     observations: observations replayed into the core
-    refused: observation records the codec now refuses, skipped (see transports.sessions)"""
+    refused: observation records the codec now refuses, skipped (see transports.sessions)
+    quarantined: observations this recovery's replay quarantined (a step failed on them)"""
 
     core: FusionCore
     session: int
@@ -68,11 +68,7 @@ def recover(log_dir: str | Path, make_core: MakeCore, *, mode: str = "auto", gap
     sessions: list[Session] = []
     stats = ReadStats()
     if has_log(log_dir):
-        def refuse(d: Damage) -> None:
-            if d.lost_acknowledged and not accept_damaged:
-                raise DamagedLogError(f"{log_dir}: {d.line()}; {ACCEPT_HINT}")
-
-        sessions = read_sessions(log_dir, gap_s=gap_s, stats=stats, on_damage=refuse)
+        sessions = read_sessions(log_dir, gap_s=gap_s, stats=stats, on_damage=damage_policy(log_dir, accept_damaged))
         if stats.damage:
             log.warning("%s", damage_summary(log_dir, stats))
     chosen, line = choose(sessions, mode, now_ns, gap_s, config)

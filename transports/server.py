@@ -45,6 +45,7 @@ from dataclasses import dataclass
 import orjson
 import zenoh
 
+from fleetloc.estimator.containment import Quarantine, StepFailed
 from fleetloc.estimator.fusion import FusionCore, Refusal
 from fleetloc.estimator.shared_graph import GraphConfig
 from fleetloc.estimator.types import RobotEstimate
@@ -56,7 +57,6 @@ from fleetloc.transports.acks import ack_message
 from fleetloc.transports.budget import DEFAULT_BYTES_PER_S, DEFAULT_FLEET_RATE_HZ, DEFAULT_RATE_HZ, RobotBudget
 from fleetloc.transports.mcap_log import estimate_json
 from fleetloc.transports.refusals import ServerStats
-from fleetloc.estimator.containment import Quarantine, StepFailed
 from fleetloc.transports.recovery import rebuild, recover
 from fleetloc.transports.sessions import (QUARANTINE_SCHEMA, QUARANTINE_TOPIC, SESSION_GAP_S, SESSION_MODES,
                                           SESSION_SCHEMA, SESSION_TOPIC, read_sessions)
@@ -235,9 +235,7 @@ class FleetServer:
                                       schema_name="fleetloc.session", schema=SESSION_SCHEMA)
                 self.wal.write_config(self.core.config, self.core.graph is None)
                 if got.quarantined:  # found by this recovery (a log from a server that could not contain it)
-                    self.wal.write_record(QUARANTINE_TOPIC, {"watermark_ns": -1, "why": "found on recovery",
-                                                             "observations": [list(m) for m in got.quarantined]},
-                                          schema_name="fleetloc.quarantine", schema=QUARANTINE_SCHEMA)
+                    self._log_quarantine(-1, "found on recovery", got.quarantined)
             except OSError as exc:
                 raise ServerError(f"cannot write the log in {o.log_dir}: {exc}") from exc
         k = self.keys
@@ -539,9 +537,7 @@ class FleetServer:
             for robot, boot_id, seq in sorted(new):
                 self._refuse(Refusal(robot, quarantine.reasons[(robot, boot_id, seq)], None, boot_id, seq))
             self.stats.counts["quarantined"] += len(new)
-            self.wal.write_record(QUARANTINE_TOPIC, {"watermark_ns": step.watermark_ns, "why": step.why,
-                                                     "observations": [list(m) for m in sorted(new)]},
-                                  schema_name="fleetloc.quarantine", schema=QUARANTINE_SCHEMA)
+            self._log_quarantine(step.watermark_ns, step.why, sorted(new))
 
         before = len(quarantine)
         session = next(s for s in read_sessions(self.options.log_dir, gap_s=self.options.session_gap_s,
@@ -550,6 +546,12 @@ class FleetServer:
         log.warning("an estimator step failed (%s): %d observation(s) quarantined and refused, the estimator "
                     "rebuilt from the log", failed.why, len(quarantine) - before)
         self._publish_all(refresh_frames=True)
+
+    def _log_quarantine(self, watermark_ns: int, why: str, ids) -> None:
+        """The quarantine record a replay of the log starts from (transports.sessions)."""
+        self.wal.write_record(QUARANTINE_TOPIC, {"watermark_ns": watermark_ns, "why": why,
+                                                 "observations": [list(m) for m in ids]},
+                              schema_name="fleetloc.quarantine", schema=QUARANTINE_SCHEMA)
 
     def _publish_all(self, robots=None, refresh_frames: bool = False, publish: bool = True) -> None:
         """Compute the estimates of `robots` (default all), store them as the latest, then publish them."""

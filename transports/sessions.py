@@ -12,7 +12,7 @@ ago (wall time, so a dataset streamed with old stamps decides the same way) and 
 otherwise. Logs written before session records existed are split by the same rule at each config
 record (each marks a server start).
 
-Replaying a log of several sessions reproduces each (transports.log_source.load_sessions), and
+Replaying a log of several sessions reproduces each (transports.log_source.load_log(session=N)), and
 recovery rebuilds the chosen session only. Both go through estimator.containment, so an
 observation that fails an estimator step is quarantined the same way live, on recovery and on
 replay; an observation record the codec now refuses (logged by an older server with looser checks,
@@ -27,12 +27,13 @@ from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from fleetloc.estimator.containment import Quarantine
 from fleetloc.estimator.shared_graph import GraphConfig
-from fleetloc.factors import Observation, codec
+from fleetloc.factors import Observation
 from fleetloc.factors.errors import FleetlocError
 from fleetloc.transports.mcap_read import LogRecord, ReadStats, is_observation_record, read_log
 from fleetloc.transports.config_record import config_of
-from fleetloc.transports.wal import CONFIG_TOPIC, CONTROL_TOPIC
+from fleetloc.transports.wal import CONFIG_TOPIC, events_of
 
 log = logging.getLogger(__name__)
 
@@ -83,17 +84,9 @@ class Session:
 
     def events(self, stats: ReadStats | None = None, on_damage: Callable | None = None,
                refused: list | None = None) -> Iterator[Observation | int]:
-        """The session's apply sequence (observations, and step watermarks as ints); observation records
-        the codec refuses are appended to `refused` as (record, reason) and skipped."""
-        for rec in self.records(stats, on_damage):
-            if rec.topic == CONTROL_TOPIC:
-                yield int(rec.data["watermark_ns"])
-            elif is_observation_record(rec):
-                try:
-                    yield codec.from_dict(rec.data)
-                except FleetlocError as exc:
-                    if refused is not None:
-                        refused.append((rec, str(exc)))
+        """The session's apply sequence (wal.events_of: observations, and step watermarks as ints);
+        observation records the codec refuses are appended to `refused` as (record, reason) and skipped."""
+        return events_of(self.records(stats, on_damage), [] if refused is None else refused)
 
 
 def _damage_kw(on_damage: Callable | None) -> dict:
@@ -128,8 +121,7 @@ def read_sessions(source: str | Path, *, gap_s: float = SESSION_GAP_S, stats: Re
             cur = _open(sessions, source, i, rec, "new")
         if rec.topic == QUARANTINE_TOPIC:
             for robot, boot_id, seq in rec.data.get("observations", []):
-                cur.quarantined[(robot, boot_id, int(seq))] = f"quarantined: the estimator could not apply it " \
-                                                              f"({rec.data.get('why', '')})"
+                cur.quarantined[(robot, boot_id, int(seq))] = Quarantine.reason(rec.data.get("why", ""))
         if is_observation_record(rec):
             cur.observations += 1
         cur.last, cur.last_log_ns = i, rec.log_time_ns

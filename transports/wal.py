@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import logging
 import math
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
 
 import orjson
@@ -27,7 +27,7 @@ from fleetloc.estimator.fusion import FusionCore
 from fleetloc.estimator.shared_graph import GraphConfig
 from fleetloc.factors import Observation, codec
 from fleetloc.factors.base import MAX_STAMP_NS
-from fleetloc.factors.errors import DecodeError
+from fleetloc.factors.errors import DecodeError, FleetlocError
 from fleetloc.transports.config_record import config_of, config_record
 from fleetloc.transports.log_integrity import Damage, DamagedLogError, lost_text
 from fleetloc.transports.mcap_log import McapLog
@@ -103,8 +103,6 @@ def read_config(source: str | Path) -> tuple[GraphConfig, bool] | None:
     return None
 
 
-
-
 def has_log(directory: str | Path) -> bool:
     p = Path(directory)
     return p.is_file() or (p.is_dir() and bool(log_files(p)))
@@ -116,11 +114,25 @@ def wal_events(source: str | Path, stats: ReadStats | None = None,
 
     Damage goes to `on_damage` (which may raise to stop) and `stats.damage`; the intact records are
     the sequence either way (a checksum-failed record is never applied)."""
-    for rec in read_log(source, stats=stats, on_damage=on_damage or ignore_damage):
+    return events_of(read_log(source, stats=stats, on_damage=on_damage or ignore_damage))
+
+
+def events_of(records: Iterable[LogRecord], refused: list | None = None) -> Iterator[Observation | int]:
+    """The apply sequence of log records: observations, and ints (the step watermarks). An observation
+    record the codec refuses (logged by an older server with looser checks) raises, or, with
+    `refused`, is appended to it as (record, reason) and skipped."""
+    for rec in records:
         if rec.topic == CONTROL_TOPIC:
             yield int(rec.data["watermark_ns"])
         elif is_observation_record(rec):
-            yield codec.from_dict(rec.data)
+            try:
+                obs = codec.from_dict(rec.data)
+            except FleetlocError as exc:
+                if refused is None:
+                    raise
+                refused.append((rec, str(exc)))
+                continue
+            yield obs
 
 
 def ignore_damage(_: Damage) -> None:
@@ -138,18 +150,23 @@ def replay_wal(source: str | Path, core: FusionCore, *, accept_damaged: bool = F
     if not has_log(source):
         return 0
     stats = ReadStats() if stats is None else stats
-
-    def refuse(d: Damage) -> None:
-        if d.lost_acknowledged and not accept_damaged:
-            raise DamagedLogError(f"{source}: {d.line()}; {ACCEPT_HINT}")
-
-    n = apply_events(wal_events(source, stats, on_damage=refuse), core)
+    n = apply_events(wal_events(source, stats, on_damage=damage_policy(source, accept_damaged)), core)
     if stats.damage:
         log.warning("%s", damage_summary(source, stats, n))
     if stats.unchecked:
         log.info("%s: %d file(s) written before record checks: no checksums, damage in them cannot be found",
                  source, len(stats.unchecked))
     return n
+
+
+def damage_policy(source: str | Path, accept_damaged: bool) -> Callable[[Damage], None]:
+    """on_damage for a server's start: DamagedLogError (one line) at the first damage that lost
+    acknowledged observations, unless `accept_damaged`; other damage is only collected."""
+    def refuse(d: Damage) -> None:
+        if d.lost_acknowledged and not accept_damaged:
+            raise DamagedLogError(f"{source}: {d.line()}; {ACCEPT_HINT}")
+
+    return refuse
 
 
 def scan_log(source: str | Path) -> ReadStats:
