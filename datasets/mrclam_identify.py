@@ -149,7 +149,8 @@ def identify(dataset_dir: str | Path, until_s: float | None = None,
         rho_r, rho_b = float(np.mean(rho_r)), float(np.mean(rho_b))
         rb_rep[f"all/{kind}"]["lag1_rho_range"], rb_rep[f"all/{kind}"]["lag1_rho_bearing"] = rho_r, rho_b
         inflation[f"{kind}_range"], inflation[f"{kind}_bearing"] = ar1_factor(rho_r), ar1_factor(rho_b)
-    report = {"source": raw.source, "odometry": odo_rep, "range_bearing": rb_rep,
+    # the folder name, not the path: the committed JSON must be the same on every checkout
+    report = {"source": Path(raw.source).name, "odometry": odo_rep, "range_bearing": rb_rep,
               "malformed_rows": [str(i) for i in raw.issues], "repeated_stamps": raw.repeated_stamps,
               "method": "robust: bias = median, sigma = 1.4826*MAD; truth gaps > 0.1 s skipped",
               "inflation": inflation, "measurement_latency": latency_rep}
