@@ -1,6 +1,6 @@
 """`fleetloc report homography`: the seed-002 numbers (coordinated localization by planar homography vs
 the leap-frog bearing-only EKF) on simulated data with ground truth. Wiring only: the studies are in
-fleetloc.datasets.scenarios.homography_studies.
+fleetloc.tools.experiments.homography_studies.
 
     fleetloc report homography --report DIR [--seed N] [--runs N] [--hallway-runs N] [--no-progress]
 """
@@ -35,7 +35,7 @@ NOISE = ("1 px Gaussian pixel noise on every marker/LED detection (both methods'
 
 
 def run(args: argparse.Namespace) -> int:
-    from fleetloc.datasets.scenarios import homography_studies as studies
+    from fleetloc.tools.experiments import homography_studies as studies
 
     out = Path(args.report)
     out.mkdir(parents=True, exist_ok=True)
@@ -89,7 +89,7 @@ def _uncalibrated_hallway(args: argparse.Namespace, prog) -> dict:
     """The same hallway runs (same seeds) with odometry that reports the bare command, the paper's
     go-forward and turn biases left in its noise (homography_motion, calibrated=False), for every
     method; bearing scales tuned again on tuning runs with that odometry."""
-    from fleetloc.datasets.scenarios import homography_studies as studies
+    from fleetloc.tools.experiments import homography_studies as studies
     from fleetloc.datasets.scenarios.homography_motion import MotionNoise
 
     noise = MotionNoise(calibrated=False)

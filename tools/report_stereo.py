@@ -34,7 +34,7 @@ def sensitivity(runner, seed: int, factors=(3.0, 10.0)) -> list[dict]:
     sigmas multiplied by each factor (same model): how the error scales with the noise level."""
     from dataclasses import replace
 
-    from fleetloc.datasets.scenarios.stereo_experiments import Runner
+    from fleetloc.tools.experiments.stereo_experiments import Runner
 
     out = []
     for f in factors:
@@ -53,7 +53,7 @@ def sensitivity(runner, seed: int, factors=(3.0, 10.0)) -> list[dict]:
 
 def run_report(out_dir: str | Path, seed: int = 0, quick: bool = False, progress: bool = True,
                save_model_stem: str | None = None, with_sensitivity: bool = False) -> dict:
-    from fleetloc.datasets.scenarios.stereo_experiments import ExperimentConfig, Runner
+    from fleetloc.tools.experiments.stereo_experiments import ExperimentConfig, Runner
     from fleetloc.factors.stereo.model import save_model
     from fleetloc.transports.report import jsonable
 

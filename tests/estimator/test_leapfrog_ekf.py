@@ -13,8 +13,8 @@ import math
 import numpy as np
 import pytest
 
-from fleetloc.datasets.scenarios import homography_methods as methods
-from fleetloc.datasets.scenarios.homography_hallway import HallwayConfig, simulate_hallway
+from fleetloc.tools.experiments import homography_methods as methods
+from fleetloc.tools.experiments.homography_hallway import HallwayConfig, simulate_hallway
 from fleetloc.datasets.scenarios.homography_motion import MotionNoise
 from fleetloc.estimator.baselines.bearing_rig import BearingRig, wrap
 from fleetloc.estimator.baselines.leapfrog_ekf import LeapfrogEKF
@@ -190,7 +190,7 @@ def test_bearings_taken_during_a_half_turn_fit_the_graph():
     """C turns in place by pi (+1% bias: 3.17 rad) and takes exact rig-style bearings to a standing A
     every 0.5 s. The odometry of that turn must be interpolated the way C turned (the twist form,
     homography_motion.RobotPath.odometry): every bearing then fits, with no robust kernel."""
-    from fleetloc.datasets.scenarios.homography_hallway import T0_NS, number_observations
+    from fleetloc.tools.experiments.homography_hallway import T0_NS, number_observations
     from fleetloc.datasets.scenarios.homography_motion import DiffDrive, RobotPath
 
     drive = DiffDrive(noise=MotionNoise(turn_sigma_rad=0.0, turn_pos_sigma_m=0.0))
@@ -239,7 +239,7 @@ def _sequence_ends(run) -> list[int]:
 
 @pytest.fixture(scope="module")
 def native_run():
-    from fleetloc.datasets.scenarios.homography_leapfrog import LeapfrogConfig, simulate_leapfrog
+    from fleetloc.tools.experiments.homography_leapfrog import LeapfrogConfig, simulate_leapfrog
 
     return simulate_leapfrog(LeapfrogConfig(length_m=4.0), np.random.default_rng(3))
 
@@ -275,7 +275,7 @@ def test_leapfrog_bearings_are_taken_after_each_movement_with_everybody_standing
 
 
 def test_mirror_and_literal_targets():
-    from fleetloc.datasets.scenarios.homography_leapfrog import mirror
+    from fleetloc.tools.experiments.homography_leapfrog import mirror
 
     m = mirror(np.array([-1.0, 0.3]), np.array([0.0, 1.0]), np.array([0.0, -1.0]))
     assert np.allclose(m, [1.0, 0.3])
@@ -293,7 +293,7 @@ def test_mirror_and_literal_targets():
 def test_paper_sim_gaussian_bearings_have_the_stated_noise():
     """bearing_noise="gaussian": the exact bearing + N(0, 1 deg^2) where the rig sees the target,
     sigma_rad stated as 1 deg (the paper's simulated bearings)."""
-    from fleetloc.datasets.scenarios.homography_leapfrog import LeapfrogConfig, simulate_leapfrog
+    from fleetloc.tools.experiments.homography_leapfrog import LeapfrogConfig, simulate_leapfrog
 
     run = simulate_leapfrog(LeapfrogConfig(length_m=6.0, bearing_noise="gaussian"), np.random.default_rng(4))
     errs = []

@@ -14,8 +14,8 @@ import math
 import numpy as np
 import pytest
 
-from fleetloc.datasets.scenarios import homography_methods as methods
-from fleetloc.datasets.scenarios.homography_hallway import (T0_NS, HallwayConfig, _still_stamp, simulate_hallway)
+from fleetloc.tools.experiments import homography_methods as methods
+from fleetloc.tools.experiments.homography_hallway import (T0_NS, HallwayConfig, _still_stamp, simulate_hallway)
 from fleetloc.datasets.scenarios.homography_motion import STILL_RATE, DiffDrive, MotionNoise, RobotPath
 from fleetloc.estimator.track import Track
 from fleetloc.factors import Bearing, RelativePose

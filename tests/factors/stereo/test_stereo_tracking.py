@@ -9,7 +9,7 @@ import numpy as np
 from fleetloc.datasets.scenarios import stereo as sc
 from fleetloc.factors import RelativePosition
 from fleetloc.factors.base import diag
-from fleetloc.datasets.scenarios.stereo_fusion import fuse
+from fleetloc.tools.experiments.stereo_fusion import fuse
 from fleetloc.factors.stereo.tracking import RobotNamer
 
 

@@ -31,9 +31,9 @@ from collections.abc import Callable, Iterable
 
 import numpy as np
 
-from fleetloc.datasets.scenarios import homography_methods as methods
+from fleetloc.tools.experiments import homography_methods as methods
 from fleetloc.datasets.scenarios.homography_geometry import PairSetup, sample_points
-from fleetloc.datasets.scenarios.homography_hallway import HallwayConfig, HallwayRun, simulate_hallway
+from fleetloc.tools.experiments.homography_hallway import HallwayConfig, HallwayRun, simulate_hallway
 from fleetloc.datasets.scenarios.homography_motion import DiffDrive, MotionNoise, RobotPath
 from fleetloc.datasets.scenarios.homography_tracking import CameraView, TrackingConfig, drive_boundary, marker_tracks
 from fleetloc.factors.homography.estimate import HomographyConfig, HomographyError, estimate_relative_pose
@@ -274,7 +274,7 @@ def rendered_check(n_frames: int, seed: int, d_cm: int = 70, angle_deg: int = 30
 
 def _leapfrog_trials(trials: int, seed: int, length_m: float, scale: float, bearing_noise: str,
                      progress: Progress, targets: str = "any", calibrated: bool = True) -> dict:
-    from fleetloc.datasets.scenarios.homography_leapfrog import LeapfrogConfig, simulate_leapfrog
+    from fleetloc.tools.experiments.homography_leapfrog import LeapfrogConfig, simulate_leapfrog
     from fleetloc.estimator.baselines.leapfrog_ekf import LeapfrogEKF
 
     errs: dict[str, list[float]] = {}

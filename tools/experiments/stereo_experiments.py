@@ -25,7 +25,7 @@ from fleetloc.datasets.scene.robots import SMALL_ROBOT_RADIUS_M
 from fleetloc.datasets.scene.world import World
 from fleetloc.datasets.scenarios import stereo as sc
 from fleetloc.factors.stereo.frontend import FrameResult, StereoFrontend
-from fleetloc.datasets.scenarios.stereo_fusion import fuse
+from fleetloc.tools.experiments.stereo_fusion import fuse
 from fleetloc.factors.stereo.localization import LocalizationConfig, Localized, StereoPairError
 from fleetloc.factors.stereo.sgbm import localize_sgbm
 from fleetloc.factors.stereo.model import RobotModel, learn_model

@@ -26,7 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from fleetloc.datasets.scenarios.homography_hallway import HallwayRun
+from fleetloc.tools.experiments.homography_hallway import HallwayRun
 from fleetloc.estimator.baselines.leapfrog_ekf import LeapfrogEKF
 from fleetloc.estimator.shared_graph import GraphConfig, SharedGraph, pose_after_node
 from fleetloc.estimator.track import Track

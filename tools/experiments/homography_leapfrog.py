@@ -44,7 +44,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from fleetloc.datasets.scenarios.homography_hallway import (T0_NS, HallwayRun, number_observations, rig_bearings,
+from fleetloc.tools.experiments.homography_hallway import (T0_NS, HallwayRun, number_observations, rig_bearings,
                                                            sync_paths)
 from fleetloc.datasets.scenarios.homography_motion import DiffDrive, MotionNoise, RobotPath
 from fleetloc.estimator.baselines.bearing_rig import BearingRig, wrap
