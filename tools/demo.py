@@ -35,7 +35,8 @@ def run(args: argparse.Namespace) -> int:
     from fleetloc.estimator.shared_graph import GraphConfig
     from fleetloc.tools.progress import progress_bar
     from fleetloc.tools.replay_log import report_log
-    from fleetloc.tools.serve import link_lines, make_rerun
+    from fleetloc.tools.serve import make_rerun
+    from fleetloc.transports.server_status import link_lines
     from fleetloc.transports.client import RobotClient
     from fleetloc.transports.server import FleetServer, ServerOptions
     from fleetloc.transports.streamer import robots_of, stream
@@ -72,7 +73,7 @@ def run(args: argparse.Namespace) -> int:
                          progress=progress_bar(not args.no_progress))
             acked = all(c.wait_acked(30.0) for c in clients.values())
             server.wait_idle(30.0)
-            for line in link_lines(server.core.graph, set()):  # what the live server's graph did
+            for line in link_lines(server.status(), set()):  # what the live server's graph did
                 print(f"fleetloc demo: server: {line}", file=sys.stderr)
         finally:
             for c in clients.values():

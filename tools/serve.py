@@ -10,10 +10,10 @@ import sys
 import threading
 import time
 
-from fleetloc.estimator.lives import SEPARATOR, robot_of
 from fleetloc.factors.base import check_id
 from fleetloc.factors.errors import FleetlocError, ValidationError
 from fleetloc.tools.commands import Parser, non_negative_float, number, positive_float, run_parsed
+from fleetloc.transports.server_status import link_lines, status_line
 from fleetloc.transports.zenoh_keys import check_robot_id
 from fleetloc.transports.zenoh_session import DEFAULT_ENDPOINT
 
@@ -271,9 +271,9 @@ def run(args: argparse.Namespace) -> int:
         print(f"fleetloc: error: server stopped: {server.error}"
               + (f" (accepted observations are in {o.log_dir})" if o.log_dir else ""), file=sys.stderr, flush=True)
         return 1
-    for line in link_lines(server.core.graph, announced):  # joined in the last poll or the final drain
+    for line in link_lines(server.status(), announced):  # joined in the last poll or the final drain
         print(f"fleetloc serve: {line}", file=sys.stderr, flush=True)
-    print(f"fleetloc serve: stopped: {_status(server)}" + (f"; log in {o.log_dir}" if o.log_dir else ""),
+    print(f"fleetloc serve: stopped: {status_line(server.status())}" + (f"; log in {o.log_dir}" if o.log_dir else ""),
           file=sys.stderr, flush=True)
     return 0
 
@@ -297,48 +297,12 @@ def _serve(server, args: argparse.Namespace, stop: threading.Event) -> set[str]:
         stop.wait(0.2)
         if server.failed.is_set():
             continue
-        for line in link_lines(server.core.graph, announced):
+        for line in link_lines(server.status(), announced):
             print(f"[{time.monotonic() - t0:7.1f} s] {line}", file=sys.stderr, flush=True)
         if time.monotonic() >= next_status:
-            print(f"[{time.monotonic() - t0:7.1f} s] {_status(server)}", file=sys.stderr, flush=True)
+            print(f"[{time.monotonic() - t0:7.1f} s] {status_line(server.status())}", file=sys.stderr, flush=True)
             next_status += args.status_every_s
     return announced
-
-
-def link_lines(graph, announced: set[str]) -> list[str]:
-    """One line for each robot that joined the reference frame since the last call (adds it to
-    `announced`): by what (SharedGraph.linked_by), at which data time (s after the reference robot's
-    first node, or the first robot's in the landmarks' frame). Reads only the graph's bookkeeping (a
-    copy: under the GIL dict() of it is one step), never iSAM2, which the estimator thread owns."""
-    if graph is None:
-        return []
-    links, firsts = dict(graph.linked_by), dict(graph.first_node_ns)  # copies: the estimator thread adds to them
-    t_ref = firsts.get(graph.config.reference_robot, min(firsts.values(), default=None))
-    lines = []
-    for robot, (stamp_ns, by) in sorted(links.items(), key=lambda kv: (kv[1][0], kv[0])):
-        if robot in announced:
-            continue
-        announced.add(robot)
-        if robot == graph.config.reference_robot:
-            lines.append(f"robot {robot} sets the reference frame (its start is the reference pose)")
-            continue
-        when = f" at data time {(stamp_ns - t_ref) * 1e-9:.1f} s" if t_ref is not None else ""
-        name = robot if SEPARATOR not in robot else f"{robot_of(robot)} (after its reboot {robot.rsplit(SEPARATOR, 1)[1]})"
-        lines.append(f"robot {name} joined the reference frame ({by}){when}")
-    return lines
-
-
-def _status(server) -> str:
-    """One status line's counts: what came in, what the graph holds (linked: robots in the reference
-    frame; the others are islands still waiting for their alignment), and what protected it:
-    over budget (dropped past a robot's budget, the robot told: transports.budget) and quarantined
-    (observations an estimator step failed on: estimator.containment), each shown once non-zero."""
-    c, core = server.stats.counts, server.core
-    line = (f"received {c['received']} accepted {core.counts['accepted']} rejected {c['rejected']} "
-            f"duplicate {c['duplicate']} robots {len(core.robots)} linked {len(core.linked_robots())} "
-            f"stale {len(server.stale)} buffered {core.buffered}")
-    extra = [f"{name.replace('_', ' ')} {c[name]}" for name in ("over_budget", "quarantined", "truth_refused") if c[name]]
-    return " ".join([line, *extra])
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -58,6 +58,7 @@ from fleetloc.transports.budget import DEFAULT_BYTES_PER_S, DEFAULT_FLEET_RATE_H
 from fleetloc.transports.mcap_log import estimate_json
 from fleetloc.transports.refusals import ServerStats
 from fleetloc.transports.recovery import rebuild, recover
+from fleetloc.transports.server_status import ServerStatus, snapshot
 from fleetloc.transports.sessions import (QUARANTINE_SCHEMA, QUARANTINE_TOPIC, SESSION_GAP_S, SESSION_MODES,
                                           SESSION_SCHEMA, SESSION_TOPIC, read_sessions)
 from fleetloc.transports.wal import CONTROL_TOPIC, ignore_damage, open_wal, truth_of
@@ -67,6 +68,9 @@ from fleetloc.transports.zenoh_session import DEFAULT_ENDPOINT, SessionOptions, 
 log = logging.getLogger(__name__)
 #: observation keys whose parsed (robot, kind) the server keeps (a fleet has a few per robot)
 KEY_CACHE_MAX = 4096
+#: how often the worker swaps in a new status snapshot while samples keep arriving [s]; an idle
+#: worker swaps one in before each sleep, so the snapshot is exact whenever the server is idle
+STATUS_EVERY_S = 0.05
 
 
 class ServerError(FleetlocError):
@@ -194,6 +198,21 @@ class FleetServer:
         self.error: str | None = None
         #: set when the worker stopped on its own (see `error`)
         self.failed = threading.Event()
+        self._status = snapshot(self.stats.counts, self.core, self.stale)
+        self._status_at = -math.inf
+
+    def status(self) -> ServerStatus:
+        """The server at the end of the worker's latest loop turn (transports.server_status): safe
+        from any thread, and it never changes under the caller. At most STATUS_EVERY_S old while the
+        worker runs; exact once `wait_idle` returned or after `stop`."""
+        return self._status
+
+    def _publish_status(self, force: bool = False) -> None:
+        """Worker thread only: swap in a new snapshot (one reference assignment, atomic for readers)."""
+        now = time.monotonic()
+        if force or now - self._status_at >= STATUS_EVERY_S:
+            self._status_at = now
+            self._status = snapshot(self.stats.counts, self.core, self.stale)
 
     def _make_core(self, quarantine: Quarantine) -> FusionCore:
         o = self.options
@@ -252,6 +271,7 @@ class FleetServer:
             s.declare_queryable(k.snapshot, self._on_query),
             s.liveliness().declare_token(k.server_alive),
         ]
+        self._publish_status(force=True)  # what recovery rebuilt, before the worker owns the core
         self._worker = threading.Thread(target=self._run, name="fleetloc-server", daemon=True)
         self._worker.start()
         return self
@@ -295,7 +315,11 @@ class FleetServer:
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline and not self.failed.is_set():
             if not self._pending and self.core.buffered == 0 and not self._busy:
-                time.sleep(0.05)  # a step that popped the buffer may still be publishing
+                # two whole worker turns more: a step that popped the buffer may still be publishing,
+                # and the turn after it swaps in the idle status snapshot (status())
+                turn = self._turns
+                while self._turns < turn + 2 and time.monotonic() < deadline and not self.failed.is_set():
+                    time.sleep(0.01)
                 if not self._pending and self.core.buffered == 0 and not self._busy:
                     return True
             time.sleep(0.02)
@@ -303,6 +327,7 @@ class FleetServer:
 
     _busy = False
     _pending = True
+    _turns = 0
 
     # ------------------------------------------------------------------ Zenoh callback (snapshot queries)
     def _on_query(self, query: zenoh.Query) -> None:
@@ -341,6 +366,8 @@ class FleetServer:
                 self._tick(drain=stopping)
                 next_step = time.monotonic() + period
             self._busy = False
+            self._publish_status(force=not got)
+            self._turns += 1
             if self.failed.is_set():
                 return
             if stopping and not got:

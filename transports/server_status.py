@@ -1,0 +1,107 @@
+"""What a running server is doing, as one immutable value other threads can read.
+
+The server's worker thread owns the estimator (FusionCore, SharedGraph, iSAM2) and its counters: it
+mutates them at every sample and every step. A reader on another thread (the `fleetloc serve` status
+line, the link announcements, `fleetloc demo`) that read those objects directly would see counts
+from different instants in one line (received read before a burst, accepted after it), and would
+call into the estimator while the worker changes it. So the worker builds a `ServerStatus` from its
+own objects at the end of each loop turn and swaps it in by one reference assignment; a reader only
+ever holds a complete snapshot of one instant, which never changes under it.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass
+from types import MappingProxyType
+
+from fleetloc.estimator.lives import SEPARATOR, robot_of
+
+#: the server's counters a status line shows, in its order, beside the core's `accepted`
+SHOWN = ("received", "rejected", "duplicate")
+#: counters shown only once non-zero (what protected the server: budgets, containment, truth)
+SHOWN_WHEN_NONZERO = ("over_budget", "quarantined", "truth_refused")
+
+
+@dataclass(frozen=True)
+class LinkEvent:
+    """A graph track joined the reference frame at data time `stamp_ns` [ns], found by `by`
+    (SharedGraph.linked_by: "start given", "relative pose", "point alignment", "range alignment", "reboot")."""
+
+    track: str
+    stamp_ns: int
+    by: str
+
+
+@dataclass(frozen=True)
+class ServerStatus:
+    """The server at one instant (see the module docstring).
+
+    counts: the server's counters (transports.refusals.ServerStats) and `accepted`, the observations
+    the core took in; robots / linked: robot names known / whose newest life is in the reference
+    frame; stale: robots whose presence token is gone; buffered: observations waiting for the next
+    step's watermark; links: every track's link in data-time order; origin_ns: the data time link
+    announcements count from (the reference robot's first node, or the first robot's in the landmarks'
+    frame; None before any node); reference_robot: the configured reference robot, if any.
+    """
+
+    counts: Mapping[str, int]
+    robots: frozenset[str]
+    linked: frozenset[str]
+    stale: frozenset[str]
+    buffered: int
+    links: tuple[LinkEvent, ...]
+    origin_ns: int | None
+    reference_robot: str | None
+
+    def count(self, name: str) -> int:
+        return int(self.counts.get(name, 0))
+
+
+def snapshot(counts: Mapping[str, int], core, stale: Iterable[str]) -> ServerStatus:
+    """The status of a server whose counters are `counts` and whose estimator is `core` (a
+    FusionCore). Only the thread that owns `core` may call this: it reads the core's live state."""
+    graph = core.graph
+    links: tuple[LinkEvent, ...] = ()
+    origin_ns = reference = None
+    if graph is not None:
+        reference = graph.config.reference_robot
+        links = tuple(sorted((LinkEvent(t, int(s), by) for t, (s, by) in graph.linked_by.items()),
+                             key=lambda e: (e.stamp_ns, e.track)))
+        firsts = graph.first_node_ns
+        origin_ns = firsts.get(reference, min(firsts.values(), default=None))
+    all_counts = dict(counts)
+    all_counts["accepted"] = int(core.counts["accepted"])
+    return ServerStatus(MappingProxyType(all_counts), frozenset(core.robots), frozenset(core.linked_robots()),
+                        frozenset(stale), int(core.buffered), links, origin_ns, reference)
+
+
+def status_line(s: ServerStatus) -> str:
+    """One status line: what came in, what the graph holds (linked: robots in the reference frame;
+    the others are islands still waiting for their alignment), and what protected it: over budget
+    (dropped past a robot's budget, the robot told: transports.budget), quarantined (observations an
+    estimator step failed on: estimator.containment), truth refused, each shown once non-zero."""
+    line = (f"received {s.count('received')} accepted {s.count('accepted')} rejected {s.count('rejected')} "
+            f"duplicate {s.count('duplicate')} robots {len(s.robots)} linked {len(s.linked)} "
+            f"stale {len(s.stale)} buffered {s.buffered}")
+    extra = [f"{name.replace('_', ' ')} {s.count(name)}" for name in SHOWN_WHEN_NONZERO if s.count(name)]
+    return " ".join([line, *extra])
+
+
+def link_lines(s: ServerStatus, announced: set[str]) -> list[str]:
+    """One line for each track that joined the reference frame and is not in `announced` yet (adds
+    it): by what, at which data time [s after `origin_ns`]. A reboot's track `<robot>~k` is named as
+    the robot after its reboot k (estimator.lives)."""
+    lines = []
+    for e in s.links:
+        if e.track in announced:
+            continue
+        announced.add(e.track)
+        if e.track == s.reference_robot:
+            lines.append(f"robot {e.track} sets the reference frame (its start is the reference pose)")
+            continue
+        when = f" at data time {(e.stamp_ns - s.origin_ns) * 1e-9:.1f} s" if s.origin_ns is not None else ""
+        name = e.track if SEPARATOR not in e.track else (
+            f"{robot_of(e.track)} (after its reboot {e.track.rsplit(SEPARATOR, 1)[1]})")
+        lines.append(f"robot {name} joined the reference frame ({e.by}){when}")
+    return lines
