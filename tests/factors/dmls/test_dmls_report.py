@@ -7,6 +7,7 @@ import argparse
 import pytest
 
 from fleetloc.tools import report_dmls as R
+from fleetloc.tools.experiments import dmls as D
 
 
 def test_register_adds_the_dmls_report():
@@ -30,10 +31,10 @@ def test_summary_counts_detections_errors_and_wrong_poses():
     class No:
         ok, status, pose_xyt = False, "not_detected", None
 
-    rows = [{"dmls": R._method_row(Ok((1.0, 0.01, 0.0349)), truth)},   # 2 deg off
-            {"dmls": R._method_row(Ok((1.0, 0.0, -0.0698)), truth)},   # 4 deg off
-            {"dmls": R._method_row(Ok((1.5, 0.0, 0.0)), truth)},       # 0.5 m off: wrong
-            {"dmls": R._method_row(No(), truth)}]
-    s = R._summary(rows, "dmls")
+    rows = [{"dmls": D.method_row(Ok((1.0, 0.01, 0.0349)), truth)},   # 2 deg off
+            {"dmls": D.method_row(Ok((1.0, 0.0, -0.0698)), truth)},   # 4 deg off
+            {"dmls": D.method_row(Ok((1.5, 0.0, 0.0)), truth)},       # 0.5 m off: wrong
+            {"dmls": D.method_row(No(), truth)}]
+    s = D.method_summary(rows, "dmls")
     assert s["dmls_detected"] == 3 and s["dmls_wrong_poses"] == 1
     assert s["dmls_mean_abs_heading_err_deg"] == pytest.approx((2.0 + 4.0 + 0.0) / 3, abs=0.01)
