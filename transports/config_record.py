@@ -19,22 +19,17 @@ import dataclasses
 from collections.abc import Callable
 
 from fleetloc.estimator.graph_config import GraphConfig
-from fleetloc.factors.errors import FleetlocError
+from fleetloc.transports.control_records import ControlRecordError, migrate, same_fields
 
 CONFIG_VERSION = 2
 
 
-class ConfigRecordError(FleetlocError):
+class ConfigRecordError(ControlRecordError):
     """A log's config record this code cannot read faithfully (one line: which field, which version)."""
 
 
-def _v1_to_v2(data: dict) -> dict:
-    """Version 1 (no `version` key) had GraphConfig's fields of version 2 exactly: nothing to change."""
-    return {**data, "version": 2}
-
-
 #: version -> the migration of a record of that version to the next version's form
-MIGRATIONS: dict[int, Callable[[dict], dict]] = {1: _v1_to_v2}
+MIGRATIONS: dict[int, Callable[[dict], dict]] = {1: same_fields}  # 1 had GraphConfig's fields of 2 exactly
 
 
 def config_record(graph: GraphConfig, auto_reference: bool) -> dict:
@@ -44,15 +39,10 @@ def config_record(graph: GraphConfig, auto_reference: bool) -> dict:
 
 def config_of(data: dict) -> tuple[GraphConfig, bool]:
     """(graph config, auto_reference) of a config record of any version up to CONFIG_VERSION."""
-    version = data.get("version", 1)
-    if isinstance(version, bool) or not isinstance(version, int) or version < 1:
-        raise ConfigRecordError(f"config record version={version!r}: must be a whole number >= 1")
-    if version > CONFIG_VERSION:
-        raise ConfigRecordError(f"config record version {version} was written by a newer fleetloc (this one "
-                                f"reads up to {CONFIG_VERSION}): replay it with that version")
-    while version < CONFIG_VERSION:
-        data = MIGRATIONS[version](data)
-        version += 1
+    data = migrate("config", data, CONFIG_VERSION, MIGRATIONS, ConfigRecordError)
+    unknown = sorted(set(data) - {"graph", "auto_reference"})
+    if unknown:
+        raise ConfigRecordError(f"config record (version {CONFIG_VERSION}): unknown field(s) {', '.join(unknown)}")
     graph = data.get("graph")
     if not isinstance(graph, dict):
         raise ConfigRecordError("config record: no graph configuration in it")

@@ -58,10 +58,10 @@ from fleetloc.transports.budget import DEFAULT_BYTES_PER_S, DEFAULT_FLEET_RATE_H
 from fleetloc.transports.mcap_log import estimate_json
 from fleetloc.transports.refusals import ServerStats
 from fleetloc.transports.recovery import rebuild, recover
+from fleetloc.transports.control_records import QUARANTINE, SESSION, STEP
 from fleetloc.transports.server_status import ServerStatus, snapshot
-from fleetloc.transports.sessions import (QUARANTINE_SCHEMA, QUARANTINE_TOPIC, SESSION_GAP_S, SESSION_MODES,
-                                          SESSION_SCHEMA, SESSION_TOPIC, read_sessions)
-from fleetloc.transports.wal import CONTROL_TOPIC, ignore_damage, open_wal, truth_of
+from fleetloc.transports.sessions import SESSION_GAP_S, SESSION_MODES, read_sessions
+from fleetloc.transports.wal import ignore_damage, open_wal, truth_of
 from fleetloc.transports.zenoh_keys import RESERVED_IDS, FleetKeys
 from fleetloc.transports.zenoh_session import DEFAULT_ENDPOINT, SessionOptions, open_session
 
@@ -249,9 +249,8 @@ class FleetServer:
             try:
                 self.wal = open_wal(o.log_dir, o.fleet, max_bytes=o.log_max_bytes, max_age_s=o.log_max_age_s)
                 # the session record first: a reader attaches the config record after it to that session
-                self.wal.write_record(SESSION_TOPIC, {"session": self.session_index,
-                                                      "mode": "continue" if got.continued else "new"},
-                                      schema_name="fleetloc.session", schema=SESSION_SCHEMA)
+                self.wal.write_control(SESSION, session=self.session_index,
+                                       mode="continue" if got.continued else "new")
                 self.wal.write_config(self.core.config, self.core.graph is None)
                 if got.quarantined:  # found by this recovery (a log from a server that could not contain it)
                     self._log_quarantine(-1, "found on recovery", got.quarantined)
@@ -432,7 +431,7 @@ class FleetServer:
             self.stats.counts["truth_refused"] += 1
             log.debug("truth on %s refused: %s", key, exc)
             return
-        self.wal.write_json(key, record)
+        self.wal.write_truth(key, record)
 
     def _refuse_over_budget(self, now: float) -> None:
         """One retryable refusal per robot over its observation budget, at most once per notice period
@@ -524,7 +523,7 @@ class FleetServer:
         w = self.core.proposed_watermark(time.time_ns(), drain=drain or idle)
         if w is not None:
             if self.wal is not None:
-                self.wal.write_json(CONTROL_TOPIC, {"watermark_ns": w})
+                self.wal.write_control(STEP, watermark_ns=w)
             try:
                 try:
                     self.core.step(w, publish=lambda robots: self._publish_all(robots=robots))
@@ -576,9 +575,7 @@ class FleetServer:
 
     def _log_quarantine(self, watermark_ns: int, why: str, ids) -> None:
         """The quarantine record a replay of the log starts from (transports.sessions)."""
-        self.wal.write_record(QUARANTINE_TOPIC, {"watermark_ns": watermark_ns, "why": why,
-                                                 "observations": [list(m) for m in ids]},
-                              schema_name="fleetloc.quarantine", schema=QUARANTINE_SCHEMA)
+        self.wal.write_control(QUARANTINE, watermark_ns=watermark_ns, why=why, observations=[list(m) for m in ids])
 
     def _publish_all(self, robots=None, refresh_frames: bool = False, publish: bool = True) -> None:
         """Compute the estimates of `robots` (default all), store them as the latest, then publish them."""

@@ -33,21 +33,13 @@ from fleetloc.factors import Observation
 from fleetloc.factors.errors import FleetlocError
 from fleetloc.transports.mcap_read import LogRecord, ReadStats, is_observation_record, read_log
 from fleetloc.transports.config_record import config_of
+from fleetloc.transports.control_records import QUARANTINE, SESSION
 from fleetloc.transports.wal import CONFIG_TOPIC, events_of
 
 log = logging.getLogger(__name__)
 
-SESSION_TOPIC = "fleetloc/_control/session"
-SESSION_SCHEMA = {"$schema": "https://json-schema.org/draft/2020-12/schema", "title": "fleetloc.session",
-                  "type": "object", "properties": {"session": {"type": "integer", "minimum": 1},
-                                                   "mode": {"enum": ["new", "continue"]}},
-                  "required": ["session", "mode"]}
-QUARANTINE_TOPIC = "fleetloc/_control/quarantine"
-QUARANTINE_SCHEMA = {"$schema": "https://json-schema.org/draft/2020-12/schema", "title": "fleetloc.quarantine",
-                     "type": "object", "properties": {"watermark_ns": {"type": "integer"},
-                                                      "why": {"type": "string"},
-                                                      "observations": {"type": "array"}},
-                     "required": ["watermark_ns", "why", "observations"]}
+SESSION_TOPIC = SESSION.topic
+QUARANTINE_TOPIC = QUARANTINE.topic
 #: `--session auto`: a log last written longer ago than this [s] gets a new session
 SESSION_GAP_S = 60.0
 SESSION_MODES = ("auto", "continue", "new")
@@ -103,7 +95,7 @@ def read_sessions(source: str | Path, *, gap_s: float = SESSION_GAP_S, stats: Re
         cur = sessions[-1] if sessions else None
         if rec.topic == SESSION_TOPIC:
             decided = True
-            if rec.data.get("mode") == "new" or cur is None:
+            if SESSION.read(rec.data)["mode"] == "new" or cur is None:
                 cur = _open(sessions, source, i, rec, "new")
             else:
                 cur.runs += 1
@@ -120,8 +112,9 @@ def read_sessions(source: str | Path, *, gap_s: float = SESSION_GAP_S, stats: Re
         elif cur is None:
             cur = _open(sessions, source, i, rec, "new")
         if rec.topic == QUARANTINE_TOPIC:
-            for robot, boot_id, seq in rec.data.get("observations", []):
-                cur.quarantined[(robot, boot_id, int(seq))] = Quarantine.reason(rec.data.get("why", ""))
+            q = QUARANTINE.read(rec.data)
+            for robot, boot_id, seq in q["observations"]:
+                cur.quarantined[(robot, boot_id, int(seq))] = Quarantine.reason(q["why"])
         if is_observation_record(rec):
             cur.observations += 1
         cur.last, cur.last_log_ns = i, rec.log_time_ns

@@ -1,7 +1,8 @@
 """The server's write-ahead log: what the MCAP log holds beyond observations, and how it is replayed.
 
 The log directory (transports.mcap_log.McapLog) holds, in apply order, every accepted observation
-and, before each FusionCore step, a control record `{"watermark_ns": W}` on CONTROL_TOPIC.
+and, before each FusionCore step, a control record `{"version": 2, "watermark_ns": W}` on CONTROL_TOPIC
+(transports.control_records.STEP).
 Replaying it (recovery on restart, `fleetloc replay LOG.mcap`, the demo's offline comparison) feeds
 the observations to `FusionCore.accept` and steps at the logged watermarks: the same calls in the
 same order as live, hence the same estimates.
@@ -29,6 +30,7 @@ from fleetloc.factors import Observation, codec
 from fleetloc.factors.base import MAX_STAMP_NS
 from fleetloc.factors.errors import DecodeError, FleetlocError
 from fleetloc.transports.config_record import config_of, config_record
+from fleetloc.transports.control_records import STEP, RecordKind
 from fleetloc.transports.log_integrity import Damage, DamagedLogError, lost_text
 from fleetloc.transports.mcap_log import McapLog
 from fleetloc.transports.mcap_read import LogRecord, ReadStats, is_observation_record, log_files, read_log
@@ -38,15 +40,12 @@ log = logging.getLogger(__name__)
 ACCEPT_HINT = ("refusing to start on a log that lost acknowledged data (--accept-damaged-log starts anyway, with what "
                "is intact)")
 
-CONTROL_TOPIC = "fleetloc/_control/step"
+CONTROL_TOPIC = STEP.topic
 CONFIG_TOPIC = "fleetloc/_control/config"
 CONFIG_SCHEMA = {"$schema": "https://json-schema.org/draft/2020-12/schema", "title": "fleetloc.config",
                  "type": "object", "properties": {"version": {"type": "integer", "minimum": 1},
                                                   "graph": {"type": "object"}, "auto_reference": {"type": "boolean"}},
                  "required": ["graph"]}
-CONTROL_SCHEMA = {"$schema": "https://json-schema.org/draft/2020-12/schema", "title": "fleetloc.step",
-                  "type": "object", "properties": {"watermark_ns": {"type": "integer"}},
-                  "required": ["watermark_ns"]}
 TRUTH_SCHEMA = {"$schema": "https://json-schema.org/draft/2020-12/schema", "title": "fleetloc.truth",
                 "type": "object", "properties": {"robot": {"type": "string"}, "stamp_ns": {"type": "integer"},
                                                  "xyt": {"type": "array", "items": {"type": "number"}}},
@@ -84,11 +83,13 @@ class Wal(McapLog):
         self.write_record(CONFIG_TOPIC, config_record(graph, auto_reference), schema_name="fleetloc.config",
                           schema=CONFIG_SCHEMA)
 
-    def write_json(self, topic: str, data: dict) -> None:
-        if topic == CONTROL_TOPIC:
-            self.write_record(topic, data, schema_name="fleetloc.step", schema=CONTROL_SCHEMA)
-        else:
-            self.write_record(topic, data, schema_name="fleetloc.truth", schema=TRUTH_SCHEMA)
+    def write_control(self, kind: RecordKind, **fields) -> None:
+        """A control record of `kind` (transports.control_records: step, session, quarantine), current version."""
+        self.write_record(kind.topic, kind.record(**fields), schema_name=kind.schema_name, schema=kind.schema)
+
+    def write_truth(self, topic: str, data: dict) -> None:
+        """A simulator's truth record (truth_of) on its robot's truth topic."""
+        self.write_record(topic, data, schema_name="fleetloc.truth", schema=TRUTH_SCHEMA)
 
 
 def open_wal(directory: str | Path, fleet: str, *, max_bytes: int, max_age_s: float) -> Wal:
@@ -123,7 +124,7 @@ def events_of(records: Iterable[LogRecord], refused: list | None = None) -> Iter
     `refused`, is appended to it as (record, reason) and skipped."""
     for rec in records:
         if rec.topic == CONTROL_TOPIC:
-            yield int(rec.data["watermark_ns"])
+            yield int(STEP.read(rec.data)["watermark_ns"])
         elif is_observation_record(rec):
             try:
                 obs = codec.from_dict(rec.data)

@@ -122,6 +122,11 @@ def test_session_modes_and_a_changed_configuration(tmp_path) -> None:
         server(log_dir, sc, session_mode="continue")
 
 
+def _older_step(wal: Wal, watermark_ns: int) -> None:
+    """A step record as servers wrote it before control records had versions (version 1)."""
+    wal.write_record(CONTROL_TOPIC, {"watermark_ns": watermark_ns}, schema_name="fleetloc.step", schema={})
+
+
 def _unchecked(cls, d: dict):
     """An observation of `d`'s fields built without its checks (as an older server's codec passed it)."""
     obs = object.__new__(cls)
@@ -146,8 +151,8 @@ def test_a_log_from_an_older_server_with_an_observation_now_out_of_band_recovers
             if i == 100:  # on r0's relative_pose topic, as the older server logged it
                 wal.write_observation(_unchecked(RelativePose, json.loads(poison)), payload=poison)
             if i % 20 == 19:
-                wal.write_json(CONTROL_TOPIC, {"watermark_ns": o.stamp_ns})
-        wal.write_json(CONTROL_TOPIC, {"watermark_ns": obs[-1].stamp_ns})
+                _older_step(wal, o.stamp_ns)
+        _older_step(wal, obs[-1].stamp_ns)
     with server(log_dir, sc, session_mode="continue") as srv:
         assert srv.recovered == len(obs) and not srv.failed.is_set()
         assert "1 logged observation(s) now refused by the codec were skipped" in srv.session_line

@@ -112,7 +112,7 @@ def test_a_log_write_failure_in_the_worker_stops_the_server_and_withdraws_it(fed
     def disk_full(*a, **k):
         raise OSError(errno.ENOSPC, "No space left on device")
 
-    monkeypatch.setattr(srv.wal, "write_json", disk_full)  # the watermark record written before each step
+    monkeypatch.setattr(srv.wal, "write_control", disk_full)  # the watermark record written before each step
     _more(sc, c)
     assert wait_until(srv.failed.is_set, 5.0), "the worker's failure went unnoticed"
     assert "OSError" in srv.error and "No space left on device" in srv.error
