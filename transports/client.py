@@ -138,6 +138,11 @@ class RobotClient:
     def unacked(self) -> int:
         return len(self._outbox)
 
+    def unacked_seqs(self) -> frozenset[int]:
+        """The seqs of the observations the server has not acknowledged yet (kept for resending)."""
+        with self._lock:
+            return frozenset(self._outbox)
+
     def resend_unacked(self) -> int:
         """Publish every unacknowledged observation again (idempotent on the server)."""
         with self._lock:

@@ -45,8 +45,9 @@ def _covers(ack: dict, seq: int) -> bool:
     return ack["seq"] >= seq or any(lo <= seq <= hi for lo, hi in ack.get("ranges", []))
 
 
-def _acks_of(c: RobotClient) -> list[dict]:
-    """Every ack message the server sends to c's robot, as received (a second subscriber)."""
+def _acks_of(c: RobotClient) -> tuple[list[dict], object]:
+    """Every ack message the server sends to c's robot, as received by a second subscriber on c's
+    session (returned too: it listens while referenced, and closes with the session)."""
     got: list[dict] = []
     lock = threading.Lock()
 
@@ -54,8 +55,7 @@ def _acks_of(c: RobotClient) -> list[dict]:
         with lock:
             got.append(json.loads(sample.payload.to_bytes()))
 
-    c._entities.append(c.session.declare_subscriber(c.keys.ack(c.robot), on))
-    return got
+    return got, c.session.declare_subscriber(c.keys.ack(c.robot), on)
 
 
 def test_a_gap_is_never_acked_and_the_client_resends_it(tmp_path):
@@ -65,7 +65,7 @@ def test_a_gap_is_never_acked_and_the_client_resends_it(tmp_path):
         # the gap is sent again 4 s after an ack showed it: time to look at the outbox before
         c = _LossyClient(FLEET, "r0", connect=(endpoint_of(srv),), open_retry_s=10.0, retry_after_s=4.0)
         try:
-            acks = _acks_of(c)
+            acks, _listening = _acks_of(c)
             # the server's liveliness token first: its arrival resends the whole outbox (a server restart)
             assert wait_until(lambda: c.server_alive, 10.0)
             for o in odo:
@@ -76,10 +76,10 @@ def test_a_gap_is_never_acked_and_the_client_resends_it(tmp_path):
             assert wait_until(lambda: any(_covers(a, len(odo) - 1) for a in list(acks)), 5.0)
             for a in list(acks):
                 assert a["boot_id"] == c.boot_id and not any(_covers(a, s) for s in LOST), a
-            assert c.acked_seq == 4 and sorted(c._outbox) == sorted(LOST), sorted(c._outbox)
+            assert c.acked_seq == 4 and sorted(c.unacked_seqs()) == sorted(LOST), sorted(c.unacked_seqs())
             assert srv.core.logged_floor("r0", c.boot_id) == 4
             # the client sends the gap again by itself (its retry timer), and all is logged
-            assert wait_until(lambda: c.unacked == 0, 15.0), sorted(c._outbox)
+            assert wait_until(lambda: c.unacked == 0, 15.0), sorted(c.unacked_seqs())
             assert srv.core.logged_floor("r0", c.boot_id) == len(odo) - 1
             assert c.acked_seq == len(odo) - 1
             assert srv.stats.counts["duplicate"] == 0  # only the gap was sent again
@@ -126,8 +126,8 @@ def test_a_retryable_refusal_is_sent_again_and_accepted_later():
             assert wait_until(lambda: any(r.get("seq") == ahead.seq for r in c.rejections), 5.0)
             refusal = next(r for r in c.rejections if r.get("seq") == ahead.seq)
             assert refusal["retryable"] is True and "ahead of the server clock" in refusal["reason"]
-            assert ahead.seq in c._outbox  # kept, not dropped
-            assert wait_until(lambda: c.unacked == 0, 15.0), sorted(c._outbox)
+            assert ahead.seq in c.unacked_seqs()  # kept, not dropped
+            assert wait_until(lambda: c.unacked == 0, 15.0), sorted(c.unacked_seqs())
             assert srv.core.logged_floor("r0", c.boot_id) == ahead.seq
             assert c.resends >= 1
         finally:
