@@ -14,90 +14,31 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-import time
-from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
 
 from fleetloc.tools.commands import non_negative_int
-from fleetloc.tools.progress import progress_bar
-
-PAPER = {"recognition_rate": 0.97, "single_shot_mean_err_pct": 4.4, "single_shot_std_err_pct": 3.4,
-         "table1_vision_vs_encoder_err_pct": [6.6, 5.7, 6.1, 4.5, 4.9],
-         "table1_vision_vs_encoder_std_pct": [5.2, 5.6, 5.9, 6.0, 5.0]}
-
-
-
-def sensitivity(runner, seed: int, factors=(3.0, 10.0)) -> list[dict]:
-    """Single-shot E_i at the 50 positions (one frame each) with pixel noise and calibration-error
-    sigmas multiplied by each factor (same model): how the error scales with the noise level."""
-    from dataclasses import replace
-
-    from fleetloc.tools.experiments.stereo_experiments import Runner
-
-    out = []
-    for f in factors:
-        n = runner.noise
-        noise = replace(n, pixel_sigma=n.pixel_sigma * f, baseline_err_sigma=n.baseline_err_sigma * f,
-                        focal_err_sigma=n.focal_err_sigma * f, tilt_err_sigma_deg=n.tilt_err_sigma_deg * f)
-        r = Runner(seed, runner.head, noise, replace(runner.config, frames_per_position=1), runner.progress)
-        r.model = runner.model
-        p = r.positions()
-        out.append({"factor": f, "pixel_sigma": noise.pixel_sigma, "calibration_error_drawn": r.calib_error,
-                    "single_shot_mean_err_pct": p["single_shot_mean_err_pct"],
-                    "single_shot_std_err_pct": p["single_shot_std_err_pct"], "localized": p["localized"],
-                    "fused_mean_err_pct": p["fused_mean_err_pct"], "refused_pairs": r.refused_pairs})
-    return out
+from fleetloc.tools.experiments.stereo import PAPER
 
 
 def run_report(out_dir: str | Path, seed: int = 0, quick: bool = False, progress: bool = True,
                save_model_stem: str | None = None, with_sensitivity: bool = False) -> dict:
-    from fleetloc.tools.experiments.stereo_experiments import ExperimentConfig, Runner
+    """Run the experiments (experiments.stereo.run_stereo) and write the model, report.json, the
+    plots and report.md into `out_dir` (the model also to `save_model_stem`); the report."""
     from fleetloc.factors.stereo.model import save_model
+    from fleetloc.tools.experiments.stereo import run_stereo
     from fleetloc.transports.report import jsonable
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    cfg = ExperimentConfig()
-    if quick:
-        cfg = ExperimentConfig(sweep_poses=1, clutter_scenes=4, frames_per_position=1, runs=1, three_robot_frames=8)
-    runner = Runner(seed, config=cfg, progress=progress_bar(progress, unit="case"))
-    t0 = time.perf_counter()
-    model = runner.learn()
-    prov = {"seed": seed, "head": asdict(runner.head), "noise": asdict(runner.noise), "n_images": cfg.n_learning}
-    save_model(model, out / "model", prov)
+    study = run_stereo(seed, quick=quick, progress=progress, with_sensitivity=with_sensitivity)
+    save_model(study.model, out / "model", study.provenance)
     if save_model_stem:
-        save_model(model, save_model_stem, prov)
-    sweep = runner.sweep()
-    clutter = runner.clutter()
-    positions = runner.positions()
-    noise_free = runner.positions(noisy=False)
-    runs = runner.runs()
-    three = runner.three_robots()
-    frames = three.pop("_frames")
-    sens = sensitivity(runner, seed) if with_sensitivity else []
-    report = {
-        "recognition_rate": sweep["recognition_rate"],
-        "false_detections_per_image": clutter["false_detections_per_image"],
-        "single_shot_mean_err_pct": positions["single_shot_mean_err_pct"],
-        "single_shot_std_err_pct": positions["single_shot_std_err_pct"],
-        "fused_mean_err_pct": positions["fused_mean_err_pct"],
-        "trajectory_runs": [{k: v for k, v in r.items() if k != "trajectory"} for r in runs],
-        "paper": PAPER,
-        "seed": seed, "quick": quick, "wall_s": time.perf_counter() - t0,
-        "noise": asdict(runner.noise), "calibration_error_drawn": runner.calib_error, "head": asdict(runner.head),
-        "model": {"n_images": model.n_images, "k": model.hue_space.k, "hue_mean": model.hue_mean,
-                  "hue_std": model.hue_std, "sat_mean": model.sat_mean, "sat_std": model.sat_std,
-                  "t_sdf": model.t_sdf, "t_hue": model.t_hue, "t_satur": model.t_satur},
-        "localization_config": asdict(runner.loc_config),
-        "disparity_method": "silhouette edges per row, robust quadratic fit d(u, v) (factors.stereo.localization)",
-        "sweep": sweep, "clutter": clutter, "positions": positions,
-        "positions_noise_free": {k: v for k, v in noise_free.items() if k not in ("positions",)},
-        "three_robots": three, "noise_sensitivity": sens, "refused_pairs": runner.refused_pairs,
-    }
+        save_model(study.model, save_model_stem, study.provenance)
+    report = study.report
     (out / "report.json").write_text(json.dumps(jsonable(report), indent=2))
-    _plots(out, sweep, positions, runs, frames, runner)
+    _plots(out, report["sweep"], report["positions"], study.runs, study.frames, study.runner)
     (out / "report.md").write_text(render_markdown(report))
     return report
 
