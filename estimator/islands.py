@@ -28,7 +28,9 @@ import numpy as np
 
 from fleetloc.estimator.bootstrap import Aligner
 from fleetloc.estimator.range_bootstrap import RangeAligner, RangeEvidence
-from fleetloc.factors import Observation, Range, RangeBearing, RelativePose, RelativePosition
+from fleetloc.factors import Observation
+from fleetloc.factors.registry import spec_of
+from fleetloc.factors.spec import TargetPoint, TargetPose, TargetRange
 
 
 @dataclass
@@ -52,22 +54,24 @@ def link_evidence(obs: Observation, observer_in_island: bool, observer: gtsam.Po
     `observer` and `target` are the current values: the island's side in its odometry frame, the
     other side in the reference frame (a landmark target is its position).
     """
-    if isinstance(obs, RelativePose):
-        z = gtsam.Pose2(*obs.pose_xyt)
-        if observer_in_island:
-            return target.compose(z.inverse()).compose(observer.inverse())
-        return observer.compose(z).compose(target.inverse())
+    # what the kind places of its target (factors.spec): a whole pose, a point or a range each feeds one
+    # of the island's alignments; a direction, or nothing, places no point and the measurement is held
+    places = spec_of(obs).places
+    placed = None if places is None else places(obs)
     t_target = np.asarray(target if isinstance(target, np.ndarray) else target.translation(), dtype=float)
-    if isinstance(obs, Range):
-        t_observer = np.asarray(observer.translation(), dtype=float)
-        if observer_in_island:
-            return RangeEvidence(t_target, t_observer, obs.range_m, obs.sigma_m)
-        return RangeEvidence(t_observer, t_target, obs.range_m, obs.sigma_m)
-    if isinstance(obs, RangeBearing):
-        q = obs.point_in_observer()
-    elif isinstance(obs, RelativePosition):
-        q = np.asarray(obs.xy_m, dtype=float)
-    else:
-        return None
-    seen = np.asarray(observer.transformFrom(q), dtype=float)
-    return (t_target, seen) if observer_in_island else (seen, t_target)
+    match placed:
+        case TargetPose(xyt=z_xyt):
+            z = gtsam.Pose2(*z_xyt)
+            if observer_in_island:
+                return target.compose(z.inverse()).compose(observer.inverse())
+            return observer.compose(z).compose(target.inverse())
+        case TargetRange(range_m=range_m, sigma_m=sigma_m):
+            t_observer = np.asarray(observer.translation(), dtype=float)
+            if observer_in_island:
+                return RangeEvidence(t_target, t_observer, range_m, sigma_m)
+            return RangeEvidence(t_observer, t_target, range_m, sigma_m)
+        case TargetPoint(xy=q):
+            seen = np.asarray(observer.transformFrom(q), dtype=float)
+            return (t_target, seen) if observer_in_island else (seen, t_target)
+        case _:
+            return None

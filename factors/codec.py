@@ -2,8 +2,9 @@
 
 A message is a JSON object `{"kind": K, "schema_version": V, <the dataclass fields>}`; vectors are
 arrays, matrices arrays of row arrays. Encoding and the schema are both derived from the dataclass
-type hints, so a kind defines its fields once. Decoding refuses unknown kinds, unknown or missing
-fields and wrong types with a DecodeError/ValidationError that names the field and the value.
+type hints, so a kind defines its fields once; the kinds are the registry's (factors.registry).
+Decoding refuses unknown kinds, unknown or missing fields and wrong types with a
+DecodeError/ValidationError that names the field and the value.
 """
 
 from __future__ import annotations
@@ -19,20 +20,12 @@ from typing import Any
 
 import orjson
 
+from fleetloc.factors import registry
 from fleetloc.factors.base import Observation
-from fleetloc.factors.bearing import Bearing
 from fleetloc.factors.errors import DecodeError, clip, short_repr
-from fleetloc.factors.landmark_position import LandmarkPosition
-from fleetloc.factors.odometry import Odometry
-from fleetloc.factors.range import Range
-from fleetloc.factors.range_bearing import RangeBearing
-from fleetloc.factors.relative_pose import RelativePose
-from fleetloc.factors.relative_position import RelativePosition
 
-KINDS: dict[str, type[Observation]] = {
-    cls.KIND: cls
-    for cls in (Odometry, Range, Bearing, RangeBearing, RelativePose, RelativePosition, LandmarkPosition)
-}
+#: wire name -> dataclass of every kind the registry finds, in its order (by wire name)
+KINDS: dict[str, type[Observation]] = {spec.kind: spec.cls for spec in registry.specs()}
 
 _NAMES: dict[type[Observation], frozenset[str]] = {
     cls: frozenset({f.name for f in dataclasses.fields(cls)} | {"kind", "schema_version"}) for cls in KINDS.values()}

@@ -1,7 +1,8 @@
 """Known position of a landmark in the reference frame (a surveyed map, MRCLAM's landmark truth).
 
 Measurement model: p_landmark = xy_m + n, n ~ N(0, cov_2x2).  GTSAM: PriorFactorPoint2.
-The sender (`robot`) is whoever publishes the map, e.g. "map".
+The sender (`robot`) is whoever publishes the map, e.g. "map". A prior, not a measurement between an
+observer and a target: no measurement model, nothing placed in an observer's frame.
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ import numpy as np
 from fleetloc.factors import bounds
 from fleetloc.factors.base import Mat2, Observation, Vec2, check_covariance, check_id, check_vector
 from fleetloc.factors.context import FactorContext, gaussian
+from fleetloc.factors.spec import KindSpec
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -34,3 +36,6 @@ class LandmarkPosition(Observation):
 
 def to_factors(obs: LandmarkPosition, ctx: FactorContext) -> list[gtsam.NonlinearFactor]:
     return [gtsam.PriorFactorPoint2(ctx.landmark_key(obs.landmark), np.asarray(obs.xy_m), gaussian(obs.cov_2x2))]
+
+
+SPEC = KindSpec(cls=LandmarkPosition, to_factors=to_factors, model=None, places=None)

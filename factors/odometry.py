@@ -14,6 +14,9 @@ Both become a tangent increment xi (GTSAM Pose2 coordinates) and covariance S ov
 a fraction f of the interval is (f xi, f S) (constant twist, white noise), which is how the graph
 puts a node at any exact time. Composition of increments T_ac = T_ab T_bc propagates
 S_ac = Ad(T_bc^-1) S_ab Ad(T_bc^-1)^T + S_bc (GTSAM's right-perturbation convention).
+
+Its SPEC has no factors of its own (the graph integrates odometry between the nodes it needs,
+`between_factor`), no measurement model and places nothing: it is the sender's motion, not a measurement.
 """
 
 from __future__ import annotations
@@ -29,6 +32,7 @@ from fleetloc.factors import bounds
 from fleetloc.factors.base import Mat3, Observation, Vec3, check_covariance, check_int, check_vector
 from fleetloc.factors.context import gaussian
 from fleetloc.factors.errors import ValidationError
+from fleetloc.factors.spec import KindSpec
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -147,3 +151,6 @@ def _floor(min_sigma: float) -> np.ndarray:
     floor = np.eye(3) * min_sigma**2
     floor.flags.writeable = False
     return floor
+
+
+SPEC = KindSpec(cls=Odometry, to_factors=None, model=None, places=None)

@@ -3,7 +3,8 @@
 Measurement model, q = R_obs^T (t_target - t_obs):
   b = atan2(q_y, q_x) + n_b,  r = |q| + n_r,  (n_b, n_r) independent, sigmas sigma_bearing_rad, sigma_range_m.
 GTSAM: BearingRangeFactorPose2 (robot target) / BearingRangeFactor2D (landmark target); noise order
-is (bearing, range) as in GTSAM.
+is (bearing, range) as in GTSAM, and so is the innovation y = (bearing_rad - atan2(q_y, q_x) wrapped,
+range_m - |q|) [rad, m] with rows dh/dq = ([-q_y, q_x] / r^2, q^T / r). Places the target's position.
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ from fleetloc.factors import bounds
 from fleetloc.factors.base import TargetedObservation, check_finite
 from fleetloc.factors.context import FactorContext, diagonal_sigmas, target_key
 from fleetloc.factors.errors import ValidationError
+from fleetloc.factors.spec import KindSpec, MeasurementModel, PointTerms, TargetPoint, polar_rows, wrap_angle
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -52,3 +54,19 @@ def to_factors(obs: RangeBearing, ctx: FactorContext) -> list[gtsam.NonlinearFac
     b = target_key(ctx, obs.target, obs.target_kind, obs.stamp_ns)
     cls = gtsam.BearingRangeFactor2D if obs.target_kind == "landmark" else gtsam.BearingRangeFactorPose2
     return [cls(a, b, gtsam.Rot2(obs.bearing_rad), obs.range_m, noise)]
+
+
+def innovation(obs: RangeBearing, qx: float, qy: float) -> PointTerms:
+    """y = (bearing error wrapped [rad], range error [m]), R = diag(sigma_bearing_rad^2, sigma_range_m^2)."""
+    r, d_range, d_bearing = polar_rows(qx, qy)
+    y = [wrap_angle(obs.bearing_rad - math.atan2(qy, qx)), obs.range_m - r]
+    return y, [d_bearing, d_range], np.diag([obs.sigma_bearing_rad**2, obs.sigma_range_m**2])
+
+
+def places(obs: RangeBearing) -> TargetPoint:
+    """The target's position in the observer's frame [m]."""
+    return TargetPoint(obs.point_in_observer())
+
+
+SPEC = KindSpec(cls=RangeBearing, to_factors=to_factors, model=MeasurementModel(dimension=2, of_point=innovation),
+                places=places)

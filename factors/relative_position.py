@@ -1,6 +1,7 @@
 """Position of a robot or landmark in the observer's body frame (what the stereo supervisor gives).
 
-Measurement model: z = R_obs^T (t_target - t_obs) + n,  n ~ N(0, cov_2x2).
+Measurement model: z = R_obs^T (t_target - t_obs) + n,  n ~ N(0, cov_2x2); h = q, dh/dq = I2,
+innovation y = xy_m - q [m]. Places the target's position.
 
 GTSAM's PoseToPointFactor is not wrapped for Python, so this is a CustomFactor (the only one in
 fleetloc; its Jacobians are checked numerically in the tests). With q = R_obs^T (t_target - t_obs)
@@ -19,6 +20,7 @@ import numpy as np
 from fleetloc.factors import bounds
 from fleetloc.factors.base import Mat2, TargetedObservation, Vec2, check_covariance, check_vector
 from fleetloc.factors.context import FactorContext, gaussian, target_key
+from fleetloc.factors.spec import KindSpec, MeasurementModel, PointTerms, TargetPoint
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -72,3 +74,17 @@ def to_factors(obs: RelativePosition, ctx: FactorContext) -> list[gtsam.Nonlinea
     b = target_key(ctx, obs.target, obs.target_kind, obs.stamp_ns)
     fn = point_error(np.asarray(obs.xy_m, dtype=float), obs.target_kind == "robot")
     return [gtsam.CustomFactor(noise, [a, b], fn)]
+
+
+def innovation(obs: RelativePosition, qx: float, qy: float) -> PointTerms:
+    """y = xy_m - q [m], dh/dq = I2, R = cov_2x2 [m^2]; defined at any q (no range or bearing taken)."""
+    return [obs.xy_m[0] - qx, obs.xy_m[1] - qy], [(1.0, 0.0), (0.0, 1.0)], np.asarray(obs.cov_2x2, dtype=float)
+
+
+def places(obs: RelativePosition) -> TargetPoint:
+    """The measured position [m]."""
+    return TargetPoint(np.asarray(obs.xy_m, dtype=float))
+
+
+SPEC = KindSpec(cls=RelativePosition, to_factors=to_factors,
+                model=MeasurementModel(dimension=2, of_point=innovation), places=places)

@@ -47,12 +47,8 @@ import rerun as rr
 
 from fleetloc.estimator.types import RobotEstimate, Trajectory
 from fleetloc.factors.base import Observation
-from fleetloc.factors.bearing import Bearing
 from fleetloc.factors.errors import ValidationError
-from fleetloc.factors.range import Range
-from fleetloc.factors.range_bearing import RangeBearing
-from fleetloc.factors.relative_pose import RelativePose
-from fleetloc.factors.relative_position import RelativePosition
+from fleetloc.factors.registry import spec_of
 
 log = logging.getLogger(__name__)
 
@@ -93,28 +89,13 @@ def measurement_line(obs: Observation, observer_xyt, target_xy=None) -> tuple[np
     """(from, to) in the reference frame: from the observer's position to where the measurement puts
     the target, observer_xyt being the observer's pose (x [m], y [m], theta [rad]) in that frame.
 
-    range_bearing / relative_position / relative_pose place the target themselves (p = t + R z_xy);
-    a bearing is drawn as far as `target_xy` (1 m when unknown); a range is drawn toward `target_xy`
-    at the measured length (None when the target is unknown). Other kinds have no line (None).
+    The line is the kind's placement's (factors.spec, `drawn_line`): a pose or a point places the target
+    itself (p = t + R z_xy); a bearing is drawn as far as `target_xy` (1 m when unknown); a range is drawn
+    toward `target_xy` at the measured length (None when the target is unknown). A kind that places
+    nothing (odometry, a landmark prior) has no line (None).
     """
-    o = np.asarray(observer_xyt[:2], dtype=float)
-    r = rot2(float(observer_xyt[2]))
-    if isinstance(obs, RangeBearing):
-        local = obs.point_in_observer()
-    elif isinstance(obs, RelativePosition):
-        local = np.asarray(obs.xy_m, dtype=float)
-    elif isinstance(obs, RelativePose):
-        local = np.asarray(obs.pose_xyt[:2], dtype=float)
-    elif isinstance(obs, Bearing):
-        dist = 1.0 if target_xy is None else float(np.linalg.norm(np.asarray(target_xy, dtype=float) - o))
-        local = dist * np.array([math.cos(obs.bearing_rad), math.sin(obs.bearing_rad)])
-    elif isinstance(obs, Range) and target_xy is not None:
-        d = np.asarray(target_xy, dtype=float) - o
-        n = float(np.linalg.norm(d))
-        return (o, o + obs.range_m * d / n) if n > 0 else None
-    else:
-        return None
-    return o, o + r @ local
+    places = spec_of(obs).places
+    return None if places is None else places(obs).drawn_line(observer_xyt, target_xy)
 
 
 def _xyz(xy) -> list[float]:
