@@ -18,10 +18,9 @@ import numpy as np
 
 from fleetloc.estimator.batch import solve_batch
 from fleetloc.estimator.links import graph_links
-from fleetloc.estimator.shared_graph import GraphConfig, SharedGraph, pose_after_node
+from fleetloc.estimator.shared_graph import GraphConfig, SharedGraph
 from fleetloc.estimator.types import PoseEstimate, Trajectory
 from fleetloc.factors import Observation
-from fleetloc.factors.odometry import xyt
 
 
 class Isam2Method:
@@ -68,29 +67,26 @@ def solve_batch_trajectories(graph: SharedGraph, eval_stamps: np.ndarray, robots
     marginals, degenerate = _marginals(factors, values)
     trajs: dict[str, Trajectory] = {}
     failed = 0
+    cov_cache: dict[int, np.ndarray] = {}
+
+    def node_cov(key: int) -> np.ndarray:
+        nonlocal failed
+        if key not in cov_cache:
+            try:
+                cov_cache[key] = marginals.marginalCovariance(key)
+            except RuntimeError:  # a near-indeterminate clique (seen with down-weighted outliers)
+                cov_cache[key] = np.full((3, 3), np.nan)  # NEES skips non-finite covariances
+                failed += 1
+        return cov_cache[key]
+
     for robot in robots:
-        track = graph.tracks.get(robot)
-        if track is None or robot not in graph.linked:
+        if robot not in graph.linked or robot not in graph.tracks:
             continue
-        rows, covs, stamps = [], [], []
-        cov_cache: dict[int, np.ndarray] = {}
-        for t in eval_stamps:
-            i = track.latest_node_before(int(t))
-            if i is None or not values.exists(track.node_keys[i]):
-                continue
-            key = track.node_keys[i]
-            if marginals is not None and key not in cov_cache:
-                try:
-                    cov_cache[key] = marginals.marginalCovariance(key)
-                except RuntimeError:  # a near-indeterminate clique (seen with down-weighted outliers)
-                    cov_cache[key] = np.full((3, 3), np.nan)  # NEES skips non-finite covariances
-                    failed += 1
-            pose, cov = pose_after_node(track, i, int(t), values.atPose2(key), cov_cache.get(key))
-            stamps.append(int(t))
-            rows.append(xyt(pose))
-            if cov is not None:
-                covs.append(cov)
-        trajs[robot] = Trajectory(np.array(stamps, dtype=np.int64), np.array(rows).reshape(-1, 3),
+        estimates = [e for e in (graph.solution_at(robot, int(t), values, node_cov if marginals is not None else None)
+                                 for t in eval_stamps) if e is not None]
+        covs = [e.cov for e in estimates if e.cov is not None]
+        trajs[robot] = Trajectory(np.array([e.stamp_ns for e in estimates], dtype=np.int64),
+                                  np.array([e.xyt for e in estimates]).reshape(-1, 3),
                                   np.array(covs) if marginals is not None and covs else None)
     info = {"initial_error": solved.initial_error, "final_error": solved.final_error,
             "iterations": solved.iterations, "converged": solved.iterations < max_iterations,

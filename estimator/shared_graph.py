@@ -33,6 +33,7 @@ from __future__ import annotations
 
 from bisect import bisect_left, bisect_right
 from collections import Counter
+from collections.abc import Callable
 
 import gtsam
 import numpy as np
@@ -43,6 +44,7 @@ from fleetloc.estimator.bounded import Dedup, FixedLag, FixedLagMixin, FleetCloc
 from fleetloc.estimator.gate import Gate
 from fleetloc.estimator.gating import GatingMixin
 from fleetloc.estimator.graph_config import ROBUST_KERNELS, GraphConfig
+from fleetloc.estimator.graph_types import GraphDiagnostics, LinkInfo
 from fleetloc.estimator.islands import Island, link_evidence
 from fleetloc.estimator.keys import KeyRegistry
 from fleetloc.estimator.range_bootstrap import RangeAligner, RangeEvidence
@@ -305,6 +307,67 @@ class SharedGraph(FixedLagMixin, GatingMixin):
         node_cov = self._node_cov(key) if with_cov and linked and key not in self._fresh else None
         pose, cov = pose_after_node(track, i, stamp_ns, node, node_cov)
         return PoseEstimate(stamp_ns, xyt(pose), cov, linked)
+
+    def smoothed(self, robot: str, stamp_ns: int, with_cov: bool = False, exact: bool = False) -> PoseEstimate | None:
+        """iSAM2's current smoothed estimate of `robot` at stamp_ns, read from the solver now (not the
+        node's insertion guess, which estimate() uses for past nodes between updates).
+
+        exact=True: the node at exactly stamp_ns, its value T_k and marginal P_k as iSAM2 holds them
+        (None without such a node). exact=False: the latest node k at or before stamp_ns composed with
+        the odometry D after it, T_k D with covariance Ad(D^-1) P_k Ad(D^-1)^T + S_D
+        (estimator.track.pose_after_node). None for an unlinked robot or a node not in iSAM2 (pending
+        until the next flush, or marginalised in bounded mode). The result's `pose` is the gtsam.Pose2
+        itself, for callers that compose it bit for bit."""
+        def in_isam(key: int) -> bool:
+            return key not in self._fresh and key in self._guess
+
+        def read(key: int) -> gtsam.Pose2:
+            if self.recorder is not None:
+                self.recorder.append(("read", key))
+            return self.isam.calculateEstimatePose2(key)
+
+        return self._read_pose(robot, stamp_ns, exact, in_isam, read, self._node_cov if with_cov else None)
+
+    def solution_at(self, robot: str, stamp_ns: int, values: gtsam.Values,
+                    node_cov: Callable[[int], np.ndarray | None] | None = None) -> PoseEstimate | None:
+        """The read smoothed(exact=False) makes, over another solution of this graph's nodes (`values`,
+        e.g. the batch solve of factor_graph()) with `node_cov(key)` its marginal (None: no
+        covariance). None for an unlinked robot or a node `values` does not hold."""
+        return self._read_pose(robot, stamp_ns, False, values.exists, values.atPose2, node_cov)
+
+    def _read_pose(self, robot: str, stamp_ns: int, exact: bool, has: Callable[[int], bool],
+                   value: Callable[[int], gtsam.Pose2],
+                   node_cov: Callable[[int], np.ndarray | None] | None) -> PoseEstimate | None:
+        """A linked robot's node at (exact) or before stamp_ns read through `value` and `node_cov`,
+        carried to stamp_ns by the odometry after it unless exact (see smoothed)."""
+        track = self.tracks.get(robot)
+        if track is None or robot not in self.linked or not track.node_keys:
+            return None
+        i = None if exact else track.latest_node_before(stamp_ns)
+        key = track.node_at(stamp_ns) if exact else None if i is None else track.node_keys[i]
+        if key is None or not has(key):
+            return None
+        node = value(key)
+        cov = None if node_cov is None else node_cov(key)
+        if not exact:
+            node, cov = pose_after_node(track, i, stamp_ns, node, cov)
+        return PoseEstimate(stamp_ns, xyt(node), cov, True, pose=node)
+
+    def links(self) -> dict[str, LinkInfo]:
+        """robot -> how and when it joined the reference frame, in the order robots joined (a copy:
+        the caller keeps it while the graph goes on)."""
+        firsts = self.first_node_ns
+        return {robot: LinkInfo(robot, int(stamp), by, int(firsts[robot]))
+                for robot, (stamp, by) in dict(self.linked_by).items()}
+
+    def diagnostics(self) -> GraphDiagnostics:
+        """The graph's bookkeeping now, as an immutable value (GraphDiagnostics)."""
+        return GraphDiagnostics(
+            stats=GraphDiagnostics.frozen_counts(self.stats), variables=self._n_variables,
+            robots=tuple(sorted(self.tracks)), linked=frozenset(self.linked), islands=frozenset(self._islands),
+            held=sum(len(i.held) for i in self._islands.values()), waiting=len(self._waiting),
+            pending_factors=sum(e is not None for e in self._new), pending_values=len(self._fresh),
+            bounded=self._lag is not None)
 
     def ref_T_odom(self, robot: str) -> tuple[Xyt, np.ndarray | None] | None:
         """The robot's odometry frame in the reference frame (its first node) and its covariance.

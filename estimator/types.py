@@ -21,6 +21,8 @@ import numpy as np
 START_SIGMA: tuple[float, float, float] = (0.01, 0.01, 0.01)
 
 if TYPE_CHECKING:  # annotations only: keeps gtsam out of numpy-only users (report, TUM)
+    import gtsam
+
     from fleetloc.factors.base import Observation
 
 
@@ -38,6 +40,10 @@ class PoseEstimate:
     xyt: tuple[float, float, float]
     cov: np.ndarray | None = None
     linked: bool = True
+    #: the gtsam.Pose2 `xyt` was read from, when the estimator has one (SharedGraph.smoothed): its
+    #: rotation is held as (cos, sin), which gtsam.Pose2(*xyt) recomputes from theta only to the last
+    #: bit, so a caller composing poses (between, compose) takes this one for the solver's exact value
+    pose: "gtsam.Pose2 | None" = field(default=None, compare=False, repr=False)
 
 
 @dataclass
