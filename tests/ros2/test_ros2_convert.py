@@ -1,0 +1,119 @@
+"""ROS message <-> fleetloc: every measurement kind through CDR exactly; odometry through
+nav_msgs/Odometry as pose increments (covariance from the twist covariance, or the density where it
+is zero); estimates as PoseWithCovarianceStamped (covariance rotated into the map frame) and TF."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from fleetloc.estimator.types import RobotEstimate
+from fleetloc.factors import Bearing, LandmarkPosition, Odometry, Range, RangeBearing, RelativePose, RelativePosition
+from fleetloc.factors.base import diag
+from fleetloc.transports.ros2 import convert, interfaces
+
+T0 = 1_700_000_000_123_456_789
+
+MEASUREMENTS = [
+    Range(robot="r1", stamp_ns=T0, seq=3, target="r2", range_m=2.5 + 1e-13, sigma_m=0.05),
+    Range(robot="r1", stamp_ns=T0, target="L0", target_kind="landmark", range_m=1.0, sigma_m=0.1),
+    Bearing(robot="r1", stamp_ns=T0 + 1, target="r3", bearing_rad=-0.3, sigma_rad=0.01),
+    RangeBearing(robot="r2", stamp_ns=T0 + 2, target="L6", target_kind="landmark", range_m=6.92, bearing_rad=0.034,
+                 sigma_range_m=0.026, sigma_bearing_rad=0.0094),
+    RelativePose(robot="r2", stamp_ns=T0 + 3, target="r1", pose_xyt=(1.0, -0.5, 0.25),
+                 cov_3x3=((0.01, 0.001, 0.0), (0.001, 0.02, 0.0), (0.0, 0.0, 0.003))),
+    RelativePosition(robot="r3", stamp_ns=T0 + 4, target="r1", xy_m=(0.7, 0.1),
+                     cov_2x2=((0.004, 0.0005), (0.0005, 0.003))),
+    LandmarkPosition(robot="map", stamp_ns=T0, landmark="L6", xy_m=(0.588, -4.28), cov_2x2=diag(0.01, 0.01)),
+]
+
+
+@pytest.mark.parametrize("obs", MEASUREMENTS, ids=lambda o: o.KIND)
+def test_measurement_round_trip_through_cdr_is_exact(obs):
+    store = interfaces.typestore()
+    msgtype, msg = convert.measurement_to_ros(obs, store)
+    assert msgtype == convert.measurement_msgtype(type(obs))
+    back = store.deserialize_cdr(bytes(store.serialize_cdr(msg, msgtype)), msgtype)
+    assert convert.time_to_ns(back.header.stamp) == obs.stamp_ns
+    cls, fields = convert.measurement_fields(msgtype, back)
+    again = cls(robot=obs.robot, stamp_ns=convert.time_to_ns(back.header.stamp), seq=obs.seq, **fields)
+    assert again == obs
+
+
+def test_bad_target_kind_is_refused():
+    store = interfaces.typestore()
+    msgtype, msg = convert.measurement_to_ros(MEASUREMENTS[0], store)
+    msg.target_kind = 7
+    with pytest.raises(ValueError, match="target_kind"):
+        convert.measurement_fields(msgtype, msg)
+
+
+def _odometry(n: int = 50, dt_ns: int = 50_000_000) -> list[Odometry]:
+    out, t = [], T0
+    for k in range(n):
+        twist = (0.3 + 0.01 * k, 0.002, 0.4 * math.sin(k / 7))
+        psd = ((4e-4, 0.0, 0.0), (0.0, 4e-6, 0.0), (0.0, 0.0, 4e-4 * (1 + k / 10)))
+        out.append(Odometry(robot="r1", stamp_ns=t + dt_ns, start_ns=t, seq=k, twist=twist, twist_psd_3x3=psd))
+        t += dt_ns
+    return out
+
+
+def test_odometry_written_reads_back_as_the_same_increments():
+    odo = _odometry()
+    msgs = convert.odometry_messages(odo)
+    assert len(msgs) == len(odo) + 1 and msgs[0][0] == odo[0].start_ns  # one anchor message
+    reader = convert.OdometryIncrements()
+    incs = [i for i in (reader.feed(ns, m) for ns, m in msgs) if i is not None]
+    assert len(incs) == len(odo) and reader.skipped["first"] == 1
+    for o, inc in zip(odo, incs):
+        assert (inc.start_ns, inc.stamp_ns) == (o.start_ns, o.stamp_ns)
+        xi, S = o.increment()
+        from fleetloc.factors.odometry import exp_xyt
+        assert np.allclose(inc.delta_xyt, exp_xyt(xi), atol=1e-12, rtol=0)
+        assert np.allclose(inc.cov_3x3, S, rtol=1e-12, atol=0)
+        Odometry(robot="r1", stamp_ns=inc.stamp_ns, **inc.fields())  # a valid observation
+
+
+def test_zero_covariance_takes_the_density_and_gaps_are_not_bridged():
+    store = interfaces.typestore()
+    odo = _odometry(3)
+    msgs = convert.odometry_messages(odo, store)
+    for _, m in msgs:
+        m.twist.covariance = np.zeros(36)
+    late = convert.odometry_messages([Odometry(robot="r1", stamp_ns=odo[-1].stamp_ns + 3 * convert.NS,
+                                               start_ns=odo[-1].stamp_ns + 2 * convert.NS, twist=(0.1, 0.0, 0.0),
+                                               twist_psd_3x3=diag(0.01, 0.01, 0.01))], store)
+    reader = convert.OdometryIncrements(density_xyt=(0.1, 0.2, 0.3), max_gap_s=1.0)
+    incs = [reader.feed(ns, m) for ns, m in msgs + late]
+    dt = 0.05
+    assert np.allclose(np.diag(incs[1].cov_3x3), np.square([0.1, 0.2, 0.3]) * dt, rtol=1e-12)
+    assert incs[4] is None and reader.skipped["gap"] == 1  # 2 s of silence
+    assert incs[5] is not None and incs[5].start_ns == odo[-1].stamp_ns + 2 * convert.NS
+    assert reader.feed(incs[5].stamp_ns, late[-1][1]) is None and reader.skipped["same_or_backward_stamp"] == 1
+
+
+def test_estimate_pose_rotates_the_covariance_into_the_map_frame():
+    cov = ((0.04, 0.0, 0.0), (0.0, 0.01, 0.0), (0.0, 0.0, 0.0009))  # 0.2 m along the body x
+    est = RobotEstimate.build("r1", T0, (1.0, 2.0, math.pi / 2), cov, ref_T_odom=(0.5, -1.0, 0.3), linked=True)
+    msg = convert.estimate_pose(est)
+    assert msg.header.frame_id == "map" and convert.time_to_ns(msg.header.stamp) == T0
+    assert convert.pose_xyt(msg.pose.pose) == pytest.approx((1.0, 2.0, math.pi / 2))
+    c6 = msg.pose.covariance.reshape(6, 6)
+    assert c6[0, 0] == pytest.approx(0.01) and c6[1, 1] == pytest.approx(0.04)  # body x is map y at 90 deg
+    assert c6[5, 5] == pytest.approx(0.0009) and c6[2, 2] == 0.0
+    tf = convert.estimate_tf(est).transforms[0]
+    assert (tf.header.frame_id, tf.child_frame_id) == ("map", "r1/odom")
+    assert (tf.transform.translation.x, tf.transform.translation.y) == (0.5, -1.0)
+    assert convert.yaw_of(tf.transform.rotation) == pytest.approx(0.3)
+    assert convert.estimate_tf(RobotEstimate.build("r2", T0, (0, 0, 0))) is None
+
+
+def test_truth_from_pose_stamped_and_odometry():
+    store = interfaces.typestore()
+    t = store.types
+    ps = t[interfaces.POSE_STAMPED](header=convert.header(T0, "world", store), pose=convert.planar_pose((1, 2, -2.5)))
+    assert convert.truth_xyt(interfaces.POSE_STAMPED, ps) == pytest.approx((1, 2, -2.5))
+    with pytest.raises(TypeError):
+        convert.truth_xyt("std_msgs/msg/String", ps)

@@ -1,0 +1,348 @@
+"""ROS 2 messages <-> fleetloc observations and estimates.
+
+Frames and units: fleetloc's planar poses are (x [m], y [m], theta [rad]); a ROS pose's yaw is read
+from its quaternion (atan2(2(wz + xy), 1 - 2(y^2 + z^2)), roll and pitch ignored: the robots move on
+a plane) and written as the rotation (0, 0, sin(theta/2), cos(theta/2)). Stamps are integer ns
+(header.stamp = sec * 1e9 + nanosec).
+
+**Measurements** (every kind but odometry) travel as fleetloc_msgs (interfaces): the same fields as
+the kind's dataclass, each vector split into named components and each covariance row-major; the
+observer is the robot whose namespace the topic is under, so it is not in the message.
+
+**Odometry** travels as nav_msgs/msg/Odometry (`OdometryIncrements`): fleetloc uses its *pose*, as
+increments between consecutive messages, `delta = T_prev^-1 T_k` in the previous body frame over
+[stamp_prev, stamp_k]: the driver's own integration of its wheels, which the instantaneous twist
+only samples. The increment's covariance: with the message's twist covariance (its x, y, yaw block)
+positive definite, that block is read as the covariance of the mean body twist over the interval,
+so S = Sigma_twist dt^2; with it zero or unset (common: most drivers publish zeros), a density q
+[m/sqrt(s), m/sqrt(s), rad/sqrt(s)] gives S = diag(q^2) dt, q the topic map's per-topic sigma or
+NOMINAL_ODOMETRY_DENSITY. The pose covariance is never used: a driver accumulates it without bound
+and it says nothing about one step. The increment's heading change is wrapped to (-pi, pi]: at
+odometry rates a robot turns far less than half a turn between two messages.
+`odometry_messages` writes fleetloc Odometry as such messages: the pose integrated from the first
+interval's start (identity there, one message at that stamp to anchor the first increment), the
+mean body twist xi / dt and Sigma_twist = S / dt^2, so `OdometryIncrements` reads back the same
+increments (to floating-point rounding: the composition and the quaternion are not exact).
+
+**Estimates out** (`estimate_pose`, `estimate_tf`): a RobotEstimate as
+geometry_msgs/PoseWithCovarianceStamped in the fleet's reference frame (`map`), its 6x6 covariance
+from the graph's (x, y, theta) block rotated from GTSAM's body-frame tangent into the header frame
+(position error R_theta [dx, dy]_body), z, roll and pitch 0 (fixed by the planar model); and
+tf2_msgs/TFMessage `map` -> `<robot>/odom` = ref_T_odom.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from fleetloc.estimator.types import RobotEstimate
+from fleetloc.factors.base import Observation
+from fleetloc.factors.bearing import Bearing
+from fleetloc.factors.landmark_position import LandmarkPosition
+from fleetloc.factors.odometry import Odometry, compose, exp_xyt
+from fleetloc.factors.range import Range
+from fleetloc.factors.range_bearing import RangeBearing
+from fleetloc.factors.relative_pose import RelativePose
+from fleetloc.factors.relative_position import RelativePosition
+from fleetloc.transports.ros2 import interfaces as ifc
+
+NS = 1_000_000_000
+#: the reference frame's name in ROS (the fleet's frame: the reference robot's start, or the landmarks')
+MAP_FRAME = "map"
+#: odometry noise density (x [m/sqrt(s)], y [m/sqrt(s)], yaw [rad/sqrt(s)]) where a message carries no
+#: covariance and the topic map gives none: cautious for a small differential-drive robot on a lab
+#: floor (TIERS' TurtleBots measured 0.002 m/sqrt(s) and 0.0016 rad/sqrt(s), datasets/noise/tiers.json;
+#: a nominal 10x that keeps odometry from overruling the measurements while it is not identified)
+NOMINAL_ODOMETRY_DENSITY: tuple[float, float, float] = (0.02, 0.02, 0.02)
+#: consecutive odometry messages further apart than this are not bridged (a dropout or a restart):
+#: the next increment starts at the message after the gap
+MAX_ODOMETRY_GAP_S = 1.0
+TARGET_KINDS = ("robot", "landmark")  # index = fleetloc_msgs' TARGET_ROBOT, TARGET_LANDMARK
+
+
+def odom_frame(robot: str) -> str:
+    return f"{robot}/odom"
+
+
+def base_frame(robot: str) -> str:
+    return f"{robot}/base_link"
+
+
+# ---- stamps and planar poses ------------------------------------------------------------------
+
+def time_to_ns(t: Any) -> int:
+    """builtin_interfaces/Time -> ns."""
+    return int(t.sec) * NS + int(t.nanosec)
+
+
+def ns_to_time(ns: int, store=None) -> Any:
+    """ns -> builtin_interfaces/Time; ValueError beyond its int32 seconds (2038)."""
+    sec, nanosec = divmod(int(ns), NS)
+    if not -(2**31) <= sec < 2**31:
+        raise ValueError(f"stamp {ns} ns does not fit builtin_interfaces/Time (int32 seconds)")
+    return (store or ifc.typestore()).types["builtin_interfaces/msg/Time"](sec=sec, nanosec=nanosec)
+
+
+def header(stamp_ns: int, frame_id: str, store=None) -> Any:
+    store = store or ifc.typestore()
+    return store.types["std_msgs/msg/Header"](stamp=ns_to_time(stamp_ns, store), frame_id=frame_id)
+
+
+def yaw_of(q: Any) -> float:
+    """Yaw [rad] of a geometry_msgs/Quaternion (z-y-x Euler angles)."""
+    return math.atan2(2.0 * (q.w * q.z + q.x * q.y), 1.0 - 2.0 * (q.y * q.y + q.z * q.z))
+
+
+def pose_xyt(pose: Any) -> tuple[float, float, float]:
+    """(x, y, yaw) of a geometry_msgs/Pose."""
+    return float(pose.position.x), float(pose.position.y), yaw_of(pose.orientation)
+
+
+def planar_pose(xyt, store=None) -> Any:
+    """geometry_msgs/Pose of (x, y, theta) at z = 0."""
+    store = store or ifc.typestore()
+    t = store.types
+    x, y, th = (float(v) for v in xyt)
+    return t["geometry_msgs/msg/Pose"](
+        position=t["geometry_msgs/msg/Point"](x=x, y=y, z=0.0),
+        orientation=t["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=math.sin(th / 2), w=math.cos(th / 2)))
+
+
+def truth_xyt(msgtype: str, msg: Any) -> tuple[float, float, float]:
+    """Truth from geometry_msgs/PoseStamped or nav_msgs/Odometry (its pose); TypeError otherwise."""
+    if msgtype == ifc.POSE_STAMPED:
+        return pose_xyt(msg.pose)
+    if msgtype == ifc.ODOMETRY:
+        return pose_xyt(msg.pose.pose)
+    raise TypeError(f"truth is a {ifc.POSE_STAMPED} or {ifc.ODOMETRY}, not {msgtype}")
+
+
+def _planar_6x6(cov3: np.ndarray) -> np.ndarray:
+    """A 3x3 (x, y, yaw) covariance in ROS's 6x6 (x, y, z, roll, pitch, yaw) order."""
+    out = np.zeros((6, 6))
+    ix = [0, 1, 5]
+    out[np.ix_(ix, ix)] = cov3
+    return out
+
+
+def _planar_3x3(cov6: np.ndarray) -> np.ndarray:
+    ix = [0, 1, 5]
+    return np.asarray(cov6, dtype=float).reshape(6, 6)[np.ix_(ix, ix)]
+
+
+# ---- measurements <-> fleetloc_msgs -----------------------------------------------------------
+
+@dataclass(frozen=True)
+class _Kind:
+    """How one kind maps onto its message: the id field (target or landmark), whether target_kind is
+    in the message, the scalar fields copied by name, a vector field split into named components,
+    and a covariance field (n x n) carried row-major in `covariance`."""
+
+    cls: type[Observation]
+    msgtype: str
+    id_field: str = "target"
+    has_target_kind: bool = True
+    scalars: tuple[str, ...] = ()
+    vector: tuple[str, tuple[str, ...]] | None = None
+    matrix: tuple[str, int] | None = None
+
+
+_KINDS: dict[type[Observation], _Kind] = {k.cls: k for k in (
+    _Kind(Range, "fleetloc_msgs/msg/Range", scalars=("range_m", "sigma_m")),
+    _Kind(Bearing, "fleetloc_msgs/msg/Bearing", scalars=("bearing_rad", "sigma_rad")),
+    _Kind(RangeBearing, "fleetloc_msgs/msg/RangeBearing",
+          scalars=("range_m", "bearing_rad", "sigma_range_m", "sigma_bearing_rad")),
+    _Kind(RelativePose, "fleetloc_msgs/msg/RelativePose", has_target_kind=False,
+          vector=("pose_xyt", ("x_m", "y_m", "theta_rad")), matrix=("cov_3x3", 3)),
+    _Kind(RelativePosition, "fleetloc_msgs/msg/RelativePosition", vector=("xy_m", ("x_m", "y_m")),
+          matrix=("cov_2x2", 2)),
+    _Kind(LandmarkPosition, "fleetloc_msgs/msg/LandmarkPosition", id_field="landmark", has_target_kind=False,
+          vector=("xy_m", ("x_m", "y_m")), matrix=("cov_2x2", 2)),
+)}
+_BY_MSGTYPE: dict[str, _Kind] = {k.msgtype: k for k in _KINDS.values()}
+
+
+def measurement_msgtype(cls: type[Observation]) -> str:
+    """The fleetloc_msgs type of a measurement kind; KeyError for odometry (nav_msgs/Odometry)."""
+    return _KINDS[cls].msgtype
+
+
+def measurement_types() -> dict[str, type[Observation]]:
+    """fleetloc_msgs type -> the kind it carries."""
+    return {t: k.cls for t, k in _BY_MSGTYPE.items()}
+
+
+def measurement_to_ros(obs: Observation, store=None) -> tuple[str, Any]:
+    """(msgtype, message) of any kind but odometry; header frame: the observer's body frame (the
+    reference frame for a landmark's position)."""
+    store = store or ifc.typestore()
+    k = _KINDS[type(obs)]
+    kw: dict[str, Any] = {name: float(getattr(obs, name)) for name in k.scalars}
+    kw[k.id_field] = getattr(obs, k.id_field)
+    if k.has_target_kind:
+        kw["target_kind"] = TARGET_KINDS.index(obs.target_kind)
+    if k.vector:
+        field, names = k.vector
+        kw.update({n: float(v) for n, v in zip(names, getattr(obs, field))})
+    if k.matrix:
+        kw["covariance"] = np.asarray(getattr(obs, k.matrix[0]), dtype=np.float64).reshape(-1)
+    frame = MAP_FRAME if k.cls is LandmarkPosition else base_frame(obs.robot)
+    return k.msgtype, store.types[k.msgtype](header=header(obs.stamp_ns, frame, store), **kw)
+
+
+def measurement_fields(msgtype: str, msg: Any) -> tuple[type[Observation], dict[str, Any]]:
+    """A fleetloc_msgs message -> (kind, its fields) without robot, stamp_ns, seq and boot_id (the
+    transport gives those: the namespace, the header stamp, the sender's numbering). KeyError for a
+    type that is not fleetloc_msgs; ValueError for a target_kind that is neither."""
+    k = _BY_MSGTYPE[msgtype]
+    kw: dict[str, Any] = {name: float(getattr(msg, name)) for name in k.scalars}
+    kw[k.id_field] = str(getattr(msg, k.id_field))
+    if k.has_target_kind:
+        tk = int(msg.target_kind)
+        if not 0 <= tk < len(TARGET_KINDS):
+            raise ValueError(f"target_kind {tk} is neither TARGET_ROBOT (0) nor TARGET_LANDMARK (1)")
+        kw["target_kind"] = TARGET_KINDS[tk]
+    if k.vector:
+        field, names = k.vector
+        kw[field] = tuple(float(getattr(msg, n)) for n in names)
+    if k.matrix:
+        field, n = k.matrix
+        flat = [float(v) for v in msg.covariance]
+        kw[field] = tuple(tuple(flat[i * n:(i + 1) * n]) for i in range(n))
+    return k.cls, kw
+
+
+# ---- odometry ---------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class Increment:
+    """One odometry step read from two consecutive nav_msgs/Odometry: [start_ns, stamp_ns], the
+    motion in the start body frame (dx [m], dy [m], dtheta [rad]) and its 3x3 covariance."""
+
+    start_ns: int
+    stamp_ns: int
+    delta_xyt: tuple[float, float, float]
+    cov_3x3: tuple[tuple[float, float, float], ...]
+
+    def fields(self) -> dict[str, Any]:
+        """The fleetloc Odometry fields (without robot, stamp_ns, seq, boot_id)."""
+        return {"start_ns": self.start_ns, "delta_xyt": self.delta_xyt, "delta_cov_3x3": self.cov_3x3}
+
+
+class OdometryIncrements:
+    """Consecutive nav_msgs/Odometry of one topic -> increments (the module docstring's rule).
+
+    density_xyt: the noise density used where a message's twist covariance is not positive definite
+    (m/sqrt(s), m/sqrt(s), rad/sqrt(s)); max_gap_s: a longer silence is not bridged."""
+
+    def __init__(self, density_xyt: tuple[float, float, float] = NOMINAL_ODOMETRY_DENSITY,
+                 max_gap_s: float = MAX_ODOMETRY_GAP_S) -> None:
+        self._q2 = np.square(np.asarray(density_xyt, dtype=float))
+        self._max_gap_ns = int(max_gap_s * NS)
+        self._prev: tuple[int, tuple[float, float, float]] | None = None
+        #: messages that gave no increment: the first, repeated or backward stamps, after a gap
+        self.skipped = {"first": 0, "same_or_backward_stamp": 0, "gap": 0}
+
+    def feed(self, stamp_ns: int, msg: Any) -> Increment | None:
+        pose = pose_xyt(msg.pose.pose)
+        prev, self._prev = self._prev, (stamp_ns, pose)
+        if prev is None:
+            self.skipped["first"] += 1
+            return None
+        t0, p0 = prev
+        if stamp_ns <= t0:
+            self._prev = prev  # keep the earlier message as the start of the next increment
+            self.skipped["same_or_backward_stamp"] += 1
+            return None
+        if stamp_ns - t0 > self._max_gap_ns:
+            self.skipped["gap"] += 1
+            return None
+        dt = (stamp_ns - t0) / NS
+        c, s = math.cos(p0[2]), math.sin(p0[2])
+        dx, dy = pose[0] - p0[0], pose[1] - p0[1]
+        dth = math.remainder(pose[2] - p0[2], 2 * math.pi)
+        delta = (c * dx + s * dy, -s * dx + c * dy, dth)
+        sigma_twist = _planar_3x3(msg.twist.covariance)
+        cov = sigma_twist * dt * dt if _positive_definite(sigma_twist) else np.diag(self._q2 * dt)
+        return Increment(t0, stamp_ns, delta, tuple(map(tuple, cov.tolist())))
+
+
+def _positive_definite(m: np.ndarray) -> bool:
+    if not np.all(np.isfinite(m)) or not np.allclose(m, m.T):
+        return False
+    try:
+        np.linalg.cholesky(m)
+        return True
+    except np.linalg.LinAlgError:
+        return False
+
+
+def odometry_messages(odometry: list[Odometry], store=None) -> list[tuple[int, Any]]:
+    """One robot's Odometry (in stamp order) -> (stamp_ns, nav_msgs/Odometry): an anchor message at
+    the first interval's start and at every start that is not the previous stamp, then one per
+    interval (the module docstring says what each field holds). Frames `<robot>/odom` ->
+    `<robot>/base_link`."""
+    store = store or ifc.typestore()
+    t = store.types
+    out: list[tuple[int, Any]] = []
+    pose, pose_cov = (0.0, 0.0, 0.0), np.zeros((3, 3))
+    last_ns: int | None = None
+
+    def message(stamp_ns: int, robot: str, twist: np.ndarray, twist_cov: np.ndarray) -> Any:
+        return t[ifc.ODOMETRY](
+            header=header(stamp_ns, odom_frame(robot), store), child_frame_id=base_frame(robot),
+            pose=t["geometry_msgs/msg/PoseWithCovariance"](
+                pose=planar_pose(pose, store), covariance=_planar_6x6(pose_cov).reshape(-1)),
+            twist=t["geometry_msgs/msg/TwistWithCovariance"](
+                twist=t["geometry_msgs/msg/Twist"](
+                    linear=t["geometry_msgs/msg/Vector3"](x=float(twist[0]), y=float(twist[1]), z=0.0),
+                    angular=t["geometry_msgs/msg/Vector3"](x=0.0, y=0.0, z=float(twist[2]))),
+                covariance=_planar_6x6(twist_cov).reshape(-1)))
+
+    for odo in odometry:
+        if odo.start_ns != last_ns:
+            out.append((odo.start_ns, message(odo.start_ns, odo.robot, np.zeros(3), np.zeros((3, 3)))))
+        xi, S = odo.increment()
+        dt = odo.duration_s
+        pose, pose_cov = compose(pose, pose_cov, exp_xyt(xi), S)
+        out.append((odo.stamp_ns, message(odo.stamp_ns, odo.robot, xi / dt, S / (dt * dt))))
+        last_ns = odo.stamp_ns
+    return out
+
+
+# ---- estimates out ----------------------------------------------------------------------------
+
+def estimate_pose(est: RobotEstimate, frame_id: str = MAP_FRAME, store=None) -> Any:
+    """geometry_msgs/PoseWithCovarianceStamped of a robot's estimate in `frame_id`; covariance: the
+    (x, y, theta) block rotated into the frame (module docstring), 0 where the estimate has none."""
+    store = store or ifc.typestore()
+    cov = np.zeros((3, 3))
+    if est.cov_3x3 is not None:
+        c, s = math.cos(est.xyt[2]), math.sin(est.xyt[2])
+        J = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+        cov = J @ np.asarray(est.cov_3x3, dtype=float) @ J.T
+    t = store.types
+    return t[ifc.POSE_WITH_COVARIANCE_STAMPED](
+        header=header(est.stamp_ns, frame_id, store),
+        pose=t["geometry_msgs/msg/PoseWithCovariance"](pose=planar_pose(est.xyt, store),
+                                                       covariance=_planar_6x6(cov).reshape(-1)))
+
+
+def estimate_tf(est: RobotEstimate, frame_id: str = MAP_FRAME, store=None) -> Any | None:
+    """tf2_msgs/TFMessage with one transform `frame_id` -> `<robot>/odom` = ref_T_odom at the
+    estimate's stamp; None while the robot is not linked (no ref_T_odom)."""
+    if est.ref_T_odom_xyt is None:
+        return None
+    store = store or ifc.typestore()
+    t = store.types
+    x, y, th = est.ref_T_odom_xyt
+    tf = t["geometry_msgs/msg/TransformStamped"](
+        header=header(est.stamp_ns, frame_id, store), child_frame_id=odom_frame(est.robot),
+        transform=t["geometry_msgs/msg/Transform"](
+            translation=t["geometry_msgs/msg/Vector3"](x=float(x), y=float(y), z=0.0),
+            rotation=t["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=math.sin(th / 2), w=math.cos(th / 2))))
+    return t[ifc.TF_MESSAGE](transforms=[tf])
