@@ -269,3 +269,37 @@ def run_bench(source: str, mode: str = "landmarks", repeats: int = 3, eval_hz: f
             "overhead_vs_raw_gtsam_building_factors": min(fleet) / min(building),
             "factors": plain.factors, "factors_prebuilt_fallback": plain.prebuilt_fallback,
             "factors_prebuilt_fallback_kinds": list(plain.fallback_kinds)}
+
+
+def register(subparsers) -> None:
+    """Add `replay` to the `fleetloc bench` subcommands."""
+    from fleetloc.tools.commands import positive_float, positive_int
+
+    br = subparsers.add_parser("replay", help="isam2 replay speed: real-time factor and overhead vs a raw gtsam loop",
+                               description="isam2 replay speed of SOURCE: fleetloc's replay against the same iSAM2 "
+                                           "calls in a plain gtsam loop (tools/bench_replay.py says how); prints the JSON")
+    br.add_argument("source", help="MRCLAM directory, sample:mrclam6 or a sim: team (as for replay)")
+    br.add_argument("--mode", choices=("relative", "landmarks"), default="landmarks",
+                    help="as for replay (default %(default)s)")
+    br.add_argument("--json", metavar="OUT.json", help="also write the results here")
+    br.add_argument("--repeats", type=positive_int, default=3,
+                    help="timed runs of each side, alternating; the minimum is kept (default %(default)s)")
+    br.add_argument("--eval-hz", type=positive_float, default=1.0,
+                    help="evaluation (and iSAM2 update) rate in Hz (default %(default)s)")
+    br.set_defaults(func=run)
+
+
+def run(args) -> int:
+    """`fleetloc bench replay`: the benchmark's JSON on stdout (and in --json)."""
+    import json
+    from pathlib import Path
+
+    from fleetloc.tools.commands import check_writable_file
+
+    if args.json:
+        check_writable_file("--json", args.json)
+    out = run_bench(args.source, args.mode, repeats=args.repeats, eval_hz=args.eval_hz)
+    print(json.dumps(out, indent=2))
+    if args.json:
+        Path(args.json).write_text(json.dumps(out, indent=2))
+    return 0

@@ -29,6 +29,24 @@ DATA_DEFAULT_HELP = ("from the current directory if it exists there, else from t
                      "folder holding fleetloc's pyproject.toml)")
 
 
+#: the examples `fleetloc --help` and `fleetloc replay --help` end with
+EPILOG = """examples:
+  fleetloc demo                                    # server + simulated team on loopback, then the report
+  fleetloc serve & fleetloc simulate --robots 5 --speed 4 ; fleetloc replay fleetloc-log --report out/live
+  fleetloc report dmls | homography | stereo | mrclam --report DIR
+  fleetloc replay sample:mrclam6 --report out/sample
+  fleetloc replay ../shared/data/mrclam/MRCLAM_Dataset6 --mode landmarks --report out/ds6-landmarks
+  fleetloc replay ../shared/data/mrclam/MRCLAM_Dataset6 --inject-outliers 0.1 --seed 1 --report out/ds6-outliers
+  fleetloc replay ../shared/data/posegraph_sesync/intel.g2o
+  fleetloc replay "sim:robots=5,duration_s=120,seed=1" --methods isam2,isam2_known_starts,ekf  # exact noise model
+  fleetloc replay "sim:robots=5,duration_s=120,seed=0,landmarks=4" --mode landmarks
+  fleetloc replay "sim:robots=4,duration_s=60,ranges_only=1"   # a UWB-like team: robots link by ranges alone
+  fleetloc replay ../shared/data/tiers_uwb_pyfg/tiers.pyfg --report out/tiers   # real UWB ranges (TIERS)
+  fleetloc replay sample:tiers --mode landmarks                  # its first 60 s, embedded
+  fleetloc bench replay ../shared/data/mrclam/MRCLAM_Dataset6 --json bench.json
+"""
+
+
 class Parser(argparse.ArgumentParser):
     """An ArgumentParser whose errors are one line (`PROG: error: MESSAGE (see PROG --help)`, exit
     status 2) instead of the usage block and the error. Subparsers inherit the class.

@@ -1,5 +1,7 @@
-"""`fleetloc replay SOURCE` and `fleetloc report mrclam`: which options a source takes, loading,
-outlier injection, every method, the table, the report."""
+"""`fleetloc replay SOURCE`: which options a source takes, then the replay (tools.app.replay; a
+.g2o pose graph: tools.replay_g2o, a server log: tools.replay_log) and what it shows: the source
+line, the table of every method, how each robot joined the reference frame, the warnings, the
+rerun recording and the report folder."""
 
 from __future__ import annotations
 
@@ -7,25 +9,71 @@ import argparse
 import json
 import math
 import sys
-from pathlib import Path
 
 from fleetloc.factors.errors import FleetlocError
-from fleetloc.tools.commands import MRCLAM_DS6, TIERS_PYFG, check_writable_dir, check_writable_file, data_default
+from fleetloc.tools.commands import (EPILOG, check_writable_dir, check_writable_file, fraction, non_negative_int,
+                                     positive_float, positive_int)
+from fleetloc.tools.options import NOISE_PARAMS_HELP, add_graph_option, methods, noise_params
 from fleetloc.tools.progress import progress_bar
 from fleetloc.tools.replay_g2o import replay_g2o_command
-from fleetloc.tools.sources import load_source, source_kind
+from fleetloc.tools.sources import source_kind
 
 
-def _graph_overrides(pairs: list[tuple[str, object]] | None) -> dict[str, object]:
-    return dict(pairs or ())
+def register(subparsers) -> None:
+    """Add `replay` to the fleetloc commands."""
+    from fleetloc.estimator.replay import DEFAULT_METHODS
 
-
-def _graph_config(graph: dict[str, object] | None):
-    """The GraphConfig of the --graph overrides (None: the defaults); a bad value is GraphConfig's
-    ValidationError naming the field and the value (the CLI checked them together when parsing)."""
-    from fleetloc.estimator.graph_config import GraphConfig
-
-    return GraphConfig(**graph) if graph else None
+    r = subparsers.add_parser("replay", help="re-estimate a dataset offline with every method and compare",
+                       formatter_class=argparse.RawDescriptionHelpFormatter, epilog=EPILOG)
+    r.add_argument("source", help="MRCLAM directory, sample:mrclam6, a TIERS UWB .pyfg file (four robots, "
+                                  "odometry and ranges only: robots link by range-only alignment; sample:tiers: "
+                                  "its first 60 s, embedded), a .g2o pose "
+                                  "graph, a fleetloc server log "
+                                  "(.mcap file or log directory: re-estimated exactly as the server applied it), "
+                                  "or a simulated team with an exact noise model: sim: or sim:NAME=VALUE,... with "
+                                  "robots (default 5), duration_s (120), seed (0), landmarks (4, --mode landmarks "
+                                  "only), ranges_only (0; 1: ranges alone, a UWB-like team), e.g. "
+                                  "sim:robots=5,duration_s=120,seed=0 (datasets/sim_source.py)")
+    r.add_argument("--mode", choices=("relative", "landmarks"), default=None,
+                   help="relative: odometry + robot-robot measurements only; the graph methods are given the "
+                        "reference robot's start (MRCLAM: robot1, sim: r0, TIERS: A), the baselines every start; "
+                        "landmarks: also the landmark measurements and the surveyed landmarks, no start pose "
+                        "given to the graph (TIERS: its one fixed UWB node L0, and still A's start: one node "
+                        "cannot fix the heading) (default relative; not for a .g2o file or a server log, which "
+                        "is replayed with its own reference robot)")
+    r.add_argument("--methods", type=methods, default=None,
+                   help=f"comma-separated, default {','.join(DEFAULT_METHODS)}; also isam2_known_starts "
+                        "(isam2 handed every true start pose, like the baselines: an ablation) and ekf_body "
+                        "(the classic body-frame EKF; ekf is the world-frame, invariant one); a .g2o file: "
+                        "batch and/or isam2")
+    r.add_argument("--report", metavar="DIR", help="write report.json, report.md, PNG plots and TUM files here "
+                                                   "(a .g2o file: report.json and report.md); created if missing")
+    r.add_argument("--inject-outliers", type=fraction, default=None, metavar="FRACTION",
+                   help="replace this fraction (0..1) of inter-robot/landmark measurements by misassociations "
+                        "(default 0: none)")
+    r.add_argument("--seed", type=non_negative_int, default=None,
+                   help="seed of the outlier injection (default 0; only with --inject-outliers; a sim: team's "
+                        "own seed is sim:seed=N)")
+    r.add_argument("--noise", choices=("correlated", "white"), default=None,
+                   help="MRCLAM / TIERS noise model for every method, from --noise-params: 'white' = per-sample robust "
+                        "sigmas; 'correlated' (default) = inflated for the identified time correlation of the "
+                        "errors, which makes the covariances consistent (a sim: team has its own, exact one)")
+    r.add_argument("--noise-params", type=noise_params, default=None, metavar="FILE.json", help=NOISE_PARAMS_HELP)
+    r.add_argument("--eval-hz", type=positive_float, default=None,
+                   help="evaluation (and iSAM2 update) rate in Hz (default 1)")
+    r.add_argument("--time-limit", type=positive_float, default=None, metavar="S",
+                   help="use only the first S seconds (default: all)")
+    r.add_argument("--no-progress", action="store_true", help="no progress bars (default: shown on stderr)")
+    r.add_argument("--session", type=positive_int, default=None, metavar="N",
+                   help="a server log only: replay its session N (1, 2, ...; default the last). A session is one "
+                        "shared graph: a server restarted on its log continues the last or opens a new one "
+                        "(fleetloc serve --session)")
+    add_graph_option(r)
+    r.add_argument("--rerun", metavar="FILE.rrd", help="write a rerun recording: trajectories, truth (and for a server "
+                                                       "log: covariance ellipses, measurement lines, frames)")
+    r.add_argument("--rerun-serve", action="store_true",
+                   help="serve the rerun web viewer with the same recording and print its URL (default: off)")
+    r.set_defaults(func=run)
 
 
 #: replay options (flag, dest) a source kind would ignore, and why: given, they are refused
@@ -90,7 +138,7 @@ def _check_outputs(args: argparse.Namespace) -> None:
         check_writable_file("--rerun", args.rerun)
 
 
-def cmd_replay(args: argparse.Namespace) -> int:
+def run(args: argparse.Namespace) -> int:
     from fleetloc.estimator.replay import DEFAULT_METHODS
 
     kind = source_kind(args.source)
@@ -98,14 +146,14 @@ def cmd_replay(args: argparse.Namespace) -> int:
     _check_outputs(args)
     if kind == "g2o":
         return replay_g2o_command(args)
-    methods = args.methods or DEFAULT_METHODS
+    chosen = args.methods or DEFAULT_METHODS
     eval_hz = 1.0 if args.eval_hz is None else args.eval_hz
     if kind == "log":
-        return _replay_log(args, methods, eval_hz)
-    run_replay(args.source, args.mode or "relative", methods, args.report, noise=args.noise or "correlated",
-               eval_hz=eval_hz, outliers=args.inject_outliers or 0.0, seed=args.seed or 0,
-               time_limit_s=args.time_limit, progress=not args.no_progress, rerun=args.rerun,
-               rerun_serve=args.rerun_serve, graph=_graph_overrides(args.graph), noise_params=args.noise_params)
+        return _replay_log(args, chosen, eval_hz)
+    replay_and_report(args.source, args.mode or "relative", chosen, args.report, noise=args.noise or "correlated",
+                      eval_hz=eval_hz, outliers=args.inject_outliers or 0.0, seed=args.seed or 0,
+                      time_limit_s=args.time_limit, progress=not args.no_progress, rerun=args.rerun,
+                      rerun_serve=args.rerun_serve, graph=dict(args.graph or ()), noise_params=args.noise_params)
     return 0
 
 
@@ -125,68 +173,67 @@ def _replay_log(args: argparse.Namespace, methods: tuple[str, ...], eval_hz: flo
     return 0
 
 
-def run_replay(source: str, mode: str, methods: tuple[str, ...], report_dir: str | None, *, noise: str = "correlated",
-               eval_hz: float = 1.0, outliers: float = 0.0, seed: int = 0, time_limit_s: float | None = None,
-               progress: bool = True, rerun: str | None = None, rerun_serve: bool = False,
-               graph: dict[str, object] | None = None, warn: bool = True,
-               noise_params: str | None = None) -> dict[str, dict]:
-    """Load, (optionally) inject outliers, replay every method, print the table, write the report.
-    `graph`: GraphConfig fields to change for isam2 / batch / isam2_known_starts (the defaults else).
-    `warn`: print the one-line warning about the rows the loader skipped. `noise_params`: an MRCLAM
-    NoiseParams JSON file instead of DS6's (datasets/noise/mrclam6.json).
+def replay_and_report(source: str, mode: str, methods: tuple[str, ...], report_dir: str | None, *,
+                      noise: str = "correlated", eval_hz: float = 1.0, outliers: float = 0.0, seed: int = 0,
+                      time_limit_s: float | None = None, progress: bool = True, rerun: str | None = None,
+                      rerun_serve: bool = False, graph: dict[str, object] | None = None, warn: bool = True,
+                      noise_params: str | None = None):
+    """Load (tools.app.replay.load_replay), say what was loaded, replay every method, print the
+    table, the links and the warnings, write the rerun recording and the report (report_dir); the
+    ReplayResult. `warn`: the loader's warning line about the rows it skipped."""
+    from fleetloc.tools.app.replay import load_replay, replay_loaded
 
-    Returns the metrics per method (what report.json holds per method, without timing)."""
-    from fleetloc.datasets.outliers import inject_outliers
-    from fleetloc.estimator.metrics import evaluate
-    from fleetloc.estimator.replay import ReplayOptions, eval_stamps, replay
-
-    config = _graph_config(graph)
-    data = load_source(source, mode, time_limit_s, noise, warn=warn, noise_params=noise_params)
-    n_injected = 0
-    if outliers:
-        landmarks = sorted(data.landmarks) if mode == "landmarks" else []
-        data.observations, n_injected = inject_outliers(data.observations, outliers, seed,
-                                                        sorted(data.initial_poses), landmarks)
-    # a simulated team's model is its own, exact one; a dataset's is named by its loader, or is the
-    # --noise-params file taken --noise correlated or white
-    noise = f"{noise} ({noise_params})" if noise_params else getattr(data, "noise_model", noise)
-    print(f"{data.source}: mode {mode}, noise {noise}, {data.duration_s:.0f} s, {len(data.observations)} observations"
-          + (f", {n_injected} outliers injected (seed {seed})" if outliers else ""), file=sys.stderr)
-    results = replay(data, ReplayOptions(methods=methods, eval_hz=eval_hz, graph=config, progress=progress_bar(progress)))
-    stamps = eval_stamps(data.start_ns, data.end_ns, eval_hz)
-    metrics = {r.name: evaluate(r.trajectories, data.truth, eval_stamps_ns=stamps) for r in results}
-    print_table(results, metrics, data.duration_s)
-    print_links(results, data.truth, data.start_ns)
-    _warn_batch(results)
-    if metrics and all(m.get("ate_rmse_m") is None for m in metrics.values()):
-        print(f"fleetloc: warning: nothing could be scored: {len(stamps)} evaluation stamp(s) in "
+    loaded = load_replay(source, mode, noise=noise, time_limit_s=time_limit_s, outliers=outliers, seed=seed,
+                         warn=warn, noise_params=noise_params)
+    data = loaded.data
+    print(f"{data.source}: mode {mode}, noise {loaded.noise}, {data.duration_s:.0f} s, {len(data.observations)} "
+          "observations" + (f", {loaded.n_injected} outliers injected (seed {seed})" if outliers else ""),
+          file=sys.stderr)
+    result = replay_loaded(loaded, methods, eval_hz=eval_hz, graph=graph, progress=progress_bar(progress))
+    print_table(result.results, result.metrics, data.duration_s)
+    print_links(result.results, data.truth, data.start_ns)
+    _warn_batch(result.results)
+    if not result.scored:
+        print(f"fleetloc: warning: nothing could be scored: {len(result.stamps)} evaluation stamp(s) in "
               f"{data.duration_s:.1f} s at --eval-hz {eval_hz:g} (a longer --time-limit or a higher --eval-hz "
               "gives more)", file=sys.stderr)
     if rerun or rerun_serve:
-        from fleetloc.transports.rerun_sink import RerunSink
-
-        sink = RerunSink(rerun, serve=rerun_serve)
-        for robot, traj in data.truth.items():
-            sink.log_trajectory(robot, traj, source="truth")
-        for res in results:
-            for robot, traj in res.trajectories.items():
-                sink.log_trajectory(robot, traj, source=res.name)
-        sink.close()
-        print(f"rerun: {len(results)} methods and the truth -> {rerun or sink.viewer_url}", file=sys.stderr)
+        _write_rerun(result, rerun, rerun_serve)
     if report_dir:
-        from fleetloc.transports.report import write_report
-
-        graph_given = data.reference_robot or "none (the landmarks' frame is the reference)"
-        given = {"isam2": graph_given, "batch": graph_given}
-        extra = {"start_poses_given": {r.name: given.get(r.name, "all robots") for r in results},
-                 "dataset_stats": getattr(data, "stats", {}), "eval_hz": eval_hz, "noise_model": noise,
-                 "outliers": {"fraction": outliers, "seed": seed, "injected": n_injected},
-                 "graph_overrides": dict(graph or {})}
-        write_report(report_dir, data.source, mode, data.duration_s, results, data.truth, metrics, extra,
-                     landmarks=getattr(data, "landmarks", None) if mode == "landmarks" else None,
-                     start_ns=data.start_ns)
+        _write_report(result, report_dir)
         print(f"report written to {report_dir}/report.md", file=sys.stderr)
-    return metrics
+    return result
+
+
+def _write_rerun(result, rerun: str | None, serve: bool) -> None:
+    """The truth and every method's trajectories as a rerun recording (and/or its served viewer)."""
+    from fleetloc.transports.rerun_sink import RerunSink
+
+    sink = RerunSink(rerun, serve=serve)
+    for robot, traj in result.source.data.truth.items():
+        sink.log_trajectory(robot, traj, source="truth")
+    for res in result.results:
+        for robot, traj in res.trajectories.items():
+            sink.log_trajectory(robot, traj, source=res.name)
+    sink.close()
+    print(f"rerun: {len(result.results)} methods and the truth -> {rerun or sink.viewer_url}", file=sys.stderr)
+
+
+def _write_report(result, report_dir: str) -> None:
+    """report.json, report.md, the plots and tum/ (transports.report) of a ReplayResult, with what
+    each method was given and how the run was set up."""
+    from fleetloc.transports.report import write_report
+
+    loaded, data = result.source, result.source.data
+    graph_given = data.reference_robot or "none (the landmarks' frame is the reference)"
+    given = {"isam2": graph_given, "batch": graph_given}
+    extra = {"start_poses_given": {r.name: given.get(r.name, "all robots") for r in result.results},
+             "dataset_stats": getattr(data, "stats", {}), "eval_hz": result.eval_hz, "noise_model": loaded.noise,
+             "outliers": {"fraction": loaded.outliers, "seed": loaded.seed, "injected": loaded.n_injected},
+             "graph_overrides": dict(result.graph)}
+    write_report(report_dir, data.source, loaded.mode, data.duration_s, list(result.results), data.truth,
+                 result.metrics, extra, landmarks=getattr(data, "landmarks", None) if loaded.mode == "landmarks" else None,
+                 start_ns=data.start_ns)
 
 
 def _warn_batch(results) -> None:
@@ -201,55 +248,6 @@ def _warn_batch(results) -> None:
         if r.info.get("converged") is False:
             print(f"fleetloc: warning: batch stopped at its {r.info['iterations']}-iteration limit before "
                   "converging", file=sys.stderr)
-
-
-#: `fleetloc report KIND`: the source each comparison report defaults to
-REPORT_SOURCES = {"mrclam": MRCLAM_DS6, "tiers": TIERS_PYFG}
-
-
-def cmd_report_comparison(args: argparse.Namespace) -> int:
-    """`fleetloc report mrclam|tiers`: both modes of one team, clean and with misassociations."""
-    from fleetloc.transports.summary import outlier_runs, write_summary
-
-    source = args.source or data_default(REPORT_SOURCES[args.report_kind])
-    _check_report_source(source, args.report_kind)
-    check_writable_dir("--report", args.report)
-    seeds = args.seeds or (args.seed,)
-    graph = _graph_overrides(args.graph)
-    _graph_config(graph)
-    runs: dict[str, dict] = {}
-    for mode in ("relative", "landmarks"):
-        # (run label, folder, outlier fraction, seed)
-        plan = [("clean", "clean", 0.0, seeds[0])]
-        plan += [(label, folder, args.inject_outliers, s) for s, label, folder in outlier_runs(seeds)]
-        for label, folder, fraction_, seed in plan:
-            runs[f"{mode}/{label}"] = run_replay(
-                source, mode, args.methods, f"{args.report}/{mode}-{folder}", noise=args.noise,
-                outliers=fraction_, seed=seed, time_limit_s=args.time_limit, progress=not args.no_progress,
-                graph=graph, warn=not runs, noise_params=args.noise_params)  # the same files: skipped rows said once
-    noise = f"{args.noise} ({args.noise_params})" if args.noise_params else args.noise
-    write_summary(args.report, source, noise, args.inject_outliers, seeds, runs, graph_overrides=graph,
-                  title=f"fleetloc report {args.report_kind}", time_limit_s=args.time_limit)
-    print(Path(args.report, "summary.md").read_text())
-    return 0
-
-
-def _check_report_source(source: str, report_kind: str) -> None:
-    """Before anything is written: `source` exists and is the data of `fleetloc report report_kind`
-    (a .pyfg or sample:tiers for tiers, an MRCLAM folder or sample:mrclam6 for mrclam); FleetlocError
-    naming the source and, for the other report's data, the command to use."""
-    embedded = source.startswith("sample:")
-    if not embedded and not Path(source).exists():
-        raise FleetlocError(f"{source}: no such file or directory")
-    kind = source_kind(source)
-    if kind == "mrclam" and not embedded and not Path(source, "Barcodes.dat").is_file():
-        kind = "unknown"  # what load_source refuses as "not an MRCLAM dataset directory"
-    if kind == report_kind:
-        return
-    if kind in REPORT_SOURCES:
-        raise FleetlocError(f"{source} is {kind.upper()} data: use `fleetloc report {kind}`")
-    wanted = "a TIERS .pyfg file or sample:tiers" if report_kind == "tiers" else "an MRCLAM dataset folder or sample:mrclam6"
-    raise FleetlocError(f"{source}: not {wanted}")
 
 
 def print_links(results, truth, start_ns: int) -> None:
