@@ -1,4 +1,5 @@
-"""`fleetloc replay LOG.mcap` (and the end of `fleetloc demo`): re-estimate a server log and report.
+"""`fleetloc replay LOG.mcap` (and the end of `fleetloc demo`): re-estimate a server log (tools.app.log_replay),
+show and report it.
 
 The log is replayed through FusionCore exactly as the server applied it ("isam2": the estimates the
 server published); the baselines (and the batch solve) run on the same observations in stamp order,
@@ -13,27 +14,22 @@ log is read once more for that line, which costs far less than the replay itself
 from __future__ import annotations
 
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
 
-from fleetloc.estimator.types import MethodResult
-
 
 def report_log(path: str, report_dir: str | None, *, methods: tuple[str, ...] = ("isam2", "batch", "ekf", "deadreckoning"),
                eval_hz: float = 1.0, progress=None, extra: dict | None = None, session: int | None = None) -> dict:
-    """Replay the log, run the other methods, print the table, write the report; returns the metrics."""
-    from fleetloc.estimator.metrics import evaluate
-    from fleetloc.estimator.replay import ReplayOptions, eval_stamps, replay
+    """Replay the log (tools.app.log_replay), say what it held, print the table, write the report;
+    returns the metrics."""
+    from fleetloc.tools.app.log_replay import links_start_ns, load_log_run, replay_log_run
     from fleetloc.tools.replay_cmd import print_links, print_table
     from fleetloc.tools.sources import warn_skipped
-    from fleetloc.transports.log_source import load_log
 
     damaged = _say_damage(path)
-    t0 = time.perf_counter()
-    run = load_log(path, session=session)
-    wall = time.perf_counter() - t0
+    loaded = load_log_run(path, session)
+    run = loaded.run
     if run.stats["sessions"] > 1:
         print(f"fleetloc: note: {path} holds {run.stats['sessions']} sessions (each its own graph); replaying "
               f"session {run.stats['session']}{' (the last)' if session is None else ''}; --session N replays "
@@ -41,32 +37,20 @@ def report_log(path: str, report_dir: str | None, *, methods: tuple[str, ...] = 
     # a killed writer's torn last record: the rest is replayed, say so (a damaged file's cut: said above)
     torn = [t for t in run.stats["torn_files"] if t.split(":", 1)[0] not in damaged]
     warn_skipped(path, torn, what="torn file tail", hint="the rest is replayed")
-    live = MethodResult("isam2", run.live, wall, {"path": "FusionCore over the write-ahead log (= live)",
-                                                  **run.stats, **_links(run)})
     print(f"{path}: {len(run.observations)} observations, {run.duration_s:.0f} s, robots "
           f"{', '.join(sorted(run.core.robots))}; reference {run.reference_robot}; truth for "
           f"{len(run.truth)} robots", file=sys.stderr)
-    results = [live] if "isam2" in methods else []
-    others = tuple(m for m in methods if m != "isam2")
-    robots = sorted(run.core.robots)
-    have_truth = bool(run.truth) and all(r in run.initial_poses for r in robots)
-    # every method is scored at the same stamps: those the server published estimates at (its steps),
-    # or, with no live estimate in the log, the eval_hz grid
-    published = [t.stamps_ns for t in run.live.values() if len(t)]
-    stamps = np.unique(np.concatenate(published)) if published else eval_stamps(run.start_ns, run.end_ns, eval_hz)
-    if others and have_truth:
-        run.initial_poses = {r: run.initial_poses[r] for r in robots}
-        results += replay(run, ReplayOptions(methods=others, eval_hz=eval_hz, progress=progress, stamps_ns=stamps))
-    elif others:
+    replayed = replay_log_run(loaded, methods, eval_hz, progress)
+    if replayed.baselines_skipped:
         print("no ground truth for every robot in the log: baselines (given true starts) skipped", file=sys.stderr)
     if not run.truth:
-        for r in robots:
+        for r in sorted(run.core.robots):
             e = run.core.estimate(r)
             print(f"  {r}: xyt {np.round(e.xyt, 3).tolist()} linked {e.linked}", file=sys.stderr)
         return {}
-    metrics = {res.name: evaluate(res.trajectories, run.truth, eval_stamps_ns=stamps) for res in results}
+    results, metrics, stamps = list(replayed.results), replayed.metrics, replayed.stamps
     print_table(results, metrics, run.duration_s)
-    print_links(results, run.truth, _links_start_ns(run))
+    print_links(results, run.truth, links_start_ns(run))
     if report_dir:
         from fleetloc.transports.report import write_report
 
@@ -76,7 +60,7 @@ def report_log(path: str, report_dir: str | None, *, methods: tuple[str, ...] = 
                 "isam2_wall_s": "re-running the server's FusionCore over the log offline, not the live server's time",
                 "log": run.stats, **(extra or {})}
         write_report(report_dir, path, "live", run.duration_s, results, run.truth, metrics, info,
-                     start_ns=_links_start_ns(run))
+                     start_ns=links_start_ns(run))
         print(f"report written to {report_dir}/report.md", file=sys.stderr)
     return metrics
 
@@ -95,21 +79,3 @@ def _say_damage(path: str) -> set[str]:
         print(f"fleetloc: note: {path}: {len(stats.unchecked)} file(s) written before record checks (no checksums: "
               "damage in them cannot be found)", file=sys.stderr)
     return {Path(d.path).name for d in stats.damage}
-
-
-def _links(run) -> dict:
-    """The live graph's links to the reference frame (estimator.links), as its info's `links`."""
-    if run.core.graph is None:
-        return {}
-    from fleetloc.estimator.links import graph_links
-
-    return {"links": graph_links(run.core.graph)}
-
-
-def _links_start_ns(run) -> int:
-    """Link times count from the reference robot's first node, as `fleetloc serve` says them (the log's
-    first observation is an odometry interval's end, later than that node)."""
-    graph = run.core.graph
-    if graph is None:
-        return run.start_ns
-    return graph.first_node_ns.get(graph.config.reference_robot, run.start_ns)
