@@ -15,6 +15,7 @@ from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from types import MappingProxyType
 
+from fleetloc.estimator.graph_types import LinkInfo
 from fleetloc.estimator.lives import SEPARATOR, robot_of
 
 #: the server's counters a status line shows, in its order, beside the core's `accepted`
@@ -24,25 +25,16 @@ SHOWN_WHEN_NONZERO = ("over_budget", "quarantined", "truth_refused")
 
 
 @dataclass(frozen=True)
-class LinkEvent:
-    """A graph track joined the reference frame at data time `stamp_ns` [ns], found by `by`
-    (SharedGraph.linked_by: "start given", "relative pose", "point alignment", "range alignment", "reboot")."""
-
-    track: str
-    stamp_ns: int
-    by: str
-
-
-@dataclass(frozen=True)
 class ServerStatus:
     """The server at one instant (see the module docstring).
 
     counts: the server's counters (transports.refusals.ServerStats) and `accepted`, the observations
     the core took in; robots / linked: robot names known / whose newest life is in the reference
     frame; stale: robots whose presence token is gone; buffered: observations waiting for the next
-    step's watermark; links: every track's link in data-time order; origin_ns: the data time link
-    announcements count from (the reference robot's first node, or the first robot's in the landmarks'
-    frame; None before any node); reference_robot: the configured reference robot, if any.
+    step's watermark; links: every graph track's link (SharedGraph.links: a reboot's track is
+    `<robot>~k`) in data-time order; origin_ns: the data time link announcements count from (the
+    reference robot's first node, or the earliest linked robot's in the landmarks' frame; None before
+    any link); reference_robot: the configured reference robot, if any.
     """
 
     counts: Mapping[str, int]
@@ -50,7 +42,7 @@ class ServerStatus:
     linked: frozenset[str]
     stale: frozenset[str]
     buffered: int
-    links: tuple[LinkEvent, ...]
+    links: tuple[LinkInfo, ...]
     origin_ns: int | None
     reference_robot: str | None
 
@@ -62,14 +54,13 @@ def snapshot(counts: Mapping[str, int], core, stale: Iterable[str]) -> ServerSta
     """The status of a server whose counters are `counts` and whose estimator is `core` (a
     FusionCore). Only the thread that owns `core` may call this: it reads the core's live state."""
     graph = core.graph
-    links: tuple[LinkEvent, ...] = ()
+    links: tuple[LinkInfo, ...] = ()
     origin_ns = reference = None
     if graph is not None:
         reference = graph.config.reference_robot
-        links = tuple(sorted((LinkEvent(t, int(s), by) for t, (s, by) in graph.linked_by.items()),
-                             key=lambda e: (e.stamp_ns, e.track)))
-        firsts = graph.first_node_ns
-        origin_ns = firsts.get(reference, min(firsts.values(), default=None))
+        links = tuple(sorted(graph.links().values(), key=lambda e: (e.linked_at_ns, e.robot)))
+        origins = {e.robot: e.origin_ns for e in links}
+        origin_ns = origins.get(reference, min(origins.values(), default=None))
     all_counts = dict(counts)
     all_counts["accepted"] = int(core.counts["accepted"])
     return ServerStatus(MappingProxyType(all_counts), frozenset(core.robots), frozenset(core.linked_robots()),
@@ -94,14 +85,14 @@ def link_lines(s: ServerStatus, announced: set[str]) -> list[str]:
     the robot after its reboot k (estimator.lives)."""
     lines = []
     for e in s.links:
-        if e.track in announced:
+        if e.robot in announced:
             continue
-        announced.add(e.track)
-        if e.track == s.reference_robot:
-            lines.append(f"robot {e.track} sets the reference frame (its start is the reference pose)")
+        announced.add(e.robot)
+        if e.robot == s.reference_robot:
+            lines.append(f"robot {e.robot} sets the reference frame (its start is the reference pose)")
             continue
-        when = f" at data time {(e.stamp_ns - s.origin_ns) * 1e-9:.1f} s" if s.origin_ns is not None else ""
-        name = e.track if SEPARATOR not in e.track else (
-            f"{robot_of(e.track)} (after its reboot {e.track.rsplit(SEPARATOR, 1)[1]})")
+        when = f" at data time {(e.linked_at_ns - s.origin_ns) * 1e-9:.1f} s" if s.origin_ns is not None else ""
+        name = e.robot if SEPARATOR not in e.robot else (
+            f"{robot_of(e.robot)} (after its reboot {e.robot.rsplit(SEPARATOR, 1)[1]})")
         lines.append(f"robot {name} joined the reference frame ({e.by}){when}")
     return lines

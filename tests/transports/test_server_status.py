@@ -20,7 +20,7 @@ def _consistent(s) -> list[str]:
         bad.append(f"accepted {s.count('accepted')} > received {s.count('received')}")
     if not s.linked <= s.robots:
         bad.append(f"linked {sorted(s.linked - s.robots)} not among the robots")
-    if any(e.track.split("~")[0] not in s.robots for e in s.links):
+    if any(e.robot.split("~")[0] not in s.robots for e in s.links):
         bad.append("a link of an unknown robot")
     return bad
 
@@ -59,7 +59,7 @@ def test_status_is_one_instant_and_never_changes_under_the_reader(tmp_path):
     # exact once idle: what the worker counted, not what it counted a moment before
     assert first.count("received") == first.count("accepted") == half
     assert last.count("received") == last.count("accepted") == len(sc.observations)
-    assert last.linked == set(robots) and {e.track for e in last.links} == set(robots)
+    assert last.linked == set(robots) and {e.robot for e in last.links} == set(robots)
     # a snapshot taken before the second half still says what it said: nothing mutates it
     assert (dict(first.counts), first.robots, first.linked, first.links, first.buffered) == kept
     with pytest.raises(TypeError):
