@@ -172,7 +172,8 @@ def _rule(i: int, r: Any) -> TopicRule:
     if kind in ("odometry", "truth", "measurement") and robot is None:
         raise ValueError(f"{where}.robot: a {kind} rule names its robot")
     nodes = tuple(str(n) for n in r.get("nodes", ("{a}", "{b}")))
-    for label, template in [("robot", robot)] + [("nodes", n) for n in nodes]:
+    templates = [("robot", robot)] + ([("nodes", n) for n in nodes] if kind == "uwb_range" else [])
+    for label, template in templates:
         missing = set(_PLACEHOLDER.findall(template or "")) - names
         if missing:
             raise ValueError(f"{where}.{label}: {template!r} uses {sorted(missing)}, not in the topic pattern")

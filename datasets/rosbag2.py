@@ -19,7 +19,7 @@ The source: observations sorted and numbered as datasets.recorded.sequenced does
 landmark map, odometry, measurements, then robot, then bag order; seq per robot from 0, boot "0":
 a bag keeps no boot ids); truth per robot from its truth topic; each anchor UWB node one
 LandmarkPosition (sender "map") at the first stamp; initial_poses = truth at each robot's first
-odometry stamp; reference_robot the map's, else the bag's custom_data `fleetloc.reference_robot`,
+odometry stamp (or the nearest sample within 0.5 s); reference_robot the map's, else the bag's custom_data `fleetloc.reference_robot`,
 else None (the landmarks' frame) when there are landmarks, else the first robot with truth.
 """
 
@@ -241,12 +241,21 @@ def _trajectory(rows: list[tuple[int, tuple[float, float, float]]]) -> Trajector
 
 
 def _initial_poses(truth: dict[str, Trajectory], spans: dict[str, list[int]]) -> dict[str, tuple[float, float, float]]:
+    """Truth at each robot's first odometry stamp; where that stamp is just outside the truth (a
+    motion capture that starts a frame after the odometry), the nearest truth sample within
+    TRUTH_MAX_GAP_NS."""
     from fleetloc.datasets.mrclam import interpolate_truth
 
     out = {}
     for robot, (t0, _) in spans.items():
-        if robot in truth and len(truth[robot]):
-            xyt, ok = interpolate_truth(truth[robot], np.array([t0]), TRUTH_MAX_GAP_NS)
-            if ok[0]:
-                out[robot] = tuple(float(v) for v in xyt[0])
+        traj = truth.get(robot)
+        if traj is None or not len(traj):
+            continue
+        xyt, ok = interpolate_truth(traj, np.array([t0]), TRUTH_MAX_GAP_NS)
+        if ok[0]:
+            out[robot] = tuple(float(v) for v in xyt[0])
+            continue
+        k = int(np.argmin(np.abs(traj.stamps_ns - t0)))
+        if abs(int(traj.stamps_ns[k]) - t0) <= TRUTH_MAX_GAP_NS:
+            out[robot] = tuple(float(v) for v in traj.xyt[k])
     return out
