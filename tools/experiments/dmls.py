@@ -223,10 +223,11 @@ def _run_fused(seed: int, n_seq: int, make_detector, hs: _Handshake, progress: b
                 shots.append(_err(res.pose_xyt, truth_xyt))
                 e = np.asarray(gtsam.Pose2(*res.pose_xyt).localCoordinates(gtsam.Pose2(*truth_xyt)))
                 nees.append(float(e @ np.linalg.solve(np.asarray(res.cov_3x3), e)))
-            d, p = _smoothed(graph, "detector", t), _smoothed(graph, "pawn", t)
+            # the smoothed nodes of this handshake (after every handshake of the mission), not the online estimate
+            d, p = graph.smoothed("detector", t, exact=True), graph.smoothed("pawn", t, exact=True)
             if d is None or p is None:
                 continue
-            rel = d.between(p)
+            rel = d.pose.between(p.pose)
             fused.append(_err(xyt(rel), truth_xyt))
         # feature sharing: the Detector turns to the docking station; deliver it into the Pawn's frames
         feature = None
@@ -235,9 +236,10 @@ def _run_fused(seed: int, n_seq: int, make_detector, hs: _Handshake, progress: b
         dets = make_detector(sensed.render, rng).detect(sensed.render.image)
         found = locate_feature(dets, sensed.detector_costmap, wedge, "docking_station", S.DOCK_PANEL_FOOTPRINT)
         rto = graph.ref_T_odom("pawn")
-        d_est, p_est = _smoothed(graph, "detector", seq.feature_stamp_ns), _smoothed(graph, "pawn", seq.feature_stamp_ns)
+        d_est = graph.smoothed("detector", seq.feature_stamp_ns, exact=True)
+        p_est = graph.smoothed("pawn", seq.feature_stamp_ns, exact=True)
         if isinstance(found, Located) and rto is not None and d_est is not None:
-            sf = share_feature("docking_station", found.centre_xy, xyt(d_est), rto[0], xyt(p_est) if p_est else None)
+            sf = share_feature("docking_station", found.centre_xy, d_est.xyt, rto[0], p_est.xyt if p_est else None)
             true_odom = gtsam.Pose2(*seq.pawn_xyt[0]).transformTo(np.asarray(seq.dock_centre_xy))
             true_body = gtsam.Pose2(*seq.pawn_xyt[-1]).transformTo(np.asarray(seq.dock_centre_xy))
             feature = {"in_pawn_odom_xy": sf.in_pawn_odom_xy, "true_in_pawn_odom_xy": tuple(map(float, true_odom)),
@@ -247,21 +249,8 @@ def _run_fused(seed: int, n_seq: int, make_detector, hs: _Handshake, progress: b
             feature = {"status": getattr(found, "status", "no_link"), "reason": getattr(found, "reason", "")}
         missions.append({"handshakes": len(seq.stamps_ns), "single_ok": len(shots), "fused": fused, "single": shots,
                          "single_nees": nees,
-                         "feature": feature, "graph_stats": dict(graph.stats)})
+                         "feature": feature, "graph_stats": dict(graph.diagnostics().stats)})
     return fused_summary(missions), missions
-
-
-def _smoothed(graph, robot: str, stamp_ns: int):
-    """iSAM2's current estimate of `robot`'s node at exactly stamp_ns (a gtsam.Pose2), or None.
-
-    SharedGraph.estimate() reads a past node from its insertion guess (only each robot's latest node
-    is refreshed after an update), so the smoothed value of past handshakes is read here directly."""
-    track = graph.tracks.get(robot)
-    key = track.node_at(stamp_ns) if track is not None else None
-    if key is None or robot not in graph.linked:
-        return None
-    return graph.isam.calculateEstimatePose2(key)
-
 
 
 def fused_summary(missions: list[dict]) -> dict:

@@ -57,15 +57,9 @@ def fuse(observations: list[Observation], supervisor: str, supervisor_xyt=(0.0, 
             keys.append((obs.target, obs.stamp_ns))
             pending.append(obs)
     settle()
-    values = graph.isam.calculateEstimate()
     smoothed = []
     for target, stamp in keys:
-        track = graph.tracks.get(target)
-        key = track.node_at(stamp) if track is not None else None
-        if key is not None and target in graph.linked and values.exists(key):
-            p = values.atPose2(key)
-            smoothed.append((p.x(), p.y()))
-        else:
-            smoothed.append((np.nan, np.nan))
+        est = graph.smoothed(target, stamp, exact=True)
+        smoothed.append(est.xyt[:2] if est is not None else (np.nan, np.nan))
     return FusedPositions(tuple(keys), np.array(online, float).reshape(-1, 2), np.array(smoothed, float).reshape(-1, 2),
-                          dict(graph.stats))
+                          dict(graph.diagnostics().stats))
