@@ -157,7 +157,7 @@ def run_mode(mode: str, args: argparse.Namespace) -> dict:
         "rss_max_after_warmup_mb": max(warm),
         "isam2_variables_end": graph.variable_count(), "ate_rmse_m": acc["ate_rmse_m"],
         "heading_rmse_deg": acc["heading_rmse_deg"], "nees": acc["nees"], "coverage": acc["coverage"],
-        "graph_stats": dict(graph.stats), "samples": samples,
+        "graph_stats": dict(graph.diagnostics().stats), "samples": samples,
     }
 
 
