@@ -1,6 +1,6 @@
 """`fleetloc report homography`: the seed-002 numbers (coordinated localization by planar homography vs
-the leap-frog bearing-only EKF) on simulated data with ground truth. Wiring only: the studies are in
-fleetloc.tools.experiments.homography_studies.
+the leap-frog bearing-only EKF) on simulated data with ground truth: the command's parser, the
+report's Markdown and plots (the runs are fleetloc.tools.experiments.homography).
 
     fleetloc report homography --report DIR [--seed N] [--runs N] [--hallway-runs N] [--no-progress]
 """
@@ -10,7 +10,6 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -19,84 +18,23 @@ from fleetloc.tools.commands import non_negative_int, positive_int
 from fleetloc.tools.progress import progress_bar
 from fleetloc.transports.report import jsonable
 
-PAPER = {
-    "single_step": "mean error <= 1 cm at 60-80 cm baselines except (80, 0) and (80, 10); higher at 100-120 cm "
-                   "and small angles (Fig. 9)",
-    "trajectory_study": "boundary < uniform, random (Fig. 3)",
-    "hallway_proposed_error_rate_pct": [0.20, 0.37], "hallway_leapfrog_error_rate_pct": 5.6,
-    "sync": "error < 1 cm up to 0.05 s sync error, growing beyond",
-}
-NOISE = ("1 px Gaussian pixel noise on every marker/LED detection (both methods' cameras), 3% false blobs "
-         "per frame, clocks synchronised unless swept; robot model: go-forward bias +0.8 cm per motion "
-         "(calibrated in the odometry), along-track sigma 0.3 cm + 1%, lateral 0.2 cm, heading 0.3 deg per "
-         "forward motion; turns: 1% bias (calibrated), 0.3 deg sigma (growing below 2 deg/s), 0.1 cm position; "
-         "a standing robot reports zero motion with 3e-5 m, rad per sqrt(s) (it does not move)")
-
-
 
 def run(args: argparse.Namespace) -> int:
-    from fleetloc.tools.experiments import homography_studies as studies
+    from fleetloc.tools.experiments.homography import HomographySettings, run_homography
 
+    settings = HomographySettings(seed=args.seed, runs=args.runs, trajectory_runs=args.trajectory_runs,
+                                  hallway_runs=args.hallway_runs, uncalibrated=not args.no_uncalibrated,
+                                  leapfrog_trials=args.leapfrog_trials, render_frames=args.render_frames)
     out = Path(args.report)
     out.mkdir(parents=True, exist_ok=True)
-    prog = progress_bar(not args.no_progress, unit="run")
-    t0 = time.time()
-    walls = {}
-    report: dict = {"seed": args.seed, "noise": NOISE, "paper": PAPER}
-    t = time.time()
-    detail = studies.trajectory_study(args.trajectory_runs, args.seed, progress=prog)
-    report["trajectory_study"] = {k: detail[k]["mean_err_cm"] for k in ("boundary", "uniform", "random")}
-    report["trajectory_study_detail"] = detail
-    walls["trajectory_study"] = time.time() - t
-    t = time.time()
-    report["single_step"] = studies.single_step(args.runs, args.seed, progress=prog)
-    walls["single_step"] = time.time() - t
-    t = time.time()
-    report["sync_sweep"] = studies.sync_sweep(args.runs, args.seed, progress=prog)
-    walls["sync_sweep"] = time.time() - t
-    t = time.time()
-    if args.render_frames > 0:
-        report["rendered_mser"] = studies.rendered_check(args.render_frames, args.seed)
-    walls["rendered_mser"] = time.time() - t
-    t = time.time()
-    tuning = studies.tune_scales(args.seed, progress=prog)
-    hall, runs = studies.hallway(args.hallway_runs, args.seed, scales=tuning["chosen"], progress=prog)
-    hall["tuning"] = tuning
-    report["hallway"] = hall
-    walls["hallway"] = time.time() - t
-    t = time.time()
-    if not args.no_uncalibrated:
-        report["hallway_uncalibrated_odometry"] = _uncalibrated_hallway(args, prog)
-        walls["hallway_uncalibrated_odometry"] = time.time() - t
-    t = time.time()
-    report["leapfrog_native"] = studies.leapfrog_native(args.leapfrog_trials, args.seed,
-                                                        scale=tuning["chosen"]["leapfrog"], progress=prog)
-    walls["leapfrog_native"] = time.time() - t
-    report["settings"] = {"single_step_runs_per_case": args.runs, "trajectory_runs": args.trajectory_runs,
-                          "sync_runs": args.runs, "hallway_runs": args.hallway_runs,
-                          "render_frames": args.render_frames, "leapfrog_trials": args.leapfrog_trials}
-    report["wall_s"] = {**walls, "total": time.time() - t0}
-    (out / "report.json").write_text(json.dumps(jsonable(report), indent=2))
-    _plots(out, report, runs)
-    md = render(report)
+    study = run_homography(settings, progress=progress_bar(not args.no_progress, unit="run"))
+    (out / "report.json").write_text(json.dumps(jsonable(study.report), indent=2))
+    _plots(out, study.report, study.runs)
+    md = render(study.report)
     (out / "report.md").write_text(md)
     print(md)
     print(f"report written to {out}/report.md", file=sys.stderr)
     return 0
-
-
-def _uncalibrated_hallway(args: argparse.Namespace, prog) -> dict:
-    """The same hallway runs (same seeds) with odometry that reports the bare command, the paper's
-    go-forward and turn biases left in its noise (homography_motion, calibrated=False), for every
-    method; bearing scales tuned again on tuning runs with that odometry."""
-    from fleetloc.tools.experiments import homography_studies as studies
-    from fleetloc.datasets.scenarios.homography_motion import MotionNoise
-
-    noise = MotionNoise(calibrated=False)
-    tuning = studies.tune_scales(args.seed, progress=prog, noise=noise)
-    hall, _ = studies.hallway(args.hallway_runs, args.seed, scales=tuning["chosen"], progress=prog, noise=noise)
-    hall["tuning"] = tuning
-    return hall
 
 
 def _f(v, d=2) -> str:

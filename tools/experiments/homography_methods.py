@@ -28,11 +28,10 @@ import numpy as np
 
 from fleetloc.tools.experiments.homography_hallway import HallwayRun
 from fleetloc.estimator.baselines.leapfrog_ekf import LeapfrogEKF
-from fleetloc.estimator.shared_graph import GraphConfig, SharedGraph, pose_after_node
+from fleetloc.estimator.shared_graph import GraphConfig, SharedGraph
 from fleetloc.estimator.track import Track
 from fleetloc.factors import Bearing, Odometry, RelativePose
 from fleetloc.factors.homography.chain import chain_steps
-from fleetloc.factors.odometry import xyt
 
 Xyt = tuple[float, float, float]
 ROBOTS = ("A", "B")
@@ -162,17 +161,13 @@ def fused_graph(run: HallwayRun, use_bearings: bool = True, bearing_sigma_scale:
     graph.refine(3)  # let iSAM2 finish relinearizing at the end (the batch solve would)
     final, sigma = {}, {}
     for r in ROBOTS:
-        track = graph.tracks.get(r)
-        i = track.latest_node_before(run.end_ns) if track is not None and r in graph.linked else None
-        if i is None:
+        est = graph.smoothed(r, run.end_ns, with_cov=True)  # fresh, after the extra updates
+        if est is None:
             final[r], sigma[r] = (math.nan,) * 3, math.nan
             continue
-        key = track.node_keys[i]
-        node = graph.isam.calculateEstimatePose2(key)  # fresh, after the extra updates
-        pose, cov = pose_after_node(track, i, run.end_ns, node, np.asarray(graph.isam.marginalCovariance(key)))
-        final[r] = xyt(pose)
-        sigma[r] = float(math.sqrt(np.trace(cov[:2, :2])))  # RMS position error the graph itself expects [m]
-    info = {k: int(v) for k, v in graph.stats.items()}
+        final[r] = est.xyt
+        sigma[r] = float(math.sqrt(np.trace(est.cov[:2, :2])))  # RMS position error the graph itself expects [m]
+    info = {k: int(v) for k, v in graph.diagnostics().stats.items()}
     info["final_sigma_m"] = sigma
     return MethodOutcome(final, _errors(run, final), info)
 
