@@ -93,9 +93,36 @@ class TopicMap:
                 return rule, groups
         return None
 
+    def uwb_ends(self, rule: TopicRule, groups: dict[str, str]) -> tuple[str, str, str] | str:
+        """(observer robot, target, target kind) of a `uwb_range` rule's range, or why it has none
+        (a short tag: `uwb_unknown_node`, `uwb_anchor_to_anchor`, `uwb_same_robot`). The first node's
+        robot observes; a robot-anchor pair is always observed by the robot, the anchor a landmark."""
+        a, b = rule.nodes_of(groups)
+        na, nb = self.uwb_nodes.get(a), self.uwb_nodes.get(b)
+        if na is None or nb is None:
+            return "uwb_unknown_node"
+        if na.robot is None:
+            (a, na), (b, nb) = (b, nb), (a, na)
+        if na.robot is None:
+            return "uwb_anchor_to_anchor"
+        if nb.robot is None:
+            return na.robot, nb.landmark(b), "landmark"
+        if nb.robot == na.robot:
+            return "uwb_same_robot"
+        return na.robot, nb.robot, "robot"
 
-#: the fleetloc convention (transports.ros2.export writes it)
+    def anchors(self) -> dict[str, tuple[tuple[float, float], float]]:
+        """Landmark id -> (position [m], sigma [m]) of every fixed UWB anchor, when a rule uses UWB."""
+        if not any(r.kind == "uwb_range" for r in self.rules):
+            return {}
+        return {node.landmark(k): (node.position, node.sigma_m)
+                for k, node in sorted(self.uwb_nodes.items()) if node.position is not None}
+
+
+#: the fleetloc convention (transports.ros2.export writes it); `/<robot>/fleetloc/pose` is the
+#: estimate fleetloc publishes back (transports.ros2.outbound), never an input
 CONVENTION = TopicMap(rules=(
+    TopicRule("/{robot}/fleetloc/pose", "ignore"),  # what a fleetloc server publishes back
     TopicRule("/{robot}/odom", "odometry", robot="{robot}"),
     TopicRule("/{robot}/ground_truth", "truth", robot="{robot}"),
     TopicRule("/{robot}/fleetloc/{kind}", "measurement", robot="{robot}"),

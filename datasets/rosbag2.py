@@ -169,12 +169,9 @@ def _build(path: Path, tmap: TopicMap, topics: dict, per_topic: dict[str, list[t
         raise FleetlocError(f"{path}: no observations on the topics the map names "
                             f"(unmapped topics: {', '.join(sorted(stats['unmapped_topics'])) or 'none'})")
     start_ns = min(r[0] for r in recs)
-    if _uses_uwb(tmap):
-        for k, node in sorted(tmap.uwb_nodes.items()):
-            if node.position is not None:
-                add((start_ns, RANK_MAP, MAP_SENDER, -1, LandmarkPosition,
-                     {"landmark": node.landmark(k), "xy_m": node.position, "cov_2x2": diag(node.sigma_m, node.sigma_m)}),
-                    "uwb_nodes")
+    for landmark, (xy, sigma) in tmap.anchors().items():
+        add((start_ns, RANK_MAP, MAP_SENDER, -1, LandmarkPosition,
+             {"landmark": landmark, "xy_m": xy, "cov_2x2": diag(sigma, sigma)}), "uwb_nodes")
     landmarks = {kw["landmark"]: tuple(kw["xy_m"]) for _, rank, _, _, _, kw in recs if rank == RANK_MAP}
     counts: Counter[str] = Counter()
     observations = sequenced(recs, counts)
@@ -202,32 +199,14 @@ def _valid(rec: Record, topic: str, stats: dict) -> bool:
         return False
 
 
-def _uses_uwb(tmap: TopicMap) -> bool:
-    return any(r.kind == "uwb_range" for r in tmap.rules)
-
-
 def _uwb_ends(tmap: TopicMap, rule: TopicRule, groups: dict[str, str], stats: dict,
               n: int) -> tuple[str, str, str] | None:
-    """(observer robot, target, target kind) of a range between two UWB nodes: the first node's
-    robot observes; a robot-anchor pair is always observed by the robot. None (counted) for a node
-    the map does not name, two anchors (no robot to observe), or two nodes on one robot: its n
-    messages counted."""
-    a, b = rule.nodes_of(groups)
-    na, nb = tmap.uwb_nodes.get(a), tmap.uwb_nodes.get(b)
-    if na is None or nb is None:
-        stats["skipped"]["uwb_unknown_node"] += n
+    """TopicMap.uwb_ends, with a range that has no observer counted (its n messages) as None."""
+    ends = tmap.uwb_ends(rule, groups)
+    if isinstance(ends, str):
+        stats["skipped"][ends] += n
         return None
-    if na.robot is None:
-        (a, na), (b, nb) = (b, nb), (a, na)
-    if na.robot is None:
-        stats["skipped"]["uwb_anchor_to_anchor"] += n
-        return None
-    if nb.robot is None:
-        return na.robot, nb.landmark(b), "landmark"
-    if nb.robot == na.robot:
-        stats["skipped"]["uwb_same_robot"] += n
-        return None
-    return na.robot, nb.robot, "robot"
+    return ends
 
 
 def _trajectory(rows: list[tuple[int, tuple[float, float, float]]]) -> Trajectory:

@@ -106,6 +106,14 @@ class ServerOptions:
     fleet_rate_hz: observations per second admitted for the whole fleet while robots ask for more:
                    shared max-min (a robot below its share is never limited, the heavier ones get an
                    equal share of the rest; math.inf: none)
+    ros2:          also read ROS 2 robots over rmw_zenoh and publish estimates as ROS 2 topics
+                   (transports.ros2.inbound / outbound, docs/ros2.md), beside the JSON keys
+    ros2_domain:   the ROS_DOMAIN_ID whose data keys are read and written (0-232)
+    ros2_map:      a topic map (datasets.ros2_topic_map) naming what the topics carry; None: the
+                   fleetloc convention (the namespace is the robot)
+    ros2_frame:    the ROS frame id of the fleet's reference frame (poses' header, /tf's parent)
+    ros2_distro:   the definitions estimates are written with and hashed keys are checked against
+                   (foxy and humble: keys without type hashes)
     queue_size:    samples each Zenoh FIFO channel holds before it pushes back. Small on purpose: a
                    robot sending at full speed (congestion control BLOCK) keeps whatever it is full,
                    and everyone's samples wait behind it (queue_size x the ~2 us a refused sample
@@ -137,6 +145,11 @@ class ServerOptions:
     robot_rate_hz: float = DEFAULT_RATE_HZ
     robot_bytes_per_s: float = DEFAULT_BYTES_PER_S
     fleet_rate_hz: float = DEFAULT_FLEET_RATE_HZ
+    ros2: bool = False
+    ros2_domain: int = 0
+    ros2_map: str | None = None
+    ros2_frame: str = "map"
+    ros2_distro: str = "jazzy"
 
     def __post_init__(self) -> None:
         def number(name: str, *, positive: bool, allow_inf: bool = False) -> None:
@@ -160,6 +173,13 @@ class ServerOptions:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ValidationError(name, v, "must be a whole number >= 1")
+        d = self.ros2_domain
+        if isinstance(d, bool) or not isinstance(d, int) or not 0 <= d <= 232:
+            raise ValidationError("ros2_domain", d, "must be a whole number in [0, 232] (ROS_DOMAIN_ID)")
+        if self.ros2_distro not in ("foxy", "humble", "jazzy"):
+            raise ValidationError("ros2_distro", self.ros2_distro, "must be one of foxy, humble, jazzy")
+        if not isinstance(self.ros2_frame, str) or not self.ros2_frame.strip():
+            raise ValidationError("ros2_frame", self.ros2_frame, "must be a non-empty frame id")
 
 
 class FleetServer:
@@ -192,6 +212,8 @@ class FleetServer:
         self._failed_steps = 0
         self._budgets = robot_budgets(options)
         self._zenoh_lock = threading.Lock()
+        self._ros2_in = None  # transports.ros2.inbound.Ros2Inbound with options.ros2
+        self._ros2_out = None  # transports.ros2.outbound.Ros2Outbound with options.ros2
         self.wal = None
         self.recovered = 0
         #: why the worker stopped on its own (one line), None while it runs or after a clean stop
@@ -266,14 +288,36 @@ class FleetServer:
             ("truth", s.declare_subscriber(k.all_truth, fifo(o.queue_size))),
             ("alive", s.liveliness().declare_subscriber(k.all_alive, fifo(1024), history=True)),
         ]
+        if o.ros2:
+            self._channels += self._start_ros2(s)
         self._entities = [sub for _, sub in self._channels] + [
             s.declare_queryable(k.snapshot, self._on_query),
             s.liveliness().declare_token(k.server_alive),
         ]
+        if self._ros2_in is not None:  # the map's anchors, before the worker owns the core
+            for obs in self._ros2_in.anchors(time.time_ns()):
+                self._admit(obs, None, ack=False)
         self._publish_status(force=True)  # what recovery rebuilt, before the worker owns the core
         self._worker = threading.Thread(target=self._run, name="fleetloc-server", daemon=True)
         self._worker.start()
         return self
+
+    def _start_ros2(self, s: zenoh.Session) -> list:
+        """The ROS 2 side (options.ros2): the topic map, one FIFO channel per key expression it reads,
+        the estimates' ROS publishers. ServerError (one line) for a map that does not load."""
+        from fleetloc.datasets.ros2_topic_map import load_topic_map
+        from fleetloc.transports.ros2.inbound import Ros2Inbound
+        from fleetloc.transports.ros2.outbound import Ros2Outbound
+
+        o = self.options
+        try:
+            tmap = load_topic_map(o.ros2_map) if o.ros2_map else None
+        except (OSError, ValueError) as exc:
+            raise ServerError(f"cannot use the ROS 2 topic map: {exc}") from exc
+        self._ros2_in = Ros2Inbound(o.ros2_domain, tmap, o.ros2_distro)
+        self._ros2_out = Ros2Outbound(s, o.ros2_domain, o.ros2_frame, o.ros2_distro)
+        fifo = zenoh.handlers.FifoChannel
+        return [("ros2", s.declare_subscriber(k, fifo(o.queue_size))) for k in self._ros2_in.subscriptions]
 
     def stop(self) -> None:
         """Apply what is buffered, publish, close the log and the session (also after a failure:
@@ -291,6 +335,9 @@ class FleetServer:
         session; idempotent, called by stop() and by a failing worker."""
         with self._zenoh_lock:
             entities, self._entities, self._channels = self._entities, [], []
+            out, self._ros2_out = self._ros2_out, None
+            if out is not None:
+                out.close()
             for e in reversed(entities):
                 try:
                     e.undeclare()
@@ -388,7 +435,7 @@ class FleetServer:
         n = 0
         budgets = self._budgets
         for what, sub in self._channels:
-            budget = budgets.get(what)
+            budget = budgets.get("obs" if what == "ros2" else what)  # a robot's one budget, whichever wire
             while n < limit:
                 sample = sub.try_recv()
                 if sample is None:
@@ -402,6 +449,8 @@ class FleetServer:
                             self._handle_obs(key, sample.payload.to_bytes())
                         else:
                             self.stats.counts["over_budget"] += 1
+                    elif what == "ros2":
+                        self._drain_ros2(str(sub.key_expr), sample, budget)
                     elif what == "alive":
                         self._handle_alive(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
                     elif self.wal is not None:
@@ -421,6 +470,44 @@ class FleetServer:
             self._refuse_over_budget(time.monotonic())
         self._pending = n > 0
         return n
+
+    def _drain_ros2(self, owner: str, sample: zenoh.Sample, budget: RobotBudget | None) -> None:
+        """One sample of a ROS 2 channel: handled on the one subscription that owns its key (Route.owner:
+        subscriptions may overlap), within its robot's budget (checked on the key, before decoding)."""
+        route = self._ros2_in.route(str(sample.key_expr))
+        if route.owner != owner:
+            return
+        payload = sample.payload
+        if budget is not None and not budget.take(route.robot, len(payload), time.monotonic()):
+            self.stats.counts["over_budget"] += 1
+            return
+        att = sample.attachment
+        self._handle_ros2(route, payload.to_bytes(), None if att is None else att.to_bytes())
+
+    def _handle_ros2(self, route, payload: bytes, attachment: bytes | None) -> None:
+        """Decode (transports.ros2.inbound), then the JSON observations' admission and log; ROS robots
+        get no acks (they do not listen for them), their refusals go on the same rejected keys."""
+        from fleetloc.transports.ros2.inbound import Rejection, TruthSample
+
+        counts = self.stats.counts
+        counts["received"] += 1
+        counts["ros2_received"] += 1
+        got = self._ros2_in.receive(route, payload, attachment)
+        if got is None:
+            counts["ros2_odometry_first"] += 1  # a chain's first message: the next gives the increment
+        elif isinstance(got, Rejection):
+            if not got.ignored:
+                return self._refuse(got.refusal, got.reason_class)
+            counts["ros2_ignored"] += 1
+            self.stats.reasons[got.reason_class] += 1
+            if got.tell:
+                self._put_refusal(got.refusal)
+        elif isinstance(got, TruthSample):
+            if self.wal is not None:
+                self.wal.write_truth(self.keys.truth(got.robot),
+                                     {"robot": got.robot, "stamp_ns": got.stamp_ns, "xyt": list(got.xyt)})
+        else:
+            self._admit(got, None, ack=False)
 
     def _handle_truth(self, key: str, payload: bytes) -> None:
         """Log a simulator's truth message once it checks out (wal.truth_of); anything else is counted
@@ -478,6 +565,11 @@ class FleetServer:
         if obs.robot in RESERVED_IDS:
             return self._refuse(Refusal(key_robot, f"robot id {obs.robot!r} is reserved", obs.KIND, obs.boot_id,
                                         obs.seq))
+        self._admit(obs, payload)
+
+    def _admit(self, obs, payload: bytes | None, *, ack: bool = True) -> None:
+        """FusionCore.admit, then (accepted) log -> accept, or refuse; `payload`: the JSON it was decoded
+        from (None: encoded for the log); `ack`: acknowledge it (JSON robots wait for acks)."""
         verdict = self.core.admit(obs, time.time_ns())
         if isinstance(verdict, Refusal):
             return self._refuse(verdict)
@@ -491,8 +583,8 @@ class FleetServer:
                 self._rerun.log_observation(obs, self.latest[obs.robot].xyt, target.xyt[:2] if target else None)
         else:
             self.stats.counts["duplicate"] += 1
-        # acked exactly: this seq is in the log (accepted and written, or a duplicate of a logged one)
-        self._acks.setdefault((obs.robot, obs.boot_id), []).append(obs.seq)
+        if ack:  # acked exactly: this seq is in the log (accepted and written, or a duplicate of a logged one)
+            self._acks.setdefault((obs.robot, obs.boot_id), []).append(obs.seq)
 
     def _refuse(self, refusal: Refusal, reason_class: str | None = None) -> None:
         """Count a refusal by its reason class (`reason_class`, else derived from its reason: the
@@ -501,9 +593,13 @@ class FleetServer:
         refusal = refusals.bound_refusal(refusal)
         self.stats.counts["rejected"] += 1
         self.stats.reasons[reason_class or refusals.reason_class(refusal.reason)] += 1
+        self._put_refusal(refusal)
+
+    def _put_refusal(self, refusal: Refusal) -> None:
+        """Send a (bounded) refusal on the rejected key of its robot (`_unknown` for no valid id)."""
         robot = refusal.robot if ROBOT_ID_RE.match(refusal.robot or "") else "_unknown"
         try:
-            self._session.put(self.keys.rejected(robot), json.dumps(refusal.to_dict()))
+            self._session.put(self.keys.rejected(robot), json.dumps(refusals.bound_refusal(refusal).to_dict()))
         except Exception:  # noqa: BLE001 - the session may be closing
             self.stats.counts["publish_errors"] += 1
 
@@ -615,6 +711,11 @@ class FleetServer:
         for est, payload in zip(estimates, payloads):
             self._put(self.keys.estimate(est.robot), payload, latest_wins=True)
         self.stats.counts["estimates"] += len(estimates)
+        if self._ros2_out is not None:
+            try:
+                self.stats.counts["ros2_published"] += self._ros2_out.publish(estimates)
+            except Exception:  # noqa: BLE001 - session closing
+                self.stats.counts["publish_errors"] += 1
         for est, payload in zip(estimates, payloads):
             self._record(est, payload)
 

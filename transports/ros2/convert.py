@@ -129,11 +129,6 @@ def _planar_6x6(cov3: np.ndarray) -> np.ndarray:
     return out
 
 
-def _planar_3x3(cov6: np.ndarray) -> np.ndarray:
-    ix = [0, 1, 5]
-    return np.asarray(cov6, dtype=float).reshape(6, 6)[np.ix_(ix, ix)]
-
-
 # ---- measurements <-> fleetloc_msgs -----------------------------------------------------------
 
 @dataclass(frozen=True)
@@ -241,7 +236,7 @@ class OdometryIncrements:
 
     def __init__(self, density_xyt: tuple[float, float, float] = NOMINAL_ODOMETRY_DENSITY,
                  max_gap_s: float = MAX_ODOMETRY_GAP_S) -> None:
-        self._q2 = np.square(np.asarray(density_xyt, dtype=float))
+        self._q2 = tuple(float(q) ** 2 for q in density_xyt)
         self._max_gap_ns = int(max_gap_s * NS)
         self._prev: tuple[int, tuple[float, float, float]] | None = None
         #: messages that gave no increment: the first, repeated or backward stamps, after a gap
@@ -266,19 +261,36 @@ class OdometryIncrements:
         dx, dy = pose[0] - p0[0], pose[1] - p0[1]
         dth = math.remainder(pose[2] - p0[2], 2 * math.pi)
         delta = (c * dx + s * dy, -s * dx + c * dy, dth)
-        sigma_twist = _planar_3x3(msg.twist.covariance)
-        cov = sigma_twist * dt * dt if _positive_definite(sigma_twist) else np.diag(self._q2 * dt)
-        return Increment(t0, stamp_ns, delta, tuple(map(tuple, cov.tolist())))
+        sigma = twist_block(msg.twist.covariance)
+        if _positive_definite(sigma):
+            dt2 = dt * dt
+            cov = tuple(tuple(v * dt2 for v in row) for row in sigma)
+        else:
+            q2 = self._q2
+            cov = ((q2[0] * dt, 0.0, 0.0), (0.0, q2[1] * dt, 0.0), (0.0, 0.0, q2[2] * dt))
+        return Increment(t0, stamp_ns, delta, cov)
 
 
-def _positive_definite(m: np.ndarray) -> bool:
-    if not np.all(np.isfinite(m)) or not np.allclose(m, m.T):
+#: row-major indices of the (x, y, yaw) block in a 6x6 (x, y, z, roll, pitch, yaw) covariance
+_BLOCK = (0, 1, 5, 6, 7, 11, 30, 31, 35)
+
+
+def twist_block(cov6) -> tuple[tuple[float, float, float], ...]:
+    """The (x, y, yaw) 3x3 block of a row-major 6x6 covariance (36 floats), as Python floats: read
+    once per odometry message, where numpy's per-call overhead would cost more than the arithmetic."""
+    flat = [float(cov6[i]) for i in _BLOCK]
+    return tuple(flat[0:3]), tuple(flat[3:6]), tuple(flat[6:9])
+
+
+def _positive_definite(m) -> bool:
+    """A symmetric 3x3 (tuples) with positive leading minors (Sylvester's criterion), all finite."""
+    (a, b, c), (d, e, f), (g, h, i) = m
+    if not all(math.isfinite(v) for v in (a, b, c, d, e, f, g, h, i)):
         return False
-    try:
-        np.linalg.cholesky(m)
-        return True
-    except np.linalg.LinAlgError:
+    if not (math.isclose(b, d, rel_tol=1e-9, abs_tol=1e-15) and math.isclose(c, g, rel_tol=1e-9, abs_tol=1e-15)
+            and math.isclose(f, h, rel_tol=1e-9, abs_tol=1e-15)):
         return False
+    return a > 0 and a * e - b * d > 0 and a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g) > 0
 
 
 def odometry_messages(odometry: list[Odometry], store=None) -> list[tuple[int, Any]]:
@@ -335,14 +347,23 @@ def estimate_pose(est: RobotEstimate, frame_id: str = MAP_FRAME, store=None) -> 
 def estimate_tf(est: RobotEstimate, frame_id: str = MAP_FRAME, store=None) -> Any | None:
     """tf2_msgs/TFMessage with one transform `frame_id` -> `<robot>/odom` = ref_T_odom at the
     estimate's stamp; None while the robot is not linked (no ref_T_odom)."""
-    if est.ref_T_odom_xyt is None:
-        return None
+    return estimates_tf([est], frame_id, store)
+
+
+def estimates_tf(estimates: list[RobotEstimate], frame_id: str = MAP_FRAME, store=None) -> Any | None:
+    """One tf2_msgs/TFMessage with `frame_id` -> `<robot>/odom` = ref_T_odom of every linked robot
+    among `estimates`, each at its estimate's stamp (ROS's /tf carries many transforms per message);
+    None when none is linked."""
     store = store or ifc.typestore()
     t = store.types
-    x, y, th = est.ref_T_odom_xyt
-    tf = t["geometry_msgs/msg/TransformStamped"](
-        header=header(est.stamp_ns, frame_id, store), child_frame_id=odom_frame(est.robot),
-        transform=t["geometry_msgs/msg/Transform"](
-            translation=t["geometry_msgs/msg/Vector3"](x=float(x), y=float(y), z=0.0),
-            rotation=t["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=math.sin(th / 2), w=math.cos(th / 2))))
-    return t[ifc.TF_MESSAGE](transforms=[tf])
+    transforms = []
+    for est in estimates:
+        if est.ref_T_odom_xyt is None:
+            continue
+        x, y, th = est.ref_T_odom_xyt
+        transforms.append(t["geometry_msgs/msg/TransformStamped"](
+            header=header(est.stamp_ns, frame_id, store), child_frame_id=odom_frame(est.robot),
+            transform=t["geometry_msgs/msg/Transform"](
+                translation=t["geometry_msgs/msg/Vector3"](x=float(x), y=float(y), z=0.0),
+                rotation=t["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=math.sin(th / 2), w=math.cos(th / 2)))))
+    return t[ifc.TF_MESSAGE](transforms=transforms) if transforms else None
