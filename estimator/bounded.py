@@ -33,13 +33,17 @@ from __future__ import annotations
 import heapq
 from bisect import bisect_left
 from collections import deque
-from collections.abc import Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping
+from typing import TYPE_CHECKING
 
 import gtsam
 import numpy as np
 
 from fleetloc.estimator.track import IDENTITY
 from fleetloc.factors.odometry import compose
+
+if TYPE_CHECKING:
+    from fleetloc.estimator.backend import UpdateResult
 
 
 #: a lag no mission reaches [s]: the smoother marginalises nothing
@@ -251,7 +255,8 @@ class FleetClock:
 
 
 class FixedLagMixin:
-    """SharedGraph's bounded mode: one smoother update, then forget what left the window.
+    """SharedGraph's bounded mode: what a fixed-lag update (estimator.backend.FixedLagBackend) is
+    given (solver stamps, the keys to keep) and told (the keys leaving), then forgetting what left.
 
     Uses SharedGraph's state (estimator.shared_graph); kept here so that module holds the graph
     logic and this one the bookkeeping of forgetting. Everything that grows per observation is cut
@@ -267,51 +272,62 @@ class FixedLagMixin:
         For a live server: flush(marginalize=False) before publishing, then marginalize() in the idle
         time before the next flush, so that no observation waits for the re-elimination it costs.
         Estimates read before the next flush keep the last flush's latest poses."""
-        if self._lag is None or not self._lag.is_due():
-            return 0
-        _, gone = self._bounded_update(gtsam.NonlinearFactorGraph(), gtsam.Values(), {}, [], True)
-        self._cov_cache.clear()
-        self._joint_cache.clear()
-        self._forget_window(gone)
-        return len(gone)
+        from fleetloc.estimator.backend import GraphUpdate  # the backend wraps FixedLag: imported late
 
-    def _bounded_update(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, stamps: dict[int, int],
-                        remove: list[int], marginalize: bool) -> tuple[list[int], set[int]]:
-        """One smoother update: new factors' indices and the keys it marginalised."""
-        lag: FixedLag = self._lag
-        if self._clock.shift:  # a robot off the fleet's clock: its nodes on the smoother's time (FleetClock)
-            stamps = {k: self._clock.smoother_ns(self.keys.robot_of(k), s) for k, s in stamps.items()}
+        if not self._backend.due():
+            return 0
+        result = self._backend.update(GraphUpdate(keep=self._window_keep()), self._freeze_leaving)
+        self._marginalized(result)
+        self._solver_changed()
+        self._forget_window(result)
+        return len(result.gone)
+
+    def _solver_stamps(self, stamps: Mapping[int, int]) -> Mapping[int, int]:
+        """The pending variables' stamps on the smoother's time: a robot off the fleet's clock has its
+        nodes shifted (FleetClock)."""
+        if not self._clock.shift:
+            return stamps
+        return {k: self._clock.smoother_ns(self.keys.robot_of(k), s) for k, s in stamps.items()}
+
+    def _window_keep(self) -> list[int]:
+        """The keys a fixed-lag update holds even when older than the lag: each linked robot's newest
+        node, pending or held, and its newest one held (a robot that stops publishing keeps its last
+        pose), and the landmarks (a map is small and static). Empty without a window."""
+        if not self._backend.marginalizes:
+            return []
         keep = []
-        for robot, track in self.tracks.items():  # each linked robot's newest node, pending or held
+        for robot, track in self.tracks.items():
             if robot in self.linked and track.node_keys:
                 keep.append(track.node_keys[-1])
-                held = next((k for k in reversed(track.node_keys) if k not in self._fresh), None)
+                held = next((k for k in reversed(track.node_keys) if k not in self._pending), None)
                 if held is not None:
                     keep.append(held)
         keep += self._landmarks_in
-        keep += [k for k in self._fresh if self.keys.is_landmark(k) and not self.keys.is_landmark_copy(k)]
-        ts, gone = lag.plan(stamps, keep, marginalize)
-        gone_set = set(gone)
-        # ref_T_odom's last value and marginal, before its key goes. The first marginal that deep in
-        # the Bayes tree costs tens of ms (it fills iSAM2's separator-marginal cache down the path),
-        # the next ones ~0.1 ms: every key going soon is frozen in the same update
+        keep += [k for k in self._pending if self.keys.is_landmark(k) and not self.keys.is_landmark_copy(k)]
+        return keep
+
+    def _freeze_leaving(self, leaving: Callable[[int], bool]) -> None:
+        """Before a fixed-lag update marginalises: ref_T_odom's last value and marginal for each
+        linked robot whose anchor key (its first node, or the oldest kept, see ref_T_odom) is
+        `leaving`, read while the smoother still has it."""
         for robot in self.linked:
             track = self.tracks.get(robot)
             if robot in self._frozen_ref or not track or not track.node_keys:
                 continue
             key = self._anchor.get(robot, (track.node_keys[0],))[0]
-            if key in gone_set or lag.goes_within(key, lag.every_s + 1.0):
+            if leaving(key):
                 self._frozen_ref[robot] = self.ref_T_odom(robot)
-        indices = lag.update(graph, values, remove, ts, gone)
-        self._n_variables -= len(gone)
-        self.stats["marginalized"] += len(gone)
-        return indices, gone_set
 
-    def _forget_window(self, gone: set[int]) -> None:
+    def _marginalized(self, result: UpdateResult) -> None:
+        self._n_variables -= len(result.gone)
+        if self._backend.marginalizes:
+            self.stats["marginalized"] += len(result.gone)
+
+    def _forget_window(self, result: UpdateResult) -> None:
         """After an update (its new segments recorded): forget the marginalised keys and, outside the
         smoother, whatever is older than the window."""
-        self._forget(gone)
-        horizon = self._lag.horizon_ns
+        self._forget(result.gone)
+        horizon = result.horizon_ns
         if horizon is None:
             return
         self._prune_islands(horizon)

@@ -117,7 +117,7 @@ class GatingMixin:
         no such node."""
         track = self.tracks[robot]
         i = track.latest_node_before(stamp)
-        while i is not None and i >= 0 and track.node_keys[i] in self._fresh:
+        while i is not None and i >= 0 and track.node_keys[i] in self._pending:
             i -= 1
         if i is None or i < 0:
             return None
@@ -133,7 +133,7 @@ class GatingMixin:
         # exact unless odometry after the node is in iSAM2 already (a later node is there too); a pose
         # on the node itself (D the identity) is exact either way
         on_node = track.node_stamps[i] == stamp
-        later_in = any(key not in self._fresh for key in track.node_keys[i + 1:])
+        later_in = any(key not in self._pending for key in track.node_keys[i + 1:])
         out = (k, adj if on_node or not later_in else None, pose, cov)
         self._gate_covs[(robot, stamp)] = (k, node_cov, track.revision, out)
         return out

@@ -40,13 +40,15 @@ import numpy as np
 
 from fleetloc import factors as kinds
 from fleetloc.estimator.bootstrap import Aligner
-from fleetloc.estimator.bounded import Dedup, FixedLag, FixedLagMixin, FleetClock
+from fleetloc.estimator.backend import Backend, MarginalCache, RecordingBackend, isam2_params, make_backend
+from fleetloc.estimator.bounded import Dedup, FixedLagMixin, FleetClock
 from fleetloc.estimator.gate import Gate
 from fleetloc.estimator.gating import GatingMixin
 from fleetloc.estimator.graph_config import ROBUST_KERNELS, GraphConfig
 from fleetloc.estimator.graph_types import GraphDiagnostics, LinkInfo
 from fleetloc.estimator.islands import Island, link_evidence
 from fleetloc.estimator.keys import KeyRegistry
+from fleetloc.estimator.pending import PendingUpdate, insert
 from fleetloc.estimator.range_bootstrap import RangeAligner, RangeEvidence
 from fleetloc.estimator.track import Track, Xyt, pose_after_node
 from fleetloc.estimator.types import PoseEstimate
@@ -76,19 +78,14 @@ class SharedGraph(FixedLagMixin, GatingMixin):
 
     def __init__(self, config: GraphConfig | None = None) -> None:
         self.config = cfg = config or GraphConfig()
-        params = gtsam.ISAM2Params()
-        params.setRelinearizeThreshold(cfg.relinearize_threshold)
-        params.relinearizeSkip = cfg.relinearize_skip
-        # check only the variables of the cliques an update touches (measured on MRCLAM landmarks
-        # mode: update cost 2.2 s instead of 4.0 s over the run)
-        params.enablePartialRelinearizationCheck = cfg.partial_relinearization_check
-        if cfg.lag_s is not None:
-            # new factors reuse the slots of removed and marginalised ones: without this, iSAM2's
-            # index-stable factor arrays grow by a slot per factor ever added
-            params.findUnusedFactorSlots = True
-        # bounded mode (estimator.bounded): the fixed-lag smoother answers the same calls as ISAM2
-        self._lag = FixedLag(cfg.lag_s, params, cfg.marginalize_every_s) if cfg.lag_s is not None else None
-        self.isam = self._lag.smoother if self._lag is not None else gtsam.ISAM2(params)
+        params = isam2_params(cfg.relinearize_threshold, cfg.relinearize_skip, cfg.partial_relinearization_check,
+                              reuse_slots=cfg.lag_s is not None)
+        # bounded mode (estimator.bounded): the fixed-lag backend; every solver call goes through
+        # self._backend (estimator.backend), the marginals read between updates through self._marginals
+        self._solver = make_backend(cfg.lag_s, params, cfg.marginalize_every_s)
+        self._backend: Backend = self._solver
+        self._marginals = MarginalCache(self._backend)
+        self._recorder: list | None = None
         self._late_ns = int(cfg.late_window_s * 1e9)
         self.keys = KeyRegistry()
         self.tracks: dict[str, Track] = {}
@@ -121,9 +118,11 @@ class SharedGraph(FixedLagMixin, GatingMixin):
         # surveyed landmark key -> (position, prior noise) its copies get (GraphConfig.surveyed_landmark_sigma_m)
         self._surveyed: dict[int, tuple[np.ndarray, gtsam.noiseModel.Base]] = {}
         self._n_copies = 0
-        # values not yet in iSAM2: new linked nodes and landmarks (reference frame), and their stamps
-        self._fresh: dict[int, gtsam.Pose2 | np.ndarray] = {}
-        self._fresh_stamps: dict[int, int] = {}
+        # the next iSAM2 update: its factors, and the values not yet in iSAM2 (new linked nodes and
+        # landmarks, reference frame) with their stamps; the message ids of the measurements and
+        # landmarks whose factors it carries: when iSAM2 fails the update, these are the suspects
+        # (FusionCore quarantines them, estimator.containment)
+        self._pending = PendingUpdate()
         # bounded mode: robot -> (key, odom_T_key, its dead-reckoning covariance) ref_T_odom is read
         # through once its first node is gone (an island cut to the window), and robot -> ref_T_odom
         # frozen when that key left the window
@@ -131,35 +130,41 @@ class SharedGraph(FixedLagMixin, GatingMixin):
         self._frozen_ref: dict[str, tuple[Xyt, np.ndarray | None]] = {}
         # odometry segment (key_a, key_b) -> ("new", i) | ("isam", index) | ("island", i)
         self._segments: dict[tuple[int, int], tuple[str, int]] = {}
-        self._new: list[tuple[gtsam.NonlinearFactor, tuple[int, int] | None] | None] = []
-        # message ids of the measurements and landmarks whose factors are in _new: when iSAM2 fails
-        # the update, these are the suspects (FusionCore quarantines them, estimator.containment)
-        self._sources: set[tuple[str, str, int]] = set()
         #: message id of the measurement being applied (set while _measurement runs): when processing
         #: raises, the measurement that raised, which is not always the observation being processed
         #: (odometry releases waiting measurements)
         self.applying: tuple[str, str, int] | None = None
         # a later life's track id -> the robot's previous track (estimator.lives, _bridge)
         self._continues: dict[str, str] = {}
-        self._remove: list[int] = []
         self._latest: dict[str, tuple[int, int, gtsam.Pose2]] = {}  # robot -> (stamp, key, pose)
         # last value known on the Python side of every pose in iSAM2 (its insertion guess, refreshed
         # for each robot's latest node after every update): new nodes are initialised from it, so
         # nothing is read back from iSAM2 but the latest nodes (calculateEstimate costs ~1 ms a call)
         self._guess: dict[int, gtsam.Pose2] = {}
-        # node marginal covariances read since the last update (unchanged until the next one): a
-        # marginal costs ~0.1 ms, more than the rest of an estimate, and estimates outpace updates
-        self._cov_cache: dict[int, np.ndarray] = {}
-        self._joint_cache: dict[tuple[int, ...], gtsam.JointMarginal] = {}
         # the gate's propagated pose covariances: (robot, stamp) -> (node key, its marginal, track
         # revision, GatingMixin._carried_pose's result), valid while those are unchanged (estimator.gating)
         self._gate_covs: dict[tuple[str, int], tuple[int, np.ndarray, int, tuple]] = {}
         # the initial guess of every variable as it entered iSAM2 (see `initial`)
         self._initial: dict[int, object] = {}
         self._n_variables = 0
-        #: when a list, every iSAM2 call is appended to it (for the raw-gtsam benchmark):
-        #: ("update", graph, values, removed), ("read", key), ("cov", key), ("joint", keys)
-        self.recorder: list | None = None
+
+    @property
+    def recorder(self) -> list | None:
+        """The list every solver call is appended to, for the raw-gtsam benchmark
+        (estimator.backend.RecordingBackend), or None."""
+        return self._recorder
+
+    @recorder.setter
+    def recorder(self, calls: list | None) -> None:
+        self._recorder = calls
+        self._backend = self._solver if calls is None else RecordingBackend(self._solver, calls)
+        self._marginals = MarginalCache(self._backend)
+
+    @property
+    def isam(self):
+        """The solver itself (gtsam.ISAM2, or the IncrementalFixedLagSmoother in bounded mode), for
+        callers that drive gtsam directly; the graph's own calls go through its Backend."""
+        return self._solver.solver
 
     # ------------------------------------------------------------------ public API
     def apply(self, observations, flush_every_ns: int | None = None) -> None:
@@ -189,7 +194,7 @@ class SharedGraph(FixedLagMixin, GatingMixin):
         if newest is not None and obs.stamp_ns < newest - self._late_ns:
             self.stats["too_late"] += 1
             return
-        if self._lag is not None and self._seen.forgotten(obs.robot, obs.boot_id, obs.seq):
+        if self._seen.forgotten(obs.robot, obs.boot_id, obs.seq):  # older than a bounded window
             self.stats["duplicate"] += 1
             return
         self._seen.add(obs.robot, obs.boot_id, obs.seq, obs.stamp_ns)
@@ -212,60 +217,46 @@ class SharedGraph(FixedLagMixin, GatingMixin):
         Bounded mode: the update also marginalises what left the window when that is due, unless
         `marginalize` is False (then call marginalize() when latency matters less, see there)."""
         self._release_waiting(max_wait_ns=int(self.config.max_wait_s * 1e9))
-        entries = [e for e in self._new if e is not None]
-        if not entries and not self._remove:
+        pending = self._pending
+        if not pending.has_work():
             return
-        graph = gtsam.NonlinearFactorGraph()
-        for f, _ in entries:
-            graph.add(f)
-        values = gtsam.Values()
-        self._n_variables += len(self._fresh)
-        for key, v in self._fresh.items():
-            _insert(values, key, v)
+        self._n_variables += pending.value_count
+        for key, v in pending.items():
             self._initial[key] = v
             if isinstance(v, gtsam.Pose2):
                 self._guess[key] = v
             elif not self.keys.is_landmark_copy(key):
                 self._landmarks_in.add(key)
-        if self.recorder is not None:
-            self.recorder.append(("update", graph, values, list(self._remove)))
-        gone: set[int] = set()
-        if self._lag is None:
-            indices = self.isam.update(graph, values, self._remove).getNewFactorsIndices()
-        else:
-            indices, gone = self._bounded_update(graph, values, self._fresh_stamps, self._remove, marginalize)
-        for (_, seg), index in zip(entries, indices):
-            if seg is not None:
-                self._segments[seg] = ("isam", index)
-        self._fresh.clear()
-        self._fresh_stamps.clear()
-        self._cov_cache.clear()
-        self._joint_cache.clear()
-        self._gate_covs.clear()
-        self._new.clear()
-        self._sources.clear()
-        self._remove = []
+        update = pending.build(self._solver_stamps(pending.stamps()), self._window_keep(), marginalize)
+        result = self._backend.update(update, self._freeze_leaving)
+        self._marginalized(result)
+        for seg, index in pending.segments(result.indices):
+            self._segments[seg] = ("isam", index)
+        pending.clear()
+        self._solver_changed()
         self.stats["updates"] += 1
         self._read_latest()
-        if self._lag is not None:
-            self._forget_window(gone)
+        self._forget_window(result)
 
     @property
     def pending_sources(self) -> frozenset[tuple[str, str, int]]:
         """(robot, boot_id, seq) of the measurements and landmarks whose factors wait for the next
         update (after a failed update: the ones it could not apply)."""
-        return frozenset(self._sources)
+        return self._pending.sources
 
     def refine(self, iterations: int = 3) -> None:
         """More iSAM2 updates without new factors (it relinearizes what is still beyond the
         threshold, as a batch solve would converge), then the reads flush() makes."""
         for _ in range(iterations):
-            if self.recorder is not None:
-                self.recorder.append(("update", gtsam.NonlinearFactorGraph(), gtsam.Values(), []))
-            self.isam.update()
-        self._cov_cache.clear()
-        self._joint_cache.clear()
+            self._backend.relinearize()
+        self._solver_changed()
         self._read_latest()
+
+    def _solver_changed(self) -> None:
+        """The solver's estimate moved: drop what was read from it before (marginals, the gate's
+        carried covariances)."""
+        self._marginals.changed()
+        self._gate_covs.clear()
 
     def _read_latest(self) -> None:
         """Read each linked robot's latest node from iSAM2 (the only read an update needs)."""
@@ -273,9 +264,7 @@ class SharedGraph(FixedLagMixin, GatingMixin):
             track = self.tracks.get(robot)
             if track and track.node_keys:
                 key = track.node_keys[-1]
-                pose = self.isam.calculateEstimatePose2(key)
-                if self.recorder is not None:
-                    self.recorder.append(("read", key))
+                pose = self._backend.pose(key)
                 self._latest[robot] = (track.node_stamps[-1], key, pose)
                 self._guess[key] = pose
 
@@ -284,7 +273,7 @@ class SharedGraph(FixedLagMixin, GatingMixin):
         """The initial guess of every variable as it entered iSAM2 (the batch solve starts here)."""
         values = gtsam.Values()
         for key, v in self._initial.items():
-            _insert(values, key, v)
+            insert(values, key, v)
         return values
 
     def estimate(self, robot: str, stamp_ns: int, with_cov: bool = False) -> PoseEstimate | None:
@@ -300,11 +289,11 @@ class SharedGraph(FixedLagMixin, GatingMixin):
             return None
         key = track.node_keys[i]
         linked = robot in self.linked
-        if linked and key not in self._fresh and key in self._guess:
+        if linked and key not in self._pending and key in self._guess:
             node = self._node_estimate(robot, key)  # a past node: its smoothed value, not its guess
         else:
             node = self._value(key)
-        node_cov = self._node_cov(key) if with_cov and linked and key not in self._fresh else None
+        node_cov = self._node_cov(key) if with_cov and linked and key not in self._pending else None
         pose, cov = pose_after_node(track, i, stamp_ns, node, node_cov)
         return PoseEstimate(stamp_ns, xyt(pose), cov, linked)
 
@@ -319,14 +308,10 @@ class SharedGraph(FixedLagMixin, GatingMixin):
         until the next flush, or marginalised in bounded mode). The result's `pose` is the gtsam.Pose2
         itself, for callers that compose it bit for bit."""
         def in_isam(key: int) -> bool:
-            return key not in self._fresh and key in self._guess
+            return key not in self._pending and key in self._guess
 
-        def read(key: int) -> gtsam.Pose2:
-            if self.recorder is not None:
-                self.recorder.append(("read", key))
-            return self.isam.calculateEstimatePose2(key)
-
-        return self._read_pose(robot, stamp_ns, exact, in_isam, read, self._node_cov if with_cov else None)
+        return self._read_pose(robot, stamp_ns, exact, in_isam, self._backend.pose,
+                               self._node_cov if with_cov else None)
 
     def solution_at(self, robot: str, stamp_ns: int, values: gtsam.Values,
                     node_cov: Callable[[int], np.ndarray | None] | None = None) -> PoseEstimate | None:
@@ -366,8 +351,8 @@ class SharedGraph(FixedLagMixin, GatingMixin):
             stats=GraphDiagnostics.frozen_counts(self.stats), variables=self._n_variables,
             robots=tuple(sorted(self.tracks)), linked=frozenset(self.linked), islands=frozenset(self._islands),
             held=sum(len(i.held) for i in self._islands.values()), waiting=len(self._waiting),
-            pending_factors=sum(e is not None for e in self._new), pending_values=len(self._fresh),
-            bounded=self._lag is not None)
+            pending_factors=self._pending.factor_count, pending_values=self._pending.value_count,
+            bounded=self._backend.marginalizes)
 
     def ref_T_odom(self, robot: str) -> tuple[Xyt, np.ndarray | None] | None:
         """The robot's odometry frame in the reference frame (its first node) and its covariance.
@@ -384,10 +369,9 @@ class SharedGraph(FixedLagMixin, GatingMixin):
         if frozen is not None:
             return frozen
         key, odom_T_key, odom_cov = self._anchor.get(robot, (track.node_keys[0], None, None))
-        if key in self._fresh:
-            pose, cov = self._fresh[key], None
-        else:
-            pose, cov = self.isam.calculateEstimatePose2(key), self.isam.marginalCovariance(key)
+        pose, cov = self._pending.get(key), None
+        if pose is None:
+            pose, cov = self._backend.pose(key), self._backend.marginal(key)
         if odom_T_key is not None:
             pose = pose.compose(odom_T_key.inverse())
             if cov is not None:
@@ -399,12 +383,7 @@ class SharedGraph(FixedLagMixin, GatingMixin):
         """Every factor currently in iSAM2 (removed ones left out): what the batch solve uses.
 
         Bounded mode: the smoother's factors, the marginals of what left the window included."""
-        fs = self.isam.getFactors() if self._lag is not None else self.isam.getFactorsUnsafe()
-        graph = gtsam.NonlinearFactorGraph()
-        for i in range(fs.size()):
-            if fs.exists(i):
-                graph.add(fs.at(i))
-        return graph
+        return self._backend.factors()
 
     def variable_count(self) -> int:
         """Number of variables in iSAM2 (poses and landmarks inserted, minus those marginalised)."""
@@ -426,9 +405,8 @@ class SharedGraph(FixedLagMixin, GatingMixin):
         self._n_copies += 1
         copy = self.keys.landmark_copy(landmark, self._n_copies)
         xy, noise = surveyed
-        self._fresh[copy] = xy
-        self._fresh_stamps[copy] = stamp_ns
-        self._new.append((gtsam.PriorFactorPoint2(copy, xy, noise), None))
+        self._pending.put(copy, xy, stamp_ns)
+        self._pending.add_factor(gtsam.PriorFactorPoint2(copy, xy, noise))
         self.stats["landmark_copies"] += 1
         return copy
 
@@ -498,10 +476,9 @@ class SharedGraph(FixedLagMixin, GatingMixin):
         if start is not None:
             self.linked.add(robot)
             self.linked_by[robot] = (stamp_ns, "start given")
-            self._fresh[key] = _pose(start)
-            self._fresh_stamps[key] = stamp_ns
+            self._pending.put(key, _pose(start), stamp_ns)
             noise = gtsam.noiseModel.Diagonal.Sigmas(np.array(self.config.reference_sigma))
-            self._new.append((gtsam.PriorFactorPose2(key, _pose(start), noise), None))
+            self._pending.add_factor(gtsam.PriorFactorPose2(key, _pose(start), noise))
         else:
             cfg = self.config
             island = self._islands[robot] = Island(
@@ -540,10 +517,9 @@ class SharedGraph(FixedLagMixin, GatingMixin):
         value = self._value(ka)
         self.linked.add(robot)
         self.linked_by[robot] = (stamp_ns, "reboot")
-        self._fresh[key] = value
-        self._fresh_stamps[key] = stamp_ns
+        self._pending.put(key, value, stamp_ns)
         noise = self.robust(gtsam.noiseModel.Diagonal.Sigmas(sigmas))
-        self._new.append((gtsam.BetweenFactorPose2(ka, key, gtsam.Pose2(), noise), None))
+        self._pending.add_factor(gtsam.BetweenFactorPose2(ka, key, gtsam.Pose2(), noise))
         self.stats["reboots_bridged"] += 1
         return True
 
@@ -566,8 +542,7 @@ class SharedGraph(FixedLagMixin, GatingMixin):
         delta, cov = track.integrate(ta, stamp_ns)
         value = self._value(ka).compose(_pose(delta))
         if robot in self.linked:
-            self._fresh[key] = value
-            self._fresh_stamps[key] = stamp_ns
+            self._pending.put(key, value, stamp_ns)
         else:
             self._islands[robot].values[key] = value
         if after is not None:
@@ -598,30 +573,29 @@ class SharedGraph(FixedLagMixin, GatingMixin):
         island = self._islands.get(track.robot)
         for a in range(first, len(keys) - 1):
             kb = keys[a + 1]
-            if island is None and kb not in self._fresh:
+            if island is None and kb not in self._pending:
                 continue
             value = pose_after_node(track, a, stamps[a + 1], self._value(keys[a]), None)[0]
             if island is not None:
                 island.values[kb] = value
             else:
-                self._fresh[kb] = value
+                self._pending.put(kb, value)
         if island is not None:
             self._realign(track.robot, island)
 
     def _add_segment(self, robot: str, ka: int, kb: int, delta: Xyt, cov: np.ndarray) -> None:
         factor = between_factor(ka, kb, delta, cov)
         if robot in self.linked:
-            self._segments[(ka, kb)] = ("new", len(self._new))
-            self._new.append((factor, (ka, kb)))
+            self._segments[(ka, kb)] = ("new", self._pending.add_factor(factor, (ka, kb)))
         else:
             self._segments[(ka, kb)] = ("island", self._islands[robot].add_factor(factor))
 
     def _drop_segment(self, robot: str, ka: int, kb: int) -> None:
         where, i = self._segments.pop((ka, kb))
         if where == "new":
-            self._new[i] = None
+            self._pending.cancel(i)
         elif where == "isam":
-            self._remove.append(i)
+            self._pending.remove(i)
         else:
             self._islands[robot].factors[i] = None
 
@@ -631,19 +605,17 @@ class SharedGraph(FixedLagMixin, GatingMixin):
         latest = self._latest.get(robot)
         if latest is not None and latest[1] == key:
             return latest[2]
-        if self.recorder is not None:
-            self.recorder.append(("read", key))
-        return self.isam.calculateEstimatePose2(key)
+        return self._backend.pose(key)
 
     def _value(self, key: int) -> gtsam.Pose2:
         """Current pose of a node: new (not yet in iSAM2), island, or iSAM2's estimate."""
-        v = self._fresh.get(key)
+        v = self._pending.get(key)
         if v is None and self._islands:
             island = self._islands.get(self.keys.robot_of(key))
             v = island.values.get(key) if island is not None else None
         if v is None:
             v = self._guess.get(key)
-        return v if v is not None else self.isam.calculateEstimatePose2(key)
+        return v if v is not None else self._backend.pose(key)
 
     # ------------------------------------------------------------------ landmarks and measurements
     def _add_landmark(self, obs: LandmarkPosition) -> None:
@@ -657,11 +629,9 @@ class SharedGraph(FixedLagMixin, GatingMixin):
             self._surveyed.pop(key, None)
         elif limit is not None and np.linalg.eigvalsh(cov)[-1] <= limit ** 2:
             self._surveyed[key] = (np.asarray(obs.xy_m, dtype=float), gaussian(cov))
-        if key not in self._landmarks_in and key not in self._fresh:
-            self._fresh[key] = np.asarray(obs.xy_m, dtype=float)
-            self._fresh_stamps[key] = obs.stamp_ns
-        self._new.extend((f, None) for f in kinds.to_factors(obs, self))
-        self._sources.add(obs.message_id)
+        if key not in self._landmarks_in and key not in self._pending:
+            self._pending.put(key, np.asarray(obs.xy_m, dtype=float), obs.stamp_ns)
+        self._pending.add_factors(kinds.to_factors(obs, self), obs.message_id)
 
     def _release_waiting(self, max_wait_ns: int | None = None) -> None:
         """Apply the waiting measurements whose robots' odometry now covers their stamp.
@@ -726,8 +696,7 @@ class SharedGraph(FixedLagMixin, GatingMixin):
                     return
                 if verdict == "verified" and self._verified is not None:
                     ctx = self._verified
-            self._new.extend((f, None) for f in kinds.to_factors(obs, ctx))
-            self._sources.add(obs.message_id)
+            self._pending.add_factors(kinds.to_factors(obs, ctx), obs.message_id)
             self.stats[f"factor_{obs.KIND}"] += 1
             return
         if not replayed:
@@ -748,23 +717,12 @@ class SharedGraph(FixedLagMixin, GatingMixin):
     def _node_cov(self, key: int) -> np.ndarray:
         """iSAM2's marginal covariance of a node in it, cached until the next update (a marginal costs
         ~0.1 ms, and several readers ask for the same latest nodes between updates)."""
-        cov = self._cov_cache.get(key)
-        if cov is None:
-            if self.recorder is not None:
-                self.recorder.append(("cov", key))
-            cov = self._cov_cache[key] = self.isam.marginalCovariance(key)
-        return cov
+        return self._marginals.marginal(key)
 
     def _joint_cov(self, keys: tuple[int, ...]) -> gtsam.JointMarginal:
         """iSAM2's joint marginal covariance of `keys` (cached until the next update, like
         _node_cov)."""
-        joint = self._joint_cache.get(keys)
-        if joint is None:
-            if self.recorder is not None:
-                self.recorder.append(("joint", keys))
-            isam = self.isam.getISAM2() if self._lag is not None else self.isam
-            joint = self._joint_cache[keys] = isam.jointMarginalCovariance(list(keys))
-        return joint
+        return self._marginals.joint(keys)
 
     def _try_link(self, robot: str, obs: Observation) -> None:
         """Feed one linking measurement to the island; merge the island once its frame is determined."""
@@ -812,8 +770,8 @@ class SharedGraph(FixedLagMixin, GatingMixin):
 
     def _point(self, key: int) -> np.ndarray:
         if self.keys.is_landmark(key):
-            v = self._fresh.get(key)
-            return np.asarray(v) if v is not None else np.asarray(self.isam.calculateEstimatePoint2(key))
+            v = self._pending.get(key)
+            return np.asarray(v) if v is not None else self._backend.point(key)
         return np.asarray(self._value(key).translation())
 
     def _merge(self, robot: str, ref_T_odom: Xyt, by: str) -> None:
@@ -824,17 +782,15 @@ class SharedGraph(FixedLagMixin, GatingMixin):
         track = self.tracks[robot]
         stamps = dict(zip(track.node_keys, track.node_stamps))
         for key, value in island.values.items():
-            self._fresh[key] = t.compose(value)
-            self._fresh_stamps[key] = stamps[key]
+            self._pending.put(key, t.compose(value), stamps[key])
         self.linked.add(robot)
         # the data time of the link (a held measurement replayed at another island's merge is older)
         self.linked_by[robot] = (self._newest_ns, by)
         for factor in island.factors:
             if factor is not None:
                 ka, kb = factor.keys()[0], factor.keys()[1]
-                self._segments[(ka, kb)] = ("new", len(self._new))
-                self._new.append((factor, (ka, kb)))
-        if self._lag is not None and island.values:
+                self._segments[(ka, kb)] = ("new", self._pending.add_factor(factor, (ka, kb)))
+        if self._backend.marginalizes and island.values:
             # bounded mode: the measurements that aligned the island may have left the window, and only
             # those still in it are replayed below, which can leave the merged nodes without a gauge
             # (one range-bearing fixes 2 of 3 DOF: iSAM2 then finds the system indeterminate). A prior
@@ -847,8 +803,8 @@ class SharedGraph(FixedLagMixin, GatingMixin):
             first = next(k for k in track.node_keys if k in island.values)
             sigmas = MERGE_PRIOR_SCALE * np.array([cfg.align_inlier_m, cfg.align_inlier_m,
                                                    cfg.align_inlier_m / max(0.5 * cfg.align_min_spread_m, 1e-3)])
-            self._new.append((gtsam.PriorFactorPose2(first, self._fresh[first],
-                                                     gtsam.noiseModel.Diagonal.Sigmas(sigmas)), None))
+            self._pending.add_factor(gtsam.PriorFactorPose2(first, self._pending.get(first),
+                                                            gtsam.noiseModel.Diagonal.Sigmas(sigmas)))
             self.stats["island_merge_priors"] += 1
         self.stats["islands_merged"] += 1
         for obs in island.held:
@@ -866,11 +822,4 @@ class _Weighted:
 
     def robust(self, noise: gtsam.noiseModel.Base) -> gtsam.noiseModel.Base:
         return self._graph.kernel(noise, self._name, self._k)
-
-
-def _insert(values: gtsam.Values, key: int, v) -> None:
-    if isinstance(v, gtsam.Pose2):
-        values.insert(key, v)
-    else:
-        values.insert(key, np.asarray(v, dtype=float))
 

@@ -263,7 +263,7 @@ def test_config_checks():
     with pytest.raises(ValueError, match="lag_s"):
         SharedGraph(GraphConfig(lag_s=-1.0))
     cfg = replace(GraphConfig(), lag_s=None)
-    assert SharedGraph(cfg)._lag is None
+    assert not SharedGraph(cfg).diagnostics().bounded
 
 
 def test_robot_silent_longer_than_the_lag_resumes_linked(long_scene):

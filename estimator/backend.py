@@ -1,0 +1,283 @@
+"""The solver side of the shared graph: a GraphUpdate is what one step hands over, a Backend applies
+it and answers reads.
+
+GraphUpdate is a value: the factors and variables added, the indices of the factors removed (an
+odometry segment split by a new node), each new variable's stamp, the keys a fixed-lag window must
+hold, and whether it may marginalise now. SharedGraph builds one per flush (estimator.pending) and
+never calls the solver otherwise; a Backend turns it into the solver's own update call:
+
+- Isam2Backend: gtsam.ISAM2, every variable kept (GraphConfig.lag_s None).
+- FixedLagBackend: gtsam.IncrementalFixedLagSmoother through estimator.bounded.FixedLag, which
+  predicts the keys each update marginalises; `leaving` is told before they go, so the graph reads
+  what it keeps of them (ref_T_odom) while the solver still has them.
+- RecordingBackend: another Backend with every call appended to a list, for the raw-gtsam
+  benchmark (tools.bench_replay replays the list on a bare gtsam.ISAM2):
+  ("update", graph, values, removed), ("read", key), ("cov", key), ("joint", keys).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import gtsam
+import numpy as np
+
+from fleetloc.estimator.bounded import FixedLag
+
+#: told, before a fixed-lag update marginalises, which held keys go now or soon (a predicate on keys)
+Leaving = Callable[[Callable[[int], bool]], None]
+
+
+@dataclass(frozen=True)
+class GraphUpdate:
+    """One solver update (module docstring).
+
+    factors:     the new factors, in the order their indices come back (UpdateResult.indices)
+    values:      initial values of the new variables
+    remove:      indices of factors in the solver to remove
+    stamps_ns:   new variable key -> its stamp on the solver's time [ns] (fixed-lag window)
+    keep:        keys a fixed-lag window holds now even when older than the lag (re-stamped)
+    marginalize: a fixed-lag update may marginalise when due (False: it holds every key this time)
+    """
+
+    factors: gtsam.NonlinearFactorGraph = field(default_factory=gtsam.NonlinearFactorGraph)
+    values: gtsam.Values = field(default_factory=gtsam.Values)
+    remove: tuple[int, ...] = ()
+    stamps_ns: Mapping[int, int] = field(default_factory=dict)
+    keep: tuple[int, ...] = ()
+    marginalize: bool = True
+
+    @property
+    def empty(self) -> bool:
+        return self.factors.size() == 0 and not self.remove and self.values.size() == 0
+
+
+@dataclass(frozen=True)
+class UpdateResult:
+    """What an update did: the new factors' indices in the solver (same order as
+    GraphUpdate.factors), the keys it marginalised, and the stamp [ns, solver time] before which
+    everything is gone (None: the backend keeps everything)."""
+
+    indices: tuple[int, ...]
+    gone: frozenset[int] = frozenset()
+    horizon_ns: int | None = None
+
+
+class Backend(Protocol):
+    """A solver holding the shared graph's variables: updated by GraphUpdates, read per key."""
+
+    #: whether updates marginalise old variables (fixed-lag): the graph then forgets them too
+    marginalizes: bool
+
+    def update(self, update: GraphUpdate, leaving: Leaving | None = None) -> UpdateResult:
+        """Apply one update; `leaving` (fixed-lag only) is called before keys are marginalised."""
+
+    def relinearize(self) -> None:
+        """One update with no new factors: relinearise what is beyond the threshold."""
+
+    def due(self) -> bool:
+        """Whether an update would marginalise now (always False without a window)."""
+
+    def pose(self, key: int) -> gtsam.Pose2:
+        """The current estimate of a pose variable."""
+
+    def point(self, key: int) -> np.ndarray:
+        """The current estimate of a point variable (a landmark) [m]."""
+
+    def marginal(self, key: int) -> np.ndarray:
+        """The marginal covariance of a variable (its tangent space)."""
+
+    def joint(self, keys: tuple[int, ...]) -> gtsam.JointMarginal:
+        """The joint marginal covariance of `keys`."""
+
+    def factors(self) -> gtsam.NonlinearFactorGraph:
+        """Every factor the solver holds (removed ones left out)."""
+
+    def params(self) -> gtsam.ISAM2Params:
+        """The iSAM2 parameters the solver runs with."""
+
+
+def isam2_params(relinearize_threshold: float, relinearize_skip: int, partial_check: bool,
+                 reuse_slots: bool) -> gtsam.ISAM2Params:
+    """The graph's ISAM2Params. `partial_check`: check only the variables of the cliques an update
+    touches (measured on MRCLAM landmarks mode: update cost 2.2 s instead of 4.0 s over the run).
+    `reuse_slots`: new factors take the slots of removed and marginalised ones; without it, iSAM2's
+    index-stable factor arrays grow by a slot per factor ever added (what bounds a fixed-lag run)."""
+    params = gtsam.ISAM2Params()
+    params.setRelinearizeThreshold(relinearize_threshold)
+    params.relinearizeSkip = relinearize_skip
+    params.enablePartialRelinearizationCheck = partial_check
+    if reuse_slots:
+        params.findUnusedFactorSlots = True
+    return params
+
+
+def _live_factors(fs: gtsam.NonlinearFactorGraph) -> gtsam.NonlinearFactorGraph:
+    """The factors of a solver's index-stable array, without the empty slots of removed ones."""
+    graph = gtsam.NonlinearFactorGraph()
+    for i in range(fs.size()):
+        if fs.exists(i):
+            graph.add(fs.at(i))
+    return graph
+
+
+class Isam2Backend:
+    """gtsam.ISAM2 keeping every variable."""
+
+    marginalizes = False
+
+    def __init__(self, params: gtsam.ISAM2Params) -> None:
+        self.solver = gtsam.ISAM2(params)
+
+    def update(self, update: GraphUpdate, leaving: Leaving | None = None) -> UpdateResult:
+        result = self.solver.update(update.factors, update.values, list(update.remove))
+        return UpdateResult(tuple(result.getNewFactorsIndices()))
+
+    def relinearize(self) -> None:
+        self.solver.update()
+
+    def due(self) -> bool:
+        return False
+
+    def pose(self, key: int) -> gtsam.Pose2:
+        return self.solver.calculateEstimatePose2(key)
+
+    def point(self, key: int) -> np.ndarray:
+        return np.asarray(self.solver.calculateEstimatePoint2(key))
+
+    def marginal(self, key: int) -> np.ndarray:
+        return self.solver.marginalCovariance(key)
+
+    def joint(self, keys: tuple[int, ...]) -> gtsam.JointMarginal:
+        return self.solver.jointMarginalCovariance(list(keys))
+
+    def factors(self) -> gtsam.NonlinearFactorGraph:
+        return _live_factors(self.solver.getFactorsUnsafe())
+
+    def params(self) -> gtsam.ISAM2Params:
+        return self.solver.params()
+
+
+class FixedLagBackend:
+    """The fixed-lag smoother (estimator.bounded.FixedLag): variables older than lag_s are
+    marginalised, at most every `every_s` of data; the factors include the marginals left by them."""
+
+    marginalizes = True
+
+    def __init__(self, lag_s: float, params: gtsam.ISAM2Params, every_s: float) -> None:
+        self.window = FixedLag(lag_s, params, every_s)
+        self.solver = self.window.smoother
+
+    def update(self, update: GraphUpdate, leaving: Leaving | None = None) -> UpdateResult:
+        window = self.window
+        ts, gone = window.plan(dict(update.stamps_ns), update.keep, update.marginalize)
+        gone_set = frozenset(gone)
+        if leaving is not None:
+            # what leaves now or within the next marginalisation (+1 s of margin): the first marginal
+            # that deep in the Bayes tree costs tens of ms, the next ones ~0.1 ms, so every key going
+            # soon is read in the same update
+            leaving(lambda k: k in gone_set or window.goes_within(k, window.every_s + 1.0))
+        indices = window.update(update.factors, update.values, list(update.remove), ts, gone)
+        return UpdateResult(tuple(indices), gone_set, window.horizon_ns)
+
+    def relinearize(self) -> None:
+        self.solver.update()  # the smoother's lag is "never" between FixedLag's own updates
+
+    def due(self) -> bool:
+        return self.window.is_due()
+
+    def pose(self, key: int) -> gtsam.Pose2:
+        return self.solver.calculateEstimatePose2(key)
+
+    def point(self, key: int) -> np.ndarray:
+        return np.asarray(self.solver.calculateEstimatePoint2(key))
+
+    def marginal(self, key: int) -> np.ndarray:
+        return self.solver.marginalCovariance(key)
+
+    def joint(self, keys: tuple[int, ...]) -> gtsam.JointMarginal:
+        return self.solver.getISAM2().jointMarginalCovariance(list(keys))
+
+    def factors(self) -> gtsam.NonlinearFactorGraph:
+        return _live_factors(self.solver.getFactors())
+
+    def params(self) -> gtsam.ISAM2Params:
+        return self.solver.getISAM2().params()
+
+
+class RecordingBackend:
+    """`inner` with its calls appended to `calls` (module docstring) before each is made. Point
+    reads are not recorded: the benchmark's replay loop reads poses and marginals only."""
+
+    def __init__(self, inner: Backend, calls: list) -> None:
+        self.inner, self.calls = inner, calls
+        self.marginalizes = inner.marginalizes
+        self.solver = inner.solver
+
+    def update(self, update: GraphUpdate, leaving: Leaving | None = None) -> UpdateResult:
+        self.calls.append(("update", update.factors, update.values, list(update.remove)))
+        return self.inner.update(update, leaving)
+
+    def relinearize(self) -> None:
+        self.calls.append(("update", gtsam.NonlinearFactorGraph(), gtsam.Values(), []))
+        self.inner.relinearize()
+
+    def due(self) -> bool:
+        return self.inner.due()
+
+    def pose(self, key: int) -> gtsam.Pose2:
+        self.calls.append(("read", key))
+        return self.inner.pose(key)
+
+    def point(self, key: int) -> np.ndarray:
+        return self.inner.point(key)
+
+    def marginal(self, key: int) -> np.ndarray:
+        self.calls.append(("cov", key))
+        return self.inner.marginal(key)
+
+    def joint(self, keys: tuple[int, ...]) -> gtsam.JointMarginal:
+        self.calls.append(("joint", keys))
+        return self.inner.joint(keys)
+
+    def factors(self) -> gtsam.NonlinearFactorGraph:
+        return self.inner.factors()
+
+    def params(self) -> gtsam.ISAM2Params:
+        return self.inner.params()
+
+
+def make_backend(lag_s: float | None, params: gtsam.ISAM2Params, every_s: float) -> Backend:
+    """The fixed-lag backend when `lag_s` is set, else plain iSAM2."""
+    return Isam2Backend(params) if lag_s is None else FixedLagBackend(lag_s, params, every_s)
+
+
+class MarginalCache:
+    """Marginals read since the solver last changed, kept until it changes again (`changed()`): a
+    marginal costs ~0.1 ms, more than the rest of an estimate, and estimates and the gate ask for the
+    same latest nodes many times between updates. The same array object comes back for a key until
+    then, which the gate's own cache keys on (estimator.gating)."""
+
+    def __init__(self, backend: Backend) -> None:
+        self.backend = backend
+        self._covs: dict[int, np.ndarray] = {}
+        self._joints: dict[tuple[int, ...], gtsam.JointMarginal] = {}
+
+    def marginal(self, key: int) -> np.ndarray:
+        cov = self._covs.get(key)
+        if cov is None:
+            cov = self._covs[key] = self.backend.marginal(key)
+        return cov
+
+    def joint(self, keys: tuple[int, ...]) -> gtsam.JointMarginal:
+        joint = self._joints.get(keys)
+        if joint is None:
+            joint = self._joints[keys] = self.backend.joint(keys)
+        return joint
+
+    def changed(self) -> None:
+        self._covs.clear()
+        self._joints.clear()
+
