@@ -122,14 +122,15 @@ def _reject(stats: dict, topic: str, reason: str) -> None:
 def _build(path: Path, tmap: TopicMap, topics: dict, per_topic: dict[str, list[tuple[int, Any]]],
            stats: dict, reference: str | None) -> RecordedDataset:
     recs: list[Record] = []
+    rec_topics: list[str] = []  # the topic of each record (rejections name it)
     truth_rows: dict[str, list[tuple[int, tuple[float, float, float]]]] = defaultdict(list)
     spans: dict[str, list[int]] = {}  # robot -> [first odometry start, last odometry stamp]
     order = 0
 
     def add(rec: Record, topic: str) -> None:
         nonlocal order
-        if _valid(rec, topic, stats):
-            recs.append(rec)
+        recs.append(rec)
+        rec_topics.append(topic)
         order += 1
 
     for topic, (conn, rule, groups) in sorted(topics.items()):
@@ -172,9 +173,11 @@ def _build(path: Path, tmap: TopicMap, topics: dict, per_topic: dict[str, list[t
     for landmark, (xy, sigma) in tmap.anchors().items():
         add((start_ns, RANK_MAP, MAP_SENDER, -1, LandmarkPosition,
              {"landmark": landmark, "xy_m": xy, "cov_2x2": diag(sigma, sigma)}), "uwb_nodes")
-    landmarks = {kw["landmark"]: tuple(kw["xy_m"]) for _, rank, _, _, _, kw in recs if rank == RANK_MAP}
     counts: Counter[str] = Counter()
-    observations = sequenced(recs, counts)
+    observations = _observations(recs, rec_topics, counts, stats)
+    if not observations:
+        raise FleetlocError(f"{path}: no valid observations on the topics the map names ({stats['rejected_examples']})")
+    landmarks = {o.landmark: tuple(o.xy_m) for o in observations if isinstance(o, LandmarkPosition)}
     truth = {r: _trajectory(rows) for r, rows in sorted(truth_rows.items())}
     initial = _initial_poses(truth, spans)
     if reference is None and not landmarks:
@@ -185,6 +188,17 @@ def _build(path: Path, tmap: TopicMap, topics: dict, per_topic: dict[str, list[t
     return RecordedDataset(observations=observations, truth=truth, initial_poses=initial, reference_robot=reference,
                            landmarks=landmarks, start_ns=start_ns, end_ns=end_ns, duration_s=(end_ns - start_ns) * 1e-9,
                            stats=stats, source=str(path), mode="ros2", noise=None)
+
+
+def _observations(recs: list[Record], topics: list[str], counts: Counter, stats: dict) -> list:
+    """sequenced(recs), each record built once; only when one does not make a valid observation (a
+    bag's value out of band: rare) are they checked one by one first and the invalid ones rejected
+    (so an invalid record takes no seq)."""
+    try:
+        return sequenced(list(recs), counts)
+    except (ValueError, TypeError):
+        counts.clear()
+        return sequenced([r for r, t in zip(recs, topics) if _valid(r, t, stats)], counts)
 
 
 def _valid(rec: Record, topic: str, stats: dict) -> bool:

@@ -33,8 +33,10 @@ tf2_msgs/TFMessage `map` -> `<robot>/odom` = ref_T_odom.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
+from collections.abc import Iterator
 from typing import Any
 
 import numpy as np
@@ -79,17 +81,34 @@ def time_to_ns(t: Any) -> int:
     return int(t.sec) * NS + int(t.nanosec)
 
 
+@dataclass(frozen=True)
+class _Classes:
+    """A typestore's message classes that every message here is built from, looked up once per store
+    (an export builds ~100k messages: the store's dict lookups would cost more than the fields)."""
+
+    Time: Any
+    Header: Any
+    Pose: Any
+    Point: Any
+    Quaternion: Any
+
+    @staticmethod
+    @functools.cache
+    def of(store) -> "_Classes":
+        t = store.types
+        return _Classes(t["builtin_interfaces/msg/Time"], t["std_msgs/msg/Header"], t["geometry_msgs/msg/Pose"],
+                        t["geometry_msgs/msg/Point"], t["geometry_msgs/msg/Quaternion"])
+
+
 def ns_to_time(ns: int, store=None) -> Any:
     """ns -> builtin_interfaces/Time; ValueError beyond its int32 seconds (2038)."""
-    sec, nanosec = divmod(int(ns), NS)
-    if not -(2**31) <= sec < 2**31:
-        raise ValueError(f"stamp {ns} ns does not fit builtin_interfaces/Time (int32 seconds)")
-    return (store or ifc.typestore()).types["builtin_interfaces/msg/Time"](sec=sec, nanosec=nanosec)
+    sec, nanosec = _sec_nanosec(ns)
+    return _Classes.of(store or ifc.typestore()).Time(sec=sec, nanosec=nanosec)
 
 
 def header(stamp_ns: int, frame_id: str, store=None) -> Any:
     store = store or ifc.typestore()
-    return store.types["std_msgs/msg/Header"](stamp=ns_to_time(stamp_ns, store), frame_id=frame_id)
+    return _Classes.of(store).Header(stamp=ns_to_time(stamp_ns, store), frame_id=frame_id)
 
 
 def yaw_of(q: Any) -> float:
@@ -104,12 +123,31 @@ def pose_xyt(pose: Any) -> tuple[float, float, float]:
 
 def planar_pose(xyt, store=None) -> Any:
     """geometry_msgs/Pose of (x, y, theta) at z = 0."""
-    store = store or ifc.typestore()
-    t = store.types
+    c = _Classes.of(store or ifc.typestore())
     x, y, th = (float(v) for v in xyt)
-    return t["geometry_msgs/msg/Pose"](
-        position=t["geometry_msgs/msg/Point"](x=x, y=y, z=0.0),
-        orientation=t["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=math.sin(th / 2), w=math.cos(th / 2)))
+    return c.Pose(position=c.Point(x=x, y=y, z=0.0),
+                  orientation=c.Quaternion(x=0.0, y=0.0, z=math.sin(th / 2), w=math.cos(th / 2)))
+
+
+def _sec_nanosec(ns: int) -> tuple[int, int]:
+    """ns -> (sec, nanosec) of builtin_interfaces/Time; ValueError beyond its int32 seconds (2038)."""
+    sec, nanosec = divmod(int(ns), NS)
+    if not -(2**31) <= sec < 2**31:
+        raise ValueError(f"stamp {ns} ns does not fit builtin_interfaces/Time (int32 seconds)")
+    return sec, nanosec
+
+
+def set_stamp(hdr: Any, ns: int) -> None:
+    """Write a stamp [ns] into a std_msgs/Header in place."""
+    hdr.stamp.sec, hdr.stamp.nanosec = _sec_nanosec(ns)
+
+
+def set_planar_pose(pose: Any, xyt) -> None:
+    """Write (x, y, theta) into a geometry_msgs/Pose in place (z = 0, rotation about z)."""
+    x, y, th = (float(v) for v in xyt)
+    p, q = pose.position, pose.orientation
+    p.x, p.y, p.z = x, y, 0.0
+    q.x, q.y, q.z, q.w = 0.0, 0.0, math.sin(th / 2), math.cos(th / 2)
 
 
 def truth_xyt(msgtype: str, msg: Any) -> tuple[float, float, float]:
@@ -121,12 +159,11 @@ def truth_xyt(msgtype: str, msg: Any) -> tuple[float, float, float]:
     raise TypeError(f"truth is a {ifc.POSE_STAMPED} or {ifc.ODOMETRY}, not {msgtype}")
 
 
-def _planar_6x6(cov3: np.ndarray) -> np.ndarray:
+def _planar_6x6(cov3) -> np.ndarray:
     """A 3x3 (x, y, yaw) covariance in ROS's 6x6 (x, y, z, roll, pitch, yaw) order."""
-    out = np.zeros((6, 6))
-    ix = [0, 1, 5]
-    out[np.ix_(ix, ix)] = cov3
-    return out
+    out = np.zeros(36)
+    out[list(_BLOCK)] = np.asarray(cov3, dtype=float).reshape(-1)
+    return out.reshape(6, 6)
 
 
 # ---- measurements <-> fleetloc_msgs -----------------------------------------------------------
@@ -293,37 +330,91 @@ def _positive_definite(m) -> bool:
     return a > 0 and a * e - b * d > 0 and a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g) > 0
 
 
-def odometry_messages(odometry: list[Odometry], store=None) -> list[tuple[int, Any]]:
-    """One robot's Odometry (in stamp order) -> (stamp_ns, nav_msgs/Odometry): an anchor message at
-    the first interval's start and at every start that is not the previous stamp, then one per
-    interval (the module docstring says what each field holds). Frames `<robot>/odom` ->
-    `<robot>/base_link`."""
-    store = store or ifc.typestore()
-    t = store.types
-    out: list[tuple[int, Any]] = []
+@dataclass(frozen=True)
+class OdometryState:
+    """What one nav_msgs/Odometry written from fleetloc Odometry holds (module docstring): the pose
+    integrated since the first interval's start (x [m], y [m], theta [rad]) and its 3x3 covariance,
+    and the mean body twist over the interval ending here (vx [m/s], vy [m/s], omega [rad/s]) and its
+    covariance S / dt^2 (zero for an anchor message, which ends no interval)."""
+
+    stamp_ns: int
+    pose: tuple[float, float, float]
+    pose_cov: np.ndarray
+    twist: np.ndarray
+    twist_cov: np.ndarray
+
+
+def odometry_states(odometry: list[Odometry]) -> Iterator[OdometryState]:
+    """One robot's Odometry (in stamp order) -> the states of its messages: an anchor at the first
+    interval's start and at every start that is not the previous stamp, then one per interval."""
     pose, pose_cov = (0.0, 0.0, 0.0), np.zeros((3, 3))
     last_ns: int | None = None
-
-    def message(stamp_ns: int, robot: str, twist: np.ndarray, twist_cov: np.ndarray) -> Any:
-        return t[ifc.ODOMETRY](
-            header=header(stamp_ns, odom_frame(robot), store), child_frame_id=base_frame(robot),
-            pose=t["geometry_msgs/msg/PoseWithCovariance"](
-                pose=planar_pose(pose, store), covariance=_planar_6x6(pose_cov).reshape(-1)),
-            twist=t["geometry_msgs/msg/TwistWithCovariance"](
-                twist=t["geometry_msgs/msg/Twist"](
-                    linear=t["geometry_msgs/msg/Vector3"](x=float(twist[0]), y=float(twist[1]), z=0.0),
-                    angular=t["geometry_msgs/msg/Vector3"](x=0.0, y=0.0, z=float(twist[2]))),
-                covariance=_planar_6x6(twist_cov).reshape(-1)))
-
     for odo in odometry:
         if odo.start_ns != last_ns:
-            out.append((odo.start_ns, message(odo.start_ns, odo.robot, np.zeros(3), np.zeros((3, 3)))))
+            yield OdometryState(odo.start_ns, pose, pose_cov, np.zeros(3), np.zeros((3, 3)))
         xi, S = odo.increment()
         dt = odo.duration_s
         pose, pose_cov = compose(pose, pose_cov, exp_xyt(xi), S)
-        out.append((odo.stamp_ns, message(odo.stamp_ns, odo.robot, xi / dt, S / (dt * dt))))
+        yield OdometryState(odo.stamp_ns, pose, pose_cov, xi / dt, S / (dt * dt))
         last_ns = odo.stamp_ns
-    return out
+
+
+def _odometry_message(robot: str, state: OdometryState, store) -> Any:
+    t = store.types
+    v3 = t["geometry_msgs/msg/Vector3"]
+    msg = t[ifc.ODOMETRY](
+        header=header(state.stamp_ns, odom_frame(robot), store), child_frame_id=base_frame(robot),
+        pose=t["geometry_msgs/msg/PoseWithCovariance"](pose=planar_pose(state.pose, store), covariance=np.zeros(36)),
+        twist=t["geometry_msgs/msg/TwistWithCovariance"](
+            twist=t["geometry_msgs/msg/Twist"](linear=v3(x=0.0, y=0.0, z=0.0), angular=v3(x=0.0, y=0.0, z=0.0)),
+            covariance=np.zeros(36)))
+    return _fill_odometry(msg, state)
+
+
+def _fill_odometry(msg: Any, state: OdometryState) -> Any:
+    """Write `state` into a nav_msgs/Odometry in place (frames untouched)."""
+    set_stamp(msg.header, state.stamp_ns)
+    set_planar_pose(msg.pose.pose, state.pose)
+    msg.pose.covariance[list(_BLOCK)] = np.asarray(state.pose_cov).reshape(-1)
+    tw = msg.twist.twist
+    tw.linear.x, tw.linear.y, tw.angular.z = (float(v) for v in state.twist)
+    msg.twist.covariance[list(_BLOCK)] = np.asarray(state.twist_cov).reshape(-1)
+    return msg
+
+
+def odometry_messages(odometry: list[Odometry], store=None) -> list[tuple[int, Any]]:
+    """One robot's Odometry (in stamp order) -> (stamp_ns, nav_msgs/Odometry), a message per
+    odometry_states state (the module docstring says what each field holds). Frames `<robot>/odom`
+    -> `<robot>/base_link`."""
+    store = store or ifc.typestore()
+    return [(st.stamp_ns, _odometry_message(o.robot, st, store)) for o, st in _with_robot(odometry)]
+
+
+def odometry_payloads(odometry: list[Odometry], store=None) -> Iterator[tuple[int, bytes]]:
+    """odometry_messages serialized (CDR), built by filling one message in place: an export writes
+    tens of thousands, and building each message's dozen objects costs more than serializing it."""
+    store = store or ifc.typestore()
+    msg = None
+    for o, st in _with_robot(odometry):
+        msg = _odometry_message(o.robot, st, store) if msg is None else _fill_odometry(msg, st)
+        yield st.stamp_ns, bytes(store.serialize_cdr(msg, ifc.ODOMETRY))
+
+
+def _with_robot(odometry: list[Odometry]) -> Iterator[tuple[Odometry, OdometryState]]:
+    if len({o.robot for o in odometry}) > 1:
+        raise ValueError("odometry of one robot at a time")
+    return ((odometry[0], st) for st in odometry_states(odometry)) if odometry else iter(())
+
+
+def pose_stamped_payloads(stamps_ns, xyt, frame_id: str, store=None) -> Iterator[tuple[int, bytes]]:
+    """geometry_msgs/PoseStamped of planar poses (x [m], y [m], theta [rad]) in `frame_id`,
+    serialized (CDR), one message filled in place (odometry_payloads says why)."""
+    store = store or ifc.typestore()
+    msg = store.types[ifc.POSE_STAMPED](header=header(0, frame_id, store), pose=planar_pose((0.0, 0.0, 0.0), store))
+    for ns, pose in zip(stamps_ns, xyt):
+        set_stamp(msg.header, ns)
+        set_planar_pose(msg.pose, pose)
+        yield ns, bytes(store.serialize_cdr(msg, ifc.POSE_STAMPED))
 
 
 # ---- estimates out ----------------------------------------------------------------------------

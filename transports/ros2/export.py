@@ -50,33 +50,34 @@ def write_rosbag2(out: str | Path, observations: list[Observation], truth: dict[
     message count per topic. Observations need not be sorted; each robot's odometry is taken in
     stamp order."""
     store = ifc.typestore(distro)
-    stamped: list[tuple[int, str, str, Any]] = []  # (stamp_ns, topic, msgtype, message)
+    rows: list[tuple[int, str, str, bytes]] = []  # (stamp_ns, topic, msgtype, CDR)
     odometry: dict[str, list[Odometry]] = defaultdict(list)
     for obs in observations:
         if isinstance(obs, Odometry):
             odometry[obs.robot].append(obs)
         else:
             msgtype, msg = convert.measurement_to_ros(obs, store)
-            stamped.append((obs.stamp_ns, measurement_topic(obs.robot, obs.KIND), msgtype, msg))
+            rows.append((obs.stamp_ns, measurement_topic(obs.robot, obs.KIND), msgtype,
+                         bytes(store.serialize_cdr(msg, msgtype))))
     for robot, odos in odometry.items():
         odos.sort(key=lambda o: o.stamp_ns)
-        stamped += [(ns, odometry_topic(robot), ifc.ODOMETRY, m) for ns, m in convert.odometry_messages(odos, store)]
-    pose_stamped = store.types[ifc.POSE_STAMPED]
+        topic = odometry_topic(robot)
+        rows += [(ns, topic, ifc.ODOMETRY, raw) for ns, raw in convert.odometry_payloads(odos, store)]
     for robot, traj in (truth or {}).items():
-        for ns, xyt in zip(traj.stamps_ns.tolist(), traj.xyt.tolist()):
-            msg = pose_stamped(header=convert.header(ns, convert.MAP_FRAME, store), pose=convert.planar_pose(xyt, store))
-            stamped.append((ns, truth_topic(robot), ifc.POSE_STAMPED, msg))
-    stamped.sort(key=lambda r: r[0])  # stable: a topic's messages keep their order at equal stamps
+        topic = truth_topic(robot)
+        rows += [(ns, topic, ifc.POSE_STAMPED, raw) for ns, raw in convert.pose_stamped_payloads(
+            traj.stamps_ns.tolist(), traj.xyt.tolist(), convert.MAP_FRAME, store)]
+    rows.sort(key=lambda r: r[0])  # stable: a topic's messages keep their order at equal stamps
 
     counts: dict[str, int] = defaultdict(int)
     with Writer(Path(out), version=Writer.VERSION_LATEST, storage_plugin=StoragePlugin.MCAP) as writer:
         if reference_robot is not None:
             writer.set_custom_data(REFERENCE_ROBOT_KEY, reference_robot)
         connections: dict[str, Any] = {}
-        for ns, topic, msgtype, msg in stamped:
+        for ns, topic, msgtype, raw in rows:
             conn = connections.get(topic)
             if conn is None:
                 conn = connections[topic] = writer.add_connection(topic, msgtype, typestore=store)
-            writer.write(conn, ns, bytes(store.serialize_cdr(msg, msgtype)))
+            writer.write(conn, ns, raw)
             counts[topic] += 1
     return dict(counts)
