@@ -20,7 +20,9 @@ landmark map, odometry, measurements, then robot, then bag order; seq per robot 
 a bag keeps no boot ids); truth per robot from its truth topic; each anchor UWB node one
 LandmarkPosition (sender "map") at the first stamp; initial_poses = truth at each robot's first
 odometry stamp (or the nearest sample within 0.5 s); reference_robot the map's, else the bag's custom_data `fleetloc.reference_robot`,
-else None (the landmarks' frame) when there are landmarks, else the first robot with truth.
+else None (the landmarks' frame) when there are landmarks, else the first robot with truth. A bag
+fleetloc exported (custom_data `fleetloc.replay_frame`, transports.ros2.export.ReplayFrame) gives
+its source's start, start poses and landmarks instead, so its replay is the source's.
 """
 
 from __future__ import annotations
@@ -41,7 +43,7 @@ from fleetloc.factors.landmark_position import LandmarkPosition
 from fleetloc.factors.odometry import Odometry
 from fleetloc.factors.range import Range
 from fleetloc.transports.ros2 import convert, interfaces as ifc
-from fleetloc.transports.ros2.export import REFERENCE_ROBOT_KEY
+from fleetloc.transports.ros2.export import REFERENCE_ROBOT_KEY, REPLAY_FRAME_KEY, ReplayFrame
 
 log = logging.getLogger(__name__)
 
@@ -64,8 +66,11 @@ def is_rosbag2(path: str | Path) -> bool:
     return p.is_dir() and (p / "metadata.yaml").is_file()
 
 
-def load_rosbag2(path: str | Path, topic_map: TopicMap | None = None) -> RecordedDataset:
-    """The bag as a replay source (module docstring); FleetlocError for a folder that is not a bag."""
+def load_rosbag2(path: str | Path, topic_map: TopicMap | None = None, time_limit_s: float | None = None
+                 ) -> RecordedDataset:
+    """The bag as a replay source (module docstring); FleetlocError for a folder that is not a bag.
+    `time_limit_s`: only the observations and truth of the first that many seconds from the start
+    (stamps <= start + limit, as the MRCLAM loader cuts)."""
     from rosbags.highlevel import AnyReader
 
     path = Path(path)
@@ -96,16 +101,35 @@ def load_rosbag2(path: str | Path, topic_map: TopicMap | None = None) -> Recorde
                 continue
             per_topic[conn.topic].append((bag_ns, msg))
         topics = {w[0].topic: w for w in wanted.values()}
-    reference = tmap.reference_robot or _custom_reference(path)
-    return _build(path, tmap, topics, per_topic, stats, reference)
+    custom = _custom_data(path)
+    frame = ReplayFrame.from_json(custom[REPLAY_FRAME_KEY]) if REPLAY_FRAME_KEY in custom else None
+    data = _build(path, tmap, topics, per_topic, stats, tmap.reference_robot or custom.get(REFERENCE_ROBOT_KEY))
+    if frame is not None:  # a fleetloc export: its source's own start, start poses and landmarks
+        data.start_ns = min(frame.start_ns, data.start_ns)
+        data.duration_s = (data.end_ns - data.start_ns) * 1e-9
+        data.initial_poses = dict(frame.initial_poses)
+        data.landmarks = {**frame.landmarks, **data.landmarks}
+    return data if time_limit_s is None else _cut(data, data.start_ns + round(time_limit_s * 1e9))
 
 
-def _custom_reference(path: Path) -> str | None:
+def _cut(data: RecordedDataset, limit_ns: int) -> RecordedDataset:
+    """`data` up to stamp limit_ns (its observations and truth samples)."""
+    data.observations = [o for o in data.observations if o.stamp_ns <= limit_ns]
+    if not data.observations:
+        raise FleetlocError(f"{data.source}: no observations in the time limit")
+    data.truth = {r: Trajectory(t.stamps_ns[t.stamps_ns <= limit_ns], t.xyt[t.stamps_ns <= limit_ns])
+                  for r, t in data.truth.items()}
+    data.end_ns = max(o.stamp_ns for o in data.observations)
+    data.duration_s = (data.end_ns - data.start_ns) * 1e-9
+    return data
+
+
+def _custom_data(path: Path) -> dict[str, str]:
+    """The bag's metadata custom_data (rosbag2 from Humble on; {} when it has none)."""
     from ruamel.yaml import YAML
 
     doc = YAML(typ="safe", pure=True).load((path / "metadata.yaml").read_text(encoding="utf-8"))
-    custom = (doc or {}).get("rosbag2_bagfile_information", {}).get("custom_data") or {}
-    return custom.get(REFERENCE_ROBOT_KEY)
+    return dict((doc or {}).get("rosbag2_bagfile_information", {}).get("custom_data") or {})
 
 
 def _stamp(rule: TopicRule, bag_ns: int, msg: Any) -> int:

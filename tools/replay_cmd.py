@@ -33,7 +33,9 @@ def register(subparsers) -> None:
                                   "or a simulated team with an exact noise model: sim: or sim:NAME=VALUE,... with "
                                   "robots (default 5), duration_s (120), seed (0), landmarks (4, --mode landmarks "
                                   "only), ranges_only (0; 1: ranges alone, a UWB-like team), e.g. "
-                                  "sim:robots=5,duration_s=120,seed=0 (datasets/sim_source.py)")
+                                  "sim:robots=5,duration_s=120,seed=0 (datasets/sim_source.py), or a rosbag2 folder "
+                                  "(MCAP or sqlite3: the fleetloc ROS 2 topics, truth from /<robot>/ground_truth, "
+                                  "or what --ros2-map names; docs/ros2.md)")
     r.add_argument("--mode", choices=("relative", "landmarks"), default=None,
                    help="relative: odometry + robot-robot measurements only; the graph methods are given the "
                         "reference robot's start (MRCLAM: robot1, sim: r0, TIERS: A), the baselines every start; "
@@ -68,6 +70,9 @@ def register(subparsers) -> None:
                    help="a server log only: replay its session N (1, 2, ...; default the last). A session is one "
                         "shared graph: a server restarted on its log continues the last or opens a new one "
                         "(fleetloc serve --session)")
+    r.add_argument("--ros2-map", metavar="MAP.yaml", default=None,
+                   help="a rosbag2 source only: the topic map naming which topics carry what (e.g. "
+                        "datasets/ros2_maps/tiers_shortbag.yaml; default the fleetloc convention)")
     add_graph_option(r)
     r.add_argument("--rerun", metavar="FILE.rrd", help="write a rerun recording: trajectories, truth (and for a server "
                                                        "log: covariance ellipses, measurement lines, frames)")
@@ -89,9 +94,11 @@ _NOT_FOR = {
             "configuration"),
     "sim": ((("--noise", "noise"), ("--noise-params", "noise_params")),
             "a sim: team is replayed with its own, exact noise model"),
+    "rosbag2": ((("--mode", "mode"), ("--noise", "noise"), ("--noise-params", "noise_params")),
+                "a rosbag2 folder is replayed with what its topics carry (their sigmas, or the --ros2-map's)"),
 }
 _WHAT = {"g2o": "a .g2o source", "log": "a server log", "sim": "a sim: source", "mrclam": "this source",
-         "tiers": "a TIERS .pyfg file"}
+         "tiers": "a TIERS .pyfg file", "rosbag2": "a rosbag2 folder"}
 
 
 def _given(args: argparse.Namespace, dest: str) -> bool:
@@ -111,6 +118,8 @@ def _shown(value: object) -> str:
 
 def _refuse_ignored(args: argparse.Namespace, kind: str) -> None:
     """Options this kind of source would silently ignore are an error naming them."""
+    if kind != "rosbag2" and args.ros2_map is not None:
+        raise FleetlocError(f"--ros2-map {args.ros2_map}: only for a rosbag2 folder, not {_WHAT[kind]}")
     flags, why = _NOT_FOR.get(kind, ((), ""))
     for flag, dest in flags:
         if _given(args, dest):
@@ -125,7 +134,7 @@ def _refuse_ignored(args: argparse.Namespace, kind: str) -> None:
         if kind == "log" and "isam2_known_starts" in args.methods:
             raise FleetlocError(f"--methods {','.join(args.methods)}: isam2_known_starts is not for a server log "
                                 "(its isam2 is the server's own run, given the reference robot's start)")
-    if kind in ("mrclam", "sim", "tiers") and args.seed is not None and args.inject_outliers is None:
+    if kind in ("mrclam", "sim", "tiers", "rosbag2") and args.seed is not None and args.inject_outliers is None:
         tip = f" (the simulated team's seed is sim:seed={args.seed})" if kind == "sim" else ""
         raise FleetlocError(f"--seed {args.seed}: seeds only --inject-outliers, which is not given{tip}")
 
@@ -150,10 +159,11 @@ def run(args: argparse.Namespace) -> int:
     eval_hz = 1.0 if args.eval_hz is None else args.eval_hz
     if kind == "log":
         return _replay_log(args, chosen, eval_hz)
-    replay_and_report(args.source, args.mode or "relative", chosen, args.report, noise=args.noise or "correlated",
-                      eval_hz=eval_hz, outliers=args.inject_outliers or 0.0, seed=args.seed or 0,
-                      time_limit_s=args.time_limit, progress=not args.no_progress, rerun=args.rerun,
-                      rerun_serve=args.rerun_serve, graph=dict(args.graph or ()), noise_params=args.noise_params)
+    replay_and_report(args.source, args.mode or ("bag" if kind == "rosbag2" else "relative"), chosen, args.report,
+                      noise=args.noise or ("the bag's sigmas" if kind == "rosbag2" else "correlated"), eval_hz=eval_hz, outliers=args.inject_outliers or 0.0,
+                      seed=args.seed or 0, time_limit_s=args.time_limit, progress=not args.no_progress,
+                      rerun=args.rerun, rerun_serve=args.rerun_serve, graph=dict(args.graph or ()),
+                      noise_params=args.noise_params, ros2_map=args.ros2_map)
     return 0
 
 
@@ -177,14 +187,14 @@ def replay_and_report(source: str, mode: str, methods: tuple[str, ...], report_d
                       noise: str = "correlated", eval_hz: float = 1.0, outliers: float = 0.0, seed: int = 0,
                       time_limit_s: float | None = None, progress: bool = True, rerun: str | None = None,
                       rerun_serve: bool = False, graph: dict[str, object] | None = None, warn: bool = True,
-                      noise_params: str | None = None):
+                      noise_params: str | None = None, ros2_map: str | None = None):
     """Load (tools.app.replay.load_replay), say what was loaded, replay every method, print the
     table, the links and the warnings, write the rerun recording and the report (report_dir); the
     ReplayResult. `warn`: the loader's warning line about the rows it skipped."""
     from fleetloc.tools.app.replay import load_replay, replay_loaded
 
     loaded = load_replay(source, mode, noise=noise, time_limit_s=time_limit_s, outliers=outliers, seed=seed,
-                         warn=warn, noise_params=noise_params)
+                         warn=warn, noise_params=noise_params, ros2_map=ros2_map)
     data = loaded.data
     print(f"{data.source}: mode {mode}, noise {loaded.noise}, {data.duration_s:.0f} s, {len(data.observations)} "
           "observations" + (f", {loaded.n_injected} outliers injected (seed {seed})" if outliers else ""),

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import logging
 import math
+import os
 import signal
 import sys
 import threading
@@ -188,7 +189,61 @@ def register(subparsers) -> None:
                    help=f"observations per second admitted for all robots together while some ask for more (default "
                         f"{DEFAULT_FLEET_RATE_HZ:g}; 'inf': none): shared max-min, a robot below its share is never "
                         "limited")
+    add_ros2_args(p)
     p.set_defaults(func=run)
+
+
+def add_ros2_args(p: argparse.ArgumentParser) -> None:
+    """--ros2 and its options (transports.ros2: docs/ros2.md)."""
+    g = p.add_argument_group("ROS 2 (rmw_zenoh)", "robots that run ROS 2 with RMW_IMPLEMENTATION=rmw_zenoh_cpp, "
+                                                  "read and answered beside the JSON keys (docs/ros2.md)")
+    g.add_argument("--ros2", action="store_true",
+                   help="also read ROS 2 topics (default: the convention: /<robot>/odom nav_msgs/Odometry, "
+                        "/<robot>/fleetloc/<kind> fleetloc_msgs; the namespace is the robot) and publish "
+                        "/<robot>/fleetloc/pose and /tf for every linked robot")
+    g.add_argument("--ros2-domain", type=ros_domain, default=None, metavar="N",
+                   help="the ROS_DOMAIN_ID to read and publish in (default: $ROS_DOMAIN_ID, else 0)")
+    g.add_argument("--ros2-map", metavar="MAP.yaml", default=None,
+                   help="a topic map saying which topics carry what (datasets/ros2_maps/*.yaml; default the "
+                        "convention above)")
+    g.add_argument("--ros2-frame", default=None, metavar="FRAME",
+                   help="frame id of the fleet's reference frame in the poses and /tf (default map)")
+    g.add_argument("--ros2-distro", choices=("foxy", "humble", "jazzy"), default=None,
+                   help="the robots' ROS 2 distribution: the definitions estimates are written with; foxy and "
+                        "humble keys carry no type hash (default jazzy; inputs of any of the three are read)")
+
+
+def ros_domain(text: str) -> int:
+    """A ROS_DOMAIN_ID: a whole number in [0, 232]."""
+    try:
+        value = int(text)
+    except ValueError:
+        value = -1
+    if not 0 <= value <= 232:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a ROS_DOMAIN_ID (a whole number in 0..232)")
+    return value
+
+
+def ros2_options(args: argparse.Namespace) -> dict:
+    """The ServerOptions fields of the ROS 2 options; FleetlocError for one given without --ros2 or a
+    $ROS_DOMAIN_ID that is not a domain id."""
+    given = [f for f, v in (("--ros2-domain", args.ros2_domain), ("--ros2-map", args.ros2_map),
+                            ("--ros2-frame", args.ros2_frame), ("--ros2-distro", args.ros2_distro)) if v is not None]
+    if not args.ros2:
+        if given:
+            raise FleetlocError(f"{given[0]}: only with --ros2")
+        return {}
+    domain = args.ros2_domain
+    if domain is None:
+        env = os.environ.get("ROS_DOMAIN_ID", "").strip()
+        try:
+            domain = ros_domain(env) if env else 0
+        except argparse.ArgumentTypeError as exc:
+            raise FleetlocError(f"$ROS_DOMAIN_ID: {exc} (or give --ros2-domain)") from None
+    if args.ros2_map and not os.path.isfile(args.ros2_map):
+        raise FleetlocError(f"--ros2-map {args.ros2_map}: no such file")
+    return {"ros2": True, "ros2_domain": domain, "ros2_map": args.ros2_map, "ros2_frame": args.ros2_frame or "map",
+            "ros2_distro": args.ros2_distro or "jazzy"}
 
 
 def server_options(args: argparse.Namespace):
@@ -208,7 +263,7 @@ def server_options(args: argparse.Namespace):
                          auto_reference=args.reference_robot == "auto",
                          robot_rate_hz=args.robot_rate_hz, robot_bytes_per_s=args.robot_bytes_per_s,
                          fleet_rate_hz=args.fleet_rate_hz,
-                         session_mode=args.session_mode, session_gap_s=args.session_gap_s)
+                         session_mode=args.session_mode, session_gap_s=args.session_gap_s, **ros2_options(args))
 
 
 def with_log_flags(options, args: argparse.Namespace):
@@ -284,7 +339,9 @@ def _serve(server, args: argparse.Namespace, stop: threading.Event) -> set[str]:
     o = server.options
     print(f"fleetloc serve: fleet {o.fleet!r}, zenoh {o.session.mode or 'peer'} "
           f"{' '.join(o.session.listen) or ''}{' -> ' + ' '.join(o.session.connect) if o.session.connect else ''}, "
-          f"log {o.log_dir or 'off'}" + (f", recovered {server.recovered} observations" if server.recovered else ""),
+          f"log {o.log_dir or 'off'}" + (f", recovered {server.recovered} observations" if server.recovered else "")
+          + (f", ROS 2 domain {o.ros2_domain} ({o.ros2_map or 'the fleetloc topic convention'}, estimates in frame "
+             f"{o.ros2_frame!r})" if o.ros2 else ""),
           file=sys.stderr, flush=True)
     if server.session_line:
         print(f"fleetloc serve: {server.session_line}", file=sys.stderr, flush=True)

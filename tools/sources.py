@@ -13,8 +13,8 @@ from pathlib import Path
 from fleetloc.factors.errors import FleetlocError, clip, one_line
 
 #: every kind of replay source, as the help and the errors name them
-SOURCE_KINDS = ("an MRCLAM directory, sample:mrclam6, a TIERS .pyfg file, sample:tiers, sim:[OPTIONS], a .g2o pose "
-                "graph, or a fleetloc server log (.mcap file or log directory)")
+SOURCE_KINDS = ("an MRCLAM directory, sample:mrclam6, a TIERS .pyfg file, sample:tiers, sim:[OPTIONS], a rosbag2 "
+                "folder, a .g2o pose graph, or a fleetloc server log (.mcap file or log directory)")
 #: skipped rows quoted in the one warning line per source
 QUOTED_ISSUES = 3
 
@@ -106,15 +106,43 @@ def _load_tiers(source: str, mode: str, time_limit_s: float | None, noise_model:
     return data
 
 
+def _load_rosbag2(source: str, time_limit_s: float | None, ros2_map: str | None, warn: bool):
+    """load_rosbag2 through the --ros2-map topic map (default the fleetloc convention), errors naming
+    the bag or the map; with `warn`, its rejected messages are one warning line, and with -v the
+    topics it did not read one more."""
+    from fleetloc.datasets.ros2_topic_map import load_topic_map
+    from fleetloc.datasets.rosbag2 import load_rosbag2
+
+    try:
+        tmap = load_topic_map(ros2_map) if ros2_map else None
+    except (OSError, ValueError) as exc:
+        raise FleetlocError(f"--ros2-map {one_line(exc)}") from None
+    data = _named(source, lambda: load_rosbag2(source, tmap, time_limit_s))
+    stats = data.stats
+    if warn:
+        warn_skipped(source, stats["rejected_examples"], what="message", count=sum(stats["rejected"].values()),
+                     done=" rejected")
+        unread = {**{t: "not in the map" for t in stats["unmapped_topics"]},
+                  **{t: f"type {m} undefined" for t, m in stats["undefined_types"].items()}}
+        if unread and verbose():
+            print(f"fleetloc: warning: {source}: {len(unread)} topics not read ("
+                  + "; ".join(f"{t}: {why}" for t, why in sorted(unread.items())) + ")", file=sys.stderr)
+    return data
+
+
 def load_source(source: str, mode: str, time_limit_s: float | None = None, noise_model: str = "correlated",
-                *, warn: bool = True, noise_params: str | None = None):
-    """An MRCLAM directory, `sample:mrclam6`, a TIERS .pyfg file or a `sim:` team -> a replay source
-    (estimator.replay.ReplaySource). Bad input is a FleetlocError naming it; with `warn`, the rows the
-    loader skipped are one warning line on stderr (all of them, one a line, with -v). `noise_params`:
-    an MRCLAM NoiseParams JSON file (default: DS6's, datasets/noise/mrclam6.json), or for a .pyfg file
-    a TIERS noise JSON (default datasets/noise/tiers.json)."""
+                *, warn: bool = True, noise_params: str | None = None, ros2_map: str | None = None):
+    """An MRCLAM directory, `sample:mrclam6`, a TIERS .pyfg file, a `sim:` team or a rosbag2 folder
+    -> a replay source (estimator.replay.ReplaySource). Bad input is a FleetlocError naming it; with
+    `warn`, the rows the loader skipped are one warning line on stderr (all of them, one a line, with
+    -v). `noise_params`: an MRCLAM NoiseParams JSON file (default: DS6's, datasets/noise/mrclam6.json),
+    or for a .pyfg file a TIERS noise JSON (default datasets/noise/tiers.json). `ros2_map`: a bag's
+    topic map (datasets.ros2_topic_map; default the fleetloc convention); a bag carries its own
+    sigmas and has no modes (the replay command refuses --mode and the noise options for it)."""
     from fleetloc.datasets.sim_source import is_sim_source, load_sim
 
+    if source_kind(source) == "rosbag2":
+        return _load_rosbag2(source, time_limit_s, ros2_map, warn)
     if is_sim_source(source):
         try:
             return load_sim(source, mode, time_limit_s)
@@ -151,12 +179,15 @@ def load_source(source: str, mode: str, time_limit_s: float | None = None, noise
 
 
 def source_kind(source: str) -> str:
-    """"sim", "g2o", "tiers", "log" or "mrclam" (load_source then tells a bad path)."""
+    """"sim", "g2o", "tiers", "rosbag2", "log" or "mrclam" (load_source then tells a bad path)."""
+    from fleetloc.datasets.rosbag2 import is_rosbag2
     from fleetloc.datasets.sim_source import is_sim_source
     from fleetloc.transports.wal import has_log
 
     if is_sim_source(source):
         return "sim"
+    if is_rosbag2(source):  # before the log: an MCAP bag folder holds .mcap files too
+        return "rosbag2"
     if source.startswith("sample:"):
         return "tiers" if _embedded_pyfg(source[len("sample:"):]) is not None else "mrclam"
     if source.endswith(".g2o"):

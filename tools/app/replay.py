@@ -52,15 +52,17 @@ def graph_config(graph: dict[str, object] | None):
 
 
 def load_replay(source: str, mode: str = "relative", *, noise: str = "correlated", time_limit_s: float | None = None,
-                outliers: float = 0.0, seed: int = 0, warn: bool = True, noise_params: str | None = None) -> LoadedSource:
+                outliers: float = 0.0, seed: int = 0, warn: bool = True, noise_params: str | None = None,
+                ros2_map: str | None = None) -> LoadedSource:
     """Load `source` in `mode` with the `noise` model (correlated or white) of its --noise-params file
     `noise_params` (default: the source's own), only its first `time_limit_s` seconds, and replace
     `outliers` (a fraction) of its inter-robot/landmark measurements by misassociations drawn at
-    `seed`. `warn`: the loader's one warning line about the rows it skipped."""
+    `seed`. `warn`: the loader's one warning line about the rows it skipped. `ros2_map`: a rosbag2
+    source's topic map (tools.sources.load_source)."""
     from fleetloc.datasets.outliers import inject_outliers
     from fleetloc.tools.sources import load_source
 
-    data = load_source(source, mode, time_limit_s, noise, warn=warn, noise_params=noise_params)
+    data = load_source(source, mode, time_limit_s, noise, warn=warn, noise_params=noise_params, ros2_map=ros2_map)
     n_injected = 0
     if outliers:
         landmarks = sorted(data.landmarks) if mode == "landmarks" else []
@@ -89,10 +91,10 @@ def replay_loaded(loaded: LoadedSource, methods: tuple[str, ...], *, eval_hz: fl
 def run_replay(source: str, mode: str = "relative", methods: tuple[str, ...] | None = None, *,
                noise: str = "correlated", eval_hz: float = 1.0, outliers: float = 0.0, seed: int = 0,
                time_limit_s: float | None = None, graph: dict[str, object] | None = None, warn: bool = True,
-               noise_params: str | None = None, progress=None) -> ReplayResult:
+               noise_params: str | None = None, progress=None, ros2_map: str | None = None) -> ReplayResult:
     """`load_replay` then `replay_loaded` (methods default: estimator.replay.DEFAULT_METHODS)."""
     from fleetloc.estimator.replay import DEFAULT_METHODS
 
     loaded = load_replay(source, mode, noise=noise, time_limit_s=time_limit_s, outliers=outliers, seed=seed,
-                         warn=warn, noise_params=noise_params)
+                         warn=warn, noise_params=noise_params, ros2_map=ros2_map)
     return replay_loaded(loaded, methods or DEFAULT_METHODS, eval_hz=eval_hz, graph=graph, progress=progress)
