@@ -8,7 +8,7 @@ Scenes: `datasets.scenarios.dmls_detector_scenes.make_scene` for seeds EVAL_SEED
 Writes DIR/report.json ({"model", "score_threshold", "iou_min", "seeds", "recall", "precision",
 "per_class": {label: {tp, fp, fn, recall, precision, mean_iou, x_min_err, x_max_err}}, "curve",
 "paper_poses": {scenario: {poses, pawn_visible, detected, wrong}}}),
-DIR/report.md and DIR/pr_curve.png. With --update-model-json the numbers go into the json beside
+DIR/report.md, DIR/report.html and DIR/pr_curve.png. With --update-model-json the numbers go into the json beside
 the shipped model. onnxruntime only (no torch).
 """
 
@@ -28,6 +28,7 @@ from fleetloc.factors.dmls.detector_eval import ClassTally, match_image
 from fleetloc.factors.errors import ValidationError
 from fleetloc.tools.commands import check_writable_dir, fraction, non_negative_int, number, positive_int
 from fleetloc.transports.report import _fmt, _table, jsonable
+from fleetloc.transports.report_html import write_pages
 
 LABELS = tuple(CLASS_PREFIXES)
 
@@ -168,7 +169,7 @@ def run(args: argparse.Namespace) -> int:
               "Pawn detection at the paper's scenario poses (800x600, lens blur and sensor noise as in "
               "`datasets.scenarios.dmls`; in 3.3 the Pawn is hidden behind the adversary):", "", *pose_table, "",
               f"Reproduce: `{report['command']}`"]
-        (out / "report.md").write_text("\n".join(md) + "\n")
+        write_pages(out, "\n".join(md) + "\n")
     if args.update_model_json:
         side["evaluation"] = jsonable({k: report[k] for k in ("score_threshold", "iou_min", "seeds", "scenes",
                                                               "recall", "precision", "per_class", "paper_poses")})
@@ -188,7 +189,7 @@ def register(subparsers) -> None:
     p.add_argument("--iou-min", type=number(float, gt=0, le=1), default=0.5,
                    help="IoU with the true box for a detection to count, in (0, 1] (default 0.5)")
     p.add_argument("--report", default=None, metavar="DIR",
-                   help="write DIR/report.json, report.md, pr_curve.png (default: print only)")
+                   help="write DIR/report.json, report.md, report.html, pr_curve.png (default: print only)")
     p.add_argument("--update-model-json", action="store_true", help="store the numbers in the model's json")
     p.add_argument("--no-progress", dest="progress", action="store_false",
                    help="no progress bar (default: shown on stderr)")

@@ -1,5 +1,5 @@
 """`fleetloc replay FILE.g2o`: batch and isam2 on a g2o pose graph (estimator.g2o_replay), its
-malformed lines summarised, report.json and report.md."""
+malformed lines summarised, report.json, report.md and report.html."""
 
 from __future__ import annotations
 
@@ -10,6 +10,7 @@ from pathlib import Path
 
 from fleetloc.factors.errors import FleetlocError, clip, one_line
 from fleetloc.tools.sources import warn_skipped
+from fleetloc.transports.report_html import write_pages
 
 
 def replay_g2o_command(args: argparse.Namespace) -> int:
@@ -34,8 +35,8 @@ def replay_g2o_command(args: argparse.Namespace) -> int:
     print(json.dumps(out, indent=2, default=str))
     if args.report:
         Path(args.report, "report.json").write_text(json.dumps(out, indent=2, default=str))
-        Path(args.report, "report.md").write_text(_g2o_markdown(out))
-        print(f"report written to {args.report}/report.md (and report.json)", file=sys.stderr)
+        write_pages(args.report, _g2o_markdown(out))
+        print(f"report written to {args.report}/report.md (and report.json, report.html)", file=sys.stderr)
     return 0
 
 

@@ -8,7 +8,7 @@ Wiring only (the algorithms are in factors.dmls, the scenes in datasets.scenario
 - Fused: `--sequences` short missions of 10 handshakes with odometry in between, fused in the shared
   iSAM2 graph (the Detector is the reference robot); the graph's relative pose at every handshake vs
   the single shots; then a docking station the Detector sees is delivered into the Pawn's frames.
-Writes DIR/report.json, DIR/report.md and DIR/heading_errors.png.
+Writes DIR/report.json, DIR/report.md, DIR/report.html and DIR/heading_errors.png.
 """
 
 from __future__ import annotations
@@ -79,7 +79,10 @@ def _markdown(report: dict, rows: dict) -> str:
             f"| fused graph, every handshake | {_f(fu['mean_abs_heading_err_deg'])} | {_f(fu['position_err_m'], 3)} | {fu['evaluated_poses']} |",
             f"| fused graph, last handshake | {_f(fu['last_handshake_mean_abs_heading_err_deg'])} | {_f(fu['last_handshake_position_err_m'], 3)} | {fu['missions']} |",
             "", f"Docking station shared into the Pawn's odometry frame in {fu['feature_shared']} of {fu['missions']} "
-            f"missions: mean error {_f(fu['feature_pawn_odom_err_m'], 3)} m (its body frame: {_f(fu['feature_pawn_body_err_m'], 3)} m).", ""]
+            f"missions: mean error {_f(fu['feature_pawn_odom_err_m'], 3)} m (its body frame: {_f(fu['feature_pawn_body_err_m'], 3)} m).", "",
+            "![heading errors](heading_errors.png)", "",
+            "heading_errors.png: |heading error| at each scenario pose, one bar per method (left), and its "
+            "histogram over the fused-graph missions, single shots against the fused graph (right).", ""]
     if report.get("oracle"):
         o = report["oracle"]
         out += ["## The same scenes with the oracle box (truth box + N(0, 2 px) edges)", "",
@@ -153,6 +156,7 @@ def run(args: argparse.Namespace) -> int:
 
     from fleetloc.tools.experiments.dmls import run_dmls
     from fleetloc.transports.report import jsonable
+    from fleetloc.transports.report_html import write_pages
 
     study = run_dmls(args.seed, args.detector, args.sequences, args.transport, with_oracle=not args.no_oracle,
                      progress=not args.no_progress)
@@ -173,9 +177,9 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.report)
     out.mkdir(parents=True, exist_ok=True)
     (out / "report.json").write_text(json.dumps(jsonable(report), indent=1))
-    md = _markdown(report, study.cases)
-    (out / "report.md").write_text(md)
     _plot(out / "heading_errors.png", study.cases, study.missions)
+    md = _markdown(report, study.cases)
+    write_pages(out, md)
     print(md.split("## Detector")[0])
     print(f"report written to {out}/report.md", file=sys.stderr)
     return 0

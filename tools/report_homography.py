@@ -17,6 +17,7 @@ import numpy as np
 from fleetloc.tools.commands import non_negative_int, positive_int
 from fleetloc.tools.progress import progress_bar
 from fleetloc.transports.report import jsonable
+from fleetloc.transports.report_html import write_pages
 
 
 def run(args: argparse.Namespace) -> int:
@@ -31,7 +32,7 @@ def run(args: argparse.Namespace) -> int:
     (out / "report.json").write_text(json.dumps(jsonable(study.report), indent=2))
     _plots(out, study.report, study.runs)
     md = render(study.report)
-    (out / "report.md").write_text(md)
+    write_pages(out, md)
     print(md)
     print(f"report written to {out}/report.md", file=sys.stderr)
     return 0
@@ -204,7 +205,7 @@ def register(subparsers) -> None:
         description=("Single-step study (20 cases, Fig. 9), trajectory study (boundary / uniform / random, "
                      "Figs. 2-3), time-sync sweep, and hallway runs comparing single-step homography chaining, "
                      "the leap-frog bearing-only EKF and the fused shared graph (Tables II and IV). "
-                     "Writes DIR/report.json, report.md and PNG plots. The default took 4-8 minutes here; "
+                     "Writes DIR/report.json, report.md, report.html and PNG plots. The default took 4-8 minutes here; "
                      "--runs / --trajectory-runs / --hallway-runs scale it (the paper used 500 runs)."))
     p.add_argument("--report", metavar="DIR", default="out/report-homography",
                    help="output folder (default %(default)s)")

@@ -1,5 +1,5 @@
-"""Replay/comparison report writer: report.json, report.md, trajectories.png, robot_trajectories.png,
-errors.png, tum/*.txt.
+"""Replay/comparison report writer: report.json, report.md + report.html (transports.report_html),
+trajectories.png, robot_trajectories.png, errors.png, tum/*.txt.
 
 Inputs are the methods' results (per-robot trajectories at the evaluation stamps, in the reference
 frame), the truth and the metrics of `fleetloc.estimator.metrics.evaluate` per method. numpy and
@@ -19,6 +19,7 @@ import numpy as np
 from fleetloc.estimator.links import score_links
 from fleetloc.estimator.metrics import HEADING_BIAS_WINDOW_S, error_series, evaluate, truth_at
 from fleetloc.estimator.types import MethodResult, Trajectory
+from fleetloc.transports.report_html import write_pages
 from fleetloc.transports.tum import write_tum
 
 #: Truth samples closer than this [s] are joined by a line; wider gaps break the line (as in metrics).
@@ -503,8 +504,8 @@ def write_report(out_dir: str | Path, source: str, mode: str, duration_s: float,
                  results: list[MethodResult], truth: dict[str, Trajectory],
                  metrics: dict[str, dict], extra: dict | None = None,
                  landmarks: dict[str, tuple[float, float]] | None = None, start_ns: int | None = None) -> dict:
-    """Write report.json, report.md, trajectories.png, robot_trajectories.png, errors.png and tum/ into
-    out_dir; return the report. `landmarks`: the surveyed landmarks the methods were given (drawn in
+    """Write report.json, report.md, report.html, trajectories.png, robot_trajectories.png, errors.png
+    and tum/ into out_dir; return the report. `landmarks`: the surveyed landmarks the methods were given (drawn in
     trajectories.png); `start_ns`: the data's first stamp (link times count from it; default the
     earliest stamp of the truth and the estimates).
 
@@ -534,5 +535,13 @@ def write_report(out_dir: str | Path, source: str, mode: str, duration_s: float,
     _plot_robot_trajectories(out / "robot_trajectories.png", results, truth, robots, report)
     _plot_errors(out / "errors.png", results, truth, robots, t0_ns, _plot_title(report))
     (out / "report.json").write_text(json.dumps(report, indent=2, allow_nan=False) + "\n")
-    (out / "report.md").write_text(render_markdown(report))
+    write_pages(out, render_markdown(report), nees_points=nees_points(report["methods"]))
     return report
+
+
+def nees_points(methods: dict[str, dict]) -> int | None:
+    """The number of evaluated points of the NEES the glossary gives a band for: BOUND_METHOD's
+    (the graph's), else the first method's with a NEES."""
+    with_nees = {name: m for name, m in methods.items() if m.get("nees") is not None}
+    chosen = with_nees.get(BOUND_METHOD) or next(iter(with_nees.values()), None)
+    return chosen.get("n_evaluated") if chosen else None

@@ -13,6 +13,7 @@ from pathlib import Path
 
 from fleetloc.estimator.metrics import HEADING_BIAS_WINDOW_S
 from fleetloc.transports.report import HEADING_BIAS_HEADER, heading_bias_cell, jsonable
+from fleetloc.transports.report_html import write_pages
 
 
 def _ratio(a, b):
@@ -63,7 +64,7 @@ def _f(v, fmt="{:.3f}"):
 def write_summary(out_dir: str | Path, source: str, noise: str, outliers: float, seeds: tuple[int, ...],
                   runs: dict[str, dict], graph_overrides: dict | None = None,
                   title: str = "fleetloc report mrclam", time_limit_s: float | None = None) -> dict:
-    """Write summary.json and summary.md into out_dir; return the summary. `seeds`: those of the
+    """Write summary.json, summary.md and summary.html into out_dir; return the summary. `seeds`: those of the
     outlier runs, in their order (see summarize); `graph_overrides`: GraphConfig fields changed;
     `title`: the command that made it (summary.md's heading); `time_limit_s`: only the first seconds
     of the data were used (None: all)."""
@@ -106,7 +107,7 @@ def write_summary(out_dir: str | Path, source: str, noise: str, outliers: float,
                 row += (f" {' / '.join(pct(by_seed.get(s, {}).get(name)) for s in seeds)} | "
                         f"{pct(entry['outlier_ate_growth_worst'].get(name))} |")
             lines.append(row)
-        lines += ["", f"Per-run reports: `{mode}-clean/report.md`"
-                  + "".join(f", `{mode}-{folder}/report.md`" for _, _, folder in outlier_runs(seeds)) + ".", ""]
-    (out / "summary.md").write_text("\n".join(lines))
+        runs_md = [f"{mode}-{folder}/report.md" for folder in ("clean", *(f for _, _, f in outlier_runs(seeds)))]
+        lines += ["", "Per-run reports: " + ", ".join(f"[{p}]({p})" for p in runs_md) + ".", ""]
+    write_pages(out, "\n".join(lines), stem="summary")
     return summary
