@@ -9,9 +9,9 @@ from __future__ import annotations
 
 import math
 import re
-from dataclasses import dataclass
+from dataclasses import MISSING, Field, dataclass, field
 from itertools import chain
-from typing import ClassVar
+from typing import Any, ClassVar
 
 import numpy as np
 
@@ -144,6 +144,24 @@ def diag(*sigmas: float) -> tuple[tuple[float, ...], ...]:
 
 TARGET_KINDS = ("robot", "landmark")
 
+#: the unit of a field with no physical unit: "1" a pure number (a count, a ratio), "-" not a number
+#: (an id, a name, a choice)
+UNITLESS = ("1", "-")
+
+
+def doc(unit: str, text: str, default: Any = MISSING) -> Any:
+    """A dataclass field that says what it is: `unit` (SI, e.g. "m", "rad", "m^2, m^2, rad^2" per
+    component, or one of UNITLESS) and one sentence `text`, kept in the field's metadata; the codec
+    writes both into the kind's JSON Schema as the field's description (`fleetloc schema KIND`).
+    Next to the field rather than in a table elsewhere, so a new field cannot go without them."""
+    return field(default=default, metadata={"unit": unit, "doc": text})
+
+
+def field_doc(f: Field) -> tuple[str, str] | None:
+    """(unit, text) of a field declared with `doc`, None for one without."""
+    meta = f.metadata
+    return (meta["unit"], meta["doc"]) if "unit" in meta and "doc" in meta else None
+
 
 @dataclass(frozen=True, kw_only=True)
 class Observation:
@@ -158,10 +176,13 @@ class Observation:
     KIND: ClassVar[str] = ""
     SCHEMA_VERSION: ClassVar[int] = 1
 
-    robot: str
-    stamp_ns: int
-    boot_id: str = "0"
-    seq: int = 0
+    robot: str = doc("-", "The sender (the observer): its robot id, 1-64 characters of [A-Za-z0-9_-].")
+    stamp_ns: int = doc("ns", "When the observation holds (the measurement's time, the end of an odometry "
+                              "interval): integer nanoseconds, since the Unix epoch for real data.")
+    boot_id: str = doc("-", "Changes each time the sender starts (1-64 characters of [A-Za-z0-9_-]); data of a "
+                            "new boot is a new track of the robot.", default="0")
+    seq: int = doc("1", "The sender's message counter within one boot_id, >= 0: (robot, boot_id, seq) "
+                        "identifies a message, and a repeat is ignored as a duplicate.", default=0)
 
     def __post_init__(self) -> None:
         check_id("robot", self.robot)
@@ -187,8 +208,8 @@ class Observation:
 class TargetedObservation(Observation):
     """An observation of a target: another robot or a landmark, named by id."""
 
-    target: str
-    target_kind: str = "robot"
+    target: str = doc("-", "Id of the robot or landmark measured (1-64 characters of [A-Za-z0-9_-]).")
+    target_kind: str = doc("-", 'What the target is: "robot" or "landmark".', default="robot")
 
     def __post_init__(self) -> None:
         check_id("target", self.target)

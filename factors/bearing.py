@@ -16,7 +16,7 @@ import gtsam
 import numpy as np
 
 from fleetloc.factors import bounds
-from fleetloc.factors.base import TargetedObservation, check_finite
+from fleetloc.factors.base import TargetedObservation, check_finite, doc
 from fleetloc.factors.context import FactorContext, target_key
 from fleetloc.factors.spec import KindSpec, MeasurementModel, PointTerms, TargetDirection, polar_rows, wrap_angle
 
@@ -25,8 +25,9 @@ from fleetloc.factors.spec import KindSpec, MeasurementModel, PointTerms, Target
 class Bearing(TargetedObservation):
     KIND = "bearing"
 
-    bearing_rad: float
-    sigma_rad: float
+    bearing_rad: float = doc("rad", "Direction to the target in the observer's body frame: atan2(y, x) with x "
+                                    "forward and y left, counter-clockwise positive.")
+    sigma_rad: float = doc("rad", "Standard deviation of bearing_rad's noise, > 0.")
 
     def validate(self) -> None:
         check_finite("bearing_rad", self.bearing_rad)

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import sys
 import types
 import typing
 from functools import cache
@@ -21,7 +22,7 @@ from typing import Any
 import orjson
 
 from fleetloc.factors import registry
-from fleetloc.factors.base import Observation
+from fleetloc.factors.base import Observation, field_doc
 from fleetloc.factors.errors import DecodeError, clip, short_repr
 
 #: wire name -> dataclass of every kind the registry finds, in its order (by wire name)
@@ -68,8 +69,29 @@ def _hints(cls: type[Observation]) -> dict[str, Any]:
     return typing.get_type_hints(cls)
 
 
+#: (unit, text) of the two fields every message has besides its dataclass's
+_ENVELOPE_DOCS = {"kind": ("-", "The observation kind, the message's type."),
+                  "schema_version": ("1", "Version of this kind's message format; a decoder refuses another.")}
+#: how a description spells the units of factors.base.UNITLESS
+UNIT_WORDS = {"1": "1 (a pure number)", "-": "none (not a number)"}
+
+
+def field_docs(kind: str) -> dict[str, tuple[str, str]]:
+    """{field: (unit, text)} of one kind's message, its envelope (kind, schema_version) first. A field
+    declared without factors.base.doc is left out rather than refused: the server writes every
+    schema into its log, and a kind module added without docs must not stop it (the tests require
+    them of every shipped kind)."""
+    docs = dict(_ENVELOPE_DOCS)
+    for f in dataclasses.fields(KINDS[kind]):
+        found = field_doc(f)
+        if found is not None:
+            docs[f.name] = found
+    return docs
+
+
 def json_schema(kind: str) -> dict:
-    """JSON Schema (draft 2020-12) of one kind's wire message."""
+    """JSON Schema (draft 2020-12) of one kind's wire message; every property has a `description`
+    ending in its unit (field_docs), which validation ignores."""
     cls = KINDS[kind]
     hints = _hints(cls)
     props: dict[str, dict] = {
@@ -81,14 +103,23 @@ def json_schema(kind: str) -> dict:
         props[f.name] = _type_schema(hints[f.name])
         if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
             required.append(f.name)
+    for name, (unit, text) in field_docs(kind).items():
+        props[name] = {"description": f"{text} Unit: {UNIT_WORDS.get(unit, unit)}.", **props[name]}
     return {
         "$schema": "https://json-schema.org/draft/2020-12/schema",
         "title": f"fleetloc.{kind}",
+        "description": kind_summary(kind),
         "type": "object",
         "properties": props,
         "required": required,
         "additionalProperties": False,
     }
+
+
+def kind_summary(kind: str) -> str:
+    """One sentence on what a kind is: the first line of its module's docstring."""
+    module = sys.modules[KINDS[kind].__module__]
+    return (module.__doc__ or kind).strip().split("\n")[0]
 
 
 def _to_json_value(v: Any) -> Any:

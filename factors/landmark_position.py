@@ -13,7 +13,7 @@ import gtsam
 import numpy as np
 
 from fleetloc.factors import bounds
-from fleetloc.factors.base import Mat2, Observation, Vec2, check_covariance, check_id, check_vector
+from fleetloc.factors.base import Mat2, Observation, Vec2, check_covariance, check_id, check_vector, doc
 from fleetloc.factors.context import FactorContext, gaussian
 from fleetloc.factors.spec import KindSpec
 
@@ -22,9 +22,11 @@ from fleetloc.factors.spec import KindSpec
 class LandmarkPosition(Observation):
     KIND = "landmark_position"
 
-    landmark: str
-    xy_m: Vec2
-    cov_2x2: Mat2
+    landmark: str = doc("-", "Id of the landmark (1-64 characters of [A-Za-z0-9_-]), as measurements name it "
+                             "in their target.")
+    xy_m: Vec2 = doc("m, m", "The landmark's surveyed position in the reference frame.")
+    cov_2x2: Mat2 = doc("m^2", "Covariance of xy_m (2 rows of 2, symmetric positive definite): how well the "
+                               "survey knows it.")
 
     def validate(self) -> None:
         check_id("landmark", self.landmark)

@@ -29,7 +29,7 @@ import gtsam
 import numpy as np
 
 from fleetloc.factors import bounds
-from fleetloc.factors.base import Mat3, Observation, Vec3, check_covariance, check_int, check_vector
+from fleetloc.factors.base import Mat3, Observation, Vec3, check_covariance, check_int, check_vector, doc
 from fleetloc.factors.context import gaussian
 from fleetloc.factors.errors import ValidationError
 from fleetloc.factors.spec import KindSpec
@@ -39,11 +39,19 @@ from fleetloc.factors.spec import KindSpec
 class Odometry(Observation):
     KIND = "odometry"
 
-    start_ns: int
-    twist: Vec3 | None = None
-    twist_psd_3x3: Mat3 | None = None
-    delta_xyt: Vec3 | None = None
-    delta_cov_3x3: Mat3 | None = None
+    start_ns: int = doc("ns", "Start of the interval the motion covers (before stamp_ns, its end); consecutive "
+                              "messages continue where the last ended.")
+    twist: Vec3 | None = doc("m/s, m/s, rad/s", "Body velocity held constant over the interval: forward, "
+                                                "leftward, counter-clockwise turn rate. Give either twist with "
+                                                "twist_psd_3x3, or delta_xyt with delta_cov_3x3.", default=None)
+    twist_psd_3x3: Mat3 | None = doc("m^2/s, m^2/s, rad^2/s", "Power spectral density of the twist's white noise "
+                                     "(3 rows of 3, symmetric positive definite, order vx, vy, w): the motion's "
+                                     "covariance over dt seconds is twist_psd_3x3 * dt.", default=None)
+    delta_xyt: Vec3 | None = doc("m, m, rad", "The motion over the interval as a pose in the start pose's frame: "
+                                              "forward, leftward and the turn made (not wrapped: 3.3 rad is a turn "
+                                              "of 3.3 rad).", default=None)
+    delta_cov_3x3: Mat3 | None = doc("m^2, m^2, rad^2", "Covariance of delta_xyt (3 rows of 3, symmetric positive "
+                                     "definite) in GTSAM's Pose2 tangent order (x, y, theta).", default=None)
 
     def validate(self) -> None:
         check_int("start_ns", self.start_ns)

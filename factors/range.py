@@ -15,7 +15,7 @@ import gtsam
 import numpy as np
 
 from fleetloc.factors import bounds
-from fleetloc.factors.base import TargetedObservation, check_finite
+from fleetloc.factors.base import TargetedObservation, check_finite, doc
 from fleetloc.factors.context import FactorContext, target_key
 from fleetloc.factors.errors import ValidationError
 from fleetloc.factors.spec import KindSpec, MeasurementModel, PointTerms, TargetRange, polar_rows
@@ -25,8 +25,8 @@ from fleetloc.factors.spec import KindSpec, MeasurementModel, PointTerms, Target
 class Range(TargetedObservation):
     KIND = "range"
 
-    range_m: float
-    sigma_m: float
+    range_m: float = doc("m", "Measured distance from the observer to the target, >= 0 (e.g. a UWB radio's).")
+    sigma_m: float = doc("m", "Standard deviation of range_m's noise, > 0.")
 
     def validate(self) -> None:
         check_finite("range_m", self.range_m)

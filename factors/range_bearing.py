@@ -16,7 +16,7 @@ import gtsam
 import numpy as np
 
 from fleetloc.factors import bounds
-from fleetloc.factors.base import TargetedObservation, check_finite
+from fleetloc.factors.base import TargetedObservation, check_finite, doc
 from fleetloc.factors.context import FactorContext, diagonal_sigmas, target_key
 from fleetloc.factors.errors import ValidationError
 from fleetloc.factors.spec import KindSpec, MeasurementModel, PointTerms, TargetPoint, polar_rows, wrap_angle
@@ -26,10 +26,12 @@ from fleetloc.factors.spec import KindSpec, MeasurementModel, PointTerms, Target
 class RangeBearing(TargetedObservation):
     KIND = "range_bearing"
 
-    range_m: float
-    bearing_rad: float
-    sigma_range_m: float
-    sigma_bearing_rad: float
+    range_m: float = doc("m", "Measured distance from the observer to the target, >= 0.")
+    bearing_rad: float = doc("rad", "Direction to the target in the observer's body frame: atan2(y, x) with x "
+                                    "forward and y left, counter-clockwise positive.")
+    sigma_range_m: float = doc("m", "Standard deviation of range_m's noise, > 0.")
+    sigma_bearing_rad: float = doc("rad", "Standard deviation of bearing_rad's noise, > 0 (independent of the "
+                                          "range's).")
 
     def validate(self) -> None:
         check_finite("range_m", self.range_m)

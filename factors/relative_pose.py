@@ -14,7 +14,7 @@ import gtsam
 import numpy as np
 
 from fleetloc.factors import bounds
-from fleetloc.factors.base import Mat3, TargetedObservation, Vec3, check_covariance, check_vector
+from fleetloc.factors.base import Mat3, TargetedObservation, Vec3, check_covariance, check_vector, doc
 from fleetloc.factors.context import FactorContext, gaussian
 from fleetloc.factors.errors import ValidationError
 from fleetloc.factors.odometry import adjoint_inverse, xyt
@@ -25,8 +25,11 @@ from fleetloc.factors.spec import KindSpec, MeasurementModel, PoseTerms, TargetP
 class RelativePose(TargetedObservation):
     KIND = "relative_pose"
 
-    pose_xyt: Vec3
-    cov_3x3: Mat3
+    pose_xyt: Vec3 = doc("m, m, rad", "The target robot's pose in the observer's body frame (x forward, y left, "
+                                      "theta its heading relative to the observer's).")
+    cov_3x3: Mat3 = doc("m^2, m^2, rad^2", "Covariance of pose_xyt (3 rows of 3, symmetric positive definite) in "
+                                           "GTSAM's Pose2 tangent order (x, y, theta): m^2 in the x-y block, "
+                                           "m rad across, rad^2 for theta.")
 
     def validate(self) -> None:
         if self.target_kind != "robot":

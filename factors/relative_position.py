@@ -18,7 +18,7 @@ import gtsam
 import numpy as np
 
 from fleetloc.factors import bounds
-from fleetloc.factors.base import Mat2, TargetedObservation, Vec2, check_covariance, check_vector
+from fleetloc.factors.base import Mat2, TargetedObservation, Vec2, check_covariance, check_vector, doc
 from fleetloc.factors.context import FactorContext, gaussian, target_key
 from fleetloc.factors.spec import KindSpec, MeasurementModel, PointTerms, TargetPoint
 
@@ -27,8 +27,8 @@ from fleetloc.factors.spec import KindSpec, MeasurementModel, PointTerms, Target
 class RelativePosition(TargetedObservation):
     KIND = "relative_position"
 
-    xy_m: Vec2
-    cov_2x2: Mat2
+    xy_m: Vec2 = doc("m, m", "The target's position in the observer's body frame (x forward, y left).")
+    cov_2x2: Mat2 = doc("m^2", "Covariance of xy_m (2 rows of 2, symmetric positive definite).")
 
     def validate(self) -> None:
         check_vector("xy_m", self.xy_m, 2)
