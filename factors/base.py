@@ -1,6 +1,6 @@
 """Observation base class and the validation helpers every kind uses.
 
-Conventions (DESIGN.md section 4): time is integer nanoseconds (`stamp_ns`), units are in field
+Conventions (docs/architecture.md §4): time is integer nanoseconds (`stamp_ns`), units are in field
 names, `a_T_b` maps b-coordinates into a. Every observation is a frozen, keyword-only dataclass that
 validates itself at construction and raises `ValidationError(field, value, reason)`.
 """

@@ -1,6 +1,6 @@
 """What a kind's pure `to_factors` function needs from the graph: keys and the robust wrapper.
 
-The estimator implements this protocol; factors never allocate keys themselves (DESIGN.md section 5).
+The estimator implements this protocol; factors never allocate keys themselves (docs/architecture.md §5).
 """
 
 from __future__ import annotations
@@ -21,7 +21,7 @@ class FactorContext(Protocol):
 
     def observed_landmark_key(self, landmark: str, stamp_ns: int) -> int:
         """Key of the landmark as one measurement at `stamp_ns` sees it: its own key, or a leaf
-        copy of it that the graph makes for this measurement (a surveyed landmark, DESIGN.md s. 5)."""
+        copy of it that the graph makes for this measurement (a surveyed landmark, docs/architecture.md §5.7)."""
 
     def robust(self, noise: gtsam.noiseModel.Base) -> gtsam.noiseModel.Base:
         """Wrap an inter-robot / landmark noise model in the configured robust kernel."""

@@ -1,4 +1,4 @@
-"""The one error hierarchy of fleetloc (DESIGN.md section 4)."""
+"""The one error hierarchy of fleetloc (docs/architecture.md §4)."""
 
 from __future__ import annotations
 

@@ -1,7 +1,7 @@
 """Object detector of the DMLS front-end (seed 000): image -> boxes, labels, scores.
 
 The Detector robot's CNN gives the Pawn's bounding box, whose horizontal pixel extent
-``x_min .. x_max`` selects the costmap region of search (DESIGN.md section 6). Any ONNX detector
+``x_min .. x_max`` selects the costmap region of search (docs/architecture.md §6). Any ONNX detector
 exported in one of the common SSD / MobileNetV2 layouts (`detector_layouts`) runs here with
 onnxruntime on the CPU; `default_detector()` loads the small model shipped in ``models/`` (trained
 on rendered scenes by ``tools/train_detector.py``; its measured recall/precision are in the json

@@ -1,6 +1,6 @@
 """Output layouts of common SSD / MobileNetV2 ONNX detector exports, and their decoding.
 
-Three layouts are recognised (DESIGN.md section 6, seed 000: "any ONNX detector here"):
+Three layouts are recognised (docs/architecture.md §6, seed 000: any ONNX detector):
 
 - ``"tf"`` — TensorFlow Object Detection API export: ``detection_boxes [1,N,4]`` as
   (ymin, xmin, ymax, xmax) normalised to [0, 1], ``detection_classes [1,N]`` (label-map ids, 1-based,

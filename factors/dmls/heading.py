@@ -1,6 +1,6 @@
 """DMLS closed form: the Pawn's pose in the Detector's frame from the two handshake positions.
 
-Inputs (DESIGN.md section 6, seed 000 section 4.4, with the paper's typos corrected):
+Inputs (docs/architecture.md §6, seed 000 section 4.4, with the paper's typos corrected):
 - r_P = (x_P, y_P): the Pawn's centre in the Detector's frame (the Detector's costmap) [m];
 - r_D = (x_D, y_D): the Detector's centre in the Pawn's frame (the Pawn's costmap) [m].
 

@@ -1,6 +1,6 @@
 """DMLS single shot on the Detector: image + costmap + handshake -> the Pawn's pose -> RelativePose.
 
-Steps (seed 000 section 4, maths in DESIGN.md section 6):
+Steps (seed 000 section 4, maths in docs/architecture.md §6):
 1. detection: the highest-scoring box labelled `label` (score >= min_score) from any
    `factors.dmls.detector.Detector` (the ONNX CNN, or an oracle in simulation);
 2. region of search and centre (factors.dmls.ros, factors.dmls.locate): r_P in the Detector's frame;

@@ -1,6 +1,6 @@
 """A camera rigidly mounted on a ground robot: intrinsics, mounting (height, tilt) and projection.
 
-Frames (DESIGN.md section 4 and the scene API): body x forward, y left, z up [m]; camera x right,
+Frames (docs/architecture.md §4 and the scene API): body x forward, y left, z up [m]; camera x right,
 y down, z forward (optical axis). The camera sits at body (forward_m, 0, height_m) looking along the
 body x axis, its optical axis tilted DOWN by pitch_rad (> 0 looks at the floor):
 

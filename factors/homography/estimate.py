@@ -1,6 +1,6 @@
 """Relative pose of two stationary robots from the plane homography of a marker track (seed 002).
 
-Maths (DESIGN.md section 6, seed 002 eqs. (1)-(2), sign conventions of OpenCV / Malis & Vargas):
+Maths (docs/architecture.md §6, seed 002 eqs. (1)-(2), sign conventions of OpenCV / Malis & Vargas):
 the marker moves on the horizontal plane z = marker_height_m. In camera a's coordinates the plane is
 n_a^T X_a = d_a (n_a unit, pointing from the camera to the plane, d_a > 0, both known from the
 camera's fixed height and tilt: MountedCamera.plane). With X_b = R X_a + T (b_T_a of the cameras),

@@ -1,6 +1,6 @@
 """Rectified stereo geometry of the supervisor's head: disparity -> 3D -> plane of motion.
 
-Frames (DESIGN.md section 4):
+Frames (docs/architecture.md §4):
 - left camera `cam`: x right, y down, z along the optical axis; the right camera is the left one
   shifted by `baseline_m` along +x (a rectified pair: same K, same rows);
 - supervisor body `sup`: origin on the floor straight below the left camera's optical centre, x
