@@ -4,7 +4,7 @@
         c.publish(Odometry(robot="r1", stamp_ns=..., start_ns=..., twist=..., twist_psd_3x3=...))
         c.estimates["r1"]          # the latest RobotEstimate the server published for r1
 
-Delivery: observations go out RELIABLE with congestion control BLOCK (DESIGN.md section 8: DROP lost
+Delivery: observations go out RELIABLE with congestion control BLOCK (docs/architecture.md §8: DROP lost
 most of a burst). Each gets this boot's `boot_id` and the next `seq`; it stays in an outbox until an
 ack covers it (the server logged it: the contiguous floor, or a run the ack lists, transports.acks)
 or a final refusal answers it. A retryable refusal (a full buffer, a robot over its budget, a stamp

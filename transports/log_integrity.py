@@ -30,8 +30,9 @@ The counts are per writer
 What is normal: a torn tail (the file ends inside a record) on the last file of a session (a killed
 writer), or on a file a failed write abandoned (then the next file continues the counts: nothing
 lost). Files are created complete with their header (written under a temporary name, then renamed),
-so an empty log file is never a writer's doing: it is damage. Files written before these checks
-(header library without CHECKS_LIBRARY_TAG) are read as before and noted as having no checksums.
+so an empty log file is never a writer's doing: it is damage. Files written without these checks
+(header library without CHECKS_LIBRARY_TAG: an older server's) are read unchecked and noted as having
+no checksums.
 """
 
 from __future__ import annotations

@@ -8,7 +8,7 @@ encoding `json` (the codec's wire form), channel schema = the kind's JSON Schema
 own `<robot>/odom` frame while unlinked) and `fleetloc/<fleet>/<robot>/ref_T_odom`
 (`foxglove.FrameTransform` ref -> `<robot>/odom`, once linked).
 
-Durability (DESIGN.md section 8): files are written unchunked and flushed to the OS after every
+Durability (docs/architecture.md §8): files are written unchunked and flushed to the OS after every
 record, so a `kill -9` of the writer loses nothing whose write call returned (the reader stops
 cleanly at a torn last record); `fsync=True` also survives power loss, at a cost per record.
 mcap's Writer writes each file's header, schema and channel records and its summary; the Message

@@ -23,8 +23,9 @@ unreadable record) is a `Damage` in `ReadStats.damage`, with how many records an
 with it, and is passed to `read_log(on_damage=...)`, which may raise to stop the read. A record
 whose checksum fails is damage only, never a DecodeError (skipped, like the rest of what a damaged
 file lost, so a replay goes on with what is intact); an unreadable record is damage, and without
-on_damage also a corrupt record as before (raised with strict). Files with no checks (written
-before them) are listed in `ReadStats.unchecked`: read as before, their damage cannot be found.
+on_damage also a corrupt record (the policy above: raised with strict). Files with no checks (written
+by a fleetloc without them) are listed in `ReadStats.unchecked`: read by that policy alone, their
+damage cannot be found.
 """
 
 from __future__ import annotations

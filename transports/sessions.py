@@ -4,8 +4,8 @@ A session is one shared graph: from a server that started fresh up to the next t
 restarted on its log either continues the last session (a crash and restart: the robots are still
 out there and resend what was not acknowledged, and the graph must go on where it was) or opens a
 new one (the fleet was restarted: the same robot names, new boots, their start poses again; merged
-into the old graph they made iSAM2 fail and a replay of the log garbage). It writes its choice as a
-record on SESSION_TOPIC before its config record, and says it in one line.
+into the previous session's graph they would make iSAM2 fail and a replay of the log garbage). It
+writes its choice as a record on SESSION_TOPIC before its config record, and says it in one line.
 
 `--session auto` (the default) continues when the log was last written at most `session_gap_s`
 ago (wall time, so a dataset streamed with old stamps decides the same way) and opens a new session

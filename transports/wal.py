@@ -10,8 +10,8 @@ same order as live, hence the same estimates.
 Damage (transports.log_integrity): recovery refuses a log that lost acknowledged observations
 (DamagedLogError, one line: which file, what, how many records lost) unless `accept_damaged`, which
 replays what is intact with one WARNING line saying what was lost. Damage that lost no observation
-(a checksum-failed estimate record, say) is that warning line only. Files written before record
-checks replay as before, with a note (INFO) that they have no checksums.
+(a checksum-failed estimate record, say) is that warning line only. Files written without record
+checks (by an older server) replay unchecked, with a note (INFO) that they have no checksums.
 """
 
 from __future__ import annotations

@@ -9,7 +9,7 @@ content, so a path with a backslash or a quote stays one string. Any `${...}` le
 empty string and never handed to Zenoh.
 
 `fleet_acl` builds the `access_control` section that gives each robot exactly its own keys
-(DESIGN.md section 4) and the server its role; `deploy/secure/router.json5` is its output for two
+(docs/architecture.md §4) and the server its role; `deploy/secure/router.json5` is its output for two
 robots, written out by hand so it can be read, and a test keeps the two equal.
 """
 

@@ -1,4 +1,4 @@
-"""Zenoh key expressions of a fleet (DESIGN.md section 4), built and parsed in one place.
+"""Zenoh key expressions of a fleet (docs/architecture.md §4), built and parsed in one place.
 
     fleetloc/<fleet>/<robot>/obs/<kind>   robots put observations (RELIABLE, congestion control BLOCK)
     fleetloc/<fleet>/<robot>/estimate     the server puts the robot's estimate

@@ -1,4 +1,4 @@
-"""Opening a Zenoh session from fleetloc's options (DESIGN.md section 8 lists what was measured).
+"""Opening a Zenoh session from fleetloc's options (docs/architecture.md §8 lists what was measured).
 
 Defaults: peer mode, multicast scouting off (a fleet names its endpoints), no endpoints; each command
 states its own (tools.serve.add_session_args): `fleetloc serve` is a peer listening on DEFAULT_ENDPOINT,

@@ -62,7 +62,7 @@ def hostile(sc, n: int, seed: int = 21) -> list[tuple[str, bytes]]:
         key = KEYS.obs(t["robot"], t["kind"])
         how = i % 12
         if how == 0:
-            payload = b"[" * 990 + b"]" * 990  # the 2 KB payload
+            payload = b"[" * 990 + b"]" * 990  # 2 KB of nested empty arrays: deep, and no observation
         elif how == 1:
             payload = b"[" * 1000 + json.dumps(t).encode() + b"]" * 1000
         elif how == 2:

@@ -1,6 +1,7 @@
 """The late window is per robot, on a real server on loopback: a team whose data is stamped 48 min ago
-keeps being accepted after another robot sent one observation stamped now (it made every one of them
-"outside the 30 s window"), in the default graph and in bounded mode (lag_s, the serve default)."""
+keeps being accepted after another robot sent one observation stamped now (a fleet-wide window would
+make every one of them "outside the 30 s window"), in the default graph and in bounded mode (lag_s,
+the serve default)."""
 
 from __future__ import annotations
 

@@ -77,7 +77,7 @@ def test_two_fleet_sessions_into_one_log_are_two_graphs_live_and_on_replay(tmp_p
         live_a = _run_team(a, first)
         assert a.session_index == 1
     time.sleep(1.0)  # longer than session_gap_s: the fleet was restarted, not the server after a crash
-    # the same robot names, new boots, back at their start poses, newer stamps: the repro of the issue
+    # the same robot names, new boots, back at their start poses, newer stamps: a restarted fleet
     second = scene(n=3, duration_s=12.0, seed=2)
     with server(log_dir, second, session_gap_s=0.5) as b:
         assert b.session_index == 2 and b.recovered == 0, b.session_line
@@ -90,7 +90,7 @@ def test_two_fleet_sessions_into_one_log_are_two_graphs_live_and_on_replay(tmp_p
         alone.accept(o)
     alone.step(max(o.stamp_ns for o in second.observations))
     for r in robots:  # the second fleet's estimates are its own graph's, up to live step timing (merged
-        # into the first fleet's graph they were metres off)
+        # into the first fleet's graph they are metres off)
         assert np.hypot(*(live_b[r][:2] - np.array(alone.estimate(r).xyt[:2]))) < 0.2, r
     sessions = read_sessions(log_dir)
     assert [(s.index, s.observations) for s in sessions] == [(1, len(first.observations)),
@@ -136,7 +136,7 @@ def _unchecked(cls, d: dict):
 
 
 def test_a_log_from_an_older_server_with_an_observation_now_out_of_band_recovers(tmp_path) -> None:
-    """A log written before factors.bounds held the reported diag(1e-300) relative pose (the old
+    """A log written by a server without factors.bounds may hold a diag(1e-300) relative pose (such a
     server accepted and logged it, then failed every step on recovery): a server recovers the log's
     other observations, says how many it skipped, and replay agrees."""
     sc = scene(n=3, duration_s=10.0, seed=5)

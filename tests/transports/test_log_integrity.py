@@ -1,7 +1,7 @@
-"""Log integrity: a damaged write-ahead log is found, counted and refused (issue 21, item 7).
+"""Log integrity: a damaged write-ahead log is found, counted and refused (transports.log_integrity).
 
 One real server on 127.0.0.1 writes a rolling log of a simulated team (module fixture); each test
-damages a copy of it the way the issue did (a middle file cut in half, an empty last file, a changed
+damages a copy of it as a disk or an operator can (a middle file cut in half, an empty last file, a changed
 digit, a deleted file) and restarts a real server, `fleetloc serve` or `fleetloc replay` on it.
 """
 

@@ -1,4 +1,4 @@
-"""Server-side errors say what is wrong in one line and stop what cannot go on (audit items 3, 8, 10):
+"""Server-side errors say what is wrong in one line and stop what cannot go on:
 `fleetloc serve` refuses bad numbers by name, a server whose estimator thread dies leaves the fleet
 and exits non-zero, an unwritable log directory or a busy port is one line before anything starts,
 a client with no server fails in bounded time with a one-line message, and a Zenoh config template
@@ -137,8 +137,8 @@ def test_estimator_steps_failing_in_a_row_stop_the_server(fed_server, monkeypatc
 
 
 def test_fleetloc_serve_exits_non_zero_with_one_line_when_the_worker_dies(monkeypatch, capsys):
-    """The audit's `--rate-hz 0` failure (a ZeroDivisionError in the worker) with the parser now refusing 0:
-    the same exception raised in the worker's first step."""
+    """A worker that dies in its first step (a ZeroDivisionError, as a rate of 0 would raise; the parser
+    refuses 0, so the exception is injected): one line, exit status non-zero."""
     def divide_by_zero_rate(self, drain=False):
         return 1.0 / 0.0
 

@@ -1,4 +1,4 @@
-"""The server's hot-path shortcuts give what the plain code gave: orjson decoding with the json
+"""The server's hot-path shortcuts give what the straightforward code gives: orjson decoding with the json
 module's outcome, the estimate encoder, the MCAP log's tracked file size, and estimate publishing
 (all puts of a step before any log write)."""
 
@@ -28,7 +28,7 @@ RB = RangeBearing(robot="r0", stamp_ns=1_700_000_000_050_000_000, boot_id="b", s
 
 
 def _stdlib_decode(payload: bytes) -> object:
-    """What decoding gave before orjson (json.loads, then from_dict): the observation or the error."""
+    """The reference decoding with the json module (json.loads, then from_dict): the observation or the error."""
     try:
         d = json.loads(payload, parse_constant=lambda c: float("nan"))
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:

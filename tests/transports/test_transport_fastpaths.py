@@ -1,4 +1,4 @@
-"""The transport's hot-path shortcuts give what the plain code gave: the MCAP log's directly written
+"""The transport's hot-path shortcuts give what the straightforward code gives: the MCAP log's directly written
 Message records (byte for byte what mcap's Writer writes), the codec's matrix/vector fast paths and
 its construction without the frozen dataclass __init__, the covariance check's cache, and the Zenoh
 runtime default of open_session."""
@@ -35,7 +35,7 @@ ODOM = Odometry(robot="r0", stamp_ns=1_700_000_000_050_000_000, boot_id="b", seq
 
 # ---------------------------------------------------------------------------------------------- MCAP log
 def _reference_file(records: list[tuple[Observation, int]], ours: Path) -> bytes:
-    """The same records written with mcap's own Writer.add_message (the code the log used before),
+    """The same records written with mcap's own Writer.add_message (the reference, byte for byte),
     with the file-start and file-end metadata records `ours` holds (transports.log_integrity's
     counts) written through the same Writer at the same places."""
     with open(ours, "rb") as f:
