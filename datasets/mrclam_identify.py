@@ -22,8 +22,9 @@ forward = sum(cmd_dx truth_dx) / sum(cmd_dx^2) and (turn, turn_bias_radps) from
 truth_dtheta = turn cmd_dtheta + bias t_moving. It is a systematic wheel/gyro calibration error (the
 commanded v overstates distance by 4-9% and w overstates turning by 5-10% on every robot); the
 loader applies it to the commanded twist (for every method alike, like the range bias), and the
-densities are identified on the calibrated commands. (The median of the per-window ratios, used
-before, left the calibrated odometry 2-5% long in distance and 2-7% short in turn over the run.)
+densities are identified on the calibrated commands. (The median of the per-window ratios would
+leave the calibrated odometry 2-5% long in distance and 2-7% short in turn over the run: slow
+windows weigh as much as fast ones.)
 Actuator lag: tau is the value on a grid (ACTUATOR_LAG_GRID_S) whose calibrated commands leave the
 smallest 2 s heading residual: 0.2 s on DS6, where the residual sigma falls from 0.0259 rad (no
 lag) to 0.0190 rad. MRCLAM's controllers toggle w every second at times; the robots do not follow.

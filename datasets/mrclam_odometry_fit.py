@@ -81,9 +81,9 @@ def _scale_fit(tr: np.ndarray, cmd: np.ndarray, moving_s: np.ndarray) -> dict:
     truth_dtheta = turn * cmd_dtheta + bias * moving_s in least squares; direction_rad =
     atan2(s, forward) with s from truth_dy - cmd_dy = s cmd_dx + c cmd_dtheta in least squares: the robot's
     sideways drift per metre, the angle between the direction it moves in and the heading its Vicon
-    markers define (what every pose in the evaluation is expressed in). An earlier version took
-    median(truth / cmd) per window: on DS6 that left the calibrated odometry 2-5% long in distance
-    and 2-7% short in turn, because slow windows (ratio near 1) weigh as much as fast ones.
+    markers define (what every pose in the evaluation is expressed in). Not median(truth / cmd) per
+    window: on DS6 that leaves the calibrated odometry 2-5% long in distance and 2-7% short in turn,
+    because slow windows (ratio near 1) weigh as much as fast ones.
     """
     fwd = float(cmd[:, 0] @ tr[:, 0] / (cmd[:, 0] @ cmd[:, 0])) if np.any(cmd[:, 0]) else float("nan")
     a = np.c_[cmd[:, 2], moving_s]

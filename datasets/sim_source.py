@@ -90,7 +90,7 @@ def load_sim(source: str, mode: str, time_limit_s: float | None = None) -> SimSc
     if options["ranges_only"]:
         scene.observations = ranges_only(scene.observations, noise.sigma_range_m)
     scene.reference_robot = "r0" if mode == "relative" else None
-    named = [k for k in OPTIONS if k != "ranges_only" or options[k]]  # names as before ranges_only existed
+    named = [k for k in OPTIONS if k != "ranges_only" or options[k]]  # ranges_only named only when set
     scene.source = PREFIX + ",".join(f"{k}={options[k]:g}" if isinstance(options[k], float) else f"{k}={options[k]}"
                                      for k in named)
     scene.stats = {"simulated": {**{k: options[k] for k in OPTIONS}, "duration_s": duration, "noise": asdict(noise)}}

@@ -48,9 +48,9 @@ from fleetloc.factors.odometry import compose_xyt
 
 WINDOWS_S = (1.0, 2.0, 5.0, 10.0)
 MOUNT_WINDOW_S, TURN_WINDOW_S = 2.0, 10.0
-#: a calibration term is applied when this many standard errors and this large. At 3 (as first
-#: set) D's mount yaw (0.51 +- 0.25 deg) and the turn scales of A (0.99872 +- 0.00079) and C (0.99711
-#: +- 0.00127) were left out, yet fitted on each half of the file apart they replicate (D +0.36 /
+#: a calibration term is applied when this many standard errors and this large. At 3, D's mount
+#: yaw (0.51 +- 0.25 deg) and the turn scales of A (0.99872 +- 0.00079) and C (0.99711 +- 0.00127)
+#: would be left out, yet fitted on each half of the file apart they replicate (D +0.36 /
 #: +0.61 deg, A 0.99873 / 0.99872, C 0.9961 / 0.9981) while D's turn scale does not (0.9984 / 1.0003,
 #: under MIN_CALIBRATION anyway): an estimate larger than its own standard error is applied
 SIGNIFICANCE = 1.0

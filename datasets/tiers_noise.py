@@ -6,8 +6,8 @@ datasets.tiers_identify and kept in datasets/noise/tiers.json (tools/identify_ti
 sqrt(1 + 2 c q / (1 - q)), q = e^(-1 / (rate tau)): a share c of the range error fades with time
 constant tau (c 0.47-0.54, tau 1.5-1.7 s on TIERS) and the pair ranges at `rate` (4.6-10.6 Hz), so
 2.8-4.2x (datasets.tiers_identify.correlation_fit). Independent factors for time-correlated errors
-are otherwise overconfident: with the lag-1 AR(1) factor of before (1.3-2.1x) every fused method's
-NEES was about 2.2 in landmarks mode. It is the default, as for MRCLAM (`fleetloc replay --noise
+are otherwise overconfident: with a lag-1 AR(1) inflation instead (1.3-2.1x) every fused method's
+NEES is about 2.2 in landmarks mode. It is the default, as for MRCLAM (`fleetloc replay --noise
 correlated`); `white` keeps the identified sigmas. The odometry is not inflated: dead reckoning on it
 is consistent (NEES 0.97).
 """

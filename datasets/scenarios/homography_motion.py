@@ -21,9 +21,9 @@ advances) with a covariance that grows with the standing time only, STILL_RATE^2
 form: zero twist, PSD STILL_RATE^2, so however the graph splits the stand at its nodes the total is
 the same): a robot that stands still does not move (the simulator's wait is exact), so consecutive
 nodes of a standing robot must be tied almost rigidly. 3e-5 per sqrt(s) is 0.2 mrad over a 45 s stand
-(8% of a homography step's heading variance); the former 1e-4 per 1 s chunk (0.7 mrad over 45 s)
-doubled the chain's modelled heading variance (the fused graph's marginal expected 0.35% where it erred
-0.22%); 1e-5 per sqrt(s) made iSAM2 report an indeterminate system on runs whose bearings were
+(8% of a homography step's heading variance); 1e-4 per 1 s chunk (0.7 mrad over 45 s) doubles the
+chain's modelled heading variance (the fused graph's marginal expects 0.35% where it errs 0.22%);
+1e-5 per sqrt(s) makes iSAM2 report an indeterminate system on runs whose bearings are
 weighted down (a near-rigid chain beside weak information). Motion segments get a floor of
 MOTION_FLOOR_SIGMA (a noise-free run's covariance must stay positive definite).
 

@@ -471,7 +471,7 @@ def test_full_identification_and_bias_correction(full) -> None:
     # Bearings: within 6 mrad in every 0.2 rad bin (robot3 sees landmarks 5.4 mrad off at its edge: a
     # bend the model leaves, as the cubic cut its sigma by only 7%), within 3.5 mrad for the five
     # cameras whose response is bent (robots 1 and 2, robot 5 seeing robots; modelled as a bias and
-    # scale only, robots 1 and 2 were 7-19 mrad off at the edges)
+    # scale only, robots 1 and 2 are 7-19 mrad off at the edges)
     bent = {(o, k) for o, k, m in params.per_observer if m.bearing_curve != (0.0, 0.0)}
     assert bent == {("robot1", "landmark"), ("robot1", "robot"), ("robot2", "landmark"), ("robot2", "robot"),
                     ("robot5", "robot")}, bent
@@ -516,8 +516,8 @@ def test_full_identification_and_bias_correction(full) -> None:
 @needs_full
 def test_full_calibration_makes_the_integrated_motion_unbiased() -> None:
     """Independent of the fit's algebra: over the whole run, the calibrated commands' distance summed
-    over 2 s windows matches the truth's within 1% per robot (the median-ratio scale used before was
-    2-5% long), their net turn is within 0.3 rad of the truth's (the raw commands: 0.8-4.5 rad), and
+    over 2 s windows matches the truth's within 1% per robot (a median-ratio scale is 2-5% long), their
+    net turn is within 0.3 rad of the truth's (the raw commands: 0.8-4.5 rad), and
     on straight stretches they move in the truth's direction within 0.3 deg (the median over 2 s
     windows; uncorrected the robots drift sideways at -0.95 to +0.54 deg)."""
     from fleetloc.datasets.mrclam import read_raw, truth_valid_between
@@ -546,7 +546,7 @@ def test_full_start_state_from_rest() -> None:
     """The start states identified (robots 1, 3, 4 at rest at their first command, robots 2 and 5
     not), and independently of the test's costs: robot1's first turn (-0.398 rad/s commanded from
     its first row) integrated from rest is within 1.5 deg of the truth's heading at 0.5, 1 and 1.5 s
-    (0.5 deg from 1 s on), where integrating from the first command (the lag's old start state) is
+    (0.5 deg from 1 s on), where integrating from the first command (the lag's other start state) is
     4.7-5.3 deg ahead: in relative mode that error rotates the whole team's estimate."""
     from fleetloc.datasets.actuator import lagged_rows
     from fleetloc.datasets.mrclam import interpolate_truth

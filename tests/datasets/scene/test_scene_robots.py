@@ -79,8 +79,7 @@ def test_bad_model_input():
 @pytest.mark.parametrize("face, yaw", [("front", math.pi), ("back", 0.0), ("left", math.pi / 2), ("right", -math.pi / 2)])
 def test_face_specific_qr_codes_decode_where_predicted(face, yaw):
     """`face` (of four, each with its own code) looks at the camera, a little off axis, through sensor
-    noise: its code decodes, with corners where pawn_qr_corners_body projects (measured: 0.8-0.9 px).
-    (This also holds the former test_scene_camera front-face QR check: pixel noise, 5 cm off axis.)"""
+    noise: its code decodes, with corners where pawn_qr_corners_body projects (measured: 0.8-0.9 px)."""
     import cv2
     from fleetloc.datasets.scene.camera import Camera
     payloads = {f: f"pawn:{f}" for f in robots.SIDE_FACES}
