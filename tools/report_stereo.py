@@ -1,4 +1,4 @@
-"""`fleetloc report stereo`: the seed-001 experiments in simulation (datasets.scenarios.stereo_experiments).
+"""`fleetloc report stereo`: the seed-001 experiments in simulation (fleetloc.tools.experiments.stereo_experiments).
 
     fleetloc report stereo --report DIR [--seed N] [--quick] [--sensitivity] [--no-progress] [--save-model STEM]
 

@@ -83,7 +83,7 @@ def test_a_factor_without_plain_form_is_kept_prebuilt_and_counted():
 
 
 def test_bench_reports_both_baselines():
-    """run_bench's JSON: the strict baseline as before, and the building-factors one next to it."""
+    """run_bench's JSON: the strict baseline (overhead_vs_raw_gtsam), and the building-factors one next to it."""
     from fleetloc.tools.bench_replay import run_bench
 
     out = run_bench("sample:mrclam6", "landmarks", repeats=1)

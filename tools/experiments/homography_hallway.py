@@ -11,8 +11,8 @@ default, inside the paper's 60-80 cm rule; 30 deg inside 30-40 deg). Each step:
    sync error) give A_T_B (factors.homography) as a RelativePose A -> B at the end of the phase
    (stamped at the last tick of the bearing clock before it: `_still_stamp`), from every
    correspondence of the phase (`n_points` None; a number keeps at most that many, evenly in time:
-   the former cap of 1000 dropped ~15% of the ~1150 a 30 s phase at 40 fps gives, and a step's
-   heading sigma with them); a refused estimate makes C track again, up to `retries` times, as a
+   a cap of 1000 drops ~15% of the ~1150 a 30 s phase at 40 fps gives, and the heading accuracy
+   they carry); a refused estimate makes C track again, up to `retries` times, as a
    real team would;
 2. leap: the rear robot goes to its next slot (turn, go forward `leap_m`, turn back), the others stand
    still; then the next measure phase. Robots are steered on their TRUE poses (control is not what is

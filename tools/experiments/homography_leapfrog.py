@@ -3,16 +3,16 @@
 Three robots R1, R2, R3 in an equilateral triangle of side `spacing_m` (the paper's "initial
 distance between robots is 160 cm"), the team travelling +x. Roles switch after each movement sequence:
 the rearmost robot leaps to the front through the gap between the other two (which stand still): its
-slot is its mirror image across the line through them, so the triangle keeps its 160 cm sides (the
-former slot, one triangle height ahead of their midpoint, shrank the formation to 0.8 m sides after
-one role change and to a few cm later: robots met). Of two robots equally far behind, the one whose
+slot is its mirror image across the line through them, so the triangle keeps its 160 cm sides (a
+slot one triangle height ahead of their midpoint shrinks the formation to 0.8 m sides after one
+role change and to a few cm later: robots meet). Of two robots equally far behind, the one whose
 leap keeps the team's centroid nearer the x axis moves (the triangle rolls over alternate sides, a
 zigzag along +x). The leap takes `pairs` movement pairs ("a movement pair consists of go-straight
 and turn motions"): a turn toward the slot and a go-forward of an equal share of the remaining
 distance; then it turns to `heading_deg`. Robots are steered on their true poses (as in the hallway
 runs). Every robot starts and ends its leaps facing `heading_deg` (30 deg): the formation's sides lie
-at 90, 30 and -30 deg, so facing +x two robots always had each other at +-90 deg, in the rig's blind
-spots (a leap then ended in blind-spot steps that pushed the mover off its slot and broke the
+at 90, 30 and -30 deg, so facing +x two robots would always have each other at +-90 deg, in the rig's
+blind spots (a leap would then end in blind-spot steps that push the mover off its slot and break the
 triangle); at 30 deg every side is at 0 or +-60 deg in the rig.
 
 Bearings, `bearings="after_moves"` (default, the paper's protocol: "After each movement, we performed
@@ -24,7 +24,7 @@ robot its rig sees, at the middle of the stand. Blind spots (the rig's six 75 de
 mover goes straight `blind_step_m` more and the team measures again, up to `max_blind_steps` times
 (the paper: "implemented by adding additional go-straight motions inside the leap-frog algorithm";
 the trigger is the missing detection, no ground truth). `bearings="continuous"`: every rig at
-`bearing_hz` all the time, with `settle_s` standing after each sequence (the former simulation).
+`bearing_hz` all the time, with `settle_s` standing after each sequence (not the paper's protocol).
 
 Bearing noise: `bearing_noise="rig"` (default): the calibrated eq. (7) rig with 1 px column noise, as
 on the paper's hardware (its calibration: 0.38 deg mean, 0.29 deg std error); `"gaussian"`: the

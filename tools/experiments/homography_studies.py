@@ -168,7 +168,7 @@ def _mean_err(run: HallwayRun, outcome: methods.MethodOutcome) -> float:
 def tune_scales(seed: int, n_runs: int = 6, length_m: float = 4.0, progress: Progress = None,
                 noise: MotionNoise | None = None) -> dict:
     """Bearing sigma scale of the leap-frog EKF and of the fused graph, by mean final error on tuning runs
-    (seeds disjoint from the evaluated ones). 6 runs (was 2): the final error is dominated by the
+    (seeds disjoint from the evaluated ones). 6 runs, not fewer: the final error is dominated by the
     homography chain's own random walk, which does not depend on the scale. The fused graph's table is
     flat from 3 or 10 up (its bearings add little beside the homography steps), so its choice among
     those is noise and matters little; the leap-frog EKF's has a clear minimum."""
