@@ -51,6 +51,11 @@ def register(bench_subparsers) -> None:
     p = bench_subparsers.add_parser("load", help="sustained live load: loss, latency, memory, transport overhead",
                                     description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     add_team_args(p, duration_s=300.0, keep="the server log and raw timings")
+    p.add_argument("--wire", choices=("json", "ros2"), default="json",
+                   help="json (default): the robots are RobotClients; ros2: a JSON run, then the same team as ROS 2 "
+                        "robots over rmw_zenoh (tools/bench_ros2.py) to a `fleetloc serve --ros2`, one run after "
+                        "the other (never side by side: they would share the 2 cores), and the ratio of their "
+                        "server CPU per observation")
     p.set_defaults(func=run)
 
 
@@ -227,11 +232,13 @@ class LiveRun:
 
 
 def run_live(work: Path, scene, *, publishers: int, rate_hz: float, lag_s: float, serve_args: tuple[str, ...] = (),
-             side_procs=None) -> LiveRun:
+             side_procs=None, publisher: str = "publisher") -> LiveRun:
     """One live run on 127.0.0.1 (module docstring, steps 2-3): a `fleetloc serve` process (log in
     work/log, `serve_args` added), `publishers` processes pacing `scene` (a simulate_team result, its
     stamps shifted so the first is due at t0 = now + 8 s) on the wall clock, this process listening to
     every estimate; returns when the publishers exited and the last estimates arrived (<= 30 s more).
+    `publisher`: the child that paces them ("publisher": RobotClients; "ros2publisher": ROS 2 robots,
+    tools.bench_ros2).
     side_procs(t0_ns, endpoint, server_args) -> [Popen]: further processes started before the
     publishers (the in-process baseline, flooders), handed back in LiveRun.side."""
     from fleetloc.transports.zenoh_session import SessionOptions, free_tcp_endpoint, open_session
@@ -264,7 +271,7 @@ def run_live(work: Path, scene, *, publishers: int, rate_hz: float, lag_s: float
     sub = listener.declare_subscriber("fleetloc/bench/*/estimate", on_estimate)
     try:
         side = list(side_procs(t0, endpoint, server_cmd[3:])) if side_procs else []
-        pubs = [subprocess.Popen([sys.executable, "-m", "fleetloc.tools.bench_load", "publisher",
+        pubs = [subprocess.Popen([sys.executable, "-m", "fleetloc.tools.bench_load", publisher,
                                   str(work / "scene.pkl"), f"{i}/{publishers}", str(t0), endpoint,
                                   str(work / f"times{i}.npz")]) for i in range(publishers)]
         while time.time_ns() < t0:
@@ -312,6 +319,29 @@ def run_live(work: Path, scene, *, publishers: int, rate_hz: float, lag_s: float
 
 def run(args: argparse.Namespace) -> int:
     work, scene = prepare(args, "load")
+    if args.wire == "json":
+        result = _load_run(args, work, scene)
+        print(json.dumps({k: result[k] for k in KEYS + ("server_cpu_s", "inprocess_cpu_s")}, indent=2))
+    else:
+        from fleetloc.tools.bench_ros2 import SERVE_ARGS
+
+        runs = {"json": _load_run(args, work / "json", scene),
+                "ros2": _load_run(args, work / "ros2", scene, serve_args=SERVE_ARGS, publisher="ros2publisher")}
+        per_obs = {w: r["server_cpu_s"] / max(r["received"], 1) * 1e6 for w, r in runs.items()}
+        ratio = per_obs["ros2"] / per_obs["json"]
+        result = {**runs, "server_cpu_us_per_obs": per_obs, "ros2_over_json_cpu_per_obs": ratio,
+                  "lost": runs["json"]["lost"] + runs["ros2"]["lost"]}
+        print(json.dumps({"server_cpu_us_per_obs": per_obs, "ros2_over_json_cpu_per_obs": ratio,
+                          **{w: {k: r[k] for k in KEYS + ("server_cpu_s",)} for w, r in runs.items()}}, indent=2))
+    if args.json:
+        Path(args.json).write_text(json.dumps(result, indent=2))
+    return 0 if result["lost"] == 0 else 1
+
+
+def _load_run(args: argparse.Namespace, work: Path, scene, serve_args: tuple[str, ...] = (),
+              publisher: str = "publisher") -> dict:
+    """One live run with its in-process baseline (module docstring): the result's numbers."""
+    work.mkdir(parents=True, exist_ok=True)
 
     def baseline(t0: int, endpoint: str, server_args: list[str]) -> list:
         return [subprocess.Popen([sys.executable, "-m", "fleetloc.tools.bench_load", "inprocess",
@@ -319,7 +349,7 @@ def run(args: argparse.Namespace) -> int:
                                  stdout=subprocess.DEVNULL, stderr=open(work / "inprocess.err", "wb"))]
 
     live = run_live(work, scene, publishers=args.publishers, rate_hz=args.rate_hz, lag_s=args.lag_s,
-                    side_procs=baseline)
+                    side_procs=baseline, serve_args=serve_args, publisher=publisher)
     if live.side[0].wait(120) != 0:
         raise SystemExit(f"the in-process baseline failed: see {work / 'inprocess.err'}")
     side = json.loads((work / "inprocess.json").read_text())
@@ -343,10 +373,7 @@ def run(args: argparse.Namespace) -> int:
               "robots": args.robots, "odom_hz": args.odom_hz, "meas_hz": args.meas_hz,
               "duration_s": args.duration_s, "lag_s": args.lag_s, "publishers": args.publishers,
               "rss_series_mb": [[round(t, 1), round(m, 1)] for t, m in rss]}
-    print(json.dumps({k: result[k] for k in KEYS + ("server_cpu_s", "inprocess_cpu_s")}, indent=2))
-    if args.json:
-        Path(args.json).write_text(json.dumps(result, indent=2))
-    return 0 if result["lost"] == 0 else 1
+    return result
 
 
 def inprocess_cpu_s(log_dir: Path) -> float:
@@ -376,7 +403,10 @@ def bench_main(name: str, register_bench, children: dict) -> int:
 
 
 def main() -> int:
-    return bench_main("load", register, {"publisher": publisher_main, "inprocess": inprocess_main})
+    from fleetloc.tools.bench_ros2 import ros2_publisher_main
+
+    return bench_main("load", register, {"publisher": publisher_main, "ros2publisher": ros2_publisher_main,
+                                         "inprocess": inprocess_main})
 
 
 if __name__ == "__main__":
