@@ -17,7 +17,7 @@ never calls the solver otherwise; a Backend turns it into the solver's own updat
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Hashable, Mapping
 from dataclasses import dataclass, field
 from typing import Protocol
 
@@ -255,15 +255,39 @@ def make_backend(lag_s: float | None, params: gtsam.ISAM2Params, every_s: float)
 
 
 class MarginalCache:
-    """Marginals read since the solver last changed, kept until it changes again (`changed()`): a
-    marginal costs ~0.1 ms, more than the rest of an estimate, and estimates and the gate ask for the
-    same latest nodes many times between updates. The same array object comes back for a key until
-    then, which the gate's own cache keys on (estimator.gating)."""
+    """The solver's reads between updates, for every part of the graph: marginals read since the
+    solver last changed are kept until it changes again (`changed()`): a marginal costs ~0.1 ms, more
+    than the rest of an estimate, and estimates and the gate ask for the same latest nodes many times
+    between updates. The same array object comes back for a key until then. Values derived from
+    those marginals (the gate's carried covariances, estimator.covariances) are kept here too
+    (`recall`/`remember`), so that one call drops everything read from the old estimate.
+
+    `backend` can be swapped (`rebind`, the benchmark recorder wrapping the solver): every part
+    holding this object then reads through the new one."""
 
     def __init__(self, backend: Backend) -> None:
         self.backend = backend
         self._covs: dict[int, np.ndarray] = {}
         self._joints: dict[tuple[int, ...], gtsam.JointMarginal] = {}
+        self._derived: dict[Hashable, object] = {}
+
+    def rebind(self, backend: Backend) -> None:
+        """Read through `backend` from now on (nothing read before is kept)."""
+        self.backend = backend
+        self.changed()
+
+    def pose(self, key: int) -> gtsam.Pose2:
+        """The solver's current estimate of a pose (not cached: a pose read is cheap)."""
+        return self.backend.pose(key)
+
+    def point(self, key: int) -> np.ndarray:
+        """The solver's current estimate of a point [m] (not cached)."""
+        return self.backend.point(key)
+
+    def fresh_marginal(self, key: int) -> np.ndarray:
+        """A marginal read from the solver now, bypassing the cache (a read made once per update:
+        caching it would only hold memory)."""
+        return self.backend.marginal(key)
 
     def marginal(self, key: int) -> np.ndarray:
         cov = self._covs.get(key)
@@ -277,7 +301,15 @@ class MarginalCache:
             joint = self._joints[keys] = self.backend.joint(keys)
         return joint
 
+    def recall(self, key: Hashable) -> object | None:
+        """A value remembered since the solver last changed, or None."""
+        return self._derived.get(key)
+
+    def remember(self, key: Hashable, value: object) -> None:
+        """Keep a value computed from this estimate's marginals until the solver changes."""
+        self._derived[key] = value
+
     def changed(self) -> None:
         self._covs.clear()
         self._joints.clear()
-
+        self._derived.clear()

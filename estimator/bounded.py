@@ -16,8 +16,9 @@ Variables are re-stamped to keep them: each robot's newest node (a robot that st
 keeps its last pose, so it resumes where it stopped) and the landmarks (a map is small and static).
 
 The Python side predicts exactly which keys the smoother marginalises (same rule, same doubles:
-timestamp < current - lag, current = the largest timestamp held), so SharedGraph can read what it
-needs from a key before it goes (ref_T_odom's last value and marginal) and forget the key after.
+timestamp < current - lag, current = the largest timestamp held), so the graph can read what it
+needs from a key before it goes (ref_T_odom's last value and marginal, estimator.frames) and forget
+the key after (estimator.timeline, estimator.landmarks, estimator.island_manager).
 
 Dedup remembers, per (robot, boot_id), the seqs of the last `window` of stamps plus a high-water
 mark of the forgotten ones: memory bounded by rate x window instead of growing per message.
@@ -31,19 +32,10 @@ cannot make the smoother marginalise the others' nodes (see FleetClock).
 from __future__ import annotations
 
 import heapq
-from bisect import bisect_left
 from collections import deque
 from collections.abc import Callable, Iterable, Mapping
-from typing import TYPE_CHECKING
 
 import gtsam
-import numpy as np
-
-from fleetloc.estimator.track import IDENTITY
-from fleetloc.factors.odometry import compose
-
-if TYPE_CHECKING:
-    from fleetloc.estimator.backend import UpdateResult
 
 
 #: a lag no mission reaches [s]: the smoother marginalises nothing
@@ -253,161 +245,9 @@ class FleetClock:
         """The smoother's timestamp [ns] of a node of `robot` at `stamp_ns` (None: a landmark)."""
         return stamp_ns - self.shift.get(robot, 0) if robot is not None else stamp_ns
 
-
-class FixedLagMixin:
-    """SharedGraph's bounded mode: what a fixed-lag update (estimator.backend.FixedLagBackend) is
-    given (solver stamps, the keys to keep) and told (the keys leaving), then forgetting what left.
-
-    Uses SharedGraph's state (estimator.shared_graph); kept here so that module holds the graph
-    logic and this one the bookkeeping of forgetting. Everything that grows per observation is cut
-    to the window: track nodes and odometry, node guesses, segments, initial values, islands
-    (values, factors, held measurements), replayed ids, duplicate memory.
-    """
-
-    def marginalize(self) -> int:
-        """Bounded mode: marginalise what left the window now if it is due, in an update with no new
-        data (pending observations wait for the next flush). Returns the number of keys marginalised
-        (0 in the default mode or when not due).
-
-        For a live server: flush(marginalize=False) before publishing, then marginalize() in the idle
-        time before the next flush, so that no observation waits for the re-elimination it costs.
-        Estimates read before the next flush keep the last flush's latest poses."""
-        from fleetloc.estimator.backend import GraphUpdate  # the backend wraps FixedLag: imported late
-
-        if not self._backend.due():
-            return 0
-        result = self._backend.update(GraphUpdate(keep=self._window_keep()), self._freeze_leaving)
-        self._marginalized(result)
-        self._solver_changed()
-        self._forget_window(result)
-        return len(result.gone)
-
-    def _solver_stamps(self, stamps: Mapping[int, int]) -> Mapping[int, int]:
-        """The pending variables' stamps on the smoother's time: a robot off the fleet's clock has its
-        nodes shifted (FleetClock)."""
-        if not self._clock.shift:
+    def solver_stamps(self, stamps: Mapping[int, int], robot_of: Callable[[int], str | None]) -> Mapping[int, int]:
+        """Variables' stamps (key -> stamp [ns]) on the smoother's time: a robot off the fleet's clock
+        has its nodes shifted (`robot_of(key)`: the robot of a node, None for a landmark)."""
+        if not self.shift:
             return stamps
-        return {k: self._clock.smoother_ns(self.keys.robot_of(k), s) for k, s in stamps.items()}
-
-    def _window_keep(self) -> list[int]:
-        """The keys a fixed-lag update holds even when older than the lag: each linked robot's newest
-        node, pending or held, and its newest one held (a robot that stops publishing keeps its last
-        pose), and the landmarks (a map is small and static). Empty without a window."""
-        if not self._backend.marginalizes:
-            return []
-        keep = []
-        for robot, track in self.tracks.items():
-            if robot in self.linked and track.node_keys:
-                keep.append(track.node_keys[-1])
-                held = next((k for k in reversed(track.node_keys) if k not in self._pending), None)
-                if held is not None:
-                    keep.append(held)
-        keep += self._landmarks_in
-        keep += [k for k in self._pending if self.keys.is_landmark(k) and not self.keys.is_landmark_copy(k)]
-        return keep
-
-    def _freeze_leaving(self, leaving: Callable[[int], bool]) -> None:
-        """Before a fixed-lag update marginalises: ref_T_odom's last value and marginal for each
-        linked robot whose anchor key (its first node, or the oldest kept, see ref_T_odom) is
-        `leaving`, read while the smoother still has it."""
-        for robot in self.linked:
-            track = self.tracks.get(robot)
-            if robot in self._frozen_ref or not track or not track.node_keys:
-                continue
-            key = self._anchor.get(robot, (track.node_keys[0],))[0]
-            if leaving(key):
-                self._frozen_ref[robot] = self.ref_T_odom(robot)
-
-    def _marginalized(self, result: UpdateResult) -> None:
-        self._n_variables -= len(result.gone)
-        if self._backend.marginalizes:
-            self.stats["marginalized"] += len(result.gone)
-
-    def _forget_window(self, result: UpdateResult) -> None:
-        """After an update (its new segments recorded): forget the marginalised keys and, outside the
-        smoother, whatever is older than the window."""
-        self._forget(result.gone)
-        horizon = result.horizon_ns
-        if horizon is None:
-            return
-        self._prune_islands(horizon)
-        # each robot's seqs older than its own late window (process refuses those before asking)
-        self._seen.forget_before(self._newest_ns - self._late_ns,
-                                 {r: t - self._late_ns for r, t in self._clock.newest.items()})
-        if self._replayed:
-            shift = self._clock.shift
-            for mid in [m for m, t in self._replayed.items() if t < horizon + shift.get(m[0], 0)]:
-                del self._replayed[mid]
-
-    def _forget(self, gone: set[int]) -> None:
-        """Drop the Python state of marginalised keys (each robot's oldest nodes)."""
-        if not gone:
-            return
-        robots = {self.keys.robot_of(k) for k in gone}
-        for robot in robots:
-            track = self.tracks.get(robot)
-            if robot is None or track is None:
-                continue
-            keys = track.node_keys
-            last = max((i for i, k in enumerate(keys) if k in gone), default=-1)
-            if last < 0:
-                continue
-            self._drop_nodes(robot, track, last + 1)
-        for k in gone:
-            self._landmarks_in.discard(k)
-            if self.keys.is_landmark_copy(k):
-                self._initial.pop(k, None)
-
-    def _drop_nodes(self, robot: str, track, m: int) -> None:
-        """Forget the m oldest nodes of a track (never its newest): guesses, segments, initial values."""
-        m = min(m, len(track.node_keys) - 1)
-        if m <= 0:
-            return
-        keys = track.node_keys
-        island = self._islands.get(robot)
-        for j in range(m):
-            k = keys[j]
-            self._guess.pop(k, None)
-            self._initial.pop(k, None)
-            seg = self._segments.pop((k, keys[j + 1]), None)
-            if island is not None:
-                island.values.pop(k, None)
-                if seg is not None and seg[0] == "island":
-                    island.factors[seg[1]] = None
-        if island is not None:
-            # the island's odometry frame is now reached through the oldest node kept: its value in that
-            # frame and the covariance of the dead reckoning to it (factors.odometry.compose)
-            _, _, cov = self._anchor.get(robot, (keys[0], None, np.zeros((3, 3))))
-            delta, dcov = track.integrate(track.node_stamps[0], track.node_stamps[m])
-            self._anchor[robot] = (keys[m], island.values[keys[m]], compose(IDENTITY, cov, delta, dcov)[1])
-        track.forget_nodes(m)
-        if island is not None:
-            island.held[:] = [o for o in island.held if o.stamp_ns >= track.pruned_until_ns]
-            self._compact_island(track, island)
-
-    def _prune_islands(self, horizon_ns: int) -> None:
-        """Unlinked robots are outside the smoother: forget their nodes older than the horizon (on the
-        smoother's time, FleetClock)."""
-        for robot, island in self._islands.items():
-            track = self.tracks[robot]
-            m = bisect_left(track.node_stamps, horizon_ns + self._clock.shift.get(robot, 0))
-            if m > 0:
-                self._drop_nodes(robot, track, m)
-
-    def _compact_island(self, track, island) -> None:
-        """Rewrite an island's factor list without the forgotten entries once they are most of it."""
-        live = sum(f is not None for f in island.factors)
-        if len(island.factors) < 2 * live + 16:
-            return
-        remap: dict[int, int] = {}
-        new: list = []
-        for i, f in enumerate(island.factors):
-            if f is not None:
-                remap[i] = len(new)
-                new.append(f)
-        island.factors[:] = new
-        keys = track.node_keys
-        for a, b in zip(keys, keys[1:]):  # a robot's segments join consecutive nodes
-            seg = self._segments.get((a, b))
-            if seg is not None and seg[0] == "island":
-                self._segments[(a, b)] = ("island", remap[seg[1]])
+        return {k: self.smoother_ns(robot_of(k), s) for k, s in stamps.items()}

@@ -10,7 +10,7 @@ holds, which robots are still islands and what waits.
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from types import MappingProxyType
 
 #: how a robot's frame was tied to the reference frame (SharedGraph: a given start, a reboot bridged to
@@ -49,6 +49,9 @@ class GraphDiagnostics:
     pending_factors:  factors queued for the next iSAM2 update
     pending_values:   variables queued for the next iSAM2 update
     bounded:          fixed-lag mode (GraphConfig.lag_s set)
+    footprint:        what the Python side holds, each cut to the window in bounded mode: "nodes",
+                      "odometry" (intervals), "guesses" (node values kept), "segments", "initial"
+                      (initial values), "dedup" (message ids remembered), "nodes_created" (ever)
     """
 
     stats: Mapping[str, int]
@@ -61,6 +64,7 @@ class GraphDiagnostics:
     pending_factors: int
     pending_values: int
     bounded: bool
+    footprint: Mapping[str, int] = field(default_factory=dict)
 
     @staticmethod
     def frozen_counts(counts: Mapping[str, int]) -> Mapping[str, int]:

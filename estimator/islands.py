@@ -1,10 +1,11 @@
 """Unlinked robots: each lives in its own island until a measurement ties it to the reference frame.
 
-An island holds, in the robot's own odometry frame, its node values and its odometry factors (kept
-out of iSAM2: an island carries no information about the reference frame), the measurements that
-touch it (replayed into the graph once it is merged), the Aligner that collects point
-correspondences for the closed-form alignment (estimator.bootstrap) and the RangeAligner that
-collects ranges for the range-only one (estimator.range_bootstrap).
+An island's nodes and odometry factors stay in the robot's own odometry frame, out of the solver
+(estimator.timeline.LocalFrame: an island carries no information about the reference frame). The
+Island holds the measurements that touch it (replayed into the graph once it is merged), the Aligner
+that collects point correspondences for the closed-form alignment (estimator.bootstrap) and the
+RangeAligner that collects ranges for the range-only one (estimator.range_bootstrap);
+estimator.island_manager decides when its frame is determined.
 
 `link_evidence` is the geometry of one linking measurement, between the observer's pose and its
 target, one of them in the island's odometry frame and the other in the reference frame:
@@ -35,15 +36,13 @@ from fleetloc.factors.spec import TargetPoint, TargetPose, TargetRange
 
 @dataclass
 class Island:
+    """An unlinked robot's evidence about its frame (its node values and odometry factors are the
+    Timeline's local frame): the measurements that touch it, held for the merge, and the point and
+    range aligners they feed."""
+
     aligner: Aligner
     ranges: RangeAligner
-    values: dict[int, gtsam.Pose2] = field(default_factory=dict)  # node key -> pose in the odom frame
-    factors: list[gtsam.NonlinearFactor | None] = field(default_factory=list)  # None: split away
     held: list[Observation] = field(default_factory=list)
-
-    def add_factor(self, factor: gtsam.NonlinearFactor) -> int:
-        self.factors.append(factor)
-        return len(self.factors) - 1
 
 
 def link_evidence(obs: Observation, observer_in_island: bool, observer: gtsam.Pose2,

@@ -31,14 +31,14 @@ def graph_links(graph) -> dict[str, dict]:
     """{robot: {linked_at_ns, by, origin_ns, ref_T_odom [x m, y m, theta rad], sigma [m, m, rad] or
     None}} for every linked robot of a SharedGraph (module docstring)."""
     out: dict[str, dict] = {}
+    links = graph.links()
     for robot in sorted(graph.linked):
-        frame = graph.ref_T_odom(robot)
-        stamp, by = graph.linked_by.get(robot, (None, None))
-        if frame is None or stamp is None:
+        frame, link = graph.ref_T_odom(robot), links.get(robot)
+        if frame is None or link is None:
             continue
         pose, cov = frame
         sigma = None if cov is None else [float(math.sqrt(max(v, 0.0))) for v in np.diag(cov)]
-        out[robot] = {"linked_at_ns": int(stamp), "by": by, "origin_ns": int(graph.first_node_ns[robot]),
+        out[robot] = {"linked_at_ns": link.linked_at_ns, "by": link.by, "origin_ns": link.origin_ns,
                       "ref_T_odom": [float(v) for v in pose], "sigma": sigma,
                       "cov": None if cov is None else np.asarray(cov, dtype=float).tolist()}
     return out

@@ -139,7 +139,7 @@ def _truth_in_reference_frame(session: Session, core: FusionCore, reference: str
     # the reference frame is where the reference robot's start is the given reference pose (the
     # prior on its first node): ref_T_world = ref_T_start * inverse(world_T_start), with the truth at
     # that first stamp (kept by the graph when bounded mode has forgotten the node itself)
-    t0 = core.graph.first_node_ns.get(reference)
+    t0 = getattr(core.graph.links().get(reference), "origin_ns", None)
     if t0 is None or reference != core.config.reference_robot:
         return truth
     world_ref0, ok = truth_at(truth[reference], np.array([t0]), max_gap_s=1.0)

@@ -47,10 +47,8 @@ def long_scene():
 
 
 def _python_state(g: SharedGraph) -> dict[str, int]:
-    return {"nodes": sum(len(t.node_keys) for t in g.tracks.values()),
-            "odometry": sum(len(t.starts) for t in g.tracks.values()),
-            "guess": len(g._guess), "segments": len(g._segments), "initial": g.initial.size(),
-            "dedup": len(g._seen), "isam2": g.variable_count()}
+    d = g.diagnostics()
+    return {**d.footprint, "isam2": d.variables}
 
 
 def test_variables_and_python_state_stay_bounded(long_scene):
@@ -67,14 +65,14 @@ def test_variables_and_python_state_stay_bounded(long_scene):
     for s in later:
         assert s["isam2"] <= (lag_s + 1.0 + 1.0) * per_s + 4, s
         # the Python side is cut to the same window (odometry at 20 Hz, dedup also holds measurements)
-        assert s["nodes"] <= s["isam2"] + 4 and s["guess"] <= s["isam2"] + 4 and s["initial"] <= s["isam2"]
+        assert s["nodes"] <= s["isam2"] + 4 and s["guesses"] <= s["isam2"] + 4 and s["initial"] <= s["isam2"]
         assert s["segments"] <= s["nodes"]
         assert s["odometry"] <= 4 * 20 * (lag_s + 3.0)
         assert s["dedup"] <= 4 * (20 + 2 * 3) * (lag_s + 1.0)
     # flat: the last sample holds no more than the first one after the window filled, plus slack
     assert later[-1]["isam2"] <= later[0]["isam2"] * 1.3
     # the unbounded graph holds every node: many times more
-    total_nodes = sum(g._next_node.values())
+    total_nodes = g.diagnostics().footprint["nodes_created"]
     assert total_nodes > 5 * g.variable_count()
 
 
@@ -205,7 +203,7 @@ def test_graph_dedup_stays_bounded_and_duplicates_are_ignored(long_scene):
     g = SharedGraph(_cfg(long_scene, lag_s=5.0))
     _feed(g, [x for o in obs for x in (o, o)])
     assert g.stats["duplicate"] == len(obs) and g.stats.get("odometry_overlap", 0) == 0
-    assert len(g._seen) < len(obs) / 5
+    assert g.diagnostics().footprint["dedup"] < len(obs) / 5
 
 
 def test_island_that_links_late_keeps_a_bounded_island_and_a_right_frame(long_scene):
@@ -216,9 +214,8 @@ def test_island_that_links_late_keeps_a_bounded_island_and_a_right_frame(long_sc
            if not (o.KIND == "range_bearing" and "r3" in (o.robot, o.target) and o.stamp_ns < t_link)]
     g = SharedGraph(_cfg(long_scene, lag_s=6.0))
     sizes = []
-    _feed(g, obs, on_flush=lambda graph, t: sizes.append((len(graph._islands["r3"].values),
-                                                          len(graph._islands["r3"].factors)))
-          if "r3" in graph._islands and t > long_scene.start_ns + 20e9 else None)
+    _feed(g, obs, on_flush=lambda graph, t: sizes.append(graph.timeline.local_size("r3"))
+          if "r3" in graph.islands and t > long_scene.start_ns + 20e9 else None)
     # keyframes only while unlinked: ~lag_s of them; the factor list is compacted (40 s of segments)
     assert sizes and max(v for v, _ in sizes) <= 6 * 1 + 4 and max(f for _, f in sizes) <= 2 * 10 + 16
     assert g.stats["islands_merged"] == 3 and g.stats["segment_split"] > 0

@@ -45,7 +45,7 @@ def test_a_landmark_map_is_admitted_however_old_its_stamp():
     core.accept(late_map)
     assert core.newest_ns == 40 * S  # the map moves no clock
     core.step(core.newest_ns)
-    assert "L" in core.graph._landmarks and core.graph.stats["too_late"] == 0
+    assert "L" in core.graph.landmarks and core.graph.stats["too_late"] == 0
 
 
 def test_an_internal_error_on_one_observation_is_contained_and_the_rest_applied():

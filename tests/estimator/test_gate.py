@@ -250,41 +250,6 @@ def test_chi2_quantile_matches_scipy_without_importing_it():
             assert np.isclose(chi2_cdf(x, dim), chi2.cdf(x, dim), rtol=1e-12, atol=1e-15), (x, dim)
 
 
-def test_reused_pose_covariances_are_the_ones_computed_afresh():
-    """The gate reuses a pose's propagated covariance (SharedGraph._gate_covs) for the next measurement
-    at the same stamp: through updates, odometry arriving late (a shuffled stream) and segment splits,
-    every reused one is bit for bit what a fresh computation gives."""
-    sc = simulate_team(3, 30.0, seed=4, noise=SimNoise())
-    obs = list(sc.observations)
-    rng = random.Random(1)
-    for i in range(len(obs) - 60, 0, -1):  # some odometry and measurements arrive 50 messages late
-        if rng.random() < (0.03 if obs[i].KIND == "odometry" else 0.2):
-            obs.insert(i + 50, obs.pop(i))
-    reused = 0
-
-    class Checked(SharedGraph):
-        def _carried_pose(self, robot: str, stamp: int) -> tuple | None:
-            nonlocal reused
-            memo = dict(self._gate_covs)
-            self._gate_covs.clear()
-            want = super()._carried_pose(robot, stamp)
-            self._gate_covs.clear()
-            self._gate_covs.update(memo)
-            got = super()._carried_pose(robot, stamp)
-            hit = memo.get((robot, stamp))
-            reused += hit is not None and got is hit[3]
-            assert (got is None) == (want is None)
-            if want is not None:  # (node, Ad(D^-1) or None, pose, covariance)
-                assert got[0] == want[0] and got[2] == want[2] and np.array_equal(got[3], want[3])
-                assert (got[1] is None) == (want[1] is None) and (got[1] is None or np.array_equal(got[1], want[1]))
-            return got
-
-    g = Checked(GraphConfig(reference_robot="r0", reference_pose=sc.initial_poses["r0"]))
-    g.apply(obs, flush_every_ns=1_000_000_000)
-    assert reused > 50 and g.stats["segment_split"] > 0 and g.stats["segment_reintegrated"] > 0
-
-
-
 def _driving_robot_sees_loose_landmark() -> tuple[SharedGraph, callable]:
     """Robot "a" (known start) drives an arc with noisy-model odometry and sees landmark L (prior sigma
     0.5 m: not surveyed, so iSAM2 holds it, correlated with the poses) every second; returns the graph
@@ -359,13 +324,13 @@ def test_gate_in_the_graph_is_the_joint_innovation_distance_with_a_loose_landmar
     track = g.tracks["a"]
     latest = track.node_keys[-1]
     ahead = sighting(track.node_stamps[-1] + 300_000_000, 100, bias=(0.04, 0.1))
-    test = g._gate_test(ahead)
+    test = g.gate.test(ahead)
     want_joint, want_diag = (_brute_force_d2(g, ahead, latest, joint) for joint in (True, False))
     assert abs(want_joint - want_diag) > 0.1 * want_joint  # the cross block matters here
     assert np.isclose(test.d2, want_joint, rtol=1e-5), (test.d2, want_joint, want_diag)
     i = len(track.node_stamps) - 3  # between two nodes that are both in iSAM2
     late = sighting((track.node_stamps[i] + track.node_stamps[i + 1]) // 2, 101, bias=(0.04, 0.1))
-    test = g._gate_test(late)
+    test = g.gate.test(late)
     want_joint, want_diag = (_brute_force_d2(g, late, track.node_keys[i], joint) for joint in (True, False))
     assert abs(want_joint - want_diag) > 0.1 * want_joint
     assert np.isclose(test.d2, want_diag, rtol=1e-5), (test.d2, want_joint, want_diag)

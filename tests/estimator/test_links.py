@@ -42,12 +42,12 @@ def test_links_say_when_how_and_where_each_robot_joined(scene):
     g, seen = _feed(scene.observations, GraphConfig(reference_robot="r0", reference_pose=scene.initial_poses["r0"]))
     links = graph_links(g)
     assert set(links) == {"r0", "r1", "r2"}
-    assert links["r0"]["by"] == "start given" and links["r0"]["linked_at_ns"] == g.first_node_ns["r0"]
+    assert links["r0"]["by"] == "start given" and links["r0"]["linked_at_ns"] == g.links()["r0"].origin_ns
     for r in ("r1", "r2"):
         link = links[r]
         assert link["by"] == "point alignment"
-        assert link["linked_at_ns"] == seen[r] > g.first_node_ns[r]
-        assert link["origin_ns"] == g.first_node_ns[r]
+        assert link["linked_at_ns"] == seen[r] > g.links()[r].origin_ns
+        assert link["origin_ns"] == g.links()[r].origin_ns
         xyt, cov = g.ref_T_odom(r)
         assert link["ref_T_odom"] == list(xyt)
         assert np.allclose(link["sigma"], np.sqrt(np.diag(cov)))
@@ -107,14 +107,14 @@ def _late_r2_bounded(seed: int) -> tuple[SharedGraph, object]:
 
 
 def test_a_bounded_graphs_link_covariance_is_consistent_over_seeds():
-    """The island-merge prior of bounded mode (SharedGraph._merge) restates what the replayed
+    """The island-merge prior of bounded mode (IslandManager.merge) restates what the replayed
     measurements say; as tight as the alignment's inlier threshold it made r2's merged frame 2-3x
     overconfident. Over 20 seeds the mean NEES per DOF of r2's ref_T_odom is 1 for a consistent graph;
     measured 1.13 (1.97 with the tight prior). Required < 1.6."""
     nees = []
     for seed in range(20):
         g, sc = _late_r2_bounded(seed)
-        assert "r2" in g._anchor, seed  # read through the anchor: the case this is about
+        assert g.timeline.anchor_of("r2")[1] is not None, seed  # read through the anchor: the case this is about
         link = score_links(graph_links(g), sc.truth, sc.start_ns)["r2"]
         assert link["by"] == "point alignment" and link["linked_at_s"] > 30.0, (seed, link)
         nees.append(link["nees"])

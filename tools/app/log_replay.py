@@ -86,4 +86,4 @@ def links_start_ns(run) -> int:
     graph = run.core.graph
     if graph is None:
         return run.start_ns
-    return graph.first_node_ns.get(graph.config.reference_robot, run.start_ns)
+    return getattr(graph.links().get(graph.config.reference_robot), "origin_ns", run.start_ns)
