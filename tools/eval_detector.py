@@ -27,7 +27,8 @@ from fleetloc.factors.dmls.detector import DEFAULT_MODEL, OnnxDetector
 from fleetloc.factors.dmls.detector_eval import ClassTally, match_image
 from fleetloc.factors.errors import ValidationError
 from fleetloc.tools.commands import check_writable_dir, fraction, non_negative_int, number, positive_int
-from fleetloc.transports.report import _fmt, _table, jsonable
+from fleetloc.transports.report import jsonable
+from fleetloc.transports.report_markdown import fmt_cell, md_table
 from fleetloc.transports.report_html import write_pages
 
 LABELS = tuple(CLASS_PREFIXES)
@@ -149,11 +150,11 @@ def run(args: argparse.Namespace) -> int:
               "curve": {str(t): {k: {"recall": v[k]["recall"], "precision": v[k]["precision"]} for k in LABELS}
                         for t, v in curve.items()},
               "command": "python -m fleetloc.tools.eval_detector " + " ".join(sys.argv[1:])}
-    rows = [[k, str(at[k]["tp"]), str(at[k]["fp"]), str(at[k]["fn"]), _fmt(at[k]["recall"]),
-             _fmt(at[k]["precision"]), _fmt(at[k]["mean_iou"]), _fmt(at[k]["x_min_err"]["mean_abs_px"], 2),
-             _fmt(at[k]["x_max_err"]["mean_abs_px"], 2)] for k in (*LABELS, "all")]
-    table = _table(["class", "TP", "FP", "FN", "recall", "precision", "mean IoU", "|dx_min| px", "|dx_max| px"], rows)
-    pose_table = _table(["paper scenario", "poses", "pawn visible", "pawn detected", "other pawn boxes"],
+    rows = [[k, str(at[k]["tp"]), str(at[k]["fp"]), str(at[k]["fn"]), fmt_cell(at[k]["recall"]),
+             fmt_cell(at[k]["precision"]), fmt_cell(at[k]["mean_iou"]), fmt_cell(at[k]["x_min_err"]["mean_abs_px"], 2),
+             fmt_cell(at[k]["x_max_err"]["mean_abs_px"], 2)] for k in (*LABELS, "all")]
+    table = md_table(["class", "TP", "FP", "FN", "recall", "precision", "mean IoU", "|dx_min| px", "|dx_max| px"], rows)
+    pose_table = md_table(["paper scenario", "poses", "pawn visible", "pawn detected", "other pawn boxes"],
                         [[k, str(v["poses"]), str(v["pawn_visible"]), str(v["detected"]), str(v["wrong"])]
                          for k, v in poses.items()])
     print("\n".join(table + [""] + pose_table))

@@ -283,6 +283,11 @@ def print_links(results, truth, start_ns: int) -> None:
         print(f"{r.name} joined the reference frame: " + "; ".join(parts))
 
 
+#: the line under print_table's table: what its short column names mean (docs/glossary.md has the rest)
+TABLE_LEGEND = ("ATE, head(ing), pair(wise): RMS errors; NEES: 1 is consistent; cover: share of (robot, stamp) "
+                "points scored; x RT: times faster than real time (docs/glossary.md)")
+
+
 def print_table(results, metrics, duration_s: float) -> None:
     print(f"{'method':<20}{'ATE [m]':>9}{'head [deg]':>11}{'pair [m]':>10}{'NEES':>8}{'cover':>7}{'wall [s]':>10}{'x RT':>8}")
     for r in results:
@@ -293,3 +298,4 @@ def print_table(results, metrics, duration_s: float) -> None:
 
         print(f"{r.name:<20}{f(m['ate_rmse_m']):>9}{f(m['heading_rmse_deg'], 2):>11}{f(m['pairwise_rmse_m']):>10}"
               f"{f(m['nees'], 2):>8}{f(m['coverage'], 2):>7}{r.wall_s:>10.2f}{duration_s / max(r.wall_s, 1e-9):>8.0f}")
+    print(TABLE_LEGEND)

@@ -17,17 +17,16 @@ from typing import Any
 import numpy as np
 
 from fleetloc.estimator.links import score_links
-from fleetloc.estimator.metrics import HEADING_BIAS_WINDOW_S, error_series, evaluate, truth_at
+from fleetloc.estimator.metrics import error_series, evaluate, truth_at
 from fleetloc.estimator.types import MethodResult, Trajectory
 from fleetloc.transports.report_html import write_pages
+from fleetloc.transports.report_markdown import fmt_cell, render_markdown
 from fleetloc.transports.tum import write_tum
 
 #: Truth samples closer than this [s] are joined by a line; wider gaps break the line (as in metrics).
 MAX_TRUTH_GAP_S = 0.1
 #: At most this many points per plotted truth line (subsampled beyond; gaps are kept as breaks).
 MAX_PLOT_POINTS = 4000
-#: Reference method for the ratio table.
-REFERENCE_METHOD = "ekf"
 #: The method whose error grows without bound: the error plot's y axes are not scaled to it.
 UNBOUNDED_METHOD = "deadreckoning"
 #: The error plot's y axis also shows this percentile of the 3-sigma bound it draws (on TIERS the
@@ -85,186 +84,6 @@ def _start_ns(results: list[MethodResult], truth: dict[str, Trajectory]) -> int:
     firsts = [int(t.stamps_ns.min()) for t in [*truth.values(), *(t for r in results for t in r.trajectories.values())]
               if len(t)]
     return min(firsts, default=0)
-
-
-# ---------------------------------------------------------------- markdown
-
-def _fmt(value: Any, digits: int = 3) -> str:
-    """A table cell: numbers with `digits` decimals, None/NaN as an em dash."""
-    if value is None or (isinstance(value, float) and not math.isfinite(value)):
-        return "—"
-    if isinstance(value, (int, float)) and not isinstance(value, bool):
-        return f"{value:.{digits}f}"
-    return str(value)
-
-
-def _table(header: list[str], rows: list[list[str]]) -> list[str]:
-    """Markdown table lines."""
-    lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
-    return lines + ["| " + " | ".join(row) + " |" for row in rows]
-
-
-def _percent(fraction: Any) -> str:
-    """A fraction as a percentage cell, a dash when missing."""
-    return "—" if fraction is None else f"{100.0 * fraction:.1f} %"
-
-
-def _ratio(value: Any, ref: Any) -> str:
-    """value / ref with 2 decimals, a dash when either is missing or ref is 0."""
-    if value is None or ref is None or ref == 0:
-        return "—"
-    return f"{value / ref:.2f}"
-
-
-def _render_mapping(data: Any, indent: int = 0) -> list[str]:
-    """Nested dicts as indented bullet lists; lists of scalars inline; anything else as JSON."""
-    pad = "  " * indent
-    if not isinstance(data, dict):
-        return [f"{pad}- {json.dumps(jsonable(data))}"]
-    lines: list[str] = []
-    for key, val in data.items():
-        if isinstance(val, dict) and val:
-            lines.append(f"{pad}- **{key}**:")
-            lines.extend(_render_mapping(val, indent + 1))
-        elif isinstance(val, (dict, list, tuple, np.ndarray)):
-            lines.append(f"{pad}- **{key}**: `{json.dumps(jsonable(val))}`")
-        else:
-            lines.append(f"{pad}- **{key}**: {_fmt(val, 4) if val is None or isinstance(val, float) else val}")
-    return lines
-
-
-#: the column of heading_bias_cell
-HEADING_BIAS_HEADER = f"team heading bias [deg] (per {HEADING_BIAS_WINDOW_S:g} s)"
-
-
-def heading_bias_cell(m: dict) -> str:
-    """The team's mean heading error and its range over HEADING_BIAS_WINDOW_S windows
-    (estimator.metrics), e.g. "+2.9 (-0.9..+7.1)"."""
-    b, r = m.get("heading_bias_deg"), m.get("heading_bias_range_deg")
-    if b is None:
-        return "-"
-    return f"{b:+.1f}" + (f" ({r[0]:+.1f}..{r[1]:+.1f})" if r else "")
-
-
-#: the counters of the methods' info (SharedGraph.stats, the EKF baselines' stats), for the report's reader
-COUNTERS = {
-    "updates": "iSAM2 updates (one per evaluation stamp with new factors)",
-    "segment_split": "odometry segments split by a new node at a measurement's exact stamp",
-    "segment_reintegrated": "segments integrated again because late odometry arrived inside them",
-    "no_odometry_at_stamp": "measurements before their robot's first odometry (no pose to attach them to): dropped",
-    "odometry_before_first_node": "odometry before the robot's first node: not needed, dropped",
-    "keyframes_skipped_in_gaps": "keyframe nodes not created inside odometry gaps",
-    "odometry_timeout": "measurements dropped after waiting max_wait_s for odometry that never came",
-    "islands_merged": "robots whose own frame was aligned and merged into the reference frame",
-    "island_merge_priors": "bounded mode: merged islands given a loose prior from their alignment (gauge)",
-    "landmark_copies": "measurements of a surveyed landmark, each to its own copy of it (GraphConfig)",
-    "factor_KIND": "measurement factors added, per observation kind",
-    "gate_verified": "measurements that passed a tight innovation gate (added without a robust kernel)",
-    "gated": "measurements refused by the innovation gate (chi-square test)",
-    "gate_lockout_release": "measurements taken anyway after gate_lockout refusals in a row of one observer",
-    "duplicate": "observations seen before (same robot, boot_id and seq): ignored",
-    "too_late": "observations older than the late window: ignored",
-    "unknown_landmark": "measurements of a landmark with no known position: ignored",
-    "odometry": "odometry intervals integrated",
-    "odometry_stale": "odometry intervals already covered by earlier ones: ignored",
-    "applied": "measurements applied as EKF updates",
-    "skipped": "measurements skipped for a degenerate geometry or a non-finite innovation",
-    "ignored_robot": "observations of a robot the filter does not hold",
-    "ignored_kind": "observations of a kind the method does not use",
-    "late": "measurements later than max_wait_s: applied at the robot's current state",
-    "forced": "measurements applied before all their odometry had arrived (after max_wait_s)",
-}
-
-
-def _links_section(methods: dict[str, dict]) -> list[str]:
-    """The graph methods' links to the reference frame (estimator.links), one row per method and robot."""
-    rows = []
-    for name, m in methods.items():
-        for robot, link in (m.get("links") or {}).items():  # score_links: in the order they joined
-            x, y, th = link["ref_T_odom"]
-            sigma = link.get("sigma")
-            rows.append([name, robot, _fmt(link.get("linked_at_s"), 1), link.get("by") or "-",
-                         f"{x:.3f}, {y:.3f}, {math.degrees(th):.2f}",
-                         "-" if sigma is None else f"{sigma[0]:.3f}, {sigma[1]:.3f}, {math.degrees(sigma[2]):.2f}",
-                         _fmt(link.get("error_m")), _fmt(link.get("error_deg"), 2), _fmt(link.get("nees"), 2)])
-    if not rows:
-        return []
-    return ["", "## Links to the reference frame", "",
-            "When each robot joined the reference frame (the data time its alignment completed, s from "
-            "the start; a given start's is its first node), in that order, and by what: its start given "
-            "(the reference robot's, or every start for isam2_known_starts), one relative pose, or an "
-            "alignment of several measurements (`point alignment`: range-bearings or relative positions, "
-            "estimator/bootstrap.py; `range alignment`: ranges alone, estimator/range_bootstrap.py). "
-            "Then its odometry frame in the reference frame (ref_T_odom: its pose at its first node, as "
-            "the graph had it at the end of the run, or in bounded mode when that node left the window) "
-            "with the graph's 1-sigma, and that frame's error against truth (NEES per DOF: one draw per "
-            "robot; a given start moves too, as the data pull it).", "",
-            *_table(["method", "robot", "linked at [s]", "by", "ref_T_odom x, y [m], theta [deg]",
-                     "1-sigma x, y [m], theta [deg]", "error [m]", "error [deg]", "NEES"], rows)]
-
-
-def _keys(mapping: Any) -> set[str]:
-    """Every key of a nested mapping."""
-    if not isinstance(mapping, dict):
-        return set()
-    return set(mapping) | {k for v in mapping.values() for k in _keys(v)}
-
-
-def render_markdown(report: dict) -> str:
-    """The human-readable report: comparison, EKF ratios, per-robot ATE, plots, info, extra."""
-    methods: dict[str, dict] = report["methods"]
-    lines = [f"# fleetloc report: {report['source']}", "",
-             f"- mode: {report['mode']}", f"- duration: {_fmt(report['duration_s'], 1)} s",
-             f"- robots: {', '.join(report['robots'])}", "",
-             "Errors are in the reference frame without alignment; the team heading bias is the mean "
-             "signed heading error over all robots (a rotation of the whole estimate, which "
-             "robot-to-robot measurements cannot observe and the pairwise error does not see); "
-             "coverage is the fraction of "
-             "(robot, stamp) points with truth at which the method had a linked estimate.", "",
-             "## Comparison", ""]
-    rows = [[name, _fmt(m.get("ate_rmse_m")), _fmt(m.get("heading_rmse_deg"), 2), heading_bias_cell(m),
-             _fmt(m.get("pairwise_rmse_m")), _fmt(m.get("nees"), 2),
-             _percent(m.get("coverage")),
-             _fmt(m.get("wall_s"), 2), _fmt(m.get("realtime_factor"), 1)]
-            for name, m in methods.items()]
-    lines += _table(["method", "ATE RMSE [m]", "heading RMSE [deg]", HEADING_BIAS_HEADER,
-                     "pairwise RMSE [m]", "NEES", "coverage", "wall [s]", "realtime factor"], rows)
-    ref = methods.get(REFERENCE_METHOD)
-    if ref is not None:
-        lines += ["", f"## Relative to `{REFERENCE_METHOD}` (ratio < 1 is better)", ""]
-        lines += _table(["method", f"ATE / {REFERENCE_METHOD}", f"pairwise / {REFERENCE_METHOD}"],
-                        [[name, _ratio(m.get("ate_rmse_m"), ref.get("ate_rmse_m")),
-                          _ratio(m.get("pairwise_rmse_m"), ref.get("pairwise_rmse_m"))]
-                         for name, m in methods.items()])
-    lines += ["", "## Per-robot ATE RMSE [m] (n evaluated stamps)", ""]
-    per_rows = []
-    for robot in report["robots"]:
-        cells = [robot]
-        for m in methods.values():
-            pr = m.get("per_robot", {}).get(robot, {})
-            cells.append(f"{_fmt(pr.get('ate_rmse_m'))} ({pr.get('n', 0)})")
-        per_rows.append(cells)
-    lines += _table(["robot", *methods], per_rows)
-    lines += _links_section(methods)
-    lines += ["", "## Plots", "", "![trajectories](trajectories.png)", "",
-              "[trajectories.png](trajectories.png): truth dashed, estimate solid, one colour per robot", "",
-              "![robot trajectories](robot_trajectories.png)", "",
-              "[robot_trajectories.png](robot_trajectories.png): each robot's truth and estimates, one colour "
-              "per method", "",
-              "![errors](errors.png)", "", "[errors.png](errors.png): position error over time, with the graph's 3-sigma bound dotted "
-              "(y axes scaled to the estimators: dead reckoning clipped)", "",
-              "TUM files for `evo` are in [tum/](tum/)."]
-    infos = {name: m["info"] for name, m in methods.items() if m.get("info")}
-    if infos:
-        lines += ["", "## Method info", "", *_render_mapping(infos)]
-        used = sorted(k for k in COUNTERS if any(k in _keys(i) for i in infos.values()))
-        used += sorted({k for i in infos.values() for k in _keys(i) if k.startswith("factor_")})[:1]
-        if used:
-            lines += ["", "What the counters count:", ""]
-            lines += [f"- `{k}`: {COUNTERS.get(k, COUNTERS['factor_KIND'])}" for k in used]
-    if report.get("extra"):
-        lines += ["", "## Extra", "", *_render_mapping(report["extra"])]
-    return "\n".join(lines) + "\n"
 
 
 # ---------------------------------------------------------------- plots
@@ -345,7 +164,7 @@ def _plot_trajectories(path: Path, results: list[MethodResult], truth: dict[str,
             est = result.trajectories.get(robot)
             if est is not None and len(est):
                 _draw_xy(ax, est, "-", colours[robot], _estimate_gap_ns(est.stamps_ns), lw=1.4)
-    titles = [f"{r.name}  (ATE {_fmt(report['methods'][r.name].get('ate_rmse_m'))} m)" for r in results]
+    titles = [f"{r.name}  (ATE {fmt_cell(report['methods'][r.name].get('ate_rmse_m'))} m)" for r in results]
     handles = [plt.Line2D([], [], color=colours[r], label=r) for r in robots]
     handles += [plt.Line2D([], [], color="k", ls="--", label="truth"),
                 plt.Line2D([], [], color="k", ls="-", label="estimate")]
@@ -535,7 +354,8 @@ def write_report(out_dir: str | Path, source: str, mode: str, duration_s: float,
     _plot_robot_trajectories(out / "robot_trajectories.png", results, truth, robots, report)
     _plot_errors(out / "errors.png", results, truth, robots, t0_ns, _plot_title(report))
     (out / "report.json").write_text(json.dumps(report, indent=2, allow_nan=False) + "\n")
-    write_pages(out, render_markdown(report), nees_points=nees_points(report["methods"]))
+    points = nees_points(report["methods"])
+    write_pages(out, render_markdown(report, points), nees_points=points)
     return report
 
 

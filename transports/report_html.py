@@ -26,6 +26,11 @@ from fleetloc.transports.glossary import glossary_markdown
 
 #: h2 sections whose title starts with one of these are folded away (<details>), the rest are open
 FOLDED = ("Appendix", "Glossary", "Details")
+#: of those, the ones shown unfolded at first (the glossary, at the end of the page, is there to be read)
+UNFOLDED = ("Glossary",)
+#: a paragraph starting with this introduces the explanation of the table above it: it and the list
+#: after it are set smaller, as a legend (transports.report_markdown writes them)
+LEGEND = "Columns"
 #: embedded image types and their MIME types
 IMAGE_TYPES = {".png": "image/png", ".jpg": "image/jpeg", ".jpeg": "image/jpeg", ".svg": "image/svg+xml"}
 
@@ -47,10 +52,11 @@ td.num { text-align: right; font-variant-numeric: tabular-nums; white-space: now
 tbody tr:nth-child(even) { background: #f8f9fa; }
 figure { margin: 1em 0; }
 img { max-width: 100%; height: auto; border: 1px solid #e5e7eb; vertical-align: top; }
-figcaption { color: #57606a; font-size: .9em; }
 details { margin: 1.6em 0; border: 1px solid #d0d7de; border-radius: 6px; padding: .4em 1em; }
 details > summary { cursor: pointer; font-weight: 600; font-size: 1.15em; padding: .3em 0; }
 .missing { color: #9a6700; }
+.legend { color: #424a53; font-size: .88em; margin: .3em 0; }
+ul.legend { margin-top: 0; }
 """
 
 _NUMBER = re.compile(r"^[-+−]?(\d[\d,]*(\.\d+)?|\.\d+)( ?%| \(\d+\))?$|^—$|^-$")
@@ -159,9 +165,8 @@ def _image(alt: str, src: str, base: Path) -> str:
 
 
 def _figure(alt: str, src: str, base: Path) -> str:
-    """An image on a line of its own: a figure with its file name as caption."""
-    return (f"<figure>{_image(html.escape(alt), html.escape(src), base)}"
-            f"<figcaption>{html.escape(src)}</figcaption></figure>")
+    """An image on a line of its own, as a figure (the Markdown's own caption follows it)."""
+    return f"<figure>{_image(html.escape(alt), html.escape(src), base)}</figure>"
 
 
 def _blocks(lines: list[str], base: Path) -> str:
@@ -173,7 +178,8 @@ def _blocks(lines: list[str], base: Path) -> str:
 
     def flush() -> None:
         if para:
-            out.append(f"<p>{_inline(' '.join(para), base)}</p>")
+            legend = ' class="legend"' if para[0].startswith(LEGEND) else ""
+            out.append(f"<p{legend}>{_inline(' '.join(para), base)}</p>")
             para.clear()
 
     while i < len(lines):
@@ -186,7 +192,8 @@ def _blocks(lines: list[str], base: Path) -> str:
                 out.append("</details>")
                 folded = False
             if level == 2 and title.startswith(FOLDED):
-                out.append(f"<details id=\"{_slug(title)}\"><summary>{_inline(title, base)}</summary>")
+                shown = " open" if title.startswith(UNFOLDED) else ""
+                out.append(f"<details id=\"{_slug(title)}\"{shown}><summary>{_inline(title, base)}</summary>")
                 folded = True
             else:
                 out.append(f"<h{level} id=\"{_slug(title)}\">{_inline(title, base)}</h{level}>")
@@ -207,7 +214,10 @@ def _blocks(lines: list[str], base: Path) -> str:
             while i < len(lines) and re.match(r"^\s*- ", lines[i]):
                 items.append((len(lines[i]) - len(lines[i].lstrip()), lines[i].lstrip()[2:]))
                 i += 1
-            out.append(_list(items, base))
+            listed = _list(items, base)
+            if out and out[-1].startswith('<p class="legend">'):  # the legend's list
+                listed = listed.replace("<ul>", '<ul class="legend">', 1)
+            out.append(listed)
         elif _IMAGE_LINE.match(line.strip()):
             flush()
             alt, src = _IMAGE_LINE.match(line.strip()).groups()

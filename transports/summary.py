@@ -11,8 +11,8 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from fleetloc.estimator.metrics import HEADING_BIAS_WINDOW_S
-from fleetloc.transports.report import HEADING_BIAS_HEADER, heading_bias_cell, jsonable
+from fleetloc.transports.report import jsonable
+from fleetloc.transports.report_markdown import HEADING_BIAS_EXPLAINED, HEADING_BIAS_HEADER, heading_bias_cell
 from fleetloc.transports.report_html import write_pages
 
 
@@ -61,6 +61,23 @@ def _f(v, fmt="{:.3f}"):
     return "-" if v is None else fmt.format(v)
 
 
+def _columns(per_seed: bool) -> list[str]:
+    """What the columns of a mode's table are."""
+    lines = ["", "Columns (every number but the growth is of the clean run):", "",
+             "- `ATE [m]`: root mean square of the position error over every robot and evaluated stamp, in the "
+             "reference frame without alignment.",
+             "- `pairwise [m]`: the same of the error of each robot's position as seen from each other robot.",
+             "- `NEES`: the errors against the method's own covariance, per degree of freedom (1 is ideal, above "
+             "overconfident, below overcautious).",
+             "- `ATE / ekf`, `pairwise / ekf`: the method's over ekf's (< 1 is better).",
+             f"- {HEADING_BIAS_EXPLAINED}.",
+             "- `ATE growth with outliers`: the ATE of the outlier run over the clean run's, minus one"
+             + (" (at the first seed)." if per_seed else ".")]
+    if per_seed:
+        lines += ["- `growth, seeds ...`: the same at each seed; `worst`: the largest of them."]
+    return lines
+
+
 def write_summary(out_dir: str | Path, source: str, noise: str, outliers: float, seeds: tuple[int, ...],
                   runs: dict[str, dict], graph_overrides: dict | None = None,
                   title: str = "fleetloc report mrclam", time_limit_s: float | None = None) -> dict:
@@ -79,11 +96,9 @@ def write_summary(out_dir: str | Path, source: str, noise: str, outliers: float,
     seed_text = f"seed {seeds[0]}" if len(seeds) == 1 else f"seeds {', '.join(map(str, seeds))}"
     lines = [f"# {title}: {source}", "",
              f"Noise model `{noise}`; outlier runs replace {outliers:.0%} of the measurements by misassociations "
-             f"({seed_text}). Ratios are method / ekf on the clean run (< 1 is better). `ekf` is the "
-             "cooperative EKF on world-frame errors (the invariant EKF), `ekf_body` the classic body-frame "
-             "one; both are given every robot's true start pose, and so is `isam2_known_starts`. The team heading "
-             f"bias is the mean signed heading error over all robots (overall, and its range over {HEADING_BIAS_WINDOW_S:g} s "
-             "windows): a rotation of the whole estimate, which robot-to-robot measurements cannot observe.", ""]
+             f"({seed_text}). `ekf` is the cooperative EKF on world-frame errors (the invariant EKF), "
+             "`ekf_body` the classic body-frame one; both are given every robot's true start pose, and so is "
+             "`isam2_known_starts`. The glossary of the terms is in summary.html beside this file.", ""]
     if time_limit_s is not None:
         lines += [f"Only the first {time_limit_s:g} s of the data were used (--time-limit).", ""]
     if overrides:
@@ -107,6 +122,8 @@ def write_summary(out_dir: str | Path, source: str, noise: str, outliers: float,
                 row += (f" {' / '.join(pct(by_seed.get(s, {}).get(name)) for s in seeds)} | "
                         f"{pct(entry['outlier_ate_growth_worst'].get(name))} |")
             lines.append(row)
+        if mode == next(iter(modes)):  # every mode's table has these columns: said once, under the first
+            lines += _columns(per_seed)
         runs_md = [f"{mode}-{folder}/report.md" for folder in ("clean", *(f for _, _, f in outlier_runs(seeds)))]
         lines += ["", "Per-run reports: " + ", ".join(f"[{p}]({p})" for p in runs_md) + ".", ""]
     write_pages(out, "\n".join(lines), stem="summary")

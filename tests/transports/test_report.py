@@ -86,7 +86,7 @@ def test_write_report_writes_every_file_with_the_required_keys(tmp_path) -> None
     assert data["extra"]["noise"]["bad"] is None and data["extra"]["arr"] == [0, 1, 2]
 
     md = (out / "report.md").read_text()
-    assert "| method | ATE RMSE [m] | heading RMSE [deg] | team heading bias [deg] (per 100 s) | pairwise RMSE [m] | NEES | coverage |" in md
+    assert "| method | ATE RMSE [m] | heading RMSE [deg] | team heading bias [deg] | pairwise RMSE [m] | NEES | coverage |" in md
     assert "Relative to `ekf`" in md and "| ekf | 1.00 | 1.00 |" in md
     assert "(trajectories.png)" in md and "(errors.png)" in md and "range_sigma_m" in md
     assert "85.0 %" in md  # graph coverage
@@ -189,5 +189,44 @@ def test_a_graph_methods_links_are_scored_against_truth_and_shown(tmp_path) -> N
     assert m["links"]["a"]["error_m"] == pytest.approx(0.0)
     md = (tmp_path / "report.md").read_text()
     assert "## Links to the reference frame" in md
+    assert _explained_tables(md, set(report["methods"])) == 4
     assert "| isam2 | b | 6.0 | point alignment |" in md and "| 0.500 | 2.00 |" in md
     assert "links" not in report["methods"]["ekf"]
+
+
+def _tables(md: str) -> list[tuple[list[str], str]]:
+    """(header cells, the text up to the next heading) of every table in a report.md."""
+    found, lines = [], md.splitlines()
+    for k, line in enumerate(lines[:-1]):
+        if line.startswith("| ") and lines[k + 1].startswith("|---"):
+            rest = "\n".join(lines[k + 2:])
+            found.append(([c.strip() for c in line.strip("|").split("|")], rest.split("\n## ")[0]))
+    return found
+
+
+def _explained_tables(md: str, methods: set[str]) -> int:
+    """Assert every column of every table is named in the `Columns:` list under it; the tables."""
+    tables = _tables(md)
+    for header, below in tables:
+        legend = below[below.index("Columns:"):]
+        for column in header:
+            if column in ("method", "robot") or column in methods:
+                continue
+            assert f"`{column.split(' x, y')[0].split(' [')[0]}" in legend, (column, legend)
+        if set(header) & methods:
+            assert "one per method" in legend
+    return len(tables)
+
+
+def test_every_column_is_explained_under_its_table_and_the_counters_are_in_the_appendix(tmp_path) -> None:
+    truth, results = _scene()
+    log = {"files": 1, "records": 10, "torn_tail": 0, "server_counts": {"accepted": 9}}
+    results[0].info.update(log)  # a server log's replay: the graph's info holds the log's counters
+    write_report(tmp_path, "synthetic", "live", 20.0, results, truth, {},
+                 extra={"start_poses_given": {"ekf": "all robots"}, "log": log})
+    md = (tmp_path / "report.md").read_text()
+    assert _explained_tables(md, {r.name for r in results}) == 3  # no graph links in this scene
+    body, appendix = md.split("## Appendix: counters and data")
+    assert "torn_tail" not in body and "initial_error" not in body and "`start_poses_given`: ekf: all robots" in body
+    assert appendix.count("**torn_tail**") == 1, "the log's counters once"
+    assert "- `torn_tail`: log files whose last record was cut" in appendix

@@ -102,7 +102,8 @@ def test_the_html_has_the_reports_tables_its_plots_and_the_glossary(replay_repor
     md = (replay_report / "report.md").read_text()
     assert text.count("<table>") == sum(line.startswith("|---") for line in md.splitlines()) >= 3
     assert text.count('src="data:image/png;base64,') == 3
-    assert '<details id="glossary">' in text and "NEES" in text
+    assert '<details id="glossary" open>' in text and "NEES" in text
+    assert '<details id="appendix-counters-and-data">' in text  # the internal counters, folded
     assert re.search(r"band \d\.\d\d\.\.\d\.\d\d if they were independent", text), "the run's NEES band"
     for number in re.findall(r"\| (\d+\.\d{3}) \|", md)[:20]:  # the numbers are the Markdown's
         assert number in text
