@@ -10,7 +10,8 @@ import pytest
 
 from fleetloc.estimator.metrics import evaluate
 from fleetloc.estimator.types import MethodResult, Trajectory
-from fleetloc.transports.report import error_axis_top, position_sigma_bound, write_report
+from fleetloc.transports.report import write_report
+from fleetloc.transports.report_plots import error_axis_top, position_sigma_bound
 from fleetloc.transports.tum import read_tum, write_tum
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
@@ -230,3 +231,31 @@ def test_every_column_is_explained_under_its_table_and_the_counters_are_in_the_a
     assert "torn_tail" not in body and "initial_error" not in body and "`start_poses_given`: ekf: all robots" in body
     assert appendix.count("**torn_tail**") == 1, "the log's counters once"
     assert "- `torn_tail`: log files whose last record was cut" in appendix
+
+
+def test_plot_titles_name_the_run() -> None:
+    from fleetloc.transports.report_plots import run_title
+
+    assert run_title({"source": "out/demo/log", "mode": "live"}) == "demo/log (server log re-estimated)"
+    assert run_title({"source": "../data/MRCLAM_Dataset6/", "mode": "landmarks",
+                      "extra": {"outliers": {"fraction": 0.1, "seed": 3}}}) == \
+        "MRCLAM_Dataset6 (landmarks mode, 10% outliers, seed 3)"
+    assert run_title({"source": "sample:mrclam6", "mode": "relative",
+                      "extra": {"outliers": {"fraction": 0.0, "seed": 0}}}) == "sample:mrclam6 (relative mode)"
+
+
+@pytest.mark.parametrize("n, shape, spare", [(1, (1, 1), False), (4, (2, 2), False), (5, (2, 3), True),
+                                             (6, (2, 3), False), (7, (4, 2), True)])
+def test_plot_grids_have_no_empty_panel(n, shape, spare) -> None:
+    """Every panel of a grid is drawn on; at most one slot is left, and it holds the legend."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from fleetloc.transports.report_plots import _grid
+
+    fig, axes, legend_slot = _grid(n)
+    assert len(axes) == n and (legend_slot is not None) == spare
+    assert len(fig.axes) == n + spare and axes[0].get_gridspec().get_geometry() == shape
+    plt.close(fig)
