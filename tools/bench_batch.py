@@ -40,9 +40,11 @@ from scipy.sparse.linalg import spsolve
 
 from fleetloc.datasets.g2o import G2oEdge, PoseGraphProblem, load_g2o, load_isam_groundtruth, sesync_objective, sesync_weights
 from fleetloc.estimator.batch import INIT_METHODS, initial_guess, solve_batch
+from fleetloc.tools.commands import DATA_DEFAULT_HELP, DataDefault, data_default
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
-DEFAULT_DATA = REPO_ROOT.parent / "shared" / "data"
+SESYNC = DataDefault("posegraph_sesync", "the SE-Sync pose-graph benchmarks",
+                     "data/ of github.com/david-m-rosen/SE-Sync", "a .g2o file of your own (fleetloc replay FILE.g2o)")
 M3500_GT = "posegraph_isam_groundtruth/manhattanOlson3500_groundtruth.txt"
 
 
@@ -248,9 +250,9 @@ def build_parser(p: argparse.ArgumentParser | None = None) -> argparse.ArgumentP
                         f"(default: {' '.join(DEFAULT_DATASETS)})")
     p.add_argument("--init", nargs="+", default=list(INIT_METHODS), choices=INIT_METHODS,
                    help=f"initial guesses to start LM from (default: {' '.join(INIT_METHODS)})")
-    p.add_argument("--data-dir", type=Path, default=DEFAULT_DATA,
-                   help="folder holding posegraph_sesync/ and posegraph_isam_groundtruth/ (default: ../shared/data "
-                        "next to the project root, here %(default)s)")
+    p.add_argument("--data-dir", type=Path, default=None,
+                   help="folder holding posegraph_sesync/ and posegraph_isam_groundtruth/ (default: the data "
+                        f"folder, {DATA_DEFAULT_HELP})")
     p.add_argument("--tol", type=positive_float, default=1e-3,
                    help="relative tolerance on the final error (default 1e-3 = 0.1%%)")
     p.add_argument("--json", type=Path, default=None, help="also write the results as JSON here")
@@ -262,7 +264,8 @@ def run(args: argparse.Namespace) -> int:
 
     if args.json:
         check_writable_file("--json", args.json)
-    results = [bench_dataset(n, DATASETS[n], args.data_dir, tuple(args.init), args.tol) for n in args.datasets]
+    data_dir = args.data_dir or Path(data_default(SESYNC)).parent
+    results = [bench_dataset(n, DATASETS[n], data_dir, tuple(args.init), args.tol) for n in args.datasets]
     print_table(results)
     failed = [f"{r['dataset']}/{i}" for r in results for i, row in r["runs"].items() if not row["reaches_reference"]]
     if failed:

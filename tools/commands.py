@@ -2,17 +2,19 @@
 subparsers) and `python -m fleetloc.tools.<module>` (a standalone parser for the same arguments);
 and what every command's parser shares: one-line parse errors (Parser), the argparse `type=`
 checks of numbers (number and its named instances), the early checks that an output can be
-written, and the defaults under ../shared/data resolved from the project root."""
+written, and the full datasets the reports default to, found in the data folder (docs/datasets.md)."""
 
 from __future__ import annotations
 
 import argparse
 import logging
 import math
+import os
 import re
 import sys
 import traceback
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 
 from fleetloc.factors.errors import FleetlocError, one_line
@@ -20,13 +22,32 @@ from fleetloc.factors.errors import FleetlocError, one_line
 #: errors of reading user files, reported as one line (the traceback with -v)
 USER_ERRORS = (FileNotFoundError, NotADirectoryError, IsADirectoryError, PermissionError, EOFError)
 
-#: the MRCLAM dataset the reports and identification default to, relative to the project root
-MRCLAM_DS6 = "../shared/data/mrclam/MRCLAM_Dataset6"
-#: the TIERS UWB team file, the same way
-TIERS_PYFG = "../shared/data/tiers_uwb_pyfg/tiers.pyfg"
-#: how the help of an option defaulting to a path under ../shared/data says where it is looked for
-DATA_DEFAULT_HELP = ("from the current directory if it exists there, else from the project root (the "
-                     "folder holding fleetloc's pyproject.toml)")
+#: the environment variable naming the data folder the full datasets are in (docs/datasets.md)
+DATA_ENV = "FLEETLOC_DATA"
+
+
+@dataclass(frozen=True)
+class DataDefault:
+    """A full public dataset a command defaults to: where it sits in the data folder, what it is,
+    where to download it, and the embedded excerpt that runs without it."""
+
+    relative: str
+    what: str
+    download: str
+    sample: str
+
+    def __str__(self) -> str:
+        return f"data/{self.relative}"
+
+
+#: the MRCLAM dataset the reports and identification default to
+MRCLAM_DS6 = DataDefault("mrclam/MRCLAM_Dataset6", "MRCLAM dataset 6",
+                         "http://asrl.utias.utoronto.ca/datasets/mrclam/ (MRCLAM_Dataset6.zip)", "sample:mrclam6")
+#: the TIERS UWB team file
+TIERS_PYFG = DataDefault("tiers_uwb_pyfg/tiers.pyfg", "the TIERS UWB team file",
+                         "examples/data/tiers.pyfg of github.com/MarineRoboticsGroup/cora", "sample:tiers")
+#: how the help of an option defaulting to a full dataset says where it is looked for
+DATA_DEFAULT_HELP = f"in the data folder: ${DATA_ENV}, else ./data (docs/datasets.md)"
 
 
 #: the examples `fleetloc --help` and `fleetloc replay --help` end with
@@ -151,16 +172,31 @@ def project_root() -> Path | None:
     return None
 
 
-def data_default(relative: str) -> str:
-    """A default path such as ../shared/data/...: as given if it exists from the current directory,
-    else the same path from the project root if it exists there, else as given (its error then
-    names it)."""
-    if Path(relative).exists():
-        return relative
+def data_folders() -> list[Path]:
+    """Where the full datasets are looked for, in order: $FLEETLOC_DATA alone when it is set; else
+    ./data, then the data folder of the development checkout (../shared/data beside the project
+    root, where the project's CI keeps the datasets)."""
+    given = os.environ.get(DATA_ENV)
+    if given:
+        return [Path(given)]
+    folders = [Path("data")]
     root = project_root()
-    if root is not None and (root / relative).exists():
-        return str((root / relative).resolve())
-    return relative
+    if root is not None:
+        folders.append(root.parent / "shared" / "data")
+    return folders
+
+
+def data_default(dataset: DataDefault) -> str:
+    """The path of `dataset` in the first data folder that has it; a FleetlocError (one line: what,
+    where it was looked for, where to get it, what runs without it) when none has."""
+    folders = data_folders()
+    for folder in folders:
+        if (folder / dataset.relative).exists():
+            return str(folder / dataset.relative)
+    looked = folders[0] / dataset.relative  # the user's folder; the development checkout's is not theirs to fill
+    raise FleetlocError(f"{dataset.what} not found (looked for {looked}): download it from {dataset.download} "
+                        f"into the data folder (${DATA_ENV}, else ./data; docs/datasets.md), give its path, "
+                        f"or run on the embedded excerpt {dataset.sample}")
 
 
 def command_description(text: str | None, prog: str) -> str | None:

@@ -15,7 +15,8 @@ import gzip
 from decimal import Decimal, InvalidOperation
 from pathlib import Path
 
-DEFAULT_DIR = Path(__file__).resolve().parents[2] / "shared" / "data" / "mrclam" / "MRCLAM_Dataset6"
+from fleetloc.tools.commands import DATA_DEFAULT_HELP, MRCLAM_DS6, data_default
+
 DEFAULT_OUT = Path(__file__).resolve().parents[1] / "datasets" / "sample" / "mrclam6"
 WHOLE = ("Barcodes.dat", "Landmark_Groundtruth.dat")
 
@@ -65,11 +66,12 @@ def make_sample(src: Path, out: Path, seconds: float) -> dict[str, int]:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("dataset_dir", nargs="?", type=Path, default=DEFAULT_DIR)
+    ap.add_argument("dataset_dir", nargs="?", type=Path, default=None,
+                    help=f"the MRCLAM dataset 6 folder (default {MRCLAM_DS6}, {DATA_DEFAULT_HELP})")
     ap.add_argument("--seconds", type=float, default=240.0, help="excerpt length from the first stamp [s]")
     ap.add_argument("--out", type=Path, default=DEFAULT_OUT)
     args = ap.parse_args(argv)
-    sizes = make_sample(args.dataset_dir, args.out, args.seconds)
+    sizes = make_sample(args.dataset_dir or Path(data_default(MRCLAM_DS6)), args.out, args.seconds)
     for name, n in sizes.items():
         print(f"{name:32s} {n / 1024:8.1f} KiB")
     print(f"{'total':32s} {sum(sizes.values()) / 1024:8.1f} KiB -> {args.out}")

@@ -14,9 +14,8 @@ import argparse
 from decimal import Decimal
 from pathlib import Path
 
-from fleetloc.tools.commands import DATA_DEFAULT_HELP, Parser, data_default, run_parsed
+from fleetloc.tools.commands import DATA_DEFAULT_HELP, TIERS_PYFG, Parser, data_default, run_parsed
 
-TIERS_PYFG = "../shared/data/tiers_uwb_pyfg/tiers.pyfg"
 DEFAULT_OUT = Path(__file__).resolve().parents[1] / "datasets" / "sample" / "tiers" / "tiers.pyfg"
 CITATION = ("# EXCERPT (first {seconds:g} s) of the TIERS multi-robot UWB dataset in PyFactorGraph text: Yu, Catalano, "
             "Torrico Moron, Salimpour, Westerlund, Pena Queralta, arXiv:2304.06264 (2023), TIERS lab, Univ. of Turku;\n"

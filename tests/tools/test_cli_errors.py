@@ -287,7 +287,7 @@ def test_version_and_help_texts(capsys):
     rc, out, _ = run(["make-certs", "--help"], capsys)
     assert rc == 0 and "fleetloc make-certs --out" in out and "python -m" not in out
     rc, out, _ = run(["report", "mrclam", "--help"], capsys)
-    assert rc == 0 and "('isam2'" not in out and "pyproject.toml" in out
+    assert rc == 0 and "('isam2'" not in out and "FLEETLOC_DATA" in out
     rc, out, _ = run(["simulate", "--help"], capsys)
     assert rc == 0 and "default client" in " ".join(out.split()) and "tcp/127.0.0.1:7447" in out
     for argv in (["replay", "--help"], ["simulate", "--help"], ["demo", "--help"], ["bench", "replay", "--help"],
