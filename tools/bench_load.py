@@ -17,8 +17,8 @@ One run, all on 127.0.0.1:
      CPU seconds: unlike the ratio, it does not grow when the estimator gets faster).
      Both run under the same machine load, which matters on 2 cores: the same estimator work cost
      1.13x the CPU during the load than replayed alone afterwards (300 s run, machine otherwise
-     idle), 1.65x with other work running. overhead_vs_inprocess_replay keeps the earlier ratio:
-     the server's own log replayed after the load, alone.
+     idle), 1.65x with other work running. overhead_vs_inprocess_replay is the ratio to the server's
+     own log replayed after the load, alone (no load beside it).
 Resident memory of the server is sampled every second (start = after the first 10 s of load; end =
 after the publishers have exited and the last estimates arrived; rss_load_end_mb = the last sample
 while they ran; rss_peak_mb the largest).
