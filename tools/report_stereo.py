@@ -4,7 +4,7 @@
 
 Writes DIR/report.json (recognition_rate, false_detections_per_image, single_shot_mean_err_pct,
 single_shot_std_err_pct, fused_mean_err_pct, trajectory_runs[{vision_err_pct, fused_err_pct, ...}],
-and the details), DIR/report.md (our numbers next to the paper's), the learnt model
+and the details), DIR/report.md and report.html (our numbers next to the paper's), the learnt model
 (DIR/model.npz + .json) and plots: fig10_recognition.png, fig11_errors.png, fig12_trajectory.png,
 fig9_three_robots.png.
 """
@@ -29,6 +29,7 @@ def run_report(out_dir: str | Path, seed: int = 0, quick: bool = False, progress
     from fleetloc.factors.stereo.model import save_model
     from fleetloc.tools.experiments.stereo import run_stereo
     from fleetloc.transports.report import jsonable
+    from fleetloc.transports.report_html import write_pages
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -39,7 +40,7 @@ def run_report(out_dir: str | Path, seed: int = 0, quick: bool = False, progress
     report = study.report
     (out / "report.json").write_text(json.dumps(jsonable(report), indent=2))
     _plots(out, report["sweep"], report["positions"], study.runs, study.frames, study.runner)
-    (out / "report.md").write_text(render_markdown(report))
+    write_pages(out, render_markdown(report))
     return report
 
 
@@ -183,7 +184,25 @@ def render_markdown(r: dict) -> str:
         "- E = 100 |p_est - p_true| / |p_true|, positions in the supervisor frame (origin on the floor below the "
         "left camera)",
         "",
-        "Plots: fig10_recognition.png, fig11_errors.png, fig12_trajectory.png, fig9_three_robots.png.",
+        "## Plots",
+        "",
+        "![recognition](fig10_recognition.png)",
+        "",
+        "fig10_recognition.png: the share of robot instances recognised, per lighting level, one bar per camera tilt.",
+        "",
+        "![errors](fig11_errors.png)",
+        "",
+        "fig11_errors.png: relative position error E_i at each of the 50 known positions: single-shot stereo, "
+        "the SGBM-disparity ablation and the fused graph, against the paper's mean.",
+        "",
+        "![trajectory](fig12_trajectory.png)",
+        "",
+        "fig12_trajectory.png: run 1's rectangular path: truth, encoder odometry, single-shot vision and the fused graph.",
+        "",
+        "![three robots](fig9_three_robots.png)",
+        "",
+        "fig9_three_robots.png: one supervisor image with each recognised robot's name and its enclosing circle on "
+        "the floor.",
     ]
     return "\n".join(lines) + "\n"
 
