@@ -1,7 +1,7 @@
 """Batch solve of any GTSAM factor graph with Levenberg-Marquardt, plus chordal initialisation.
 
-This is fleetloc's ``batch`` method (DESIGN.md section 5: "the same factors solved by
-LevenbergMarquardt ... as the reference for the incremental result"), and the g2o benchmark solver.
+This is fleetloc's ``batch`` method (docs/architecture.md §5.10: the factors iSAM2 holds, solved by
+Levenberg-Marquardt as the reference for the incremental result), and the g2o benchmark solver.
 
 Error convention (GTSAM): ``E(x) = graph.error(x) = 0.5 * sum_k ||r_k(x)||^2_{Sigma_k}``, i.e.
 half the sum of squared whitened residuals (dimensionless; chi^2 / 2).

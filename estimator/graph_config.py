@@ -30,9 +30,10 @@ class GraphConfig:
     # gave relative mode 1.08 / 1.03 / 1.01 / 1.02x the EKF's pairwise RMSE (landmarks 1.02x for all);
     # with 10% misassociations isam2's ATE changed by -6.2 / +6.8 / -7.4 / -2.6% at seeds 1-4 with
     # k = 5 (relative; landmarks within +-2.3%), and with no kernel at all by +819% (relative) and
-    # +411% (landmarks). The old range model (sigma 5x wider, now identified as the camera's depth
-    # error) wanted k = 1.5. Before the joint gate: Huber(1.345) +152% in relative mode. Re-measured
-    # with the latency, start-state and bent-bearing models (`--graph robust_k=1.5`): 1.09x relative.
+    # +411% (landmarks). With a constant-bias range model (sigma 5x wider: the camera's depth error
+    # taken for noise) k = 1.5 is best; with the block-diagonal gate (gate_cross_covariance=false)
+    # Huber(1.345) gives +152% in relative mode. k = 1.5 with the current noise models
+    # (`--graph robust_k=1.5`): 1.09x relative.
     robust: str = "cauchy"  # "huber" | "cauchy" | "tukey" | "geman_mcclure" | "dcs" | "none"
     robust_k: float = 5.0
     # measured on MRCLAM DS6 with the current noise models: 0.01 / 0.001 with skip 1 take isam2's pairwise
@@ -47,18 +48,18 @@ class GraphConfig:
     #: (DEFAULT_GATE_CHI2); None adds every measurement and leaves outliers to the robust kernel.
     #: Measured on MRCLAM DS6 (fleetloc report mrclam; depth-range model, world-frame EKF, Cauchy
     #: 1.5): with the gate off isam2's ATE / pairwise went from 1.13x / 1.08x the EKF's to 1.20x /
-    #: 1.15x (relative) and from 1.03x / 1.02x to 1.09x / 1.09x (landmarks). Earlier, against the
-    #: body-frame EKF and the constant-bias range model, with the joint gate (relative / outlier
-    #: growth at seeds 1 and 2): gate_verified_spread 300: 0.995x pairwise but +47.5% at seed 2;
-    #: per-(x, y, theta) relinearize thresholds (0.05, 0.05, 0.005) through gtsam.ISAM2ThresholdMap:
-    #: 1.015x (it had helped the block-diagonal gate: 1.07x -> 1.03x)
+    #: 1.15x (relative) and from 1.03x / 1.02x to 1.09x / 1.09x (landmarks). Alternatives measured
+    #: against the body-frame EKF with the constant-bias range model and the joint gate (relative
+    #: pairwise / outlier growth at seeds 1 and 2): gate_verified_spread 300: 0.995x pairwise but
+    #: +47.5% at seed 2; per-(x, y, theta) relinearize thresholds (0.05, 0.05, 0.005) through
+    #: gtsam.ISAM2ThresholdMap: 1.015x (with the block-diagonal gate: 1.07x -> 1.03x)
     gate_chi2: float | None = DEFAULT_GATE_CHI2
     #: the gate's innovation covariance with the cross-covariances of the poses it involves
     #: (iSAM2's joint marginal), as the EKF's joint state has them; False: block diagonal, which
     #: overstates S many times for robots tied by many measurements (their relative pose is known
     #: far better than either pose): relative mode then verified 245 of 3.9k measurements and gave
     #: 0.83x / 1.07x the EKF's ATE / pairwise, +3.3% with outliers; landmarks mode (mostly
-    #: one pose per measurement) 0.0966 / 0.2429 m ATE / pairwise (now 0.0965 / 0.2428), +4.6% (+4.3%)
+    #: one pose per measurement) 0.0966 / 0.2429 m ATE / pairwise (joint: 0.0965 / 0.2428), +4.6% (+4.3%)
     gate_cross_covariance: bool = True
     #: after this many consecutive gated measurements of one observer, its next one is taken anyway:
     #: a model error (e.g. an unmodelled odometry bias) must not lock a robot out for good
@@ -70,13 +71,14 @@ class GraphConfig:
     #: yet, e.g. an island's measurements replayed at its merge), those taken after `gate_lockout`
     #: refusals in a row, and those that passed a wide gate (robots whose poses are uncertain).
     #: Verified on DS6: 99.1% of the measurements in landmarks mode, 94% in relative mode (the
-    #: block-diagonal gate's median spread there was 248, the joint gate's 5.4; range model of then).
+    #: block-diagonal gate's median spread there was 248, the joint gate's 5.4, with the constant-bias
+    #: range model).
     #: gate_verified_spread 15 / 50 / 200 gave relative pairwise 1.020 / 1.013 / 1.021x the EKF's.
     #: Verified measurements are Gaussian, as the EKF treats what passes its gate: Cauchy(1.5)
     #: on them cost 7% ATE in landmarks mode. The verdict depends on what the graph knows when a
     #: measurement arrives, so a late one may get the other kernel than in order (tests: the
-    #: estimates agree within 0.5 sigma). Not taken (block-diagonal era): verifying also the wide-gate
-    #: ones whose innovation is within 3 measurement sigmas of the prediction.
+    #: estimates agree within 0.5 sigma). Measured with the block-diagonal gate and not adopted: also
+    #: verifying the wide-gate ones whose innovation is within 3 measurement sigmas of the prediction.
     robust_verified: str | None = "none"
     robust_verified_k: float = 1.5
     gate_verified_spread: float = 50.0

@@ -197,7 +197,7 @@ class IslandManager:
         the alignment keeps it determinate. The replayed measurements are the ones that made the
         alignment, so any information in the prior is counted twice: its sigmas are
         MERGE_PRIOR_SCALE times the alignment's inlier threshold (position) and that over half the
-        required spread (heading); as tight as the threshold it made the merged frame's sigma 2-3x
+        required spread (heading); as tight as the threshold it makes the merged frame's sigma 2-3x
         too small where the frame is known to decimetres."""
         t = gtsam.Pose2(*ref_T_odom)
         island = self._islands.pop(robot)

@@ -1,4 +1,4 @@
-"""The one place that allocates GTSAM keys (DESIGN.md section 5).
+"""The one place that allocates GTSAM keys (docs/architecture.md §5; the key layout: §4).
 
 A key is a 64-bit integer: 8 bits of tag ('x' robot pose, 'l' landmark), 24 bits of robot index,
 32 bits of node index. Robots and landmarks get compact indices in order of first appearance. A

@@ -6,7 +6,7 @@ the motion across the reboot is known. So the graph gets a new track for it, nev
 old one: the first boot's track keeps the robot's name (a fleet that never reboots is unchanged),
 the k-th later boot is `<robot>~<k>`, a name no robot can have on the wire (`~` is not in
 ROBOT_ID_RE), so no robot's data can land on another's track. The graph bounds the new track by
-the old one's last estimate (SharedGraph.bridge: unknown motion over the reboot gap), so a linked
+the old one's last estimate (estimator.starts: unknown motion over the reboot gap), so a linked
 robot stays linked, with the gap's uncertainty, and the measurements tighten it again.
 
 Routing, deterministic in apply order (so a replay of the log routes as live did):
@@ -41,7 +41,7 @@ class Lives:
         self._of_boot: dict[tuple[str, str], str] = {}  # (robot, boot_id) -> track id
         self._starts: dict[str, list[int]] = {}  # robot -> start stamps of its lives, ascending
         self._ids: dict[str, list[str]] = {}  # robot -> its lives' track ids, in the same order
-        #: new track id -> the track it continues (SharedGraph.bridge), filled as lives open
+        #: new track id -> the track it continues (estimator.starts bridges them), filled as lives open
         self.previous: dict[str, str] = {}
 
     def current(self, robot: str) -> str:

@@ -1,4 +1,4 @@
-"""FleetServer: Zenoh in, write-ahead log, FusionCore, estimates out (DESIGN.md sections 3-4).
+"""FleetServer: Zenoh in, write-ahead log, FusionCore, estimates out (docs/architecture.md §3-§4).
 
 Threads: one worker thread owns the FusionCore (and so gtsam); it pulls observations from Zenoh FIFO
 channels (no per-sample Python callback; Zenoh swallows callback exceptions anyway) and does, in this
@@ -117,8 +117,8 @@ class ServerOptions:
     queue_size:    samples each Zenoh FIFO channel holds before it pushes back. Small on purpose: a
                    robot sending at full speed (congestion control BLOCK) keeps whatever it is full,
                    and everyone's samples wait behind it (queue_size x the ~2 us a refused sample
-                   costs) and pin its memory (up to 64 KB each); 2,000 is ~5 ms and <= 128 MB (the
-                   100,000 it was held 800 MB and seconds under a flood)
+                   costs) and pin its memory (up to 64 KB each); 2,000 is ~5 ms and <= 128 MB
+                   (100,000 holds 800 MB and seconds of samples under a flood)
 
     Values out of range raise ValidationError naming the field (a rate of 0 would stop the worker).
     """

@@ -1,7 +1,7 @@
 """Shared base of the time-ordered filters (dead reckoning, cooperative EKF, later the leap-frog EKF).
 
-Time association (the same rule the graph uses, DESIGN.md section 5)
----------------------------------------------------------------------
+Time association (the same rule the graph uses, docs/architecture.md §5.2)
+--------------------------------------------------------------------------
 Odometry `Odometry(robot, start_ns, stamp_ns=end)` covers [start_ns, end] and is delivered at its end
 stamp, so a measurement stamped t inside a robot's next interval arrives *before* the odometry that
 covers t. The filter therefore keeps, per robot:

@@ -174,7 +174,7 @@ def test_ekf_beats_dead_reckoning_and_is_consistent(noisy):
     assert pos_ekf < 0.5 * pos_dr
     assert NEES_BAND[0] < nees < NEES_BAND[1]
     # dead reckoning's propagated covariance is honest too: 0.64 here (over seeds 1-8: 0.64-2.07, one
-    # random walk per robot), 1.84 with the odometry covariance understated 4x (passed the old 0.3-3 band)
+    # random walk per robot), 1.84 with the odometry covariance understated 4x (which a 0.3-3 band passes)
     assert 0.4 < errors(dr)[1].mean() < 1.6
 
 

@@ -236,8 +236,8 @@ def test_an_island_aligned_by_measurements_that_left_the_window_still_merges():
     """MRCLAM sample, relative mode, 20 s with a 3 s lag: robot2's island is aligned by range-bearings
     whose robot1 nodes have been marginalised, so only the in-window one is replayed at the merge; a
     range-bearing fixes 2 of 3 DOF, and without the merge's gauge prior iSAM2 found the system
-    indeterminate (RuntimeError). Now every robot the unbounded graph links is linked here too, with
-    finite estimates close to the unbounded ones."""
+    indeterminate (RuntimeError). With it every robot the unbounded graph links is linked here too,
+    with finite estimates close to the unbounded ones."""
     from fleetloc.estimator.graph_methods import Isam2Method
     from fleetloc.estimator.replay import eval_stamps, graph_config_for, run_online
     from fleetloc.tools.sources import load_source

@@ -1,9 +1,10 @@
 """A step that fails on one observation is contained: quarantined, rebuilt without it, the same every replay.
 
 The poison is a relative pose with a NaN pose and diag(1e-300) covariance built around the codec's
-checks (factors.bounds refuses it on the wire): it stands for an observation that some future bug
-lets through, or a log written by an older server. It makes the gate's linear algebra raise while
-other robots' odometry releases it, which on the old code skipped their odometry one by one.
+checks (factors.bounds refuses it on the wire): it stands for an observation a bug would let
+through, or one in a log written by a server with looser checks. It makes the gate's linear algebra
+raise while other robots' odometry releases it: the suspect is the measurement that raised
+(SharedGraph.applying), not the odometry being applied, so no odometry is skipped.
 """
 
 from __future__ import annotations

@@ -24,7 +24,7 @@ def test_overrides_take_each_fields_type():
     ("robust=null", "expected a string$"),
     ("gate_chi2=x", "gate_chi2='x': expected a number or null$"),
     ("robust_verified=3", "expected a string or null$"),
-    ("reference_sigma=0", "reference_sigma='0': expected a list of 3 numbers [x, y, theta]$"),  # was `expected Xyt`
+    ("reference_sigma=0", "reference_sigma='0': expected a list of 3 numbers [x, y, theta]$"),  # in words, not `Xyt`
     ("reference_sigma=null", "expected a list of 3 numbers [x, y, theta]$"),
     ("known_starts=[]", "NAME one of"),  # the frame is the data's, not an option
     ("robust_k", "expected NAME=VALUE"),

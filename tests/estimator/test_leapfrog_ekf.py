@@ -1,6 +1,6 @@
 """Leap-frog bearing-only EKF, the six-camera bearing rig and the hallway methods.
 
-Noise-free run: a short simulated hallway (datasets.scenarios.homography_hallway) with every motion
+Noise-free run: a short simulated hallway (tools.experiments.homography_hallway) with every motion
 noise term zero and no pixel noise; its rig bearings are replaced by the exact bearings from truth
 (sigma 0.002 rad) so both estimators see the same, exact data.
 """
@@ -125,7 +125,7 @@ def test_odometry_of_the_run_is_consistent_with_its_covariance():
     """Each motion's error e = Log(Exp(xi)^-1 D_true) against its stated covariance C: e^T C^-1 e is
     chi2(3), mean 3. Over the 48 motions of a 3 m hallway the mean is 3.17 (measured; seeds 1-8:
     2.35-3.56), the mean's spread sqrt(6 / 48) = 0.35: 1.5-5 is over 4 spreads from 3 either way, and
-    it refuses C overstated 3x (1.06) or understated 2x (6.33), which the old one-sided `< 9` passed."""
+    it refuses C overstated 3x (1.06) or understated 2x (6.33), which a one-sided `< 9` would pass."""
     run = simulate_hallway(HallwayConfig(length_m=3.0, track_s=10.0), np.random.default_rng(3))
     import gtsam
 
@@ -169,7 +169,7 @@ def test_fused_graph_reports_its_own_final_uncertainty(noise_free_run):
     drawn from every observation's stated covariance (16 draws) the error is err ~ sigma:
     q = mean (err / sigma)^2 is 0.85 measured (1 if consistent; over 40 draws 0.91, every 16-draw
     block 0.80-1.10). Required 0.45 < q < 2.2 (RMS error / sigma between 0.67 and 1.48): a
-    covariance inflated 4x gives q = 0.21 and fails (the former 0 < sigma < 5 mm passed it), as does
+    covariance inflated 4x gives q = 0.21 and fails (0 < sigma < 5 mm alone would pass it), as does
     one understated 4x (q = 3.4)."""
     sigma = methods.fused_graph(noise_free_run).info["final_sigma_m"]
     assert set(sigma) == {"A", "B"} and all(0.0 < s < 5e-3 for s in sigma.values()), sigma
@@ -246,7 +246,7 @@ def native_run():
 
 def test_leapfrog_formation_keeps_its_160_cm_triangle(native_run):
     """The mover leaps through the gap to its mirror image: after every role change the three robots
-    are again 160 cm apart (the former slot shrank the triangle and robots met)."""
+    are again 160 cm apart (a slot one triangle height ahead of the midpoint shrinks it until robots meet)."""
     run = native_run
     ends = _sequence_ends(run)
     assert len(ends) >= 5 and len({m for _, _, m in run.schedule}) == 3  # every robot takes its turn

@@ -153,7 +153,7 @@ def test_out_of_order_with_the_gate_agrees_within_the_uncertainty(scene):
     may get the other kernel (its pose is better known): the estimates still agree to well within
     their uncertainty, and no inlier (the scene has no outliers) is refused either way. The gate
     tests a late pose at iSAM2's current estimate of the node it is carried from (estimator.gating):
-    with that node's guess from when it was the latest, an inlier 2.5 s late was refused at d^2 = 44."""
+    at that node's guess from when it was the latest instead, an inlier 2.5 s late is refused at d^2 = 44."""
     in_order = _run(scene.observations, _cfg(scene, tight=True))
     out_of_order = _run(_late_stream(scene), _cfg(scene, tight=True))
     assert out_of_order.stats["segment_split"] > 0
@@ -168,7 +168,7 @@ def test_out_of_order_with_the_gate_agrees_within_the_uncertainty(scene):
 def test_late_odometry_is_integrated_into_the_segments_it_fills(scene):
     """r0's odometry over [10 s, 12 s) arrives 3 s late, after keyframes and measurement nodes were
     placed over the gap: the segments across it are re-integrated, so the graph ends with the same
-    factors and the same optimum as in order (before the fix, r0 ended 0.5 m off)."""
+    factors and the same optimum as in order (the segments left as gaps end r0 0.5 m off)."""
     t10, t12 = scene.start_ns + 10_000_000_000, scene.start_ns + 12_000_000_000
     delayed = [o for o in scene.observations if o.KIND == "odometry" and o.robot == "r0" and t10 <= o.start_ns < t12]
     ids = {id(o) for o in delayed}
@@ -191,7 +191,8 @@ def test_late_odometry_is_integrated_into_the_segments_it_fills(scene):
 
 def test_late_odometry_also_moves_an_islands_dead_reckoned_nodes(scene):
     """An unlinked robot (odometry only) whose odometry over [10 s, 12 s) arrives 3 s late ends where
-    the in-order run ends (its node values are chained again; they were 2 m off)."""
+    the in-order run ends (its node values are chained again; left as dead-reckoned through the gap they
+    end 2 m off)."""
     odo = [o for o in scene.observations if o.KIND == "odometry"]
     t10, t12 = scene.start_ns + 10_000_000_000, scene.start_ns + 12_000_000_000
     late = {id(o) for o in odo if o.robot == "r1" and t10 <= o.start_ns < t12}
@@ -204,8 +205,8 @@ def test_late_odometry_also_moves_an_islands_dead_reckoned_nodes(scene):
 
 
 def test_a_short_odometry_dropout_of_a_driving_robot_costs_nothing(scene):
-    """r1 loses 0.95 s of odometry while driving. A short gap continues the interval before it; it
-    used to stand still with the odometry's own noise, a confident wrong factor: 80 measurements
+    """r1 loses 0.95 s of odometry while driving. A short gap continues the interval before it;
+    standing still with the odometry's own noise instead is a confident wrong factor: 80 measurements
     gated and the fleet 2 m off."""
     t0 = scene.start_ns + 15_000_000_000
     kept = [o for o in scene.observations
@@ -242,7 +243,7 @@ def _standing_robot_sees_landmark(prior_var: float, true_xy, n: int = 20) -> Sha
 
 def test_the_gate_uses_a_loose_landmark_prior_and_a_refusal_leaves_no_node():
     """A landmark known to 1 m and truly 1 sigma off: the gate tests with iSAM2's marginal of it, so
-    the correct sightings pass (counted exact, 10 of 12 were refused). A landmark mapped 1 m wrong
+    the correct sightings pass (with the landmark counted exact, 10 of the 12 are refused). A landmark mapped 1 m wrong
     with a 1 mm prior (surveyed, exact): every sighting is refused, and a refused measurement leaves
     no node behind (the gate linearises the closed-form model at the carried poses and builds no node)."""
     loose = _standing_robot_sees_landmark(1.0, (5.0, 1.0))
@@ -281,7 +282,7 @@ def test_a_clock_jump_is_one_segment_and_a_late_map_still_counts():
 def test_odometry_before_the_first_node_is_counted_not_a_crash():
     """Odometry that arrives after a later interval already started the robot's track ends before its
     first node: it is counted and dropped, and a measurement stamped there is counted as having no
-    odometry (it used to raise out of process())."""
+    odometry, not an exception out of process() (which would fail the server's step)."""
     from fleetloc.factors import Odometry, RangeBearing
 
     s, psd = 1_000_000_000, ((1e-4, 0.0, 0.0), (0.0, 1e-4, 0.0), (0.0, 0.0, 1e-4))
