@@ -257,8 +257,9 @@ class SharedGraph:
         return self.frames.estimate(robot, stamp_ns, with_cov)
 
     def smoothed(self, robot: str, stamp_ns: int, with_cov: bool = False, exact: bool = False) -> PoseEstimate | None:
-        """The solver's current smoothed estimate of `robot` at stamp_ns, read from it now (not the
-        node's insertion guess, which estimate() uses for past nodes between updates).
+        """The solver's current smoothed estimate of `robot` at stamp_ns, read from it now (estimate()
+        serves a robot's latest node from the value read after the last update, and a node still
+        pending from its guess; this one reads the solver, e.g. after refine()).
 
         exact=True: the node at exactly stamp_ns, its value T_k and marginal P_k as the solver holds
         them (None without such a node). exact=False: the latest node k at or before stamp_ns carried
