@@ -25,24 +25,9 @@ from fleetloc.factors import Odometry, Range, codec, registry
 from fleetloc.factors.base import Observation, diag
 from fleetloc.factors.spec import KindSpec, MeasurementModel, TargetRange
 from fleetloc.transports.rerun_sink import measurement_line
+from fixed_context import Ctx
 
 OBSERVER, TARGET = gtsam.Pose2(1.0, -2.0, 0.7), gtsam.Pose2(3.5, 0.5, -1.2)
-
-
-class Ctx:
-    """A FactorContext over fixed keys: observer "a" 1, target robot "b" 2."""
-
-    def pose_key(self, robot, stamp_ns):
-        return {"a": 1, "b": 2}[robot]
-
-    def landmark_key(self, landmark):
-        return 3
-
-    def observed_landmark_key(self, landmark, stamp_ns):
-        return 3
-
-    def robust(self, noise):
-        return noise
 
 
 def test_every_kind_is_declared_next_to_its_dataclass():

@@ -16,6 +16,7 @@ from fleetloc.factors import (Bearing, DecodeError, LandmarkPosition, Odometry, 
 from fleetloc.factors import codec
 from fleetloc.factors.base import diag
 from fleetloc.factors.odometry import compose, exp_xyt
+from fixed_context import Ctx
 
 OBS_POSE = gtsam.Pose2(1.0, -2.0, 0.7)
 TGT_POSE = gtsam.Pose2(3.5, 0.5, -1.2)
@@ -44,22 +45,6 @@ def exact(kind: str, target_kind: str = "robot"):
         z = OBS_POSE.between(TGT_POSE)
         return RelativePose(**common, pose_xyt=(z.x(), z.y(), z.theta()), cov_3x3=diag(0.05, 0.05, 0.02))
     raise KeyError(kind)
-
-
-class Ctx:
-    """A FactorContext over fixed keys: observer 1, target robot 2, landmark 3."""
-
-    def pose_key(self, robot, stamp_ns):
-        return {"a": 1, "b": 2}[robot]
-
-    def landmark_key(self, landmark):
-        return 3
-
-    def observed_landmark_key(self, landmark, stamp_ns):
-        return 3
-
-    def robust(self, noise):
-        return noise
 
 
 CASES = [(k, t) for k in ("range", "bearing", "range_bearing", "relative_position") for t in ("robot", "landmark")]
