@@ -32,6 +32,9 @@ from fleetloc.calibration.vce import Probes
 
 WHITE_WINDOW_S = 2.0
 CORRELATED_WINDOW_S = 10.0
+#: a window variance factor is taken within [MIN, MAX] of the white model's (the heading's straight-line
+#: term can sit at the VCE's floor, 1/20 of what a window shows)
+MIN_VARIANCE_FACTOR, MAX_VARIANCE_FACTOR = 0.25, 1e4
 
 
 @dataclass(frozen=True)
@@ -76,20 +79,27 @@ def odometry_factors(ev: Evaluator, rows: Rows, lin: Linearised, probes: Probes)
         if len(rs) < 10:
             return {}, {}, {"why": f"fewer than 10 windows of {window:g} s"}
         fx = {ch: float(np.mean(rs[:, j] ** 2) / np.mean(ss[:, j] ** 2)) for j, ch in ((0, "v"), (1, "vy"))}
-        # heading: squared sum ~ kappa (a s_w^2 T + b s_t^2 A), kappa the fit's shrinkage of a white sum
-        et, ea = _window_sums(sw ** 2 * dt, seg_robot, length), _window_sums(st ** 2 * turned, seg_robot, length)
-        kappa = float(np.mean(ss[:, 2] ** 2) / np.mean(et + ea))
+        # heading: the squared window sum ~ kappa (q_w sum T + q_t sum A), kappa the fit's shrinkage
+        # of a white window sum (simulated over expected); q_w, q_t are this window length's
+        # variances themselves, not factors on the VCE's (which may sit at its floor)
+        et, ea = _window_sums(dt, seg_robot, length), _window_sums(turned, seg_robot, length)
+        kappa = float(np.mean(ss[:, 2] ** 2) / np.mean(sw ** 2 * et + st ** 2 * ea))
         x = np.c_[et, ea] * kappa
-        wgt = 1.0 / np.maximum(et + ea, 1e-18)
-        coef = np.linalg.lstsq(x * wgt[:, None], rs[:, 2] ** 2 * wgt, rcond=None)[0]
-        if st == 0 or coef[1] <= 0:
-            coef = np.array([float(np.sum(rs[:, 2] ** 2 * wgt) / np.sum(x[:, 0] * wgt)), 1.0])
-        fx["w"], fx["turn"] = max(float(coef[0]), 1e-6), max(float(coef[1]), 1e-6)
+        wgt = 1.0 / np.maximum(sw ** 2 * et + st ** 2 * ea, 1e-18) ** 2
+        q = np.linalg.lstsq(x * np.sqrt(wgt)[:, None], rs[:, 2] ** 2 * np.sqrt(wgt), rcond=None)[0]
+        if st == 0 or q[1] <= 0:
+            q = np.array([float(np.sum(rs[:, 2] ** 2 * x[:, 0] * wgt) / np.sum(x[:, 0] ** 2 * wgt)), 0.0])
+        fx["w"] = max(float(q[0]), 0.0) / sw ** 2
+        fx["turn"] = max(float(q[1]), 0.0) / st ** 2 if st > 0 else 1.0
         f[label] = fx
         rep[f"{window:g}s"] = {"windows": int(len(rs)), "variance_factor": fx, "fit_shrinkage": kappa}
     for ch in ("v", "vy", "w", "turn"):
-        dens[ch] = math.sqrt(f["white"][ch])
-        out[f"odometry_{ch}"] = math.sqrt(f["correlated"][ch] / f["white"][ch])
+        # a term the regression cannot see (its sigma at the VCE floor, its factor at the clip) keeps
+        # the VCE's sigma rather than collapsing to nothing
+        white = min(max(f["white"][ch], MIN_VARIANCE_FACTOR), MAX_VARIANCE_FACTOR)
+        corr = min(max(f["correlated"][ch], MIN_VARIANCE_FACTOR), MAX_VARIANCE_FACTOR)
+        dens[ch] = math.sqrt(white)
+        out[f"odometry_{ch}"] = max(math.sqrt(corr / white), 1.0)
     return out, dens, rep
 
 

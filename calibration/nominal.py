@@ -12,8 +12,8 @@ covariances are cautious rather than confident:
 | odometry sideways density [m/s sqrt(s)] | 0.01 | 0.0015 | 0.002-0.004 |
 | odometry heading density [rad/s sqrt(s)] | 0.03 | 0.0023 (+ 0.094 rad/sqrt(rad) turned) | 0.002-0.008 |
 | heading noise per angle turned [rad/sqrt(rad)] | 0.15 | 0.094 | - |
-| bearing sigma [rad] | 0.03 | 0.0045-0.0089 | - |
-| range sigma [m] | 0.10 (UWB: 0.10) | 0.011-0.050 | 0.036-0.052 |
+| bearing sigma [rad] | 0.05 | 0.0045-0.0089 (uncalibrated: biases to 0.024, edge bends to 0.019) | - |
+| range sigma [m] | 0.25 | 0.011-0.050 (uncalibrated: 6-9% short at the image edge) | 0.036-0.052 |
 
 No time-correlation inflation is applied on top (the sigmas already cover it: the identified models
 inflate by 1.3-5x for it). The numbers are a choice, not a measurement: the point is that nothing
@@ -26,8 +26,8 @@ from fleetloc.datasets.mrclam_noise import NoiseParams, RangeBearingNoise
 
 #: (forward [m/s sqrt(s)], sideways [m/s sqrt(s)], heading [rad/s sqrt(s)], per angle turned [rad/sqrt(rad)])
 NOMINAL_ODOMETRY = (0.03, 0.01, 0.03, 0.15)
-NOMINAL_BEARING_RAD = 0.03
-NOMINAL_RANGE_M = 0.10
+NOMINAL_BEARING_RAD = 0.05
+NOMINAL_RANGE_M = 0.25
 
 
 def nominal_camera() -> RangeBearingNoise:

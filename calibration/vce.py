@@ -13,7 +13,8 @@ tr(H_G) = E[u_G^T (H u)_G], one solve of the normal equations per probe (the Sch
 step used). Robust: rows whose factor is beyond the kernel's gross threshold (weight 0) are left
 out, and the others are taken unweighted (a Huber-downweighted row counts its whole residual).
 The heading rows carry two components, s_w^2 T + s_t^2 A (noise_state): their update is the
-weighted least squares of e_i^2 / rho on (T_i, A_i), rho the rows' mean redundancy, weights the
+weighted least squares of e_i^2 on (r_i T_i, r_i A_i), r_i = 1 - H_ii each row's own redundancy
+(Probes.diagonal: noisy per row, unbiased, and averaged over thousands of rows), weights the
 inverse squared model variance.
 
 The same probes give the residuals the white model would leave, (I - H) u: the reference for the
@@ -41,6 +42,11 @@ class Probes:
 
     u: np.ndarray
     hu: np.ndarray
+
+    def diagonal(self, rows: np.ndarray) -> np.ndarray:
+        """Per row an unbiased (noisy: sd ~ sqrt(2 / K)) estimate of its hat-matrix diagonal H_ii."""
+        idx = np.flatnonzero(rows) if rows.dtype == bool else rows
+        return np.mean(self.u[idx] * self.hu[idx], axis=1)
 
     def trace(self, rows: np.ndarray) -> float:
         """tr(H) over `rows` (a mask over the first rows, or indices)."""
@@ -107,8 +113,11 @@ def update(sig: Sigmas, lin: Linearised, raw: np.ndarray, row_sigma: np.ndarray,
         if rows.sum() < MIN_ROWS:
             continue
         rho = 1.0 - probes.trace(rows) / rows.sum()
-        e2 = raw[rows] ** 2 / max(rho, 1e-3)
-        t, a = odometry_dt[rows], odometry_turned[rows]
+        # per row redundancy: a straight segment's heading is pinned by the nodes around it far more
+        # than a turning one's, so one mean redundancy would bias the two terms apart
+        red = np.clip(1.0 - probes.diagonal(rows), 0.02, 1.0)
+        e2 = raw[rows] ** 2
+        t, a = odometry_dt[rows] * red, odometry_turned[rows] * red
         sw2, st2 = odo[pl][2] ** 2, odo[pl][3] ** 2
         var = sw2 * t + st2 * a
         if turn_term:
