@@ -117,3 +117,44 @@ def test_truth_from_pose_stamped_and_odometry():
     assert convert.truth_xyt(interfaces.POSE_STAMPED, ps) == pytest.approx((1, 2, -2.5))
     with pytest.raises(TypeError):
         convert.truth_xyt("std_msgs/msg/String", ps)
+
+
+def test_messages_filled_in_place_serialize_as_freshly_built_ones():
+    """The server's outbound reuses one message per robot and one CDR buffer per type: each
+    estimate's bytes equal those of a message built for it alone (rosbags' own serializer)."""
+    store = interfaces.typestore()
+    write_pose = convert.CdrWriter(interfaces.POSE_WITH_COVARIANCE_STAMPED, store)
+    write_tf = convert.CdrWriter(interfaces.TF_MESSAGE, store)
+    msg, tf = convert.empty_pose_estimate("map", store), store.types[interfaces.TF_MESSAGE](transforms=[])
+    transforms: dict[str, object] = {}
+    cov = ((0.04, 0.003, 0.001), (0.003, 0.01, -0.002), (0.001, -0.002, 0.0009))
+    for k, robots in enumerate((["r1"], ["r1", "r22"], ["r22"])):  # the /tf message grows and shrinks
+        ests = [RobotEstimate.build(r, T0 + k, (1.0 + k, -2.0, 0.4 * k - 1.0), cov if k != 1 else None,
+                                    ref_T_odom=(0.5 * k, -1.0, 0.3), linked=True) for r in robots]
+        for est in ests:
+            fresh = bytes(store.serialize_cdr(convert.estimate_pose(est, "map", store),
+                                              interfaces.POSE_WITH_COVARIANCE_STAMPED))
+            assert write_pose(convert.fill_pose_estimate(msg, est)) == fresh
+        tf.transforms = [convert.fill_transform(transforms.setdefault(e.robot, convert.empty_transform(e.robot)), e)
+                         for e in ests]
+        assert write_tf(tf) == bytes(store.serialize_cdr(convert.estimates_tf(ests, "map", store),
+                                                         interfaces.TF_MESSAGE))
+
+
+def test_the_cached_reader_decodes_as_the_typestore_and_refuses_what_it_refuses():
+    from rosbags.serde import SerdeError
+
+    store = interfaces.typestore()
+    est = RobotEstimate.build("r1", T0, (1.0, 2.0, 0.3), ((0.04, 0.0, 0.0), (0.0, 0.01, 0.0), (0.0, 0.0, 0.0009)),
+                              linked=True)
+    raw = bytes(store.serialize_cdr(convert.estimate_pose(est), interfaces.POSE_WITH_COVARIANCE_STAMPED))
+    read = convert.CdrReader(interfaces.POSE_WITH_COVARIANCE_STAMPED, store)
+    got = read(raw)
+    assert convert.pose_xyt(got.pose.pose) == pytest.approx((1.0, 2.0, 0.3))
+    assert np.array_equal(got.pose.covariance, store.deserialize_cdr(raw, interfaces.POSE_WITH_COVARIANCE_STAMPED)
+                          .pose.covariance)
+    for bad in (raw[:3], b"\x07\x01" + raw[2:], raw[:40], raw + bytes(16)):
+        with pytest.raises(SerdeError):
+            store.deserialize_cdr(bad, interfaces.POSE_WITH_COVARIANCE_STAMPED)
+        with pytest.raises(SerdeError):
+            read(bad)

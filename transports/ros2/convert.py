@@ -35,11 +35,13 @@ from __future__ import annotations
 
 import functools
 import math
+import struct
 from dataclasses import dataclass
 from collections.abc import Iterator
 from typing import Any
 
 import numpy as np
+from rosbags.serde import SerdeError
 
 from fleetloc.estimator.types import RobotEstimate
 from fleetloc.factors.base import Observation
@@ -301,7 +303,8 @@ class OdometryIncrements:
         sigma = twist_block(msg.twist.covariance)
         if _positive_definite(sigma):
             dt2 = dt * dt
-            cov = tuple(tuple(v * dt2 for v in row) for row in sigma)
+            (a, b, c), (d, e, f), (g, h, i) = sigma
+            cov = ((a * dt2, b * dt2, c * dt2), (d * dt2, e * dt2, f * dt2), (g * dt2, h * dt2, i * dt2))
         else:
             q2 = self._q2
             cov = ((q2[0] * dt, 0.0, 0.0), (0.0, q2[1] * dt, 0.0), (0.0, 0.0, q2[2] * dt))
@@ -312,17 +315,23 @@ class OdometryIncrements:
 _BLOCK = (0, 1, 5, 6, 7, 11, 30, 31, 35)
 
 
+_BLOCK_INDEX = np.array(_BLOCK)
+
+
 def twist_block(cov6) -> tuple[tuple[float, float, float], ...]:
     """The (x, y, yaw) 3x3 block of a row-major 6x6 covariance (36 floats), as Python floats: read
-    once per odometry message, where numpy's per-call overhead would cost more than the arithmetic."""
-    flat = [float(cov6[i]) for i in _BLOCK]
+    once per odometry message, so one gather and tolist() (numpy scalars, indexed one by one, cost
+    5x that) and the rest in plain Python."""
+    flat = np.asarray(cov6, dtype=float).reshape(-1)[_BLOCK_INDEX].tolist()
     return tuple(flat[0:3]), tuple(flat[3:6]), tuple(flat[6:9])
 
 
 def _positive_definite(m) -> bool:
     """A symmetric 3x3 (tuples) with positive leading minors (Sylvester's criterion), all finite."""
     (a, b, c), (d, e, f), (g, h, i) = m
-    if not all(math.isfinite(v) for v in (a, b, c, d, e, f, g, h, i)):
+    if not a > 0:  # the common zero (unset) covariance, and NaN, end here
+        return False
+    if not math.isfinite(a + b + c + d + e + f + g + h + i):  # any inf or NaN makes the sum one (or huge ones)
         return False
     if not (math.isclose(b, d, rel_tol=1e-9, abs_tol=1e-15) and math.isclose(c, g, rel_tol=1e-9, abs_tol=1e-15)
             and math.isclose(f, h, rel_tol=1e-9, abs_tol=1e-15)):
@@ -419,20 +428,65 @@ def pose_stamped_payloads(stamps_ns, xyt, frame_id: str, store=None) -> Iterator
 
 # ---- estimates out ----------------------------------------------------------------------------
 
-def estimate_pose(est: RobotEstimate, frame_id: str = MAP_FRAME, store=None) -> Any:
-    """geometry_msgs/PoseWithCovarianceStamped of a robot's estimate in `frame_id`; covariance: the
-    (x, y, theta) block rotated into the frame (module docstring), 0 where the estimate has none."""
+def _rotated_block(est: RobotEstimate) -> list[float]:
+    """The estimate's (x, y, theta) covariance rotated into the header frame, row-major (9 floats;
+    zeros without one): C' = J C J^T, J = [[c, -s, 0], [s, c, 0], [0, 0, 1]] at theta, written out
+    because numpy's per-call overhead on a 3x3 costs more than the 27 products."""
+    if est.cov_3x3 is None:
+        return [0.0] * 9
+    (a, b, e), (_, d, f), (_, _, g) = est.cov_3x3  # symmetric: the upper triangle
+    c, s = math.cos(est.xyt[2]), math.sin(est.xyt[2])
+    xx = c * c * a - 2 * c * s * b + s * s * d
+    yy = s * s * a + 2 * c * s * b + c * c * d
+    xy = c * s * (a - d) + (c * c - s * s) * b
+    xt, yt = c * e - s * f, s * e + c * f
+    return [xx, xy, xt, xy, yy, yt, xt, yt, float(g)]
+
+
+def empty_pose_estimate(frame_id: str = MAP_FRAME, store=None) -> Any:
+    """A geometry_msgs/PoseWithCovarianceStamped in `frame_id` for fill_pose_estimate to write into."""
     store = store or ifc.typestore()
-    cov = np.zeros((3, 3))
-    if est.cov_3x3 is not None:
-        c, s = math.cos(est.xyt[2]), math.sin(est.xyt[2])
-        J = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-        cov = J @ np.asarray(est.cov_3x3, dtype=float) @ J.T
+    return store.types[ifc.POSE_WITH_COVARIANCE_STAMPED](
+        header=header(0, frame_id, store),
+        pose=store.types["geometry_msgs/msg/PoseWithCovariance"](pose=planar_pose((0.0, 0.0, 0.0), store),
+                                                                 covariance=np.zeros(36)))
+
+
+def fill_pose_estimate(msg: Any, est: RobotEstimate) -> Any:
+    """Write a robot's estimate into a PoseWithCovarianceStamped in place (its frame untouched):
+    stamp, pose, and the covariance rotated into the frame (module docstring; 0 where the estimate
+    has none, z, roll and pitch always 0)."""
+    set_stamp(msg.header, est.stamp_ns)
+    set_planar_pose(msg.pose.pose, est.xyt)
+    msg.pose.covariance[list(_BLOCK)] = _rotated_block(est)
+    return msg
+
+
+def estimate_pose(est: RobotEstimate, frame_id: str = MAP_FRAME, store=None) -> Any:
+    """geometry_msgs/PoseWithCovarianceStamped of a robot's estimate in `frame_id` (fill_pose_estimate)."""
+    return fill_pose_estimate(empty_pose_estimate(frame_id, store), est)
+
+
+def empty_transform(robot: str, frame_id: str = MAP_FRAME, store=None) -> Any:
+    """A geometry_msgs/TransformStamped `frame_id` -> `<robot>/odom` for fill_transform to write into."""
+    store = store or ifc.typestore()
     t = store.types
-    return t[ifc.POSE_WITH_COVARIANCE_STAMPED](
-        header=header(est.stamp_ns, frame_id, store),
-        pose=t["geometry_msgs/msg/PoseWithCovariance"](pose=planar_pose(est.xyt, store),
-                                                       covariance=_planar_6x6(cov).reshape(-1)))
+    v3, q = t["geometry_msgs/msg/Vector3"], t["geometry_msgs/msg/Quaternion"]
+    return t["geometry_msgs/msg/TransformStamped"](
+        header=header(0, frame_id, store), child_frame_id=odom_frame(robot),
+        transform=t["geometry_msgs/msg/Transform"](translation=v3(x=0.0, y=0.0, z=0.0),
+                                                   rotation=q(x=0.0, y=0.0, z=0.0, w=1.0)))
+
+
+def fill_transform(tr: Any, est: RobotEstimate) -> Any:
+    """Write ref_T_odom (x [m], y [m], theta [rad]) of a linked estimate into a TransformStamped in
+    place, at the estimate's stamp."""
+    x, y, th = est.ref_T_odom_xyt
+    set_stamp(tr.header, est.stamp_ns)
+    v, q = tr.transform.translation, tr.transform.rotation
+    v.x, v.y, v.z = float(x), float(y), 0.0
+    q.x, q.y, q.z, q.w = 0.0, 0.0, math.sin(th / 2), math.cos(th / 2)
+    return tr
 
 
 def estimate_tf(est: RobotEstimate, frame_id: str = MAP_FRAME, store=None) -> Any | None:
@@ -446,15 +500,52 @@ def estimates_tf(estimates: list[RobotEstimate], frame_id: str = MAP_FRAME, stor
     among `estimates`, each at its estimate's stamp (ROS's /tf carries many transforms per message);
     None when none is linked."""
     store = store or ifc.typestore()
-    t = store.types
-    transforms = []
-    for est in estimates:
-        if est.ref_T_odom_xyt is None:
-            continue
-        x, y, th = est.ref_T_odom_xyt
-        transforms.append(t["geometry_msgs/msg/TransformStamped"](
-            header=header(est.stamp_ns, frame_id, store), child_frame_id=odom_frame(est.robot),
-            transform=t["geometry_msgs/msg/Transform"](
-                translation=t["geometry_msgs/msg/Vector3"](x=float(x), y=float(y), z=0.0),
-                rotation=t["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=math.sin(th / 2), w=math.cos(th / 2)))))
-    return t[ifc.TF_MESSAGE](transforms=transforms) if transforms else None
+    transforms = [fill_transform(empty_transform(e.robot, frame_id, store), e)
+                  for e in estimates if e.ref_T_odom_xyt is not None]
+    return store.types[ifc.TF_MESSAGE](transforms=transforms) if transforms else None
+
+
+class CdrWriter:
+    """Serializes messages of one type to CDR (little-endian, with the 4-byte encapsulation header)
+    with rosbags' generated serializer for the type, looked up once, into a buffer reused while the
+    size stays the same: Typestore.serialize_cdr looks the type up, allocates and copies per call,
+    3x the cost of the serialization itself for a pose."""
+
+    def __init__(self, msgtype: str, store=None) -> None:
+        self._store = store or ifc.typestore()
+        msgdef = self._store.get_msgdef(msgtype)
+        self._size, self._write = msgdef.getsize_cdr, msgdef.serialize_cdr_le
+        self._buf = bytearray()  # sized by the first message
+
+    def __call__(self, msg: Any) -> bytes:
+        """The message's CDR bytes (a copy: the buffer is written again by the next call)."""
+        size = 4 + self._size(0, msg, self._store)
+        if len(self._buf) != size:
+            self._buf = bytearray(size)
+            self._buf[1] = 1  # little-endian CDR: encapsulation 0x0001
+        self._write(memoryview(self._buf)[4:], 0, msg, self._store)
+        return bytes(self._buf)
+
+
+class CdrReader:
+    """Deserializes CDR payloads (with the 4-byte encapsulation header, either byte order) of one
+    message type with rosbags' generated deserializers for the type, looked up once: what
+    Typestore.deserialize_cdr does, without its per-call lookup. rosbags' SerdeError for a payload
+    that is not the type's (short, garbled, too long)."""
+
+    def __init__(self, msgtype: str, store=None) -> None:
+        self._store = store or ifc.typestore()
+        self.msgtype = msgtype
+        msgdef = self._store.get_msgdef(msgtype)
+        self._cls, self._le, self._be = msgdef.cls, msgdef.deserialize_cdr_le, msgdef.deserialize_cdr_be
+
+    def __call__(self, raw: bytes) -> Any:
+        if len(raw) < 4 or raw[0] != 0 or raw[1] > 1:
+            raise SerdeError("Invalid or unsupported CDR encapsulation.")
+        try:
+            msg, pos = (self._le if raw[1] else self._be)(memoryview(raw)[4:], 0, self._cls, self._store)
+        except (struct.error, UnicodeDecodeError, ValueError) as exc:
+            raise SerdeError(f"Could not deserialize {self.msgtype!r}: {exc}") from exc
+        if pos + 4 + 3 < len(raw):  # at most 3 bytes of padding after the message
+            raise SerdeError(f"CDR message size mismatch for {self.msgtype!r}.")
+        return msg

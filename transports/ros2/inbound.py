@@ -28,10 +28,10 @@ fleetloc). A map's `ignore` topics are only counted.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 from collections import OrderedDict
 from dataclasses import dataclass
-from typing import Any
 
 import zenoh
 
@@ -99,6 +99,7 @@ class Route:
     robot:   the observer (odometry, measurements, a UWB range's first node's robot) or the robot the
              refusals of the key go to
     owner:   the subscription that handles the key (a sample arrives once per matching subscription)
+    decode:  the payload's deserializer (the key's type, with the definitions its hash names)
     problem: set when every sample of the key is rejected, before anything is decoded
     target:  a UWB range's (target, target kind)"""
 
@@ -108,7 +109,7 @@ class Route:
     owner: str
     rule: TopicRule | None = None
     msgtype: str = ""
-    store: Any = None
+    decode: convert.CdrReader | None = None
     problem: Rejection | None = None
     target: tuple[str, str] | None = None
 
@@ -175,8 +176,10 @@ class Ros2Inbound:
                 UNKNOWN_ROBOT, f"{tk.topic}: robot {robot!r} is not a robot id (1-64 of A-Za-z0-9_-, not "
                                f"{', '.join(sorted(RESERVED_IDS))})", "ros2: bad robot id"))
         problem = self._type_problem(tk.topic, robot, rule, groups, tk.msgtype, tk.type_hash)
-        store = ifc.typestore(self._hashless if tk.type_hash == NO_TYPE_HASH else self.distro)
-        return Route(key, tk.topic, robot, owner, rule, tk.msgtype, store, problem, target)
+        decode = None
+        if problem is None:
+            decode = _reader(tk.msgtype, self._hashless if tk.type_hash == NO_TYPE_HASH else self.distro)
+        return Route(key, tk.topic, robot, owner, rule, tk.msgtype, decode, problem, target)
 
     def _type_problem(self, topic: str, robot: str, rule: TopicRule, groups: dict[str, str], msgtype: str,
                       key_hash: str) -> Rejection | None:
@@ -212,7 +215,7 @@ class Ros2Inbound:
             return _reject(robot, f"{topic}: {exc}", "ros2: no or bad attachment")
         boot, seq = att.gid.hex(), att.seq
         try:
-            msg = route.store.deserialize_cdr(payload, route.msgtype)
+            msg = route.decode(payload)
         except Exception as exc:  # noqa: BLE001 - rosbags raises whatever a short or garbled buffer makes
             return _reject(robot, f"{topic}: payload does not decode as {route.msgtype} ({type(exc).__name__})",
                            "ros2: payload does not decode", boot, seq)
@@ -288,6 +291,12 @@ def subscriptions(domain: int, tmap: TopicMap) -> tuple[str, ...]:
     kept = [e for i, e in enumerate(exprs)
             if not any(j != i and o.includes(e) and not (e.includes(o) and j > i) for j, o in enumerate(exprs))]
     return tuple(str(e) for e in kept)
+
+
+@functools.cache
+def _reader(msgtype: str, distro: str) -> convert.CdrReader:
+    """One deserializer per type and distro, shared by every key that carries it."""
+    return convert.CdrReader(msgtype, ifc.typestore(distro))
 
 
 def _robot_ok(robot: str | None) -> bool:

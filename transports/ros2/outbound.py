@@ -73,6 +73,13 @@ class Ros2Outbound:
         self._node_token = session.liveliness().declare_token(self._node.token())
         self._endpoints: dict[str, _Endpoint] = {}
         self._eids = itertools.count(1)
+        # one message object per robot, filled in place for each estimate, and one serializer per type:
+        # building a pose's dozen rosbags objects cost 4x serializing it (convert.CdrWriter)
+        self._poses: dict[str, Any] = {}
+        self._transforms: dict[str, Any] = {}
+        self._tf = self._store.types[ifc.TF_MESSAGE](transforms=[])
+        self._write_pose = convert.CdrWriter(ifc.POSE_WITH_COVARIANCE_STAMPED, self._store)
+        self._write_tf = convert.CdrWriter(ifc.TF_MESSAGE, self._store)
         #: estimates of robots without a ROS-name id (no pose topic)
         self.skipped = 0
 
@@ -98,19 +105,28 @@ class Ros2Outbound:
         linked = [e for e in estimates if e.linked]
         if not linked:
             return 0
-        st = self._store
         puts = 0
         for est in linked:
             if _ROS_NAME.match(est.robot) is None:
                 self.skipped += 1
                 continue
-            msg = convert.estimate_pose(est, self.frame_id, st)
+            msg = self._poses.get(est.robot)
+            if msg is None:
+                msg = self._poses[est.robot] = convert.empty_pose_estimate(self.frame_id, self._store)
             self._endpoint(pose_topic(est.robot), ifc.POSE_WITH_COVARIANCE_STAMPED).put(
-                bytes(st.serialize_cdr(msg, ifc.POSE_WITH_COVARIANCE_STAMPED)))
+                self._write_pose(convert.fill_pose_estimate(msg, est)))
             puts += 1
-        tf = convert.estimates_tf(linked, self.frame_id, st)
-        if tf is not None:
-            self._endpoint(TF_TOPIC, ifc.TF_MESSAGE).put(bytes(st.serialize_cdr(tf, ifc.TF_MESSAGE)))
+        transforms = []
+        for est in linked:
+            if est.ref_T_odom_xyt is None:
+                continue
+            tr = self._transforms.get(est.robot)
+            if tr is None:
+                tr = self._transforms[est.robot] = convert.empty_transform(est.robot, self.frame_id, self._store)
+            transforms.append(convert.fill_transform(tr, est))
+        if transforms:
+            self._tf.transforms = transforms
+            self._endpoint(TF_TOPIC, ifc.TF_MESSAGE).put(self._write_tf(self._tf))
             puts += 1
         return puts
 
