@@ -32,6 +32,10 @@ Accept. A frame is accepted only when the ranges determine it:
   exceed the best's by at least `min_alternative_delta` s^2 (a likelihood-ratio margin, 4 sigma by
   default). Ranges are blind to a reflection, and a nearly collinear geometry leaves a second,
   mirror-like frame that is locally well determined.
+Held ranges. At most `max_ranges` are held, so a solve's cost stays bounded; beyond that the one
+dropped is the oldest of the most crowded (p_odom, q_ref) cell of `cell_m` (RangeAligner.add), not the
+oldest overall: the heading is fixed by the baseline the island drove, and a window of the latest
+ranges forgets it (UWB's ~35 ranges/s fill 200 in 6 s).
 Misassociated ranges are outliers of the truncated cost; the inlier fraction keeps a wrong frame
 that explains only some of them out. With few ranges a wrong frame can still fit all of them (one
 outlier among 15 ranges on a simulated team did): the graph therefore takes a frame only when two
@@ -42,6 +46,7 @@ alignment of a rigid frame, so it is written here.
 
 from __future__ import annotations
 
+import bisect
 import math
 from dataclasses import dataclass, field
 from typing import NamedTuple
@@ -85,18 +90,45 @@ class RangeAligner:
     max_position_sd_m: float = 0.1  # of the island's centroid, per axis [m]
     max_heading_sd_rad: float = math.radians(3.0)
     min_alternative_delta: float = 16.0  # cost margin of the best over another minimum [s^2 units]
-    max_ranges: int = 200  # the latest ones are kept
+    max_ranges: int = 200  # held at most; beyond it the most redundant one goes (`add`)
+    #: cell size of the geometry the thinning compares [m]: two ranges whose both ends are within it
+    #: of each other's say nearly the same thing (the ranges' sigmas are 0.05-0.3 m)
+    cell_m: float = 0.1
     #: a solve costs a few ms: `due` asks for one every this many ranges
     solve_every: int = 5
-    evidence: list[RangeEvidence] = field(default_factory=list)
-    added: int = 0  # ranges added since the last clear (the oldest beyond max_ranges are dropped)
+    evidence: list[RangeEvidence] = field(default_factory=list)  # held, in arrival order
+    added: int = 0  # ranges added since the last clear (held or thinned out)
     _last: Xyt | None = field(default=None, repr=False)  # the previous due solve's frame (try_solve)
+    _cells: dict[tuple[int, int, int, int], list[int]] = field(default_factory=dict, repr=False)
+    _order: list[int] = field(default_factory=list, repr=False)  # arrival number of each held range
 
     def add(self, e: RangeEvidence) -> None:
+        """Hold `e`; beyond max_ranges, drop the oldest range of the most crowded geometry cell.
+
+        The heading's sd is about sigma / (L sqrt(n)), L the spread of the island's positions: what
+        fixes the rotation is the baseline the robot drove, so the evidence must span its whole path
+        (keeping the latest max_ranges only, a robot at UWB's ~35 ranges/s held its last 6 s: 0.23 m
+        of a 1.0 x 2.0 m track on TIERS, and its heading sd stayed above the limit). A cell is the
+        pair (p_odom, q_ref) quantised to cell_m, (floor(p / cell_m), floor(q / cell_m)); the one
+        with the most ranges is where more say least, and among equally crowded cells the one whose
+        oldest range is oldest gives way (so a robot whose every range is new geometry keeps its
+        latest ones). The cost stays bounded, max_ranges held and O(max_ranges) per add, and until
+        max_ranges have come nothing is dropped."""
+        key = (math.floor(e.p_odom[0] / self.cell_m), math.floor(e.p_odom[1] / self.cell_m),
+               math.floor(e.q_ref[0] / self.cell_m), math.floor(e.q_ref[1] / self.cell_m))
         self.evidence.append(e)
+        self._order.append(self.added)
+        self._cells.setdefault(key, []).append(self.added)
         self.added += 1
-        if len(self.evidence) > self.max_ranges:
-            del self.evidence[0]
+        if len(self.evidence) <= self.max_ranges:
+            return
+        crowded = max(self._cells, key=lambda k: (len(self._cells[k]), -self._cells[k][0]))
+        members = self._cells[crowded]
+        gone = members.pop(0)
+        if not members:
+            del self._cells[crowded]
+        i = bisect.bisect_left(self._order, gone)
+        del self._order[i], self.evidence[i]
 
     def due(self) -> bool:
         """A solve is worth trying now: min_ranges have come, then every solve_every-th range."""
@@ -104,6 +136,8 @@ class RangeAligner:
 
     def clear(self) -> None:
         self.evidence.clear()
+        self._cells.clear()
+        self._order.clear()
         self.added = 0
         self._last = None
 

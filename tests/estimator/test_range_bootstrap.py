@@ -152,3 +152,37 @@ def test_coordinates_far_from_the_origin_lose_nothing():
     far = _aligner(p, q + np.array([1e5, -1e5]), 0.04, seed=7, frame=far_frame).solve()
     assert near is not None and far is not None
     assert abs(far[0] - 1e5 - near[0]) < 1e-6 and abs(far[1] + 1e5 - near[1]) < 1e-6 and abs(far[2] - near[2]) < 1e-9
+
+
+def test_held_ranges_span_the_whole_path_when_more_come_than_are_kept():
+    """A robot driving an L (1 m, then 2 m) slowly past four anchors, ranging 2000 times (UWB's
+    ~35/s for a minute): the aligner holds max_ranges of them, spread over the whole L, and the frame
+    is determined; the latest 200 alone (its last 0.3 m, a straight stretch) leave the heading free."""
+    n, anchors = 2000, np.array([[-2.0, -2.0], [6.0, -1.5], [5.5, 6.0], [-1.5, 5.0]])
+    s = np.linspace(0.0, 3.0, n)  # arc length along the L [m]
+    p = np.column_stack([np.minimum(s, 1.0), np.maximum(s - 1.0, 0.0)])
+    q = anchors[np.arange(n) % len(anchors)]
+    rng = np.random.default_rng(8)
+    r = np.linalg.norm(_to_ref(TRUE_FRAME, p) - q, axis=1) + rng.normal(0.0, 0.1, n)
+    thinned, latest = RangeAligner(), RangeAligner()
+    for i, (qi, pi, ri) in enumerate(zip(q, p, r)):
+        thinned.add(RangeEvidence(qi, pi, float(ri), 0.1))
+        if i >= n - latest.max_ranges:
+            latest.add(RangeEvidence(qi, pi, float(ri), 0.1))
+    held = np.array([e.p_odom for e in thinned.evidence])
+    assert len(held) == thinned.max_ranges and thinned.added == n
+    assert held[:, 0].min() < 0.1 and held[:, 1].max() > 1.9  # both ends of the L are still held
+    assert {tuple(e.q_ref) for e in thinned.evidence} == {tuple(a) for a in anchors}
+    found = thinned.solve()
+    assert found is not None and _error(found)[0] < 0.1 and _error(found)[1] < math.radians(3.0)
+    assert latest.solve() is None
+
+
+def test_thinning_keeps_the_latest_ranges_when_every_one_is_new_geometry():
+    """Each range from a new cell (a fast robot): the oldest go first, as a plain window would."""
+    al = RangeAligner(max_ranges=10)
+    for k in range(25):
+        al.add(RangeEvidence(np.zeros(2), np.array([k * 1.0, 0.0]), 5.0, 0.1))
+    assert [e.p_odom[0] for e in al.evidence] == [float(k) for k in range(15, 25)]
+    al.clear()
+    assert al.evidence == [] and al.added == 0
