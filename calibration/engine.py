@@ -171,6 +171,13 @@ def _refit(fitted: Fit, problem: Problem, iterations: int = SOLVE_ITERATIONS) ->
 
 def calibrate_problem(problem: Problem) -> Calibration:
     """The calibration of a built problem (module docstring)."""
+    from fleetloc.calibration.blas_threads import single_blas_thread
+
+    with single_blas_thread():
+        return _calibrate_problem(problem)
+
+
+def _calibrate_problem(problem: Problem) -> Calibration:
     from fleetloc.calibration import correlation, significance
     from fleetloc.calibration.output import to_noise_params, to_tiers_dict
 
