@@ -30,6 +30,7 @@ VCE_ITERATIONS = 4
 VCE_TOL = 0.03  # sigmas moving less than this (relative) have settled
 SOLVE_ITERATIONS = 8
 VCE_SOLVE_ITERATIONS = 3
+START_ODOMETRY_FACTOR = 0.1
 
 
 @dataclass(frozen=True)
@@ -70,6 +71,17 @@ def fit(problem: Problem, sigmas: Sigmas | None = None, start: Solution | None =
     theta = np.array([p.nominal for p in problem.params])
     sol = initial_solution(ev, theta) if start is None else start
     sol, _ = optimise(ev, sol, SOLVE_ITERATIONS)
+    if problem.odometry_model == "mount" and not ev.sigmas.range_inflation:
+        # UWB ranges come dense and correlated in time: weighed as independent, they pull the
+        # trajectory along their slow errors and the variance components then read the bend as
+        # odometry noise (TIERS: a fixed point 5-10 cm off the truth). Their correlation is read on
+        # this first, stiff solution (odometry at START_ODOMETRY_FACTOR of nominal), which cannot
+        # follow slow range errors, and the solve weighs each pair by it from here on.
+        from fleetloc.calibration.correlation import uwb_factors
+
+        factors, _ = uwb_factors(ev, rows_at(ev, sol), ev.linearise(sol))
+        ev = Evaluator(problem, replace(ev.sigmas, range_inflation=tuple(float(factors.get(g, 1.0)) for g in problem.groups)))
+        sol, _ = optimise(ev, sol, SOLVE_ITERATIONS)
     history = []
     for i in range(vce_iterations):
         new, comps = vce_round(ev, sol, seed=i)

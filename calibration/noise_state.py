@@ -24,6 +24,10 @@ class Sigmas:
     robot_pool: tuple[int, ...]
     bearing: tuple[float, ...]
     range: tuple[float, ...]
+    #: per group, the factor the solve weighs its range rows by on top of `range`: the time-correlation
+    #: inflation (TIERS' dense, correlated UWB ranges would otherwise bend the trajectory to follow
+    #: their slow errors, and the variance components would then blame the odometry); () = none
+    range_inflation: tuple[float, ...] = ()
 
     def odometry_var(self, robot: int, dt_s: np.ndarray, turned_rad: np.ndarray) -> np.ndarray:
         """(n, 3) variances of robot `robot`'s segment residuals (module docstring)."""

@@ -244,6 +244,8 @@ class Evaluator:
         parts = [np.sqrt(np.maximum(self.sigmas.odometry_var(k, o[2], o[3]), 1e-18)).ravel() for k, o in enumerate(odo)]
         g = self.meas_group[sel]
         sb, sr = np.array(self.sigmas.bearing)[g], np.array(self.sigmas.range)[g]
+        if self.sigmas.range_inflation:
+            sr = sr * np.array(self.sigmas.range_inflation)[g]
         sb = np.where(self.has_b[sel], sb, np.inf)  # a range-only sensor's bearing row weighs nothing
         return np.concatenate(parts + [np.c_[sb, sr].ravel()])
 

@@ -138,4 +138,4 @@ def update(sig: Sigmas, lin: Linearised, raw: np.ndarray, row_sigma: np.ndarray,
     for g, gname in enumerate(groups):
         bearing[g] = scaled(good & (kind == 3) & (unit == g) & np.isfinite(row_sigma), f"{gname}.bearing", bearing[g])
         rng[g] = scaled(good & (kind == 4) & (unit == g), f"{gname}.range", rng[g])
-    return Sigmas(tuple(tuple(v) for v in odo), sig.robot_pool, tuple(bearing), tuple(rng)), out
+    return Sigmas(tuple(tuple(v) for v in odo), sig.robot_pool, tuple(bearing), tuple(rng), sig.range_inflation), out
