@@ -115,8 +115,12 @@ def test_a_garbled_middle_file_is_refused_with_the_number_lost(pristine, tmp_pat
 
 def test_a_garbled_last_file_is_said_and_counted_from_its_summary(tmp_path, caplog):
     with McapLog(tmp_path / "w", "f", max_bytes=4000) as log:
-        for i in range(60):
+        i = 0
+        while len(log.paths) < 3:  # past two roll-overs (a file holds about ten of these)
             log.write_observation(make_obs("range", i))
+            i += 1
+        for j in range(6):  # then six more: the last file has seven, its third garbled below
+            log.write_observation(make_obs("range", i + j))
     last = log.paths[-1]
     in_last = _obs_in(last)
     _garble_framing(last, 2)  # nothing after it tells the count: the file's footer and summary do
