@@ -31,7 +31,7 @@ from fleetloc.calibration.noise_state import Sigmas
 from fleetloc.calibration.solver import Linearised
 
 N_PROBES = 24
-MIN_SIGMA = {"v": 1e-5, "vy": 1e-5, "w": 5e-4, "turn": 0.0, "bearing": 1e-4, "range": 1e-3}
+MIN_SIGMA = {"v": 3e-4, "vy": 3e-4, "w": 5e-4, "turn": 0.0, "bearing": 1e-4, "range": 1e-3}
 #: fewer residuals than this leave a component at its previous value (said in the report)
 MIN_ROWS = 20
 
