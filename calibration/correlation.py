@@ -27,7 +27,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from fleetloc.datasets.mrclam_camera_fit import ar1_factor, lag1_correlation
-from fleetloc.calibration.solver import Evaluator, Linearised, Rows, Solution
+from fleetloc.calibration.rows import Rows
+from fleetloc.calibration.solver import Evaluator, Linearised
 from fleetloc.calibration.vce import Probes
 
 WHITE_WINDOW_S = 2.0

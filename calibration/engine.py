@@ -23,7 +23,9 @@ import numpy as np
 from fleetloc.calibration.initial import initial_solution
 from fleetloc.calibration.noise_state import Sigmas
 from fleetloc.calibration.problem import Problem
-from fleetloc.calibration.solver import Evaluator, Solution, optimise, rows_at, schur_solve
+from fleetloc.calibration.gauss_newton import optimise, schur_solve
+from fleetloc.calibration.rows import rows_at
+from fleetloc.calibration.solver import Evaluator, Solution
 from fleetloc.calibration import vce
 
 VCE_ITERATIONS = 4

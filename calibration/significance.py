@@ -1,7 +1,7 @@
 """Standard errors of the calibration parameters and which of them the data determine.
 
 The parameters' covariance is the inverse of the Schur complement S of the pose block in the
-normal equations (solver.schur_solve), at the solution, with every sigma inflated for its time
+normal equations (gauss_newton.schur_solve), at the solution, with every sigma inflated for its time
 correlation (correlation.Inflation.row_factors): independent factors for correlated errors would
 claim more information than the log holds. A parameter is
 
@@ -21,7 +21,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from fleetloc.calibration.solver import Evaluator, Solution, schur_solve
+from fleetloc.calibration.gauss_newton import schur_solve
+from fleetloc.calibration.solver import Evaluator, Solution
 
 NOT_IDENTIFIED = 0.5
 SIGNIFICANCE = 1.0

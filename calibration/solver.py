@@ -22,8 +22,7 @@ and the free calibration parameters theta (problem.Param). Residuals, each white
 
 The calibration columns of odometry terms and the latency are forward differences through the
 dead reckoning (a full, vectorised re-evaluation); the measurement-model columns are analytic.
-The normal equations are reduced to the parameters by the Schur complement of the sparse pose
-block (one sparse LU per iteration), which also gives the parameters' covariance S^-1 directly.
+The solve itself (banded Schur step, line search) is calibration.gauss_newton.
 
 Robust kernel on each factor's whitened norm z: quadratic to HUBER_K, linear to GROSS_Z, constant
 beyond (a misassociated measurement, a wheel slip: weight 0). IRLS weights rho'(z)/z.
@@ -31,17 +30,15 @@ beyond (a misassociated measurement, a wheel slip: weight 0). IRLS weights rho'(
 
 from __future__ import annotations
 
-import math
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 
 import numpy as np
 import scipy.sparse as sp
-import scipy.sparse.linalg as spla
 
 from fleetloc.calibration.noise_state import Sigmas
 from fleetloc.calibration.odometry_model import DeadReckoning, compose, relative
 from fleetloc.calibration.problem import GROUP_TERMS, ODOMETRY_TERMS, Problem
-from fleetloc.estimator.metrics import se2_exp, se2_log, wrap_angle
+from fleetloc.estimator.metrics import se2_log, wrap_angle
 
 NODE_S = 1.0
 HUBER_K = 2.0
@@ -51,7 +48,6 @@ FD_STEP = {"forward": 1e-5, "turn": 1e-5, "turn_bias_radps": 1e-6, "scale_forwar
            "actuator_lag_s": 1e-3}
 REFERENCE_SIGMA = 1e-4  # the given start pose: held, up to numerics
 GAUGE_SIGMA = 1e-5
-BACKTRACK = 6
 #: a depth camera cannot range a target this far off its axis (datasets.mrclam_noise.MIN_DEPTH_COS)
 MIN_DEPTH_COS = 0.1
 
@@ -506,125 +502,3 @@ def _weights(z: np.ndarray, n_odometry: int = 0) -> np.ndarray:
     w = np.where(z <= HUBER_K, 1.0, np.where(z <= GROSS_Z, HUBER_K / np.maximum(z, 1e-12), 0.0))
     w[:n_odometry] = np.where(z[:n_odometry] <= HUBER_K, 1.0, HUBER_K / np.maximum(z[:n_odometry], 1e-12))
     return w
-
-
-class BandFactor:
-    """Cholesky factor of a symmetric positive definite sparse matrix stored as a band (the pose
-    block in Evaluator.columns' time-major order): `solve(rhs)` for one or many right-hand sides."""
-
-    def __init__(self, a: sp.spmatrix) -> None:
-        from scipy.linalg import cholesky_banded
-
-        coo = sp.triu(a).tocoo()
-        self.u = int(np.max(coo.col - coo.row)) if coo.nnz else 0
-        ab = np.zeros((self.u + 1, a.shape[0]))
-        ab[self.u + coo.row - coo.col, coo.col] = coo.data
-        self.c = cholesky_banded(ab, lower=False, check_finite=False)
-
-    def solve(self, rhs: np.ndarray) -> np.ndarray:
-        from scipy.linalg import cho_solve_banded
-
-        return cho_solve_banded((self.c, False), rhs, check_finite=False)
-
-
-@dataclass(frozen=True)
-class StepResult:
-    iterations: int
-    cost: float
-    converged: bool
-
-
-def schur_solve(lin: Linearised, damping: float = 0.0):
-    """Gauss-Newton step (d_pose, d_theta) of min |r + J d|^2 (+ damping |d|^2 scaled by the
-    diagonal), by the Schur complement on the parameters; also the factor of the pose block, B and
-    the reduced matrix S for covariances and probes."""
-    jp, jt, r = lin.j_pose, lin.j_theta, lin.r
-    a = (jp.T @ jp).tocsc()
-    b = np.asarray(jp.T @ jt)
-    c = jt.T @ jt
-    ga, gt = jp.T @ r, jt.T @ r
-    damping = max(damping, 1e-10)  # numerically singular pose blocks (a node seen by nothing) stay solvable
-    if damping:
-        a = a + sp.diags(damping * np.maximum(a.diagonal(), 1e-9))
-        c = c + np.diag(damping * np.maximum(np.diag(c), 1e-9))
-    lu = BandFactor(a)
-    ainv_b = lu.solve(b) if b.shape[1] else np.zeros((a.shape[0], 0))
-    s = c - b.T @ ainv_b
-    ainv_ga = lu.solve(ga)
-    dt = np.linalg.solve(s, -(gt - b.T @ ainv_ga)) if len(gt) else np.zeros(0)
-    dp = -ainv_ga - ainv_b @ dt
-    return dp, dt, (lu, b, s, ainv_b)
-
-
-def apply_step(ev: Evaluator, sol: Solution, dp: np.ndarray, dt: np.ndarray) -> Solution:
-    new = sol.copy()
-    counts = ev.active_nodes(sol)
-    colmap = ev.columns(counts)
-    for k, n in enumerate(counts):
-        if n:
-            d = dp[colmap[k][:, None] + np.arange(3)]
-            new.poses[k][:n] = compose(sol.poses[k][:n], se2_exp(d) * [1, 1, 0] + np.c_[np.zeros((n, 2)), d[:, 2]])
-    new.theta[ev.free_idx] += dt
-    return new
-
-
-def optimise(ev: Evaluator, sol: Solution, max_iterations: int = 20, tol: float = 1e-6) -> tuple[Solution, StepResult]:
-    """Gauss-Newton with IRLS weights re-taken at each linearisation and a backtracking line search
-    on the robust cost (one factorisation per iteration; a step that does not lower the cost is
-    halved up to BACKTRACK times)."""
-    cost = ev.linearise_cost(sol)
-    it = 0
-    converged = False
-    for it in range(1, max_iterations + 1):
-        lin = ev.linearise(sol)
-        dp, dt, _ = schur_solve(lin, 1e-8)
-        step, improved = 1.0, False
-        for _ in range(BACKTRACK):
-            cand = apply_step(ev, sol, step * dp, step * dt)
-            c_new = ev.linearise_cost(cand)
-            if c_new <= cost:
-                improved = True
-                break
-            step *= 0.5
-        if not improved:
-            converged = True
-            break
-        rel = (cost - c_new) / max(cost, 1e-12)
-        sol, cost = cand, c_new
-        if rel < tol:
-            converged = True
-            break
-    return sol, StepResult(it, cost, converged)
-
-
-@dataclass(frozen=True)
-class Rows:
-    """The raw residual rows at a solution in the order Linearised has them (odometry, then
-    bearing and range per measurement), their sigmas, and per odometry row its segment's duration
-    [s] and angle turned [rad] (NaN for measurement rows); `meas`: the indices of the measurements
-    in the problem."""
-
-    raw: np.ndarray
-    sigma: np.ndarray
-    dt_s: np.ndarray
-    turned_rad: np.ndarray
-    meas: np.ndarray
-    n_odometry_rows: int
-    odometry_robot: np.ndarray  # per odometry segment: robot index
-    odometry_t0_ns: np.ndarray  # per odometry segment: start stamp
-
-
-def rows_at(ev: Evaluator, sol: Solution) -> Rows:
-    drs = ev.dead_reckoning(sol.theta)
-    counts = ev.active_nodes(sol)
-    sel = ev.active_measurements(sol)
-    odo = ev.odometry_residuals(sol, drs, counts)
-    raw = ev.raw_residuals(sol, sol.theta, drs, counts, sel)
-    sig = ev.row_sigmas(sol, drs, counts, sel)
-    dt = np.concatenate([np.repeat(o[2], 3) for o in odo])
-    tu = np.concatenate([np.repeat(o[3], 3) for o in odo])
-    n_odo = len(dt)
-    pad = np.full(len(raw) - n_odo, np.nan)
-    robot = np.concatenate([np.full(len(o[1]), k) for k, o in enumerate(odo)])
-    t0 = np.concatenate([ev.nodes[k][o[1]] for k, o in enumerate(odo)]) if len(robot) else np.zeros(0, dtype=np.int64)
-    return Rows(raw, sig, np.concatenate([dt, pad]), np.concatenate([tu, pad]), np.flatnonzero(sel), n_odo, robot, t0)

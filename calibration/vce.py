@@ -59,7 +59,7 @@ class Probes:
 
 
 def probe(lin: Linearised, factor, n: int = N_PROBES, seed: int = 0) -> Probes:
-    """H u for n Gaussian probes, with the Schur factorisation (lu, B, S, A^-1 B) of solver.schur_solve."""
+    """H u for n Gaussian probes, with the Schur factorisation (lu, B, S, A^-1 B) of gauss_newton.schur_solve."""
     lu, b, s, ainv_b = factor
     rng = np.random.default_rng(seed)
     u = rng.standard_normal((len(lin.r), n))
