@@ -54,7 +54,7 @@ class OdometryStream:
             return self.twist, self.moving
         key = round(float(lag_s), 9)
         if key not in self._cache:
-            from fleetloc.calibration.lag import lagged_rows_fast
+            from fleetloc.tools.calibration.lag import lagged_rows_fast
 
             y0 = np.zeros(2) if self.at_rest else None
             vw = lagged_rows_fast(self.stamps_ns, self.command, lag_s, y0)

@@ -20,13 +20,13 @@ from pathlib import Path
 
 import numpy as np
 
-from fleetloc.calibration.initial import initial_solution
-from fleetloc.calibration.noise_state import Sigmas
-from fleetloc.calibration.problem import Problem
-from fleetloc.calibration.gauss_newton import optimise, schur_solve
-from fleetloc.calibration.rows import rows_at
-from fleetloc.calibration.solver import Evaluator, Solution
-from fleetloc.calibration import vce
+from fleetloc.tools.calibration.initial import initial_solution
+from fleetloc.tools.calibration.noise_state import Sigmas
+from fleetloc.tools.calibration.problem import Problem
+from fleetloc.tools.calibration.gauss_newton import optimise, schur_solve
+from fleetloc.tools.calibration.rows import rows_at
+from fleetloc.tools.calibration.solver import Evaluator, Solution
+from fleetloc.tools.calibration import vce
 
 VCE_ITERATIONS = 4
 VCE_TOL = 0.03  # sigmas moving less than this (relative) have settled
@@ -47,7 +47,7 @@ class Fit:
 
 def nominal_sigmas(problem: Problem) -> Sigmas:
     """The conservative starting sigmas (estimator.calibration.nominal's model)."""
-    from fleetloc.calibration.nominal import NOMINAL_ODOMETRY, NOMINAL_BEARING_RAD, NOMINAL_RANGE_M
+    from fleetloc.tools.calibration.nominal import NOMINAL_ODOMETRY, NOMINAL_BEARING_RAD, NOMINAL_RANGE_M
 
     pooled = problem.odometry_model == "twist"
     n = len(problem.robots)
@@ -79,7 +79,7 @@ def fit(problem: Problem, sigmas: Sigmas | None = None, start: Solution | None =
         # odometry noise (TIERS: a fixed point 5-10 cm off the truth). Their correlation is read on
         # this first, stiff solution (odometry at START_ODOMETRY_FACTOR of nominal), which cannot
         # follow slow range errors, and the solve weighs each pair by it from here on.
-        from fleetloc.calibration.correlation import uwb_factors
+        from fleetloc.tools.calibration.correlation import uwb_factors
 
         factors, _ = uwb_factors(ev, rows_at(ev, sol), ev.linearise(sol))
         ev = Evaluator(problem, replace(ev.sigmas, range_inflation=tuple(float(factors.get(g, 1.0)) for g in problem.groups)))
@@ -99,7 +99,7 @@ def fit(problem: Problem, sigmas: Sigmas | None = None, start: Solution | None =
 def problem_for(source: str, mode: str, *, until_s: float | None = None, from_s: float | None = None) -> Problem:
     """The calibration problem of an MRCLAM directory / `sample:mrclam6`, a TIERS .pyfg file /
     `sample:tiers` (calibration.sources)."""
-    from fleetloc.calibration.sources import mrclam_problem, tiers_problem
+    from fleetloc.tools.calibration.sources import mrclam_problem, tiers_problem
 
     s = str(source)
     if s.endswith(".pyfg") or s == "sample:tiers":
@@ -117,7 +117,7 @@ def select_structure(fitted: Fit) -> tuple[Problem, dict]:
     range where it cuts the range sigma by 10%) on the residuals against the solution's poses; the
     terms dropped are fixed at nominal. TIERS: unchanged."""
     from fleetloc.datasets.mrclam_camera_fit import camera_model
-    from fleetloc.calibration.problem import Param
+    from fleetloc.tools.calibration.problem import Param
 
     ev, sol = fitted.ev, fitted.sol
     p = ev.problem
@@ -185,15 +185,15 @@ def _refit(fitted: Fit, problem: Problem, iterations: int = SOLVE_ITERATIONS) ->
 
 def calibrate_problem(problem: Problem) -> Calibration:
     """The calibration of a built problem (module docstring)."""
-    from fleetloc.calibration.blas_threads import single_blas_thread
+    from fleetloc.tools.calibration.blas_threads import single_blas_thread
 
     with single_blas_thread():
         return _calibrate_problem(problem)
 
 
 def _calibrate_problem(problem: Problem) -> Calibration:
-    from fleetloc.calibration import correlation, significance
-    from fleetloc.calibration.output import to_noise_params, to_tiers_dict
+    from fleetloc.tools.calibration import correlation, significance
+    from fleetloc.tools.calibration.output import to_noise_params, to_tiers_dict
 
     t0 = time.perf_counter()
     fitted = fit(problem)
@@ -221,7 +221,7 @@ def _calibrate_problem(problem: Problem) -> Calibration:
     estimates = significance.judge(ev, sol.theta, se)
     unapplied = {e.name for e in estimates if not e.applied and ev.problem.params[ev.pindex[e.name]].free}
     if unapplied:  # the others re-solved with those at nominal, as the output model will have them
-        from fleetloc.calibration.problem import Param
+        from fleetloc.tools.calibration.problem import Param
 
         why = {e.name: e.why for e in estimates}
         final = replace(ev.problem, params=tuple(Param(q.name, q.nominal, q.prior_sigma, False, why[q.name])
@@ -231,7 +231,7 @@ def _calibrate_problem(problem: Problem) -> Calibration:
         estimates = tuple(replace(e, value=float(sol.theta[i])) if e.applied else e for i, e in enumerate(estimates))
     m = problem.measurements
     counts = np.bincount(m.group[ev.active_measurements(sol)], minlength=len(problem.groups))
-    report = {"source": problem.source, "mode": problem.mode, "method": "self-calibration (fleetloc.calibration): "
+    report = {"source": problem.source, "mode": problem.mode, "method": "self-calibration (fleetloc.tools.calibration): "
               "joint robust solve of poses and calibration, variance components, residual autocorrelation",
               "parameters": {e.name: {"value": e.value, "se": e.se, "nominal": e.nominal, "applied": e.applied,
                                       **({"why": e.why} if e.why else {})} for e in estimates},

@@ -19,7 +19,7 @@ import numpy as np
 
 from fleetloc.datasets.mrclam import RawMrclam, read_raw, subject_name, truncate_raw
 from fleetloc.datasets.mrclam_noise import commanded_to_move
-from fleetloc.calibration.problem import (ODOMETRY_TERMS, Measurements, OdometryStream, Param, Problem,
+from fleetloc.tools.calibration.problem import (ODOMETRY_TERMS, Measurements, OdometryStream, Param, Problem,
                                                     group_params)
 from fleetloc.estimator.metrics import se2_log
 

@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from fleetloc.calibration.problem import OdometryStream
+from fleetloc.tools.calibration.problem import OdometryStream
 from fleetloc.estimator.metrics import se2_exp, se2_log
 
 

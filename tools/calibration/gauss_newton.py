@@ -13,8 +13,8 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
-from fleetloc.calibration.odometry_model import compose
-from fleetloc.calibration.solver import Evaluator, Linearised, Solution
+from fleetloc.tools.calibration.odometry_model import compose
+from fleetloc.tools.calibration.solver import Evaluator, Linearised, Solution
 from fleetloc.estimator.metrics import se2_exp
 
 BACKTRACK = 6

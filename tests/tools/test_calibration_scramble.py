@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from fleetloc.calibration.engine import calibrate_problem, problem_for
+from fleetloc.tools.calibration.engine import calibrate_problem, problem_for
 
 CALIBRATION_S = 60.0
 

@@ -17,9 +17,9 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from fleetloc.calibration.engine import calibrate_problem
-from fleetloc.calibration.problem import Measurements, OdometryStream, Param, Problem, group_params
-from fleetloc.calibration.sources import ORIGIN, odometry_params
+from fleetloc.tools.calibration.engine import calibrate_problem
+from fleetloc.tools.calibration.problem import Measurements, OdometryStream, Param, Problem, group_params
+from fleetloc.tools.calibration.sources import ORIGIN, odometry_params
 from fleetloc.datasets.sim_team import SimNoise, simulate_team
 from fleetloc.factors import Odometry, RangeBearing
 

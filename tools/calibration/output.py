@@ -14,10 +14,10 @@ import math
 import numpy as np
 
 from fleetloc.datasets.mrclam_noise import NoiseParams, RangeBearingNoise
-from fleetloc.calibration.correlation import Inflation
-from fleetloc.calibration.noise_state import Sigmas
-from fleetloc.calibration.problem import Problem
-from fleetloc.calibration.significance import Estimate
+from fleetloc.tools.calibration.correlation import Inflation
+from fleetloc.tools.calibration.noise_state import Sigmas
+from fleetloc.tools.calibration.problem import Problem
+from fleetloc.tools.calibration.significance import Estimate
 
 #: inflation entries NoiseParams.correlated() needs; one the log could not measure is 1 (none)
 MRCLAM_INFLATION_KEYS = ("odometry_v", "odometry_vy", "odometry_w", "odometry_turn", "robot_range", "robot_bearing",
@@ -43,7 +43,7 @@ def group_model(problem: Problem, g: int, v: dict[str, float], sig: Sigmas, n: i
 
 def pooled_model(models: list[tuple[RangeBearingNoise, int]]) -> RangeBearingNoise:
     """For an observer without its own entry: no calibration, the largest sigmas of the team's."""
-    from fleetloc.calibration.nominal import nominal_camera
+    from fleetloc.tools.calibration.nominal import nominal_camera
 
     if not models:
         return nominal_camera()
@@ -92,7 +92,7 @@ def to_tiers_dict(problem: Problem, estimates: tuple[Estimate, ...], sig: Sigmas
         kinds[problem.group_kind[g]].append(entry)
     per_kind = {}
     for kind, entries in kinds.items():
-        from fleetloc.calibration.nominal import NOMINAL_RANGE_M
+        from fleetloc.tools.calibration.nominal import NOMINAL_RANGE_M
 
         if entries:
             w = np.array([e["n"] for e in entries], dtype=float)
@@ -102,6 +102,6 @@ def to_tiers_dict(problem: Problem, estimates: tuple[Estimate, ...], sig: Sigmas
         else:
             per_kind[kind] = {"n": 0, "bias_m": 0.0, "sigma_m": NOMINAL_RANGE_M, "correlation_inflation": 1.0}
     return {"data_file": problem.source, "clock": "edge",
-            "method": "self-calibration from the observations alone (fleetloc.calibration)",
+            "method": "self-calibration from the observations alone (fleetloc.tools.calibration)",
             "range": {"used": "per_pair", "per_pair": per_pair, "per_kind": per_kind},
             "odometry": {"per_robot": per_robot}, "report": report}

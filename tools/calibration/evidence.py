@@ -22,13 +22,13 @@ from pathlib import Path
 import numpy as np
 from scipy.stats import chi2
 
-from fleetloc.calibration.engine import Calibration, calibrate_problem, problem_for
+from fleetloc.tools.calibration.engine import Calibration, calibrate_problem, problem_for
 
 METHODS = ("isam2", "batch", "ekf")
 MODES = ("relative", "landmarks")
 MODELS = ("nominal", "self-calibrated", "truth-identified")
 NEES_DECORRELATION_S = 10.0
-#: the targets of issue 22
+#: the targets a self-calibration is held to (docs/calibration.md)
 RATIO_TARGET = 1.10
 NEES_TARGET = (0.6, 1.6)
 
@@ -126,7 +126,7 @@ def score_model(source: str, mode: str, model: object, methods: tuple[str, ...] 
 def models_for(source: str, mode: str, calibration: Calibration) -> dict[str, object]:
     """The three models of a source: nominal (calibration.nominal), self-calibrated, truth-identified
     (None: the loader's default, datasets/noise/*.json)."""
-    from fleetloc.calibration.nominal import nominal_mrclam, nominal_tiers_dict
+    from fleetloc.tools.calibration.nominal import nominal_mrclam, nominal_tiers_dict
 
     tiers = str(source).endswith(".pyfg") or str(source) == "sample:tiers"
     nominal = nominal_tiers_dict(calibration.params["odometry"]["per_robot"].keys()) if tiers else nominal_mrclam()

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from fleetloc.calibration.solver import Evaluator, Solution
+from fleetloc.tools.calibration.solver import Evaluator, Solution
 
 
 @dataclass(frozen=True)

@@ -3,7 +3,7 @@ the output keeps its nominal value, and the file is still a valid noise JSON."""
 
 from __future__ import annotations
 
-from fleetloc.calibration.engine import calibrate_problem, problem_for
+from fleetloc.tools.calibration.engine import calibrate_problem, problem_for
 from fleetloc.datasets.mrclam_noise import NoiseParams
 
 

@@ -21,8 +21,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from fleetloc.calibration.gauss_newton import schur_solve
-from fleetloc.calibration.solver import Evaluator, Solution
+from fleetloc.tools.calibration.gauss_newton import schur_solve
+from fleetloc.tools.calibration.solver import Evaluator, Solution
 
 NOT_IDENTIFIED = 0.5
 SIGNIFICANCE = 1.0

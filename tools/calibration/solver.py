@@ -35,9 +35,9 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.sparse as sp
 
-from fleetloc.calibration.noise_state import Sigmas
-from fleetloc.calibration.odometry_model import DeadReckoning, compose, relative
-from fleetloc.calibration.problem import GROUP_TERMS, ODOMETRY_TERMS, Problem
+from fleetloc.tools.calibration.noise_state import Sigmas
+from fleetloc.tools.calibration.odometry_model import DeadReckoning, compose, relative
+from fleetloc.tools.calibration.problem import GROUP_TERMS, ODOMETRY_TERMS, Problem
 from fleetloc.estimator.metrics import se2_log, wrap_angle
 
 NODE_S = 1.0

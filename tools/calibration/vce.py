@@ -27,8 +27,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from fleetloc.calibration.noise_state import Sigmas
-from fleetloc.calibration.solver import Linearised
+from fleetloc.tools.calibration.noise_state import Sigmas
+from fleetloc.tools.calibration.solver import Linearised
 
 N_PROBES = 24
 MIN_SIGMA = {"v": 3e-4, "vy": 3e-4, "w": 5e-4, "turn": 0.0, "bearing": 1e-4, "range": 1e-3}

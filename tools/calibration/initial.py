@@ -17,9 +17,9 @@ from __future__ import annotations
 import numpy as np
 
 from fleetloc.estimator.bootstrap import Aligner, apply
-from fleetloc.calibration.odometry_model import DeadReckoning, compose, relative
-from fleetloc.calibration.gauss_newton import optimise
-from fleetloc.calibration.solver import Evaluator, Solution
+from fleetloc.tools.calibration.odometry_model import DeadReckoning, compose, relative
+from fleetloc.tools.calibration.gauss_newton import optimise
+from fleetloc.tools.calibration.solver import Evaluator, Solution
 from fleetloc.estimator.range_bootstrap import RangeAligner, RangeEvidence
 
 HORIZONS_S = (30.0, 120.0, 480.0)

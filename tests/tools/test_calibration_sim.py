@@ -6,8 +6,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from fleetloc.calibration.lag import lagged_rows_fast
-from fleetloc.calibration.sim_errors import recovery, within
+from fleetloc.tools.calibration.lag import lagged_rows_fast
+from fleetloc.tools.calibration.sim_errors import recovery, within
 from fleetloc.datasets.actuator import lagged_rows
 
 

@@ -27,9 +27,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from fleetloc.datasets.mrclam_camera_fit import ar1_factor, lag1_correlation
-from fleetloc.calibration.rows import Rows
-from fleetloc.calibration.solver import Evaluator, Linearised
-from fleetloc.calibration.vce import Probes
+from fleetloc.tools.calibration.rows import Rows
+from fleetloc.tools.calibration.solver import Evaluator, Linearised
+from fleetloc.tools.calibration.vce import Probes
 
 WHITE_WINDOW_S = 2.0
 CORRELATED_WINDOW_S = 10.0
