@@ -21,7 +21,11 @@ from fleetloc.transports.streamer import robots_of, stream
 from fleetloc.transports.zenoh_keys import FleetKeys
 from fleetloc.transports.zenoh_session import SessionOptions, open_session
 
-RATE_HZ = 200.0  # the server's per-robot budget in this test (a paced robot here sends ~90 obs/s)
+#: the server's per-robot budget in this test. A paced robot here sends ~90 obs/s, and a robot the
+#: server has not seen starts with 0.1 s of its rate (transports.budget): at 400 obs/s that covers
+#: the first 0.45 s of a paced robot, so a worker that starts draining it a few tenths of a second
+#: late on a loaded 2-core machine does not refuse it. The flooder sends over 40x this.
+RATE_HZ = 400.0
 FLOOD_S = 4.0
 
 
