@@ -35,8 +35,8 @@ def _version() -> str:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from fleetloc.tools import (bench_batch, bench_flood, bench_graph, bench_load, bench_replay, demo, eval_detector,
-                                export_cmd, make_certs, replay_cmd, report_cmd, report_dmls, report_homography,
+    from fleetloc.tools import (bench_batch, bench_flood, bench_graph, bench_load, bench_replay, calibrate_cmd, demo,
+                                eval_detector, export_cmd, make_certs, replay_cmd, report_cmd, report_dmls, report_homography,
                                 report_stereo, schema_cmd, secure_router, serve, simulate, train_detector)
 
     p = Parser(prog="fleetloc", description=(
@@ -54,8 +54,8 @@ def build_parser() -> argparse.ArgumentParser:
     report_kinds = reports.add_subparsers(dest="report_kind", required=True)
     for module in (report_cmd, report_dmls, report_homography, report_stereo):
         module.register(report_kinds)
-    for module in (serve, simulate, demo, export_cmd, secure_router, make_certs, train_detector, eval_detector,
-                   schema_cmd):
+    for module in (serve, simulate, demo, calibrate_cmd, export_cmd, secure_router, make_certs, train_detector,
+                   eval_detector, schema_cmd):
         module.register(sub)
     bench = sub.add_parser("bench", help="speed benchmarks (side by side with a baseline, reported as ratios)")
     benches = bench.add_subparsers(dest="bench", required=True)
