@@ -3,7 +3,7 @@
     params, report = calibrate("../shared/data/mrclam/MRCLAM_Dataset6", "landmarks")
     Path("calib.json").write_text(json.dumps(params.to_dict(), indent=1))
 
-The steps (docs/calibration.md): the problem (estimator.calibration.sources); a starting point over
+The steps (docs/calibration.md): the problem (tools.calibration.sources); a starting point over
 growing horizons (initial); the joint robust solve of poses and calibration parameters (solver),
 alternated with variance-component estimation of the sigmas (vce) until they settle; for MRCLAM the
 camera model's structure (bearing degree, depth range) chosen on the residuals by the rules of the
@@ -46,7 +46,7 @@ class Fit:
 
 
 def nominal_sigmas(problem: Problem) -> Sigmas:
-    """The conservative starting sigmas (estimator.calibration.nominal's model)."""
+    """The conservative starting sigmas (tools.calibration.nominal's model)."""
     from fleetloc.tools.calibration.nominal import NOMINAL_ODOMETRY, NOMINAL_BEARING_RAD, NOMINAL_RANGE_M
 
     pooled = problem.odometry_model == "twist"

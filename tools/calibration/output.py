@@ -4,7 +4,7 @@
 Every term comes from an `Estimate` (significance): its value where applied, its nominal value
 otherwise. Sigmas are the variance components (vce) at the white window (correlation.Inflation
 .window_density for the odometry); the inflation entries are correlation's. A component the log
-could not estimate (too few residuals) keeps its nominal sigma (estimator.calibration.nominal).
+could not estimate (too few residuals) keeps its nominal sigma (tools.calibration.nominal).
 """
 
 from __future__ import annotations

@@ -3,8 +3,8 @@
 A problem is each robot's odometry as piecewise-constant body twists, the exteroceptive
 measurements (range-bearing or range) with who observed what and when, the known landmark map
 (landmarks mode only), the reference robot whose start the graph is given (relative mode), and the
-calibration parameters with their nominal values. `estimator.calibration.sources` builds one from
-an MRCLAM directory, a TIERS .pyfg file or a simulated team; `estimator.calibration.solver` solves it.
+calibration parameters with their nominal values. `tools.calibration.sources` builds one from
+an MRCLAM directory, a TIERS .pyfg file or a simulated team; `tools.calibration.solver` solves it.
 
 Parameter names: "<robot>.<name>" for odometry terms, "<group>.<name>" for a measurement group
 (MRCLAM: "<observer>/<kind>", TIERS: the pair "A-B"), "latency_s" for the camera latency.

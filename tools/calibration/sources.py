@@ -1,5 +1,5 @@
 """Calibration problems from the observations alone: an MRCLAM directory (or `sample:mrclam6`), a
-TIERS .pyfg file (or `sample:tiers`), a simulated team (estimator.calibration.sim_errors).
+TIERS .pyfg file (or `sample:tiers`), a simulated team (tools.calibration.sim_errors).
 
 Nothing here reads a truth file's values. MRCLAM: the odometry, measurement and barcode files, and
 in landmarks mode the surveyed landmark map (Landmark_Groundtruth: the map the graph is given);

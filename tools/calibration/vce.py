@@ -18,7 +18,7 @@ weighted least squares of e_i^2 on (r_i T_i, r_i A_i), r_i = 1 - H_ii each row's
 inverse squared model variance.
 
 The same probes give the residuals the white model would leave, (I - H) u: the reference for the
-time-correlation inflation (estimator.calibration.correlation).
+time-correlation inflation (tools.calibration.correlation).
 """
 
 from __future__ import annotations
