@@ -123,7 +123,23 @@ def _live_factors(fs: gtsam.NonlinearFactorGraph) -> gtsam.NonlinearFactorGraph:
     return graph
 
 
-class Isam2Backend:
+class _SolverReads:
+    """The point reads both solvers answer alike (gtsam.ISAM2 and IncrementalFixedLagSmoother have
+    the same calculateEstimate*/marginalCovariance): pose [m, rad], point [m], marginal (x, y, theta)."""
+
+    solver: gtsam.ISAM2 | gtsam.IncrementalFixedLagSmoother
+
+    def pose(self, key: int) -> gtsam.Pose2:
+        return self.solver.calculateEstimatePose2(key)
+
+    def point(self, key: int) -> np.ndarray:
+        return np.asarray(self.solver.calculateEstimatePoint2(key))
+
+    def marginal(self, key: int) -> np.ndarray:
+        return self.solver.marginalCovariance(key)
+
+
+class Isam2Backend(_SolverReads):
     """gtsam.ISAM2 keeping every variable."""
 
     marginalizes = False
@@ -141,15 +157,6 @@ class Isam2Backend:
     def due(self) -> bool:
         return False
 
-    def pose(self, key: int) -> gtsam.Pose2:
-        return self.solver.calculateEstimatePose2(key)
-
-    def point(self, key: int) -> np.ndarray:
-        return np.asarray(self.solver.calculateEstimatePoint2(key))
-
-    def marginal(self, key: int) -> np.ndarray:
-        return self.solver.marginalCovariance(key)
-
     def joint(self, keys: tuple[int, ...]) -> gtsam.JointMarginal:
         return self.solver.jointMarginalCovariance(list(keys))
 
@@ -160,7 +167,7 @@ class Isam2Backend:
         return self.solver.params()
 
 
-class FixedLagBackend:
+class FixedLagBackend(_SolverReads):
     """The fixed-lag smoother (estimator.bounded.FixedLag): variables older than lag_s are
     marginalised, at most every `every_s` of data; the factors include the marginals left by them."""
 
@@ -187,15 +194,6 @@ class FixedLagBackend:
 
     def due(self) -> bool:
         return self.window.is_due()
-
-    def pose(self, key: int) -> gtsam.Pose2:
-        return self.solver.calculateEstimatePose2(key)
-
-    def point(self, key: int) -> np.ndarray:
-        return np.asarray(self.solver.calculateEstimatePoint2(key))
-
-    def marginal(self, key: int) -> np.ndarray:
-        return self.solver.marginalCovariance(key)
 
     def joint(self, keys: tuple[int, ...]) -> gtsam.JointMarginal:
         return self.solver.getISAM2().jointMarginalCovariance(list(keys))
