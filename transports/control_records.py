@@ -16,6 +16,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
+from functools import cached_property
 from types import MappingProxyType
 
 from fleetloc.factors.errors import FleetlocError
@@ -69,8 +70,9 @@ class RecordKind:
     def schema_name(self) -> str:
         return f"fleetloc.{self.name}"
 
-    @property
+    @cached_property
     def schema(self) -> dict:
+        """Built once per kind: the step record is written at every estimator step."""
         return {"$schema": "https://json-schema.org/draft/2020-12/schema", "title": self.schema_name,
                 "type": "object", "properties": {"version": {"const": self.version}, **self.properties},
                 "required": ["version", *sorted(self.required)]}
