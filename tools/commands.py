@@ -239,7 +239,8 @@ def run_parsed(args: argparse.Namespace) -> int:
     """Run a parsed command (`args.func(args)`) the way every fleetloc entry point does: logging at
     WARNING with -v (the loaders' per-row warnings), ERROR without; an error on bad input
     (FleetlocError, USER_ERRORS) one line `fleetloc: error: ...` with exit status 2, its traceback
-    only with -v; Ctrl-C exit status 130."""
+    only with -v; Ctrl-C exit status 130; a reader that closed the pipe early (`fleetloc schema | head`)
+    ends the command quietly with the shell's SIGPIPE status 141, as Unix tools do."""
     verbose = bool(getattr(args, "verbose", False))
     logging.basicConfig(format="%(levelname)s %(message)s")
     logging.getLogger().setLevel(logging.WARNING if verbose else logging.ERROR)
@@ -248,6 +249,10 @@ def run_parsed(args: argparse.Namespace) -> int:
     except KeyboardInterrupt:
         print("fleetloc: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:
+        # the interpreter's exit flush would raise again on the closed pipe (Python's signal docs)
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 141
     except (FleetlocError, *USER_ERRORS) as exc:
         if verbose:
             traceback.print_exc()

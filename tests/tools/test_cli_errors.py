@@ -357,3 +357,17 @@ def test_a_windowed_batch_is_said_to_be_one(capsys):
     assert rc == 0 and "batch re-solved only the window: bounded mode (lag_s=5)" in err, err
     rc, _, err = run(["replay", "sim:robots=3,duration_s=20", "--methods", "isam2,batch", "--no-progress"], capsys)
     assert rc == 0 and "window" not in err, err
+
+
+def test_a_reader_that_closes_the_pipe_early_gets_no_traceback():
+    """`fleetloc schema --table | head -1`: the reader is gone before fleetloc writes; the command ends
+    with the shell's SIGPIPE status (141) and nothing on stderr."""
+    import subprocess
+    import sys
+
+    p = subprocess.Popen([sys.executable, "-m", "fleetloc.tools.cli", "schema", "--table"],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    p.stdout.close()  # before the interpreter has even imported fleetloc: every write meets a closed pipe
+    err = p.stderr.read().decode()
+    assert p.wait(timeout=60) == 141, err
+    assert err == ""
