@@ -126,7 +126,7 @@ def write_report(out_dir: str | Path, source: str, mode: str, duration_s: float,
     methods = {r.name: _method_entry(r, metrics.get(r.name) or evaluate(r.trajectories, truth), duration_s,
                                      truth, start)
                for r in results}
-    files = ["report.json", "report.md", "trajectories.png", "robot_trajectories.png", "errors.png"]
+    files = ["report.json", "report.md", "report.html", "trajectories.png", "robot_trajectories.png", "errors.png"]
     report: dict = {"source": source, "mode": mode, "duration_s": duration_s, "robots": robots,
                     "methods": methods, "extra": extra or {}, "files": files}
     report["files"] += _write_tum_files(out / "tum", results, truth)

@@ -102,6 +102,8 @@ def test_write_report_writes_every_file_with_the_required_keys(tmp_path) -> None
     back = read_tum(out / "tum" / "truth_b.txt")
     np.testing.assert_array_equal(back.stamps_ns, truth["b"].stamps_ns[::4])
     np.testing.assert_allclose(back.xyt, truth["b"].xyt[::4], atol=1e-9)
+    written = {str(f.relative_to(out)) for f in out.rglob("*") if f.is_file()}
+    assert set(data["files"]) == written  # report.json lists exactly what the folder holds
 
 
 def test_write_report_evaluates_methods_missing_from_metrics(tmp_path) -> None:
