@@ -59,3 +59,32 @@ def parse_ack(d: dict) -> tuple[str, int, list[tuple[int, int]]]:
 
 def _is_int(v) -> bool:
     return isinstance(v, int) and not isinstance(v, bool)
+
+
+class PendingAcks:
+    """The seqs logged (accepted and written, or recognised as a duplicate of a logged one) per
+    (robot, boot_id) since that boot's last ack, sent at most every `every_s` [s]."""
+
+    def __init__(self, every_s: float) -> None:
+        self.every_s = every_s
+        self._seqs: dict[tuple[str, str], list[int]] = {}
+        self._sent_at = -1e9
+
+    def add(self, robot: str, boot_id: str, seq: int) -> None:
+        self._seqs.setdefault((robot, boot_id), []).append(seq)
+
+    def take_due(self, now: float, floor_of, force: bool = False) -> list[tuple[str, dict]]:
+        """(robot, ack message) for each boot with seqs pending, if an ack period has passed since the
+        last ones (at `now`, monotonic [s]) or `force`; `floor_of(robot, boot_id)` is the boot's
+        contiguous logged floor. Runs that do not fit one message stay for the next."""
+        if not self._seqs or not (force or now - self._sent_at >= self.every_s):
+            return []
+        self._sent_at = now
+        pending, self._seqs = self._seqs, {}
+        out = []
+        for (robot, boot_id), seqs in pending.items():
+            msg, rest = ack_message(boot_id, floor_of(robot, boot_id), seqs)
+            out.append((robot, msg))
+            if rest:  # more runs than one message holds: the next ack
+                self._seqs[(robot, boot_id)] = rest
+        return out

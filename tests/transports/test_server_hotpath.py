@@ -122,10 +122,11 @@ class _Recorder:
 def test_a_step_puts_every_estimate_before_it_logs_any() -> None:
     srv = FleetServer(ServerOptions(fleet="f", log_dir=None))
     rec = _Recorder()
-    srv._put = rec.put  # noqa: SLF001 - no Zenoh session in this test
-    srv.wal = rec
+    pub = srv.publisher
+    pub.put = rec.put  # no Zenoh session in this test
+    pub.attach(None, wal=rec)
     estimates = [dataclasses.replace(_estimate(), robot=r) for r in ("r1", "r2", "r3")]
-    srv._emit_all(estimates)  # noqa: SLF001
+    pub.emit_all(estimates)
     kinds = [c[0] for c in rec.calls]
     assert kinds == ["put"] * 3 + ["log"] * 3
     assert [c[1] for c in rec.calls[:3]] == [srv.keys.estimate(e.robot) for e in estimates]
@@ -135,11 +136,11 @@ def test_a_step_puts_every_estimate_before_it_logs_any() -> None:
 
 
 def test_key_cache_parses_like_the_keys_and_stays_bounded(monkeypatch) -> None:
-    import fleetloc.transports.server as server_module
+    import fleetloc.transports.intake as intake_module
 
-    monkeypatch.setattr(server_module, "KEY_CACHE_MAX", 8)
+    monkeypatch.setattr(intake_module, "KEY_CACHE_MAX", 8)
     srv = FleetServer(ServerOptions(fleet="f", log_dir=None))
     keys = [srv.keys.obs(f"r{i}", "odometry") for i in range(20)] + ["fleetloc/other/r1/obs/range", "x/y"]
     for key in keys:
-        assert srv._key_parts(key) == (srv.keys.robot_of(key) or "_unknown", srv.keys.kind_of(key))  # noqa: SLF001
-        assert len(srv._key_cache) <= 8  # noqa: SLF001
+        assert srv.intake.key_parts(key) == (srv.keys.robot_of(key) or "_unknown", srv.keys.kind_of(key))
+        assert 1 <= srv.intake.cached_keys <= 8
