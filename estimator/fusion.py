@@ -32,6 +32,7 @@ from typing import Literal
 
 from fleetloc.estimator.boots import Boots
 from fleetloc.estimator.containment import MessageId, Quarantine, StepFailed
+from fleetloc.estimator.input_calibration import InputCalibration
 from fleetloc.estimator.lives import Lives, robot_of
 from fleetloc.estimator.shared_graph import GraphConfig, SharedGraph
 from fleetloc.estimator.types import RobotEstimate
@@ -149,6 +150,8 @@ class FusionCore:
                  max_buffered: int = 200_000, auto_reference: bool = False, common_stamp_s: float = 0.25,
                  quarantine: Quarantine | None = None) -> None:
         self.config = config
+        #: the --noise-params model applied to each observation on acceptance (estimator.input_calibration)
+        self._input = InputCalibration.from_json(config.input_noise) if config.input_noise else None
         #: which graph track each robot's boot is on (a reboot is a new track, estimator.lives)
         self.lives = Lives()
         #: the robots and boots admitted, bounded (estimator.boots)
@@ -218,6 +221,11 @@ class FusionCore:
         if obs.message_id in self.quarantine:  # logged before a step failed on it: answered, never applied
             self.counts["quarantined"] += 1
             return
+        if self._input is not None:
+            obs = self._input.apply(obs)
+            if obs is None:  # meaningless under the model (a depth reading far off the camera's axis)
+                self.counts["dropped_by_noise_model"] += 1
+                return
         if self.graph is None and isinstance(obs, Odometry):
             self.config = replace(self.config, reference_robot=obs.robot)
             self.graph = SharedGraph(self.config)

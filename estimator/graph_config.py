@@ -108,6 +108,11 @@ class GraphConfig:
     #: bounded mode: marginalise at most this often [s of data] (each marginalisation re-eliminates
     #: the window, so fewer larger steps cost less; the window then spans lag_s to lag_s + this)
     marginalize_every_s: float = 2.0
+    #: the noise JSON (`fleetloc calibrate`'s output, what --noise-params takes) every observation is
+    #: passed through as it enters the fusion core (estimator.input_calibration), as text: kept in the
+    #: config so that the log's config record carries it and a replay of the log applies it too.
+    #: None: observations are used as the robots sent them
+    input_noise: str | None = None
 
     def __post_init__(self) -> None:
         """Refuse a value the graph cannot run with (ValidationError, a ValueError and a FleetlocError,
@@ -153,6 +158,14 @@ class GraphConfig:
                 raise bad(name, f"must be {size} finite numbers (x [m], y [m], theta [rad])")
             if positive and not all(x > 0 for x in v):
                 raise bad(name, "every sigma must be > 0")
+        if self.input_noise is not None:
+            from fleetloc.estimator.input_calibration import InputCalibration
+
+            try:
+                InputCalibration.from_json(self.input_noise)
+            except (ValueError, KeyError, TypeError, AttributeError) as exc:
+                raise ValidationError("graph option input_noise", "(a noise JSON)",
+                                      f"not an MRCLAM or TIERS noise model ({type(exc).__name__}: {exc})") from None
         if self.lag_s is not None and self.lag_s <= 2 * self.keyframe_s:
             raise bad("lag_s", f"must exceed twice keyframe_s ({self.keyframe_s})")
 
@@ -177,6 +190,8 @@ _NON_NEGATIVE = ("window_s", "max_wait_s", "relinearize_threshold", "surveyed_la
 
 #: set by the replay from the data (estimator.replay.graph_config_for), not by hand
 FRAME_FIELDS = ("reference_robot", "reference_pose", "known_starts")
+#: set from a --noise-params file (tools.serve), not on the command line as text
+INPUT_FIELDS = ("input_noise",)
 
 
 def parse_override(text: str) -> tuple[str, object]:
@@ -191,7 +206,7 @@ def parse_override(text: str) -> tuple[str, object]:
 
     name, sep, raw = text.partition("=")
     name = name.strip()
-    known = {f.name: str(f.type) for f in fields(GraphConfig) if f.name not in FRAME_FIELDS}
+    known = {f.name: str(f.type) for f in fields(GraphConfig) if f.name not in FRAME_FIELDS + INPUT_FIELDS}
     if not sep or name not in known:
         raise ValueError(f"graph option {text!r}: expected NAME=VALUE with NAME one of {', '.join(sorted(known))}")
     try:

@@ -3,7 +3,9 @@ alone, no motion capture (tools/calibration, docs/calibration.md), written as th
 `fleetloc replay|report ... --noise-params` takes.
 
 SOURCE: an MRCLAM directory or `sample:mrclam6` (a NoiseParams file), a TIERS .pyfg file or
-`sample:tiers` (a TIERS noise file). The truth files are never read: the same observations give the
+`sample:tiers` (a TIERS noise file), or a fleetloc server log (a --log-dir directory or .mcap file
+of a range-bearing team: a NoiseParams file for `fleetloc serve --noise-params`; its last session,
+in relative mode unless the log holds a landmark map). The truth files are never read: the same observations give the
 same bytes whatever the truth says. A parameter the data cannot identify keeps its nominal value and
 is named, with why, on stderr; the file is written all the same.
 """
@@ -22,7 +24,8 @@ def register(subparsers) -> None:
     """Add `calibrate` to the fleetloc commands."""
     c = subparsers.add_parser("calibrate", help="identify the noise models from the observations alone (no mocap)",
                               description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    c.add_argument("source", help="MRCLAM directory, sample:mrclam6, a TIERS .pyfg file or sample:tiers")
+    c.add_argument("source", help="MRCLAM directory, sample:mrclam6, a TIERS .pyfg file, sample:tiers, or a fleetloc "
+                                     "server log (--log-dir directory or .mcap file)")
     c.add_argument("--out", required=True, type=Path, help="the noise JSON to write (what --noise-params takes)")
     c.add_argument("--mode", choices=("relative", "landmarks"), default="landmarks",
                    help="landmarks (default): with the surveyed landmarks / anchors, which fix the scale; "

@@ -10,9 +10,11 @@ import signal
 import sys
 import threading
 import time
+from pathlib import Path
 
 from fleetloc.factors.base import check_id
 from fleetloc.factors.errors import FleetlocError, ValidationError
+from fleetloc.tools.options import noise_params
 from fleetloc.tools.commands import Parser, non_negative_float, number, positive_float, run_parsed
 from fleetloc.transports.server_status import link_lines, status_line
 from fleetloc.transports.zenoh_keys import check_robot_id
@@ -160,6 +162,10 @@ def register(subparsers) -> None:
                         "whose odometry arrives; 'landmarks' = the frame of the LandmarkPosition priors")
     p.add_argument("--reference-pose", type=_pose, default=(0.0, 0.0, 0.0), metavar="X,Y,THETA",
                    help="the reference robot's start pose (default 0,0,0)")
+    p.add_argument("--noise-params", type=noise_params, default=None, metavar="FILE.json",
+                   help="a noise model (`fleetloc calibrate`'s output) applied to every observation as it enters the "
+                        "estimator: its calibration and its sigmas in place of the ones the robots send; logged with "
+                        "the configuration, so a replay of the log applies it too (default: none, the robots' own)")
     p.add_argument("--rate-hz", type=positive_float, default=25.0, help="estimate update/publish rate (default 25)")
     p.add_argument("--reorder-ms", type=non_negative_float, default=20.0,
                    help="reorder buffer depth in data time (default 20)")
@@ -253,6 +259,8 @@ def server_options(args: argparse.Namespace):
     from fleetloc.transports.server import ServerOptions
 
     graph = GraphConfig(reference_pose=args.reference_pose)
+    if getattr(args, "noise_params", None):
+        graph = dataclasses.replace(graph, input_noise=Path(args.noise_params).read_text())
     if args.reference_robot not in ("auto", "landmarks"):
         graph = dataclasses.replace(graph, reference_robot=args.reference_robot)
     if args.lag_s:
@@ -339,7 +347,8 @@ def _serve(server, args: argparse.Namespace, stop: threading.Event) -> set[str]:
     o = server.options
     print(f"fleetloc serve: fleet {o.fleet!r}, zenoh {o.session.mode or 'peer'} "
           f"{' '.join(o.session.listen) or ''}{' -> ' + ' '.join(o.session.connect) if o.session.connect else ''}, "
-          f"log {o.log_dir or 'off'}" + (f", recovered {server.recovered} observations" if server.recovered else "")
+          f"log {o.log_dir or 'off'}" + (f", noise model {args.noise_params}" if getattr(args, "noise_params", None) else "")
+          + (f", recovered {server.recovered} observations" if server.recovered else "")
           + (f", ROS 2 domain {o.ros2_domain} ({o.ros2_map or 'the fleetloc topic convention'}, estimates in frame "
              f"{o.ros2_frame!r})" if o.ros2 else ""),
           file=sys.stderr, flush=True)

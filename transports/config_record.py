@@ -21,7 +21,7 @@ from collections.abc import Callable
 from fleetloc.estimator.graph_config import GraphConfig
 from fleetloc.transports.control_records import ControlRecordError, migrate, same_fields
 
-CONFIG_VERSION = 2
+CONFIG_VERSION = 3
 
 
 class ConfigRecordError(ControlRecordError):
@@ -29,7 +29,15 @@ class ConfigRecordError(ControlRecordError):
 
 
 #: version -> the migration of a record of that version to the next version's form
-MIGRATIONS: dict[int, Callable[[dict], dict]] = {1: same_fields}  # 1 had GraphConfig's fields of 2 exactly
+def _no_input_noise(data: dict) -> dict:
+    """2 -> 3: GraphConfig gained input_noise (a --noise-params model applied on input); a version 2
+    server applied none, which is None."""
+    graph = data.get("graph")
+    return {**data, "graph": {**graph, "input_noise": None}} if isinstance(graph, dict) else dict(data)
+
+
+MIGRATIONS: dict[int, Callable[[dict], dict]] = {1: same_fields,  # 1 had GraphConfig's fields of 2 exactly
+                                                 2: _no_input_noise}
 
 
 def config_record(graph: GraphConfig, auto_reference: bool) -> dict:

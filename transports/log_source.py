@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from fleetloc.estimator.fusion import FusionCore
+from fleetloc.estimator.input_calibration import InputCalibration
 from fleetloc.estimator.metrics import truth_at
 from fleetloc.estimator.shared_graph import GraphConfig
 from fleetloc.estimator.types import PoseEstimate, Trajectory
@@ -99,6 +100,9 @@ def load_log(path: str | Path, graph: GraphConfig | None = None, *, auto_referen
     if not observations:
         raise FleetlocError(f"{path}: session {chosen.index} of the log holds no observations")
     observations = [o for o in observations if o.message_id not in quarantine]
+    if cfg.input_noise:  # the baselines get what the server's core got: the logged --noise-params model applied
+        calibration = InputCalibration.from_json(cfg.input_noise)
+        observations = [c for c in map(calibration.apply, observations) if c is not None]
     observations.sort(key=lambda o: o.stamp_ns)
     reference = core.config.reference_robot
     truth = _truth_in_reference_frame(chosen, core, reference)

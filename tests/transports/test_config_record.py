@@ -28,7 +28,18 @@ def test_a_record_without_a_version_is_version_1_and_migrated() -> None:
     assert config_of(v1) == (GRAPH, True)
 
 
+def test_a_version_2_record_has_no_input_noise_model() -> None:
+    """Version 3 added input_noise (`fleetloc serve --noise-params`); a version 2 server applied none."""
+    graph = {k: v for k, v in dataclasses.asdict(GRAPH).items() if k != "input_noise"}
+    assert config_of({"version": 2, "graph": graph, "auto_reference": False}) == (GRAPH, False)
+    from fleetloc.tools.calibration.nominal import nominal_mrclam
+
+    calibrated = dataclasses.replace(GRAPH, input_noise=nominal_mrclam().to_json())
+    assert config_of(config_record(calibrated, False)) == (calibrated, False)
+
+
 @pytest.mark.parametrize("change, error, message", [
+    (lambda d: d["graph"].update(input_noise="{}"), ValidationError, "input_noise='(a noise JSON)': not an MRCLAM"),
     (lambda d: d["graph"].update(keyframe_period_s=1.0), ConfigRecordError, "unknown graph option(s) keyframe_period_s"),
     (lambda d: d["graph"].pop("lag_s"), ConfigRecordError, "graph option(s) lag_s missing"),
     (lambda d: d.update(version=CONFIG_VERSION + 1), ConfigRecordError, "written by a newer fleetloc"),

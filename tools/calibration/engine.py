@@ -98,10 +98,15 @@ def fit(problem: Problem, sigmas: Sigmas | None = None, start: Solution | None =
 
 def problem_for(source: str, mode: str, *, until_s: float | None = None, from_s: float | None = None) -> Problem:
     """The calibration problem of an MRCLAM directory / `sample:mrclam6`, a TIERS .pyfg file /
-    `sample:tiers` (calibration.sources)."""
+    `sample:tiers` (calibration.sources), or a fleetloc server log (calibration.observations)."""
     from fleetloc.tools.calibration.sources import mrclam_problem, tiers_problem
+    from fleetloc.transports.wal import has_log
 
     s = str(source)
+    if not s.startswith("sample:") and has_log(s):
+        from fleetloc.tools.calibration.observations import log_problem
+
+        return log_problem(s, mode, until_s=until_s, from_s=from_s)
     if s.endswith(".pyfg") or s == "sample:tiers":
         if s == "sample:tiers":
             from importlib import resources

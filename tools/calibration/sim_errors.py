@@ -18,8 +18,8 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from fleetloc.tools.calibration.engine import calibrate_problem
-from fleetloc.tools.calibration.problem import Measurements, OdometryStream, Param, Problem, group_params
-from fleetloc.tools.calibration.sources import ORIGIN, odometry_params
+from fleetloc.tools.calibration.observations import observations_problem
+from fleetloc.tools.calibration.problem import Problem
 from fleetloc.datasets.sim_team import SimNoise, simulate_team
 from fleetloc.factors import Odometry, RangeBearing
 
@@ -56,52 +56,23 @@ def draw_errors(robots: list[str], seed: int) -> SimErrors:
 
 def sim_problem(robots: int = 3, duration_s: float = 60.0, seed: int = 0, mode: str = "landmarks",
                 landmarks: int = 4, noise: SimNoise = SimNoise()) -> tuple[Problem, SimErrors]:
-    """A simulated team's calibration problem with drawn errors (module docstring)."""
+    """A simulated team's calibration problem with drawn errors (module docstring): its messages
+    miscalibrated as the errors say, then the problem of those messages (calibration.observations)."""
     scene = simulate_team(robots, duration_s, seed=seed, noise=noise, n_landmarks=landmarks if mode == "landmarks" else 0)
-    names = sorted(scene.truth)
-    err = draw_errors(names, seed)
-    index = {r: i for i, r in enumerate(names)}
-    odo: dict[str, list[Odometry]] = {r: [] for r in names}
-    meas = []
+    err = draw_errors(sorted(scene.truth), seed)
+    reported = []
     for o in scene.observations:
         if isinstance(o, Odometry):
-            odo[o.robot].append(o)
+            f, g, b = err.odometry[o.robot]
+            vx, vy, w = o.twist
+            o = replace(o, twist=(vx / f, vy / f, (w - b) / g))
         elif isinstance(o, RangeBearing):
-            meas.append(o)
-    streams = []
-    for r in names:
-        rows = sorted(odo[r], key=lambda o: o.start_ns)
-        f, g, b = err.odometry[r]
-        tw = np.array([o.twist for o in rows], dtype=float)
-        reported = np.c_[tw[:, 0] / f, tw[:, 1] / f, (tw[:, 2] - b) / g]
-        stamps = np.array([rows[0].start_ns] + [o.stamp_ns for o in rows], dtype=np.int64)
-        streams.append(OdometryStream(r, stamps, reported, np.ones(len(rows))))
-    groups = sorted({(o.robot, o.target_kind) for o in meas})
-    gi = {k: i for i, k in enumerate(groups)}
-    rows = []
-    for o in meas:
-        c0, rb = err.camera[o.robot]
-        tgt = index.get(o.target, -1) if o.target_kind == "robot" else -1
-        xy = scene.landmarks[o.target] if o.target_kind == "landmark" else (math.nan, math.nan)
-        rows.append((index[o.robot], tgt, xy[0], xy[1], o.target_kind == "landmark", o.stamp_ns, o.range_m + rb,
-                     o.bearing_rad + c0, gi[(o.robot, o.target_kind)],
-                     tgt if tgt >= 0 else 100 + int(o.target[1:])))
-    a = np.array([x[:5] for x in rows], dtype=float)
-    m = Measurements(a[:, 0].astype(np.int64), a[:, 1].astype(np.int64), a[:, 2:4], a[:, 4].astype(np.int64),
-                     np.array([x[5] for x in rows], dtype=np.int64), np.array([x[6] for x in rows]),
-                     np.array([x[7] for x in rows]), np.array([x[8] for x in rows], dtype=np.int64),
-                     np.array([x[9] for x in rows], dtype=np.int64))
-    m = m.subset(np.lexsort((m.stamp_ns, m.observer)))
-    gnames = tuple(f"{o}/{k}" for o, k in groups)
-    params = odometry_params(tuple(names), "twist")
-    for gname in gnames:
-        params += group_params(gname, False, True, ("bearing_c0", "range_bias"))
-    params = [p if p.free or p.why_fixed else replace(p, why_fixed="not simulated") for p in params]
-    params.append(Param("latency_s", 0.0, 0.1, False, "not simulated"))
-    ref = names[0] if mode == "relative" else None
-    return Problem(f"sim:robots={robots},duration_s={duration_s:g},seed={seed}", mode, tuple(names), tuple(streams),
-                   "twist", m, gnames, tuple(k for _, k in groups), tuple(False for _ in groups), tuple(params), ref,
-                   ORIGIN if ref else None, dict(scene.landmarks) if mode == "landmarks" else {}), err
+            c0, rb = err.camera[o.robot]
+            o = replace(o, range_m=o.range_m + rb, bearing_rad=o.bearing_rad + c0)
+        reported.append(o)
+    name = f"sim:robots={robots},duration_s={duration_s:g},seed={seed}"
+    return observations_problem(name, mode, reported, free_terms=("bearing_c0", "range_bias"),
+                                fixed_why="not simulated"), err
 
 
 @dataclass(frozen=True)
