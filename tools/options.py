@@ -62,6 +62,17 @@ def add_graph_option(parser: argparse.ArgumentParser) -> None:
                              "estimator/graph_config.py says what each field does and what it was measured to do)")
 
 
+def faults(text: str) -> tuple[str, ...]:
+    """`--faults KIND[,KIND...]` (datasets.faults.FAULT_KINDS), in their documented order."""
+    from fleetloc.datasets.faults import parse_faults
+    from fleetloc.factors.errors import FleetlocError
+
+    try:
+        return parse_faults(text)
+    except FleetlocError as e:
+        raise argparse.ArgumentTypeError(str(e).removeprefix(f"--faults {text}: ")) from None
+
+
 def seeds(text: str) -> tuple[int, ...]:
     """A comma-separated list of distinct non-negative integer seeds."""
     try:

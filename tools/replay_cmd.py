@@ -6,6 +6,7 @@ rerun recording and the report folder."""
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import sys
@@ -13,7 +14,7 @@ import sys
 from fleetloc.factors.errors import FleetlocError
 from fleetloc.tools.commands import (EPILOG, check_writable_dir, check_writable_file, fraction, non_negative_int,
                                      positive_float, positive_int)
-from fleetloc.tools.options import NOISE_PARAMS_HELP, add_graph_option, methods, noise_params
+from fleetloc.tools.options import NOISE_PARAMS_HELP, add_graph_option, faults, methods, noise_params
 from fleetloc.tools.progress import progress_bar
 from fleetloc.tools.replay_g2o import replay_g2o_command
 from fleetloc.tools.sources import source_kind
@@ -53,9 +54,15 @@ def register(subparsers) -> None:
     r.add_argument("--inject-outliers", type=fraction, default=None, metavar="FRACTION",
                    help="replace this fraction (0..1) of inter-robot/landmark measurements by misassociations "
                         "(default 0: none)")
+    r.add_argument("--faults", type=faults, default=None, metavar="KIND[,KIND...]",
+                   help="inject faults that look like good data, the same for every method: nearest (10%% of the "
+                        "measurements misassociated to the nearest other robot/landmark), reflection (+0.3..1 m on "
+                        "one observer's ranges for 20 s), clock (a robot's stamps 0.2 s off), kidnap (a 1 m jump "
+                        "odometry does not see), dropout (a robot's measurements dead 60 s, then a burst of stale "
+                        "ones); rates and sizes in docs/faults.md (default: none)")
     r.add_argument("--seed", type=non_negative_int, default=None,
-                   help="seed of the outlier injection (default 0; only with --inject-outliers; a sim: team's "
-                        "own seed is sim:seed=N)")
+                   help="seed of the outlier and fault injection (default 0; only with --inject-outliers or "
+                        "--faults; a sim: team's own seed is sim:seed=N)")
     r.add_argument("--noise", choices=("correlated", "white"), default=None,
                    help="MRCLAM / TIERS noise model for every method, from --noise-params: 'white' = per-sample robust "
                         "sigmas; 'correlated' (default) = inflated for the identified time correlation of the "
@@ -83,12 +90,14 @@ def register(subparsers) -> None:
 
 #: replay options (flag, dest) a source kind would ignore, and why: given, they are refused
 _NOT_FOR = {
-    "g2o": ((("--mode", "mode"), ("--inject-outliers", "inject_outliers"), ("--seed", "seed"), ("--noise", "noise"),
+    "g2o": ((("--mode", "mode"), ("--inject-outliers", "inject_outliers"), ("--faults", "faults"), ("--seed", "seed"),
+             ("--noise", "noise"),
              ("--noise-params", "noise_params"), ("--eval-hz", "eval_hz"), ("--time-limit", "time_limit"),
              ("--graph", "graph"), ("--rerun", "rerun"), ("--rerun-serve", "rerun_serve")),
             "a .g2o pose graph is solved whole by batch and isam2 (estimator/g2o_replay.py), with its own "
             "information matrices; only --methods batch,isam2 and --report apply"),
-    "log": ((("--mode", "mode"), ("--inject-outliers", "inject_outliers"), ("--seed", "seed"), ("--noise", "noise"),
+    "log": ((("--mode", "mode"), ("--inject-outliers", "inject_outliers"), ("--faults", "faults"), ("--seed", "seed"),
+             ("--noise", "noise"),
              ("--noise-params", "noise_params"), ("--time-limit", "time_limit"), ("--graph", "graph")),
             "a server log is re-estimated whole, exactly as the server applied it, with the server's logged "
             "configuration"),
@@ -134,9 +143,10 @@ def _refuse_ignored(args: argparse.Namespace, kind: str) -> None:
         if kind == "log" and "isam2_known_starts" in args.methods:
             raise FleetlocError(f"--methods {','.join(args.methods)}: isam2_known_starts is not for a server log "
                                 "(its isam2 is the server's own run, given the reference robot's start)")
-    if kind in ("mrclam", "sim", "tiers", "rosbag2") and args.seed is not None and args.inject_outliers is None:
+    if (kind in ("mrclam", "sim", "tiers", "rosbag2") and args.seed is not None and args.inject_outliers is None
+            and args.faults is None):
         tip = f" (the simulated team's seed is sim:seed={args.seed})" if kind == "sim" else ""
-        raise FleetlocError(f"--seed {args.seed}: seeds only --inject-outliers, which is not given{tip}")
+        raise FleetlocError(f"--seed {args.seed}: seeds only --inject-outliers and --faults, neither given{tip}")
 
 
 def _check_outputs(args: argparse.Namespace) -> None:
@@ -163,7 +173,7 @@ def run(args: argparse.Namespace) -> int:
                       noise=args.noise or ("the bag's sigmas" if kind == "rosbag2" else "correlated"), eval_hz=eval_hz, outliers=args.inject_outliers or 0.0,
                       seed=args.seed or 0, time_limit_s=args.time_limit, progress=not args.no_progress,
                       rerun=args.rerun, rerun_serve=args.rerun_serve, graph=dict(args.graph or ()),
-                      noise_params=args.noise_params, ros2_map=args.ros2_map)
+                      noise_params=args.noise_params, ros2_map=args.ros2_map, faults=args.faults or ())
     return 0
 
 
@@ -187,17 +197,18 @@ def replay_and_report(source: str, mode: str, methods: tuple[str, ...], report_d
                       noise: str = "correlated", eval_hz: float = 1.0, outliers: float = 0.0, seed: int = 0,
                       time_limit_s: float | None = None, progress: bool = True, rerun: str | None = None,
                       rerun_serve: bool = False, graph: dict[str, object] | None = None, warn: bool = True,
-                      noise_params: str | None = None, ros2_map: str | None = None):
+                      noise_params: str | None = None, ros2_map: str | None = None, faults: tuple[str, ...] = ()):
     """Load (tools.app.replay.load_replay), say what was loaded, replay every method, print the
     table, the links and the warnings, write the rerun recording and the report (report_dir); the
     ReplayResult. `warn`: the loader's warning line about the rows it skipped."""
     from fleetloc.tools.app.replay import load_replay, replay_loaded
 
     loaded = load_replay(source, mode, noise=noise, time_limit_s=time_limit_s, outliers=outliers, seed=seed,
-                         warn=warn, noise_params=noise_params, ros2_map=ros2_map)
+                         warn=warn, noise_params=noise_params, ros2_map=ros2_map, faults=faults)
     data = loaded.data
     print(f"{data.source}: mode {mode}, noise {loaded.noise}, {data.duration_s:.0f} s, {len(data.observations)} "
-          "observations" + (f", {loaded.n_injected} outliers injected (seed {seed})" if outliers else ""),
+          "observations" + (f", {loaded.n_injected} outliers injected (seed {seed})" if outliers else "")
+          + (f", faults {','.join(faults)} injected (seed {seed}): {len(loaded.fault_events)} events" if faults else ""),
           file=sys.stderr)
     result = replay_loaded(loaded, methods, eval_hz=eval_hz, graph=graph, progress=progress_bar(progress))
     print_table(result.results, result.metrics, data.duration_s)
@@ -240,6 +251,8 @@ def _write_report(result, report_dir: str) -> None:
     extra = {"start_poses_given": {r.name: given.get(r.name, "all robots") for r in result.results},
              "dataset_stats": getattr(data, "stats", {}), "eval_hz": result.eval_hz, "noise_model": loaded.noise,
              "outliers": {"fraction": loaded.outliers, "seed": loaded.seed, "injected": loaded.n_injected},
+             "faults": {"kinds": list(loaded.faults), "seed": loaded.seed,
+                        "events": [dataclasses.asdict(e) for e in loaded.fault_events]},
              "graph_overrides": dict(result.graph)}
     write_report(report_dir, data.source, loaded.mode, data.duration_s, list(result.results), data.truth,
                  result.metrics, extra, landmarks=getattr(data, "landmarks", None) if loaded.mode == "landmarks" else None,

@@ -13,7 +13,8 @@ import numpy as np
 @dataclass(frozen=True)
 class LoadedSource:
     """A source ready to replay: `data` as tools.sources.load_source gives it, with `n_injected` of
-    its inter-robot/landmark measurements replaced by misassociations (`outliers` of them at `seed`);
+    its inter-robot/landmark measurements replaced by misassociations (`outliers` of them at `seed`)
+    and the `faults` kinds injected at `seed` (datasets.faults; `fault_events`: what was injected);
     `noise`: the noise model the methods are given, as the report names it."""
 
     data: object
@@ -22,6 +23,8 @@ class LoadedSource:
     outliers: float
     seed: int
     n_injected: int
+    faults: tuple[str, ...] = ()
+    fault_events: tuple = ()
 
 
 @dataclass(frozen=True)
@@ -53,12 +56,14 @@ def graph_config(graph: dict[str, object] | None):
 
 def load_replay(source: str, mode: str = "relative", *, noise: str = "correlated", time_limit_s: float | None = None,
                 outliers: float = 0.0, seed: int = 0, warn: bool = True, noise_params: str | None = None,
-                ros2_map: str | None = None) -> LoadedSource:
+                ros2_map: str | None = None, faults: tuple[str, ...] = ()) -> LoadedSource:
     """Load `source` in `mode` with the `noise` model (correlated or white) of its --noise-params file
     `noise_params` (default: the source's own), only its first `time_limit_s` seconds, and replace
     `outliers` (a fraction) of its inter-robot/landmark measurements by misassociations drawn at
-    `seed`. `warn`: the loader's one warning line about the rows it skipped. `ros2_map`: a rosbag2
-    source's topic map (tools.sources.load_source)."""
+    `seed`, then inject the `faults` kinds at `seed` (datasets.faults). `warn`: the loader's one
+    warning line about the rows it skipped. `ros2_map`: a rosbag2 source's topic map
+    (tools.sources.load_source)."""
+    from fleetloc.datasets.faults import inject_faults
     from fleetloc.datasets.outliers import inject_outliers
     from fleetloc.tools.sources import load_source
 
@@ -68,10 +73,15 @@ def load_replay(source: str, mode: str = "relative", *, noise: str = "correlated
         landmarks = sorted(data.landmarks) if mode == "landmarks" else []
         data.observations, n_injected = inject_outliers(data.observations, outliers, seed,
                                                         sorted(data.initial_poses), landmarks)
+    events: list = []
+    if faults:
+        landmarks_map = dict(getattr(data, "landmarks", None) or {}) if mode == "landmarks" else {}
+        data.observations, events = inject_faults(data.observations, faults, seed, truth=data.truth,
+                                                  landmarks=landmarks_map)
     # a simulated team's model is its own, exact one; a dataset's is named by its loader, or is the
     # --noise-params file taken --noise correlated or white
     label = f"{noise} ({noise_params})" if noise_params else getattr(data, "noise_model", noise)
-    return LoadedSource(data, mode, label, outliers, seed, n_injected)
+    return LoadedSource(data, mode, label, outliers, seed, n_injected, tuple(faults), tuple(events))
 
 
 def replay_loaded(loaded: LoadedSource, methods: tuple[str, ...], *, eval_hz: float = 1.0,
@@ -91,10 +101,11 @@ def replay_loaded(loaded: LoadedSource, methods: tuple[str, ...], *, eval_hz: fl
 def run_replay(source: str, mode: str = "relative", methods: tuple[str, ...] | None = None, *,
                noise: str = "correlated", eval_hz: float = 1.0, outliers: float = 0.0, seed: int = 0,
                time_limit_s: float | None = None, graph: dict[str, object] | None = None, warn: bool = True,
-               noise_params: str | None = None, progress=None, ros2_map: str | None = None) -> ReplayResult:
+               noise_params: str | None = None, progress=None, ros2_map: str | None = None,
+               faults: tuple[str, ...] = ()) -> ReplayResult:
     """`load_replay` then `replay_loaded` (methods default: estimator.replay.DEFAULT_METHODS)."""
     from fleetloc.estimator.replay import DEFAULT_METHODS
 
     loaded = load_replay(source, mode, noise=noise, time_limit_s=time_limit_s, outliers=outliers, seed=seed,
-                         warn=warn, noise_params=noise_params, ros2_map=ros2_map)
+                         warn=warn, noise_params=noise_params, ros2_map=ros2_map, faults=faults)
     return replay_loaded(loaded, methods or DEFAULT_METHODS, eval_hz=eval_hz, graph=graph, progress=progress)
