@@ -33,7 +33,7 @@ from typing import Any
 import numpy as np
 
 from fleetloc.datasets.actuator import interval_average
-from fleetloc.datasets.mrclam_noise import NoiseParams, calibrate_twist, load_default
+from fleetloc.datasets.mrclam_noise import NoiseParams, calibrate_twist, default_for
 from fleetloc.datasets.recorded import Record, RecordedDataset, RowIssue, sequenced
 from fleetloc.estimator.types import Trajectory
 from fleetloc.factors.base import diag
@@ -259,9 +259,11 @@ def odometry_intervals(stamps_ns: np.ndarray, vw: np.ndarray,
 @dataclass
 class MrclamDataset(RecordedDataset):
     """One MRCLAM dataset (datasets.recorded.RecordedDataset): Vicon truth; reference_robot "robot1"
-    in relative mode, None (the landmarks' frame) in landmarks mode; noise the NoiseParams used."""
+    in relative mode, None (the landmarks' frame) in landmarks mode; noise the NoiseParams used,
+    described in noise_model."""
 
     noise: NoiseParams
+    noise_model: str = "given"
 
 
 _RANK = {LandmarkPosition: 0, Odometry: 1, RangeBearing: 2}
@@ -284,8 +286,12 @@ def load_mrclam(path_or_sample: str | Path, mode: str, noise: NoiseParams | None
         raise ValueError(f"unknown MRCLAM mode {mode!r}; allowed modes: {', '.join(MODES)}")
     if noise_model not in NOISE_MODELS:
         raise ValueError(f"unknown noise model {noise_model!r}; allowed: {', '.join(NOISE_MODELS)}")
-    if noise is None:  # the identified model; "correlated" inflates it for time-correlated errors
-        noise = load_default().correlated() if noise_model == "correlated" else load_default()
+    described = "given"
+    if noise is None:  # the dataset's own identified model, else the nominal one; "correlated" inflates
+        # it for time-correlated errors
+        noise, described = default_for(path_or_sample)
+        noise, described = (noise.correlated(), f"{described}, correlated") if noise_model == "correlated" else \
+            (noise, f"{described}, {noise_model}")
     raw = read_raw(path_or_sample)
     shift = round(noise.measurement_latency_s * NS)  # measurements are stamped when the image was taken
     firsts = [int(r.odom_ns[0]) for r in raw.robots.values() if len(r.odom_ns)]
@@ -365,4 +371,4 @@ def load_mrclam(path_or_sample: str | Path, mode: str, noise: NoiseParams | None
     stats["repeated_stamps"] = raw.repeated_stamps
     return MrclamDataset(observations, truth, initial, "robot1" if mode == "relative" else None,
                          {k: (v[0], v[1]) for k, v in raw.landmarks.items()}, start_ns, end_ns,
-                         (end_ns - start_ns) / NS, stats, raw.source, mode, noise, list(raw.issues))
+                         (end_ns - start_ns) / NS, stats, raw.source, mode, noise, list(raw.issues), described)

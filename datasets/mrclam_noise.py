@@ -220,6 +220,32 @@ def load_default() -> NoiseParams:
     return NoiseParams.from_json(res.read_text())
 
 
+#: embedded excerpts and the dataset each was cut from (datasets/sample)
+SAMPLE_OF = {"sample:mrclam6": "MRCLAM_Dataset6"}
+
+
+def identified_for(source: str | Path) -> NoiseParams | None:
+    """The model identified against the truth on this very dataset, if there is one: the dataset
+    the identification names (`report.source` of datasets/noise/mrclam6.json: MRCLAM_Dataset6, by
+    its directory name) or an excerpt of it (SAMPLE_OF); None for any other recording, whose robots'
+    calibration constants that model does not know (the loader then uses datasets.nominal_noise)."""
+    s = str(source)
+    name = SAMPLE_OF.get(s, Path(s).name)
+    model = load_default()
+    return model if name == model.report.get("source") else None
+
+
+def default_for(source: str | Path) -> tuple[NoiseParams, str]:
+    """(the model a replay of `source` uses without --noise-params, its description): the
+    dataset's own identified model, else the nominal one (docs/calibration.md, "defaults")."""
+    from fleetloc.datasets.nominal_noise import nominal_mrclam
+
+    own = identified_for(source)
+    if own is not None:
+        return own, f"identified on {own.report.get('source')} (datasets/noise/{DEFAULT_JSON})"
+    return nominal_mrclam(), "nominal (no model was identified on this dataset: datasets.nominal_noise)"
+
+
 def commanded_to_move(vw: np.ndarray) -> np.ndarray:
     """Per (v, w) row: is the robot commanded to move (v or w nonzero)? The turn bias applies there."""
     return (vw[:, 0] != 0) | (vw[:, 1] != 0)

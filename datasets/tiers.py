@@ -50,7 +50,7 @@ from scipy.ndimage import median_filter
 from fleetloc.datasets.mrclam import MAP_SENDER, NS, interpolate_truth
 from fleetloc.datasets.pyfg import PyfgGraph, RobotPoses, read_pyfg
 from fleetloc.datasets.recorded import Record, RecordedDataset, sequenced
-from fleetloc.datasets.tiers_noise import CLOCKS, OdometryNoise, TiersNoise, load_default
+from fleetloc.datasets.tiers_noise import CLOCKS, OdometryNoise, TiersNoise, default_for
 from fleetloc.estimator.types import Trajectory
 from fleetloc.factors.base import Observation, as_matrix, diag
 from fleetloc.factors.landmark_position import LandmarkPosition
@@ -198,7 +198,8 @@ def range_ends(graph: PyfgGraph, a: str, b: str) -> tuple[str, str, str] | None:
 def load_tiers(path: str | Path, mode: str, noise: TiersNoise | None = None, time_limit_s: float | None = None,
                clock: str | None = None, noise_model: str = "correlated") -> TiersDataset:
     """Load the TIERS .pyfg file in mode "relative" or "landmarks" (module docstring). `noise`: the
-    model to use as it is (default: datasets/noise/tiers.json, its range sigmas inflated for their
+    model to use as it is (default: the file's own identified model, datasets/noise/tiers.json for
+    tiers.pyfg, else the nominal one: tiers_noise.default_for; its range sigmas inflated for their
     time correlation with noise_model "correlated", as identified with "white"); `clock`: "edge" or
     "vertex" (default the noise model's); time_limit_s keeps observations (and truth) stamped
     <= start + time_limit_s."""
@@ -206,14 +207,14 @@ def load_tiers(path: str | Path, mode: str, noise: TiersNoise | None = None, tim
         raise ValueError(f"unknown TIERS mode {mode!r}; allowed modes: {', '.join(MODES)}")
     if noise_model not in NOISE_MODELS:
         raise ValueError(f"unknown noise model {noise_model!r}; allowed: {', '.join(NOISE_MODELS)}")
+    graph = read_pyfg(path)
     described = "given"
-    if noise is None:
-        noise = load_default().correlated() if noise_model == "correlated" else load_default()
-        described = f"identified (datasets/noise/tiers.json), {noise_model}"
+    if noise is None:  # the file's own identified model, else the nominal one (tiers_noise.default_for)
+        noise, described = default_for(path, tuple(sorted(graph.robots)))
+        noise, described = noise.correlated() if noise_model == "correlated" else noise, f"{described}, {noise_model}"
     clock = clock or noise.clock
     if clock not in CLOCKS:
         raise ValueError(f"unknown TIERS odometry clock {clock!r}; allowed: {', '.join(CLOCKS)}")
-    graph = read_pyfg(path)
     counts: Counter[str] = Counter()
     recs: list[Record] = []
     spans: dict[str, tuple[int, int]] = {}

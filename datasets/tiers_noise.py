@@ -151,6 +151,20 @@ def load_default() -> TiersNoise:
     return TiersNoise.from_dict(json.loads((resources.files("fleetloc.datasets") / "noise" / DEFAULT_JSON).read_text()))
 
 
+def default_for(path: str | Path, robots: tuple[str, ...]) -> tuple[TiersNoise, str]:
+    """(the model a replay of the .pyfg file `path` uses without --noise-params, its description):
+    datasets/noise/tiers.json for the file it was identified on (its `data_file`, by name; the
+    embedded excerpt datasets/sample/tiers/tiers.pyfg is cut from it), else the nominal model of
+    `robots` (datasets.nominal_noise): another recording's mounts and range biases are not these."""
+    from fleetloc.datasets.nominal_noise import nominal_tiers_dict
+
+    own = json.loads((resources.files("fleetloc.datasets") / "noise" / DEFAULT_JSON).read_text()).get("data_file")
+    if Path(path).name == own:
+        return load_default(), f"identified on {own} (datasets/noise/{DEFAULT_JSON})"
+    return (TiersNoise.from_dict(nominal_tiers_dict(robots)),
+            "nominal (no model was identified on this file: datasets.nominal_noise)")
+
+
 def _is_nan(v: object) -> bool:
     """A NaN in JSON (an inflation where a pair had too few residuals: taken as none)."""
     return isinstance(v, float) and math.isnan(v)

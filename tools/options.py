@@ -10,11 +10,12 @@ from pathlib import Path
 
 from fleetloc.factors.errors import clip, one_line
 
-NOISE_PARAMS_HELP = ("the MRCLAM calibration and noise parameters (NoiseParams JSON, as `python -m "
-                     "fleetloc.tools.identify_mrclam_noise DATASET --out FILE.json` writes; default: the ones "
-                     "identified on Dataset 6, datasets/noise/mrclam6.json, which another dataset's robots need not "
-                     "share); for a .pyfg file the TIERS noise model (`python -m fleetloc.tools.identify_tiers_noise "
-                     "--out FILE.json`; default datasets/noise/tiers.json)")
+NOISE_PARAMS_HELP = ("the MRCLAM calibration and noise parameters (NoiseParams JSON, as `fleetloc calibrate` or "
+                     "`python -m fleetloc.tools.identify_mrclam_noise DATASET --out FILE.json` writes); for a .pyfg "
+                     "file the TIERS noise model (the same tools write it). Default: the dataset's own model "
+                     "identified against its truth where there is one (Dataset 6 and sample:mrclam6: "
+                     "datasets/noise/mrclam6.json; tiers.pyfg: datasets/noise/tiers.json), else the nominal model "
+                     "(conservative sigmas, no calibration: docs/calibration.md)")
 
 
 def methods(text: str) -> tuple[str, ...]:

@@ -79,7 +79,7 @@ def _embedded_pyfg(name: str) -> Path | None:
 
 def _load_mrclam(source: str, mode: str, time_limit_s: float | None, noise_model: str, noise_params: str | None):
     """load_mrclam, errors naming the file (a damaged .gz is not one: datasets.mrclam keeps its rows
-    up to the damage and reports the line); `noise_params` a NoiseParams JSON instead of DS6's."""
+    up to the damage and reports the line); `noise_params` a NoiseParams JSON instead of the default (mrclam_noise.default_for)."""
     from fleetloc.datasets.mrclam import load_mrclam
     from fleetloc.datasets.mrclam_noise import NoiseParams
 
@@ -135,8 +135,9 @@ def load_source(source: str, mode: str, time_limit_s: float | None = None, noise
     """An MRCLAM directory, `sample:mrclam6`, a TIERS .pyfg file, a `sim:` team or a rosbag2 folder
     -> a replay source (estimator.replay.ReplaySource). Bad input is a FleetlocError naming it; with
     `warn`, the rows the loader skipped are one warning line on stderr (all of them, one a line, with
-    -v). `noise_params`: an MRCLAM NoiseParams JSON file (default: DS6's, datasets/noise/mrclam6.json),
-    or for a .pyfg file a TIERS noise JSON (default datasets/noise/tiers.json). `ros2_map`: a bag's
+    -v). `noise_params`: an MRCLAM NoiseParams JSON file, or for a .pyfg file a TIERS noise JSON
+    (default: the dataset's own identified model, else the nominal one: mrclam_noise.default_for,
+    tiers_noise.default_for). `ros2_map`: a bag's
     topic map (datasets.ros2_topic_map; default the fleetloc convention); a bag carries its own
     sigmas and has no modes (the replay command refuses --mode and the noise options for it)."""
     from fleetloc.datasets.sim_source import is_sim_source, load_sim

@@ -586,3 +586,24 @@ def test_truncated_identification_uses_only_the_first_part() -> None:
     whole_params, _ = identify("sample:mrclam6")
     assert first.odom_scale != whole_params.odom_scale  # other data, other fit
     assert all(0.8 < f < 1.1 and 0.8 < t < 1.1 for _, f, t, _, _ in first.odom_scale)
+
+
+def test_a_dataset_nobody_identified_gets_the_nominal_model_not_dataset_6s(tmp_path) -> None:
+    """Dataset 6's truth-identified model (per-robot scales, bent bearings, latency) is the default
+    for Dataset 6 and its excerpt only; another recording (here the same files under another
+    dataset's name) gets the nominal model: identity calibration and conservative sigmas."""
+    import shutil
+    from importlib import resources
+
+    from fleetloc.datasets.mrclam_noise import identified_for, load_default
+    from fleetloc.datasets.nominal_noise import nominal_mrclam
+
+    assert load_mrclam("sample:mrclam6", "relative").noise == load_default().correlated()
+    assert "identified on MRCLAM_Dataset6" in load_mrclam("sample:mrclam6", "relative").noise_model
+    other = tmp_path / "MRCLAM_Dataset3"
+    shutil.copytree(str(resources.files("fleetloc.datasets") / "sample" / "mrclam6"), other)
+    assert identified_for(other) is None
+    data = load_mrclam(other, "relative")
+    assert data.noise == nominal_mrclam() and data.noise_model.startswith("nominal")
+    assert data.noise.odom_scale == () and data.noise.measurement_latency_s == 0.0
+    assert data.noise.robot_target.sigma_bearing_rad > 5 * load_default().robot_target.sigma_bearing_rad

@@ -490,3 +490,18 @@ def test_the_embedded_excerpt_is_the_files_first_60_s_with_the_anchor(tmp_path):
         shipped = make_tiers_sample.DEFAULT_OUT.read_text().splitlines(keepends=True)
         assert [line for line in shipped if not line.startswith("#")] == make_tiers_sample.excerpt(
             TIERS.read_text().splitlines(keepends=True), 60.0)
+
+def test_a_pyfg_file_nobody_identified_gets_the_nominal_model(tmp_path) -> None:
+    import shutil
+    from importlib import resources
+
+    from fleetloc.datasets.tiers_noise import load_default
+
+    sample = resources.files("fleetloc.datasets") / "sample" / "tiers" / "tiers.pyfg"
+    assert load_tiers(str(sample), "relative").noise == load_default().correlated()
+    other = tmp_path / "another_team.pyfg"
+    shutil.copy(str(sample), other)
+    data = load_tiers(other, "relative")
+    assert data.noise_model.startswith("nominal")
+    assert all(o.scale_forward == 1.0 and o.mount_xy_m == (0.0, 0.0) for o in data.noise.odometry.values())
+    assert data.noise.range_per_pair == {} and data.noise.range_per_kind["robot"].bias_m == 0.0

@@ -32,7 +32,7 @@ def test_a_version_2_record_has_no_input_noise_model() -> None:
     """Version 3 added input_noise (`fleetloc serve --noise-params`); a version 2 server applied none."""
     graph = {k: v for k, v in dataclasses.asdict(GRAPH).items() if k != "input_noise"}
     assert config_of({"version": 2, "graph": graph, "auto_reference": False}) == (GRAPH, False)
-    from fleetloc.tools.calibration.nominal import nominal_mrclam
+    from fleetloc.datasets.nominal_noise import nominal_mrclam
 
     calibrated = dataclasses.replace(GRAPH, input_noise=nominal_mrclam().to_json())
     assert config_of(config_record(calibrated, False)) == (calibrated, False)

@@ -46,8 +46,8 @@ class Fit:
 
 
 def nominal_sigmas(problem: Problem) -> Sigmas:
-    """The conservative starting sigmas (tools.calibration.nominal's model)."""
-    from fleetloc.tools.calibration.nominal import NOMINAL_ODOMETRY, NOMINAL_BEARING_RAD, NOMINAL_RANGE_M
+    """The conservative starting sigmas (datasets.nominal_noise's model)."""
+    from fleetloc.datasets.nominal_noise import NOMINAL_ODOMETRY, NOMINAL_BEARING_RAD, NOMINAL_RANGE_M
 
     pooled = problem.odometry_model == "twist"
     n = len(problem.robots)

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import json
 from dataclasses import dataclass, field
+from importlib import resources
 from pathlib import Path
 
 import numpy as np
@@ -83,8 +84,9 @@ def nees_band(n_robots: int, duration_s: float, decorrelation_s: float = NEES_DE
 
 
 def _load(source: str, mode: str, model: object):
-    """The replay source with `model` (NoiseParams, a TIERS noise dict, or None: the truth-identified
-    default) taken correlated, as `fleetloc replay --noise correlated` does."""
+    """The replay source with `model` (NoiseParams or a TIERS noise dict; None: the loader's default,
+    mrclam_noise.default_for / tiers_noise.default_for) taken correlated, as `fleetloc replay
+    --noise correlated` does."""
     s = str(source)
     if s.endswith(".pyfg") or s == "sample:tiers":
         from fleetloc.datasets.tiers import load_tiers
@@ -123,14 +125,27 @@ def score_model(source: str, mode: str, model: object, methods: tuple[str, ...] 
     return tuple(out)
 
 
+def truth_identified(source: str) -> object | None:
+    """The model identified against this source's own truth (datasets/noise/*.json), None if there is none."""
+    from fleetloc.datasets.mrclam_noise import identified_for
+
+    s = str(source)
+    if s.endswith(".pyfg") or s == "sample:tiers":
+        own = json.loads((resources.files("fleetloc.datasets") / "noise" / "tiers.json").read_text())
+        return own if s == "sample:tiers" or Path(s).name == own.get("data_file") else None
+    return identified_for(s)
+
+
 def models_for(source: str, mode: str, calibration: Calibration) -> dict[str, object]:
-    """The three models of a source: nominal (calibration.nominal), self-calibrated, truth-identified
-    (None: the loader's default, datasets/noise/*.json)."""
-    from fleetloc.tools.calibration.nominal import nominal_mrclam, nominal_tiers_dict
+    """The models of a source: nominal (datasets.nominal_noise), self-calibrated, and truth-identified
+    where the source has its own (truth_identified)."""
+    from fleetloc.datasets.nominal_noise import nominal_mrclam, nominal_tiers_dict
 
     tiers = str(source).endswith(".pyfg") or str(source) == "sample:tiers"
     nominal = nominal_tiers_dict(calibration.params["odometry"]["per_robot"].keys()) if tiers else nominal_mrclam()
-    return {"nominal": nominal, "self-calibrated": calibration.params, "truth-identified": None}
+    out = {"nominal": nominal, "self-calibrated": calibration.params}
+    truth = truth_identified(source)
+    return out if truth is None else {**out, "truth-identified": truth}
 
 
 def calibration_study(source: str, modes: tuple[str, ...] = MODES, methods: tuple[str, ...] = METHODS,

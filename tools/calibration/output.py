@@ -4,7 +4,7 @@
 Every term comes from an `Estimate` (significance): its value where applied, its nominal value
 otherwise. Sigmas are the variance components (vce) at the white window (correlation.Inflation
 .window_density for the odometry); the inflation entries are correlation's. A component the log
-could not estimate (too few residuals) keeps its nominal sigma (tools.calibration.nominal).
+could not estimate (too few residuals) keeps its nominal sigma (datasets.nominal_noise).
 """
 
 from __future__ import annotations
@@ -43,7 +43,7 @@ def group_model(problem: Problem, g: int, v: dict[str, float], sig: Sigmas, n: i
 
 def pooled_model(models: list[tuple[RangeBearingNoise, int]]) -> RangeBearingNoise:
     """For an observer without its own entry: no calibration, the largest sigmas of the team's."""
-    from fleetloc.tools.calibration.nominal import nominal_camera
+    from fleetloc.datasets.nominal_noise import nominal_camera
 
     if not models:
         return nominal_camera()
@@ -92,7 +92,7 @@ def to_tiers_dict(problem: Problem, estimates: tuple[Estimate, ...], sig: Sigmas
         kinds[problem.group_kind[g]].append(entry)
     per_kind = {}
     for kind, entries in kinds.items():
-        from fleetloc.tools.calibration.nominal import NOMINAL_RANGE_M
+        from fleetloc.datasets.nominal_noise import NOMINAL_RANGE_M
 
         if entries:
             w = np.array([e["n"] for e in entries], dtype=float)

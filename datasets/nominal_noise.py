@@ -38,14 +38,14 @@ def nominal_mrclam() -> NoiseParams:
     """The nominal range-bearing team model in the MRCLAM NoiseParams form (`--noise-params`)."""
     sv, svy, sw, st = NOMINAL_ODOMETRY
     return NoiseParams(sv, svy, sw, nominal_camera(), nominal_camera(), odom_turn_sigma=st,
-                       report={"model": "nominal (tools.calibration.nominal): no calibration, conservative sigmas"})
+                       report={"model": "nominal (datasets.nominal_noise): no calibration, conservative sigmas"})
 
 
 def nominal_tiers_dict(robots: tuple[str, ...] = ("A", "B", "C", "D")) -> dict:
     """The nominal UWB team model as the TIERS noise JSON (datasets.tiers_noise.TiersNoise.from_dict)."""
     sv, svy, sw, _ = NOMINAL_ODOMETRY
     kind = {"bias_m": 0.0, "sigma_m": NOMINAL_RANGE_M, "correlation_inflation": 1.0}
-    return {"clock": "edge", "method": "nominal (tools.calibration.nominal): no calibration, conservative sigmas",
+    return {"clock": "edge", "method": "nominal (datasets.nominal_noise): no calibration, conservative sigmas",
             "range": {"used": "per_kind", "per_pair": {}, "per_kind": {"robot": dict(kind), "landmark": dict(kind)}},
             "odometry": {"per_robot": {r: {"density": [sv ** 2, svy ** 2, sw ** 2], "scale_forward": 1.0,
                                            "scale_turn": 1.0, "mount_yaw_rad": 0.0, "mount_xy_m": [0.0, 0.0]}
