@@ -14,7 +14,9 @@ convention applies (CONVENTION: `/<robot>/odom`, `/<robot>/fleetloc/<kind>`, `/<
       - {topic: "/turtle02/odom", kind: ignore}
 
 kinds: `odometry` (nav_msgs/Odometry; `density` [m/sqrt(s), m/sqrt(s), rad/sqrt(s)] where its twist
-covariance is zero, `max_gap_s`), `truth` (geometry_msgs/PoseStamped or nav_msgs/Odometry),
+covariance is zero, `max_gap_s`, `heading: pose|twist`: the heading from the pose's orientation
+(default) or integrated from twist.angular.z, for a driver whose orientation is frozen while the
+robot turns), `truth` (geometry_msgs/PoseStamped or nav_msgs/Odometry),
 `uwb_range` (sensor_msgs/Range between the things carrying UWB nodes `nodes`; `sigma_m`, which
 Range does not carry before Jazzy), `measurement` (fleetloc_msgs, observer `robot`), `ignore` (known
 and deliberately unused: counted apart from topics the map does not name). Every rule may set
@@ -31,10 +33,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from fleetloc.transports.ros2.convert import MAX_ODOMETRY_GAP_S, NOMINAL_ODOMETRY_DENSITY, OdometryIncrements
 from fleetloc.transports.ros2.interfaces import DISTROS
 
 KINDS = ("odometry", "truth", "uwb_range", "measurement", "ignore")
 STAMPS = ("header", "bag")
+HEADINGS = ("pose", "twist")
 _PLACEHOLDER = re.compile(r"\{([A-Za-z_][A-Za-z0-9_]*)\}")
 
 
@@ -51,6 +55,12 @@ class TopicRule:
     max_gap_s: float | None = None
     stamp: str = "header"
     clock_offset_ns: int = 0
+    heading: str = "pose"
+
+    def odometry_increments(self) -> OdometryIncrements:
+        """The reader of one odometry topic this rule names (a bag's topic, a live publisher's)."""
+        return OdometryIncrements(self.density or NOMINAL_ODOMETRY_DENSITY, self.max_gap_s or MAX_ODOMETRY_GAP_S,
+                                  heading_from_twist=self.heading == "twist")
 
     def match(self, topic: str) -> dict[str, str] | None:
         """The placeholders' values when `topic` matches the pattern, else None."""
@@ -186,7 +196,8 @@ def _rule(i: int, r: Any) -> TopicRule:
     where = f"topics[{i}]"
     if not isinstance(r, dict) or "topic" not in r or "kind" not in r:
         raise ValueError(f"{where}: a rule is a mapping with `topic` and `kind`")
-    unknown = set(r) - {"topic", "kind", "robot", "nodes", "sigma_m", "density", "max_gap_s", "stamp", "clock_offset_s"}
+    unknown = set(r) - {"topic", "kind", "robot", "nodes", "sigma_m", "density", "max_gap_s", "stamp", "clock_offset_s",
+                       "heading"}
     if unknown:
         raise ValueError(f"{where}: unknown keys {sorted(unknown)}")
     kind, topic = str(r["kind"]), str(r["topic"])
@@ -217,11 +228,16 @@ def _rule(i: int, r: Any) -> TopicRule:
     stamp = str(r.get("stamp", "header"))
     if stamp not in STAMPS:
         raise ValueError(f"{where}.stamp: {stamp!r} is not one of {', '.join(STAMPS)}")
+    heading = str(r.get("heading", "pose"))
+    if heading not in HEADINGS:
+        raise ValueError(f"{where}.heading: {heading!r} is not one of {', '.join(HEADINGS)}")
+    if heading != "pose" and kind != "odometry":
+        raise ValueError(f"{where}.heading: only for an odometry rule, not a {kind}")
     offset = r.get("clock_offset_s", 0)
     if isinstance(offset, bool) or not isinstance(offset, (int, float)):
         raise ValueError(f"{where}.clock_offset_s: a number of seconds, not {offset!r}")
     return TopicRule(topic, kind, robot, nodes, sigma, density, _positive(where, "max_gap_s", r.get("max_gap_s")),
-                     stamp, round(offset * 1e9))
+                     stamp, round(offset * 1e9), heading)
 
 
 def _node(name: str, v: Any) -> UwbNode:

@@ -161,8 +161,7 @@ def _build(path: Path, tmap: TopicMap, topics: dict, per_topic: dict[str, list[t
         msgs = sorted(((_stamp(rule, b, m), m) for b, m in per_topic.get(topic, [])), key=lambda r: r[0])
         robot = rule.robot_of(groups)
         if rule.kind == "odometry":
-            inc = convert.OdometryIncrements(rule.density or convert.NOMINAL_ODOMETRY_DENSITY,
-                                             rule.max_gap_s or convert.MAX_ODOMETRY_GAP_S)
+            inc = rule.odometry_increments()
             for ns, msg in msgs:
                 step = inc.feed(ns, msg)
                 if step is not None:

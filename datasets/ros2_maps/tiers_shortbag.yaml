@@ -20,6 +20,9 @@
 #    part of their offsets). So 0.3 m for tag-to-tag pairs and node 3's, 0.15 m for the others.
 # Odometry: /cali/turtle0{1,3,4,5}/odom (the calibrated odometry; covariances all zero: the density
 # below, 5x what the TIERS recording identified for these TurtleBots, datasets/noise/tiers.json).
+# Its pose's orientation never changes while the robots turn (turtle01 141 deg, turtle03 123 deg
+# by twist.angular.z and by the mocap): `heading: twist` integrates the heading from angular.z,
+# which stays within 0.6 deg of the mocap yaw over the bag (docs/ros2.md).
 # /cali/turtle05/odom has empty headers (stamp 0): its receive time is used, shifted by the median
 # header-minus-receive offset of the other odometry topics (-4160411.05 s: the bag replays a
 # recording made 48 days before). /turtle02/odom: robot turtle02 stands still, has no mocap body and,
@@ -37,9 +40,10 @@ uwb_nodes:
   "6": {position: [6.73, 8.41], sigma_m: 0.1}
   "8": {position: [0.51, 6.20], sigma_m: 0.1}
 topics:
-  - {topic: "/cali/turtle05/odom", kind: odometry, robot: turtle05, density: [0.01, 0.01, 0.01],
+  - {topic: "/cali/turtle05/odom", kind: odometry, robot: turtle05, density: [0.01, 0.01, 0.01], heading: twist,
      stamp: bag, clock_offset_s: -4160411.05}
-  - {topic: "/cali/turtle{n}/odom", kind: odometry, robot: "turtle{n}", density: [0.01, 0.01, 0.01]}
+  - {topic: "/cali/turtle{n}/odom", kind: odometry, robot: "turtle{n}", density: [0.01, 0.01, 0.01],
+     heading: twist}
   - {topic: "/turtle{n}/odom", kind: ignore}
   - {topic: "/uwb/tof/n_3/n_{b}/distance", kind: uwb_range, nodes: ["3", "{b}"], sigma_m: 0.3}
   - {topic: "/uwb/tof/n_{a}/n_3/distance", kind: uwb_range, nodes: ["{a}", "3"], sigma_m: 0.3}

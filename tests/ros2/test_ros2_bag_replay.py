@@ -25,10 +25,10 @@ def test_exported_bag_replays_to_the_sources_numbers(tmp_path, capsys):
     got, want = _metrics(r), _metrics(s)
     for m in METHODS:
         for k in ("ate_rmse_m", "pairwise_rmse_m"):
-            # the batch's ATE is the team's heading in the global frame, which relative measurements
-            # barely constrain: the 1e-13 relative rounding of odometry read back from poses moves its
-            # LM optimum by 2-5e-6 m (still at a 1e-13 stopping tolerance); its pairwise error and
-            # everything of isam2 and the EKF agree to 1e-6
+            # every number to 1e-6 m but the batch's ATE: its optimum is flat along the team's heading,
+            # so one-ulp changes move it by 2-6e-6 m (the source's own PSDs as PSD / dt * dt: 1.8e-6 m),
+            # and a nav_msgs/Odometry cannot give every PSD back exactly (its twist covariance is
+            # PSD / dt: fewer floats than PSDs; docs/ros2.md, "Bags")
             tol = 1e-5 if (m, k) == ("batch", "ate_rmse_m") else 1e-6
             assert got[m][k] == pytest.approx(want[m][k], abs=tol), (m, k)
     assert "mode bag" in capsys.readouterr().err

@@ -1,6 +1,7 @@
 """ROS message <-> fleetloc: every measurement kind through CDR exactly; odometry through
-nav_msgs/Odometry as pose increments (covariance from the twist covariance, or the density where it
-is zero); estimates as PoseWithCovarianceStamped (covariance rotated into the map frame) and TF."""
+nav_msgs/Odometry as pose increments, or as the twist when it is the interval's mean twist (a
+fleetloc export: bit for bit), or with the heading integrated from the twist (a frozen pose
+orientation); covariance from the twist covariance, or the density where it is zero; estimates as PoseWithCovarianceStamped (covariance rotated into the map frame) and TF."""
 
 from __future__ import annotations
 
@@ -12,6 +13,7 @@ import pytest
 from fleetloc.estimator.types import RobotEstimate
 from fleetloc.factors import Bearing, LandmarkPosition, Odometry, Range, RangeBearing, RelativePose, RelativePosition
 from fleetloc.factors.base import diag
+from fleetloc.factors.odometry import compose_xyt, exp_xyt
 from fleetloc.transports.ros2 import convert, interfaces
 
 T0 = 1_700_000_000_123_456_789
@@ -60,7 +62,7 @@ def _odometry(n: int = 50, dt_ns: int = 50_000_000) -> list[Odometry]:
     return out
 
 
-def test_odometry_written_reads_back_as_the_same_increments():
+def test_odometry_written_reads_back_as_the_same_twist_bit_for_bit():
     odo = _odometry()
     msgs = convert.odometry_messages(odo)
     assert len(msgs) == len(odo) + 1 and msgs[0][0] == odo[0].start_ns  # one anchor message
@@ -69,11 +71,57 @@ def test_odometry_written_reads_back_as_the_same_increments():
     assert len(incs) == len(odo) and reader.skipped["first"] == 1
     for o, inc in zip(odo, incs):
         assert (inc.start_ns, inc.stamp_ns) == (o.start_ns, o.stamp_ns)
+        assert inc.twist == o.twist and inc.delta_xyt is None  # the same floats, not close ones
+        # PSD / dt * dt: one rounding, at most one unit in the last place
+        assert np.allclose(inc.twist_psd_3x3, o.twist_psd_3x3, rtol=2.3e-16, atol=0)
+        Odometry(robot="r1", stamp_ns=inc.stamp_ns, **inc.fields())  # a valid observation
+
+
+def test_a_twist_that_is_not_the_intervals_mean_gives_pose_increments():
+    """A real driver's twist is the instantaneous velocity: off the interval's mean by more than
+    MEAN_TWIST_TOL, so the increment is the pose's (as exact as the poses allow)."""
+    odo = _odometry()
+    msgs = convert.odometry_messages(odo)
+    for _, m in msgs:
+        m.twist.twist.linear.x += 2e-9 / 0.05 * 2  # 4e-9 m over the 50 ms interval: not the mean
+    reader = convert.OdometryIncrements()
+    incs = [i for i in (reader.feed(ns, m) for ns, m in msgs) if i is not None]
+    for o, inc in zip(odo, incs):
         xi, S = o.increment()
-        from fleetloc.factors.odometry import exp_xyt
+        assert inc.twist is None
         assert np.allclose(inc.delta_xyt, exp_xyt(xi), atol=1e-12, rtol=0)
         assert np.allclose(inc.cov_3x3, S, rtol=1e-12, atol=0)
-        Odometry(robot="r1", stamp_ns=inc.stamp_ns, **inc.fields())  # a valid observation
+        Odometry(robot="r1", stamp_ns=inc.stamp_ns, **inc.fields())
+
+
+def test_heading_from_twist_integrates_angular_z_under_a_frozen_orientation():
+    """A driver that turns its twist but not its pose's orientation (the TIERS bag's /cali odometry):
+    with heading_from_twist the heading is the integral of angular.z (trapezoid) and the position
+    increments are rotated into it, so the increments are the robot's true body-frame motion."""
+    store = interfaces.typestore()
+    dt, v, w, n = 0.05, 0.3, 0.4, 40
+    true = [(0.0, 0.0, 0.0)]
+    for _ in range(n):
+        true.append(compose_xyt(true[-1], exp_xyt((v * dt, 0.0, w * dt))))
+    msgs = convert.odometry_messages([Odometry(robot="r1", stamp_ns=T0 + (k + 1) * 50_000_000,
+                                               start_ns=T0 + k * 50_000_000, twist=(v, 0.0, w),
+                                               twist_psd_3x3=diag(1e-4, 1e-4, 1e-4)) for k in range(n)], store)
+    for _, m in msgs:  # frozen orientation, as the driver publishes it; the twist as a driver's (instantaneous)
+        convert.set_planar_pose(m.pose.pose, (m.pose.pose.position.x, m.pose.pose.position.y, 0.0))
+        m.twist.twist.linear.x, m.twist.twist.angular.z = v, w
+    plain = convert.OdometryIncrements()
+    frozen = [i for i in (plain.feed(ns, m) for ns, m in msgs) if i is not None]
+    assert all(i.delta_xyt[2] == 0.0 for i in frozen)  # read as poses: no turn at all, the turn as sideways motion
+    reader = convert.OdometryIncrements(heading_from_twist=True)
+    incs = [i for i in (reader.feed(ns, m) for ns, m in msgs) if i is not None]
+    assert len(incs) == n
+    pose = (0.0, 0.0, 0.0)
+    for inc in incs:
+        assert inc.twist is None and inc.delta_xyt[2] == pytest.approx(w * dt, abs=1e-15)
+        assert inc.delta_xyt[0] == pytest.approx(exp_xyt((v * dt, 0.0, w * dt))[0], abs=1e-12)
+        assert inc.delta_xyt[1] == pytest.approx(exp_xyt((v * dt, 0.0, w * dt))[1], abs=1e-12)
+        pose = compose_xyt(pose, inc.delta_xyt)
+    assert pose == pytest.approx(true[-1], abs=1e-9)
 
 
 def test_zero_covariance_takes_the_density_and_gaps_are_not_bridged():
@@ -87,8 +135,12 @@ def test_zero_covariance_takes_the_density_and_gaps_are_not_bridged():
                                                twist_psd_3x3=diag(0.01, 0.01, 0.01))], store)
     reader = convert.OdometryIncrements(density_xyt=(0.1, 0.2, 0.3), max_gap_s=1.0)
     incs = [reader.feed(ns, m) for ns, m in msgs + late]
-    dt = 0.05
-    assert np.allclose(np.diag(incs[1].cov_3x3), np.square([0.1, 0.2, 0.3]) * dt, rtol=1e-12)
+    assert incs[1].twist_psd_3x3 == diag(0.1, 0.2, 0.3)  # the density as the PSD (diag of sigmas)
+    fresh = convert.OdometryIncrements(density_xyt=(0.1, 0.2, 0.3))
+    fresh.feed(*msgs[1])
+    msgs[2][1].twist.twist.linear.x += 1.0  # not the mean twist: a pose increment, the density over dt
+    inc = fresh.feed(*msgs[2])
+    assert inc.twist is None and np.allclose(np.diag(inc.cov_3x3), np.square([0.1, 0.2, 0.3]) * 0.05, rtol=1e-12)
     assert incs[4] is None and reader.skipped["gap"] == 1  # 2 s of silence
     assert incs[5] is not None and incs[5].start_ns == odo[-1].stamp_ns + 2 * convert.NS
     assert reader.feed(incs[5].stamp_ns, late[-1][1]) is None and reader.skipped["same_or_backward_stamp"] == 1

@@ -1,8 +1,8 @@
 """The rosbag2 writer: a bag of every kind plus truth reads back with rosbags' AnyReader and with
 mcap-ros2-support's decoder (readers that are not fleetloc's), has exactly the convention's topics,
 and the rosbag2 source gives back the observations written: measurements equal (stamps, seq and
-floats exact), odometry the same intervals with the same increments to floating-point rounding
-(nav_msgs/Odometry carries poses: the increments are recomposed), truth exact up to the yaw's wrap."""
+floats exact), odometry the same intervals with the same twists (each interval's mean twist is in
+the message's twist; a twist form's bit for bit) and PSDs to one rounding, truth exact up to the yaw's wrap."""
 
 from __future__ import annotations
 
@@ -17,7 +17,6 @@ from fleetloc.datasets.rosbag2 import load_rosbag2
 from fleetloc.estimator.types import Trajectory
 from fleetloc.factors import Bearing, LandmarkPosition, Odometry, Range, RangeBearing, RelativePose, RelativePosition
 from fleetloc.factors.base import diag
-from fleetloc.factors.odometry import exp_xyt
 from fleetloc.transports.ros2.export import write_rosbag2
 
 T0 = 1_700_000_000_000_000_000
@@ -112,10 +111,15 @@ def test_rosbag2_source_gives_back_what_was_written(bag):
         [(o.robot, o.seq, o.stamp_ns, o.KIND) for o in obs]
     for a, b in zip(obs, data.observations):
         if isinstance(a, Odometry):
+            # read back in the twist form (the bag's twist is each interval's mean twist): a twist
+            # form's twist bit for bit, a pose form's as log(delta) / dt; the PSD to one rounding
             xi, S = a.increment()
-            assert b.start_ns == a.start_ns
-            assert np.allclose(b.delta_xyt, exp_xyt(xi), atol=1e-12, rtol=0)
-            assert np.allclose(b.delta_cov_3x3, S, rtol=1e-9, atol=1e-18)
+            assert b.start_ns == a.start_ns and b.twist is not None
+            if a.twist is not None:
+                assert b.twist == a.twist
+            got_xi, got_S = b.increment()
+            assert np.allclose(got_xi, xi, atol=1e-15, rtol=1e-15)
+            assert np.allclose(got_S, S, rtol=1e-15, atol=0)
         else:
             assert a == b  # floats exact
     for r, traj in truth.items():

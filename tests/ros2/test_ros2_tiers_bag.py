@@ -72,6 +72,26 @@ def test_ranges_follow_mocap_distances(data):
         assert abs(median) < 2 * sigma[(robot, target, kind)], (robot, target, median)
 
 
+def test_heading_from_twist_follows_the_mocap_yaw(data):
+    """The /cali odometry's orientation is frozen while the robots turn; the map reads its heading from
+    twist.angular.z (`heading: twist`), and that heading, started at the mocap's, stays with the mocap
+    yaw over the bag (turtle01 and turtle03 turn 141 and 123 degrees): within 1 degree (0.5 and 0.6), where the
+    frozen orientation is up to 140 degrees off."""
+    from fleetloc.factors.odometry import compose_xyt
+
+    for robot in ("turtle01", "turtle03"):
+        odo = [o for o in data.observations if o.KIND == "odometry" and o.robot == robot]
+        assert all(o.delta_xyt is not None for o in odo)
+        pose, worst, turned = data.initial_poses[robot], 0.0, 0.0
+        for o in odo:
+            pose = compose_xyt(pose, o.delta_xyt)
+            turned += o.delta_xyt[2]
+            yaw, ok = truth_at(data.truth[robot], np.array([o.stamp_ns]), max_gap_s=0.5)
+            if ok[0]:
+                worst = max(worst, abs(np.remainder(pose[2] - yaw[0, 2] + np.pi, 2 * np.pi) - np.pi))
+        assert abs(turned) > np.radians(100) and worst < np.radians(1), (robot, np.degrees(turned), np.degrees(worst))
+
+
 def test_turtle05_stamps_from_receive_time_line_up(data):
     odo = [o for o in data.observations if o.KIND == "odometry" and o.robot == "turtle05"]
     ref = [o for o in data.observations if o.KIND == "odometry" and o.robot == "turtle01"]

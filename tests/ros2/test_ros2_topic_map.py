@@ -45,6 +45,8 @@ def test_patterns_and_templates():
     ({"topics": [{"topic": "/uwb/{a}/{b}", "kind": "uwb_range"}]}, "sigma_m"),
     ({"topics": [{"topic": "/a/odom", "kind": "odometry", "robot": "a", "density": [1, 2]}]}, "density"),
     ({"uwb_nodes": {"1": {"robot": "a", "position": [0, 0]}}}, "uwb_nodes[1]"),
+    ({"topics": [{"topic": "/a/odom", "kind": "odometry", "robot": "a", "heading": "imu"}]}, "heading"),
+    ({"topics": [{"topic": "/a/gt", "kind": "truth", "robot": "a", "heading": "twist"}]}, "heading"),
     ({"extra": 1}, "unknown top-level"),
 ])
 def test_bad_maps_name_the_field(change, field):

@@ -12,17 +12,30 @@ observer is the robot whose namespace the topic is under, so it is not in the me
 **Odometry** travels as nav_msgs/msg/Odometry (`OdometryIncrements`): fleetloc uses its *pose*, as
 increments between consecutive messages, `delta = T_prev^-1 T_k` in the previous body frame over
 [stamp_prev, stamp_k]: the driver's own integration of its wheels, which the instantaneous twist
-only samples. The increment's covariance: with the message's twist covariance (its x, y, yaw block)
-positive definite, that block is read as the covariance of the mean body twist over the interval,
-so S = Sigma_twist dt^2; with it zero or unset (common: most drivers publish zeros), a density q
-[m/sqrt(s), m/sqrt(s), rad/sqrt(s)] gives S = diag(q^2) dt, q the topic map's per-topic sigma or
-NOMINAL_ODOMETRY_DENSITY. The pose covariance is never used: a driver accumulates it without bound
-and it says nothing about one step. The increment's heading change is wrapped to (-pi, pi]: at
-odometry rates a robot turns far less than half a turn between two messages.
+only samples. One exception, the same motion written exactly: when the message's twist is the mean
+body twist of that interval (Exp(twist dt) equals the pose increment to MEAN_TWIST_TOL, 1e-9 m and
+rad, far below any real robot's acceleration over a period and far above the rounding of the poses),
+the increment is that twist held over the interval (fleetloc's twist form): differencing two poses
+metres from the odometry origin loses ~1e-13 of a centimetre step, the twist nothing, so a fleetloc
+export (`odometry_messages`) reads back bit for bit. The increment's covariance: with the message's
+twist covariance Sigma_twist (its x, y, yaw block) positive definite, it is read as the covariance
+of the mean body twist over the interval, so the twist's PSD is Sigma_twist dt and S = Sigma_twist
+dt^2; with it zero or unset (common: most drivers publish zeros), a density q [m/sqrt(s),
+m/sqrt(s), rad/sqrt(s)] gives PSD diag(q^2) and S = diag(q^2) dt, q the topic map's per-topic
+sigma or NOMINAL_ODOMETRY_DENSITY. The pose covariance is never used: a driver accumulates it
+without bound and it says nothing about one step. The increment's heading change is wrapped to
+(-pi, pi]: at odometry rates a robot turns far less than half a turn between two messages.
+A topic map's `heading: twist` (`OdometryIncrements(heading_from_twist=True)`) is for drivers whose
+pose orientation is frozen while the robot turns (the TIERS bag's /cali odometry): the heading is
+then integrated from twist.angular.z (the mean of the two messages' rates over the interval, from
+the first message's yaw) and the position increment rotated into that heading's body frame.
 `odometry_messages` writes fleetloc Odometry as such messages: the pose integrated from the first
-interval's start (identity there, one message at that stamp to anchor the first increment), the
-mean body twist xi / dt and Sigma_twist = S / dt^2, so `OdometryIncrements` reads back the same
-increments (to floating-point rounding: the composition and the quaternion are not exact).
+interval's start (identity there, one message at that stamp to anchor the first increment, the
+heading wrapped to (-pi, pi] so the quaternion keeps its precision), the mean body twist over the
+interval (a twist-form Odometry's own twist, bit for bit) and Sigma_twist = PSD / dt, so
+`OdometryIncrements` reads back the same twist, exactly, and the same PSD to one rounding (PSD / dt
+* dt: 2.4% of sample:mrclam6's PSD entries come back one unit in the last place off, as no float
+Sigma_twist times dt gives them exactly).
 
 **Estimates out** (`estimate_pose`, `estimate_tf`): a RobotEstimate as
 geometry_msgs/PoseWithCovarianceStamped in the fleet's reference frame (`map`), its 6x6 covariance
@@ -254,40 +267,62 @@ def measurement_fields(msgtype: str, msg: Any) -> tuple[type[Observation], dict[
 
 @dataclass(frozen=True)
 class Increment:
-    """One odometry step read from two consecutive nav_msgs/Odometry: [start_ns, stamp_ns], the
-    motion in the start body frame (dx [m], dy [m], dtheta [rad]) and its 3x3 covariance."""
+    """One odometry step read from two consecutive nav_msgs/Odometry: [start_ns, stamp_ns] and the
+    motion over it in one of fleetloc's two Odometry forms (the module docstring says which): the
+    pose form (dx [m], dy [m], dtheta [rad]) in the start body frame with its 3x3 covariance
+    [m^2, rad^2], or the twist form (vx [m/s], vy [m/s], omega [rad/s]) held over the interval with
+    its PSD [m^2/s, rad^2/s]."""
 
     start_ns: int
     stamp_ns: int
-    delta_xyt: tuple[float, float, float]
-    cov_3x3: tuple[tuple[float, float, float], ...]
+    delta_xyt: tuple[float, float, float] | None = None
+    cov_3x3: tuple[tuple[float, float, float], ...] | None = None
+    twist: tuple[float, float, float] | None = None
+    twist_psd_3x3: tuple[tuple[float, float, float], ...] | None = None
 
     def fields(self) -> dict[str, Any]:
         """The fleetloc Odometry fields (without robot, stamp_ns, seq, boot_id)."""
+        if self.twist is not None:
+            return {"start_ns": self.start_ns, "twist": self.twist, "twist_psd_3x3": self.twist_psd_3x3}
         return {"start_ns": self.start_ns, "delta_xyt": self.delta_xyt, "delta_cov_3x3": self.cov_3x3}
+
+
+#: a message's twist is the mean twist of the interval before it when Exp(twist dt) and the pose
+#: increment agree to this [m, rad] per component (module docstring)
+MEAN_TWIST_TOL = 1e-9
 
 
 class OdometryIncrements:
     """Consecutive nav_msgs/Odometry of one topic -> increments (the module docstring's rule).
 
     density_xyt: the noise density used where a message's twist covariance is not positive definite
-    (m/sqrt(s), m/sqrt(s), rad/sqrt(s)); max_gap_s: a longer silence is not bridged."""
+    (m/sqrt(s), m/sqrt(s), rad/sqrt(s)); max_gap_s: a longer silence is not bridged;
+    heading_from_twist: the heading integrated from twist.angular.z, the pose's orientation ignored
+    (for drivers that freeze it; the module docstring)."""
 
     def __init__(self, density_xyt: tuple[float, float, float] = NOMINAL_ODOMETRY_DENSITY,
-                 max_gap_s: float = MAX_ODOMETRY_GAP_S) -> None:
+                 max_gap_s: float = MAX_ODOMETRY_GAP_S, heading_from_twist: bool = False) -> None:
         self._q2 = tuple(float(q) ** 2 for q in density_xyt)
         self._max_gap_ns = int(max_gap_s * NS)
-        self._prev: tuple[int, tuple[float, float, float]] | None = None
+        self._heading_from_twist = heading_from_twist
+        #: (stamp [ns], (x, y, heading), twist.angular.z) of the message the next increment starts at
+        self._prev: tuple[int, tuple[float, float, float], float] | None = None
         #: messages that gave no increment: the first, repeated or backward stamps, after a gap
         self.skipped = {"first": 0, "same_or_backward_stamp": 0, "gap": 0}
 
     def feed(self, stamp_ns: int, msg: Any) -> Increment | None:
+        tw = msg.twist.twist
+        omega = float(tw.angular.z)
         pose = pose_xyt(msg.pose.pose)
-        prev, self._prev = self._prev, (stamp_ns, pose)
+        prev = self._prev
+        if prev is not None and self._heading_from_twist and prev[0] < stamp_ns:
+            # the heading integrated over the interval (trapezoid of the two rates), not the frozen pose's
+            pose = (pose[0], pose[1], prev[1][2] + 0.5 * (prev[2] + omega) * (stamp_ns - prev[0]) / NS)
+        self._prev = (stamp_ns, pose, omega)
         if prev is None:
             self.skipped["first"] += 1
             return None
-        t0, p0 = prev
+        t0, p0, _ = prev
         if stamp_ns <= t0:
             self._prev = prev  # keep the earlier message as the start of the next increment
             self.skipped["same_or_backward_stamp"] += 1
@@ -298,17 +333,25 @@ class OdometryIncrements:
         dt = (stamp_ns - t0) / NS
         c, s = math.cos(p0[2]), math.sin(p0[2])
         dx, dy = pose[0] - p0[0], pose[1] - p0[1]
-        dth = math.remainder(pose[2] - p0[2], 2 * math.pi)
+        dth = pose[2] - p0[2] if self._heading_from_twist else math.remainder(pose[2] - p0[2], 2 * math.pi)
         delta = (c * dx + s * dy, -s * dx + c * dy, dth)
         sigma = twist_block(msg.twist.covariance)
         if _positive_definite(sigma):
-            dt2 = dt * dt
-            (a, b, c), (d, e, f), (g, h, i) = sigma
-            cov = ((a * dt2, b * dt2, c * dt2), (d * dt2, e * dt2, f * dt2), (g * dt2, h * dt2, i * dt2))
+            psd = tuple(tuple(v * dt for v in row) for row in sigma)
         else:
             q2 = self._q2
-            cov = ((q2[0] * dt, 0.0, 0.0), (0.0, q2[1] * dt, 0.0), (0.0, 0.0, q2[2] * dt))
-        return Increment(t0, stamp_ns, delta, cov)
+            psd = ((q2[0], 0.0, 0.0), (0.0, q2[1], 0.0), (0.0, 0.0, q2[2]))
+        twist = (float(tw.linear.x), float(tw.linear.y), omega)
+        if not self._heading_from_twist and _is_mean_twist(twist, dt, delta):
+            return Increment(t0, stamp_ns, twist=twist, twist_psd_3x3=psd)
+        return Increment(t0, stamp_ns, delta, tuple(tuple(v * dt for v in row) for row in psd))
+
+
+def _is_mean_twist(twist: tuple[float, float, float], dt: float, delta: tuple[float, float, float]) -> bool:
+    """Whether Exp(twist dt) is the pose increment `delta` to MEAN_TWIST_TOL (heading mod 2 pi)."""
+    x, y, th = exp_xyt((twist[0] * dt, twist[1] * dt, twist[2] * dt))
+    return (abs(x - delta[0]) <= MEAN_TWIST_TOL and abs(y - delta[1]) <= MEAN_TWIST_TOL
+            and abs(math.remainder(th - delta[2], 2 * math.pi)) <= MEAN_TWIST_TOL)
 
 
 #: row-major indices of the (x, y, yaw) block in a 6x6 (x, y, z, roll, pitch, yaw) covariance
@@ -342,29 +385,36 @@ def _positive_definite(m) -> bool:
 @dataclass(frozen=True)
 class OdometryState:
     """What one nav_msgs/Odometry written from fleetloc Odometry holds (module docstring): the pose
-    integrated since the first interval's start (x [m], y [m], theta [rad]) and its 3x3 covariance,
-    and the mean body twist over the interval ending here (vx [m/s], vy [m/s], omega [rad/s]) and its
-    covariance S / dt^2 (zero for an anchor message, which ends no interval)."""
+    integrated since the first interval's start (x [m], y [m], theta [rad] in (-pi, pi]) and its
+    3x3 covariance, and the mean body twist over the interval ending here (vx [m/s], vy [m/s],
+    omega [rad/s]) and its covariance PSD / dt (zero for an anchor message, which ends no interval)."""
 
     stamp_ns: int
     pose: tuple[float, float, float]
     pose_cov: np.ndarray
-    twist: np.ndarray
+    twist: tuple[float, float, float]
     twist_cov: np.ndarray
 
 
 def odometry_states(odometry: list[Odometry]) -> Iterator[OdometryState]:
     """One robot's Odometry (in stamp order) -> the states of its messages: an anchor at the first
-    interval's start and at every start that is not the previous stamp, then one per interval."""
+    interval's start and at every start that is not the previous stamp, then one per interval. A
+    twist-form Odometry's twist is written as it is (the reader takes it back bit for bit); a pose
+    form's as log(delta) / dt."""
     pose, pose_cov = (0.0, 0.0, 0.0), np.zeros((3, 3))
     last_ns: int | None = None
     for odo in odometry:
         if odo.start_ns != last_ns:
-            yield OdometryState(odo.start_ns, pose, pose_cov, np.zeros(3), np.zeros((3, 3)))
+            yield OdometryState(odo.start_ns, pose, pose_cov, (0.0, 0.0, 0.0), np.zeros((3, 3)))
         xi, S = odo.increment()
         dt = odo.duration_s
         pose, pose_cov = compose(pose, pose_cov, exp_xyt(xi), S)
-        yield OdometryState(odo.stamp_ns, pose, pose_cov, xi / dt, S / (dt * dt))
+        pose = (pose[0], pose[1], math.remainder(pose[2], 2 * math.pi))
+        if odo.twist is not None:
+            twist, psd = tuple(float(v) for v in odo.twist), np.asarray(odo.twist_psd_3x3, dtype=float)
+        else:
+            twist, psd = tuple(float(v) / dt for v in xi), S / dt
+        yield OdometryState(odo.stamp_ns, pose, pose_cov, twist, psd / dt)
         last_ns = odo.stamp_ns
 
 

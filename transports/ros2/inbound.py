@@ -251,9 +251,7 @@ class Ros2Inbound:
         k = (route.key, boot)
         chain = self._chains.get(k)
         if chain is None:
-            rule = route.rule
-            chain = self._chains[k] = convert.OdometryIncrements(rule.density or convert.NOMINAL_ODOMETRY_DENSITY,
-                                                                 rule.max_gap_s or convert.MAX_ODOMETRY_GAP_S)
+            chain = self._chains[k] = route.rule.odometry_increments()
             while len(self._chains) > MAX_CHAINS:
                 self._chains.popitem(last=False)
         else:
