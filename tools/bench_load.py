@@ -353,27 +353,34 @@ def _load_run(args: argparse.Namespace, work: Path, scene, serve_args: tuple[str
     if live.side[0].wait(120) != 0:
         raise SystemExit(f"the in-process baseline failed: see {work / 'inprocess.err'}")
     side = json.loads((work / "inprocess.json").read_text())
-    sent, received, rss = live.sent, live.received(), live.rss
-    lat = latencies_ms(live.sent_by, live.estimates)
     inproc_s = inprocess_cpu_s(work / "log")
-    warm = [m for t, m in rss if t >= min(10.0, args.duration_s / 3)]
     cpu = live.cpu_s
-    result = {"sent": sent, "received": received, "lost": sent - received,
-              "p50_ms": float(np.percentile(lat, 50)) if len(lat) else None,
-              "p99_ms": float(np.percentile(lat, 99)) if len(lat) else None,
-              "throughput_obs_s": sent / live.wall_s,
-              "rss_start_mb": warm[0] if warm else None, "rss_end_mb": rss[-1][1],
-              "rss_load_end_mb": live.rss_load_end_mb, "rss_peak_mb": max(m for _, m in rss),
+    result = {**live_numbers(live, args.duration_s),
               "overhead_vs_inprocess": cpu / side["cpu_s"] if side["cpu_s"] > 0 else None,
               "overhead_vs_inprocess_replay": cpu / inproc_s if inproc_s > 0 else None,
-              "server_cpu_s": cpu, "inprocess_cpu_s": side["cpu_s"],
+              "inprocess_cpu_s": side["cpu_s"],
               "transport_cpu_s": cpu - side["cpu_s"], "inprocess_replay_cpu_s": inproc_s,
-              "inprocess_steps": side["steps"], "inprocess_accepted": side["accepted"], "wall_s": live.wall_s,
-              "server_cpu_s_by_thread": live.cpu_by_thread,
+              "inprocess_steps": side["steps"], "inprocess_accepted": side["accepted"],
               "robots": args.robots, "odom_hz": args.odom_hz, "meas_hz": args.meas_hz,
               "duration_s": args.duration_s, "lag_s": args.lag_s, "publishers": args.publishers,
-              "rss_series_mb": [[round(t, 1), round(m, 1)] for t, m in rss]}
+              "rss_series_mb": [[round(t, 1), round(m, 1)] for t, m in live.rss]}
     return result
+
+
+def live_numbers(live: LiveRun, duration_s: float) -> dict:
+    """What a live run measured at the server, from the robots' side (bench load, bench scale): sent,
+    received, lost; latency percentiles [ms]; throughput [obs/s]; server RSS [MB] (start = the first
+    sample after min(10 s, duration / 3) of load); server CPU seconds, overall and by thread."""
+    sent, received, rss = live.sent, live.received(), live.rss
+    lat = latencies_ms(live.sent_by, live.estimates)
+    warm = [m for t, m in rss if t >= min(10.0, duration_s / 3)]
+    return {"sent": sent, "received": received, "lost": sent - received,
+            "p50_ms": float(np.percentile(lat, 50)) if len(lat) else None,
+            "p99_ms": float(np.percentile(lat, 99)) if len(lat) else None,
+            "throughput_obs_s": sent / live.wall_s,
+            "rss_start_mb": warm[0] if warm else None, "rss_end_mb": rss[-1][1],
+            "rss_load_end_mb": live.rss_load_end_mb, "rss_peak_mb": max(m for _, m in rss),
+            "server_cpu_s": live.cpu_s, "wall_s": live.wall_s, "server_cpu_s_by_thread": live.cpu_by_thread}
 
 
 def inprocess_cpu_s(log_dir: Path) -> float:
