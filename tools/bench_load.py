@@ -62,18 +62,23 @@ def register(bench_subparsers) -> None:
 def add_team_args(p: argparse.ArgumentParser, *, duration_s: float, keep: str) -> None:
     """The options of a paced simulated team and its live run (bench load, bench flood)."""
     p.add_argument("--robots", type=team_size, default=20, help="simulated robots, at least 2 (default 20)")
+    p.add_argument("--duration-s", type=positive_float, default=duration_s,
+                   help=f"seconds of load, paced on the wall clock (default {duration_s:g})")
+    add_pacing_args(p)
+    p.add_argument("--json", metavar="OUT.json", help="also write the results here (default: printed only)")
+    p.add_argument("--keep", metavar="DIR", help=f"keep {keep} in DIR (default: a new temporary folder)")
+
+
+def add_pacing_args(p: argparse.ArgumentParser) -> None:
+    """The team's rates, its publishers and the server's graph window and estimate rate (every live bench)."""
     p.add_argument("--odom-hz", type=positive_float, default=20.0, help="odometry rate per robot in Hz (default 20)")
     p.add_argument("--meas-hz", type=positive_float, default=5.0,
                    help="rate in Hz at which each robot measures its nearest visible robot (default 5)")
-    p.add_argument("--duration-s", type=positive_float, default=duration_s,
-                   help=f"seconds of load, paced on the wall clock (default {duration_s:g})")
     p.add_argument("--publishers", type=positive_int, default=2, help="publisher processes (default 2)")
     p.add_argument("--lag-s", type=positive_float, default=10.0,
                    help="bounded-cost window of the server's graph in seconds (default 10)")
     p.add_argument("--rate-hz", type=positive_float, default=25.0, help="server estimate rate in Hz (default 25)")
     p.add_argument("--seed", type=non_negative_int, default=0, help="simulation seed (default 0)")
-    p.add_argument("--json", metavar="OUT.json", help="also write the results here (default: printed only)")
-    p.add_argument("--keep", metavar="DIR", help=f"keep {keep} in DIR (default: a new temporary folder)")
 
 
 def prepare(args: argparse.Namespace, name: str):

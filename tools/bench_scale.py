@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from fleetloc.factors.errors import FleetlocError
-from fleetloc.tools.commands import non_negative_int, positive_float, positive_int
+from fleetloc.tools.commands import positive_float
 
 #: the table's columns: (JSON key, header, format)
 COLUMNS = (("robots", "robots", "{:d}"), ("offered_obs_s", "offered obs/s", "{:.0f}"),
@@ -54,19 +54,14 @@ def fleet_sizes(text: str) -> list[int]:
 
 
 def register(bench_subparsers) -> None:
+    from fleetloc.tools.bench_load import add_pacing_args
+
     p = bench_subparsers.add_parser("scale", help="server cost against fleet size: CPU per observation, latency, memory",
                                     description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--robots", type=fleet_sizes, default=[10, 20, 50, 100, 200],
                    help="comma-separated fleet sizes, run one after the other (default 10,20,50,100,200)")
     p.add_argument("--duration-s", type=positive_float, default=60.0, help="seconds of load per fleet size (default 60)")
-    p.add_argument("--odom-hz", type=positive_float, default=20.0, help="odometry rate per robot in Hz (default 20)")
-    p.add_argument("--meas-hz", type=positive_float, default=5.0,
-                   help="rate in Hz at which each robot measures its nearest visible robot (default 5)")
-    p.add_argument("--publishers", type=positive_int, default=2, help="publisher processes (default 2)")
-    p.add_argument("--lag-s", type=positive_float, default=10.0,
-                   help="bounded-cost window of the server's graph in seconds (default 10)")
-    p.add_argument("--rate-hz", type=positive_float, default=25.0, help="server estimate rate in Hz (default 25)")
-    p.add_argument("--seed", type=non_negative_int, default=0, help="simulation seed (default 0)")
+    add_pacing_args(p)
     p.add_argument("--json", metavar="OUT.json", help="also write the results here")
     p.add_argument("--plot", metavar="OUT.png", help="also draw cost, p99 latency and RSS against N here")
     p.add_argument("--markdown", metavar="OUT.md", help="also write the table here (markdown)")
