@@ -40,6 +40,9 @@ class GraphUpdate:
     stamps_ns:   new variable key -> its stamp on the solver's time [ns] (fixed-lag window)
     keep:        keys a fixed-lag window holds now even when older than the lag (re-stamped)
     marginalize: a fixed-lag update may marginalise when due (False: it holds every key this time)
+    root:        keys (in the solver after this update) eliminated last, so that they share the
+                 Bayes tree's root clique: each robot's newest node (module docstring of
+                 estimator.fleet_marginals); empty: gtsam's default ordering
     """
 
     factors: gtsam.NonlinearFactorGraph = field(default_factory=gtsam.NonlinearFactorGraph)
@@ -48,6 +51,7 @@ class GraphUpdate:
     stamps_ns: Mapping[int, int] = field(default_factory=dict)
     keep: tuple[int, ...] = ()
     marginalize: bool = True
+    root: tuple[int, ...] = ()
 
     @property
     def empty(self) -> bool:
@@ -114,6 +118,24 @@ def isam2_params(relinearize_threshold: float, relinearize_skip: int, partial_ch
     return params
 
 
+def root_params(update: GraphUpdate) -> gtsam.ISAM2UpdateParams:
+    """The ISAM2UpdateParams of an update: its removed factors, and its `root` keys constrained to
+    the last elimination group and marked for re-elimination. Marking matters after an update that
+    ordered them otherwise (a marginalisation orders by time): iSAM2 reorders only the cliques it
+    re-eliminates, so a root key left deep in the tree would stay there; marking one already in the
+    root costs nothing (the root is re-eliminated by every update)."""
+    params = gtsam.ISAM2UpdateParams()
+    params.removeFactorIndices = list(update.remove)
+    if update.root:
+        groups, marked = gtsam.KeyGroupMap(), gtsam.KeyList()
+        for key in update.root:
+            groups.insert2(key, 1)
+            marked.push_back(key)
+        params.constrainedKeys = groups
+        params.extraReelimKeys = marked
+    return params
+
+
 def _live_factors(fs: gtsam.NonlinearFactorGraph) -> gtsam.NonlinearFactorGraph:
     """The factors of a solver's index-stable array, without the empty slots of removed ones."""
     graph = gtsam.NonlinearFactorGraph()
@@ -148,7 +170,7 @@ class Isam2Backend(_SolverReads):
         self.solver = gtsam.ISAM2(params)
 
     def update(self, update: GraphUpdate, leaving: Leaving | None = None) -> UpdateResult:
-        result = self.solver.update(update.factors, update.values, list(update.remove))
+        result = self.solver.update(update.factors, update.values, root_params(update))
         return UpdateResult(tuple(result.getNewFactorsIndices()))
 
     def relinearize(self) -> None:
@@ -186,7 +208,7 @@ class FixedLagBackend(_SolverReads):
             # that deep in the Bayes tree costs tens of ms, the next ones ~0.1 ms, so every key going
             # soon is read in the same update
             leaving(lambda k: k in gone_set or window.goes_within(k, window.every_s + 1.0))
-        indices = window.update(update.factors, update.values, list(update.remove), ts, gone)
+        indices = window.update(update.factors, update.values, root_params(update), ts, gone)
         return UpdateResult(tuple(indices), gone_set, window.horizon_ns)
 
     def relinearize(self) -> None:
@@ -261,13 +283,23 @@ class MarginalCache:
     (`recall`/`remember`), so that one call drops everything read from the old estimate.
 
     `backend` can be swapped (`rebind`, the benchmark recorder wrapping the solver): every part
-    holding this object then reads through the new one."""
+    holding this object then reads through the new one.
+
+    Root keys (`changed(root=...)`, each robot's newest node, which the update kept in the Bayes
+    tree's root clique: GraphUpdate.root): the first marginal or joint asked of one of them reads
+    ONE joint marginal of all of them, the dense inverse of the root clique's information (a 3N x
+    3N problem for N robots), and every later read of any of them, alone or as a pair for the gate,
+    is a block of it. A marginal read one key at a time costs the dense work on its path to the
+    root and none of it is shared between keys, so N of them an update cost N x O(N^3)."""
 
     def __init__(self, backend: Backend) -> None:
         self.backend = backend
         self._covs: dict[int, np.ndarray] = {}
         self._joints: dict[tuple[int, ...], gtsam.JointMarginal] = {}
         self._derived: dict[Hashable, object] = {}
+        self._root: frozenset[int] = frozenset()
+        self._root_keys: tuple[int, ...] = ()
+        self._root_joint: gtsam.JointMarginal | None = None
 
     def rebind(self, backend: Backend) -> None:
         """Read through `backend` from now on (nothing read before is kept)."""
@@ -290,14 +322,27 @@ class MarginalCache:
     def marginal(self, key: int) -> np.ndarray:
         cov = self._covs.get(key)
         if cov is None:
-            cov = self._covs[key] = self.backend.marginal(key)
+            root = self._fleet_joint(key)
+            cov = self._covs[key] = root.at(key, key) if root is not None else self.backend.marginal(key)
         return cov
 
     def joint(self, keys: tuple[int, ...]) -> gtsam.JointMarginal:
+        """The joint marginal of `keys`: the root keys' one when it holds them all (its blocks are
+        read with .at(a, b) alike)."""
         joint = self._joints.get(keys)
         if joint is None:
-            joint = self._joints[keys] = self.backend.joint(keys)
+            root = self._fleet_joint(*keys)
+            joint = self._joints[keys] = root if root is not None else self.backend.joint(keys)
         return joint
+
+    def _fleet_joint(self, *keys: int) -> gtsam.JointMarginal | None:
+        """The joint marginal of every root key, read once per update, when `keys` are all root
+        keys (and there are at least two of them); else None."""
+        if len(self._root_keys) < 2 or not self._root.issuperset(keys):
+            return None
+        if self._root_joint is None:
+            self._root_joint = self.backend.joint(self._root_keys)
+        return self._root_joint
 
     def recall(self, key: Hashable) -> object | None:
         """A value remembered since the solver last changed, or None."""
@@ -307,7 +352,9 @@ class MarginalCache:
         """Keep a value computed from this estimate's marginals until the solver changes."""
         self._derived[key] = value
 
-    def changed(self) -> None:
+    def changed(self, root: tuple[int, ...] = ()) -> None:
+        """The solver changed: forget every read; `root` the keys it now holds in its root clique."""
         self._covs.clear()
         self._joints.clear()
         self._derived.clear()
+        self._root_keys, self._root, self._root_joint = tuple(sorted(root)), frozenset(root), None

@@ -54,6 +54,8 @@ class FixedLag:
         self.every_s = float(every_s)
         # the smoother's own lag is _NEVER between marginalisations, lag_s in the updates that do them
         self.smoother = gtsam.IncrementalFixedLagSmoother(_NEVER, params)
+        self.isam = self.smoother.getISAM2()  # the smoother's own (a reference: updates reach it)
+        self._untold: dict[int, float] = {}  # timestamps of keys added since the smoother's last update
         self._last_marginalized = float("-inf")
         self._due = False
         self._t0_ns: int | None = None
@@ -108,17 +110,27 @@ class FixedLag:
                 ts[k] = cutoff
         return ts, gone
 
-    def update(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, remove: list[int],
+    def update(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, params: gtsam.ISAM2UpdateParams,
                ts: dict[int, float], gone: list[int]) -> list[int]:
-        """One smoother update; returns the new factors' indices. `ts`, `gone` from plan()."""
+        """One update; returns the new factors' indices. `ts`, `gone` from plan(); `params` the
+        iSAM2 update's (removed factors, the keys kept in the root clique).
+
+        An update that marginalises goes through the smoother (it orders the leaving keys first and
+        marginalises them as leaves); any other goes to its iSAM2 directly, with `params`, and the
+        new keys' timestamps wait (`_untold`) until the smoother's next update: a timestamp matters
+        to the smoother only when it decides what to marginalise."""
         if self._due:  # the smoother marginalises in this update only: a call from outside (e.g. a
             # settling smoother.update()) must not take keys the Python side still holds
+            untold, self._untold = {**self._untold, **ts}, {}
             self.smoother.setSmootherLag(self.lag_s)
-        try:
-            self.smoother.update(graph, values, ts, remove)
-        finally:
-            if self._due:
+            try:
+                self.smoother.update(graph, values, untold, list(params.removeFactorIndices))
+            finally:
                 self.smoother.setSmootherLag(_NEVER)
+            indices = list(self.smoother.getISAM2Result().getNewFactorsIndices())
+        else:
+            indices = list(self.isam.update(graph, values, params).getNewFactorsIndices())
+            self._untold.update(ts)
         for k, t in ts.items():
             self._ts[k] = t
             heapq.heappush(self._heap, (t, k))
@@ -131,7 +143,7 @@ class FixedLag:
         if len(self._heap) > 4 * len(self._ts) + 64:  # drop stale entries of re-stamped keys
             self._heap = [(t, k) for k, t in self._ts.items()]
             heapq.heapify(self._heap)
-        return list(self.smoother.getISAM2Result().getNewFactorsIndices())
+        return indices
 
     def goes_within(self, key: int, seconds: float) -> bool:
         """Whether a held key falls out of the window within `seconds` of data."""

@@ -113,6 +113,16 @@ class GraphConfig:
     #: config so that the log's config record carries it and a replay of the log applies it too.
     #: None: observations are used as the robots sent them
     input_noise: str | None = None
+    #: every linked robot's newest node is eliminated last, into the Bayes tree's root clique
+    #: (GraphUpdate.root), and the marginals the estimates and the gate read of those nodes are
+    #: blocks of one joint marginal of the root (estimator.backend.MarginalCache): what makes a
+    #: fleet's covariances cost one dense 3N x 3N problem per update instead of N paths through the
+    #: tree (docs/scale.md; `fleetloc serve` turns it on). False (offline replays and reports):
+    #: gtsam's default ordering (the new factors' keys last), each marginal read on its own. The
+    #: order changes which variables iSAM2's partial relinearisation check and wildfire threshold
+    #: visit, so estimates differ at the level of iSAM2's own approximation: MRCLAM DS6 relative
+    #: mode, isam2 ATE 0.465 -> 0.457 m, pairwise 0.348 -> 0.349 m (docs/scale.md)
+    newest_in_root: bool = False
 
     def __post_init__(self) -> None:
         """Refuse a value the graph cannot run with (ValidationError, a ValueError and a FleetlocError,

@@ -95,8 +95,10 @@ class PendingUpdate:
         as a variable enters the solver only with a factor on it)."""
         return bool(self._remove) or any(e is not None for e in self._factors)
 
-    def build(self, stamps_ns: Mapping[int, int], keep: Iterable[int], marginalize: bool) -> GraphUpdate:
-        """The GraphUpdate of the queue, its variables stamped `stamps_ns` (the solver's time)."""
+    def build(self, stamps_ns: Mapping[int, int], keep: Iterable[int], marginalize: bool,
+              root: Iterable[int] = ()) -> GraphUpdate:
+        """The GraphUpdate of the queue, its variables stamped `stamps_ns` (the solver's time), `root`
+        the keys to keep in the root clique (GraphUpdate.root)."""
         graph = gtsam.NonlinearFactorGraph()
         for entry in self._factors:
             if entry is not None:
@@ -104,7 +106,7 @@ class PendingUpdate:
         values = gtsam.Values()
         for key, v in self._values.items():
             insert(values, key, v)
-        return GraphUpdate(graph, values, tuple(self._remove), stamps_ns, tuple(keep), marginalize)
+        return GraphUpdate(graph, values, tuple(self._remove), stamps_ns, tuple(keep), marginalize, tuple(root))
 
     def segments(self, indices: Iterable[int]) -> Iterator[tuple[Segment, int]]:
         """(segment, solver index) of each queued segment factor, given the update's new indices."""

@@ -174,15 +174,19 @@ class SharedGraph:
         self.timeline.entered(pending.items())
         self.landmarks.entered(pending)
         update = pending.build(self._clock.solver_stamps(pending.stamps(), self.keys.robot_of),
-                               self._window_keep(), marginalize)
+                               self._window_keep(), marginalize, self._root())
         result = self._backend.update(update, self.frames.freeze_leaving)
         self._marginalized(result)
         self.timeline.placed(pending.segments(result.indices))
         pending.clear()
-        self._reads.changed()
+        self._reads.changed(tuple(k for k in update.root if k not in result.gone))
         self.stats["updates"] += 1
         self.timeline.read_latest()
         self._forget_window(result)
+
+    def _root(self) -> tuple[int, ...]:
+        """The keys the next update keeps in the root clique (GraphConfig.newest_in_root)."""
+        return self.timeline.newest_nodes() if self.config.newest_in_root else ()
 
     def marginalize(self) -> int:
         """Bounded mode: marginalise what left the window now if it is due, in an update with no new
@@ -196,8 +200,12 @@ class SharedGraph:
             return 0
         result = self._backend.update(GraphUpdate(keep=tuple(self._window_keep())), self.frames.freeze_leaving)
         self._marginalized(result)
-        self._reads.changed()
         self._forget_window(result)
+        root = tuple(k for k in self._root() if k not in self._pending)
+        if root:  # the marginalisation ordered by time: bring the newest nodes back to the root now,
+            # off the publish path, rather than in the next step's update (and its reads)
+            self._backend.update(GraphUpdate(marginalize=False, root=root))
+        self._reads.changed(root)
         return len(result.gone)
 
     def refine(self, iterations: int = 3) -> None:

@@ -295,6 +295,12 @@ class Timeline:
                 self._latest[robot] = (track.node_stamps[-1], key, p)
                 self._guess[key] = p
 
+    def newest_nodes(self) -> tuple[int, ...]:
+        """Each linked robot's newest node (pending or in the solver): after the next update, the
+        robots' present poses, which every estimate and most gate tests read."""
+        return tuple(track.node_keys[-1] for robot, track in self.tracks.items()
+                     if robot in self.linked and track.node_keys)
+
     @property
     def initial(self) -> Mapping[int, gtsam.Pose2 | np.ndarray]:
         """Every variable's initial value as it entered the solver (kept while it is there)."""

@@ -258,7 +258,8 @@ def server_options(args: argparse.Namespace):
     from fleetloc.estimator.shared_graph import GraphConfig
     from fleetloc.transports.server import ServerOptions
 
-    graph = GraphConfig(reference_pose=args.reference_pose)
+    # a fleet's covariances from the root clique's one joint marginal (GraphConfig.newest_in_root)
+    graph = GraphConfig(reference_pose=args.reference_pose, newest_in_root=True)
     if getattr(args, "noise_params", None):
         graph = dataclasses.replace(graph, input_noise=Path(args.noise_params).read_text())
     if args.reference_robot not in ("auto", "landmarks"):

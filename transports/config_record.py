@@ -21,23 +21,28 @@ from collections.abc import Callable
 from fleetloc.estimator.graph_config import GraphConfig
 from fleetloc.transports.control_records import ControlRecordError, migrate, same_fields
 
-CONFIG_VERSION = 3
+CONFIG_VERSION = 4
 
 
 class ConfigRecordError(ControlRecordError):
     """A log's config record this code cannot read faithfully (one line: which field, which version)."""
 
 
+def _graph_field_added(name: str, value) -> Callable[[dict], dict]:
+    """The migration of a version whose GraphConfig lacked the field `name`: the value the server of
+    that version behaved as."""
+    def migration(data: dict) -> dict:
+        graph = data.get("graph")
+        return {**data, "graph": {**graph, name: value}} if isinstance(graph, dict) else dict(data)
+    return migration
+
+
 #: version -> the migration of a record of that version to the next version's form
-def _no_input_noise(data: dict) -> dict:
-    """2 -> 3: GraphConfig gained input_noise (a --noise-params model applied on input); a version 2
-    server applied none, which is None."""
-    graph = data.get("graph")
-    return {**data, "graph": {**graph, "input_noise": None}} if isinstance(graph, dict) else dict(data)
-
-
-MIGRATIONS: dict[int, Callable[[dict], dict]] = {1: same_fields,  # 1 had GraphConfig's fields of 2 exactly
-                                                 2: _no_input_noise}
+MIGRATIONS: dict[int, Callable[[dict], dict]] = {
+    1: same_fields,  # 1 had GraphConfig's fields of 2 exactly
+    2: _graph_field_added("input_noise", None),  # 3 added --noise-params applied on input: a 2 server applied none
+    3: _graph_field_added("newest_in_root", False),  # 4 added it: a 3 server ran gtsam's default ordering
+}
 
 
 def config_record(graph: GraphConfig, auto_reference: bool) -> dict:

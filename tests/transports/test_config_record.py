@@ -38,6 +38,14 @@ def test_a_version_2_record_has_no_input_noise_model() -> None:
     assert config_of(config_record(calibrated, False)) == (calibrated, False)
 
 
+def test_a_version_3_record_ran_the_default_ordering() -> None:
+    """Version 4 added newest_in_root (`fleetloc serve` turns it on); a version 3 server had gtsam's order."""
+    graph = {k: v for k, v in dataclasses.asdict(GRAPH).items() if k != "newest_in_root"}
+    assert config_of({"version": 3, "graph": graph, "auto_reference": False}) == (GRAPH, False)
+    served = dataclasses.replace(GRAPH, newest_in_root=True)
+    assert config_of(config_record(served, False)) == (served, False)
+
+
 @pytest.mark.parametrize("change, error, message", [
     (lambda d: d["graph"].update(input_noise="{}"), ValidationError, "input_noise='(a noise JSON)': not an MRCLAM"),
     (lambda d: d["graph"].update(keyframe_period_s=1.0), ConfigRecordError, "unknown graph option(s) keyframe_period_s"),
