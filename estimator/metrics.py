@@ -136,6 +136,17 @@ def _window_mean_range(stamps_ns: np.ndarray, x: np.ndarray, window_s: float) ->
     return [float(means.min()), float(means.max())]
 
 
+def _nees_band_fields(series: list[np.ndarray]) -> dict:
+    """nees_band_95 [lo, hi] and nees_effective_samples of the robots' NEES series (estimator.nees)."""
+    from fleetloc.estimator.nees import nees_band
+
+    band = nees_band(series)
+    if band is None:
+        return {"nees_band_95": None, "nees_effective_samples": None}
+    (lo, hi), k = band
+    return {"nees_band_95": [lo, hi], "nees_effective_samples": k}
+
+
 def nees_per_dof(est: Trajectory, true_xyt: np.ndarray, valid: np.ndarray) -> np.ndarray:
     """e^T P^-1 e / 3 per valid stamp with a finite covariance, e = Log(T_est^-1 T_true)."""
     if est.cov is None:
@@ -190,6 +201,9 @@ def evaluate(estimates: dict[str, Trajectory], truth: dict[str, Trajectory], *,
                         |R_i^T (p_j - p_i)_est - R_i^T (p_j - p_i)_true| [m], each side with its own R_i
       nees              mean of e^T P^-1 e / 3 with e = Log(T_est^-1 T_true) (Pose2 body tangent,
                         consistent estimator -> 1), over stamps with a covariance; None if none
+      nees_band_95      [lo, hi]: where a consistent estimator's nees falls with 95% probability over
+                        this run, for nees_effective_samples independent samples (estimator.nees:
+                        each robot's samples divided by their NEES series' autocorrelation time)
       per_robot         {robot: {ate_rmse_m, heading_rmse_deg, nees, n}}
       n_evaluated       number of (robot, stamp) points evaluated
       coverage          evaluated points / evaluation points with truth (None if there is no such point)
@@ -236,6 +250,7 @@ def evaluate(estimates: dict[str, Trajectory], truth: dict[str, Trajectory], *,
                                                      he_all, HEADING_BIAS_WINDOW_S),
         "pairwise_rmse_m": _rms(_pairwise_errors(evaluated)),
         "nees": float(ne_all.mean()) if len(ne_all) else None,
+        **_nees_band_fields(nees_terms),
         "per_robot": per_robot,
         "n_evaluated": int(len(pe_all)),
         "coverage": n_covered / n_points if n_points else None,

@@ -38,8 +38,10 @@ TERMS: tuple[tuple[str, str], ...] = (
      "ideal value is 1: below 1 the method is overcautious (its covariance too large), above 1 "
      "overconfident. For N independent points the mean lies, for a consistent method, in the 95% band "
      "chi2_0.025(3N) / 3N .. chi2_0.975(3N) / 3N (for one point 0.07..3.12, for 1000 points 0.95..1.05). "
-     "Errors at consecutive stamps are correlated, so over a run the spread is wider than that band: "
-     "0.7-1.5 is a consistent method in practice, 10 or more is badly overconfident."),
+     "Errors at consecutive stamps are correlated, so over a run the spread is wider than that band: the "
+     "reports give each method's band for its run, (lo-hi) beside its NEES, with N the effective number of "
+     "independent samples: each robot's samples over the autocorrelation time of its NEES series "
+     "(estimator/nees.py). 10 or more is badly overconfident."),
     ("coverage",
      "The fraction of (robot, stamp) points with truth at which the method had an estimate linked to the "
      "reference frame. A robot that has not joined yet lowers coverage instead of being scored; the error "
@@ -75,12 +77,19 @@ TERMS: tuple[tuple[str, str], ...] = (
 
 def nees_band(points: int, dof: int = 3, level: float = 0.95) -> tuple[float, float]:
     """The central `level` interval of the mean NEES per DOF of `points` independent points of a
-    consistent estimator (chi-square with points * dof degrees of freedom, over points * dof)."""
-    from scipy.stats import chi2
+    consistent estimator (estimator.nees.chi2_band)."""
+    from fleetloc.estimator.nees import chi2_band
 
-    k = points * dof
-    tail = (1.0 - level) / 2.0
-    return float(chi2.ppf(tail, k) / k), float(chi2.ppf(1.0 - tail, k) / k)
+    return chi2_band(points, dof, level)
+
+
+def nees_cell(m: dict) -> str:
+    """A method's NEES with its 95% band for the run (evaluate's nees_band_95): "1.34 (0.85-1.21)";
+    "-" without a NEES."""
+    nees, band = m.get("nees"), m.get("nees_band_95")
+    if nees is None:
+        return "-"
+    return f"{nees:.2f}" + (f" ({band[0]:.2f}-{band[1]:.2f})" if band else "")
 
 
 def glossary_markdown(nees_points: int | None = None, heading: str = "# Glossary") -> str:

@@ -134,7 +134,7 @@ def write_report(out_dir: str | Path, source: str, mode: str, duration_s: float,
     plot_report(out, results, truth, robots, report, landmarks)
     (out / "report.json").write_text(json.dumps(report, indent=2, allow_nan=False) + "\n")
     points = nees_points(report["methods"])
-    write_pages(out, render_markdown(report, points), nees_points=points)
+    write_pages(out, render_markdown(report), nees_points=points)
     return report
 
 

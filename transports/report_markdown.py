@@ -13,7 +13,7 @@ import math
 from typing import Any
 
 from fleetloc.estimator.metrics import HEADING_BIAS_WINDOW_S
-from fleetloc.transports.glossary import nees_band
+from fleetloc.transports.glossary import nees_cell
 
 #: Reference method for the ratio table.
 REFERENCE_METHOD = "ekf"
@@ -185,18 +185,15 @@ def _inline(value: Any) -> str:
     return fmt_cell(value, 4) if value is None or isinstance(value, float) else str(value)
 
 
-def _comparison(methods: dict[str, dict], nees_points: int | None) -> list[str]:
+def _comparison(methods: dict[str, dict]) -> list[str]:
     """The comparison table and its columns."""
     rows = [[name, fmt_cell(m.get("ate_rmse_m")), fmt_cell(m.get("heading_rmse_deg"), 2), heading_bias_cell(m),
-             fmt_cell(m.get("pairwise_rmse_m")), fmt_cell(m.get("nees"), 2), _percent(m.get("coverage")),
+             fmt_cell(m.get("pairwise_rmse_m")), nees_cell(m), _percent(m.get("coverage")),
              fmt_cell(m.get("wall_s"), 2), fmt_cell(m.get("realtime_factor"), 1)]
             for name, m in methods.items()]
-    band = ""
-    if nees_points:
-        lo, hi = nees_band(nees_points)
-        band = (f"; over this run's {nees_points} points a consistent method's 95% band would be {lo:.2f}..{hi:.2f} "
-                "if they were independent, and errors at consecutive stamps are correlated, so 0.7-1.5 is "
-                "consistent in practice")
+    band = ("; in brackets its 95% band for this run: where a consistent method's NEES falls, for the run's "
+            "effective number of independent samples (each robot's samples over the autocorrelation time of its "
+            "NEES series, estimator/nees.py)")
     return ["## Comparison", "",
             *md_table(["method", "ATE RMSE [m]", "heading RMSE [deg]", HEADING_BIAS_HEADER, "pairwise RMSE [m]", "NEES",
                        "coverage", "wall [s]", "realtime factor"], rows),
@@ -239,10 +236,10 @@ def _appendix(methods: dict[str, dict], extra: dict) -> list[str]:
     return lines
 
 
-def render_markdown(report: dict, nees_points: int | None = None) -> str:
-    """The human-readable report of a (JSON-ready) report dict: set-up, comparison, ratios to
-    REFERENCE_METHOD, per-robot ATE, links, plots, appendix. `nees_points`: the number of points
-    the NEES column's band is given for (None: no band)."""
+def render_markdown(report: dict) -> str:
+    """The human-readable report of a (JSON-ready) report dict: set-up, comparison (each NEES with
+    its band for the run, evaluate's nees_band_95), ratios to REFERENCE_METHOD, per-robot ATE,
+    links, plots, appendix."""
     methods: dict[str, dict] = report["methods"]
     extra = report.get("extra") or {}
     lines = [f"# fleetloc report: {report['source']}", "",
@@ -252,7 +249,7 @@ def render_markdown(report: dict, nees_points: int | None = None) -> str:
     setup = {k: v for k, v in extra.items() if _is_flat(v)}
     if setup:
         lines += ["Set-up:", "", *(f"- `{k}`: {_inline(v)}" for k, v in setup.items()), ""]
-    lines += _comparison(methods, nees_points)
+    lines += _comparison(methods)
     ref = methods.get(REFERENCE_METHOD)
     if ref is not None:
         lines += ["", f"## Relative to `{REFERENCE_METHOD}` (ratio < 1 is better)", ""]

@@ -13,6 +13,7 @@ from pathlib import Path
 
 from fleetloc.transports.report import jsonable
 from fleetloc.transports.report_markdown import HEADING_BIAS_EXPLAINED, HEADING_BIAS_HEADER, heading_bias_cell
+from fleetloc.transports.glossary import nees_cell
 from fleetloc.transports.report_html import write_pages
 
 
@@ -38,7 +39,7 @@ def summarize(runs: dict[str, dict], seeds: tuple[int, ...] = (1,)) -> dict:
     modes: dict[str, dict] = {}
     for key, metrics in runs.items():
         mode, label = key.split("/")
-        modes.setdefault(mode, {})[label] = {name: {k: m.get(k) for k in ("ate_rmse_m", "pairwise_rmse_m", "nees",
+        modes.setdefault(mode, {})[label] = {name: {k: m.get(k) for k in ("ate_rmse_m", "pairwise_rmse_m", "nees", "nees_band_95",
                                                                            "heading_rmse_deg", "heading_bias_deg",
                                                                            "heading_bias_range_deg", "coverage")}
                                              for name, m in metrics.items()}
@@ -68,7 +69,9 @@ def _columns(per_seed: bool) -> list[str]:
              "reference frame without alignment.",
              "- `pairwise [m]`: the same of the error of each robot's position as seen from each other robot.",
              "- `NEES`: the errors against the method's own covariance, per degree of freedom (1 is ideal, above "
-             "overconfident, below overcautious).",
+             "overconfident, below overcautious); in brackets the 95% band a consistent method's NEES falls in over this "
+             "run (its effective number of independent samples: each robot's samples over the autocorrelation time "
+             "of its NEES series, estimator/nees.py).",
              "- `ATE / ekf`, `pairwise / ekf`: the method's over ekf's (< 1 is better).",
              f"- {HEADING_BIAS_EXPLAINED}.",
              "- `ATE growth with outliers`: the ATE of the outlier run over the clean run's, minus one"
@@ -114,7 +117,7 @@ def write_summary(out_dir: str | Path, source: str, noise: str, outliers: float,
         pct = lambda g: _f(None if g is None else 100 * g, "{:+.1f}%")  # noqa: E731
         for name, m in entry.get("clean", {}).items():
             r = entry.get("vs_ekf", {}).get(name, {})
-            row = (f"| {name} | {_f(m['ate_rmse_m'])} | {_f(m['pairwise_rmse_m'])} | {_f(m['nees'], '{:.2f}')} | "
+            row = (f"| {name} | {_f(m['ate_rmse_m'])} | {_f(m['pairwise_rmse_m'])} | {nees_cell(m)} | "
                    f"{_f(r.get('ate'), '{:.2f}')} | {_f(r.get('pairwise'), '{:.2f}')} | {heading_bias_cell(m)} | "
                    f"{pct(entry['outlier_ate_growth'].get(name))} |")
             if per_seed:

@@ -45,7 +45,8 @@ def test_constant_offset_gives_that_ate_and_zero_pairwise() -> None:
     assert m["coverage"] == 1.0
     assert m["n_evaluated"] == 3 * 400
     assert set(m) == {"ate_rmse_m", "heading_rmse_deg", "heading_bias_deg", "heading_bias_range_deg",
-                      "pairwise_rmse_m", "nees", "per_robot", "n_evaluated", "coverage"}
+                      "pairwise_rmse_m", "nees", "nees_band_95", "nees_effective_samples", "per_robot", "n_evaluated",
+                      "coverage"}
     assert m["per_robot"]["b"] == {"ate_rmse_m": pytest.approx(0.1), "heading_rmse_deg": pytest.approx(0.0),
                                    "nees": None, "n": 400}
 

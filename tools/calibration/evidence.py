@@ -6,11 +6,9 @@ run, scored on the rest). `fleetloc calibrate` / `fleetloc report calibration` f
     study = calibration_study("../shared/data/mrclam/MRCLAM_Dataset6")
     for row in study.rows: ...
 
-NEES is the mean over the scored (robot, stamp) samples of e^T P^-1 e / 3 (estimator.metrics). Its
-95% band for the run's length is that of a mean of n independent chi-square(3)/3 draws,
-[chi2_{0.025}(3n) / 3n, chi2_{0.975}(3n) / 3n] with n = robots x duration / NEES_DECORRELATION_S:
-consecutive 1 Hz samples of one robot are far from independent (a pose error persists between
-corrections), so n counts one sample per robot per NEES_DECORRELATION_S, a choice stated with it.
+NEES is the mean over the scored (robot, stamp) samples of e^T P^-1 e / 3 (estimator.metrics), with
+its 95% band for the run's length (estimator.nees: chi-square of the effective number of
+independent samples, each robot's samples over their NEES series' autocorrelation time).
 """
 
 from __future__ import annotations
@@ -20,15 +18,11 @@ from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
 
-import numpy as np
-from scipy.stats import chi2
-
 from fleetloc.tools.calibration.engine import Calibration, calibrate_problem, problem_for
 
 METHODS = ("isam2", "batch", "ekf")
 MODES = ("relative", "landmarks")
 MODELS = ("nominal", "self-calibrated", "truth-identified")
-NEES_DECORRELATION_S = 10.0
 #: the targets a self-calibration is held to (docs/calibration.md)
 RATIO_TARGET = 1.10
 NEES_TARGET = (0.6, 1.6)
@@ -77,12 +71,6 @@ class Study:
     calibrations: dict = field(default_factory=dict)  # (mode) -> the self-calibrated model's JSON dict
 
 
-def nees_band(n_robots: int, duration_s: float, decorrelation_s: float = NEES_DECORRELATION_S) -> tuple[float, float]:
-    """95% band of a mean NEES per dof (module docstring)."""
-    k = 3 * max(int(n_robots * duration_s / decorrelation_s), 1)
-    return float(chi2.ppf(0.025, k) / k), float(chi2.ppf(0.975, k) / k)
-
-
 def _load(source: str, mode: str, model: object):
     """The replay source with `model` (NoiseParams or a TIERS noise dict; None: the loader's default,
     mrclam_noise.default_for / tiers_noise.default_for) taken correlated, as `fleetloc replay
@@ -115,12 +103,11 @@ def score_model(source: str, mode: str, model: object, methods: tuple[str, ...] 
     cut = data.start_ns + round(after_s * 1e9) if after_s is not None else None
     if cut is not None:
         stamps = stamps[stamps > cut]
-    span = (stamps[-1] - stamps[0]) * 1e-9 if len(stamps) > 1 else 0.0
-    band = nees_band(len(data.truth), span)
     out = []
     for res in replay(data, ReplayOptions(methods=methods)):
         trajs = res.trajectories if cut is None else {r: t.after(cut) for r, t in res.trajectories.items()}
         m = evaluate(trajs, data.truth, eval_stamps_ns=stamps)
+        band = tuple(m["nees_band_95"]) if m["nees_band_95"] else (float("nan"), float("nan"))
         out.append(Score(res.name, m["ate_rmse_m"], m["pairwise_rmse_m"], m["nees"], band))
     return tuple(out)
 
