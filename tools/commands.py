@@ -55,6 +55,8 @@ EPILOG = """examples:
   fleetloc demo                                    # server + simulated team on loopback, then the report
   fleetloc serve & fleetloc simulate --robots 5 --speed 4 ; fleetloc replay fleetloc-log --report out/live
   fleetloc report dmls | homography | stereo | mrclam --report DIR
+  fleetloc report mrclam --seeds 1,2 --cluster local:2     # its replays as Dask tasks (docs/cluster.md)
+  fleetloc replay logs/ --report out/logs                  # a folder of server logs: one summary table
   fleetloc replay sample:mrclam6 --report out/sample
   fleetloc replay ../shared/data/mrclam/MRCLAM_Dataset6 --mode landmarks --report out/ds6-landmarks
   fleetloc replay ../shared/data/mrclam/MRCLAM_Dataset6 --inject-outliers 0.1 --seed 1 --report out/ds6-outliers

@@ -1,4 +1,5 @@
-"""The progress bar of the long commands: tqdm on stderr, or nothing."""
+"""What the long commands show of work in progress: tqdm bars on stderr (or nothing), and the
+output of tasks that ran on a cluster's workers, printed here once they are done."""
 
 from __future__ import annotations
 
@@ -18,3 +19,12 @@ def progress_bar(enabled: bool, unit: str = "obs") -> Callable[[Iterable, str, i
                     mininterval=0.5, file=sys.stderr)
 
     return wrap
+
+
+def print_outputs(batch) -> None:
+    """What each task of a tools.app.cluster Batch printed on its worker (stderr, then stdout), in the
+    plan's order; nothing for an in-process batch, whose tasks printed as they ran."""
+    for outcome in batch.outcomes:
+        sys.stderr.write(outcome.stderr)
+        sys.stdout.write(outcome.stdout)
+    sys.stdout.flush()

@@ -14,9 +14,11 @@ import sys
 from fleetloc.factors.errors import FleetlocError
 from fleetloc.tools.commands import (EPILOG, check_writable_dir, check_writable_file, fraction, non_negative_int,
                                      positive_float, positive_int)
+from fleetloc.tools.app.cluster import add_cluster_option
 from fleetloc.tools.options import NOISE_PARAMS_HELP, add_graph_option, faults, methods, noise_params
 from fleetloc.tools.progress import progress_bar
 from fleetloc.tools.replay_g2o import replay_g2o_command
+from fleetloc.tools.replay_logs import replay_logs_command
 from fleetloc.tools.sources import source_kind
 
 
@@ -31,6 +33,8 @@ def register(subparsers) -> None:
                                   "its first 60 s, embedded), a .g2o pose "
                                   "graph, a fleetloc server log "
                                   "(.mcap file or log directory: re-estimated exactly as the server applied it), "
+                                  "a folder of server logs (each replayed, one summary table; --cluster runs them "
+                                  "as Dask tasks), "
                                   "or a simulated team with an exact noise model: sim: or sim:NAME=VALUE,... with "
                                   "robots (default 5), duration_s (120), seed (0), landmarks (4, --mode landmarks "
                                   "only), ranges_only (0; 1: ranges alone, a UWB-like team), e.g. "
@@ -50,7 +54,9 @@ def register(subparsers) -> None:
                         "(the classic body-frame EKF; ekf is the world-frame, invariant one); a .g2o file: "
                         "batch and/or isam2")
     r.add_argument("--report", metavar="DIR", help="write report.json, report.md, PNG plots and TUM files here "
-                                                   "(a .g2o file: report.json and report.md); created if missing")
+                                                   "(a .g2o file: report.json and report.md; a folder of logs: "
+                                                   "DIR/NAME/ per log and DIR/summary.md, summary.json, default "
+                                                   "out/replay-FOLDER); created if missing")
     r.add_argument("--inject-outliers", type=fraction, default=None, metavar="FRACTION",
                    help="replace this fraction (0..1) of inter-robot/landmark measurements by misassociations "
                         "(default 0: none)")
@@ -81,6 +87,7 @@ def register(subparsers) -> None:
                    help="a rosbag2 source only: the topic map naming which topics carry what (e.g. "
                         "datasets/ros2_maps/tiers_shortbag.yaml; default the fleetloc convention)")
     add_graph_option(r)
+    add_cluster_option(r, "a folder of logs only: replay its logs as dask.distributed tasks")
     r.add_argument("--rerun", metavar="FILE.rrd", help="write a rerun recording: trajectories, truth (and for a server "
                                                        "log: covariance ellipses, measurement lines, frames)")
     r.add_argument("--rerun-serve", action="store_true",
@@ -88,6 +95,10 @@ def register(subparsers) -> None:
     r.set_defaults(func=run)
 
 
+#: what a server log ignores: it is replayed with the server's own configuration
+_LOG_IGNORES = (("--mode", "mode"), ("--inject-outliers", "inject_outliers"), ("--faults", "faults"), ("--seed", "seed"),
+                ("--noise", "noise"), ("--noise-params", "noise_params"), ("--time-limit", "time_limit"),
+                ("--graph", "graph"))
 #: replay options (flag, dest) a source kind would ignore, and why: given, they are refused
 _NOT_FOR = {
     "g2o": ((("--mode", "mode"), ("--inject-outliers", "inject_outliers"), ("--faults", "faults"), ("--seed", "seed"),
@@ -96,17 +107,17 @@ _NOT_FOR = {
              ("--graph", "graph"), ("--rerun", "rerun"), ("--rerun-serve", "rerun_serve")),
             "a .g2o pose graph is solved whole by batch and isam2 (estimator/g2o_replay.py), with its own "
             "information matrices; only --methods batch,isam2 and --report apply"),
-    "log": ((("--mode", "mode"), ("--inject-outliers", "inject_outliers"), ("--faults", "faults"), ("--seed", "seed"),
-             ("--noise", "noise"),
-             ("--noise-params", "noise_params"), ("--time-limit", "time_limit"), ("--graph", "graph")),
-            "a server log is re-estimated whole, exactly as the server applied it, with the server's logged "
-            "configuration"),
+    "log": (_LOG_IGNORES, "a server log is re-estimated whole, exactly as the server applied it, with the server's "
+                          "logged configuration"),
+    "logs": ((*_LOG_IGNORES, ("--session", "session"), ("--rerun", "rerun"), ("--rerun-serve", "rerun_serve")),
+             "each log of a folder of logs is re-estimated whole (its last session), as `fleetloc replay LOG` "
+             "does, into its own report"),
     "sim": ((("--noise", "noise"), ("--noise-params", "noise_params")),
             "a sim: team is replayed with its own, exact noise model"),
     "rosbag2": ((("--mode", "mode"), ("--noise", "noise"), ("--noise-params", "noise_params")),
                 "a rosbag2 folder is replayed with what its topics carry (their sigmas, or the --ros2-map's)"),
 }
-_WHAT = {"g2o": "a .g2o source", "log": "a server log", "sim": "a sim: source", "mrclam": "this source",
+_WHAT = {"g2o": "a .g2o source", "log": "a server log", "logs": "a folder of logs", "sim": "a sim: source", "mrclam": "this source",
          "tiers": "a TIERS .pyfg file", "rosbag2": "a rosbag2 folder"}
 
 
@@ -129,6 +140,9 @@ def _refuse_ignored(args: argparse.Namespace, kind: str) -> None:
     """Options this kind of source would silently ignore are an error naming them."""
     if kind != "rosbag2" and args.ros2_map is not None:
         raise FleetlocError(f"--ros2-map {args.ros2_map}: only for a rosbag2 folder, not {_WHAT[kind]}")
+    if kind != "logs" and args.cluster is not None:
+        raise FleetlocError(f"--cluster {args.cluster}: only for a folder of logs (one task each), not "
+                            f"{_WHAT[kind]}, which is one replay")
     flags, why = _NOT_FOR.get(kind, ((), ""))
     for flag, dest in flags:
         if _given(args, dest):
@@ -140,7 +154,7 @@ def _refuse_ignored(args: argparse.Namespace, kind: str) -> None:
             if other:
                 raise FleetlocError(f"--methods {','.join(args.methods)}: a .g2o pose graph runs only batch and "
                                     f"isam2, not {', '.join(other)}")
-        if kind == "log" and "isam2_known_starts" in args.methods:
+        if kind in ("log", "logs") and "isam2_known_starts" in args.methods:
             raise FleetlocError(f"--methods {','.join(args.methods)}: isam2_known_starts is not for a server log "
                                 "(its isam2 is the server's own run, given the reference robot's start)")
     if (kind in ("mrclam", "sim", "tiers", "rosbag2") and args.seed is not None and args.inject_outliers is None
@@ -169,6 +183,8 @@ def run(args: argparse.Namespace) -> int:
     eval_hz = 1.0 if args.eval_hz is None else args.eval_hz
     if kind == "log":
         return _replay_log(args, chosen, eval_hz)
+    if kind == "logs":
+        return replay_logs_command(args, chosen, eval_hz)
     replay_and_report(args.source, args.mode or ("bag" if kind == "rosbag2" else "relative"), chosen, args.report,
                       noise=args.noise or ("the bag's sigmas" if kind == "rosbag2" else "correlated"), eval_hz=eval_hz, outliers=args.inject_outliers or 0.0,
                       seed=args.seed or 0, time_limit_s=args.time_limit, progress=not args.no_progress,

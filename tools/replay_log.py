@@ -20,9 +20,9 @@ import numpy as np
 
 
 def report_log(path: str, report_dir: str | None, *, methods: tuple[str, ...] = ("isam2", "batch", "ekf", "deadreckoning"),
-               eval_hz: float = 1.0, progress=None, extra: dict | None = None, session: int | None = None) -> dict:
+               eval_hz: float = 1.0, progress=None, extra: dict | None = None, session: int | None = None):
     """Replay the log (tools.app.log_replay), say what it held, print the table, write the report;
-    returns the metrics."""
+    the LogReplay."""
     from fleetloc.tools.app.log_replay import links_start_ns, load_log_run, replay_log_run
     from fleetloc.tools.replay_cmd import print_links, print_table
     from fleetloc.tools.sources import warn_skipped
@@ -47,7 +47,7 @@ def report_log(path: str, report_dir: str | None, *, methods: tuple[str, ...] = 
         for r in sorted(run.core.robots):
             e = run.core.estimate(r)
             print(f"  {r}: xyt {np.round(e.xyt, 3).tolist()} linked {e.linked}", file=sys.stderr)
-        return {}
+        return replayed
     results, metrics, stamps = list(replayed.results), replayed.metrics, replayed.stamps
     print_table(results, metrics, run.duration_s)
     print_links(results, run.truth, links_start_ns(run))
@@ -62,7 +62,7 @@ def report_log(path: str, report_dir: str | None, *, methods: tuple[str, ...] = 
         write_report(report_dir, path, "live", run.duration_s, results, run.truth, metrics, info,
                      start_ns=links_start_ns(run))
         print(f"report written to {report_dir}/report.md", file=sys.stderr)
-    return metrics
+    return replayed
 
 
 def _say_damage(path: str) -> set[str]:

@@ -5,13 +5,16 @@ per run), then the summary of all runs: ratios to the EKF and the outlier growth
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 from fleetloc.factors.errors import FleetlocError
+from fleetloc.tools.app.cluster import Task, add_cluster_option, run_tasks
 from fleetloc.tools.app.replay import graph_config
 from fleetloc.tools.commands import (DATA_DEFAULT_HELP, MRCLAM_DS6, TIERS_PYFG, check_writable_dir, data_default,
                                      fraction, non_negative_int, positive_float)
 from fleetloc.tools.options import NOISE_PARAMS_HELP, add_graph_option, methods, noise_params, seeds
+from fleetloc.tools.progress import print_outputs, progress_bar
 from fleetloc.tools.replay_cmd import replay_and_report
 from fleetloc.tools.sources import source_kind
 
@@ -56,6 +59,7 @@ def _add_options(p: argparse.ArgumentParser, default_report: str) -> None:
                    help="use only the first S seconds (default: all)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars (default: shown on stderr)")
     add_graph_option(p)
+    add_cluster_option(p)
     p.set_defaults(func=run)
 
 
@@ -73,21 +77,34 @@ def run(args: argparse.Namespace) -> int:
     drawn = args.seeds or (args.seed,)
     graph = dict(args.graph or ())
     graph_config(graph)  # the overrides together, refused before any run
-    runs: dict[str, dict] = {}
+    on_cluster = args.cluster is not None
+    tasks = []
     for mode in ("relative", "landmarks"):
         # (run label, folder, outlier fraction, seed)
         plan = [("clean", "clean", 0.0, drawn[0])]
         plan += [(label, folder, args.inject_outliers, s) for s, label, folder in outlier_runs(drawn)]
         for label, folder, fraction_, seed in plan:
-            runs[f"{mode}/{label}"] = replay_and_report(
-                source, mode, args.methods, f"{args.report}/{mode}-{folder}", noise=args.noise,
-                outliers=fraction_, seed=seed, time_limit_s=args.time_limit, progress=not args.no_progress,
-                graph=graph, warn=not runs, noise_params=args.noise_params).metrics  # the same files: skipped rows said once
+            options = dict(noise=args.noise, outliers=fraction_, seed=seed, time_limit_s=args.time_limit,
+                           progress=not args.no_progress and not on_cluster, graph=graph,
+                           warn=not tasks, noise_params=args.noise_params)  # the same files: skipped rows said once
+            tasks.append(Task(f"{mode}/{label}", replay_metrics,
+                              (source, mode, args.methods, f"{args.report}/{mode}-{folder}"), options))
+    batch = run_tasks(tasks, args.cluster, progress=progress_bar(not args.no_progress, unit="task"))
+    print_outputs(batch)
+    runs = {task.label: metrics for task, metrics in zip(tasks, batch.values)}
     noise = f"{args.noise} ({args.noise_params})" if args.noise_params else args.noise
     write_summary(args.report, source, noise, args.inject_outliers, drawn, runs, graph_overrides=graph,
                   title=f"fleetloc report {args.report_kind}", time_limit_s=args.time_limit)
     print(Path(args.report, "summary.md").read_text())
+    if on_cluster:
+        print(f"fleetloc: {batch.line()}", file=sys.stderr)
     return 0
+
+
+def replay_metrics(source: str, mode: str, methods: tuple[str, ...], report_dir: str, **options) -> dict:
+    """One run of the report (a task: tools.app.cluster): `fleetloc replay` of `source` in `mode`
+    writing `report_dir`; every method's metrics."""
+    return replay_and_report(source, mode, methods, report_dir, **options).metrics
 
 
 def _check_report_source(source: str, report_kind: str) -> None:

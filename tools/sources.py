@@ -180,9 +180,11 @@ def load_source(source: str, mode: str, time_limit_s: float | None = None, noise
 
 
 def source_kind(source: str) -> str:
-    """"sim", "g2o", "tiers", "rosbag2", "log" or "mrclam" (load_source then tells a bad path)."""
+    """"sim", "g2o", "tiers", "rosbag2", "logs" (a folder of server logs: tools.replay_logs), "log" or
+    "mrclam" (load_source then tells a bad path)."""
     from fleetloc.datasets.rosbag2 import is_rosbag2
     from fleetloc.datasets.sim_source import is_sim_source
+    from fleetloc.tools.replay_logs import logs_in
     from fleetloc.transports.wal import has_log
 
     if is_sim_source(source):
@@ -195,6 +197,8 @@ def source_kind(source: str) -> str:
         return "g2o"
     if source.endswith(".pyfg"):
         return "tiers"
+    if Path(source).is_dir() and logs_in(source):  # before the log: a folder holding logs and log files is refused
+        return "logs"
     if source.endswith(".mcap") or (Path(source).is_dir() and has_log(source)):
         return "log"
     return "mrclam"
