@@ -35,10 +35,10 @@ def _version() -> str:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from fleetloc.tools import (bench_batch, bench_flood, bench_graph, bench_load, bench_replay, bench_scale, calibrate_cmd,
-                                demo, eval_detector, export_cmd, make_certs, replay_cmd, report_cmd, report_dmls,
-                                report_faults, report_homography, report_stereo, schema_cmd, secure_router, serve, simulate,
-                                train_detector)
+    from fleetloc.tools import (bench_batch, bench_cluster, bench_flood, bench_graph, bench_load, bench_replay,
+                                bench_scale, calibrate_cmd, demo, eval_detector, export_cmd, make_certs, replay_cmd,
+                                report_cmd, report_dmls, report_faults, report_homography, report_stereo, schema_cmd,
+                                secure_router, serve, simulate, train_detector)
 
     p = Parser(prog="fleetloc", description=(
         "fleetloc fuses what robots observe of themselves and each other (odometry, ranges, bearings, "
@@ -60,7 +60,7 @@ def build_parser() -> argparse.ArgumentParser:
         module.register(sub)
     bench = sub.add_parser("bench", help="speed benchmarks (side by side with a baseline, reported as ratios)")
     benches = bench.add_subparsers(dest="bench", required=True)
-    for module in (bench_replay, bench_load, bench_flood, bench_graph, bench_batch, bench_scale):
+    for module in (bench_replay, bench_load, bench_flood, bench_graph, bench_batch, bench_scale, bench_cluster):
         module.register(benches)
     finish_commands(p)
     return p

@@ -14,42 +14,19 @@ from pathlib import Path
 
 import pytest
 
+from fleetloc.tools.bench_cluster import ClusterBench, compare_runs, report_files, without_wall
 from fleetloc.tools.cli import main
 
 #: a short report: both modes, clean and two outlier seeds (6 replays), 20 s of the embedded sample
 REPORT = ["report", "mrclam", "sample:mrclam6", "--seeds", "1,2", "--time-limit", "20", "--methods", "isam2,ekf",
           "--no-progress"]
-#: what differs between two runs of the same replay: how long it took (the batch solve's solve_s too)
-WALL_KEYS = {"wall_s", "realtime_factor", "solve_s"}
-
-
-def _drop_wall(value):
-    if isinstance(value, dict):
-        return {k: _drop_wall(v) for k, v in value.items() if k not in WALL_KEYS}
-    if isinstance(value, list):
-        return [_drop_wall(v) for v in value]
-    return value
-
-
-def _contents(folder: Path, timed: tuple[str, ...] = ("report.md", "report.html")) -> dict[str, object]:
-    """Every file of a report folder, by relative path: the JSON without its wall times, the rest as
-    bytes (the PNG plots and TUM files too); the `timed` pages are left out: their tables show wall times."""
-    found = {}
-    for p in sorted(folder.rglob("*")):
-        if not p.is_file() or p.name in timed:
-            continue
-        rel = str(p.relative_to(folder))
-        found[rel] = _drop_wall(json.loads(p.read_text())) if p.suffix == ".json" else p.read_bytes()
-    return found
 
 
 @pytest.fixture(scope="module")
-def sequential(tmp_path_factory):
-    """The in-process report (the default): its folder and wall time [s]."""
-    out = tmp_path_factory.mktemp("sequential") / "report"
-    t0 = time.perf_counter()
-    assert main([*REPORT, "--report", str(out)]) == 0
-    return out, time.perf_counter() - t0
+def bench(tmp_path_factory) -> ClusterBench:
+    """`fleetloc bench cluster`'s comparison: the report in-process (the default), then with --cluster
+    local:2 (a LocalCluster of 2 worker processes the command starts and closes)."""
+    return compare_runs(REPORT, "local:2", tmp_path_factory.mktemp("bench"))
 
 
 @pytest.fixture(scope="module")
@@ -63,31 +40,21 @@ def scheduler():
         yield client
 
 
-def test_report_on_a_local_cluster_of_two_workers_equals_the_sequential_run(sequential, tmp_path, capsys):
-    """`fleetloc report mrclam --seeds 1,2 --cluster local:2`: every report.json and summary.json as the
-    in-process run's but for the wall times, the plots and TUM files byte for byte, the same summary
-    printed; the command says the batch's wall time, and this test the ratio of the two runs'."""
-    seq_out, seq_wall = sequential
-    capsys.readouterr()
-    out = tmp_path / "report"
-    t0 = time.perf_counter()
-    assert main([*REPORT, "--report", str(out), "--cluster", "local:2"]) == 0
-    wall = time.perf_counter() - t0
-    printed = capsys.readouterr()
-    assert _contents(out) == _contents(seq_out)
-    assert len(_contents(out)) > 20  # 6 reports' JSON, plots and TUM files and the summary: not an empty match
-    assert (out / "summary.md").read_text() in printed.out
-    line = re.search(r"fleetloc: 6 tasks on local:2 \(2 workers\): ([0-9.]+) s wall for ([0-9.]+) s of task time",
-                     printed.err)
-    assert line, printed.err[-2000:]
+def test_report_on_a_local_cluster_of_two_workers_equals_the_sequential_run(bench, capsys):
+    """`fleetloc report mrclam --seeds 1,2 --cluster local:2` against the in-process run: every
+    report.json and summary.json the same but for the wall times, the plots, TUM files and summary.md
+    byte for byte; the ratio of the two wall times printed."""
+    assert bench.identical, bench.differing
+    assert bench.files > 20  # 6 reports' JSON, plots and TUM files and the summary: not an empty match
     with capsys.disabled():
-        print(f"\nreport mrclam --seeds 1,2 --time-limit 20: sequential {seq_wall:.1f} s, --cluster local:2 "
-              f"{wall:.1f} s: ratio {seq_wall / wall:.2f} ({line.group(0)})")
+        print(f"\nfleetloc {' '.join(REPORT)}: in-process {bench.in_process_s:.1f} s, --cluster local:2 "
+              f"{bench.cluster_s:.1f} s: ratio {bench.ratio:.2f} (a loaded 2-core machine)")
 
 
-def test_a_worker_killed_mid_report_and_the_report_is_complete_and_the_same(sequential, scheduler, tmp_path):
+def test_a_worker_killed_mid_report_and_the_report_is_complete_and_the_same(bench, scheduler, tmp_path, capsys):
     """SIGKILL of the worker running a replay: the scheduler reschedules it (the nanny starts a new
-    worker), the report completes with the in-process run's results."""
+    worker), the report completes with the in-process run's results, its summary printed as in-process
+    and the batch's line (where, wall time, the tasks' time) on stderr."""
     killed: list[int] = []
 
     def kill_one_busy_worker() -> None:
@@ -107,10 +74,15 @@ def test_a_worker_killed_mid_report_and_the_report_is_complete_and_the_same(sequ
     killer = threading.Thread(target=kill_one_busy_worker, daemon=True)
     killer.start()
     out = tmp_path / "report"
+    capsys.readouterr()
     assert main([*REPORT, "--report", str(out), "--cluster", scheduler.scheduler.address]) == 0
+    printed = capsys.readouterr()
     killer.join(timeout=5)
     assert killed and killed[0] in pids_before
-    assert _contents(out) == _contents(sequential[0])
+    assert report_files(out) == report_files(Path(bench.out, "in-process"))
+    assert (out / "summary.md").read_text() in printed.out
+    assert re.search(r"fleetloc: 6 tasks on tcp://127\.0\.0\.1:\d+ \(2 workers\): [0-9.]+ s wall for [0-9.]+ s of "
+                     r"task time", printed.err), printed.err[-2000:]
     scheduler.wait_for_workers(2, timeout=60)  # the nanny's new worker: the cluster is whole again
     assert killed[0] not in scheduler.run(os.getpid).values()
 
@@ -180,7 +152,7 @@ def test_replay_a_folder_of_logs_in_process_and_on_a_scheduler(logs, scheduler, 
                  scheduler.scheduler.address]) == 0
     assert "2 tasks on tcp://127.0.0.1:" in capsys.readouterr().err
     timed = ("report.md", "report.html", "summary.md", "summary.html")  # the summary's replay [s] column too
-    assert _contents(on, timed) == _contents(seq, timed)
+    assert report_files(on, timed) == report_files(seq, timed)
 
     def untimed(table: str) -> list[str]:
         return [line.rsplit("|", 2)[0] for line in table.splitlines()]
@@ -190,7 +162,7 @@ def test_replay_a_folder_of_logs_in_process_and_on_a_scheduler(logs, scheduler, 
     one = tmp_path / "one"
     assert main(["replay", str(logs / "monday"), "--report", str(one), "--no-progress"]) == 0
     assert not (one / "summary.json").exists()
-    assert _drop_wall(json.loads((one / "report.json").read_text())) == _drop_wall(
+    assert without_wall(json.loads((one / "report.json").read_text())) == without_wall(
         json.loads((seq / "monday" / "report.json").read_text()))
 
 
@@ -215,3 +187,14 @@ def test_a_scheduler_that_does_not_answer_is_one_line(tmp_path, capsys):
     assert main([*REPORT, "--report", str(tmp_path / "r"), "--cluster", f"tcp://127.0.0.1:{port}"]) == 2
     err = capsys.readouterr().err
     assert f"--cluster tcp://127.0.0.1:{port}: no Dask scheduler answered within 10 s" in err
+
+
+def test_report_faults_on_a_scheduler_equals_in_process(scheduler, tmp_path):
+    """`fleetloc report faults --cluster`: its runs (clean and each fault) as tasks, the same files."""
+    faults = ["report", "faults", "--mrclam", "none", "--tiers", "sample:tiers", "--faults", "dropout",
+              "--modes", "relative", "--time-limit", "30", "--no-progress"]
+    assert main([*faults, "--report", str(tmp_path / "seq")]) == 0
+    assert main([*faults, "--report", str(tmp_path / "on"), "--cluster", scheduler.scheduler.address]) == 0
+    seq = report_files(tmp_path / "seq")
+    assert {"summary.json", "tiers-relative-clean/report.json", "tiers-relative-dropout/report.json"} <= set(seq)
+    assert report_files(tmp_path / "on") == seq
