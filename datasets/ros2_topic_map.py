@@ -33,7 +33,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from fleetloc.transports.ros2.convert import MAX_ODOMETRY_GAP_S, NOMINAL_ODOMETRY_DENSITY, OdometryIncrements
+from fleetloc.transports.ros2.odometry import MAX_ODOMETRY_GAP_S, NOMINAL_ODOMETRY_DENSITY, OdometryIncrements
 from fleetloc.transports.ros2.interfaces import DISTROS
 
 KINDS = ("odometry", "truth", "uwb_range", "measurement", "ignore")

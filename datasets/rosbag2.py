@@ -6,8 +6,8 @@ Trajectories, the same RecordedDataset the MRCLAM and TIERS loaders give.
 Which topic carries what is the topic map's (datasets.ros2_topic_map; default: the fleetloc
 convention, which transports.ros2.export writes). Types: the bag's embedded definitions where it
 has them (MCAP, rosbag2 from Iron on), else the map's distro's standard messages plus fleetloc_msgs
-(a Foxy-era sqlite3 bag embeds none). Conversion: transports.ros2.convert (odometry as pose
-increments between consecutive messages of a topic, in stamp order).
+(a Foxy-era sqlite3 bag embeds none). Conversion: transports.ros2.convert, and for odometry
+transports.ros2.odometry (increments between consecutive messages of a topic, in stamp order).
 
 Never fatal, always counted in stats: topics the map does not name (`unmapped_topics`), topics it
 ignores (`ignored_topics`), types with no definition (`undefined_types`), messages that do not

@@ -28,6 +28,7 @@ def ros2_messages(observations) -> list[tuple[int, str, str, bytes, bool]]:
     from fleetloc.factors.odometry import Odometry
     from fleetloc.transports.ros2 import convert, interfaces as ifc
     from fleetloc.transports.ros2.export import measurement_topic, odometry_topic
+    from fleetloc.transports.ros2.odometry import odometry_payloads
 
     store = ifc.typestore()
     out = []
@@ -42,7 +43,7 @@ def ros2_messages(observations) -> list[tuple[int, str, str, bytes, bool]]:
     for robot, odos in odometry.items():
         odos.sort(key=lambda o: o.stamp_ns)
         starts = {o.start_ns for o in odos} - {o.stamp_ns for o in odos}  # anchors: a chain's first message
-        for ns, raw in convert.odometry_payloads(odos, store):
+        for ns, raw in odometry_payloads(odos, store):
             out.append((ns, odometry_topic(robot), ifc.ODOMETRY, raw, ns not in starts))
     out.sort(key=lambda r: r[0])
     return out

@@ -1,7 +1,8 @@
 """ROS message <-> fleetloc: every measurement kind through CDR exactly; odometry through
 nav_msgs/Odometry as pose increments, or as the twist when it is the interval's mean twist (a
 fleetloc export: bit for bit), or with the heading integrated from the twist (a frozen pose
-orientation); covariance from the twist covariance, or the density where it is zero; estimates as PoseWithCovarianceStamped (covariance rotated into the map frame) and TF."""
+orientation); covariance from the twist covariance, or the density where it is zero; estimates
+as PoseWithCovarianceStamped (covariance rotated into the map frame) and TF."""
 
 from __future__ import annotations
 
@@ -14,7 +15,7 @@ from fleetloc.estimator.types import RobotEstimate
 from fleetloc.factors import Bearing, LandmarkPosition, Odometry, Range, RangeBearing, RelativePose, RelativePosition
 from fleetloc.factors.base import diag
 from fleetloc.factors.odometry import compose_xyt, exp_xyt
-from fleetloc.transports.ros2 import convert, interfaces
+from fleetloc.transports.ros2 import convert, interfaces, odometry
 
 T0 = 1_700_000_000_123_456_789
 
@@ -64,9 +65,9 @@ def _odometry(n: int = 50, dt_ns: int = 50_000_000) -> list[Odometry]:
 
 def test_odometry_written_reads_back_as_the_same_twist_bit_for_bit():
     odo = _odometry()
-    msgs = convert.odometry_messages(odo)
+    msgs = odometry.odometry_messages(odo)
     assert len(msgs) == len(odo) + 1 and msgs[0][0] == odo[0].start_ns  # one anchor message
-    reader = convert.OdometryIncrements()
+    reader = odometry.OdometryIncrements()
     incs = [i for i in (reader.feed(ns, m) for ns, m in msgs) if i is not None]
     assert len(incs) == len(odo) and reader.skipped["first"] == 1
     for o, inc in zip(odo, incs):
@@ -81,10 +82,10 @@ def test_a_twist_that_is_not_the_intervals_mean_gives_pose_increments():
     """A real driver's twist is the instantaneous velocity: off the interval's mean by more than
     MEAN_TWIST_TOL, so the increment is the pose's (as exact as the poses allow)."""
     odo = _odometry()
-    msgs = convert.odometry_messages(odo)
+    msgs = odometry.odometry_messages(odo)
     for _, m in msgs:
         m.twist.twist.linear.x += 2e-9 / 0.05 * 2  # 4e-9 m over the 50 ms interval: not the mean
-    reader = convert.OdometryIncrements()
+    reader = odometry.OdometryIncrements()
     incs = [i for i in (reader.feed(ns, m) for ns, m in msgs) if i is not None]
     for o, inc in zip(odo, incs):
         xi, S = o.increment()
@@ -103,16 +104,16 @@ def test_heading_from_twist_integrates_angular_z_under_a_frozen_orientation():
     true = [(0.0, 0.0, 0.0)]
     for _ in range(n):
         true.append(compose_xyt(true[-1], exp_xyt((v * dt, 0.0, w * dt))))
-    msgs = convert.odometry_messages([Odometry(robot="r1", stamp_ns=T0 + (k + 1) * 50_000_000,
+    msgs = odometry.odometry_messages([Odometry(robot="r1", stamp_ns=T0 + (k + 1) * 50_000_000,
                                                start_ns=T0 + k * 50_000_000, twist=(v, 0.0, w),
                                                twist_psd_3x3=diag(1e-4, 1e-4, 1e-4)) for k in range(n)], store)
     for _, m in msgs:  # frozen orientation, as the driver publishes it; the twist as a driver's (instantaneous)
         convert.set_planar_pose(m.pose.pose, (m.pose.pose.position.x, m.pose.pose.position.y, 0.0))
         m.twist.twist.linear.x, m.twist.twist.angular.z = v, w
-    plain = convert.OdometryIncrements()
+    plain = odometry.OdometryIncrements()
     frozen = [i for i in (plain.feed(ns, m) for ns, m in msgs) if i is not None]
     assert all(i.delta_xyt[2] == 0.0 for i in frozen)  # read as poses: no turn at all, the turn as sideways motion
-    reader = convert.OdometryIncrements(heading_from_twist=True)
+    reader = odometry.OdometryIncrements(heading_from_twist=True)
     incs = [i for i in (reader.feed(ns, m) for ns, m in msgs) if i is not None]
     assert len(incs) == n
     pose = (0.0, 0.0, 0.0)
@@ -127,16 +128,16 @@ def test_heading_from_twist_integrates_angular_z_under_a_frozen_orientation():
 def test_zero_covariance_takes_the_density_and_gaps_are_not_bridged():
     store = interfaces.typestore()
     odo = _odometry(3)
-    msgs = convert.odometry_messages(odo, store)
+    msgs = odometry.odometry_messages(odo, store)
     for _, m in msgs:
         m.twist.covariance = np.zeros(36)
-    late = convert.odometry_messages([Odometry(robot="r1", stamp_ns=odo[-1].stamp_ns + 3 * convert.NS,
+    late = odometry.odometry_messages([Odometry(robot="r1", stamp_ns=odo[-1].stamp_ns + 3 * convert.NS,
                                                start_ns=odo[-1].stamp_ns + 2 * convert.NS, twist=(0.1, 0.0, 0.0),
                                                twist_psd_3x3=diag(0.01, 0.01, 0.01))], store)
-    reader = convert.OdometryIncrements(density_xyt=(0.1, 0.2, 0.3), max_gap_s=1.0)
+    reader = odometry.OdometryIncrements(density_xyt=(0.1, 0.2, 0.3), max_gap_s=1.0)
     incs = [reader.feed(ns, m) for ns, m in msgs + late]
     assert incs[1].twist_psd_3x3 == diag(0.1, 0.2, 0.3)  # the density as the PSD (diag of sigmas)
-    fresh = convert.OdometryIncrements(density_xyt=(0.1, 0.2, 0.3))
+    fresh = odometry.OdometryIncrements(density_xyt=(0.1, 0.2, 0.3))
     fresh.feed(*msgs[1])
     msgs[2][1].twist.twist.linear.x += 1.0  # not the mean twist: a pose increment, the density over dt
     inc = fresh.feed(*msgs[2])

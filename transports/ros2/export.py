@@ -4,7 +4,7 @@ hand-written):
 
 | topic | type | what |
 |---|---|---|
-| `/<robot>/odom` | nav_msgs/msg/Odometry | the robot's odometry (convert.odometry_messages) |
+| `/<robot>/odom` | nav_msgs/msg/Odometry | the robot's odometry (transports.ros2.odometry) |
 | `/<robot>/fleetloc/<kind>` | fleetloc_msgs/msg/<Kind> | every other kind, published by its observer |
 | `/<robot>/ground_truth` | geometry_msgs/msg/PoseStamped | truth, frame `map` (scoring only) |
 
@@ -33,6 +33,7 @@ from fleetloc.estimator.types import Trajectory
 from fleetloc.factors.base import Observation
 from fleetloc.factors.odometry import Odometry
 from fleetloc.transports.ros2 import convert, interfaces as ifc
+from fleetloc.transports.ros2.odometry import odometry_payloads
 
 #: a progress bar: wrap(iterable, label, total) -> the iterable (tools.progress.progress_bar)
 Progress = Callable[[Iterable, str, int], Iterable]
@@ -102,7 +103,7 @@ def write_rosbag2(out: str | Path, observations: list[Observation], truth: dict[
         (odometry[obs.robot] if isinstance(obs, Odometry) else measurements).append(obs)
     n_truth = sum(len(t) for t in (truth or {}).values())
     # (stamp_ns, topic, msgtype, CDR): one row per message, serialized as it is made (odometry and
-    # truth fill one message in place, convert.odometry_payloads)
+    # truth fill one message in place, odometry.odometry_payloads)
     made = itertools.chain(
         (_measurement_row(obs, store) for obs in measurements),
         *(_odometry_rows(robot, odos, store) for robot, odos in odometry.items()),
@@ -133,7 +134,7 @@ def _measurement_row(obs: Observation, store) -> tuple[int, str, str, bytes]:
 
 def _odometry_rows(robot: str, odos: list[Odometry], store) -> Iterator[tuple[int, str, str, bytes]]:
     topic = odometry_topic(robot)
-    for ns, raw in convert.odometry_payloads(sorted(odos, key=lambda o: o.stamp_ns), store):
+    for ns, raw in odometry_payloads(sorted(odos, key=lambda o: o.stamp_ns), store):
         yield ns, topic, ifc.ODOMETRY, raw
 
 

@@ -12,7 +12,7 @@ publisher's GID), the CDR payload (rosbags), then the observation:
   number, so the server's duplicate check and its log work as for JSON robots. A restarted ROS
   node is a new Zenoh session, hence a new GID: a new boot, as a rebooted fleetloc robot is;
 - odometry (nav_msgs/Odometry) is read as increments between consecutive messages of one publisher
-  on one topic (convert.OdometryIncrements): the first message of a publisher gives none, and its
+  on one topic (odometry.OdometryIncrements): the first message of a publisher gives none, and its
   chain restarts with a new publisher;
 - the stamp is the header stamp, or the attachment's source timestamp for a rule with
   `stamp: bag` (the live twin of a bag's receive time), plus the rule's clock offset [ns].
@@ -43,6 +43,7 @@ from fleetloc.factors.odometry import Odometry
 from fleetloc.factors.range import Range
 from fleetloc.transports import refusals
 from fleetloc.transports.ros2 import convert, interfaces as ifc
+from fleetloc.transports.ros2.odometry import OdometryIncrements
 from fleetloc.transports.ros2.rmw_zenoh import NO_TYPE_HASH, decode_attachment, parse_topic_key
 from fleetloc.transports.zenoh_keys import RESERVED_IDS
 
@@ -125,7 +126,7 @@ class Ros2Inbound:
         self.subscriptions = subscriptions(domain, self.map)
         self._subs = [zenoh.KeyExpr(k) for k in self.subscriptions]
         self._routes: dict[str, Route] = {}
-        self._chains: OrderedDict[tuple[str, str], convert.OdometryIncrements] = OrderedDict()
+        self._chains: OrderedDict[tuple[str, str], OdometryIncrements] = OrderedDict()
         self._told: set[str] = set()
 
     # ------------------------------------------------------------------ keys
@@ -246,7 +247,7 @@ class Ros2Inbound:
             self._told.add(route.key)
         return p
 
-    def _chain(self, route: Route, boot: str) -> convert.OdometryIncrements:
+    def _chain(self, route: Route, boot: str) -> OdometryIncrements:
         """The increments of one publisher (boot) on one key; least recently fed dropped past MAX_CHAINS."""
         k = (route.key, boot)
         chain = self._chains.get(k)
