@@ -56,6 +56,10 @@ def register(bench_subparsers) -> None:
                         "robots over rmw_zenoh (tools/bench_ros2.py) to a `fleetloc serve --ros2`, one run after "
                         "the other (never side by side: they would share the 2 cores), and the ratio of their "
                         "server CPU per observation")
+    p.add_argument("--startup-s", type=positive_float, default=None,
+                   help="seconds the publishers get to load, prepare and connect before the load starts (default "
+                        "8 s or a tenth of --duration-s, whichever is longer); a publisher still late sends its "
+                        "backlog as a burst, which publishers_late_s shows")
     p.set_defaults(func=run)
 
 
@@ -224,6 +228,7 @@ class LiveRun:
     cpu_s: float  # server CPU seconds (user + system) from t0 until the last estimates arrived
     cpu_by_thread: dict[str, float]
     wall_s: float  # from t0 until the publishers exited
+    late_s: float  # the most any robot's first put came after its first stamp (a late start sends a burst)
     side: list  # the side processes (side_procs), still to be waited on or killed by the caller
 
     @property
@@ -237,19 +242,19 @@ class LiveRun:
 
 
 def run_live(work: Path, scene, *, publishers: int, rate_hz: float, lag_s: float, serve_args: tuple[str, ...] = (),
-             side_procs=None, publisher: str = "publisher") -> LiveRun:
+             side_procs=None, publisher: str = "publisher", startup_s: float = 8.0) -> LiveRun:
     """One live run on 127.0.0.1 (module docstring, steps 2-3): a `fleetloc serve` process (log in
     work/log, `serve_args` added), `publishers` processes pacing `scene` (a simulate_team result, its
-    stamps shifted so the first is due at t0 = now + 8 s) on the wall clock, this process listening to
+    stamps shifted so the first is due at t0 = now + startup_s) on the wall clock, this process listening to
     every estimate; returns when the publishers exited and the last estimates arrived (<= 30 s more).
     `publisher`: the child that paces them ("publisher": RobotClients; "ros2publisher": ROS 2 robots,
-    tools.bench_ros2).
+    tools.bench_ros2). startup_s: from now to t0, the publishers' time to get ready.
     side_procs(t0_ns, endpoint, server_args) -> [Popen]: further processes started before the
     publishers (the in-process baseline, flooders), handed back in LiveRun.side."""
     from fleetloc.transports.zenoh_session import SessionOptions, free_tcp_endpoint, open_session
 
     work.mkdir(parents=True, exist_ok=True)
-    t0 = time.time_ns() + int(8e9)  # the publishers need a few seconds to load and connect
+    t0 = time.time_ns() + int(startup_s * 1e9)  # the publishers load, prepare and connect meanwhile
     shift = t0 - scene.observations[0].stamp_ns  # stamps = wall clock at their put
     observations = [dataclasses.replace(o, stamp_ns=o.stamp_ns + shift, **(
         {"start_ns": o.start_ns + shift} if getattr(o, "start_ns", None) is not None else {})) for o in scene.observations]
@@ -318,15 +323,20 @@ def run_live(work: Path, scene, *, publishers: int, rate_hz: float, lag_s: float
                 p.kill()
     with lock:
         est = list(estimates)
+    first_due = {}
+    for o in observations:
+        first_due.setdefault(o.robot, o.stamp_ns)
+    late_s = max(((int(v[0]) - first_due[r]) * 1e-9 for r, v in sent_by.items() if len(v)), default=0.0)
     return LiveRun(work, sent_by, est, rss, rss_load_end, cpu1 - cpu0,
-                   {k: round(v - threads0.get(k, 0.0), 2) for k, v in threads1.items()}, wall_s, side)
+                   {k: round(v - threads0.get(k, 0.0), 2) for k, v in threads1.items()}, wall_s, late_s, side)
 
 
 def run(args: argparse.Namespace) -> int:
     work, scene = prepare(args, "load")
     if args.wire == "json":
         result = _load_run(args, work, scene)
-        print(json.dumps({k: result[k] for k in KEYS + ("server_cpu_s", "inprocess_cpu_s")}, indent=2))
+        shown = KEYS + ("server_cpu_s", "inprocess_cpu_s", "publishers_late_s")
+        print(json.dumps({k: result[k] for k in shown}, indent=2))
     else:
         from fleetloc.tools.bench_ros2 import SERVE_ARGS
 
@@ -337,7 +347,8 @@ def run(args: argparse.Namespace) -> int:
         result = {**runs, "server_cpu_us_per_obs": per_obs, "ros2_over_json_cpu_per_obs": ratio,
                   "lost": runs["json"]["lost"] + runs["ros2"]["lost"]}
         print(json.dumps({"server_cpu_us_per_obs": per_obs, "ros2_over_json_cpu_per_obs": ratio,
-                          **{w: {k: r[k] for k in KEYS + ("server_cpu_s",)} for w, r in runs.items()}}, indent=2))
+                          **{w: {k: r[k] for k in KEYS + ("server_cpu_s", "publishers_late_s")} for w, r in runs.items()}},
+                         indent=2))
     if args.json:
         Path(args.json).write_text(json.dumps(result, indent=2))
     return 0 if result["lost"] == 0 else 1
@@ -353,8 +364,12 @@ def _load_run(args: argparse.Namespace, work: Path, scene, serve_args: tuple[str
                                   str(work / "scene.pkl"), str(t0), str(work / "inprocess.json"), *server_args],
                                  stdout=subprocess.DEVNULL, stderr=open(work / "inprocess.err", "wb"))]
 
+    startup_s = args.startup_s or max(8.0, args.duration_s / 10)
     live = run_live(work, scene, publishers=args.publishers, rate_hz=args.rate_hz, lag_s=args.lag_s,
-                    side_procs=baseline, serve_args=serve_args, publisher=publisher)
+                    side_procs=baseline, serve_args=serve_args, publisher=publisher, startup_s=startup_s)
+    if live.late_s > 1.0:
+        print(f"bench load: warning: a publisher started {live.late_s:.1f} s late (a loaded machine): its backlog went "
+              "out as a burst; raise --startup-s", file=sys.stderr)
     if live.side[0].wait(120) != 0:
         raise SystemExit(f"the in-process baseline failed: see {work / 'inprocess.err'}")
     side = json.loads((work / "inprocess.json").read_text())
@@ -375,7 +390,8 @@ def _load_run(args: argparse.Namespace, work: Path, scene, serve_args: tuple[str
 def live_numbers(live: LiveRun, duration_s: float) -> dict:
     """What a live run measured at the server, from the robots' side (bench load, bench scale): sent,
     received, lost; latency percentiles [ms]; throughput [obs/s]; server RSS [MB] (start = the first
-    sample after min(10 s, duration / 3) of load); server CPU seconds, overall and by thread."""
+    sample after min(10 s, duration / 3) of load); server CPU seconds, overall and by thread; how late
+    [s] the publishers' first put came (a late start sends a backlog as a burst)."""
     sent, received, rss = live.sent, live.received(), live.rss
     lat = latencies_ms(live.sent_by, live.estimates)
     warm = [m for t, m in rss if t >= min(10.0, duration_s / 3)]
@@ -385,7 +401,8 @@ def live_numbers(live: LiveRun, duration_s: float) -> dict:
             "throughput_obs_s": sent / live.wall_s,
             "rss_start_mb": warm[0] if warm else None, "rss_end_mb": rss[-1][1],
             "rss_load_end_mb": live.rss_load_end_mb, "rss_peak_mb": max(m for _, m in rss),
-            "server_cpu_s": live.cpu_s, "wall_s": live.wall_s, "server_cpu_s_by_thread": live.cpu_by_thread}
+            "server_cpu_s": live.cpu_s, "wall_s": live.wall_s, "server_cpu_s_by_thread": live.cpu_by_thread,
+            "publishers_late_s": live.late_s}
 
 
 def inprocess_cpu_s(log_dir: Path) -> float:

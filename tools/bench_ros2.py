@@ -2,17 +2,19 @@
 simulated team as ROS 2 robots running rmw_zenoh would (transports.ros2: nav_msgs/Odometry poses on
 `0/<robot>/odom/...`, fleetloc_msgs on `0/<robot>/fleetloc/<kind>/...`, CDR payloads, the 33-byte
 attachment, one publisher and GID per topic), paced on the wall clock like the JSON publishers.
-Payloads are serialized before t0, so the publishers' own CPU does not compete with the server's
-during the load. There are no acks on the ROS side: the put times of the observations are dumped
-when the last one is out (a ROS message that starts an odometry chain, the first of each robot,
-is no observation and is not counted)."""
+Measurements are serialized before t0, odometry as it goes out (ros2_messages says why). There are
+no acks on the ROS side: the put times of the observations are dumped when the last one is out (a
+ROS message that starts an odometry chain, the first of each robot, is no observation and is not
+counted)."""
 
 from __future__ import annotations
 
+import heapq
 import os
 import pickle
 import time
 from collections import defaultdict
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -23,30 +25,37 @@ DOMAIN = 0
 SERVE_ARGS = ("--ros2", "--ros2-domain", str(DOMAIN))
 
 
-def ros2_messages(observations) -> list[tuple[int, str, str, bytes, bool]]:
-    """(stamp_ns, topic, type, CDR, is an observation) of a team's observations in stamp order."""
+def ros2_messages(observations) -> tuple[dict[str, str], Iterator[tuple[int, str, str, bytes, bool]]]:
+    """A team's observations as ROS 2 messages: (topic -> type, and an iterator of (stamp_ns, topic,
+    type, CDR, is an observation) in stamp order). Odometry is serialized as the iterator goes (one
+    message per robot filled in place: ~20 us each, what a RobotClient spends encoding its JSON), so a
+    publisher is ready at once instead of serializing its whole share first (seconds on a loaded
+    machine, which made it start late and send its backlog as a burst)."""
     from fleetloc.factors.odometry import Odometry
     from fleetloc.transports.ros2 import convert, interfaces as ifc
     from fleetloc.transports.ros2.export import measurement_topic, odometry_topic
     from fleetloc.transports.ros2.odometry import odometry_payloads
 
     store = ifc.typestore()
-    out = []
+    measurements = []
     odometry = defaultdict(list)
     for o in observations:
         if isinstance(o, Odometry):
             odometry[o.robot].append(o)
         else:
             msgtype, msg = convert.measurement_to_ros(o, store)
-            out.append((o.stamp_ns, measurement_topic(o.robot, o.KIND), msgtype,
-                        bytes(store.serialize_cdr(msg, msgtype)), True))
-    for robot, odos in odometry.items():
+            measurements.append((o.stamp_ns, measurement_topic(o.robot, o.KIND), msgtype,
+                                 bytes(store.serialize_cdr(msg, msgtype)), True))
+    measurements.sort(key=lambda r: r[0])
+
+    def chain(robot: str, odos: list) -> Iterator[tuple[int, str, str, bytes, bool]]:
         odos.sort(key=lambda o: o.stamp_ns)
         starts = {o.start_ns for o in odos} - {o.stamp_ns for o in odos}  # anchors: a chain's first message
-        for ns, raw in odometry_payloads(odos, store):
-            out.append((ns, odometry_topic(robot), ifc.ODOMETRY, raw, ns not in starts))
-    out.sort(key=lambda r: r[0])
-    return out
+        topic = odometry_topic(robot)
+        return ((ns, topic, ifc.ODOMETRY, raw, ns not in starts) for ns, raw in odometry_payloads(odos, store))
+
+    topics = {**{odometry_topic(r): ifc.ODOMETRY for r in odometry}, **{t: mt for _, t, mt, _, _ in measurements}}
+    return topics, heapq.merge(measurements, *(chain(r, odos) for r, odos in odometry.items()), key=lambda r: r[0])
 
 
 def ros2_publisher_main(argv: list[str]) -> int:
@@ -63,16 +72,15 @@ def ros2_publisher_main(argv: list[str]) -> int:
     observations = pickle.loads(Path(scene_path).read_bytes())
     robots = sorted({o.robot for o in observations})[i::n]
     mine = set(robots)
-    messages = ros2_messages([o for o in observations if o.robot in mine])
+    topics, messages = ros2_messages([o for o in observations if o.robot in mine])
     sessions = {r: open_session(SessionOptions(mode="client", connect=(endpoint,)), retry_s=30.0) for r in robots}
     pubs: dict[str, tuple] = {}
-    for _, topic, msgtype, _, _ in messages:
-        if topic not in pubs:
-            robot = topic.split("/")[1]
-            key = topic_key(DOMAIN, topic, msgtype, ifc.type_hash(msgtype)).keyexpr
-            pubs[topic] = (robot, sessions[robot].declare_publisher(
-                key, congestion_control=zenoh.CongestionControl.BLOCK, reliability=zenoh.Reliability.RELIABLE),
-                os.urandom(16), [0])
+    for topic, msgtype in topics.items():
+        robot = topic.split("/")[1]
+        key = topic_key(DOMAIN, topic, msgtype, ifc.type_hash(msgtype)).keyexpr
+        pubs[topic] = (robot, sessions[robot].declare_publisher(
+            key, congestion_control=zenoh.CongestionControl.BLOCK, reliability=zenoh.Reliability.RELIABLE),
+            os.urandom(16), [0])
     times: dict[str, list[int]] = {r: [] for r in robots}
     while time.time_ns() < int(t0):
         time.sleep(0.005)
