@@ -7,9 +7,10 @@ For each observation payload, in this order:
     refused:   put the reason on fleetloc/<fleet>/<robot>/rejected, count it
     accepted:  write to the MCAP log (flushed) -> FusionCore.accept -> pending ack (transports.acks)
 
-Truth (simulators) is checked and logged, never fused; robots' liveliness tokens mark them stale
-or present again; ROS 2 samples (options.ros2) are decoded by transports.ros2.inbound and then
-admitted like JSON ones, without acks. The intake runs on the server's worker thread only; the
+Truth (simulators) is checked and logged, never fused; robots' liveliness tokens (a JSON client's,
+a ROS robot's publishers': transports.ros2.inbound) mark them stale or present again; ROS 2
+samples (options.ros2) are decoded by transports.ros2.inbound and then admitted like JSON ones,
+without acks. The intake runs on the server's worker thread only; the
 FusionCore is passed in on every call (the server rebuilds it when a step fails).
 """
 
@@ -79,6 +80,9 @@ class Intake:
         ]
         self._ros2_in = ros2_in
         self._channels += [("ros2", s.declare_subscriber(key, fifo(o.queue_size))) for key in ros2_keys]
+        if ros2_in is not None:  # ROS robots' presence: their publishers' rmw_zenoh liveliness tokens
+            self._channels.append(("ros2_alive", s.liveliness().declare_subscriber(ros2_in.liveliness_key, fifo(1024),
+                                                                                   history=True)))
         return [sub for _, sub in self._channels]
 
     def unsubscribe(self) -> None:
@@ -116,6 +120,10 @@ class Intake:
                         self._drain_ros2(core, str(sub.key_expr), sample, budget)
                     elif what == "alive":
                         self._handle_alive(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
+                    elif what == "ros2_alive":
+                        changed = self._ros2_in.liveliness(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
+                        if changed is not None:
+                            self._mark_present(*changed)
                     elif self._wal is not None:
                         key = str(sample.key_expr)
                         if budget is None or budget.take(self.keys.robot_of(key) or "_unknown", len(sample.payload),
@@ -272,6 +280,11 @@ class Intake:
         robot = self.keys.robot_of(key)
         if robot is None or robot in RESERVED_IDS:
             return
+        self._mark_present(robot, present)
+
+    def _mark_present(self, robot: str, present: bool) -> None:
+        """A robot's liveliness (a JSON client's token, or a ROS robot's publishers' tokens) came or
+        went: it is stale while gone, and its latest estimate goes out again saying so."""
         if present:
             self.stale.discard(robot)
         else:

@@ -277,3 +277,43 @@ def test_after_bad_input_a_good_measurement_is_still_accepted(live):
     ros.put(data_key("/r0/fleetloc/range_bearing", rb),
             bytes(STORE.serialize_cdr(_range_bearing(sc.observations[-1].stamp_ns), rb)))
     assert wait_until(lambda: srv.core.counts["accepted"] == accepted + 1, 5.0)
+
+
+def publisher_token(zid: str, eid: int, namespace: str, node: str, topic: str, msgtype: str) -> str:
+    """rmw_zenoh's liveliness key of a publisher, from its design doc: @ros2_lv/<domain>/<zid>/<nid>/
+    <eid>/MP/<enclave>/<namespace>/<node>/<topic>/<DDS type>/<hash>/<qos>, every `/` in a name as `%`."""
+    pkg, _, name = msgtype.split("/")
+    return (f"@ros2_lv/{DOMAIN}/{zid}/0/{eid}/MP/%/{namespace.replace('/', '%')}/{node}/{topic.replace('/', '%')}/"
+            f"{pkg}::msg::dds_::{name}_/{STORE.hash_rihs01(msgtype)}/::,10:,:,:,,")
+
+
+def test_a_ros_robot_is_stale_when_its_last_publisher_token_vanishes(live):
+    """r1's odometry node and camera node announce their publishers; the robot stays present while
+    either token lives, goes stale (and its estimate says so) when the last one vanishes, and is
+    present again when a publisher comes back; r0, whose publishers announce nothing, never changes;
+    a token of a topic fleetloc does not read changes nothing."""
+    _, srv, _ = live
+    node = open_session(SessionOptions(mode="client", connect=(endpoint_of(srv),)))
+    try:
+        zid = str(node.info.zid())
+        tokens = [node.liveliness().declare_token(publisher_token(zid, 10, "/r1", "odom_node", "/r1/odom",
+                                                                  "nav_msgs/msg/Odometry")),
+                  node.liveliness().declare_token(publisher_token(zid, 11, "/r1", "camera", "/r1/fleetloc/range_bearing",
+                                                                  "fleetloc_msgs/msg/RangeBearing"))]
+        other = node.liveliness().declare_token(publisher_token(zid, 12, "/r2", "cam", "/r2/image", "std_msgs/msg/String"))
+        time.sleep(0.5)
+        assert not srv.stale
+        tokens[0].undeclare()
+        time.sleep(0.5)
+        assert not srv.stale  # the camera's publisher still announces r1
+        tokens[1].undeclare()
+        assert wait_until(lambda: "r1" in srv.stale, 5.0), srv.stale
+        assert wait_until(lambda: srv.latest["r1"].stale, 5.0)
+        assert srv.stale == {"r1"} and not srv.latest["r0"].stale
+        other.undeclare()
+        back = node.liveliness().declare_token(publisher_token(zid, 13, "/r1", "odom_node", "/r1/odom",
+                                                               "nav_msgs/msg/Odometry"))
+        assert wait_until(lambda: not srv.stale and not srv.latest["r1"].stale, 5.0)
+    finally:
+        node.close()  # a crashed robot: its session's tokens go with it
+    assert wait_until(lambda: "r1" in srv.stale, 10.0)

@@ -24,6 +24,14 @@ valid observation: refused. A topic no rule names (subscribed because it is unde
 `fleetloc/` namespace) or a key that is not rmw_zenoh's: ignored, counted, its reason sent once per
 key (a publisher at 50 Hz would otherwise get a refusal per message for a topic it never meant for
 fleetloc). A map's `ignore` topics are only counted.
+
+Presence: rmw_zenoh announces every publisher with a liveliness token (`@ros2_lv/<domain>/...
+/MP/...`, rmw_zenoh.parse_token) that vanishes when the node ends, and with its Zenoh session's
+lease when the robot crashes or drops off the network. A robot is present while at least one
+publisher of a topic fleetloc reads from it (its Route, as for the data) holds a token, and goes
+stale when the last one vanishes, as a JSON robot does when its client's token goes
+(`liveliness`). A robot whose publishers announce no tokens (a bare Zenoh publisher) is never
+marked either way.
 """
 
 from __future__ import annotations
@@ -44,7 +52,8 @@ from fleetloc.factors.range import Range
 from fleetloc.transports import refusals
 from fleetloc.transports.ros2 import convert, interfaces as ifc
 from fleetloc.transports.ros2.odometry import OdometryIncrements
-from fleetloc.transports.ros2.rmw_zenoh import NO_TYPE_HASH, decode_attachment, parse_topic_key
+from fleetloc.transports.ros2.rmw_zenoh import (ADMIN_SPACE, NO_TYPE_HASH, PUBLISHER, decode_attachment,
+                                                parse_token, parse_topic_key)
 from fleetloc.transports.zenoh_keys import RESERVED_IDS
 
 #: data keys whose Route is kept (a fleet has a few topics per robot; cleared past this)
@@ -128,6 +137,10 @@ class Ros2Inbound:
         self._routes: dict[str, Route] = {}
         self._chains: OrderedDict[tuple[str, str], OdometryIncrements] = OrderedDict()
         self._told: set[str] = set()
+        #: robot -> the liveliness keys of its live publishers of topics fleetloc reads
+        self._publishers: dict[str, set[str]] = {}
+        #: the liveliness tokens of the domain (rmw_zenoh's admin space), for `liveliness`
+        self.liveliness_key = f"{ADMIN_SPACE}/{domain}/**"
 
     # ------------------------------------------------------------------ keys
     def route(self, key: str) -> Route:
@@ -258,6 +271,33 @@ class Ros2Inbound:
         else:
             self._chains.move_to_end(k)
         return chain
+
+    def liveliness(self, key: str, present: bool) -> tuple[str, bool] | None:
+        """A liveliness token of the domain appeared (`present`) or vanished -> (robot, whether it
+        now has a live publisher) when that changed, else None (module docstring: a publisher of a
+        topic fleetloc reads; nodes, subscriptions, other topics and keys that are not rmw_zenoh's
+        change nothing)."""
+        try:
+            token = parse_token(key)
+        except ValueError:
+            return None
+        if token.kind != PUBLISHER or token.topic is None:
+            return None
+        route = self.route(token.topic.keyexpr)
+        if route.problem is not None:
+            return None
+        live = self._publishers.get(route.robot)
+        was = bool(live)
+        if present:
+            if live is None:
+                if len(self._publishers) >= MAX_CHAINS:  # bounded: the robots without a live publisher go first
+                    self._publishers = {r: k for r, k in self._publishers.items() if k}
+                live = self._publishers[route.robot] = set()
+            live.add(key)
+        elif live is not None:
+            live.discard(key)
+        now = bool(live)
+        return (route.robot, now) if now != was else None
 
     def anchors(self, stamp_ns: int) -> list[LandmarkPosition]:
         """The map's fixed UWB anchors as the landmark map (sender MAP_SENDER) the server admits at
