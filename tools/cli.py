@@ -37,8 +37,8 @@ def _version() -> str:
 def build_parser() -> argparse.ArgumentParser:
     from fleetloc.tools import (bench_batch, bench_cluster, bench_flood, bench_graph, bench_load, bench_replay,
                                 bench_scale, calibrate_cmd, demo, eval_detector, export_cmd, make_certs, replay_cmd,
-                                report_cmd, report_dmls, report_faults, report_homography, report_stereo, schema_cmd,
-                                secure_router, serve, simulate, train_detector)
+                                report_calibration, report_cmd, report_dmls, report_faults, report_homography,
+                                report_stereo, schema_cmd, secure_router, serve, simulate, train_detector)
 
     p = Parser(prog="fleetloc", description=(
         "fleetloc fuses what robots observe of themselves and each other (odometry, ranges, bearings, "
@@ -53,7 +53,7 @@ def build_parser() -> argparse.ArgumentParser:
     replay_cmd.register(sub)
     reports = sub.add_parser("report", help="accuracy comparison reports (each reproduces a set of claimed numbers)")
     report_kinds = reports.add_subparsers(dest="report_kind", required=True)
-    for module in (report_cmd, report_dmls, report_homography, report_stereo, report_faults):
+    for module in (report_cmd, report_dmls, report_homography, report_stereo, report_faults, report_calibration):
         module.register(report_kinds)
     for module in (serve, simulate, demo, calibrate_cmd, export_cmd, secure_router, make_certs, train_detector,
                    eval_detector, schema_cmd):
