@@ -33,8 +33,18 @@ LOG_GROUP_TERMS = ("bearing_c0", "bearing_c1", "range_bias")
 HELD_LATENCY = "held at 0: a server log's observations are stamped by the robots at capture"
 
 
-def odometry_streams(odometry: list[Odometry]) -> tuple[OdometryStream, ...]:
-    """Each robot's messages as an OdometryStream of twists (module docstring)."""
+def _twist(o: Odometry) -> tuple[float, float, float]:
+    """The message's body twist: its twist, or its delta's tangent over the interval."""
+    return tuple(o.twist) if o.twist is not None else tuple(v / o.duration_s for v in log_xyt(*o.delta_xyt))
+
+
+def _reading(o: RangeBearing) -> tuple[float, float]:
+    return o.range_m, o.bearing_rad
+
+
+def odometry_streams(odometry: list[Odometry], twist_of=_twist) -> tuple[OdometryStream, ...]:
+    """Each robot's messages as an OdometryStream of twists (module docstring); `twist_of(message)`
+    the twist each reports (default its own)."""
     by_robot: dict[str, list[Odometry]] = defaultdict(list)
     for o in odometry:
         by_robot[o.robot].append(o)
@@ -48,8 +58,7 @@ def odometry_streams(odometry: list[Odometry]) -> tuple[OdometryStream, ...]:
             if o.start_ns > stamps[-1]:
                 stamps.append(o.start_ns)
                 twists.append((0.0, 0.0, 0.0))
-            dt = o.duration_s
-            twists.append(tuple(o.twist) if o.twist is not None else tuple(v / dt for v in log_xyt(*o.delta_xyt)))
+            twists.append(twist_of(o))
             stamps.append(o.stamp_ns)
         if len(twists) >= 2:
             out.append(OdometryStream(robot, np.array(stamps, dtype=np.int64), np.array(twists, dtype=float),
@@ -59,13 +68,15 @@ def odometry_streams(odometry: list[Odometry]) -> tuple[OdometryStream, ...]:
 
 def observations_problem(name: str, mode: str, observations: list[Observation], *,
                          reference_robot: str | None = None, free_terms: tuple[str, ...] = LOG_GROUP_TERMS,
-                         fixed_why: str = "") -> Problem:
+                         fixed_why: str = "", twist_of=_twist, reading_of=_reading) -> Problem:
     """The calibration problem of `observations` (module docstring). `reference_robot` (relative
     mode): whose start is the origin, default the first robot in sorted order. `free_terms`: the
-    group terms estimated; the others held, with `fixed_why` as the reason where given."""
+    group terms estimated; the others held, with `fixed_why` as the reason where given.
+    `twist_of(odometry)` and `reading_of(range_bearing) -> (range, bearing)`: what each message
+    reports (default its own values; the simulated teams miscalibrate them, sim_errors)."""
     if mode not in MODES:
         raise ValueError(f"unknown mode {mode!r}; allowed: {', '.join(MODES)}")
-    streams = odometry_streams([o for o in observations if isinstance(o, Odometry)])
+    streams = odometry_streams([o for o in observations if isinstance(o, Odometry)], twist_of)
     robots = tuple(s.robot for s in streams)
     if len(robots) < 2:
         raise FleetlocError(f"{name}: odometry of {len(robots)} robot(s): a team calibration needs at least two")
@@ -86,8 +97,9 @@ def observations_problem(name: str, mode: str, observations: list[Observation], 
         g = groups.setdefault((o.robot, o.target_kind), len(groups))
         is_lm = o.target_kind == "landmark"
         xy = landmarks[o.target] if is_lm else (math.nan, math.nan)
-        rows.append((index[o.robot], -1 if is_lm else index[o.target], xy[0], xy[1], is_lm, o.stamp_ns, o.range_m,
-                     o.bearing_rad, g, lm_code[o.target] if is_lm else index[o.target]))
+        rng, brg = reading_of(o)
+        rows.append((index[o.robot], -1 if is_lm else index[o.target], xy[0], xy[1], is_lm, o.stamp_ns, rng, brg, g,
+                     lm_code[o.target] if is_lm else index[o.target]))
     if not rows:
         raise FleetlocError(f"{name}: no range-bearing measurements between the robots"
                             + (" or of the map's landmarks" if mode == "landmarks" else "")

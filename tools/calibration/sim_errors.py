@@ -13,7 +13,7 @@ g in 1 +- TURN_SPAN, b in +-TURN_BIAS_SPAN rad/s, c0 in +-BEARING_BIAS_SPAN rad,
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -60,19 +60,19 @@ def sim_problem(robots: int = 3, duration_s: float = 60.0, seed: int = 0, mode: 
     miscalibrated as the errors say, then the problem of those messages (calibration.observations)."""
     scene = simulate_team(robots, duration_s, seed=seed, noise=noise, n_landmarks=landmarks if mode == "landmarks" else 0)
     err = draw_errors(sorted(scene.truth), seed)
-    reported = []
-    for o in scene.observations:
-        if isinstance(o, Odometry):
-            f, g, b = err.odometry[o.robot]
-            vx, vy, w = o.twist
-            o = replace(o, twist=(vx / f, vy / f, (w - b) / g))
-        elif isinstance(o, RangeBearing):
-            c0, rb = err.camera[o.robot]
-            o = replace(o, range_m=o.range_m + rb, bearing_rad=o.bearing_rad + c0)
-        reported.append(o)
+
+    def twist_of(o: Odometry) -> tuple[float, float, float]:  # what the miscalibrated odometry reports
+        f, g, b = err.odometry[o.robot]
+        vx, vy, w = o.twist
+        return vx / f, vy / f, (w - b) / g
+
+    def reading_of(o: RangeBearing) -> tuple[float, float]:  # what the miscalibrated camera reads (a range
+        c0, rb = err.camera[o.robot]  # may come out below 0 near a target: kept, as a real reading would be)
+        return o.range_m + rb, o.bearing_rad + c0
+
     name = f"sim:robots={robots},duration_s={duration_s:g},seed={seed}"
-    return observations_problem(name, mode, reported, free_terms=("bearing_c0", "range_bias"),
-                                fixed_why="not simulated"), err
+    return observations_problem(name, mode, scene.observations, free_terms=("bearing_c0", "range_bias"),
+                                fixed_why="not simulated", twist_of=twist_of, reading_of=reading_of), err
 
 
 @dataclass(frozen=True)
