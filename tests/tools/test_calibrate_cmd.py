@@ -24,3 +24,18 @@ def test_calibrate_writes_what_replay_takes(tmp_path, capsys) -> None:
 def test_a_bad_until_is_one_line(tmp_path, capsys) -> None:
     assert main(["calibrate", "sample:mrclam6", "--until-s", "-1", "--out", str(tmp_path / "c.json")]) != 0
     assert "--until-s -1.0: must be > 0 seconds" in capsys.readouterr().err
+
+
+def test_calibrate_a_pyfg_file_by_its_path(tmp_path, capsys) -> None:
+    """A .pyfg file is a TIERS team, not a server log (a log may be one .mcap file, so a file path alone
+    does not say which): the TIERS noise JSON comes out."""
+    import shutil
+    from importlib import resources
+
+    from fleetloc.datasets.tiers_noise import TiersNoise
+
+    pyfg = tmp_path / "team.pyfg"
+    shutil.copy(str(resources.files("fleetloc.datasets") / "sample" / "tiers" / "tiers.pyfg"), pyfg)
+    out = tmp_path / "calib.json"
+    assert main(["calibrate", str(pyfg), "--mode", "relative", "--until-s", "30", "--out", str(out)]) == 0
+    assert set(TiersNoise.from_dict(json.loads(out.read_text())).odometry) == {"A", "B", "C", "D"}

@@ -103,16 +103,16 @@ def problem_for(source: str, mode: str, *, until_s: float | None = None, from_s:
     from fleetloc.transports.wal import has_log
 
     s = str(source)
-    if not s.startswith("sample:") and has_log(s):
-        from fleetloc.tools.calibration.observations import log_problem
-
-        return log_problem(s, mode, until_s=until_s, from_s=from_s)
     if s.endswith(".pyfg") or s == "sample:tiers":
         if s == "sample:tiers":
             from importlib import resources
 
             s = str(resources.files("fleetloc.datasets") / "sample" / "tiers" / "tiers.pyfg")
         return tiers_problem(s, mode, until_s=until_s, from_s=from_s)
+    if not s.startswith("sample:") and has_log(s):  # a log directory or .mcap file
+        from fleetloc.tools.calibration.observations import log_problem
+
+        return log_problem(s, mode, until_s=until_s, from_s=from_s)
     return mrclam_problem(s, mode, until_s=until_s, from_s=from_s)
 
 
