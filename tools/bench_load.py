@@ -241,6 +241,43 @@ class LiveRun:
         return int(sum(last.values()))
 
 
+def paced_scene(work: Path, scene, startup_s: float = 8.0) -> int:
+    """Write work/scene.pkl: `scene`'s observations with their stamps shifted so the first is due at
+    t0 = now + startup_s (the publishers need a few seconds to load and connect); returns t0 [ns]."""
+    t0 = time.time_ns() + int(startup_s * 1e9)
+    shift = t0 - scene.observations[0].stamp_ns  # stamps = wall clock at their put
+    observations = [dataclasses.replace(o, stamp_ns=o.stamp_ns + shift, **(
+        {"start_ns": o.start_ns + shift} if getattr(o, "start_ns", None) is not None else {})) for o in scene.observations]
+    (work / "scene.pkl").write_bytes(pickle.dumps(observations))
+    return t0
+
+
+def serve_command(log_dir: Path, scene, rate_hz: float, lag_s: float, args: tuple[str, ...] = ()) -> list[str]:
+    """The `fleetloc serve` process of a bench run: fleet "bench", `scene`'s r0 the reference robot,
+    its log in `log_dir`, `args` (the session's endpoints, more options) added."""
+    ref = scene.initial_poses["r0"]
+    return [sys.executable, "-m", "fleetloc.tools.serve", "--fleet", "bench", "--log-dir", str(log_dir),
+            "--reference-robot", "r0", "--reference-pose=" + ",".join(f"{v:.17g}" for v in ref),
+            "--rate-hz", str(rate_hz), "--status-every-s", "0", "--lag-s", str(lag_s), *args]  # lag 0: unbounded
+
+
+def publisher_procs(work: Path, publishers: int, t0: int, endpoint: str, publisher: str = "publisher") -> list:
+    """The publisher processes pacing work/scene.pkl from t0 on, each a share of the robots, their
+    sessions connected to `endpoint`; each writes its put times to work/times<i>.npz (sent_times)."""
+    return [subprocess.Popen([sys.executable, "-m", "fleetloc.tools.bench_load", publisher, str(work / "scene.pkl"),
+                              f"{i}/{publishers}", str(t0), endpoint, str(work / f"times{i}.npz")])
+            for i in range(publishers)]
+
+
+def sent_times(work: Path, publishers: int) -> dict[str, np.ndarray]:
+    """robot -> wall ns of each put, from the publishers' work/times<i>.npz."""
+    sent_by = {}
+    for i in range(publishers):
+        with np.load(work / f"times{i}.npz") as z:
+            sent_by.update({r: z[r] for r in z.files})
+    return sent_by
+
+
 def run_live(work: Path, scene, *, publishers: int, rate_hz: float, lag_s: float, serve_args: tuple[str, ...] = (),
              side_procs=None, publisher: str = "publisher", startup_s: float = 8.0) -> LiveRun:
     """One live run on 127.0.0.1 (module docstring, steps 2-3): a `fleetloc serve` process (log in
@@ -254,17 +291,9 @@ def run_live(work: Path, scene, *, publishers: int, rate_hz: float, lag_s: float
     from fleetloc.transports.zenoh_session import SessionOptions, free_tcp_endpoint, open_session
 
     work.mkdir(parents=True, exist_ok=True)
-    t0 = time.time_ns() + int(startup_s * 1e9)  # the publishers load, prepare and connect meanwhile
-    shift = t0 - scene.observations[0].stamp_ns  # stamps = wall clock at their put
-    observations = [dataclasses.replace(o, stamp_ns=o.stamp_ns + shift, **(
-        {"start_ns": o.start_ns + shift} if getattr(o, "start_ns", None) is not None else {})) for o in scene.observations]
-    (work / "scene.pkl").write_bytes(pickle.dumps(observations))
+    t0 = paced_scene(work, scene, startup_s)  # the publishers load, prepare and connect meanwhile
     endpoint = free_tcp_endpoint()
-    ref = scene.initial_poses["r0"]
-    server_cmd = [sys.executable, "-m", "fleetloc.tools.serve", "--fleet", "bench", "--listen", endpoint,
-                  "--log-dir", str(work / "log"), "--reference-robot", "r0",
-                  "--reference-pose=" + ",".join(f"{v:.17g}" for v in ref), "--rate-hz", str(rate_hz),
-                  "--status-every-s", "0", "--lag-s", str(lag_s), *serve_args]  # 0: unbounded
+    server_cmd = serve_command(work / "log", scene, rate_hz, lag_s, ("--listen", endpoint, *serve_args))
     server = subprocess.Popen(server_cmd, stdout=subprocess.DEVNULL, stderr=open(work / "server.err", "wb"))
     estimates: list[tuple[str, int, int]] = []
     lock = threading.Lock()
@@ -281,9 +310,7 @@ def run_live(work: Path, scene, *, publishers: int, rate_hz: float, lag_s: float
     sub = listener.declare_subscriber("fleetloc/bench/*/estimate", on_estimate)
     try:
         side = list(side_procs(t0, endpoint, server_cmd[3:])) if side_procs else []
-        pubs = [subprocess.Popen([sys.executable, "-m", "fleetloc.tools.bench_load", publisher,
-                                  str(work / "scene.pkl"), f"{i}/{publishers}", str(t0), endpoint,
-                                  str(work / f"times{i}.npz")]) for i in range(publishers)]
+        pubs = publisher_procs(work, publishers, t0, endpoint, publisher)
         while time.time_ns() < t0:
             time.sleep(0.05)
         cpu0, threads0 = _cpu_s(server.pid), _cpu_by_thread(server.pid)
@@ -294,10 +321,7 @@ def run_live(work: Path, scene, *, publishers: int, rate_hz: float, lag_s: float
             if server.poll() is not None:
                 raise SystemExit(f"the server died: see {work / 'server.err'}")
         wall_s = (time.time_ns() - t0) * 1e-9
-        sent_by = {}
-        for i in range(publishers):
-            with np.load(work / f"times{i}.npz") as z:
-                sent_by.update({r: z[r] for r in z.files})
+        sent_by = sent_times(work, publishers)
         sent = int(sum(len(v) for v in sent_by.values()))
         deadline = time.monotonic() + 30
         while time.monotonic() < deadline:  # let the last estimates arrive

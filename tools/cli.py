@@ -35,8 +35,8 @@ def _version() -> str:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from fleetloc.tools import (bench_batch, bench_cluster, bench_flood, bench_graph, bench_load, bench_replay,
-                                bench_scale, calibrate_cmd, demo, eval_detector, export_cmd, make_certs, replay_cmd,
+    from fleetloc.tools import (bench_batch, bench_cluster, bench_failover, bench_flood, bench_graph, bench_load,
+                                bench_replay, bench_scale, calibrate_cmd, demo, eval_detector, export_cmd, make_certs, replay_cmd,
                                 report_calibration, report_cmd, report_dmls, report_faults, report_homography,
                                 report_stereo, schema_cmd, secure_router, serve, simulate, train_detector)
 
@@ -60,7 +60,8 @@ def build_parser() -> argparse.ArgumentParser:
         module.register(sub)
     bench = sub.add_parser("bench", help="speed benchmarks (side by side with a baseline, reported as ratios)")
     benches = bench.add_subparsers(dest="bench", required=True)
-    for module in (bench_replay, bench_load, bench_flood, bench_graph, bench_batch, bench_scale, bench_cluster):
+    for module in (bench_replay, bench_load, bench_flood, bench_failover, bench_graph, bench_batch, bench_scale,
+                   bench_cluster):
         module.register(benches)
     finish_commands(p)
     return p

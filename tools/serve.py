@@ -195,6 +195,14 @@ def register(subparsers) -> None:
                    help=f"observations per second admitted for all robots together while some ask for more (default "
                         f"{DEFAULT_FLEET_RATE_HZ:g}; 'inf': none): shared max-min, a robot below its share is never "
                         "limited")
+    g = p.add_argument_group("hot standby", "replicated servers of one fleet (docs/site.md): start each with --standby")
+    g.add_argument("--standby", action="store_true",
+                   help="a replicated server: if the fleet has a primary, follow it as a hot standby (its log stream "
+                        "applied to this server's own graph and log, nothing published) and take over when its "
+                        "liveliness token vanishes; if none answers within --standby-wait-s, be the primary. Of two "
+                        "primaries that meet, the one that became primary later steps down (one line says so)")
+    g.add_argument("--standby-wait-s", type=positive_float, default=1.0,
+                   help="how long a --standby server looks for a primary at start (default 1)")
     add_ros2_args(p)
     p.set_defaults(func=run)
 
@@ -272,7 +280,8 @@ def server_options(args: argparse.Namespace):
                          auto_reference=args.reference_robot == "auto",
                          robot_rate_hz=args.robot_rate_hz, robot_bytes_per_s=args.robot_bytes_per_s,
                          fleet_rate_hz=args.fleet_rate_hz,
-                         session_mode=args.session_mode, session_gap_s=args.session_gap_s, **ros2_options(args))
+                         session_mode=args.session_mode, session_gap_s=args.session_gap_s,
+                         standby=args.standby, standby_wait_s=args.standby_wait_s, **ros2_options(args))
 
 
 def with_log_flags(options, args: argparse.Namespace):
@@ -355,6 +364,7 @@ def _serve(server, args: argparse.Namespace, stop: threading.Event) -> set[str]:
           file=sys.stderr, flush=True)
     if server.session_line:
         print(f"fleetloc serve: {server.session_line}", file=sys.stderr, flush=True)
+    said = 0  # role lines printed (a replicated server: standby, took over, stepped down)
     t0 = time.monotonic()
     next_status = t0 + args.status_every_s if args.status_every_s > 0 else math.inf
     announced: set[str] = set()
@@ -362,6 +372,9 @@ def _serve(server, args: argparse.Namespace, stop: threading.Event) -> set[str]:
         if args.duration_s is not None and time.monotonic() - t0 >= args.duration_s:
             break
         stop.wait(0.2)
+        for line in server.role_lines[said:]:
+            print(f"[{time.monotonic() - t0:7.1f} s] {line}", file=sys.stderr, flush=True)
+            said += 1
         if server.failed.is_set():
             continue
         for line in link_lines(server.status(), announced):

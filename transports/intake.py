@@ -57,6 +57,7 @@ class Intake:
         self._key_cache: dict[str, tuple[str, str | None]] = {}
         self._channels: list = []
         self._wal = None
+        self._stream = None
         self._ros2_in = None  # transports.ros2.inbound.Ros2Inbound with options.ros2
         #: robots whose liveliness token is gone (their estimates are published stale)
         self.stale: set[str] = set()
@@ -64,6 +65,11 @@ class Intake:
 
     def attach_log(self, wal) -> None:
         self._wal = wal
+
+    def attach_stream(self, stream) -> None:
+        """The primary's log stream (transports.log_stream.StreamOut; None: none): each accepted
+        observation goes on it right after the log."""
+        self._stream = stream
 
     def subscribe(self, s: zenoh.Session, ros2_in=None, ros2_keys=()) -> list:
         """Declare the channels the worker drains; returns the subscribers (to undeclare).
@@ -93,8 +99,10 @@ class Intake:
         """No observation accepted for idle_drain_s [s] of wall time (`now`, monotonic)."""
         return now - self._last_data_wall > self.options.idle_drain_s
 
-    def drain(self, core: FusionCore, limit: int = 5000) -> int:
+    def drain(self, core: FusionCore, limit: int = 5000, hold=None) -> int:
         """Handle what the channels hold (at most `limit` samples); returns how many were handled.
+        `hold(robot, key, payload)` (a standby, transports.standby): JSON observations go there
+        instead, undecoded and unbudgeted (they are admitted, or not, at takeover).
 
         A sample past its robot's budget (robot_budgets: checked on the key's robot and the payload's
         length, nothing decoded or copied) is dropped and counted (`over_budget`, `truth_over_budget`):
@@ -112,8 +120,11 @@ class Intake:
                 try:
                     if what == "obs":
                         key = str(sample.key_expr)
-                        if budget is None or budget.take(self.key_parts(key)[0], len(sample.payload), time.monotonic()):
-                            self._handle_obs(core, key, sample.payload.to_bytes())
+                        if hold is not None:
+                            hold(self.key_parts(key)[0], key, sample.payload.to_bytes())
+                        elif budget is None or budget.take(self.key_parts(key)[0], len(sample.payload),
+                                                           time.monotonic()):
+                            self.handle_obs(core, key, sample.payload.to_bytes())
                         else:
                             self.stats.counts["over_budget"] += 1
                     elif what == "ros2":
@@ -224,7 +235,8 @@ class Intake:
         """How many observation keys' parts are cached (at most KEY_CACHE_MAX)."""
         return len(self._key_cache)
 
-    def _handle_obs(self, core: FusionCore, key: str, payload: bytes) -> None:
+    def handle_obs(self, core: FusionCore, key: str, payload: bytes) -> None:
+        """One JSON observation from `key`: decoded, checked against its key, admitted or refused."""
         key_robot, key_kind = self.key_parts(key)
         self.stats.counts["received"] += 1
         try:
@@ -256,6 +268,8 @@ class Intake:
         if verdict == "accept":
             if self._wal is not None:
                 self._wal.write_observation(obs, payload=payload)
+            if self._stream is not None:
+                self._stream.observation(obs, payload)
             core.accept(obs)
             self._last_data_wall = time.monotonic()
             latest = self._publisher.latest

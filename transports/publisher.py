@@ -51,6 +51,10 @@ class Publisher:
             out.close()
         self._session = None
 
+    def forget(self) -> None:
+        """Forget every estimate (a server stepping down to standby follows another graph)."""
+        self.latest, self._frame_at, self._logged_at = {}, {}, {}
+
     def publish_all(self, core: FusionCore, stale: set[str], robots=None, refresh_frames: bool = False,
                     publish: bool = True) -> None:
         """Compute the estimates of `robots` (default all of `core`), store them as the latest, then

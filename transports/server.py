@@ -51,6 +51,7 @@ from fleetloc.transports.intake import Intake
 from fleetloc.transports.publisher import Publisher
 from fleetloc.transports.recovery import rebuild, recover
 from fleetloc.transports.refusals import ServerStats
+from fleetloc.transports.replication import Replication
 from fleetloc.transports.server_options import (ServerError, ServerOptions, check_log_dir, probe_writable,  # noqa: F401
                                                 robot_budgets)
 from fleetloc.transports.server_status import ServerStatus, snapshot
@@ -85,6 +86,12 @@ class FleetServer:
         self._worker: threading.Thread | None = None
         self._session: zenoh.Session | None = None
         self._entities: list = []
+        self._primary_entities: list = []  # what only the primary declares: snapshot queryable, server token
+        #: "primary" or, for a replicated server (options.standby), "standby"
+        self.role = "primary"
+        #: one line per change of role of a replicated server (took over, stepped down, follows ...)
+        self.role_lines: list[str] = []
+        self._replication: Replication | None = None
         self._failed_steps = 0
         self._zenoh_lock = threading.Lock()
         self.wal = None
@@ -139,9 +146,16 @@ class FleetServer:
 
     def _start(self) -> "FleetServer":
         o = self.options
+        primary = None  # a replicated server: the rank of the primary found, which it follows
         if o.log_dir:
             check_log_dir(o.log_dir)  # before anything else: a log that cannot be written is no service
-            got = recover(o.log_dir, self._make_core, mode=o.session_mode, gap_s=o.session_gap_s,
+        if o.standby:
+            self._session = open_session(o.session)
+            self._replication = Replication(self._session, self.keys,
+                                            (o.graph, o.auto_reference and o.graph.reference_robot is None))
+            primary = self._replication.find_primary(o.standby_wait_s)
+        if o.log_dir:  # a standby starts a new session: its graph is the primary's, from its log stream
+            got = recover(o.log_dir, self._make_core, mode="new" if primary else o.session_mode, gap_s=o.session_gap_s,
                           accept_damaged=o.accept_damaged_log, now_ns=time.time_ns(),
                           config=(self.core.config, self.core.graph is None))
             self.core, self.recovered, self.session_index = got.core, got.observations, got.session
@@ -149,7 +163,9 @@ class FleetServer:
             log.warning("%s", self.session_line)
             if self.recovered:
                 self.publisher.publish_all(self.core, self.stale, refresh_frames=True, publish=False)
-        self._session = s = open_session(o.session)
+        if self._session is None:
+            self._session = open_session(o.session)
+        s = self._session
         if o.log_dir:
             try:
                 self.wal = open_wal(o.log_dir, o.fleet, max_bytes=o.log_max_bytes, max_age_s=o.log_max_age_s)
@@ -166,13 +182,19 @@ class FleetServer:
         if o.ros2:
             ros2_in, ros2_out = self._start_ros2(s)
         self.publisher.attach(s, self.wal, ros2_out)
-        self._entities = self.intake.subscribe(s, ros2_in, ros2_in.subscriptions if ros2_in else ()) + [
-            s.declare_queryable(self.keys.snapshot, self._on_query),
-            s.liveliness().declare_token(self.keys.server_alive),
-        ]
-        if ros2_in is not None:  # the map's anchors, before the worker owns the core
-            for obs in ros2_in.anchors(time.time_ns()):
-                self.intake.admit(self.core, obs, None, ack=False)
+        self._entities = self.intake.subscribe(s, ros2_in, ros2_in.subscriptions if ros2_in else ())
+        if primary is not None:
+            self._follow_primary(primary, fresh=False)
+        else:
+            self._lead()
+            if self._replication is not None:
+                self._say(f"no primary of fleet {o.fleet!r} answered in {o.standby_wait_s:g} s: this server is the "
+                          f"primary ({self._replication.rank})")
+                if self.recovered:
+                    self._replication.history.extend(self._session_events())
+            if ros2_in is not None:  # the map's anchors, before the worker owns the core (a standby's come
+                for obs in ros2_in.anchors(time.time_ns()):  # on the primary's log stream)
+                    self.intake.admit(self.core, obs, None, ack=False)
         self._publish_status(force=True)  # what recovery rebuilt, before the worker owns the core
         self._worker = threading.Thread(target=self._run, name="fleetloc-server", daemon=True)
         self._worker.start()
@@ -208,6 +230,9 @@ class FleetServer:
         """Undeclare everything (the liveliness token first: robots see the server leave) and close the
         session; idempotent, called by stop() and by a failing worker."""
         with self._zenoh_lock:
+            self._undeclare_primary()
+            if self._replication is not None:
+                self._replication.close()
             entities, self._entities = self._entities, []
             self.intake.unsubscribe()
             self.publisher.detach()
@@ -259,6 +284,101 @@ class FleetServer:
         except Exception:  # noqa: BLE001
             self.stats.counts["callback_errors"] += 1
 
+    # ------------------------------------------------------------------ roles (transports.replication)
+    def _lead(self) -> None:
+        """Serve the fleet as its primary: the snapshot queryable and the server's token (robots resend
+        what is unacknowledged when it appears), and for a replicated server its primary token and
+        log stream."""
+        s = self._session
+        if self._replication is not None:
+            self.intake.attach_stream(self._replication.lead(time.time_ns()))
+        self._primary_entities = [s.declare_queryable(self.keys.snapshot, self._on_query),
+                                  s.liveliness().declare_token(self.keys.server_alive)]
+        self.role = "primary"
+
+    def _undeclare_primary(self) -> None:
+        entities, self._primary_entities = self._primary_entities, []
+        for e in reversed(entities):  # the server token first
+            try:
+                e.undeclare()
+            except Exception:  # noqa: BLE001 - already gone with the session
+                pass
+        self.intake.attach_stream(None)
+
+    def _follow_primary(self, rank: str, *, fresh: bool) -> None:
+        """Be a standby of the primary `rank`: nothing published, its log stream applied (_follow)."""
+        self._undeclare_primary()
+        self._replication.follow(rank, fresh=fresh)
+        self.role = "standby"
+        self._say(f"standby of fleet {self.options.fleet!r}: following the primary {rank}'s log stream")
+
+    def _follow(self) -> int:
+        """Apply the primary's events received since the last turn, as a replay of its log would, to
+        this core and this log; returns how many."""
+        n = 0
+        for event, payload in self._replication.follower.events():
+            if isinstance(event, int):
+                if self.wal is not None:
+                    self.wal.write_control(STEP, watermark_ns=event)
+                self._step(event, publish=False)
+            else:
+                if self.wal is not None:
+                    self.wal.write_observation(event, payload=payload)
+                self.core.accept(event)
+            n += 1
+        return n
+
+    def _replicate(self) -> None:
+        """Carry out what the fleet's tokens call for (transports.replication.Replication.decide)."""
+        d = self._replication.decide()
+        if d is None:
+            return
+        if d.action == "take over":
+            return self._take_over()
+        if d.action == "step down":
+            self._say(f"another primary of fleet {self.options.fleet!r} ranks first ({d.rank} < "
+                      f"{self._replication.rank}: it became primary earlier): this server steps down to standby")
+            self.intake.flush_acks(self.core, time.monotonic(), force=True)
+        self._restart_session()
+        self._follow_primary(d.rank, fresh=True)
+
+    def _take_over(self) -> None:
+        """The primary followed left and none is there: apply the rest of its stream, serve (the server
+        token: robots resend what is unacknowledged), publish the graph as it stands, then admit what
+        the robots sent that the primary never streamed."""
+        t0 = time.monotonic()
+        followed = self._replication.follower.rank
+        applied = self._follow()
+        held = self._replication.follower.release()
+        self._lead()
+        self.publisher.publish_all(self.core, self.stale, refresh_frames=True)  # the graph as the primary left it
+        for key, payload in held:  # into the reorder buffer: the next step applies them
+            self.intake.handle_obs(self.core, key, payload)
+        self._say(f"took over as the primary of fleet {self.options.fleet!r} ({followed} left) in "
+                  f"{(time.monotonic() - t0) * 1e3:.0f} ms: {applied} streamed events applied, {len(held)} held "
+                  "observations admitted")
+
+    def _restart_session(self) -> None:
+        """A new graph (this server will follow another primary's): a new core and a new session of
+        the log."""
+        self.core = self._make_core(Quarantine())
+        self.publisher.forget()
+        if self.wal is not None:
+            self.session_index += 1
+            self.wal.write_control(SESSION, session=self.session_index, mode="new")
+            self.wal.write_config(self.core.config, self.core.graph is None)
+
+    def _session_events(self):
+        """The events of the log's session this server continues (the history a standby catches up from)."""
+        o = self.options
+        session = next(s for s in read_sessions(o.log_dir, gap_s=o.session_gap_s, on_damage=ignore_damage)
+                       if s.index == self.session_index)
+        return session.events(on_damage=ignore_damage)
+
+    def _say(self, line: str) -> None:
+        self.role_lines.append(line)
+        log.info("%s", line)
+
     # ------------------------------------------------------------------ the worker
     def _run(self) -> None:
         try:
@@ -280,9 +400,14 @@ class FleetServer:
         while True:
             stopping = self._stop.is_set()
             self._busy = True
-            got = self.intake.drain(self.core)
+            if self.role == "standby":
+                got = self.intake.drain(self.core, hold=self._replication.follower.hold) + self._follow()
+            else:
+                got = self.intake.drain(self.core)
             self._pending = got > 0
-            if time.monotonic() >= next_step or stopping:
+            if self._replication is not None and not stopping:
+                self._replicate()
+            if self.role == "primary" and (time.monotonic() >= next_step or stopping):
                 self._busy = True
                 self._tick(drain=stopping)
                 next_step = time.monotonic() + period
@@ -306,21 +431,29 @@ class FleetServer:
         if w is not None:
             if self.wal is not None:
                 self.wal.write_control(STEP, watermark_ns=w)
-            try:
-                try:
-                    self.core.step(w, publish=self._publish_step)
-                except StepFailed as failed:
-                    self._contain(failed)
-                self._failed_steps = 0
-            except Exception as exc:  # noqa: BLE001 - e.g. iSAM2 failing an update: count it, the next step
-                # retries; max_failed_steps in a row mean it will not recover: stop (see the module docstring)
-                self.stats.counts["internal_errors"] += 1
-                self._failed_steps += 1
-                if self._failed_steps >= self.options.max_failed_steps:
-                    return self._fail(f"{self._failed_steps} estimator steps failed in a row, the last with "
-                                      f"{type(exc).__name__}: {exc}", exc)
-                log.exception("internal error in an estimator step")
+            self._step(w, publish=True)
+            stream = self._replication.stream if self._replication is not None else None
+            if stream is not None:  # after the step's estimates went out: a standby that takes over from a
+                stream.step(w)  # primary killed mid-step publishes the state the primary last published
         self.intake.flush_acks(self.core, time.monotonic(), force=drain)
+
+    def _step(self, watermark_ns: int, *, publish: bool) -> None:
+        """Step the core (publishing the estimates it changed, unless not `publish`: a standby), a
+        failed step contained."""
+        try:
+            try:
+                self.core.step(watermark_ns, publish=self._publish_step if publish else None)
+            except StepFailed as failed:
+                self._contain(failed)
+            self._failed_steps = 0
+        except Exception as exc:  # noqa: BLE001 - e.g. iSAM2 failing an update: count it, the next step
+            # retries; max_failed_steps in a row mean it will not recover: stop (see the module docstring)
+            self.stats.counts["internal_errors"] += 1
+            self._failed_steps += 1
+            if self._failed_steps >= self.options.max_failed_steps:
+                return self._fail(f"{self._failed_steps} estimator steps failed in a row, the last with "
+                                  f"{type(exc).__name__}: {exc}", exc)
+            log.exception("internal error in an estimator step")
 
     def _publish_step(self, robots) -> None:
         """FusionCore.step's publish callback: the estimates of the robots the step changed."""
@@ -338,7 +471,7 @@ class FleetServer:
         quarantine = self.core.quarantine
 
         def quarantined(step: StepFailed, new: set) -> None:
-            for robot, boot_id, seq in sorted(new):
+            for robot, boot_id, seq in sorted(new) if self.role == "primary" else ():  # a standby's primary tells
                 self.intake.refuse(Refusal(robot, quarantine.reasons[(robot, boot_id, seq)], None, boot_id, seq))
             self.stats.counts["quarantined"] += len(new)
             self._log_quarantine(step.watermark_ns, step.why, sorted(new))
@@ -349,7 +482,7 @@ class FleetServer:
         self.core, _, _ = rebuild(session, self._make_core, quarantine, on_quarantine=quarantined)
         log.warning("an estimator step failed (%s): %d observation(s) quarantined and refused, the estimator "
                     "rebuilt from the log", failed.why, len(quarantine) - before)
-        self.publisher.publish_all(self.core, self.stale, refresh_frames=True)
+        self.publisher.publish_all(self.core, self.stale, refresh_frames=True, publish=self.role == "primary")
 
     def _log_quarantine(self, watermark_ns: int, why: str, ids) -> None:
         """The quarantine record a replay of the log starts from (transports.sessions)."""

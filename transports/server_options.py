@@ -58,6 +58,10 @@ class ServerOptions:
     ros2_frame:    the ROS frame id of the fleet's reference frame (poses' header, /tf's parent)
     ros2_distro:   the definitions estimates are written with and hashed keys are checked against
                    (foxy and humble: keys without type hashes)
+    standby:       a replicated server (transports.leadership, docs/site.md): it follows the fleet's
+                   primary as a hot standby when there is one (its log stream, transports.standby), takes
+                   over when the primary's liveliness token vanishes, and is the primary when it finds none
+                   within standby_wait_s [s]; of two primaries the later started steps down
     queue_size:    samples each Zenoh FIFO channel holds before it pushes back. Small on purpose: a
                    robot sending at full speed (congestion control BLOCK) keeps whatever it is full,
                    and everyone's samples wait behind it (queue_size x the ~2 us a refused sample
@@ -94,6 +98,8 @@ class ServerOptions:
     ros2_map: str | None = None
     ros2_frame: str = "map"
     ros2_distro: str = "jazzy"
+    standby: bool = False
+    standby_wait_s: float = 1.0
 
     def __post_init__(self) -> None:
         def number(name: str, *, positive: bool, allow_inf: bool = False) -> None:
@@ -107,7 +113,7 @@ class ServerOptions:
         if self.session_mode not in SESSION_MODES:
             raise ValidationError("session_mode", self.session_mode, f"must be one of {', '.join(SESSION_MODES)}")
         number("session_gap_s", positive=True)
-        for name in ("rate_hz", "log_estimates_hz", "log_max_age_s"):
+        for name in ("rate_hz", "log_estimates_hz", "log_max_age_s", "standby_wait_s"):
             number(name, positive=True)
         for name in ("max_future_s", "robot_rate_hz", "robot_bytes_per_s", "fleet_rate_hz"):
             number(name, positive=True, allow_inf=True)

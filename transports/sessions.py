@@ -144,7 +144,7 @@ def choose(sessions: list[Session], mode: str, now_ns: int, gap_s: float = SESSI
     if last is None:
         return None, "session 1 (a new log)"
     age_s = max(0.0, (now_ns - last.last_log_ns) / 1e9)
-    changed = _changed(last.config, config)
+    changed = changed_options(last.config, config)
     if mode == "continue" and changed:
         raise FleetlocError(f"--session continue: session {last.index} of the log began with other estimator "
                             f"options ({changed}); start with those, or with --session new")
@@ -157,7 +157,7 @@ def choose(sessions: list[Session], mode: str, now_ns: int, gap_s: float = SESSI
     return None, f"new session {last.index + 1} ({why}; {kept} stay in the log for replay)"
 
 
-def _changed(logged: tuple[GraphConfig, bool] | None, config: tuple[GraphConfig, bool] | None) -> str:
+def changed_options(logged: tuple[GraphConfig, bool] | None, config: tuple[GraphConfig, bool] | None) -> str:
     """The options that differ between a session's logged configuration and `config` ("" if none or
     either is unknown), as `name logged -> new`, at most three named."""
     if logged is None or config is None:

@@ -9,6 +9,10 @@
     fleetloc/<fleet>/<robot>/rpc/<name>   a robot's request/response service (e.g. the DMLS handshake)
     fleetloc/<fleet>/estimate/**          the server's snapshot queryable
     fleetloc/<fleet>/server/alive         the server's liveliness token (clients resend on its return)
+    fleetloc/<fleet>/server/primary/<rank>  a replicated server's token while it is the primary
+    fleetloc/<fleet>/server/standby/<zid>   a replicated server's token while it is a standby
+    fleetloc/<fleet>/server/stream/<rank>   the primary's log stream (transports.log_stream)
+    fleetloc/<fleet>/server/history/<rank>  its queryable: the stream's records from ?from=N on
 """
 
 from __future__ import annotations
@@ -91,6 +95,18 @@ class FleetKeys:
     @property
     def server_alive(self) -> str:
         return f"{self.prefix}/server/alive"
+
+    def primary(self, rank: str = "*") -> str:
+        return f"{self.prefix}/server/primary/{rank}"
+
+    def standby(self, zid: str = "*") -> str:
+        return f"{self.prefix}/server/standby/{zid}"
+
+    def server_stream(self, rank: str) -> str:
+        return f"{self.prefix}/server/stream/{rank}"
+
+    def server_history(self, rank: str) -> str:
+        return f"{self.prefix}/server/history/{rank}"
 
     def robot_of(self, key: str) -> str | None:
         """The <robot> chunk of a fleet key, or None if the key is not one of this fleet's."""

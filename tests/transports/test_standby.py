@@ -1,0 +1,100 @@
+"""Hot standby (transports.replication, docs/site.md): a `fleetloc serve --standby` primary killed
+with SIGKILL mid-stream is replaced by its standby, which has the same graph, publishes the same
+estimates and loses nothing; two primaries that meet leave one (the earlier); a standby with no
+primary is the primary. Real servers, a real Zenoh router, on 127.0.0.1; every wait bounded."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from live_helpers import FLEET, NO_BUDGET, final_xyt, scene, wait_until
+from fleetloc.estimator.shared_graph import GraphConfig
+from fleetloc.transports.client import RobotClient
+from fleetloc.transports.log_source import load_log
+from fleetloc.transports.server import FleetServer, ServerOptions
+from fleetloc.transports.streamer import robots_of, stream
+from fleetloc.transports.zenoh_session import SessionOptions, free_tcp_endpoint, open_session
+
+
+def _router(*connect: str):
+    ep = free_tcp_endpoint()
+    return ep, open_session(SessionOptions(mode="router", listen=(ep,), connect=connect))
+
+
+def _options(sc, router_ep: str, log_dir, **kw) -> ServerOptions:
+    cfg = GraphConfig(reference_robot="r0", reference_pose=sc.initial_poses["r0"], lag_s=60.0)  # serve's default
+    return ServerOptions(fleet=FLEET, session=SessionOptions(mode="peer", listen=(free_tcp_endpoint(),),
+                                                             connect=(router_ep,)),
+                         graph=cfg, log_dir=str(log_dir), standby=True, standby_wait_s=0.5, **{**NO_BUDGET, **kw})
+
+
+def _serve_process(sc, router_ep: str, log_dir, err) -> subprocess.Popen:
+    """`fleetloc serve --standby` as its own process (the one killed)."""
+    ref = ",".join(f"{v:.17g}" for v in sc.initial_poses["r0"])
+    cmd = [sys.executable, "-m", "fleetloc.tools.serve", "--standby", "--standby-wait-s", "0.5", "--fleet", FLEET,
+           "--mode", "peer", "--listen", free_tcp_endpoint(), "--connect", router_ep, "--log-dir", str(log_dir),
+           "--reference-robot", "r0", f"--reference-pose={ref}", "--status-every-s", "0",
+           "--robot-rate-hz", "inf", "--robot-bytes-per-s", "inf", "--fleet-rate-hz", "inf"]
+    return subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=open(err, "wb"))
+
+
+def _said(path, text: str, timeout_s: float = 30.0) -> bool:
+    return wait_until(lambda: path.exists() and text in path.read_text(), timeout_s, every_s=0.05)
+
+
+def test_a_killed_primary_is_replaced_by_its_standby_with_the_same_graph_and_nothing_lost(tmp_path):
+    sc = scene(3, 12.0)
+    robots = robots_of(sc.observations)
+    router_ep, router = _router()
+    primary = _serve_process(sc, router_ep, tmp_path / "primary", tmp_path / "primary.err")
+    standby = cs = None
+    try:
+        assert _said(tmp_path / "primary.err", "this server is the primary"), (tmp_path / "primary.err").read_text()
+        standby = FleetServer(_options(sc, router_ep, tmp_path / "standby")).start()
+        assert standby.role == "standby" and "following the primary" in standby.role_lines[-1]
+        alive: list[str] = []
+        watcher = open_session(SessionOptions(mode="client", connect=(router_ep,)))
+        watcher.liveliness().declare_subscriber(f"fleetloc/{FLEET}/server/alive", lambda s: alive.append(str(s.kind)),
+                                                history=True)
+        cs = {r: RobotClient(FLEET, r, connect=(router_ep,), estimates_of="all") for r in robots}
+        half = len(sc.observations) // 2
+        stream(sc.observations[:half], cs, speed=20.0)
+        assert all(c.wait_acked(20.0) for c in cs.values())
+        # the primary's last estimates, then SIGKILL: no clean stop, nothing flushed
+        assert wait_until(lambda: all(cs["r0"].estimates.get(r) for r in robots), 10.0)
+        time.sleep(1.5)  # idle: its reorder buffer applied (idle_drain_s 0.5 s) and published
+        published = dict(cs["r0"].estimates)
+        os.kill(primary.pid, signal.SIGKILL)
+        t_kill = time.monotonic()
+        assert wait_until(lambda: standby.role == "primary", 5.0), standby.role_lines
+        took = time.monotonic() - t_kill
+        assert "took over as the primary" in standby.role_lines[-1]
+        first = standby.latest  # published at takeover, before any new data was applied
+        for r in robots:  # the standby's graph is the primary's: the same estimate of the same state
+            assert (first[r].stamp_ns, first[r].n_obs) == (published[r].stamp_ns, published[r].n_obs), r
+            assert np.array_equal(first[r].xyt, published[r].xyt), r
+        stream(sc.observations[half:], cs, speed=20.0)  # the same clients: they resend to whoever answers
+        assert all(c.wait_acked(20.0) for c in cs.values())
+        assert standby.wait_idle(20.0)
+        assert standby.core.counts["accepted"] == len(sc.observations)  # nothing lost
+        live = final_xyt(standby.core, robots)
+        print(f"takeover {took:.3f} s; server token {alive}")
+        watcher.close()
+    finally:
+        for c in (cs or {}).values():
+            c.close()
+        if standby is not None:
+            standby.stop()
+        if primary.poll() is None:
+            primary.kill()
+        router.close()
+    replayed = final_xyt(load_log(tmp_path / "standby").core, robots)  # its log replays to what it served
+    for r in robots:
+        assert np.array_equal(replayed[r], live[r]), r
