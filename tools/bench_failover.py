@@ -106,16 +106,11 @@ def _wait_line(path: Path, text: str, proc: subprocess.Popen, timeout_s: float =
 
 def router_proc(work: Path, endpoint: str) -> subprocess.Popen:
     """A plain Zenoh router (no TLS, no ACL) listening on `endpoint`, ready when it returns."""
-    from fleetloc.tools.secure_router import READY_LINE
+    from fleetloc.tools.secure_router import plain_router_config, start_router
 
     config = work / "router.json5"
-    config.write_text(json.dumps({"mode": "router", "listen": {"endpoints": [endpoint]},
-                                  "scouting": {"multicast": {"enabled": False}}}))
-    out = work / "router.out"
-    proc = subprocess.Popen([sys.executable, "-m", "fleetloc.tools.secure_router", "--config", str(config)],
-                            stdout=open(out, "wb"), stderr=subprocess.STDOUT)
-    _wait_line(out, READY_LINE, proc)
-    return proc
+    config.write_text(json.dumps(plain_router_config(endpoint)))
+    return start_router(config, work / "router.out")
 
 
 def takeover_numbers(listener: Listener, kill_ns: int) -> dict:

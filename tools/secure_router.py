@@ -19,8 +19,11 @@ from __future__ import annotations
 import argparse
 import json
 import signal
+import subprocess
 import sys
 import threading
+import time
+from pathlib import Path
 
 import zenoh
 
@@ -57,6 +60,27 @@ def run_router(config: zenoh.Config, stop: threading.Event) -> None:
             pass
     finally:
         session.close()
+
+
+def plain_router_config(listen: str, connect: tuple[str, ...] = ()) -> dict:
+    """A router config without TLS, users or ACL (loopback tests and benches, a closed site network):
+    listening on `listen`, joined to the routers at `connect` (a mesh), multicast scouting off."""
+    return {"mode": "router", "listen": {"endpoints": [listen]}, "connect": {"endpoints": list(connect)},
+            "scouting": {"multicast": {"enabled": False}}}
+
+
+def start_router(config: Path, out: Path, timeout_s: float = 60.0) -> subprocess.Popen:
+    """`python -m fleetloc.tools.secure_router --config CONFIG` as a process (its output in `out`),
+    returned once it printed its ready line; FleetlocError if it exits or stays silent `timeout_s` [s]."""
+    proc = subprocess.Popen([sys.executable, "-m", "fleetloc.tools.secure_router", "--config", str(config)],
+                            stdout=open(out, "wb"), stderr=subprocess.STDOUT)
+    deadline = time.monotonic() + timeout_s
+    while READY_LINE not in out.read_text(errors="replace"):
+        if proc.poll() is not None or time.monotonic() > deadline:
+            proc.kill()
+            raise FleetlocError(f"the router {config} did not start: see {out}")
+        time.sleep(0.05)
+    return proc
 
 
 def run(args: argparse.Namespace) -> int:

@@ -43,6 +43,8 @@ robot's first odometry; by what: relative pose, point alignment or range alignme
 examples:
   fleetloc serve                                   # peer on tcp/127.0.0.1:7447, log in ./fleetloc-log
   fleetloc serve --mode router --listen tcp/0.0.0.0:7447   # also the fleet's Zenoh router
+  fleetloc serve --standby --mode client --connect tcp/router:7447   # a replicated server: the primary if
+                                                           # none answers, else its hot standby (docs/site.md)
   fleetloc serve --zenoh-config server.json5              # TLS / user-password / ACL, as Zenoh documents:
                                                            # server.json5 rendered from the template
                                                            # deploy/secure/server.json5 (its README, step 4)
@@ -96,7 +98,8 @@ def add_session_args(p: argparse.ArgumentParser, *, listen_default: str | None, 
                    help=f"Zenoh mode ({default(mode_default)}, then the file's; 'router' makes this process the "
                         "fleet's router, no daemon needed)")
     p.add_argument("--listen", action="append", type=endpoint, default=None, metavar="ENDPOINT",
-                   help=f"endpoint to listen on (repeatable; {default(listen_default)})")
+                   help=f"endpoint to listen on (repeatable; {default(listen_default)}"
+                        f"{'; none with --mode client' if listen_default else ''})")
     p.add_argument("--connect", action="append", type=endpoint, default=None, metavar="ENDPOINT",
                    help=f"endpoint of a fleetloc server, router or peer to join (repeatable; {default(connect_default)})")
     p.add_argument("--zenoh-config", metavar="FILE",
@@ -116,8 +119,10 @@ def session_options(args: argparse.Namespace, *, listen_default: str | None, mod
             return tuple(values)
         return (default,) if default and not args.zenoh_config else ()
 
-    return SessionOptions(mode=args.mode or (None if args.zenoh_config else mode_default),
-                          listen=given_or(args.listen, listen_default), connect=given_or(args.connect, connect_default),
+    mode = args.mode or (None if args.zenoh_config else mode_default)
+    # a client listens on nothing (it dials its router): several servers of a site share one host
+    return SessionOptions(mode=mode, listen=given_or(args.listen, None if mode == "client" else listen_default),
+                          connect=given_or(args.connect, connect_default),
                           config_file=args.zenoh_config, multicast=args.multicast)
 
 

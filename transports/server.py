@@ -6,7 +6,8 @@ Threads: one worker thread owns the FusionCore (and so gtsam). It is made of thr
                                     Zenoh swallows callback exceptions anyway): decode + validate,
                                     admit or refuse, log the accepted, collect their acks
     transports.publisher.Publisher  estimates (computed, published, logged), acks and refusals out
-    this module                     the worker loop, the lifecycle, recovery and containment
+    transports.front.PrimaryFront   the snapshot queryable and the server token (a primary's only)
+    this module                     the worker loop, the lifecycle, recovery, containment, roles
 
 Every `1/rate_hz` seconds the worker steps the core to the watermark (logged first, so a replay of
 the log steps at the same points), publishes the estimates that changed (computed and encoded first,
@@ -28,13 +29,18 @@ token, subscriptions, session: robots keep their unacknowledged observations for
 instead of waiting on this one) and sets `failed`; `fleetloc serve` then stops with that line and a
 non-zero exit.
 
+A replicated server (options.standby, docs/site.md) is the fleet's primary or a hot standby
+(transports.replication): a standby declares no front (transports.front), applies the primary's
+log stream (transports.standby) instead of stepping on its own, and takes over when the primary's
+token vanishes; a primary that meets an earlier one steps down. Each change is one line in
+`role_lines`.
+
 ServerOptions, ServerError and the log directory checks live in transports.server_options and are
 re-exported here.
 """
 
 from __future__ import annotations
 
-import json
 import logging
 import math
 import threading
@@ -47,6 +53,7 @@ from fleetloc.estimator.fusion import FusionCore, Refusal
 from fleetloc.estimator.types import RobotEstimate
 from fleetloc.factors.errors import one_line
 from fleetloc.transports.control_records import QUARANTINE, SESSION, STEP
+from fleetloc.transports.front import PrimaryFront
 from fleetloc.transports.intake import Intake
 from fleetloc.transports.publisher import Publisher
 from fleetloc.transports.recovery import rebuild, recover
@@ -54,6 +61,7 @@ from fleetloc.transports.refusals import ServerStats
 from fleetloc.transports.replication import Replication
 from fleetloc.transports.server_options import (ServerError, ServerOptions, check_log_dir, probe_writable,  # noqa: F401
                                                 robot_budgets)
+from fleetloc.transports.ros2 import open_sides
 from fleetloc.transports.server_status import ServerStatus, snapshot
 from fleetloc.transports.sessions import read_sessions
 from fleetloc.transports.wal import ignore_damage, open_wal
@@ -86,7 +94,7 @@ class FleetServer:
         self._worker: threading.Thread | None = None
         self._session: zenoh.Session | None = None
         self._entities: list = []
-        self._primary_entities: list = []  # what only the primary declares: snapshot queryable, server token
+        self._front: PrimaryFront | None = None  # what only the primary declares (transports.front)
         #: "primary" or, for a replicated server (options.standby), "standby"
         self.role = "primary"
         #: one line per change of role of a replicated server (took over, stepped down, follows ...)
@@ -180,7 +188,7 @@ class FleetServer:
         self.intake.attach_log(self.wal)
         ros2_in = ros2_out = None
         if o.ros2:
-            ros2_in, ros2_out = self._start_ros2(s)
+            ros2_in, ros2_out = open_sides(s, o)
         self.publisher.attach(s, self.wal, ros2_out)
         self._entities = self.intake.subscribe(s, ros2_in, ros2_in.subscriptions if ros2_in else ())
         if primary is not None:
@@ -191,7 +199,7 @@ class FleetServer:
                 self._say(f"no primary of fleet {o.fleet!r} answered in {o.standby_wait_s:g} s: this server is the "
                           f"primary ({self._replication.rank})")
                 if self.recovered:
-                    self._replication.history.extend(self._session_events())
+                    self._replication.history.extend(self._log_session().events(on_damage=ignore_damage))
             if ros2_in is not None:  # the map's anchors, before the worker owns the core (a standby's come
                 for obs in ros2_in.anchors(time.time_ns()):  # on the primary's log stream)
                     self.intake.admit(self.core, obs, None, ack=False)
@@ -199,21 +207,6 @@ class FleetServer:
         self._worker = threading.Thread(target=self._run, name="fleetloc-server", daemon=True)
         self._worker.start()
         return self
-
-    def _start_ros2(self, s: zenoh.Session):
-        """The ROS 2 side (options.ros2): (the inbound decoder of the topic map, the estimates' ROS
-        publishers). ServerError (one line) for a map that does not load."""
-        from fleetloc.datasets.ros2_topic_map import load_topic_map
-        from fleetloc.transports.ros2.inbound import Ros2Inbound
-        from fleetloc.transports.ros2.outbound import Ros2Outbound
-
-        o = self.options
-        try:
-            tmap = load_topic_map(o.ros2_map) if o.ros2_map else None
-        except (OSError, ValueError) as exc:
-            raise ServerError(f"cannot use the ROS 2 topic map: {exc}") from exc
-        return (Ros2Inbound(o.ros2_domain, tmap, o.ros2_distro),
-                Ros2Outbound(s, o.ros2_domain, o.ros2_frame, o.ros2_distro))
 
     def stop(self) -> None:
         """Apply what is buffered, publish, close the log and the session (also after a failure:
@@ -273,36 +266,19 @@ class FleetServer:
     _pending = True
     _turns = 0
 
-    # ------------------------------------------------------------------ Zenoh callback (snapshot queries)
-    def _on_query(self, query: zenoh.Query) -> None:
-        try:
-            wanted = str(query.key_expr).rsplit("/", 1)[-1]
-            latest = self.publisher.latest
-            items = [e.to_dict() for r, e in sorted(latest.items()) if wanted in ("all", "**", "*", r)]
-            query.reply(self.keys.snapshot_of(None if wanted in ("**", "*") else wanted),
-                        json.dumps({"fleet": self.options.fleet, "estimates": items}))
-        except Exception:  # noqa: BLE001
-            self.stats.counts["callback_errors"] += 1
-
     # ------------------------------------------------------------------ roles (transports.replication)
     def _lead(self) -> None:
-        """Serve the fleet as its primary: the snapshot queryable and the server's token (robots resend
-        what is unacknowledged when it appears), and for a replicated server its primary token and
-        log stream."""
-        s = self._session
+        """Serve the fleet as its primary (transports.front), and for a replicated server declare its
+        primary token and open its log stream."""
         if self._replication is not None:
             self.intake.attach_stream(self._replication.lead(time.time_ns()))
-        self._primary_entities = [s.declare_queryable(self.keys.snapshot, self._on_query),
-                                  s.liveliness().declare_token(self.keys.server_alive)]
+        self._front = PrimaryFront(self._session, self.keys, self.publisher, self.stats.counts)
         self.role = "primary"
 
     def _undeclare_primary(self) -> None:
-        entities, self._primary_entities = self._primary_entities, []
-        for e in reversed(entities):  # the server token first
-            try:
-                e.undeclare()
-            except Exception:  # noqa: BLE001 - already gone with the session
-                pass
+        front, self._front = self._front, None
+        if front is not None:
+            front.close()
         self.intake.attach_stream(None)
 
     def _follow_primary(self, rank: str, *, fresh: bool) -> None:
@@ -368,12 +344,11 @@ class FleetServer:
             self.wal.write_control(SESSION, session=self.session_index, mode="new")
             self.wal.write_config(self.core.config, self.core.graph is None)
 
-    def _session_events(self):
-        """The events of the log's session this server continues (the history a standby catches up from)."""
+    def _log_session(self):
+        """The session of the log this server runs (transports.sessions.Session), read again."""
         o = self.options
-        session = next(s for s in read_sessions(o.log_dir, gap_s=o.session_gap_s, on_damage=ignore_damage)
-                       if s.index == self.session_index)
-        return session.events(on_damage=ignore_damage)
+        return next(s for s in read_sessions(o.log_dir, gap_s=o.session_gap_s, on_damage=ignore_damage)
+                    if s.index == self.session_index)
 
     def _say(self, line: str) -> None:
         self.role_lines.append(line)
@@ -477,9 +452,7 @@ class FleetServer:
             self._log_quarantine(step.watermark_ns, step.why, sorted(new))
 
         before = len(quarantine)
-        session = next(s for s in read_sessions(self.options.log_dir, gap_s=self.options.session_gap_s,
-                                                on_damage=ignore_damage) if s.index == self.session_index)
-        self.core, _, _ = rebuild(session, self._make_core, quarantine, on_quarantine=quarantined)
+        self.core, _, _ = rebuild(self._log_session(), self._make_core, quarantine, on_quarantine=quarantined)
         log.warning("an estimator step failed (%s): %d observation(s) quarantined and refused, the estimator "
                     "rebuilt from the log", failed.why, len(quarantine) - before)
         self.publisher.publish_all(self.core, self.stale, refresh_frames=True, publish=self.role == "primary")

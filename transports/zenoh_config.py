@@ -115,7 +115,9 @@ def fleet_acl(fleet: str, robots: Sequence[str], server_user: str = "server",
     `fleetloc/<fleet>/server/alive`; serve requests on its own `fleetloc/<fleet>/r/rpc/*` and ask
     any robot's `fleetloc/<fleet>/*/rpc/*` (robot-to-robot requests, transports.rpc). The server
     user may subscribe to (and receive) every robot's observations, put every estimate, rejection and ack, serve `fleetloc/<fleet>/estimate/**`,
-    declare its own token and watch the robots'. Everything else is denied
+    declare its own token and watch the robots', and (replicated servers, `fleetloc serve --standby`)
+    declare, watch, put, subscribe, serve and query anything under `fleetloc/<fleet>/server/**` (the
+    primary and standby tokens, the log stream, its history). Everything else is denied
     (`default_permission: "deny"`): no robot sees another robot's data, nobody may put `truth`
     (simulators only, not in this deployment), and `fleetloc/<fleet>/estimate/all` is the server's
     alone. Flows are seen from the router: `ingress` is what a client sends, `egress` what the
@@ -178,6 +180,7 @@ def fleet_acl(fleet: str, robots: Sequence[str], server_user: str = "server",
             ("see-rpc", "egress", ["declare_queryable", "reply"], [k.rpc("*", "*")]),
         ])
     out = [k.estimate("*"), k.rejected("*"), k.ack("*")]
+    replicas = f"{k.prefix}/server/**"
     role("server", server_user, [
         ("sub-obs", "ingress", ["declare_subscriber"], [k.all_obs]),
         ("recv-obs", "egress", ["put"], [k.all_obs]),
@@ -188,6 +191,12 @@ def fleet_acl(fleet: str, robots: Sequence[str], server_user: str = "server",
         ("alive", "ingress", ["liveliness_token"], [k.server_alive]),
         ("watch-alive", "ingress", ["declare_liveliness_subscriber", "liveliness_query"], [k.all_alive]),
         ("see-alive", "egress", ["liveliness_token"], [k.all_alive]),
+        # replicated servers (--standby, transports.replication): the primary and its standbys share
+        # the server user; their tokens, the log stream and its history are under F/server/**
+        ("replicas", "ingress", ["liveliness_token", "declare_liveliness_subscriber", "liveliness_query", "put",
+                                 "declare_subscriber", "declare_queryable", "reply", "query"], [replicas]),
+        ("see-replicas", "egress", ["liveliness_token", "put", "declare_subscriber", "declare_queryable", "reply",
+                                    "query"], [replicas]),
     ])
     return {"enabled": True, "default_permission": "deny",
             "rules": rules, "subjects": subjects, "policies": policies}

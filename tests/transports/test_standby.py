@@ -73,10 +73,10 @@ def test_a_killed_primary_is_replaced_by_its_standby_with_the_same_graph_and_not
         published = dict(cs["r0"].estimates)
         os.kill(primary.pid, signal.SIGKILL)
         t_kill = time.monotonic()
-        assert wait_until(lambda: standby.role == "primary", 5.0), standby.role_lines
+        assert wait_until(lambda: "took over as the primary" in standby.role_lines[-1], 5.0), standby.role_lines
         took = time.monotonic() - t_kill
-        assert "took over as the primary" in standby.role_lines[-1]
-        first = standby.latest  # published at takeover, before any new data was applied
+        assert standby.role == "primary"
+        first = standby.latest  # published at takeover (nothing new came since the primary's last step)
         for r in robots:  # the standby's graph is the primary's: the same estimate of the same state
             assert (first[r].stamp_ns, first[r].n_obs) == (published[r].stamp_ns, published[r].n_obs), r
             assert np.array_equal(first[r].xyt, published[r].xyt), r
@@ -98,3 +98,66 @@ def test_a_killed_primary_is_replaced_by_its_standby_with_the_same_graph_and_not
     replayed = final_xyt(load_log(tmp_path / "standby").core, robots)  # its log replays to what it served
     for r in robots:
         assert np.array_equal(replayed[r], live[r]), r
+
+
+def test_a_standby_that_finds_no_primary_is_the_primary_and_serves(tmp_path):
+    sc = scene(2, 4.0)
+    router_ep, router = _router()
+    try:
+        with FleetServer(_options(sc, router_ep, tmp_path / "log")).start() as srv:
+            assert srv.role == "primary"
+            assert srv.role_lines == [f"no primary of fleet {FLEET!r} answered in 0.5 s: this server is the primary "
+                                      f"({srv._replication.rank})"]  # noqa: SLF001 - the rank it declared
+            cs = {r: RobotClient(FLEET, r, connect=(router_ep,)) for r in robots_of(sc.observations)}
+            try:
+                stream(sc.observations, cs, speed=50.0)
+                assert all(c.wait_acked(20.0) for c in cs.values())  # it acknowledges: it is the fleet's server
+            finally:
+                for c in cs.values():
+                    c.close()
+            assert srv.wait_idle(10.0) and srv.core.counts["accepted"] == len(sc.observations)
+    finally:
+        router.close()
+
+
+def test_two_primaries_that_meet_leave_the_earlier_one_and_the_other_follows_it(tmp_path):
+    """Two primaries of one fleet on two routers that do not know each other; a third router joins
+    them: the one that became primary later steps down (one line), then follows the other's graph."""
+    sc = scene(2, 4.0)
+    ep1, r1 = _router()
+    ep2, r2 = _router()
+    first = second = bridge = None
+    try:
+        first = FleetServer(_options(sc, ep1, tmp_path / "first")).start()
+        cs = {r: RobotClient(FLEET, r, connect=(ep1,)) for r in robots_of(sc.observations)}
+        try:
+            stream(sc.observations, cs, speed=50.0)
+            assert all(c.wait_acked(20.0) for c in cs.values())
+        finally:
+            for c in cs.values():
+                c.close()
+        assert first.wait_idle(10.0)
+        second = FleetServer(_options(sc, ep2, tmp_path / "second")).start()
+        assert first.role == second.role == "primary"
+        _, bridge = _router(ep1, ep2)
+        assert wait_until(lambda: second.role == "standby", 10.0), second.role_lines
+        line = second.role_lines[1]
+        assert line.startswith(f"another primary of fleet {FLEET!r} ranks first") and "steps down to standby" in line
+        assert first._replication.rank in line  # noqa: SLF001 - the winner it names
+        assert "following the primary" in second.role_lines[2]
+        assert first.role == "primary" and len(first.role_lines) == 1  # the earlier one never moved
+        # the one that stepped down now holds the winner's graph, from its log stream's history
+        assert wait_until(lambda: second.core.counts["accepted"] == first.core.counts["accepted"], 10.0)
+        robots = robots_of(sc.observations)
+        want = final_xyt(first.core, robots)
+        assert wait_until(lambda: second.core.counts["steps"] == first.core.counts["steps"], 5.0)
+        got = final_xyt(second.core, robots)
+        for r in robots:
+            assert np.array_equal(got[r], want[r]), r
+    finally:
+        for s in (second, first):
+            if s is not None:
+                s.stop()
+        for r in (bridge, r2, r1):
+            if r is not None:
+                r.close()
