@@ -347,9 +347,9 @@ def run_live(work: Path, scene, *, publishers: int, rate_hz: float, lag_s: float
                 p.kill()
     with lock:
         est = list(estimates)
-    first_due = {}
-    for o in observations:
-        first_due.setdefault(o.robot, o.stamp_ns)
+    first_due = {}  # robot -> the wall time its first put was due (paced_scene's shift)
+    for o in scene.observations:
+        first_due.setdefault(o.robot, o.stamp_ns + t0 - scene.observations[0].stamp_ns)
     late_s = max(((int(v[0]) - first_due[r]) * 1e-9 for r, v in sent_by.items() if len(v)), default=0.0)
     return LiveRun(work, sent_by, est, rss, rss_load_end, cpu1 - cpu0,
                    {k: round(v - threads0.get(k, 0.0), 2) for k, v in threads1.items()}, wall_s, late_s, side)

@@ -5,6 +5,8 @@ primary is the primary. Real servers, a real Zenoh router, on 127.0.0.1; every w
 
 from __future__ import annotations
 
+import argparse
+import dataclasses
 import os
 import signal
 import subprocess
@@ -16,9 +18,10 @@ import pytest
 
 from live_helpers import FLEET, NO_BUDGET, final_xyt, scene, wait_until
 from fleetloc.estimator.shared_graph import GraphConfig
+from fleetloc.tools import serve
 from fleetloc.transports.client import RobotClient
 from fleetloc.transports.log_source import load_log
-from fleetloc.transports.server import FleetServer, ServerOptions
+from fleetloc.transports.server import FleetServer, ServerError, ServerOptions
 from fleetloc.transports.streamer import robots_of, stream
 from fleetloc.transports.zenoh_session import SessionOptions, free_tcp_endpoint, open_session
 
@@ -29,20 +32,31 @@ def _router(*connect: str):
 
 
 def _options(sc, router_ep: str, log_dir, **kw) -> ServerOptions:
-    cfg = GraphConfig(reference_robot="r0", reference_pose=sc.initial_poses["r0"], lag_s=60.0)  # serve's default
+    cfg = GraphConfig(reference_robot="r0", reference_pose=sc.initial_poses["r0"])
     return ServerOptions(fleet=FLEET, session=SessionOptions(mode="peer", listen=(free_tcp_endpoint(),),
                                                              connect=(router_ep,)),
                          graph=cfg, log_dir=str(log_dir), standby=True, standby_wait_s=0.5, **{**NO_BUDGET, **kw})
 
 
+def _serve_args(sc, router_ep: str, log_dir) -> list[str]:
+    """`fleetloc serve --standby` options for this fleet and router (no budgets: the tests stream fast)."""
+    ref = ",".join(f"{v:.17g}" for v in sc.initial_poses["r0"])
+    return ["--standby", "--standby-wait-s", "0.5", "--fleet", FLEET, "--mode", "peer", "--listen", free_tcp_endpoint(),
+            "--connect", router_ep, "--log-dir", str(log_dir), "--reference-robot", "r0", f"--reference-pose={ref}",
+            "--status-every-s", "0", "--robot-rate-hz", "inf", "--robot-bytes-per-s", "inf", "--fleet-rate-hz", "inf"]
+
+
 def _serve_process(sc, router_ep: str, log_dir, err) -> subprocess.Popen:
     """`fleetloc serve --standby` as its own process (the one killed)."""
-    ref = ",".join(f"{v:.17g}" for v in sc.initial_poses["r0"])
-    cmd = [sys.executable, "-m", "fleetloc.tools.serve", "--standby", "--standby-wait-s", "0.5", "--fleet", FLEET,
-           "--mode", "peer", "--listen", free_tcp_endpoint(), "--connect", router_ep, "--log-dir", str(log_dir),
-           "--reference-robot", "r0", f"--reference-pose={ref}", "--status-every-s", "0",
-           "--robot-rate-hz", "inf", "--robot-bytes-per-s", "inf", "--fleet-rate-hz", "inf"]
-    return subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=open(err, "wb"))
+    return subprocess.Popen([sys.executable, "-m", "fleetloc.tools.serve", *_serve_args(sc, router_ep, log_dir)],
+                            stdout=subprocess.DEVNULL, stderr=open(err, "wb"))
+
+
+def _serve_options(sc, router_ep: str, log_dir) -> ServerOptions:
+    """The ServerOptions `fleetloc serve` makes of the same options (a standby runs the primary's)."""
+    p = argparse.ArgumentParser()
+    serve.register(p.add_subparsers(dest="command"))
+    return serve.server_options(p.parse_args(["serve", *_serve_args(sc, router_ep, log_dir)]))
 
 
 def _said(path, text: str, timeout_s: float = 30.0) -> bool:
@@ -57,7 +71,7 @@ def test_a_killed_primary_is_replaced_by_its_standby_with_the_same_graph_and_not
     standby = cs = None
     try:
         assert _said(tmp_path / "primary.err", "this server is the primary"), (tmp_path / "primary.err").read_text()
-        standby = FleetServer(_options(sc, router_ep, tmp_path / "standby")).start()
+        standby = FleetServer(_serve_options(sc, router_ep, tmp_path / "standby")).start()
         assert standby.role == "standby" and "following the primary" in standby.role_lines[-1]
         alive: list[str] = []
         watcher = open_session(SessionOptions(mode="client", connect=(router_ep,)))
@@ -161,3 +175,20 @@ def test_two_primaries_that_meet_leave_the_earlier_one_and_the_other_follows_it(
         for r in (bridge, r2, r1):
             if r is not None:
                 r.close()
+
+
+def test_a_standby_with_other_estimator_options_is_refused_in_one_line(tmp_path):
+    """Its graph would not be the primary's: it says which options differ, and nothing starts."""
+    sc = scene(2, 4.0)
+    router_ep, router = _router()
+    try:
+        with FleetServer(_options(sc, router_ep, tmp_path / "primary")).start() as primary:
+            other = _options(sc, router_ep, tmp_path / "standby")
+            other = dataclasses.replace(other, graph=dataclasses.replace(other.graph, lag_s=30.0))
+            with pytest.raises(ServerError) as exc:
+                FleetServer(other).start()
+            msg = str(exc.value)
+            assert "\n" not in msg and f"the primary {primary._replication.rank} runs other estimator " in msg  # noqa: SLF001
+            assert "lag_s None -> 30.0" in msg and "start the standby with the primary's options" in msg
+    finally:
+        router.close()
