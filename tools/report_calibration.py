@@ -22,6 +22,9 @@ import json
 import math
 from pathlib import Path
 
+import numpy as np
+
+from fleetloc.factors.errors import one_line
 from fleetloc.tools.commands import DATA_DEFAULT_HELP, MRCLAM_DS6, TIERS_PYFG, check_writable_dir, data_default
 from fleetloc.tools.progress import progress_bar
 
@@ -73,25 +76,31 @@ def run(args: argparse.Namespace) -> int:
     wrap = progress_bar(not args.no_progress, unit="step")
     studies: dict[str, dict[str, list]] = {k: {"rows": [], "holdout": []} for k in sources}
     calibrations: dict[str, dict] = {}
+    failed: dict[str, list[str]] = {k: [] for k in sources}
     for k, mode, kind in (wrap(steps, "calibration", len(steps)) if wrap else steps):
-        if kind == "study":
-            s = calibration_study(sources[k], (mode,), args.methods)
-            studies[k]["rows"] += s.rows
-            calibrations[f"{k}-{mode}"] = s.calibrations[mode]
-        else:
-            studies[k]["holdout"] += holdout_study(sources[k], (mode,), args.methods).rows
+        try:
+            if kind == "study":
+                s = calibration_study(sources[k], (mode,), args.methods)
+                studies[k]["rows"] += s.rows
+                calibrations[f"{k}-{mode}"] = s.calibrations[mode]
+            else:
+                studies[k]["holdout"] += holdout_study(sources[k], (mode,), args.methods).rows
+        except (RuntimeError, ValueError, np.linalg.LinAlgError) as exc:  # an estimator failing on a model is a
+            # result (said in the report), not a reason to lose the other steps' numbers
+            failed[k].append(f"{mode} {'held-out check' if kind == 'holdout' else 'study'}: {type(exc).__name__}: "
+                             f"{one_line(exc)}")
     results = {}
     for k, parts in studies.items():
         rows = parts["rows"] + parts["holdout"]
         results[k] = Study(tuple(rows), verdicts(parts["rows"]) + verdicts(parts["holdout"]))
     for name, model in calibrations.items():
         (out / f"calib-{name}.json").write_text(json.dumps(model, indent=1) + "\n")
-    md = render(sources, results, args.methods)
+    md = render(sources, results, args.methods, failed)
     (out / "calibration.md").write_text(md)
     from fleetloc.tools.calibration.evidence import study_json
     from fleetloc.transports.report import jsonable
 
-    every = {k: {"source": sources[k], **study_json(s)} for k, s in results.items()}
+    every = {k: {"source": sources[k], **study_json(s), "failed": failed[k]} for k, s in results.items()}
     (out / "calibration.json").write_text(json.dumps(jsonable(every), indent=1, allow_nan=False) + "\n")
     print(md)
     return 0
@@ -104,8 +113,9 @@ def _cell(s) -> str:
     return f"{f(s.ate_m)} / {f(s.pairwise_m)} / {f(s.nees, '{:.2f}')}{band}"
 
 
-def render(sources: dict[str, str], results: dict, methods: tuple[str, ...]) -> str:
-    """The Markdown tables: per source, mode x model rows, each method's ATE / pairwise / NEES (band)."""
+def render(sources: dict[str, str], results: dict, methods: tuple[str, ...], failed: dict[str, list[str]]) -> str:
+    """The Markdown tables: per source, mode x model rows, each method's ATE / pairwise / NEES (band);
+    the steps that failed, with why."""
     lines = ["# fleetloc report calibration", "",
              "Self-calibrated (`fleetloc calibrate`, from the observations alone) against the nominal model and the "
              "model identified against the source's own truth; every method replays the same model. Cells: ATE RMSE "
@@ -138,5 +148,6 @@ def render(sources: dict[str, str], results: dict, methods: tuple[str, ...]) -> 
         secs = [f"{r.mode} {r.calibration_s:.0f} s" for r in study.rows if r.model == "self-calibrated" and r.calibration_s]
         lines += ["", "Calibration wall time (whole run): " + ", ".join(secs) + ".", "", "Targets:", ""]
         lines += [f"- {'met' if v.met else '**missed**'}: {v.target}: {v.detail}" for v in study.verdicts]
+        lines += [f"- **failed**: {why}" for why in failed.get(k, [])]
         lines.append("")
     return "\n".join(lines)
