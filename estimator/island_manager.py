@@ -15,7 +15,7 @@ prior at the alignment, and the held measurements to replay.
 from __future__ import annotations
 
 from collections import Counter
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 
 import gtsam
@@ -30,6 +30,7 @@ from fleetloc.estimator.pending import MessageId, Segment
 from fleetloc.estimator.range_bootstrap import RangeAligner, RangeEvidence
 from fleetloc.estimator.timeline import Timeline
 from fleetloc.estimator.track import Xyt
+from fleetloc.estimator.waiting import Waiting
 from fleetloc.factors import Observation
 from fleetloc.factors.odometry import xyt
 
@@ -70,7 +71,7 @@ class IslandManager:
         self._timeline, self._landmarks, self._bounded = timeline, landmarks, bounded
         self._islands: dict[str, Island] = {}  # unlinked robot -> its island
         #: measurements waiting for odometry coverage, with the robots whose odometry they need
-        self._waiting: list[tuple[Observation, list[str]]] = []
+        self._waiting = Waiting()
         # held measurements already turned into factors -> their stamp (see `first_replay`)
         self._replayed: dict[MessageId, int] = {}
 
@@ -94,28 +95,29 @@ class IslandManager:
     # ------------------------------------------------------------------ waiting for odometry
     def wait(self, obs: Observation) -> None:
         """A measurement waits until the odometry of every robot it involves covers its stamp."""
-        self._waiting.append((obs, obs.robots()))
+        self._waiting.add(obs)
 
-    def release(self, clock: FleetClock, max_wait_ns: int | None = None) -> list[tuple[Observation, list[str]]]:
+    def release(self, clock: FleetClock, max_wait_ns: int | None = None,
+                advanced: Iterable[str] | None = None) -> list[tuple[Observation, list[str]]]:
         """The waiting measurements the robots' odometry now covers, in arrival order, to apply now.
+        `advanced`: the robots whose odometry moved since the last call (after one message, its
+        robot or none: only measurements waiting for them can be released, estimator.waiting); None:
+        any robot's may have.
 
         With `max_wait_ns`: one still uncovered when the newest stamp of the robots it involves is that
         far past it (a robot whose odometry stopped) is dropped and counted; their clock, not the
         fleet's, so a robot whose clock runs ahead does not time the others' measurements out."""
-        if not self._waiting:
+        if not len(self._waiting):
             return []
-        ready, still, tracks = [], [], self._timeline.tracks
-        for entry in self._waiting:
-            obs, robots = entry
-            if all(r in tracks and tracks[r].ends[-1] >= obs.stamp_ns for r in robots):
-                ready.append(entry)
-                continue
-            newest = None if max_wait_ns is None else clock.latest(robots)
-            if newest is not None and obs.stamp_ns < newest - max_wait_ns:
-                self.stats["odometry_timeout"] += 1
-            else:
-                still.append(entry)
-        self._waiting = still
+        tracks = self._timeline.tracks
+        ready = self._waiting.release(tracks, advanced)
+        if max_wait_ns is not None:
+            def expired(entry: tuple[Observation, list[str]]) -> bool:
+                newest = clock.latest(entry[1])
+                return newest is not None and entry[0].stamp_ns < newest - max_wait_ns
+            dropped = self._waiting.drop(expired)
+            if dropped:
+                self.stats["odometry_timeout"] += dropped
         return ready
 
     # ------------------------------------------------------------------ islands
