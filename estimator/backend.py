@@ -335,10 +335,14 @@ class MarginalCache:
             joint = self._joints[keys] = root if root is not None else self.backend.joint(keys)
         return joint
 
+    def in_root(self, keys: tuple[int, ...]) -> bool:
+        """Whether every key is a root key (their joint is a block of the root's)."""
+        return len(self._root_keys) >= 2 and self._root.issuperset(keys)
+
     def _fleet_joint(self, *keys: int) -> gtsam.JointMarginal | None:
         """The joint marginal of every root key, read once per update, when `keys` are all root
         keys (and there are at least two of them); else None."""
-        if len(self._root_keys) < 2 or not self._root.issuperset(keys):
+        if not self.in_root(keys):
             return None
         if self._root_joint is None:
             self._root_joint = self.backend.joint(self._root_keys)

@@ -8,6 +8,11 @@ k is not in the solver yet (k is its robot's latest there, or t is on k). A late
 nodes in the solver keeps its marginal but no adjoint: that odometry already shaped the smoothed
 nodes, so the carried error is correlated with it and the carried cross block would not be exact.
 
+With GraphConfig.newest_in_root only the root clique's nodes (each robot's newest) are read: a pose
+at a stamp before its robot's newest node in the solver (a late measurement) is not given (None), so
+the gate leaves that measurement untested, under the robust kernel, rather than pay a marginal
+through the dense root.
+
 A landmark is exact when surveyed (no covariance), else the solver's estimate with its marginal; one
 not in the solver yet cannot be tested (None).
 
@@ -34,13 +39,22 @@ class GraphCovariances:
     docstring)."""
 
     def __init__(self, timeline: Timeline, landmarks: Landmarks, pending: PendingUpdate,
-                 reads: MarginalCache) -> None:
+                 reads: MarginalCache, root_only: bool = False) -> None:
         self._timeline, self._landmarks, self._pending, self._reads = timeline, landmarks, pending, reads
+        self._root_only = root_only  # joints only of keys in the root clique (see joint)
 
     def marginal(self, key: int) -> np.ndarray:
         return self._reads.marginal(key)
 
-    def joint(self, keys: tuple[int, ...]) -> gtsam.JointMarginal:
+    def joint(self, keys: tuple[int, ...]) -> gtsam.JointMarginal | None:
+        """The solver's joint marginal of `keys`; None for keys outside the root clique when the graph
+        keeps the newest nodes there (GraphConfig.newest_in_root): a joint through that dense root
+        costs its whole 3N x 3N work again for each pair (0.3 s at 100 robots, against 0.1 ms for a
+        block of the root's one joint), and a pair outside it is a late measurement's, the rare case.
+        There carried_pose already answers None (the measurement goes in untested, under the robust
+        kernel), so this None is for a caller asking directly."""
+        if self._root_only and not self._reads.in_root(keys):
+            return None
         return self._reads.joint(keys)
 
     def carried_pose(self, robot: str, stamp_ns: int, reuse: bool = True) -> CarriedPose | None:
@@ -54,6 +68,10 @@ class GraphCovariances:
         if i is None or i < 0:
             return None
         k = track.node_keys[i]
+        if self._root_only and not self._reads.in_root((k,)):
+            # a late stamp, before the robot's newest node: its marginal would cost the dense root's
+            # work again (66 ms at 100 robots); the gate does not test it (see `joint`)
+            return None
         node_cov = self._reads.marginal(k)
         # valid while the node, its marginal (the same object until the solver changes) and the
         # track's odometry are unchanged

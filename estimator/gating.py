@@ -54,8 +54,9 @@ class CovarianceSource(Protocol):
     def marginal(self, key: int) -> np.ndarray:
         """A solver variable's marginal covariance."""
 
-    def joint(self, keys: tuple[int, ...]) -> gtsam.JointMarginal:
-        """The joint marginal covariance of solver variables (sorted keys)."""
+    def joint(self, keys: tuple[int, ...]) -> gtsam.JointMarginal | None:
+        """The joint marginal covariance of solver variables (sorted keys); None when the source does
+        not compute it (the gate then takes them as independent)."""
 
     def carried_pose(self, robot: str, stamp_ns: int) -> CarriedPose | None:
         """A linked robot's pose at a stamp; None if no node of it is in the solver at or before it."""
@@ -135,11 +136,14 @@ class GraphGate:
         """E[d_a d_b^T] of two carried variables, each (solver key, Ad(D^-1) of the carrying odometry,
         None for the identity), from the joint marginal: Ad_a P_ab Ad_b^T; None for one variable
         (unreachable today: no robot observes itself; two stamps of one robot would need the shared
-        odometry's covariance here, not zero)."""
+        odometry's covariance here, not zero, or the source not computing it)."""
         (ka, adj_a), (kb, adj_b) = a, b
         if ka == kb:
             return None
-        c = self._source.joint(tuple(sorted((ka, kb)))).at(ka, kb)
+        joint = self._source.joint(tuple(sorted((ka, kb))))
+        if joint is None:
+            return None
+        c = joint.at(ka, kb)
         if adj_a is not None:
             c = adj_a @ c
         return c @ adj_b.T if adj_b is not None else c

@@ -73,7 +73,8 @@ class SharedGraph:
         self.islands = IslandManager(cfg, self.timeline, self.landmarks, self._backend.marginalizes, self.stats)
         self.frames = FrameReads(self.timeline, self._pending, self._reads)
         self.starts = TrackStarts(cfg, self.timeline, self.islands, self.robust, self.stats)
-        self.covariances = GraphCovariances(self.timeline, self.landmarks, self._pending, self._reads)
+        self.covariances = GraphCovariances(self.timeline, self.landmarks, self._pending, self._reads,
+                                            root_only=cfg.newest_in_root)
         self.gate = None if cfg.gate_chi2 is None else GraphGate(cfg, self.covariances, self.stats)
         #: robot -> (when it linked: the newest stamp [ns] seen then, or its first node's when its start
         #: was given or bridged; how: one of graph_types.LINK_KINDS); estimator.links reports it
@@ -153,7 +154,9 @@ class SharedGraph:
                 self._add_odometry(obs)
             else:
                 self.islands.wait(obs)
-        self._measurements(self.islands.release(self._clock))
+        # only this robot's odometry moved: only measurements waiting for it can be covered now
+        advanced = (obs.robot,) if isinstance(obs, Odometry) else ()
+        self._measurements(self.islands.release(self._clock, advanced=advanced))
 
     def continues(self, track_id: str, previous: str) -> None:
         """Track `track_id` is a later life of the robot whose last track was `previous` (estimator.lives):

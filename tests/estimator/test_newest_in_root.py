@@ -41,12 +41,14 @@ def test_newest_marginals_are_blocks_of_one_joint_equal_to_the_solvers(lag_s):
                                rtol=1e-9, atol=1e-15)
 
 
-def test_a_node_outside_the_root_is_read_on_its_own():
+def test_a_node_outside_the_root_is_read_on_its_own_and_a_late_stamp_is_not_carried_for_the_gate():
     sc, g = _team_graph(None, True, robots=3, seconds=10.0)
     g.apply(sc.observations, flush_every_ns=200_000_000)
     track = g.tracks["r1"]
     old = track.node_keys[-3]
     np.testing.assert_allclose(g.covariances.marginal(old), g.isam.marginalCovariance(old), rtol=1e-12)
+    assert g.covariances.carried_pose("r1", track.node_stamps[-1] + 1000).key == track.node_keys[-1]
+    assert g.covariances.carried_pose("r1", track.node_stamps[-3]) is None  # late: the gate leaves it untested
 
 
 def test_estimates_with_and_without_the_root_ordering_agree_within_a_fraction_of_their_sigma():
@@ -68,3 +70,17 @@ def test_estimates_with_and_without_the_root_ordering_agree_within_a_fraction_of
         sigma = np.sqrt(np.diag(np.asarray(a.cov_3x3)))
         assert np.all(np.abs(np.subtract(a.xyt, b.xyt)) <= 0.2 * sigma), r
         np.testing.assert_allclose(b.cov_3x3, a.cov_3x3, rtol=0.2)
+
+
+def test_the_gate_takes_a_pair_outside_the_root_as_independent_instead_of_a_joint_through_it():
+    sc, g = _team_graph(None, True, robots=3, seconds=10.0)
+    g.apply(sc.observations, flush_every_ns=200_000_000)
+    newest = sorted(g.tracks[r].node_keys[-1] for r in ("r0", "r1"))
+    assert g.covariances.joint(tuple(newest)) is not None
+    old = tuple(sorted((g.tracks["r0"].node_keys[-4], newest[1])))
+    assert g.covariances.joint(old) is None
+    # without the root ordering every joint is the solver's
+    sc, plain = _team_graph(None, False, robots=3, seconds=10.0)
+    plain.apply(sc.observations, flush_every_ns=200_000_000)
+    a, b = plain.tracks["r0"].node_keys[-4], plain.tracks["r1"].node_keys[-1]
+    assert plain.covariances.joint(tuple(sorted((a, b)))) is not None
