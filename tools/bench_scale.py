@@ -33,12 +33,19 @@ import numpy as np
 from fleetloc.factors.errors import FleetlocError
 from fleetloc.tools.commands import positive_float
 
+#: how often the server prints its status line into its stderr file [s] (kept: "server_status")
+STATUS_EVERY_S = 5.0
+#: the server's options beside bench load's: its status line every STATUS_EVERY_S, and no fleet-wide
+#: budget (its default, 1200 obs/s shared by the fleet, would refuse most of what 100 robots send: this
+#: bench measures what the estimator holds, the budget is a protection a deployment sizes to it)
+SERVE_ARGS = ("--status-every-s", str(STATUS_EVERY_S), "--fleet-rate-hz", "inf")
 #: the table's columns: (JSON key, header, format)
 COLUMNS = (("robots", "robots", "{:d}"), ("offered_obs_s", "offered obs/s", "{:.0f}"),
            ("throughput_obs_s", "throughput obs/s", "{:.0f}"), ("p50_ms", "p50 ms", "{:.0f}"),
            ("p99_ms", "p99 ms", "{:.0f}"), ("server_us_per_obs", "server CPU us/obs", "{:.0f}"),
            ("estimator_alone_us_per_obs", "estimator alone us/obs", "{:.0f}"),
            ("transport_us_per_obs", "transport us/obs", "{:.0f}"), ("estimate_hz", "estimates Hz/robot", "{:.1f}"),
+           ("degraded", "server said", "{}"),
            ("rss_start_mb", "RSS start MB", "{:.0f}"), ("rss_end_mb", "RSS end MB", "{:.0f}"), ("lost", "lost", "{:d}"))
 
 
@@ -115,8 +122,10 @@ def measure(args: argparse.Namespace, n: int) -> dict:
     print(f"bench scale: {n} robots x {args.duration_s:g} s ...", file=sys.stderr, flush=True)
     scene = simulate_team(n, args.duration_s, odom_hz=args.odom_hz, meas_hz=args.meas_hz, max_targets=1,
                           seed=args.seed, arena_m=max(6.0, 2.0 * n ** 0.5))
-    live = run_live(work, scene, publishers=args.publishers, rate_hz=args.rate_hz, lag_s=args.lag_s)
-    out = {"robots": n, **live_numbers(live, args.duration_s), "offered_obs_s": len(scene.observations) / args.duration_s}
+    live = run_live(work, scene, publishers=args.publishers, rate_hz=args.rate_hz, lag_s=args.lag_s,
+                    serve_args=SERVE_ARGS)
+    out = {"robots": n, **live_numbers(live, args.duration_s), "offered_obs_s": len(scene.observations) / args.duration_s,
+           "server_status": status_lines(work / "server.err")}
     alone = inprocess_cpu_s(work / "log")
     received = max(out["received"], 1)
     estimates = len(live.estimates) / max(len(live.sent_by), 1) / live.wall_s
@@ -125,8 +134,24 @@ def measure(args: argparse.Namespace, n: int) -> dict:
                 "estimator_alone_us_per_obs": alone / received * 1e6,
                 "transport_us_per_obs": (out["server_cpu_s"] - alone) / received * 1e6,
                 "estimate_hz": estimates,
+                "degraded": degraded(out["server_status"]),
                 "rss_series_mb": [[round(t, 1), round(m, 1)] for t, m in live.rss]})
     return out
+
+
+def degraded(lines: list[str]) -> str:
+    """What the status lines said of the pace: "kept rate", or "BEHIND x/y" (lines that said the server
+    lowered its rate, of all)."""
+    behind = sum("BEHIND" in line for line in lines)
+    return f"BEHIND {behind}/{len(lines)}" if behind else "kept rate"
+
+
+def status_lines(path: Path) -> list[str]:
+    """The server's status lines (`fleetloc serve --status-every-s`), in order: what it said about its
+    own pace while the load ran ("BEHIND: steps X Hz of Y asked ..." when it lowered its rate)."""
+    if not path.exists():
+        return []
+    return [line.strip() for line in path.read_text(errors="replace").splitlines() if " received " in line]
 
 
 def machine() -> dict:

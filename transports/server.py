@@ -66,6 +66,7 @@ from fleetloc.transports.server_status import ServerStatus, snapshot
 from fleetloc.transports.sessions import read_sessions
 from fleetloc.transports.wal import ignore_damage, open_wal
 from fleetloc.transports.zenoh_keys import FleetKeys
+from fleetloc.transports.pacing import StepPacer
 from fleetloc.transports.zenoh_session import open_session
 
 __all__ = ["FleetServer", "ServerError", "ServerOptions", "check_log_dir", "probe_writable", "robot_budgets"]
@@ -108,7 +109,9 @@ class FleetServer:
         self.error: str | None = None
         #: set when the worker stopped on its own (see `error`)
         self.failed = threading.Event()
-        self._status = snapshot(self.stats.counts, self.core, self.stale)
+        #: the step schedule: the estimate rate, lowered under overload (transports.pacing)
+        self.pacer = StepPacer(options.rate_hz)
+        self._status = snapshot(self.stats.counts, self.core, self.stale, self.pacer.pace())
         self._status_at = -math.inf
 
     @property
@@ -132,7 +135,7 @@ class FleetServer:
         now = time.monotonic()
         if force or now - self._status_at >= STATUS_EVERY_S:
             self._status_at = now
-            self._status = snapshot(self.stats.counts, self.core, self.stale)
+            self._status = snapshot(self.stats.counts, self.core, self.stale, self.pacer.pace())
 
     def _make_core(self, quarantine: Quarantine) -> FusionCore:
         o = self.options
@@ -370,8 +373,7 @@ class FleetServer:
 
     def _loop(self) -> None:
         _name_os_thread("fleetloc-worker")
-        period = 1.0 / self.options.rate_hz
-        next_step = time.monotonic() + period
+        pacer = self.pacer
         while True:
             stopping = self._stop.is_set()
             self._busy = True
@@ -382,10 +384,11 @@ class FleetServer:
             self._pending = got > 0
             if self._replication is not None and not stopping:
                 self._replicate()
-            if self.role == "primary" and (time.monotonic() >= next_step or stopping):
+            if self.role == "primary" and (pacer.due(time.monotonic()) or stopping):
                 self._busy = True
+                started = time.monotonic()
                 self._tick(drain=stopping)
-                next_step = time.monotonic() + period
+                pacer.stepped(started, time.monotonic(), time.time_ns(), self.core.applied_ns)
             self._busy = False
             self._publish_status(force=not got)
             self._turns += 1
@@ -398,7 +401,8 @@ class FleetServer:
                 # just before each step adds no estimate latency, and a wake-up per sample (~every 2 ms
                 # under fleet load) cost more CPU than the samples' handling; Zenoh's FIFO channels hold
                 # what arrives meanwhile. Acks and refusals wait up to one period (1 / rate_hz).
-                time.sleep(max(0.0, next_step - time.monotonic()))
+                now = time.monotonic()
+                time.sleep(max(0.0, pacer.next_at(now) - now))
 
     def _tick(self, drain: bool = False) -> None:
         idle = self.intake.idle(time.monotonic())

@@ -17,6 +17,7 @@ from types import MappingProxyType
 
 from fleetloc.estimator.graph_types import LinkInfo
 from fleetloc.estimator.lives import SEPARATOR, robot_of
+from fleetloc.transports.pacing import Pace
 
 #: the server's counters a status line shows, in its order, beside the core's `accepted`
 SHOWN = ("received", "rejected", "duplicate")
@@ -34,7 +35,9 @@ class ServerStatus:
     step's watermark; links: every graph track's link (SharedGraph.links: a reboot's track is
     `<robot>~k`) in data-time order; origin_ns: the data time link announcements count from (the
     reference robot's first node, or the earliest linked robot's in the landmarks' frame; None before
-    any link); reference_robot: the configured reference robot, if any.
+    any link); reference_robot: the configured reference robot, if any; pace: the step schedule
+    (transports.pacing: the estimate rate asked and stepped, the estimates' data age, whether the
+    server lowered its rate because it is behind).
     """
 
     counts: Mapping[str, int]
@@ -45,12 +48,13 @@ class ServerStatus:
     links: tuple[LinkInfo, ...]
     origin_ns: int | None
     reference_robot: str | None
+    pace: Pace | None = None
 
     def count(self, name: str) -> int:
         return int(self.counts.get(name, 0))
 
 
-def snapshot(counts: Mapping[str, int], core, stale: Iterable[str]) -> ServerStatus:
+def snapshot(counts: Mapping[str, int], core, stale: Iterable[str], pace: Pace | None = None) -> ServerStatus:
     """The status of a server whose counters are `counts` and whose estimator is `core` (a
     FusionCore). Only the thread that owns `core` may call this: it reads the core's live state."""
     graph = core.graph
@@ -64,18 +68,22 @@ def snapshot(counts: Mapping[str, int], core, stale: Iterable[str]) -> ServerSta
     all_counts = dict(counts)
     all_counts["accepted"] = int(core.counts["accepted"])
     return ServerStatus(MappingProxyType(all_counts), frozenset(core.robots), frozenset(core.linked_robots()),
-                        frozenset(stale), int(core.buffered), links, origin_ns, reference)
+                        frozenset(stale), int(core.buffered), links, origin_ns, reference, pace)
 
 
 def status_line(s: ServerStatus) -> str:
     """One status line: what came in, what the graph holds (linked: robots in the reference frame;
     the others are islands still waiting for their alignment), and what protected it: over budget
     (dropped past a robot's budget, the robot told: transports.budget), quarantined (observations an
-    estimator step failed on: estimator.containment), truth refused, each shown once non-zero."""
+    estimator step failed on: estimator.containment), truth refused, each shown once non-zero; then
+    the step rate and the estimates' data age, "BEHIND: ..." with the rate stepped of the rate asked
+    when the server lowered its own rate (transports.pacing)."""
     line = (f"received {s.count('received')} accepted {s.count('accepted')} rejected {s.count('rejected')} "
             f"duplicate {s.count('duplicate')} robots {len(s.robots)} linked {len(s.linked)} "
             f"stale {len(s.stale)} buffered {s.buffered}")
     extra = [f"{name.replace('_', ' ')} {s.count(name)}" for name in SHOWN_WHEN_NONZERO if s.count(name)]
+    if s.pace is not None:
+        extra.append(s.pace.line())
     return " ".join([line, *extra])
 
 
