@@ -3,16 +3,17 @@
 One run, all on 127.0.0.1, every part its own process:
   1. a Zenoh router (tools/secure_router.py with a plain router config, no TLS): robots, servers
      and this process all connect to it, so no robot's session depends on the server that dies;
-  2. two `fleetloc serve --standby` processes (each its own log): the first finds no primary and
-     is the primary, the second follows its log stream as a hot standby;
+  2. two `fleetloc serve --standby --mode client` processes (each its own log, both clients of the
+     router): the first finds no primary and is the primary, the second follows its log stream as
+     a hot standby;
   3. the simulated team of `fleetloc bench load` (datasets/sim_team.py, 20 robots by default) paced
      on the wall clock by --publishers processes (tools/bench_load.py's publishers, RobotClients);
   4. at --kill-at-s into the load, SIGKILL to the primary. This process listens to every estimate
      and to the server's liveliness token (fleetloc/<fleet>/server/alive).
 
 Numbers (JSON keys):
-  takeover_s            from the kill to the first estimate published after the server token came
-                        back (the standby's; target <= 2 s)
+  takeover_s            from the kill to the first estimate received after the router dropped the
+                        primary's server token (the standby's; target <= 2 s)
   lost                  observations the publishers sent that are not in the final estimates
                         (sent - the sum of the robots' last n_obs; target 0)
   max_jump_m            the largest distance, over the robots, between the last position the primary
@@ -118,12 +119,15 @@ def takeover_numbers(listener: Listener, kill_ns: int) -> dict:
     (module docstring) from what the listener received."""
     with listener.lock:
         est, token = list(listener.estimates), list(listener.token)
-    back = [t for kind, t in token if kind == "put" and t > kill_ns]
-    if not back:
+    # the router drops the dead primary's token once it has handled everything that primary sent
+    # (its data and its link's end come in order on one TCP stream): estimates received after the
+    # token's DELETE are the standby's
+    gone = [t for kind, t in token if kind == "delete" and t > kill_ns]
+    if not gone:
         return {"takeover_s": None, "max_jump_m": None, "estimates_equal": False, "estimates_max_diff_m": None,
                 "estimates_compared": 0}
-    before = [e for e in est if e[4] < back[0]]
-    after = [e for e in est if e[4] >= back[0]]
+    before = [e for e in est if e[4] < gone[0]]
+    after = [e for e in est if e[4] >= gone[0]]
     first_after: dict[str, tuple] = {}
     for e in after:
         first_after.setdefault(e[0], e)
@@ -156,7 +160,7 @@ def run(args: argparse.Namespace) -> int:
         procs["router"] = router_proc(work, router_ep)
         for name, ready in (("primary", "this server is the primary"), ("standby", "following the primary")):
             cmd = serve_command(work / name, scene, args.rate_hz, args.lag_s,
-                                ("--standby", "--mode", "peer", "--listen", free_tcp_endpoint(), "--connect", router_ep))
+                                ("--standby", "--mode", "client", "--connect", router_ep))
             procs[name] = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=open(work / f"{name}.err", "wb"))
             _wait_line(work / f"{name}.err", ready, procs[name])
         listener = Listener(router_ep)

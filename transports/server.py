@@ -101,6 +101,7 @@ class FleetServer:
         #: one line per change of role of a replicated server (took over, stepped down, follows ...)
         self.role_lines: list[str] = []
         self._replication: Replication | None = None
+        self._stream_w: int | None = None  # the watermark of the step being made, until it is on the log stream
         self._failed_steps = 0
         self._zenoh_lock = threading.Lock()
         self.wal = None
@@ -410,10 +411,12 @@ class FleetServer:
         if w is not None:
             if self.wal is not None:
                 self.wal.write_control(STEP, watermark_ns=w)
-            self._step(w, publish=True)
             stream = self._replication.stream if self._replication is not None else None
-            if stream is not None:  # after the step's estimates went out: a standby that takes over from a
-                stream.step(w)  # primary killed mid-step publishes the state the primary last published
+            self._stream_w = w if stream is not None else None
+            self._step(w, publish=True)
+            if self._stream_w is not None:  # a step contained before it published: streamed all the same
+                stream.step(w)  # (the standby meets the same failure and contains it the same way)
+                self._stream_w = None
         self.intake.flush_acks(self.core, time.monotonic(), force=drain)
 
     def _step(self, watermark_ns: int, *, publish: bool) -> None:
@@ -435,8 +438,14 @@ class FleetServer:
             log.exception("internal error in an estimator step")
 
     def _publish_step(self, robots) -> None:
-        """FusionCore.step's publish callback: the estimates of the robots the step changed."""
+        """FusionCore.step's publish callback: the estimates of the robots the step changed, then the
+        step on the log stream, back to back: a standby that takes over from a primary killed at any
+        point of a step publishes the state that primary last published (the step's marginalisation,
+        after this, is part of the step on both)."""
         self.publisher.publish_all(self.core, self.stale, robots=robots)
+        if self._stream_w is not None:
+            self._replication.stream.step(self._stream_w)
+            self._stream_w = None
 
     def _contain(self, failed: StepFailed) -> None:
         """A step failed (estimator.containment): rebuild the core from the session's log, which meets

@@ -307,6 +307,46 @@ def test_security_live_service_through_the_secure_router(deployment, tmp_path):
     assert fleet_wide == {}
 
 
+def test_security_standby_follows_and_takes_over_through_the_secure_router(deployment, tmp_path):
+    """A primary and a hot standby (both the server user, `--standby`) behind the router's ACL: the
+    standby's tokens, the log stream and its history pass (fleet_acl's replica rules), it takes over
+    when the primary stops, and robot A's observations before and after all end in its graph."""
+    secrets = deployment.secrets
+    server_cfg = render_config(DEPLOY / "server.json5", {**deployment.values, "SERVER_PASSWORD":
+                                                         secrets.passwords["server"]}, tmp_path / "server.json5")
+    robot_cfg = render_config(DEPLOY / "robot.json5", {**deployment.values, "ROBOT": "A", "ROBOT_PASSWORD":
+                                                       secrets.passwords["A"]}, tmp_path / "robot-A.json5")
+
+    def options(name: str) -> ServerOptions:
+        return ServerOptions(fleet=FLEET, session=SessionOptions(config_file=str(server_cfg)), max_future_s=60.0,
+                             log_dir=str(tmp_path / name), standby=True, standby_wait_s=0.5,
+                             graph=GraphConfig(reference_robot="A", reference_pose=(0.0, 0.0, 0.0)))
+
+    n, t0 = 20, time.time_ns() - 5_000_000_000
+    primary = FleetServer(options("primary")).start()
+    standby = a = None
+    try:
+        standby = FleetServer(options("standby")).start()
+        assert primary.role == "primary" and standby.role == "standby", standby.role_lines
+        a = RobotClient(FLEET, "A", session=SessionOptions(config_file=str(robot_cfg)), open_retry_s=5.0)
+        for i in range(n // 2):
+            a.publish(_odometry("A", i, t0))
+        assert a.wait_acked(10.0)
+        assert wait_until(lambda: standby.core.counts["accepted"] == n // 2, 10.0), standby.core.counts
+        primary.stop()
+        assert wait_until(lambda: "took over as the primary" in standby.role_lines[-1], 10.0), standby.role_lines
+        for i in range(n // 2, n):
+            a.publish(_odometry("A", i, t0))
+        assert a.wait_acked(10.0), a.acked_seq
+        assert standby.wait_idle(10.0) and standby.core.counts["accepted"] == n
+    finally:
+        if a is not None:
+            a.close()
+        for srv in (standby, primary):
+            if srv is not None:
+                srv.stop()
+
+
 def test_security_mtls_binds_certificate_and_user(mtls_deployment):
     """mTLS: no client certificate or one from another CA cannot connect; user A holding B's
     certificate connects but gets nothing through, while the real A (certificate CN=A) does."""

@@ -33,16 +33,14 @@ def _router(*connect: str):
 
 def _options(sc, router_ep: str, log_dir, **kw) -> ServerOptions:
     cfg = GraphConfig(reference_robot="r0", reference_pose=sc.initial_poses["r0"])
-    return ServerOptions(fleet=FLEET, session=SessionOptions(mode="peer", listen=(free_tcp_endpoint(),),
-                                                             connect=(router_ep,)),
+    return ServerOptions(fleet=FLEET, session=SessionOptions(mode="client", connect=(router_ep,)),
                          graph=cfg, log_dir=str(log_dir), standby=True, standby_wait_s=0.5, **{**NO_BUDGET, **kw})
 
 
 def _serve_args(sc, router_ep: str, log_dir) -> list[str]:
     """`fleetloc serve --standby` options for this fleet and router (no budgets: the tests stream fast)."""
     ref = ",".join(f"{v:.17g}" for v in sc.initial_poses["r0"])
-    return ["--standby", "--standby-wait-s", "0.5", "--fleet", FLEET, "--mode", "peer", "--listen", free_tcp_endpoint(),
-            "--connect", router_ep, "--log-dir", str(log_dir), "--reference-robot", "r0", f"--reference-pose={ref}",
+    return ["--standby", "--standby-wait-s", "0.5", "--fleet", FLEET, "--mode", "client", "--connect", router_ep, "--log-dir", str(log_dir), "--reference-robot", "r0", f"--reference-pose={ref}",
             "--status-every-s", "0", "--robot-rate-hz", "inf", "--robot-bytes-per-s", "inf", "--fleet-rate-hz", "inf"]
 
 
