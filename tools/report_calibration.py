@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from fleetloc.factors.errors import one_line
+from fleetloc.factors.errors import clip, one_line
 from fleetloc.tools.commands import DATA_DEFAULT_HELP, MRCLAM_DS6, TIERS_PYFG, check_writable_dir, data_default
 from fleetloc.tools.progress import progress_bar
 
@@ -88,7 +88,7 @@ def run(args: argparse.Namespace) -> int:
         except (RuntimeError, ValueError, np.linalg.LinAlgError) as exc:  # an estimator failing on a model is a
             # result (said in the report), not a reason to lose the other steps' numbers
             failed[k].append(f"{mode} {'held-out check' if kind == 'holdout' else 'study'}: {type(exc).__name__}: "
-                             f"{one_line(exc)}")
+                             f"{clip(one_line(exc))}")
     results = {}
     for k, parts in studies.items():
         rows = parts["rows"] + parts["holdout"]
