@@ -22,7 +22,8 @@ Numbers (JSON keys):
                         estimate of the same graph state (same stamp_ns and n_obs) within 1e-9 m
                         (estimates_max_diff_m: the largest difference in x, y [m] or theta [rad];
                         estimates_compared: robots for which the primary had published that state)
-The machine's load matters for takeover_s only through the standby's worker turn (a 1/rate_hz sleep).
+On a loaded machine takeover_s includes the standby's wait for a core: its worker notices the token's
+DELETE at its next turn (at most 1/rate_hz after it), then publishes.
 """
 
 from __future__ import annotations

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import time
+from collections.abc import Callable
 
 import zenoh
 
@@ -56,9 +57,10 @@ class Publisher:
         self.latest, self._frame_at, self._logged_at = {}, {}, {}
 
     def publish_all(self, core: FusionCore, stale: set[str], robots=None, refresh_frames: bool = False,
-                    publish: bool = True) -> None:
+                    publish: bool = True, after_puts: Callable[[], None] | None = None) -> None:
         """Compute the estimates of `robots` (default all of `core`), store them as the latest, then
-        publish them (unless not `publish`). `stale`: robots whose liveliness token is gone."""
+        publish them (unless not `publish`; `after_puts` as in emit_all). `stale`: robots whose
+        liveliness token is gone."""
         now = time.monotonic()
         latest = dict(self.latest)
         fresh = []
@@ -69,7 +71,7 @@ class Publisher:
                 fresh.append(est)
         self.latest = latest
         if publish:
-            self.emit_all(fresh)
+            self.emit_all(fresh, after_puts)
 
     def _estimate(self, core: FusionCore, robot: str, old: RobotEstimate | None, now: float, refresh_frame: bool,
                   stale: bool) -> RobotEstimate | None:
@@ -86,8 +88,9 @@ class Publisher:
         self.latest = {**self.latest, est.robot: est}
         self.emit_all([est])
 
-    def emit_all(self, estimates: list[RobotEstimate]) -> None:
-        """Publish the estimates back to back, then log them (when due) and hand them to rerun.
+    def emit_all(self, estimates: list[RobotEstimate], after_puts: Callable[[], None] | None = None) -> None:
+        """Publish the estimates back to back, then `after_puts()` (the primary's log stream: its step
+        record goes out in the same burst), then log them (when due) and hand them to rerun.
 
         All puts first, nothing in between: Zenoh's transmit task is woken by the first put and finds
         the others already queued (a put that has to wake a parked transmit task costs ~3x the CPU of
@@ -95,6 +98,8 @@ class Publisher:
         payloads = [estimate_json(est) for est in estimates]
         for est, payload in zip(estimates, payloads):
             self.put(self.keys.estimate(est.robot), payload, latest_wins=True)
+        if after_puts is not None:
+            after_puts()
         self._counts["estimates"] += len(estimates)
         if self._ros2_out is not None:
             try:

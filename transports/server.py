@@ -438,14 +438,16 @@ class FleetServer:
             log.exception("internal error in an estimator step")
 
     def _publish_step(self, robots) -> None:
-        """FusionCore.step's publish callback: the estimates of the robots the step changed, then the
-        step on the log stream, back to back: a standby that takes over from a primary killed at any
-        point of a step publishes the state that primary last published (the step's marginalisation,
-        after this, is part of the step on both)."""
-        self.publisher.publish_all(self.core, self.stale, robots=robots)
-        if self._stream_w is not None:
-            self._replication.stream.step(self._stream_w)
-            self._stream_w = None
+        """FusionCore.step's publish callback: the estimates of the robots the step changed, and in the
+        same burst of puts (before their log writes) the step on the log stream: a standby that takes
+        over from a primary killed at any point of a step publishes the state that primary last
+        published (the step's marginalisation, after this, is part of the step on both)."""
+        self.publisher.publish_all(self.core, self.stale, robots=robots,
+                                   after_puts=self._stream_step if self._stream_w is not None else None)
+
+    def _stream_step(self) -> None:
+        self._replication.stream.step(self._stream_w)
+        self._stream_w = None
 
     def _contain(self, failed: StepFailed) -> None:
         """A step failed (estimator.containment): rebuild the core from the session's log, which meets
