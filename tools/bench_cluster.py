@@ -82,8 +82,8 @@ def compare_runs(report: list[str], cluster: str, out: str | Path) -> ClusterBen
         walls[name] = time.perf_counter() - t0
     a, b = report_files(Path(out, "in-process")), report_files(Path(out, "cluster"))
     differing = sorted(k for k in a.keys() | b.keys() if a.get(k) != b.get(k))
-    return ClusterBench(report, cluster, str(out), walls["in-process"], walls["cluster"], walls["in-process"] / walls["cluster"],
-                        len(a), not differing, differing[:5])
+    seq, on = walls["in-process"], walls["cluster"]
+    return ClusterBench(report, cluster, str(out), seq, on, seq / on, len(a), not differing, differing[:5])
 
 
 def build_parser(p: argparse.ArgumentParser | None = None) -> argparse.ArgumentParser:

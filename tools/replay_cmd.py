@@ -96,8 +96,8 @@ def register(subparsers) -> None:
 
 
 #: what a server log ignores: it is replayed with the server's own configuration
-_LOG_IGNORES = (("--mode", "mode"), ("--inject-outliers", "inject_outliers"), ("--faults", "faults"), ("--seed", "seed"),
-                ("--noise", "noise"), ("--noise-params", "noise_params"), ("--time-limit", "time_limit"),
+_LOG_IGNORES = (("--mode", "mode"), ("--inject-outliers", "inject_outliers"), ("--faults", "faults"),
+                ("--seed", "seed"), ("--noise", "noise"), ("--noise-params", "noise_params"), ("--time-limit", "time_limit"),
                 ("--graph", "graph"))
 #: replay options (flag, dest) a source kind would ignore, and why: given, they are refused
 _NOT_FOR = {
@@ -117,7 +117,8 @@ _NOT_FOR = {
     "rosbag2": ((("--mode", "mode"), ("--noise", "noise"), ("--noise-params", "noise_params")),
                 "a rosbag2 folder is replayed with what its topics carry (their sigmas, or the --ros2-map's)"),
 }
-_WHAT = {"g2o": "a .g2o source", "log": "a server log", "logs": "a folder of logs", "sim": "a sim: source", "mrclam": "this source",
+_WHAT = {"g2o": "a .g2o source", "log": "a server log", "logs": "a folder of logs", "sim": "a sim: source",
+         "mrclam": "this source",
          "tiers": "a TIERS .pyfg file", "rosbag2": "a rosbag2 folder"}
 
 

@@ -178,7 +178,7 @@ def test_a_folder_with_log_files_and_log_folders_is_refused(logs, tmp_path, caps
     assert f"{mixed}: holds log files and log folders (inner, ...)" in err and err.count("\n") == 1
 
 
-def test_a_scheduler_that_does_not_answer_is_one_line(tmp_path, capsys):
+def test_no_scheduler_at_the_address_is_one_line(tmp_path, capsys):
     import socket
 
     with socket.socket() as s:  # a free port nobody listens on
@@ -186,7 +186,7 @@ def test_a_scheduler_that_does_not_answer_is_one_line(tmp_path, capsys):
         port = s.getsockname()[1]
     assert main([*REPORT, "--report", str(tmp_path / "r"), "--cluster", f"tcp://127.0.0.1:{port}"]) == 2
     err = capsys.readouterr().err
-    assert f"--cluster tcp://127.0.0.1:{port}: no Dask scheduler answered within 10 s" in err
+    assert f"--cluster tcp://127.0.0.1:{port}: no Dask scheduler there (Connection refused)" in err
 
 
 def test_report_faults_on_a_scheduler_equals_in_process(scheduler, tmp_path):

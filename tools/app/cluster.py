@@ -109,10 +109,13 @@ class Batch:
         return sum(o.wall_s for o in self.outcomes)
 
     def line(self) -> str:
-        """One line: where the tasks ran, the batch's wall time, the tasks' total and their ratio."""
-        where = f"{self.cluster} ({self.workers} worker{'s' if self.workers != 1 else ''})" if self.cluster else "this process"
+        """One line: where the tasks ran, the batch's wall time, the tasks' total and their ratio (how
+        many ran at a time on average: not a speed-up over the in-process run, whose tasks each run
+        faster alone; `fleetloc bench cluster` measures that)."""
+        plural = "s" if self.workers != 1 else ""
+        where = f"{self.cluster} ({self.workers} worker{plural})" if self.cluster else "this process"
         return (f"{len(self.outcomes)} tasks on {where}: {self.wall_s:.1f} s wall for {self.task_s:.1f} s of task time "
-                f"({self.task_s / max(self.wall_s, 1e-9):.2f}x)")
+                f"({self.task_s / max(self.wall_s, 1e-9):.2f} running at a time)")
 
 
 def run_tasks(tasks: Sequence[Task], cluster: str | None = None, *, progress=None, retries: int = RETRIES) -> Batch:
@@ -171,6 +174,12 @@ def _client(cluster: str, n_tasks: int):
                           dashboard_address=None, silence_logs=logging.ERROR) as local, Client(local) as client:
             yield client
         return
+    import socket
+
+    try:  # a closed port is said at once: distributed's client would retry it until its timeout
+        socket.create_connection((m["host"].strip("[]"), int(m["port"])), timeout=CONNECT_TIMEOUT_S).close()
+    except OSError as exc:
+        raise FleetlocError(f"--cluster {cluster}: no Dask scheduler there ({exc.strerror or exc})") from None
     try:
         client = Client(cluster, timeout=f"{CONNECT_TIMEOUT_S}s")
     except OSError as exc:
