@@ -1,14 +1,15 @@
 """`fleetloc bench cluster`: the same `fleetloc report mrclam|tiers` run in-process and with
---cluster, side by side: both wall times, their ratio, and whether the two report folders hold the
-same results (every file but the wall times: report.json and summary.json without `wall_s`,
-`realtime_factor` and `solve_s`; the plots, TUM files and summary.md byte for byte; report.md and
-report.html are left out, their tables show the wall times).
+--cluster, side by side: both wall times and their ratio, the CPU time each used and the cores it
+had on average, and whether the two report folders hold the same results (every file but the wall
+times: report.json and summary.json without `wall_s`, `realtime_factor` and `solve_s`; the plots,
+TUM files and summary.md byte for byte; report.md and report.html are left out, their tables show
+the wall times).
 
     fleetloc bench cluster --seeds 1,2 --cluster local:2 --json cluster.json
     fleetloc bench cluster sample:mrclam6 --time-limit 60 --methods isam2,ekf
 
-Exit status 1 if the results differ. The ratio depends on the free cores: on a loaded machine each
-task runs slower beside the others (docs/cluster.md).
+Exit status 1 if the results differ. The ratio depends on the free cores: on a loaded machine the
+workers get no more CPU than the one process did (the cores used say so; docs/cluster.md).
 """
 
 from __future__ import annotations
@@ -55,7 +56,9 @@ def report_files(folder: str | Path, timed: tuple[str, ...] = TIMED_PAGES) -> di
 class ClusterBench:
     """The two runs of one report, in OUT/in-process and OUT/cluster (`out`): `command` (without
     --report and --cluster), their wall times [s],
-    in_process_s / cluster_s as `ratio` (> 1: the cluster was faster), `files` compared and whether
+    in_process_s / cluster_s as `ratio` (> 1: the cluster was faster), the CPU time each took [s]
+    (this process and its worker processes) and the cores it had on average (CPU / wall: on a loaded
+    machine, what the other jobs left it), `files` compared and whether
     they held the same results (`identical`), `differing`: the first few files that did not."""
 
     command: list[str]
@@ -64,6 +67,10 @@ class ClusterBench:
     in_process_s: float
     cluster_s: float
     ratio: float
+    in_process_cpu_s: float
+    cluster_cpu_s: float
+    in_process_cores: float
+    cluster_cores: float
     files: int
     identical: bool
     differing: list[str]
@@ -74,16 +81,26 @@ def compare_runs(report: list[str], cluster: str, out: str | Path) -> ClusterBen
     from fleetloc.factors.errors import FleetlocError
     from fleetloc.tools.cli import main
 
-    walls = {}
+    walls, cpus = {}, {}
     for name, extra in (("in-process", []), ("cluster", ["--cluster", cluster])):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), _cpu_s()
         if main([*report, "--report", str(Path(out, name)), *extra]) != 0:
             raise FleetlocError(f"fleetloc {' '.join(report)} {' '.join(extra)} failed (its error is above)")
-        walls[name] = time.perf_counter() - t0
+        walls[name], cpus[name] = time.perf_counter() - t0, _cpu_s() - c0
     a, b = report_files(Path(out, "in-process")), report_files(Path(out, "cluster"))
     differing = sorted(k for k in a.keys() | b.keys() if a.get(k) != b.get(k))
     seq, on = walls["in-process"], walls["cluster"]
-    return ClusterBench(report, cluster, str(out), seq, on, seq / on, len(a), not differing, differing[:5])
+    return ClusterBench(report, cluster, str(out), seq, on, seq / on, cpus["in-process"], cpus["cluster"],
+                        cpus["in-process"] / seq, cpus["cluster"] / on, len(a), not differing, differing[:5])
+
+
+def _cpu_s() -> float:
+    """CPU time [s] of this process and of its children that ended (a LocalCluster's worker processes
+    are, once it is closed)."""
+    import resource
+
+    own, children = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return own.ru_utime + own.ru_stime + children.ru_utime + children.ru_stime
 
 
 def build_parser(p: argparse.ArgumentParser | None = None) -> argparse.ArgumentParser:
@@ -109,7 +126,8 @@ def run(args: argparse.Namespace) -> int:
     with tempfile.TemporaryDirectory(prefix="fleetloc-bench-cluster-") as tmp:
         bench = compare_runs(report, args.cluster, args.out or tmp)
     print(f"fleetloc {' '.join(report)}: in-process {bench.in_process_s:.1f} s, --cluster {bench.cluster} "
-          f"{bench.cluster_s:.1f} s: ratio {bench.ratio:.2f}; results {'identical' if bench.identical else 'DIFFER'} "
+          f"{bench.cluster_s:.1f} s: ratio {bench.ratio:.2f} (CPU {bench.in_process_cpu_s:.0f} s vs "
+          f"{bench.cluster_cpu_s:.0f} s, cores used {bench.in_process_cores:.2f} vs {bench.cluster_cores:.2f}); results {'identical' if bench.identical else 'DIFFER'} "
           f"({bench.files} files compared{'' if bench.identical else ': ' + ', '.join(bench.differing)})")
     if args.json:
         Path(args.json).write_text(json.dumps(asdict(bench), indent=2) + "\n")

@@ -48,7 +48,8 @@ def test_report_on_a_local_cluster_of_two_workers_equals_the_sequential_run(benc
     assert bench.files > 20  # 6 reports' JSON, plots and TUM files and the summary: not an empty match
     with capsys.disabled():
         print(f"\nfleetloc {' '.join(REPORT)}: in-process {bench.in_process_s:.1f} s, --cluster local:2 "
-              f"{bench.cluster_s:.1f} s: ratio {bench.ratio:.2f} (a loaded 2-core machine)")
+              f"{bench.cluster_s:.1f} s: ratio {bench.ratio:.2f}; cores used {bench.in_process_cores:.2f} vs "
+              f"{bench.cluster_cores:.2f} (a loaded 2-core machine)")
 
 
 def test_a_worker_killed_mid_report_and_the_report_is_complete_and_the_same(bench, scheduler, tmp_path, capsys):
