@@ -75,8 +75,16 @@ def test_a_killed_primary_is_replaced_by_its_standby_with_the_same_graph_and_not
         watcher = open_session(SessionOptions(mode="client", connect=(router_ep,)))
         watcher.liveliness().declare_subscriber(f"fleetloc/{FLEET}/server/alive", lambda s: alive.append(str(s.kind)),
                                                 history=True)
-        cs = {r: RobotClient(FLEET, r, connect=(router_ep,), estimates_of="all") for r in robots}
-        half = len(sc.observations) // 2
+        after_kill: dict[str, object] = {}  # robot -> the first estimate received after the kill
+        killed: list[float] = []
+
+        def on_estimate(est) -> None:
+            if killed:
+                after_kill.setdefault(est.robot, est)
+
+        cs = {r: RobotClient(FLEET, r, connect=(router_ep,), estimates_of="all", on_estimate=on_estimate)
+              for r in robots}
+        half, gap = len(sc.observations) // 2, len(sc.observations) * 6 // 10
         stream(sc.observations[:half], cs, speed=20.0)
         assert all(c.wait_acked(20.0) for c in cs.values())
         # the primary's last estimates, then SIGKILL: no clean stop, nothing flushed
@@ -84,20 +92,26 @@ def test_a_killed_primary_is_replaced_by_its_standby_with_the_same_graph_and_not
         time.sleep(1.5)  # idle: its reorder buffer applied (idle_drain_s 0.5 s) and published
         published = dict(cs["r0"].estimates)
         os.kill(primary.pid, signal.SIGKILL)
-        t_kill = time.monotonic()
+        killed.append(time.monotonic())
+        # sent while no server answers: the standby holds them, the robots keep them unacknowledged
+        stream(sc.observations[half:gap], cs, speed=1e6)
         assert wait_until(lambda: "took over as the primary" in standby.role_lines[-1], 5.0), standby.role_lines
-        took = time.monotonic() - t_kill
+        took = time.monotonic() - killed[0]
         assert standby.role == "primary"
-        first = standby.latest  # published at takeover (nothing new came since the primary's last step)
-        for r in robots:  # the standby's graph is the primary's: the same estimate of the same state
-            assert (first[r].stamp_ns, first[r].n_obs) == (published[r].stamp_ns, published[r].n_obs), r
-            assert np.array_equal(first[r].xyt, published[r].xyt), r
-        stream(sc.observations[half:], cs, speed=20.0)  # the same clients: they resend to whoever answers
+        assert wait_until(lambda: set(after_kill) == set(robots), 5.0), after_kill
+        for r in robots:  # its first estimates: the primary's graph, so the primary's last estimates
+            first = after_kill[r]
+            assert (first.stamp_ns, first.n_obs) == (published[r].stamp_ns, published[r].n_obs), r
+            assert np.array_equal(first.xyt, published[r].xyt), r
+        assert wait_until(lambda: all(c.wait_acked(0.1) for c in cs.values()), 20.0)
+        assert sum(c.resends for c in cs.values()) > 0  # resent to the server that answers now
+        assert alive == ["SampleKind.PUT", "SampleKind.DELETE", "SampleKind.PUT"]  # the robots saw the change
+        stream(sc.observations[gap:], cs, speed=20.0)  # the same clients go on
         assert all(c.wait_acked(20.0) for c in cs.values())
         assert standby.wait_idle(20.0)
         assert standby.core.counts["accepted"] == len(sc.observations)  # nothing lost
         live = final_xyt(standby.core, robots)
-        print(f"takeover {took:.3f} s; server token {alive}")
+        print(f"takeover {took:.3f} s")
         watcher.close()
     finally:
         for c in (cs or {}).values():
