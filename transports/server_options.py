@@ -61,7 +61,8 @@ class ServerOptions:
     standby:       a replicated server (transports.leadership, docs/site.md): it follows the fleet's
                    primary as a hot standby when there is one (its log stream, transports.standby), takes
                    over when the primary's liveliness token vanishes, and is the primary when it finds none
-                   within standby_wait_s [s]; of two primaries the later started steps down
+                   within standby_wait_s [s]; of two primaries the later started steps down (not with
+                   ros2: ROS 2 samples are not held for a takeover)
     queue_size:    samples each Zenoh FIFO channel holds before it pushes back. Small on purpose: a
                    robot sending at full speed (congestion control BLOCK) keeps whatever it is full,
                    and everyone's samples wait behind it (queue_size x the ~2 us a refused sample
@@ -128,6 +129,8 @@ class ServerOptions:
             raise ValidationError("ros2_domain", d, "must be a whole number in [0, 232] (ROS_DOMAIN_ID)")
         if self.ros2_distro not in ("foxy", "humble", "jazzy"):
             raise ValidationError("ros2_distro", self.ros2_distro, "must be one of foxy, humble, jazzy")
+        if self.standby and self.ros2:  # a standby would have to decode and hold ROS samples like JSON ones
+            raise ValidationError("standby", self.standby, "not with ros2: a hot standby follows JSON robots only")
         if not isinstance(self.ros2_frame, str) or not self.ros2_frame.strip():
             raise ValidationError("ros2_frame", self.ros2_frame, "must be a non-empty frame id")
 

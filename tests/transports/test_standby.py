@@ -18,6 +18,7 @@ import pytest
 
 from live_helpers import FLEET, NO_BUDGET, final_xyt, scene, wait_until
 from fleetloc.estimator.shared_graph import GraphConfig
+from fleetloc.factors.errors import ValidationError
 from fleetloc.tools import serve
 from fleetloc.transports.client import RobotClient
 from fleetloc.transports.log_source import load_log
@@ -204,3 +205,10 @@ def test_a_standby_with_other_estimator_options_is_refused_in_one_line(tmp_path)
             assert "lag_s None -> 30.0" in msg and "start the standby with the primary's options" in msg
     finally:
         router.close()
+
+
+def test_a_standby_of_ros2_robots_is_refused_in_one_line():
+    """A standby holds what JSON robots send for a takeover; ROS 2 samples it would not: refused."""
+    with pytest.raises(ValidationError) as exc:
+        ServerOptions(standby=True, ros2=True)
+    assert str(exc.value) == "standby=True: not with ros2: a hot standby follows JSON robots only"
