@@ -6,6 +6,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from fleetloc.estimator.fault_checks import FAULT_CHECKS
 from fleetloc.estimator.gate import DEFAULT_GATE_CHI2
 from fleetloc.factors.errors import ValidationError
 from fleetloc.estimator.track import Xyt
@@ -123,6 +124,10 @@ class GraphConfig:
     #: visit, so estimates differ at the level of iSAM2's own approximation: MRCLAM DS6 relative
     #: mode, isam2 ATE 0.465 -> 0.457 m, pairwise 0.348 -> 0.349 m (docs/scale.md)
     newest_in_root: bool = False
+    #: the checks beyond the gate for faults that look like good data (estimator.fault_checks, a
+    #: subset of FAULT_CHECKS; () for none; they need the gate on). Measured with `fleetloc report
+    #: faults` (docs/faults.md)
+    fault_checks: tuple[str, ...] = FAULT_CHECKS
 
     def __post_init__(self) -> None:
         """Refuse a value the graph cannot run with (ValidationError, a ValueError and a FleetlocError,
@@ -176,6 +181,8 @@ class GraphConfig:
             except (ValueError, KeyError, TypeError, AttributeError) as exc:
                 raise ValidationError("graph option input_noise", "(a noise JSON)",
                                       f"not an MRCLAM or TIERS noise model ({type(exc).__name__}: {exc})") from None
+        if not isinstance(self.fault_checks, tuple) or not set(self.fault_checks) <= set(FAULT_CHECKS):
+            raise bad("fault_checks", f"must be a list of {', '.join(FAULT_CHECKS)} (or [] for none)")
         if self.lag_s is not None and self.lag_s <= 2 * self.keyframe_s:
             raise bad("lag_s", f"must exceed twice keyframe_s ({self.keyframe_s})")
 

@@ -51,7 +51,9 @@ class Isam2Method:
     def info(self) -> dict:
         return {"graph_stats": dict(self.graph.stats), "linked": sorted(self.graph.linked),
                 "odometry": {r: {"gaps": t.gaps, "overlaps_refused": t.overlaps} for r, t in sorted(self.graph.tracks.items())},
-                "links": graph_links(self.graph)}
+                "links": graph_links(self.graph),
+                "refusals": [r.line() for r in self.graph.faults.refusals] if self.graph.faults else [],
+                "clock_offsets_s": dict(self.graph.faults.clocks.found) if self.graph.faults and self.graph.faults.clocks else {}}
 
 
 def solve_batch_trajectories(graph: SharedGraph, eval_stamps: np.ndarray, robots: list[str],

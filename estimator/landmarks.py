@@ -40,6 +40,10 @@ class Landmarks:
     def __contains__(self, landmark: str) -> bool:
         return landmark in self._key
 
+    def ids(self) -> tuple[str, ...]:
+        """The landmarks' names, in the order they were first given."""
+        return tuple(self._key)
+
     def add(self, obs: LandmarkPosition, ctx: FactorContext) -> None:
         """A landmark map entry: its variable (once) and its prior factor (each entry)."""
         repeated = obs.landmark in self._key

@@ -17,6 +17,7 @@ parts that each own their state, and keeps only admission and the routing betwee
 
 from __future__ import annotations
 
+import dataclasses
 from collections import Counter
 from collections.abc import Callable, Iterable
 
@@ -28,6 +29,8 @@ from fleetloc.estimator.backend import (Backend, GraphUpdate, MarginalCache, Rec
                                         isam2_params, make_backend)
 from fleetloc.estimator.bounded import Dedup, FleetClock
 from fleetloc.estimator.covariances import GraphCovariances
+from fleetloc.estimator.fault_checks import JUMP_SIGMA, FaultChecks
+from fleetloc.estimator.gate import Gate
 from fleetloc.estimator.frames import FrameReads
 from fleetloc.estimator.gating import GraphGate, KernelContext
 from fleetloc.estimator.graph_config import ROBUST_KERNELS, GraphConfig
@@ -76,6 +79,9 @@ class SharedGraph:
         self.covariances = GraphCovariances(self.timeline, self.landmarks, self._pending, self._reads,
                                             root_only=cfg.newest_in_root)
         self.gate = None if cfg.gate_chi2 is None else GraphGate(cfg, self.covariances, self.stats)
+        self.faults = (None if self.gate is None or not cfg.fault_checks else
+                       FaultChecks(cfg.fault_checks, self.covariances, Gate(cfg.gate_chi2), self.stats, self._candidates,
+                                   self.timeline.tracks))
         #: robot -> (when it linked: the newest stamp [ns] seen then, or its first node's when its start
         #: was given or bridged; how: one of graph_types.LINK_KINDS); estimator.links reports it
         self.linked_by: dict[str, tuple[int, str]] = {}
@@ -265,7 +271,9 @@ class SharedGraph:
         past node in the solver at its smoothed value, a newer one at its guess).
 
         For an unlinked robot the pose is in its own odometry frame (linked=False)."""
-        return self.frames.estimate(robot, stamp_ns, with_cov)
+        shift = 0 if self.faults is None else self.faults.own_clock_ns(robot)
+        e = self.frames.estimate(robot, stamp_ns + shift, with_cov)
+        return e if not shift or e is None else dataclasses.replace(e, stamp_ns=stamp_ns)
 
     def smoothed(self, robot: str, stamp_ns: int, with_cov: bool = False, exact: bool = False) -> PoseEstimate | None:
         """The solver's current smoothed estimate of `robot` at stamp_ns, read from it now (estimate()
@@ -285,7 +293,9 @@ class SharedGraph:
         """The read smoothed(exact=False) makes, over another solution of this graph's nodes (`values`,
         e.g. the batch solve of factor_graph()) with `node_cov(key)` its marginal (None: no
         covariance). None for an unlinked robot or a node `values` does not hold."""
-        return self.frames.read_pose(robot, stamp_ns, False, values.exists, values.atPose2, node_cov)
+        shift = 0 if self.faults is None else self.faults.own_clock_ns(robot)
+        e = self.frames.read_pose(robot, stamp_ns + shift, False, values.exists, values.atPose2, node_cov)
+        return e if not shift or e is None else dataclasses.replace(e, stamp_ns=stamp_ns)
 
     def ref_T_odom(self, robot: str) -> tuple[Xyt, np.ndarray | None] | None:
         """The robot's odometry frame in the reference frame and its covariance (estimator.frames)."""
@@ -377,6 +387,8 @@ class SharedGraph:
         if isinstance(obs, TargetedObservation) and obs.target_kind == "landmark" and obs.target not in self.landmarks:
             self.stats["unknown_landmark"] += 1
             return
+        if self.faults is not None and self.faults.screen(obs) is not None:
+            return
         unlinked = [r for r in robots if r not in self.linked]
         if not unlinked:
             if replayed and not self.islands.first_replay(obs):
@@ -384,19 +396,55 @@ class SharedGraph:
             ctx: object = self
             if self.gate is not None:
                 verdict = self.gate.verdict(obs)
+                if self.faults is not None and verdict != "untested" and self._fault_verdict(obs, verdict):
+                    return
                 if verdict == "gated":
                     return
                 if verdict == "verified" and self._verified is not None:
                     ctx = self._verified
+                if self.faults is not None:
+                    ctx = self.faults.context(ctx, obs)
             self._pending.add_factors(kinds.to_factors(obs, ctx), obs.message_id)
             self.stats[f"factor_{obs.KIND}"] += 1
             return
         if not replayed:
+            if (self.faults is not None and len(unlinked) == 1
+                    and self.faults.island_ambiguous(obs, unlinked[0], self._position) is not None):
+                return
             self.islands.hold(obs, unlinked)
         if len(unlinked) == 1:
             merge = self.islands.try_link(unlinked[0], obs)
             if merge is not None:
                 self._merge(merge)
+
+    def _fault_verdict(self, obs: Observation, verdict: str) -> bool:
+        """The fault checks after the gate's verdict (estimator.fault_checks); True: the measurement is
+        refused, or was taken with the others of a robot whose odometry was found broken (its track is
+        then re-seeded: the odometry over the break loosened, the failed measurements taken robustly)."""
+        if self.faults.after_gate(obs, gated=verdict == "gated") is not None:
+            return True
+        jump = self.faults.verdict(obs, verdict in ("verified", "passed"), taken=verdict == "released")
+        if jump is None:
+            return False
+        robot, start_ns, end_ns, failed = jump
+        for o in failed:
+            self._pending.add_factors(kinds.to_factors(o, self), o.message_id)
+            self.stats[f"factor_{o.KIND}"] += 1
+        self.timeline.loosen(robot, start_ns, end_ns, JUMP_SIGMA)
+        return verdict == "gated" or obs in failed
+
+    def _position(self, robot: str, stamp_ns: int, with_heading: bool = False):
+        """A linked robot's estimated (x, y) [m] (or (x, y, theta)) at a stamp; None if unlinked."""
+        if robot not in self.linked:
+            return None
+        e = self.frames.estimate(robot, stamp_ns, False)
+        if e is None or not e.linked:
+            return None
+        return e.xyt if with_heading else e.xyt[:2]
+
+    def _candidates(self) -> list[tuple[str, str]]:
+        """The targets a measurement could be of (estimator.fault_checks): linked robots, known landmarks."""
+        return [(r, "robot") for r in sorted(self.linked)] + [(lm, "landmark") for lm in self.landmarks.ids()]
 
     def _merge(self, merge: IslandMerge) -> None:
         """Queue an island's merge and replay the measurements it held; linked_by gets the data time

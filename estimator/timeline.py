@@ -232,6 +232,29 @@ class Timeline:
                 self._pending.put(kb, value)
         return frame is not None
 
+    def loosen(self, robot: str, start_ns: int, end_ns: int, sigma: Xyt) -> int:
+        """A linked robot's odometry over [start_ns, end_ns] is broken (estimator.fault_checks `jump`):
+        each segment between consecutive nodes that overlaps it is replaced by one with `sigma`
+        (m, m, rad) added to its covariance. Returns the number of segments loosened."""
+        track = self.tracks.get(robot)
+        if track is None or robot not in self.linked:
+            return 0
+        stamps, keys = track.node_stamps, track.node_keys
+        first = max(bisect_right(stamps, start_ns) - 1, 0)
+        last = min(bisect_left(stamps, end_ns), len(stamps) - 1)
+        extra = np.diag(np.square(np.asarray(sigma, dtype=float)))
+        n = 0
+        for a in range(first, max(last, first + 1)):
+            ka, kb = keys[a], keys[a + 1] if a + 1 < len(keys) else None
+            if kb is None or (ka, kb) not in self._segments:
+                continue
+            self._drop_segment(robot, ka, kb)
+            delta, cov = track.integrate(stamps[a], stamps[a + 1])
+            self._add_segment(robot, ka, kb, delta, cov + extra)
+            n += 1
+        self.stats["segment_loosened"] += n
+        return n
+
     def _add_segment(self, robot: str, ka: int, kb: int, delta: Xyt, cov: np.ndarray) -> None:
         factor = between_factor(ka, kb, delta, cov)
         if robot in self.linked:

@@ -21,7 +21,7 @@ from collections.abc import Callable
 from fleetloc.estimator.graph_config import GraphConfig
 from fleetloc.transports.control_records import ControlRecordError, migrate, same_fields
 
-CONFIG_VERSION = 4
+CONFIG_VERSION = 5
 
 
 class ConfigRecordError(ControlRecordError):
@@ -42,6 +42,7 @@ MIGRATIONS: dict[int, Callable[[dict], dict]] = {
     1: same_fields,  # 1 had GraphConfig's fields of 2 exactly
     2: _graph_field_added("input_noise", None),  # 3 added --noise-params applied on input: a 2 server applied none
     3: _graph_field_added("newest_in_root", False),  # 4 added it: a 3 server ran gtsam's default ordering
+    4: _graph_field_added("fault_checks", []),  # 5 added the fault checks: a 4 server ran none
 }
 
 
