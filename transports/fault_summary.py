@@ -32,7 +32,10 @@ def detections(result) -> dict:
     if "graph_stats" in info:
         stats = info["graph_stats"]
         counts = {k: int(v) for k, v in stats.items() if k in GRAPH_DETECTIONS or k.startswith("fault_")}
-        return {"counts": dict(sorted(counts.items())), "refusals": list(info.get("refusals", ()))}
+        clocks = [f"clock: {robot}'s stamps estimated {d:+.3f} s off the fleet's: applied"
+                  for robot, d in sorted(info.get("clock_offsets_s", {}).items())]
+        return {"counts": dict(sorted(counts.items())), "refusals": clocks + list(info.get("refusals", ())),
+                "clock_offsets_s": dict(info.get("clock_offsets_s", {}))}
     if result.name == "batch":
         return {"counts": {}, "refusals": [], "note": "the isam2 pass's factors: its detections"}
     return {"counts": {k: int(info.get(k, 0)) for k in EKF_DETECTIONS}, "refusals": []}
