@@ -30,9 +30,10 @@ the ones on:
 - `ambiguous` before a link: a linked observer's measurement of an island robot that places the
   target within ISLAND_AMBIGUOUS_M of another linked robot or a landmark is not used to align the
   island (nor held for it): a wrong island frame, once merged, is not undone by later measurements.
-- `jump` (a kidnap or a wheel slip: a jump odometry does not see): JUMP_N measurements in a row that
-  involve one robot (as observer or target), with at least JUMP_PARTIES other parties, all fail the
-  gate, and one displacement of the robot explains them (a weighted least-squares fit of a world
+- `jump` (a kidnap or a wheel slip: a jump odometry does not see): JUMP_N of the last JUMP_WINDOW
+  measurements that involve one robot (as observer or target), with at least JUMP_PARTIES other
+  parties, fail the gate (a range across the jump's direction still passes), and one displacement of
+  the robot explains them and those that passed since the first failure (a weighted least-squares fit of a world
   translation and a turn with chi^2 per degree of freedom at most JUMP_FIT, at least JUMP_MIN_M long;
   a reflection's ranges, long in every direction, are not one displacement; and the failures either
   in both roles, observer and target, or with the directions failing too, as a reflection's do not):
@@ -71,7 +72,7 @@ BIAS_WINDOW_S, BIAS_N, BIAS_Z, BIAS_MIN_M = 20.0, 8, 2.0, 0.15
 ISLAND_AMBIGUOUS_M, AMBIGUOUS_RATIO = 0.5, 4.0
 PAIR_N, PAIR_WINDOW_S, PAIR_SIGMAS, PAIR_SLACK_M, PAIR_ODOMETRY_SLACK = 5, 5.0, 3.0, 0.05, 0.1
 TWIST_S = 0.1
-JUMP_N, JUMP_PARTIES, JUMP_SIGMA, JUMP_FIT, JUMP_MIN_M = 6, 2, (1.5, 1.5, 0.3), 9.0, 0.3
+JUMP_N, JUMP_WINDOW, JUMP_PARTIES, JUMP_SIGMA, JUMP_FIT, JUMP_MIN_M = 6, 12, 2, (1.5, 1.5, 0.3), 9.0, 0.3
 #: refusals kept in the list (every one is counted in the graph's stats)
 MAX_LISTED = 500
 _BASE_FIELDS = frozenset(f.name for f in dataclasses.fields(Observation))
@@ -115,7 +116,7 @@ class FaultChecks:
         self._ranges: dict[str, deque] = {}  # observer -> (stamp_ns, y [m], z) of its recent ranges
         # robot -> the measurements involving it that failed the gate since its last one that passed,
         # and that one's stamp [ns]
-        self._failed: dict[str, list[tuple[Observation, bool]]] = {}
+        self._failed: dict[str, deque] = {}  # robot -> its last (measurement, failed, taken anyway)
         self._pairs: dict[tuple[str, str], deque] = {}  # robot pair -> (stamp_ns, range_m, sigma_m) taken
         self._last_ok_ns: dict[str, int] = {}
 
@@ -206,8 +207,8 @@ class FaultChecks:
             refusal = self._ambiguous(obs, observer, d2)
             if refusal is not None:
                 return refusal
-        if self.clocks is not None and obs.target_kind == "robot" and not (self._failed.get(obs.robot)
-                                                                            or self._failed.get(obs.target)):
+        if self.clocks is not None and obs.target_kind == "robot" and not (self._failing(obs.robot)
+                                                                            or self._failing(obs.target)):
             self.clocks.note(obs.robot, obs.target, lin.y, lin.H[:, 3:6], lin.R,
                              self._twist(obs.target, obs.stamp_ns + shift), shift * 1e-9)
         if "bias" in self.checks:
@@ -297,36 +298,35 @@ class FaultChecks:
         robot's odometry is found broken between from_ns and to_ns, else None."""
         if "jump" not in self.checks:
             return None
-        robots = obs.robots()
-        if passed:
-            for r in robots:
-                self._failed.pop(r, None)
+        for r in obs.robots():
+            window = self._failed.setdefault(r, deque(maxlen=JUMP_WINDOW))
+            window.append((obs, not passed, taken))
+            failures = [i for i, (_, failed, _) in enumerate(window) if failed]
+            if passed and not failures:
                 self._last_ok_ns[r] = obs.stamp_ns
-            return None
-        for r in robots:
-            if r not in self._last_ok_ns:
+            if len(failures) < JUMP_N or r not in self._last_ok_ns:
                 continue
-            run = self._failed.setdefault(r, [])
-            run.append((obs, taken))
-            parties = {o.target if o.robot == r else o.robot for o, _ in run}
-            if len(run) >= JUMP_N and len(parties) >= JUMP_PARTIES:
-                del self._failed[r]
-                both_roles = len({o.robot == r for o, _ in run}) == 2
-                jump = self._one_jump(r, [o for o, _ in run], both_roles)
-                if jump is None:
-                    continue
-                start, end = self._last_ok_ns[r], run[0][0].stamp_ns
-                self._refuse(obs, "jump", f"{r}'s last {len(run)} measurements with {len(parties)} others all "
-                                          f"failed the gate, as one jump of {jump:.2f} m explains: its odometry over "
-                                          f"{(end - start) * 1e-9:.1f} s before {end} loosened by {JUMP_SIGMA[0]:g} m")
-                for o in robots:
-                    self._failed.pop(o, None)
-                return r, start, end, [o for o, was_taken in run if not was_taken]
+            seg = list(window)[failures[0]:]
+            failed = [o for o, f, _ in seg if f]
+            parties = {o.target if o.robot == r else o.robot for o in failed}
+            if len(parties) < JUMP_PARTIES:
+                continue
+            both_roles = len({o.robot == r for o in failed}) == 2
+            jump = self._one_jump(r, [o for o, _, _ in seg], both_roles)
+            if jump is None:
+                continue
+            for o in obs.robots():
+                self._failed.pop(o, None)
+            start, end = self._last_ok_ns[r], failed[0].stamp_ns
+            self._refuse(obs, "jump", f"{len(failed)} of {r}'s last {len(seg)} measurements with {len(parties)} others "
+                                      f"failed the gate, as one jump of {jump:.2f} m explains: its odometry over "
+                                      f"{(end - start) * 1e-9:.1f} s before {end} loosened by {JUMP_SIGMA[0]:g} m")
+            return r, start, end, [o for o, f, t in seg if f and not t]
         return None
 
     def _one_jump(self, robot: str, failed: list[Observation], both_roles: bool) -> float | None:
         """The size [m] of the one displacement (d_x, d_y world, d_theta) of `robot` that explains
-        the failed measurements (weighted least squares on y_k ~= H_k [R_k^T d_xy; d_theta], the other
+        the measurements `failed` (those since the first failure) (weighted least squares on y_k ~= H_k [R_k^T d_xy; d_theta], the other
         side's covariance in the weight), if it does (chi^2 per degree of freedom at most JUMP_FIT and
         |d_xy| at least JUMP_MIN_M); None otherwise, e.g. a reflection's ranges, long in every direction."""
         rows, ys, ws = [], [], []
@@ -368,6 +368,10 @@ class FaultChecks:
         return size if chi2 / dof <= JUMP_FIT and size >= JUMP_MIN_M else None
 
     # ------------------------------------------------------------------ helpers
+    def _failing(self, robot: str) -> bool:
+        """Some of the robot's recent measurements failed the gate (its residuals say nothing of clocks)."""
+        return any(failed for _, failed, _ in self._failed.get(robot, ()))
+
     def _covered(self, robot: str) -> tuple[int, int]:
         track = self._tracks[robot]
         return track.node_stamps[0], track.covered_until_ns
