@@ -23,15 +23,25 @@ def test_a_written_record_reads_back_as_the_same_config() -> None:
     assert config_of(record) == (GRAPH, False)
 
 
+#: what a server before version 5 ran: no fault checks (estimator.fault_checks)
+OLD = dataclasses.replace(GRAPH, fault_checks=())
+
+
+def _fields_of(version: int) -> dict:
+    """GRAPH's fields as a record of `version` held them (3 added input_noise, 4 newest_in_root,
+    5 fault_checks)."""
+    added = {"input_noise": 3, "newest_in_root": 4, "fault_checks": 5}
+    return {k: v for k, v in dataclasses.asdict(GRAPH).items() if added.get(k, 0) <= version}
+
+
 def test_a_record_without_a_version_is_version_1_and_migrated() -> None:
-    v1 = {"graph": dataclasses.asdict(GRAPH), "auto_reference": True}  # what servers wrote before versions
-    assert config_of(v1) == (GRAPH, True)
+    v1 = {"graph": _fields_of(2), "auto_reference": True}  # what servers wrote before versions
+    assert config_of(v1) == (OLD, True)
 
 
 def test_a_version_2_record_has_no_input_noise_model() -> None:
     """Version 3 added input_noise (`fleetloc serve --noise-params`); a version 2 server applied none."""
-    graph = {k: v for k, v in dataclasses.asdict(GRAPH).items() if k != "input_noise"}
-    assert config_of({"version": 2, "graph": graph, "auto_reference": False}) == (GRAPH, False)
+    assert config_of({"version": 2, "graph": _fields_of(2), "auto_reference": False}) == (OLD, False)
     from fleetloc.datasets.nominal_noise import nominal_mrclam
 
     calibrated = dataclasses.replace(GRAPH, input_noise=nominal_mrclam().to_json())
@@ -40,10 +50,15 @@ def test_a_version_2_record_has_no_input_noise_model() -> None:
 
 def test_a_version_3_record_ran_the_default_ordering() -> None:
     """Version 4 added newest_in_root (`fleetloc serve` turns it on); a version 3 server had gtsam's order."""
-    graph = {k: v for k, v in dataclasses.asdict(GRAPH).items() if k != "newest_in_root"}
-    assert config_of({"version": 3, "graph": graph, "auto_reference": False}) == (GRAPH, False)
+    assert config_of({"version": 3, "graph": _fields_of(3), "auto_reference": False}) == (OLD, False)
     served = dataclasses.replace(GRAPH, newest_in_root=True)
     assert config_of(config_record(served, False)) == (served, False)
+
+
+def test_a_version_4_record_ran_no_fault_checks() -> None:
+    """Version 5 added fault_checks; a version 4 server ran none of them."""
+    assert config_of({"version": 4, "graph": _fields_of(4), "auto_reference": False}) == (OLD, False)
+    assert config_of(config_record(GRAPH, False)) == (GRAPH, False)  # today's default: every check
 
 
 @pytest.mark.parametrize("change, error, message", [
