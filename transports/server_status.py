@@ -15,6 +15,7 @@ from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from types import MappingProxyType
 
+from fleetloc.estimator.fault_checks import FAULT_CHECKS
 from fleetloc.estimator.graph_types import LinkInfo
 from fleetloc.estimator.lives import SEPARATOR, robot_of
 from fleetloc.transports.pacing import Pace
@@ -23,14 +24,17 @@ from fleetloc.transports.pacing import Pace
 SHOWN = ("received", "rejected", "duplicate")
 #: counters shown only once non-zero (what protected the server: budgets, containment, truth)
 SHOWN_WHEN_NONZERO = ("over_budget", "quarantined", "truth_refused")
+#: the graph's fault checks' counters (estimator.fault_checks: what they refused, jumps re-seeded,
+#: clock offsets applied), shown together once one is non-zero
+FAULT_COUNTS = tuple(f"fault_{check}" for check in FAULT_CHECKS)
 
 
 @dataclass(frozen=True)
 class ServerStatus:
     """The server at one instant (see the module docstring).
 
-    counts: the server's counters (transports.refusals.ServerStats) and `accepted`, the observations
-    the core took in; robots / linked: robot names known / whose newest life is in the reference
+    counts: the server's counters (transports.refusals.ServerStats), `accepted`, the observations
+    the core took in, and the graph's fault checks' counts (FAULT_COUNTS); robots / linked: robot names known / whose newest life is in the reference
     frame; stale: robots whose presence token is gone; buffered: observations waiting for the next
     step's watermark; links: every graph track's link (SharedGraph.links: a reboot's track is
     `<robot>~k`) in data-time order; origin_ns: the data time link announcements count from (the
@@ -67,6 +71,8 @@ def snapshot(counts: Mapping[str, int], core, stale: Iterable[str], pace: Pace |
         origin_ns = origins.get(reference, min(origins.values(), default=None))
     all_counts = dict(counts)
     all_counts["accepted"] = int(core.counts["accepted"])
+    if graph is not None:
+        all_counts.update({name: int(graph.stats.get(name, 0)) for name in FAULT_COUNTS})
     return ServerStatus(MappingProxyType(all_counts), frozenset(core.robots), frozenset(core.linked_robots()),
                         frozenset(stale), int(core.buffered), links, origin_ns, reference, pace)
 
@@ -75,13 +81,18 @@ def status_line(s: ServerStatus) -> str:
     """One status line: what came in, what the graph holds (linked: robots in the reference frame;
     the others are islands still waiting for their alignment), and what protected it: over budget
     (dropped past a robot's budget, the robot told: transports.budget), quarantined (observations an
-    estimator step failed on: estimator.containment), truth refused, each shown once non-zero; then
-    the step rate and the estimates' data age, "BEHIND: ..." with the rate stepped of the rate asked
-    when the server lowered its own rate (transports.pacing)."""
+    estimator step failed on: estimator.containment), truth refused, each shown once non-zero, and
+    what the graph's fault checks did (faults: stale, pairwise, ambiguous, bias refused; jump, tracks
+    re-seeded; clock, offsets applied: estimator.fault_checks), once one is non-zero; then the step
+    rate and the estimates' data age, "BEHIND: ..." with the rate stepped of the rate asked when the
+    server lowered its own rate (transports.pacing)."""
     line = (f"received {s.count('received')} accepted {s.count('accepted')} rejected {s.count('rejected')} "
             f"duplicate {s.count('duplicate')} robots {len(s.robots)} linked {len(s.linked)} "
             f"stale {len(s.stale)} buffered {s.buffered}")
     extra = [f"{name.replace('_', ' ')} {s.count(name)}" for name in SHOWN_WHEN_NONZERO if s.count(name)]
+    faults = [f"{name.removeprefix('fault_')} {s.count(name)}" for name in FAULT_COUNTS if s.count(name)]
+    if faults:
+        extra.append("faults " + " ".join(faults))
     if s.pace is not None:
         extra.append(s.pace.line())
     return " ".join([line, *extra])

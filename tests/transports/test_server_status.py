@@ -71,3 +71,26 @@ def test_status_is_one_instant_and_never_changes_under_the_reader(tmp_path):
     lines = link_lines(last, set())
     assert any("sets the reference frame" in line for line in lines)
     assert sum("joined the reference frame" in line for line in lines) == len(robots) - 1
+
+
+def test_status_line_counts_the_fault_checks_refusals(tmp_path):
+    """The live server runs the graph's fault checks (estimator.fault_checks, on by default) and its
+    status line counts what they did: misassociations to the nearest other robot, injected into a
+    real team's stream, are refused by the pairwise range test and counted."""
+    from fleetloc.datasets.faults import inject_faults
+
+    sc = scene(n=4, duration_s=30.0)
+    faulted, events = inject_faults(sc.observations, ("nearest",), 1, truth=sc.truth)
+    assert events and events[0].count > 5
+    with server(None, sc) as srv:
+        cs = clients(endpoint_of(srv), robots_of(faulted), estimates_of=None)
+        try:
+            stream(faulted, cs, speed=50.0)
+            assert all(c.wait_acked(20.0) for c in cs.values()) and srv.wait_idle(20.0)
+            s = srv.status()
+        finally:
+            for c in cs.values():
+                c.close()
+    refused = s.count("fault_pairwise") + s.count("fault_ambiguous")
+    assert 0 < refused <= events[0].count + 5
+    assert " faults " in status_line(s) and f"pairwise {s.count('fault_pairwise')}" in status_line(s)
