@@ -8,6 +8,8 @@ parts that each own their state, and keeps only admission and the routing betwee
   linked robots they pass the gate (estimator.gating over estimator.covariances) and become factors
   (KindSpec.to_factors, under the robust kernel; Gaussian after a tight gate); touching an island
   they are held and feed its alignment, whose merge is queued and its held measurements replayed;
+- the fault checks beyond the gate (estimator.fault_checks: stale bursts, pairwise range consistency,
+  ambiguity, reflection bias, odometry jumps, clock offsets) refuse with reasons the graph lists;
 - landmark maps to Landmarks (estimator.landmarks);
 - all of it queued in one PendingUpdate; `flush()` hands it to the Backend as one GraphUpdate
   (estimator.backend: iSAM2, or the fixed-lag smoother with GraphConfig.lag_s, whose marginalised
