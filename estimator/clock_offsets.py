@@ -10,18 +10,17 @@ used is T_g(t) Exp(xi_g tau), tau = delta_g - delta_o, so the innovation is, to 
 
     y = z - h(T_o, T_g(t)) ~= a tau,   a = H_g xi_g   (H_g: dh / d(right perturbation of T_g)).
 
-Every measurement between linked robots that passed the gate adds a (a^T W y, a^T W a) (W = R^-1) to
-the normal equations of the offsets: N += a^T W a (e_g - e_o)(e_g - e_o)^T, b += a^T W y (e_g - e_o).
-They fix only differences; the gauge is the median robot's (most clocks are right). An offset is
-applied once it is at least CLOCK_MIN_S, CLOCK_SIGMAS of its standard deviation (from N, taking the
-residuals as white: the identified correlated noise makes that optimistic, hence the floor), with
-at least CLOCK_MIN_N measurements, when they explain at least CLOCK_EXPLAINED of the weighted
-residuals (the drop b^T delta of sum y^T W y; slow robots' noise and heading errors also correlate
-with velocity a little, a clock a lot) and at most one robot in three (besides one) is off (offsets on
-many robots at once are another error's, e.g. a jump's, not bad clocks), and none beyond CLOCK_MAX_S
-(a sync that bad is not what the model is for): then a measurement's target node is taken at t + tau, and the
-robot's estimates are read at its own clock (fleet time + delta_r). Clean data estimates offsets of a
-few milliseconds, below the floor, and nothing changes.
+Every measurement between linked robots that passed the gate adds to the normal equation of each
+robot's offset alone (the fault is one robot's clock: the others are the fleet's time): with
+W = R^-1, aa_r += a^T W a and ay_r += a^T W y as target, ay_r -= a^T W y as observer, so that
+delta_r = ay_r / aa_r with sigma 1 / sqrt(aa_r) (taking the residuals as white: the identified
+correlated noise makes that optimistic, hence the floors). The robot whose offset explains most
+(the drop ay_r^2 / aa_r of sum y^T W y) is the one off. Its offset is applied once it is at least
+CLOCK_MIN_S and CLOCK_SIGMAS sigma, at most CLOCK_MAX_S (a sync that bad is not what this is for),
+with at least CLOCK_MIN_N measurements, and explains at least CLOCK_EXPLAINED of the weighted
+residuals (slow robots' noise and heading errors correlate with velocity a little, a clock a lot):
+then a measurement's target node is taken at t + tau, and the robot's estimates are read at its
+own clock (fleet time + delta_r). On clean data no offset passes these, and nothing changes.
 """
 
 from __future__ import annotations
@@ -30,7 +29,7 @@ from collections import Counter
 
 import numpy as np
 
-CLOCK_MIN_S, CLOCK_SIGMAS, CLOCK_MIN_N, CLOCK_SOLVE_EVERY, CLOCK_EXPLAINED = 0.05, 5.0, 200, 50, 0.1
+CLOCK_MIN_S, CLOCK_SIGMAS, CLOCK_MIN_N, CLOCK_SOLVE_EVERY, CLOCK_EXPLAINED = 0.05, 3.0, 200, 50, 0.1
 CLOCK_MAX_S = 1.0
 
 
@@ -39,23 +38,14 @@ class ClockOffsets:
 
     def __init__(self, stats: Counter) -> None:
         self.stats = stats
-        self._index: dict[str, int] = {}
-        self._n = np.zeros((0, 0))
-        self._b = np.zeros(0)
+        # robot -> (sum a^T W a, sum +-a^T W y) over the measurements it is in, as target (+) or
+        # observer (-): the normal equation of its offset alone
+        self._aa: Counter = Counter()
+        self._ay: Counter = Counter()
+        self._yy = 0.0  # sum of y^T W y: what an offset must explain a share of
         self._count = 0
-        self._yy = 0.0  # sum of y^T W y: what the offsets must explain a share of
         self._offsets: dict[str, float] = {}  # robot -> the applied offset [s]
         self.found: dict[str, float] = {}  # robot -> the offset applied [s], for the report
-
-    def _idx(self, robot: str) -> int:
-        i = self._index.get(robot)
-        if i is None:
-            i = self._index[robot] = len(self._index)
-            n = len(self._index)
-            grown = np.zeros((n, n))
-            grown[: n - 1, : n - 1] = self._n
-            self._n, self._b = grown, np.append(self._b, 0.0)
-        return i
 
     def note(self, observer: str, target: str, y: np.ndarray, h_target: np.ndarray, r: np.ndarray,
              twist: np.ndarray | None, applied_s: float = 0.0) -> None:
@@ -69,44 +59,34 @@ class ClockOffsets:
         w = np.linalg.inv(r)
         yt = np.asarray(y, dtype=float) + a * applied_s
         aa, ay = float(a @ w @ a), float(a @ w @ yt)
-        self._yy += float(yt @ w @ yt)
         if not np.isfinite(aa) or aa <= 0 or not np.isfinite(ay):
             return
-        i, j = self._idx(target), self._idx(observer)
-        e = np.zeros(len(self._index))
-        e[i], e[j] = 1.0, -1.0
-        self._n += aa * np.outer(e, e)
-        self._b += ay * e
+        self._yy += float(yt @ w @ yt)
+        # tau = delta_target - delta_observer: the target's offset enters +, the observer's -
+        self._aa[target] += aa
+        self._ay[target] += ay
+        self._aa[observer] += aa
+        self._ay[observer] -= ay
         self._count += 1
         if self._count >= CLOCK_MIN_N and self._count % CLOCK_SOLVE_EVERY == 0:
             self._solve()
 
     def _solve(self) -> None:
-        n = len(self._index)
-        if n < 2:
+        """The one robot whose offset alone explains most of the residuals (the drop ay^2 / aa of
+        sum y^T W y), applied when significant (module docstring); the others keep none."""
+        if len(self._aa) < 2:
             return
-        # pin robot 0, solve the rest, then move the gauge to the median robot
-        sub = self._n[1:, 1:]
-        try:
-            cov = np.linalg.inv(sub)
-        except np.linalg.LinAlgError:
-            return
-        delta = np.concatenate([[0.0], cov @ self._b[1:]])
-        if float(self._b[1:] @ delta[1:]) < CLOCK_EXPLAINED * self._yy:
-            return  # offsets that explain little of the residuals are the noise's, not a clock's
-        sigma = np.sqrt(np.concatenate([[0.0], np.clip(np.diag(cov), 0, None)]))
-        median = float(np.median(delta))
-        names = sorted(self._index, key=self._index.get)
-        off = [abs(d) >= CLOCK_MIN_S and abs(d) >= CLOCK_SIGMAS * s for d, s in zip(delta - median, sigma)]
-        if sum(off) > max(1, (n - 1) // 3) or np.max(np.abs(delta - median)) > CLOCK_MAX_S:
-            return  # most clocks are right: offsets on many robots are another error's (e.g. a jump's)
-        for robot, d, s in zip(names, delta - median, sigma):
-            if abs(d) >= CLOCK_MIN_S and abs(d) >= CLOCK_SIGMAS * s:
-                if robot not in self._offsets:
-                    self.stats["fault_clock"] += 1
-                self._offsets[robot] = self.found[robot] = float(d)
-            elif robot in self._offsets and abs(d) < 0.5 * CLOCK_MIN_S:
-                del self._offsets[robot]  # the evidence went away
+        best = max(self._aa, key=lambda r: self._ay[r] ** 2 / self._aa[r])
+        aa, ay = self._aa[best], self._ay[best]
+        delta, sigma = ay / aa, 1.0 / np.sqrt(aa)
+        if (abs(delta) >= CLOCK_MIN_S and abs(delta) >= CLOCK_SIGMAS * sigma and abs(delta) <= CLOCK_MAX_S
+                and ay * ay / aa >= CLOCK_EXPLAINED * self._yy):
+            if best not in self._offsets:
+                self.stats["fault_clock"] += 1
+            self._offsets = {best: float(delta)}
+            self.found[best] = float(delta)
+        elif best in self._offsets and abs(delta) < 0.5 * CLOCK_MIN_S:
+            del self._offsets[best]  # the evidence went away
 
     def offset_ns(self, robot: str) -> int:
         """The robot's applied offset [ns] (its stamps minus fleet time); 0 when none is applied."""

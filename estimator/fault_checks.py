@@ -33,7 +33,8 @@ the ones on:
 - `jump` (a kidnap or a wheel slip: a jump odometry does not see): JUMP_N of the last JUMP_WINDOW
   measurements that involve one robot (as observer or target), with at least JUMP_PARTIES other
   parties, fail the gate (a range across the jump's direction still passes), and one displacement of
-  the robot explains them and those that passed since the first failure (a weighted least-squares fit of a world
+  the robot explains them and those that passed since the first failure (the break is looked for
+  from the window's oldest measurement, or the last pass before any failure, JUMP_LOOKBACK_S back) (a weighted least-squares fit of a world
   translation and a turn with chi^2 per degree of freedom at most JUMP_FIT, at least JUMP_MIN_M long;
   a reflection's ranges, long in every direction, are not one displacement; and the failures either
   in both roles, observer and target, or with the directions failing too, as a reflection's do not):
@@ -73,6 +74,7 @@ ISLAND_AMBIGUOUS_M, AMBIGUOUS_RATIO = 0.5, 4.0
 PAIR_N, PAIR_WINDOW_S, PAIR_SIGMAS, PAIR_SLACK_M, PAIR_ODOMETRY_SLACK = 5, 5.0, 3.0, 0.05, 0.1
 TWIST_S = 0.1
 JUMP_N, JUMP_WINDOW, JUMP_PARTIES, JUMP_SIGMA, JUMP_FIT, JUMP_MIN_M = 6, 12, 2, (1.5, 1.5, 0.3), 9.0, 0.3
+JUMP_LOOKBACK_S = 1.0
 #: refusals kept in the list (every one is counted in the graph's stats)
 MAX_LISTED = 500
 _BASE_FIELDS = frozenset(f.name for f in dataclasses.fields(Observation))
@@ -317,7 +319,10 @@ class FaultChecks:
                 continue
             for o in obs.robots():
                 self._failed.pop(o, None)
-            start, end = self._last_ok_ns[r], failed[0].stamp_ns
+            # a range across the jump's direction may pass after it: the break is looked for back to
+            # the window's oldest measurement too, and JUMP_LOOKBACK_S before
+            end = failed[0].stamp_ns
+            start = min(self._last_ok_ns[r], window[0][0].stamp_ns) - int(JUMP_LOOKBACK_S * 1e9)
             self._refuse(obs, "jump", f"{len(failed)} of {r}'s last {len(seg)} measurements with {len(parties)} others "
                                       f"failed the gate, as one jump of {jump:.2f} m explains: its odometry over "
                                       f"{(end - start) * 1e-9:.1f} s before {end} loosened by {JUMP_SIGMA[0]:g} m")
