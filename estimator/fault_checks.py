@@ -13,7 +13,8 @@ the ones on:
   distances each robot's odometry moved between their stamps (times 1 + PAIR_ODOMETRY_SLACK): the
   range between two robots cannot change more than they moved. A range is taken when it is
   consistent with a majority of the pair's last PAIR_N ranges taken within PAIR_WINDOW_S (an empty
-  window takes it), so no estimate is needed: it works for robots still in islands too.
+  window takes it; one the gate or a later check refuses leaves the window again), so no estimate is
+  needed: it works for robots still in islands too.
 - `ambiguous` (a misassociation to the nearest other robot or landmark): the measurement is tested
   against every other target it could be of (the linked robots, the known landmarks) at the current
   estimate; if another one explains it better (smaller d^2 = y^T S^-1 y, S = R + J P J^T, block-
@@ -68,6 +69,10 @@ from fleetloc.factors.base import TargetedObservation
 from fleetloc.factors.relative_pose import RelativePose
 
 FAULT_CHECKS = ("stale", "pairwise", "ambiguous", "bias", "jump", "clock")
+#: the checks GraphConfig.fault_checks runs by default: all but `pairwise`, which on TIERS (landmarks
+#: mode, 10 % random misassociations, `fleetloc report tiers`) took isam2's outlier growth from +9.4 %
+#: to +62 % while it refused most nearest misassociations (docs/faults.md)
+DEFAULT_FAULT_CHECKS = ("stale", "ambiguous", "bias", "jump", "clock")
 STALE_SILENCE_S, STALE_BURST_S, STALE_MEMORY = 10.0, 2.0, 512
 BIAS_WINDOW_S, BIAS_N, BIAS_Z, BIAS_MIN_M = 20.0, 8, 2.0, 0.15
 ISLAND_AMBIGUOUS_M, AMBIGUOUS_RATIO = 0.5, 4.0
@@ -169,7 +174,7 @@ class FaultChecks:
         while window and (window[0][0] < obs.stamp_ns - PAIR_WINDOW_S * 1e9 or len(window) > PAIR_N):
             window.popleft()
         agree, worst = 0, 0.0
-        for t, r, s in window:
+        for t, r, s, _ in window:
             a, b = sorted((t, obs.stamp_ns))
             ma, mb = moved(pair[0], a, b), moved(pair[1], a, b)
             if ma is None or mb is None:
@@ -184,37 +189,59 @@ class FaultChecks:
             return self._refuse(obs, "pairwise", f"inconsistent with {len(window) - agree} of the pair's last "
                                                  f"{len(window)} ranges (by up to {worst:.2f} m beyond what "
                                                  "their odometry moved)")
-        window.append((obs.stamp_ns, float(obs.range_m), sigma))
+        window.append((obs.stamp_ns, float(obs.range_m), sigma, obs.message_id))
         return None
+
+    def _unpair(self, obs: TargetedObservation) -> None:
+        """A range the gate or a later check refused leaves its pair's window: only what went in is
+        what new ranges are tested against (a misassociation the gate caught must not vote)."""
+        window = self._pairs.get(tuple(sorted((obs.robot, obs.target))))
+        if window and window[-1][3] == obs.message_id:
+            window.pop()
+        elif window:
+            kept = [w for w in window if w[3] != obs.message_id]
+            window.clear()
+            window.extend(kept)
 
     def after_gate(self, obs: TargetedObservation, gated: bool = False) -> Refusal | None:
         """`ambiguous` then `bias` on a measurement that passed the gate or was released by its
         lockout (module docstring); a `gated` one (already refused) only joins its observer's `bias`
         window, so a reflection the gate refuses is seen when its lockout would let one in."""
         if not self.checks & {"ambiguous", "bias"}:
+            if gated:
+                self._unpair(obs)
             return None
         observer = self._source.carried_pose(obs.robot, obs.stamp_ns)
         if observer is None:
+            if gated:
+                self._unpair(obs)
             return None
         shift = self.clocks.shift_ns(obs.robot, obs.target) if self.clocks and obs.target_kind == "robot" else 0
         own = self._test(obs, observer, obs.target, obs.target_kind, obs.stamp_ns + shift)
         if own is None:
+            if gated:
+                self._unpair(obs)
             return None
         d2, lin, s_target = own
         if gated:
+            self._unpair(obs)
             if "bias" in self.checks:
                 self._bias(obs, observer, lin, s_target)
             return None
         if "ambiguous" in self.checks:
             refusal = self._ambiguous(obs, observer, d2)
             if refusal is not None:
+                self._unpair(obs)
                 return refusal
         if self.clocks is not None and obs.target_kind == "robot" and not (self._failing(obs.robot)
                                                                             or self._failing(obs.target)):
             self.clocks.note(obs.robot, obs.target, lin.y, lin.H[:, 3:6], lin.R,
                              self._twist(obs.target, obs.stamp_ns + shift), shift * 1e-9)
         if "bias" in self.checks:
-            return self._bias(obs, observer, lin, s_target)
+            refusal = self._bias(obs, observer, lin, s_target)
+            if refusal is not None:
+                self._unpair(obs)
+            return refusal
         return None
 
     def context(self, ctx, obs: TargetedObservation):

@@ -6,7 +6,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from fleetloc.estimator.fault_checks import FAULT_CHECKS
+from fleetloc.estimator.fault_checks import DEFAULT_FAULT_CHECKS, FAULT_CHECKS
 from fleetloc.estimator.gate import DEFAULT_GATE_CHI2
 from fleetloc.factors.errors import ValidationError
 from fleetloc.estimator.track import Xyt
@@ -125,9 +125,9 @@ class GraphConfig:
     #: mode, isam2 ATE 0.465 -> 0.457 m, pairwise 0.348 -> 0.349 m (docs/scale.md)
     newest_in_root: bool = False
     #: the checks beyond the gate for faults that look like good data (estimator.fault_checks, a
-    #: subset of FAULT_CHECKS; () for none; they need the gate on). Measured with `fleetloc report
-    #: faults` (docs/faults.md)
-    fault_checks: tuple[str, ...] = FAULT_CHECKS
+    #: subset of FAULT_CHECKS; () for none; they need the gate on; `pairwise` is off by default, see
+    #: DEFAULT_FAULT_CHECKS). Measured with `fleetloc report faults` (docs/faults.md)
+    fault_checks: tuple[str, ...] = DEFAULT_FAULT_CHECKS
 
     def __post_init__(self) -> None:
         """Refuse a value the graph cannot run with (ValidationError, a ValueError and a FleetlocError,

@@ -8,8 +8,9 @@ parts that each own their state, and keeps only admission and the routing betwee
   linked robots they pass the gate (estimator.gating over estimator.covariances) and become factors
   (KindSpec.to_factors, under the robust kernel; Gaussian after a tight gate); touching an island
   they are held and feed its alignment, whose merge is queued and its held measurements replayed;
-- the fault checks beyond the gate (estimator.fault_checks: stale bursts, pairwise range consistency,
-  ambiguity, reflection bias, odometry jumps, clock offsets) refuse with reasons the graph lists;
+- measurements between linked robots also pass the fault checks beyond the gate (estimator.fault_checks:
+  stale bursts, pairwise range consistency, ambiguity, reflection bias, odometry jumps, clock offsets),
+  which refuse with reasons the graph lists;
 - landmark maps to Landmarks (estimator.landmarks);
 - all of it queued in one PendingUpdate; `flush()` hands it to the Backend as one GraphUpdate
   (estimator.backend: iSAM2, or the fixed-lag smoother with GraphConfig.lag_s, whose marginalised
@@ -389,14 +390,14 @@ class SharedGraph:
         if isinstance(obs, TargetedObservation) and obs.target_kind == "landmark" and obs.target not in self.landmarks:
             self.stats["unknown_landmark"] += 1
             return
-        if self.faults is not None and self.faults.screen(obs) is not None:
-            return
         unlinked = [r for r in robots if r not in self.linked]
         if not unlinked:
             if replayed and not self.islands.first_replay(obs):
                 return
             ctx: object = self
             if self.gate is not None:
+                if self.faults is not None and self.faults.screen(obs) is not None:
+                    return
                 verdict = self.gate.verdict(obs)
                 if self.faults is not None and verdict != "untested" and self._fault_verdict(obs, verdict):
                     return

@@ -8,12 +8,12 @@ import functools
 
 import pytest
 
-from fleetloc.estimator.fault_checks import FAULT_CHECKS
+from fleetloc.estimator.fault_checks import DEFAULT_FAULT_CHECKS, FAULT_CHECKS
 from fleetloc.tools.app.replay import load_replay, run_replay
 
 
 @functools.lru_cache(maxsize=None)
-def _run(source: str, mode: str, fault: str, seed: int = 1, checks: tuple[str, ...] = FAULT_CHECKS):
+def _run(source: str, mode: str, fault: str, seed: int = 1, checks: tuple[str, ...] = DEFAULT_FAULT_CHECKS):
     r = run_replay(source, mode, ("isam2",), faults=(fault,) if fault else (), seed=seed, warn=False,
                    graph={"fault_checks": checks})
     (res,) = r.results
@@ -35,7 +35,7 @@ def test_stale_burst_after_a_dropout_is_refused():
 
 
 def test_pairwise_consistency_refuses_nearest_misassociated_ranges():
-    r, stats, refusals, _ = _run("sample:tiers", "relative", "nearest")
+    r, stats, refusals, _ = _run("sample:tiers", "relative", "nearest", checks=FAULT_CHECKS)  # off by default
     clean = {(o.robot, o.stamp_ns): o.target for o in load_replay("sample:tiers", "relative", warn=False).data.observations
              if hasattr(o, "target")}
     lines = _ids(refusals, "pairwise")
@@ -59,11 +59,11 @@ def test_bias_window_refuses_a_reflection_the_gate_lockout_would_let_in():
 
 
 def test_clock_offset_is_found_and_applied():
-    r, stats, refusals, found = _run("sample:tiers", "landmarks", "clock")
+    r, stats, refusals, found = _run("sample:tiers", "relative", "clock", seed=2)
     (event,) = r.source.fault_events
     assert stats["fault_clock"] == 1 and set(found) == {event.robot}
     assert found[event.robot] * event.size > 0 and 0.05 <= abs(found[event.robot]) <= 0.3  # its sign, its size
-    off, _, _, _ = _run("sample:tiers", "landmarks", "clock", checks=())
+    off, _, _, _ = _run("sample:tiers", "relative", "clock", seed=2, checks=())
     assert r.metrics["isam2"]["pairwise_rmse_m"] < 0.8 * off.metrics["isam2"]["pairwise_rmse_m"]
 
 

@@ -76,13 +76,15 @@ def test_status_is_one_instant_and_never_changes_under_the_reader(tmp_path):
 def test_status_line_counts_the_fault_checks_refusals(tmp_path):
     """The live server runs the graph's fault checks (estimator.fault_checks, on by default) and its
     status line counts what they did: misassociations to the nearest other robot, injected into a
-    real team's stream, are refused by the pairwise range test and counted."""
+    real team's stream, are refused by the pairwise range test (turned on: it is off by default) and
+    counted."""
+    from fleetloc.estimator.fault_checks import FAULT_CHECKS
     from fleetloc.datasets.faults import inject_faults
 
     sc = scene(n=4, duration_s=30.0)
     faulted, events = inject_faults(sc.observations, ("nearest",), 1, truth=sc.truth)
     assert events and events[0].count > 5
-    with server(None, sc) as srv:
+    with server(None, sc, graph={"fault_checks": FAULT_CHECKS}) as srv:
         cs = clients(endpoint_of(srv), robots_of(faulted), estimates_of=None)
         try:
             stream(faulted, cs, speed=50.0)
