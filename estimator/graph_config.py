@@ -241,8 +241,11 @@ def parse_override(text: str) -> tuple[str, object]:
     elif "int" in kind:
         ok = number and float(value).is_integer()
         value = int(value) if ok else value
-    elif "str" in kind:
+    elif "str" in kind and not kind.startswith("tuple"):
         ok = isinstance(value, str)
+    elif kind.startswith("tuple[str"):  # a list of names, e.g. fault_checks
+        ok = isinstance(value, list) and all(isinstance(v, str) for v in value)
+        value = tuple(value) if ok else value
     else:  # a tuple such as Xyt
         ok, value = isinstance(value, list), tuple(value) if isinstance(value, list) else value
     if not ok:
@@ -273,6 +276,8 @@ def _expected(name: str) -> str:
         items = typing.get_args(t) if typing.get_origin(t) is tuple else ()
         if t in _WORDS:
             words.append(_WORDS[t][0])
+        elif items and Ellipsis in items and items[0] in _WORDS:
+            words.append(f"a list of {_WORDS[items[0]][1]}")
         elif items and Ellipsis not in items:
             plural = {_WORDS[i][1] if i in _WORDS else "values" for i in items}
             parts = _TUPLE_PARTS.get(declared)

@@ -10,7 +10,8 @@ from fleetloc.estimator.graph_config import GraphConfig, parse_override
 def test_overrides_take_each_fields_type():
     cases = {"gate_cross_covariance=false": False, "robust=huber": "huber", "robust_k=2": 2.0,
              "gate_chi2=null": None, "relinearize_skip=3": 3, "lag_s=30": 30.0,
-             "reference_sigma=[0.1, 0.1, 0.2]": (0.1, 0.1, 0.2)}
+             "reference_sigma=[0.1, 0.1, 0.2]": (0.1, 0.1, 0.2), "fault_checks=[]": (),
+             'fault_checks=["stale", "pairwise"]': ("stale", "pairwise")}
     for text, want in cases.items():
         name, value = parse_override(text)
         assert value == want and type(value) is type(want), text
@@ -26,7 +27,8 @@ def test_overrides_take_each_fields_type():
     ("robust_verified=3", "expected a string or null$"),
     ("reference_sigma=0", "reference_sigma='0': expected a list of 3 numbers [x, y, theta]$"),  # in words, not `Xyt`
     ("reference_sigma=null", "expected a list of 3 numbers [x, y, theta]$"),
-    ("known_starts=[]", "NAME one of"),  # the frame is the data's, not an option
+    ("known_starts=[]", "NAME one of"),
+    ("fault_checks=stale", "fault_checks='stale': expected a list of strings$"),  # the frame is the data's, not an option
     ("robust_k", "expected NAME=VALUE"),
 ])
 def test_bad_overrides_name_the_field_and_value(text, words):
