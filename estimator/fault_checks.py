@@ -70,8 +70,8 @@ from fleetloc.factors.relative_pose import RelativePose
 
 FAULT_CHECKS = ("stale", "pairwise", "ambiguous", "bias", "jump", "clock")
 #: the checks GraphConfig.fault_checks runs by default: all but `pairwise`, which on TIERS (landmarks
-#: mode, 10 % random misassociations, `fleetloc report tiers`) took isam2's outlier growth from +9.4 %
-#: to +62 % while it refused most nearest misassociations (docs/faults.md)
+#: mode, 10 % random misassociations, `fleetloc report tiers`) took isam2's outlier growth from +9.9 %
+#: to +58 %, and on nearest misassociations (relative mode) its ATE growth from -1 % to +57 % (docs/faults.md)
 DEFAULT_FAULT_CHECKS = ("stale", "ambiguous", "bias", "jump", "clock")
 STALE_SILENCE_S, STALE_BURST_S, STALE_MEMORY = 10.0, 2.0, 512
 BIAS_WINDOW_S, BIAS_N, BIAS_Z, BIAS_MIN_M = 20.0, 8, 2.0, 0.15
