@@ -390,6 +390,10 @@ class FleetServer:
                 started = time.monotonic()
                 self._tick(drain=stopping)
                 pacer.stepped(started, time.monotonic(), time.time_ns(), self.core.applied_ns)
+            elif self.role == "primary":
+                # acks say what is logged, not what is applied: they go out every ack_every_s even when
+                # the pacer spaces the steps a second apart (robots resend what stays unacknowledged)
+                self.intake.flush_acks(self.core, time.monotonic())
             self._busy = False
             self._publish_status(force=not got)
             self._turns += 1
