@@ -44,3 +44,17 @@ def test_table_has_a_row_per_run_and_dashes_for_missing_values():
     text = table([row, row], markdown=True)
     assert text.splitlines()[0].startswith("| robots |") and len(text.splitlines()) == 4
     assert "| - |" in text
+
+
+def test_profile_scale_times_the_estimators_phases_with_and_without_the_root_ordering():
+    from fleetloc.tools.profile_scale import profile
+
+    with_root = profile(3, 15.0, lag_s=4.0)
+    assert with_root["linked"] >= 2 and with_root["cpu_us_per_obs"] > 0 and with_root["newest_in_root"]
+    phases = with_root["phases"]
+    assert phases["iSAM2 update"]["calls"] > 0 and "joint marginal (root)" in phases
+    plain = profile(3, 15.0, lag_s=4.0, root=False)
+    assert "joint marginal (root)" not in plain["phases"]
+    # the estimates' covariances came from the root's joint (key by key only before two robots linked)
+    one_by_one = phases.get("marginal key by key", {"calls": 0})["calls"]
+    assert one_by_one * 5 < plain["phases"]["marginal key by key"]["calls"]
