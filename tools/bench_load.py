@@ -167,9 +167,14 @@ def publisher_main(argv: list[str]) -> int:
     times: dict[str, list[int]] = {r: [] for r in robots}
     stream(mine, clients, t0_wall_ns=int(t0), on_publish=lambda o, t: times[o.robot].append(t))
     ok = all(c.wait_acked(60.0) for c in clients.values())
-    for c in clients.values():
-        c.close()
+    # the put times first: closing 100 sessions from a loaded machine can time out in Zenoh, and the
+    # run's numbers must not be lost to that
     np.savez(out, **{r: np.array(v, dtype=np.int64) for r, v in times.items()})
+    for c in clients.values():
+        try:
+            c.close()
+        except Exception:  # noqa: BLE001 - zenoh.ZError "close operation timed out": the process ends anyway
+            ok = False
     return 0 if ok else 1
 
 
@@ -315,7 +320,14 @@ def run_live(work: Path, scene, *, publishers: int, rate_hz: float, lag_s: float
             time.sleep(0.05)
         cpu0, threads0 = _cpu_s(server.pid), _cpu_by_thread(server.pid)
         rss: list[tuple[float, float]] = []
+        # the publishers end after their stream and at most 60 s of waiting for acks; past that they hang
+        # (e.g. in a session close) and are stopped, their put times already written
+        give_up = time.monotonic() + scene.duration_s + 8.0 + 180.0
         while any(p.poll() is None for p in pubs):
+            if time.monotonic() > give_up:
+                for p in pubs:
+                    p.kill()
+                break
             rss.append(((time.time_ns() - t0) * 1e-9, _rss_mb(server.pid)))
             time.sleep(1.0)
             if server.poll() is not None:

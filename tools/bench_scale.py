@@ -84,22 +84,33 @@ def run(args: argparse.Namespace) -> int:
             check_writable_file(f"--{option}", getattr(args, option))
     runs = []
     for n in args.robots:
-        runs.append(measure(args, n))
+        try:
+            runs.append(measure(args, n))
+        except (Exception, SystemExit) as exc:  # noqa: BLE001 - one fleet size failing keeps the others' numbers
+            print(f"bench scale: {n} robots failed: {exc}", file=sys.stderr, flush=True)
+            continue
         print(table([runs[-1]], markdown=False, header=len(runs) == 1), file=sys.stderr, flush=True)
+        write(args, runs)  # after each N: a later one failing or hanging loses nothing measured
+    if not runs:
+        raise FleetlocError("bench scale: no fleet size could be measured")
+    print(table(runs, markdown=True))
+    return 0 if all(r["lost"] == 0 for r in runs) and len(runs) == len(args.robots) else 1
+
+
+def write(args: argparse.Namespace, runs: list[dict]) -> None:
+    """The JSON, markdown table and plot of the runs so far (ratio_to_first: to the smallest N's)."""
     first = runs[0]["estimator_alone_us_per_obs"]
     for r in runs:
         r["ratio_to_first"] = r["estimator_alone_us_per_obs"] / first if first else None
     result = {"runs": runs, "machine": machine(), "how": HOW,
               "options": {k: getattr(args, k) for k in ("duration_s", "odom_hz", "meas_hz", "publishers", "lag_s",
                                                         "rate_hz", "seed")}}
-    print(table(runs, markdown=True))
     if args.markdown:
         Path(args.markdown).write_text(table(runs, markdown=True) + "\n")
     if args.json:
         Path(args.json).write_text(json.dumps(result, indent=2))
     if args.plot:
         plot(runs, args.plot, result["machine"])
-    return 0 if all(r["lost"] == 0 for r in runs) else 1
 
 
 #: how the JSON's numbers were separated (written into it)
@@ -133,7 +144,7 @@ def measure(args: argparse.Namespace, n: int) -> dict:
                 "server_us_per_obs": out["server_cpu_s"] / received * 1e6,
                 "estimator_alone_us_per_obs": alone / received * 1e6,
                 "transport_us_per_obs": (out["server_cpu_s"] - alone) / received * 1e6,
-                "estimate_hz": estimates,
+                "estimate_hz": estimates, "loadavg_1m_after": machine()["loadavg_1_5_15"][0],
                 "degraded": degraded(out["server_status"]),
                 "rss_series_mb": [[round(t, 1), round(m, 1)] for t, m in live.rss]})
     return out
