@@ -9,7 +9,9 @@ most of a burst). Each gets this boot's `boot_id` and the next `seq`; it stays i
 ack covers it (the server logged it: the contiguous floor, or a run the ack lists, transports.acks)
 or a final refusal answers it. A retryable refusal (a full buffer, a robot over its budget, a stamp
 the server clock has not reached yet) keeps it: it is sent again `retry_after_s` later, and so are
-the gaps an ack shows (seqs below one it covers, lost on the way). The whole outbox is published again
+the gaps an ack shows (seqs below one it covers, lost on the way); one that no ack answered within the
+ack timeout (the acks' measured delay, backing off while none come: transports.ack_timer) is sent
+again too, so a server that is behind gets no resend storm. The whole outbox is published again
 whenever the server's liveliness token (re)appears and by wait_acked(), so a server killed and
 restarted loses nothing that a robot sent (duplicates are idempotent on the server). A robot started
 before its router retries opening the session for `open_retry_s` (default 10 s), saying once that it
@@ -33,6 +35,7 @@ import zenoh
 from fleetloc.estimator.types import RobotEstimate
 from fleetloc.factors import Observation, codec
 from fleetloc.factors.errors import ValidationError
+from fleetloc.transports.ack_timer import AckTimer
 from fleetloc.transports.acks import parse_ack
 from fleetloc.transports.rpc import Responder, request
 from fleetloc.transports.zenoh_keys import FleetKeys, check_robot_id
@@ -71,9 +74,11 @@ class RobotClient:
         self.acked_seq = -1
         self.resends = 0
         self.retry_after_s = retry_after_s
-        #: an observation unacknowledged this long [s] is sent again even with no gap shown (acks come
-        #: every ack_every_s, 0.2 s by default, plus a step)
+        #: the shortest wait [s] before an unacknowledged observation is sent again with no gap shown
+        #: (acks come every ack_every_s, 0.2 s by default); the wait grows with the acks' measured
+        #: delay and backs off while none come (transports.ack_timer: no resend storm on a slow server)
         self.ack_timeout_s = max(5.0 * retry_after_s, 3.0)
+        self.ack_timer = AckTimer(self.ack_timeout_s)
         self._on_estimate = on_estimate
         self._seq = 0
         self._lock = threading.Lock()
@@ -82,6 +87,7 @@ class RobotClient:
         self._outbox_limit = outbox_limit
         self._covered = -1  # the highest seq an ack covered: outbox seqs below it are gaps
         self._retry: set[int] = set()  # refused as retryable, not answered since
+        self._resent: set[int] = set()  # sent more than once: their acks give no delay sample (Karn)
         self._retry_all = False  # a retryable refusal naming no seq (over budget): everything not acked
         self._retry_timer: threading.Timer | None = None
         self._closed = False
@@ -151,6 +157,7 @@ class RobotClient:
             for seq, (key, payload, _) in pending:
                 self._publisher(key).put(payload)
                 self._outbox[seq] = (key, payload, now)
+            self._resent.update(seq for seq, _ in pending)
             self._retry.clear()
             self._retry_all = False
             self.resends += len(pending)
@@ -166,18 +173,24 @@ class RobotClient:
             if self._closed:
                 return 0
             now = time.monotonic()
+            timeout = self.ack_timer.timeout_s
             due = []
+            overdue = False
             for seq, (key, payload, sent) in self._outbox.items():
                 age = now - sent
-                if seq >= self._covered and not self._retry_all and not self._retry and age < self.ack_timeout_s:
+                if seq >= self._covered and not self._retry_all and not self._retry and age < timeout:
                     break  # ascending: no gap, nothing retryable or overdue past here
-                if (((seq < self._covered or self._retry_all or seq in self._retry) and age >= self.retry_after_s)
-                        or age >= self.ack_timeout_s):
+                signalled = seq < self._covered or self._retry_all or seq in self._retry
+                if (signalled and age >= self.retry_after_s) or age >= timeout:
                     due.append((seq, key, payload))
+                    overdue = overdue or not signalled
             for seq, key, payload in due:
                 self._publisher(key).put(payload)
                 self._outbox[seq] = (key, payload, now)
                 self._retry.discard(seq)
+                self._resent.add(seq)
+            if overdue:
+                self.ack_timer.fired()
             self._retry_all = False
             self.resends += len(due)
             again = bool(self._retry) or bool(self._outbox)
@@ -242,14 +255,29 @@ class RobotClient:
                 return
             with self._lock:
                 box = self._outbox
+                now = time.monotonic()
+                oldest_sent: float | None = None  # the oldest observation sent once that this ack covers
+
+                def drop(seq: int, sent: float) -> None:
+                    nonlocal oldest_sent
+                    self._retry.discard(seq)
+                    if seq in self._resent:
+                        self._resent.discard(seq)
+                    elif oldest_sent is None or sent < oldest_sent:
+                        oldest_sent = sent
+
                 self.acked_seq = max(self.acked_seq, floor)
                 while box and next(iter(box)) <= floor:
-                    self._retry.discard(box.popitem(last=False)[0])
+                    seq, (_, _, sent) = box.popitem(last=False)
+                    drop(seq, sent)
                 for lo, hi in runs:
                     seqs = range(lo, hi + 1) if hi - lo < len(box) else [s for s in box if lo <= s <= hi]
                     for s in seqs:
-                        if box.pop(s, None) is not None:
-                            self._retry.discard(s)
+                        entry = box.pop(s, None)
+                        if entry is not None:
+                            drop(s, entry[2])
+                if oldest_sent is not None:
+                    self.ack_timer.sample(now - oldest_sent)
                 self._covered = max(self._covered, floor, max((hi for _, hi in runs), default=-1))
                 gaps = bool(box) and next(iter(box)) < self._covered
             if gaps:
@@ -281,6 +309,7 @@ class RobotClient:
                 with self._lock:
                     self._outbox.pop(seq, None)
                     self._retry.discard(seq)
+                    self._resent.discard(seq)
         except Exception:  # noqa: BLE001
             log.exception("bad rejection message")
 
