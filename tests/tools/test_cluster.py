@@ -199,3 +199,17 @@ def test_report_faults_on_a_scheduler_equals_in_process(scheduler, tmp_path):
     seq = report_files(tmp_path / "seq")
     assert {"summary.json", "tiers-relative-clean/report.json", "tiers-relative-dropout/report.json"} <= set(seq)
     assert report_files(tmp_path / "on") == seq
+
+
+def test_a_worker_running_other_fleetloc_code_refuses_its_task(tmp_path):
+    """run_captured is what each worker runs: with a fingerprint other than its own code's (an older
+    install, a checkout changed under the run) it refuses, before running anything, in one line."""
+    from fleetloc.factors.errors import FleetlocError
+    from fleetloc.tools.app.cluster import run_captured
+    from fleetloc.tools.app.code_fingerprint import code_fingerprint
+
+    ran = []
+    assert run_captured(ran.append, (1,), {}, str(tmp_path), code_fingerprint()).value is None and ran == [1]
+    with pytest.raises(FleetlocError, match="runs other fleetloc code than this command"):
+        run_captured(ran.append, (2,), {}, str(tmp_path), "0" * 16)
+    assert ran == [1]

@@ -33,6 +33,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 from fleetloc.factors.errors import FleetlocError
+from fleetloc.tools.app.code_fingerprint import code_fingerprint
 
 #: `--cluster` as it is written: local:N, or a scheduler's tcp://HOST:PORT
 CLUSTER_RE = re.compile(r"^(?:local:(?P<n>[0-9]+)|tcp://(?P<host>[^\s:/]+|\[[0-9a-fA-F:]+\]):(?P<port>[0-9]{1,5}))$")
@@ -138,11 +139,17 @@ def _timed(task: Task) -> Outcome:
     return Outcome(value, "", "", time.perf_counter() - t0)
 
 
-def run_captured(fn: Callable, args: tuple, kwargs: dict, cwd: str) -> Outcome:
-    """On a worker: `fn(*args, **kwargs)` in the caller's folder `cwd`, stdout and stderr captured."""
-    if not os.path.isdir(cwd):
-        import socket
+def run_captured(fn: Callable, args: tuple, kwargs: dict, cwd: str, code: str) -> Outcome:
+    """On a worker: `fn(*args, **kwargs)` in the caller's folder `cwd`, stdout and stderr captured;
+    refused when the worker's fleetloc is not the caller's (`code`, its code_fingerprint): its results
+    would not be the in-process run's."""
+    import socket
 
+    if code_fingerprint() != code:
+        raise FleetlocError(f"worker {socket.gethostname()} runs other fleetloc code than this command "
+                            f"(fingerprint {code_fingerprint()}, here {code}): install the same fleetloc on "
+                            "every worker, and do not change it while a --cluster run is going")
+    if not os.path.isdir(cwd):
         raise FleetlocError(f"worker {socket.gethostname()} has no folder {cwd}: the workers must see the "
                             "caller's files at the same paths")
     out, err = io.StringIO(), io.StringIO()
@@ -203,7 +210,8 @@ def _on_cluster(client, tasks: Sequence[Task], cluster: str, progress, retries: 
 
     cwd = os.getcwd()
     run = uuid.uuid4().hex[:8]  # keys unique to this command: a shared scheduler may hold another's
-    futures = [client.submit(run_captured, t.fn, t.args, t.kwargs, cwd, key=f"fleetloc-{run}-{i}-{t.label}",
+    code = code_fingerprint()
+    futures = [client.submit(run_captured, t.fn, t.args, t.kwargs, cwd, code, key=f"fleetloc-{run}-{i}-{t.label}",
                              retries=retries, pure=False) for i, t in enumerate(tasks)]
     labels = {f.key: t.label for f, t in zip(futures, tasks)}
     done = as_completed(futures)
