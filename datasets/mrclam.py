@@ -342,8 +342,7 @@ def load_mrclam(path_or_sample: str | Path, mode: str, noise: NoiseParams | None
                 counts["skipped_landmark_measurements"] += 1
                 continue
             m = noise.range_bearing(name, kind)
-            bearing = math.remainder(m.true_bearing(brg), 2 * math.pi)
-            corrected = m.true_range(rng, bearing)
+            corrected, bearing = m.correct(rng, brg)
             if not corrected >= 0:  # negative, or NaN: too far off a depth camera's axis
                 counts["dropped_negative_range"] += 1
                 continue

@@ -60,6 +60,13 @@ class RangeBearingNoise:
         c = math.cos(bearing_rad - self.range_axis_rad)
         return (measured_m - self.range_bias_m) / (self.range_scale * c) if c > MIN_DEPTH_COS else math.nan
 
+    def correct(self, measured_range_m: float, measured_bearing_rad: float) -> tuple[float, float]:
+        """(corrected range [m], corrected bearing [rad] wrapped to [-pi, pi]) of one reading: the bearing
+        first, the range at it. The range is negative or NaN where the model makes the reading
+        meaningless (too far off a depth camera's axis): the caller drops it (`not range >= 0`)."""
+        bearing = math.remainder(self.true_bearing(measured_bearing_rad), 2 * math.pi)
+        return self.true_range(measured_range_m, bearing), bearing
+
     def __post_init__(self) -> None:
         object.__setattr__(self, "bearing_curve", tuple(float(c) for c in self.bearing_curve))  # a JSON list
         if len(self.bearing_curve) != 2 or not all(math.isfinite(c) for c in self.bearing_curve):

@@ -83,8 +83,7 @@ def _mrclam_apply(noise: NoiseParams, obs: Observation) -> Observation | None:
     shift = round(noise.measurement_latency_s * 1e9)
     if isinstance(obs, RangeBearing):
         m = noise.range_bearing(obs.robot, obs.target_kind)
-        bearing = math.remainder(m.true_bearing(obs.bearing_rad), 2 * math.pi)
-        rng = m.true_range(obs.range_m, bearing)
+        rng, bearing = m.correct(obs.range_m, obs.bearing_rad)
         if not rng >= 0:
             return None
         return replace(obs, stamp_ns=obs.stamp_ns - shift, range_m=rng, bearing_rad=bearing,
